@@ -1,0 +1,125 @@
+"""The case folder a research team hands over (see ``docs/case-layout.md``).
+
+::
+
+    cases/<case>/
+        mri/                 DICOM MR series + RTSTRUCT (any nesting), or image.nii[.gz] + labels.nii[.gz]
+        calibration.json     stereo calibration (or calibration/left.yaml + right.yaml)
+        case.json            optional: {"display_name": ..., "roi_map": {"ROI name": "organ"}}
+        preop/               pre-op outputs (replaced atomically on re-run)
+        captures/<id>/       one folder per intra-op capture, never overwritten
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import CaseError
+
+CASE_JSON = "case.json"
+
+
+@dataclass
+class Case:
+    """Paths and metadata of one case folder."""
+
+    root: Path
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def case_id(self) -> str:
+        return self.root.name
+
+    @property
+    def display_name(self) -> str:
+        return str(self.meta.get("display_name") or self.root.name)
+
+    @property
+    def roi_map(self) -> dict[str, str]:
+        return dict(self.meta.get("roi_map") or {})
+
+    @property
+    def mri_dir(self) -> Path:
+        return self.root / "mri"
+
+    @property
+    def preop_dir(self) -> Path:
+        return self.root / "preop"
+
+    @property
+    def captures_dir(self) -> Path:
+        return self.root / "captures"
+
+    @property
+    def calibration_path(self) -> Path | None:
+        """``calibration.json``, else a ``calibration/`` folder of ROS YAMLs, else None."""
+        j = self.root / "calibration.json"
+        if j.is_file():
+            return j
+        d = self.root / "calibration"
+        if (d / "left.yaml").is_file() and (d / "right.yaml").is_file():
+            return d
+        return None
+
+    def require_calibration(self) -> Path:
+        p = self.calibration_path
+        if p is None:
+            raise CaseError("case has no calibration.json (nor calibration/left.yaml + right.yaml)", path=self.root)
+        return p
+
+    def require_mri(self) -> Path:
+        if not self.mri_dir.is_dir() or not any(p.is_file() for p in self.mri_dir.rglob("*")):
+            raise CaseError("case has no MRI: expected DICOM files or image.nii[.gz] + labels.nii[.gz] under mri/", path=self.root)
+        return self.mri_dir
+
+    def require_preop(self) -> Path:
+        if not (self.preop_dir / "preop.json").is_file():
+            raise CaseError(f"case has no pre-op models: run `ralpmr preop {self.root}` first", path=self.root)
+        return self.preop_dir
+
+    def capture_dir(self, capture_id: str) -> Path:
+        return self.captures_dir / capture_id
+
+
+def open_case(path: str | os.PathLike, *, need: tuple[str, ...] = ()) -> Case:
+    """Open and validate a case folder.
+
+    Parameters
+    ----------
+    path
+        The case folder.
+    need
+        Parts that must be present: any of ``"mri"``, ``"calibration"``, ``"preop"``.
+
+    Raises
+    ------
+    CaseError
+        One line naming the path and what is missing.
+    """
+    root = Path(path).expanduser()
+    if not root.exists():
+        raise CaseError("no such case folder", path=root)
+    if not root.is_dir():
+        raise CaseError("not a folder (a case is a folder with mri/ and calibration.json)", path=root)
+    entries = [p for p in root.iterdir() if not p.name.startswith(".")]
+    if not entries:
+        raise CaseError("case folder is empty (expected mri/ and calibration.json)", path=root)
+    known = {"mri", "calibration.json", "calibration", CASE_JSON, "preop", "captures"}
+    if not any(p.name in known for p in entries):
+        raise CaseError("not a case folder (expected mri/, calibration.json, case.json, preop/ or captures/)", path=root)
+    meta: dict = {}
+    cj = root / CASE_JSON
+    if cj.is_file():
+        try:
+            meta = json.loads(cj.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CaseError(f"case.json is not valid JSON ({exc})", path=cj) from None
+        if not isinstance(meta, dict):
+            raise CaseError("case.json must be a JSON object", path=cj)
+    case = Case(root.resolve(), meta)
+    for part in need:
+        {"mri": case.require_mri, "calibration": case.require_calibration, "preop": case.require_preop}[part]()
+    return case

@@ -1,0 +1,100 @@
+"""Entry point of the ``ralpmr`` command.
+
+Each sub-command lives in its own module ``ralpmr.cli.<name>`` exposing
+``add_parser(subparsers)``; that module keeps heavy imports inside its ``run``
+so ``ralpmr --help`` stays fast.
+
+Exit codes: 0 success; 1 bad input or a failed step (one line on stderr);
+2 usage error; 3 the command ran but the registration reported ``failed``;
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .. import __version__
+
+#: (command, module) in the order ``--help`` lists them.
+COMMANDS = [
+    ("demo", "ralpmr.cli.demo"),
+    ("phantom", "ralpmr.cli.phantom"),
+    ("preop", "ralpmr.cli.preop"),
+    ("calibrate", "ralpmr.cli.calibrate"),
+    ("reconstruct", "ralpmr.cli.reconstruct"),
+    ("register", "ralpmr.cli.register"),
+    ("capture", "ralpmr.cli.capture"),
+    ("nudge", "ralpmr.cli.nudge"),
+    ("calibrate-robot", "ralpmr.cli.calibrate_robot"),
+    ("tooltips", "ralpmr.cli.tooltips"),
+    ("serve", "ralpmr.cli.serve"),
+    ("reprocess", "ralpmr.cli.reprocess"),
+]
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_REGISTRATION_FAILED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def common_parent() -> argparse.ArgumentParser:
+    """Options every sub-command accepts (``-v``, ``-q``)."""
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("output")
+    g.add_argument("-v", "--verbose", action="count", default=0, help="more messages (-v info, -vv debug)")
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress bars, errors only")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ralpmr",
+        description=(
+            "Mixed-reality planning for robot-assisted laparoscopic radical prostatectomy: "
+            "pre-op MRI shape models, stereo endoscope calibration and reconstruction, "
+            "MRI-to-camera registration, glTF scenes, tool-tip AR. Units are mm; "
+            "frames are DICOM patient LPS (MRI) and the OpenCV left camera (endoscope)."
+        ),
+        epilog="Run `ralpmr <command> --help` for a command's options. Exit codes: 0 ok, 1 error, "
+        "2 usage, 3 registration failed.",
+    )
+    parser.add_argument("--version", action="version", version=f"ralpmr {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    parent = common_parent()
+    for name, module in COMMANDS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name == module:
+                continue  # command not built yet
+            raise
+        mod.add_parser(sub, parent)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from ..errors import RalpmrError
+    from .. import log, progress
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    log.configure(getattr(args, "verbose", 0))
+    if getattr(args, "quiet", False):
+        progress.set_enabled(False)
+    try:
+        rc = args.func(args)
+    except RalpmrError as exc:
+        print(f"ralpmr {args.command}: error: {exc}", file=sys.stderr)
+        if getattr(args, "verbose", 0) >= 2:
+            raise
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"ralpmr {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK if rc is None else int(rc)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

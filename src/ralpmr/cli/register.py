@@ -1,0 +1,54 @@
+"""``ralpmr register``: MRI prostate → camera registration, automatic or from landmarks."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "register the case's pre-op prostate to stereo points (automatic) or to picked landmarks"
+
+
+def add_parser(sub, parent) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "register", parents=[parent], help=HELP,
+        description=(
+            "Find T_mri_to_camera (DICOM patient LPS mm → left camera mm). Automatic mode "
+            "(--points) registers the pre-op prostate surface to a reconstruction's points with "
+            "fuzzy correspondences, started from the RALP view prior. Landmark mode (--landmarks) "
+            "fits paired points (see docs/landmarks.md for the CSV columns). Writes registration.json."
+        ),
+    )
+    p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--points", metavar="POINTS.ply", help="stereo points in the left camera frame (mm), as `ralpmr reconstruct` writes them")
+    mode.add_argument("--landmarks", metavar="PAIRS.csv", help="paired MRI / camera-frame (or left/right pixel) points")
+    p.add_argument("--calibration", metavar="C", help="stereo calibration (default: the case's calibration.json)")
+    p.add_argument("-o", "--output", metavar="registration.json", default="registration.json", help="output JSON (default: %(default)s)")
+    p.add_argument("--similarity", action="store_true", help="also estimate an isotropic scale")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..case import open_case
+    from ..io.atomic import atomic_write_json
+
+    case = open_case(args.case, need=("preop",))
+    calib = args.calibration or case.require_calibration()
+    if args.points:
+        from ..register.fuzzy import register_case_to_points
+
+        result = register_case_to_points(case, Path(args.points), Path(calib), similarity=args.similarity)
+    else:
+        from ..register.landmarks import register_case_from_landmarks
+
+        result = register_case_from_landmarks(case, Path(args.landmarks), Path(calib), similarity=args.similarity)
+    atomic_write_json(args.output, result)
+    status = result.get("status", "ok")
+    if status != "ok":
+        import sys
+
+        print(f"ralpmr register: registration failed: {result.get('reason', '')} (written to {args.output})", file=sys.stderr)
+        return 3
+    return 0

@@ -1,0 +1,1 @@
+"""Input/output: case files, calibration, DICOM/RTSTRUCT/NIfTI, PLY, atomic writes."""

@@ -1,0 +1,130 @@
+"""Atomic writes: a reader sees either the old file/folder or the complete new one.
+
+Files are written to a temporary sibling and renamed into place (``os.replace``
+is atomic on POSIX within one file system).  Folders are built under a hidden
+temporary name and renamed when complete; a killed process leaves only a
+``.<name>.partial-*`` folder behind, never a folder that looks complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+PARTIAL_MARK = ".partial-"
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write *data* to *path* atomically (temporary sibling + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write UTF-8 *text* to *path* atomically."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def to_json(obj, indent: int = 2) -> str:
+    """JSON text with numpy arrays and scalars converted."""
+    return json.dumps(obj, indent=indent, default=_json_default, allow_nan=False) + "\n"
+
+
+def atomic_write_json(path: str | os.PathLike, obj, indent: int = 2) -> Path:
+    """Write *obj* as JSON atomically (numpy values converted, NaN refused)."""
+    return atomic_write_text(path, to_json(obj, indent=indent))
+
+
+@contextlib.contextmanager
+def atomic_directory(final: str | os.PathLike, *, replace: bool = False) -> Iterator[Path]:
+    """Build a folder under a temporary name and move it to *final* when the block succeeds.
+
+    Parameters
+    ----------
+    final
+        Destination folder.
+    replace
+        If False (default) an existing *final* raises :class:`FileExistsError`
+        (and so does one created concurrently by another process).  If True an
+        existing folder is swapped out atomically and then deleted.
+
+    Yields
+    ------
+    Path
+        The temporary folder to write into.  On an exception it is removed and
+        *final* is untouched.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    if final.exists() and not replace:
+        raise FileExistsError(f"{final} already exists")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{PARTIAL_MARK}", dir=final.parent))
+    try:
+        yield tmp
+        _fsync_dir(tmp)
+        if replace and final.exists():
+            old = final.with_name(f".{final.name}.old-{os.getpid()}")
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            # os.rename onto an existing non-empty dir fails: two writers can't both win.
+            try:
+                os.rename(tmp, final)
+            except OSError as exc:
+                raise FileExistsError(f"{final} already exists") from exc
+        _fsync_dir(final.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def is_partial(path: str | os.PathLike) -> bool:
+    """True for the temporary folders :func:`atomic_directory` leaves if killed."""
+    return PARTIAL_MARK in Path(path).name

@@ -1,0 +1,101 @@
+"""Binary PLY for point clouds and triangle meshes (plain numpy arrays).
+
+Coordinates are written as float32 (sub-micrometre precision in mm at these
+extents), colours as uint8 RGB, faces as int32 triangles.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError
+from .atomic import atomic_write_bytes
+
+
+def _header(n_vertices: int, has_normals: bool, has_colors: bool, n_faces: int, comments) -> bytes:
+    lines = ["ply", "format binary_little_endian 1.0"]
+    lines += [f"comment {c}" for c in comments]
+    lines += [f"element vertex {n_vertices}", "property float x", "property float y", "property float z"]
+    if has_normals:
+        lines += ["property float nx", "property float ny", "property float nz"]
+    if has_colors:
+        lines += ["property uchar red", "property uchar green", "property uchar blue"]
+    if n_faces:
+        lines += [f"element face {n_faces}", "property list uchar int vertex_indices"]
+    lines.append("end_header")
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def encode_ply(vertices, faces=None, colors=None, normals=None, comments=()) -> bytes:
+    """Encode vertices (N×3), optional faces (M×3), colours (N×3 uint8 or 0..1 float), normals."""
+    v = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.empty(len(v), dtype=fields)
+    rec["x"], rec["y"], rec["z"] = v[:, 0], v[:, 1], v[:, 2]
+    if normals is not None:
+        n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+        rec["nx"], rec["ny"], rec["nz"] = n[:, 0], n[:, 1], n[:, 2]
+    if colors is not None:
+        c = np.asarray(colors)
+        if c.dtype.kind == "f":
+            c = np.clip(np.round(c * 255.0), 0, 255)
+        c = c.astype(np.uint8).reshape(-1, 3)
+        rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    n_faces = 0 if faces is None else len(faces)
+    out = [_header(len(v), normals is not None, colors is not None, n_faces, comments), rec.tobytes()]
+    if n_faces:
+        f = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+        frec = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        frec["n"] = 3
+        frec["i"] = f
+        out.append(frec.tobytes())
+    return b"".join(out)
+
+
+def write_ply(path: str | os.PathLike, vertices, faces=None, colors=None, normals=None, comments=()) -> Path:
+    """Write a point cloud or triangle mesh as binary PLY, atomically."""
+    return atomic_write_bytes(path, encode_ply(vertices, faces, colors, normals, comments))
+
+
+def read_ply(path: str | os.PathLike) -> dict:
+    """Read a PLY file (any variant trimesh understands).
+
+    Returns
+    -------
+    dict
+        ``vertices`` (N×3 float64), ``faces`` (M×3 int or None), ``colors``
+        (N×3 uint8 or None), ``normals`` (N×3 or None).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputDataError("no such PLY file", path=path)
+    import trimesh
+
+    try:
+        geom = trimesh.load(path, process=False, file_type="ply")
+    except Exception as exc:  # trimesh raises many types on malformed files
+        raise InputDataError(f"not a readable PLY file ({exc})", path=path) from exc
+    vertices = np.asarray(geom.vertices, dtype=float)
+    faces = None
+    normals = None
+    colors = None
+    if isinstance(geom, trimesh.Trimesh):
+        faces = np.asarray(geom.faces, dtype=np.int64) if len(geom.faces) else None
+        vc = getattr(geom.visual, "vertex_colors", None)
+        if vc is not None and len(vc) == len(vertices) and geom.visual.kind == "vertex":
+            colors = np.asarray(vc)[:, :3].astype(np.uint8)
+    else:
+        c = getattr(geom, "colors", None)
+        if c is not None and len(c) == len(vertices):
+            colors = np.asarray(c)[:, :3].astype(np.uint8)
+    raw = getattr(geom, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
+    if raw is not None and raw.dtype.names and "nx" in raw.dtype.names:
+        normals = np.column_stack([raw["nx"], raw["ny"], raw["nz"]]).astype(float).reshape(-1, 3)
+    return {"vertices": vertices, "faces": faces, "colors": colors, "normals": normals}

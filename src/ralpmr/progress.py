@@ -1,0 +1,55 @@
+"""Progress reporting: a bar in an interactive terminal, silence elsewhere."""
+
+from __future__ import annotations
+
+import sys
+from typing import Iterable, Iterator, TypeVar
+
+T = TypeVar("T")
+
+_enabled: bool | None = None
+
+
+def set_enabled(enabled: bool | None) -> None:
+    """Force progress bars on/off (``None`` → only when stderr is a terminal)."""
+    global _enabled
+    _enabled = enabled
+
+
+def is_enabled() -> bool:
+    return sys.stderr.isatty() if _enabled is None else _enabled
+
+
+def progress(iterable: Iterable[T], desc: str = "", total: int | None = None) -> Iterator[T]:
+    """Wrap *iterable* in a tqdm bar on stderr when progress display is enabled."""
+    if not is_enabled():
+        yield from iterable
+        return
+    from tqdm import tqdm
+
+    yield from tqdm(iterable, desc=desc, total=total, leave=False, file=sys.stderr, dynamic_ncols=True)
+
+
+class Steps:
+    """A bar over named pipeline steps: ``with Steps(["a", "b"]) as s: s.next("a")``."""
+
+    def __init__(self, names: list[str], desc: str = ""):
+        self.names = list(names)
+        self.desc = desc
+        self._bar = None
+
+    def __enter__(self) -> "Steps":
+        if is_enabled():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=len(self.names), desc=self.desc, leave=False, file=sys.stderr)
+        return self
+
+    def next(self, name: str) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix_str(name)
+            self._bar.update(1)
+
+    def __exit__(self, *exc) -> None:
+        if self._bar is not None:
+            self._bar.close()
