@@ -33,10 +33,12 @@ def progress(iterable: Iterable[T], desc: str = "", total: int | None = None) ->
 class Steps:
     """A bar over named pipeline steps: ``with Steps(["a", "b"]) as s: s.next("a")``."""
 
-    def __init__(self, names: list[str], desc: str = ""):
+    def __init__(self, names: list[str], desc: str = "", callback=None):
         self.names = list(names)
         self.desc = desc
+        self.callback = callback  # called as callback(step_name, fraction_done), e.g. by a Prefect flow
         self._bar = None
+        self._done = 0
 
     def __enter__(self) -> "Steps":
         if is_enabled():
@@ -46,6 +48,9 @@ class Steps:
         return self
 
     def next(self, name: str) -> None:
+        self._done += 1
+        if self.callback is not None:
+            self.callback(name, self._done / max(len(self.names), 1))
         if self._bar is not None:
             self._bar.set_postfix_str(name)
             self._bar.update(1)

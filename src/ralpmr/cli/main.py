@@ -90,6 +90,12 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "verbose", 0) >= 2:
             raise
         return exc.exit_code
+    except OSError as exc:  # disk full, permission denied, ...: still one line naming the file
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"ralpmr {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        if getattr(args, "verbose", 0) >= 2:
+            raise
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print(f"ralpmr {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -150,7 +150,7 @@ def stereo_rectify(calib: StereoCalibration, alpha: float = 0.0):
 
     return cv2.stereoRectify(
         calib.left.K, calib.left.dist, calib.right.K, calib.right.dist, calib.image_size,
-        calib.R, calib.T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+        calib.R, calib.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
     )
 
 

@@ -1,0 +1,50 @@
+"""Artifacts the flows publish (keys: lowercase letters, digits, dashes)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+
+def artifact_key(*parts: str) -> str:
+    """A valid Prefect artifact key from free text, e.g. ``("capture", "Demo_1")`` → ``capture-demo-1``."""
+    key = "-".join(re.sub(r"[^a-z0-9]+", "-", p.lower()).strip("-") for p in parts if p)
+    return key[:100] or "ralpmr"
+
+
+def image_markdown(png_bytes: bytes, alt: str, max_width: int | None = 640) -> str:
+    """Inline image (data-URI PNG, optionally downscaled) for a markdown artifact; renders offline."""
+    from ralpmr.scene.plots import png_data_uri
+
+    if max_width:
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(png_bytes, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is not None and img.shape[1] > max_width:
+            scale = max_width / img.shape[1]
+            img = cv2.resize(img, (max_width, round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+            ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 6])
+            if ok:
+                png_bytes = buf.tobytes()
+    return f"![{alt}]({png_data_uri(png_bytes)})"
+
+
+def markdown_table(rows: list[dict], columns: list[str] | None = None, fmt: str = "{:.3f}") -> str:
+    if not rows:
+        return "_none_"
+    columns = columns or list(rows[0])
+
+    def cell(v):
+        if isinstance(v, float):
+            return fmt.format(v)
+        return "" if v is None else str(v)
+
+    out = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    out += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def file_link(path: Path) -> str:
+    return Path(path).resolve().as_uri()

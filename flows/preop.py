@@ -1,0 +1,72 @@
+"""``preop`` flow: fit the pre-op models when an MRI case arrives or changes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
+
+from ralpmr import __version__
+
+from ._artifacts import artifact_key, markdown_table
+
+
+@task(retries=2, retry_delay_seconds=2)
+def hash_inputs(case: str) -> str:
+    """Content hash of the MRI folder and case.json (retried: files may still be arriving)."""
+    from ralpmr.shape.preop import preop_inputs_sha256
+
+    return preop_inputs_sha256(case)
+
+
+def _cache_key(context, parameters) -> str:
+    return f"ralpmr-preop-{__version__}-{parameters['inputs_sha256']}"
+
+
+@task(cache_key_fn=_cache_key, persist_result=True)
+def fit_models(case: str, inputs_sha256: str) -> dict:
+    """Fit every organ (the expensive step); cached by the inputs' content hash."""
+    from ralpmr.shape.preop import run_preop
+
+    summary = run_preop(case)
+    return json.loads(json.dumps(summary, default=str))
+
+
+@task
+def publish_preop_artifacts(case: str, summary: dict) -> None:
+    case_path = Path(case)
+    organs = summary.get("organs", {})
+    rows = [{"organ": k, "method": v.get("method"), "n_params": v.get("n_params"),
+             "mean_mm": v.get("fit_error_mm", {}).get("mean"), "p95_mm": v.get("fit_error_mm", {}).get("p95"),
+             "max_mm": v.get("fit_error_mm", {}).get("max"), "contour_points": v.get("n_contour_points"),
+             "seconds": v.get("seconds")} for k, v in organs.items()]
+    errors = summary.get("errors", {})
+    md = [f"# Pre-op models: {case_path.name}", "", f"ralpmr {__version__}", "",
+          "## Fit error per organ (contour points → model surface)", "", markdown_table(rows)]
+    if errors:
+        md += ["", "## Organs not modelled", "", markdown_table([{"organ": k, "error": v} for k, v in errors.items()])]
+    scene = case_path / "preop" / "scene.glb"
+    md += ["", f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})"]
+    key = artifact_key("preop", case_path.name)
+    create_markdown_artifact(markdown="\n".join(md), key=key, description=f"Pre-op summary of {case_path.name}")
+    create_table_artifact(table=rows, key=artifact_key("preop-fit", case_path.name), description="fit error per organ (mm)")
+    create_link_artifact(link=scene.resolve().as_uri(), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name))
+
+
+@flow(name="preop", log_prints=True)
+def preop_flow(case: str) -> dict:
+    """Fit the pre-op models of *case*; reruns only when the MRI/contours (or case.json) changed."""
+    from ralpmr.case import open_case
+
+    logger = get_run_logger()
+    c = open_case(case, need=("mri",))
+    digest = hash_inputs(str(c.root))
+    current = c.preop_dir / "preop.json"
+    recorded = json.loads(current.read_text()).get("inputs_sha256") if current.is_file() else None
+    # An unchanged input normally hits the cache; outputs missing or from other inputs force a refit.
+    summary = fit_models.with_options(refresh_cache=recorded != digest)(str(c.root), digest)
+    logger.info("pre-op of %s: %d organs modelled", c.case_id, len(summary.get("organs", {})))
+    publish_preop_artifacts(str(c.root), summary)
+    return summary

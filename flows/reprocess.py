@@ -1,0 +1,58 @@
+"""``reprocess`` flow: re-run a set of captures (reconstruction, registration, scenes) in parallel.
+
+Each capture is re-run from the stereo pair stored in its folder into a *new* capture folder
+``<id>.re-<timestamp>`` (captures are never overwritten). The Dask task runner spreads the
+captures over ``workers`` processes — the path for data that outgrows one machine (point
+``address`` at a Dask scheduler to use a cluster).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import flow, task
+from prefect.artifacts import create_table_artifact
+
+from ._artifacts import artifact_key
+
+
+def list_captures(cases: list[str]) -> list[tuple[str, str]]:
+    """(case, capture folder) for every complete capture of *cases* (partial folders skipped)."""
+    out = []
+    for case in cases:
+        for cap in sorted((Path(case) / "captures").glob("*")):
+            if cap.is_dir() and not cap.name.startswith(".") and (cap / "registration.json").is_file():
+                out.append((str(Path(case).resolve()), str(cap.resolve())))
+    return out
+
+
+@task(retries=1, retry_delay_seconds=2)
+def reprocess_capture(case: str, capture: str) -> dict:
+    from ralpmr.capture import new_capture_id, run_capture
+
+    cap = Path(capture)
+    left = next(cap.glob("left.*"))
+    right = next(cap.glob("right.*"))
+    res = run_capture(case, left, right, capture_id=f"{cap.name}.re-{new_capture_id()}")
+    reg = res.registration
+    return {"case": Path(case).name, "source": cap.name, "capture_id": res.capture_id, "status": reg.get("status"),
+            "mean_residual_mm": reg.get("mean_residual_mm"), "seconds": reg.get("timings_s", {}).get("total")}
+
+
+@flow(name="reprocess", log_prints=True)
+def reprocess_flow(cases: list[str]) -> list[dict]:
+    """Re-run every capture of *cases*; returns one row per capture."""
+    pairs = list_captures(cases)
+    futures = [reprocess_capture.submit(case, cap) for case, cap in pairs]
+    rows = [f.result() for f in futures]
+    create_table_artifact(table=rows, key=artifact_key("reprocess"), description="reprocessed captures")
+    return rows
+
+
+def reprocess_with_dask(cases: list[str], workers: int = 2, address: str | None = None) -> list[dict]:
+    """Run :func:`reprocess_flow` on a local Dask cluster of *workers* processes (or at *address*)."""
+    from prefect_dask import DaskTaskRunner
+
+    runner = DaskTaskRunner(address=address) if address else DaskTaskRunner(
+        cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None})
+    return reprocess_flow.with_options(task_runner=runner)(cases)

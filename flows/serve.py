@@ -1,0 +1,54 @@
+"""Serve every ralpmr flow as a deployment and watch ``cases/*/mri/`` for new MRI."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ralpmr.log import get_logger
+from ralpmr.orchestration import DEPLOYMENT, MriWatcher, start_server
+
+log = get_logger("serve")
+
+
+def deployments():
+    """The RunnerDeployments ``ralpmr serve`` serves (``<flow>/ralpmr``)."""
+    from .calibrate import calibrate_flow
+    from .capture import capture_flow
+    from .preop import preop_flow
+    from .reprocess import reprocess_flow
+
+    flows = [preop_flow, capture_flow, calibrate_flow, reprocess_flow]
+    try:
+        from .train_tooltips import train_tooltips_flow
+
+        flows.append(train_tooltips_flow)
+    except ImportError:
+        pass
+    return [f.to_deployment(name=DEPLOYMENT) for f in flows]
+
+
+def trigger_preop(case_dir: Path) -> None:
+    """Start the ``preop`` deployment for *case_dir* without waiting for it."""
+    from prefect.deployments import run_deployment
+
+    fr = run_deployment(f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0,
+                        as_subflow=False)
+    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, fr.name)
+
+
+def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0) -> None:
+    """Start (or connect to) the local server, watch *cases_dir*, serve all deployments (blocks)."""
+    from prefect import serve
+
+    server = start_server(port)
+    os.environ["PREFECT_API_URL"] = server.api_url
+    watcher = MriWatcher(Path(cases_dir), trigger_preop, settle_s=settle_s)
+    watcher.prime()
+    watcher.start()
+    print(f"ralpmr serve: Prefect UI at {server.api_url[:-4]}, watching {Path(cases_dir).resolve()}/*/mri/", flush=True)
+    try:
+        serve(*deployments(), print_starting_message=False)
+    finally:
+        watcher.stop()
+        server.stop()

@@ -1,0 +1,65 @@
+"""``ralpmr calibrate``: stereo endoscope calibration from checkerboard views."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
+
+
+def _board(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX×,]\s*(\d+)\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"board must be COLSxROWS inner corners, e.g. 14x10 (got {text!r})")
+    return int(m.group(1)), int(m.group(2))
+
+
+def add_parser(sub, parent) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "calibrate", parents=[parent], help=HELP,
+        description=(
+            "Calibrate both endoscope cameras and the pair from checkerboard views. IMAGES holds "
+            "left*/right* images (left-01.png, right-01.png, ...) or two sub-folders left/ and right/ "
+            "with matching names. The board is detected with sub-pixel accuracy; views whose "
+            "reprojection error is an outlier are rejected (the reason is printed); each camera is "
+            "calibrated with Zhang's method, then the pair. Writes calibration.json (mm, "
+            "x_right = R x_left + T) plus ROS camera_info left.yaml / right.yaml beside it, and "
+            "prints the RMS errors and the views used and rejected. At least 5 usable pairs are needed."
+        ),
+        epilog="example: ralpmr calibrate calib/ --board 14x10 --square-mm 3 -o case/calibration.json",
+    )
+    p.add_argument("images", metavar="IMAGES", help="folder of left*/right* checkerboard images (or left/ + right/ sub-folders)")
+    p.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 14x10")
+    p.add_argument("--square-mm", type=float, required=True, metavar="S", help="checkerboard square size in mm")
+    p.add_argument("-o", "--output", metavar="calibration.json", default="calibration.json", help="output calibration (default: %(default)s); ROS YAMLs go next to it")
+    p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
+    p.add_argument("--outlier-sigma", type=float, default=4.0, metavar="K", help="reject views with error > median + K·MAD (default: %(default)s)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..io.atomic import atomic_write_json
+    from ..io.calibration import save_calibration, write_ros_camera_info
+    from ..stereo.calibrate import calibrate_stereo_from_folder
+
+    calib, report = calibrate_stereo_from_folder(args.images, args.board, args.square_mm, outlier_sigma=args.outlier_sigma)
+    out = Path(args.output)
+    save_calibration(out, calib)
+    write_ros_camera_info(out.parent, calib)
+    if args.report:
+        atomic_write_json(args.report, report)
+    used, rejected = report["views_used"], report["views_rejected"]
+    print(f"stereo RMS {report['rms_px']:.3f} px (left {report['left_rms_px']:.3f} px, right {report['right_rms_px']:.3f} px), "
+          f"baseline {report['baseline_mm']:.2f} mm")
+    print(f"left  fx {calib.left.K[0, 0]:.1f} fy {calib.left.K[1, 1]:.1f} cx {calib.left.K[0, 2]:.1f} cy {calib.left.K[1, 2]:.1f}")
+    print(f"right fx {calib.right.K[0, 0]:.1f} fy {calib.right.K[1, 1]:.1f} cx {calib.right.K[0, 2]:.1f} cy {calib.right.K[1, 2]:.1f}")
+    print(f"views used ({len(used)}): {', '.join(used)}")
+    print(f"views rejected ({len(rejected)})" + (":" if rejected else ""))
+    for r in rejected:
+        print(f"  {r['view']}: {r['reason']}")
+    print(f"wrote {out} and {out.parent / 'left.yaml'}, {out.parent / 'right.yaml'}")
+    return 0

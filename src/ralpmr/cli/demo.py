@@ -1,0 +1,74 @@
+"""``ralpmr demo``: the main job on the bundled demo case (a digital phantom)."""
+
+from __future__ import annotations
+
+HELP = "generate the demo phantom case (first use), run pre-op and one intra-op capture on it"
+
+
+def add_parser(sub, parent):
+    p = sub.add_parser(
+        "demo", parents=[parent], help=HELP,
+        description=(
+            "The whole pipeline on a digital phantom with exact ground truth: generates CASE "
+            "(default cases/demo) with `ralpmr phantom` if it has no MRI yet, fits the pre-op models "
+            "(skipped when its inputs are unchanged), then captures CASE/intraop/left.png + right.png. "
+            "Prints where the outputs are and the registration error against the phantom's truth."
+        ),
+    )
+    p.add_argument("case", nargs="?", default="cases/demo", metavar="CASE", help="demo case folder (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=3, help="phantom seed when generating the case (default: %(default)s)")
+    p.set_defaults(func=run)
+    return p
+
+
+def ensure_demo_case(case_dir, seed: int = 3):
+    """Generate the phantom into *case_dir* (with its ``truth/`` inside) unless it is already there."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from ..phantom import make_phantom
+
+    case_dir = Path(case_dir)
+    if (case_dir / "mri").is_dir() and (case_dir / "calibration.json").is_file():
+        return case_dir, False
+    if case_dir.exists() and any(case_dir.iterdir()):
+        from ..errors import CaseError
+
+        raise CaseError("exists but is not a complete demo case (no mri/ or calibration.json); remove it or pick another folder", path=case_dir)
+    case_dir.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=case_dir.parent, prefix=f".{case_dir.name}.partial-") as tmp:
+        make_phantom(tmp, seed=seed)
+        shutil.move(str(Path(tmp) / "truth"), str(Path(tmp) / "case" / "truth"))
+        if case_dir.exists():
+            case_dir.rmdir()
+        Path(tmp, "case").rename(case_dir)
+    return case_dir, True
+
+
+def run(args) -> int:
+    import sys
+    import time
+
+    from ..capture import run_capture
+    from ..shape.preop import run_preop
+
+    t0 = time.perf_counter()
+    case_dir, made = ensure_demo_case(args.case, args.seed)
+    if made:
+        print(f"demo: generated phantom case (seed {args.seed}) in {case_dir}")
+    summary = run_preop(case_dir)
+    print(f"demo: pre-op models in {case_dir / 'preop'}" + (" (unchanged, reused)" if summary.get("cached") else ""))
+    res = run_capture(case_dir, case_dir / "intraop" / "left.png", case_dir / "intraop" / "right.png")
+    reg = res.registration
+    print(f"demo: capture {res.capture_id}: registration {reg.get('status')}"
+          + (f" ({reg.get('reason')})" if reg.get("reason") else ""))
+    if reg.get("mean_residual_mm") is not None:
+        print(f"demo:   mean residual {reg['mean_residual_mm']:.2f} mm, coverage {reg.get('coverage', float('nan')):.2f}, "
+              f"capture {reg['timings_s']['total']:.2f} s")
+    te = reg.get("truth_errors")
+    if te:
+        print("demo:   vs truth: " + ", ".join(f"{k} {v:.2f}" for k, v in te.items()))
+    print(f"demo: outputs in {res.folder}: overlay.png, scene.glb, report.md, registration.json")
+    print(f"demo: done in {time.perf_counter() - t0:.1f} s")
+    return 0 if res.status == "ok" else 3

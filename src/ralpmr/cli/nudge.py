@@ -1,0 +1,36 @@
+"""``ralpmr nudge``: the surgeon's manual correction of a capture's registration."""
+
+from __future__ import annotations
+
+HELP = "manually correct a capture's registration (rotate/translate), keeping the history"
+
+
+def add_parser(sub, parent):
+    p = sub.add_parser(
+        "nudge", parents=[parent], help=HELP,
+        description=(
+            "Rotate (degrees, about the camera x, y, z axes through the registered prostate centre) and "
+            "translate (mm, camera axes: x right, y down, z away) the registered pre-op models, then rewrite "
+            "the capture's scene.glb and overlay.png. The automatic result is kept (scene_auto.glb, "
+            "overlay_auto.png, T_mri_to_camera_auto) and every correction is appended to registration.json's history."
+        ),
+    )
+    p.add_argument("case", metavar="CASE")
+    p.add_argument("capture", metavar="CAPTURE", help="capture id (folder name under CASE/captures/)")
+    p.add_argument("--rotate-deg", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("RX", "RY", "RZ"))
+    p.add_argument("--translate-mm", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("TX", "TY", "TZ"))
+    p.add_argument("--use-registration", metavar="registration.json",
+                   help="start from this transform (e.g. from `ralpmr register --landmarks`)")
+    p.add_argument("--user", help="who made the correction (default: the login name)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from ..capture import nudge_capture
+
+    reg = nudge_capture(args.case, args.capture, args.rotate_deg, args.translate_mm,
+                        registration_path=args.use_registration, user=args.user)
+    if args.verbose:
+        print(f"corrected; mean residual {reg.get('mean_residual_mm')} mm; {len(reg['history'])} history entries")
+    return 0

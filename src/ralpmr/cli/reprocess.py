@@ -1,0 +1,38 @@
+"""``ralpmr reprocess``: re-run many captures through Prefect with the Dask task runner."""
+
+from __future__ import annotations
+
+HELP = "re-run registration + scenes for every capture of the given cases (parallel, Dask)"
+
+
+def add_parser(sub, parent):
+    p = sub.add_parser(
+        "reprocess", parents=[parent], help=HELP,
+        description=(
+            "Re-run every complete capture of CASES from its stored stereo pair into a new capture folder "
+            "<id>.re-<timestamp> (nothing is overwritten), spread over --workers Dask processes, as the "
+            "Prefect flow `reprocess`. Prints one line per capture."
+        ),
+    )
+    p.add_argument("cases", nargs="+", metavar="CASE")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="Dask worker processes (default: %(default)s)")
+    p.add_argument("--dask-address", metavar="ADDR", help="an existing Dask scheduler instead of a local cluster")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from ..case import open_case
+
+    for c in args.cases:
+        open_case(c, need=("preop",))
+    from ralpmr_flows.reprocess import list_captures, reprocess_with_dask
+
+    if not list_captures(args.cases):
+        print("reprocess: no captures found")
+        return 0
+    rows = reprocess_with_dask(args.cases, workers=args.workers, address=args.dask_address)
+    for r in rows:
+        print(f"{r['case']}/{r['source']} -> {r['capture_id']}: {r['status']} "
+              f"(mean residual {r['mean_residual_mm']}, {r['seconds']:.2f} s)")
+    return 0 if all(r["status"] == "ok" for r in rows) else 3

@@ -1,0 +1,34 @@
+"""``ralpmr serve``: local Prefect server + deployments of all flows + MRI watcher."""
+
+from __future__ import annotations
+
+HELP = "serve all flows on a local Prefect server and run pre-op when MRI arrives"
+
+
+def add_parser(sub, parent):
+    p = sub.add_parser(
+        "serve", parents=[parent], help=HELP,
+        description=(
+            "Start (or connect to) a Prefect server on 127.0.0.1:PORT (SQLite in PREFECT_HOME by default; set "
+            "PREFECT_API_DATABASE_CONNECTION_URL for PostgreSQL), serve the deployments preop/ralpmr, "
+            "capture/ralpmr, calibrate/ralpmr, reprocess/ralpmr and train-tooltips/ralpmr, and watch "
+            "CASES/*/mri/ so that a new or changed MRI runs the pre-op flow once (after the files settle). "
+            "Open http://127.0.0.1:PORT to inspect runs and artifacts. Stop with Ctrl-C."
+        ),
+    )
+    p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases to watch (default: %(default)s)")
+    p.add_argument("--port", type=int, default=4200, metavar="P", help="server port on 127.0.0.1 (default: %(default)s)")
+    p.add_argument("--settle-s", type=float, default=3.0, metavar="S",
+                   help="seconds an MRI folder must stay unchanged before pre-op starts (default: %(default)s)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    import os
+
+    os.environ.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")
+    from ralpmr_flows.serve import serve_all
+
+    serve_all(args.cases, args.port, settle_s=args.settle_s)
+    return 0

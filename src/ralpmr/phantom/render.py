@@ -1,0 +1,220 @@
+"""Ray-cast stereo endoscope views of the phantom's anatomy.
+
+Every pixel centre's ray is found by undistorting the pixel through the true
+calibration (so the distorted pinhole model is honoured exactly), and cast with
+open3d's ``RaycastingScene`` against the organ meshes and the tissue bed.  The left
+view's ray parameter is the true depth (rays are ``(x, y, 1)``).  Shading: Lambert
+and Blinn–Phong specular from a light at the endoscope tip, inverse-square falloff,
+a solid tissue texture evaluated at the 3D hit point in patient coordinates (so both
+views agree), organ tints, vignetting, lens blur and sensor noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..io.calibration import CameraIntrinsics, StereoCalibration
+from ..transforms import apply_transform, invert_transform
+from .camera import pixel_ray_grid
+from .shapes import TriMesh
+from .texture import TissueTexture
+
+#: Linear-RGB albedo per surface (organ key or ``tissue``).
+ALBEDO = {
+    "tissue": (0.80, 0.60, 0.36),
+    "prostate": (0.78, 0.46, 0.40),
+    "bladder": (0.82, 0.62, 0.52),
+    "seminal_vesicles": (0.78, 0.60, 0.45),
+    "rectum": (0.66, 0.40, 0.34),
+    "urethra": (0.86, 0.74, 0.70),
+    "nvb_left": (0.62, 0.24, 0.24),
+    "nvb_right": (0.62, 0.24, 0.24),
+    "tumor_1": (0.75, 0.40, 0.38),
+}
+VESSEL_RGB = np.array([0.50, 0.05, 0.06])
+SHININESS = {"tissue": 18.0}
+SPECULAR = {"tissue": 0.18}
+
+
+@dataclass
+class SceneMesh:
+    """All surfaces merged into one mesh in the left camera frame, with a per-face surface label."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray  # per-vertex, unit
+    face_label: np.ndarray  # index into names
+    names: list[str]
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # area-weighted
+    n = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(n, F[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def build_scene(meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray) -> SceneMesh:
+    names = list(meshes)
+    Vs, Fs, Ns, labels = [], [], [], []
+    off = 0
+    for i, name in enumerate(names):
+        m = meshes[name]
+        V = apply_transform(T_mri_to_camera, m.vertices)
+        Vs.append(V)
+        Fs.append(m.faces + off)
+        Ns.append(vertex_normals(V, m.faces))
+        labels.append(np.full(len(m.faces), i, dtype=np.int32))
+        off += len(V)
+    return SceneMesh(np.concatenate(Vs), np.concatenate(Fs), np.concatenate(Ns), np.concatenate(labels), names)
+
+
+class RayCaster:
+    """open3d ray casting against a :class:`SceneMesh`."""
+
+    def __init__(self, scene: SceneMesh):
+        import open3d as o3d
+
+        self.mesh = scene
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(scene.vertices.astype(np.float32)), o3d.core.Tensor(scene.faces.astype(np.uint32))
+        )
+
+    def cast(self, origin: np.ndarray, directions: np.ndarray) -> dict:
+        """Cast rays ``origin + t d``; returns ``t`` (inf on a miss), ``face`` (-1), ``uv`` barycentrics."""
+        import open3d as o3d
+
+        d = np.asarray(directions, np.float32).reshape(-1, 3)
+        rays = np.concatenate([np.broadcast_to(np.asarray(origin, np.float32), d.shape), d], axis=1)
+        ans = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
+        t = ans["t_hit"].numpy().astype(np.float64)
+        face = ans["primitive_ids"].numpy().astype(np.int64)
+        face[~np.isfinite(t)] = -1
+        return {"t": t, "face": face, "uv": ans["primitive_uvs"].numpy().astype(np.float64)}
+
+
+def refine_hits(scene: SceneMesh, origin: np.ndarray, directions: np.ndarray, face: np.ndarray) -> np.ndarray:
+    """Exact (float64) ray–plane parameter for rays whose hit face is known; NaN on misses.
+
+    open3d works in float32; intersecting again with the hit triangle's plane in
+    float64 makes the truth depth exact to ~1e-9 mm rather than ~1e-5 mm.
+    """
+    t = np.full(len(face), np.nan)
+    ok = face >= 0
+    tri = scene.vertices[scene.faces[face[ok]]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    d = directions[ok]
+    t[ok] = np.einsum("ij,ij->i", tri[:, 0] - origin, n) / np.einsum("ij,ij->i", d, n)
+    return t
+
+
+def camera_rays(calib: StereoCalibration, which: str) -> tuple[np.ndarray, np.ndarray]:
+    """Origin (3,) and directions (h*w, 3) of every pixel-centre ray of *which* camera, in the left frame."""
+    cam: CameraIntrinsics = calib.left if which == "left" else calib.right
+    xy = pixel_ray_grid(cam, calib.image_size).reshape(-1, 2)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    if which == "left":
+        return np.zeros(3), d
+    Rt = calib.R.T
+    return -Rt @ calib.T, d @ Rt.T  # right camera centre and directions, expressed in the left frame
+
+
+def shade(
+    scene: SceneMesh, hit: dict, origin: np.ndarray, directions: np.ndarray, t: np.ndarray,
+    light: np.ndarray, T_camera_to_mri: np.ndarray, texture: TissueTexture, reference_distance: float,
+) -> np.ndarray:
+    """Linear RGB radiance (N, 3) of each ray (zero on misses)."""
+    n_rays = len(t)
+    out = np.zeros((n_rays, 3))
+    ok = np.isfinite(t)
+    face = hit["face"][ok]
+    uv = hit["uv"][ok]
+    p = origin + directions[ok] * t[ok, None]
+    F = scene.faces[face]
+    w = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
+    nrm = np.einsum("ni,nij->nj", w, scene.normals[F])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    view = origin - p
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    nrm *= np.sign(np.einsum("ij,ij->i", nrm, view))[:, None] + (np.einsum("ij,ij->i", nrm, view) == 0)[:, None]
+    to_light = light - p
+    dist_light = np.linalg.norm(to_light, axis=1)
+    L = to_light / dist_light[:, None]
+    H = L + view
+    H /= np.linalg.norm(H, axis=1, keepdims=True)
+    ndl = np.clip(np.einsum("ij,ij->i", nrm, L), 0.0, 1.0)
+    ndh = np.clip(np.einsum("ij,ij->i", nrm, H), 0.0, 1.0)
+
+    labels = scene.face_label[face]
+    albedo = np.array([ALBEDO.get(nm, (0.7, 0.5, 0.45)) for nm in scene.names])[labels]
+    shininess = np.array([SHININESS.get(nm, 45.0) for nm in scene.names])[labels]
+    ks = np.array([SPECULAR.get(nm, 0.35) for nm in scene.names])[labels]
+
+    mottle, vessel = texture(apply_transform(T_camera_to_mri, p))
+    col = albedo * np.clip(1.0 + 1.6 * (mottle[:, None] - 0.5), 0.2, 2.0)
+    vw = 0.55 * vessel[:, None]
+    col = col * (1 - vw) + VESSEL_RGB * vw
+    falloff = (reference_distance / dist_light) ** 2
+    rad = (col * (0.10 + 0.90 * ndl[:, None]) + (ks * ndh**shininess)[:, None]) * falloff[:, None]
+    out[ok] = rad
+    return out
+
+
+def finish_image(
+    radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.8,
+) -> np.ndarray:
+    """Vignetting, gamma, lens blur, sensor noise and 8-bit quantisation → (h, w, 3) uint8."""
+    import cv2
+
+    w, h = image_size
+    img = radiance.reshape(h, w, 3) * exposure
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    rn2 = ((u - cam.K[0, 2]) ** 2 + (v - cam.K[1, 2]) ** 2) / (0.5 * np.hypot(w, h)) ** 2
+    img *= (1.0 - 0.35 * rn2)[..., None]
+    img = np.clip(img, 0.0, None)
+    img = img / (1.0 + 0.15 * img)  # soft shoulder instead of hard clipping on highlights
+    img = np.power(np.clip(img, 0, 1), 1 / 2.2).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 0.6)
+    noise = rng.normal(0.0, 1.0, img.shape).astype(np.float32)
+    img = img + noise * (0.008 + 0.012 * np.sqrt(np.clip(img, 0, 1)))
+    return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+
+
+def render_stereo(
+    meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray, calib: StereoCalibration, rng: np.random.Generator,
+    texture: TissueTexture | None = None,
+) -> dict:
+    """Render the left and right views and the left true depth.
+
+    Returns
+    -------
+    dict
+        ``left``, ``right``: (h, w, 3) uint8 RGB; ``depth_left``: (h, w) float32 mm (NaN on
+        misses); ``label_left``: (h, w) int16 index into ``names`` (-1 on misses); ``names``.
+    """
+    w, h = calib.image_size
+    texture = texture or TissueTexture(rng)
+    scene = build_scene(meshes, T_mri_to_camera)
+    caster = RayCaster(scene)
+    T_cam_to_mri = invert_transform(T_mri_to_camera)
+    right_origin = -calib.R.T @ calib.T
+    light = 0.5 * right_origin + np.array([0.0, 1.5, 0.0])  # light guide just below the lenses
+    out: dict = {"names": scene.names}
+    ref = None
+    for which in ("left", "right"):
+        origin, dirs = camera_rays(calib, which)
+        hit = caster.cast(origin, dirs)
+        t = refine_hits(scene, origin, dirs, hit["face"])
+        if which == "left":
+            out["depth_left"] = t.reshape(h, w).astype(np.float32)
+            lab = np.full(len(t), -1, dtype=np.int16)
+            lab[hit["face"] >= 0] = scene.face_label[hit["face"][hit["face"] >= 0]]
+            out["label_left"] = lab.reshape(h, w)
+            ref = float(np.nanmedian(t)) if np.isfinite(t).any() else 80.0
+        rad = shade(scene, hit, origin, dirs, t, light, T_cam_to_mri, texture, ref)
+        out[which] = finish_image(rad, calib.image_size, rng, calib.left if which == "left" else calib.right)
+    return out

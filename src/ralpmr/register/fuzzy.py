@@ -1,0 +1,650 @@
+"""Landmark-free surface registration with fuzzy correspondences (proximity + coverage).
+
+After Kolagunda et al., "Robust Shape Registration using Fuzzy Correspondences"
+(arXiv 1702.05664), the method of the RALP mixed-reality paper: solve for the
+transformation only; every point is softly matched to its neighbours on the
+other shape with Gaussian weights of width σ, and the objective rewards
+
+* **proximity** — every data point lies near the model surface
+  (soft point-to-plane distance, with a small tangential term), and
+* **coverage** — every *camera-facing* model point inside the data's image
+  footprint has data near it (soft point-to-point distance),
+
+each through the bounded Welsch kernel ``σ²(1 − exp(−e²/2σ²))`` so that
+outliers cost a constant and pull nothing.  Coverage is what stops the pose
+sliding or rolling onto a patch of a partial view (and the scale collapsing in
+similarity mode).  The 6 (rigid) or 7 (similarity) parameters are found by
+Levenberg–Marquardt on the iteratively re-weighted residuals, coarse to fine
+over point resolution and kernel width, from several starts around the scene
+prior.  See ``docs/registration.md`` for the objective, schedule and failure
+criteria.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ..log import get_logger
+from ..transforms import apply_transform, make_transform
+from .prior import (
+    DEFAULT_CENTRAL_FRACTION,
+    camera_facing,
+    initial_transform,
+    perturbed_starts,
+    robust_center,
+    select_central_region,
+)
+from .result import RegistrationResult
+
+log = get_logger("register")
+
+
+@dataclass
+class RegistrationOptions:
+    """Settings of :func:`register_surface` (the defaults are the measured ones).
+
+    Attributes
+    ----------
+    central_fraction
+        Share of the image width and height whose points are used (when pixels or K are given).
+    levels
+        Coarse-to-fine schedule: ``(voxel_mm, sigma_mm)`` per level — the point
+        resolution (voxel-grid subsampling of both clouds) and the Gaussian kernel width.
+    coverage_weight
+        Weight of the coverage term relative to proximity.
+    tangential_weight
+        Weight of the tangential part of the data → model offset (0 = pure point-to-plane).
+    n_neighbours
+        Neighbours in each fuzzy correspondence.
+    max_iterations
+        LM iterations per level and start.
+    start_angle_deg
+        Angle of the extra starts about the camera axes (0: a single start).
+    n_refine
+        Best coarse-level starts carried on to the finer levels.
+    facing_min_cos
+        Minimum cosine between a model normal and the direction to the camera for the
+        point to count as visible.
+    footprint_cell_mm
+        Cell size (at the data's depth) of the data's image footprint.
+    inlier_threshold_mm
+        Residual under which a data point is an inlier, and distance under which a
+        visible model point is covered.
+    min_data_points
+        Fewer data points than this in the region → failed.
+    max_mean_residual_mm, min_inlier_fraction, min_coverage
+        Plausibility limits; outside them the result is failed.
+    scale_limits
+        Plausible range of the similarity scale.
+    max_extent_ratio
+        Model/data extent ratio beyond which the two are taken to be in different units.
+    max_model_points, max_data_points
+        Caps applied before the finest level (random subsample) to keep the time bounded.
+    """
+
+    central_fraction: float = DEFAULT_CENTRAL_FRACTION
+    levels: tuple[tuple[float, float], ...] = ((4.0, 6.0), (2.0, 3.0), (1.5, 2.0))
+    coverage_weight: float = 1.0
+    tangential_weight: float = 0.05
+    n_neighbours: int = 6
+    max_iterations: int = 30
+    start_angle_deg: float = 15.0
+    n_refine: int = 2
+    facing_min_cos: float = 0.1
+    footprint_cell_mm: float = 3.0
+    inlier_threshold_mm: float = 3.0
+    min_data_points: int = 300
+    max_mean_residual_mm: float = 2.0
+    min_inlier_fraction: float = 0.3
+    min_coverage: float = 0.5
+    scale_limits: tuple[float, float] = (0.7, 1.4)
+    max_extent_ratio: float = 20.0
+    max_model_points: int = 6000
+    max_data_points: int = 6000
+    seed: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None):
+    """Average the points (and normals) falling in each cubic voxel of side *voxel* mm.
+
+    Evens out the density (stereo is denser near the camera) as well as reducing it.
+    Returns ``points`` or ``(points, normals)``.
+    """
+    p = np.asarray(points, dtype=float)
+    if voxel <= 0 or len(p) == 0:
+        return p if normals is None else (p, normals)
+    q = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
+    dims = q.max(axis=0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.zeros((len(counts), 3))
+    for a in range(3):
+        out[:, a] = np.bincount(inv, weights=p[:, a]) / counts
+    if normals is None:
+        return out
+    nrm = np.zeros((len(counts), 3))
+    for a in range(3):
+        nrm[:, a] = np.bincount(inv, weights=normals[:, a])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return out, nrm
+
+
+def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
+    """PCA normals of a point cloud, oriented away from its centroid."""
+    p = np.asarray(points, dtype=float)
+    _, idx = cKDTree(p).query(p, k=min(k, len(p)))
+    nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    _, vecs = np.linalg.eigh(cov)
+    n = vecs[:, :, 0]
+    flip = np.einsum("ij,ij->i", n, p - p.mean(axis=0)) < 0
+    n[flip] *= -1
+    return n
+
+
+def _robust_extent(points: np.ndarray) -> float:
+    lo, hi = np.percentile(points, [5, 95], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Batched cross-product matrices [v]_x of (N, 3) vectors → (N, 3, 3)."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.ndarray:
+    """d x' / d params of x' = exp(s) R(ω)(x − c) + c + t at 0, for (N, 3) camera points → (N, 3, 6|7)."""
+    v = x - pivot
+    J = np.zeros((len(x), 3, 7 if similarity else 6))
+    J[:, :, :3] = -_skew(v)
+    J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = 1.0
+    if similarity:
+        J[:, :, 6] = v
+    return J
+
+
+def _increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    Rd = Rotation.from_rotvec(params[:3]).as_matrix()
+    s = float(np.exp(params[6])) if len(params) > 6 else 1.0
+    return make_transform(s * Rd, pivot - s * Rd @ pivot + params[3:6])
+
+
+def _scale_of(T: np.ndarray) -> float:
+    return float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
+
+
+class Footprint:
+    """Where the data is seen in the image: an occupancy grid over (x/z, y/z).
+
+    Coverage only asks for data where data could have been seen; model points
+    that project outside it (cropped by the central region, or off the
+    reconstruction's valid area) are not counted as uncovered.
+    """
+
+    def __init__(self, data_points: np.ndarray, cell_mm: float, min_count: int = 2):
+        d = data_points[data_points[:, 2] > 0]
+        z = float(np.median(d[:, 2]))
+        self.cell = cell_mm / max(z, 1e-6)
+        uv = d[:, :2] / d[:, 2:3]
+        self.origin = uv.min(axis=0) - 2 * self.cell
+        ij = np.floor((uv - self.origin) / self.cell).astype(int)
+        shape = ij.max(axis=0) + 3
+        counts = np.zeros(shape, dtype=int)
+        np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
+        occ = counts >= min_count
+        occ = ndimage.binary_closing(occ, iterations=1)
+        self.grid = ndimage.binary_fill_holes(occ)
+
+    def contains(self, points_cam: np.ndarray) -> np.ndarray:
+        z = points_cam[:, 2]
+        out = np.zeros(len(points_cam), dtype=bool)
+        ok = z > 0
+        uv = points_cam[ok, :2] / z[ok, None]
+        ij = np.floor((uv - self.origin) / self.cell).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.grid.shape[0]) & (ij[:, 1] < self.grid.shape[1])
+        vals = np.zeros(len(ij), dtype=bool)
+        vals[inside] = self.grid[ij[inside, 0], ij[inside, 1]]
+        out[ok] = vals
+        return out
+
+
+class _Level:
+    """One resolution level: subsampled clouds, their trees, kernel width."""
+
+    def __init__(self, model, normals, data, footprint, sigma, opts: RegistrationOptions, similarity: bool):
+        self.m, self.n, self.d = model, normals, data
+        self.mtree = cKDTree(model)
+        self.dtree = cKDTree(data)
+        self.footprint = footprint
+        self.sigma = float(sigma)
+        self.opts = opts
+        self.similarity = similarity
+        self.k = min(opts.n_neighbours, len(model))
+        self.kc = min(max(3, opts.n_neighbours // 2), len(data))
+        self.n_vis0: int | None = None
+
+    def visible(self, y: np.ndarray, ny: np.ndarray) -> np.ndarray:
+        return camera_facing(y, ny, self.opts.facing_min_cos) & self.footprint.contains(y)
+
+    def evaluate(self, T: np.ndarray, need_jacobian: bool = True):
+        """Robust cost, weighted residuals and their Jacobian at pose *T*."""
+        s = _scale_of(T)
+        R = T[:3, :3] / s
+        t = T[:3, 3]
+        sig2 = self.sigma**2
+        pivot = apply_transform(T, self.m.mean(axis=0))
+
+        # Proximity: data → model, soft point-to-plane.  Query in the model frame (fixed tree).
+        q = ((self.d - t) @ R) / s
+        dist, idx = self.mtree.query(q, k=self.k)
+        if self.k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        dist = dist * s
+        a = np.exp(-(dist**2 - dist[:, :1] ** 2) / (2 * sig2))
+        a /= a.sum(axis=1, keepdims=True)
+        ybar = np.einsum("nk,nki->ni", a, self.m[idx]) @ (s * R).T + t
+        nbar = np.einsum("nk,nki->ni", a, self.n[idx]) @ R.T
+        nbar /= np.maximum(np.linalg.norm(nbar, axis=1, keepdims=True), 1e-12)
+        delta = self.d - ybar
+        en = np.einsum("ni,ni->n", nbar, delta)
+        et = delta - en[:, None] * nbar
+        lam = self.opts.tangential_weight
+        eps2 = en**2 + lam * np.einsum("ni,ni->n", et, et)
+        wp = np.exp(-eps2 / (2 * sig2))
+        cost_p = sig2 * np.sum(1.0 - wp) / len(self.d)
+
+        # Coverage: visible model → data, soft point-to-point.
+        y = self.m @ (s * R).T + t
+        ny = self.n @ R.T
+        vis = self.visible(y, ny)
+        if self.n_vis0 is None:
+            self.n_vis0 = max(int(vis.sum()), 1)
+        yv = y[vis]
+        beta = self.opts.coverage_weight
+        if len(yv):
+            dc, jc = self.dtree.query(yv, k=self.kc)
+            if self.kc == 1:
+                dc, jc = dc[:, None], jc[:, None]
+            b = np.exp(-(dc**2 - dc[:, :1] ** 2) / (2 * sig2))
+            b /= b.sum(axis=1, keepdims=True)
+            dbar = np.einsum("nk,nki->ni", b, self.d[jc])
+            deltac = yv - dbar
+            ec2 = np.einsum("ni,ni->n", deltac, deltac)
+            wc = np.exp(-ec2 / (2 * sig2))
+        else:
+            deltac = np.zeros((0, 3))
+            wc = np.zeros(0)
+        # Visible points that left the footprint count as uncovered, so that the
+        # objective does not reward turning the gland away from the data.
+        n_missing = max(self.n_vis0 - len(yv), 0)
+        cost_c = beta * sig2 * (np.sum(1.0 - wc) + n_missing) / self.n_vis0
+        cost = cost_p + cost_c
+        if not need_jacobian:
+            return cost, None, None, pivot, vis
+
+        # Weighted residuals (IRLS with the Welsch weights) and Jacobians.
+        A = nbar[:, :, None] * nbar[:, None, :]
+        A = A + np.sqrt(lam) * (np.eye(3) - A)
+        rp = np.einsum("nij,nj->ni", A, delta)
+        Jp = -np.einsum("nij,njk->nik", A, _point_jacobian(ybar, pivot, self.similarity))
+        sp = np.sqrt(wp / len(self.d))[:, None]
+        rp = (rp * sp).reshape(-1)
+        Jp = (Jp * sp[:, :, None]).reshape(-1, Jp.shape[2])
+        if len(yv):
+            Jc = _point_jacobian(yv, pivot, self.similarity)
+            sc = np.sqrt(beta * wc / self.n_vis0)[:, None]
+            rc = (deltac * sc).reshape(-1)
+            Jc = (Jc * sc[:, :, None]).reshape(-1, Jc.shape[2])
+            r = np.concatenate([rp, rc])
+            J = np.concatenate([Jp, Jc])
+        else:
+            r, J = rp, Jp
+        return cost, r, J, pivot, vis
+
+
+def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
+    """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops."""
+    cost, r, J, pivot, _ = level.evaluate(T)
+    mu = 1e-3
+    converged = False
+    last_step = np.inf
+    it = 0
+    for it in range(1, max_iterations + 1):
+        H = J.T @ J
+        g = J.T @ r
+        diag = np.maximum(np.diag(H), 1e-9)
+        accepted = False
+        while mu < 1e8:
+            try:
+                step = np.linalg.solve(H + mu * np.diag(diag), -g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            T_new = _increment(step, pivot) @ T
+            c_new, r_new, J_new, p_new, _ = level.evaluate(T_new)
+            if c_new <= cost:
+                rel = (cost - c_new) / max(cost, 1e-12)
+                T, cost, r, J, pivot = T_new, c_new, r_new, J_new, p_new
+                mu = max(mu / 3.0, 1e-7)
+                accepted = True
+                last_step = max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6]))
+                break
+            mu *= 4.0
+        if not accepted:
+            # No descent direction left: at a (local) optimum.
+            converged = True
+            last_step = 0.0
+            break
+        if last_step < 1e-3 or rel < 1e-7:
+            converged = True
+            break
+    return T, cost, converged, it, last_step
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
+    return RegistrationResult(status="failed", reason=reason, T_mri_to_camera=np.asarray(T, dtype=float),
+                              seconds=time.perf_counter() - t0, **kw)
+
+
+def surface_residuals(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
+                      model_tree: cKDTree | None = None) -> np.ndarray:
+    """Distance (mm) of each data point to the registered model surface.
+
+    Point-to-plane distance to the nearest model point's tangent plane, or the plain
+    distance where the data point is off the model's edge (more than 3 mm sideways).
+    """
+    s = _scale_of(T)
+    R = T[:3, :3] / s
+    q = ((np.asarray(data_points, dtype=float) - T[:3, 3]) @ R) / s
+    tree = model_tree if model_tree is not None else cKDTree(model_points)
+    _, j = tree.query(q, k=1)
+    delta = (q - model_points[j]) * s
+    en = np.abs(np.einsum("ni,ni->n", delta, model_normals[j]))
+    full = np.linalg.norm(delta, axis=1)
+    side = np.sqrt(np.maximum(full**2 - en**2, 0.0))
+    return np.where(side > 3.0, full, en)
+
+
+def register_surface(
+    model_points: np.ndarray,
+    model_normals: np.ndarray | None,
+    data_points: np.ndarray,
+    *,
+    T_init: np.ndarray | None = None,
+    similarity: bool = False,
+    data_pixels: np.ndarray | None = None,
+    image_size: tuple[int, int] | None = None,
+    K: np.ndarray | None = None,
+    options: RegistrationOptions | None = None,
+    reconstruction_flags=None,
+) -> RegistrationResult:
+    """Register a pre-op surface (model) to stereo points (data) without landmarks.
+
+    Parameters
+    ----------
+    model_points, model_normals
+        ``(N, 3)`` pre-op prostate surface samples and outward unit normals, patient
+        LPS mm.  Normals are estimated when None; inward normals are flipped.
+    data_points
+        ``(M, 3)`` stereo points in the left camera frame (mm).  Non-finite rows are
+        dropped and counted.
+    T_init
+        Start pose (4x4, LPS → camera).  Default: the RALP view prior rotation with the
+        translation from the data (:func:`ralpmr.register.prior.initial_transform`).
+        Given or not, a start with the data-derived translation and extra starts
+        rotated about the camera axes are tried too.
+    similarity
+        Also estimate an isotropic scale.
+    data_pixels, image_size, K
+        Left-image pixels of the data points, the image size ``(w, h)`` and the left
+        intrinsics; with pixels or K only the points in the central region
+        (``options.central_fraction``) are used.
+    options
+        :class:`RegistrationOptions`.
+    reconstruction_flags
+        Quality flags raised by the reconstruction (e.g. ``"image_smeared"``); any
+        flag makes the result failed (the pose is still computed, for diagnostics).
+
+    Returns
+    -------
+    RegistrationResult
+        ``status`` is ``"failed"`` — never an exception — for too few points,
+        mismatched units, no convergence or an implausible residual, coverage or scale.
+    """
+    t0 = time.perf_counter()
+    opts = options or RegistrationOptions()
+    T_fallback = np.eye(4) if T_init is None else np.asarray(T_init, dtype=float)
+
+    m = np.asarray(model_points, dtype=float).reshape(-1, 3)
+    d_all = np.asarray(data_points, dtype=float).reshape(-1, 3)
+    finite = np.all(np.isfinite(d_all), axis=1)
+    n_nan = int((~finite).sum())
+    pix = None if data_pixels is None else np.asarray(data_pixels, dtype=float).reshape(-1, 2)
+    if pix is not None and len(pix) != len(d_all):
+        raise ValueError(f"data_pixels has {len(pix)} rows for {len(d_all)} data points")
+    if pix is not None:
+        finite &= np.all(np.isfinite(pix), axis=1)
+    d = d_all[finite]
+    pix = None if pix is None else pix[finite]
+    d_front = d[:, 2] > 0
+    d, pix = d[d_front], (None if pix is None else pix[d_front])
+
+    if model_normals is None:
+        mfin = np.all(np.isfinite(m), axis=1)
+        m = m[mfin]
+        n = estimate_normals(m)
+    else:
+        n = np.asarray(model_normals, dtype=float).reshape(-1, 3)
+        if len(n) != len(m):
+            raise ValueError(f"model_normals has {len(n)} rows for {len(m)} model points")
+        mfin = np.all(np.isfinite(m), axis=1) & np.all(np.isfinite(n), axis=1)
+        m, n = m[mfin], n[mfin]
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if len(m) < 50:
+        return _failed(f"model has only {len(m)} finite points", T_fallback, t0, n_dropped_nan=n_nan)
+    if np.mean(np.einsum("ij,ij->i", n, m - m.mean(axis=0))) < 0:
+        log.info("model normals point inwards; flipping them")
+        n = -n
+
+    region = select_central_region(d, pixels=pix, image_size=image_size, K=K, fraction=opts.central_fraction)
+    d = d[region]
+    n_used = len(d)
+    common = dict(n_data_used=n_used, n_dropped_nan=n_nan)
+    if n_used < opts.min_data_points:
+        return _failed(f"too few data points in the region: {n_used} < {opts.min_data_points}", T_fallback, t0, **common)
+
+    ext_m, ext_d = _robust_extent(m), _robust_extent(d)
+    ratio = ext_m / max(ext_d, 1e-12)
+    if ratio > opts.max_extent_ratio or ratio < 1.0 / opts.max_extent_ratio:
+        hint = " (data looks like metres, model like mm?)" if ratio > 1 else " (model looks like metres, data like mm?)"
+        return _failed(f"model and data scales differ: model extent {ext_m:.3g}, data extent {ext_d:.3g} "
+                       f"(ratio {ratio:.3g}){hint}", T_fallback, t0, **common)
+
+    rng = np.random.default_rng(opts.seed)
+    if len(m) > opts.max_model_points * 4:
+        keep = rng.choice(len(m), opts.max_model_points * 4, replace=False)
+        m, n = m[keep], n[keep]
+    footprint = Footprint(d, opts.footprint_cell_mm)
+
+    # Starts: the given pose, the prior / data-derived translation for its rotation, and rotations of both.
+    T_prior = initial_transform(m, n, d, None if T_init is None else np.asarray(T_init)[:3, :3] / _scale_of(np.asarray(T_init)))
+    base = [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
+    pivot = robust_center(d)
+    starts: list[np.ndarray] = []
+    for T0 in base:
+        starts += perturbed_starts(T0, pivot, opts.start_angle_deg)
+
+    levels_cfg = list(opts.levels)
+    diagnostics: dict = {"levels": []}
+    candidates = starts
+    converged = False
+    final_cost = np.inf
+    for li, (voxel, sigma) in enumerate(levels_cfg):
+        mv, nv = voxel_downsample(m, voxel, n)
+        dv = voxel_downsample(d, voxel)
+        if len(mv) > opts.max_model_points:
+            k = rng.choice(len(mv), opts.max_model_points, replace=False)
+            mv, nv = mv[k], nv[k]
+        if len(dv) > opts.max_data_points:
+            dv = dv[rng.choice(len(dv), opts.max_data_points, replace=False)]
+        level = _Level(mv, nv, dv, footprint, sigma, opts, similarity)
+        # One visible-point normaliser per level, from the first start, so costs compare across starts.
+        level.evaluate(candidates[0], need_jacobian=False)
+        runs = []
+        for T0 in candidates:
+            T1, cost, conv, iters, last = _levenberg_marquardt(level, T0, opts.max_iterations)
+            runs.append((cost, T1, conv, iters, last))
+        runs.sort(key=lambda r: r[0])
+        diagnostics["levels"].append({"voxel_mm": voxel, "sigma_mm": sigma, "n_model": len(mv), "n_data": len(dv),
+                                      "starts": len(candidates), "best_cost": float(runs[0][0]),
+                                      "iterations": [int(r[3]) for r in runs]})
+        if li == 0 and len(runs) > 1:
+            diagnostics["coarse_spread"] = _spread(runs, m.mean(axis=0))
+        keep = _distinct(runs, opts.n_refine, m.mean(axis=0))
+        candidates = [r[1] for r in keep]
+        converged, final_cost = keep[0][2], keep[0][0]
+        last_step = keep[0][4]
+    T_best = candidates[0]
+    if not converged and last_step < 0.05:
+        converged = True  # the LM ran out of iterations while taking negligible steps
+
+    # Report on all data used (capped for time) against the full-resolution model.
+    mtree = cKDTree(m)
+    d_eval = d if len(d) <= 50000 else d[rng.choice(len(d), 50000, replace=False)]
+    res = surface_residuals(T_best, m, n, d_eval, mtree)
+    inl = res < opts.inlier_threshold_mm
+    s = _scale_of(T_best)
+    y = m @ T_best[:3, :3].T + T_best[:3, 3]
+    vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.facing_min_cos) & footprint.contains(y)
+    if vis.any():
+        dist_cov, _ = cKDTree(d_eval).query(y[vis], k=1)
+        coverage = float(np.mean(dist_cov < opts.inlier_threshold_mm))
+    else:
+        coverage = 0.0
+    result = RegistrationResult(
+        status="ok", reason="", T_mri_to_camera=T_best,
+        mean_residual_mm=float(res[inl].mean()) if inl.any() else float("nan"),
+        median_residual_mm=float(np.median(res[inl])) if inl.any() else float("nan"),
+        p95_residual_mm=float(np.percentile(res[inl], 95)) if inl.any() else float("nan"),
+        inlier_fraction=float(inl.mean()), coverage=coverage, residuals_mm=res.astype(np.float32),
+        scale=s, n_starts=len(starts), converged=bool(converged), n_data_used=n_used, n_dropped_nan=n_nan,
+        extras={**diagnostics, "final_cost": float(final_cost), "n_visible_model": int(vis.sum())},
+    )
+    reasons = []
+    flags = [str(f) for f in (reconstruction_flags or [])]
+    if flags:
+        reasons.append("reconstruction flagged: " + ", ".join(flags))
+    if not converged:
+        reasons.append("optimisation did not converge")
+    if not inl.any() or result.mean_residual_mm > opts.max_mean_residual_mm:
+        reasons.append(f"mean residual {result.mean_residual_mm:.2f} mm > {opts.max_mean_residual_mm} mm")
+    if result.inlier_fraction < opts.min_inlier_fraction:
+        reasons.append(f"inlier fraction {result.inlier_fraction:.2f} < {opts.min_inlier_fraction}")
+    if coverage < opts.min_coverage:
+        reasons.append(f"coverage {coverage:.2f} < {opts.min_coverage}")
+    if similarity and not (opts.scale_limits[0] <= s <= opts.scale_limits[1]):
+        reasons.append(f"scale {s:.3f} outside {opts.scale_limits}")
+    if reasons:
+        result.status, result.reason = "failed", "; ".join(reasons)
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _pose_distance(Ta, Tb, point) -> tuple[float, float]:
+    from .prior import transform_errors
+
+    return transform_errors(Ta, Tb, point)
+
+
+def _distinct(runs, n_keep: int, center_mri) -> list:
+    """The best *n_keep* runs whose poses differ (> 1° or > 1 mm), best first."""
+    kept = []
+    for r in runs:
+        if all(max(_pose_distance(r[1], k[1], center_mri)) > 1.0 for k in kept):
+            kept.append(r)
+        if len(kept) >= n_keep:
+            break
+    return kept
+
+
+def _spread(runs, center_mri) -> dict:
+    best = runs[0]
+    rot = [(_pose_distance(r[1], best[1], center_mri)) for r in runs[1:]]
+    return {"cost_ratio_second": float(runs[1][0] / max(best[0], 1e-12)),
+            "max_rotation_deg": float(max(a for a, _ in rot)), "max_translation_mm": float(max(b for _, b in rot))}
+
+
+def register_case_to_points(case, points_path, calib_path, similarity: bool = False, reconstruction_flags=None,
+                            options: RegistrationOptions | None = None) -> dict:
+    """Register the case's pre-op prostate (``preop/points/prostate.ply``) to a points PLY.
+
+    Parameters
+    ----------
+    case
+        A :class:`ralpmr.case.Case` (or its path).
+    points_path
+        Stereo points in the left camera frame (mm), as ``ralpmr reconstruct`` writes them.
+    calib_path
+        Stereo calibration; its left K selects the central image region (the PLY has no pixels).
+    similarity, reconstruction_flags, options
+        As for :func:`register_surface`.
+
+    Returns
+    -------
+    dict
+        :meth:`RegistrationResult.to_dict`, plus the inputs used.
+
+    Raises
+    ------
+    RalpmrError
+        When a file is missing or unreadable (one line naming it).
+    """
+    from ..case import Case, open_case
+    from ..errors import InputDataError
+    from ..io.calibration import load_calibration
+    from ..io.ply import read_ply
+
+    if not isinstance(case, Case):
+        case = open_case(case, need=("preop",))
+    model_path = Path(case.preop_dir) / "points" / "prostate.ply"
+    if not model_path.is_file():
+        raise InputDataError(f"no pre-op prostate points: run `ralpmr preop {case.root}` first", path=model_path)
+    points_path = Path(points_path)
+    if not points_path.is_file():
+        raise InputDataError("no such points file", path=points_path)
+    model = read_ply(model_path)
+    data = read_ply(points_path)
+    if len(model["vertices"]) == 0:
+        raise InputDataError("the pre-op prostate point cloud is empty", path=model_path)
+    calib = load_calibration(calib_path)
+    result = register_surface(
+        model["vertices"], model.get("normals"), data["vertices"], similarity=similarity,
+        K=calib.left.K, image_size=calib.image_size, options=options, reconstruction_flags=reconstruction_flags,
+    )
+    if result.ok:
+        log.info("registered in %.2f s: mean residual %.2f mm, coverage %.2f", result.seconds,
+                 result.mean_residual_mm, result.coverage)
+    else:
+        log.warning("registration failed: %s", result.reason)
+    out = result.to_dict()
+    out["inputs"] = {"model": str(model_path), "points": str(points_path), "calibration": str(calib_path)}
+    return out

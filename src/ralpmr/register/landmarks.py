@@ -1,0 +1,547 @@
+"""Landmark registration: MRI points paired with points picked on the stereo endoscope.
+
+A user picks the same anatomical landmark on the MRI (patient LPS mm) and on the
+endoscope, either as a point already in the left camera frame or as a pixel in
+the left and in the right image; the pixel pair is triangulated with the stereo
+calibration.  The pairs then go through :func:`ralpmr.register.points.register_points`.
+The CSV format is documented in ``docs/landmarks.md``.
+
+Row numbers in messages and in ``registration.json`` are line numbers of the CSV
+file (the header is row 1), the numbers a spreadsheet shows.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..io.calibration import StereoCalibration, load_calibration
+from ..log import get_logger
+from ..transforms import apply_transform, transform_to_list
+from .points import check_configuration, check_units, expected_tre, register_points
+
+log = get_logger("register.landmarks")
+
+MRI_COLUMNS = ("mri_x", "mri_y", "mri_z")
+CAMERA_COLUMNS = ("cam_x", "cam_y", "cam_z")
+PIXEL_COLUMNS = ("left_u", "left_v", "right_u", "right_v")
+#: A picked left/right pair whose triangulated point reprojects farther than this
+#: from either pick (px) does not show the same point in both images.
+MAX_REPROJECTION_PX = 4.0
+#: Nearer than this to the lens (mm) a camera-frame point is not physical for an
+#: endoscope; such depths are what metres look like when mm are expected.
+MIN_DEPTH_MM = 1.0
+
+
+# ----------------------------------------------------------------------------- CSV
+
+
+@dataclass
+class PointTable:
+    """Numeric columns of a point CSV, one entry per data row.
+
+    Attributes
+    ----------
+    path
+        The CSV file.
+    rows
+        ``(N,)`` line number of each data row (header = 1).
+    labels
+        The ``label`` column ('' when absent).
+    columns
+        Lower-case column name → ``(N,)`` float array, NaN where the cell is blank.
+    """
+
+    path: Path
+    rows: np.ndarray
+    labels: list[str]
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def has(self, names) -> bool:
+        return all(n in self.columns for n in names)
+
+    def filled(self, names) -> np.ndarray:
+        """``(N,)`` mask of rows where every column in *names* has a value."""
+        if not self.has(names):
+            return np.zeros(len(self), bool)
+        return np.all(np.isfinite(self.stack(names)), axis=1)
+
+    def stack(self, names) -> np.ndarray:
+        """``(N, len(names))`` array of the named columns."""
+        return np.stack([self.columns[n] for n in names], axis=1)
+
+    def row_name(self, i: int) -> str:
+        lab = self.labels[i]
+        return f"row {int(self.rows[i])}" + (f" ({lab})" if lab else "")
+
+
+def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> PointTable:
+    """Read a CSV of numeric point columns (comma-separated, header row, ``#`` comments).
+
+    Parameters
+    ----------
+    path
+        The CSV file.
+    required
+        Column names that must be in the header.
+    optional
+        Further numeric column names to read when present; other columns,
+        apart from ``label``, are ignored.
+
+    Raises
+    ------
+    InputDataError
+        Unreadable file, missing columns, or a cell that is not a number, naming the row.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InputDataError("CSV file not found", path=path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputDataError(f"cannot read CSV ({exc})", path=path) from None
+    lines = [(i + 1, line) for i, line in enumerate(text.splitlines())
+             if line.strip() and not line.lstrip().startswith("#")]
+    if not lines:
+        raise InputDataError("CSV is empty (expected a header row and one row per point)", path=path)
+    try:
+        parsed = list(csv.reader([line for _, line in lines], skipinitialspace=True))
+    except csv.Error as exc:
+        raise InputDataError(f"not a valid CSV ({exc})", path=path) from None
+    header = [h.strip().lower() for h in parsed[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputDataError(
+            f"CSV header (row {lines[0][0]}) lacks column(s) {', '.join(missing)}; it has {', '.join(header) or 'nothing'}",
+            path=path,
+        )
+    wanted = [c for c in dict.fromkeys([*required, *optional]) if c in header]
+    col_index = {c: header.index(c) for c in wanted}
+    label_index = header.index("label") if "label" in header else None
+    rows, labels = [], []
+    values = {c: [] for c in wanted}
+    for (line_no, _), cells in zip(lines[1:], parsed[1:]):
+        rows.append(line_no)
+        cells = [c.strip() for c in cells]
+        if len(cells) > len(header):
+            raise InputDataError(f"row {line_no} has {len(cells)} cells but the header has {len(header)}", path=path)
+        cells += [""] * (len(header) - len(cells))
+        labels.append(cells[label_index] if label_index is not None else "")
+        for c, j in col_index.items():
+            cell = cells[j]
+            if cell == "":
+                values[c].append(np.nan)
+                continue
+            try:
+                v = float(cell)
+            except ValueError:
+                raise InputDataError(f"row {line_no}: {c} = {cell!r} is not a number", path=path) from None
+            if not np.isfinite(v):
+                raise InputDataError(f"row {line_no}: {c} = {cell!r} is not a finite number", path=path)
+            values[c].append(v)
+    return PointTable(path, np.asarray(rows, dtype=int), labels, {c: np.asarray(v, float) for c, v in values.items()})
+
+
+def require_complete(table: PointTable, names, what: str) -> np.ndarray:
+    """The ``(N, k)`` columns *names*, refusing a row where any of them is blank."""
+    if not table.has(names):
+        raise InputDataError(f"CSV lacks the {what} columns {', '.join(names)}", path=table.path)
+    arr = table.stack(names)
+    bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
+    if len(bad):
+        i = int(bad[0])
+        blank = [n for n, v in zip(names, arr[i]) if not np.isfinite(v)]
+        raise InputDataError(f"{table.row_name(i)}: {what} column(s) {', '.join(blank)} are blank", path=table.path)
+    return arr
+
+
+def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
+    """Which rows give a camera-frame point and which a left/right pixel pair.
+
+    Returns
+    -------
+    (cam_rows, pixel_rows)
+        Boolean ``(N,)`` masks, disjoint and together covering every row.
+
+    Raises
+    ------
+    InputDataError
+        A row with neither, both, or only part of one, naming the row.
+    """
+    cam_any = np.zeros(len(table), bool)
+    pix_any = np.zeros(len(table), bool)
+    for names, mask in ((CAMERA_COLUMNS, cam_any), (PIXEL_COLUMNS, pix_any)):
+        for n in names:
+            if n in table.columns:
+                mask |= np.isfinite(table.columns[n])
+    cam_full, pix_full = table.filled(CAMERA_COLUMNS), table.filled(PIXEL_COLUMNS)
+    for i in range(len(table)):
+        if cam_any[i] and pix_any[i]:
+            raise InputDataError(f"{table.row_name(i)} gives both a camera point and pixels; give one of them", path=table.path)
+        if cam_any[i] and not cam_full[i]:
+            raise InputDataError(f"{table.row_name(i)}: give all of {', '.join(CAMERA_COLUMNS)}", path=table.path)
+        if pix_any[i] and not pix_full[i]:
+            raise InputDataError(f"{table.row_name(i)}: give all of {', '.join(PIXEL_COLUMNS)}", path=table.path)
+        if not (cam_any[i] or pix_any[i]):
+            raise InputDataError(
+                f"{table.row_name(i)} has neither a camera point ({', '.join(CAMERA_COLUMNS)}) "
+                f"nor a pixel pair ({', '.join(PIXEL_COLUMNS)})", path=table.path,
+            )
+    return cam_full, pix_full
+
+
+# ------------------------------------------------------------------- stereo geometry
+
+
+def _camera(calib: StereoCalibration, which: str):
+    import cv2
+
+    if which == "left":
+        return np.zeros(3), np.zeros(3), calib.left.K, calib.left.dist
+    rvec, _ = cv2.Rodrigues(calib.R)
+    return rvec.ravel(), calib.T, calib.right.K, calib.right.dist
+
+
+def project_points(calib: StereoCalibration, points_left, camera: str = "left") -> np.ndarray:
+    """Pixels of left-camera-frame points (mm) in the left or right image, with distortion.
+
+    Parameters
+    ----------
+    calib
+        The stereo calibration.
+    points_left
+        ``(N, 3)`` points in the left camera frame, mm.
+    camera
+        ``"left"`` or ``"right"``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(N, 2)`` pixel coordinates ``(u, v)``.
+    """
+    import cv2
+
+    pts = np.asarray(points_left, dtype=float).reshape(-1, 1, 3)
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    rvec, tvec, K, dist = _camera(calib, camera)
+    uv, _ = cv2.projectPoints(pts, rvec, np.asarray(tvec, float), K, dist)
+    return uv.reshape(-1, 2)
+
+
+def _normalized(calib: StereoCalibration, uv: np.ndarray, camera: str) -> np.ndarray:
+    import cv2
+
+    K, dist = (calib.left.K, calib.left.dist) if camera == "left" else (calib.right.K, calib.right.dist)
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+    out = cv2.undistortPoints(np.asarray(uv, float).reshape(-1, 1, 2), K, dist, None, None, None, criteria)
+    return out.reshape(-1, 2)
+
+
+def epipolar_distance_px(calib: StereoCalibration, left_uv, right_uv) -> np.ndarray:
+    """Distance (px, right image, undistorted) of each right pick from the left pick's epipolar line."""
+    xl = np.c_[_normalized(calib, left_uv, "left"), np.ones(len(left_uv))]
+    xr = np.c_[_normalized(calib, right_uv, "right"), np.ones(len(right_uv))]
+    t = calib.T
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    lines = xl @ (tx @ calib.R).T  # epipolar lines in the right normalized image
+    dist = np.abs(np.sum(lines * xr, axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
+    return dist * float(np.sqrt(calib.right.K[0, 0] * calib.right.K[1, 1]))
+
+
+def triangulate_pixels(calib: StereoCalibration, left_uv, right_uv, *, iterations: int = 10):
+    """Triangulate left/right pixel pairs into the left camera frame.
+
+    A linear (DLT) triangulation on undistorted normalised coordinates, refined
+    by Gauss–Newton on the distorted pixel reprojection error in both images.
+
+    Parameters
+    ----------
+    calib
+        The stereo calibration (``x_right = R x_left + T``, mm).
+    left_uv, right_uv
+        ``(N, 2)`` picked pixels.
+    iterations
+        Gauss–Newton steps.
+
+    Returns
+    -------
+    points : numpy.ndarray
+        ``(N, 3)`` points in the left camera frame, mm.
+    reprojection_px : numpy.ndarray
+        ``(N, 2)`` distance of the reprojected point from the left and the right pick.
+    """
+    luv = np.asarray(left_uv, dtype=float).reshape(-1, 2)
+    ruv = np.asarray(right_uv, dtype=float).reshape(-1, 2)
+    n = len(luv)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    xl, xr = _normalized(calib, luv, "left"), _normalized(calib, ruv, "right")
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([calib.R, calib.T.reshape(3, 1)])
+    pts = np.empty((n, 3))
+    for i in range(n):
+        A = np.stack([
+            xl[i, 0] * P1[2] - P1[0], xl[i, 1] * P1[2] - P1[1],
+            xr[i, 0] * P2[2] - P2[0], xr[i, 1] * P2[2] - P2[1],
+        ])
+        X = np.linalg.svd(A)[2][-1]
+        pts[i] = X[:3] / X[3] if abs(X[3]) > 1e-12 else X[:3] * 1e9
+    obs = np.hstack([luv, ruv])
+
+    def predict(p):
+        return np.hstack([project_points(calib, p, "left"), project_points(calib, p, "right")])
+
+    for _ in range(iterations):
+        r = predict(pts) - obs  # (n, 4)
+        h = 1e-4 * np.maximum(1.0, np.abs(pts[:, 2:3]))
+        J = np.empty((n, 4, 3))
+        for k in range(3):
+            step = np.zeros((n, 3))
+            step[:, k] = h[:, 0]
+            J[:, :, k] = (predict(pts + step) - predict(pts - step)) / (2 * h)
+        JtJ = np.einsum("nik,nil->nkl", J, J) + 1e-9 * np.eye(3)
+        Jtr = np.einsum("nik,ni->nk", J, r)
+        delta = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        pts = pts - delta
+        if np.all(np.abs(delta) < 1e-7):
+            break
+    r = predict(pts) - obs
+    reproj = np.stack([np.linalg.norm(r[:, :2], axis=1), np.linalg.norm(r[:, 2:], axis=1)], axis=1)
+    return pts, reproj
+
+
+def pixel_pairs_to_camera(calib: StereoCalibration, pixels: np.ndarray, table: PointTable, index: np.ndarray,
+                          *, max_reprojection_px: float = MAX_REPROJECTION_PX):
+    """Triangulate the pixel pairs of *table* rows *index*, refusing inconsistent picks.
+
+    Parameters
+    ----------
+    calib
+        The stereo calibration.
+    pixels
+        ``(M, 4)`` ``left_u, left_v, right_u, right_v`` of those rows.
+    table, index
+        The CSV table and the row indices the pixels come from (for messages).
+    max_reprojection_px
+        Largest accepted reprojection error in either image.
+
+    Returns
+    -------
+    points, reprojection_px
+        As :func:`triangulate_pixels`.
+
+    Raises
+    ------
+    InputDataError
+        A pixel outside the image, a pair that triangulates behind the camera,
+        or a pair far from its epipolar line; the message names the row.
+    """
+    w, h = calib.image_size
+    for j, i in enumerate(index):
+        for side, (u, v) in (("left", pixels[j, :2]), ("right", pixels[j, 2:])):
+            if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+                raise InputDataError(
+                    f"{table.row_name(i)}: {side} pixel ({u:g}, {v:g}) is outside the {w}x{h} image "
+                    "(u is the column, v the row, from the top-left corner)", path=table.path,
+                )
+    pts, reproj = triangulate_pixels(calib, pixels[:, :2], pixels[:, 2:])
+    epi = epipolar_distance_px(calib, pixels[:, :2], pixels[:, 2:])
+    for j, i in enumerate(index):
+        if reproj[j].max() > max_reprojection_px:
+            raise InputDataError(
+                f"{table.row_name(i)}: the left and right pixels are not the same point for this calibration "
+                f"(the right pick is {epi[j]:.1f} px from the left pick's epipolar line; reprojection error "
+                f"{reproj[j].max():.1f} px > {max_reprojection_px:g} px)", path=table.path,
+            )
+        if not pts[j, 2] > MIN_DEPTH_MM:
+            raise InputDataError(
+                f"{table.row_name(i)}: the left and right pixels triangulate behind the camera "
+                f"(z = {pts[j, 2]:.1f} mm); are the left and right columns swapped?", path=table.path,
+            )
+    return pts, reproj
+
+
+# -------------------------------------------------------------------- registration
+
+
+@dataclass
+class LandmarkPairs:
+    """MRI landmarks paired with left-camera points, from a CSV.
+
+    ``reprojection_px`` is ``(N, 2)``, NaN for rows that gave a camera point.
+    """
+
+    table: PointTable
+    mri: np.ndarray
+    camera: np.ndarray
+    reprojection_px: np.ndarray
+    from_pixels: np.ndarray
+
+
+def read_landmarks(csv_path: str | os.PathLike, calib: StereoCalibration | str | os.PathLike | None = None, *,
+                   max_reprojection_px: float = MAX_REPROJECTION_PX) -> LandmarkPairs:
+    """Read landmark pairs and bring every endoscope point into the left camera frame.
+
+    Parameters
+    ----------
+    csv_path
+        CSV with ``mri_x, mri_y, mri_z`` and, per row, either ``cam_x, cam_y, cam_z``
+        or ``left_u, left_v, right_u, right_v`` (optional ``label``).
+    calib
+        Stereo calibration (object or file); needed only when a row gives pixels.
+    max_reprojection_px
+        See :func:`pixel_pairs_to_camera`.
+
+    Raises
+    ------
+    InputDataError
+        Bad CSV content, a missing calibration for pixel rows, inconsistent
+        picks, camera depths in metres, or metres against mm between the two sides.
+    """
+    table = read_point_table(csv_path, required=MRI_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
+    if len(table) == 0:
+        raise InputDataError("CSV has a header but no landmark rows", path=table.path)
+    mri = require_complete(table, MRI_COLUMNS, "MRI")
+    cam_rows, pix_rows = camera_or_pixel_rows(table)
+    camera = np.full((len(table), 3), np.nan)
+    reproj = np.full((len(table), 2), np.nan)
+    if cam_rows.any():
+        camera[cam_rows] = table.stack(CAMERA_COLUMNS)[cam_rows]
+        for i in np.flatnonzero(cam_rows):
+            if camera[i, 2] < MIN_DEPTH_MM:
+                hint = " (metres instead of mm?)" if 0 < camera[i, 2] < MIN_DEPTH_MM else " (the camera looks along +z)"
+                raise InputDataError(
+                    f"{table.row_name(i)}: cam_z = {camera[i, 2]:g} mm is not in front of the endoscope{hint}",
+                    path=table.path,
+                )
+    if pix_rows.any():
+        if calib is None:
+            raise InputDataError("rows give left/right pixels, so a stereo calibration is needed", path=table.path)
+        if not isinstance(calib, StereoCalibration):
+            calib = load_calibration(calib)
+        index = np.flatnonzero(pix_rows)
+        pts, rp = pixel_pairs_to_camera(calib, table.stack(PIXEL_COLUMNS)[pix_rows], table, index,
+                                        max_reprojection_px=max_reprojection_px)
+        camera[pix_rows] = pts
+        reproj[pix_rows] = rp
+    check_configuration(mri, "MRI landmarks", path=table.path)
+    check_configuration(camera, "camera landmarks", path=table.path)
+    check_units(mri, camera, "MRI", "camera", path=table.path)
+    return LandmarkPairs(table, mri, camera, reproj, pix_rows)
+
+
+def _none_if_nan(x):
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def register_landmarks(pairs: LandmarkPairs, *, similarity: bool = False, tumor_centroid_mri=None,
+                       outliers: str = "ransac") -> dict:
+    """Fit ``T_mri_to_camera`` to landmark pairs; the ``registration.json`` content.
+
+    The status is ``"failed"`` when fewer than half of the pairs (or fewer than 3)
+    agree with each other.  The expected TRE at the tumour uses the fiducial
+    localisation error estimated from the inlier FRE (:func:`~ralpmr.register.points.fle_from_fre`).
+    """
+    t0 = time.perf_counter()
+    reg = register_points(pairs.mri, pairs.camera, similarity=similarity, outliers=outliers)
+    rows = [int(r) for r in pairs.table.rows]
+    n = len(rows)
+    status, reason = "ok", ""
+    if reg.inliers.sum() < 3 or reg.inlier_fraction < 0.5:
+        status = "failed"
+        reason = (f"only {int(reg.inliers.sum())} of {n} landmark pairs agree with each other; "
+                  "check the picks of the rows listed in outliers")
+    tre = None
+    tumor_camera = None
+    if tumor_centroid_mri is not None:
+        tumor = np.asarray(tumor_centroid_mri, dtype=float).reshape(3)
+        tre = _none_if_nan(expected_tre(pairs.mri[reg.inliers], tumor, reg.fle_mm))
+        tumor_camera = apply_transform(reg.T, tumor).tolist()
+    result = {
+        "status": status,
+        "reason": reason,
+        "method": "landmarks",
+        "T_mri_to_camera": transform_to_list(reg.T),
+        "similarity": bool(similarity),
+        "scale": float(reg.scale),
+        "n_pairs": n,
+        "rows": rows,
+        "labels": list(pairs.table.labels),
+        "mean_residual_mm": reg.mean_residual_mm,
+        "fre_mm": [float(v) for v in reg.residuals_mm],
+        "fre_rms_mm": reg.fre_rms_mm,
+        "fle_estimate_mm": _none_if_nan(reg.fle_mm),
+        "expected_tre_mm_at_tumor": tre,
+        "tumor_centroid_camera": tumor_camera,
+        "outliers": [rows[i] for i in reg.outliers],
+        "inlier_fraction": reg.inlier_fraction,
+        "outlier_method": reg.method,
+        "reprojection_px": [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in pairs.reprojection_px],
+        "camera_points_mm": pairs.camera.tolist(),
+        "notes": list(reg.notes),
+        "seconds": time.perf_counter() - t0,
+    }
+    if reg.outliers.size:
+        log.warning("landmark rows %s disagree with the others and were left out", result["outliers"])
+    return result
+
+
+def read_tumor_centroid(preop_dir: Path):
+    """``tumor_centroid_mri`` from ``preop/preop.json``, or None when absent."""
+    pj = Path(preop_dir) / "preop.json"
+    if not pj.is_file():
+        return None
+    try:
+        d = json.loads(pj.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputDataError(f"not readable JSON ({exc})", path=pj) from None
+    c = d.get("tumor_centroid_mri") if isinstance(d, dict) else None
+    if c is None:
+        return None
+    arr = np.asarray(c, dtype=float).ravel()
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise InputDataError(f"tumor_centroid_mri must be 3 finite numbers, got {c!r}", path=pj)
+    return arr
+
+
+def register_case_from_landmarks(case, csv_path, calib_path, similarity: bool = False, *,
+                                 outliers: str = "ransac",
+                                 max_reprojection_px: float = MAX_REPROJECTION_PX) -> dict:
+    """Landmark registration of a case; returns the ``registration.json`` content.
+
+    Parameters
+    ----------
+    case
+        A :class:`ralpmr.case.Case` (or its folder); its ``preop/preop.json``
+        supplies ``tumor_centroid_mri`` for the expected TRE when present.
+    csv_path
+        The landmark CSV (``docs/landmarks.md``).
+    calib_path
+        Stereo calibration file, used for rows that give pixels.
+    similarity
+        Also fit an isotropic scale.
+    outliers, max_reprojection_px
+        See :func:`ralpmr.register.points.register_points` and :func:`pixel_pairs_to_camera`.
+    """
+    t0 = time.perf_counter()
+    if not hasattr(case, "preop_dir"):
+        from ..case import open_case
+
+        case = open_case(case)
+    pairs = read_landmarks(csv_path, calib_path, max_reprojection_px=max_reprojection_px)
+    result = register_landmarks(pairs, similarity=similarity, tumor_centroid_mri=read_tumor_centroid(case.preop_dir),
+                                outliers=outliers)
+    result["landmarks_csv"] = Path(csv_path).name
+    result["seconds"] = time.perf_counter() - t0
+    return result

@@ -1,0 +1,425 @@
+"""Point-based registration of paired 3D points (fiducials, landmarks, probed corners).
+
+The least-squares rigid (or similarity) transform between two paired point sets
+comes in closed form from the SVD of their cross-covariance (Arun, Huang &
+Blostein 1987), with Umeyama's (1991) sign fix so that a noisy or planar
+configuration never yields a reflection.  Around it:
+
+- fiducial registration error (FRE) per pair and overall,
+- Fitzpatrick, West & Maurer's (1998) expected target registration error (TRE)
+  at any target from the fiducial configuration,
+- outlier detection for the usual case of one bad pick among the pairs, by
+  least-median-of-squares over minimal triples ("ransac") or by iterated
+  leave-one-out prediction ("loo"), reporting which pairs are the outliers.
+
+All points are ``(N, 3)`` arrays in mm; transforms are 4x4 ``T_source_to_target``
+(``target ≈ T @ source``).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..transforms import apply_transform, make_transform
+
+#: A pair is never called an outlier for missing by less than this (mm): below it
+#: the miss is within what a careful pick on an endoscope image or MRI achieves.
+MIN_OUTLIER_MM = 1.0
+#: A pair is an outlier when it misses by more than this many times the
+#: fiducial localisation error estimated from the other pairs.
+OUTLIER_FACTOR = 3.0
+#: Outlier detection needs this many pairs: with fewer, any three pairs fit and
+#: the remaining one cannot be told from a bad one.
+MIN_PAIRS_FOR_OUTLIERS = 5
+#: Pairs are "(nearly) collinear" when the configuration's second principal extent
+#: is below this fraction of its first: the rotation about their line is then
+#: set by little more than the localisation noise.
+COLLINEAR_RATIO = 0.05
+#: Minimal triples flatter than this are skipped by the outlier search.
+_DEGENERATE_TRIPLE_RATIO = 1e-3
+
+
+def _as_points(points, name: str) -> np.ndarray:
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputDataError(f"{name} must be an (N, 3) array of points, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
+        raise InputDataError(f"{name} has non-finite coordinates (point {int(bad[0])})")
+    return pts
+
+
+def _is_degenerate(points: np.ndarray, ratio: float = COLLINEAR_RATIO) -> bool:
+    if len(points) < 3:
+        return True
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return bool(sv[0] <= 0 or sv[1] < ratio * sv[0])
+
+
+def check_configuration(points: np.ndarray, name: str = "points", *, path=None) -> None:
+    """Refuse point sets that cannot determine a rigid transform.
+
+    Parameters
+    ----------
+    points
+        ``(N, 3)`` fiducial positions.
+    name
+        What the points are, for the message.
+    path
+        File the points came from, named in the message.
+
+    Raises
+    ------
+    InputDataError
+        Fewer than 3 points, or the points (nearly) on one line.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(pts) < 3:
+        raise InputDataError(f"{name}: need at least 3 point pairs for a registration, got {len(pts)}", path=path)
+    if _is_degenerate(pts):
+        raise InputDataError(
+            f"{name}: the {len(pts)} points are (nearly) collinear (spread across their line under "
+            f"{COLLINEAR_RATIO:.0%} of the spread along it), which leaves the rotation about that line "
+            "undetermined; pick points spread in at least two directions", path=path,
+        )
+
+
+def fit_transform(source, target, *, similarity: bool = False, weights=None) -> np.ndarray:
+    """Least-squares rigid or similarity transform taking *source* onto *target*.
+
+    Minimises ``Σ w_i ||s R source_i + t − target_i||²`` in closed form
+    (Arun et al. 1987; Umeyama 1991).  The rotation is always proper
+    (determinant +1): when the cross-covariance's SVD would give a reflection
+    the singular vector of the smallest singular value is flipped.
+
+    Parameters
+    ----------
+    source, target
+        ``(N, 3)`` paired points, N ≥ 3, not collinear.
+    similarity
+        Also estimate an isotropic scale ``s`` (Umeyama); otherwise ``s = 1``.
+    weights
+        Optional ``(N,)`` non-negative weights.
+
+    Returns
+    -------
+    numpy.ndarray
+        4x4 ``T_source_to_target``.
+    """
+    src = _as_points(source, "source points")
+    dst = _as_points(target, "target points")
+    if src.shape != dst.shape:
+        raise InputDataError(f"source has {len(src)} points but target has {len(dst)}")
+    if len(src) < 3:
+        raise InputDataError(f"need at least 3 point pairs for a registration, got {len(src)}")
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float).ravel()
+    w = w / w.sum()
+    mu_s = w @ src
+    mu_d = w @ dst
+    a = src - mu_s
+    b = dst - mu_d
+    cov = (b * w[:, None]).T @ a  # Σ w b aᵀ
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2] = -1.0
+    R = U @ np.diag(D) @ Vt
+    scale = 1.0
+    if similarity:
+        var_s = float(w @ np.sum(a * a, axis=1))
+        scale = float(S @ D) / var_s
+    t = mu_d - scale * R @ mu_s
+    return make_transform(R, t, scale)
+
+
+def residuals(T: np.ndarray, source, target) -> np.ndarray:
+    """Per-pair distances ``||T @ source_i − target_i||`` (mm)."""
+    return np.linalg.norm(apply_transform(T, np.asarray(source, float)) - np.asarray(target, float), axis=1)
+
+
+def transform_scale(T: np.ndarray) -> float:
+    """Isotropic scale of a similarity transform (1 for a rigid one)."""
+    return float(np.cbrt(np.linalg.det(np.asarray(T)[:3, :3])))
+
+
+def fle_from_fre(fre_rms: float, n: int) -> float:
+    """Estimate the RMS fiducial localisation error from the observed RMS FRE.
+
+    Fitzpatrick et al. (1998): ``<FRE²> ≈ (1 − 2/N) <FLE²>`` for a rigid fit of N
+    fiducials, so ``FLE ≈ FRE · sqrt(N / (N − 2))``.  FLE here is the total
+    (3D) RMS localisation error of a pair, both sides' errors together.
+    """
+    if n <= 2:
+        return float("nan")
+    return float(fre_rms) * float(np.sqrt(n / (n - 2.0)))
+
+
+def expected_fre(fle_rms: float, n: int) -> float:
+    """Expected RMS FRE of a rigid fit of *n* fiducials with RMS localisation error *fle_rms*."""
+    return float(fle_rms) * float(np.sqrt(max(1.0 - 2.0 / n, 0.0)))
+
+
+def expected_tre(fiducials, target, fle_rms: float) -> np.ndarray | float:
+    """Expected RMS target registration error at *target* (Fitzpatrick et al. 1998).
+
+    ``TRE²(r) ≈ FLE²/N · (1 + 1/3 Σ_k d_k² / f_k²)``, where ``d_k`` is the distance of
+    the target from the k-th principal axis of the fiducial configuration and
+    ``f_k`` the RMS distance of the fiducials from that axis.  Valid for a rigid
+    fit with independent, identically distributed isotropic localisation errors.
+
+    Parameters
+    ----------
+    fiducials
+        ``(N, 3)`` fiducial positions (either space; the formula is rigid-invariant).
+    target
+        A ``(3,)`` target or ``(M, 3)`` targets in the same frame as *fiducials*.
+    fle_rms
+        RMS (3D) fiducial localisation error, mm.
+
+    Returns
+    -------
+    float or numpy.ndarray
+        Expected RMS TRE in mm (a float for one target, ``(M,)`` for several).
+    """
+    fid = np.asarray(fiducials, dtype=float).reshape(-1, 3)
+    n = len(fid)
+    check_configuration(fid, "fiducials")
+    tgt = np.asarray(target, dtype=float)
+    single = tgt.ndim == 1
+    tgt = tgt.reshape(-1, 3)
+    centroid = fid.mean(axis=0)
+    _, _, Vt = np.linalg.svd(fid - centroid, full_matrices=False)
+    a = (fid - centroid) @ Vt.T  # fiducials in principal-axis coordinates
+    r = (tgt - centroid) @ Vt.T
+    ratio = np.zeros(len(tgt))
+    for k in range(3):
+        others = [j for j in range(3) if j != k]
+        f2 = np.mean(np.sum(a[:, others] ** 2, axis=1))
+        d2 = np.sum(r[:, others] ** 2, axis=1)
+        ratio += d2 / f2
+    tre = float(fle_rms) * np.sqrt((1.0 + ratio / 3.0) / n)
+    return float(tre[0]) if single else tre
+
+
+@dataclass
+class PointRegistration:
+    """Result of :func:`register_points`.
+
+    Attributes
+    ----------
+    T
+        4x4 ``T_source_to_target`` fitted to the inliers.
+    residuals_mm
+        ``(N,)`` distance of every pair (outliers included) under ``T``.
+    inliers
+        ``(N,)`` boolean mask of the pairs used for ``T``.
+    fre_rms_mm
+        RMS residual over the inliers.
+    fle_mm
+        RMS fiducial localisation error estimated from the inlier FRE.
+    scale
+        Isotropic scale (1 for a rigid fit).
+    """
+
+    T: np.ndarray
+    residuals_mm: np.ndarray
+    inliers: np.ndarray
+    fre_rms_mm: float
+    fle_mm: float
+    scale: float = 1.0
+    method: str = "none"
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def outliers(self) -> np.ndarray:
+        """Indices of the pairs found to be outliers."""
+        return np.flatnonzero(~self.inliers)
+
+    @property
+    def mean_residual_mm(self) -> float:
+        return float(np.mean(self.residuals_mm[self.inliers]))
+
+    @property
+    def inlier_fraction(self) -> float:
+        return float(np.mean(self.inliers))
+
+
+def _outlier_threshold(inlier_residuals: np.ndarray, min_outlier_mm: float) -> float:
+    n = len(inlier_residuals)
+    fre = float(np.sqrt(np.mean(inlier_residuals**2)))
+    return max(min_outlier_mm, OUTLIER_FACTOR * fle_from_fre(fre, n))
+
+
+def _minimal_subsets(n: int, rng: np.random.Generator, max_trials: int):
+    total = n * (n - 1) * (n - 2) // 6
+    if total <= max_trials:
+        yield from itertools.combinations(range(n), 3)
+        return
+    for _ in range(max_trials):
+        yield tuple(rng.choice(n, size=3, replace=False))
+
+
+def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
+    """Least median of squares over minimal triples, then a threshold and refits."""
+    n = len(src)
+    best_med, best_T = np.inf, None
+    for idx in _minimal_subsets(n, rng, max_trials):
+        sub = src[list(idx)]
+        if _is_degenerate(sub, _DEGENERATE_TRIPLE_RATIO):
+            continue
+        T = fit_transform(sub, dst[list(idx)], similarity=similarity)
+        med = float(np.median(residuals(T, src, dst)))
+        if med < best_med:
+            best_med, best_T = med, T
+    if best_T is None:
+        return np.ones(n, bool)
+    r = residuals(best_T, src, dst)
+    # Start from the better half, then let the refit decide who else belongs.
+    inliers = r <= np.median(r)
+    for _ in range(10):
+        T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
+        r = residuals(T, src, dst)
+        new = r <= _outlier_threshold(r[inliers], min_outlier_mm)
+        if new.sum() < 3:
+            break
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    return inliers
+
+
+def _loo_inliers(src, dst, similarity, min_outlier_mm):
+    """Drop, one at a time, the pair worst predicted by a fit of the others."""
+    inliers = np.ones(len(src), bool)
+    while inliers.sum() >= MIN_PAIRS_FOR_OUTLIERS:
+        idx = np.flatnonzero(inliers)
+        pred = np.empty(len(idx))
+        for j, i in enumerate(idx):
+            rest = idx[idx != i]
+            T = fit_transform(src[rest], dst[rest], similarity=similarity)
+            pred[j] = residuals(T, src[i : i + 1], dst[i : i + 1])[0]
+        worst = idx[int(np.argmax(pred))]
+        rest = idx[idx != worst]
+        T = fit_transform(src[rest], dst[rest], similarity=similarity)
+        threshold = _outlier_threshold(residuals(T, src[rest], dst[rest]), min_outlier_mm)
+        if pred.max() <= threshold:
+            break
+        inliers[worst] = False
+    return inliers
+
+
+def register_points(
+    source,
+    target,
+    *,
+    similarity: bool = False,
+    outliers: str = "ransac",
+    min_outlier_mm: float = MIN_OUTLIER_MM,
+    max_trials: int = 2000,
+    seed: int = 0,
+) -> PointRegistration:
+    """Register paired points, finding and excluding pairs with a bad pick.
+
+    Parameters
+    ----------
+    source, target
+        ``(N, 3)`` paired points (e.g. MRI LPS mm and left-camera mm).
+    similarity
+        Also fit an isotropic scale.
+    outliers
+        ``"ransac"`` — least median of squares over minimal triples (all triples
+        when there are at most *max_trials*), then pairs missing by more than
+        ``max(min_outlier_mm, 3 × FLE)`` are outliers; ``"loo"`` — iterated
+        leave-one-out: the pair worst predicted by a fit of the others is dropped
+        while it misses by more than that threshold; ``"none"`` — use every pair.
+        Detection needs at least 5 pairs (with fewer, every pair is used and a
+        note says so).
+    min_outlier_mm
+        A pair is never an outlier for missing by less than this.
+    max_trials
+        Random triples tried by ``"ransac"`` when there are more than this many.
+    seed
+        Seed of those random triples.
+
+    Returns
+    -------
+    PointRegistration
+
+    Raises
+    ------
+    InputDataError
+        Fewer than 3 pairs, mismatched lengths, non-finite values or collinear points.
+    """
+    src = _as_points(source, "source points")
+    dst = _as_points(target, "target points")
+    if src.shape != dst.shape:
+        raise InputDataError(f"source has {len(src)} points but target has {len(dst)}")
+    check_configuration(src, "source points")
+    check_configuration(dst, "target points")
+    if outliers not in {"ransac", "loo", "none"}:
+        raise ValueError(f"outliers must be 'ransac', 'loo' or 'none', not {outliers!r}")
+    notes: list[str] = []
+    n = len(src)
+    inliers = np.ones(n, bool)
+    if outliers != "none":
+        if n < MIN_PAIRS_FOR_OUTLIERS:
+            notes.append(f"outlier detection needs at least {MIN_PAIRS_FOR_OUTLIERS} pairs; all {n} used")
+        elif outliers == "ransac":
+            inliers = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
+        else:
+            inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
+        if inliers.sum() < 3 or _is_degenerate(src[inliers]):
+            notes.append("outlier detection left too few non-collinear pairs; all pairs used")
+            inliers = np.ones(n, bool)
+    T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
+    r = residuals(T, src, dst)
+    fre = float(np.sqrt(np.mean(r[inliers] ** 2)))
+    return PointRegistration(
+        T=T, residuals_mm=r, inliers=inliers, fre_rms_mm=fre, fle_mm=fle_from_fre(fre, int(inliers.sum())),
+        scale=transform_scale(T), method=outliers, notes=notes,
+    )
+
+
+def spread_mm(points) -> float:
+    """RMS distance of points from their centroid."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    return float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
+
+
+def check_units(source, target, source_name: str = "source", target_name: str = "target", *, path=None,
+                max_ratio: float = 5.0) -> float:
+    """Detect paired point sets given in different units (e.g. metres against mm).
+
+    Two views of the same anatomy or board have the same spread; a ratio of
+    spreads near 1000 means one side is in metres, near 10 centimetres.
+
+    Returns
+    -------
+    float
+        ``spread(target) / spread(source)``.
+
+    Raises
+    ------
+    InputDataError
+        When the ratio is beyond ``max_ratio`` either way.
+    """
+    s_src, s_dst = spread_mm(source), spread_mm(target)
+    if s_src <= 0 or s_dst <= 0:
+        raise InputDataError(f"{source_name if s_src <= 0 else target_name} points all coincide", path=path)
+    ratio = s_dst / s_src
+    if 1.0 / max_ratio <= ratio <= max_ratio:
+        return ratio
+    small, big = (target_name, source_name) if ratio < 1 else (source_name, target_name)
+    factor = max(ratio, 1.0 / ratio)
+    guesses = {1000.0: "metres instead of mm", 10.0: "cm instead of mm", 100.0: "cm against m", 25.4: "inches instead of mm"}
+    guess = min(guesses, key=lambda g: abs(np.log(factor / g)))
+    hint = f" — looks like {guesses[guess]}" if abs(np.log(factor / guess)) < np.log(2.0) else ""
+    raise InputDataError(
+        f"mixed units: the {small} points spread {factor:.0f}x less than the {big} points "
+        f"({min(s_src, s_dst):.4g} vs {max(s_src, s_dst):.4g} RMS about their centroid){hint}; "
+        "give every coordinate in mm", path=path,
+    )

@@ -1,0 +1,190 @@
+"""Scene-prior initialisation, multi-start poses and central-region selection.
+
+The RALP view prior (see ``docs/coordinates.md``, section "RALP view prior"):
+with the standard laparoscope placement the camera looks posteriorly at the
+prostate, the apex (inferior) is at the top of the image, the bladder (superior)
+at the bottom and the rectum behind.  As a rotation patient LPS → left camera
+this is :data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`.  The translation comes
+from the data: the stereo points are only the *front* of the gland, so the
+centre of the model's camera-facing part — not the model centroid — is put on
+the data's centre, then the model is pushed along the line of sight until its
+front surface passes through the data.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
+
+#: Default share of the image width and of the image height kept around the centre.
+DEFAULT_CENTRAL_FRACTION = 0.4
+
+
+def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection of left-camera points (mm) to pixels with intrinsics *K*.
+
+    Points at or behind the camera (z ≤ 0) get NaN pixels.
+    """
+    p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+    K = np.asarray(K, dtype=float).reshape(3, 3)
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * p[:, 0] / z + K[0, 1] * p[:, 1] / z + K[0, 2]
+        v = K[1, 1] * p[:, 1] / z + K[1, 2]
+    out = np.stack([u, v], axis=1)
+    out[~(z > 0)] = np.nan
+    return out
+
+
+def central_region_mask(pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION) -> np.ndarray:
+    """Pixels inside the central window covering *fraction* of the width and of the height.
+
+    Parameters
+    ----------
+    pixels
+        ``(N, 2)`` pixel coordinates ``(u, v)``.
+    image_size
+        ``(width, height)`` in pixels.
+    fraction
+        Share of each image side kept (0.4 → the central 40 % of the width and of the
+        height); 1 keeps the whole image.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"central-region fraction must be in (0, 1], got {fraction}")
+    w, h = float(image_size[0]), float(image_size[1])
+    px = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    half_w, half_h = 0.5 * fraction * w, 0.5 * fraction * h
+    with np.errstate(invalid="ignore"):
+        return (np.abs(px[:, 0] - 0.5 * w) <= half_w) & (np.abs(px[:, 1] - 0.5 * h) <= half_h)
+
+
+def select_central_region(
+    points_cam: np.ndarray,
+    *,
+    pixels: np.ndarray | None = None,
+    image_size: tuple[int, int] | None = None,
+    K: np.ndarray | None = None,
+    fraction: float = DEFAULT_CENTRAL_FRACTION,
+) -> np.ndarray:
+    """Mask of the data points seen in the central part of the left image.
+
+    Uses *pixels* (the left-image pixel each point was reconstructed from) when
+    given, else projects *points_cam* with *K*.  Without either, or with
+    ``fraction >= 1``, every point is kept.  When *image_size* is missing it is
+    taken as twice the principal point.
+    """
+    n = len(points_cam)
+    if fraction >= 1.0 or (pixels is None and K is None):
+        return np.ones(n, dtype=bool)
+    if pixels is None:
+        pixels = project_points(points_cam, K)
+    if image_size is None:
+        if K is None:
+            raise ValueError("image_size is needed to select the central region from pixel coordinates")
+        Kf = np.asarray(K, dtype=float).reshape(3, 3)
+        image_size = (2.0 * Kf[0, 2], 2.0 * Kf[1, 2])
+    return central_region_mask(pixels, image_size, fraction)
+
+
+def camera_facing(points_cam: np.ndarray, normals_cam: np.ndarray, min_cos: float = 0.0) -> np.ndarray:
+    """Points whose outward normal faces the camera at the origin (cosine above *min_cos*)."""
+    p = np.asarray(points_cam, dtype=float)
+    n = np.asarray(normals_cam, dtype=float)
+    dist = np.linalg.norm(p, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = -np.einsum("ij,ij->i", n, p) / dist
+    return cos > min_cos
+
+
+def robust_center(points: np.ndarray) -> np.ndarray:
+    """Per-axis median: a centre that a minority of outliers cannot drag."""
+    return np.median(np.asarray(points, dtype=float), axis=0)
+
+
+def initial_transform(
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    data_points: np.ndarray,
+    R: np.ndarray | None = None,
+) -> np.ndarray:
+    """Translation for rotation *R* (default: the RALP view prior) from the data.
+
+    The centre of the model's camera-facing part is placed on the data's robust
+    centre, then the model is shifted along the optical axis so that its front
+    surface meets the data (median depth difference over data points).
+
+    Returns
+    -------
+    T_mri_to_camera : (4, 4) ndarray
+    """
+    R = R_LPS_TO_CAMERA_PRIOR if R is None else np.asarray(R, dtype=float)[:3, :3]
+    m = np.asarray(model_points, dtype=float)
+    n = np.asarray(model_normals, dtype=float)
+    d = np.asarray(data_points, dtype=float)
+    center_d = robust_center(d)
+    y = m @ R.T
+    ny = n @ R.T
+    # Far camera first (view direction +z), then once more with the perspective view.
+    front = ny[:, 2] < -0.1
+    if front.sum() < 10:
+        front = np.ones(len(y), dtype=bool)
+    t = center_d - y[front].mean(axis=0)
+    for _ in range(2):
+        f = camera_facing(y + t, ny, 0.1)
+        if f.sum() >= 10:
+            front = f
+        t = t + center_d - (y[front] + t).mean(axis=0)
+        # Depth: at each data point's (x, y) the front surface should have the data's z.
+        yf = y[front] + t
+        tree = cKDTree(yf[:, :2])
+        _, j = tree.query(d[:, :2], k=1)
+        t[2] += float(np.median(d[:, 2] - yf[j, 2]))
+    return make_transform(R, t)
+
+
+def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) -> list[np.ndarray]:
+    """*T0* and six rotations of it by ±*angle_deg* about the camera axes through *pivot_cam*.
+
+    The ±x and ±y rotations tilt the gland in and out of the view; ±z rolls the image.
+    These are the directions in which a partial front view is least constrained.
+    """
+    starts = [np.asarray(T0, dtype=float)]
+    if angle_deg <= 0:
+        return starts
+    c = np.asarray(pivot_cam, dtype=float)
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            rv = np.zeros(3)
+            rv[axis] = sign * np.radians(angle_deg)
+            Rd = Rotation.from_rotvec(rv).as_matrix()
+            D = make_transform(Rd, c - Rd @ c)
+            starts.append(D @ starts[0])
+    return starts
+
+
+def perturb_transform(T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng) -> np.ndarray:
+    """*T* rotated by a random rotation of *rotation_deg* about *pivot_cam* and shifted by *translation_mm*.
+
+    Random axis and direction; used by the tests and the benchmark to make starts off the truth.
+    """
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    Rd = Rotation.from_rotvec(np.radians(rotation_deg) * axis).as_matrix()
+    c = np.asarray(pivot_cam, dtype=float)
+    D = make_transform(Rd, c - Rd @ c + translation_mm * direction)
+    return D @ np.asarray(T, dtype=float)
+
+
+def transform_errors(T_est: np.ndarray, T_true: np.ndarray, point_mri: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in mm at *point_mri*) of *T_est* against *T_true*."""
+    Ra = T_est[:3, :3] / np.cbrt(np.linalg.det(T_est[:3, :3]))
+    Rb = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
+    c = np.clip((np.trace(Ra @ Rb.T) - 1.0) / 2.0, -1.0, 1.0)
+    p = np.asarray(point_mri, dtype=float).reshape(1, 3)
+    dt = np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p))
+    return float(np.degrees(np.arccos(c))), float(dt)

@@ -1,0 +1,98 @@
+"""The outcome of one surface registration, as the CLI and the capture pipeline report it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..transforms import transform_to_list
+
+
+@dataclass
+class RegistrationResult:
+    """Result of :func:`ralpmr.register.register_surface`.
+
+    Attributes
+    ----------
+    status
+        ``"ok"`` or ``"failed"``.  A failed result still carries the best
+        transform found (for diagnostics) but must not be overlaid.
+    reason
+        Empty when ok; otherwise one line saying why it failed.
+    T_mri_to_camera
+        4x4, patient LPS mm → left camera mm (rigid, or similarity when asked).
+    mean_residual_mm, median_residual_mm, p95_residual_mm
+        Distances of the inlier data points to the registered model surface.
+    inlier_fraction
+        Share of the data points used whose residual is under the inlier threshold.
+    coverage
+        Share of the camera-facing model points inside the data's image footprint
+        that have a data point within the inlier threshold.
+    seconds
+        Wall time of the registration.
+    n_data_used
+        Data points used (after NaN removal and central-region selection).
+    n_dropped_nan
+        Data points dropped for being non-finite.
+    residuals_mm
+        Per data point distance to the registered model surface (all points used,
+        for a histogram); not written to JSON by :meth:`to_dict` unless asked.
+    scale
+        Isotropic scale of ``T_mri_to_camera`` (1 for rigid).
+    n_starts, converged
+        Starts tried and whether the final level converged.
+    extras
+        Free-form diagnostics (per-level iterations, ambiguity of the optimum, …).
+    """
+
+    status: str
+    reason: str
+    T_mri_to_camera: np.ndarray
+    mean_residual_mm: float = float("nan")
+    median_residual_mm: float = float("nan")
+    p95_residual_mm: float = float("nan")
+    inlier_fraction: float = 0.0
+    coverage: float = 0.0
+    seconds: float = 0.0
+    n_data_used: int = 0
+    n_dropped_nan: int = 0
+    residuals_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    scale: float = 1.0
+    n_starts: int = 0
+    converged: bool = False
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_dict(self, include_residuals: bool = False) -> dict:
+        """JSON-ready dictionary (``status, reason, T_mri_to_camera, mean_residual_mm, …``)."""
+
+        def num(v):
+            v = float(v)
+            return v if np.isfinite(v) else None
+
+        out = {
+            "status": self.status,
+            "reason": self.reason,
+            "T_mri_to_camera": transform_to_list(self.T_mri_to_camera),
+            "mean_residual_mm": num(self.mean_residual_mm),
+            "median_residual_mm": num(self.median_residual_mm),
+            "p95_residual_mm": num(self.p95_residual_mm),
+            "inlier_fraction": num(self.inlier_fraction),
+            "coverage": num(self.coverage),
+            "seconds": num(self.seconds),
+            "n_data_used": int(self.n_data_used),
+            "n_dropped_nan": int(self.n_dropped_nan),
+            "scale": num(self.scale),
+            "n_starts": int(self.n_starts),
+            "converged": bool(self.converged),
+            "method": "fuzzy-correspondence proximity + coverage, LM coarse-to-fine",
+        }
+        if self.extras:
+            out["diagnostics"] = self.extras
+        if include_residuals:
+            out["residuals_mm"] = [float(r) for r in self.residuals_mm]
+        return out

@@ -1,0 +1,301 @@
+"""Robot-to-camera ("slave") calibration of a surgical robot's instrument arm.
+
+Two routes, after the first da Vinci AR paper (``000_*``, section 3.2):
+
+probing
+    The closed instrument tip touches known inner corners of the calibration
+    board; each touch pairs the tip in the robot frame (from the kinematics)
+    with the corner in the board frame.  The pairs give ``T_robot_to_board``;
+    with the board's pose in the left camera (from an image of it and the
+    stereo calibration) they give ``T_robot_to_camera``.  The board may be
+    moved between groups of touches ("views"), each with its own pose.
+video
+    A point on the instrument is picked in the left and right images in
+    several poses and triangulated into the left camera frame; paired with the
+    same point's robot-frame positions it gives ``T_robot_to_camera`` directly.
+
+Both fit a rigid transform (:func:`ralpmr.register.points.register_points`,
+with outlier detection) and report the error of every pair and overall.
+The transform holds while the endoscope does not move relative to the robot
+base; recalibrate after moving it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..io.calibration import StereoCalibration
+from ..transforms import apply_transform, invert_transform, make_transform, transform_to_list
+from .points import check_configuration, check_units, register_points
+
+#: Robot position units understood by :func:`robot_units_scale`.
+ROBOT_UNITS = {"mm": 1.0, "m": 1000.0, "cm": 10.0}
+
+
+def robot_units_scale(units: str) -> float:
+    """Factor taking robot positions in *units* to mm."""
+    try:
+        return ROBOT_UNITS[units]
+    except KeyError:
+        raise InputDataError(f"robot units must be one of {', '.join(ROBOT_UNITS)}, not {units!r}") from None
+
+
+def board_corner_positions(inner_corners: tuple[int, int], square_mm: float) -> np.ndarray:
+    """Inner-corner positions in the board frame (mm), in OpenCV's detection order.
+
+    Corner ``k`` is at ``((k % cols) · s, (k // cols) · s, 0)``: origin at the first
+    inner corner, x along the columns, y along the rows, z into the board.
+    """
+    cols, rows = int(inner_corners[0]), int(inner_corners[1])
+    j, i = np.mgrid[0:rows, 0:cols]
+    return np.stack([i.ravel() * square_mm, j.ravel() * square_mm, np.zeros(rows * cols)], axis=1).astype(float)
+
+
+@dataclass
+class BoardPose:
+    """Pose of the calibration board seen in one image.
+
+    Attributes
+    ----------
+    T_board_to_camera
+        4x4, board frame mm → left camera mm.
+    reprojection_rms_px
+        RMS distance of the detected corners from the corners reprojected with the pose.
+    origin_px
+        Pixel of the board-frame origin (the first detected corner): check it is
+        the corner the probing treated as (0, 0).
+    """
+
+    T_board_to_camera: np.ndarray
+    reprojection_rms_px: float
+    origin_px: tuple[float, float]
+
+
+def board_pose_from_image(image, calib: StereoCalibration, inner_corners: tuple[int, int], square_mm: float,
+                          *, camera: str = "left", source: str | None = None) -> BoardPose:
+    """Detect the checkerboard in an image and estimate its pose in the left camera frame.
+
+    Parameters
+    ----------
+    image
+        ``(H, W)`` or ``(H, W, 3)`` uint8 image from the *camera* of the stereo endoscope.
+    calib
+        The stereo calibration (its intrinsics, and ``R, T`` for a right image).
+    inner_corners
+        ``(cols, rows)`` inner corners of the board.
+    square_mm
+        Square side, mm.
+    camera
+        ``"left"`` or ``"right"``; a right-image pose is returned in the left frame.
+    source
+        Name of the image file, for messages.
+
+    Raises
+    ------
+    InputDataError
+        Board not found, or the image size differs from the calibration's.
+    """
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        raise InputDataError(f"board image must be 8-bit, got {img.dtype}", path=source)
+    h, w = img.shape
+    if (w, h) != tuple(calib.image_size):
+        raise InputDataError(f"board image is {w}x{h} but the calibration is for {calib.image_size[0]}x{calib.image_size[1]}",
+                             path=source)
+    pattern = (int(inner_corners[0]), int(inner_corners[1]))
+    found, corners = cv2.findChessboardCornersSB(img, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
+    if not found:
+        found, corners = cv2.findChessboardCorners(img, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if found:
+            corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1),
+                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3))
+    if not found:
+        raise InputDataError(f"no {pattern[0]}x{pattern[1]} inner-corner checkerboard found", path=source)
+    corners = corners.reshape(-1, 2).astype(float)
+    obj = board_corner_positions(pattern, square_mm)
+    K, dist = (calib.left.K, calib.left.dist) if camera == "left" else (calib.right.K, calib.right.dist)
+    ok, rvec, tvec = cv2.solvePnP(obj, corners, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise InputDataError("board pose could not be estimated from the detected corners", path=source)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - corners) ** 2, axis=1))))
+    T = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    if camera != "left":
+        T = invert_transform(calib.T_left_to_right) @ T
+    return BoardPose(T, rms, (float(corners[0, 0]), float(corners[0, 1])))
+
+
+@dataclass
+class RobotCalibration:
+    """Result of a slave calibration.
+
+    Attributes
+    ----------
+    method
+        ``"probe"`` or ``"video"``.
+    T_robot_to_camera
+        4x4 robot frame mm → left camera mm (None when probing had no board pose).
+    T_robot_to_board
+        ``{view: 4x4}`` robot → board for each probed view (probing only).
+    errors_mm
+        ``(N,)`` distance of each pair under the fitted transform, in the camera
+        frame (or the board frame when there is no camera transform).
+    inliers
+        ``(N,)`` pairs used in the fit.
+    """
+
+    method: str
+    T_robot_to_camera: np.ndarray | None
+    errors_mm: np.ndarray
+    inliers: np.ndarray
+    T_robot_to_board: dict = field(default_factory=dict)
+    errors_frame: str = "camera"
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def rms_error_mm(self) -> float:
+        return float(np.sqrt(np.mean(self.errors_mm[self.inliers] ** 2)))
+
+    def to_dict(self, rows=None, labels=None) -> dict:
+        """JSON-ready summary; *rows* (CSV row numbers) name the outliers."""
+        n = len(self.errors_mm)
+        rows = list(range(n)) if rows is None else [int(r) for r in rows]
+        inl = self.errors_mm[self.inliers]
+        status, reason = "ok", ""
+        if self.inliers.sum() < 3 or self.inliers.mean() < 0.5:
+            status, reason = "failed", f"only {int(self.inliers.sum())} of {n} pairs agree with each other"
+        return {
+            "status": status,
+            "reason": reason,
+            "method": self.method,
+            "T_robot_to_camera": None if self.T_robot_to_camera is None else transform_to_list(self.T_robot_to_camera),
+            "T_robot_to_board": {str(k): transform_to_list(v) for k, v in self.T_robot_to_board.items()},
+            "n_pairs": n,
+            "rows": rows,
+            "labels": list(labels) if labels is not None else [""] * n,
+            "errors_frame": self.errors_frame,
+            "errors_mm": [float(e) for e in self.errors_mm],
+            "rms_error_mm": self.rms_error_mm,
+            "mean_error_mm": float(np.mean(inl)),
+            "max_error_mm": float(np.max(inl)),
+            "outliers": [rows[i] for i in np.flatnonzero(~self.inliers)],
+            "inlier_fraction": float(self.inliers.mean()),
+            "notes": list(self.notes),
+            "seconds": self.seconds,
+        }
+
+
+def _views_array(views, n: int) -> np.ndarray:
+    if views is None:
+        return np.zeros(n, dtype=int)
+    v = np.asarray(views).ravel()
+    if len(v) != n:
+        raise InputDataError(f"{len(v)} view numbers for {n} probed points")
+    if not np.all(np.isfinite(v.astype(float))) or not np.all(v.astype(float) == np.round(v.astype(float))):
+        raise InputDataError("view numbers must be whole numbers")
+    return v.astype(int)
+
+
+def calibrate_probing(tip_robot, corner_board, *, board_to_camera=None, views=None, outliers: str = "ransac",
+                      path=None) -> RobotCalibration:
+    """Probing slave calibration.
+
+    Parameters
+    ----------
+    tip_robot
+        ``(N, 3)`` tool-tip positions in the robot frame, mm.
+    corner_board
+        ``(N, 3)`` the touched corners in the board frame, mm.
+    board_to_camera
+        The board pose in the left camera: a 4x4 ``T_board_to_camera`` for a
+        single view or ``{view: 4x4}``; None to fit only ``T_robot_to_board``.
+    views
+        ``(N,)`` integer view of each touch (the board moved between views);
+        None for a single view.
+    outliers
+        Outlier detection (see :func:`ralpmr.register.points.register_points`).
+    path
+        Source file, for messages.
+
+    Returns
+    -------
+    RobotCalibration
+        ``T_robot_to_board`` per view with enough touches (≥ 3, not collinear),
+        and ``T_robot_to_camera`` fitted to all touches mapped into the camera.
+    """
+    t0 = time.perf_counter()
+    robot = np.asarray(tip_robot, dtype=float).reshape(-1, 3)
+    board = np.asarray(corner_board, dtype=float).reshape(-1, 3)
+    if robot.shape != board.shape:
+        raise InputDataError(f"{len(robot)} robot positions but {len(board)} board corners", path=path)
+    v = _views_array(views, len(robot))
+    check_units(robot, board, "robot", "board", path=path)
+    notes: list[str] = []
+    per_view: dict = {}
+    for view in np.unique(v):
+        sel = v == view
+        try:
+            check_configuration(board[sel], f"view {view} corners")
+        except InputDataError as exc:
+            notes.append(f"no T_robot_to_board for view {view}: {exc}")
+            continue
+        per_view[int(view)] = register_points(robot[sel], board[sel], outliers=outliers)
+    if board_to_camera is None:
+        if len(np.unique(v)) != 1:
+            raise InputDataError("the board moved between views, so each view needs its board pose "
+                                 "to combine them (give board_to_camera)", path=path)
+        if not per_view:
+            check_configuration(board, "probed corners", path=path)
+        (view, reg), = per_view.items()
+        return RobotCalibration("probe", None, reg.residuals_mm, reg.inliers, {view: reg.T}, "board", notes + reg.notes,
+                                time.perf_counter() - t0)
+    poses = {0: board_to_camera} if isinstance(board_to_camera, np.ndarray) or not isinstance(board_to_camera, dict) \
+        else {int(k): val for k, val in board_to_camera.items()}
+    cam = np.empty_like(board)
+    for view in np.unique(v):
+        if int(view) not in poses:
+            raise InputDataError(f"no board pose for view {view}", path=path)
+        T = np.asarray(poses[int(view)], dtype=float)
+        if T.shape != (4, 4):
+            raise InputDataError(f"board pose of view {view} is not 4x4", path=path)
+        cam[v == view] = apply_transform(T, board[v == view])
+    check_configuration(cam, "probed corners", path=path)
+    check_units(robot, cam, "robot", "board", path=path)
+    reg = register_points(robot, cam, outliers=outliers)
+    return RobotCalibration("probe", reg.T, reg.residuals_mm, reg.inliers, {k: r.T for k, r in per_view.items()},
+                            "camera", notes + reg.notes, time.perf_counter() - t0)
+
+
+def calibrate_video(tip_robot, tip_camera, *, outliers: str = "ransac", path=None) -> RobotCalibration:
+    """Video-based slave calibration from a tool point seen in several poses.
+
+    Parameters
+    ----------
+    tip_robot
+        ``(N, 3)`` positions of the tool point in the robot frame, mm.
+    tip_camera
+        ``(N, 3)`` the same point triangulated into the left camera frame, mm
+        (:func:`ralpmr.register.landmarks.triangulate_pixels`).
+    outliers
+        Outlier detection (see :func:`ralpmr.register.points.register_points`).
+    path
+        Source file, for messages.
+    """
+    t0 = time.perf_counter()
+    robot = np.asarray(tip_robot, dtype=float).reshape(-1, 3)
+    cam = np.asarray(tip_camera, dtype=float).reshape(-1, 3)
+    check_configuration(robot, "robot positions", path=path)
+    check_configuration(cam, "camera points", path=path)
+    check_units(robot, cam, "robot", "camera", path=path)
+    reg = register_points(robot, cam, outliers=outliers)
+    return RobotCalibration("video", reg.T, reg.residuals_mm, reg.inliers, {}, "camera", list(reg.notes),
+                            time.perf_counter() - t0)

@@ -1,0 +1,137 @@
+"""Synthetic registration problems with known answers (tests and benchmark).
+
+A prostate-like closed surface (a tapered superquadric with low-frequency
+bumps, patient LPS mm) is placed in front of a pinhole camera with a pose near
+the RALP view prior; the camera's depth map (z-buffer of dense surface samples,
+optionally with the tissue around the gland) gives the "stereo" points with
+their pixels, to which noise and outliers are added.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    theta = np.pi * (1 + 5**0.5) * i
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def prostate_like_mesh(semi_axes=(22.0, 15.0, 17.0), exponent: float = 0.8, taper: float = 0.25,
+                       bumps: float = 0.06, n_vertices: int = 4000, seed: int = 0):
+    """A chestnut-like closed surface centred at 0 in LPS: (vertices, faces, vertex normals).
+
+    Semi-axes are left-right, anterior-posterior and superior-inferior (mm); the gland is
+    narrower towards the apex (inferior, −S) by *taper* and flattened posteriorly.
+    """
+    rng = np.random.default_rng(seed)
+    u = _fibonacci_sphere(n_vertices)
+    faces = ConvexHull(u).simplices
+    a, b, c = semi_axes
+    e = 2.0 / exponent
+    F = (np.abs(u[:, 0] / a) ** e + np.abs(u[:, 1] / b) ** e + np.abs(u[:, 2] / c) ** e) ** (1.0 / e)
+    r = 1.0 / F
+    # Low-frequency bumps: a few random plane waves on the sphere.
+    k = rng.normal(size=(4, 3)) * 1.5
+    ph = rng.uniform(0, 2 * np.pi, 4)
+    r = r * (1.0 + bumps * np.sum(np.sin(u @ k.T + ph), axis=1) / 2.0)
+    v = u * r[:, None]
+    # Apex taper (narrower inferiorly) and a flatter posterior face (towards the rectum).
+    v[:, 0] *= 1.0 + taper * (v[:, 2] / c)
+    v[:, 1] = np.where(v[:, 1] > 0, 0.7 * v[:, 1], v[:, 1])
+    # Consistent outward winding.
+    tri = v[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = np.einsum("ij,ij->i", fn, tri.mean(axis=1)) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    fn[flip] *= -1
+    vn = np.zeros_like(v)
+    for j in range(3):
+        np.add.at(vn, faces[:, j], fn)
+    vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+    return v, faces, vn
+
+
+def sample_mesh(vertices, faces, normals, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform random samples on a triangle mesh with interpolated normals."""
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    f = rng.choice(len(faces), n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    p = np.einsum("nk,nki->ni", w, vertices[faces[f]])
+    nn = np.einsum("nk,nki->ni", w, normals[faces[f]])
+    nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+    return p, nn
+
+
+def make_problem(seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: float = 0.2, background: bool = True,
+                 view_jitter_deg: float = 10.0, depth_mm: float = 75.0, n_model: int = 4000,
+                 image_size=(1280, 1024), focal_px: float = 1100.0, pixel_step: int = 4) -> dict:
+    """A registration problem with its truth.
+
+    Returns
+    -------
+    dict
+        ``model_points, model_normals`` (LPS, an independent sampling of the surface),
+        ``data_points, data_pixels`` (left camera mm / px, with noise and outliers),
+        ``image_size, K, T_true, tumour_mri, center_mri, is_outlier``.
+    """
+    rng = np.random.default_rng(seed)
+    v, f, vn = prostate_like_mesh(seed=seed)
+    center = np.array([5.0, 30.0, -40.0]) + rng.normal(scale=5.0, size=3)  # somewhere in the pelvis, LPS
+    v_lps, model_n = v + center, vn
+    jitter = rotation_from_euler_deg(*rng.uniform(-view_jitter_deg, view_jitter_deg, 3))
+    R = jitter @ R_LPS_TO_CAMERA_PRIOR
+    target = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), depth_mm + rng.uniform(-5, 5)])
+    T_true = make_transform(R, target - R @ center)
+
+    model_points, model_normals = sample_mesh(v_lps, f, model_n, n_model, rng)
+    dense, _ = sample_mesh(v_lps, f, model_n, 150000, rng)
+    cam = apply_transform(T_true, dense)
+    w, h = image_size
+    K = np.array([[focal_px, 0, w / 2.0], [0, focal_px, h / 2.0], [0, 0, 1.0]])
+    pts = [cam]
+    if background:
+        # Tissue around the gland: a gently tilted surface at the depth of the gland centre.
+        gx, gy = np.meshgrid(np.linspace(-60, 60, 300), np.linspace(-50, 50, 250))
+        gz = target[2] + 0.08 * gx - 0.05 * gy + 1.5 * np.sin(gx / 9.0) * np.cos(gy / 11.0)
+        pts.append(np.stack([gx.ravel() * gz.ravel() / target[2], gy.ravel() * gz.ravel() / target[2], gz.ravel()], axis=1))
+    allp = np.concatenate(pts)
+    label = np.concatenate([np.ones(len(cam), bool)] + [np.zeros(len(p), bool) for p in pts[1:]])
+    # z-buffer on a coarse pixel grid: one surface point per visible cell.
+    uv = allp[:, :2] / allp[:, 2:3] * focal_px + np.array([w / 2.0, h / 2.0])
+    ij = np.floor(uv / pixel_step).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w // pixel_step) & (ij[:, 1] < h // pixel_step)
+    key = ij[ok, 1] * (w // pixel_step) + ij[ok, 0]
+    z = allp[ok, 2]
+    order = np.lexsort((z, key))
+    key_s = key[order]
+    first = np.r_[True, key_s[1:] != key_s[:-1]]
+    sel = np.flatnonzero(ok)[order[first]]
+    data = allp[sel]
+    pix = uv[sel]
+    on_gland = label[sel]
+    data = data + rng.normal(scale=noise_mm, size=data.shape)
+    n_out = int(round(outlier_fraction / max(1e-9, 1 - outlier_fraction) * len(data)))
+    if n_out:
+        lo, hi = data.min(axis=0) - 10, data.max(axis=0) + 10
+        out = rng.uniform(lo, hi, size=(n_out, 3))
+        out_pix = out[:, :2] / out[:, 2:3] * focal_px + np.array([w / 2.0, h / 2.0])
+        data = np.concatenate([data, out])
+        pix = np.concatenate([pix, out_pix])
+        on_gland = np.concatenate([on_gland, np.zeros(n_out, bool)])
+    is_outlier = np.zeros(len(data), bool)
+    if n_out:
+        is_outlier[-n_out:] = True
+    # A "tumour" inside the gland, off-centre (posterior-lateral, as most lesions are).
+    tumour = center + np.array([-9.0, 6.0, -3.0])
+    return {"model_points": model_points, "model_normals": model_normals, "data_points": data, "data_pixels": pix,
+            "image_size": image_size, "K": K, "T_true": T_true, "tumour_mri": tumour, "center_mri": center,
+            "is_outlier": is_outlier, "on_gland": on_gland}

@@ -1,0 +1,33 @@
+"""Stereo endoscope: calibration (Zhang) and surface reconstruction (SGBM → points → mesh).
+
+Public entry points:
+
+- :func:`ralpmr.stereo.calibrate.calibrate_stereo_from_folder`
+- :func:`ralpmr.stereo.reconstruct.reconstruct_stereo`, :func:`~ralpmr.stereo.reconstruct.load_stereo_pair`,
+  :func:`~ralpmr.stereo.reconstruct.write_reconstruction`
+
+Submodules are imported lazily so that ``import ralpmr.stereo`` stays cheap.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "calibrate_stereo_from_folder",
+    "reconstruct_stereo",
+    "load_stereo_pair",
+    "write_reconstruction",
+    "Reconstruction",
+    "ReconstructionParams",
+]
+
+
+def __getattr__(name):
+    if name == "calibrate_stereo_from_folder":
+        from .calibrate import calibrate_stereo_from_folder
+
+        return calibrate_stereo_from_folder
+    if name in {"reconstruct_stereo", "load_stereo_pair", "write_reconstruction", "Reconstruction", "ReconstructionParams"}:
+        from . import reconstruct
+
+        return getattr(reconstruct, name)
+    raise AttributeError(name)

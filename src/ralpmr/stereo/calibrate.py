@@ -1,0 +1,391 @@
+"""Stereo endoscope calibration from checkerboard views (Zhang's method).
+
+Pipeline (:func:`calibrate_stereo_from_folder`):
+
+1. :func:`pair_stereo_images` — pair left/right views by ``left*``/``right*`` names,
+   either side by side in one folder or in two sub-folders (``left/``, ``right/``).
+2. :func:`find_board_corners` — ``cv2.findChessboardCornersSB`` on a copy scaled to at
+   most ~1000 px (fast on HD frames), falling back to the classic detector, then
+   ``cornerSubPix`` refinement at full resolution.
+3. :func:`calibrate_stereo_views` — Zhang mono calibration of each camera, rejection of
+   views whose reprojection error is an outlier (robust z-score on the per-view RMS),
+   then ``stereoCalibrate`` with the intrinsics fixed, and one more outlier round on the
+   per-view stereo error.
+
+Units: board squares in mm, so ``T`` is in mm; ``x_right = R @ x_left + T``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError, RalpmrError
+from ..io.calibration import CameraIntrinsics, StereoCalibration
+from ..log import get_logger
+
+log = get_logger("stereo.calibrate")
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+MIN_PAIRS = 5
+_SIDE = re.compile(r"(left|right)", re.IGNORECASE)
+
+
+@dataclass
+class StereoView:
+    """One detected stereo view of the board: corner pixels (N×2) in each image."""
+
+    name: str
+    left_path: Path
+    right_path: Path
+    left_corners: np.ndarray
+    right_corners: np.ndarray
+    #: the same corners after ``cornerSubPix``; used only when they calibrate better
+    left_refined: np.ndarray | None = None
+    right_refined: np.ndarray | None = None
+
+
+@dataclass
+class DetectionResult:
+    """Views where the board was found in both images, and the rest with a reason."""
+
+    views: list[StereoView]
+    rejected: list[dict] = field(default_factory=list)
+    image_size: tuple[int, int] | None = None
+
+
+def _pair_key(path: Path) -> str:
+    return _SIDE.sub("", path.stem, count=1).strip("-_. ").lower()
+
+
+def _images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def pair_stereo_images(folder: str | os.PathLike) -> tuple[list[tuple[str, Path, Path]], list[dict]]:
+    """Pair the left and right checkerboard views in *folder*.
+
+    Two layouts are accepted: ``left*`` and ``right*`` image files side by side, or
+    two sub-folders whose names start with ``left`` and ``right``.  Views pair up
+    when their names agree once the ``left``/``right`` word is removed
+    (``left-798.png`` ↔ ``right-798.png``, ``left/0001.png`` ↔ ``right/0001.png``).
+
+    Returns
+    -------
+    pairs : list of (name, left_path, right_path), sorted by name
+    unpaired : list of ``{"view", "reason"}`` for images without a partner
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputDataError("calibration image folder not found", path=folder)
+    subdirs = {d.name.lower(): d for d in folder.iterdir() if d.is_dir()}
+    left_dir = next((d for n, d in sorted(subdirs.items()) if n.startswith("left")), None)
+    right_dir = next((d for n, d in sorted(subdirs.items()) if n.startswith("right")), None)
+    if left_dir is not None and right_dir is not None:
+        lefts, rights = _images_in(left_dir), _images_in(right_dir)
+    else:
+        images = _images_in(folder)
+        lefts = [p for p in images if p.name.lower().startswith("left")]
+        rights = [p for p in images if p.name.lower().startswith("right")]
+    if not lefts and not rights:
+        raise InputDataError(
+            "no left*/right* images found (expected left*.png + right*.png, or left/ and right/ sub-folders)",
+            path=folder,
+        )
+    lmap = {_pair_key(p): p for p in lefts}
+    rmap = {_pair_key(p): p for p in rights}
+    pairs = [(k or lmap[k].stem, lmap[k], rmap[k]) for k in sorted(lmap.keys() & rmap.keys())]
+    unpaired = [{"view": str(lmap[k].name), "reason": "no right image with the same name"} for k in sorted(lmap.keys() - rmap.keys())]
+    unpaired += [{"view": str(rmap[k].name), "reason": "no left image with the same name"} for k in sorted(rmap.keys() - lmap.keys())]
+    return pairs, unpaired
+
+
+def board_object_points(board: tuple[int, int], square_mm: float) -> np.ndarray:
+    """Inner-corner positions (N×3, mm, z = 0) in the row-major order OpenCV detects them."""
+    cols, rows = board
+    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2).astype(np.float32)
+    return np.hstack([grid * float(square_mm), np.zeros((len(grid), 1), np.float32)])
+
+
+def find_board_corners(
+    gray: np.ndarray, board: tuple[int, int], max_side: int = 2048
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Inner corners of a *board* = (cols, rows) chessboard, row-major, N×2 float32.
+
+    ``cv2.findChessboardCornersSB`` (sector based, its own sub-pixel estimate) runs on
+    the image scaled down to at most *max_side* pixels, trying plain, normalised and
+    exhaustive modes (normalisation makes it miss boards on some well-exposed sets),
+    then the classic detector.  Returns ``(corners, refined)`` where *refined* is
+    *corners* after ``cornerSubPix`` on the full image — it is the better estimate
+    on sharp images but worse on blurred, vignetted endoscope frames, so
+    :func:`calibrate_stereo_views` picks whichever calibrates better.  ``None`` when
+    the whole board is not found.
+    """
+    import cv2
+
+    if gray.ndim == 3:
+        gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+    scale = min(1.0, max_side / max(gray.shape))
+    small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    pattern = (int(board[0]), int(board[1]))
+    corners = None
+    for flags in (0, cv2.CALIB_CB_NORMALIZE_IMAGE, cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE):
+        ok, c = cv2.findChessboardCornersSB(small, pattern, flags=flags)
+        if ok:
+            corners = c
+            break
+    if corners is None:
+        ok, c = cv2.findChessboardCorners(small, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not ok:
+            return None
+        corners = c
+    corners = corners.reshape(-1, 2).astype(np.float32)
+    if scale != 1.0:
+        corners = (corners + 0.5) / scale - 0.5
+    grid = corners.reshape(pattern[1], pattern[0], 2)
+    spacing = min(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)), np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2)))
+    win = int(np.clip(round(0.3 * spacing), 2, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01)
+    refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).copy(), (win, win), (-1, -1), criteria)
+    return corners, refined.reshape(-1, 2).astype(np.float32)
+
+
+def _canonical_order(corners: np.ndarray, board: tuple[int, int]) -> np.ndarray:
+    """Reverse the corner order (a 180° board turn) so rows run left→right in the image.
+
+    A board with an even×even (or odd×odd) corner grid looks the same turned by
+    180°, so the detector may start from either end; the stereo step needs the
+    same order in every view.
+    """
+    cols = board[0]
+    row = corners[cols - 1] - corners[0]
+    flip = row[0] < 0 if abs(row[0]) >= abs(row[1]) else row[1] < 0
+    return corners[::-1].copy() if flip else corners
+
+
+def _match_order(right: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """Order the right corners like the left ones: the offset between true partners is nearly constant."""
+    spread = lambda r: float(np.sum(np.var(r - left, axis=0)))  # noqa: E731
+    rev = right[::-1]
+    return rev.copy() if spread(rev) < spread(right) else right
+
+
+def _read_gray(path: Path) -> np.ndarray | None:
+    import cv2
+
+    data = np.fromfile(str(path), dtype=np.uint8)
+    if data.size == 0:
+        return None
+    return cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+
+
+def detect_stereo_views(
+    pairs: list[tuple[str, Path, Path]], board: tuple[int, int], max_side: int = 2048
+) -> DetectionResult:
+    """Find the board in every pair; pairs where either image fails are rejected with the reason."""
+    from ..progress import progress
+
+    views, rejected, size = [], [], None
+    for name, lp, rp in progress(pairs, desc="detecting board"):
+        images = []
+        for p in (lp, rp):
+            img = _read_gray(p)
+            if img is None:
+                raise InputDataError("unreadable image", path=p)
+            images.append(img)
+        shape_l, shape_r = images[0].shape[::-1], images[1].shape[::-1]
+        if shape_l != shape_r:
+            raise InputDataError(f"left image {lp.name} is {shape_l[0]}x{shape_l[1]} but right is {shape_r[0]}x{shape_r[1]}", path=rp)
+        if size is None:
+            size = shape_l
+        elif shape_l != size:
+            raise InputDataError(f"image is {shape_l[0]}x{shape_l[1]}, earlier views are {size[0]}x{size[1]}", path=lp)
+        cl = find_board_corners(images[0], board, max_side)
+        cr = find_board_corners(images[1], board, max_side) if cl is not None else None
+        if cl is None or cr is None:
+            side = "left" if cl is None else "right"
+            rejected.append({"view": name, "reason": f"board {board[0]}x{board[1]} not found in the {side} image"})
+            log.info("view %s: board not found in the %s image", name, side)
+            continue
+        flip_l = not np.array_equal(_canonical_order(cl[0], board), cl[0])
+        order_l = slice(None, None, -1) if flip_l else slice(None)
+        left, left_ref = cl[0][order_l], cl[1][order_l]
+        flip_r = not np.array_equal(_match_order(cr[0], left), cr[0])
+        order_r = slice(None, None, -1) if flip_r else slice(None)
+        views.append(StereoView(name, lp, rp, left, cr[0][order_r], left_ref, cr[1][order_r]))
+    return DetectionResult(views, rejected, size)
+
+
+def _outliers(errors: np.ndarray, sigma: float, floor_px: float) -> np.ndarray:
+    """Views whose error is far above the rest (median + sigma·1.4826·MAD, and above *floor_px* and 2× median)."""
+    med = float(np.median(errors))
+    mad = 1.4826 * float(np.median(np.abs(errors - med)))
+    limit = max(med + sigma * mad, 2.0 * med, floor_px)
+    return errors > limit
+
+
+def _mono(obj, img, size, flags):
+    import cv2
+
+    rms, K, dist, _, _, _, _, per_view = cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags)
+    return float(rms), K, dist.ravel(), np.asarray(per_view).ravel()
+
+
+def calibrate_stereo_views(
+    views: list[StereoView],
+    image_size: tuple[int, int],
+    board: tuple[int, int],
+    square_mm: float,
+    *,
+    outlier_sigma: float = 4.0,
+    outlier_floor_px: float = 1.0,
+    mono_flags: int = 0,
+    min_pairs: int = MIN_PAIRS,
+) -> tuple[StereoCalibration, dict]:
+    """Zhang mono calibration of both cameras, then the stereo extrinsics, rejecting outlier views.
+
+    Parameters
+    ----------
+    views : detected views (:func:`detect_stereo_views`)
+    image_size : (w, h) pixels
+    board : (cols, rows) inner corners; square_mm : square size (mm)
+    outlier_sigma : a view is an outlier when its RMS error exceeds
+        ``median + outlier_sigma × 1.4826 × MAD`` of all views (and 2× the median and
+        *outlier_floor_px*)
+    mono_flags : ``cv2.calibrateCamera`` flags (default: 5-coefficient model)
+    min_pairs : fewer usable pairs than this raises :class:`~ralpmr.errors.RalpmrError`
+
+    Returns
+    -------
+    calib : StereoCalibration (``rms_px`` = stereo RMS reprojection error)
+    report : dict with the RMS values, ``views_used``, ``views_rejected`` (with reasons)
+        and ``per_view_error_px``
+    """
+    import cv2
+
+    obj_one = board_object_points(board, square_mm)
+    active = list(views)
+    refinement = "detector"
+    if len(active) >= min_pairs and all(v.left_refined is not None for v in active):
+        obj = [obj_one] * len(active)
+        def both(attr_l, attr_r):
+            return (_mono(obj, [getattr(v, attr_l) for v in active], image_size, mono_flags)[0]
+                    + _mono(obj, [getattr(v, attr_r) for v in active], image_size, mono_flags)[0])
+        if both("left_refined", "right_refined") < both("left_corners", "right_corners"):
+            refinement = "cornerSubPix"
+            active = [StereoView(v.name, v.left_path, v.right_path, v.left_refined, v.right_refined) for v in active]
+    rejected: list[dict] = []
+    per_view: dict[str, dict] = {}
+
+    def need(n):
+        if n < min_pairs:
+            reasons = "; ".join(f"{r['view']}: {r['reason']}" for r in rejected) or "none rejected"
+            raise RalpmrError(f"only {n} usable stereo view pairs, need at least {min_pairs} ({reasons})")
+
+    need(len(active))
+    for _ in range(3):
+        obj = [obj_one] * len(active)
+        rms_l, K_l, d_l, e_l = _mono(obj, [v.left_corners for v in active], image_size, mono_flags)
+        rms_r, K_r, d_r, e_r = _mono(obj, [v.right_corners for v in active], image_size, mono_flags)
+        worst = np.maximum(e_l, e_r)
+        bad = _outliers(worst, outlier_sigma, outlier_floor_px)
+        for v, el, er in zip(active, e_l, e_r):
+            per_view[v.name] = {"left": float(el), "right": float(er)}
+        if not bad.any():
+            break
+        for v, el, er, b in zip(active, e_l, e_r, bad):
+            if b:
+                side = "left" if el >= er else "right"
+                rejected.append({"view": v.name, "reason": f"{side} reprojection error {max(el, er):.2f} px is an outlier (median {np.median(worst):.2f} px)"})
+        active = [v for v, b in zip(active, bad) if not b]
+        need(len(active))
+
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-6)
+    for round_ in range(2):
+        obj = [obj_one] * len(active)
+        out = cv2.stereoCalibrateExtended(
+            obj, [v.left_corners for v in active], [v.right_corners for v in active],
+            K_l, d_l, K_r, d_r, image_size, None, None, flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria,
+        )
+        rms_s, R, T, e_s = float(out[0]), out[5], out[6], np.asarray(out[-1])
+        stereo_err = np.sqrt(np.mean(e_s.reshape(len(active), -1) ** 2, axis=1))
+        for v, e in zip(active, stereo_err):
+            per_view[v.name]["stereo"] = float(e)
+        bad = _outliers(stereo_err, outlier_sigma, outlier_floor_px)
+        if round_ == 1 or not bad.any():
+            break
+        for v, e, b in zip(active, stereo_err, bad):
+            if b:
+                rejected.append({"view": v.name, "reason": f"stereo reprojection error {e:.2f} px is an outlier (median {np.median(stereo_err):.2f} px)"})
+        active = [v for v, b in zip(active, bad) if not b]
+        need(len(active))
+        # Intrinsics were fitted with the rejected view; refit them without it.
+        obj = [obj_one] * len(active)
+        rms_l, K_l, d_l, _ = _mono(obj, [v.left_corners for v in active], image_size, mono_flags)
+        rms_r, K_r, d_r, _ = _mono(obj, [v.right_corners for v in active], image_size, mono_flags)
+
+    calib = StereoCalibration(image_size, CameraIntrinsics(K_l, d_l), CameraIntrinsics(K_r, d_r), R, np.ravel(T), rms_s)
+    report = {
+        "image_size": list(image_size),
+        "board": {"inner_corners": [int(board[0]), int(board[1])], "square_mm": float(square_mm)},
+        "rms_px": rms_s,
+        "left_rms_px": rms_l,
+        "right_rms_px": rms_r,
+        "baseline_mm": calib.baseline_mm,
+        "corner_refinement": refinement,
+        "views_used": [v.name for v in active],
+        "views_rejected": rejected,
+        "per_view_error_px": per_view,
+    }
+    return calib, report
+
+
+def calibrate_stereo_from_folder(
+    folder: str | os.PathLike,
+    board: tuple[int, int],
+    square_mm: float,
+    *,
+    max_side: int = 2048,
+    **options,
+) -> tuple[StereoCalibration, dict]:
+    """Calibrate a stereo endoscope from the checkerboard views in *folder*.
+
+    Parameters
+    ----------
+    folder : ``left*``/``right*`` images, or ``left/`` and ``right/`` sub-folders
+    board : (cols, rows) inner corners, e.g. ``(14, 10)``
+    square_mm : checkerboard square size in mm
+    max_side : detection image size limit (px); corners are refined at full size
+    **options : passed to :func:`calibrate_stereo_views` (``outlier_sigma``, ``mono_flags``, ...)
+
+    Returns
+    -------
+    (StereoCalibration, report) — see :func:`calibrate_stereo_views`; the report's
+    ``views_rejected`` also lists unpaired images and views where the board was not found.
+
+    Raises
+    ------
+    InputDataError for a missing folder or unreadable image; RalpmrError when fewer
+    than 5 usable pairs remain.
+    """
+    if square_mm <= 0:
+        raise RalpmrError(f"square size must be positive, got {square_mm} mm")
+    if min(board) < 2:
+        raise RalpmrError(f"board must have at least 2x2 inner corners, got {board[0]}x{board[1]}")
+    pairs, unpaired = pair_stereo_images(folder)
+    det = detect_stereo_views(pairs, board, max_side)
+    pre_rejected = unpaired + det.rejected
+    if len(det.views) < options.get("min_pairs", MIN_PAIRS):
+        reasons = "; ".join(f"{r['view']}: {r['reason']}" for r in pre_rejected[:6])
+        raise RalpmrError(
+            f"{folder}: only {len(det.views)} stereo pairs with the {board[0]}x{board[1]} board found in both images, "
+            f"need at least {options.get('min_pairs', MIN_PAIRS)}" + (f" ({reasons})" if reasons else "")
+        )
+    calib, report = calibrate_stereo_views(det.views, det.image_size, board, square_mm, **options)
+    report["views_rejected"] = pre_rejected + report["views_rejected"]
+    report["folder"] = str(folder)
+    return calib, report

@@ -1,0 +1,62 @@
+import json
+import os
+
+import numpy as np
+import pytest
+
+from ralpmr.io.atomic import atomic_directory, atomic_write_json, is_partial
+
+
+def test_json_numpy_and_no_temp_left(tmp_path):
+    p = atomic_write_json(tmp_path / "a.json", {"x": np.arange(3), "y": np.float32(1.5)})
+    assert json.loads(p.read_text()) == {"x": [0, 1, 2], "y": 1.5}
+    assert os.listdir(tmp_path) == ["a.json"]
+
+
+def test_nan_refused(tmp_path):
+    with pytest.raises(ValueError):
+        atomic_write_json(tmp_path / "a.json", {"x": float("nan")})
+    assert not (tmp_path / "a.json").exists()
+
+
+def test_directory_appears_complete_or_not_at_all(tmp_path):
+    final = tmp_path / "cap"
+    with pytest.raises(RuntimeError):
+        with atomic_directory(final) as tmp:
+            (tmp / "half.txt").write_text("x")
+            raise RuntimeError("killed")
+    assert not final.exists() and os.listdir(tmp_path) == []
+    with atomic_directory(final) as tmp:
+        assert is_partial(tmp)
+        (tmp / "done.txt").write_text("x")
+    assert (final / "done.txt").is_file()
+
+
+def test_directory_never_overwritten(tmp_path):
+    final = tmp_path / "cap"
+    with atomic_directory(final) as tmp:
+        (tmp / "a").write_text("1")
+    with pytest.raises(FileExistsError):
+        with atomic_directory(final) as tmp:
+            (tmp / "a").write_text("2")
+    assert (final / "a").read_text() == "1"
+
+
+def test_concurrent_writer_loses_cleanly(tmp_path):
+    final = tmp_path / "cap"
+    with pytest.raises(FileExistsError):
+        with atomic_directory(final) as tmp:
+            (tmp / "mine").write_text("1")
+            final.mkdir()
+            (final / "theirs").write_text("2")  # another process finished first
+    assert sorted(os.listdir(final)) == ["theirs"]
+    assert [p for p in os.listdir(tmp_path) if p != "cap"] == []
+
+
+def test_replace_swaps(tmp_path):
+    final = tmp_path / "preop"
+    for v in ("1", "2"):
+        with atomic_directory(final, replace=True) as tmp:
+            (tmp / "v").write_text(v)
+    assert (final / "v").read_text() == "2"
+    assert os.listdir(tmp_path) == ["preop"]

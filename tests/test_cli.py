@@ -1,0 +1,59 @@
+"""The CLI's conventions: --help everywhere, one-line errors for bad case folders, exit codes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from ralpmr.cli.main import COMMANDS, build_parser, main
+
+
+def test_every_listed_command_is_built():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert [name for name, _ in COMMANDS] == [n for n in sub.choices]
+
+
+@pytest.mark.parametrize("name", [n for n, _ in COMMANDS])
+def test_help_explains(name, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([name, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: ralpmr" in out and len(out) > 200
+
+
+CASE_COMMANDS = {
+    "preop": [],
+    "register": ["--points", "x.ply"],
+    "capture": ["--left", "l.png", "--right", "r.png"],
+    "nudge": ["someid"],
+    "reprocess": [],
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASE_COMMANDS))
+@pytest.mark.parametrize("kind", ["missing", "empty", "not-a-case"])
+def test_bad_case_folder_is_one_line(name, kind, tmp_path, capsys):
+    folder = tmp_path / "case"
+    if kind != "missing":
+        folder.mkdir()
+    if kind == "not-a-case":
+        (folder / "holiday.jpg").write_bytes(b"x")
+    rc = main([name, str(folder), *CASE_COMMANDS[name]])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1
+    assert len(err.splitlines()) == 1 and str(folder) in err and "Traceback" not in err
+
+
+def test_subprocess_exit_code_and_no_traceback(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "ralpmr", "preop", str(tmp_path / "nope")], capture_output=True, text=True)
+    assert p.returncode == 1
+    assert p.stderr.strip().startswith("ralpmr preop: error:") and "Traceback" not in p.stderr
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 2
+    assert "<command>" in capsys.readouterr().out

@@ -1,0 +1,101 @@
+"""End to end through a real Prefect server on 127.0.0.1: watcher → preop, capture deployment, artifacts."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ralpmr.errors import RalpmrError
+from ralpmr.orchestration import ServerUnreachable, free_port, run_deployment_and_wait, start_server
+
+pytestmark = pytest.mark.integration
+
+
+def test_via_server_unreachable_is_a_clear_error_not_a_hang():
+    t0 = time.monotonic()
+    with pytest.raises(ServerUnreachable, match="no Prefect server answers"):
+        run_deployment_and_wait("capture", {}, api_url=f"http://127.0.0.1:{free_port()}/api", timeout_s=5)
+    assert time.monotonic() - t0 < 5
+
+
+@pytest.fixture(scope="module")
+def prefect_server(tmp_path_factory):
+    home = tmp_path_factory.mktemp("prefect_home")
+    old = {k: os.environ.get(k) for k in ("PREFECT_HOME", "PREFECT_API_URL")}
+    os.environ["PREFECT_HOME"] = str(home)
+    server = start_server(free_port(), home=home)
+    os.environ["PREFECT_API_URL"] = server.api_url
+    yield server, home
+    server.stop()
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def _flow_runs(flow_name: str):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+
+    with get_client(sync_client=True) as client:
+        return client.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=[flow_name])))
+
+
+def _artifact_keys() -> set[str]:
+    from prefect.client.orchestration import get_client
+
+    with get_client(sync_client=True) as client:
+        return {a.key for a in client.read_artifacts() if a.key}
+
+
+def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phantom_dir, tmp_path):
+    server, home = prefect_server
+    cases = tmp_path / "cases"
+    demo = cases / "demo"
+    shutil.copytree(phantom_dir / "case", demo)
+    shutil.copytree(phantom_dir / "truth", demo / "truth")
+    env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_API_URL=server.api_url)
+    port = int(server.api_url.rsplit(":", 1)[1].split("/")[0])
+    serve_log = open(tmp_path / "serve.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "ralpmr", "serve", "--cases", str(cases), "--port", str(port),
+                             "--settle-s", "1"], env=env, stdout=serve_log, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        # the watcher sees a case without pre-op and starts the preop deployment by itself
+        deadline = time.monotonic() + 240
+        state = None
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
+            runs = _flow_runs("preop")
+            if runs and runs[0].state and runs[0].state.is_final():
+                state = runs[0].state
+                break
+            time.sleep(2)
+        assert state is not None, "preop never finished: " + (tmp_path / "serve.log").read_text()[-3000:]
+        assert state.is_completed(), state
+        assert (demo / "preop" / "preop.json").is_file()
+        assert len(_flow_runs("preop")) == 1  # once per change
+
+        result = run_deployment_and_wait(
+            "capture", {"case": str(demo), "left": str(demo / "intraop" / "left.png"),
+                        "right": str(demo / "intraop" / "right.png"), "capture_id": "via-server"},
+            api_url=server.api_url, timeout_s=240)
+        assert result["state"] == "COMPLETED", (tmp_path / "serve.log").read_text()[-3000:]
+        assert (demo / "captures" / "via-server" / "scene.glb").is_file()
+        keys = _artifact_keys()
+        assert {"preop-demo", "capture-demo", "capture-timings-demo"} <= keys, keys
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=5)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)

@@ -1,0 +1,34 @@
+import numpy as np
+import pytest
+
+from ralpmr.errors import InputDataError
+from ralpmr.io.ply import read_ply, write_ply
+
+
+def test_points_with_colors_and_normals(tmp_path):
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(100, 3)) * 20
+    c = rng.integers(0, 255, size=(100, 3), dtype=np.uint8)
+    n = rng.normal(size=(100, 3))
+    write_ply(tmp_path / "p.ply", v, colors=c, normals=n)
+    d = read_ply(tmp_path / "p.ply")
+    np.testing.assert_allclose(d["vertices"], v, atol=1e-4)
+    np.testing.assert_array_equal(d["colors"], c)
+    np.testing.assert_allclose(d["normals"], n, atol=1e-5)
+    assert d["faces"] is None
+
+
+def test_mesh(tmp_path):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    write_ply(tmp_path / "m.ply", v, faces=f)
+    d = read_ply(tmp_path / "m.ply")
+    np.testing.assert_array_equal(d["faces"], f)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(InputDataError, match="no such"):
+        read_ply(tmp_path / "missing.ply")
+    (tmp_path / "bad.ply").write_bytes(b"garbage")
+    with pytest.raises(InputDataError, match="bad.ply"):
+        read_ply(tmp_path / "bad.ply")
