@@ -281,7 +281,7 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
 
     shutil.copyfile(left_path, tmp / ("left" + (Path(left_path).suffix.lower() or ".png")))
     shutil.copyfile(right_path, tmp / ("right" + (Path(right_path).suffix.lower() or ".png")))
-    write_reconstruction(tmp, rec, left_rgb, write_surface=False)
+    write_reconstruction(tmp, rec, left_rgb)
     atomic_write_bytes(tmp / "scene.glb", glb)
     write_png(tmp / "overlay.png", overlay)
     if len(residuals):

@@ -152,7 +152,7 @@ def make_anatomy(seed: int = 0) -> Anatomy:
     def tube(control_local, radius):
         return Tube(smooth_curve(world(np.asarray(control_local, float)), step=0.5), radius)
 
-    urethra = tube([[0, -1.0, -c - 14], [0, -2.5, -0.55 * c], [0, -1.5, 0], [0, -1.0, 0.6 * c], [0, -2.5, c + 9]], U(2.8, 3.2))
+    urethra = tube([[0, 9.0, -c - 16], [0, 1.0, -c - 6], [0, -2.5, -0.55 * c], [0, -1.5, 0], [0, -1.0, 0.6 * c], [0, -2.5, c + 9]], U(2.8, 3.2))
 
     sv_r = U(3.6, 4.6)
     sv_y = b + U(4.0, 5.5)
@@ -179,8 +179,8 @@ def make_anatomy(seed: int = 0) -> Anatomy:
             s = _surface_along(prostate, o, h)
             pts.append((s + h * (rn + 0.8) - c_p) @ R)  # back to local for extension
         pts = np.array(pts)
-        lo = pts[0] + np.array([0.0, -2.0, -11.0])
-        hi = pts[-1] + np.array([sgn * 4.0, 2.0, 10.0])
+        lo = pts[0] + np.array([0.0, 7.0, -11.0])  # into the pelvic floor
+        hi = pts[-1] + np.array([sgn * 4.0, 6.0, 10.0])
         nvbs[key] = tube(np.concatenate([[lo], pts, [hi]]), rn)
 
     organs = {

@@ -51,9 +51,8 @@ class SceneMesh:
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # area-weighted
-    n = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(n, F[:, k], fn)
+    idx = F.ravel()
+    n = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
@@ -112,10 +111,17 @@ def refine_hits(scene: SceneMesh, origin: np.ndarray, directions: np.ndarray, fa
     return t
 
 
-def camera_rays(calib: StereoCalibration, which: str) -> tuple[np.ndarray, np.ndarray]:
-    """Origin (3,) and directions (h*w, 3) of every pixel-centre ray of *which* camera, in the left frame."""
+def camera_rays(calib: StereoCalibration, which: str, grid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Origin (3,) and directions (h*w, 3) of every pixel-centre ray of *which* camera, in the left frame.
+
+    *grid* is an optional precomputed :func:`pixel_ray_grid` (any border) of that camera.
+    """
     cam: CameraIntrinsics = calib.left if which == "left" else calib.right
-    xy = pixel_ray_grid(cam, calib.image_size).reshape(-1, 2)
+    w, h = calib.image_size
+    if grid is None:
+        grid = pixel_ray_grid(cam, calib.image_size)
+    b = (grid.shape[0] - h) // 2
+    xy = grid[b : b + h, b : b + w].reshape(-1, 2)
     d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
     if which == "left":
         return np.zeros(3), d
@@ -123,70 +129,78 @@ def camera_rays(calib: StereoCalibration, which: str) -> tuple[np.ndarray, np.nd
     return -Rt @ calib.T, d @ Rt.T  # right camera centre and directions, expressed in the left frame
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.maximum(np.sqrt(_dot(a, a)), 1e-12)[:, None]
+
+
 def shade(
     scene: SceneMesh, hit: dict, origin: np.ndarray, directions: np.ndarray, t: np.ndarray,
     light: np.ndarray, T_camera_to_mri: np.ndarray, texture: TissueTexture, reference_distance: float,
 ) -> np.ndarray:
-    """Linear RGB radiance (N, 3) of each ray (zero on misses)."""
-    n_rays = len(t)
-    out = np.zeros((n_rays, 3))
+    """Linear RGB radiance (N, 3), float32, of each ray (zero on misses)."""
+    f32 = np.float32
+    out = np.zeros((len(t), 3), dtype=f32)
     ok = np.isfinite(t)
     face = hit["face"][ok]
-    uv = hit["uv"][ok]
-    p = origin + directions[ok] * t[ok, None]
+    uv = hit["uv"][ok].astype(f32)
+    p = (origin.astype(f32) + directions[ok].astype(f32) * t[ok, None].astype(f32))
     F = scene.faces[face]
-    w = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
-    nrm = np.einsum("ni,nij->nj", w, scene.normals[F])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    view = origin - p
-    view /= np.linalg.norm(view, axis=1, keepdims=True)
-    nrm *= np.sign(np.einsum("ij,ij->i", nrm, view))[:, None] + (np.einsum("ij,ij->i", nrm, view) == 0)[:, None]
-    to_light = light - p
-    dist_light = np.linalg.norm(to_light, axis=1)
+    N = scene.normals.astype(f32)
+    nrm = N[F[:, 0]] * (1 - uv[:, 0:1] - uv[:, 1:2]) + N[F[:, 1]] * uv[:, 0:1] + N[F[:, 2]] * uv[:, 1:2]
+    nrm = _unit(nrm)
+    view = _unit(origin.astype(f32) - p)
+    nrm *= np.where(_dot(nrm, view) < 0, f32(-1), f32(1))[:, None]  # two-sided surfaces
+    to_light = light.astype(f32) - p
+    dist_light = np.sqrt(_dot(to_light, to_light))
     L = to_light / dist_light[:, None]
-    H = L + view
-    H /= np.linalg.norm(H, axis=1, keepdims=True)
-    ndl = np.clip(np.einsum("ij,ij->i", nrm, L), 0.0, 1.0)
-    ndh = np.clip(np.einsum("ij,ij->i", nrm, H), 0.0, 1.0)
+    H = _unit(L + view)
+    ndl = np.clip(_dot(nrm, L), 0.0, 1.0)
+    ndh = np.clip(_dot(nrm, H), 0.0, 1.0)
 
     labels = scene.face_label[face]
-    albedo = np.array([ALBEDO.get(nm, (0.7, 0.5, 0.45)) for nm in scene.names])[labels]
-    shininess = np.array([SHININESS.get(nm, 45.0) for nm in scene.names])[labels]
-    ks = np.array([SPECULAR.get(nm, 0.35) for nm in scene.names])[labels]
+    albedo = np.array([ALBEDO.get(nm, (0.7, 0.5, 0.45)) for nm in scene.names], dtype=f32)[labels]
+    shininess = np.array([SHININESS.get(nm, 45.0) for nm in scene.names], dtype=f32)[labels]
+    ks = np.array([SPECULAR.get(nm, 0.35) for nm in scene.names], dtype=f32)[labels]
 
-    mottle, vessel = texture(apply_transform(T_camera_to_mri, p))
-    col = albedo * np.clip(1.0 + 1.6 * (mottle[:, None] - 0.5), 0.2, 2.0)
-    vw = 0.55 * vessel[:, None]
-    col = col * (1 - vw) + VESSEL_RGB * vw
-    falloff = (reference_distance / dist_light) ** 2
+    R = T_camera_to_mri[:3, :3].astype(f32)
+    p_mri = p[:, 0:1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2] + T_camera_to_mri[:3, 3].astype(f32)
+    mottle, vessel = texture(p_mri)
+    col = albedo * np.clip(1.0 + 2.2 * (mottle[:, None] - 0.5), 0.2, 2.0)
+    vw = (0.55 * vessel)[:, None]
+    col = col * (1 - vw) + VESSEL_RGB.astype(f32) * vw
+    falloff = (f32(reference_distance) / dist_light) ** 2
     rad = (col * (0.10 + 0.90 * ndl[:, None]) + (ks * ndh**shininess)[:, None]) * falloff[:, None]
     out[ok] = rad
     return out
 
 
 def finish_image(
-    radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.8,
+    radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.62,
 ) -> np.ndarray:
     """Vignetting, gamma, lens blur, sensor noise and 8-bit quantisation → (h, w, 3) uint8."""
     import cv2
 
     w, h = image_size
     img = radiance.reshape(h, w, 3) * exposure
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    rn2 = ((u - cam.K[0, 2]) ** 2 + (v - cam.K[1, 2]) ** 2) / (0.5 * np.hypot(w, h)) ** 2
-    img *= (1.0 - 0.35 * rn2)[..., None]
+    u = ((np.arange(w, dtype=np.float32) - cam.K[0, 2]) / (0.5 * np.hypot(w, h))) ** 2
+    v = ((np.arange(h, dtype=np.float32) - cam.K[1, 2]) / (0.5 * np.hypot(w, h))) ** 2
+    img *= (1.0 - 0.35 * (u[None, :] + v[:, None]))[..., None]
     img = np.clip(img, 0.0, None)
     img = img / (1.0 + 0.15 * img)  # soft shoulder instead of hard clipping on highlights
     img = np.power(np.clip(img, 0, 1), 1 / 2.2).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), 0.6)
-    noise = rng.normal(0.0, 1.0, img.shape).astype(np.float32)
-    img = img + noise * (0.008 + 0.012 * np.sqrt(np.clip(img, 0, 1)))
+    noise = rng.standard_normal(img.shape, dtype=np.float32)
+    img = img + noise * (0.005 + 0.009 * np.sqrt(np.clip(img, 0, 1)))
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 
 
 def render_stereo(
     meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray, calib: StereoCalibration, rng: np.random.Generator,
-    texture: TissueTexture | None = None,
+    texture: TissueTexture | None = None, ray_grids: dict | None = None,
 ) -> dict:
     """Render the left and right views and the left true depth.
 
@@ -206,15 +220,17 @@ def render_stereo(
     out: dict = {"names": scene.names}
     ref = None
     for which in ("left", "right"):
-        origin, dirs = camera_rays(calib, which)
+        origin, dirs = camera_rays(calib, which, (ray_grids or {}).get(which))
         hit = caster.cast(origin, dirs)
-        t = refine_hits(scene, origin, dirs, hit["face"])
         if which == "left":
+            t = refine_hits(scene, origin, dirs, hit["face"])
             out["depth_left"] = t.reshape(h, w).astype(np.float32)
             lab = np.full(len(t), -1, dtype=np.int16)
             lab[hit["face"] >= 0] = scene.face_label[hit["face"][hit["face"] >= 0]]
             out["label_left"] = lab.reshape(h, w)
             ref = float(np.nanmedian(t)) if np.isfinite(t).any() else 80.0
+        else:
+            t = hit["t"]
         rad = shade(scene, hit, origin, dirs, t, light, T_cam_to_mri, texture, ref)
         out[which] = finish_image(rad, calib.image_size, rng, calib.left if which == "left" else calib.right)
     return out

@@ -103,6 +103,7 @@ class StarShape:
         v = np.asarray(points, dtype=float).reshape(-1, 3) - self.center
         rho = np.linalg.norm(v, axis=1)
         u = v / np.maximum(rho, 1e-12)[:, None]
+        u[rho < 1e-12] = (0.0, 0.0, 1.0)  # the centre itself: any direction will do
         return rho - self.radius(u)
 
     def mesh(self, subdivisions: int = 6) -> TriMesh:
@@ -146,27 +147,25 @@ class Tube:
         self.radius = float(self.radius)
 
     def implicit(self, points: np.ndarray) -> np.ndarray:
-        """Distance to the polyline minus the radius (an exact signed distance outside)."""
-        p = np.asarray(points, dtype=float).reshape(-1, 3)
-        best = np.full(len(p), np.inf)
-        a, b = self.path[:-1], self.path[1:]
-        ab = b - a
-        L2 = np.einsum("ij,ij->i", ab, ab)
-        # Only segments near a point matter: chunk points, pre-select segments by distance to their midpoints.
-        mids = 0.5 * (a + b)
-        half = 0.5 * np.sqrt(L2).max()
+        """Distance to the polyline minus the radius (a signed distance near the surface).
+
+        The polyline is dense and smooth, so the closest point lies on one of the two
+        segments at the nearest polyline vertex.
+        """
         from scipy.spatial import cKDTree
 
-        tree = cKDTree(mids)
-        d0, _ = tree.query(p)
-        cand = tree.query_ball_point(p, d0 + 2 * half + 1e-9)
-        lens = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(p))
-        rows = np.repeat(np.arange(len(p)), lens)
-        cols = np.fromiter((j for c in cand for j in c), dtype=np.int64, count=int(lens.sum()))
-        ap = p[rows] - a[cols]
-        t = np.clip(np.einsum("ij,ij->i", ap, ab[cols]) / L2[cols], 0.0, 1.0)
-        dist = np.linalg.norm(ap - t[:, None] * ab[cols], axis=1)
-        np.minimum.at(best, rows, dist)
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        P = self.path
+        _, k = cKDTree(P).query(p)
+        best = np.linalg.norm(p - P[k], axis=1)
+        for a_idx in (k - 1, k):
+            ok = (a_idx >= 0) & (a_idx < len(P) - 1)
+            ai = np.where(ok, a_idx, 0)
+            a, b = P[ai], P[ai + 1]
+            ab = b - a
+            t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+            d = np.linalg.norm(p - a - t[:, None] * ab, axis=1)
+            best = np.where(ok, np.minimum(best, d), best)
         return best - self.radius
 
     def mesh(self, ring: int = 40, cap_rings: int = 10) -> TriMesh:

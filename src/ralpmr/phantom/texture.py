@@ -17,7 +17,7 @@ LATTICE = 64
 class SolidNoise:
     """Fractal value noise ``n(p) in [0, 1]`` for points ``p`` (N, 3) in mm."""
 
-    def __init__(self, rng: np.random.Generator, scales_mm=(6.0, 2.0, 0.7, 0.25), gains=(0.45, 0.28, 0.17, 0.10)):
+    def __init__(self, rng: np.random.Generator, scales_mm=(5.0, 1.5, 0.5, 0.2), gains=(0.32, 0.28, 0.24, 0.16)):
         from scipy.spatial.transform import Rotation
 
         self.scales = tuple(float(s) for s in scales_mm)
@@ -26,27 +26,36 @@ class SolidNoise:
         self.rotations = [Rotation.random(random_state=int(rng.integers(2**31))).as_matrix() for _ in self.scales]
         self.offsets = [rng.uniform(0, LATTICE, 3) for _ in self.scales]
 
-    @staticmethod
-    def _value_noise(table: np.ndarray, q: np.ndarray) -> np.ndarray:
-        i = np.floor(q).astype(np.int64)
-        f = (q - i).astype(np.float32)
-        f = f * f * f * (f * (f * 6 - 15) + 10)
-        i &= LATTICE - 1
-        j = (i + 1) & (LATTICE - 1)
-        x0, y0, z0 = i[:, 0], i[:, 1], i[:, 2]
-        x1, y1, z1 = j[:, 0], j[:, 1], j[:, 2]
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        c00 = table[x0, y0, z0] * (1 - fx) + table[x1, y0, z0] * fx
-        c10 = table[x0, y1, z0] * (1 - fx) + table[x1, y1, z0] * fx
-        c01 = table[x0, y0, z1] * (1 - fx) + table[x1, y0, z1] * fx
-        c11 = table[x0, y1, z1] * (1 - fx) + table[x1, y1, z1] * fx
-        c0 = c00 * (1 - fy) + c10 * fy
-        c1 = c01 * (1 - fy) + c11 * fy
-        return c0 * (1 - fz) + c1 * fz
-
     def octave(self, k: int, points: np.ndarray) -> np.ndarray:
-        q = (np.asarray(points, float) @ self.rotations[k].T) / self.scales[k] + self.offsets[k]
-        return self._value_noise(self.tables[k], q)
+        """One octave of value noise (quintic-faded trilinear lattice interpolation), float32."""
+        M = (self.rotations[k] / self.scales[k]).astype(np.float32)
+        o = self.offsets[k].astype(np.float32)
+        # Contiguous 1-D arrays per axis: several times faster than strided (N, 3) columns.
+        px, py, pz = (np.ascontiguousarray(points[:, c], dtype=np.float32) for c in range(3))
+        flat = self.tables[k].ravel()
+        corners, fades = [], []
+        for a in range(3):
+            q = px * M[a, 0] + py * M[a, 1] + pz * M[a, 2] + o[a]
+            i = np.floor(q)
+            f = q - i
+            fades.append(f * f * f * (f * (f * 6 - 15) + 10))
+            i0 = i.astype(np.int32) & (LATTICE - 1)
+            corners.append((i0, (i0 + 1) & (LATTICE - 1)))
+        (x0, x1), (y0, y1), (z0, z1) = corners
+        x0, x1 = x0 * (LATTICE * LATTICE), x1 * (LATTICE * LATTICE)
+        y0, y1 = y0 * LATTICE, y1 * LATTICE
+        fx, fy, fz = fades
+
+        def lerp(a, b, t):
+            return a + (b - a) * t
+
+        def at(i):
+            return np.take(flat, i)
+
+        xy00, xy10, xy01, xy11 = x0 + y0, x1 + y0, x0 + y1, x1 + y1
+        c0 = lerp(lerp(at(xy00 + z0), at(xy10 + z0), fx), lerp(at(xy01 + z0), at(xy11 + z0), fx), fy)
+        c1 = lerp(lerp(at(xy00 + z1), at(xy10 + z1), fx), lerp(at(xy01 + z1), at(xy11 + z1), fx), fy)
+        return lerp(c0, c1, fz)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         out = np.zeros(len(points), dtype=np.float32)

@@ -60,8 +60,13 @@ class RegistrationOptions:
         Weight of the coverage term relative to proximity.
     tangential_weight
         Weight of the tangential part of the data → model offset (0 = pure point-to-plane).
+    coverage_tangential_weight
+        The same for the model → data offset of the coverage term.  Larger than for
+        proximity: it is what makes a model point beyond the data's edge count as uncovered.
     n_neighbours
         Neighbours in each fuzzy correspondence.
+    grid_cell_mm
+        Smallest cell of the neighbour lookup grids (the level's voxel otherwise).
     max_iterations
         LM iterations per level and start.
     start_angle_deg
@@ -89,11 +94,13 @@ class RegistrationOptions:
     """
 
     central_fraction: float = DEFAULT_CENTRAL_FRACTION
-    levels: tuple[tuple[float, float], ...] = ((4.0, 6.0), (2.0, 3.0), (1.5, 2.0))
+    levels: tuple[tuple[float, float], ...] = ((3.0, 4.0), (1.5, 2.0))
     coverage_weight: float = 1.0
     tangential_weight: float = 0.05
+    coverage_tangential_weight: float = 0.3
     n_neighbours: int = 6
-    max_iterations: int = 30
+    grid_cell_mm: float = 1.5
+    max_iterations: int = 20
     start_angle_deg: float = 15.0
     n_refine: int = 2
     facing_min_cos: float = 0.1
@@ -105,8 +112,8 @@ class RegistrationOptions:
     min_coverage: float = 0.5
     scale_limits: tuple[float, float] = (0.7, 1.4)
     max_extent_ratio: float = 20.0
-    max_model_points: int = 6000
-    max_data_points: int = 6000
+    max_model_points: int = 2500
+    max_data_points: int = 2500
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -194,55 +201,130 @@ class Footprint:
 
     Coverage only asks for data where data could have been seen; model points
     that project outside it (cropped by the central region, or off the
-    reconstruction's valid area) are not counted as uncovered.
+    reconstruction's valid area) are not counted as uncovered.  :meth:`weight`
+    fades from 0 at the edge to 1 two cells inside, so that the objective stays
+    continuous as model points cross the edge.
     """
 
-    def __init__(self, data_points: np.ndarray, cell_mm: float, min_count: int = 2):
+    def __init__(self, data_points: np.ndarray, cell_mm: float, min_count: int = 2, fade_cells: float = 2.0):
         d = data_points[data_points[:, 2] > 0]
         z = float(np.median(d[:, 2]))
         self.cell = cell_mm / max(z, 1e-6)
         uv = d[:, :2] / d[:, 2:3]
-        self.origin = uv.min(axis=0) - 2 * self.cell
+        self.origin = uv.min(axis=0) - 3 * self.cell
         ij = np.floor((uv - self.origin) / self.cell).astype(int)
-        shape = ij.max(axis=0) + 3
+        shape = ij.max(axis=0) + 4
         counts = np.zeros(shape, dtype=int)
         np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
         occ = counts >= min_count
         occ = ndimage.binary_closing(occ, iterations=1)
         self.grid = ndimage.binary_fill_holes(occ)
+        self.soft = np.clip(ndimage.distance_transform_edt(self.grid) / fade_cells, 0.0, 1.0)
+        # Depth seen in each cell (median), holes filled from the nearest seen cell.
+        key = ij[:, 0] * shape[1] + ij[:, 1]
+        order = np.argsort(key, kind="stable")
+        ks, zs = key[order], d[order, 2]
+        starts = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
+        med = np.array([np.median(zs[a:b]) for a, b in zip(starts, np.r_[starts[1:], len(ks)])]) if len(ks) < 0 else None
+        # Median per cell via sorting by (cell, z) — vectorised.
+        order2 = np.lexsort((d[:, 2], key))
+        ks2, zs2 = key[order2], d[order2, 2]
+        first = np.r_[0, np.flatnonzero(np.diff(ks2)) + 1]
+        last = np.r_[first[1:], len(ks2)]
+        mid = (first + last - 1) // 2
+        depth = np.full(shape, np.nan)
+        depth.reshape(-1)[ks2[first]] = zs2[mid]
+        seen = np.isfinite(depth)
+        _, (ii, jj) = ndimage.distance_transform_edt(~seen, return_indices=True)
+        self.depth = depth[ii, jj]
+        del med, order, ks, zs, starts
+
+    def _cells(self, points_cam: np.ndarray):
+        z = points_cam[:, 2]
+        ok = z > 0
+        uv = np.full((len(points_cam), 2), -1e9)
+        uv[ok] = points_cam[ok, :2] / z[ok, None]
+        return (uv - self.origin) / self.cell - 0.5
+
+    def weight(self, points_cam: np.ndarray) -> np.ndarray:
+        """Soft membership in [0, 1] (bilinear in the faded grid)."""
+        c = self._cells(points_cam)
+        return ndimage.map_coordinates(self.soft, c.T, order=1, mode="constant", cval=0.0)
 
     def contains(self, points_cam: np.ndarray) -> np.ndarray:
-        z = points_cam[:, 2]
-        out = np.zeros(len(points_cam), dtype=bool)
-        ok = z > 0
-        uv = points_cam[ok, :2] / z[ok, None]
-        ij = np.floor((uv - self.origin) / self.cell).astype(int)
-        inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.grid.shape[0]) & (ij[:, 1] < self.grid.shape[1])
-        vals = np.zeros(len(ij), dtype=bool)
-        vals[inside] = self.grid[ij[inside, 0], ij[inside, 1]]
-        out[ok] = vals
-        return out
+        return self.weight(points_cam) > 0.5
+
+    def depth_at(self, points_cam: np.ndarray) -> np.ndarray:
+        """Depth of the observed surface along each point's line of sight (bilinear)."""
+        c = self._cells(points_cam)
+        return ndimage.map_coordinates(self.depth, c.T, order=1, mode="nearest")
+
+
+class NeighbourGrid:
+    """Approximate k-nearest neighbours by a lookup table on a regular grid.
+
+    Each cell stores the *k* points nearest its centre (found once with a KD-tree);
+    a query returns those candidates with their exact distances.  The neighbours are
+    within a cell's half-diagonal of the true ones, which soft correspondences over
+    several neighbours do not notice, and a query costs one table lookup instead of a
+    tree search — the registration evaluates its objective a few hundred times.
+    Queries farther than *margin* from every point get distance ``inf``.
+    """
+
+    def __init__(self, points: np.ndarray, cell: float, k: int, margin: float):
+        self.p = np.asarray(points, dtype=float)
+        self.k = int(min(k, len(self.p)))
+        self.cell = float(cell)
+        self.lo = self.p.min(axis=0) - margin
+        self.dims = np.maximum(np.ceil((self.p.max(axis=0) + margin - self.lo) / self.cell).astype(int), 1)
+        axes = [self.lo[a] + (np.arange(self.dims[a]) + 0.5) * self.cell for a in range(3)]
+        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        _, idx = cKDTree(self.p).query(centres, k=self.k)
+        self.table = np.asarray(idx, dtype=np.int32).reshape(-1, self.k)
+
+    def query(self, q: np.ndarray):
+        ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < self.dims), axis=1)
+        flat = np.where(inside, (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2], 0)
+        idx = self.table[flat]
+        diff = q[:, None, :] - self.p[idx]
+        dist = np.sqrt(np.einsum("nki,nki->nk", diff, diff))
+        dist[~inside] = np.inf
+        return dist, idx
 
 
 class _Level:
     """One resolution level: subsampled clouds, their trees, kernel width."""
 
-    def __init__(self, model, normals, data, footprint, sigma, opts: RegistrationOptions, similarity: bool):
+    def __init__(self, model, normals, data, footprint, sigma, opts: RegistrationOptions, similarity: bool, voxel: float):
         self.m, self.n, self.d = model, normals, data
-        self.mtree = cKDTree(model)
-        self.dtree = cKDTree(data)
+        cell = max(opts.grid_cell_mm, voxel)
+        self.mgrid = NeighbourGrid(model, cell, opts.n_neighbours, 3.0 * sigma)
+        self.dgrid = NeighbourGrid(data, cell, max(3, opts.n_neighbours // 2), 3.0 * sigma)
         self.footprint = footprint
         self.sigma = float(sigma)
         self.opts = opts
         self.similarity = similarity
-        self.k = min(opts.n_neighbours, len(model))
-        self.kc = min(max(3, opts.n_neighbours // 2), len(data))
-        self.n_vis0: int | None = None
+        self.n_vis0: float | None = None
+        self.occlusion_mm = max(self.sigma, opts.inlier_threshold_mm)
 
-    def visible(self, y: np.ndarray, ny: np.ndarray) -> np.ndarray:
-        return camera_facing(y, ny, self.opts.facing_min_cos) & self.footprint.contains(y)
+    def visibility(self, y: np.ndarray, ny: np.ndarray) -> np.ndarray:
+        """Soft visibility in [0, 1]: facing the camera (fading in over 0.25 in cosine) × in the footprint."""
+        dist = np.linalg.norm(y, axis=1)
+        cos = -np.einsum("ij,ij->i", ny, y) / np.maximum(dist, 1e-12)
+        facing = np.clip((cos - self.opts.facing_min_cos) / 0.25, 0.0, 1.0)
+        v = facing
+        m = v > 0
+        v[m] *= self.footprint.weight(y[m])
+        # Occlusion: a model point behind the observed surface (other tissue in front of
+        # it) cannot be seen, so it is neither covered nor uncovered.  A point in front
+        # of the observed surface keeps its weight and, having no data near it, costs.
+        m = v > 0
+        ahead = self.footprint.depth_at(y[m]) - y[m, 2]
+        v[m] *= np.clip((ahead + 2.0 * self.occlusion_mm) / self.occlusion_mm, 0.0, 1.0)
+        return v
 
-    def evaluate(self, T: np.ndarray, need_jacobian: bool = True):
+    def evaluate(self, T: np.ndarray, need_jacobian: bool = True, fixed=None):
         """Robust cost, weighted residuals and their Jacobian at pose *T*."""
         s = _scale_of(T)
         R = T[:3, :3] / s
@@ -252,11 +334,11 @@ class _Level:
 
         # Proximity: data → model, soft point-to-plane.  Query in the model frame (fixed tree).
         q = ((self.d - t) @ R) / s
-        dist, idx = self.mtree.query(q, k=self.k)
-        if self.k == 1:
-            dist, idx = dist[:, None], idx[:, None]
+        dist, idx = self.mgrid.query(q)
         dist = dist * s
-        a = np.exp(-(dist**2 - dist[:, :1] ** 2) / (2 * sig2))
+        far_p = ~np.isfinite(dist[:, 0])
+        dist[far_p] = 0.0
+        a = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
         a /= a.sum(axis=1, keepdims=True)
         ybar = np.einsum("nk,nki->ni", a, self.m[idx]) @ (s * R).T + t
         nbar = np.einsum("nk,nki->ni", a, self.n[idx]) @ R.T
@@ -267,36 +349,45 @@ class _Level:
         lam = self.opts.tangential_weight
         eps2 = en**2 + lam * np.einsum("ni,ni->n", et, et)
         wp = np.exp(-eps2 / (2 * sig2))
+        wp[far_p] = 0.0
         cost_p = sig2 * np.sum(1.0 - wp) / len(self.d)
 
         # Coverage: visible model → data, soft point-to-point.
         y = self.m @ (s * R).T + t
         ny = self.n @ R.T
-        vis = self.visible(y, ny)
+        v_all = self.visibility(y, ny)
+        vis = v_all > 0
+        v = v_all[vis]
         if self.n_vis0 is None:
-            self.n_vis0 = max(int(vis.sum()), 1)
+            self.n_vis0 = max(float(v.sum()), 1.0)
         yv = y[vis]
         beta = self.opts.coverage_weight
+        lam_c = self.opts.coverage_tangential_weight
         if len(yv):
-            dc, jc = self.dtree.query(yv, k=self.kc)
-            if self.kc == 1:
-                dc, jc = dc[:, None], jc[:, None]
-            b = np.exp(-(dc**2 - dc[:, :1] ** 2) / (2 * sig2))
+            dc, jc = self.dgrid.query(yv)
+            far_c = ~np.isfinite(dc[:, 0])
+            dc[far_c] = 0.0
+            b = np.exp(-(dc**2 - dc.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
             b /= b.sum(axis=1, keepdims=True)
             dbar = np.einsum("nk,nki->ni", b, self.d[jc])
             deltac = yv - dbar
-            ec2 = np.einsum("ni,ni->n", deltac, deltac)
+            nv = ny[vis]
+            ecn = np.einsum("ni,ni->n", nv, deltac)
+            ec2 = ecn**2 + lam_c * (np.einsum("ni,ni->n", deltac, deltac) - ecn**2)
             wc = np.exp(-ec2 / (2 * sig2))
+            wc[far_c] = 0.0
         else:
             deltac = np.zeros((0, 3))
             wc = np.zeros(0)
-        # Visible points that left the footprint count as uncovered, so that the
+        # Visibility lost since the start of the level counts as uncovered, so that the
         # objective does not reward turning the gland away from the data.
-        n_missing = max(self.n_vis0 - len(yv), 0)
-        cost_c = beta * sig2 * (np.sum(1.0 - wc) + n_missing) / self.n_vis0
+        norm_c = max(float(v.sum()), 0.5 * self.n_vis0)
+        missing = max(0.5 * self.n_vis0 - float(v.sum()), 0.0)
+        cost_c = beta * sig2 * (np.sum(v * (1.0 - wc)) + missing) / norm_c
         cost = cost_p + cost_c
+        self.last_terms = (cost_p, cost_c)
         if not need_jacobian:
-            return cost, None, None, pivot, vis
+            return cost, None, None, pivot, None
 
         # Weighted residuals (IRLS with the Welsch weights) and Jacobians.
         A = nbar[:, :, None] * nbar[:, None, :]
@@ -307,24 +398,33 @@ class _Level:
         rp = (rp * sp).reshape(-1)
         Jp = (Jp * sp[:, :, None]).reshape(-1, Jp.shape[2])
         if len(yv):
-            Jc = _point_jacobian(yv, pivot, self.similarity)
-            sc = np.sqrt(beta * wc / self.n_vis0)[:, None]
-            rc = (deltac * sc).reshape(-1)
+            Ac = nv[:, :, None] * nv[:, None, :]
+            Ac = Ac + np.sqrt(lam_c) * (np.eye(3) - Ac)
+            Jc = np.einsum("nij,njk->nik", Ac, _point_jacobian(yv, pivot, self.similarity))
+            sc = np.sqrt(beta * v * wc / norm_c)[:, None]
+            rc = (np.einsum("nij,nj->ni", Ac, deltac) * sc).reshape(-1)
             Jc = (Jc * sc[:, :, None]).reshape(-1, Jc.shape[2])
             r = np.concatenate([rp, rc])
             J = np.concatenate([Jp, Jc])
         else:
             r, J = rp, Jp
-        return cost, r, J, pivot, vis
+        return cost, r, J, pivot, None
 
 
 def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
-    """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops."""
-    cost, r, J, pivot, _ = level.evaluate(T)
+    """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops.
+
+    Fixed soft correspondences make the Gauss–Newton step short in the directions
+    where the cost only drops once the correspondences are recomputed (sliding on a
+    curved patch), so an accepted step is extrapolated (×2, ×4, …) while the true
+    cost keeps falling — a line search along the LM direction.
+    """
+    cost, r, J, pivot, fixed = level.evaluate(T)
     mu = 1e-3
     converged = False
     last_step = np.inf
     it = 0
+    rel = 1.0
     for it in range(1, max_iterations + 1):
         H = J.T @ J
         g = J.T @ r
@@ -337,13 +437,21 @@ def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
                 mu *= 10
                 continue
             T_new = _increment(step, pivot) @ T
-            c_new, r_new, J_new, p_new, _ = level.evaluate(T_new)
+            c_new = level.evaluate(T_new, need_jacobian=False, fixed=fixed)[0]
             if c_new <= cost:
+                alpha = 1.0
+                while alpha < 8:
+                    T_try = _increment(2.0 * alpha * step, pivot) @ T
+                    c_try = level.evaluate(T_try, need_jacobian=False, fixed=fixed)[0]
+                    if c_try >= c_new:
+                        break
+                    alpha, T_new, c_new = 2.0 * alpha, T_try, c_try
                 rel = (cost - c_new) / max(cost, 1e-12)
-                T, cost, r, J, pivot = T_new, c_new, r_new, J_new, p_new
+                cost, r, J, pivot, fixed = level.evaluate(T_new)
+                T = T_new
                 mu = max(mu / 3.0, 1e-7)
                 accepted = True
-                last_step = max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6]))
+                last_step = alpha * max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6]))
                 break
             mu *= 4.0
         if not accepted:
@@ -489,9 +597,15 @@ def register_surface(
     T_prior = initial_transform(m, n, d, None if T_init is None else np.asarray(T_init)[:3, :3] / _scale_of(np.asarray(T_init)))
     base = [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
     pivot = robust_center(d)
-    starts: list[np.ndarray] = []
-    for T0 in base:
-        starts += perturbed_starts(T0, pivot, opts.start_angle_deg)
+    starts: list[np.ndarray] = list(base)
+    if opts.start_angle_deg > 0:
+        # Rotated starts only around the better of the bases (judged at the coarse level).
+        vox0, sig0 = opts.levels[0]
+        mv0, nv0 = voxel_downsample(m, vox0, n)
+        probe = _Level(mv0, nv0, voxel_downsample(d, vox0), footprint, sig0, opts, similarity, vox0)
+        probe.evaluate(base[0], need_jacobian=False)
+        best = min(base, key=lambda T: probe.evaluate(T, need_jacobian=False)[0])
+        starts += perturbed_starts(best, pivot, opts.start_angle_deg)[1:]
 
     levels_cfg = list(opts.levels)
     diagnostics: dict = {"levels": []}
@@ -506,7 +620,7 @@ def register_surface(
             mv, nv = mv[k], nv[k]
         if len(dv) > opts.max_data_points:
             dv = dv[rng.choice(len(dv), opts.max_data_points, replace=False)]
-        level = _Level(mv, nv, dv, footprint, sigma, opts, similarity)
+        level = _Level(mv, nv, dv, footprint, sigma, opts, similarity, voxel)
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         level.evaluate(candidates[0], need_jacobian=False)
         runs = []

@@ -86,7 +86,10 @@ class PointTable:
 
 
 def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> PointTable:
-    """Read a CSV of numeric point columns (comma-separated, header row, ``#`` comments).
+    """Read a CSV of numeric point columns (header row, ``#`` comments).
+
+    Cells are comma-separated, or semicolon-separated when the header has
+    semicolons and no commas; numbers use a decimal point.
 
     Parameters
     ----------
@@ -114,8 +117,10 @@ def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> Po
              if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
         raise InputDataError("CSV is empty (expected a header row and one row per point)", path=path)
+    # Spreadsheets in comma-decimal locales save semicolon-separated "CSV".
+    delimiter = ";" if ";" in lines[0][1] and "," not in lines[0][1] else ","
     try:
-        parsed = list(csv.reader([line for _, line in lines], skipinitialspace=True))
+        parsed = list(csv.reader([line for _, line in lines], delimiter=delimiter, skipinitialspace=True))
     except csv.Error as exc:
         raise InputDataError(f"not a valid CSV ({exc})", path=path) from None
     header = [h.strip().lower() for h in parsed[0]]
@@ -476,6 +481,7 @@ def register_landmarks(pairs: LandmarkPairs, *, similarity: bool = False, tumor_
         "similarity": bool(similarity),
         "scale": float(reg.scale),
         "n_pairs": n,
+        "n_inliers": int(reg.inliers.sum()),
         "rows": rows,
         "labels": list(pairs.table.labels),
         "mean_residual_mm": reg.mean_residual_mm,

@@ -27,8 +27,9 @@ from ..errors import InputDataError
 from ..transforms import apply_transform, make_transform
 
 #: A pair is never called an outlier for missing by less than this (mm): below it
-#: the miss is within what a careful pick on an endoscope image or MRI achieves.
-MIN_OUTLIER_MM = 1.0
+#: the miss is within what picks on a 3 mm-slice MRI and a stereo endoscope with a
+#: few mm of baseline (depth error ~1 mm at 80 mm) achieve.
+MIN_OUTLIER_MM = 3.0
 #: A pair is an outlier when it misses by more than this many times the
 #: fiducial localisation error estimated from the other pairs.
 OUTLIER_FACTOR = 3.0
@@ -278,8 +279,12 @@ def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
     if best_T is None:
         return np.ones(n, bool)
     r = residuals(best_T, src, dst)
-    # Start from the better half, then let the refit decide who else belongs.
-    inliers = r <= np.median(r)
+    # Robust FLE from the median residual: for isotropic Gaussian errors a 3D distance
+    # has median 1.538 σ and RMS 1.732 σ; (1 + 5/n) is Rousseeuw's small-sample correction.
+    fle_robust = 1.126 * float(np.median(r)) * (1.0 + 5.0 / n)
+    inliers = r <= max(min_outlier_mm, OUTLIER_FACTOR * fle_robust)
+    if inliers.sum() < 3:
+        inliers = r <= np.median(r)
     for _ in range(10):
         T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
         r = residuals(T, src, dst)

@@ -48,11 +48,12 @@ def board_corner_positions(inner_corners: tuple[int, int], square_mm: float) -> 
     """Inner-corner positions in the board frame (mm), in OpenCV's detection order.
 
     Corner ``k`` is at ``((k % cols) · s, (k // cols) · s, 0)``: origin at the first
-    inner corner, x along the columns, y along the rows, z into the board.
+    inner corner, x along the columns, y along the rows, z into the board
+    (:func:`ralpmr.stereo.calibrate.board_object_points` as float64).
     """
-    cols, rows = int(inner_corners[0]), int(inner_corners[1])
-    j, i = np.mgrid[0:rows, 0:cols]
-    return np.stack([i.ravel() * square_mm, j.ravel() * square_mm, np.zeros(rows * cols)], axis=1).astype(float)
+    from ..stereo.calibrate import board_object_points
+
+    return np.asarray(board_object_points((int(inner_corners[0]), int(inner_corners[1])), float(square_mm)), dtype=float)
 
 
 @dataclass
@@ -66,18 +67,30 @@ class BoardPose:
     reprojection_rms_px
         RMS distance of the detected corners from the corners reprojected with the pose.
     origin_px
-        Pixel of the board-frame origin (the first detected corner): check it is
-        the corner the probing treated as (0, 0).
+        Pixel of the board-frame origin: check it is the corner the probing
+        treated as (0, 0).
+    origin_by_colour
+        True when the origin was fixed by the colour of the outer corner square
+        (the end where it is black); False for boards whose ends look alike
+        (cols + rows even), where the first row of corners runs left to right
+        in the image.
     """
 
     T_board_to_camera: np.ndarray
     reprojection_rms_px: float
     origin_px: tuple[float, float]
+    origin_by_colour: bool = True
 
 
 def board_pose_from_image(image, calib: StereoCalibration, inner_corners: tuple[int, int], square_mm: float,
                           *, camera: str = "left", source: str | None = None) -> BoardPose:
     """Detect the checkerboard in an image and estimate its pose in the left camera frame.
+
+    The board frame is that of :func:`board_corner_positions`.  Its origin is the
+    inner corner at the end of the board whose outer corner square is black
+    (on boards with ``cols + rows`` odd the two ends differ in colour; on others,
+    whose ends look alike, it is the end from which the first row of corners runs
+    left to right in the image, see ``BoardPose.origin_by_colour``).
 
     Parameters
     ----------
@@ -110,27 +123,54 @@ def board_pose_from_image(image, calib: StereoCalibration, inner_corners: tuple[
     if (w, h) != tuple(calib.image_size):
         raise InputDataError(f"board image is {w}x{h} but the calibration is for {calib.image_size[0]}x{calib.image_size[1]}",
                              path=source)
+    from ..stereo.calibrate import find_board_corners
+
     pattern = (int(inner_corners[0]), int(inner_corners[1]))
-    found, corners = cv2.findChessboardCornersSB(img, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
-    if not found:
-        found, corners = cv2.findChessboardCorners(img, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if found:
-            corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1),
-                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3))
-    if not found:
+    found = find_board_corners(img, pattern)
+    if found is None:
         raise InputDataError(f"no {pattern[0]}x{pattern[1]} inner-corner checkerboard found", path=source)
-    corners = corners.reshape(-1, 2).astype(float)
     obj = board_corner_positions(pattern, square_mm)
     K, dist = (calib.left.K, calib.left.dist) if camera == "left" else (calib.right.K, calib.right.dist)
-    ok, rvec, tvec = cv2.solvePnP(obj, corners, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok:
-        raise InputDataError("board pose could not be estimated from the detected corners", path=source)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
-    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - corners) ** 2, axis=1))))
+
+    def solve(c):
+        ok, rvec, tvec = cv2.solvePnP(obj, c, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            raise InputDataError("board pose could not be estimated from the detected corners", path=source)
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        return rvec, tvec, float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - c) ** 2, axis=1))))
+
+    # The detector's own sub-pixel corners or cornerSubPix's, whichever the pose fits better
+    # (cornerSubPix wins on sharp images, loses on blurred endoscope frames).
+    candidates = [np.asarray(c, dtype=float).reshape(-1, 2) for c in found]
+    fits = [solve(c) for c in candidates]
+    best = int(np.argmin([f[2] for f in fits]))
+    corners = candidates[best]
+    rvec, tvec, rms = fits[best]
+    # OpenCV may start the corner order at either end of the board.  Make the origin
+    # the end whose outer corner square is black, so probing has a physical origin;
+    # boards whose two ends look alike get the image rule of ralpmr.stereo.calibrate
+    # (the first row of corners runs left to right in the image).
+    ambiguous = (pattern[0] + pattern[1]) % 2 == 0
+    if ambiguous:
+        row = corners[pattern[0] - 1] - corners[0]
+        if (row[0] < 0) if abs(row[0]) >= abs(row[1]) else (row[1] < 0):
+            corners = corners[::-1].copy()
+            rvec, tvec, rms = solve(corners)
+    else:
+        s = float(square_mm)
+        offsets = np.array([[-0.25, -0.25], [-0.25, -0.75], [-0.75, -0.25], [-0.75, -0.75], [-0.5, -0.5]]) * s
+        far = np.array([(pattern[0] - 1) * s, (pattern[1] - 1) * s])
+        samples = np.vstack([np.c_[offsets, np.zeros(5)], np.c_[far - offsets, np.zeros(5)]])
+        px, _ = cv2.projectPoints(samples, rvec, tvec, K, dist)
+        px = np.clip(np.round(px.reshape(-1, 2)).astype(int), 0, [w - 1, h - 1])
+        values = img[px[:, 1], px[:, 0]].astype(float)
+        if values[:5].mean() > values[5:].mean():
+            corners = corners[::-1].copy()
+            rvec, tvec, rms = solve(corners)
     T = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
     if camera != "left":
         T = invert_transform(calib.T_left_to_right) @ T
-    return BoardPose(T, rms, (float(corners[0, 0]), float(corners[0, 1])))
+    return BoardPose(T, rms, (float(corners[0, 0]), float(corners[0, 1])), not ambiguous)
 
 
 @dataclass
@@ -238,6 +278,7 @@ def calibrate_probing(tip_robot, corner_board, *, board_to_camera=None, views=No
     if robot.shape != board.shape:
         raise InputDataError(f"{len(robot)} robot positions but {len(board)} board corners", path=path)
     v = _views_array(views, len(robot))
+    check_configuration(robot, "robot tip positions", path=path)
     check_units(robot, board, "robot", "board", path=path)
     notes: list[str] = []
     per_view: dict = {}

@@ -135,3 +135,69 @@ def make_problem(seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: floa
     return {"model_points": model_points, "model_normals": model_normals, "data_points": data, "data_pixels": pix,
             "image_size": image_size, "K": K, "T_true": T_true, "tumour_mri": tumour, "center_mri": center,
             "is_outlier": is_outlier, "on_gland": on_gland}
+
+
+def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of a triangle mesh (outward for a consistently wound closed mesh)."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices, dtype=float)
+    for j in range(3):
+        np.add.at(vn, faces[:, j], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: float = 0.2,
+                    pixel_step: int = 4, context_organs=()) -> dict:
+    """A registration problem from a phantom's truth (``ralpmr.phantom.make_phantom`` output).
+
+    The data are the true left depth map back-projected on every *pixel_step*-th pixel (all
+    that the camera sees: prostate, bladder, tissue bed, …) with Gaussian noise and uniform
+    outliers; the model is the true prostate mesh (vertices + normals, LPS).  Same keys as
+    :func:`make_problem`.
+    """
+    import json
+    from pathlib import Path
+
+    import cv2
+
+    from ..io.calibration import StereoCalibration
+
+    root = Path(phantom_dir)
+    truth = json.loads((root / "truth" / "truth.json").read_text())
+    calib = StereoCalibration.from_dict(truth["calibration"])
+    depth = np.load(root / "truth" / "depth_left.npy")
+    mesh = np.load(root / "truth" / "meshes" / "prostate.npz")
+    rng = np.random.default_rng(seed)
+    h, w = depth.shape
+    v, u = np.mgrid[0:h:pixel_step, 0:w:pixel_step]
+    z = depth[v, u].ravel().astype(float)
+    uv = np.stack([u.ravel(), v.ravel()], 1).astype(float)
+    ok = np.isfinite(z)
+    uv, z = uv[ok], z[ok]
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), calib.left.K, calib.left.dist).reshape(-1, 2)
+    data = np.column_stack([xy * z[:, None], z]) + rng.normal(scale=noise_mm, size=(len(z), 3))
+    pix = uv
+    n_out = int(round(outlier_fraction / max(1e-9, 1 - outlier_fraction) * len(data)))
+    is_outlier = np.zeros(len(data) + n_out, bool)
+    if n_out:
+        lo, hi = np.percentile(data, 2, axis=0) - 10, np.percentile(data, 98, axis=0) + 10
+        out = rng.uniform(lo, hi, size=(n_out, 3))
+        K = calib.left.K
+        out_pix = np.column_stack([K[0, 0] * out[:, 0] / out[:, 2] + K[0, 2], K[1, 1] * out[:, 1] / out[:, 2] + K[1, 2]])
+        data = np.concatenate([data, out])
+        pix = np.concatenate([pix, out_pix])
+        is_outlier[-n_out:] = True
+    V, F = mesh["vertices"].astype(float), mesh["faces"]
+    ctx_p, ctx_n = [], []
+    for organ in context_organs:
+        cm = np.load(root / "truth" / "meshes" / f"{organ}.npz")
+        cv_, cf = cm["vertices"].astype(float), cm["faces"]
+        ctx_p.append(cv_)
+        ctx_n.append(mesh_vertex_normals(cv_, cf))
+    return {"context_points": np.concatenate(ctx_p) if ctx_p else None,
+            "context_normals": np.concatenate(ctx_n) if ctx_n else None,
+            "model_points": V, "model_normals": mesh_vertex_normals(V, F), "data_points": data, "data_pixels": pix,
+            "image_size": tuple(calib.image_size), "K": calib.left.K, "T_true": np.asarray(truth["T_mri_to_camera"]),
+            "tumour_mri": np.asarray(truth["tumor_centroid_mri"]), "center_mri": np.asarray(truth["prostate_center_mri"]),
+            "is_outlier": is_outlier}

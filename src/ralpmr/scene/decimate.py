@@ -29,13 +29,15 @@ __all__ = [
 ]
 
 
-def clean_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def clean_mesh(vertices: np.ndarray, faces: np.ndarray, *, dedupe: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop index-degenerate and duplicate faces and unreferenced vertices.
 
     Parameters
     ----------
     vertices : (N, 3) array
     faces : (M, 3) integer array
+    dedupe : bool
+        Also drop repeated faces (same three vertices in any order); costs a sort.
 
     Returns
     -------
@@ -50,10 +52,13 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     if F.size:
         ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
         F = F[ok]
-    if len(F):
+    if dedupe and len(F):
         # Duplicates regardless of winding (a cluster collapse can produce both windings).
-        lo, hi = F.min(axis=1), F.max(axis=1)
-        mid = F.sum(axis=1) - lo - hi
+        a, b, c = F[:, 0], F[:, 1], F[:, 2]
+        # Column-wise ops: numpy reductions over a length-3 axis are slow.
+        lo = np.minimum(np.minimum(a, b), c)
+        hi = np.maximum(np.maximum(a, b), c)
+        mid = a + b + c - lo - hi
         if n < (1 << 21):
             first = _first_of_each(((lo * n + mid) * n + hi))
         else:
@@ -122,19 +127,53 @@ def _cluster_labels(V: np.ndarray, h: float, origin: np.ndarray) -> np.ndarray:
     return labels
 
 
-def _surviving_faces(labels: np.ndarray, F: np.ndarray) -> int:
+def _collapsed_faces(labels: np.ndarray, F: np.ndarray, n_cells: int) -> np.ndarray:
+    """Faces in cell space after clustering: non-degenerate, each cell triple once, input order."""
     L = labels[F]
-    return int(np.count_nonzero((L[:, 0] != L[:, 1]) & (L[:, 1] != L[:, 2]) & (L[:, 0] != L[:, 2])))
+    a, b, c = L[:, 0], L[:, 1], L[:, 2]
+    ok = np.flatnonzero((a != b) & (b != c) & (a != c))
+    a, b, c = a[ok], b[ok], c[ok]
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    mid = a + b + c - lo - hi
+    if n_cells < (1 << 21):
+        first = _first_of_each((lo * n_cells + mid) * n_cells + hi)
+    else:  # pragma: no cover - > 2M cells
+        _, first = np.unique(np.stack([lo, mid, hi], axis=1), axis=0, return_index=True)
+    return L[ok[np.sort(first)]]
+
+
+def _representatives(V: np.ndarray, labels: np.ndarray, n_cells: int) -> np.ndarray:
+    """Per cell, the index of the vertex nearest the cell's mean."""
+    counts = np.bincount(labels, minlength=n_cells).astype(float)
+    means = np.empty((n_cells, 3))
+    for k in range(3):
+        means[:, k] = np.bincount(labels, weights=V[:, k], minlength=n_cells)
+    means /= np.maximum(counts, 1)[:, None]
+    diff = V - means[labels]
+    d2 = diff[:, 0] ** 2 + diff[:, 1] ** 2 + diff[:, 2] ** 2
+    order = np.argsort(labels, kind="stable")
+    ls, ds = labels[order], d2[order]
+    starts = np.flatnonzero(np.concatenate([[True], ls[1:] != ls[:-1]]))
+    group = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(ls))))
+    is_min = ds == np.minimum.reduceat(ds, starts)[group]
+    cand = np.flatnonzero(is_min)
+    first = cand[np.concatenate([[True], group[cand][1:] != group[cand][:-1]])]
+    rep = np.empty(n_cells, dtype=np.int64)
+    rep[ls[first]] = order[first]
+    return rep
 
 
 def cluster_decimate(
-    vertices: np.ndarray, faces: np.ndarray, target_triangles: int, *, max_iter: int = 16
+    vertices: np.ndarray, faces: np.ndarray, target_triangles: int, *, max_iter: int = 12
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decimate a triangle mesh to at most *target_triangles* by vertex clustering.
 
-    The grid cell size is searched (secant steps on the ~1/h^2 law of surface
-    meshes, safeguarded by bisection) so the result lands just under the target.
-    Face winding is preserved.
+    The grid cell size *h* is searched so the result lands just under the
+    target (between 90% and 100% of it in a few steps): secant steps on the
+    power law ``faces ~ h^-alpha`` fitted to the last two tries (alpha ~ 2 for
+    surfaces), safeguarded by bisection.  Each occupied cell is represented by
+    its input vertex nearest the cell mean; face winding is preserved.
 
     Parameters
     ----------
@@ -156,57 +195,64 @@ def cluster_decimate(
     V = np.asarray(vertices, dtype=float).reshape(-1, 3)
     F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     target = max(int(target_triangles), 0)
+    empty = V[:0], np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64)
     if len(F) <= target:
         return clean_mesh(V, F)
     if target == 0 or len(V) == 0:
-        return V[:0], np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64)
-
+        return empty
     origin = V.min(axis=0)
     extent = float(np.max(V.max(axis=0) - origin))
-    if extent <= 0:
-        return V[:0], np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64)
-    edge = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)
-    mean_edge = float(np.mean(edge[edge > 0])) if np.any(edge > 0) else extent / 100
-    # Surface meshes: faces ~ area / h^2, so h ~ edge * sqrt(M / target).
-    h = mean_edge * np.sqrt(len(F) / target) * 0.9
-    lo, hi = 0.0, np.inf  # lo: too many faces; hi: fits
-    best_h, best_labels = None, None
-    lower_ok = 0.85 * target
+    if not extent > 0:
+        return empty
+    sample = F[:: max(1, len(F) // 4000)]
+    edge = np.sqrt(((V[sample[:, 0]] - V[sample[:, 1]]) ** 2).sum(axis=1))
+    mean_edge = float(edge[edge > 0].mean()) if np.any(edge > 0) else extent / 100
+    h = mean_edge * np.sqrt(len(F) / target) * 0.9  # faces ~ area / h^2
+    lo_h, hi_h = 0.0, np.inf  # lo_h: too many faces; hi_h: fits
+    best = None  # (h, labels, n_cells, collapsed faces)
+    prev = None  # (log h, log n) of the previous try
     for _ in range(max_iter):
         labels = _cluster_labels(V, h, origin)
-        n = _surviving_faces(labels, F)
+        n_cells = int(labels.max()) + 1
+        C = _collapsed_faces(labels, F, n_cells)
+        n = len(C)
         if n <= target:
-            if best_h is None or h < best_h:
-                best_h, best_labels = h, labels
-            hi = min(hi, h)
-            if n >= lower_ok:
+            if best is None or n > len(best[3]):
+                best = (h, labels, n_cells, C)
+            hi_h = min(hi_h, h)
+            if n >= 0.9 * target:
                 break
         else:
-            lo = max(lo, h)
-        step = h * np.sqrt(max(n, 1) / target) * (1.01 if n > target else 0.99)
-        if not (lo < step < hi):
-            step = (lo + hi) / 2 if np.isfinite(hi) else 2 * h
-        if np.isfinite(hi) and hi - lo < 1e-4 * hi:
+            lo_h = max(lo_h, h)
+        alpha = 2.0
+        if prev is not None and n > 0 and abs(np.log(h) - prev[0]) > 1e-9:
+            alpha = float(np.clip(-(np.log(n) - prev[1]) / (np.log(h) - prev[0]), 0.5, 4.0))
+        prev = (np.log(h), np.log(max(n, 1)))
+        goal = 0.95 * target
+        step = h * (max(n, 1) / goal) ** (1.0 / alpha)
+        if not (lo_h < step < hi_h):
+            step = np.sqrt(lo_h * hi_h) if (np.isfinite(hi_h) and lo_h > 0) else (
+                2.0 * h if not np.isfinite(hi_h) else 0.5 * (lo_h + hi_h))
+        if np.isfinite(hi_h) and hi_h - lo_h < 1e-6 * hi_h:
             break
         h = step
-    if best_labels is None:
-        # Degenerate search (shouldn't happen): collapse everything into one cell per extent.
-        best_labels = _cluster_labels(V, extent * 1.01 + 1e-9, origin)
-
-    labels = best_labels
-    n_cells = int(labels.max()) + 1
-    counts = np.bincount(labels, minlength=n_cells).astype(float)
-    means = np.stack([np.bincount(labels, weights=V[:, k], minlength=n_cells) for k in range(3)], axis=1)
-    means /= np.maximum(counts, 1)[:, None]
-    d2 = np.sum((V - means[labels]) ** 2, axis=1)
-    order = np.lexsort((d2, labels))  # by cell, nearest to the mean first
-    first_in_cell = np.ones(len(order), dtype=bool)
-    first_in_cell[1:] = labels[order][1:] != labels[order][:-1]
-    rep = np.empty(n_cells, dtype=np.int64)
-    rep[labels[order][first_in_cell]] = order[first_in_cell]
-    F_new = rep[labels[F]]
-    V_out, F_out, kept_local = clean_mesh(V, F_new)
-    return V_out, F_out, kept_local
+    if best is None:
+        # The search never got under the target (pathological meshes): one coarse cell grid.
+        h = extent
+        while best is None or len(best[3]) > target:
+            labels = _cluster_labels(V, h, origin)
+            n_cells = int(labels.max()) + 1
+            best = (h, labels, n_cells, _collapsed_faces(labels, F, n_cells))
+            h *= 2.0
+    _, labels, n_cells, C = best
+    rep = _representatives(V, labels, n_cells)
+    F_new = rep[C]
+    used = np.zeros(len(V), dtype=bool)
+    used[F_new.ravel()] = True
+    kept = np.flatnonzero(used)
+    remap = np.full(len(V), -1, dtype=np.int64)
+    remap[kept] = np.arange(len(kept))
+    return V[kept], remap[F_new], kept
 
 
 def quadric_decimate(vertices: np.ndarray, faces: np.ndarray, target_triangles: int) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ top-level node so the data itself stays in the pipeline's frames:
   node carries ``T_mri_to_camera`` (patient LPS mm -> camera mm) and has one
   child per structure in patient LPS mm.  A glTF camera ``endoscope`` at the
   origin looks where the endoscope looked.
-- :func:`build_planning_scene`: the top-level node ``patient`` maps patient
+- :func:`build_planning_scene`: the top-level node ``mri`` maps patient
   LPS mm to a viewer facing the patient's front (glTF +X = patient left,
   +Y = superior, +Z = anterior, toward the viewer), scaled to metres.
 
@@ -44,7 +44,7 @@ from .. import __version__
 from ..io.atomic import atomic_write_bytes
 from ..log import get_logger
 from ..organs import is_tumor, organ_color, organ_display_name
-from .decimate import allocate_triangle_budget, decimate_mesh
+from .decimate import _first_of_each, allocate_triangle_budget, clean_mesh, decimate_mesh
 
 log = get_logger(__name__)
 
@@ -186,29 +186,86 @@ def _unit(n: np.ndarray) -> np.ndarray:
 def unique_edges(faces: np.ndarray) -> np.ndarray:
     """Undirected edges of a triangle mesh, each once, as ``(E, 2)``."""
     F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    e.sort(axis=1)
-    n = int(F.max()) + 1 if F.size else 1
-    _, first = np.unique(e[:, 0] * n + e[:, 1], return_index=True)
-    return e[np.sort(first)]
+    if len(F) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    a = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
+    b = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    first = np.sort(_first_of_each(lo * (int(hi.max()) + 1) + hi))
+    return np.stack([lo[first], hi[first]], axis=1)
 
 
-def _encode_png(image_rgb: np.ndarray) -> bytes:
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+def _image_mime(data: bytes) -> str:
+    if data[:8] == _PNG_MAGIC:
+        return "image/png"
+    if data[:3] == _JPEG_MAGIC:
+        return "image/jpeg"
+    raise ValueError("texture bytes are neither PNG nor JPEG")
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(h), int(w)
+        i += 2 + length
+    return None
+
+
+def image_size_of(image) -> tuple[int, int] | None:
+    """``(height, width)`` of an image array or of PNG/JPEG bytes (None if unreadable)."""
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        if data[:8] == _PNG_MAGIC and len(data) >= 24:
+            w, h = struct.unpack(">II", data[16:24])
+            return int(h), int(w)
+        if data[:3] == _JPEG_MAGIC:
+            return _jpeg_size(data)
+        return None
+    shape = np.asarray(image).shape
+    return int(shape[0]), int(shape[1])
+
+
+def _encode_texture(image, fmt: str) -> tuple[bytes, str]:
+    """Image bytes and MIME type for a texture: encoded bytes pass through untouched."""
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        return data, _image_mime(data)
     import cv2
 
-    img = np.asarray(image_rgb)
+    img = np.asarray(image)
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise ValueError(f"texture image must be (H, W, 3) RGB, got shape {img.shape}")
     if img.dtype != np.uint8:
         img = np.clip(img, 0, 255).astype(np.uint8)
-    bgr = cv2.cvtColor(img[:, :, :3], cv2.COLOR_RGB2BGR)
-    # Level 1: the texture is re-encoded per capture; speed beats ~20% smaller files.
-    ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    bgr = cv2.cvtColor(np.ascontiguousarray(img[:, :, :3]), cv2.COLOR_RGB2BGR)
+    if fmt == "jpeg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        mime = "image/jpeg"
+    elif fmt == "png":
+        from .overlay import png_params
+
+        ok, buf = cv2.imencode(".png", bgr, png_params())
+        mime = "image/png"
+    else:
+        raise ValueError(f"texture format must be 'png' or 'jpeg', got {fmt!r}")
     if not ok:  # pragma: no cover - cv2 failure
-        raise RuntimeError("PNG encoding of the texture failed")
-    return buf.tobytes()
+        raise RuntimeError("encoding of the texture failed")
+    return buf.tobytes(), mime
 
 
 def _matrix_list(M) -> list[float] | None:
@@ -231,7 +288,8 @@ class _MeshRecord:
     color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     normals: np.ndarray | None = None
     uv: np.ndarray | None = None
-    image: np.ndarray | None = None
+    image: np.ndarray | bytes | None = None
+    texture_format: str = "png"
     colors: np.ndarray | None = None
     metallic: float = 0.0
     roughness: float = 0.6
@@ -252,9 +310,6 @@ class GlbSummary:
         GLB size.
     triangles : int
         Triangles in TRIANGLES primitives.
-    budget_triangles : int
-        Faces counted against the budget: triangles plus the source faces of
-        wireframes (whose line count scales with them).
     lines, points : int
         Line segments and points written.
     decimated : dict
@@ -269,7 +324,6 @@ class GlbSummary:
 
     n_bytes: int = 0
     triangles: int = 0
-    budget_triangles: int = 0
     lines: int = 0
     points: int = 0
     decimated: dict[str, tuple[int, int]] = field(default_factory=dict)
@@ -284,6 +338,31 @@ class GlbSummary:
             parts = ", ".join(f"{k} {a}->{b}" for k, (a, b) in self.decimated.items())
             s += f"; decimated to fit {self.max_triangles} triangles: {parts}"
         return s
+
+
+_DECIMATE_CACHE: dict[tuple, tuple] = {}
+_DECIMATE_CACHE_SIZE = 32
+
+
+def _cached_decimate(V: np.ndarray, F: np.ndarray, target: int, method: str):
+    """:func:`decimate_mesh`, remembered per (vertices, faces, target, method).
+
+    The pre-op meshes are the same for every capture of a case, so re-rendering
+    (nudge, reprocess) doesn't pay for their decimation again.  Results are
+    shared, so callers must not modify them in place.
+    """
+    import zlib
+
+    V = np.ascontiguousarray(V, dtype=float)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    key = (V.shape, F.shape, zlib.crc32(V.data), zlib.crc32(F.data), int(target), method)
+    hit = _DECIMATE_CACHE.get(key)
+    if hit is None:
+        hit = decimate_mesh(V, F, target, method=method)
+        if len(_DECIMATE_CACHE) >= _DECIMATE_CACHE_SIZE:
+            _DECIMATE_CACHE.pop(next(iter(_DECIMATE_CACHE)))
+        _DECIMATE_CACHE[key] = hit
+    return hit
 
 
 class _Buffer:
@@ -358,6 +437,7 @@ class SceneBuilder:
         self._nodes: list[dict] = []
         self._meshes: dict[int, _MeshRecord] = {}
         self._cameras: list[dict] = []
+        self._texture_cache: dict[tuple[int, str], tuple[bytes, str]] = {}
         self.last_summary: GlbSummary | None = None
 
     # ---- nodes
@@ -462,22 +542,44 @@ class SceneBuilder:
         )
         return self._attach(name, rec, parent)
 
-    def add_textured_mesh(self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None) -> int:
-        """Add a mesh textured with *image_rgb* (embedded PNG), unlit (``KHR_materials_unlit``).
+    def add_textured_mesh(self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None,
+                          texture_format: str = "png") -> int:
+        """Add a mesh textured with an image (embedded in the GLB), unlit (``KHR_materials_unlit``).
 
-        *uv* is ``(N, 2)`` in glTF's convention: ``(0, 0)`` is the top-left
-        corner of the image, ``(1, 1)`` the bottom-right (pixel column ``x``
-        has ``u = (x + 0.5) / width``).
+        Parameters
+        ----------
+        name : str
+        vertices : (N, 3) array
+        faces : (M, 3) integer array
+        uv : (N, 2) array
+            Texture coordinates in glTF's convention: ``(0, 0)`` is the
+            top-left corner of the image, ``(1, 1)`` the bottom-right (pixel
+            column ``x`` has ``u = (x + 0.5) / width``).
+        image_rgb : (H, W, 3) uint8 array, or PNG/JPEG bytes
+            The texture.  Encoded bytes (e.g. the capture's ``left.png`` read
+            from disk) are embedded as they are, which saves the PNG encoding
+            (~30-100 ms for 1280x1024 on 2 cores).
+        parent : int, optional
+        texture_format : {"png", "jpeg"}
+            How an array is encoded (lossless PNG by default; JPEG is ~10x
+            faster to encode and ~20x smaller).
         """
         V = _as_vertices(vertices, name)
         F = _as_faces(faces, len(V), name)
         UV = np.asarray(uv, dtype=float)
         if UV.shape != (len(V), 2) or not np.all(np.isfinite(UV)):
             raise ValueError(f"{name}: uv must be finite (N, 2) with N = {len(V)}, got shape {UV.shape}")
-        img = np.asarray(image_rgb)
-        if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
-            raise ValueError(f"{name}: texture image must be (H, W, 3), got shape {img.shape}")
-        rec = _MeshRecord(kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img)
+        if isinstance(image_rgb, (bytes, bytearray, memoryview)):
+            img = bytes(image_rgb)
+            _image_mime(img)  # fail now, not at write time
+        else:
+            img = np.asarray(image_rgb)
+            if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
+                raise ValueError(f"{name}: texture image must be (H, W, 3), got shape {img.shape}")
+            if texture_format not in ("png", "jpeg"):
+                raise ValueError(f"{name}: texture_format must be 'png' or 'jpeg', got {texture_format!r}")
+        rec = _MeshRecord(kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img,
+                          texture_format=texture_format)
         return self._attach(name, rec, parent)
 
     def add_points(self, name: str, vertices, colors=None, parent: int | None = None) -> int:
@@ -498,8 +600,12 @@ class SceneBuilder:
     # ---- budget
 
     def triangle_counts(self) -> dict[int, int]:
-        """Faces per mesh node counted against the budget (triangles and wireframe sources)."""
-        return {nid: r.n_triangles for nid, r in self._meshes.items() if r.kind != "points"}
+        """Triangles per mesh node, as counted against the budget.
+
+        Wireframes (LINES) and points don't count: the budget bounds the
+        triangles a viewer rasterises (the paper's 125k polygons).
+        """
+        return {nid: r.n_triangles for nid, r in self._meshes.items() if r.kind in ("triangles", "textured")}
 
     def _decimated_records(self, max_triangles: int | None, method: str) -> tuple[dict[int, _MeshRecord], dict]:
         counts = self.triangle_counts()
@@ -515,7 +621,7 @@ class SceneBuilder:
             r = self._meshes[nid]
             # Textured meshes keep original vertices so their uv stays valid.
             m = "cluster" if r.kind == "textured" else method
-            V, F, kept = decimate_mesh(r.vertices, r.faces, target, method=m)
+            V, F, kept = _cached_decimate(r.vertices, r.faces, target, m)
             new = _MeshRecord(**{**r.__dict__, "vertices": V, "faces": F})
             if r.uv is not None:
                 new.uv = r.uv[kept]
@@ -616,8 +722,6 @@ class SceneBuilder:
         return nid
 
     def _encode_primitive(self, rec: _MeshRecord, buf: _Buffer, textures, images, samplers, summary):
-        from .decimate import clean_mesh
-
         if rec.kind == "points":
             if len(rec.vertices) == 0:
                 return None, None, False
@@ -630,7 +734,7 @@ class SceneBuilder:
                    "metallicFactor": 0.0, "roughnessFactor": 1.0}, "extensions": {_UNLIT: {}}}
             return {"attributes": attrs, "mode": _MODE_POINTS}, mat, True
 
-        V, F, kept = clean_mesh(rec.vertices, rec.faces)
+        V, F, kept = clean_mesh(rec.vertices, rec.faces, dedupe=False)
         if len(F) == 0:
             return None, None, False
         P = V.astype(np.float32)
@@ -649,15 +753,16 @@ class SceneBuilder:
             prim = {"attributes": attrs, "indices": buf.indices(E, len(P)), "mode": _MODE_LINES}
             mat["extensions"] = {_UNLIT: {}}
             summary.lines += len(E)
-            summary.budget_triangles += len(F)
             return prim, mat, True
 
         summary.triangles += len(F)
-        summary.budget_triangles += len(F)
         if rec.kind == "textured":
             attrs["TEXCOORD_0"] = buf.accessor(rec.uv[kept].astype(np.float32), kind="VEC2", target=_ARRAY_BUFFER)
-            png = _encode_png(rec.image)
-            images.append({"name": rec.name, "bufferView": buf.view(png), "mimeType": "image/png"})
+            key = (id(rec.image), rec.texture_format)  # decimated copies share the image object
+            if key not in self._texture_cache:
+                self._texture_cache[key] = _encode_texture(rec.image, rec.texture_format)
+            data, mime = self._texture_cache[key]
+            images.append({"name": rec.name, "bufferView": buf.view(data), "mimeType": mime})
             if not samplers:
                 samplers.append({"magFilter": _LINEAR, "minFilter": _LINEAR,
                                  "wrapS": _CLAMP_TO_EDGE, "wrapT": _CLAMP_TO_EDGE})
@@ -767,7 +872,7 @@ def _add_structures(sb: SceneBuilder, organ_meshes: dict, parent: int, wireframe
         if name == "prostate":
             # A dense wireframe looks solid; thin it so what is inside and behind shows.
             if len(F) > wireframe_triangles:
-                V, F, _ = decimate_mesh(V, F, wireframe_triangles, method="cluster")
+                V, F, _ = _cached_decimate(V, F, wireframe_triangles, "cluster")
             nid = sb.add_mesh(name, V, F, organ_color(name)[:3] + (1.0,), wireframe=True, parent=parent)
         elif is_tumor(name):
             # Saturated, opaque and glowing: unmistakable under any lighting.
@@ -796,6 +901,7 @@ def build_capture_scene(
     *,
     camera_matrix=None,
     wireframe_triangles: int = WIREFRAME_TRIANGLES,
+    texture_format: str = "png",
 ) -> SceneBuilder:
     """The intra-operative scene in the left camera frame.
 
@@ -808,8 +914,10 @@ def build_capture_scene(
         Registration result, patient LPS mm -> left camera mm; carried by the
         ``preop`` node so the models stay in MRI coordinates in the file.
     surface : tuple, optional
-        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image_rgb)``,
-        the stereo surface textured with the left image (unlit).
+        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image)``, the
+        stereo surface textured with the left image (unlit).  *image* is an
+        RGB array or the PNG/JPEG file bytes (embedded as they are: fastest),
+        *uv* as in :meth:`SceneBuilder.add_textured_mesh`.
     extras : dict, optional
         Case id, capture id, time, ...; patient-identifying keys are dropped.
     camera_matrix : (3, 3) array, optional
@@ -817,6 +925,8 @@ def build_capture_scene(
         ratio) an ``endoscope`` glTF camera is added at the camera origin.
     wireframe_triangles : int
         Triangles the prostate is thinned to before being drawn as lines.
+    texture_format : {"png", "jpeg"}
+        Encoding of an array *image*.
 
     Returns
     -------
@@ -844,7 +954,7 @@ def build_capture_scene(
         "frame": "left camera (OpenCV x right, y down, z forward), mm",
         "to_gltf": "diag(0.001, -0.001, -0.001): metres, y up, -z forward"})
     preop = sb.add_node("preop", matrix=T, parent=root,
-                        extras={"frame": "patient LPS mm", "T_mri_to_camera": T.tolist()})
+                        extras={"frame": "MRI (DICOM LPS), mm", "T_mri_to_camera": T.tolist()})
     _add_structures(sb, meshes, preop, wireframe_triangles)
     image_hw = None
     if surface is not None:
@@ -852,16 +962,16 @@ def build_capture_scene(
             V, F, uv, image = surface
         except (TypeError, ValueError):
             raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
-        image_hw = np.asarray(image).shape[:2]
+        image_hw = image_size_of(image)
         if len(np.asarray(F)):
-            sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
+            sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root,
+                                       texture_format=texture_format)
             sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
     if camera_matrix is not None:
         K = np.asarray(camera_matrix, dtype=float)
-        if image_hw is None:
-            h, w = 2 * K[1, 2], 2 * K[0, 2]
-        else:
-            h, w = image_hw
+        h, w = image_hw if image_hw is not None else (2 * K[1, 2], 2 * K[0, 2])
+        if K.shape != (3, 3) or not (h > 0 and w > 0 and K[1, 1] > 0):
+            raise ValueError("camera_matrix must be a 3x3 camera matrix (and the image size known)")
         yfov = 2.0 * np.arctan2(h / 2.0, K[1, 1])
         # Top level, unscaled: glTF cameras look down -Z with +Y up, which is where the
         # `camera` root sends OpenCV +z (forward) and -y (image up).
@@ -874,15 +984,15 @@ def build_planning_scene(
 ) -> SceneBuilder:
     """The pre-operative scene: the structures in patient LPS mm, same look as the capture scene.
 
-    The top-level node ``patient`` carries :data:`T_LPS_TO_GLTF` (viewer faces
+    The top-level node ``mri`` carries :data:`T_LPS_TO_GLTF` (viewer faces
     the patient's front, +Y superior, metres); its child ``preop`` holds one
     node per structure.  Write with ``.write_glb(path, decimation="quadric")``
     for the best-looking decimation when time doesn't matter.
     """
     meshes = _check_mesh_dict(organ_meshes)
     sb = SceneBuilder(_base_extras(extras, "planning"))
-    root = sb.add_node("patient", matrix=T_LPS_TO_GLTF, extras={
-        "frame": "patient LPS mm", "to_gltf": "+X = left, +Y = superior, +Z = anterior, metres"})
+    root = sb.add_node("mri", matrix=T_LPS_TO_GLTF, extras={
+        "frame": "MRI (DICOM LPS), mm", "to_gltf": "+X = left, +Y = superior, +Z = anterior, metres"})
     preop = sb.add_node("preop", parent=root)
     _add_structures(sb, meshes, preop, wireframe_triangles)
     return sb

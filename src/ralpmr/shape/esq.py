@@ -16,6 +16,9 @@ dome onto it.  Here the five parameters vary with direction:
 - ``ε1`` = latitude spline (profile squareness pole → equator);
 - ``ε2`` = periodic longitude spline (cross-section squareness around the axis).
 
+The exponents pass through a logistic map onto ``(EPS_MIN, EPS_MAX)`` so the
+fit needs no bounds (and Levenberg–Marquardt can be used).
+
 Every spline interpolates its knot values with a cubic (``not-a-knot`` over
 latitude, ``periodic`` over longitude), so the parameter vector is just the
 knot values; for fixed directions the splines are linear maps, precomputed
@@ -30,6 +33,21 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 EPS_MIN, EPS_MAX = 0.1, 1.95
+
+
+def raw_to_eps(raw):
+    """Logistic map of an unbounded spline value onto the exponent range ``(EPS_MIN, EPS_MAX)``."""
+    return EPS_MIN + (EPS_MAX - EPS_MIN) / (1.0 + np.exp(-np.asarray(raw, float)))
+
+
+def raw_to_eps_derivative(raw):
+    s = 1.0 / (1.0 + np.exp(-np.asarray(raw, float)))
+    return (EPS_MAX - EPS_MIN) * s * (1.0 - s)
+
+
+def eps_to_raw(eps):
+    t = (np.asarray(eps, float) - EPS_MIN) / (EPS_MAX - EPS_MIN)
+    return np.log(t / (1.0 - t))
 
 
 def direction_angles(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -104,22 +122,12 @@ class ESQLayout:
 
     def initial(self, a: float, b: float, c: float, eps1: float = 1.0, eps2: float = 1.0) -> np.ndarray:
         L, K = self.lat_knots, self.lon_knots
+        eps1, eps2 = eps_to_raw(eps1), eps_to_raw(eps2)
         return self.join({
             "log_a_lat": np.full(L, np.log(a)), "log_a_lon": np.zeros(K - 1),
             "log_b_lat": np.full(L, np.log(b)), "log_b_lon": np.zeros(K - 1),
             "log_c_lat": np.full(L, np.log(c)), "eps1_lat": np.full(L, eps1), "eps2_lon": np.full(K, eps2),
         })
-
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = [], []
-        for name, n in self.sizes.items():
-            if name.startswith("eps"):
-                lo.append(np.full(n, EPS_MIN + 0.05))
-                hi.append(np.full(n, EPS_MAX - 0.05))
-            else:
-                lo.append(np.full(n, -np.inf))
-                hi.append(np.full(n, np.inf))
-        return np.concatenate(lo), np.concatenate(hi)
 
 
 class ESQBasis:
@@ -138,28 +146,75 @@ class ESQBasis:
 
     def fields(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """``a, b, c, eps1, eps2`` at each direction."""
+        f = self.log_fields(theta)
+        return {"a": np.exp(f["log_a"]), "b": np.exp(f["log_b"]), "c": np.exp(f["log_c"]), "eps1": f["eps1"], "eps2": f["eps2"]}
+
+    def log_fields(self, theta: np.ndarray) -> dict[str, np.ndarray]:
+        """``log a, log b, log c, eps1, eps2`` at each direction (sizes kept in log form: no under/overflow)."""
         p = self.layout.split(theta)
         return {
-            "a": np.exp(self.lat @ p["log_a_lat"] + self.lon0 @ p["log_a_lon"]),
-            "b": np.exp(self.lat @ p["log_b_lat"] + self.lon0 @ p["log_b_lon"]),
-            "c": np.exp(self.lat @ p["log_c_lat"]),
-            "eps1": np.clip(self.lat @ p["eps1_lat"], EPS_MIN, EPS_MAX),
-            "eps2": np.clip(self.lon @ p["eps2_lon"], EPS_MIN, EPS_MAX),
+            "log_a": self.lat @ p["log_a_lat"] + self.lon0 @ p["log_a_lon"],
+            "log_b": self.lat @ p["log_b_lat"] + self.lon0 @ p["log_b_lon"],
+            "log_c": self.lat @ p["log_c_lat"],
+            "eps1": raw_to_eps(self.lat @ p["eps1_lat"]),
+            "eps2": raw_to_eps(self.lon @ p["eps2_lon"]),
         }
 
     def log_radius(self, theta: np.ndarray) -> np.ndarray:
         """``log r(u) = -(ε1/2) log F(u)`` for the unit directions of this basis."""
-        f = self.fields(theta)
+        f = self.log_fields(theta)
         e1, e2 = f["eps1"], f["eps2"]
-        lx = self.log_abs[:, 0] - np.log(f["a"])
-        ly = self.log_abs[:, 1] - np.log(f["b"])
-        lz = self.log_abs[:, 2] - np.log(f["c"])
+        lx = self.log_abs[:, 0] - f["log_a"]
+        ly = self.log_abs[:, 1] - f["log_b"]
+        lz = self.log_abs[:, 2] - f["log_c"]
         log_xy = np.logaddexp(2.0 / e2 * lx, 2.0 / e2 * ly)
         log_f = np.logaddexp(e2 / e1 * log_xy, 2.0 / e1 * lz)
         return -0.5 * e1 * log_f
 
     def radius(self, theta: np.ndarray) -> np.ndarray:
         return np.exp(self.log_radius(theta))
+
+    def log_radius_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``log r(u)`` and its exact Jacobian ``(N, n_params)`` with respect to the knot values.
+
+        With ``X = 2/ε2 · log(|x|/a)``, ``Y = 2/ε2 · log(|y|/b)``, ``L = logaddexp(X, Y)``,
+        ``A = ε2/ε1 · L``, ``B = 2/ε1 · log(|z|/c)`` and ``log F = logaddexp(A, B)``,
+        the derivatives follow from the soft-max weights ``s_X = e^(X-L)`` and
+        ``s_A = e^(A - log F)``.
+        """
+        p = self.layout.split(theta)
+        f = self.log_fields(theta)
+        e1, e2 = f["eps1"], f["eps2"]
+        lx = self.log_abs[:, 0] - f["log_a"]
+        ly = self.log_abs[:, 1] - f["log_b"]
+        lz = self.log_abs[:, 2] - f["log_c"]
+        X, Y = 2.0 / e2 * lx, 2.0 / e2 * ly
+        L = np.logaddexp(X, Y)
+        A, B = e2 / e1 * L, 2.0 / e1 * lz
+        log_f = np.logaddexp(A, B)
+        sX, sY = np.exp(X - L), np.exp(Y - L)
+        sA, sB = np.exp(A - log_f), np.exp(B - log_f)
+        # d log F / d(log a, log b, log c, e1, e2)
+        dlf_la = -2.0 * sA * sX / e1
+        dlf_lb = -2.0 * sA * sY / e1
+        dlf_lc = -2.0 * sB / e1
+        dlf_e1 = sA * (-(e2 / e1**2) * np.where(sA > 0, L, 0.0)) + sB * (-(2.0 / e1**2) * np.where(sB > 0, lz, 0.0))
+        dL_e2 = -2.0 * (sX * lx + sY * ly) / e2**2
+        dlf_e2 = sA * (np.where(sA > 0, L, 0.0) / e1 + e2 / e1 * dL_e2)
+        h = -0.5 * e1  # log r = h · log F
+        m1 = raw_to_eps_derivative(self.lat @ p["eps1_lat"])
+        m2 = raw_to_eps_derivative(self.lon @ p["eps2_lon"])
+        cols = {
+            "log_a_lat": (h * dlf_la)[:, None] * self.lat,
+            "log_a_lon": (h * dlf_la)[:, None] * self.lon0,
+            "log_b_lat": (h * dlf_lb)[:, None] * self.lat,
+            "log_b_lon": (h * dlf_lb)[:, None] * self.lon0,
+            "log_c_lat": (h * dlf_lc)[:, None] * self.lat,
+            "eps1_lat": ((-0.5 * log_f + h * dlf_e1) * m1)[:, None] * self.lat,
+            "eps2_lon": ((h * dlf_e2) * m2)[:, None] * self.lon,
+        }
+        jac = np.hstack([cols[name] for name in self.layout.sizes])
+        return h * log_f, jac
 
 
 def inside_outside(points: np.ndarray, theta: np.ndarray, layout: ESQLayout) -> np.ndarray:

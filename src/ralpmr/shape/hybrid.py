@@ -181,6 +181,8 @@ def fit_hybrid(
     ridge: float = 1e-3,
     width_factor: float = 1.0,
     max_fit_points: int = 4000,
+    max_esq_points: int = 1500,
+    esq_max_nfev: int = 60,
     seed: int = 0,
 ) -> HybridModel:
     """Fit the hybrid ESQ + RBF model to organ contours.
@@ -200,6 +202,8 @@ def fit_hybrid(
         RBF regularisation and Gaussian width (see :func:`ralpmr.shape.rbf.fit_rbf`).
     max_fit_points
         Contour points used in the fit (evenly subsampled beyond this).
+    max_esq_points, esq_max_nfev
+        Subsample and evaluation budget of the nonlinear ESQ stage.
     seed
         Subsampling seed.
 
@@ -207,14 +211,27 @@ def fit_hybrid(
     -------
     HybridModel
     """
+    from threadpoolctl import threadpool_limits
+
+    # Small dense problems: multi-threaded BLAS only adds contention (10× slower on a busy 2-core box).
+    with threadpool_limits(1):
+        return _fit_hybrid(
+            contours, lat_knots=lat_knots, lon_knots=lon_knots, rbf_frequencies=rbf_frequencies, max_params=max_params,
+            ridge=ridge, width_factor=width_factor, max_fit_points=max_fit_points, max_esq_points=max_esq_points,
+            esq_max_nfev=esq_max_nfev, seed=seed,
+        )
+
+
+def _fit_hybrid(contours, *, lat_knots, lon_knots, rbf_frequencies, max_params, ridge, width_factor, max_fit_points, max_esq_points, esq_max_nfev, seed) -> HybridModel:
     t0 = time.perf_counter()
     pts = np.vstack([np.asarray(c, float) for c in contours if len(c)])
     if len(pts) < 20:
         raise ValueError(f"too few contour points to fit a shape ({len(pts)})")
     _, centre = polygon_area_centroid(contours)
     rotation = principal_pose(pts, centre)
+    rng = np.random.default_rng(seed)
     if len(pts) > max_fit_points:
-        idx = np.random.default_rng(seed).choice(len(pts), max_fit_points, replace=False)
+        idx = rng.choice(len(pts), max_fit_points, replace=False)
         pts = pts[np.sort(idx)]
     layout = ESQLayout(lat_knots, lon_knots)
     if max_params is not None:
@@ -224,19 +241,25 @@ def fit_hybrid(
     ok = rho > 1e-6
     q, rho = q[ok], rho[ok]
     u = q / rho[:, None]
-    basis = ESQBasis(u, layout)
+    # The ESQ is smooth and global: a subsample fixes it as well as all points, at a fraction of the cost.
+    sub = np.arange(len(u)) if len(u) <= max_esq_points else np.sort(rng.choice(len(u), max_esq_points, replace=False))
+    basis = ESQBasis(u[sub], layout)
+    rho_sub = rho[sub]
     ext = np.percentile(np.abs(q), 98, axis=0)
     theta0 = layout.initial(*np.maximum(ext, 1e-3))
-    lo, hi = layout.bounds()
     scale = float(np.median(rho))
 
     def residual(theta):
-        return (basis.radius(theta) - rho) / scale
+        return (basis.radius(theta) - rho_sub) / scale
 
-    sol = least_squares(residual, theta0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=200, xtol=1e-6, ftol=1e-6)
+    def jacobian(theta):
+        log_r, jac = basis.log_radius_and_jacobian(theta)
+        return (np.exp(log_r) / scale)[:, None] * jac
+
+    sol = least_squares(residual, theta0, jac=jacobian, method="lm", x_scale="jac", max_nfev=esq_max_nfev, xtol=1e-6, ftol=1e-5)
     theta = sol.x
     t_esq = time.perf_counter() - t0
-    r_esq = basis.radius(theta)
+    r_esq = ESQBasis(u, layout).radius(theta)
     rbf = RBFResidual()
     if rbf_frequencies:
         rbf = fit_rbf(u, 1.0 - rho / r_esq, tuple(rbf_frequencies), ridge=ridge, width_factor=width_factor)

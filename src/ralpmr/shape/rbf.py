@@ -30,8 +30,9 @@ def level_width(frequency: int, width_factor: float = 1.0) -> float:
 def rbf_matrix(u: np.ndarray, centres: np.ndarray, h: float) -> np.ndarray:
     """``(N, M)`` values ``λ(1 - u_i · c_j)`` of the compactly supported Gaussian."""
     d = 1.0 - np.asarray(u, float) @ np.asarray(centres, float).T
-    phi = np.exp(-((d / h) ** 2))
-    phi[d > SUPPORT * h] = 0.0
+    inside = d < SUPPORT * h
+    phi = np.zeros_like(d)
+    phi[inside] = np.exp(-((d[inside] / h) ** 2))  # fine levels touch few points: skip the rest
     return phi
 
 

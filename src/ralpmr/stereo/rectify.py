@@ -94,7 +94,9 @@ def compute_rectification(calib: StereoCalibration, scale: float = 1.0, alpha: f
             cam.K[1, 1] *= sy / sx
             cam.K[1, 2] = (cam.K[1, 2] + 0.5) * sy / sx - 0.5
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-        left.K, left.dist, right.K, right.dist, size, calib.R, calib.T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha
+        left.K, left.dist, right.K, right.dist, size,
+        np.ascontiguousarray(calib.R), np.ascontiguousarray(calib.T).reshape(3, 1),  # OpenCV 5 rejects a flat T
+        flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha
     )
     ml = cv2.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_16SC2)
     mr = cv2.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_16SC2)
@@ -141,8 +143,8 @@ def sample_grid(calib: StereoCalibration, rect: Rectification, step: int) -> tup
     # Full-size pixel → working pixel is affine, so distortion is undone in working pixels.
     pw = pixels * s + (0.5 * s - 0.5)
     work = rect.left_working
-    rectified = cv2.undistortPointsIter(
-        np.ascontiguousarray(pw.reshape(-1, 1, 2)), work.K, work.dist, rect.R1, rect.P1, crit
+    rectified = cv2.undistortPoints(
+        np.ascontiguousarray(pw.reshape(-1, 1, 2)), work.K, work.dist, R=rect.R1, P=rect.P1, criteria=crit
     ).reshape(-1, 2).astype(np.float32)
     _CACHE[key] = (pixels, rectified)
     return pixels, rectified

@@ -1,0 +1,518 @@
+"""2-D augmented-reality overlay: projected organ outlines on the left endoscope image.
+
+The outline of a structure is the silhouette of its mesh as the (distorted)
+left camera sees it: the union of its projected triangles, rasterised to a
+mask whose outer contour (:func:`cv2.findContours`) is drawn in the
+structure's colour.  Outlines rather than filled shapes keep the tissue under
+them visible.
+
+The union is rasterised without a per-triangle loop.  Its boundary can only
+run along mesh edges where the projected surface folds over (the two faces of
+the edge lie on the same side of it in the image) or along boundary edges, so
+only those are drawn (8-connected lines); a 4-connected flood fill from the
+border of the mesh's bounding box then marks everything outside, and what
+the flood cannot reach is inside.  Faces cut by the image border are filled
+explicitly so the flood can't leak into them.  Vertices behind the camera (or
+so far off-axis that the distortion model folds back) drop their faces.
+
+Camera frame: OpenCV left camera (x right, y down, z forward, mm); images are
+RGB ``uint8``.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from ..io.atomic import atomic_write_bytes
+from ..organs import is_tumor, organ_color, organ_display_name
+
+__all__ = [
+    "OUTLINED_STRUCTURES",
+    "project_points",
+    "silhouette_mask",
+    "silhouette_contours",
+    "render_overlay",
+    "encode_png",
+    "write_png",
+]
+
+#: Structures outlined on the overlay (plus every ``tumor_*``), in drawing order.
+OUTLINED_STRUCTURES = ("prostate", "urethra", "nvb_left", "nvb_right")
+
+#: Closest depth (mm) a vertex may have to be projected; nearer ones are dropped.
+NEAR_MM = 1.0
+
+#: Canvas margin (px) around the image so outlines leaving the image don't run along its edge.
+_MARGIN = 4
+_SHIFT = 3  # sub-pixel bits for cv2 drawing
+
+
+@lru_cache(maxsize=32)
+def _max_valid_radius(dist: tuple[float, ...]) -> float:
+    """Largest normalised radius up to which the radial distortion is monotonic.
+
+    Beyond it the distortion polynomial folds back and far-off-axis points would
+    land inside the image; such points are treated as not projectable.
+    """
+    d = np.zeros(8)
+    d[: min(len(dist), 8)] = dist[:8]
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    if not np.any(d[[0, 1, 4, 5, 6, 7]]):
+        return np.inf
+    r = np.linspace(0.0, 4.0, 4001)
+    r2 = r * r
+    num = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    den = 1 + k4 * r2 + k5 * r2**2 + k6 * r2**3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rd = r * num / den
+    bad = ~np.isfinite(rd) | (den <= 0)
+    inc = np.diff(rd) > 0
+    stop = np.flatnonzero(~inc | bad[1:])
+    return float(r[stop[0]]) if len(stop) else float(r[-1])
+
+
+def _dist_tuple(dist) -> tuple[float, ...]:
+    if dist is None:
+        return ()
+    return tuple(float(v) for v in np.asarray(dist, dtype=float).reshape(-1))
+
+
+def project_points(points_cam, K, dist=None) -> np.ndarray:
+    """Project camera-frame points to pixels with the OpenCV distortion model.
+
+    Parameters
+    ----------
+    points_cam : (N, 3) array
+        Points in the camera frame (mm).
+    K : (3, 3) array
+        Camera matrix.
+    dist : array, optional
+        OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6 ...]]).
+
+    Returns
+    -------
+    (N, 2) float array
+        Pixel coordinates (x right, y down; pixel centres at integers).  Rows
+        are NaN for points that can't be projected: behind or within
+        :data:`NEAR_MM` of the camera, or so far off-axis that the distortion
+        model folds back.
+    """
+    import cv2
+
+    P = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+    out = np.full((len(P), 2), np.nan)
+    if len(P) == 0:
+        return out
+    K = np.asarray(K, dtype=float)
+    d = _dist_tuple(dist)
+    z = P[:, 2]
+    ok = np.isfinite(P).all(axis=1) & (z > NEAR_MM)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.hypot(P[:, 0], P[:, 1]) / z
+    ok &= r <= _max_valid_radius(d)
+    if not np.any(ok):
+        return out
+    q = P[ok]
+    if len(d) > 12 and any(d[12:]):
+        # Tilted-sensor model (tau_x, tau_y): leave it to OpenCV.
+        uv, _ = cv2.projectPoints(q.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(d))
+        out[ok] = uv.reshape(-1, 2)
+        return out
+    # OpenCV's model in numpy (~5x faster than cv2.projectPoints, which also builds Jacobians).
+    k = np.zeros(12)
+    k[: min(len(d), 12)] = d[:12]
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = k
+    x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+    if any(d):
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xy2 = 2 * x * y
+        xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+        yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2 + s3 * r2 + s4 * r4
+        x, y = xd, yd
+    out[ok, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+    out[ok, 1] = K[1, 1] * y + K[1, 2]
+    return out
+
+
+def _tri_bounds(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # Element-wise min/max of the three corners: much faster than a reduction over axis 1.
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+
+
+def _projected_mesh(vertices_cam, faces, K, dist) -> tuple[np.ndarray, np.ndarray]:
+    """Canvas pixel coordinates of the vertices and the faces whose vertices all project."""
+    V = np.asarray(vertices_cam, dtype=float).reshape(-1, 3)
+    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(F) == 0 or len(V) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3), np.int64)
+    P = project_points(V, K, dist) + _MARGIN
+    good = np.isfinite(P[:, 0])
+    F = F[good[F[:, 0]] & good[F[:, 1]] & good[F[:, 2]]]
+    # Keep coordinates well inside int32 after the sub-pixel shift.
+    return np.clip(np.nan_to_num(P), -1e5, 1e5), F
+
+
+_TOPOLOGY_CACHE: dict[tuple, tuple[np.ndarray, ...]] = {}
+_TOPOLOGY_CACHE_SIZE = 32
+
+
+def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Edges of a face array, split into manifold pairs and the rest (cached per face array).
+
+    Returns ``(a, b, o1, o2, other)``: for each edge shared by exactly two faces
+    its endpoints *a*, *b* and the two opposite vertices *o1*, *o2*; and
+    ``other`` ``(K, 2)``, the boundary and non-manifold edges.  The pre-op
+    meshes keep their topology across re-renders (nudge, reprocess), so the
+    sort is done once per mesh.
+    """
+    import zlib
+
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    key = (F.shape, zlib.crc32(F.data))
+    hit = _TOPOLOGY_CACHE.get(key)
+    if hit is not None:
+        return hit
+    f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
+    a = np.concatenate([f0, f1, f2])
+    b = np.concatenate([f1, f2, f0])
+    o = np.concatenate([f2, f0, f1])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    ekey = lo * (int(hi.max()) + 1) + hi
+    order = np.argsort(ekey, kind="stable")
+    ks = ekey[order]
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+    counts = np.diff(np.append(starts, len(ks)))
+    pair = starts[counts == 2]
+    e1, e2 = order[pair], order[pair + 1]
+    single = order[starts[counts != 2]]
+    topo = (lo[e1], hi[e1], o[e1], o[e2], np.stack([lo[single], hi[single]], axis=1))
+    if len(_TOPOLOGY_CACHE) >= _TOPOLOGY_CACHE_SIZE:
+        _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
+    _TOPOLOGY_CACHE[key] = topo
+    return topo
+
+
+def _outline_edges(P: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Edges ``(E, 2)`` that can lie on the projected silhouette.
+
+    An interior edge is on the silhouette only where the surface folds over in
+    the image: the opposite vertices of its two faces project to the same side
+    of it.  Boundary and non-manifold edges are always kept.  The test doesn't
+    depend on the faces' winding, and keeping extra edges is harmless (they
+    lie inside the silhouette), so it errs on the side of keeping.
+    """
+    a, b, o1, o2, other = _edge_topology(F)
+    pa = P[a]
+    d = P[b] - pa
+    q1, q2 = P[o1] - pa, P[o2] - pa
+    side1 = d[:, 0] * q1[:, 1] - d[:, 1] * q1[:, 0]
+    side2 = d[:, 0] * q2[:, 1] - d[:, 1] * q2[:, 0]
+    fold = np.flatnonzero(side1 * side2 >= 0)
+    return np.concatenate([np.stack([a[fold], b[fold]], axis=1), other])
+
+
+def _union_mask(P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
+    """Mask of the union of the projected faces within their bounding box on the canvas.
+
+    Returns ``(mask, (x0, y0))``: a uint8 mask (255 inside) covering the faces'
+    bounding box clipped to the canvas, and its top-left corner on the canvas.
+    Working on the box only keeps small structures cheap, and only the
+    outline edges (:func:`_outline_edges`) are drawn before the flood fill.
+    """
+    import cv2
+
+    ch, cw = canvas_hw
+    nothing = np.zeros((0, 0), np.uint8), (0, 0)
+    if len(F) == 0:
+        return nothing
+    used = np.zeros(len(P), dtype=bool)
+    used[F.reshape(-1)] = True
+    Pu = P[used]
+    blo, bhi = Pu.min(axis=0), Pu.max(axis=0)
+    bx0, by0 = int(np.floor(blo[0])) - 2, int(np.floor(blo[1])) - 2
+    bx1, by1 = int(np.ceil(bhi[0])) + 3, int(np.ceil(bhi[1])) + 3
+    x0, y0, x1, y1 = max(0, bx0), max(0, by0), min(cw, bx1), min(ch, by1)
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return nothing
+    rh, rw = y1 - y0, x1 - x0
+    canvas = np.zeros((rh, rw), np.uint8)
+    scale = 1 << _SHIFT
+    offset = np.array([x0, y0], float)
+    E = _outline_edges(P, F)
+    segs = np.round((P[E] - offset) * scale).astype(np.int32)  # (E, 2, 2)
+    cv2.polylines(canvas, list(segs), False, 255, 1, cv2.LINE_8, _SHIFT)
+    if (x0, y0, x1, y1) != (bx0, by0, bx1, by1):
+        # The mesh leaves the canvas: faces cut by the box edge would let the flood in.
+        tri = P[F]
+        lo, hi = _tri_bounds(tri)
+        at_border = ((hi[:, 0] >= x0) & (lo[:, 0] <= x1 - 1) & (hi[:, 1] >= y0) & (lo[:, 1] <= y1 - 1)
+                     & ((lo[:, 0] - x0 <= 1) | (lo[:, 1] - y0 <= 1) | (hi[:, 0] - x0 >= rw - 2)
+                        | (hi[:, 1] - y0 >= rh - 2)))
+        for p in np.round((tri[at_border] - offset) * scale).astype(np.int32):
+            cv2.fillConvexPoly(canvas, p, 255, cv2.LINE_8, _SHIFT)
+    # The outermost ring is "outside" by definition: it connects every gap on the border.
+    canvas[0, :] = canvas[-1, :] = 0
+    canvas[:, 0] = canvas[:, -1] = 0
+    cv2.floodFill(canvas, None, (0, 0), 128, flags=4)
+    return cv2.compare(canvas, 128, cv2.CMP_NE), (x0, y0)
+
+
+def silhouette_mask(vertices_cam, faces, K, dist, image_size) -> np.ndarray:
+    """Boolean ``(H, W)`` mask of the pixels the projected mesh covers.
+
+    Parameters
+    ----------
+    vertices_cam : (N, 3) array
+        Mesh vertices in the camera frame (mm).
+    faces : (M, 3) integer array
+    K, dist
+        Camera matrix and OpenCV distortion coefficients.
+    image_size : (width, height)
+
+    Notes
+    -----
+    Triangles with a vertex that can't be projected (see :func:`project_points`)
+    are left out.  Holes in the silhouette (e.g. a tube seen end-on) are filled.
+    """
+    w, h = int(image_size[0]), int(image_size[1])
+    P, F = _projected_mesh(vertices_cam, faces, K, dist)
+    roi, (x0, y0) = _union_mask(P, F, (h + 2 * _MARGIN, w + 2 * _MARGIN))
+    full = np.zeros((h + 2 * _MARGIN, w + 2 * _MARGIN), bool)
+    full[y0 : y0 + roi.shape[0], x0 : x0 + roi.shape[1]] = roi > 0
+    return full[_MARGIN : _MARGIN + h, _MARGIN : _MARGIN + w]
+
+
+def silhouette_contours(vertices_cam, faces, K, dist, image_size) -> list[np.ndarray]:
+    """Outer contours of the projected mesh as ``(P, 2)`` int pixel arrays.
+
+    Contours may run slightly outside the image (by up to a few pixels) where
+    the structure leaves the field of view, so they are never drawn along the
+    image edge.
+    """
+    import cv2
+
+    w, h = int(image_size[0]), int(image_size[1])
+    P, F = _projected_mesh(vertices_cam, faces, K, dist)
+    roi, (x0, y0) = _union_mask(P, F, (h + 2 * _MARGIN, w + 2 * _MARGIN))
+    if roi.size == 0 or not roi.any():
+        return []
+    contours, _ = cv2.findContours(roi, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return [c.reshape(-1, 2) + (x0 - _MARGIN, y0 - _MARGIN) for c in contours]
+
+
+def _rgb255(color) -> tuple[int, int, int]:
+    return tuple(int(round(255 * float(c))) for c in color[:3])
+
+
+def _as_rgb_image(img) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4) or a.shape[0] < 2 or a.shape[1] < 2:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {a.shape}")
+    a = a[:, :, :3]
+    if a.dtype != np.uint8:
+        a = np.clip(a, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+def _ascii(text: str) -> str:
+    # cv2's fonts have no glyphs outside ASCII (it would print '?'): transliterate.
+    import unicodedata
+
+    text = str(text).translate({0x2014: "-", 0x2013: "-", 0x2212: "-", 0xB1: "+/-", 0xB5: "u", 0xB0: " deg"})
+    text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii")
+    return " ".join(text.split())
+
+
+def _draw_legend(img: np.ndarray, entries: list[tuple[str, tuple[int, int, int]]]) -> None:
+    import cv2
+
+    if not entries:
+        return
+    h, w = img.shape[:2]
+    scale = max(0.4, min(1.0, h / 1500))
+    thick = max(1, int(round(scale * 2)))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    (tw, th), base = cv2.getTextSize("Ag", font, scale, thick)
+    line = th + base + int(8 * scale)
+    sw = int(28 * scale)  # swatch width
+    pad = int(10 * scale) + 2
+    width = pad * 3 + sw + max(cv2.getTextSize(t, font, scale, thick)[0][0] for t, _ in entries)
+    height = pad * 2 + line * len(entries)
+    x0, y0 = pad, pad
+    x1, y1 = min(w - 1, x0 + width), min(h - 1, y0 + height)
+    roi = img[y0:y1, x0:x1]
+    roi[:] = (roi.astype(np.float32) * 0.45).astype(np.uint8)  # darken behind the text
+    for i, (text, color) in enumerate(entries):
+        yc = y0 + pad + line * i + line // 2
+        cv2.line(img, (x0 + pad, yc), (x0 + pad + sw, yc), color, max(2, thick + 1), cv2.LINE_AA)
+        cv2.putText(img, text, (x0 + 2 * pad + sw, yc + th // 2), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
+
+
+def _fit_prefix(text: str, room: int, font, scale: float, thick: int, suffix: str = "") -> int:
+    """Length of the longest prefix of *text* that fits *room* pixels with *suffix* appended."""
+    import cv2
+
+    lo, hi = 0, len(text)
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if cv2.getTextSize(text[:mid] + suffix, font, scale, thick)[0][0] <= room:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+def _wrap(text: str, room: int, font, scale: float, thick: int, max_lines: int) -> list[str]:
+    """Greedy word wrap into at most *max_lines* lines; the last one ends in '...' if cut."""
+    lines = []
+    rest = text
+    while rest and len(lines) < max_lines:
+        if len(lines) == max_lines - 1:
+            n = _fit_prefix(rest, room, font, scale, thick)
+            if n < len(rest):
+                rest = rest[: _fit_prefix(rest, room, font, scale, thick, "...")].rstrip() + "..."
+            lines.append(rest)
+            break
+        n = _fit_prefix(rest, room, font, scale, thick)
+        if n < len(rest):
+            cut = rest.rfind(" ", 0, n + 1)
+            n = cut if cut > 0 else max(n, 1)
+        lines.append(rest[:n].rstrip())
+        rest = rest[n:].lstrip()
+    return lines
+
+
+def _draw_failure(img: np.ndarray, reason: str) -> None:
+    import cv2
+
+    h, w = img.shape[:2]
+    red = (220, 20, 20)
+    border = max(4, h // 150)
+    cv2.rectangle(img, (0, 0), (w - 1, h - 1), red, border)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    text = _ascii(f"registration failed: {reason}" if reason else "registration failed")
+    line_h = max(24, h // 14)
+    thick = max(1, line_h // 22)
+    scale = line_h / 50.0
+    room = w - 2 * border - 12
+    lines = _wrap(text, room, font, scale, thick, max_lines=3)
+    (_, th), _ = cv2.getTextSize("Ag", font, scale, thick)
+    band = line_h * len(lines) + line_h // 3
+    img[:band] = red
+    for k, line in enumerate(lines):
+        y = line_h // 6 + line_h * k + (line_h + th) // 2
+        cv2.putText(img, line, (border + 6, y), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
+
+
+def render_overlay(
+    left_rgb,
+    organ_meshes_cam: dict | None,
+    K,
+    dist=None,
+    status: str = "ok",
+    reason: str = "",
+    *,
+    structures=None,
+    thickness: int | None = None,
+    legend: bool = True,
+) -> np.ndarray:
+    """The left image with the registered structures' outlines, or a failure banner.
+
+    Parameters
+    ----------
+    left_rgb : (H, W, 3) uint8 array
+        The left endoscope image (RGB; grayscale is accepted).
+    organ_meshes_cam : dict
+        ``organ -> (vertices (N, 3), faces (M, 3))`` in the *left camera*
+        frame (mm), i.e. the pre-op models moved by ``T_mri_to_camera``.
+    K, dist
+        Left camera matrix and distortion coefficients (the image is the raw,
+        distorted one).
+    status : str
+        ``"ok"`` draws the outlines; anything else draws a red banner
+        ``"registration failed: <reason>"`` and a red frame, and no outlines
+        (a wrong overlay is worse than none).
+    reason : str
+        Why the registration failed.
+    structures : iterable of str, optional
+        Which organs to outline; default :data:`OUTLINED_STRUCTURES` and all
+        tumours present in *organ_meshes_cam*.
+    thickness : int, optional
+        Outline width in pixels (default scales with the image, 2 px at 1024 rows).
+    legend : bool
+        Draw a legend of the outlined structures in the top-left corner.
+
+    Returns
+    -------
+    (H, W, 3) uint8 array
+        A new image; *left_rgb* is not modified.
+    """
+    import cv2
+
+    img = _as_rgb_image(left_rgb).copy()
+    h, w = img.shape[:2]
+    if status != "ok":
+        _draw_failure(img, reason)
+        return img
+    meshes = organ_meshes_cam or {}
+    if structures is None:
+        names = [k for k in OUTLINED_STRUCTURES if k in meshes]
+        names += sorted(k for k in meshes if is_tumor(k))
+    else:
+        names = [k for k in structures if k in meshes]
+    lw = thickness or max(2, int(round(h / 512)))
+    entries = []
+    for name in names:
+        V, F = meshes[name]
+        contours = silhouette_contours(V, F, K, dist, (w, h))
+        color = _rgb255(organ_color(name))
+        if contours:
+            cv2.drawContours(img, [c.reshape(-1, 1, 2).astype(np.int32) for c in contours], -1, color,
+                             lw + (1 if is_tumor(name) else 0), cv2.LINE_AA)
+            entries.append((organ_display_name(name), color))
+    if legend:
+        _draw_legend(img, entries)
+    return img
+
+
+def png_params(compression: int = 1) -> list[int]:
+    """cv2.imencode flags for fast PNGs of camera frames.
+
+    zlib level 1, Huffman-only coding and the single "Up" row filter: ~2x
+    faster than OpenCV's default for a 1280x1024 endoscope frame (~35 vs
+    ~70 ms on one core) at a similar size -- the row filter already removes
+    most of the redundancy LZ77 would find, and trying all five filters per
+    row is what costs.
+    """
+    import cv2
+
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(compression),
+              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    return params
+
+
+def encode_png(rgb, compression: int = 1) -> bytes:
+    """PNG bytes of an RGB image, encoded for speed (see :func:`png_params`)."""
+    import cv2
+
+    img = _as_rgb_image(rgb)
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), png_params(compression))
+    if not ok:  # pragma: no cover
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def write_png(path: str | os.PathLike, rgb, compression: int = 1) -> Path:
+    """Write an RGB image as PNG atomically; returns the path."""
+    return atomic_write_bytes(path, encode_png(rgb, compression))

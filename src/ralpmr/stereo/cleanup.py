@@ -1,0 +1,154 @@
+"""Point-cloud clean-up: depth threshold, grid support test and DBSCAN clustering.
+
+The paper thresholds depth to drop far, wrongly matched points and then keeps
+DBSCAN's dense clusters.  Points here come from a regular pixel grid, so a cheap
+local test on that grid (a point needs neighbours at a similar depth) first removes
+isolated mismatches that DBSCAN would keep because they sit close to the surface.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass
+class CleanupParams:
+    """Clean-up settings (mm unless noted).
+
+    Attributes
+    ----------
+    min_depth_mm, max_depth_mm : keep points with ``min < z < max``
+    support_mm : a grid neighbour *supports* a point when their depths differ by at
+        most ``support_mm + support_rel·z``; points with fewer than ``min_support``
+        supporting neighbours (of 8) are dropped (``None`` disables)
+    support_rel : relative part of that tolerance
+    min_support : supporting neighbours required
+    dbscan_eps_mm : DBSCAN radius; ``None`` → ``dbscan_eps_factor`` × the median
+        grid spacing in mm
+    dbscan_eps_factor, dbscan_min_samples : DBSCAN settings
+    min_cluster_fraction : clusters smaller than this fraction of all remaining
+        points are dropped as strays
+    dbscan_backend : ``"scipy"`` (:func:`dbscan_labels`) or ``"sklearn"``
+    """
+
+    min_depth_mm: float = 1.0
+    max_depth_mm: float = 250.0
+    support_mm: float | None = 1.0
+    support_rel: float = 0.01
+    min_support: int = 3
+    dbscan_eps_mm: float | None = None
+    dbscan_eps_factor: float = 2.5
+    dbscan_min_samples: int = 6
+    min_cluster_fraction: float = 0.02
+    dbscan_backend: str = "scipy"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def depth_mask(points: np.ndarray, min_depth_mm: float, max_depth_mm: float) -> np.ndarray:
+    """Points with finite coordinates and ``min_depth_mm < z < max_depth_mm``."""
+    z = points[:, 2]
+    return np.isfinite(points).all(axis=1) & (z > min_depth_mm) & (z < max_depth_mm)
+
+
+def grid_support_mask(depth_grid: np.ndarray, tol_mm: float, rel: float, min_support: int) -> np.ndarray:
+    """True where a grid depth is confirmed by at least *min_support* of its 8 grid neighbours.
+
+    A neighbour confirms a point when their depths differ by at most
+    ``tol_mm + rel·z``.  An isolated mismatch (a spike or a speckle of a few
+    pixels) has no such neighbours, while points on a smooth surface, along its
+    edges included, have three or more.
+
+    Parameters
+    ----------
+    depth_grid : (rows, cols) z of the grid points, NaN where none
+    tol_mm, rel : depth agreement tolerance
+    min_support : required number of confirming neighbours (0–8)
+    """
+    rows, cols = depth_grid.shape
+    pad = np.pad(depth_grid, 1, constant_values=np.nan)
+    tol = tol_mm + rel * np.nan_to_num(depth_grid, nan=0.0)
+    support = np.zeros((rows, cols), np.int8)
+    with np.errstate(invalid="ignore"):
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    support += np.abs(pad[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols] - depth_grid) <= tol
+    return np.isfinite(depth_grid) & (support >= min_support)
+
+
+def median_spacing_mm(depth_grid: np.ndarray, step_px: float, focal_px: float) -> float:
+    """Median distance (mm) between neighbouring grid points: ``step · z / f``."""
+    z = depth_grid[np.isfinite(depth_grid)]
+    if z.size == 0:
+        return 1.0
+    return float(step_px * np.median(z) / focal_px)
+
+
+def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    """DBSCAN cluster labels (−1 = noise), the same clustering as ``sklearn.cluster.DBSCAN``.
+
+    Core points have at least *min_samples* points (themselves included) within
+    *eps*; clusters are the connected components of core points linked by
+    distances ≤ *eps*; a non-core point within *eps* of a core point joins that
+    core point's cluster (the first in index order, as scikit-learn does for a point
+    that borders two clusters only up to that tie-break).  Built on a
+    ``scipy.spatial.cKDTree`` pair query and sparse connected components, which
+    avoids the ~2 s scikit-learn import in a fresh process.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(points)
+    labels = np.full(n, -1, dtype=np.int64)
+    if n == 0:
+        return labels
+    pairs = cKDTree(points).query_pairs(float(eps), output_type="ndarray")
+    deg = np.bincount(pairs.ravel(), minlength=n) + 1  # + itself
+    core = deg >= min_samples
+    i, j = pairs[:, 0], pairs[:, 1]
+    cc = core[i] & core[j]
+    graph = coo_matrix((np.ones(int(cc.sum()), np.int8), (i[cc], j[cc])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    core_ids = np.unique(comp[core])
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[core_ids] = np.arange(len(core_ids))
+    labels[core] = remap[comp[core]]
+    # Border points: attach to a core neighbour (pairs are unordered, look both ways).
+    for a, b in ((i, j), (j, i)):
+        sel = core[a] & ~core[b]
+        bb, aa = b[sel], a[sel]
+        unset = labels[bb] < 0
+        labels[bb[unset]] = labels[aa[unset]]
+    return labels
+
+
+def dbscan_mask(
+    points: np.ndarray, eps_mm: float, min_samples: int, min_cluster_fraction: float, backend: str = "scipy"
+) -> tuple[np.ndarray, dict]:
+    """Keep points in DBSCAN clusters holding at least *min_cluster_fraction* of the points.
+
+    *backend* ``"scipy"`` uses :func:`dbscan_labels`, ``"sklearn"`` scikit-learn's DBSCAN.
+    Returns the mask and ``{"clusters", "kept_clusters", "noise"}``.
+    """
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, bool), {"clusters": 0, "kept_clusters": 0, "noise": 0}
+    if backend == "sklearn":
+        from sklearn.cluster import DBSCAN
+
+        labels = DBSCAN(eps=float(eps_mm), min_samples=int(min_samples), algorithm="kd_tree", n_jobs=1).fit_predict(points)
+    elif backend == "scipy":
+        labels = dbscan_labels(points, eps_mm, min_samples)
+    else:
+        raise ValueError(f"backend must be 'scipy' or 'sklearn', got {backend!r}")
+    good = labels >= 0
+    ids, counts = np.unique(labels[good], return_counts=True)
+    keep_ids = ids[counts >= max(min_samples, min_cluster_fraction * n)]
+    mask = np.isin(labels, keep_ids)
+    return mask, {"clusters": int(len(ids)), "kept_clusters": int(len(keep_ids)), "noise": int((~good).sum())}

@@ -1,0 +1,381 @@
+"""Stereo surface reconstruction: rectify → SGBM → grid reprojection → clean-up → mesh.
+
+:func:`reconstruct_stereo` follows the RALP paper's pipeline:
+
+1. **quality** — blank / saturated / smeared checks (:mod:`ralpmr.stereo.quality`);
+   disparities seen through a smeared region (either lens) are discarded.
+2. **rectify** — the pair is shrunk to the working scale (default ½) and rectified.
+3. **disparity** — SGBM.  A quick SGBM pass at ¼ of the working scale over the full
+   configured range (paper: [-160, 160] px) finds the disparities actually present;
+   the working pass then searches only that span plus a margin.  This is faster and
+   has fewer chances to lock onto a wrong match than searching 320 disparities.
+4. **reproject** — every ``step``-th pixel of the *unrectified* left image (paper: 5)
+   is mapped into the rectified image, its disparity interpolated there,
+   triangulated with ``Q`` and rotated back by ``R1ᵀ``, so points are in the left
+   unrectified camera frame (mm) and ``pixels`` are exact left-image positions.
+5. **cleanup** — depth threshold, grid support test, DBSCAN (:mod:`ralpmr.stereo.cleanup`).
+6. **mesh** — Delaunay triangulation of the kept pixels, long/thin triangles dropped.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..io.calibration import StereoCalibration
+from ..log import get_logger
+from .cleanup import CleanupParams, dbscan_mask, depth_mask, grid_support_mask, median_spacing_mm
+from .disparity import SGBMParams, compute_disparity
+from .mesh import MeshParams, image_uv, triangulate_image_points
+from .quality import QualityParams, assess_pair
+from .rectify import compute_rectification, rectify_pair, sample_grid
+
+log = get_logger("stereo.reconstruct")
+
+STEPS = ("quality", "rectify", "disparity", "reproject", "cleanup", "mesh")
+
+
+@dataclass
+class ReconstructionParams:
+    """All settings of :func:`reconstruct_stereo`.
+
+    Attributes
+    ----------
+    sgbm, cleanup, mesh, quality : per-step settings
+    step : reconstruct every ``step``-th pixel of the left image (paper: 5)
+    max_points : when every ``step``-th pixel would give more matched points than this,
+        the grid is coarsened just enough (the paper reports 10,000–20,000 points per
+        pair; ``None`` keeps ``step``)
+    adaptive_range : narrow the SGBM search to the disparities a coarse pass finds
+    coarse_factor : scale of the coarse pass relative to ``sgbm.scale``
+    range_margin_px : margin (full-resolution px) added on both sides of the coarse span
+    min_valid_fraction : below this fraction of grid pixels kept → ``"low_valid_fraction"``
+    """
+
+    sgbm: SGBMParams = field(default_factory=SGBMParams)
+    cleanup: CleanupParams = field(default_factory=CleanupParams)
+    mesh: MeshParams = field(default_factory=MeshParams)
+    quality: QualityParams = field(default_factory=QualityParams)
+    step: int = 5
+    max_points: int | None = 40_000
+    adaptive_range: bool = True
+    coarse_factor: float = 0.25
+    range_margin_px: float = 16.0
+    min_valid_fraction: float = 0.3
+
+    def __post_init__(self):
+        if self.step < 1:
+            raise ValueError(f"step must be >= 1, got {self.step}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Reconstruction:
+    """A reconstructed surface patch in the left (unrectified) camera frame, mm.
+
+    Attributes
+    ----------
+    points : (N, 3) float64, left camera frame, mm
+    colors : (N, 3) uint8 RGB from the left image
+    pixels : (N, 2) float, (x, y) of each point in the left unrectified image
+    faces : (M, 3) int32 triangles over ``points``
+    uv : (N, 2) texture coordinates into the left image (glTF: origin top-left)
+    valid_fraction : kept points / grid pixels considered
+    warnings : e.g. ``"low_valid_fraction"``, ``"image_blank"``, ``"image_saturated"``, ``"image_smeared"``
+    counts : point counts after each step, clusters, triangles
+    timings_s : seconds per step (and ``"total"``)
+    quality : per-image quality figures
+    disparity_range_px : searched (min, max) disparity, full-resolution px
+    image_size : (w, h) of the left image
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    pixels: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    valid_fraction: float
+    warnings: list[str]
+    counts: dict
+    timings_s: dict
+    quality: dict = field(default_factory=dict)
+    disparity_range_px: tuple[float, float] | None = None
+    image_size: tuple[int, int] | None = None
+
+    def summary(self) -> dict:
+        """JSON-ready description (what ``reconstruction.json`` holds)."""
+        return {
+            "frame": "left camera, unrectified (OpenCV: x right, y down, z forward), mm",
+            "image_size": list(self.image_size) if self.image_size else None,
+            "n_points": int(len(self.points)),
+            "n_faces": int(len(self.faces)),
+            "valid_fraction": float(self.valid_fraction),
+            "warnings": list(self.warnings),
+            "counts": self.counts,
+            "timings_s": self.timings_s,
+            "quality": self.quality,
+            "disparity_range_px": None if self.disparity_range_px is None else [float(v) for v in self.disparity_range_px],
+        }
+
+
+def _to_rgb(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3); :class:`InputDataError` naming the file if unreadable."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputDataError("image file not found", path=path)
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise InputDataError(f"cannot read image ({exc.strerror})", path=path) from None
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise InputDataError("unreadable image (not a PNG/JPEG/BMP/TIFF file, or corrupt)", path=path)
+    if img.dtype != np.uint8:
+        img = cv2.convertScaleAbs(img, alpha=255.0 / max(1.0, float(img.max())))
+    return _to_rgb(img)
+
+
+def _check_size(img: np.ndarray, calib: StereoCalibration, what) -> None:
+    h, w = img.shape[:2]
+    cw, ch = calib.image_size
+    if (w, h) != (cw, ch):
+        raise InputDataError(f"image is {w}x{h} but the calibration is for {cw}x{ch} images", path=what)
+
+
+def load_stereo_pair(left_path: str | os.PathLike, right_path: str | os.PathLike, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
+    """Read a stereo capture as two RGB uint8 images and check their size against *calib*.
+
+    Raises :class:`~ralpmr.errors.InputDataError` naming the file when an image is
+    unreadable, and naming both sizes when it differs from the calibration.
+    """
+    left = read_image_rgb(left_path)
+    right = read_image_rgb(right_path)
+    _check_size(left, calib, left_path)
+    _check_size(right, calib, right_path)
+    return left, right
+
+
+def _adaptive_range(left_r, right_r, params: ReconstructionParams, scale: float) -> tuple[int, int] | None:
+    """(min, num) working-px disparity range from a coarse SGBM pass, or None if it found too little."""
+    import math
+
+    import cv2
+
+    f = params.coarse_factor
+    small = [cv2.resize(im, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) for im in (left_r, right_r)]
+    coarse_params = SGBMParams(**{**params.sgbm.to_dict(), "scale": max(0.05, scale * f), "mode": "sgbm_3way", "block_size": 3})
+    d = compute_disparity(small[0], small[1], coarse_params)
+    valid = d[np.isfinite(d) & (d > 0)]
+    if valid.size < 0.05 * d.size:
+        return None
+    lo_c, hi_c = np.percentile(valid, [0.5, 99.5])
+    margin = params.range_margin_px * scale + 2.0 / f  # coarse pixels are 1/f working px wide
+    full_lo, full_num = params.sgbm.working_range(scale)
+    lo = max(full_lo, math.floor(lo_c / f - margin))
+    hi = min(full_lo + full_num, math.ceil(hi_c / f + margin))
+    num = max(16, int(math.ceil((hi - lo) / 16.0)) * 16)
+    return lo, num
+
+
+def _drop_smeared(disp: np.ndarray, smear: dict, rect) -> np.ndarray:
+    """Invalidate disparities seen through a smear: the left pixel, or its match in the right image, is smeared."""
+    import cv2
+
+    disp = disp.copy()
+    h, w = disp.shape
+    for side, maps in (("left", rect.maps_left), ("right", rect.maps_right)):
+        m = smear[side]
+        if m is None:
+            continue
+        m = cv2.resize(m.astype(np.uint8), rect.size, interpolation=cv2.INTER_NEAREST)
+        m_r = cv2.remap(m, maps[0], maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+        if side == "left":
+            disp[m_r] = np.nan
+        else:
+            ys, xs = np.nonzero(np.isfinite(disp))
+            xr = np.clip(np.round(xs - disp[ys, xs]).astype(int), 0, w - 1)
+            hit = m_r[ys, xr]
+            disp[ys[hit], xs[hit]] = np.nan
+    return disp
+
+
+def reconstruct_stereo(
+    left_rgb: np.ndarray,
+    right_rgb: np.ndarray,
+    calib: StereoCalibration,
+    params: ReconstructionParams | None = None,
+    *,
+    mask: np.ndarray | None = None,
+) -> Reconstruction:
+    """Reconstruct the surface seen by a calibrated stereo pair.
+
+    Parameters
+    ----------
+    left_rgb, right_rgb : (H, W, 3) uint8 RGB images at the calibration's size
+    calib : the stereo calibration (mm)
+    params : settings (defaults: the paper's range [-160, 160], every 5th pixel)
+    mask : optional (H, W) left-image mask; only pixels where it is non-zero are reconstructed
+
+    Returns
+    -------
+    Reconstruction — points in the left unrectified camera frame (mm), colours,
+    left-image pixels, mesh faces and UVs, valid fraction, warnings, counts and
+    per-step timings.  Bad images (blank, saturated, smeared) do not raise: the
+    result carries the warning and a low valid fraction.
+    """
+    import cv2
+
+    params = params or ReconstructionParams()
+    _check_size(left_rgb, calib, "left image")
+    _check_size(right_rgb, calib, "right image")
+    t_all = time.perf_counter()
+    timings: dict[str, float] = {}
+    counts: dict[str, int] = {}
+
+    def tick(name, t0):
+        timings[name] = round(time.perf_counter() - t0, 4)
+        return time.perf_counter()
+
+    t = time.perf_counter()
+    warnings, quality, smear = assess_pair(left_rgb, right_rgb, params.quality, return_masks=True)
+    t = tick("quality", t)
+
+    sg = params.sgbm
+    rect = compute_rectification(calib, sg.scale)
+    left_r, right_r = rectify_pair(left_rgb, right_rgb, rect)
+    t = tick("rectify", t)
+
+    rng = _adaptive_range(left_r, right_r, params, rect.scale) if params.adaptive_range else None
+    lo, num = rng if rng is not None else sg.working_range(rect.scale)
+    disp = compute_disparity(left_r, right_r, sg, lo, num)
+    if smear["left"] is not None or smear["right"] is not None:
+        disp = _drop_smeared(disp, smear, rect)
+    t = tick("disparity", t)
+
+    m = None
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape[:2] != left_rgb.shape[:2]:
+            raise InputDataError(f"mask is {m.shape[1]}x{m.shape[0]} but the images are {left_rgb.shape[1]}x{left_rgb.shape[0]}", path="mask")
+        m = m if m.ndim == 2 else m[..., 0]
+
+    def sample(step):
+        pixels, rectified = sample_grid(calib, rect, step)
+        inside = np.ones(len(pixels), bool) if m is None else m[pixels[:, 1].astype(int), pixels[:, 0].astype(int)] > 0
+        cols = len(np.arange(step // 2, calib.image_size[0], step))
+        d = cv2.remap(disp, rectified[:, 0].reshape(-1, cols), rectified[:, 1].reshape(-1, cols), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).ravel()
+        good = inside & np.isfinite(d) & (d > 0)
+        return pixels, rectified, inside, cols, d, good
+
+    step = params.step
+    pixels, rectified, inside, cols, d, good = sample(step)
+    if params.max_points and good.sum() > params.max_points:
+        # Matched points bound the kept ones: coarsen the grid just enough.
+        step = int(np.ceil(step * np.sqrt(good.sum() / params.max_points)))
+        while True:
+            pixels, rectified, inside, cols, d, good = sample(step)
+            if good.sum() <= params.max_points:
+                break
+            step += 1
+    counts["step_px"] = int(step)
+    counts["grid"] = int(inside.sum())
+    counts["matched"] = int(good.sum())
+    hom = np.column_stack([rectified.astype(float), d, np.ones(len(d))]) @ rect.Q.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts_rect = hom[:, :3] / hom[:, 3:4]
+        points_all = pts_rect @ rect.R1  # rows: R1ᵀ · x, rectified → unrectified left frame
+    points_all[~good] = np.nan
+    t = tick("reproject", t)
+
+    cp = params.cleanup
+    keep = good & depth_mask(points_all, cp.min_depth_mm, cp.max_depth_mm)
+    counts["depth_threshold"] = int(keep.sum())
+    zgrid = np.where(keep, points_all[:, 2], np.nan).reshape(-1, cols)
+    if cp.support_mm is not None:
+        keep &= grid_support_mask(zgrid, cp.support_mm, cp.support_rel, cp.min_support).ravel()
+    counts["support_filter"] = int(keep.sum())
+    idx = np.flatnonzero(keep)
+    eps = cp.dbscan_eps_mm
+    if eps is None:
+        full_f = rect.focal_px / rect.scale
+        eps = cp.dbscan_eps_factor * median_spacing_mm(zgrid, step, full_f)
+    clusters = {"clusters": 0, "kept_clusters": 0, "noise": 0}
+    if len(idx):
+        m_db, clusters = dbscan_mask(points_all[idx], eps, cp.dbscan_min_samples, cp.min_cluster_fraction, cp.dbscan_backend)
+        idx = idx[m_db]
+    counts["dbscan"] = int(len(idx))
+    counts.update({f"dbscan_{k}": v for k, v in clusters.items()})
+    t = tick("cleanup", t)
+
+    points = points_all[idx]
+    px = pixels[idx]
+    faces, mesh_info = triangulate_image_points(px, points, params.mesh, grid_step=step)
+    uv = image_uv(px, calib.image_size)
+    counts["faces"] = int(len(faces))
+    counts.update({f"mesh_{k}": v for k, v in mesh_info.items() if k != "max_edge_mm"})
+    t = tick("mesh", t)
+
+    colors = left_rgb[px[:, 1].astype(int), px[:, 0].astype(int)].astype(np.uint8)
+    valid_fraction = len(idx) / max(1, counts["grid"])
+    if valid_fraction < params.min_valid_fraction:
+        warnings.append("low_valid_fraction")
+    if not len(idx):
+        warnings.append("no_points")
+    timings["total"] = round(time.perf_counter() - t_all, 4)
+    f = 1.0 / rect.scale
+    return Reconstruction(
+        points=points, colors=colors, pixels=px, faces=faces, uv=uv, valid_fraction=float(valid_fraction),
+        warnings=warnings, counts=counts, timings_s=timings, quality=quality,
+        disparity_range_px=(lo * f, (lo + num - 1) * f), image_size=tuple(calib.image_size),
+    )
+
+
+def write_reconstruction(out_dir: str | os.PathLike, rec: Reconstruction, left_rgb: np.ndarray, extra: dict | None = None) -> dict[str, Path]:
+    """Write ``points.ply`` (coloured points), ``surface.glb`` (textured, unlit) and ``reconstruction.json``.
+
+    Each file is written atomically.  ``surface.glb`` holds one top-level node
+    ``camera`` converting the OpenCV left camera frame (mm) to glTF metres (+Y up)
+    with the textured mesh ``stereo_surface`` below it in camera mm.  *extra* is
+    merged into the JSON (e.g. the input file names).
+    """
+    from ..io.atomic import atomic_write_json
+    from ..io.ply import write_ply
+    from ..scene.gltf import T_CAMERA_TO_GLTF, SceneBuilder
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    paths = {"points": write_ply(out / "points.ply", rec.points, colors=rec.colors, comments=["frame left camera (unrectified) mm"])}
+    sb = SceneBuilder({"content": "stereo reconstruction", "frame": "left camera mm under node 'camera'"})
+    root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF)
+    if len(rec.faces):
+        sb.add_textured_mesh("stereo_surface", rec.points, rec.faces, rec.uv, left_rgb, parent=root)
+    sb.write_glb(out / "surface.glb", max_triangles=None)
+    paths["surface"] = out / "surface.glb"
+    summary = rec.summary()
+    summary["timings_s"] = dict(summary["timings_s"], write=round(time.perf_counter() - t, 4))
+    summary["files"] = {"points": "points.ply", "surface": "surface.glb"}
+    if extra:
+        summary.update(extra)
+    paths["json"] = atomic_write_json(out / "reconstruction.json", summary)
+    return paths

@@ -1,0 +1,187 @@
+"""The pre-op pipeline on the phantom: every organ, the accuracy targets, outputs, bad input, reruns."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+
+import numpy as np
+import pydicom
+import pytest
+import trimesh
+
+from conftest import shared
+from ralpmr.case import open_case
+from ralpmr.errors import InputDataError, RalpmrError
+from ralpmr.shape.metrics import symmetric_surface_distance
+from ralpmr.shape.preop import load_preop, preop_inputs_sha256, run_preop
+
+PHANTOM_ORGANS = {"prostate", "bladder", "rectum", "seminal_vesicles", "urethra", "nvb_left", "nvb_right", "tumor_1"}
+
+
+@pytest.fixture(scope="module")
+def full_run(phantom_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("preop") / "preop"
+    summary = run_preop(phantom_dir / "case", out, reuse=False)
+    return summary, out
+
+
+@pytest.fixture()
+def mri_copy(phantom_dir, tmp_path):
+    """A writable copy of the phantom case (MRI only) to break in various ways."""
+    case = tmp_path / "case"
+    shutil.copytree(phantom_dir / "case" / "mri", case / "mri")
+    return case
+
+
+def test_every_phantom_organ_is_modelled(full_run):
+    summary, out = full_run
+    assert set(summary["organs"]) == PHANTOM_ORGANS
+    assert summary["errors"] == {}
+    for organ, info in summary["organs"].items():
+        assert info["method"] in ("hybrid", "poisson")
+        assert info["fit_error_mm"]["mean"] < 0.3, organ
+        assert info["n_contour_points"] > 100
+        mesh = trimesh.load(out / "models" / f"{organ}.ply", process=False)
+        assert len(mesh.faces) > 500
+    for organ in ("urethra", "nvb_left", "nvb_right"):
+        assert summary["organs"][organ]["method"] == "poisson" and summary["organs"][organ]["n_params"] is None
+
+
+def test_prostate_targets(full_run, phantom_dir):
+    summary, out = full_run
+    info = summary["organs"]["prostate"]
+    assert info["method"] == "hybrid" and info["n_params"] <= 300
+    assert info["fit_error_mm"]["mean"] <= 0.30
+    assert info["seconds"] < 4.0  # ≤ 1 s on an idle 2-core machine; slack for a shared one
+    pre = load_preop(out)
+    V, F = pre["meshes"]["prostate"]
+    assert trimesh.Trimesh(V, F, process=False).is_watertight
+    truth = np.load(phantom_dir / "truth" / "surfaces" / "prostate.npy")
+    assert symmetric_surface_distance(V, F, truth)["mean"] <= 0.5
+
+
+def test_centroids_and_registration_points(full_run, phantom_dir):
+    summary, out = full_run
+    truth = json.loads((phantom_dir / "truth" / "truth.json").read_text())
+    assert np.linalg.norm(np.subtract(summary["tumor_centroid_mri"], truth["tumor_centroid_mri"])) < 0.5
+    assert np.linalg.norm(np.subtract(summary["prostate_center_mri"], truth["prostate_center_mri"])) < 0.5
+    pre = load_preop(out)
+    P, N = pre["points"]["prostate"], pre["normals"]["prostate"]
+    assert len(P) > 1000 and P.shape == N.shape
+    assert np.allclose(np.linalg.norm(N, axis=1), 1.0, atol=1e-3)
+    outward = np.einsum("ij,ij->i", N, P - np.asarray(summary["prostate_center_mri"]))
+    assert (outward > 0).mean() > 0.97
+    for organ in PHANTOM_ORGANS:
+        assert organ in pre["meshes"] and len(pre["points"][organ]) > 50
+
+
+def test_outputs_carry_no_patient_identity(full_run, phantom_dir):
+    summary, out = full_run
+    ds = pydicom.dcmread(phantom_dir / "case" / "mri" / "rtstruct.dcm", stop_before_pixels=True)
+    name, pid = str(ds.PatientName).encode(), str(ds.PatientID).encode()
+    for f in out.rglob("*"):
+        if f.is_file():
+            data = f.read_bytes()
+            assert name not in data and pid not in data, f
+    assert summary["inputs_sha256"] == preop_inputs_sha256(phantom_dir / "case")
+    from ralpmr.scene.gltf import read_glb
+
+    gltf, _ = read_glb(out / "scene.glb")
+    names = {n.get("name") for n in gltf["nodes"]}
+    assert {"prostate", "tumor_1", "nvb_left"} <= names
+
+
+def test_no_prostate_roi_names_the_rois_present(mri_copy):
+    rs = mri_copy / "mri" / "rtstruct.dcm"
+    ds = pydicom.dcmread(rs)
+    for roi in ds.StructureSetROISequence:
+        if roi.ROIName == "Prostate":
+            roi.ROIName = "Gland_X"
+    ds.save_as(rs)
+    with pytest.raises(RalpmrError) as exc:
+        run_preop(mri_copy)
+    msg = str(exc.value)
+    assert "no prostate ROI" in msg and "'Gland_X'" in msg and "'Bladder'" in msg and "\n" not in msg
+    assert not (mri_copy / "preop").exists()
+    # ... and case.json's roi_map fixes it
+    (mri_copy / "case.json").write_text(json.dumps({"roi_map": {"gland_x": "prostate"}}))
+    summary = run_preop(mri_copy, organs=["prostate"], write_scene=False)
+    assert summary["organs"]["prostate"]["roi_name"] == "Gland_X"
+
+
+def test_roi_on_one_slice_is_an_error_for_that_roi_only(mri_copy):
+    rs = mri_copy / "mri" / "rtstruct.dcm"
+    ds = pydicom.dcmread(rs)
+    number = next(r.ROINumber for r in ds.StructureSetROISequence if r.ROIName == "Bladder")
+    rc = next(r for r in ds.ROIContourSequence if r.ReferencedROINumber == number)
+    rc.ContourSequence = pydicom.sequence.Sequence([rc.ContourSequence[len(rc.ContourSequence) // 2]])
+    ds.save_as(rs)
+    summary = run_preop(mri_copy, organs=["prostate", "bladder", "tumor_1"], write_scene=False)
+    assert set(summary["organs"]) == {"prostate", "tumor_1"}
+    assert "ROI 'Bladder'" in summary["errors"]["bladder"] and "1 slice" in summary["errors"]["bladder"]
+    saved = json.loads((mri_copy / "preop" / "preop.json").read_text())
+    assert saved["errors"] == summary["errors"]
+
+
+def test_frame_of_reference_mismatch_is_an_error(mri_copy):
+    rs = mri_copy / "mri" / "rtstruct.dcm"
+    ds = pydicom.dcmread(rs)
+    other = pydicom.uid.generate_uid()
+    ds.ReferencedFrameOfReferenceSequence[0].FrameOfReferenceUID = other
+    for roi in ds.StructureSetROISequence:
+        roi.ReferencedFrameOfReferenceUID = other
+    ds.save_as(rs)
+    with pytest.raises(InputDataError, match="frame of reference"):
+        run_preop(mri_copy)
+
+
+def test_junk_files_are_skipped_with_a_warning_and_reruns_replace_atomically(mri_copy, caplog):
+    (mri_copy / "mri" / "DICOMDIR.txt.bak").write_bytes(b"\x00junk")
+    (mri_copy / "mri" / "sub").mkdir()
+    (mri_copy / "mri" / "sub" / "broken.dcm").write_bytes(b"\x00" * 132)
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        first = run_preop(mri_copy, organs=["prostate"], write_scene=False)
+    assert any("DICOMDIR.txt.bak" in r.getMessage() for r in caplog.records)
+    assert any("broken.dcm" in r.getMessage() for r in caplog.records)
+    assert run_preop(mri_copy, organs=["prostate"], write_scene=False)["cached"] is True
+    (mri_copy / "case.json").write_text(json.dumps({"roi_map": {"Bladder": "ignore"}}))
+    marker = mri_copy / "preop" / "models" / "stale.ply"
+    marker.write_bytes(b"old")
+    second = run_preop(mri_copy, organs=["prostate"], write_scene=False)
+    assert "cached" not in second and second["inputs_sha256"] != first["inputs_sha256"]
+    assert not marker.exists()  # the folder was replaced as a whole
+    leftovers = [p.name for p in mri_copy.iterdir() if p.name.startswith(".")]
+    assert leftovers == []
+    # a failing rerun leaves the previous outputs untouched
+    (mri_copy / "case.json").write_text(json.dumps({"roi_map": {"Prostate": "ignore"}}))
+    with pytest.raises(RalpmrError):
+        run_preop(mri_copy)
+    assert json.loads((mri_copy / "preop" / "preop.json").read_text())["inputs_sha256"] == second["inputs_sha256"]
+
+
+def test_nifti_label_case(tmp_path):
+    label = shared("msd-prostate-00-zonal-label") / "mask_00.nii"
+    (tmp_path / "case" / "mri").mkdir(parents=True)
+    (tmp_path / "case" / "mri" / "labels.nii").symlink_to(label)
+    summary = run_preop(tmp_path / "case", write_scene=False)
+    info = summary["organs"]["prostate"]
+    assert info["roi_name"] == "1+2" and info["method"] == "hybrid"
+    assert info["fit_error_mm"]["mean"] <= 0.30 and info["n_params"] <= 300
+    # zones as separate structures through roi_map (label values as ROI names)
+    (tmp_path / "case" / "case.json").write_text(json.dumps({"roi_map": {"1+2": "prostate", "2": "tumor_1"}}))
+    summary = run_preop(tmp_path / "case", write_scene=False)
+    assert set(summary["organs"]) == {"prostate", "tumor_1"}
+
+
+def test_cli(phantom_dir, tmp_path, capsys):
+    from ralpmr.cli.main import main
+
+    case = open_case(phantom_dir / "case")
+    rc = main(["preop", str(case.root), "-o", str(tmp_path / "out"), "--organs", "tumor_1", "--no-scene", "-v"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "prostate" in out and "tumor_1" in out and "bladder" not in out
+    assert not (tmp_path / "out" / "scene.glb").exists()
+    assert main(["preop", str(case.root), "-o", str(tmp_path / "o2"), "--max-params", "10"]) == 1
