@@ -192,6 +192,10 @@ def main() -> None:
         t_trimesh = median_time(trimesh_baseline, args.repeat)
         t_fill = median_time(overlay_baseline, max(1, args.repeat // 2))
         t_overlay_only = median_time(lambda: render_overlay(image, meshes_cam, K, DIST), args.repeat)
+        from ralpmr.scene.plots import error_histogram_png
+
+        dists = np.abs(np.random.default_rng(0).normal(0, 1.4, 20_000))
+        t_hist = median_time(lambda: error_histogram_png(dists, renderer="opencv"), args.repeat)
         s = summary["s"]
 
     import os
@@ -205,6 +209,7 @@ def main() -> None:
     cpu = CPU_TIMES[id(t_scene_bytes)] + CPU_TIMES[id(t_overlay)]
     print(f"scene (PNG bytes) + overlay         : {(t_scene_bytes + t_overlay) * 1e3:7.1f} ms wall, "
           f"{cpu * 1e3:6.1f} ms CPU (target <= ~200 ms)")
+    print(f"error histogram, renderer='opencv'  : {ms(t_hist)}")
     print(f"same, pre-op decimation/topology cached (nudge, reprocess): {ms(t_warm)}")
     print(f"baseline trimesh GLB export (no budget, no texture): {ms(t_trimesh)} "
           f"-> ralpmr scene (bytes) / trimesh = {t_scene_bytes / t_trimesh:.2f} wall, "

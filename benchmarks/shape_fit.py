@@ -59,7 +59,7 @@ def print_rows(title, rows):
             et = f"{e['truth_mm']:6.3f}" if "truth_mm" in e else "     -"
             line += f"{e['n_params']:>16d} {e['fit']['mean']:6.3f} {e['seconds']:6.2f} {et} | {f['mean'] / e['fit']['mean']:.2f}"
         else:
-            line += f"{'(not star-shaped: Poisson)':>38s} |"
+            line += f"{'(Poisson: no ESQ ablation)':>38s} |"
         print(line)
 
 

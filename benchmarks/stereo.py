@@ -63,7 +63,8 @@ def baseline_depth_error(disp, calib, depth_true, step=5):
     dd = cv2.remap(d, rectified[:, 0].reshape(-1, cols), rectified[:, 1].reshape(-1, cols), cv2.INTER_NEAREST).ravel()
     ok = np.isfinite(dd) & (dd > 0)
     hom = np.column_stack([rectified.astype(float), dd, np.ones(len(dd))]) @ rect.Q.T
-    z = (hom[:, :3] / hom[:, 3:4] @ rect.R1)[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (hom[:, :3] / hom[:, 3:4] @ rect.R1)[:, 2]
     px = pixels.astype(int)
     zt = depth_true[px[:, 1], px[:, 0]]
     e = np.abs(z - zt)[ok & np.isfinite(zt)]
@@ -97,14 +98,18 @@ def main(argv=None) -> int:
     params = ReconstructionParams()
     reconstruct_stereo(left, right, calib, params)  # warm-up: rectification maps, imports
     opencv_baseline(left, right, calib)
-    ours, base, steps = [], [], {}
+    ours, base, steps, cpu_ours, cpu_base = [], [], {}, [], []
     for _ in range(args.repeat):
-        # Interleaved so both see the same machine load.
+        # Interleaved so both see the same machine load; CPU seconds (all threads) are less load-dependent.
+        c0 = time.process_time()
         rec = reconstruct_stereo(left, right, calib, params)
+        cpu_ours.append(time.process_time() - c0)
         ours.append(rec.timings_s["total"])
         for k, v in rec.timings_s.items():
             steps.setdefault(k, []).append(v)
+        c0 = time.process_time()
         t, disp = opencv_baseline(left, right, calib)
+        cpu_base.append(time.process_time() - c0)
         base.append(t)
     px = rec.pixels.astype(int)
     e = np.abs(rec.points[:, 2] - depth[px[:, 1], px[:, 0]])
@@ -119,9 +124,11 @@ def main(argv=None) -> int:
     print(f"  depth error: {stats(e)}")
     print("\nOpenCV baseline (full-res rectify + SGBM −160..160 + reproject):")
     print(f"  total      {statistics.median(base):.3f} s")
+    print(f"CPU seconds (all threads): reconstruct {statistics.median(cpu_ours):.3f} s, baseline {statistics.median(cpu_base):.3f} s, "
+          f"ratio {statistics.median(cpu_ours) / statistics.median(cpu_base):.2f}")
     print(f"  depth error at every 5th pixel, no clean-up ({100 * vb:.1f} % matched): {stats(eb)}")
     ratio = statistics.median(ours) / statistics.median(base)
-    print(f"\nratio reconstruct / baseline: {ratio:.2f}  (target ≤ 1.0)")
+    print(f"\nratio reconstruct / baseline (wall): {ratio:.2f}  (target ≤ 1.0)")
     print(f"paper: {PAPER_SECONDS_PER_FRAME} s per frame (reconstruction + meshing + noise removal); "
           f"ours {statistics.median(ours):.3f} s = {PAPER_SECONDS_PER_FRAME / statistics.median(ours):.0f}x faster")
     if tmp is not None:

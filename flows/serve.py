@@ -37,6 +37,31 @@ def trigger_preop(case_dir: Path) -> None:
     log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, fr.name)
 
 
+def wait_for_deployment(name: str, timeout_s: float = 120.0) -> bool:
+    """Block until deployment *name* (``flow/deployment``) exists on the server."""
+    import time
+
+    from prefect.client.orchestration import get_client
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with get_client(sync_client=True) as client:
+                client.read_deployment_by_name(name)
+            return True
+        except Exception:  # not registered yet (ObjectNotFound) or server busy
+            time.sleep(0.5)
+    return False
+
+
+def _watch_when_served(watcher: MriWatcher) -> None:
+    # serve() registers the deployments and then blocks; triggering before that would fail
+    if not wait_for_deployment(f"preop/{DEPLOYMENT}"):
+        log.warning("preop deployment never appeared; MRI watching is off")
+        return
+    watcher.run()
+
+
 def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0) -> None:
     """Start (or connect to) the local server, watch *cases_dir*, serve all deployments (blocks)."""
     from prefect import serve
@@ -45,7 +70,9 @@ def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settl
     os.environ["PREFECT_API_URL"] = server.api_url
     watcher = MriWatcher(Path(cases_dir), trigger_preop, settle_s=settle_s)
     watcher.prime()
-    watcher.start()
+    import threading
+
+    threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
     print(f"ralpmr serve: Prefect UI at {server.api_url[:-4]}, watching {Path(cases_dir).resolve()}/*/mri/", flush=True)
     try:
         serve(*deployments(), print_starting_message=False)

@@ -60,3 +60,15 @@ def test_replace_swaps(tmp_path):
             (tmp / "v").write_text(v)
     assert (final / "v").read_text() == "2"
     assert os.listdir(tmp_path) == ["preop"]
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        p = atomic_write_json(tmp_path / "a.json", {})
+        with atomic_directory(tmp_path / "d") as tmp:
+            (tmp / "x").write_text("1")
+    finally:
+        os.umask(old)
+    assert p.stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755

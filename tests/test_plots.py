@@ -18,11 +18,12 @@ def decode(png: bytes) -> np.ndarray:
     return img
 
 
-def test_error_histogram_png():
+@pytest.mark.parametrize("renderer", ["matplotlib", "opencv"])
+def test_error_histogram_png(renderer):
     rng = np.random.default_rng(0)
     d = np.abs(rng.normal(0.0, 1.5, 5000))
     d[:5] = [np.nan, np.inf, 40.0, 45.0, 50.0]
-    png = error_histogram_png(d, title="prostate", width_px=640, height_px=360)
+    png = error_histogram_png(d, title="prostate", width_px=640, height_px=360, renderer=renderer)
     img = decode(png)
     assert img.shape == (360, 640, 3)
     # Blue histogram bars and the three coloured marker lines are drawn.
@@ -30,6 +31,13 @@ def test_error_histogram_png():
     assert bars > 5000
     for bgr in ((82, 78, 196), (82, 132, 221), (104, 168, 85)):  # mean, median, p95 colours
         assert np.all(np.abs(img.astype(int) - bgr) < 10, axis=2).sum() > 50
+    # The histogram falls off: more bar pixels in the left third of the plot than in the right.
+    cols = np.flatnonzero(np.all(np.abs(img.astype(int) - (176, 114, 76)) < 8, axis=2).any(axis=0))
+    heights = np.all(np.abs(img.astype(int) - (176, 114, 76)) < 8, axis=2).sum(axis=0)
+    third = (cols.max() - cols.min()) // 3
+    assert heights[cols.min() : cols.min() + third].sum() > 3 * heights[cols.max() - third : cols.max()].sum()
+    with pytest.raises(ValueError, match="renderer"):
+        error_histogram_png(d, renderer="svg")
 
 
 def test_distance_summary_numbers():
@@ -46,6 +54,7 @@ def test_distance_summary_numbers():
 def test_empty_inputs_still_give_a_figure():
     decode(error_histogram_png([]))
     decode(error_histogram_png([np.nan]))
+    decode(error_histogram_png([], renderer="opencv"))
     decode(timings_bar_png({}))
 
 

@@ -35,6 +35,7 @@ def mri_copy(phantom_dir, tmp_path):
     return case
 
 
+@pytest.mark.slow  # shares one full 8-organ run (~15 s)
 def test_every_phantom_organ_is_modelled(full_run):
     summary, out = full_run
     assert set(summary["organs"]) == PHANTOM_ORGANS
@@ -49,6 +50,7 @@ def test_every_phantom_organ_is_modelled(full_run):
         assert summary["organs"][organ]["method"] == "poisson" and summary["organs"][organ]["n_params"] is None
 
 
+@pytest.mark.slow  # shares one full 8-organ run (~15 s)
 def test_prostate_targets(full_run, phantom_dir):
     summary, out = full_run
     info = summary["organs"]["prostate"]
@@ -62,6 +64,7 @@ def test_prostate_targets(full_run, phantom_dir):
     assert symmetric_surface_distance(V, F, truth)["mean"] <= 0.5
 
 
+@pytest.mark.slow  # shares one full 8-organ run (~15 s)
 def test_centroids_and_registration_points(full_run, phantom_dir):
     summary, out = full_run
     truth = json.loads((phantom_dir / "truth" / "truth.json").read_text())
@@ -77,6 +80,7 @@ def test_centroids_and_registration_points(full_run, phantom_dir):
         assert organ in pre["meshes"] and len(pre["points"][organ]) > 50
 
 
+@pytest.mark.slow  # shares one full 8-organ run (~15 s)
 def test_outputs_carry_no_patient_identity(full_run, phantom_dir):
     summary, out = full_run
     ds = pydicom.dcmread(phantom_dir / "case" / "mri" / "rtstruct.dcm", stop_before_pixels=True)
@@ -114,13 +118,16 @@ def test_no_prostate_roi_names_the_rois_present(mri_copy):
 def test_roi_on_one_slice_is_an_error_for_that_roi_only(mri_copy):
     rs = mri_copy / "mri" / "rtstruct.dcm"
     ds = pydicom.dcmread(rs)
-    number = next(r.ROINumber for r in ds.StructureSetROISequence if r.ROIName == "Bladder")
-    rc = next(r for r in ds.ROIContourSequence if r.ReferencedROINumber == number)
-    rc.ContourSequence = pydicom.sequence.Sequence([rc.ContourSequence[len(rc.ContourSequence) // 2]])
+    for name in ("Bladder", "Lesion1"):
+        number = next(r.ROINumber for r in ds.StructureSetROISequence if r.ROIName == name)
+        rc = next(r for r in ds.ROIContourSequence if r.ReferencedROINumber == number)
+        rc.ContourSequence = pydicom.sequence.Sequence([rc.ContourSequence[len(rc.ContourSequence) // 2]])
     ds.save_as(rs)
-    summary = run_preop(mri_copy, organs=["prostate", "bladder", "tumor_1"], write_scene=False)
-    assert set(summary["organs"]) == {"prostate", "tumor_1"}
+    summary = run_preop(mri_copy, organs=["prostate", "bladder", "tumor_1", "nvb_left"], write_scene=False)
+    assert set(summary["organs"]) == {"prostate", "nvb_left"}
     assert "ROI 'Bladder'" in summary["errors"]["bladder"] and "1 slice" in summary["errors"]["bladder"]
+    assert "ROI 'Lesion1'" in summary["errors"]["tumor_1"]
+    assert len(summary["tumor_centroid_mri"]) == 3  # still located, from its one contour
     saved = json.loads((mri_copy / "preop" / "preop.json").read_text())
     assert saved["errors"] == summary["errors"]
 
@@ -169,8 +176,8 @@ def test_nifti_label_case(tmp_path):
     info = summary["organs"]["prostate"]
     assert info["roi_name"] == "1+2" and info["method"] == "hybrid"
     assert info["fit_error_mm"]["mean"] <= 0.30 and info["n_params"] <= 300
-    # zones as separate structures through roi_map (label values as ROI names)
-    (tmp_path / "case" / "case.json").write_text(json.dumps({"roi_map": {"1+2": "prostate", "2": "tumor_1"}}))
+    # zones as separate structures through case.json label_map
+    (tmp_path / "case" / "case.json").write_text(json.dumps({"label_map": {"1+2": "prostate", "2": "tumor_1"}}))
     summary = run_preop(tmp_path / "case", write_scene=False)
     assert set(summary["organs"]) == {"prostate", "tumor_1"}
 
@@ -185,3 +192,67 @@ def test_cli(phantom_dir, tmp_path, capsys):
     assert "prostate" in out and "tumor_1" in out and "bladder" not in out
     assert not (tmp_path / "out" / "scene.glb").exists()
     assert main(["preop", str(case.root), "-o", str(tmp_path / "o2"), "--max-params", "10"]) == 1
+
+
+def _plane_contours(series, k, implicit, half_extent=40.0, px=0.25):
+    """Contours of {implicit < 1} on slice k of an (oblique) series, in LPS mm."""
+    from skimage.measure import find_contours
+
+    origin = series.index_to_lps([0, 0, k])
+    e1 = series.affine[:3, 0] / np.linalg.norm(series.affine[:3, 0])
+    e2 = series.affine[:3, 1] / np.linalg.norm(series.affine[:3, 1])
+    centre = series.index_to_lps([series.shape[2] / 2, series.shape[1] / 2, k])
+    s0, t0 = (centre - origin) @ e1 - half_extent, (centre - origin) @ e2 - half_extent
+    g = np.arange(0, 2 * half_extent, px)
+    S, T = np.meshgrid(s0 + g, t0 + g, indexing="ij")
+    pts = origin + S[..., None] * e1 + T[..., None] * e2
+    f = implicit(pts.reshape(-1, 3)).reshape(S.shape)
+    out = []
+    for c in find_contours(f, 1.0):
+        out.append(origin + (s0 + c[:, 0:1] * px) * e1 + (t0 + c[:, 1:2] * px) * e2)
+    return out
+
+
+def test_real_oblique_prostatex_series_with_a_written_rtstruct(tmp_path):
+    """The real tilted PROSTATEx geometry end to end: contours drawn on its oblique slices."""
+    from test_rtstruct import write_rtstruct
+
+    from ralpmr.io.dicom import read_series
+
+    src = shared("prostatex-0000-t2w-dicom") / "t2_tse_tra"
+    mri = tmp_path / "case" / "mri"
+    mri.mkdir(parents=True)
+    for f in src.glob("*.dcm"):
+        (mri / f.name).symlink_to(f)
+    series = read_series(mri, read_pixels=False)
+    centre = series.index_to_lps([192, 192, 9])
+    axes = np.array([22.0, 16.0, 14.0])
+
+    def gland(p):
+        return np.sum(((p - centre) / axes) ** 2, axis=1)
+
+    def bundle(p):  # a 1.5 mm tube along LPS z, crossing the tilted slices obliquely
+        return np.sum(((p - centre - [15.0, 10.0, 0.0])[:, :2] / 1.5) ** 2, axis=1) + ((p[:, 2] - centre[2]) / 12.0) ** 8
+
+    rois = {"Prostate": [], "NVB_L": []}
+    for k in range(series.shape[0]):
+        rois["Prostate"] += _plane_contours(series, k, gland)
+        rois["NVB_L"] += _plane_contours(series, k, bundle)
+    write_rtstruct(mri / "rs.dcm", series.frame_of_reference_uid, rois)
+    summary = run_preop(tmp_path / "case", write_scene=False)
+    assert set(summary["organs"]) == {"prostate", "nvb_left"}
+    assert summary["organs"]["prostate"]["fit_error_mm"]["mean"] < 0.05
+    assert summary["organs"]["nvb_left"]["method"] == "poisson"
+    assert summary["organs"]["nvb_left"]["fit_error_mm"]["mean"] < 0.15
+    V, F = load_preop(tmp_path / "case" / "preop")["meshes"]["prostate"]
+    u = np.random.default_rng(0).normal(size=(20000, 3))
+    truth = centre + axes * u / np.linalg.norm(u, axis=1, keepdims=True)
+    assert symmetric_surface_distance(V, F, truth)["mean"] < 0.3
+    assert np.allclose(summary["prostate_center_mri"], centre, atol=0.1)
+
+
+def test_series_without_contours_is_a_clear_error(tmp_path):
+    (tmp_path / "case").mkdir()
+    (tmp_path / "case" / "mri").symlink_to(shared("prostatex-0000-t2w-dicom"))
+    with pytest.raises(InputDataError, match="no contours: found 1 image series but no RTSTRUCT"):
+        run_preop(tmp_path / "case")

@@ -13,7 +13,8 @@ from ralpmr.io.rois import map_rois, organ_for_roi
     ("Bladder", "bladder"), ("SeminalVesicles", "seminal_vesicles"), ("Seminal Vesicles", "seminal_vesicles"),
     ("Rectum", "rectum"), ("Urethra", "urethra"), ("NVB_L", "nvb_left"), ("nvb-r", "nvb_right"),
     ("Left NVB", "nvb_left"), ("Lesion1", "tumor_1"), ("lesion 2", "tumor_2"), ("Tumour_3", "tumor_3"),
-    ("GTV", "tumor_1"), ("BODY", None), ("Heart", None), ("Isocenter 1", None),
+    ("GTV", "tumor_1"), ("GTV_tumour_1", "tumor_1"), ("Index lesion", "tumor_1"), ("prostate_gland", "prostate"),
+    ("NVB links", "nvb_left"), ("Tumor Bed", None), ("CTV", None), ("1", None), ("BODY", None), ("Heart", None), ("Isocenter 1", None),
 ])
 def test_synonyms(name, organ):
     assert organ_for_roi(name) == organ

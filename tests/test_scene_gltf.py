@@ -179,6 +179,13 @@ def test_capture_scene_frames(capture_glb):
     assert "camera" in cam_node and "matrix" not in cam_node
     yfov = gltf["cameras"][cam_node["camera"]]["perspective"]["yfov"]
     assert yfov == pytest.approx(2 * np.arctan(128 / 300.0))
+    # Looking through the glTF camera (-Z forward, +Y up) shows what the endoscope saw.
+    Xw = apply_transform(W[names["tumor_1"]], P)
+    f = 128 / np.tan(yfov / 2)
+    seen = np.column_stack([160 + f * Xw[:, 0] / -Xw[:, 2], 128 - f * Xw[:, 1] / -Xw[:, 2]])
+    X_cam = apply_transform(capture_glb["T"], P)
+    pinhole = np.column_stack([160 + 300 * X_cam[:, 0] / X_cam[:, 2], 128 + 300 * X_cam[:, 1] / X_cam[:, 2]])
+    np.testing.assert_allclose(seen, pinhole, atol=1e-6)
 
 
 def test_prostate_is_lines_and_tumour_unmistakable(capture_glb):
@@ -423,7 +430,8 @@ def test_khronos_validator_decimated_and_planning_scenes(tmp_path):
     planning = build_planning_scene(organs, {"case_id": "v"})
     planning.add_points("points", np.random.default_rng(1).normal(size=(100, 3)), np.ones((100, 3)))
     planning.write_glb(tmp_path / "planning.glb")
-    for name in ("small_budget.glb", "planning.glb"):
+    SceneBuilder({"case_id": "v"}).write_glb(tmp_path / "empty.glb")
+    for name in ("small_budget.glb", "planning.glb", "empty.glb"):
         report = _validate(tmp_path / name)
         assert report["issues"]["numErrors"] == 0, _issues(report)
         assert report["issues"]["numWarnings"] == 0, _issues(report)
@@ -483,3 +491,16 @@ def test_phantom_capture_scene(phantom_dir, tmp_path):
     assert gltf["images"][0]["mimeType"] == "image/png"
     report = _validate(tmp_path / "scene.glb")
     assert report["issues"]["numErrors"] == 0, _issues(report)
+
+
+def test_decimation_cache_tells_meshes_apart():
+    from ralpmr.scene.gltf import _cached_decimate, mesh_fingerprint
+
+    V, F = uv_sphere(10.0, n_lat=40, n_lon=80)
+    V2 = V.copy()
+    V2[1234] += 0.5  # one vertex moved: a different mesh
+    assert mesh_fingerprint(V) != mesh_fingerprint(V2)
+    a = _cached_decimate(V, F, 1000, "cluster")
+    b = _cached_decimate(V2, F, 1000, "cluster")
+    assert _cached_decimate(V, F, 1000, "cluster") is a  # remembered
+    np.testing.assert_array_equal(b[0], V2[b[2]])  # computed for V2, not served from V's entry

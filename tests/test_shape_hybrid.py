@@ -123,6 +123,8 @@ def test_rbf_levels_reduce_the_residual():
 def test_too_few_points():
     with pytest.raises(ValueError):
         fit_hybrid([np.zeros((5, 3))])
+    tiny = [np.column_stack([3 * np.cos(t), 2 * np.sin(t), np.full(8, z)]) for z in (0.0, 1.5, 3.0) for t in [np.linspace(0, 6.2, 8)]]
+    assert fit_hybrid(tiny).n_params == 258  # fewer points than ESQ unknowns: still fitted
 
 
 def test_real_msd_gland_meets_the_targets():

@@ -203,7 +203,9 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         extras = {"case_id": case.case_id, "capture_id": capture_id,
                   "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "software": f"ralpmr {__version__}", "registration_status": status}
-        surface = (rec.points, rec.faces, rec.uv, left_rgb) if len(rec.faces) else None
+        # the file's own PNG/JPEG bytes are embedded as they are: no re-encoding of a 1.3 MP texture
+        texture = Path(left_path).read_bytes() if Path(left_path).suffix.lower() in (".png", ".jpg", ".jpeg") else left_rgb
+        surface = (rec.points, rec.faces, rec.uv, texture) if len(rec.faces) else None
         meshes = preop["meshes"] if status == "ok" else {}
         glb, overlay, t_render = render_outputs(left_rgb, meshes, T, calib, status, registration.get("reason", ""),
                                                 surface, extras)
@@ -281,12 +283,13 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
 
     shutil.copyfile(left_path, tmp / ("left" + (Path(left_path).suffix.lower() or ".png")))
     shutil.copyfile(right_path, tmp / ("right" + (Path(right_path).suffix.lower() or ".png")))
-    write_reconstruction(tmp, rec, left_rgb)
+    write_reconstruction(tmp, rec, left_rgb, write_surface=False)
     atomic_write_bytes(tmp / "scene.glb", glb)
     write_png(tmp / "overlay.png", overlay)
     if len(residuals):
         atomic_write_bytes(tmp / "error_histogram.png",
-                           error_histogram_png(residuals, title=f"Capture {capture_id}: stereo points to registered prostate"))
+                           error_histogram_png(residuals, title=f"Capture {capture_id}: stereo points to registered prostate",
+                                               renderer="opencv"))  # matplotlib's first figure costs ~1 s
     timings["write"] = 0.0
     timings["total"] = time.perf_counter() - t_start
     registration = dict(registration)

@@ -204,13 +204,14 @@ class MriWatcher:
                 self._pending[case] = (sig, now)
                 continue
             if now - since >= self.settle_s:
+                try:
+                    self.on_ready(case)
+                except Exception as exc:  # a failed trigger must not kill the watcher; retried next poll
+                    log.warning("could not trigger pre-op for %s (will retry): %s: %s", case, type(exc).__name__, exc)
+                    continue
                 self._seen[case] = sig
                 self._pending.pop(case, None)
                 fired.append(case)
-                try:
-                    self.on_ready(case)
-                except Exception as exc:  # a failed trigger must not kill the watcher
-                    log.warning("could not trigger pre-op for %s: %s", case, exc)
         return fired
 
     def run(self) -> None:

@@ -28,6 +28,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument("--mask", metavar="MASK", help="optional left-image mask; only non-zero pixels are reconstructed")
     g = p.add_argument_group("reconstruction")
     g.add_argument("--step", type=int, default=5, metavar="N", help="reconstruct every Nth pixel (default: %(default)s)")
+    g.add_argument("--max-points", type=int, default=40_000, metavar="N", help="coarsen the grid if it would give more points (default: %(default)s; 0 = no limit)")
     g.add_argument("--min-disparity", type=int, default=-160, metavar="D", help="smallest disparity searched, full-resolution px (default: %(default)s)")
     g.add_argument("--max-disparity", type=int, default=160, metavar="D", help="largest disparity searched (default: %(default)s)")
     g.add_argument("--scale", type=float, default=0.5, metavar="S", help="resolution SGBM runs at, 1 = full (default: %(default)s)")
@@ -54,7 +55,7 @@ def run(args) -> int:
     left, right = load_stereo_pair(args.left, args.right, calib)
     mask = read_image_rgb(args.mask)[..., 0] if args.mask else None
     try:
-        params = ReconstructionParams(step=args.step, adaptive_range=not args.full_range)
+        params = ReconstructionParams(step=args.step, max_points=args.max_points or None, adaptive_range=not args.full_range)
         sg = params.sgbm
         sg.min_disparity = args.min_disparity
         sg.num_disparities = args.max_disparity - args.min_disparity

@@ -21,15 +21,23 @@ _TABLE = {
     "seminal_vesicles": ["seminalvesicles", "seminalvesicle", "sv", "svs", "vesicles", "seminalves", "vesiculae"],
     "rectum": ["rectum", "rect", "rectalwall", "anorectum"],
     "urethra": ["urethra", "prostaticurethra", "ureth"],
-    "nvb_left": ["nvbl", "nvbleft", "leftnvb", "lnvb", "neurovascularbundleleft", "leftneurovascularbundle", "nvbsin", "nvblt", "ltnvb"],
-    "nvb_right": ["nvbr", "nvbright", "rightnvb", "rnvb", "neurovascularbundleright", "rightneurovascularbundle", "nvbdx", "nvbrt", "rtnvb"],
+    "nvb_left": ["nvbl", "nvbleft", "leftnvb", "lnvb", "nvblinks", "neurovascularbundleleft", "leftneurovascularbundle", "nvbsin", "nvblt", "ltnvb"],
+    "nvb_right": ["nvbr", "nvbright", "rightnvb", "rnvb", "nvbrechts", "neurovascularbundleright", "rightneurovascularbundle", "nvbdx", "nvbrt", "rtnvb"],
 }
 for _organ, _names in _TABLE.items():
     for _n in _names:
         SYNONYMS[_n] = _organ
 
-_TUMOR_WORDS = ("lesion", "tumor", "tumour", "gtv", "indexlesion", "cancer")
-_TUMOR_RE = re.compile(r"^(?:" + "|".join(_TUMOR_WORDS) + r")(\d*)$")
+# "Lesion1", "lesion 2", "Tumour_3", "GTV", "GTV_tumour_1", "index lesion", "Cancer2" → tumor_<n>
+_TUMOR_RE = re.compile(r"^(gtv)?(index)?(lesion|tumou?r|cancer|gtv)?(\d*)$")
+
+
+def _tumor_number(key: str) -> int | None:
+    m = _TUMOR_RE.match(key)
+    if not m or not (m.group(1) or m.group(3)):
+        return None
+    return int(m.group(4)) if m.group(4) else 1
+
 
 IGNORE = "ignore"
 
@@ -63,10 +71,8 @@ def organ_for_roi(name: str, roi_map: dict[str, str] | None = None) -> str | Non
             return None if organ in (IGNORE, "", "none") else organ
     if key in SYNONYMS:
         return SYNONYMS[key]
-    m = _TUMOR_RE.match(key)
-    if m:
-        return f"{TUMOR_PREFIX}{int(m.group(1)) if m.group(1) else 1}"
-    return None
+    n = _tumor_number(key)
+    return None if n is None else f"{TUMOR_PREFIX}{n}"
 
 
 def validate_organ_key(organ: str, where=None) -> str:

@@ -132,7 +132,7 @@ def make_anatomy(seed: int = 0) -> Anatomy:
     )
 
     # Tumour: in the peripheral zone (posterior, lateral), fully inside, within ~1 mm of the capsule.
-    rt = U(4.0, 6.0)
+    rt = U(4.5, 6.0)  # ≥ 3 axial 3 mm slices: a 2-slice lesion can't be modelled reliably
     side = rng.choice([-1.0, 1.0])
     d_local = np.array([side * U(0.4, 0.8), U(0.6, 1.0), U(-0.5, 0.3)])
     d_world = R @ (d_local / np.linalg.norm(d_local))
@@ -141,7 +141,7 @@ def make_anatomy(seed: int = 0) -> Anatomy:
     depth = rt + 0.6
     while True:
         tumor = StarShape(
-            c_p + d_world * (r_edge - depth), [rt * U(0.9, 1.1), rt * U(0.8, 1.0), rt * U(0.85, 1.1)], tumor_rot,
+            c_p + d_world * (r_edge - depth), [rt * U(0.9, 1.1), rt * U(0.9, 1.0), rt * U(0.95, 1.1)], tumor_rot,
             exponent=2.0, bumps=[(rng.normal(size=3), U(0.05, 0.12), 0.5), (rng.normal(size=3), U(0.05, 0.12), 0.5)],
         )
         gap = -prostate.implicit(tumor.mesh(4).vertices).max()
@@ -152,7 +152,7 @@ def make_anatomy(seed: int = 0) -> Anatomy:
     def tube(control_local, radius):
         return Tube(smooth_curve(world(np.asarray(control_local, float)), step=0.5), radius)
 
-    urethra = tube([[0, 9.0, -c - 16], [0, 1.0, -c - 6], [0, -2.5, -0.55 * c], [0, -1.5, 0], [0, -1.0, 0.6 * c], [0, -2.5, c + 9]], U(2.8, 3.2))
+    urethra = tube([[0, 24.0, -c - 9], [0, 5.0, -c - 4], [0, -2.5, -0.55 * c], [0, -1.5, 0], [0, -1.0, 0.6 * c], [0, -2.5, c + 9]], U(2.8, 3.2))
 
     sv_r = U(3.6, 4.6)
     sv_y = b + U(4.0, 5.5)
@@ -163,8 +163,9 @@ def make_anatomy(seed: int = 0) -> Anatomy:
     )
 
     rr = U(10, 12)
-    zs = np.linspace(-c - 28, c + 55, 9)
-    y_rect = b + 1.8 + rr + 0.35 * np.maximum(0.0, zs + 0.3 * c) + U(0, 1)
+    zs = np.linspace(-c - 22, c + 50, 9)
+    # Sacral curve above, anorectal angle below: the rectum runs posteriorly at both ends.
+    y_rect = b + 1.8 + rr + 0.35 * np.maximum(0.0, zs + 0.3 * c) + 0.6 * np.maximum(0.0, -c - zs) + U(0, 1)
     rectum = tube(np.stack([U(-1.5, 1.5) * np.sin(zs / 30), y_rect, zs], 1), rr)
 
     nvbs = {}
@@ -179,7 +180,7 @@ def make_anatomy(seed: int = 0) -> Anatomy:
             s = _surface_along(prostate, o, h)
             pts.append((s + h * (rn + 0.8) - c_p) @ R)  # back to local for extension
         pts = np.array(pts)
-        lo = pts[0] + np.array([0.0, 7.0, -11.0])  # into the pelvic floor
+        lo = pts[0] + np.array([0.0, 11.0, -8.0])  # into the pelvic floor
         hi = pts[-1] + np.array([sgn * 4.0, 6.0, 10.0])
         nvbs[key] = tube(np.concatenate([[lo], pts, [hi]]), rn)
 

@@ -9,6 +9,7 @@ to matter), then the image is lightly blurred and given sensor noise.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,13 +97,22 @@ def sample_board_poses(calib: StereoCalibration, board: Board, n: int, rng: np.r
     return poses
 
 
-def _background(image_size, cam: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=4)
+def _background_cached(image_size, K_key) -> tuple[np.ndarray, np.ndarray]:
     w, h = image_size
+    cx, cy = K_key
     xx = np.arange(w, dtype=np.float32)[None, :]
     yy = np.arange(h, dtype=np.float32)[:, None]
     bg = 0.22 + 0.05 * np.sin(xx / 97.0 + 1.3) * np.cos(yy / 71.0)
-    vignette = 1.0 - 0.3 * (((xx - cam.K[0, 2]) ** 2 + (yy - cam.K[1, 2]) ** 2) / (0.5 * np.hypot(w, h)) ** 2)
-    return bg.astype(np.float32), vignette.astype(np.float32)
+    vignette = 1.0 - 0.3 * (((xx - cx) ** 2 + (yy - cy) ** 2) / (0.5 * np.hypot(w, h)) ** 2)
+    bg, vignette = bg.astype(np.float32), vignette.astype(np.float32)
+    bg.flags.writeable = vignette.flags.writeable = False
+    return bg, vignette
+
+
+def _background(image_size, cam: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """A dim smooth background and the vignetting field (shared by every view of one camera)."""
+    return _background_cached(tuple(image_size), (float(cam.K[0, 2]), float(cam.K[1, 2])))
 
 
 def _board_class(Hi: np.ndarray, board: Board, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
@@ -132,7 +142,6 @@ def render_board_view(T_board_to_cam: np.ndarray, cam: CameraIntrinsics, image_s
 
     w, h = image_size
     bg, vignette = _background(image_size, cam)
-    img = bg.copy()
     uv = project(board.outline() @ T_board_to_cam[:3, :3].T + T_board_to_cam[:3, 3], cam)
     x0, y0 = np.maximum(np.floor(uv.min(0)).astype(int) - 3, 0)
     x1, y1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 4, [w, h])
@@ -158,11 +167,13 @@ def render_board_view(T_board_to_cam: np.ndarray, cam: CameraIntrinsics, image_s
                 c = _board_class(Hi, board, r[:, 0], r[:, 1])
                 acc += np.where(c == 0, bgb[ey, ex], values[c])
         patch[ey, ex] = acc / supersample**2
-    img[y0:y1, x0:x1] = patch
-    img *= vignette  # uneven endoscope lighting
-    img = cv2.GaussianBlur(img, (0, 0), 0.5)
-    img += rng.standard_normal(img.shape, dtype=np.float32) * 0.008
-    g8 = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
+    # Uneven endoscope lighting; optics blur (only the card needs it: the rest is smooth); sensor noise.
+    img = bg * vignette
+    img[y0:y1, x0:x1] = patch * vignette[y0:y1, x0:x1]
+    bx0, by0, bx1, by1 = max(x0 - 4, 0), max(y0 - 4, 0), min(x1 + 4, w), min(y1 + 4, h)
+    img[by0:by1, bx0:bx1] = cv2.GaussianBlur(img[by0:by1, bx0:bx1], (0, 0), 0.5)
+    img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(0.008)
+    g8 = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
     return np.repeat(g8[..., None], 3, axis=2)
 
 

@@ -61,7 +61,11 @@ def project(points_cam: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:
 
 
 def undistort_pixels(uv: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:
-    """Normalised undistorted coordinates (N, 2) of pixel positions, converged to ~1e-12 px."""
+    """Normalised undistorted coordinates (N, 2) of pixel positions, converged to ~1e-12 px.
+
+    ``cv2.undistortPoints`` runs only 5 iterations by default (errors of ~1e-3 px at the
+    image corners); the termination criteria here make it converge fully.
+    """
     import cv2
 
     pts = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2))

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RalpmrError
-from ..io.atomic import atomic_write_json, to_json
+from ..io.atomic import atomic_write_json
 from ..io.calibration import save_calibration
 from ..io.ply import write_ply
 from ..log import get_logger
@@ -193,6 +193,8 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
     out = Path(out_dir).expanduser()
     if not out.parent.is_dir():
         raise RalpmrError("parent folder does not exist", path=out.parent)
+    if out.exists() and not out.is_dir():
+        raise RalpmrError("exists and is not a folder", path=out)
     for part in ("case", "truth"):
         if _nonempty(out / part) and not force:
             raise RalpmrError(f"{part}/ already exists and is not empty (use --force to replace it)", path=out)
@@ -202,7 +204,10 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
     except OSError as exc:
         raise RalpmrError(f"cannot write here ({exc.strerror or exc})", path=out) from None
     try:
-        doc = _build(stage, int(seed), calibration_pairs)
+        try:
+            doc = _build(stage, int(seed), calibration_pairs)
+        except OSError as exc:  # disk full, permissions changed under us, ...
+            raise RalpmrError(f"cannot write the phantom ({exc.strerror or exc})", path=out) from None
         for part in ("case", "truth"):
             final = out / part
             if final.exists():
@@ -220,4 +225,4 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
     return doc
 
 
-__all__ = ["make_phantom", "view_pose", "BOARD", "to_json"]
+__all__ = ["make_phantom", "view_pose", "BOARD"]

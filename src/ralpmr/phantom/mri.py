@@ -97,6 +97,24 @@ def _occupancy(f: np.ndarray, pixel: float) -> np.ndarray:
     return np.clip(0.5 - f / pixel, 0.0, 1.0)
 
 
+def _coarse_index(n: int) -> np.ndarray:
+    """Every other index of ``range(n)``, always including the last."""
+    return np.unique(np.r_[np.arange(0, n, 2), n - 1])
+
+
+def _upsample(a: np.ndarray, coarse: np.ndarray, n: int, axis: int) -> np.ndarray:
+    """Linear interpolation along *axis* from samples at indices *coarse* to ``range(n)``."""
+    if len(coarse) == 1:
+        return np.repeat(a, n, axis=axis)
+    t = np.arange(n)
+    j = np.clip(np.searchsorted(coarse, t, side="right") - 1, 0, len(coarse) - 2)
+    w = (t - coarse[j]) / (coarse[j + 1] - coarse[j])
+    shape = [1] * a.ndim
+    shape[axis] = n
+    w = w.reshape(shape)
+    return np.take(a, j, axis=axis) * (1 - w) + np.take(a, j + 1, axis=axis) * w
+
+
 def synthesize_volume(anatomy: Anatomy, geom: SeriesGeometry, rng: np.random.Generator) -> np.ndarray:
     """The T2-like volume, shape (slices, rows, cols), float32 signal."""
     from scipy.ndimage import gaussian_filter
@@ -123,9 +141,14 @@ def synthesize_volume(anatomy: Anatomy, geom: SeriesGeometry, rng: np.random.Gen
         iz = np.nonzero((zs >= lo[2]) & (zs <= hi[2]))[0]
         if not (len(ix) and len(iy) and len(iz)):
             continue
+        # The implicits are smooth (~ signed distances), so evaluate them on every other
+        # pixel and interpolate linearly: errors ~0.01 mm, a quarter of the work.
+        cy, cx = _coarse_index(len(iy)), _coarse_index(len(ix))
+        Z, Yb, Xb = np.meshgrid(zs[iz], ys[iy][cy], xs[ix][cx], indexing="ij")
+        fc = solid.implicit(np.stack([Xb.ravel(), Yb.ravel(), Z.ravel()], 1)).reshape(Z.shape)
+        f = _upsample(_upsample(fc, cx, len(ix), axis=2), cy, len(iy), axis=1).ravel()
         Z, Yb, Xb = np.meshgrid(zs[iz], ys[iy], xs[ix], indexing="ij")
         pts = np.stack([Xb.ravel(), Yb.ravel(), Z.ravel()], 1)
-        f = solid.implicit(pts)
         occ = _occupancy(f, ps)
         inside = -f
         if name == "prostate":

@@ -102,12 +102,15 @@ def refine_hits(scene: SceneMesh, origin: np.ndarray, directions: np.ndarray, fa
     open3d works in float32; intersecting again with the hit triangle's plane in
     float64 makes the truth depth exact to ~1e-9 mm rather than ~1e-5 mm.
     """
+    V, F = scene.vertices, scene.faces
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    offset = np.einsum("ij,ij->i", n, V[F[:, 0]] - origin)  # plane: n . (x - origin) = offset
     t = np.full(len(face), np.nan)
     ok = face >= 0
-    tri = scene.vertices[scene.faces[face[ok]]]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    f = face[ok]
     d = directions[ok]
-    t[ok] = np.einsum("ij,ij->i", tri[:, 0] - origin, n) / np.einsum("ij,ij->i", d, n)
+    nf = n[f]
+    t[ok] = offset[f] / (nf[:, 0] * d[:, 0] + nf[:, 1] * d[:, 1] + nf[:, 2] * d[:, 2])
     return t
 
 
@@ -179,7 +182,7 @@ def shade(
 
 
 def finish_image(
-    radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.62,
+    radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.55,
 ) -> np.ndarray:
     """Vignetting, gamma, lens blur, sensor noise and 8-bit quantisation → (h, w, 3) uint8."""
     import cv2

@@ -238,50 +238,44 @@ def slice_mesh(mesh: TriMesh, z: float) -> list[np.ndarray]:
     V, F = mesh.vertices, mesh.faces
     above = V[:, 2] >= z
     fa = above[F]
-    cross_faces = np.nonzero(fa.any(1) & ~fa.all(1))[0]
-    if len(cross_faces) == 0:
+    cross = fa.any(1) & ~fa.all(1)
+    if not cross.any():
         return []
-    edge_ids: dict[tuple[int, int], int] = {}
-    points: list[np.ndarray] = []
-    links: list[list[int]] = []
-
-    def edge_point(i: int, j: int) -> int:
-        key = (i, j) if i < j else (j, i)
-        k = edge_ids.get(key)
-        if k is None:
-            a, b = V[key[0]], V[key[1]]
-            t = (z - a[2]) / (b[2] - a[2])
-            points.append(a + t * (b - a))
-            links.append([])
-            k = edge_ids[key] = len(points) - 1
-        return k
-
-    for f in cross_faces:
-        tri = F[f]
-        ends = [edge_point(int(tri[e]), int(tri[(e + 1) % 3])) for e in range(3) if fa[f, e] != fa[f, (e + 1) % 3]]
-        p, q = ends
-        links[p].append(q)
-        links[q].append(p)
-    seen = np.zeros(len(points), dtype=bool)
+    Fc, ac = F[cross], fa[cross]
+    edges = np.stack([Fc[:, [0, 1]], Fc[:, [1, 2]], Fc[:, [2, 0]]], axis=1)  # (m, 3, 2)
+    crossing = ac != ac[:, [1, 2, 0]]  # exactly two per face
+    e = np.sort(edges[crossing].reshape(-1, 2, 2), axis=2)
+    keys = e[..., 0] * len(V) + e[..., 1]
+    uniq, inv = np.unique(keys.ravel(), return_inverse=True)
+    inv = inv.reshape(-1, 2)
+    i0, i1 = uniq // len(V), uniq % len(V)
+    t = (z - V[i0, 2]) / (V[i1, 2] - V[i0, 2])
+    pts = V[i0] + t[:, None] * (V[i1] - V[i0])
+    pts[:, 2] = z
+    # Each point has exactly two neighbours (one per adjacent crossing face).
+    pairs = np.concatenate([inv, inv[:, ::-1]])
+    order = np.argsort(pairs[:, 0], kind="stable")
+    nb = pairs[order, 1].reshape(-1, 2).tolist()
+    seen = np.zeros(len(pts), dtype=bool)
     loops = []
-    for start in range(len(points)):
+    for start in range(len(pts)):
         if seen[start]:
             continue
         loop = [start]
         seen[start] = True
         prev, cur = -1, start
         while True:
-            nxt = links[cur][0] if links[cur][0] != prev else links[cur][1]
+            a, b = nb[cur]
+            nxt = a if a != prev else b
             if nxt == start or seen[nxt]:
                 break
             loop.append(nxt)
             seen[nxt] = True
             prev, cur = cur, nxt
         if len(loop) >= 3:
-            pts = np.array([points[k] for k in loop])
-            pts[:, 2] = z
+            p = pts[loop]
             # Drop zero-length steps (a vertex exactly on the plane makes two edges meet).
-            keep = np.ones(len(pts), dtype=bool)
-            keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
-            loops.append(pts[keep])
+            keep = np.ones(len(p), dtype=bool)
+            keep[1:] = np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-9
+            loops.append(p[keep])
     return loops

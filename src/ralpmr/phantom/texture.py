@@ -69,12 +69,12 @@ class TissueTexture:
 
     def __init__(self, rng: np.random.Generator):
         self.mottle = SolidNoise(rng)
-        self.vessels = SolidNoise(rng, scales_mm=(5.0, 1.6), gains=(0.7, 0.3))
+        self.vessels = SolidNoise(rng, scales_mm=(4.0,), gains=(1.0,))
 
     def __call__(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(mottle, vessel)`` per point: mottle in [0, 1] around 0.5; vessel weight in [0, 1]."""
         m = self.mottle(points)
         v = self.vessels(points)
         # Thin bright-red lines where the noise crosses its median (a ridge), like capillaries.
-        vessel = np.clip(1.0 - np.abs(v - 0.5) / 0.035, 0.0, 1.0) ** 2
+        vessel = np.clip(1.0 - np.abs(v - 0.5) / 0.03, 0.0, 1.0) ** 2
         return m, vessel

@@ -31,7 +31,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..log import get_logger
-from ..transforms import apply_transform, make_transform
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
 from .prior import (
     DEFAULT_CENTRAL_FRACTION,
     camera_facing,
@@ -44,6 +44,10 @@ from .result import RegistrationResult
 
 log = get_logger("register")
 
+#: Pre-op structures used as context around the prostate when their points exist
+#: (the rectum lies behind the gland and the tumour inside it: neither is seen).
+CONTEXT_ORGANS = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
+
 
 @dataclass
 class RegistrationOptions:
@@ -52,7 +56,7 @@ class RegistrationOptions:
     Attributes
     ----------
     central_fraction
-        Share of the image width and height whose points are used (when pixels or K are given).
+        Share of the image area, centred, whose points are used (when pixels or K are given).
     levels
         Coarse-to-fine schedule: ``(voxel_mm, sigma_mm)`` per level — the point
         resolution (voxel-grid subsampling of both clouds) and the Gaussian kernel width.
@@ -63,6 +67,11 @@ class RegistrationOptions:
     coverage_tangential_weight
         The same for the model → data offset of the coverage term.  Larger than for
         proximity: it is what makes a model point beyond the data's edge count as uncovered.
+    occluder_kernel_ratio
+        Kernel width, relative to σ, for data points in front of the model surface
+        (possible occluders such as the tissue around the gland).
+    context_weight
+        Weight of the context structures' points in the coverage term (prostate: 1).
     n_neighbours
         Neighbours in each fuzzy correspondence.
     grid_cell_mm
@@ -87,10 +96,16 @@ class RegistrationOptions:
         Plausibility limits; outside them the result is failed.
     scale_limits
         Plausible range of the similarity scale.
+    scale_prior_sd
+        Standard deviation of the log-scale prior centred on 1 (similarity mode).
+    max_prior_deviation_deg
+        A rotation farther than this from the RALP view prior is implausible for the
+        standard port placement → failed.
     max_extent_ratio
         Model/data extent ratio beyond which the two are taken to be in different units.
-    max_model_points, max_data_points
-        Caps applied before the finest level (random subsample) to keep the time bounded.
+    max_model_points, max_data_points, coarse_max_data_points
+        Caps per level (random subsample after the voxel grid) that bound the time;
+        the data cap of the levels before the last is the smaller ``coarse_max_data_points``.
     """
 
     central_fraction: float = DEFAULT_CENTRAL_FRACTION
@@ -98,6 +113,8 @@ class RegistrationOptions:
     coverage_weight: float = 1.0
     tangential_weight: float = 0.05
     coverage_tangential_weight: float = 0.3
+    occluder_kernel_ratio: float = 0.75
+    context_weight: float = 0.5
     n_neighbours: int = 6
     grid_cell_mm: float = 1.5
     max_iterations: int = 20
@@ -110,10 +127,13 @@ class RegistrationOptions:
     max_mean_residual_mm: float = 2.0
     min_inlier_fraction: float = 0.3
     min_coverage: float = 0.5
-    scale_limits: tuple[float, float] = (0.7, 1.4)
+    scale_limits: tuple[float, float] = (0.8, 1.25)
+    scale_prior_sd: float = 0.1
+    max_prior_deviation_deg: float = 45.0
     max_extent_ratio: float = 20.0
-    max_model_points: int = 2500
-    max_data_points: int = 2500
+    max_model_points: int = 2000
+    max_data_points: int = 2000
+    coarse_max_data_points: int = 2000
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -222,22 +242,14 @@ class Footprint:
         self.soft = np.clip(ndimage.distance_transform_edt(self.grid) / fade_cells, 0.0, 1.0)
         # Depth seen in each cell (median), holes filled from the nearest seen cell.
         key = ij[:, 0] * shape[1] + ij[:, 1]
-        order = np.argsort(key, kind="stable")
+        order = np.lexsort((d[:, 2], key))
         ks, zs = key[order], d[order, 2]
-        starts = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
-        med = np.array([np.median(zs[a:b]) for a, b in zip(starts, np.r_[starts[1:], len(ks)])]) if len(ks) < 0 else None
-        # Median per cell via sorting by (cell, z) — vectorised.
-        order2 = np.lexsort((d[:, 2], key))
-        ks2, zs2 = key[order2], d[order2, 2]
-        first = np.r_[0, np.flatnonzero(np.diff(ks2)) + 1]
-        last = np.r_[first[1:], len(ks2)]
-        mid = (first + last - 1) // 2
+        first = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
+        last = np.r_[first[1:], len(ks)]
         depth = np.full(shape, np.nan)
-        depth.reshape(-1)[ks2[first]] = zs2[mid]
-        seen = np.isfinite(depth)
-        _, (ii, jj) = ndimage.distance_transform_edt(~seen, return_indices=True)
+        depth.reshape(-1)[ks[first]] = zs[(first + last - 1) // 2]
+        _, (ii, jj) = ndimage.distance_transform_edt(~np.isfinite(depth), return_indices=True)
         self.depth = depth[ii, jj]
-        del med, order, ks, zs, starts
 
     def _cells(self, points_cam: np.ndarray):
         z = points_cam[:, 2]
@@ -296,8 +308,10 @@ class NeighbourGrid:
 class _Level:
     """One resolution level: subsampled clouds, their trees, kernel width."""
 
-    def __init__(self, model, normals, data, footprint, sigma, opts: RegistrationOptions, similarity: bool, voxel: float):
+    def __init__(self, model, normals, data, footprint, sigma, opts: RegistrationOptions, similarity: bool, voxel: float,
+                 weights: np.ndarray | None = None):
         self.m, self.n, self.d = model, normals, data
+        self.mw = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=float)
         cell = max(opts.grid_cell_mm, voxel)
         self.mgrid = NeighbourGrid(model, cell, opts.n_neighbours, 3.0 * sigma)
         self.dgrid = NeighbourGrid(data, cell, max(3, opts.n_neighbours // 2), 3.0 * sigma)
@@ -324,7 +338,7 @@ class _Level:
         v[m] *= np.clip((ahead + 2.0 * self.occlusion_mm) / self.occlusion_mm, 0.0, 1.0)
         return v
 
-    def evaluate(self, T: np.ndarray, need_jacobian: bool = True, fixed=None):
+    def evaluate(self, T: np.ndarray, need_jacobian: bool = True):
         """Robust cost, weighted residuals and their Jacobian at pose *T*."""
         s = _scale_of(T)
         R = T[:3, :3] / s
@@ -332,7 +346,7 @@ class _Level:
         sig2 = self.sigma**2
         pivot = apply_transform(T, self.m.mean(axis=0))
 
-        # Proximity: data → model, soft point-to-plane.  Query in the model frame (fixed tree).
+        # Proximity: data → model, soft point-to-plane; looked up in the model frame (fixed grid).
         q = ((self.d - t) @ R) / s
         dist, idx = self.mgrid.query(q)
         dist = dist * s
@@ -348,14 +362,18 @@ class _Level:
         et = delta - en[:, None] * nbar
         lam = self.opts.tangential_weight
         eps2 = en**2 + lam * np.einsum("ni,ni->n", et, et)
-        wp = np.exp(-eps2 / (2 * sig2))
+        # Asymmetric kernel: a data point in front of the model surface may be tissue
+        # occluding the gland, so it stops counting sooner (width κσ) than a point
+        # behind the surface, where the model itself would hide it (width σ).
+        kappa2 = np.where(en > 0, self.opts.occluder_kernel_ratio**2, 1.0)
+        wp = np.exp(-eps2 / (2 * sig2 * kappa2))
         wp[far_p] = 0.0
         cost_p = sig2 * np.sum(1.0 - wp) / len(self.d)
 
-        # Coverage: visible model → data, soft point-to-point.
+        # Coverage: visible model → data, soft point-to-plane with a tangential part.
         y = self.m @ (s * R).T + t
         ny = self.n @ R.T
-        v_all = self.visibility(y, ny)
+        v_all = self.visibility(y, ny) * self.mw
         vis = v_all > 0
         v = v_all[vis]
         if self.n_vis0 is None:
@@ -385,16 +403,21 @@ class _Level:
         missing = max(0.5 * self.n_vis0 - float(v.sum()), 0.0)
         cost_c = beta * sig2 * (np.sum(v * (1.0 - wc)) + missing) / norm_c
         cost = cost_p + cost_c
-        self.last_terms = (cost_p, cost_c)
+        if self.similarity:
+            # Scale prior: MRI and stereo are both metric, so only a few per cent of scale
+            # (segmentation, calibration) are plausible; without it the scale drifts to
+            # swallow the tissue around the gland.
+            ls = np.log(s) / self.opts.scale_prior_sd
+            cost = cost + 0.05 * sig2 * ls**2
         if not need_jacobian:
-            return cost, None, None, pivot, None
+            return cost, None, None, pivot
 
         # Weighted residuals (IRLS with the Welsch weights) and Jacobians.
         A = nbar[:, :, None] * nbar[:, None, :]
         A = A + np.sqrt(lam) * (np.eye(3) - A)
         rp = np.einsum("nij,nj->ni", A, delta)
         Jp = -np.einsum("nij,njk->nik", A, _point_jacobian(ybar, pivot, self.similarity))
-        sp = np.sqrt(wp / len(self.d))[:, None]
+        sp = np.sqrt(wp / kappa2 / len(self.d))[:, None]
         rp = (rp * sp).reshape(-1)
         Jp = (Jp * sp[:, :, None]).reshape(-1, Jp.shape[2])
         if len(yv):
@@ -408,7 +431,13 @@ class _Level:
             J = np.concatenate([Jp, Jc])
         else:
             r, J = rp, Jp
-        return cost, r, J, pivot, None
+        if self.similarity:
+            rs = np.zeros((1, J.shape[1]))
+            k = np.sqrt(0.05 * sig2) / self.opts.scale_prior_sd
+            rs[0, 6] = k
+            r = np.concatenate([r, [k * np.log(s)]])
+            J = np.concatenate([J, rs])
+        return cost, r, J, pivot
 
 
 def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
@@ -419,7 +448,7 @@ def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
     curved patch), so an accepted step is extrapolated (×2, ×4, …) while the true
     cost keeps falling — a line search along the LM direction.
     """
-    cost, r, J, pivot, fixed = level.evaluate(T)
+    cost, r, J, pivot = level.evaluate(T)
     mu = 1e-3
     converged = False
     last_step = np.inf
@@ -437,17 +466,17 @@ def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
                 mu *= 10
                 continue
             T_new = _increment(step, pivot) @ T
-            c_new = level.evaluate(T_new, need_jacobian=False, fixed=fixed)[0]
+            c_new = level.evaluate(T_new, need_jacobian=False)[0]
             if c_new <= cost:
                 alpha = 1.0
                 while alpha < 8:
                     T_try = _increment(2.0 * alpha * step, pivot) @ T
-                    c_try = level.evaluate(T_try, need_jacobian=False, fixed=fixed)[0]
+                    c_try = level.evaluate(T_try, need_jacobian=False)[0]
                     if c_try >= c_new:
                         break
                     alpha, T_new, c_new = 2.0 * alpha, T_try, c_try
                 rel = (cost - c_new) / max(cost, 1e-12)
-                cost, r, J, pivot, fixed = level.evaluate(T_new)
+                cost, r, J, pivot = level.evaluate(T_new)
                 T = T_new
                 mu = max(mu / 3.0, 1e-7)
                 accepted = True
@@ -504,6 +533,8 @@ def register_surface(
     K: np.ndarray | None = None,
     options: RegistrationOptions | None = None,
     reconstruction_flags=None,
+    context_points: np.ndarray | None = None,
+    context_normals: np.ndarray | None = None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -531,6 +562,12 @@ def register_surface(
     reconstruction_flags
         Quality flags raised by the reconstruction (e.g. ``"image_smeared"``); any
         flag makes the result failed (the pose is still computed, for diagnostics).
+    context_points, context_normals
+        Optional surfaces of the other pre-op structures (bladder, urethra, neurovascular
+        bundles, …; LPS mm, outward normals), moved rigidly with the prostate.  They
+        explain the data around the gland — which otherwise acts as structured outliers —
+        and fix the roll and tilt that a smooth gland alone leaves loose.  Residuals and
+        coverage are still reported for the prostate only.
 
     Returns
     -------
@@ -589,9 +626,34 @@ def register_surface(
 
     rng = np.random.default_rng(opts.seed)
     if len(m) > opts.max_model_points * 4:
-        keep = rng.choice(len(m), opts.max_model_points * 4, replace=False)
-        m, n = m[keep], n[keep]
+        # Dense pre-op samples carry no more information than a 1 mm grid.
+        m, n = voxel_downsample(m, 1.0, n)
     footprint = Footprint(d, opts.footprint_cell_mm)
+    if context_points is not None and len(context_points):
+        cp = np.asarray(context_points, dtype=float).reshape(-1, 3)
+        cn = estimate_normals(cp) if context_normals is None else np.asarray(context_normals, dtype=float).reshape(-1, 3)
+        ok = np.all(np.isfinite(cp), axis=1) & np.all(np.isfinite(cn), axis=1)
+        cp, cn = cp[ok], cn[ok] / np.maximum(np.linalg.norm(cn[ok], axis=1, keepdims=True), 1e-12)
+        if len(cp) > opts.max_model_points * 8:
+            keep = rng.choice(len(cp), opts.max_model_points * 8, replace=False)
+            cp, cn = cp[keep], cn[keep]
+    else:
+        cp = cn = None
+
+    def level_model(voxel):
+        mv, nv = voxel_downsample(m, voxel, n)
+        if len(mv) > opts.max_model_points:
+            k = rng.choice(len(mv), opts.max_model_points, replace=False)
+            mv, nv = mv[k], nv[k]
+        w = np.ones(len(mv))
+        if cp is not None:
+            cv, cnv = voxel_downsample(cp, voxel, cn)
+            if len(cv) > opts.max_model_points:
+                k = rng.choice(len(cv), opts.max_model_points, replace=False)
+                cv, cnv = cv[k], cnv[k]
+            mv, nv = np.concatenate([mv, cv]), np.concatenate([nv, cnv])
+            w = np.concatenate([w, np.full(len(cv), opts.context_weight)])
+        return mv, nv, w
 
     # Starts: the given pose, the prior / data-derived translation for its rotation, and rotations of both.
     T_prior = initial_transform(m, n, d, None if T_init is None else np.asarray(T_init)[:3, :3] / _scale_of(np.asarray(T_init)))
@@ -601,8 +663,11 @@ def register_surface(
     if opts.start_angle_deg > 0:
         # Rotated starts only around the better of the bases (judged at the coarse level).
         vox0, sig0 = opts.levels[0]
-        mv0, nv0 = voxel_downsample(m, vox0, n)
-        probe = _Level(mv0, nv0, voxel_downsample(d, vox0), footprint, sig0, opts, similarity, vox0)
+        mv0, nv0, w0 = level_model(vox0)
+        dv0 = voxel_downsample(d, vox0)
+        if len(dv0) > opts.coarse_max_data_points:
+            dv0 = dv0[np.random.default_rng(opts.seed).choice(len(dv0), opts.coarse_max_data_points, replace=False)]
+        probe = _Level(mv0, nv0, dv0, footprint, sig0, opts, False, vox0, w0)
         probe.evaluate(base[0], need_jacobian=False)
         best = min(base, key=lambda T: probe.evaluate(T, need_jacobian=False)[0])
         starts += perturbed_starts(best, pivot, opts.start_angle_deg)[1:]
@@ -613,14 +678,14 @@ def register_surface(
     converged = False
     final_cost = np.inf
     for li, (voxel, sigma) in enumerate(levels_cfg):
-        mv, nv = voxel_downsample(m, voxel, n)
+        mv, nv, wv = level_model(voxel)
         dv = voxel_downsample(d, voxel)
-        if len(mv) > opts.max_model_points:
-            k = rng.choice(len(mv), opts.max_model_points, replace=False)
-            mv, nv = mv[k], nv[k]
-        if len(dv) > opts.max_data_points:
-            dv = dv[rng.choice(len(dv), opts.max_data_points, replace=False)]
-        level = _Level(mv, nv, dv, footprint, sigma, opts, similarity, voxel)
+        cap = opts.max_data_points if li == len(levels_cfg) - 1 else opts.coarse_max_data_points
+        if len(dv) > cap:
+            dv = dv[rng.choice(len(dv), cap, replace=False)]
+        # The scale is freed only at the finest level: on coarse levels it would trade
+        # off against the pose before the pose is known.
+        level = _Level(mv, nv, dv, footprint, sigma, opts, similarity and li == len(levels_cfg) - 1, voxel, wv)
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         level.evaluate(candidates[0], need_jacobian=False)
         runs = []
@@ -643,7 +708,7 @@ def register_surface(
 
     # Report on all data used (capped for time) against the full-resolution model.
     mtree = cKDTree(m)
-    d_eval = d if len(d) <= 50000 else d[rng.choice(len(d), 50000, replace=False)]
+    d_eval = d if len(d) <= 20000 else d[rng.choice(len(d), 20000, replace=False)]
     res = surface_residuals(T_best, m, n, d_eval, mtree)
     inl = res < opts.inlier_threshold_mm
     s = _scale_of(T_best)
@@ -675,6 +740,10 @@ def register_surface(
         reasons.append(f"inlier fraction {result.inlier_fraction:.2f} < {opts.min_inlier_fraction}")
     if coverage < opts.min_coverage:
         reasons.append(f"coverage {coverage:.2f} < {opts.min_coverage}")
+    prior_dev = rotation_angle_deg(T_best[:3, :3] / s, R_LPS_TO_CAMERA_PRIOR)
+    result.extras["rotation_from_view_prior_deg"] = prior_dev
+    if prior_dev > opts.max_prior_deviation_deg:
+        reasons.append(f"rotation {prior_dev:.0f}° away from the RALP view prior (> {opts.max_prior_deviation_deg:.0f}°)")
     if similarity and not (opts.scale_limits[0] <= s <= opts.scale_limits[1]):
         reasons.append(f"scale {s:.3f} outside {opts.scale_limits}")
     if reasons:
@@ -720,7 +789,8 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
     calib_path
         Stereo calibration; its left K selects the central image region (the PLY has no pixels).
     similarity, reconstruction_flags, options
-        As for :func:`register_surface`.
+        As for :func:`register_surface`.  When *reconstruction_flags* is None, the
+        ``warnings`` of a ``reconstruction.json`` next to the points file are used.
 
     Returns
     -------
@@ -745,14 +815,28 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
     points_path = Path(points_path)
     if not points_path.is_file():
         raise InputDataError("no such points file", path=points_path)
+    if reconstruction_flags is None:
+        reconstruction_flags = _sibling_reconstruction_warnings(points_path)
     model = read_ply(model_path)
     data = read_ply(points_path)
     if len(model["vertices"]) == 0:
         raise InputDataError("the pre-op prostate point cloud is empty", path=model_path)
     calib = load_calibration(calib_path)
+    ctx_p, ctx_n, ctx_used = [], [], []
+    for organ in CONTEXT_ORGANS:
+        f = Path(case.preop_dir) / "points" / f"{organ}.ply"
+        if not f.is_file():
+            continue
+        c = read_ply(f)
+        if len(c["vertices"]) and c.get("normals") is not None:
+            ctx_p.append(c["vertices"])
+            ctx_n.append(c["normals"])
+            ctx_used.append(organ)
     result = register_surface(
         model["vertices"], model.get("normals"), data["vertices"], similarity=similarity,
         K=calib.left.K, image_size=calib.image_size, options=options, reconstruction_flags=reconstruction_flags,
+        context_points=np.concatenate(ctx_p) if ctx_p else None,
+        context_normals=np.concatenate(ctx_n) if ctx_n else None,
     )
     if result.ok:
         log.info("registered in %.2f s: mean residual %.2f mm, coverage %.2f", result.seconds,
@@ -760,5 +844,21 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
     else:
         log.warning("registration failed: %s", result.reason)
     out = result.to_dict()
-    out["inputs"] = {"model": str(model_path), "points": str(points_path), "calibration": str(calib_path)}
+    out["inputs"] = {"model": str(model_path), "points": str(points_path), "calibration": str(calib_path),
+                     "context_organs": ctx_used}
     return out
+
+
+def _sibling_reconstruction_warnings(points_path: Path) -> list[str]:
+    """``warnings`` of the ``reconstruction.json`` that ``ralpmr reconstruct`` writes beside ``points.ply``."""
+    import json
+
+    f = Path(points_path).with_name("reconstruction.json")
+    if not f.is_file():
+        return []
+    try:
+        warnings = json.loads(f.read_text()).get("warnings") or []
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        log.warning("%s: unreadable; ignoring its quality flags", f)
+        return []
+    return [str(w) for w in warnings]

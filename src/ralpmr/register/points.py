@@ -280,40 +280,73 @@ def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
         return np.ones(n, bool)
     r = residuals(best_T, src, dst)
     # Robust FLE from the median residual: for isotropic Gaussian errors a 3D distance
-    # has median 1.538 σ and RMS 1.732 σ; (1 + 5/n) is Rousseeuw's small-sample correction.
-    fle_robust = 1.126 * float(np.median(r)) * (1.0 + 5.0 / n)
+    # has median 1.538 σ and RMS 1.732 σ.
+    fle_robust = 1.126 * float(np.median(r))
     inliers = r <= max(min_outlier_mm, OUTLIER_FACTOR * fle_robust)
     if inliers.sum() < 3:
         inliers = r <= np.median(r)
-    for _ in range(10):
-        T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
-        r = residuals(T, src, dst)
-        new = r <= _outlier_threshold(r[inliers], min_outlier_mm)
-        if new.sum() < 3:
-            break
-        if np.array_equal(new, inliers):
-            break
-        inliers = new
+    return _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm)
+
+
+def _prediction_errors(src, dst, inliers, similarity):
+    """Each pair's miss when predicted by a fit of the other inliers, and the RMS miss to expect.
+
+    The expected miss of pair i is ``sqrt(FLE² + TRE²(x_i))``: its own localisation
+    error plus the target registration error at x_i of a fit without it, with FLE
+    estimated from that fit's FRE.  Predicting rather than fitting a pair keeps a
+    high-leverage good pair from looking bad and a bad pair from hiding in the fit.
+    """
+    n = len(src)
+    miss = np.empty(n)
+    expected = np.empty(n)
+    for i in range(n):
+        others = inliers.copy()
+        others[i] = False
+        if others.sum() < 4 or _is_degenerate(src[others]):
+            miss[i], expected[i] = 0.0, np.inf  # too few others to judge pair i by
+            continue
+        T = fit_transform(src[others], dst[others], similarity=similarity)
+        miss[i] = residuals(T, src[i : i + 1], dst[i : i + 1])[0]
+        r = residuals(T, src[others], dst[others])
+        fle = fle_from_fre(float(np.sqrt(np.mean(r**2))), int(others.sum()))
+        expected[i] = np.hypot(fle, expected_tre(src[others], src[i], fle))
+    return miss, expected
+
+
+def _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm):
+    """Re-decide the pairs by their prediction errors until the inlier set is stable.
+
+    Excluded pairs that the others predict well come back all at once; included
+    pairs that miss leave one at a time, worst first, as in leave-one-out.
+    """
+    inliers = inliers.copy()
+    for _ in range(2 * len(src)):
+        if inliers.sum() < 4 or _is_degenerate(src[inliers]):
+            return inliers
+        miss, expected = _prediction_errors(src, dst, inliers, similarity)
+        ratio = miss / np.maximum(min_outlier_mm, OUTLIER_FACTOR * expected)
+        back = ~inliers & (ratio <= 1.0)
+        if back.any():
+            inliers |= back
+            continue
+        worst = int(np.argmax(np.where(inliers, ratio, -np.inf)))
+        if ratio[worst] <= 1.0 or inliers.sum() <= 3:
+            return inliers
+        inliers[worst] = False
     return inliers
 
 
 def _loo_inliers(src, dst, similarity, min_outlier_mm):
-    """Drop, one at a time, the pair worst predicted by a fit of the others."""
+    """Drop, one at a time, the pair that a fit of the others predicts worst, while it misses."""
     inliers = np.ones(len(src), bool)
     while inliers.sum() >= MIN_PAIRS_FOR_OUTLIERS:
         idx = np.flatnonzero(inliers)
-        pred = np.empty(len(idx))
-        for j, i in enumerate(idx):
-            rest = idx[idx != i]
-            T = fit_transform(src[rest], dst[rest], similarity=similarity)
-            pred[j] = residuals(T, src[i : i + 1], dst[i : i + 1])[0]
-        worst = idx[int(np.argmax(pred))]
-        rest = idx[idx != worst]
-        T = fit_transform(src[rest], dst[rest], similarity=similarity)
-        threshold = _outlier_threshold(residuals(T, src[rest], dst[rest]), min_outlier_mm)
-        if pred.max() <= threshold:
+        miss, expected = _prediction_errors(src[idx], dst[idx], np.ones(len(idx), bool), similarity)
+        threshold = np.maximum(min_outlier_mm, OUTLIER_FACTOR * expected)
+        worst = int(np.argmax(miss / threshold))
+        if miss[worst] <= threshold[worst]:
             break
-        inliers[worst] = False
+        inliers[idx[worst]] = False
     return inliers
 
 
@@ -336,11 +369,15 @@ def register_points(
     similarity
         Also fit an isotropic scale.
     outliers
-        ``"ransac"`` — least median of squares over minimal triples (all triples
-        when there are at most *max_trials*), then pairs missing by more than
-        ``max(min_outlier_mm, 3 × FLE)`` are outliers; ``"loo"`` — iterated
-        leave-one-out: the pair worst predicted by a fit of the others is dropped
-        while it misses by more than that threshold; ``"none"`` — use every pair.
+        A pair is judged by its prediction error: how far a fit of the other
+        inliers misses it, against ``max(min_outlier_mm, 3 × sqrt(FLE² + TRE²))``
+        with FLE estimated from the others' FRE and TRE from Fitzpatrick's formula
+        at that pair.  ``"loo"`` — iterated leave-one-out: starting from all pairs,
+        the worst-predicted pair is dropped while it misses; ``"ransac"`` — least
+        median of squares over minimal triples (all triples when there are at
+        most *max_trials*) gives a start that the same test grows and prunes; the
+        larger of that set and the ``"loo"`` set is kept, so up to half the pairs
+        can be bad; ``"none"`` — use every pair.
         Detection needs at least 5 pairs (with fewer, every pair is used and a
         note says so).
     min_outlier_mm
@@ -374,7 +411,11 @@ def register_points(
         if n < MIN_PAIRS_FOR_OUTLIERS:
             notes.append(f"outlier detection needs at least {MIN_PAIRS_FOR_OUTLIERS} pairs; all {n} used")
         elif outliers == "ransac":
-            inliers = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
+            lmeds = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
+            # A small LMedS start can settle on a consistent subset of a larger consistent
+            # set; keep the larger consensus (leave-one-out starts from all pairs).
+            loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
+            inliers = loo if loo.sum() > lmeds.sum() else lmeds
         else:
             inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
         if inliers.sum() < 3 or _is_degenerate(src[inliers]):

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
 
-#: Default share of the image width and of the image height kept around the centre.
+#: Default share of the image area kept around the centre (the RALP paper's "central 40 %").
 DEFAULT_CENTRAL_FRACTION = 0.4
 
 
@@ -40,7 +40,10 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def central_region_mask(pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION) -> np.ndarray:
-    """Pixels inside the central window covering *fraction* of the width and of the height.
+    """Pixels inside the centred window covering *fraction* of the image area.
+
+    The window has the image's aspect ratio, so each side is ``sqrt(fraction)`` of the
+    image's (0.4 → a window of 63 % of the width and of the height).
 
     Parameters
     ----------
@@ -49,14 +52,14 @@ def central_region_mask(pixels: np.ndarray, image_size: tuple[int, int], fractio
     image_size
         ``(width, height)`` in pixels.
     fraction
-        Share of each image side kept (0.4 → the central 40 % of the width and of the
-        height); 1 keeps the whole image.
+        Share of the image area kept, in (0, 1]; 1 keeps the whole image.
     """
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"central-region fraction must be in (0, 1], got {fraction}")
     w, h = float(image_size[0]), float(image_size[1])
     px = np.asarray(pixels, dtype=float).reshape(-1, 2)
-    half_w, half_h = 0.5 * fraction * w, 0.5 * fraction * h
+    side = np.sqrt(fraction)
+    half_w, half_h = 0.5 * side * w, 0.5 * side * h
     with np.errstate(invalid="ignore"):
         return (np.abs(px[:, 0] - 0.5 * w) <= half_w) & (np.abs(px[:, 1] - 0.5 * h) <= half_h)
 

@@ -7,10 +7,11 @@ Two methods:
   nearest the cell mean).  Because the kept vertices are original ones, any
   per-vertex attribute (texture coordinates, normals, colours) carries over by
   indexing with the returned ``kept`` array.  It is pure numpy and fast
-  (a few ms for 10^5 triangles), which the 1.5 s capture budget needs.
+  (~5 ms per 20k triangles on one core), which the 1.5 s capture budget needs.
 - :func:`quadric_decimate`: Open3D's quadric error decimation; better shapes at
-  strong reductions but ~10x slower and it moves vertices (so attributes are
-  dropped).  Used for the pre-op planning scene where time doesn't matter.
+  strong reductions but ~20x slower (plus ~1 s to import Open3D) and it moves
+  vertices (so attributes are dropped).  Meant for the pre-op planning scene,
+  where time doesn't matter.
 
 :func:`allocate_triangle_budget` shares a budget between meshes in proportion
 to their size, like the paper's fixed 125k-polygon scene budget.
@@ -29,7 +30,9 @@ __all__ = [
 ]
 
 
-def clean_mesh(vertices: np.ndarray, faces: np.ndarray, *, dedupe: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def clean_mesh(
+    vertices: np.ndarray, faces: np.ndarray, *, dedupe: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop index-degenerate and duplicate faces and unreferenced vertices.
 
     Parameters
@@ -152,13 +155,11 @@ def _representatives(V: np.ndarray, labels: np.ndarray, n_cells: int) -> np.ndar
     means /= np.maximum(counts, 1)[:, None]
     diff = V - means[labels]
     d2 = diff[:, 0] ** 2 + diff[:, 1] ** 2 + diff[:, 2] ** 2
-    order = np.argsort(labels, kind="stable")
-    ls, ds = labels[order], d2[order]
-    starts = np.flatnonzero(np.concatenate([[True], ls[1:] != ls[:-1]]))
-    group = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(ls))))
-    is_min = ds == np.minimum.reduceat(ds, starts)[group]
-    cand = np.flatnonzero(is_min)
-    first = cand[np.concatenate([[True], group[cand][1:] != group[cand][:-1]])]
+    # One sort on "cell + normalised distance" puts each cell's nearest vertex first.
+    key = labels + 0.5 * d2 / (float(d2.max()) + 1e-300)
+    order = np.argsort(key)
+    ls = labels[order]
+    first = np.concatenate([[True], ls[1:] != ls[:-1]])
     rep = np.empty(n_cells, dtype=np.int64)
     rep[ls[first]] = order[first]
     return rep

@@ -33,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -340,7 +341,23 @@ class GlbSummary:
         return s
 
 
+def mesh_fingerprint(a: np.ndarray) -> tuple:
+    """Cheap content key of an array: shape, dtype, full sums and a CRC of ~2k sampled values.
+
+    A full CRC of every pre-op mesh would cost ~1 ms per mesh per capture; sums
+    are one vectorised pass and the sample pins the values' order.
+    """
+    import zlib
+
+    flat = a.reshape(-1)
+    sample = np.ascontiguousarray(flat[:: max(1, flat.size // 2048)])
+    total = float(np.sum(flat, dtype=np.float64)) if flat.size else 0.0
+    weighted = float(np.dot(flat[: 4096].astype(np.float64), np.arange(1, min(4096, flat.size) + 1)))
+    return (a.shape, a.dtype.str, total, weighted, zlib.crc32(sample.data))
+
+
 _DECIMATE_CACHE: dict[tuple, tuple] = {}
+_CACHE_LOCK = threading.Lock()
 _DECIMATE_CACHE_SIZE = 32
 
 
@@ -351,17 +368,16 @@ def _cached_decimate(V: np.ndarray, F: np.ndarray, target: int, method: str):
     (nudge, reprocess) doesn't pay for their decimation again.  Results are
     shared, so callers must not modify them in place.
     """
-    import zlib
-
     V = np.ascontiguousarray(V, dtype=float)
     F = np.ascontiguousarray(F, dtype=np.int64)
-    key = (V.shape, F.shape, zlib.crc32(V.data), zlib.crc32(F.data), int(target), method)
+    key = (mesh_fingerprint(V), mesh_fingerprint(F), int(target), method)
     hit = _DECIMATE_CACHE.get(key)
     if hit is None:
         hit = decimate_mesh(V, F, target, method=method)
-        if len(_DECIMATE_CACHE) >= _DECIMATE_CACHE_SIZE:
-            _DECIMATE_CACHE.pop(next(iter(_DECIMATE_CACHE)))
-        _DECIMATE_CACHE[key] = hit
+        with _CACHE_LOCK:  # reprocess may render from several threads
+            while len(_DECIMATE_CACHE) >= _DECIMATE_CACHE_SIZE:
+                _DECIMATE_CACHE.pop(next(iter(_DECIMATE_CACHE)))
+            _DECIMATE_CACHE[key] = hit
     return hit
 
 
@@ -387,7 +403,8 @@ class _Buffer:
         self.views.append(v)
         return len(self.views) - 1
 
-    def accessor(self, array: np.ndarray, *, kind: str, target: int, normalized: bool = False, minmax: bool = False) -> int:
+    def accessor(self, array: np.ndarray, *, kind: str, target: int, normalized: bool = False,
+                 minmax: bool = False) -> int:
         a = np.ascontiguousarray(array)
         comp = {np.dtype(np.float32): _FLOAT, np.dtype(np.uint8): _UNSIGNED_BYTE,
                 np.dtype(np.uint16): _UNSIGNED_SHORT, np.dtype(np.uint32): _UNSIGNED_INT}[a.dtype]
@@ -682,12 +699,16 @@ class SceneBuilder:
             scene_extras["triangle_budget"] = int(max_triangles)
         if decimated:
             scene_extras["decimated"] = {k: list(v) for k, v in decimated.items()}
+        scene: dict[str, Any] = {"name": "ralpmr", "extras": scene_extras}
+        if roots:  # glTF requires non-empty node lists when present
+            scene["nodes"] = roots
         gltf: dict[str, Any] = {
             "asset": {"version": "2.0", "generator": f"ralpmr {__version__}"},
             "scene": 0,
-            "scenes": [{"name": "ralpmr", "nodes": roots, "extras": scene_extras}],
-            "nodes": nodes_json,
+            "scenes": [scene],
         }
+        if nodes_json:
+            gltf["nodes"] = nodes_json
         if self._cameras:
             gltf["cameras"] = self._cameras
         for key, val in (("meshes", meshes), ("materials", materials), ("textures", textures),

@@ -22,6 +22,7 @@ RGB ``uint8``.
 from __future__ import annotations
 
 import os
+import threading
 from functools import lru_cache
 from pathlib import Path
 
@@ -161,6 +162,7 @@ def _projected_mesh(vertices_cam, faces, K, dist) -> tuple[np.ndarray, np.ndarra
 
 _TOPOLOGY_CACHE: dict[tuple, tuple[np.ndarray, ...]] = {}
 _TOPOLOGY_CACHE_SIZE = 32
+_TOPOLOGY_LOCK = threading.Lock()
 
 
 def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -172,10 +174,10 @@ def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
     meshes keep their topology across re-renders (nudge, reprocess), so the
     sort is done once per mesh.
     """
-    import zlib
+    from .gltf import mesh_fingerprint
 
     F = np.ascontiguousarray(F, dtype=np.int64)
-    key = (F.shape, zlib.crc32(F.data))
+    key = mesh_fingerprint(F)
     hit = _TOPOLOGY_CACHE.get(key)
     if hit is not None:
         return hit
@@ -193,9 +195,10 @@ def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
     e1, e2 = order[pair], order[pair + 1]
     single = order[starts[counts != 2]]
     topo = (lo[e1], hi[e1], o[e1], o[e2], np.stack([lo[single], hi[single]], axis=1))
-    if len(_TOPOLOGY_CACHE) >= _TOPOLOGY_CACHE_SIZE:
-        _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
-    _TOPOLOGY_CACHE[key] = topo
+    with _TOPOLOGY_LOCK:  # reprocess may render from several threads
+        while len(_TOPOLOGY_CACHE) >= _TOPOLOGY_CACHE_SIZE:
+            _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
+        _TOPOLOGY_CACHE[key] = topo
     return topo
 
 

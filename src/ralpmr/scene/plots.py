@@ -2,7 +2,9 @@
 
 - :func:`error_histogram_png`: distribution of the distances of the stereo
   points to the registered pre-op surface, with mean / median / 95th
-  percentile marked, like Fig. 1 (right) of the RALP mixed-reality paper.
+  percentile marked, like Fig. 1 (right) of the RALP mixed-reality paper;
+  ``renderer="opencv"`` draws the same figure without matplotlib (~10 ms
+  instead of ~1 s for the first matplotlib figure of a process).
 - :func:`timings_bar_png`: per-stage seconds of a run.
 - :func:`png_data_uri`: embed a PNG in markdown (``![alt](data:image/png;base64,...)``)
   so Prefect artifacts render offline.
@@ -48,6 +50,27 @@ def distance_summary(distances_mm) -> dict[str, float | int]:
             "p95": float(np.percentile(d, 95)), "max": float(d.max())}
 
 
+_BAR = "#4c72b0"
+_MARKERS = (("mean", "#c44e52", "-"), ("median", "#dd8452", "--"), ("p95", "#55a868", ":"))
+_MARKER_LABEL = {"mean": "mean", "median": "median", "p95": "95th percentile"}
+
+
+def _histogram_data(distances_mm, bins, max_mm):
+    d = np.abs(np.asarray(distances_mm, dtype=float).reshape(-1))
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        return None
+    s = distance_summary(d)
+    top = float(max_mm) if max_mm is not None else float(np.percentile(d, 99.5))
+    top = max(top, s["p95"], 1e-3)
+    shown = d[d <= top]
+    edges = np.histogram_bin_edges(shown, bins=bins, range=(0.0, top))
+    if len(edges) > 81:
+        edges = np.linspace(0.0, top, 81)
+    counts, _ = np.histogram(shown, bins=edges)
+    return s, top, edges, counts, int(len(d) - len(shown))
+
+
 def error_histogram_png(
     distances_mm,
     title: str = "Distance of stereo points to the registered surface",
@@ -56,6 +79,7 @@ def error_histogram_png(
     max_mm: float | None = None,
     width_px: int = 720,
     height_px: int = 400,
+    renderer: str = "matplotlib",
 ) -> bytes:
     """Histogram of point-to-surface distances as PNG bytes.
 
@@ -73,46 +97,146 @@ def error_histogram_png(
         outliers don't squash the histogram (they're counted in the legend).
     width_px, height_px : int
         Figure size.
+    renderer : {"matplotlib", "opencv"}
+        ``"matplotlib"`` (Agg) for reports and flow artifacts; ``"opencv"``
+        draws the same figure with OpenCV in ~10 ms, for the capture's hot
+        path, where importing matplotlib alone costs ~0.5-1 s of CPU.
 
     Returns
     -------
     bytes
         PNG image.
     """
-    d = np.abs(np.asarray(distances_mm, dtype=float).reshape(-1))
-    d = d[np.isfinite(d)]
+    data = _histogram_data(distances_mm, bins, max_mm)
+    if renderer == "opencv":
+        return _histogram_opencv(data, title, width_px, height_px)
+    if renderer != "matplotlib":
+        raise ValueError(f"renderer must be 'matplotlib' or 'opencv', got {renderer!r}")
     fig = _figure(width_px / _DPI, height_px / _DPI)
     ax = fig.add_subplot(1, 1, 1)
     ax.set_title(title, fontsize=11)
     ax.set_xlabel("distance (mm)")
     ax.set_ylabel("points")
-    if len(d) == 0:
+    if data is None:
         ax.text(0.5, 0.5, "no distances", ha="center", va="center", transform=ax.transAxes, fontsize=12)
         ax.set_xticks([])
         ax.set_yticks([])
         fig.tight_layout()
         return _png(fig)
-    s = distance_summary(d)
-    top = float(max_mm) if max_mm is not None else float(np.percentile(d, 99.5))
-    top = max(top, s["p95"], 1e-3)
-    shown = d[d <= top]
-    edges = np.histogram_bin_edges(shown, bins=bins, range=(0.0, top))
-    if len(edges) > 81:
-        edges = np.linspace(0.0, top, 81)
-    ax.hist(shown, bins=edges, color="#4c72b0", edgecolor="white", linewidth=0.4)
-    for value, label, color, style in (
-        (s["mean"], f"mean {s['mean']:.2f} mm", "#c44e52", "-"),
-        (s["median"], f"median {s['median']:.2f} mm", "#dd8452", "--"),
-        (s["p95"], f"95th percentile {s['p95']:.2f} mm", "#55a868", ":"),
-    ):
-        ax.axvline(value, color=color, linestyle=style, linewidth=2, label=label)
-    n_out = int(len(d) - len(shown))
+    s, top, edges, counts, n_out = data
+    ax.stairs(counts, edges, fill=True, color=_BAR, edgecolor="white", linewidth=0.4)
+    for key, color, style in _MARKERS:
+        ax.axvline(s[key], color=color, linestyle=style, linewidth=2, label=f"{_MARKER_LABEL[key]} {s[key]:.2f} mm")
     extra = f", {n_out} beyond {top:.1f} mm" if n_out else ""
     ax.legend(title=f"n = {s['n']}{extra}", fontsize=9, title_fontsize=9, loc="upper right")
     ax.set_xlim(0.0, top)
+    ax.set_ylim(0, max(1, counts.max()) * 1.05)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     return _png(fig)
+
+
+def _nice_ticks(vmax: float, n: int = 6) -> np.ndarray:
+    """Round tick values 0..vmax (1, 2, 2.5, 5 x 10^k steps)."""
+    if vmax <= 0:
+        return np.array([0.0])
+    raw = vmax / n
+    mag = 10 ** np.floor(np.log10(raw))
+    step = mag * min((m for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=10)
+    return np.arange(0.0, vmax + 1e-9 * vmax, step)
+
+
+def _bgr(hex_color: str) -> tuple[int, int, int]:
+    h = hex_color.lstrip("#")
+    r, g, b = (int(h[k : k + 2], 16) for k in (0, 2, 4))
+    return (b, g, r)
+
+
+def _tick_label(v: float) -> str:
+    return f"{v:.0f}" if abs(v - round(v)) < 1e-9 else f"{v:g}"
+
+
+def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
+    import cv2
+
+    from .overlay import png_params
+
+    img = np.full((height, width, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    black, grey = (30, 30, 30), (200, 200, 200)
+    fs = 0.45
+
+    def text(t, org, scale=fs, color=black, anchor="left"):
+        (tw, th), _ = cv2.getTextSize(t, font, scale, 1)
+        x, y = org
+        if anchor == "center":
+            x -= tw // 2
+        elif anchor == "right":
+            x -= tw
+        cv2.putText(img, t, (int(x), int(y)), font, scale, color, 1, cv2.LINE_AA)
+        return tw, th
+
+    x0, x1, y0, y1 = 62, width - 16, 34, height - 48  # plot box
+    text(title, (width // 2, 20), 0.55, anchor="center")
+    text("distance (mm)", ((x0 + x1) // 2, height - 10), anchor="center")
+    text("points", (6, y0 - 8))
+    if data is None:
+        cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
+        text("no distances", ((x0 + x1) // 2, (y0 + y1) // 2), 0.6, anchor="center")
+        ok, buf = cv2.imencode(".png", img, png_params())
+        return buf.tobytes()
+    s, top, edges, counts, n_out = data
+    ymax = max(1, int(counts.max())) * 1.05
+    X = lambda v: x0 + (x1 - x0) * v / top  # noqa: E731
+    Y = lambda c: y1 - (y1 - y0) * c / ymax  # noqa: E731
+    for t in _nice_ticks(ymax):
+        y = int(round(Y(t)))
+        cv2.line(img, (x0, y), (x1, y), (235, 235, 235), 1)
+        text(_tick_label(t), (x0 - 6, y + 4), anchor="right")
+    bar = _bgr(_BAR)
+    for c, a, b in zip(counts, edges[:-1], edges[1:]):
+        if c > 0:
+            cv2.rectangle(img, (int(round(X(a))), int(round(Y(c)))), (max(int(round(X(b))) - 1, int(round(X(a)))), y1),
+                          bar, -1)
+    for t in _nice_ticks(top):
+        x = int(round(X(t)))
+        cv2.line(img, (x, y1), (x, y1 + 4), black, 1)
+        text(_tick_label(t), (x, y1 + 18), anchor="center")
+    cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
+    lines = []
+    for key, color, style in _MARKERS:
+        x = int(round(X(s[key])))
+        c = _bgr(color)
+        if style == "-":
+            cv2.line(img, (x, y0), (x, y1), c, 2)
+        else:
+            dash, gap = (8, 5) if style == "--" else (2, 4)
+            for yy in range(y0, y1, dash + gap):
+                cv2.line(img, (x, yy), (x, min(yy + dash, y1)), c, 2)
+        lines.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", c, style))
+    # Legend, top right.
+    head = f"n = {s['n']}" + (f", {n_out} beyond {top:.1f} mm" if n_out else "")
+    entries = [(head, None, None)] + lines
+    w_leg = max(cv2.getTextSize(t, font, fs, 1)[0][0] for t, _, _ in entries) + 44
+    lx1, ly0 = x1 - 8, y0 + 8
+    lx0, ly1 = lx1 - w_leg, ly0 + 20 * len(entries) + 6
+    cv2.rectangle(img, (lx0, ly0), (lx1, ly1), (255, 255, 255), -1)
+    cv2.rectangle(img, (lx0, ly0), (lx1, ly1), grey, 1)
+    for k, (t, c, style) in enumerate(entries):
+        yy = ly0 + 18 + 20 * k
+        if c is None:
+            text(t, ((lx0 + lx1) // 2, yy), anchor="center")
+            continue
+        if style == "-":
+            cv2.line(img, (lx0 + 8, yy - 4), (lx0 + 32, yy - 4), c, 2)
+        else:
+            for xx in range(lx0 + 8, lx0 + 32, 8 if style == "--" else 5):
+                cv2.line(img, (xx, yy - 4), (min(xx + (5 if style == "--" else 2), lx0 + 32), yy - 4), c, 2)
+        text(t, (lx0 + 38, yy))
+    ok, buf = cv2.imencode(".png", img, png_params())
+    if not ok:  # pragma: no cover
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
 
 
 def timings_bar_png(timings: dict, title: str = "Time per stage", *, width_px: int = 720) -> bytes:

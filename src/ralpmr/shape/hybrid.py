@@ -211,7 +211,10 @@ def fit_hybrid(
     -------
     HybridModel
     """
-    from threadpoolctl import threadpool_limits
+    try:
+        from threadpoolctl import threadpool_limits  # comes with scikit-learn
+    except ImportError:  # pragma: no cover
+        from contextlib import nullcontext as threadpool_limits  # type: ignore[assignment]
 
     # Small dense problems: multi-threaded BLAS only adds contention (10× slower on a busy 2-core box).
     with threadpool_limits(1):
@@ -225,7 +228,7 @@ def fit_hybrid(
 def _fit_hybrid(contours, *, lat_knots, lon_knots, rbf_frequencies, max_params, ridge, width_factor, max_fit_points, max_esq_points, esq_max_nfev, seed) -> HybridModel:
     t0 = time.perf_counter()
     pts = np.vstack([np.asarray(c, float) for c in contours if len(c)])
-    if len(pts) < 20:
+    if len(pts) < 12:
         raise ValueError(f"too few contour points to fit a shape ({len(pts)})")
     _, centre = polygon_area_centroid(contours)
     rotation = principal_pose(pts, centre)
@@ -256,7 +259,9 @@ def _fit_hybrid(contours, *, lat_knots, lon_knots, rbf_frequencies, max_params, 
         log_r, jac = basis.log_radius_and_jacobian(theta)
         return (np.exp(log_r) / scale)[:, None] * jac
 
-    sol = least_squares(residual, theta0, jac=jacobian, method="lm", x_scale="jac", max_nfev=esq_max_nfev, xtol=1e-6, ftol=1e-5)
+    # Levenberg–Marquardt needs at least as many residuals as unknowns; tiny lesions may have fewer points.
+    method = "lm" if len(rho_sub) >= layout.n_params else "trf"
+    sol = least_squares(residual, theta0, jac=jacobian, method=method, x_scale="jac", max_nfev=esq_max_nfev, xtol=1e-6, ftol=1e-5)
     theta = sol.x
     t_esq = time.perf_counter() - t0
     r_esq = ESQBasis(u, layout).radius(theta)

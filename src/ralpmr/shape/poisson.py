@@ -52,14 +52,19 @@ class SliceFrame:
 
 def _fill(shape, polygons_px) -> np.ndarray:
     """Even-odd fill of polygons given in (column, row) pixel coordinates (inner rings make holes)."""
-    from skimage.draw import polygon
+    from matplotlib.path import Path as PolyPath
 
     mask = np.zeros(shape, dtype=bool)
     for poly in polygons_px:
-        rr, cc = polygon(poly[:, 1], poly[:, 0], shape)
-        layer = np.zeros(shape, dtype=bool)
-        layer[rr, cc] = True
-        mask ^= layer
+        poly = np.asarray(poly, float)
+        c0, r0 = np.maximum(np.floor(poly.min(axis=0)).astype(int), 0)
+        c1, r1 = np.minimum(np.ceil(poly.max(axis=0)).astype(int) + 1, [shape[1], shape[0]])
+        if c1 <= c0 or r1 <= r0:
+            continue
+        cc, rr = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
+        # a pixel is inside when its centre is (as skimage.draw.polygon), tested only within the bounding box
+        inside = PolyPath(poly).contains_points(np.column_stack([cc.ravel(), rr.ravel()])).reshape(cc.shape)
+        mask[r0:r1, c0:c1] ^= inside
     return mask
 
 

@@ -10,9 +10,9 @@
 
 Contours come from ``mri/``: a DICOM series + RTSTRUCT (ROI names mapped to
 organs by :mod:`ralpmr.io.rois`, ``case.json`` ``roi_map`` overriding), or a
-NIfTI label map (``labels.nii[.gz]``; ``roi_map`` keys are label values such as
-``"1"`` or ``"1+2"``; without one, all non-zero labels together are the
-prostate, as in the MSD zonal labels).  The whole ``preop/`` is replaced
+NIfTI label map (``labels.nii[.gz]``; ``case.json`` ``label_map`` maps label
+values such as ``"1"`` or ``"1+2"`` to organs; without one, all non-zero labels
+together are the prostate, as in the MSD zonal labels).  The whole ``preop/`` is replaced
 atomically.
 """
 
@@ -35,7 +35,8 @@ from ..io.ply import read_ply, write_ply
 from ..io.rtstruct import contour_normal, contour_planes
 from ..log import get_logger
 from ..organs import is_tumor, organ_method
-from ..progress import progress
+from ..progress import Steps
+from .hybrid import polygon_area_centroid
 
 log = get_logger("preop")
 
@@ -96,7 +97,7 @@ def read_structures(case: Case) -> Structures:
         if label is None:
             what = f"{len(found.series)} image series" if found.series else "no DICOM images"
             raise InputDataError(f"no contours: found {what} but no RTSTRUCT file and no labels.nii[.gz]", path=mri_dir)
-        structures = _from_labels(label, case.roi_map)
+        structures = _from_labels(label, _label_map(case))
     if "prostate" not in structures.organ_rois:
         names = ", ".join(f"'{n}'" for n in structures.roi_names) or "none"
         raise InputDataError(
@@ -126,6 +127,21 @@ def _from_rtstruct(found, mri_dir: Path) -> Structures:
     for roi in chosen.rois:
         contours.setdefault(roi.name, []).extend(roi.contours)
     return Structures(contours=contours, source="rtstruct", slice_normal=normal)
+
+
+def _label_map(case: Case) -> dict:
+    """``case.json`` ``label_map`` (label value(s) → organ); ``roi_map`` entries whose keys are label values count too."""
+    from ..io.nifti import parse_label_key
+
+    out = {}
+    for key, organ in case.roi_map.items():
+        try:
+            parse_label_key(key)
+        except InputDataError:
+            continue
+        out[str(key)] = organ
+    out.update({str(k): v for k, v in dict(case.meta.get("label_map") or {}).items()})
+    return out
 
 
 def _from_labels(path: Path, roi_map: dict) -> Structures:
@@ -250,9 +266,12 @@ def model_organ(
 
     t0 = time.perf_counter()
     contours = [np.asarray(c, float) for c in contours if len(c) >= 3]
-    normal = contour_normal(contours) if slice_normal is None or not contours else np.asarray(slice_normal, float)
-    n_slices = len(contour_planes(contours, normal)) if contours else 0
     label = f"ROI '{roi_name}'" if roi_name else organ
+    # The contours' own plane normal decides what a slice is (they may be drawn on a reformat).
+    normal = contour_normal(contours) if contours else np.array([0.0, 0.0, 1.0])
+    if contours and slice_normal is not None and abs(float(normal @ slice_normal)) < np.cos(np.radians(5.0)):
+        log.warning("%s: contours are not parallel to the MR slices; using their own planes", label)
+    n_slices = len(contour_planes(contours, normal)) if contours else 0
     if n_slices < 2:
         raise InputDataError(
             f"{label} ({organ}) has contours on {n_slices} slice{'s' if n_slices != 1 else ''}; "
@@ -299,6 +318,23 @@ def model_organ(
     )
 
 
+def _model_one(organ, rois, structures, models, errors, hybrid_options, mesh_frequency, points_frequency) -> None:
+    contours = [c for r in rois for c in structures.contours.get(r, [])]
+    try:
+        m = model_organ(
+            organ, contours, slice_normal=structures.slice_normal, roi_name="+".join(rois),
+            hybrid_options=hybrid_options, mesh_frequency=mesh_frequency, points_frequency=points_frequency,
+        )
+    except RalpmrError as exc:
+        if organ == "prostate":
+            raise
+        errors[organ] = str(exc)
+        log.warning("%s not modelled: %s", organ, exc)
+        return
+    models[organ] = m
+    log.debug("%s: %s, %s params, fit error mean %.3f mm, %.2f s", organ, m.method, m.n_params, m.fit_error_mm["mean"], m.seconds)
+
+
 def mesh_centroid(vertices, faces) -> np.ndarray:
     """Centroid of the volume a closed mesh encloses (signed tetrahedra); vertex mean if it is open."""
     v = np.asarray(vertices, float)
@@ -324,6 +360,7 @@ def run_preop(
     mesh_frequency: int = MESH_FREQUENCY,
     points_frequency: int = POINTS_FREQUENCY,
     write_scene: bool = True,
+    progress_callback=None,
 ) -> dict:
     """Model every contoured organ of *case* and write ``preop/`` atomically.
 
@@ -346,6 +383,8 @@ def run_preop(
         Geodesic dome frequencies of hybrid meshes and registration points.
     write_scene
         Also write ``scene.glb``.
+    progress_callback
+        Called as ``callback(organ, fraction_done)`` after each organ (e.g. by a flow).
 
     Returns
     -------
@@ -379,21 +418,10 @@ def run_preop(
     models: dict[str, OrganModel] = {}
     errors: dict[str, str] = {}
     order = sorted(selected, key=lambda o: (o != "prostate", is_tumor(o), o))
-    for organ in progress(order, desc="preop"):
-        rois = selected[organ]
-        contours = [c for r in rois for c in structures.contours.get(r, [])]
-        try:
-            models[organ] = model_organ(
-                organ, contours, slice_normal=structures.slice_normal, roi_name="+".join(rois),
-                hybrid_options=hybrid_options, mesh_frequency=mesh_frequency, points_frequency=points_frequency,
-            )
-            m = models[organ]
-            log.debug("%s: %s, %s params, fit error mean %.3f mm, %.2f s", organ, m.method, m.n_params, m.fit_error_mm["mean"], m.seconds)
-        except RalpmrError as exc:
-            if organ == "prostate":
-                raise
-            errors[organ] = str(exc)
-            log.warning("%s not modelled: %s", organ, exc)
+    with Steps(order, desc="preop", callback=progress_callback) as steps:
+        for organ in order:
+            _model_one(organ, selected[organ], structures, models, errors, hybrid_options, mesh_frequency, points_frequency)
+            steps.next(organ)
     if "prostate" not in models:
         raise InputDataError("the prostate was not modelled", path=case.mri_dir)
     summary = {
@@ -417,10 +445,18 @@ def run_preop(
         "inputs_sha256": digest,
         "options": options,
     }
-    tumors = sorted(o for o in models if is_tumor(o))
-    if tumors:
-        summary["tumor_centroid_mri"] = mesh_centroid(models[tumors[0]].vertices, models[tumors[0]].faces).tolist()
-        summary["tumor_centroids_mri"] = {o: mesh_centroid(models[o].vertices, models[o].faces).tolist() for o in tumors}
+    centroids = {}
+    for o in sorted((o for o in selected if is_tumor(o)), key=lambda o: int(o[len("tumor_"):])):
+        if o in models:
+            centroids[o] = mesh_centroid(models[o].vertices, models[o].faces).tolist()
+        else:
+            # A lesion drawn on one slice has no surface, but its position still matters (expected TRE).
+            cs = [c for r in selected[o] for c in structures.contours.get(r, []) if len(c) >= 3]
+            if cs:
+                centroids[o] = polygon_area_centroid(cs)[1].tolist()
+    if centroids:
+        summary["tumor_centroid_mri"] = next(iter(centroids.values()))
+        summary["tumor_centroids_mri"] = centroids
     with atomic_directory(out, replace=True) as tmp:
         for o, m in models.items():
             write_ply(tmp / "models" / f"{o}.ply", m.vertices, m.faces, comments=[f"ralpmr {__version__} {o} {m.method} LPS mm"])

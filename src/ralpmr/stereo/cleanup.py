@@ -8,7 +8,6 @@ isolated mismatches that DBSCAN would keep because they sit close to the surface
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np

@@ -1,0 +1,246 @@
+"""Benchmark of the landmark-free registration (``ralpmr.register``) against ICP and CPD.
+
+Usage::
+
+    python benchmarks/registration.py [--phantom DIR] [--n 10] [--outliers 0 0.2 0.4] [--cpd-n 3]
+
+Phantom part: the data are the phantom's true left depth map back-projected on every
+4th pixel (prostate, bladder, urethra, bundles and the tissue bed around them) with
+1 mm Gaussian noise and 0 / 20 / 40 % uniform outliers; the model is the true prostate
+surface (LPS).  Each of N starts is the truth perturbed by a random rotation of up to
+25° about the prostate centre and a random shift of up to 15 mm.  Every method starts
+from the same pose on the same inputs:
+
+* ``fuzzy``          — ``register_surface`` (prostate only),
+* ``fuzzy+context``  — the same with the bladder, seminal vesicles, urethra and
+  neurovascular bundles as context surfaces,
+* ``icp``            — Open3D robust (Tukey) point-to-plane ICP, coarse to fine,
+* ``cpd``            — probreg rigid CPD with scale updates (``update_scale=False``
+  stalls: its σ² update is wrong without scale), if probreg is installed.
+
+Success: rotation error < 2° and translation error at the prostate centroid < 2 mm.
+Reported: success rate, median rotation / translation error, median TRE at the tumour
+centroid, median mean residual, median seconds; and the ratio of seconds against the
+ICP baseline measured in the same run.
+
+Real-data part: the open-CAS liver pair — the CT surface is in the left camera frame
+(truth = identity); the stereo reconstruction of the pair (``reconstruct_stereo``) is
+the data; starts are identity perturbed by 5–20° / 5–10 mm; reported: how close to
+identity each method returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+sys.path.insert(0, str(REPO / "src"))
+
+from ralpmr.register import RegistrationOptions, register_surface, surface_residuals, transform_errors  # noqa: E402
+from ralpmr.register.prior import perturb_transform  # noqa: E402
+from ralpmr.register.synthetic import mesh_vertex_normals, phantom_problem  # noqa: E402
+from ralpmr.transforms import apply_transform, make_transform  # noqa: E402
+
+CONTEXT = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def icp_open3d(model, model_normals, data, T0, scales=((4.0, 10.0), (2.0, 5.0), (1.5, 2.5))):
+    """Open3D robust point-to-plane ICP (Tukey loss), coarse to fine, from *T0*."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model))
+    src.normals = o3d.utility.Vector3dVector(model_normals)
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(data))
+    T = np.asarray(T0, float)
+    for voxel, dist in scales:
+        s, t = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
+        t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+        t.orient_normals_towards_camera_location(np.zeros(3))
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+        T = reg.registration_icp(s, t, dist, T, est, reg.ICPConvergenceCriteria(max_iteration=40)).transformation
+    return np.asarray(T)
+
+
+def cpd_probreg(model, data, T0, n_points=1500, rng=None):
+    """probreg rigid CPD (with scale updates) from *T0*, both clouds subsampled to *n_points*."""
+    from probreg import cpd
+
+    rng = rng or np.random.default_rng(0)
+    src = apply_transform(T0, model[rng.choice(len(model), min(n_points, len(model)), replace=False)])
+    tgt = data[rng.choice(len(data), min(n_points, len(data)), replace=False)]
+    tf, _, _ = cpd.registration_cpd(src, tgt, tf_type_name="rigid", update_scale=True, w=0.3, maxiter=60)
+    D = make_transform(np.asarray(tf.rot), np.asarray(tf.t), float(tf.scale))
+    return D @ T0
+
+
+# ----------------------------------------------------------------------------- phantom
+
+
+def _have(module: str) -> bool:
+    try:
+        __import__(module)
+        return True
+    except ImportError:
+        return False
+
+
+def run_phantom(phantom_dir: Path, n: int, outliers, cpd_n: int, seed: int = 0, only=None) -> None:
+    methods = ["fuzzy", "fuzzy+context", "icp"] + (["cpd"] if _have("probreg") and cpd_n > 0 else [])
+    if only:
+        methods = [m for m in methods if m in only or m == "icp"]
+    if "cpd" not in methods:
+        print("(probreg not installed or --cpd-n 0: CPD column skipped; `pip install probreg`)")
+    print(f"\nphantom {phantom_dir} — {n} starts per outlier level, up to 25° / 15 mm off the truth")
+    header = f"{'outliers':>8} {'method':>14} {'success':>8} {'rot° med':>9} {'t mm med':>9} {'TRE med':>8} {'TRE p90':>8} {'resid':>6} {'sec med':>8} {'×icp':>6}"
+    print(header)
+    for of in outliers:
+        P = phantom_problem(phantom_dir, seed, outlier_fraction=of, context_organs=CONTEXT)
+        rng = np.random.default_rng(1000 + int(of * 100))
+        pivot = apply_transform(P["T_true"], P["center_mri"])
+        starts = [perturb_transform(P["T_true"], pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(n)]
+        region = None
+        rows = {}
+        for method in methods:
+            stats = []
+            for i, T0 in enumerate(starts):
+                if method == "cpd" and i >= cpd_n:
+                    break
+                t0 = time.perf_counter()
+                if method.startswith("fuzzy"):
+                    ctx = method.endswith("context")
+                    r = register_surface(P["model_points"], P["model_normals"], P["data_points"], T_init=T0,
+                                         data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"],
+                                         context_points=P["context_points"] if ctx else None,
+                                         context_normals=P["context_normals"] if ctx else None)
+                    T = r.T_mri_to_camera
+                    status = r.status
+                else:
+                    if region is None:
+                        from ralpmr.register import select_central_region
+
+                        region = P["data_points"][select_central_region(
+                            P["data_points"], pixels=P["data_pixels"], image_size=P["image_size"])]
+                    if method == "icp":
+                        T = icp_open3d(P["model_points"], P["model_normals"], region, T0)
+                    else:
+                        T = cpd_probreg(P["model_points"], region, T0, rng=np.random.default_rng(i))
+                    status = "ok"
+                sec = time.perf_counter() - t0
+                rot, t = transform_errors(T, P["T_true"], P["center_mri"])
+                tre = transform_errors(T, P["T_true"], P["tumour_mri"])[1]
+                res = surface_residuals(T, P["model_points"], P["model_normals"], P["data_points"][::7])
+                stats.append((rot, t, tre, float(np.mean(res[res < 3.0])) if (res < 3.0).any() else np.nan, sec,
+                              status == "ok"))
+            rows[method] = np.array(stats, dtype=float)
+        icp_sec = np.median(rows["icp"][:, 4])
+        for method, a in rows.items():
+            ok = (a[:, 0] < 2.0) & (a[:, 1] < 2.0)
+            print(f"{of:>8.0%} {method:>14} {ok.mean():>7.0%} {np.median(a[:, 0]):>9.2f} {np.median(a[:, 1]):>9.2f} "
+                  f"{np.median(a[:, 2]):>8.2f} {np.percentile(a[:, 2], 90):>8.2f} {np.nanmedian(a[:, 3]):>6.2f} "
+                  f"{np.median(a[:, 4]):>8.2f} {np.median(a[:, 4]) / icp_sec:>6.1f}   (n={len(a)}, status ok {a[:, 5].mean():.0%})")
+
+
+# ----------------------------------------------------------------------------- open-CAS liver
+
+
+def _load_opencas():
+    import cv2
+
+    from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration
+
+    root = SHARED / "opencas-stereo-liver-ct" / "Stereo_SD_d_complete_22"
+    if not root.is_dir():
+        return None
+    Kl, Kr = np.loadtxt(root / "calib.left.intrinsics.txt"), np.loadtxt(root / "calib.right.intrinsics.txt")
+    dl, dr = np.loadtxt(root / "calib.left.distortion.txt"), np.loadtxt(root / "calib.right.distortion.txt")
+    l2r = np.loadtxt(root / "calib.l2r.txt")
+    left = cv2.cvtColor(cv2.imread(str(root / "Stereo_SD_d_complete_22_IMG_left.bmp")), cv2.COLOR_BGR2RGB)
+    right = cv2.cvtColor(cv2.imread(str(root / "Stereo_SD_d_complete_22_IMG_right.bmp")), cv2.COLOR_BGR2RGB)
+    h, w = left.shape[:2]
+    calib = StereoCalibration((w, h), CameraIntrinsics(Kl, dl), CameraIntrinsics(Kr, dr), l2r[:3, :3], l2r[:3, 3])
+    mask = cv2.imread(str(root / "Stereo_SD_d_complete_22_MASK_eval_inverted.png"), cv2.IMREAD_GRAYSCALE)
+    import trimesh
+
+    mesh = trimesh.load(root / "Stereo_SD_d_complete_22_CT_cut.stl", process=True)
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+    N = mesh_vertex_normals(V, F)
+    # An open surface cut to the visible region: its outward side is the one facing the camera.
+    if np.mean(np.einsum("ij,ij->i", N, V)) > 0:
+        N = -N
+    return left, right, calib, mask, V, N
+
+
+def run_liver(n: int) -> None:
+    loaded = _load_opencas()
+    if loaded is None:
+        print("\nopen-CAS liver: shared data not available, skipped")
+        return
+    left, right, calib, mask, V, N = loaded
+    from ralpmr.stereo.reconstruct import ReconstructionParams, reconstruct_stereo
+
+    rec = reconstruct_stereo(left, right, calib, ReconstructionParams(step=2), mask=mask)
+    d = rec.points[(rec.points[:, 2] > 40) & (rec.points[:, 2] < 70)]
+    print(f"\nopen-CAS liver: {len(V)} CT vertices, {len(d)} stereo points (z 40–70 mm); truth = identity")
+    res0 = surface_residuals(np.eye(4), V, N, d)
+    print(f"  residual at identity: mean {res0[res0 < 5].mean():.2f} mm, median {np.median(res0):.2f} mm")
+    opts = RegistrationOptions(central_fraction=1.0, max_prior_deviation_deg=180.0, min_coverage=0.3)
+    rng = np.random.default_rng(7)
+    pivot = V.mean(axis=0)
+    rows = {"fuzzy": [], "icp": []}
+    for _ in range(n):
+        T0 = perturb_transform(np.eye(4), pivot, rng.uniform(5, 20), rng.uniform(5, 10), rng)
+        t0 = time.perf_counter()
+        r = register_surface(V, N, d, T_init=T0, K=calib.left.K, image_size=calib.image_size, options=opts)
+        rows["fuzzy"].append((*transform_errors(r.T_mri_to_camera, np.eye(4), pivot), time.perf_counter() - t0,
+                              r.mean_residual_mm))
+        t0 = time.perf_counter()
+        T = icp_open3d(V, N, d, T0)
+        res = surface_residuals(T, V, N, d)
+        rows["icp"].append((*transform_errors(T, np.eye(4), pivot), time.perf_counter() - t0,
+                            float(res[res < 3].mean()) if (res < 3).any() else np.nan))
+    print(f"  {n} starts 5–20° / 5–10 mm off identity:")
+    for method, a in rows.items():
+        a = np.array(a)
+        ok = (a[:, 0] < 2.0) & (a[:, 1] < 2.0)
+        print(f"  {method:>6}: within 2°/2 mm {ok.mean():.0%}; rot° median {np.median(a[:, 0]):.2f} max {a[:, 0].max():.2f}; "
+              f"t mm median {np.median(a[:, 1]):.2f} max {a[:, 1].max():.2f}; resid {np.nanmedian(a[:, 3]):.2f} mm; "
+              f"{np.median(a[:, 2]):.2f} s")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--phantom", type=Path, help="a phantom folder (ralpmr phantom OUT); default: make one (seed 3)")
+    ap.add_argument("--n", type=int, default=10, help="random starts per outlier level (default %(default)s)")
+    ap.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.2, 0.4])
+    ap.add_argument("--cpd-n", type=int, default=3, help="starts run with CPD per level (slow; default %(default)s)")
+    ap.add_argument("--liver-n", type=int, default=5)
+    ap.add_argument("--skip-phantom", action="store_true")
+    ap.add_argument("--methods", nargs="+", help="subset of fuzzy, fuzzy+context, cpd (icp always runs: the baseline)")
+    args = ap.parse_args(argv)
+    if not args.skip_phantom:
+        phantom = args.phantom
+        if phantom is None:
+            from ralpmr.phantom import make_phantom
+
+            phantom = Path(tempfile.mkdtemp(prefix="ralpmr-bench-")) / "phantom"
+            print(f"making phantom (seed 3) in {phantom} …")
+            make_phantom(phantom, seed=3)
+        run_phantom(phantom, args.n, args.outliers, args.cpd_n, only=args.methods)
+    if args.liver_n > 0:
+        run_liver(args.liver_n)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""``ralpmr phantom``: help text and one-line errors (no phantom is generated here)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from ralpmr.cli.main import main
+
+
+def test_help_explains_the_output(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["phantom", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for word in ("OUT_DIR", "truth.json", "depth_left.npy", "rtstruct.dcm", "--seed", "--force"):
+        assert word in out
+
+
+def test_missing_parent_is_one_line_error(tmp_path, capsys):
+    rc = main(["phantom", str(tmp_path / "no" / "such" / "dir")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1
+    assert "parent folder does not exist" in err and str(tmp_path / "no" / "such") in err
+
+
+def test_refuses_to_overwrite_a_case(tmp_path, capsys):
+    (tmp_path / "case").mkdir()
+    (tmp_path / "case" / "calibration.json").write_text("{}")
+    rc = main(["phantom", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "--force" in err and len(err.splitlines()) == 1
+    assert (tmp_path / "case" / "calibration.json").read_text() == "{}"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_unwritable_out_dir_is_one_line_error(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        rc = main(["phantom", str(ro / "p")])
+    finally:
+        ro.chmod(0o700)
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and "cannot write" in err
+
+
+def test_out_dir_that_is_a_file(tmp_path, capsys):
+    f = tmp_path / "file.txt"
+    f.write_text("x")
+    rc = main(["phantom", str(f)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "not a folder" in err and len(err.splitlines()) == 1
+
+
+def test_bad_pairs_value(tmp_path, capsys):
+    rc = main(["phantom", str(tmp_path / "p"), "--pairs", "-1"])
+    assert rc == 1 and "--pairs" in capsys.readouterr().err

@@ -1,0 +1,30 @@
+"""``ralpmr tooltips train`` / ``evaluate`` end to end (small network, real recording)."""
+
+import json
+
+from conftest import shared
+from ralpmr.cli.main import main
+
+
+def test_train_then_evaluate_json(tmp_path, capsys):
+    data = shared("davinci-ar-ds28")
+    model = tmp_path / "mlp.npz"
+    assert main(["tooltips", "train", "--data", str(data), "--method", "mlp", "--small", "--split", "tail",
+                 "-o", str(model)]) == 0
+    out = tmp_path / "eval.json"
+    assert main(["tooltips", "evaluate", "--model", str(model), "--data", str(data), "--json", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "mlp" in table and "tail" in table
+    r = json.loads(out.read_text())
+    assert r["method"] == "mlp" and r["split"] == "tail" and r["n_test"] > 600
+    assert set(r["left"]) == {"median_px", "mean_px", "p95_px"} and set(r["right"]) == set(r["left"])
+    assert r["latency_ms"] > 0
+
+
+def test_bad_input_is_one_line_error(tmp_path, capsys):
+    (tmp_path / "dataset28.csv").write_text("1,2,3\n")
+    rc = main(["tooltips", "train", "--data", str(tmp_path), "--method", "pinhole", "-o", str(tmp_path / "m.npz")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "\n" not in err and "dataset28.csv: row 1" in err
+    rc = main(["tooltips", "evaluate", "--model", str(tmp_path / "missing.npz"), "--data", str(tmp_path)])
+    assert rc == 1 and "model file not found" in capsys.readouterr().err
