@@ -21,9 +21,21 @@ def shared(name: str) -> Path:
 
 @pytest.fixture(scope="session")
 def phantom_dir(tmp_path_factory) -> Path:
-    """A phantom (seed 3) generated once per test session: ``<dir>/case`` and ``<dir>/truth``."""
+    """A phantom (seed 3): ``<dir>/case`` and ``<dir>/truth``, generated once per test run.
+
+    Under pytest-xdist the workers share one copy (the first builds it under a file lock);
+    tests must not modify it — copy what they change.
+    """
+    import fcntl
+
     from ralpmr.phantom import make_phantom
 
-    out = tmp_path_factory.mktemp("phantom")
-    make_phantom(out, seed=3)
+    base = tmp_path_factory.getbasetemp()
+    shared_root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared_root / "phantom-seed3"
+    with open(shared_root / "phantom-seed3.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "truth" / "truth.json").is_file():
+            out.mkdir(exist_ok=True)
+            make_phantom(out, seed=3, force=True)
     return out

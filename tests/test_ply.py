@@ -32,3 +32,25 @@ def test_bad_files(tmp_path):
     (tmp_path / "bad.ply").write_bytes(b"garbage")
     with pytest.raises(InputDataError, match="bad.ply"):
         read_ply(tmp_path / "bad.ply")
+
+
+def test_fast_path_agrees_with_trimesh(tmp_path):
+    import trimesh
+
+    rng = np.random.default_rng(2)
+    v = rng.normal(size=(50, 3))
+    f = rng.integers(0, 50, size=(30, 3))
+    c = rng.integers(0, 255, size=(50, 3), dtype=np.uint8)
+    write_ply(tmp_path / "m.ply", v, faces=f, colors=c)
+    d = read_ply(tmp_path / "m.ply")
+    t = trimesh.load(tmp_path / "m.ply", process=False)
+    np.testing.assert_allclose(d["vertices"], t.vertices, atol=1e-6)
+    np.testing.assert_array_equal(d["faces"], t.faces)
+
+
+def test_ascii_ply_goes_through_trimesh(tmp_path):
+    (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                                    "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    d = read_ply(tmp_path / "a.ply")
+    assert d["vertices"].shape == (3, 3) and d["faces"].tolist() == [[0, 1, 2]]

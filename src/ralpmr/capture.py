@@ -235,7 +235,8 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
 
 
 def rec_summary(rec) -> dict:
-    return {"counts": dict(rec.counts), "valid_fraction": float(rec.valid_fraction), "warnings": list(rec.warnings),
+    return {"counts": {**dict(rec.counts), "points": int(len(rec.points)), "faces": int(len(rec.faces))},
+            "valid_fraction": float(rec.valid_fraction), "warnings": list(rec.warnings),
             "timings_s": dict(rec.timings_s)}
 
 

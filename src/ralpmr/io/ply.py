@@ -64,8 +64,59 @@ def write_ply(path: str | os.PathLike, vertices, faces=None, colors=None, normal
     return atomic_write_bytes(path, encode_ply(vertices, faces, colors, normals, comments))
 
 
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
+              "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2", "uint16": "<u2",
+              "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}
+
+
+def _read_binary_le(data: bytes) -> dict | None:
+    """Fast path for binary little-endian PLY with triangle faces (what ralpmr writes); None otherwise."""
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply") or end < 0:
+        return None
+    header = data[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        return None
+    elements: list[list] = []
+    for line in header:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            elements.append([parts[1], int(parts[2]), []])
+        elif parts[:1] == ["property"] and elements:
+            elements[-1][2].append(parts[1:])
+    offset = end + len(b"end_header\n")
+    out = {"vertices": None, "faces": None, "colors": None, "normals": None}
+    for name, count, props in elements:
+        if name == "vertex":
+            if any(p[0] == "list" for p in props):
+                return None
+            dtype = np.dtype([(p[1], _PLY_TYPES[p[0]]) for p in props])
+            rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+            offset += dtype.itemsize * count
+            out["vertices"] = np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(float)
+            if {"nx", "ny", "nz"} <= set(dtype.names):
+                out["normals"] = np.column_stack([rec["nx"], rec["ny"], rec["nz"]]).astype(float)
+            if {"red", "green", "blue"} <= set(dtype.names):
+                out["colors"] = np.column_stack([rec["red"], rec["green"], rec["blue"]]).astype(np.uint8)
+        elif name == "face" and count:
+            if len(props) != 1 or props[0][0] != "list":
+                return None
+            ct, it = _PLY_TYPES[props[0][1]], _PLY_TYPES[props[0][2]]
+            dtype = np.dtype([("n", ct), ("i", it, (3,))])
+            rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+            if np.any(rec["n"] != 3):
+                return None
+            offset += dtype.itemsize * count
+            out["faces"] = rec["i"].astype(np.int64)
+        elif count:
+            return None
+    if out["vertices"] is None or offset > len(data):
+        return None
+    return out
+
+
 def read_ply(path: str | os.PathLike) -> dict:
-    """Read a PLY file (any variant trimesh understands).
+    """Read a PLY file (ralpmr's own binary layout directly, any other variant through trimesh).
 
     Returns
     -------
@@ -76,6 +127,12 @@ def read_ply(path: str | os.PathLike) -> dict:
     path = Path(path)
     if not path.is_file():
         raise InputDataError("no such PLY file", path=path)
+    try:
+        fast = _read_binary_le(path.read_bytes())
+    except (ValueError, KeyError):
+        fast = None
+    if fast is not None:
+        return fast
     import trimesh
 
     try:
@@ -96,6 +153,7 @@ def read_ply(path: str | os.PathLike) -> dict:
         if c is not None and len(c) == len(vertices):
             colors = np.asarray(c)[:, :3].astype(np.uint8)
     raw = getattr(geom, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
-    if raw is not None and raw.dtype.names and "nx" in raw.dtype.names:
-        normals = np.column_stack([raw["nx"], raw["ny"], raw["nz"]]).astype(float).reshape(-1, 3)
+    names = raw.dtype.names if isinstance(raw, np.ndarray) else (tuple(raw) if isinstance(raw, dict) else None)
+    if names and {"nx", "ny", "nz"} <= set(names):
+        normals = np.column_stack([np.asarray(raw[k], dtype=float).ravel() for k in ("nx", "ny", "nz")])
     return {"vertices": vertices, "faces": faces, "colors": colors, "normals": normals}

@@ -336,6 +336,12 @@ def _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm):
     return inliers
 
 
+def _fle_of(src, dst, inliers, similarity) -> float:
+    T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
+    r = residuals(T, src[inliers], dst[inliers])
+    return fle_from_fre(float(np.sqrt(np.mean(r**2))), int(inliers.sum()))
+
+
 def _loo_inliers(src, dst, similarity, min_outlier_mm):
     """Drop, one at a time, the pair that a fit of the others predicts worst, while it misses."""
     inliers = np.ones(len(src), bool)
@@ -412,10 +418,17 @@ def register_points(
             notes.append(f"outlier detection needs at least {MIN_PAIRS_FOR_OUTLIERS} pairs; all {n} used")
         elif outliers == "ransac":
             lmeds = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
-            # A small LMedS start can settle on a consistent subset of a larger consistent
-            # set; keep the larger consensus (leave-one-out starts from all pairs).
+            # With few pairs the LMedS start can settle on a consistent subset of a larger
+            # consistent set, which leave-one-out (starting from all pairs) keeps whole.
+            # Several bad pairs, though, mask each other in leave-one-out and inflate its
+            # FLE: take its larger set only when its FLE is about that of the LMedS set.
             loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
-            inliers = loo if loo.sum() > lmeds.sum() else lmeds
+            inliers = lmeds
+            if loo.sum() > lmeds.sum():
+                floor = min_outlier_mm / OUTLIER_FACTOR
+                fle = [max(floor, _fle_of(src, dst, m, similarity)) for m in (loo, lmeds)]
+                if fle[0] <= 2.0 * fle[1]:
+                    inliers = loo
         else:
             inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
         if inliers.sum() < 3 or _is_degenerate(src[inliers]):
