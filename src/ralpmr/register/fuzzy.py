@@ -92,6 +92,12 @@ class RegistrationOptions:
         visible model point is covered.
     min_data_points
         Fewer data points than this in the region → failed.
+    refine_wide, refine_thresholds_mm, refine_iterations, refine_max_points, refine_max_change_deg, refine_max_change_mm
+        Final robust point-to-plane refinement (Tukey kernel, annealed through the
+        thresholds) on *all* the data in front of the camera, not only the central
+        region: the gland's flanks and outline, outside the central region, are what
+        pin the roll/slide that a central patch leaves loose.  Data on other tissue is
+        rejected by the kernel.
     max_mean_residual_mm, min_inlier_fraction, min_coverage
         Plausibility limits; outside them the result is failed.
     scale_limits
@@ -134,11 +140,81 @@ class RegistrationOptions:
     max_model_points: int = 2000
     max_data_points: int = 2000
     coarse_max_data_points: int = 2000
+    refine_wide: bool = True
+    refine_thresholds_mm: tuple[float, ...] = (4.0, 2.0, 1.0)
+    refine_iterations: int = 8
+    refine_max_points: int = 12000
+    refine_max_change_deg: float = 12.0
+    refine_max_change_mm: float = 6.0
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
+                          thresholds_mm=(4.0, 2.0, 1.0), iterations: int = 8, facing_min_cos: float = 0.0) -> np.ndarray:
+    """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
+
+    Each data point is paired with its nearest camera-facing model point; residuals are
+    signed distances along the model normal, weighted by Tukey's biweight with width *k*
+    annealed through *thresholds_mm* (points farther than *k* get no weight, so other
+    tissue in the view does not pull).  Steps are small rotations about the data-weighted
+    centre plus a translation.
+
+    Returns
+    -------
+    (4, 4) array
+        The refined transform (the input when too few points fall within the kernel).
+    """
+    T = np.asarray(T, dtype=float).copy()
+    m = np.asarray(model_points, dtype=float)
+    nrm = np.asarray(model_normals, dtype=float)
+    d = np.asarray(data_points, dtype=float)
+    from scipy.spatial.transform import Rotation
+
+    for k in thresholds_mm:
+        for _ in range(iterations):
+            y = m @ T[:3, :3].T + T[:3, 3]
+            ny = nrm @ T[:3, :3].T
+            facing = np.einsum("ij,ij->i", ny, -y / np.linalg.norm(y, axis=1, keepdims=True)) > facing_min_cos
+            if facing.sum() < 50:
+                return T
+            yf, nf = y[facing], ny[facing]
+            # a tight bound on the full distance: pairs with the rim of a partial model pull sideways
+            dist, j = cKDTree(yf).query(d, k=1, distance_upper_bound=1.5 * k)
+            ok = np.isfinite(dist)
+            if ok.sum() < 50:
+                break
+            di, yj, nj = d[ok], yf[j[ok]], nf[j[ok]]
+            r = np.einsum("ij,ij->i", di - yj, nj)
+            u = np.abs(r) / k
+            w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+            if w.sum() < 20:
+                break
+            c = np.average(yj, axis=0, weights=w)
+            J = np.hstack([np.cross(yj - c, nj), nj])
+            JW = J * w[:, None]
+            H = JW.T @ J
+            # Levenberg damping: directions the surface leaves loose (a slide along a flat
+            # patch) must not take large steps on noise.
+            H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
+            x = np.linalg.solve(H, JW.T @ r)
+            ang = np.linalg.norm(x[:3])
+            if ang > np.radians(2.0):
+                x[:3] *= np.radians(2.0) / ang
+            shift = np.linalg.norm(x[3:])
+            if shift > 0.5 * k:
+                x[3:] *= 0.5 * k / shift
+            R = Rotation.from_rotvec(x[:3]).as_matrix()
+            step = np.eye(4)
+            step[:3, :3] = R
+            step[:3, 3] = c - R @ c + x[3:]
+            T = step @ T
+            if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-4:
+                break
+    return T
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None):
@@ -611,6 +687,7 @@ def register_surface(
         n = -n
 
     region = select_central_region(d, pixels=pix, image_size=image_size, K=K, fraction=opts.central_fraction)
+    d_wide = d
     d = d[region]
     n_used = len(d)
     common = dict(n_data_used=n_used, n_dropped_nan=n_nan)
@@ -705,6 +782,20 @@ def register_surface(
     T_best = candidates[0]
     if not converged and last_step < 0.05:
         converged = True  # the LM ran out of iterations while taking negligible steps
+    if opts.refine_wide and not similarity:
+        wide = d_wide if len(d_wide) <= opts.refine_max_points else \
+            d_wide[np.random.default_rng(opts.seed).choice(len(d_wide), opts.refine_max_points, replace=False)]
+        T_ref = refine_point_to_plane(T_best, m, n, wide, opts.refine_thresholds_mm, opts.refine_iterations)
+        change_deg = rotation_angle_deg(T_ref[:3, :3], T_best[:3, :3])
+        c_m = m.mean(axis=0)
+        change_mm = float(np.linalg.norm(apply_transform(T_ref, c_m) - apply_transform(T_best, c_m)))
+        # A local polish only: a large move means the wide data holds other surfaces
+        # (or a partial model's rim) that the point-to-plane kernel can't tell apart.
+        accepted = change_deg <= opts.refine_max_change_deg and change_mm <= opts.refine_max_change_mm
+        if accepted:
+            T_best = T_ref
+        diagnostics["refined_wide"] = {"n_data": int(len(wide)), "thresholds_mm": list(opts.refine_thresholds_mm),
+                                       "change_deg": float(change_deg), "change_mm": change_mm, "accepted": bool(accepted)}
 
     # Report on all data used (capped for time) against the full-resolution model.
     mtree = cKDTree(m)

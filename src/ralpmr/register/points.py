@@ -427,7 +427,7 @@ def register_points(
             if loo.sum() > lmeds.sum():
                 floor = min_outlier_mm / OUTLIER_FACTOR
                 fle = [max(floor, _fle_of(src, dst, m, similarity)) for m in (loo, lmeds)]
-                if fle[0] <= 2.0 * fle[1]:
+                if fle[0] <= 3.0 * fle[1]:
                     inliers = loo
         else:
             inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
