@@ -140,6 +140,30 @@ def test_two_outliers_and_clean_data():
     assert register_points(src, bad, outliers="loo").outliers.tolist() == [2, 9]
 
 
+def test_ransac_finds_several_outliers_that_mask_each_other():
+    rng = np.random.default_rng(11)
+    src = fiducials(rng, 12)
+    dst = apply_transform(T_TRUE, src) + rng.normal(scale=0.5, size=src.shape)
+    bad = [1, 4, 7, 10, 11]
+    direction = rng.normal(size=(5, 3))
+    dst[bad] += 15.0 * direction / np.linalg.norm(direction, axis=1)[:, None]
+    reg = register_points(src, dst, outliers="ransac")
+    assert reg.outliers.tolist() == bad
+    assert rotation_angle_deg(reg.T, T_TRUE) < 1.5
+
+
+def test_few_noisy_pairs_give_few_false_outliers():
+    """Six pairs with ~2.6 mm RMS localisation error and no bad pick: good pairs stay in."""
+    rng = np.random.default_rng(12)
+    flagged = {"ransac": 0, "loo": 0}
+    for _ in range(100):
+        src = fiducials(rng, 6)
+        dst = apply_transform(T_TRUE, src) + rng.normal(scale=1.5, size=src.shape)
+        for method in flagged:
+            flagged[method] += register_points(src, dst, outliers=method).outliers.size
+    assert flagged["ransac"] <= 6 and flagged["loo"] <= 6  # of 600 good pairs
+
+
 def test_too_few_pairs_for_outlier_detection_uses_all():
     rng = np.random.default_rng(8)
     src = fiducials(rng, 4)

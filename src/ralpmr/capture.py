@@ -282,6 +282,7 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
     from .scene.plots import error_histogram_png
     from .stereo.reconstruct import write_reconstruction
 
+    t_write = time.perf_counter()
     shutil.copyfile(left_path, tmp / ("left" + (Path(left_path).suffix.lower() or ".png")))
     shutil.copyfile(right_path, tmp / ("right" + (Path(right_path).suffix.lower() or ".png")))
     write_reconstruction(tmp, rec, left_rgb, write_surface=False)
@@ -291,7 +292,8 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
         atomic_write_bytes(tmp / "error_histogram.png",
                            error_histogram_png(residuals, title=f"Capture {capture_id}: stereo points to registered prostate",
                                                renderer="opencv"))  # matplotlib's first figure costs ~1 s
-    timings["write"] = 0.0
+    # registration.json and report.md follow within milliseconds; their time is not counted
+    timings["write"] = time.perf_counter() - t_write
     timings["total"] = time.perf_counter() - t_start
     registration = dict(registration)
     registration["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
@@ -306,7 +308,6 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
         registration["truth_errors"] = truth
     atomic_write_json(tmp / "registration.json", registration)
     write_report(tmp / "report.md", case, capture_id, registration, rec_summary(rec), registration["timings_s"], truth)
-    timings["write"] = time.perf_counter() - t_start - sum(v for k, v in timings.items() if k not in ("write", "total"))
 
 
 def _user() -> str:

@@ -421,7 +421,7 @@ def register_points(
             # With few pairs the LMedS start can settle on a consistent subset of a larger
             # consistent set, which leave-one-out (starting from all pairs) keeps whole.
             # Several bad pairs, though, mask each other in leave-one-out and inflate its
-            # FLE: take its larger set only when its FLE is about that of the LMedS set.
+            # FLE: take its larger set only when its FLE is within 3x that of the LMedS set.
             loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
             inliers = lmeds
             if loo.sum() > lmeds.sum():
