@@ -8,3 +8,11 @@
 
 Every flow is thin: the work is done by library functions that run without Prefect.
 """
+
+import os as _os
+
+# Running a flow without a server starts an ephemeral one; on a busy 2-core machine that
+# takes longer than Prefect's default 20 s wait.
+_os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+_os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+_os.environ.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")

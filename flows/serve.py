@@ -20,9 +20,9 @@ def deployments():
 
     flows = [preop_flow, capture_flow, calibrate_flow, reprocess_flow]
     try:
-        from .train_tooltips import train_tooltips_flow
+        from .train_tooltips import train_tooltips
 
-        flows.append(train_tooltips_flow)
+        flows.append(train_tooltips)
     except ImportError:
         pass
     return [f.to_deployment(name=DEPLOYMENT) for f in flows]

@@ -43,13 +43,12 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..io.atomic import atomic_write_json
-    from ..io.calibration import save_calibration, write_ros_camera_info
-    from ..stereo.calibrate import calibrate_stereo_from_folder
+    from ..io.calibration import load_calibration
+    from ..stereo.calibrate import calibrate_and_save
 
-    calib, report = calibrate_stereo_from_folder(args.images, args.board, args.square_mm, outlier_sigma=args.outlier_sigma)
+    report = calibrate_and_save(args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma)
     out = Path(args.output)
-    save_calibration(out, calib)
-    write_ros_camera_info(out.parent, calib)
+    calib = load_calibration(out)
     if args.report:
         atomic_write_json(args.report, report)
     used, rejected = report["views_used"], report["views_rejected"]

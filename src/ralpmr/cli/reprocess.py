@@ -22,7 +22,13 @@ def add_parser(sub, parent):
 
 
 def run(args) -> int:
+    import os
+
     from ..case import open_case
+
+    if not args.verbose:  # quiet by default: Prefect's and Dask's INFO lines only with -v
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+        os.environ.setdefault("DASK_DISTRIBUTED__LOGGING__DISTRIBUTED", "warning")
 
     for c in args.cases:
         open_case(c, need=("preop",))

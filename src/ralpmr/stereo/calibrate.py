@@ -389,3 +389,36 @@ def calibrate_stereo_from_folder(
     report["views_rejected"] = pre_rejected + report["views_rejected"]
     report["folder"] = str(folder)
     return calib, report
+
+
+def parse_board(board) -> tuple[int, int]:
+    """``"14x10"`` or ``(14, 10)`` → ``(14, 10)`` inner corners (cols, rows)."""
+    from ..errors import InputDataError
+
+    if isinstance(board, str):
+        parts = board.lower().replace("×", "x").split("x")
+        try:
+            cols, rows = (int(p) for p in parts)
+        except ValueError:
+            raise InputDataError(f"board must be COLSxROWS inner corners, e.g. 14x10 (got {board!r})") from None
+    else:
+        cols, rows = (int(v) for v in board)
+    if cols < 2 or rows < 2:
+        raise InputDataError(f"board needs at least 2x2 inner corners (got {cols}x{rows})")
+    return cols, rows
+
+
+def calibrate_and_save(images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike,
+                       **options) -> dict:
+    """Calibrate from *images* and write ``output`` (calibration.json) + ROS ``left.yaml``/``right.yaml`` beside it.
+
+    Returns the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
+    """
+    from ..io.calibration import save_calibration, write_ros_camera_info
+
+    calib, report = calibrate_stereo_from_folder(images, parse_board(board), square_mm, **options)
+    out = Path(output)
+    save_calibration(out, calib)
+    write_ros_camera_info(out.parent, calib)
+    report["output"] = str(out)
+    return report
