@@ -1,0 +1,163 @@
+"""The capture pipeline on the phantom: outputs, accuracy, never overwriting, failures, nudge."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from ralpmr.capture import nudge_capture, run_capture
+from ralpmr.cli.main import main
+from ralpmr.errors import CaseError, InputDataError
+from ralpmr.scene.gltf import read_glb
+from ralpmr.shape.preop import run_preop
+from ralpmr.transforms import apply_transform, rotation_angle_deg
+
+ORGANS = ["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"]
+
+
+@pytest.fixture(scope="module")
+def case(phantom_dir, tmp_path_factory):
+    """A writable phantom case with pre-op models of the structures the overlay draws."""
+    root = tmp_path_factory.mktemp("capture") / "case"
+    shutil.copytree(phantom_dir / "case", root, ignore=shutil.ignore_patterns("calib"))
+    shutil.copytree(phantom_dir / "truth", root / "truth")
+    run_preop(root, organs=ORGANS, write_scene=False)
+    return root
+
+
+def _pair(case):
+    return case / "intraop" / "left.png", case / "intraop" / "right.png"
+
+
+@pytest.fixture(scope="module")
+def first_capture(case):
+    return run_capture(case, *_pair(case), capture_id="first")
+
+
+def test_capture_writes_every_output_and_lands_on_the_truth(first_capture, case):
+    res = first_capture
+    names = {p.name for p in res.folder.iterdir()}
+    assert {"left.png", "right.png", "points.ply", "registration.json", "scene.glb", "overlay.png",
+            "report.md", "reconstruction.json", "error_histogram.png"} <= names
+    reg = json.loads((res.folder / "registration.json").read_text())
+    assert reg["status"] == "ok", reg["reason"]
+    assert {"reason", "T_mri_to_camera", "mean_residual_mm", "inlier_fraction", "timings_s"} <= set(reg)
+    assert {"reconstruct", "register", "scene", "overlay", "total"} <= set(reg["timings_s"])
+    truth = json.loads((case / "truth" / "truth.json").read_text())
+    T, T_true = np.array(reg["T_mri_to_camera"]), np.array(truth["T_mri_to_camera"])
+    assert rotation_angle_deg(T[:3, :3], T_true[:3, :3]) < 2.0
+    tumour = np.array(truth["tumor_centroid_mri"])
+    assert np.linalg.norm(apply_transform(T, tumour) - apply_transform(T_true, tumour)) < 1.5
+    assert reg["mean_residual_mm"] < 1.0
+
+
+def test_scene_is_in_the_camera_frame_without_patient_identifiers(first_capture):
+    gltf, _ = read_glb(first_capture.folder / "scene.glb")
+    names = {n.get("name") for n in gltf["nodes"]}
+    assert {"camera", "preop", "prostate", "tumor_1", "stereo_surface"} <= names
+    text = json.dumps(gltf).lower()
+    assert "phantom^" not in text and "patientname" not in text and "patient_id" not in text
+    extras = gltf["scenes"][gltf.get("scene", 0)].get("extras") or gltf.get("asset", {}).get("extras", {})
+    assert "capture_id" in json.dumps(extras)
+
+
+def test_overlay_draws_outlines_on_the_left_image(first_capture, case):
+    overlay = cv2.imread(str(first_capture.folder / "overlay.png"))
+    left = cv2.imread(str(case / "intraop" / "left.png"))
+    changed = np.any(np.abs(overlay.astype(int) - left.astype(int)) > 40, axis=2)
+    assert 0.002 < changed.mean() < 0.2  # outlines and a legend, not a painted-over image
+
+
+def test_an_existing_capture_is_never_overwritten(first_capture, case):
+    before = (first_capture.folder / "registration.json").read_bytes()
+    with pytest.raises(CaseError, match="never overwritten"):
+        run_capture(case, *_pair(case), capture_id="first")
+    assert (first_capture.folder / "registration.json").read_bytes() == before
+
+
+def test_two_captures_at_once_get_two_complete_folders(case):
+    results, errors = [], []
+
+    def go():
+        try:
+            results.append(run_capture(case, *_pair(case)))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=go) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    folders = {r.folder for r in results}
+    assert len(folders) == 2
+    for f in folders:
+        assert (f / "registration.json").is_file() and (f / "scene.glb").is_file()
+
+
+def test_a_capture_killed_half_way_leaves_no_complete_looking_folder(case, monkeypatch):
+    import ralpmr.scene.overlay as overlay
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(overlay, "write_png", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_capture(case, *_pair(case), capture_id="killed")
+    assert not (case / "captures" / "killed").exists()
+    assert not [p for p in (case / "captures").iterdir() if p.name.startswith(".killed")]
+
+
+def test_calibration_that_does_not_match_is_an_error_before_any_work(case, tmp_path):
+    cal = json.loads((case / "calibration.json").read_text())
+    cal["image_size"] = [640, 512]
+    (tmp_path / "c.json").write_text(json.dumps(cal))
+    with pytest.raises(InputDataError, match="640"):
+        run_capture(case, *_pair(case), tmp_path / "c.json", capture_id="wrongcal")
+    assert not (case / "captures" / "wrongcal").exists()
+
+
+def test_capture_without_preop_says_run_preop_first(phantom_dir, tmp_path):
+    shutil.copytree(phantom_dir / "case" / "intraop", tmp_path / "c" / "intraop")
+    shutil.copy(phantom_dir / "case" / "calibration.json", tmp_path / "c")
+    with pytest.raises(CaseError, match="ralpmr preop"):
+        run_capture(tmp_path / "c", *_pair(tmp_path / "c"))
+
+
+def test_blood_on_the_lens_gives_a_banner_not_outlines(case, tmp_path, capsys):
+    left = cv2.imread(str(case / "intraop" / "left.png"))
+    h, w = left.shape[:2]
+    smear = left.copy()
+    cv2.circle(smear, (w // 2, h // 2), int(0.3 * h), (20, 20, 150), -1)
+    smear = cv2.GaussianBlur(smear, (0, 0), 25)
+    cv2.imwrite(str(tmp_path / "left.png"), smear)
+    rc = main(["capture", str(case), "--left", str(tmp_path / "left.png"), "--right", str(case / "intraop" / "right.png"),
+               "--id", "blood"])
+    assert rc == 3
+    assert "registration failed" in capsys.readouterr().err
+    reg = json.loads((case / "captures" / "blood" / "registration.json").read_text())
+    assert reg["status"] == "failed" and reg["reason"]
+    overlay = cv2.imread(str(case / "captures" / "blood" / "overlay.png"))
+    assert overlay[: h // 12, :, 2].mean() > 150  # the red banner across the top
+
+
+def test_nudge_keeps_the_automatic_result_and_the_history(first_capture, case):
+    folder = first_capture.folder
+    auto = json.loads((folder / "registration.json").read_text())
+    reg = nudge_capture(case, "first", rotate_deg=(0, 0, 3), translate_mm=(1, 0, 0), user="surgeon")
+    T_auto, T_new = np.array(auto["T_mri_to_camera"]), np.array(reg["T_mri_to_camera"])
+    assert rotation_angle_deg(T_new[:3, :3], T_auto[:3, :3]) == pytest.approx(3.0, abs=1e-6)
+    assert reg["T_mri_to_camera_auto"] == auto["T_mri_to_camera"]
+    assert reg["history"][-1]["user"] == "surgeon" and reg["history"][-1]["action"] == "nudge"
+    assert (folder / "scene_auto.glb").is_file() and (folder / "overlay_auto.png").is_file()
+    # a landmark (or colleague's) registration can replace the transform
+    (folder.parent / "given.json").write_text(json.dumps({"T_mri_to_camera": auto["T_mri_to_camera"]}))
+    back = nudge_capture(case, "first", registration_path=folder.parent / "given.json")
+    np.testing.assert_allclose(back["T_mri_to_camera"], auto["T_mri_to_camera"])
+    assert len(back["history"]) == 3
