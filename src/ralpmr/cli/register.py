@@ -24,6 +24,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="C", help="stereo calibration (default: the case's calibration.json)")
     p.add_argument("-o", "--output", metavar="registration.json", default="registration.json", help="output JSON (default: %(default)s)")
     p.add_argument("--similarity", action="store_true", help="also estimate an isotropic scale")
+    p.add_argument("--context", action="store_true",
+                   help="automatic mode: also fit the other pre-op structures (bladder, urethra, bundles) around the "
+                        "gland; slower, sometimes steadier in rotation")
     p.add_argument("--central-fraction", type=float, default=0.4, metavar="F",
                    help="automatic mode: use the points seen in the central F of the image area (default: %(default)s)")
     p.set_defaults(func=run)
@@ -45,7 +48,8 @@ def run(args) -> int:
         if not 0.0 < args.central_fraction <= 1.0:
             raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
         result = register_case_to_points(case, Path(args.points), Path(calib), similarity=args.similarity,
-                                         options=RegistrationOptions(central_fraction=args.central_fraction))
+                                         options=RegistrationOptions(central_fraction=args.central_fraction),
+                                         use_context=args.context)
     else:
         from ..register.landmarks import register_case_from_landmarks
 

@@ -785,7 +785,9 @@ def register_surface(
     if opts.refine_wide and not similarity:
         wide = d_wide if len(d_wide) <= opts.refine_max_points else \
             d_wide[np.random.default_rng(opts.seed).choice(len(d_wide), opts.refine_max_points, replace=False)]
-        T_ref = refine_point_to_plane(T_best, m, n, wide, opts.refine_thresholds_mm, opts.refine_iterations)
+        # the context structures (bladder neck, urethra, bundles) explain the wide data around the gland
+        pm, pn = (m, n) if cp is None else (np.concatenate([m, cp]), np.concatenate([n, cn]))
+        T_ref = refine_point_to_plane(T_best, pm, pn, wide, opts.refine_thresholds_mm, opts.refine_iterations)
         change_deg = rotation_angle_deg(T_ref[:3, :3], T_best[:3, :3])
         c_m = m.mean(axis=0)
         change_mm = float(np.linalg.norm(apply_transform(T_ref, c_m) - apply_transform(T_best, c_m)))
@@ -868,7 +870,7 @@ def _spread(runs, center_mri) -> dict:
 
 
 def register_case_to_points(case, points_path, calib_path, similarity: bool = False, reconstruction_flags=None,
-                            options: RegistrationOptions | None = None) -> dict:
+                            options: RegistrationOptions | None = None, use_context: bool = False) -> dict:
     """Register the case's pre-op prostate (``preop/points/prostate.ply``) to a points PLY.
 
     Parameters
@@ -882,6 +884,10 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
     similarity, reconstruction_flags, options
         As for :func:`register_surface`.  When *reconstruction_flags* is None, the
         ``warnings`` of a ``reconstruction.json`` next to the points file are used.
+    use_context
+        Also fit the other pre-op structures' points (bladder, urethra, bundles, …) as
+        context.  Off by default: in the benchmark it made the rotation worse (see
+        ``docs/registration.md``); ``ralpmr capture`` registers the prostate alone too.
 
     Returns
     -------
@@ -914,7 +920,7 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
         raise InputDataError("the pre-op prostate point cloud is empty", path=model_path)
     calib = load_calibration(calib_path)
     ctx_p, ctx_n, ctx_used = [], [], []
-    for organ in CONTEXT_ORGANS:
+    for organ in CONTEXT_ORGANS if use_context else ():
         f = Path(case.preop_dir) / "points" / f"{organ}.ply"
         if not f.is_file():
             continue
