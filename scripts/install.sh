@@ -23,11 +23,20 @@ if [ ! -x .venv/bin/python ]; then
   echo "install: creating .venv"
   "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --upgrade pip
+log=.venv/install.log
+pip_quiet() {  # pip's and setuptools' chatter goes to the log; shown only if pip fails
+  if ! .venv/bin/python -m pip "$@" >>"$log" 2>&1; then
+    tail -n 40 "$log" >&2
+    echo "install: pip $* failed (full log: $log)" >&2
+    exit 1
+  fi
+}
+: >"$log"
+pip_quiet install -q --upgrade pip
 extras=""
 [ "$want_test" = "test" ] && extras="[test]"
 echo "install: pip install -e .${extras}"
-.venv/bin/python -m pip install -q -e ".${extras}"
+pip_quiet install -q -e ".${extras}"
 
 if [ "$want_test" = "test" ] && [ -f tests/gltf_validator/package.json ]; then
   echo "install: glTF validator (npm)"
