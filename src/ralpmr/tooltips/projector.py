@@ -55,6 +55,11 @@ def load_model(path, method: str | None = None) -> tuple[ProjectionModel, dict]:
         Expected method; a file of another method is refused.
     """
     path = Path(path)
+    import zipfile
+
+    if path.is_file() and not zipfile.is_zipfile(path):
+        raise InputDataError("not a tool-tip model file (expected the .npz archive `ralpmr tooltips train` writes)",
+                             path=path)
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
