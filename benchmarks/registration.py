@@ -45,7 +45,8 @@ sys.path.insert(0, str(REPO / "src"))
 
 from ralpmr.register import RegistrationOptions, register_surface, surface_residuals, transform_errors  # noqa: E402
 from ralpmr.register.prior import perturb_transform  # noqa: E402
-from ralpmr.register.synthetic import mesh_vertex_normals, phantom_problem  # noqa: E402
+from ralpmr.geometry import vertex_normals  # noqa: E402
+from ralpmr.register.synthetic import phantom_problem  # noqa: E402
 from ralpmr.transforms import apply_transform, make_transform  # noqa: E402
 
 CONTEXT = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
@@ -174,7 +175,7 @@ def _load_opencas():
 
     mesh = trimesh.load(root / "Stereo_SD_d_complete_22_CT_cut.stl", process=True)
     V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
-    N = mesh_vertex_normals(V, F)
+    N = vertex_normals(V, F)
     # An open surface cut to the visible region: its outward side is the one facing the camera.
     if np.mean(np.einsum("ij,ij->i", N, V)) > 0:
         N = -N

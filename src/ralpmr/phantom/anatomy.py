@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import geometry
+
 from ..transforms import rotation_from_euler_deg
 from .shapes import StarShape, TriMesh, Tube, smooth_curve
 
@@ -54,10 +56,8 @@ class Anatomy:
 
 
 def mesh_centroid(mesh: TriMesh) -> np.ndarray:
-    """Centroid of the solid enclosed by a closed mesh (signed tetrahedra)."""
-    a, b, c = (mesh.vertices[mesh.faces[:, i]] for i in range(3))
-    vol = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
-    return ((a + b + c) / 4.0 * vol[:, None]).sum(0) / vol.sum()
+    """Centroid of the solid enclosed by a closed :class:`TriMesh` (see :func:`ralpmr.geometry.mesh_centroid`)."""
+    return geometry.mesh_centroid(mesh.vertices, mesh.faces)
 
 
 @dataclass

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import vertex_normals
+
 from ..io.calibration import CameraIntrinsics, StereoCalibration
 from ..transforms import apply_transform, invert_transform
 from .camera import pixel_ray_grid
@@ -47,13 +49,6 @@ class SceneMesh:
     normals: np.ndarray  # per-vertex, unit
     face_label: np.ndarray  # index into names
     names: list[str]
-
-
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # area-weighted
-    idx = F.ravel()
-    n = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def build_scene(meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray) -> SceneMesh:

@@ -10,6 +10,8 @@ their pixels, to which noise and outliers are added.
 from __future__ import annotations
 
 import numpy as np
+
+from ..geometry import vertex_normals
 from scipy.spatial import ConvexHull
 
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
@@ -137,16 +139,6 @@ def make_problem(seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: floa
             "is_outlier": is_outlier, "on_gland": on_gland}
 
 
-def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals of a triangle mesh (outward for a consistently wound closed mesh)."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices, dtype=float)
-    for j in range(3):
-        np.add.at(vn, faces[:, j], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
 def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: float = 0.2,
                     pixel_step: int = 4, context_organs=()) -> dict:
     """A registration problem from a phantom's truth (``ralpmr.phantom.make_phantom`` output).
@@ -194,10 +186,10 @@ def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlie
         cm = np.load(root / "truth" / "meshes" / f"{organ}.npz")
         cv_, cf = cm["vertices"].astype(float), cm["faces"]
         ctx_p.append(cv_)
-        ctx_n.append(mesh_vertex_normals(cv_, cf))
+        ctx_n.append(vertex_normals(cv_, cf))
     return {"context_points": np.concatenate(ctx_p) if ctx_p else None,
             "context_normals": np.concatenate(ctx_n) if ctx_n else None,
-            "model_points": V, "model_normals": mesh_vertex_normals(V, F), "data_points": data, "data_pixels": pix,
+            "model_points": V, "model_normals": vertex_normals(V, F), "data_points": data, "data_pixels": pix,
             "image_size": tuple(calib.image_size), "K": calib.left.K, "T_true": np.asarray(truth["T_mri_to_camera"]),
             "tumour_mri": np.asarray(truth["tumor_centroid_mri"]), "center_mri": np.asarray(truth["prostate_center_mri"]),
             "is_outlier": is_outlier}

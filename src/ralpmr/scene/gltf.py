@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import vertex_normals  # noqa: F401  (part of this module's API)
+
 from .. import __version__
 from ..io.atomic import atomic_write_bytes
 from ..log import get_logger
@@ -161,18 +163,6 @@ def _rgba(color, what: str) -> tuple[float, float, float, float]:
     if len(c) != 4 or not all(0.0 <= v <= 1.0 for v in c):
         raise ValueError(f"{what}: color must be RGB(A) in 0..1, got {color!r}")
     return (c[0], c[1], c[2], c[3])
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (``(0, 0, 1)`` where undefined)."""
-    V = np.asarray(vertices, dtype=float)
-    F = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    # bincount is ~10x faster than np.add.at for the scatter-add.
-    idx = F.reshape(-1)
-    w = np.repeat(fn, 3, axis=0)
-    n = np.stack([np.bincount(idx, weights=w[:, k], minlength=len(V)) for k in range(3)], axis=1)
-    return _unit(n)
 
 
 def _unit(n: np.ndarray) -> np.ndarray:

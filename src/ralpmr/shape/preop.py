@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry import mesh_centroid, vertex_normals  # noqa: F401  (mesh_centroid is re-exported)
+
 from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
@@ -218,16 +220,6 @@ class OrganModel:
     extra: dict = field(default_factory=dict)
 
 
-def _vertex_normals(vertices, faces) -> np.ndarray:
-    v = np.asarray(vertices, float)
-    f = np.asarray(faces, np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def _poisson_points(vertices, faces, spacing_mm: float = 0.8):
     """Evenly spread points + normals of a Poisson mesh (voxel-grid thinning of its vertices)."""
     import open3d as o3d
@@ -286,7 +278,7 @@ def model_organ(
         model = fit_hybrid(contours, **opts)
         V, F = model.reconstruct(mesh_frequency)
         P, Fp = model.reconstruct(points_frequency)
-        return V, F, P, _vertex_normals(P, Fp), model.n_params, {"model": model.to_dict()}
+        return V, F, P, vertex_normals(P, Fp), model.n_params, {"model": model.to_dict()}
 
     def poisson():
         V, F, info = poisson_mesh(contours, normal=normal)
@@ -333,18 +325,6 @@ def _model_one(organ, rois, structures, models, errors, hybrid_options, mesh_fre
         return
     models[organ] = m
     log.debug("%s: %s, %s params, fit error mean %.3f mm, %.2f s", organ, m.method, m.n_params, m.fit_error_mm["mean"], m.seconds)
-
-
-def mesh_centroid(vertices, faces) -> np.ndarray:
-    """Centroid of the volume a closed mesh encloses (signed tetrahedra); vertex mean if it is open."""
-    v = np.asarray(vertices, float)
-    f = np.asarray(faces, np.int64)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    vol6 = np.einsum("ij,ij->i", a, np.cross(b, c))
-    total = vol6.sum()
-    if abs(total) < 1e-9:
-        return v.mean(axis=0)
-    return ((a + b + c) * vol6[:, None]).sum(axis=0) / (4.0 * total)
 
 
 # ----------------------------------------------------------------------------------------- pipeline
