@@ -16,7 +16,7 @@ def artifact_key(*parts: str) -> str:
 
 def image_markdown(png_bytes: bytes, alt: str, max_width: int | None = 640) -> str:
     """Inline image (data-URI PNG, optionally downscaled) for a markdown artifact; renders offline."""
-    from ralpmr.scene.plots import png_data_uri
+    from ralpmr.scene.plots import markdown_image
 
     if max_width:
         import cv2
@@ -28,7 +28,7 @@ def image_markdown(png_bytes: bytes, alt: str, max_width: int | None = 640) -> s
             ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 6])
             if ok:
                 png_bytes = buf.tobytes()
-    return f"![{alt}]({png_data_uri(png_bytes)})"
+    return markdown_image(png_bytes, alt)
 
 
 def markdown_table(rows: list[dict], columns: list[str] | None = None, fmt: str = "{:.3f}") -> str:

@@ -14,7 +14,7 @@ from ._artifacts import artifact_key, markdown_table
 def calibrate_task(images: str, board: str, square_mm: float, output: str) -> dict:
     from ralpmr.stereo.calibrate import calibrate_and_save
 
-    return calibrate_and_save(images, board, square_mm, output)
+    return calibrate_and_save(images, board, square_mm, output)[1]
 
 
 @flow(name="calibrate", log_prints=True)

@@ -265,14 +265,10 @@ def _registration_from_file(path: Path, preop: dict, rec) -> tuple[dict, np.ndar
 
 def surface_distances(mesh_mri, T_mri_to_camera, points_cam, max_points: int = 20000) -> np.ndarray:
     """Unsigned distance (mm) of camera-frame points to a transformed pre-op mesh."""
-    import open3d as o3d
+    from .shape.metrics import point_to_mesh_distance
 
     V, F = mesh_mri
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(apply_transform(T_mri_to_camera, V).astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(F, dtype=np.uint32)))
-    pts = np.asarray(points_cam, dtype=np.float32)[:max_points]
-    return scene.compute_distance(o3d.core.Tensor(pts)).numpy().astype(float)
+    return point_to_mesh_distance(np.asarray(points_cam)[:max_points], apply_transform(T_mri_to_camera, V), F)
 
 
 def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left_rgb, registration, residuals,

@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import re
 
 HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
 
 
 def _board(text: str) -> tuple[int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*[xX×,]\s*(\d+)\s*", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"board must be COLSxROWS inner corners, e.g. 14x10 (got {text!r})")
-    return int(m.group(1)), int(m.group(2))
+    from ..errors import InputDataError
+    from ..stereo.calibrate import parse_board
+
+    try:
+        return parse_board(text)
+    except InputDataError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
@@ -43,12 +45,11 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..io.atomic import atomic_write_json
-    from ..io.calibration import load_calibration
     from ..stereo.calibrate import calibrate_and_save
 
-    report = calibrate_and_save(args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma)
+    calib, report = calibrate_and_save(args.images, args.board, args.square_mm, args.output,
+                                       outlier_sigma=args.outlier_sigma)
     out = Path(args.output)
-    calib = load_calibration(out)
     if args.report:
         atomic_write_json(args.report, report)
     used, rejected = report["views_used"], report["views_rejected"]

@@ -396,11 +396,10 @@ def parse_board(board) -> tuple[int, int]:
     from ..errors import InputDataError
 
     if isinstance(board, str):
-        parts = board.lower().replace("×", "x").split("x")
-        try:
-            cols, rows = (int(p) for p in parts)
-        except ValueError:
-            raise InputDataError(f"board must be COLSxROWS inner corners, e.g. 14x10 (got {board!r})") from None
+        m = re.fullmatch(r"\s*(\d+)\s*[xX×,]\s*(\d+)\s*", board)
+        if not m:
+            raise InputDataError(f"board must be COLSxROWS inner corners, e.g. 14x10 (got {board!r})")
+        cols, rows = int(m.group(1)), int(m.group(2))
     else:
         cols, rows = (int(v) for v in board)
     if cols < 2 or rows < 2:
@@ -409,10 +408,10 @@ def parse_board(board) -> tuple[int, int]:
 
 
 def calibrate_and_save(images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike,
-                       **options) -> dict:
+                       **options) -> tuple[StereoCalibration, dict]:
     """Calibrate from *images* and write ``output`` (calibration.json) + ROS ``left.yaml``/``right.yaml`` beside it.
 
-    Returns the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
+    Returns the calibration and the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
     """
     from ..io.calibration import save_calibration, write_ros_camera_info
 
@@ -421,4 +420,4 @@ def calibrate_and_save(images: str | os.PathLike, board, square_mm: float, outpu
     save_calibration(out, calib)
     write_ros_camera_info(out.parent, calib)
     report["output"] = str(out)
-    return report
+    return calib, report

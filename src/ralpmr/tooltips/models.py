@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import time
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
@@ -91,7 +93,7 @@ def aligned_samples(rec: ToolTipRecording, frames=None, latency_frames: float = 
 
 # --------------------------------------------------------------------------- base
 
-class ProjectionModel:
+class ProjectionModel(ABC):
     """Common interface: ``fit(rec, frames)``, ``predict(tool_xyz, camera_xyz, tool)``, state I/O."""
 
     method = ""
@@ -100,12 +102,13 @@ class ProjectionModel:
         self.latency_frames = 0.0
         self.info: dict = {}
 
+    @abstractmethod
     def fit(self, rec: ToolTipRecording, frames) -> "ProjectionModel":
-        raise NotImplementedError
+        """Fit on the labelled samples of *frames*; returns self."""
 
+    @abstractmethod
     def predict(self, tool_xyz, camera_xyz, tool) -> np.ndarray:
         """Pixels ``(N, 2, 2)`` = ``[camera (left, right), (x, y)]`` for aligned kinematics."""
-        raise NotImplementedError
 
     def predict_frames(self, rec: ToolTipRecording, frames):
         """Predict the labelled samples of *frames*, feeding the kinematics the model expects.
@@ -117,12 +120,14 @@ class ProjectionModel:
         return s, self.predict(s.tool_xyz, s.camera_xyz, s.tool)
 
     # state: a JSON-able dict and named arrays (no pickle)
+    @abstractmethod
     def get_state(self) -> tuple[dict, dict]:
-        raise NotImplementedError
+        """``(json-able metadata, named arrays)`` that :meth:`from_state` restores."""
 
     @classmethod
+    @abstractmethod
     def from_state(cls, meta: dict, arrays: dict) -> "ProjectionModel":
-        raise NotImplementedError
+        """Rebuild a fitted model from :meth:`get_state`'s output."""
 
 
 def _as_inputs(tool_xyz, camera_xyz, tool):
