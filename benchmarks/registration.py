@@ -2,13 +2,15 @@
 
 Usage::
 
-    python benchmarks/registration.py [--phantom DIR] [--n 10] [--outliers 0 0.2 0.4] [--cpd-n 3]
+    python benchmarks/registration.py [--phantom DIR [DIR ...]] [--n 10] [--noise-seeds 3]
+                                      [--outliers 0 0.2 0.4] [--cpd-n 3]
 
 Phantom part: the data are the phantom's true left depth map back-projected on every
 4th pixel (prostate, bladder, urethra, bundles and the tissue bed around them) with
 1 mm Gaussian noise and 0 / 20 / 40 % uniform outliers; the model is the true prostate
 surface (LPS).  Each of N starts is the truth perturbed by a random rotation of up to
-25° about the prostate centre and a random shift of up to 15 mm.  Every method starts
+25° about the prostate centre and a random shift of up to 15 mm; each outlier level is
+repeated for ``--noise-seeds`` draws of the noise and outliers.  Every method starts
 from the same pose on the same inputs:
 
 * ``fuzzy``          — ``register_surface`` (prostate only),
@@ -20,8 +22,8 @@ from the same pose on the same inputs:
 
 Success: rotation error < 2° and translation error at the prostate centroid < 2 mm.
 Reported: success rate, median rotation / translation error, median TRE at the tumour
-centroid, median mean residual, median seconds; and the ratio of seconds against the
-ICP baseline measured in the same run.
+centroid, median mean residual, median wall and CPU seconds; and the ratio of seconds
+against the ICP baseline measured in the same run.
 
 Real-data part: the open-CAS liver pair — the CT surface is in the left camera frame
 (truth = identity); the stereo reconstruction of the pair (``reconstruct_stereo``) is
@@ -96,60 +98,67 @@ def _have(module: str) -> bool:
         return False
 
 
-def run_phantom(phantom_dir: Path, n: int, outliers, cpd_n: int, seed: int = 0, only=None) -> None:
+def run_phantom(phantom_dir: Path, n: int, outliers, cpd_n: int, noise_seeds: int = 1, only=None) -> None:
     methods = ["fuzzy", "fuzzy+context", "icp"] + (["cpd"] if _have("probreg") and cpd_n > 0 else [])
     if only:
         methods = [m for m in methods if m in only or m == "icp"]
     if "cpd" not in methods:
-        print("(probreg not installed or --cpd-n 0: CPD column skipped; `pip install probreg`)")
-    print(f"\nphantom {phantom_dir} — {n} starts per outlier level, up to 25° / 15 mm off the truth")
-    header = f"{'outliers':>8} {'method':>14} {'success':>8} {'rot° med':>9} {'t mm med':>9} {'TRE med':>8} {'TRE p90':>8} {'resid':>6} {'sec med':>8} {'×icp':>6}"
+        print("(probreg not installed or --cpd-n 0: CPD column skipped; `pip install probreg --no-deps`)")
+    print(f"\nphantom {phantom_dir} — {n} starts × {noise_seeds} noise draws per outlier level, "
+          f"up to 25° / 15 mm off the truth")
+    header = (f"{'outliers':>8} {'method':>14} {'success':>8} {'rot° med':>9} {'rot° max':>9} {'t mm med':>9} "
+              f"{'TRE med':>8} {'TRE p90':>8} {'resid':>6} {'wall s':>7} {'cpu s':>6} {'×icp':>6}")
     print(header)
     for of in outliers:
-        P = phantom_problem(phantom_dir, seed, outlier_fraction=of, context_organs=CONTEXT)
-        rng = np.random.default_rng(1000 + int(of * 100))
-        pivot = apply_transform(P["T_true"], P["center_mri"])
-        starts = [perturb_transform(P["T_true"], pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(n)]
-        region = None
-        rows = {}
-        for method in methods:
-            stats = []
-            for i, T0 in enumerate(starts):
-                if method == "cpd" and i >= cpd_n:
-                    break
-                t0 = time.perf_counter()
-                if method.startswith("fuzzy"):
-                    ctx = method.endswith("context")
-                    r = register_surface(P["model_points"], P["model_normals"], P["data_points"], T_init=T0,
-                                         data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"],
-                                         context_points=P["context_points"] if ctx else None,
-                                         context_normals=P["context_normals"] if ctx else None)
-                    T = r.T_mri_to_camera
-                    status = r.status
-                else:
-                    if region is None:
-                        from ralpmr.register import select_central_region
-
-                        region = P["data_points"][select_central_region(
-                            P["data_points"], pixels=P["data_pixels"], image_size=P["image_size"])]
-                    if method == "icp":
-                        T = icp_open3d(P["model_points"], P["model_normals"], region, T0)
+        rows: dict[str, list] = {}
+        for noise_seed in range(noise_seeds):
+            P = phantom_problem(phantom_dir, noise_seed, outlier_fraction=of, context_organs=CONTEXT)
+            rng = np.random.default_rng(1000 + int(of * 100))
+            pivot = apply_transform(P["T_true"], P["center_mri"])
+            starts = [perturb_transform(P["T_true"], pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(n)]
+            region = None
+            for method in methods:
+                for i, T0 in enumerate(starts):
+                    if method == "cpd" and (i >= cpd_n or noise_seed > 0):
+                        break
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    if method.startswith("fuzzy"):
+                        ctx = method.endswith("context")
+                        r = register_surface(P["model_points"], P["model_normals"], P["data_points"], T_init=T0,
+                                             data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"],
+                                             context_points=P["context_points"] if ctx else None,
+                                             context_normals=P["context_normals"] if ctx else None)
+                        T = r.T_mri_to_camera
+                        status = r.status
                     else:
-                        T = cpd_probreg(P["model_points"], region, T0, rng=np.random.default_rng(i))
-                    status = "ok"
-                sec = time.perf_counter() - t0
-                rot, t = transform_errors(T, P["T_true"], P["center_mri"])
-                tre = transform_errors(T, P["T_true"], P["tumour_mri"])[1]
-                res = surface_residuals(T, P["model_points"], P["model_normals"], P["data_points"][::7])
-                stats.append((rot, t, tre, float(np.mean(res[res < 3.0])) if (res < 3.0).any() else np.nan, sec,
-                              status == "ok"))
-            rows[method] = np.array(stats, dtype=float)
-        icp_sec = np.median(rows["icp"][:, 4])
+                        if region is None:
+                            from ralpmr.register import select_central_region
+
+                            region = P["data_points"][select_central_region(
+                                P["data_points"], pixels=P["data_pixels"], image_size=P["image_size"])]
+                        if method == "icp":
+                            T = icp_open3d(P["model_points"], P["model_normals"], region, T0)
+                        else:
+                            T = cpd_probreg(P["model_points"], region, T0, rng=np.random.default_rng(i))
+                        status = "ok"
+                    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+                    rot, t = transform_errors(T, P["T_true"], P["center_mri"])
+                    tre = transform_errors(T, P["T_true"], P["tumour_mri"])[1]
+                    res = surface_residuals(T, P["model_points"], P["model_normals"], P["data_points"][::7])
+                    rows.setdefault(method, []).append(
+                        (rot, t, tre, float(np.mean(res[res < 3.0])) if (res < 3.0).any() else np.nan, sec,
+                         status == "ok", cpu))
+        icp_sec = np.median(np.array(rows["icp"])[:, 4])
         for method, a in rows.items():
+            a = np.array(a, dtype=float)
             ok = (a[:, 0] < 2.0) & (a[:, 1] < 2.0)
-            print(f"{of:>8.0%} {method:>14} {ok.mean():>7.0%} {np.median(a[:, 0]):>9.2f} {np.median(a[:, 1]):>9.2f} "
-                  f"{np.median(a[:, 2]):>8.2f} {np.percentile(a[:, 2], 90):>8.2f} {np.nanmedian(a[:, 3]):>6.2f} "
-                  f"{np.median(a[:, 4]):>8.2f} {np.median(a[:, 4]) / icp_sec:>6.1f}   (n={len(a)}, status ok {a[:, 5].mean():.0%})")
+            # A failed status on a wrong pose is the safe outcome; an ok status on a wrong pose is not.
+            wrong_ok = (~ok & (a[:, 5] > 0)).sum()
+            print(f"{of:>8.0%} {method:>14} {ok.mean():>7.0%} {np.median(a[:, 0]):>9.2f} {a[:, 0].max():>9.2f} "
+                  f"{np.median(a[:, 1]):>9.2f} {np.median(a[:, 2]):>8.2f} {np.percentile(a[:, 2], 90):>8.2f} "
+                  f"{np.nanmedian(a[:, 3]):>6.2f} {np.median(a[:, 4]):>7.2f} {np.median(a[:, 6]):>6.2f} "
+                  f"{np.median(a[:, 4]) / icp_sec:>6.1f}   (n={len(a)}, status ok {a[:, 5].mean():.0%}, "
+                  f"wrong but ok {wrong_ok})")
 
 
 # ----------------------------------------------------------------------------- open-CAS liver
@@ -221,7 +230,9 @@ def run_liver(n: int) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--phantom", type=Path, help="a phantom folder (ralpmr phantom OUT); default: make one (seed 3)")
+    ap.add_argument("--phantom", type=Path, nargs="+",
+                    help="phantom folders (ralpmr phantom OUT --seed S); default: make one (seed 3)")
+    ap.add_argument("--noise-seeds", type=int, default=3, help="noise/outlier draws per outlier level (default %(default)s)")
     ap.add_argument("--n", type=int, default=10, help="random starts per outlier level (default %(default)s)")
     ap.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.2, 0.4])
     ap.add_argument("--cpd-n", type=int, default=3, help="starts run with CPD per level (slow; default %(default)s)")
@@ -230,14 +241,15 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="+", help="subset of fuzzy, fuzzy+context, cpd (icp always runs: the baseline)")
     args = ap.parse_args(argv)
     if not args.skip_phantom:
-        phantom = args.phantom
-        if phantom is None:
+        phantoms = args.phantom
+        if not phantoms:
             from ralpmr.phantom import make_phantom
 
-            phantom = Path(tempfile.mkdtemp(prefix="ralpmr-bench-")) / "phantom"
-            print(f"making phantom (seed 3) in {phantom} …")
-            make_phantom(phantom, seed=3)
-        run_phantom(phantom, args.n, args.outliers, args.cpd_n, only=args.methods)
+            phantoms = [Path(tempfile.mkdtemp(prefix="ralpmr-bench-")) / "phantom"]
+            print(f"making phantom (seed 3) in {phantoms[0]} …")
+            make_phantom(phantoms[0], seed=3)
+        for phantom in phantoms:
+            run_phantom(phantom, args.n, args.outliers, args.cpd_n, args.noise_seeds, only=args.methods)
     if args.liver_n > 0:
         run_liver(args.liver_n)
     return 0

@@ -50,6 +50,20 @@ def test_recovers_pose_from_a_perturbed_start_with_outliers(problem):
     assert res.n_data_used > 1000 and res.residuals_mm.shape == (res.n_data_used,)
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_strict_success_from_wide_starts_with_outliers(problem, seed):
+    """The issue's criterion: < 2° and < 2 mm at the gland centre from up to 25° / 15 mm off."""
+    P = problem
+    rng = np.random.default_rng(seed)
+    T0 = perturb_transform(P["T_true"], apply_transform(P["T_true"], P["center_mri"]), rng.uniform(15, 25),
+                           rng.uniform(8, 15), rng)
+    res = _register(P, T0, RegistrationOptions())
+    rot, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
+    assert res.ok, res.reason
+    assert rot < 2.0 and t < 2.0, (rot, t, res.extras.get("refined_wide"))
+    assert res.extras["refined_wide"]["accepted"]
+
+
 def test_truth_is_a_fixed_point_without_outliers():
     P = _problem(2, outlier_fraction=0.0, background=False)
     res = _register(P, P["T_true"])
@@ -58,10 +72,11 @@ def test_truth_is_a_fixed_point_without_outliers():
 
 
 def test_multi_start_from_the_view_prior_alone(problem):
-    """No T_init: the RALP prior + data centroid, then multi-start."""
+    """No T_init: the RALP prior + data centroid, then six starts rotated ±15° about the camera axes."""
     P = problem
     res = register_surface(P["model_points"], P["model_normals"], P["data_points"], data_pixels=P["data_pixels"],
-                           image_size=P["image_size"], K=P["K"], options=RegistrationOptions(levels=((3.0, 4.0), (2.0, 2.5))))
+                           image_size=P["image_size"], K=P["K"],
+                           options=RegistrationOptions(levels=((3.0, 4.0), (2.0, 2.5)), start_angle_deg=15.0))
     _, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
     assert res.ok and res.n_starts == 7 and t < 2.5, (t, res.reason)
 
@@ -154,6 +169,63 @@ def test_voxel_downsample_averages_per_voxel():
     np.testing.assert_allclose(sorted(out[:, 0]), [0.2, 5.0])
 
 
+def test_voxel_downsample_counts_and_normals():
+    p = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [5.0, 5.0, 5.0]])
+    nrm = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    out, n_out, counts = voxel_downsample(p, 1.0, nrm, return_counts=True)
+    order = np.argsort(out[:, 0])
+    np.testing.assert_allclose(counts[order], [2, 1])
+    np.testing.assert_allclose(n_out[order][0], [0.0, np.sqrt(0.5), np.sqrt(0.5)])
+    pts, counts = voxel_downsample(p, 0.0, return_counts=True)
+    assert len(pts) == 3 and np.all(counts == 1)
+
+
+def test_refine_on_weighted_voxel_means_matches_all_points():
+    """Count-weighted voxel means carry the information of every point: same pose, a fraction of the cost."""
+    from ralpmr.register.fuzzy import refine_point_to_plane
+
+    P = _problem(5, outlier_fraction=0.0, pixel_step=4)
+    T0 = perturb_transform(P["T_true"], apply_transform(P["T_true"], P["center_mri"]), 4.0, 2.0, np.random.default_rng(2))
+    T_all = refine_point_to_plane(T0, P["model_points"], P["model_normals"], P["data_points"], (4.0, 2.0), 20)
+    means, counts = voxel_downsample(P["data_points"], 2.0, return_counts=True)
+    assert len(means) < len(P["data_points"]) / 2
+    info: dict = {}
+    T_vox = refine_point_to_plane(T0, P["model_points"], P["model_normals"], means, (4.0, 2.0), 20,
+                                  data_weights=counts, info=info)
+    assert max(transform_errors(T_vox, T_all, P["center_mri"])) < 0.5
+    assert max(transform_errors(T_vox, P["T_true"], P["center_mri"])) < 1.5
+    assert info["thresholds_mm"][:2] == [4.0, 2.0] and len(info["iterations"]) == len(info["thresholds_mm"])
+
+
+def test_refine_adds_a_tighter_stage_for_low_noise_data():
+    from ralpmr.register.fuzzy import refine_point_to_plane
+
+    P = _problem(6, noise_mm=0.2, outlier_fraction=0.0, background=False)
+    info: dict = {}
+    T = refine_point_to_plane(P["T_true"], P["model_points"], P["model_normals"], P["data_points"], (4.0, 2.0), 10,
+                              adaptive_min_mm=1.0, info=info)
+    assert len(info["thresholds_mm"]) == 3 and info["thresholds_mm"][-1] == pytest.approx(1.0)
+    assert max(transform_errors(T, P["T_true"], P["center_mri"])) < 0.5
+
+
+def test_open_patch_with_normals_facing_away_is_oriented_to_the_camera():
+    """An open surface (a CT cut to the visible region): the camera-facing side is its outside."""
+    g = np.stack(np.meshgrid(np.linspace(-20, 20, 60), np.linspace(-20, 20, 60)), -1).reshape(-1, 2)
+    bump = 6.0 * np.exp(-(g[:, 0] ** 2 + g[:, 1] ** 2) / 150.0) + 2.0 * np.sin(g[:, 0] / 6.0)
+    patch = np.column_stack([g, 60.0 - bump])  # already in the camera frame, bulging towards it
+    from ralpmr.register.fuzzy import estimate_normals
+
+    normals = estimate_normals(patch)
+    normals[normals[:, 2] < 0] *= -1  # all facing away from the camera: the wrong side
+    rng = np.random.default_rng(0)
+    data = patch + rng.normal(0.0, 0.2, patch.shape)
+    T0 = perturb_transform(np.eye(4), patch.mean(axis=0), 4.0, 2.0, rng)
+    opts = RegistrationOptions(central_fraction=1.0, max_prior_deviation_deg=180.0)
+    res = register_surface(patch, normals, data, T_init=T0, options=opts)
+    assert res.extras["refined_wide"]["accepted"], res.extras["refined_wide"]
+    assert max(transform_errors(res.T_mri_to_camera, np.eye(4), patch.mean(axis=0))) < 1.0
+
+
 def test_neighbour_grid_matches_exact_neighbours():
     rng = np.random.default_rng(0)
     pts = rng.uniform(0, 20, (3000, 3))
@@ -168,6 +240,19 @@ def test_neighbour_grid_matches_exact_neighbours():
     assert np.median(dist.min(axis=1) - exact) < 0.05
     far, _ = grid.query(np.array([[100.0, 100.0, 100.0]]))
     assert np.isinf(far).all()
+
+
+def test_neighbour_grid_is_empty_away_from_a_surface():
+    """Only a shell around the points has table rows; inside the bounding box but far away → inf."""
+    g = np.stack(np.meshgrid(np.linspace(0, 30, 61), np.linspace(0, 30, 61)), -1).reshape(-1, 2)
+    sheet = np.column_stack([g, np.zeros(len(g))])
+    sheet = np.concatenate([sheet, sheet + [0.0, 0.0, 30.0]])  # two parallel sheets 30 mm apart
+    grid = NeighbourGrid(sheet, 1.0, 4, 3.0)
+    assert grid.active.mean() < 0.5
+    near, _ = grid.query(np.array([[15.0, 15.0, 2.0]]))
+    mid, _ = grid.query(np.array([[15.0, 15.0, 15.0]]))
+    assert np.isfinite(near).all() and near.min() == pytest.approx(2.0, abs=0.5 * np.sqrt(3))
+    assert np.isinf(mid).all()
 
 
 def _write_case(tmp_path, P, with_context=False):
@@ -227,11 +312,19 @@ def test_phantom_truth_depth_registration(phantom_dir):
     """The phantom's true depth map (1 mm noise, 20 % outliers) and true prostate surface."""
     from ralpmr.register.synthetic import phantom_problem
 
-    P = phantom_problem(phantom_dir, 0, outlier_fraction=0.2, pixel_step=8)
-    T0 = perturb_transform(P["T_true"], apply_transform(P["T_true"], P["center_mri"]), 10.0, 8.0, np.random.default_rng(5))
+    P = phantom_problem(phantom_dir, 0, outlier_fraction=0.2, pixel_step=8,
+                        context_organs=("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right"))
+    T0 = perturb_transform(P["T_true"], apply_transform(P["T_true"], P["center_mri"]), 20.0, 12.0, np.random.default_rng(5))
     res = _register(P, T0, RegistrationOptions())
     rot, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
     tre = transform_errors(res.T_mri_to_camera, P["T_true"], P["tumour_mri"])[1]
     assert res.ok, res.reason
-    assert t < 2.0 and tre < 2.5, (rot, t, tre)
+    assert rot < 2.0 and t < 2.0 and tre < 1.5, (rot, t, tre)
     assert res.mean_residual_mm < 1.2
+
+    # The context structures refine the prostate's pose locally (and report it).
+    ctx = _register(P, T0, RegistrationOptions(), context_points=P["context_points"],
+                    context_normals=P["context_normals"])
+    assert ctx.ok and "refined_context" in ctx.extras
+    rot_c, t_c = transform_errors(ctx.T_mri_to_camera, P["T_true"], P["center_mri"])
+    assert rot_c < 2.0 and t_c < 2.0, (rot_c, t_c, ctx.extras["refined_context"])

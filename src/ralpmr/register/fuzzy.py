@@ -15,9 +15,11 @@ outliers cost a constant and pull nothing.  Coverage is what stops the pose
 sliding or rolling onto a patch of a partial view (and the scale collapsing in
 similarity mode).  The 6 (rigid) or 7 (similarity) parameters are found by
 Levenberg–Marquardt on the iteratively re-weighted residuals, coarse to fine
-over point resolution and kernel width, from several starts around the scene
-prior.  See ``docs/registration.md`` for the objective, schedule and failure
-criteria.
+over point resolution and kernel width, started from the scene prior.  The
+fuzzy levels find the basin; a robust point-to-plane polish on all the front
+data (count-weighted voxel means) then pins the roll about the gland's long
+axis that a partial view leaves loose.  See ``docs/registration.md`` for the
+objective, schedule, measured figures and failure criteria.
 """
 
 from __future__ import annotations
@@ -71,15 +73,26 @@ class RegistrationOptions:
         Kernel width, relative to σ, for data points in front of the model surface
         (possible occluders such as the tissue around the gland).
     context_weight
-        Weight of the context structures' points in the coverage term (prostate: 1).
+        Weight of the context structures' points in the coverage term (prostate: 1), when
+        ``context_in_fuzzy``.
+    context_in_fuzzy
+        Also fit the context structures in the fuzzy levels (by default they only refine
+        the prostate's result: from a pose still far off they pull into wrong minima).
+    context_max_change_deg, context_max_change_mm
+        The context refinement is kept only within these changes of the prostate's result.
     n_neighbours
         Neighbours in each fuzzy correspondence.
     grid_cell_mm
         Smallest cell of the neighbour lookup grids (the level's voxel otherwise).
     max_iterations
         LM iterations per level and start.
+    step_tolerance
+        A level has converged when its last accepted step is below this (degrees and mm).
     start_angle_deg
         Angle of the extra starts about the camera axes (0: a single start).
+    single_base_start
+        Of the given pose and the prior/data-derived one, start only from the one with
+        the lower coarse-level cost.
     n_refine
         Best coarse-level starts carried on to the finer levels.
     facing_min_cos
@@ -92,12 +105,22 @@ class RegistrationOptions:
         visible model point is covered.
     min_data_points
         Fewer data points than this in the region → failed.
-    refine_wide, refine_thresholds_mm, refine_iterations, refine_max_points, refine_max_change_deg, refine_max_change_mm
-        Final robust point-to-plane refinement (Tukey kernel, annealed through the
-        thresholds) on *all* the data in front of the camera, not only the central
-        region: the gland's flanks and outline, outside the central region, are what
-        pin the roll/slide that a central patch leaves loose.  Data on other tissue is
-        rejected by the kernel.
+    refine_wide, refine_thresholds_mm, refine_iterations, refine_adaptive_min_mm
+        Final robust point-to-plane refinement (Tukey kernel annealed through the
+        thresholds, then, with ``refine_adaptive_min_mm``, one stage at three robust
+        standard deviations of the residuals) on *all* the data in front of the camera,
+        not only the central region: the gland's flanks and outline, outside the central
+        region, are what pin the roll/slide that a central patch leaves loose.  Data on
+        other tissue is rejected by the kernel.
+    refine_voxel_mm, refine_model_voxel_mm
+        Voxel sizes of the refinement's data (means weighted by their counts, which
+        keeps the information of every point: with 1 mm noise a random subsample leaves
+        the roll loose by several degrees) and model.
+    refine_max_change_deg, refine_max_change_mm, refine_max_cost_increase
+        The refinement is kept only within these changes of the fuzzy result, and when
+        it raises the finest level's fuzzy (proximity + coverage) cost by at most this
+        fraction: the fuzzy objective is flat along the roll/slide that the refinement
+        pins, while a slide onto other surfaces costs coverage.
     max_mean_residual_mm, min_inlier_fraction, min_coverage
         Plausibility limits; outside them the result is failed.
     scale_limits
@@ -124,7 +147,9 @@ class RegistrationOptions:
     n_neighbours: int = 6
     grid_cell_mm: float = 1.5
     max_iterations: int = 20
-    start_angle_deg: float = 15.0
+    step_tolerance: float = 0.02
+    start_angle_deg: float = 0.0
+    single_base_start: bool = True
     n_refine: int = 2
     facing_min_cos: float = 0.1
     footprint_cell_mm: float = 3.0
@@ -137,15 +162,21 @@ class RegistrationOptions:
     scale_prior_sd: float = 0.1
     max_prior_deviation_deg: float = 45.0
     max_extent_ratio: float = 20.0
-    max_model_points: int = 2000
-    max_data_points: int = 2000
-    coarse_max_data_points: int = 2000
+    max_model_points: int = 1000
+    max_data_points: int = 1000
+    coarse_max_data_points: int = 1000
     refine_wide: bool = True
-    refine_thresholds_mm: tuple[float, ...] = (4.0, 2.0, 1.0)
-    refine_iterations: int = 8
-    refine_max_points: int = 12000
-    refine_max_change_deg: float = 12.0
-    refine_max_change_mm: float = 6.0
+    refine_thresholds_mm: tuple[float, ...] = (4.0, 2.0)
+    refine_iterations: int = 20
+    refine_voxel_mm: float = 2.0
+    refine_adaptive_min_mm: float | None = 1.0
+    context_in_fuzzy: bool = False
+    context_max_change_deg: float = 3.0
+    context_max_change_mm: float = 2.0
+    refine_model_voxel_mm: float = 1.0
+    refine_max_change_deg: float = 25.0
+    refine_max_change_mm: float = 10.0
+    refine_max_cost_increase: float = 0.10
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -154,44 +185,70 @@ class RegistrationOptions:
 
 
 def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
-                          thresholds_mm=(4.0, 2.0, 1.0), iterations: int = 8, facing_min_cos: float = 0.0) -> np.ndarray:
+                          thresholds_mm=(4.0, 2.0), iterations: int = 15, facing_min_cos: float = 0.0,
+                          data_weights: np.ndarray | None = None, model_tree: cKDTree | None = None,
+                          max_step_deg: float = 2.0, damping: float = 1e-2,
+                          adaptive_min_mm: float | None = None, info: dict | None = None) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
-    Each data point is paired with its nearest camera-facing model point; residuals are
-    signed distances along the model normal, weighted by Tukey's biweight with width *k*
-    annealed through *thresholds_mm* (points farther than *k* get no weight, so other
-    tissue in the view does not pull).  Steps are small rotations about the data-weighted
-    centre plus a translation.
+    Each data point is paired with its nearest model point (looked up in the model
+    frame, so the tree is built once); pairs whose model point faces away from the
+    camera are dropped.  Residuals are signed distances along the model normal,
+    weighted by Tukey's biweight with width *k* annealed through *thresholds_mm* (points
+    farther than *k* get no weight, so other tissue in the view does not pull) and by
+    *data_weights* (the point counts of voxel-averaged data, which keeps the
+    information of every stereo point at a fraction of the cost).  Steps are damped
+    small rotations about the weighted centre plus a translation, capped at
+    *max_step_deg* and half the kernel per iteration.
+
+    With *adaptive_min_mm*, one more stage follows at three robust standard deviations
+    of the last residuals (not below *adaptive_min_mm*) when that is tighter than the
+    last threshold: low-noise stereo is then fitted with a kernel to match, while
+    noisy data keep the wider one (a kernel near the noise level throws information away).
+    *info*, when given, receives the thresholds used and the iterations per threshold.
 
     Returns
     -------
     (4, 4) array
         The refined transform (the input when too few points fall within the kernel).
     """
+    from scipy.spatial.transform import Rotation
+
     T = np.asarray(T, dtype=float).copy()
     m = np.asarray(model_points, dtype=float)
     nrm = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
-    from scipy.spatial.transform import Rotation
-
-    for k in thresholds_mm:
+    dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
+    tree = model_tree if model_tree is not None else cKDTree(m)
+    # Data that no kernel width can reach are dropped once, not looked up every iteration.
+    reach = 1.5 * max(thresholds_mm)
+    dist, _ = tree.query((d - T[:3, 3]) @ T[:3, :3], k=1, distance_upper_bound=reach + 2.0 * max(thresholds_mm))
+    near = np.isfinite(dist)
+    d, dw = d[near], dw[near]
+    schedule = [float(k) for k in thresholds_mm]
+    used: list[int] = []
+    stage = 0
+    r = np.zeros(0)
+    while stage < len(schedule):
+        k = schedule[stage]
+        stage += 1
+        used.append(0)
         for _ in range(iterations):
-            y = m @ T[:3, :3].T + T[:3, 3]
-            ny = nrm @ T[:3, :3].T
-            facing = np.einsum("ij,ij->i", ny, -y / np.linalg.norm(y, axis=1, keepdims=True)) > facing_min_cos
-            if facing.sum() < 50:
-                return T
-            yf, nf = y[facing], ny[facing]
+            used[-1] += 1
+            R, t = T[:3, :3], T[:3, 3]
             # a tight bound on the full distance: pairs with the rim of a partial model pull sideways
-            dist, j = cKDTree(yf).query(d, k=1, distance_upper_bound=1.5 * k)
-            ok = np.isfinite(dist)
-            if ok.sum() < 50:
+            dist, j = tree.query((d - t) @ R, k=1, distance_upper_bound=1.5 * k)
+            ok = np.flatnonzero(np.isfinite(dist))
+            yj = m[j[ok]] @ R.T + t
+            nj = nrm[j[ok]] @ R.T
+            facing = np.einsum("ij,ij->i", nj, -yj) > facing_min_cos * np.linalg.norm(yj, axis=1)
+            if facing.sum() < 50:
                 break
-            di, yj, nj = d[ok], yf[j[ok]], nf[j[ok]]
-            r = np.einsum("ij,ij->i", di - yj, nj)
+            ok, yj, nj = ok[facing], yj[facing], nj[facing]
+            r = np.einsum("ij,ij->i", d[ok] - yj, nj)
             u = np.abs(r) / k
-            w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-            if w.sum() < 20:
+            w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0) * dw[ok]
+            if np.count_nonzero(w) < 20:
                 break
             c = np.average(yj, axis=0, weights=w)
             J = np.hstack([np.cross(yj - c, nj), nj])
@@ -199,53 +256,66 @@ def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals
             H = JW.T @ J
             # Levenberg damping: directions the surface leaves loose (a slide along a flat
             # patch) must not take large steps on noise.
-            H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
+            H += damping * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
             x = np.linalg.solve(H, JW.T @ r)
             ang = np.linalg.norm(x[:3])
-            if ang > np.radians(2.0):
-                x[:3] *= np.radians(2.0) / ang
+            if ang > np.radians(max_step_deg):
+                x[:3] *= np.radians(max_step_deg) / ang
             shift = np.linalg.norm(x[3:])
             if shift > 0.5 * k:
                 x[3:] *= 0.5 * k / shift
-            R = Rotation.from_rotvec(x[:3]).as_matrix()
-            step = np.eye(4)
-            step[:3, :3] = R
-            step[:3, 3] = c - R @ c + x[3:]
-            T = step @ T
-            if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-4:
+            Rs = Rotation.from_rotvec(x[:3]).as_matrix()
+            T = make_transform(Rs, c - Rs @ c + x[3:]) @ T
+            # the wider kernels only bring the pose into the last one's reach
+            tol = 0.02 if stage >= len(schedule) else 0.1
+            if np.linalg.norm(x[:3]) < np.radians(tol) and np.linalg.norm(x[3:]) < tol:
                 break
+        if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
+            sd = 1.4826 * float(np.median(np.abs(r[np.abs(r) < k])))
+            k_fit = max(float(adaptive_min_mm), 3.0 * sd)
+            if k_fit < 0.9 * k:
+                schedule.append(k_fit)
+    if info is not None:
+        info.update(thresholds_mm=schedule, iterations=used)
     return T
 
 
-def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None):
+def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None, return_counts: bool = False):
     """Average the points (and normals) falling in each cubic voxel of side *voxel* mm.
 
     Evens out the density (stereo is denser near the camera) as well as reducing it.
-    Returns ``points`` or ``(points, normals)``.
+    Returns ``points``, ``(points, normals)``, or either with the per-voxel point
+    counts appended when *return_counts* (weights that keep a least-squares fit to
+    the averages close to one on every point).
     """
     p = np.asarray(points, dtype=float)
     if voxel <= 0 or len(p) == 0:
-        return p if normals is None else (p, normals)
-    q = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
-    dims = q.max(axis=0) + 1
-    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.zeros((len(counts), 3))
-    for a in range(3):
-        out[:, a] = np.bincount(inv, weights=p[:, a]) / counts
-    if normals is None:
-        return out
-    nrm = np.zeros((len(counts), 3))
-    for a in range(3):
-        nrm[:, a] = np.bincount(inv, weights=normals[:, a])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    return out, nrm
+        out, nrm, counts = p, normals, np.ones(len(p))
+    else:
+        q = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
+        dims = q.max(axis=0) + 1
+        key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        out = np.zeros((len(counts), 3))
+        for a in range(3):
+            out[:, a] = np.bincount(inv, weights=p[:, a]) / counts
+        nrm = None
+        if normals is not None:
+            nrm = np.zeros((len(counts), 3))
+            for a in range(3):
+                nrm[:, a] = np.bincount(inv, weights=normals[:, a])
+            nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    result = (out,) if normals is None else (out, nrm)
+    if return_counts:
+        result += (np.asarray(counts, dtype=float),)
+    return result[0] if len(result) == 1 else result
 
 
 def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
     """PCA normals of a point cloud, oriented away from its centroid."""
     p = np.asarray(points, dtype=float)
-    _, idx = cKDTree(p).query(p, k=min(k, len(p)))
+    _, idx = cKDTree(p).query(p, k=min(k, len(p)), workers=-1)
     nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb)
     _, vecs = np.linalg.eigh(cov)
@@ -356,7 +426,7 @@ class NeighbourGrid:
     within a cell's half-diagonal of the true ones, which soft correspondences over
     several neighbours do not notice, and a query costs one table lookup instead of a
     tree search — the registration evaluates its objective a few hundred times.
-    Queries farther than *margin* from every point get distance ``inf``.
+    Queries farther than *margin* from every point (give or take a cell) get distance ``inf``.
     """
 
     def __init__(self, points: np.ndarray, cell: float, k: int, margin: float):
@@ -365,15 +435,26 @@ class NeighbourGrid:
         self.cell = float(cell)
         self.lo = self.p.min(axis=0) - margin
         self.dims = np.maximum(np.ceil((self.p.max(axis=0) + margin - self.lo) / self.cell).astype(int), 1)
-        axes = [self.lo[a] + (np.arange(self.dims[a]) + 0.5) * self.cell for a in range(3)]
-        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        _, idx = cKDTree(self.p).query(centres, k=self.k)
-        self.table = np.asarray(idx, dtype=np.int32).reshape(-1, self.k)
+        # Only cells within the margin of a point need a table row: the points lie on a
+        # surface, so that is a thin shell of the bounding box.
+        occupied = np.zeros(self.dims, dtype=bool)
+        ijk = np.clip(np.floor((self.p - self.lo) / self.cell).astype(np.int64), 0, self.dims - 1)
+        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+        reach = int(np.ceil(margin / self.cell))
+        self.active = ndimage.maximum_filter(occupied, size=2 * reach + 1, mode="constant") if reach > 0 else occupied
+        cells = np.argwhere(self.active)
+        centres = self.lo + (cells + 0.5) * self.cell
+        _, idx = cKDTree(self.p).query(centres, k=self.k, workers=-1)
+        self.table = np.zeros((int(np.prod(self.dims)), self.k), dtype=np.int32)
+        flat = (cells[:, 0] * self.dims[1] + cells[:, 1]) * self.dims[2] + cells[:, 2]
+        self.table[flat] = np.asarray(idx, dtype=np.int32).reshape(-1, self.k)
+        self.active = self.active.reshape(-1)
 
     def query(self, q: np.ndarray):
         ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < self.dims), axis=1)
         flat = np.where(inside, (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2], 0)
+        inside &= self.active[flat]
         idx = self.table[flat]
         diff = q[:, None, :] - self.p[idx]
         dist = np.sqrt(np.einsum("nki,nki->nk", diff, diff))
@@ -516,7 +597,7 @@ class _Level:
         return cost, r, J, pivot
 
 
-def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
+def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
     """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops.
 
     Fixed soft correspondences make the Gauss–Newton step short in the directions
@@ -564,7 +645,7 @@ def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int):
             converged = True
             last_step = 0.0
             break
-        if last_step < 1e-3 or rel < 1e-7:
+        if last_step < step_tolerance or rel < 1e-7:
             converged = True
             break
     return T, cost, converged, it, last_step
@@ -640,9 +721,10 @@ def register_surface(
         flag makes the result failed (the pose is still computed, for diagnostics).
     context_points, context_normals
         Optional surfaces of the other pre-op structures (bladder, urethra, neurovascular
-        bundles, …; LPS mm, outward normals), moved rigidly with the prostate.  They
-        explain the data around the gland — which otherwise acts as structured outliers —
-        and fix the roll and tilt that a smooth gland alone leaves loose.  Residuals and
+        bundles, …; LPS mm, outward normals), moved rigidly with the prostate in a last
+        local refinement (``options.context_in_fuzzy`` also puts them in the fuzzy levels).
+        They explain the data around the gland — which otherwise acts as structured
+        outliers — and fix the roll that a smooth gland alone leaves loose.  Residuals and
         coverage are still reported for the prostate only.
 
     Returns
@@ -652,6 +734,11 @@ def register_surface(
         mismatched units, no convergence or an implausible residual, coverage or scale.
     """
     t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name):
+        timings[name] = time.perf_counter() - t0 - sum(timings.values())
+
     opts = options or RegistrationOptions()
     T_fallback = np.eye(4) if T_init is None else np.asarray(T_init, dtype=float)
 
@@ -682,7 +769,17 @@ def register_surface(
         n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     if len(m) < 50:
         return _failed(f"model has only {len(m)} finite points", T_fallback, t0, n_dropped_nan=n_nan)
-    if np.mean(np.einsum("ij,ij->i", n, m - m.mean(axis=0))) < 0:
+    if np.linalg.norm(n.mean(axis=0)) > 0.5:
+        # An open patch (normals of a closed surface cancel out): its outward side is
+        # the one the camera sees at the start pose.
+        R0 = R_LPS_TO_CAMERA_PRIOR if T_init is None else np.asarray(T_init, dtype=float)[:3, :3]
+        y0 = m @ R0.T + (0.0 if T_init is None else np.asarray(T_init, dtype=float)[:3, 3])
+        if T_init is None:
+            y0 = y0 - y0.mean(axis=0) + np.median(d, axis=0)
+        if np.mean(np.einsum("ij,ij->i", n @ R0.T, -y0)) < 0:
+            log.info("open model surface with normals facing away from the camera; flipping them")
+            n = -n
+    elif np.mean(np.einsum("ij,ij->i", n, m - m.mean(axis=0))) < 0:
         log.info("model normals point inwards; flipping them")
         n = -n
 
@@ -723,7 +820,7 @@ def register_surface(
             k = rng.choice(len(mv), opts.max_model_points, replace=False)
             mv, nv = mv[k], nv[k]
         w = np.ones(len(mv))
-        if cp is not None:
+        if cp is not None and opts.context_in_fuzzy:
             cv, cnv = voxel_downsample(cp, voxel, cn)
             if len(cv) > opts.max_model_points:
                 k = rng.choice(len(cv), opts.max_model_points, replace=False)
@@ -733,28 +830,17 @@ def register_surface(
         return mv, nv, w
 
     # Starts: the given pose, the prior / data-derived translation for its rotation, and rotations of both.
-    T_prior = initial_transform(m, n, d, None if T_init is None else np.asarray(T_init)[:3, :3] / _scale_of(np.asarray(T_init)))
+    lap("prepare")
+    # A few thousand points of each place the prior as well as all of them.
+    sm, sd = max(1, len(m) // 4000), max(1, len(d) // 4000)
+    T_prior = initial_transform(m[::sm], n[::sm], d[::sd],
+                                None if T_init is None else np.asarray(T_init)[:3, :3] / _scale_of(np.asarray(T_init)))
     base = [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
     pivot = robust_center(d)
-    starts: list[np.ndarray] = list(base)
-    if opts.start_angle_deg > 0:
-        # Rotated starts only around the better of the bases (judged at the coarse level).
-        vox0, sig0 = opts.levels[0]
-        mv0, nv0, w0 = level_model(vox0)
-        dv0 = voxel_downsample(d, vox0)
-        if len(dv0) > opts.coarse_max_data_points:
-            dv0 = dv0[np.random.default_rng(opts.seed).choice(len(dv0), opts.coarse_max_data_points, replace=False)]
-        probe = _Level(mv0, nv0, dv0, footprint, sig0, opts, False, vox0, w0)
-        probe.evaluate(base[0], need_jacobian=False)
-        best = min(base, key=lambda T: probe.evaluate(T, need_jacobian=False)[0])
-        starts += perturbed_starts(best, pivot, opts.start_angle_deg)[1:]
-
     levels_cfg = list(opts.levels)
-    diagnostics: dict = {"levels": []}
-    candidates = starts
-    converged = False
-    final_cost = np.inf
-    for li, (voxel, sigma) in enumerate(levels_cfg):
+
+    def build_level(li):
+        voxel, sigma = levels_cfg[li]
         mv, nv, wv = level_model(voxel)
         dv = voxel_downsample(d, voxel)
         cap = opts.max_data_points if li == len(levels_cfg) - 1 else opts.coarse_max_data_points
@@ -762,12 +848,35 @@ def register_surface(
             dv = dv[rng.choice(len(dv), cap, replace=False)]
         # The scale is freed only at the finest level: on coarse levels it would trade
         # off against the pose before the pose is known.
-        level = _Level(mv, nv, dv, footprint, sigma, opts, similarity and li == len(levels_cfg) - 1, voxel, wv)
+        return _Level(mv, nv, dv, footprint, sigma, opts, similarity and li == len(levels_cfg) - 1, voxel, wv)
+
+    lap("prior")
+    first_level = build_level(0)
+    starts: list[np.ndarray] = list(base)
+    if len(base) > 1 and (opts.start_angle_deg > 0 or opts.single_base_start):
+        # Judged at the coarse level: the rotated starts go around the better base only.
+        first_level.evaluate(base[0], need_jacobian=False)
+        costs = [first_level.evaluate(T, need_jacobian=False)[0] for T in base]
+        first_level.n_vis0 = None
+        best = base[int(np.argmin(costs))]
+        starts = [best] if opts.single_base_start else list(base)
+    else:
+        best = base[0]
+    if opts.start_angle_deg > 0:
+        starts += perturbed_starts(best, pivot, opts.start_angle_deg)[1:]
+
+    diagnostics: dict = {"levels": []}
+    candidates = starts
+    converged = False
+    final_cost = np.inf
+    for li, (voxel, sigma) in enumerate(levels_cfg):
+        level = first_level if li == 0 else build_level(li)
+        mv, dv = level.m, level.d
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         level.evaluate(candidates[0], need_jacobian=False)
         runs = []
         for T0 in candidates:
-            T1, cost, conv, iters, last = _levenberg_marquardt(level, T0, opts.max_iterations)
+            T1, cost, conv, iters, last = _levenberg_marquardt(level, T0, opts.max_iterations, opts.step_tolerance)
             runs.append((cost, T1, conv, iters, last))
         runs.sort(key=lambda r: r[0])
         diagnostics["levels"].append({"voxel_mm": voxel, "sigma_mm": sigma, "n_model": len(mv), "n_data": len(dv),
@@ -782,24 +891,43 @@ def register_surface(
     T_best = candidates[0]
     if not converged and last_step < 0.05:
         converged = True  # the LM ran out of iterations while taking negligible steps
+    lap("fuzzy_levels")
     if opts.refine_wide and not similarity:
-        wide = d_wide if len(d_wide) <= opts.refine_max_points else \
-            d_wide[np.random.default_rng(opts.seed).choice(len(d_wide), opts.refine_max_points, replace=False)]
-        # the context structures (bladder neck, urethra, bundles) explain the wide data around the gland
-        pm, pn = (m, n) if cp is None else (np.concatenate([m, cp]), np.concatenate([n, cn]))
-        T_ref = refine_point_to_plane(T_best, pm, pn, wide, opts.refine_thresholds_mm, opts.refine_iterations)
-        change_deg = rotation_angle_deg(T_ref[:3, :3], T_best[:3, :3])
+        # Voxel means weighted by their counts carry the information of every stereo
+        # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
+        wide, wide_w = voxel_downsample(d_wide, opts.refine_voxel_mm, return_counts=True)
         c_m = m.mean(axis=0)
-        change_mm = float(np.linalg.norm(apply_transform(T_ref, c_m) - apply_transform(T_best, c_m)))
-        # A local polish only: a large move means the wide data holds other surfaces
-        # (or a partial model's rim) that the point-to-plane kernel can't tell apart.
-        accepted = change_deg <= opts.refine_max_change_deg and change_mm <= opts.refine_max_change_mm
-        if accepted:
-            T_best = T_ref
-        diagnostics["refined_wide"] = {"n_data": int(len(wide)), "thresholds_mm": list(opts.refine_thresholds_mm),
-                                       "change_deg": float(change_deg), "change_mm": change_mm, "accepted": bool(accepted)}
+
+        def polish(T_from, points, normals, thresholds, max_deg, max_mm):
+            points, normals = voxel_downsample(points, opts.refine_model_voxel_mm, normals)
+            info: dict = {}
+            T_ref = refine_point_to_plane(T_from, points, normals, wide, thresholds, opts.refine_iterations,
+                                          data_weights=wide_w, adaptive_min_mm=opts.refine_adaptive_min_mm, info=info)
+            change_deg = rotation_angle_deg(T_ref[:3, :3], T_from[:3, :3])
+            change_mm = float(np.linalg.norm(apply_transform(T_ref, c_m) - apply_transform(T_from, c_m)))
+            # The fuzzy objective is flat along the roll/slide that the polish pins, so the
+            # polish may move along it freely; a move that costs proximity or coverage
+            # means the wide data hold other surfaces (or a partial model's rim) that the
+            # point-to-plane kernel can't tell apart, and is rejected.
+            cost_ratio = float(level.evaluate(T_ref, need_jacobian=False)[0] / max(final_cost, 1e-12))
+            accepted = (change_deg <= max_deg and change_mm <= max_mm
+                        and cost_ratio <= 1.0 + opts.refine_max_cost_increase)
+            return (T_ref if accepted else T_from), {
+                "n_data": int(len(wide)), **info, "change_deg": float(change_deg), "change_mm": change_mm,
+                "fuzzy_cost_ratio": cost_ratio, "accepted": bool(accepted)}
+
+        T_best, diagnostics["refined_wide"] = polish(T_best, m, n, opts.refine_thresholds_mm,
+                                                     opts.refine_max_change_deg, opts.refine_max_change_mm)
+        if cp is not None:
+            # The context structures (bladder neck, urethra, bundles) explain the data around
+            # the gland and pin its roll, but pull a pose that is still far off into wrong
+            # minima: they refine the prostate's result, locally.
+            T_best, diagnostics["refined_context"] = polish(
+                T_best, np.concatenate([m, cp]), np.concatenate([n, cn]), opts.refine_thresholds_mm[-1:],
+                opts.context_max_change_deg, opts.context_max_change_mm)
 
     # Report on all data used (capped for time) against the full-resolution model.
+    lap("polish")
     mtree = cKDTree(m)
     d_eval = d if len(d) <= 20000 else d[rng.choice(len(d), 20000, replace=False)]
     res = surface_residuals(T_best, m, n, d_eval, mtree)
@@ -841,6 +969,8 @@ def register_surface(
         reasons.append(f"scale {s:.3f} outside {opts.scale_limits}")
     if reasons:
         result.status, result.reason = "failed", "; ".join(reasons)
+    timings["report"] = time.perf_counter() - t0 - sum(timings.values())
+    result.extras["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
     result.seconds = time.perf_counter() - t0
     return result
 
@@ -886,7 +1016,8 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
         ``warnings`` of a ``reconstruction.json`` next to the points file are used.
     use_context
         Also fit the other pre-op structures' points (bladder, urethra, bundles, …) as
-        context.  Off by default: in the benchmark it made the rotation worse (see
+        context, in a last local refinement.  Off by default: in the benchmark it halves
+        the rotation error but not the tumour TRE, at ~0.1 s more (see
         ``docs/registration.md``); ``ralpmr capture`` registers the prostate alone too.
 
     Returns
