@@ -11,6 +11,7 @@ Target (issue 6): scene and overlay on disk ≤ 1.5 s; the paper: under a minute
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import sys
 import tempfile
@@ -69,6 +70,8 @@ def main() -> int:
             totals.append(time.perf_counter() - t0)
             stages.append(res.registration["timings_s"])
             status = res.registration.get("status")
+            if i < args.repeat - 1:
+                shutil.rmtree(res.folder)  # keep the last run's outputs only
         print(f"end-to-end capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), {args.repeat} runs, "
               f"registration {status}")
         print(f"{'stage':<14}{'median s':>10}")
@@ -78,6 +81,8 @@ def main() -> int:
         print(f"{'capture total':<14}{t:>10.3f}   (scene.glb + overlay.png on disk; target ≤ 1.5 s, paper: < 60 s)")
         print(f"{'opencv SGBM':<14}{b:>10.3f}   (rectify + full-res SGBM over 320 disparities + reproject, same run)")
         print(f"ratio capture / bare OpenCV SGBM: {t / b:.2f}")
+        if args.case:
+            print(f"last run's outputs: {res.folder}")
     return 0
 
 

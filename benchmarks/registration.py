@@ -25,6 +25,11 @@ Reported: success rate, median rotation / translation error, median TRE at the t
 centroid, median mean residual, median wall and CPU seconds; and the ratio of seconds
 against the ICP baseline measured in the same run.
 
+Deformation part (``--bump-seeds``): synthetic glands (``make_problem``, 0.3 mm noise) whose front
+is pushed out by a 1.5 mm Gaussian bump (8 mm wide; ``add_front_bump``), registered from the truth:
+how far the rigid pose moves to absorb it (with and without the polish), and what the optional
+non-rigid refinement recovers (residual before / after, bump height at its centre).
+
 Real-data part: the open-CAS liver pair — the CT surface is in the left camera frame
 (truth = identity); the stereo reconstruction of the pair (``reconstruct_stereo``) is
 the data; starts are identity perturbed by 5–20° / 5–10 mm; reported: how close to
@@ -48,7 +53,7 @@ sys.path.insert(0, str(REPO / "src"))
 from ralpmr.register import RegistrationOptions, register_surface, surface_residuals, transform_errors  # noqa: E402
 from ralpmr.register.prior import perturb_transform  # noqa: E402
 from ralpmr.geometry import vertex_normals  # noqa: E402
-from ralpmr.register.synthetic import phantom_problem  # noqa: E402
+from ralpmr.register.synthetic import add_front_bump, make_problem, phantom_problem  # noqa: E402
 from ralpmr.transforms import apply_transform, make_transform  # noqa: E402
 
 CONTEXT = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
@@ -161,6 +166,34 @@ def run_phantom(phantom_dir: Path, n: int, outliers, cpd_n: int, noise_seeds: in
                   f"wrong but ok {wrong_ok})")
 
 
+# ----------------------------------------------------------------------------- deformation
+
+
+def run_deformation(n_seeds: int, height_mm: float = 1.5) -> None:
+    print(f"\ndeformed gland: {height_mm} mm bump on the front, {n_seeds} synthetic problems, started at the truth")
+    print(f"{'variant':>22} {'rot° med':>9} {'rot° max':>9} {'TRE med':>8} {'TRE max':>8} "
+          f"{'resid before':>13} {'after':>6} {'bump at centre':>15}")
+    rows: dict[str, list] = {}
+    for seed in range(n_seeds):
+        P = make_problem(seed, noise_mm=0.3, outlier_fraction=0.0)
+        data, bump, front = add_front_bump(P, height_mm)
+        kw = dict(T_init=P["T_true"], data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"])
+        for name, opts in (("rigid (default)", RegistrationOptions(nonrigid=True)),
+                           ("rigid, no polish", RegistrationOptions(refine_wide=False, nonrigid=True))):
+            r = register_surface(P["model_points"], P["model_normals"], data, options=opts, **kw)
+            rot, _ = transform_errors(r.T_mri_to_camera, P["T_true"], P["center_mri"])
+            tre = transform_errors(r.T_mri_to_camera, P["T_true"], P["tumour_mri"])[1]
+            nr = r.nonrigid
+            rows.setdefault(name, []).append((rot, tre, nr.mean_residual_before_mm if nr else np.nan,
+                                              nr.mean_residual_after_mm if nr else np.nan,
+                                              nr.displacement_at(front[None])[0] if nr else np.nan))
+    for name, a in rows.items():
+        a = np.array(a, dtype=float)
+        print(f"{name:>22} {np.median(a[:, 0]):>9.2f} {a[:, 0].max():>9.2f} {np.median(a[:, 1]):>8.2f} "
+              f"{a[:, 1].max():>8.2f} {np.nanmedian(a[:, 2]):>13.2f} {np.nanmedian(a[:, 3]):>6.2f} "
+              f"{np.nanmedian(a[:, 4]):>15.2f}")
+
+
 # ----------------------------------------------------------------------------- open-CAS liver
 
 
@@ -237,6 +270,7 @@ def main(argv=None) -> int:
     ap.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.2, 0.4])
     ap.add_argument("--cpd-n", type=int, default=3, help="starts run with CPD per level (slow; default %(default)s)")
     ap.add_argument("--liver-n", type=int, default=5)
+    ap.add_argument("--bump-seeds", type=int, default=6, help="deformed synthetic glands (0: skip)")
     ap.add_argument("--skip-phantom", action="store_true")
     ap.add_argument("--methods", nargs="+", help="subset of fuzzy, fuzzy+context, cpd (icp always runs: the baseline)")
     args = ap.parse_args(argv)
@@ -250,6 +284,8 @@ def main(argv=None) -> int:
             make_phantom(phantoms[0], seed=3)
         for phantom in phantoms:
             run_phantom(phantom, args.n, args.outliers, args.cpd_n, args.noise_seeds, only=args.methods)
+    if args.bump_seeds > 0:
+        run_deformation(args.bump_seeds)
     if args.liver_n > 0:
         run_liver(args.liver_n)
     return 0

@@ -27,6 +27,10 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument("--context", action="store_true",
                    help="automatic mode: refine the result with the other pre-op structures (bladder, urethra, "
                         "bundles) around the gland; halves the rotation error on the phantom, ~0.1 s slower")
+    p.add_argument("--nonrigid", action="store_true",
+                   help="automatic mode: after the rigid fit, also fit a small smooth deformation of the prostate "
+                        "surface (≤ 3 mm, along its normals); the rigid T_mri_to_camera is kept, the deformed "
+                        "surface is written beside the output as <name>_prostate_nonrigid.ply")
     p.add_argument("--central-fraction", type=float, default=0.4, metavar="F",
                    help="automatic mode: use the points seen in the central F of the image area (default: %(default)s)")
     p.set_defaults(func=run)
@@ -47,9 +51,12 @@ def run(args) -> int:
 
         if not 0.0 < args.central_fraction <= 1.0:
             raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
-        result = register_case_to_points(case, Path(args.points), Path(calib), similarity=args.similarity,
-                                         options=RegistrationOptions(central_fraction=args.central_fraction),
-                                         use_context=args.context)
+        out = Path(args.output)
+        result = register_case_to_points(
+            case, Path(args.points), Path(calib), similarity=args.similarity,
+            options=RegistrationOptions(central_fraction=args.central_fraction, nonrigid=args.nonrigid),
+            use_context=args.context,
+            nonrigid_ply=out.with_name(out.stem + "_prostate_nonrigid.ply") if args.nonrigid else None)
     else:
         from ..register.landmarks import register_case_from_landmarks
 

@@ -5,6 +5,7 @@ normals) to stereo points (left camera mm) with fuzzy correspondences, a proximi
 + coverage objective and Levenberg–Marquardt coarse to fine, started from the RALP
 view prior.  ``register_case_to_points`` does the same from a case folder and a
 reconstruction's PLY (what ``ralpmr register --points`` and the capture pipeline call).
+``refine_nonrigid`` optionally follows with a small smooth deformation of the surface.
 """
 
 from .fuzzy import (
@@ -14,6 +15,7 @@ from .fuzzy import (
     surface_residuals,
     voxel_downsample,
 )
+from .nonrigid import NonRigidResult, refine_nonrigid
 from .prior import (
     camera_facing,
     central_region_mask,
@@ -25,6 +27,7 @@ from .prior import (
 from .result import RegistrationResult
 
 __all__ = [
+    "NonRigidResult",
     "RegistrationOptions",
     "RegistrationResult",
     "camera_facing",
@@ -32,6 +35,7 @@ __all__ = [
     "initial_transform",
     "project_points",
     "register_case_to_points",
+    "refine_nonrigid",
     "register_surface",
     "select_central_region",
     "surface_residuals",

@@ -80,6 +80,11 @@ class RegistrationOptions:
         the prostate's result: from a pose still far off they pull into wrong minima).
     context_max_change_deg, context_max_change_mm
         The context refinement is kept only within these changes of the prostate's result.
+    nonrigid, nonrigid_controls, nonrigid_width_mm, nonrigid_max_displacement_mm
+        After the rigid fit, also fit a smooth displacement of the prostate surface along
+        its normals (:func:`ralpmr.register.nonrigid.refine_nonrigid`: that many Gaussian
+        basis functions of that width, bounded); the rigid ``T_mri_to_camera`` is kept
+        as it is.  Rigid mode only.
     n_neighbours
         Neighbours in each fuzzy correspondence.
     grid_cell_mm
@@ -171,6 +176,10 @@ class RegistrationOptions:
     refine_voxel_mm: float = 2.0
     refine_adaptive_min_mm: float | None = 1.0
     context_in_fuzzy: bool = False
+    nonrigid: bool = False
+    nonrigid_controls: int = 48
+    nonrigid_width_mm: float = 12.0
+    nonrigid_max_displacement_mm: float = 3.0
     context_max_change_deg: float = 3.0
     context_max_change_mm: float = 2.0
     refine_model_voxel_mm: float = 1.0
@@ -892,10 +901,11 @@ def register_surface(
     if not converged and last_step < 0.05:
         converged = True  # the LM ran out of iterations while taking negligible steps
     lap("fuzzy_levels")
-    if opts.refine_wide and not similarity:
+    if (opts.refine_wide or opts.nonrigid) and not similarity:
         # Voxel means weighted by their counts carry the information of every stereo
         # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
         wide, wide_w = voxel_downsample(d_wide, opts.refine_voxel_mm, return_counts=True)
+    if opts.refine_wide and not similarity:
         c_m = m.mean(axis=0)
 
         def polish(T_from, points, normals, thresholds, max_deg, max_mm):
@@ -926,8 +936,21 @@ def register_surface(
                 T_best, np.concatenate([m, cp]), np.concatenate([n, cn]), opts.refine_thresholds_mm[-1:],
                 opts.context_max_change_deg, opts.context_max_change_mm)
 
-    # Report on all data used (capped for time) against the full-resolution model.
     lap("polish")
+    nonrigid = None
+    if opts.nonrigid and not similarity:
+        from .nonrigid import refine_nonrigid
+
+        m_fit, n_fit = voxel_downsample(m, opts.refine_model_voxel_mm, n)
+        nonrigid = refine_nonrigid(T_best, m_fit, n_fit, wide, wide_w, n_controls=opts.nonrigid_controls,
+                                   width_mm=opts.nonrigid_width_mm, max_displacement_mm=opts.nonrigid_max_displacement_mm,
+                                   inlier_threshold_mm=opts.inlier_threshold_mm, seed=opts.seed)
+        diagnostics["nonrigid"] = nonrigid.summary(m)
+        nonrigid.surface_camera = apply_transform(T_best, nonrigid.deform(m, n))
+        nonrigid.normals_camera = n @ T_best[:3, :3].T
+        lap("nonrigid")
+
+    # Report on all data used (capped for time) against the full-resolution model.
     mtree = cKDTree(m)
     d_eval = d if len(d) <= 20000 else d[rng.choice(len(d), 20000, replace=False)]
     res = surface_residuals(T_best, m, n, d_eval, mtree)
@@ -948,6 +971,7 @@ def register_surface(
         inlier_fraction=float(inl.mean()), coverage=coverage, residuals_mm=res.astype(np.float32),
         scale=s, n_starts=len(starts), converged=bool(converged), n_data_used=n_used, n_dropped_nan=n_nan,
         extras={**diagnostics, "final_cost": float(final_cost), "n_visible_model": int(vis.sum())},
+        nonrigid=nonrigid,
     )
     reasons = []
     flags = [str(f) for f in (reconstruction_flags or [])]
@@ -1000,7 +1024,8 @@ def _spread(runs, center_mri) -> dict:
 
 
 def register_case_to_points(case, points_path, calib_path, similarity: bool = False, reconstruction_flags=None,
-                            options: RegistrationOptions | None = None, use_context: bool = False) -> dict:
+                            options: RegistrationOptions | None = None, use_context: bool = False,
+                            nonrigid_ply: str | Path | None = None) -> dict:
     """Register the case's pre-op prostate (``preop/points/prostate.ply``) to a points PLY.
 
     Parameters
@@ -1019,6 +1044,9 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
         context, in a last local refinement.  Off by default: in the benchmark it halves
         the rotation error but not the tumour TRE, at ~0.1 s more (see
         ``docs/registration.md``); ``ralpmr capture`` registers the prostate alone too.
+    nonrigid_ply
+        Where to write the non-rigidly refined prostate surface (left camera frame), when
+        ``options.nonrigid`` produced one.
 
     Returns
     -------
@@ -1074,6 +1102,12 @@ def register_case_to_points(case, points_path, calib_path, similarity: bool = Fa
     out = result.to_dict()
     out["inputs"] = {"model": str(model_path), "points": str(points_path), "calibration": str(calib_path),
                      "context_organs": ctx_used}
+    if nonrigid_ply is not None and result.nonrigid is not None and result.nonrigid.surface_camera is not None:
+        from ..io.ply import write_ply
+
+        write_ply(nonrigid_ply, result.nonrigid.surface_camera, normals=result.nonrigid.normals_camera,
+                  comments=["ralpmr non-rigidly refined prostate surface, left camera frame, mm"])
+        out["nonrigid"]["surface"] = str(nonrigid_ply)
     return out
 
 

@@ -44,6 +44,9 @@ class RegistrationResult:
         Starts tried and whether the final level converged.
     extras
         Free-form diagnostics (per-level iterations, ambiguity of the optimum, …).
+    nonrigid
+        The optional non-rigid refinement (:class:`ralpmr.register.nonrigid.NonRigidResult`)
+        fitted after the rigid pose, or None; ``T_mri_to_camera`` stays the rigid one.
     """
 
     status: str
@@ -62,6 +65,7 @@ class RegistrationResult:
     n_starts: int = 0
     converged: bool = False
     extras: dict = field(default_factory=dict)
+    nonrigid: object | None = None
 
     @property
     def ok(self) -> bool:
@@ -93,6 +97,8 @@ class RegistrationResult:
         }
         if self.extras:
             out["diagnostics"] = self.extras
+            if "nonrigid" in self.extras:
+                out["nonrigid"] = self.extras["nonrigid"]
         if include_residuals:
             out["residuals_mm"] = [float(r) for r in self.residuals_mm]
         return out

@@ -193,3 +193,31 @@ def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlie
             "image_size": tuple(calib.image_size), "K": calib.left.K, "T_true": np.asarray(truth["T_mri_to_camera"]),
             "tumour_mri": np.asarray(truth["tumor_centroid_mri"]), "center_mri": np.asarray(truth["prostate_center_mri"]),
             "is_outlier": is_outlier}
+
+
+def add_front_bump(problem: dict, height_mm: float = 1.5, width_mm: float = 8.0):
+    """Deform a problem's gland data by a Gaussian bump on its camera-facing front.
+
+    The data points within 2 mm of the true model surface are pushed along its normal by
+    ``height · exp(−|m − m₀|² / 2w²)``, with ``m₀`` the model point nearest the camera: a
+    small non-rigid change of the shape that a rigid registration can only absorb.
+
+    Returns
+    -------
+    (data_points, bump, front_mri)
+        The deformed data (camera mm), the bump height as a function of model points
+        (LPS mm → mm), and ``m₀``.
+    """
+    from scipy.spatial import cKDTree
+
+    m, n, T = problem["model_points"], problem["model_normals"], problem["T_true"]
+    front = m[np.argmin(apply_transform(T, m)[:, 2])]
+
+    def bump(x):
+        return height_mm * np.exp(-np.sum((np.asarray(x) - front) ** 2, axis=1) / (2 * width_mm**2))
+
+    d = np.array(problem["data_points"], dtype=float)
+    dist, j = cKDTree(m).query((d - T[:3, 3]) @ T[:3, :3])
+    on = dist < 2.0
+    d[on] += bump(m[j[on]])[:, None] * (n[j[on]] @ T[:3, :3].T)
+    return d, bump, front

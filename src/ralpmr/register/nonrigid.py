@@ -1,0 +1,190 @@
+"""Small non-rigid refinement after the rigid registration: a smooth normal displacement field.
+
+The gland seen at surgery is not quite the gland contoured on MRI (an endorectal coil,
+the bladder's filling, the surgeon's retraction).  After the rigid ``T_mri_to_camera``
+this stage lets the model's surface move along its own normals by a smooth field
+
+    m_i' = m_i + u(m_i) n_i,     u(x) = clip(Σ_c a_c exp(−|x − c|² / 2w²), ±u_max),
+
+with Gaussian radial basis functions of width *w* on control points spread over the
+model (farthest-point sampling, patient LPS mm).  The weights are a ridge-regularised,
+Tukey-weighted least-squares fit of the signed point-to-plane residuals of the stereo
+points, re-paired a few times.  Control points with no data near them keep (almost) no
+displacement, so the hidden back of the gland stays where the MRI put it.  The rigid
+transform is never changed: this only says how, and how much, the visible surface
+differs from the MRI shape, and gives a deformed surface to show.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["NonRigidResult", "farthest_point_sample", "refine_nonrigid"]
+
+
+@dataclass
+class NonRigidResult:
+    """A normal displacement field on the model (patient LPS mm) and what it bought.
+
+    Attributes
+    ----------
+    control_points
+        ``(C, 3)`` centres of the radial basis functions (LPS mm).
+    weights
+        ``(C,)`` basis weights (mm).
+    width_mm
+        Width of the Gaussian basis functions.
+    max_displacement_mm
+        Bound of the displacement magnitude.
+    mean_residual_before_mm, mean_residual_after_mm
+        Mean point-to-plane distance of the paired data points within the inlier
+        threshold, at the rigid pose and after the deformation.
+    n_data
+        Data points paired with the model in the last iteration.
+    surface_camera, normals_camera
+        The deformed model surface moved by ``T_mri_to_camera`` (left camera mm), when
+        the registration filled it in (what ``ralpmr register --nonrigid`` writes).
+    """
+
+    control_points: np.ndarray
+    weights: np.ndarray
+    width_mm: float
+    max_displacement_mm: float
+    mean_residual_before_mm: float
+    mean_residual_after_mm: float
+    n_data: int
+    surface_camera: np.ndarray | None = None
+    normals_camera: np.ndarray | None = None
+
+    def displacement_at(self, points_mri: np.ndarray) -> np.ndarray:
+        """Displacement (mm, along the outward normal) of model points given in LPS mm."""
+        phi = _basis(np.asarray(points_mri, dtype=float), self.control_points, self.width_mm)
+        return np.clip(phi @ self.weights, -self.max_displacement_mm, self.max_displacement_mm)
+
+    def deform(self, points_mri: np.ndarray, normals_mri: np.ndarray) -> np.ndarray:
+        """The deformed model points, still in LPS mm (apply ``T_mri_to_camera`` to show them)."""
+        p = np.asarray(points_mri, dtype=float)
+        return p + self.displacement_at(p)[:, None] * np.asarray(normals_mri, dtype=float)
+
+    def summary(self, points_mri: np.ndarray | None = None) -> dict:
+        """JSON-ready figures; displacement statistics over *points_mri* when given."""
+        out = {"n_controls": int(len(self.control_points)), "width_mm": float(self.width_mm),
+               "max_displacement_bound_mm": float(self.max_displacement_mm),
+               "mean_residual_before_mm": float(self.mean_residual_before_mm),
+               "mean_residual_after_mm": float(self.mean_residual_after_mm), "n_data": int(self.n_data)}
+        if points_mri is not None and len(points_mri):
+            u = np.abs(self.displacement_at(points_mri))
+            out.update(mean_displacement_mm=float(u.mean()), p95_displacement_mm=float(np.percentile(u, 95)),
+                       max_displacement_mm=float(u.max()))
+        return out
+
+
+def farthest_point_sample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """Indices of *n* points spread evenly over *points* (greedy farthest-point sampling)."""
+    p = np.asarray(points, dtype=float)
+    n = int(min(n, len(p)))
+    if n <= 0:
+        return np.zeros(0, dtype=int)
+    idx = np.empty(n, dtype=int)
+    idx[0] = int(np.random.default_rng(seed).integers(len(p)))
+    d2 = np.sum((p - p[idx[0]]) ** 2, axis=1)
+    for k in range(1, n):
+        idx[k] = int(np.argmax(d2))
+        d2 = np.minimum(d2, np.sum((p - p[idx[k]]) ** 2, axis=1))
+    return idx
+
+
+def _basis(points: np.ndarray, centres: np.ndarray, width: float) -> np.ndarray:
+    d2 = np.sum((points[:, None, :] - centres[None, :, :]) ** 2, axis=2)
+    return np.exp(-d2 / (2.0 * width * width))
+
+
+def _pair(T, model, normals, data, bound, facing_min_cos):
+    """Signed point-to-plane residuals of the data paired with the nearest camera-facing model point."""
+    R, t = T[:3, :3], T[:3, 3]
+    q = (data - t) @ R
+    dist, j = cKDTree(model).query(q, k=1, distance_upper_bound=bound)
+    ok = np.flatnonzero(np.isfinite(dist))
+    j = j[ok]
+    y = model[j] @ R.T + t
+    facing = np.einsum("ij,ij->i", normals[j] @ R.T, -y) > facing_min_cos * np.linalg.norm(y, axis=1)
+    ok, j = ok[facing], j[facing]
+    r = np.einsum("ij,ij->i", q[ok] - model[j], normals[j])
+    return ok, j, r
+
+
+def refine_nonrigid(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
+                    data_weights: np.ndarray | None = None, *, n_controls: int = 48, width_mm: float = 12.0,
+                    regularisation: float = 0.05, max_displacement_mm: float = 3.0, kernel_mm: float = 2.0,
+                    iterations: int = 4, inlier_threshold_mm: float = 3.0, facing_min_cos: float = 0.0,
+                    seed: int = 0) -> NonRigidResult:
+    """Fit a smooth normal displacement of the model to the data, the rigid pose held fixed.
+
+    Parameters
+    ----------
+    T
+        Rigid ``T_mri_to_camera`` (4x4) from the registration.
+    model_points, model_normals
+        ``(N, 3)`` model surface samples and outward unit normals, LPS mm (a ~1 mm
+        sampling is plenty).
+    data_points, data_weights
+        ``(M, 3)`` stereo points in the left camera frame (mm) and optional per-point
+        weights (the counts of voxel-averaged points).
+    n_controls, width_mm
+        Number of basis functions and their width: the field is smooth on that scale.
+    regularisation
+        Ridge weight, relative to the mean diagonal of the normal equations: control
+        points with little data keep little displacement.
+    max_displacement_mm
+        Bound of the displacement ("small" deformation).
+    kernel_mm
+        Tukey width for the residuals (other tissue in view gets no weight).
+    iterations
+        Re-pairings of data and deformed model.
+    inlier_threshold_mm
+        Residuals under this count in the before/after figures.
+
+    Returns
+    -------
+    NonRigidResult
+    """
+    T = np.asarray(T, dtype=float)
+    if abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
+        raise ValueError("refine_nonrigid needs a rigid T_mri_to_camera (no scale)")
+    m = np.asarray(model_points, dtype=float)
+    n = np.asarray(model_normals, dtype=float)
+    d = np.asarray(data_points, dtype=float)
+    w_data = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
+    centres = m[farthest_point_sample(m, n_controls, seed)]
+    phi_model = _basis(m, centres, width_mm)
+    bound = 1.5 * max(kernel_mm, inlier_threshold_mm)
+
+    def mean_inlier(r, w):
+        inl = np.abs(r) < inlier_threshold_mm
+        return float(np.average(np.abs(r[inl]), weights=w[inl])) if inl.any() else float("nan")
+
+    ok, j, r = _pair(T, m, n, d, bound, facing_min_cos)
+    before = mean_inlier(r, w_data[ok])
+    a = np.zeros(len(centres))
+    u = np.zeros(len(m))
+    for _ in range(iterations):
+        deformed = m + u[:, None] * n
+        ok, j, r = _pair(T, deformed, n, d, bound, facing_min_cos)
+        if len(ok) < 20:
+            break
+        x = np.abs(r) / kernel_mm
+        w = np.where(x < 1.0, (1.0 - x * x) ** 2, 0.0) * w_data[ok]
+        target = u[j] + r  # the displacement that would put each paired model point on its data point
+        P = phi_model[j]
+        A = (P * w[:, None]).T @ P
+        lam = regularisation * max(float(np.trace(A)) / len(centres), 1e-9)
+        a = np.linalg.solve(A + lam * np.eye(len(centres)), (P * w[:, None]).T @ target)
+        u = np.clip(phi_model @ a, -max_displacement_mm, max_displacement_mm)
+    result = NonRigidResult(centres, a, float(width_mm), float(max_displacement_mm), before, float("nan"), int(len(ok)))
+    ok, j, r = _pair(T, m + u[:, None] * n, n, d, bound, facing_min_cos)
+    result.mean_residual_after_mm = mean_inlier(r, w_data[ok])
+    result.n_data = int(len(ok))
+    return result
