@@ -30,6 +30,9 @@ is pushed out by a 1.5 mm Gaussian bump (8 mm wide; ``add_front_bump``), registe
 how far the rigid pose moves to absorb it (with and without the polish), and what the optional
 non-rigid refinement recovers (residual before / after, bump height at its centre).
 
+Similarity part (``--similarity-n``): the first phantom's model shrunk by 1/1.06, registered in
+similarity mode from the same kind of starts (scale recovered, rotation with and without the polish).
+
 Real-data part: the open-CAS liver pair — the CT surface is in the left camera frame
 (truth = identity); the stereo reconstruction of the pair (``reconstruct_stereo``) is
 the data; starts are identity perturbed by 5–20° / 5–10 mm; reported: how close to
@@ -194,6 +197,33 @@ def run_deformation(n_seeds: int, height_mm: float = 1.5) -> None:
               f"{np.nanmedian(a[:, 4]):>15.2f}")
 
 
+# ----------------------------------------------------------------------------- similarity
+
+
+def run_similarity(phantom_dir: Path, n: int, scale: float = 1.06, outlier_fraction: float = 0.2) -> None:
+    """Similarity mode: the model shrunk by 1/scale about the gland centre, the truth scales it back."""
+    P = phantom_problem(phantom_dir, 0, outlier_fraction=outlier_fraction)
+    c = P["center_mri"]
+    model = (P["model_points"] - c) / scale + c
+    T_true = P["T_true"] @ make_transform(np.eye(3) * scale, c - scale * c)
+    rng = np.random.default_rng(4)
+    pivot = apply_transform(T_true, c)
+    starts = [perturb_transform(T_true, pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(n)]
+    print(f"\nsimilarity mode on {phantom_dir}: model scaled by 1/{scale}, {outlier_fraction:.0%} outliers, "
+          f"{n} starts up to 25° / 15 mm off")
+    for name, opts in (("default", RegistrationOptions()), ("fuzzy levels only", RegistrationOptions(refine_wide=False))):
+        a = []
+        for T0 in starts:
+            r = register_surface(model, P["model_normals"], P["data_points"], T_init=T0, similarity=True,
+                                 data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"], options=opts)
+            a.append((*transform_errors(r.T_mri_to_camera, T_true, c), r.scale, r.seconds))
+        a = np.array(a)
+        ok = (a[:, 0] < 2.0) & (a[:, 1] < 2.0)
+        print(f"  {name:>18}: success {ok.mean():.0%}; rot° median {np.median(a[:, 0]):.2f} max {a[:, 0].max():.2f}; "
+              f"t mm max {a[:, 1].max():.2f}; scale {a[:, 2].min():.3f}–{a[:, 2].max():.3f} (truth {scale}); "
+              f"{np.median(a[:, 3]):.2f} s")
+
+
 # ----------------------------------------------------------------------------- open-CAS liver
 
 
@@ -271,6 +301,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cpd-n", type=int, default=3, help="starts run with CPD per level (slow; default %(default)s)")
     ap.add_argument("--liver-n", type=int, default=5)
     ap.add_argument("--bump-seeds", type=int, default=6, help="deformed synthetic glands (0: skip)")
+    ap.add_argument("--similarity-n", type=int, default=6, help="similarity-mode starts on the first phantom (0: skip)")
     ap.add_argument("--skip-phantom", action="store_true")
     ap.add_argument("--methods", nargs="+", help="subset of fuzzy, fuzzy+context, cpd (icp always runs: the baseline)")
     args = ap.parse_args(argv)
@@ -284,6 +315,8 @@ def main(argv=None) -> int:
             make_phantom(phantoms[0], seed=3)
         for phantom in phantoms:
             run_phantom(phantom, args.n, args.outliers, args.cpd_n, args.noise_seeds, only=args.methods)
+        if args.similarity_n > 0:
+            run_similarity(phantoms[0], args.similarity_n)
     if args.bump_seeds > 0:
         run_deformation(args.bump_seeds)
     if args.liver_n > 0:

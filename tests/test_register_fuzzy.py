@@ -92,7 +92,9 @@ def test_similarity_recovers_scale():
                            data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"], options=FAST)
     assert res.ok, res.reason
     assert abs(res.scale - s) < 0.03, res.scale
-    assert transform_errors(res.T_mri_to_camera, T_true, c)[1] < 2.0
+    rot, t = transform_errors(res.T_mri_to_camera, T_true, c)
+    # The polish refines rotation and translation at the fitted scale.
+    assert res.extras["refined_wide"]["accepted"] and rot < 2.0 and t < 2.0, (rot, t)
 
 
 def test_too_few_points_is_failed_not_an_exception(problem):

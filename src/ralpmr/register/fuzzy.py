@@ -901,19 +901,25 @@ def register_surface(
     if not converged and last_step < 0.05:
         converged = True  # the LM ran out of iterations while taking negligible steps
     lap("fuzzy_levels")
-    if (opts.refine_wide or opts.nonrigid) and not similarity:
+    if opts.refine_wide or (opts.nonrigid and not similarity):
         # Voxel means weighted by their counts carry the information of every stereo
         # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
         wide, wide_w = voxel_downsample(d_wide, opts.refine_voxel_mm, return_counts=True)
-    if opts.refine_wide and not similarity:
+    if opts.refine_wide:
         c_m = m.mean(axis=0)
 
         def polish(T_from, points, normals, thresholds, max_deg, max_mm):
-            points, normals = voxel_downsample(points, opts.refine_model_voxel_mm, normals)
+            # A similarity pose keeps its scale: the rigid part is refined on the scaled model.
+            scale = _scale_of(T_from)
+            S = make_transform(np.eye(3) * scale, np.zeros(3))
+            rigid_from = T_from @ np.linalg.inv(S)
+            points, normals = voxel_downsample(np.asarray(points) * scale, opts.refine_model_voxel_mm, normals)
             info: dict = {}
-            T_ref = refine_point_to_plane(T_from, points, normals, wide, thresholds, opts.refine_iterations,
-                                          data_weights=wide_w, adaptive_min_mm=opts.refine_adaptive_min_mm, info=info)
-            change_deg = rotation_angle_deg(T_ref[:3, :3], T_from[:3, :3])
+            rigid_ref = refine_point_to_plane(rigid_from, points, normals, wide, thresholds, opts.refine_iterations,
+                                              data_weights=wide_w, adaptive_min_mm=opts.refine_adaptive_min_mm,
+                                              info=info)
+            T_ref = rigid_ref @ S
+            change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])
             change_mm = float(np.linalg.norm(apply_transform(T_ref, c_m) - apply_transform(T_from, c_m)))
             # The fuzzy objective is flat along the roll/slide that the polish pins, so the
             # polish may move along it freely; a move that costs proximity or coverage
