@@ -76,7 +76,8 @@ def outliers(trials: int, rng) -> None:
 
 def phantom(folder: Path, rng) -> None:
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.register.landmarks import LandmarkPairs, PointTable, project_points, register_landmarks, triangulate_pixels
+    from ralpmr.projection import project_stereo
+    from ralpmr.register.landmarks import LandmarkPairs, PointTable, register_landmarks, triangulate_pixels
 
     truth = json.loads((folder / "truth" / "truth.json").read_text())
     T_true = np.asarray(truth["T_mri_to_camera"], float)
@@ -84,7 +85,7 @@ def phantom(folder: Path, rng) -> None:
     pts = np.vstack([np.load(folder / "truth" / "surfaces" / f"{o}.npy") for o in ("prostate", "bladder", "seminal_vesicles")])
     cam = apply_transform(T_true, pts)
     w, h = cal.image_size
-    l, r = project_points(cal, cam, "left"), project_points(cal, cam, "right")
+    l, r = project_stereo(cal, cam, "left"), project_stereo(cal, cam, "right")
     ok = np.all((l > 20) & (l < [w - 20, h - 20]) & (r > 20) & (r < [w - 20, h - 20]), axis=1) & (cam[:, 2] > 10)
     pts = pts[ok]
     tumor = np.asarray(truth["tumor_centroid_mri"], float)
@@ -92,8 +93,8 @@ def phantom(folder: Path, rng) -> None:
     for _ in range(50):
         mri = pts[rng.choice(len(pts), 8, replace=False)]
         c = apply_transform(T_true, mri)
-        lu = project_points(cal, c, "left") + rng.normal(scale=0.4, size=(8, 2))
-        ru = project_points(cal, c, "right") + rng.normal(scale=0.4, size=(8, 2))
+        lu = project_stereo(cal, c, "left") + rng.normal(scale=0.4, size=(8, 2))
+        ru = project_stereo(cal, c, "right") + rng.normal(scale=0.4, size=(8, 2))
         lu[3] += [60, 0]
         ru[3] += [60, 0]
         X, rp = triangulate_pixels(cal, lu, ru)

@@ -11,9 +11,9 @@ import pytest
 from ralpmr.errors import InputDataError
 from ralpmr.io.atomic import to_json
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, save_calibration
+from ralpmr.projection import project_stereo
 from ralpmr.register.landmarks import (
     epipolar_distance_px,
-    project_points,
     read_landmarks,
     read_point_table,
     register_case_from_landmarks,
@@ -66,8 +66,8 @@ PIX_HEADER = ["label", "mri_x", "mri_y", "mri_z", "left_u", "left_v", "right_u",
 
 
 def pixel_rows(mri, cam, rng, noise_px=0.3, labels=None, calib=CAL):
-    l = project_points(calib, cam, "left") + rng.normal(scale=noise_px, size=(len(cam), 2))
-    r = project_points(calib, cam, "right") + rng.normal(scale=noise_px, size=(len(cam), 2))
+    l = project_stereo(calib, cam, "left") + rng.normal(scale=noise_px, size=(len(cam), 2))
+    r = project_stereo(calib, cam, "right") + rng.normal(scale=noise_px, size=(len(cam), 2))
     labels = labels or [f"p{i}" for i in range(len(mri))]
     return [[lab, *m, *a, *b] for lab, m, a, b in zip(labels, mri, l, r)]
 
@@ -75,7 +75,7 @@ def pixel_rows(mri, cam, rng, noise_px=0.3, labels=None, calib=CAL):
 def test_triangulation_exact_and_noisy():
     rng = np.random.default_rng(0)
     pts = np.c_[rng.uniform(-30, 30, (40, 2)), rng.uniform(50, 130, 40)]
-    left, right = project_points(CAL, pts, "left"), project_points(CAL, pts, "right")
+    left, right = project_stereo(CAL, pts, "left"), project_stereo(CAL, pts, "right")
     X, reproj = triangulate_pixels(CAL, left, right)
     np.testing.assert_allclose(X, pts, atol=1e-6)
     assert reproj.max() < 1e-6
@@ -300,7 +300,7 @@ def test_phantom_picked_pixels_recover_T_mri_to_camera(phantom_dir, tmp_path):
                 for organ in ("prostate", "bladder", "seminal_vesicles")]
     candidates = np.vstack(surfaces)
     cam = apply_transform(T_true, candidates)
-    left, right = project_points(cal, cam, "left"), project_points(cal, cam, "right")
+    left, right = project_stereo(cal, cam, "left"), project_stereo(cal, cam, "right")
     w, h = cal.image_size
     visible = np.all((left > 20) & (left < [w - 20, h - 20]) & (right > 20) & (right < [w - 20, h - 20]), axis=1)
     visible &= cam[:, 2] > 10

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from ralpmr.organs import organ_color
-from ralpmr.scene.overlay import project_points, render_overlay, silhouette_contours, silhouette_mask, write_png
+from ralpmr.projection import project_points
+from ralpmr.scene.overlay import render_overlay, silhouette_contours, silhouette_mask, write_png
 
 W, H = 1280, 1024
 K = np.array([[1100.0, 0.0, 640.0], [0.0, 1100.0, 512.0], [0.0, 0.0, 1.0]])
@@ -60,25 +61,6 @@ def nearest(a, b):
     from scipy.spatial import cKDTree
 
     return cKDTree(b).query(a)[0]
-
-
-def test_project_points_matches_opencv_and_drops_points_behind():
-    rng = np.random.default_rng(0)
-    P = np.column_stack([rng.uniform(-30, 30, 200), rng.uniform(-25, 25, 200), rng.uniform(40, 120, 200)])
-    ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, DIST)
-    np.testing.assert_allclose(project_points(P, K, DIST), ref.reshape(-1, 2), atol=1e-9)
-    ref0, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, np.zeros(5))
-    np.testing.assert_allclose(project_points(P, K, None), ref0.reshape(-1, 2), atol=1e-9)
-    for dist in ([-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005],  # rational model
-                 [-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005, 0.001, -0.002, 0.003, 0.001],  # thin prism
-                 [-0.2, 0.05, 0.001, -0.002, 0.0, 0, 0, 0, 0, 0, 0, 0, 0.01, -0.02]):  # tilted sensor
-        ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, np.array(dist))
-        np.testing.assert_allclose(project_points(P, K, dist), ref.reshape(-1, 2), atol=1e-6)
-    behind = np.array([[0.0, 0.0, -50.0], [1.0, 1.0, 0.0], [np.nan, 0, 50], [10.0, 0.0, 50.0]])
-    uv = project_points(behind, K, DIST)
-    assert np.isnan(uv[:3]).all() and np.isfinite(uv[3]).all()
-    # Far off-axis, where the polynomial folds back (r_d decreasing), is not projected either.
-    assert np.isnan(project_points([[500.0, 0.0, 50.0]], K, DIST)).all()
 
 
 def test_sphere_outline_lands_on_the_true_silhouette():

@@ -87,7 +87,7 @@ def test_camera_projection_inverts_undistortion():
     assert 4.5 < cal.baseline_mm < 5.5 and 1000 <= cal.left.K[0, 0] <= 1200
     uv = np.array([[0.0, 0.0], [1279.0, 1023.0], [640.0, 512.0], [100.0, 900.0]])
     xy = undistort_pixels(uv, cal.left)
-    back = project(np.column_stack([xy, np.ones(len(xy))]), cal.left)
+    back = project(np.column_stack([xy * 10.0, np.full(len(xy), 10.0)]), cal.left)  # a ray 10 mm out
     np.testing.assert_allclose(back, uv, atol=1e-8)
     import cv2
 

@@ -11,7 +11,7 @@ import pytest
 from ralpmr.errors import InputDataError
 from ralpmr.io.atomic import to_json
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, save_calibration
-from ralpmr.register.landmarks import project_points
+from ralpmr.projection import project_stereo
 from ralpmr.register.robot import (
     board_corner_positions,
     board_pose_from_image,
@@ -99,7 +99,7 @@ def test_board_pose_from_rendered_image(board_image):
     assert pose.reprojection_rms_px < 0.3
     assert rotation_angle_deg(pose.T_board_to_camera, T_true) < 0.5
     assert np.linalg.norm(pose.T_board_to_camera[:3, 3] - T_true[:3, 3]) < 0.5
-    expected_origin = project_points(CAL, T_true[:3, 3][None], "left")[0]
+    expected_origin = project_stereo(CAL, T_true[:3, 3][None], "left")[0]
     assert np.linalg.norm(np.asarray(pose.origin_px) - expected_origin) < 0.5
     with pytest.raises(InputDataError, match="synthetic.png: no 9x6 inner-corner checkerboard"):
         board_pose_from_image(np.full_like(img, 128), CAL, BOARD, SQUARE, source="synthetic.png")
@@ -171,8 +171,8 @@ def test_video_calibration_with_outlier():
 
     rng = np.random.default_rng(2)
     robot, cam = tool_track(rng)
-    left = project_points(CAL, cam, "left") + rng.normal(scale=0.3, size=(len(cam), 2))
-    right = project_points(CAL, cam, "right") + rng.normal(scale=0.3, size=(len(cam), 2))
+    left = project_stereo(CAL, cam, "left") + rng.normal(scale=0.3, size=(len(cam), 2))
+    right = project_stereo(CAL, cam, "right") + rng.normal(scale=0.3, size=(len(cam), 2))
     left[6] += [40.0, 0.0]  # the wrong joint picked in both images (epipolar-consistent, but elsewhere)
     right[6] += [40.0, 0.0]
     X, reproj = triangulate_pixels(CAL, left, right)
@@ -234,8 +234,8 @@ def test_cli_probe_with_board_image(tmp_path, board_image):
 def test_cli_video_from_pixels(tmp_path):
     rng = np.random.default_rng(4)
     robot, cam = tool_track(rng, 10)
-    left = project_points(CAL, cam, "left") + rng.normal(scale=0.3, size=(len(cam), 2))
-    right = project_points(CAL, cam, "right") + rng.normal(scale=0.3, size=(len(cam), 2))
+    left = project_stereo(CAL, cam, "left") + rng.normal(scale=0.3, size=(len(cam), 2))
+    right = project_stereo(CAL, cam, "right") + rng.normal(scale=0.3, size=(len(cam), 2))
     save_calibration(tmp_path / "calibration.json", CAL)
     lines = ["robot_x,robot_y,robot_z,left_u,left_v,right_u,right_v"]
     lines += [",".join(f"{v:.4f}" for v in (*r, *a, *b)) for r, a, b in zip(robot, left, right)]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io.calibration import CameraIntrinsics, StereoCalibration
+from ..projection import project_points
 from ..transforms import rotation_from_euler_deg
 
 IMAGE_SIZE = (1280, 1024)
@@ -38,26 +39,9 @@ def make_stereo_calibration(rng: np.random.Generator, image_size=IMAGE_SIZE) -> 
     return StereoCalibration(image_size, left, right, R, T, rms_px=0.0, extras={"source": "ralpmr phantom (true calibration)"})
 
 
-def distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """OpenCV's distortion of normalised image coordinates (N, 2)."""
-    k = np.zeros(8)
-    k[: min(8, len(dist))] = np.asarray(dist, float)[:8]
-    k1, k2, p1, p2, k3, k4, k5, k6 = k
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([xd, yd], axis=1)
-
-
 def project(points_cam: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:
-    """Pixel coordinates (N, 2) of camera-frame points (N, 3) (same as ``cv2.projectPoints``, vectorised)."""
-    p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
-    xy = p[:, :2] / p[:, 2:3]
-    d = distort_normalized(xy, cam.dist)
-    K = cam.K
-    return np.stack([K[0, 0] * d[:, 0] + K[0, 1] * d[:, 1] + K[0, 2], K[1, 1] * d[:, 1] + K[1, 2]], axis=1)
+    """Pixel coordinates (N, 2) of camera-frame points (N, 3) (:func:`ralpmr.projection.project_points`)."""
+    return project_points(points_cam, cam.K, cam.dist)
 
 
 def undistort_pixels(uv: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:

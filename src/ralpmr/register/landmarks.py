@@ -24,6 +24,7 @@ import numpy as np
 from ..errors import InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
 from ..log import get_logger
+from ..projection import project_stereo
 from ..transforms import apply_transform, transform_to_list
 from .points import check_configuration, check_units, expected_tre, register_points
 
@@ -208,42 +209,6 @@ def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------- stereo geometry
 
 
-def _camera(calib: StereoCalibration, which: str):
-    import cv2
-
-    if which == "left":
-        return np.zeros(3), np.zeros(3), calib.left.K, calib.left.dist
-    rvec, _ = cv2.Rodrigues(calib.R)
-    return rvec.ravel(), calib.T, calib.right.K, calib.right.dist
-
-
-def project_points(calib: StereoCalibration, points_left, camera: str = "left") -> np.ndarray:
-    """Pixels of left-camera-frame points (mm) in the left or right image, with distortion.
-
-    Parameters
-    ----------
-    calib
-        The stereo calibration.
-    points_left
-        ``(N, 3)`` points in the left camera frame, mm.
-    camera
-        ``"left"`` or ``"right"``.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(N, 2)`` pixel coordinates ``(u, v)``.
-    """
-    import cv2
-
-    pts = np.asarray(points_left, dtype=float).reshape(-1, 1, 3)
-    if len(pts) == 0:
-        return np.zeros((0, 2))
-    rvec, tvec, K, dist = _camera(calib, camera)
-    uv, _ = cv2.projectPoints(pts, rvec, np.asarray(tvec, float), K, dist)
-    return uv.reshape(-1, 2)
-
-
 def _normalized(calib: StereoCalibration, uv: np.ndarray, camera: str) -> np.ndarray:
     import cv2
 
@@ -305,7 +270,7 @@ def triangulate_pixels(calib: StereoCalibration, left_uv, right_uv, *, iteration
     obs = np.hstack([luv, ruv])
 
     def predict(p):
-        return np.hstack([project_points(calib, p, "left"), project_points(calib, p, "right")])
+        return np.hstack([project_stereo(calib, p, "left"), project_stereo(calib, p, "right")])
 
     for _ in range(iterations):
         r = predict(pts) - obs  # (n, 4)

@@ -17,26 +17,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from ..projection import project_points  # noqa: F401  (re-exported: ralpmr.register.project_points)
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
 
 #: Default share of the image area kept around the centre (the RALP paper's "central 40 %").
 DEFAULT_CENTRAL_FRACTION = 0.4
-
-
-def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pinhole projection of left-camera points (mm) to pixels with intrinsics *K*.
-
-    Points at or behind the camera (z ≤ 0) get NaN pixels.
-    """
-    p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
-    K = np.asarray(K, dtype=float).reshape(3, 3)
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * p[:, 0] / z + K[0, 1] * p[:, 1] / z + K[0, 2]
-        v = K[1, 1] * p[:, 1] / z + K[1, 2]
-    out = np.stack([u, v], axis=1)
-    out[~(z > 0)] = np.nan
-    return out
 
 
 def central_region_mask(pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION) -> np.ndarray:

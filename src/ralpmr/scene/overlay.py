@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import os
 import threading
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from ..io.atomic import atomic_write_bytes
+from ..projection import NEAR_MM, project_points
 from ..organs import is_tumor, organ_color, organ_display_name
 
 __all__ = [
@@ -44,101 +44,9 @@ __all__ = [
 #: Structures outlined on the overlay (plus every ``tumor_*``), in drawing order.
 OUTLINED_STRUCTURES = ("prostate", "urethra", "nvb_left", "nvb_right")
 
-#: Closest depth (mm) a vertex may have to be projected; nearer ones are dropped.
-NEAR_MM = 1.0
-
 #: Canvas margin (px) around the image so outlines leaving the image don't run along its edge.
 _MARGIN = 4
 _SHIFT = 3  # sub-pixel bits for cv2 drawing
-
-
-@lru_cache(maxsize=32)
-def _max_valid_radius(dist: tuple[float, ...]) -> float:
-    """Largest normalised radius up to which the radial distortion is monotonic.
-
-    Beyond it the distortion polynomial folds back and far-off-axis points would
-    land inside the image; such points are treated as not projectable.
-    """
-    d = np.zeros(8)
-    d[: min(len(dist), 8)] = dist[:8]
-    k1, k2, p1, p2, k3, k4, k5, k6 = d
-    if not np.any(d[[0, 1, 4, 5, 6, 7]]):
-        return np.inf
-    r = np.linspace(0.0, 4.0, 4001)
-    r2 = r * r
-    num = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
-    den = 1 + k4 * r2 + k5 * r2**2 + k6 * r2**3
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rd = r * num / den
-    bad = ~np.isfinite(rd) | (den <= 0)
-    inc = np.diff(rd) > 0
-    stop = np.flatnonzero(~inc | bad[1:])
-    return float(r[stop[0]]) if len(stop) else float(r[-1])
-
-
-def _dist_tuple(dist) -> tuple[float, ...]:
-    if dist is None:
-        return ()
-    return tuple(float(v) for v in np.asarray(dist, dtype=float).reshape(-1))
-
-
-def project_points(points_cam, K, dist=None) -> np.ndarray:
-    """Project camera-frame points to pixels with the OpenCV distortion model.
-
-    Parameters
-    ----------
-    points_cam : (N, 3) array
-        Points in the camera frame (mm).
-    K : (3, 3) array
-        Camera matrix.
-    dist : array, optional
-        OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6 ...]]).
-
-    Returns
-    -------
-    (N, 2) float array
-        Pixel coordinates (x right, y down; pixel centres at integers).  Rows
-        are NaN for points that can't be projected: behind or within
-        :data:`NEAR_MM` of the camera, or so far off-axis that the distortion
-        model folds back.
-    """
-    import cv2
-
-    P = np.asarray(points_cam, dtype=float).reshape(-1, 3)
-    out = np.full((len(P), 2), np.nan)
-    if len(P) == 0:
-        return out
-    K = np.asarray(K, dtype=float)
-    d = _dist_tuple(dist)
-    z = P[:, 2]
-    ok = np.isfinite(P).all(axis=1) & (z > NEAR_MM)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.hypot(P[:, 0], P[:, 1]) / z
-    ok &= r <= _max_valid_radius(d)
-    if not np.any(ok):
-        return out
-    q = P[ok]
-    if len(d) > 12 and any(d[12:]):
-        # Tilted-sensor model (tau_x, tau_y): leave it to OpenCV.
-        uv, _ = cv2.projectPoints(q.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(d))
-        out[ok] = uv.reshape(-1, 2)
-        return out
-    # OpenCV's model in numpy (~5x faster than cv2.projectPoints, which also builds Jacobians).
-    k = np.zeros(12)
-    k[: min(len(d), 12)] = d[:12]
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = k
-    x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
-    if any(d):
-        r2 = x * x + y * y
-        r4 = r2 * r2
-        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        xy2 = 2 * x * y
-        xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-        yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2 + s3 * r2 + s4 * r4
-        x, y = xd, yd
-    out[ok, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
-    out[ok, 1] = K[1, 1] * y + K[1, 2]
-    return out
 
 
 def _tri_bounds(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
