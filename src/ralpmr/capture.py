@@ -25,6 +25,7 @@ from .io.calibration import StereoCalibration, load_calibration
 from .log import get_logger
 from .progress import Steps
 from .transforms import apply_transform, transform_from_list, transform_to_list
+from .register.result import INLIER_THRESHOLD_MM, residual_summary
 
 log = get_logger("capture")
 
@@ -285,8 +286,14 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
     atomic_write_bytes(tmp / "scene.glb", glb)
     write_png(tmp / "overlay.png", overlay)
     if len(residuals):
+        # The points on the gland (as the table's residuals): the tissue around it would
+        # otherwise fill the histogram with a long tail that says nothing about the fit.
+        near = np.abs(residuals[np.isfinite(residuals)])
+        near = near[near < INLIER_THRESHOLD_MM]
+        title = (f"Capture {capture_id}: points within {INLIER_THRESHOLD_MM:g} mm of the prostate "
+                 f"({len(near)} of {len(residuals)})")
         atomic_write_bytes(tmp / "error_histogram.png",
-                           error_histogram_png(residuals, title=f"Capture {capture_id}: stereo points to registered prostate",
+                           error_histogram_png(near, title=title, max_mm=INLIER_THRESHOLD_MM,
                                                renderer="opencv"))  # matplotlib's first figure costs ~1 s
     # registration.json and report.md follow within milliseconds; their time is not counted
     timings["write"] = time.perf_counter() - t_write
@@ -388,7 +395,7 @@ def nudge_capture(case_path, capture_id: str, rotate_deg=(0.0, 0.0, 0.0), transl
     reg["T_mri_to_camera"] = transform_to_list(T_new)
     reg["status"] = "ok"
     reg["reason"] = "manually corrected"
-    reg["mean_residual_mm"] = float(np.mean(residuals)) if len(residuals) else None
+    reg.update({k: (v if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()})
     truth = truth_errors_for(case, T_new)
     if truth:
         reg["truth_errors"] = truth

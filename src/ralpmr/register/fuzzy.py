@@ -42,7 +42,7 @@ from .prior import (
     robust_center,
     select_central_region,
 )
-from .result import RegistrationResult
+from .result import INLIER_THRESHOLD_MM, RegistrationResult, residual_summary
 
 log = get_logger("register")
 
@@ -158,7 +158,7 @@ class RegistrationOptions:
     n_refine: int = 2
     facing_min_cos: float = 0.1
     footprint_cell_mm: float = 3.0
-    inlier_threshold_mm: float = 3.0
+    inlier_threshold_mm: float = INLIER_THRESHOLD_MM
     min_data_points: int = 300
     max_mean_residual_mm: float = 2.0
     min_inlier_fraction: float = 0.3
@@ -960,7 +960,6 @@ def register_surface(
     mtree = cKDTree(m)
     d_eval = d if len(d) <= 20000 else d[rng.choice(len(d), 20000, replace=False)]
     res = surface_residuals(T_best, m, n, d_eval, mtree)
-    inl = res < opts.inlier_threshold_mm
     s = _scale_of(T_best)
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
     vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.facing_min_cos) & footprint.contains(y)
@@ -971,10 +970,7 @@ def register_surface(
         coverage = 0.0
     result = RegistrationResult(
         status="ok", reason="", T_mri_to_camera=T_best,
-        mean_residual_mm=float(res[inl].mean()) if inl.any() else float("nan"),
-        median_residual_mm=float(np.median(res[inl])) if inl.any() else float("nan"),
-        p95_residual_mm=float(np.percentile(res[inl], 95)) if inl.any() else float("nan"),
-        inlier_fraction=float(inl.mean()), coverage=coverage, residuals_mm=res.astype(np.float32),
+        **residual_summary(res, opts.inlier_threshold_mm), coverage=coverage, residuals_mm=res.astype(np.float32),
         scale=s, n_starts=len(starts), converged=bool(converged), n_data_used=n_used, n_dropped_nan=n_nan,
         extras={**diagnostics, "final_cost": float(final_cost), "n_visible_model": int(vis.sum())},
         nonrigid=nonrigid,
@@ -985,7 +981,7 @@ def register_surface(
         reasons.append("reconstruction flagged: " + ", ".join(flags))
     if not converged:
         reasons.append("optimisation did not converge")
-    if not inl.any() or result.mean_residual_mm > opts.max_mean_residual_mm:
+    if not np.isfinite(result.mean_residual_mm) or result.mean_residual_mm > opts.max_mean_residual_mm:
         reasons.append(f"mean residual {result.mean_residual_mm:.2f} mm > {opts.max_mean_residual_mm} mm")
     if result.inlier_fraction < opts.min_inlier_fraction:
         reasons.append(f"inlier fraction {result.inlier_fraction:.2f} < {opts.min_inlier_fraction}")

@@ -8,6 +8,25 @@ import numpy as np
 
 from ..transforms import transform_to_list
 
+#: Residual (mm) under which a stereo point counts as lying on the registered surface.
+INLIER_THRESHOLD_MM = 3.0
+
+
+def residual_summary(residuals_mm, inlier_threshold_mm: float = INLIER_THRESHOLD_MM) -> dict:
+    """``mean/median/p95_residual_mm`` of the inliers and the ``inlier_fraction`` of all points.
+
+    The one definition that registration results, re-scored registrations and manual
+    corrections all report (NaN statistics when no point is an inlier).
+    """
+    r = np.abs(np.asarray(residuals_mm, dtype=float).reshape(-1))
+    r = r[np.isfinite(r)]
+    inl = r[r < inlier_threshold_mm]
+    nan = float("nan")
+    return {"mean_residual_mm": float(inl.mean()) if len(inl) else nan,
+            "median_residual_mm": float(np.median(inl)) if len(inl) else nan,
+            "p95_residual_mm": float(np.percentile(inl, 95)) if len(inl) else nan,
+            "inlier_fraction": float(len(inl) / len(r)) if len(r) else 0.0}
+
 
 @dataclass
 class RegistrationResult:
