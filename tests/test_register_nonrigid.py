@@ -17,13 +17,9 @@ def problem():
     return make_problem(0, noise_mm=0.3, outlier_fraction=0.0)
 
 
-def _front_bump(P, height=1.5, width=8.0):
-    return add_front_bump(P, height, width)
-
-
 def test_recovers_a_known_bump_and_leaves_the_back_alone(problem):
     P = problem
-    d, bump, front = _front_bump(P)
+    d, bump, front = add_front_bump(P)
     m, n = voxel_downsample(P["model_points"], 1.0, P["model_normals"])
     dv, counts = voxel_downsample(d, 2.0, return_counts=True)
     nr = refine_nonrigid(P["T_true"], m, n, dv, counts)
@@ -49,7 +45,7 @@ def test_undeformed_data_gives_almost_no_deformation(problem):
 
 def test_displacement_is_bounded(problem):
     P = problem
-    d, _, _ = _front_bump(P, height=8.0)
+    d, _, _ = add_front_bump(P, height_mm=8.0)
     nr = refine_nonrigid(P["T_true"], P["model_points"], P["model_normals"], d, max_displacement_mm=2.0)
     assert np.abs(nr.displacement_at(P["model_points"])).max() <= 2.0 + 1e-9
 
@@ -76,7 +72,7 @@ def test_farthest_point_sample_spreads_the_controls():
 
 def test_register_surface_keeps_the_rigid_pose(problem):
     P = problem
-    d, _, _ = _front_bump(P)
+    d, _, _ = add_front_bump(P)
     kw = dict(T_init=P["T_true"], data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"])
     rigid = register_surface(P["model_points"], P["model_normals"], d, **kw)
     both = register_surface(P["model_points"], P["model_normals"], d, options=RegistrationOptions(nonrigid=True), **kw)

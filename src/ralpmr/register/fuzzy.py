@@ -195,8 +195,7 @@ class RegistrationOptions:
 
 def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
                           thresholds_mm=(4.0, 2.0), iterations: int = 15, facing_min_cos: float = 0.0,
-                          data_weights: np.ndarray | None = None, model_tree: cKDTree | None = None,
-                          max_step_deg: float = 2.0, damping: float = 1e-2,
+                          data_weights: np.ndarray | None = None, max_step_deg: float = 2.0,
                           adaptive_min_mm: float | None = None, info: dict | None = None) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
@@ -228,7 +227,7 @@ def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals
     nrm = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
     dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
-    tree = model_tree if model_tree is not None else cKDTree(m)
+    tree = cKDTree(m)
     # Data that no kernel width can reach are dropped once, not looked up every iteration.
     reach = 1.5 * max(thresholds_mm)
     dist, _ = tree.query((d - T[:3, 3]) @ T[:3, :3], k=1, distance_upper_bound=reach + 2.0 * max(thresholds_mm))
@@ -265,7 +264,7 @@ def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals
             H = JW.T @ J
             # Levenberg damping: directions the surface leaves loose (a slide along a flat
             # patch) must not take large steps on noise.
-            H += damping * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
+            H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
             x = np.linalg.solve(H, JW.T @ r)
             ang = np.linalg.norm(x[:3])
             if ang > np.radians(max_step_deg):
@@ -905,6 +904,7 @@ def register_surface(
         # Voxel means weighted by their counts carry the information of every stereo
         # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
         wide, wide_w = voxel_downsample(d_wide, opts.refine_voxel_mm, return_counts=True)
+        m_fit, n_fit = voxel_downsample(m, opts.refine_model_voxel_mm, n)
     if opts.refine_wide:
         c_m = m.mean(axis=0)
 
@@ -913,9 +913,8 @@ def register_surface(
             scale = _scale_of(T_from)
             S = make_transform(np.eye(3) * scale, np.zeros(3))
             rigid_from = T_from @ np.linalg.inv(S)
-            points, normals = voxel_downsample(np.asarray(points) * scale, opts.refine_model_voxel_mm, normals)
             info: dict = {}
-            rigid_ref = refine_point_to_plane(rigid_from, points, normals, wide, thresholds, opts.refine_iterations,
+            rigid_ref = refine_point_to_plane(rigid_from, points * scale, normals, wide, thresholds, opts.refine_iterations,
                                               data_weights=wide_w, adaptive_min_mm=opts.refine_adaptive_min_mm,
                                               info=info)
             T_ref = rigid_ref @ S
@@ -932,14 +931,15 @@ def register_surface(
                 "n_data": int(len(wide)), **info, "change_deg": float(change_deg), "change_mm": change_mm,
                 "fuzzy_cost_ratio": cost_ratio, "accepted": bool(accepted)}
 
-        T_best, diagnostics["refined_wide"] = polish(T_best, m, n, opts.refine_thresholds_mm,
+        T_best, diagnostics["refined_wide"] = polish(T_best, m_fit, n_fit, opts.refine_thresholds_mm,
                                                      opts.refine_max_change_deg, opts.refine_max_change_mm)
         if cp is not None:
             # The context structures (bladder neck, urethra, bundles) explain the data around
             # the gland and pin its roll, but pull a pose that is still far off into wrong
             # minima: they refine the prostate's result, locally.
+            c_fit, cn_fit = voxel_downsample(cp, opts.refine_model_voxel_mm, cn)
             T_best, diagnostics["refined_context"] = polish(
-                T_best, np.concatenate([m, cp]), np.concatenate([n, cn]), opts.refine_thresholds_mm[-1:],
+                T_best, np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]), opts.refine_thresholds_mm[-1:],
                 opts.context_max_change_deg, opts.context_max_change_mm)
 
     lap("polish")
@@ -947,7 +947,6 @@ def register_surface(
     if opts.nonrigid and not similarity:
         from .nonrigid import refine_nonrigid
 
-        m_fit, n_fit = voxel_downsample(m, opts.refine_model_voxel_mm, n)
         nonrigid = refine_nonrigid(T_best, m_fit, n_fit, wide, wide_w, n_controls=opts.nonrigid_controls,
                                    width_mm=opts.nonrigid_width_mm, max_displacement_mm=opts.nonrigid_max_displacement_mm,
                                    inlier_threshold_mm=opts.inlier_threshold_mm, seed=opts.seed)

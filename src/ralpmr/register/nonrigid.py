@@ -183,8 +183,6 @@ def refine_nonrigid(T: np.ndarray, model_points: np.ndarray, model_normals: np.n
         lam = regularisation * max(float(np.trace(A)) / len(centres), 1e-9)
         a = np.linalg.solve(A + lam * np.eye(len(centres)), (P * w[:, None]).T @ target)
         u = np.clip(phi_model @ a, -max_displacement_mm, max_displacement_mm)
-    result = NonRigidResult(centres, a, float(width_mm), float(max_displacement_mm), before, float("nan"), int(len(ok)))
     ok, j, r = _pair(T, m + u[:, None] * n, n, d, bound, facing_min_cos)
-    result.mean_residual_after_mm = mean_inlier(r, w_data[ok])
-    result.n_data = int(len(ok))
-    return result
+    return NonRigidResult(centres, a, float(width_mm), float(max_displacement_mm), before, mean_inlier(r, w_data[ok]),
+                          int(len(ok)))
