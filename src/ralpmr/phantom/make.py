@@ -13,6 +13,13 @@
     OUT_DIR/truth/surfaces/<organ>.npy   dense samples of each true surface (LPS mm)
     OUT_DIR/truth/meshes/<name>.npz      the exact meshes (LPS mm, float64; .ply beside for viewers), tissue bed included
     OUT_DIR/truth/label_left.npy         which surface each left pixel sees (index into truth.json label_left_names)
+    OUT_DIR/truth/labels_left.png        per left pixel: 0 other, 1 organ, 2 instrument, 3 fat (truth.json label_values)
+
+With ``scene="surgical"`` (:mod:`ralpmr.phantom.surgical`) the intra-op views also show
+instruments, a fat pad, the deformed gland and haze, and the truth adds::
+
+    OUT_DIR/truth/intraop_surfaces/<name>.npy   the rendered (deformed) surfaces, left camera mm
+    truth.json: tumor_centroid_camera (displaced), deformation, surgical
 """
 
 from __future__ import annotations
@@ -37,11 +44,13 @@ from .camera import make_stereo_calibration, pixel_ray_grid
 from .mri import ROI_NAMES, write_mri
 from .render import render_stereo
 from .shapes import sample_surface
+from .surgical import LABEL_VALUES, deform_meshes_mri, label_classes, make_surgical_scene
 from .texture import TissueTexture
 
 log = get_logger("phantom")
 
 VERSION = 1
+SCENES = ("clean", "surgical")
 N_CALIBRATION_PAIRS = 12
 BOARD = Board(cols=9, rows=6, square_mm=5.0)
 
@@ -67,7 +76,26 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
         raise RalpmrError("could not write image", path=path)
 
 
-def _build(stage: Path, seed: int, calibration_pairs: int) -> dict:
+def scale_calibration(calib, scale: float):
+    """The same stereo camera at *scale* × the resolution (pixel centres kept: ``c' = (c + ½) s − ½``)."""
+    from ..io.calibration import CameraIntrinsics, StereoCalibration
+
+    if scale == 1.0:
+        return calib
+
+    def cam(c):
+        K = c.K.copy()
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+        K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5
+        return CameraIntrinsics(K, c.dist.copy())
+
+    w, h = calib.image_size
+    return StereoCalibration((int(round(w * scale)), int(round(h * scale))), cam(calib.left), cam(calib.right),
+                             calib.R, calib.T, calib.rms_px, dict(calib.extras, image_scale=scale))
+
+
+def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean", image_scale: float = 1.0) -> dict:
     timings = {}
     t0, c0 = time.perf_counter(), time.process_time()
 
@@ -87,7 +115,7 @@ def _build(stage: Path, seed: int, calibration_pairs: int) -> dict:
     mri_info = write_mri(case / "mri", anatomy, meshes, seed, _rng(seed, 2))
     lap("mri")
 
-    calib = make_stereo_calibration(_rng(seed, 3))
+    calib = scale_calibration(make_stereo_calibration(_rng(seed, 3)), image_scale)
     save_calibration(case / "calibration.json", calib)
     atomic_write_json(case / "case.json", {"display_name": f"Phantom (seed {seed})"})
     grids = {"left": pixel_ray_grid(calib.left, calib.image_size, border=1),
@@ -98,12 +126,36 @@ def _build(stage: Path, seed: int, calibration_pairs: int) -> dict:
     T_mri_to_camera = view_pose(prostate_centroid, seed)
     scene_meshes = dict(meshes)
     scene_meshes[TISSUE] = anatomy.tissue.mesh()
+    surgical_doc = None
+    render_meshes, haze = scene_meshes, 0.0
+    if scene == "surgical":
+        surg = make_surgical_scene(meshes["prostate"].transformed(T_mri_to_camera), calib, _rng(seed, 9))
+        T_cam_to_mri = np.linalg.inv(T_mri_to_camera)
+        render_meshes = deform_meshes_mri(scene_meshes, T_mri_to_camera, surg.deformation)
+        render_meshes.update({k: m.transformed(T_cam_to_mri) for k, m in surg.extra_meshes_cam.items()})
+        haze = surg.haze
+        surgical_doc = {"deformation": surg.deformation.to_dict(), **surg.description,
+                        "tumor_centroid_camera": mesh_centroid(render_meshes["tumor_1"].transformed(T_mri_to_camera)).tolist(),
+                        "prostate_center_camera": mesh_centroid(render_meshes["prostate"].transformed(T_mri_to_camera)).tolist()}
     rng_img = _rng(seed, 5)
-    views = render_stereo(scene_meshes, T_mri_to_camera, calib, rng_img, TissueTexture(_rng(seed, 6)), ray_grids=grids)
+    views = render_stereo(render_meshes, T_mri_to_camera, calib, rng_img, TissueTexture(_rng(seed, 6)), ray_grids=grids,
+                          haze=haze)
     _write_png(case / "intraop" / "left.png", views["left"])
     _write_png(case / "intraop" / "right.png", views["right"])
     np.save(truth / "depth_left.npy", views["depth_left"])
     np.save(truth / "label_left.npy", views["label_left"])
+    classes = label_classes(views["label_left"], views["names"], set(meshes))
+    _write_png(truth / "labels_left.png", np.repeat(classes[..., None], 3, axis=2))
+    if surgical_doc is not None:
+        (truth / "intraop_surfaces").mkdir()
+        rng_i = _rng(seed, 10)
+        for name, mesh in render_meshes.items():
+            if name == TISSUE:
+                continue
+            cam_mesh = mesh.transformed(T_mri_to_camera)
+            n = int(np.clip(cam_mesh.area() * 4.0, 2000, 40000))
+            np.save(truth / "intraop_surfaces" / f"{name}.npy", sample_surface(cam_mesh, n, rng_i).astype(np.float32))
+        surgical_doc["label_fractions"] = {k: float(np.mean(classes == v)) for k, v in LABEL_VALUES.items()}
     lap("intraop")
 
     board_poses = []
@@ -149,10 +201,17 @@ def _build(stage: Path, seed: int, calibration_pairs: int) -> dict:
         "surfaces": surface_counts,
         "z_extent_mri": {k: [float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())] for k, m in meshes.items()},
         "label_left_names": views["names"],
+        "label_values": LABEL_VALUES,
+        "scene": scene,
+        "image_scale": image_scale,
         "mri": mri_info,
         "intraop": {"image_size": list(calib.image_size),
                     "hit_fraction": float(np.isfinite(views["depth_left"]).mean())},
     }
+    if surgical_doc is not None:
+        truth_doc["surgical"] = surgical_doc
+        truth_doc["tumor_centroid_camera"] = surgical_doc["tumor_centroid_camera"]
+        truth_doc["deformation"] = surgical_doc["deformation"]
     atomic_write_json(truth / "truth.json", truth_doc)
     lap("truth")
     truth_doc["timings_s"] = timings
@@ -168,7 +227,8 @@ def _nonempty(p: Path) -> bool:
     return p.exists() and (not p.is_dir() or any(p.iterdir()))
 
 
-def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = False, calibration_pairs: int = N_CALIBRATION_PAIRS) -> dict:
+def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = False, calibration_pairs: int = N_CALIBRATION_PAIRS,
+                 scene: str = "clean", image_scale: float = 1.0) -> dict:
     """Generate the digital phantom: ``out_dir/case`` (a complete case) and ``out_dir/truth``.
 
     Everything is built in a hidden temporary folder inside *out_dir* and moved into
@@ -184,6 +244,12 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
         Replace an existing non-empty ``case/`` or ``truth/``.
     calibration_pairs
         Number of checkerboard stereo pairs (0 skips them).
+    scene
+        ``"clean"`` (the gland in its tissue bed) or ``"surgical"`` (instruments, fat pad,
+        deformation and haze on top of the same case; :mod:`ralpmr.phantom.surgical`).
+    image_scale
+        Resolution of the endoscope images relative to 1280 × 1024 (e.g. 0.5 for fast tests);
+        the camera keeps its field of view.
 
     Returns
     -------
@@ -191,6 +257,10 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
         The contents of ``truth.json`` plus ``case_dir``, ``truth_dir`` and ``timings_s``.
     """
     out = Path(out_dir).expanduser()
+    if scene not in SCENES:
+        raise RalpmrError(f"unknown scene {scene!r} (choose from {', '.join(SCENES)})")
+    if not (0.2 <= float(image_scale) <= 1.0):
+        raise RalpmrError(f"image scale must be between 0.2 and 1, got {image_scale}")
     if not out.parent.is_dir():
         raise RalpmrError("parent folder does not exist", path=out.parent)
     if out.exists() and not out.is_dir():
@@ -205,7 +275,7 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
         raise RalpmrError(f"cannot write here ({exc.strerror or exc})", path=out) from None
     try:
         try:
-            doc = _build(stage, int(seed), calibration_pairs)
+            doc = _build(stage, int(seed), calibration_pairs, scene, float(image_scale))
         except OSError as exc:  # disk full, permissions changed under us, ...
             raise RalpmrError(f"cannot write the phantom ({exc.strerror or exc})", path=out) from None
         for part in ("case", "truth"):
@@ -225,4 +295,4 @@ def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = Fal
     return doc
 
 
-__all__ = ["make_phantom", "view_pose", "BOARD"]
+__all__ = ["make_phantom", "view_pose", "scale_calibration", "BOARD", "SCENES"]

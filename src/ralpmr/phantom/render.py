@@ -38,6 +38,22 @@ ALBEDO = {
 VESSEL_RGB = np.array([0.50, 0.05, 0.06])
 SHININESS = {"tissue": 18.0}
 SPECULAR = {"tissue": 0.18}
+#: Surgical-scene materials by name prefix (``ralpmr.phantom.surgical``): albedo, specular
+#: strength, shininess and how much of the tissue texture shows (metal: almost none).
+PREFIX_MATERIALS = {
+    "instrument_1_shaft": ((0.30, 0.30, 0.32), 1.4, 60.0, 0.08),
+    "instrument_2_shaft": ((0.30, 0.30, 0.32), 1.4, 60.0, 0.08),
+    "instrument": ((0.62, 0.62, 0.64), 1.8, 80.0, 0.08),
+    "fat": ((0.95, 0.80, 0.36), 0.30, 30.0, 0.45),
+}
+
+
+def material(name: str) -> tuple[tuple[float, float, float], float, float, float]:
+    """``(albedo, specular, shininess, texture_gain)`` of a rendered surface."""
+    for prefix, mat in PREFIX_MATERIALS.items():
+        if name.startswith(prefix):
+            return mat
+    return ALBEDO.get(name, (0.7, 0.5, 0.45)), SPECULAR.get(name, 0.35), SHININESS.get(name, 45.0), 1.0
 
 
 @dataclass
@@ -160,15 +176,17 @@ def shade(
     ndh = np.clip(_dot(nrm, H), 0.0, 1.0)
 
     labels = scene.face_label[face]
-    albedo = np.array([ALBEDO.get(nm, (0.7, 0.5, 0.45)) for nm in scene.names], dtype=f32)[labels]
-    shininess = np.array([SHININESS.get(nm, 45.0) for nm in scene.names], dtype=f32)[labels]
-    ks = np.array([SPECULAR.get(nm, 0.35) for nm in scene.names], dtype=f32)[labels]
+    mats = [material(nm) for nm in scene.names]
+    albedo = np.array([m[0] for m in mats], dtype=f32)[labels]
+    ks = np.array([m[1] for m in mats], dtype=f32)[labels]
+    shininess = np.array([m[2] for m in mats], dtype=f32)[labels]
+    gain = np.array([m[3] for m in mats], dtype=f32)[labels]
 
     R = T_camera_to_mri[:3, :3].astype(f32)
     p_mri = p[:, 0:1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2] + T_camera_to_mri[:3, 3].astype(f32)
     mottle, vessel = texture(p_mri)
-    col = albedo * np.clip(1.0 + 2.2 * (mottle[:, None] - 0.5), 0.2, 2.0)
-    vw = (0.55 * vessel)[:, None]
+    col = albedo * np.clip(1.0 + 2.2 * gain[:, None] * (mottle[:, None] - 0.5), 0.2, 2.0)
+    vw = (0.55 * gain * gain * vessel)[:, None]
     col = col * (1 - vw) + VESSEL_RGB.astype(f32) * vw
     falloff = (f32(reference_distance) / dist_light) ** 2
     rad = (col * (0.10 + 0.90 * ndl[:, None]) + (ks * ndh**shininess)[:, None]) * falloff[:, None]
@@ -178,8 +196,13 @@ def shade(
 
 def finish_image(
     radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.55,
+    haze: float = 0.0, haze_rgb=(0.85, 0.80, 0.78),
 ) -> np.ndarray:
-    """Vignetting, gamma, lens blur, sensor noise and 8-bit quantisation → (h, w, 3) uint8."""
+    """Vignetting, haze, gamma, lens blur, sensor noise and 8-bit quantisation → (h, w, 3) uint8.
+
+    *haze* (0–1) blends a uniform veil of colour *haze_rgb* into the linear image (the light
+    scattered by moisture and smoke in the insufflated abdomen).
+    """
     import cv2
 
     w, h = image_size
@@ -188,6 +211,8 @@ def finish_image(
     v = ((np.arange(h, dtype=np.float32) - cam.K[1, 2]) / (0.5 * np.hypot(w, h))) ** 2
     img *= (1.0 - 0.35 * (u[None, :] + v[:, None]))[..., None]
     img = np.clip(img, 0.0, None)
+    if haze > 0:
+        img = img * (1.0 - haze) + haze * np.asarray(haze_rgb, dtype=np.float32)
     img = img / (1.0 + 0.15 * img)  # soft shoulder instead of hard clipping on highlights
     img = np.power(np.clip(img, 0, 1), 1 / 2.2).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), 0.6)
@@ -198,7 +223,8 @@ def finish_image(
 
 def render_stereo(
     meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray, calib: StereoCalibration, rng: np.random.Generator,
-    texture: TissueTexture | None = None, ray_grids: dict | None = None,
+    texture: TissueTexture | None = None, ray_grids: dict | None = None, haze: float = 0.0,
+    haze_rgb=(0.85, 0.80, 0.78),
 ) -> dict:
     """Render the left and right views and the left true depth.
 
@@ -230,5 +256,6 @@ def render_stereo(
         else:
             t = hit["t"]
         rad = shade(scene, hit, origin, dirs, t, light, T_cam_to_mri, texture, ref)
-        out[which] = finish_image(rad, calib.image_size, rng, calib.left if which == "left" else calib.right)
+        out[which] = finish_image(rad, calib.image_size, rng, calib.left if which == "left" else calib.right,
+                                  haze=haze, haze_rgb=haze_rgb)
     return out
