@@ -1,0 +1,299 @@
+"""Scene understanding of an endoscope image before registration: what is not tissue to fit.
+
+:func:`segment_scene` labels, in the left image, the pixels whose stereo points must stay out
+of the data the prostate is fitted to:
+
+* **instrument** — metal is grey: its chroma (max − min of the smoothed RGB) is far below the
+  tissue's, which is red to yellow in every light.  Grey regions large enough to be a shaft
+  that reach the image border (instruments enter the view from outside it), plus the small grey
+  parts (wrist, jaws) that touch such a region, are instruments; the mask is closed and its
+  holes filled.  Then, in 3D (:func:`instrument_points`), points well in front of the tissue
+  around them, next to an instrument region, are added: a shaft's edge pixels mix with the
+  tissue behind it.
+* **specular** — highlights: near-white and brighter than their surroundings.
+* **fat** — periprostatic fat is yellow: hue 40–70° with clear saturation (the tissue bed is
+  orange-brown, 20–38°; the gland pink-red).
+* **blood** — dark, saturated red.
+* **smoke** — large low-contrast, low-chroma regions that are not instruments (a haze veil
+  over the whole image is not smoke: only regions much flatter than the rest count).
+
+Pure function on the image (uint8 RGB); the thresholds are in :class:`SegmentParams`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+#: Mask names, in the order :attr:`SceneMasks.excluded` combines them.
+MASK_NAMES = ("instrument", "specular", "fat", "blood", "smoke")
+
+
+@dataclass
+class SegmentParams:
+    """Thresholds of :func:`segment_scene` (chroma and value in [0, 1], hue in degrees).
+
+    Attributes
+    ----------
+    smooth_px
+        Gaussian σ (px at 1280 px width, scaled with the image) before colour measures: sensor
+        noise otherwise dominates the chroma of grey metal.
+    instrument_max_chroma
+        Grey: chroma under this (metal in the phantom: < 0.025; tissue: > 0.05).
+    instrument_min_value
+        Darker pixels are shadow, not metal.
+    instrument_min_area
+        Share of the image a border-touching grey region needs to be an instrument.
+    attach_px
+        Small grey parts within this distance (px at 1280 px) of an instrument join it.
+    specular_min_value, specular_max_chroma, specular_over_local
+        Near-white, low chroma and this much brighter than the local mean.
+    fat_hue_deg, fat_min_chroma
+        Fat hue range and minimum chroma.
+    blood_max_value, blood_min_chroma
+        Dark saturated red (hue < 15° or > 345°).
+    smoke_max_contrast, smoke_max_chroma, smoke_min_area
+        Smoke: local standard deviation of grey and chroma under these, over a region of at
+        least this share of the image.
+    dilate_px
+        Dilation of the final exclusion (not of the reported masks), px at 1280 px.
+    work_width
+        Images wider than this are segmented at this width and the masks scaled back
+        (the colour measures need no more: 1280 px costs 0.9 s, 640 px 0.25 s).
+    """
+
+    smooth_px: float = 2.0
+    instrument_max_chroma: float = 0.04
+    instrument_min_value: float = 0.12
+    instrument_min_area: float = 0.004
+    attach_px: float = 6.0
+    specular_min_value: float = 0.92
+    specular_max_chroma: float = 0.10
+    specular_over_local: float = 0.10
+    fat_hue_deg: tuple[float, float] = (40.0, 75.0)
+    fat_min_chroma: float = 0.14
+    blood_max_value: float = 0.45
+    blood_min_chroma: float = 0.30
+    smoke_max_contrast: float = 0.012
+    smoke_max_chroma: float = 0.10
+    smoke_min_area: float = 0.02
+    dilate_px: float = 3.0
+    work_width: int = 640
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SceneMasks:
+    """Boolean (H, W) masks of the left image, one per :data:`MASK_NAMES`."""
+
+    instrument: np.ndarray
+    specular: np.ndarray
+    fat: np.ndarray
+    blood: np.ndarray
+    smoke: np.ndarray
+    excluded: np.ndarray  # union, dilated: pixels whose points are kept out of the fit
+
+    def fractions(self) -> dict:
+        """Share of the image each mask covers (JSON-ready)."""
+        return {k: float(getattr(self, k).mean()) for k in (*MASK_NAMES, "excluded")}
+
+
+def _px(value: float, width: int) -> float:
+    return value * width / 1280.0
+
+
+def _channel_max_min(img: np.ndarray):
+    # Per-pixel max/min over RGB; numpy's axis-2 reductions are ~10x slower on (H, W, 3).
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return np.maximum(np.maximum(r, g), b), np.minimum(np.minimum(r, g), b)
+
+
+def _colour_measures(rgb: np.ndarray, smooth: float):
+    import cv2
+
+    img = rgb.astype(np.float32) / 255.0
+    if smooth > 0:
+        img = cv2.GaussianBlur(img, (0, 0), smooth)
+    mx, mn = _channel_max_min(img)
+    chroma = mx - mn
+    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float input: H in degrees
+    return img, mx, chroma, hsv[..., 0]
+
+
+def _disk(radius: float):
+    import cv2
+
+    r = max(1, int(round(radius)))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    m = mask.astype(np.uint8)
+    h, w = m.shape
+    flood = np.pad(m, 1).copy()
+    cv2.floodFill(flood, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 1)
+    holes = flood[1:-1, 1:-1] == 0
+    return mask | holes
+
+
+def instrument_mask(rgb: np.ndarray, params: SegmentParams | None = None, _measures=None) -> np.ndarray:
+    """Instrument pixels of an RGB uint8 image (see the module docstring)."""
+    import cv2
+
+    p = params or SegmentParams()
+    h, w = rgb.shape[:2]
+    _, value, chroma, _ = _measures or _colour_measures(rgb, _px(p.smooth_px, w))
+    grey = (chroma < p.instrument_max_chroma) & (value > p.instrument_min_value)
+    grey = cv2.morphologyEx(grey.astype(np.uint8), cv2.MORPH_OPEN, _disk(_px(1.5, w))) > 0
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(grey.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros((h, w), bool)
+    x, y, bw, bh, area = (stats[1:, i] for i in range(5))
+    border = (x == 0) | (y == 0) | (x + bw >= w) | (y + bh >= h)
+    big = area >= p.instrument_min_area * h * w
+    seed = np.zeros(n, bool)
+    seed[1:] = border & big
+    inst = seed[lab]
+    if seed.any():
+        # Wrist and jaws: grey parts next to a shaft (speculars on tissue are not next to one).
+        near = cv2.dilate(inst.astype(np.uint8), _disk(_px(p.attach_px, w))) > 0
+        touching = np.unique(lab[near & (lab > 0)])
+        attach = np.zeros(n, bool)
+        attach[touching] = True
+        inst = attach[lab]
+    inst = cv2.morphologyEx(inst.astype(np.uint8), cv2.MORPH_CLOSE, _disk(_px(3.0, w))) > 0
+    return _fill_holes(inst)
+
+
+def segment_scene(rgb: np.ndarray, params: SegmentParams | None = None) -> SceneMasks:
+    """Instrument, specular, fat, blood and smoke masks of a left endoscope image.
+
+    Parameters
+    ----------
+    rgb
+        (H, W, 3) uint8 RGB image.
+    params
+        :class:`SegmentParams`.
+
+    Returns
+    -------
+    SceneMasks
+        The masks and their dilated union ``excluded``.
+    """
+    import cv2
+
+    p = params or SegmentParams()
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {rgb.shape}")
+    H, W = rgb.shape[:2]
+    if p.work_width and W > p.work_width:
+        f = p.work_width / W
+        small = segment_scene(cv2.resize(rgb, (p.work_width, int(round(H * f))), interpolation=cv2.INTER_AREA),
+                              SegmentParams(**{**p.to_dict(), "work_width": 0}))
+
+        def up(m):
+            return cv2.resize(m.astype(np.uint8) * 255, (W, H), interpolation=cv2.INTER_LINEAR) > 127
+
+        return SceneMasks(*(up(getattr(small, k)) for k in (*MASK_NAMES, "excluded")))
+    h, w = H, W
+    measures = _colour_measures(rgb, _px(p.smooth_px, w))
+    img, value, chroma, hue = measures
+    inst = instrument_mask(rgb, p, measures)
+
+    raw = rgb.astype(np.float32) / 255.0
+    raw_v, raw_min = _channel_max_min(raw)
+    raw_c = raw_v - raw_min
+    local = cv2.blur(raw_v, (int(_px(31, w)) | 1,) * 2)
+    specular = (raw_v > p.specular_min_value) & (raw_c < p.specular_max_chroma) & (raw_v > local + p.specular_over_local)
+    specular = cv2.dilate(specular.astype(np.uint8), _disk(_px(2.0, w))) > 0
+
+    fat = (hue >= p.fat_hue_deg[0]) & (hue <= p.fat_hue_deg[1]) & (chroma > p.fat_min_chroma) & ~inst
+    fat = cv2.morphologyEx(fat.astype(np.uint8), cv2.MORPH_OPEN, _disk(_px(3.0, w)))
+    fat = _fill_holes(cv2.morphologyEx(fat, cv2.MORPH_CLOSE, _disk(_px(4.0, w))) > 0) & ~inst
+
+    blood = ((hue < 15) | (hue > 345)) & (value < p.blood_max_value) & (chroma > p.blood_min_chroma) \
+        & (chroma > 0.6 * value) & ~inst
+    blood = cv2.morphologyEx(blood.astype(np.uint8), cv2.MORPH_OPEN, _disk(_px(3.0, w))) > 0
+
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    k = (int(_px(15, w)) | 1,) * 2
+    mu = cv2.blur(grey, k)
+    sd = np.sqrt(np.maximum(cv2.blur(grey * grey, k) - mu * mu, 0.0))
+    flat = (sd < p.smoke_max_contrast) & (chroma < p.smoke_max_chroma) & ~inst
+    smoke = np.zeros((h, w), bool)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(flat.astype(np.uint8), connectivity=8)
+    if n > 1:
+        ok = np.zeros(n, bool)
+        ok[1:] = stats[1:, 4] >= p.smoke_min_area * h * w
+        smoke = ok[lab]
+
+    union = inst | specular | fat | blood | smoke
+    excluded = cv2.dilate(union.astype(np.uint8), _disk(_px(p.dilate_px, w))) > 0 if p.dilate_px > 0 else union
+    return SceneMasks(inst, specular, fat, blood, smoke, excluded)
+
+
+def instrument_points(points: np.ndarray, pixels: np.ndarray, instrument: np.ndarray, *, near_px: float = 24.0,
+                      min_gap_mm: float = 4.0, ring_px: float = 60.0) -> np.ndarray:
+    """Stereo points that belong to instruments by their geometry.
+
+    A point is an instrument point when its pixel lies within *near_px* of the instrument mask
+    and it is at least *min_gap_mm* in front of the tissue around it — the median depth of the
+    points outside the mask within *ring_px* (shafts float well in front of the tissue; edge
+    pixels that blend metal and tissue carry the shaft's disparity).
+
+    Parameters
+    ----------
+    points
+        (N, 3) left camera mm.
+    pixels
+        (N, 2) left-image pixel of each point.
+    instrument
+        (H, W) boolean instrument mask.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N,) boolean.
+    """
+    import cv2
+    from scipy.spatial import cKDTree
+
+    h, w = instrument.shape
+    pts = np.asarray(points, float)
+    px = np.asarray(pixels, float)
+    out = np.zeros(len(pts), bool)
+    if not len(pts) or not instrument.any():
+        return out
+    scale = w / 1280.0
+    dist = cv2.distanceTransform((~instrument).astype(np.uint8), cv2.DIST_L2, 3)
+    ij = np.clip(np.round(px).astype(int), 0, [w - 1, h - 1])
+    d_mask = dist[ij[:, 1], ij[:, 0]]
+    inside = d_mask == 0
+    out |= inside
+    cand = (~inside) & (d_mask < near_px * scale)
+    tissue = d_mask > near_px * scale
+    if cand.any() and tissue.sum() > 10:
+        tree = cKDTree(px[tissue])
+        z_t = pts[tissue, 2]
+        for i in np.flatnonzero(cand):
+            nb = tree.query_ball_point(px[i], ring_px * scale)
+            if len(nb) >= 5 and pts[i, 2] < np.median(z_t[nb]) - min_gap_mm:
+                out[i] = True
+    return out
+
+
+def mask_iou(predicted: np.ndarray, truth: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (1 when both are empty)."""
+    p, t = np.asarray(predicted, bool), np.asarray(truth, bool)
+    union = (p | t).sum()
+    return float((p & t).sum() / union) if union else 1.0
+
+
+__all__ = ["MASK_NAMES", "SegmentParams", "SceneMasks", "segment_scene", "instrument_mask", "instrument_points",
+           "mask_iou"]
