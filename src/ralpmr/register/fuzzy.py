@@ -42,6 +42,7 @@ from .prior import (
     robust_center,
     select_central_region,
 )
+from .confidence import ConfidenceParams, predict_registration_error
 from .result import INLIER_THRESHOLD_MM, RegistrationResult, residual_summary
 
 log = get_logger("register")
@@ -137,6 +138,11 @@ class RegistrationOptions:
         standard port placement → failed.
     max_extent_ratio
         Model/data extent ratio beyond which the two are taken to be in different units.
+    confidence, confidence_params
+        Predict the error of the final pose at the target (:mod:`ralpmr.register.confidence`:
+        pose covariance of the final fit and restarts along its loosest axes) and fail the
+        result when it exceeds ``confidence_params.max_predicted_tre_mm`` (or the rotation
+        limit).
     max_model_points, max_data_points, coarse_max_data_points
         Caps per level (random subsample after the voxel grid) that bound the time;
         the data cap of the levels before the last is the smaller ``coarse_max_data_points``.
@@ -186,6 +192,8 @@ class RegistrationOptions:
     refine_max_change_deg: float = 25.0
     refine_max_change_mm: float = 10.0
     refine_max_cost_increase: float = 0.10
+    confidence: bool = True
+    confidence_params: ConfidenceParams = field(default_factory=ConfidenceParams)
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -664,7 +672,7 @@ def _levenberg_marquardt(level: _Level, T: np.ndarray, max_iterations: int, step
 
 def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
     return RegistrationResult(status="failed", reason=reason, T_mri_to_camera=np.asarray(T, dtype=float),
-                              seconds=time.perf_counter() - t0, **kw)
+                              seconds=time.perf_counter() - t0, confidence=0.0, **kw)
 
 
 def surface_residuals(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
@@ -700,6 +708,7 @@ def register_surface(
     reconstruction_flags=None,
     context_points: np.ndarray | None = None,
     context_normals: np.ndarray | None = None,
+    target_mri: np.ndarray | None = None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -734,6 +743,9 @@ def register_surface(
         They explain the data around the gland — which otherwise acts as structured
         outliers — and fix the roll that a smooth gland alone leaves loose.  Residuals and
         coverage are still reported for the prostate only.
+    target_mri
+        The point (LPS mm) whose error ``predicted_tre_mm`` predicts: the tumour centroid
+        (default: the model's centroid).
 
     Returns
     -------
@@ -900,7 +912,7 @@ def register_surface(
     if not converged and last_step < 0.05:
         converged = True  # the LM ran out of iterations while taking negligible steps
     lap("fuzzy_levels")
-    if opts.refine_wide or (opts.nonrigid and not similarity):
+    if opts.refine_wide or opts.confidence or (opts.nonrigid and not similarity):
         # Voxel means weighted by their counts carry the information of every stereo
         # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
         wide, wide_w = voxel_downsample(d_wide, opts.refine_voxel_mm, return_counts=True)
@@ -943,6 +955,28 @@ def register_surface(
                 opts.context_max_change_deg, opts.context_max_change_mm)
 
     lap("polish")
+    prediction = None
+    if opts.confidence:
+        # The error is predicted for the model the final stage fitted: with the context
+        # structures, they constrain the roll that the gland alone leaves loose.
+        conf_m, conf_n = m_fit, n_fit
+        if diagnostics.get("refined_context", {}).get("accepted"):
+            conf_m, conf_n = np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit])
+        scale_b = _scale_of(T_best)
+        S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
+        rigid_b = T_best @ np.linalg.inv(S_b)
+        thresholds = tuple(diagnostics.get("refined_wide", {}).get("thresholds_mm", opts.refine_thresholds_mm))[-1:]
+
+        def refit(T_start):
+            return refine_point_to_plane(T_start, conf_m * scale_b, conf_n, wide, thresholds, opts.refine_iterations,
+                                         data_weights=wide_w, max_step_deg=4.0)
+
+        target = m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
+        prediction = predict_registration_error(rigid_b, conf_m * scale_b, conf_n, wide, target * scale_b,
+                                                data_spacing_mm=opts.refine_voxel_mm,
+                                                refine=refit if opts.refine_wide else None,
+                                                params=opts.confidence_params)
+        lap("confidence")
     nonrigid = None
     if opts.nonrigid and not similarity:
         from .nonrigid import refine_nonrigid
@@ -975,6 +1009,20 @@ def register_surface(
         nonrigid=nonrigid,
     )
     reasons = []
+    if prediction is not None:
+        cp_ = opts.confidence_params
+        result.confidence = prediction["confidence"]
+        result.predicted_tre_mm = prediction["predicted_tre_mm"]
+        result.predicted_rotation_deg = prediction["predicted_rotation_deg"]
+        result.extras["confidence"] = {k: v for k, v in prediction.items()
+                                       if k not in ("confidence", "predicted_tre_mm", "predicted_rotation_deg")}
+        if not result.predicted_tre_mm <= cp_.max_predicted_tre_mm:
+            reasons.append(f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm"
+                           + (" (distinct minima of similar cost)" if prediction.get("ambiguity_tre_mm", 0)
+                              >= prediction.get("covariance_tre_mm", 0) else " (pose poorly constrained)"))
+        elif not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg:
+            reasons.append(f"predicted rotation error {result.predicted_rotation_deg:.1f}° > "
+                           f"{cp_.max_predicted_rotation_deg:g}° (ambiguous fit)")
     flags = [str(f) for f in (reconstruction_flags or [])]
     if flags:
         reasons.append("reconstruction flagged: " + ", ".join(flags))

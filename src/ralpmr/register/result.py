@@ -63,6 +63,11 @@ class RegistrationResult:
         Starts tried and whether the final level converged.
     extras
         Free-form diagnostics (per-level iterations, ambiguity of the optimum, …).
+    confidence
+        Probability (0–1) that the error at the target (tumour) is under 2 mm, from
+        :mod:`ralpmr.register.confidence`; None when not computed.
+    predicted_tre_mm, predicted_rotation_deg
+        Predicted (≈ 90 % bound) error at the target and of the rotation.
     nonrigid
         The optional non-rigid refinement (:class:`ralpmr.register.nonrigid.NonRigidResult`)
         fitted after the rigid pose, or None; ``T_mri_to_camera`` stays the rigid one.
@@ -85,6 +90,9 @@ class RegistrationResult:
     converged: bool = False
     extras: dict = field(default_factory=dict)
     nonrigid: object | None = None
+    confidence: float | None = None
+    predicted_tre_mm: float | None = None
+    predicted_rotation_deg: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -112,6 +120,9 @@ class RegistrationResult:
             "scale": num(self.scale),
             "n_starts": int(self.n_starts),
             "converged": bool(self.converged),
+            "confidence": None if self.confidence is None else num(self.confidence),
+            "predicted_tre_mm": None if self.predicted_tre_mm is None else num(self.predicted_tre_mm),
+            "predicted_rotation_deg": None if self.predicted_rotation_deg is None else num(self.predicted_rotation_deg),
             "method": "fuzzy-correspondence proximity + coverage, LM coarse-to-fine",
         }
         if self.extras:

@@ -1,0 +1,204 @@
+"""How wrong can a surface registration be?  Predicted target error and confidence.
+
+A registration to a partial, deformed view can settle on a pose that fits the visible
+surface well and is still wrong: a smooth gland seen from the front pins its roll and
+slide only weakly, and what pins them (the outline, other structures) may be hidden by fat
+and instruments.  :func:`predict_registration_error` estimates, for the final pose, the
+error at a target point (the tumour) from two things:
+
+1. **The pose covariance of the final fit.**  The information matrix ``H = Σ Jᵢᵀ Jᵢ`` of the
+   robust point-to-plane residuals on the data near the registered surface (the polish's
+   residuals: ``Jᵢ = [(yᵢ − c) × nᵢ, nᵢ]``) gives ``Σ = s² H⁻¹ · N / N_eff``, with ``s`` the
+   residual scale (never below the model's own error, ``model_error_mm``), and
+   ``N_eff = area / L²`` independent patches (stereo errors and tissue deformation are
+   correlated over ``L = correlation_mm``, so N correlated points do not carry N points'
+   information).  Directions the surface leaves loose (near-zero eigenvalues) get a large
+   variance, which is what a roll about the long axis of a gland seen through a window is.
+2. **Distinct minima of similar cost.**  The fit is restarted from the final pose turned
+   by ±``probe_deg`` about the two loosest rotation axes of ``H``; a restart that settles
+   on a pose with a cost within ``ambiguity_cost_ratio`` of the final one and far from it
+   is an alternative the data cannot rule out: its distance at the target counts in full.
+
+``predicted_tre_mm = max(k · sqrt(trace Σ_target), spread_at_target) ⊕ floor`` (``k`` = 2.5,
+the 90 % radius of a 3D Gaussian; ``⊕`` adds in quadrature a floor for the deformation no
+rigid pose can follow), likewise ``predicted_rotation_deg``.  ``confidence`` is the
+probability, under that Gaussian, that the target error is below ``tolerance_mm`` (2 mm):
+``P(χ²₃ < (2.5 · tolerance / predicted)²)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..transforms import apply_transform, make_transform, rotation_angle_deg
+
+#: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
+K90_3D = 2.5003
+
+
+@dataclass
+class ConfidenceParams:
+    """Settings of :func:`predict_registration_error` (the calibrated defaults).
+
+    Attributes
+    ----------
+    kernel_mm
+        Tukey width of the residuals the information matrix is built from.
+    model_error_mm
+        Smallest residual scale: the pre-op model's own error and the intra-op deformation.
+    correlation_mm
+        Length over which stereo and deformation errors are correlated.
+    floor_mm
+        Error at the target that no rigid pose removes (deformation), added in quadrature.
+    probe_deg
+        Rotation of the ambiguity restarts about the loosest axes.
+    ambiguity_cost_ratio
+        A restart whose cost is within this ratio of the final cost is an alternative minimum.
+    tolerance_mm
+        The target error the confidence is the probability of staying under.
+    max_predicted_tre_mm, max_predicted_rotation_deg
+        Above these the registration is reported failed.
+    """
+
+    kernel_mm: float = 2.0
+    model_error_mm: float = 0.5
+    correlation_mm: float = 6.0
+    floor_mm: float = 0.5
+    probe_deg: float = 8.0
+    ambiguity_cost_ratio: float = 1.10
+    tolerance_mm: float = 2.0
+    max_predicted_tre_mm: float = 3.0
+    max_predicted_rotation_deg: float = 5.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
+    """Data near the registered surface: camera-frame model points, normals, signed residuals."""
+    R, t = T[:3, :3], T[:3, 3]
+    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
+    ok = np.isfinite(dist)
+    y = model_points[j[ok]] @ R.T + t
+    n = model_normals[j[ok]] @ R.T
+    facing = np.einsum("ij,ij->i", n, -y) > 0.0
+    y, n, d = y[facing], n[facing], data_points[ok][facing]
+    r = np.einsum("ij,ij->i", d - y, n)
+    return y, n, r
+
+
+def robust_cost(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> float:
+    """Mean Tukey loss per data point near the surface, with unpaired data at the full loss.
+
+    Lower is better; comparable between poses on the same data (a pose that explains fewer
+    points pays for the others).
+    """
+    _, _, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
+    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
+    loss = 1.0 - (1.0 - u2) ** 3
+    unpaired = max(0, len(data_points) - len(r))
+    return float((loss.sum() + unpaired) / max(len(data_points), 1))
+
+
+def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """Information matrix (6×6, rotation about the pairs' centre then translation), residuals, centre."""
+    y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
+    u = np.abs(r) / kernel_mm
+    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    if np.count_nonzero(w) < 20:
+        return None, r, None
+    c = np.average(y, axis=0, weights=w)
+    J = np.hstack([np.cross(y - c, n), n])
+    H = (J * w[:, None]).T @ J
+    return H, r[w > 0], c
+
+
+def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray,
+                               data_points: np.ndarray, target_mri: np.ndarray, *, data_spacing_mm: float = 2.0,
+                               refine=None, params: ConfidenceParams | None = None) -> dict:
+    """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
+
+    Parameters
+    ----------
+    T
+        The final ``T_mri_to_camera`` (rigid, or similarity at its scale).
+    model_points, model_normals
+        The model (LPS mm) at the scale of *T* and its outward unit normals.
+    data_points
+        The data the final fit used (camera mm; voxel means of *data_spacing_mm*).
+    target_mri
+        The point whose error is predicted (the tumour centroid, LPS mm).
+    refine
+        ``refine(T_start) -> T`` re-runs the final fit from another pose (the ambiguity
+        probes); None skips them.
+    params
+        :class:`ConfidenceParams`.
+
+    Returns
+    -------
+    dict
+        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and the parts:
+        ``covariance_tre_mm``, ``covariance_rotation_deg``, ``ambiguity_tre_mm``,
+        ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
+        ``probes`` (each restart's change and cost ratio).
+    """
+    from scipy.stats import chi2
+
+    p = params or ConfidenceParams()
+    T = np.asarray(T, float)
+    m = np.asarray(model_points, float)
+    nrm = np.asarray(model_normals, float)
+    d = np.asarray(data_points, float)
+    tree = cKDTree(m)
+    target_cam = apply_transform(T, np.asarray(target_mri, float))
+    H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
+    out: dict = {"n_pairs": int(len(r))}
+    if H is None:
+        out.update(predicted_tre_mm=float("inf"), predicted_rotation_deg=float("inf"), confidence=0.0,
+                   reason="too few data points near the registered surface")
+        return out
+    s = max(p.model_error_mm, 1.4826 * float(np.median(np.abs(r))))
+    n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
+    cov = s**2 * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6)) * (len(r) / n_eff)
+    lever = target_cam - c
+    Jt = np.hstack([-_skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
+    cov_t = Jt @ cov @ Jt.T
+    cov_tre = K90_3D * float(np.sqrt(max(np.trace(cov_t), 0.0)))
+    cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+
+    amb_tre, amb_rot, probes = 0.0, 0.0, []
+    if refine is not None:
+        cost0 = robust_cost(T, tree, m, nrm, d, p.kernel_mm)
+        evals, evecs = np.linalg.eigh(H[:3, :3])
+        for axis in evecs[:, :2].T:  # the two loosest rotation axes
+            for sign in (1.0, -1.0):
+                from scipy.spatial.transform import Rotation
+
+                Rp = Rotation.from_rotvec(sign * np.radians(p.probe_deg) * axis).as_matrix()
+                T_start = make_transform(Rp, c - Rp @ c) @ T
+                T_end = refine(T_start)
+                cost = robust_cost(T_end, tree, m, nrm, d, p.kernel_mm)
+                ratio = cost / max(cost0, 1e-12)
+                tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
+                rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
+                probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3)})
+                if ratio <= p.ambiguity_cost_ratio:
+                    amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+    predicted_tre = float(np.hypot(max(cov_tre, amb_tre), p.floor_mm))
+    predicted_rot = float(max(cov_rot, amb_rot))
+    sigma = predicted_tre / K90_3D
+    confidence = float(chi2.cdf((p.tolerance_mm / sigma) ** 2, 3)) if sigma > 0 else 1.0
+    out.update(predicted_tre_mm=predicted_tre, predicted_rotation_deg=predicted_rot, confidence=confidence,
+               covariance_tre_mm=cov_tre, covariance_rotation_deg=cov_rot, ambiguity_tre_mm=amb_tre,
+               ambiguity_rotation_deg=amb_rot, n_effective=float(n_eff), residual_scale_mm=s, probes=probes)
+    return out
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+__all__ = ["ConfidenceParams", "predict_registration_error", "pose_information", "robust_cost", "K90_3D"]
