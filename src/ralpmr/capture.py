@@ -61,17 +61,26 @@ def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
 
 
 def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCalibration, status: str, reason: str,
-                   surface=None, extras: dict | None = None):
-    """Scene (GLB bytes) and overlay image for one transform; shared by capture and nudge."""
+                   surface=None, extras: dict | None = None, masks=None, masked_points=None):
+    """Scene (GLB bytes) and overlay image for one transform; shared by capture and nudge.
+
+    *masks* (:class:`ralpmr.stereo.segment.SceneMasks`) and *masked_points* (camera mm): what
+    scene understanding kept out of the registration, shown tinted in the overlay and as a
+    point cloud in the scene.
+    """
     from .scene.gltf import build_capture_scene
+    from .scene.masked import add_masked_points, draw_masked_regions
     from .scene.overlay import render_overlay
 
     t0 = time.perf_counter()
     scene = build_capture_scene(meshes_mri, T_mri_to_camera, surface, extras or {})
+    if masked_points is not None and len(masked_points):
+        add_masked_points(scene, masked_points)
     glb = scene.to_glb()
     t1 = time.perf_counter()
     drawn = {k: v for k, v in meshes_mri.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
-    overlay = render_overlay(left_rgb, _camera_meshes(drawn, T_mri_to_camera), calib.left.K, calib.left.dist,
+    base = left_rgb if masks is None else draw_masked_regions(left_rgb, masks)
+    overlay = render_overlay(base, _camera_meshes(drawn, T_mri_to_camera), calib.left.K, calib.left.dist,
                              status=status, reason=reason)
     t2 = time.perf_counter()
     return glb, overlay, {"scene": t1 - t0, "overlay": t2 - t1}
@@ -92,7 +101,8 @@ def write_report(path: Path, case: Case, capture_id: str, registration: dict, re
         "|---|---|",
     ]
     for key, unit in (("mean_residual_mm", "mm"), ("median_residual_mm", "mm"), ("p95_residual_mm", "mm"),
-                      ("inlier_fraction", ""), ("coverage", "")):
+                      ("inlier_fraction", ""), ("coverage", ""), ("confidence", ""), ("predicted_tre_mm", "mm"),
+                      ("predicted_rotation_deg", "°")):
         if reg.get(key) is not None:
             lines.append(f"| {key} | {reg[key]:.3f} {unit} |")
     rec_counts = reconstruction.get("counts", {})
@@ -183,19 +193,18 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         steps.next("reconstruct")
 
         t = time.perf_counter()
+        masks, masked_points = None, None
         if registration_path is not None:
             registration, residuals = _registration_from_file(Path(registration_path), preop, rec)
         else:
-            from .register.fuzzy import register_surface
-
-            result = register_surface(
-                preop["points"]["prostate"], preop["normals"]["prostate"], rec.points,
-                data_pixels=rec.pixels, image_size=calib.image_size, K=calib.left.K,
-                reconstruction_flags=list(rec.warnings), options=registration_options,
-            )
+            result, masks, masked_points, seg_s = register_capture(preop, rec, left_rgb, calib, registration_options)
+            timings["segment"] = seg_s
             registration = result.to_dict()
             residuals = np.asarray(getattr(result, "residuals_mm", np.empty(0)))
             registration.setdefault("method", "fuzzy")
+            if masks is not None:
+                registration["scene_understanding"] = {"masked_fraction": masks.fractions(),
+                                                       **result.extras.get("view", {})}
         timings["register"] = time.perf_counter() - t
         steps.next("register")
 
@@ -209,7 +218,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         surface = (rec.points, rec.faces, rec.uv, texture) if len(rec.faces) else None
         meshes = preop["meshes"] if status == "ok" else {}
         glb, overlay, t_render = render_outputs(left_rgb, meshes, T, calib, status, registration.get("reason", ""),
-                                                surface, extras)
+                                                surface, extras, masks=masks, masked_points=masked_points)
         timings["scene"] = t_render["scene"]
         steps.next("scene")
         timings["overlay"] = t_render["overlay"]
@@ -233,6 +242,40 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
 
     reg_doc = _read_json(final / "registration.json")
     return CaptureResult(capture_id, final, reg_doc, rec_summary(rec), reg_doc["timings_s"], residuals)
+
+
+def register_capture(preop: dict, rec, left_rgb, calib: StereoCalibration, options=None, *, scene_understanding=True):
+    """Scene understanding + registration of one capture (:func:`ralpmr.register.visible.register_view`).
+
+    The left image is segmented (:func:`ralpmr.stereo.segment.segment_scene`); instrument, fat,
+    specular, blood and smoke points stay out of the fit; the bladder, seminal vesicles,
+    urethra and bundles of the pre-op models are context; the tumour is the target of the
+    predicted error.
+
+    Returns
+    -------
+    (RegistrationResult, SceneMasks or None, masked points (K, 3), segmentation seconds)
+    """
+    from .geometry import mesh_centroid
+    from .register.visible import VISIBLE_STRUCTURES, register_view
+    from .stereo.segment import segment_scene
+
+    t = time.perf_counter()
+    masks = segment_scene(left_rgb) if scene_understanding else None
+    seg_s = time.perf_counter() - t
+    ctx = [o for o in VISIBLE_STRUCTURES if o in preop["points"] and preop["normals"].get(o) is not None]
+    tumours = sorted(k for k in preop["meshes"] if k.startswith("tumor_"))
+    target = mesh_centroid(*preop["meshes"][tumours[0]]) if tumours else None
+    result, info = register_view(
+        preop["points"]["prostate"], preop["normals"]["prostate"], rec.points, rec.pixels, calib.image_size,
+        calib.left.K, excluded=None if masks is None else masks.excluded,
+        instrument=None if masks is None else masks.instrument,
+        context_points=np.concatenate([preop["points"][o] for o in ctx]) if ctx else None,
+        context_normals=np.concatenate([preop["normals"][o] for o in ctx]) if ctx else None,
+        target_mri=target, step_px=rec.counts.get("step_px"), reconstruction_flags=list(rec.warnings),
+        options=options)
+    result.extras.setdefault("view", {})["context_structures"] = ctx
+    return result, masks, rec.points[~info["keep"]], seg_s
 
 
 def rec_summary(rec) -> dict:

@@ -176,13 +176,13 @@ def make_surgical_scene(prostate_cam: TriMesh, calib, rng: np.random.Generator) 
         cand = V[near] if near.any() else V
         return cand[np.argmin(cand[:, 2])]
 
-    # Fat pad over the apex side (top of the image, camera −y), partly over the gland's rim.
-    fat_c = front_point(c[0] + U(-0.3, 0.3) * half[0], c[1] - U(0.45, 0.7) * half[1])
+    # Fat pad over the apex side (top of the image, camera −y), over the gland's rim.
+    fat_c = front_point(c[0] + U(-0.3, 0.3) * half[0], c[1] - U(0.7, 0.9) * half[1])
     R_fat = rotation_from_euler_deg(U(-10, 10), U(-10, 10), U(-25, 25))
     fat = {}
     for i in range(3):
-        offset = np.array([U(-0.6, 0.6) * half[0], U(-0.5, 0.1) * half[1], 0.0]) if i else np.zeros(3)
-        semi = np.array([U(10, 16), U(6, 9), U(3.0, 4.5)]) * (1.0 if i == 0 else U(0.55, 0.8))
+        offset = np.array([U(-0.6, 0.6) * half[0], -U(0.0, 0.3) * half[1], 0.0]) if i else np.zeros(3)
+        semi = np.array([U(9, 13), U(4.5, 6.5), U(2.5, 3.5)]) * (1.0 if i == 0 else U(0.55, 0.8))
         centre = fat_c + offset
         centre[2] = front_point(centre[0], centre[1])[2] - semi[2] * U(0.2, 0.5)
         fat[f"{FAT_PREFIX}_{i + 1}"] = ellipsoid_mesh(centre, semi, R_fat @ rotation_from_euler_deg(0, 0, U(-30, 30)))
@@ -193,10 +193,12 @@ def make_surgical_scene(prostate_cam: TriMesh, calib, rng: np.random.Generator) 
     instruments = {}
     tips = []
     for k, s in enumerate((-1.0, 1.0), start=1):
-        tip_xy = (c[0] + s * U(0.15, 0.55) * half[0], c[1] + U(-0.3, 0.6) * half[1])
+        # One tip reaches across the gland, the other works at its lateral edge.
+        reach = U(0.2, 0.5) if k == 1 else U(0.6, 0.9)
+        tip_xy = (c[0] + s * reach * half[0], c[1] + U(-0.3, 0.6) * half[1])
         tip = front_point(*tip_xy) - np.array([0.0, 0.0, U(5.0, 10.0)])
         # The shaft enters from outside the field of view, from the side and below.
-        z_back = U(30.0, 42.0)
+        z_back = U(40.0, 55.0)
         back = np.array([s * U(1.05, 1.25) * (w / 2) / f * z_back, U(0.0, 0.9) * (h / 2) / f * z_back, z_back])
         wrist = tip - (tip - back) / np.linalg.norm(tip - back) * 9.0
         for part, mesh in instrument_meshes(back, wrist, rng).items():

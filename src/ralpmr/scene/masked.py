@@ -1,0 +1,75 @@
+"""Show what scene understanding kept out of the registration: masked regions in overlay and scene.
+
+Separate from :mod:`ralpmr.scene.overlay` and :mod:`ralpmr.scene.gltf` on purpose: these two
+functions only add to what those build.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Display colour (RGB 0–255) per mask name of :class:`ralpmr.stereo.segment.SceneMasks`.
+MASK_COLOURS = {"instrument": (80, 200, 255), "fat": (255, 220, 40), "blood": (200, 0, 60),
+                "smoke": (200, 200, 200), "specular": (255, 255, 255)}
+
+
+def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, label: bool = True) -> np.ndarray:
+    """Tint and outline the masked regions of an overlay image (returns a new image).
+
+    Parameters
+    ----------
+    overlay_rgb
+        (H, W, 3) uint8 overlay (or the left image).
+    masks
+        :class:`ralpmr.stereo.segment.SceneMasks` (or any object with boolean (H, W)
+        attributes named as :data:`MASK_COLOURS`).
+    alpha
+        Tint opacity.
+    label
+        Write "masked: instrument, fat, …" in the bottom-left corner.
+    """
+    import cv2
+
+    out = np.array(overlay_rgb, dtype=np.uint8, copy=True)
+    shown = []
+    for name, colour in MASK_COLOURS.items():
+        m = getattr(masks, name, None)
+        if m is None or not np.any(m):
+            continue
+        m = np.asarray(m, bool)
+        if m.shape != out.shape[:2]:
+            continue
+        shown.append(name)
+        region = out[m].astype(np.float32)
+        out[m] = np.round(region * (1 - alpha) + np.asarray(colour, np.float32) * alpha).astype(np.uint8)
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, tuple(int(c) for c in colour), max(1, out.shape[1] // 640),
+                         lineType=cv2.LINE_AA)
+    if label and shown:
+        h, w = out.shape[:2]
+        scale = max(0.4, w / 1800.0)
+        text = "masked (not fitted): " + ", ".join(shown)
+        cv2.putText(out, text, (10, h - 12), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, text, (10, h - 12), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def add_masked_points(scene_builder, points_cam: np.ndarray, parent: int = 0, name: str = "masked_points") -> int | None:
+    """Add the stereo points kept out of the fit as a flat-coloured point cloud under *parent*.
+
+    *parent* is the capture scene's ``camera`` node (the first node
+    :func:`ralpmr.scene.gltf.build_capture_scene` adds), so the points are in left camera mm.
+    """
+    pts = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not len(pts):
+        return None
+    colours = np.tile(np.asarray(MASK_COLOURS["instrument"], np.uint8), (len(pts), 1))
+    nid = scene_builder.add_points(name, pts, colours, parent=parent)
+    scene_builder.set_node_extras(nid, {"frame": "left camera mm",
+                                        "content": "stereo points masked out of the registration "
+                                                   "(instruments, fat, speculars, blood, smoke)"})
+    return nid
+
+
+__all__ = ["MASK_COLOURS", "draw_masked_regions", "add_masked_points"]
