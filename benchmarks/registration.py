@@ -33,6 +33,18 @@ non-rigid refinement recovers (residual before / after, bump height at its centr
 Similarity part (``--similarity-n``): the first phantom's model shrunk by 1/1.06, registered in
 similarity mode from the same kind of starts (scale recovered, rotation with and without the polish).
 
+Surgical part (``--scene surgical``): realistic views — ``ralpmr phantom DIR --seed N --scene surgical``
+(instruments, a fat pad over the apex side, the gland compressed with a retraction bump, haze) —
+run through the capture's own reconstruct → scene understanding → registration
+(``ralpmr.capture.register_capture``, with the case's ``preop/``; run ``ralpmr preop DIR/case``
+first).  Per case: rotation error against the true pose, tumour TRE at the *displaced* tumour
+(``truth.json`` ``tumor_centroid_camera``), status, predicted TRE; counted as right (rotation ≤ 3°
+and TRE ≤ 2 mm), flagged (``failed``) and wrong but ok (ok with rotation > 5° or TRE > 3 mm), and
+whether the predicted TRE bounds the true one.  Beside it: Open3D robust ICP from the same prior
+(``initial_transform``) on the same masked points, and the instrument-mask IoU against
+``truth/labels_left.png`` (scoring only).  ``--surgical-dirs`` names the phantom folders (made
+once; ~20 s CPU each).
+
 Real-data part: the open-CAS liver pair — the CT surface is in the left camera frame
 (truth = identity); the stereo reconstruction of the pair (``reconstruct_stereo``) is
 the data; starts are identity perturbed by 5–20° / 5–10 mm; reported: how close to
@@ -167,6 +179,97 @@ def run_phantom(phantom_dir: Path, n: int, outliers, cpd_n: int, noise_seeds: in
                   f"{np.nanmedian(a[:, 3]):>6.2f} {np.median(a[:, 4]):>7.2f} {np.median(a[:, 6]):>6.2f} "
                   f"{np.median(a[:, 4]) / icp_sec:>6.1f}   (n={len(a)}, status ok {a[:, 5].mean():.0%}, "
                   f"wrong but ok {wrong_ok})")
+
+
+# ----------------------------------------------------------------------------- surgical views
+
+
+def surgical_case(phantom_dir: Path) -> dict:
+    """One surgical phantom through the capture's reconstruct → segment → register, scored against its truth."""
+    import json
+
+    import cv2
+
+    from ralpmr.capture import register_capture
+    from ralpmr.io.calibration import load_calibration
+    from ralpmr.register.prior import initial_transform
+    from ralpmr.shape.preop import load_preop
+    from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo
+    from ralpmr.stereo.segment import mask_iou
+    from ralpmr.transforms import rotation_angle_deg
+
+    case = phantom_dir / "case"
+    truth = json.loads((phantom_dir / "truth" / "truth.json").read_text())
+    calib = load_calibration(case / "calibration.json")
+    left, right = load_stereo_pair(case / "intraop" / "left.png", case / "intraop" / "right.png", calib)
+    preop = load_preop(case / "preop")
+    t0 = time.perf_counter()
+    rec = reconstruct_stereo(left, right, calib)
+    t_rec = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result, masks, masked_points, seg_s = register_capture(preop, rec, left, calib)
+    t_reg = time.perf_counter() - t0
+    T_true = np.asarray(truth["T_mri_to_camera"], float)
+    tumour_mri = np.asarray(truth["tumor_centroid_mri"], float)
+    tumour_cam = np.asarray(truth.get("tumor_centroid_camera", apply_transform(T_true, tumour_mri)), float)
+
+    def errors(T):
+        return (rotation_angle_deg(T[:3, :3], T_true[:3, :3]),
+                float(np.linalg.norm(apply_transform(T, tumour_mri) - tumour_cam)))
+
+    rot, tre = errors(result.T_mri_to_camera)
+    labels = cv2.imread(str(phantom_dir / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
+    ij = np.round(rec.pixels).astype(int)
+    keep = ~masks.excluded[ij[:, 1], ij[:, 0]]
+    data = rec.points[keep]
+    m, n = preop["points"]["prostate"], preop["normals"]["prostate"]
+    t0 = time.perf_counter()
+    T_icp = icp_open3d(m, n, data, initial_transform(m, n, data))
+    t_icp = time.perf_counter() - t0
+    rot_icp, tre_icp = errors(T_icp)
+    return {"case": phantom_dir.name, "status": result.status, "reason": result.reason, "rotation_deg": rot,
+            "tre_mm": tre, "predicted_tre_mm": result.predicted_tre_mm, "confidence": result.confidence,
+            "predicted_rotation_deg": result.predicted_rotation_deg,
+            "instrument_iou": mask_iou(masks.instrument, labels == 2), "fat_iou": mask_iou(masks.fat, labels == 3),
+            "reconstruct_s": t_rec, "register_s": t_reg, "segment_s": seg_s,
+            "icp_rotation_deg": rot_icp, "icp_tre_mm": tre_icp, "icp_s": t_icp}
+
+
+def run_surgical(dirs) -> list[dict]:
+    print(f"\nsurgical views — {len(dirs)} phantoms (capture pipeline: reconstruct → scene understanding → "
+          "registration); right = rot ≤ 3° and TRE ≤ 2 mm at the displaced tumour; wrong = rot > 5° or TRE > 3 mm")
+    print(f"{'case':>10} {'status':>7} {'rot°':>6} {'TRE':>6} {'pred':>6} {'conf':>5} {'inst IoU':>8} "
+          f"{'reg s':>6} {'ICP rot°':>8} {'ICP TRE':>8}  reason")
+    rows = []
+    for d in dirs:
+        r = surgical_case(Path(d))
+        rows.append(r)
+        pred = r["predicted_tre_mm"] if r["predicted_tre_mm"] is not None else float("nan")
+        conf = r["confidence"] if r["confidence"] is not None else float("nan")
+        print(f"{r['case']:>10} {r['status']:>7} {r['rotation_deg']:>6.2f} {r['tre_mm']:>6.2f} {pred:>6.2f} "
+              f"{conf:>5.2f} {r['instrument_iou']:>8.3f} {r['register_s']:>6.2f} {r['icp_rotation_deg']:>8.2f} "
+              f"{r['icp_tre_mm']:>8.2f}  {r['reason'][:90]}", flush=True)
+    a = rows
+    right = [r["rotation_deg"] <= 3 and r["tre_mm"] <= 2 for r in a]
+    wrong = [r["rotation_deg"] > 5 or r["tre_mm"] > 3 for r in a]
+    ok = [r["status"] == "ok" for r in a]
+    right_ok = sum(x and o for x, o in zip(right, ok))
+    flagged = sum(not o for o in ok)
+    wrong_ok = sum(w and o for w, o in zip(wrong, ok))
+    bound = [r["predicted_tre_mm"] is not None and r["predicted_tre_mm"] >= r["tre_mm"] for r in a]
+    icp_right = sum(r["icp_rotation_deg"] <= 3 and r["icp_tre_mm"] <= 2 for r in a)
+    icp_wrong = sum(r["icp_rotation_deg"] > 5 or r["icp_tre_mm"] > 3 for r in a)
+    print(f"fuzzy + scene understanding: right (and ok) {right_ok}/{len(a)}, flagged {flagged}, "
+          f"wrong but ok {wrong_ok}; poses right regardless of status {sum(right)}/{len(a)}; "
+          f"predicted TRE ≥ true TRE in {sum(bound)}/{len(a)}")
+    print(f"Open3D robust ICP from the same prior (no failure test: every pose counts as ok): right {icp_right}/{len(a)}, "
+          f"wrong {icp_wrong}; median {np.median([r['icp_s'] for r in a]):.2f} s")
+    print(f"instrument-mask IoU median {np.median([r['instrument_iou'] for r in a]):.3f} "
+          f"(min {min(r['instrument_iou'] for r in a):.3f}); fat IoU median {np.median([r['fat_iou'] for r in a]):.3f}; "
+          f"registration median {np.median([r['register_s'] for r in a]):.2f} s "
+          f"(segmentation {np.median([r['segment_s'] for r in a]):.2f} s), "
+          f"reconstruct {np.median([r['reconstruct_s'] for r in a]):.2f} s")
+    return rows
 
 
 # ----------------------------------------------------------------------------- deformation
@@ -304,7 +407,16 @@ def main(argv=None) -> int:
     ap.add_argument("--similarity-n", type=int, default=6, help="similarity-mode starts on the first phantom (0: skip)")
     ap.add_argument("--skip-phantom", action="store_true")
     ap.add_argument("--methods", nargs="+", help="subset of fuzzy, fuzzy+context, cpd (icp always runs: the baseline)")
+    ap.add_argument("--scene", choices=("clean", "surgical"), default="clean",
+                    help="surgical: only the surgical-view part, on --surgical-dirs")
+    ap.add_argument("--surgical-dirs", type=Path, nargs="+", default=[],
+                    help="surgical phantoms (ralpmr phantom DIR --seed N --scene surgical; ralpmr preop DIR/case)")
     args = ap.parse_args(argv)
+    if args.scene == "surgical":
+        if not args.surgical_dirs:
+            ap.error("--scene surgical needs --surgical-dirs (phantoms with their preop/)")
+        run_surgical(args.surgical_dirs)
+        return 0
     if not args.skip_phantom:
         phantoms = args.phantom
         if not phantoms:

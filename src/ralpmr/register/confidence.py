@@ -65,7 +65,7 @@ class ConfidenceParams:
 
     kernel_mm: float = 2.0
     model_error_mm: float = 0.5
-    correlation_mm: float = 6.0
+    correlation_mm: float = 4.0
     floor_mm: float = 0.5
     probe_deg: float = 8.0
     ambiguity_cost_ratio: float = 1.10
@@ -116,9 +116,41 @@ def pose_information(T, tree, model_points, model_normals, data_points, kernel_m
     return H, r[w > 0], c
 
 
+def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kernel_mm: float,
+                         iterations: int = 8, max_step_deg: float = 4.0) -> np.ndarray:
+    """A few Tukey point-to-plane Gauss–Newton steps from *T* on a prebuilt model-frame tree.
+
+    The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
+    probes use: the same residuals as the information matrix, no kernel schedule.
+    """
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T, float).copy()
+    for _ in range(iterations):
+        y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
+        u = np.abs(r) / kernel_mm
+        w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) < 20:
+            break
+        c = np.average(y, axis=0, weights=w)
+        J = np.hstack([np.cross(y - c, n), n])
+        JW = J * w[:, None]
+        H = JW.T @ J
+        H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
+        x = np.linalg.solve(H, JW.T @ r)
+        ang = np.linalg.norm(x[:3])
+        if ang > np.radians(max_step_deg):
+            x[:3] *= np.radians(max_step_deg) / ang
+        Rs = Rotation.from_rotvec(x[:3]).as_matrix()
+        T = make_transform(Rs, c - Rs @ c + x[3:]) @ T
+        if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
+            break
+    return T
+
+
 def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray,
                                data_points: np.ndarray, target_mri: np.ndarray, *, data_spacing_mm: float = 2.0,
-                               refine=None, params: ConfidenceParams | None = None) -> dict:
+                               probe: bool = True, params: ConfidenceParams | None = None) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
 
     Parameters
@@ -131,9 +163,8 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
         The data the final fit used (camera mm; voxel means of *data_spacing_mm*).
     target_mri
         The point whose error is predicted (the tumour centroid, LPS mm).
-    refine
-        ``refine(T_start) -> T`` re-runs the final fit from another pose (the ambiguity
-        probes); None skips them.
+    probe
+        Restart the fit from the pose turned about its loosest axes (the ambiguity probes).
     params
         :class:`ConfidenceParams`.
 
@@ -170,7 +201,7 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
     cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
 
     amb_tre, amb_rot, probes = 0.0, 0.0, []
-    if refine is not None:
+    if probe:
         cost0 = robust_cost(T, tree, m, nrm, d, p.kernel_mm)
         evals, evecs = np.linalg.eigh(H[:3, :3])
         for axis in evecs[:, :2].T:  # the two loosest rotation axes
@@ -179,7 +210,7 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
 
                 Rp = Rotation.from_rotvec(sign * np.radians(p.probe_deg) * axis).as_matrix()
                 T_start = make_transform(Rp, c - Rp @ c) @ T
-                T_end = refine(T_start)
+                T_end = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm)
                 cost = robust_cost(T_end, tree, m, nrm, d, p.kernel_mm)
                 ratio = cost / max(cost0, 1e-12)
                 tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
@@ -201,4 +232,4 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-__all__ = ["ConfidenceParams", "predict_registration_error", "pose_information", "robust_cost", "K90_3D"]
+__all__ = ["ConfidenceParams", "predict_registration_error", "refit_point_to_plane", "pose_information", "robust_cost", "K90_3D"]

@@ -965,16 +965,9 @@ def register_surface(
         scale_b = _scale_of(T_best)
         S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
         rigid_b = T_best @ np.linalg.inv(S_b)
-        thresholds = tuple(diagnostics.get("refined_wide", {}).get("thresholds_mm", opts.refine_thresholds_mm))[-1:]
-
-        def refit(T_start):
-            return refine_point_to_plane(T_start, conf_m * scale_b, conf_n, wide, thresholds, opts.refine_iterations,
-                                         data_weights=wide_w, max_step_deg=4.0)
-
         target = m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
         prediction = predict_registration_error(rigid_b, conf_m * scale_b, conf_n, wide, target * scale_b,
-                                                data_spacing_mm=opts.refine_voxel_mm,
-                                                refine=refit if opts.refine_wide else None,
+                                                data_spacing_mm=opts.refine_voxel_mm, probe=opts.refine_wide,
                                                 params=opts.confidence_params)
         lap("confidence")
     nonrigid = None
