@@ -39,3 +39,25 @@ def phantom_dir(tmp_path_factory) -> Path:
             out.mkdir(exist_ok=True)
             make_phantom(out, seed=3, force=True)
     return out
+
+
+@pytest.fixture(scope="session")
+def surgical_dir(tmp_path_factory) -> Path:
+    """A small surgical-scene phantom (seed 3, half resolution, no calibration views), made once per run.
+
+    Same anatomy as :func:`phantom_dir` (same seed), so pre-op models of one fit the other.
+    Tests must not modify it — copy what they change.
+    """
+    import fcntl
+
+    from ralpmr.phantom import make_phantom
+
+    base = tmp_path_factory.getbasetemp()
+    shared_root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared_root / "surgical-seed3"
+    with open(shared_root / "surgical-seed3.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "truth" / "truth.json").is_file():
+            out.mkdir(exist_ok=True)
+            make_phantom(out, seed=3, force=True, scene="surgical", image_scale=0.5, calibration_pairs=0)
+    return out

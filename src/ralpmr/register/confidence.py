@@ -66,7 +66,7 @@ class ConfidenceParams:
     kernel_mm: float = 2.0
     model_error_mm: float = 0.5
     correlation_mm: float = 4.0
-    floor_mm: float = 0.5
+    floor_mm: float = 1.0
     probe_deg: float = 8.0
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
@@ -176,8 +176,6 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
         ``probes`` (each restart's change and cost ratio).
     """
-    from scipy.stats import chi2
-
     p = params or ConfidenceParams()
     T = np.asarray(T, float)
     m = np.asarray(model_points, float)
@@ -221,11 +219,22 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
     predicted_tre = float(np.hypot(max(cov_tre, amb_tre), p.floor_mm))
     predicted_rot = float(max(cov_rot, amb_rot))
     sigma = predicted_tre / K90_3D
-    confidence = float(chi2.cdf((p.tolerance_mm / sigma) ** 2, 3)) if sigma > 0 else 1.0
+    confidence = chi2_3_cdf((p.tolerance_mm / sigma) ** 2) if sigma > 0 else 1.0
     out.update(predicted_tre_mm=predicted_tre, predicted_rotation_deg=predicted_rot, confidence=confidence,
                covariance_tre_mm=cov_tre, covariance_rotation_deg=cov_rot, ambiguity_tre_mm=amb_tre,
                ambiguity_rotation_deg=amb_rot, n_effective=float(n_eff), residual_scale_mm=s, probes=probes)
     return out
+
+
+def chi2_3_cdf(x: float) -> float:
+    """CDF of χ² with 3 degrees of freedom (closed form; scipy.stats costs ~1 s to import)."""
+    import math
+
+    if not x > 0:
+        return 0.0
+    if not np.isfinite(x):
+        return 1.0
+    return float(math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0))
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

@@ -243,9 +243,9 @@ def instrument_points(points: np.ndarray, pixels: np.ndarray, instrument: np.nda
     """Stereo points that belong to instruments by their geometry.
 
     A point is an instrument point when its pixel lies within *near_px* of the instrument mask
-    and it is at least *min_gap_mm* in front of the tissue around it — the median depth of the
-    points outside the mask within *ring_px* (shafts float well in front of the tissue; edge
-    pixels that blend metal and tissue carry the shaft's disparity).
+    and it is at least *min_gap_mm* in front of the tissue around it — the mean depth of the
+    points farther from the mask, within about *ring_px* (shafts float well in front of the
+    tissue; edge pixels that blend metal and tissue carry the shaft's disparity).
 
     Parameters
     ----------
@@ -262,7 +262,6 @@ def instrument_points(points: np.ndarray, pixels: np.ndarray, instrument: np.nda
         (N,) boolean.
     """
     import cv2
-    from scipy.spatial import cKDTree
 
     h, w = instrument.shape
     pts = np.asarray(points, float)
@@ -279,12 +278,24 @@ def instrument_points(points: np.ndarray, pixels: np.ndarray, instrument: np.nda
     cand = (~inside) & (d_mask < near_px * scale)
     tissue = d_mask > near_px * scale
     if cand.any() and tissue.sum() > 10:
-        tree = cKDTree(px[tissue])
-        z_t = pts[tissue, 2]
-        for i in np.flatnonzero(cand):
-            nb = tree.query_ball_point(px[i], ring_px * scale)
-            if len(nb) >= 5 and pts[i, 2] < np.median(z_t[nb]) - min_gap_mm:
-                out[i] = True
+        # The tissue's depth around each candidate: mean tissue z per coarse cell, averaged over
+        # the cells within about ring_px (a box filter on the cell grid, empty cells ignored).
+        cell = max(4.0, ring_px * scale / 3.0)
+        gw, gh = int(np.ceil(w / cell)), int(np.ceil(h / cell))
+        gi = np.clip((px[:, 1] / cell).astype(int), 0, gh - 1)
+        gj = np.clip((px[:, 0] / cell).astype(int), 0, gw - 1)
+        zsum = np.zeros((gh, gw))
+        cnt = np.zeros((gh, gw))
+        np.add.at(zsum, (gi[tissue], gj[tissue]), pts[tissue, 2])
+        np.add.at(cnt, (gi[tissue], gj[tissue]), 1.0)
+        k = (7, 7)
+        zs = cv2.boxFilter(zsum, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        cs = cv2.boxFilter(cnt, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z_ref = np.where(cs >= 5, zs / cs, np.nan)
+        ci = np.flatnonzero(cand)
+        ref = z_ref[gi[ci], gj[ci]]
+        out[ci[np.isfinite(ref) & (pts[ci, 2] < ref - min_gap_mm)]] = True
     return out
 
 
