@@ -1,0 +1,93 @@
+"""Scene understanding (``ralpmr.stereo.segment``): instruments, fat, speculars, blood, smoke."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ralpmr.phantom.surgical import LABEL_VALUES
+from ralpmr.stereo.segment import SegmentParams, instrument_points, mask_iou, segment_scene
+
+
+def _left(d):
+    return cv2.cvtColor(cv2.imread(str(d / "case" / "intraop" / "left.png")), cv2.COLOR_BGR2RGB)
+
+
+def _labels(d):
+    return cv2.imread(str(d / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
+
+
+def test_instrument_and_fat_masks_match_the_truth_on_the_surgical_phantom(surgical_dir):
+    masks = segment_scene(_left(surgical_dir))
+    labels = _labels(surgical_dir)
+    assert mask_iou(masks.instrument, labels == LABEL_VALUES["instrument"]) >= 0.9
+    assert mask_iou(masks.fat, labels == LABEL_VALUES["fat"]) >= 0.8
+    # the exclusion covers what must stay out of the fit, and leaves most of the gland
+    assert masks.excluded[labels == LABEL_VALUES["instrument"]].mean() > 0.98
+    assert masks.excluded[labels == LABEL_VALUES["organ"]].mean() < 0.2
+
+
+def test_clean_view_has_no_instruments_or_fat(phantom_dir):
+    masks = segment_scene(_left(phantom_dir))
+    assert masks.instrument.mean() < 0.005 and masks.fat.mean() < 0.01 and masks.excluded.mean() < 0.05
+
+
+def _tissue(h=240, w=320, seed=0):
+    rng = np.random.default_rng(seed)
+    img = np.empty((h, w, 3), np.float32)
+    img[...] = (200, 120, 100)
+    img *= rng.uniform(0.7, 1.1, (h, w, 1))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_grey_shaft_from_the_border_is_an_instrument_but_a_grey_blob_inside_is_not():
+    img = _tissue()
+    shaft = np.zeros(img.shape[:2], np.uint8)
+    cv2.line(shaft, (0, 200), (170, 110), 1, 30)
+    blob = np.zeros_like(shaft)
+    cv2.circle(blob, (260, 50), 12, 1, -1)
+    img[shaft > 0] = (150, 150, 152)
+    img[blob > 0] = (170, 170, 170)
+    masks = segment_scene(img, SegmentParams(work_width=0))
+    assert mask_iou(masks.instrument, shaft > 0) > 0.9
+    assert not masks.instrument[blob > 0].any()
+
+
+def test_yellow_is_fat_and_dark_red_is_blood():
+    img = _tissue(seed=1)
+    fat = np.zeros(img.shape[:2], np.uint8)
+    cv2.ellipse(fat, (100, 80), (50, 25), 0, 0, 360, 1, -1)
+    blood = np.zeros_like(fat)
+    cv2.circle(blood, (240, 170), 25, 1, -1)
+    img[fat > 0] = (245, 215, 120)
+    img[blood > 0] = (90, 8, 12)
+    masks = segment_scene(img, SegmentParams(work_width=0))
+    assert mask_iou(masks.fat, fat > 0) > 0.85
+    assert mask_iou(masks.blood, blood > 0) > 0.8
+    assert not masks.instrument.any()
+
+
+def test_points_in_front_of_the_tissue_next_to_an_instrument():
+    h, w = 200, 300
+    inst = np.zeros((h, w), bool)
+    inst[90:110, :150] = True
+    v, u = np.mgrid[0:h:4, 0:w:4]
+    px = np.column_stack([u.ravel(), v.ravel()]).astype(float)
+    z = np.full(len(px), 80.0)
+    edge = (np.abs(px[:, 1] - 100) < 16) & (px[:, 0] < 150) & ~inst[px[:, 1].astype(int), px[:, 0].astype(int)]
+    z[edge] = 55.0  # the shaft's disparity spilling over its edge
+    pts = np.column_stack([px * z[:, None] / 1000.0, z])
+    flagged = instrument_points(pts, px, inst)
+    on_mask = inst[px[:, 1].astype(int), px[:, 0].astype(int)]
+    assert flagged[on_mask].all() and flagged[edge].all()
+    assert not flagged[~on_mask & ~edge].any()
+
+
+def test_mask_iou():
+    a = np.zeros((4, 4), bool)
+    assert mask_iou(a, a) == 1.0
+    b = a.copy()
+    b[:2] = True
+    c = a.copy()
+    c[1:3] = True
+    assert mask_iou(b, c) == 4 / 12
