@@ -230,12 +230,13 @@ def surgical_case(phantom_dir: Path) -> dict:
     return {"case": phantom_dir.name, "status": result.status, "reason": result.reason, "rotation_deg": rot,
             "tre_mm": tre, "predicted_tre_mm": result.predicted_tre_mm, "confidence": result.confidence,
             "predicted_rotation_deg": result.predicted_rotation_deg,
+            "confidence_parts": {k: v for k, v in result.extras.get("confidence", {}).items() if k != "probes"},
             "instrument_iou": mask_iou(masks.instrument, labels == 2), "fat_iou": mask_iou(masks.fat, labels == 3),
             "reconstruct_s": t_rec, "register_s": t_reg, "segment_s": seg_s,
             "icp_rotation_deg": rot_icp, "icp_tre_mm": tre_icp, "icp_s": t_icp}
 
 
-def run_surgical(dirs) -> list[dict]:
+def run_surgical(dirs, verbose: bool = False) -> list[dict]:
     print(f"\nsurgical views — {len(dirs)} phantoms (capture pipeline: reconstruct → scene understanding → "
           "registration); right = rot ≤ 3° and TRE ≤ 2 mm at the displaced tumour; wrong = rot > 5° or TRE > 3 mm")
     print(f"{'case':>10} {'status':>7} {'rot°':>6} {'TRE':>6} {'pred':>6} {'conf':>5} {'inst IoU':>8} "
@@ -249,6 +250,11 @@ def run_surgical(dirs) -> list[dict]:
         print(f"{r['case']:>10} {r['status']:>7} {r['rotation_deg']:>6.2f} {r['tre_mm']:>6.2f} {pred:>6.2f} "
               f"{conf:>5.2f} {r['instrument_iou']:>8.3f} {r['register_s']:>6.2f} {r['icp_rotation_deg']:>8.2f} "
               f"{r['icp_tre_mm']:>8.2f}  {r['reason'][:90]}", flush=True)
+        if verbose:
+            cp = r["confidence_parts"]
+            print(f"{'':>10} predicted rotation {r['predicted_rotation_deg']}, covariance TRE/rot "
+                  f"{cp.get('covariance_tre_mm')}/{cp.get('covariance_rotation_deg')}, ambiguity TRE/rot "
+                  f"{cp.get('ambiguity_tre_mm')}/{cp.get('ambiguity_rotation_deg')}, hops {cp.get('basin_hops')}")
     a = rows
     right = [r["rotation_deg"] <= 3 and r["tre_mm"] <= 2 for r in a]
     wrong = [r["rotation_deg"] > 5 or r["tre_mm"] > 3 for r in a]
@@ -409,13 +415,14 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="+", help="subset of fuzzy, fuzzy+context, cpd (icp always runs: the baseline)")
     ap.add_argument("--scene", choices=("clean", "surgical"), default="clean",
                     help="surgical: only the surgical-view part, on --surgical-dirs")
+    ap.add_argument("-v", "--verbose", action="store_true", help="surgical: print the parts of each prediction")
     ap.add_argument("--surgical-dirs", type=Path, nargs="+", default=[],
                     help="surgical phantoms (ralpmr phantom DIR --seed N --scene surgical; ralpmr preop DIR/case)")
     args = ap.parse_args(argv)
     if args.scene == "surgical":
         if not args.surgical_dirs:
             ap.error("--scene surgical needs --surgical-dirs (phantoms with their preop/)")
-        run_surgical(args.surgical_dirs)
+        run_surgical(args.surgical_dirs, verbose=args.verbose)
         return 0
     if not args.skip_phantom:
         phantoms = args.phantom

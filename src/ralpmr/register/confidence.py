@@ -54,7 +54,7 @@ class ConfidenceParams:
     floor_mm
         Error at the target that no rigid pose removes (deformation), added in quadrature.
     probe_deg
-        Rotation of the ambiguity restarts about the loosest axes.
+        Rotations of the ambiguity restarts about the loosest axes.
     ambiguity_cost_ratio
         A restart whose cost is within this ratio of the final cost is an alternative minimum.
     tolerance_mm
@@ -67,7 +67,7 @@ class ConfidenceParams:
     model_error_mm: float = 0.5
     correlation_mm: float = 4.0
     floor_mm: float = 1.0
-    probe_deg: float = 8.0
+    probe_deg: tuple[float, ...] = (8.0, 20.0)
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
@@ -174,7 +174,8 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
         ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and the parts:
         ``covariance_tre_mm``, ``covariance_rotation_deg``, ``ambiguity_tre_mm``,
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
-        ``probes`` (each restart's change and cost ratio).
+        ``probes`` (each restart's change and cost ratio), ``best_probe`` (the lowest-cost
+        restart's ``T`` and cost ratio: below 1, the final pose was not the best minimum).
     """
     p = params or ConfidenceParams()
     T = np.asarray(T, float)
@@ -201,21 +202,33 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
         cost0 = robust_cost(T, tree, m, nrm, d, p.kernel_mm)
-        evals, evecs = np.linalg.eigh(H[:3, :3])
-        for axis in evecs[:, :2].T:  # the two loosest rotation axes
-            for sign in (1.0, -1.0):
-                from scipy.spatial.transform import Rotation
+        # The loosest rotations with the translation that best goes with them (the Schur
+        # complement of the translation block): a roll of a smooth gland couples with a slide.
+        Htt_inv = np.linalg.pinv(H[3:, 3:])
+        coupling = -Htt_inv @ H[3:, :3]
+        S = H[:3, :3] + H[:3, 3:] @ coupling
+        evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
+        from scipy.spatial.transform import Rotation
 
-                Rp = Rotation.from_rotvec(sign * np.radians(p.probe_deg) * axis).as_matrix()
-                T_start = make_transform(Rp, c - Rp @ c) @ T
-                T_end = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm)
-                cost = robust_cost(T_end, tree, m, nrm, d, p.kernel_mm)
-                ratio = cost / max(cost0, 1e-12)
-                tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
-                rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-                probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3)})
-                if ratio <= p.ambiguity_cost_ratio:
-                    amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+        best_ratio, best_T = np.inf, None
+        angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
+        # the two loosest rotation axes, both ways, at each probe angle
+        for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
+            omega = sign * np.radians(angle) * axis
+            Rp = Rotation.from_rotvec(omega).as_matrix()
+            T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
+            T_end = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm)
+            cost = robust_cost(T_end, tree, m, nrm, d, p.kernel_mm)
+            # a small absolute floor: on noise-free data both costs are ~0
+            ratio = (cost + 0.01) / (cost0 + 0.01)
+            tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
+            rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
+            probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3)})
+            if ratio <= p.ambiguity_cost_ratio:
+                amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+            if ratio < best_ratio:
+                best_ratio, best_T = ratio, T_end
+        out["best_probe"] = {"cost_ratio": float(best_ratio), "T": best_T}
     predicted_tre = float(np.hypot(max(cov_tre, amb_tre), p.floor_mm))
     predicted_rot = float(max(cov_rot, amb_rot))
     sigma = predicted_tre / K90_3D

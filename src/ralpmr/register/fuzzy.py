@@ -143,6 +143,10 @@ class RegistrationOptions:
         pose covariance of the final fit and restarts along its loosest axes) and fail the
         result when it exceeds ``confidence_params.max_predicted_tre_mm`` (or the rotation
         limit).
+    basin_hops, basin_hop_min_gain
+        When one of the confidence restarts settles on a pose whose cost is below
+        ``basin_hop_min_gain`` × the final cost, the pose moves there and the prediction is
+        redone (at most ``basin_hops`` times): the final fit had stopped in a local minimum.
     max_model_points, max_data_points, coarse_max_data_points
         Caps per level (random subsample after the voxel grid) that bound the time;
         the data cap of the levels before the last is the smaller ``coarse_max_data_points``.
@@ -194,6 +198,8 @@ class RegistrationOptions:
     refine_max_cost_increase: float = 0.10
     confidence: bool = True
     confidence_params: ConfidenceParams = field(default_factory=ConfidenceParams)
+    basin_hops: int = 3
+    basin_hop_min_gain: float = 0.95
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -957,18 +963,31 @@ def register_surface(
     lap("polish")
     prediction = None
     if opts.confidence:
-        # The error is predicted for the model the final stage fitted: with the context
-        # structures, they constrain the roll that the gland alone leaves loose.
+        # The error is predicted for every structure the view holds: the context structures
+        # constrain the roll that the gland alone leaves loose.
         conf_m, conf_n = m_fit, n_fit
-        if diagnostics.get("refined_context", {}).get("accepted"):
+        if cp is not None:
+            c_fit, cn_fit = voxel_downsample(cp, opts.refine_model_voxel_mm, cn)
             conf_m, conf_n = np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit])
         scale_b = _scale_of(T_best)
         S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
-        rigid_b = T_best @ np.linalg.inv(S_b)
         target = m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
-        prediction = predict_registration_error(rigid_b, conf_m * scale_b, conf_n, wide, target * scale_b,
-                                                data_spacing_mm=opts.refine_voxel_mm, probe=opts.refine_wide,
-                                                params=opts.confidence_params)
+        hops = []
+        for _ in range(1 + max(0, opts.basin_hops)):
+            rigid_b = T_best @ np.linalg.inv(S_b)
+            prediction = predict_registration_error(rigid_b, conf_m * scale_b, conf_n, wide, target * scale_b,
+                                                    data_spacing_mm=opts.refine_voxel_mm, probe=opts.refine_wide,
+                                                    params=opts.confidence_params)
+            best = prediction.pop("best_probe", None)
+            if (best is None or best["T"] is None or best["cost_ratio"] > opts.basin_hop_min_gain
+                    or len(hops) >= opts.basin_hops):
+                break
+            # A restart settled on a clearly lower cost: the final pose was a local minimum.
+            T_new = best["T"] @ S_b
+            hops.append({"cost_ratio": best["cost_ratio"],
+                         "change_deg": rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])})
+            T_best = T_new
+        prediction["basin_hops"] = hops
         lap("confidence")
     nonrigid = None
     if opts.nonrigid and not similarity:

@@ -154,7 +154,9 @@ def instrument_mask(rgb: np.ndarray, params: SegmentParams | None = None, _measu
     if n <= 1:
         return np.zeros((h, w), bool)
     x, y, bw, bh, area = (stats[1:, i] for i in range(5))
-    border = (x == 0) | (y == 0) | (x + bw >= w) | (y + bh >= h)
+    # within a few pixels of the edge: vignetting and lens blur darken the outermost columns
+    e = max(2, int(round(0.01 * w)))
+    border = (x <= e) | (y <= e) | (x + bw >= w - e) | (y + bh >= h - e)
     big = area >= p.instrument_min_area * h * w
     seed = np.zeros(n, bool)
     seed[1:] = border & big
