@@ -65,7 +65,12 @@ def test_tumour_is_displaced_by_the_deformation(surgical_dir):
 def test_the_pre_op_mri_is_the_undeformed_anatomy(surgical_dir, phantom_dir):
     """Same seed, same case: the surgical scene only changes the intra-op views."""
     a, b = _truth(surgical_dir), _truth(phantom_dir)
-    assert a["tumor_centroid_mri"] == b["tumor_centroid_mri"] and a["T_mri_to_camera"] == b["T_mri_to_camera"]
+    assert a["tumor_centroid_mri"] == b["tumor_centroid_mri"]
+    Ta, Tb = np.asarray(a["T_mri_to_camera"]), np.asarray(b["T_mri_to_camera"])
+    # the same view, the endoscope moved closer along its axis for the dissection
+    assert np.allclose(Ta[:3, :3], Tb[:3, :3]) and np.allclose(Ta[:2, 3], Tb[:2, 3])
+    c = np.asarray(a["prostate_center_mri"])
+    assert 58.0 <= apply_transform(Ta, c)[2] <= 70.0 < apply_transform(Tb, c)[2]
     assert b["scene"] == "clean" and "tumor_centroid_camera" not in b
     labels = cv2.imread(str(phantom_dir / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
     assert set(np.unique(labels)) <= {LABEL_VALUES["other"], LABEL_VALUES["organ"]}

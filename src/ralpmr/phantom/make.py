@@ -37,7 +37,7 @@ from ..io.atomic import atomic_write_json
 from ..io.calibration import save_calibration
 from ..io.ply import write_ply
 from ..log import get_logger
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_from_euler_deg, transform_to_list
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg, transform_to_list
 from .anatomy import TISSUE, make_anatomy, mesh_centroid
 from .board import Board, render_calibration_views
 from .camera import make_stereo_calibration, pixel_ray_grid
@@ -129,6 +129,10 @@ def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean",
     surgical_doc = None
     render_meshes, haze = scene_meshes, 0.0
     if scene == "surgical":
+        # During the dissection the endoscope works closer to the gland than in the overview.
+        c_cam = apply_transform(T_mri_to_camera, prostate_centroid)
+        T_mri_to_camera = T_mri_to_camera.copy()
+        T_mri_to_camera[2, 3] -= c_cam[2] - _rng(seed, 11).uniform(58.0, 70.0)
         surg = make_surgical_scene(meshes["prostate"].transformed(T_mri_to_camera), calib, _rng(seed, 9))
         T_cam_to_mri = np.linalg.inv(T_mri_to_camera)
         render_meshes = deform_meshes_mri(scene_meshes, T_mri_to_camera, surg.deformation)

@@ -71,7 +71,7 @@ class ConfidenceParams:
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
-    max_predicted_rotation_deg: float = 15.0
+    max_predicted_rotation_deg: float = 6.0
 
     def to_dict(self) -> dict:
         return asdict(self)

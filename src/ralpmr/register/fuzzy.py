@@ -1034,7 +1034,10 @@ def register_surface(
                               >= prediction.get("covariance_tre_mm", 0) else " (pose poorly constrained)"))
         elif not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg:
             reasons.append(f"predicted rotation error {result.predicted_rotation_deg:.1f}° > "
-                           f"{cp_.max_predicted_rotation_deg:g}° (ambiguous fit)")
+                           f"{cp_.max_predicted_rotation_deg:g}°"
+                           + (" (ambiguous fit: distinct minima of similar cost)"
+                              if prediction.get("ambiguity_rotation_deg", 0) >= prediction.get("covariance_rotation_deg", 0)
+                              else " (pose poorly constrained)"))
     flags = [str(f) for f in (reconstruction_flags or [])]
     if flags:
         reasons.append("reconstruction flagged: " + ", ".join(flags))

@@ -12,7 +12,9 @@
    urethra, neurovascular bundles) as context, and with the tumour centroid as the target
    of the predicted error;
 4. the share of the image where the registered prostate meets the stereo surface is measured:
-   under ``min_prostate_fraction`` (10 %) the result is ``failed`` with that reason.
+   under ``min_prostate_fraction`` (10 %) the result is ``failed`` — "prostate covers only …"
+   when the fit is otherwise plausible, "prostate not visible" when it is not (then nothing
+   says the gland is in the view at all).
 
 The rigid pose stays the reported one.  Pure function on arrays.
 """
@@ -139,8 +141,9 @@ def register_view(model_points, model_normals, points, pixels, image_size, K, *,
     info["prostate_fraction"] = prostate_fraction
     result.extras["view"] = {k: v for k, v in info.items() if k != "keep"}
     if prostate_fraction < vo.min_prostate_fraction:
-        if prostate_fraction < vo.not_visible_fraction or (result.status == "failed" and result.coverage < 0.5):
-            why = "prostate not visible"
+        if prostate_fraction < vo.not_visible_fraction or result.status == "failed":
+            # No plausible fit explains more than a sliver of the image: nothing says the gland is there.
+            why = f"prostate not visible (the best fit meets only {100 * prostate_fraction:.1f} % of the image)"
         else:
             why = (f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
                    f"(< {100 * vo.min_prostate_fraction:g} %)")
