@@ -54,6 +54,7 @@ identity each method returns.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -62,7 +63,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "data"
+SHARED = Path(os.environ.get("RALPMR_SHARED_DATA", REPO.parent / "shared" / "data"))
 sys.path.insert(0, str(REPO / "src"))
 
 from ralpmr.register import RegistrationOptions, register_surface, surface_residuals, transform_errors  # noqa: E402
@@ -368,10 +369,10 @@ def run_liver(n: int) -> None:
     if loaded is None:
         print("\nopen-CAS liver: shared data not available, skipped")
         return
-    left, right, calib, mask, V, N = loaded
+    left, right, calib, _eval_mask, V, N = loaded  # the evaluation mask scores; a user has none to reconstruct with
     from ralpmr.stereo.reconstruct import ReconstructionParams, reconstruct_stereo
 
-    rec = reconstruct_stereo(left, right, calib, ReconstructionParams(step=2), mask=mask)
+    rec = reconstruct_stereo(left, right, calib, ReconstructionParams(step=2))
     d = rec.points[(rec.points[:, 2] > 40) & (rec.points[:, 2] < 70)]
     print(f"\nopen-CAS liver: {len(V)} CT vertices, {len(d)} stereo points (z 40–70 mm); truth = identity")
     res0 = surface_residuals(np.eye(4), V, N, d)

@@ -227,20 +227,66 @@ def _txt_calibration(folder: Path, size, k_left, k_right, d_left, d_right, extri
                              CameraIntrinsics(np.loadtxt(folder / k_right), np.loadtxt(folder / d_right)), T[:3, :3], T[:3, 3])
 
 
-def test_opencas_liver_matches_ct_surface():
-    """Real laparoscope pair of an ex-vivo liver; the CT surface is already in the left camera frame."""
+def _bare_sgbm_points(left, right, calib, step):
+    """Bare OpenCV SGBM: full-res rectify, SGBM −160..160 (block 5), every *step*-th left pixel, no clean-up."""
+    from ralpmr.stereo.rectify import compute_rectification, sample_grid
+
+    rect = compute_rectification(calib, 1.0)
+    gl, gr = (cv2.cvtColor(cv2.remap(im, *maps, cv2.INTER_LINEAR), cv2.COLOR_RGB2GRAY)
+              for im, maps in ((left, rect.maps_left), (right, rect.maps_right)))
+    b = 5
+    sgbm = cv2.StereoSGBM_create(minDisparity=-160, numDisparities=320, blockSize=b, P1=8 * b * b, P2=32 * b * b,
+                                 disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=32,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM)
+    disp = sgbm.compute(gl, gr).astype(np.float32) / 16.0
+    disp[disp < -160] = np.nan
+    pixels, rectified = sample_grid(calib, rect, step)
+    cols = len(np.arange(step // 2, calib.image_size[0], step))
+    d = cv2.remap(disp, rectified[:, 0].reshape(-1, cols), rectified[:, 1].reshape(-1, cols), cv2.INTER_NEAREST).ravel()
+    ok = np.isfinite(d) & (d > 0)
+    hom = np.column_stack([rectified[ok].astype(float), d[ok], np.ones(ok.sum())]) @ rect.Q.T
+    return (hom[:, :3] / hom[:, 3:4]) @ rect.R1, pixels[ok]
+
+
+def test_opencas_liver_raw_pair_without_a_mask_matches_bare_sgbm(tmp_path):
+    """Real laparoscope pair of an ex-vivo liver, run as a user runs it: the CLI, the raw pair, no mask.
+
+    The CT surface is already in the left camera frame.  The providers' evaluation mask only
+    scores (points whose pixel lies inside it), for ours and a bare OpenCV SGBM alike.
+    """
     from scipy.spatial import cKDTree
+
+    from ralpmr.cli.main import main
+    from ralpmr.io.ply import read_ply
+    from ralpmr.projection import project_points
 
     d = shared(OPENCAS) / "Stereo_SD_d_complete_22"
     p = "Stereo_SD_d_complete_22_"
     calib = _txt_calibration(d, (720, 576), "calib.left.intrinsics.txt", "calib.right.intrinsics.txt",
                              "calib.left.distortion.txt", "calib.right.distortion.txt", "calib.l2r.txt")
+    save_calibration(tmp_path / "calibration.json", calib)
+    rc = main(["reconstruct", "--left", str(d / f"{p}IMG_left.bmp"), "--right", str(d / f"{p}IMG_right.bmp"),
+               "--calibration", str(tmp_path / "calibration.json"), "-o", str(tmp_path / "out"), "-q"])
+    assert rc == 0
+    points = read_ply(tmp_path / "out" / "points.ply")["vertices"].astype(float)
+    summary = json.loads((tmp_path / "out" / "reconstruction.json").read_text())
+    organ = cv2.imread(str(d / f"{p}MASK_eval_inverted.png"), cv2.IMREAD_GRAYSCALE) > 127  # scoring only
+    ct = cKDTree(np.loadtxt(d / f"{p}CT_cut.xyz"))
+
+    def score(pts, px):
+        finite = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(pts), axis=1)
+        pts, px = pts[finite], px[finite]
+        ij = np.clip(np.round(px).astype(int), 0, [719, 575])
+        inside = organ[ij[:, 1], ij[:, 0]]
+        dist, _ = ct.query(pts[inside])
+        return int(inside.sum()), float(np.median(dist)), float(np.percentile(dist, 95))
+
+    n_ours, med_ours, p95_ours = score(points, project_points(points, calib.left.K, calib.left.dist))
     left, right = load_stereo_pair(d / f"{p}IMG_left.bmp", d / f"{p}IMG_right.bmp", calib)
-    mask = cv2.imread(str(d / f"{p}MASK_eval_inverted.png"), cv2.IMREAD_GRAYSCALE)  # 255 = evaluation region
-    rec = reconstruct_stereo(left, right, calib, mask=mask)
-    dist, _ = cKDTree(np.loadtxt(d / f"{p}CT_cut.xyz")).query(rec.points)
-    assert len(rec.points) > 600 and rec.valid_fraction > 0.8
-    assert np.median(dist) < 1.0 and np.percentile(dist, 95) < 2.5  # measured: 0.71 / 1.76 mm
+    n_sgbm, med_sgbm, p95_sgbm = score(*_bare_sgbm_points(left, right, calib, summary["counts"]["step_px"]))
+    # measured: ours 905 points, median 0.73, p95 1.56 mm; bare SGBM 948, 0.68 / 1.54 mm
+    assert p95_ours <= 2.0 and p95_ours <= p95_sgbm + 0.1 and med_ours < 1.0
+    assert n_ours >= 0.8 * n_sgbm
 
 
 def test_hamlyn_heart_phantom_runs(tmp_path):

@@ -55,6 +55,9 @@ class ReconstructionParams:
     coarse_factor : scale of the coarse pass relative to ``sgbm.scale``
     range_margin_px : margin (full-resolution px) added on both sides of the coarse span
     min_valid_fraction : below this fraction of grid pixels kept → ``"low_valid_fraction"``
+    min_working_width : SGBM runs on images at least this wide (px): a small endoscope frame
+        (720 × 576 PAL) at the default ½ scale loses sub-pixel precision that costs 0.2 mm at
+        the p95 of the open-CAS liver; 0 keeps ``sgbm.scale`` as it is
     """
 
     sgbm: SGBMParams = field(default_factory=SGBMParams)
@@ -67,6 +70,7 @@ class ReconstructionParams:
     coarse_factor: float = 0.25
     range_margin_px: float = 16.0
     min_valid_fraction: float = 0.3
+    min_working_width: int = 540
 
     def __post_init__(self):
         if self.step < 1:
@@ -260,6 +264,9 @@ def reconstruct_stereo(
     t = tick("quality", t)
 
     sg = params.sgbm
+    width = calib.image_size[0]
+    if params.min_working_width and width * sg.scale < params.min_working_width:
+        sg = SGBMParams(**{**sg.to_dict(), "scale": min(1.0, params.min_working_width / width)})
     rect = compute_rectification(calib, sg.scale)
     left_r, right_r = rectify_pair(left_rgb, right_rgb, rect)
     t = tick("rectify", t)
@@ -298,6 +305,7 @@ def reconstruct_stereo(
                 break
             step += 1
     counts["step_px"] = int(step)
+    counts["working_width_px"] = int(round(width * sg.scale))
     counts["grid"] = int(inside.sum())
     counts["matched"] = int(good.sum())
     hom = np.column_stack([rectified.astype(float), d, np.ones(len(d))]) @ rect.Q.T
