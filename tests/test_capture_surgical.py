@@ -1,0 +1,73 @@
+"""The capture on a surgical view: scene understanding, honest status, masked regions shown."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from ralpmr.capture import run_capture
+from ralpmr.phantom.surgical import LABEL_VALUES
+from ralpmr.scene.gltf import read_glb
+from ralpmr.shape.preop import run_preop
+from ralpmr.transforms import apply_transform, rotation_angle_deg
+
+ORGANS = ["prostate", "tumor_1", "bladder", "urethra"]
+
+
+@pytest.fixture(scope="module")
+def capture(surgical_dir, tmp_path_factory):
+    root = tmp_path_factory.mktemp("surgical") / "case"
+    shutil.copytree(surgical_dir / "case", root)
+    shutil.copytree(surgical_dir / "truth", root / "truth")
+    run_preop(root, organs=ORGANS, write_scene=False)
+    res = run_capture(root, root / "intraop" / "left.png", root / "intraop" / "right.png", capture_id="s1")
+    return root, res
+
+
+def test_registration_reports_confidence_and_what_was_masked(capture):
+    root, res = capture
+    reg = json.loads((res.folder / "registration.json").read_text())
+    assert reg["status"] in ("ok", "failed") and "T_mri_to_camera" in reg
+    assert 0.0 <= reg["confidence"] <= 1.0 and reg["predicted_tre_mm"] > 0
+    su = reg["scene_understanding"]
+    assert su["masked_fraction"]["instrument"] > 0.05 and su["masked_fraction"]["fat"] > 0.01
+    assert 0 < su["n_masked"] < su["n_points"]
+    assert {"bladder", "urethra"} <= set(su["context_structures"])
+    report = (res.folder / "report.md").read_text()
+    assert "confidence" in report and "predicted_tre_mm" in report
+
+
+def test_an_ok_status_is_right_at_the_displaced_tumour(capture):
+    """The status must not lie: ok means within 5° and 3 mm of the truth (the displaced tumour)."""
+    root, res = capture
+    reg = json.loads((res.folder / "registration.json").read_text())
+    truth = json.loads((root / "truth" / "truth.json").read_text())
+    T = np.asarray(reg["T_mri_to_camera"])
+    T_true = np.asarray(truth["T_mri_to_camera"])
+    rot = rotation_angle_deg(T[:3, :3], T_true[:3, :3])
+    tre = np.linalg.norm(apply_transform(T, np.asarray(truth["tumor_centroid_mri"]))
+                         - np.asarray(truth["tumor_centroid_camera"]))
+    if reg["status"] == "ok":
+        assert rot <= 5.0 and tre <= 3.0
+        assert reg["predicted_tre_mm"] <= 3.0
+    else:
+        assert reg["reason"]
+    # the prediction bounds the error it predicts (it is ~ a 90 % bound; this case is inside it)
+    assert tre <= reg["predicted_tre_mm"]
+
+
+def test_masked_regions_are_shown_in_overlay_and_scene(capture):
+    root, res = capture
+    overlay = cv2.cvtColor(cv2.imread(str(res.folder / "overlay.png")), cv2.COLOR_BGR2RGB).astype(int)
+    left = cv2.cvtColor(cv2.imread(str(root / "intraop" / "left.png")), cv2.COLOR_BGR2RGB).astype(int)
+    labels = cv2.imread(str(root / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
+    inst = labels == LABEL_VALUES["instrument"]
+    # tinted towards the instrument colour (blue-cyan): blue rises over red inside the mask
+    shift = (overlay[..., 2] - overlay[..., 0]) - (left[..., 2] - left[..., 0])
+    assert np.median(shift[inst]) > 20
+    gltf, _ = read_glb((res.folder / "scene.glb").read_bytes())
+    assert "masked_points" in {n.get("name") for n in gltf["nodes"]}
