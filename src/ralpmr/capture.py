@@ -137,6 +137,11 @@ def truth_errors_for(case: Case, T_mri_to_camera) -> dict | None:
         if truth.get(key) is not None:
             p = np.asarray(truth[key], dtype=float)
             out[name] = float(np.linalg.norm(apply_transform(T, p) - apply_transform(T_true, p)))
+    if truth.get("tumor_centroid_camera") is not None and truth.get("tumor_centroid_mri") is not None:
+        # a surgical phantom: the gland is deformed, the tumour is where the deformation moved it
+        out["tumour_tre_displaced_mm"] = float(np.linalg.norm(
+            apply_transform(T, np.asarray(truth["tumor_centroid_mri"], dtype=float))
+            - np.asarray(truth["tumor_centroid_camera"], dtype=float)))
     return out
 
 
