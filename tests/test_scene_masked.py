@@ -1,0 +1,40 @@
+"""Masked regions in the overlay and the scene (``ralpmr.scene.masked``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ralpmr.scene.gltf import SceneBuilder, read_glb
+from ralpmr.scene.masked import MASK_COLOURS, add_masked_points, draw_masked_regions
+
+
+class _Masks:
+    def __init__(self, h, w):
+        self.instrument = np.zeros((h, w), bool)
+        self.fat = np.zeros((h, w), bool)
+        self.instrument[10:30, 10:60] = True
+        self.fat[50:70, 40:90] = True
+
+
+def test_overlay_tints_each_masked_class_and_leaves_the_rest():
+    img = np.full((100, 120, 3), 100, np.uint8)
+    m = _Masks(100, 120)
+    out = draw_masked_regions(img, m, label=False)
+    inner = out[15:25, 15:55].reshape(-1, 3).astype(int)
+    expect = np.round(100 * 0.65 + np.asarray(MASK_COLOURS["instrument"]) * 0.35)
+    assert np.allclose(np.median(inner, axis=0), expect, atol=1)
+    assert out[60, 60, 0] > out[60, 60, 2]  # fat: yellow
+    assert np.array_equal(out[90:, :], img[90:, :])  # outside the masks: untouched
+    assert np.array_equal(img, np.full_like(img, 100))  # input not modified
+
+
+def test_masked_points_go_into_the_scene_as_a_point_cloud():
+    sb = SceneBuilder({})
+    root = sb.add_node("camera")
+    assert add_masked_points(sb, np.empty((0, 3)), parent=root) is None
+    add_masked_points(sb, np.array([[0.0, 0.0, 50.0], [1.0, 2.0, np.nan], [3.0, 1.0, 60.0]]), parent=root)
+    gltf, _ = read_glb(sb.to_glb())
+    node = next(n for n in gltf["nodes"] if n.get("name") == "masked_points")
+    mesh = gltf["meshes"][node["mesh"]]
+    assert mesh["primitives"][0].get("mode") == 0  # POINTS
+    assert gltf["accessors"][mesh["primitives"][0]["attributes"]["POSITION"]]["count"] == 2
