@@ -55,8 +55,11 @@ class ConfidenceParams:
         Error at the target that no rigid pose removes (deformation), added in quadrature.
     probe_deg
         Rotations of the ambiguity restarts about the loosest axes.
+    probe_iterations
+        Gauss–Newton steps of each restart; one that has not settled by then is not a minimum.
     ambiguity_cost_ratio
-        A restart whose cost is within this ratio of the final cost is an alternative minimum.
+        A settled restart whose cost (on the data either pose explains) is within this ratio of
+        the final cost is an alternative minimum.
     tolerance_mm
         The target error the confidence is the probability of staying under.
     max_predicted_tre_mm, max_predicted_rotation_deg
@@ -68,6 +71,7 @@ class ConfidenceParams:
     correlation_mm: float = 4.0
     floor_mm: float = 1.0
     probe_deg: tuple[float, ...] = (8.0, 20.0)
+    probe_iterations: int = 12
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
@@ -88,6 +92,33 @@ def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
     y, n, d = y[facing], n[facing], data_points[ok][facing]
     r = np.einsum("ij,ij->i", d - y, n)
     return y, n, r
+
+
+def point_losses(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
+    """Tukey loss (0–1) of every data point at pose *T*; 1 for data paired with no (facing) model point."""
+    R, t = T[:3, :3], T[:3, 3]
+    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
+    loss = np.ones(len(data_points))
+    ok = np.flatnonzero(np.isfinite(dist))
+    y = model_points[j[ok]] @ R.T + t
+    n = model_normals[j[ok]] @ R.T
+    facing = np.einsum("ij,ij->i", n, -y) > 0.0
+    ok, y, n = ok[facing], y[facing], n[facing]
+    r = np.einsum("ij,ij->i", data_points[ok] - y, n)
+    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
+    loss[ok] = 1.0 - (1.0 - u2) ** 3
+    return loss
+
+
+def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
+    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b).
+
+    The data neither pose explains (other tissue) would only dilute the comparison.
+    """
+    used = (loss_a < 1.0) | (loss_b < 1.0)
+    if not used.any():
+        return 1.0
+    return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
 
 
 def robust_cost(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> float:
@@ -117,7 +148,7 @@ def pose_information(T, tree, model_points, model_normals, data_points, kernel_m
 
 
 def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kernel_mm: float,
-                         iterations: int = 8, max_step_deg: float = 4.0) -> np.ndarray:
+                         iterations: int = 8, max_step_deg: float = 4.0, return_converged: bool = False):
     """A few Tukey point-to-plane Gauss–Newton steps from *T* on a prebuilt model-frame tree.
 
     The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
@@ -126,6 +157,7 @@ def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kern
     from scipy.spatial.transform import Rotation
 
     T = np.asarray(T, float).copy()
+    converged = False
     for _ in range(iterations):
         y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
         u = np.abs(r) / kernel_mm
@@ -144,8 +176,9 @@ def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kern
         Rs = Rotation.from_rotvec(x[:3]).as_matrix()
         T = make_transform(Rs, c - Rs @ c + x[3:]) @ T
         if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
+            converged = True
             break
-    return T
+    return (T, converged) if return_converged else T
 
 
 def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray,
@@ -201,7 +234,7 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
 
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        cost0 = robust_cost(T, tree, m, nrm, d, p.kernel_mm)
+        loss0 = point_losses(T, tree, m, nrm, d, p.kernel_mm)
         # The loosest rotations with the translation that best goes with them (the Schur
         # complement of the translation block): a roll of a smooth gland couples with a slide.
         Htt_inv = np.linalg.pinv(H[3:, 3:])
@@ -217,14 +250,15 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
             omega = sign * np.radians(angle) * axis
             Rp = Rotation.from_rotvec(omega).as_matrix()
             T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
-            T_end = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm)
-            cost = robust_cost(T_end, tree, m, nrm, d, p.kernel_mm)
-            # a small absolute floor: on noise-free data both costs are ~0
-            ratio = (cost + 0.01) / (cost0 + 0.01)
+            T_end, settled = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm, iterations=p.probe_iterations,
+                                                  return_converged=True)
+            ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, d, p.kernel_mm))
             tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
             rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-            probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3)})
-            if ratio <= p.ambiguity_cost_ratio:
+            probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3),
+                           "settled": bool(settled)})
+            # only a restart that settled is another minimum (one still sliding is on a slope)
+            if settled and ratio <= p.ambiguity_cost_ratio:
                 amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
             if ratio < best_ratio:
                 best_ratio, best_T = ratio, T_end
@@ -254,4 +288,5 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-__all__ = ["ConfidenceParams", "predict_registration_error", "refit_point_to_plane", "pose_information", "robust_cost", "K90_3D"]
+__all__ = ["ConfidenceParams", "predict_registration_error", "refit_point_to_plane", "point_losses", "cost_ratio",
+           "pose_information", "robust_cost", "chi2_3_cdf", "K90_3D"]
