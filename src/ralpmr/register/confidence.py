@@ -62,8 +62,11 @@ class ConfidenceParams:
         the final cost is an alternative minimum.
     tolerance_mm
         The target error the confidence is the probability of staying under.
-    max_predicted_tre_mm, max_predicted_rotation_deg
-        Above these the registration is reported failed.
+    max_predicted_tre_mm, max_predicted_rotation_deg, max_covariance_rotation_deg
+        Above these the registration is reported failed: the predicted tumour error; the
+        rotation to another minimum of similar cost (the fit is ambiguous); the rotation
+        covariance alone (looser: with independent noise it is pessimistic, 12° predicted for
+        a 1° error on the synthetic gland with 1 mm noise).
     """
 
     kernel_mm: float = 2.0
@@ -76,6 +79,7 @@ class ConfidenceParams:
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
     max_predicted_rotation_deg: float = 6.0
+    max_covariance_rotation_deg: float = 15.0
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1032,11 +1032,12 @@ def register_surface(
             reasons.append(f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm"
                            + (" (distinct minima of similar cost)" if prediction.get("ambiguity_tre_mm", 0)
                               >= prediction.get("covariance_tre_mm", 0) else " (pose poorly constrained)"))
-        elif not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg:
-            reasons.append(f"predicted rotation error {result.predicted_rotation_deg:.1f}° > "
-                           f"{cp_.max_predicted_rotation_deg:g}°"
-                           + (" (ambiguous fit: distinct minima of similar cost)"
-                              if prediction.get("ambiguity_rotation_deg", 0) >= prediction.get("covariance_rotation_deg", 0)
+        elif not (prediction.get("ambiguity_rotation_deg", 0.0) <= cp_.max_predicted_rotation_deg
+                  and prediction.get("covariance_rotation_deg", 0.0) <= cp_.max_covariance_rotation_deg):
+            ambiguous = prediction.get("ambiguity_rotation_deg", 0.0) > cp_.max_predicted_rotation_deg
+            limit = cp_.max_predicted_rotation_deg if ambiguous else cp_.max_covariance_rotation_deg
+            reasons.append(f"predicted rotation error {result.predicted_rotation_deg:.1f}° > {limit:g}°"
+                           + (" (ambiguous fit: distinct minima of similar cost)" if ambiguous
                               else " (pose poorly constrained)"))
     flags = [str(f) for f in (reconstruction_flags or [])]
     if flags:
