@@ -102,12 +102,16 @@ def test_two_captures_at_once_get_two_complete_folders(case):
 
 
 def test_a_capture_killed_half_way_leaves_no_complete_looking_folder(case, monkeypatch):
-    import ralpmr.scene.overlay as overlay
+    import ralpmr.pipeline.record as record
 
-    def killed(*a, **k):
-        raise KeyboardInterrupt
+    write = record._write
 
-    monkeypatch.setattr(overlay, "write_png", killed)
+    def killed(folder, name, data):
+        if name == "scene.glb":
+            raise KeyboardInterrupt
+        return write(folder, name, data)
+
+    monkeypatch.setattr(record, "_write", killed)
     with pytest.raises(KeyboardInterrupt):
         run_capture(case, *_pair(case), capture_id="killed")
     assert not (case / "captures" / "killed").exists()

@@ -25,7 +25,10 @@ from .io.calibration import StereoCalibration, load_calibration
 from .log import get_logger
 from .progress import Steps
 from .transforms import apply_transform, transform_from_list, transform_to_list
-from .register.result import INLIER_THRESHOLD_MM, residual_summary
+from .register.result import INLIER_THRESHOLD_MM
+from .case import check_name, resolve_case  # noqa: F401  (the one id/name check, re-exported for the viewer API)
+from .pipeline.record import CaptureRecord, writing  # noqa: F401
+from .pipeline.score import score_registration
 
 log = get_logger("capture")
 
@@ -77,9 +80,13 @@ def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCal
     return glb, overlay, {"scene": t1 - t0, "overlay": t2 - t1}
 
 
-def write_report(path: Path, case: Case, capture_id: str, registration: dict, reconstruction: dict,
-                 timings: dict, truth_errors: dict | None = None) -> None:
-    """``report.md``: status, residuals, per-stage timings (no patient identifiers)."""
+def report_markdown(case: Case, capture_id: str, registration: dict, reconstruction: dict, timings: dict,
+                    truth_errors: dict | None = None, *, files: tuple[str, ...] | set[str] = ()) -> str:
+    """``report.md`` text: status, residuals, per-stage timings (no patient identifiers).
+
+    *files* are the names the capture has; the report links only those (a histogram that
+    was never written is not linked).
+    """
     reg = registration
     lines = [
         f"# Capture {capture_id}",
@@ -105,9 +112,22 @@ def write_report(path: Path, case: Case, capture_id: str, registration: dict, re
         lines += [f"| {k} | {v:.3f} |" for k, v in truth_errors.items()]
     lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in timings.items()]
-    lines += ["", "![overlay](overlay.png)", "", "![registration error](error_histogram.png)", "",
-              "Scene: [scene.glb](scene.glb) (glTF 2.0, left camera frame).", ""]
-    atomic_write_text(path, "\n".join(lines))
+    lines += [""]
+    if "overlay.png" in files:
+        lines += ["![overlay](overlay.png)", ""]
+    if "error_histogram.png" in files:
+        lines += ["![registration error](error_histogram.png)", ""]
+    if "scene.glb" in files:
+        lines += ["Scene: [scene.glb](scene.glb) (glTF 2.0, left camera frame).", ""]
+    return "\n".join(lines)
+
+
+def write_report(path: Path, case: Case, capture_id: str, registration: dict, reconstruction: dict,
+                 timings: dict, truth_errors: dict | None = None) -> None:
+    """Write :func:`report_markdown` to *path*, linking the files present beside it."""
+    present = {p.name for p in Path(path).parent.iterdir()} if Path(path).parent.is_dir() else set()
+    atomic_write_text(path, report_markdown(case, capture_id, registration, reconstruction, timings, truth_errors,
+                                            files=present))
 
 
 def truth_errors_for(case: Case, T_mri_to_camera) -> dict | None:
@@ -132,7 +152,7 @@ def truth_errors_for(case: Case, T_mri_to_camera) -> dict | None:
 
 def run_capture(case_path, left_path, right_path, calibration_path=None, capture_id: str | None = None, *,
                 registration_path=None, reconstruction_params=None, registration_options=None,
-                progress_callback=None) -> CaptureResult:
+                progress_callback=None, source: str = "cli") -> CaptureResult:
     """Reconstruct, register and build the scene for one stereo pair.
 
     Parameters
@@ -150,6 +170,8 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
     registration_path
         A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
         ``T_mri_to_camera`` is used instead of the automatic registration.
+    source
+        Who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
 
     Returns
     -------
@@ -162,9 +184,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
     calib = load_calibration(calib_path)
     explicit_id = capture_id is not None
     capture_id = capture_id or new_capture_id()
-    if "/" in capture_id or capture_id.startswith("."):
-        raise InputDataError(f"capture id {capture_id!r} must be a plain folder name")
-    if case.capture_dir(capture_id).exists():
+    if case.capture_dir(capture_id).exists():  # capture_dir checks the id (one check for every command)
         raise CaseError(f"capture {capture_id} already exists (captures are never overwritten)",
                         path=case.capture_dir(capture_id))
 
@@ -201,6 +221,13 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
 
         status = registration.get("status", "failed")
         T = np.asarray(registration["T_mri_to_camera"], dtype=float) if registration.get("T_mri_to_camera") else np.eye(4)
+        if registration.get("T_mri_to_camera"):
+            # every path reports the same scorer's numbers (a zero nudge changes none); the
+            # fit's own figures (its objective's residuals) stay under "fit"
+            registration["fit"] = {k: registration.get(k) for k in
+                                   ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")}
+            summary, residuals = score_registration(preop, T, rec.points)
+            registration.update(summary)
         extras = {"case_id": case.case_id, "capture_id": capture_id,
                   "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "software": f"ralpmr {__version__}", "registration_status": status}
@@ -219,9 +246,9 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         final = case.capture_dir(capture_id)
         for attempt in range(100):
             try:
-                with atomic_directory(final) as tmp:
+                with writing(final), atomic_directory(final) as tmp:
                     _write_capture(tmp, case, capture_id, left_path, right_path, rec, left_rgb, registration,
-                                   residuals, glb, overlay, timings, t_start)
+                                   residuals, glb, overlay, timings, t_start, calib, source)
                 break
             except FileExistsError:
                 if explicit_id:
@@ -256,61 +283,80 @@ def _registration_from_file(path: Path, preop: dict, rec) -> tuple[dict, np.ndar
         T = transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
     except (KeyError, ValueError) as exc:
         raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=path) from None
-    residuals = surface_distances(preop["meshes"]["prostate"], T, rec.points)
     out = dict(doc)
     out.setdefault("status", "ok")
     out.setdefault("reason", "")
     out["source"] = str(path)
-    return out, residuals
+    return out, np.empty(0)  # scored by run_capture with score_registration, like the automatic result
 
 
-def surface_distances(mesh_mri, T_mri_to_camera, points_cam, max_points: int = 20000) -> np.ndarray:
+def surface_distances(mesh_mri, T_mri_to_camera, points_cam) -> np.ndarray:
     """Unsigned distance (mm) of camera-frame points to a transformed pre-op mesh."""
     from .shape.metrics import point_to_mesh_distance
 
     V, F = mesh_mri
-    return point_to_mesh_distance(np.asarray(points_cam)[:max_points], apply_transform(T_mri_to_camera, V), F)
+    return point_to_mesh_distance(np.asarray(points_cam), apply_transform(T_mri_to_camera, V), F)
+
+
+def _histogram_png(capture_id: str, residuals) -> bytes | None:
+    """The error histogram of the points on the gland, or None when there are no residuals."""
+    from .scene.plots import error_histogram_png
+
+    residuals = np.asarray(residuals, dtype=float)
+    if not len(residuals):
+        return None
+    # The points on the gland (as the table's residuals): the tissue around it would
+    # otherwise fill the histogram with a long tail that says nothing about the fit.
+    near = np.abs(residuals[np.isfinite(residuals)])
+    near = near[near < INLIER_THRESHOLD_MM]
+    title = (f"Capture {capture_id}: points within {INLIER_THRESHOLD_MM:g} mm of the prostate "
+             f"({len(near)} of {len(residuals)})")
+    return error_histogram_png(near, title=title, max_mm=INLIER_THRESHOLD_MM,
+                               renderer="opencv")  # matplotlib's first figure costs ~1 s
+
+
+def _history_entry(action: str, T, *, user: str | None, source: str, **more) -> dict:
+    return {"time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "user": user or _user(),
+            "action": action, "source": source, **more,
+            "T_mri_to_camera": None if T is None else transform_to_list(np.asarray(T, dtype=float))}
 
 
 def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left_rgb, registration, residuals,
-                   glb, overlay, timings, t_start) -> None:
-    from .io.atomic import atomic_write_bytes
-    from .scene.overlay import write_png
-    from .scene.plots import error_histogram_png
+                   glb, overlay, timings, t_start, calib, source="cli") -> None:
+    from .pipeline.record import surface_npz, write_new_capture
+    from .scene.overlay import encode_png
     from .stereo.reconstruct import write_reconstruction
 
     t_write = time.perf_counter()
-    shutil.copyfile(left_path, tmp / ("left" + (Path(left_path).suffix.lower() or ".png")))
-    shutil.copyfile(right_path, tmp / ("right" + (Path(right_path).suffix.lower() or ".png")))
     write_reconstruction(tmp, rec, left_rgb, write_surface=False)
-    atomic_write_bytes(tmp / "scene.glb", glb)
-    write_png(tmp / "overlay.png", overlay)
-    if len(residuals):
-        # The points on the gland (as the table's residuals): the tissue around it would
-        # otherwise fill the histogram with a long tail that says nothing about the fit.
-        near = np.abs(residuals[np.isfinite(residuals)])
-        near = near[near < INLIER_THRESHOLD_MM]
-        title = (f"Capture {capture_id}: points within {INLIER_THRESHOLD_MM:g} mm of the prostate "
-                 f"({len(near)} of {len(residuals)})")
-        atomic_write_bytes(tmp / "error_histogram.png",
-                           error_histogram_png(near, title=title, max_mm=INLIER_THRESHOLD_MM,
-                                               renderer="opencv"))  # matplotlib's first figure costs ~1 s
+    capture_files = {
+        "left" + (Path(left_path).suffix.lower() or ".png"): Path(left_path),
+        "right" + (Path(right_path).suffix.lower() or ".png"): Path(right_path),
+        "calibration.json": to_json(calib.to_dict()).encode(),
+    }
+    if len(rec.faces):
+        capture_files["surface.npz"] = surface_npz(rec.points, rec.faces, rec.uv)
+    revision = {"scene.glb": glb, "overlay.png": encode_png(overlay)}
+    hist = _histogram_png(capture_id, residuals)
+    if hist is not None:
+        revision["error_histogram.png"] = hist
     # registration.json and report.md follow within milliseconds; their time is not counted
     timings["write"] = time.perf_counter() - t_write
     timings["total"] = time.perf_counter() - t_start
     registration = dict(registration)
     registration["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
     registration["capture_id"] = capture_id
-    registration.setdefault("history", [{
-        "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "user": _user(), "action": "automatic" if registration.get("method", "fuzzy") != "landmarks" else "landmarks",
-        "T_mri_to_camera": registration.get("T_mri_to_camera"),
-    }])
+    registration.setdefault("history", [_history_entry(
+        "automatic" if registration.get("method", "fuzzy") != "landmarks" else "landmarks",
+        registration.get("T_mri_to_camera"), user=None, source=source)])
     truth = truth_errors_for(case, registration["T_mri_to_camera"]) if registration.get("T_mri_to_camera") else None
     if truth:
         registration["truth_errors"] = truth
-    atomic_write_json(tmp / "registration.json", registration)
-    write_report(tmp / "report.md", case, capture_id, registration, rec_summary(rec), registration["timings_s"], truth)
+    revision["registration.json"] = to_json(registration).encode()
+    revision["report.md"] = report_markdown(case, capture_id, registration, rec_summary(rec),
+                                            registration["timings_s"], truth,
+                                            files=set(revision) | {"report.md"}).encode()
+    write_new_capture(tmp, capture_files, revision)
 
 
 def _user() -> str:
@@ -320,84 +366,176 @@ def _user() -> str:
         return os.environ.get("USER", "unknown")
 
 
+def _vector3(values, what: str) -> np.ndarray:
+    try:
+        v = np.asarray(values, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise InputDataError(f"{what} must be three numbers, got {values!r}") from None
+    if not np.all(np.isfinite(v)):
+        raise InputDataError(f"{what} must be finite numbers, got {list(v)}")
+    return v
+
+
+def _rigid(T, what: str) -> np.ndarray:
+    """A 4x4 rigid transform (orthonormal rotation within 1e-6), or InputDataError."""
+    try:
+        T = np.asarray(T, dtype=float).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise InputDataError(f"{what} must be a 4x4 matrix") from None
+    R = T[:3, :3]
+    if not np.all(np.isfinite(T)) or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9 \
+            or np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise InputDataError(f"{what} is not a rigid transform (rotation not orthonormal, or last row not 0 0 0 1)")
+    return T
+
+
+def _new_revision(case: Case, record, preop: dict, reg: dict, T_new: np.ndarray, entry: dict, reason: str) -> dict:
+    """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
+    from .scene.overlay import encode_png
+    from .stereo.reconstruct import read_image_rgb
+
+    left_path = record.left_image()
+    left_rgb = read_image_rgb(left_path)
+    calib_path = record.calibration_path() or case.require_calibration()
+    calib = load_calibration(calib_path)
+    summary, residuals = score_registration(preop, T_new, record.points())
+    reg = dict(reg)
+    reg.setdefault("T_mri_to_camera_auto", reg.get("T_mri_to_camera"))
+    reg.setdefault("status_auto", reg.get("status"))
+    reg["history"] = list(reg.get("history") or []) + [entry]
+    reg["T_mri_to_camera"] = transform_to_list(T_new)
+    reg["status"] = "ok"
+    reg["reason"] = reason
+    reg.update(summary)
+    truth = truth_errors_for(case, T_new)
+    if truth:
+        reg["truth_errors"] = truth
+    saved = record.surface()
+    surface = None
+    if saved is not None:
+        texture = left_path.read_bytes() if left_path.suffix.lower() in (".png", ".jpg", ".jpeg") else left_rgb
+        surface = (*saved, texture)
+    extras = {"case_id": case.case_id, "capture_id": record.capture_id,
+              "time_utc": entry["time_utc"], "software": f"ralpmr {__version__}",
+              "registration_status": f"ok ({reason})"}
+    glb, overlay, _ = render_outputs(left_rgb, preop["meshes"], T_new, calib, "ok", "", surface, extras)
+    files = {"scene.glb": glb, "overlay.png": encode_png(overlay)}
+    hist = _histogram_png(record.capture_id, residuals)
+    if hist is not None:
+        files["error_histogram.png"] = hist
+    files["registration.json"] = to_json(reg).encode()
+    files["report.md"] = report_markdown(case, record.capture_id, reg, record.reconstruction_summary(),
+                                         reg.get("timings_s", {}), truth, files=set(files) | {"report.md"}).encode()
+    record.add_revision(files)
+    return reg
+
+
 def nudge_capture(case_path, capture_id: str, rotate_deg=(0.0, 0.0, 0.0), translate_mm=(0.0, 0.0, 0.0), *,
-                  registration_path=None, user: str | None = None) -> dict:
-    """Apply the surgeon's manual correction to a capture's registration.
+                  T_correction=None, registration_path=None, user: str | None = None, source: str = "cli") -> dict:
+    """Apply the surgeon's manual correction to a capture's registration, as one atomic change.
 
     The correction is in the left camera frame, about the registered prostate centre:
     ``T_new = Tr(c + t) · R(rx, ry, rz) · Tr(−c) · T_current`` with ``c`` the prostate centre in
     camera mm, so a rotation turns the model in place and a translation slides it in camera
-    axes (x right, y down, z away from the camera).  With *registration_path*, that file's
-    transform (e.g. from landmarks) replaces the current one first.
+    axes (x right, y down, z away from the camera).  With *T_correction* (4x4, left camera
+    frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
+    file's transform (e.g. from landmarks) replaces the current one first.
 
-    ``scene.glb`` and ``overlay.png`` are rewritten for the corrected transform; the automatic
-    ones are kept once as ``scene_auto.glb`` / ``overlay_auto.png``; ``registration.json`` keeps
-    ``T_mri_to_camera_auto`` and a ``history`` entry (who, when, what).
+    The result is a new revision of the capture (see :mod:`ralpmr.pipeline.record`):
+    ``scene.glb`` (with the saved stereo surface), ``overlay.png``, ``error_histogram.png``,
+    ``report.md`` and ``registration.json`` for the corrected transform, swapped in with one
+    rename.  The automatic result stays as ``scene_auto.glb`` / ``overlay_auto.png`` and
+    ``T_mri_to_camera_auto``; ``history`` gains one entry (who, when, what, from where).
+    Concurrent nudges of one capture run one after the other and both land in the history.
+
+    Returns
+    -------
+    dict
+        The new ``registration.json`` content.
     """
-    from .io.atomic import atomic_write_bytes
-    from .scene.overlay import write_png
     from .shape.preop import load_preop
     from .transforms import make_transform, rotation_from_euler_deg
 
     case = open_case(case_path, need=("preop",))
-    folder = case.capture_dir(capture_id)
-    reg_path = folder / "registration.json"
-    if not reg_path.is_file():
-        raise CaseError(f"no capture {capture_id} (expected {reg_path})", path=case.root)
-    reg = _read_json(reg_path)
-    preop = load_preop(case.preop_dir)
+    record = case.open_capture(capture_id)
+    rotate_deg = _vector3(rotate_deg, "rotate_deg")
+    translate_mm = _vector3(translate_mm, "translate_mm")
+    if T_correction is not None:
+        T_correction = _rigid(T_correction, "T_correction")
+    given_T = None
     if registration_path is not None:
-        given = _read_json(Path(registration_path)) if Path(registration_path).is_file() else None
+        rp = Path(registration_path)
+        given = _read_json(rp) if rp.is_file() else None
         if given is None:
-            raise InputDataError("registration file not found", path=registration_path)
-        T_current = transform_from_list(given["T_mri_to_camera"], "T_mri_to_camera")
-        action_source = str(registration_path)
-    elif reg.get("T_mri_to_camera") is not None:
-        T_current = transform_from_list(reg["T_mri_to_camera"], "T_mri_to_camera")
-        action_source = None
-    else:
-        raise CaseError("capture has no transform to correct; give --use-registration", path=reg_path)
-    centre = apply_transform(T_current, np.asarray(preop["points"]["prostate"]).mean(axis=0))
-    R = rotation_from_euler_deg(*rotate_deg)
-    T_corr = make_transform(np.eye(3), centre + np.asarray(translate_mm, float)) @ make_transform(R, np.zeros(3)) \
-        @ make_transform(np.eye(3), -centre)
-    T_new = T_corr @ T_current
+            raise InputDataError("registration file not found", path=rp)
+        try:
+            given_T = transform_from_list(given["T_mri_to_camera"], "T_mri_to_camera")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=rp) from None
+    preop = load_preop(case.preop_dir)
+    with record.lock():
+        reg = record.registration()
+        if given_T is not None:
+            T_current = given_T
+        elif reg.get("T_mri_to_camera") is not None:
+            T_current = transform_from_list(reg["T_mri_to_camera"], "T_mri_to_camera")
+        else:
+            raise CaseError("capture has no transform to correct; give --use-registration", path=record.registration_path)
+        centre = apply_transform(T_current, np.asarray(preop["points"]["prostate"]).mean(axis=0))
+        if T_correction is None:
+            R = rotation_from_euler_deg(*rotate_deg)
+            T_corr = make_transform(np.eye(3), centre + translate_mm) @ make_transform(R, np.zeros(3)) \
+                @ make_transform(np.eye(3), -centre)
+        else:
+            T_corr = T_correction
+        T_new = T_corr @ T_current
+        more = {"rotate_deg": rotate_deg.tolist(), "translate_mm": translate_mm.tolist()} if T_correction is None \
+            else {"T_correction": transform_to_list(T_correction)}
+        entry = _history_entry("nudge", T_new, user=user, source=source, **more,
+                               about_point_camera_mm=centre.tolist(),
+                               from_registration=None if registration_path is None else str(registration_path))
+        return _new_revision(case, record, preop, reg, T_new, entry, "manually corrected")
 
-    left = next((p for p in folder.glob("left.*")), None)
-    if left is None:
-        raise CaseError("capture folder has no left image", path=folder)
-    import cv2
 
-    left_rgb = cv2.cvtColor(cv2.imread(str(left), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    calib = load_calibration(case.require_calibration())
-    from .io.ply import read_ply
+def revert_capture(case_path, capture_id: str, to_entry: int, *, user: str | None = None, source: str = "cli") -> dict:
+    """Undo: a *new* history entry (and revision) restoring the transform of history entry *to_entry*.
 
-    pts = read_ply(folder / "points.ply")["vertices"]
-    extras = {"case_id": case.case_id, "capture_id": capture_id,
-              "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-              "software": f"ralpmr {__version__}", "registration_status": "ok (manually corrected)"}
-    glb, overlay, _ = render_outputs(left_rgb, preop["meshes"], T_new, calib, "ok", "", None, extras)
-    if not (folder / "scene_auto.glb").exists():
-        shutil.copyfile(folder / "scene.glb", folder / "scene_auto.glb")
-        shutil.copyfile(folder / "overlay.png", folder / "overlay_auto.png")
-    atomic_write_bytes(folder / "scene.glb", glb)
-    write_png(folder / "overlay.png", overlay)
-    residuals = surface_distances(preop["meshes"]["prostate"], T_new, pts)
-    reg.setdefault("T_mri_to_camera_auto", reg.get("T_mri_to_camera"))
-    reg.setdefault("status_auto", reg.get("status"))
-    reg.setdefault("history", [])
-    reg["history"].append({
-        "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "user": user or _user(),
-        "action": "nudge", "rotate_deg": [float(v) for v in rotate_deg], "translate_mm": [float(v) for v in translate_mm],
-        "about_point_camera_mm": centre.tolist(), "from_registration": action_source,
-        "T_mri_to_camera": transform_to_list(T_new),
-    })
-    reg["T_mri_to_camera"] = transform_to_list(T_new)
-    reg["status"] = "ok"
-    reg["reason"] = "manually corrected"
-    reg.update({k: (v if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()})
-    truth = truth_errors_for(case, T_new)
-    if truth:
-        reg["truth_errors"] = truth
-    atomic_write_json(reg_path, reg)
-    return reg
+    Nothing is deleted: the history keeps every entry, and the revert is one more.
+
+    Parameters
+    ----------
+    to_entry
+        Index into :func:`capture_history` (0 is the automatic result).
+
+    Returns
+    -------
+    dict
+        The new ``registration.json`` content.
+    """
+    from .shape.preop import load_preop
+
+    case = open_case(case_path, need=("preop",))
+    record = case.open_capture(capture_id)
+    preop = load_preop(case.preop_dir)
+    with record.lock():
+        reg = record.registration()
+        history = list(reg.get("history") or [])
+        if isinstance(to_entry, bool) or not isinstance(to_entry, (int, np.integer)) or not 0 <= to_entry < len(history):
+            raise InputDataError(f"history entry {to_entry!r} does not exist (the capture has entries 0 to "
+                                 f"{len(history) - 1})", path=record.registration_path)
+        T_old = history[int(to_entry)].get("T_mri_to_camera")
+        if T_old is None:
+            raise InputDataError(f"history entry {to_entry} has no transform to restore", path=record.registration_path)
+        T_new = transform_from_list(T_old, "T_mri_to_camera")
+        entry = _history_entry("revert", T_new, user=user, source=source, reverted_to_entry=int(to_entry))
+        return _new_revision(case, record, preop, reg, T_new, entry, f"reverted to history entry {int(to_entry)}")
+
+
+def capture_history(case_path, capture_id: str) -> list[dict]:
+    """The capture's history entries, oldest first.
+
+    Each has ``time_utc``, ``user``, ``action`` (``automatic``, ``landmarks``, ``nudge`` or
+    ``revert``), ``source`` and ``T_mri_to_camera``.
+    """
+    case = open_case(case_path)
+    return [{"source": "cli", **e} for e in case.open_capture(capture_id).history()]

@@ -14,12 +14,47 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import CaseError
+from .errors import CaseError, InputDataError
 
 CASE_JSON = "case.json"
+
+#: a case name or capture id: a plain folder name (it becomes one path component under cases/ or captures/)
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_name(name, what: str = "capture id") -> str:
+    """Validate a case name or capture id; the one check every command, flow and HTTP API uses.
+
+    A valid name is one plain folder name: 1–128 letters, digits, ``.``, ``_`` or ``-``,
+    starting with a letter or digit, without ``..``.  This rejects ``..``, slashes,
+    backslashes, hidden names (``.x``) and empty strings, so a name can never reach
+    outside the folder it is looked up in.
+
+    Parameters
+    ----------
+    name
+        The value given by the user.
+    what
+        What it names, for the message (``"capture id"``, ``"case name"``).
+
+    Returns
+    -------
+    str
+        *name*, unchanged.
+
+    Raises
+    ------
+    InputDataError
+        One line saying what is wrong with *name*.
+    """
+    if not isinstance(name, str) or not _PLAIN_NAME.fullmatch(name) or ".." in name:
+        raise InputDataError(f"{what} {name!r} is not a plain folder name (letters, digits, '.', '_', '-'; "
+                             f"no slashes, no '..', not hidden)")
+    return name
 
 
 @dataclass
@@ -81,7 +116,38 @@ class Case:
         return self.preop_dir
 
     def capture_dir(self, capture_id: str) -> Path:
-        return self.captures_dir / capture_id
+        """``captures/<capture_id>`` after :func:`check_name` (the id can't leave ``captures/``)."""
+        return self.captures_dir / check_name(capture_id, "capture id")
+
+    def open_capture(self, capture_id: str):
+        """The existing capture *capture_id* as a :class:`ralpmr.pipeline.record.CaptureRecord`.
+
+        Raises
+        ------
+        InputDataError
+            The id is not a plain folder name.
+        CaseError
+            No such capture in this case, or its folder is a link out of ``captures/``.
+        """
+        from .pipeline.record import CaptureRecord
+
+        folder = self.capture_dir(capture_id)
+        if not folder.is_dir() or folder.name.startswith("."):
+            known = sorted(p.name for p in self.captures_dir.glob("*") if p.is_dir() and not p.name.startswith("."))
+            hint = f"; captures are: {', '.join(known[-5:])}" if known else "; the case has no captures"
+            raise CaseError(f"no capture {capture_id!r}{hint}", path=self.captures_dir)
+        if folder.resolve().parent != self.captures_dir.resolve():
+            raise CaseError(f"capture {capture_id!r} is a link out of the case's captures/ folder", path=folder)
+        return CaptureRecord(folder)
+
+
+def resolve_case(cases_root: str | os.PathLike, case_name: str, *, need: tuple[str, ...] = ()) -> Case:
+    """Open the case *case_name* under *cases_root* (the serve/viewer form: a name, not a path).
+
+    The name is checked with :func:`check_name` first, so ``..`` or ``a/b`` never leaves *cases_root*.
+    """
+    check_name(case_name, "case name")
+    return open_case(Path(cases_root) / case_name, need=need)
 
 
 def open_case(path: str | os.PathLike, *, need: tuple[str, ...] = ()) -> Case:
@@ -119,6 +185,8 @@ def open_case(path: str | os.PathLike, *, need: tuple[str, ...] = ()) -> Case:
             raise CaseError(f"case.json is not valid JSON ({exc})", path=cj) from None
         if not isinstance(meta, dict):
             raise CaseError("case.json must be a JSON object", path=cj)
+    if root.resolve().name.startswith("."):
+        raise CaseError("a case folder may not be hidden (its name starts with '.')", path=root)
     case = Case(root.resolve(), meta)
     for part in need:
         {"mri": case.require_mri, "calibration": case.require_calibration, "preop": case.require_preop}[part]()

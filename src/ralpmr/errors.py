@@ -23,3 +23,7 @@ class CaseError(RalpmrError):
 
 class InputDataError(RalpmrError):
     """An input file is unreadable or inconsistent (image, DICOM, CSV, calibration)."""
+
+
+class OutputError(RalpmrError):
+    """An output could not be written (disk full, permission denied); nothing half-written is kept."""

@@ -1,0 +1,328 @@
+"""The capture record: the one owner of the ``captures/<id>/`` folder layout.
+
+A capture folder holds what was captured and computed once (the stereo pair, the
+reconstruction, the surface mesh, a copy of the calibration) and one *revision* per
+registration state: the automatic one, then one per nudge or undo.  Readers use the
+stable names at the top of the folder; they are links into the current revision::
+
+    captures/<id>/
+        left.png, right.png        the stereo pair as given
+        points.ply                 reconstructed points (left camera mm)
+        reconstruction.json        reconstruction summary
+        surface.npz                stereo surface mesh: vertices (camera mm), faces, uv (texture: left.*)
+        calibration.json           copy of the calibration the capture used
+        revisions/0000/            automatic: registration.json, scene.glb, overlay.png, report.md,
+                                   error_histogram.png
+        revisions/0001/ ...        one per nudge / undo (a complete set of the same files)
+        current -> revisions/NNNN  the current revision (swapped with one rename)
+        registration.json, scene.glb, overlay.png, report.md, error_histogram.png -> current/<name>
+        scene_auto.glb, overlay_auto.png -> revisions/0000/<name> (the automatic result, kept)
+
+Why: a nudge must be one atomic change.  A new revision is built completely under a
+hidden name, renamed into ``revisions/``, and only then does the ``current`` link move,
+by one ``rename``.  A kill or a full disk at any point leaves the old state or the new
+one, never a mix; a revision that was built but never became current is removed by the
+next change.  Changes of one capture are serialised by a lock file (``.lock``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import io
+import json
+import os
+import re
+import shutil
+import uuid
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..errors import CaseError, InputDataError, OutputError
+from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory, atomic_write_bytes
+
+#: files every revision holds (error_histogram.png only when the capture has points)
+REVISION_FILES = ("registration.json", "scene.glb", "overlay.png", "report.md", "error_histogram.png")
+#: names kept for the automatic result: name -> file of revision 0
+AUTO_ALIASES = {"scene_auto.glb": "scene.glb", "overlay_auto.png": "overlay.png"}
+REVISIONS = "revisions"
+CURRENT = "current"
+SURFACE = "surface.npz"
+CALIBRATION = "calibration.json"
+LOCK = ".lock"
+_REVISION_NAME = re.compile(r"\d{4,}")
+
+
+def revision_name(number: int) -> str:
+    """``0000``, ``0001``, …: sorts by number."""
+    return f"{number:04d}"
+
+
+_TMP_FILE = re.compile(r"^\.(.+)\.[A-Za-z0-9_]+\.tmp$")
+
+
+def user_path(path: str | os.PathLike) -> Path:
+    """The path the user knows for a temporary one: ``.x.partial-abc`` -> ``x``, ``.f.png.ab12.tmp`` -> ``f.png``."""
+    parts = []
+    for part in Path(path).parts:
+        if PARTIAL_MARK in part:
+            part = part.split(PARTIAL_MARK)[0].lstrip(".")
+        elif _TMP_FILE.match(part):
+            part = _TMP_FILE.match(part).group(1)
+        parts.append(part)
+    return Path(*parts)
+
+
+@contextlib.contextmanager
+def writing(default_path: Path, *, unchanged: str = "nothing was saved") -> Iterator[None]:
+    """Turn an OSError while writing into one line naming the file that could not be written.
+
+    Files are written under temporary names; the message names the path the user knows
+    (see :func:`user_path`), or *default_path* when the error names none, and says that
+    nothing changed.
+    """
+    try:
+        yield
+    except FileExistsError:
+        raise
+    except OSError as exc:
+        where = user_path(exc.filename) if getattr(exc, "filename", None) else default_path
+        what = "no space left on the device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+        raise OutputError(f"cannot write ({what}); {unchanged}", path=where) from None
+
+
+def _write(folder: Path, name: str, data) -> None:
+    """*data* (bytes, or a Path to copy) into ``folder/name``; an OSError names that file."""
+    dst = folder / name
+    try:
+        if isinstance(data, (bytes, bytearray, memoryview)):
+            atomic_write_bytes(dst, bytes(data))
+        else:
+            shutil.copyfile(data, dst)
+    except FileExistsError:
+        raise
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(dst)) from None
+
+
+def _relink(folder: Path, name: str, target: str) -> None:
+    """Point ``folder/name`` at *target* with one rename (a reader sees the old or the new link)."""
+    tmp = folder / f".{name}.link-{uuid.uuid4().hex[:8]}"
+    os.symlink(target, tmp)
+    try:
+        os.replace(tmp, folder / name)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def surface_npz(points, faces, uv) -> bytes:
+    """``surface.npz`` bytes: the stereo surface mesh exactly as the scene used it."""
+    buf = io.BytesIO()
+    np.savez(buf, vertices=np.asarray(points, np.float64), faces=np.asarray(faces, np.int32),
+             uv=np.asarray(uv, np.float64))
+    return buf.getvalue()
+
+
+def write_new_capture(tmp: Path, capture_files: dict, revision_files: dict[str, bytes]) -> None:
+    """Lay out a new capture in the (temporary, not yet renamed) folder *tmp*.
+
+    Parameters
+    ----------
+    tmp
+        The folder :func:`ralpmr.io.atomic.atomic_directory` is building.
+    capture_files
+        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration).
+    revision_files
+        ``name -> bytes`` of the automatic revision (``registration.json``, ``scene.glb``, …).
+    """
+    for name, data in capture_files.items():
+        _write(tmp, name, data)
+    rev = tmp / REVISIONS / revision_name(0)
+    rev.mkdir(parents=True)
+    for name, data in revision_files.items():
+        _write(rev, name, data)
+    os.symlink(f"{REVISIONS}/{revision_name(0)}", tmp / CURRENT)
+    for name in REVISION_FILES:
+        if name in revision_files:
+            os.symlink(f"{CURRENT}/{name}", tmp / name)
+    for alias, name in AUTO_ALIASES.items():
+        if name in revision_files:
+            os.symlink(f"{REVISIONS}/{revision_name(0)}/{name}", tmp / alias)
+
+
+class CaptureRecord:
+    """An existing capture folder: its files, its registration history and its revisions.
+
+    Open one with :meth:`ralpmr.case.Case.open_capture` (which validates the id).
+    """
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+
+    def __repr__(self) -> str:
+        return f"CaptureRecord({str(self.folder)!r})"
+
+    @property
+    def capture_id(self) -> str:
+        return self.folder.name
+
+    # ---- reading -------------------------------------------------------------------------
+    @property
+    def registration_path(self) -> Path:
+        return self.folder / "registration.json"
+
+    def registration(self) -> dict:
+        """The current ``registration.json``."""
+        p = self.registration_path
+        if not p.is_file():
+            raise CaseError(f"capture {self.capture_id!r} has no registration.json (incomplete capture)", path=self.folder)
+        try:
+            doc = json.loads(p.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputDataError(f"not readable JSON ({exc})", path=p) from None
+        if not isinstance(doc, dict):
+            raise InputDataError("registration.json must be a JSON object", path=p)
+        return doc
+
+    def history(self) -> list[dict]:
+        """The history entries of the current revision, oldest first."""
+        return list(self.registration().get("history") or [])
+
+    def revision_numbers(self) -> list[int]:
+        """Numbers of the complete revisions in ``revisions/`` (built ones, current or not)."""
+        d = self.folder / REVISIONS
+        if not d.is_dir():
+            return []
+        return sorted(int(p.name) for p in d.iterdir() if _REVISION_NAME.fullmatch(p.name) and p.is_dir())
+
+    def current_revision(self) -> int | None:
+        """Number of the current revision; None for a capture made before revisions existed."""
+        link = self.folder / CURRENT
+        if not link.is_symlink():
+            return None
+        return int(Path(os.readlink(link)).name)
+
+    def left_image(self) -> Path:
+        left = next(iter(sorted(self.folder.glob("left.*"))), None)
+        if left is None:
+            raise CaseError("capture folder has no left image", path=self.folder)
+        return left
+
+    def points(self) -> np.ndarray:
+        from ..io.ply import read_ply
+
+        return np.asarray(read_ply(self.folder / "points.ply")["vertices"], dtype=float)
+
+    def surface(self):
+        """``(vertices, faces, uv)`` of the saved stereo surface, or None (none saved / empty)."""
+        p = self.folder / SURFACE
+        if not p.is_file():
+            return None
+        try:
+            with np.load(p) as z:
+                V, F, uv = z["vertices"], z["faces"], z["uv"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
+        return (V, F, uv) if len(F) else None
+
+    def calibration_path(self) -> Path | None:
+        """The calibration copy the capture used (None for captures made before copies were kept)."""
+        p = self.folder / CALIBRATION
+        return p if p.is_file() else None
+
+    def reconstruction_summary(self) -> dict:
+        p = self.folder / "reconstruction.json"
+        try:
+            return json.loads(p.read_text()) if p.is_file() else {}
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputDataError(f"not readable JSON ({exc})", path=p) from None
+
+    # ---- changing ------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the capture's lock: changes of one capture happen one after the other."""
+        with writing(self.folder / LOCK, unchanged="the capture is unchanged"):
+            fh = open(self.folder / LOCK, "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            yield
+        finally:
+            fh.close()
+
+    def _tidy(self) -> None:
+        """Remove what a killed change left (call under the lock): partial and never-current revisions."""
+        current = self.current_revision()
+        d = self.folder / REVISIONS
+        if d.is_dir():
+            for p in d.iterdir():
+                orphan = _REVISION_NAME.fullmatch(p.name) and current is not None and int(p.name) > current
+                if PARTIAL_MARK in p.name or orphan:
+                    shutil.rmtree(p, ignore_errors=True)
+        for p in self.folder.glob(".*.link-*"):
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+    def upgrade_layout(self) -> None:
+        """Give a capture made before revisions existed a revision 0 and links (call under the lock).
+
+        Each step leaves the folder consistent (a file replaced by a link to the same bytes),
+        so a kill part-way is finished by the next call.
+        """
+        if (self.folder / CURRENT).is_symlink():
+            return
+        rev0 = self.folder / REVISIONS / revision_name(0)
+        with writing(self.folder, unchanged="the capture is unchanged"):
+            if not rev0.is_dir():
+                with atomic_directory(rev0) as tmp:
+                    for name in REVISION_FILES:
+                        src = self.folder / name
+                        if src.is_file() and not src.is_symlink():
+                            shutil.copyfile(src, tmp / name)
+            _relink(self.folder, CURRENT, f"{REVISIONS}/{revision_name(0)}")
+            for name in REVISION_FILES:
+                if (rev0 / name).is_file() and not (self.folder / name).is_symlink():
+                    _relink(self.folder, name, f"{CURRENT}/{name}")
+            for alias, name in AUTO_ALIASES.items():
+                if not (self.folder / alias).exists() and (rev0 / name).is_file():
+                    _relink(self.folder, alias, f"{REVISIONS}/{revision_name(0)}/{name}")
+            _fsync_dir(self.folder)
+
+    def add_revision(self, files: dict[str, bytes]) -> int:
+        """Make *files* the capture's new current revision in one atomic step (call under the lock).
+
+        Parameters
+        ----------
+        files
+            ``name -> bytes`` for the names of :data:`REVISION_FILES` (``registration.json``,
+            ``scene.glb`` and ``overlay.png`` at least).
+
+        Returns
+        -------
+        int
+            The new revision's number.
+
+        Raises
+        ------
+        OutputError
+            The revision could not be written (e.g. the disk is full); the capture is unchanged.
+        """
+        missing = {"registration.json", "scene.glb", "overlay.png"} - set(files)
+        if missing:
+            raise ValueError(f"a revision needs {sorted(missing)}")
+        self.upgrade_layout()
+        self._tidy()
+        number = max(self.revision_numbers(), default=-1) + 1
+        final = self.folder / REVISIONS / revision_name(number)
+        with writing(self.folder, unchanged="the capture is unchanged"):
+            with atomic_directory(final) as tmp:
+                for name, data in files.items():
+                    _write(tmp, name, data)
+            # the one step that changes what readers see
+            _relink(self.folder, CURRENT, f"{REVISIONS}/{revision_name(number)}")
+            _fsync_dir(self.folder)
+        return number
