@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.capture import nudge_capture, run_capture
+from ralpmr.capture import capture_history, nudge_capture, revert_capture, run_capture
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
 from ralpmr.scene.gltf import read_glb
@@ -165,3 +165,90 @@ def test_nudge_keeps_the_automatic_result_and_the_history(first_capture, case):
     back = nudge_capture(case, "first", registration_path=folder.parent / "given.json")
     np.testing.assert_allclose(back["T_mri_to_camera"], auto["T_mri_to_camera"])
     assert len(back["history"]) == 3
+
+
+def _numbers(reg):
+    return {k: reg.get(k) for k in ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")}
+
+
+@pytest.fixture
+def fresh_capture(case):
+    """A new automatic capture of the module's case (nudge tests change their capture)."""
+    import uuid
+
+    return run_capture(case, *_pair(case), capture_id=f"n{uuid.uuid4().hex[:8]}")
+
+
+def test_a_zero_nudge_changes_no_number_and_no_pixel(fresh_capture, case):
+    folder = fresh_capture.folder
+    auto = json.loads((folder / "registration.json").read_text())
+    reg = nudge_capture(case, fresh_capture.capture_id)
+    assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"]
+    assert _numbers(reg) == _numbers(auto)
+    assert reg["truth_errors"] == auto["truth_errors"]
+    np.testing.assert_array_equal(cv2.imread(str(folder / "overlay.png")), cv2.imread(str(folder / "overlay_auto.png")))
+
+
+def test_a_nudged_scene_keeps_every_node_of_the_automatic_one(fresh_capture, case):
+    nudge_capture(case, fresh_capture.capture_id, rotate_deg=(0, 2, 0))
+    auto_gltf, _ = read_glb(fresh_capture.folder / "scene_auto.glb")
+    gltf, _ = read_glb(fresh_capture.folder / "scene.glb")
+    auto_nodes = sorted(n.get("name") for n in auto_gltf["nodes"])
+    assert "stereo_surface" in auto_nodes
+    assert sorted(n.get("name") for n in gltf["nodes"]) == auto_nodes
+
+
+def test_revert_is_a_new_entry_restoring_the_automatic_transform(fresh_capture, case):
+    auto = json.loads((fresh_capture.folder / "registration.json").read_text())
+    nudge_capture(case, fresh_capture.capture_id, translate_mm=(2, 0, 0), user="a")
+    reg = revert_capture(case, fresh_capture.capture_id, 0, user="b", source="viewer")
+    assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"] and _numbers(reg) == _numbers(auto)
+    hist = capture_history(case, fresh_capture.capture_id)
+    assert [h["action"] for h in hist] == ["automatic", "nudge", "revert"]
+    assert hist[-1]["source"] == "viewer" and hist[-1]["user"] == "b" and hist[-1]["reverted_to_entry"] == 0
+    assert {"time_utc", "user", "action", "source", "T_mri_to_camera"} <= set(hist[1])
+    with pytest.raises(InputDataError, match="entry 7"):
+        revert_capture(case, fresh_capture.capture_id, 7)
+
+
+def test_T_correction_is_applied_on_the_left(fresh_capture, case):
+    auto = np.array(json.loads((fresh_capture.folder / "registration.json").read_text())["T_mri_to_camera"])
+    T_corr = np.eye(4)
+    T_corr[:3, 3] = [0.5, -1.0, 2.0]
+    reg = nudge_capture(case, fresh_capture.capture_id, T_correction=T_corr, source="viewer")
+    np.testing.assert_allclose(reg["T_mri_to_camera"], T_corr @ auto, atol=1e-12)
+    with pytest.raises(InputDataError, match="not a rigid transform"):
+        nudge_capture(case, fresh_capture.capture_id, T_correction=np.diag([2.0, 1, 1, 1]))
+
+
+def test_concurrent_nudges_are_serialised_and_both_land_in_order(fresh_capture, case):
+    errors = []
+
+    def go(dx):
+        try:
+            nudge_capture(case, fresh_capture.capture_id, translate_mm=(dx, 0, 0))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=go, args=(dx,)) for dx in (1.0, 2.0)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    hist = capture_history(case, fresh_capture.capture_id)
+    assert [h["action"] for h in hist] == ["automatic", "nudge", "nudge"]
+    assert sorted(h["translate_mm"][0] for h in hist[1:]) == [1.0, 2.0]
+    # the second nudge started from the first one's result: the total shift is 3 mm
+    auto = np.array(hist[0]["T_mri_to_camera"])
+    assert np.linalg.norm(np.array(hist[-1]["T_mri_to_camera"])[:3, 3] - auto[:3, 3]) == pytest.approx(3.0, abs=1e-9)
+
+
+def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(case, other, symlinks=True, ignore=shutil.ignore_patterns("mri", "intraop", "truth"))
+    before = (other / "captures" / fresh_capture.capture_id / "registration.json").read_bytes()
+    bad = f"../../{other.name}/captures/{fresh_capture.capture_id}"
+    with pytest.raises(InputDataError, match="plain folder name"):
+        nudge_capture(case, bad)
+    assert (other / "captures" / fresh_capture.capture_id / "registration.json").read_bytes() == before

@@ -12,7 +12,8 @@ def add_parser(sub, parent):
             "Rotate (degrees, about the camera x, y, z axes through the registered prostate centre) and "
             "translate (mm, camera axes: x right, y down, z away) the registered pre-op models, then rewrite "
             "the capture's scene.glb and overlay.png. The automatic result is kept (scene_auto.glb, "
-            "overlay_auto.png, T_mri_to_camera_auto) and every correction is appended to registration.json's history."
+            "overlay_auto.png, T_mri_to_camera_auto) and every correction is appended to registration.json's history. "
+            "Each correction is one atomic change (a new revision under CAPTURE/revisions/); --revert ENTRY undoes."
         ),
     )
     p.add_argument("case", metavar="CASE")
@@ -21,16 +22,21 @@ def add_parser(sub, parent):
     p.add_argument("--translate-mm", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("TX", "TY", "TZ"))
     p.add_argument("--use-registration", metavar="registration.json",
                    help="start from this transform (e.g. from `ralpmr register --landmarks`)")
+    p.add_argument("--revert", type=int, metavar="ENTRY",
+                   help="undo: restore the transform of history entry ENTRY (0 = automatic) as a new entry")
     p.add_argument("--user", help="who made the correction (default: the login name)")
     p.set_defaults(func=run)
     return p
 
 
 def run(args) -> int:
-    from ..capture import nudge_capture
+    from ..capture import nudge_capture, revert_capture
 
-    reg = nudge_capture(args.case, args.capture, args.rotate_deg, args.translate_mm,
-                        registration_path=args.use_registration, user=args.user)
+    if args.revert is not None:
+        reg = revert_capture(args.case, args.capture, args.revert, user=args.user, source="cli")
+    else:
+        reg = nudge_capture(args.case, args.capture, args.rotate_deg, args.translate_mm,
+                            registration_path=args.use_registration, user=args.user, source="cli")
     if args.verbose:
         print(f"corrected; mean residual {reg.get('mean_residual_mm')} mm; {len(reg['history'])} history entries")
     return 0
