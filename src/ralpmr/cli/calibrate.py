@@ -62,4 +62,8 @@ def run(args) -> int:
     for r in rejected:
         print(f"  {r['view']}: {r['reason']}")
     print(f"wrote {out} and {out.parent / 'left.yaml'}, {out.parent / 'right.yaml'}")
+    import sys
+
+    for warning in report.get("warnings", []):
+        print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)
     return 0

@@ -19,7 +19,68 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputDataError
+from ..log import get_logger
 from .atomic import atomic_write_json, atomic_write_text
+
+log = get_logger("calibration")
+
+#: distortion vector lengths OpenCV accepts (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]])
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
+#: |R^T R - I| above this is not a rotation (sheared or scaled)
+ORTHONORMAL_TOL = 1e-6
+#: a stereo endoscope's baseline is 3–6 mm; outside this range a warning asks to check the board size
+PLAUSIBLE_BASELINE_MM = (1.0, 20.0)
+
+
+def check_calibration_geometry(cal: "StereoCalibration", where) -> list[str]:
+    """Validate a calibration as geometry, not only as JSON.
+
+    Errors (raised): a distortion vector whose length OpenCV does not accept (4, 5, 8,
+    12 or 14), a camera matrix that is not ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with
+    ``fx, fy > 0``, an ``R`` that is not orthonormal within 1e-6 with det +1, and ``T = 0``.
+
+    Parameters
+    ----------
+    cal
+        The calibration.
+    where
+        The file it came from (named in every message).
+
+    Returns
+    -------
+    list of str
+        Warnings: a baseline ``|T|`` outside 1–20 mm (an endoscope's is 3–6 mm; a wrong
+        ``--square-mm`` scales it).
+
+    Raises
+    ------
+    InputDataError
+        One line naming *where* and the problem.
+    """
+    for name, cam in (("left", cal.left), ("right", cal.right)):
+        n = len(cam.dist)
+        if n not in DISTORTION_LENGTHS:
+            raise InputDataError(f"{name}.dist has {n} coefficients; OpenCV accepts 4, 5, 8, 12 or 14", path=where)
+        if not np.all(np.isfinite(cam.dist)):
+            raise InputDataError(f"{name}.dist has non-finite values", path=where)
+        K = cam.K
+        if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(K[2] - [0, 0, 1]).max() > 1e-9 or K[1, 0] != 0:
+            raise InputDataError(f"{name}.K is not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                                 f"with fx, fy > 0", path=where)
+    err = float(np.abs(cal.R.T @ cal.R - np.eye(3)).max())
+    if err > ORTHONORMAL_TOL:
+        raise InputDataError(f"R is not a rotation: R^T R differs from I by {err:.2g} (sheared or scaled; "
+                             f"tolerance {ORTHONORMAL_TOL:g})", path=where)
+    if np.linalg.det(cal.R) < 0:
+        raise InputDataError("R is a reflection (det -1), not a rotation", path=where)
+    baseline = cal.baseline_mm
+    if baseline <= 0:
+        raise InputDataError("T is zero: the two cameras are at the same place (no stereo baseline)", path=where)
+    lo, hi = PLAUSIBLE_BASELINE_MM
+    if not lo <= baseline <= hi:
+        return [f"stereo baseline |T| = {baseline:.2f} mm is outside the {lo:g}–{hi:g} mm of an endoscope "
+                f"(3–6 mm is usual): check the checkerboard square size"]
+    return []
 
 
 @dataclass
@@ -94,8 +155,8 @@ class StereoCalibration:
         for name, m in (("left.K", cal.left.K), ("right.K", cal.right.K), ("R", cal.R), ("T", cal.T)):
             if not np.all(np.isfinite(m)):
                 raise InputDataError(f"{name} has non-finite values", path=where)
-        if abs(np.linalg.det(cal.R) - 1.0) > 1e-3:
-            raise InputDataError("R is not a rotation (det != 1)", path=where)
+        for warning in check_calibration_geometry(cal, where):
+            log.warning("%s: %s", where, warning)
         return cal
 
     def scaled_to(self, image_size: tuple[int, int]) -> "StereoCalibration":
@@ -215,4 +276,7 @@ def read_ros_camera_info(left_yaml: str | os.PathLike, right_yaml: str | os.Path
     T = right["R"].T @ t_rect
     if np.linalg.norm(T) == 0:
         raise InputDataError("right projection matrix has no baseline (P[0,3] == 0)", path=rp)
-    return StereoCalibration(left["size"], CameraIntrinsics(left["K"], left["D"]), CameraIntrinsics(right["K"], right["D"]), R, T)
+    cal = StereoCalibration(left["size"], CameraIntrinsics(left["K"], left["D"]), CameraIntrinsics(right["K"], right["D"]), R, T)
+    for warning in check_calibration_geometry(cal, lp.parent):
+        log.warning("%s: %s", lp.parent, warning)
+    return cal

@@ -92,13 +92,51 @@ class DicomFolder:
     skipped: list[tuple[Path, str]] = field(default_factory=list)
 
 
+def _truncation(path: Path, ds, pixel_offset: int) -> str | None:
+    """Why the pixel data of an uncompressed image file is cut short, or None when it is complete.
+
+    The header read stops at the pixel data element (*pixel_offset*); its value must fit
+    in the file.  Compressed (encapsulated) transfer syntaxes are left to the decoder.
+    """
+    meta = getattr(ds, "file_meta", None)
+    syntax = str(getattr(meta, "TransferSyntaxUID", "") or "")
+    uncompressed = {"", "1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2"}
+    if syntax not in uncompressed or "Rows" not in ds or "Columns" not in ds:
+        return None
+    try:
+        nbytes = (int(ds.Rows) * int(ds.Columns) * int(ds.get("SamplesPerPixel", 1) or 1)
+                  * int(ds.get("NumberOfFrames", 1) or 1) * ((int(ds.get("BitsAllocated", 16) or 16) + 7) // 8))
+    except (TypeError, ValueError):
+        return None
+    element_header = 8 if syntax == "1.2.840.10008.1.2" else 12
+    size = path.stat().st_size
+    if size <= pixel_offset:
+        return "pixel data is missing (the file ends after the header)"
+    if size < pixel_offset + element_header + nbytes:
+        return (f"pixel data is truncated: the file has {size - pixel_offset - element_header} of the "
+                f"{nbytes} bytes a {int(ds.Columns)}x{int(ds.Rows)} slice needs")
+    return None
+
+
 def _read_header(path: Path):
-    """Read a DICOM header (no pixels) or return ``(None, reason)``."""
+    """Read a DICOM header (no pixels) or return ``(None, reason)``.
+
+    Raises :class:`InputDataError` for an image slice whose pixel data is cut short.
+    """
     import pydicom
     from pydicom.errors import InvalidDicomError
 
     try:
-        return pydicom.dcmread(path, stop_before_pixels=True), None
+        with open(path, "rb") as fh:
+            ds = pydicom.dcmread(fh, stop_before_pixels=True)
+            offset = fh.tell()
+        if _is_image(ds):
+            reason = _truncation(path, ds, offset)
+            if reason:
+                raise InputDataError(reason, path=path)
+        return ds, None
+    except InputDataError:
+        raise
     except InvalidDicomError:
         pass
     except Exception as exc:  # truncated/corrupt files raise assorted errors

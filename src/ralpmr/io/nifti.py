@@ -82,6 +82,45 @@ def read_label_volume(path: str | os.PathLike) -> LabelVolume:
     return LabelVolume(labels=data.astype(np.int32), affine=RAS_TO_LPS @ np.asarray(affine, float), path=path)
 
 
+def image_beside(label_path: str | os.PathLike) -> Path | None:
+    """The MR image NIfTI next to a label map (``image.nii[.gz]``, else the one non-label NIfTI), or None."""
+    folder = Path(label_path).parent
+    for name in ("image.nii.gz", "image.nii"):
+        if (folder / name).is_file():
+            return folder / name
+    others = sorted(p for p in folder.glob("*.nii*") if p != Path(label_path)
+                    and not any(k in p.name.lower() for k in ("label", "mask", "seg")))
+    return others[0] if len(others) == 1 else None
+
+
+def check_labels_match_image(labels: "LabelVolume", image_path: str | os.PathLike) -> None:
+    """The label map must lie on the image's voxel grid: same shape, same affine (within 1e-3 mm).
+
+    Only the image's header is read.
+
+    Raises
+    ------
+    InputDataError
+        Naming the label file and both grids.
+    """
+    import nibabel as nib
+
+    image_path = Path(image_path)
+    try:
+        img = nib.load(str(image_path))
+        shape = tuple(int(n) for n in img.shape[:3])
+        affine = RAS_TO_LPS @ np.asarray(img.get_best_affine() if hasattr(img, "get_best_affine") else img.affine, float)
+    except Exception as exc:
+        raise InputDataError(f"not a readable NIfTI file ({exc})", path=image_path) from None
+    lshape = tuple(int(n) for n in labels.labels.shape[:3])
+    if lshape != shape:
+        raise InputDataError(f"label map is {'x'.join(map(str, lshape))} voxels but the image {image_path.name} is "
+                             f"{'x'.join(map(str, shape))}: they must share one voxel grid", path=labels.path)
+    if np.abs(affine - labels.affine).max() > 1e-3:
+        raise InputDataError(f"label map and image {image_path.name} have different voxel-to-patient affines "
+                             f"(differ by up to {np.abs(affine - labels.affine).max():.3g} mm)", path=labels.path)
+
+
 def mask_contours(mask: np.ndarray, affine: np.ndarray, slice_axis: int = 2, min_points: int = 4) -> list[np.ndarray]:
     """Closed in-plane contours of a binary volume, slice by slice, in world mm.
 

@@ -213,3 +213,30 @@ def check_frame_of_reference(structure_set: StructureSet, frame_of_reference_uid
             + ": the contours do not belong to this series",
             path=structure_set.path,
         )
+
+
+def structure_set_difference_mm(a: StructureSet, b: StructureSet) -> tuple[str, float] | None:
+    """How two structure sets disagree: ``(ROI name, mm)`` of the largest difference, or None if they agree.
+
+    ROIs are compared by name; a ROI in only one of them, or a different number of contour
+    points, counts as a disagreement (``inf`` mm).  Otherwise the largest point-wise distance
+    (mm) is reported when it is above 1e-3 mm.
+    """
+    worst: tuple[str, float] | None = None
+    names_a, names_b = {r.name for r in a.rois}, {r.name for r in b.rois}
+    for name in sorted(names_a ^ names_b):
+        return name, float("inf")
+    for name in sorted(names_a):
+        ca = [np.asarray(c, float) for c in a.roi(name).contours]
+        cb = [np.asarray(c, float) for c in b.roi(name).contours]
+        if [c.shape for c in ca] != [c.shape for c in cb]:
+            # different contouring: compare the ROI centroids
+            if not ca or not cb:
+                return name, float("inf")
+            d = float(np.linalg.norm(np.concatenate(ca).mean(axis=0) - np.concatenate(cb).mean(axis=0)))
+            d = max(d, 1e-2)
+        else:
+            d = max((float(np.abs(x - y).max()) for x, y in zip(ca, cb)), default=0.0)
+        if d > 1e-3 and (worst is None or d > worst[1]):
+            worst = (name, d)
+    return worst

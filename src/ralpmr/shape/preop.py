@@ -92,7 +92,7 @@ def read_structures(case: Case) -> Structures:
 
     found = scan_dicom_folder(mri_dir, read_pixels=False)
     if found.rtstructs:
-        structures = _from_rtstruct(found, mri_dir)
+        structures = _from_rtstruct(found, mri_dir, case.meta.get("rtstruct"), case.root / "case.json")
         structures.organ_rois = map_rois(structures.roi_names, case.roi_map, where=case.root / "case.json")
     else:
         label = _label_file(mri_dir)
@@ -110,14 +110,41 @@ def read_structures(case: Case) -> Structures:
     return structures
 
 
-def _from_rtstruct(found, mri_dir: Path) -> Structures:
+def _choose_rtstruct(sets: list, series_frames: dict, mri_dir: Path, wanted: str | None, case_json: Path):
+    """The structure set to use: the one case.json names, else the only one (copies that agree count once).
+
+    Two that disagree are an error naming both files: using either silently could put the
+    model millimetres off.
+    """
+    from ..io.rtstruct import structure_set_difference_mm
+
+    if wanted:
+        named = [s for s in sets if s.path.name == wanted or str(s.path.relative_to(mri_dir)) == wanted]
+        if not named:
+            raise InputDataError(f"case.json names rtstruct {wanted!r} but mri/ has no such RTSTRUCT "
+                                 f"(it has: {', '.join(str(s.path.relative_to(mri_dir)) for s in sets)})", path=case_json)
+        return named[0]
+    candidates = [s for s in sets if s.frame_of_reference_uid in series_frames] or sets
+    chosen = candidates[0]
+    for other in candidates[1:]:
+        diff = structure_set_difference_mm(chosen, other)
+        if diff is not None:
+            roi, mm = diff
+            how = f"ROI {roi!r} is in only one of them" if mm == float("inf") else f"ROI {roi!r} differs by {mm:.1f} mm"
+            raise InputDataError(
+                f"two RTSTRUCTs disagree: {chosen.path} and {other.path} ({how}); name the one to use in "
+                f'case.json, e.g. {{"rtstruct": "{chosen.path.name}"}}', path=mri_dir)
+    return chosen
+
+
+def _from_rtstruct(found, mri_dir: Path, wanted: str | None = None, case_json: Path | None = None) -> Structures:
     from ..io.rtstruct import check_frame_of_reference, read_rtstruct
 
     sets = [read_rtstruct(p) for p in found.rtstructs]
     series_frames = {s.frame_of_reference_uid: s for s in found.series}
-    chosen = next((s for s in sets if s.frame_of_reference_uid in series_frames), sets[0])
+    chosen = _choose_rtstruct(sets, series_frames, mri_dir, wanted, case_json or mri_dir.parent / "case.json")
     if len(sets) > 1:
-        log.warning("%s holds %d RTSTRUCT files; using %s", mri_dir, len(sets), chosen.path.name)
+        log.info("%s holds %d RTSTRUCT files; using %s", mri_dir, len(sets), chosen.path.name)
     normal = None
     if found.series:
         series = series_frames.get(chosen.frame_of_reference_uid, found.series[0])
@@ -150,7 +177,11 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
     from ..io.nifti import label_contours, parse_label_key, read_label_volume
     from ..io.rois import validate_organ_key
 
+    from ..io.nifti import check_labels_match_image, image_beside
+
     vol = read_label_volume(path)
+    if image_beside(path) is not None:
+        check_labels_match_image(vol, image_beside(path))
     present = vol.values()
     if not present:
         raise InputDataError("label map is empty (no non-zero voxels)", path=path)

@@ -413,10 +413,11 @@ def calibrate_and_save(images: str | os.PathLike, board, square_mm: float, outpu
 
     Returns the calibration and the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
     """
-    from ..io.calibration import save_calibration, write_ros_camera_info
+    from ..io.calibration import check_calibration_geometry, save_calibration, write_ros_camera_info
 
     calib, report = calibrate_stereo_from_folder(images, parse_board(board), square_mm, **options)
     out = Path(output)
+    report["warnings"] = check_calibration_geometry(calib, out)  # e.g. a baseline no endoscope has
     save_calibration(out, calib)
     write_ros_camera_info(out.parent, calib)
     report["output"] = str(out)
