@@ -8,6 +8,8 @@ Every fault asserts three things (see ``docs/reliability.md``):
 3. every earlier output byte-identical afterwards (:func:`snapshot` before the fault,
    :func:`assert_unchanged` after it).
 
+Import them in a fault module with ``from .conftest import cli, assert_fault, snapshot``.
+
 Helpers
 -------
 ``cli(*args)``               run ``ralpmr`` in this process, return a :class:`CliResult`
@@ -199,7 +201,8 @@ def fault_base(phantom_dir, tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("fault-base") / "case"
     shutil.copytree(phantom_dir / "case", root, ignore=shutil.ignore_patterns("calib"))
-    shutil.copytree(phantom_dir / "truth", root / "truth")
+    (root / "truth").mkdir()
+    shutil.copy(phantom_dir / "truth" / "truth.json", root / "truth")  # the truth errors need only this
     run_preop(root, organs=FAULT_ORGANS, write_scene=False)
     run_capture(root, root / "intraop" / "left.png", root / "intraop" / "right.png", capture_id="auto")
     return root

@@ -92,6 +92,10 @@ class DicomFolder:
     skipped: list[tuple[Path, str]] = field(default_factory=list)
 
 
+#: MR / CT / enhanced MR image storage: objects that must carry a slice's geometry and pixels
+_IMAGE_SOP_CLASSES = {"1.2.840.10008.5.1.4.1.1.4", "1.2.840.10008.5.1.4.1.1.2", "1.2.840.10008.5.1.4.1.1.4.1"}
+
+
 def _truncation(path: Path, ds, pixel_offset: int) -> str | None:
     """Why the pixel data of an uncompressed image file is cut short, or None when it is complete.
 
@@ -134,6 +138,12 @@ def _read_header(path: Path):
             reason = _truncation(path, ds, offset)
             if reason:
                 raise InputDataError(reason, path=path)
+        elif str(ds.get("SOPClassUID", "")) in _IMAGE_SOP_CLASSES:
+            # an MR/CT image object without its geometry: the file was cut inside its header
+            missing = [k for k in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "Rows")
+                       if k not in ds]
+            raise InputDataError(f"image slice is incomplete (no {', '.join(missing)}; the file has "
+                                 f"{path.stat().st_size} bytes: truncated?)", path=path)
         return ds, None
     except InputDataError:
         raise
