@@ -210,7 +210,7 @@ def fault_base(phantom_dir, tmp_path_factory) -> Path:
 
 @pytest.fixture
 def fault_case(fault_base, tmp_path) -> Path:
-    """A private writable copy of :func:`fault_base` (symlinks inside captures kept as symlinks)."""
+    """A private writable copy of :func:`fault_base` without ``mri/`` (symlinks in captures kept as symlinks)."""
     dst = tmp_path / "case"
-    shutil.copytree(fault_base, dst, symlinks=True)
+    shutil.copytree(fault_base, dst, symlinks=True, ignore=shutil.ignore_patterns("mri"))  # captures need no MRI
     return dst
