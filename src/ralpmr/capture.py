@@ -183,7 +183,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
     calib_path = Path(calibration_path) if calibration_path else case.require_calibration()
     calib = load_calibration(calib_path)
     explicit_id = capture_id is not None
-    capture_id = capture_id or new_capture_id()
+    capture_id = new_capture_id() if capture_id is None else capture_id  # "" is a bad id, not "none given"
     if case.capture_dir(capture_id).exists():  # capture_dir checks the id (one check for every command)
         raise CaseError(f"capture {capture_id} already exists (captures are never overwritten)",
                         path=case.capture_dir(capture_id))

@@ -142,6 +142,7 @@ def write_new_capture(tmp: Path, capture_files: dict, revision_files: dict[str, 
     """
     for name, data in capture_files.items():
         _write(tmp, name, data)
+    (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
     rev = tmp / REVISIONS / revision_name(0)
     rev.mkdir(parents=True)
     for name, data in revision_files.items():
