@@ -17,7 +17,8 @@ Helpers
 ``cli_killed_at(call, nth, *args)``  the same child, SIGKILLed at the *nth* call of e.g. ``os.replace``
 ``snapshot(root)``           {relative path: sha256} of every file and symlink target under *root*
 ``assert_unchanged(before, root)``  *root* still has exactly those files with those bytes
-``small_disk`` fixture       a mounted tmpfs of a few MiB (skips where mounting is not allowed)
+``small_disk`` fixture       a mounted 128 MiB tmpfs (skips where mounting is not allowed);
+                             ``fill_disk(folder, leave_bytes)`` fills it
 ``fault_case`` fixture       a writable copy of a pre-op'd phantom case with one capture ``auto``
 """
 
@@ -81,30 +82,36 @@ def cli_subprocess(*args, env: dict | None = None, timeout: float = 300) -> CliR
 
 _KILLER = textwrap.dedent("""
     import os, signal, sys
-    target, nth = sys.argv[1], int(sys.argv[2])
+    target, nth, match = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     module_name, attr = target.rsplit(".", 1)
     module = __import__(module_name, fromlist=[attr])
     original = getattr(module, attr)
     calls = [0]
     def killed_here(*a, **k):
+        if match and not (a and str(a[0]).endswith(match)):
+            return original(*a, **k)
         calls[0] += 1
         if calls[0] == nth:
             os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no finally: a power cut at this point
         return original(*a, **k)
     setattr(module, attr, killed_here)
     from ralpmr.cli.main import main
-    sys.exit(main(sys.argv[3:]))
+    sys.exit(main(sys.argv[4:]))
 """)
 
 
-def cli_killed_at(call: str, nth: int, *args, env: dict | None = None, timeout: float = 300) -> CliResult:
+def cli_killed_at(call: str, nth: int, *args, match: str = "", env: dict | None = None,
+                  timeout: float = 300) -> CliResult:
     """Run ``ralpmr ARGS`` in a child that SIGKILLs itself at the *nth* call of *call*.
+
+    With *match*, only calls whose first argument ends with *match* count (e.g. the
+    ``os.replace`` that moves a given folder).
 
     *call* is a dotted module attribute, e.g. ``"os.replace"``, ``"os.rename"``, ``"os.symlink"``
     (every atomic write ends in one of them, so counting them picks the kill point).
     ``rc`` is ``-9`` when the kill point was reached, else the command's own exit code.
     """
-    p = subprocess.run([sys.executable, "-c", _KILLER, call, str(nth), *map(str, args)], capture_output=True,
+    p = subprocess.run([sys.executable, "-c", _KILLER, call, str(nth), match, *map(str, args)], capture_output=True,
                        text=True, env=_child_env(env), timeout=timeout, stdin=subprocess.DEVNULL)
     return CliResult(p.returncode, p.stdout, p.stderr)
 
@@ -161,18 +168,14 @@ def assert_fault(result: CliResult, *, rc: int = 1, names=None, says: str | None
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 4 MiB tmpfs mounted on a fresh folder; yields ``(path, set_size)``. Skips where mounting fails."""
+    """A 128 MiB tmpfs mounted on a fresh folder (fill it with :func:`fill_disk`). Skips where mounting fails."""
     mnt = tmp_path / f"disk-{uuid.uuid4().hex[:6]}"
     mnt.mkdir()
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=128m", "tmpfs", str(mnt)], capture_output=True, text=True)
     if p.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or p.returncode})")
-
-    def set_size(size: str) -> None:
-        subprocess.run(["mount", "-o", f"remount,size={size}", str(mnt)], check=True, capture_output=True)
-
     try:
-        yield mnt, set_size
+        yield mnt
     finally:
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 

@@ -40,6 +40,26 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    rc = renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: file system or kernel without it
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write *data* to *path* atomically (temporary sibling + rename)."""
     path = Path(path)
@@ -124,10 +144,15 @@ def atomic_directory(final: str | os.PathLike, *, replace: bool = False) -> Iter
         yield tmp
         _fsync_dir(tmp)
         if replace and final.exists():
-            old = final.with_name(f".{final.name}.old-{os.getpid()}")
-            os.replace(final, old)
-            os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
+            # one exchange: a reader (or a kill) never sees *final* missing; the old folder
+            # ends up under the temporary name and is removed
+            if _exchange(tmp, final):
+                shutil.rmtree(tmp, ignore_errors=True)
+            else:
+                old = final.with_name(f".{final.name}.old-{os.getpid()}")
+                os.replace(final, old)
+                os.replace(tmp, final)
+                shutil.rmtree(old, ignore_errors=True)
         else:
             # os.rename onto an existing non-empty dir fails: two writers can't both win.
             try:

@@ -1,0 +1,204 @@
+"""Fault catalogue — concurrency, kills at chosen points, a full disk.
+
+A kill is a real SIGKILL of a real ``ralpmr`` process at the *n*-th call of a chosen
+system call (every atomic write ends in ``os.replace`` / ``os.rename``); a full disk is a
+real tmpfs filled up.  Afterwards the capture or pre-op is its old self or its new self,
+never a mix, and a retry works.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from ralpmr.capture import run_capture
+from ralpmr.errors import CaseError
+
+from .conftest import _child_env, assert_fault, assert_unchanged, cli, cli_killed_at, fill_disk, snapshot
+
+NUDGE = ("--translate-mm", "1", "0", "0")
+
+
+def _visible(folder):
+    """Bytes of what a reader of the capture sees (through the links)."""
+    names = ("registration.json", "scene.glb", "overlay.png", "report.md", "error_histogram.png",
+             "scene_auto.glb", "overlay_auto.png")
+    return {n: (folder / n).read_bytes() for n in names if (folder / n).exists()}
+
+
+def _history(folder):
+    return json.loads((folder / "registration.json").read_text())["history"]
+
+
+def _assert_consistent(folder, before_visible):
+    """The capture is its old self or its old self plus exactly one nudge; the automatic result is kept."""
+    current = folder / "current"
+    rev = folder / os.readlink(current)
+    assert {"registration.json", "scene.glb", "overlay.png"} <= {p.name for p in rev.iterdir()}
+    now = _visible(folder)
+    assert now["scene_auto.glb"] == before_visible["scene_auto.glb"]
+    assert now["overlay_auto.png"] == before_visible["overlay_auto.png"]
+    hist = _history(folder)
+    if len(hist) == 1:
+        assert now == before_visible
+        return "old"
+    assert [h["action"] for h in hist] == ["automatic", "nudge"]
+    assert now["scene.glb"] != before_visible["scene.glb"] and now["overlay.png"] != before_visible["overlay.png"]
+    return "new"
+
+
+# a kill at the first file of the new revision, at the revision folder's rename, at the swap of the
+# `current` link (the last os.replace) and just after it (the fsync of the capture folder)
+NUDGE_KILL_POINTS = [("os.replace", 1), ("os.rename", 1), ("os.replace", 6), ("os.fsync", 8)]
+
+
+@pytest.mark.parametrize("call,nth", NUDGE_KILL_POINTS, ids=[f"{c}-{n}" for c, n in NUDGE_KILL_POINTS])
+def test_kill_nudge_at_a_chosen_point(call, nth, fault_case):  # issue #16 row 3
+    folder = fault_case / "captures" / "auto"
+    before = _visible(folder)
+    r = cli_killed_at(call, nth, "nudge", fault_case, "auto", *NUDGE)
+    assert r.rc == -9, f"the kill point was not reached (rc {r.rc}): {r.err}"
+    assert "Traceback" not in r.err
+    state = _assert_consistent(folder, before)
+    if (call, nth) == ("os.fsync", 8):
+        assert state == "new"
+    # the retry works and leaves no half-built revision behind
+    again = cli("nudge", fault_case, "auto", *NUDGE)
+    assert again.rc == 0, again.err
+    assert [h["action"] for h in _history(folder)] == ["automatic"] + ["nudge"] * (2 if state == "new" else 1)
+    revisions = sorted(p.name for p in (folder / "revisions").iterdir())
+    assert revisions == [f"{k:04d}" for k in range(len(revisions))] and os.readlink(folder / "current").endswith(revisions[-1])
+    assert not [p for p in folder.iterdir() if ".link-" in p.name]
+
+
+CAPTURE_KILL_POINTS = [("os.replace", 2), ("os.rename", 1)]
+
+
+@pytest.mark.parametrize("call,nth", CAPTURE_KILL_POINTS, ids=[f"{c}-{n}" for c, n in CAPTURE_KILL_POINTS])
+def test_kill_capture_at_a_chosen_point(call, nth, fault_case):
+    before = snapshot(fault_case)
+    r = cli_killed_at(call, nth, "capture", fault_case, "--left", fault_case / "intraop" / "left.png",
+                      "--right", fault_case / "intraop" / "right.png", "--id", "killed")
+    assert r.rc == -9 and "Traceback" not in r.err
+    assert not (fault_case / "captures" / "killed").exists()
+    # the only trace is the hidden folder it was building; nothing earlier changed
+    assert_unchanged(before, fault_case, allow_new=(r"^captures/\.killed\.partial-",))
+
+
+def _preop_case(fault_base, tmp_path):
+    case = tmp_path / "case"
+    case.mkdir()
+    for name in ("mri", "preop"):
+        shutil.copytree(fault_base / name, case / name)
+    meta = json.loads((fault_base / "case.json").read_text())
+    (case / "case.json").write_text(json.dumps({**meta, "display_name": "changed"}))  # new inputs: it re-runs
+    return case
+
+
+# before the swap; at the move of the old preop/ out of the way (a two-step swap's gap: the
+# folder is then missing; a one-step exchange never makes that call); after the swap
+PREOP_KILL_POINTS = [("ralpmr.io.atomic._fsync_dir", 1, ""), ("os.replace", 1, "/case/preop"), ("shutil.rmtree", 1, "")]
+
+
+@pytest.mark.parametrize("call,nth,match", PREOP_KILL_POINTS, ids=[c for c, _, _ in PREOP_KILL_POINTS])
+def test_kill_preop_at_a_chosen_point(call, nth, match, fault_base, tmp_path):
+    case = _preop_case(fault_base, tmp_path)
+    before = snapshot(case)
+    r = cli_killed_at(call, nth, "preop", case, "--organs", "prostate", match=match)
+    assert r.rc in (-9, 0) and "Traceback" not in r.err, r.err
+    if r.rc == -9 and call != "shutil.rmtree":
+        assert_unchanged(before, case, allow_new=(r"^\.preop\.",))  # old preop intact
+    else:  # the new preop is complete
+        meta = json.loads((case / "preop" / "preop.json").read_text())
+        assert "prostate" in meta["organs"]
+        assert snapshot(case)["preop/preop.json"] != before["preop/preop.json"]  # the re-run's, complete
+
+
+# ---------------------------------------------------------------------------------------- full disk
+@pytest.fixture
+def case_on_small_disk(small_disk, fault_case):
+    dst = small_disk / "case"
+    shutil.copytree(fault_case, dst, symlinks=True)
+    return dst
+
+
+def test_disk_full_during_nudge_then_retry(case_on_small_disk):  # issue #16 row 2
+    case = case_on_small_disk
+    folder = case / "captures" / "auto"
+    before = snapshot(case)
+    before_visible = _visible(folder)
+    filler = fill_disk(case, leave_bytes=1 << 20)  # room for some files of the revision, not all
+    before[".filler"] = snapshot(case)[".filler"]
+    assert_fault(cli("nudge", case, "auto", *NUDGE), names=folder, says="no space left.*capture is unchanged",
+                 before=before, root=case)
+    filler.unlink()  # space comes back
+    again = cli("nudge", case, "auto", *NUDGE)
+    assert again.rc == 0, again.err
+    assert _visible(folder)["scene_auto.glb"] == before_visible["scene_auto.glb"]
+    assert _visible(folder)["overlay_auto.png"] == before_visible["overlay_auto.png"]
+    assert [h["action"] for h in _history(folder)] == ["automatic", "nudge"]
+
+
+def test_disk_full_during_capture_names_the_output(case_on_small_disk, fault_case):  # issue #16 row 11
+    case = case_on_small_disk
+    left, right = fault_case / "intraop" / "left.png", fault_case / "intraop" / "right.png"  # inputs elsewhere
+    before = snapshot(case)
+    fill_disk(case, leave_bytes=2 << 20)
+    before[".filler"] = snapshot(case)[".filler"]
+    line = assert_fault(cli("capture", case, "--left", left, "--right", right, "--id", "full"),
+                        names=case / "captures" / "full", says="no space left.*nothing was saved", before=before,
+                        root=case)
+    assert str(left) not in line and str(right) not in line
+
+
+def test_disk_full_during_preop(small_disk, fault_base):
+    case = small_disk / "case"
+    case.mkdir()
+    for name in ("mri", "preop"):
+        shutil.copytree(fault_base / name, case / name)
+    (case / "case.json").write_text(json.dumps({"display_name": "changed"}))
+    before = snapshot(case)
+    fill_disk(case, leave_bytes=64 << 10)
+    before[".filler"] = snapshot(case)[".filler"]
+    assert_fault(cli("preop", case, "--organs", "prostate"), names=case, says="no space left|No space left",
+                 before=before, root=case)
+
+
+# -------------------------------------------------------------------------------------- concurrency
+def test_concurrent_nudges_from_two_processes_both_land(fault_case):
+    cmd = [sys.executable, "-m", "ralpmr", "nudge", str(fault_case), "auto"]
+    procs = [subprocess.Popen(cmd + ["--translate-mm", str(dx), "0", "0", "--user", f"u{dx}"], env=_child_env(),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for dx in (1, 2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    hist = _history(fault_case / "captures" / "auto")
+    assert [h["action"] for h in hist] == ["automatic", "nudge", "nudge"]
+    assert sorted(h["user"] for h in hist[1:]) == ["u1", "u2"]
+
+
+def test_concurrent_captures_with_one_id(fault_case):
+    results, errors = [], []
+
+    def go():
+        try:
+            results.append(run_capture(fault_case, fault_case / "intraop" / "left.png",
+                                       fault_case / "intraop" / "right.png", capture_id="same"))
+        except CaseError as exc:
+            errors.append(str(exc))
+
+    threads = [threading.Thread(target=go) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 1 and len(errors) == 1
+    assert "never overwritten" in errors[0] and "\n" not in errors[0]
+    folder = fault_case / "captures" / "same"
+    assert json.loads((folder / "registration.json").read_text())["capture_id"] == "same"
+    assert not [p for p in (fault_case / "captures").iterdir() if ".partial-" in p.name]
