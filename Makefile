@@ -1,7 +1,7 @@
 # The two set-up commands (see README.md):
 #   make demo   install and run the main job (pre-op + one intra-op capture) on the demo case
-#   make test   install the test extras and run the test suite
-.PHONY: install install-test demo test bench clean-demo
+#   make test   install the test extras, run the lint/type checks (scripts/lint.sh) and the test suite
+.PHONY: install install-test demo lint test bench clean-demo
 
 install:
 	@bash scripts/install.sh
@@ -12,7 +12,15 @@ install-test:
 demo: install
 	.venv/bin/ralpmr demo cases/demo
 
+# LINT_STRICT=1 makes lint findings (scripts/lint.sh: ruff + mypy) fail `make test`; at 0 they are reported only.
+# The integrator sets it to 1 once the parallel branches are merged and lint-clean.
+LINT_STRICT ?= 0
+
+lint: install-test
+	@bash scripts/lint.sh
+
 test: install-test
+	@bash scripts/lint.sh || { [ "$(LINT_STRICT)" = 1 ] && exit 1; echo "lint: findings reported above; not fatal while LINT_STRICT=0"; }
 	.venv/bin/python -m pytest -n 2 -q
 
 bench: install
