@@ -19,9 +19,9 @@ if [ "${1:-}" = "--fix" ]; then
 fi
 failed=()
 echo "lint: ruff check ${paths[*]}"
-"$BIN/ruff" check --quiet "${paths[@]}" || failed+=("ruff check")
+"$BIN/ruff" check --output-format concise --quiet "${paths[@]}" || failed+=("ruff check")
 echo "lint: ruff format --check ${paths[*]}"
-"$BIN/ruff" format --check --quiet "${paths[@]}" || failed+=("ruff format")
+"$BIN/ruff" format --check --output-format concise "${paths[@]}" || failed+=("ruff format")
 echo "lint: mypy (files from pyproject.toml)"
 "$BIN/mypy" --no-error-summary --hide-error-context || failed+=("mypy")
 if [ ${#failed[@]} -gt 0 ]; then
