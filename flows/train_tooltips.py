@@ -41,27 +41,52 @@ def fit_and_score(data: str, method: str, split: str, small: bool = False, model
 
 
 @flow(name="train-tooltips")
-def train_tooltips(data: str, splits: list[str] | None = None, methods: list[str] | None = None,
-                   small: bool = False, model_dir: str | None = None) -> list[dict]:
+def train_tooltips(
+    data: str,
+    splits: list[str] | None = None,
+    methods: list[str] | None = None,
+    small: bool = False,
+    model_dir: str | None = None,
+) -> list[dict]:
     """Train and evaluate *methods* (default: all) on *splits* (default: blocked) of a recording."""
     splits = list(splits or ["blocked"])
     methods = list(methods or METHODS)
     results = [fit_and_score(data, m, s, small, model_dir) for s in splits for m in methods]
-    rows = [{"split": r["split"], "method": r["method"], "n_test": r["n_test"],
-             "left_median_px": round(r["left"]["median_px"], 2), "left_p95_px": round(r["left"]["p95_px"], 2),
-             "right_median_px": round(r["right"]["median_px"], 2), "right_p95_px": round(r["right"]["p95_px"], 2),
-             "latency_ms": round(r["latency_ms"], 3), "train_s": round(r["train_s"], 1)} for r in results]
-    create_table_artifact(key=artifact_key("tooltips-errors"), table=rows,
-                          description=f"Tool-tip projection errors per method and split (paper: network "
-                                      f"{PAPER_MEDIAN_PX['network']:.0f} px, calibration + kinematics "
-                                      f"{PAPER_MEDIAN_PX['calibration+kinematics']:.0f} px median)")
+    rows = [
+        {
+            "split": r["split"],
+            "method": r["method"],
+            "n_test": r["n_test"],
+            "left_median_px": round(r["left"]["median_px"], 2),
+            "left_p95_px": round(r["left"]["p95_px"], 2),
+            "right_median_px": round(r["right"]["median_px"], 2),
+            "right_p95_px": round(r["right"]["p95_px"], 2),
+            "latency_ms": round(r["latency_ms"], 3),
+            "train_s": round(r["train_s"], 1),
+        }
+        for r in results
+    ]
+    create_table_artifact(
+        key=artifact_key("tooltips-errors"),
+        table=rows,
+        description=f"Tool-tip projection errors per method and split (paper: network "
+        f"{PAPER_MEDIAN_PX['network']:.0f} px, calibration + kinematics "
+        f"{PAPER_MEDIAN_PX['calibration+kinematics']:.0f} px median)",
+    )
     parts = ["# Tool-tip projection error per method\n"]
     for split in splits:
-        png = error_distribution_png({r["method"]: r["errors_px"] for r in results if r["split"] == split},
-                                     title=f"{split} split: Euclidean error, left and right images")
-        parts.append(f"## {split} split\n\n{image_markdown(png, f'error distribution, {split} split', max_width=None)}\n")
-    create_markdown_artifact(key=artifact_key("tooltips-error-distribution"), markdown="\n".join(parts),
-                             description="Error distribution per method (like Fig. 7 of the seed paper)")
+        png = error_distribution_png(
+            {r["method"]: r["errors_px"] for r in results if r["split"] == split},
+            title=f"{split} split: Euclidean error, left and right images",
+        )
+        parts.append(
+            f"## {split} split\n\n{image_markdown(png, f'error distribution, {split} split', max_width=None)}\n"
+        )
+    create_markdown_artifact(
+        key=artifact_key("tooltips-error-distribution"),
+        markdown="\n".join(parts),
+        description="Error distribution per method (like Fig. 7 of the seed paper)",
+    )
     for r in results:
         r.pop("errors_px", None)
     return results

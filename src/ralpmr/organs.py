@@ -41,5 +41,5 @@ def organ_method(organ: str) -> str:
 
 def organ_display_name(organ: str) -> str:
     if is_tumor(organ):
-        return f"Tumour {organ[len(TUMOR_PREFIX):]}"
+        return f"Tumour {organ[len(TUMOR_PREFIX) :]}"
     return ORGANS.get(organ, (None, None, organ))[2]

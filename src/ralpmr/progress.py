@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import sys
-from typing import Iterable, Iterator, TypeVar
+from collections.abc import Iterable, Iterator
+from typing import TypeVar
 
 T = TypeVar("T")
 
@@ -40,7 +41,7 @@ class Steps:
         self._bar = None
         self._done = 0
 
-    def __enter__(self) -> "Steps":
+    def __enter__(self) -> Steps:
         if is_enabled():
             from tqdm import tqdm
 

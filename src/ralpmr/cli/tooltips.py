@@ -12,7 +12,9 @@ SPLIT_CHOICES = ("random", "blocked", "tail")
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
-        "tooltips", parents=[parent], help=HELP,
+        "tooltips",
+        parents=[parent],
+        help=HELP,
         description=(
             "Markerless tool-tip AR on a da Vinci recording (a folder like davinci-ar-ds28 with "
             "dataset28.csv and tool_img_pos_{left,right}.csv; see docs/tooltips.md). `train` fits a "
@@ -23,7 +25,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     tsub = p.add_subparsers(dest="tooltips_command", metavar="<action>")
     t = tsub.add_parser(
-        "train", parents=[parent], help="fit a projection model",
+        "train",
+        parents=[parent],
+        help="fit a projection model",
         description=(
             "Fit a projection model on the training frames of --split. Methods: mlp (the paper's "
             "6→4×1024→4 network), pinhole (calibration + kinematics with an RCM-pivoting endoscope), "
@@ -33,20 +37,28 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     t.add_argument("--data", required=True, metavar="DIR", help="recording folder")
     t.add_argument("--method", choices=METHOD_CHOICES, default="hybrid", help="model (default: %(default)s)")
-    t.add_argument("--split", choices=SPLIT_CHOICES, default="blocked", help="frames to train on (default: %(default)s)")
+    t.add_argument(
+        "--split", choices=SPLIT_CHOICES, default="blocked", help="frames to train on (default: %(default)s)"
+    )
     t.add_argument("--all-frames", action="store_true", help="train on every frame (for deployment; no test set)")
     t.add_argument("--small", action="store_true", help="a quick, small configuration (tests and demos)")
     t.add_argument("-o", "--output", required=True, metavar="MODEL.npz", help="model file to write")
     t.set_defaults(func=run_train)
 
     e = tsub.add_parser(
-        "evaluate", parents=[parent], help="score a model on a split's test frames",
+        "evaluate",
+        parents=[parent],
+        help="score a model on a split's test frames",
         description="Print median/mean/95th-percentile pixel errors per camera and the single-sample latency.",
     )
     e.add_argument("--model", required=True, metavar="MODEL.npz", help="model file from `ralpmr tooltips train`")
     e.add_argument("--data", required=True, metavar="DIR", help="recording folder")
-    e.add_argument("--split", choices=SPLIT_CHOICES, default=None,
-                   help="test frames (default: the split the model was trained on, else blocked)")
+    e.add_argument(
+        "--split",
+        choices=SPLIT_CHOICES,
+        default=None,
+        help="test frames (default: the split the model was trained on, else blocked)",
+    )
     e.add_argument("--json", metavar="OUT.json", help="also write the result as JSON")
     e.set_defaults(func=run_evaluate)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

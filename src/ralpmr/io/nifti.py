@@ -139,4 +139,4 @@ def parse_label_key(key: str) -> list[int]:
     try:
         return [int(p) for p in parts]
     except ValueError:
-        raise InputDataError(f"label map ROI '{key}' is not a label value (use e.g. \"1\" or \"1+2\")") from None
+        raise InputDataError(f'label map ROI \'{key}\' is not a label value (use e.g. "1" or "1+2")') from None

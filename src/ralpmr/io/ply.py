@@ -64,9 +64,24 @@ def write_ply(path: str | os.PathLike, vertices, faces=None, colors=None, normal
     return atomic_write_bytes(path, encode_ply(vertices, faces, colors, normals, comments))
 
 
-_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
-              "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2", "uint16": "<u2",
-              "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}
+_PLY_TYPES = {
+    "char": "i1",
+    "uchar": "u1",
+    "short": "<i2",
+    "ushort": "<u2",
+    "int": "<i4",
+    "uint": "<u4",
+    "float": "<f4",
+    "double": "<f8",
+    "int8": "i1",
+    "uint8": "u1",
+    "int16": "<i2",
+    "uint16": "<u2",
+    "int32": "<i4",
+    "uint32": "<u4",
+    "float32": "<f4",
+    "float64": "<f8",
+}
 
 
 def _read_binary_le(data: bytes) -> dict | None:

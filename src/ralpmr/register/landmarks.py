@@ -114,8 +114,9 @@ def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> Po
         raise InputDataError("CSV file not found", path=path) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputDataError(f"cannot read CSV ({exc})", path=path) from None
-    lines = [(i + 1, line) for i, line in enumerate(text.splitlines())
-             if line.strip() and not line.lstrip().startswith("#")]
+    lines = [
+        (i + 1, line) for i, line in enumerate(text.splitlines()) if line.strip() and not line.lstrip().startswith("#")
+    ]
     if not lines:
         raise InputDataError("CSV is empty (expected a header row and one row per point)", path=path)
     # Spreadsheets in comma-decimal locales save semicolon-separated "CSV".
@@ -128,7 +129,8 @@ def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> Po
     missing = [c for c in required if c not in header]
     if missing:
         raise InputDataError(
-            f"CSV header (row {lines[0][0]}) lacks column(s) {', '.join(missing)}; it has {', '.join(header) or 'nothing'}",
+            f"CSV header (row {lines[0][0]}) lacks column(s) {', '.join(missing)}; "
+            f"it has {', '.join(header) or 'nothing'}",
             path=path,
         )
     wanted = [c for c in dict.fromkeys([*required, *optional]) if c in header]
@@ -193,7 +195,9 @@ def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
     cam_full, pix_full = table.filled(CAMERA_COLUMNS), table.filled(PIXEL_COLUMNS)
     for i in range(len(table)):
         if cam_any[i] and pix_any[i]:
-            raise InputDataError(f"{table.row_name(i)} gives both a camera point and pixels; give one of them", path=table.path)
+            raise InputDataError(
+                f"{table.row_name(i)} gives both a camera point and pixels; give one of them", path=table.path
+            )
         if cam_any[i] and not cam_full[i]:
             raise InputDataError(f"{table.row_name(i)}: give all of {', '.join(CAMERA_COLUMNS)}", path=table.path)
         if pix_any[i] and not pix_full[i]:
@@ -201,7 +205,8 @@ def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
         if not (cam_any[i] or pix_any[i]):
             raise InputDataError(
                 f"{table.row_name(i)} has neither a camera point ({', '.join(CAMERA_COLUMNS)}) "
-                f"nor a pixel pair ({', '.join(PIXEL_COLUMNS)})", path=table.path,
+                f"nor a pixel pair ({', '.join(PIXEL_COLUMNS)})",
+                path=table.path,
             )
     return cam_full, pix_full
 
@@ -261,10 +266,14 @@ def triangulate_pixels(calib: StereoCalibration, left_uv, right_uv, *, iteration
     P2 = np.hstack([calib.R, calib.T.reshape(3, 1)])
     pts = np.empty((n, 3))
     for i in range(n):
-        A = np.stack([
-            xl[i, 0] * P1[2] - P1[0], xl[i, 1] * P1[2] - P1[1],
-            xr[i, 0] * P2[2] - P2[0], xr[i, 1] * P2[2] - P2[1],
-        ])
+        A = np.stack(
+            [
+                xl[i, 0] * P1[2] - P1[0],
+                xl[i, 1] * P1[2] - P1[1],
+                xr[i, 0] * P2[2] - P2[0],
+                xr[i, 1] * P2[2] - P2[1],
+            ]
+        )
         X = np.linalg.svd(A)[2][-1]
         pts[i] = X[:3] / X[3] if abs(X[3]) > 1e-12 else X[:3] * 1e9
     obs = np.hstack([luv, ruv])
@@ -291,8 +300,14 @@ def triangulate_pixels(calib: StereoCalibration, left_uv, right_uv, *, iteration
     return pts, reproj
 
 
-def pixel_pairs_to_camera(calib: StereoCalibration, pixels: np.ndarray, table: PointTable, index: np.ndarray,
-                          *, max_reprojection_px: float = MAX_REPROJECTION_PX):
+def pixel_pairs_to_camera(
+    calib: StereoCalibration,
+    pixels: np.ndarray,
+    table: PointTable,
+    index: np.ndarray,
+    *,
+    max_reprojection_px: float = MAX_REPROJECTION_PX,
+):
     """Triangulate the pixel pairs of *table* rows *index*, refusing inconsistent picks.
 
     Parameters
@@ -323,7 +338,8 @@ def pixel_pairs_to_camera(calib: StereoCalibration, pixels: np.ndarray, table: P
             if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
                 raise InputDataError(
                     f"{table.row_name(i)}: {side} pixel ({u:g}, {v:g}) is outside the {w}x{h} image "
-                    "(u is the column, v the row, from the top-left corner)", path=table.path,
+                    "(u is the column, v the row, from the top-left corner)",
+                    path=table.path,
                 )
     pts, reproj = triangulate_pixels(calib, pixels[:, :2], pixels[:, 2:])
     epi = epipolar_distance_px(calib, pixels[:, :2], pixels[:, 2:])
@@ -332,12 +348,14 @@ def pixel_pairs_to_camera(calib: StereoCalibration, pixels: np.ndarray, table: P
             raise InputDataError(
                 f"{table.row_name(i)}: the left and right pixels are not the same point for this calibration "
                 f"(the right pick is {epi[j]:.1f} px from the left pick's epipolar line; reprojection error "
-                f"{reproj[j].max():.1f} px > {max_reprojection_px:g} px)", path=table.path,
+                f"{reproj[j].max():.1f} px > {max_reprojection_px:g} px)",
+                path=table.path,
             )
         if not pts[j, 2] > MIN_DEPTH_MM:
             raise InputDataError(
                 f"{table.row_name(i)}: the left and right pixels triangulate behind the camera "
-                f"(z = {pts[j, 2]:.1f} mm); are the left and right columns swapped?", path=table.path,
+                f"(z = {pts[j, 2]:.1f} mm); are the left and right columns swapped?",
+                path=table.path,
             )
     return pts, reproj
 
@@ -359,8 +377,12 @@ class LandmarkPairs:
     from_pixels: np.ndarray
 
 
-def read_landmarks(csv_path: str | os.PathLike, calib: StereoCalibration | str | os.PathLike | None = None, *,
-                   max_reprojection_px: float = MAX_REPROJECTION_PX) -> LandmarkPairs:
+def read_landmarks(
+    csv_path: str | os.PathLike,
+    calib: StereoCalibration | str | os.PathLike | None = None,
+    *,
+    max_reprojection_px: float = MAX_REPROJECTION_PX,
+) -> LandmarkPairs:
     """Read landmark pairs and bring every endoscope point into the left camera frame.
 
     Parameters
@@ -401,8 +423,9 @@ def read_landmarks(csv_path: str | os.PathLike, calib: StereoCalibration | str |
         if not isinstance(calib, StereoCalibration):
             calib = load_calibration(calib)
         index = np.flatnonzero(pix_rows)
-        pts, rp = pixel_pairs_to_camera(calib, table.stack(PIXEL_COLUMNS)[pix_rows], table, index,
-                                        max_reprojection_px=max_reprojection_px)
+        pts, rp = pixel_pairs_to_camera(
+            calib, table.stack(PIXEL_COLUMNS)[pix_rows], table, index, max_reprojection_px=max_reprojection_px
+        )
         camera[pix_rows] = pts
         reproj[pix_rows] = rp
     check_configuration(mri, "MRI landmarks", path=table.path)
@@ -415,8 +438,9 @@ def _none_if_nan(x):
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def register_landmarks(pairs: LandmarkPairs, *, similarity: bool = False, tumor_centroid_mri=None,
-                       outliers: str = "ransac") -> dict:
+def register_landmarks(
+    pairs: LandmarkPairs, *, similarity: bool = False, tumor_centroid_mri=None, outliers: str = "ransac"
+) -> dict:
     """Fit ``T_mri_to_camera`` to landmark pairs; the ``registration.json`` content.
 
     The status is ``"failed"`` when fewer than half of the pairs (or fewer than 3)
@@ -430,8 +454,10 @@ def register_landmarks(pairs: LandmarkPairs, *, similarity: bool = False, tumor_
     status, reason = "ok", ""
     if reg.inliers.sum() < 3 or reg.inlier_fraction < 0.5:
         status = "failed"
-        reason = (f"only {int(reg.inliers.sum())} of {n} landmark pairs agree with each other; "
-                  "check the picks of the rows listed in outliers")
+        reason = (
+            f"only {int(reg.inliers.sum())} of {n} landmark pairs agree with each other; "
+            "check the picks of the rows listed in outliers"
+        )
     tre = None
     tumor_camera = None
     if tumor_centroid_mri is not None:
@@ -458,7 +484,9 @@ def register_landmarks(pairs: LandmarkPairs, *, similarity: bool = False, tumor_
         "outliers": [rows[i] for i in reg.outliers],
         "inlier_fraction": reg.inlier_fraction,
         "outlier_method": reg.method,
-        "reprojection_px": [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in pairs.reprojection_px],
+        "reprojection_px": [
+            None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in pairs.reprojection_px
+        ],
         "camera_points_mm": pairs.camera.tolist(),
         "notes": list(reg.notes),
         "seconds": time.perf_counter() - t0,
@@ -486,9 +514,15 @@ def read_tumor_centroid(preop_dir: Path):
     return arr
 
 
-def register_case_from_landmarks(case, csv_path, calib_path, similarity: bool = False, *,
-                                 outliers: str = "ransac",
-                                 max_reprojection_px: float = MAX_REPROJECTION_PX) -> dict:
+def register_case_from_landmarks(
+    case,
+    csv_path,
+    calib_path,
+    similarity: bool = False,
+    *,
+    outliers: str = "ransac",
+    max_reprojection_px: float = MAX_REPROJECTION_PX,
+) -> dict:
     """Landmark registration of a case; returns the ``registration.json`` content.
 
     Parameters
@@ -511,8 +545,9 @@ def register_case_from_landmarks(case, csv_path, calib_path, similarity: bool = 
 
         case = open_case(case)
     pairs = read_landmarks(csv_path, calib_path, max_reprojection_px=max_reprojection_px)
-    result = register_landmarks(pairs, similarity=similarity, tumor_centroid_mri=read_tumor_centroid(case.preop_dir),
-                                outliers=outliers)
+    result = register_landmarks(
+        pairs, similarity=similarity, tumor_centroid_mri=read_tumor_centroid(case.preop_dir), outliers=outliers
+    )
     result["landmarks_csv"] = Path(csv_path).name
     result["seconds"] = time.perf_counter() - t0
     return result

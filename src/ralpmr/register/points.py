@@ -85,7 +85,8 @@ def check_configuration(points: np.ndarray, name: str = "points", *, path=None) 
         raise InputDataError(
             f"{name}: the {len(pts)} points are (nearly) collinear (spread across their line under "
             f"{COLLINEAR_RATIO:.0%} of the spread along it), which leaves the rotation about that line "
-            "undetermined; pick points spread in at least two directions", path=path,
+            "undetermined; pick points spread in at least two directions",
+            path=path,
         )
 
 
@@ -438,8 +439,14 @@ def register_points(
     r = residuals(T, src, dst)
     fre = float(np.sqrt(np.mean(r[inliers] ** 2)))
     return PointRegistration(
-        T=T, residuals_mm=r, inliers=inliers, fre_rms_mm=fre, fle_mm=fle_from_fre(fre, int(inliers.sum())),
-        scale=transform_scale(T), method=outliers, notes=notes,
+        T=T,
+        residuals_mm=r,
+        inliers=inliers,
+        fre_rms_mm=fre,
+        fle_mm=fle_from_fre(fre, int(inliers.sum())),
+        scale=transform_scale(T),
+        method=outliers,
+        notes=notes,
     )
 
 
@@ -449,8 +456,9 @@ def spread_mm(points) -> float:
     return float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
 
 
-def check_units(source, target, source_name: str = "source", target_name: str = "target", *, path=None,
-                max_ratio: float = 5.0) -> float:
+def check_units(
+    source, target, source_name: str = "source", target_name: str = "target", *, path=None, max_ratio: float = 5.0
+) -> float:
     """Detect paired point sets given in different units (e.g. metres against mm).
 
     Two views of the same anatomy or board have the same spread; a ratio of
@@ -474,11 +482,17 @@ def check_units(source, target, source_name: str = "source", target_name: str = 
         return ratio
     small, big = (target_name, source_name) if ratio < 1 else (source_name, target_name)
     factor = max(ratio, 1.0 / ratio)
-    guesses = {1000.0: "metres instead of mm", 10.0: "cm instead of mm", 100.0: "cm against m", 25.4: "inches instead of mm"}
+    guesses = {
+        1000.0: "metres instead of mm",
+        10.0: "cm instead of mm",
+        100.0: "cm against m",
+        25.4: "inches instead of mm",
+    }
     guess = min(guesses, key=lambda g: abs(np.log(factor / g)))
     hint = f" — looks like {guesses[guess]}" if abs(np.log(factor / guess)) < np.log(2.0) else ""
     raise InputDataError(
         f"mixed units: the {small} points spread {factor:.0f}x less than the {big} points "
         f"({min(s_src, s_dst):.4g} vs {max(s_src, s_dst):.4g} RMS about their centroid){hint}; "
-        "give every coordinate in mm", path=path,
+        "give every coordinate in mm",
+        path=path,
     )

@@ -53,7 +53,9 @@ def board_corner_positions(inner_corners: tuple[int, int], square_mm: float) -> 
     """
     from ..stereo.calibrate import board_object_points
 
-    return np.asarray(board_object_points((int(inner_corners[0]), int(inner_corners[1])), float(square_mm)), dtype=float)
+    return np.asarray(
+        board_object_points((int(inner_corners[0]), int(inner_corners[1])), float(square_mm)), dtype=float
+    )
 
 
 @dataclass
@@ -82,8 +84,15 @@ class BoardPose:
     origin_by_colour: bool = True
 
 
-def board_pose_from_image(image, calib: StereoCalibration, inner_corners: tuple[int, int], square_mm: float,
-                          *, camera: str = "left", source: str | None = None) -> BoardPose:
+def board_pose_from_image(
+    image,
+    calib: StereoCalibration,
+    inner_corners: tuple[int, int],
+    square_mm: float,
+    *,
+    camera: str = "left",
+    source: str | None = None,
+) -> BoardPose:
     """Detect the checkerboard in an image and estimate its pose in the left camera frame.
 
     The board frame is that of :func:`board_corner_positions`.  Its origin is the
@@ -121,8 +130,10 @@ def board_pose_from_image(image, calib: StereoCalibration, inner_corners: tuple[
         raise InputDataError(f"board image must be 8-bit, got {img.dtype}", path=source)
     h, w = img.shape
     if (w, h) != tuple(calib.image_size):
-        raise InputDataError(f"board image is {w}x{h} but the calibration is for {calib.image_size[0]}x{calib.image_size[1]}",
-                             path=source)
+        raise InputDataError(
+            f"board image is {w}x{h} but the calibration is for {calib.image_size[0]}x{calib.image_size[1]}",
+            path=source,
+        )
     from ..stereo.calibrate import find_board_corners
 
     pattern = (int(inner_corners[0]), int(inner_corners[1]))
@@ -245,8 +256,9 @@ def _views_array(views, n: int) -> np.ndarray:
     return v.astype(int)
 
 
-def calibrate_probing(tip_robot, corner_board, *, board_to_camera=None, views=None, outliers: str = "ransac",
-                      path=None) -> RobotCalibration:
+def calibrate_probing(
+    tip_robot, corner_board, *, board_to_camera=None, views=None, outliers: str = "ransac", path=None
+) -> RobotCalibration:
     """Probing slave calibration.
 
     Parameters
@@ -292,15 +304,29 @@ def calibrate_probing(tip_robot, corner_board, *, board_to_camera=None, views=No
         per_view[int(view)] = register_points(robot[sel], board[sel], outliers=outliers)
     if board_to_camera is None:
         if len(np.unique(v)) != 1:
-            raise InputDataError("the board moved between views, so each view needs its board pose "
-                                 "to combine them (give board_to_camera)", path=path)
+            raise InputDataError(
+                "the board moved between views, so each view needs its board pose "
+                "to combine them (give board_to_camera)",
+                path=path,
+            )
         if not per_view:
             check_configuration(board, "probed corners", path=path)
-        (view, reg), = per_view.items()
-        return RobotCalibration("probe", None, reg.residuals_mm, reg.inliers, {view: reg.T}, "board", notes + reg.notes,
-                                time.perf_counter() - t0)
-    poses = {0: board_to_camera} if isinstance(board_to_camera, np.ndarray) or not isinstance(board_to_camera, dict) \
+        ((view, reg),) = per_view.items()
+        return RobotCalibration(
+            "probe",
+            None,
+            reg.residuals_mm,
+            reg.inliers,
+            {view: reg.T},
+            "board",
+            notes + reg.notes,
+            time.perf_counter() - t0,
+        )
+    poses = (
+        {0: board_to_camera}
+        if isinstance(board_to_camera, np.ndarray) or not isinstance(board_to_camera, dict)
         else {int(k): val for k, val in board_to_camera.items()}
+    )
     cam = np.empty_like(board)
     for view in np.unique(v):
         if int(view) not in poses:
@@ -312,8 +338,16 @@ def calibrate_probing(tip_robot, corner_board, *, board_to_camera=None, views=No
     check_configuration(cam, "probed corners", path=path)
     check_units(robot, cam, "robot", "board", path=path)
     reg = register_points(robot, cam, outliers=outliers)
-    return RobotCalibration("probe", reg.T, reg.residuals_mm, reg.inliers, {k: r.T for k, r in per_view.items()},
-                            "camera", notes + reg.notes, time.perf_counter() - t0)
+    return RobotCalibration(
+        "probe",
+        reg.T,
+        reg.residuals_mm,
+        reg.inliers,
+        {k: r.T for k, r in per_view.items()},
+        "camera",
+        notes + reg.notes,
+        time.perf_counter() - t0,
+    )
 
 
 def calibrate_video(tip_robot, tip_camera, *, outliers: str = "ransac", path=None) -> RobotCalibration:
@@ -338,5 +372,6 @@ def calibrate_video(tip_robot, tip_camera, *, outliers: str = "ransac", path=Non
     check_configuration(cam, "camera points", path=path)
     check_units(robot, cam, "robot", "camera", path=path)
     reg = register_points(robot, cam, outliers=outliers)
-    return RobotCalibration("video", reg.T, reg.residuals_mm, reg.inliers, {}, "camera", list(reg.notes),
-                            time.perf_counter() - t0)
+    return RobotCalibration(
+        "video", reg.T, reg.residuals_mm, reg.inliers, {}, "camera", list(reg.notes), time.perf_counter() - t0
+    )

@@ -104,7 +104,15 @@ class ESQLayout:
     @property
     def sizes(self) -> dict[str, int]:
         L, K = self.lat_knots, self.lon_knots
-        return {"log_a_lat": L, "log_a_lon": K - 1, "log_b_lat": L, "log_b_lon": K - 1, "log_c_lat": L, "eps1_lat": L, "eps2_lon": K}
+        return {
+            "log_a_lat": L,
+            "log_a_lon": K - 1,
+            "log_b_lat": L,
+            "log_b_lon": K - 1,
+            "log_c_lat": L,
+            "eps1_lat": L,
+            "eps2_lon": K,
+        }
 
     @property
     def n_params(self) -> int:
@@ -123,11 +131,17 @@ class ESQLayout:
     def initial(self, a: float, b: float, c: float, eps1: float = 1.0, eps2: float = 1.0) -> np.ndarray:
         L, K = self.lat_knots, self.lon_knots
         eps1, eps2 = eps_to_raw(eps1), eps_to_raw(eps2)
-        return self.join({
-            "log_a_lat": np.full(L, np.log(a)), "log_a_lon": np.zeros(K - 1),
-            "log_b_lat": np.full(L, np.log(b)), "log_b_lon": np.zeros(K - 1),
-            "log_c_lat": np.full(L, np.log(c)), "eps1_lat": np.full(L, eps1), "eps2_lon": np.full(K, eps2),
-        })
+        return self.join(
+            {
+                "log_a_lat": np.full(L, np.log(a)),
+                "log_a_lon": np.zeros(K - 1),
+                "log_b_lat": np.full(L, np.log(b)),
+                "log_b_lon": np.zeros(K - 1),
+                "log_c_lat": np.full(L, np.log(c)),
+                "eps1_lat": np.full(L, eps1),
+                "eps2_lon": np.full(K, eps2),
+            }
+        )
 
 
 class ESQBasis:
@@ -147,7 +161,13 @@ class ESQBasis:
     def fields(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """``a, b, c, eps1, eps2`` at each direction."""
         f = self.log_fields(theta)
-        return {"a": np.exp(f["log_a"]), "b": np.exp(f["log_b"]), "c": np.exp(f["log_c"]), "eps1": f["eps1"], "eps2": f["eps2"]}
+        return {
+            "a": np.exp(f["log_a"]),
+            "b": np.exp(f["log_b"]),
+            "c": np.exp(f["log_c"]),
+            "eps1": f["eps1"],
+            "eps2": f["eps2"],
+        }
 
     def log_fields(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """``log a, log b, log c, eps1, eps2`` at each direction (sizes kept in log form: no under/overflow)."""

@@ -138,16 +138,22 @@ class HybridModel:
 
     def to_dict(self) -> dict:
         return {
-            "centre": self.centre.tolist(), "rotation": self.rotation.tolist(),
-            "lat_knots": self.layout.lat_knots, "lon_knots": self.layout.lon_knots,
-            "theta": self.theta.tolist(), "rbf": self.rbf.to_dict(), "n_params": self.n_params,
+            "centre": self.centre.tolist(),
+            "rotation": self.rotation.tolist(),
+            "lat_knots": self.layout.lat_knots,
+            "lon_knots": self.layout.lon_knots,
+            "theta": self.theta.tolist(),
+            "rbf": self.rbf.to_dict(),
+            "n_params": self.n_params,
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "HybridModel":
+    def from_dict(cls, d: dict) -> HybridModel:
         return cls(
-            centre=np.asarray(d["centre"], float), rotation=np.asarray(d["rotation"], float),
-            layout=ESQLayout(int(d["lat_knots"]), int(d["lon_knots"])), theta=np.asarray(d["theta"], float),
+            centre=np.asarray(d["centre"], float),
+            rotation=np.asarray(d["rotation"], float),
+            layout=ESQLayout(int(d["lat_knots"]), int(d["lon_knots"])),
+            theta=np.asarray(d["theta"], float),
             rbf=RBFResidual.from_dict(d.get("rbf", {})),
         )
 
@@ -219,13 +225,34 @@ def fit_hybrid(
     # Small dense problems: multi-threaded BLAS only adds contention (10× slower on a busy 2-core box).
     with threadpool_limits(1):
         return _fit_hybrid(
-            contours, lat_knots=lat_knots, lon_knots=lon_knots, rbf_frequencies=rbf_frequencies, max_params=max_params,
-            ridge=ridge, width_factor=width_factor, max_fit_points=max_fit_points, max_esq_points=max_esq_points,
-            esq_max_nfev=esq_max_nfev, seed=seed,
+            contours,
+            lat_knots=lat_knots,
+            lon_knots=lon_knots,
+            rbf_frequencies=rbf_frequencies,
+            max_params=max_params,
+            ridge=ridge,
+            width_factor=width_factor,
+            max_fit_points=max_fit_points,
+            max_esq_points=max_esq_points,
+            esq_max_nfev=esq_max_nfev,
+            seed=seed,
         )
 
 
-def _fit_hybrid(contours, *, lat_knots, lon_knots, rbf_frequencies, max_params, ridge, width_factor, max_fit_points, max_esq_points, esq_max_nfev, seed) -> HybridModel:
+def _fit_hybrid(
+    contours,
+    *,
+    lat_knots,
+    lon_knots,
+    rbf_frequencies,
+    max_params,
+    ridge,
+    width_factor,
+    max_fit_points,
+    max_esq_points,
+    esq_max_nfev,
+    seed,
+) -> HybridModel:
     t0 = time.perf_counter()
     pts = np.vstack([np.asarray(c, float) for c in contours if len(c)])
     if len(pts) < 12:
@@ -261,7 +288,9 @@ def _fit_hybrid(contours, *, lat_knots, lon_knots, rbf_frequencies, max_params, 
 
     # Levenberg–Marquardt needs at least as many residuals as unknowns; tiny lesions may have fewer points.
     method = "lm" if len(rho_sub) >= layout.n_params else "trf"
-    sol = least_squares(residual, theta0, jac=jacobian, method=method, x_scale="jac", max_nfev=esq_max_nfev, xtol=1e-6, ftol=1e-5)
+    sol = least_squares(
+        residual, theta0, jac=jacobian, method=method, x_scale="jac", max_nfev=esq_max_nfev, xtol=1e-6, ftol=1e-5
+    )
     theta = sol.x
     t_esq = time.perf_counter() - t0
     r_esq = ESQBasis(u, layout).radius(theta)

@@ -38,7 +38,9 @@ def sample_mesh(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: in
     return (1 - s)[:, None] * a[k] + (s * (1 - r2))[:, None] * b[k] + (s * r2)[:, None] * c[k]
 
 
-def symmetric_surface_distance(vertices, faces, reference_points, n_samples: int = 20000, seed: int = 0) -> dict[str, float]:
+def symmetric_surface_distance(
+    vertices, faces, reference_points, n_samples: int = 20000, seed: int = 0
+) -> dict[str, float]:
     """Mean symmetric distance between a mesh and a densely sampled reference surface.
 
     ``mesh → reference`` uses random points of the mesh and their nearest reference

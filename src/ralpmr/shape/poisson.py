@@ -37,7 +37,7 @@ class SliceFrame:
     n: np.ndarray
 
     @classmethod
-    def from_normal(cls, normal) -> "SliceFrame":
+    def from_normal(cls, normal) -> SliceFrame:
         n = np.asarray(normal, float)
         n = n / np.linalg.norm(n)
         ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -91,7 +91,11 @@ def contour_distance_volume(contours, frame: SliceFrame, pixel_mm: float, margin
     B = int(np.ceil((allp[:, 1].max() - t0) / pixel_mm)) + margin_px + 1
     volume = np.empty((len(planes), B, L), dtype=np.float32)
     for k in range(len(planes)):
-        polys = [np.column_stack([(p[:, 0] - s0) / pixel_mm, (p[:, 1] - t0) / pixel_mm]) for p, sk in zip(proj, slice_of) if sk == k]
+        polys = [
+            np.column_stack([(p[:, 0] - s0) / pixel_mm, (p[:, 1] - t0) / pixel_mm])
+            for p, sk in zip(proj, slice_of)
+            if sk == k
+        ]
         mask = _fill((B, L), polys)
         volume[k] = distance_transform_edt(~mask) if mask.any() else np.float32(L + B)
     return volume, {"origin": (s0, t0), "pixel_mm": pixel_mm, "planes": planes, "slice_of": slice_of}
@@ -177,7 +181,9 @@ def poisson_mesh(
     img_pts, on_plane = [], []
     for c, k in zip(contours, geo["slice_of"]):
         p = frame.project(c)
-        img_pts.append(np.column_stack([np.full(len(p), k + 1.0), (p[:, 1] - t0) / pixel_mm, (p[:, 0] - s0) / pixel_mm]))
+        img_pts.append(
+            np.column_stack([np.full(len(p), k + 1.0), (p[:, 1] - t0) / pixel_mm, (p[:, 0] - s0) / pixel_mm])
+        )
         on_plane.append(np.full(len(p), k))
     img_pts = np.vstack(img_pts)
     on_plane = np.concatenate(on_plane)
@@ -210,7 +216,9 @@ def poisson_mesh(
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_w))
     pcd.normals = o3d.utility.Vector3dVector(nrm_w)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, scale=1.2, linear_fit=True)
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=depth, scale=1.2, linear_fit=True
+        )
     v = np.asarray(mesh.vertices)
     dens = np.asarray(dens)
     proj = frame.project(v)

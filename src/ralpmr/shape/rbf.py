@@ -65,10 +65,12 @@ class RBFResidual:
         return g
 
     def to_dict(self) -> dict:
-        return {"levels": [{"frequency": lv.frequency, "h": lv.h, "weights": lv.weights.tolist()} for lv in self.levels]}
+        return {
+            "levels": [{"frequency": lv.frequency, "h": lv.h, "weights": lv.weights.tolist()} for lv in self.levels]
+        }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RBFResidual":
+    def from_dict(cls, d: dict) -> RBFResidual:
         levels = []
         for lv in d.get("levels", []):
             centres, _ = geodesic_dome(int(lv["frequency"]))

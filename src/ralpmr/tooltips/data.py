@@ -41,8 +41,17 @@ IMAGE_SIZE = (640, 480)
 KINEMATICS_FILE = "dataset28.csv"
 DETECTION_FILES = {"left": "tool_img_pos_left.csv", "right": "tool_img_pos_right.csv"}
 KINEMATICS_COLUMNS = (
-    "psm1_x", "psm1_y", "psm1_z", "psm2_x", "psm2_y", "psm2_z",
-    "ecm_x", "ecm_y", "ecm_z", "left_image", "right_image",
+    "psm1_x",
+    "psm1_y",
+    "psm1_z",
+    "psm2_x",
+    "psm2_y",
+    "psm2_z",
+    "ecm_x",
+    "ecm_y",
+    "ecm_z",
+    "left_image",
+    "right_image",
 )
 DETECTION_COLUMNS = ("frame", "image_path", "green_x", "green_y", "red_x", "red_y")
 
@@ -85,12 +94,18 @@ class ToolTipRecording:
         miss = np.isnan(self.pixels).any(axis=-1)
         return {t: {c: int(miss[:, i, j].sum()) for j, c in enumerate(CAMERAS)} for i, t in enumerate(TOOLS)}
 
-    def subset(self, frames: np.ndarray) -> "ToolTipRecording":
+    def subset(self, frames: np.ndarray) -> ToolTipRecording:
         """The recording restricted to the given frame indices (time order kept as given)."""
         frames = np.asarray(frames, dtype=int)
         names = tuple(self.frame_names[i] for i in frames) if self.frame_names else ()
-        return ToolTipRecording(self.tool_xyz_mm[frames], self.camera_xyz_mm[frames], self.pixels[frames],
-                                self.time_s[frames], names, self.source)
+        return ToolTipRecording(
+            self.tool_xyz_mm[frames],
+            self.camera_xyz_mm[frames],
+            self.pixels[frames],
+            self.time_s[frames],
+            names,
+            self.source,
+        )
 
 
 @dataclass(frozen=True)
@@ -112,10 +127,16 @@ class Samples:
     def __len__(self) -> int:
         return int(self.frame.shape[0])
 
-    def select(self, mask) -> "Samples":
+    def select(self, mask) -> Samples:
         mask = np.asarray(mask)
-        return Samples(self.frame[mask], self.tool[mask], self.tool_xyz[mask], self.camera_xyz[mask],
-                       self.pixels[mask], self.n_skipped)
+        return Samples(
+            self.frame[mask],
+            self.tool[mask],
+            self.tool_xyz[mask],
+            self.camera_xyz[mask],
+            self.pixels[mask],
+            self.n_skipped,
+        )
 
 
 def samples(rec: ToolTipRecording, frames=None) -> Samples:
@@ -138,8 +159,9 @@ def samples(rec: ToolTipRecording, frames=None) -> Samples:
     t = np.tile(np.arange(len(TOOLS)), len(frames))
     px = rec.pixels[f, t]
     ok = np.isfinite(px).all(axis=(1, 2))
-    return Samples(f[ok], t[ok], rec.tool_xyz_mm[f, t][ok], rec.camera_xyz_mm[f][ok], px[ok],
-                   n_skipped=int((~ok).sum()))
+    return Samples(
+        f[ok], t[ok], rec.tool_xyz_mm[f, t][ok], rec.camera_xyz_mm[f][ok], px[ok], n_skipped=int((~ok).sum())
+    )
 
 
 def _read_rows(path: Path) -> list[list[str]]:
@@ -147,8 +169,11 @@ def _read_rows(path: Path) -> list[list[str]]:
         with open(path, newline="", encoding="utf-8") as fh:
             return [row for row in csv.reader(fh) if row and any(c.strip() for c in row)]
     except FileNotFoundError:
-        raise InputDataError("file not found (a tool-tip recording needs dataset28.csv, "
-                             "tool_img_pos_left.csv and tool_img_pos_right.csv)", path=path) from None
+        raise InputDataError(
+            "file not found (a tool-tip recording needs dataset28.csv, "
+            "tool_img_pos_left.csv and tool_img_pos_right.csv)",
+            path=path,
+        ) from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputDataError(f"cannot read CSV: {exc}", path=path) from None
 
@@ -157,17 +182,19 @@ def _parse_numeric(rows, path: Path, columns: tuple, numeric: tuple[int, ...]) -
     out = np.empty((len(rows), len(numeric)), dtype=float)
     for r, row in enumerate(rows, start=1):
         if len(row) < len(columns):
-            missing = ", ".join(columns[len(row):])
-            raise InputDataError(f"row {r}: {len(row)} columns, expected {len(columns)} "
-                                 f"(missing column(s) {missing})", path=path)
+            missing = ", ".join(columns[len(row) :])
+            raise InputDataError(
+                f"row {r}: {len(row)} columns, expected {len(columns)} (missing column(s) {missing})", path=path
+            )
         for j, c in enumerate(numeric):
             try:
                 v = float(row[c])
             except ValueError:
                 v = float("nan")
             if not np.isfinite(v):
-                raise InputDataError(f"row {r}, column {c + 1} ({columns[c]}): "
-                                     f"not a finite number: {row[c].strip()!r}", path=path)
+                raise InputDataError(
+                    f"row {r}, column {c + 1} ({columns[c]}): not a finite number: {row[c].strip()!r}", path=path
+                )
             out[r - 1, j] = v
     return out
 
@@ -215,8 +242,9 @@ def load_recording(folder) -> ToolTipRecording:
         for i, nm in enumerate(names):
             k = _frame_number(nm[j], kin_path, i + 1, KINEMATICS_COLUMNS[9 + j])
             if k in index:
-                raise InputDataError(f"row {i + 1}, column {KINEMATICS_COLUMNS[9 + j]}: "
-                                     f"frame {k} appears twice", path=kin_path)
+                raise InputDataError(
+                    f"row {i + 1}, column {KINEMATICS_COLUMNS[9 + j]}: frame {k} appears twice", path=kin_path
+                )
             index[k] = i
         det_path = folder / DETECTION_FILES[cam]
         det_rows = _read_rows(det_path)
@@ -224,8 +252,10 @@ def load_recording(folder) -> ToolTipRecording:
         for r, (frame, gx, gy, rx, ry) in enumerate(det, start=1):
             i = index.get(int(frame))
             if i is None or int(frame) != frame:
-                raise InputDataError(f"row {r}, column 1 (frame): frame {det_rows[r - 1][0].strip()} "
-                                     f"is not in {KINEMATICS_FILE}", path=det_path)
+                raise InputDataError(
+                    f"row {r}, column 1 (frame): frame {det_rows[r - 1][0].strip()} is not in {KINEMATICS_FILE}",
+                    path=det_path,
+                )
             for t, (x, y) in enumerate(((gx, gy), (rx, ry))):
                 if x >= 0 and y >= 0:  # -1, -1 marks "not detected"
                     pixels[i, t, j] = (x, y)

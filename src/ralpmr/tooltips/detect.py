@@ -33,7 +33,7 @@ class HSVRange:
         return np.array(tuple(self.lower) + tuple(self.upper), dtype=float)
 
     @classmethod
-    def from_vector(cls, v) -> "HSVRange":
+    def from_vector(cls, v) -> HSVRange:
         v = np.asarray(v, dtype=float)
         h = np.mod(np.round(v[[0, 3]]), 180)
         sv = np.clip(np.round(v[[1, 2, 4, 5]]), 0, 255)
@@ -106,8 +106,16 @@ def threshold_error(rng: HSVRange, hsv_images, clicks, miss_penalty_px: float = 
     return total
 
 
-def optimise_thresholds(images, clicks, initial: HSVRange, *, max_iter: int = 400,
-                        miss_penalty_px: float = 100.0, step=(8, 40, 40, 8, 40, 40), n_starts: int = 3):
+def optimise_thresholds(
+    images,
+    clicks,
+    initial: HSVRange,
+    *,
+    max_iter: int = 400,
+    miss_penalty_px: float = 100.0,
+    step=(8, 40, 40, 8, 40, 40),
+    n_starts: int = 3,
+):
     """Nelder–Mead search of the HSV bounds that best reproduce clicked tip positions.
 
     Parameters
@@ -154,8 +162,12 @@ def optimise_thresholds(images, clicks, initial: HSVRange, *, max_iter: int = 40
     res, nfev = None, len(starts)
     for _, _, start in starts[:n_starts]:
         simplex = np.vstack([start] + [start + np.eye(6)[i] * step[i] for i in range(6)])
-        r = minimize(objective, start, method="Nelder-Mead",
-                     options={"initial_simplex": simplex, "maxiter": max_iter, "xatol": 0.5, "fatol": 1e-3})
+        r = minimize(
+            objective,
+            start,
+            method="Nelder-Mead",
+            options={"initial_simplex": simplex, "maxiter": max_iter, "xatol": 0.5, "fatol": 1e-3},
+        )
         nfev += r.nfev
         if res is None or r.fun < res.fun:
             res = r

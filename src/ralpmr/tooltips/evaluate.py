@@ -37,7 +37,7 @@ def single_sample_latency_ms(model: ProjectionModel, tool_xyz, camera_xyz, tool,
     for i in range(repeats):
         j = i % n
         t0 = time.perf_counter()
-        model.predict(tool_xyz[j:j + 1], camera_xyz[j:j + 1], tool[j:j + 1])
+        model.predict(tool_xyz[j : j + 1], camera_xyz[j : j + 1], tool[j : j + 1])
         times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1000)
 
@@ -73,26 +73,33 @@ def evaluate(model: ProjectionModel, rec: ToolTipRecording, split: str = DEFAULT
     }
     for j, cam in enumerate(CAMERAS):
         out[cam] = error_summary(errors[:, j])
-    out["per_tool"] = {t: {cam: error_summary(errors[s.tool == k, j]) for j, cam in enumerate(CAMERAS)}
-                       for k, t in enumerate(TOOLS)}
+    out["per_tool"] = {
+        t: {cam: error_summary(errors[s.tool == k, j]) for j, cam in enumerate(CAMERAS)} for k, t in enumerate(TOOLS)
+    }
     out["latency_ms"] = single_sample_latency_ms(model, s.tool_xyz, s.camera_xyz, s.tool)
     out["batch_latency_ms"] = float(batch_ms)
     out["video_latency_frames"] = float(model.latency_frames)
     return out
 
 
+def _summary_cell(summary: dict) -> str:
+    if summary["median_px"] is None:
+        return f"{'-':>22}"
+    return f"{summary['median_px']:6.1f} /{summary['mean_px']:6.1f} /{summary['p95_px']:6.1f}"
+
+
 def format_table(results: list[dict]) -> str:
     """A plain-text table of evaluation results (one row per method and split)."""
-    head = f"{'method':<13} {'split':<8} {'n_test':>6}  {'left med/mean/p95 px':>22}  {'right med/mean/p95 px':>22}  {'ms':>6}"
+    head = (
+        f"{'method':<13} {'split':<8} {'n_test':>6}  {'left med/mean/p95 px':>22}  "
+        f"{'right med/mean/p95 px':>22}  {'ms':>6}"
+    )
     lines = [head, "-" * len(head)]
     for r in results:
-        def cell(c):
-            d = r[c]
-            if d["median_px"] is None:
-                return f"{'-':>22}"
-            return f"{d['median_px']:6.1f} /{d['mean_px']:6.1f} /{d['p95_px']:6.1f}"
-        lines.append(f"{r['method']:<13} {r['split']:<8} {r['n_test']:>6}  {cell('left'):>22}  {cell('right'):>22}  "
-                     f"{r['latency_ms']:6.3f}")
+        lines.append(
+            f"{r['method']:<13} {r['split']:<8} {r['n_test']:>6}  {_summary_cell(r['left']):>22}  "
+            f"{_summary_cell(r['right']):>22}  {r['latency_ms']:6.3f}"
+        )
     return "\n".join(lines)
 
 

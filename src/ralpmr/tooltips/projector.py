@@ -37,11 +37,19 @@ _META_KEY = "__meta__"
 def save_model(path, model: ProjectionModel, extra: dict | None = None) -> Path:
     """Write *model* to *path* (``.npz``) atomically; *extra* is stored in the metadata."""
     meta, arrays = model.get_state()
-    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "method": model.method,
-              "tools": list(TOOLS), "units": "mm in, px out", "state": meta, **(extra or {})}
+    header = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "method": model.method,
+        "tools": list(TOOLS),
+        "units": "mm in, px out",
+        "state": meta,
+        **(extra or {}),
+    }
     buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()},
-             **{_META_KEY: np.array(to_json(header, indent=None))})
+    np.savez(
+        buf, **{k: np.asarray(v) for k, v in arrays.items()}, **{_META_KEY: np.array(to_json(header, indent=None))}
+    )
     return atomic_write_bytes(path, buf.getvalue())
 
 
@@ -58,8 +66,9 @@ def load_model(path, method: str | None = None) -> tuple[ProjectionModel, dict]:
     import zipfile
 
     if path.is_file() and not zipfile.is_zipfile(path):
-        raise InputDataError("not a tool-tip model file (expected the .npz archive `ralpmr tooltips train` writes)",
-                             path=path)
+        raise InputDataError(
+            "not a tool-tip model file (expected the .npz archive `ralpmr tooltips train` writes)", path=path
+        )
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -76,8 +85,11 @@ def load_model(path, method: str | None = None) -> tuple[ProjectionModel, dict]:
     if header.get("format") != FORMAT:
         raise InputDataError(f"not a ralpmr tool-tip model (format {header.get('format')!r})", path=path)
     if header.get("format_version") != FORMAT_VERSION:
-        raise InputDataError(f"model file format version {header.get('format_version')!r}; this ralpmr reads "
-                             f"version {FORMAT_VERSION} -- retrain with `ralpmr tooltips train`", path=path)
+        raise InputDataError(
+            f"model file format version {header.get('format_version')!r}; this ralpmr reads "
+            f"version {FORMAT_VERSION} -- retrain with `ralpmr tooltips train`",
+            path=path,
+        )
     got = header.get("method")
     if got not in METHODS:
         raise InputDataError(f"unknown method {got!r} in model file", path=path)
@@ -99,7 +111,7 @@ class Projector:
         self.header = header or {}
 
     @classmethod
-    def load(cls, path, method: str | None = None) -> "Projector":
+    def load(cls, path, method: str | None = None) -> Projector:
         """Load a model file written by ``ralpmr tooltips train`` (see :func:`load_model`)."""
         return cls(*load_model(path, method))
 

@@ -110,8 +110,9 @@ def read_stream_csv(path, time_column: str = "time") -> tuple[np.ndarray, dict]:
     t = out[time_column]
     if t.dtype == object or not np.all(np.isfinite(t)):
         bad = next(i for i, v in enumerate(cols[time_column]) if not _is_number(v))
-        raise InputDataError(f"row {bad + 2}, column {time_column!r}: not a number: {cols[time_column][bad]!r}",
-                             path=path)
+        raise InputDataError(
+            f"row {bad + 2}, column {time_column!r}: not a number: {cols[time_column][bad]!r}", path=path
+        )
     return t.astype(float), out
 
 
@@ -122,8 +123,9 @@ def _is_number(v: str) -> bool:
         return False
 
 
-def sync_csv_streams(kinematics_csv, images_csv, tolerance_s: float = DEFAULT_TOLERANCE_S,
-                     time_column: str = "time") -> tuple[dict, SyncResult]:
+def sync_csv_streams(
+    kinematics_csv, images_csv, tolerance_s: float = DEFAULT_TOLERANCE_S, time_column: str = "time"
+) -> tuple[dict, SyncResult]:
     """Pair a recorded kinematics stream with an image stream.
 
     Returns
