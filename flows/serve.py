@@ -17,14 +17,9 @@ def deployments():
     from .capture import capture_flow
     from .preop import preop_flow
     from .reprocess import reprocess_flow
+    from .train_tooltips import train_tooltips
 
-    flows = [preop_flow, capture_flow, calibrate_flow, reprocess_flow]
-    try:
-        from .train_tooltips import train_tooltips
-
-        flows.append(train_tooltips)
-    except ImportError:
-        pass
+    flows = [preop_flow, capture_flow, calibrate_flow, reprocess_flow, train_tooltips]
     return [f.to_deployment(name=DEPLOYMENT) for f in flows]
 
 

@@ -51,11 +51,19 @@ def test_distance_summary_numbers():
     assert np.isnan(distance_summary([])["mean"])
 
 
-def test_empty_inputs_still_give_a_figure():
-    decode(error_histogram_png([]))
-    decode(error_histogram_png([np.nan]))
-    decode(error_histogram_png([], renderer="opencv"))
-    decode(timings_bar_png({}))
+def _bar_pixels(img: np.ndarray) -> int:
+    return int(np.all(np.abs(img.astype(int) - (176, 114, 76)) < 8, axis=2).sum())  # #4c72b0 in BGR
+
+
+def test_empty_inputs_give_a_full_size_figure_without_bars():
+    for png in (error_histogram_png([]), error_histogram_png([np.nan]), error_histogram_png([], renderer="opencv")):
+        img = decode(png)
+        assert img.shape == (400, 720, 3)
+        assert _bar_pixels(img) == 0  # nothing to plot: no bars, only the frame and a message
+        assert (img.min(axis=2) < 100).sum() > 200  # the title/message text is drawn
+    assert _bar_pixels(decode(error_histogram_png([1.0, 2.0, 2.5]))) > 100  # same call with data does draw bars
+    empty = decode(timings_bar_png({}))
+    assert empty.shape == (110 + 32, 720, 3) and _bar_pixels(empty) == 0
 
 
 def test_timings_bar_png():

@@ -134,6 +134,7 @@ def test_wrong_surface_is_failed():
     plate = np.column_stack([rng.uniform(-30, 30, 5000), rng.uniform(-30, 30, 5000), 75 + rng.normal(0, 1.0, 5000)])
     res = register_surface(P["model_points"], P["model_normals"], plate, options=FAST)
     assert res.status == "failed"
+    assert any(gate in res.reason for gate in ("coverage", "residual", "inlier fraction")), res.reason
 
 
 def test_inward_normals_are_flipped(problem):

@@ -1,5 +1,6 @@
 """The train-tooltips flow's task and its error-distribution figure (no Prefect server needed)."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -7,9 +8,21 @@ from conftest import shared
 from ralpmr.tooltips.evaluate import error_distribution_png
 
 
-def test_error_distribution_png():
-    png = error_distribution_png({"a": np.random.default_rng(0).gamma(2, 3, 200), "b": [1.0, 2.0, 30.0]})
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+def test_error_distribution_png_draws_one_box_per_method_on_a_log_axis():
+    a = np.random.default_rng(0).gamma(2, 3, 200)  # median ≈ 5 px
+    png = error_distribution_png({"a": a, "b": [1.0, 2.0, 30.0]})  # median 2 px
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape == (360, 340, 3)  # 1.2 + 1.1 in per method, 3.6 in high, 100 dpi
+    # matplotlib draws each box's median as an orange (#ff7f0e) line: one per method, "a" left of "b"
+    rows, cols = np.nonzero(np.all(np.abs(img.astype(int) - (14, 127, 255)) < 30, axis=2))
+    left = cols < (cols.min() + cols.max()) / 2
+    assert left.any() and (~left).any()
+    assert len(np.unique(rows[left])) == 1 and len(np.unique(rows[~left])) == 1
+    # the higher median sits higher in the image (smaller row)
+    row_a, row_b = rows[left][0], rows[~left][0]
+    assert row_a < row_b
+    # medians 5 px and 2 px lie well apart on the log axis
+    assert row_b - row_a > 20
 
 
 @pytest.mark.slow

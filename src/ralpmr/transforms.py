@@ -30,12 +30,6 @@ def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out.reshape(pts.shape)
 
 
-def apply_rotation(T: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """Apply only the linear part of *T* to direction vectors (e.g. normals)."""
-    v = np.asarray(vectors, dtype=float)
-    return (v.reshape(-1, 3) @ T[:3, :3].T).reshape(v.shape)
-
-
 def invert_transform(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid or similarity 4x4 transform."""
     A = T[:3, :3]

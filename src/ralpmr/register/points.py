@@ -250,12 +250,6 @@ class PointRegistration:
         return float(np.mean(self.inliers))
 
 
-def _outlier_threshold(inlier_residuals: np.ndarray, min_outlier_mm: float) -> float:
-    n = len(inlier_residuals)
-    fre = float(np.sqrt(np.mean(inlier_residuals**2)))
-    return max(min_outlier_mm, OUTLIER_FACTOR * fle_from_fre(fre, n))
-
-
 def _minimal_subsets(n: int, rng: np.random.Generator, max_trials: int):
     total = n * (n - 1) * (n - 2) // 6
     if total <= max_trials:

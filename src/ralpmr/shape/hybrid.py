@@ -217,10 +217,7 @@ def fit_hybrid(
     -------
     HybridModel
     """
-    try:
-        from threadpoolctl import threadpool_limits  # comes with scikit-learn
-    except ImportError:  # pragma: no cover
-        from contextlib import nullcontext as threadpool_limits  # type: ignore[assignment]
+    from threadpoolctl import threadpool_limits  # a dependency of scikit-learn
 
     # Small dense problems: multi-threaded BLAS only adds contention (10× slower on a busy 2-core box).
     with threadpool_limits(1):

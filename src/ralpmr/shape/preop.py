@@ -462,11 +462,8 @@ def _warm_up() -> None:
 
 
 def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
-    try:
-        from ..scene.gltf import build_planning_scene
-    except ImportError as exc:  # the scene writer is optional for the models themselves
-        log.warning("scene.glb not written: %s", exc)
-        return
+    from ..scene.gltf import build_planning_scene
+
     meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
     extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
     build_planning_scene(meshes, extras).write_glb(path)
