@@ -131,6 +131,6 @@ def test_evaluate_report(hybrid, rec):
     for cam in ("left", "right"):
         d = r[cam]
         assert 0 < d["median_px"] <= d["p95_px"] and d["mean_px"] > 0
-    assert 0 < r["latency_ms"] < 1.0
+    assert r["latency_ms"] > 0  # the figure itself is a benchmark number (benchmarks/tooltips.py)
     assert "hybrid" in format_table([r])
     json.dumps(r)

@@ -6,8 +6,8 @@ pixel in the left and the right image, ``(N, 2, 2)`` as ``[camera, xy]``.
 
 ``mlp``
     The paper's dense network: 6 inputs → 4 × 1024 ReLU → 4 outputs, Adam, MSE,
-    standardised inputs and outputs; one network per tool.  Implemented in
-    numpy (float32) so that it needs no deep-learning framework.
+    standardised inputs and outputs; one network per tool, trained with
+    scikit-learn's ``MLPRegressor`` (no deep-learning framework needed).
 ``pinhole``
     Calibration + kinematics (the "slave calibration" idea of the older da
     Vinci AR paper): a rigid transform from each tool arm's base frame to the
@@ -22,7 +22,8 @@ pixel in the left and the right image, ``(N, 2, 2)`` as ``[camera, xy]``.
     (the image of row *i* shows the robot as it was ``latency`` frames
     earlier).  The kinematics are interpolated at that earlier time.
 ``hybrid``
-    ``pinhole-sync`` plus a Gaussian-kernel ridge regression, per tool, of
+    ``pinhole-sync`` plus a Gaussian-kernel ridge regression (scikit-learn's
+    ``KernelRidge``, width and ridge by blocked ``GridSearchCV``), per tool, of
     what the physics misses (its residual on the training frames).
 ``mlp-sync``
     The paper's network fed the latency-aligned kinematics found by
@@ -35,12 +36,17 @@ can be saved without pickle (see :mod:`ralpmr.tooltips.projector`).
 from __future__ import annotations
 
 import time
-
 from abc import ABC, abstractmethod
 
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
+from sklearn.kernel_ridge import KernelRidge
+from sklearn.metrics import make_scorer
+from sklearn.metrics.pairwise import rbf_kernel
+from sklearn.model_selection import GridSearchCV, GroupKFold
+from sklearn.neural_network import MLPRegressor
+from threadpoolctl import threadpool_limits
 
 from ..errors import RalpmrError
 from ..log import get_logger
@@ -49,17 +55,6 @@ from .data import TOOLS, Samples, ToolTipRecording, samples
 log = get_logger("tooltips")
 
 METHODS = ("mlp", "pinhole", "pinhole-sync", "hybrid", "mlp-sync")
-
-
-def _blas_single_thread():
-    """Small dense problems run far faster on one BLAS thread on a shared machine."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl ships with scikit-learn
-        import contextlib
-
-        return contextlib.nullcontext()
-    return threadpool_limits(1)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -294,7 +289,7 @@ class PinholeModel(ProjectionModel):
 
     def fit(self, rec, frames):
         t0 = time.perf_counter()
-        with _blas_single_thread():
+        with threadpool_limits(1):
             base = samples(rec, frames)
             if len(base) < 20:
                 raise RalpmrError(f"pinhole model: only {len(base)} labelled samples to fit")
@@ -379,131 +374,90 @@ class PinholeModel(ProjectionModel):
 
 # --------------------------------------------------------------------------- dense network
 
-class NumpyMLP:
-    """A ReLU multilayer perceptron trained with Adam on MSE (float32 numpy).
 
-    Parameters
-    ----------
-    sizes : sequence of int
-        Layer widths, input first, output last (the paper: 6, 1024, 1024, 1024, 1024, 4).
-    seed : int
+def mlp_forward(coefs, intercepts, X) -> np.ndarray:
+    """Output of a ReLU network with a linear output layer (what ``MLPRegressor.predict`` computes).
+
+    Kept beside scikit-learn because a model file holds only the weight arrays
+    (no pickle), and an ``MLPRegressor`` cannot be rebuilt from arrays through
+    its public API.
     """
+    h = np.asarray(X, dtype=np.float32)
+    for i, (W, b) in enumerate(zip(coefs, intercepts)):
+        h = h @ W + b
+        if i < len(coefs) - 1:
+            np.maximum(h, 0, out=h)
+    return h
 
-    def __init__(self, sizes, seed: int = 0):
-        rng = np.random.default_rng(seed)
-        self.sizes = tuple(int(s) for s in sizes)
-        self.W = [(rng.standard_normal((a, b)) * np.sqrt(2.0 / a)).astype(np.float32)
-                  for a, b in zip(self.sizes[:-1], self.sizes[1:])]
-        self.b = [np.zeros(b, np.float32) for b in self.sizes[1:]]
 
-    def forward(self, x):
-        h = np.asarray(x, dtype=np.float32)
-        for i, (W, b) in enumerate(zip(self.W, self.b)):
-            h = h @ W + b
-            if i < len(self.W) - 1:
-                np.maximum(h, 0, out=h)
-        return h
+def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_size: int) -> int:
+    """Mini-batch size at *epoch* (1-based): doubles in equal stages from *batch_size* to *final_batch_size*.
 
-    def fit(self, X, Y, Xval=None, Yval=None, *, epochs=200, batch_size=64, lr=3e-4, dropout=0.0,
-            patience=25, seed=0, time_limit_s=None):
-        """Train; keeps the weights of the best validation epoch.  Returns a history dict."""
-        rng = np.random.default_rng(seed)
-        X = np.asarray(X, np.float32)
-        Y = np.asarray(Y, np.float32)
-        params = self.W + self.b
-        m = [np.zeros_like(p) for p in params]
-        v = [np.zeros_like(p) for p in params]
-        beta1, beta2, eps = 0.9, 0.999, 1e-8
-        step = 0
-        best = (np.inf, 0, [p.copy() for p in params])
-        hist = {"train_loss": [], "val_loss": []}
-        t0 = time.perf_counter()
-        L = len(self.W)
-        for epoch in range(1, epochs + 1):
-            order = rng.permutation(len(X))
-            tot = 0.0
-            for start in range(0, len(X), batch_size):
-                bi = order[start:start + batch_size]
-                acts, masks = [X[bi]], []
-                h = acts[0]
-                for i in range(L):
-                    h = h @ self.W[i] + self.b[i]
-                    if i < L - 1:
-                        np.maximum(h, 0, out=h)
-                        if dropout > 0:
-                            keep = (rng.random(h.shape) >= dropout).astype(np.float32) / (1 - dropout)
-                            h = h * keep
-                            masks.append(keep)
-                        else:
-                            masks.append(None)
-                    acts.append(h)
-                diff = acts[-1] - Y[bi]
-                tot += float((diff ** 2).sum())
-                g = 2.0 * diff / diff.size
-                grads_W, grads_b = [None] * L, [None] * L
-                for i in range(L - 1, -1, -1):
-                    grads_W[i] = acts[i].T @ g
-                    grads_b[i] = g.sum(0)
-                    if i > 0:
-                        g = g @ self.W[i].T
-                        if masks[i - 1] is not None:
-                            g *= masks[i - 1]
-                        g *= acts[i] > 0
-                step += 1
-                lr_t = lr * np.sqrt(1 - beta2 ** step) / (1 - beta1 ** step)
-                for j, (p, gr) in enumerate(zip(params, grads_W + grads_b)):
-                    m[j] *= beta1
-                    m[j] += (1 - beta1) * gr
-                    v[j] *= beta2
-                    v[j] += (1 - beta2) * gr * gr
-                    p -= lr_t * m[j] / (np.sqrt(v[j]) + eps)
-            hist["train_loss"].append(tot / Y.size)
-            if Xval is not None and len(Xval):
-                val = float(((self.forward(Xval) - Yval) ** 2).mean())
-            else:
-                val = hist["train_loss"][-1]
-            hist["val_loss"].append(val)
-            if val < best[0]:
-                best = (val, epoch, [p.copy() for p in params])
-            if epoch - best[1] >= patience:
-                break
-            if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
-                log.warning("network training stopped at the %.0f s limit (epoch %d)", time_limit_s, epoch)
-                break
-        for p, bp in zip(params, best[2]):
-            p[...] = bp
-        hist.update(epochs_run=epoch, best_epoch=best[1], best_val_loss=best[0])
-        return hist
+    Growing the batch anneals Adam's gradient noise the way a decaying learning
+    rate would (Smith et al. 2018, "Don't decay the learning rate, increase the
+    batch size"); scikit-learn's Adam has no learning-rate schedule, but its
+    ``batch_size`` may change between ``partial_fit`` epochs.
+    """
+    stages = max(int(round(np.log2(max(final_batch_size, batch_size) / batch_size))), 0) + 1
+    stage = min((epoch - 1) * stages // max(epochs, 1), stages - 1)
+    return int(batch_size * 2**stage)
 
-    def arrays(self, prefix):
-        out = {}
-        for i, (W, b) in enumerate(zip(self.W, self.b)):
-            out[f"{prefix}W{i}"], out[f"{prefix}b{i}"] = W, b
-        return out
 
-    @classmethod
-    def from_arrays(cls, arrays, prefix):
-        n = sum(1 for k in arrays if k.startswith(f"{prefix}W"))
-        if n == 0:
-            raise RalpmrError(f"network weights {prefix}W* missing from the model file")
-        net = cls.__new__(cls)
-        net.W = [np.asarray(arrays[f"{prefix}W{i}"], np.float32) for i in range(n)]
-        net.b = [np.asarray(arrays[f"{prefix}b{i}"], np.float32) for i in range(n)]
-        net.sizes = (net.W[0].shape[0],) + tuple(W.shape[1] for W in net.W)
-        return net
+def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, final_batch_size, lr, alpha, patience, seed,
+                 cpu_limit_s, on_epoch=None):
+    """Adam on MSE with scikit-learn's ``MLPRegressor``, one ``partial_fit`` per epoch; best-validation weights.
+
+    Returns ``(coefs, intercepts, history)``.
+    """
+    net = MLPRegressor(hidden_layer_sizes=hidden, activation="relu", solver="adam", alpha=alpha,
+                       batch_size=batch_size, learning_rate_init=lr, shuffle=True, random_state=seed)
+    X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)
+    Xval, Yval = np.asarray(Xval, np.float32), np.asarray(Yval, np.float32)
+    best_loss, best_epoch, best = np.inf, 0, None
+    hist: dict = {"val_loss": [], "cpu_s": []}
+    t0 = time.process_time()
+    epoch = 0
+    for epoch in range(1, epochs + 1):
+        net.set_params(batch_size=batch_size_schedule(epoch, epochs, batch_size, final_batch_size))
+        net.partial_fit(X, Y)
+        val = float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean()) if len(Xval) else \
+            float(net.loss_)
+        hist["val_loss"].append(val)
+        hist["cpu_s"].append(time.process_time() - t0)
+        if val < best_loss:
+            best_loss, best_epoch = val, epoch
+            best = ([c.copy() for c in net.coefs_], [b.copy() for b in net.intercepts_])
+        if on_epoch is not None:
+            on_epoch(epoch, net.coefs_, net.intercepts_)
+        if epoch - best_epoch >= patience:
+            break
+        if cpu_limit_s is not None and hist["cpu_s"][-1] > cpu_limit_s:
+            log.warning("network training stopped at the %.0f s CPU limit (epoch %d of %d)", cpu_limit_s, epoch,
+                        epochs)
+            break
+    hist.update(epochs_run=epoch, best_epoch=best_epoch, best_val_loss=best_loss, cpu_s=hist["cpu_s"][-1])
+    return best[0], best[1], hist
 
 
 class MLPModel(ProjectionModel):
-    """The paper's dense network, one per tool (6 inputs → hidden ReLU layers → 4 outputs).
+    """The paper's dense network, one per tool (6 inputs → 4 × 1024 ReLU → 4 outputs), via scikit-learn.
 
     Parameters
     ----------
     hidden : tuple of int
         Hidden layer widths (paper: four of 1024).
-    epochs, batch_size, lr, dropout, patience, time_limit_s :
-        Adam training settings; training stops ``patience`` epochs after the
-        best validation loss, or at the time limit (per tool network), and
-        keeps the best-validation weights.
+    epochs : int
+        Adam epochs per tool network (paper: 500).
+    batch_size, final_batch_size : int
+        The mini-batch starts at ``batch_size`` and doubles in equal stages of
+        the epochs up to ``final_batch_size`` (see :func:`batch_size_schedule`).
+    lr, alpha : float
+        Adam step size and L2 penalty (the paper: plain MSE, ``alpha = 0``).
+    patience : int
+        Stop this many epochs after the best validation loss.
+    cpu_limit_s : float or None
+        Stop a tool's network after this much CPU time of the training process.
+        The weights of the best validation epoch are kept either way.
     validation : {"blocked", "random"}
         How the 10 % validation frames are drawn from the training frames:
         2 s runs (``blocked``) or at random (``random``, the paper's protocol;
@@ -514,103 +468,130 @@ class MLPModel(ProjectionModel):
 
     method = "mlp"
 
-    def __init__(self, hidden=(1024, 1024, 1024, 1024), epochs=300, batch_size=256, lr=1e-3, dropout=0.0,
-                 patience=30, seed=0, latency_frames: float | None = 0.0, time_limit_s=240.0,
+    def __init__(self, hidden=(1024, 1024, 1024, 1024), epochs=500, batch_size=32, final_batch_size=256, lr=1e-3,
+                 alpha=0.0, patience=500, seed=0, latency_frames: float | None = 0.0, cpu_limit_s: float | None = 140.0,
                  validation: str = "blocked"):
         super().__init__()
         self.hidden = tuple(int(h) for h in hidden)
-        self.epochs, self.batch_size, self.lr = int(epochs), int(batch_size), float(lr)
-        self.dropout, self.patience, self.seed = float(dropout), int(patience), int(seed)
-        self.time_limit_s = time_limit_s
+        self.epochs, self.batch_size, self.final_batch_size = int(epochs), int(batch_size), int(final_batch_size)
+        self.lr, self.alpha, self.patience, self.seed = float(lr), float(alpha), int(patience), int(seed)
+        self.cpu_limit_s = cpu_limit_s
         if validation not in ("random", "blocked"):
             raise RalpmrError(f"validation must be 'random' or 'blocked', not {validation!r}")
         self.validation = validation
         self.latency_frames = 0.0 if latency_frames is None else float(latency_frames)
-        self.nets: list[NumpyMLP] = []
+        self.weights: list[tuple[list[np.ndarray], list[np.ndarray]]] = []
         self.scalers: dict = {}
         if self.latency_frames:
             self.method = "mlp-sync"
 
-    def fit(self, rec, frames):
-        t0 = time.perf_counter()
-        frames = np.sort(np.asarray(frames, dtype=int))
-        # validation frames drawn like the test frames: a random 10 % (the paper's protocol) or
-        # every tenth 2 s run (then they are not copies of their training neighbours)
+    def _validation_frames(self, frames: np.ndarray) -> np.ndarray:
+        # drawn like the test frames: a random 10 % (the paper's protocol) or every tenth 2 s run
+        # (then they are not copies of their training neighbours)
         if self.validation == "random":
-            val_frames = np.random.default_rng(self.seed).permutation(frames)[: len(frames) // 10]
-        else:
-            val_frames = frames[(frames // 20) % 10 == 3]
+            return np.random.default_rng(self.seed).permutation(frames)[: len(frames) // 10]
+        return frames[(frames // 20) % 10 == 3]
+
+    def fit(self, rec, frames, on_epoch=None):
+        """Fit one network per tool; ``on_epoch(tool, epoch, predict)`` is called after every epoch.
+
+        ``predict(tool_xyz, camera_xyz)`` gives that epoch's pixels ``(N, 2, 2)``
+        (for learning curves; see ``benchmarks/tooltips.py``).
+        """
+        t0, c0 = time.perf_counter(), time.process_time()
+        frames = np.sort(np.asarray(frames, dtype=int))
         s = aligned_samples(rec, frames, self.latency_frames)
-        is_val = np.isin(s.frame, val_frames)
-        self.nets, xm, xs, ym, ys = [], [], [], [], []
-        hist_all = []
-        with _blas_single_thread():
+        is_val = np.isin(s.frame, self._validation_frames(frames))
+        self.weights, hists = [], []
+        scalers: dict = {"x_mean": [], "x_scale": [], "y_mean": [], "y_scale": []}
+        with threadpool_limits(1):  # small dense problems run fastest on one BLAS thread on a shared machine
             for k in range(len(TOOLS)):
                 mk = s.tool == k
-                X = np.c_[s.tool_xyz[mk], s.camera_xyz[mk]]
-                Y = s.pixels[mk].reshape(-1, 4)
-                mu, sd = X.mean(0), X.std(0) + 1e-9
-                my, sy = Y.mean(0), Y.std(0) + 1e-9
-                net = NumpyMLP((6,) + self.hidden + (4,), seed=self.seed + k)
+                X, Y = np.c_[s.tool_xyz[mk], s.camera_xyz[mk]], s.pixels[mk].reshape(-1, 4)
+                mu, sd, my, sy = X.mean(0), X.std(0) + 1e-9, Y.mean(0), Y.std(0) + 1e-9
+                for key, val in zip(scalers, (mu, sd, my, sy)):
+                    scalers[key].append(val)
+                callback = None
+                if on_epoch is not None:
+                    def callback(epoch, coefs, intercepts, k=k, mu=mu, sd=sd, my=my, sy=sy):
+                        on_epoch(k, epoch, lambda t, c: (mlp_forward(coefs, intercepts, (np.c_[t, c] - mu) / sd)
+                                                         * sy + my).reshape(-1, 2, 2))
                 v = is_val[mk]
-                hist = net.fit((X[~v] - mu) / sd, (Y[~v] - my) / sy, (X[v] - mu) / sd, (Y[v] - my) / sy,
-                               epochs=self.epochs, batch_size=self.batch_size, lr=self.lr, dropout=self.dropout,
-                               patience=self.patience, seed=self.seed + k, time_limit_s=self.time_limit_s)
-                hist_all.append(hist)
-                self.nets.append(net)
-                xm.append(mu), xs.append(sd), ym.append(my), ys.append(sy)
-        self.scalers = {"x_mean": np.array(xm), "x_scale": np.array(xs), "y_mean": np.array(ym), "y_scale": np.array(ys)}
-        self.info.update(epochs_run=[h["epochs_run"] for h in hist_all], best_epoch=[h["best_epoch"] for h in hist_all],
-                         best_val_loss=[h["best_val_loss"] for h in hist_all], fit_s=time.perf_counter() - t0,
+                coefs, intercepts, hist = _fit_network(
+                    (X[~v] - mu) / sd, (Y[~v] - my) / sy, (X[v] - mu) / sd, (Y[v] - my) / sy, hidden=self.hidden,
+                    epochs=self.epochs, batch_size=self.batch_size, final_batch_size=self.final_batch_size,
+                    lr=self.lr, alpha=self.alpha, patience=self.patience, seed=self.seed + k,
+                    cpu_limit_s=self.cpu_limit_s, on_epoch=callback)
+                self.weights.append((coefs, intercepts))
+                hists.append(hist)
+        self.scalers = {key: np.array(vals) for key, vals in scalers.items()}
+        self.info.update(epochs_run=[h["epochs_run"] for h in hists], best_epoch=[h["best_epoch"] for h in hists],
+                         best_val_loss=[h["best_val_loss"] for h in hists], fit_s=time.perf_counter() - t0,
+                         fit_cpu_s=time.process_time() - c0, val_loss=[h["val_loss"] for h in hists],
                          hidden=list(self.hidden), n_train=int((~is_val).sum()), n_val=int(is_val.sum()))
         return self
 
     def predict(self, tool_xyz, camera_xyz, tool):
         tool_xyz, camera_xyz, tool = _as_inputs(tool_xyz, camera_xyz, tool)
         out = np.empty((len(tool_xyz), 4))
-        for k, net in enumerate(self.nets):
+        for k, (coefs, intercepts) in enumerate(self.weights):
             m = tool == k
             if not m.any():
                 continue
             X = (np.c_[tool_xyz[m], camera_xyz[m]] - self.scalers["x_mean"][k]) / self.scalers["x_scale"][k]
-            out[m] = net.forward(X) * self.scalers["y_scale"][k] + self.scalers["y_mean"][k]
+            out[m] = mlp_forward(coefs, intercepts, X) * self.scalers["y_scale"][k] + self.scalers["y_mean"][k]
         return out.reshape(-1, 2, 2)
 
     def get_state(self):
         arrays = dict(self.scalers)
-        for k, net in enumerate(self.nets):
-            arrays.update(net.arrays(f"net{k}_"))
+        for k, (coefs, intercepts) in enumerate(self.weights):
+            for i, (W, b) in enumerate(zip(coefs, intercepts)):
+                arrays[f"net{k}_W{i}"], arrays[f"net{k}_b{i}"] = W, b
+        info = {key: val for key, val in self.info.items() if key != "val_loss"}  # curves stay in memory
         meta = {"hidden": list(self.hidden), "latency_frames": self.latency_frames, "validation": self.validation,
-                "info": self.info}
+                "info": info}
         return meta, arrays
 
     @classmethod
     def from_state(cls, meta, arrays):
         m = cls(hidden=meta.get("hidden", ()), latency_frames=meta.get("latency_frames", 0.0))
         m.scalers = {k: np.asarray(arrays[k], float) for k in ("x_mean", "x_scale", "y_mean", "y_scale")}
-        m.nets = [NumpyMLP.from_arrays(arrays, f"net{k}_") for k in range(len(TOOLS))]
+        for k in range(len(TOOLS)):
+            n = sum(1 for key in arrays if key.startswith(f"net{k}_W"))
+            if n == 0:
+                raise RalpmrError(f"network weights net{k}_W* missing from the model file")
+            m.weights.append(([np.asarray(arrays[f"net{k}_W{i}"], np.float32) for i in range(n)],
+                              [np.asarray(arrays[f"net{k}_b{i}"], np.float32) for i in range(n)]))
         m.info = meta.get("info", {})
         return m
 
 
 # --------------------------------------------------------------------------- hybrid
 
-def _rbf(A, B, gamma):
-    d2 = (A * A).sum(1)[:, None] + (B * B).sum(1)[None, :] - 2 * A @ B.T
-    return np.exp(-gamma * np.maximum(d2, 0))
+
+def _median_pair_error(y_true, y_pred) -> float:
+    """Median Euclidean error over (sample, camera) of 4-column ``[lx, ly, rx, ry]`` pixel targets."""
+    return float(np.median(np.linalg.norm((np.asarray(y_true) - y_pred).reshape(-1, 2, 2), axis=-1)))
 
 
 class HybridModel(ProjectionModel):
     """``pinhole-sync`` plus a kernel ridge regression of its residual, per tool.
 
     The residual model's inputs are the standardised tool and camera
-    positions; its width and ridge are chosen by blocked cross-validation on the
-    training frames, so with too little evidence it shrinks to the physics.
+    positions; its width and ridge are chosen by scikit-learn's
+    ``GridSearchCV`` over ``KernelRidge`` with ``GroupKFold`` on 10 s blocks of
+    training frames (so a fold never validates on the neighbours of its
+    training frames), scored by the median pixel error; with too little
+    evidence it shrinks to the physics.
     """
 
     method = "hybrid"
     GAMMAS = (0.05, 0.2, 0.8)
     ALPHAS = (0.1, 1.0, 10.0)
+    CV_FOLDS = 5
+    CV_BLOCK_FRAMES = 100
+    #: residuals beyond this (px) are gross label errors: clipped before regressing
+    CLIP_PX = 40.0
 
     def __init__(self, base: PinholeModel | None = None, max_nfev: int = 200):
         super().__init__()
@@ -626,38 +607,22 @@ class HybridModel(ProjectionModel):
             self.base.fit(rec, frames)
         self.latency_frames = self.base.latency_frames
         s, pred = self.base.predict_frames(rec, frames)
-        resid = (s.pixels - pred).reshape(-1, 4)
+        resid = np.clip((s.pixels - pred).reshape(-1, 4), -self.CLIP_PX, self.CLIP_PX)
         X = np.c_[s.tool_xyz, s.camera_xyz]
         arrays, chosen = {}, []
-        with _blas_single_thread():
+        search = GridSearchCV(KernelRidge(kernel="rbf"), {"gamma": list(self.GAMMAS), "alpha": list(self.ALPHAS)},
+                              scoring=make_scorer(_median_pair_error, greater_is_better=False),
+                              cv=GroupKFold(n_splits=self.CV_FOLDS))
+        with threadpool_limits(1):
             for k in range(len(TOOLS)):
                 mk = s.tool == k
                 mu, sd = X[mk].mean(0), X[mk].std(0) + 1e-9
-                Z, R, fr = (X[mk] - mu) / sd, resid[mk], s.frame[mk]
-                # robustness: clip gross label errors before regressing
-                R = np.clip(R, -40, 40)
-                fold = (fr // 100) % 5
-                best = None
-                for g in self.GAMMAS:
-                    for a in self.ALPHAS:
-                        errs = []
-                        for f in range(5):
-                            te = fold == f
-                            if te.sum() == 0 or (~te).sum() == 0:
-                                continue
-                            K = _rbf(Z[~te], Z[~te], g)
-                            c = np.linalg.solve(K + a * np.eye(len(K)), R[~te])
-                            e = s.pixels[mk][te].reshape(-1, 4) - pred[mk][te].reshape(-1, 4) - _rbf(Z[te], Z[~te], g) @ c
-                            errs.append(np.linalg.norm(e.reshape(-1, 2, 2), axis=-1).ravel())
-                        score = float(np.median(np.concatenate(errs)))
-                        if best is None or score < best[0]:
-                            best = (score, g, a)
-                _, g, a = best
-                K = _rbf(Z, Z, g)
-                c = np.linalg.solve(K + a * np.eye(len(K)), R)
-                arrays.update({f"kr{k}_Z": Z, f"kr{k}_coef": c, f"kr{k}_mean": mu, f"kr{k}_scale": sd,
-                               f"kr{k}_gamma": np.array(g)})
-                chosen.append({"gamma": g, "alpha": a, "cv_median_px": best[0]})
+                Z = (X[mk] - mu) / sd
+                search.fit(Z, resid[mk], groups=s.frame[mk] // self.CV_BLOCK_FRAMES)
+                best = search.best_estimator_
+                arrays.update({f"kr{k}_Z": Z, f"kr{k}_coef": best.dual_coef_, f"kr{k}_mean": mu,
+                               f"kr{k}_scale": sd, f"kr{k}_gamma": np.array(best.gamma)})
+                chosen.append({**search.best_params_, "cv_median_px": -float(search.best_score_)})
         self.kr = arrays
         self.info.update(base=self.base.info, kernel_ridge=chosen, fit_s=time.perf_counter() - t0)
         return self
@@ -671,7 +636,7 @@ class HybridModel(ProjectionModel):
             if not m.any():
                 continue
             Z = (X[m] - self.kr[f"kr{k}_mean"]) / self.kr[f"kr{k}_scale"]
-            out[m] += _rbf(Z, self.kr[f"kr{k}_Z"], float(self.kr[f"kr{k}_gamma"])) @ self.kr[f"kr{k}_coef"]
+            out[m] += rbf_kernel(Z, self.kr[f"kr{k}_Z"], gamma=float(self.kr[f"kr{k}_gamma"])) @ self.kr[f"kr{k}_coef"]
         return out.reshape(-1, 2, 2)
 
     def get_state(self):
@@ -699,7 +664,8 @@ def make_model(method: str, *, small: bool = False, **options) -> ProjectionMode
         raise RalpmrError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
     if method in ("mlp", "mlp-sync"):
         if small:
-            options = {"hidden": (64, 64), "epochs": 40, "batch_size": 64, "lr": 3e-3, "patience": 10, **options}
+            options = {"hidden": (64, 64), "epochs": 40, "batch_size": 64, "final_batch_size": 64, "lr": 3e-3,
+                       "patience": 10, **options}
         return MLPModel(**options)
     if small and method == "pinhole":
         options = {"max_nfev": 40, **options}
