@@ -15,10 +15,10 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     idx = F.reshape(-1)
     # bincount is ~10x faster than np.add.at for the scatter-add
-    n = np.stack([np.bincount(idx, weights=np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
-    length = np.linalg.norm(n, axis=1)
+    summed = np.stack([np.bincount(idx, weights=np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
+    length = np.linalg.norm(summed, axis=1)
     bad = ~(length > 1e-12)
-    n = n / np.where(bad, 1.0, length)[:, None]
+    n = summed / np.where(bad, 1.0, length)[:, None]
     n[bad] = (0.0, 0.0, 1.0)
     return n
 

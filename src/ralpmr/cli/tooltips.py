@@ -94,7 +94,7 @@ def run_evaluate(args) -> int:
     from ..tooltips.projector import load_model
 
     model, header = load_model(args.model)
-    split = args.split or (header.get("split") if header.get("split") in SPLIT_CHOICES else "blocked")
+    split = str(args.split or (header.get("split") if header.get("split") in SPLIT_CHOICES else "blocked"))
     rec = load_recording(args.data)
     result = evaluate(model, rec, split)
     if header.get("split") not in (None, split):

@@ -100,7 +100,7 @@ def _read_binary_le(data: bytes) -> dict | None:
         elif parts[:1] == ["property"] and elements:
             elements[-1][2].append(parts[1:])
     offset = end + len(b"end_header\n")
-    out = {"vertices": None, "faces": None, "colors": None, "normals": None}
+    out: dict[str, np.ndarray | None] = {"vertices": None, "faces": None, "colors": None, "normals": None}
     for name, count, props in elements:
         if name == "vertex":
             if any(p[0] == "list" for p in props):
@@ -109,9 +109,9 @@ def _read_binary_le(data: bytes) -> dict | None:
             rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
             offset += dtype.itemsize * count
             out["vertices"] = np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(float)
-            if {"nx", "ny", "nz"} <= set(dtype.names):
+            if {"nx", "ny", "nz"} <= set(dtype.names or ()):
                 out["normals"] = np.column_stack([rec["nx"], rec["ny"], rec["nz"]]).astype(float)
-            if {"red", "green", "blue"} <= set(dtype.names):
+            if {"red", "green", "blue"} <= set(dtype.names or ()):
                 out["colors"] = np.column_stack([rec["red"], rec["green"], rec["blue"]]).astype(np.uint8)
         elif name == "face" and count:
             if len(props) != 1 or props[0][0] != "list":

@@ -137,7 +137,7 @@ def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> Po
     col_index = {c: header.index(c) for c in wanted}
     label_index = header.index("label") if "label" in header else None
     rows, labels = [], []
-    values = {c: [] for c in wanted}
+    values: dict[str, list] = {c: [] for c in wanted}
     for (line_no, _), cells in zip(lines[1:], parsed[1:]):
         rows.append(line_no)
         cells = [c.strip() for c in cells]
@@ -414,7 +414,7 @@ def read_landmarks(
             if camera[i, 2] < MIN_DEPTH_MM:
                 hint = " (metres instead of mm?)" if 0 < camera[i, 2] < MIN_DEPTH_MM else " (the camera looks along +z)"
                 raise InputDataError(
-                    f"{table.row_name(i)}: cam_z = {camera[i, 2]:g} mm is not in front of the endoscope{hint}",
+                    f"{table.row_name(int(i))}: cam_z = {camera[i, 2]:g} mm is not in front of the endoscope{hint}",
                     path=table.path,
                 )
     if pix_rows.any():

@@ -69,13 +69,13 @@ def _dome(frequency: int) -> tuple[np.ndarray, np.ndarray]:
     n = frequency
     ij = np.array([(i, j) for i in range(n + 1) for j in range(n + 1 - i)], dtype=float)
     local = {(int(i), int(j)): k for k, (i, j) in enumerate(ij)}
-    tri = []
+    tri_list = []
     for i in range(n):
         for j in range(n - i):
-            tri.append((local[i, j], local[i + 1, j], local[i, j + 1]))
+            tri_list.append((local[i, j], local[i + 1, j], local[i, j + 1]))
             if i + j < n - 1:
-                tri.append((local[i + 1, j], local[i + 1, j + 1], local[i, j + 1]))
-    tri = np.asarray(tri, dtype=np.int64)
+                tri_list.append((local[i + 1, j], local[i + 1, j + 1], local[i, j + 1]))
+    tri = np.asarray(tri_list, dtype=np.int64)
     a, b, c = v0[f0[:, 0]], v0[f0[:, 1]], v0[f0[:, 2]]
     # points of every face: A + (B-A) i/n + (C-A) j/n  → (20, P, 3)
     pts = a[:, None, :] + (b - a)[:, None, :] * (ij[None, :, 0:1] / n) + (c - a)[:, None, :] * (ij[None, :, 1:2] / n)

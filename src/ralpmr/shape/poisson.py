@@ -178,37 +178,37 @@ def poisson_mesh(
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
     # Contour points in image space (k, row, col) and their isosurface normals (nearest isosurface vertex).
-    img_pts, on_plane = [], []
+    img_pts_per_slice, on_plane_per_slice = [], []
     for c, k in zip(contours, geo["slice_of"]):
         p = frame.project(c)
-        img_pts.append(
+        img_pts_per_slice.append(
             np.column_stack([np.full(len(p), k + 1.0), (p[:, 1] - t0) / pixel_mm, (p[:, 0] - s0) / pixel_mm])
         )
-        on_plane.append(np.full(len(p), k))
-    img_pts = np.vstack(img_pts)
-    on_plane = np.concatenate(on_plane)
+        on_plane_per_slice.append(np.full(len(p), k))
+    img_pts = np.vstack(img_pts_per_slice)
+    on_plane = np.concatenate(on_plane_per_slice)
     iso_grad = np.stack([map_coordinates(grads[a], verts.T, order=1) for a in range(3)], axis=1)
     _, nearest = cKDTree(verts).query(img_pts)
     contour_grad = iso_grad[nearest]
-    pts_img = [img_pts]
-    grad_img = [contour_grad]
+    pts_parts = [img_pts]
+    grad_parts = [contour_grad]
     if add_isosurface_points:
         between = (verts[:, 0] > 1.0) & (verts[:, 0] < D)
-        pts_img.append(verts[between])
-        grad_img.append(iso_grad[between])
+        pts_parts.append(verts[between])
+        grad_parts.append(iso_grad[between])
     # Close both ends half a slice beyond the end contours (where, on average, the organ ends):
     # the end rings continue as a short wall, then a flat cap of the end slice's interior.
     sub = max(1, int(round(0.5 / pixel_mm)))
     for k_end, k_cap, sign in ((0, 0.5, -1.0), (D - 1, D + 0.5, 1.0)):
         ring = on_plane == k_end
-        pts_img.append(np.column_stack([np.full(int(ring.sum()), k_cap), img_pts[ring, 1:]]))
-        grad_img.append(contour_grad[ring])
+        pts_parts.append(np.column_stack([np.full(int(ring.sum()), k_cap), img_pts[ring, 1:]]))
+        grad_parts.append(contour_grad[ring])
         rr, cc = np.nonzero(volume[k_end][::sub, ::sub] == 0)
         cap = np.column_stack([np.full(len(rr), k_cap), rr * sub, cc * sub]).astype(float)
-        pts_img.append(cap)
-        grad_img.append(np.tile([sign, 0.0, 0.0], (len(cap), 1)))
-    pts_img = np.vstack(pts_img)
-    grad_img = np.vstack(grad_img)
+        pts_parts.append(cap)
+        grad_parts.append(np.tile([sign, 0.0, 0.0], (len(cap), 1)))
+    pts_img = np.vstack(pts_parts)
+    grad_img = np.vstack(grad_parts)
     keep = np.linalg.norm(grad_img, axis=1) > 1e-6
     pts_w = to_world(pts_img[keep])
     nrm_w = normals_world(pts_img[keep], grad_img[keep])
@@ -220,11 +220,11 @@ def poisson_mesh(
             pcd, depth=depth, scale=1.2, linear_fit=True
         )
     v = np.asarray(mesh.vertices)
-    dens = np.asarray(dens)
+    density = np.asarray(dens)
     proj = frame.project(v)
     cp = frame.project(np.vstack(contours))
     margin = 2.0
-    drop = dens < np.quantile(dens, density_quantile)
+    drop = density < np.quantile(density, density_quantile)
     drop |= (proj[:, 2] < planes[0] - 0.75 * step) | (proj[:, 2] > planes[-1] + 0.75 * step)
     for a in (0, 1):
         drop |= (proj[:, a] < cp[:, a].min() - margin) | (proj[:, a] > cp[:, a].max() + margin)

@@ -250,15 +250,15 @@ def load_recording(folder) -> ToolTipRecording:
         det_rows = _read_rows(det_path)
         det = _parse_numeric(det_rows, det_path, DETECTION_COLUMNS, (0, 2, 3, 4, 5))
         for r, (frame, gx, gy, rx, ry) in enumerate(det, start=1):
-            i = index.get(int(frame))
-            if i is None or int(frame) != frame:
+            row = index.get(int(frame))
+            if row is None or int(frame) != frame:
                 raise InputDataError(
                     f"row {r}, column 1 (frame): frame {det_rows[r - 1][0].strip()} is not in {KINEMATICS_FILE}",
                     path=det_path,
                 )
             for t, (x, y) in enumerate(((gx, gy), (rx, ry))):
                 if x >= 0 and y >= 0:  # -1, -1 marks "not detected"
-                    pixels[i, t, j] = (x, y)
+                    pixels[row, t, j] = (x, y)
     return ToolTipRecording(
         tool_xyz_mm=kin[:, 0:6].reshape(n, 2, 3) * 1000.0,
         camera_xyz_mm=kin[:, 6:9] * 1000.0,

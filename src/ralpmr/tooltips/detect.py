@@ -152,7 +152,7 @@ def optimise_thresholds(
     # The objective is flat wherever the same blob wins, so a single simplex can stall on a
     # plateau (e.g. a tissue patch that passes the saturation bound).  Screen a coarse grid of
     # the lower saturation / value bounds and start Nelder-Mead from the best few.
-    starts = []
+    starts: list[tuple[float, int, np.ndarray]] = []
     for s_lo in (x0[1], 64, 128, 192):
         for v_lo in (x0[2], 64, 128, 192):
             v = x0.copy()
@@ -171,6 +171,7 @@ def optimise_thresholds(
         nfev += r.nfev
         if res is None or r.fun < res.fun:
             res = r
+    assert res is not None  # n_starts >= 1
     best = HSVRange.from_vector(res.x)
     n = len(clicks)
     e0, e1 = objective(x0) / n, objective(best.as_vector()) / n

@@ -59,6 +59,7 @@ METHODS = ("mlp", "pinhole", "pinhole-sync", "hybrid", "mlp-sync")
 
 # --------------------------------------------------------------------------- inputs
 
+
 def kinematics_at(rec: ToolTipRecording, frames, latency_frames: float = 0.0):
     """Kinematics interpolated ``latency_frames`` before each frame (causal, clamped at the start).
 
@@ -88,6 +89,7 @@ def aligned_samples(rec: ToolTipRecording, frames=None, latency_frames: float = 
 
 # --------------------------------------------------------------------------- base
 
+
 class ProjectionModel(ABC):
     """Common interface: ``fit(rec, frames)``, ``predict(tool_xyz, camera_xyz, tool)``, state I/O."""
 
@@ -98,7 +100,7 @@ class ProjectionModel(ABC):
         self.info: dict = {}
 
     @abstractmethod
-    def fit(self, rec: ToolTipRecording, frames) -> "ProjectionModel":
+    def fit(self, rec: ToolTipRecording, frames) -> ProjectionModel:
         """Fit on the labelled samples of *frames*; returns self."""
 
     @abstractmethod
@@ -121,7 +123,7 @@ class ProjectionModel(ABC):
 
     @classmethod
     @abstractmethod
-    def from_state(cls, meta: dict, arrays: dict) -> "ProjectionModel":
+    def from_state(cls, meta: dict, arrays: dict) -> ProjectionModel:
         """Rebuild a fitted model from :meth:`get_state`'s output."""
 
 
@@ -138,6 +140,7 @@ def _as_inputs(tool_xyz, camera_xyz, tool):
 
 
 # --------------------------------------------------------------------------- pinhole
+
 
 def _rcm_rotation(camera_xyz: np.ndarray) -> np.ndarray:
     """Rotation of the ECM shaft: the smallest rotation taking the home axis (0, 0, -1) to RCM → tip.
@@ -175,13 +178,13 @@ def _unpack(th):
     i = 0
     tools = []
     for _ in TOOLS:
-        tools.append((Rotation.from_rotvec(th[i:i + 3]).as_matrix(), th[i + 3:i + 6]))
+        tools.append((Rotation.from_rotvec(th[i : i + 3]).as_matrix(), th[i + 3 : i + 6]))
         i += 6
-    he = (Rotation.from_rotvec(th[i:i + 3]).as_matrix(), th[i + 3:i + 6])
+    he = (Rotation.from_rotvec(th[i : i + 3]).as_matrix(), th[i + 3 : i + 6])
     i += 6
-    kl, kr = th[i:i + 8], th[i + 8:i + 16]
+    kl, kr = th[i : i + 8], th[i + 8 : i + 16]
     i += 16
-    lr = (Rotation.from_rotvec(th[i:i + 3]).as_matrix(), th[i + 3:i + 6])
+    lr = (Rotation.from_rotvec(th[i : i + 3]).as_matrix(), th[i + 3 : i + 6])
     return tools, he, kl, kr, lr
 
 
@@ -208,7 +211,7 @@ def _linear_tool_pose(tool_xyz, px, camera_xyz, M, f0, c0):
     xn = (px - c0) / f0
     rows, rhs = [], []
     for j in range(2):
-        a = xn[:, j:j + 1] * M[:, 2] - M[:, j]
+        a = xn[:, j : j + 1] * M[:, 2] - M[:, j]
         rows.append(np.c_[(a[:, :, None] * tool_xyz[:, None, :]).reshape(len(a), 9), a])
         rhs.append((a * camera_xyz).sum(1))
     A, b = np.vstack(rows), np.concatenate(rhs)
@@ -239,7 +242,7 @@ def _pinhole_initial(s: Samples, image_size=(640, 480)):
         Rh = np.diag([1.0, -1.0, -1.0]) @ _rz(roll)  # camera z along the shaft, roll unknown
         M = np.einsum("ij,nkj->nik", Rh.T, Re)  # ECM base → camera rotation per sample
         for f0 in (450.0, 650.0, 900.0):
-            poses = []
+            poses: list = []  # (R, t, median px) per tool, None where a tool has too few samples
             for k in range(len(TOOLS)):
                 m = s.tool == k
                 if m.sum() < 8:
@@ -276,8 +279,9 @@ class PinholeModel(ProjectionModel):
 
     method = "pinhole"
 
-    def __init__(self, fit_latency: bool = False, max_latency_frames: float = 8.0, max_nfev: int = 200,
-                 latency_step: float = 1.0):
+    def __init__(
+        self, fit_latency: bool = False, max_latency_frames: float = 8.0, max_nfev: int = 200, latency_step: float = 1.0
+    ):
         super().__init__()
         self.latency_step = float(latency_step)
         self.fit_latency = bool(fit_latency)
@@ -316,8 +320,12 @@ class PinholeModel(ProjectionModel):
         self.params, self.latency_frames = th, float(lat)
         s = aligned_samples(rec, frames, self.latency_frames)
         r = np.linalg.norm(self.predict(s.tool_xyz, s.camera_xyz, s.tool) - s.pixels, axis=-1)
-        self.info.update(train_median_px=[float(v) for v in np.median(r, axis=0)],
-                         n_train=len(s), fit_s=time.perf_counter() - t0, latency_frames=self.latency_frames)
+        self.info.update(
+            train_median_px=[float(v) for v in np.median(r, axis=0)],
+            n_train=len(s),
+            fit_s=time.perf_counter() - t0,
+            latency_frames=self.latency_frames,
+        )
         return self
 
     @staticmethod
@@ -338,8 +346,16 @@ class PinholeModel(ProjectionModel):
 
         x0 = np.r_[th0, lat0]
         bounds = (np.r_[np.full(_N_PARAMS, -np.inf), 0.0], np.r_[np.full(_N_PARAMS, np.inf), self.max_latency_frames])
-        sol = least_squares(residual, x0, loss="soft_l1", f_scale=3.0, x_scale="jac", bounds=bounds,
-                            diff_step=np.r_[np.full(_N_PARAMS, 1e-6), 1e-3], max_nfev=self.max_nfev)
+        sol = least_squares(
+            residual,
+            x0,
+            loss="soft_l1",
+            f_scale=3.0,
+            x_scale="jac",
+            bounds=bounds,
+            diff_step=np.r_[np.full(_N_PARAMS, 1e-6), 1e-3],
+            max_nfev=self.max_nfev,
+        )
         return sol.x[:-1], float(sol.x[-1])
 
     def predict(self, tool_xyz, camera_xyz, tool):
@@ -351,15 +367,18 @@ class PinholeModel(ProjectionModel):
         tools, (Rh, th_), kl, kr, (Rlr, tlr) = _unpack(self.params)
         names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
         return {
-            "left": dict(zip(names, map(float, kl))), "right": dict(zip(names, map(float, kr))),
+            "left": dict(zip(names, map(float, kl))),
+            "right": dict(zip(names, map(float, kr))),
             "baseline_mm": float(np.linalg.norm(tlr)),
             "R_left_to_right_deg": float(np.degrees(np.linalg.norm(Rotation.from_matrix(Rlr).as_rotvec()))),
             "latency_frames": self.latency_frames,
         }
 
     def get_state(self):
-        return ({"fit_latency": self.fit_latency, "latency_frames": self.latency_frames, "info": self.info},
-                {"pinhole_params": self.params})
+        return (
+            {"fit_latency": self.fit_latency, "latency_frames": self.latency_frames, "info": self.info},
+            {"pinhole_params": self.params},
+        )
 
     @classmethod
     def from_state(cls, meta, arrays):
@@ -403,14 +422,37 @@ def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_si
     return int(batch_size * 2**stage)
 
 
-def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, final_batch_size, lr, alpha, patience, seed,
-                 cpu_limit_s, on_epoch=None):
+def _fit_network(
+    X,
+    Y,
+    Xval,
+    Yval,
+    *,
+    hidden,
+    epochs,
+    batch_size,
+    final_batch_size,
+    lr,
+    alpha,
+    patience,
+    seed,
+    cpu_limit_s,
+    on_epoch=None,
+):
     """Adam on MSE with scikit-learn's ``MLPRegressor``, one ``partial_fit`` per epoch; best-validation weights.
 
     Returns ``(coefs, intercepts, history)``.
     """
-    net = MLPRegressor(hidden_layer_sizes=hidden, activation="relu", solver="adam", alpha=alpha,
-                       batch_size=batch_size, learning_rate_init=lr, shuffle=True, random_state=seed)
+    net = MLPRegressor(
+        hidden_layer_sizes=hidden,
+        activation="relu",
+        solver="adam",
+        alpha=alpha,
+        batch_size=batch_size,
+        learning_rate_init=lr,
+        shuffle=True,
+        random_state=seed,
+    )
     X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)
     Xval, Yval = np.asarray(Xval, np.float32), np.asarray(Yval, np.float32)
     best_loss, best_epoch, best = np.inf, 0, None
@@ -420,8 +462,11 @@ def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, final_batch_si
     for epoch in range(1, epochs + 1):
         net.set_params(batch_size=batch_size_schedule(epoch, epochs, batch_size, final_batch_size))
         net.partial_fit(X, Y)
-        val = float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean()) if len(Xval) else \
-            float(net.loss_)
+        val = (
+            float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean())
+            if len(Xval)
+            else float(net.loss_)
+        )
         hist["val_loss"].append(val)
         hist["cpu_s"].append(time.process_time() - t0)
         if val < best_loss:
@@ -432,8 +477,7 @@ def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, final_batch_si
         if epoch - best_epoch >= patience:
             break
         if cpu_limit_s is not None and hist["cpu_s"][-1] > cpu_limit_s:
-            log.warning("network training stopped at the %.0f s CPU limit (epoch %d of %d)", cpu_limit_s, epoch,
-                        epochs)
+            log.warning("network training stopped at the %.0f s CPU limit (epoch %d of %d)", cpu_limit_s, epoch, epochs)
             break
     hist.update(epochs_run=epoch, best_epoch=best_epoch, best_val_loss=best_loss, cpu_s=hist["cpu_s"][-1])
     return best[0], best[1], hist
@@ -447,7 +491,8 @@ class MLPModel(ProjectionModel):
     hidden : tuple of int
         Hidden layer widths (paper: four of 1024).
     epochs : int
-        Adam epochs per tool network (paper: 500).
+        Adam epochs per tool network (the paper: 500 at batch 256 on a GPU; here 150 epochs with
+        batches of 64, 128 then 256 -- 1750 Adam steps -- fit the 5 min CPU budget).
     batch_size, final_batch_size : int
         The mini-batch starts at ``batch_size`` and doubles in equal stages of
         the epochs up to ``final_batch_size`` (see :func:`batch_size_schedule`).
@@ -468,9 +513,20 @@ class MLPModel(ProjectionModel):
 
     method = "mlp"
 
-    def __init__(self, hidden=(1024, 1024, 1024, 1024), epochs=500, batch_size=32, final_batch_size=256, lr=1e-3,
-                 alpha=0.0, patience=500, seed=0, latency_frames: float | None = 0.0, cpu_limit_s: float | None = 140.0,
-                 validation: str = "blocked"):
+    def __init__(
+        self,
+        hidden=(1024, 1024, 1024, 1024),
+        epochs=150,
+        batch_size=64,
+        final_batch_size=256,
+        lr=1e-3,
+        alpha=0.0,
+        patience=150,
+        seed=0,
+        latency_frames: float | None = 0.0,
+        cpu_limit_s: float | None = 140.0,
+        validation: str = "blocked",
+    ):
         super().__init__()
         self.hidden = tuple(int(h) for h in hidden)
         self.epochs, self.batch_size, self.final_batch_size = int(epochs), int(batch_size), int(final_batch_size)
@@ -513,22 +569,47 @@ class MLPModel(ProjectionModel):
                     scalers[key].append(val)
                 callback = None
                 if on_epoch is not None:
+
                     def callback(epoch, coefs, intercepts, k=k, mu=mu, sd=sd, my=my, sy=sy):
-                        on_epoch(k, epoch, lambda t, c: (mlp_forward(coefs, intercepts, (np.c_[t, c] - mu) / sd)
-                                                         * sy + my).reshape(-1, 2, 2))
+                        on_epoch(
+                            k,
+                            epoch,
+                            lambda t, c: (mlp_forward(coefs, intercepts, (np.c_[t, c] - mu) / sd) * sy + my).reshape(
+                                -1, 2, 2
+                            ),
+                        )
+
                 v = is_val[mk]
                 coefs, intercepts, hist = _fit_network(
-                    (X[~v] - mu) / sd, (Y[~v] - my) / sy, (X[v] - mu) / sd, (Y[v] - my) / sy, hidden=self.hidden,
-                    epochs=self.epochs, batch_size=self.batch_size, final_batch_size=self.final_batch_size,
-                    lr=self.lr, alpha=self.alpha, patience=self.patience, seed=self.seed + k,
-                    cpu_limit_s=self.cpu_limit_s, on_epoch=callback)
+                    (X[~v] - mu) / sd,
+                    (Y[~v] - my) / sy,
+                    (X[v] - mu) / sd,
+                    (Y[v] - my) / sy,
+                    hidden=self.hidden,
+                    epochs=self.epochs,
+                    batch_size=self.batch_size,
+                    final_batch_size=self.final_batch_size,
+                    lr=self.lr,
+                    alpha=self.alpha,
+                    patience=self.patience,
+                    seed=self.seed + k,
+                    cpu_limit_s=self.cpu_limit_s,
+                    on_epoch=callback,
+                )
                 self.weights.append((coefs, intercepts))
                 hists.append(hist)
         self.scalers = {key: np.array(vals) for key, vals in scalers.items()}
-        self.info.update(epochs_run=[h["epochs_run"] for h in hists], best_epoch=[h["best_epoch"] for h in hists],
-                         best_val_loss=[h["best_val_loss"] for h in hists], fit_s=time.perf_counter() - t0,
-                         fit_cpu_s=time.process_time() - c0, val_loss=[h["val_loss"] for h in hists],
-                         hidden=list(self.hidden), n_train=int((~is_val).sum()), n_val=int(is_val.sum()))
+        self.info.update(
+            epochs_run=[h["epochs_run"] for h in hists],
+            best_epoch=[h["best_epoch"] for h in hists],
+            best_val_loss=[h["best_val_loss"] for h in hists],
+            fit_s=time.perf_counter() - t0,
+            fit_cpu_s=time.process_time() - c0,
+            val_loss=[h["val_loss"] for h in hists],
+            hidden=list(self.hidden),
+            n_train=int((~is_val).sum()),
+            n_val=int(is_val.sum()),
+        )
         return self
 
     def predict(self, tool_xyz, camera_xyz, tool):
@@ -548,8 +629,12 @@ class MLPModel(ProjectionModel):
             for i, (W, b) in enumerate(zip(coefs, intercepts)):
                 arrays[f"net{k}_W{i}"], arrays[f"net{k}_b{i}"] = W, b
         info = {key: val for key, val in self.info.items() if key != "val_loss"}  # curves stay in memory
-        meta = {"hidden": list(self.hidden), "latency_frames": self.latency_frames, "validation": self.validation,
-                "info": info}
+        meta = {
+            "hidden": list(self.hidden),
+            "latency_frames": self.latency_frames,
+            "validation": self.validation,
+            "info": info,
+        }
         return meta, arrays
 
     @classmethod
@@ -560,8 +645,12 @@ class MLPModel(ProjectionModel):
             n = sum(1 for key in arrays if key.startswith(f"net{k}_W"))
             if n == 0:
                 raise RalpmrError(f"network weights net{k}_W* missing from the model file")
-            m.weights.append(([np.asarray(arrays[f"net{k}_W{i}"], np.float32) for i in range(n)],
-                              [np.asarray(arrays[f"net{k}_b{i}"], np.float32) for i in range(n)]))
+            m.weights.append(
+                (
+                    [np.asarray(arrays[f"net{k}_W{i}"], np.float32) for i in range(n)],
+                    [np.asarray(arrays[f"net{k}_b{i}"], np.float32) for i in range(n)],
+                )
+            )
         m.info = meta.get("info", {})
         return m
 
@@ -610,9 +699,12 @@ class HybridModel(ProjectionModel):
         resid = np.clip((s.pixels - pred).reshape(-1, 4), -self.CLIP_PX, self.CLIP_PX)
         X = np.c_[s.tool_xyz, s.camera_xyz]
         arrays, chosen = {}, []
-        search = GridSearchCV(KernelRidge(kernel="rbf"), {"gamma": list(self.GAMMAS), "alpha": list(self.ALPHAS)},
-                              scoring=make_scorer(_median_pair_error, greater_is_better=False),
-                              cv=GroupKFold(n_splits=self.CV_FOLDS))
+        search = GridSearchCV(
+            KernelRidge(kernel="rbf"),
+            {"gamma": list(self.GAMMAS), "alpha": list(self.ALPHAS)},
+            scoring=make_scorer(_median_pair_error, greater_is_better=False),
+            cv=GroupKFold(n_splits=self.CV_FOLDS),
+        )
         with threadpool_limits(1):
             for k in range(len(TOOLS)):
                 mk = s.tool == k
@@ -620,8 +712,15 @@ class HybridModel(ProjectionModel):
                 Z = (X[mk] - mu) / sd
                 search.fit(Z, resid[mk], groups=s.frame[mk] // self.CV_BLOCK_FRAMES)
                 best = search.best_estimator_
-                arrays.update({f"kr{k}_Z": Z, f"kr{k}_coef": best.dual_coef_, f"kr{k}_mean": mu,
-                               f"kr{k}_scale": sd, f"kr{k}_gamma": np.array(best.gamma)})
+                arrays.update(
+                    {
+                        f"kr{k}_Z": Z,
+                        f"kr{k}_coef": best.dual_coef_,
+                        f"kr{k}_mean": mu,
+                        f"kr{k}_scale": sd,
+                        f"kr{k}_gamma": np.array(best.gamma),
+                    }
+                )
                 chosen.append({**search.best_params_, "cv_median_px": -float(search.best_score_)})
         self.kr = arrays
         self.info.update(base=self.base.info, kernel_ridge=chosen, fit_s=time.perf_counter() - t0)
@@ -654,8 +753,13 @@ class HybridModel(ProjectionModel):
 
 # --------------------------------------------------------------------------- factory
 
-MODEL_CLASSES = {"mlp": MLPModel, "mlp-sync": MLPModel, "pinhole": PinholeModel,
-                 "pinhole-sync": PinholeModel, "hybrid": HybridModel}
+MODEL_CLASSES: dict[str, type[ProjectionModel]] = {
+    "mlp": MLPModel,
+    "mlp-sync": MLPModel,
+    "pinhole": PinholeModel,
+    "pinhole-sync": PinholeModel,
+    "hybrid": HybridModel,
+}
 
 
 def make_model(method: str, *, small: bool = False, **options) -> ProjectionModel:
@@ -664,8 +768,15 @@ def make_model(method: str, *, small: bool = False, **options) -> ProjectionMode
         raise RalpmrError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
     if method in ("mlp", "mlp-sync"):
         if small:
-            options = {"hidden": (64, 64), "epochs": 40, "batch_size": 64, "final_batch_size": 64, "lr": 3e-3,
-                       "patience": 10, **options}
+            options = {
+                "hidden": (64, 64),
+                "epochs": 40,
+                "batch_size": 64,
+                "final_batch_size": 64,
+                "lr": 3e-3,
+                "patience": 10,
+                **options,
+            }
         return MLPModel(**options)
     if small and method == "pinhole":
         options = {"max_nfev": 40, **options}
@@ -680,8 +791,9 @@ def make_model(method: str, *, small: bool = False, **options) -> ProjectionMode
     return HybridModel(**options)
 
 
-def fit_model(method: str, rec: ToolTipRecording, frames, *, small: bool = False, split: str | None = None,
-              **options) -> ProjectionModel:
+def fit_model(
+    method: str, rec: ToolTipRecording, frames, *, small: bool = False, split: str | None = None, **options
+) -> ProjectionModel:
     """Fit *method* on the labelled samples of *frames*.
 
     ``mlp-sync`` first fits ``pinhole-sync`` to find the video latency and then

@@ -47,9 +47,9 @@ def save_model(path, model: ProjectionModel, extra: dict | None = None) -> Path:
         **(extra or {}),
     }
     buf = io.BytesIO()
-    np.savez(
-        buf, **{k: np.asarray(v) for k, v in arrays.items()}, **{_META_KEY: np.array(to_json(header, indent=None))}
-    )
+    payload = {k: np.asarray(v) for k, v in arrays.items()}
+    payload[_META_KEY] = np.array(to_json(header, indent=None))
+    np.savez(buf, allow_pickle=False, **payload)
     return atomic_write_bytes(path, buf.getvalue())
 
 

@@ -70,8 +70,9 @@ def approximate_sync(times_a, times_b, tolerance_s: float = DEFAULT_TOLERANCE_S)
             ia.append(oa[best])
             ib.append(ob[j])
             first_free = best + 1
-    ia, ib = np.asarray(ia, dtype=int), np.asarray(ib, dtype=int)
-    return SyncResult(ia, ib, ta[ia] - tb[ib] if len(ia) else np.zeros(0), int(len(tb) - len(ib)))
+    pair_a, pair_b = np.asarray(ia, dtype=int), np.asarray(ib, dtype=int)
+    dt = ta[pair_a] - tb[pair_b] if len(pair_a) else np.zeros(0)
+    return SyncResult(pair_a, pair_b, dt, int(len(tb) - len(pair_b)))
 
 
 def read_stream_csv(path, time_column: str = "time") -> tuple[np.ndarray, dict]:
