@@ -1,0 +1,284 @@
+"""``mlp`` / ``mlp-sync``: the seed paper's dense network (6 → 4 × 1024 ReLU → 4), per tool.
+
+Trained with scikit-learn's ``MLPRegressor`` (Adam on MSE, standardised inputs
+and outputs); ``mlp-sync`` feeds it the kinematics ``latency_frames`` before
+each image.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from sklearn.neural_network import MLPRegressor
+from threadpoolctl import threadpool_limits
+
+from ..errors import RalpmrError
+from ..log import get_logger
+from .base import ProjectionModel, aligned_samples, check_inputs
+from .data import TOOLS
+
+log = get_logger("tooltips")
+
+# --------------------------------------------------------------------------- dense network
+
+
+def mlp_forward(coefs, intercepts, X) -> np.ndarray:
+    """Output of a ReLU network with a linear output layer (what ``MLPRegressor.predict`` computes).
+
+    Kept beside scikit-learn because a model file holds only the weight arrays
+    (no pickle), and an ``MLPRegressor`` cannot be rebuilt from arrays through
+    its public API.
+    """
+    h = np.asarray(X, dtype=np.float32)
+    for i, (W, b) in enumerate(zip(coefs, intercepts)):
+        h = h @ W + b
+        if i < len(coefs) - 1:
+            np.maximum(h, 0, out=h)
+    return h
+
+
+def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_size: int) -> int:
+    """Mini-batch size at *epoch* (1-based): doubles in equal stages from *batch_size* to *final_batch_size*.
+
+    Growing the batch anneals Adam's gradient noise the way a decaying learning
+    rate would (Smith et al. 2018, "Don't decay the learning rate, increase the
+    batch size"); scikit-learn's Adam has no learning-rate schedule, but its
+    ``batch_size`` may change between ``partial_fit`` epochs.
+    """
+    stages = max(int(round(np.log2(max(final_batch_size, batch_size) / batch_size))), 0) + 1
+    stage = min((epoch - 1) * stages // max(epochs, 1), stages - 1)
+    return int(batch_size * 2**stage)
+
+
+def _fit_network(
+    X,
+    Y,
+    Xval,
+    Yval,
+    *,
+    hidden,
+    epochs,
+    batch_size,
+    final_batch_size,
+    lr,
+    alpha,
+    patience,
+    seed,
+    cpu_limit_s,
+    on_epoch=None,
+):
+    """Adam on MSE with scikit-learn's ``MLPRegressor``, one ``partial_fit`` per epoch; best-validation weights.
+
+    Returns ``(coefs, intercepts, history)``.
+    """
+    net = MLPRegressor(
+        hidden_layer_sizes=hidden,
+        activation="relu",
+        solver="adam",
+        alpha=alpha,
+        batch_size=batch_size,
+        learning_rate_init=lr,
+        shuffle=True,
+        random_state=seed,
+    )
+    X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)
+    Xval, Yval = np.asarray(Xval, np.float32), np.asarray(Yval, np.float32)
+    best_loss, best_epoch, best = np.inf, 0, None
+    hist: dict = {"val_loss": [], "cpu_s": []}
+    t0 = time.process_time()
+    epoch = 0
+    for epoch in range(1, epochs + 1):
+        net.set_params(batch_size=batch_size_schedule(epoch, epochs, batch_size, final_batch_size))
+        net.partial_fit(X, Y)
+        val = (
+            float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean())
+            if len(Xval)
+            else float(net.loss_)
+        )
+        hist["val_loss"].append(val)
+        hist["cpu_s"].append(time.process_time() - t0)
+        if val < best_loss:
+            best_loss, best_epoch = val, epoch
+            best = ([c.copy() for c in net.coefs_], [b.copy() for b in net.intercepts_])
+        if on_epoch is not None:
+            on_epoch(epoch, net.coefs_, net.intercepts_)
+        if epoch - best_epoch >= patience:
+            break
+        if cpu_limit_s is not None and hist["cpu_s"][-1] > cpu_limit_s:
+            log.warning("network training stopped at the %.0f s CPU limit (epoch %d of %d)", cpu_limit_s, epoch, epochs)
+            break
+    hist.update(epochs_run=epoch, best_epoch=best_epoch, best_val_loss=best_loss, cpu_s=hist["cpu_s"][-1])
+    return best[0], best[1], hist
+
+
+class MLPModel(ProjectionModel):
+    """The paper's dense network, one per tool (6 inputs → 4 × 1024 ReLU → 4 outputs), via scikit-learn.
+
+    Parameters
+    ----------
+    hidden : tuple of int
+        Hidden layer widths (paper: four of 1024).
+    epochs : int
+        Adam epochs per tool network (the paper: 500 at batch 256 on a GPU; here 150 epochs with
+        batches of 64, 128 then 256 -- 1750 Adam steps -- fit the 5 min CPU budget).
+    batch_size, final_batch_size : int
+        The mini-batch starts at ``batch_size`` and doubles in equal stages of
+        the epochs up to ``final_batch_size`` (see :func:`batch_size_schedule`).
+    lr, alpha : float
+        Adam step size and L2 penalty (the paper: plain MSE, ``alpha = 0``).
+    patience : int
+        Stop this many epochs after the best validation loss.
+    cpu_limit_s : float or None
+        Stop a tool's network after this much CPU time of the training process.
+        The weights of the best validation epoch are kept either way.
+    validation : {"blocked", "random"}
+        How the 10 % validation frames are drawn from the training frames:
+        2 s runs (``blocked``) or at random (``random``, the paper's protocol;
+        use it with the ``random`` split).
+    latency_frames : float
+        Feed the kinematics this many frames before each image (``mlp-sync``).
+    """
+
+    method = "mlp"
+
+    def __init__(
+        self,
+        hidden=(1024, 1024, 1024, 1024),
+        epochs=150,
+        batch_size=64,
+        final_batch_size=256,
+        lr=1e-3,
+        alpha=0.0,
+        patience=150,
+        seed=0,
+        latency_frames: float | None = 0.0,
+        cpu_limit_s: float | None = 140.0,
+        validation: str = "blocked",
+    ):
+        super().__init__()
+        self.hidden = tuple(int(h) for h in hidden)
+        self.epochs, self.batch_size, self.final_batch_size = int(epochs), int(batch_size), int(final_batch_size)
+        self.lr, self.alpha, self.patience, self.seed = float(lr), float(alpha), int(patience), int(seed)
+        self.cpu_limit_s = cpu_limit_s
+        if validation not in ("random", "blocked"):
+            raise RalpmrError(f"validation must be 'random' or 'blocked', not {validation!r}")
+        self.validation = validation
+        self.latency_frames = 0.0 if latency_frames is None else float(latency_frames)
+        self.weights: list[tuple[list[np.ndarray], list[np.ndarray]]] = []
+        self.scalers: dict = {}
+        if self.latency_frames:
+            self.method = "mlp-sync"
+
+    def _validation_frames(self, frames: np.ndarray) -> np.ndarray:
+        # drawn like the test frames: a random 10 % (the paper's protocol) or every tenth 2 s run
+        # (then they are not copies of their training neighbours)
+        if self.validation == "random":
+            return np.random.default_rng(self.seed).permutation(frames)[: len(frames) // 10]
+        return frames[(frames // 20) % 10 == 3]
+
+    def fit(self, rec, frames, on_epoch=None):
+        """Fit one network per tool; ``on_epoch(tool, epoch, predict)`` is called after every epoch.
+
+        ``predict(tool_xyz, camera_xyz)`` gives that epoch's pixels ``(N, 2, 2)``
+        (for learning curves; see ``benchmarks/tooltips.py``).
+        """
+        t0, c0 = time.perf_counter(), time.process_time()
+        frames = np.sort(np.asarray(frames, dtype=int))
+        s = aligned_samples(rec, frames, self.latency_frames)
+        is_val = np.isin(s.frame, self._validation_frames(frames))
+        self.weights, hists = [], []
+        scalers: dict = {"x_mean": [], "x_scale": [], "y_mean": [], "y_scale": []}
+        with threadpool_limits(1):  # small dense problems run fastest on one BLAS thread on a shared machine
+            for k in range(len(TOOLS)):
+                mk = s.tool == k
+                X, Y = np.c_[s.tool_xyz[mk], s.camera_xyz[mk]], s.pixels[mk].reshape(-1, 4)
+                mu, sd, my, sy = X.mean(0), X.std(0) + 1e-9, Y.mean(0), Y.std(0) + 1e-9
+                for key, val in zip(scalers, (mu, sd, my, sy)):
+                    scalers[key].append(val)
+                callback = None
+                if on_epoch is not None:
+
+                    def callback(epoch, coefs, intercepts, k=k, mu=mu, sd=sd, my=my, sy=sy):
+                        on_epoch(
+                            k,
+                            epoch,
+                            lambda t, c: (mlp_forward(coefs, intercepts, (np.c_[t, c] - mu) / sd) * sy + my).reshape(
+                                -1, 2, 2
+                            ),
+                        )
+
+                v = is_val[mk]
+                coefs, intercepts, hist = _fit_network(
+                    (X[~v] - mu) / sd,
+                    (Y[~v] - my) / sy,
+                    (X[v] - mu) / sd,
+                    (Y[v] - my) / sy,
+                    hidden=self.hidden,
+                    epochs=self.epochs,
+                    batch_size=self.batch_size,
+                    final_batch_size=self.final_batch_size,
+                    lr=self.lr,
+                    alpha=self.alpha,
+                    patience=self.patience,
+                    seed=self.seed + k,
+                    cpu_limit_s=self.cpu_limit_s,
+                    on_epoch=callback,
+                )
+                self.weights.append((coefs, intercepts))
+                hists.append(hist)
+        self.scalers = {key: np.array(vals) for key, vals in scalers.items()}
+        self.info.update(
+            epochs_run=[h["epochs_run"] for h in hists],
+            best_epoch=[h["best_epoch"] for h in hists],
+            best_val_loss=[h["best_val_loss"] for h in hists],
+            fit_s=time.perf_counter() - t0,
+            fit_cpu_s=time.process_time() - c0,
+            val_loss=[h["val_loss"] for h in hists],
+            hidden=list(self.hidden),
+            n_train=int((~is_val).sum()),
+            n_val=int(is_val.sum()),
+        )
+        return self
+
+    def predict(self, tool_xyz, camera_xyz, tool):
+        tool_xyz, camera_xyz, tool = check_inputs(tool_xyz, camera_xyz, tool)
+        out = np.empty((len(tool_xyz), 4))
+        for k, (coefs, intercepts) in enumerate(self.weights):
+            m = tool == k
+            if not m.any():
+                continue
+            X = (np.c_[tool_xyz[m], camera_xyz[m]] - self.scalers["x_mean"][k]) / self.scalers["x_scale"][k]
+            out[m] = mlp_forward(coefs, intercepts, X) * self.scalers["y_scale"][k] + self.scalers["y_mean"][k]
+        return out.reshape(-1, 2, 2)
+
+    def get_state(self):
+        arrays = dict(self.scalers)
+        for k, (coefs, intercepts) in enumerate(self.weights):
+            for i, (W, b) in enumerate(zip(coefs, intercepts)):
+                arrays[f"net{k}_W{i}"], arrays[f"net{k}_b{i}"] = W, b
+        info = {key: val for key, val in self.info.items() if key != "val_loss"}  # curves stay in memory
+        meta = {
+            "hidden": list(self.hidden),
+            "latency_frames": self.latency_frames,
+            "validation": self.validation,
+            "info": info,
+        }
+        return meta, arrays
+
+    @classmethod
+    def from_state(cls, meta, arrays):
+        m = cls(hidden=meta.get("hidden", ()), latency_frames=meta.get("latency_frames", 0.0))
+        m.scalers = {k: np.asarray(arrays[k], float) for k in ("x_mean", "x_scale", "y_mean", "y_scale")}
+        for k in range(len(TOOLS)):
+            n = sum(1 for key in arrays if key.startswith(f"net{k}_W"))
+            if n == 0:
+                raise RalpmrError(f"network weights net{k}_W* missing from the model file")
+            m.weights.append(
+                (
+                    [np.asarray(arrays[f"net{k}_W{i}"], np.float32) for i in range(n)],
+                    [np.asarray(arrays[f"net{k}_b{i}"], np.float32) for i in range(n)],
+                )
+            )
+        m.info = meta.get("info", {})
+        return m
