@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import getpass
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -19,16 +18,18 @@ import numpy as np
 
 from . import __version__
 from .case import Case, open_case
-from .errors import CaseError, InputDataError, RalpmrError
-from .io.atomic import atomic_directory, atomic_write_json, atomic_write_text, to_json
+from .case import check_name as check_name  # the one id/name check, re-exported for the viewer's HTTP API
+from .case import resolve_case as resolve_case
+from .errors import CaseError, InputDataError
+from .io.atomic import atomic_directory, atomic_write_text, to_json
 from .io.calibration import StereoCalibration, load_calibration
 from .log import get_logger
-from .progress import Steps
-from .transforms import apply_transform, transform_from_list, transform_to_list
-from .register.result import INLIER_THRESHOLD_MM
-from .case import check_name, resolve_case  # noqa: F401  (the one id/name check, re-exported for the viewer API)
-from .pipeline.record import CaptureRecord, writing  # noqa: F401
+from .pipeline.record import CaptureRecord as CaptureRecord
+from .pipeline.record import writing
 from .pipeline.score import score_registration
+from .progress import Steps
+from .register.result import INLIER_THRESHOLD_MM
+from .transforms import apply_transform, transform_from_list, transform_to_list
 
 log = get_logger("capture")
 
@@ -199,7 +200,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
                         path=case.capture_dir(capture_id))
 
     from .shape.preop import load_preop
-    from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo, write_reconstruction
+    from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo
 
     with Steps(list(STAGES), desc="capture", callback=progress_callback) as steps:
         left_rgb, right_rgb = load_stereo_pair(left_path, right_path, calib)  # size check before any work
@@ -323,7 +324,7 @@ def _registration_from_file(path: Path, preop: dict, rec) -> tuple[dict, np.ndar
     if doc is None:
         raise InputDataError("registration file not found", path=path)
     try:
-        T = transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
+        transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")  # checked here, scored by run_capture
     except (KeyError, ValueError) as exc:
         raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=path) from None
     out = dict(doc)
@@ -523,7 +524,8 @@ def nudge_capture(case_path, capture_id: str, rotate_deg=(0.0, 0.0, 0.0), transl
         elif reg.get("T_mri_to_camera") is not None:
             T_current = transform_from_list(reg["T_mri_to_camera"], "T_mri_to_camera")
         else:
-            raise CaseError("capture has no transform to correct; give --use-registration", path=record.registration_path)
+            raise CaseError("capture has no transform to correct; give --use-registration",
+                            path=record.registration_path)
         centre = apply_transform(T_current, np.asarray(preop["points"]["prostate"]).mean(axis=0))
         if T_correction is None:
             R = rotation_from_euler_deg(*rotate_deg)
@@ -563,7 +565,8 @@ def revert_capture(case_path, capture_id: str, to_entry: int, *, user: str | Non
     with record.lock():
         reg = record.registration()
         history = list(reg.get("history") or [])
-        if isinstance(to_entry, bool) or not isinstance(to_entry, (int, np.integer)) or not 0 <= to_entry < len(history):
+        is_index = isinstance(to_entry, (int, np.integer)) and not isinstance(to_entry, bool)
+        if not is_index or not 0 <= to_entry < len(history):
             raise InputDataError(f"history entry {to_entry!r} does not exist (the capture has entries 0 to "
                                  f"{len(history) - 1})", path=record.registration_path)
         T_old = history[int(to_entry)].get("T_mri_to_camera")

@@ -93,7 +93,7 @@ def image_beside(label_path: str | os.PathLike) -> Path | None:
     return others[0] if len(others) == 1 else None
 
 
-def check_labels_match_image(labels: "LabelVolume", image_path: str | os.PathLike) -> None:
+def check_labels_match_image(labels: LabelVolume, image_path: str | os.PathLike) -> None:
     """The label map must lie on the image's voxel grid: same shape, same affine (within 1e-3 mm).
 
     Only the image's header is read.

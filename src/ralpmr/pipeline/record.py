@@ -36,8 +36,8 @@ import os
 import re
 import shutil
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -123,8 +123,9 @@ def _relink(folder: Path, name: str, target: str) -> None:
 def surface_npz(points, faces, uv) -> bytes:
     """``surface.npz`` bytes: the stereo surface mesh exactly as the scene used it."""
     buf = io.BytesIO()
-    np.savez(buf, vertices=np.asarray(points, np.float64), faces=np.asarray(faces, np.int32),
-             uv=np.asarray(uv, np.float64))
+    np.savez(
+        buf, vertices=np.asarray(points, np.float64), faces=np.asarray(faces, np.int32), uv=np.asarray(uv, np.float64)
+    )
     return buf.getvalue()
 
 
@@ -181,7 +182,9 @@ class CaptureRecord:
         """The current ``registration.json``."""
         p = self.registration_path
         if not p.is_file():
-            raise CaseError(f"capture {self.capture_id!r} has no registration.json (incomplete capture)", path=self.folder)
+            raise CaseError(
+                f"capture {self.capture_id!r} has no registration.json (incomplete capture)", path=self.folder
+            )
         try:
             doc = json.loads(p.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -247,13 +250,9 @@ class CaptureRecord:
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Hold the capture's lock: changes of one capture happen one after the other."""
-        with writing(self.folder / LOCK, unchanged="the capture is unchanged"):
-            fh = open(self.folder / LOCK, "a+")
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX)
+        with writing(self.folder / LOCK, unchanged="the capture is unchanged"), open(self.folder / LOCK, "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)  # released when the file closes
             yield
-        finally:
-            fh.close()
 
     def _tidy(self) -> None:
         """Remove what a killed change left (call under the lock): partial and never-current revisions."""

@@ -35,7 +35,10 @@ def score_registration(preop: dict, T_mri_to_camera, points) -> tuple[dict, np.n
 
     V, F = preop["meshes"]["prostate"]
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
-    residuals = point_to_mesh_distance(pts, apply_transform(np.asarray(T_mri_to_camera, float), V), F) \
-        if len(pts) else np.empty(0)
+    residuals = (
+        point_to_mesh_distance(pts, apply_transform(np.asarray(T_mri_to_camera, float), V), F)
+        if len(pts)
+        else np.empty(0)
+    )
     summary = {k: (float(v) if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()}
     return summary, residuals

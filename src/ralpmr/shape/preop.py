@@ -180,8 +180,9 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
     from ..io.nifti import check_labels_match_image, image_beside
 
     vol = read_label_volume(path)
-    if image_beside(path) is not None:
-        check_labels_match_image(vol, image_beside(path))
+    image = image_beside(path)
+    if image is not None:
+        check_labels_match_image(vol, image)
     present = vol.values()
     if not present:
         raise InputDataError("label map is empty (no non-zero voxels)", path=path)
