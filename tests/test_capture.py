@@ -161,3 +161,23 @@ def test_nudge_keeps_the_automatic_result_and_the_history(first_capture, case):
     back = nudge_capture(case, "first", registration_path=folder.parent / "given.json")
     np.testing.assert_allclose(back["T_mri_to_camera"], auto["T_mri_to_camera"])
     assert len(back["history"]) == 3
+
+
+def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
+    """Capture and nudge both render through render_outputs: check the written scene and a re-render."""
+    from ralpmr.capture import render_outputs
+    from ralpmr.io.calibration import load_calibration
+    from ralpmr.shape.preop import load_preop
+
+    calib = load_calibration(case / "calibration.json")
+    preop = load_preop(case / "preop")
+    left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
+    rerendered, _, _ = render_outputs(left, preop["meshes"], np.eye(4), calib, "ok", "")
+    for gltf, _ in (read_glb(first_capture.folder / "scene.glb"), read_glb(rerendered)):
+        node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
+        cam = gltf["cameras"][node["camera"]]["perspective"]
+        h, w = left.shape[:2]
+        assert cam["yfov"] == pytest.approx(2 * np.arctan2(h / 2, calib.left.K[1, 1]))
+        assert cam["aspectRatio"] == pytest.approx(w / h)
+        np.testing.assert_allclose(node["extras"]["K"], calib.left.K)
+        assert node["extras"]["image_size"] == [w, h]

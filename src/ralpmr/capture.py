@@ -67,7 +67,9 @@ def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCal
     from .scene.overlay import render_overlay
 
     t0 = time.perf_counter()
-    scene = build_capture_scene(meshes_mri, T_mri_to_camera, surface, extras or {})
+    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
+    scene = build_capture_scene(meshes_mri, T_mri_to_camera, surface, extras or {}, camera_matrix=calib.left.K,
+                                image_size=left_rgb.shape[1::-1])
     glb = scene.to_glb()
     t1 = time.perf_counter()
     drawn = {k: v for k, v in meshes_mri.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}

@@ -911,6 +911,7 @@ def build_capture_scene(
     extras: dict | None = None,
     *,
     camera_matrix=None,
+    image_size=None,
     wireframe_triangles: int = WIREFRAME_TRIANGLES,
     texture_format: str = "png",
 ) -> SceneBuilder:
@@ -934,6 +935,9 @@ def build_capture_scene(
     camera_matrix : (3, 3) array, optional
         Left camera intrinsics; with it (and the surface image for the aspect
         ratio) an ``endoscope`` glTF camera is added at the camera origin.
+    image_size : (width, height), optional
+        The left image size in pixels, for the camera when there is no surface
+        image (default: the surface image's size, else twice the principal point).
     wireframe_triangles : int
         Triangles the prostate is thinned to before being drawn as lines.
     texture_format : {"png", "jpeg"}
@@ -980,13 +984,18 @@ def build_capture_scene(
             sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
     if camera_matrix is not None:
         K = np.asarray(camera_matrix, dtype=float)
+        if image_size is not None:
+            image_hw = (int(image_size[1]), int(image_size[0]))
         h, w = image_hw if image_hw is not None else (2 * K[1, 2], 2 * K[0, 2])
         if K.shape != (3, 3) or not (h > 0 and w > 0 and K[1, 1] > 0):
             raise ValueError("camera_matrix must be a 3x3 camera matrix (and the image size known)")
         yfov = 2.0 * np.arctan2(h / 2.0, K[1, 1])
         # Top level, unscaled: glTF cameras look down -Z with +Y up, which is where the
         # `camera` root sends OpenCV +z (forward) and -y (image up).
-        sb.add_camera("endoscope", yfov, w / h, znear=0.001, zfar=2.0)
+        cam = sb.add_camera("endoscope", yfov, w / h, znear=0.001, zfar=2.0)
+        # glTF cameras are centred; the intrinsics let a viewer match the overlay exactly (off-centre principal point).
+        sb.set_node_extras(cam, {"K": K.tolist(), "image_size": [int(w), int(h)],
+                                 "frame": "left camera centre, looking along OpenCV +z"})
     return sb
 
 

@@ -386,6 +386,7 @@ def run_preop(
         "organs": sorted(organs) if organs is not None else "all",
         "hybrid": {**DEFAULT_HYBRID, **(hybrid_options or {})},
         "mesh_frequency": mesh_frequency, "points_frequency": points_frequency, "scene": bool(write_scene),
+        "viewer_exports": ["measurements", "mri_volume"],
     }))
     if reuse:
         cached = _cached_summary(out, digest, options)
@@ -446,6 +447,7 @@ def run_preop(
         summary["seconds"] = round(time.perf_counter() - t_start, 3)
         if write_scene:
             _write_scene(tmp / "scene.glb", models, summary)
+        _viewer_exports(tmp, case, models, summary)
         atomic_write_json(tmp / "preop.json", summary)
     return summary
 
@@ -459,6 +461,19 @@ def _warm_up() -> None:
     from .metrics import point_to_mesh_distance
 
     point_to_mesh_distance(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 2]]))
+
+
+def _viewer_exports(out: Path, case: Case, models: dict[str, OrganModel], summary: dict) -> None:
+    """What the viewer shows beside the models: nerve-sparing distances and the MR volume (no identifiers)."""
+    from ..scene.mri_volume import export_mri_volume
+    from .measure import nerve_sparing_measurements
+
+    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
+    summary["measurements"] = nerve_sparing_measurements(meshes)
+    try:
+        summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
+    except RalpmrError as exc:  # a label map without its image: the viewer shows models only
+        log.warning("no MR planes for the viewer: %s", exc)
 
 
 def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
@@ -483,6 +498,9 @@ def _cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     if summary.get("inputs_sha256") != digest or summary.get("software_version") != __version__:
         return None
     if summary.get("options") != options or (options.get("scene") and not (out / "scene.glb").is_file()):
+        return None
+    volume = summary.get("mri_volume")
+    if volume and not (out / volume["file"]).is_file():
         return None
     for o in summary.get("organs", {}):
         if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():

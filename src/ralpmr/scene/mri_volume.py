@@ -1,0 +1,163 @@
+"""The MR image for display: resampled onto a patient-LPS-aligned grid around the models.
+
+The viewer draws axial, sagittal and coronal MR planes aligned with the models.
+Resampling the acquired series (any orientation, oblique included) once, at
+pre-op time, onto a grid whose axes are the patient L, P and S axes makes all
+three planes plain index slices of one array, so the page reslices with no
+interpolation of its own.  Only pixel values and geometry are written: no
+DICOM header, so no patient identifiers.
+
+File layout (``preop/mri/volume.u8``): unsigned bytes, C order ``[z, y, x]``
+(x fastest), x along patient L, y along P, z along S; voxel ``(x, y, z)`` has its
+centre at ``origin_lps_mm + spacing_mm * (x, y, z)``.  The geometry goes into
+``preop.json`` under ``mri_volume`` (see :func:`volume_geometry`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..io.atomic import atomic_write_bytes
+from ..log import get_logger
+
+log = get_logger(__name__)
+
+__all__ = ["read_mr_image", "resample_to_lps_grid", "window_to_uint8", "volume_geometry", "export_mri_volume"]
+
+#: Voxel budget of the exported volume (bytes on the wire before compression).
+MAX_VOXELS = 4_000_000
+#: Margin around the models' bounding box (mm): enough context to recognise the anatomy.
+MARGIN_MM = 20.0
+_IMAGE_NAMES = ("image.nii.gz", "image.nii")
+
+
+def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The case's MR image as ``(values [i, j, k], T_voxel_to_lps)``.
+
+    A DICOM MR series under *mri_dir* (voxel ``(column, row, slice)``), else
+    ``image.nii[.gz]`` (voxel ``(i, j, k)`` as stored, RAS affine turned to LPS).
+
+    Raises
+    ------
+    InputDataError
+        When *mri_dir* holds neither.
+    """
+    from ..io.dicom import scan_dicom_folder
+
+    mri_dir = Path(mri_dir)
+    found = scan_dicom_folder(mri_dir, read_pixels=True)
+    series = [s for s in found.series if s.modality == "MR" and s.pixels is not None]
+    if series:
+        s = series[0]
+        return np.asarray(s.pixels, np.float32).transpose(2, 1, 0), np.asarray(s.affine, float)
+    for name in _IMAGE_NAMES:
+        path = mri_dir / name
+        if path.is_file():
+            import nibabel as nib
+
+            from ..io.nifti import RAS_TO_LPS
+
+            try:
+                img = nib.load(str(path))
+                data = np.asanyarray(img.dataobj).astype(np.float32)
+            except Exception as exc:
+                raise InputDataError(f"not a readable NIfTI image ({exc})", path=path) from None
+            if data.ndim == 4:
+                data = data[..., 0]
+            if data.ndim != 3:
+                raise InputDataError(f"MR image must be 3-D, got shape {data.shape}", path=path)
+            return data, RAS_TO_LPS @ np.asarray(img.affine, float)
+    raise InputDataError("no MR image (DICOM MR series or image.nii[.gz]) to show in the viewer", path=mri_dir)
+
+
+def resample_to_lps_grid(values, T_voxel_to_lps, lo_lps, hi_lps, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Trilinear resampling of a volume onto an LPS-aligned grid covering ``[lo, hi]``.
+
+    Parameters
+    ----------
+    values : (I, J, K) array
+        Image values indexed by voxel ``(i, j, k)``.
+    T_voxel_to_lps : (4, 4) array
+        Voxel index → patient LPS mm.
+    lo_lps, hi_lps : (3,) array
+        Box corners in LPS mm.
+    spacing_mm : float
+        Isotropic grid spacing.
+
+    Returns
+    -------
+    grid : (nz, ny, nx) float32 array
+        Values at ``origin + spacing * (x, y, z)``; 0 outside the image.
+    origin : (3,) array
+        LPS mm of grid voxel ``(0, 0, 0)`` (= *lo_lps*).
+    """
+    from scipy.ndimage import map_coordinates
+
+    lo = np.asarray(lo_lps, float)
+    n = np.maximum(1, np.floor((np.asarray(hi_lps, float) - lo) / spacing_mm).astype(int) + 1)
+    axes = [lo[d] + spacing_mm * np.arange(n[d]) for d in range(3)]
+    Z, Y, X = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    lps = np.stack([X.ravel(), Y.ravel(), Z.ravel(), np.ones(X.size)])
+    ijk = (np.linalg.inv(np.asarray(T_voxel_to_lps, float)) @ lps)[:3]
+    grid = map_coordinates(np.asarray(values, np.float32), ijk, order=1, mode="constant", cval=0.0)
+    return grid.reshape(n[2], n[1], n[0]).astype(np.float32), lo
+
+
+def window_to_uint8(grid: np.ndarray, percentiles=(0.5, 99.5)) -> tuple[np.ndarray, tuple[float, float]]:
+    """Map the image's intensity window (percentiles of the non-zero voxels) to 0..255."""
+    inside = grid[grid > 0]
+    if inside.size == 0:
+        return np.zeros(grid.shape, np.uint8), (0.0, 1.0)
+    lo, hi = (float(v) for v in np.percentile(inside, percentiles))
+    hi = hi if hi > lo else lo + 1.0
+    out = np.clip((grid - lo) * (255.0 / (hi - lo)), 0, 255)
+    return np.round(out).astype(np.uint8), (lo, hi)
+
+
+def volume_geometry(shape_zyx, origin_lps, spacing_mm: float, window, file: str = "mri/volume.u8") -> dict:
+    """The ``preop.json`` ``mri_volume`` entry describing an exported volume."""
+    nz, ny, nx = (int(v) for v in shape_zyx)
+    return {
+        "file": file, "dtype": "uint8", "order": "C [z, y, x], x fastest",
+        "axes": "x = patient left (L), y = posterior (P), z = superior (S)",
+        "size_xyz": [nx, ny, nz], "origin_lps_mm": [round(float(v), 4) for v in origin_lps],
+        "spacing_mm": round(float(spacing_mm), 4), "window": [round(float(v), 3) for v in window],
+        "frame": "DICOM patient LPS, mm",
+    }
+
+
+def export_mri_volume(mri_dir, meshes: dict, out_dir: str | os.PathLike, *,
+                      margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS) -> dict:
+    """Resample the case's MR image around *meshes* and write ``out_dir/mri/volume.u8``.
+
+    Parameters
+    ----------
+    mri_dir
+        The case's ``mri/`` folder.
+    meshes : dict
+        ``organ -> (vertices, faces)`` in LPS mm; their bounding box plus
+        *margin_mm* is the exported region.
+    out_dir
+        The (temporary) ``preop/`` folder being written.
+
+    Returns
+    -------
+    dict
+        The geometry (:func:`volume_geometry`) for ``preop.json``.
+    """
+    values, T = read_mr_image(mri_dir)
+    allv = np.vstack([np.asarray(v, float) for v, _ in meshes.values()])
+    lo, hi = allv.min(axis=0) - margin_mm, allv.max(axis=0) + margin_mm
+    acquired = [float(np.linalg.norm(T[:3, k])) for k in range(3)]
+    spacing = max(min(acquired), 0.5)
+    while np.prod(np.floor((hi - lo) / spacing) + 1) > max_voxels:
+        spacing *= 1.1
+    grid, origin = resample_to_lps_grid(values, T, lo, hi, spacing)
+    u8, window = window_to_uint8(grid)
+    atomic_write_bytes(Path(out_dir) / "mri" / "volume.u8", u8.tobytes())
+    log.debug("MR volume for the viewer: %s voxels at %.2f mm", u8.shape[::-1], spacing)
+    return volume_geometry(u8.shape, origin, spacing, window)

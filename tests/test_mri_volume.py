@@ -1,0 +1,57 @@
+"""The MR volume for the viewer: LPS-aligned resampling of any acquisition, windowing, export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ralpmr.errors import InputDataError
+from ralpmr.scene.mri_volume import export_mri_volume, read_mr_image, resample_to_lps_grid, window_to_uint8
+from ralpmr.transforms import make_transform, rotation_from_euler_deg
+
+
+def test_resampling_an_oblique_volume_reproduces_a_linear_field():
+    # Trilinear interpolation is exact for a linear field: value = L + 2 P + 3 S (in mm).
+    T = make_transform(rotation_from_euler_deg(20, -10, 35), np.zeros(3))
+    T[:3, :3] = T[:3, :3] @ np.diag([0.8, 0.8, 3.0])  # anisotropic voxels, oblique slices
+    shape = (60, 60, 20)
+    T[:3, 3] = -T[:3, :3] @ (np.array(shape) - 1) / 2.0  # the volume's centre at the LPS origin
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1).reshape(-1, 3)
+    lps = ijk @ T[:3, :3].T + T[:3, 3]
+    values = (lps @ np.array([1.0, 2.0, 3.0])).reshape(shape).astype(np.float32)
+    lo, hi = np.array([-5.0, -5.0, -5.0]), np.array([5.0, 5.0, 5.0])
+    grid, origin = resample_to_lps_grid(values, T, lo, hi, 1.0)
+    assert grid.shape == (11, 11, 11)  # [z, y, x]
+    z, y, x = np.meshgrid(*[np.arange(11)] * 3, indexing="ij")
+    expected = (origin[0] + x) + 2 * (origin[1] + y) + 3 * (origin[2] + z)
+    np.testing.assert_allclose(grid, expected, atol=1e-3)
+
+
+def test_window_maps_the_tissue_range_to_bytes():
+    grid = np.concatenate([np.zeros(100), np.linspace(100, 200, 1000)]).astype(np.float32)
+    u8, (lo, hi) = window_to_uint8(grid)
+    assert u8.dtype == np.uint8 and u8[:100].max() == 0 and u8.max() == 255
+    assert 100 <= lo < 102 and 198 < hi <= 200
+
+
+def test_export_from_the_phantom_dicom_series(phantom_dir, tmp_path):
+    box = (np.array([[-10.0, -10, -10], [10, 10, 10]]), np.array([[0, 0, 1]]))
+    centre = np.array(json.loads((phantom_dir / "truth" / "truth.json").read_text())["tumor_centroid_mri"])
+    meshes = {"tumor_1": (box[0] + centre, box[1])}
+    geo = export_mri_volume(phantom_dir / "case" / "mri", meshes, tmp_path, margin_mm=5.0)
+    nx, ny, nz = geo["size_xyz"]
+    data = (tmp_path / geo["file"]).read_bytes()
+    assert len(data) == nx * ny * nz
+    np.testing.assert_allclose(geo["origin_lps_mm"], centre - 15.0, atol=1e-3)
+    vol = np.frombuffer(data, np.uint8).reshape(nz, ny, nx)
+    assert vol.std() > 5  # real image content, not a blank
+    values, T = read_mr_image(phantom_dir / "case" / "mri")
+    assert values.ndim == 3 and T.shape == (4, 4)
+
+
+def test_no_image_is_one_clear_error(tmp_path):
+    (tmp_path / "mri").mkdir()
+    with pytest.raises(InputDataError, match="no MR image"):
+        read_mr_image(tmp_path / "mri")
