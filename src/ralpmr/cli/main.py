@@ -29,6 +29,7 @@ COMMANDS = [
     ("nudge", "ralpmr.cli.nudge"),
     ("calibrate-robot", "ralpmr.cli.calibrate_robot"),
     ("tooltips", "ralpmr.cli.tooltips"),
+    ("view", "ralpmr.cli.view"),
     ("serve", "ralpmr.cli.serve"),
     ("reprocess", "ralpmr.cli.reprocess"),
 ]

@@ -29,7 +29,7 @@ log = get_logger(__name__)
 __all__ = ["read_mr_image", "resample_to_lps_grid", "window_to_uint8", "volume_geometry", "export_mri_volume"]
 
 #: Voxel budget of the exported volume (bytes on the wire before compression).
-MAX_VOXELS = 4_000_000
+MAX_VOXELS = 2_000_000
 #: Margin around the models' bounding box (mm): enough context to recognise the anatomy.
 MARGIN_MM = 20.0
 _IMAGE_NAMES = ("image.nii.gz", "image.nii")

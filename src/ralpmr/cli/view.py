@@ -1,0 +1,84 @@
+"""``ralpmr view``: the mixed-reality viewer over a cases folder, in a browser or a headset."""
+
+from __future__ import annotations
+
+HELP = "open every case's scenes in a browser or a WebXR headset, with hands-on alignment"
+
+
+def add_parser(sub, parent):
+    from ..viewer import DEFAULT_PORT
+
+    p = sub.add_parser(
+        "view", parents=[parent], help=HELP,
+        description=(
+            "Serve the viewer on http://HOST:PORT: every case and capture of CASES as a page with its glTF "
+            "scene, the endoscope view, MR planes, nerve-sparing distances and manual alignment (saved like "
+            "`ralpmr nudge`), and an Enter VR button. Listens on 127.0.0.1 by default. Another --host (a "
+            "headset on the OR network) needs --tls (WebXR needs a secure context; a self-signed certificate "
+            "is created once and reused) and prints an access token once: open the printed link on the "
+            "headset. Stop with Ctrl-C."
+        ),
+    )
+    p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
+    p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="P", help="port (default: %(default)s; 0 = any free)")
+    p.add_argument("--tls", action="store_true", help="HTTPS with a self-signed certificate (required off loopback)")
+    p.add_argument("--cert-dir", metavar="DIR",
+                   help="where the certificate is kept (default: $XDG_CONFIG_HOME/ralpmr/viewer-tls)")
+    p.set_defaults(func=run)
+    return p
+
+
+def _cert_dir(args):
+    import os
+    from pathlib import Path
+
+    if args.cert_dir:
+        return Path(args.cert_dir)
+    base = os.environ.get("XDG_CONFIG_HOME") or os.path.join(os.path.expanduser("~"), ".config")
+    return Path(base) / "ralpmr" / "viewer-tls"
+
+
+def run(args) -> int:
+    import socket
+    import sys
+    from pathlib import Path
+
+    from ..errors import CaseError
+    from ..viewer.app import create_app
+    from ..viewer.security import ensure_self_signed_certificate, is_loopback, new_token
+
+    cases = Path(args.cases)
+    if not cases.is_dir():
+        raise CaseError("no such cases folder", path=cases)
+    loopback = is_loopback(args.host)
+    if not loopback and not args.tls:
+        print(f"ralpmr view: error: --host {args.host} is reachable from the network: add --tls "
+              "(WebXR needs a secure context, and the access token must not travel in clear)", file=sys.stderr)
+        return 2
+    token = None if loopback else new_token()
+    app = create_app(cases, token=token, secure_cookie=args.tls)
+    ssl = {}
+    if args.tls:
+        cert, key = ensure_self_signed_certificate(_cert_dir(args), args.host)
+        ssl = {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
+    import uvicorn
+
+    sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as exc:
+        print(f"ralpmr view: error: cannot listen on {args.host}:{args.port} ({exc.strerror})", file=sys.stderr)
+        return 1
+    port = sock.getsockname()[1]
+    scheme = "https" if args.tls else "http"
+    shown = args.host
+    url = f"{scheme}://{shown}:{port}/" + (f"?token={token}" if token else "")
+    # One line, always: the address is the command's output (and the token is shown only here).
+    print(f"ralpmr view: {url}", flush=True)
+    config = uvicorn.Config(app, log_level="info" if args.verbose else "warning", access_log=args.verbose >= 2,
+                            **ssl)
+    server = uvicorn.Server(config)
+    server.run(sockets=[sock])
+    return 0

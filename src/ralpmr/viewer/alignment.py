@@ -1,0 +1,147 @@
+"""Alignment saves from the viewer: a strict request parser and the call into the capture API.
+
+The viewer never edits a capture itself: a save is a
+:func:`ralpmr.capture.nudge_capture` with ``T_correction`` (a rigid 4x4 in the
+left camera frame, mm, applied as ``T_new = T_correction @ T_current``) and
+``source="viewer"``, so it is recorded exactly as ``ralpmr nudge`` records a
+correction: history kept, capture re-rendered, nothing overwritten.  Undo is a
+:func:`ralpmr.capture.revert_capture` to an earlier history entry.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import re
+
+import numpy as np
+
+__all__ = ["BadRequest", "parse_alignment", "parse_revert", "save_alignment", "revert_alignment"]
+
+#: A correction larger than this is not a hand correction of a registration (mm).
+MAX_TRANSLATION_MM = 200.0
+_USER = re.compile(r"^[\w .@-]{1,64}$")
+
+
+class BadRequest(ValueError):
+    """A malformed alignment request (the API answers 400 and writes nothing)."""
+
+
+def _user(body: dict) -> str | None:
+    user = body.get("user")
+    if user is None:
+        return None
+    if not isinstance(user, str) or not _USER.match(user):
+        raise BadRequest("user must be a short name (letters, digits, space, . @ _ -)")
+    return user
+
+
+def _finite_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def parse_alignment(body) -> dict:
+    """Check a save request: ``{"T_correction": 4x4 rigid (camera mm), "user": optional}``.
+
+    Returns
+    -------
+    dict
+        ``T_correction`` (4x4 float array) and ``user`` (str or None).
+
+    Raises
+    ------
+    BadRequest
+        Anything else: not an object, not a finite 4x4, not rigid (rotation
+        orthonormal with determinant +1, last row 0 0 0 1), an implausibly
+        large translation, unknown keys.
+    """
+    if not isinstance(body, dict):
+        raise BadRequest("body must be a JSON object")
+    unknown = set(body) - {"T_correction", "user"}
+    if unknown:
+        raise BadRequest(f"unknown keys: {', '.join(sorted(unknown))}")
+    rows = body.get("T_correction")
+    if not (isinstance(rows, list) and len(rows) == 4 and all(isinstance(r, list) and len(r) == 4 for r in rows)
+            and all(_finite_number(v) for r in rows for v in r)):
+        raise BadRequest("T_correction must be a 4x4 array of finite numbers")
+    T = np.array(rows, dtype=float)
+    R = T[:3, :3]
+    if not np.allclose(T[3], (0, 0, 0, 1), atol=1e-9):
+        raise BadRequest("T_correction's last row must be [0, 0, 0, 1]")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) <= 0:
+        raise BadRequest("T_correction must be rigid (an orthonormal rotation, no scale or mirror)")
+    if np.linalg.norm(T[:3, 3]) > MAX_TRANSLATION_MM:
+        raise BadRequest(f"T_correction moves more than {MAX_TRANSLATION_MM:.0f} mm: not a hand correction")
+    # Re-orthonormalise: the page works in float32.
+    u, _, vt = np.linalg.svd(R)
+    T[:3, :3] = u @ vt
+    return {"T_correction": T, "user": _user(body)}
+
+
+def parse_revert(body) -> dict:
+    """Check an undo request: ``{"to_entry": int >= 0, "user": optional}``."""
+    if not isinstance(body, dict) or set(body) - {"to_entry", "user"}:
+        raise BadRequest('body must be {"to_entry": <history index>, "user": <optional>}')
+    to = body.get("to_entry")
+    if not isinstance(to, int) or isinstance(to, bool) or to < 0:
+        raise BadRequest("to_entry must be a history index (integer >= 0)")
+    return {"to_entry": to, "user": _user(body)}
+
+
+def _accepts(fn, name: str) -> bool:
+    return name in inspect.signature(fn).parameters
+
+
+def save_alignment(case_path, capture_id: str, T_correction: np.ndarray, user: str | None = None) -> dict:
+    """Record the viewer's correction through the capture API; returns the new ``registration.json``."""
+    from .. import capture
+
+    if _accepts(capture.nudge_capture, "T_correction"):
+        return capture.nudge_capture(case_path, capture_id, T_correction=T_correction, user=user, source="viewer")
+    return _nudge_as_rotate_translate(case_path, capture_id, T_correction, user)
+
+
+def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None = None) -> dict:
+    """Undo to history entry *to_entry* (a new entry restoring its transform)."""
+    from .. import capture
+
+    if hasattr(capture, "revert_capture"):
+        return capture.revert_capture(case_path, capture_id, to_entry, user=user, source="viewer")
+    reg = capture_history_registration(case_path, capture_id)
+    history = reg.get("history") or []
+    if to_entry >= len(history):
+        raise BadRequest(f"no history entry {to_entry} (there are {len(history)})")
+    T_target = np.array(history[to_entry]["T_mri_to_camera"], float)
+    T_current = np.array(reg["T_mri_to_camera"], float)
+    return save_alignment(case_path, capture_id, T_target @ np.linalg.inv(T_current), user)
+
+
+def capture_history_registration(case_path, capture_id: str) -> dict:
+    """The capture's ``registration.json`` (history included)."""
+    import json
+
+    from ..case import open_case
+
+    return json.loads((open_case(case_path).capture_dir(capture_id) / "registration.json").read_text())
+
+
+def _nudge_as_rotate_translate(case_path, capture_id, T_correction, user):
+    """Until the capture API takes ``T_correction``: the same correction as nudge's rotate + translate.
+
+    ``nudge_capture`` applies ``Tr(c + t) · R · Tr(−c)`` about the registered prostate
+    centre ``c``; a rigid ``[R | p]`` is that with ``t = p + R c − c``.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from .. import capture
+    from ..case import open_case
+    from ..shape.preop import load_preop
+    from ..transforms import apply_transform
+
+    reg = capture_history_registration(case_path, capture_id)
+    preop = load_preop(open_case(case_path).preop_dir)
+    c = apply_transform(np.array(reg["T_mri_to_camera"], float), np.asarray(preop["points"]["prostate"]).mean(axis=0))
+    R, p = T_correction[:3, :3], T_correction[:3, 3]
+    rotate = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+    return capture.nudge_capture(case_path, capture_id, rotate_deg=tuple(rotate), translate_mm=tuple(p + R @ c - c),
+                                 user=user)

@@ -1,0 +1,231 @@
+"""The viewer's ASGI app: the single-page viewer and a JSON API over a cases folder.
+
+Pages (all the same single page, which reads its address)::
+
+    /                                  index: every case and capture as links
+    /cases/<case>                      the case's planning scene, MR planes, measurements
+    /cases/<case>/captures/<capture>   the capture's scene, endoscope view, alignment
+
+API::
+
+    GET  /api/cases                                    [{id, display_name, has_preop, captures}]
+    GET  /api/cases/<case>                             {id, display_name, preop (preop.json), captures}
+    GET  /api/cases/<case>/preop/<file>                scene.glb, mri/volume.u8
+    GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}
+    GET  /api/cases/<case>/captures/<capture>/<file>   scene.glb, overlay.png, scene_auto.glb, overlay_auto.png
+    POST /api/cases/<case>/captures/<capture>/alignment  {"T_correction": 4x4, "user"?} → registration.json
+    POST /api/cases/<case>/captures/<capture>/revert     {"to_entry": i, "user"?}     → registration.json
+
+Unknown or malformed names answer 404, malformed bodies 400 (nothing
+written); saves to one capture are serialised, so two at once both land in
+the history, in the order they arrived.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from pathlib import Path
+
+from ..errors import RalpmrError
+from ..log import get_logger
+from . import cases as case_index
+from .alignment import BadRequest, parse_alignment, parse_revert, revert_alignment, save_alignment
+
+log = get_logger(__name__)
+
+__all__ = ["create_app", "mount_viewer", "static_dir", "vendor_dir", "MissingWebLibraries"]
+
+_HERE = Path(__file__).resolve().parent
+#: Largest request body accepted (an alignment is a few hundred bytes).
+MAX_BODY_BYTES = 16_384
+
+
+class MissingWebLibraries(RalpmrError):
+    """three.js / iwer are not installed (run scripts/install.sh)."""
+
+
+def static_dir() -> Path:
+    """The viewer's own page files."""
+    return _HERE / "static"
+
+
+def vendor_dir() -> Path:
+    """``node_modules`` with three and iwer (``RALPMR_VIEWER_NODE_MODULES`` overrides)."""
+    return Path(os.environ.get("RALPMR_VIEWER_NODE_MODULES", _HERE / "web" / "node_modules"))
+
+
+def check_web_libraries() -> Path:
+    """The vendor folder, or :class:`MissingWebLibraries` naming what is missing."""
+    v = vendor_dir()
+    for need in ("three/build/three.module.js", "three/examples/jsm/loaders/GLTFLoader.js", "iwer/build/iwer.module.js"):
+        if not (v / need).is_file():
+            raise MissingWebLibraries("missing: run scripts/install.sh (npm install of the viewer's three.js and iwer)",
+                                      path=v / need)
+    return v
+
+
+def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = True, gzip: bool = True):
+    """Build the viewer app over *cases_dir*.
+
+    Parameters
+    ----------
+    cases_dir
+        Folder holding one folder per case.
+    token
+        Access token non-loopback clients must present (None: only loopback
+        clients are served).
+    secure_cookie
+        Mark the token cookie ``Secure`` (set when serving over TLS).
+    gzip
+        Compress responses (the page's libraries shrink ~4x on the wire).
+
+    Returns
+    -------
+    starlette.applications.Starlette
+    """
+    from starlette.applications import Starlette
+    from starlette.concurrency import run_in_threadpool
+    from starlette.middleware import Middleware
+    from starlette.middleware.gzip import GZipMiddleware
+    from starlette.requests import Request
+    from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
+    from starlette.routing import Mount, Route
+    from starlette.staticfiles import StaticFiles
+
+    from .security import TokenGate
+
+    cases_dir = Path(cases_dir).resolve()
+    vendor = check_web_libraries()
+    locks: dict[tuple[str, str], threading.Lock] = {}
+    locks_guard = threading.Lock()
+    no_store = {"Cache-Control": "no-store"}
+
+    def lock_for(case_id: str, capture_id: str) -> threading.Lock:
+        with locks_guard:
+            return locks.setdefault((case_id, capture_id), threading.Lock())
+
+    def not_found(what: str = "not found") -> Response:
+        return JSONResponse({"error": what}, status_code=404, headers=no_store)
+
+    index_html = (static_dir() / "index.html").read_text()
+
+    def page(request: Request) -> Response:
+        # Mounted under a prefix (ralpmr serve), every absolute URL of the page carries it.
+        base = request.scope.get("root_path", "").rstrip("/")
+        return HTMLResponse(index_html.replace("{{BASE}}", base), headers=no_store)
+
+    def api_cases(request: Request) -> Response:
+        return JSONResponse(case_index.list_cases(cases_dir), headers=no_store)
+
+    def api_case(request: Request) -> Response:
+        try:
+            return JSONResponse(case_index.case_summary(cases_dir, request.path_params["case"]), headers=no_store)
+        except case_index.NotFound:
+            return not_found("unknown case")
+
+    def api_capture(request: Request) -> Response:
+        p = request.path_params
+        try:
+            return JSONResponse(case_index.capture_summary(cases_dir, p["case"], p["capture"]), headers=no_store)
+        except case_index.NotFound:
+            return not_found("unknown capture")
+
+    def _file(path: Path, media: str) -> Response:
+        return FileResponse(path, media_type=media, headers={"Cache-Control": "no-cache"})
+
+    def api_preop_file(request: Request) -> Response:
+        p = request.path_params
+        try:
+            return _file(*case_index.preop_file(cases_dir, p["case"], p["name"]))
+        except case_index.NotFound:
+            return not_found()
+
+    def api_capture_file(request: Request) -> Response:
+        p = request.path_params
+        try:
+            return _file(*case_index.capture_file(cases_dir, p["case"], p["capture"], p["name"]))
+        except case_index.NotFound:
+            return not_found()
+
+    async def _json_body(request: Request):
+        raw = await request.body()
+        if len(raw) > MAX_BODY_BYTES:
+            raise BadRequest("body too large")
+        try:
+            return json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise BadRequest("body is not JSON") from None
+
+    async def _change(request: Request, parse, apply) -> Response:
+        p = request.path_params
+        try:
+            folder = case_index.capture_dir(cases_dir, p["case"], p["capture"])
+        except case_index.NotFound:
+            return not_found("unknown capture")
+        try:
+            args = parse(await _json_body(request))
+        except BadRequest as exc:
+            return JSONResponse({"error": str(exc)}, status_code=400, headers=no_store)
+        case_path = folder.parent.parent
+
+        def locked():
+            with lock_for(p["case"], p["capture"]):
+                return apply(case_path, p["capture"], args)
+
+        try:
+            reg = await run_in_threadpool(locked)
+        except BadRequest as exc:
+            return JSONResponse({"error": str(exc)}, status_code=400, headers=no_store)
+        except RalpmrError as exc:
+            log.warning("viewer save on %s/%s failed: %s", p["case"], p["capture"], exc)
+            return JSONResponse({"error": str(exc)}, status_code=409, headers=no_store)
+        return JSONResponse({"registration": reg}, headers=no_store)
+
+    async def api_alignment(request: Request) -> Response:
+        return await _change(request, parse_alignment,
+                             lambda case, cap, a: save_alignment(case, cap, a["T_correction"], a["user"]))
+
+    async def api_revert(request: Request) -> Response:
+        return await _change(request, parse_revert,
+                             lambda case, cap, a: revert_alignment(case, cap, a["to_entry"], a["user"]))
+
+    async def api_not_found(request: Request) -> Response:
+        return not_found()
+
+    routes = [
+        Route("/", page),
+        Route("/cases/{case}", page),
+        Route("/cases/{case}/captures/{capture}", page),
+        Route("/api/cases", api_cases),
+        Route("/api/cases/{case}", api_case),
+        Route("/api/cases/{case}/preop/{name:path}", api_preop_file),
+        Route("/api/cases/{case}/captures/{capture}", api_capture),
+        Route("/api/cases/{case}/captures/{capture}/alignment", api_alignment, methods=["POST"]),
+        Route("/api/cases/{case}/captures/{capture}/revert", api_revert, methods=["POST"]),
+        Route("/api/cases/{case}/captures/{capture}/{name}", api_capture_file),
+        Route("/api/{rest:path}", api_not_found, methods=["GET", "POST"]),
+        Mount("/static", StaticFiles(directory=static_dir())),
+        Mount("/vendor/three/build", StaticFiles(directory=vendor / "three" / "build")),
+        Mount("/vendor/three/examples/jsm", StaticFiles(directory=vendor / "three" / "examples" / "jsm")),
+        Mount("/vendor/iwer", StaticFiles(directory=vendor / "iwer" / "build")),
+    ]
+    middleware = [Middleware(TokenGate, token=token, secure_cookie=secure_cookie)]
+    if gzip:
+        middleware.append(Middleware(GZipMiddleware, minimum_size=1024))
+    app = Starlette(routes=routes, middleware=middleware)
+    app.state.cases_dir = cases_dir
+    return app
+
+
+def mount_viewer(parent_app, cases_dir, *, path: str = "/viewer", token: str | None = None):
+    """Mount the viewer under *path* of another Starlette/FastAPI app (``ralpmr serve``).
+
+    The page's URLs carry the mount path (the app fills it in from the ASGI
+    ``root_path``), so the same page works at ``/`` and under *path*.
+    """
+    from starlette.routing import Mount
+
+    parent_app.router.routes.append(Mount(path, app=create_app(cases_dir, token=token)))
+    return parent_app

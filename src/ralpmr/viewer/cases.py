@@ -1,0 +1,139 @@
+"""Read-only view of a cases folder for the viewer: which cases, captures and files exist.
+
+Every name that arrives in a URL is checked here before it touches the disk:
+a case or capture id is one path component of letters, digits, ``.``, ``_``
+and ``-`` (no ``..``, no slashes, not hidden) naming a folder that exists;
+files are served only from fixed lists, so nothing else under a case
+(``mri/`` with its DICOM headers above all) is reachable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+__all__ = ["NotFound", "valid_id", "case_dir", "capture_dir", "list_cases", "case_summary", "capture_summary",
+           "preop_file", "capture_file", "CAPTURE_FILES", "PREOP_FILES"]
+
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+#: Capture files the viewer may serve (display outputs only).
+CAPTURE_FILES = {"scene.glb": "model/gltf-binary", "scene_auto.glb": "model/gltf-binary",
+                 "overlay.png": "image/png", "overlay_auto.png": "image/png"}
+#: Pre-op files the viewer may serve.
+PREOP_FILES = {"scene.glb": "model/gltf-binary", "mri/volume.u8": "application/octet-stream"}
+
+
+class NotFound(Exception):
+    """An unknown or malformed case, capture or file name (the API answers 404)."""
+
+
+def valid_id(name: str) -> bool:
+    """True for a case or capture id that is one safe path component."""
+    return bool(_ID.match(name or "")) and ".." not in name
+
+
+def case_dir(cases_dir: Path, case_id: str) -> Path:
+    """The folder of *case_id* under *cases_dir*; :class:`NotFound` if malformed or absent."""
+    if not valid_id(case_id):
+        raise NotFound(case_id)
+    d = Path(cases_dir) / case_id
+    if not d.is_dir() or not _looks_like_case(d):
+        raise NotFound(case_id)
+    return d
+
+
+def capture_dir(cases_dir: Path, case_id: str, capture_id: str) -> Path:
+    """The folder of a complete capture; :class:`NotFound` if malformed, partial or absent."""
+    d = case_dir(cases_dir, case_id)
+    if not valid_id(capture_id):
+        raise NotFound(capture_id)
+    c = d / "captures" / capture_id
+    if not (c / "registration.json").is_file():
+        raise NotFound(capture_id)
+    return c
+
+
+def _looks_like_case(d: Path) -> bool:
+    return any((d / n).exists() for n in ("case.json", "mri", "preop", "captures"))
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+
+
+def _display_name(d: Path) -> str:
+    meta = _read_json(d / "case.json") or {}
+    return str(meta.get("display_name") or d.name)
+
+
+def _capture_ids(d: Path) -> list[str]:
+    caps = d / "captures"
+    if not caps.is_dir():
+        return []
+    return sorted((c.name for c in caps.iterdir() if valid_id(c.name) and (c / "registration.json").is_file()),
+                  reverse=True)
+
+
+def list_cases(cases_dir: Path) -> list[dict]:
+    """Every case under *cases_dir*: id, display name, whether pre-op ran, its captures (newest first)."""
+    root = Path(cases_dir)
+    out = []
+    for d in sorted(root.iterdir()) if root.is_dir() else []:
+        if d.is_dir() and valid_id(d.name) and _looks_like_case(d):
+            out.append({"id": d.name, "display_name": _display_name(d),
+                        "has_preop": (d / "preop" / "preop.json").is_file(), "captures": _capture_ids(d)})
+    return out
+
+
+def case_summary(cases_dir: Path, case_id: str) -> dict:
+    """One case: display name, its ``preop.json`` (or None) and its captures with their status."""
+    d = case_dir(cases_dir, case_id)
+    captures = []
+    for cid in _capture_ids(d):
+        reg = _read_json(d / "captures" / cid / "registration.json") or {}
+        captures.append({"id": cid, "status": reg.get("status"), "reason": reg.get("reason"),
+                         "mean_residual_mm": reg.get("mean_residual_mm"),
+                         "corrections": len(reg.get("history") or [])})
+    preop = _read_json(d / "preop" / "preop.json")
+    return {"id": case_id, "display_name": _display_name(d), "preop": preop,
+            "has_planning_scene": (d / "preop" / "scene.glb").is_file(), "captures": captures}
+
+
+def capture_summary(cases_dir: Path, case_id: str, capture_id: str) -> dict:
+    """One capture: its ``registration.json`` and which display files exist."""
+    c = capture_dir(cases_dir, case_id, capture_id)
+    reg = _read_json(c / "registration.json")
+    return {"case": case_id, "id": capture_id, "registration": reg,
+            "files": sorted(n for n in CAPTURE_FILES if (c / n).is_file())}
+
+
+def preop_file(cases_dir: Path, case_id: str, name: str) -> tuple[Path, str]:
+    """Path and media type of an allowed pre-op file that exists."""
+    if name not in PREOP_FILES:
+        raise NotFound(name)
+    p = case_dir(cases_dir, case_id) / "preop" / name
+    if not p.is_file():
+        raise NotFound(name)
+    return p, PREOP_FILES[name]
+
+
+def capture_file(cases_dir: Path, case_id: str, capture_id: str, name: str) -> tuple[Path, str]:
+    """Path and media type of an allowed capture file that exists."""
+    if name not in CAPTURE_FILES:
+        raise NotFound(name)
+    p = capture_dir(cases_dir, case_id, capture_id) / name
+    if not p.is_file():
+        raise NotFound(name)
+    return p, CAPTURE_FILES[name]
+
+
+def file_version(path: Path) -> str:
+    """A short validator that changes when the file is replaced (mtime + size): cache busting for scenes."""
+    st = os.stat(path)
+    return f"{st.st_mtime_ns:x}-{st.st_size:x}"
