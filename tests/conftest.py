@@ -39,3 +39,31 @@ def phantom_dir(tmp_path_factory) -> Path:
             out.mkdir(exist_ok=True)
             make_phantom(out, seed=3, force=True)
     return out
+
+
+@pytest.fixture(scope="session")
+def viewer_cases(phantom_dir, tmp_path_factory) -> Path:
+    """A cases folder with the demo case as ``ralpmr demo`` leaves it: pre-op (all organs) + one capture.
+
+    Shared across xdist workers like :func:`phantom_dir`.  Tests that change a capture make their own
+    (see ``tests/test_viewer_browser.py``); the one made here is left as it is.
+    """
+    import fcntl
+    import shutil
+
+    base = tmp_path_factory.getbasetemp()
+    shared_root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared_root / "viewer-cases"
+    with open(shared_root / "viewer-cases.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        case = out / "demo"
+        if not (case / "captures" / "first" / "scene.glb").is_file():
+            from ralpmr.capture import run_capture
+            from ralpmr.shape.preop import run_preop
+
+            shutil.rmtree(out, ignore_errors=True)
+            shutil.copytree(phantom_dir / "case", case, ignore=shutil.ignore_patterns("calib"))
+            shutil.copytree(phantom_dir / "truth", case / "truth")
+            run_preop(case)
+            run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png", capture_id="first")
+    return out

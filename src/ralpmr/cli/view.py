@@ -68,6 +68,7 @@ def run(args) -> int:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((args.host, args.port))
+        sock.listen(128)  # connections wait in the backlog from the moment the address is printed
     except OSError as exc:
         print(f"ralpmr view: error: cannot listen on {args.host}:{args.port} ({exc.strerror})", file=sys.stderr)
         return 1
@@ -78,7 +79,7 @@ def run(args) -> int:
     # One line, always: the address is the command's output (and the token is shown only here).
     print(f"ralpmr view: {url}", flush=True)
     config = uvicorn.Config(app, log_level="info" if args.verbose else "warning", access_log=args.verbose >= 2,
-                            **ssl)
+                            timeout_graceful_shutdown=3, **ssl)
     server = uvicorn.Server(config)
     server.run(sockets=[sock])
     return 0
