@@ -70,8 +70,9 @@ def approximate_sync(times_a, times_b, tolerance_s: float = DEFAULT_TOLERANCE_S)
             ia.append(oa[best])
             ib.append(ob[j])
             first_free = best + 1
-    ia, ib = np.asarray(ia, dtype=int), np.asarray(ib, dtype=int)
-    return SyncResult(ia, ib, ta[ia] - tb[ib] if len(ia) else np.zeros(0), int(len(tb) - len(ib)))
+    pair_a, pair_b = np.asarray(ia, dtype=int), np.asarray(ib, dtype=int)
+    dt = ta[pair_a] - tb[pair_b] if len(pair_a) else np.zeros(0)
+    return SyncResult(pair_a, pair_b, dt, int(len(tb) - len(pair_b)))
 
 
 def read_stream_csv(path, time_column: str = "time") -> tuple[np.ndarray, dict]:
@@ -110,8 +111,9 @@ def read_stream_csv(path, time_column: str = "time") -> tuple[np.ndarray, dict]:
     t = out[time_column]
     if t.dtype == object or not np.all(np.isfinite(t)):
         bad = next(i for i, v in enumerate(cols[time_column]) if not _is_number(v))
-        raise InputDataError(f"row {bad + 2}, column {time_column!r}: not a number: {cols[time_column][bad]!r}",
-                             path=path)
+        raise InputDataError(
+            f"row {bad + 2}, column {time_column!r}: not a number: {cols[time_column][bad]!r}", path=path
+        )
     return t.astype(float), out
 
 
@@ -122,8 +124,9 @@ def _is_number(v: str) -> bool:
         return False
 
 
-def sync_csv_streams(kinematics_csv, images_csv, tolerance_s: float = DEFAULT_TOLERANCE_S,
-                     time_column: str = "time") -> tuple[dict, SyncResult]:
+def sync_csv_streams(
+    kinematics_csv, images_csv, tolerance_s: float = DEFAULT_TOLERANCE_S, time_column: str = "time"
+) -> tuple[dict, SyncResult]:
     """Pair a recorded kinematics stream with an image stream.
 
     Returns
