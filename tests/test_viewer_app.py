@@ -46,7 +46,7 @@ def client(app, host="127.0.0.1", **kw):
 def cases(viewer_cases, tmp_path_factory):
     """A writable copy: the save tests add history entries."""
     out = tmp_path_factory.mktemp("viewer-app") / "cases"
-    shutil.copytree(viewer_cases, out)
+    shutil.copytree(viewer_cases, out, symlinks=True)  # a capture's current revision is a link
     return out
 
 

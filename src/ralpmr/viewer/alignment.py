@@ -10,7 +10,6 @@ correction: history kept, capture re-rendered, nothing overwritten.  Undo is a
 
 from __future__ import annotations
 
-import inspect
 import math
 import re
 
@@ -88,60 +87,25 @@ def parse_revert(body) -> dict:
     return {"to_entry": to, "user": _user(body)}
 
 
-def _accepts(fn, name: str) -> bool:
-    return name in inspect.signature(fn).parameters
-
-
 def save_alignment(case_path, capture_id: str, T_correction: np.ndarray, user: str | None = None) -> dict:
     """Record the viewer's correction through the capture API; returns the new ``registration.json``."""
-    from .. import capture
+    from ..capture import nudge_capture
 
-    if _accepts(capture.nudge_capture, "T_correction"):
-        return capture.nudge_capture(case_path, capture_id, T_correction=T_correction, user=user, source="viewer")
-    return _nudge_as_rotate_translate(case_path, capture_id, T_correction, user)
+    return nudge_capture(case_path, capture_id, T_correction=T_correction, user=user, source="viewer")
 
 
 def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None = None) -> dict:
-    """Undo to history entry *to_entry* (a new entry restoring its transform)."""
-    from .. import capture
+    """Undo to history entry *to_entry* (a new entry restoring its transform).
 
-    if hasattr(capture, "revert_capture"):
-        return capture.revert_capture(case_path, capture_id, to_entry, user=user, source="viewer")
-    reg = capture_history_registration(case_path, capture_id)
-    history = reg.get("history") or []
-    if to_entry >= len(history):
-        raise BadRequest(f"no history entry {to_entry} (there are {len(history)})")
-    T_target = np.array(history[to_entry]["T_mri_to_camera"], float)
-    T_current = np.array(reg["T_mri_to_camera"], float)
-    return save_alignment(case_path, capture_id, T_target @ np.linalg.inv(T_current), user)
-
-
-def capture_history_registration(case_path, capture_id: str) -> dict:
-    """The capture's ``registration.json`` (history included)."""
-    import json
-
-    from ..case import open_case
-
-    return json.loads((open_case(case_path).capture_dir(capture_id) / "registration.json").read_text())
-
-
-def _nudge_as_rotate_translate(case_path, capture_id, T_correction, user):
-    """Until the capture API takes ``T_correction``: the same correction as nudge's rotate + translate.
-
-    ``nudge_capture`` applies ``Tr(c + t) · R · Tr(−c)`` about the registered prostate
-    centre ``c``; a rigid ``[R | p]`` is that with ``t = p + R c − c``.
+    Raises
+    ------
+    BadRequest
+        No such history entry.
     """
-    from scipy.spatial.transform import Rotation
+    from ..capture import revert_capture
+    from ..errors import InputDataError
 
-    from .. import capture
-    from ..case import open_case
-    from ..shape.preop import load_preop
-    from ..transforms import apply_transform
-
-    reg = capture_history_registration(case_path, capture_id)
-    preop = load_preop(open_case(case_path).preop_dir)
-    c = apply_transform(np.array(reg["T_mri_to_camera"], float), np.asarray(preop["points"]["prostate"]).mean(axis=0))
-    R, p = T_correction[:3, :3], T_correction[:3, 3]
-    rotate = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
-    return capture.nudge_capture(case_path, capture_id, rotate_deg=tuple(rotate), translate_mm=tuple(p + R @ c - c),
-                                 user=user)
+    try:
+        return revert_capture(case_path, capture_id, to_entry, user=user, source="viewer")
+    except InputDataError as exc:
+        raise BadRequest(str(exc).split(": ", 1)[-1]) from None

@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from pathlib import Path
 
 __all__ = ["NotFound", "valid_id", "case_dir", "capture_dir", "list_cases", "case_summary", "capture_summary",
            "preop_file", "capture_file", "CAPTURE_FILES", "PREOP_FILES"]
 
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 #: Capture files the viewer may serve (display outputs only).
 CAPTURE_FILES = {"scene.glb": "model/gltf-binary", "scene_auto.glb": "model/gltf-binary",
@@ -31,8 +29,15 @@ class NotFound(Exception):
 
 
 def valid_id(name: str) -> bool:
-    """True for a case or capture id that is one safe path component."""
-    return bool(_ID.match(name or "")) and ".." not in name
+    """True for a case or capture id that is one safe path component (:func:`ralpmr.case.check_name`)."""
+    from ..case import check_name
+    from ..errors import InputDataError
+
+    try:
+        check_name(name)
+    except InputDataError:
+        return False
+    return True
 
 
 def case_dir(cases_dir: Path, case_id: str) -> Path:
