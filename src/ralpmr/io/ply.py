@@ -154,14 +154,14 @@ def read_ply(path: str | os.PathLike) -> dict:
         geom = trimesh.load(path, process=False, file_type="ply")
     except Exception as exc:  # trimesh raises many types on malformed files
         raise InputDataError(f"not a readable PLY file ({exc})", path=path) from exc
-    vertices = np.asarray(geom.vertices, dtype=float)
+    vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
     faces = None
     normals = None
     colors = None
     if isinstance(geom, trimesh.Trimesh):
         faces = np.asarray(geom.faces, dtype=np.int64) if len(geom.faces) else None
         vc = getattr(geom.visual, "vertex_colors", None)
-        if vc is not None and len(vc) == len(vertices) and geom.visual.kind == "vertex":
+        if vc is not None and len(vc) == len(vertices) and getattr(geom.visual, "kind", None) == "vertex":
             colors = np.asarray(vc)[:, :3].astype(np.uint8)
     else:
         c = getattr(geom, "colors", None)
