@@ -64,9 +64,24 @@ def write_ply(path: str | os.PathLike, vertices, faces=None, colors=None, normal
     return atomic_write_bytes(path, encode_ply(vertices, faces, colors, normals, comments))
 
 
-_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
-              "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2", "uint16": "<u2",
-              "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}
+_PLY_TYPES = {
+    "char": "i1",
+    "uchar": "u1",
+    "short": "<i2",
+    "ushort": "<u2",
+    "int": "<i4",
+    "uint": "<u4",
+    "float": "<f4",
+    "double": "<f8",
+    "int8": "i1",
+    "uint8": "u1",
+    "int16": "<i2",
+    "uint16": "<u2",
+    "int32": "<i4",
+    "uint32": "<u4",
+    "float32": "<f4",
+    "float64": "<f8",
+}
 
 
 def _read_binary_le(data: bytes) -> dict | None:
@@ -85,7 +100,7 @@ def _read_binary_le(data: bytes) -> dict | None:
         elif parts[:1] == ["property"] and elements:
             elements[-1][2].append(parts[1:])
     offset = end + len(b"end_header\n")
-    out = {"vertices": None, "faces": None, "colors": None, "normals": None}
+    out: dict[str, np.ndarray | None] = {"vertices": None, "faces": None, "colors": None, "normals": None}
     for name, count, props in elements:
         if name == "vertex":
             if any(p[0] == "list" for p in props):
@@ -94,9 +109,9 @@ def _read_binary_le(data: bytes) -> dict | None:
             rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
             offset += dtype.itemsize * count
             out["vertices"] = np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(float)
-            if {"nx", "ny", "nz"} <= set(dtype.names):
+            if {"nx", "ny", "nz"} <= set(dtype.names or ()):
                 out["normals"] = np.column_stack([rec["nx"], rec["ny"], rec["nz"]]).astype(float)
-            if {"red", "green", "blue"} <= set(dtype.names):
+            if {"red", "green", "blue"} <= set(dtype.names or ()):
                 out["colors"] = np.column_stack([rec["red"], rec["green"], rec["blue"]]).astype(np.uint8)
         elif name == "face" and count:
             if len(props) != 1 or props[0][0] != "list":
@@ -139,14 +154,14 @@ def read_ply(path: str | os.PathLike) -> dict:
         geom = trimesh.load(path, process=False, file_type="ply")
     except Exception as exc:  # trimesh raises many types on malformed files
         raise InputDataError(f"not a readable PLY file ({exc})", path=path) from exc
-    vertices = np.asarray(geom.vertices, dtype=float)
+    vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
     faces = None
     normals = None
     colors = None
     if isinstance(geom, trimesh.Trimesh):
         faces = np.asarray(geom.faces, dtype=np.int64) if len(geom.faces) else None
         vc = getattr(geom.visual, "vertex_colors", None)
-        if vc is not None and len(vc) == len(vertices) and geom.visual.kind == "vertex":
+        if vc is not None and len(vc) == len(vertices) and getattr(geom.visual, "kind", None) == "vertex":
             colors = np.asarray(vc)[:, :3].astype(np.uint8)
     else:
         c = getattr(geom, "colors", None)

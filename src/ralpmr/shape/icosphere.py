@@ -18,13 +18,46 @@ def icosahedron() -> tuple[np.ndarray, np.ndarray]:
     """The 12 unit vertices and 20 outward-oriented faces of the regular icosahedron."""
     t = (1.0 + 5.0**0.5) / 2.0
     v = np.array(
-        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]],
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
         dtype=float,
     )
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     f = np.array(
-        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-         [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]],
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ],
         dtype=np.int64,
     )
     return v, f
@@ -36,13 +69,13 @@ def _dome(frequency: int) -> tuple[np.ndarray, np.ndarray]:
     n = frequency
     ij = np.array([(i, j) for i in range(n + 1) for j in range(n + 1 - i)], dtype=float)
     local = {(int(i), int(j)): k for k, (i, j) in enumerate(ij)}
-    tri = []
+    tri_list = []
     for i in range(n):
         for j in range(n - i):
-            tri.append((local[i, j], local[i + 1, j], local[i, j + 1]))
+            tri_list.append((local[i, j], local[i + 1, j], local[i, j + 1]))
             if i + j < n - 1:
-                tri.append((local[i + 1, j], local[i + 1, j + 1], local[i, j + 1]))
-    tri = np.asarray(tri, dtype=np.int64)
+                tri_list.append((local[i + 1, j], local[i + 1, j + 1], local[i, j + 1]))
+    tri = np.asarray(tri_list, dtype=np.int64)
     a, b, c = v0[f0[:, 0]], v0[f0[:, 1]], v0[f0[:, 2]]
     # points of every face: A + (B-A) i/n + (C-A) j/n  → (20, P, 3)
     pts = a[:, None, :] + (b - a)[:, None, :] * (ij[None, :, 0:1] / n) + (c - a)[:, None, :] * (ij[None, :, 1:2] / n)

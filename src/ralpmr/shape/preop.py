@@ -92,7 +92,7 @@ def read_structures(case: Case) -> Structures:
 
     found = scan_dicom_folder(mri_dir, read_pixels=False)
     if found.rtstructs:
-        structures = _from_rtstruct(found, mri_dir)
+        structures = _from_rtstruct(found, mri_dir, case.meta.get("rtstruct"), case.root / "case.json")
         structures.organ_rois = map_rois(structures.roi_names, case.roi_map, where=case.root / "case.json")
     else:
         label = _label_file(mri_dir)
@@ -110,14 +110,41 @@ def read_structures(case: Case) -> Structures:
     return structures
 
 
-def _from_rtstruct(found, mri_dir: Path) -> Structures:
+def _choose_rtstruct(sets: list, series_frames: dict, mri_dir: Path, wanted: str | None, case_json: Path):
+    """The structure set to use: the one case.json names, else the only one (copies that agree count once).
+
+    Two that disagree are an error naming both files: using either silently could put the
+    model millimetres off.
+    """
+    from ..io.rtstruct import structure_set_difference_mm
+
+    if wanted:
+        named = [s for s in sets if s.path.name == wanted or str(s.path.relative_to(mri_dir)) == wanted]
+        if not named:
+            raise InputDataError(f"case.json names rtstruct {wanted!r} but mri/ has no such RTSTRUCT "
+                                 f"(it has: {', '.join(str(s.path.relative_to(mri_dir)) for s in sets)})", path=case_json)
+        return named[0]
+    candidates = [s for s in sets if s.frame_of_reference_uid in series_frames] or sets
+    chosen = candidates[0]
+    for other in candidates[1:]:
+        diff = structure_set_difference_mm(chosen, other)
+        if diff is not None:
+            roi, mm = diff
+            how = f"ROI {roi!r} is in only one of them" if mm == float("inf") else f"ROI {roi!r} differs by {mm:.1f} mm"
+            raise InputDataError(
+                f"two RTSTRUCTs disagree: {chosen.path} and {other.path} ({how}); name the one to use in "
+                f'case.json, e.g. {{"rtstruct": "{chosen.path.name}"}}', path=mri_dir)
+    return chosen
+
+
+def _from_rtstruct(found, mri_dir: Path, wanted: str | None = None, case_json: Path | None = None) -> Structures:
     from ..io.rtstruct import check_frame_of_reference, read_rtstruct
 
     sets = [read_rtstruct(p) for p in found.rtstructs]
     series_frames = {s.frame_of_reference_uid: s for s in found.series}
-    chosen = next((s for s in sets if s.frame_of_reference_uid in series_frames), sets[0])
+    chosen = _choose_rtstruct(sets, series_frames, mri_dir, wanted, case_json or mri_dir.parent / "case.json")
     if len(sets) > 1:
-        log.warning("%s holds %d RTSTRUCT files; using %s", mri_dir, len(sets), chosen.path.name)
+        log.info("%s holds %d RTSTRUCT files; using %s", mri_dir, len(sets), chosen.path.name)
     normal = None
     if found.series:
         series = series_frames.get(chosen.frame_of_reference_uid, found.series[0])
@@ -150,7 +177,12 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
     from ..io.nifti import label_contours, parse_label_key, read_label_volume
     from ..io.rois import validate_organ_key
 
+    from ..io.nifti import check_labels_match_image, image_beside
+
     vol = read_label_volume(path)
+    image = image_beside(path)
+    if image is not None:
+        check_labels_match_image(vol, image)
     present = vol.values()
     if not present:
         raise InputDataError("label map is empty (no non-zero voxels)", path=path)
@@ -386,6 +418,7 @@ def run_preop(
         "organs": sorted(organs) if organs is not None else "all",
         "hybrid": {**DEFAULT_HYBRID, **(hybrid_options or {})},
         "mesh_frequency": mesh_frequency, "points_frequency": points_frequency, "scene": bool(write_scene),
+        "viewer_exports": ["measurements", "mri_volume"],
     }))
     if reuse:
         cached = _cached_summary(out, digest, options)
@@ -446,6 +479,7 @@ def run_preop(
         summary["seconds"] = round(time.perf_counter() - t_start, 3)
         if write_scene:
             _write_scene(tmp / "scene.glb", models, summary)
+        _viewer_exports(tmp, case, models, summary)
         atomic_write_json(tmp / "preop.json", summary)
     return summary
 
@@ -461,12 +495,22 @@ def _warm_up() -> None:
     point_to_mesh_distance(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 2]]))
 
 
-def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
+def _viewer_exports(out: Path, case: Case, models: dict[str, OrganModel], summary: dict) -> None:
+    """What the viewer shows beside the models: nerve-sparing distances and the MR volume (no identifiers)."""
+    from ..scene.mri_volume import export_mri_volume
+    from .measure import nerve_sparing_measurements
+
+    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
+    summary["measurements"] = nerve_sparing_measurements(meshes)
     try:
-        from ..scene.gltf import build_planning_scene
-    except ImportError as exc:  # the scene writer is optional for the models themselves
-        log.warning("scene.glb not written: %s", exc)
-        return
+        summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
+    except RalpmrError as exc:  # a label map without its image: the viewer shows models only
+        log.warning("no MR planes for the viewer: %s", exc)
+
+
+def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
+    from ..scene.gltf import build_planning_scene
+
     meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
     extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
     build_planning_scene(meshes, extras).write_glb(path)
@@ -483,6 +527,9 @@ def _cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     if summary.get("inputs_sha256") != digest or summary.get("software_version") != __version__:
         return None
     if summary.get("options") != options or (options.get("scene") and not (out / "scene.glb").is_file()):
+        return None
+    volume = summary.get("mri_volume")
+    if volume and not (out / volume["file"]).is_file():
         return None
     for o in summary.get("organs", {}):
         if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():
