@@ -8,11 +8,10 @@ error at a target point (the tumour) from two things:
 
 1. **The pose covariance of the final fit.**  The information matrix ``H = Σ Jᵢᵀ Jᵢ`` of the
    robust point-to-plane residuals on the data near the registered surface (the polish's
-   residuals: ``Jᵢ = [(yᵢ − c) × nᵢ, nᵢ]``) gives ``Σ = s² H⁻¹ · N / N_eff``, with ``s`` the
-   residual scale (never below the model's own error, ``model_error_mm``), and
-   ``N_eff = area / L²`` independent patches (stereo errors and tissue deformation are
-   correlated over ``L = correlation_mm``, so N correlated points do not carry N points'
-   information).  Directions the surface leaves loose (near-zero eigenvalues) get a large
+   residuals: ``Jᵢ = [(yᵢ − c) × nᵢ, nᵢ]``) gives ``Σ = (s² + e² · N / N_eff) H⁻¹``, with ``s``
+   the robust residual scale (independent noise), ``e = model_error_mm`` the model's own error
+   and the deformation, correlated over ``L = correlation_mm`` and so averaging over
+   ``N_eff = N · spacing² / L²`` patches only.  Directions the surface leaves loose (near-zero eigenvalues) get a large
    variance, which is what a roll about the long axis of a gland seen through a window is.
 2. **Distinct minima of similar cost.**  The fit is restarted from the final pose turned
    by ±``probe_deg`` about the two loosest rotation axes of ``H``; a restart that settles
@@ -227,9 +226,12 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
         out.update(predicted_tre_mm=float("inf"), predicted_rotation_deg=float("inf"), confidence=0.0,
                    reason="too few data points near the registered surface")
         return out
-    s = max(p.model_error_mm, 1.4826 * float(np.median(np.abs(r))))
+    s = 1.4826 * float(np.median(np.abs(r)))
     n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
-    cov = s**2 * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6)) * (len(r) / n_eff)
+    # Independent measurement noise averages over every pair; the model's own error (and the
+    # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
+    variance = s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+    cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
     lever = target_cam - c
     Jt = np.hstack([-_skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
     cov_t = Jt @ cov @ Jt.T
