@@ -56,6 +56,8 @@ class ConfidenceParams:
         Rotations of the ambiguity restarts about the loosest axes.
     probe_iterations
         Gauss–Newton steps of each restart; one that has not settled by then is not a minimum.
+    probe_max_points
+        The restarts use an even subsample of about this many data points.
     ambiguity_cost_ratio
         A settled restart whose cost (on the data either pose explains) is within this ratio of
         the final cost is an alternative minimum.
@@ -74,6 +76,7 @@ class ConfidenceParams:
     floor_mm: float = 1.0
     probe_deg: tuple[float, ...] = (8.0, 20.0)
     probe_iterations: int = 12
+    probe_max_points: int = 2500
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
@@ -240,7 +243,9 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
 
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        loss0 = point_losses(T, tree, m, nrm, d, p.kernel_mm)
+        # the restarts on an even subsample: their outcome, not their precision, is what counts
+        dp = d[:: max(1, len(d) // p.probe_max_points)]
+        loss0 = point_losses(T, tree, m, nrm, dp, p.kernel_mm)
         # The loosest rotations with the translation that best goes with them (the Schur
         # complement of the translation block): a roll of a smooth gland couples with a slide.
         Htt_inv = np.linalg.pinv(H[3:, 3:])
@@ -256,9 +261,9 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
             omega = sign * np.radians(angle) * axis
             Rp = Rotation.from_rotvec(omega).as_matrix()
             T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
-            T_end, settled = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm, iterations=p.probe_iterations,
+            T_end, settled = refit_point_to_plane(T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations,
                                                   return_converged=True)
-            ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, d, p.kernel_mm))
+            ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, dp, p.kernel_mm))
             tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
             rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
             probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3),
