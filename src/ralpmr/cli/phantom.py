@@ -17,7 +17,8 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "(checkerboard pairs) and intraop/left.png + right.png (a stereo capture from the RALP view) — and "
             "OUT_DIR/truth/ beside it: truth.json (T_mri_to_camera, calibration, tumour and prostate centres, "
             "board), depth_left.npy (true left-camera depth per pixel, mm, NaN = nothing hit) and "
-            "surfaces/<organ>.npy (dense points on each true surface, patient LPS mm). The truth is exact by "
+            "surfaces/<organ>.npy (dense points on each true surface, patient LPS mm), labels_left.png (0 other, "
+            "1 organ, 2 instrument, 3 fat). The truth is exact by "
             "construction: the images are rendered from the same analytic meshes. Same seed, same phantom. "
             "See docs/phantom.md."
         ),
