@@ -63,9 +63,15 @@ class Deformation:
         return np.asarray(points_cam, dtype=float) + self.displacement(points_cam)
 
     def to_dict(self) -> dict:
-        return {"frame": "left camera (mm)", "centre": self.centre.tolist(), "compression": self.compression,
-                "fade_mm": self.fade_mm, "bump_centre": self.bump_centre.tolist(),
-                "bump_vector_mm": self.bump_vector.tolist(), "bump_width_mm": self.bump_width_mm}
+        return {
+            "frame": "left camera (mm)",
+            "centre": self.centre.tolist(),
+            "compression": self.compression,
+            "fade_mm": self.fade_mm,
+            "bump_centre": self.bump_centre.tolist(),
+            "bump_vector_mm": self.bump_vector.tolist(),
+            "bump_width_mm": self.bump_width_mm,
+        }
 
 
 @dataclass
@@ -111,8 +117,23 @@ def box_mesh(centre: np.ndarray, axes: np.ndarray, half_sizes) -> TriMesh:
     """A closed box: *axes* rows are its unit edge directions, *half_sizes* the half lengths."""
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
     V = np.asarray(centre, float) + (corners * np.asarray(half_sizes, float)) @ np.asarray(axes, float)
-    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], dtype=np.int64)
+    F = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ],
+        dtype=np.int64,
+    )
     return TriMesh(V, F)
 
 
@@ -130,14 +151,17 @@ def _perpendicular_rotation(direction: np.ndarray, angle_deg: float, rng: np.ran
     return d * np.cos(a) + np.cross(k, d) * np.sin(a) + k * np.dot(k, d) * (1 - np.cos(a))
 
 
-def instrument_meshes(tip_back: np.ndarray, wrist: np.ndarray, rng: np.random.Generator,
-                      shaft_radius: float = 4.0) -> dict[str, TriMesh]:
+def instrument_meshes(
+    tip_back: np.ndarray, wrist: np.ndarray, rng: np.random.Generator, shaft_radius: float = 4.0
+) -> dict[str, TriMesh]:
     """An 8 mm shaft from *tip_back* to *wrist*, a bent wrist and two opened jaws (camera mm)."""
     d = (wrist - tip_back) / np.linalg.norm(wrist - tip_back)
     d2 = _perpendicular_rotation(d, rng.uniform(15, 35), rng)
     wrist_end = wrist + d2 * rng.uniform(7.0, 9.0)
-    parts = {"shaft": cylinder_mesh(tip_back, wrist, shaft_radius),
-             "wrist": cylinder_mesh(wrist - d * 1.0, wrist_end, shaft_radius * 0.85, rings=3)}
+    parts = {
+        "shaft": cylinder_mesh(tip_back, wrist, shaft_radius),
+        "wrist": cylinder_mesh(wrist - d * 1.0, wrist_end, shaft_radius * 0.85, rings=3),
+    }
     side = np.cross(d2, rng.normal(size=3))
     side /= np.linalg.norm(side)
     opening = rng.uniform(10, 25)
@@ -209,12 +233,22 @@ def make_surgical_scene(prostate_cam: TriMesh, calib, rng: np.random.Generator) 
     bump_c = front_point(tips[0][0], tips[0][1])
     pull = np.array([U(-0.5, 0.5), U(-0.5, 0.5), -1.0])
     pull *= U(1.5, 3.0) / np.linalg.norm(pull)
-    deformation = Deformation(centre=c, compression=float(U(0.02, 0.06)), fade_mm=35.0, bump_centre=bump_c,
-                              bump_vector=pull, bump_width_mm=float(U(6.0, 9.0)))
+    deformation = Deformation(
+        centre=c,
+        compression=float(U(0.02, 0.06)),
+        fade_mm=35.0,
+        bump_centre=bump_c,
+        bump_vector=pull,
+        bump_width_mm=float(U(6.0, 9.0)),
+    )
     haze = float(U(0.04, 0.09))
-    return SurgicalScene(deformation, {**fat, **instruments}, haze, (0.85, 0.80, 0.78),
-                         {"fat_centre_cam": fat_c.tolist(), "instrument_tips_cam": [t.tolist() for t in tips],
-                          "haze": haze})
+    return SurgicalScene(
+        deformation,
+        {**fat, **instruments},
+        haze,
+        (0.85, 0.80, 0.78),
+        {"fat_centre_cam": fat_c.tolist(), "instrument_tips_cam": [t.tolist() for t in tips], "haze": haze},
+    )
 
 
 def deform_meshes_mri(meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray, deformation: Deformation) -> dict:
@@ -240,5 +274,14 @@ def label_classes(label_left: np.ndarray, names: list[str], organ_names) -> np.n
     return lut[label_left.astype(np.int64) + 1]
 
 
-__all__ = ["LABEL_VALUES", "Deformation", "SurgicalScene", "make_surgical_scene", "deform_meshes_mri",
-           "label_classes", "cylinder_mesh", "box_mesh", "instrument_meshes"]
+__all__ = [
+    "LABEL_VALUES",
+    "Deformation",
+    "SurgicalScene",
+    "make_surgical_scene",
+    "deform_meshes_mri",
+    "label_classes",
+    "cylinder_mesh",
+    "box_mesh",
+    "instrument_meshes",
+]

@@ -153,8 +153,17 @@ def pose_information(T, tree, model_points, model_normals, data_points, kernel_m
     return H, r[w > 0], c
 
 
-def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kernel_mm: float,
-                         iterations: int = 8, max_step_deg: float = 4.0, return_converged: bool = False):
+def refit_point_to_plane(
+    T,
+    tree,
+    model_points,
+    model_normals,
+    data_points,
+    kernel_mm: float,
+    iterations: int = 8,
+    max_step_deg: float = 4.0,
+    return_converged: bool = False,
+):
     """A few Tukey point-to-plane Gauss–Newton steps from *T* on a prebuilt model-frame tree.
 
     The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
@@ -187,9 +196,17 @@ def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kern
     return (T, converged) if return_converged else T
 
 
-def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray,
-                               data_points: np.ndarray, target_mri: np.ndarray, *, data_spacing_mm: float = 2.0,
-                               probe: bool = True, params: ConfidenceParams | None = None) -> dict:
+def predict_registration_error(
+    T: np.ndarray,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    data_points: np.ndarray,
+    target_mri: np.ndarray,
+    *,
+    data_spacing_mm: float = 2.0,
+    probe: bool = True,
+    params: ConfidenceParams | None = None,
+) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
 
     Parameters
@@ -226,8 +243,12 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
     H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
     out: dict = {"n_pairs": int(len(r))}
     if H is None:
-        out.update(predicted_tre_mm=float("inf"), predicted_rotation_deg=float("inf"), confidence=0.0,
-                   reason="too few data points near the registered surface")
+        out.update(
+            predicted_tre_mm=float("inf"),
+            predicted_rotation_deg=float("inf"),
+            confidence=0.0,
+            reason="too few data points near the registered surface",
+        )
         return out
     s = 1.4826 * float(np.median(np.abs(r)))
     n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
@@ -261,13 +282,20 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
             omega = sign * np.radians(angle) * axis
             Rp = Rotation.from_rotvec(omega).as_matrix()
             T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
-            T_end, settled = refit_point_to_plane(T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations,
-                                                  return_converged=True)
+            T_end, settled = refit_point_to_plane(
+                T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations, return_converged=True
+            )
             ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, dp, p.kernel_mm))
             tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
             rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-            probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3),
-                           "settled": bool(settled)})
+            probes.append(
+                {
+                    "cost_ratio": round(ratio, 4),
+                    "tre_mm": round(tre, 3),
+                    "rotation_deg": round(rot, 3),
+                    "settled": bool(settled),
+                }
+            )
             # only a restart that settled is another minimum (one still sliding is on a slope)
             if settled and ratio <= p.ambiguity_cost_ratio:
                 amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
@@ -278,9 +306,18 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
     predicted_rot = float(max(cov_rot, amb_rot))
     sigma = predicted_tre / K90_3D
     confidence = chi2_3_cdf((p.tolerance_mm / sigma) ** 2) if sigma > 0 else 1.0
-    out.update(predicted_tre_mm=predicted_tre, predicted_rotation_deg=predicted_rot, confidence=confidence,
-               covariance_tre_mm=cov_tre, covariance_rotation_deg=cov_rot, ambiguity_tre_mm=amb_tre,
-               ambiguity_rotation_deg=amb_rot, n_effective=float(n_eff), residual_scale_mm=s, probes=probes)
+    out.update(
+        predicted_tre_mm=predicted_tre,
+        predicted_rotation_deg=predicted_rot,
+        confidence=confidence,
+        covariance_tre_mm=cov_tre,
+        covariance_rotation_deg=cov_rot,
+        ambiguity_tre_mm=amb_tre,
+        ambiguity_rotation_deg=amb_rot,
+        n_effective=float(n_eff),
+        residual_scale_mm=s,
+        probes=probes,
+    )
     return out
 
 
@@ -299,5 +336,14 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-__all__ = ["ConfidenceParams", "predict_registration_error", "refit_point_to_plane", "point_losses", "cost_ratio",
-           "pose_information", "robust_cost", "chi2_3_cdf", "K90_3D"]
+__all__ = [
+    "ConfidenceParams",
+    "predict_registration_error",
+    "refit_point_to_plane",
+    "point_losses",
+    "cost_ratio",
+    "pose_information",
+    "robust_cost",
+    "chi2_3_cdf",
+    "K90_3D",
+]

@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 
 from ..log import get_logger
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
+from .confidence import ConfidenceParams, predict_registration_error
 from .prior import (
     DEFAULT_CENTRAL_FRACTION,
     camera_facing,
@@ -42,7 +43,6 @@ from .prior import (
     robust_center,
     select_central_region,
 )
-from .confidence import ConfidenceParams, predict_registration_error
 from .result import INLIER_THRESHOLD_MM, RegistrationResult, residual_summary
 
 log = get_logger("register")

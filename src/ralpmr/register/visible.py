@@ -67,10 +67,24 @@ def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
     return float(np.median(np.diff(xs))) ** 2 if len(xs) > 1 else 1.0
 
 
-def register_view(model_points, model_normals, points, pixels, image_size, K, *, excluded=None, instrument=None,
-                  context_points=None, context_normals=None, target_mri=None, step_px: float | None = None,
-                  reconstruction_flags=None, options: RegistrationOptions | None = None,
-                  view_options: ViewOptions | None = None) -> tuple[RegistrationResult, dict]:
+def register_view(
+    model_points,
+    model_normals,
+    points,
+    pixels,
+    image_size,
+    K,
+    *,
+    excluded=None,
+    instrument=None,
+    context_points=None,
+    context_normals=None,
+    target_mri=None,
+    step_px: float | None = None,
+    reconstruction_flags=None,
+    options: RegistrationOptions | None = None,
+    view_options: ViewOptions | None = None,
+) -> tuple[RegistrationResult, dict]:
     """Register the pre-op prostate to the tissue a surgical view shows.
 
     Parameters
@@ -115,22 +129,39 @@ def register_view(model_points, model_normals, points, pixels, image_size, K, *,
         keep &= ~instrument_points(pts, px, np.asarray(instrument, bool))
     area = _pixel_area(px, step_px)
     tissue_fraction = float(keep.sum() * area / (w * h))
-    info = {"n_points": int(len(pts)), "n_masked": int((~keep).sum()), "tissue_fraction": tissue_fraction,
-            "keep": keep}
+    info = {"n_points": int(len(pts)), "n_masked": int((~keep).sum()), "tissue_fraction": tissue_fraction, "keep": keep}
     opts = options or RegistrationOptions()
     if vo.context:
-        opts = RegistrationOptions(**{**opts.__dict__, "context_max_change_deg": vo.context_max_change_deg,
-                                      "context_max_change_mm": vo.context_max_change_mm})
+        opts = RegistrationOptions(
+            **{
+                **opts.__dict__,
+                "context_max_change_deg": vo.context_max_change_deg,
+                "context_max_change_mm": vo.context_max_change_mm,
+            }
+        )
     if tissue_fraction < vo.not_visible_fraction:
-        result = RegistrationResult(status="failed", T_mri_to_camera=np.eye(4), confidence=0.0,
-                                    reason=f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image "
-                                           "shows tissue (the rest is instruments, fat or no stereo match)")
+        result = RegistrationResult(
+            status="failed",
+            T_mri_to_camera=np.eye(4),
+            confidence=0.0,
+            reason=f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image "
+            "shows tissue (the rest is instruments, fat or no stereo match)",
+        )
         info["prostate_fraction"] = 0.0
         return result, info
     result = register_surface(
-        model_points, model_normals, pts[keep], data_pixels=px[keep], image_size=image_size, K=K, options=opts,
-        reconstruction_flags=reconstruction_flags, context_points=context_points if vo.context else None,
-        context_normals=context_normals if vo.context else None, target_mri=target_mri)
+        model_points,
+        model_normals,
+        pts[keep],
+        data_pixels=px[keep],
+        image_size=image_size,
+        K=K,
+        options=opts,
+        reconstruction_flags=reconstruction_flags,
+        context_points=context_points if vo.context else None,
+        context_normals=context_normals if vo.context else None,
+        target_mri=target_mri,
+    )
     m = np.asarray(model_points, float)
     n = np.asarray(model_normals, float) if model_normals is not None else None
     if n is not None and np.isfinite(result.T_mri_to_camera).all():
@@ -145,8 +176,10 @@ def register_view(model_points, model_normals, points, pixels, image_size, K, *,
             # No plausible fit explains more than a sliver of the image: nothing says the gland is there.
             why = f"prostate not visible (the best fit meets only {100 * prostate_fraction:.1f} % of the image)"
         else:
-            why = (f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
-                   f"(< {100 * vo.min_prostate_fraction:g} %)")
+            why = (
+                f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
+                f"(< {100 * vo.min_prostate_fraction:g} %)"
+            )
         result.reason = why + ("; " + result.reason if result.reason else "")
         result.status = "failed"
     return result, info

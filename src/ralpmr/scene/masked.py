@@ -9,8 +9,13 @@ from __future__ import annotations
 import numpy as np
 
 #: Display colour (RGB 0–255) per mask name of :class:`ralpmr.stereo.segment.SceneMasks`.
-MASK_COLOURS = {"instrument": (80, 200, 255), "fat": (255, 220, 40), "blood": (200, 0, 60),
-                "smoke": (200, 200, 200), "specular": (255, 255, 255)}
+MASK_COLOURS = {
+    "instrument": (80, 200, 255),
+    "fat": (255, 220, 40),
+    "blood": (200, 0, 60),
+    "smoke": (200, 200, 200),
+    "specular": (255, 255, 255),
+}
 
 
 def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, label: bool = True) -> np.ndarray:
@@ -43,8 +48,9 @@ def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, lab
         region = out[m].astype(np.float32)
         out[m] = np.round(region * (1 - alpha) + np.asarray(colour, np.float32) * alpha).astype(np.uint8)
         contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        cv2.drawContours(out, contours, -1, tuple(int(c) for c in colour), max(1, out.shape[1] // 640),
-                         lineType=cv2.LINE_AA)
+        cv2.drawContours(
+            out, contours, -1, tuple(int(c) for c in colour), max(1, out.shape[1] // 640), lineType=cv2.LINE_AA
+        )
     if label and shown:
         h, w = out.shape[:2]
         scale = max(0.4, w / 1800.0)
@@ -54,7 +60,9 @@ def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, lab
     return out
 
 
-def add_masked_points(scene_builder, points_cam: np.ndarray, parent: int = 0, name: str = "masked_points") -> int | None:
+def add_masked_points(
+    scene_builder, points_cam: np.ndarray, parent: int = 0, name: str = "masked_points"
+) -> int | None:
     """Add the stereo points kept out of the fit as a flat-coloured point cloud under *parent*.
 
     *parent* is the capture scene's ``camera`` node (the first node
@@ -66,9 +74,13 @@ def add_masked_points(scene_builder, points_cam: np.ndarray, parent: int = 0, na
         return None
     colours = np.tile(np.asarray(MASK_COLOURS["instrument"], np.uint8), (len(pts), 1))
     nid = scene_builder.add_points(name, pts, colours, parent=parent)
-    scene_builder.set_node_extras(nid, {"frame": "left camera mm",
-                                        "content": "stereo points masked out of the registration "
-                                                   "(instruments, fat, speculars, blood, smoke)"})
+    scene_builder.set_node_extras(
+        nid,
+        {
+            "frame": "left camera mm",
+            "content": "stereo points masked out of the registration (instruments, fat, speculars, blood, smoke)",
+        },
+    )
     return nid
 
 

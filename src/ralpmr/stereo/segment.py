@@ -194,10 +194,12 @@ def segment_scene(rgb: np.ndarray, params: SegmentParams | None = None) -> Scene
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected an (H, W, 3) RGB image, got shape {rgb.shape}")
     H, W = rgb.shape[:2]
-    if p.work_width and W > p.work_width:
+    if p.work_width and p.work_width < W:
         f = p.work_width / W
-        small = segment_scene(cv2.resize(rgb, (p.work_width, int(round(H * f))), interpolation=cv2.INTER_AREA),
-                              SegmentParams(**{**p.to_dict(), "work_width": 0}))
+        small = segment_scene(
+            cv2.resize(rgb, (p.work_width, int(round(H * f))), interpolation=cv2.INTER_AREA),
+            SegmentParams(**{**p.to_dict(), "work_width": 0}),
+        )
 
         def up(m):
             return cv2.resize(m.astype(np.uint8) * 255, (W, H), interpolation=cv2.INTER_LINEAR) > 127
@@ -212,15 +214,22 @@ def segment_scene(rgb: np.ndarray, params: SegmentParams | None = None) -> Scene
     raw_v, raw_min = _channel_max_min(raw)
     raw_c = raw_v - raw_min
     local = cv2.blur(raw_v, (int(_px(31, w)) | 1,) * 2)
-    specular = (raw_v > p.specular_min_value) & (raw_c < p.specular_max_chroma) & (raw_v > local + p.specular_over_local)
+    specular = (
+        (raw_v > p.specular_min_value) & (raw_c < p.specular_max_chroma) & (raw_v > local + p.specular_over_local)
+    )
     specular = cv2.dilate(specular.astype(np.uint8), _disk(_px(2.0, w))) > 0
 
     fat = (hue >= p.fat_hue_deg[0]) & (hue <= p.fat_hue_deg[1]) & (chroma > p.fat_min_chroma) & ~inst
     fat = cv2.morphologyEx(fat.astype(np.uint8), cv2.MORPH_OPEN, _disk(_px(3.0, w)))
     fat = _fill_holes(cv2.morphologyEx(fat, cv2.MORPH_CLOSE, _disk(_px(4.0, w))) > 0) & ~inst
 
-    blood = ((hue < 15) | (hue > 345)) & (value < p.blood_max_value) & (chroma > p.blood_min_chroma) \
-        & (chroma > 0.6 * value) & ~inst
+    blood = (
+        ((hue < 15) | (hue > 345))
+        & (value < p.blood_max_value)
+        & (chroma > p.blood_min_chroma)
+        & (chroma > 0.6 * value)
+        & ~inst
+    )
     blood = cv2.morphologyEx(blood.astype(np.uint8), cv2.MORPH_OPEN, _disk(_px(3.0, w))) > 0
 
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
@@ -240,8 +249,15 @@ def segment_scene(rgb: np.ndarray, params: SegmentParams | None = None) -> Scene
     return SceneMasks(inst, specular, fat, blood, smoke, excluded)
 
 
-def instrument_points(points: np.ndarray, pixels: np.ndarray, instrument: np.ndarray, *, near_px: float = 24.0,
-                      min_gap_mm: float = 4.0, ring_px: float = 60.0) -> np.ndarray:
+def instrument_points(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    instrument: np.ndarray,
+    *,
+    near_px: float = 24.0,
+    min_gap_mm: float = 4.0,
+    ring_px: float = 60.0,
+) -> np.ndarray:
     """Stereo points that belong to instruments by their geometry.
 
     A point is an instrument point when its pixel lies within *near_px* of the instrument mask
@@ -308,5 +324,12 @@ def mask_iou(predicted: np.ndarray, truth: np.ndarray) -> float:
     return float((p & t).sum() / union) if union else 1.0
 
 
-__all__ = ["MASK_NAMES", "SegmentParams", "SceneMasks", "segment_scene", "instrument_mask", "instrument_points",
-           "mask_iou"]
+__all__ = [
+    "MASK_NAMES",
+    "SegmentParams",
+    "SceneMasks",
+    "segment_scene",
+    "instrument_mask",
+    "instrument_points",
+    "mask_iou",
+]
