@@ -57,7 +57,9 @@ class ConfidenceParams:
     probe_iterations
         Gauss–Newton steps of each restart; one that has not settled by then is not a minimum.
     probe_max_points
-        The restarts use an even subsample of about this many data points.
+        The restarts use an even subsample of about this many data points (by default, all of
+        a capture's: a 2500-point subsample made the costs noisy enough to flag a right pose on
+        the clean phantom with a "settled" 9.6° restart).
     ambiguity_cost_ratio
         A settled restart whose cost (on the data either pose explains) is within this ratio of
         the final cost is an alternative minimum.
@@ -76,7 +78,7 @@ class ConfidenceParams:
     floor_mm: float = 1.0
     probe_deg: tuple[float, ...] = (8.0, 20.0)
     probe_iterations: int = 12
-    probe_max_points: int = 2500
+    probe_max_points: int = 20000
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
@@ -264,7 +266,7 @@ def predict_registration_error(
 
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        # the restarts on an even subsample: their outcome, not their precision, is what counts
+        # an even subsample bounds the restarts' cost on very dense data
         dp = d[:: max(1, len(d) // p.probe_max_points)]
         loss0 = point_losses(T, tree, m, nrm, dp, p.kernel_mm)
         # The loosest rotations with the translation that best goes with them (the Schur
