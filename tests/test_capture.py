@@ -252,3 +252,28 @@ def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path)
     with pytest.raises(InputDataError, match="plain folder name"):
         nudge_capture(case, bad)
     assert (other / "captures" / fresh_capture.capture_id / "registration.json").read_bytes() == before
+
+
+def test_report_links_only_files_that_exist(first_capture, case):
+    import re
+
+    from ralpmr.capture import report_markdown
+    from ralpmr.case import open_case
+
+    text = (first_capture.folder / "report.md").read_text()
+    links = re.findall(r"\]\(([^)]+)\)", text)
+    assert "error_histogram.png" in links and "overlay.png" in links
+    assert all((first_capture.folder / link).is_file() for link in links)
+    # a capture without residuals has no histogram: its report must not link one
+    reg = json.loads((first_capture.folder / "registration.json").read_text())
+    md = report_markdown(open_case(case), "x", reg, {}, {}, files={"overlay.png", "scene.glb"})
+    assert "error_histogram.png" not in md and "overlay.png" in md
+
+
+def test_a_capture_keeps_what_rebuilds_its_scene(first_capture, case):
+    folder = first_capture.folder
+    with np.load(folder / "surface.npz") as z:
+        assert len(z["faces"]) > 0 and z["vertices"].shape[1] == 3 and len(z["uv"]) == len(z["vertices"])
+    cal = json.loads((folder / "calibration.json").read_text())
+    assert cal["T"] == json.loads((case / "calibration.json").read_text())["T"]
+    assert (folder / "current").is_symlink() and (folder / "scene.glb").resolve().parent.name == "0000"
