@@ -1,0 +1,83 @@
+"""Capture write and nudge seconds on the phantom, with the baseline measured in the same run.
+
+    python benchmarks/nudge.py [--repeat 3] [--phantom DIR]
+
+Workload: a pre-op'd phantom case (seed 3, the overlay's structures); one automatic capture,
+then ``--repeat`` nudges and one undo.  Printed: the capture's ``write`` stage (what the
+capture record adds: ``surface.npz``, the calibration copy, the revision links), the seconds
+of one nudge and of one undo (median), and the bytes one revision adds.
+
+Baseline, same run, same data: rendering the same nudge (scene + overlay for the new
+transform, the part every nudge must pay) without writing anything — so the ratio says what
+writing one complete revision atomically costs on top.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--phantom", help="an existing phantom folder (with case/); default: make seed 3")
+    args = ap.parse_args()
+
+    import numpy as np
+
+    from ralpmr.capture import nudge_capture, render_outputs, revert_capture, run_capture
+    from ralpmr.case import open_case
+    from ralpmr.io.calibration import load_calibration
+    from ralpmr.phantom import make_phantom
+    from ralpmr.shape.preop import load_preop, run_preop
+    from ralpmr.stereo.reconstruct import read_image_rgb
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        src = Path(args.phantom) if args.phantom else tmp / "phantom"
+        if not args.phantom:
+            make_phantom(src, seed=3, force=True)
+        case = tmp / "case"
+        shutil.copytree(src / "case", case, ignore=shutil.ignore_patterns("calib"))
+        run_preop(case, organs=["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"], write_scene=False)
+        res = run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png", capture_id="b")
+        folder = res.folder
+        print(f"capture write stage: {res.registration['timings_s']['write']:.3f} s "
+              f"(total {res.registration['timings_s']['total']:.2f} s)")
+
+        preop = load_preop(open_case(case).preop_dir)
+        calib = load_calibration(case / "calibration.json")
+        left = read_image_rgb(folder / "left.png")
+        T = np.array(res.registration["T_mri_to_camera"])
+        nudge_s, render_s = [], []
+        size0 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
+        for k in range(args.repeat):
+            t = time.perf_counter()
+            render_outputs(left, preop["meshes"], T, calib, "ok", "", None, {})
+            render_s.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            nudge_capture(case, "b", translate_mm=(0.5, 0, 0))
+            nudge_s.append(time.perf_counter() - t)
+        size1 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
+        t = time.perf_counter()
+        revert_capture(case, "b", 0)
+        revert_s = time.perf_counter() - t
+        n, r = statistics.median(nudge_s), statistics.median(render_s)
+        print(f"nudge (load, render, score, write one revision, swap): median {n:.3f} s of {args.repeat}")
+        print(f"baseline render only (scene + overlay, no surface, nothing written): median {r:.3f} s; ratio {n / r:.2f}")
+        print(f"undo: {revert_s:.3f} s")
+        print(f"one revision adds {(size1 - size0) / args.repeat / 1e6:.2f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

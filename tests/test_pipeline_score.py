@@ -1,0 +1,33 @@
+"""The one residual scorer: same transform, same numbers; JSON-ready when nothing is an inlier."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ralpmr.pipeline.score import score_registration
+from ralpmr.shape.icosphere import geodesic_dome
+from ralpmr.transforms import make_transform
+
+
+def _preop():
+    V, F = geodesic_dome(8)
+    return {"meshes": {"prostate": (np.asarray(V) * 20.0, np.asarray(F))}}
+
+
+def test_points_on_the_surface_score_zero_and_the_same_twice():
+    preop = _preop()
+    T = make_transform(np.eye(3), [0.0, 0.0, 100.0])
+    V = preop["meshes"]["prostate"][0]
+    points = V[::3] + [0.0, 0.0, 100.0]
+    a, ra = score_registration(preop, T, points)
+    b, rb = score_registration(preop, T, points)
+    assert a == b and np.array_equal(ra, rb)
+    assert a["mean_residual_mm"] < 1e-3 and a["inlier_fraction"] == 1.0 and len(ra) == len(points)
+
+
+def test_no_inliers_gives_none_not_nan():
+    preop = _preop()
+    summary, r = score_registration(preop, np.eye(4), np.array([[0.0, 0.0, 500.0]]))
+    assert summary["mean_residual_mm"] is None and summary["inlier_fraction"] == 0.0 and r[0] > 400
+    empty, r0 = score_registration(preop, np.eye(4), np.empty((0, 3)))
+    assert empty["inlier_fraction"] == 0.0 and len(r0) == 0
