@@ -54,8 +54,9 @@ def _assert_consistent(folder, before_visible):
 
 
 # a kill at the first file of the new revision, at the revision folder's rename, at the swap of the
-# `current` link (the last os.replace) and just after it (the fsync of the capture folder)
-NUDGE_KILL_POINTS = [("os.replace", 1), ("os.rename", 1), ("os.replace", 6), ("os.fsync", 8)]
+# `current` link and just after it (the fsync of the capture folder that follows the swap)
+NUDGE_KILL_POINTS = [("os.replace", 1), ("os.rename", 1), ("ralpmr.pipeline.record._relink", 1),
+                     ("ralpmr.pipeline.record._fsync_dir", 1)]
 
 
 @pytest.mark.parametrize("call,nth", NUDGE_KILL_POINTS, ids=[f"{c}-{n}" for c, n in NUDGE_KILL_POINTS])
@@ -66,8 +67,7 @@ def test_kill_nudge_at_a_chosen_point(call, nth, fault_case):  # issue #16 row 3
     assert r.rc == -9, f"the kill point was not reached (rc {r.rc}): {r.err}"
     assert "Traceback" not in r.err
     state = _assert_consistent(folder, before)
-    if (call, nth) == ("os.fsync", 8):
-        assert state == "new"
+    assert state == ("new" if call.endswith("_fsync_dir") else "old")
     # the retry works and leaves no half-built revision behind
     again = cli("nudge", fault_case, "auto", *NUDGE)
     assert again.rc == 0, again.err
