@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install ralpmr and everything it needs on a fresh Debian/Ubuntu machine.
 #   scripts/install.sh          → system libraries + .venv with ralpmr
-#   scripts/install.sh test     → the same plus the test extras and the glTF validator (node)
+#   scripts/install.sh test     → the same plus the test extras, the glTF validator (node) and Chromium
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -12,6 +12,9 @@ need_apt=()
 ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need_apt+=(libusb-1.0-0)
 ldconfig -p 2>/dev/null | grep -q 'libgomp.so.1' || need_apt+=(libgomp1)
 if [ "$want_test" = "test" ] && ! command -v node >/dev/null; then need_apt+=(nodejs npm); fi
+# Browser tests drive Debian's Chromium through Playwright (executable_path); nothing is downloaded
+# at run time, so never `playwright install`.
+if [ "$want_test" = "test" ] && ! command -v chromium >/dev/null; then need_apt+=(chromium); fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "install: system packages: ${need_apt[*]}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
