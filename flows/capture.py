@@ -23,8 +23,10 @@ def check_inputs(case: str, left: str, right: str, calibration: str | None) -> N
 
 
 @task
-def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None) -> dict:
-    from ralpmr.capture import STAGES, run_capture
+def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None,
+                     served: dict | None = None) -> dict:
+    from ralpmr.capture import run_capture
+    from ralpmr.preop_cache import PREOP_CACHE
 
     progress_id = create_progress_artifact(progress=0.0, key=artifact_key("capture-progress", Path(case).name),
                                            description="capture stages done (%)")
@@ -32,7 +34,9 @@ def run_capture_task(case: str, left: str, right: str, calibration: str | None, 
     def on_stage(name: str, fraction: float) -> None:
         update_progress_artifact(progress_id, progress=100.0 * fraction)
 
-    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage)
+    # in `ralpmr serve` the cache is warm: the case's pre-op models are read once per change of preop/
+    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage,
+                      preop_loader=PREOP_CACHE.get, served=served)
     update_progress_artifact(progress_id, progress=100.0)
     return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration,
             "reconstruction": res.reconstruction}
@@ -44,6 +48,8 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
     reg = result["registration"]
     name = Path(case).name
     timing_rows = [{"stage": k, "seconds": float(v)} for k, v in reg.get("timings_s", {}).items()]
+    timing_rows += [{"stage": f"served {k}", "seconds": float(v)} for k, v in reg.get("served", {}).items()
+                    if k.endswith("_s")]
     reg_rows = [{"quantity": k, "value": reg.get(k)} for k in
                 ("status", "reason", "mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction",
                  "coverage") if k in reg]
@@ -67,13 +73,46 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
                          key=artifact_key("capture-scene", name))
 
 
+def _served_info() -> dict | None:
+    """Flow run id, queue time and request time of the current flow run (None outside a run)."""
+    import time
+
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    fr = getattr(ctx, "flow_run", None)
+    if fr is None or fr.created is None:
+        return None
+    requested_at = fr.created.timestamp()
+    return {"flow_run_id": str(fr.id), "requested_at": requested_at, "queue_s": max(0.0, time.time() - requested_at)}
+
+
 @flow(name="capture", log_prints=True)
-def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None) -> dict:
-    """One intra-operative capture of *case* from the stereo pair *left*/*right*."""
+def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None):
+    """One intra-operative capture of *case* from the stereo pair *left*/*right*.
+
+    Completes with the message ``capture <id> registration <status>`` (what ``capture --via-server``
+    reads); bad input fails the run with the one-line error the CLI would print as its message.
+    """
+    from prefect.states import Completed, Failed
+
+    from ralpmr.errors import RalpmrError
+    from ralpmr.orchestration import CAPTURE_MESSAGE
+
     logger = get_run_logger()
-    check_inputs(case, left, right, calibration)
-    result = run_capture_task(case, left, right, calibration, capture_id)
+    served = _served_info()
+    try:
+        check_inputs(case, left, right, calibration)
+        result = run_capture_task(case, left, right, calibration, capture_id, served)
+    except RalpmrError as exc:
+        logger.error("capture of %s failed: %s", case, exc)
+        return Failed(message=str(exc))
+    except OSError as exc:  # disk full, permission denied: name the file, as the CLI does
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        logger.error("capture of %s failed: %s%s", case, where, exc.strerror or exc)
+        return Failed(message=f"{where}{exc.strerror or exc}")
     publish_capture_artifacts(case, result)
-    logger.info("capture %s: registration %s", result["capture_id"], result["registration"].get("status"))
-    return {"capture_id": result["capture_id"], "folder": result["folder"],
-            "status": result["registration"].get("status")}
+    status = result["registration"].get("status")
+    logger.info("capture %s: registration %s", result["capture_id"], status)
+    summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}
+    return Completed(message=CAPTURE_MESSAGE.format(capture_id=result["capture_id"], status=status), data=summary)

@@ -12,13 +12,12 @@ log = get_logger("serve")
 
 
 def deployments():
-    """The RunnerDeployments ``ralpmr serve`` serves (``<flow>/ralpmr``)."""
+    """The RunnerDeployments the Prefect runner serves (``<flow>/ralpmr``); ``capture`` is the warm service's."""
     from .calibrate import calibrate_flow
-    from .capture import capture_flow
     from .preop import preop_flow
     from .reprocess import reprocess_flow
 
-    flows = [preop_flow, capture_flow, calibrate_flow, reprocess_flow]
+    flows = [preop_flow, calibrate_flow, reprocess_flow]
     try:
         from .train_tooltips import train_tooltips
 
@@ -62,20 +61,96 @@ def _watch_when_served(watcher: MriWatcher) -> None:
     watcher.run()
 
 
-def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0) -> None:
-    """Start (or connect to) the local server, watch *cases_dir*, serve all deployments (blocks)."""
-    from prefect import serve
+#: Extra services started with the server and stopped with it (e.g. a viewer app).  Each entry is
+#: ``start(api_url: str, cases_dir: Path) -> stop`` where ``stop()`` ends what ``start`` began; an
+#: ASGI app can run in a uvicorn thread or a process group of its own.  ``ralpmr serve`` starts
+#: every entry after the Prefect server answers and stops them in reverse order on exit.
+SIDECARS: list = []
 
-    server = start_server(port)
-    os.environ["PREFECT_API_URL"] = server.api_url
-    watcher = MriWatcher(Path(cases_dir), trigger_preop, settle_s=settle_s)
-    watcher.prime()
+
+def warm_up(cases_dir: Path) -> int:
+    """Import the capture pipeline and load every case's pre-op into the cache; returns cases loaded.
+
+    Done once at start so that the first capture pays neither the imports (~3-5 s) nor the read
+    of its case's models.
+    """
+    import ralpmr.capture  # noqa: F401  (OpenCV, the scene and overlay writers)
+    import ralpmr.register.fuzzy  # noqa: F401  (Open3D, scipy)
+    import ralpmr.scene.plots  # noqa: F401
+    import ralpmr.stereo.reconstruct  # noqa: F401
+    import prefect.flow_engine  # noqa: F401
+    import prefect.task_engine  # noqa: F401
+    from ralpmr.preop_cache import PREOP_CACHE
+
+    n = 0
+    for case in sorted(Path(cases_dir).glob("*/preop/preop.json")):
+        try:
+            PREOP_CACHE.get(case.parent)
+            n += 1
+        except Exception as exc:  # a broken case must not stop the server; its capture will say why
+            log.warning("pre-op of %s not cached: %s", case.parent.parent, exc)
+    return n
+
+
+def start_capture_service(poll_s: float = 0.1):
+    """Register ``capture/ralpmr`` and start the warm service that runs its flow runs in this process."""
+    from .capture import capture_flow
+    from .capture_service import WarmCaptureService
+
+    deployment_id = capture_flow.to_deployment(name=DEPLOYMENT).apply()
+    service = WarmCaptureService(capture_flow, deployment_id, poll_s=poll_s, max_parallel=2)
+    service.recover()
+    service.start()
+    return service
+
+
+def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0,
+              sidecars: list | None = None) -> None:
+    """Start (or connect to) the local server, watch *cases_dir*, serve all deployments (blocks)."""
+    import signal
     import threading
 
-    threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
-    print(f"ralpmr serve: Prefect UI at {server.api_url[:-4]}, watching {Path(cases_dir).resolve()}/*/mri/", flush=True)
+    from ralpmr.orchestration import ui_settings, ui_url_for
+
+    def _terminate(signum, frame):  # SIGTERM ends like Ctrl-C, so the finally below stops the server
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
+    cases_dir = Path(cases_dir)
+    server = start_server(port)
+    # before the first Prefect import: Prefect reads its settings once, at import
+    os.environ["PREFECT_API_URL"] = server.api_url
+    os.environ.setdefault("PREFECT_RUNNER_POLL_FREQUENCY", "2")  # pre-op/calibrate runs start within 2 s
+    from prefect import serve
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    settings = temporary_settings(updates={PREFECT_API_URL: server.api_url})  # when Prefect was imported before
+    settings.__enter__()
+    stops = []
+    service = None
+    watcher = MriWatcher(cases_dir, trigger_preop, settle_s=settle_s)
     try:
+        ui_api = ui_settings(server.api_url).get("api_url")
+        if ui_api and ui_api.rstrip("/") != server.api_url.rstrip("/"):
+            log.warning("the server on port %s tells its UI the API is at %s (it was started elsewhere "
+                        "without PREFECT_UI_API_URL); the UI may show nothing", port, ui_api)
+        for start in (SIDECARS if sidecars is None else sidecars):
+            stops.append(start(server.api_url, cases_dir))
+        warm_up(cases_dir)
+        service = start_capture_service()
+        watcher.prime()
+        threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
+        print(f"ralpmr serve: Prefect UI at {ui_url_for(server.api_url)} (API {server.api_url}), "
+              f"watching {cases_dir.resolve()}/*/mri/", flush=True)
         serve(*deployments(), print_starting_message=False)
     finally:
         watcher.stop()
+        if service is not None:
+            service.stop()
+        for stop in reversed(stops):
+            try:
+                stop()
+            except Exception as exc:  # stopping one must not keep the others running
+                log.warning("could not stop a sidecar: %s", exc)
         server.stop()
+        settings.__exit__(None, None, None)

@@ -78,7 +78,7 @@ def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCal
 
 
 def write_report(path: Path, case: Case, capture_id: str, registration: dict, reconstruction: dict,
-                 timings: dict, truth_errors: dict | None = None) -> None:
+                 timings: dict, truth_errors: dict | None = None, served: dict | None = None) -> None:
     """``report.md``: status, residuals, per-stage timings (no patient identifiers)."""
     reg = registration
     lines = [
@@ -105,6 +105,10 @@ def write_report(path: Path, case: Case, capture_id: str, registration: dict, re
         lines += [f"| {k} | {v:.3f} |" for k, v in truth_errors.items()]
     lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in timings.items()]
+    if served:
+        lines += ["", f"Served by `ralpmr serve` (flow run `{served.get('flow_run_id')}`):", "",
+                  "| served | seconds |", "|---|---|"]
+        lines += [f"| {k} | {served[k]:.3f} |" for k in ("queue_s", "round_trip_s") if served.get(k) is not None]
     lines += ["", "![overlay](overlay.png)", "", "![registration error](error_histogram.png)", "",
               "Scene: [scene.glb](scene.glb) (glTF 2.0, left camera frame).", ""]
     atomic_write_text(path, "\n".join(lines))
@@ -132,7 +136,7 @@ def truth_errors_for(case: Case, T_mri_to_camera) -> dict | None:
 
 def run_capture(case_path, left_path, right_path, calibration_path=None, capture_id: str | None = None, *,
                 registration_path=None, reconstruction_params=None, registration_options=None,
-                progress_callback=None) -> CaptureResult:
+                progress_callback=None, preop_loader=None, served: dict | None = None) -> CaptureResult:
     """Reconstruct, register and build the scene for one stereo pair.
 
     Parameters
@@ -150,6 +154,13 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
     registration_path
         A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
         ``T_mri_to_camera`` is used instead of the automatic registration.
+    preop_loader
+        ``loader(preop_dir) -> preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
+        compact bundle); ``ralpmr serve`` passes its in-memory cache.
+    served
+        For a capture run by the server: ``flow_run_id``, ``queue_s`` (request → work starts) and
+        ``requested_at`` (epoch seconds of the request); ``registration.json`` and the report then
+        carry them and ``round_trip_s`` (request → capture folder complete).
 
     Returns
     -------
@@ -168,12 +179,12 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         raise CaseError(f"capture {capture_id} already exists (captures are never overwritten)",
                         path=case.capture_dir(capture_id))
 
-    from .shape.preop import load_preop
-    from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo, write_reconstruction
+    from .preop_cache import load_preop_fast
+    from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo
 
     with Steps(list(STAGES), desc="capture", callback=progress_callback) as steps:
         left_rgb, right_rgb = load_stereo_pair(left_path, right_path, calib)  # size check before any work
-        preop = load_preop(case.preop_dir)
+        preop = (preop_loader or load_preop_fast)(case.preop_dir)
         timings["load"] = time.perf_counter() - t_start
         steps.next("load")
 
@@ -221,7 +232,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
             try:
                 with atomic_directory(final) as tmp:
                     _write_capture(tmp, case, capture_id, left_path, right_path, rec, left_rgb, registration,
-                                   residuals, glb, overlay, timings, t_start)
+                                   residuals, glb, overlay, timings, t_start, served)
                 break
             except FileExistsError:
                 if explicit_id:
@@ -273,7 +284,7 @@ def surface_distances(mesh_mri, T_mri_to_camera, points_cam, max_points: int = 2
 
 
 def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left_rgb, registration, residuals,
-                   glb, overlay, timings, t_start) -> None:
+                   glb, overlay, timings, t_start, served: dict | None = None) -> None:
     from .io.atomic import atomic_write_bytes
     from .scene.overlay import write_png
     from .scene.plots import error_histogram_png
@@ -309,8 +320,21 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
     truth = truth_errors_for(case, registration["T_mri_to_camera"]) if registration.get("T_mri_to_camera") else None
     if truth:
         registration["truth_errors"] = truth
+    if served:
+        registration["served"] = served_timings(served)
     atomic_write_json(tmp / "registration.json", registration)
-    write_report(tmp / "report.md", case, capture_id, registration, rec_summary(rec), registration["timings_s"], truth)
+    write_report(tmp / "report.md", case, capture_id, registration, rec_summary(rec), registration["timings_s"], truth,
+                 registration.get("served"))
+
+
+def served_timings(served: dict) -> dict:
+    """``flow_run_id``, ``queue_s`` and ``round_trip_s`` (request → capture complete, now) of a served capture."""
+    out = {"flow_run_id": served.get("flow_run_id")}
+    if served.get("queue_s") is not None:
+        out["queue_s"] = round(float(served["queue_s"]), 4)
+    if served.get("requested_at") is not None:
+        out["round_trip_s"] = round(time.time() - float(served["requested_at"]), 4)
+    return out
 
 
 def _user() -> str:

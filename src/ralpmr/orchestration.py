@@ -104,6 +104,10 @@ def start_server(port: int | None = None, *, home: str | os.PathLike | None = No
         return ServerProcess(url)
     env = server_env(home=home)
     env.pop("PREFECT_API_URL", None)
+    # The UI asks /ui-settings where its API is; without these it says port 4200 whatever --port was.
+    env["PREFECT_UI_API_URL"] = url
+    env["PREFECT_SERVER_API_HOST"] = host
+    env["PREFECT_SERVER_API_PORT"] = str(port)
     log_dir = Path(env.get("PREFECT_HOME", Path.home() / ".prefect"))
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"server-{port}.log"
@@ -124,29 +128,151 @@ def start_server(port: int | None = None, *, home: str | os.PathLike | None = No
     raise RalpmrError(f"Prefect server did not answer at {url} within {timeout_s:.0f} s (log: {log_path})")
 
 
-def run_deployment_and_wait(flow_name: str, parameters: dict, *, api_url: str | None = None,
-                            timeout_s: float = 300.0) -> dict:
-    """Trigger ``<flow_name>/ralpmr`` on a running server and wait for a final state.
+class FlowRunFailed(RalpmrError):
+    """A flow run ended in a state other than COMPLETED; the message is the flow's own."""
+
+
+def api_request(api_url: str, method: str, path: str, body: dict | None = None, *, timeout_s: float = 10.0):
+    """One JSON request to the Prefect REST API (stdlib only, so a client needs no Prefect import).
 
     Raises
     ------
     ServerUnreachable
-        When the API does not answer (checked first, so this never hangs).
+        The API does not answer (refused, reset, timed out).
+    RalpmrError
+        The API answered with an HTTP error (its detail in the message).
+    """
+    import json
+
+    url = f"{api_url.rstrip('/')}/{path.lstrip('/')}"
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as r:
+            raw = r.read()
+    except urllib.error.HTTPError as exc:
+        detail = exc.read().decode(errors="replace")[:300]
+        raise RalpmrError(f"Prefect API {method} {path}: HTTP {exc.code} {detail}") from None
+    except (urllib.error.URLError, OSError) as exc:
+        raise ServerUnreachable(f"the Prefect server at {api_url} does not answer ({exc})") from None
+    return json.loads(raw) if raw else None
+
+
+def trigger_deployment(api_url: str, flow_name: str, parameters: dict) -> dict:
+    """Create a flow run of ``<flow_name>/ralpmr`` (as the UI's Run button does); returns the flow run."""
+    try:
+        dep = api_request(api_url, "GET", f"deployments/name/{flow_name}/{DEPLOYMENT}")
+    except RalpmrError as exc:
+        if isinstance(exc, ServerUnreachable):
+            raise
+        raise RalpmrError(f"no deployment {flow_name}/{DEPLOYMENT} at {api_url}: is `ralpmr serve` running? "
+                          f"({exc})") from None
+    params = {k: v for k, v in parameters.items() if v is not None}
+    return api_request(api_url, "POST", f"deployments/{dep['id']}/create_flow_run", {"parameters": params})
+
+
+FINAL_STATES = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
+
+
+def wait_for_flow_run(api_url: str, flow_run_id: str, *, timeout_s: float = 300.0, poll_s: float = 0.05,
+                      max_poll_s: float = 0.25) -> dict:
+    """Poll the flow run's state until it is final; returns the flow run.
+
+    The poll starts at *poll_s* and backs off to *max_poll_s*: a capture done in 1 s is seen
+    within ~50-250 ms, and a long run costs the API a few requests a second.
+
+    Raises
+    ------
+    ServerUnreachable
+        The server stopped answering while the run was not final (a server killed mid-capture).
+    RalpmrError
+        *timeout_s* passed.
+    """
+    deadline = time.monotonic() + timeout_s
+    delay = poll_s
+    state = "?"
+    while True:
+        try:
+            fr = api_request(api_url, "GET", f"flow_runs/{flow_run_id}", timeout_s=5.0)
+        except ServerUnreachable:
+            raise ServerUnreachable(
+                f"the Prefect server at {api_url} stopped answering while flow run {flow_run_id} was {state}; "
+                "a capture is only written complete, so none was; restart `ralpmr serve` and request it again"
+            ) from None
+        state = (fr.get("state") or {}).get("type", "?")
+        if state in FINAL_STATES:
+            return fr
+        if time.monotonic() > deadline:
+            raise RalpmrError(f"flow run {flow_run_id} still {state} after {timeout_s:.0f} s")
+        time.sleep(delay)
+        delay = min(max_poll_s, delay * 1.5)
+
+
+def flow_run_message(fr: dict) -> str:
+    """The final state's own message (the flow's error for a failed run)."""
+    st = fr.get("state") or {}
+    return (st.get("message") or "").strip() or f"flow run ended {st.get('type', '?')}"
+
+
+def ui_settings(api_url: str, timeout_s: float = 5.0) -> dict:
+    """The server's ``/ui-settings`` (where its UI looks for the API, which UIs it serves)."""
+    import json
+
+    root = api_url.rstrip("/").removesuffix("/api")
+    try:
+        with urllib.request.urlopen(f"{root}/ui-settings", timeout=timeout_s) as r:
+            return json.loads(r.read())
+    except (urllib.error.URLError, OSError, ValueError):
+        return {}
+
+
+def ui_url_for(api_url: str) -> str:
+    """The URL of the UI this server opens by default (``/v2`` on Prefect 3.x with the new UI)."""
+    root = api_url.rstrip("/").removesuffix("/api")
+    settings = ui_settings(api_url)
+    default = settings.get("default_ui")
+    base = settings.get(f"{default}_base_url") if default else None
+    if base is None:
+        base = settings.get("v2_base_url") or settings.get("v1_base_url") or "/"
+    return root + ("" if base == "/" else "/" + base.strip("/"))
+
+
+def run_deployment_and_wait(flow_name: str, parameters: dict, *, api_url: str | None = None,
+                            timeout_s: float = 300.0) -> dict:
+    """Trigger ``<flow_name>/ralpmr`` on a running server and wait for a final state.
+
+    Returns
+    -------
+    dict
+        ``flow_run_id``, ``name``, ``state`` (e.g. ``COMPLETED``), ``message`` (the final state's
+        message: the flow's own error when it failed), ``created``/``start_time``/``end_time``.
+
+    Raises
+    ------
+    ServerUnreachable
+        When the API does not answer (checked first, so this never hangs) or stops answering.
     """
     api_url = api_url or os.environ.get("PREFECT_API_URL") or api_url_for(DEFAULT_PORT)
     if not api_healthy(api_url, timeout_s=3.0):
         raise ServerUnreachable(f"no Prefect server answers at {api_url}; start one with `ralpmr serve`")
-    os.environ["PREFECT_API_URL"] = api_url
-    from prefect.deployments import run_deployment
+    fr = trigger_deployment(api_url, flow_name, parameters)
+    final = wait_for_flow_run(api_url, fr["id"], timeout_s=timeout_s)
+    st = final.get("state") or {}
+    return {"flow_run_id": str(final["id"]), "state": st.get("type", "UNKNOWN"), "name": final.get("name"),
+            "message": flow_run_message(final), "created": final.get("created"),
+            "start_time": final.get("start_time"), "end_time": final.get("end_time")}
 
-    params = {k: v for k, v in parameters.items() if v is not None}
-    try:
-        fr = run_deployment(f"{flow_name}/{DEPLOYMENT}", parameters=params, timeout=timeout_s, poll_interval=1,
-                            as_subflow=False)
-    except Exception as exc:  # ObjectNotFound etc.: name the deployment
-        raise RalpmrError(f"could not run deployment {flow_name}/{DEPLOYMENT} at {api_url}: {exc}") from None
-    state = fr.state.type.value if fr.state else "UNKNOWN"
-    return {"flow_run_id": str(fr.id), "state": state, "name": fr.name}
+
+#: how the capture flow's final message names its capture (written by the flow, read by the client)
+CAPTURE_MESSAGE = "capture {capture_id} registration {status}"
+
+
+def parse_capture_message(message: str) -> tuple[str, str] | None:
+    """``(capture_id, status)`` from a completed capture flow run's message, or None."""
+    import re
+
+    m = re.match(r"^capture (\S+) registration (\S+)", message or "")
+    return (m.group(1), m.group(2)) if m else None
 
 
 def mri_signature(mri_dir: Path) -> str:

@@ -34,15 +34,7 @@ def run(args) -> int:
     import sys
 
     if args.via_server:
-        from ..orchestration import run_deployment_and_wait
-
-        state = run_deployment_and_wait(
-            "capture", {"case": str(args.case), "left": str(args.left), "right": str(args.right),
-                        "calibration": args.calibration, "capture_id": args.capture_id},
-            api_url=args.api_url, timeout_s=args.timeout,
-        )
-        print(f"capture flow run {state['flow_run_id']}: {state['state']}")
-        return 0 if state["state"] == "COMPLETED" else 1
+        return _run_via_server(args)
 
     from ..capture import run_capture
 
@@ -56,5 +48,43 @@ def run(args) -> int:
               f"coverage {reg.get('coverage')}, total {t.get('total', float('nan')):.2f} s")
     if res.status != "ok":
         print(f"ralpmr capture: registration failed: {reg.get('reason', '')} (overlay carries a banner)", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _run_via_server(args) -> int:
+    """Trigger the served ``capture`` deployment, wait for its final state, report like the CLI."""
+    import sys
+    import time
+    from pathlib import Path
+
+    from ..errors import RalpmrError
+    from ..orchestration import parse_capture_message, run_deployment_and_wait
+
+    if args.use_registration:
+        raise RalpmrError("--use-registration is not available with --via-server; run the capture in-process")
+    t0 = time.monotonic()
+    absolute = lambda p: None if p is None else str(Path(p).resolve())  # noqa: E731  (the server's cwd differs)
+    state = run_deployment_and_wait(
+        "capture", {"case": absolute(args.case), "left": absolute(args.left), "right": absolute(args.right),
+                    "calibration": absolute(args.calibration), "capture_id": args.capture_id},
+        api_url=args.api_url, timeout_s=args.timeout,
+    )
+    round_trip = time.monotonic() - t0
+    if state["state"] != "COMPLETED":
+        # the flow's own message (e.g. the file and what is wrong with it), not just its state
+        raise RalpmrError(f"capture flow run {state['name']} {state['state']}: {state['message']}")
+    parsed = parse_capture_message(state["message"])
+    if parsed is None:
+        raise RalpmrError(f"capture flow run {state['name']} completed without naming its capture "
+                          f"({state['message']!r}); is the server running this version of ralpmr?")
+    capture_id, status = parsed
+    print(Path(args.case).resolve() / "captures" / capture_id)
+    if args.verbose:
+        print(f"  flow run {state['name']} ({state['flow_run_id']}): registration {status}, "
+              f"round trip {round_trip:.2f} s")
+    if status != "ok":
+        print("ralpmr capture: registration failed (overlay carries a banner); see the capture's report.md",
+              file=sys.stderr)
         return 3
     return 0

@@ -1,0 +1,174 @@
+"""The warm capture service: ``capture/ralpmr`` flow runs executed inside ``ralpmr serve`` itself.
+
+Prefect's runner starts every flow run in a fresh interpreter, which has to import Prefect,
+ralpmr, OpenCV and Open3D again (3-6 s on a 2-core machine) and re-read the case's pre-op
+models, for ~1 s of work.  The surgeon's button cannot wait for that, so the ``capture``
+deployment is registered with the server like the others (same name, same UI Run button) but
+its flow runs are picked up by this long-lived worker instead of the runner: it polls the API
+for scheduled runs of that deployment every ``poll_s`` seconds, claims each run (PENDING, which
+the server grants to one claimant only) and runs it with Prefect's own flow engine
+(:func:`prefect.flow_engine.run_flow`) in a thread of this process, where everything is
+imported and :data:`ralpmr.preop_cache.PREOP_CACHE` holds each case's pre-op models.  The flow
+run record, its task runs, logs and artifacts are exactly those of any other Prefect run.
+
+Ordering: runs of the same case execute one at a time in the order they were requested;
+different cases run side by side, at most ``max_parallel`` at once (the machine's cores).
+
+A ``ralpmr serve`` killed mid-capture leaves its claimed runs PENDING or RUNNING; at the next
+start :meth:`WarmCaptureService.recover` marks them CRASHED with a message saying no capture
+was written (captures are written complete or not at all), so a waiting client and the UI
+tell the truth, and a retry runs normally.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from pathlib import Path
+
+from ralpmr.log import get_logger
+
+log = get_logger("capture-service")
+
+CRASH_MESSAGE = ("ralpmr serve stopped during this capture; no capture folder was written "
+                 "(captures are written complete or not at all): request it again")
+
+
+class WarmCaptureService:
+    """Poll, claim and run the flow runs of one deployment in this process.
+
+    Parameters
+    ----------
+    flow
+        The Prefect flow (``capture_flow``).
+    deployment_id
+        The id of the deployment whose runs this service executes.
+    poll_s
+        Seconds between polls of the API for scheduled runs.
+    max_parallel
+        Captures of different cases running at once.
+    """
+
+    def __init__(self, flow, deployment_id, *, poll_s: float = 0.1, max_parallel: int = 2):
+        self.flow = flow
+        self.deployment_id = deployment_id
+        self.poll_s = poll_s
+        self._slots = threading.BoundedSemaphore(max_parallel)
+        self._queues: dict[str, collections.deque] = {}
+        self._busy: set[str] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._client = None
+
+    # -- start/stop ---------------------------------------------------------------------------
+    def start(self) -> threading.Thread:
+        t = threading.Thread(target=self._poll_loop, name="ralpmr-capture-service", daemon=True)
+        t.start()
+        self._threads.append(t)
+        return t
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _sync_client(self):
+        from prefect.client.orchestration import get_client
+
+        if self._client is None:
+            self._client = get_client(sync_client=True)
+            self._client.__enter__()
+        return self._client
+
+    # -- recovery -----------------------------------------------------------------------------
+    def recover(self) -> list[str]:
+        """Mark runs this deployment left PENDING/RUNNING (a serve that died) as CRASHED."""
+        from prefect.client.schemas.filters import (DeploymentFilter, DeploymentFilterId, FlowRunFilter,
+                                                    FlowRunFilterState, FlowRunFilterStateType)
+        from prefect.client.schemas.objects import StateType
+        from prefect.states import Crashed
+
+        client = self._sync_client()
+        stale = client.read_flow_runs(
+            deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[self.deployment_id])),
+            flow_run_filter=FlowRunFilter(state=FlowRunFilterState(
+                type=FlowRunFilterStateType(any_=[StateType.PENDING, StateType.RUNNING]))))
+        crashed = []
+        for fr in stale:
+            client.set_flow_run_state(fr.id, Crashed(message=CRASH_MESSAGE), force=True)
+            crashed.append(str(fr.id))
+            log.warning("flow run %s (%s) was left %s by a previous serve: marked CRASHED", fr.name, fr.id,
+                        fr.state.type.value if fr.state else "?")
+        return crashed
+
+    # -- polling and dispatch -----------------------------------------------------------------
+    def _poll_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.poll_once()
+            except Exception as exc:  # the API restarting or busy: keep polling
+                log.warning("capture service poll failed (retrying): %s: %s", type(exc).__name__, exc)
+                self._stop.wait(1.0)
+            self._stop.wait(self.poll_s)
+
+    def poll_once(self) -> int:
+        """Claim every scheduled run that is due and queue it behind its case; returns how many."""
+        from datetime import datetime, timedelta, timezone
+
+        from prefect.states import Pending
+
+        client = self._sync_client()
+        runs = client.get_scheduled_flow_runs_for_deployments(
+            deployment_ids=[self.deployment_id],
+            scheduled_before=datetime.now(timezone.utc) + timedelta(seconds=1))
+        claimed = 0
+        for fr in sorted(runs, key=lambda r: (r.created or r.expected_start_time, str(r.id))):
+            result = client.set_flow_run_state(fr.id, Pending())
+            if result.state is None or not result.state.is_pending():
+                continue  # another claimant, or the run was cancelled meanwhile
+            claimed += 1
+            self._enqueue(fr)
+        return claimed
+
+    @staticmethod
+    def case_key(flow_run) -> str:
+        case = (flow_run.parameters or {}).get("case", "")
+        try:
+            return str(Path(case).resolve())
+        except (OSError, RuntimeError, TypeError):
+            return str(case)
+
+    def _enqueue(self, fr) -> None:
+        key = self.case_key(fr)
+        with self._lock:
+            self._queues.setdefault(key, collections.deque()).append(fr)
+            if key in self._busy:
+                return  # the case's runner thread picks it up after the current capture
+            self._busy.add(key)
+        t = threading.Thread(target=self._drain_case, args=(key,), name=f"ralpmr-capture-{Path(key).name}",
+                             daemon=True)
+        t.start()
+
+    def _drain_case(self, key: str) -> None:
+        """Run the case's queued flow runs one after another, in request order."""
+        while True:
+            with self._lock:
+                q = self._queues.get(key)
+                if not q:
+                    self._busy.discard(key)
+                    self._queues.pop(key, None)
+                    return
+                fr = q.popleft()
+            with self._slots:
+                self._execute(fr)
+
+    def _execute(self, fr) -> None:
+        from prefect.flow_engine import run_flow
+
+        t0 = time.perf_counter()
+        try:
+            state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")
+            log.info("flow run %s: %s in %.2f s", fr.name, state.type.value if state else "?",
+                     time.perf_counter() - t0)
+        except BaseException as exc:  # the engine records the failure; never let a thread die silently
+            log.warning("flow run %s raised %s: %s", fr.name, type(exc).__name__, exc)
