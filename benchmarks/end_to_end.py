@@ -1,6 +1,14 @@
 """Capture → scene.glb on disk: seconds per stage, beside a bare OpenCV SGBM on the same pair.
 
     python benchmarks/end_to_end.py [--case cases/demo] [--repeat 3]
+    python benchmarks/end_to_end.py --via-server [--repeat 10]
+
+``--via-server`` starts a real Prefect server and ``ralpmr serve`` (temporary ``PREFECT_HOME``, a
+free loopback port) on a copy of the case, times the first ``ralpmr capture --via-server`` after
+the server is up and then ``--repeat`` more (button → scene + overlay on disk, as the surgeon
+waits: a fresh ``ralpmr`` process each time, exactly the console command), and prints their
+median and p95 beside, in the same run and on the same case: the cold ``ralpmr capture`` CLI's
+wall time, the in-process pipeline (``run_capture``) and the bare OpenCV SGBM.
 
 Generates the demo phantom case if it is missing, fits pre-op once, then times
 ``ralpmr.capture.run_capture`` (in-process, so Python start-up is not counted) and, in the same
@@ -52,8 +60,12 @@ def opencv_baseline(left_path: Path, right_path: Path, calib) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", type=Path, default=None, help="a phantom case (default: a fresh one in a temp folder)")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=None, help="runs (default 3; 10 with --via-server)")
+    ap.add_argument("--via-server", action="store_true", help="time served captures through `ralpmr serve`")
     args = ap.parse_args()
+    if args.via_server:
+        return via_server(args.case, args.repeat or 10)
+    args.repeat = args.repeat or 3
     with tempfile.TemporaryDirectory() as tmp:
         case = args.case or Path(tmp) / "demo"
         ensure_demo_case(case)
@@ -83,6 +95,97 @@ def main() -> int:
         print(f"ratio capture / bare OpenCV SGBM: {t / b:.2f}")
         if args.case:
             print(f"last run's outputs: {res.folder}")
+    return 0
+
+
+def _p95(values) -> float:
+    return float(np.percentile(np.asarray(values, float), 95))
+
+
+def _run_cli(argv: list[str], env: dict) -> float:
+    import subprocess
+
+    t0 = time.perf_counter()
+    r = subprocess.run([str(Path(sys.executable).with_name("ralpmr")), *argv], env=env, capture_output=True,
+                       text=True, stdin=subprocess.DEVNULL)
+    dt = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"`ralpmr {' '.join(argv)}` exited {r.returncode}: {r.stderr.strip()[-500:]}")
+    return dt
+
+
+def via_server(case_arg: Path | None, repeat: int) -> int:
+    """Served round trips (first and warm) beside CLI wall time, in-process pipeline and bare SGBM."""
+    import json
+    import os
+    import signal
+    import subprocess
+
+    from ralpmr.orchestration import free_port, server_env
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cases = tmp / "cases"
+        case = cases / "demo"
+        if case_arg:
+            shutil.copytree(case_arg, case, ignore=shutil.ignore_patterns("captures"))
+        else:
+            ensure_demo_case(case)
+        if not (case / "preop" / "preop.json").is_file():
+            run_preop(case)
+        calib = load_calibration(case / "calibration.json")
+        left, right = case / "intraop" / "left.png", case / "intraop" / "right.png"
+        port = free_port()
+        api = f"http://127.0.0.1:{port}/api"
+        env = server_env(api_url=api, home=tmp / "prefect")
+        log = open(tmp / "serve.log", "wb")
+        t_serve = time.perf_counter()
+        proc = subprocess.Popen([str(Path(sys.executable).with_name("ralpmr")), "serve", "--cases", str(cases),
+                                 "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        try:
+            while "Prefect UI" not in (tmp / "serve.log").read_text(errors="replace"):  # printed once ready
+                if proc.poll() is not None or time.perf_counter() - t_serve > 300:
+                    raise SystemExit(f"ralpmr serve did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
+                time.sleep(0.1)
+            ready_s = time.perf_counter() - t_serve
+            served = ["capture", str(case), "--left", str(left), "--right", str(right), "--via-server",
+                      "--api-url", api]
+            first = _run_cli(served, env)
+            warm = [_run_cli(served, env) for _ in range(repeat)]
+            regs = [json.loads(p.read_text()) for p in sorted(case.glob("captures/*/registration.json"))]
+            queue = [r["served"]["queue_s"] for r in regs if "served" in r]
+            served_stages = [r["timings_s"] for r in regs if "served" in r][1:]
+            cli = [_run_cli(["capture", str(case), "--left", str(left), "--right", str(right)], env)
+                   for _ in range(3)]
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(timeout=15)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+        opencv_baseline(left, right, calib)  # warm-up
+        inproc, base = [], []
+        for _ in range(3):
+            base.append(opencv_baseline(left, right, calib))
+            t0 = time.perf_counter()
+            run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
+            inproc.append(time.perf_counter() - t0)
+        b = statistics.median(base)
+        print(f"served capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), 1 first + {repeat} warm "
+              f"requests, `ralpmr capture --via-server` wall time (button → scene + overlay on disk)")
+        print(f"{'':<34}{'median s':>10}{'p95 s':>8}{'/ SGBM':>8}")
+        rows = [("serve start → ready (once)", [ready_s]), ("served, first request", [first]),
+                ("served, warm", warm), ("  of which queue (server)", queue[1:]),
+                ("  of which pipeline (server)", [s["total"] for s in served_stages]),
+                ("CLI `ralpmr capture` (cold)", cli), ("in-process run_capture", inproc), ("bare OpenCV SGBM", base)]
+        for name, v in rows:
+            if v:
+                print(f"{name:<34}{statistics.median(v):>10.3f}{_p95(v):>8.3f}{statistics.median(v) / b:>8.2f}")
+        print("served pipeline stages (median of the warm requests, s): "
+              + ", ".join(f"{k} {statistics.median(s[k] for s in served_stages):.3f}" for k in served_stages[0]))
+        print("targets: warm median ≤ 2.5 s, p95 ≤ 4 s; first request ≤ 6 s; in-process pipeline ≤ 0.5 s")
     return 0
 
 

@@ -31,6 +31,27 @@ def image_markdown(png_bytes: bytes, alt: str, max_width: int | None = 640) -> s
     return markdown_image(png_bytes, alt)
 
 
+def photo_markdown(path: Path, alt: str, max_width: int = 640, quality: int = 85) -> str:
+    """Inline JPEG thumbnail of a photo-like image (an overlay) for a markdown artifact.
+
+    A 640-pixel PNG of an endoscope image is ~0.6 MB of base64 and ~0.1 s to make; a JPEG is a
+    tenth of that, and the artifact is for looking at (the capture folder keeps the PNG).
+    """
+    import base64
+
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        return f"_{alt}: {Path(path).name} not readable_"
+    if img.shape[1] > max_width:
+        scale = max_width / img.shape[1]
+        img = cv2.resize(img, (max_width, round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    alt = str(alt).replace("[", "(").replace("]", ")")
+    return f"![{alt}](data:image/jpeg;base64,{base64.b64encode(buf.tobytes()).decode()})"
+
+
 def markdown_table(rows: list[dict], columns: list[str] | None = None, fmt: str = "{:.3f}") -> str:
     if not rows:
         return "_none_"

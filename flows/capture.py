@@ -8,18 +8,63 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_progress_artifact, \
     create_table_artifact, update_progress_artifact
 
-from ._artifacts import artifact_key, image_markdown, markdown_table
+from ._artifacts import artifact_key, image_markdown, markdown_table, photo_markdown
 
 
 @task(retries=1, retry_delay_seconds=1)
 def check_inputs(case: str, left: str, right: str, calibration: str | None) -> None:
-    """Fail fast (before any work) on a missing pre-op, unreadable images or a mismatched calibration."""
+    """Fail fast (before any work) on a missing pre-op, missing images or an invalid calibration.
+
+    Decoding the images is left to the capture, which checks them (and their size against the
+    calibration) first, before any work: decoding them twice would cost the surgeon ~0.1 s.
+    """
     from ralpmr.case import open_case
+    from ralpmr.errors import InputDataError
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.stereo.reconstruct import load_stereo_pair
 
     c = open_case(case, need=("preop",))
-    load_stereo_pair(left, right, load_calibration(calibration or c.require_calibration()))
+    load_calibration(calibration or c.require_calibration())
+    for image in (left, right):
+        if not Path(image).is_file():
+            raise InputDataError("image not found", path=image)
+        if Path(image).stat().st_size == 0:
+            raise InputDataError("image file is empty", path=image)
+
+
+class _ProgressArtifact:
+    """The capture's progress artifact, updated from a thread so the API calls don't delay the stages."""
+
+    def __init__(self, key: str):
+        import queue
+        import threading
+
+        from contextvars import copy_context
+
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=copy_context().run, args=(self._send, key), daemon=True,
+                                        name="capture-progress")
+        self._thread.start()
+
+    def _send(self, key: str) -> None:
+        artifact_id = create_progress_artifact(progress=0.0, key=key, description="capture stages done (%)")
+        while True:
+            values = [self._queue.get()]
+            while not self._queue.empty():  # a backlog: only its latest value matters
+                values.append(self._queue.get())
+            done = None in values
+            latest = [v for v in values if v is not None]
+            if latest:
+                update_progress_artifact(artifact_id, progress=latest[-1])
+            if done:
+                return
+
+    def update(self, percent: float) -> None:
+        self._queue.put(percent)
+
+    def finish(self, timeout_s: float = 5.0) -> None:
+        self._queue.put(100.0)
+        self._queue.put(None)
+        self._thread.join(timeout_s)
 
 
 @task
@@ -28,16 +73,15 @@ def run_capture_task(case: str, left: str, right: str, calibration: str | None, 
     from ralpmr.capture import run_capture
     from ralpmr.preop_cache import PREOP_CACHE
 
-    progress_id = create_progress_artifact(progress=0.0, key=artifact_key("capture-progress", Path(case).name),
-                                           description="capture stages done (%)")
+    progress = _ProgressArtifact(artifact_key("capture-progress", Path(case).name))
 
     def on_stage(name: str, fraction: float) -> None:
-        update_progress_artifact(progress_id, progress=100.0 * fraction)
+        progress.update(100.0 * fraction)
 
     # in `ralpmr serve` the cache is warm: the case's pre-op models are read once per change of preop/
     res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage,
                       preop_loader=PREOP_CACHE.get, served=served)
-    update_progress_artifact(progress_id, progress=100.0)
+    progress.finish()
     return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration,
             "reconstruction": res.reconstruction}
 
@@ -61,7 +105,7 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
                                                    "valid_fraction": rec.get("valid_fraction"),
                                                    "warnings": ", ".join(rec.get("warnings", [])) or "none"}]), "",
           "## Timings", "", markdown_table(timing_rows), "", "## Overlay", "",
-          image_markdown((folder / "overlay.png").read_bytes(), "overlay")]
+          photo_markdown(folder / "overlay.png", "overlay")]
     hist = folder / "error_histogram.png"
     if hist.is_file():
         md += ["", "## Registration error", "", image_markdown(hist.read_bytes(), "registration error histogram")]

@@ -99,6 +99,7 @@ class WarmCaptureService:
             crashed.append(str(fr.id))
             log.warning("flow run %s (%s) was left %s by a previous serve: marked CRASHED", fr.name, fr.id,
                         fr.state.type.value if fr.state else "?")
+            remove_partials(Path((fr.parameters or {}).get("case", "")) / "captures")
         return crashed
 
     # -- polling and dispatch -----------------------------------------------------------------
@@ -172,3 +173,23 @@ class WarmCaptureService:
                      time.perf_counter() - t0)
         except BaseException as exc:  # the engine records the failure; never let a thread die silently
             log.warning("flow run %s raised %s: %s", fr.name, type(exc).__name__, exc)
+
+
+def remove_partials(captures_dir: Path) -> list[Path]:
+    """Remove the hidden ``.<id>.partial-*`` folders a killed capture left in *captures_dir*.
+
+    Called for the cases of crashed runs before this service runs anything, so no capture of
+    this server is writing there; the folders are never complete captures (see
+    :func:`ralpmr.io.atomic.atomic_directory`), only the dead run's leftovers.
+    """
+    import shutil
+
+    from ralpmr.io.atomic import is_partial
+
+    removed = []
+    if captures_dir.is_dir():
+        for p in captures_dir.iterdir():
+            if p.is_dir() and p.name.startswith(".") and is_partial(p):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+    return removed

@@ -46,3 +46,102 @@ def test_unreachable_server_answers_fast():
     t0 = time.monotonic()
     assert not api_healthy(f"http://127.0.0.1:{free_port()}/api", timeout_s=2)
     assert time.monotonic() - t0 < 3
+
+
+# -- the stdlib REST client of `capture --via-server` --------------------------------------------
+
+import http.server  # noqa: E402
+import json  # noqa: E402
+import threading  # noqa: E402
+
+import pytest  # noqa: E402
+
+from ralpmr.errors import RalpmrError  # noqa: E402
+from ralpmr.orchestration import (CAPTURE_MESSAGE, ServerUnreachable, api_request, parse_capture_message,  # noqa: E402
+                                  ui_url_for, wait_for_flow_run)
+
+
+class _Api:
+    """A tiny HTTP server on a free loopback port answering from a script of (status, body)."""
+
+    def __init__(self, answers):
+        self.answers = list(answers)
+        self.requests = []
+        api = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def _answer(self):
+                length = int(self.headers.get("Content-Length") or 0)
+                api.requests.append((self.command, self.path, self.rfile.read(length) if length else b""))
+                status, body = api.answers.pop(0) if len(api.answers) > 1 else api.answers[0]
+                data = json.dumps(body).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            do_GET = do_POST = _answer
+
+            def log_message(self, *args):
+                pass
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/api"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+def test_api_request_retries_a_busy_servers_503():
+    with _Api([(503, {"exception_message": "Service Unavailable"}), (200, {"id": "x"})]) as api:
+        assert api_request(api.url, "POST", "deployments/1/create_flow_run", {"a": 1}) == {"id": "x"}
+        assert [r[0] for r in api.requests] == ["POST", "POST"]
+
+
+def test_api_request_names_a_client_error_without_retrying():
+    with _Api([(404, {"detail": "Deployment not found"})]) as api:
+        with pytest.raises(RalpmrError, match="HTTP 404.*Deployment not found"):
+            api_request(api.url, "GET", "deployments/name/capture/ralpmr")
+        assert len(api.requests) == 1
+
+
+def test_api_request_to_a_closed_port_is_server_unreachable():
+    with pytest.raises(ServerUnreachable, match="does not answer"):
+        api_request(f"http://127.0.0.1:{free_port()}/api", "GET", "health", retry_s=0)
+
+
+def test_wait_returns_the_final_state_with_the_flows_message():
+    running = {"id": "r", "state": {"type": "RUNNING"}}
+    failed = {"id": "r", "state": {"type": "FAILED", "message": "/x/left.png: not an image"}}
+    with _Api([(200, running), (200, running), (200, failed)]) as api:
+        fr = wait_for_flow_run(api.url, "r", timeout_s=10)
+    assert fr["state"]["message"] == "/x/left.png: not an image"
+
+
+def test_wait_on_a_server_that_goes_away_says_so():
+    with _Api([(200, {"id": "r", "state": {"type": "RUNNING"}})]) as api:
+        url = api.url
+    # the server is gone now (its port closed), as a killed one is
+    with pytest.raises(ServerUnreachable, match="stopped answering while flow run r was"):
+        wait_for_flow_run(url, "r", timeout_s=10)
+
+
+def test_capture_message_round_trip():
+    msg = CAPTURE_MESSAGE.format(capture_id="20261217T120136.307Z", status="ok")
+    assert parse_capture_message(msg) == ("20261217T120136.307Z", "ok")
+    assert parse_capture_message("Flow run completed") is None
+
+
+def test_ui_url_is_the_default_ui_the_server_announces():
+    settings = {"api_url": "http://127.0.0.1:1/api", "default_ui": "v2", "v1_base_url": "/", "v2_base_url": "/v2"}
+    with _Api([(200, settings)]) as api:
+        assert ui_url_for(api.url) == api.url[:-4] + "/v2"
+    with _Api([(200, dict(settings, default_ui="v1"))]) as api:
+        assert ui_url_for(api.url) == api.url[:-4]

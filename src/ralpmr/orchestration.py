@@ -90,12 +90,24 @@ class ServerProcess:
             p.wait(timeout=10)
 
 
+def _die_with_parent() -> None:
+    """In a child before exec: SIGKILL it when the thread that started it dies (Linux prctl)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the server outlives a killed parent
+        pass
+
+
 def start_server(port: int | None = None, *, home: str | os.PathLike | None = None, host: str = "127.0.0.1",
                  timeout_s: float = 90.0) -> ServerProcess:
     """Connect to the Prefect server on *host:port*, or start one there and wait until it answers.
 
     The server uses SQLite in ``PREFECT_HOME`` unless ``PREFECT_API_DATABASE_CONNECTION_URL`` is
-    set (e.g. to PostgreSQL).
+    set (e.g. to PostgreSQL).  A server started here dies with the process that started it, even
+    when that one is SIGKILLed: a waiting ``capture --via-server`` then sees the server go away
+    instead of a run that stays RUNNING forever.
     """
     port = port or DEFAULT_PORT
     url = api_url_for(port, host)
@@ -114,7 +126,7 @@ def start_server(port: int | None = None, *, home: str | os.PathLike | None = No
     fh = open(log_path, "ab")
     cmd = [sys.executable, "-m", "prefect", "server", "start", "--host", host, "--port", str(port)]
     proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_die_with_parent)
     server = ServerProcess(url, proc, log_path)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -132,8 +144,16 @@ class FlowRunFailed(RalpmrError):
     """A flow run ended in a state other than COMPLETED; the message is the flow's own."""
 
 
-def api_request(api_url: str, method: str, path: str, body: dict | None = None, *, timeout_s: float = 10.0):
+#: HTTP answers of a busy server (SQLite locked, still starting): the request is retried
+RETRY_STATUS = (429, 502, 503, 504)
+
+
+def api_request(api_url: str, method: str, path: str, body: dict | None = None, *, timeout_s: float = 10.0,
+                retry_s: float = 20.0):
     """One JSON request to the Prefect REST API (stdlib only, so a client needs no Prefect import).
+
+    A busy server's 429/502/503/504 is retried with back-off for up to *retry_s* seconds (a
+    POST that must not run twice carries an idempotency key).
 
     Raises
     ------
@@ -146,16 +166,23 @@ def api_request(api_url: str, method: str, path: str, body: dict | None = None, 
 
     url = f"{api_url.rstrip('/')}/{path.lstrip('/')}"
     data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as r:
-            raw = r.read()
-    except urllib.error.HTTPError as exc:
-        detail = exc.read().decode(errors="replace")[:300]
-        raise RalpmrError(f"Prefect API {method} {path}: HTTP {exc.code} {detail}") from None
-    except (urllib.error.URLError, OSError) as exc:
-        raise ServerUnreachable(f"the Prefect server at {api_url} does not answer ({exc})") from None
-    return json.loads(raw) if raw else None
+    deadline = time.monotonic() + retry_s
+    delay = 0.1
+    while True:
+        req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout_s) as r:
+                raw = r.read()
+            return json.loads(raw) if raw else None
+        except urllib.error.HTTPError as exc:
+            detail = exc.read().decode(errors="replace")[:300]
+            if exc.code in RETRY_STATUS and time.monotonic() + delay < deadline:
+                time.sleep(delay)
+                delay = min(2.0, delay * 2)
+                continue
+            raise RalpmrError(f"Prefect API {method} {path}: HTTP {exc.code} {detail}") from None
+        except (urllib.error.URLError, OSError) as exc:
+            raise ServerUnreachable(f"the Prefect server at {api_url} does not answer ({exc})") from None
 
 
 def trigger_deployment(api_url: str, flow_name: str, parameters: dict) -> dict:
@@ -167,8 +194,12 @@ def trigger_deployment(api_url: str, flow_name: str, parameters: dict) -> dict:
             raise
         raise RalpmrError(f"no deployment {flow_name}/{DEPLOYMENT} at {api_url}: is `ralpmr serve` running? "
                           f"({exc})") from None
+    import uuid
+
     params = {k: v for k, v in parameters.items() if v is not None}
-    return api_request(api_url, "POST", f"deployments/{dep['id']}/create_flow_run", {"parameters": params})
+    # the key makes a retried POST (a busy server's 503) return the same run instead of a second one
+    return api_request(api_url, "POST", f"deployments/{dep['id']}/create_flow_run",
+                       {"parameters": params, "idempotency_key": uuid.uuid4().hex})
 
 
 FINAL_STATES = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
