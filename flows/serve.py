@@ -121,6 +121,8 @@ def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settl
     # before the first Prefect import: Prefect reads its settings once, at import
     os.environ["PREFECT_API_URL"] = server.api_url
     os.environ.setdefault("PREFECT_RUNNER_POLL_FREQUENCY", "2")  # pre-op/calibrate runs start within 2 s
+    # a busy SQLite server answers 503 now and then: retry longer than Prefect's default 5 times
+    os.environ.setdefault("PREFECT_CLIENT_MAX_RETRIES", "12")
     from prefect import serve
     from prefect.settings import PREFECT_API_URL, temporary_settings
 

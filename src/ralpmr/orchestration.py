@@ -120,6 +120,8 @@ def start_server(port: int | None = None, *, home: str | os.PathLike | None = No
     env["PREFECT_UI_API_URL"] = url
     env["PREFECT_SERVER_API_HOST"] = host
     env["PREFECT_SERVER_API_PORT"] = str(port)
+    # SQLite on a busy 2-core machine: wait for the lock rather than answer 503 after 10 s
+    env.setdefault("PREFECT_SERVER_DATABASE_TIMEOUT", "30")
     log_dir = Path(env.get("PREFECT_HOME", Path.home() / ".prefect"))
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"server-{port}.log"

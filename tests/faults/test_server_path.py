@@ -1,0 +1,272 @@
+"""Fault catalogue, server path: ``ralpmr capture --via-server`` against a real ``ralpmr serve``.
+
+Each fault asserts the catalogue's three things (exit code, one line naming the file or server
+and the problem, earlier outputs byte-identical).  One real Prefect server and ``ralpmr serve``
+(free loopback port, temporary ``PREFECT_HOME``) serve the whole module; the last fault kills it
+mid-capture and restarts it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from ralpmr.orchestration import api_request, free_port, server_env
+
+
+def _fault_helpers():
+    """tests/faults/conftest.py's helpers (by path: tests/ has no packages, and two conftest.py exist)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("faults_helpers", Path(__file__).with_name("conftest.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+_h = _fault_helpers()
+REPO, assert_fault, assert_unchanged, cli, snapshot = _h.REPO, _h.assert_fault, _h.assert_unchanged, _h.cli, _h.snapshot
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+#: ``ralpmr serve`` in a child that SIGKILLs itself the first time a capture writes its overlay:
+#: mid-write, with the capture's hidden partial folder half full.
+_SERVE_KILLED_MID_CAPTURE = textwrap.dedent("""
+    import os, signal, sys
+    import ralpmr.scene.overlay as overlay
+    def killed_here(*a, **k):
+        os.kill(os.getpid(), signal.SIGKILL)
+    overlay.write_png = killed_here
+    from ralpmr.cli.main import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+class Served:
+    """A ``ralpmr serve`` child on *port* with its own ``PREFECT_HOME``; ended by process group."""
+
+    def __init__(self, cases: Path, home: Path, port: int, log: Path):
+        self.cases, self.home, self.port, self.log = cases, home, port, log
+        self.api_url = f"http://127.0.0.1:{port}/api"
+        self.env = server_env(api_url=self.api_url, home=home)
+        self.env["PYTHONPATH"] = os.pathsep.join([str(REPO / "src"), str(REPO), self.env.get("PYTHONPATH", "")])
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, *, killed_mid_capture: bool = False, timeout_s: float = 240) -> None:
+        args = ["serve", "--cases", str(self.cases), "--port", str(self.port)]
+        cmd = ([sys.executable, "-c", _SERVE_KILLED_MID_CAPTURE, *args] if killed_mid_capture
+               else [sys.executable, "-m", "ralpmr", *args])
+        fh = open(self.log, "ab")
+        mark = self.log.stat().st_size
+        self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+        while "Prefect UI at" not in self.log.read_bytes()[mark:].decode(errors="replace"):
+            assert self.proc.poll() is None, self.log.read_text()[-3000:]
+            assert time.monotonic() < deadline, "serve did not start: " + self.log.read_text()[-3000:]
+            time.sleep(0.2)
+
+    def stop(self, *, server_gone: bool = False) -> None:
+        p = self.proc
+        if p is None or p.poll() is not None:
+            return
+        try:
+            os.killpg(p.pid, signal.SIGTERM)
+            p.wait(timeout=20)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def prefect_api(tmp_path_factory):
+    """One Prefect server for the module (serve restarts connect to it again; its DB survives them)."""
+    from ralpmr.orchestration import start_server
+
+    home = tmp_path_factory.mktemp("prefect-home")
+    server = start_server(free_port(), home=home)
+    yield server, home
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def served(fault_base, prefect_api, tmp_path_factory):
+    server, home = prefect_api
+    root = tmp_path_factory.mktemp("server-path")
+    cases = root / "cases"
+    for name in ("case", "other"):  # two cases: captures of different cases run side by side
+        shutil.copytree(fault_base, cases / name, symlinks=True)
+    s = Served(cases, home, int(server.api_url.rsplit(":", 1)[1].split("/")[0]), root / "serve.log")
+    s.start()
+    yield s
+    s.stop()
+
+
+def _capture(served: Served, *extra, case: Path | None = None, left=None, right=None):
+    case = case or served.cases / "case"
+    return cli("capture", case, "--left", left or case / "intraop" / "left.png",
+               "--right", right or case / "intraop" / "right.png", "--via-server", "--api-url", served.api_url,
+               "--timeout", "240", *extra)
+
+
+def test_server_down_is_one_line_naming_the_server(fault_case):
+    url = f"http://127.0.0.1:{free_port()}/api"
+    before = snapshot(fault_case)
+    t0 = time.monotonic()
+    r = cli("capture", fault_case, "--left", fault_case / "intraop" / "left.png",
+            "--right", fault_case / "intraop" / "right.png", "--via-server", "--api-url", url)
+    assert time.monotonic() - t0 < 10  # no hang
+    assert_fault(r, rc=1, names=url, says="no Prefect server answers", before=before, root=fault_case)
+
+
+def test_server_without_the_capture_deployment(fault_case, prefect_api):
+    server, _ = prefect_api  # a Prefect server on which no `ralpmr serve` has registered anything yet
+    deployments = api_request(server.api_url, "POST", "deployments/filter", {})
+    if any(d["name"] == "ralpmr" for d in deployments):
+        pytest.skip("this worker's server already has the deployments (test order)")
+    before = snapshot(fault_case)
+    r = cli("capture", fault_case, "--left", fault_case / "intraop" / "left.png",
+            "--right", fault_case / "intraop" / "right.png", "--via-server", "--api-url", server.api_url)
+    assert_fault(r, rc=1, names="capture/ralpmr", says="is `ralpmr serve` running", before=before, root=fault_case)
+
+
+def test_corrupt_image_prints_the_flows_own_message(served, tmp_path):
+    case = served.cases / "case"
+    bad = tmp_path / "left.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 200)  # a PNG signature and nothing decodable
+    before = snapshot(case)
+    r = _capture(served, left=bad)
+    assert_fault(r, rc=1, names=bad, says=r"FAILED: .*left\.png", before=before, root=case)
+
+
+def test_missing_right_image_fails_before_any_work(served, tmp_path):
+    case = served.cases / "case"
+    before = snapshot(case)
+    r = _capture(served, right=tmp_path / "nowhere.png")
+    assert_fault(r, rc=1, names=tmp_path / "nowhere.png", says="image not found", before=before, root=case)
+
+
+def test_broken_calibration_is_named(served, tmp_path):
+    case = served.cases / "case"
+    calib = tmp_path / "calibration.json"
+    calib.write_text("{ not json")
+    before = snapshot(case)
+    r = _capture(served, "--calibration", calib)
+    assert_fault(r, rc=1, names=calib, before=before, root=case)
+
+
+def test_existing_capture_id_is_refused_by_the_flow(served):
+    case = served.cases / "case"
+    before = snapshot(case)
+    r = _capture(served, "--id", "auto")
+    assert_fault(r, rc=1, names="auto", says="already exists", before=before, root=case)
+
+
+def test_capture_id_that_leaves_the_case(served):
+    case = served.cases / "case"
+    before = snapshot(served.cases)
+    r = _capture(served, "--id", "../escaped")
+    assert_fault(r, rc=1, names="escaped", before=before, root=served.cases)
+
+
+def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
+    """Deliverable 4: 3 + 2 requests at once; all complete, own folders, a case's runs one after another."""
+    cases = [served.cases / "case"] * 3 + [served.cases / "other"] * 2
+    before = {c: set(p.name for p in (c / "captures").iterdir()) for c in set(cases)}
+    clients = [subprocess.Popen(
+        [sys.executable, "-m", "ralpmr", "capture", c, "--left", c / "intraop" / "left.png",
+         "--right", c / "intraop" / "right.png", "--via-server", "--api-url", served.api_url, "--timeout", "300"],
+        env=served.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+        start_new_session=True) for c in cases]
+    results = [(p.communicate(timeout=400), p.returncode) for p in clients]
+    assert all(rc == 0 for _, rc in results), ([err for (_, err), rc in results if rc], served.log.read_text()[-3000:])
+    folders = [Path(out.strip()) for (out, _), _ in results]
+    assert len(set(folders)) == 5 and all((f / "scene.glb").is_file() and (f / "overlay.png").is_file()
+                                          for f in folders)
+    for c in set(cases):
+        new = set(p.name for p in (c / "captures").iterdir()) - before[c]
+        assert len(new) == cases.count(c)  # one folder per request, nothing shared or overwritten
+        regs = [json.loads((c / "captures" / n / "registration.json").read_text()) for n in new]
+        runs = [api_request(served.api_url, "GET", f"flow_runs/{r['served']['flow_run_id']}") for r in regs]
+        runs.sort(key=lambda fr: fr["created"])  # request order
+        for earlier, later in zip(runs, runs[1:]):  # queued behind the previous capture of the case
+            assert later["start_time"] >= earlier["end_time"], (earlier, later)
+    round_trips = sorted(json.loads((f / "registration.json").read_text())["served"]["round_trip_s"] for f in folders)
+    print(f"5 captures at once on 2 cases: served round trips {round_trips} s")
+
+
+def test_ui_on_a_non_default_port_shows_the_capture_artifact(served):
+    """Row 16: the UI `serve` prints talks to its own API on any port and shows a capture's artifact."""
+    import re
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the test extra")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (scripts/install.sh test installs it)")
+    assert served.port != 4200
+    ok = _capture(served, "--id", "ui-1")
+    assert ok.rc == 0, ok.err + served.log.read_text()[-3000:]
+    ui = re.search(r"Prefect UI at (\S+)", served.log.read_text()).group(1)
+    assert ui.startswith(f"http://127.0.0.1:{served.port}/")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, headless=True, args=["--no-sandbox"])
+        try:
+            page = browser.new_page()
+            page.goto(f"{ui}/artifacts/key/capture-case", timeout=60_000)
+            page.get_by_text("Capture ui-1").first.wait_for(timeout=60_000)
+            assert "Can't connect" not in page.inner_text("body")
+        finally:
+            browser.close()
+
+
+def test_served_capture_then_server_killed_mid_capture_then_retry_after_restart(served):
+    case = served.cases / "case"
+    ok = _capture(served, "--id", "served-1")
+    assert ok.rc == 0, ok.err + served.log.read_text()[-3000:]
+    assert Path(ok.out.strip()) == case.resolve() / "captures" / "served-1"
+    reg = json.loads((case / "captures" / "served-1" / "registration.json").read_text())
+    assert reg["served"]["queue_s"] >= 0 and reg["served"]["round_trip_s"] >= reg["timings_s"]["total"]
+    assert "| round_trip_s |" in (case / "captures" / "served-1" / "report.md").read_text()
+
+    # kill `ralpmr serve` in the middle of the next capture while a client waits on it
+    served.stop()
+    served.start(killed_mid_capture=True)
+    before = snapshot(case)
+    client = subprocess.Popen(
+        [sys.executable, "-m", "ralpmr", "capture", case, "--left", case / "intraop" / "left.png",
+         "--right", case / "intraop" / "right.png", "--id", "killed", "--via-server", "--api-url", served.api_url,
+         "--timeout", "240"], env=served.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        served.proc.wait(timeout=120)
+        assert served.proc.returncode == -signal.SIGKILL, served.log.read_text()[-3000:]
+        assert client.poll() is None  # still waiting: the run is RUNNING on a server nobody serves
+
+        # restart: the dead run is marked CRASHED with the truth, the waiting client says so
+        served.start()
+        out, err = client.communicate(timeout=60)
+    finally:
+        if client.poll() is None:
+            os.killpg(client.pid, signal.SIGKILL)
+            client.wait()
+    assert_fault(_h.CliResult(client.returncode, out, err), rc=1, names="CRASHED",
+                 says="no capture folder was written.*request it again", before=before, root=case)
+
+    # and the retry runs, with the same id, into a complete capture
+    retry = _capture(served, "--id", "killed")
+    assert retry.rc == 0, retry.err + served.log.read_text()[-3000:]
+    assert (case / "captures" / "killed" / "scene.glb").is_file()
+    assert not [p for p in (case / "captures").iterdir() if ".partial-" in p.name]
