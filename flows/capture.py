@@ -79,7 +79,7 @@ def run_capture_task(case: str, left: str, right: str, calibration: str | None, 
         progress.update(100.0 * fraction)
 
     # in `ralpmr serve` the cache is warm: the case's pre-op models are read once per change of preop/
-    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage,
+    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage, source="flow",
                       preop_loader=PREOP_CACHE.get, served=served)
     progress.finish()
     return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration,

@@ -16,14 +16,9 @@ def deployments():
     from .calibrate import calibrate_flow
     from .preop import preop_flow
     from .reprocess import reprocess_flow
+    from .train_tooltips import train_tooltips
 
-    flows = [preop_flow, calibrate_flow, reprocess_flow]
-    try:
-        from .train_tooltips import train_tooltips
-
-        flows.append(train_tooltips)
-    except ImportError:
-        pass
+    flows = [preop_flow, calibrate_flow, reprocess_flow, train_tooltips]
     return [f.to_deployment(name=DEPLOYMENT) for f in flows]
 
 

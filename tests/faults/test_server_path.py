@@ -23,30 +23,19 @@ import pytest
 from ralpmr.orchestration import api_request, free_port, server_env
 
 
-def _fault_helpers():
-    """tests/faults/conftest.py's helpers (by path: tests/ has no packages, and two conftest.py exist)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("faults_helpers", Path(__file__).with_name("conftest.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
-_h = _fault_helpers()
-REPO, assert_fault, assert_unchanged, cli, snapshot = _h.REPO, _h.assert_fault, _h.assert_unchanged, _h.cli, _h.snapshot
+from . import conftest as _h
+from .conftest import REPO, assert_fault, cli, snapshot
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-#: ``ralpmr serve`` in a child that SIGKILLs itself the first time a capture writes its overlay:
+#: ``ralpmr serve`` in a child that SIGKILLs itself the first time a capture writes its files:
 #: mid-write, with the capture's hidden partial folder half full.
 _SERVE_KILLED_MID_CAPTURE = textwrap.dedent("""
     import os, signal, sys
-    import ralpmr.scene.overlay as overlay
+    import ralpmr.pipeline.record as record
     def killed_here(*a, **k):
         os.kill(os.getpid(), signal.SIGKILL)
-    overlay.write_png = killed_here
+    record.write_new_capture = killed_here
     from ralpmr.cli.main import main
     sys.exit(main(sys.argv[1:]))
 """)
