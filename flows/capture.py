@@ -5,8 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_progress_artifact, \
-    create_table_artifact, update_progress_artifact
+from prefect.artifacts import (
+    create_link_artifact,
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
 
 from ._artifacts import artifact_key, image_markdown, markdown_table, photo_markdown
 
@@ -37,7 +42,6 @@ class _ProgressArtifact:
     def __init__(self, key: str):
         import queue
         import threading
-
         from contextvars import copy_context
 
         self._queue: queue.Queue = queue.Queue()

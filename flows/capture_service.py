@@ -31,8 +31,10 @@ from ralpmr.log import get_logger
 
 log = get_logger("capture-service")
 
-CRASH_MESSAGE = ("ralpmr serve stopped during this capture; no capture folder was written "
-                 "(captures are written complete or not at all): request it again")
+CRASH_MESSAGE = (
+    "ralpmr serve stopped during this capture; no capture folder was written "
+    "(captures are written complete or not at all): request it again"
+)
 
 
 class WarmCaptureService:
@@ -83,22 +85,33 @@ class WarmCaptureService:
     # -- recovery -----------------------------------------------------------------------------
     def recover(self) -> list[str]:
         """Mark runs this deployment left PENDING/RUNNING (a serve that died) as CRASHED."""
-        from prefect.client.schemas.filters import (DeploymentFilter, DeploymentFilterId, FlowRunFilter,
-                                                    FlowRunFilterState, FlowRunFilterStateType)
+        from prefect.client.schemas.filters import (
+            DeploymentFilter,
+            DeploymentFilterId,
+            FlowRunFilter,
+            FlowRunFilterState,
+            FlowRunFilterStateType,
+        )
         from prefect.client.schemas.objects import StateType
         from prefect.states import Crashed
 
         client = self._sync_client()
         stale = client.read_flow_runs(
             deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[self.deployment_id])),
-            flow_run_filter=FlowRunFilter(state=FlowRunFilterState(
-                type=FlowRunFilterStateType(any_=[StateType.PENDING, StateType.RUNNING]))))
+            flow_run_filter=FlowRunFilter(
+                state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.PENDING, StateType.RUNNING]))
+            ),
+        )
         crashed = []
         for fr in stale:
             client.set_flow_run_state(fr.id, Crashed(message=CRASH_MESSAGE), force=True)
             crashed.append(str(fr.id))
-            log.warning("flow run %s (%s) was left %s by a previous serve: marked CRASHED", fr.name, fr.id,
-                        fr.state.type.value if fr.state else "?")
+            log.warning(
+                "flow run %s (%s) was left %s by a previous serve: marked CRASHED",
+                fr.name,
+                fr.id,
+                fr.state.type.value if fr.state else "?",
+            )
             remove_partials(Path((fr.parameters or {}).get("case", "")) / "captures")
         return crashed
 
@@ -120,8 +133,8 @@ class WarmCaptureService:
 
         client = self._sync_client()
         runs = client.get_scheduled_flow_runs_for_deployments(
-            deployment_ids=[self.deployment_id],
-            scheduled_before=datetime.now(timezone.utc) + timedelta(seconds=1))
+            deployment_ids=[self.deployment_id], scheduled_before=datetime.now(timezone.utc) + timedelta(seconds=1)
+        )
         claimed = 0
         for fr in sorted(runs, key=lambda r: (r.created or r.expected_start_time, str(r.id))):
             result = client.set_flow_run_state(fr.id, Pending())
@@ -146,8 +159,7 @@ class WarmCaptureService:
             if key in self._busy:
                 return  # the case's runner thread picks it up after the current capture
             self._busy.add(key)
-        t = threading.Thread(target=self._drain_case, args=(key,), name=f"ralpmr-capture-{Path(key).name}",
-                             daemon=True)
+        t = threading.Thread(target=self._drain_case, args=(key,), name=f"ralpmr-capture-{Path(key).name}", daemon=True)
         t.start()
 
     def _drain_case(self, key: str) -> None:
@@ -169,8 +181,7 @@ class WarmCaptureService:
         t0 = time.perf_counter()
         try:
             state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")
-            log.info("flow run %s: %s in %.2f s", fr.name, state.type.value if state else "?",
-                     time.perf_counter() - t0)
+            log.info("flow run %s: %s in %.2f s", fr.name, state.type.value if state else "?", time.perf_counter() - t0)
         except BaseException as exc:  # the engine records the failure; never let a thread die silently
             log.warning("flow run %s raised %s: %s", fr.name, type(exc).__name__, exc)
 

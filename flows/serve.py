@@ -69,12 +69,13 @@ def warm_up(cases_dir: Path) -> int:
     Done once at start so that the first capture pays neither the imports (~3-5 s) nor the read
     of its case's models.
     """
+    import prefect.flow_engine  # noqa: F401
+    import prefect.task_engine  # noqa: F401
+
     import ralpmr.capture  # noqa: F401  (OpenCV, the scene and overlay writers)
     import ralpmr.register.fuzzy  # noqa: F401  (Open3D, scipy)
     import ralpmr.scene.plots  # noqa: F401
     import ralpmr.stereo.reconstruct  # noqa: F401
-    import prefect.flow_engine  # noqa: F401
-    import prefect.task_engine  # noqa: F401
     from ralpmr.preop_cache import PREOP_CACHE
 
     n = 0

@@ -98,8 +98,7 @@ def read_bundle(path: str | os.PathLike, signature: str) -> dict | None:
     if "prostate" not in meshes:
         return None
     meta = header["meta"]
-    return {"meta": meta, "json": meta, "meshes": meshes, "points": points, "normals": normals,
-            "preop_dir": p.parent}
+    return {"meta": meta, "json": meta, "meshes": meshes, "points": points, "normals": normals, "preop_dir": p.parent}
 
 
 def load_preop_fast(preop_dir: str | os.PathLike, *, write_bundle: bool = True) -> dict:
