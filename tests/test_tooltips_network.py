@@ -22,10 +22,11 @@ def test_forward_pass_is_what_mlpregressor_predicts():
 
 
 def test_batch_size_doubles_in_equal_stages():
-    sizes = [batch_size_schedule(e, 150, 64, 256) for e in range(1, 151)]
+    sizes = [batch_size_schedule((e - 1) / 150, 64, 256) for e in range(1, 151)]
     assert sizes[:50] == [64] * 50 and sizes[50:100] == [128] * 50 and sizes[100:] == [256] * 50
-    assert {batch_size_schedule(e, 40, 64, 64) for e in range(1, 41)} == {64}
-    assert batch_size_schedule(1, 10, 32, 256) == 32 and batch_size_schedule(10, 10, 32, 256) == 256
+    assert {batch_size_schedule(p, 64, 64) for p in np.linspace(0, 1, 11)} == {64}
+    assert batch_size_schedule(0.0, 32, 256) == 32 and batch_size_schedule(0.99, 32, 256) == 256
+    assert batch_size_schedule(1.5, 32, 256) == 256  # past the budget: stays at the last stage
 
 
 def test_training_keeps_the_best_validation_weights():

@@ -38,8 +38,8 @@ def mlp_forward(coefs, intercepts, X) -> np.ndarray:
     return h
 
 
-def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_size: int) -> int:
-    """Mini-batch size at *epoch* (1-based): doubles in equal stages from *batch_size* to *final_batch_size*.
+def batch_size_schedule(progress: float, batch_size: int, final_batch_size: int) -> int:
+    """Mini-batch size at *progress* (0 → 1) of training: doubles in equal stages up to *final_batch_size*.
 
     Growing the batch anneals Adam's gradient noise the way a decaying learning
     rate would (Smith et al. 2018, "Don't decay the learning rate, increase the
@@ -47,7 +47,7 @@ def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_si
     ``batch_size`` may change between ``partial_fit`` epochs.
     """
     stages = max(int(round(np.log2(max(final_batch_size, batch_size) / batch_size))), 0) + 1
-    stage = min((epoch - 1) * stages // max(epochs, 1), stages - 1)
+    stage = min(int(max(progress, 0.0) * stages), stages - 1)
     return int(batch_size * 2**stage)
 
 
@@ -89,7 +89,10 @@ def _fit_network(
     t0 = time.process_time()
     epoch = 0
     for epoch in range(1, epochs + 1):
-        net.set_params(batch_size=batch_size_schedule(epoch, epochs, batch_size, final_batch_size))
+        # progress by epochs or by CPU time, whichever binds: a loaded machine still reaches the large batches
+        used = (time.process_time() - t0) / cpu_limit_s if cpu_limit_s else 0.0
+        progress = max((epoch - 1) / max(epochs, 1), used)
+        net.set_params(batch_size=batch_size_schedule(progress, batch_size, final_batch_size))
         net.partial_fit(X, Y)
         val = (
             float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean())
@@ -124,7 +127,8 @@ class MLPModel(ProjectionModel):
         batches of 64, 128 then 256 -- 1750 Adam steps -- fit the 5 min CPU budget).
     batch_size, final_batch_size : int
         The mini-batch starts at ``batch_size`` and doubles in equal stages of
-        the epochs up to ``final_batch_size`` (see :func:`batch_size_schedule`).
+        the epochs (or of the CPU limit, whichever runs out first) up to
+        ``final_batch_size`` (see :func:`batch_size_schedule`).
     lr, alpha : float
         Adam step size and L2 penalty (the paper: plain MSE, ``alpha = 0``).
     patience : int
