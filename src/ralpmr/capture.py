@@ -77,7 +77,9 @@ def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCal
     from .scene.overlay import render_overlay
 
     t0 = time.perf_counter()
-    scene = build_capture_scene(meshes_mri, T_mri_to_camera, surface, extras or {})
+    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
+    scene = build_capture_scene(meshes_mri, T_mri_to_camera, surface, extras or {}, camera_matrix=calib.left.K,
+                                image_size=left_rgb.shape[1::-1])
     if masked_points is not None and len(masked_points):
         add_masked_points(scene, masked_points)
     glb = scene.to_glb()
@@ -91,7 +93,8 @@ def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCal
 
 
 def report_markdown(case: Case, capture_id: str, registration: dict, reconstruction: dict, timings: dict,
-                    truth_errors: dict | None = None, *, files: tuple[str, ...] | set[str] = ()) -> str:
+                    truth_errors: dict | None = None, *, files: tuple[str, ...] | set[str] = (),
+                    served: dict | None = None) -> str:
     """``report.md`` text: status, residuals, per-stage timings (no patient identifiers).
 
     *files* are the names the capture has; the report links only those (a histogram that
@@ -123,6 +126,10 @@ def report_markdown(case: Case, capture_id: str, registration: dict, reconstruct
         lines += [f"| {k} | {v:.3f} |" for k, v in truth_errors.items()]
     lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in timings.items()]
+    if served:
+        lines += ["", f"Served by `ralpmr serve` (flow run `{served.get('flow_run_id')}`):", "",
+                  "| served | seconds |", "|---|---|"]
+        lines += [f"| {k} | {served[k]:.3f} |" for k in ("queue_s", "round_trip_s") if served.get(k) is not None]
     lines += [""]
     if "overlay.png" in files:
         lines += ["![overlay](overlay.png)", ""]
@@ -158,12 +165,18 @@ def truth_errors_for(case: Case, T_mri_to_camera) -> dict | None:
         if truth.get(key) is not None:
             p = np.asarray(truth[key], dtype=float)
             out[name] = float(np.linalg.norm(apply_transform(T, p) - apply_transform(T_true, p)))
+    if truth.get("tumor_centroid_camera") is not None and truth.get("tumor_centroid_mri") is not None:
+        # a surgical phantom: the gland is deformed, the tumour is where the deformation moved it
+        out["tumour_tre_displaced_mm"] = float(np.linalg.norm(
+            apply_transform(T, np.asarray(truth["tumor_centroid_mri"], dtype=float))
+            - np.asarray(truth["tumor_centroid_camera"], dtype=float)))
     return out
 
 
 def run_capture(case_path, left_path, right_path, calibration_path=None, capture_id: str | None = None, *,
                 registration_path=None, reconstruction_params=None, registration_options=None,
-                progress_callback=None, source: str = "cli") -> CaptureResult:
+                progress_callback=None, source: str = "cli", preop_loader=None,
+                served: dict | None = None) -> CaptureResult:
     """Reconstruct, register and build the scene for one stereo pair.
 
     Parameters
@@ -183,6 +196,13 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         ``T_mri_to_camera`` is used instead of the automatic registration.
     source
         Who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
+    preop_loader
+        ``loader(preop_dir) -> preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
+        compact bundle); ``ralpmr serve`` passes its in-memory cache.
+    served
+        For a capture run by the server: ``flow_run_id``, ``queue_s`` (request → work starts) and
+        ``requested_at`` (epoch seconds of the request); ``registration.json`` and the report then
+        carry them and ``round_trip_s`` (request → capture folder complete).
 
     Returns
     -------
@@ -199,12 +219,12 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         raise CaseError(f"capture {capture_id} already exists (captures are never overwritten)",
                         path=case.capture_dir(capture_id))
 
-    from .shape.preop import load_preop
+    from .preop_cache import load_preop_fast
     from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo
 
     with Steps(list(STAGES), desc="capture", callback=progress_callback) as steps:
         left_rgb, right_rgb = load_stereo_pair(left_path, right_path, calib)  # size check before any work
-        preop = load_preop(case.preop_dir)
+        preop = (preop_loader or load_preop_fast)(case.preop_dir)
         timings["load"] = time.perf_counter() - t_start
         steps.next("load")
 
@@ -258,7 +278,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
             try:
                 with writing(final), atomic_directory(final) as tmp:
                     _write_capture(tmp, case, capture_id, left_path, right_path, rec, left_rgb, registration,
-                                   residuals, glb, overlay, timings, t_start, calib, source)
+                                   residuals, glb, overlay, timings, t_start, calib, source, served)
                 break
             except FileExistsError:
                 if explicit_id:
@@ -366,7 +386,7 @@ def _history_entry(action: str, T, *, user: str | None, source: str, **more) -> 
 
 
 def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left_rgb, registration, residuals,
-                   glb, overlay, timings, t_start, calib, source="cli") -> None:
+                   glb, overlay, timings, t_start, calib, source="cli", served: dict | None = None) -> None:
     from .pipeline.record import surface_npz, write_new_capture
     from .scene.overlay import encode_png
     from .stereo.reconstruct import write_reconstruction
@@ -396,11 +416,24 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
     truth = truth_errors_for(case, registration["T_mri_to_camera"]) if registration.get("T_mri_to_camera") else None
     if truth:
         registration["truth_errors"] = truth
+    if served:
+        registration["served"] = served_timings(served)
     revision["registration.json"] = to_json(registration).encode()
     revision["report.md"] = report_markdown(case, capture_id, registration, rec_summary(rec),
                                             registration["timings_s"], truth,
-                                            files=set(revision) | {"report.md"}).encode()
+                                            files=set(revision) | {"report.md"},
+                                            served=registration.get("served")).encode()
     write_new_capture(tmp, capture_files, revision)
+
+
+def served_timings(served: dict) -> dict:
+    """``flow_run_id``, ``queue_s`` and ``round_trip_s`` (request → capture complete, now) of a served capture."""
+    out = {"flow_run_id": served.get("flow_run_id")}
+    if served.get("queue_s") is not None:
+        out["queue_s"] = round(float(served["queue_s"]), 4)
+    if served.get("requested_at") is not None:
+        out["round_trip_s"] = round(time.time() - float(served["requested_at"]), 4)
+    return out
 
 
 def _user() -> str:
