@@ -8,6 +8,7 @@ each image.
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 from sklearn.neural_network import MLPRegressor
@@ -115,6 +116,17 @@ def _fit_network(
     return best[0], best[1], hist
 
 
+def _report_epoch(on_epoch, tool: int, scaler, epoch: int, coefs, intercepts) -> None:
+    """Hand ``on_epoch`` a pixel predictor with this epoch's weights (for learning curves)."""
+    x_mean, x_scale, y_mean, y_scale = scaler
+
+    def predict(tool_xyz, camera_xyz):
+        z = (np.c_[tool_xyz, camera_xyz] - x_mean) / x_scale
+        return (mlp_forward(coefs, intercepts, z) * y_scale + y_mean).reshape(-1, 2, 2)
+
+    on_epoch(tool, epoch, predict)
+
+
 class MLPModel(ProjectionModel):
     """The paper's dense network, one per tool (6 inputs → 4 × 1024 ReLU → 4 outputs), via scikit-learn.
 
@@ -200,18 +212,7 @@ class MLPModel(ProjectionModel):
                 mu, sd, my, sy = X.mean(0), X.std(0) + 1e-9, Y.mean(0), Y.std(0) + 1e-9
                 for key, val in zip(scalers, (mu, sd, my, sy)):
                     scalers[key].append(val)
-                callback = None
-                if on_epoch is not None:
-
-                    def callback(epoch, coefs, intercepts, k=k, mu=mu, sd=sd, my=my, sy=sy):
-                        on_epoch(
-                            k,
-                            epoch,
-                            lambda t, c: (mlp_forward(coefs, intercepts, (np.c_[t, c] - mu) / sd) * sy + my).reshape(
-                                -1, 2, 2
-                            ),
-                        )
-
+                callback = None if on_epoch is None else partial(_report_epoch, on_epoch, k, (mu, sd, my, sy))
                 v = is_val[mk]
                 coefs, intercepts, hist = _fit_network(
                     (X[~v] - mu) / sd,
