@@ -34,7 +34,8 @@ def main() -> int:
 
     import numpy as np
 
-    from ralpmr.capture import nudge_capture, render_outputs, revert_capture, run_capture
+    import ralpmr.capture as capture
+    from ralpmr.capture import nudge_capture, render_outputs, run_capture
     from ralpmr.case import open_case
     from ralpmr.io.calibration import load_calibration
     from ralpmr.phantom import make_phantom
@@ -51,6 +52,7 @@ def main() -> int:
         run_preop(case, organs=["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"], write_scene=False)
         res = run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png", capture_id="b")
         folder = res.folder
+        print(f"ralpmr from {capture.__file__}")
         print(f"capture write stage: {res.registration['timings_s']['write']:.3f} s "
               f"(total {res.registration['timings_s']['total']:.2f} s)")
 
@@ -68,9 +70,11 @@ def main() -> int:
             nudge_capture(case, "b", translate_mm=(0.5, 0, 0))
             nudge_s.append(time.perf_counter() - t)
         size1 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
-        t = time.perf_counter()
-        revert_capture(case, "b", 0)
-        revert_s = time.perf_counter() - t
+        revert_s = float("nan")
+        if hasattr(capture, "revert_capture"):  # absent before the capture record (baseline runs of old code)
+            t = time.perf_counter()
+            capture.revert_capture(case, "b", 0)
+            revert_s = time.perf_counter() - t
         n, r = statistics.median(nudge_s), statistics.median(render_s)
         print(f"nudge (load, render, score, write one revision, swap): median {n:.3f} s of {args.repeat}")
         print(f"baseline render only (scene + overlay, no surface, nothing written): median {r:.3f} s; ratio {n / r:.2f}")

@@ -296,4 +296,5 @@ def test_a_capture_keeps_what_rebuilds_its_scene(first_capture, case):
         assert len(z["faces"]) > 0 and z["vertices"].shape[1] == 3 and len(z["uv"]) == len(z["vertices"])
     cal = json.loads((folder / "calibration.json").read_text())
     assert cal["T"] == json.loads((case / "calibration.json").read_text())["T"]
-    assert (folder / "current").is_symlink() and (folder / "scene.glb").resolve().parent.name == "0000"
+    assert (folder / "current").is_symlink() and (folder / "scene.glb").resolve().parent.parent.name == "revisions"
+    assert (folder / "scene_auto.glb").resolve().parent.name == "0000"
