@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from ralpmr.pipeline.score import score_registration
 from ralpmr.shape.icosphere import geodesic_dome
@@ -10,19 +11,22 @@ from ralpmr.transforms import make_transform
 
 
 def _preop():
-    V, F = geodesic_dome(8)
-    return {"meshes": {"prostate": (np.asarray(V) * 20.0, np.asarray(F))}}
+    V, F = geodesic_dome(16)
+    V = np.asarray(V)
+    return {"meshes": {"prostate": (V * 20.0, np.asarray(F))}, "points": {"prostate": V * 20.0},
+            "normals": {"prostate": V}}
 
 
 def test_points_on_the_surface_score_zero_and_the_same_twice():
     preop = _preop()
     T = make_transform(np.eye(3), [0.0, 0.0, 100.0])
     V = preop["meshes"]["prostate"][0]
-    points = V[::3] + [0.0, 0.0, 100.0]
+    points = V[::3] * 1.001 + [0.0, 0.0, 100.0]
     a, ra = score_registration(preop, T, points)
     b, rb = score_registration(preop, T, points)
     assert a == b and np.array_equal(ra, rb)
-    assert a["mean_residual_mm"] < 1e-3 and a["inlier_fraction"] == 1.0 and len(ra) == len(points)
+    assert a["mean_residual_mm"] == pytest.approx(0.02, abs=1e-4)  # 0.1 % of the 20 mm radius outside
+    assert a["inlier_fraction"] == 1.0 and len(ra) == len(points)
 
 
 def test_no_inliers_gives_none_not_nan():

@@ -354,14 +354,6 @@ def _registration_from_file(path: Path, preop: dict, rec) -> tuple[dict, np.ndar
     return out, np.empty(0)  # scored by run_capture with score_registration, like the automatic result
 
 
-def surface_distances(mesh_mri, T_mri_to_camera, points_cam) -> np.ndarray:
-    """Unsigned distance (mm) of camera-frame points to a transformed pre-op mesh."""
-    from .shape.metrics import point_to_mesh_distance
-
-    V, F = mesh_mri
-    return point_to_mesh_distance(np.asarray(points_cam), apply_transform(T_mri_to_camera, V), F)
-
-
 def _histogram_png(capture_id: str, residuals) -> bytes | None:
     """The error histogram of the points on the gland, or None when there are no residuals."""
     from .scene.plots import error_histogram_png

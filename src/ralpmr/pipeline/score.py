@@ -5,23 +5,27 @@ from __future__ import annotations
 import numpy as np
 
 from ..register.result import residual_summary
-from ..transforms import apply_transform
 
 
 def score_registration(preop: dict, T_mri_to_camera, points) -> tuple[dict, np.ndarray]:
     """Residuals of the stereo points against the registered pre-op prostate.
 
     Every capture path (automatic, ``--use-registration``, nudge, undo) scores with this,
-    so the same transform always gets the same numbers (a zero nudge changes none).
+    so the same transform always gets the same numbers (a zero nudge changes none).  The
+    distance is the registration's own (:func:`ralpmr.register.fuzzy.surface_residuals`:
+    point-to-plane to the nearest pre-op surface point, plain distance off the model's
+    edge), on every point: one k-d tree query, milliseconds.
 
     Parameters
     ----------
     preop : dict
-        :func:`ralpmr.shape.preop.load_preop` output (``meshes["prostate"]`` is used).
+        :func:`ralpmr.shape.preop.load_preop` output (``points`` / ``normals`` of the prostate).
     T_mri_to_camera : (4, 4) array
         Patient LPS mm -> left camera mm.
     points : (N, 3) array
-        Stereo points, left camera frame, mm (all of them: no subsampling).
+        Stereo points, left camera frame, mm (all of them: no subsampling).  They are
+        rounded to float32 first, as ``points.ply`` stores them, so scoring a capture's
+        points in memory and from its folder gives the same numbers.
 
     Returns
     -------
@@ -29,16 +33,19 @@ def score_registration(preop: dict, T_mri_to_camera, points) -> tuple[dict, np.n
         :func:`ralpmr.register.result.residual_summary` (inlier mean/median/p95, inlier
         fraction); NaN values become None so the dict is JSON-ready.
     residuals : (N,) array
-        Unsigned point-to-mesh distance of every point, mm.
+        Distance of every point to the registered prostate surface, mm.
     """
-    from ..shape.metrics import point_to_mesh_distance
+    from ..register.fuzzy import surface_residuals
 
-    V, F = preop["meshes"]["prostate"]
-    pts = np.asarray(points, dtype=float).reshape(-1, 3)
-    residuals = (
-        point_to_mesh_distance(pts, apply_transform(np.asarray(T_mri_to_camera, float), V), F)
-        if len(pts)
-        else np.empty(0)
-    )
+    pts = np.asarray(points, dtype=np.float32).astype(float).reshape(-1, 3)
+    if not len(pts):
+        residuals = np.empty(0)
+    else:
+        residuals = surface_residuals(
+            np.asarray(T_mri_to_camera, float),
+            np.asarray(preop["points"]["prostate"], float),
+            np.asarray(preop["normals"]["prostate"], float),
+            pts,
+        )
     summary = {k: (float(v) if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()}
     return summary, residuals
