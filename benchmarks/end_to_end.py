@@ -109,7 +109,7 @@ def _run_cli(argv: list[str], env: dict) -> float:
     r = subprocess.run([str(Path(sys.executable).with_name("ralpmr")), *argv], env=env, capture_output=True,
                        text=True, stdin=subprocess.DEVNULL)
     dt = time.perf_counter() - t0
-    if r.returncode != 0:
+    if r.returncode not in (0, 3):  # 3: the registration failed, but scene + overlay (with its banner) are written
         raise SystemExit(f"`ralpmr {' '.join(argv)}` exited {r.returncode}: {r.stderr.strip()[-500:]}")
     return dt
 
@@ -154,6 +154,7 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
             first = _run_cli(served, env)
             warm = [_run_cli(served, env) for _ in range(repeat)]
             regs = [json.loads(p.read_text()) for p in sorted(case.glob("captures/*/registration.json"))]
+            statuses = [r.get("status") for r in regs if "served" in r]
             queue = [r["served"]["queue_s"] for r in regs if "served" in r]
             served_stages = [r["timings_s"] for r in regs if "served" in r][1:]
             cli = [_run_cli(["capture", str(case), "--left", str(left), "--right", str(right)], env)
@@ -185,6 +186,7 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
                 print(f"{name:<34}{statistics.median(v):>10.3f}{_p95(v):>8.3f}{statistics.median(v) / b:>8.2f}")
         print("served pipeline stages (median of the warm requests, s): "
               + ", ".join(f"{k} {statistics.median(s[k] for s in served_stages):.3f}" for k in served_stages[0]))
+        print(f"registration status of the served captures: {statuses.count('ok')} ok of {len(statuses)}")
         print("targets: warm median ≤ 2.5 s, p95 ≤ 4 s; first request ≤ 6 s; in-process pipeline ≤ 0.5 s")
     return 0
 
