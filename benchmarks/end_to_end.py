@@ -151,14 +151,28 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
             ready_s = time.perf_counter() - t_serve
             served = ["capture", str(case), "--left", str(left), "--right", str(right), "--via-server",
                       "--api-url", api]
+            # every measurement is paired with a bare SGBM just before it: this machine's load drifts
+            opencv_baseline(left, right, calib)  # warm-up (OpenCV's thread pool, page cache)
+            base_first = opencv_baseline(left, right, calib)
             first = _run_cli(served, env)
-            warm = [_run_cli(served, env) for _ in range(repeat)]
+            warm, base = [], []
+            for _ in range(repeat):
+                base.append(opencv_baseline(left, right, calib))
+                warm.append(_run_cli(served, env))
             regs = [json.loads(p.read_text()) for p in sorted(case.glob("captures/*/registration.json"))]
             statuses = [r.get("status") for r in regs if "served" in r]
             queue = [r["served"]["queue_s"] for r in regs if "served" in r]
             served_stages = [r["timings_s"] for r in regs if "served" in r][1:]
-            cli = [_run_cli(["capture", str(case), "--left", str(left), "--right", str(right)], env)
-                   for _ in range(3)]
+            cli, base_cli = [], []
+            for _ in range(3):
+                base_cli.append(opencv_baseline(left, right, calib))
+                cli.append(_run_cli(["capture", str(case), "--left", str(left), "--right", str(right)], env))
+            inproc, base_inproc = [], []
+            for _ in range(3):
+                base_inproc.append(opencv_baseline(left, right, calib))
+                t0 = time.perf_counter()
+                run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
+                inproc.append(time.perf_counter() - t0)
         finally:
             try:
                 os.killpg(proc.pid, signal.SIGTERM)
@@ -166,24 +180,23 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=10)
-        opencv_baseline(left, right, calib)  # warm-up
-        inproc, base = [], []
-        for _ in range(3):
-            base.append(opencv_baseline(left, right, calib))
-            t0 = time.perf_counter()
-            run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
-            inproc.append(time.perf_counter() - t0)
-        b = statistics.median(base)
+        b = statistics.median(base + base_cli + base_inproc + [base_first])
+
+        def ratio(values, bases):
+            return statistics.median(v / bb for v, bb in zip(values, bases))
+
         print(f"served capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), 1 first + {repeat} warm "
               f"requests, `ralpmr capture --via-server` wall time (button → scene + overlay on disk)")
-        print(f"{'':<34}{'median s':>10}{'p95 s':>8}{'/ SGBM':>8}")
-        rows = [("serve start → ready (once)", [ready_s]), ("served, first request", [first]),
-                ("served, warm", warm), ("  of which queue (server)", queue[1:]),
-                ("  of which pipeline (server)", [s["total"] for s in served_stages]),
-                ("CLI `ralpmr capture` (cold)", cli), ("in-process run_capture", inproc), ("bare OpenCV SGBM", base)]
-        for name, v in rows:
+        print(f"{'':<34}{'median s':>10}{'p95 s':>8}{'/ SGBM':>8}   (ratio: to the SGBM run just before each)")
+        rows = [("serve start → ready (once)", [ready_s], [b]), ("served, first request", [first], [base_first]),
+                ("served, warm", warm, base), ("  of which queue (server)", queue[1:], base),
+                ("  of which pipeline (server)", [s["total"] for s in served_stages], base),
+                ("CLI `ralpmr capture` (cold)", cli, base_cli), ("in-process run_capture", inproc, base_inproc),
+                ("bare OpenCV SGBM", base + base_cli + base_inproc + [base_first], None)]
+        for name, v, bases in rows:
             if v:
-                print(f"{name:<34}{statistics.median(v):>10.3f}{_p95(v):>8.3f}{statistics.median(v) / b:>8.2f}")
+                r = ratio(v, bases) if bases else 1.0
+                print(f"{name:<34}{statistics.median(v):>10.3f}{_p95(v):>8.3f}{r:>8.2f}")
         print("served pipeline stages (median of the warm requests, s): "
               + ", ".join(f"{k} {statistics.median(s[k] for s in served_stages):.3f}" for k in served_stages[0]))
         print(f"registration status of the served captures: {statuses.count('ok')} ok of {len(statuses)}")
