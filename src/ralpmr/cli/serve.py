@@ -13,7 +13,9 @@ def add_parser(sub, parent):
             "PREFECT_API_DATABASE_CONNECTION_URL for PostgreSQL), serve the deployments preop/ralpmr, "
             "capture/ralpmr, calibrate/ralpmr, reprocess/ralpmr and train-tooltips/ralpmr, and watch "
             "CASES/*/mri/ so that a new or changed MRI runs the pre-op flow once (after the files settle). "
-            "Open http://127.0.0.1:PORT to inspect runs and artifacts. Stop with Ctrl-C."
+            "Captures run in this process, warm (imports done, each case's pre-op models in memory). "
+            "Open the UI URL it prints (http://127.0.0.1:PORT/v2 on Prefect 3.9) to inspect runs and artifacts. "
+            "Stop with Ctrl-C."
         ),
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases to watch (default: %(default)s)")
