@@ -48,7 +48,7 @@ def save_model(path, model: ProjectionModel, extra: dict | None = None) -> Path:
     }
     buf = io.BytesIO()
     payload = {k: np.asarray(v) for k, v in arrays.items()}
-    payload[_META_KEY] = np.array(to_json(header, indent=None))
+    payload[_META_KEY] = np.array(to_json(header, indent=None))  # type: ignore[arg-type]  # json.dumps takes None
     np.savez(buf, allow_pickle=False, **payload)
     return atomic_write_bytes(path, buf.getvalue())
 
