@@ -174,12 +174,13 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
                 run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
                 inproc.append(time.perf_counter() - t0)
         finally:
-            try:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(timeout=15)
-            except (ProcessLookupError, subprocess.TimeoutExpired):
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=10)
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(timeout=10)
         b = statistics.median(base + base_cli + base_inproc + [base_first])
 
         def ratio(values, bases):

@@ -101,11 +101,12 @@ def _die_with_parent() -> None:
 
 
 def start_server(port: int | None = None, *, home: str | os.PathLike | None = None, host: str = "127.0.0.1",
-                 timeout_s: float = 90.0) -> ServerProcess:
+                 timeout_s: float = 240.0) -> ServerProcess:
     """Connect to the Prefect server on *host:port*, or start one there and wait until it answers.
 
     The server uses SQLite in ``PREFECT_HOME`` unless ``PREFECT_API_DATABASE_CONNECTION_URL`` is
-    set (e.g. to PostgreSQL).  A server started here dies with the process that started it, even
+    set (e.g. to PostgreSQL).  *timeout_s* is generous: a fresh server needs 20 s on a quiet 2-core
+    machine and over 90 s when that machine is busy.  A server started here dies with the process that started it, even
     when that one is SIGKILLed: a waiting ``capture --via-server`` then sees the server go away
     instead of a run that stays RUNNING forever.
     """
