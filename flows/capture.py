@@ -5,35 +5,87 @@ from __future__ import annotations
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_progress_artifact, \
-    create_table_artifact, update_progress_artifact
+from prefect.artifacts import (
+    create_link_artifact,
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
 
-from ._artifacts import artifact_key, image_markdown, markdown_table
+from ._artifacts import artifact_key, image_markdown, markdown_table, photo_markdown
 
 
 @task(retries=1, retry_delay_seconds=1)
 def check_inputs(case: str, left: str, right: str, calibration: str | None) -> None:
-    """Fail fast (before any work) on a missing pre-op, unreadable images or a mismatched calibration."""
+    """Fail fast (before any work) on a missing pre-op, missing images or an invalid calibration.
+
+    Decoding the images is left to the capture, which checks them (and their size against the
+    calibration) first, before any work: decoding them twice would cost the surgeon ~0.1 s.
+    """
     from ralpmr.case import open_case
+    from ralpmr.errors import InputDataError
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.stereo.reconstruct import load_stereo_pair
 
     c = open_case(case, need=("preop",))
-    load_stereo_pair(left, right, load_calibration(calibration or c.require_calibration()))
+    load_calibration(calibration or c.require_calibration())
+    for image in (left, right):
+        if not Path(image).is_file():
+            raise InputDataError("image not found", path=image)
+        if Path(image).stat().st_size == 0:
+            raise InputDataError("image file is empty", path=image)
+
+
+class _ProgressArtifact:
+    """The capture's progress artifact, updated from a thread so the API calls don't delay the stages."""
+
+    def __init__(self, key: str):
+        import queue
+        import threading
+        from contextvars import copy_context
+
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=copy_context().run, args=(self._send, key), daemon=True,
+                                        name="capture-progress")
+        self._thread.start()
+
+    def _send(self, key: str) -> None:
+        artifact_id = create_progress_artifact(progress=0.0, key=key, description="capture stages done (%)")
+        while True:
+            values = [self._queue.get()]
+            while not self._queue.empty():  # a backlog: only its latest value matters
+                values.append(self._queue.get())
+            done = None in values
+            latest = [v for v in values if v is not None]
+            if latest:
+                update_progress_artifact(artifact_id, progress=latest[-1])
+            if done:
+                return
+
+    def update(self, percent: float) -> None:
+        self._queue.put(percent)
+
+    def finish(self, timeout_s: float = 5.0) -> None:
+        self._queue.put(100.0)
+        self._queue.put(None)
+        self._thread.join(timeout_s)
 
 
 @task
-def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None) -> dict:
-    from ralpmr.capture import STAGES, run_capture
+def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None,
+                     served: dict | None = None) -> dict:
+    from ralpmr.capture import run_capture
+    from ralpmr.preop_cache import PREOP_CACHE
 
-    progress_id = create_progress_artifact(progress=0.0, key=artifact_key("capture-progress", Path(case).name),
-                                           description="capture stages done (%)")
+    progress = _ProgressArtifact(artifact_key("capture-progress", Path(case).name))
 
     def on_stage(name: str, fraction: float) -> None:
-        update_progress_artifact(progress_id, progress=100.0 * fraction)
+        progress.update(100.0 * fraction)
 
-    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage)
-    update_progress_artifact(progress_id, progress=100.0)
+    # in `ralpmr serve` the cache is warm: the case's pre-op models are read once per change of preop/
+    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage, source="flow",
+                      preop_loader=PREOP_CACHE.get, served=served)
+    progress.finish()
     return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration,
             "reconstruction": res.reconstruction}
 
@@ -44,6 +96,8 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
     reg = result["registration"]
     name = Path(case).name
     timing_rows = [{"stage": k, "seconds": float(v)} for k, v in reg.get("timings_s", {}).items()]
+    timing_rows += [{"stage": f"served {k}", "seconds": float(v)} for k, v in reg.get("served", {}).items()
+                    if k.endswith("_s")]
     reg_rows = [{"quantity": k, "value": reg.get(k)} for k in
                 ("status", "reason", "mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction",
                  "coverage") if k in reg]
@@ -55,7 +109,7 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
                                                    "valid_fraction": rec.get("valid_fraction"),
                                                    "warnings": ", ".join(rec.get("warnings", [])) or "none"}]), "",
           "## Timings", "", markdown_table(timing_rows), "", "## Overlay", "",
-          image_markdown((folder / "overlay.png").read_bytes(), "overlay")]
+          photo_markdown(folder / "overlay.png", "overlay")]
     hist = folder / "error_histogram.png"
     if hist.is_file():
         md += ["", "## Registration error", "", image_markdown(hist.read_bytes(), "registration error histogram")]
@@ -67,13 +121,46 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
                          key=artifact_key("capture-scene", name))
 
 
+def _served_info() -> dict | None:
+    """Flow run id, queue time and request time of the current flow run (None outside a run)."""
+    import time
+
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    fr = getattr(ctx, "flow_run", None)
+    if fr is None or fr.created is None:
+        return None
+    requested_at = fr.created.timestamp()
+    return {"flow_run_id": str(fr.id), "requested_at": requested_at, "queue_s": max(0.0, time.time() - requested_at)}
+
+
 @flow(name="capture", log_prints=True)
-def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None) -> dict:
-    """One intra-operative capture of *case* from the stereo pair *left*/*right*."""
+def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None):
+    """One intra-operative capture of *case* from the stereo pair *left*/*right*.
+
+    Completes with the message ``capture <id> registration <status>`` (what ``capture --via-server``
+    reads); bad input fails the run with the one-line error the CLI would print as its message.
+    """
+    from prefect.states import Completed, Failed
+
+    from ralpmr.errors import RalpmrError
+    from ralpmr.orchestration import CAPTURE_MESSAGE
+
     logger = get_run_logger()
-    check_inputs(case, left, right, calibration)
-    result = run_capture_task(case, left, right, calibration, capture_id)
+    served = _served_info()
+    try:
+        check_inputs(case, left, right, calibration)
+        result = run_capture_task(case, left, right, calibration, capture_id, served)
+    except RalpmrError as exc:
+        logger.error("capture of %s failed: %s", case, exc)
+        return Failed(message=str(exc))
+    except OSError as exc:  # disk full, permission denied: name the file, as the CLI does
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        logger.error("capture of %s failed: %s%s", case, where, exc.strerror or exc)
+        return Failed(message=f"{where}{exc.strerror or exc}")
     publish_capture_artifacts(case, result)
-    logger.info("capture %s: registration %s", result["capture_id"], result["registration"].get("status"))
-    return {"capture_id": result["capture_id"], "folder": result["folder"],
-            "status": result["registration"].get("status")}
+    status = result["registration"].get("status")
+    logger.info("capture %s: registration %s", result["capture_id"], status)
+    summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}
+    return Completed(message=CAPTURE_MESSAGE.format(capture_id=result["capture_id"], status=status), data=summary)

@@ -8,6 +8,7 @@ each image.
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 from sklearn.neural_network import MLPRegressor
@@ -38,8 +39,8 @@ def mlp_forward(coefs, intercepts, X) -> np.ndarray:
     return h
 
 
-def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_size: int) -> int:
-    """Mini-batch size at *epoch* (1-based): doubles in equal stages from *batch_size* to *final_batch_size*.
+def batch_size_schedule(progress: float, batch_size: int, final_batch_size: int) -> int:
+    """Mini-batch size at *progress* (0 → 1) of training: doubles in equal stages up to *final_batch_size*.
 
     Growing the batch anneals Adam's gradient noise the way a decaying learning
     rate would (Smith et al. 2018, "Don't decay the learning rate, increase the
@@ -47,7 +48,7 @@ def batch_size_schedule(epoch: int, epochs: int, batch_size: int, final_batch_si
     ``batch_size`` may change between ``partial_fit`` epochs.
     """
     stages = max(int(round(np.log2(max(final_batch_size, batch_size) / batch_size))), 0) + 1
-    stage = min((epoch - 1) * stages // max(epochs, 1), stages - 1)
+    stage = min(int(max(progress, 0.0) * stages), stages - 1)
     return int(batch_size * 2**stage)
 
 
@@ -89,7 +90,10 @@ def _fit_network(
     t0 = time.process_time()
     epoch = 0
     for epoch in range(1, epochs + 1):
-        net.set_params(batch_size=batch_size_schedule(epoch, epochs, batch_size, final_batch_size))
+        # progress by epochs or by CPU time, whichever binds: a loaded machine still reaches the large batches
+        used = (time.process_time() - t0) / cpu_limit_s if cpu_limit_s else 0.0
+        progress = max((epoch - 1) / max(epochs, 1), used)
+        net.set_params(batch_size=batch_size_schedule(progress, batch_size, final_batch_size))
         net.partial_fit(X, Y)
         val = (
             float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean())
@@ -112,6 +116,17 @@ def _fit_network(
     return best[0], best[1], hist
 
 
+def _report_epoch(on_epoch, tool: int, scaler, epoch: int, coefs, intercepts) -> None:
+    """Hand ``on_epoch`` a pixel predictor with this epoch's weights (for learning curves)."""
+    x_mean, x_scale, y_mean, y_scale = scaler
+
+    def predict(tool_xyz, camera_xyz):
+        z = (np.c_[tool_xyz, camera_xyz] - x_mean) / x_scale
+        return (mlp_forward(coefs, intercepts, z) * y_scale + y_mean).reshape(-1, 2, 2)
+
+    on_epoch(tool, epoch, predict)
+
+
 class MLPModel(ProjectionModel):
     """The paper's dense network, one per tool (6 inputs → 4 × 1024 ReLU → 4 outputs), via scikit-learn.
 
@@ -124,7 +139,8 @@ class MLPModel(ProjectionModel):
         batches of 64, 128 then 256 -- 1750 Adam steps -- fit the 5 min CPU budget).
     batch_size, final_batch_size : int
         The mini-batch starts at ``batch_size`` and doubles in equal stages of
-        the epochs up to ``final_batch_size`` (see :func:`batch_size_schedule`).
+        the epochs (or of the CPU limit, whichever runs out first) up to
+        ``final_batch_size`` (see :func:`batch_size_schedule`).
     lr, alpha : float
         Adam step size and L2 penalty (the paper: plain MSE, ``alpha = 0``).
     patience : int
@@ -196,18 +212,7 @@ class MLPModel(ProjectionModel):
                 mu, sd, my, sy = X.mean(0), X.std(0) + 1e-9, Y.mean(0), Y.std(0) + 1e-9
                 for key, val in zip(scalers, (mu, sd, my, sy)):
                     scalers[key].append(val)
-                callback = None
-                if on_epoch is not None:
-
-                    def callback(epoch, coefs, intercepts, k=k, mu=mu, sd=sd, my=my, sy=sy):
-                        on_epoch(
-                            k,
-                            epoch,
-                            lambda t, c: (mlp_forward(coefs, intercepts, (np.c_[t, c] - mu) / sd) * sy + my).reshape(
-                                -1, 2, 2
-                            ),
-                        )
-
+                callback = None if on_epoch is None else partial(_report_epoch, on_epoch, k, (mu, sd, my, sy))
                 v = is_val[mk]
                 coefs, intercepts, hist = _fit_network(
                     (X[~v] - mu) / sd,
