@@ -108,3 +108,52 @@ def test_chi2_3_cdf():
     assert chi2_3_cdf(0.0) == 0.0 and chi2_3_cdf(float("inf")) == 1.0
     assert chi2_3_cdf(6.2514) == pytest.approx(0.9, abs=1e-3)  # the 90 % quantile of χ²₃
     assert chi2_3_cdf(2.366) == pytest.approx(0.5, abs=1e-3)
+
+
+def _bumped_window(P, amplitude_mm, window_mm=16.0, offset_mm=(8.0, 0.0), width_mm=7.0):
+    """The gland seen through a window, its surface pulled toward the camera by a retraction bump."""
+    front = apply_transform(P["T_true"], P["center_mri"])
+    d = P["data_points"].copy()
+    keep = np.hypot(d[:, 0] - front[0], d[:, 1] - front[1]) < window_mm
+    b = front[:2] + np.asarray(offset_mm)
+    g = np.exp(-((d[:, 0] - b[0]) ** 2 + (d[:, 1] - b[1]) ** 2) / (2.0 * width_mm**2))
+    d[:, 2] -= amplitude_mm * g * ~P["is_outlier"]
+    under = keep & (np.hypot(d[:, 0] - b[0], d[:, 1] - b[1]) < 2.0)
+    contact = d[under][np.argmin(d[under][:, 2])][None, :]  # the tissue under the instrument tip
+    return d, keep, contact
+
+
+def test_a_deformed_gland_whose_rigid_fit_turns_is_not_ok_when_an_instrument_touches_it(problem):
+    """A 3 mm retraction bump turns the rigid fit by > 5° with small residuals and no other
+    minimum: without the deformation term it comes back ok (the wrong overlay that calls
+    itself right); with the tissue under the instrument tip given, it must fail and say why."""
+    P = problem
+    d, keep, contact = _bumped_window(P, 3.0)
+    args = dict(data_pixels=P["data_pixels"][keep], image_size=P["image_size"], K=P["K"], target_mri=P["tumour_mri"])
+    blind = register_surface(P["model_points"], P["model_normals"], d[keep], **args)
+    rot = transform_errors(blind.T_mri_to_camera, P["T_true"], P["tumour_mri"])[0]
+    assert rot > 5.0 and blind.status == "ok"  # the failure this guards against
+    r = register_surface(P["model_points"], P["model_normals"], d[keep], contact_points=contact, **args)
+    assert r.status == "failed" and "gland deformed under an instrument" in r.reason
+    assert r.predicted_rotation_deg > 6.0 > 0.0 < r.extras["confidence"]["deformation_rotation_deg"]
+    np.testing.assert_allclose(r.T_mri_to_camera, blind.T_mri_to_camera)  # the pose itself is unchanged
+
+
+def test_deformation_bias_is_zero_without_contacts_and_linear_in_the_bump(problem):
+    from scipy.spatial import cKDTree
+
+    from ralpmr.register.confidence import deformation_bias
+
+    P = problem
+    d, keep, contact = _bumped_window(P, 0.0)
+    m, n = P["model_points"], P["model_normals"]
+    tree = cKDTree(m)
+    none = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], np.zeros((0, 3)))
+    assert none["rotation_deg"] == 0.0 and none["n_centres"] == 0
+    small = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact,
+                             ConfidenceParams(retraction_mm=1.0))
+    large = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact,
+                             ConfidenceParams(retraction_mm=3.0))
+    assert small["n_centres"] > 0 and small["rotation_deg"] > 0.5
+    assert large["rotation_deg"] == pytest.approx(3.0 * small["rotation_deg"], rel=1e-6)
+    assert large["target_mm"] == pytest.approx(3.0 * small["target_mm"], rel=1e-6)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from ralpmr.phantom.surgical import LABEL_VALUES
-from ralpmr.stereo.segment import SegmentParams, instrument_points, mask_iou, segment_scene
+from ralpmr.stereo.segment import SegmentParams, instrument_points, instrument_tips, mask_iou, segment_scene
 
 
 def _left(d):
@@ -91,3 +91,26 @@ def test_mask_iou():
     c = a.copy()
     c[1:3] = True
     assert mask_iou(b, c) == 4 / 12
+
+
+def test_instrument_tips_are_the_ends_farthest_from_the_border():
+    mask = np.zeros((400, 640), bool)
+    mask[180:200, :300] = True  # a shaft from the left border, tip at x ≈ 300
+    mask[250:400, 500:520] = True  # from the bottom border, tip at y ≈ 250
+    mask[50:80, 300:330] = True  # a blob not touching the border: no instrument tip
+    tips = instrument_tips(mask)
+    assert len(tips) == 2
+    tips = tips[np.argsort(tips[:, 0])]
+    assert abs(tips[0, 0] - 300) < 6 and 180 <= tips[0, 1] <= 200
+    assert abs(tips[1, 1] - 250) < 6 and 500 <= tips[1, 0] <= 520
+    assert len(instrument_tips(np.zeros((100, 100), bool))) == 0
+
+
+def test_instrument_tips_on_the_surgical_phantom_lie_on_the_instruments(surgical_dir):
+    labels = cv2.imread(str(surgical_dir / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
+    instrument = labels == LABEL_VALUES["instrument"]
+    tips = instrument_tips(instrument)
+    assert 1 <= len(tips) <= 2
+    ij = np.round(tips).astype(int)
+    near = cv2.dilate(instrument.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert near[ij[:, 1], ij[:, 0]].all()

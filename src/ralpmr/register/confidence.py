@@ -18,7 +18,16 @@ error at a target point (the tumour) from two things:
    on a pose with a cost within ``ambiguity_cost_ratio`` of the final one and far from it
    is an alternative the data cannot rule out: its distance at the target counts in full.
 
-``predicted_tre_mm = max(k · sqrt(trace Σ_target), spread_at_target) ⊕ floor`` (``k`` = 2.5,
+3. **Deformation under the instruments.**  An instrument pressing on or pulling the tissue
+   makes a local bump of a few mm that the rigid fit absorbs by turning the whole model; every
+   restart returns to that biased pose and the residuals stay small, so neither 1. nor 2. sees
+   it.  Where the view shows instruments (*contact_points*: the tissue under their tips), the
+   linearised bias of the final fit is computed for a Gaussian bump of ``retraction_mm``
+   (width ``retraction_width_mm``, toward the camera) centred on the tissue within
+   ``retraction_radius_mm`` of each contact: ``δx = H⁻¹ Jᵀ W δr``.  Its worst case, at the
+   rotation and at the target, is added in quadrature.
+
+``predicted_tre_mm = max(k · sqrt(trace Σ_target), spread_at_target) ⊕ deformation ⊕ floor`` (``k`` = 2.5,
 the 90 % radius of a 3D Gaussian; ``⊕`` adds in quadrature a floor for the deformation no
 rigid pose can follow), likewise ``predicted_rotation_deg``.  ``confidence`` is the
 probability, under that Gaussian, that the target error is below ``tolerance_mm`` (2 mm):
@@ -69,7 +78,12 @@ class ConfidenceParams:
         Above these the registration is reported failed: the predicted tumour error; the
         rotation to another minimum of similar cost (the fit is ambiguous); the rotation
         covariance alone (looser: with independent noise it is pessimistic, 12° predicted for
-        a 1° error on the synthetic gland with 1 mm noise).
+        a 1° error on the synthetic gland with 1 mm noise).  ``max_predicted_rotation_deg``
+        also bounds the rotation predicted with the deformation under the instruments.
+    retraction_mm, retraction_width_mm, retraction_radius_mm
+        The bump an instrument may make (amplitude toward the camera, Gaussian width) and how
+        far from the tissue under its tip it may be centred (the surgical phantom: up to 3 mm,
+        6–9 mm, at the first tip).
     """
 
     kernel_mm: float = 2.0
@@ -84,6 +98,9 @@ class ConfidenceParams:
     max_predicted_tre_mm: float = 3.0
     max_predicted_rotation_deg: float = 6.0
     max_covariance_rotation_deg: float = 15.0
+    retraction_mm: float = 3.0
+    retraction_width_mm: float = 7.5
+    retraction_radius_mm: float = 4.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -198,6 +215,54 @@ def refit_point_to_plane(
     return (T, converged) if return_converged else T
 
 
+def deformation_bias(T, tree, model_points, model_normals, data_points, target_mri, contact_points,
+                     params: ConfidenceParams | None = None) -> dict:
+    """Worst-case pose bias of the final fit from a retraction bump near *contact_points*.
+
+    The fit's normal equations at *T* say how a small change ``δr`` of the residuals moves the
+    pose: ``δx = H⁻¹ Jᵀ W δr`` (``W`` the Tukey weights).  A bump of ``params.retraction_mm``
+    toward the camera, Gaussian of ``params.retraction_width_mm``, centred on each paired data
+    point within ``params.retraction_radius_mm`` of a contact, gives ``δr``; the largest rotation
+    and target displacement over those centres are returned.
+
+    Returns
+    -------
+    dict
+        ``rotation_deg``, ``target_mm`` (0 when no contact has data near it) and
+        ``n_centres`` (bump centres tried).
+    """
+    p = params or ConfidenceParams()
+    out = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
+    contacts = np.asarray(contact_points, float).reshape(-1, 3)
+    if not len(contacts):
+        return out
+    y, n, r = _pairs(T, tree, model_points, model_normals, data_points, p.kernel_mm)
+    u = np.abs(r) / p.kernel_mm
+    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    if np.count_nonzero(w) < 20:
+        return out
+    c = np.average(y, axis=0, weights=w)
+    J = np.hstack([np.cross(y - c, n), n])
+    JW = J * w[:, None]
+    H = JW.T @ J
+    H += 1e-9 * np.trace(H) * np.eye(6)
+    surface = y + r[:, None] * n  # the paired data points
+    near = np.min(np.linalg.norm(surface[:, None, :] - contacts[None, :, :], axis=2), axis=1)
+    centres = surface[(near < p.retraction_radius_mm) & (w > 0)]
+    if not len(centres):
+        # a contact with no fitted tissue within the radius: the tissue nearest to it
+        centres = surface[np.argmin(near)][None, :]
+    toward_camera = -(n @ (y.mean(axis=0) / np.linalg.norm(y.mean(axis=0))))
+    d2 = np.sum((y[None, :, :] - centres[:, None, :]) ** 2, axis=2)
+    dr = p.retraction_mm * np.exp(-d2 / (2.0 * p.retraction_width_mm**2)) * toward_camera[None, :]
+    X = np.linalg.solve(H, JW.T @ dr.T)  # (6, centres)
+    lever = apply_transform(T, np.asarray(target_mri, float)) - c
+    rot = np.degrees(np.linalg.norm(X[:3], axis=0))
+    tgt = np.linalg.norm(np.cross(X[:3].T, lever) + X[3:].T, axis=1)
+    out.update(rotation_deg=float(rot.max()), target_mm=float(tgt.max()), n_centres=int(len(centres)))
+    return out
+
+
 def predict_registration_error(
     T: np.ndarray,
     model_points: np.ndarray,
@@ -207,6 +272,7 @@ def predict_registration_error(
     *,
     data_spacing_mm: float = 2.0,
     probe: bool = True,
+    contact_points: np.ndarray | None = None,
     params: ConfidenceParams | None = None,
 ) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
@@ -223,6 +289,9 @@ def predict_registration_error(
         The point whose error is predicted (the tumour centroid, LPS mm).
     probe
         Restart the fit from the pose turned about its loosest axes (the ambiguity probes).
+    contact_points
+        ``(K, 3)`` camera mm: the tissue under the instrument tips the view shows (where a
+        retraction may have deformed it), or None (no instruments: no deformation term).
     params
         :class:`ConfidenceParams`.
 
@@ -232,7 +301,9 @@ def predict_registration_error(
         ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and the parts:
         ``covariance_tre_mm``, ``covariance_rotation_deg``, ``ambiguity_tre_mm``,
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
-        ``probes`` (each restart's change and cost ratio), ``best_probe`` (the lowest-cost
+        ``deformation_rotation_deg``, ``deformation_tre_mm`` (the bias a retraction under the
+        instruments may cause, :func:`deformation_bias`), ``probes`` (each restart's change and
+        cost ratio), ``best_probe`` (the lowest-cost
         restart's ``T`` and cost ratio: below 1, the final pose was not the best minimum).
     """
     p = params or ConfidenceParams()
@@ -304,8 +375,11 @@ def predict_registration_error(
             if ratio < best_ratio:
                 best_ratio, best_T = ratio, T_end
         out["best_probe"] = {"cost_ratio": float(best_ratio), "T": best_T}
-    predicted_tre = float(np.hypot(max(cov_tre, amb_tre), p.floor_mm))
-    predicted_rot = float(max(cov_rot, amb_rot))
+    deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
+    if contact_points is not None:
+        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p)
+    predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
+    predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
     sigma = predicted_tre / K90_3D
     confidence = chi2_3_cdf((p.tolerance_mm / sigma) ** 2) if sigma > 0 else 1.0
     out.update(
@@ -316,6 +390,8 @@ def predict_registration_error(
         covariance_rotation_deg=cov_rot,
         ambiguity_tre_mm=amb_tre,
         ambiguity_rotation_deg=amb_rot,
+        deformation_rotation_deg=deform["rotation_deg"],
+        deformation_tre_mm=deform["target_mm"],
         n_effective=float(n_eff),
         residual_scale_mm=s,
         probes=probes,
@@ -341,6 +417,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
 __all__ = [
     "ConfidenceParams",
     "predict_registration_error",
+    "deformation_bias",
     "refit_point_to_plane",
     "point_losses",
     "cost_ratio",

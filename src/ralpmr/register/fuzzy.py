@@ -715,6 +715,7 @@ def register_surface(
     context_points: np.ndarray | None = None,
     context_normals: np.ndarray | None = None,
     target_mri: np.ndarray | None = None,
+    contact_points: np.ndarray | None = None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -752,6 +753,9 @@ def register_surface(
     target_mri
         The point (LPS mm) whose error ``predicted_tre_mm`` predicts: the tumour centroid
         (default: the model's centroid).
+    contact_points
+        ``(K, 3)`` camera mm: the tissue under the instrument tips in view, where a retraction
+        may deform it (:func:`ralpmr.register.confidence.deformation_bias`); None: no instruments.
 
     Returns
     -------
@@ -977,7 +981,7 @@ def register_surface(
             rigid_b = T_best @ np.linalg.inv(S_b)
             prediction = predict_registration_error(rigid_b, conf_m * scale_b, conf_n, wide, target * scale_b,
                                                     data_spacing_mm=opts.refine_voxel_mm, probe=opts.refine_wide,
-                                                    params=opts.confidence_params)
+                                                    contact_points=contact_points, params=opts.confidence_params)
             best = prediction.pop("best_probe", None)
             if (best is None or best["T"] is None or best["cost_ratio"] > opts.basin_hop_min_gain
                     or len(hops) >= opts.basin_hops):
@@ -1032,6 +1036,11 @@ def register_surface(
             reasons.append(f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm"
                            + (" (distinct minima of similar cost)" if prediction.get("ambiguity_tre_mm", 0)
                               >= prediction.get("covariance_tre_mm", 0) else " (pose poorly constrained)"))
+        elif (prediction.get("deformation_rotation_deg", 0.0) > 1.0
+              and not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg):
+            # The fit may have absorbed a retraction under an instrument by turning the model.
+            reasons.append(f"gland deformed under an instrument: rigid pose unreliable (predicted rotation "
+                           f"error {result.predicted_rotation_deg:.1f}° > {cp_.max_predicted_rotation_deg:g}°)")
         elif not (prediction.get("ambiguity_rotation_deg", 0.0) <= cp_.max_predicted_rotation_deg
                   and prediction.get("covariance_rotation_deg", 0.0) <= cp_.max_covariance_rotation_deg):
             ambiguous = prediction.get("ambiguity_rotation_deg", 0.0) > cp_.max_predicted_rotation_deg

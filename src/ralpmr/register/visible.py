@@ -67,6 +67,30 @@ def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
     return float(np.median(np.diff(xs))) ** 2 if len(xs) > 1 else 1.0
 
 
+def tissue_under_tips(points: np.ndarray, pixels: np.ndarray, tips_px: np.ndarray) -> np.ndarray:
+    """The tissue an instrument tip may press on: per tip, the kept point whose pixel is nearest.
+
+    Parameters
+    ----------
+    points, pixels
+        The tissue's stereo points (camera mm) and their left-image pixels.
+    tips_px
+        ``(K, 2)`` tip pixels (:func:`ralpmr.stereo.segment.instrument_tips`).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(K, 3)`` camera mm (``(0, 3)`` without tips or points).
+    """
+    pts = np.asarray(points, float).reshape(-1, 3)
+    tips = np.asarray(tips_px, float).reshape(-1, 2)
+    if not len(pts) or not len(tips):
+        return np.zeros((0, 3))
+    px = np.asarray(pixels, float).reshape(-1, 2)
+    nearest = np.argmin(np.linalg.norm(px[None, :, :] - tips[:, None, :], axis=2), axis=1)
+    return pts[nearest]
+
+
 def register_view(
     model_points,
     model_normals,
@@ -115,7 +139,7 @@ def register_view(
         The result, and the view figures: ``n_points``, ``n_masked``, ``tissue_fraction``,
         ``prostate_fraction`` (shares of the image), ``keep`` (boolean per input point).
     """
-    from ..stereo.segment import instrument_points
+    from ..stereo.segment import instrument_points, instrument_tips
 
     vo = view_options or ViewOptions()
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -149,6 +173,9 @@ def register_view(
         )
         info["prostate_fraction"] = 0.0
         return result, info
+    contacts = None
+    if instrument is not None and keep.any():
+        contacts = tissue_under_tips(pts[keep], px[keep], instrument_tips(np.asarray(instrument, bool)))
     result = register_surface(
         model_points,
         model_normals,
@@ -161,6 +188,7 @@ def register_view(
         context_points=context_points if vo.context else None,
         context_normals=context_normals if vo.context else None,
         target_mri=target_mri,
+        contact_points=contacts,
     )
     m = np.asarray(model_points, float)
     n = np.asarray(model_normals, float) if model_normals is not None else None
@@ -170,6 +198,7 @@ def register_view(
     else:
         prostate_fraction = 0.0
     info["prostate_fraction"] = prostate_fraction
+    info["instrument_contacts"] = 0 if contacts is None else int(len(contacts))
     result.extras["view"] = {k: v for k, v in info.items() if k != "keep"}
     if prostate_fraction < vo.min_prostate_fraction:
         if prostate_fraction < vo.not_visible_fraction or result.status == "failed":
@@ -185,4 +214,4 @@ def register_view(
     return result, info
 
 
-__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "register_view"]
+__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "register_view", "tissue_under_tips"]

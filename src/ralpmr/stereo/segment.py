@@ -317,6 +317,59 @@ def instrument_points(
     return out
 
 
+def instrument_tips(instrument: np.ndarray, *, min_fraction: float = 0.004) -> np.ndarray:
+    """Left-image pixels of the instrument tips: where an instrument may press on the tissue.
+
+    Instruments enter from outside the view, so each instrument region's tip is its pixel
+    farthest (geodesically, along the region) from where it meets the image border.  Regions
+    under *min_fraction* of the image are ignored, as are regions that do not touch the border.
+
+    Parameters
+    ----------
+    instrument
+        (H, W) boolean instrument mask.
+
+    Returns
+    -------
+    numpy.ndarray
+        (K, 2) tip pixels ``(x, y)``, one per instrument region (K may be 0).
+    """
+    import cv2
+
+    mask = np.asarray(instrument, bool)
+    h, w = mask.shape
+    if not mask.any():
+        return np.zeros((0, 2))
+    # at most ~320 px wide: the geodesic distance is a breadth-first sweep over the pixels
+    step = max(1, int(np.ceil(w / 320)))
+    small = mask[::step, ::step]
+    n_lab, labels = cv2.connectedComponents(small.astype(np.uint8), connectivity=8)
+    sh, sw = small.shape
+    tips = []
+    for lab in range(1, n_lab):
+        region = labels == lab
+        if region.sum() < min_fraction * sh * sw:
+            continue
+        border = np.zeros_like(region)
+        border[0, :], border[-1, :], border[:, 0], border[:, -1] = region[0, :], region[-1, :], region[:, 0], region[:, -1]
+        if not border.any():
+            continue
+        # geodesic distance from the border contact, by repeated dilation inside the region
+        dist = np.full(region.shape, -1, int)
+        front = border.copy()
+        dist[front] = 0
+        k = np.ones((3, 3), np.uint8)
+        d = 0
+        while front.any():
+            d += 1
+            grown = cv2.dilate(front.astype(np.uint8), k).astype(bool) & region & (dist < 0)
+            dist[grown] = d
+            front = grown
+        i, j = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        tips.append((j * step + step / 2.0, i * step + step / 2.0))
+    return np.asarray(tips, float).reshape(-1, 2)
+
+
 def mask_iou(predicted: np.ndarray, truth: np.ndarray) -> float:
     """Intersection over union of two boolean masks (1 when both are empty)."""
     p, t = np.asarray(predicted, bool), np.asarray(truth, bool)
@@ -329,6 +382,7 @@ __all__ = [
     "SegmentParams",
     "SceneMasks",
     "segment_scene",
+    "instrument_tips",
     "instrument_mask",
     "instrument_points",
     "mask_iou",
