@@ -351,7 +351,8 @@ def instrument_tips(instrument: np.ndarray, *, min_fraction: float = 0.004) -> n
         if region.sum() < min_fraction * sh * sw:
             continue
         border = np.zeros_like(region)
-        border[0, :], border[-1, :], border[:, 0], border[:, -1] = region[0, :], region[-1, :], region[:, 0], region[:, -1]
+        for edge in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
+            border[edge] = region[edge]
         if not border.any():
             continue
         # geodesic distance from the border contact, by repeated dilation inside the region
