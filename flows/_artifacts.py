@@ -48,3 +48,19 @@ def markdown_table(rows: list[dict], columns: list[str] | None = None, fmt: str 
 
 def file_link(path: Path) -> str:
     return Path(path).resolve().as_uri()
+
+
+def viewer_url(case: str | Path, capture_id: str | None = None) -> str:
+    """The viewer page of a case (its planning scene) or of one capture.
+
+    The base is ``RALPMR_VIEWER_URL`` (``ralpmr serve`` sets it to where it mounts the viewer;
+    default ``http://127.0.0.1:<ralpmr view's port>``).
+    """
+    import os
+    from urllib.parse import quote
+
+    from ralpmr.viewer import DEFAULT_PORT
+
+    base = os.environ.get("RALPMR_VIEWER_URL", f"http://127.0.0.1:{DEFAULT_PORT}").rstrip("/")
+    url = f"{base}/cases/{quote(Path(case).name, safe='')}"
+    return url + (f"/captures/{quote(capture_id, safe='')}" if capture_id else "")

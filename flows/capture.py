@@ -8,7 +8,7 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_progress_artifact, \
     create_table_artifact, update_progress_artifact
 
-from ._artifacts import artifact_key, image_markdown, markdown_table
+from ._artifacts import artifact_key, image_markdown, markdown_table, viewer_url
 
 
 @task(retries=1, retry_delay_seconds=1)
@@ -59,12 +59,16 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
     hist = folder / "error_histogram.png"
     if hist.is_file():
         md += ["", "## Registration error", "", image_markdown(hist.read_bytes(), "registration error histogram")]
-    md += ["", f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`"]
+    page = viewer_url(case, result["capture_id"])
+    md += ["", f"**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
+           f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`"]
     create_markdown_artifact(markdown="\n".join(md), key=artifact_key("capture", name),
                              description=f"Capture {result['capture_id']}")
     create_table_artifact(table=timing_rows, key=artifact_key("capture-timings", name), description="seconds per stage")
     create_link_artifact(link=(folder / "scene.glb").resolve().as_uri(), link_text="scene.glb",
                          key=artifact_key("capture-scene", name))
+    create_link_artifact(link=page, link_text=f"capture {result['capture_id']} in the viewer",
+                         key=artifact_key("capture-viewer", name))
 
 
 @flow(name="capture", log_prints=True)

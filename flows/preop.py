@@ -10,7 +10,7 @@ from prefect.artifacts import create_link_artifact, create_markdown_artifact, cr
 
 from ralpmr import __version__
 
-from ._artifacts import artifact_key, markdown_table
+from ._artifacts import artifact_key, markdown_table, viewer_url
 
 
 @task(retries=2, retry_delay_seconds=2)
@@ -47,12 +47,19 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
           "## Fit error per organ (contour points → model surface)", "", markdown_table(rows)]
     if errors:
         md += ["", "## Organs not modelled", "", markdown_table([{"organ": k, "error": v} for k, v in errors.items()])]
+    if summary.get("measurements"):
+        md += ["", "## Nerve sparing: shortest distances (mm)", "",
+               markdown_table([{"from → to": m["name"], "mm": m["distance_mm"]} for m in summary["measurements"]],
+                              fmt="{:.1f}")]
     scene = case_path / "preop" / "scene.glb"
-    md += ["", f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})"]
+    md += ["", f"**[Open in the viewer]({viewer_url(case_path)})** (3D, MR planes, nerve-sparing distances, VR) · "
+           f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})"]
     key = artifact_key("preop", case_path.name)
     create_markdown_artifact(markdown="\n".join(md), key=key, description=f"Pre-op summary of {case_path.name}")
     create_table_artifact(table=rows, key=artifact_key("preop-fit", case_path.name), description="fit error per organ (mm)")
     create_link_artifact(link=scene.resolve().as_uri(), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name))
+    create_link_artifact(link=viewer_url(case_path), link_text=f"{case_path.name} in the viewer",
+                         key=artifact_key("preop-viewer", case_path.name))
 
 
 @flow(name="preop", log_prints=True)

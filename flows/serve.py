@@ -68,9 +68,25 @@ def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settl
     import threading
 
     threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
+    viewer_url, stop_viewer = _start_viewer(cases_dir)
     print(f"ralpmr serve: Prefect UI at {server.api_url[:-4]}, watching {Path(cases_dir).resolve()}/*/mri/", flush=True)
+    if viewer_url:
+        print(f"ralpmr serve: viewer at {viewer_url}/", flush=True)
     try:
         serve(*deployments(), print_starting_message=False)
     finally:
+        stop_viewer()
         watcher.stop()
         server.stop()
+
+
+def _start_viewer(cases_dir):
+    """The viewer beside the flows (one command for the OR); a missing web install only costs the viewer."""
+    from ralpmr.errors import RalpmrError
+    from ralpmr.viewer.app import start_viewer_thread
+
+    try:
+        return start_viewer_thread(cases_dir)
+    except (RalpmrError, OSError) as exc:
+        print(f"ralpmr serve: viewer not started: {exc}", flush=True)
+        return None, lambda: None

@@ -65,7 +65,7 @@ def surgical_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def viewer_cases(phantom_dir, tmp_path_factory) -> Path:
-    """A cases folder with the demo case as ``ralpmr demo`` leaves it: pre-op (all organs) + one capture.
+    """A cases folder with the demo case: pre-op (the overlay's structures, MR volume) + one capture ``first``.
 
     Shared across xdist workers like :func:`phantom_dir`.  Tests that change a capture make their own
     (see ``tests/test_viewer_browser.py``); the one made here is left as it is.
@@ -86,6 +86,7 @@ def viewer_cases(phantom_dir, tmp_path_factory) -> Path:
             shutil.rmtree(out, ignore_errors=True)
             shutil.copytree(phantom_dir / "case", case, ignore=shutil.ignore_patterns("calib"))
             shutil.copytree(phantom_dir / "truth", case / "truth")
-            run_preop(case)
+            # the structures the overlay draws (a full pre-op costs a minute on a busy machine)
+            run_preop(case, organs=["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"])
             run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png", capture_id="first")
     return out

@@ -292,3 +292,28 @@ def test_view_on_the_network_needs_tls_and_the_printed_token(cases, tmp_path):
     finally:
         _stop(proc)
     assert token and (tmp_path / "config" / "ralpmr" / "viewer-tls" / "key.pem").is_file()
+
+
+def test_artifact_links_open_the_case_and_capture_pages(local, cases, monkeypatch):
+    from urllib.parse import urlparse
+
+    from ralpmr_flows._artifacts import viewer_url
+
+    monkeypatch.setenv("RALPMR_VIEWER_URL", "http://127.0.0.1:4280/")
+    assert viewer_url(cases / "demo") == "http://127.0.0.1:4280/cases/demo"
+    assert viewer_url(str(cases / "demo"), "first") == "http://127.0.0.1:4280/cases/demo/captures/first"
+    for url in (viewer_url(cases / "demo"), viewer_url(cases / "demo", "first")):
+        assert local.get(urlparse(url).path).status_code == 200
+
+
+def test_viewer_runs_beside_another_server(cases, monkeypatch):
+    from ralpmr.viewer.app import start_viewer_thread
+
+    monkeypatch.delenv("RALPMR_VIEWER_URL", raising=False)
+    url, stop = start_viewer_thread(cases, port=0)
+    try:
+        assert os.environ["RALPMR_VIEWER_URL"] == url
+        with urllib.request.urlopen(url + "/api/cases", timeout=30) as r:
+            assert json.loads(r.read())[0]["id"] == "demo"
+    finally:
+        stop()

@@ -27,7 +27,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 
 #: Software GL that works on machines without a GPU (CI).
 CHROMIUM_ARGS = ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
-VIEWPORT = {"width": 1400, "height": 860}
+VIEWPORT = {"width": 1100, "height": 700}
 CAPTURE = "/cases/demo/captures/first"
 
 
@@ -67,7 +67,8 @@ class Page:
         self.messages = []
         self.page.on("console", lambda m: self.messages.append((m.type, m.text)))
         self.page.on("pageerror", lambda e: self.messages.append(("pageerror", str(e))))
-        self.page.goto(url)
+        self.page.set_default_timeout(90_000)  # software GL on a shared CI machine can be slow
+        self.page.goto(url, wait_until="domcontentloaded")
         self.page.wait_for_function("window.ralpmrViewer && (window.ralpmrViewer.ready || window.ralpmrViewer.error)",
                                     timeout=90_000)
         assert self.js("window.ralpmrViewer.error || null") is None, self.js("window.ralpmrViewer.error")
@@ -93,8 +94,9 @@ class Page:
         self.page.close()
 
 
-@pytest.fixture()
+@pytest.fixture(scope="module")
 def capture_page(browser, server):
+    """One page for the capture tests (loading costs seconds under software GL); each test undoes its changes."""
     p = Page(browser, server + CAPTURE)
     yield p
     p.close()
@@ -148,6 +150,7 @@ def test_hiding_a_structure_changes_the_pixels_where_it_was(capture_page):
     nx, ny = xs / w * 2 - 1, 1 - ys / h * 2
     inside = (nx >= box[0] - 0.02) & (nx <= box[1] + 0.02) & (ny >= box[2] - 0.02) & (ny <= box[3] + 0.02)
     assert inside.mean() > 0.99
+    p.page.locator("#structures tr[data-node='prostate'] input[type=checkbox]").check()
 
 
 def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
@@ -181,6 +184,9 @@ def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
     truth = cv2.resize(truth, (page_mask.shape[1], page_mask.shape[0]), interpolation=cv2.INTER_NEAREST)
     iou = (truth & page_mask).sum() / (truth | page_mask).sum()
     print(f"endoscope view IoU with the overlay silhouette: {iou:.3f}")
+    p.js("""(() => { const V = window.ralpmrViewer; for (const o of V.structures) o.visible = true;
+        for (const m of V.measurements) m.group.visible = true; V.gizmo.getHelper().visible = true;
+        document.getElementById('overlay-img').hidden = false; V.renderer.setClearColor(0x05080b); })()""")
     assert iou >= 0.9
 
 

@@ -81,5 +81,11 @@ def run(args) -> int:
     config = uvicorn.Config(app, log_level="info" if args.verbose else "warning", access_log=args.verbose >= 2,
                             timeout_graceful_shutdown=3, **ssl)
     server = uvicorn.Server(config)
+    import threading
+
+    from ..viewer.app import warm_up
+
+    # The first save would otherwise pay for importing the capture pipeline (seconds).
+    threading.Thread(target=warm_up, name="viewer-warm-up", daemon=True).start()
     server.run(sockets=[sock])
     return 0

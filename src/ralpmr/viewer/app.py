@@ -35,7 +35,7 @@ from .alignment import BadRequest, parse_alignment, parse_revert, revert_alignme
 
 log = get_logger(__name__)
 
-__all__ = ["create_app", "mount_viewer", "static_dir", "vendor_dir", "MissingWebLibraries"]
+__all__ = ["create_app", "mount_viewer", "start_viewer_thread", "warm_up", "static_dir", "vendor_dir", "MissingWebLibraries"]
 
 _HERE = Path(__file__).resolve().parent
 #: Largest request body accepted (an alignment is a few hundred bytes).
@@ -219,6 +219,16 @@ def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = Tru
     return app
 
 
+def warm_up() -> None:
+    """Import what a save runs (capture pipeline, Open3D, OpenCV) so the first save is as quick as the rest."""
+    import numpy as np
+
+    from .. import capture  # noqa: F401
+    from ..shape.metrics import point_to_mesh_distance
+
+    point_to_mesh_distance(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 2]]))
+
+
 def mount_viewer(parent_app, cases_dir, *, path: str = "/viewer", token: str | None = None):
     """Mount the viewer under *path* of another Starlette/FastAPI app (``ralpmr serve``).
 
@@ -229,3 +239,37 @@ def mount_viewer(parent_app, cases_dir, *, path: str = "/viewer", token: str | N
 
     parent_app.router.routes.append(Mount(path, app=create_app(cases_dir, token=token)))
     return parent_app
+
+
+def start_viewer_thread(cases_dir, *, host: str = "127.0.0.1", port: int | None = None):
+    """Run the viewer beside another server (``ralpmr serve``): uvicorn in a daemon thread on loopback.
+
+    Returns
+    -------
+    (url, stop)
+        The viewer's base URL and a function that stops it.  Sets ``RALPMR_VIEWER_URL`` so
+        the flows' artifacts link to this viewer.
+    """
+    import socket
+
+    import uvicorn
+
+    from . import DEFAULT_PORT
+
+    app = create_app(cases_dir)
+    sock = socket.socket(socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, DEFAULT_PORT if port is None else port))
+    sock.listen(128)
+    url = f"http://{host}:{sock.getsockname()[1]}"
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", timeout_graceful_shutdown=3))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="ralpmr-viewer", daemon=True)
+    thread.start()
+    threading.Thread(target=warm_up, name="viewer-warm-up", daemon=True).start()
+    os.environ["RALPMR_VIEWER_URL"] = url
+
+    def stop():
+        server.should_exit = True
+        thread.join(timeout=10)
+
+    return url, stop

@@ -796,7 +796,10 @@ async function initVRButton() {
     // Headset emulation (iwer): try the VR interaction on a workstation, and the tests drive it.
     const { XRDevice, metaQuest3 } = await import('iwer');
     const device = new XRDevice(metaQuest3);
+    // One small view: an emulated headset is for trying the interaction, not for its optics.
+    device.stereoEnabled = false;
     device.installRuntime({ forceInstall: true });
+    V.renderer.xr.setFramebufferScaleFactor(0.25);
     V.xr.device = device;
   }
   if (!navigator.xr) {
