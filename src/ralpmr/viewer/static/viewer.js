@@ -453,6 +453,8 @@ function showMeasurements(list) {
     const color = m.kind === 'capsule' ? 0xffd54a : 0x7fd4ff;
     const group = drawMeasurement(a, b, `${m.distance_mm.toFixed(1)} mm`, color);
     group.name = `measure:${m.name}`;
+    // Stack the labels on screen: the distances of one tumour start close together.
+    group.children[1].center.set(0.5, 0.5 - 1.15 * V.measurements.length);
     const tr = document.createElement('tr');
     tr.dataset.measure = m.name;
     tr.innerHTML = `<td><input type="checkbox" checked aria-label="show ${esc(m.name)}"></td><td>${esc(m.name)}</td>` +
