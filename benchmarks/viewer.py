@@ -212,6 +212,9 @@ def main() -> int:
                     results[name].append(stats(page.evaluate(MEASURE_JS, args.frames)))
                     heap[name].append(page.evaluate(HEAP_JS, args.frames))
                     page.close()
+                    r = results[name][-1]
+                    print(f"  round {len(results[name])} {name}: {r['fps']:.1f} fps, p50 {r['p50_ms']:.1f} ms, "
+                          f"p95 {r['p95_ms']:.1f} ms, first frame {loads[name][-1]:.0f} ms", flush=True)
             browser.close()
         server.should_exit = True
 

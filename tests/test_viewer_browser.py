@@ -78,7 +78,8 @@ class Page:
 
     def frames(self, n=3):
         start = self.js("window.ralpmrViewer.frames")
-        self.page.wait_for_function(f"window.ralpmrViewer.frames >= {start + n}", timeout=30_000)
+        # polled on a timer: an immersive session may pause the window's animation frames
+        self.page.wait_for_function(f"window.ralpmrViewer.frames >= {start + n}", polling=50, timeout=90_000)
 
     def canvas(self) -> np.ndarray:
         import cv2
