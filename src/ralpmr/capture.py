@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import getpass
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -19,16 +18,18 @@ import numpy as np
 
 from . import __version__
 from .case import Case, open_case
-from .errors import CaseError, InputDataError, RalpmrError
-from .io.atomic import atomic_directory, atomic_write_json, atomic_write_text, to_json
+from .case import check_name as check_name  # the one id/name check, re-exported for the viewer's HTTP API
+from .case import resolve_case as resolve_case
+from .errors import CaseError, InputDataError
+from .io.atomic import atomic_directory, atomic_write_text, to_json
 from .io.calibration import StereoCalibration, load_calibration
 from .log import get_logger
-from .progress import Steps
-from .transforms import apply_transform, transform_from_list, transform_to_list
-from .register.result import INLIER_THRESHOLD_MM
-from .case import check_name, resolve_case  # noqa: F401  (the one id/name check, re-exported for the viewer API)
-from .pipeline.record import CaptureRecord, writing  # noqa: F401
+from .pipeline.record import CaptureRecord as CaptureRecord
+from .pipeline.record import writing
 from .pipeline.score import score_registration
+from .progress import Steps
+from .register.result import INLIER_THRESHOLD_MM
+from .transforms import apply_transform, transform_from_list, transform_to_list
 
 log = get_logger("capture")
 
@@ -92,7 +93,8 @@ def render_outputs(left_rgb, meshes_mri: dict, T_mri_to_camera, calib: StereoCal
 
 
 def report_markdown(case: Case, capture_id: str, registration: dict, reconstruction: dict, timings: dict,
-                    truth_errors: dict | None = None, *, files: tuple[str, ...] | set[str] = ()) -> str:
+                    truth_errors: dict | None = None, *, files: tuple[str, ...] | set[str] = (),
+                    served: dict | None = None) -> str:
     """``report.md`` text: status, residuals, per-stage timings (no patient identifiers).
 
     *files* are the names the capture has; the report links only those (a histogram that
@@ -124,6 +126,10 @@ def report_markdown(case: Case, capture_id: str, registration: dict, reconstruct
         lines += [f"| {k} | {v:.3f} |" for k, v in truth_errors.items()]
     lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in timings.items()]
+    if served:
+        lines += ["", f"Served by `ralpmr serve` (flow run `{served.get('flow_run_id')}`):", "",
+                  "| served | seconds |", "|---|---|"]
+        lines += [f"| {k} | {served[k]:.3f} |" for k in ("queue_s", "round_trip_s") if served.get(k) is not None]
     lines += [""]
     if "overlay.png" in files:
         lines += ["![overlay](overlay.png)", ""]
@@ -159,12 +165,18 @@ def truth_errors_for(case: Case, T_mri_to_camera) -> dict | None:
         if truth.get(key) is not None:
             p = np.asarray(truth[key], dtype=float)
             out[name] = float(np.linalg.norm(apply_transform(T, p) - apply_transform(T_true, p)))
+    if truth.get("tumor_centroid_camera") is not None and truth.get("tumor_centroid_mri") is not None:
+        # a surgical phantom: the gland is deformed, the tumour is where the deformation moved it
+        out["tumour_tre_displaced_mm"] = float(np.linalg.norm(
+            apply_transform(T, np.asarray(truth["tumor_centroid_mri"], dtype=float))
+            - np.asarray(truth["tumor_centroid_camera"], dtype=float)))
     return out
 
 
 def run_capture(case_path, left_path, right_path, calibration_path=None, capture_id: str | None = None, *,
                 registration_path=None, reconstruction_params=None, registration_options=None,
-                progress_callback=None, source: str = "cli") -> CaptureResult:
+                progress_callback=None, source: str = "cli", preop_loader=None,
+                served: dict | None = None) -> CaptureResult:
     """Reconstruct, register and build the scene for one stereo pair.
 
     Parameters
@@ -184,6 +196,13 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
         ``T_mri_to_camera`` is used instead of the automatic registration.
     source
         Who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
+    preop_loader
+        ``loader(preop_dir) -> preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
+        compact bundle); ``ralpmr serve`` passes its in-memory cache.
+    served
+        For a capture run by the server: ``flow_run_id``, ``queue_s`` (request → work starts) and
+        ``requested_at`` (epoch seconds of the request); ``registration.json`` and the report then
+        carry them and ``round_trip_s`` (request → capture folder complete).
 
     Returns
     -------
@@ -195,17 +214,17 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
     calib_path = Path(calibration_path) if calibration_path else case.require_calibration()
     calib = load_calibration(calib_path)
     explicit_id = capture_id is not None
-    capture_id = capture_id or new_capture_id()
+    capture_id = new_capture_id() if capture_id is None else capture_id  # "" is a bad id, not "none given"
     if case.capture_dir(capture_id).exists():  # capture_dir checks the id (one check for every command)
         raise CaseError(f"capture {capture_id} already exists (captures are never overwritten)",
                         path=case.capture_dir(capture_id))
 
-    from .shape.preop import load_preop
-    from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo, write_reconstruction
+    from .preop_cache import load_preop_fast
+    from .stereo.reconstruct import load_stereo_pair, reconstruct_stereo
 
     with Steps(list(STAGES), desc="capture", callback=progress_callback) as steps:
         left_rgb, right_rgb = load_stereo_pair(left_path, right_path, calib)  # size check before any work
-        preop = load_preop(case.preop_dir)
+        preop = (preop_loader or load_preop_fast)(case.preop_dir)
         timings["load"] = time.perf_counter() - t_start
         steps.next("load")
 
@@ -259,7 +278,7 @@ def run_capture(case_path, left_path, right_path, calibration_path=None, capture
             try:
                 with writing(final), atomic_directory(final) as tmp:
                     _write_capture(tmp, case, capture_id, left_path, right_path, rec, left_rgb, registration,
-                                   residuals, glb, overlay, timings, t_start, calib, source)
+                                   residuals, glb, overlay, timings, t_start, calib, source, served)
                 break
             except FileExistsError:
                 if explicit_id:
@@ -325,7 +344,7 @@ def _registration_from_file(path: Path, preop: dict, rec) -> tuple[dict, np.ndar
     if doc is None:
         raise InputDataError("registration file not found", path=path)
     try:
-        T = transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
+        transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")  # checked here, scored by run_capture
     except (KeyError, ValueError) as exc:
         raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=path) from None
     out = dict(doc)
@@ -333,14 +352,6 @@ def _registration_from_file(path: Path, preop: dict, rec) -> tuple[dict, np.ndar
     out.setdefault("reason", "")
     out["source"] = str(path)
     return out, np.empty(0)  # scored by run_capture with score_registration, like the automatic result
-
-
-def surface_distances(mesh_mri, T_mri_to_camera, points_cam) -> np.ndarray:
-    """Unsigned distance (mm) of camera-frame points to a transformed pre-op mesh."""
-    from .shape.metrics import point_to_mesh_distance
-
-    V, F = mesh_mri
-    return point_to_mesh_distance(np.asarray(points_cam), apply_transform(T_mri_to_camera, V), F)
 
 
 def _histogram_png(capture_id: str, residuals) -> bytes | None:
@@ -367,7 +378,7 @@ def _history_entry(action: str, T, *, user: str | None, source: str, **more) -> 
 
 
 def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left_rgb, registration, residuals,
-                   glb, overlay, timings, t_start, calib, source="cli") -> None:
+                   glb, overlay, timings, t_start, calib, source="cli", served: dict | None = None) -> None:
     from .pipeline.record import surface_npz, write_new_capture
     from .scene.overlay import encode_png
     from .stereo.reconstruct import write_reconstruction
@@ -397,11 +408,24 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
     truth = truth_errors_for(case, registration["T_mri_to_camera"]) if registration.get("T_mri_to_camera") else None
     if truth:
         registration["truth_errors"] = truth
+    if served:
+        registration["served"] = served_timings(served)
     revision["registration.json"] = to_json(registration).encode()
     revision["report.md"] = report_markdown(case, capture_id, registration, rec_summary(rec),
                                             registration["timings_s"], truth,
-                                            files=set(revision) | {"report.md"}).encode()
+                                            files=set(revision) | {"report.md"},
+                                            served=registration.get("served")).encode()
     write_new_capture(tmp, capture_files, revision)
+
+
+def served_timings(served: dict) -> dict:
+    """``flow_run_id``, ``queue_s`` and ``round_trip_s`` (request → capture complete, now) of a served capture."""
+    out = {"flow_run_id": served.get("flow_run_id")}
+    if served.get("queue_s") is not None:
+        out["queue_s"] = round(float(served["queue_s"]), 4)
+    if served.get("requested_at") is not None:
+        out["round_trip_s"] = round(time.time() - float(served["requested_at"]), 4)
+    return out
 
 
 def _user() -> str:
@@ -525,7 +549,8 @@ def nudge_capture(case_path, capture_id: str, rotate_deg=(0.0, 0.0, 0.0), transl
         elif reg.get("T_mri_to_camera") is not None:
             T_current = transform_from_list(reg["T_mri_to_camera"], "T_mri_to_camera")
         else:
-            raise CaseError("capture has no transform to correct; give --use-registration", path=record.registration_path)
+            raise CaseError("capture has no transform to correct; give --use-registration",
+                            path=record.registration_path)
         centre = apply_transform(T_current, np.asarray(preop["points"]["prostate"]).mean(axis=0))
         if T_correction is None:
             R = rotation_from_euler_deg(*rotate_deg)
@@ -565,7 +590,8 @@ def revert_capture(case_path, capture_id: str, to_entry: int, *, user: str | Non
     with record.lock():
         reg = record.registration()
         history = list(reg.get("history") or [])
-        if isinstance(to_entry, bool) or not isinstance(to_entry, (int, np.integer)) or not 0 <= to_entry < len(history):
+        is_index = isinstance(to_entry, (int, np.integer)) and not isinstance(to_entry, bool)
+        if not is_index or not 0 <= to_entry < len(history):
             raise InputDataError(f"history entry {to_entry!r} does not exist (the capture has entries 0 to "
                                  f"{len(history) - 1})", path=record.registration_path)
         T_old = history[int(to_entry)].get("T_mri_to_camera")

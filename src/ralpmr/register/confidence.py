@@ -8,11 +8,10 @@ error at a target point (the tumour) from two things:
 
 1. **The pose covariance of the final fit.**  The information matrix ``H = Σ Jᵢᵀ Jᵢ`` of the
    robust point-to-plane residuals on the data near the registered surface (the polish's
-   residuals: ``Jᵢ = [(yᵢ − c) × nᵢ, nᵢ]``) gives ``Σ = s² H⁻¹ · N / N_eff``, with ``s`` the
-   residual scale (never below the model's own error, ``model_error_mm``), and
-   ``N_eff = area / L²`` independent patches (stereo errors and tissue deformation are
-   correlated over ``L = correlation_mm``, so N correlated points do not carry N points'
-   information).  Directions the surface leaves loose (near-zero eigenvalues) get a large
+   residuals: ``Jᵢ = [(yᵢ − c) × nᵢ, nᵢ]``) gives ``Σ = (s² + e² · N / N_eff) H⁻¹``, with ``s``
+   the robust residual scale (independent noise), ``e = model_error_mm`` the model's own error
+   and the deformation, correlated over ``L = correlation_mm`` and so averaging over
+   ``N_eff = N · spacing² / L²`` patches only.  Directions the surface leaves loose (near-zero eigenvalues) get a large
    variance, which is what a roll about the long axis of a gland seen through a window is.
 2. **Distinct minima of similar cost.**  The fit is restarted from the final pose turned
    by ±``probe_deg`` about the two loosest rotation axes of ``H``; a restart that settles
@@ -54,24 +53,32 @@ class ConfidenceParams:
     floor_mm
         Error at the target that no rigid pose removes (deformation), added in quadrature.
     probe_deg
-        Rotation of the ambiguity restarts about the loosest axes.
+        Rotations of the ambiguity restarts about the loosest axes.
+    probe_iterations
+        Gauss–Newton steps of each restart; one that has not settled by then is not a minimum.
     ambiguity_cost_ratio
-        A restart whose cost is within this ratio of the final cost is an alternative minimum.
+        A settled restart whose cost (on the data either pose explains) is within this ratio of
+        the final cost is an alternative minimum.
     tolerance_mm
         The target error the confidence is the probability of staying under.
-    max_predicted_tre_mm, max_predicted_rotation_deg
-        Above these the registration is reported failed.
+    max_predicted_tre_mm, max_predicted_rotation_deg, max_covariance_rotation_deg
+        Above these the registration is reported failed: the predicted tumour error; the
+        rotation to another minimum of similar cost (the fit is ambiguous); the rotation
+        covariance alone (looser: with independent noise it is pessimistic, 12° predicted for
+        a 1° error on the synthetic gland with 1 mm noise).
     """
 
     kernel_mm: float = 2.0
     model_error_mm: float = 0.5
     correlation_mm: float = 4.0
     floor_mm: float = 1.0
-    probe_deg: float = 8.0
+    probe_deg: tuple[float, ...] = (8.0, 20.0)
+    probe_iterations: int = 12
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
-    max_predicted_rotation_deg: float = 5.0
+    max_predicted_rotation_deg: float = 6.0
+    max_covariance_rotation_deg: float = 15.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -88,6 +95,33 @@ def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
     y, n, d = y[facing], n[facing], data_points[ok][facing]
     r = np.einsum("ij,ij->i", d - y, n)
     return y, n, r
+
+
+def point_losses(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
+    """Tukey loss (0–1) of every data point at pose *T*; 1 for data paired with no (facing) model point."""
+    R, t = T[:3, :3], T[:3, 3]
+    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
+    loss = np.ones(len(data_points))
+    ok = np.flatnonzero(np.isfinite(dist))
+    y = model_points[j[ok]] @ R.T + t
+    n = model_normals[j[ok]] @ R.T
+    facing = np.einsum("ij,ij->i", n, -y) > 0.0
+    ok, y, n = ok[facing], y[facing], n[facing]
+    r = np.einsum("ij,ij->i", data_points[ok] - y, n)
+    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
+    loss[ok] = 1.0 - (1.0 - u2) ** 3
+    return loss
+
+
+def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
+    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b).
+
+    The data neither pose explains (other tissue) would only dilute the comparison.
+    """
+    used = (loss_a < 1.0) | (loss_b < 1.0)
+    if not used.any():
+        return 1.0
+    return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
 
 
 def robust_cost(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> float:
@@ -117,7 +151,7 @@ def pose_information(T, tree, model_points, model_normals, data_points, kernel_m
 
 
 def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kernel_mm: float,
-                         iterations: int = 8, max_step_deg: float = 4.0) -> np.ndarray:
+                         iterations: int = 8, max_step_deg: float = 4.0, return_converged: bool = False):
     """A few Tukey point-to-plane Gauss–Newton steps from *T* on a prebuilt model-frame tree.
 
     The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
@@ -126,6 +160,7 @@ def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kern
     from scipy.spatial.transform import Rotation
 
     T = np.asarray(T, float).copy()
+    converged = False
     for _ in range(iterations):
         y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
         u = np.abs(r) / kernel_mm
@@ -144,8 +179,9 @@ def refit_point_to_plane(T, tree, model_points, model_normals, data_points, kern
         Rs = Rotation.from_rotvec(x[:3]).as_matrix()
         T = make_transform(Rs, c - Rs @ c + x[3:]) @ T
         if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
+            converged = True
             break
-    return T
+    return (T, converged) if return_converged else T
 
 
 def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray,
@@ -174,7 +210,8 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
         ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and the parts:
         ``covariance_tre_mm``, ``covariance_rotation_deg``, ``ambiguity_tre_mm``,
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
-        ``probes`` (each restart's change and cost ratio).
+        ``probes`` (each restart's change and cost ratio), ``best_probe`` (the lowest-cost
+        restart's ``T`` and cost ratio: below 1, the final pose was not the best minimum).
     """
     p = params or ConfidenceParams()
     T = np.asarray(T, float)
@@ -189,9 +226,12 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
         out.update(predicted_tre_mm=float("inf"), predicted_rotation_deg=float("inf"), confidence=0.0,
                    reason="too few data points near the registered surface")
         return out
-    s = max(p.model_error_mm, 1.4826 * float(np.median(np.abs(r))))
+    s = 1.4826 * float(np.median(np.abs(r)))
     n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
-    cov = s**2 * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6)) * (len(r) / n_eff)
+    # Independent measurement noise averages over every pair; the model's own error (and the
+    # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
+    variance = s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+    cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
     lever = target_cam - c
     Jt = np.hstack([-_skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
     cov_t = Jt @ cov @ Jt.T
@@ -200,22 +240,35 @@ def predict_registration_error(T: np.ndarray, model_points: np.ndarray, model_no
 
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        cost0 = robust_cost(T, tree, m, nrm, d, p.kernel_mm)
-        evals, evecs = np.linalg.eigh(H[:3, :3])
-        for axis in evecs[:, :2].T:  # the two loosest rotation axes
-            for sign in (1.0, -1.0):
-                from scipy.spatial.transform import Rotation
+        loss0 = point_losses(T, tree, m, nrm, d, p.kernel_mm)
+        # The loosest rotations with the translation that best goes with them (the Schur
+        # complement of the translation block): a roll of a smooth gland couples with a slide.
+        Htt_inv = np.linalg.pinv(H[3:, 3:])
+        coupling = -Htt_inv @ H[3:, :3]
+        S = H[:3, :3] + H[:3, 3:] @ coupling
+        evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
+        from scipy.spatial.transform import Rotation
 
-                Rp = Rotation.from_rotvec(sign * np.radians(p.probe_deg) * axis).as_matrix()
-                T_start = make_transform(Rp, c - Rp @ c) @ T
-                T_end = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm)
-                cost = robust_cost(T_end, tree, m, nrm, d, p.kernel_mm)
-                ratio = cost / max(cost0, 1e-12)
-                tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
-                rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-                probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3)})
-                if ratio <= p.ambiguity_cost_ratio:
-                    amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+        best_ratio, best_T = np.inf, None
+        angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
+        # the two loosest rotation axes, both ways, at each probe angle
+        for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
+            omega = sign * np.radians(angle) * axis
+            Rp = Rotation.from_rotvec(omega).as_matrix()
+            T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
+            T_end, settled = refit_point_to_plane(T_start, tree, m, nrm, d, p.kernel_mm, iterations=p.probe_iterations,
+                                                  return_converged=True)
+            ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, d, p.kernel_mm))
+            tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
+            rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
+            probes.append({"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3),
+                           "settled": bool(settled)})
+            # only a restart that settled is another minimum (one still sliding is on a slope)
+            if settled and ratio <= p.ambiguity_cost_ratio:
+                amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+            if ratio < best_ratio:
+                best_ratio, best_T = ratio, T_end
+        out["best_probe"] = {"cost_ratio": float(best_ratio), "T": best_T}
     predicted_tre = float(np.hypot(max(cov_tre, amb_tre), p.floor_mm))
     predicted_rot = float(max(cov_rot, amb_rot))
     sigma = predicted_tre / K90_3D
@@ -241,4 +294,5 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-__all__ = ["ConfidenceParams", "predict_registration_error", "refit_point_to_plane", "pose_information", "robust_cost", "K90_3D"]
+__all__ = ["ConfidenceParams", "predict_registration_error", "refit_point_to_plane", "point_losses", "cost_ratio",
+           "pose_information", "robust_cost", "chi2_3_cdf", "K90_3D"]
