@@ -31,7 +31,6 @@ import statistics
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +65,8 @@ window.bench.firstFrameMs = performance.now();
 
 MEASURE_JS = """async (n) => {
   const t = [];
-  await new Promise((done) => { const step = (ts) => { t.push(ts); if (t.length <= n) requestAnimationFrame(step); else done(); };
+  await new Promise((done) => {
+    const step = (ts) => { t.push(ts); if (t.length <= n) requestAnimationFrame(step); else done(); };
                                 requestAnimationFrame(step); });
   const dt = []; for (let i = 1; i < t.length; i++) dt.push(t[i] - t[i - 1]);
   return dt;
@@ -74,7 +74,8 @@ MEASURE_JS = """async (n) => {
 HEAP_JS = """async (n) => {
   gc(); await new Promise((r) => setTimeout(r, 50)); gc();
   const before = performance.memory.usedJSHeapSize;
-  let k = 0; await new Promise((done) => { const step = () => { if (++k < n) requestAnimationFrame(step); else done(); };
+  let k = 0;
+  await new Promise((done) => { const step = () => { if (++k < n) requestAnimationFrame(step); else done(); };
                                            requestAnimationFrame(step); });
   return (performance.memory.usedJSHeapSize - before) / n;
 }"""
@@ -151,7 +152,8 @@ def serve(cases_dir: Path, bench_dir: Path):
 
 def stats(dt: list[float]) -> dict:
     a = np.asarray(dt[5:])  # the first frames after a navigation warm caches
-    return {"fps": 1000.0 / float(a.mean()), "p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95))}
+    return {"fps": 1000.0 / float(a.mean()), "p50_ms": float(np.percentile(a, 50)),
+            "p95_ms": float(np.percentile(a, 95))}
 
 
 def main() -> int:

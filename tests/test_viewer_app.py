@@ -13,7 +13,6 @@ import threading
 import urllib.error
 import urllib.request
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -200,7 +199,8 @@ def test_two_saves_at_once_both_land_in_order(local, cases):
     codes = []
 
     def post(T):
-        codes.append(local.post("/api/cases/demo/captures/first/alignment", json={"T_correction": T.tolist()}).status_code)
+        r = local.post("/api/cases/demo/captures/first/alignment", json={"T_correction": T.tolist()})
+        codes.append(r.status_code)
 
     threads = [threading.Thread(target=post, args=(T,)) for T in (T_a, T_b)]
     for t in threads:
@@ -238,10 +238,10 @@ def _start(args, env=None):
 
 
 def _stop(proc):
-    try:
+    import contextlib
+
+    with contextlib.suppress(ProcessLookupError):  # already gone
         os.killpg(proc.pid, signal.SIGTERM)
-    except ProcessLookupError:
-        pass
     proc.wait(timeout=20)
 
 

@@ -3,7 +3,6 @@ against a live ``ralpmr view`` on a free loopback port over the demo case."""
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import shutil
@@ -144,7 +143,8 @@ def test_hiding_a_structure_changes_the_pixels_where_it_was(capture_page):
     box = p.js("""(() => { const V = window.ralpmrViewer; const o = V.structures.find(s => s.name === 'prostate');
         const b = new o.geometry.boundingBox.constructor().setFromObject(o, true); const c = V.endoCam;
         const xs = [], ys = []; for (const x of [b.min.x, b.max.x]) for (const y of [b.min.y, b.max.y])
-        for (const z of [b.min.z, b.max.z]) { const v = b.min.clone().set(x, y, z).project(c); xs.push(v.x); ys.push(v.y); }
+        for (const z of [b.min.z, b.max.z]) {
+          const v = b.min.clone().set(x, y, z).project(c); xs.push(v.x); ys.push(v.y); }
         return [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)]; })()""")
     h, w = changed.shape
     ys, xs = np.nonzero(changed)
@@ -338,7 +338,8 @@ def test_mr_plane_grabbed_in_vr_moves_through_the_volume(browser, server, cases)
     centre = p.js("""(() => { const V = window.ralpmrViewer;
         return V.preop.localToWorld(V.prostateCentreLps.clone()).toArray(); })()""")
     ctrl = "window.ralpmrViewer.xr.device.controllers.right"
-    p.js(f"([x, y, z]) => {{ {ctrl}.position.set(x, y, z); {ctrl}.quaternion.set(-Math.SQRT1_2, 0, 0, Math.SQRT1_2); }}",
+    down = "quaternion.set(-Math.SQRT1_2, 0, 0, Math.SQRT1_2)"  # -90 degrees about x: the ray points down
+    p.js(f"([x, y, z]) => {{ {ctrl}.position.set(x, y, z); {ctrl}.{down}; }}",
          [centre[0], centre[1] + 0.15, centre[2]])
     _xr_frames(p)
     index0 = p.js("window.ralpmrViewer.mri.planes.axial.index")

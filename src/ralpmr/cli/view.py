@@ -21,7 +21,8 @@ def add_parser(sub, parent):
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
     p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="P", help="port (default: %(default)s; 0 = any free)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="P",
+                   help="port (default: %(default)s; 0 = any free)")
     p.add_argument("--tls", action="store_true", help="HTTPS with a self-signed certificate (required off loopback)")
     p.add_argument("--cert-dir", metavar="DIR",
                    help="where the certificate is kept (default: $XDG_CONFIG_HOME/ralpmr/viewer-tls)")

@@ -35,7 +35,8 @@ from .alignment import BadRequest, parse_alignment, parse_revert, revert_alignme
 
 log = get_logger(__name__)
 
-__all__ = ["create_app", "mount_viewer", "start_viewer_thread", "warm_up", "static_dir", "vendor_dir", "MissingWebLibraries"]
+__all__ = ["create_app", "mount_viewer", "start_viewer_thread", "warm_up", "static_dir", "vendor_dir",
+           "MissingWebLibraries"]
 
 _HERE = Path(__file__).resolve().parent
 #: Largest request body accepted (an alignment is a few hundred bytes).
@@ -59,7 +60,8 @@ def vendor_dir() -> Path:
 def check_web_libraries() -> Path:
     """The vendor folder, or :class:`MissingWebLibraries` naming what is missing."""
     v = vendor_dir()
-    for need in ("three/build/three.module.js", "three/examples/jsm/loaders/GLTFLoader.js", "iwer/build/iwer.module.js"):
+    needed = ("three/build/three.module.js", "three/examples/jsm/loaders/GLTFLoader.js", "iwer/build/iwer.module.js")
+    for need in needed:
         if not (v / need).is_file():
             raise MissingWebLibraries("missing: run scripts/install.sh (npm install of the viewer's three.js and iwer)",
                                       path=v / need)

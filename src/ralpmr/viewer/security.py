@@ -79,7 +79,8 @@ class TokenGate:
                                            status_code=401)(scope, receive, send)
         if not from_query:
             return await self.app(scope, receive, send)
-        cookie = f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict" + ("; Secure" if self.secure_cookie else "")
+        cookie = f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict"
+        cookie += "; Secure" if self.secure_cookie else ""
 
         async def send_with_cookie(message):
             if message["type"] == "http.response.start":
