@@ -63,6 +63,27 @@ def _watch_when_served(watcher: MriWatcher) -> None:
 SIDECARS: list = []
 
 
+def viewer_sidecar(api_url: str, cases_dir: Path):
+    """The viewer (``ralpmr view``'s app) beside the flows on 127.0.0.1: one command for the OR.
+
+    Its address goes to ``RALPMR_VIEWER_URL``, so the artifacts link to it; a missing web install or a
+    busy port costs only the viewer, with one line saying why.
+    """
+    from ralpmr.errors import RalpmrError
+    from ralpmr.viewer.app import start_viewer_thread
+
+    try:
+        url, stop = start_viewer_thread(cases_dir)
+    except (RalpmrError, OSError) as exc:
+        print(f"ralpmr serve: viewer not started: {exc}", flush=True)
+        return lambda: None
+    print(f"ralpmr serve: viewer at {url}/", flush=True)
+    return stop
+
+
+SIDECARS.append(viewer_sidecar)
+
+
 def warm_up(cases_dir: Path) -> int:
     """Import the capture pipeline and load every case's pre-op into the cache; returns cases loaded.
 

@@ -3,7 +3,6 @@ against a live ``ralpmr view`` on a free loopback port over the demo case."""
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import shutil
@@ -27,7 +26,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 
 #: Software GL that works on machines without a GPU (CI).
 CHROMIUM_ARGS = ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
-VIEWPORT = {"width": 1400, "height": 860}
+VIEWPORT = {"width": 1100, "height": 700}
 CAPTURE = "/cases/demo/captures/first"
 
 
@@ -67,7 +66,8 @@ class Page:
         self.messages = []
         self.page.on("console", lambda m: self.messages.append((m.type, m.text)))
         self.page.on("pageerror", lambda e: self.messages.append(("pageerror", str(e))))
-        self.page.goto(url)
+        self.page.set_default_timeout(90_000)  # software GL on a shared CI machine can be slow
+        self.page.goto(url, wait_until="domcontentloaded")
         self.page.wait_for_function("window.ralpmrViewer && (window.ralpmrViewer.ready || window.ralpmrViewer.error)",
                                     timeout=90_000)
         assert self.js("window.ralpmrViewer.error || null") is None, self.js("window.ralpmrViewer.error")
@@ -77,7 +77,8 @@ class Page:
 
     def frames(self, n=3):
         start = self.js("window.ralpmrViewer.frames")
-        self.page.wait_for_function(f"window.ralpmrViewer.frames >= {start + n}", timeout=30_000)
+        # polled on a timer: an immersive session may pause the window's animation frames
+        self.page.wait_for_function(f"window.ralpmrViewer.frames >= {start + n}", polling=50, timeout=90_000)
 
     def canvas(self) -> np.ndarray:
         import cv2
@@ -93,8 +94,9 @@ class Page:
         self.page.close()
 
 
-@pytest.fixture()
+@pytest.fixture(scope="module")
 def capture_page(browser, server):
+    """One page for the capture tests (loading costs seconds under software GL); each test undoes its changes."""
     p = Page(browser, server + CAPTURE)
     yield p
     p.close()
@@ -141,13 +143,15 @@ def test_hiding_a_structure_changes_the_pixels_where_it_was(capture_page):
     box = p.js("""(() => { const V = window.ralpmrViewer; const o = V.structures.find(s => s.name === 'prostate');
         const b = new o.geometry.boundingBox.constructor().setFromObject(o, true); const c = V.endoCam;
         const xs = [], ys = []; for (const x of [b.min.x, b.max.x]) for (const y of [b.min.y, b.max.y])
-        for (const z of [b.min.z, b.max.z]) { const v = b.min.clone().set(x, y, z).project(c); xs.push(v.x); ys.push(v.y); }
+        for (const z of [b.min.z, b.max.z]) {
+          const v = b.min.clone().set(x, y, z).project(c); xs.push(v.x); ys.push(v.y); }
         return [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)]; })()""")
     h, w = changed.shape
     ys, xs = np.nonzero(changed)
     nx, ny = xs / w * 2 - 1, 1 - ys / h * 2
     inside = (nx >= box[0] - 0.02) & (nx <= box[1] + 0.02) & (ny >= box[2] - 0.02) & (ny <= box[3] + 0.02)
     assert inside.mean() > 0.99
+    p.page.locator("#structures tr[data-node='prostate'] input[type=checkbox]").check()
 
 
 def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
@@ -181,6 +185,9 @@ def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
     truth = cv2.resize(truth, (page_mask.shape[1], page_mask.shape[0]), interpolation=cv2.INTER_NEAREST)
     iou = (truth & page_mask).sum() / (truth | page_mask).sum()
     print(f"endoscope view IoU with the overlay silhouette: {iou:.3f}")
+    p.js("""(() => { const V = window.ralpmrViewer; for (const o of V.structures) o.visible = true;
+        for (const m of V.measurements) m.group.visible = true; V.gizmo.getHelper().visible = true;
+        document.getElementById('overlay-img').hidden = false; V.renderer.setClearColor(0x05080b); })()""")
     assert iou >= 0.9
 
 
@@ -331,7 +338,8 @@ def test_mr_plane_grabbed_in_vr_moves_through_the_volume(browser, server, cases)
     centre = p.js("""(() => { const V = window.ralpmrViewer;
         return V.preop.localToWorld(V.prostateCentreLps.clone()).toArray(); })()""")
     ctrl = "window.ralpmrViewer.xr.device.controllers.right"
-    p.js(f"([x, y, z]) => {{ {ctrl}.position.set(x, y, z); {ctrl}.quaternion.set(-Math.SQRT1_2, 0, 0, Math.SQRT1_2); }}",
+    down = "quaternion.set(-Math.SQRT1_2, 0, 0, Math.SQRT1_2)"  # -90 degrees about x: the ray points down
+    p.js(f"([x, y, z]) => {{ {ctrl}.position.set(x, y, z); {ctrl}.{down}; }}",
          [centre[0], centre[1] + 0.15, centre[2]])
     _xr_frames(p)
     index0 = p.js("window.ralpmrViewer.mri.planes.axial.index")

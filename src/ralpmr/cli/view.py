@@ -21,7 +21,8 @@ def add_parser(sub, parent):
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
     p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="P", help="port (default: %(default)s; 0 = any free)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="P",
+                   help="port (default: %(default)s; 0 = any free)")
     p.add_argument("--tls", action="store_true", help="HTTPS with a self-signed certificate (required off loopback)")
     p.add_argument("--cert-dir", metavar="DIR",
                    help="where the certificate is kept (default: $XDG_CONFIG_HOME/ralpmr/viewer-tls)")
@@ -81,5 +82,11 @@ def run(args) -> int:
     config = uvicorn.Config(app, log_level="info" if args.verbose else "warning", access_log=args.verbose >= 2,
                             timeout_graceful_shutdown=3, **ssl)
     server = uvicorn.Server(config)
+    import threading
+
+    from ..viewer.app import warm_up
+
+    # The first save would otherwise pay for importing the capture pipeline (seconds).
+    threading.Thread(target=warm_up, name="viewer-warm-up", daemon=True).start()
     server.run(sockets=[sock])
     return 0

@@ -453,6 +453,8 @@ function showMeasurements(list) {
     const color = m.kind === 'capsule' ? 0xffd54a : 0x7fd4ff;
     const group = drawMeasurement(a, b, `${m.distance_mm.toFixed(1)} mm`, color);
     group.name = `measure:${m.name}`;
+    // Stack the labels on screen: the distances of one tumour start close together.
+    group.children[1].center.set(0.5, 0.5 - 1.15 * V.measurements.length);
     const tr = document.createElement('tr');
     tr.dataset.measure = m.name;
     tr.innerHTML = `<td><input type="checkbox" checked aria-label="show ${esc(m.name)}"></td><td>${esc(m.name)}</td>` +
@@ -796,7 +798,10 @@ async function initVRButton() {
     // Headset emulation (iwer): try the VR interaction on a workstation, and the tests drive it.
     const { XRDevice, metaQuest3 } = await import('iwer');
     const device = new XRDevice(metaQuest3);
+    // One small view: an emulated headset is for trying the interaction, not for its optics.
+    device.stereoEnabled = false;
     device.installRuntime({ forceInstall: true });
+    V.renderer.xr.setFramebufferScaleFactor(0.25);
     V.xr.device = device;
   }
   if (!navigator.xr) {
