@@ -42,6 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
+from ._step import apply_step, point_to_plane_step
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
@@ -188,8 +189,6 @@ def refit_point_to_plane(
     The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
     probes use: the same residuals as the information matrix, no kernel schedule.
     """
-    from scipy.spatial.transform import Rotation
-
     T = np.asarray(T, float).copy()
     converged = False
     for _ in range(iterations):
@@ -198,17 +197,8 @@ def refit_point_to_plane(
         w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
         if np.count_nonzero(w) < 20:
             break
-        c = np.average(y, axis=0, weights=w)
-        J = np.hstack([np.cross(y - c, n), n])
-        JW = J * w[:, None]
-        H = JW.T @ J
-        H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
-        x = np.linalg.solve(H, JW.T @ r)
-        ang = np.linalg.norm(x[:3])
-        if ang > np.radians(max_step_deg):
-            x[:3] *= np.radians(max_step_deg) / ang
-        Rs = Rotation.from_rotvec(x[:3]).as_matrix()
-        T = make_transform(Rs, c - Rs @ c + x[3:]) @ T
+        c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
+        T = apply_step(T, c, x)
         if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
             converged = True
             break

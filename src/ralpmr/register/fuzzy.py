@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 
 from ..log import get_logger
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
+from ._step import apply_step, point_to_plane_step
 from .confidence import ConfidenceParams, predict_registration_error
 from .prior import (
     DEFAULT_CENTRAL_FRACTION,
@@ -234,8 +235,6 @@ def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals
     (4, 4) array
         The refined transform (the input when too few points fall within the kernel).
     """
-    from scipy.spatial.transform import Rotation
-
     T = np.asarray(T, dtype=float).copy()
     m = np.asarray(model_points, dtype=float)
     nrm = np.asarray(model_normals, dtype=float)
@@ -272,22 +271,11 @@ def refine_point_to_plane(T: np.ndarray, model_points: np.ndarray, model_normals
             w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0) * dw[ok]
             if np.count_nonzero(w) < 20:
                 break
-            c = np.average(yj, axis=0, weights=w)
-            J = np.hstack([np.cross(yj - c, nj), nj])
-            JW = J * w[:, None]
-            H = JW.T @ J
-            # Levenberg damping: directions the surface leaves loose (a slide along a flat
-            # patch) must not take large steps on noise.
-            H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
-            x = np.linalg.solve(H, JW.T @ r)
-            ang = np.linalg.norm(x[:3])
-            if ang > np.radians(max_step_deg):
-                x[:3] *= np.radians(max_step_deg) / ang
+            c, x, _ = point_to_plane_step(yj, nj, r, w, max_step_deg)
             shift = np.linalg.norm(x[3:])
             if shift > 0.5 * k:
                 x[3:] *= 0.5 * k / shift
-            Rs = Rotation.from_rotvec(x[:3]).as_matrix()
-            T = make_transform(Rs, c - Rs @ c + x[3:]) @ T
+            T = apply_step(T, c, x)
             # the wider kernels only bring the pose into the last one's reach
             tol = 0.02 if stage >= len(schedule) else 0.1
             if np.linalg.norm(x[:3]) < np.radians(tol) and np.linalg.norm(x[3:]) < tol:
