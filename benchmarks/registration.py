@@ -66,7 +66,15 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("RALPMR_SHARED_DATA", REPO.parent / "shared" / "data"))
 sys.path.insert(0, str(REPO / "src"))
 
-from ralpmr.register import RegistrationOptions, register_surface, surface_residuals, transform_errors  # noqa: E402
+from ralpmr.register import (  # noqa: E402
+    AcceptanceOptions,
+    NonRigidOptions,
+    PolishOptions,
+    RegistrationOptions,
+    register_surface,
+    surface_residuals,
+    transform_errors,
+)
 from ralpmr.register.prior import perturb_transform  # noqa: E402
 from ralpmr.geometry import vertex_normals  # noqa: E402
 from ralpmr.register.synthetic import add_front_bump, make_problem, phantom_problem  # noqa: E402
@@ -291,8 +299,9 @@ def run_deformation(n_seeds: int, height_mm: float = 1.5) -> None:
         P = make_problem(seed, noise_mm=0.3, outlier_fraction=0.0)
         data, bump, front = add_front_bump(P, height_mm)
         kw = dict(T_init=P["T_true"], data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"])
-        for name, opts in (("rigid (default)", RegistrationOptions(nonrigid=True)),
-                           ("rigid, no polish", RegistrationOptions(refine_wide=False, nonrigid=True))):
+        for name, opts in (("rigid (default)", RegistrationOptions(nonrigid=NonRigidOptions(enabled=True))),
+                           ("rigid, no polish", RegistrationOptions(polish=PolishOptions(enabled=False),
+                                                                    nonrigid=NonRigidOptions(enabled=True)))):
             r = register_surface(P["model_points"], P["model_normals"], data, options=opts, **kw)
             rot, _ = transform_errors(r.T_mri_to_camera, P["T_true"], P["center_mri"])
             tre = transform_errors(r.T_mri_to_camera, P["T_true"], P["tumour_mri"])[1]
@@ -321,7 +330,8 @@ def run_similarity(phantom_dir: Path, n: int, scale: float = 1.06, outlier_fract
     starts = [perturb_transform(T_true, pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(n)]
     print(f"\nsimilarity mode on {phantom_dir}: model scaled by 1/{scale}, {outlier_fraction:.0%} outliers, "
           f"{n} starts up to 25° / 15 mm off")
-    for name, opts in (("default", RegistrationOptions()), ("fuzzy levels only", RegistrationOptions(refine_wide=False))):
+    for name, opts in (("default", RegistrationOptions()),
+                       ("fuzzy levels only", RegistrationOptions(polish=PolishOptions(enabled=False)))):
         a = []
         for T0 in starts:
             r = register_surface(model, P["model_normals"], P["data_points"], T_init=T0, similarity=True,
@@ -377,7 +387,8 @@ def run_liver(n: int) -> None:
     print(f"\nopen-CAS liver: {len(V)} CT vertices, {len(d)} stereo points (z 40–70 mm); truth = identity")
     res0 = surface_residuals(np.eye(4), V, N, d)
     print(f"  residual at identity: mean {res0[res0 < 5].mean():.2f} mm, median {np.median(res0):.2f} mm")
-    opts = RegistrationOptions(central_fraction=1.0, max_prior_deviation_deg=180.0, min_coverage=0.3)
+    opts = RegistrationOptions(central_fraction=1.0,
+                               acceptance=AcceptanceOptions(max_prior_deviation_deg=180.0, min_coverage=0.3))
     rng = np.random.default_rng(7)
     pivot = V.mean(axis=0)
     rows = {"fuzzy": [], "icp": []}

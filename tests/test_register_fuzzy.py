@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from ralpmr.register import RegistrationOptions, register_surface, transform_errors
-from ralpmr.register.fuzzy import NeighbourGrid, surface_residuals, voxel_downsample
+from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
+from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.register.prior import perturb_transform
 from ralpmr.register.synthetic import make_problem
 from ralpmr.transforms import apply_transform, make_transform
 
-FAST = RegistrationOptions(start_angle_deg=0.0)
+FAST = RegistrationOptions(schedule=ScheduleOptions(start_angle_deg=0.0))
 
 
 def _problem(seed=0, **kw):
@@ -76,7 +77,8 @@ def test_multi_start_from_the_view_prior_alone(problem):
     P = problem
     res = register_surface(P["model_points"], P["model_normals"], P["data_points"], data_pixels=P["data_pixels"],
                            image_size=P["image_size"], K=P["K"],
-                           options=RegistrationOptions(levels=((3.0, 4.0), (2.0, 2.5)), start_angle_deg=15.0))
+                           options=RegistrationOptions(
+                               schedule=ScheduleOptions(levels=((3.0, 4.0), (2.0, 2.5)), start_angle_deg=15.0)))
     _, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
     assert res.ok and res.n_starts == 7 and t < 2.5, (t, res.reason)
 
@@ -185,7 +187,7 @@ def test_voxel_downsample_counts_and_normals():
 
 def test_refine_on_weighted_voxel_means_matches_all_points():
     """Count-weighted voxel means carry the information of every point: same pose, a fraction of the cost."""
-    from ralpmr.register.fuzzy import refine_point_to_plane
+    from ralpmr.register._polish import refine_point_to_plane
 
     P = _problem(5, outlier_fraction=0.0, pixel_step=4)
     T0 = perturb_transform(P["T_true"], apply_transform(P["T_true"], P["center_mri"]), 4.0, 2.0, np.random.default_rng(2))
@@ -201,7 +203,7 @@ def test_refine_on_weighted_voxel_means_matches_all_points():
 
 
 def test_refine_adds_a_tighter_stage_for_low_noise_data():
-    from ralpmr.register.fuzzy import refine_point_to_plane
+    from ralpmr.register._polish import refine_point_to_plane
 
     P = _problem(6, noise_mm=0.2, outlier_fraction=0.0, background=False)
     info: dict = {}
@@ -216,14 +218,14 @@ def test_open_patch_with_normals_facing_away_is_oriented_to_the_camera():
     g = np.stack(np.meshgrid(np.linspace(-20, 20, 60), np.linspace(-20, 20, 60)), -1).reshape(-1, 2)
     bump = 6.0 * np.exp(-(g[:, 0] ** 2 + g[:, 1] ** 2) / 150.0) + 2.0 * np.sin(g[:, 0] / 6.0)
     patch = np.column_stack([g, 60.0 - bump])  # already in the camera frame, bulging towards it
-    from ralpmr.register.fuzzy import estimate_normals
+    from ralpmr.register._cloud import estimate_normals
 
     normals = estimate_normals(patch)
     normals[normals[:, 2] < 0] *= -1  # all facing away from the camera: the wrong side
     rng = np.random.default_rng(0)
     data = patch + rng.normal(0.0, 0.2, patch.shape)
     T0 = perturb_transform(np.eye(4), patch.mean(axis=0), 4.0, 2.0, rng)
-    opts = RegistrationOptions(central_fraction=1.0, max_prior_deviation_deg=180.0)
+    opts = RegistrationOptions(central_fraction=1.0, acceptance=AcceptanceOptions(max_prior_deviation_deg=180.0))
     res = register_surface(patch, normals, data, T_init=T0, options=opts)
     assert res.extras["refined_wide"]["accepted"], res.extras["refined_wide"]
     assert max(transform_errors(res.T_mri_to_camera, np.eye(4), patch.mean(axis=0))) < 1.0
@@ -278,12 +280,13 @@ def _write_case(tmp_path, P, with_context=False):
 
 def test_register_case_to_points_and_cli(tmp_path, problem):
     from ralpmr.cli.main import main
-    from ralpmr.register import register_case_to_points
+    from ralpmr.pipeline.register_case import register_case_to_points
     from ralpmr.transforms import transform_from_list
 
     case, points = _write_case(tmp_path, problem)
+    levels = ScheduleOptions(levels=((3.0, 4.0), (2.0, 2.5)))
     out = register_case_to_points(case, points, case / "calibration.json",
-                                  options=RegistrationOptions(levels=((3.0, 4.0), (2.0, 2.5))))
+                                  options=RegistrationOptions(schedule=levels))
     assert out["status"] == "ok", out["reason"]
     T = transform_from_list(out["T_mri_to_camera"])
     assert transform_errors(T, problem["T_true"], problem["center_mri"])[1] < 3.0
@@ -312,7 +315,7 @@ def test_register_case_to_points_and_cli(tmp_path, problem):
 
 def test_register_case_without_preop_points_is_one_clear_error(tmp_path, problem):
     from ralpmr.errors import RalpmrError
-    from ralpmr.register import register_case_to_points
+    from ralpmr.pipeline.register_case import register_case_to_points
 
     case, points = _write_case(tmp_path, problem)
     (case / "preop" / "points" / "prostate.ply").unlink()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from ralpmr.register import RegistrationOptions, register_surface, voxel_downsample
+from ralpmr.register import NonRigidOptions, RegistrationOptions, register_surface, voxel_downsample
 from ralpmr.register.nonrigid import farthest_point_sample, refine_nonrigid
 from ralpmr.register.synthetic import add_front_bump, make_problem
 from ralpmr.transforms import apply_transform, make_transform
@@ -75,7 +75,8 @@ def test_register_surface_keeps_the_rigid_pose(problem):
     d, _, _ = add_front_bump(P)
     kw = dict(T_init=P["T_true"], data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"])
     rigid = register_surface(P["model_points"], P["model_normals"], d, **kw)
-    both = register_surface(P["model_points"], P["model_normals"], d, options=RegistrationOptions(nonrigid=True), **kw)
+    both = register_surface(P["model_points"], P["model_normals"], d,
+                            options=RegistrationOptions(nonrigid=NonRigidOptions(enabled=True)), **kw)
     assert rigid.ok and both.ok
     np.testing.assert_allclose(both.T_mri_to_camera, rigid.T_mri_to_camera)
     out = both.to_dict()

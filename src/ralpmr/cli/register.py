@@ -47,14 +47,16 @@ def run(args) -> int:
     calib = args.calibration or case.require_calibration()
     if args.points:
         from ..errors import RalpmrError
-        from ..register.fuzzy import RegistrationOptions, register_case_to_points
+        from ..pipeline.register_case import register_case_to_points
+        from ..register.options import NonRigidOptions, RegistrationOptions
 
         if not 0.0 < args.central_fraction <= 1.0:
             raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
         out = Path(args.output)
         result = register_case_to_points(
             case, Path(args.points), Path(calib), similarity=args.similarity,
-            options=RegistrationOptions(central_fraction=args.central_fraction, nonrigid=args.nonrigid),
+            options=RegistrationOptions(central_fraction=args.central_fraction,
+                                        nonrigid=NonRigidOptions(enabled=args.nonrigid)),
             use_context=args.context,
             nonrigid_ply=out.with_name(out.stem + "_prostate_nonrigid.ply") if args.nonrigid else None)
     else:

@@ -3,19 +3,25 @@
 ``register_surface`` registers pre-op surface points (patient LPS mm, with outward
 normals) to stereo points (left camera mm) with fuzzy correspondences, a proximity
 + coverage objective and Levenberg–Marquardt coarse to fine, started from the RALP
-view prior.  ``register_case_to_points`` does the same from a case folder and a
-reconstruction's PLY (what ``ralpmr register --points`` and the capture pipeline call).
+view prior.  Its settings are :class:`~ralpmr.register.options.RegistrationOptions`, one nested
+object per stage.  (Registering a case folder to a points PLY is
+:func:`ralpmr.pipeline.register_case.register_case_to_points`.)
 ``refine_nonrigid`` optionally follows with a small smooth deformation of the surface.
 """
 
-from .fuzzy import (
-    RegistrationOptions,
-    register_case_to_points,
-    register_surface,
-    surface_residuals,
-    voxel_downsample,
-)
+from ._cloud import surface_residuals, voxel_downsample
+from .fuzzy import register_surface
 from .nonrigid import NonRigidResult, refine_nonrigid
+from .options import (
+    AcceptanceOptions,
+    ConfidenceOptions,
+    ContextOptions,
+    NonRigidOptions,
+    ObjectiveOptions,
+    PolishOptions,
+    RegistrationOptions,
+    ScheduleOptions,
+)
 from .prior import (
     camera_facing,
     central_region_mask,
@@ -27,16 +33,22 @@ from .prior import (
 from .result import RegistrationResult
 
 __all__ = [
+    "AcceptanceOptions",
+    "ConfidenceOptions",
+    "ContextOptions",
+    "NonRigidOptions",
     "NonRigidResult",
+    "ObjectiveOptions",
+    "PolishOptions",
     "RegistrationOptions",
     "RegistrationResult",
     "camera_facing",
     "central_region_mask",
     "initial_transform",
     "project_points",
-    "register_case_to_points",
     "refine_nonrigid",
     "register_surface",
+    "ScheduleOptions",
     "select_central_region",
     "surface_residuals",
     "transform_errors",

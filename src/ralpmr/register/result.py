@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..transforms import transform_to_list
+
+if TYPE_CHECKING:
+    from .nonrigid import NonRigidResult
 
 #: Residual (mm) under which a stereo point counts as lying on the registered surface.
 INLIER_THRESHOLD_MM = 3.0
@@ -22,10 +26,12 @@ def residual_summary(residuals_mm, inlier_threshold_mm: float = INLIER_THRESHOLD
     r = r[np.isfinite(r)]
     inl = r[r < inlier_threshold_mm]
     nan = float("nan")
-    return {"mean_residual_mm": float(inl.mean()) if len(inl) else nan,
-            "median_residual_mm": float(np.median(inl)) if len(inl) else nan,
-            "p95_residual_mm": float(np.percentile(inl, 95)) if len(inl) else nan,
-            "inlier_fraction": float(len(inl) / len(r)) if len(r) else 0.0}
+    return {
+        "mean_residual_mm": float(inl.mean()) if len(inl) else nan,
+        "median_residual_mm": float(np.median(inl)) if len(inl) else nan,
+        "p95_residual_mm": float(np.percentile(inl, 95)) if len(inl) else nan,
+        "inlier_fraction": float(len(inl) / len(r)) if len(r) else 0.0,
+    }
 
 
 @dataclass
@@ -89,7 +95,7 @@ class RegistrationResult:
     n_starts: int = 0
     converged: bool = False
     extras: dict = field(default_factory=dict)
-    nonrigid: object | None = None
+    nonrigid: NonRigidResult | None = None
     confidence: float | None = None
     predicted_tre_mm: float | None = None
     predicted_rotation_deg: float | None = None

@@ -21,7 +21,7 @@ The rigid pose stays the reported one.  Pure function on arrays.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -156,12 +156,11 @@ def register_view(
     info = {"n_points": int(len(pts)), "n_masked": int((~keep).sum()), "tissue_fraction": tissue_fraction, "keep": keep}
     opts = options or RegistrationOptions()
     if vo.context:
-        opts = RegistrationOptions(
-            **{
-                **opts.__dict__,
-                "context_max_change_deg": vo.context_max_change_deg,
-                "context_max_change_mm": vo.context_max_change_mm,
-            }
+        opts = replace(
+            opts,
+            context=replace(
+                opts.context, max_change_deg=vo.context_max_change_deg, max_change_mm=vo.context_max_change_mm
+            ),
         )
     if tissue_fraction < vo.not_visible_fraction:
         result = RegistrationResult(

@@ -1,0 +1,171 @@
+"""Register a case's pre-op prostate to a reconstruction's points file (``ralpmr register --points``).
+
+The case and file side of the registration: reads ``preop/points/*.ply``, the points PLY,
+the calibration and the reconstruction's quality flags, calls
+:func:`ralpmr.register.fuzzy.register_surface` and returns its JSON.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..log import get_logger
+from ..register.fuzzy import CONTEXT_ORGANS, register_surface
+from ..register.options import RegistrationOptions
+
+log = get_logger("register")
+
+
+def register_case_to_points(
+    case,
+    points_path,
+    calib_path,
+    similarity: bool = False,
+    reconstruction_flags=None,
+    options: RegistrationOptions | None = None,
+    use_context: bool = False,
+    nonrigid_ply: str | Path | None = None,
+) -> dict:
+    """Register the case's pre-op prostate (``preop/points/prostate.ply``) to a points PLY.
+
+    Parameters
+    ----------
+    case, points_path, calib_path
+        A :class:`ralpmr.case.Case` (or its path); stereo points in the left camera frame (mm),
+        as ``ralpmr reconstruct`` writes them; the calibration (its left K selects the central region).
+    similarity, reconstruction_flags, options
+        As for :func:`ralpmr.register.fuzzy.register_surface`; without *reconstruction_flags*
+        the ``warnings`` of a ``reconstruction.json`` beside the points file are used.
+    use_context
+        Also fit the other pre-op structures' points (bladder, urethra, bundles, …) in a last
+        local refinement (off by default: it halves the rotation error but not the tumour TRE).
+    nonrigid_ply
+        Where to write the non-rigidly refined prostate (left camera frame) when
+        ``options.nonrigid.enabled`` produced one.
+
+    Returns
+    -------
+    dict
+        :meth:`RegistrationResult.to_dict`, plus the inputs used.
+
+    Raises
+    ------
+    RalpmrError
+        When a file is missing or unreadable (one line naming it).
+    """
+    from ..io.calibration import load_calibration
+
+    case, model_path, model, data = _read_points(case, Path(points_path))
+    points_path = Path(points_path)
+    if reconstruction_flags is None:
+        reconstruction_flags = _sibling_reconstruction_warnings(points_path)
+    calib = load_calibration(calib_path)
+    ctx_p, ctx_n, ctx_used = _context_points(Path(case.preop_dir), use_context)
+    result = register_surface(
+        model["vertices"],
+        model.get("normals"),
+        data["vertices"],
+        similarity=similarity,
+        K=calib.left.K,
+        image_size=calib.image_size,
+        options=options,
+        reconstruction_flags=reconstruction_flags,
+        context_points=ctx_p,
+        context_normals=ctx_n,
+    )
+    _log_result(result)
+    out = result.to_dict()
+    out["inputs"] = {
+        "model": str(model_path),
+        "points": str(points_path),
+        "calibration": str(calib_path),
+        "context_organs": ctx_used,
+    }
+    if nonrigid_ply is not None:
+        _write_nonrigid(Path(nonrigid_ply), result, out)
+    return out
+
+
+def _log_result(result) -> None:
+    if result.ok:
+        log.info(
+            "registered in %.2f s: mean residual %.2f mm, coverage %.2f",
+            result.seconds,
+            result.mean_residual_mm,
+            result.coverage,
+        )
+    else:
+        log.warning("registration failed: %s", result.reason)
+
+
+def _write_nonrigid(path: Path, result, out: dict) -> None:
+    """Write the non-rigidly refined surface (when there is one) and name it in *out*."""
+    from ..io.ply import write_ply
+
+    if result.nonrigid is None or result.nonrigid.surface_camera is None:
+        return
+    write_ply(
+        path,
+        result.nonrigid.surface_camera,
+        normals=result.nonrigid.normals_camera,
+        comments=["ralpmr non-rigidly refined prostate surface, left camera frame, mm"],
+    )
+    out["nonrigid"]["surface"] = str(path)
+
+
+def _read_points(case, points_path: Path):
+    """The case, its prostate points' path and PLY, and the data PLY; one clear error when one is missing."""
+    from ..case import Case, open_case
+    from ..errors import InputDataError
+    from ..io.ply import read_ply
+
+    if not isinstance(case, Case):
+        case = open_case(case, need=("preop",))
+    model_path = Path(case.preop_dir) / "points" / "prostate.ply"
+    if not model_path.is_file():
+        raise InputDataError(f"no pre-op prostate points: run `ralpmr preop {case.root}` first", path=model_path)
+    if not points_path.is_file():
+        raise InputDataError("no such points file", path=points_path)
+    model = read_ply(model_path)
+    data = read_ply(points_path)
+    if len(model["vertices"]) == 0:
+        raise InputDataError("the pre-op prostate point cloud is empty", path=model_path)
+    return case, model_path, model, data
+
+
+def _context_points(preop_dir: Path, use_context: bool):
+    """The context structures' points and normals in ``preop/points/`` (None when none), and their names."""
+    from ..io.ply import read_ply
+
+    ctx_p, ctx_n, ctx_used = [], [], []
+    for organ in CONTEXT_ORGANS if use_context else ():
+        f = preop_dir / "points" / f"{organ}.ply"
+        if not f.is_file():
+            continue
+        c = read_ply(f)
+        if len(c["vertices"]) and c.get("normals") is not None:
+            ctx_p.append(c["vertices"])
+            ctx_n.append(c["normals"])
+            ctx_used.append(organ)
+    if not ctx_p:
+        return None, None, ctx_used
+    return np.concatenate(ctx_p), np.concatenate(ctx_n), ctx_used
+
+
+def _sibling_reconstruction_warnings(points_path: Path) -> list[str]:
+    """``warnings`` of the ``reconstruction.json`` that ``ralpmr reconstruct`` writes beside ``points.ply``."""
+    f = Path(points_path).with_name("reconstruction.json")
+    if not f.is_file():
+        return []
+    try:
+        warnings = json.loads(f.read_text()).get("warnings") or []
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        log.warning("%s: unreadable; ignoring its quality flags", f)
+        return []
+    return [str(w) for w in warnings]
+
+
+__all__ = ["register_case_to_points"]

@@ -1,0 +1,179 @@
+"""The last stages of :func:`ralpmr.register.fuzzy.register_surface`: confidence, report and the failure gate."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_angle_deg
+from ._cloud import scale_of, surface_residuals, voxel_downsample
+from .confidence import predict_registration_error
+from .options import RegistrationOptions
+from .prior import camera_facing
+from .result import RegistrationResult, residual_summary
+
+if TYPE_CHECKING:
+    from .fuzzy import FuzzyFit, Problem
+
+
+def confidence_stage(
+    T_best, prob: Problem, wide, m_fit, n_fit, target_mri, contact_points, opts: RegistrationOptions
+) -> tuple[np.ndarray, dict]:
+    """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
+
+    The error is predicted for every structure the view holds: the context structures
+    constrain the roll that the gland alone leaves loose.  When one of the prediction's
+    restarts settles on a pose whose cost is under ``basin_hop_min_gain`` × the final cost,
+    the final fit had stopped in a local minimum: the pose moves there and the prediction is
+    redone (at most ``basin_hops`` times).
+
+    Returns
+    -------
+    (T, prediction)
+        The final pose and :func:`ralpmr.register.confidence.predict_registration_error`'s
+        figures, with ``basin_hops`` (the moves made).
+    """
+    co = opts.confidence
+    conf_m, conf_n = m_fit, n_fit
+    if prob.cp is not None:
+        c_fit, cn_fit = voxel_downsample(prob.cp, opts.polish.model_voxel_mm, prob.cn)
+        conf_m, conf_n = np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit])
+    scale_b = scale_of(T_best)
+    S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
+    target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
+    hops: list[dict] = []
+    prediction: dict = {}
+    for _ in range(1 + max(0, co.basin_hops)):
+        rigid_b = T_best @ np.linalg.inv(S_b)
+        prediction = predict_registration_error(
+            rigid_b,
+            conf_m * scale_b,
+            conf_n,
+            wide,
+            target * scale_b,
+            data_spacing_mm=opts.polish.voxel_mm,
+            probe=opts.polish.enabled,
+            contact_points=contact_points,
+            params=co.params,
+        )
+        best = prediction.pop("best_probe", None)
+        if (
+            best is None
+            or best["T"] is None
+            or best["cost_ratio"] > co.basin_hop_min_gain
+            or len(hops) >= co.basin_hops
+        ):
+            break
+        # A restart settled on a clearly lower cost: the final pose was a local minimum.
+        T_new = best["T"] @ S_b
+        hops.append({"cost_ratio": best["cost_ratio"], "change_deg": rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])})
+        T_best = T_new
+    prediction["basin_hops"] = hops
+    return T_best, prediction
+
+
+def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOptions) -> RegistrationResult:
+    """The result at *T_best*: residuals of the data used (≤ 20 000) against the full model, and coverage."""
+    m, n, d = prob.m, prob.n, prob.d
+    mtree = cKDTree(m)
+    d_eval = d if len(d) <= 20000 else d[prob.rng.choice(len(d), 20000, replace=False)]
+    res = surface_residuals(T_best, m, n, d_eval, mtree)
+    s = scale_of(T_best)
+    y = m @ T_best[:3, :3].T + T_best[:3, 3]
+    vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
+    if vis.any():
+        dist_cov, _ = cKDTree(d_eval).query(y[vis], k=1)
+        coverage = float(np.mean(dist_cov < opts.inlier_threshold_mm))
+    else:
+        coverage = 0.0
+    return RegistrationResult(
+        status="ok",
+        reason="",
+        T_mri_to_camera=T_best,
+        **residual_summary(res, opts.inlier_threshold_mm),
+        coverage=coverage,
+        residuals_mm=res.astype(np.float32),
+        scale=s,
+        n_starts=int(fit.diagnostics["levels"][0]["starts"]),
+        converged=fit.converged,
+        n_data_used=prob.n_used,
+        n_dropped_nan=prob.n_nan,
+        extras={**fit.diagnostics, "final_cost": float(fit.cost), "n_visible_model": int(vis.sum())},
+        nonrigid=nonrigid,
+    )
+
+
+def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: RegistrationOptions) -> list[str]:
+    """Copy the prediction onto *result*; the reasons it gives to fail it."""
+    cp_ = opts.confidence.params
+    result.confidence = prediction["confidence"]
+    result.predicted_tre_mm = prediction["predicted_tre_mm"]
+    result.predicted_rotation_deg = prediction["predicted_rotation_deg"]
+    result.extras["confidence"] = {
+        k: v for k, v in prediction.items() if k not in ("confidence", "predicted_tre_mm", "predicted_rotation_deg")
+    }
+    if not result.predicted_tre_mm <= cp_.max_predicted_tre_mm:
+        return [
+            f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm"
+            + (
+                " (distinct minima of similar cost)"
+                if prediction.get("ambiguity_tre_mm", 0) >= prediction.get("covariance_tre_mm", 0)
+                else " (pose poorly constrained)"
+            )
+        ]
+    if (
+        prediction.get("deformation_rotation_deg", 0.0) > 1.0
+        and not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg
+    ):
+        # The fit may have absorbed a retraction under an instrument by turning the model.
+        return [
+            f"gland deformed under an instrument: rigid pose unreliable (predicted rotation "
+            f"error {result.predicted_rotation_deg:.1f}° > {cp_.max_predicted_rotation_deg:g}°)"
+        ]
+    if not (
+        prediction.get("ambiguity_rotation_deg", 0.0) <= cp_.max_predicted_rotation_deg
+        and prediction.get("covariance_rotation_deg", 0.0) <= cp_.max_covariance_rotation_deg
+    ):
+        ambiguous = prediction.get("ambiguity_rotation_deg", 0.0) > cp_.max_predicted_rotation_deg
+        limit = cp_.max_predicted_rotation_deg if ambiguous else cp_.max_covariance_rotation_deg
+        return [
+            f"predicted rotation error {result.predicted_rotation_deg:.1f}° > {limit:g}°"
+            + (" (ambiguous fit: distinct minima of similar cost)" if ambiguous else " (pose poorly constrained)")
+        ]
+    return []
+
+
+def gate(
+    result: RegistrationResult,
+    prediction: dict | None,
+    reconstruction_flags,
+    opts: RegistrationOptions,
+    similarity: bool,
+) -> None:
+    """Fail *result* (in place, with every reason in one line) when it is implausible."""
+    acc = opts.acceptance
+    reasons = [] if prediction is None else _confidence_reasons(result, prediction, opts)
+    flags = [str(f) for f in (reconstruction_flags or [])]
+    if flags:
+        reasons.append("reconstruction flagged: " + ", ".join(flags))
+    if not result.converged:
+        reasons.append("optimisation did not converge")
+    if not np.isfinite(result.mean_residual_mm) or result.mean_residual_mm > acc.max_mean_residual_mm:
+        reasons.append(f"mean residual {result.mean_residual_mm:.2f} mm > {acc.max_mean_residual_mm} mm")
+    if result.inlier_fraction < acc.min_inlier_fraction:
+        reasons.append(f"inlier fraction {result.inlier_fraction:.2f} < {acc.min_inlier_fraction}")
+    if result.coverage < acc.min_coverage:
+        reasons.append(f"coverage {result.coverage:.2f} < {acc.min_coverage}")
+    s = result.scale
+    prior_dev = rotation_angle_deg(result.T_mri_to_camera[:3, :3] / s, R_LPS_TO_CAMERA_PRIOR)
+    result.extras["rotation_from_view_prior_deg"] = prior_dev
+    if prior_dev > acc.max_prior_deviation_deg:
+        reasons.append(
+            f"rotation {prior_dev:.0f}° away from the RALP view prior (> {acc.max_prior_deviation_deg:.0f}°)"
+        )
+    if similarity and not (acc.scale_limits[0] <= s <= acc.scale_limits[1]):
+        reasons.append(f"scale {s:.3f} outside {acc.scale_limits}")
+    if reasons:
+        result.status, result.reason = "failed", "; ".join(reasons)

@@ -1,0 +1,272 @@
+"""The fuzzy (proximity + coverage) objective of one resolution level, with its Jacobian."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..transforms import apply_transform
+from ._cloud import NeighbourGrid, scale_of
+from .options import ObjectiveOptions
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Batched cross-product matrices [v]_x of (N, 3) vectors → (N, 3, 3)."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.ndarray:
+    """d x' / d params of x' = exp(s) R(ω)(x − c) + c + t at 0, for (N, 3) camera points → (N, 3, 6|7)."""
+    v = x - pivot
+    J = np.zeros((len(x), 3, 7 if similarity else 6))
+    J[:, :, :3] = -_skew(v)
+    J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = 1.0
+    if similarity:
+        J[:, :, 6] = v
+    return J
+
+
+class Footprint:
+    """Where the data is seen in the image: an occupancy grid over (x/z, y/z).
+
+    Coverage only asks for data where data could have been seen; model points
+    that project outside it (cropped by the central region, or off the
+    reconstruction's valid area) are not counted as uncovered.  :meth:`weight`
+    fades from 0 at the edge to 1 two cells inside, so that the objective stays
+    continuous as model points cross the edge.
+    """
+
+    def __init__(self, data_points: np.ndarray, cell_mm: float, min_count: int = 2, fade_cells: float = 2.0):
+        d = data_points[data_points[:, 2] > 0]
+        z = float(np.median(d[:, 2]))
+        self.cell = cell_mm / max(z, 1e-6)
+        uv = d[:, :2] / d[:, 2:3]
+        self.origin = uv.min(axis=0) - 3 * self.cell
+        ij = np.floor((uv - self.origin) / self.cell).astype(int)
+        shape = ij.max(axis=0) + 4
+        counts = np.zeros(shape, dtype=int)
+        np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
+        occ = counts >= min_count
+        occ = ndimage.binary_closing(occ, iterations=1)
+        self.grid = ndimage.binary_fill_holes(occ)
+        self.soft = np.clip(ndimage.distance_transform_edt(self.grid) / fade_cells, 0.0, 1.0)
+        # Depth seen in each cell (median), holes filled from the nearest seen cell.
+        key = ij[:, 0] * shape[1] + ij[:, 1]
+        order = np.lexsort((d[:, 2], key))
+        ks, zs = key[order], d[order, 2]
+        first = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
+        last = np.r_[first[1:], len(ks)]
+        depth = np.full(shape, np.nan)
+        depth.reshape(-1)[ks[first]] = zs[(first + last - 1) // 2]
+        _, (ii, jj) = ndimage.distance_transform_edt(~np.isfinite(depth), return_indices=True)
+        self.depth = depth[ii, jj]
+
+    def _cells(self, points_cam: np.ndarray):
+        z = points_cam[:, 2]
+        ok = z > 0
+        uv = np.full((len(points_cam), 2), -1e9)
+        uv[ok] = points_cam[ok, :2] / z[ok, None]
+        return (uv - self.origin) / self.cell - 0.5
+
+    def weight(self, points_cam: np.ndarray) -> np.ndarray:
+        """Soft membership in [0, 1] (bilinear in the faded grid)."""
+        c = self._cells(points_cam)
+        return ndimage.map_coordinates(self.soft, c.T, order=1, mode="constant", cval=0.0)
+
+    def contains(self, points_cam: np.ndarray) -> np.ndarray:
+        return self.weight(points_cam) > 0.5
+
+    def depth_at(self, points_cam: np.ndarray) -> np.ndarray:
+        """Depth of the observed surface along each point's line of sight (bilinear)."""
+        c = self._cells(points_cam)
+        return ndimage.map_coordinates(self.depth, c.T, order=1, mode="nearest")
+
+
+class Level:
+    """One resolution level of the fuzzy objective: subsampled clouds, their neighbour grids, kernel width.
+
+    The visible model weight that normalises coverage (``n_vis0``, taken at a reference pose
+    so that costs compare across starts, see :meth:`visible_weight`) is an explicit argument
+    of :meth:`evaluate`; the level itself holds no state that an evaluation changes.
+    """
+
+    def __init__(
+        self,
+        model,
+        normals,
+        data,
+        footprint: Footprint,
+        sigma: float,
+        objective: ObjectiveOptions,
+        *,
+        similarity: bool,
+        cell_mm: float,
+        n_neighbours: int,
+        occlusion_mm: float,
+        weights: np.ndarray | None = None,
+    ):
+        self.m, self.n, self.d = model, normals, data
+        self.mw = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=float)
+        self.mgrid = NeighbourGrid(model, cell_mm, n_neighbours, 3.0 * sigma)
+        self.dgrid = NeighbourGrid(data, cell_mm, max(3, n_neighbours // 2), 3.0 * sigma)
+        self.footprint = footprint
+        self.sigma = float(sigma)
+        self.objective = objective
+        self.similarity = similarity
+        self.occlusion_mm = float(occlusion_mm)
+
+    def visibility(self, y: np.ndarray, ny: np.ndarray) -> np.ndarray:
+        """Soft visibility in [0, 1]: facing the camera (fading in over 0.25 in cosine) × in the footprint."""
+        dist = np.linalg.norm(y, axis=1)
+        cos = -np.einsum("ij,ij->i", ny, y) / np.maximum(dist, 1e-12)
+        facing = np.clip((cos - self.objective.facing_min_cos) / 0.25, 0.0, 1.0)
+        v = facing
+        m = v > 0
+        v[m] *= self.footprint.weight(y[m])
+        # Occlusion: a model point behind the observed surface (other tissue in front of
+        # it) cannot be seen, so it is neither covered nor uncovered.  A point in front
+        # of the observed surface keeps its weight and, having no data near it, costs.
+        m = v > 0
+        ahead = self.footprint.depth_at(y[m]) - y[m, 2]
+        v[m] *= np.clip((ahead + 2.0 * self.occlusion_mm) / self.occlusion_mm, 0.0, 1.0)
+        return v
+
+    def _visible(self, T: np.ndarray):
+        """Model points and normals in the camera frame at *T*, and their visibility weights."""
+        s = scale_of(T)
+        R = T[:3, :3] / s
+        y = self.m @ (s * R).T + T[:3, 3]
+        ny = self.n @ R.T
+        return y, ny, self.visibility(y, ny) * self.mw
+
+    def visible_weight(self, T: np.ndarray) -> float:
+        """The visible model weight at *T* (at least 1): the coverage normaliser ``n_vis0``."""
+        v_all = self._visible(T)[2]
+        return max(float(v_all[v_all > 0].sum()), 1.0)
+
+    def _proximity(self, T: np.ndarray):
+        """Data → model: soft point-to-plane, looked up in the model frame (fixed grid)."""
+        s = scale_of(T)
+        R = T[:3, :3] / s
+        t = T[:3, 3]
+        sig2 = self.sigma**2
+        q = ((self.d - t) @ R) / s
+        dist, idx = self.mgrid.query(q)
+        dist = dist * s
+        far_p = ~np.isfinite(dist[:, 0])
+        dist[far_p] = 0.0
+        a = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
+        a /= a.sum(axis=1, keepdims=True)
+        ybar = np.einsum("nk,nki->ni", a, self.m[idx]) @ (s * R).T + t
+        nbar = np.einsum("nk,nki->ni", a, self.n[idx]) @ R.T
+        nbar /= np.maximum(np.linalg.norm(nbar, axis=1, keepdims=True), 1e-12)
+        delta = self.d - ybar
+        en = np.einsum("ni,ni->n", nbar, delta)
+        et = delta - en[:, None] * nbar
+        eps2 = en**2 + self.objective.tangential_weight * np.einsum("ni,ni->n", et, et)
+        # Asymmetric kernel: a data point in front of the model surface may be tissue
+        # occluding the gland, so it stops counting sooner (width κσ) than a point
+        # behind the surface, where the model itself would hide it (width σ).
+        kappa2 = np.where(en > 0, self.objective.occluder_kernel_ratio**2, 1.0)
+        wp = np.exp(-eps2 / (2 * sig2 * kappa2))
+        wp[far_p] = 0.0
+        cost_p = sig2 * np.sum(1.0 - wp) / len(self.d)
+        return cost_p, (ybar, nbar, delta, wp, kappa2)
+
+    def _coverage(self, T: np.ndarray, n_vis0: float):
+        """Visible model → data: soft point-to-plane with a tangential part."""
+        sig2 = self.sigma**2
+        y, ny, v_all = self._visible(T)
+        vis = v_all > 0
+        v = v_all[vis]
+        yv = y[vis]
+        lam_c = self.objective.coverage_tangential_weight
+        if len(yv):
+            dc, jc = self.dgrid.query(yv)
+            far_c = ~np.isfinite(dc[:, 0])
+            dc[far_c] = 0.0
+            b = np.exp(-(dc**2 - dc.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
+            b /= b.sum(axis=1, keepdims=True)
+            dbar = np.einsum("nk,nki->ni", b, self.d[jc])
+            deltac = yv - dbar
+            nv = ny[vis]
+            ecn = np.einsum("ni,ni->n", nv, deltac)
+            ec2 = ecn**2 + lam_c * (np.einsum("ni,ni->n", deltac, deltac) - ecn**2)
+            wc = np.exp(-ec2 / (2 * sig2))
+            wc[far_c] = 0.0
+        else:
+            deltac, nv = np.zeros((0, 3)), np.zeros((0, 3))
+            wc = np.zeros(0)
+        # Visibility lost since the start of the level counts as uncovered, so that the
+        # objective does not reward turning the gland away from the data.
+        norm_c = max(float(v.sum()), 0.5 * n_vis0)
+        missing = max(0.5 * n_vis0 - float(v.sum()), 0.0)
+        cost_c = self.objective.coverage_weight * sig2 * (np.sum(v * (1.0 - wc)) + missing) / norm_c
+        return cost_c, (yv, nv, deltac, v, wc, norm_c)
+
+    def evaluate(self, T: np.ndarray, n_vis0: float, need_jacobian: bool = True):
+        """Robust cost, weighted residuals and their Jacobian at pose *T*.
+
+        Parameters
+        ----------
+        T
+            Pose (4x4, LPS → camera; a similarity in similarity mode).
+        n_vis0
+            The coverage normaliser (:meth:`visible_weight` at the level's reference pose).
+        need_jacobian
+            False: the cost only (residuals and Jacobian are None).
+
+        Returns
+        -------
+        (cost, residuals, Jacobian, pivot)
+            The pivot is the model centre in the camera frame, about which the parameters turn.
+        """
+        s = scale_of(T)
+        sig2 = self.sigma**2
+        pivot = apply_transform(T, self.m.mean(axis=0))
+        cost_p, prox = self._proximity(T)
+        cost_c, cov = self._coverage(T, n_vis0)
+        cost = cost_p + cost_c
+        if self.similarity:
+            # Scale prior: MRI and stereo are both metric, so only a few per cent of scale
+            # (segmentation, calibration) are plausible; without it the scale drifts to
+            # swallow the tissue around the gland.
+            ls = np.log(s) / self.objective.scale_prior_sd
+            cost = cost + 0.05 * sig2 * ls**2
+        if not need_jacobian:
+            return cost, None, None, pivot
+        r, J = self._weighted_residuals(prox, cov, pivot)
+        if self.similarity:
+            rs = np.zeros((1, J.shape[1]))
+            k = np.sqrt(0.05 * sig2) / self.objective.scale_prior_sd
+            rs[0, 6] = k
+            r = np.concatenate([r, [k * np.log(s)]])
+            J = np.concatenate([J, rs])
+        return cost, r, J, pivot
+
+    def _weighted_residuals(self, prox, cov, pivot):
+        """IRLS residuals (with the Welsch weights) and their Jacobians, proximity then coverage."""
+        ybar, nbar, delta, wp, kappa2 = prox
+        yv, nv, deltac, v, wc, norm_c = cov
+        lam = self.objective.tangential_weight
+        A = nbar[:, :, None] * nbar[:, None, :]
+        A = A + np.sqrt(lam) * (np.eye(3) - A)
+        rp = np.einsum("nij,nj->ni", A, delta)
+        Jp = -np.einsum("nij,njk->nik", A, _point_jacobian(ybar, pivot, self.similarity))
+        sp = np.sqrt(wp / kappa2 / len(self.d))[:, None]
+        rp = (rp * sp).reshape(-1)
+        Jp = (Jp * sp[:, :, None]).reshape(-1, Jp.shape[2])
+        if not len(yv):
+            return rp, Jp
+        lam_c = self.objective.coverage_tangential_weight
+        Ac = nv[:, :, None] * nv[:, None, :]
+        Ac = Ac + np.sqrt(lam_c) * (np.eye(3) - Ac)
+        Jc = np.einsum("nij,njk->nik", Ac, _point_jacobian(yv, pivot, self.similarity))
+        sc = np.sqrt(self.objective.coverage_weight * v * wc / norm_c)[:, None]
+        rc = (np.einsum("nij,nj->ni", Ac, deltac) * sc).reshape(-1)
+        Jc = (Jc * sc[:, :, None]).reshape(-1, Jc.shape[2])
+        return np.concatenate([rp, rc]), np.concatenate([Jp, Jc])

@@ -1,0 +1,173 @@
+"""Inputs of the surface registration, cleaned and checked: the :class:`Problem` the stages share."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..log import get_logger
+from ..transforms import R_LPS_TO_CAMERA_PRIOR
+from ._cloud import estimate_normals, robust_extent, voxel_downsample
+from ._objective import Footprint
+from .options import RegistrationOptions
+from .prior import select_central_region
+from .result import RegistrationResult
+
+log = get_logger("register")
+
+
+@dataclass
+class Problem:
+    """The cleaned registration problem (see :func:`prepare`).
+
+    Attributes
+    ----------
+    m, n
+        Model points and outward unit normals (LPS mm), finite, ≤ 1 mm dense.
+    d, d_wide
+        Data points (camera mm) of the central region, and all the front data.
+    cp, cn
+        Context structures' points and normals, or None.
+    footprint
+        The data's image footprint.
+    n_nan, n_used
+        Data points dropped for being non-finite, and used in the region.
+    rng
+        The random generator of the subsampling (its draws are in a fixed order).
+    """
+
+    m: np.ndarray
+    n: np.ndarray
+    d: np.ndarray
+    d_wide: np.ndarray
+    cp: np.ndarray | None
+    cn: np.ndarray | None
+    footprint: Footprint
+    n_nan: int
+    n_used: int
+    rng: np.random.Generator
+
+
+def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
+    return RegistrationResult(
+        status="failed",
+        reason=reason,
+        T_mri_to_camera=np.asarray(T, dtype=float),
+        seconds=time.perf_counter() - t0,
+        confidence=0.0,
+        **kw,
+    )
+
+
+def _clean_data(data_points, data_pixels):
+    """Finite data points in front of the camera (and their pixels), and the count of non-finite rows."""
+    d_all = np.asarray(data_points, dtype=float).reshape(-1, 3)
+    finite = np.all(np.isfinite(d_all), axis=1)
+    n_nan = int((~finite).sum())
+    pix = None if data_pixels is None else np.asarray(data_pixels, dtype=float).reshape(-1, 2)
+    if pix is not None and len(pix) != len(d_all):
+        raise ValueError(f"data_pixels has {len(pix)} rows for {len(d_all)} data points")
+    if pix is not None:
+        finite &= np.all(np.isfinite(pix), axis=1)
+    d = d_all[finite]
+    pix = None if pix is None else pix[finite]
+    d_front = d[:, 2] > 0
+    return d[d_front], (None if pix is None else pix[d_front]), n_nan
+
+
+def _clean_model(model_points, model_normals, d: np.ndarray, T_init):
+    """Finite model points with unit outward normals (estimated when None, flipped when inward)."""
+    m = np.asarray(model_points, dtype=float).reshape(-1, 3)
+    if model_normals is None:
+        m = m[np.all(np.isfinite(m), axis=1)]
+        n = estimate_normals(m)
+    else:
+        n = np.asarray(model_normals, dtype=float).reshape(-1, 3)
+        if len(n) != len(m):
+            raise ValueError(f"model_normals has {len(n)} rows for {len(m)} model points")
+        mfin = np.all(np.isfinite(m), axis=1) & np.all(np.isfinite(n), axis=1)
+        m, n = m[mfin], n[mfin]
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if len(m) < 50:
+        return m, n
+    if np.linalg.norm(n.mean(axis=0)) > 0.5:
+        # An open patch (normals of a closed surface cancel out): its outward side is
+        # the one the camera sees at the start pose.
+        R0 = R_LPS_TO_CAMERA_PRIOR if T_init is None else np.asarray(T_init, dtype=float)[:3, :3]
+        y0 = m @ R0.T + (0.0 if T_init is None else np.asarray(T_init, dtype=float)[:3, 3])
+        if T_init is None:
+            y0 = y0 - y0.mean(axis=0) + np.median(d, axis=0)
+        if np.mean(np.einsum("ij,ij->i", n @ R0.T, -y0)) < 0:
+            log.info("open model surface with normals facing away from the camera; flipping them")
+            n = -n
+    elif np.mean(np.einsum("ij,ij->i", n, m - m.mean(axis=0))) < 0:
+        log.info("model normals point inwards; flipping them")
+        n = -n
+    return m, n
+
+
+def _clean_context(context_points, context_normals, cap: int, rng):
+    """Finite context points with unit normals (estimated when None), at most *cap* of them."""
+    if context_points is None or not len(context_points):
+        return None, None
+    cp = np.asarray(context_points, dtype=float).reshape(-1, 3)
+    cn = estimate_normals(cp) if context_normals is None else np.asarray(context_normals, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(cp), axis=1) & np.all(np.isfinite(cn), axis=1)
+    cp, cn = cp[ok], cn[ok] / np.maximum(np.linalg.norm(cn[ok], axis=1, keepdims=True), 1e-12)
+    if len(cp) > cap:
+        keep = rng.choice(len(cp), cap, replace=False)
+        cp, cn = cp[keep], cn[keep]
+    return cp, cn
+
+
+def prepare(
+    model_points, model_normals, data_points, T_init, view, context, opts: RegistrationOptions, t0: float
+) -> Problem | RegistrationResult:
+    """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
+
+    Parameters
+    ----------
+    model_points, model_normals, data_points, T_init
+        As for :func:`ralpmr.register.fuzzy.register_surface`.
+    view
+        ``(data_pixels, image_size, K)``, any of them None: what selects the central region.
+    context
+        ``(context_points, context_normals)``, either None.
+    opts
+        The options.
+    t0
+        ``time.perf_counter()`` at the start (for a failed result's ``seconds``).
+    """
+    data_pixels, image_size, K = view
+    context_points, context_normals = context
+    T_fallback = np.eye(4) if T_init is None else np.asarray(T_init, dtype=float)
+    d, pix, n_nan = _clean_data(data_points, data_pixels)
+    m, n = _clean_model(model_points, model_normals, d, T_init)
+    if len(m) < 50:
+        return _failed(f"model has only {len(m)} finite points", T_fallback, t0, n_dropped_nan=n_nan)
+    region = select_central_region(d, pixels=pix, image_size=image_size, K=K, fraction=opts.central_fraction)
+    d_wide, d = d, d[region]
+    common = dict(n_data_used=len(d), n_dropped_nan=n_nan)
+    acc = opts.acceptance
+    if len(d) < acc.min_data_points:
+        return _failed(f"too few data points in the region: {len(d)} < {acc.min_data_points}", T_fallback, t0, **common)
+    ext_m, ext_d = robust_extent(m), robust_extent(d)
+    ratio = ext_m / max(ext_d, 1e-12)
+    if ratio > acc.max_extent_ratio or ratio < 1.0 / acc.max_extent_ratio:
+        hint = " (data looks like metres, model like mm?)" if ratio > 1 else " (model looks like metres, data like mm?)"
+        return _failed(
+            f"model and data scales differ: model extent {ext_m:.3g}, data extent {ext_d:.3g} "
+            f"(ratio {ratio:.3g}){hint}",
+            T_fallback,
+            t0,
+            **common,
+        )
+    rng = np.random.default_rng(opts.seed)
+    if len(m) > opts.schedule.max_model_points * 4:
+        # Dense pre-op samples carry no more information than a 1 mm grid.
+        m, n = voxel_downsample(m, 1.0, n)
+    footprint = Footprint(d, opts.objective.footprint_cell_mm)
+    cp, cn = _clean_context(context_points, context_normals, opts.schedule.max_model_points * 8, rng)
+    return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, len(d), rng)
