@@ -86,19 +86,30 @@ class NeighbourGrid:
         ijk = np.clip(np.floor((self.p - self.lo) / self.cell).astype(np.int64), 0, self.dims - 1)
         occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
         reach = int(np.ceil(margin / self.cell))
-        self.active = ndimage.maximum_filter(occupied, size=2 * reach + 1, mode="constant") if reach > 0 else occupied
-        cells = np.argwhere(self.active)
-        centres = self.lo + (cells + 0.5) * self.cell
-        _, idx = cKDTree(self.p).query(centres, k=self.k, workers=-1)
+        active = ndimage.maximum_filter(occupied, size=2 * reach + 1, mode="constant") if reach > 0 else occupied
+        self.active = active.reshape(-1)
+        # Rows are filled when a query first lands in their cell: a registration visits a few
+        # per cent of the shell (measured on the demo capture: 2.3k of 68k cells), and a row
+        # is the same whenever it is computed.
+        self.tree = cKDTree(self.p)
         self.table = np.zeros((int(np.prod(self.dims)), self.k), dtype=np.int32)
-        flat = (cells[:, 0] * self.dims[1] + cells[:, 1]) * self.dims[2] + cells[:, 2]
-        self.table[flat] = np.asarray(idx, dtype=np.int32).reshape(-1, self.k)
-        self.active = self.active.reshape(-1)
+        self.filled = np.zeros(len(self.table), dtype=bool)
+
+    def _fill(self, flat: np.ndarray) -> None:
+        need = np.unique(flat[self.active[flat] & ~self.filled[flat]])
+        if not len(need):
+            return
+        cells = np.stack(np.unravel_index(need, tuple(self.dims)), axis=1)
+        _, idx = self.tree.query(self.lo + (cells + 0.5) * self.cell, k=self.k)
+        self.table[need] = np.asarray(idx, dtype=np.int32).reshape(-1, self.k)
+        self.filled[need] = True
 
     def query(self, q: np.ndarray):
+        """The *k* candidate neighbours of each query point and their distances (``inf`` when far)."""
         ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < self.dims), axis=1)
         flat = np.where(inside, (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2], 0)
+        self._fill(flat)
         inside &= self.active[flat]
         idx = self.table[flat]
         diff = q[:, None, :] - self.p[idx]
@@ -129,3 +140,53 @@ def surface_residuals(
     full = np.linalg.norm(delta, axis=1)
     side = np.sqrt(np.maximum(full**2 - en**2, 0.0))
     return np.where(side > 3.0, full, en)
+
+
+class ModelIndex:
+    """A KD-tree of the model points behind an exact "near the model" gate.
+
+    The pose refinements ask, again and again, for the nearest model point closer than a
+    bound (``cKDTree.query(q, k=1, distance_upper_bound=b)``), and most of the stereo data
+    lies on other tissue, farther than that.  A coarse occupancy grid of the model, dilated by
+    the largest bound, says in one lookup which queries can have a model point that close:
+    only those go to the tree.  The answers are exactly the tree's (a query in a cell the grid
+    does not mark is farther than *reach* from every model point), at about half the cost.
+
+    Parameters
+    ----------
+    points
+        ``(N, 3)`` model points.
+    reach
+        The largest ``distance_upper_bound`` that will be asked (mm).
+    cell
+        Grid cell (mm).
+    """
+
+    def __init__(self, points: np.ndarray, reach: float, cell: float = 2.0):
+        self.points = np.asarray(points, dtype=float)
+        self.tree = cKDTree(self.points)
+        self.reach = float(reach)
+        self.cell = float(cell)
+        self.lo = self.points.min(axis=0) - self.reach - self.cell
+        self.dims = np.ceil((self.points.max(axis=0) + self.reach + self.cell - self.lo) / self.cell).astype(int) + 1
+        occupied = np.zeros(self.dims, dtype=bool)
+        ijk = np.floor((self.points - self.lo) / self.cell).astype(np.int64)
+        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+        # |q − p| < reach moves the cell index by at most floor(reach / cell) + 1 per axis
+        r = int(np.floor(self.reach / self.cell)) + 1
+        self.near = ndimage.maximum_filter(occupied, size=2 * r + 1, mode="constant")
+
+    def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf):
+        """As ``cKDTree.query(q, k=1, distance_upper_bound=b)`` for ``b ≤ reach``: distances, indices."""
+        if k != 1 or not distance_upper_bound <= self.reach:
+            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound)
+        q = np.asarray(q, dtype=float)
+        ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < self.dims), axis=1)
+        ijk[~inside] = 0
+        ask = np.flatnonzero(self.near[ijk[:, 0], ijk[:, 1], ijk[:, 2]] & inside)
+        dist = np.full(len(q), np.inf)
+        idx = np.full(len(q), len(self.points), dtype=np.intp)
+        if len(ask):
+            dist[ask], idx[ask] = self.tree.query(q[ask], k=1, distance_upper_bound=distance_upper_bound)
+        return dist, idx

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._cloud import scale_of
+from ._cloud import ModelIndex, scale_of
 from ._step import apply_step, point_to_plane_step
 
 
@@ -87,7 +86,7 @@ def refine_point_to_plane(
     nrm = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
     dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
-    tree = cKDTree(m)
+    tree = ModelIndex(m, reach=1.5 * max(thresholds_mm))  # cKDTree answers, far data skipped
     # Data that no kernel width can reach are dropped once, not looked up every iteration.
     reach = 1.5 * max(thresholds_mm)
     dist, _ = tree.query((d - T[:3, 3]) @ T[:3, :3], k=1, distance_upper_bound=reach + 2.0 * max(thresholds_mm))

@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from ..transforms import make_transform
+from ._step import rotvec_matrix
 
 
 def increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     """The pose increment of *params* (rotation vector, translation, [log-scale]) about *pivot*."""
-    from scipy.spatial.transform import Rotation
-
-    Rd = Rotation.from_rotvec(params[:3]).as_matrix()
+    Rd = rotvec_matrix(params[:3])
     s = float(np.exp(params[6])) if len(params) > 6 else 1.0
     return make_transform(s * Rd, pivot - s * Rd @ pivot + params[3:6])
 

@@ -3,6 +3,8 @@ confidence probes so both move a pose the same way."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..transforms import make_transform
@@ -31,7 +33,7 @@ def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np
     angle : float
         The rotation's size before clamping (rad).
     """
-    c = np.average(y, axis=0, weights=w)
+    c = (w @ y) / w.sum()  # np.average's argument checks cost more than the sum, per step
     J = np.hstack([np.cross(y - c, n), n])
     JW = J * w[:, None]
     H = JW.T @ J
@@ -45,9 +47,29 @@ def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np
     return c, x, angle
 
 
+def rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix of rotation vector *v* (rad), by Rodrigues' formula.
+
+    The same matrix as ``scipy.spatial.transform.Rotation.from_rotvec(v).as_matrix()`` (to
+    ~1e-16) at a tenth of the cost: the solvers turn a pose a few hundred times per registration.
+    """
+    x, y, z = (float(a) for a in v)
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < 1e-12:
+        return np.eye(3)
+    x, y, z = x / theta, y / theta, z / theta
+    s, c = math.sin(theta), math.cos(theta)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
 def apply_step(T: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``T`` moved by step *x* (rotation about *c*, then translation), left-multiplied."""
-    from scipy.spatial.transform import Rotation
-
-    Rs = Rotation.from_rotvec(x[:3]).as_matrix()
+    Rs = rotvec_matrix(x[:3])
     return make_transform(Rs, c - Rs @ c + x[3:]) @ T

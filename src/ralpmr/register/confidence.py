@@ -39,9 +39,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
+from ._cloud import ModelIndex
 from ._step import apply_step, point_to_plane_step
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
@@ -301,7 +301,7 @@ def predict_registration_error(
     m = np.asarray(model_points, float)
     nrm = np.asarray(model_normals, float)
     d = np.asarray(data_points, float)
-    tree = cKDTree(m)
+    tree = ModelIndex(m, reach=1.5 * p.kernel_mm)  # cKDTree answers, far data skipped
     target_cam = apply_transform(T, np.asarray(target_mri, float))
     H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
     out: dict = {"n_pairs": int(len(r))}
