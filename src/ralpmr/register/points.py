@@ -351,6 +351,36 @@ def _loo_inliers(src, dst, similarity, min_outlier_mm):
     return inliers
 
 
+def _select_inliers(src, dst, similarity, outliers: str, min_outlier_mm, max_trials, seed, notes: list) -> np.ndarray:
+    """The pairs :func:`register_points` keeps (boolean mask); what it had to give up goes to *notes*."""
+    n = len(src)
+    inliers = np.ones(n, bool)
+    if outliers == "none":
+        return inliers
+    if n < MIN_PAIRS_FOR_OUTLIERS:
+        notes.append(f"outlier detection needs at least {MIN_PAIRS_FOR_OUTLIERS} pairs; all {n} used")
+        return inliers
+    if outliers == "ransac":
+        lmeds = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
+        # With few pairs the LMedS start can settle on a consistent subset of a larger
+        # consistent set, which leave-one-out (starting from all pairs) keeps whole.
+        # Several bad pairs, though, mask each other in leave-one-out and inflate its
+        # FLE: take its larger set only when its FLE is within 3x that of the LMedS set.
+        loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
+        inliers = lmeds
+        if loo.sum() > lmeds.sum():
+            floor = min_outlier_mm / OUTLIER_FACTOR
+            fle = [max(floor, _fle_of(src, dst, m, similarity)) for m in (loo, lmeds)]
+            if fle[0] <= 3.0 * fle[1]:
+                inliers = loo
+    else:
+        inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
+    if inliers.sum() < 3 or _is_degenerate(src[inliers]):
+        notes.append("outlier detection left too few non-collinear pairs; all pairs used")
+        inliers = np.ones(n, bool)
+    return inliers
+
+
 def register_points(
     source,
     target,
@@ -406,29 +436,7 @@ def register_points(
     if outliers not in {"ransac", "loo", "none"}:
         raise ValueError(f"outliers must be 'ransac', 'loo' or 'none', not {outliers!r}")
     notes: list[str] = []
-    n = len(src)
-    inliers = np.ones(n, bool)
-    if outliers != "none":
-        if n < MIN_PAIRS_FOR_OUTLIERS:
-            notes.append(f"outlier detection needs at least {MIN_PAIRS_FOR_OUTLIERS} pairs; all {n} used")
-        elif outliers == "ransac":
-            lmeds = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
-            # With few pairs the LMedS start can settle on a consistent subset of a larger
-            # consistent set, which leave-one-out (starting from all pairs) keeps whole.
-            # Several bad pairs, though, mask each other in leave-one-out and inflate its
-            # FLE: take its larger set only when its FLE is within 3x that of the LMedS set.
-            loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
-            inliers = lmeds
-            if loo.sum() > lmeds.sum():
-                floor = min_outlier_mm / OUTLIER_FACTOR
-                fle = [max(floor, _fle_of(src, dst, m, similarity)) for m in (loo, lmeds)]
-                if fle[0] <= 3.0 * fle[1]:
-                    inliers = loo
-        else:
-            inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
-        if inliers.sum() < 3 or _is_degenerate(src[inliers]):
-            notes.append("outlier detection left too few non-collinear pairs; all pairs used")
-            inliers = np.ones(n, bool)
+    inliers = _select_inliers(src, dst, similarity, outliers, min_outlier_mm, max_trials, seed, notes)
     T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
     r = residuals(T, src, dst)
     fre = float(np.sqrt(np.mean(r[inliers] ** 2)))

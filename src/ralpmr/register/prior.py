@@ -24,7 +24,9 @@ from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
 DEFAULT_CENTRAL_FRACTION = 0.4
 
 
-def central_region_mask(pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION) -> np.ndarray:
+def central_region_mask(
+    pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION
+) -> np.ndarray:
     """Pixels inside the centred window covering *fraction* of the image area.
 
     The window has the image's aspect ratio, so each side is ``sqrt(fraction)`` of the
@@ -153,7 +155,9 @@ def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) ->
     return starts
 
 
-def perturb_transform(T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng) -> np.ndarray:
+def perturb_transform(
+    T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng
+) -> np.ndarray:
     """*T* rotated by a random rotation of *rotation_deg* about *pivot_cam* and shifted by *translation_mm*.
 
     Random axis and direction; used by the tests and the benchmark to make starts off the truth.

@@ -84,6 +84,40 @@ class BoardPose:
     origin_by_colour: bool = True
 
 
+def _board_origin(img, corners, pose, pattern, square_mm: float, solve, intrinsics):
+    """Corner order (and pose) with the origin at the board's black-cornered end.
+
+    OpenCV may start the corner order at either end of the board.  Make the origin the
+    end whose outer corner square is black, so probing has a physical origin; boards
+    whose two ends look alike get the image rule of ralpmr.stereo.calibrate (the first
+    row of corners runs left to right in the image).  Returns the corners, the pose
+    ``(rvec, tvec, rms)`` and whether the board's ends look alike.
+    """
+    import cv2
+
+    h, w = img.shape
+    K, dist = intrinsics
+    rvec, tvec, rms = pose
+    ambiguous = (pattern[0] + pattern[1]) % 2 == 0
+    if ambiguous:
+        row = corners[pattern[0] - 1] - corners[0]
+        if (row[0] < 0) if abs(row[0]) >= abs(row[1]) else (row[1] < 0):
+            corners = corners[::-1].copy()
+            rvec, tvec, rms = solve(corners)
+    else:
+        s = float(square_mm)
+        offsets = np.array([[-0.25, -0.25], [-0.25, -0.75], [-0.75, -0.25], [-0.75, -0.75], [-0.5, -0.5]]) * s
+        far = np.array([(pattern[0] - 1) * s, (pattern[1] - 1) * s])
+        samples = np.vstack([np.c_[offsets, np.zeros(5)], np.c_[far - offsets, np.zeros(5)]])
+        px, _ = cv2.projectPoints(samples, rvec, tvec, K, dist)
+        px = np.clip(np.round(px.reshape(-1, 2)).astype(int), 0, [w - 1, h - 1])
+        values = img[px[:, 1], px[:, 0]].astype(float)
+        if values[:5].mean() > values[5:].mean():
+            corners = corners[::-1].copy()
+            rvec, tvec, rms = solve(corners)
+    return corners, (rvec, tvec, rms), ambiguous
+
+
 def board_pose_from_image(
     image,
     calib: StereoCalibration,
@@ -157,27 +191,9 @@ def board_pose_from_image(
     best = int(np.argmin([f[2] for f in fits]))
     corners = candidates[best]
     rvec, tvec, rms = fits[best]
-    # OpenCV may start the corner order at either end of the board.  Make the origin
-    # the end whose outer corner square is black, so probing has a physical origin;
-    # boards whose two ends look alike get the image rule of ralpmr.stereo.calibrate
-    # (the first row of corners runs left to right in the image).
-    ambiguous = (pattern[0] + pattern[1]) % 2 == 0
-    if ambiguous:
-        row = corners[pattern[0] - 1] - corners[0]
-        if (row[0] < 0) if abs(row[0]) >= abs(row[1]) else (row[1] < 0):
-            corners = corners[::-1].copy()
-            rvec, tvec, rms = solve(corners)
-    else:
-        s = float(square_mm)
-        offsets = np.array([[-0.25, -0.25], [-0.25, -0.75], [-0.75, -0.25], [-0.75, -0.75], [-0.5, -0.5]]) * s
-        far = np.array([(pattern[0] - 1) * s, (pattern[1] - 1) * s])
-        samples = np.vstack([np.c_[offsets, np.zeros(5)], np.c_[far - offsets, np.zeros(5)]])
-        px, _ = cv2.projectPoints(samples, rvec, tvec, K, dist)
-        px = np.clip(np.round(px.reshape(-1, 2)).astype(int), 0, [w - 1, h - 1])
-        values = img[px[:, 1], px[:, 0]].astype(float)
-        if values[:5].mean() > values[5:].mean():
-            corners = corners[::-1].copy()
-            rvec, tvec, rms = solve(corners)
+    corners, (rvec, tvec, rms), ambiguous = _board_origin(
+        img, corners, (rvec, tvec, rms), pattern, square_mm, solve, (K, dist)
+    )
     T = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
     if camera != "left":
         T = invert_transform(calib.T_left_to_right) @ T
@@ -256,6 +272,24 @@ def _views_array(views, n: int) -> np.ndarray:
     return v.astype(int)
 
 
+def _board_to_camera_points(board: np.ndarray, v: np.ndarray, board_to_camera, path) -> np.ndarray:
+    """The probed corners in the left camera frame, each view through its own board pose."""
+    poses = (
+        {0: board_to_camera}
+        if isinstance(board_to_camera, np.ndarray) or not isinstance(board_to_camera, dict)
+        else {int(k): val for k, val in board_to_camera.items()}
+    )
+    cam = np.empty_like(board)
+    for view in np.unique(v):
+        if int(view) not in poses:
+            raise InputDataError(f"no board pose for view {view}", path=path)
+        T = np.asarray(poses[int(view)], dtype=float)
+        if T.shape != (4, 4):
+            raise InputDataError(f"board pose of view {view} is not 4x4", path=path)
+        cam[v == view] = apply_transform(T, board[v == view])
+    return cam
+
+
 def calibrate_probing(
     tip_robot, corner_board, *, board_to_camera=None, views=None, outliers: str = "ransac", path=None
 ) -> RobotCalibration:
@@ -322,19 +356,7 @@ def calibrate_probing(
             notes + reg.notes,
             time.perf_counter() - t0,
         )
-    poses = (
-        {0: board_to_camera}
-        if isinstance(board_to_camera, np.ndarray) or not isinstance(board_to_camera, dict)
-        else {int(k): val for k, val in board_to_camera.items()}
-    )
-    cam = np.empty_like(board)
-    for view in np.unique(v):
-        if int(view) not in poses:
-            raise InputDataError(f"no board pose for view {view}", path=path)
-        T = np.asarray(poses[int(view)], dtype=float)
-        if T.shape != (4, 4):
-            raise InputDataError(f"board pose of view {view} is not 4x4", path=path)
-        cam[v == view] = apply_transform(T, board[v == view])
+    cam = _board_to_camera_points(board, v, board_to_camera, path)
     check_configuration(cam, "probed corners", path=path)
     check_units(robot, cam, "robot", "board", path=path)
     reg = register_points(robot, cam, outliers=outliers)

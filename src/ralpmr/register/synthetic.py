@@ -10,10 +10,9 @@ their pixels, to which noise and outliers are added.
 from __future__ import annotations
 
 import numpy as np
-
-from ..geometry import vertex_normals
 from scipy.spatial import ConvexHull
 
+from ..geometry import vertex_normals
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
 
 
@@ -24,8 +23,14 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
     return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
 
 
-def prostate_like_mesh(semi_axes=(22.0, 15.0, 17.0), exponent: float = 0.8, taper: float = 0.25,
-                       bumps: float = 0.06, n_vertices: int = 4000, seed: int = 0):
+def prostate_like_mesh(
+    semi_axes=(22.0, 15.0, 17.0),
+    exponent: float = 0.8,
+    taper: float = 0.25,
+    bumps: float = 0.06,
+    n_vertices: int = 4000,
+    seed: int = 0,
+):
     """A chestnut-like closed surface centred at 0 in LPS: (vertices, faces, vertex normals).
 
     Semi-axes are left-right, anterior-posterior and superior-inferior (mm); the gland is
@@ -73,9 +78,31 @@ def sample_mesh(vertices, faces, normals, n: int, rng) -> tuple[np.ndarray, np.n
     return p, nn
 
 
-def make_problem(seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: float = 0.2, background: bool = True,
-                 view_jitter_deg: float = 10.0, depth_mm: float = 75.0, n_model: int = 4000,
-                 image_size=(1280, 1024), focal_px: float = 1100.0, pixel_step: int = 4) -> dict:
+def _zbuffer(z: np.ndarray, uv: np.ndarray, image_size, pixel_step: int) -> np.ndarray:
+    """Indices of the nearest point in each visible cell of a coarse pixel grid."""
+    w, h = image_size
+    ij = np.floor(uv / pixel_step).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w // pixel_step) & (ij[:, 1] < h // pixel_step)
+    key = ij[ok, 1] * (w // pixel_step) + ij[ok, 0]
+    order = np.lexsort((z[ok], key))
+    key_s = key[order]
+    first = np.r_[True, key_s[1:] != key_s[:-1]]
+    return np.flatnonzero(ok)[order[first]]
+
+
+def make_problem(
+    seed: int = 0,
+    *,
+    noise_mm: float = 1.0,
+    outlier_fraction: float = 0.2,
+    background: bool = True,
+    view_jitter_deg: float = 10.0,
+    depth_mm: float = 75.0,
+    n_model: int = 4000,
+    image_size=(1280, 1024),
+    focal_px: float = 1100.0,
+    pixel_step: int = 4,
+) -> dict:
     """A registration problem with its truth.
 
     Returns
@@ -104,19 +131,13 @@ def make_problem(seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: floa
         # Tissue around the gland: a gently tilted surface at the depth of the gland centre.
         gx, gy = np.meshgrid(np.linspace(-60, 60, 300), np.linspace(-50, 50, 250))
         gz = target[2] + 0.08 * gx - 0.05 * gy + 1.5 * np.sin(gx / 9.0) * np.cos(gy / 11.0)
-        pts.append(np.stack([gx.ravel() * gz.ravel() / target[2], gy.ravel() * gz.ravel() / target[2], gz.ravel()], axis=1))
+        pts.append(
+            np.stack([gx.ravel() * gz.ravel() / target[2], gy.ravel() * gz.ravel() / target[2], gz.ravel()], axis=1)
+        )
     allp = np.concatenate(pts)
     label = np.concatenate([np.ones(len(cam), bool)] + [np.zeros(len(p), bool) for p in pts[1:]])
-    # z-buffer on a coarse pixel grid: one surface point per visible cell.
     uv = allp[:, :2] / allp[:, 2:3] * focal_px + np.array([w / 2.0, h / 2.0])
-    ij = np.floor(uv / pixel_step).astype(int)
-    ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w // pixel_step) & (ij[:, 1] < h // pixel_step)
-    key = ij[ok, 1] * (w // pixel_step) + ij[ok, 0]
-    z = allp[ok, 2]
-    order = np.lexsort((z, key))
-    key_s = key[order]
-    first = np.r_[True, key_s[1:] != key_s[:-1]]
-    sel = np.flatnonzero(ok)[order[first]]
+    sel = _zbuffer(allp[:, 2], uv, (w, h), pixel_step)
     data = allp[sel]
     pix = uv[sel]
     on_gland = label[sel]
@@ -134,13 +155,30 @@ def make_problem(seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: floa
         is_outlier[-n_out:] = True
     # A "tumour" inside the gland, off-centre (posterior-lateral, as most lesions are).
     tumour = center + np.array([-9.0, 6.0, -3.0])
-    return {"model_points": model_points, "model_normals": model_normals, "data_points": data, "data_pixels": pix,
-            "image_size": image_size, "K": K, "T_true": T_true, "tumour_mri": tumour, "center_mri": center,
-            "is_outlier": is_outlier, "on_gland": on_gland}
+    return {
+        "model_points": model_points,
+        "model_normals": model_normals,
+        "data_points": data,
+        "data_pixels": pix,
+        "image_size": image_size,
+        "K": K,
+        "T_true": T_true,
+        "tumour_mri": tumour,
+        "center_mri": center,
+        "is_outlier": is_outlier,
+        "on_gland": on_gland,
+    }
 
 
-def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlier_fraction: float = 0.2,
-                    pixel_step: int = 4, context_organs=()) -> dict:
+def phantom_problem(
+    phantom_dir,
+    seed: int = 0,
+    *,
+    noise_mm: float = 1.0,
+    outlier_fraction: float = 0.2,
+    pixel_step: int = 4,
+    context_organs=(),
+) -> dict:
     """A registration problem from a phantom's truth (``ralpmr.phantom.make_phantom`` output).
 
     The data are the true left depth map back-projected on every *pixel_step*-th pixel (all
@@ -176,7 +214,9 @@ def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlie
         lo, hi = np.percentile(data, 2, axis=0) - 10, np.percentile(data, 98, axis=0) + 10
         out = rng.uniform(lo, hi, size=(n_out, 3))
         K = calib.left.K
-        out_pix = np.column_stack([K[0, 0] * out[:, 0] / out[:, 2] + K[0, 2], K[1, 1] * out[:, 1] / out[:, 2] + K[1, 2]])
+        out_pix = np.column_stack(
+            [K[0, 0] * out[:, 0] / out[:, 2] + K[0, 2], K[1, 1] * out[:, 1] / out[:, 2] + K[1, 2]]
+        )
         data = np.concatenate([data, out])
         pix = np.concatenate([pix, out_pix])
         is_outlier[-n_out:] = True
@@ -187,12 +227,20 @@ def phantom_problem(phantom_dir, seed: int = 0, *, noise_mm: float = 1.0, outlie
         cv_, cf = cm["vertices"].astype(float), cm["faces"]
         ctx_p.append(cv_)
         ctx_n.append(vertex_normals(cv_, cf))
-    return {"context_points": np.concatenate(ctx_p) if ctx_p else None,
-            "context_normals": np.concatenate(ctx_n) if ctx_n else None,
-            "model_points": V, "model_normals": vertex_normals(V, F), "data_points": data, "data_pixels": pix,
-            "image_size": tuple(calib.image_size), "K": calib.left.K, "T_true": np.asarray(truth["T_mri_to_camera"]),
-            "tumour_mri": np.asarray(truth["tumor_centroid_mri"]), "center_mri": np.asarray(truth["prostate_center_mri"]),
-            "is_outlier": is_outlier}
+    return {
+        "context_points": np.concatenate(ctx_p) if ctx_p else None,
+        "context_normals": np.concatenate(ctx_n) if ctx_n else None,
+        "model_points": V,
+        "model_normals": vertex_normals(V, F),
+        "data_points": data,
+        "data_pixels": pix,
+        "image_size": tuple(calib.image_size),
+        "K": calib.left.K,
+        "T_true": np.asarray(truth["T_mri_to_camera"]),
+        "tumour_mri": np.asarray(truth["tumor_centroid_mri"]),
+        "center_mri": np.asarray(truth["prostate_center_mri"]),
+        "is_outlier": is_outlier,
+    }
 
 
 def add_front_bump(problem: dict, height_mm: float = 1.5, width_mm: float = 8.0):

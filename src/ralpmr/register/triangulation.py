@@ -1,0 +1,102 @@
+"""Stereo triangulation of picked left/right pixel pairs (left camera frame, mm).
+
+Pure geometry on a :class:`ralpmr.io.calibration.StereoCalibration`: undistorted epipolar
+distances and a DLT triangulation refined by Gauss–Newton on the reprojection error; the
+landmark and robot-calibration readers build on it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..io.calibration import StereoCalibration
+from ..projection import project_stereo
+
+
+def _normalized(calib: StereoCalibration, uv: np.ndarray, camera: str) -> np.ndarray:
+    import cv2
+
+    K, dist = (calib.left.K, calib.left.dist) if camera == "left" else (calib.right.K, calib.right.dist)
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+    out = cv2.undistortPoints(np.asarray(uv, float).reshape(-1, 1, 2), K, dist, None, None, None, criteria)
+    return out.reshape(-1, 2)
+
+
+def epipolar_distance_px(calib: StereoCalibration, left_uv, right_uv) -> np.ndarray:
+    """Distance (px, right image, undistorted) of each right pick from the left pick's epipolar line."""
+    xl = np.c_[_normalized(calib, left_uv, "left"), np.ones(len(left_uv))]
+    xr = np.c_[_normalized(calib, right_uv, "right"), np.ones(len(right_uv))]
+    t = calib.T
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    lines = xl @ (tx @ calib.R).T  # epipolar lines in the right normalized image
+    dist = np.abs(np.sum(lines * xr, axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
+    return dist * float(np.sqrt(calib.right.K[0, 0] * calib.right.K[1, 1]))
+
+
+def triangulate_pixels(calib: StereoCalibration, left_uv, right_uv, *, iterations: int = 10):
+    """Triangulate left/right pixel pairs into the left camera frame.
+
+    A linear (DLT) triangulation on undistorted normalised coordinates, refined
+    by Gauss–Newton on the distorted pixel reprojection error in both images.
+
+    Parameters
+    ----------
+    calib
+        The stereo calibration (``x_right = R x_left + T``, mm).
+    left_uv, right_uv
+        ``(N, 2)`` picked pixels.
+    iterations
+        Gauss–Newton steps.
+
+    Returns
+    -------
+    points : numpy.ndarray
+        ``(N, 3)`` points in the left camera frame, mm.
+    reprojection_px : numpy.ndarray
+        ``(N, 2)`` distance of the reprojected point from the left and the right pick.
+    """
+    luv = np.asarray(left_uv, dtype=float).reshape(-1, 2)
+    ruv = np.asarray(right_uv, dtype=float).reshape(-1, 2)
+    n = len(luv)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    xl, xr = _normalized(calib, luv, "left"), _normalized(calib, ruv, "right")
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([calib.R, calib.T.reshape(3, 1)])
+    pts = np.empty((n, 3))
+    for i in range(n):
+        A = np.stack(
+            [
+                xl[i, 0] * P1[2] - P1[0],
+                xl[i, 1] * P1[2] - P1[1],
+                xr[i, 0] * P2[2] - P2[0],
+                xr[i, 1] * P2[2] - P2[1],
+            ]
+        )
+        X = np.linalg.svd(A)[2][-1]
+        pts[i] = X[:3] / X[3] if abs(X[3]) > 1e-12 else X[:3] * 1e9
+    obs = np.hstack([luv, ruv])
+
+    def predict(p):
+        return np.hstack([project_stereo(calib, p, "left"), project_stereo(calib, p, "right")])
+
+    for _ in range(iterations):
+        r = predict(pts) - obs  # (n, 4)
+        h = 1e-4 * np.maximum(1.0, np.abs(pts[:, 2:3]))
+        J = np.empty((n, 4, 3))
+        for k in range(3):
+            step = np.zeros((n, 3))
+            step[:, k] = h[:, 0]
+            J[:, :, k] = (predict(pts + step) - predict(pts - step)) / (2 * h)
+        JtJ = np.einsum("nik,nil->nkl", J, J) + 1e-9 * np.eye(3)
+        Jtr = np.einsum("nik,ni->nk", J, r)
+        delta = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        pts = pts - delta
+        if np.all(np.abs(delta) < 1e-7):
+            break
+    r = predict(pts) - obs
+    reproj = np.stack([np.linalg.norm(r[:, :2], axis=1), np.linalg.norm(r[:, 2:], axis=1)], axis=1)
+    return pts, reproj
+
+
+__all__ = ["epipolar_distance_px", "triangulate_pixels"]
