@@ -11,7 +11,7 @@ median and p95 beside, in the same run and on the same case: the cold ``ralpmr c
 wall time, the in-process pipeline (``run_capture``) and the bare OpenCV SGBM.
 
 Generates the demo phantom case if it is missing, fits pre-op once, then times
-``ralpmr.capture.run_capture`` (in-process, so Python start-up is not counted) and, in the same
+``ralpmr.pipeline.capture.run_capture`` (in-process, so Python start-up is not counted) and, in the same
 run, the plain OpenCV baseline: rectify + full-resolution SGBM over 320 disparities + reproject.
 Target (issue 6): scene and overlay on disk ≤ 1.5 s; the paper: under a minute.
 """
@@ -32,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from ralpmr.capture import run_capture  # noqa: E402
+from ralpmr.pipeline.capture import run_capture  # noqa: E402
 from ralpmr.cli.demo import ensure_demo_case  # noqa: E402
 from ralpmr.io.calibration import load_calibration, stereo_rectify  # noqa: E402
 from ralpmr.shape.preop import run_preop  # noqa: E402
@@ -80,8 +80,8 @@ def main() -> int:
             t0 = time.perf_counter()
             res = run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
             totals.append(time.perf_counter() - t0)
-            stages.append(res.registration["timings_s"])
-            status = res.registration.get("status")
+            stages.append(res.timings_s)
+            status = res.registration.status
             if i < args.repeat - 1:
                 shutil.rmtree(res.folder)  # keep the last run's outputs only
         print(f"end-to-end capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), {args.repeat} runs, "

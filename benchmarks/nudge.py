@@ -34,12 +34,16 @@ def main() -> int:
 
     import numpy as np
 
-    import ralpmr.capture as capture
-    from ralpmr.capture import nudge_capture, render_outputs, run_capture
+    import ralpmr.pipeline.capture as capture
+    import ralpmr.pipeline.nudge as nudge
+    from ralpmr.pipeline.capture import run_capture
+    from ralpmr.pipeline.nudge import nudge_capture
+    from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.render import render_outputs
     from ralpmr.case import open_case
     from ralpmr.io.calibration import load_calibration
     from ralpmr.phantom import make_phantom
-    from ralpmr.shape.preop import load_preop, run_preop
+    from ralpmr.shape.preop import run_preop
     from ralpmr.stereo.reconstruct import read_image_rgb
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -53,27 +57,26 @@ def main() -> int:
         res = run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png", capture_id="b")
         folder = res.folder
         print(f"ralpmr from {capture.__file__}")
-        print(f"capture write stage: {res.registration['timings_s']['write']:.3f} s "
-              f"(total {res.registration['timings_s']['total']:.2f} s)")
+        print(f"capture write stage: {res.timings_s['write']:.3f} s (total {res.timings_s['total']:.2f} s)")
 
         preop = load_preop(open_case(case).preop_dir)
         calib = load_calibration(case / "calibration.json")
         left = read_image_rgb(folder / "left.png")
-        T = np.array(res.registration["T_mri_to_camera"])
+        T = res.registration.T
         nudge_s, render_s = [], []
         size0 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
         for k in range(args.repeat):
             t = time.perf_counter()
-            render_outputs(left, preop["meshes"], T, calib, "ok", "", None, {})
+            render_outputs(left, preop.meshes, T, calib, "ok", "", None, {})
             render_s.append(time.perf_counter() - t)
             t = time.perf_counter()
             nudge_capture(case, "b", translate_mm=(0.5, 0, 0))
             nudge_s.append(time.perf_counter() - t)
         size1 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
         revert_s = float("nan")
-        if hasattr(capture, "revert_capture"):  # absent before the capture record (baseline runs of old code)
+        if hasattr(nudge, "revert_capture"):
             t = time.perf_counter()
-            capture.revert_capture(case, "b", 0)
+            nudge.revert_capture(case, "b", 0)
             revert_s = time.perf_counter() - t
         n, r = statistics.median(nudge_s), statistics.median(render_s)
         print(f"nudge (load, render, score, write one revision, swap): median {n:.3f} s of {args.repeat}")

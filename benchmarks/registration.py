@@ -36,7 +36,7 @@ similarity mode from the same kind of starts (scale recovered, rotation with and
 Surgical part (``--scene surgical``): realistic views — ``ralpmr phantom DIR --seed N --scene surgical``
 (instruments, a fat pad over the apex side, the gland compressed with a retraction bump, haze) —
 run through the capture's own reconstruct → scene understanding → registration
-(``ralpmr.capture.register_capture``, with the case's ``preop/``; run ``ralpmr preop DIR/case``
+(``ralpmr.pipeline.capture.register_capture``, with the case's ``preop/``; run ``ralpmr preop DIR/case``
 first).  Per case: rotation error against the true pose, tumour TRE at the *displaced* tumour
 (``truth.json`` ``tumor_centroid_camera``), status, predicted TRE; counted as right (rotation ≤ 3°
 and TRE ≤ 2 mm), flagged (``failed``) and wrong but ok (ok with rotation > 5° or TRE > 3 mm), and
@@ -191,10 +191,10 @@ def surgical_case(phantom_dir: Path) -> dict:
 
     import cv2
 
-    from ralpmr.capture import register_capture
+    from ralpmr.pipeline.capture import register_capture
     from ralpmr.io.calibration import load_calibration
     from ralpmr.register.prior import initial_transform
-    from ralpmr.shape.preop import load_preop
+    from ralpmr.pipeline.preop import load_preop
     from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo
     from ralpmr.stereo.segment import mask_iou
     from ralpmr.transforms import rotation_angle_deg
@@ -223,7 +223,7 @@ def surgical_case(phantom_dir: Path) -> dict:
     ij = np.round(rec.pixels).astype(int)
     keep = ~masks.excluded[ij[:, 1], ij[:, 0]]
     data = rec.points[keep]
-    m, n = preop["points"]["prostate"], preop["normals"]["prostate"]
+    m, n = preop.prostate_points, preop.prostate_normals
     t0 = time.perf_counter()
     T_icp = icp_open3d(m, n, data, initial_transform(m, n, data))
     t_icp = time.perf_counter() - t0

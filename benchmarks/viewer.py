@@ -83,7 +83,7 @@ HEAP_JS = """async (n) => {
 
 def ensure_capture(case: Path) -> tuple[Path, str]:
     """The demo case with pre-op and a capture (made like `ralpmr demo` if missing)."""
-    from ralpmr.capture import run_capture
+    from ralpmr.pipeline.capture import run_capture
     from ralpmr.cli.demo import ensure_demo_case
     from ralpmr.shape.preop import run_preop
 
@@ -105,7 +105,7 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     from ralpmr.io.calibration import load_calibration
     from ralpmr.pipeline.record import CaptureRecord
     from ralpmr.scene.gltf import DEFAULT_MAX_TRIANGLES, build_capture_scene
-    from ralpmr.shape.preop import load_preop
+    from ralpmr.pipeline.preop import load_preop
 
     folder = case / "captures" / capture_id
     rec = CaptureRecord(folder)
@@ -114,14 +114,14 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     calib = load_calibration(folder / "calibration.json" if (folder / "calibration.json").is_file()
                              else case / "calibration.json")
     V, F, uv = rec.surface()
-    total = sum(len(f) for _, f in preop["meshes"].values()) + len(F)
+    total = sum(len(f) for _, f in preop.meshes.values()) + len(F)
     while total < 1.3 * DEFAULT_MAX_TRIANGLES:  # enough triangles that the budget, not the data, decides
         V, F, attrs = trimesh.remesh.subdivide(V, F, vertex_attributes={"uv": uv})
         uv = attrs["uv"]
-        total = sum(len(f) for _, f in preop["meshes"].values()) + len(F)
+        total = sum(len(f) for _, f in preop.meshes.values()) + len(F)
     left = cv2.imread(str(rec.left_image()))
     image = cv2.imencode(".png", left)[1].tobytes()
-    sb = build_capture_scene(preop["meshes"], np.array(reg["T_mri_to_camera"]), (V, F, uv, image),
+    sb = build_capture_scene(preop.meshes, np.array(reg["T_mri_to_camera"]), (V, F, uv, image),
                              {"case_id": case.name, "capture_id": capture_id}, camera_matrix=calib.left.K,
                              image_size=left.shape[1::-1])
     summary = sb.write_glb(out)

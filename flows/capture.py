@@ -13,7 +13,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from ._artifacts import artifact_key, image_markdown, markdown_table, photo_markdown, viewer_url
+from ._artifacts import artifact_key, image_markdown, photo_markdown, viewer_url
 
 
 @task(retries=1, retry_delay_seconds=1)
@@ -74,7 +74,7 @@ class _ProgressArtifact:
 @task
 def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None,
                      served: dict | None = None) -> dict:
-    from ralpmr.capture import run_capture
+    from ralpmr.pipeline.capture import run_capture
     from ralpmr.preop_cache import PREOP_CACHE
 
     progress = _ProgressArtifact(artifact_key("capture-progress", Path(case).name))
@@ -86,37 +86,41 @@ def run_capture_task(case: str, left: str, right: str, calibration: str | None, 
     res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage, source="flow",
                       preop_loader=PREOP_CACHE.get, served=served)
     progress.finish()
-    return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration,
-            "reconstruction": res.reconstruction}
+    return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration.to_json(),
+            "reconstruction": res.reconstruction.summary()}
+
+
+def _inline_image(folder: Path):
+    """``image(name, alt)`` for the report renderer: the capture's PNGs inline (the UI renders them offline)."""
+
+    def image(name: str, alt: str) -> str:
+        if name == "overlay.png":
+            return photo_markdown(folder / name, alt)
+        return image_markdown((folder / name).read_bytes(), alt)
+
+    return image
 
 
 @task
 def publish_capture_artifacts(case: str, result: dict) -> None:
+    from ralpmr.case import open_case
+    from ralpmr.pipeline.records import Registration
+    from ralpmr.pipeline.report import report_markdown
+
     folder = Path(result["folder"])
-    reg = result["registration"]
+    reg = Registration.from_json(result["registration"])
     name = Path(case).name
-    timing_rows = [{"stage": k, "seconds": float(v)} for k, v in reg.get("timings_s", {}).items()]
-    timing_rows += [{"stage": f"served {k}", "seconds": float(v)} for k, v in reg.get("served", {}).items()
+    timing_rows = [{"stage": k, "seconds": float(v)} for k, v in reg.timings_s.items()]
+    timing_rows += [{"stage": f"served {k}", "seconds": float(v)} for k, v in (reg.get("served") or {}).items()
                     if k.endswith("_s")]
-    reg_rows = [{"quantity": k, "value": reg.get(k)} for k in
-                ("status", "reason", "mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction",
-                 "coverage") if k in reg]
-    rec = result["reconstruction"]
-    md = [f"# Capture {result['capture_id']} ({name})", "",
-          f"**Registration {reg.get('status')}**" + (f": {reg['reason']}" if reg.get("reason") else ""), "",
-          "## Registration", "", markdown_table(reg_rows), "",
-          "## Reconstruction", "", markdown_table([{"points": rec.get("counts", {}).get("points"),
-                                                   "valid_fraction": rec.get("valid_fraction"),
-                                                   "warnings": ", ".join(rec.get("warnings", [])) or "none"}]), "",
-          "## Timings", "", markdown_table(timing_rows), "", "## Overlay", "",
-          photo_markdown(folder / "overlay.png", "overlay")]
-    hist = folder / "error_histogram.png"
-    if hist.is_file():
-        md += ["", "## Registration error", "", image_markdown(hist.read_bytes(), "registration error histogram")]
+    present = {p.name for p in folder.iterdir()}
+    # the one report renderer (report.md's), with the images inline and the viewer's link
+    md = report_markdown(open_case(case).display_name, reg, result["reconstruction"],
+                         files=present - {"scene.glb"}, image=_inline_image(folder))
     page = viewer_url(case, result["capture_id"])
-    md += ["", f"**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
-           f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`"]
-    create_markdown_artifact(markdown="\n".join(md), key=artifact_key("capture", name),
+    md += (f"\n**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
+           f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`\n")
+    create_markdown_artifact(markdown=md, key=artifact_key("capture", name),
                              description=f"Capture {result['capture_id']}")
     create_table_artifact(table=timing_rows, key=artifact_key("capture-timings", name), description="seconds per stage")
     create_link_artifact(link=(folder / "scene.glb").resolve().as_uri(), link_text="scene.glb",

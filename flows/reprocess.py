@@ -28,15 +28,15 @@ def list_captures(cases: list[str]) -> list[tuple[str, str]]:
 
 @task(retries=1, retry_delay_seconds=2)
 def reprocess_capture(case: str, capture: str) -> dict:
-    from ralpmr.capture import new_capture_id, run_capture
+    from ralpmr.pipeline.capture import new_capture_id, run_capture
 
     cap = Path(capture)
     left = next(cap.glob("left.*"))
     right = next(cap.glob("right.*"))
     res = run_capture(case, left, right, capture_id=f"{cap.name}.re-{new_capture_id()}")
     reg = res.registration
-    return {"case": Path(case).name, "source": cap.name, "capture_id": res.capture_id, "status": reg.get("status"),
-            "mean_residual_mm": reg.get("mean_residual_mm"), "seconds": reg.get("timings_s", {}).get("total")}
+    return {"case": Path(case).name, "source": cap.name, "capture_id": res.capture_id, "status": reg.status,
+            "mean_residual_mm": reg.mean_residual_mm, "seconds": reg.timings_s.get("total")}
 
 
 @flow(name="reprocess", log_prints=True)

@@ -93,7 +93,7 @@ def warm_up(cases_dir: Path) -> int:
     import prefect.flow_engine  # noqa: F401
     import prefect.task_engine  # noqa: F401
 
-    import ralpmr.capture  # noqa: F401  (OpenCV, the scene and overlay writers)
+    import ralpmr.pipeline.capture  # noqa: F401  (OpenCV, the scene and overlay writers)
     import ralpmr.register.fuzzy  # noqa: F401  (Open3D, scipy)
     import ralpmr.scene.plots  # noqa: F401
     import ralpmr.stereo.reconstruct  # noqa: F401

@@ -80,7 +80,7 @@ def viewer_cases(phantom_dir, tmp_path_factory) -> Path:
         fcntl.flock(lock, fcntl.LOCK_EX)
         case = out / "demo"
         if not (case / "captures" / "first" / "scene.glb").is_file():
-            from ralpmr.capture import run_capture
+            from ralpmr.pipeline.capture import run_capture
             from ralpmr.shape.preop import run_preop
 
             shutil.rmtree(out, ignore_errors=True)

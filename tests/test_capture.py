@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.capture import capture_history, nudge_capture, revert_capture, run_capture
+from ralpmr.pipeline.capture import run_capture
+from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
 from ralpmr.scene.gltf import read_glb
@@ -154,7 +155,7 @@ def test_blood_on_the_lens_gives_a_banner_not_outlines(case, tmp_path, capsys):
 def test_nudge_keeps_the_automatic_result_and_the_history(first_capture, case):
     folder = first_capture.folder
     auto = json.loads((folder / "registration.json").read_text())
-    reg = nudge_capture(case, "first", rotate_deg=(0, 0, 3), translate_mm=(1, 0, 0), user="surgeon")
+    reg = nudge_capture(case, "first", rotate_deg=(0, 0, 3), translate_mm=(1, 0, 0), user="surgeon").to_json()
     T_auto, T_new = np.array(auto["T_mri_to_camera"]), np.array(reg["T_mri_to_camera"])
     assert rotation_angle_deg(T_new[:3, :3], T_auto[:3, :3]) == pytest.approx(3.0, abs=1e-6)
     assert reg["T_mri_to_camera_auto"] == auto["T_mri_to_camera"]
@@ -162,7 +163,7 @@ def test_nudge_keeps_the_automatic_result_and_the_history(first_capture, case):
     assert (folder / "scene_auto.glb").is_file() and (folder / "overlay_auto.png").is_file()
     # a landmark (or colleague's) registration can replace the transform
     (folder.parent / "given.json").write_text(json.dumps({"T_mri_to_camera": auto["T_mri_to_camera"]}))
-    back = nudge_capture(case, "first", registration_path=folder.parent / "given.json")
+    back = nudge_capture(case, "first", registration_path=folder.parent / "given.json").to_json()
     np.testing.assert_allclose(back["T_mri_to_camera"], auto["T_mri_to_camera"])
     assert len(back["history"]) == 3
 
@@ -182,7 +183,7 @@ def fresh_capture(case):
 def test_a_zero_nudge_changes_no_number_and_no_pixel(fresh_capture, case):
     folder = fresh_capture.folder
     auto = json.loads((folder / "registration.json").read_text())
-    reg = nudge_capture(case, fresh_capture.capture_id)
+    reg = nudge_capture(case, fresh_capture.capture_id).to_json()
     assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"]
     assert _numbers(reg) == _numbers(auto)
     assert reg["truth_errors"] == auto["truth_errors"]
@@ -201,7 +202,7 @@ def test_a_nudged_scene_keeps_every_node_of_the_automatic_one(fresh_capture, cas
 def test_revert_is_a_new_entry_restoring_the_automatic_transform(fresh_capture, case):
     auto = json.loads((fresh_capture.folder / "registration.json").read_text())
     nudge_capture(case, fresh_capture.capture_id, translate_mm=(2, 0, 0), user="a")
-    reg = revert_capture(case, fresh_capture.capture_id, 0, user="b", source="viewer")
+    reg = revert_capture(case, fresh_capture.capture_id, 0, user="b", source="viewer").to_json()
     assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"] and _numbers(reg) == _numbers(auto)
     hist = capture_history(case, fresh_capture.capture_id)
     assert [h["action"] for h in hist] == ["automatic", "nudge", "revert"]
@@ -215,7 +216,7 @@ def test_T_correction_is_applied_on_the_left(fresh_capture, case):
     auto = np.array(json.loads((fresh_capture.folder / "registration.json").read_text())["T_mri_to_camera"])
     T_corr = np.eye(4)
     T_corr[:3, 3] = [0.5, -1.0, 2.0]
-    reg = nudge_capture(case, fresh_capture.capture_id, T_correction=T_corr, source="viewer")
+    reg = nudge_capture(case, fresh_capture.capture_id, T_correction=T_corr, source="viewer").to_json()
     np.testing.assert_allclose(reg["T_mri_to_camera"], T_corr @ auto, atol=1e-12)
     with pytest.raises(InputDataError, match="not a rigid transform"):
         nudge_capture(case, fresh_capture.capture_id, T_correction=np.diag([2.0, 1, 1, 1]))
@@ -256,14 +257,14 @@ def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path)
 
 def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     """Capture and nudge both render through render_outputs: check the written scene and a re-render."""
-    from ralpmr.capture import render_outputs
+    from ralpmr.pipeline.render import render_outputs
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.shape.preop import load_preop
+    from ralpmr.pipeline.preop import load_preop
 
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
-    rerendered, _, _ = render_outputs(left, preop["meshes"], np.eye(4), calib, "ok", "")
+    rerendered, _, _ = render_outputs(left, preop.meshes, np.eye(4), calib, "ok", "")
     for gltf, _ in (read_glb(first_capture.folder / "scene.glb"), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]
@@ -277,16 +278,16 @@ def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
 def test_report_links_only_files_that_exist(first_capture, case):
     import re
 
-    from ralpmr.capture import report_markdown
-    from ralpmr.case import open_case
+    from ralpmr.pipeline.records import Registration
+    from ralpmr.pipeline.report import report_markdown
 
     text = (first_capture.folder / "report.md").read_text()
     links = re.findall(r"\]\(([^)]+)\)", text)
     assert "error_histogram.png" in links and "overlay.png" in links
     assert all((first_capture.folder / link).is_file() for link in links)
     # a capture without residuals has no histogram: its report must not link one
-    reg = json.loads((first_capture.folder / "registration.json").read_text())
-    md = report_markdown(open_case(case), "x", reg, {}, {}, files={"overlay.png", "scene.glb"})
+    reg = Registration.from_json(json.loads((first_capture.folder / "registration.json").read_text()))
+    md = report_markdown("x", reg, {}, files={"overlay.png", "scene.glb"})
     assert "error_histogram.png" not in md and "overlay.png" in md
 
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.capture import run_capture
+from ralpmr.pipeline.capture import run_capture
 from ralpmr.phantom.surgical import LABEL_VALUES
 from ralpmr.scene.gltf import read_glb
 from ralpmr.shape.preop import run_preop

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ralpmr.pipeline.records import Preop
 from ralpmr.pipeline.score import score_registration
 from ralpmr.shape.icosphere import geodesic_dome
 from ralpmr.transforms import make_transform
@@ -13,14 +14,14 @@ from ralpmr.transforms import make_transform
 def _preop():
     V, F = geodesic_dome(16)
     V = np.asarray(V)
-    return {"meshes": {"prostate": (V * 20.0, np.asarray(F))}, "points": {"prostate": V * 20.0},
-            "normals": {"prostate": V}}
+    return Preop(meta={}, meshes={"prostate": (V * 20.0, np.asarray(F))}, points={"prostate": V * 20.0},
+                 normals={"prostate": V})
 
 
 def test_points_on_the_surface_score_zero_and_the_same_twice():
     preop = _preop()
     T = make_transform(np.eye(3), [0.0, 0.0, 100.0])
-    V = preop["meshes"]["prostate"][0]
+    V = preop.meshes["prostate"][0]
     points = V[::3] * 1.001 + [0.0, 0.0, 100.0]
     a, ra = score_registration(preop, T, points)
     b, rb = score_registration(preop, T, points)

@@ -15,7 +15,8 @@ from conftest import shared
 from ralpmr.case import open_case
 from ralpmr.errors import InputDataError, RalpmrError
 from ralpmr.shape.metrics import symmetric_surface_distance
-from ralpmr.shape.preop import load_preop, preop_inputs_sha256, run_preop
+from ralpmr.pipeline.preop import load_preop
+from ralpmr.shape.preop import preop_inputs_sha256, run_preop
 
 PHANTOM_ORGANS = {"prostate", "bladder", "rectum", "seminal_vesicles", "urethra", "nvb_left", "nvb_right", "tumor_1"}
 
@@ -58,7 +59,7 @@ def test_prostate_targets(full_run, phantom_dir):
     assert info["fit_error_mm"]["mean"] <= 0.30
     assert info["seconds"] > 0  # its size is a figure of benchmarks/shape_fit.py: timed assertions make CI flaky
     pre = load_preop(out)
-    V, F = pre["meshes"]["prostate"]
+    V, F = pre.meshes["prostate"]
     assert trimesh.Trimesh(V, F, process=False).is_watertight
     truth = np.load(phantom_dir / "truth" / "surfaces" / "prostate.npy")
     assert symmetric_surface_distance(V, F, truth)["mean"] <= 0.5
@@ -71,13 +72,13 @@ def test_centroids_and_registration_points(full_run, phantom_dir):
     assert np.linalg.norm(np.subtract(summary["tumor_centroid_mri"], truth["tumor_centroid_mri"])) < 0.5
     assert np.linalg.norm(np.subtract(summary["prostate_center_mri"], truth["prostate_center_mri"])) < 0.5
     pre = load_preop(out)
-    P, N = pre["points"]["prostate"], pre["normals"]["prostate"]
+    P, N = pre.points["prostate"], pre.normals["prostate"]
     assert len(P) > 1000 and P.shape == N.shape
     assert np.allclose(np.linalg.norm(N, axis=1), 1.0, atol=1e-3)
     outward = np.einsum("ij,ij->i", N, P - np.asarray(summary["prostate_center_mri"]))
     assert (outward > 0).mean() > 0.97
     for organ in PHANTOM_ORGANS:
-        assert organ in pre["meshes"] and len(pre["points"][organ]) > 50
+        assert organ in pre.meshes and len(pre.points[organ]) > 50
 
 
 @pytest.mark.slow  # shares one full 8-organ run (~15 s)
@@ -244,7 +245,7 @@ def test_real_oblique_prostatex_series_with_a_written_rtstruct(tmp_path):
     assert summary["organs"]["prostate"]["fit_error_mm"]["mean"] < 0.05
     assert summary["organs"]["nvb_left"]["method"] == "poisson"
     assert summary["organs"]["nvb_left"]["fit_error_mm"]["mean"] < 0.15
-    V, F = load_preop(tmp_path / "case" / "preop")["meshes"]["prostate"]
+    V, F = load_preop(tmp_path / "case" / "preop").meshes["prostate"]
     u = np.random.default_rng(0).normal(size=(20000, 3))
     truth = centre + axes * u / np.linalg.norm(u, axis=1, keepdims=True)
     assert symmetric_surface_distance(V, F, truth)["mean"] < 0.3

@@ -11,7 +11,7 @@ import pytest
 
 from ralpmr.errors import InputDataError
 from ralpmr.preop_cache import BUNDLE_NAME, PreopCache, load_preop_fast, preop_signature, read_bundle
-from ralpmr.shape.preop import load_preop
+from ralpmr.pipeline.preop import load_preop
 
 
 @pytest.fixture(scope="module")
@@ -33,14 +33,14 @@ def preop_dir(preop_case, tmp_path):
 
 
 def _same(a: dict, b: dict) -> None:
-    assert a["meta"] == b["meta"]
-    assert set(a["meshes"]) == set(b["meshes"]) and set(a["points"]) == set(b["points"])
-    for k in a["meshes"]:
-        for x, y in zip(a["meshes"][k], b["meshes"][k]):
+    assert a.meta == b.meta
+    assert set(a.meshes) == set(b.meshes) and set(a.points) == set(b.points)
+    for k in a.meshes:
+        for x, y in zip(a.meshes[k], b.meshes[k]):
             np.testing.assert_array_equal(x, y)
-    for k in a["points"]:
-        np.testing.assert_array_equal(a["points"][k], b["points"][k])
-        np.testing.assert_array_equal(a["normals"][k], b["normals"][k])
+    for k in a.points:
+        np.testing.assert_array_equal(a.points[k], b.points[k])
+        np.testing.assert_array_equal(a.normals[k], b.normals[k])
 
 
 def test_bundle_written_once_and_identical_to_the_ply_files(preop_dir):
@@ -61,7 +61,7 @@ def test_a_refitted_model_is_never_shadowed_by_a_stale_bundle(preop_dir):
     os.utime(ply, ns=(ply.stat().st_atime_ns, ply.stat().st_mtime_ns + 10_000_000))
     assert read_bundle(preop_dir / BUNDLE_NAME, preop_signature(preop_dir)) is None
     got = load_preop_fast(preop_dir)
-    np.testing.assert_array_equal(got["meshes"]["prostate"][0], got["meshes"]["urethra"][0])  # the new geometry
+    np.testing.assert_array_equal(got.meshes["prostate"][0], got.meshes["urethra"][0])  # the new geometry
 
 
 def test_a_corrupt_bundle_falls_back_to_the_ply_files(preop_dir):

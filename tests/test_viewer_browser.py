@@ -160,7 +160,7 @@ def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
 
     from ralpmr.io.calibration import load_calibration
     from ralpmr.scene.overlay import silhouette_mask
-    from ralpmr.shape.preop import load_preop
+    from ralpmr.pipeline.preop import load_preop
     from ralpmr.transforms import apply_transform
 
     p = capture_page
@@ -178,7 +178,7 @@ def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
     cv2.drawContours(page_mask, [max(contours, key=cv2.contourArea)], -1, 1, thickness=-1)
 
     calib = load_calibration(cases / "demo" / "calibration.json")
-    V, F = load_preop(cases / "demo" / "preop")["meshes"]["prostate"]
+    V, F = load_preop(cases / "demo" / "preop").meshes["prostate"]
     T = np.array(_registration(cases)["T_mri_to_camera"])
     w_img, h_img = calib.image_size
     truth = silhouette_mask(apply_transform(T, V), F, calib.left.K, calib.left.dist, (w_img, h_img)).astype(np.uint8)

@@ -2,7 +2,7 @@
 
 A capture needs each organ's mesh and the prostate's sampled points and normals.  Parsing them
 from ``preop/models/*.ply`` and ``preop/points/*.ply`` every time costs a few hundred
-milliseconds; two faster sources stand in front of :func:`ralpmr.shape.preop.load_preop`:
+milliseconds; two faster sources stand in front of :func:`ralpmr.pipeline.preop.load_preop`:
 
 * ``preop/preop_bundle.npz`` — every array of the pre-op in one uncompressed ``.npz``, written
   atomically the first time a capture loads the case and rewritten whenever ``preop/`` changes.
@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import InputDataError
 from .log import get_logger
+from .pipeline.records import Preop
 
 log = get_logger("preop-cache")
 
@@ -56,26 +57,26 @@ def preop_signature(preop_dir: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def _to_arrays(preop: dict) -> dict[str, np.ndarray]:
+def _to_arrays(preop: Preop) -> dict[str, np.ndarray]:
     arrays: dict[str, np.ndarray] = {}
-    for organ, (v, f) in preop["meshes"].items():
+    for organ, (v, f) in preop.meshes.items():
         arrays[f"mesh/{organ}/vertices"] = np.asarray(v)
         arrays[f"mesh/{organ}/faces"] = np.asarray(f)
-    for organ, p in preop["points"].items():
+    for organ, p in preop.points.items():
         arrays[f"points/{organ}"] = np.asarray(p)
-        arrays[f"normals/{organ}"] = np.asarray(preop["normals"][organ])
+        arrays[f"normals/{organ}"] = np.asarray(preop.normals[organ])
     return arrays
 
 
-def bundle_bytes(preop: dict, signature: str) -> bytes:
+def bundle_bytes(preop: Preop, signature: str) -> bytes:
     """The ``.npz`` bytes of a loaded pre-op (uncompressed: loading is a memory copy)."""
     buf = io.BytesIO()
-    header = json.dumps({"version": BUNDLE_VERSION, "signature": signature, "meta": preop["meta"]})
+    header = json.dumps({"version": BUNDLE_VERSION, "signature": signature, "meta": preop.meta})
     np.savez(buf, __header__=np.frombuffer(header.encode(), dtype=np.uint8), **_to_arrays(preop))
     return buf.getvalue()
 
 
-def read_bundle(path: str | os.PathLike, signature: str) -> dict | None:
+def read_bundle(path: str | os.PathLike, signature: str) -> Preop | None:
     """The pre-op from a bundle whose signature matches *signature*; None when stale or unreadable."""
     p = Path(path)
     try:
@@ -97,18 +98,17 @@ def read_bundle(path: str | os.PathLike, signature: str) -> dict | None:
         return None
     if "prostate" not in meshes:
         return None
-    meta = header["meta"]
-    return {"meta": meta, "json": meta, "meshes": meshes, "points": points, "normals": normals, "preop_dir": p.parent}
+    return Preop(meta=header["meta"], meshes=meshes, points=points, normals=normals, preop_dir=p.parent)
 
 
-def load_preop_fast(preop_dir: str | os.PathLike, *, write_bundle: bool = True) -> dict:
-    """:func:`ralpmr.shape.preop.load_preop`, from ``preop_bundle.npz`` when it is current.
+def load_preop_fast(preop_dir: str | os.PathLike, *, write_bundle: bool = True) -> Preop:
+    """:func:`ralpmr.pipeline.preop.load_preop`, from ``preop_bundle.npz`` when it is current.
 
     A missing or stale bundle is rebuilt from the PLY files (when *write_bundle*; a read-only
     case is simply read the slow way).  Same return value and errors as ``load_preop``.
     """
     from .io.atomic import atomic_write_bytes
-    from .shape.preop import load_preop
+    from .pipeline.preop import load_preop
 
     d = Path(preop_dir)
     sig = preop_signature(d)
@@ -133,13 +133,13 @@ class PreopCache:
     """
 
     def __init__(self):
-        self._entries: dict[Path, tuple[str, dict]] = {}
+        self._entries: dict[Path, tuple[str, Preop]] = {}
         self._lock = threading.Lock()
         self._case_locks: dict[Path, threading.Lock] = {}
         self.hits = 0
         self.misses = 0
 
-    def get(self, preop_dir: str | os.PathLike) -> dict:
+    def get(self, preop_dir: str | os.PathLike) -> Preop:
         d = Path(preop_dir).resolve()
         with self._lock:
             case_lock = self._case_locks.setdefault(d, threading.Lock())

@@ -17,7 +17,7 @@ import threading
 
 import pytest
 
-from ralpmr.capture import run_capture
+from ralpmr.pipeline.capture import run_capture
 from ralpmr.errors import CaseError
 
 from .conftest import _child_env, assert_fault, assert_unchanged, cli, cli_killed_at, fill_disk, snapshot

@@ -36,18 +36,17 @@ def run(args) -> int:
     if args.via_server:
         return _run_via_server(args)
 
-    from ..capture import run_capture
+    from ..pipeline.capture import run_capture
 
     res = run_capture(args.case, args.left, args.right, args.calibration, args.capture_id,
                       registration_path=args.use_registration)
     reg = res.registration
     print(f"{res.folder}")
     if args.verbose:
-        t = reg.get("timings_s", {})
-        print(f"  registration {reg.get('status')}: mean residual {reg.get('mean_residual_mm')} mm, "
-              f"coverage {reg.get('coverage')}, total {t.get('total', float('nan')):.2f} s")
-    if res.status != "ok":
-        print(f"ralpmr capture: registration failed: {reg.get('reason', '')} (overlay carries a banner)", file=sys.stderr)
+        print(f"  registration {reg.status}: mean residual {reg.mean_residual_mm} mm, "
+              f"coverage {reg.get('coverage')}, total {reg.timings_s.get('total', float('nan')):.2f} s")
+    if not reg.ok:
+        print(f"ralpmr capture: registration failed: {reg.reason} (overlay carries a banner)", file=sys.stderr)
         return 3
     return 0
 

@@ -50,7 +50,7 @@ def run(args) -> int:
     import sys
     import time
 
-    from ..capture import run_capture
+    from ..pipeline.capture import run_capture
     from ..shape.preop import run_preop
 
     t0 = time.perf_counter()
@@ -61,12 +61,11 @@ def run(args) -> int:
     print(f"demo: pre-op models in {case_dir / 'preop'}" + (" (unchanged, reused)" if summary.get("cached") else ""))
     res = run_capture(case_dir, case_dir / "intraop" / "left.png", case_dir / "intraop" / "right.png")
     reg = res.registration
-    print(f"demo: capture {res.capture_id}: registration {reg.get('status')}"
-          + (f" ({reg.get('reason')})" if reg.get("reason") else ""))
-    if reg.get("mean_residual_mm") is not None:
-        print(f"demo:   mean residual {reg['mean_residual_mm']:.2f} mm, coverage {reg.get('coverage', float('nan')):.2f}, "
-              f"capture {reg['timings_s']['total']:.2f} s")
-    te = reg.get("truth_errors")
+    print(f"demo: capture {res.capture_id}: registration {reg.status}" + (f" ({reg.reason})" if reg.reason else ""))
+    if reg.mean_residual_mm is not None:
+        print(f"demo:   mean residual {reg.mean_residual_mm:.2f} mm, coverage {reg.get('coverage', float('nan')):.2f}, "
+              f"capture {reg.timings_s['total']:.2f} s")
+    te = reg.truth_errors
     if te:
         print("demo:   vs truth: " + ", ".join(f"{k} {v:.2f}" for k, v in te.items()))
     print(f"demo: outputs in {res.folder}: overlay.png, scene.glb, report.md, registration.json")

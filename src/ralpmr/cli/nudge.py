@@ -30,7 +30,7 @@ def add_parser(sub, parent):
 
 
 def run(args) -> int:
-    from ..capture import nudge_capture, revert_capture
+    from ..pipeline.nudge import nudge_capture, revert_capture
 
     if args.revert is not None:
         reg = revert_capture(args.case, args.capture, args.revert, user=args.user, source="cli")
@@ -38,5 +38,5 @@ def run(args) -> int:
         reg = nudge_capture(args.case, args.capture, args.rotate_deg, args.translate_mm,
                             registration_path=args.use_registration, user=args.user, source="cli")
     if args.verbose:
-        print(f"corrected; mean residual {reg.get('mean_residual_mm')} mm; {len(reg['history'])} history entries")
+        print(f"corrected; mean residual {reg.mean_residual_mm} mm; {len(reg.history)} history entries")
     return 0

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..errors import CaseError, InputDataError, OutputError
 from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory, atomic_write_bytes
+from .records import Registration
 
 #: files every revision holds (error_histogram.png only when the capture has points)
 REVISION_FILES = ("registration.json", "scene.glb", "overlay.png", "report.md", "error_histogram.png")
@@ -68,10 +69,11 @@ def user_path(path: str | os.PathLike) -> Path:
     """The path the user knows for a temporary one: ``.x.partial-abc`` -> ``x``, ``.f.png.ab12.tmp`` -> ``f.png``."""
     parts = []
     for part in Path(path).parts:
+        tmp_file = _TMP_FILE.match(part)
         if PARTIAL_MARK in part:
             part = part.split(PARTIAL_MARK)[0].lstrip(".")
-        elif _TMP_FILE.match(part):
-            part = _TMP_FILE.match(part).group(1)
+        elif tmp_file:
+            part = tmp_file.group(1)
         parts.append(part)
     return Path(*parts)
 
@@ -178,7 +180,7 @@ class CaptureRecord:
     def registration_path(self) -> Path:
         return self.folder / "registration.json"
 
-    def registration(self) -> dict:
+    def registration(self) -> Registration:
         """The current ``registration.json``."""
         p = self.registration_path
         if not p.is_file():
@@ -191,11 +193,14 @@ class CaptureRecord:
             raise InputDataError(f"not readable JSON ({exc})", path=p) from None
         if not isinstance(doc, dict):
             raise InputDataError("registration.json must be a JSON object", path=p)
-        return doc
+        try:
+            return Registration.from_json(doc)
+        except ValueError as exc:
+            raise InputDataError(str(exc), path=p) from None
 
     def history(self) -> list[dict]:
         """The history entries of the current revision, oldest first."""
-        return list(self.registration().get("history") or [])
+        return self.registration().history
 
     def revision_numbers(self) -> list[int]:
         """Numbers of the complete revisions in ``revisions/`` (built ones, current or not)."""

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ..register.result import residual_summary
 
+if TYPE_CHECKING:
+    from .records import Preop
 
-def score_registration(preop: dict, T_mri_to_camera, points) -> tuple[dict, np.ndarray]:
+
+def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.ndarray]:
     """Residuals of the stereo points against the registered pre-op prostate.
 
     Every capture path (automatic, ``--use-registration``, nudge, undo) scores with this,
@@ -18,8 +23,8 @@ def score_registration(preop: dict, T_mri_to_camera, points) -> tuple[dict, np.n
 
     Parameters
     ----------
-    preop : dict
-        :func:`ralpmr.shape.preop.load_preop` output (``points`` / ``normals`` of the prostate).
+    preop : Preop
+        The case's pre-op (its prostate points and normals).
     T_mri_to_camera : (4, 4) array
         Patient LPS mm -> left camera mm.
     points : (N, 3) array
@@ -43,8 +48,8 @@ def score_registration(preop: dict, T_mri_to_camera, points) -> tuple[dict, np.n
     else:
         residuals = surface_residuals(
             np.asarray(T_mri_to_camera, float),
-            np.asarray(preop["points"]["prostate"], float),
-            np.asarray(preop["normals"]["prostate"], float),
+            np.asarray(preop.prostate_points, float),
+            np.asarray(preop.prostate_normals, float),
             pts,
         )
     summary = {k: (float(v) if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()}

@@ -33,7 +33,7 @@ from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
 from ..io.atomic import atomic_directory, atomic_write_json
-from ..io.ply import read_ply, write_ply
+from ..io.ply import write_ply
 from ..io.rtstruct import contour_normal, contour_planes
 from ..log import get_logger
 from ..organs import is_tumor, organ_method
@@ -535,41 +535,3 @@ def _cached_summary(out: Path, digest: str, options: dict) -> dict | None:
         if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():
             return None
     return summary
-
-
-def load_preop(preop_dir: str | os.PathLike) -> dict:
-    """Read a ``preop/`` folder.
-
-    Returns
-    -------
-    dict
-        ``meta`` (the ``preop.json`` content, also under ``json``),
-        ``meshes`` {organ: (vertices (N, 3), faces (M, 3))} in LPS mm,
-        ``points`` {organ: (K, 3)} and ``normals`` {organ: (K, 3)} (outward),
-        ``preop_dir``.
-
-    Raises
-    ------
-    InputDataError
-        Missing or unreadable ``preop.json`` or PLY files.
-    """
-    d = Path(preop_dir)
-    pj = d / "preop.json"
-    if not pj.is_file():
-        raise InputDataError("no preop.json: run `ralpmr preop CASE` first", path=d)
-    try:
-        meta = json.loads(pj.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=pj) from None
-    meshes, points, normals = {}, {}, {}
-    for organ in meta.get("organs", {}):
-        m = read_ply(d / "models" / f"{organ}.ply")
-        if m["faces"] is None:
-            raise InputDataError("model PLY has no faces", path=d / "models" / f"{organ}.ply")
-        meshes[organ] = (m["vertices"], m["faces"])
-        p = read_ply(d / "points" / f"{organ}.ply")
-        points[organ] = p["vertices"]
-        normals[organ] = p["normals"] if p["normals"] is not None else np.zeros_like(p["vertices"])
-    if "prostate" not in meshes:
-        raise InputDataError("preop.json lists no prostate model", path=pj)
-    return {"meta": meta, "json": meta, "meshes": meshes, "points": points, "normals": normals, "preop_dir": d}

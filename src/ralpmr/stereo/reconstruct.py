@@ -158,7 +158,8 @@ def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
     return _to_rgb(img)
 
 
-def _check_size(img: np.ndarray, calib: StereoCalibration, what) -> None:
+def check_image_size(img: np.ndarray, calib: StereoCalibration, what) -> None:
+    """InputDataError naming *what* (the file) when *img* is not the calibration's size."""
     h, w = img.shape[:2]
     cw, ch = calib.image_size
     if (w, h) != (cw, ch):
@@ -173,8 +174,8 @@ def load_stereo_pair(left_path: str | os.PathLike, right_path: str | os.PathLike
     """
     left = read_image_rgb(left_path)
     right = read_image_rgb(right_path)
-    _check_size(left, calib, left_path)
-    _check_size(right, calib, right_path)
+    check_image_size(left, calib, left_path)
+    check_image_size(right, calib, right_path)
     return left, right
 
 
@@ -249,8 +250,8 @@ def reconstruct_stereo(
     import cv2
 
     params = params or ReconstructionParams()
-    _check_size(left_rgb, calib, "left image")
-    _check_size(right_rgb, calib, "right image")
+    check_image_size(left_rgb, calib, "left image")
+    check_image_size(right_rgb, calib, "right image")
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     counts: dict[str, int] = {}

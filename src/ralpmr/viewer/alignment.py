@@ -1,11 +1,11 @@
 """Alignment saves from the viewer: a strict request parser and the call into the capture API.
 
 The viewer never edits a capture itself: a save is a
-:func:`ralpmr.capture.nudge_capture` with ``T_correction`` (a rigid 4x4 in the
+:func:`ralpmr.pipeline.nudge.nudge_capture` with ``T_correction`` (a rigid 4x4 in the
 left camera frame, mm, applied as ``T_new = T_correction @ T_current``) and
 ``source="viewer"``, so it is recorded exactly as ``ralpmr nudge`` records a
 correction: history kept, capture re-rendered, nothing overwritten.  Undo is a
-:func:`ralpmr.capture.revert_capture` to an earlier history entry.
+:func:`ralpmr.pipeline.nudge.revert_capture` to an earlier history entry.
 """
 
 from __future__ import annotations
@@ -89,9 +89,9 @@ def parse_revert(body) -> dict:
 
 def save_alignment(case_path, capture_id: str, T_correction: np.ndarray, user: str | None = None) -> dict:
     """Record the viewer's correction through the capture API; returns the new ``registration.json``."""
-    from ..capture import nudge_capture
+    from ..pipeline.nudge import nudge_capture
 
-    return nudge_capture(case_path, capture_id, T_correction=T_correction, user=user, source="viewer")
+    return nudge_capture(case_path, capture_id, T_correction=T_correction, user=user, source="viewer").to_json()
 
 
 def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None = None) -> dict:
@@ -102,10 +102,10 @@ def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None
     BadRequest
         No such history entry.
     """
-    from ..capture import revert_capture
+    from ..pipeline.nudge import revert_capture
     from ..errors import InputDataError
 
     try:
-        return revert_capture(case_path, capture_id, to_entry, user=user, source="viewer")
+        return revert_capture(case_path, capture_id, to_entry, user=user, source="viewer").to_json()
     except InputDataError as exc:
         raise BadRequest(str(exc).split(": ", 1)[-1]) from None

@@ -225,7 +225,7 @@ def warm_up() -> None:
     """Import what a save runs (capture pipeline, Open3D, OpenCV) so the first save is as quick as the rest."""
     import numpy as np
 
-    from .. import capture  # noqa: F401
+    from ..pipeline import nudge  # noqa: F401
     from ..shape.metrics import point_to_mesh_distance
 
     point_to_mesh_distance(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 2]]))

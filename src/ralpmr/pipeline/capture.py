@@ -1,0 +1,346 @@
+"""The intra-operative capture job: load → reconstruct → understand scene → register → render → write.
+
+:func:`run_capture` is what ``ralpmr capture``, the ``capture`` Prefect flow and the warm
+capture service call.  It writes ``CASE/captures/<id>/`` atomically (built under a hidden
+``.partial`` name, renamed when complete; see :mod:`ralpmr.pipeline.record`) and never
+overwrites an existing capture.  Each stage is a function of its own; the library stages it
+calls (``stereo``, ``register``, ``scene``) neither open cases nor write files.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..case import Case, open_case
+from ..errors import CaseError, InputDataError
+from ..io.calibration import StereoCalibration, load_calibration
+from ..log import get_logger
+from ..progress import Steps
+from ..transforms import transform_from_list
+from .records import Preop, Reconstruction, Registration, history_entry
+from .score import score_registration
+from .write import input_files, write_stage
+
+log = get_logger("capture")
+
+STAGES = ("load", "reconstruct", "register", "scene", "overlay", "write")
+
+
+def new_capture_id(now: datetime | None = None) -> str:
+    """A UTC timestamp id, e.g. ``20261213T071502.123Z`` (sorts by time)."""
+    now = now or datetime.now(timezone.utc)
+    return now.strftime("%Y%m%dT%H%M%S.") + f"{now.microsecond // 1000:03d}Z"
+
+
+@dataclass(frozen=True)
+class CaptureResult:
+    """What a capture produced; ``folder`` is the completed capture folder."""
+
+    capture_id: str
+    folder: Path
+    registration: Registration
+    reconstruction: Reconstruction
+    timings_s: dict
+    residuals_mm: np.ndarray = field(repr=False, default_factory=lambda: np.empty(0))
+
+    @property
+    def status(self) -> str:
+        return self.registration.status
+
+
+@dataclass(frozen=True)
+class CaptureInputs:
+    """What the load stage read: the case, its calibration and pre-op, the decoded pair."""
+
+    case: Case
+    calib: StereoCalibration
+    preop: Preop
+    left_path: Path
+    right_path: Path
+    left_rgb: np.ndarray = field(repr=False)
+    right_rgb: np.ndarray = field(repr=False)
+
+
+# ---- stages ---------------------------------------------------------------------------------
+def load_stage(case: Case, left_path, right_path, calib: StereoCalibration, preop_loader=None) -> CaptureInputs:
+    """Decode the pair (both images at once: OpenCV releases the GIL) while the pre-op loads.
+
+    The images' sizes are checked against the calibration before any other work.
+    """
+    from ..preop_cache import load_preop_fast
+    from ..stereo.reconstruct import check_image_size, read_image_rgb
+
+    with ThreadPoolExecutor(2, thread_name_prefix="capture-load") as pool:
+        left_f, right_f = pool.submit(read_image_rgb, left_path), pool.submit(read_image_rgb, right_path)
+        left_rgb, right_rgb = left_f.result(), right_f.result()
+        check_image_size(left_rgb, calib, left_path)
+        check_image_size(right_rgb, calib, right_path)
+        preop = (preop_loader or load_preop_fast)(case.preop_dir)
+    return CaptureInputs(case, calib, preop, Path(left_path), Path(right_path), left_rgb, right_rgb)
+
+
+def understand_scene_stage(left_rgb: np.ndarray):
+    """Instrument, fat, specular, blood and smoke masks of the left image (:func:`segment_scene`)."""
+    from ..stereo.segment import segment_scene
+
+    return segment_scene(left_rgb)
+
+
+def register_capture(
+    preop: Preop,
+    rec: Reconstruction,
+    left_rgb,
+    calib: StereoCalibration,
+    options=None,
+    *,
+    scene_understanding: bool = True,
+    masks=None,
+):
+    """Scene understanding + registration of one capture (:func:`ralpmr.register.visible.register_view`).
+
+    The left image is segmented (unless *masks* are given: the capture segments it beside the
+    reconstruction); instrument, fat, specular, blood and smoke points stay out of the fit;
+    the bladder, seminal vesicles, urethra and bundles of the pre-op models are context; the
+    tumour is the target of the predicted error.
+
+    Returns
+    -------
+    (RegistrationResult, SceneMasks or None, masked points (K, 3), segmentation seconds)
+    """
+    from ..geometry import mesh_centroid
+    from ..register.visible import VISIBLE_STRUCTURES, register_view
+
+    t = time.perf_counter()
+    if masks is None and scene_understanding:
+        masks = understand_scene_stage(left_rgb)
+    seg_s = time.perf_counter() - t
+    ctx = [o for o in VISIBLE_STRUCTURES if o in preop.points and preop.normals.get(o) is not None]
+    target = mesh_centroid(*preop.meshes[preop.tumours[0]]) if preop.tumours else None
+    result, info = register_view(
+        preop.prostate_points,
+        preop.prostate_normals,
+        rec.points,
+        rec.pixels,
+        calib.image_size,
+        calib.left.K,
+        excluded=None if masks is None else masks.excluded,
+        instrument=None if masks is None else masks.instrument,
+        context_points=np.concatenate([preop.points[o] for o in ctx]) if ctx else None,
+        context_normals=np.concatenate([preop.normals[o] for o in ctx]) if ctx else None,
+        target_mri=target,
+        step_px=rec.counts.get("step_px"),
+        reconstruction_flags=list(rec.warnings),
+        options=options,
+    )
+    result.extras.setdefault("view", {})["context_structures"] = ctx
+    return result, masks, rec.points[~info["keep"]], seg_s
+
+
+def registration_from_file(path: Path) -> Registration:
+    """A given registration (landmarks or a colleague's), to be scored on this capture's points."""
+    import json
+
+    try:
+        doc = json.loads(Path(path).read_text()) if Path(path).is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
+    if not isinstance(doc, dict):
+        raise InputDataError("registration file not found" if doc is None else "not a JSON object", path=path)
+    try:
+        transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=path) from None
+    doc = {"status": "ok", "reason": "", **doc, "source": str(path)}
+    return Registration.from_json(doc)
+
+
+def register_stage(
+    inputs: CaptureInputs, rec: Reconstruction, *, registration_path=None, options=None, masks=None
+) -> tuple[Registration, object, np.ndarray | None, float | None]:
+    """The automatic registration (or the given one): ``(registration, masks, masked points, segment s)``."""
+    if registration_path is not None:
+        return registration_from_file(Path(registration_path)), None, None, None
+    result, masks, masked_points, seg_s = register_capture(
+        inputs.preop, rec, inputs.left_rgb, inputs.calib, options, masks=masks
+    )
+    reg = Registration.from_json({"method": "fuzzy", **result.to_dict()})
+    if masks is not None:
+        reg = reg.updated(scene_understanding={"masked_fraction": masks.fractions(), **result.extras.get("view", {})})
+    return reg, masks, masked_points, seg_s
+
+
+def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[Registration, np.ndarray]:
+    """Every path reports the one scorer's numbers (a zero nudge changes none).
+
+    The fit's own figures (its objective's residuals) stay under ``fit``.
+    """
+    if reg.T_mri_to_camera is None:
+        return reg, np.empty(0)
+    fit = {k: reg.get(k) for k in ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")}
+    summary, residuals = score_registration(preop, reg.T_mri_to_camera, rec.points)
+    return reg.updated(fit=fit, **summary), residuals
+
+
+def render_stage(
+    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masks=None, masked_points=None
+):
+    """Scene GLB and overlay of the registration: ``(glb, overlay, {"scene": s, "overlay": s})``."""
+    from .render import render_outputs, texture_of
+
+    extras = {
+        "case_id": inputs.case.case_id,
+        "capture_id": capture_id,
+        "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "software": f"ralpmr {__version__}",
+        "registration_status": reg.status,
+    }
+    surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
+    meshes = inputs.preop.meshes if reg.ok else {}
+    return render_outputs(
+        inputs.left_rgb,
+        meshes,
+        reg.T,
+        inputs.calib,
+        reg.status,
+        reg.reason,
+        surface,
+        extras,
+        masks=masks,
+        masked_points=masked_points,
+    )
+
+
+# ---- the job --------------------------------------------------------------------------------
+def _new_id(case: Case, capture_id: str | None) -> str:
+    capture_id = new_capture_id() if capture_id is None else capture_id  # "" is a bad id, not "none given"
+    if case.capture_dir(capture_id).exists():  # capture_dir checks the id (one check for every command)
+        raise CaseError(
+            f"capture {capture_id} already exists (captures are never overwritten)", path=case.capture_dir(capture_id)
+        )
+    return capture_id
+
+
+def _reconstruct_and_segment(inputs: CaptureInputs, params, segment: bool):
+    """Reconstruct the pair; segment the left image beside it (OpenCV releases the GIL)."""
+    from ..stereo.reconstruct import reconstruct_stereo
+
+    with ThreadPoolExecutor(1, thread_name_prefix="capture-segment") as pool:
+        seg: Future | None = None
+        if segment:
+            seg = pool.submit(
+                lambda: (time.perf_counter(), understand_scene_stage(inputs.left_rgb), time.perf_counter())
+            )
+        t = time.perf_counter()
+        rec = reconstruct_stereo(inputs.left_rgb, inputs.right_rgb, inputs.calib, params)
+        t_rec = time.perf_counter() - t
+        masks, seg_s = None, None
+        if seg is not None:
+            t0, masks, t1 = seg.result()
+            seg_s = t1 - t0
+    return rec, t_rec, masks, seg_s
+
+
+def run_capture(
+    case_path,
+    left_path,
+    right_path,
+    calibration_path=None,
+    capture_id: str | None = None,
+    *,
+    registration_path=None,
+    reconstruction_params=None,
+    registration_options=None,
+    progress_callback=None,
+    source: str = "cli",
+    preop_loader=None,
+    served: dict | None = None,
+) -> CaptureResult:
+    """Reconstruct, register and build the scene for one stereo pair.
+
+    Parameters
+    ----------
+    case_path
+        Case folder with ``preop/`` (run ``ralpmr preop`` first).
+    left_path, right_path
+        The stereo pair (any format OpenCV reads).
+    calibration_path
+        Stereo calibration; default the case's ``calibration.json``.
+    capture_id
+        Folder name under ``captures/``; default a UTC timestamp.  An existing id is an error.
+    registration_path
+        A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
+        ``T_mri_to_camera`` is used instead of the automatic registration.
+    progress_callback
+        Called as ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact).
+    source
+        Who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
+    preop_loader
+        ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
+        compact bundle); ``ralpmr serve`` passes its in-memory cache.
+    served
+        For a capture run by the server: ``flow_run_id``, ``queue_s`` and ``requested_at``
+        (epoch seconds); ``registration.json`` and the report then carry them and
+        ``round_trip_s`` (request → capture folder complete).
+    """
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    case = open_case(case_path, need=("preop",))
+    calib = load_calibration(Path(calibration_path) if calibration_path else case.require_calibration())
+    explicit_id = capture_id is not None
+    capture_id = _new_id(case, capture_id)
+    with Steps(list(STAGES), desc="capture", callback=progress_callback) as steps:
+        inputs = load_stage(case, left_path, right_path, calib, preop_loader)
+        timings["load"] = time.perf_counter() - t_start
+        steps.next("load")
+        rec, timings["reconstruct"], masks, seg_s = _reconstruct_and_segment(
+            inputs, reconstruction_params, segment=registration_path is None
+        )
+        steps.next("reconstruct")
+        t = time.perf_counter()
+        reg, masks, masked_points, seg_s_reg = register_stage(
+            inputs, rec, registration_path=registration_path, options=registration_options, masks=masks
+        )
+        if registration_path is None:
+            timings["segment"] = seg_s if seg_s is not None else float(seg_s_reg or 0.0)
+        reg, residuals = score_stage(reg, inputs.preop, rec)
+        timings["register"] = time.perf_counter() - t
+        steps.next("register")
+        glb, overlay, t_render = render_stage(inputs, rec, reg, capture_id, masks, masked_points)
+        timings["scene"] = t_render["scene"]
+        steps.next("scene")
+        timings["overlay"] = t_render["overlay"]
+        steps.next("overlay")
+        reg = reg.updated(
+            history=reg.get("history")
+            or [
+                history_entry(
+                    "landmarks" if reg.get("method") == "landmarks" else "automatic",
+                    reg.T_mri_to_camera,
+                    user=None,
+                    source=source,
+                )
+            ]
+        )
+        capture_id, folder, reg = write_stage(
+            case,
+            input_files(inputs.left_path, inputs.right_path, calib),
+            rec,
+            reg,
+            residuals,
+            glb,
+            overlay,
+            timings,
+            t_start,
+            capture_id,
+            explicit_id=explicit_id,
+            served=served,
+        )
+        steps.next("write")
+    return CaptureResult(capture_id, folder, reg, rec, reg.timings_s, residuals)

@@ -1,0 +1,248 @@
+"""The surgeon's correction of a capture: nudge, undo, history — each one new revision.
+
+A nudge recomputes only what depends on the transform: the residuals (the one scorer, on
+the capture's stored points), the scene, the overlay, the histogram and the report.  The
+images, the stereo surface and the points are read from the capture folder, never
+reconstructed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..case import Case, open_case
+from ..errors import CaseError, InputDataError
+from ..io.calibration import load_calibration
+from ..transforms import (
+    apply_transform,
+    make_transform,
+    rotation_from_euler_deg,
+    transform_from_list,
+    transform_to_list,
+)
+from .records import Preop, Registration, history_entry
+from .report import truth_errors_for
+from .score import score_registration
+from .write import revision_files
+
+
+def _vector3(values, what: str) -> np.ndarray:
+    try:
+        v = np.asarray(values, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise InputDataError(f"{what} must be three numbers, got {values!r}") from None
+    if not np.all(np.isfinite(v)):
+        raise InputDataError(f"{what} must be finite numbers, got {list(v)}")
+    return v
+
+
+def _rigid(T, what: str) -> np.ndarray:
+    """A 4x4 rigid transform (orthonormal rotation within 1e-6), or InputDataError."""
+    try:
+        T = np.asarray(T, dtype=float).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise InputDataError(f"{what} must be a 4x4 matrix") from None
+    R = T[:3, :3]
+    if (
+        not np.all(np.isfinite(T))
+        or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9
+        or np.abs(R.T @ R - np.eye(3)).max() > 1e-6
+        or np.linalg.det(R) < 0
+    ):
+        raise InputDataError(f"{what} is not a rigid transform (rotation not orthonormal, or last row not 0 0 0 1)")
+    return T
+
+
+def _given_transform(path) -> np.ndarray:
+    rp = Path(path)
+    try:
+        given = json.loads(rp.read_text()) if rp.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputDataError(f"not readable JSON ({exc})", path=rp) from None
+    if given is None:
+        raise InputDataError("registration file not found", path=rp)
+    try:
+        return transform_from_list(given["T_mri_to_camera"], "T_mri_to_camera")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=rp) from None
+
+
+def _load_preop(case: Case, preop_loader=None) -> Preop:
+    from ..preop_cache import load_preop_fast
+
+    return (preop_loader or load_preop_fast)(case.preop_dir)
+
+
+def _new_revision(
+    case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
+) -> Registration:
+    """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
+    from ..scene.overlay import encode_png
+    from ..stereo.reconstruct import read_image_rgb
+    from .render import histogram_png, render_outputs, texture_of
+
+    left_path = record.left_image()
+    left_rgb = read_image_rgb(left_path)
+    calib = load_calibration(record.calibration_path() or case.require_calibration())
+    summary, residuals = score_registration(preop, T_new, record.points())
+    reg = reg.updated(
+        T_mri_to_camera_auto=reg.get("T_mri_to_camera_auto", reg.get("T_mri_to_camera")),
+        status_auto=reg.get("status_auto", reg.status),
+    )
+    reg = reg.updated(history=reg.history + [entry], T_mri_to_camera=T_new, status="ok", reason=reason, **summary)
+    truth = truth_errors_for(case.root, T_new)
+    if truth:
+        reg = reg.updated(truth_errors=truth)
+    saved = record.surface()
+    surface = None if saved is None else (*saved, texture_of(left_path, left_rgb))
+    extras = {
+        "case_id": case.case_id,
+        "capture_id": record.capture_id,
+        "time_utc": entry["time_utc"],
+        "software": f"ralpmr {__version__}",
+        "registration_status": f"ok ({reason})",
+    }
+    glb, overlay, _ = render_outputs(left_rgb, preop.meshes, T_new, calib, "ok", "", surface, extras)
+    files = revision_files(
+        case.display_name,
+        reg,
+        record.reconstruction_summary(),
+        glb,
+        encode_png(overlay),
+        histogram_png(record.capture_id, residuals),
+    )
+    record.add_revision(files)
+    return reg
+
+
+def _correction(T_current: np.ndarray, preop: Preop, rotate_deg, translate_mm, T_correction):
+    """``(T_correction applied on the left, rotation centre in camera mm)``."""
+    centre = apply_transform(T_current, np.asarray(preop.prostate_points).mean(axis=0))
+    if T_correction is not None:
+        return T_correction, centre
+    R = rotation_from_euler_deg(*rotate_deg)
+    T = (
+        make_transform(np.eye(3), centre + translate_mm)
+        @ make_transform(R, np.zeros(3))
+        @ make_transform(np.eye(3), -centre)
+    )
+    return T, centre
+
+
+def nudge_capture(
+    case_path,
+    capture_id: str,
+    rotate_deg=(0.0, 0.0, 0.0),
+    translate_mm=(0.0, 0.0, 0.0),
+    *,
+    T_correction=None,
+    registration_path=None,
+    user: str | None = None,
+    source: str = "cli",
+    preop_loader=None,
+) -> Registration:
+    """Apply the surgeon's manual correction to a capture's registration, as one atomic change.
+
+    The correction is in the left camera frame, about the registered prostate centre:
+    ``T_new = Tr(c + t) · R(rx, ry, rz) · Tr(−c) · T_current`` with ``c`` the prostate centre in
+    camera mm, so a rotation turns the model in place and a translation slides it in camera
+    axes (x right, y down, z away from the camera).  With *T_correction* (4x4, left camera
+    frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
+    file's transform (e.g. from landmarks) replaces the current one first.
+
+    The result is a new revision of the capture (see :mod:`ralpmr.pipeline.record`):
+    ``scene.glb`` (with the saved stereo surface), ``overlay.png``, ``error_histogram.png``,
+    ``report.md`` and ``registration.json`` for the corrected transform, swapped in with one
+    rename.  The automatic result stays as ``scene_auto.glb`` / ``overlay_auto.png`` and
+    ``T_mri_to_camera_auto``; ``history`` gains one entry (who, when, what, from where).
+    Concurrent nudges of one capture run one after the other and both land in the history.
+    *preop_loader* (``loader(preop_dir) -> Preop``) lets a server pass its in-memory cache.
+
+    Returns
+    -------
+    Registration
+        The new ``registration.json`` content.
+    """
+    case = open_case(case_path, need=("preop",))
+    record = case.open_capture(capture_id)
+    rotate_deg = _vector3(rotate_deg, "rotate_deg")
+    translate_mm = _vector3(translate_mm, "translate_mm")
+    if T_correction is not None:
+        T_correction = _rigid(T_correction, "T_correction")
+    given_T = None if registration_path is None else _given_transform(registration_path)
+    preop = _load_preop(case, preop_loader)
+    with record.lock():
+        reg = record.registration()
+        T_current = given_T if given_T is not None else reg.T_mri_to_camera
+        if T_current is None:
+            raise CaseError(
+                "capture has no transform to correct; give --use-registration", path=record.registration_path
+            )
+        T_corr, centre = _correction(T_current, preop, rotate_deg, translate_mm, T_correction)
+        T_new = T_corr @ T_current
+        more = (
+            {"rotate_deg": rotate_deg.tolist(), "translate_mm": translate_mm.tolist()}
+            if T_correction is None
+            else {"T_correction": transform_to_list(T_correction)}
+        )
+        entry = history_entry(
+            "nudge",
+            T_new,
+            user=user,
+            source=source,
+            **more,
+            about_point_camera_mm=centre.tolist(),
+            from_registration=None if registration_path is None else str(registration_path),
+        )
+        return _new_revision(case, record, preop, reg, T_new, entry, "manually corrected")
+
+
+def revert_capture(
+    case_path, capture_id: str, to_entry: int, *, user: str | None = None, source: str = "cli", preop_loader=None
+) -> Registration:
+    """Undo: a *new* history entry (and revision) restoring the transform of history entry *to_entry*.
+
+    Nothing is deleted: the history keeps every entry, and the revert is one more.
+
+    Parameters
+    ----------
+    to_entry
+        Index into :func:`capture_history` (0 is the automatic result).
+
+    Returns
+    -------
+    Registration
+        The new ``registration.json`` content.
+    """
+    case = open_case(case_path, need=("preop",))
+    record = case.open_capture(capture_id)
+    preop = _load_preop(case, preop_loader)
+    with record.lock():
+        reg = record.registration()
+        history = reg.history
+        is_index = isinstance(to_entry, (int, np.integer)) and not isinstance(to_entry, bool)
+        if not is_index or not 0 <= to_entry < len(history):
+            raise InputDataError(
+                f"history entry {to_entry!r} does not exist (the capture has entries 0 to {len(history) - 1})",
+                path=record.registration_path,
+            )
+        T_old = history[int(to_entry)].get("T_mri_to_camera")
+        if T_old is None:
+            raise InputDataError(f"history entry {to_entry} has no transform to restore", path=record.registration_path)
+        T_new = transform_from_list(T_old, "T_mri_to_camera")
+        entry = history_entry("revert", T_new, user=user, source=source, reverted_to_entry=int(to_entry))
+        return _new_revision(case, record, preop, reg, T_new, entry, f"reverted to history entry {int(to_entry)}")
+
+
+def capture_history(case_path, capture_id: str) -> list[dict]:
+    """The capture's history entries, oldest first.
+
+    Each has ``time_utc``, ``user``, ``action`` (``automatic``, ``landmarks``, ``nudge`` or
+    ``revert``), ``source`` and ``T_mri_to_camera``.
+    """
+    case = open_case(case_path)
+    return [{"source": "cli", **e} for e in case.open_capture(capture_id).history()]

@@ -1,0 +1,192 @@
+"""Typed records the pipeline passes between its stages (issue #15).
+
+* :class:`Preop` — a case's pre-op models in memory (patient LPS mm), what
+  :func:`ralpmr.pipeline.preop.load_preop` and the pre-op caches return.
+* :class:`Reconstruction` — the stereo surface patch in the left camera frame (mm), what
+  :func:`ralpmr.stereo.reconstruct.reconstruct_stereo` returns (defined there: the library
+  stage builds it; re-exported here so the pipeline's records are in one place).
+* :class:`Registration` — the content of a capture's ``registration.json``: status, reason,
+  ``T_mri_to_camera`` as a 4x4 array, and every other key of the file, unchanged.
+* :class:`ralpmr.pipeline.record.CaptureRecord` — the capture folder on disk.
+
+The records are frozen: a stage that changes one returns a new one
+(:meth:`Registration.updated`).  Their dict and array fields are not copied, so treat them
+as read-only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..stereo.reconstruct import Reconstruction as Reconstruction
+from ..transforms import transform_from_list, transform_to_list
+
+Mesh = tuple[np.ndarray, np.ndarray]
+
+__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry"]
+
+#: the scorer's numbers (:func:`ralpmr.pipeline.score.score_registration`)
+RESIDUAL_KEYS = ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")
+
+
+@dataclass(frozen=True)
+class Preop:
+    """A case's pre-op models, patient LPS mm.
+
+    Attributes
+    ----------
+    meta : dict
+        The ``preop.json`` content (organs, methods, fit errors, centroids).
+    meshes : {organ: (vertices (N, 3), faces (M, 3))}
+        Closed triangle meshes.
+    points, normals : {organ: (K, 3)}
+        Registration points and their outward unit normals.
+    preop_dir : Path or None
+        The ``preop/`` folder they were read from.
+    """
+
+    meta: dict
+    meshes: dict[str, Mesh]
+    points: dict[str, np.ndarray]
+    normals: dict[str, np.ndarray]
+    preop_dir: Path | None = None
+
+    @property
+    def prostate_points(self) -> np.ndarray:
+        """The prostate's registration points, (K, 3) LPS mm."""
+        return self.points["prostate"]
+
+    @property
+    def prostate_normals(self) -> np.ndarray:
+        """Outward normals at :attr:`prostate_points`."""
+        return self.normals["prostate"]
+
+    @property
+    def tumours(self) -> list[str]:
+        """Names of the tumour meshes (``tumor_1``, …), sorted."""
+        return sorted(k for k in self.meshes if k.startswith("tumor_"))
+
+
+def _details(doc: dict) -> dict:
+    return {k: v for k, v in doc.items() if k not in ("status", "reason", "T_mri_to_camera")}
+
+
+@dataclass(frozen=True)
+class Registration:
+    """A capture's registration: what ``registration.json`` holds, typed where it matters.
+
+    Attributes
+    ----------
+    status : str
+        ``"ok"`` or ``"failed"``.
+    reason : str
+        Why it failed, or what changed it (``"manually corrected"``); empty when none.
+    T_mri_to_camera : (4, 4) array or None
+        Patient LPS mm -> left camera mm.
+    details : dict
+        Every other key of ``registration.json`` in file order (residuals, ``fit``,
+        ``history``, ``timings_s``, ``capture_id``, ``truth_errors``, ``served``, …).
+
+    ``Registration.from_json(doc).to_json() == doc`` for any ``registration.json``, and a
+    file written from :meth:`to_json` reads back to the same bytes.
+    """
+
+    status: str = "failed"
+    reason: str = ""
+    T_mri_to_camera: np.ndarray | None = None
+    details: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, doc: dict) -> Registration:
+        """From a ``registration.json`` document (ValueError for a malformed transform)."""
+        T = doc.get("T_mri_to_camera")
+        return cls(
+            status=str(doc.get("status", "failed")),
+            reason=str(doc.get("reason") or ""),
+            T_mri_to_camera=None if T is None else transform_from_list(T, "T_mri_to_camera"),
+            details=_details(doc),
+        )
+
+    def to_json(self) -> dict:
+        """The ``registration.json`` document (JSON-ready; keys as the product names them)."""
+        T = None if self.T_mri_to_camera is None else transform_to_list(self.T_mri_to_camera)
+        return {"status": self.status, "reason": self.reason, "T_mri_to_camera": T, **self.details}
+
+    def updated(self, **changes: Any) -> Registration:
+        """A copy with *changes*: ``status``, ``reason``, ``T_mri_to_camera`` or any detail key.
+
+        A detail key keeps its place in the file; a new one is appended.
+        """
+        core = {k: changes.pop(k) for k in ("status", "reason", "T_mri_to_camera") if k in changes}
+        if "T_mri_to_camera" in core and core["T_mri_to_camera"] is not None:
+            core["T_mri_to_camera"] = np.asarray(core["T_mri_to_camera"], dtype=float).reshape(4, 4)
+        return replace(self, details={**self.details, **changes}, **core)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """One key of the document (core or detail), *default* when absent."""
+        if key in ("status", "reason", "T_mri_to_camera"):
+            return self.to_json()[key]
+        return self.details.get(key, default)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def T(self) -> np.ndarray:
+        """:attr:`T_mri_to_camera`, identity when there is none (what a failed capture draws)."""
+        return np.eye(4) if self.T_mri_to_camera is None else self.T_mri_to_camera
+
+    @property
+    def residuals(self) -> dict:
+        """The scorer's numbers (:data:`RESIDUAL_KEYS`), None where absent."""
+        return {k: self.details.get(k) for k in RESIDUAL_KEYS}
+
+    @property
+    def history(self) -> list[dict]:
+        return list(self.details.get("history") or [])
+
+    @property
+    def timings_s(self) -> dict:
+        return dict(self.details.get("timings_s") or {})
+
+    @property
+    def capture_id(self) -> str | None:
+        return self.details.get("capture_id")
+
+    @property
+    def truth_errors(self) -> dict | None:
+        return self.details.get("truth_errors")
+
+    @property
+    def mean_residual_mm(self) -> float | None:
+        return self.details.get("mean_residual_mm")
+
+
+def _user() -> str:
+    import getpass
+    import os
+
+    try:
+        return getpass.getuser()
+    except Exception:  # no passwd entry in some containers
+        return os.environ.get("USER", "unknown")
+
+
+def history_entry(action: str, T_mri_to_camera, *, user: str | None, source: str, **more: Any) -> dict:
+    """One ``history`` entry of ``registration.json``: when, who, what, from where, and the transform."""
+    from datetime import datetime, timezone
+
+    T = None if T_mri_to_camera is None else transform_to_list(np.asarray(T_mri_to_camera, dtype=float))
+    return {
+        "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "user": user or _user(),
+        "action": action,
+        "source": source,
+        **more,
+        "T_mri_to_camera": T,
+    }

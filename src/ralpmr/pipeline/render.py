@@ -1,0 +1,108 @@
+"""What the surgeon sees for one transform: the capture scene, the overlay and the error histogram.
+
+Shared by the capture and the nudge jobs, so a nudged scene is built exactly as the
+automatic one (same nodes, same camera, same surface).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..io.calibration import StereoCalibration
+from ..register.result import INLIER_THRESHOLD_MM
+from ..transforms import apply_transform
+
+#: structures drawn on the overlay (others are in the scene only)
+OVERLAY_ORGANS = ("prostate", "urethra", "nvb_left", "nvb_right")
+#: image files whose own bytes the scene embeds as its texture (no re-encoding of 1.3 MP)
+EMBEDDABLE = (".png", ".jpg", ".jpeg")
+
+
+def texture_of(left_path: Path, left_rgb: np.ndarray, left_bytes: bytes | None = None):
+    """The left image as the scene's texture: the file's own PNG/JPEG bytes when it is one."""
+    if Path(left_path).suffix.lower() not in EMBEDDABLE:
+        return left_rgb
+    return left_bytes if left_bytes is not None else Path(left_path).read_bytes()
+
+
+def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
+    return {k: (apply_transform(T_mri_to_camera, v), f) for k, (v, f) in meshes.items()}
+
+
+def render_outputs(
+    left_rgb,
+    meshes_mri: dict,
+    T_mri_to_camera,
+    calib: StereoCalibration,
+    status: str,
+    reason: str,
+    surface=None,
+    extras: dict | None = None,
+    masks=None,
+    masked_points=None,
+):
+    """Scene (GLB bytes) and overlay image (RGB) for one transform, and the seconds of each.
+
+    *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None;
+    *masks* (:class:`ralpmr.stereo.segment.SceneMasks`) and *masked_points* (camera mm): what
+    scene understanding kept out of the registration, tinted in the overlay and a point cloud
+    in the scene.
+
+    Returns
+    -------
+    glb : bytes
+    overlay : (H, W, 3) uint8
+    seconds : {"scene": s, "overlay": s}
+    """
+    from ..scene.gltf import build_capture_scene
+    from ..scene.masked import add_masked_points, draw_masked_regions
+    from ..scene.overlay import render_overlay
+
+    t0 = time.perf_counter()
+    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
+    scene = build_capture_scene(
+        meshes_mri,
+        T_mri_to_camera,
+        surface,
+        extras or {},
+        camera_matrix=calib.left.K,
+        image_size=left_rgb.shape[1::-1],
+    )
+    if masked_points is not None and len(masked_points):
+        add_masked_points(scene, masked_points)
+    glb = scene.to_glb()
+    t1 = time.perf_counter()
+    drawn = {k: v for k, v in meshes_mri.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
+    base = left_rgb if masks is None else draw_masked_regions(left_rgb, masks)
+    overlay = render_overlay(
+        base,
+        _camera_meshes(drawn, T_mri_to_camera),
+        calib.left.K,
+        calib.left.dist,
+        status=status,
+        reason=reason,
+    )
+    t2 = time.perf_counter()
+    return glb, overlay, {"scene": t1 - t0, "overlay": t2 - t1}
+
+
+def histogram_png(capture_id: str, residuals) -> bytes | None:
+    """The error histogram of the points on the gland, or None when there are no residuals."""
+    from ..scene.plots import error_histogram_png
+
+    residuals = np.asarray(residuals, dtype=float)
+    if not len(residuals):
+        return None
+    # The points on the gland (as the table's residuals): the tissue around it would
+    # otherwise fill the histogram with a long tail that says nothing about the fit.
+    near = np.abs(residuals[np.isfinite(residuals)])
+    near = near[near < INLIER_THRESHOLD_MM]
+    title = (
+        f"Capture {capture_id}: points within {INLIER_THRESHOLD_MM:g} mm of the prostate "
+        f"({len(near)} of {len(residuals)})"
+    )
+    # OpenCV: matplotlib's first figure costs ~1 s
+    return error_histogram_png(near, title=title, max_mm=INLIER_THRESHOLD_MM, renderer="opencv")

@@ -1,0 +1,138 @@
+"""The capture report (``report.md`` and the flow's markdown artifact: one renderer) and its numbers."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Collection
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..transforms import apply_transform, rotation_angle_deg
+from .records import Registration
+
+#: the registration's numbers the report shows: key -> unit
+REPORT_QUANTITIES = (
+    ("mean_residual_mm", "mm"),
+    ("median_residual_mm", "mm"),
+    ("p95_residual_mm", "mm"),
+    ("inlier_fraction", ""),
+    ("coverage", ""),
+    ("confidence", ""),
+    ("predicted_tre_mm", "mm"),
+    ("predicted_rotation_deg", "°"),
+)
+#: the images a report shows, with their alt text
+REPORT_IMAGES = (("overlay.png", "overlay"), ("error_histogram.png", "registration error"))
+
+
+def _link_image(name: str, alt: str) -> str:
+    return f"![{alt}]({name})"
+
+
+def _registration_lines(reg: Registration) -> list[str]:
+    lines = [f"**Registration: {reg.status}**" + (f" — {reg.reason}" if reg.reason else ""), ""]
+    lines += ["| quantity | value |", "|---|---|"]
+    for key, unit in REPORT_QUANTITIES:
+        if reg.get(key) is not None:
+            lines.append(f"| {key} | {reg.get(key):.3f} {unit} |")
+    return lines
+
+
+def _reconstruction_lines(reconstruction: dict) -> list[str]:
+    n_points = reconstruction.get("n_points", reconstruction.get("counts", {}).get("points", "?"))
+    lines = [
+        f"| stereo points | {n_points} |",
+        f"| valid fraction | {reconstruction.get('valid_fraction', float('nan')):.3f} |",
+    ]
+    if reconstruction.get("warnings"):
+        lines.append(f"| reconstruction warnings | {', '.join(reconstruction['warnings'])} |")
+    return lines
+
+
+def _timing_lines(reg: Registration) -> list[str]:
+    lines = []
+    if reg.truth_errors:
+        lines += ["", "Against the phantom's ground truth (demo cases only):", "", "| error | value |", "|---|---|"]
+        lines += [f"| {k} | {v:.3f} |" for k, v in reg.truth_errors.items()]
+    lines += ["", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in reg.timings_s.items()]
+    served = reg.get("served")
+    if served:
+        lines += ["", f"Served by `ralpmr serve` (flow run `{served.get('flow_run_id')}`):", ""]
+        lines += ["| served | seconds |", "|---|---|"]
+        lines += [f"| {k} | {served[k]:.3f} |" for k in ("queue_s", "round_trip_s") if served.get(k) is not None]
+    return lines
+
+
+def report_markdown(
+    display_name: str,
+    registration: Registration,
+    reconstruction: dict,
+    *,
+    files: Collection[str] = (),
+    image: Callable[[str, str], str] = _link_image,
+) -> str:
+    """The capture report: status, residuals, ground-truth errors, per-stage timings, images.
+
+    No patient identifiers: *display_name* is the case's display name.
+
+    Parameters
+    ----------
+    registration
+        The capture's registration (its ``capture_id``, numbers, timings, ``served``).
+    reconstruction
+        The reconstruction summary (:meth:`ralpmr.stereo.reconstruct.Reconstruction.summary`
+        or ``reconstruction.json``).
+    files
+        The names the capture has; the report shows only those (a histogram that was never
+        written is not linked).
+    image
+        ``image(name, alt) -> markdown``: a relative link for ``report.md`` (the default), an
+        inline data URI for the flow's artifact.
+    """
+    lines = [f"# Capture {registration.capture_id}", "", f"Case: {display_name} · ralpmr {__version__}", ""]
+    lines += _registration_lines(registration)
+    lines += _reconstruction_lines(reconstruction)
+    lines += _timing_lines(registration)
+    lines += [""]
+    for name, alt in REPORT_IMAGES:
+        if name in files:
+            lines += [image(name, alt), ""]
+    if "scene.glb" in files:
+        lines += ["Scene: [scene.glb](scene.glb) (glTF 2.0, left camera frame).", ""]
+    return "\n".join(lines)
+
+
+def truth_errors_for(case_root: Path, T_mri_to_camera) -> dict | None:
+    """Errors against ``truth/truth.json`` when the case is a phantom (demo), else None."""
+    tj = Path(case_root) / "truth" / "truth.json"
+    if not tj.is_file():
+        return None
+    truth = json.loads(tj.read_text())
+    T_true = np.asarray(truth["T_mri_to_camera"], dtype=float)
+    T = np.asarray(T_mri_to_camera, dtype=float)
+    out = {"rotation_error_deg": rotation_angle_deg(T[:3, :3], T_true[:3, :3])}
+    for name, key in (("prostate_centre_error_mm", "prostate_center_mri"), ("tumour_tre_mm", "tumor_centroid_mri")):
+        if truth.get(key) is not None:
+            p = np.asarray(truth[key], dtype=float)
+            out[name] = float(np.linalg.norm(apply_transform(T, p) - apply_transform(T_true, p)))
+    if truth.get("tumor_centroid_camera") is not None and truth.get("tumor_centroid_mri") is not None:
+        # a surgical phantom: the gland is deformed, the tumour is where the deformation moved it
+        moved = apply_transform(T, np.asarray(truth["tumor_centroid_mri"], dtype=float))
+        out["tumour_tre_displaced_mm"] = float(
+            np.linalg.norm(moved - np.asarray(truth["tumor_centroid_camera"], dtype=float))
+        )
+    return out
+
+
+def served_timings(served: dict) -> dict:
+    """``flow_run_id``, ``queue_s`` and ``round_trip_s`` (request → now) of a served capture."""
+    out = {"flow_run_id": served.get("flow_run_id")}
+    if served.get("queue_s") is not None:
+        out["queue_s"] = round(float(served["queue_s"]), 4)
+    if served.get("requested_at") is not None:
+        out["round_trip_s"] = round(time.time() - float(served["requested_at"]), 4)
+    return out
