@@ -21,8 +21,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = {"ralpmr": REPO / "src" / "ralpmr", "ralpmr_flows": REPO / "flows"}
 
-#: Lazy-import cycles in code another branch is rewriting (issue 15, deliverable 4: split scene/).
-KNOWN_LAZY_CYCLES = [frozenset({"ralpmr.scene.gltf", "ralpmr.scene.overlay"})]
+#: Lazy-import cycles tolerated: none (the scene split, issue 15 deliverable 4, removed the last one).
+KNOWN_LAZY_CYCLES: list[frozenset[str]] = []
 
 
 def package_modules() -> dict[str, tuple[Path, bool]]:
@@ -139,10 +139,9 @@ def test_no_new_lazy_import_cycle():
     assert new == []
 
 
-@pytest.mark.xfail(strict=True, reason="scene/gltf.py and scene/overlay.py import each other lazily; the scene "
-                                       "split (issue 15, deliverable 4) removes it -- then drop this mark")
 def test_scene_has_no_lazy_import_cycle():
-    assert KNOWN_LAZY_CYCLES[0] not in cycles(import_graph(include_lazy=True))
+    scene = [sorted(c) for c in cycles(import_graph(include_lazy=True)) if any(m.startswith("ralpmr.scene") for m in c)]
+    assert scene == []
 
 
 _IMPORT_EACH = """

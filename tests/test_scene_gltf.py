@@ -22,8 +22,12 @@ from ralpmr.scene.gltf import (
     sanitize_extras,
     unique_edges,
 )
+from ralpmr.organs import TUMOR_COLOR, TUMOR_EMISSIVE, organ_color
+from ralpmr.scene.display import DisplayMeshes, prepare_display_meshes
+from ralpmr.scene.glb import pack_glb
 from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
 
+K_TEST = np.array([[300.0, 0, 160], [0, 300.0, 128], [0, 0, 1]])
 VALIDATOR_DIR = Path(__file__).parent / "gltf_validator"
 
 _MODE_POINTS, _MODE_LINES, _MODE_TRIANGLES = 0, 1, 4
@@ -199,8 +203,12 @@ def test_prostate_is_lines_and_tumour_unmistakable(capture_glb):
     tumour = gltf["materials"][primitive(gltf, names["tumor_1"])["material"]]
     r, g, b, a = tumour["pbrMetallicRoughness"]["baseColorFactor"]
     assert a == 1.0 and tumour.get("alphaMode", "OPAQUE") == "OPAQUE"
-    assert r == 1.0 and g < 0.1 and b < 0.1
-    assert tumour["emissiveFactor"][0] > 0.5
+    assert r == 1.0 and g <= 0.1 and b <= 0.1
+    assert (r, g, b, a) == pytest.approx(TUMOR_COLOR)  # the scene's colours are the organ table's
+    assert tumour["emissiveFactor"] == pytest.approx(TUMOR_EMISSIVE) and tumour["emissiveFactor"][0] > 0.5
+    for organ in ("bladder", "rectum", "seminal_vesicles"):
+        mat = gltf["materials"][primitive(gltf, names[organ])["material"]]
+        assert mat["pbrMetallicRoughness"]["baseColorFactor"] == pytest.approx(organ_color(organ))
     blended = [m for m in gltf["materials"] if m.get("alphaMode") == "BLEND"]
     assert {m["name"] for m in blended} >= {"bladder", "rectum", "seminal_vesicles"}
     assert all(m["doubleSided"] for m in blended)
@@ -262,14 +270,17 @@ def test_triangle_budget_decimates_large_input(tmp_path):
     surface = grid_surface(nx=300, ny=240)  # ~143k triangles
     n_in = sum(len(F) for _, F in organs.values()) + len(surface[1])
     assert n_in > 300_000
-    sb = build_capture_scene(organs, T_prior(), surface, {"case_id": "big"})
+    sb = build_capture_scene(organs, T_prior(), surface, {"case_id": "big"}, camera_matrix=K_TEST)
     summary = sb.write_glb(tmp_path / "big.glb", max_triangles=125_000)
     gltf, bin_data = read_glb(tmp_path / "big.glb")
     n_out = count_triangles(gltf)
     assert n_out <= 125_000
     assert n_out == summary.triangles
     assert n_out > 0.8 * 125_000 - 3000  # used most of the budget, didn't over-decimate
-    assert "stereo_surface" in summary.decimated and "bladder" in summary.decimated
+    # The pre-op structures come at display resolution (their share of the budget), the surface gets the rest.
+    assert set(summary.decimated) == {"stereo_surface"}
+    bladder = gltf["accessors"][primitive(gltf, by_name(gltf)["bladder"])["indices"]]["count"] // 3
+    assert bladder < len(organs["bladder"][1])
     assert gltf["scenes"][0]["extras"]["decimated"]["stereo_surface"][1] == summary.decimated["stereo_surface"][1]
     # Decimated texture coordinates still belong to their vertices (kept vertices are original ones).
     names = by_name(gltf)
@@ -356,7 +367,9 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="parent"):
         sb.add_node("n", parent=7)
     with pytest.raises(ValueError, match="4x4"):
-        build_capture_scene({}, np.eye(3))
+        build_capture_scene({}, np.eye(3), camera_matrix=K_TEST)
+    with pytest.raises(TypeError, match="camera_matrix"):
+        build_capture_scene({}, np.eye(4))  # every capture scene has the endoscope camera
     with pytest.raises(ValueError, match="not a GLB"):
         read_glb(b"\0" * 40)
 
@@ -424,7 +437,7 @@ def test_khronos_validator_capture_scene(capture_glb):
 
 def test_khronos_validator_decimated_and_planning_scenes(tmp_path):
     organs = organ_set(n_lat=60, n_lon=120)
-    sb = build_capture_scene(organs, T_prior(), grid_surface(nx=200, ny=160), {"case_id": "v"})
+    sb = build_capture_scene(organs, T_prior(), grid_surface(nx=200, ny=160), {"case_id": "v"}, camera_matrix=K_TEST)
     sb.write_glb(tmp_path / "small_budget.glb", max_triangles=20_000)
     assert sb.last_summary.triangles <= 20_000
     planning = build_planning_scene(organs, {"case_id": "v"})
@@ -439,13 +452,11 @@ def test_khronos_validator_decimated_and_planning_scenes(tmp_path):
 
 def test_khronos_validator_catches_a_broken_file(tmp_path):
     """The harness itself: a GLB with a wrong POSITION bound must be reported."""
-    from ralpmr.scene.gltf import _pack_glb
-
     sb = SceneBuilder()
     sb.add_mesh("tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], (0, 1, 0))
     gltf, bin_data = read_glb(sb.to_glb())
     gltf["accessors"][0]["max"] = [5.0, 5.0, 5.0]
-    (tmp_path / "broken.glb").write_bytes(_pack_glb(gltf, bin_data))
+    (tmp_path / "broken.glb").write_bytes(pack_glb(gltf, bin_data))
     report = _validate(tmp_path / "broken.glb")
     assert report["issues"]["numErrors"] >= 1
     assert any(m["code"] == "ACCESSOR_MAX_MISMATCH" for m in report["issues"]["messages"])
@@ -493,14 +504,32 @@ def test_phantom_capture_scene(phantom_dir, tmp_path):
     assert report["issues"]["numErrors"] == 0, _issues(report)
 
 
-def test_decimation_cache_tells_meshes_apart():
-    from ralpmr.scene.gltf import _cached_decimate, mesh_fingerprint
+def test_display_meshes_made_once_give_the_same_scene(tmp_path):
+    """Pre-op's stored display meshes and the raw models give the same capture scene, within the budget."""
+    organs = organ_set(n_lat=90, n_lon=180)  # 8 x ~32k triangles: decimated
+    display = prepare_display_meshes(organs)
+    assert display.n_triangles <= 75_000 and len(display.meshes["prostate"][1]) <= 3_000
+    assert set(display.normals) == set(organs) - {"prostate"}
+    stored = DisplayMeshes.from_npz(display.to_npz_bytes())
+    for k, (V, F) in display.meshes.items():
+        np.testing.assert_array_equal(stored.meshes[k][0], V)
+        np.testing.assert_array_equal(stored.meshes[k][1], F)
+    surface = grid_surface(nx=300, ny=240)
+    extras = {"case_id": "d", "created_utc": "2026-12-17T00:00:00Z"}
+    from_models = build_capture_scene(organs, T_prior(), surface, extras, camera_matrix=K_TEST).to_glb()
+    sb = build_capture_scene(stored, T_prior(), surface, extras, camera_matrix=K_TEST)
+    assert sb.to_glb() == from_models
+    summary = sb.last_summary
+    assert summary.triangles <= 125_000 and set(summary.decimated) == {"stereo_surface"}  # pre-op kept as stored
+    gltf, _ = read_glb(from_models)
+    assert "endoscope" in by_name(gltf)
+    with pytest.raises(ValueError, match="display-meshes"):
+        DisplayMeshes.from_npz(_npz_without_format())
 
-    V, F = uv_sphere(10.0, n_lat=40, n_lon=80)
-    V2 = V.copy()
-    V2[1234] += 0.5  # one vertex moved: a different mesh
-    assert mesh_fingerprint(V) != mesh_fingerprint(V2)
-    a = _cached_decimate(V, F, 1000, "cluster")
-    b = _cached_decimate(V2, F, 1000, "cluster")
-    assert _cached_decimate(V, F, 1000, "cluster") is a  # remembered
-    np.testing.assert_array_equal(b[0], V2[b[2]])  # computed for V2, not served from V's entry
+
+def _npz_without_format() -> bytes:
+    import io
+
+    out = io.BytesIO()
+    np.savez(out, x=np.zeros(3))
+    return out.getvalue()

@@ -18,6 +18,8 @@ ORGANS: dict[str, tuple[tuple[float, float, float, float], str, str]] = {
 }
 
 TUMOR_COLOR = (1.0, 0.0, 0.1, 1.0)
+#: Emissive (glow) colour of tumours in the 3-D scenes: unmistakable under any lighting.
+TUMOR_EMISSIVE = (0.7, 0.0, 0.0)
 TUMOR_PREFIX = "tumor_"
 
 

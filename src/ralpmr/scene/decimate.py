@@ -27,6 +27,7 @@ __all__ = [
     "cluster_decimate",
     "quadric_decimate",
     "decimate_mesh",
+    "unique_edges",
 ]
 
 
@@ -63,7 +64,7 @@ def clean_mesh(
         hi = np.maximum(np.maximum(a, b), c)
         mid = a + b + c - lo - hi
         if n < (1 << 21):
-            first = _first_of_each(((lo * n + mid) * n + hi))
+            first = _first_of_each((lo * n + mid) * n + hi)
         else:
             _, first = np.unique(np.stack([lo, mid, hi], axis=1), axis=0, return_index=True)
         if len(first) != len(F):
@@ -83,6 +84,18 @@ def _first_of_each(key: np.ndarray) -> np.ndarray:
     new = np.ones(len(sk), dtype=bool)
     new[1:] = sk[1:] != sk[:-1]
     return order[new]
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """Undirected edges of a triangle mesh, each once, as ``(E, 2)``."""
+    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(F) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    a = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
+    b = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    first = np.sort(_first_of_each(lo * (int(hi.max()) + 1) + hi))
+    return np.stack([lo[first], hi[first]], axis=1)
 
 
 def allocate_triangle_budget(counts: dict[str, int], budget: int) -> dict[str, int]:
@@ -232,8 +245,11 @@ def cluster_decimate(
         goal = 0.95 * target
         step = h * (max(n, 1) / goal) ** (1.0 / alpha)
         if not (lo_h < step < hi_h):
-            step = np.sqrt(lo_h * hi_h) if (np.isfinite(hi_h) and lo_h > 0) else (
-                2.0 * h if not np.isfinite(hi_h) else 0.5 * (lo_h + hi_h))
+            step = (
+                np.sqrt(lo_h * hi_h)
+                if (np.isfinite(hi_h) and lo_h > 0)
+                else (2.0 * h if not np.isfinite(hi_h) else 0.5 * (lo_h + hi_h))
+            )
         if np.isfinite(hi_h) and hi_h - lo_h < 1e-6 * hi_h:
             break
         h = step

@@ -21,15 +21,11 @@ RGB ``uint8``.
 
 from __future__ import annotations
 
-import os
-import threading
-from pathlib import Path
-
 import numpy as np
 
-from ..io.atomic import atomic_write_bytes
-from ..projection import NEAR_MM, project_points
 from ..organs import is_tumor, organ_color, organ_display_name
+from ..projection import project_points
+from .images import as_rgb_image, encode_png, write_png
 
 __all__ = [
     "OUTLINED_STRUCTURES",
@@ -68,46 +64,37 @@ def _projected_mesh(vertices_cam, faces, K, dist) -> tuple[np.ndarray, np.ndarra
     return np.clip(np.nan_to_num(P), -1e5, 1e5), F
 
 
-_TOPOLOGY_CACHE: dict[tuple, tuple[np.ndarray, ...]] = {}
-_TOPOLOGY_CACHE_SIZE = 32
-_TOPOLOGY_LOCK = threading.Lock()
-
-
 def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Edges of a face array, split into manifold pairs and the rest (cached per face array).
+    """Edges of a face array, split into manifold pairs and the rest.
 
     Returns ``(a, b, o1, o2, other)``: for each edge shared by exactly two faces
     its endpoints *a*, *b* and the two opposite vertices *o1*, *o2*; and
-    ``other`` ``(K, 2)``, the boundary and non-manifold edges.  The pre-op
-    meshes keep their topology across re-renders (nudge, reprocess), so the
-    sort is done once per mesh.
+    ``other`` ``(K, 2)``, the boundary and non-manifold edges.  Each edge key
+    carries its position in its low digits, so one plain sort (no argsort, no
+    stable sort) groups equal edges in input order: ~2.3x faster than a stable
+    argsort, which lets every render compute it afresh instead of caching it.
     """
-    from .gltf import mesh_fingerprint
-
-    F = np.ascontiguousarray(F, dtype=np.int64)
-    key = mesh_fingerprint(F)
-    hit = _TOPOLOGY_CACHE.get(key)
-    if hit is not None:
-        return hit
+    F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
     f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
     a = np.concatenate([f0, f1, f2])
     b = np.concatenate([f1, f2, f0])
     o = np.concatenate([f2, f0, f1])
     lo, hi = np.minimum(a, b), np.maximum(a, b)
-    ekey = lo * (int(hi.max()) + 1) + hi
-    order = np.argsort(ekey, kind="stable")
-    ks = ekey[order]
-    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
-    counts = np.diff(np.append(starts, len(ks)))
+    m = len(a)
+    n = int(hi.max()) + 1 if m else 1
+    ekey = lo * n + hi
+    if n * n * max(m, 1) < (1 << 62):
+        packed = np.sort(ekey * m + np.arange(m))
+        order, ks = packed % m, packed // m
+    else:  # pragma: no cover - meshes with millions of vertices
+        order = np.argsort(ekey, kind="stable")
+        ks = ekey[order]
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]])) if m else np.zeros(0, np.int64)
+    counts = np.diff(np.append(starts, m))
     pair = starts[counts == 2]
     e1, e2 = order[pair], order[pair + 1]
     single = order[starts[counts != 2]]
-    topo = (lo[e1], hi[e1], o[e1], o[e2], np.stack([lo[single], hi[single]], axis=1))
-    with _TOPOLOGY_LOCK:  # reprocess may render from several threads
-        while len(_TOPOLOGY_CACHE) >= _TOPOLOGY_CACHE_SIZE:
-            _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
-        _TOPOLOGY_CACHE[key] = topo
-    return topo
+    return (lo[e1], hi[e1], o[e1], o[e2], np.stack([lo[single], hi[single]], axis=1))
 
 
 def _outline_edges(P: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -163,16 +150,20 @@ def _union_mask(P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int]) -> tup
         # The mesh leaves the canvas: faces cut by the box edge would let the flood in.
         tri = P[F]
         lo, hi = _tri_bounds(tri)
-        at_border = ((hi[:, 0] >= x0) & (lo[:, 0] <= x1 - 1) & (hi[:, 1] >= y0) & (lo[:, 1] <= y1 - 1)
-                     & ((lo[:, 0] - x0 <= 1) | (lo[:, 1] - y0 <= 1) | (hi[:, 0] - x0 >= rw - 2)
-                        | (hi[:, 1] - y0 >= rh - 2)))
+        at_border = (
+            (hi[:, 0] >= x0)
+            & (lo[:, 0] <= x1 - 1)
+            & (hi[:, 1] >= y0)
+            & (lo[:, 1] <= y1 - 1)
+            & ((lo[:, 0] - x0 <= 1) | (lo[:, 1] - y0 <= 1) | (hi[:, 0] - x0 >= rw - 2) | (hi[:, 1] - y0 >= rh - 2))
+        )
         for p in np.round((tri[at_border] - offset) * scale).astype(np.int32):
             cv2.fillConvexPoly(canvas, p, 255, cv2.LINE_8, _SHIFT)
     # The outermost ring is "outside" by definition: it connects every gap on the border.
     canvas[0, :] = canvas[-1, :] = 0
     canvas[:, 0] = canvas[:, -1] = 0
     cv2.floodFill(canvas, None, (0, 0), 128, flags=4)
-    return cv2.compare(canvas, 128, cv2.CMP_NE), (x0, y0)
+    return np.asarray(cv2.compare(canvas, 128, cv2.CMP_NE)), (x0, y0)  # type: ignore[call-overload]
 
 
 def silhouette_mask(vertices_cam, faces, K, dist, image_size) -> np.ndarray:
@@ -219,19 +210,8 @@ def silhouette_contours(vertices_cam, faces, K, dist, image_size) -> list[np.nda
 
 
 def _rgb255(color) -> tuple[int, int, int]:
-    return tuple(int(round(255 * float(c))) for c in color[:3])
-
-
-def _as_rgb_image(img) -> np.ndarray:
-    a = np.asarray(img)
-    if a.ndim == 2:
-        a = np.repeat(a[:, :, None], 3, axis=2)
-    if a.ndim != 3 or a.shape[2] not in (3, 4) or a.shape[0] < 2 or a.shape[1] < 2:
-        raise ValueError(f"image must be (H, W, 3) RGB, got shape {a.shape}")
-    a = a[:, :, :3]
-    if a.dtype != np.uint8:
-        a = np.clip(a, 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(a)
+    r, g, b = (int(round(255 * float(c))) for c in color[:3])
+    return (r, g, b)
 
 
 def _ascii(text: str) -> str:
@@ -284,7 +264,7 @@ def _fit_prefix(text: str, room: int, font, scale: float, thick: int, suffix: st
 
 def _wrap(text: str, room: int, font, scale: float, thick: int, max_lines: int) -> list[str]:
     """Greedy word wrap into at most *max_lines* lines; the last one ends in '...' if cut."""
-    lines = []
+    lines: list[str] = []
     rest = text
     while rest and len(lines) < max_lines:
         if len(lines) == max_lines - 1:
@@ -369,7 +349,7 @@ def render_overlay(
     """
     import cv2
 
-    img = _as_rgb_image(left_rgb).copy()
+    img = as_rgb_image(left_rgb).copy()
     h, w = img.shape[:2]
     if status != "ok":
         _draw_failure(img, reason)
@@ -387,43 +367,15 @@ def render_overlay(
         contours = silhouette_contours(V, F, K, dist, (w, h))
         color = _rgb255(organ_color(name))
         if contours:
-            cv2.drawContours(img, [c.reshape(-1, 1, 2).astype(np.int32) for c in contours], -1, color,
-                             lw + (1 if is_tumor(name) else 0), cv2.LINE_AA)
+            cv2.drawContours(
+                img,
+                [c.reshape(-1, 1, 2).astype(np.int32) for c in contours],
+                -1,
+                color,
+                lw + (1 if is_tumor(name) else 0),
+                cv2.LINE_AA,
+            )
             entries.append((organ_display_name(name), color))
     if legend:
         _draw_legend(img, entries)
     return img
-
-
-def png_params(compression: int = 1) -> list[int]:
-    """cv2.imencode flags for fast PNGs of camera frames.
-
-    zlib level 1, Huffman-only coding and the single "Up" row filter: ~2x
-    faster than OpenCV's default for a 1280x1024 endoscope frame (~35 vs
-    ~70 ms on one core) at a similar size -- the row filter already removes
-    most of the redundancy LZ77 would find, and trying all five filters per
-    row is what costs.
-    """
-    import cv2
-
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(compression),
-              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
-        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
-    return params
-
-
-def encode_png(rgb, compression: int = 1) -> bytes:
-    """PNG bytes of an RGB image, encoded for speed (see :func:`png_params`)."""
-    import cv2
-
-    img = _as_rgb_image(rgb)
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), png_params(compression))
-    if not ok:  # pragma: no cover
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def write_png(path: str | os.PathLike, rgb, compression: int = 1) -> Path:
-    """Write an RGB image as PNG atomically; returns the path."""
-    return atomic_write_bytes(path, encode_png(rgb, compression))

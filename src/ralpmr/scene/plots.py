@@ -159,7 +159,7 @@ def _tick_label(v: float) -> str:
 def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
     import cv2
 
-    from .overlay import png_params
+    from .images import png_params
 
     img = np.full((height, width, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX

@@ -1,0 +1,174 @@
+"""One scene mesh record as a glTF primitive and its material (for :class:`~ralpmr.scene.builder.SceneBuilder`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..geometry import vertex_normals
+from . import glb
+from .decimate import clean_mesh, unique_edges
+from .images import encode_texture
+
+UNLIT = "KHR_materials_unlit"
+
+
+@dataclass
+class MeshRecord:
+    kind: str  # "triangles" | "lines" | "textured" | "points"
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray | None = None
+    color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    normals: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    image: np.ndarray | bytes | None = None
+    texture_format: str = "png"
+    colors: np.ndarray | None = None
+    metallic: float = 0.0
+    roughness: float = 0.6
+    emissive: tuple[float, ...] | None = None
+    fixed_resolution: bool = False
+
+    @property
+    def n_triangles(self) -> int:
+        return 0 if self.faces is None else len(self.faces)
+
+
+@dataclass
+class GlbSummary:
+    """What :meth:`SceneBuilder.to_glb` wrote.
+
+    Attributes
+    ----------
+    n_bytes : int
+        GLB size.
+    triangles : int
+        Triangles in TRIANGLES primitives.
+    lines, points : int
+        Line segments and points written.
+    decimated : dict
+        ``name -> (faces before, faces after)`` for every mesh the budget reduced.
+    max_triangles : int or None
+        The budget applied.
+    seconds : float
+        Encoding time.
+    path : Path or None
+        Set by :meth:`SceneBuilder.write_glb`.
+    """
+
+    n_bytes: int = 0
+    triangles: int = 0
+    lines: int = 0
+    points: int = 0
+    decimated: dict[str, tuple[int, int]] = field(default_factory=dict)
+    max_triangles: int | None = None
+    seconds: float = 0.0
+    path: Path | None = None
+
+    def describe(self) -> str:
+        """One line for logs and reports."""
+        s = f"{self.triangles} triangles, {self.lines} lines, {self.points} points, {self.n_bytes / 1e6:.1f} MB"
+        if self.decimated:
+            parts = ", ".join(f"{k} {a}->{b}" for k, (a, b) in self.decimated.items())
+            s += f"; decimated to fit {self.max_triangles} triangles: {parts}"
+        return s
+
+
+@dataclass
+class Document:
+    """The glTF arrays being filled while the nodes are encoded."""
+
+    buf: glb.GlbBuffer = field(default_factory=glb.GlbBuffer)
+    materials: list[dict] = field(default_factory=list)
+    meshes: list[dict] = field(default_factory=list)
+    textures: list[dict] = field(default_factory=list)
+    images: list[dict] = field(default_factory=list)
+    samplers: list[dict] = field(default_factory=list)
+    used_unlit: bool = False
+
+
+def _unit(n: np.ndarray) -> np.ndarray:
+    n = np.asarray(n, dtype=float)
+    length = np.linalg.norm(n, axis=1)
+    bad = ~(length > 1e-12)
+    n = n / np.where(bad, 1.0, length)[:, None]
+    n[bad] = (0.0, 0.0, 1.0)
+    return n
+
+
+def _unlit_material(name: str, extra_pbr: dict | None = None) -> dict:
+    pbr = {"metallicFactor": 0.0, "roughnessFactor": 1.0, **(extra_pbr or {})}
+    return {"name": name, "pbrMetallicRoughness": pbr, "extensions": {UNLIT: {}}}
+
+
+def encode_primitive(
+    rec: MeshRecord, doc: Document, summary: GlbSummary, texture_bytes: dict
+) -> tuple[dict, dict] | None:
+    """The primitive and material of one mesh record, or None when it has no geometry."""
+    if rec.kind == "points":
+        return _encode_points(rec, doc, summary)
+    assert rec.faces is not None
+    V, F, kept = clean_mesh(rec.vertices, rec.faces, dedupe=False)
+    if len(F) == 0:
+        return None
+    P = V.astype(np.float32)
+    attrs = {"POSITION": doc.buf.accessor(P, kind="VEC3", target=glb.ARRAY_BUFFER, minmax=True)}
+    if rec.kind == "lines":
+        E = unique_edges(F)
+        summary.lines += len(E)
+        prim = {"attributes": attrs, "indices": doc.buf.indices(E, len(P)), "mode": glb.MODE_LINES}
+        return prim, {**_pbr_material(rec), "extensions": {UNLIT: {}}}
+    summary.triangles += len(F)
+    if rec.kind == "textured":
+        assert rec.uv is not None
+        uv = rec.uv[kept].astype(np.float32)
+        attrs["TEXCOORD_0"] = doc.buf.accessor(uv, kind="VEC2", target=glb.ARRAY_BUFFER)
+        prim = {"attributes": attrs, "indices": doc.buf.indices(F, len(P)), "mode": glb.MODE_TRIANGLES}
+        return prim, _texture_material(rec, doc, texture_bytes)
+    N = rec.normals[kept] if rec.normals is not None else vertex_normals(V, F)
+    attrs["NORMAL"] = doc.buf.accessor(_unit(N).astype(np.float32), kind="VEC3", target=glb.ARRAY_BUFFER)
+    prim = {"attributes": attrs, "indices": doc.buf.indices(F, len(P)), "mode": glb.MODE_TRIANGLES}
+    return prim, _pbr_material(rec)
+
+
+def _encode_points(rec: MeshRecord, doc: Document, summary: GlbSummary) -> tuple[dict, dict] | None:
+    if len(rec.vertices) == 0:
+        return None
+    P = rec.vertices.astype(np.float32)
+    attrs = {"POSITION": doc.buf.accessor(P, kind="VEC3", target=glb.ARRAY_BUFFER, minmax=True)}
+    if rec.colors is not None:
+        attrs["COLOR_0"] = doc.buf.accessor(rec.colors, kind="VEC4", target=glb.ARRAY_BUFFER, normalized=True)
+    summary.points += len(P)
+    return {"attributes": attrs, "mode": glb.MODE_POINTS}, _unlit_material(rec.name, {"baseColorFactor": [1, 1, 1, 1]})
+
+
+def _pbr_material(rec: MeshRecord) -> dict[str, Any]:
+    r, g, b, a = rec.color
+    pbr = {"baseColorFactor": [r, g, b, a], "metallicFactor": rec.metallic, "roughnessFactor": rec.roughness}
+    mat: dict[str, Any] = {"name": rec.name, "pbrMetallicRoughness": pbr}
+    if a < 1.0:
+        mat["alphaMode"] = "BLEND"
+        mat["doubleSided"] = True
+    if rec.emissive is not None:
+        mat["emissiveFactor"] = list(rec.emissive)
+    return mat
+
+
+def _texture_material(rec: MeshRecord, doc: Document, texture_bytes: dict) -> dict[str, Any]:
+    key = (id(rec.image), rec.texture_format)  # decimated copies share the image object
+    if key not in texture_bytes:
+        texture_bytes[key] = encode_texture(rec.image, rec.texture_format)
+    data, mime = texture_bytes[key]
+    doc.images.append({"name": rec.name, "bufferView": doc.buf.view(data), "mimeType": mime})
+    if not doc.samplers:
+        doc.samplers.append(
+            {"magFilter": glb.LINEAR, "minFilter": glb.LINEAR, "wrapS": glb.CLAMP_TO_EDGE, "wrapT": glb.CLAMP_TO_EDGE}
+        )
+    doc.textures.append({"sampler": 0, "source": len(doc.images) - 1})
+    mat = _unlit_material(rec.name, {"baseColorTexture": {"index": len(doc.textures) - 1}})
+    mat["doubleSided"] = True
+    return mat

@@ -1,0 +1,391 @@
+""":class:`SceneBuilder`: nodes, meshes, wireframes, textured meshes, point clouds and cameras -> one GLB.
+
+Meshes are kept as arrays until :meth:`SceneBuilder.to_glb`, so a triangle
+budget can be enforced at write time by decimating meshes in proportion to
+their size (:mod:`ralpmr.scene.decimate`).  A mesh added with
+``fixed_resolution=True`` (the pre-op display meshes, decimated once at pre-op
+time) is written as it is; the others share what is left of the budget.
+
+The container (buffers, accessors, the two chunks) is :mod:`ralpmr.scene.glb`;
+texture encoding is :mod:`ralpmr.scene.images`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..io.atomic import atomic_write_bytes
+from ..log import get_logger
+from . import glb
+from ._encode import UNLIT, Document, GlbSummary, MeshRecord, encode_primitive
+from .checks import as_faces, as_vertices, rgba, sanitize_extras
+from .decimate import allocate_triangle_budget, decimate_mesh
+from .images import image_mime
+
+log = get_logger(__name__)
+
+__all__ = ["SceneBuilder", "GlbSummary", "DEFAULT_MAX_TRIANGLES"]
+
+#: The paper's scene budget (125,000 polygons keeps VR at 90 fps).
+DEFAULT_MAX_TRIANGLES = 125_000
+
+
+class SceneBuilder:
+    """Build a glTF 2.0 scene and encode it as a self-contained GLB.
+
+    Parameters
+    ----------
+    extras : dict, optional
+        Stored as the scene's ``extras`` (case id, capture id, time, software
+        version, ...).  Keys that look patient-identifying are dropped
+        (:func:`~ralpmr.scene.checks.sanitize_extras`).
+
+    Examples
+    --------
+    >>> sb = SceneBuilder({"case": "demo"})
+    >>> root = sb.add_node("root", matrix=np.diag([0.001, 0.001, 0.001, 1]))
+    >>> sb.add_mesh("tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], (1, 0, 0, 1), parent=root)
+    1
+    >>> glb = sb.to_glb()
+    """
+
+    def __init__(self, extras: dict | None = None) -> None:
+        self.extras = sanitize_extras(dict(extras or {}))
+        self._nodes: list[dict] = []
+        self._meshes: dict[int, MeshRecord] = {}
+        self._cameras: list[dict] = []
+        self._texture_bytes: dict[tuple[int, str], tuple[bytes, str]] = {}
+        self.last_summary: GlbSummary | None = None
+
+    # ---- nodes
+
+    def add_node(self, name: str, matrix=None, parent: int | None = None, *, extras: dict | None = None) -> int:
+        """Add an empty node; returns its id (to use as *parent* of later nodes).
+
+        *matrix* is a row-major 4x4 affine transform (child frame -> parent frame);
+        *extras* (sanitised like the scene's) is stored on the node.
+        """
+        if parent is not None and not (0 <= parent < len(self._nodes)):
+            raise ValueError(f"node {name!r}: unknown parent id {parent}")
+        node: dict[str, Any] = {"name": str(name), "children": []}
+        if matrix is not None:
+            m = glb.matrix_list(matrix)
+            if m is not None:
+                node["matrix"] = m
+        if extras:
+            node["extras"] = sanitize_extras(dict(extras))
+        node["_parent"] = parent
+        self._nodes.append(node)
+        nid = len(self._nodes) - 1
+        if parent is not None:
+            self._nodes[parent]["children"].append(nid)
+        return nid
+
+    def set_node_extras(self, node_id: int, extras: dict) -> None:
+        """Merge *extras* (sanitised) into node *node_id*'s ``extras``."""
+        node = self._nodes[node_id]
+        node["extras"] = {**node.get("extras", {}), **sanitize_extras(dict(extras))}
+
+    def node_id(self, name: str) -> int:
+        """Id of the first node called *name* (KeyError if none)."""
+        for i, n in enumerate(self._nodes):
+            if n["name"] == name:
+                return i
+        raise KeyError(name)
+
+    @property
+    def node_names(self) -> list[str]:
+        return [n["name"] for n in self._nodes]
+
+    def add_camera(
+        self,
+        name: str,
+        yfov_rad: float,
+        aspect_ratio: float,
+        *,
+        znear: float = 0.001,
+        zfar: float | None = 10.0,
+        parent: int | None = None,
+        matrix=None,
+    ) -> int:
+        """Add a perspective glTF camera node (looks down its local -Z, +Y up; units of its frame)."""
+        cam: dict[str, Any] = {"yfov": float(yfov_rad), "znear": float(znear), "aspectRatio": float(aspect_ratio)}
+        if zfar is not None:
+            cam["zfar"] = float(zfar)
+        self._cameras.append({"type": "perspective", "name": str(name), "perspective": cam})
+        nid = self.add_node(name, matrix=matrix, parent=parent)
+        self._nodes[nid]["camera"] = len(self._cameras) - 1
+        return nid
+
+    def _attach(self, name: str, record: MeshRecord, parent: int | None) -> int:
+        nid = self.add_node(name, parent=parent)
+        self._meshes[nid] = record
+        return nid
+
+    # ---- geometry
+
+    def add_mesh(
+        self,
+        name: str,
+        vertices,
+        faces,
+        color_rgba,
+        *,
+        wireframe: bool = False,
+        parent: int | None = None,
+        normals=None,
+        metallic: float = 0.0,
+        roughness: float = 0.6,
+        emissive=None,
+        fixed_resolution: bool = False,
+    ) -> int:
+        """Add a triangle mesh with a PBR material (or its edges as LINES).
+
+        Parameters
+        ----------
+        name : str
+            Node and mesh name.
+        vertices : (N, 3) array
+        faces : (M, 3) integer array
+        color_rgba : RGB or RGBA in 0..1
+            Alpha < 1 gives ``alphaMode: BLEND`` and a double-sided material.
+        wireframe : bool
+            Write the mesh's unique edges as a LINES primitive (unlit) instead
+            of triangles.
+        parent : int, optional
+            Parent node id.
+        normals : (N, 3) array, optional
+            Vertex normals; computed (area-weighted) when omitted.
+        metallic, roughness : float
+            PBR factors.
+        emissive : RGB in 0..1, optional
+            Emissive factor (makes a structure glow regardless of lighting).
+        fixed_resolution : bool
+            Already at display resolution: counted against the budget but never
+            decimated (the others share what is left).
+
+        Returns
+        -------
+        int
+            The node id.
+        """
+        V = as_vertices(vertices, name)
+        F = as_faces(faces, len(V), name)
+        N = None
+        if normals is not None and not wireframe:
+            N = np.asarray(normals, dtype=float)
+            if N.shape != V.shape:
+                raise ValueError(f"{name}: normals must have the shape of vertices {V.shape}, got {N.shape}")
+        rec = MeshRecord(
+            kind="lines" if wireframe else "triangles",
+            name=str(name),
+            vertices=V,
+            faces=F,
+            color=rgba(color_rgba, name),
+            normals=N,
+            metallic=float(metallic),
+            roughness=float(roughness),
+            emissive=None if emissive is None else tuple(float(v) for v in emissive),
+            fixed_resolution=bool(fixed_resolution),
+        )
+        return self._attach(name, rec, parent)
+
+    def add_textured_mesh(
+        self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None, texture_format: str = "png"
+    ) -> int:
+        """Add a mesh textured with an image (embedded in the GLB), unlit (``KHR_materials_unlit``).
+
+        Parameters
+        ----------
+        name : str
+        vertices : (N, 3) array
+        faces : (M, 3) integer array
+        uv : (N, 2) array
+            Texture coordinates in glTF's convention: ``(0, 0)`` is the
+            top-left corner of the image, ``(1, 1)`` the bottom-right (pixel
+            column ``x`` has ``u = (x + 0.5) / width``).
+        image_rgb : (H, W, 3) uint8 array, or PNG/JPEG bytes
+            The texture.  Encoded bytes (e.g. the capture's ``left.png`` read
+            from disk) are embedded as they are, which saves the encoding
+            (~30-100 ms for a 1280x1024 PNG on 2 cores).
+        parent : int, optional
+        texture_format : {"png", "jpeg"}
+            How an array is encoded (lossless PNG by default; JPEG is ~10x
+            faster to encode and ~20x smaller).
+        """
+        V = as_vertices(vertices, name)
+        F = as_faces(faces, len(V), name)
+        UV = np.asarray(uv, dtype=float)
+        if UV.shape != (len(V), 2) or not np.all(np.isfinite(UV)):
+            raise ValueError(f"{name}: uv must be finite (N, 2) with N = {len(V)}, got shape {UV.shape}")
+        img: np.ndarray | bytes
+        if isinstance(image_rgb, (bytes, bytearray, memoryview)):
+            img = bytes(image_rgb)
+            image_mime(img)  # fail now, not at write time
+        else:
+            img = np.asarray(image_rgb)
+            if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
+                raise ValueError(f"{name}: texture image must be (H, W, 3), got shape {img.shape}")
+            if texture_format not in ("png", "jpeg"):
+                raise ValueError(f"{name}: texture_format must be 'png' or 'jpeg', got {texture_format!r}")
+        rec = MeshRecord(
+            kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img, texture_format=texture_format
+        )
+        return self._attach(name, rec, parent)
+
+    def add_points(self, name: str, vertices, colors=None, parent: int | None = None) -> int:
+        """Add a point cloud (POINTS primitive); *colors* ``(N, 3|4)`` in 0..1 or 0..255 (uint8)."""
+        V = as_vertices(vertices, name)
+        C = None
+        if colors is not None:
+            C = np.asarray(colors)
+            if C.ndim != 2 or C.shape[0] != len(V) or C.shape[1] not in (3, 4):
+                raise ValueError(f"{name}: colors must be (N, 3) or (N, 4), got shape {C.shape}")
+            if C.dtype != np.uint8:
+                C = np.clip(np.round(np.asarray(C, dtype=float) * 255.0), 0, 255).astype(np.uint8)
+            if C.shape[1] == 3:
+                C = np.concatenate([C, np.full((len(C), 1), 255, np.uint8)], axis=1)
+        rec = MeshRecord(kind="points", name=str(name), vertices=V, colors=C)
+        return self._attach(name, rec, parent)
+
+    # ---- budget
+
+    def triangle_counts(self) -> dict[int, int]:
+        """Triangles per mesh node, as counted against the budget.
+
+        Wireframes (LINES) and points don't count: the budget bounds the
+        triangles a viewer rasterises (the paper's 125k polygons).
+        """
+        return {nid: r.n_triangles for nid, r in self._meshes.items() if r.kind in ("triangles", "textured")}
+
+    def _budget_targets(self, max_triangles: int) -> dict[int, int]:
+        """Target faces per decimatable mesh: the fixed-resolution ones take their share first."""
+        counts = self.triangle_counts()
+        fixed = {nid for nid in counts if self._meshes[nid].fixed_resolution}
+        left = int(max_triangles) - sum(counts[nid] for nid in fixed)
+        if left < 0:  # the fixed meshes alone are over budget: everything shares it
+            fixed, left = set(), int(max_triangles)
+        free = {str(nid): n for nid, n in counts.items() if nid not in fixed}
+        return {int(k): v for k, v in allocate_triangle_budget(free, left).items()}
+
+    def _decimated_records(self, max_triangles: int | None, method: str) -> tuple[dict[int, MeshRecord], dict]:
+        counts = self.triangle_counts()
+        if max_triangles is None or sum(counts.values()) <= max_triangles:
+            return dict(self._meshes), {}
+        out = dict(self._meshes)
+        report = {}
+        for nid, target in self._budget_targets(max_triangles).items():
+            r = self._meshes[nid]
+            if target >= r.n_triangles:
+                continue
+            # Textured meshes keep original vertices so their uv stays valid.
+            assert r.faces is not None
+            m = "cluster" if r.kind == "textured" else method
+            V, F, kept = decimate_mesh(r.vertices, r.faces, target, method=m)
+            new = replace(r, vertices=V, faces=F)
+            if r.uv is not None:
+                new.uv = r.uv[kept]
+            if r.normals is not None:
+                new.normals = r.normals[kept] if kept is not None else None
+            out[nid] = new
+            report[r.name] = (r.n_triangles, len(F))
+        return out, report
+
+    # ---- encoding
+
+    def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> bytes:
+        """Encode the scene as GLB bytes.
+
+        Parameters
+        ----------
+        max_triangles : int or None
+            Triangle budget; meshes are decimated in proportion to their size
+            to fit (``None``: no limit).  What was done is in
+            :attr:`last_summary` (a :class:`GlbSummary`) and logged.
+        decimation : {"cluster", "quadric"}
+            ``"cluster"`` (fast, see :func:`~ralpmr.scene.decimate.cluster_decimate`)
+            or ``"quadric"`` (Open3D, nicer but slower; textured meshes always use clustering).
+        """
+        t0 = time.perf_counter()
+        records, decimated = self._decimated_records(max_triangles, decimation)
+        doc = Document()
+        summary = GlbSummary(decimated=decimated, max_triangles=max_triangles)
+        nodes_json = [self._node_json(nid, records.get(nid), doc, summary) for nid in range(len(self._nodes))]
+        gltf = self._gltf_json(nodes_json, doc, summary)
+        bin_data = doc.buf.data()
+        if bin_data:
+            gltf["buffers"] = [{"byteLength": len(bin_data)}]
+        data = glb.pack_glb(gltf, bin_data)
+        summary.n_bytes = len(data)
+        summary.seconds = time.perf_counter() - t0
+        self.last_summary = summary
+        (log.info if decimated else log.debug)("scene: %s", summary.describe())
+        return data
+
+    def write_glb(
+        self, path: str | os.PathLike, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster"
+    ) -> GlbSummary:
+        """Encode (see :meth:`to_glb`) and write *path* atomically; returns the :class:`GlbSummary`."""
+        data = self.to_glb(max_triangles, decimation=decimation)
+        atomic_write_bytes(path, data)
+        assert self.last_summary is not None
+        self.last_summary.path = Path(path)
+        return self.last_summary
+
+    def _node_json(self, nid: int, rec: MeshRecord | None, doc: Document, summary: GlbSummary) -> dict:
+        node = self._nodes[nid]
+        nj = {k: v for k, v in node.items() if not k.startswith("_") and k != "children"}
+        if node["children"]:
+            nj["children"] = list(node["children"])
+        if rec is None:
+            return nj
+        encoded = encode_primitive(rec, doc, summary, self._texture_bytes)
+        if encoded is None:
+            log.warning("scene: %s has no geometry left; written as an empty node", rec.name)
+            return nj
+        prim, mat = encoded
+        doc.used_unlit |= UNLIT in mat.get("extensions", {})
+        doc.materials.append(mat)
+        prim["material"] = len(doc.materials) - 1
+        doc.meshes.append({"name": rec.name, "primitives": [prim]})
+        nj["mesh"] = len(doc.meshes) - 1
+        return nj
+
+    def _gltf_json(self, nodes_json: list[dict], doc: Document, summary: GlbSummary) -> dict[str, Any]:
+        scene_extras = dict(self.extras)
+        scene_extras["triangles"] = summary.triangles
+        if summary.max_triangles is not None:
+            scene_extras["triangle_budget"] = int(summary.max_triangles)
+        if summary.decimated:
+            scene_extras["decimated"] = {k: list(v) for k, v in summary.decimated.items()}
+        scene: dict[str, Any] = {"name": "ralpmr", "extras": scene_extras}
+        roots = [i for i, n in enumerate(self._nodes) if n["_parent"] is None]
+        if roots:  # glTF requires non-empty node lists when present
+            scene["nodes"] = roots
+        gltf: dict[str, Any] = {
+            "asset": {"version": "2.0", "generator": f"ralpmr {__version__}"},
+            "scene": 0,
+            "scenes": [scene],
+        }
+        arrays = {
+            "nodes": nodes_json,
+            "cameras": self._cameras,
+            "meshes": doc.meshes,
+            "materials": doc.materials,
+            "textures": doc.textures,
+            "images": doc.images,
+            "samplers": doc.samplers,
+            "accessors": doc.buf.accessors,
+            "bufferViews": doc.buf.views,
+        }
+        gltf.update({key: val for key, val in arrays.items() if val})
+        if doc.used_unlit:
+            gltf["extensionsUsed"] = [UNLIT]
+        return gltf

@@ -1,0 +1,154 @@
+"""The pre-op structures at display resolution, made once at pre-op time and read by every capture.
+
+A capture scene has a 125k-triangle budget (the paper's VR frame rate).  The
+pre-op structures take a fixed share of it, :data:`PREOP_DISPLAY_TRIANGLES`,
+shared in proportion to their size; the prostate, drawn as a wireframe, is
+thinned to :data:`WIREFRAME_TRIANGLES` (a dense mesh drawn as lines looks solid
+and would hide the structures inside it).  The stereo surface gets what is left
+(:meth:`~ralpmr.scene.builder.SceneBuilder.to_glb`).
+
+Doing this once per case instead of once per capture saves the decimation and
+the normals (~40-60 ms of CPU on the demo) from every capture, nudge and
+re-render, without a cache: pre-op stores the result as
+``preop/display_meshes.npz`` (:meth:`DisplayMeshes.to_npz_bytes`) and captures
+read it (:meth:`DisplayMeshes.from_npz`).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import vertex_normals
+from .checks import as_faces, as_vertices
+from .decimate import allocate_triangle_budget, decimate_mesh
+
+__all__ = [
+    "DISPLAY_MESHES_NAME",
+    "PREOP_DISPLAY_TRIANGLES",
+    "WIREFRAME_TRIANGLES",
+    "DisplayMeshes",
+    "check_mesh_dict",
+    "prepare_display_meshes",
+]
+
+#: File name of the stored display meshes in a case's ``preop/`` folder.
+DISPLAY_MESHES_NAME = "display_meshes.npz"
+
+#: Triangles the pre-op structures get of a capture scene's budget (the stereo surface gets the rest).
+PREOP_DISPLAY_TRIANGLES = 75_000
+
+#: Triangles kept for the prostate wireframe.
+WIREFRAME_TRIANGLES = 3_000
+
+_WIREFRAME = ("prostate",)
+_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class DisplayMeshes:
+    """Pre-op structures ready to draw, in patient LPS mm.
+
+    Attributes
+    ----------
+    meshes : dict
+        ``organ -> (vertices (N, 3) float, faces (M, 3) int64)`` at display resolution.
+    normals : dict
+        ``organ -> (N, 3)`` unit vertex normals of each triangle-drawn structure
+        (not the wireframe ones).
+    """
+
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]]
+    normals: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def n_triangles(self) -> int:
+        """Triangles counted against a scene budget (wireframes don't count)."""
+        return sum(len(F) for k, (_, F) in self.meshes.items() if k not in _WIREFRAME)
+
+    def to_npz_bytes(self) -> bytes:
+        """An uncompressed ``.npz`` of every array (reads in ~1 ms)."""
+        arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
+        for k, (V, F) in self.meshes.items():
+            arrays[f"V/{k}"], arrays[f"F/{k}"] = V, F
+        for k, N in self.normals.items():
+            arrays[f"N/{k}"] = N
+        out = io.BytesIO()
+        np.savez(out, **arrays)  # type: ignore[arg-type]
+        return out.getvalue()
+
+    @classmethod
+    def from_npz(cls, source: bytes | str | os.PathLike) -> DisplayMeshes:
+        """Read what :meth:`to_npz_bytes` wrote (ValueError for another format)."""
+        data = io.BytesIO(source) if isinstance(source, bytes) else Path(source)
+        with np.load(data) as z:
+            if "format" not in z.files or int(z["format"]) != _FORMAT:
+                raise ValueError("not a ralpmr display-meshes file (or another format version)")
+            names = [k[2:] for k in z.files if k.startswith("V/")]
+            meshes = {k: (z[f"V/{k}"], z[f"F/{k}"]) for k in names}
+            normals = {k[2:]: z[k] for k in z.files if k.startswith("N/")}
+        return cls(meshes, normals)
+
+
+def check_mesh_dict(organ_meshes: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``organ -> (vertices, faces)`` checked (ValueError naming the organ), as float / int64 arrays."""
+    out = {}
+    for name, mesh in (organ_meshes or {}).items():
+        try:
+            V, F = mesh
+        except (TypeError, ValueError):
+            raise ValueError(f"organ mesh {name!r} must be a (vertices, faces) pair") from None
+        out[str(name)] = (as_vertices(V, name), as_faces(F, len(np.asarray(V)), name))
+    return out
+
+
+def _unit_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    N = vertex_normals(V, F)
+    length = np.linalg.norm(N, axis=1)
+    bad = ~(length > 1e-12)
+    N = N / np.where(bad, 1.0, length)[:, None]
+    N[bad] = (0.0, 0.0, 1.0)
+    return N
+
+
+def prepare_display_meshes(
+    organ_meshes: dict,
+    *,
+    max_triangles: int = PREOP_DISPLAY_TRIANGLES,
+    wireframe_triangles: int = WIREFRAME_TRIANGLES,
+    method: str = "cluster",
+) -> DisplayMeshes:
+    """The structures decimated to *max_triangles* in all, the prostate thinned for its wireframe.
+
+    Parameters
+    ----------
+    organ_meshes : dict
+        ``organ -> (vertices (N, 3), faces (M, 3))`` in patient LPS mm (the pre-op models).
+    max_triangles : int
+        Triangles shared, in proportion to their size, by the structures drawn as triangles.
+    wireframe_triangles : int
+        Triangles the prostate is thinned to before being drawn as lines.
+    method : {"cluster", "quadric"}
+        Decimation (:func:`~ralpmr.scene.decimate.decimate_mesh`).
+
+    Returns
+    -------
+    DisplayMeshes
+    """
+    meshes = check_mesh_dict(organ_meshes)
+    solid = {k: len(F) for k, (_, F) in meshes.items() if k not in _WIREFRAME}
+    targets = allocate_triangle_budget(solid, int(max_triangles))
+    targets.update({k: int(wireframe_triangles) for k in meshes if k in _WIREFRAME})
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    normals: dict[str, np.ndarray] = {}
+    for name, (V, F) in meshes.items():
+        if len(F) > targets[name]:
+            V, F, _ = decimate_mesh(V, F, targets[name], method=method)
+        out[name] = (np.ascontiguousarray(V, dtype=float), np.ascontiguousarray(F, dtype=np.int64))
+        if name not in _WIREFRAME:
+            normals[name] = _unit_normals(*out[name])
+    return DisplayMeshes(out, normals)

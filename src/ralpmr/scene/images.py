@@ -1,0 +1,149 @@
+"""Image encoding for scenes and figures: PNG/JPEG bytes, their sizes, and atomic PNG files.
+
+OpenCV does the encoding (it releases the GIL, so an encode can overlap other
+work).  Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order
+OpenCV wants stays inside this module.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from ..io.atomic import atomic_write_bytes
+
+__all__ = [
+    "as_rgb_image",
+    "encode_png",
+    "encode_jpeg",
+    "encode_texture",
+    "image_mime",
+    "image_size_of",
+    "png_params",
+    "write_png",
+]
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_MAGIC = b"\xff\xd8\xff"
+
+#: JPEG quality of array textures encoded as JPEG (visually lossless on endoscope frames).
+JPEG_QUALITY = 92
+
+
+def as_rgb_image(img) -> np.ndarray:
+    """*img* as a contiguous ``(H, W, 3)`` uint8 RGB array (grayscale is repeated, alpha dropped)."""
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4) or a.shape[0] < 2 or a.shape[1] < 2:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {a.shape}")
+    a = a[:, :, :3]
+    if a.dtype != np.uint8:
+        a = np.clip(a, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+def png_params(compression: int = 1) -> list[int]:
+    """cv2.imencode flags for fast PNGs of camera frames.
+
+    zlib level 1, Huffman-only coding and the single "Up" row filter: ~2x
+    faster than OpenCV's default for a 1280x1024 endoscope frame (~35 vs
+    ~70 ms on one core) at a similar size -- the row filter already removes
+    most of the redundancy LZ77 would find, and trying all five filters per
+    row is what costs.
+    """
+    import cv2
+
+    params = [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        int(compression),
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+    ]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    return params
+
+
+def _imencode(ext: str, rgb: np.ndarray, params: list[int]) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(as_rgb_image(rgb), cv2.COLOR_RGB2BGR), params)
+    if not ok:  # pragma: no cover - cv2 failure
+        raise RuntimeError(f"{ext[1:].upper()} encoding failed")
+    return buf.tobytes()
+
+
+def encode_png(rgb, compression: int = 1) -> bytes:
+    """PNG bytes of an RGB image, encoded for speed (see :func:`png_params`)."""
+    return _imencode(".png", rgb, png_params(compression))
+
+
+def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:
+    """JPEG bytes of an RGB image."""
+    import cv2
+
+    return _imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+
+
+def write_png(path: str | os.PathLike, rgb, compression: int = 1) -> Path:
+    """Write an RGB image as PNG atomically; returns the path."""
+    return atomic_write_bytes(path, encode_png(rgb, compression))
+
+
+def image_mime(data: bytes) -> str:
+    """``"image/png"`` or ``"image/jpeg"`` from the bytes' magic number (ValueError otherwise)."""
+    if data[:8] == _PNG_MAGIC:
+        return "image/png"
+    if data[:3] == _JPEG_MAGIC:
+        return "image/jpeg"
+    raise ValueError("texture bytes are neither PNG nor JPEG")
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(h), int(w)
+        i += 2 + length
+    return None
+
+
+def image_size_of(image) -> tuple[int, int] | None:
+    """``(height, width)`` of an image array or of PNG/JPEG bytes (None if unreadable)."""
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        if data[:8] == _PNG_MAGIC and len(data) >= 24:
+            w, h = struct.unpack(">II", data[16:24])
+            return int(h), int(w)
+        if data[:3] == _JPEG_MAGIC:
+            return _jpeg_size(data)
+        return None
+    shape = np.asarray(image).shape
+    return int(shape[0]), int(shape[1])
+
+
+def encode_texture(image, fmt: str) -> tuple[bytes, str]:
+    """Image bytes and MIME type for a texture; encoded bytes pass through untouched.
+
+    *fmt* (``"png"`` or ``"jpeg"``) says how an array is encoded.
+    """
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        return data, image_mime(data)
+    if fmt == "jpeg":
+        return encode_jpeg(image), "image/jpeg"
+    if fmt == "png":
+        return encode_png(image), "image/png"
+    raise ValueError(f"texture format must be 'png' or 'jpeg', got {fmt!r}")

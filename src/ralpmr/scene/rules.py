@@ -1,0 +1,231 @@
+"""ralpmr's scenes: which structure is drawn how, in which frame, at which resolution.
+
+Colours come only from :mod:`ralpmr.organs`.  Node names (``camera``, ``preop``,
+one per structure, ``stereo_surface``, ``masked_points``, ``endoscope``, ``mri``)
+are the product's interface: the viewer and the tests read them.
+
+Frames and units
+----------------
+All geometry is stored in millimetres in its own frame; the conversion to
+what glTF viewers expect (metres, +Y up, looking down -Z) lives on one
+top-level node so the data itself stays in the pipeline's frames:
+
+- :func:`build_capture_scene`: the top-level node ``camera`` carries
+  ``diag(0.001, -0.001, -0.001)``: the OpenCV left camera frame (x right,
+  y down, z forward, mm) flipped to glTF's y-up / -z-forward convention and
+  scaled to metres.  Everything below it is in left-camera mm; the ``preop``
+  node carries ``T_mri_to_camera`` (patient LPS mm -> camera mm) and has one
+  child per structure in patient LPS mm.  A glTF camera ``endoscope`` at the
+  origin looks where the endoscope looked.
+- :func:`build_planning_scene`: the top-level node ``mri`` maps patient
+  LPS mm to a viewer facing the patient's front (glTF +X = patient left,
+  +Y = superior, +Z = anterior, toward the viewer), scaled to metres.
+
+Resolution
+----------
+The pre-op structures are brought to display resolution once, at pre-op time
+(:func:`prepare_display_meshes`, stored as ``preop/display_meshes.npz``); every
+capture scene of the case uses them as they are, and only the stereo surface
+is decimated per capture, to what is left of the 125k-triangle budget.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .. import __version__
+from ..organs import TUMOR_COLOR, TUMOR_EMISSIVE, is_tumor, organ_color, organ_display_name
+from .builder import DEFAULT_MAX_TRIANGLES, SceneBuilder
+from .display import PREOP_DISPLAY_TRIANGLES, DisplayMeshes, prepare_display_meshes
+from .images import image_size_of
+
+__all__ = [
+    "T_CAMERA_TO_GLTF",
+    "T_LPS_TO_GLTF",
+    "build_capture_scene",
+    "build_planning_scene",
+    "structure_style",
+]
+
+#: OpenCV camera mm -> glTF metres (y-up, -z forward).
+T_CAMERA_TO_GLTF = np.diag([0.001, -0.001, -0.001, 1.0])
+
+#: Patient LPS mm -> glTF metres for a viewer facing the patient: +X = L, +Y = S, +Z = A.
+T_LPS_TO_GLTF = np.array(
+    [[0.001, 0.0, 0.0, 0.0], [0.0, 0.0, 0.001, 0.0], [0.0, -0.001, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+
+#: Structures drawn without transparency in the scenes, whatever their table alpha.
+_OPAQUE = ("urethra", "nvb_left", "nvb_right")
+
+
+def _structure_order(names) -> list[str]:
+    """Opaque structures first, transparent ones last, tumours after the prostate."""
+
+    def key(k):
+        if k == "prostate":
+            return (0, k)
+        if is_tumor(k):
+            return (1, k)
+        return (2 if organ_color(k)[3] >= 1.0 or k in _OPAQUE else 3, k)
+
+    return sorted(names, key=key)
+
+
+def structure_style(name: str) -> dict:
+    """Keyword arguments of :meth:`SceneBuilder.add_mesh` for structure *name* (colour from :mod:`ralpmr.organs`).
+
+    The prostate is a wireframe (what is inside and behind it shows); tumours are
+    opaque, saturated and glowing; urethra and NVBs are opaque; the rest keep
+    their table transparency.
+    """
+    rgba = organ_color(name)
+    if name == "prostate":
+        return {"color_rgba": rgba[:3] + (1.0,), "wireframe": True}
+    if is_tumor(name):
+        return {"color_rgba": TUMOR_COLOR, "emissive": TUMOR_EMISSIVE, "roughness": 0.4}
+    if name in _OPAQUE:
+        rgba = rgba[:3] + (1.0,)
+    return {"color_rgba": rgba}
+
+
+def _add_structures(sb: SceneBuilder, display: DisplayMeshes, parent: int) -> None:
+    for name in _structure_order(display.meshes):
+        V, F = display.meshes[name]
+        nid = sb.add_mesh(
+            name, V, F, parent=parent, normals=display.normals.get(name), fixed_resolution=True, **structure_style(name)
+        )
+        sb.set_node_extras(nid, {"organ": name, "display_name": organ_display_name(name)})
+
+
+def _base_extras(extras: dict | None, kind: str) -> dict:
+    out = {"software": f"ralpmr {__version__}", "scene": kind}
+    out.update(extras or {})
+    out.setdefault("created_utc", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    return out
+
+
+def _as_display(organ_meshes: dict | DisplayMeshes, max_triangles: int = PREOP_DISPLAY_TRIANGLES) -> DisplayMeshes:
+    if isinstance(organ_meshes, DisplayMeshes):
+        return organ_meshes
+    return prepare_display_meshes(organ_meshes, max_triangles=max_triangles)
+
+
+def _add_surface(sb: SceneBuilder, root: int, surface, texture_format: str) -> tuple[int, int] | None:
+    """The textured stereo surface under *root*; returns the texture's ``(height, width)`` when known."""
+    try:
+        V, F, uv, image = surface
+    except (TypeError, ValueError):
+        raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
+    if len(np.asarray(F)):
+        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root, texture_format=texture_format)
+        sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
+    return image_size_of(image)
+
+
+def _add_endoscope(sb: SceneBuilder, camera_matrix, image_hw: tuple[int, int] | None) -> None:
+    K = np.asarray(camera_matrix, dtype=float)
+    h, w = image_hw if image_hw is not None else (2 * K[1, 2], 2 * K[0, 2])
+    if K.shape != (3, 3) or not (h > 0 and w > 0 and K[1, 1] > 0):
+        raise ValueError("camera_matrix must be a 3x3 camera matrix (and the image size known)")
+    yfov = 2.0 * np.arctan2(h / 2.0, K[1, 1])
+    # Top level, unscaled: glTF cameras look down -Z with +Y up, which is where the
+    # `camera` root sends OpenCV +z (forward) and -y (image up).
+    cam = sb.add_camera("endoscope", yfov, w / h, znear=0.001, zfar=2.0)
+    # glTF cameras are centred; the intrinsics let a viewer match the overlay exactly (off-centre principal point).
+    frame = "left camera centre, looking along OpenCV +z"
+    sb.set_node_extras(cam, {"K": K.tolist(), "image_size": [int(w), int(h)], "frame": frame})
+
+
+def build_capture_scene(
+    organ_meshes: dict | DisplayMeshes,
+    T_mri_to_camera,
+    surface=None,
+    extras: dict | None = None,
+    *,
+    camera_matrix,
+    image_size=None,
+    texture_format: str = "png",
+) -> SceneBuilder:
+    """The intra-operative scene in the left camera frame.
+
+    Parameters
+    ----------
+    organ_meshes : DisplayMeshes or dict
+        The pre-op structures in patient LPS mm: their display meshes, made once
+        at pre-op time by :func:`prepare_display_meshes`, or the models as
+        ``organ -> (vertices (N, 3), faces (M, 3))`` (keyed as in
+        :mod:`ralpmr.organs`), which are then brought to display resolution here.
+    T_mri_to_camera : (4, 4) array
+        Registration result, patient LPS mm -> left camera mm; carried by the
+        ``preop`` node so the models stay in MRI coordinates in the file.
+    surface : tuple, optional
+        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image)``, the
+        stereo surface textured with the left image (unlit).  *image* is an
+        RGB array or the PNG/JPEG file bytes (embedded as they are: fastest),
+        *uv* as in :meth:`SceneBuilder.add_textured_mesh`.
+    extras : dict, optional
+        Case id, capture id, time, ...; patient-identifying keys are dropped.
+    camera_matrix : (3, 3) array
+        Left camera intrinsics, for the ``endoscope`` glTF camera at the camera
+        origin (every capture scene has it: the viewer's endoscope view).
+    image_size : (width, height), optional
+        The left image size in pixels, for the camera (default: the surface
+        image's size, else twice the principal point).
+    texture_format : {"png", "jpeg"}
+        Encoding of an array *image*.
+
+    Returns
+    -------
+    SceneBuilder
+        Call ``.write_glb(path)`` (125k-triangle budget by default).
+
+    Notes
+    -----
+    Node tree::
+
+        camera  (matrix diag(0.001, -0.001, -0.001): OpenCV mm -> glTF metres, y-up)
+        ├── preop  (matrix T_mri_to_camera)
+        │   ├── prostate  (LINES)
+        │   ├── tumor_1, urethra, nvb_left, nvb_right, ... (PBR triangles)
+        │   └── bladder, rectum, seminal_vesicles  (semi-transparent)
+        └── stereo_surface  (textured, KHR_materials_unlit)
+        endoscope  (glTF camera at the left camera centre)
+    """
+    T = np.asarray(T_mri_to_camera, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_mri_to_camera must be a finite 4x4 matrix, got shape {T.shape}")
+    display = _as_display(organ_meshes)
+    sb = SceneBuilder(_base_extras(extras, "capture"))
+    root_extras = {
+        "frame": "left camera (OpenCV x right, y down, z forward), mm",
+        "to_gltf": "diag(0.001, -0.001, -0.001): metres, y up, -z forward",
+    }
+    root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF, extras=root_extras)
+    preop_extras = {"frame": "MRI (DICOM LPS), mm", "T_mri_to_camera": T.tolist()}
+    preop = sb.add_node("preop", matrix=T, parent=root, extras=preop_extras)
+    _add_structures(sb, display, preop)
+    image_hw = _add_surface(sb, root, surface, texture_format) if surface is not None else None
+    if image_size is not None:
+        image_hw = (int(image_size[1]), int(image_size[0]))
+    _add_endoscope(sb, camera_matrix, image_hw)
+    return sb
+
+
+def build_planning_scene(organ_meshes: dict | DisplayMeshes, extras: dict | None = None) -> SceneBuilder:
+    """The pre-operative scene: the structures in patient LPS mm, same look as the capture scene.
+
+    The top-level node ``mri`` carries :data:`T_LPS_TO_GLTF` (viewer faces
+    the patient's front, +Y superior, metres); its child ``preop`` holds one
+    node per structure, at display resolution (:func:`prepare_display_meshes`
+    with the whole 125k budget when given the models).
+    """
+    display = _as_display(organ_meshes, DEFAULT_MAX_TRIANGLES)  # no stereo surface: the whole budget
+    sb = SceneBuilder(_base_extras(extras, "planning"))
+    root_extras = {"frame": "MRI (DICOM LPS), mm", "to_gltf": "+X = left, +Y = superior, +Z = anterior, metres"}
+    root = sb.add_node("mri", matrix=T_LPS_TO_GLTF, extras=root_extras)
+    preop = sb.add_node("preop", parent=root)
+    _add_structures(sb, display, preop)
+    return sb
