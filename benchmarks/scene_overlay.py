@@ -1,4 +1,4 @@
-"""Scene (GLB) + overlay writing time for one capture, beside simple baselines in the same run.
+"""Scene (GLB) + overlay + their PNG writing for one capture, with the alternatives timed in the same run.
 
     python benchmarks/scene_overlay.py [--repeat 5] [--frequency 32] [--points 30000]
 
@@ -6,22 +6,24 @@ Workload: 8 pre-op structures as geodesic domes of the pre-op frequency (32 -> 2
 faces each, like ``HybridModel.reconstruct``), deformed into organ-like ellipsoids, and a
 stereo surface of ~30k points (image-grid triangulation, ~60k triangles) textured with a
 1280x1024 endoscope-like image.  Together that is ~224k triangles, so the 125k budget
-forces decimation on every capture, as in the real pipeline.
+forces decimation on every capture, as in the real pipeline (the demo case: 111k pre-op
+triangles + a 61k-triangle surface).
 
-Timed (median of --repeat runs):
+Timed (median of --repeat runs, wall and CPU):
 
-- ``scene``: build_capture_scene + to_glb (decimation, PNG texture) + atomic write;
-  once with the texture as an RGB array (PNG encoded here) and once with the PNG file
-  bytes passed through (what a capture that already saved ``left.png`` can do);
-- ``overlay``: render_overlay (prostate, tumour, NVBs, urethra outlines) + write_png.
+- ``scene``: build_capture_scene + to_glb, texture = the left image's PNG file bytes;
+  *before*: from the pre-op models (decimated per capture), *after*: from the display
+  meshes pre-op stores once (``prepare_display_meshes``, timed on its own);
+- ``overlay``: render_overlay (prostate, tumour, NVBs, urethra outlines);
+- ``write``: the two PNG encodes of a capture (overlay.png, error_histogram.png):
+  the overlay at OpenCV's default (level 3) and at ours (level 1, Huffman-only, Up filter),
+  with file sizes; the histogram drawn by OpenCV and by matplotlib (warm);
+- the texture as PNG file bytes (passed through), or encoded from an array as PNG / JPEG 90.
 
-Baselines, same data, same run:
+Baselines, same data, same run: trimesh's GLB export of the same meshes (no budget, no
+texture), and overlay silhouettes rasterised with one ``cv2.fillConvexPoly`` per triangle.
 
-- trimesh's GLB export of the same meshes (no budget, no texture);
-- overlay silhouettes rasterised with one ``cv2.fillConvexPoly`` call per triangle
-  (compared with ``render_overlay`` alone, without the PNG writing).
-
-Target (issue 6): scene + overlay <= ~0.2 s of the 1.5 s capture budget on 2 cores.
+Target (issue 13): scene + overlay + write <= 0.1 s on 2 cores.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -39,10 +40,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from ralpmr.scene import gltf as gltf_module  # noqa: E402
-from ralpmr.scene import overlay as overlay_module  # noqa: E402
-from ralpmr.scene.gltf import build_capture_scene  # noqa: E402
-from ralpmr.scene.overlay import encode_png, project_points, render_overlay, write_png  # noqa: E402
+from ralpmr.scene.display import prepare_display_meshes  # noqa: E402
+from ralpmr.scene.images import encode_jpeg, encode_png  # noqa: E402
+from ralpmr.scene.overlay import project_points, render_overlay  # noqa: E402
+from ralpmr.scene.plots import error_histogram_png  # noqa: E402
+from ralpmr.scene.rules import build_capture_scene  # noqa: E402
 from ralpmr.shape.icosphere import geodesic_dome  # noqa: E402
 from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform  # noqa: E402
 
@@ -110,13 +112,7 @@ def fillpoly_outlines(img, meshes_cam) -> np.ndarray:
 CPU_TIMES: dict[int, float] = {}
 
 
-def cold() -> None:
-    """Forget cached decimations/edge topologies: a capture process starts without them."""
-    gltf_module._DECIMATE_CACHE.clear()
-    overlay_module._TOPOLOGY_CACHE.clear()
-
-
-def median_time(fn, repeat: int, *, warm: bool = False) -> float:
+def median_time(fn, repeat: int) -> float:
     """Median wall seconds of *fn*; its median CPU seconds go to ``CPU_TIMES[id(result)]``.
 
     CPU time is reported too because this machine is shared: under load the
@@ -124,8 +120,6 @@ def median_time(fn, repeat: int, *, warm: bool = False) -> float:
     """
     times, cpu = [], []
     for _ in range(repeat):
-        if not warm:
-            cold()
         c0, t0 = time.process_time(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
@@ -139,84 +133,130 @@ def ms(t: float) -> str:
     return f"{t * 1e3:7.1f} ms wall, {CPU_TIMES.get(id(t), float('nan')) * 1e3:6.1f} ms CPU"
 
 
+def cpu(t: float) -> float:
+    return CPU_TIMES[id(t)]
+
+
+def opencv_default_png(rgb) -> bytes:
+    """OpenCV's default PNG (zlib level 3, default strategy, adaptive filters): the 'before' of the overlay."""
+    return cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
+
+
+def workload(args):
+    organs = organ_meshes(args.frequency)
+    V, F, uv = stereo_surface(args.points)
+    image = endoscope_image()
+    T = make_transform(R_LPS_TO_CAMERA_PRIOR, [0.0, 0.0, 110.0])
+    outlined = {k: v for k, v in organs.items() if k in ("prostate", "tumor_1", "nvb_left", "nvb_right", "urethra")}
+    meshes_cam = {k: (apply_transform(T, v), f) for k, (v, f) in outlined.items()}
+    return organs, (V, F, uv), image, T, meshes_cam
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--frequency", type=int, default=32, help="pre-op dome frequency (faces = 20 f^2)")
     ap.add_argument("--points", type=int, default=30_000, help="stereo surface points")
     args = ap.parse_args()
-
     import trimesh  # baseline only
 
-    organs = organ_meshes(args.frequency)
-    V, F, uv = stereo_surface(args.points)
-    image = endoscope_image()
+    organs, (V, F, uv), image, T, meshes_cam = workload(args)
     png_bytes = encode_png(image)
-    T = make_transform(R_LPS_TO_CAMERA_PRIOR, [0.0, 0.0, 110.0])
     extras = {"case_id": "bench", "capture_id": "bench"}
     n_tri = sum(len(f) for _, f in organs.values()) + len(F)
-    print(f"workload: 8 structures x {len(next(iter(organs.values()))[1])} faces + surface {len(V)} points / "
-          f"{len(F)} triangles = {n_tri} triangles; texture {W}x{H}")
+    print(
+        f"workload: 8 structures x {len(organs['prostate'][1])} faces + surface {len(V)} points / "
+        f"{len(F)} triangles = {n_tri} triangles; texture {W}x{H}"
+    )
+    display = prepare_display_meshes(organs)
+    scenes = {}
 
-    outlined = {k: v for k, v in organs.items() if k in ("prostate", "tumor_1", "nvb_left", "nvb_right", "urethra")}
-    meshes_cam = {k: (apply_transform(T, v), f) for k, (v, f) in outlined.items()}
+    def scene(models, texture=png_bytes):
+        sb = build_capture_scene(models, T, (V, F, uv, texture), extras, camera_matrix=K)
+        scenes["glb"] = sb.to_glb()
+        scenes["summary"] = sb.last_summary
 
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        summary = {}
+    overlay = render_overlay(image, meshes_cam, K, DIST)
+    dists = np.abs(np.random.default_rng(0).normal(0, 1.4, 20_000))
+    scene(display)
+    error_histogram_png(dists)  # matplotlib's first figure (~1 s) is not what a warm server pays
+    r = args.repeat
+    t = {
+        "prepare": median_time(lambda: prepare_display_meshes(organs), r),
+        "scene_models": median_time(lambda: scene(organs), r),
+        "scene_display": median_time(lambda: scene(display), r),
+        "overlay": median_time(lambda: render_overlay(image, meshes_cam, K, DIST), r),
+        "png_default": median_time(lambda: opencv_default_png(overlay), r),
+        "png_ours": median_time(lambda: encode_png(overlay), r),
+        "hist_opencv": median_time(lambda: error_histogram_png(dists, renderer="opencv"), r),
+        "hist_mpl": median_time(lambda: error_histogram_png(dists), r),
+        "tex_png": median_time(lambda: encode_png(image), r),
+        "tex_jpeg": median_time(lambda: encode_jpeg(image, 90), r),
+    }
+    sizes = {
+        "png_default": len(opencv_default_png(overlay)),
+        "png_ours": len(encode_png(overlay)),
+        "tex_png": len(png_bytes),
+        "tex_jpeg": len(encode_jpeg(image, 90)),
+    }
+    scene(display)
+    summary = scenes["summary"]
 
-        def scene(texture):
-            sb = build_capture_scene(organs, T, (V, F, uv, texture), extras, camera_matrix=K)
-            summary["s"] = sb.write_glb(tmp / "scene.glb")
+    def trimesh_baseline():
+        sc = trimesh.Scene()
+        for k, (v, f) in organs.items():
+            sc.add_geometry(trimesh.Trimesh(v, f, process=False), node_name=k)
+        sc.add_geometry(trimesh.Trimesh(V, F, process=False), node_name="stereo_surface")
+        return sc.export(file_type="glb")
 
-        def overlay():
-            write_png(tmp / "overlay.png", render_overlay(image, meshes_cam, K, DIST))
+    trimesh_baseline()
+    t["trimesh"] = median_time(trimesh_baseline, r)
+    t["fillpoly"] = median_time(lambda: fillpoly_outlines(image, meshes_cam), max(1, r // 2))
+    report(t, sizes, summary)
 
-        def trimesh_baseline():
-            sc = trimesh.Scene()
-            for k, (v, f) in organs.items():
-                sc.add_geometry(trimesh.Trimesh(v, f, process=False), node_name=k)
-            sc.add_geometry(trimesh.Trimesh(V, F, process=False), node_name="stereo_surface")
-            (tmp / "trimesh.glb").write_bytes(sc.export(file_type="glb"))
 
-        def overlay_baseline():
-            fillpoly_outlines(image, meshes_cam)
-
-        scene(png_bytes)  # warm-up (imports, caches)
-        overlay()
-        t_scene_array = median_time(lambda: scene(image), args.repeat)
-        t_scene_bytes = median_time(lambda: scene(png_bytes), args.repeat)
-        t_overlay = median_time(overlay, args.repeat)
-        t_warm = median_time(lambda: (scene(png_bytes), overlay()), args.repeat, warm=True)
-        trimesh_baseline()
-        t_trimesh = median_time(trimesh_baseline, args.repeat)
-        t_fill = median_time(overlay_baseline, max(1, args.repeat // 2))
-        t_overlay_only = median_time(lambda: render_overlay(image, meshes_cam, K, DIST), args.repeat)
-        from ralpmr.scene.plots import error_histogram_png
-
-        dists = np.abs(np.random.default_rng(0).normal(0, 1.4, 20_000))
-        t_hist = median_time(lambda: error_histogram_png(dists, renderer="opencv"), args.repeat)
-        s = summary["s"]
-
+def report(t: dict, sizes: dict, summary) -> None:
     import os
 
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"scene.glb: {s.describe()}")
-    print(f"scene (texture as RGB array -> PNG) : {ms(t_scene_array)}")
-    print(f"scene (texture as PNG file bytes)   : {ms(t_scene_bytes)}")
-    print(f"overlay (render + write_png)        : {ms(t_overlay)}")
-    print(f"overlay render only                 : {ms(t_overlay_only)}")
-    cpu = CPU_TIMES[id(t_scene_bytes)] + CPU_TIMES[id(t_overlay)]
-    print(f"scene (PNG bytes) + overlay         : {(t_scene_bytes + t_overlay) * 1e3:7.1f} ms wall, "
-          f"{cpu * 1e3:6.1f} ms CPU (target <= ~200 ms)")
-    print(f"error histogram, renderer='opencv'  : {ms(t_hist)}")
-    print(f"same, pre-op decimation/topology cached (nudge, reprocess): {ms(t_warm)}")
-    print(f"baseline trimesh GLB export (no budget, no texture): {ms(t_trimesh)} "
-          f"-> ralpmr scene (bytes) / trimesh = {t_scene_bytes / t_trimesh:.2f} wall, "
-          f"{CPU_TIMES[id(t_scene_bytes)] / CPU_TIMES[id(t_trimesh)]:.2f} CPU")
-    print(f"baseline per-triangle fillConvexPoly overlay render: {ms(t_fill)} "
-          f"-> ralpmr render / baseline = {t_overlay_only / t_fill:.2f} wall, "
-          f"{CPU_TIMES[id(t_overlay_only)] / CPU_TIMES[id(t_fill)]:.2f} CPU")
+    print(f"scene.glb: {summary.describe()}")
+    print(f"pre-op display meshes (once per case, at pre-op): {ms(t['prepare'])}")
+    print(f"scene before, from the models (decimated per capture): {ms(t['scene_models'])}")
+    print(
+        f"scene after, from the stored display meshes        : {ms(t['scene_display'])}"
+        f"  -> {cpu(t['scene_display']) / cpu(t['scene_models']):.2f} of before (CPU)"
+    )
+    print(f"overlay render                                     : {ms(t['overlay'])}")
+    print(
+        f"overlay.png before, OpenCV default (level 3)       : {ms(t['png_default'])}, "
+        f"{sizes['png_default'] / 1e6:.2f} MB"
+    )
+    print(f"overlay.png after, level 1 Huffman-only, Up filter : {ms(t['png_ours'])}, {sizes['png_ours'] / 1e6:.2f} MB")
+    print(f"error_histogram.png, OpenCV                        : {ms(t['hist_opencv'])}")
+    print(
+        f"error_histogram.png, matplotlib (warm)             : {ms(t['hist_mpl'])}"
+        f"  -> {cpu(t['hist_mpl']) / cpu(t['hist_opencv']):.1f}x OpenCV's CPU"
+    )
+    print(
+        f"texture: PNG file bytes passed through (0 ms); from an array: PNG {ms(t['tex_png'])}, "
+        f"{sizes['tex_png'] / 1e6:.2f} MB; JPEG 90 {ms(t['tex_jpeg'])}, {sizes['tex_jpeg'] / 1e6:.2f} MB"
+    )
+    after = cpu(t["scene_display"]) + cpu(t["overlay"]) + cpu(t["png_ours"]) + cpu(t["hist_opencv"])
+    before = cpu(t["scene_models"]) + cpu(t["overlay"]) + cpu(t["png_default"]) + cpu(t["hist_opencv"])
+    wall = t["scene_display"] + t["overlay"] + t["png_ours"] + t["hist_opencv"]
+    print(
+        f"scene + overlay + write (two PNGs), after : {wall * 1e3:7.1f} ms wall, {after * 1e3:6.1f} ms CPU "
+        f"(before: {before * 1e3:6.1f} ms CPU; target <= 100 ms)"
+    )
+    print(
+        f"baseline trimesh GLB export (no budget, no texture): {ms(t['trimesh'])} "
+        f"-> ralpmr scene / trimesh = {cpu(t['scene_display']) / cpu(t['trimesh']):.2f} CPU"
+    )
+    print(
+        f"baseline per-triangle fillConvexPoly overlay render: {ms(t['fillpoly'])} "
+        f"-> ralpmr render / baseline = {cpu(t['overlay']) / cpu(t['fillpoly']):.2f} CPU"
+    )
+
 
 if __name__ == "__main__":
     main()

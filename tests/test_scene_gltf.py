@@ -23,7 +23,7 @@ from ralpmr.scene.gltf import (
     unique_edges,
 )
 from ralpmr.organs import TUMOR_COLOR, TUMOR_EMISSIVE, organ_color
-from ralpmr.scene.display import DisplayMeshes, prepare_display_meshes
+from ralpmr.scene.display import PREOP_DISPLAY_TRIANGLES, DisplayMeshes, prepare_display_meshes
 from ralpmr.scene.glb import pack_glb
 from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
 
@@ -508,7 +508,7 @@ def test_display_meshes_made_once_give_the_same_scene(tmp_path):
     """Pre-op's stored display meshes and the raw models give the same capture scene, within the budget."""
     organs = organ_set(n_lat=90, n_lon=180)  # 8 x ~32k triangles: decimated
     display = prepare_display_meshes(organs)
-    assert display.n_triangles <= 75_000 and len(display.meshes["prostate"][1]) <= 3_000
+    assert display.n_triangles <= PREOP_DISPLAY_TRIANGLES and len(display.meshes["prostate"][1]) <= 3_000
     assert set(display.normals) == set(organs) - {"prostate"}
     stored = DisplayMeshes.from_npz(display.to_npz_bytes())
     for k, (V, F) in display.meshes.items():

@@ -319,10 +319,9 @@ class SceneBuilder:
         summary = GlbSummary(decimated=decimated, max_triangles=max_triangles)
         nodes_json = [self._node_json(nid, records.get(nid), doc, summary) for nid in range(len(self._nodes))]
         gltf = self._gltf_json(nodes_json, doc, summary)
-        bin_data = doc.buf.data()
-        if bin_data:
-            gltf["buffers"] = [{"byteLength": len(bin_data)}]
-        data = glb.pack_glb(gltf, bin_data)
+        if doc.buf.length:
+            gltf["buffers"] = [{"byteLength": doc.buf.length}]
+        data = glb.pack_glb(gltf, doc.buf.parts)
         summary.n_bytes = len(data)
         summary.seconds = time.perf_counter() - t0
         self.last_summary = summary

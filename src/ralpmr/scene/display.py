@@ -39,8 +39,10 @@ __all__ = [
 #: File name of the stored display meshes in a case's ``preop/`` folder.
 DISPLAY_MESHES_NAME = "display_meshes.npz"
 
-#: Triangles the pre-op structures get of a capture scene's budget (the stereo surface gets the rest).
-PREOP_DISPLAY_TRIANGLES = 75_000
+#: Triangles the pre-op structures get of a capture scene's budget.  The stereo surface gets
+#: the rest, 65k: a 1280x1024 capture's surface (61k on the demo) then needs no decimation
+#: per capture, which was most of the scene's time.
+PREOP_DISPLAY_TRIANGLES = 60_000
 
 #: Triangles kept for the prostate wireframe.
 WIREFRAME_TRIANGLES = 3_000

@@ -108,16 +108,21 @@ def matrix_list(M) -> list[float] | None:
     return [float(v) for v in M.T.reshape(-1)]
 
 
-def pack_glb(gltf: dict, bin_data: bytes) -> bytes:
-    """The GLB file: 12-byte header, the JSON chunk (space-padded) and the BIN chunk (zero-padded)."""
+def pack_glb(gltf: dict, bin_data: bytes | list[bytes]) -> bytes:
+    """The GLB file: 12-byte header, the JSON chunk (space-padded) and the BIN chunk (zero-padded).
+
+    *bin_data* may be the chunk's parts (:attr:`GlbBuffer.parts`): they are joined once, with the rest.
+    """
     js = json.dumps(gltf, separators=(",", ":"), allow_nan=False).encode("utf-8")
     js += b" " * ((-len(js)) % 4)
     chunks = [struct.pack("<II", len(js), CHUNK_JSON), js]
     length = 12 + 8 + len(js)
-    if bin_data:
-        pad = (-len(bin_data)) % 4
-        chunks += [struct.pack("<II", len(bin_data) + pad, CHUNK_BIN), bin_data, b"\0" * pad]
-        length += 8 + len(bin_data) + pad
+    parts = [bin_data] if isinstance(bin_data, bytes) else list(bin_data)
+    n_bin = sum(len(p) for p in parts)
+    if n_bin:
+        pad = (-n_bin) % 4
+        chunks += [struct.pack("<II", n_bin + pad, CHUNK_BIN), *parts, b"\0" * pad]
+        length += 8 + n_bin + pad
     return b"".join([struct.pack("<III", GLB_MAGIC, 2, length), *chunks])
 
 
