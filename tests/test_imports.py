@@ -57,12 +57,22 @@ def _import_targets(module: str, is_pkg: bool, node: ast.Import | ast.ImportFrom
     return out
 
 
+def _is_type_checking_block(stmt: ast.stmt) -> bool:
+    """``if TYPE_CHECKING:`` -- imports only a type checker runs, never the interpreter."""
+    if not isinstance(stmt, ast.If):
+        return False
+    test = stmt.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
 def import_graph(include_lazy: bool) -> dict[str, set[str]]:
     """Edges module → package modules it imports (module level only, or everywhere)."""
     mods = package_modules()
     graph = {}
     for module, (path, is_pkg) in mods.items():
         tree = ast.parse(path.read_text(), filename=str(path))
+        tree.body = [stmt for stmt in tree.body if not _is_type_checking_block(stmt)]
         if include_lazy:
             nodes = list(ast.walk(tree))
         else:  # statements run at import time: top level, and inside top-level try/if/with blocks
