@@ -15,7 +15,8 @@ from .prior import camera_facing
 from .result import RegistrationResult, residual_summary
 
 if TYPE_CHECKING:
-    from .fuzzy import FuzzyFit, Problem
+    from ._prepare import Problem
+    from .fuzzy import FuzzyFit
 
 
 def confidence_stage(
