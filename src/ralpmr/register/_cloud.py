@@ -96,9 +96,10 @@ class NeighbourGrid:
         self.filled = np.zeros(len(self.table), dtype=bool)
 
     def _fill(self, flat: np.ndarray) -> None:
-        need = np.unique(flat[self.active[flat] & ~self.filled[flat]])
-        if not len(need):
+        missing = self.active[flat] & ~self.filled[flat]
+        if not missing.any():
             return
+        need = np.unique(flat[missing])
         cells = np.stack(np.unravel_index(need, tuple(self.dims)), axis=1)
         _, idx = self.tree.query(self.lo + (cells + 0.5) * self.cell, k=self.k)
         self.table[need] = np.asarray(idx, dtype=np.int32).reshape(-1, self.k)

@@ -1,0 +1,62 @@
+"""Registration stage timings on the demo capture, with its truth errors.
+
+    python benchmarks/registration_stages.py [--case cases/demo] [--repeat 3]
+
+Reconstructs the case's intra-op pair once, then runs the capture's registration
+(:func:`ralpmr.pipeline.capture.register_capture`: scene understanding + ``register_view``)
+``--repeat`` times on it and prints, per stage of ``registration.json``'s ``timings_s``
+(prepare, prior, fuzzy_levels, polish, confidence, report), the minimum and the median, and the
+pose's errors against ``truth/truth.json``.  To compare two checkouts, run it from each in turn
+(alternating, on the same machine minutes): this machine's absolute times drift with its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+
+from ralpmr.case import open_case  # noqa: E402
+from ralpmr.io.calibration import load_calibration  # noqa: E402
+from ralpmr.pipeline.capture import register_capture  # noqa: E402
+from ralpmr.pipeline.report import truth_errors_for  # noqa: E402
+from ralpmr.preop_cache import load_preop_fast  # noqa: E402
+from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", default=str(REPO / "cases" / "demo"))
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    case = open_case(args.case, need=("preop",))
+    calib = load_calibration(case.require_calibration())
+    left, right = load_stereo_pair(case.root / "intraop" / "left.png", case.root / "intraop" / "right.png", calib)
+    preop = load_preop_fast(case.preop_dir, write_bundle=False)
+    rec = reconstruct_stereo(left, right, calib, None)
+    rows, result = [], None
+    for _ in range(max(1, args.repeat)):
+        result, *_ = register_capture(preop, rec, left, calib)
+        rows.append(result.extras["timings_s"])
+    assert result is not None
+    print(f"{'stage':14s} {'min s':>8s} {'median s':>9s}")
+    for stage in rows[0]:
+        values = [r[stage] for r in rows]
+        print(f"{stage:14s} {min(values):8.3f} {statistics.median(values):9.3f}")
+    totals = [sum(r.values()) for r in rows]
+    print(f"{'total':14s} {min(totals):8.3f} {statistics.median(totals):9.3f}")
+    truth = truth_errors_for(case.root, result.T_mri_to_camera) or {}
+    print(f"status {result.status} {result.reason}".rstrip())
+    print(
+        f"rotation error {truth.get('rotation_error_deg', float('nan')):.6f} deg, tumour TRE "
+        f"{truth.get('tumour_tre_mm', float('nan')):.6f} mm, predicted TRE {result.predicted_tre_mm:.6f} mm"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
