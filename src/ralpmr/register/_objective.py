@@ -110,6 +110,7 @@ class Level:
         weights: np.ndarray | None = None,
     ):
         self.m, self.n, self.d = model, normals, data
+        self.mn = np.hstack([np.asarray(model, dtype=float), np.asarray(normals, dtype=float)])
         self.mw = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=float)
         self.mgrid = NeighbourGrid(model, cell_mm, n_neighbours, 3.0 * sigma)
         self.dgrid = NeighbourGrid(data, cell_mm, max(3, n_neighbours // 2), 3.0 * sigma)
@@ -161,8 +162,10 @@ class Level:
         dist[far_p] = 0.0
         a = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
         a /= a.sum(axis=1, keepdims=True)
-        ybar = np.einsum("nk,nki->ni", a, self.m[idx]) @ (s * R).T + t
-        nbar = np.einsum("nk,nki->ni", a, self.n[idx]) @ R.T
+        # one gather of points and normals together (the same sums as two)
+        mean_mn = np.einsum("nk,nkj->nj", a, self.mn[idx])
+        ybar = mean_mn[:, :3] @ (s * R).T + t
+        nbar = mean_mn[:, 3:] @ R.T
         nbar /= np.maximum(np.linalg.norm(nbar, axis=1, keepdims=True), 1e-12)
         delta = self.d - ybar
         en = np.einsum("ni,ni->n", nbar, delta)
