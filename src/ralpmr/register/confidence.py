@@ -211,9 +211,11 @@ def deformation_bias(T, tree, model_points, model_normals, data_points, target_m
 
     The fit's normal equations at *T* say how a small change ``δr`` of the residuals moves the
     pose: ``δx = H⁻¹ Jᵀ W δr`` (``W`` the Tukey weights).  A bump of ``params.retraction_mm``
-    toward the camera, Gaussian of ``params.retraction_width_mm``, centred on each paired data
-    point within ``params.retraction_radius_mm`` of a contact, gives ``δr``; the largest rotation
-    and target displacement over those centres are returned.
+    toward the camera, Gaussian of ``params.retraction_width_mm``, centred on each contact and on
+    six points ``params.retraction_radius_mm`` from it, gives ``δr``; the largest rotation and
+    target displacement over those centres are returned.  When the tissue near the contacts was
+    kept out of the fit (:func:`ralpmr.register.visible.deformed_region`), *data_points* no
+    longer hold it and only the bump's tails bias the pose.
 
     Returns
     -------
@@ -236,12 +238,11 @@ def deformation_bias(T, tree, model_points, model_normals, data_points, target_m
     JW = J * w[:, None]
     H = JW.T @ J
     H += 1e-9 * np.trace(H) * np.eye(6)
-    surface = y + r[:, None] * n  # the paired data points
-    near = np.min(np.linalg.norm(surface[:, None, :] - contacts[None, :, :], axis=2), axis=1)
-    centres = surface[(near < p.retraction_radius_mm) & (w > 0)]
-    if not len(centres):
-        # a contact with no fitted tissue within the radius: the tissue nearest to it
-        centres = surface[np.argmin(near)][None, :]
+    # The bump may be centred anywhere within the radius of a contact: the contact itself and
+    # six points on the radius about it.  The fitted data need not reach them: a bump whose
+    # centre was kept out of the fit biases it only through its tails.
+    offsets = p.retraction_radius_mm * np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
+    centres = (contacts[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
     toward_camera = -(n @ (y.mean(axis=0) / np.linalg.norm(y.mean(axis=0))))
     d2 = np.sum((y[None, :, :] - centres[:, None, :]) ** 2, axis=2)
     dr = p.retraction_mm * np.exp(-d2 / (2.0 * p.retraction_width_mm**2)) * toward_camera[None, :]

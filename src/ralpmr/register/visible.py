@@ -21,7 +21,8 @@ The rigid pose stays the reported one.  Pure function on arrays.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 
@@ -48,6 +49,18 @@ class ViewOptions:
         How far the context stage may move the prostate's pose: in a partial view the gland
         alone leaves its roll loose by tens of degrees, which the bladder neck and the
         bundles pin.
+    deformed_radius_mm
+        The tissue within this distance of the tissue under an instrument tip
+        (:func:`tissue_under_tips`) is kept out of the rigid fit: a retraction or a press
+        deforms it by a few mm, which the rigid fit would absorb by turning the whole model.
+        0 (the default): fit it.  Measured on the surgical phantoms (``docs/registration.md``):
+        10 mm leaves most of a 6–9 mm wide bump in the data and one pose wrong but ok; 15–20 mm
+        removes so much of the view that the model slides over the hole.
+    contact_ring_px
+        Radius (px at 1280 px width) of the tissue around a tip whose depth gives the tissue
+        under it.
+    jaw_mm
+        The last this many mm of an instrument (jaws and wrist) may hold tissue.
     """
 
     min_prostate_fraction: float = 0.10
@@ -55,6 +68,9 @@ class ViewOptions:
     context: bool = True
     context_max_change_deg: float = 25.0
     context_max_change_mm: float = 10.0
+    deformed_radius_mm: float = 0.0
+    contact_ring_px: float = 80.0
+    jaw_mm: float = 12.0
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -67,28 +83,174 @@ def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
     return float(np.median(np.diff(xs))) ** 2 if len(xs) > 1 else 1.0
 
 
-def tissue_under_tips(points: np.ndarray, pixels: np.ndarray, tips_px: np.ndarray) -> np.ndarray:
-    """The tissue an instrument tip may press on: per tip, the kept point whose pixel is nearest.
+def tissue_under_tips(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    ends,
+    K: np.ndarray,
+    *,
+    jaw_mm: float = 12.0,
+    spacing_mm: float = 2.0,
+    ring_px: float = 80.0,
+) -> np.ndarray:
+    """The tissue the instruments' jaws may hold: points on the tissue surface behind their distal parts.
+
+    The jaws hide the tissue they hold, so it is the jaws' lines of sight at the depth of the
+    tissue around the tip (the median depth of the tissue points whose pixels lie within
+    *ring_px* of it; the nearest 20 when fewer do), over the last *jaw_mm* of each instrument
+    (measured along the region at that depth), every *spacing_mm*.
 
     Parameters
     ----------
     points, pixels
         The tissue's stereo points (camera mm) and their left-image pixels.
-    tips_px
-        ``(K, 2)`` tip pixels (:func:`ralpmr.stereo.segment.instrument_tips`).
+    ends
+        :func:`ralpmr.stereo.segment.instrument_ends` of the instrument mask.
+    K
+        Left camera matrix (3x3).
+    jaw_mm, spacing_mm
+        Length of the distal part that may hold tissue, and the spacing of the points along it.
+    ring_px
+        Radius (px) of the tissue around a tip whose depth it is held against.
 
     Returns
     -------
     numpy.ndarray
-        ``(K, 3)`` camera mm (``(0, 3)`` without tips or points).
+        ``(M, 3)`` camera mm, the tips first (one per instrument), then the distal samples;
+        ``(0, 3)`` without instruments or tissue.
     """
     pts = np.asarray(points, float).reshape(-1, 3)
-    tips = np.asarray(tips_px, float).reshape(-1, 2)
-    if not len(pts) or not len(tips):
-        return np.zeros((0, 3))
     px = np.asarray(pixels, float).reshape(-1, 2)
-    nearest = np.argmin(np.linalg.norm(px[None, :, :] - tips[:, None, :], axis=2), axis=1)
-    return pts[nearest]
+    if not len(pts) or not len(ends):
+        return np.zeros((0, 3))
+    Km = np.asarray(K, float)
+    K_inv, f = np.linalg.inv(Km), float(Km[0, 0])
+
+    def lift(uv, z):
+        rays = np.column_stack([uv, np.ones(len(uv))]) @ K_inv.T
+        return rays * (z / rays[:, 2:3])
+
+    tips, distal = [], []
+    for tip, part in ends:
+        d = np.linalg.norm(px - tip, axis=1)
+        ring = d < ring_px
+        if ring.sum() < 5:
+            ring = d <= np.sort(d)[min(19, len(d) - 1)]
+        z = float(np.median(pts[ring, 2]))
+        tips.append(lift(np.asarray(tip, float)[None, :], z)[0])
+        step_px = spacing_mm * f / z
+        bins = np.floor(part[:, 2] / step_px).astype(int)
+        for b in range(1, int(jaw_mm / spacing_mm) + 1):
+            sel = bins == b
+            if sel.any():
+                distal.append(lift(part[sel, :2].mean(axis=0)[None, :], z)[0])
+    return np.vstack([np.asarray(tips), np.asarray(distal).reshape(-1, 3)])
+
+
+def deformed_region(points: np.ndarray, contacts: np.ndarray, radius_mm: float) -> np.ndarray:
+    """The tissue an instrument may have deformed: points within *radius_mm* of a contact.
+
+    Parameters
+    ----------
+    points
+        ``(N, 3)`` camera mm.
+    contacts
+        ``(K, 3)`` camera mm (:func:`tissue_under_tips`).
+    radius_mm
+        Exclusion radius; 0 or no contacts: nothing.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(N,)`` boolean.
+    """
+    pts = np.asarray(points, float).reshape(-1, 3)
+    c = np.asarray(contacts, float).reshape(-1, 3)
+    if not len(pts) or not len(c) or radius_mm <= 0:
+        return np.zeros(len(pts), bool)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(c).query(pts, k=1)
+    return d < radius_mm
+
+
+def _view_mask(pts, px, image_size, excluded, instrument) -> np.ndarray:
+    """Points to fit: finite, outside the excluded pixels, not instrument by geometry."""
+    from ..stereo.segment import instrument_points
+
+    w, h = image_size
+    keep = np.all(np.isfinite(pts), axis=1)
+    if excluded is not None and len(pts):
+        ij = np.clip(np.round(px).astype(int), 0, [w - 1, h - 1])
+        keep &= ~np.asarray(excluded, bool)[ij[:, 1], ij[:, 0]]
+    if instrument is not None and len(pts):
+        keep &= ~instrument_points(pts, px, np.asarray(instrument, bool))
+    return keep
+
+
+def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -> RegistrationOptions:
+    opts = options or RegistrationOptions()
+    if not vo.context:
+        return opts
+    return RegistrationOptions(
+        **{
+            **opts.__dict__,
+            "context_max_change_deg": vo.context_max_change_deg,
+            "context_max_change_mm": vo.context_max_change_mm,
+        }
+    )
+
+
+def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_size) -> float:
+    """Share of the image where the registered prostate meets the (unmasked) tissue."""
+    w, h = image_size
+    if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
+        return 0.0
+    res = surface_residuals(
+        result.T_mri_to_camera, np.asarray(model_points, float), np.asarray(model_normals, float), tissue
+    )
+    return float(np.sum(res < INLIER_THRESHOLD_MM) * area / (w * h))
+
+
+def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo: ViewOptions) -> None:
+    if prostate_fraction >= vo.min_prostate_fraction:
+        return
+    if prostate_fraction < vo.not_visible_fraction or result.status == "failed":
+        # No plausible fit explains more than a sliver of the image: nothing says the gland is there.
+        why = f"prostate not visible (the best fit meets only {100 * prostate_fraction:.1f} % of the image)"
+    else:
+        why = (
+            f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
+            f"(< {100 * vo.min_prostate_fraction:g} %)"
+        )
+    result.reason = why + ("; " + result.reason if result.reason else "")
+    result.status = "failed"
+
+
+def _not_visible(tissue_fraction: float) -> RegistrationResult:
+    return RegistrationResult(
+        status="failed",
+        T_mri_to_camera=np.eye(4),
+        confidence=0.0,
+        reason=f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image "
+        "shows tissue (the rest is instruments, fat or no stereo match)",
+    )
+
+
+def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, **fixed) -> RegistrationResult:
+    """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
+
+    The global search needs all the tissue (without the middle of the view it finds wrong
+    minima); the local fit and the predicted error then use only what is not deformed.
+    """
+    fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
+    T_init = None
+    if (tissue & ~keep).any():
+        first = fit(pts[tissue], data_pixels=px[tissue], options=replace(opts, confidence=False))
+        if np.isfinite(first.T_mri_to_camera).all() and first.converged:
+            T_init = first.T_mri_to_camera
+            opts = replace(opts, levels=tuple(opts.levels[-1:]))
+    return fit(pts[keep], data_pixels=px[keep], T_init=T_init, options=opts, contact_points=contacts)
 
 
 def register_view(
@@ -120,98 +282,56 @@ def register_view(
     image_size, K
         ``(w, h)`` and the left camera matrix.
     excluded, instrument
-        (H, W) boolean masks of the left image: pixels kept out of the fit, and the
-        instrument pixels (for the geometric instrument test).  None: no masking.
+        (H, W) boolean masks of the left image: pixels kept out of the fit, and the instrument
+        pixels (geometric instrument test, tips).  None: no masking.
     context_points, context_normals
         The other visible structures' points and normals (LPS mm), or None.
     target_mri
         Tumour centroid (LPS mm) for ``predicted_tre_mm``.
     step_px
         The reconstruction grid's spacing (px): each point stands for ``step_px²`` pixels.
-    reconstruction_flags, options
-        As for :func:`ralpmr.register.fuzzy.register_surface`.
-    view_options
-        :class:`ViewOptions`.
+    reconstruction_flags, options, view_options
+        As for :func:`ralpmr.register.fuzzy.register_surface`; :class:`ViewOptions`.
 
     Returns
     -------
     (RegistrationResult, dict)
         The result, and the view figures: ``n_points``, ``n_masked``, ``tissue_fraction``,
-        ``prostate_fraction`` (shares of the image), ``keep`` (boolean per input point).
+        ``prostate_fraction`` (shares of the image), ``instrument_contacts`` (camera mm, the
+        tissue under each tip), ``n_deformed``; and, per input point, ``keep`` (fitted) and
+        ``deformed`` (tissue near a contact: seen, not fitted).
     """
-    from ..stereo.segment import instrument_points, instrument_tips
+    from ..stereo.segment import instrument_ends
 
     vo = view_options or ViewOptions()
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     px = np.asarray(pixels, dtype=float).reshape(-1, 2)
     w, h = image_size
-    keep = np.all(np.isfinite(pts), axis=1)
-    if excluded is not None and len(pts):
-        ij = np.clip(np.round(px).astype(int), 0, [w - 1, h - 1])
-        keep &= ~np.asarray(excluded, bool)[ij[:, 1], ij[:, 0]]
-    if instrument is not None and len(pts):
-        keep &= ~instrument_points(pts, px, np.asarray(instrument, bool))
+    tissue = _view_mask(pts, px, image_size, excluded, instrument)
     area = _pixel_area(px, step_px)
-    tissue_fraction = float(keep.sum() * area / (w * h))
-    info = {"n_points": int(len(pts)), "n_masked": int((~keep).sum()), "tissue_fraction": tissue_fraction, "keep": keep}
-    opts = options or RegistrationOptions()
-    if vo.context:
-        opts = RegistrationOptions(
-            **{
-                **opts.__dict__,
-                "context_max_change_deg": vo.context_max_change_deg,
-                "context_max_change_mm": vo.context_max_change_mm,
-            }
-        )
+    tissue_fraction = float(tissue.sum() * area / (w * h))
+    info: dict = {"n_points": int(len(pts)), "tissue_fraction": tissue_fraction}
+    contacts = np.zeros((0, 3))
+    if instrument is not None and tissue.any():
+        ends = instrument_ends(np.asarray(instrument, bool))
+        ring = vo.contact_ring_px * w / 1280.0
+        contacts = tissue_under_tips(pts[tissue], px[tissue], ends, K, jaw_mm=vo.jaw_mm, ring_px=ring)
+    deformed = tissue & deformed_region(pts, contacts, vo.deformed_radius_mm)
+    keep = tissue & ~deformed
+    info.update(n_masked=int((~keep).sum()), n_deformed=int(deformed.sum()), keep=keep, deformed=deformed)
+    info["instrument_contacts"] = contacts.round(3).tolist()
     if tissue_fraction < vo.not_visible_fraction:
-        result = RegistrationResult(
-            status="failed",
-            T_mri_to_camera=np.eye(4),
-            confidence=0.0,
-            reason=f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image "
-            "shows tissue (the rest is instruments, fat or no stereo match)",
-        )
         info["prostate_fraction"] = 0.0
-        return result, info
-    contacts = None
-    if instrument is not None and keep.any():
-        contacts = tissue_under_tips(pts[keep], px[keep], instrument_tips(np.asarray(instrument, bool)))
-    result = register_surface(
-        model_points,
-        model_normals,
-        pts[keep],
-        data_pixels=px[keep],
-        image_size=image_size,
-        K=K,
-        options=opts,
-        reconstruction_flags=reconstruction_flags,
-        context_points=context_points if vo.context else None,
-        context_normals=context_normals if vo.context else None,
-        target_mri=target_mri,
-        contact_points=contacts,
-    )
-    m = np.asarray(model_points, float)
-    n = np.asarray(model_normals, float) if model_normals is not None else None
-    if n is not None and np.isfinite(result.T_mri_to_camera).all():
-        res = surface_residuals(result.T_mri_to_camera, m, n, pts[keep])
-        prostate_fraction = float(np.sum(res < INLIER_THRESHOLD_MM) * area / (w * h))
-    else:
-        prostate_fraction = 0.0
-    info["prostate_fraction"] = prostate_fraction
-    info["instrument_contacts"] = 0 if contacts is None else int(len(contacts))
-    result.extras["view"] = {k: v for k, v in info.items() if k != "keep"}
-    if prostate_fraction < vo.min_prostate_fraction:
-        if prostate_fraction < vo.not_visible_fraction or result.status == "failed":
-            # No plausible fit explains more than a sliver of the image: nothing says the gland is there.
-            why = f"prostate not visible (the best fit meets only {100 * prostate_fraction:.1f} % of the image)"
-        else:
-            why = (
-                f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
-                f"(< {100 * vo.min_prostate_fraction:g} %)"
-            )
-        result.reason = why + ("; " + result.reason if result.reason else "")
-        result.status = "failed"
+        return _not_visible(tissue_fraction), info
+    ctx = (context_points, context_normals) if vo.context else (None, None)
+    fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
+    opts = _with_context_limits(options, vo)
+    found = contacts if instrument is not None else None
+    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, **fixed)
+    info["prostate_fraction"] = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, image_size)
+    result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
+    _visibility_verdict(result, info["prostate_fraction"], vo)
     return result, info
 
 
-__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "register_view", "tissue_under_tips"]
+__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "deformed_region", "register_view", "tissue_under_tips"]

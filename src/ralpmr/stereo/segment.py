@@ -317,8 +317,31 @@ def instrument_points(
     return out
 
 
-def instrument_tips(instrument: np.ndarray, *, min_fraction: float = 0.004) -> np.ndarray:
-    """Left-image pixels of the instrument tips: where an instrument may press on the tissue.
+def _geodesic_from_border(region: np.ndarray) -> np.ndarray | None:
+    """Steps from the image border along *region* (−1 outside); None if it does not touch the border."""
+    import cv2
+
+    border = np.zeros_like(region)
+    for edge in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
+        border[edge] = region[edge]
+    if not border.any():
+        return None
+    # breadth-first by repeated dilation inside the region
+    dist = np.full(region.shape, -1, int)
+    front = border.copy()
+    dist[front] = 0
+    k = np.ones((3, 3), np.uint8)
+    d = 0
+    while front.any():
+        d += 1
+        grown = cv2.dilate(front.astype(np.uint8), k).astype(bool) & region & (dist < 0)
+        dist[grown] = d
+        front = grown
+    return dist
+
+
+def instrument_ends(instrument: np.ndarray, *, min_fraction: float = 0.004) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each instrument's tip and its distal part (the jaws and the wrist that hold the tissue).
 
     Instruments enter from outside the view, so each instrument region's tip is its pixel
     farthest (geodesically, along the region) from where it meets the image border.  Regions
@@ -331,44 +354,46 @@ def instrument_tips(instrument: np.ndarray, *, min_fraction: float = 0.004) -> n
 
     Returns
     -------
-    numpy.ndarray
-        (K, 2) tip pixels ``(x, y)``, one per instrument region (K may be 0).
+    list of (tip, distal)
+        Per instrument region: the tip pixel ``(x, y)``, and ``(M, 3)`` rows ``(x, y, steps)`` of
+        the region's pixels (on a grid of at most ~320 px width) with their distance, along the
+        region, back from the tip (px of the full image).
     """
     import cv2
 
     mask = np.asarray(instrument, bool)
-    h, w = mask.shape
     if not mask.any():
-        return np.zeros((0, 2))
+        return []
     # at most ~320 px wide: the geodesic distance is a breadth-first sweep over the pixels
-    step = max(1, int(np.ceil(w / 320)))
+    step = max(1, int(np.ceil(mask.shape[1] / 320)))
     small = mask[::step, ::step]
     n_lab, labels = cv2.connectedComponents(small.astype(np.uint8), connectivity=8)
-    sh, sw = small.shape
-    tips = []
+    ends = []
     for lab in range(1, n_lab):
         region = labels == lab
-        if region.sum() < min_fraction * sh * sw:
+        if region.sum() < min_fraction * small.size:
             continue
-        border = np.zeros_like(region)
-        for edge in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
-            border[edge] = region[edge]
-        if not border.any():
+        dist = _geodesic_from_border(region)
+        if dist is None:
             continue
-        # geodesic distance from the border contact, by repeated dilation inside the region
-        dist = np.full(region.shape, -1, int)
-        front = border.copy()
-        dist[front] = 0
-        k = np.ones((3, 3), np.uint8)
-        d = 0
-        while front.any():
-            d += 1
-            grown = cv2.dilate(front.astype(np.uint8), k).astype(bool) & region & (dist < 0)
-            dist[grown] = d
-            front = grown
         i, j = np.unravel_index(int(np.argmax(dist)), dist.shape)
-        tips.append((j * step + step / 2.0, i * step + step / 2.0))
-    return np.asarray(tips, float).reshape(-1, 2)
+        ii, jj = np.nonzero(region)
+        back = (dist[i, j] - dist[ii, jj]) * step
+        distal = np.column_stack([jj * step + step / 2.0, ii * step + step / 2.0, back]).astype(float)
+        ends.append((np.array([j * step + step / 2.0, i * step + step / 2.0]), distal))
+    return ends
+
+
+def instrument_tips(instrument: np.ndarray, *, min_fraction: float = 0.004) -> np.ndarray:
+    """Left-image pixels of the instrument tips (:func:`instrument_ends`): where an instrument may hold tissue.
+
+    Returns
+    -------
+    numpy.ndarray
+        (K, 2) tip pixels ``(x, y)``, one per instrument region (K may be 0).
+    """
+    ends = instrument_ends(instrument, min_fraction=min_fraction)
+    return np.asarray([tip for tip, _ in ends], float).reshape(-1, 2)
 
 
 def mask_iou(predicted: np.ndarray, truth: np.ndarray) -> float:
@@ -383,6 +408,7 @@ __all__ = [
     "SegmentParams",
     "SceneMasks",
     "segment_scene",
+    "instrument_ends",
     "instrument_tips",
     "instrument_mask",
     "instrument_points",
