@@ -157,3 +157,22 @@ def test_deformation_bias_is_zero_without_contacts_and_linear_in_the_bump(proble
     assert small["n_centres"] > 0 and small["rotation_deg"] > 0.5
     assert large["rotation_deg"] == pytest.approx(3.0 * small["rotation_deg"], rel=1e-6)
     assert large["target_mm"] == pytest.approx(3.0 * small["target_mm"], rel=1e-6)
+
+
+def test_a_bump_kept_out_of_the_data_biases_the_fit_only_through_its_tails(problem):
+    """With the tissue near the contact left out of the fit, the linearised bias of a bump there shrinks."""
+    from scipy.spatial import cKDTree
+
+    from ralpmr.register.confidence import deformation_bias
+
+    P = problem
+    d, keep, contact = _bumped_window(P, 0.0, window_mm=25.0)
+    m, n = P["model_points"], P["model_normals"]
+    tree = cKDTree(m)
+    far = np.linalg.norm(d - contact, axis=1) > 15.0
+    inside = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact)
+    outside = deformation_bias(P["T_true"], tree, m, n, d[keep & far], P["tumour_mri"], contact)
+    assert inside["n_centres"] == outside["n_centres"] == 7  # the contact and six points on its radius
+    assert inside["rotation_deg"] > 1.0
+    assert outside["rotation_deg"] < 0.5 * inside["rotation_deg"]
+    assert outside["target_mm"] < inside["target_mm"]

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ralpmr.register.prior import transform_errors
 from ralpmr.register.synthetic import make_problem
-from ralpmr.register.visible import ViewOptions, register_view
+from ralpmr.register.visible import ViewOptions, deformed_region, register_view, tissue_under_tips
+from ralpmr.stereo.segment import instrument_ends
 from ralpmr.transforms import apply_transform
 
 
@@ -64,3 +66,51 @@ def test_a_gland_covering_little_of_the_image_fails_with_that_reason(problem):
     assert info["prostate_fraction"] < 0.10
     assert result.status == "failed"
     assert "prostate covers only" in result.reason or "prostate not visible" in result.reason
+
+
+def _bar_instrument(P):
+    """A shaft entering from the left border, its jaws ending in the middle of the image."""
+    w, h = P["image_size"]
+    mask = np.zeros((h, w), bool)
+    mask[h // 2 - 12 : h // 2 + 12, : w // 2] = True
+    return mask
+
+
+def test_the_tissue_under_the_jaws_lies_behind_them_at_the_tissue_depth(problem):
+    P = problem
+    ends = instrument_ends(_bar_instrument(P))
+    assert len(ends) == 1
+    tip_px = ends[0][0]
+    contacts = tissue_under_tips(P["data_points"], P["data_pixels"], ends, P["K"], jaw_mm=12.0, spacing_mm=2.0)
+    proj = P["K"] @ contacts[0]
+    np.testing.assert_allclose(proj[:2] / proj[2], tip_px, atol=1e-6)  # on the tip's line of sight
+    ring = np.linalg.norm(P["data_pixels"] - tip_px, axis=1) < 80.0
+    assert contacts[0, 2] == pytest.approx(np.median(P["data_points"][ring, 2]))
+    distal = contacts[1:]
+    assert 4 <= len(distal) <= 6 and (distal[:, 0] < contacts[0, 0]).all()  # back along the shaft
+    assert 9.0 < np.linalg.norm(distal[-1] - contacts[0]) < 15.0  # the last ~12 mm
+    assert len(tissue_under_tips(P["data_points"], P["data_pixels"], [], P["K"])) == 0
+
+
+def test_deformed_region_is_the_tissue_within_the_radius():
+    pts = np.array([[0.0, 0.0, 50.0], [9.0, 0.0, 50.0], [11.0, 0.0, 50.0]])
+    np.testing.assert_array_equal(deformed_region(pts, np.array([[0.0, 0.0, 50.0]]), 10.0), [True, True, False])
+    assert not deformed_region(pts, np.zeros((0, 3)), 10.0).any()
+    assert not deformed_region(pts, pts[:1], 0.0).any()
+
+
+def test_tissue_near_the_jaws_is_seen_but_not_fitted(problem):
+    P = problem
+    instrument = _bar_instrument(P)
+    default, info0 = _run(P, instrument=instrument)
+    assert info0["n_deformed"] == 0 and len(info0["instrument_contacts"]) >= 5
+    result, info = _run(P, instrument=instrument, view_options=ViewOptions(deformed_radius_mm=8.0))
+    deformed, keep = info["deformed"], info["keep"]
+    assert info["n_deformed"] == deformed.sum() > 0 and not (deformed & keep).any()
+    near = deformed_region(P["data_points"], np.asarray(info["instrument_contacts"]), 8.0)
+    assert (near | ~deformed).all()  # only tissue within the radius is left out
+    assert result.n_data_used <= keep.sum()
+    rot = transform_errors(result.T_mri_to_camera, P["T_true"], P["center_mri"])[0]
+    assert rot < 3.0  # the undeformed gland still registers without the tissue near the jaws
+    # a retraction under the jaws is still possible: the predicted error says so
+    assert result.extras["confidence"]["deformation_rotation_deg"] > 0.0

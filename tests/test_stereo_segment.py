@@ -6,7 +6,14 @@ import cv2
 import numpy as np
 
 from ralpmr.phantom.surgical import LABEL_VALUES
-from ralpmr.stereo.segment import SegmentParams, instrument_points, instrument_tips, mask_iou, segment_scene
+from ralpmr.stereo.segment import (
+    SegmentParams,
+    instrument_ends,
+    instrument_points,
+    instrument_tips,
+    mask_iou,
+    segment_scene,
+)
 
 
 def _left(d):
@@ -104,6 +111,16 @@ def test_instrument_tips_are_the_ends_farthest_from_the_border():
     assert abs(tips[0, 0] - 300) < 6 and 180 <= tips[0, 1] <= 200
     assert abs(tips[1, 1] - 250) < 6 and 500 <= tips[1, 0] <= 520
     assert len(instrument_tips(np.zeros((100, 100), bool))) == 0
+
+
+def test_instrument_ends_give_the_distal_part_measured_back_from_the_tip():
+    mask = np.zeros((400, 640), bool)
+    mask[180:200, :300] = True
+    (tip, distal), = instrument_ends(mask)
+    assert abs(tip[0] - 300) < 6
+    # distance back from the tip along the shaft: about the x distance from the tip
+    np.testing.assert_allclose(distal[:, 2], tip[0] - distal[:, 0], atol=6.0)
+    assert distal[:, 2].min() == 0 and distal[:, 2].max() > 280
 
 
 def test_instrument_tips_on_the_surgical_phantom_lie_on_the_instruments(surgical_dir):

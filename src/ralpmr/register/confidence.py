@@ -205,8 +205,16 @@ def refit_point_to_plane(
     return (T, converged) if return_converged else T
 
 
-def deformation_bias(T, tree, model_points, model_normals, data_points, target_mri, contact_points,
-                     params: ConfidenceParams | None = None) -> dict:
+def deformation_bias(
+    T,
+    tree,
+    model_points,
+    model_normals,
+    data_points,
+    target_mri,
+    contact_points,
+    params: ConfidenceParams | None = None,
+) -> dict:
     """Worst-case pose bias of the final fit from a retraction bump near *contact_points*.
 
     The fit's normal equations at *T* say how a small change ``δr`` of the residuals moves the
@@ -254,6 +262,65 @@ def deformation_bias(T, tree, model_points, model_normals, data_points, target_m
     return out
 
 
+def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
+    """90 % error at the target and in rotation from the pose covariance; the residual scale; N_eff."""
+    s = 1.4826 * float(np.median(np.abs(r)))
+    n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
+    # Independent measurement noise averages over every pair; the model's own error (and the
+    # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
+    variance = s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+    cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
+    lever = target_cam - c
+    Jt = np.hstack([-_skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
+    cov_t = Jt @ cov @ Jt.T
+    cov_tre = K90_3D * float(np.sqrt(max(np.trace(cov_t), 0.0)))
+    cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+    return cov_tre, cov_rot, s, n_eff
+
+
+def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams):
+    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one."""
+    from scipy.spatial.transform import Rotation
+
+    amb_tre, amb_rot, probes = 0.0, 0.0, []
+    # an even subsample bounds the restarts' cost on very dense data
+    dp = d[:: max(1, len(d) // p.probe_max_points)]
+    loss0 = point_losses(T, tree, m, nrm, dp, p.kernel_mm)
+    # The loosest rotations with the translation that best goes with them (the Schur
+    # complement of the translation block): a roll of a smooth gland couples with a slide.
+    Htt_inv = np.linalg.pinv(H[3:, 3:])
+    coupling = -Htt_inv @ H[3:, :3]
+    S = H[:3, :3] + H[:3, 3:] @ coupling
+    evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
+    best_ratio, best_T = np.inf, None
+    angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
+    # the two loosest rotation axes, both ways, at each probe angle
+    for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
+        omega = sign * np.radians(angle) * axis
+        Rp = Rotation.from_rotvec(omega).as_matrix()
+        T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
+        T_end, settled = refit_point_to_plane(
+            T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations, return_converged=True
+        )
+        ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, dp, p.kernel_mm))
+        tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
+        rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
+        probes.append(
+            {
+                "cost_ratio": round(ratio, 4),
+                "tre_mm": round(tre, 3),
+                "rotation_deg": round(rot, 3),
+                "settled": bool(settled),
+            }
+        )
+        # only a restart that settled is another minimum (one still sliding is on a slope)
+        if settled and ratio <= p.ambiguity_cost_ratio:
+            amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+        if ratio < best_ratio:
+            best_ratio, best_T = ratio, T_end
+    return amb_tre, amb_rot, probes, {"cost_ratio": float(best_ratio), "T": best_T}
+
+
 def predict_registration_error(
     T: np.ndarray,
     model_points: np.ndarray,
@@ -272,17 +339,16 @@ def predict_registration_error(
     ----------
     T
         The final ``T_mri_to_camera`` (rigid, or similarity at its scale).
-    model_points, model_normals
-        The model (LPS mm) at the scale of *T* and its outward unit normals.
-    data_points
-        The data the final fit used (camera mm; voxel means of *data_spacing_mm*).
+    model_points, model_normals, data_points
+        The model (LPS mm, at the scale of *T*) with outward unit normals; the data the final
+        fit used (camera mm; voxel means of *data_spacing_mm*).
     target_mri
         The point whose error is predicted (the tumour centroid, LPS mm).
     probe
         Restart the fit from the pose turned about its loosest axes (the ambiguity probes).
     contact_points
-        ``(K, 3)`` camera mm: the tissue under the instrument tips the view shows (where a
-        retraction may have deformed it), or None (no instruments: no deformation term).
+        ``(K, 3)`` camera mm: the tissue under the instruments' jaws (where a retraction may
+        deform it), or None (no instruments: no deformation term).
     params
         :class:`ConfidenceParams`.
 
@@ -292,10 +358,9 @@ def predict_registration_error(
         ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and the parts:
         ``covariance_tre_mm``, ``covariance_rotation_deg``, ``ambiguity_tre_mm``,
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
-        ``deformation_rotation_deg``, ``deformation_tre_mm`` (the bias a retraction under the
-        instruments may cause, :func:`deformation_bias`), ``probes`` (each restart's change and
-        cost ratio), ``best_probe`` (the lowest-cost
-        restart's ``T`` and cost ratio: below 1, the final pose was not the best minimum).
+        ``deformation_rotation_deg``, ``deformation_tre_mm`` (:func:`deformation_bias`), ``probes``
+        (each restart's change and cost ratio), ``best_probe`` (the lowest-cost restart's ``T``
+        and cost ratio: below 1, the final pose was not the best minimum).
     """
     p = params or ConfidenceParams()
     T = np.asarray(T, float)
@@ -307,72 +372,20 @@ def predict_registration_error(
     H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
     out: dict = {"n_pairs": int(len(r))}
     if H is None:
-        out.update(
-            predicted_tre_mm=float("inf"),
-            predicted_rotation_deg=float("inf"),
-            confidence=0.0,
-            reason="too few data points near the registered surface",
-        )
-        return out
-    s = 1.4826 * float(np.median(np.abs(r)))
-    n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
-    # Independent measurement noise averages over every pair; the model's own error (and the
-    # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
-    variance = s**2 + p.model_error_mm**2 * (len(r) / n_eff)
-    cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
-    lever = target_cam - c
-    Jt = np.hstack([-_skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
-    cov_t = Jt @ cov @ Jt.T
-    cov_tre = K90_3D * float(np.sqrt(max(np.trace(cov_t), 0.0)))
-    cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
-
+        inf = float("inf")
+        reason = "too few data points near the registered surface"
+        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": reason}
+    cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        # an even subsample bounds the restarts' cost on very dense data
-        dp = d[:: max(1, len(d) // p.probe_max_points)]
-        loss0 = point_losses(T, tree, m, nrm, dp, p.kernel_mm)
-        # The loosest rotations with the translation that best goes with them (the Schur
-        # complement of the translation block): a roll of a smooth gland couples with a slide.
-        Htt_inv = np.linalg.pinv(H[3:, 3:])
-        coupling = -Htt_inv @ H[3:, :3]
-        S = H[:3, :3] + H[:3, 3:] @ coupling
-        evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
-        from scipy.spatial.transform import Rotation
-
-        best_ratio, best_T = np.inf, None
-        angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
-        # the two loosest rotation axes, both ways, at each probe angle
-        for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
-            omega = sign * np.radians(angle) * axis
-            Rp = Rotation.from_rotvec(omega).as_matrix()
-            T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
-            T_end, settled = refit_point_to_plane(
-                T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations, return_converged=True
-            )
-            ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, dp, p.kernel_mm))
-            tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
-            rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-            probes.append(
-                {
-                    "cost_ratio": round(ratio, 4),
-                    "tre_mm": round(tre, 3),
-                    "rotation_deg": round(rot, 3),
-                    "settled": bool(settled),
-                }
-            )
-            # only a restart that settled is another minimum (one still sliding is on a slope)
-            if settled and ratio <= p.ambiguity_cost_ratio:
-                amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
-            if ratio < best_ratio:
-                best_ratio, best_T = ratio, T_end
-        out["best_probe"] = {"cost_ratio": float(best_ratio), "T": best_T}
+        amb_tre, amb_rot, probes, out["best_probe"] = _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p)
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
         deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p)
+    # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
-    sigma = predicted_tre / K90_3D
-    confidence = chi2_3_cdf((p.tolerance_mm / sigma) ** 2) if sigma > 0 else 1.0
+    confidence = chi2_3_cdf((p.tolerance_mm * K90_3D / max(predicted_tre, 1e-12)) ** 2)
     out.update(
         predicted_tre_mm=predicted_tre,
         predicted_rotation_deg=predicted_rot,
