@@ -192,13 +192,8 @@ def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -
     opts = options or RegistrationOptions()
     if not vo.context:
         return opts
-    return RegistrationOptions(
-        **{
-            **opts.__dict__,
-            "context_max_change_deg": vo.context_max_change_deg,
-            "context_max_change_mm": vo.context_max_change_mm,
-        }
-    )
+    limits = dict(max_change_deg=vo.context_max_change_deg, max_change_mm=vo.context_max_change_mm)
+    return replace(opts, context=replace(opts.context, **limits))
 
 
 def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_size) -> float:
@@ -246,10 +241,14 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     T_init = None
     if (tissue & ~keep).any():
-        first = fit(pts[tissue], data_pixels=px[tissue], options=replace(opts, confidence=False))
+        first = fit(
+            pts[tissue],
+            data_pixels=px[tissue],
+            options=replace(opts, confidence=replace(opts.confidence, enabled=False)),
+        )
         if np.isfinite(first.T_mri_to_camera).all() and first.converged:
             T_init = first.T_mri_to_camera
-            opts = replace(opts, levels=tuple(opts.levels[-1:]))
+            opts = replace(opts, schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])))
     return fit(pts[keep], data_pixels=px[keep], T_init=T_init, options=opts, contact_points=contacts)
 
 
