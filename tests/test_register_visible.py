@@ -102,8 +102,9 @@ def test_deformed_region_is_the_tissue_within_the_radius():
 def test_tissue_near_the_jaws_is_seen_but_not_fitted(problem):
     P = problem
     instrument = _bar_instrument(P)
-    default, info0 = _run(P, instrument=instrument)
+    off, info0 = _run(P, instrument=instrument, view_options=ViewOptions(deformed_radius_mm=0.0))
     assert info0["n_deformed"] == 0 and len(info0["instrument_contacts"]) >= 5
+    assert "deformed_refit" not in off.extras
     result, info = _run(P, instrument=instrument, view_options=ViewOptions(deformed_radius_mm=8.0))
     deformed, keep = info["deformed"], info["keep"]
     assert info["n_deformed"] == deformed.sum() > 0 and not (deformed & keep).any()
@@ -114,3 +115,12 @@ def test_tissue_near_the_jaws_is_seen_but_not_fitted(problem):
     assert rot < 3.0  # the undeformed gland still registers without the tissue near the jaws
     # a retraction under the jaws is still possible: the predicted error says so
     assert result.extras["confidence"]["deformation_rotation_deg"] > 0.0
+    refit = result.extras["deformed_refit"]
+    assert refit["change_deg"] < 5.0 and refit["first_status"] in ("ok", "failed")
+
+
+def test_a_pose_that_turns_without_the_deformed_tissue_fails_and_says_why(problem):
+    strict = ViewOptions(deformed_radius_mm=8.0, max_refit_change_deg=0.0)
+    result, _ = _run(problem, instrument=_bar_instrument(problem), view_options=strict)
+    assert result.status == "failed"
+    assert "when the tissue near the instruments is left out" in result.reason

@@ -323,6 +323,10 @@ def register_capture(preop: dict, rec, left_rgb, calib: StereoCalibration, optio
         target_mri=target, step_px=rec.counts.get("step_px"), reconstruction_flags=list(rec.warnings),
         options=options)
     result.extras.setdefault("view", {})["context_structures"] = ctx
+    if masks is not None and info.get("deformed") is not None and info["deformed"].any():
+        from .stereo.segment import pixels_mask
+
+        masks.deformed = pixels_mask(rec.pixels[info["deformed"]], masks.excluded.shape, rec.counts.get("step_px") or 2)
     return result, masks, rec.points[~info["keep"]], seg_s
 
 

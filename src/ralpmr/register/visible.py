@@ -26,6 +26,7 @@ from functools import partial
 
 import numpy as np
 
+from ..transforms import rotation_angle_deg
 from .fuzzy import RegistrationOptions, register_surface, surface_residuals
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
 
@@ -53,14 +54,18 @@ class ViewOptions:
         The tissue within this distance of the tissue under an instrument tip
         (:func:`tissue_under_tips`) is kept out of the rigid fit: a retraction or a press
         deforms it by a few mm, which the rigid fit would absorb by turning the whole model.
-        0 (the default): fit it.  Measured on the surgical phantoms (``docs/registration.md``):
-        10 mm leaves most of a 6–9 mm wide bump in the data and one pose wrong but ok; 15–20 mm
-        removes so much of the view that the model slides over the hole.
+        It stays in the first, global fit and is left out of the reported local one
+        (``docs/registration.md``: 10 mm measured best; 15–20 mm leave so little of the view
+        that the model slides over the hole).  0: fit it.
     contact_ring_px
         Radius (px at 1280 px width) of the tissue around a tip whose depth gives the tissue
         under it.
     jaw_mm
         The last this many mm of an instrument (jaws and wrist) may hold tissue.
+    max_refit_change_deg
+        With tissue left out as deformed, the rotation between the fit to all the tissue and
+        the reported fit without it above which the pose is failed (it depends on the tissue
+        the instruments may have deformed).
     """
 
     min_prostate_fraction: float = 0.10
@@ -68,9 +73,10 @@ class ViewOptions:
     context: bool = True
     context_max_change_deg: float = 25.0
     context_max_change_mm: float = 10.0
-    deformed_radius_mm: float = 0.0
+    deformed_radius_mm: float = 10.0
     contact_ring_px: float = 80.0
     jaw_mm: float = 12.0
+    max_refit_change_deg: float = 5.0
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -232,24 +238,31 @@ def _not_visible(tissue_fraction: float) -> RegistrationResult:
     )
 
 
-def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, **fixed) -> RegistrationResult:
+def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
     The global search needs all the tissue (without the middle of the view it finds wrong
-    minima); the local fit and the predicted error then use only what is not deformed.
+    minima); the local fit and the predicted error then use only what is not deformed.  A pose
+    that moves by more than ``vo.max_refit_change_deg`` between the two fits depends on the
+    tissue the instruments may have deformed: it is reported failed.
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
-    T_init = None
-    if (tissue & ~keep).any():
-        first = fit(
-            pts[tissue],
-            data_pixels=px[tissue],
-            options=replace(opts, confidence=replace(opts.confidence, enabled=False)),
+    if not (tissue & ~keep).any():
+        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
+    first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=contacts)
+    if not np.isfinite(first.T_mri_to_camera).all():
+        return first
+    local = replace(opts, schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])))
+    result = fit(pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts)
+    change = rotation_angle_deg(result.T_mri_to_camera[:3, :3], first.T_mri_to_camera[:3, :3])
+    result.extras["deformed_refit"] = {"change_deg": change, "first_status": first.status, "first_reason": first.reason}
+    if change > vo.max_refit_change_deg:
+        why = (
+            f"pose turns {change:.1f}° when the tissue near the instruments is left out "
+            f"(> {vo.max_refit_change_deg:g}°): it depends on tissue they may have deformed"
         )
-        if np.isfinite(first.T_mri_to_camera).all() and first.converged:
-            T_init = first.T_mri_to_camera
-            opts = replace(opts, schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])))
-    return fit(pts[keep], data_pixels=px[keep], T_init=T_init, options=opts, contact_points=contacts)
+        result.status, result.reason = "failed", why + ("; " + result.reason if result.reason else "")
+    return result
 
 
 def register_view(
@@ -326,7 +339,7 @@ def register_view(
     fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
-    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, **fixed)
+    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
     info["prostate_fraction"] = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, image_size)
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
     _visibility_verdict(result, info["prostate_fraction"], vo)

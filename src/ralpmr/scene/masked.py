@@ -15,6 +15,7 @@ MASK_COLOURS = {
     "blood": (200, 0, 60),
     "smoke": (200, 200, 200),
     "specular": (255, 255, 255),
+    "deformed": (255, 120, 200),  # tissue near the instruments' jaws: seen, not fitted
 }
 
 

@@ -95,6 +95,7 @@ class SceneMasks:
     blood: np.ndarray
     smoke: np.ndarray
     excluded: np.ndarray  # union, dilated: pixels whose points are kept out of the fit
+    deformed: np.ndarray | None = None  # tissue seen near the instruments' jaws, not fitted (set after registration)
 
     def fractions(self) -> dict:
         """Share of the image each mask covers (JSON-ready)."""
@@ -396,6 +397,19 @@ def instrument_tips(instrument: np.ndarray, *, min_fraction: float = 0.004) -> n
     return np.asarray([tip for tip, _ in ends], float).reshape(-1, 2)
 
 
+def pixels_mask(pixels: np.ndarray, shape: tuple[int, int], radius_px: float) -> np.ndarray:
+    """(H, W) boolean mask of the discs of *radius_px* about *pixels* (``(N, 2)`` x, y): points shown as a region."""
+    import cv2
+
+    h, w = shape
+    mask = np.zeros((h, w), np.uint8)
+    ij = np.round(np.asarray(pixels, float).reshape(-1, 2)).astype(int)
+    ij = ij[(ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)]
+    mask[ij[:, 1], ij[:, 0]] = 1
+    r = max(1, int(np.ceil(radius_px)))
+    return cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).astype(bool)
+
+
 def mask_iou(predicted: np.ndarray, truth: np.ndarray) -> float:
     """Intersection over union of two boolean masks (1 when both are empty)."""
     p, t = np.asarray(predicted, bool), np.asarray(truth, bool)
@@ -413,4 +427,5 @@ __all__ = [
     "instrument_mask",
     "instrument_points",
     "mask_iou",
+    "pixels_mask",
 ]
