@@ -79,12 +79,14 @@ class ConfidenceParams:
         Above these the registration is reported failed: the predicted tumour error; the
         rotation to another minimum of similar cost (the fit is ambiguous); the rotation
         covariance alone (looser: with independent noise it is pessimistic, 12° predicted for
-        a 1° error on the synthetic gland with 1 mm noise).  ``max_predicted_rotation_deg``
-        also bounds the rotation predicted with the deformation under the instruments.
+        a 1° error on the synthetic gland with 1 mm noise).  ``max_predicted_rotation_deg`` is the
+        benchmark's "wrong" limit (5°, as ``max_predicted_tre_mm`` is its 3 mm): a 6° gate let a
+        5.03° pose predicted at 5.6° through as ok.  It also bounds the rotation predicted with
+        the deformation under the instruments.
     retraction_mm, retraction_width_mm, retraction_radius_mm
         The bump an instrument may make (amplitude toward the camera, Gaussian width) and how
-        far from the tissue under its tip it may be centred (the surgical phantom: up to 3 mm,
-        6–9 mm, at the first tip).
+        far from a contact (the tissue under the jaws) it may be centred (the surgical phantom:
+        up to 3 mm, 6–9 mm, under the first instrument's jaws).
     """
 
     kernel_mm: float = 2.0
@@ -97,7 +99,7 @@ class ConfidenceParams:
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
-    max_predicted_rotation_deg: float = 6.0
+    max_predicted_rotation_deg: float = 5.0
     max_covariance_rotation_deg: float = 15.0
     retraction_mm: float = 3.0
     retraction_width_mm: float = 7.5

@@ -252,7 +252,12 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=contacts)
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
-    local = replace(opts, schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])))
+    # local: the finest level only, and no basin hops (a hop would be a global search again)
+    local = replace(
+        opts,
+        schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])),
+        confidence=replace(opts.confidence, basin_hops=0),
+    )
     result = fit(pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts)
     change = rotation_angle_deg(result.T_mri_to_camera[:3, :3], first.T_mri_to_camera[:3, :3])
     result.extras["deformed_refit"] = {"change_deg": change, "first_status": first.status, "first_reason": first.reason}
