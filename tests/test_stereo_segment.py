@@ -131,3 +131,11 @@ def test_instrument_tips_on_the_surgical_phantom_lie_on_the_instruments(surgical
     ij = np.round(tips).astype(int)
     near = cv2.dilate(instrument.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
     assert near[ij[:, 1], ij[:, 0]].all()
+
+
+def test_pixels_mask_draws_discs_about_the_pixels_inside_the_image():
+    from ralpmr.stereo.segment import pixels_mask
+
+    m = pixels_mask(np.array([[10.0, 20.0], [-50.0, 5.0], [99.4, 49.4]]), (50, 100), 2.0)
+    assert m.shape == (50, 100) and m[20, 10] and m[20, 12] and not m[20, 13]
+    assert m[49, 99] and m.sum() == 17 + 7  # a disc of radius 2 (OpenCV's ellipse), one cut by the corner
