@@ -21,8 +21,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = {"ralpmr": REPO / "src" / "ralpmr", "ralpmr_flows": REPO / "flows"}
 
-#: Lazy-import cycles in code another branch is rewriting (issue 15, deliverable 4: split scene/).
-KNOWN_LAZY_CYCLES = [frozenset({"ralpmr.scene.gltf", "ralpmr.scene.overlay"})]
+#: Lazy-import cycles tolerated: none (the scene split, issue 15 deliverable 4, removed the last one).
+KNOWN_LAZY_CYCLES: list[frozenset[str]] = []
 
 
 def package_modules() -> dict[str, tuple[Path, bool]]:
@@ -57,12 +57,22 @@ def _import_targets(module: str, is_pkg: bool, node: ast.Import | ast.ImportFrom
     return out
 
 
+def _is_type_checking_block(stmt: ast.stmt) -> bool:
+    """``if TYPE_CHECKING:`` -- imports only a type checker runs, never the interpreter."""
+    if not isinstance(stmt, ast.If):
+        return False
+    test = stmt.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
 def import_graph(include_lazy: bool) -> dict[str, set[str]]:
     """Edges module → package modules it imports (module level only, or everywhere)."""
     mods = package_modules()
     graph = {}
     for module, (path, is_pkg) in mods.items():
         tree = ast.parse(path.read_text(), filename=str(path))
+        tree.body = [stmt for stmt in tree.body if not _is_type_checking_block(stmt)]
         if include_lazy:
             nodes = list(ast.walk(tree))
         else:  # statements run at import time: top level, and inside top-level try/if/with blocks
@@ -139,10 +149,9 @@ def test_no_new_lazy_import_cycle():
     assert new == []
 
 
-@pytest.mark.xfail(strict=True, reason="scene/gltf.py and scene/overlay.py import each other lazily; the scene "
-                                       "split (issue 15, deliverable 4) removes it -- then drop this mark")
 def test_scene_has_no_lazy_import_cycle():
-    assert KNOWN_LAZY_CYCLES[0] not in cycles(import_graph(include_lazy=True))
+    scene = [sorted(c) for c in cycles(import_graph(include_lazy=True)) if any(m.startswith("ralpmr.scene") for m in c)]
+    assert scene == []
 
 
 _IMPORT_EACH = """
