@@ -74,6 +74,8 @@ class _ProgressArtifact:
 @task
 def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None,
                      served: dict | None = None) -> dict:
+    import time
+
     from ralpmr.capture import run_capture
     from ralpmr.preop_cache import PREOP_CACHE
 
@@ -82,12 +84,39 @@ def run_capture_task(case: str, left: str, right: str, calibration: str | None, 
     def on_stage(name: str, fraction: float) -> None:
         progress.update(100.0 * fraction)
 
+    if served:
+        served = {**served, "pipeline_start_s": time.time() - served["requested_at"]}
     # in `ralpmr serve` the cache is warm: the case's pre-op models are read once per change of preop/
     res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage, source="flow",
                       preop_loader=PREOP_CACHE.get, served=served)
+    if served:  # the surgeon's answer first; the progress artifact, the task's end and the artifacts after
+        announce_ready(res.capture_id, res.folder, res.registration.get("status"), served, written=time.time())
     progress.finish()
     return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration,
             "reconstruction": res.reconstruction}
+
+
+def announce_ready(capture_id: str, folder: Path, status: str | None, served: dict, *, written: float) -> None:
+    """Emit :data:`ralpmr.served_capture.READY_EVENT` for this flow run: its capture folder is complete.
+
+    ``capture --via-server`` returns on it (scene + overlay are on disk); its payload carries the
+    flow's marks (epoch seconds: requested, claimed, pipeline start, written) for the client's
+    timings.  An event that does not go out costs only speed: the client then waits for COMPLETED.
+    """
+    from prefect.events import emit_event
+
+    from ralpmr.served_capture import READY_EVENT
+
+    requested = served["requested_at"]
+    marks = {"requested": requested, "written": written}
+    for mark, key in (("claimed", "claimed_s"), ("pipeline_start", "pipeline_start_s")):
+        if served.get(key) is not None:
+            marks[mark] = requested + served[key]
+    try:
+        emit_event(event=READY_EVENT, resource={"prefect.resource.id": f"prefect.flow-run.{served['flow_run_id']}"},
+                   payload={"capture_id": capture_id, "folder": str(folder), "status": status, "marks": marks})
+    except Exception as exc:  # never fail a written capture over its notification
+        get_run_logger().warning("could not announce capture %s as ready: %s", capture_id, exc)
 
 
 @task
@@ -126,17 +155,23 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
 
 
 def _served_info() -> dict | None:
-    """Flow run id, queue time and request time of the current flow run (None outside a run)."""
+    """Flow run id, request time and the seconds from the request to the claim and to now (None outside a run)."""
     import time
 
     from prefect.context import FlowRunContext
+
+    from .capture_service import CLAIMED_AT
 
     ctx = FlowRunContext.get()
     fr = getattr(ctx, "flow_run", None)
     if fr is None or fr.created is None:
         return None
     requested_at = fr.created.timestamp()
-    return {"flow_run_id": str(fr.id), "requested_at": requested_at, "queue_s": max(0.0, time.time() - requested_at)}
+    info = {"flow_run_id": str(fr.id), "requested_at": requested_at, "queue_s": max(0.0, time.time() - requested_at)}
+    claimed_at = CLAIMED_AT.get()
+    if claimed_at is not None:
+        info["claimed_s"] = max(0.0, claimed_at - requested_at)
+    return info
 
 
 @flow(name="capture", log_prints=True)
@@ -163,8 +198,13 @@ def capture_flow(case: str, left: str, right: str, calibration: str | None = Non
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
         logger.error("capture of %s failed: %s%s", case, where, exc.strerror or exc)
         return Failed(message=f"{where}{exc.strerror or exc}")
-    publish_capture_artifacts(case, result)
     status = result["registration"].get("status")
+    try:
+        publish_capture_artifacts(case, result)
+    except Exception as exc:  # the capture is complete (a client may have returned on it): say both
+        logger.error("capture %s is complete but its artifacts failed: %s", result["capture_id"], exc)
+        return Failed(message=f"capture {result['capture_id']} is complete in {result['folder']} (registration "
+                              f"{status}); publishing its artifacts failed: {type(exc).__name__}: {exc}")
     logger.info("capture %s: registration %s", result["capture_id"], status)
     summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}
     return Completed(message=CAPTURE_MESSAGE.format(capture_id=result["capture_id"], status=status), data=summary)

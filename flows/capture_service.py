@@ -4,12 +4,15 @@ Prefect's runner starts every flow run in a fresh interpreter, which has to impo
 ralpmr, OpenCV and Open3D again (3-6 s on a 2-core machine) and re-read the case's pre-op
 models, for ~1 s of work.  The surgeon's button cannot wait for that, so the ``capture``
 deployment is registered with the server like the others (same name, same UI Run button) but
-its flow runs are picked up by this long-lived worker instead of the runner: it polls the API
-for scheduled runs of that deployment every ``poll_s`` seconds, claims each run (PENDING, which
-the server grants to one claimant only) and runs it with Prefect's own flow engine
+its flow runs are picked up by this long-lived worker instead of the runner.  It subscribes to
+the server's event stream (:mod:`ralpmr.event_stream`) for new scheduled runs of that
+deployment; each event wakes it at once, it claims every due run (PENDING, which the server
+grants to one claimant only) and runs it with Prefect's own flow engine
 (:func:`prefect.flow_engine.run_flow`) in a thread of this process, where everything is
-imported and :data:`ralpmr.preop_cache.PREOP_CACHE` holds each case's pre-op models.  The flow
-run record, its task runs, logs and artifacts are exactly those of any other Prefect run.
+imported and :data:`ralpmr.preop_cache.PREOP_CACHE` holds each case's pre-op models.  Without
+events (the stream reconnecting) it still looks every ``poll_s`` seconds, which also claims a
+run scheduled for later once it is due.  The flow run record, its task runs, logs and artifacts
+are exactly those of any other Prefect run.
 
 Ordering: runs of the same case execute one at a time in the order they were requested;
 different cases run side by side, at most ``max_parallel`` at once (the machine's cores).
@@ -25,6 +28,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
+from contextvars import ContextVar
 from pathlib import Path
 
 from ralpmr.log import get_logger
@@ -36,9 +40,13 @@ CRASH_MESSAGE = (
     "(captures are written complete or not at all): request it again"
 )
 
+#: epoch seconds at which this service claimed the flow run now executing in this context (the
+#: flow reports it as ``served.claimed_s``); None outside the service
+CLAIMED_AT: ContextVar[float | None] = ContextVar("ralpmr_capture_claimed_at", default=None)
+
 
 class WarmCaptureService:
-    """Poll, claim and run the flow runs of one deployment in this process.
+    """Claim and run the flow runs of one deployment in this process, woken by the server's events.
 
     Parameters
     ----------
@@ -46,26 +54,36 @@ class WarmCaptureService:
         The Prefect flow (``capture_flow``).
     deployment_id
         The id of the deployment whose runs this service executes.
+    api_url
+        The Prefect API whose event stream announces new runs (None: no events, poll only).
     poll_s
-        Seconds between polls of the API for scheduled runs.
+        Seconds between looks at the API when no event came (the fallback, and runs scheduled
+        for later).
     max_parallel
         Captures of different cases running at once.
     """
 
-    def __init__(self, flow, deployment_id, *, poll_s: float = 0.1, max_parallel: int = 2):
+    def __init__(self, flow, deployment_id, *, api_url: str | None = None, poll_s: float = 2.0,
+                 max_parallel: int = 2):
         self.flow = flow
         self.deployment_id = deployment_id
+        self.api_url = api_url
         self.poll_s = poll_s
         self._slots = threading.BoundedSemaphore(max_parallel)
         self._queues: dict[str, collections.deque] = {}
         self._busy: set[str] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
         self._client = None
 
     # -- start/stop ---------------------------------------------------------------------------
     def start(self) -> threading.Thread:
+        if self.api_url:
+            listener = threading.Thread(target=self._listen, name="ralpmr-capture-events", daemon=True)
+            listener.start()
+            self._threads.append(listener)
         t = threading.Thread(target=self._poll_loop, name="ralpmr-capture-service", daemon=True)
         t.start()
         self._threads.append(t)
@@ -73,6 +91,7 @@ class WarmCaptureService:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
 
     def _sync_client(self):
         from prefect.client.orchestration import get_client
@@ -115,15 +134,34 @@ class WarmCaptureService:
             remove_partials(Path((fr.parameters or {}).get("case", "")) / "captures")
         return crashed
 
-    # -- polling and dispatch -----------------------------------------------------------------
+    # -- events, polling and dispatch ---------------------------------------------------------
+    def _listen(self) -> None:
+        """Wake the claim loop on every new scheduled run of the deployment (reconnecting as needed)."""
+        from ralpmr.event_stream import EventStream, EventStreamClosed, deployment_runs_filter
+
+        assert self.api_url is not None
+        event_filter = deployment_runs_filter(str(self.deployment_id))
+        while not self._stop.is_set():
+            try:
+                with EventStream(self.api_url, event_filter) as stream:
+                    self._wake.set()  # (re)connected: anything created meanwhile is claimed now
+                    while not self._stop.is_set():
+                        if stream.next_event(timeout_s=1.0) is not None:
+                            self._wake.set()
+            except (EventStreamClosed, OSError, ValueError) as exc:
+                log.info("capture service event stream closed (reconnecting; polling every %.1f s meanwhile): %s",
+                         self.poll_s, exc)
+                self._stop.wait(1.0)
+
     def _poll_loop(self) -> None:
         while not self._stop.is_set():
+            self._wake.clear()  # before the look: an event during it makes the next wait return at once
             try:
                 self.poll_once()
             except Exception as exc:  # the API restarting or busy: keep polling
                 log.warning("capture service poll failed (retrying): %s: %s", type(exc).__name__, exc)
                 self._stop.wait(1.0)
-            self._stop.wait(self.poll_s)
+            self._wake.wait(self.poll_s)
 
     def poll_once(self) -> int:
         """Claim every scheduled run that is due and queue it behind its case; returns how many."""
@@ -141,7 +179,8 @@ class WarmCaptureService:
             if result.state is None or not result.state.is_pending():
                 continue  # another claimant, or the run was cancelled meanwhile
             claimed += 1
-            self._enqueue(fr)
+            stamp = result.state.timestamp
+            self._enqueue(fr, stamp.timestamp() if stamp is not None else time.time())
         return claimed
 
     @staticmethod
@@ -152,10 +191,10 @@ class WarmCaptureService:
         except (OSError, RuntimeError, TypeError):
             return str(case)
 
-    def _enqueue(self, fr) -> None:
+    def _enqueue(self, fr, claimed_at: float) -> None:
         key = self.case_key(fr)
         with self._lock:
-            self._queues.setdefault(key, collections.deque()).append(fr)
+            self._queues.setdefault(key, collections.deque()).append((fr, claimed_at))
             if key in self._busy:
                 return  # the case's runner thread picks it up after the current capture
             self._busy.add(key)
@@ -171,13 +210,14 @@ class WarmCaptureService:
                     self._busy.discard(key)
                     self._queues.pop(key, None)
                     return
-                fr = q.popleft()
+                fr, claimed_at = q.popleft()
             with self._slots:
-                self._execute(fr)
+                self._execute(fr, claimed_at)
 
-    def _execute(self, fr) -> None:
+    def _execute(self, fr, claimed_at: float | None = None) -> None:
         from prefect.flow_engine import run_flow
 
+        CLAIMED_AT.set(claimed_at)  # this thread's context: the flow reads it
         t0 = time.perf_counter()
         try:
             state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")

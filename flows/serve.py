@@ -109,16 +109,27 @@ def warm_up(cases_dir: Path) -> int:
     return n
 
 
-def start_capture_service(poll_s: float = 0.1):
-    """Register ``capture/ralpmr`` and start the warm service that runs its flow runs in this process."""
+def start_capture_service(api_url: str | None = None, poll_s: float = 2.0):
+    """Register ``capture/ralpmr`` and start the warm service that runs its flow runs in this process.
+
+    With *api_url* the service is woken by the server's events for each new run; *poll_s* is
+    its fallback look at the API.
+    """
     from .capture import capture_flow
     from .capture_service import WarmCaptureService
 
     deployment_id = capture_flow.to_deployment(name=DEPLOYMENT).apply()
-    service = WarmCaptureService(capture_flow, deployment_id, poll_s=poll_s, max_parallel=2)
+    service = WarmCaptureService(capture_flow, deployment_id, api_url=api_url, poll_s=poll_s, max_parallel=2)
     service.recover()
     service.start()
     return service
+
+
+def warm_events() -> None:
+    """Open this process's event connection now (its first event costs ~0.5 s), not at the first capture."""
+    from prefect.events import emit_event
+
+    emit_event(event="ralpmr.serve.started", resource={"prefect.resource.id": "ralpmr.serve"})
 
 
 def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0,
@@ -156,7 +167,8 @@ def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settl
         for start in (SIDECARS if sidecars is None else sidecars):
             stops.append(start(server.api_url, cases_dir))
         warm_up(cases_dir)
-        service = start_capture_service()
+        warm_events()
+        service = start_capture_service(server.api_url)
         watcher.prime()
         threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
         print(f"ralpmr serve: Prefect UI at {ui_url_for(server.api_url)} (API {server.api_url}), "

@@ -129,7 +129,7 @@ def report_markdown(case: Case, capture_id: str, registration: dict, reconstruct
     if served:
         lines += ["", f"Served by `ralpmr serve` (flow run `{served.get('flow_run_id')}`):", "",
                   "| served | seconds |", "|---|---|"]
-        lines += [f"| {k} | {served[k]:.3f} |" for k in ("queue_s", "round_trip_s") if served.get(k) is not None]
+        lines += [f"| {k} | {v:.3f} |" for k, v in served.items() if k.endswith("_s") and v is not None]
     lines += [""]
     if "overlay.png" in files:
         lines += ["![overlay](overlay.png)", ""]
@@ -419,10 +419,15 @@ def _write_capture(tmp: Path, case, capture_id, left_path, right_path, rec, left
 
 
 def served_timings(served: dict) -> dict:
-    """``flow_run_id``, ``queue_s`` and ``round_trip_s`` (request → capture complete, now) of a served capture."""
+    """``flow_run_id``, the flow's ``*_s`` marks and ``round_trip_s`` (request → capture complete, now) of a served capture.
+
+    The marks are seconds from the request: ``claimed_s`` (the warm service claimed the run),
+    ``queue_s`` (the flow started), ``pipeline_start_s`` (this capture started).
+    """
     out = {"flow_run_id": served.get("flow_run_id")}
-    if served.get("queue_s") is not None:
-        out["queue_s"] = round(float(served["queue_s"]), 4)
+    for key in ("claimed_s", "queue_s", "pipeline_start_s"):
+        if served.get(key) is not None:
+            out[key] = round(float(served[key]), 4)
     if served.get("requested_at") is not None:
         out["round_trip_s"] = round(time.time() - float(served["requested_at"]), 4)
     return out

@@ -26,6 +26,9 @@ def add_parser(sub, parent):
                    help="run through the `capture` deployment of a running `ralpmr serve` and wait for it")
     p.add_argument("--api-url", metavar="URL", help="Prefect API URL for --via-server (default: PREFECT_API_URL or http://127.0.0.1:4200/api)")
     p.add_argument("--timeout", type=float, default=300.0, metavar="S", help="seconds to wait with --via-server (default: %(default)s)")
+    p.add_argument("--wait-completed", action="store_true",
+                   help="with --via-server: return when the flow run is COMPLETED (artifacts published), "
+                        "not as soon as scene + overlay are on disk")
     p.set_defaults(func=run)
     return p
 
@@ -53,38 +56,53 @@ def run(args) -> int:
 
 
 def _run_via_server(args) -> int:
-    """Trigger the served ``capture`` deployment, wait for its final state, report like the CLI."""
+    """Trigger the served ``capture`` deployment, wait until its capture is on disk, report like the CLI."""
+    import json
+    import os
     import sys
     import time
     from pathlib import Path
 
     from ..errors import RalpmrError
-    from ..orchestration import parse_capture_message, run_deployment_and_wait
+    from ..orchestration import DEFAULT_PORT, api_url_for
+    from ..served_capture import request_capture, served_parts
 
     if args.use_registration:
         raise RalpmrError("--use-registration is not available with --via-server; run the capture in-process")
-    t0 = time.monotonic()
     absolute = lambda p: None if p is None else str(Path(p).resolve())  # noqa: E731  (the server's cwd differs)
-    state = run_deployment_and_wait(
-        "capture", {"case": absolute(args.case), "left": absolute(args.left), "right": absolute(args.right),
-                    "calibration": absolute(args.calibration), "capture_id": args.capture_id},
-        api_url=args.api_url, timeout_s=args.timeout,
-    )
-    round_trip = time.monotonic() - t0
-    if state["state"] != "COMPLETED":
+    params = {"case": absolute(args.case), "left": absolute(args.left), "right": absolute(args.right),
+              "calibration": absolute(args.calibration), "capture_id": args.capture_id}
+    api_url = args.api_url or os.environ.get("PREFECT_API_URL") or api_url_for(DEFAULT_PORT)
+    res = request_capture(api_url, params, timeout_s=args.timeout, wait_completed=args.wait_completed)
+    if res.state not in ("READY", "COMPLETED"):
         # the flow's own message (e.g. the file and what is wrong with it), not just its state
-        raise RalpmrError(f"capture flow run {state['name']} {state['state']}: {state['message']}")
-    parsed = parse_capture_message(state["message"])
-    if parsed is None:
-        raise RalpmrError(f"capture flow run {state['name']} completed without naming its capture "
-                          f"({state['message']!r}); is the server running this version of ralpmr?")
-    capture_id, status = parsed
-    print(Path(args.case).resolve() / "captures" / capture_id)
+        raise RalpmrError(f"capture flow run {res.name} {res.state}: {res.message}")
+    if res.state == "COMPLETED":
+        folder, status = _completed_capture(args.case, res.name, res.message)
+    else:
+        folder, status = res.folder, res.status
+    print(folder)
     if args.verbose:
-        print(f"  flow run {state['name']} ({state['flow_run_id']}): registration {status}, "
-              f"round trip {round_trip:.2f} s")
+        parts = served_parts({**res.marks, "exit": time.time()})
+        print(f"  flow run {res.name} ({res.flow_run_id}) {res.state}: registration {status}; "
+              f"served parts (s): {json.dumps(parts)}")
     if status != "ok":
         print("ralpmr capture: registration failed (overlay carries a banner); see the capture's report.md",
               file=sys.stderr)
         return 3
     return 0
+
+
+def _completed_capture(case, run_name: str, message: str):
+    """``(folder, status)`` named by a COMPLETED capture run's message."""
+    from pathlib import Path
+
+    from ..errors import RalpmrError
+    from ..orchestration import parse_capture_message
+
+    parsed = parse_capture_message(message)
+    if parsed is None:
+        raise RalpmrError(f"capture flow run {run_name} completed without naming its capture "
+                          f"({message!r}); is the server running this version of ralpmr?")
+    capture_id, status = parsed
+    return Path(case).resolve() / "captures" / capture_id, status
