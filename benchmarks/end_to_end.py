@@ -102,7 +102,8 @@ def _p95(values) -> float:
     return float(np.percentile(np.asarray(values, float), 95))
 
 
-def _run_cli(argv: list[str], env: dict) -> float:
+def _run_cli(argv: list[str], env: dict) -> tuple[float, str]:
+    """Wall time and stdout of one ``ralpmr`` process (exit 0, or 3: registration failed, outputs written)."""
     import subprocess
 
     t0 = time.perf_counter()
@@ -111,20 +112,143 @@ def _run_cli(argv: list[str], env: dict) -> float:
     dt = time.perf_counter() - t0
     if r.returncode not in (0, 3):  # 3: the registration failed, but scene + overlay (with its banner) are written
         raise SystemExit(f"`ralpmr {' '.join(argv)}` exited {r.returncode}: {r.stderr.strip()[-500:]}")
-    return dt
+    return dt, r.stdout
 
 
-def via_server(case_arg: Path | None, repeat: int) -> int:
-    """Served round trips (first and warm) beside CLI wall time, in-process pipeline and bare SGBM."""
+def _served_parts(stdout: str) -> dict:
+    """The client's ``served parts (s): {...}`` line (``capture --via-server -v``)."""
     import json
+
+    for line in stdout.splitlines():
+        if "served parts (s): " in line:
+            return json.loads(line.split("served parts (s): ", 1)[1])
+    return {}
+
+
+def _start_serve(tmp: Path, cases: Path, env: dict, port: int):
+    """``ralpmr serve`` in its own process group; returns (process, seconds until it printed its UI line)."""
+    import subprocess
+
+    t0 = time.perf_counter()
+    with open(tmp / "serve.log", "wb") as log:  # the child keeps its own handle
+        proc = subprocess.Popen([str(Path(sys.executable).with_name("ralpmr")), "serve", "--cases", str(cases),
+                                 "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+    while "Prefect UI" not in (tmp / "serve.log").read_text(errors="replace"):  # printed once ready
+        if proc.poll() is not None or time.perf_counter() - t0 > 300:
+            _stop_serve(proc)
+            raise SystemExit(f"ralpmr serve did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
+        time.sleep(0.1)
+    return proc, time.perf_counter() - t0
+
+
+def _stop_serve(proc) -> None:
     import os
     import signal
     import subprocess
 
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+def _completion_tails(api: str, regs: list[dict]) -> list[float]:
+    """Seconds from each served capture on disk to its flow run COMPLETED (artifacts published)."""
+    from datetime import datetime
+
+    from ralpmr.orchestration import wait_for_flow_run
+
+    tails = []
+    for reg in regs:
+        run_id = reg["served"]["flow_run_id"]
+        fr = wait_for_flow_run(api, run_id, timeout_s=120)
+        created, ended = (datetime.fromisoformat(fr[k].replace("Z", "+00:00")).timestamp()
+                          for k in ("created", "end_time"))
+        tails.append(ended - created - reg["served"]["round_trip_s"])
+    return tails
+
+
+def _served_rounds(case: Path, api: str, env: dict, calib, repeat: int) -> dict:
+    """First + *repeat* warm served captures (each paired with a bare SGBM just before it), then CLI and in-process."""
+    import json
+
+    left, right = case / "intraop" / "left.png", case / "intraop" / "right.png"
+    served = ["capture", str(case), "--left", str(left), "--right", str(right), "--via-server", "--api-url", api, "-v"]
+    # every measurement is paired with a bare SGBM just before it: this machine's load drifts
+    opencv_baseline(left, right, calib)  # warm-up (OpenCV's thread pool, page cache)
+    m: dict = {"base_first": opencv_baseline(left, right, calib)}
+    m["first"], _ = _run_cli(served, env)
+    m["warm"], m["base"], m["parts"] = [], [], []
+    for _ in range(repeat):
+        m["base"].append(opencv_baseline(left, right, calib))
+        dt, out = _run_cli(served, env)
+        m["warm"].append(dt)
+        m["parts"].append(_served_parts(out))
+    regs = [json.loads(p.read_text()) for p in sorted(case.glob("captures/*/registration.json"))]
+    regs = [r for r in regs if "served" in r]
+    m["statuses"] = [r.get("status") for r in regs]
+    m["served_stages"] = [r["timings_s"] for r in regs][1:]
+    m["tails"] = _completion_tails(api, regs[1:])
+    m["cli"], m["base_cli"] = [], []
+    for _ in range(3):
+        m["base_cli"].append(opencv_baseline(left, right, calib))
+        m["cli"].append(_run_cli(["capture", str(case), "--left", str(left), "--right", str(right)], env)[0])
+    m["inproc"], m["base_inproc"] = [], []
+    for _ in range(3):
+        m["base_inproc"].append(opencv_baseline(left, right, calib))
+        t0 = time.perf_counter()
+        run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
+        m["inproc"].append(time.perf_counter() - t0)
+    return m
+
+
+def _print_served(case: Path, calib, repeat: int, ready_s: float, m: dict) -> None:
+    from ralpmr.served_capture import PARTS
+
+    all_base = m["base"] + m["base_cli"] + m["base_inproc"] + [m["base_first"]]
+
+    def ratio(values, bases):
+        return statistics.median(v / bb for v, bb in zip(values, bases))
+
+    print(f"served capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), 1 first + {repeat} warm "
+          f"requests, `ralpmr capture --via-server` wall time (button → scene + overlay on disk)")
+    print(f"{'':<38}{'median s':>10}{'p95 s':>8}{'/ SGBM':>8}   (ratio: to the SGBM run just before each)")
+    parts = m["parts"]
+    accounted = [sum(p.values()) for p in parts]
+    rows = [("serve start → ready (once)", [ready_s], [statistics.median(all_base)]),
+            ("served, first request", [m["first"]], [m["base_first"]]),
+            ("served, warm", m["warm"], m["base"])]
+    rows += [(f"  {name} (client's parts)", [p.get(f"{name}_s", float("nan")) for p in parts], m["base"])
+             for name, _, _ in PARTS]
+    rows += [("  unaccounted (process exit, clocks)", [w - a for w, a in zip(m["warm"], accounted)], m["base"]),
+             ("after the answer: on disk → COMPLETED", m["tails"], m["base"]),
+             ("CLI `ralpmr capture` (cold)", m["cli"], m["base_cli"]),
+             ("in-process run_capture", m["inproc"], m["base_inproc"]),
+             ("bare OpenCV SGBM", all_base, None)]
+    for name, v, bases in rows:
+        if v:
+            r = ratio(v, bases) if bases else 1.0
+            print(f"{name:<38}{statistics.median(v):>10.3f}{_p95(v):>8.3f}{r:>8.2f}")
+    overhead = [w - s["total"] for w, s in zip(m["warm"], m["served_stages"])]
+    print(f"served round trip minus its pipeline: median {statistics.median(overhead):.3f} s, "
+          f"p95 {_p95(overhead):.3f} s")
+    stages = m["served_stages"]
+    print("served pipeline stages (median of the warm requests, s): "
+          + ", ".join(f"{k} {statistics.median(s[k] for s in stages):.3f}" for k in stages[0]))
+    print(f"registration status of the served captures: {m['statuses'].count('ok')} ok of {len(m['statuses'])}")
+    print("targets: warm median ≤ 2.5 s, p95 ≤ 4 s; first request ≤ 6 s; in-process pipeline ≤ 0.5 s")
+
+
+def via_server(case_arg: Path | None, repeat: int) -> int:
+    """Served round trips (first and warm, part by part) beside CLI wall time, in-process pipeline and bare SGBM."""
     from ralpmr.orchestration import free_port, server_env
 
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
         cases = tmp / "cases"
         case = cases / "demo"
         if case_arg:
@@ -134,74 +258,15 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
         if not (case / "preop" / "preop.json").is_file():
             run_preop(case)
         calib = load_calibration(case / "calibration.json")
-        left, right = case / "intraop" / "left.png", case / "intraop" / "right.png"
         port = free_port()
         api = f"http://127.0.0.1:{port}/api"
         env = server_env(api_url=api, home=tmp / "prefect")
-        log = open(tmp / "serve.log", "wb")
-        t_serve = time.perf_counter()
-        proc = subprocess.Popen([str(Path(sys.executable).with_name("ralpmr")), "serve", "--cases", str(cases),
-                                 "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+        proc, ready_s = _start_serve(tmp, cases, env, port)
         try:
-            while "Prefect UI" not in (tmp / "serve.log").read_text(errors="replace"):  # printed once ready
-                if proc.poll() is not None or time.perf_counter() - t_serve > 300:
-                    raise SystemExit(f"ralpmr serve did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
-                time.sleep(0.1)
-            ready_s = time.perf_counter() - t_serve
-            served = ["capture", str(case), "--left", str(left), "--right", str(right), "--via-server",
-                      "--api-url", api]
-            # every measurement is paired with a bare SGBM just before it: this machine's load drifts
-            opencv_baseline(left, right, calib)  # warm-up (OpenCV's thread pool, page cache)
-            base_first = opencv_baseline(left, right, calib)
-            first = _run_cli(served, env)
-            warm, base = [], []
-            for _ in range(repeat):
-                base.append(opencv_baseline(left, right, calib))
-                warm.append(_run_cli(served, env))
-            regs = [json.loads(p.read_text()) for p in sorted(case.glob("captures/*/registration.json"))]
-            statuses = [r.get("status") for r in regs if "served" in r]
-            queue = [r["served"]["queue_s"] for r in regs if "served" in r]
-            served_stages = [r["timings_s"] for r in regs if "served" in r][1:]
-            cli, base_cli = [], []
-            for _ in range(3):
-                base_cli.append(opencv_baseline(left, right, calib))
-                cli.append(_run_cli(["capture", str(case), "--left", str(left), "--right", str(right)], env))
-            inproc, base_inproc = [], []
-            for _ in range(3):
-                base_inproc.append(opencv_baseline(left, right, calib))
-                t0 = time.perf_counter()
-                run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
-                inproc.append(time.perf_counter() - t0)
+            m = _served_rounds(case, api, env, calib, repeat)
         finally:
-            if proc.poll() is None:
-                try:
-                    os.killpg(proc.pid, signal.SIGTERM)
-                    proc.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait(timeout=10)
-        b = statistics.median(base + base_cli + base_inproc + [base_first])
-
-        def ratio(values, bases):
-            return statistics.median(v / bb for v, bb in zip(values, bases))
-
-        print(f"served capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), 1 first + {repeat} warm "
-              f"requests, `ralpmr capture --via-server` wall time (button → scene + overlay on disk)")
-        print(f"{'':<34}{'median s':>10}{'p95 s':>8}{'/ SGBM':>8}   (ratio: to the SGBM run just before each)")
-        rows = [("serve start → ready (once)", [ready_s], [b]), ("served, first request", [first], [base_first]),
-                ("served, warm", warm, base), ("  of which queue (server)", queue[1:], base),
-                ("  of which pipeline (server)", [s["total"] for s in served_stages], base),
-                ("CLI `ralpmr capture` (cold)", cli, base_cli), ("in-process run_capture", inproc, base_inproc),
-                ("bare OpenCV SGBM", base + base_cli + base_inproc + [base_first], None)]
-        for name, v, bases in rows:
-            if v:
-                r = ratio(v, bases) if bases else 1.0
-                print(f"{name:<34}{statistics.median(v):>10.3f}{_p95(v):>8.3f}{r:>8.2f}")
-        print("served pipeline stages (median of the warm requests, s): "
-              + ", ".join(f"{k} {statistics.median(s[k] for s in served_stages):.3f}" for k in served_stages[0]))
-        print(f"registration status of the served captures: {statuses.count('ok')} ok of {len(statuses)}")
-        print("targets: warm median ≤ 2.5 s, p95 ≤ 4 s; first request ≤ 6 s; in-process pipeline ≤ 0.5 s")
+            _stop_serve(proc)
+        _print_served(case, calib, repeat, ready_s, m)
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
@@ -50,7 +51,8 @@ class _ProgressArtifact:
         self._thread.start()
 
     def _send(self, key: str) -> None:
-        artifact_id = create_progress_artifact(progress=0.0, key=key, description="capture stages done (%)")
+        # called from sync code: Prefect's dispatch returns the id, not a coroutine
+        artifact_id: Any = create_progress_artifact(progress=0.0, key=key, description="capture stages done (%)")
         while True:
             values = [self._queue.get()]
             while not self._queue.empty():  # a backlog: only its latest value matters

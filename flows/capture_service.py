@@ -63,8 +63,7 @@ class WarmCaptureService:
         Captures of different cases running at once.
     """
 
-    def __init__(self, flow, deployment_id, *, api_url: str | None = None, poll_s: float = 2.0,
-                 max_parallel: int = 2):
+    def __init__(self, flow, deployment_id, *, api_url: str | None = None, poll_s: float = 2.0, max_parallel: int = 2):
         self.flow = flow
         self.deployment_id = deployment_id
         self.api_url = api_url
@@ -149,8 +148,11 @@ class WarmCaptureService:
                         if stream.next_event(timeout_s=1.0) is not None:
                             self._wake.set()
             except (EventStreamClosed, OSError, ValueError) as exc:
-                log.info("capture service event stream closed (reconnecting; polling every %.1f s meanwhile): %s",
-                         self.poll_s, exc)
+                log.info(
+                    "capture service event stream closed (reconnecting; polling every %.1f s meanwhile): %s",
+                    self.poll_s,
+                    exc,
+                )
                 self._stop.wait(1.0)
 
     def _poll_loop(self) -> None:
@@ -221,7 +223,8 @@ class WarmCaptureService:
         t0 = time.perf_counter()
         try:
             state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")
-            log.info("flow run %s: %s in %.2f s", fr.name, state.type.value if state else "?", time.perf_counter() - t0)
+            kind = getattr(getattr(state, "type", None), "value", "?")
+            log.info("flow run %s: %s in %.2f s", fr.name, kind, time.perf_counter() - t0)
         except BaseException as exc:  # the engine records the failure; never let a thread die silently
             log.warning("flow run %s raised %s: %s", fr.name, type(exc).__name__, exc)
 

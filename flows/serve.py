@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 from ralpmr.log import get_logger
 from ralpmr.orchestration import DEPLOYMENT, MriWatcher, start_server
@@ -28,7 +29,7 @@ def trigger_preop(case_dir: Path) -> None:
 
     fr = run_deployment(f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0,
                         as_subflow=False)
-    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, fr.name)
+    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, getattr(fr, "name", fr))
 
 
 def wait_for_deployment(name: str, timeout_s: float = 120.0) -> bool:
@@ -118,7 +119,9 @@ def start_capture_service(api_url: str | None = None, poll_s: float = 2.0):
     from .capture import capture_flow
     from .capture_service import WarmCaptureService
 
-    deployment_id = capture_flow.to_deployment(name=DEPLOYMENT).apply()
+    # called from sync code: Prefect's dispatch returns the deployment, not a coroutine
+    deployment: Any = capture_flow.to_deployment(name=DEPLOYMENT)
+    deployment_id = deployment.apply()
     service = WarmCaptureService(capture_flow, deployment_id, api_url=api_url, poll_s=poll_s, max_parallel=2)
     service.recover()
     service.start()

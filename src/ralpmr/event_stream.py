@@ -14,6 +14,7 @@ ends the stream with :class:`EventStreamClosed`, and the callers fall back to re
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import json
 import os
@@ -37,20 +38,28 @@ class EventStreamClosed(RalpmrError):
 def open_window(lookback_s: float = 60.0, ahead_days: float = 7.0) -> dict:
     """An ``occurred`` filter open into the future (the server's default ends *now*, at subscription)."""
     now = datetime.now(timezone.utc)
-    return {"since": (now - timedelta(seconds=lookback_s)).isoformat(),
-            "until": (now + timedelta(days=ahead_days)).isoformat()}
+    return {
+        "since": (now - timedelta(seconds=lookback_s)).isoformat(),
+        "until": (now + timedelta(days=ahead_days)).isoformat(),
+    }
 
 
 def flow_run_filter(flow_run_id: str, prefixes: tuple[str, ...] = ("prefect.flow-run.", "ralpmr.")) -> dict:
     """Events whose resource is the flow run *flow_run_id* (its state changes and ralpmr's own)."""
-    return {"occurred": open_window(), "event": {"prefix": list(prefixes)},
-            "resource": {"id": [f"prefect.flow-run.{flow_run_id}"]}}
+    return {
+        "occurred": open_window(),
+        "event": {"prefix": list(prefixes)},
+        "resource": {"id": [f"prefect.flow-run.{flow_run_id}"]},
+    }
 
 
 def deployment_runs_filter(deployment_id: str, event_names: tuple[str, ...] = ("prefect.flow-run.Scheduled",)) -> dict:
     """State-change events (default: a new scheduled run) of the flow runs of one deployment."""
-    return {"occurred": open_window(), "event": {"name": list(event_names)},
-            "related": {"id": [f"prefect.deployment.{deployment_id}"]}}
+    return {
+        "occurred": open_window(),
+        "event": {"name": list(event_names)},
+        "related": {"id": [f"prefect.deployment.{deployment_id}"]},
+    }
 
 
 class EventStream:
@@ -73,10 +82,15 @@ class EventStream:
 
     def __init__(self, api_url: str, event_filter: dict, *, timeout_s: float = 5.0):
         self._buf = bytearray()
+        self._sock: socket.socket | None = None
         self._sock = self._connect(api_url, timeout_s)
         try:
-            self._send_json({"type": "auth", "token": os.environ.get("PREFECT_API_AUTH_STRING")
-                             or os.environ.get("PREFECT_API_KEY")})
+            self._send_json(
+                {
+                    "type": "auth",
+                    "token": os.environ.get("PREFECT_API_AUTH_STRING") or os.environ.get("PREFECT_API_KEY"),
+                }
+            )
             answer = self._next_message(time.monotonic() + timeout_s)
             if answer is None or json.loads(answer).get("type") != "auth_success":
                 raise EventStreamClosed(f"the Prefect server at {api_url} refused the event subscription ({answer!r})")
@@ -102,9 +116,11 @@ class EventStream:
                 sock = ssl.create_default_context().wrap_socket(sock, server_hostname=host)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             key = base64.b64encode(os.urandom(16)).decode()
-            request = (f"GET {parts.path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
-                       f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
-                       "Sec-WebSocket-Protocol: prefect\r\n\r\n")
+            request = (
+                f"GET {parts.path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                "Sec-WebSocket-Protocol: prefect\r\n\r\n"
+            )
             sock.sendall(request.encode())
             head = self._read_http_head(sock, time.monotonic() + timeout_s)
         except OSError as exc:
@@ -129,12 +145,10 @@ class EventStream:
         return head
 
     def close(self) -> None:
-        sock, self._sock = getattr(self, "_sock", None), None
+        sock, self._sock = self._sock, None
         if sock is not None:
-            try:
+            with contextlib.suppress(OSError):  # a broken connection needs no goodbye
                 self._send_frame(_CLOSE, struct.pack("!H", 1000), sock)
-            except OSError:
-                pass
             sock.close()
 
     def __enter__(self) -> EventStream:
@@ -174,19 +188,19 @@ class EventStream:
             size = 2 if n == 126 else 8
             if len(buf) < pos + size:
                 return None
-            n = int.from_bytes(buf[pos:pos + size], "big")
+            n = int.from_bytes(buf[pos : pos + size], "big")
             pos += size
         mask = b""
         if masked:  # servers don't mask, but the RFC lets a frame say so
             if len(buf) < pos + 4:
                 return None
-            mask, pos = bytes(buf[pos:pos + 4]), pos + 4
+            mask, pos = bytes(buf[pos : pos + 4]), pos + 4
         if len(buf) < pos + n:
             return None
-        payload = bytes(buf[pos:pos + n])
+        payload = bytes(buf[pos : pos + n])
         if mask:
             payload = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
-        del buf[:pos + n]
+        del buf[: pos + n]
         return fin, opcode, payload
 
     def _next_message(self, deadline: float) -> str | None:
@@ -204,8 +218,9 @@ class EventStream:
             elif opcode == _CLOSE:
                 code = struct.unpack("!H", payload[:2])[0] if len(payload) >= 2 else 1005
                 self.close()
-                raise EventStreamClosed(f"the server closed the event stream ({code} "
-                                        f"{payload[2:].decode(errors='replace')})".strip())
+                raise EventStreamClosed(
+                    f"the server closed the event stream ({code} {payload[2:].decode(errors='replace')})".strip()
+                )
             elif opcode in (_TEXT, _CONTINUATION):
                 parts.append(payload)
                 if fin:

@@ -49,8 +49,9 @@ def process_start_time() -> float | None:
     try:
         fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
         ticks = int(fields[19])  # field 22 of stat(5), counted after the command name
-        boot = next(int(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines()
-                    if line.startswith("btime "))
+        boot = next(
+            int(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line.startswith("btime ")
+        )
         return boot + ticks / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError, StopIteration):
         return None
@@ -119,13 +120,19 @@ def _wait_on_events(api_url: str, fr: dict, deadline: float, wait_completed: boo
                 return ServedResult(run_id, name, "READY", "", capture_id, folder, status, {**marks, "seen": seen})
             labels = event.get("resource") or {}
             if labels.get("prefect.state-type") in FINAL_STATES:
-                return ServedResult(run_id, name, labels["prefect.state-type"],
-                                    (labels.get("prefect.state-message") or "").strip()
-                                    or f"flow run ended {labels['prefect.state-type']}", marks={"seen": seen})
+                return ServedResult(
+                    run_id,
+                    name,
+                    labels["prefect.state-type"],
+                    (labels.get("prefect.state-message") or "").strip()
+                    or f"flow run ended {labels['prefect.state-type']}",
+                    marks={"seen": seen},
+                )
 
 
-def request_capture(api_url: str, parameters: dict, *, timeout_s: float = 300.0,
-                    wait_completed: bool = False) -> ServedResult:
+def request_capture(
+    api_url: str, parameters: dict, *, timeout_s: float = 300.0, wait_completed: bool = False
+) -> ServedResult:
     """Create a ``capture/ralpmr`` flow run and wait until its capture is on disk (or the run ends).
 
     Parameters
@@ -155,8 +162,13 @@ def request_capture(api_url: str, parameters: dict, *, timeout_s: float = 300.0,
     result = _wait_on_events(api_url, fr, deadline, wait_completed)
     if result is None:  # no event stream (an old or proxied server): follow the run's state instead
         final = wait_for_flow_run(api_url, fr["id"], timeout_s=max(1.0, deadline - time.monotonic()))
-        result = ServedResult(str(final["id"]), final.get("name") or "", (final.get("state") or {}).get("type", "?"),
-                              flow_run_message(final), marks={"seen": time.time()})
+        result = ServedResult(
+            str(final["id"]),
+            final.get("name") or "",
+            (final.get("state") or {}).get("type", "?"),
+            flow_run_message(final),
+            marks={"seen": time.time()},
+        )
     result.marks = {**marks, **result.marks}
     if result.state == "READY":
         _check_folder(result)
@@ -169,8 +181,10 @@ def _check_folder(result: ServedResult) -> None:
     try:
         reg = json.loads(reg_path.read_text())
     except (OSError, ValueError) as exc:
-        raise RalpmrError(f"flow run {result.name} said its capture is ready, but {reg_path} is not readable "
-                          f"({exc}); is the server on this machine's filesystem?") from None
+        raise RalpmrError(
+            f"flow run {result.name} said its capture is ready, but {reg_path} is not readable "
+            f"({exc}); is the server on this machine's filesystem?"
+        ) from None
     result.status = reg.get("status", result.status)
 
 

@@ -8,6 +8,7 @@ mid-capture and restarts it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -21,7 +22,6 @@ from pathlib import Path
 import pytest
 
 from ralpmr.orchestration import api_request, free_port, server_env
-
 
 from . import conftest as _h
 from .conftest import REPO, assert_fault, cli, snapshot
@@ -55,10 +55,10 @@ class Served:
         args = ["serve", "--cases", str(self.cases), "--port", str(self.port)]
         cmd = ([sys.executable, "-c", _SERVE_KILLED_MID_CAPTURE, *args] if killed_mid_capture
                else [sys.executable, "-m", "ralpmr", *args])
-        fh = open(self.log, "ab")
-        mark = self.log.stat().st_size
-        self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        mark = self.log.stat().st_size if self.log.exists() else 0
+        with open(self.log, "ab") as fh:  # the child keeps its own handle
+            self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT,
+                                         stdin=subprocess.DEVNULL, start_new_session=True)
         deadline = time.monotonic() + timeout_s
         while "Prefect UI at" not in self.log.read_bytes()[mark:].decode(errors="replace"):
             assert self.proc.poll() is None, self.log.read_text()[-3000:]
@@ -73,10 +73,8 @@ class Served:
             os.killpg(p.pid, signal.SIGTERM)
             p.wait(timeout=20)
         except (ProcessLookupError, subprocess.TimeoutExpired):
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
             p.wait(timeout=10)
 
 
@@ -165,7 +163,6 @@ def test_existing_capture_id_is_refused_by_the_flow(served):
 
 
 def test_capture_id_that_leaves_the_case(served):
-    case = served.cases / "case"
     before = snapshot(served.cases)
     r = _capture(served, "--id", "../escaped")
     assert_fault(r, rc=1, names="escaped", before=before, root=served.cases)
@@ -180,7 +177,17 @@ def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
          "--right", c / "intraop" / "right.png", "--via-server", "--api-url", served.api_url, "--timeout", "300"],
         env=served.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
         start_new_session=True) for c in cases]
-    results = [(p.communicate(timeout=400), p.returncode) for p in clients]
+    t0 = time.monotonic()
+
+    def finish(p):
+        out = p.communicate(timeout=400)
+        return out, p.returncode, time.monotonic() - t0
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(clients)) as pool:
+        finished = list(pool.map(finish, clients))
+    results = [(out, rc) for out, rc, _ in finished]
     assert all(rc == 0 for _, rc in results), ([err for (_, err), rc in results if rc], served.log.read_text()[-3000:])
     folders = [Path(out.strip()) for (out, _), _ in results]
     assert len(set(folders)) == 5 and all((f / "scene.glb").is_file() and (f / "overlay.png").is_file()
@@ -189,12 +196,76 @@ def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
         new = set(p.name for p in (c / "captures").iterdir()) - before[c]
         assert len(new) == cases.count(c)  # one folder per request, nothing shared or overwritten
         regs = [json.loads((c / "captures" / n / "registration.json").read_text()) for n in new]
-        runs = [api_request(served.api_url, "GET", f"flow_runs/{r['served']['flow_run_id']}") for r in regs]
+        # the clients returned on ready; each run still ends (artifacts) before the case's next one starts
+        runs = [_final_run(served.api_url, r["served"]["flow_run_id"]) for r in regs]
         runs.sort(key=lambda fr: fr["created"])  # request order
         for earlier, later in zip(runs, runs[1:]):  # queued behind the previous capture of the case
             assert later["start_time"] >= earlier["end_time"], (earlier, later)
     round_trips = sorted(json.loads((f / "registration.json").read_text())["served"]["round_trip_s"] for f in folders)
-    print(f"5 captures at once on 2 cases: served round trips {round_trips} s")
+    walls = sorted(round(w, 2) for _, _, w in finished)
+    print(f"5 captures at once on 2 cases: served round trips {round_trips} s; client wall times {walls} s")
+
+
+def _final_run(api_url: str, flow_run_id: str, timeout_s: float = 120.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        fr = api_request(api_url, "GET", f"flow_runs/{flow_run_id}")
+        if fr["state"]["type"] in ("COMPLETED", "FAILED", "CRASHED", "CANCELLED") or time.monotonic() > deadline:
+            return fr
+        time.sleep(0.2)
+
+
+def test_the_client_returns_on_ready_and_the_run_completes_with_its_artifacts(served):
+    """The answer comes when scene + overlay are on disk; the run still ends COMPLETED with every artifact."""
+    case = served.cases / "case"
+    r = _capture(served, "--id", "early-1", "-v")
+    assert r.rc == 0, r.err + served.log.read_text()[-3000:]
+    folder = Path(r.out.splitlines()[0])
+    assert folder == case.resolve() / "captures" / "early-1"
+    assert (folder / "scene.glb").is_file() and (folder / "overlay.png").is_file()
+    assert " READY: registration ok" in r.out  # it did not wait for the run's end
+    parts = json.loads(r.out.split("served parts (s): ", 1)[1])
+    assert {"request_s", "claim_s", "engine_s", "pipeline_s", "notify_s"} <= set(parts), parts
+    assert all(v >= -0.05 for v in parts.values()), parts  # same machine, same clock
+    served_timings = json.loads((folder / "registration.json").read_text())["served"]
+    assert 0 <= served_timings["claimed_s"] <= served_timings["queue_s"] <= served_timings["pipeline_start_s"]
+    assert served_timings["pipeline_start_s"] <= served_timings["round_trip_s"]
+    run = _final_run(served.api_url, served_timings["flow_run_id"])
+    assert run["state"]["type"] == "COMPLETED", run["state"]
+    assert run["state"]["message"] == "capture early-1 registration ok"
+    artifacts = api_request(served.api_url, "POST", "artifacts/filter",
+                            {"artifacts": {"flow_run_id": {"any_": [served_timings["flow_run_id"]]}}})
+    keys = {a["key"] for a in artifacts}
+    assert {"capture-case", "capture-timings-case", "capture-scene-case", "capture-viewer-case"} <= keys, keys
+
+
+def test_wait_completed_returns_on_the_final_state(served):
+    r = _capture(served, "--id", "waited-1", "--wait-completed", "-v")
+    assert r.rc == 0, r.err + served.log.read_text()[-3000:]
+    assert " COMPLETED: registration ok" in r.out
+    assert Path(r.out.splitlines()[0]) == (served.cases / "case").resolve() / "captures" / "waited-1"
+
+
+def test_a_new_run_is_announced_on_the_deployments_event_stream(served):
+    """What wakes the warm service: the server's Scheduled event for a run of `capture/ralpmr`."""
+    from ralpmr.event_stream import EventStream, deployment_runs_filter
+    from ralpmr.orchestration import trigger_deployment, wait_for_flow_run
+
+    case = served.cases / "other"
+    dep = api_request(served.api_url, "GET", "deployments/name/capture/ralpmr")
+    with EventStream(served.api_url, deployment_runs_filter(dep["id"])) as stream:
+        fr = trigger_deployment(served.api_url, "capture", {
+            "case": str(case), "left": str(case / "intraop" / "left.png"),
+            "right": str(case / "intraop" / "right.png"), "capture_id": "announced-1"})
+        deadline = time.monotonic() + 30
+        seen = []
+        while time.monotonic() < deadline and f"prefect.flow-run.{fr['id']}" not in seen:
+            event = stream.next_event(timeout_s=1.0)
+            if event:
+                seen.append(event["resource"]["prefect.resource.id"])
+                assert event["event"] == "prefect.flow-run.Scheduled"
+    assert f"prefect.flow-run.{fr['id']}" in seen
+    assert wait_for_flow_run(served.api_url, fr["id"], timeout_s=240)["state"]["type"] == "COMPLETED"
 
 
 def test_ui_on_a_non_default_port_shows_the_capture_artifact(served):
