@@ -119,6 +119,11 @@ def announce_ready(capture_id: str, folder: Path, status: str | None, served: di
                    payload={"capture_id": capture_id, "folder": str(folder), "status": status, "marks": marks})
     except Exception as exc:  # never fail a written capture over its notification
         get_run_logger().warning("could not announce capture %s as ready: %s", capture_id, exc)
+    from .capture_service import SERVED_RUN
+
+    run = SERVED_RUN.get()
+    if run is not None:
+        run.release()  # the case's next capture may start: this one only publishes from here on
 
 
 @task
@@ -162,7 +167,7 @@ def _served_info() -> dict | None:
 
     from prefect.context import FlowRunContext
 
-    from .capture_service import CLAIMED_AT
+    from .capture_service import SERVED_RUN
 
     ctx = FlowRunContext.get()
     fr = getattr(ctx, "flow_run", None)
@@ -170,9 +175,9 @@ def _served_info() -> dict | None:
         return None
     requested_at = fr.created.timestamp()
     info = {"flow_run_id": str(fr.id), "requested_at": requested_at, "queue_s": max(0.0, time.time() - requested_at)}
-    claimed_at = CLAIMED_AT.get()
-    if claimed_at is not None:
-        info["claimed_s"] = max(0.0, claimed_at - requested_at)
+    run = SERVED_RUN.get()
+    if run is not None and run.claimed_at is not None:
+        info["claimed_s"] = max(0.0, run.claimed_at - requested_at)
     return info
 
 
@@ -201,6 +206,11 @@ def capture_flow(case: str, left: str, right: str, calibration: str | None = Non
         logger.error("capture of %s failed: %s%s", case, where, exc.strerror or exc)
         return Failed(message=f"{where}{exc.strerror or exc}")
     status = result["registration"].get("status")
+    from .capture_service import SERVED_RUN
+
+    run = SERVED_RUN.get()
+    if run is not None:
+        run.wait_for_previous()  # the case's artifacts in request order (its previous run may still publish)
     try:
         publish_capture_artifacts(case, result)
     except Exception as exc:  # the capture is complete (a client may have returned on it): say both

@@ -29,6 +29,7 @@ import collections
 import threading
 import time
 from contextvars import ContextVar
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ralpmr.log import get_logger
@@ -40,9 +41,38 @@ CRASH_MESSAGE = (
     "(captures are written complete or not at all): request it again"
 )
 
-#: epoch seconds at which this service claimed the flow run now executing in this context (the
-#: flow reports it as ``served.claimed_s``); None outside the service
-CLAIMED_AT: ContextVar[float | None] = ContextVar("ralpmr_capture_claimed_at", default=None)
+
+
+@dataclass
+class ServedRun:
+    """What the service tells the capture flow run it executes (through :data:`SERVED_RUN`).
+
+    Attributes
+    ----------
+    claimed_at
+        Epoch seconds at which the service claimed the run (``served.claimed_s``).
+    released
+        Set by the flow once its capture is on disk (or by the service when the run ends): the
+        case's next run may start while this one publishes its artifacts.
+    previous_done
+        Set when the case's previous run has ended; the flow waits for it before publishing its
+        own artifacts, so a case's artifacts keep the request order.
+    """
+
+    claimed_at: float | None = None
+    released: threading.Event = field(default_factory=threading.Event)
+    previous_done: threading.Event | None = None
+
+    def release(self) -> None:
+        self.released.set()
+
+    def wait_for_previous(self, timeout_s: float = 120.0) -> None:
+        if self.previous_done is not None:
+            self.previous_done.wait(timeout_s)
+
+
+#: the served run executing in this context (None outside the warm service)
+SERVED_RUN: ContextVar[ServedRun | None] = ContextVar("ralpmr_served_run", default=None)
 
 
 class WarmCaptureService:
@@ -71,6 +101,7 @@ class WarmCaptureService:
         self._slots = threading.BoundedSemaphore(max_parallel)
         self._queues: dict[str, collections.deque] = {}
         self._busy: set[str] = set()
+        self._last_done: dict[str, threading.Event] = {}  # per case: its latest run has ended
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -204,7 +235,11 @@ class WarmCaptureService:
         t.start()
 
     def _drain_case(self, key: str) -> None:
-        """Run the case's queued flow runs one after another, in request order."""
+        """Run the case's queued flow runs one after another, in request order.
+
+        The next run starts once the current one's capture is on disk; the current one then
+        finishes (artifacts, the run's end) beside it, holding no slot.
+        """
         while True:
             with self._lock:
                 q = self._queues.get(key)
@@ -213,13 +248,18 @@ class WarmCaptureService:
                     self._queues.pop(key, None)
                     return
                 fr, claimed_at = q.popleft()
+                run = ServedRun(claimed_at, previous_done=self._last_done.get(key))
+                done = self._last_done[key] = threading.Event()
             with self._slots:
-                self._execute(fr, claimed_at)
+                threading.Thread(target=self._execute, args=(fr, run, done), name=f"ralpmr-run-{fr.name}",
+                                 daemon=True).start()
+                run.released.wait()
 
-    def _execute(self, fr, claimed_at: float | None = None) -> None:
+    def _execute(self, fr, run: ServedRun | None = None, done: threading.Event | None = None) -> None:
         from prefect.flow_engine import run_flow
 
-        CLAIMED_AT.set(claimed_at)  # this thread's context: the flow reads it
+        run = run or ServedRun()
+        SERVED_RUN.set(run)  # this thread's context: the flow reads it
         t0 = time.perf_counter()
         try:
             state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")
@@ -227,6 +267,10 @@ class WarmCaptureService:
             log.info("flow run %s: %s in %.2f s", fr.name, kind, time.perf_counter() - t0)
         except BaseException as exc:  # the engine records the failure; never let a thread die silently
             log.warning("flow run %s raised %s: %s", fr.name, type(exc).__name__, exc)
+        finally:
+            run.release()  # a run that ended without a capture releases its case here
+            if done is not None:
+                done.set()
 
 
 def remove_partials(captures_dir: Path) -> list[Path]:

@@ -196,14 +196,24 @@ def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
         new = set(p.name for p in (c / "captures").iterdir()) - before[c]
         assert len(new) == cases.count(c)  # one folder per request, nothing shared or overwritten
         regs = [json.loads((c / "captures" / n / "registration.json").read_text()) for n in new]
-        # the clients returned on ready; each run still ends (artifacts) before the case's next one starts
-        runs = [_final_run(served.api_url, r["served"]["flow_run_id"]) for r in regs]
-        runs.sort(key=lambda fr: fr["created"])  # request order
-        for earlier, later in zip(runs, runs[1:]):  # queued behind the previous capture of the case
-            assert later["start_time"] >= earlier["end_time"], (earlier, later)
+        # the clients returned on ready; the runs go on to COMPLETED (artifacts) by themselves
+        runs = [(_final_run(served.api_url, r["served"]["flow_run_id"]), r) for r in regs]
+        assert all(fr["state"]["type"] == "COMPLETED" for fr, _ in runs), [fr["state"] for fr, _ in runs]
+        runs.sort(key=lambda pair: pair[0]["created"])  # request order
+        for (earlier, reg), (later, _) in zip(runs, runs[1:]):
+            # queued behind the previous capture of the case: it starts once that capture is on disk
+            written = _epoch(earlier["created"]) + reg["served"]["round_trip_s"]
+            assert _epoch(later["start_time"]) >= written - 0.01, (earlier, later)
+            assert later["end_time"] >= earlier["end_time"]  # and a case's runs end (artifacts) in order
     round_trips = sorted(json.loads((f / "registration.json").read_text())["served"]["round_trip_s"] for f in folders)
     walls = sorted(round(w, 2) for _, _, w in finished)
     print(f"5 captures at once on 2 cases: served round trips {round_trips} s; client wall times {walls} s")
+
+
+def _epoch(iso: str) -> float:
+    from datetime import datetime
+
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
 
 
 def _final_run(api_url: str, flow_run_id: str, timeout_s: float = 120.0) -> dict:
