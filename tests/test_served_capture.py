@@ -50,3 +50,39 @@ def test_a_ready_capture_that_is_not_on_this_filesystem_is_one_clear_error(tmp_p
     res = ServedResult("id", "brave-run", "READY", folder=tmp_path / "elsewhere")
     with pytest.raises(RalpmrError, match="brave-run said its capture is ready.*registration.json"):
         _check_folder(res)
+
+
+def test_the_console_command_imports_no_numpy_opencv_open3d_or_prefect(tmp_path):
+    """`capture --via-server` starts in tens of milliseconds: the standard library only (checked with -X importtime)."""
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens: the command fails fast after its imports
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-X",
+            "importtime",
+            "-m",
+            "ralpmr",
+            "capture",
+            str(tmp_path),
+            "--left",
+            "l.png",
+            "--right",
+            "r.png",
+            "--via-server",
+            "--api-url",
+            f"http://127.0.0.1:{port}/api",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 1 and "no Prefect server answers" in r.stderr
+    imported = {line.rsplit("|", 1)[1].strip().split(".")[0] for line in r.stderr.splitlines() if "|" in line}
+    assert "ralpmr" in imported and "json" in imported  # the check sees the imports at all
+    assert not imported & {"numpy", "cv2", "open3d", "prefect", "scipy", "httpx", "pydantic"}, imported

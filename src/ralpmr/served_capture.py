@@ -101,7 +101,10 @@ def _wait_on_events(api_url: str, fr: dict, deadline: float, wait_completed: boo
         while True:
             now = time.monotonic()
             if now >= next_read:
-                run = _from_run(api_url, run_id)
+                try:
+                    run = _from_run(api_url, run_id)
+                except ServerUnreachable:
+                    return None  # the caller's poll names the server that went away, and the run's state
                 state = (run.get("state") or {}).get("type", "?")
                 if state in FINAL_STATES:
                     return ServedResult(run_id, name, state, flow_run_message(run))
