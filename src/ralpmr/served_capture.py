@@ -45,15 +45,17 @@ SAFETY_READ_S = 2.0
 
 
 def process_start_time() -> float | None:
-    """Epoch seconds at which this process started (Linux ``/proc``; 10 ms resolution), or None."""
+    """Epoch seconds at which this process started (Linux ``/proc``; 10 ms resolution), or None.
+
+    The process's age is its start in clock ticks since boot against ``/proc/uptime``, both on
+    the boot clock (``/proc/stat``'s ``btime`` is rounded to a whole second: up to 1 s off).
+    """
     try:
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
         fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
-        ticks = int(fields[19])  # field 22 of stat(5), counted after the command name
-        boot = next(
-            int(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line.startswith("btime ")
-        )
-        return boot + ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, StopIteration):
+        started_s = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22 of stat(5), after the command name
+        return time.time() - (uptime_s - started_s)
+    except (OSError, ValueError, IndexError):
         return None
 
 
