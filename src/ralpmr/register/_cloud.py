@@ -24,8 +24,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
         q = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
         dims = q.max(axis=0) + 1
         key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        inv = inv.reshape(-1)
+        inv, counts = _voxel_index(key)
         out = np.zeros((len(counts), 3))
         for a in range(3):
             out[:, a] = np.bincount(inv, weights=p[:, a]) / counts
@@ -41,14 +40,29 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
     return result[0] if len(result) == 1 else result
 
 
+def _voxel_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(key, return_inverse=True, return_counts=True)[1:]`` without the sort.
+
+    Voxel keys span a bounded range, so a count over it and a running rank give the same
+    (sorted) voxel order and counts in linear time; very sparse ranges fall back to the sort.
+    """
+    size = int(key.max()) + 1
+    if size > max(4 * len(key), 1 << 22):
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        return inv.reshape(-1), counts
+    full = np.bincount(key, minlength=size)
+    rank = np.cumsum(full > 0) - 1
+    return rank[key], full[full > 0]
+
+
 def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
-    """PCA normals of a point cloud, oriented away from its centroid."""
+    """PCA normals of the *k* nearest neighbours (Open3D), oriented away from the cloud's centroid."""
+    import open3d as o3d
+
     p = np.asarray(points, dtype=float)
-    _, idx = cKDTree(p).query(p, k=min(k, len(p)), workers=-1)
-    nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb)
-    _, vecs = np.linalg.eigh(cov)
-    n = vecs[:, :, 0]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(min(k, len(p))))
+    n = np.asarray(cloud.normals, dtype=float).copy()
     flip = np.einsum("ij,ij->i", n, p - p.mean(axis=0)) < 0
     n[flip] *= -1
     return n
