@@ -198,8 +198,8 @@ def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -
     opts = options or RegistrationOptions()
     if not vo.context:
         return opts
-    limits = dict(max_change_deg=vo.context_max_change_deg, max_change_mm=vo.context_max_change_mm)
-    return replace(opts, context=replace(opts.context, **limits))
+    context = replace(opts.context, max_change_deg=vo.context_max_change_deg, max_change_mm=vo.context_max_change_mm)
+    return replace(opts, context=context)
 
 
 def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_size) -> float:

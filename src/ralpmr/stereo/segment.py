@@ -117,7 +117,7 @@ def _colour_measures(rgb: np.ndarray, smooth: float):
 
     img = rgb.astype(np.float32) / 255.0
     if smooth > 0:
-        img = cv2.GaussianBlur(img, (0, 0), smooth)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), smooth), np.float32)
     mx, mn = _channel_max_min(img)
     chroma = mx - mn
     hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float input: H in degrees
