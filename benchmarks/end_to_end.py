@@ -35,7 +35,7 @@ sys.path.insert(0, str(REPO / "src"))
 from ralpmr.pipeline.capture import run_capture  # noqa: E402
 from ralpmr.cli.demo import ensure_demo_case  # noqa: E402
 from ralpmr.io.calibration import load_calibration, stereo_rectify  # noqa: E402
-from ralpmr.shape.preop import run_preop  # noqa: E402
+from ralpmr.pipeline.preop import run_preop  # noqa: E402
 
 
 def opencv_baseline(left_path: Path, right_path: Path, calib) -> float:

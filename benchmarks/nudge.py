@@ -43,7 +43,7 @@ def main() -> int:
     from ralpmr.case import open_case
     from ralpmr.io.calibration import load_calibration
     from ralpmr.phantom import make_phantom
-    from ralpmr.shape.preop import run_preop
+    from ralpmr.pipeline.preop import run_preop
     from ralpmr.stereo.reconstruct import read_image_rgb
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -67,7 +67,7 @@ def phantom_rows(seed: int):
     from ralpmr.case import open_case
     from ralpmr.organs import organ_method
     from ralpmr.phantom import make_phantom
-    from ralpmr.shape.preop import read_structures
+    from ralpmr.pipeline.structures import read_structures
 
     with tempfile.TemporaryDirectory() as tmp:
         make_phantom(tmp, seed=seed, calibration_pairs=0)

@@ -85,7 +85,7 @@ def ensure_capture(case: Path) -> tuple[Path, str]:
     """The demo case with pre-op and a capture (made like `ralpmr demo` if missing)."""
     from ralpmr.pipeline.capture import run_capture
     from ralpmr.cli.demo import ensure_demo_case
-    from ralpmr.shape.preop import run_preop
+    from ralpmr.pipeline.preop import run_preop
 
     ensure_demo_case(case)
     run_preop(case)

@@ -16,21 +16,22 @@ from ._artifacts import artifact_key, markdown_table, viewer_url
 @task(retries=2, retry_delay_seconds=2)
 def hash_inputs(case: str) -> str:
     """Content hash of the MRI folder and case.json (retried: files may still be arriving)."""
-    from ralpmr.shape.preop import preop_inputs_sha256
+    from ralpmr.pipeline.structures import preop_inputs_sha256
 
     return preop_inputs_sha256(case)
 
 
-def _cache_key(context, parameters) -> str:
-    return f"ralpmr-preop-{__version__}-{parameters['inputs_sha256']}"
-
-
-@task(cache_key_fn=_cache_key, persist_result=True)
+@task
 def fit_models(case: str, inputs_sha256: str) -> dict:
-    """Fit every organ (the expensive step); cached by the inputs' content hash."""
-    from ralpmr.shape.preop import run_preop
+    """Fit every organ (the expensive step), or reuse ``preop.json`` when it was made from these inputs.
 
-    summary = run_preop(case)
+    The one cache is the pipeline's (:func:`ralpmr.pipeline.preop.run_preop`, keyed by the inputs'
+    hash, the software version and the options, with every file present); the hash is the one
+    :func:`hash_inputs` computed.
+    """
+    from ralpmr.pipeline.preop import run_preop
+
+    summary = run_preop(case, inputs_sha256=inputs_sha256)
     return json.loads(json.dumps(summary, default=str))
 
 
@@ -56,8 +57,12 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
            f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})"]
     key = artifact_key("preop", case_path.name)
     create_markdown_artifact(markdown="\n".join(md), key=key, description=f"Pre-op summary of {case_path.name}")
-    create_table_artifact(table=rows, key=artifact_key("preop-fit", case_path.name), description="fit error per organ (mm)")
-    create_link_artifact(link=scene.resolve().as_uri(), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name))
+    create_table_artifact(
+        table=rows, key=artifact_key("preop-fit", case_path.name), description="fit error per organ (mm)"
+    )
+    create_link_artifact(
+        link=scene.resolve().as_uri(), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name)
+    )
     create_link_artifact(link=viewer_url(case_path), link_text=f"{case_path.name} in the viewer",
                          key=artifact_key("preop-viewer", case_path.name))
 
@@ -70,10 +75,8 @@ def preop_flow(case: str) -> dict:
     logger = get_run_logger()
     c = open_case(case, need=("mri",))
     digest = hash_inputs(str(c.root))
-    current = c.preop_dir / "preop.json"
-    recorded = json.loads(current.read_text()).get("inputs_sha256") if current.is_file() else None
-    # An unchanged input normally hits the cache; outputs missing or from other inputs force a refit.
-    summary = fit_models.with_options(refresh_cache=recorded != digest)(str(c.root), digest)
+    # unchanged inputs with every output present are reused; anything else refits
+    summary = fit_models(str(c.root), digest)
     logger.info("pre-op of %s: %d organs modelled", c.case_id, len(summary.get("organs", {})))
     publish_preop_artifacts(str(c.root), summary)
     return summary

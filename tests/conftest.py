@@ -81,7 +81,7 @@ def viewer_cases(phantom_dir, tmp_path_factory) -> Path:
         case = out / "demo"
         if not (case / "captures" / "first" / "scene.glb").is_file():
             from ralpmr.pipeline.capture import run_capture
-            from ralpmr.shape.preop import run_preop
+            from ralpmr.pipeline.preop import run_preop
 
             shutil.rmtree(out, ignore_errors=True)
             shutil.copytree(phantom_dir / "case", case, ignore=shutil.ignore_patterns("calib"))

@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.pipeline.capture import run_capture
-from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
+from ralpmr.pipeline.capture import run_capture
+from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
+from ralpmr.pipeline.preop import run_preop
 from ralpmr.scene.gltf import read_glb
-from ralpmr.shape.preop import run_preop
 from ralpmr.transforms import apply_transform, rotation_angle_deg
 
 ORGANS = ["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"]
@@ -257,9 +257,9 @@ def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path)
 
 def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     """Capture and nudge both render through render_outputs: check the written scene and a re-render."""
-    from ralpmr.pipeline.render import render_outputs
     from ralpmr.io.calibration import load_calibration
     from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.render import render_outputs
 
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")

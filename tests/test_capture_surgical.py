@@ -12,7 +12,7 @@ import pytest
 from ralpmr.pipeline.capture import run_capture
 from ralpmr.phantom.surgical import LABEL_VALUES
 from ralpmr.scene.gltf import read_glb
-from ralpmr.shape.preop import run_preop
+from ralpmr.pipeline.preop import run_preop
 from ralpmr.transforms import apply_transform, rotation_angle_deg
 
 ORGANS = ["prostate", "tumor_1", "bladder", "urethra"]

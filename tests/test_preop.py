@@ -10,13 +10,13 @@ import numpy as np
 import pydicom
 import pytest
 import trimesh
-
 from conftest import shared
+
 from ralpmr.case import open_case
 from ralpmr.errors import InputDataError, RalpmrError
+from ralpmr.pipeline.preop import load_preop, run_preop
+from ralpmr.pipeline.structures import preop_inputs_sha256
 from ralpmr.shape.metrics import symmetric_surface_distance
-from ralpmr.pipeline.preop import load_preop
-from ralpmr.shape.preop import preop_inputs_sha256, run_preop
 
 PHANTOM_ORGANS = {"prostate", "bladder", "rectum", "seminal_vesicles", "urethra", "nvb_left", "nvb_right", "tumor_1"}
 

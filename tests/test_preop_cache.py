@@ -16,7 +16,7 @@ from ralpmr.pipeline.preop import load_preop
 
 @pytest.fixture(scope="module")
 def preop_case(phantom_dir, tmp_path_factory):
-    from ralpmr.shape.preop import run_preop
+    from ralpmr.pipeline.preop import run_preop
 
     root = tmp_path_factory.mktemp("preop-cache") / "case"
     shutil.copytree(phantom_dir / "case", root, ignore=shutil.ignore_patterns("calib", "intraop"))

@@ -200,7 +200,7 @@ def fill_disk(folder, leave_bytes: int = 0) -> Path:
 def fault_base(phantom_dir, tmp_path_factory) -> Path:
     """A pre-op'd phantom case with one automatic capture ``auto`` (built once per worker; never modified)."""
     from ralpmr.pipeline.capture import run_capture
-    from ralpmr.shape.preop import run_preop
+    from ralpmr.pipeline.preop import run_preop
 
     root = tmp_path_factory.mktemp("fault-base") / "case"
     shutil.copytree(phantom_dir / "case", root, ignore=shutil.ignore_patterns("calib"))

@@ -51,7 +51,7 @@ def run(args) -> int:
     import time
 
     from ..pipeline.capture import run_capture
-    from ..shape.preop import run_preop
+    from ..pipeline.preop import run_preop
 
     t0 = time.perf_counter()
     case_dir, made = ensure_demo_case(args.case, args.seed)

@@ -40,7 +40,8 @@ def run(args) -> int:
     from ..errors import RalpmrError
     from ..shape.hybrid import POSE_PARAMS
     from ..shape.esq import ESQLayout
-    from ..shape.preop import DEFAULT_HYBRID, run_preop
+    from ..pipeline.preop import run_preop
+    from ..shape.preop import DEFAULT_HYBRID
 
     options = None
     if args.max_params is not None:

@@ -1,16 +1,221 @@
-"""The pre-op job of the pipeline: read a case's ``preop/`` folder into a :class:`Preop`."""
+"""The pre-op job: a case's MRI contours → one model per organ in ``preop/``; and reading it back.
+
+::
+
+    preop/
+        models/<organ>.ply    closed triangle mesh, patient LPS mm
+        points/<organ>.ply    registration points with outward normals, LPS mm
+        preop.json            per-organ method, parameters, fit error, timing; errors; centroids
+        scene.glb             planning scene (prostate as wireframe)
+
+:func:`run_preop` reads the contours (:mod:`ralpmr.pipeline.structures`), models the organs
+(:func:`ralpmr.shape.preop.model_organs`, no files) and replaces the whole ``preop/``
+atomically.  Its one cache is ``preop.json`` itself: an unchanged input hash, software
+version and options with every file present is reused, not refitted.
+:func:`load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
+"""
 
 from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputDataError
-from ..io.ply import read_ply
+from .. import __version__
+from ..case import Case, open_case
+from ..errors import InputDataError, RalpmrError
+from ..io.atomic import atomic_directory, atomic_write_json
+from ..io.ply import read_ply, write_ply
+from ..log import get_logger
+from ..shape.preop import (
+    DEFAULT_HYBRID,
+    MESH_FREQUENCY,
+    POINTS_FREQUENCY,
+    OrganModel,
+    model_organs,
+    preop_summary,
+)
 from .records import Preop
+from .structures import preop_inputs_sha256, read_structures
+
+log = get_logger("preop")
+
+
+def preop_options(organs, hybrid_options, mesh_frequency: int, points_frequency: int, write_scene: bool) -> dict:
+    """The options ``preop.json`` records (JSON-normalised: tuples become lists), part of the cache key."""
+    return json.loads(
+        json.dumps(
+            {
+                "organs": sorted(organs) if organs is not None else "all",
+                "hybrid": {**DEFAULT_HYBRID, **(hybrid_options or {})},
+                "mesh_frequency": mesh_frequency,
+                "points_frequency": points_frequency,
+                "scene": bool(write_scene),
+                "viewer_exports": ["measurements", "mri_volume"],
+            }
+        )
+    )
+
+
+def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
+    """The existing ``preop.json`` when it was made by this version from *digest* with *options*, files intact."""
+    pj = out / "preop.json"
+    if not pj.is_file():
+        return None
+    try:
+        summary = json.loads(pj.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if summary.get("inputs_sha256") != digest or summary.get("software_version") != __version__:
+        return None
+    if summary.get("options") != options or (options.get("scene") and not (out / "scene.glb").is_file()):
+        return None
+    volume = summary.get("mri_volume")
+    if volume and not (out / volume["file"]).is_file():
+        return None
+    for o in summary.get("organs", {}):
+        if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():
+            return None
+    return summary
+
+
+def run_preop(
+    case,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    reuse: bool = True,
+    organs: list[str] | None = None,
+    hybrid_options: dict | None = None,
+    mesh_frequency: int = MESH_FREQUENCY,
+    points_frequency: int = POINTS_FREQUENCY,
+    write_scene: bool = True,
+    progress_callback=None,
+    inputs_sha256: str | None = None,
+) -> dict:
+    """Model every contoured organ of *case* and write ``preop/`` atomically.
+
+    Parameters
+    ----------
+    case
+        A :class:`~ralpmr.case.Case` or its folder.
+    out_dir
+        Output folder (default ``<case>/preop``); replaced as a whole.
+    reuse
+        Return the existing ``preop.json`` (with ``"cached": True``) when it was
+        made by this software version from identical inputs with the same
+        options, and all its files exist.
+    organs
+        Only these organ keys (default: every mapped ROI); the prostate is always modelled.
+    hybrid_options
+        Overrides of :data:`~ralpmr.shape.preop.DEFAULT_HYBRID` (``lat_knots``, ``lon_knots``,
+        ``rbf_frequencies``, ``max_params`` …).
+    mesh_frequency, points_frequency
+        Geodesic dome frequencies of hybrid meshes and registration points.
+    write_scene
+        Also write ``scene.glb``.
+    progress_callback
+        Called as ``callback(organ, fraction_done)`` after each organ (e.g. by a flow).
+    inputs_sha256
+        :func:`~ralpmr.pipeline.structures.preop_inputs_sha256` of the case when the caller
+        has it already (the flow hashes first, retrying while files arrive): not hashed twice.
+
+    Returns
+    -------
+    dict
+        The ``preop.json`` content.
+
+    Raises
+    ------
+    RalpmrError
+        Unusable input (no contours, no prostate, frame mismatch, the prostate
+        cannot be modelled).  Other organs that fail are listed under ``errors``.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(case, Case):
+        case = open_case(case, need=("mri",))
+    out = Path(out_dir) if out_dir is not None else case.preop_dir
+    digest = inputs_sha256 or preop_inputs_sha256(case)
+    options = preop_options(organs, hybrid_options, mesh_frequency, points_frequency, write_scene)
+    cached = cached_summary(out, digest, options) if reuse else None
+    if cached is not None:
+        return {**cached, "cached": True}
+    structures = read_structures(case)
+    _warm_up()
+    models, errors, selected = model_organs(
+        structures,
+        organs,
+        hybrid_options=hybrid_options,
+        mesh_frequency=mesh_frequency,
+        points_frequency=points_frequency,
+        progress_callback=progress_callback,
+    )
+    if "prostate" not in models:
+        raise InputDataError("the prostate was not modelled", path=case.mri_dir)
+    summary = preop_summary(case.case_id, structures, models, errors, selected, inputs_sha256=digest, options=options)
+    write_preop(out, case, models, summary, write_scene=write_scene, t_start=t_start)
+    return summary
+
+
+def write_preop(
+    out: Path, case: Case, models: dict[str, OrganModel], summary: dict, *, write_scene: bool, t_start: float
+) -> None:
+    """Replace *out* with the models, points, viewer exports, ``scene.glb`` and ``preop.json``, atomically."""
+    with atomic_directory(out, replace=True) as tmp:
+        for o, m in models.items():
+            write_ply(
+                tmp / "models" / f"{o}.ply",
+                m.vertices,
+                m.faces,
+                comments=[f"ralpmr {__version__} {o} {m.method} LPS mm"],
+            )
+            write_ply(
+                tmp / "points" / f"{o}.ply",
+                m.points,
+                normals=m.normals,
+                comments=[f"ralpmr {__version__} {o} points LPS mm"],
+            )
+            if "model" in m.extra:
+                atomic_write_json(tmp / "params" / f"{o}.json", m.extra["model"])
+        summary["seconds"] = round(time.perf_counter() - t_start, 3)
+        if write_scene:
+            _write_scene(tmp / "scene.glb", models, summary)
+        _viewer_exports(tmp, case, models, summary)
+        atomic_write_json(tmp / "preop.json", summary)
+
+
+def _warm_up() -> None:
+    """Import the heavy modules before the per-organ clocks start (their seconds measure the fit)."""
+    import open3d  # noqa: F401
+    import scipy.optimize  # noqa: F401
+    import skimage.measure  # noqa: F401
+
+    from ..shape.metrics import point_to_mesh_distance
+
+    point_to_mesh_distance(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 2]]))
+
+
+def _viewer_exports(out: Path, case: Case, models: dict[str, OrganModel], summary: dict) -> None:
+    """What the viewer shows beside the models: nerve-sparing distances and the MR volume (no identifiers)."""
+    from ..scene.mri_volume import export_mri_volume
+    from ..shape.measure import nerve_sparing_measurements
+
+    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
+    summary["measurements"] = nerve_sparing_measurements(meshes)
+    try:
+        summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
+    except RalpmrError as exc:  # a label map without its image: the viewer shows models only
+        log.warning("no MR planes for the viewer: %s", exc)
+
+
+def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
+    from ..scene.gltf import build_planning_scene
+
+    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
+    extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
+    build_planning_scene(meshes, extras).write_glb(path)
 
 
 def load_preop(preop_dir: str | os.PathLike) -> Preop:

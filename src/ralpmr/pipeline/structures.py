@@ -1,0 +1,195 @@
+"""A case's pre-op inputs: the ROI contours under ``mri/`` (RTSTRUCT or NIfTI labels) and their hash.
+
+Contours come from ``mri/``: a DICOM series + RTSTRUCT (ROI names mapped to organs by
+:mod:`ralpmr.io.rois`, ``case.json`` ``roi_map`` overriding), or a NIfTI label map
+(``labels.nii[.gz]``; ``case.json`` ``label_map`` maps label values such as ``"1"`` or
+``"1+2"`` to organs; without one, all non-zero labels together are the prostate, as in the
+MSD zonal labels).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from ..case import Case, open_case
+from ..errors import InputDataError
+from ..log import get_logger
+from ..shape.preop import Structures
+
+log = get_logger("preop")
+
+_LABEL_NAMES = ("labels.nii.gz", "labels.nii", "label.nii.gz", "label.nii", "mask.nii.gz", "mask.nii")
+
+
+def _label_file(mri_dir: Path) -> Path | None:
+    for name in _LABEL_NAMES:
+        p = mri_dir / name
+        if p.is_file():
+            return p
+    found = sorted(p for p in mri_dir.rglob("*.nii*") if any(k in p.name.lower() for k in ("label", "mask", "seg")))
+    return found[0] if found else None
+
+
+def read_structures(case: Case) -> Structures:
+    """Read the ROI contours of *case* (RTSTRUCT if present, else a NIfTI label map) and map them to organs.
+
+    Raises
+    ------
+    RalpmrError
+        No contours, a frame-of-reference mismatch, or no prostate ROI (the
+        message names the ROIs that are there).
+    """
+    from ..io.rois import map_rois
+
+    mri_dir = case.require_mri()
+    from ..io.dicom import scan_dicom_folder
+
+    found = scan_dicom_folder(mri_dir, read_pixels=False)
+    if found.rtstructs:
+        structures = _from_rtstruct(found, mri_dir, case.meta.get("rtstruct"), case.root / "case.json")
+        structures.organ_rois = map_rois(structures.roi_names, case.roi_map, where=case.root / "case.json")
+    else:
+        label = _label_file(mri_dir)
+        if label is None:
+            what = f"{len(found.series)} image series" if found.series else "no DICOM images"
+            raise InputDataError(f"no contours: found {what} but no RTSTRUCT file and no labels.nii[.gz]", path=mri_dir)
+        structures = _from_labels(label, _label_map(case))
+    if "prostate" not in structures.organ_rois:
+        names = ", ".join(f"'{n}'" for n in structures.roi_names) or "none"
+        raise InputDataError(
+            f"no prostate ROI among the ROIs present ({names}); name one in case.json, e.g. "
+            '{"roi_map": {"<ROI name>": "prostate"}}',
+            path=mri_dir,
+        )
+    return structures
+
+
+def _choose_rtstruct(sets: list, series_frames: dict, mri_dir: Path, wanted: str | None, case_json: Path):
+    """The structure set to use: the one case.json names, else the only one (copies that agree count once).
+
+    Two that disagree are an error naming both files: using either silently could put the
+    model millimetres off.
+    """
+    from ..io.rtstruct import structure_set_difference_mm
+
+    if wanted:
+        named = [s for s in sets if s.path.name == wanted or str(s.path.relative_to(mri_dir)) == wanted]
+        if not named:
+            raise InputDataError(
+                f"case.json names rtstruct {wanted!r} but mri/ has no such RTSTRUCT "
+                f"(it has: {', '.join(str(s.path.relative_to(mri_dir)) for s in sets)})",
+                path=case_json,
+            )
+        return named[0]
+    candidates = [s for s in sets if s.frame_of_reference_uid in series_frames] or sets
+    chosen = candidates[0]
+    for other in candidates[1:]:
+        diff = structure_set_difference_mm(chosen, other)
+        if diff is not None:
+            roi, mm = diff
+            how = f"ROI {roi!r} is in only one of them" if mm == float("inf") else f"ROI {roi!r} differs by {mm:.1f} mm"
+            raise InputDataError(
+                f"two RTSTRUCTs disagree: {chosen.path} and {other.path} ({how}); name the one to use in "
+                f'case.json, e.g. {{"rtstruct": "{chosen.path.name}"}}',
+                path=mri_dir,
+            )
+    return chosen
+
+
+def _from_rtstruct(found, mri_dir: Path, wanted: str | None = None, case_json: Path | None = None) -> Structures:
+    from ..io.rtstruct import check_frame_of_reference, read_rtstruct
+
+    sets = [read_rtstruct(p) for p in found.rtstructs]
+    series_frames = {s.frame_of_reference_uid: s for s in found.series}
+    chosen = _choose_rtstruct(sets, series_frames, mri_dir, wanted, case_json or mri_dir.parent / "case.json")
+    if len(sets) > 1:
+        log.info("%s holds %d RTSTRUCT files; using %s", mri_dir, len(sets), chosen.path.name)
+    normal = None
+    if found.series:
+        series = series_frames.get(chosen.frame_of_reference_uid, found.series[0])
+        check_frame_of_reference(chosen, series.frame_of_reference_uid, series_path=series.files[0].parent)
+        normal = series.slice_normal
+    else:
+        log.warning("%s: no image series next to the RTSTRUCT; using its contours as they are", mri_dir)
+    contours: dict[str, list[np.ndarray]] = {}
+    for roi in chosen.rois:
+        contours.setdefault(roi.name, []).extend(roi.contours)
+    return Structures(contours=contours, source="rtstruct", slice_normal=normal)
+
+
+def _label_map(case: Case) -> dict:
+    """``case.json`` ``label_map`` (label value(s) → organ).
+
+    ``roi_map`` entries whose keys are label values count too.
+    """
+    from ..io.nifti import parse_label_key
+
+    out = {}
+    for key, organ in case.roi_map.items():
+        try:
+            parse_label_key(key)
+        except InputDataError:
+            continue
+        out[str(key)] = organ
+    out.update({str(k): v for k, v in dict(case.meta.get("label_map") or {}).items()})
+    return out
+
+
+def _from_labels(path: Path, roi_map: dict) -> Structures:
+    from ..io.nifti import check_labels_match_image, image_beside, label_contours, parse_label_key, read_label_volume
+    from ..io.rois import validate_organ_key
+
+    vol = read_label_volume(path)
+    image = image_beside(path)
+    if image is not None:
+        check_labels_match_image(vol, image)
+    present = vol.values()
+    if not present:
+        raise InputDataError("label map is empty (no non-zero voxels)", path=path)
+    groups: dict[str, list[int]] = {}
+    names: dict[str, list[str]] = {}
+    if roi_map:
+        for key, organ in roi_map.items():
+            organ = str(organ).strip().lower()
+            if organ in ("ignore", "", "none"):
+                continue
+            validate_organ_key(organ, path)
+            vals = parse_label_key(key)
+            groups.setdefault(organ, []).extend(v for v in vals if v in present)
+            names.setdefault(organ, []).append(str(key))
+        groups = {k: v for k, v in groups.items() if v}
+    else:
+        # MSD-style zonal labels (1 = PZ, 2 = TZ): the gland is their union.
+        groups = {"prostate": present}
+        names = {"prostate": ["+".join(str(v) for v in present)]}
+    contours = {}
+    organ_rois = {}
+    for organ, vals in groups.items():
+        roi = names[organ][0] if len(names[organ]) == 1 else "+".join(names[organ])
+        contours[roi] = label_contours(vol, vals)
+        organ_rois[organ] = [roi]
+    if not contours:
+        contours = {str(v): [] for v in present}
+    normal = vol.affine[:3, vol.slice_axis] / np.linalg.norm(vol.affine[:3, vol.slice_axis])
+    return Structures(contours=contours, source="nifti", slice_normal=normal, organ_rois=organ_rois)
+
+
+def preop_inputs_sha256(case) -> str:
+    """SHA-256 over the files under ``mri/`` (relative path + content) and ``case.json``."""
+    if not isinstance(case, Case):
+        case = open_case(case)
+    h = hashlib.sha256()
+    files = sorted(p for p in case.mri_dir.rglob("*") if p.is_file()) if case.mri_dir.is_dir() else []
+    cj = case.root / "case.json"
+    if cj.is_file():
+        files.append(cj)
+    for p in files:
+        h.update(str(p.relative_to(case.root)).encode("utf-8") + b"\0")
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+        h.update(b"\0")
+    return h.hexdigest()
