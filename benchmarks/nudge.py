@@ -67,7 +67,7 @@ def main() -> int:
         size0 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
         for k in range(args.repeat):
             t = time.perf_counter()
-            render_outputs(left, preop.meshes, T, calib, "ok", "", None, {})
+            render_outputs(left, preop, T, calib, "ok", "", None, {})
             render_s.append(time.perf_counter() - t)
             t = time.perf_counter()
             nudge_capture(case, "b", translate_mm=(0.5, 0, 0))

@@ -264,7 +264,7 @@ def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
-    rerendered, _, _ = render_outputs(left, preop.meshes, np.eye(4), calib, "ok", "")
+    rerendered, _, _ = render_outputs(left, preop, np.eye(4), calib, "ok", "")
     for gltf, _ in (read_glb(first_capture.folder / "scene.glb"), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]

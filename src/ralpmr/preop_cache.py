@@ -36,14 +36,14 @@ BUNDLE_VERSION = 1
 
 
 def preop_signature(preop_dir: str | os.PathLike) -> str:
-    """Signature of what a capture reads from ``preop/``: ``preop.json``, ``models/``, ``points/``.
+    """Signature of what a capture reads from ``preop/``: ``preop.json``, display meshes, ``models/``, ``points/``.
 
     Relative path, size and mtime of each file (no file is read), so checking it costs a few
     ``stat`` calls; any rewrite of a model changes it.
     """
     d = Path(preop_dir)
     h = hashlib.sha1()
-    files = [d / "preop.json"]
+    files = [d / "preop.json", d / "display_meshes.npz"]
     for sub in ("models", "points"):
         if (d / sub).is_dir():
             files += sorted(p for p in (d / sub).iterdir() if p.suffix == ".ply")
@@ -72,7 +72,8 @@ def bundle_bytes(preop: Preop, signature: str) -> bytes:
     """The ``.npz`` bytes of a loaded pre-op (uncompressed: loading is a memory copy)."""
     buf = io.BytesIO()
     header = json.dumps({"version": BUNDLE_VERSION, "signature": signature, "meta": preop.meta})
-    np.savez(buf, __header__=np.frombuffer(header.encode(), dtype=np.uint8), **_to_arrays(preop))
+    arrays = _to_arrays(preop)
+    np.savez(buf, __header__=np.frombuffer(header.encode(), dtype=np.uint8), **arrays)  # type: ignore[arg-type]
     return buf.getvalue()
 
 
@@ -98,7 +99,10 @@ def read_bundle(path: str | os.PathLike, signature: str) -> Preop | None:
         return None
     if "prostate" not in meshes:
         return None
-    return Preop(meta=header["meta"], meshes=meshes, points=points, normals=normals, preop_dir=p.parent)
+    from .pipeline.preop import read_display
+
+    return Preop(meta=header["meta"], meshes=meshes, points=points, normals=normals, preop_dir=p.parent,
+                 display=read_display(p.parent))
 
 
 def load_preop_fast(preop_dir: str | os.PathLike, *, write_bundle: bool = True) -> Preop:

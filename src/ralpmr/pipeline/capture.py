@@ -202,10 +202,10 @@ def render_stage(
         "registration_status": reg.status,
     }
     surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
-    meshes = inputs.preop.meshes if reg.ok else {}
+    preop = inputs.preop if reg.ok else None
     return render_outputs(
         inputs.left_rgb,
-        meshes,
+        preop,
         reg.T,
         inputs.calib,
         reg.status,

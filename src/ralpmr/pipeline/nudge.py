@@ -81,7 +81,7 @@ def _new_revision(
     case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
 ) -> Registration:
     """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
-    from ..scene.overlay import encode_png
+    from ..scene.images import encode_png
     from ..stereo.reconstruct import read_image_rgb
     from .render import histogram_png, render_outputs, texture_of
 
@@ -106,7 +106,7 @@ def _new_revision(
         "software": f"ralpmr {__version__}",
         "registration_status": f"ok ({reason})",
     }
-    glb, overlay, _ = render_outputs(left_rgb, preop.meshes, T_new, calib, "ok", "", surface, extras)
+    glb, overlay, _ = render_outputs(left_rgb, preop, T_new, calib, "ok", "", surface, extras)
     files = revision_files(
         case.display_name,
         reg,

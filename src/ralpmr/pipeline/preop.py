@@ -60,6 +60,37 @@ def preop_options(organs, hybrid_options, mesh_frequency: int, points_frequency:
     )
 
 
+def read_display(preop_dir: Path):
+    """The stored display meshes of ``preop/`` (:mod:`ralpmr.scene.display`), None when absent or unreadable."""
+    from ..scene.display import DISPLAY_MESHES_NAME, DisplayMeshes
+
+    p = Path(preop_dir) / DISPLAY_MESHES_NAME
+    if not p.is_file():
+        return None
+    try:
+        return DisplayMeshes.from_npz(p)
+    except (OSError, ValueError, KeyError) as exc:
+        log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
+        return None
+
+
+def display_meshes_npz(meshes: dict) -> bytes:
+    """``display_meshes.npz``: the pre-op structures at scene resolution, made once."""
+    from ..scene.display import prepare_display_meshes
+
+    return prepare_display_meshes(meshes).to_npz_bytes()
+
+
+def _ensure_display(out: Path, summary: dict) -> None:
+    """Give a pre-op made before display meshes were stored its ``display_meshes.npz`` (one atomic file)."""
+    from ..io.atomic import atomic_write_bytes
+    from ..scene.display import DISPLAY_MESHES_NAME
+
+    if not (out / DISPLAY_MESHES_NAME).is_file():
+        preop = load_preop(out)
+        atomic_write_bytes(out / DISPLAY_MESHES_NAME, display_meshes_npz(preop.meshes))
+
+
 def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     """The existing ``preop.json`` when it was made by this version from *digest* with *options*, files intact."""
     pj = out / "preop.json"
@@ -79,6 +110,7 @@ def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     for o in summary.get("organs", {}):
         if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():
             return None
+    _ensure_display(out, summary)
     return summary
 
 
@@ -162,7 +194,10 @@ def run_preop(
 def write_preop(
     out: Path, case: Case, models: dict[str, OrganModel], summary: dict, *, write_scene: bool, t_start: float
 ) -> None:
-    """Replace *out* with the models, points, viewer exports, ``scene.glb`` and ``preop.json``, atomically."""
+    """Replace *out* with the models, points, display meshes, viewer exports, ``scene.glb``, ``preop.json``."""
+    from ..io.atomic import atomic_write_bytes
+    from ..scene.display import DISPLAY_MESHES_NAME
+
     with atomic_directory(out, replace=True) as tmp:
         for o, m in models.items():
             write_ply(
@@ -179,6 +214,8 @@ def write_preop(
             )
             if "model" in m.extra:
                 atomic_write_json(tmp / "params" / f"{o}.json", m.extra["model"])
+        meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
+        atomic_write_bytes(tmp / DISPLAY_MESHES_NAME, display_meshes_npz(meshes))
         summary["seconds"] = round(time.perf_counter() - t_start, 3)
         if write_scene:
             _write_scene(tmp / "scene.glb", models, summary)
@@ -211,7 +248,7 @@ def _viewer_exports(out: Path, case: Case, models: dict[str, OrganModel], summar
 
 
 def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
-    from ..scene.gltf import build_planning_scene
+    from ..scene.rules import build_planning_scene
 
     meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
     extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
@@ -250,4 +287,4 @@ def load_preop(preop_dir: str | os.PathLike) -> Preop:
         normals[organ] = p["normals"] if p["normals"] is not None else np.zeros_like(p["vertices"])
     if "prostate" not in meshes:
         raise InputDataError("preop.json lists no prostate model", path=pj)
-    return Preop(meta=meta, meshes=meshes, points=points, normals=normals, preop_dir=d)
+    return Preop(meta=meta, meshes=meshes, points=points, normals=normals, preop_dir=d, display=read_display(d))

@@ -18,12 +18,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..stereo.reconstruct import Reconstruction as Reconstruction
 from ..transforms import transform_from_list, transform_to_list
+
+if TYPE_CHECKING:
+    from ..scene.display import DisplayMeshes
 
 Mesh = tuple[np.ndarray, np.ndarray]
 
@@ -47,6 +50,9 @@ class Preop:
         Registration points and their outward unit normals.
     preop_dir : Path or None
         The ``preop/`` folder they were read from.
+    display : DisplayMeshes or None
+        The structures at scene resolution, made once at pre-op time
+        (``preop/display_meshes.npz``); None for a pre-op made before they were stored.
     """
 
     meta: dict
@@ -54,6 +60,12 @@ class Preop:
     points: dict[str, np.ndarray]
     normals: dict[str, np.ndarray]
     preop_dir: Path | None = None
+    display: DisplayMeshes | None = None
+
+    @property
+    def scene_meshes(self) -> DisplayMeshes | dict[str, Mesh]:
+        """What a capture scene draws: :attr:`display`, else the full models (decimated per scene)."""
+        return self.display if self.display is not None else self.meshes
 
     @property
     def prostate_points(self) -> np.ndarray:

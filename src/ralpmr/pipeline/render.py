@@ -14,6 +14,7 @@ import numpy as np
 from ..io.calibration import StereoCalibration
 from ..register.result import INLIER_THRESHOLD_MM
 from ..transforms import apply_transform
+from .records import Preop
 
 #: structures drawn on the overlay (others are in the scene only)
 OVERLAY_ORGANS = ("prostate", "urethra", "nvb_left", "nvb_right")
@@ -34,7 +35,7 @@ def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
 
 def render_outputs(
     left_rgb,
-    meshes_mri: dict,
+    preop: Preop | None,
     T_mri_to_camera,
     calib: StereoCalibration,
     status: str,
@@ -46,6 +47,8 @@ def render_outputs(
 ):
     """Scene (GLB bytes) and overlay image (RGB) for one transform, and the seconds of each.
 
+    *preop* is the case's pre-op (None: no structures are drawn, as for a failed
+    registration); the scene draws its stored display meshes, the overlay its full models.
     *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None;
     *masks* (:class:`ralpmr.stereo.segment.SceneMasks`) and *masked_points* (camera mm): what
     scene understanding kept out of the registration, tinted in the overlay and a point cloud
@@ -57,14 +60,14 @@ def render_outputs(
     overlay : (H, W, 3) uint8
     seconds : {"scene": s, "overlay": s}
     """
-    from ..scene.gltf import build_capture_scene
+    from ..scene.rules import build_capture_scene
     from ..scene.masked import add_masked_points, draw_masked_regions
     from ..scene.overlay import render_overlay
 
     t0 = time.perf_counter()
     # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
     scene = build_capture_scene(
-        meshes_mri,
+        {} if preop is None else preop.scene_meshes,
         T_mri_to_camera,
         surface,
         extras or {},
@@ -75,7 +78,8 @@ def render_outputs(
         add_masked_points(scene, masked_points)
     glb = scene.to_glb()
     t1 = time.perf_counter()
-    drawn = {k: v for k, v in meshes_mri.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
+    meshes = {} if preop is None else preop.meshes
+    drawn = {k: v for k, v in meshes.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
     base = left_rgb if masks is None else draw_masked_regions(left_rgb, masks)
     overlay = render_overlay(
         base,

@@ -97,7 +97,7 @@ def write_stage(
     ``timings["write"]`` and ``timings["total"]`` are set when the files are encoded; writing
     ``registration.json`` and ``report.md`` follows within milliseconds and is not counted.
     """
-    from ..scene.overlay import encode_png
+    from ..scene.images import encode_png
     from .render import histogram_png
 
     t_write = time.perf_counter()
