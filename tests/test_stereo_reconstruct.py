@@ -8,15 +8,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import shared
+
 from ralpmr.errors import InputDataError
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, load_calibration, save_calibration
+from ralpmr.pipeline.write import write_reconstruction
 from ralpmr.stereo.reconstruct import (
     ReconstructionParams,
     load_stereo_pair,
     reconstruct_stereo,
-    write_reconstruction,
 )
 
 OPENCAS = "opencas-stereo-liver-ct"

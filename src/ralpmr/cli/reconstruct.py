@@ -47,7 +47,8 @@ def run(args) -> int:
 
     from ..errors import RalpmrError
     from ..io.calibration import load_calibration
-    from ..stereo.reconstruct import ReconstructionParams, load_stereo_pair, read_image_rgb, reconstruct_stereo, write_reconstruction
+    from ..pipeline.write import write_reconstruction
+    from ..stereo.reconstruct import ReconstructionParams, load_stereo_pair, read_image_rgb, reconstruct_stereo
 
     if args.max_disparity <= args.min_disparity:
         raise RalpmrError(f"--max-disparity ({args.max_disparity}) must be above --min-disparity ({args.min_disparity})")

@@ -53,6 +53,37 @@ def input_files(left_path: Path, right_path: Path, calib) -> dict:
     }
 
 
+def write_reconstruction(
+    out_dir, rec: Reconstruction, left_rgb, extra: dict | None = None, *, write_surface: bool = True
+) -> dict[str, Path]:
+    """``ralpmr reconstruct``'s outputs: ``points.ply``, ``surface.glb`` (textured, unlit), ``reconstruction.json``.
+
+    Each file is written atomically.  ``surface.glb`` holds one top-level node ``camera``
+    converting the OpenCV left camera frame (mm) to glTF metres (+Y up) with the textured
+    mesh ``stereo_surface`` below it in camera mm.  *extra* is merged into the JSON (e.g.
+    the input file names).  *left_rgb* may also be the left image's PNG/JPEG bytes (embedded
+    without re-encoding).  ``write_surface=False`` skips ``surface.glb``.
+    """
+    from ..io.atomic import atomic_write_bytes
+    from ..scene.builder import SceneBuilder
+    from ..scene.rules import T_CAMERA_TO_GLTF
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    paths = {"points": atomic_write_bytes(out / "points.ply", points_ply(rec))}
+    if write_surface:
+        sb = SceneBuilder({"content": "stereo reconstruction", "frame": "left camera mm under node 'camera'"})
+        root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF)
+        if len(rec.faces):
+            sb.add_textured_mesh("stereo_surface", rec.points, rec.faces, rec.uv, left_rgb, parent=root)
+        sb.write_glb(out / "surface.glb", max_triangles=None)
+        paths["surface"] = out / "surface.glb"
+    summary = reconstruction_json(rec, time.perf_counter() - t, extra, surface_glb=write_surface)
+    paths["json"] = atomic_write_bytes(out / "reconstruction.json", summary)
+    return paths
+
+
 def _capture_files(inputs: dict, rec: Reconstruction, points: bytes, write_s: float) -> dict:
     files: dict = {
         **inputs,

@@ -357,38 +357,3 @@ def reconstruct_stereo(
         warnings=warnings, counts=counts, timings_s=timings, quality=quality,
         disparity_range_px=(lo * f, (lo + num - 1) * f), image_size=tuple(calib.image_size),
     )
-
-
-def write_reconstruction(out_dir: str | os.PathLike, rec: Reconstruction, left_rgb, extra: dict | None = None,
-                         *, write_surface: bool = True) -> dict[str, Path]:
-    """Write ``points.ply`` (coloured points), ``surface.glb`` (textured, unlit) and ``reconstruction.json``.
-
-    Each file is written atomically.  ``surface.glb`` holds one top-level node
-    ``camera`` converting the OpenCV left camera frame (mm) to glTF metres (+Y up)
-    with the textured mesh ``stereo_surface`` below it in camera mm.  *extra* is
-    merged into the JSON (e.g. the input file names).  *left_rgb* may also be the
-    left image's PNG/JPEG bytes (embedded without re-encoding).  ``write_surface=False``
-    skips ``surface.glb`` (the capture scene already holds the surface).
-    """
-    from ..io.atomic import atomic_write_json
-    from ..io.ply import write_ply
-    from ..scene.gltf import T_CAMERA_TO_GLTF, SceneBuilder
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t = time.perf_counter()
-    paths = {"points": write_ply(out / "points.ply", rec.points, colors=rec.colors, comments=["frame left camera (unrectified) mm"])}
-    if write_surface:
-        sb = SceneBuilder({"content": "stereo reconstruction", "frame": "left camera mm under node 'camera'"})
-        root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF)
-        if len(rec.faces):
-            sb.add_textured_mesh("stereo_surface", rec.points, rec.faces, rec.uv, left_rgb, parent=root)
-        sb.write_glb(out / "surface.glb", max_triangles=None)
-        paths["surface"] = out / "surface.glb"
-    summary = rec.summary()
-    summary["timings_s"] = dict(summary["timings_s"], write=round(time.perf_counter() - t, 4))
-    summary["files"] = {"points": "points.ply", **({"surface": "surface.glb"} if write_surface else {})}
-    if extra:
-        summary.update(extra)
-    paths["json"] = atomic_write_json(out / "reconstruction.json", summary)
-    return paths

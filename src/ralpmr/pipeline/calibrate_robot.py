@@ -1,0 +1,267 @@
+"""The robot-to-camera ("slave") calibration job: read the CSVs and images, solve, write the JSON.
+
+Two ways (see ``docs/landmarks.md`` for the CSV columns):
+
+* :func:`calibrate_robot_probe` — the closed tool tip touches known board corners;
+  robot-frame tip positions paired with board-frame corners give ``T_robot_to_board``, and
+  with the board's pose in the camera (board images or a pose file) ``T_robot_to_camera``.
+* :func:`calibrate_robot_video` — a tool point picked in the left and right images in several
+  poses is triangulated and paired with its robot-frame positions.
+
+The solving is :mod:`ralpmr.register.robot`'s (pure functions on arrays); this module does the
+input validation, the image loop and the triangulation of picked pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..io.atomic import atomic_write_json
+from ..log import get_logger
+
+log = get_logger("calibrate-robot")
+
+ROBOT_COLUMNS = ("robot_x", "robot_y", "robot_z")
+
+
+def parse_board(text: str | None) -> tuple[int, int]:
+    """``"9x6"`` -> ``(9, 6)`` inner corners; InputDataError for anything else."""
+    if text is None:
+        raise InputDataError("--board COLSxROWS is needed (the board's inner corners, e.g. 9x6)")
+    try:
+        cols, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputDataError(f"--board must look like 9x6 (inner corners), not {text!r}") from None
+    if cols < 2 or rows < 2:
+        raise InputDataError(f"--board {text}: a board needs at least 2x2 inner corners")
+    return cols, rows
+
+
+def _rigid_pose(rows, key, path) -> np.ndarray:
+    try:
+        T = np.asarray(rows, dtype=float)
+        int(key)
+    except (TypeError, ValueError):
+        raise InputDataError(
+            f"T_board_to_camera[{key!r}] is not a 4x4 matrix keyed by view number", path=path
+        ) from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputDataError(f"T_board_to_camera for view {key} must be a finite 4x4 with last row 0 0 0 1", path=path)
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise InputDataError(f"T_board_to_camera for view {key} is not rigid", path=path)
+    return T
+
+
+def read_board_pose(path) -> dict[int, np.ndarray]:
+    """``{view: T_board_to_camera}`` from ``{"T_board_to_camera": 4x4}`` or ``{... : {"0": 4x4, ...}}``."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputDataError("board pose file not found", path=path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
+    if not isinstance(d, dict) or "T_board_to_camera" not in d:
+        raise InputDataError('expected a JSON object with "T_board_to_camera"', path=path)
+    val = d["T_board_to_camera"]
+    items = val.items() if isinstance(val, dict) else [("0", val)]
+    return {int(k): _rigid_pose(rows, k, path) for k, rows in items}
+
+
+def _robot_points(table, robot_units: str) -> np.ndarray:
+    from ..register.landmarks import require_complete
+    from ..register.robot import robot_units_scale
+
+    return require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
+
+
+def _units_hint(exc: InputDataError, units: str) -> InputDataError:
+    msg = str(exc)
+    if "mixed units" in msg and "robot" in msg:
+        alt = "m" if units == "mm" else "mm"
+        return InputDataError(f"{msg} (robot positions read as {units}; try --robot-units {alt})")
+    return exc
+
+
+def _board_points(table, square_mm: float | None) -> np.ndarray:
+    """Board-frame corner positions (mm) of the probe rows."""
+    from ..register.landmarks import require_complete
+
+    if table.has(("board_x", "board_y")):
+        if "board_z" not in table.columns:
+            table.columns["board_z"] = np.zeros(len(table))
+        return require_complete(table, ("board_x", "board_y", "board_z"), "board")
+    if not table.has(("board_col", "board_row")):
+        raise InputDataError("CSV needs board_x, board_y[, board_z] (mm) or board_col, board_row", path=table.path)
+    if square_mm is None:
+        raise InputDataError("board_col/board_row need --square (the square side in mm)", path=table.path)
+    idx = require_complete(table, ("board_col", "board_row"), "board corner")
+    bad = np.any((idx != np.round(idx)) | (idx < 0), axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputDataError(f"{table.row_name(i)}: board_col/board_row must be whole numbers ≥ 0", path=table.path)
+    return np.c_[idx * square_mm, np.zeros(len(idx))]
+
+
+def _views(table) -> np.ndarray | None:
+    from ..register.landmarks import require_complete
+
+    if "view" not in table.columns:
+        return None
+    views = require_complete(table, ("view",), "view")[:, 0]
+    if not np.all(views == np.round(views)) or np.any(views < 0):
+        raise InputDataError("view must be a whole number ≥ 0 in every row", path=table.path)
+    return views.astype(int)
+
+
+def board_poses_from_images(images, calibration, board: str | None, square_mm: float | None):
+    """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
+    import cv2
+
+    from ..io.calibration import load_calibration
+    from ..register.robot import board_pose_from_image
+
+    if not calibration:
+        raise InputDataError("--board-image needs --calibration C to find the board's pose")
+    cols_rows = parse_board(board)
+    if square_mm is None:
+        raise InputDataError("--board-image needs --square (the square side in mm)")
+    calib = load_calibration(calibration)
+    poses, info = {}, {}
+    for view, img_path in enumerate(images):
+        img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputDataError("cannot read image", path=img_path)
+        bp = board_pose_from_image(img, calib, cols_rows, square_mm, source=img_path)
+        poses[view] = bp.T_board_to_camera
+        info[str(view)] = {
+            "T_board_to_camera": bp.T_board_to_camera.tolist(),
+            "reprojection_rms_px": bp.reprojection_rms_px,
+            "origin_px": list(bp.origin_px),
+            "image": str(img_path),
+        }
+    return poses, info
+
+
+def calibrate_robot_probe(
+    probes_csv,
+    *,
+    board_images=None,
+    board_pose=None,
+    board: str | None = None,
+    square_mm: float | None = None,
+    calibration=None,
+    robot_units: str = "mm",
+    outliers: str = "ransac",
+) -> dict:
+    """Probing calibration from ``PROBES.csv``; the ``robot_calibration.json`` content.
+
+    Without a board pose (*board_images* or *board_pose*) only ``T_robot_to_board`` is found.
+    """
+    from ..register.landmarks import read_point_table
+    from ..register.robot import calibrate_probing
+
+    t0 = time.perf_counter()
+    table = read_point_table(
+        probes_csv, required=ROBOT_COLUMNS, optional=("board_x", "board_y", "board_z", "board_col", "board_row", "view")
+    )
+    if len(table) == 0:
+        raise InputDataError("CSV has a header but no probe rows", path=table.path)
+    robot = _robot_points(table, robot_units)
+    board_mm = _board_points(table, square_mm)
+    views = _views(table)
+    poses, pose_info = None, {}
+    if board_pose:
+        poses = read_board_pose(board_pose)
+        pose_info = {str(k): {"T_board_to_camera": T.tolist(), "source": "board pose file"} for k, T in poses.items()}
+    elif board_images:
+        poses, pose_info = board_poses_from_images(board_images, calibration, board, square_mm)
+    try:
+        cal = calibrate_probing(robot, board_mm, board_to_camera=poses, views=views, outliers=outliers, path=table.path)
+    except InputDataError as exc:
+        raise _units_hint(exc, robot_units) from None
+    result = cal.to_dict(table.rows, table.labels)
+    result["board_poses"] = pose_info
+    return _finish(result, robot_units, t0)
+
+
+def _camera_points(table, calibration, max_reprojection_px: float | None):
+    """Left-camera points (mm) of the rows and the reprojection error of the picked pixel pairs."""
+    from ..io.calibration import load_calibration
+    from ..register.landmarks import (
+        CAMERA_COLUMNS,
+        MAX_REPROJECTION_PX,
+        PIXEL_COLUMNS,
+        camera_or_pixel_rows,
+        pixel_pairs_to_camera,
+    )
+
+    cam_rows, pix_rows = camera_or_pixel_rows(table)
+    cam = np.full((len(table), 3), np.nan)
+    reproj = np.full((len(table), 2), np.nan)
+    if cam_rows.any():
+        cam[cam_rows] = table.stack(CAMERA_COLUMNS)[cam_rows]
+    if pix_rows.any():
+        if not calibration:
+            raise InputDataError("rows give left/right pixels, so --calibration C is needed", path=table.path)
+        calib = load_calibration(calibration)
+        max_px = MAX_REPROJECTION_PX if max_reprojection_px is None else max_reprojection_px
+        pts, rp = pixel_pairs_to_camera(
+            calib, table.stack(PIXEL_COLUMNS)[pix_rows], table, np.flatnonzero(pix_rows), max_reprojection_px=max_px
+        )
+        cam[pix_rows], reproj[pix_rows] = pts, rp
+    return cam, reproj
+
+
+def calibrate_robot_video(
+    tool_csv,
+    *,
+    calibration=None,
+    robot_units: str = "mm",
+    outliers: str = "ransac",
+    max_reprojection_px: float | None = None,
+) -> dict:
+    """Video-based calibration from ``TOOL.csv``; the ``robot_calibration.json`` content."""
+    from ..register.landmarks import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
+    from ..register.robot import calibrate_video
+
+    t0 = time.perf_counter()
+    table = read_point_table(tool_csv, required=ROBOT_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
+    if len(table) == 0:
+        raise InputDataError("CSV has a header but no rows", path=table.path)
+    robot = _robot_points(table, robot_units)
+    cam, reproj = _camera_points(table, calibration, max_reprojection_px)
+    try:
+        cal = calibrate_video(robot, cam, outliers=outliers, path=table.path)
+    except InputDataError as exc:
+        raise _units_hint(exc, robot_units) from None
+    result = cal.to_dict(table.rows, table.labels)
+    result["reprojection_px"] = [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in reproj]
+    result["camera_points_mm"] = cam.tolist()
+    return _finish(result, robot_units, t0)
+
+
+def _finish(result: dict, robot_units: str, t0: float) -> dict:
+    result["robot_units_in"] = robot_units
+    result["seconds"] = time.perf_counter() - t0
+    return result
+
+
+def write_robot_calibration(result: dict, output) -> Path:
+    """Write the calibration JSON atomically and log its summary line."""
+    path = atomic_write_json(output, result)
+    log.info(
+        "%s calibration: %d pairs, rms error %.2f mm (%s frame), outliers %s -> %s",
+        result["method"],
+        result["n_pairs"],
+        result["rms_error_mm"],
+        result["errors_frame"],
+        result["outliers"] or "none",
+        output,
+    )
+    return path
