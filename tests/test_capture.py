@@ -105,14 +105,14 @@ def test_two_captures_at_once_get_two_complete_folders(case):
 def test_a_capture_killed_half_way_leaves_no_complete_looking_folder(case, monkeypatch):
     import ralpmr.pipeline.record as record
 
-    write = record._write
+    write = record._write_file
 
     def killed(folder, name, data):
-        if name == "scene.glb":
+        if name == "points.ply":  # after scene.glb and overlay.png were written
             raise KeyboardInterrupt
         return write(folder, name, data)
 
-    monkeypatch.setattr(record, "_write", killed)
+    monkeypatch.setattr(record, "_write_file", killed)
     with pytest.raises(KeyboardInterrupt):
         run_capture(case, *_pair(case), capture_id="killed")
     assert not (case / "captures" / "killed").exists()

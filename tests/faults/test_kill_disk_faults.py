@@ -53,10 +53,12 @@ def _assert_consistent(folder, before_visible):
     return "new"
 
 
-# a kill at the first file of the new revision, at the revision folder's rename, at the swap of the
-# `current` link and just after it (the fsync of the capture folder that follows the swap)
-NUDGE_KILL_POINTS = [("os.replace", 1), ("os.rename", 1), ("ralpmr.pipeline.record._relink", 1),
-                     ("ralpmr.pipeline.record._fsync_dir", 1)]
+# a kill at the first file of the new revision, while its files are made durable, at the revision
+# folder's rename, at the swap of the `current` link and just after it (the fsync of the capture
+# folder that follows the swap)
+NUDGE_KILL_POINTS = [("ralpmr.pipeline.record._write_file", 1), ("ralpmr.pipeline.record._fsync_file", 2),
+                     ("os.rename", 1), ("ralpmr.pipeline.record._relink", 1), ("os.replace", 1),
+                     ("ralpmr.pipeline.record._fsync_dir", 2)]
 
 
 @pytest.mark.parametrize("call,nth", NUDGE_KILL_POINTS, ids=[f"{c}-{n}" for c, n in NUDGE_KILL_POINTS])
@@ -77,7 +79,10 @@ def test_kill_nudge_at_a_chosen_point(call, nth, fault_case):  # issue #16 row 3
     assert not [p for p in folder.iterdir() if ".link-" in p.name]
 
 
-CAPTURE_KILL_POINTS = [("os.replace", 2), ("os.rename", 1)]
+# a kill at the first file (scene.glb), after the surgeon's files while the rest is written, while
+# the files are made durable, and at the capture folder's rename
+CAPTURE_KILL_POINTS = [("ralpmr.pipeline.record._write_file", 1), ("ralpmr.pipeline.record._write_file", 4),
+                       ("ralpmr.pipeline.record._fsync_file", 5), ("os.rename", 1)]
 
 
 @pytest.mark.parametrize("call,nth", CAPTURE_KILL_POINTS, ids=[f"{c}-{n}" for c, n in CAPTURE_KILL_POINTS])

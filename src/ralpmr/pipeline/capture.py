@@ -23,10 +23,11 @@ from ..errors import CaseError, InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
 from ..log import get_logger
 from ..progress import Steps
+from ..scene.images import encode_png
 from ..transforms import transform_from_list
 from .records import Preop, Reconstruction, Registration, history_entry
 from .score import score_registration
-from .write import input_files, write_stage
+from .write import input_files, start_encoding, write_stage
 
 log = get_logger("capture")
 
@@ -162,7 +163,7 @@ def registration_from_file(path: Path) -> Registration:
 
 
 def register_stage(
-    inputs: CaptureInputs, rec: Reconstruction, *, registration_path=None, options=None, masks=None
+    inputs: CaptureInputs, rec: Reconstruction, registration_path=None, options=None, masks=None
 ) -> tuple[Registration, object, np.ndarray | None, float | None]:
     """The automatic registration (or the given one): ``(registration, masks, masked points, segment s)``."""
     if registration_path is not None:
@@ -188,11 +189,19 @@ def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[R
     return reg.updated(fit=fit, **summary), residuals
 
 
-def render_stage(
-    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masks=None, masked_points=None
-):
-    """Scene GLB and overlay of the registration: ``(glb, overlay, {"scene": s, "overlay": s})``."""
-    from .render import render_outputs, texture_of
+def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None) -> np.ndarray:
+    """The overlay of the registration on the left image (no structures when it failed)."""
+    from .render import overlay_image
+
+    preop = inputs.preop if reg.ok else None
+    return overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks)
+
+
+def scene_stage(
+    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points=None
+) -> bytes:
+    """The capture scene (GLB bytes): display meshes where registered, the textured stereo surface."""
+    from .render import scene_glb, texture_of
 
     extras = {
         "case_id": inputs.case.case_id,
@@ -203,18 +212,14 @@ def render_stage(
     }
     surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
     preop = inputs.preop if reg.ok else None
-    return render_outputs(
-        inputs.left_rgb,
-        preop,
-        reg.T,
-        inputs.calib,
-        reg.status,
-        reg.reason,
-        surface,
-        extras,
-        masks=masks,
-        masked_points=masked_points,
-    )
+    return scene_glb(inputs.left_rgb.shape[1::-1], preop, reg.T, inputs.calib, surface, extras, masked_points)
+
+
+def _with_history(reg: Registration, source: str) -> Registration:
+    if reg.get("history"):
+        return reg
+    action = "landmarks" if reg.get("method") == "landmarks" else "automatic"
+    return reg.updated(history=[history_entry(action, reg.T_mri_to_camera, user=None, source=source)])
 
 
 # ---- the job --------------------------------------------------------------------------------
@@ -227,7 +232,7 @@ def _new_id(case: Case, capture_id: str | None) -> str:
     return capture_id
 
 
-def _reconstruct_and_segment(inputs: CaptureInputs, params, segment: bool):
+def _reconstruct_and_segment(inputs: CaptureInputs, params, segment: bool):  # -> (rec, masks, seconds)
     """Reconstruct the pair; segment the left image beside it (OpenCV releases the GIL)."""
     from ..stereo.reconstruct import reconstruct_stereo
 
@@ -237,14 +242,23 @@ def _reconstruct_and_segment(inputs: CaptureInputs, params, segment: bool):
             seg = pool.submit(
                 lambda: (time.perf_counter(), understand_scene_stage(inputs.left_rgb), time.perf_counter())
             )
-        t = time.perf_counter()
         rec = reconstruct_stereo(inputs.left_rgb, inputs.right_rgb, inputs.calib, params)
-        t_rec = time.perf_counter() - t
         masks, seg_s = None, None
         if seg is not None:
             t0, masks, t1 = seg.result()
             seg_s = t1 - t0
-    return rec, t_rec, masks, seg_s
+    return rec, masks, seg_s
+
+
+def _draw(encoder, inputs, rec, reg, residuals, masks, masked_points, capture_id, timings, clock):
+    """Overlay, then scene: ``(glb, pending encodes)``; the encoders start before the scene is built."""
+    pending = start_encoding(encoder, capture_id, rec, residuals)
+    overlay = overlay_stage(inputs, reg, masks)
+    pending["overlay.png"] = encoder.submit(encode_png, overlay)
+    timings["overlay"] = clock.lap()
+    glb = scene_stage(inputs, rec, reg, capture_id, masked_points)
+    timings["scene"] = clock.lap()
+    return glb, pending
 
 
 def run_capture(
@@ -278,9 +292,9 @@ def run_capture(
         A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
         ``T_mri_to_camera`` is used instead of the automatic registration.
     progress_callback
-        Called as ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact).
+        ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact).
     source
-        Who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
+        Who asked (``"cli"``, ``"flow"``, ``"viewer"``): the history entry says.
     preop_loader
         ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
         compact bundle); ``ralpmr serve`` passes its in-memory cache.
@@ -295,52 +309,44 @@ def run_capture(
     calib = load_calibration(Path(calibration_path) if calibration_path else case.require_calibration())
     explicit_id = capture_id is not None
     capture_id = _new_id(case, capture_id)
-    with Steps(list(STAGES), desc="capture", callback=progress_callback) as steps:
+    clock = _Clock(t_start)
+    # the encoders run beside the stages that follow them (OpenCV and zlib release the GIL)
+    with (
+        Steps(list(STAGES), desc="capture", callback=progress_callback) as steps,
+        ThreadPoolExecutor(3, thread_name_prefix="capture-encode") as encoder,
+    ):
         inputs = load_stage(case, left_path, right_path, calib, preop_loader)
-        timings["load"] = time.perf_counter() - t_start
+        timings["load"] = clock.lap()
         steps.next("load")
-        rec, timings["reconstruct"], masks, seg_s = _reconstruct_and_segment(
-            inputs, reconstruction_params, segment=registration_path is None
-        )
+        rec, masks, seg_s = _reconstruct_and_segment(inputs, reconstruction_params, registration_path is None)
+        timings["reconstruct"] = clock.lap()
         steps.next("reconstruct")
-        t = time.perf_counter()
         reg, masks, masked_points, seg_s_reg = register_stage(
-            inputs, rec, registration_path=registration_path, options=registration_options, masks=masks
+            inputs, rec, registration_path, registration_options, masks
         )
+        reg, residuals = score_stage(_with_history(reg, source), inputs.preop, rec)
+        timings["register"] = clock.lap()
         if registration_path is None:
             timings["segment"] = seg_s if seg_s is not None else float(seg_s_reg or 0.0)
-        reg, residuals = score_stage(reg, inputs.preop, rec)
-        timings["register"] = time.perf_counter() - t
         steps.next("register")
-        glb, overlay, t_render = render_stage(inputs, rec, reg, capture_id, masks, masked_points)
-        timings["scene"] = t_render["scene"]
+        glb, pending = _draw(encoder, inputs, rec, reg, residuals, masks, masked_points, capture_id, timings, clock)
         steps.next("scene")
-        timings["overlay"] = t_render["overlay"]
         steps.next("overlay")
-        reg = reg.updated(
-            history=reg.get("history")
-            or [
-                history_entry(
-                    "landmarks" if reg.get("method") == "landmarks" else "automatic",
-                    reg.T_mri_to_camera,
-                    user=None,
-                    source=source,
-                )
-            ]
-        )
+        files = input_files(inputs.left_path, inputs.right_path, calib)
         capture_id, folder, reg = write_stage(
-            case,
-            input_files(inputs.left_path, inputs.right_path, calib),
-            rec,
-            reg,
-            residuals,
-            glb,
-            overlay,
-            timings,
-            t_start,
-            capture_id,
-            explicit_id=explicit_id,
-            served=served,
+            case, files, rec, reg, glb, pending, timings, t_start, capture_id, explicit_id=explicit_id, served=served
         )
         steps.next("write")
     return CaptureResult(capture_id, folder, reg, rec, reg.timings_s, residuals)
+
+
+class _Clock:
+    """Seconds since the last lap (the stages' timings)."""
+
+    def __init__(self, start: float) -> None:
+        self._t = start
+
+    def lap(self) -> float:
+        now = time.perf_counter()
+        dt, self._t = now - self._t, now
+        return dt

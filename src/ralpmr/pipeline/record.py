@@ -36,13 +36,13 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import CaseError, InputDataError, OutputError
-from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory, atomic_write_bytes
+from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory
 from .records import Registration
 
 #: files every revision holds (error_histogram.png only when the capture has points)
@@ -96,18 +96,52 @@ def writing(default_path: Path, *, unchanged: str = "nothing was saved") -> Iter
         raise OutputError(f"cannot write ({what}); {unchanged}", path=where) from None
 
 
-def _write(folder: Path, name: str, data) -> None:
-    """*data* (bytes, or a Path to copy) into ``folder/name``; an OSError names that file."""
+def _write_file(folder: Path, name: str, data) -> Path:
+    """*data* (bytes, or a Path to copy) into ``folder/name``, a new file, not yet synced.
+
+    Only for folders that are not visible yet (being built under a temporary name): the
+    folder's rename makes them visible at once, so no file needs its own temporary name.
+    An OSError names that file.
+    """
     dst = folder / name
     try:
         if isinstance(data, (bytes, bytearray, memoryview)):
-            atomic_write_bytes(dst, bytes(data))
+            with open(dst, "xb") as fh:
+                fh.write(data)
         else:
             shutil.copyfile(data, dst)
     except FileExistsError:
         raise
     except OSError as exc:
         raise OSError(exc.errno, exc.strerror, str(dst)) from None
+    return dst
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_files(folder: Path, files: dict) -> None:
+    """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then make them durable.
+
+    The fsyncs run side by side (they wait on the disk, not the CPU), all before the caller
+    renames the folder into view: after a crash or power loss the folder is either absent
+    or holds every byte.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = [_write_file(folder, name, data) for name, data in files.items()]
+    with ThreadPoolExecutor(4, thread_name_prefix="capture-fsync") as pool:
+        for path, fut in [(p, pool.submit(_fsync_file, p)) for p in paths]:
+            try:
+                fut.result()
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
+    _fsync_dir(folder)
 
 
 def _relink(folder: Path, name: str, target: str) -> None:
@@ -131,7 +165,13 @@ def surface_npz(points, faces, uv) -> bytes:
     return buf.getvalue()
 
 
-def write_new_capture(tmp: Path, capture_files: dict, revision_files: dict[str, bytes]) -> None:
+def write_new_capture(
+    tmp: Path,
+    capture_files: dict,
+    revision_files: dict[str, bytes],
+    *,
+    then: Callable[[], dict[str, bytes]] | None = None,
+) -> None:
     """Lay out a new capture in the (temporary, not yet renamed) folder *tmp*.
 
     Parameters
@@ -141,21 +181,28 @@ def write_new_capture(tmp: Path, capture_files: dict, revision_files: dict[str, 
     capture_files
         ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration).
     revision_files
-        ``name -> bytes`` of the automatic revision (``registration.json``, ``scene.glb``, …).
+        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …),
+        written first, in their order.
+    then
+        Called when every file above is durable; returns the revision's last files
+        (``registration.json`` and ``report.md``, which record how long the writing took).
     """
-    for name, data in capture_files.items():
-        _write(tmp, name, data)
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
     rev = tmp / REVISIONS / revision_name(0)
     rev.mkdir(parents=True)
-    for name, data in revision_files.items():
-        _write(rev, name, data)
+    # the surgeon's files first: scene and overlay are on disk before the rest
+    _write_files(rev, revision_files)
+    _fsync_dir(rev.parent)
+    _write_files(tmp, capture_files)
+    last = then() if then is not None else {}
+    _write_files(rev, last)
+    names = set(revision_files) | set(last)
     os.symlink(f"{REVISIONS}/{revision_name(0)}", tmp / CURRENT)
     for name in REVISION_FILES:
-        if name in revision_files:
+        if name in names:
             os.symlink(f"{CURRENT}/{name}", tmp / name)
     for alias, name in AUTO_ALIASES.items():
-        if name in revision_files:
+        if name in names:
             os.symlink(f"{REVISIONS}/{revision_name(0)}/{name}", tmp / alias)
 
 
@@ -325,8 +372,7 @@ class CaptureRecord:
         final = self.folder / REVISIONS / revision_name(number)
         with writing(self.folder, unchanged="the capture is unchanged"):
             with atomic_directory(final) as tmp:
-                for name, data in files.items():
-                    _write(tmp, name, data)
+                _write_files(tmp, files)
             # the one step that changes what readers see
             _relink(self.folder, CURRENT, f"{REVISIONS}/{revision_name(number)}")
             _fsync_dir(self.folder)

@@ -33,6 +33,56 @@ def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
     return {k: (apply_transform(T_mri_to_camera, v), f) for k, (v, f) in meshes.items()}
 
 
+def overlay_image(
+    left_rgb, preop: Preop | None, T_mri_to_camera, calib: StereoCalibration, status: str, reason: str, masks=None
+) -> np.ndarray:
+    """The overlay: the pre-op structures the surgeon needs, drawn on the left image (RGB).
+
+    *preop* None draws no structures (a failed registration: the banner says why); *masks*
+    (:class:`ralpmr.stereo.segment.SceneMasks`) tint what scene understanding kept out.
+    """
+    from ..scene.masked import draw_masked_regions
+    from ..scene.overlay import render_overlay
+
+    meshes = {} if preop is None else preop.meshes
+    drawn = {k: v for k, v in meshes.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
+    base = left_rgb if masks is None else draw_masked_regions(left_rgb, masks)
+    return render_overlay(
+        base, _camera_meshes(drawn, T_mri_to_camera), calib.left.K, calib.left.dist, status=status, reason=reason
+    )
+
+
+def scene_glb(
+    image_size,
+    preop: Preop | None,
+    T_mri_to_camera,
+    calib: StereoCalibration,
+    surface=None,
+    extras: dict | None = None,
+    masked_points=None,
+) -> bytes:
+    """The capture scene (GLB bytes): pre-op display meshes, stereo surface, endoscope camera.
+
+    *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None;
+    *masked_points* (camera mm) are what scene understanding kept out, as a point cloud.
+    """
+    from ..scene.masked import add_masked_points
+    from ..scene.rules import build_capture_scene
+
+    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
+    scene = build_capture_scene(
+        {} if preop is None else preop.scene_meshes,
+        T_mri_to_camera,
+        surface,
+        extras or {},
+        camera_matrix=calib.left.K,
+        image_size=image_size,
+    )
+    if masked_points is not None and len(masked_points):
+        add_masked_points(scene, masked_points)
+    return scene.to_glb()
+
+
 def render_outputs(
     left_rgb,
     preop: Preop | None,
@@ -47,12 +97,7 @@ def render_outputs(
 ):
     """Scene (GLB bytes) and overlay image (RGB) for one transform, and the seconds of each.
 
-    *preop* is the case's pre-op (None: no structures are drawn, as for a failed
-    registration); the scene draws its stored display meshes, the overlay its full models.
-    *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None;
-    *masks* (:class:`ralpmr.stereo.segment.SceneMasks`) and *masked_points* (camera mm): what
-    scene understanding kept out of the registration, tinted in the overlay and a point cloud
-    in the scene.
+    :func:`scene_glb` and :func:`overlay_image` in one call (what a nudge draws).
 
     Returns
     -------
@@ -60,37 +105,11 @@ def render_outputs(
     overlay : (H, W, 3) uint8
     seconds : {"scene": s, "overlay": s}
     """
-    from ..scene.rules import build_capture_scene
-    from ..scene.masked import add_masked_points, draw_masked_regions
-    from ..scene.overlay import render_overlay
-
     t0 = time.perf_counter()
-    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
-    scene = build_capture_scene(
-        {} if preop is None else preop.scene_meshes,
-        T_mri_to_camera,
-        surface,
-        extras or {},
-        camera_matrix=calib.left.K,
-        image_size=left_rgb.shape[1::-1],
-    )
-    if masked_points is not None and len(masked_points):
-        add_masked_points(scene, masked_points)
-    glb = scene.to_glb()
+    glb = scene_glb(left_rgb.shape[1::-1], preop, T_mri_to_camera, calib, surface, extras, masked_points)
     t1 = time.perf_counter()
-    meshes = {} if preop is None else preop.meshes
-    drawn = {k: v for k, v in meshes.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
-    base = left_rgb if masks is None else draw_masked_regions(left_rgb, masks)
-    overlay = render_overlay(
-        base,
-        _camera_meshes(drawn, T_mri_to_camera),
-        calib.left.K,
-        calib.left.dist,
-        status=status,
-        reason=reason,
-    )
-    t2 = time.perf_counter()
-    return glb, overlay, {"scene": t1 - t0, "overlay": t2 - t1}
+    overlay = overlay_image(left_rgb, preop, T_mri_to_camera, calib, status, reason, masks)
+    return glb, overlay, {"scene": t1 - t0, "overlay": time.perf_counter() - t1}
 
 
 def histogram_png(capture_id: str, residuals) -> bytes | None:

@@ -9,7 +9,7 @@ leaves either no capture or a complete one.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future
 from pathlib import Path
 
 import numpy as np
@@ -84,15 +84,10 @@ def write_reconstruction(
     return paths
 
 
-def _capture_files(inputs: dict, rec: Reconstruction, points: bytes, write_s: float) -> dict:
-    files: dict = {
-        **inputs,
-        "points.ply": points,
-        "reconstruction.json": reconstruction_json(rec, write_s),
-    }
-    if len(rec.faces):
-        files["surface.npz"] = surface_npz(rec.points, rec.faces, rec.uv)
-    return files
+def report_files(display_name: str, reg: Registration, reconstruction: dict, names: set[str]) -> dict[str, bytes]:
+    """``registration.json`` and ``report.md`` of a revision whose other files are *names*."""
+    report = report_markdown(display_name, reg, reconstruction, files=names | {"registration.json", "report.md"})
+    return {"registration.json": to_json(reg.to_json()).encode(), "report.md": report.encode()}
 
 
 def revision_files(
@@ -102,10 +97,20 @@ def revision_files(
     files = {"scene.glb": glb, "overlay.png": overlay_png}
     if histogram is not None:
         files["error_histogram.png"] = histogram
-    files["registration.json"] = to_json(reg.to_json()).encode()
-    names = set(files) | {"report.md"}
-    files["report.md"] = report_markdown(display_name, reg, reconstruction, files=names).encode()
-    return files
+    return {**files, **report_files(display_name, reg, reconstruction, set(files))}
+
+
+def start_encoding(pool: Executor, capture_id: str, rec: Reconstruction, residuals: np.ndarray) -> dict[str, Future]:
+    """Encode the files that don't wait for the scene in *pool*: histogram, ``points.ply``, ``surface.npz``."""
+    from .render import histogram_png
+
+    pending: dict[str, Future] = {
+        "error_histogram.png": pool.submit(histogram_png, capture_id, residuals),
+        "points.ply": pool.submit(points_ply, rec),
+    }
+    if len(rec.faces):
+        pending["surface.npz"] = pool.submit(surface_npz, rec.points, rec.faces, rec.uv)
+    return pending
 
 
 def write_stage(
@@ -113,9 +118,8 @@ def write_stage(
     inputs: dict,
     rec: Reconstruction,
     reg: Registration,
-    residuals: np.ndarray,
     glb: bytes,
-    overlay: np.ndarray,
+    pending: dict[str, Future],
     timings: dict,
     t_start: float,
     capture_id: str,
@@ -123,38 +127,43 @@ def write_stage(
     explicit_id: bool,
     served: dict | None = None,
 ) -> tuple[str, Path, Registration]:
-    """Encode and write the new capture; ``(capture_id, folder, registration as written)``.
+    """Write the new capture: ``(capture_id, folder, registration as written)``.
 
-    ``timings["write"]`` and ``timings["total"]`` are set when the files are encoded; writing
-    ``registration.json`` and ``report.md`` follows within milliseconds and is not counted.
+    *pending* are the encoders :func:`start_encoding` started, plus ``overlay.png``.  The
+    scene and the overlay are written first; ``timings["write"]`` and ``timings["total"]``
+    are taken when every file but ``registration.json`` and ``report.md`` (which hold them)
+    is durable.  The capture becomes visible, complete, with the folder's one rename.
     """
-    from ..scene.images import encode_png
-    from .render import histogram_png
-
     t_write = time.perf_counter()
-    with ThreadPoolExecutor(3, thread_name_prefix="capture-write") as pool:
-        overlay_f = pool.submit(encode_png, overlay)
-        hist_f = pool.submit(histogram_png, capture_id, residuals)
-        points = points_ply(rec)
-        overlay_png, histogram = overlay_f.result(), hist_f.result()
-    timings["write"] = time.perf_counter() - t_write
-    timings["total"] = time.perf_counter() - t_start
-    reg = reg.updated(timings_s={k: round(float(v), 4) for k, v in timings.items()})
+    encoded = {name: fut.result() for name, fut in pending.items()}
+    revision = {"scene.glb": glb, "overlay.png": encoded["overlay.png"]}
+    if encoded["error_histogram.png"] is not None:
+        revision["error_histogram.png"] = encoded["error_histogram.png"]
     if reg.T_mri_to_camera is not None:
         truth = truth_errors_for(case.root, reg.T_mri_to_camera)
         if truth:
             reg = reg.updated(truth_errors=truth)
+    capture = {**inputs, "points.ply": encoded["points.ply"]}
+    if "surface.npz" in encoded:
+        capture["surface.npz"] = encoded["surface.npz"]
+    written: list[Registration] = []
+
+    def last_files() -> dict[str, bytes]:
+        timings["write"] = time.perf_counter() - t_write
+        timings["total"] = time.perf_counter() - t_start
+        done = reg.updated(timings_s={k: round(float(v), 4) for k, v in timings.items()}, capture_id=capture_id)
+        if served:
+            done = done.updated(served=served_timings(served))
+        written.append(done)
+        return report_files(case.display_name, done, rec.summary(), set(revision))
+
     for attempt in range(ID_TRIES):
         final = case.capture_dir(capture_id)
-        reg = reg.updated(capture_id=capture_id)
-        if served:
-            reg = reg.updated(served=served_timings(served))
         try:
             with writing(final), atomic_directory(final) as tmp:
-                capture = _capture_files(inputs, rec, points, timings["write"])
-                revision = revision_files(case.display_name, reg, rec.summary(), glb, overlay_png, histogram)
-                write_new_capture(tmp, capture, revision)
-            return capture_id, final, reg
+                files = {**capture, "reconstruction.json": reconstruction_json(rec)}
+                write_new_capture(tmp, files, revision, then=last_files)
+            return capture_id, final, written[-1]
         except FileExistsError:
             if explicit_id:
                 raise CaseError(
