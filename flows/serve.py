@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 from ralpmr.log import get_logger
 from ralpmr.orchestration import DEPLOYMENT, MriWatcher, start_server
@@ -28,7 +29,7 @@ def trigger_preop(case_dir: Path) -> None:
 
     fr = run_deployment(f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0,
                         as_subflow=False)
-    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, fr.name)
+    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, getattr(fr, "name", fr))
 
 
 def wait_for_deployment(name: str, timeout_s: float = 120.0) -> bool:
@@ -109,16 +110,29 @@ def warm_up(cases_dir: Path) -> int:
     return n
 
 
-def start_capture_service(poll_s: float = 0.1):
-    """Register ``capture/ralpmr`` and start the warm service that runs its flow runs in this process."""
+def start_capture_service(api_url: str | None = None, poll_s: float = 2.0):
+    """Register ``capture/ralpmr`` and start the warm service that runs its flow runs in this process.
+
+    With *api_url* the service is woken by the server's events for each new run; *poll_s* is
+    its fallback look at the API.
+    """
     from .capture import capture_flow
     from .capture_service import WarmCaptureService
 
-    deployment_id = capture_flow.to_deployment(name=DEPLOYMENT).apply()
-    service = WarmCaptureService(capture_flow, deployment_id, poll_s=poll_s, max_parallel=2)
+    # called from sync code: Prefect's dispatch returns the deployment, not a coroutine
+    deployment: Any = capture_flow.to_deployment(name=DEPLOYMENT)
+    deployment_id = deployment.apply()
+    service = WarmCaptureService(capture_flow, deployment_id, api_url=api_url, poll_s=poll_s, max_parallel=2)
     service.recover()
     service.start()
     return service
+
+
+def warm_events() -> None:
+    """Open this process's event connection now (its first event costs ~0.5 s), not at the first capture."""
+    from prefect.events import emit_event
+
+    emit_event(event="ralpmr.serve.started", resource={"prefect.resource.id": "ralpmr.serve"})
 
 
 def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0,
@@ -156,7 +170,8 @@ def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settl
         for start in (SIDECARS if sidecars is None else sidecars):
             stops.append(start(server.api_url, cases_dir))
         warm_up(cases_dir)
-        service = start_capture_service()
+        warm_events()
+        service = start_capture_service(server.api_url)
         watcher.prime()
         threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
         print(f"ralpmr serve: Prefect UI at {ui_url_for(server.api_url)} (API {server.api_url}), "

@@ -6,7 +6,14 @@ import cv2
 import numpy as np
 
 from ralpmr.phantom.surgical import LABEL_VALUES
-from ralpmr.stereo.segment import SegmentParams, instrument_points, instrument_tips, mask_iou, segment_scene
+from ralpmr.stereo.segment import (
+    SegmentParams,
+    instrument_ends,
+    instrument_points,
+    instrument_tips,
+    mask_iou,
+    segment_scene,
+)
 
 
 def _left(d):
@@ -106,6 +113,16 @@ def test_instrument_tips_are_the_ends_farthest_from_the_border():
     assert len(instrument_tips(np.zeros((100, 100), bool))) == 0
 
 
+def test_instrument_ends_give_the_distal_part_measured_back_from_the_tip():
+    mask = np.zeros((400, 640), bool)
+    mask[180:200, :300] = True
+    (tip, distal), = instrument_ends(mask)
+    assert abs(tip[0] - 300) < 6
+    # distance back from the tip along the shaft: about the x distance from the tip
+    np.testing.assert_allclose(distal[:, 2], tip[0] - distal[:, 0], atol=6.0)
+    assert distal[:, 2].min() == 0 and distal[:, 2].max() > 280
+
+
 def test_instrument_tips_on_the_surgical_phantom_lie_on_the_instruments(surgical_dir):
     labels = cv2.imread(str(surgical_dir / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
     instrument = labels == LABEL_VALUES["instrument"]
@@ -114,3 +131,11 @@ def test_instrument_tips_on_the_surgical_phantom_lie_on_the_instruments(surgical
     ij = np.round(tips).astype(int)
     near = cv2.dilate(instrument.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
     assert near[ij[:, 1], ij[:, 0]].all()
+
+
+def test_pixels_mask_draws_discs_about_the_pixels_inside_the_image():
+    from ralpmr.stereo.segment import pixels_mask
+
+    m = pixels_mask(np.array([[10.0, 20.0], [-50.0, 5.0], [99.4, 49.4]]), (50, 100), 2.0)
+    assert m.shape == (50, 100) and m[20, 10] and m[20, 12] and not m[20, 13]
+    assert m[49, 99] and m.sum() == 17 + 7  # a disc of radius 2 (OpenCV's ellipse), one cut by the corner
