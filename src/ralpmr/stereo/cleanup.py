@@ -89,15 +89,24 @@ def median_spacing_mm(depth_grid: np.ndarray, step_px: float, focal_px: float) -
 
 
 def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
-    """DBSCAN cluster labels (−1 = noise), the same clustering as ``sklearn.cluster.DBSCAN``.
+    """DBSCAN cluster labels (−1 = noise): scikit-learn's and Open3D's clustering, up to border tie-breaks.
 
     Core points have at least *min_samples* points (themselves included) within
     *eps*; clusters are the connected components of core points linked by
     distances ≤ *eps*; a non-core point within *eps* of a core point joins that
-    core point's cluster (the first in index order, as scikit-learn does for a point
-    that borders two clusters only up to that tie-break).  Built on a
-    ``scipy.spatial.cKDTree`` pair query and sparse connected components, which
-    avoids the ~2 s scikit-learn import in a fresh process.
+    core point's cluster.  Core points and noise are exactly scikit-learn's; a
+    border point touching two clusters may join the other one, which can move a
+    cluster across ``min_cluster_fraction`` (on the demo pair 3 of 32,083 points
+    are kept differently, on the open-CAS liver pair 4 of 4,107).
+
+    Kept by hand because the capture needs it (``python benchmarks/stereo.py --dbscan``,
+    demo pair, 32k clean-up points, two runs at load 11-13): 48.7-75.0 ms CPU against
+    81.3-82.4 ms for Open3D's ``cluster_dbscan`` (1.1-1.7x) and 227-240 ms for
+    scikit-learn (3.2-4.7x); open-CAS liver pair 6.0-9.7 vs 7.9-10.5 vs 21.9-34.6 ms.
+    Above all, neither import is paid: the capture path imports no Open3D or
+    scikit-learn otherwise, and a fresh ``ralpmr capture`` / ``reconstruct`` process
+    would pay 2.6 s for Open3D or 4.2 s more for scikit-learn (measured at load 13).
+    Built on a ``scipy.spatial.cKDTree`` pair query and sparse connected components.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -141,7 +150,9 @@ def dbscan_mask(
     if backend == "sklearn":
         from sklearn.cluster import DBSCAN
 
-        labels = DBSCAN(eps=float(eps_mm), min_samples=int(min_samples), algorithm="kd_tree", n_jobs=1).fit_predict(points)
+        labels = DBSCAN(eps=float(eps_mm), min_samples=int(min_samples), algorithm="kd_tree", n_jobs=1).fit_predict(
+            points
+        )
     elif backend == "scipy":
         labels = dbscan_labels(points, eps_mm, min_samples)
     else:
