@@ -142,6 +142,27 @@ def opencv_default_png(rgb) -> bytes:
     return cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
 
 
+def matplotlib_histogram(dists) -> bytes:
+    """Baseline: the histogram the way the report drew it before, with matplotlib (Agg)."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.2, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    counts, edges = np.histogram(dists[dists <= 3.0], bins=np.linspace(0, 3.0, 61))
+    ax.stairs(counts, edges, fill=True, color="#4c72b0", edgecolor="white", linewidth=0.4)
+    for v, c, ls in ((dists.mean(), "#c44e52", "-"), (np.median(dists), "#dd8452", "--")):
+        ax.axvline(v, color=c, linestyle=ls, linewidth=2, label=f"{v:.2f} mm")
+    ax.legend(fontsize=9, loc="upper right")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return buf.getvalue()
+
+
 def workload(args):
     organs = organ_meshes(args.frequency)
     V, F, uv = stereo_surface(args.points)
@@ -179,7 +200,7 @@ def main() -> None:
     overlay = render_overlay(image, meshes_cam, K, DIST)
     dists = np.abs(np.random.default_rng(0).normal(0, 1.4, 20_000))
     scene(display)
-    error_histogram_png(dists)  # matplotlib's first figure (~1 s) is not what a warm server pays
+    matplotlib_histogram(dists)  # matplotlib's first figure (~1 s) is not what a warm server pays
     r = args.repeat
     t = {
         "prepare": median_time(lambda: prepare_display_meshes(organs), r),
@@ -188,8 +209,8 @@ def main() -> None:
         "overlay": median_time(lambda: render_overlay(image, meshes_cam, K, DIST), r),
         "png_default": median_time(lambda: opencv_default_png(overlay), r),
         "png_ours": median_time(lambda: encode_png(overlay), r),
-        "hist_opencv": median_time(lambda: error_histogram_png(dists, renderer="opencv"), r),
-        "hist_mpl": median_time(lambda: error_histogram_png(dists), r),
+        "hist_opencv": median_time(lambda: error_histogram_png(dists), r),
+        "hist_mpl": median_time(lambda: matplotlib_histogram(dists), r),
         "tex_png": median_time(lambda: encode_png(image), r),
         "tex_jpeg": median_time(lambda: encode_jpeg(image, 90), r),
     }
@@ -232,9 +253,9 @@ def report(t: dict, sizes: dict, summary) -> None:
         f"{sizes['png_default'] / 1e6:.2f} MB"
     )
     print(f"overlay.png after, level 1 Huffman-only, Up filter : {ms(t['png_ours'])}, {sizes['png_ours'] / 1e6:.2f} MB")
-    print(f"error_histogram.png, OpenCV                        : {ms(t['hist_opencv'])}")
+    print(f"error_histogram.png (OpenCV)                       : {ms(t['hist_opencv'])}")
     print(
-        f"error_histogram.png, matplotlib (warm)             : {ms(t['hist_mpl'])}"
+        f"baseline: the same with matplotlib (warm)          : {ms(t['hist_mpl'])}"
         f"  -> {cpu(t['hist_mpl']) / cpu(t['hist_opencv']):.1f}x OpenCV's CPU"
     )
     print(

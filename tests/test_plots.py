@@ -18,7 +18,7 @@ def decode(png: bytes) -> np.ndarray:
     return img
 
 
-@pytest.mark.parametrize("renderer", ["matplotlib", "opencv"])
+@pytest.mark.parametrize("renderer", ["opencv"])
 def test_error_histogram_png(renderer):
     rng = np.random.default_rng(0)
     d = np.abs(rng.normal(0.0, 1.5, 5000))

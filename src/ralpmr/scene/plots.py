@@ -2,9 +2,10 @@
 
 - :func:`error_histogram_png`: distribution of the distances of the stereo
   points to the registered pre-op surface, with mean / median / 95th
-  percentile marked, like Fig. 1 (right) of the RALP mixed-reality paper;
-  ``renderer="opencv"`` draws the same figure without matplotlib (~10 ms
-  instead of ~1 s for the first matplotlib figure of a process).
+  percentile marked, like Fig. 1 (right) of the RALP mixed-reality paper.
+  Drawn with OpenCV: it is on the capture's path, where matplotlib took
+  206-250 ms per figure warm against 15-18 ms (11-17x,
+  ``benchmarks/scene_overlay.py``), plus ~1 s for a process's first figure.
 - :func:`timings_bar_png`: per-stage seconds of a run.
 - :func:`png_data_uri`: embed a PNG in markdown (``![alt](data:image/png;base64,...)``)
   so Prefect artifacts render offline.
@@ -46,8 +47,13 @@ def distance_summary(distances_mm) -> dict[str, float | int]:
     d = d[np.isfinite(d)]
     if len(d) == 0:
         return {"n": 0, "mean": float("nan"), "median": float("nan"), "p95": float("nan"), "max": float("nan")}
-    return {"n": int(len(d)), "mean": float(d.mean()), "median": float(np.median(d)),
-            "p95": float(np.percentile(d, 95)), "max": float(d.max())}
+    return {
+        "n": int(len(d)),
+        "mean": float(d.mean()),
+        "median": float(np.median(d)),
+        "p95": float(np.percentile(d, 95)),
+        "max": float(d.max()),
+    }
 
 
 _BAR = "#4c72b0"
@@ -79,7 +85,7 @@ def error_histogram_png(
     max_mm: float | None = None,
     width_px: int = 720,
     height_px: int = 400,
-    renderer: str = "matplotlib",
+    renderer: str = "opencv",
 ) -> bytes:
     """Histogram of point-to-surface distances as PNG bytes.
 
@@ -97,43 +103,18 @@ def error_histogram_png(
         outliers don't squash the histogram (they're counted in the legend).
     width_px, height_px : int
         Figure size.
-    renderer : {"matplotlib", "opencv"}
-        ``"matplotlib"`` (Agg) for reports and flow artifacts; ``"opencv"``
-        draws the same figure with OpenCV in ~10 ms, for the capture's hot
-        path, where importing matplotlib alone costs ~0.5-1 s of CPU.
+    renderer : {"opencv"}
+        The one renderer (the matplotlib one went: 11-17x slower for the same
+        figure); the keyword stays for callers that name it.
 
     Returns
     -------
     bytes
         PNG image.
     """
-    data = _histogram_data(distances_mm, bins, max_mm)
-    if renderer == "opencv":
-        return _histogram_opencv(data, title, width_px, height_px)
-    if renderer != "matplotlib":
-        raise ValueError(f"renderer must be 'matplotlib' or 'opencv', got {renderer!r}")
-    fig = _figure(width_px / _DPI, height_px / _DPI)
-    ax = fig.add_subplot(1, 1, 1)
-    ax.set_title(title, fontsize=11)
-    ax.set_xlabel("distance (mm)")
-    ax.set_ylabel("points")
-    if data is None:
-        ax.text(0.5, 0.5, "no distances", ha="center", va="center", transform=ax.transAxes, fontsize=12)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        fig.tight_layout()
-        return _png(fig)
-    s, top, edges, counts, n_out = data
-    ax.stairs(counts, edges, fill=True, color=_BAR, edgecolor="white", linewidth=0.4)
-    for key, color, style in _MARKERS:
-        ax.axvline(s[key], color=color, linestyle=style, linewidth=2, label=f"{_MARKER_LABEL[key]} {s[key]:.2f} mm")
-    extra = f", {n_out} beyond {top:.1f} mm" if n_out else ""
-    ax.legend(title=f"n = {s['n']}{extra}", fontsize=9, title_fontsize=9, loc="upper right")
-    ax.set_xlim(0.0, top)
-    ax.set_ylim(0, max(1, counts.max()) * 1.05)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    return _png(fig)
+    if renderer != "opencv":
+        raise ValueError(f"renderer must be 'opencv', got {renderer!r}")
+    return _histogram_opencv(_histogram_data(distances_mm, bins, max_mm), title, width_px, height_px)
 
 
 def _nice_ticks(vmax: float, n: int = 6) -> np.ndarray:
@@ -156,87 +137,130 @@ def _tick_label(v: float) -> str:
     return f"{v:.0f}" if abs(v - round(v)) < 1e-9 else f"{v:g}"
 
 
-def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
-    import cv2
+class _Canvas:
+    """A white BGR image with the histogram's text helper and plot box."""
 
-    from .images import png_params
-
-    img = np.full((height, width, 3), 255, np.uint8)
-    font = cv2.FONT_HERSHEY_SIMPLEX
+    font = 0  # cv2.FONT_HERSHEY_SIMPLEX
     black, grey = (30, 30, 30), (200, 200, 200)
     fs = 0.45
 
-    def text(t, org, scale=fs, color=black, anchor="left"):
-        (tw, th), _ = cv2.getTextSize(t, font, scale, 1)
-        x, y = org
-        if anchor == "center":
-            x -= tw // 2
-        elif anchor == "right":
-            x -= tw
-        cv2.putText(img, t, (int(x), int(y)), font, scale, color, 1, cv2.LINE_AA)
-        return tw, th
+    def __init__(self, width: int, height: int) -> None:
+        self.img = np.full((height, width, 3), 255, np.uint8)
+        self.box = (62, width - 16, 34, height - 48)  # x0, x1, y0, y1
 
-    x0, x1, y0, y1 = 62, width - 16, 34, height - 48  # plot box
-    text(title, (width // 2, 20), 0.55, anchor="center")
-    text("distance (mm)", ((x0 + x1) // 2, height - 10), anchor="center")
-    text("points", (6, y0 - 8))
-    if data is None:
-        cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
-        text("no distances", ((x0 + x1) // 2, (y0 + y1) // 2), 0.6, anchor="center")
-        ok, buf = cv2.imencode(".png", img, png_params())
+    def text(self, t: str, org, scale: float | None = None, color=None, anchor: str = "left") -> None:
+        import cv2
+
+        scale = self.fs if scale is None else scale
+        (tw, _), _ = cv2.getTextSize(t, self.font, scale, 1)
+        x, y = org
+        x -= {"center": tw // 2, "right": tw}.get(anchor, 0)
+        cv2.putText(self.img, t, (int(x), int(y)), self.font, scale, color or self.black, 1, cv2.LINE_AA)
+
+    def png(self) -> bytes:
+        import cv2
+
+        from .images import png_params
+
+        ok, buf = cv2.imencode(".png", self.img, png_params())
+        if not ok:  # pragma: no cover
+            raise RuntimeError("PNG encoding failed")
         return buf.tobytes()
-    s, top, edges, counts, n_out = data
+
+
+def _dashed(img, p0, p1, color, style: str) -> None:
+    """A 2 px line from *p0* to *p1* (axis-parallel): solid ``"-"``, dashed ``"--"`` or dotted ``":"``."""
+    import cv2
+
+    if style == "-":
+        cv2.line(img, p0, p1, color, 2)
+        return
+    dash, gap = (8, 5) if style == "--" else (2, 4)
+    (xa, ya), (xb, yb) = p0, p1
+    length = max(abs(xb - xa), abs(yb - ya))
+    for t in range(0, length, dash + gap):
+        e = min(t + dash, length)
+        cv2.line(
+            img,
+            (xa + (xb - xa) * t // length, ya + (yb - ya) * t // length),
+            (xa + (xb - xa) * e // length, ya + (yb - ya) * e // length),
+            color,
+            2,
+        )
+
+
+def _draw_bars(cv: _Canvas, edges, counts, top: float) -> tuple:
+    """Grid, bars and tick labels; returns the data -> pixel maps ``(X, Y)``."""
+    import cv2
+
+    x0, x1, y0, y1 = cv.box
     ymax = max(1, int(counts.max())) * 1.05
-    X = lambda v: x0 + (x1 - x0) * v / top  # noqa: E731
-    Y = lambda c: y1 - (y1 - y0) * c / ymax  # noqa: E731
+
+    def X(v):
+        return x0 + (x1 - x0) * v / top
+
+    def Y(c):
+        return y1 - (y1 - y0) * c / ymax
+
     for t in _nice_ticks(ymax):
         y = int(round(Y(t)))
-        cv2.line(img, (x0, y), (x1, y), (235, 235, 235), 1)
-        text(_tick_label(t), (x0 - 6, y + 4), anchor="right")
+        cv2.line(cv.img, (x0, y), (x1, y), (235, 235, 235), 1)
+        cv.text(_tick_label(t), (x0 - 6, y + 4), anchor="right")
     bar = _bgr(_BAR)
     for c, a, b in zip(counts, edges[:-1], edges[1:]):
         if c > 0:
-            cv2.rectangle(img, (int(round(X(a))), int(round(Y(c)))), (max(int(round(X(b))) - 1, int(round(X(a)))), y1),
-                          bar, -1)
+            xa, xb = int(round(X(a))), int(round(X(b)))
+            cv2.rectangle(cv.img, (xa, int(round(Y(c)))), (max(xb - 1, xa), y1), bar, -1)
     for t in _nice_ticks(top):
         x = int(round(X(t)))
-        cv2.line(img, (x, y1), (x, y1 + 4), black, 1)
-        text(_tick_label(t), (x, y1 + 18), anchor="center")
-    cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
-    lines = []
-    for key, color, style in _MARKERS:
-        x = int(round(X(s[key])))
-        c = _bgr(color)
-        if style == "-":
-            cv2.line(img, (x, y0), (x, y1), c, 2)
-        else:
-            dash, gap = (8, 5) if style == "--" else (2, 4)
-            for yy in range(y0, y1, dash + gap):
-                cv2.line(img, (x, yy), (x, min(yy + dash, y1)), c, 2)
-        lines.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", c, style))
-    # Legend, top right.
-    head = f"n = {s['n']}" + (f", {n_out} beyond {top:.1f} mm" if n_out else "")
-    entries = [(head, None, None)] + lines
-    w_leg = max(cv2.getTextSize(t, font, fs, 1)[0][0] for t, _, _ in entries) + 44
+        cv2.line(cv.img, (x, y1), (x, y1 + 4), cv.black, 1)
+        cv.text(_tick_label(t), (x, y1 + 18), anchor="center")
+    cv2.rectangle(cv.img, (x0, y0), (x1, y1), cv.black, 1)
+    return X, Y
+
+
+def _draw_legend(cv: _Canvas, entries: list[tuple[str, tuple | None, str | None]]) -> None:
+    """Legend box at the top right: a heading line, then one line sample per marker."""
+    import cv2
+
+    _, x1, y0, _ = cv.box
+    w_leg = max(cv2.getTextSize(t, cv.font, cv.fs, 1)[0][0] for t, _, _ in entries) + 44
     lx1, ly0 = x1 - 8, y0 + 8
     lx0, ly1 = lx1 - w_leg, ly0 + 20 * len(entries) + 6
-    cv2.rectangle(img, (lx0, ly0), (lx1, ly1), (255, 255, 255), -1)
-    cv2.rectangle(img, (lx0, ly0), (lx1, ly1), grey, 1)
+    cv2.rectangle(cv.img, (lx0, ly0), (lx1, ly1), (255, 255, 255), -1)
+    cv2.rectangle(cv.img, (lx0, ly0), (lx1, ly1), cv.grey, 1)
     for k, (t, c, style) in enumerate(entries):
         yy = ly0 + 18 + 20 * k
-        if c is None:
-            text(t, ((lx0 + lx1) // 2, yy), anchor="center")
+        if c is None or style is None:
+            cv.text(t, ((lx0 + lx1) // 2, yy), anchor="center")
             continue
-        if style == "-":
-            cv2.line(img, (lx0 + 8, yy - 4), (lx0 + 32, yy - 4), c, 2)
-        else:
-            for xx in range(lx0 + 8, lx0 + 32, 8 if style == "--" else 5):
-                cv2.line(img, (xx, yy - 4), (min(xx + (5 if style == "--" else 2), lx0 + 32), yy - 4), c, 2)
-        text(t, (lx0 + 38, yy))
-    ok, buf = cv2.imencode(".png", img, png_params())
-    if not ok:  # pragma: no cover
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
+        _dashed(cv.img, (lx0 + 8, yy - 4), (lx0 + 32, yy - 4), c, style)
+        cv.text(t, (lx0 + 38, yy))
+
+
+def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
+    cv = _Canvas(width, height)
+    x0, x1, y0, y1 = cv.box
+    cv.text(title, (width // 2, 20), 0.55, anchor="center")
+    cv.text("distance (mm)", ((x0 + x1) // 2, height - 10), anchor="center")
+    cv.text("points", (6, y0 - 8))
+    if data is None:
+        import cv2
+
+        cv2.rectangle(cv.img, (x0, y0), (x1, y1), cv.black, 1)
+        cv.text("no distances", ((x0 + x1) // 2, (y0 + y1) // 2), 0.6, anchor="center")
+        return cv.png()
+    s, top, edges, counts, n_out = data
+    X, _ = _draw_bars(cv, edges, counts, top)
+    entries: list[tuple[str, tuple | None, str | None]] = [
+        (f"n = {s['n']}" + (f", {n_out} beyond {top:.1f} mm" if n_out else ""), None, None)
+    ]
+    for key, color, style in _MARKERS:
+        x = int(round(X(s[key])))
+        _dashed(cv.img, (x, y0), (x, y1), _bgr(color), style)
+        entries.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", _bgr(color), style))
+    _draw_legend(cv, entries)
+    return cv.png()
 
 
 def timings_bar_png(timings: dict, title: str = "Time per stage", *, width_px: int = 720) -> bytes:
@@ -281,8 +305,9 @@ def timings_bar_png(timings: dict, title: str = "Time per stage", *, width_px: i
         bars = ax.barh(names, vals, color="#4c72b0")
         vmax = max(vals) if max(vals) > 0 else 1.0
         for bar, v in zip(bars, vals):
-            ax.text(bar.get_width() + 0.01 * vmax, bar.get_y() + bar.get_height() / 2, f"{v:.3f} s",
-                    va="center", fontsize=9)
+            ax.text(
+                bar.get_width() + 0.01 * vmax, bar.get_y() + bar.get_height() / 2, f"{v:.3f} s", va="center", fontsize=9
+            )
         ax.set_xlim(0, vmax * 1.18)
         ax.set_xlabel("seconds")
         ax.grid(axis="x", alpha=0.3)
