@@ -101,6 +101,122 @@ def contour_distance_volume(contours, frame: SliceFrame, pixel_mm: float, margin
     return volume, {"origin": (s0, t0), "pixel_mm": pixel_mm, "planes": planes, "slice_of": slice_of}
 
 
+@dataclass(frozen=True)
+class _ImageSpace:
+    """The padded image-space volume's axes (k, row, col) -> world mm, for points and normals."""
+
+    frame: SliceFrame
+    origin: tuple[float, float]
+    pixel_mm: float
+    ext_k: np.ndarray  # padded index k <-> plane k - 1
+    ext_w: np.ndarray
+
+    @classmethod
+    def of(cls, frame: SliceFrame, geo: dict, pixel_mm: float, step: float) -> _ImageSpace:
+        planes = geo["planes"]
+        ext_w = np.concatenate([[planes[0] - step], planes, [planes[-1] + step]])
+        return cls(frame, geo["origin"], pixel_mm, np.arange(len(planes) + 2, dtype=float), ext_w)
+
+    def to_world(self, kji: np.ndarray) -> np.ndarray:
+        k, row, col = kji[:, 0], kji[:, 1], kji[:, 2]
+        w = np.interp(k, self.ext_k, self.ext_w)
+        s = self.origin[0] + col * self.pixel_mm
+        t = self.origin[1] + row * self.pixel_mm
+        return s[:, None] * self.frame.e1 + t[:, None] * self.frame.e2 + w[:, None] * self.frame.n
+
+    def normals_world(self, kji: np.ndarray, g: np.ndarray) -> np.ndarray:
+        # image → metric is diag(Δw/Δk, px, px) along (k, row, col): normals scale by the inverse.
+        dwdk = np.gradient(self.ext_w)[np.clip(np.round(kji[:, 0]).astype(int), 0, len(self.ext_w) - 1)]
+        nk, nr, nc = g[:, 0] / dwdk, g[:, 1] / self.pixel_mm, g[:, 2] / self.pixel_mm
+        n = nc[:, None] * self.frame.e1 + nr[:, None] * self.frame.e2 + nk[:, None] * self.frame.n
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _contour_points_image(contours, frame: SliceFrame, geo: dict, pixel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Contour points in padded image space (k, row, col), and the slice index of each."""
+    s0, t0 = geo["origin"]
+    img_pts_per_slice, on_plane_per_slice = [], []
+    for c, k in zip(contours, geo["slice_of"]):
+        p = frame.project(c)
+        img_pts_per_slice.append(
+            np.column_stack([np.full(len(p), k + 1.0), (p[:, 1] - t0) / pixel_mm, (p[:, 0] - s0) / pixel_mm])
+        )
+        on_plane_per_slice.append(np.full(len(p), k))
+    return np.vstack(img_pts_per_slice), np.concatenate(on_plane_per_slice)
+
+
+def _oriented_points(
+    contours, frame: SliceFrame, volume, geo: dict, pixel_mm: float, iso_level: float, add_isosurface_points: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Oriented points (world mm) for the Poisson solve: contours with isosurface normals, and end caps."""
+    from scipy.ndimage import gaussian_filter, map_coordinates
+    from scipy.spatial import cKDTree
+    from skimage.measure import marching_cubes
+
+    planes = geo["planes"]
+    D = len(planes)
+    space = _ImageSpace.of(frame, geo, pixel_mm, float(np.median(np.diff(planes))))
+    # Edge-pad one slice at each end: gradients at the end contours stay one-sided estimates.
+    padded = np.pad(volume, ((1, 1), (0, 0), (0, 0)), mode="edge")
+    verts, _, _, _ = marching_cubes(padded, level=iso_level)
+    # Gradients of a lightly smoothed field: the raw distance map is flat inside the contour.
+    grads = np.stack(np.gradient(gaussian_filter(padded, sigma=(0.0, 1.0, 1.0))), axis=0)  # d/d(k, row, col)
+    # Contour points in image space (k, row, col) and their isosurface normals (nearest isosurface vertex).
+    img_pts, on_plane = _contour_points_image(contours, frame, geo, pixel_mm)
+    iso_grad = np.stack([map_coordinates(grads[a], verts.T, order=1) for a in range(3)], axis=1)
+    _, nearest = cKDTree(verts).query(img_pts)
+    contour_grad = iso_grad[nearest]
+    pts_parts = [img_pts]
+    grad_parts = [contour_grad]
+    if add_isosurface_points:
+        between = (verts[:, 0] > 1.0) & (verts[:, 0] < D)
+        pts_parts.append(verts[between])
+        grad_parts.append(iso_grad[between])
+    # Close both ends half a slice beyond the end contours (where, on average, the organ ends):
+    # the end rings continue as a short wall, then a flat cap of the end slice's interior.
+    sub = max(1, int(round(0.5 / pixel_mm)))
+    for k_end, k_cap, sign in ((0, 0.5, -1.0), (D - 1, D + 0.5, 1.0)):
+        ring = on_plane == k_end
+        pts_parts.append(np.column_stack([np.full(int(ring.sum()), k_cap), img_pts[ring, 1:]]))
+        grad_parts.append(contour_grad[ring])
+        rr, cc = np.nonzero(volume[k_end][::sub, ::sub] == 0)
+        cap = np.column_stack([np.full(len(rr), k_cap), rr * sub, cc * sub]).astype(float)
+        pts_parts.append(cap)
+        grad_parts.append(np.tile([sign, 0.0, 0.0], (len(cap), 1)))
+    pts_img = np.vstack(pts_parts)
+    grad_img = np.vstack(grad_parts)
+    keep = np.linalg.norm(grad_img, axis=1) > 1e-6
+    return space.to_world(pts_img[keep]), space.normals_world(pts_img[keep], grad_img[keep])
+
+
+def _poisson_trimmed(
+    pts_w, nrm_w, contours, frame: SliceFrame, planes, depth: int, density_quantile: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D's Poisson surface of the oriented points, trimmed to the contours' extent and density."""
+    import open3d as o3d
+
+    step = float(np.median(np.diff(planes)))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_w))
+    pcd.normals = o3d.utility.Vector3dVector(nrm_w)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=depth, scale=1.2, linear_fit=True
+        )
+    v = np.asarray(mesh.vertices)
+    density = np.asarray(dens)
+    proj = frame.project(v)
+    cp = frame.project(np.vstack(contours))
+    margin = 2.0
+    drop = density < np.quantile(density, density_quantile)
+    drop |= (proj[:, 2] < planes[0] - 0.75 * step) | (proj[:, 2] > planes[-1] + 0.75 * step)
+    for a in (0, 1):
+        drop |= (proj[:, a] < cp[:, a].min() - margin) | (proj[:, a] > cp[:, a].max() + margin)
+    mesh.remove_vertices_by_mask(drop)
+    mesh.remove_degenerate_triangles()
+    mesh.remove_unreferenced_vertices()
+    return np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).astype(np.int64).copy()
+
+
 def poisson_mesh(
     contours: list[np.ndarray],
     *,
@@ -138,11 +254,6 @@ def poisson_mesh(
     vertices, faces, info
         Mesh in world mm and diagnostics (``n_oriented_points``, ``n_slices``).
     """
-    import open3d as o3d
-    from scipy.ndimage import gaussian_filter, map_coordinates
-    from scipy.spatial import cKDTree
-    from skimage.measure import marching_cubes
-
     contours = [np.asarray(c, float) for c in contours if len(c) >= 3]
     if not contours:
         raise ValueError("no contours to mesh")
@@ -151,88 +262,9 @@ def poisson_mesh(
     planes = geo["planes"]
     if len(planes) < 2:
         raise ValueError("Poisson meshing needs contours on at least 2 slices")
-    step = float(np.median(np.diff(planes)))
-    s0, t0 = geo["origin"]
-    D = len(planes)
-    # Edge-pad one slice at each end: gradients at the end contours stay one-sided estimates.
-    padded = np.pad(volume, ((1, 1), (0, 0), (0, 0)), mode="edge")
-    verts, _, _, _ = marching_cubes(padded, level=iso_level)
-    # Gradients of a lightly smoothed field: the raw distance map is flat inside the contour.
-    grads = np.stack(np.gradient(gaussian_filter(padded, sigma=(0.0, 1.0, 1.0))), axis=0)  # d/d(k, row, col)
-
-    ext_k = np.arange(D + 2, dtype=float)  # padded index k ↔ plane k - 1
-    ext_w = np.concatenate([[planes[0] - step], planes, [planes[-1] + step]])
-
-    def to_world(kji):
-        k, row, col = kji[:, 0], kji[:, 1], kji[:, 2]
-        w = np.interp(k, ext_k, ext_w)
-        s = s0 + col * pixel_mm
-        t = t0 + row * pixel_mm
-        return s[:, None] * frame.e1 + t[:, None] * frame.e2 + w[:, None] * frame.n
-
-    def normals_world(kji, g):
-        # image → metric is diag(Δw/Δk, px, px) along (k, row, col): normals scale by the inverse.
-        dwdk = np.gradient(ext_w)[np.clip(np.round(kji[:, 0]).astype(int), 0, len(ext_w) - 1)]
-        nk, nr, nc = g[:, 0] / dwdk, g[:, 1] / pixel_mm, g[:, 2] / pixel_mm
-        n = nc[:, None] * frame.e1 + nr[:, None] * frame.e2 + nk[:, None] * frame.n
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-    # Contour points in image space (k, row, col) and their isosurface normals (nearest isosurface vertex).
-    img_pts_per_slice, on_plane_per_slice = [], []
-    for c, k in zip(contours, geo["slice_of"]):
-        p = frame.project(c)
-        img_pts_per_slice.append(
-            np.column_stack([np.full(len(p), k + 1.0), (p[:, 1] - t0) / pixel_mm, (p[:, 0] - s0) / pixel_mm])
-        )
-        on_plane_per_slice.append(np.full(len(p), k))
-    img_pts = np.vstack(img_pts_per_slice)
-    on_plane = np.concatenate(on_plane_per_slice)
-    iso_grad = np.stack([map_coordinates(grads[a], verts.T, order=1) for a in range(3)], axis=1)
-    _, nearest = cKDTree(verts).query(img_pts)
-    contour_grad = iso_grad[nearest]
-    pts_parts = [img_pts]
-    grad_parts = [contour_grad]
-    if add_isosurface_points:
-        between = (verts[:, 0] > 1.0) & (verts[:, 0] < D)
-        pts_parts.append(verts[between])
-        grad_parts.append(iso_grad[between])
-    # Close both ends half a slice beyond the end contours (where, on average, the organ ends):
-    # the end rings continue as a short wall, then a flat cap of the end slice's interior.
-    sub = max(1, int(round(0.5 / pixel_mm)))
-    for k_end, k_cap, sign in ((0, 0.5, -1.0), (D - 1, D + 0.5, 1.0)):
-        ring = on_plane == k_end
-        pts_parts.append(np.column_stack([np.full(int(ring.sum()), k_cap), img_pts[ring, 1:]]))
-        grad_parts.append(contour_grad[ring])
-        rr, cc = np.nonzero(volume[k_end][::sub, ::sub] == 0)
-        cap = np.column_stack([np.full(len(rr), k_cap), rr * sub, cc * sub]).astype(float)
-        pts_parts.append(cap)
-        grad_parts.append(np.tile([sign, 0.0, 0.0], (len(cap), 1)))
-    pts_img = np.vstack(pts_parts)
-    grad_img = np.vstack(grad_parts)
-    keep = np.linalg.norm(grad_img, axis=1) > 1e-6
-    pts_w = to_world(pts_img[keep])
-    nrm_w = normals_world(pts_img[keep], grad_img[keep])
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_w))
-    pcd.normals = o3d.utility.Vector3dVector(nrm_w)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=depth, scale=1.2, linear_fit=True
-        )
-    v = np.asarray(mesh.vertices)
-    density = np.asarray(dens)
-    proj = frame.project(v)
-    cp = frame.project(np.vstack(contours))
-    margin = 2.0
-    drop = density < np.quantile(density, density_quantile)
-    drop |= (proj[:, 2] < planes[0] - 0.75 * step) | (proj[:, 2] > planes[-1] + 0.75 * step)
-    for a in (0, 1):
-        drop |= (proj[:, a] < cp[:, a].min() - margin) | (proj[:, a] > cp[:, a].max() + margin)
-    mesh.remove_vertices_by_mask(drop)
-    mesh.remove_degenerate_triangles()
-    mesh.remove_unreferenced_vertices()
-    vertices = np.asarray(mesh.vertices).copy()
-    faces = np.asarray(mesh.triangles).astype(np.int64).copy()
+    pts_w, nrm_w = _oriented_points(contours, frame, volume, geo, pixel_mm, iso_level, add_isosurface_points)
+    vertices, faces = _poisson_trimmed(pts_w, nrm_w, contours, frame, planes, depth, density_quantile)
     if len(faces) == 0:
         raise ValueError("Poisson reconstruction left no surface after trimming")
+    step = float(np.median(np.diff(planes)))
     return vertices, faces, {"n_oriented_points": int(len(pts_w)), "n_slices": int(len(planes)), "slice_step_mm": step}
