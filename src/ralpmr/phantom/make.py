@@ -37,7 +37,13 @@ from ..io.atomic import atomic_write_json
 from ..io.calibration import save_calibration
 from ..io.ply import write_ply
 from ..log import get_logger
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg, transform_to_list
+from ..transforms import (
+    R_LPS_TO_CAMERA_PRIOR,
+    apply_transform,
+    make_transform,
+    rotation_from_euler_deg,
+    transform_to_list,
+)
 from .anatomy import TISSUE, make_anatomy, mesh_centroid
 from .board import Board, render_calibration_views
 from .camera import make_stereo_calibration, pixel_ray_grid
@@ -91,20 +97,151 @@ def scale_calibration(calib, scale: float):
         return CameraIntrinsics(K, c.dist.copy())
 
     w, h = calib.image_size
-    return StereoCalibration((int(round(w * scale)), int(round(h * scale))), cam(calib.left), cam(calib.right),
-                             calib.R, calib.T, calib.rms_px, dict(calib.extras, image_scale=scale))
+    return StereoCalibration(
+        (int(round(w * scale)), int(round(h * scale))),
+        cam(calib.left),
+        cam(calib.right),
+        calib.R,
+        calib.T,
+        calib.rms_px,
+        dict(calib.extras, image_scale=scale),
+    )
+
+
+def _surgical_view(meshes: dict, scene_meshes: dict, T_mri_to_camera, calib, seed: int):
+    """The surgical scene on top of the clean one: ``(T_mri_to_camera, render_meshes, haze, surgical_doc)``."""
+    prostate_centroid = mesh_centroid(meshes["prostate"])
+    # During the dissection the endoscope works closer to the gland than in the overview.
+    c_cam = apply_transform(T_mri_to_camera, prostate_centroid)
+    T_mri_to_camera = T_mri_to_camera.copy()
+    T_mri_to_camera[2, 3] -= c_cam[2] - _rng(seed, 11).uniform(58.0, 70.0)
+    surg = make_surgical_scene(meshes["prostate"].transformed(T_mri_to_camera), calib, _rng(seed, 9))
+    T_cam_to_mri = np.linalg.inv(T_mri_to_camera)
+    render_meshes = deform_meshes_mri(scene_meshes, T_mri_to_camera, surg.deformation)
+    render_meshes.update({k: m.transformed(T_cam_to_mri) for k, m in surg.extra_meshes_cam.items()})
+    surgical_doc = {
+        "deformation": surg.deformation.to_dict(),
+        **surg.description,
+        "tumor_centroid_camera": mesh_centroid(render_meshes["tumor_1"].transformed(T_mri_to_camera)).tolist(),
+        "prostate_center_camera": mesh_centroid(render_meshes["prostate"].transformed(T_mri_to_camera)).tolist(),
+    }
+    return T_mri_to_camera, render_meshes, surg.haze, surgical_doc
+
+
+def _write_intraop(
+    case: Path,
+    truth: Path,
+    views: dict,
+    meshes: dict,
+    render_meshes: dict,
+    T_mri_to_camera,
+    seed: int,
+    surgical_doc: dict | None,
+) -> None:
+    """The stereo pair, the depth and label truth, and (surgical scenes) the deformed surfaces."""
+    _write_png(case / "intraop" / "left.png", views["left"])
+    _write_png(case / "intraop" / "right.png", views["right"])
+    np.save(truth / "depth_left.npy", views["depth_left"])
+    np.save(truth / "label_left.npy", views["label_left"])
+    classes = label_classes(views["label_left"], views["names"], set(meshes))
+    _write_png(truth / "labels_left.png", np.repeat(classes[..., None], 3, axis=2))
+    if surgical_doc is None:
+        return
+    (truth / "intraop_surfaces").mkdir()
+    rng_i = _rng(seed, 10)
+    for name, mesh in render_meshes.items():
+        if name == TISSUE:
+            continue
+        cam_mesh = mesh.transformed(T_mri_to_camera)
+        n = int(np.clip(cam_mesh.area() * 4.0, 2000, 40000))
+        np.save(truth / "intraop_surfaces" / f"{name}.npy", sample_surface(cam_mesh, n, rng_i).astype(np.float32))
+    surgical_doc["label_fractions"] = {k: float(np.mean(classes == v)) for k, v in LABEL_VALUES.items()}
+
+
+def _write_truth_surfaces(truth: Path, scene_meshes: dict, seed: int) -> dict:
+    """The true meshes (PLY for viewers, exact npz) and dense surface samples; returns the sample counts."""
+    rng_s = _rng(seed, 8)
+    surface_counts = {}
+    for name, mesh in scene_meshes.items():
+        write_ply(truth / "meshes" / f"{name}.ply", mesh.vertices, mesh.faces)  # float32, for viewers
+        np.savez(truth / "meshes" / f"{name}.npz", vertices=mesh.vertices, faces=mesh.faces)  # exact float64
+        if name == TISSUE:
+            continue
+        n = int(np.clip(mesh.area() * 8.0, 10000, 80000))
+        if name == "prostate":
+            n = max(n, 40000)
+        np.save(truth / "surfaces" / f"{name}.npy", sample_surface(mesh, n, rng_s))
+        surface_counts[name] = n
+    return surface_counts
+
+
+def _truth_doc(
+    seed: int,
+    meshes: dict,
+    T_mri_to_camera,
+    calib,
+    board_poses,
+    surface_counts: dict,
+    views: dict,
+    scene: str,
+    image_scale: float,
+    mri_info: dict,
+    surgical_doc: dict | None,
+) -> dict:
+    doc = {
+        "generator": f"ralpmr phantom v{VERSION}",
+        "seed": int(seed),
+        "units": "mm",
+        "frames": {
+            "mri": "DICOM patient LPS (mm)",
+            "camera": "left camera, OpenCV (x right, y down, z forward, mm)",
+        },
+        "T_mri_to_camera": transform_to_list(T_mri_to_camera),
+        "calibration": calib.to_dict(),
+        "tumor_centroid_mri": mesh_centroid(meshes["tumor_1"]).tolist(),
+        "prostate_center_mri": mesh_centroid(meshes["prostate"]).tolist(),
+        "prostate_center_definition": "volume centroid of the true prostate mesh",
+        "board": BOARD.to_dict(),
+        "board_poses": [
+            {"image": f"calib/left_{i:02d}.png", "T_board_to_left": transform_to_list(T)}
+            for i, T in enumerate(board_poses, start=1)
+        ],
+        "roi_names": ROI_NAMES,
+        "organ_volumes_ml": {k: round(abs(_volume(m)) / 1000.0, 3) for k, m in meshes.items()},
+        "surfaces": surface_counts,
+        "z_extent_mri": {k: [float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())] for k, m in meshes.items()},
+        "label_left_names": views["names"],
+        "label_values": LABEL_VALUES,
+        "scene": scene,
+        "image_scale": image_scale,
+        "mri": mri_info,
+        "intraop": {
+            "image_size": list(calib.image_size),
+            "hit_fraction": float(np.isfinite(views["depth_left"]).mean()),
+        },
+    }
+    if surgical_doc is not None:
+        doc["surgical"] = surgical_doc
+        doc["tumor_centroid_camera"] = surgical_doc["tumor_centroid_camera"]
+        doc["deformation"] = surgical_doc["deformation"]
+    return doc
+
+
+class _Laps:
+    """Wall and CPU seconds per build step."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, list[float]] = {}
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+
+    def __call__(self, name: str) -> None:
+        t, c = time.perf_counter(), time.process_time()
+        self.timings[name] = [round(t - self.t0, 3), round(c - self.c0, 3)]
+        self.t0, self.c0 = t, c
 
 
 def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean", image_scale: float = 1.0) -> dict:
-    timings = {}
-    t0, c0 = time.perf_counter(), time.process_time()
-
-    def lap(name):  # wall and CPU seconds per step
-        nonlocal t0, c0
-        t, c = time.perf_counter(), time.process_time()
-        timings[name] = [round(t - t0, 3), round(c - c0, 3)]
-        t0, c0 = t, c
-
+    lap = _Laps()
     case, truth = stage / "case", stage / "truth"
     (truth / "surfaces").mkdir(parents=True)
     (truth / "meshes").mkdir(parents=True)
@@ -118,48 +255,26 @@ def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean",
     calib = scale_calibration(make_stereo_calibration(_rng(seed, 3)), image_scale)
     save_calibration(case / "calibration.json", calib)
     atomic_write_json(case / "case.json", {"display_name": f"Phantom (seed {seed})"})
-    grids = {"left": pixel_ray_grid(calib.left, calib.image_size, border=1),
-             "right": pixel_ray_grid(calib.right, calib.image_size, border=1)}
+    grids = {
+        "left": pixel_ray_grid(calib.left, calib.image_size, border=1),
+        "right": pixel_ray_grid(calib.right, calib.image_size, border=1),
+    }
     lap("rays")
 
-    prostate_centroid = mesh_centroid(meshes["prostate"])
-    T_mri_to_camera = view_pose(prostate_centroid, seed)
+    T_mri_to_camera = view_pose(mesh_centroid(meshes["prostate"]), seed)
     scene_meshes = dict(meshes)
     scene_meshes[TISSUE] = anatomy.tissue.mesh()
     surgical_doc = None
     render_meshes, haze = scene_meshes, 0.0
     if scene == "surgical":
-        # During the dissection the endoscope works closer to the gland than in the overview.
-        c_cam = apply_transform(T_mri_to_camera, prostate_centroid)
-        T_mri_to_camera = T_mri_to_camera.copy()
-        T_mri_to_camera[2, 3] -= c_cam[2] - _rng(seed, 11).uniform(58.0, 70.0)
-        surg = make_surgical_scene(meshes["prostate"].transformed(T_mri_to_camera), calib, _rng(seed, 9))
-        T_cam_to_mri = np.linalg.inv(T_mri_to_camera)
-        render_meshes = deform_meshes_mri(scene_meshes, T_mri_to_camera, surg.deformation)
-        render_meshes.update({k: m.transformed(T_cam_to_mri) for k, m in surg.extra_meshes_cam.items()})
-        haze = surg.haze
-        surgical_doc = {"deformation": surg.deformation.to_dict(), **surg.description,
-                        "tumor_centroid_camera": mesh_centroid(render_meshes["tumor_1"].transformed(T_mri_to_camera)).tolist(),
-                        "prostate_center_camera": mesh_centroid(render_meshes["prostate"].transformed(T_mri_to_camera)).tolist()}
+        T_mri_to_camera, render_meshes, haze, surgical_doc = _surgical_view(
+            meshes, scene_meshes, T_mri_to_camera, calib, seed
+        )
     rng_img = _rng(seed, 5)
-    views = render_stereo(render_meshes, T_mri_to_camera, calib, rng_img, TissueTexture(_rng(seed, 6)), ray_grids=grids,
-                          haze=haze)
-    _write_png(case / "intraop" / "left.png", views["left"])
-    _write_png(case / "intraop" / "right.png", views["right"])
-    np.save(truth / "depth_left.npy", views["depth_left"])
-    np.save(truth / "label_left.npy", views["label_left"])
-    classes = label_classes(views["label_left"], views["names"], set(meshes))
-    _write_png(truth / "labels_left.png", np.repeat(classes[..., None], 3, axis=2))
-    if surgical_doc is not None:
-        (truth / "intraop_surfaces").mkdir()
-        rng_i = _rng(seed, 10)
-        for name, mesh in render_meshes.items():
-            if name == TISSUE:
-                continue
-            cam_mesh = mesh.transformed(T_mri_to_camera)
-            n = int(np.clip(cam_mesh.area() * 4.0, 2000, 40000))
-            np.save(truth / "intraop_surfaces" / f"{name}.npy", sample_surface(cam_mesh, n, rng_i).astype(np.float32))
-        surgical_doc["label_fractions"] = {k: float(np.mean(classes == v)) for k, v in LABEL_VALUES.items()}
+    views = render_stereo(
+        render_meshes, T_mri_to_camera, calib, rng_img, TissueTexture(_rng(seed, 6)), ray_grids=grids, haze=haze
+    )
+    _write_intraop(case, truth, views, meshes, render_meshes, T_mri_to_camera, seed, surgical_doc)
     lap("intraop")
 
     board_poses = []
@@ -170,55 +285,25 @@ def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean",
             _write_png(case / "calib" / f"right_{i:02d}.png", r)
     lap("calibration views")
 
-    rng_s = _rng(seed, 8)
-    surface_counts = {}
-    for name, mesh in scene_meshes.items():
-        write_ply(truth / "meshes" / f"{name}.ply", mesh.vertices, mesh.faces)  # float32, for viewers
-        np.savez(truth / "meshes" / f"{name}.npz", vertices=mesh.vertices, faces=mesh.faces)  # exact float64
-        if name == TISSUE:
-            continue
-        n = int(np.clip(mesh.area() * 8.0, 10000, 80000))
-        if name == "prostate":
-            n = max(n, 40000)
-        np.save(truth / "surfaces" / f"{name}.npy", sample_surface(mesh, n, rng_s))
-        surface_counts[name] = n
+    surface_counts = _write_truth_surfaces(truth, scene_meshes, seed)
     lap("surfaces")
 
-    truth_doc = {
-        "generator": f"ralpmr phantom v{VERSION}",
-        "seed": int(seed),
-        "units": "mm",
-        "frames": {
-            "mri": "DICOM patient LPS (mm)",
-            "camera": "left camera, OpenCV (x right, y down, z forward, mm)",
-        },
-        "T_mri_to_camera": transform_to_list(T_mri_to_camera),
-        "calibration": calib.to_dict(),
-        "tumor_centroid_mri": mesh_centroid(meshes["tumor_1"]).tolist(),
-        "prostate_center_mri": prostate_centroid.tolist(),
-        "prostate_center_definition": "volume centroid of the true prostate mesh",
-        "board": BOARD.to_dict(),
-        "board_poses": [{"image": f"calib/left_{i:02d}.png", "T_board_to_left": transform_to_list(T)}
-                        for i, T in enumerate(board_poses, start=1)],
-        "roi_names": ROI_NAMES,
-        "organ_volumes_ml": {k: round(abs(_volume(m)) / 1000.0, 3) for k, m in meshes.items()},
-        "surfaces": surface_counts,
-        "z_extent_mri": {k: [float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())] for k, m in meshes.items()},
-        "label_left_names": views["names"],
-        "label_values": LABEL_VALUES,
-        "scene": scene,
-        "image_scale": image_scale,
-        "mri": mri_info,
-        "intraop": {"image_size": list(calib.image_size),
-                    "hit_fraction": float(np.isfinite(views["depth_left"]).mean())},
-    }
-    if surgical_doc is not None:
-        truth_doc["surgical"] = surgical_doc
-        truth_doc["tumor_centroid_camera"] = surgical_doc["tumor_centroid_camera"]
-        truth_doc["deformation"] = surgical_doc["deformation"]
+    truth_doc = _truth_doc(
+        seed,
+        meshes,
+        T_mri_to_camera,
+        calib,
+        board_poses,
+        surface_counts,
+        views,
+        scene,
+        image_scale,
+        mri_info,
+        surgical_doc,
+    )
     atomic_write_json(truth / "truth.json", truth_doc)
     lap("truth")
-    truth_doc["timings_s"] = timings
+    truth_doc["timings_s"] = lap.timings
     return truth_doc
 
 
@@ -231,8 +316,15 @@ def _nonempty(p: Path) -> bool:
     return p.exists() and (not p.is_dir() or any(p.iterdir()))
 
 
-def make_phantom(out_dir: str | os.PathLike, seed: int = 0, *, force: bool = False, calibration_pairs: int = N_CALIBRATION_PAIRS,
-                 scene: str = "clean", image_scale: float = 1.0) -> dict:
+def make_phantom(
+    out_dir: str | os.PathLike,
+    seed: int = 0,
+    *,
+    force: bool = False,
+    calibration_pairs: int = N_CALIBRATION_PAIRS,
+    scene: str = "clean",
+    image_scale: float = 1.0,
+) -> dict:
     """Generate the digital phantom: ``out_dir/case`` (a complete case) and ``out_dir/truth``.
 
     Everything is built in a hidden temporary folder inside *out_dir* and moved into

@@ -26,23 +26,47 @@ from .shapes import StarShape, TriMesh, slice_mesh
 
 #: organ key → RTSTRUCT ROI name (the names a hospital export typically uses).
 ROI_NAMES = {
-    "prostate": "Prostate", "bladder": "Bladder", "rectum": "Rectum", "seminal_vesicles": "SeminalVesicles",
-    "urethra": "Urethra", "nvb_left": "NVB_L", "nvb_right": "NVB_R", "tumor_1": "Lesion1",
+    "prostate": "Prostate",
+    "bladder": "Bladder",
+    "rectum": "Rectum",
+    "seminal_vesicles": "SeminalVesicles",
+    "urethra": "Urethra",
+    "nvb_left": "NVB_L",
+    "nvb_right": "NVB_R",
+    "tumor_1": "Lesion1",
 }
 ROI_COLORS = {
-    "prostate": (242, 191, 77), "bladder": (242, 230, 102), "rectum": (166, 102, 77), "seminal_vesicles": (140, 217, 115),
-    "urethra": (242, 242, 242), "nvb_left": (51, 115, 255), "nvb_right": (51, 191, 255), "tumor_1": (255, 0, 26),
+    "prostate": (242, 191, 77),
+    "bladder": (242, 230, 102),
+    "rectum": (166, 102, 77),
+    "seminal_vesicles": (140, 217, 115),
+    "urethra": (242, 242, 242),
+    "nvb_left": (51, 115, 255),
+    "nvb_right": (51, 191, 255),
+    "tumor_1": (255, 0, 26),
 }
 #: T2-like signal (arbitrary units, 12-bit range).
 SIGNAL = {
-    "background": 520.0, "rectum": 300.0, "rectum_lumen": 60.0, "bladder": 1150.0, "bladder_wall": 420.0,
-    "seminal_vesicles": 950.0, "prostate_tz": 470.0, "prostate_pz": 780.0, "capsule": 330.0,
-    "nvb_left": 380.0, "nvb_right": 380.0, "urethra": 640.0, "tumor_1": 250.0,
+    "background": 520.0,
+    "rectum": 300.0,
+    "rectum_lumen": 60.0,
+    "bladder": 1150.0,
+    "bladder_wall": 420.0,
+    "seminal_vesicles": 950.0,
+    "prostate_tz": 470.0,
+    "prostate_pz": 780.0,
+    "capsule": 330.0,
+    "nvb_left": 380.0,
+    "nvb_right": 380.0,
+    "urethra": 640.0,
+    "tumor_1": 250.0,
 }
 
 MR_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.4"
 RT_STRUCTURE_SET_STORAGE = "1.2.840.10008.5.1.4.1.1.481.3"
-DETACHED_STUDY_MANAGEMENT = "1.2.840.10008.3.1.2.3.1"  # Detached Study Management, as RT objects conventionally reference
+DETACHED_STUDY_MANAGEMENT = (
+    "1.2.840.10008.3.1.2.3.1"  # Detached Study Management, as RT objects conventionally reference
+)
 
 
 @dataclass
@@ -62,19 +86,28 @@ class SeriesGeometry:
     def voxel_to_lps(self, k, i, j) -> np.ndarray:
         """LPS position of voxel (slice k, row i, column j)."""
         k, i, j = (np.asarray(a, float) for a in (k, i, j))
-        return np.stack(np.broadcast_arrays(
-            self.origin[0] + j * self.pixel_spacing, self.origin[1] + i * self.pixel_spacing, self.slice_z(k)
-        ), axis=-1)
+        return np.stack(
+            np.broadcast_arrays(
+                self.origin[0] + j * self.pixel_spacing, self.origin[1] + i * self.pixel_spacing, self.slice_z(k)
+            ),
+            axis=-1,
+        )
 
     def to_dict(self) -> dict:
         return {
-            "origin_lps": self.origin.tolist(), "pixel_spacing_mm": self.pixel_spacing,
-            "slice_spacing_mm": self.slice_spacing, "rows": self.rows, "cols": self.cols, "slices": self.slices,
+            "origin_lps": self.origin.tolist(),
+            "pixel_spacing_mm": self.pixel_spacing,
+            "slice_spacing_mm": self.slice_spacing,
+            "rows": self.rows,
+            "cols": self.cols,
+            "slices": self.slices,
             "image_orientation_patient": [1, 0, 0, 0, 1, 0],
         }
 
 
-def series_geometry(meshes: dict[str, TriMesh], pixel_spacing=0.5, slice_spacing=3.0, matrix=320, margin=8.0) -> SeriesGeometry:
+def series_geometry(
+    meshes: dict[str, TriMesh], pixel_spacing=0.5, slice_spacing=3.0, matrix=320, margin=8.0
+) -> SeriesGeometry:
     """A grid covering every organ with *margin* mm to spare."""
     lo = np.min([m.vertices.min(0) for m in meshes.values()], axis=0) - margin
     hi = np.max([m.vertices.max(0) for m in meshes.values()], axis=0) + margin
@@ -84,10 +117,13 @@ def series_geometry(meshes: dict[str, TriMesh], pixel_spacing=0.5, slice_spacing
         matrix = int(np.ceil((hi[:2] - lo[:2]).max() / pixel_spacing / 16.0)) * 16
         fov = pixel_spacing * matrix
     n_slices = int(np.ceil((hi[2] - lo[2]) / slice_spacing)) + 1
-    origin = np.array([
-        centre[0] - fov / 2 + pixel_spacing / 2, centre[1] - fov / 2 + pixel_spacing / 2,
-        centre[2] - (n_slices - 1) * slice_spacing / 2,
-    ])
+    origin = np.array(
+        [
+            centre[0] - fov / 2 + pixel_spacing / 2,
+            centre[1] - fov / 2 + pixel_spacing / 2,
+            centre[2] - (n_slices - 1) * slice_spacing / 2,
+        ]
+    )
     # Round the grid to 0.01 mm so DICOM's decimal strings represent it exactly.
     return SeriesGeometry(np.round(origin, 2), pixel_spacing, slice_spacing, matrix, matrix, n_slices)
 
@@ -127,7 +163,9 @@ def synthesize_volume(anatomy: Anatomy, geom: SeriesGeometry, rng: np.random.Gen
     # Smooth background texture (fat and muscle), one field per slice, shared by its sub-planes.
     import cv2
 
-    coarse = gaussian_filter(rng.standard_normal((geom.slices, geom.rows // 6, geom.cols // 6)).astype(np.float32), (0.7, 2.0, 2.0))
+    coarse = gaussian_filter(
+        rng.standard_normal((geom.slices, geom.rows // 6, geom.cols // 6)).astype(np.float32), (0.7, 2.0, 2.0)
+    )
     coarse /= coarse.std() + 1e-6
     bg = np.stack([cv2.resize(c, (geom.cols, geom.rows), interpolation=cv2.INTER_CUBIC) for c in coarse])
     vol = np.repeat(SIGNAL["background"] * (1.0 + 0.10 * bg), len(sub), axis=0).astype(np.float32)
@@ -204,7 +242,7 @@ def _raw_ds(tag: int, values: np.ndarray):
 
 def _file_meta(sop_class: str, sop_instance: str):
     from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID
+    from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian
 
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = sop_class
@@ -284,7 +322,71 @@ def write_mr_series(folder: Path, volume: np.ndarray, geom: SeriesGeometry, seed
     return sops
 
 
-def write_rtstruct(path: Path, meshes: dict[str, TriMesh], geom: SeriesGeometry, mr_sops: list[str], seed: int, uids: dict) -> dict[str, int]:
+def _image_item(mr_sops: list[str], k: int):
+    from pydicom.dataset import Dataset
+
+    it = Dataset()
+    it.ReferencedSOPClassUID = MR_IMAGE_STORAGE
+    it.ReferencedSOPInstanceUID = mr_sops[k]
+    return it
+
+
+def _referenced_frame(geom: SeriesGeometry, mr_sops: list[str], uids: dict):
+    """ReferencedFrameOfReferenceSequence: frame -> study -> MR series -> every slice."""
+    from pydicom.dataset import Dataset
+    from pydicom.sequence import Sequence
+
+    series_ref = Dataset()
+    series_ref.SeriesInstanceUID = uids["series"]
+    series_ref.ContourImageSequence = Sequence([_image_item(mr_sops, k) for k in range(geom.slices)])
+    study_ref = Dataset()
+    study_ref.ReferencedSOPClassUID = DETACHED_STUDY_MANAGEMENT
+    study_ref.ReferencedSOPInstanceUID = uids["study"]
+    study_ref.RTReferencedSeriesSequence = Sequence([series_ref])
+    frame_ref = Dataset()
+    frame_ref.FrameOfReferenceUID = uids["frame"]
+    frame_ref.RTReferencedStudySequence = Sequence([study_ref])
+    return Sequence([frame_ref])
+
+
+def _roi_datasets(
+    number: int, organ: str, roi_name: str, mesh: TriMesh, geom: SeriesGeometry, mr_sops: list[str], uids: dict
+) -> tuple:
+    """The StructureSetROI, ROIContour and RTROIObservations items of one organ."""
+    from pydicom.dataset import Dataset
+    from pydicom.sequence import Sequence
+
+    roi = Dataset()
+    roi.ROINumber = number
+    roi.ReferencedFrameOfReferenceUID = uids["frame"]
+    roi.ROIName = roi_name
+    roi.ROIGenerationAlgorithm = "MANUAL"
+    items = []
+    for k in range(geom.slices):
+        z = float(geom.slice_z(k))
+        for loop in slice_mesh(mesh, z):
+            c = Dataset()
+            c.ContourImageSequence = Sequence([_image_item(mr_sops, k)])
+            c.ContourGeometricType = "CLOSED_PLANAR"
+            c.NumberOfContourPoints = len(loop)
+            c.ContourNumber = len(items) + 1
+            c[CONTOUR_DATA] = _raw_ds(CONTOUR_DATA, loop.ravel())
+            items.append(c)
+    rc = Dataset()
+    rc.ReferencedROINumber = number
+    rc.ROIDisplayColor = list(ROI_COLORS[organ])
+    rc.ContourSequence = Sequence(items)
+    obs = Dataset()
+    obs.ObservationNumber = number
+    obs.ReferencedROINumber = number
+    obs.RTROIInterpretedType = "GTV" if organ.startswith("tumor") else "ORGAN"
+    obs.ROIInterpreter = ""
+    return roi, rc, obs, len(items)
+
+
+def write_rtstruct(
+    path: Path, meshes: dict[str, TriMesh], geom: SeriesGeometry, mr_sops: list[str], seed: int, uids: dict
+) -> dict[str, int]:
     """Write the RTSTRUCT (one CLOSED_PLANAR contour per cross section per slice); returns contour counts."""
     from pydicom.dataset import Dataset
     from pydicom.sequence import Sequence
@@ -307,58 +409,16 @@ def write_rtstruct(path: Path, meshes: dict[str, TriMesh], geom: SeriesGeometry,
     ds.StructureSetDate = ds.StudyDate
     ds.StructureSetTime = ds.StudyTime
     ds.InstanceNumber = 1
-
-    def image_item(k):
-        it = Dataset()
-        it.ReferencedSOPClassUID = MR_IMAGE_STORAGE
-        it.ReferencedSOPInstanceUID = mr_sops[k]
-        return it
-
-    series_ref = Dataset()
-    series_ref.SeriesInstanceUID = uids["series"]
-    series_ref.ContourImageSequence = Sequence([image_item(k) for k in range(geom.slices)])
-    study_ref = Dataset()
-    study_ref.ReferencedSOPClassUID = DETACHED_STUDY_MANAGEMENT
-    study_ref.ReferencedSOPInstanceUID = uids["study"]
-    study_ref.RTReferencedSeriesSequence = Sequence([series_ref])
-    frame_ref = Dataset()
-    frame_ref.FrameOfReferenceUID = uids["frame"]
-    frame_ref.RTReferencedStudySequence = Sequence([study_ref])
-    ds.ReferencedFrameOfReferenceSequence = Sequence([frame_ref])
+    ds.ReferencedFrameOfReferenceSequence = _referenced_frame(geom, mr_sops, uids)
 
     rois, contours, observations = [], [], []
     counts = {}
     for number, (organ, roi_name) in enumerate(ROI_NAMES.items(), start=1):
         if organ not in meshes:
             continue
-        roi = Dataset()
-        roi.ROINumber = number
-        roi.ReferencedFrameOfReferenceUID = uids["frame"]
-        roi.ROIName = roi_name
-        roi.ROIGenerationAlgorithm = "MANUAL"
+        roi, rc, obs, counts[organ] = _roi_datasets(number, organ, roi_name, meshes[organ], geom, mr_sops, uids)
         rois.append(roi)
-        items = []
-        for k in range(geom.slices):
-            z = float(geom.slice_z(k))
-            for loop in slice_mesh(meshes[organ], z):
-                c = Dataset()
-                c.ContourImageSequence = Sequence([image_item(k)])
-                c.ContourGeometricType = "CLOSED_PLANAR"
-                c.NumberOfContourPoints = len(loop)
-                c.ContourNumber = len(items) + 1
-                c[CONTOUR_DATA] = _raw_ds(CONTOUR_DATA, loop.ravel())
-                items.append(c)
-        counts[organ] = len(items)
-        rc = Dataset()
-        rc.ReferencedROINumber = number
-        rc.ROIDisplayColor = list(ROI_COLORS[organ])
-        rc.ContourSequence = Sequence(items)
         contours.append(rc)
-        obs = Dataset()
-        obs.ObservationNumber = number
-        obs.ReferencedROINumber = number
-        obs.RTROIInterpretedType = "GTV" if organ.startswith("tumor") else "ORGAN"
-        obs.ROIInterpreter = ""
         observations.append(obs)
     ds.StructureSetROISequence = Sequence(rois)
     ds.ROIContourSequence = Sequence(contours)

@@ -218,12 +218,38 @@ def cluster_decimate(
     extent = float(np.max(V.max(axis=0) - origin))
     if not extent > 0:
         return empty
+    best = _search_cell_size(V, F, target, origin, extent, max_iter)
+    if best is None:
+        # The search never got under the target (pathological meshes): one coarse cell grid.
+        h = extent
+        while best is None or len(best[2]) > target:
+            labels = _cluster_labels(V, h, origin)
+            n_cells = int(labels.max()) + 1
+            best = (labels, n_cells, _collapsed_faces(labels, F, n_cells))
+            h *= 2.0
+    labels, n_cells, C = best
+    rep = _representatives(V, labels, n_cells)
+    F_new = rep[C]
+    used = np.zeros(len(V), dtype=bool)
+    used[F_new.ravel()] = True
+    kept = np.flatnonzero(used)
+    remap = np.full(len(V), -1, dtype=np.int64)
+    remap[kept] = np.arange(len(kept))
+    return V[kept], remap[F_new], kept
+
+
+def _search_cell_size(V: np.ndarray, F: np.ndarray, target: int, origin: np.ndarray, extent: float, max_iter: int):
+    """The clustering with the most faces at most *target*: ``(labels, n_cells, collapsed faces)`` or None.
+
+    Secant steps on ``faces ~ h^-alpha`` fitted to the last two tries, safeguarded by
+    bisection; stops between 90 % and 100 % of the target.
+    """
     sample = F[:: max(1, len(F) // 4000)]
     edge = np.sqrt(((V[sample[:, 0]] - V[sample[:, 1]]) ** 2).sum(axis=1))
     mean_edge = float(edge[edge > 0].mean()) if np.any(edge > 0) else extent / 100
     h = mean_edge * np.sqrt(len(F) / target) * 0.9  # faces ~ area / h^2
     lo_h, hi_h = 0.0, np.inf  # lo_h: too many faces; hi_h: fits
-    best = None  # (h, labels, n_cells, collapsed faces)
+    best = None  # (labels, n_cells, collapsed faces)
     prev = None  # (log h, log n) of the previous try
     for _ in range(max_iter):
         labels = _cluster_labels(V, h, origin)
@@ -231,8 +257,8 @@ def cluster_decimate(
         C = _collapsed_faces(labels, F, n_cells)
         n = len(C)
         if n <= target:
-            if best is None or n > len(best[3]):
-                best = (h, labels, n_cells, C)
+            if best is None or n > len(best[2]):
+                best = (labels, n_cells, C)
             hi_h = min(hi_h, h)
             if n >= 0.9 * target:
                 break
@@ -253,23 +279,7 @@ def cluster_decimate(
         if np.isfinite(hi_h) and hi_h - lo_h < 1e-6 * hi_h:
             break
         h = step
-    if best is None:
-        # The search never got under the target (pathological meshes): one coarse cell grid.
-        h = extent
-        while best is None or len(best[3]) > target:
-            labels = _cluster_labels(V, h, origin)
-            n_cells = int(labels.max()) + 1
-            best = (h, labels, n_cells, _collapsed_faces(labels, F, n_cells))
-            h *= 2.0
-    _, labels, n_cells, C = best
-    rep = _representatives(V, labels, n_cells)
-    F_new = rep[C]
-    used = np.zeros(len(V), dtype=bool)
-    used[F_new.ravel()] = True
-    kept = np.flatnonzero(used)
-    remap = np.full(len(V), -1, dtype=np.int64)
-    remap[kept] = np.arange(len(kept))
-    return V[kept], remap[F_new], kept
+    return best
 
 
 def quadric_decimate(vertices: np.ndarray, faces: np.ndarray, target_triangles: int) -> tuple[np.ndarray, np.ndarray]:

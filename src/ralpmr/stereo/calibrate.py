@@ -99,8 +99,14 @@ def pair_stereo_images(folder: str | os.PathLike) -> tuple[list[tuple[str, Path,
     lmap = {_pair_key(p): p for p in lefts}
     rmap = {_pair_key(p): p for p in rights}
     pairs = [(k or lmap[k].stem, lmap[k], rmap[k]) for k in sorted(lmap.keys() & rmap.keys())]
-    unpaired = [{"view": str(lmap[k].name), "reason": "no right image with the same name"} for k in sorted(lmap.keys() - rmap.keys())]
-    unpaired += [{"view": str(rmap[k].name), "reason": "no left image with the same name"} for k in sorted(rmap.keys() - lmap.keys())]
+    unpaired = [
+        {"view": str(lmap[k].name), "reason": "no right image with the same name"}
+        for k in sorted(lmap.keys() - rmap.keys())
+    ]
+    unpaired += [
+        {"view": str(rmap[k].name), "reason": "no left image with the same name"}
+        for k in sorted(rmap.keys() - lmap.keys())
+    ]
     return pairs, unpaired
 
 
@@ -139,7 +145,9 @@ def find_board_corners(
             corners = c
             break
     if corners is None:
-        ok, c = cv2.findChessboardCorners(small, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        ok, c = cv2.findChessboardCorners(
+            small, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        )
         if not ok:
             return None
         corners = c
@@ -147,7 +155,10 @@ def find_board_corners(
     if scale != 1.0:
         corners = (corners + 0.5) / scale - 0.5
     grid = corners.reshape(pattern[1], pattern[0], 2)
-    spacing = min(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)), np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2)))
+    spacing = min(
+        np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)),
+        np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2)),
+    )
     win = int(np.clip(round(0.3 * spacing), 2, 11))
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01)
     refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).copy(), (win, win), (-1, -1), criteria)
@@ -199,7 +210,9 @@ def detect_stereo_views(
             images.append(img)
         shape_l, shape_r = images[0].shape[::-1], images[1].shape[::-1]
         if shape_l != shape_r:
-            raise InputDataError(f"left image {lp.name} is {shape_l[0]}x{shape_l[1]} but right is {shape_r[0]}x{shape_r[1]}", path=rp)
+            raise InputDataError(
+                f"left image {lp.name} is {shape_l[0]}x{shape_l[1]} but right is {shape_r[0]}x{shape_r[1]}", path=rp
+            )
         if size is None:
             size = shape_l
         elif shape_l != size:
@@ -235,6 +248,108 @@ def _mono(obj, img, size, flags):
     return float(rms), K, dist.ravel(), np.asarray(per_view).ravel()
 
 
+@dataclass
+class _Rounds:
+    """What the outlier rounds share: the views still in, the rejections and per-view errors so far."""
+
+    active: list[StereoView]
+    obj_one: np.ndarray
+    image_size: tuple[int, int]
+    mono_flags: int
+    outlier_sigma: float
+    outlier_floor_px: float
+    min_pairs: int
+    rejected: list[dict] = field(default_factory=list)
+    per_view: dict[str, dict] = field(default_factory=dict)
+
+    def need(self, n: int) -> None:
+        if n < self.min_pairs:
+            reasons = "; ".join(f"{r['view']}: {r['reason']}" for r in self.rejected) or "none rejected"
+            raise RalpmrError(f"only {n} usable stereo view pairs, need at least {self.min_pairs} ({reasons})")
+
+    def mono(self, attr: str):
+        obj = [self.obj_one] * len(self.active)
+        return _mono(obj, [getattr(v, attr) for v in self.active], self.image_size, self.mono_flags)
+
+    def drop(self, bad: np.ndarray) -> None:
+        self.active = [v for v, b in zip(self.active, bad) if not b]
+        self.need(len(self.active))
+
+
+def _pick_refinement(r: _Rounds) -> str:
+    """Use the cornerSubPix corners when they give both cameras a lower mono RMS than the detector's."""
+    if len(r.active) < r.min_pairs or not all(v.left_refined is not None for v in r.active):
+        return "detector"
+
+    def both(attr_l, attr_r):
+        return r.mono(attr_l)[0] + r.mono(attr_r)[0]
+
+    if both("left_refined", "right_refined") < both("left_corners", "right_corners"):
+        r.active = [StereoView(v.name, v.left_path, v.right_path, v.left_refined, v.right_refined) for v in r.active]
+        return "cornerSubPix"
+    return "detector"
+
+
+def _mono_rounds(r: _Rounds) -> tuple:
+    """Mono calibrations of both cameras, dropping outlier views (up to 3 rounds)."""
+    for _ in range(3):
+        rms_l, K_l, d_l, e_l = r.mono("left_corners")
+        rms_r, K_r, d_r, e_r = r.mono("right_corners")
+        worst = np.maximum(e_l, e_r)
+        bad = _outliers(worst, r.outlier_sigma, r.outlier_floor_px)
+        for v, el, er in zip(r.active, e_l, e_r):
+            r.per_view[v.name] = {"left": float(el), "right": float(er)}
+        if not bad.any():
+            break
+        for v, el, er, b in zip(r.active, e_l, e_r, bad):
+            if b:
+                side = "left" if el >= er else "right"
+                reason = (
+                    f"{side} reprojection error {max(el, er):.2f} px is an outlier (median {np.median(worst):.2f} px)"
+                )
+                r.rejected.append({"view": v.name, "reason": reason})
+        r.drop(bad)
+    return (rms_l, K_l, d_l), (rms_r, K_r, d_r)
+
+
+def _stereo_rounds(r: _Rounds, left: tuple, right: tuple) -> tuple:
+    """Stereo extrinsics with fixed intrinsics, dropping one round of outlier views (then refitting the intrinsics)."""
+    import cv2
+
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-6)
+    for round_ in range(2):
+        obj = [r.obj_one] * len(r.active)
+        out = cv2.stereoCalibrateExtended(
+            obj,
+            [v.left_corners for v in r.active],
+            [v.right_corners for v in r.active],
+            left[1],
+            left[2],
+            right[1],
+            right[2],
+            r.image_size,
+            None,
+            None,
+            flags=cv2.CALIB_FIX_INTRINSIC,
+            criteria=criteria,
+        )
+        rms_s, R, T, e_s = float(out[0]), out[5], out[6], np.asarray(out[-1])
+        stereo_err = np.sqrt(np.mean(e_s.reshape(len(r.active), -1) ** 2, axis=1))
+        for v, e in zip(r.active, stereo_err):
+            r.per_view[v.name]["stereo"] = float(e)
+        bad = _outliers(stereo_err, r.outlier_sigma, r.outlier_floor_px)
+        if round_ == 1 or not bad.any():
+            break
+        for v, e, b in zip(r.active, stereo_err, bad):
+            if b:
+                reason = f"stereo reprojection error {e:.2f} px is an outlier (median {np.median(stereo_err):.2f} px)"
+                r.rejected.append({"view": v.name, "reason": reason})
+        r.drop(bad)
+        # Intrinsics were fitted with the rejected view; refit them without it.
+        left, right = r.mono("left_corners")[:3], r.mono("right_corners")[:3]
+    return rms_s, R, T, left, right
+
+
 def calibrate_stereo_views(
     views: list[StereoView],
     image_size: tuple[int, int],
@@ -265,69 +380,19 @@ def calibrate_stereo_views(
     report : dict with the RMS values, ``views_used``, ``views_rejected`` (with reasons)
         and ``per_view_error_px``
     """
-    import cv2
-
-    obj_one = board_object_points(board, square_mm)
-    active = list(views)
-    refinement = "detector"
-    if len(active) >= min_pairs and all(v.left_refined is not None for v in active):
-        obj = [obj_one] * len(active)
-        def both(attr_l, attr_r):
-            return (_mono(obj, [getattr(v, attr_l) for v in active], image_size, mono_flags)[0]
-                    + _mono(obj, [getattr(v, attr_r) for v in active], image_size, mono_flags)[0])
-        if both("left_refined", "right_refined") < both("left_corners", "right_corners"):
-            refinement = "cornerSubPix"
-            active = [StereoView(v.name, v.left_path, v.right_path, v.left_refined, v.right_refined) for v in active]
-    rejected: list[dict] = []
-    per_view: dict[str, dict] = {}
-
-    def need(n):
-        if n < min_pairs:
-            reasons = "; ".join(f"{r['view']}: {r['reason']}" for r in rejected) or "none rejected"
-            raise RalpmrError(f"only {n} usable stereo view pairs, need at least {min_pairs} ({reasons})")
-
-    need(len(active))
-    for _ in range(3):
-        obj = [obj_one] * len(active)
-        rms_l, K_l, d_l, e_l = _mono(obj, [v.left_corners for v in active], image_size, mono_flags)
-        rms_r, K_r, d_r, e_r = _mono(obj, [v.right_corners for v in active], image_size, mono_flags)
-        worst = np.maximum(e_l, e_r)
-        bad = _outliers(worst, outlier_sigma, outlier_floor_px)
-        for v, el, er in zip(active, e_l, e_r):
-            per_view[v.name] = {"left": float(el), "right": float(er)}
-        if not bad.any():
-            break
-        for v, el, er, b in zip(active, e_l, e_r, bad):
-            if b:
-                side = "left" if el >= er else "right"
-                rejected.append({"view": v.name, "reason": f"{side} reprojection error {max(el, er):.2f} px is an outlier (median {np.median(worst):.2f} px)"})
-        active = [v for v, b in zip(active, bad) if not b]
-        need(len(active))
-
-    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-6)
-    for round_ in range(2):
-        obj = [obj_one] * len(active)
-        out = cv2.stereoCalibrateExtended(
-            obj, [v.left_corners for v in active], [v.right_corners for v in active],
-            K_l, d_l, K_r, d_r, image_size, None, None, flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria,
-        )
-        rms_s, R, T, e_s = float(out[0]), out[5], out[6], np.asarray(out[-1])
-        stereo_err = np.sqrt(np.mean(e_s.reshape(len(active), -1) ** 2, axis=1))
-        for v, e in zip(active, stereo_err):
-            per_view[v.name]["stereo"] = float(e)
-        bad = _outliers(stereo_err, outlier_sigma, outlier_floor_px)
-        if round_ == 1 or not bad.any():
-            break
-        for v, e, b in zip(active, stereo_err, bad):
-            if b:
-                rejected.append({"view": v.name, "reason": f"stereo reprojection error {e:.2f} px is an outlier (median {np.median(stereo_err):.2f} px)"})
-        active = [v for v, b in zip(active, bad) if not b]
-        need(len(active))
-        # Intrinsics were fitted with the rejected view; refit them without it.
-        obj = [obj_one] * len(active)
-        rms_l, K_l, d_l, _ = _mono(obj, [v.left_corners for v in active], image_size, mono_flags)
-        rms_r, K_r, d_r, _ = _mono(obj, [v.right_corners for v in active], image_size, mono_flags)
-
+    r = _Rounds(
+        list(views),
+        board_object_points(board, square_mm),
+        image_size,
+        mono_flags,
+        outlier_sigma,
+        outlier_floor_px,
+        min_pairs,
+    )
+    refinement = _pick_refinement(r)
+    r.need(len(r.active))
+    left, right = _mono_rounds(r)
+    rms_s, R, T, (rms_l, K_l, d_l), (rms_r, K_r, d_r) = _stereo_rounds(r, left, right)
     calib = StereoCalibration(image_size, CameraIntrinsics(K_l, d_l), CameraIntrinsics(K_r, d_r), R, np.ravel(T), rms_s)
     report = {
         "image_size": list(image_size),
@@ -337,9 +402,9 @@ def calibrate_stereo_views(
         "right_rms_px": rms_r,
         "baseline_mm": calib.baseline_mm,
         "corner_refinement": refinement,
-        "views_used": [v.name for v in active],
-        "views_rejected": rejected,
-        "per_view_error_px": per_view,
+        "views_used": [v.name for v in r.active],
+        "views_rejected": r.rejected,
+        "per_view_error_px": r.per_view,
     }
     return calib, report
 
@@ -407,8 +472,9 @@ def parse_board(board) -> tuple[int, int]:
     return cols, rows
 
 
-def calibrate_and_save(images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike,
-                       **options) -> tuple[StereoCalibration, dict]:
+def calibrate_and_save(
+    images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike, **options
+) -> tuple[StereoCalibration, dict]:
     """Calibrate from *images* and write ``output`` (calibration.json) + ROS ``left.yaml``/``right.yaml`` beside it.
 
     Returns the calibration and the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
