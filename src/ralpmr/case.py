@@ -52,8 +52,10 @@ def check_name(name, what: str = "capture id") -> str:
         One line saying what is wrong with *name*.
     """
     if not isinstance(name, str) or not _PLAIN_NAME.fullmatch(name) or ".." in name:
-        raise InputDataError(f"{what} {name!r} is not a plain folder name (letters, digits, '.', '_', '-'; "
-                             f"no slashes, no '..', not hidden)")
+        raise InputDataError(
+            f"{what} {name!r} is not a plain folder name (letters, digits, '.', '_', '-'; "
+            f"no slashes, no '..', not hidden)"
+        )
     return name
 
 
@@ -107,7 +109,9 @@ class Case:
 
     def require_mri(self) -> Path:
         if not self.mri_dir.is_dir() or not any(p.is_file() for p in self.mri_dir.rglob("*")):
-            raise CaseError("case has no MRI: expected DICOM files or image.nii[.gz] + labels.nii[.gz] under mri/", path=self.root)
+            raise CaseError(
+                "case has no MRI: expected DICOM files or image.nii[.gz] + labels.nii[.gz] under mri/", path=self.root
+            )
         return self.mri_dir
 
     def require_preop(self) -> Path:
@@ -175,7 +179,9 @@ def open_case(path: str | os.PathLike, *, need: tuple[str, ...] = ()) -> Case:
         raise CaseError("case folder is empty (expected mri/ and calibration.json)", path=root)
     known = {"mri", "calibration.json", "calibration", CASE_JSON, "preop", "captures"}
     if not any(p.name in known for p in entries):
-        raise CaseError("not a case folder (expected mri/, calibration.json, case.json, preop/ or captures/)", path=root)
+        raise CaseError(
+            "not a case folder (expected mri/, calibration.json, case.json, preop/ or captures/)", path=root
+        )
     meta: dict = {}
     cj = root / CASE_JSON
     if cj.is_file():

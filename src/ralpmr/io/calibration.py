@@ -32,7 +32,7 @@ ORTHONORMAL_TOL = 1e-6
 PLAUSIBLE_BASELINE_MM = (1.0, 20.0)
 
 
-def check_calibration_geometry(cal: "StereoCalibration", where) -> list[str]:
+def check_calibration_geometry(cal: StereoCalibration, where) -> list[str]:
     """Validate a calibration as geometry, not only as JSON.
 
     Errors (raised): a distortion vector whose length OpenCV does not accept (4, 5, 8,
@@ -65,12 +65,16 @@ def check_calibration_geometry(cal: "StereoCalibration", where) -> list[str]:
             raise InputDataError(f"{name}.dist has non-finite values", path=where)
         K = cam.K
         if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(K[2] - [0, 0, 1]).max() > 1e-9 or K[1, 0] != 0:
-            raise InputDataError(f"{name}.K is not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
-                                 f"with fx, fy > 0", path=where)
+            raise InputDataError(
+                f"{name}.K is not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0", path=where
+            )
     err = float(np.abs(cal.R.T @ cal.R - np.eye(3)).max())
     if err > ORTHONORMAL_TOL:
-        raise InputDataError(f"R is not a rotation: R^T R differs from I by {err:.2g} (sheared or scaled; "
-                             f"tolerance {ORTHONORMAL_TOL:g})", path=where)
+        raise InputDataError(
+            f"R is not a rotation: R^T R differs from I by {err:.2g} (sheared or scaled; "
+            f"tolerance {ORTHONORMAL_TOL:g})",
+            path=where,
+        )
     if np.linalg.det(cal.R) < 0:
         raise InputDataError("R is a reflection (det -1), not a rotation", path=where)
     baseline = cal.baseline_mm
@@ -78,8 +82,10 @@ def check_calibration_geometry(cal: "StereoCalibration", where) -> list[str]:
         raise InputDataError("T is zero: the two cameras are at the same place (no stereo baseline)", path=where)
     lo, hi = PLAUSIBLE_BASELINE_MM
     if not lo <= baseline <= hi:
-        return [f"stereo baseline |T| = {baseline:.2f} mm is outside the {lo:g}–{hi:g} mm of an endoscope "
-                f"(3–6 mm is usual): check the checkerboard square size"]
+        return [
+            f"stereo baseline |T| = {baseline:.2f} mm is outside the {lo:g}–{hi:g} mm of an endoscope "
+            f"(3–6 mm is usual): check the checkerboard square size"
+        ]
     return []
 
 
@@ -136,7 +142,7 @@ class StereoCalibration:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict, source: str | None = None) -> "StereoCalibration":
+    def from_dict(cls, d: dict, source: str | None = None) -> StereoCalibration:
         where = source or "calibration"
         try:
             size = d["image_size"]
@@ -159,14 +165,19 @@ class StereoCalibration:
             log.warning("%s: %s", where, warning)
         return cal
 
-    def scaled_to(self, image_size: tuple[int, int]) -> "StereoCalibration":
+    def scaled_to(self, image_size: tuple[int, int]) -> StereoCalibration:
         """The same calibration for images resized to *image_size* (intrinsics scaled)."""
         sx = image_size[0] / self.image_size[0]
         sy = image_size[1] / self.image_size[1]
         S = np.diag([sx, sy, 1.0])
         return StereoCalibration(
-            image_size, CameraIntrinsics(S @ self.left.K, self.left.dist),
-            CameraIntrinsics(S @ self.right.K, self.right.dist), self.R, self.T, self.rms_px, dict(self.extras),
+            image_size,
+            CameraIntrinsics(S @ self.left.K, self.left.dist),
+            CameraIntrinsics(S @ self.right.K, self.right.dist),
+            self.R,
+            self.T,
+            self.rms_px,
+            dict(self.extras),
         )
 
 
@@ -210,8 +221,15 @@ def stereo_rectify(calib: StereoCalibration, alpha: float = 0.0):
     import cv2
 
     return cv2.stereoRectify(
-        calib.left.K, calib.left.dist, calib.right.K, calib.right.dist, calib.image_size,
-        calib.R, calib.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+        calib.left.K,
+        calib.left.dist,
+        calib.right.K,
+        calib.right.dist,
+        calib.image_size,
+        calib.R,
+        calib.T.reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=alpha,
     )
 
 
@@ -240,8 +258,12 @@ def write_ros_camera_info(folder: str | os.PathLike, calib: StereoCalibration) -
     """
     folder = Path(folder)
     R1, R2, P1, P2, *_ = stereo_rectify(calib)
-    left = atomic_write_text(folder / "left.yaml", _ros_yaml("left", calib.image_size, calib.left.K, calib.left.dist, R1, P1))
-    right = atomic_write_text(folder / "right.yaml", _ros_yaml("right", calib.image_size, calib.right.K, calib.right.dist, R2, P2))
+    left = atomic_write_text(
+        folder / "left.yaml", _ros_yaml("left", calib.image_size, calib.left.K, calib.left.dist, R1, P1)
+    )
+    right = atomic_write_text(
+        folder / "right.yaml", _ros_yaml("right", calib.image_size, calib.right.K, calib.right.dist, R2, P2)
+    )
     return left, right
 
 
@@ -276,7 +298,9 @@ def read_ros_camera_info(left_yaml: str | os.PathLike, right_yaml: str | os.Path
     T = right["R"].T @ t_rect
     if np.linalg.norm(T) == 0:
         raise InputDataError("right projection matrix has no baseline (P[0,3] == 0)", path=rp)
-    cal = StereoCalibration(left["size"], CameraIntrinsics(left["K"], left["D"]), CameraIntrinsics(right["K"], right["D"]), R, T)
+    cal = StereoCalibration(
+        left["size"], CameraIntrinsics(left["K"], left["D"]), CameraIntrinsics(right["K"], right["D"]), R, T
+    )
     for warning in check_calibration_geometry(cal, lp.parent):
         log.warning("%s: %s", lp.parent, warning)
     return cal

@@ -108,8 +108,13 @@ def _truncation(path: Path, ds, pixel_offset: int) -> str | None:
     if syntax not in uncompressed or "Rows" not in ds or "Columns" not in ds:
         return None
     try:
-        nbytes = (int(ds.Rows) * int(ds.Columns) * int(ds.get("SamplesPerPixel", 1) or 1)
-                  * int(ds.get("NumberOfFrames", 1) or 1) * ((int(ds.get("BitsAllocated", 16) or 16) + 7) // 8))
+        nbytes = (
+            int(ds.Rows)
+            * int(ds.Columns)
+            * int(ds.get("SamplesPerPixel", 1) or 1)
+            * int(ds.get("NumberOfFrames", 1) or 1)
+            * ((int(ds.get("BitsAllocated", 16) or 16) + 7) // 8)
+        )
     except (TypeError, ValueError):
         return None
     element_header = 8 if syntax == "1.2.840.10008.1.2" else 12
@@ -117,8 +122,10 @@ def _truncation(path: Path, ds, pixel_offset: int) -> str | None:
     if size <= pixel_offset:
         return "pixel data is missing (the file ends after the header)"
     if size < pixel_offset + element_header + nbytes:
-        return (f"pixel data is truncated: the file has {size - pixel_offset - element_header} of the "
-                f"{nbytes} bytes a {int(ds.Columns)}x{int(ds.Rows)} slice needs")
+        return (
+            f"pixel data is truncated: the file has {size - pixel_offset - element_header} of the "
+            f"{nbytes} bytes a {int(ds.Columns)}x{int(ds.Rows)} slice needs"
+        )
     return None
 
 
@@ -140,10 +147,14 @@ def _read_header(path: Path):
                 raise InputDataError(reason, path=path)
         elif str(ds.get("SOPClassUID", "")) in _IMAGE_SOP_CLASSES:
             # an MR/CT image object without its geometry: the file was cut inside its header
-            missing = [k for k in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "Rows")
-                       if k not in ds]
-            raise InputDataError(f"image slice is incomplete (no {', '.join(missing)}; the file has "
-                                 f"{path.stat().st_size} bytes: truncated?)", path=path)
+            missing = [
+                k for k in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "Rows") if k not in ds
+            ]
+            raise InputDataError(
+                f"image slice is incomplete (no {', '.join(missing)}; the file has "
+                f"{path.stat().st_size} bytes: truncated?)",
+                path=path,
+            )
         return ds, None
     except InputDataError:
         raise
@@ -198,7 +209,11 @@ def scan_dicom_folder(folder: str | os.PathLike, *, read_pixels: bool = True) ->
         raise InputDataError("no such DICOM folder", path=folder)
     out = DicomFolder()
     by_series: dict[str, list[tuple[Path, object]]] = {}
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and not any(part.startswith(".") for part in p.relative_to(folder).parts))
+    files = sorted(
+        p
+        for p in folder.rglob("*")
+        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(folder).parts)
+    )
     for path in files:
         if path.suffix.lower() in {".nii", ".gz", ".json", ".md", ".txt", ".yaml", ".yml", ".csv"}:
             continue
@@ -252,7 +267,13 @@ def _assemble_series(uid: str, members: list, *, read_pixels: bool) -> ImageSeri
             raise InputDataError("two slices of the series share one position (duplicate slice?)", path=dup)
         step = float(np.median(gaps))
         if np.max(np.abs(gaps - step)) > max(0.01 * step, 0.01):
-            log.warning("series %s: uneven slice spacing (%.3f–%.3f mm); using the median %.3f mm", first_path.parent, gaps.min(), gaps.max(), step)
+            log.warning(
+                "series %s: uneven slice spacing (%.3f–%.3f mm); using the median %.3f mm",
+                first_path.parent,
+                gaps.min(),
+                gaps.max(),
+                step,
+            )
         slice_vec = (entries[-1][1] - entries[0][1]) / (len(entries) - 1)
     else:
         step = float(first.get("SpacingBetweenSlices", first.get("SliceThickness", 1.0)) or 1.0)
@@ -301,8 +322,15 @@ def read_series(folder: str | os.PathLike, *, read_pixels: bool = True, modality
     if not candidates:
         kinds = sorted({s.modality for s in found.series})
         raise InputDataError(
-            f"no {modality or 'image'} DICOM series found" + (f" (found {', '.join(kinds)})" if kinds else ""), path=folder
+            f"no {modality or 'image'} DICOM series found" + (f" (found {', '.join(kinds)})" if kinds else ""),
+            path=folder,
         )
     if len(candidates) > 1:
-        log.warning("%s holds %d %s series; using the largest (%s)", folder, len(candidates), modality, candidates[0].description)
+        log.warning(
+            "%s holds %d %s series; using the largest (%s)",
+            folder,
+            len(candidates),
+            modality,
+            candidates[0].description,
+        )
     return candidates[0]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -66,7 +67,7 @@ def read_label_volume(path: str | os.PathLike) -> LabelVolume:
     import nibabel as nib
 
     try:
-        img = nib.load(str(path))
+        img: Any = nib.load(str(path))  # a Nifti1Image; nibabel's stubs say FileBasedImage
         data = np.asanyarray(img.dataobj)
     except Exception as exc:
         raise InputDataError(f"not a readable NIfTI file ({exc})", path=path) from exc
@@ -88,8 +89,11 @@ def image_beside(label_path: str | os.PathLike) -> Path | None:
     for name in ("image.nii.gz", "image.nii"):
         if (folder / name).is_file():
             return folder / name
-    others = sorted(p for p in folder.glob("*.nii*") if p != Path(label_path)
-                    and not any(k in p.name.lower() for k in ("label", "mask", "seg")))
+    others = sorted(
+        p
+        for p in folder.glob("*.nii*")
+        if p != Path(label_path) and not any(k in p.name.lower() for k in ("label", "mask", "seg"))
+    )
     return others[0] if len(others) == 1 else None
 
 
@@ -107,18 +111,26 @@ def check_labels_match_image(labels: LabelVolume, image_path: str | os.PathLike)
 
     image_path = Path(image_path)
     try:
-        img = nib.load(str(image_path))
+        img: Any = nib.load(str(image_path))
         shape = tuple(int(n) for n in img.shape[:3])
-        affine = RAS_TO_LPS @ np.asarray(img.get_best_affine() if hasattr(img, "get_best_affine") else img.affine, float)
+        affine = RAS_TO_LPS @ np.asarray(
+            img.get_best_affine() if hasattr(img, "get_best_affine") else img.affine, float
+        )
     except Exception as exc:
         raise InputDataError(f"not a readable NIfTI file ({exc})", path=image_path) from None
     lshape = tuple(int(n) for n in labels.labels.shape[:3])
     if lshape != shape:
-        raise InputDataError(f"label map is {'x'.join(map(str, lshape))} voxels but the image {image_path.name} is "
-                             f"{'x'.join(map(str, shape))}: they must share one voxel grid", path=labels.path)
+        raise InputDataError(
+            f"label map is {'x'.join(map(str, lshape))} voxels but the image {image_path.name} is "
+            f"{'x'.join(map(str, shape))}: they must share one voxel grid",
+            path=labels.path,
+        )
     if np.abs(affine - labels.affine).max() > 1e-3:
-        raise InputDataError(f"label map and image {image_path.name} have different voxel-to-patient affines "
-                             f"(differ by up to {np.abs(affine - labels.affine).max():.3g} mm)", path=labels.path)
+        raise InputDataError(
+            f"label map and image {image_path.name} have different voxel-to-patient affines "
+            f"(differ by up to {np.abs(affine - labels.affine).max():.3g} mm)",
+            path=labels.path,
+        )
 
 
 def mask_contours(mask: np.ndarray, affine: np.ndarray, slice_axis: int = 2, min_points: int = 4) -> list[np.ndarray]:

@@ -21,8 +21,30 @@ _TABLE = {
     "seminal_vesicles": ["seminalvesicles", "seminalvesicle", "sv", "svs", "vesicles", "seminalves", "vesiculae"],
     "rectum": ["rectum", "rect", "rectalwall", "anorectum"],
     "urethra": ["urethra", "prostaticurethra", "ureth"],
-    "nvb_left": ["nvbl", "nvbleft", "leftnvb", "lnvb", "nvblinks", "neurovascularbundleleft", "leftneurovascularbundle", "nvbsin", "nvblt", "ltnvb"],
-    "nvb_right": ["nvbr", "nvbright", "rightnvb", "rnvb", "nvbrechts", "neurovascularbundleright", "rightneurovascularbundle", "nvbdx", "nvbrt", "rtnvb"],
+    "nvb_left": [
+        "nvbl",
+        "nvbleft",
+        "leftnvb",
+        "lnvb",
+        "nvblinks",
+        "neurovascularbundleleft",
+        "leftneurovascularbundle",
+        "nvbsin",
+        "nvblt",
+        "ltnvb",
+    ],
+    "nvb_right": [
+        "nvbr",
+        "nvbright",
+        "rightnvb",
+        "rnvb",
+        "nvbrechts",
+        "neurovascularbundleright",
+        "rightneurovascularbundle",
+        "nvbdx",
+        "nvbrt",
+        "rtnvb",
+    ],
 }
 for _organ, _names in _TABLE.items():
     for _n in _names:
@@ -80,7 +102,8 @@ def validate_organ_key(organ: str, where=None) -> str:
     if organ in ORGANS or re.fullmatch(rf"{TUMOR_PREFIX}\d+", organ):
         return organ
     raise InputDataError(
-        f"roi_map maps to unknown organ '{organ}' (known: {', '.join(ORGANS)}, tumor_1, tumor_2, …, or 'ignore')", path=where
+        f"roi_map maps to unknown organ '{organ}' (known: {', '.join(ORGANS)}, tumor_1, tumor_2, …, or 'ignore')",
+        path=where,
     )
 
 
@@ -112,7 +135,7 @@ def map_rois(names: list[str], roi_map: dict[str, str] | None = None, where=None
             pending_tumors.append(name)
             continue
         if organ.startswith(TUMOR_PREFIX):
-            used_tumors.add(int(organ[len(TUMOR_PREFIX):]))
+            used_tumors.add(int(organ[len(TUMOR_PREFIX) :]))
         out.setdefault(organ, []).append(name)
     n = 1
     for name in pending_tumors:

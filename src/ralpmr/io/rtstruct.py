@@ -113,7 +113,10 @@ def _contour_values(item) -> np.ndarray | None:
     data = item.ContourData
     if data is None:
         return None
-    return np.asarray([float(v) for v in (data if isinstance(data, (list, tuple)) or hasattr(data, "__len__") else [data])], dtype=float)
+    return np.asarray(
+        [float(v) for v in (data if isinstance(data, (list, tuple)) or hasattr(data, "__len__") else [data])],
+        dtype=float,
+    )
 
 
 def _dataset(path: Path):
@@ -178,7 +181,9 @@ def read_rtstruct(path: str | os.PathLike) -> StructureSet:
             if values is None:
                 continue
             if values.size % 3:
-                raise InputDataError(f"ROI '{roi.name}' contour {k}: ContourData length {values.size} is not a multiple of 3", path=path)
+                raise InputDataError(
+                    f"ROI '{roi.name}' contour {k}: ContourData length {values.size} is not a multiple of 3", path=path
+                )
             pts = values.reshape(-1, 3)
             if not np.all(np.isfinite(pts)):
                 raise InputDataError(f"ROI '{roi.name}' contour {k}: non-finite coordinates", path=path)
@@ -203,7 +208,9 @@ def check_frame_of_reference(structure_set: StructureSet, frame_of_reference_uid
     """Raise :class:`InputDataError` when the RTSTRUCT's frame of reference is not the series'."""
     if not frame_of_reference_uid:
         return
-    frames = {structure_set.frame_of_reference_uid} | {r.frame_of_reference_uid for r in structure_set.rois if r.contours}
+    frames = {structure_set.frame_of_reference_uid} | {
+        r.frame_of_reference_uid for r in structure_set.rois if r.contours
+    }
     frames.discard("")
     other = sorted(frames - {frame_of_reference_uid})
     if other:

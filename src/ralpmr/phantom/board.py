@@ -56,11 +56,21 @@ def _in_view(points_cam: np.ndarray, cam: CameraIntrinsics, size, margin: float)
         return False
     uv = project(points_cam, cam)
     w, h = size
-    return bool(np.all((uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin) & (uv[:, 1] >= margin) & (uv[:, 1] <= h - 1 - margin)))
+    return bool(
+        np.all(
+            (uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin) & (uv[:, 1] >= margin) & (uv[:, 1] <= h - 1 - margin)
+        )
+    )
 
 
-def sample_board_poses(calib: StereoCalibration, board: Board, n: int, rng: np.random.Generator,
-                       depth_mm=(60.0, 115.0), max_tilt_deg: float = 40.0) -> list[np.ndarray]:
+def sample_board_poses(
+    calib: StereoCalibration,
+    board: Board,
+    n: int,
+    rng: np.random.Generator,
+    depth_mm=(60.0, 115.0),
+    max_tilt_deg: float = 40.0,
+) -> list[np.ndarray]:
     """*n* poses ``T_board_to_left`` with the whole card inside both images, spread over the field.
 
     Targets for the board centre are spread over a jittered grid of image positions;
@@ -70,7 +80,7 @@ def sample_board_poses(calib: StereoCalibration, board: Board, n: int, rng: np.r
     T_lr = calib.T_left_to_right
     outline = board.outline()
     grid = [(gx, gy) for gy in (0.3, 0.5, 0.7) for gx in (0.25, 0.42, 0.58, 0.75)]
-    poses = []
+    poses: list = []
     k = 0
     attempts = 0
     while len(poses) < n:
@@ -127,8 +137,15 @@ def _board_class(Hi: np.ndarray, board: Board, xn: np.ndarray, yn: np.ndarray) -
     return on_card.astype(np.int8) + (on_card & black).astype(np.int8)
 
 
-def render_board_view(T_board_to_cam: np.ndarray, cam: CameraIntrinsics, image_size, ray_grid: np.ndarray,
-                      board: Board, rng: np.random.Generator, supersample: int = 4) -> np.ndarray:
+def render_board_view(
+    T_board_to_cam: np.ndarray,
+    cam: CameraIntrinsics,
+    image_size,
+    ray_grid: np.ndarray,
+    board: Board,
+    rng: np.random.Generator,
+    supersample: int = 4,
+) -> np.ndarray:
     """One camera's view of the board, (h, w, 3) uint8.
 
     *ray_grid* is the camera's :func:`~ralpmr.phantom.camera.pixel_ray_grid` with a one-pixel
@@ -162,8 +179,12 @@ def render_board_view(T_board_to_cam: np.ndarray, cam: CameraIntrinsics, image_s
             for du in offs:
                 su, sv = int(np.sign(du)), int(np.sign(dv))
                 a, b = abs(du), abs(dv)
-                r = ((1 - a) * (1 - b) * ray_grid[gy, gx] + a * (1 - b) * ray_grid[gy, gx + su]
-                     + (1 - a) * b * ray_grid[gy + sv, gx] + a * b * ray_grid[gy + sv, gx + su])
+                r = (
+                    (1 - a) * (1 - b) * ray_grid[gy, gx]
+                    + a * (1 - b) * ray_grid[gy, gx + su]
+                    + (1 - a) * b * ray_grid[gy + sv, gx]
+                    + a * b * ray_grid[gy + sv, gx + su]
+                )
                 c = _board_class(Hi, board, r[:, 0], r[:, 1])
                 acc += np.where(c == 0, bgb[ey, ex], values[c])
         patch[ey, ex] = acc / supersample**2
@@ -177,8 +198,9 @@ def render_board_view(T_board_to_cam: np.ndarray, cam: CameraIntrinsics, image_s
     return np.repeat(g8[..., None], 3, axis=2)
 
 
-def render_calibration_views(calib: StereoCalibration, board: Board, n: int, rng: np.random.Generator,
-                             ray_grids: dict) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+def render_calibration_views(
+    calib: StereoCalibration, board: Board, n: int, rng: np.random.Generator, ray_grids: dict
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """*n* stereo pairs; returns ``(poses T_board_to_left, left images, right images)``.
 
     *ray_grids* maps ``"left"``/``"right"`` to :func:`~ralpmr.phantom.camera.pixel_ray_grid` with border 1.

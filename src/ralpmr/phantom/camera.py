@@ -24,7 +24,9 @@ def make_stereo_calibration(rng: np.random.Generator, image_size=IMAGE_SIZE) -> 
     w, h = image_size
 
     def intrinsics(f):
-        K = np.array([[f, 0.0, w / 2 - 0.5 + U(-12, 12)], [0.0, f * U(0.998, 1.002), h / 2 - 0.5 + U(-10, 10)], [0, 0, 1.0]])
+        K = np.array(
+            [[f, 0.0, w / 2 - 0.5 + U(-12, 12)], [0.0, f * U(0.998, 1.002), h / 2 - 0.5 + U(-10, 10)], [0, 0, 1.0]]
+        )
         dist = np.array([U(-0.2, -0.1), U(0.02, 0.08), U(-6e-4, 6e-4), U(-6e-4, 6e-4), 0.0])
         return CameraIntrinsics(K, dist)
 
@@ -36,7 +38,9 @@ def make_stereo_calibration(rng: np.random.Generator, image_size=IMAGE_SIZE) -> 
     R = rotation_from_euler_deg(U(-0.3, 0.3), toe_in, U(-0.3, 0.3))
     centre_right = np.array([baseline, U(-0.05, 0.05), U(-0.05, 0.05)])  # in the left frame
     T = -R @ centre_right
-    return StereoCalibration(image_size, left, right, R, T, rms_px=0.0, extras={"source": "ralpmr phantom (true calibration)"})
+    return StereoCalibration(
+        image_size, left, right, R, T, rms_px=0.0, extras={"source": "ralpmr phantom (true calibration)"}
+    )
 
 
 def project(points_cam: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:

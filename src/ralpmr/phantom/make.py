@@ -11,7 +11,7 @@
     OUT_DIR/truth/truth.json             T_mri_to_camera, calibration, centres, board, ...
     OUT_DIR/truth/depth_left.npy         left-camera z per left pixel (float32 mm, NaN = miss)
     OUT_DIR/truth/surfaces/<organ>.npy   dense samples of each true surface (LPS mm)
-    OUT_DIR/truth/meshes/<name>.npz      the exact meshes (LPS mm, float64; .ply beside for viewers), tissue bed included
+    OUT_DIR/truth/meshes/<name>.npz      the exact meshes (LPS mm, float64; .ply beside), tissue bed included
     OUT_DIR/truth/label_left.npy         which surface each left pixel sees (index into truth.json label_left_names)
     OUT_DIR/truth/labels_left.png        per left pixel: 0 other, 1 organ, 2 instrument, 3 fat (truth.json label_values)
 
@@ -277,12 +277,12 @@ def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean",
     _write_intraop(case, truth, views, meshes, render_meshes, T_mri_to_camera, seed, surgical_doc)
     lap("intraop")
 
-    board_poses = []
+    board_poses: list = []
     if calibration_pairs:
         board_poses, lefts, rights = render_calibration_views(calib, BOARD, calibration_pairs, _rng(seed, 7), grids)
-        for i, (l, r) in enumerate(zip(lefts, rights), start=1):
-            _write_png(case / "calib" / f"left_{i:02d}.png", l)
-            _write_png(case / "calib" / f"right_{i:02d}.png", r)
+        for i, (left_img, right_img) in enumerate(zip(lefts, rights), start=1):
+            _write_png(case / "calib" / f"left_{i:02d}.png", left_img)
+            _write_png(case / "calib" / f"right_{i:02d}.png", right_img)
     lap("calibration views")
 
     surface_counts = _write_truth_surfaces(truth, scene_meshes, seed)

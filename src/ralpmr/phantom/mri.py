@@ -361,7 +361,7 @@ def _roi_datasets(
     roi.ReferencedFrameOfReferenceUID = uids["frame"]
     roi.ROIName = roi_name
     roi.ROIGenerationAlgorithm = "MANUAL"
-    items = []
+    items: list = []
     for k in range(geom.slices):
         z = float(geom.slice_z(k))
         for loop in slice_mesh(mesh, z):

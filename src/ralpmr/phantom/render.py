@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import vertex_normals
-
 from ..io.calibration import CameraIntrinsics, StereoCalibration
 from ..transforms import apply_transform, invert_transform
 from .camera import pixel_ray_grid
@@ -91,7 +90,8 @@ class RayCaster:
         self.mesh = scene
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
-            o3d.core.Tensor(scene.vertices.astype(np.float32)), o3d.core.Tensor(scene.faces.astype(np.uint32))
+            o3d.core.Tensor(scene.vertices.astype(np.float32)),
+            o3d.core.Tensor(scene.faces.astype(np.uint32)),
         )
 
     def cast(self, origin: np.ndarray, directions: np.ndarray) -> dict:
@@ -152,8 +152,15 @@ def _unit(a: np.ndarray) -> np.ndarray:
 
 
 def shade(
-    scene: SceneMesh, hit: dict, origin: np.ndarray, directions: np.ndarray, t: np.ndarray,
-    light: np.ndarray, T_camera_to_mri: np.ndarray, texture: TissueTexture, reference_distance: float,
+    scene: SceneMesh,
+    hit: dict,
+    origin: np.ndarray,
+    directions: np.ndarray,
+    t: np.ndarray,
+    light: np.ndarray,
+    T_camera_to_mri: np.ndarray,
+    texture: TissueTexture,
+    reference_distance: float,
 ) -> np.ndarray:
     """Linear RGB radiance (N, 3), float32, of each ray (zero on misses)."""
     f32 = np.float32
@@ -161,7 +168,7 @@ def shade(
     ok = np.isfinite(t)
     face = hit["face"][ok]
     uv = hit["uv"][ok].astype(f32)
-    p = (origin.astype(f32) + directions[ok].astype(f32) * t[ok, None].astype(f32))
+    p = origin.astype(f32) + directions[ok].astype(f32) * t[ok, None].astype(f32)
     F = scene.faces[face]
     N = scene.normals.astype(f32)
     nrm = N[F[:, 0]] * (1 - uv[:, 0:1] - uv[:, 1:2]) + N[F[:, 1]] * uv[:, 0:1] + N[F[:, 2]] * uv[:, 1:2]
@@ -195,8 +202,13 @@ def shade(
 
 
 def finish_image(
-    radiance: np.ndarray, image_size, rng: np.random.Generator, cam: CameraIntrinsics, exposure: float = 0.55,
-    haze: float = 0.0, haze_rgb=(0.85, 0.80, 0.78),
+    radiance: np.ndarray,
+    image_size,
+    rng: np.random.Generator,
+    cam: CameraIntrinsics,
+    exposure: float = 0.55,
+    haze: float = 0.0,
+    haze_rgb=(0.85, 0.80, 0.78),
 ) -> np.ndarray:
     """Vignetting, haze, gamma, lens blur, sensor noise and 8-bit quantisation → (h, w, 3) uint8.
 
@@ -222,8 +234,13 @@ def finish_image(
 
 
 def render_stereo(
-    meshes: dict[str, TriMesh], T_mri_to_camera: np.ndarray, calib: StereoCalibration, rng: np.random.Generator,
-    texture: TissueTexture | None = None, ray_grids: dict | None = None, haze: float = 0.0,
+    meshes: dict[str, TriMesh],
+    T_mri_to_camera: np.ndarray,
+    calib: StereoCalibration,
+    rng: np.random.Generator,
+    texture: TissueTexture | None = None,
+    ray_grids: dict | None = None,
+    haze: float = 0.0,
     haze_rgb=(0.85, 0.80, 0.78),
 ) -> dict:
     """Render the left and right views and the left true depth.
@@ -256,6 +273,7 @@ def render_stereo(
         else:
             t = hit["t"]
         rad = shade(scene, hit, origin, dirs, t, light, T_cam_to_mri, texture, ref)
-        out[which] = finish_image(rad, calib.image_size, rng, calib.left if which == "left" else calib.right,
-                                  haze=haze, haze_rgb=haze_rgb)
+        out[which] = finish_image(
+            rad, calib.image_size, rng, calib.left if which == "left" else calib.right, haze=haze, haze_rgb=haze_rgb
+        )
     return out

@@ -31,7 +31,7 @@ class TriMesh:
     def area(self) -> float:
         return float(face_areas(self.vertices, self.faces).sum())
 
-    def transformed(self, T: np.ndarray) -> "TriMesh":
+    def transformed(self, T: np.ndarray) -> TriMesh:
         return TriMesh(self.vertices @ T[:3, :3].T + T[:3, 3], self.faces.copy())
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,7 +63,7 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             from ..io.nifti import RAS_TO_LPS
 
             try:
-                img = nib.load(str(path))
+                img: Any = nib.load(str(path))  # a Nifti1Image; nibabel's stubs say FileBasedImage
                 data = np.asanyarray(img.dataobj).astype(np.float32)
             except Exception as exc:
                 raise InputDataError(f"not a readable NIfTI image ({exc})", path=path) from None
@@ -122,16 +123,21 @@ def volume_geometry(shape_zyx, origin_lps, spacing_mm: float, window, file: str 
     """The ``preop.json`` ``mri_volume`` entry describing an exported volume."""
     nz, ny, nx = (int(v) for v in shape_zyx)
     return {
-        "file": file, "dtype": "uint8", "order": "C [z, y, x], x fastest",
+        "file": file,
+        "dtype": "uint8",
+        "order": "C [z, y, x], x fastest",
         "axes": "x = patient left (L), y = posterior (P), z = superior (S)",
-        "size_xyz": [nx, ny, nz], "origin_lps_mm": [round(float(v), 4) for v in origin_lps],
-        "spacing_mm": round(float(spacing_mm), 4), "window": [round(float(v), 3) for v in window],
+        "size_xyz": [nx, ny, nz],
+        "origin_lps_mm": [round(float(v), 4) for v in origin_lps],
+        "spacing_mm": round(float(spacing_mm), 4),
+        "window": [round(float(v), 3) for v in window],
         "frame": "DICOM patient LPS, mm",
     }
 
 
-def export_mri_volume(mri_dir, meshes: dict, out_dir: str | os.PathLike, *,
-                      margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS) -> dict:
+def export_mri_volume(
+    mri_dir, meshes: dict, out_dir: str | os.PathLike, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
+) -> dict:
     """Resample the case's MR image around *meshes* and write ``out_dir/mri/volume.u8``.
 
     Parameters

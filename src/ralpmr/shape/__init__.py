@@ -6,5 +6,6 @@
 - :mod:`ralpmr.shape.hybrid` – fitting and reconstructing the hybrid ESQ + RBF model (eqs. 1, 4)
 - :mod:`ralpmr.shape.poisson` – Poisson meshing of tubular / branching structures from contours
 - :mod:`ralpmr.shape.metrics` – point-to-mesh and surface-to-surface distances
-- :mod:`ralpmr.shape.preop` – the ``ralpmr preop`` pipeline (:func:`run_preop`; :func:`ralpmr.pipeline.preop.load_preop` reads its output)
+- :mod:`ralpmr.shape.preop` – the ``ralpmr preop`` pipeline (:func:`run_preop`;
+  :func:`ralpmr.pipeline.preop.load_preop` reads its output)
 """

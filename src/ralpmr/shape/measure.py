@@ -42,8 +42,10 @@ def closest_points_on_mesh(points, vertices, faces) -> tuple[np.ndarray, np.ndar
 
     P = np.asarray(points, dtype=float).reshape(-1, 3)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(faces, np.uint32)),
+    )
     closest = scene.compute_closest_points(o3d.core.Tensor(P.astype(np.float32)))["points"].numpy().astype(float)
     return closest, np.linalg.norm(closest - P, axis=1)
 
@@ -97,10 +99,15 @@ def nerve_sparing_measurements(meshes: dict) -> list[dict]:
             if target not in meshes:
                 continue
             d, p_from, p_to = surface_gap(meshes[tumour], meshes[target])
-            out.append({
-                "name": f"{tumour} → {'capsule' if kind == 'capsule' else target}",
-                "from": tumour, "to": target, "kind": kind, "distance_mm": round(d, 2),
-                "from_point_mri": [round(float(v), 3) for v in p_from],
-                "to_point_mri": [round(float(v), 3) for v in p_to],
-            })
+            out.append(
+                {
+                    "name": f"{tumour} → {'capsule' if kind == 'capsule' else target}",
+                    "from": tumour,
+                    "to": target,
+                    "kind": kind,
+                    "distance_mm": round(d, 2),
+                    "from_point_mri": [round(float(v), 3) for v in p_from],
+                    "to_point_mri": [round(float(v), 3) for v in p_to],
+                }
+            )
     return out

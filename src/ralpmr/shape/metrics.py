@@ -11,7 +11,8 @@ def point_to_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.n
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
-        o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
+        o3d.core.Tensor(np.asarray(vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(faces, np.uint32)),
     )
     d = scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32)))
     return d.numpy().astype(float)

@@ -285,7 +285,10 @@ def _pick_refinement(r: _Rounds) -> str:
         return r.mono(attr_l)[0] + r.mono(attr_r)[0]
 
     if both("left_refined", "right_refined") < both("left_corners", "right_corners"):
-        r.active = [StereoView(v.name, v.left_path, v.right_path, v.left_refined, v.right_refined) for v in r.active]
+        r.active = [
+            StereoView(v.name, v.left_path, v.right_path, v.left_refined, v.right_refined)  # type: ignore[arg-type]
+            for v in r.active
+        ]  # checked above: every view has refined corners
         return "cornerSubPix"
     return "detector"
 
