@@ -158,10 +158,10 @@ def _nvbs(U, prostate: StarShape, c_p: np.ndarray, R: np.ndarray, c: float, tube
             o = c_p + np.array([0.0, 0.0, zl]) @ R.T
             s = _surface_along(prostate, o, h)
             pts.append((s + h * (rn + 0.8) - c_p) @ R)  # back to local for extension
-        pts = np.array(pts)
-        lo = pts[0] + np.array([0.0, 11.0, -8.0])  # into the pelvic floor
-        hi = pts[-1] + np.array([sgn * 4.0, 6.0, 10.0])
-        nvbs[key] = tube(np.concatenate([[lo], pts, [hi]]), rn)
+        along = np.array(pts)
+        lo = along[0] + np.array([0.0, 11.0, -8.0])  # into the pelvic floor
+        hi = along[-1] + np.array([sgn * 4.0, 6.0, 10.0])
+        nvbs[key] = tube(np.concatenate([[lo], along, [hi]]), rn)
     return nvbs
 
 

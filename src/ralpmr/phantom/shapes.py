@@ -17,6 +17,7 @@ polyline with parallel-transported frames and closing it with hemispherical caps
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -71,12 +72,13 @@ class StarShape:
     directions to patient LPS.
     """
 
-    center: np.ndarray
-    axes: np.ndarray
-    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    # Array-likes in (lists are fine), float ndarrays after __post_init__.
+    center: Any
+    axes: Any
+    rotation: Any = field(default_factory=lambda: np.eye(3))
     exponent: float = 2.0
     taper: float = 0.0
-    bumps: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
+    bumps: list[tuple[Any, float, float]] = field(default_factory=list)
 
     def __post_init__(self):
         self.center = np.asarray(self.center, dtype=float)
