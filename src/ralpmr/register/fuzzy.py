@@ -34,6 +34,7 @@ from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish, refine_point_to_plane
 from ._prepare import Problem, prepare
+from ._solver import levenberg_marquardt
 from .options import RegistrationOptions
 from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
 from .result import RegistrationResult
@@ -153,8 +154,6 @@ def coarse_to_fine(
     prob: Problem, first_level: Level, starts: list[np.ndarray], opts: RegistrationOptions, similarity: bool
 ) -> FuzzyFit:
     """LM from every start on each fuzzy level, the best distinct poses carried to the next."""
-    from ._solver import levenberg_marquardt
-
     sch = opts.schedule
     diagnostics: dict = {"levels": []}
     candidates = starts
@@ -164,12 +163,10 @@ def coarse_to_fine(
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         n_vis0 = level.visible_weight(candidates[0])
         evaluate = partial(level.evaluate, n_vis0=n_vis0)
-        runs = [
-            (cost, T1, conv, iters, last)
-            for T1, cost, conv, iters, last in (
-                levenberg_marquardt(evaluate, T0, sch.max_iterations, sch.step_tolerance) for T0 in candidates
-            )
-        ]
+        runs = []
+        for T0 in candidates:
+            T1, cost, conv, iters, last = levenberg_marquardt(evaluate, T0, sch.max_iterations, sch.step_tolerance)
+            runs.append((cost, T1, conv, iters, last))
         runs.sort(key=lambda r: r[0])
         diagnostics["levels"].append(
             {
@@ -195,7 +192,10 @@ def coarse_to_fine(
 def polish_stage(fit: FuzzyFit, prob: Problem, wide, wide_w, m_fit, n_fit, opts: RegistrationOptions) -> np.ndarray:
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage."""
     po, co = opts.polish, opts.context
-    fuzzy_cost = partial(lambda T, lv, nv: lv.evaluate(T, nv, need_jacobian=False)[0], lv=fit.level, nv=fit.n_vis0)
+
+    def fuzzy_cost(T: np.ndarray) -> float:
+        return fit.level.evaluate(T, fit.n_vis0, need_jacobian=False)[0]
+
     common = dict(
         iterations=po.iterations,
         adaptive_min_mm=po.adaptive_min_mm,
