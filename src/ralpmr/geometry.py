@@ -33,3 +33,19 @@ def mesh_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if abs(total) < 1e-9:
         return V.mean(axis=0)
     return ((a + b + c) * vol6[:, None]).sum(axis=0) / (4.0 * total)
+
+
+def raycasting_scene(vertices: np.ndarray, faces: np.ndarray):
+    """An Open3D ``RaycastingScene`` holding one triangle mesh (float32 vertices, uint32 faces)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d_tensor(np.asarray(vertices, np.float32)), o3d_tensor(np.asarray(faces, np.uint32)))
+    return scene
+
+
+def o3d_tensor(array: np.ndarray):
+    """An Open3D tensor of a numpy array (Open3D's type stubs don't declare the numpy constructor)."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(array)  # type: ignore[call-overload]

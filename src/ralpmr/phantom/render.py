@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import vertex_normals
+from ..geometry import o3d_tensor, raycasting_scene, vertex_normals
 from ..io.calibration import CameraIntrinsics, StereoCalibration
 from ..transforms import apply_transform, invert_transform
 from .camera import pixel_ray_grid
@@ -85,22 +85,15 @@ class RayCaster:
     """open3d ray casting against a :class:`SceneMesh`."""
 
     def __init__(self, scene: SceneMesh):
-        import open3d as o3d
-
         self.mesh = scene
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor(scene.vertices.astype(np.float32)),
-            o3d.core.Tensor(scene.faces.astype(np.uint32)),
-        )
+        self._scene = raycasting_scene(scene.vertices.astype(np.float32), scene.faces.astype(np.uint32))
 
     def cast(self, origin: np.ndarray, directions: np.ndarray) -> dict:
         """Cast rays ``origin + t d``; returns ``t`` (inf on a miss), ``face`` (-1), ``uv`` barycentrics."""
-        import open3d as o3d
 
         d = np.asarray(directions, np.float32).reshape(-1, 3)
         rays = np.concatenate([np.broadcast_to(np.asarray(origin, np.float32), d.shape), d], axis=1)
-        ans = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
+        ans = self._scene.cast_rays(o3d_tensor(np.ascontiguousarray(rays)))
         t = ans["t_hit"].numpy().astype(np.float64)
         face = ans["primitive_ids"].numpy().astype(np.int64)
         face[~np.isfinite(t)] = -1

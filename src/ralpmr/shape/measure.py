@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import o3d_tensor, raycasting_scene
 from ..organs import is_tumor
 
 __all__ = ["closest_points_on_mesh", "surface_gap", "nerve_sparing_measurements"]
@@ -38,15 +39,10 @@ def closest_points_on_mesh(points, vertices, faces) -> tuple[np.ndarray, np.ndar
     distance : (N,) array
         Their distances (mm, unsigned).
     """
-    import open3d as o3d
 
     P = np.asarray(points, dtype=float).reshape(-1, 3)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(faces, np.uint32)),
-    )
-    closest = scene.compute_closest_points(o3d.core.Tensor(P.astype(np.float32)))["points"].numpy().astype(float)
+    scene = raycasting_scene(vertices, faces)
+    closest = scene.compute_closest_points(o3d_tensor(P.astype(np.float32)))["points"].numpy().astype(float)
     return closest, np.linalg.norm(closest - P, axis=1)
 
 

@@ -4,17 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import o3d_tensor, raycasting_scene
+
 
 def point_to_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Unsigned distance (mm) from each point ``(N, 3)`` to the closest point of the triangle mesh."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(faces, np.uint32)),
-    )
-    d = scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32)))
+    d = raycasting_scene(vertices, faces).compute_distance(o3d_tensor(np.asarray(points, np.float32)))
     return d.numpy().astype(float)
 
 
