@@ -118,9 +118,9 @@ def map_rois(names: list[str], roi_map: dict[str, str] | None = None, where=None
         Tumour ROIs without an explicit number are numbered in order of
         appearance so two unnumbered lesions stay separate.
     """
-    for organ in (roi_map or {}).values():
-        if str(organ).strip().lower() not in (IGNORE, "", "none"):
-            validate_organ_key(str(organ).strip().lower(), where)
+    for target in (roi_map or {}).values():
+        if str(target).strip().lower() not in (IGNORE, "", "none"):
+            validate_organ_key(str(target).strip().lower(), where)
     out: dict[str, list[str]] = {}
     explicit_override = {normalise_roi_name(k) for k in (roi_map or {})}
     used_tumors: set[int] = set()

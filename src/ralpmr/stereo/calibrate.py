@@ -453,6 +453,8 @@ def calibrate_stereo_from_folder(
             f"{folder}: only {len(det.views)} stereo pairs with the {board[0]}x{board[1]} board found in both images, "
             f"need at least {options.get('min_pairs', MIN_PAIRS)}" + (f" ({reasons})" if reasons else "")
         )
+    if det.image_size is None:
+        raise RalpmrError(f"{folder}: no stereo pair with the {board[0]}x{board[1]} board found in both images")
     calib, report = calibrate_stereo_views(det.views, det.image_size, board, square_mm, **options)
     report["views_rejected"] = pre_rejected + report["views_rejected"]
     report["folder"] = str(folder)
