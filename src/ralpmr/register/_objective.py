@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 
@@ -84,6 +86,17 @@ class Footprint:
         """Depth of the observed surface along each point's line of sight (bilinear)."""
         c = self._cells(points_cam)
         return ndimage.map_coordinates(self.depth, c.T, order=1, mode="nearest")
+
+
+@dataclass(frozen=True)
+class ObjectiveTerms:
+    """One evaluation of a level's objective: the cost and what the residuals are built from."""
+
+    cost: float
+    pivot: np.ndarray
+    scale: float
+    prox: tuple
+    cov: tuple
 
 
 class Level:
@@ -211,25 +224,12 @@ class Level:
         cost_c = self.objective.coverage_weight * sig2 * (np.sum(v * (1.0 - wc)) + missing) / norm_c
         return cost_c, (yv, nv, deltac, v, wc, norm_c)
 
-    def evaluate(self, T: np.ndarray, n_vis0: float, need_jacobian: bool = True):
-        """Robust cost, weighted residuals and their Jacobian at pose *T*.
+    def terms(self, T: np.ndarray, n_vis0: float) -> ObjectiveTerms:
+        """The robust cost at pose *T* and what its linearisation needs (:meth:`linearise`).
 
-        Parameters
-        ----------
-        T
-            Pose (4x4, LPS → camera; a similarity in similarity mode).
-        n_vis0
-            The coverage normaliser (:meth:`visible_weight` at the level's reference pose).
-        need_jacobian
-            False: the cost only (residuals and Jacobian are None).
-
-        Returns
-        -------
-        (cost, residuals, Jacobian, pivot)
-            The pivot is the model centre in the camera frame, about which the parameters turn.
+        *n_vis0* is the coverage normaliser (:meth:`visible_weight` at the level's reference pose).
         """
         s = scale_of(T)
-        sig2 = self.sigma**2
         pivot = apply_transform(T, self.m.mean(axis=0))
         cost_p, prox = self._proximity(T)
         cost_c, cov = self._coverage(T, n_vis0)
@@ -239,17 +239,34 @@ class Level:
             # (segmentation, calibration) are plausible; without it the scale drifts to
             # swallow the tissue around the gland.
             ls = np.log(s) / self.objective.scale_prior_sd
-            cost = cost + 0.05 * sig2 * ls**2
-        if not need_jacobian:
-            return cost, None, None, pivot
-        r, J = self._weighted_residuals(prox, cov, pivot)
+            cost = cost + 0.05 * self.sigma**2 * ls**2
+        return ObjectiveTerms(float(cost), pivot, s, prox, cov)
+
+    def linearise(self, terms: ObjectiveTerms) -> tuple[np.ndarray, np.ndarray]:
+        """IRLS-weighted residuals and their Jacobian (in the parameters about ``terms.pivot``)."""
+        r, J = self._weighted_residuals(terms.prox, terms.cov, terms.pivot)
         if self.similarity:
             rs = np.zeros((1, J.shape[1]))
-            k = np.sqrt(0.05 * sig2) / self.objective.scale_prior_sd
+            k = np.sqrt(0.05 * self.sigma**2) / self.objective.scale_prior_sd
             rs[0, 6] = k
-            r = np.concatenate([r, [k * np.log(s)]])
+            r = np.concatenate([r, [k * np.log(terms.scale)]])
             J = np.concatenate([J, rs])
-        return cost, r, J, pivot
+        return r, J
+
+    def evaluate(self, T: np.ndarray, n_vis0: float, need_jacobian: bool = True):
+        """Robust cost, weighted residuals and their Jacobian at pose *T* (:meth:`terms` + :meth:`linearise`).
+
+        Returns
+        -------
+        (cost, residuals, Jacobian, pivot)
+            Residuals and Jacobian are None when not *need_jacobian*.  The pivot is the model
+            centre in the camera frame, about which the parameters turn.
+        """
+        t = self.terms(T, n_vis0)
+        if not need_jacobian:
+            return t.cost, None, None, t.pivot
+        r, J = self.linearise(t)
+        return t.cost, r, J, t.pivot
 
     def _weighted_residuals(self, prox, cov, pivot):
         """IRLS residuals (with the Welsch weights) and their Jacobians, proximity then coverage."""

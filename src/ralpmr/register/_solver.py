@@ -15,7 +15,7 @@ def increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return make_transform(s * Rd, pivot - s * Rd @ pivot + params[3:6])
 
 
-def levenberg_marquardt(evaluate, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
+def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
     """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops.
 
     Fixed soft correspondences make the Gauss–Newton step short in the directions
@@ -25,9 +25,12 @@ def levenberg_marquardt(evaluate, T: np.ndarray, max_iterations: int, step_toler
 
     Parameters
     ----------
-    evaluate
-        ``evaluate(T, need_jacobian=True) -> (cost, residuals, Jacobian, pivot)``, e.g. a
-        level's :meth:`ralpmr.register._objective.Level.evaluate` with its ``n_vis0`` bound.
+    terms, linearise
+        ``terms(T)`` → an evaluation with ``.cost`` and ``.pivot``; ``linearise(evaluation)`` →
+        ``(residuals, Jacobian)`` about that pivot (a level's
+        :meth:`ralpmr.register._objective.Level.terms` with its ``n_vis0`` bound, and its
+        :meth:`~ralpmr.register._objective.Level.linearise`).  The accepted trial's evaluation
+        is linearised as it is, not evaluated again.
     T
         Start pose (4x4).
     max_iterations, step_tolerance
@@ -37,7 +40,9 @@ def levenberg_marquardt(evaluate, T: np.ndarray, max_iterations: int, step_toler
     -------
     (T, cost, converged, iterations, last_step)
     """
-    cost, r, J, pivot = evaluate(T)
+    current = terms(T)
+    cost, pivot = current.cost, current.pivot
+    r, J = linearise(current)
     mu = 1e-3
     converged = False
     last_step = np.inf
@@ -56,17 +61,19 @@ def levenberg_marquardt(evaluate, T: np.ndarray, max_iterations: int, step_toler
                 mu *= 10
                 continue
             T_new = increment(step, pivot) @ T
-            c_new = evaluate(T_new, need_jacobian=False)[0]
+            trial = terms(T_new)
+            c_new = trial.cost
             if c_new <= cost:
                 alpha = 1.0
                 while alpha < 8:
                     T_try = increment(2.0 * alpha * step, pivot) @ T
-                    c_try = evaluate(T_try, need_jacobian=False)[0]
-                    if c_try >= c_new:
+                    further = terms(T_try)
+                    if further.cost >= c_new:
                         break
-                    alpha, T_new, c_new = 2.0 * alpha, T_try, c_try
+                    alpha, T_new, c_new, trial = 2.0 * alpha, T_try, further.cost, further
                 rel = (cost - c_new) / max(cost, 1e-12)
-                cost, r, J, pivot = evaluate(T_new)
+                cost, pivot = trial.cost, trial.pivot
+                r, J = linearise(trial)
                 T = T_new
                 mu = max(mu / 3.0, 1e-7)
                 accepted = True

@@ -162,10 +162,12 @@ def coarse_to_fine(
         level = first_level if li == 0 else build_level(prob, li, opts, similarity)
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         n_vis0 = level.visible_weight(candidates[0])
-        evaluate = partial(level.evaluate, n_vis0=n_vis0)
+        terms = partial(level.terms, n_vis0=n_vis0)
         runs = []
         for T0 in candidates:
-            T1, cost, conv, iters, last = levenberg_marquardt(evaluate, T0, sch.max_iterations, sch.step_tolerance)
+            T1, cost, conv, iters, last = levenberg_marquardt(
+                terms, level.linearise, T0, sch.max_iterations, sch.step_tolerance
+            )
             runs.append((cost, T1, conv, iters, last))
         runs.sort(key=lambda r: r[0])
         diagnostics["levels"].append(
