@@ -180,7 +180,7 @@ def mask_contours(mask: np.ndarray, affine: np.ndarray, slice_axis: int = 2, min
 
 def label_contours(volume: LabelVolume, values) -> list[np.ndarray]:
     """Contours (LPS mm) of the union of label *values* (an int or a collection of ints)."""
-    vals = [int(values)] if np.isscalar(values) else [int(v) for v in values]
+    vals = [int(v) for v in np.atleast_1d(values)]
     return mask_contours(np.isin(volume.labels, vals), volume.affine, volume.slice_axis)
 
 

@@ -211,7 +211,7 @@ def finish_image(
     import cv2
 
     w, h = image_size
-    img = radiance.reshape(h, w, 3) * exposure
+    img: np.ndarray = radiance.reshape(h, w, 3) * exposure
     u = ((np.arange(w, dtype=np.float32) - cam.K[0, 2]) / (0.5 * np.hypot(w, h))) ** 2
     v = ((np.arange(h, dtype=np.float32) - cam.K[1, 2]) / (0.5 * np.hypot(w, h))) ** 2
     img *= (1.0 - 0.35 * (u[None, :] + v[:, None]))[..., None]
@@ -252,7 +252,7 @@ def render_stereo(
     right_origin = -calib.R.T @ calib.T
     light = 0.5 * right_origin + np.array([0.0, 1.5, 0.0])  # light guide just below the lenses
     out: dict = {"names": scene.names}
-    ref = None
+    ref: float | None = None
     for which in ("left", "right"):
         origin, dirs = camera_rays(calib, which, (ray_grids or {}).get(which))
         hit = caster.cast(origin, dirs)
@@ -265,6 +265,7 @@ def render_stereo(
             ref = float(np.nanmedian(t)) if np.isfinite(t).any() else 80.0
         else:
             t = hit["t"]
+        assert ref is not None  # the left view, rendered first, sets it
         rad = shade(scene, hit, origin, dirs, t, light, T_cam_to_mri, texture, ref)
         out[which] = finish_image(
             rad, calib.image_size, rng, calib.left if which == "left" else calib.right, haze=haze, haze_rgb=haze_rgb

@@ -71,14 +71,21 @@ class NonRigidResult:
 
     def summary(self, points_mri: np.ndarray | None = None) -> dict:
         """JSON-ready figures; displacement statistics over *points_mri* when given."""
-        out = {"n_controls": int(len(self.control_points)), "width_mm": float(self.width_mm),
-               "max_displacement_bound_mm": float(self.max_displacement_mm),
-               "mean_residual_before_mm": float(self.mean_residual_before_mm),
-               "mean_residual_after_mm": float(self.mean_residual_after_mm), "n_data": int(self.n_data)}
+        out = {
+            "n_controls": int(len(self.control_points)),
+            "width_mm": float(self.width_mm),
+            "max_displacement_bound_mm": float(self.max_displacement_mm),
+            "mean_residual_before_mm": float(self.mean_residual_before_mm),
+            "mean_residual_after_mm": float(self.mean_residual_after_mm),
+            "n_data": int(self.n_data),
+        }
         if points_mri is not None and len(points_mri):
             u = np.abs(self.displacement_at(points_mri))
-            out.update(mean_displacement_mm=float(u.mean()), p95_displacement_mm=float(np.percentile(u, 95)),
-                       max_displacement_mm=float(u.max()))
+            out.update(
+                mean_displacement_mm=float(u.mean()),
+                p95_displacement_mm=float(np.percentile(u, 95)),
+                max_displacement_mm=float(u.max()),
+            )
         return out
 
 
@@ -116,11 +123,23 @@ def _pair(T, model, normals, data, bound, facing_min_cos):
     return ok, j, r
 
 
-def refine_nonrigid(T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray,
-                    data_weights: np.ndarray | None = None, *, n_controls: int = 48, width_mm: float = 12.0,
-                    regularisation: float = 0.05, max_displacement_mm: float = 3.0, kernel_mm: float = 2.0,
-                    iterations: int = 4, inlier_threshold_mm: float = 3.0, facing_min_cos: float = 0.0,
-                    seed: int = 0) -> NonRigidResult:
+def refine_nonrigid(
+    T: np.ndarray,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    data_points: np.ndarray,
+    data_weights: np.ndarray | None = None,
+    *,
+    n_controls: int = 48,
+    width_mm: float = 12.0,
+    regularisation: float = 0.05,
+    max_displacement_mm: float = 3.0,
+    kernel_mm: float = 2.0,
+    iterations: int = 4,
+    inlier_threshold_mm: float = 3.0,
+    facing_min_cos: float = 0.0,
+    seed: int = 0,
+) -> NonRigidResult:
     """Fit a smooth normal displacement of the model to the data, the rigid pose held fixed.
 
     Parameters
@@ -184,5 +203,6 @@ def refine_nonrigid(T: np.ndarray, model_points: np.ndarray, model_normals: np.n
         a = np.linalg.solve(A + lam * np.eye(len(centres)), (P * w[:, None]).T @ target)
         u = np.clip(phi_model @ a, -max_displacement_mm, max_displacement_mm)
     ok, j, r = _pair(T, m + u[:, None] * n, n, d, bound, facing_min_cos)
-    return NonRigidResult(centres, a, float(width_mm), float(max_displacement_mm), before, mean_inlier(r, w_data[ok]),
-                          int(len(ok)))
+    return NonRigidResult(
+        centres, a, float(width_mm), float(max_displacement_mm), before, mean_inlier(r, w_data[ok]), int(len(ok))
+    )

@@ -322,7 +322,7 @@ def _stereo_rounds(r: _Rounds, left: tuple, right: tuple) -> tuple:
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-6)
     for round_ in range(2):
         obj = [r.obj_one] * len(r.active)
-        out = cv2.stereoCalibrateExtended(
+        out = cv2.stereoCalibrateExtended(  # type: ignore[call-overload]  # stubs reject None for R, T
             obj,
             [v.left_corners for v in r.active],
             [v.right_corners for v in r.active],

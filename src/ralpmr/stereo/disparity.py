@@ -15,7 +15,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-_MODES = {"sgbm": "STEREO_SGBM_MODE_SGBM", "hh": "STEREO_SGBM_MODE_HH", "sgbm_3way": "STEREO_SGBM_MODE_SGBM_3WAY", "hh4": "STEREO_SGBM_MODE_HH4"}
+_MODES = {
+    "sgbm": "STEREO_SGBM_MODE_SGBM",
+    "hh": "STEREO_SGBM_MODE_HH",
+    "sgbm_3way": "STEREO_SGBM_MODE_SGBM_3WAY",
+    "hh4": "STEREO_SGBM_MODE_HH4",
+}
 
 
 @dataclass
@@ -82,17 +87,27 @@ def make_matcher(params: SGBMParams, channels: int, min_disparity: int, num_disp
     b = params.block_size
     p1 = params.p1 if params.p1 is not None else 8 * channels * b * b
     p2 = params.p2 if params.p2 is not None else 32 * channels * b * b
-    return cv2.StereoSGBM_create(
-        minDisparity=int(min_disparity), numDisparities=int(num_disparities), blockSize=b, P1=int(p1), P2=int(max(p2, p1 + 1)),
-        disp12MaxDiff=int(params.disp12_max_diff), preFilterCap=int(params.pre_filter_cap),
-        uniquenessRatio=int(params.uniqueness_ratio), speckleWindowSize=int(params.speckle_window_size),
+    return cv2.StereoSGBM.create(
+        minDisparity=int(min_disparity),
+        numDisparities=int(num_disparities),
+        blockSize=b,
+        P1=int(p1),
+        P2=int(max(p2, p1 + 1)),
+        disp12MaxDiff=int(params.disp12_max_diff),
+        preFilterCap=int(params.pre_filter_cap),
+        uniquenessRatio=int(params.uniqueness_ratio),
+        speckleWindowSize=int(params.speckle_window_size),
         speckleRange=int(params.speckle_range) * 16 if params.speckle_window_size > 0 else 0,
         mode=getattr(cv2, _MODES[params.mode]),
     )
 
 
 def compute_disparity(
-    left: np.ndarray, right: np.ndarray, params: SGBMParams, min_disparity: int | None = None, num_disparities: int | None = None
+    left: np.ndarray,
+    right: np.ndarray,
+    params: SGBMParams,
+    min_disparity: int | None = None,
+    num_disparities: int | None = None,
 ) -> np.ndarray:
     """Disparity (float32, working px, NaN = none) of a rectified pair, ``left[y, x] ↔ right[y, x − d]``.
 
@@ -104,7 +119,10 @@ def compute_disparity(
     if not params.color and left.ndim == 3:
         left = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         right = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
-    lo, num = params.working_range() if min_disparity is None else (int(min_disparity), int(num_disparities))
+    if min_disparity is None or num_disparities is None:
+        lo, num = params.working_range()
+    else:
+        lo, num = int(min_disparity), int(num_disparities)
     hi = lo + num - 1
     h, w = left.shape[:2]
     pad_l = max(0, hi) if params.pad else 0

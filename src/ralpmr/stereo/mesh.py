@@ -64,10 +64,16 @@ def delaunay_2d(pixels: np.ndarray) -> np.ndarray:
         return np.zeros((0, 3), np.int32)
     lo, hi = P.min(axis=0), P.max(axis=0)
     pad = 1.0 + 0.01 * float(np.max(hi - lo))
-    subdiv = cv2.Subdiv2D((int(np.floor(lo[0] - pad)), int(np.floor(lo[1] - pad)),
-                           int(np.ceil(hi[0] - lo[0] + 2 * pad)) + 1, int(np.ceil(hi[1] - lo[1] + 2 * pad)) + 1))
+    subdiv = cv2.Subdiv2D(
+        (
+            int(np.floor(lo[0] - pad)),
+            int(np.floor(lo[1] - pad)),
+            int(np.ceil(hi[0] - lo[0] + 2 * pad)) + 1,
+            int(np.ceil(hi[1] - lo[1] + 2 * pad)) + 1,
+        )
+    )
     P32 = P.astype(np.float32)
-    subdiv.insert(P32)
+    subdiv.insert(P32)  # type: ignore[call-overload]  # the stubs know only the one-point form
     tri = np.asarray(subdiv.getTriangleList(), dtype=np.float32).reshape(-1, 3, 2)
     if not len(tri):
         return np.zeros((0, 3), np.int32)
@@ -147,14 +153,21 @@ def triangulate_image_points(
     a, b, c = P[faces[:, 0]], P[faces[:, 1]], P[faces[:, 2]]
     e2 = np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)], axis=1)
     e2.sort(axis=1)
-    limit = params.max_edge_mm if params.max_edge_mm is not None else params.max_edge_factor * float(np.sqrt(np.median(e2)))
+    limit = (
+        params.max_edge_mm if params.max_edge_mm is not None else params.max_edge_factor * float(np.sqrt(np.median(e2)))
+    )
     long_ = e2[:, 2] > limit * limit
     # The smallest angle faces the shortest edge (law of cosines; no arccos needed).
     with np.errstate(invalid="ignore", divide="ignore"):
         cos_min = (e2[:, 1] + e2[:, 2] - e2[:, 0]) / (2.0 * np.sqrt(e2[:, 1] * e2[:, 2]))
     thin = ~(cos_min <= np.cos(np.radians(params.min_angle_deg)))  # degenerate (NaN) counts as thin
     keep = ~long_ & ~thin
-    info = {"delaunay": int(len(faces)), "dropped_long": int(long_.sum()), "dropped_thin": int((thin & ~long_).sum()), "max_edge_mm": float(limit)}
+    info = {
+        "delaunay": int(len(faces)),
+        "dropped_long": int(long_.sum()),
+        "dropped_thin": int((thin & ~long_).sum()),
+        "max_edge_mm": float(limit),
+    }
     return _face_the_camera(P, faces[keep]), info
 
 

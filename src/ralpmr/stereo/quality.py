@@ -74,7 +74,7 @@ def assess_pair(
     # Clipped and black pixels (outside an endoscope's image circle) have no texture for other reasons.
     usable = {k: (g < params.saturated_level) & (g > 8) for k, g in grays.items()}
     smear_px, fractions = {}, {}
-    for side, g in grays.items():
+    for side in grays:
         other = "right" if side == "left" else "left"
         ratio = (textures[side] + params.texture_floor) / (textures[other] + params.texture_floor)
         smear_px[side] = (ratio < params.smear_ratio) & usable[side]
@@ -85,16 +85,32 @@ def assess_pair(
         std = float(g.std())
         sat = float(np.mean(g >= params.saturated_level))
         blank = std < params.blank_std
-        smeared = (not blank and fractions[side] > params.smeared_fraction
-                   and fractions[side] - fractions[other] > params.smeared_fraction)
+        smeared = (
+            not blank
+            and fractions[side] > params.smeared_fraction
+            and fractions[side] - fractions[other] > params.smeared_fraction
+        )
         details[side] = {
-            "std": std, "saturated_fraction": sat, "smeared_fraction": fractions[side],
-            "blank": bool(blank), "saturated": bool(sat > params.saturated_fraction), "smeared": bool(smeared),
+            "std": std,
+            "saturated_fraction": sat,
+            "smeared_fraction": fractions[side],
+            "blank": bool(blank),
+            "saturated": bool(sat > params.saturated_fraction),
+            "smeared": bool(smeared),
         }
         for flag in ("blank", "saturated", "smeared"):
             if details[side][flag] and f"image_{flag}" not in warnings:
                 warnings.append(f"image_{flag}")
         if return_masks:
             full = left_rgb if side == "left" else right_rgb
-            masks[side] = (cv2.resize(smear_px[side].astype(np.uint8), (full.shape[1], full.shape[0]), interpolation=cv2.INTER_NEAREST) > 0) if smeared else None
+            masks[side] = (
+                (
+                    cv2.resize(
+                        smear_px[side].astype(np.uint8), (full.shape[1], full.shape[0]), interpolation=cv2.INTER_NEAREST
+                    )
+                    > 0
+                )
+                if smeared
+                else None
+            )
     return (warnings, details, masks) if return_masks else (warnings, details)

@@ -355,5 +355,5 @@ def reconstruct_stereo(
     return Reconstruction(
         points=points, colors=colors, pixels=px, faces=faces, uv=uv, valid_fraction=float(valid_fraction),
         warnings=warnings, counts=counts, timings_s=timings, quality=quality,
-        disparity_range_px=(lo * f, (lo + num - 1) * f), image_size=tuple(calib.image_size),
+        disparity_range_px=(lo * f, (lo + num - 1) * f), image_size=(int(calib.image_size[0]), int(calib.image_size[1])),
     )

@@ -10,6 +10,7 @@ convention: pixel ``x`` at full size is ``(x + 0.5)·s − 0.5`` at scale ``s``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 
 from ..io.calibration import CameraIntrinsics, StereoCalibration
@@ -49,7 +50,10 @@ class Rectification:
 
     @property
     def doffs_px(self) -> float:
-        """Principal-point difference ``cx_left − cx_right`` of the rectified pair (0 with zero-disparity rectification)."""
+        """Principal-point difference ``cx_left − cx_right`` of the rectified pair.
+
+        0 with zero-disparity rectification.
+        """
         return float(self.P1[0, 2] - self.P2[0, 2])
 
 
@@ -65,8 +69,19 @@ def working_size(image_size: tuple[int, int], scale: float) -> tuple[int, int]:
 
 
 def _key(calib: StereoCalibration) -> bytes:
-    parts = [np.asarray(calib.image_size, float), calib.left.K, calib.left.dist, calib.right.K, calib.right.dist, calib.R, calib.T]
-    return b"".join(np.ascontiguousarray(p, dtype=np.float64).tobytes() for p in parts) + str(len(calib.left.dist)).encode()
+    parts = [
+        np.asarray(calib.image_size, float),
+        calib.left.K,
+        calib.left.dist,
+        calib.right.K,
+        calib.right.dist,
+        calib.R,
+        calib.T,
+    ]
+    return (
+        b"".join(np.ascontiguousarray(p, dtype=np.float64).tobytes() for p in parts)
+        + str(len(calib.left.dist)).encode()
+    )
 
 
 _CACHE: dict = {}
@@ -94,9 +109,15 @@ def compute_rectification(calib: StereoCalibration, scale: float = 1.0, alpha: f
             cam.K[1, 1] *= sy / sx
             cam.K[1, 2] = (cam.K[1, 2] + 0.5) * sy / sx - 0.5
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-        left.K, left.dist, right.K, right.dist, size,
-        np.ascontiguousarray(calib.R), np.ascontiguousarray(calib.T).reshape(3, 1),  # OpenCV 5 rejects a flat T
-        flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha
+        left.K,
+        left.dist,
+        right.K,
+        right.dist,
+        size,
+        np.ascontiguousarray(calib.R),
+        np.ascontiguousarray(calib.T).reshape(3, 1),  # OpenCV 5 rejects a flat T
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=alpha,
     )
     ml = cv2.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_16SC2)
     mr = cv2.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_16SC2)
@@ -143,8 +164,12 @@ def sample_grid(calib: StereoCalibration, rect: Rectification, step: int) -> tup
     # Full-size pixel → working pixel is affine, so distortion is undone in working pixels.
     pw = pixels * s + (0.5 * s - 0.5)
     work = rect.left_working
-    rectified = cv2.undistortPoints(
-        np.ascontiguousarray(pw.reshape(-1, 1, 2)), work.K, work.dist, R=rect.R1, P=rect.P1, criteria=crit
-    ).reshape(-1, 2).astype(np.float32)
+    rectified = (
+        cv2.undistortPoints(
+            np.ascontiguousarray(pw.reshape(-1, 1, 2)), work.K, work.dist, R=rect.R1, P=rect.P1, criteria=crit
+        )
+        .reshape(-1, 2)
+        .astype(np.float32)
+    )
     _CACHE[key] = (pixels, rectified)
     return pixels, rectified
