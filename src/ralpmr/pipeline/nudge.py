@@ -9,6 +9,7 @@ reconstructed.
 from __future__ import annotations
 
 import json
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -72,49 +73,63 @@ def _given_transform(path) -> np.ndarray:
 
 
 def _load_preop(case: Case, preop_loader=None) -> Preop:
-    from ..preop_cache import load_preop_fast
+    """The case's pre-op: from the process's cache (a server's saves re-read nothing) unless given a loader."""
+    from ..preop_cache import PREOP_CACHE
 
-    return (preop_loader or load_preop_fast)(case.preop_dir)
+    return (preop_loader or PREOP_CACHE.get)(case.preop_dir)
 
 
-def _new_revision(
-    case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
-) -> Registration:
-    """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
+def _overlay_png(left_future: Future, preop: Preop, T_new: np.ndarray, calib) -> bytes:
     from ..scene.images import encode_png
-    from ..stereo.reconstruct import read_image_rgb
-    from .render import histogram_png, render_outputs, texture_of
+    from .render import overlay_image
 
-    left_path = record.left_image()
-    left_rgb = read_image_rgb(left_path)
-    calib = load_calibration(record.calibration_path() or case.require_calibration())
-    summary, residuals = score_registration(preop, T_new, record.points())
+    return encode_png(overlay_image(left_future.result(), preop, T_new, calib, "ok", ""))
+
+
+def _nudged(reg: Registration, T_new: np.ndarray, entry: dict, reason: str, summary: dict, case: Case) -> Registration:
+    """The registration after the change: the automatic result kept, one more history entry, new numbers."""
     reg = reg.updated(
         T_mri_to_camera_auto=reg.get("T_mri_to_camera_auto", reg.get("T_mri_to_camera")),
         status_auto=reg.get("status_auto", reg.status),
     )
     reg = reg.updated(history=reg.history + [entry], T_mri_to_camera=T_new, status="ok", reason=reason, **summary)
     truth = truth_errors_for(case.root, T_new)
-    if truth:
-        reg = reg.updated(truth_errors=truth)
-    saved = record.surface()
-    surface = None if saved is None else (*saved, texture_of(left_path, left_rgb))
-    extras = {
-        "case_id": case.case_id,
-        "capture_id": record.capture_id,
-        "time_utc": entry["time_utc"],
-        "software": f"ralpmr {__version__}",
-        "registration_status": f"ok ({reason})",
-    }
-    glb, overlay, _ = render_outputs(left_rgb, preop, T_new, calib, "ok", "", surface, extras)
-    files = revision_files(
-        case.display_name,
-        reg,
-        record.reconstruction_summary(),
-        glb,
-        encode_png(overlay),
-        histogram_png(record.capture_id, residuals),
-    )
+    return reg.updated(truth_errors=truth) if truth else reg
+
+
+def _new_revision(
+    case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
+) -> Registration:
+    """Build and swap in the capture's next revision for *T_new* (call under the record's lock).
+
+    Only what depends on the transform is recomputed, from what the capture folder holds: the
+    residuals of its stored points, the scene (stored surface, the left file's own bytes as
+    texture), the overlay (the left image decoded once, beside the scoring), the histogram.
+    """
+    from ..stereo.reconstruct import read_image_rgb
+    from .render import histogram_png, scene_glb, texture_of
+
+    left_path = record.left_image()
+    calib = load_calibration(record.calibration_path() or case.require_calibration())
+    with ThreadPoolExecutor(3, thread_name_prefix="nudge") as pool:
+        left_f = pool.submit(read_image_rgb, left_path)
+        overlay_f = pool.submit(_overlay_png, left_f, preop, T_new, calib)
+        summary, residuals = score_registration(preop, T_new, record.points())
+        hist_f = pool.submit(histogram_png, record.capture_id, residuals)
+        reg = _nudged(reg, T_new, entry, reason, summary, case)
+        saved = record.surface()
+        surface = None if saved is None else (*saved, texture_of(left_path, left_f))
+        extras = {
+            "case_id": case.case_id,
+            "capture_id": record.capture_id,
+            "time_utc": entry["time_utc"],
+            "software": f"ralpmr {__version__}",
+            "registration_status": f"ok ({reason})",
+        }
+        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras)
+        files = revision_files(
+            case.display_name, reg, record.reconstruction_summary(), glb, overlay_f.result(), hist_f.result()
+        )
     record.add_revision(files)
     return reg
 

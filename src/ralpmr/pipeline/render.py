@@ -22,11 +22,14 @@ OVERLAY_ORGANS = ("prostate", "urethra", "nvb_left", "nvb_right")
 EMBEDDABLE = (".png", ".jpg", ".jpeg")
 
 
-def texture_of(left_path: Path, left_rgb: np.ndarray, left_bytes: bytes | None = None):
-    """The left image as the scene's texture: the file's own PNG/JPEG bytes when it is one."""
-    if Path(left_path).suffix.lower() not in EMBEDDABLE:
-        return left_rgb
-    return left_bytes if left_bytes is not None else Path(left_path).read_bytes()
+def texture_of(left_path: Path, left_rgb):
+    """The left image as the scene's texture: the file's own PNG/JPEG bytes when it is one.
+
+    *left_rgb* (the decoded image, or a Future of it) is used only for other formats.
+    """
+    if Path(left_path).suffix.lower() in EMBEDDABLE:
+        return Path(left_path).read_bytes()
+    return left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
 
 
 def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
