@@ -39,22 +39,46 @@ def fit_models(case: str, inputs_sha256: str) -> dict:
 def publish_preop_artifacts(case: str, summary: dict) -> None:
     case_path = Path(case)
     organs = summary.get("organs", {})
-    rows = [{"organ": k, "method": v.get("method"), "n_params": v.get("n_params"),
-             "mean_mm": v.get("fit_error_mm", {}).get("mean"), "p95_mm": v.get("fit_error_mm", {}).get("p95"),
-             "max_mm": v.get("fit_error_mm", {}).get("max"), "contour_points": v.get("n_contour_points"),
-             "seconds": v.get("seconds")} for k, v in organs.items()]
+    rows = [
+        {
+            "organ": k,
+            "method": v.get("method"),
+            "n_params": v.get("n_params"),
+            "mean_mm": v.get("fit_error_mm", {}).get("mean"),
+            "p95_mm": v.get("fit_error_mm", {}).get("p95"),
+            "max_mm": v.get("fit_error_mm", {}).get("max"),
+            "contour_points": v.get("n_contour_points"),
+            "seconds": v.get("seconds"),
+        }
+        for k, v in organs.items()
+    ]
     errors = summary.get("errors", {})
-    md = [f"# Pre-op models: {case_path.name}", "", f"ralpmr {__version__}", "",
-          "## Fit error per organ (contour points → model surface)", "", markdown_table(rows)]
+    md = [
+        f"# Pre-op models: {case_path.name}",
+        "",
+        f"ralpmr {__version__}",
+        "",
+        "## Fit error per organ (contour points → model surface)",
+        "",
+        markdown_table(rows),
+    ]
     if errors:
         md += ["", "## Organs not modelled", "", markdown_table([{"organ": k, "error": v} for k, v in errors.items()])]
     if summary.get("measurements"):
-        md += ["", "## Nerve sparing: shortest distances (mm)", "",
-               markdown_table([{"from → to": m["name"], "mm": m["distance_mm"]} for m in summary["measurements"]],
-                              fmt="{:.1f}")]
+        md += [
+            "",
+            "## Nerve sparing: shortest distances (mm)",
+            "",
+            markdown_table(
+                [{"from → to": m["name"], "mm": m["distance_mm"]} for m in summary["measurements"]], fmt="{:.1f}"
+            ),
+        ]
     scene = case_path / "preop" / "scene.glb"
-    md += ["", f"**[Open in the viewer]({viewer_url(case_path)})** (3D, MR planes, nerve-sparing distances, VR) · "
-           f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})"]
+    md += [
+        "",
+        f"**[Open in the viewer]({viewer_url(case_path)})** (3D, MR planes, nerve-sparing distances, VR) · "
+        f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})",
+    ]
     key = artifact_key("preop", case_path.name)
     create_markdown_artifact(markdown="\n".join(md), key=key, description=f"Pre-op summary of {case_path.name}")
     create_table_artifact(
@@ -63,8 +87,11 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
     create_link_artifact(
         link=scene.resolve().as_uri(), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name)
     )
-    create_link_artifact(link=viewer_url(case_path), link_text=f"{case_path.name} in the viewer",
-                         key=artifact_key("preop-viewer", case_path.name))
+    create_link_artifact(
+        link=viewer_url(case_path),
+        link_text=f"{case_path.name} in the viewer",
+        key=artifact_key("preop-viewer", case_path.name),
+    )
 
 
 @flow(name="preop", log_prints=True)

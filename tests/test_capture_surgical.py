@@ -71,3 +71,16 @@ def test_masked_regions_are_shown_in_overlay_and_scene(capture):
     assert np.median(shift[inst]) > 20
     gltf, _ = read_glb((res.folder / "scene.glb").read_bytes())
     assert "masked_points" in {n.get("name") for n in gltf["nodes"]}
+
+
+def test_a_nudged_surgical_scene_keeps_the_masked_points(capture):
+    """Runs last: it changes the module's capture (a nudge makes a new revision)."""
+    from ralpmr.pipeline.nudge import nudge_capture
+
+    root, res = capture
+    nudge_capture(root, "s1", translate_mm=(0.5, 0, 0))
+    auto, _ = read_glb((res.folder / "scene_auto.glb").read_bytes())
+    nudged, _ = read_glb((res.folder / "scene.glb").read_bytes())
+    names = {n.get("name") for n in auto["nodes"]}
+    # every node of the automatic scene (the organs too, once the surgeon placed them by hand)
+    assert "masked_points" in names and names <= {n.get("name") for n in nudged["nodes"]}

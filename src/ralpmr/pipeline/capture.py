@@ -256,7 +256,7 @@ def _reconstruct_and_segment(inputs: CaptureInputs, params, segment: bool):  # -
 
 def _draw(encoder, inputs, rec, reg, residuals, masks, masked_points, capture_id, timings, clock):
     """Overlay, then scene: ``(glb, pending encodes)``; the encoders start before the scene is built."""
-    pending = start_encoding(encoder, capture_id, rec, residuals)
+    pending = start_encoding(encoder, capture_id, rec, residuals, masked_points)
     overlay = overlay_stage(inputs, reg, masks)
     pending["overlay.png"] = encoder.submit(encode_png, overlay)
     timings["overlay"] = clock.lap()

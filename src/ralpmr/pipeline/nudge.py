@@ -126,7 +126,7 @@ def _new_revision(
             "software": f"ralpmr {__version__}",
             "registration_status": f"ok ({reason})",
         }
-        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras)
+        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, record.masked_points())
         files = revision_files(
             case.display_name, reg, record.reconstruction_summary(), glb, overlay_f.result(), hist_f.result()
         )

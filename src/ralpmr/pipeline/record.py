@@ -156,11 +156,20 @@ def _relink(folder: Path, name: str, target: str) -> None:
         raise
 
 
-def surface_npz(points, faces, uv) -> bytes:
-    """``surface.npz`` bytes: the stereo surface mesh exactly as the scene used it."""
+def surface_npz(points, faces, uv, masked_points=None) -> bytes:
+    """``surface.npz`` bytes: the stereo surface mesh exactly as the scene used it.
+
+    *masked_points* (camera mm): the points scene understanding kept out of the registration,
+    which every scene of the capture shows (a nudged scene keeps that node too).
+    """
     buf = io.BytesIO()
+    masked = np.empty((0, 3)) if masked_points is None else np.asarray(masked_points, np.float64).reshape(-1, 3)
     np.savez(
-        buf, vertices=np.asarray(points, np.float64), faces=np.asarray(faces, np.int32), uv=np.asarray(uv, np.float64)
+        buf,
+        vertices=np.asarray(points, np.float64),
+        faces=np.asarray(faces, np.int32),
+        uv=np.asarray(uv, np.float64),
+        masked_points=masked,
     )
     return buf.getvalue()
 
@@ -285,6 +294,17 @@ class CaptureRecord:
         except (OSError, ValueError, KeyError) as exc:
             raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
         return (V, F, uv) if len(F) else None
+
+    def masked_points(self) -> np.ndarray | None:
+        """The points scene understanding kept out (camera mm), None when none were saved."""
+        p = self.folder / SURFACE
+        if not p.is_file():
+            return None
+        try:
+            with np.load(p) as z:
+                return z["masked_points"] if "masked_points" in z.files else None
+        except (OSError, ValueError) as exc:
+            raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
 
     def calibration_path(self) -> Path | None:
         """The calibration copy the capture used (None for captures made before copies were kept)."""

@@ -100,7 +100,9 @@ def revision_files(
     return {**files, **report_files(display_name, reg, reconstruction, set(files))}
 
 
-def start_encoding(pool: Executor, capture_id: str, rec: Reconstruction, residuals: np.ndarray) -> dict[str, Future]:
+def start_encoding(
+    pool: Executor, capture_id: str, rec: Reconstruction, residuals: np.ndarray, masked_points=None
+) -> dict[str, Future]:
     """Encode the files that don't wait for the scene in *pool*: histogram, ``points.ply``, ``surface.npz``."""
     from .render import histogram_png
 
@@ -109,7 +111,7 @@ def start_encoding(pool: Executor, capture_id: str, rec: Reconstruction, residua
         "points.ply": pool.submit(points_ply, rec),
     }
     if len(rec.faces):
-        pending["surface.npz"] = pool.submit(surface_npz, rec.points, rec.faces, rec.uv)
+        pending["surface.npz"] = pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points)
     return pending
 
 

@@ -77,6 +77,22 @@ def _poisson_points(vertices, faces, spacing_mm: float = 0.8):
     return np.asarray(pcd.points), n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _better_poisson(organ: str, poisson, all_pts: np.ndarray, hybrid_mean_mm: float):
+    """``(Poisson model, its error summary)`` when it fits the contours better than the hybrid did, else None."""
+    from .metrics import error_summary, point_to_mesh_distance
+
+    try:
+        alt = poisson()
+    except ValueError:
+        return None
+    d_alt = point_to_mesh_distance(all_pts, alt[0], alt[1])
+    if d_alt.mean() >= hybrid_mean_mm:
+        return None
+    log.info("%s: hybrid fit error %.2f mm; Poisson %.2f mm is used", organ, hybrid_mean_mm, d_alt.mean())
+    alt[5]["fallback_from"] = {"method": "hybrid", "fit_error_mean_mm": hybrid_mean_mm}
+    return alt, error_summary(d_alt)
+
+
 def model_organ(
     organ: str,
     contours: list[np.ndarray],
@@ -137,16 +153,10 @@ def model_organ(
     err = error_summary(d)
     if method == "hybrid" and fallback_mm is not None and err["mean"] > fallback_mm and organ != "prostate":
         # Not star-shaped about its centre (curved or two-lobed): the surface-from-contours route copes.
-        try:
-            alt = poisson()
-            d_alt = point_to_mesh_distance(all_pts, alt[0], alt[1])
-            if d_alt.mean() < err["mean"]:
-                log.info("%s: hybrid fit error %.2f mm; Poisson %.2f mm is used", organ, err["mean"], d_alt.mean())
-                V, F, P, N, n_params, extra = alt
-                extra["fallback_from"] = {"method": "hybrid", "fit_error_mean_mm": err["mean"]}
-                method, err = "poisson", error_summary(d_alt)
-        except ValueError:
-            pass
+        better = _better_poisson(organ, poisson, all_pts, err["mean"])
+        if better is not None:
+            (V, F, P, N, n_params, extra), err = better
+            method = "poisson"
     return OrganModel(
         organ=organ,
         method=method,
