@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -41,6 +42,19 @@ _SERVE_KILLED_MID_CAPTURE = textwrap.dedent("""
 """)
 
 
+#: ``ralpmr serve`` whose capture flow cannot publish its artifacts (the artifact API failing after
+#: the capture is on disk, when an early client has already returned)
+_SERVE_ARTIFACTS_FAIL = textwrap.dedent("""
+    import sys
+    import ralpmr_flows.capture as capture
+    def unavailable(*a, **k):
+        raise RuntimeError("artifact store unavailable")
+    capture.publish_capture_artifacts = unavailable
+    from ralpmr.cli.main import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
 class Served:
     """A ``ralpmr serve`` child on *port* with its own ``PREFECT_HOME``; ended by process group."""
 
@@ -51,10 +65,10 @@ class Served:
         self.env["PYTHONPATH"] = os.pathsep.join([str(REPO / "src"), str(REPO), self.env.get("PYTHONPATH", "")])
         self.proc: subprocess.Popen | None = None
 
-    def start(self, *, killed_mid_capture: bool = False, timeout_s: float = 240) -> None:
+    def start(self, *, killed_mid_capture: bool = False, script: str | None = None, timeout_s: float = 240) -> None:
         args = ["serve", "--cases", str(self.cases), "--port", str(self.port)]
-        cmd = ([sys.executable, "-c", _SERVE_KILLED_MID_CAPTURE, *args] if killed_mid_capture
-               else [sys.executable, "-m", "ralpmr", *args])
+        script = _SERVE_KILLED_MID_CAPTURE if killed_mid_capture else script
+        cmd = [sys.executable, "-c", script, *args] if script else [sys.executable, "-m", "ralpmr", *args]
         mark = self.log.stat().st_size if self.log.exists() else 0
         with open(self.log, "ab") as fh:  # the child keeps its own handle
             self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT,
@@ -300,6 +314,28 @@ def test_ui_on_a_non_default_port_shows_the_capture_artifact(served):
             assert "Can't connect" not in page.inner_text("body")
         finally:
             browser.close()
+
+
+def test_artifacts_failing_after_the_answer_fail_the_run_and_say_the_capture_is_complete(served):
+    """An early answer is kept honest: a later failure of the run is its final state, naming the good capture."""
+    case = served.cases / "case"
+    served.stop()
+    served.start(script=_SERVE_ARTIFACTS_FAIL)
+    try:
+        r = _capture(served, "--id", "no-artifacts")
+        assert r.rc == 0, r.err + served.log.read_text()[-3000:]  # scene + overlay were on disk: the answer stands
+        folder = case.resolve() / "captures" / "no-artifacts"
+        assert Path(r.out.strip()) == folder and (folder / "scene.glb").is_file()
+        run_id = json.loads((folder / "registration.json").read_text())["served"]["flow_run_id"]
+        run = _final_run(served.api_url, run_id)
+        assert run["state"]["type"] == "FAILED", run["state"]
+        assert re.search(r"capture no-artifacts is complete in .*no-artifacts \(registration ok\); publishing its "
+                         r"artifacts failed: RuntimeError: artifact store unavailable", run["state"]["message"])
+        waited = _capture(served, "--id", "no-artifacts-2", "--wait-completed")  # who waits for the end is told
+        assert waited.rc == 1 and "FAILED: capture no-artifacts-2 is complete" in waited.err, waited.err
+    finally:
+        served.stop()
+        served.start()
 
 
 def test_served_capture_then_server_killed_mid_capture_then_retry_after_restart(served):
