@@ -134,11 +134,14 @@ def _start_serve(tmp: Path, cases: Path, env: dict, port: int):
         proc = subprocess.Popen([str(Path(sys.executable).with_name("ralpmr")), "serve", "--cases", str(cases),
                                  "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True)
-    while "Prefect UI" not in (tmp / "serve.log").read_text(errors="replace"):  # printed once ready
-        if proc.poll() is not None or time.perf_counter() - t0 > 300:
-            _stop_serve(proc)
-            raise SystemExit(f"ralpmr serve did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
-        time.sleep(0.1)
+    try:
+        while "Prefect UI" not in (tmp / "serve.log").read_text(errors="replace"):  # printed once ready
+            if proc.poll() is not None or time.perf_counter() - t0 > 300:
+                raise SystemExit(f"ralpmr serve did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
+            time.sleep(0.1)
+    except BaseException:  # Ctrl-C or a failed start: never leave the server running
+        _stop_serve(proc)
+        raise
     return proc, time.perf_counter() - t0
 
 
