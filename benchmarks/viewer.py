@@ -1,23 +1,37 @@
-"""The viewer's frame rate beside three.js's plain glTF viewer, on the same 125k-triangle capture scene.
+"""The viewer's frame rate beside three.js's plain glTF viewer on the same 125k-triangle capture scene,
+what each of the viewer's pieces costs, what it allocates per frame, its page weight and its save round trip.
 
-    python benchmarks/viewer.py [--frames 240] [--rounds 3] [--case cases/demo]
+    python benchmarks/viewer.py [--frames 100] [--rounds 7] [--case cases/demo]
+                                [--without gizmo,labels,lines,mri,panel] [--saves 5]
 
 Workload: the demo capture (made with ``ralpmr demo``'s steps if the case has none), its
 scene rebuilt at the paper's budget: every pre-op structure at full resolution and the
 stereo surface subdivided, written with the 125,000-triangle budget (so decimated to it).
 
-Two pages, same scene, same canvas size (the endoscope image's aspect), same browser,
-same run, alternating A/B ``--rounds`` times:
+Pages, same scene, same canvas size (the endoscope image's aspect), same browser, same run,
+all loaded once and then measured one at a time (the others' render loops stopped):
 
-- ``viewer``: the capture page of ``ralpmr view`` in its endoscope view (structures,
-  stereo surface, gizmo, measurement labels, MR planes loaded);
-- ``plain``: a page with only three.js's GLTFLoader, two lights and the scene's glTF camera.
+- ``plain``: a page with only three.js's GLTFLoader, two lights and the scene's glTF camera;
+- ``viewer``: the capture page of ``ralpmr view`` in its endoscope view (structures, stereo
+  surface, gizmo, measurement lines and labels, MR planes loaded, the panel beside it);
+- ``viewer-X`` for each X of ``--without``: the viewer with that piece left out
+  (``?without=X``), ``viewer-all`` with all of them left out: the ablation.
+
+Robustness on a loaded machine: ``--rounds`` cycles; in each, every page renders a warm-up
+burst and then ``--frames`` measured frames, in an order rotated from cycle to cycle; a
+page's ratio is taken to ``plain`` *in the same cycle* and the median over cycles is
+reported (with the spread), so load that comes and goes hits both sides of each ratio.
 
 Measured: frames per second and frame time p50/p95 (requestAnimationFrame timestamps,
-vsync and frame-rate limit off), page load to first frame, and JS heap growth per frame
-(after a forced GC; ~0 means nothing is allocated per frame).  Headless Chromium with
-software GL (SwiftShader) unless ``--gpu``: absolute numbers say little about a headset,
-the ratio is the point.  Target (issue 14): viewer >= 0.9 x the plain page's frame rate.
+vsync and frame-rate limit off); page load to first frame; bytes allocated per frame by
+each script (V8's sampling heap profiler over ``--frames`` frames, collected objects
+included; "nothing may allocate per frame"); the page's weight (every file it loads besides
+the API's scenes and data, as sent and unpacked); and ``--saves`` save round trips
+(Save click -> registration back, -> re-rendered overlay on screen, with the capture API's
+own time from ``Server-Timing``) beside ``nudge_capture`` called in-process, with the load
+average.  Headless Chromium with software GL (SwiftShader) unless ``--gpu``: absolute numbers
+say little about a headset, the ratio is the point.  Targets (issue 14): viewer >= 0.9 x the
+plain page's frame rate; save round trip <= 1.5 s; page and assets <= 3 MB besides the scenes.
 """
 
 from __future__ import annotations
@@ -31,7 +45,9 @@ import statistics
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
+from urllib.parse import urlparse
 
 import numpy as np
 
@@ -57,8 +73,9 @@ scene.add(gltf.scene);
 const camera = gltf.cameras[0];
 camera.add(new THREE.DirectionalLight(0xffffff, 1.8)); scene.add(camera);
 camera.aspect = w / h; camera.updateProjectionMatrix();
-window.bench = { frames: 0 };
-renderer.setAnimationLoop(() => { window.bench.frames++; renderer.render(scene, camera); });
+const loop = () => { window.bench.frames++; renderer.render(scene, camera); };
+window.bench = { frames: 0, setLoop: (on) => renderer.setAnimationLoop(on ? loop : null) };
+renderer.setAnimationLoop(loop);
 await new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)));
 window.bench.firstFrameMs = performance.now();
 </script></body></html>"""
@@ -67,17 +84,10 @@ MEASURE_JS = """async (n) => {
   const t = [];
   await new Promise((done) => {
     const step = (ts) => { t.push(ts); if (t.length <= n) requestAnimationFrame(step); else done(); };
-                                requestAnimationFrame(step); });
+    requestAnimationFrame(step);
+  });
   const dt = []; for (let i = 1; i < t.length; i++) dt.push(t[i] - t[i - 1]);
   return dt;
-}"""
-HEAP_JS = """async (n) => {
-  gc(); await new Promise((r) => setTimeout(r, 50)); gc();
-  const before = performance.memory.usedJSHeapSize;
-  let k = 0;
-  await new Promise((done) => { const step = () => { if (++k < n) requestAnimationFrame(step); else done(); };
-                                           requestAnimationFrame(step); });
-  return (performance.memory.usedJSHeapSize - before) / n;
 }"""
 
 
@@ -89,8 +99,11 @@ def ensure_capture(case: Path) -> tuple[Path, str]:
 
     ensure_demo_case(case)
     run_preop(case)
-    caps = sorted(p for p in (case / "captures").glob("*") if (p / "surface.npz").is_file()) \
-        if (case / "captures").is_dir() else []
+    caps = (
+        sorted(p for p in (case / "captures").glob("*") if (p / "surface.npz").is_file())
+        if (case / "captures").is_dir()
+        else []
+    )
     if not caps:
         res = run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png")
         return case, res.capture_id
@@ -111,8 +124,9 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     rec = CaptureRecord(folder)
     reg = json.loads((folder / "registration.json").read_text())
     preop = load_preop(case / "preop")
-    calib = load_calibration(folder / "calibration.json" if (folder / "calibration.json").is_file()
-                             else case / "calibration.json")
+    calib = load_calibration(
+        folder / "calibration.json" if (folder / "calibration.json").is_file() else case / "calibration.json"
+    )
     V, F, uv = rec.surface()
     total = sum(len(f) for _, f in preop["meshes"].values()) + len(F)
     while total < 1.3 * DEFAULT_MAX_TRIANGLES:  # enough triangles that the budget, not the data, decides
@@ -121,9 +135,14 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
         total = sum(len(f) for _, f in preop["meshes"].values()) + len(F)
     left = cv2.imread(str(rec.left_image()))
     image = cv2.imencode(".png", left)[1].tobytes()
-    sb = build_capture_scene(preop["meshes"], np.array(reg["T_mri_to_camera"]), (V, F, uv, image),
-                             {"case_id": case.name, "capture_id": capture_id}, camera_matrix=calib.left.K,
-                             image_size=left.shape[1::-1])
+    sb = build_capture_scene(
+        preop["meshes"],
+        np.array(reg["T_mri_to_camera"]),
+        (V, F, uv, image),
+        {"case_id": case.name, "capture_id": capture_id},
+        camera_matrix=calib.left.K,
+        image_size=left.shape[1::-1],
+    )
     summary = sb.write_glb(out)
     return summary.triangles
 
@@ -137,11 +156,13 @@ def serve(cases_dir: Path, bench_dir: Path):
     from ralpmr.viewer.app import create_app
 
     viewer = create_app(cases_dir)
-    app = Starlette(routes=[
-        Route("/bench/plain.html", lambda r: HTMLResponse(PLAIN_PAGE)),
-        Route("/bench/scene.glb", lambda r: FileResponse(bench_dir / "scene.glb", media_type="model/gltf-binary")),
-        Mount("/", viewer),
-    ])
+    app = Starlette(
+        routes=[
+            Route("/bench/plain.html", lambda r: HTMLResponse(PLAIN_PAGE)),
+            Route("/bench/scene.glb", lambda r: FileResponse(bench_dir / "scene.glb", media_type="model/gltf-binary")),
+            Mount("/", viewer),
+        ]
+    )
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     sock.listen(64)
@@ -150,23 +171,263 @@ def serve(cases_dir: Path, bench_dir: Path):
     return f"http://127.0.0.1:{sock.getsockname()[1]}", server
 
 
+class Bench:
+    """One benchmarked page: how to open it, start/stop its loop and count its frames."""
+
+    def __init__(self, name: str, url: str, ready: str, obj: str):
+        self.name, self.url, self.ready, self.obj = name, url, ready, obj
+        self.page = None
+        self.first_frame_ms = None
+        self.rounds: list[dict] = []
+        self.alloc: dict[str, float] = {}
+
+    def open(self, browser):
+        self.page = browser.new_page(viewport={"width": 1400, "height": 860})
+        self.page.set_default_timeout(300_000)
+        self.page.goto(self.url)
+        self.page.wait_for_function(self.ready, polling=200)
+        self.first_frame_ms = self.page.evaluate(f"{self.obj}.firstFrameMs")
+        self.loop(False)
+
+    def loop(self, on: bool):
+        self.page.evaluate(f"{self.obj}.setLoop({'true' if on else 'false'})")
+
+    def frames(self) -> int:
+        return self.page.evaluate(f"{self.obj}.frames")
+
+
 def stats(dt: list[float]) -> dict:
-    a = np.asarray(dt[5:])  # the first frames after a navigation warm caches
-    return {"fps": 1000.0 / float(a.mean()), "p50_ms": float(np.percentile(a, 50)),
-            "p95_ms": float(np.percentile(a, 95))}
+    a = np.asarray(dt[5:])  # the first frames after the loop restarts
+    return {
+        "fps": 1000.0 / float(a.mean()),
+        "p50_ms": float(np.percentile(a, 50)),
+        "p95_ms": float(np.percentile(a, 95)),
+    }
+
+
+def script_of(url: str) -> str:
+    """A short name for the script a call frame belongs to."""
+    if not url:
+        return "(no script)"
+    path = urlparse(url).path
+    if path.startswith("/vendor/three/examples/jsm/"):
+        return "three addon " + path.rsplit("/", 1)[-1]
+    if path.startswith("/vendor/three/build/"):
+        return "three " + path.rsplit("/", 1)[-1]
+    return path.rsplit("/", 1)[-1] or path
+
+
+def allocations_per_frame(bench: Bench, frames: int) -> dict[str, float]:
+    """Bytes allocated per frame by each script (V8 sampling heap profiler, collected objects included)."""
+    cdp = bench.page.context.new_cdp_session(bench.page)
+    cdp.send("HeapProfiler.enable")
+    bench.loop(True)
+    bench.page.wait_for_timeout(300)
+    f0 = bench.frames()
+    cdp.send(
+        "HeapProfiler.startSampling",
+        {"samplingInterval": 64, "includeObjectsCollectedByMinorGC": True, "includeObjectsCollectedByMajorGC": True},
+    )
+    bench.page.wait_for_function(f"{bench.obj}.frames >= {f0 + frames}", polling=250)
+    profile = cdp.send("HeapProfiler.stopSampling")["profile"]
+    n = bench.frames() - f0
+    bench.loop(False)
+    cdp.detach()
+    out: dict[str, float] = {}
+
+    def walk(node, owner):
+        url = node["callFrame"].get("url", "")
+        owner = script_of(url) if url else owner
+        if node["selfSize"]:
+            out[owner] = out.get(owner, 0.0) + node["selfSize"]
+        for child in node.get("children", []):
+            walk(child, owner)
+
+    walk(profile["head"], "(no script)")
+    return {k: v / n for k, v in sorted(out.items(), key=lambda kv: -kv[1])}
+
+
+def measure_frame_rates(benches: list[Bench], rounds: int, frames: int) -> None:
+    """Cycles of one warm-up and one measured burst per page, order rotated per cycle."""
+    for c in range(rounds):
+        order = benches[c % len(benches) :] + benches[: c % len(benches)]
+        for b in order:
+            b.loop(True)
+            b.page.evaluate(MEASURE_JS, 10)  # warm-up burst
+            r = stats(b.page.evaluate(MEASURE_JS, frames))
+            b.loop(False)
+            b.rounds.append(r)
+        plain = next(b for b in benches if b.name == "plain").rounds[-1]["fps"]
+        line = ", ".join(f"{b.name} {b.rounds[-1]['fps']:.0f}" for b in benches)
+        print(
+            f"  cycle {c + 1} (load {os.getloadavg()[0]:.1f}): fps {line}; viewer/plain "
+            f"{benches[1].rounds[-1]['fps'] / plain:.3f}",
+            flush=True,
+        )
+
+
+def page_weight(responses) -> tuple[int, int, list[tuple[str, int]]]:
+    """Bytes the page loaded besides the API (scenes, MR volume, JSON): unpacked, as sent, per file."""
+    files, unpacked, sent = [], 0, 0
+    for r in responses:
+        path = urlparse(r.url).path
+        if "/api/" in path or r.status != 200:
+            continue
+        body = len(r.body())
+        unpacked += body
+        sent += max(0, r.request.sizes()["responseBodySize"])
+        files.append((path, body))
+    return unpacked, sent, sorted(files, key=lambda f: -f[1])
+
+
+def save_round_trips(bench: Bench, case: Path, capture_id: str, n: int) -> list[dict]:
+    """Save clicks on the live page (1 mm moves, alternating) beside nudge_capture called in-process."""
+    from ralpmr.capture import nudge_capture
+
+    page, out = bench.page, []
+    bench.loop(True)
+    for i in range(n):
+        d = 1.0 if i % 2 == 0 else -1.0
+        page.evaluate(
+            "(d) => { const V = window.ralpmrViewer; V.pivot.position.x += d; V.pivot.updateMatrix(); V.markDirty(); }",
+            d,
+        )
+        load = os.getloadavg()[0]
+        page.click("#btn-save")
+        page.wait_for_function(
+            "window.ralpmrViewer.lastSave && window.ralpmrViewer.lastSave.overlayMs !== null", polling=20
+        )
+        s = page.evaluate("window.ralpmrViewer.lastSave")
+        T = np.eye(4)
+        T[0, 3] = d
+        t0 = time.perf_counter()
+        nudge_capture(case, capture_id, T_correction=T, source="benchmark")
+        direct = time.perf_counter() - t0
+        out.append(
+            {
+                "saved_s": s["savedMs"] / 1000,
+                "overlay_s": s["overlayMs"] / 1000,
+                "server_s": s["timing"].get("capture", float("nan")) / 1000,
+                "direct_s": direct,
+                "load": load,
+            }
+        )
+        r = out[-1]
+        print(
+            f"  save {i + 1} (load {load:.1f}): click -> saved {r['saved_s']:.2f} s (capture API "
+            f"{r['server_s']:.2f} s), -> overlay on screen {r['overlay_s']:.2f} s; nudge_capture in-process "
+            f"{direct:.2f} s",
+            flush=True,
+        )
+    bench.loop(False)
+    return out
+
+
+def make_benches(url: str, case: str, capture_id: str, w: int, h: int, without: list[str], extra: list[str]):
+    page = f"{url}/cases/{case}/captures/{capture_id}"
+    ready = "window.ralpmrViewer && window.ralpmrViewer.ready"
+    plain_ready = "window.bench && window.bench.firstFrameMs"
+    benches = [
+        Bench("plain", f"{url}/bench/plain.html?w={w}&h={h}&scene=/bench/scene.glb", plain_ready, "window.bench"),
+        Bench("viewer", page, ready, "window.ralpmrViewer"),
+    ]
+    for x in without:
+        benches.append(Bench(f"viewer-{x}", f"{page}?without={x}", ready, "window.ralpmrViewer"))
+    if len(without) > 1:
+        benches.append(Bench("viewer-all", f"{page}?without={','.join(without)}", ready, "window.ralpmrViewer"))
+    for spec in extra:
+        name, _, query = spec.partition("=")
+        benches.append(Bench(f"viewer+{name}", f"{page}?{query}", ready, "window.ralpmrViewer"))
+    return benches
+
+
+def report(benches: list[Bench], triangles: int, w: int, h: int, args) -> None:
+    plain = benches[0]
+    print(
+        f"viewer benchmark: capture scene of {triangles} triangles, canvas {w}x{h}, "
+        f"{'GPU' if args.gpu else 'SwiftShader (software GL)'}, {args.frames} frames x {args.rounds} cycles, "
+        f"{os.cpu_count()} CPUs, load now {os.getloadavg()[0]:.1f}"
+    )
+    print(
+        f"{'page':16s} {'fps':>7s} {'p50 ms':>7s} {'p95 ms':>7s} {'ratio':>6s} {'(IQR)':>13s} {'first frame ms':>15s}"
+    )
+    for b in benches:
+        ratios = [r["fps"] / p["fps"] for r, p in zip(b.rounds, plain.rounds)]
+        q1, q3 = np.percentile(ratios, [25, 75])
+        med = statistics.median
+        print(
+            f"{b.name:16s} {med(r['fps'] for r in b.rounds):7.1f} {med(r['p50_ms'] for r in b.rounds):7.1f} "
+            f"{med(r['p95_ms'] for r in b.rounds):7.1f} {med(ratios):6.3f} {f'({q1:.3f}-{q3:.3f})':>13s} "
+            f"{b.first_frame_ms:15.0f}"
+        )
+    ratio = statistics.median(r["fps"] / p["fps"] for r, p in zip(benches[1].rounds, plain.rounds))
+    print(
+        f"frame-rate ratio viewer / plain (median of per-cycle ratios): {ratio:.3f}; "
+        f"target >= 0.9: {'met' if ratio >= 0.9 else 'NOT met'}"
+    )
+    for b in benches[:2]:
+        parts = ", ".join(f"{k} {v:.0f}" for k, v in b.alloc.items() if v >= 1) or "none"
+        print(f"allocated per frame, {b.name}: {sum(b.alloc.values()):.0f} B ({parts})")
+
+
+def run_browser(args, url, case, capture_id):
+    from playwright.sync_api import sync_playwright
+
+    gl = [] if args.gpu else ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+    flags = gl + ["--ignore-gpu-blocklist", "--disable-gpu-vsync", "--disable-frame-rate-limit"]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=flags)
+        probe = Bench(
+            "viewer",
+            f"{url}/cases/{case.name}/captures/{capture_id}",
+            "window.ralpmrViewer && window.ralpmrViewer.ready",
+            "window.ralpmrViewer",
+        )
+        responses: list = []
+        page = browser.new_page(viewport={"width": 1400, "height": 860})
+        page.on("response", responses.append)
+        probe.page = page
+        page.set_default_timeout(300_000)
+        page.goto(probe.url)
+        page.wait_for_function(probe.ready, polling=200)
+        w, h = page.evaluate("[window.ralpmrViewer.endoViewport.w, window.ralpmrViewer.endoViewport.h]")
+        unpacked, sent, files = page_weight(responses)
+        page.close()
+        benches = make_benches(url, case.name, capture_id, w, h, args.without, args.variant)
+        for b in benches:
+            b.open(browser)
+        for b in benches[:2]:
+            b.alloc = allocations_per_frame(b, args.frames)
+        measure_frame_rates(benches, args.rounds, args.frames)
+        saves = save_round_trips(benches[1], case, capture_id, args.saves) if args.saves else []
+        browser.close()
+    return benches, w, h, (unpacked, sent, files), saves
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--frames", type=int, default=240)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=7, help="measurement cycles (the median of their ratios is reported)")
     ap.add_argument("--case", default=None, help="demo case folder (default: a fresh one in a temporary folder)")
+    ap.add_argument(
+        "--without",
+        type=lambda s: [x for x in s.split(",") if x],
+        default=[],
+        help="ablation: also measure the viewer without each of these (gizmo,labels,lines,mri,panel)",
+    )
+    ap.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME=QUERY",
+        help="also measure the viewer page with this query string",
+    )
+    ap.add_argument("--saves", type=int, default=5, help="save round trips to time (0: none)")
     ap.add_argument("--gpu", action="store_true", help="use the machine's GPU instead of SwiftShader")
     args = ap.parse_args()
-    from playwright.sync_api import sync_playwright
 
-    with tempfile.TemporaryDirectory(prefix="ralpmr-viewer-bench-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="ralpmr-viewer-bench-") as tmp_name:
+        tmp = Path(tmp_name)
         cases = tmp / "cases"
         cases.mkdir()
         if args.case:
@@ -181,59 +442,29 @@ def main() -> int:
         bench = tmp / "bench"
         bench.mkdir()
         shutil.copyfile(case / "captures" / capture_id / "scene.glb", bench / "scene.glb")
+        from ralpmr.viewer.app import warm_up
+
+        warm_up()  # as `ralpmr view` does at start: the first save does not pay for imports
         url, server = serve(cases, bench)
-        gl = [] if args.gpu else ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-        flags = gl + ["--ignore-gpu-blocklist", "--disable-gpu-vsync", "--disable-frame-rate-limit",
-                      "--enable-precise-memory-info", "--js-flags=--expose-gc"]
-        results = {"viewer": [], "plain": []}
-        loads = {"viewer": [], "plain": []}
-        heap = {"viewer": [], "plain": []}
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=flags)
-            def open_page():
-                pg = browser.new_page(viewport={"width": 1400, "height": 860})
-                pg.set_default_timeout(180_000)
-                return pg
-
-            page = open_page()
-            page.goto(f"{url}/cases/{case.name}/captures/{capture_id}")
-            page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.ready")
-            w, h = page.evaluate("[window.ralpmrViewer.endoViewport.w, window.ralpmrViewer.endoViewport.h]")
-            page.close()
-            for _ in range(args.rounds):
-                for name in ("viewer", "plain"):
-                    page = open_page()  # one page per measurement: nothing carried over between the two
-                    if name == "viewer":
-                        page.goto(f"{url}/cases/{case.name}/captures/{capture_id}")
-                        page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.ready")
-                        loads[name].append(page.evaluate("window.ralpmrViewer.firstFrameMs"))
-                    else:
-                        page.goto(f"{url}/bench/plain.html?w={w}&h={h}&scene=/bench/scene.glb")
-                        page.wait_for_function("window.bench && window.bench.firstFrameMs")
-                        loads[name].append(page.evaluate("window.bench.firstFrameMs"))
-                    results[name].append(stats(page.evaluate(MEASURE_JS, args.frames)))
-                    heap[name].append(page.evaluate(HEAP_JS, args.frames))
-                    page.close()
-                    r = results[name][-1]
-                    print(f"  round {len(results[name])} {name}: {r['fps']:.1f} fps, p50 {r['p50_ms']:.1f} ms, "
-                          f"p95 {r['p95_ms']:.1f} ms, first frame {loads[name][-1]:.0f} ms", flush=True)
-            browser.close()
+        benches, w, h, weight, saves = run_browser(args, url, case, capture_id)
         server.should_exit = True
-
-    def med(name, key):
-        return statistics.median(r[key] for r in results[name])
-
-    print(f"viewer benchmark: capture scene of {triangles} triangles, canvas {w}x{h}, "
-          f"{'GPU' if args.gpu else 'SwiftShader (software GL)'}, {args.frames} frames x {args.rounds} rounds, "
-          f"{os.cpu_count()} CPUs")
-    print(f"{'page':8s} {'fps':>7s} {'p50 ms':>8s} {'p95 ms':>8s} {'load->first frame ms':>21s} {'heap B/frame':>13s}")
-    for name in ("viewer", "plain"):
-        print(f"{name:8s} {med(name, 'fps'):7.1f} {med(name, 'p50_ms'):8.1f} {med(name, 'p95_ms'):8.1f} "
-              f"{statistics.median(loads[name]):21.0f} {statistics.median(heap[name]):13.0f}")
-    ratio = med("viewer", "fps") / med("plain", "fps")
-    per_round = [a["fps"] / b["fps"] for a, b in zip(results["viewer"], results["plain"])]
-    print(f"frame-rate ratio viewer / plain: {ratio:.3f} (per round: {', '.join(f'{r:.3f}' for r in per_round)}); "
-          f"target >= 0.9: {'met' if ratio >= 0.9 else 'NOT met'}")
+    report(benches, triangles, w, h, args)
+    unpacked, sent, files = weight
+    print(
+        f"page and assets besides the scenes: {unpacked / 1e6:.2f} MB unpacked, {sent / 1e6:.2f} MB sent, "
+        f"{len(files)} files; target <= 3 MB: {'met' if unpacked <= 3e6 else 'NOT met'}"
+    )
+    for path, size in files:
+        print(f"  {size / 1e3:9.1f} kB  {path}")
+    if saves:
+        med = statistics.median
+        print(
+            f"save round trip (median of {len(saves)}, load {med(s['load'] for s in saves):.1f}): click -> saved "
+            f"{med(s['saved_s'] for s in saves):.2f} s (capture API {med(s['server_s'] for s in saves):.2f} s), "
+            f"-> overlay on screen {med(s['overlay_s'] for s in saves):.2f} s; nudge_capture in-process "
+            f"{med(s['direct_s'] for s in saves):.2f} s; target <= 1.5 s: "
+            f"{'met' if med(s['overlay_s'] for s in saves) <= 1.5 else 'NOT met'}"
+        )
     return 0
 
 

@@ -60,8 +60,12 @@ def parse_alignment(body) -> dict:
     if unknown:
         raise BadRequest(f"unknown keys: {', '.join(sorted(unknown))}")
     rows = body.get("T_correction")
-    if not (isinstance(rows, list) and len(rows) == 4 and all(isinstance(r, list) and len(r) == 4 for r in rows)
-            and all(_finite_number(v) for r in rows for v in r)):
+    if not (
+        isinstance(rows, list)
+        and len(rows) == 4
+        and all(isinstance(r, list) and len(r) == 4 for r in rows)
+        and all(_finite_number(v) for r in rows for v in r)
+    ):
         raise BadRequest("T_correction must be a 4x4 array of finite numbers")
     T = np.array(rows, dtype=float)
     R = T[:3, :3]

@@ -26,21 +26,41 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.middleware import Middleware
+from starlette.middleware.gzip import GZipMiddleware
+from starlette.requests import Request
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
 
 from ..errors import RalpmrError
 from ..log import get_logger
 from . import cases as case_index
 from .alignment import BadRequest, parse_alignment, parse_revert, revert_alignment, save_alignment
+from .security import TokenGate
 
 log = get_logger(__name__)
 
-__all__ = ["create_app", "mount_viewer", "start_viewer_thread", "warm_up", "static_dir", "vendor_dir",
-           "MissingWebLibraries"]
+__all__ = [
+    "create_app",
+    "mount_viewer",
+    "start_viewer_thread",
+    "warm_up",
+    "static_dir",
+    "vendor_dir",
+    "MissingWebLibraries",
+]
 
 _HERE = Path(__file__).resolve().parent
 #: Largest request body accepted (an alignment is a few hundred bytes).
 MAX_BODY_BYTES = 16_384
+_NO_STORE = {"Cache-Control": "no-store"}
 
 
 class MissingWebLibraries(RalpmrError):
@@ -63,12 +83,146 @@ def check_web_libraries() -> Path:
     needed = ("three/build/three.module.js", "three/examples/jsm/loaders/GLTFLoader.js", "iwer/build/iwer.module.js")
     for need in needed:
         if not (v / need).is_file():
-            raise MissingWebLibraries("missing: run scripts/install.sh (npm install of the viewer's three.js and iwer)",
-                                      path=v / need)
+            raise MissingWebLibraries(
+                "missing: run scripts/install.sh (npm install of the viewer's three.js and iwer)", path=v / need
+            )
     return v
 
 
-def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = True, gzip: bool = True):
+class _Handlers:
+    """The page and the API over one cases folder (one instance per app)."""
+
+    def __init__(self, cases_dir: Path):
+        self.cases_dir = cases_dir
+        self.index_html = (static_dir() / "index.html").read_text()
+        self._locks: dict[tuple[str, str], threading.Lock] = {}
+        self._locks_guard = threading.Lock()
+
+    def _lock_for(self, case_id: str, capture_id: str) -> threading.Lock:
+        with self._locks_guard:
+            return self._locks.setdefault((case_id, capture_id), threading.Lock())
+
+    @staticmethod
+    def _json(body, status: int = 200, headers: dict | None = None) -> Response:
+        return JSONResponse(body, status_code=status, headers={**_NO_STORE, **(headers or {})})
+
+    def _not_found(self, what: str = "not found") -> Response:
+        return self._json({"error": what}, 404)
+
+    def page(self, request: Request) -> Response:
+        # Mounted under a prefix (ralpmr serve), every absolute URL of the page carries it.
+        base = request.scope.get("root_path", "").rstrip("/")
+        return HTMLResponse(self.index_html.replace("{{BASE}}", base), headers=_NO_STORE)
+
+    def cases(self, request: Request) -> Response:
+        return self._json(case_index.list_cases(self.cases_dir))
+
+    def case(self, request: Request) -> Response:
+        try:
+            return self._json(case_index.case_summary(self.cases_dir, request.path_params["case"]))
+        except case_index.NotFound:
+            return self._not_found("unknown case")
+
+    def capture(self, request: Request) -> Response:
+        p = request.path_params
+        try:
+            return self._json(case_index.capture_summary(self.cases_dir, p["case"], p["capture"]))
+        except case_index.NotFound:
+            return self._not_found("unknown capture")
+
+    def preop_file(self, request: Request) -> Response:
+        p = request.path_params
+        try:
+            path, media = case_index.preop_file(self.cases_dir, p["case"], p["name"])
+        except case_index.NotFound:
+            return self._not_found()
+        return FileResponse(path, media_type=media, headers={"Cache-Control": "no-cache"})
+
+    def capture_file(self, request: Request) -> Response:
+        p = request.path_params
+        try:
+            path, media = case_index.capture_file(self.cases_dir, p["case"], p["capture"], p["name"])
+        except case_index.NotFound:
+            return self._not_found()
+        return FileResponse(path, media_type=media, headers={"Cache-Control": "no-cache"})
+
+    async def api_not_found(self, request: Request) -> Response:
+        return self._not_found()
+
+    async def alignment(self, request: Request) -> Response:
+        return await self._change(request, parse_alignment, _apply_alignment)
+
+    async def revert(self, request: Request) -> Response:
+        return await self._change(request, parse_revert, _apply_revert)
+
+    async def _change(self, request: Request, parse: Callable, apply: Callable) -> Response:
+        """Parse the body, then run *apply* under the capture's lock in a worker thread."""
+        p = request.path_params
+        try:
+            folder = case_index.capture_dir(self.cases_dir, p["case"], p["capture"])
+        except case_index.NotFound:
+            return self._not_found("unknown capture")
+        try:
+            args = parse(await _json_body(request))
+        except BadRequest as exc:
+            return self._json({"error": str(exc)}, 400)
+
+        def locked():
+            with self._lock_for(p["case"], p["capture"]):
+                t0 = time.perf_counter()
+                return apply(folder.parent.parent, p["capture"], args), time.perf_counter() - t0
+
+        try:
+            reg, seconds = await run_in_threadpool(locked)
+        except BadRequest as exc:
+            return self._json({"error": str(exc)}, 400)
+        except RalpmrError as exc:
+            log.warning("viewer save on %s/%s failed: %s", p["case"], p["capture"], exc)
+            return self._json({"error": str(exc)}, 409)
+        # The page reports the time the capture API took beside the whole round trip.
+        return self._json({"registration": reg}, headers={"Server-Timing": f"capture;dur={1000 * seconds:.1f}"})
+
+
+def _apply_alignment(case_path: Path, capture_id: str, args: dict) -> dict:
+    return save_alignment(case_path, capture_id, args["T_correction"], args["user"])
+
+
+def _apply_revert(case_path: Path, capture_id: str, args: dict) -> dict:
+    return revert_alignment(case_path, capture_id, args["to_entry"], args["user"])
+
+
+async def _json_body(request: Request):
+    raw = await request.body()
+    if len(raw) > MAX_BODY_BYTES:
+        raise BadRequest("body too large")
+    try:
+        return json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise BadRequest("body is not JSON") from None
+
+
+def _routes(h: _Handlers, vendor: Path) -> list:
+    three = vendor / "three"
+    return [
+        Route("/", h.page),
+        Route("/cases/{case}", h.page),
+        Route("/cases/{case}/captures/{capture}", h.page),
+        Route("/api/cases", h.cases),
+        Route("/api/cases/{case}", h.case),
+        Route("/api/cases/{case}/preop/{name:path}", h.preop_file),
+        Route("/api/cases/{case}/captures/{capture}", h.capture),
+        Route("/api/cases/{case}/captures/{capture}/alignment", h.alignment, methods=["POST"]),
+        Route("/api/cases/{case}/captures/{capture}/revert", h.revert, methods=["POST"]),
+        Route("/api/cases/{case}/captures/{capture}/{name}", h.capture_file),
+        Route("/api/{rest:path}", h.api_not_found, methods=["GET", "POST"]),
+        Mount("/static", StaticFiles(directory=static_dir())),
+        Mount("/vendor/three/build", StaticFiles(directory=three / "build")),
+        Mount("/vendor/three/examples/jsm", StaticFiles(directory=three / "examples" / "jsm")),
+        Mount("/vendor/iwer", StaticFiles(directory=vendor / "iwer" / "build")),
+    ]
+
+
+def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = True, gzip: bool = True) -> Starlette:
     """Build the viewer app over *cases_dir*.
 
     Parameters
@@ -87,136 +241,12 @@ def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = Tru
     -------
     starlette.applications.Starlette
     """
-    from starlette.applications import Starlette
-    from starlette.concurrency import run_in_threadpool
-    from starlette.middleware import Middleware
-    from starlette.middleware.gzip import GZipMiddleware
-    from starlette.requests import Request
-    from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
-    from starlette.routing import Mount, Route
-    from starlette.staticfiles import StaticFiles
-
-    from .security import TokenGate
-
     cases_dir = Path(cases_dir).resolve()
     vendor = check_web_libraries()
-    locks: dict[tuple[str, str], threading.Lock] = {}
-    locks_guard = threading.Lock()
-    no_store = {"Cache-Control": "no-store"}
-
-    def lock_for(case_id: str, capture_id: str) -> threading.Lock:
-        with locks_guard:
-            return locks.setdefault((case_id, capture_id), threading.Lock())
-
-    def not_found(what: str = "not found") -> Response:
-        return JSONResponse({"error": what}, status_code=404, headers=no_store)
-
-    index_html = (static_dir() / "index.html").read_text()
-
-    def page(request: Request) -> Response:
-        # Mounted under a prefix (ralpmr serve), every absolute URL of the page carries it.
-        base = request.scope.get("root_path", "").rstrip("/")
-        return HTMLResponse(index_html.replace("{{BASE}}", base), headers=no_store)
-
-    def api_cases(request: Request) -> Response:
-        return JSONResponse(case_index.list_cases(cases_dir), headers=no_store)
-
-    def api_case(request: Request) -> Response:
-        try:
-            return JSONResponse(case_index.case_summary(cases_dir, request.path_params["case"]), headers=no_store)
-        except case_index.NotFound:
-            return not_found("unknown case")
-
-    def api_capture(request: Request) -> Response:
-        p = request.path_params
-        try:
-            return JSONResponse(case_index.capture_summary(cases_dir, p["case"], p["capture"]), headers=no_store)
-        except case_index.NotFound:
-            return not_found("unknown capture")
-
-    def _file(path: Path, media: str) -> Response:
-        return FileResponse(path, media_type=media, headers={"Cache-Control": "no-cache"})
-
-    def api_preop_file(request: Request) -> Response:
-        p = request.path_params
-        try:
-            return _file(*case_index.preop_file(cases_dir, p["case"], p["name"]))
-        except case_index.NotFound:
-            return not_found()
-
-    def api_capture_file(request: Request) -> Response:
-        p = request.path_params
-        try:
-            return _file(*case_index.capture_file(cases_dir, p["case"], p["capture"], p["name"]))
-        except case_index.NotFound:
-            return not_found()
-
-    async def _json_body(request: Request):
-        raw = await request.body()
-        if len(raw) > MAX_BODY_BYTES:
-            raise BadRequest("body too large")
-        try:
-            return json.loads(raw)
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            raise BadRequest("body is not JSON") from None
-
-    async def _change(request: Request, parse, apply) -> Response:
-        p = request.path_params
-        try:
-            folder = case_index.capture_dir(cases_dir, p["case"], p["capture"])
-        except case_index.NotFound:
-            return not_found("unknown capture")
-        try:
-            args = parse(await _json_body(request))
-        except BadRequest as exc:
-            return JSONResponse({"error": str(exc)}, status_code=400, headers=no_store)
-        case_path = folder.parent.parent
-
-        def locked():
-            with lock_for(p["case"], p["capture"]):
-                return apply(case_path, p["capture"], args)
-
-        try:
-            reg = await run_in_threadpool(locked)
-        except BadRequest as exc:
-            return JSONResponse({"error": str(exc)}, status_code=400, headers=no_store)
-        except RalpmrError as exc:
-            log.warning("viewer save on %s/%s failed: %s", p["case"], p["capture"], exc)
-            return JSONResponse({"error": str(exc)}, status_code=409, headers=no_store)
-        return JSONResponse({"registration": reg}, headers=no_store)
-
-    async def api_alignment(request: Request) -> Response:
-        return await _change(request, parse_alignment,
-                             lambda case, cap, a: save_alignment(case, cap, a["T_correction"], a["user"]))
-
-    async def api_revert(request: Request) -> Response:
-        return await _change(request, parse_revert,
-                             lambda case, cap, a: revert_alignment(case, cap, a["to_entry"], a["user"]))
-
-    async def api_not_found(request: Request) -> Response:
-        return not_found()
-
-    routes = [
-        Route("/", page),
-        Route("/cases/{case}", page),
-        Route("/cases/{case}/captures/{capture}", page),
-        Route("/api/cases", api_cases),
-        Route("/api/cases/{case}", api_case),
-        Route("/api/cases/{case}/preop/{name:path}", api_preop_file),
-        Route("/api/cases/{case}/captures/{capture}", api_capture),
-        Route("/api/cases/{case}/captures/{capture}/alignment", api_alignment, methods=["POST"]),
-        Route("/api/cases/{case}/captures/{capture}/revert", api_revert, methods=["POST"]),
-        Route("/api/cases/{case}/captures/{capture}/{name}", api_capture_file),
-        Route("/api/{rest:path}", api_not_found, methods=["GET", "POST"]),
-        Mount("/static", StaticFiles(directory=static_dir())),
-        Mount("/vendor/three/build", StaticFiles(directory=vendor / "three" / "build")),
-        Mount("/vendor/three/examples/jsm", StaticFiles(directory=vendor / "three" / "examples" / "jsm")),
-        Mount("/vendor/iwer", StaticFiles(directory=vendor / "iwer" / "build")),
-    ]
     middleware = [Middleware(TokenGate, token=token, secure_cookie=secure_cookie)]
     if gzip:
         middleware.append(Middleware(GZipMiddleware, minimum_size=1024))
-    app = Starlette(routes=routes, middleware=middleware)
+    app = Starlette(routes=_routes(_Handlers(cases_dir), vendor), middleware=middleware)
     app.state.cases_dir = cases_dir
     return app
 
@@ -237,8 +267,6 @@ def mount_viewer(parent_app, cases_dir, *, path: str = "/viewer", token: str | N
     The page's URLs carry the mount path (the app fills it in from the ASGI
     ``root_path``), so the same page works at ``/`` and under *path*.
     """
-    from starlette.routing import Mount
-
     parent_app.router.routes.append(Mount(path, app=create_app(cases_dir, token=token)))
     return parent_app
 

@@ -13,13 +13,28 @@ import json
 import os
 from pathlib import Path
 
-__all__ = ["NotFound", "valid_id", "case_dir", "capture_dir", "list_cases", "case_summary", "capture_summary",
-           "preop_file", "capture_file", "CAPTURE_FILES", "PREOP_FILES"]
+__all__ = [
+    "NotFound",
+    "valid_id",
+    "case_dir",
+    "capture_dir",
+    "list_cases",
+    "case_summary",
+    "capture_summary",
+    "preop_file",
+    "capture_file",
+    "CAPTURE_FILES",
+    "PREOP_FILES",
+]
 
 
 #: Capture files the viewer may serve (display outputs only).
-CAPTURE_FILES = {"scene.glb": "model/gltf-binary", "scene_auto.glb": "model/gltf-binary",
-                 "overlay.png": "image/png", "overlay_auto.png": "image/png"}
+CAPTURE_FILES = {
+    "scene.glb": "model/gltf-binary",
+    "scene_auto.glb": "model/gltf-binary",
+    "overlay.png": "image/png",
+    "overlay_auto.png": "image/png",
+}
 #: Pre-op files the viewer may serve.
 PREOP_FILES = {"scene.glb": "model/gltf-binary", "mri/volume.u8": "application/octet-stream"}
 
@@ -81,8 +96,9 @@ def _capture_ids(d: Path) -> list[str]:
     caps = d / "captures"
     if not caps.is_dir():
         return []
-    return sorted((c.name for c in caps.iterdir() if valid_id(c.name) and (c / "registration.json").is_file()),
-                  reverse=True)
+    return sorted(
+        (c.name for c in caps.iterdir() if valid_id(c.name) and (c / "registration.json").is_file()), reverse=True
+    )
 
 
 def list_cases(cases_dir: Path) -> list[dict]:
@@ -91,8 +107,14 @@ def list_cases(cases_dir: Path) -> list[dict]:
     out = []
     for d in sorted(root.iterdir()) if root.is_dir() else []:
         if d.is_dir() and valid_id(d.name) and _looks_like_case(d):
-            out.append({"id": d.name, "display_name": _display_name(d),
-                        "has_preop": (d / "preop" / "preop.json").is_file(), "captures": _capture_ids(d)})
+            out.append(
+                {
+                    "id": d.name,
+                    "display_name": _display_name(d),
+                    "has_preop": (d / "preop" / "preop.json").is_file(),
+                    "captures": _capture_ids(d),
+                }
+            )
     return out
 
 
@@ -102,20 +124,35 @@ def case_summary(cases_dir: Path, case_id: str) -> dict:
     captures = []
     for cid in _capture_ids(d):
         reg = _read_json(d / "captures" / cid / "registration.json") or {}
-        captures.append({"id": cid, "status": reg.get("status"), "reason": reg.get("reason"),
-                         "mean_residual_mm": reg.get("mean_residual_mm"),
-                         "corrections": len(reg.get("history") or [])})
+        captures.append(
+            {
+                "id": cid,
+                "status": reg.get("status"),
+                "reason": reg.get("reason"),
+                "mean_residual_mm": reg.get("mean_residual_mm"),
+                "corrections": len(reg.get("history") or []),
+            }
+        )
     preop = _read_json(d / "preop" / "preop.json")
-    return {"id": case_id, "display_name": _display_name(d), "preop": preop,
-            "has_planning_scene": (d / "preop" / "scene.glb").is_file(), "captures": captures}
+    return {
+        "id": case_id,
+        "display_name": _display_name(d),
+        "preop": preop,
+        "has_planning_scene": (d / "preop" / "scene.glb").is_file(),
+        "captures": captures,
+    }
 
 
 def capture_summary(cases_dir: Path, case_id: str, capture_id: str) -> dict:
     """One capture: its ``registration.json`` and which display files exist."""
     c = capture_dir(cases_dir, case_id, capture_id)
     reg = _read_json(c / "registration.json")
-    return {"case": case_id, "id": capture_id, "registration": reg,
-            "files": sorted(n for n in CAPTURE_FILES if (c / n).is_file())}
+    return {
+        "case": case_id,
+        "id": capture_id,
+        "registration": reg,
+        "files": sorted(n for n in CAPTURE_FILES if (c / n).is_file()),
+    }
 
 
 def preop_file(cases_dir: Path, case_id: str, name: str) -> tuple[Path, str]:

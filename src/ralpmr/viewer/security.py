@@ -75,8 +75,9 @@ class TokenGate:
         if self.token is None or given is None or not hmac.compare_digest(given, self.token):
             from starlette.responses import PlainTextResponse
 
-            return await PlainTextResponse("401 unauthorized: open the link with the access token",
-                                           status_code=401)(scope, receive, send)
+            return await PlainTextResponse("401 unauthorized: open the link with the access token", status_code=401)(
+                scope, receive, send
+            )
         if not from_query:
             return await self.app(scope, receive, send)
         cookie = f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict"
@@ -114,29 +115,40 @@ def ensure_self_signed_certificate(folder: str | os.PathLike, host: str) -> tupl
             cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
             san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
             have = {str(v) for v in san.get_values_for_type(x509.DNSName)} | {
-                str(v) for v in san.get_values_for_type(x509.IPAddress)}
+                str(v) for v in san.get_values_for_type(x509.IPAddress)
+            }
             if names <= have and cert.not_valid_after_utc > now + datetime.timedelta(days=1):
                 return cert_path, key_path
         except (ValueError, x509.ExtensionNotFound):
             pass
     key = ec.generate_private_key(ec.SECP256R1())
-    alt = []
+    alt: list[x509.GeneralName] = []
     for n in sorted(names):
         try:
             alt.append(x509.IPAddress(ipaddress.ip_address(n)))
         except ValueError:
             alt.append(x509.DNSName(n))
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "ralpmr viewer")])
-    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
-            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=825))
-            .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-            .sign(key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=825))
+        .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+        .sign(key, hashes.SHA256())
+    )
     folder.mkdir(parents=True, exist_ok=True)
     old = os.umask(0o077)  # the key is readable by this user only
     try:
-        atomic_write_bytes(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                       serialization.NoEncryption()))
+        atomic_write_bytes(
+            key_path,
+            key.private_bytes(
+                serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+            ),
+        )
     finally:
         os.umask(old)
     atomic_write_bytes(cert_path, cert.public_bytes(serialization.Encoding.PEM))

@@ -13,12 +13,18 @@ import { TransformControls } from 'three/addons/controls/TransformControls.js';
 const BASE = document.body.dataset.base || '';
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
+// `?without=gizmo,labels,lines,mri,panel`: leave pieces out (benchmarks/viewer.py measures what each costs).
+const WITHOUT = new Set((params.get('without') || '').split(',').filter(Boolean));
 
 const api = {
-  async json(path, init) {
+  /** Fetch JSON; *timing*, if given, gets the server's `Server-Timing` durations (ms) by name. */
+  async json(path, init, timing) {
     const r = await fetch(BASE + path, init);
     const body = await r.json().catch(() => ({}));
     if (!r.ok) throw new Error(body.error || `${r.status} ${r.statusText}`);
+    if (timing) {
+      for (const m of (r.headers.get('Server-Timing') || '').matchAll(/([\w-]+);dur=([\d.]+)/g)) timing[m[1]] = parseFloat(m[2]);
+    }
     return body;
   },
 };
@@ -107,17 +113,21 @@ function initRenderer() {
   V.endoCam.matrixAutoUpdate = false;
   V.scene.add(V.camera);
   V.scene.add(new THREE.HemisphereLight(0xffffff, 0x303840, 1.6));
-  const head = new THREE.DirectionalLight(0xffffff, 1.8);
-  head.position.set(0.2, 0.4, 1);
-  V.camera.add(head); // a head light: the surgeon's view is always lit from the eye
-  const endoLight = new THREE.DirectionalLight(0xffffff, 1.8);
-  endoLight.position.set(0, 0, 1);
-  V.endoCam.add(endoLight);
+  // One head light, moved to whichever camera is active: the surgeon's view is always lit from the
+  // eye, and a second directional light would cost every fragment of every frame (benchmarks/viewer.py).
+  V.headLight = new THREE.DirectionalLight(0xffffff, 1.8);
+  attachHeadLight(V.camera);
   V.scene.add(V.endoCam);
   V.orbit = new OrbitControls(V.camera, canvas);
   V.orbit.enableDamping = false;
   window.addEventListener('resize', resize);
   resize();
+}
+
+function attachHeadLight(camera) {
+  camera.add(V.headLight);
+  if (camera === V.endoCam) V.headLight.position.set(0, 0, 1);
+  else V.headLight.position.set(0.2, 0.4, 1);
 }
 
 function resize() {
@@ -272,6 +282,7 @@ function enterEndoscopeView() {
   V.endoImageSize = size;
   updateEndoscopeViewport();
   if (V.gizmo) V.gizmo.camera = V.endoCam;
+  attachHeadLight(V.endoCam);
   V.orbit.enabled = false; // the endoscope does not orbit: Overview leaves this view
   $('btn-endoscope').classList.add('on');
 }
@@ -299,6 +310,7 @@ function leaveEndoscopeView() {
   V.orbit.target.copy(V.preop.localToWorld(_v2.copy(V.prostateCentreLps)));
   V.camera.updateMatrixWorld();
   if (V.gizmo) V.gizmo.camera = V.camera;
+  attachHeadLight(V.camera);
   V.orbit.enabled = true;
   resize();
   $('btn-endoscope').classList.remove('on');
@@ -429,15 +441,21 @@ function localLabelScale(obj, sprite, screenFraction = 0.035) {
 }
 
 function drawMeasurement(a, b, text, color) {
-  const g = new THREE.BufferGeometry().setFromPoints([a, b]);
-  const line = new THREE.Line(g, new THREE.LineBasicMaterial({ color, depthTest: false, transparent: true }));
-  line.renderOrder = 9;
-  const label = textSprite(text, '#' + new THREE.Color(color).getHexString());
-  label.position.copy(a).add(b).multiplyScalar(0.5);
   const group = new THREE.Group();
-  group.add(line, label);
+  if (!WITHOUT.has('lines')) {
+    const g = new THREE.BufferGeometry().setFromPoints([a, b]);
+    const line = new THREE.Line(g, new THREE.LineBasicMaterial({ color, depthTest: false, transparent: true }));
+    line.renderOrder = 9;
+    group.add(line);
+  }
   V.preop.add(group);
-  localLabelScale(V.preop, label);
+  if (!WITHOUT.has('labels')) {
+    const label = textSprite(text, '#' + new THREE.Color(color).getHexString());
+    label.position.copy(a).add(b).multiplyScalar(0.5);
+    group.add(label);
+    localLabelScale(V.preop, label);
+    group.userData.label = label;
+  }
   return group;
 }
 
@@ -454,7 +472,7 @@ function showMeasurements(list) {
     const group = drawMeasurement(a, b, `${m.distance_mm.toFixed(1)} mm`, color);
     group.name = `measure:${m.name}`;
     // Stack the labels on screen: the distances of one tumour start close together.
-    group.children[1].center.set(0.5, 0.5 - 1.15 * V.measurements.length);
+    if (group.userData.label) group.userData.label.center.set(0.5, 0.5 - 1.15 * V.measurements.length);
     const tr = document.createElement('tr');
     tr.dataset.measure = m.name;
     tr.innerHTML = `<td><input type="checkbox" checked aria-label="show ${esc(m.name)}"></td><td>${esc(m.name)}</td>` +
@@ -544,16 +562,19 @@ function setLocked(on) {
 
 async function saveAlignment() {
   if (!V.registration) return null;
-  const body = { T_correction: correction() };
   const t0 = performance.now();
+  const body = { T_correction: correction() };
   setStatus('saving…');
   $('btn-save').disabled = true;
+  // Where a save's time goes: the capture API (server), the round trip, the re-rendered overlay on screen.
+  const timing = {};
+  V.lastSave = { timing, savedMs: null, overlayMs: null };
   try {
     const { registration } = await api.json(
       `/api/cases/${encodeURIComponent(route.caseId)}/captures/${encodeURIComponent(route.captureId)}/alignment`,
-      { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify(body) });
-    V.lastSaveMs = performance.now() - t0;
-    afterChange(registration);
+      { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify(body) }, timing);
+    V.lastSaveMs = V.lastSave.savedMs = performance.now() - t0;
+    afterChange(registration, t0);
     setStatus(`alignment saved (entry ${registration.history.length - 1}) in ${V.lastSaveMs.toFixed(0)} ms`, 'ok');
     hud('alignment saved');
     return registration;
@@ -574,7 +595,7 @@ async function revertTo(entry) {
   return registration;
 }
 
-function afterChange(reg) {
+function afterChange(reg, t0 = null) {
   V.registration = reg;
   // Place the models where the server now says they are, and make that the new start.
   V.preop.updateMatrix();
@@ -587,7 +608,10 @@ function afterChange(reg) {
   showInfo(reg);
   showHistory(reg);
   const img = $('overlay-img');
-  if (!img.hidden) img.src = `${img.dataset.src}?v=${Date.now()}`;
+  if (!img.hidden) {
+    if (t0 !== null) img.onload = () => { V.lastSave.overlayMs = performance.now() - t0; img.onload = null; };
+    img.src = `${img.dataset.src}?v=${Date.now()}`;
+  }
 }
 
 function showHistory(reg) {
@@ -777,7 +801,7 @@ function onSessionStart() {
   V.world.scale.setScalar(k);
   V.world.position.set(0, 1.3, -0.45).sub(c.multiplyScalar(k));
   V.world.updateMatrixWorld(true);
-  for (const m of V.measurements) localLabelScale(V.preop, m.group.children[1]);
+  for (const m of V.measurements) if (m.group.userData.label) localLabelScale(V.preop, m.group.userData.label);
   if (V.gizmo) V.gizmo.getHelper().visible = false;
   setStatus('in VR');
 }
@@ -786,7 +810,7 @@ function onSessionEnd() {
   V.xr.session = null;
   V.world.matrix.copy(xrState.worldBefore);
   V.world.matrix.decompose(V.world.position, V.world.quaternion, V.world.scale);
-  for (const m of V.measurements) localLabelScale(V.preop, m.group.children[1]);
+  for (const m of V.measurements) if (m.group.userData.label) localLabelScale(V.preop, m.group.userData.label);
   if (V.gizmo) V.gizmo.getHelper().visible = !V.locked;
   $('btn-vr').textContent = 'Enter VR';
   setStatus('left VR');
@@ -870,7 +894,7 @@ async function showCase(caseId, captureId) {
   V.preopParent = V.pivot.parent;
   if (preop) {
     showMeasurements(preop.measurements);
-    if (preop.mri_volume) {
+    if (preop.mri_volume && !WITHOUT.has('mri')) {
       const t = preop.tumor_centroid_mri || null;
       await loadMri(caseId, preop.mri_volume, t);
       if (captureId) { $('mri-show').checked = false; activatePlane('axial'); }
@@ -878,7 +902,7 @@ async function showCase(caseId, captureId) {
   }
   if (captureId) {
     $('sec-align').hidden = false;
-    initGizmo();
+    if (!WITHOUT.has('gizmo')) initGizmo();
     showHistory(V.registration);
   }
   initXR();
@@ -894,6 +918,8 @@ async function showCase(caseId, captureId) {
   V.renderer.domElement.addEventListener('click', onCanvasClick);
   frameAll();
   if (captureId && V.endoscope && params.get('view') !== 'overview') enterEndoscopeView();
+  if (WITHOUT.has('panel')) for (const id of ['topbar', 'panel', 'overlay-img']) $(id).style.visibility = 'hidden';
+  if (params.get('extra') === 'light2') { const l = new THREE.DirectionalLight(0xffffff, 1.8); l.position.set(0.2, 0.4, 1); V.camera.add(l); } // TEMP
   V.renderer.setAnimationLoop(render);
   // Ready once the first frame is on screen.
   await new Promise((res) => requestAnimationFrame(() => requestAnimationFrame(res)));
@@ -902,7 +928,10 @@ async function showCase(caseId, captureId) {
   V.ready = true;
 }
 
-Object.assign(V, { enterEndoscopeView, leaveEndoscopeView, frameAll, setSlice, activatePlane, saveAlignment, revertTo,
+/** Start or stop the render loop (the benchmark measures one page at a time). */
+function setLoop(on) { V.renderer.setAnimationLoop(on ? render : null); }
+
+Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, frameAll, setSlice, activatePlane, saveAlignment, revertTo,
   currentTransform, correction, setLocked, setOpacity, rulerAdd, rulerClear, xrState });
 
 (async () => {
