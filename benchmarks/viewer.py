@@ -196,12 +196,28 @@ class Bench:
         return self.page.evaluate(f"{self.obj}.frames")
 
 
-def stats(dt: list[float]) -> dict:
+def browser_cpu_seconds() -> float:
+    """CPU time used so far by this process's children (the browser: its GPU process runs SwiftShader)."""
+    import psutil
+
+    total = 0.0
+    for child in psutil.Process().children(recursive=True):
+        try:
+            t = child.cpu_times()
+        except psutil.Error:  # a process that just ended
+            continue
+        total += t.user + t.system
+    return total
+
+
+def stats(dt: list[float], cpu_s: float) -> dict:
     a = np.asarray(dt[5:])  # the first frames after the loop restarts
     return {
         "fps": 1000.0 / float(a.mean()),
         "p50_ms": float(np.percentile(a, 50)),
         "p95_ms": float(np.percentile(a, 95)),
+        # CPU per frame counts the work, not the waiting: it hardly moves with other load on the machine.
+        "cpu_ms": 1000.0 * cpu_s / len(dt),
     }
 
 
@@ -254,11 +270,13 @@ def measure_frame_rates(benches: list[Bench], rounds: int, frames: int) -> None:
         for b in order:
             b.loop(True)
             b.page.evaluate(MEASURE_JS, 10)  # warm-up burst
-            r = stats(b.page.evaluate(MEASURE_JS, frames))
+            c0 = browser_cpu_seconds()
+            dt = b.page.evaluate(MEASURE_JS, frames)
+            r = stats(dt, browser_cpu_seconds() - c0)
             b.loop(False)
             b.rounds.append(r)
         plain = next(b for b in benches if b.name == "plain").rounds[-1]["fps"]
-        line = ", ".join(f"{b.name} {b.rounds[-1]['fps']:.0f}" for b in benches)
+        line = ", ".join(f"{b.name} {b.rounds[-1]['fps']:.0f} ({b.rounds[-1]['cpu_ms']:.1f} ms CPU)" for b in benches)
         print(
             f"  cycle {c + 1} (load {os.getloadavg()[0]:.1f}): fps {line}; viewer/plain "
             f"{benches[1].rounds[-1]['fps'] / plain:.3f}",
@@ -266,16 +284,20 @@ def measure_frame_rates(benches: list[Bench], rounds: int, frames: int) -> None:
         )
 
 
-def page_weight(responses) -> tuple[int, int, list[tuple[str, int]]]:
+#: What the page loaded (Resource Timing): the document and every file, with bytes unpacked and as sent.
+LOADED_JS = """() => [performance.getEntriesByType('navigation')[0], ...performance.getEntriesByType('resource')]
+  .map((e) => [e.name, e.decodedBodySize, e.encodedBodySize])"""
+
+
+def page_weight(page) -> tuple[int, int, list[tuple[str, int]]]:
     """Bytes the page loaded besides the API (scenes, MR volume, JSON): unpacked, as sent, per file."""
     files, unpacked, sent = [], 0, 0
-    for r in responses:
-        path = urlparse(r.url).path
-        if "/api/" in path or r.status != 200:
+    for url, body, encoded in page.evaluate(LOADED_JS):
+        path = urlparse(url).path
+        if "/api/" in path:
             continue
-        body = len(r.body())
         unpacked += body
-        sent += max(0, r.request.sizes()["responseBodySize"])
+        sent += encoded
         files.append((path, body))
     return unpacked, sent, sorted(files, key=lambda f: -f[1])
 
@@ -341,67 +363,88 @@ def make_benches(url: str, case: str, capture_id: str, w: int, h: int, without: 
     return benches
 
 
+def _ratio(b: Bench, plain: Bench, key: str) -> tuple[float, float, float]:
+    """Median and quartiles over cycles of b's frame rate over plain's in the same cycle."""
+    if key == "fps":
+        r = [x["fps"] / p["fps"] for x, p in zip(b.rounds, plain.rounds)]
+    else:  # frame rate from CPU time: plain's CPU per frame over b's
+        r = [p["cpu_ms"] / x["cpu_ms"] for x, p in zip(b.rounds, plain.rounds)]
+    q1, q3 = np.percentile(r, [25, 75])
+    return statistics.median(r), float(q1), float(q3)
+
+
 def report(benches: list[Bench], triangles: int, w: int, h: int, args) -> None:
-    plain = benches[0]
+    plain, med = benches[0], statistics.median
     print(
         f"viewer benchmark: capture scene of {triangles} triangles, canvas {w}x{h}, "
         f"{'GPU' if args.gpu else 'SwiftShader (software GL)'}, {args.frames} frames x {args.rounds} cycles, "
         f"{os.cpu_count()} CPUs, load now {os.getloadavg()[0]:.1f}"
     )
     print(
-        f"{'page':16s} {'fps':>7s} {'p50 ms':>7s} {'p95 ms':>7s} {'ratio':>6s} {'(IQR)':>13s} {'first frame ms':>15s}"
+        f"{'page':16s} {'fps':>6s} {'p50 ms':>6s} {'p95 ms':>6s} {'fps ratio (IQR)':>22s} "
+        f"{'CPU ms/frame':>12s} {'CPU ratio (IQR)':>22s} {'first frame ms':>14s}"
     )
     for b in benches:
-        ratios = [r["fps"] / p["fps"] for r, p in zip(b.rounds, plain.rounds)]
-        q1, q3 = np.percentile(ratios, [25, 75])
-        med = statistics.median
+        f, f1, f3 = _ratio(b, plain, "fps")
+        c, c1, c3 = _ratio(b, plain, "cpu")
         print(
-            f"{b.name:16s} {med(r['fps'] for r in b.rounds):7.1f} {med(r['p50_ms'] for r in b.rounds):7.1f} "
-            f"{med(r['p95_ms'] for r in b.rounds):7.1f} {med(ratios):6.3f} {f'({q1:.3f}-{q3:.3f})':>13s} "
-            f"{b.first_frame_ms:15.0f}"
+            f"{b.name:16s} {med(r['fps'] for r in b.rounds):6.1f} {med(r['p50_ms'] for r in b.rounds):6.1f} "
+            f"{med(r['p95_ms'] for r in b.rounds):6.1f} {f:8.3f} {f'({f1:.3f}-{f3:.3f})':>13s} "
+            f"{med(r['cpu_ms'] for r in b.rounds):12.2f} {c:8.3f} {f'({c1:.3f}-{c3:.3f})':>13s} "
+            f"{b.first_frame_ms:14.0f}"
         )
-    ratio = statistics.median(r["fps"] / p["fps"] for r, p in zip(benches[1].rounds, plain.rounds))
+    f, _, _ = _ratio(benches[1], plain, "fps")
+    c, _, _ = _ratio(benches[1], plain, "cpu")
     print(
-        f"frame-rate ratio viewer / plain (median of per-cycle ratios): {ratio:.3f}; "
-        f"target >= 0.9: {'met' if ratio >= 0.9 else 'NOT met'}"
+        f"frame-rate ratio viewer / plain (median of per-cycle ratios): {f:.3f} by frame times, {c:.3f} by "
+        f"CPU time per frame; target >= 0.9: {'met' if min(f, c) >= 0.9 else 'NOT met'}"
     )
     for b in benches[:2]:
         parts = ", ".join(f"{k} {v:.0f}" for k, v in b.alloc.items() if v >= 1) or "none"
         print(f"allocated per frame, {b.name}: {sum(b.alloc.values()):.0f} B ({parts})")
 
 
+def probe_page(browser, url: str):
+    """Open the capture page once: the canvas size the endoscope view takes, and what the page loads."""
+    page = browser.new_page(viewport={"width": 1400, "height": 860})
+    page.set_default_timeout(300_000)
+    page.goto(url)
+    page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.ready", polling=200)
+    w, h = page.evaluate("[window.ralpmrViewer.endoViewport.w, window.ralpmrViewer.endoViewport.h]")
+    weight = page_weight(page)
+    page.close()
+    return (w, h), weight
+
+
 def run_browser(args, url, case, capture_id):
     from playwright.sync_api import sync_playwright
 
     gl = [] if args.gpu else ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-    flags = gl + ["--ignore-gpu-blocklist", "--disable-gpu-vsync", "--disable-frame-rate-limit"]
+    unlimited = gl + ["--ignore-gpu-blocklist", "--disable-gpu-vsync", "--disable-frame-rate-limit"]
+    page_url = f"{url}/cases/{case.name}/captures/{capture_id}"
+    benches: list[Bench] = []
+    saves: list[dict] = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=flags)
-        probe = Bench(
-            "viewer",
-            f"{url}/cases/{case.name}/captures/{capture_id}",
-            "window.ralpmrViewer && window.ralpmrViewer.ready",
-            "window.ralpmrViewer",
-        )
-        responses: list = []
-        page = browser.new_page(viewport={"width": 1400, "height": 860})
-        page.on("response", responses.append)
-        probe.page = page
-        page.set_default_timeout(300_000)
-        page.goto(probe.url)
-        page.wait_for_function(probe.ready, polling=200)
-        w, h = page.evaluate("[window.ralpmrViewer.endoViewport.w, window.ralpmrViewer.endoViewport.h]")
-        unpacked, sent, files = page_weight(responses)
-        page.close()
-        benches = make_benches(url, case.name, capture_id, w, h, args.without, args.variant)
-        for b in benches:
-            b.open(browser)
-        for b in benches[:2]:
-            b.alloc = allocations_per_frame(b, args.frames)
-        measure_frame_rates(benches, args.rounds, args.frames)
-        saves = save_round_trips(benches[1], case, capture_id, args.saves) if args.saves else []
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=unlimited)
+        (w, h), weight = probe_page(browser, page_url)
+        if not args.saves_only:
+            benches = make_benches(url, case.name, capture_id, w, h, args.without, args.variant)
+            for b in benches:
+                b.open(browser)
+            for b in benches[:2]:
+                b.alloc = allocations_per_frame(b, args.frames)
+            measure_frame_rates(benches, args.rounds, args.frames)
         browser.close()
-    return benches, w, h, (unpacked, sent, files), saves
+        if args.saves:
+            # Saves in a browser as a surgeon's runs it (frames paced by the display): with the frame-rate
+            # limit off, the render loop takes every turn of the page's main thread, and the save's
+            # response and the new overlay wait behind it for tens of seconds (measured: 52 s).
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=gl)
+            bench = Bench("viewer", page_url, "window.ralpmrViewer && window.ralpmrViewer.ready", "window.ralpmrViewer")
+            bench.open(browser)
+            saves = save_round_trips(bench, case, capture_id, args.saves)
+            browser.close()
+    return benches, w, h, weight, saves
 
 
 def main() -> int:
@@ -423,6 +466,7 @@ def main() -> int:
         help="also measure the viewer page with this query string",
     )
     ap.add_argument("--saves", type=int, default=5, help="save round trips to time (0: none)")
+    ap.add_argument("--saves-only", action="store_true", help="time the save round trip only")
     ap.add_argument("--gpu", action="store_true", help="use the machine's GPU instead of SwiftShader")
     args = ap.parse_args()
 
@@ -448,7 +492,8 @@ def main() -> int:
         url, server = serve(cases, bench)
         benches, w, h, weight, saves = run_browser(args, url, case, capture_id)
         server.should_exit = True
-    report(benches, triangles, w, h, args)
+    if benches:
+        report(benches, triangles, w, h, args)
     unpacked, sent, files = weight
     print(
         f"page and assets besides the scenes: {unpacked / 1e6:.2f} MB unpacked, {sent / 1e6:.2f} MB sent, "

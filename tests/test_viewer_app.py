@@ -94,6 +94,15 @@ def test_page_and_its_assets_fit_in_3_mb_and_come_from_this_server(local):
     assert "http://" not in html and "https://" not in html  # nothing from the internet
 
 
+def test_libraries_are_gzipped_but_overlays_and_scenes_go_as_they_are(local):
+    # A PNG does not shrink and a scene little: compressing them would only delay the overlay after a save.
+    r = local.get("/vendor/three/build/three.core.js", headers={"Accept-Encoding": "gzip"})
+    assert r.status_code == 200 and r.headers.get("content-encoding") == "gzip"
+    for path in ("/api/cases/demo/captures/first/overlay.png", "/api/cases/demo/captures/first/scene.glb"):
+        r = local.get(path, headers={"Accept-Encoding": "gzip"})
+        assert r.status_code == 200 and "content-encoding" not in r.headers, path
+
+
 @pytest.mark.parametrize("path", [
     "/api/cases/..", "/api/cases/%2e%2e", "/api/cases/demo%2F..", "/api/cases/nope", "/api/cases/.hidden",
     "/api/cases/demo/captures/nope", "/api/cases/demo/captures/..%2Ffirst", "/api/cases/demo/captures/first/left.png",

@@ -132,6 +132,17 @@ def test_demo_capture_loads_with_no_console_errors_and_lists_the_scene_nodes(cap
         "MeshBasicMaterial"
 
 
+def test_the_page_and_what_it_loads_besides_the_scenes_fit_in_3_mb_from_this_server(capture_page, server):
+    # Everything the page loaded, as the browser counts it (Resource Timing), not a list of expected files.
+    loaded = capture_page.js("""() => [performance.getEntriesByType('navigation')[0],
+        ...performance.getEntriesByType('resource')].map((e) => [e.name, e.decodedBodySize])""")
+    assert all(url.startswith(server + "/") for url, _ in loaded), loaded  # nothing from the internet
+    page = {url[len(server):]: size for url, size in loaded if "/api/" not in url}
+    assert {"/static/viewer.js", "/vendor/three/build/three.core.js", "/vendor/three/build/three.module.js",
+            "/vendor/three/examples/jsm/controls/TransformControls.js"} <= set(page), page
+    assert sum(page.values()) <= 3_000_000, page
+
+
 def test_hiding_a_structure_changes_the_pixels_where_it_was(capture_page):
     p = capture_page
     before = p.canvas()

@@ -33,7 +33,7 @@ from pathlib import Path
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
-from starlette.middleware.gzip import GZipMiddleware
+from starlette.middleware.gzip import DEFAULT_EXCLUDED_CONTENT_TYPES, GZipMiddleware
 from starlette.requests import Request
 from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.routing import Mount, Route
@@ -61,6 +61,9 @@ _HERE = Path(__file__).resolve().parent
 #: Largest request body accepted (an alignment is a few hundred bytes).
 MAX_BODY_BYTES = 16_384
 _NO_STORE = {"Cache-Control": "no-store"}
+#: Sent as they are: a PNG does not shrink (2.2 MB overlay: 0.1 % for 0.2 s of the server's loop) and a
+#: scene little (4.3 MB: 14 % for 0.47 s), so gzip would only delay the overlay after every save.
+_NOT_GZIPPED = (*DEFAULT_EXCLUDED_CONTENT_TYPES, "image/png", "model/gltf-binary")
 
 
 class MissingWebLibraries(RalpmrError):
@@ -245,7 +248,7 @@ def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = Tru
     vendor = check_web_libraries()
     middleware = [Middleware(TokenGate, token=token, secure_cookie=secure_cookie)]
     if gzip:
-        middleware.append(Middleware(GZipMiddleware, minimum_size=1024))
+        middleware.append(Middleware(GZipMiddleware, minimum_size=1024, exclude_content_types=_NOT_GZIPPED))
     app = Starlette(routes=_routes(_Handlers(cases_dir), vendor), middleware=middleware)
     app.state.cases_dir = cases_dir
     return app

@@ -540,6 +540,7 @@ function initGizmo() {
   gizmo.addEventListener('objectChange', markDirty);
   V.scene.add(gizmo.getHelper());
   V.gizmo = gizmo;
+  if (params.get('extra') !== 'gizmo-every-frame') updateGizmoOnChange(gizmo); // TEMP
   const mode = (m) => {
     gizmo.setMode(m);
     $('btn-move').classList.toggle('on', m === 'translate');
@@ -550,6 +551,29 @@ function initGizmo() {
   $('lock').addEventListener('change', (e) => setLocked(e.target.checked));
   $('btn-save').onclick = () => saveAlignment();
   $('btn-discard').onclick = () => { setPivotMatrix(V.pivotStart.clone()); V.dirty = false; $('btn-save').disabled = true; $('btn-discard').disabled = true; };
+}
+
+/**
+ * TransformControls re-poses its ~60 handles on every frame, allocating as it goes (arrays, a
+ * quaternion), although nothing about them changes unless the camera, the attached object or one of
+ * the control's properties does (every property change fires 'change'): re-pose only then.
+ */
+function updateGizmoOnChange(gizmo) {
+  const root = gizmo.getHelper();
+  const full = root.updateMatrixWorld;
+  const seen = { stale: true, camera: null, cameraWorld: new THREE.Matrix4(), projection: new THREE.Matrix4(), object: new THREE.Matrix4() };
+  gizmo.addEventListener('change', () => { seen.stale = true; });
+  root.updateMatrixWorld = function updateIfChanged(force) {
+    const cam = gizmo.camera, obj = gizmo.object;
+    if (!force && !seen.stale && cam === seen.camera && cam.matrixWorld.equals(seen.cameraWorld) &&
+        cam.projectionMatrix.equals(seen.projection) && (!obj || obj.matrixWorld.equals(seen.object))) return;
+    full.call(this, force);
+    seen.stale = false;
+    seen.camera = cam;
+    seen.cameraWorld.copy(cam.matrixWorld);
+    seen.projection.copy(cam.projectionMatrix);
+    if (obj) seen.object.copy(obj.matrixWorld);
+  };
 }
 
 function setLocked(on) {
