@@ -93,7 +93,7 @@ MEASURE_JS = """async (n) => {
 
 def ensure_capture(case: Path) -> tuple[Path, str]:
     """The demo case with pre-op and a capture (made like `ralpmr demo` if missing)."""
-    from ralpmr.capture import run_capture
+    from ralpmr.pipeline.capture import run_capture
     from ralpmr.cli.demo import ensure_demo_case
     from ralpmr.shape.preop import run_preop
 
@@ -118,7 +118,7 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     from ralpmr.io.calibration import load_calibration
     from ralpmr.pipeline.record import CaptureRecord
     from ralpmr.scene.gltf import DEFAULT_MAX_TRIANGLES, build_capture_scene
-    from ralpmr.shape.preop import load_preop
+    from ralpmr.pipeline.preop import load_preop
 
     folder = case / "captures" / capture_id
     rec = CaptureRecord(folder)
@@ -128,15 +128,15 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
         folder / "calibration.json" if (folder / "calibration.json").is_file() else case / "calibration.json"
     )
     V, F, uv = rec.surface()
-    total = sum(len(f) for _, f in preop["meshes"].values()) + len(F)
+    total = sum(len(f) for _, f in preop.meshes.values()) + len(F)
     while total < 1.3 * DEFAULT_MAX_TRIANGLES:  # enough triangles that the budget, not the data, decides
         V, F, attrs = trimesh.remesh.subdivide(V, F, vertex_attributes={"uv": uv})
         uv = attrs["uv"]
-        total = sum(len(f) for _, f in preop["meshes"].values()) + len(F)
+        total = sum(len(f) for _, f in preop.meshes.values()) + len(F)
     left = cv2.imread(str(rec.left_image()))
     image = cv2.imencode(".png", left)[1].tobytes()
     sb = build_capture_scene(
-        preop["meshes"],
+        preop.meshes,
         np.array(reg["T_mri_to_camera"]),
         (V, F, uv, image),
         {"case_id": case.name, "capture_id": capture_id},
@@ -304,7 +304,7 @@ def page_weight(page) -> tuple[int, int, list[tuple[str, int]]]:
 
 def save_round_trips(bench: Bench, case: Path, capture_id: str, n: int) -> list[dict]:
     """Save clicks on the live page (1 mm moves, alternating) beside nudge_capture called in-process."""
-    from ralpmr.capture import nudge_capture
+    from ralpmr.pipeline.nudge import nudge_capture
 
     page, out = bench.page, []
     bench.loop(True)
