@@ -93,8 +93,8 @@ MEASURE_JS = """async (n) => {
 
 def ensure_capture(case: Path) -> tuple[Path, str]:
     """The demo case with pre-op and a capture (made like `ralpmr demo` if missing)."""
-    from ralpmr.pipeline.capture import run_capture
     from ralpmr.cli.demo import ensure_demo_case
+    from ralpmr.pipeline.capture import run_capture
     from ralpmr.shape.preop import run_preop
 
     ensure_demo_case(case)
@@ -116,9 +116,9 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     import trimesh.remesh
 
     from ralpmr.io.calibration import load_calibration
+    from ralpmr.pipeline.preop import load_preop
     from ralpmr.pipeline.record import CaptureRecord
     from ralpmr.scene.gltf import DEFAULT_MAX_TRIANGLES, build_capture_scene
-    from ralpmr.pipeline.preop import load_preop
 
     folder = case / "captures" / capture_id
     rec = CaptureRecord(folder)

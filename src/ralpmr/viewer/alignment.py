@@ -106,8 +106,8 @@ def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None
     BadRequest
         No such history entry.
     """
-    from ..pipeline.nudge import revert_capture
     from ..errors import InputDataError
+    from ..pipeline.nudge import revert_capture
 
     try:
         return revert_capture(case_path, capture_id, to_entry, user=user, source="viewer").to_json()
