@@ -339,7 +339,7 @@ def test_webxr_session_under_an_emulated_headset_grab_scale_lock_and_save(browse
     p.close()
 
 
-def test_mr_plane_grabbed_in_vr_moves_through_the_volume(browser, server, cases):
+def test_in_vr_the_mr_plane_is_grabbed_through_the_volume_the_trigger_measures_and_b_locks(browser, server, cases):
     p = Page(browser, server + "/cases/demo?xr=emulate")
     p.page.wait_for_function("!document.getElementById('btn-vr').disabled", timeout=30_000)
     p.page.locator("#btn-vr").click()
@@ -366,5 +366,26 @@ def test_mr_plane_grabbed_in_vr_moves_through_the_volume(browser, server, cases)
     moved = p.js("window.ralpmrViewer.mri.planes.axial.index") - index0
     # up in the room is superior (+S) in the planning scene: 5 cm / scale -> mm / spacing slices
     assert moved == pytest.approx(0.05 / k * 1000 / spacing, abs=1.0)
+    # point-to-point measurement with the trigger: ray up, above everything, so each point is the controller tip
+    up = "quaternion.set(Math.SQRT1_2, 0, 0, Math.SQRT1_2)"
+    offset = np.array([0.04, 0.0, 0.03])  # 5 cm in the room
+    for pos in (np.array(centre) + [0, 0.3, 0], np.array(centre) + [0, 0.3, 0] + offset):
+        p.js(f"([x, y, z]) => {{ {ctrl}.position.set(x, y, z); {ctrl}.{up}; }}", pos.tolist())
+        _xr_frames(p)
+        p.js(f"{ctrl}.updateButtonValue('trigger', 1)")
+        _xr_frames(p)
+        p.js(f"{ctrl}.updateButtonValue('trigger', 0)")
+        _xr_frames(p)
+    assert p.js("window.ralpmrViewer.ruler.distance") == pytest.approx(0.05 / k * 1000, rel=1e-3)
+    shown = f"{0.05 / k * 1000:.1f} mm"
+    assert p.js("window.ralpmrViewer.ruler.group.userData.label !== undefined")  # drawn in the view, labelled
+    assert p.js("document.getElementById('measure-out').textContent") == shown
+    # B locks and unlocks the models from inside the session
+    for expected in (True, False):
+        p.js(f"{ctrl}.updateButtonValue('b-button', 1)")
+        _xr_frames(p)
+        p.js(f"{ctrl}.updateButtonValue('b-button', 0)")
+        _xr_frames(p)
+        assert p.js("window.ralpmrViewer.locked") is expected
     assert p.errors() == [], p.messages
     p.close()

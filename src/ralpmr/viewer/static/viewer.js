@@ -540,7 +540,7 @@ function initGizmo() {
   gizmo.addEventListener('objectChange', markDirty);
   V.scene.add(gizmo.getHelper());
   V.gizmo = gizmo;
-  if (params.get('extra') !== 'gizmo-every-frame') updateGizmoOnChange(gizmo); // TEMP
+  updateGizmoOnChange(gizmo);
   const mode = (m) => {
     gizmo.setMode(m);
     $('btn-move').classList.toggle('on', m === 'translate');
@@ -943,7 +943,6 @@ async function showCase(caseId, captureId) {
   frameAll();
   if (captureId && V.endoscope && params.get('view') !== 'overview') enterEndoscopeView();
   if (WITHOUT.has('panel')) for (const id of ['topbar', 'panel', 'overlay-img']) $(id).style.visibility = 'hidden';
-  if (params.get('extra') === 'light2') { const l = new THREE.DirectionalLight(0xffffff, 1.8); l.position.set(0.2, 0.4, 1); V.camera.add(l); } // TEMP
   V.renderer.setAnimationLoop(render);
   // Ready once the first frame is on screen.
   await new Promise((res) => requestAnimationFrame(() => requestAnimationFrame(res)));
