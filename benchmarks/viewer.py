@@ -184,12 +184,14 @@ class Bench:
     def open(self, browser):
         self.page = browser.new_page(viewport={"width": 1400, "height": 860})
         self.page.set_default_timeout(300_000)
-        self.page.goto(self.url)
+        self.page.goto(self.url, wait_until="commit")  # ready is the page's own flag, after its first frame
         self.page.wait_for_function(self.ready, polling=200)
         self.first_frame_ms = self.page.evaluate(f"{self.obj}.firstFrameMs")
         self.loop(False)
 
     def loop(self, on: bool):
+        if on:  # only the front tab is visible, and a hidden tab gets (almost) no animation frames
+            self.page.bring_to_front()
         self.page.evaluate(f"{self.obj}.setLoop({'true' if on else 'false'})")
 
     def frames(self) -> int:
@@ -345,7 +347,9 @@ def save_round_trips(bench: Bench, case: Path, capture_id: str, n: int) -> list[
     return out
 
 
-def make_benches(url: str, case: str, capture_id: str, w: int, h: int, without: list[str], extra: list[str]):
+def make_benches(
+    url: str, case: str, capture_id: str, w: int, h: int, without: list[str], extra: list[str], all_too: bool = True
+):
     page = f"{url}/cases/{case}/captures/{capture_id}"
     ready = "window.ralpmrViewer && window.ralpmrViewer.ready"
     plain_ready = "window.bench && window.bench.firstFrameMs"
@@ -355,7 +359,7 @@ def make_benches(url: str, case: str, capture_id: str, w: int, h: int, without: 
     ]
     for x in without:
         benches.append(Bench(f"viewer-{x}", f"{page}?without={x}", ready, "window.ralpmrViewer"))
-    if len(without) > 1:
+    if len(without) > 1 and all_too:
         benches.append(Bench("viewer-all", f"{page}?without={','.join(without)}", ready, "window.ralpmrViewer"))
     for spec in extra:
         name, _, query = spec.partition("=")
@@ -428,7 +432,7 @@ def run_browser(args, url, case, capture_id):
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=unlimited)
         (w, h), weight = probe_page(browser, page_url)
         if not args.saves_only:
-            benches = make_benches(url, case.name, capture_id, w, h, args.without, args.variant)
+            benches = make_benches(url, case.name, capture_id, w, h, args.without, args.variant, not args.no_all)
             for b in benches:
                 b.open(browser)
             for b in benches[:2]:
@@ -466,6 +470,7 @@ def main() -> int:
         help="also measure the viewer page with this query string",
     )
     ap.add_argument("--saves", type=int, default=5, help="save round trips to time (0: none)")
+    ap.add_argument("--no-all", action="store_true", help="no viewer-all page (everything of --without left out)")
     ap.add_argument("--saves-only", action="store_true", help="time the save round trip only")
     ap.add_argument("--gpu", action="store_true", help="use the machine's GPU instead of SwiftShader")
     args = ap.parse_args()
