@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.pipeline.capture import run_capture
-from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
+from ralpmr.pipeline.capture import run_capture
+from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
+from ralpmr.pipeline.preop import run_preop
 from ralpmr.scene.gltf import read_glb
-from ralpmr.shape.preop import run_preop
 from ralpmr.transforms import apply_transform, rotation_angle_deg
 
 ORGANS = ["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"]
@@ -105,14 +105,14 @@ def test_two_captures_at_once_get_two_complete_folders(case):
 def test_a_capture_killed_half_way_leaves_no_complete_looking_folder(case, monkeypatch):
     import ralpmr.pipeline.record as record
 
-    write = record._write
+    write = record._write_file
 
     def killed(folder, name, data):
-        if name == "scene.glb":
+        if name == "points.ply":  # after scene.glb and overlay.png were written
             raise KeyboardInterrupt
         return write(folder, name, data)
 
-    monkeypatch.setattr(record, "_write", killed)
+    monkeypatch.setattr(record, "_write_file", killed)
     with pytest.raises(KeyboardInterrupt):
         run_capture(case, *_pair(case), capture_id="killed")
     assert not (case / "captures" / "killed").exists()
@@ -257,14 +257,14 @@ def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path)
 
 def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     """Capture and nudge both render through render_outputs: check the written scene and a re-render."""
-    from ralpmr.pipeline.render import render_outputs
     from ralpmr.io.calibration import load_calibration
     from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.render import render_outputs
 
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
-    rerendered, _, _ = render_outputs(left, preop.meshes, np.eye(4), calib, "ok", "")
+    rerendered, _, _ = render_outputs(left, preop, np.eye(4), calib, "ok", "")
     for gltf, _ in (read_glb(first_capture.folder / "scene.glb"), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]
