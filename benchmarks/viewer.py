@@ -403,9 +403,11 @@ def report(benches: list[Bench], triangles: int, w: int, h: int, args) -> None:
         f"frame-rate ratio viewer / plain (median of per-cycle ratios): {f:.3f} by frame times, {c:.3f} by "
         f"CPU time per frame; target >= 0.9: {'met' if min(f, c) >= 0.9 else 'NOT met'}"
     )
-    for b in benches[:2]:
-        parts = ", ".join(f"{k} {v:.0f}" for k, v in b.alloc.items() if v >= 1) or "none"
-        print(f"allocated per frame, {b.name}: {sum(b.alloc.values()):.0f} B ({parts})")
+
+
+def print_allocations(b: Bench) -> None:
+    parts = ", ".join(f"{k} {v:.0f}" for k, v in b.alloc.items() if v >= 1) or "none"
+    print(f"allocated per frame, {b.name}: {sum(b.alloc.values()):.0f} B ({parts})", flush=True)
 
 
 def probe_page(browser, url: str):
@@ -437,6 +439,7 @@ def run_browser(args, url, case, capture_id):
                 b.open(browser)
             for b in benches[:2]:
                 b.alloc = allocations_per_frame(b, args.frames)
+                print_allocations(b)
             measure_frame_rates(benches, args.rounds, args.frames)
         browser.close()
         if args.saves:
@@ -446,6 +449,9 @@ def run_browser(args, url, case, capture_id):
             browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=gl)
             bench = Bench("viewer", page_url, "window.ralpmrViewer && window.ralpmrViewer.ready", "window.ralpmrViewer")
             bench.open(browser)
+            if args.saves_only:  # one tab: what the viewer allocates per frame, as a surgeon's browser runs it
+                bench.alloc = allocations_per_frame(bench, args.frames)
+                print_allocations(bench)
             saves = save_round_trips(bench, case, capture_id, args.saves)
             browser.close()
     return benches, w, h, weight, saves
