@@ -1,12 +1,10 @@
 """The viewer's frame rate beside three.js's plain glTF viewer on the same 125k-triangle capture scene,
 what each of the viewer's pieces costs, what it allocates per frame, its page weight and its save round trip.
 
-    python benchmarks/viewer.py [--frames 100] [--rounds 7] [--case cases/demo]
-                                [--without gizmo,labels,lines,mri,panel] [--saves 5]
+    python benchmarks/viewer.py [--frames 100] [--rounds 7] [--case cases/demo] [--without gizmo,labels,...] [--saves 5]
 
-Workload: the demo capture (made with ``ralpmr demo``'s steps if the case has none), its
-scene rebuilt at the paper's budget: every pre-op structure at full resolution and the
-stereo surface subdivided, written with the 125,000-triangle budget (so decimated to it).
+Workload: the demo capture, its scene rebuilt from full-resolution structures and a subdivided
+stereo surface, written with the 125,000-triangle budget (so decimated to it).
 
 Pages, same scene, same canvas size (the endoscope image's aspect), same browser, same run,
 all loaded once and then measured one at a time (the others' render loops stopped):
@@ -17,20 +15,16 @@ all loaded once and then measured one at a time (the others' render loops stoppe
 - ``viewer-X`` for each X of ``--without``: the viewer with that piece left out
   (``?without=X``), ``viewer-all`` with all of them left out: the ablation.
 
-Robustness on a loaded machine: ``--rounds`` cycles; in each, every page renders a warm-up
-burst and then ``--frames`` measured frames, in an order rotated from cycle to cycle; a
-page's ratio is taken to ``plain`` *in the same cycle* and the median over cycles is
-reported (with the spread), so load that comes and goes hits both sides of each ratio.
+Robustness under load: ``--rounds`` cycles of a warm-up burst and ``--frames`` measured frames per
+page, order rotated per cycle; ratios to ``plain`` in the same cycle, median (and quartiles) over cycles.
 
-Measured: frames per second and frame time p50/p95 (requestAnimationFrame timestamps,
-vsync and frame-rate limit off); page load to first frame; bytes allocated per frame by
-each script (V8's sampling heap profiler over ``--frames`` frames, collected objects
-included; "nothing may allocate per frame"); the page's weight (every file it loads besides
-the API's scenes and data, as sent and unpacked); and ``--saves`` save round trips
-(Save click -> registration back, -> re-rendered overlay on screen, with the capture API's
-own time from ``Server-Timing``) beside ``nudge_capture`` called in-process, with the load
-average.  Headless Chromium with software GL (SwiftShader) unless ``--gpu``: absolute numbers
-say little about a headset, the ratio is the point.  Targets (issue 14): viewer >= 0.9 x the
+Measured: frames per second and frame time p50/p95 (requestAnimationFrame times, vsync and
+frame-rate limit off) and the browser's CPU time per frame; page load to first frame; bytes
+allocated per frame by each script (V8's sampling heap profiler, collected objects included);
+the page's weight (every file it loads besides the API's scenes and data); ``--saves`` save round
+trips (Save click -> registration back -> re-rendered overlay on screen, the capture API's own
+time from ``Server-Timing``) beside ``nudge_capture`` in-process, with the load average.
+SwiftShader unless ``--gpu``: the ratio is the point.  Targets (issue 14): viewer >= 0.9 x the
 plain page's frame rate; save round trip <= 1.5 s; page and assets <= 3 MB besides the scenes.
 """
 
@@ -55,30 +49,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-PLAIN_PAGE = """<!doctype html><html><head><meta charset="utf-8"><link rel="icon" href="data:,">
-<script type="importmap">{"imports": {"three": "/vendor/three/build/three.module.js",
-"three/addons/": "/vendor/three/examples/jsm/"}}</script>
-<style>html,body{margin:0;background:#000} canvas{display:block}</style></head><body><canvas id="c"></canvas>
-<script type="module">
-import * as THREE from 'three';
-import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
-const q = new URLSearchParams(location.search);
-const w = +q.get('w'), h = +q.get('h');
-const renderer = new THREE.WebGLRenderer({ canvas: document.getElementById('c'), antialias: true });
-renderer.setPixelRatio(1); renderer.setSize(w, h);
-const scene = new THREE.Scene();
-scene.add(new THREE.HemisphereLight(0xffffff, 0x303840, 1.6));
-const gltf = await new GLTFLoader().loadAsync(q.get('scene'));
-scene.add(gltf.scene);
-const camera = gltf.cameras[0];
-camera.add(new THREE.DirectionalLight(0xffffff, 1.8)); scene.add(camera);
-camera.aspect = w / h; camera.updateProjectionMatrix();
-const loop = () => { window.bench.frames++; renderer.render(scene, camera); };
-window.bench = { frames: 0, setLoop: (on) => renderer.setAnimationLoop(on ? loop : null) };
-renderer.setAnimationLoop(loop);
-await new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)));
-window.bench.firstFrameMs = performance.now();
-</script></body></html>"""
+#: three.js's plain glTF viewer: GLTFLoader, two lights, the scene's camera; nothing else.
+PLAIN_PAGE = (Path(__file__).with_name("viewer_plain.html")).read_text()
 
 MEASURE_JS = """async (n) => {
   const t = [];
