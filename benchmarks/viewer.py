@@ -3,11 +3,9 @@ what each of the viewer's pieces costs, what it allocates per frame, its page we
 
     python benchmarks/viewer.py [--frames 100] [--rounds 7] [--case cases/demo] [--without gizmo,labels,...] [--saves 5]
 
-Workload: the demo capture, its scene rebuilt from full-resolution structures and a subdivided
-stereo surface, written with the 125,000-triangle budget (so decimated to it).
+Workload: the demo capture's scene rebuilt at the 125,000-triangle budget from full-resolution parts.
 
-Pages, same scene, same canvas size (the endoscope image's aspect), same browser, same run,
-all loaded once and then measured one at a time (the others' render loops stopped):
+Pages, same scene, same canvas (the endoscope image's aspect), same browser, same run, one at a time:
 
 - ``plain``: a page with only three.js's GLTFLoader, two lights and the scene's glTF camera;
 - ``viewer``: the capture page of ``ralpmr view`` in its endoscope view (structures, stereo
@@ -149,7 +147,7 @@ class Bench:
     def __init__(self, name: str, url: str, ready: str, obj: str):
         self.name, self.url, self.ready, self.obj = name, url, ready, obj
         self.page = None
-        self.first_frame_ms = None
+        self.first_frames_ms: list[float] = []
         self.rounds: list[dict] = []
         self.alloc: dict[str, float] = {}
 
@@ -158,7 +156,7 @@ class Bench:
         self.page.set_default_timeout(300_000)
         self.page.goto(self.url, wait_until="commit")  # ready is the page's own flag, after its first frame
         self.page.wait_for_function(self.ready, polling=200)
-        self.first_frame_ms = self.page.evaluate(f"{self.obj}.firstFrameMs")
+        self.first_frames_ms.append(self.page.evaluate(f"{self.obj}.firstFrameMs"))
         self.loop(False)
 
     def loop(self, on: bool):
@@ -237,17 +235,19 @@ def allocations_per_frame(bench: Bench, frames: int) -> dict[str, float]:
     return {k: v / n for k, v in sorted(out.items(), key=lambda kv: -kv[1])}
 
 
-def measure_frame_rates(benches: list[Bench], rounds: int, frames: int) -> None:
-    """Cycles of one warm-up and one measured burst per page, order rotated per cycle."""
+def measure_frame_rates(browser, benches: list[Bench], rounds: int, frames: int) -> None:
+    """Cycles of one warm-up and one measured burst per page (opened for it: with all pages kept open
+    in tabs, the second cycle stalled twice), order rotated per cycle."""
     for c in range(rounds):
         order = benches[c % len(benches) :] + benches[: c % len(benches)]
         for b in order:
+            b.open(browser)
             b.loop(True)
             b.page.evaluate(MEASURE_JS, 10)  # warm-up burst
             c0 = browser_cpu_seconds()
             dt = b.page.evaluate(MEASURE_JS, frames)
             r = stats(dt, browser_cpu_seconds() - c0)
-            b.loop(False)
+            b.page.close()
             b.rounds.append(r)
         plain = next(b for b in benches if b.name == "plain").rounds[-1]["fps"]
         line = ", ".join(f"{b.name} {b.rounds[-1]['fps']:.0f} ({b.rounds[-1]['cpu_ms']:.1f} ms CPU)" for b in benches)
@@ -367,7 +367,7 @@ def report(benches: list[Bench], triangles: int, w: int, h: int, args) -> None:
             f"{b.name:16s} {med(r['fps'] for r in b.rounds):6.1f} {med(r['p50_ms'] for r in b.rounds):6.1f} "
             f"{med(r['p95_ms'] for r in b.rounds):6.1f} {f:8.3f} {f'({f1:.3f}-{f3:.3f})':>13s} "
             f"{med(r['cpu_ms'] for r in b.rounds):12.2f} {c:8.3f} {f'({c1:.3f}-{c3:.3f})':>13s} "
-            f"{b.first_frame_ms:14.0f}"
+            f"{med(b.first_frames_ms):14.0f}"
         )
     f, _, _ = _ratio(benches[1], plain, "fps")
     c, _, _ = _ratio(benches[1], plain, "cpu")
@@ -407,12 +407,12 @@ def run_browser(args, url, case, capture_id):
         (w, h), weight = probe_page(browser, page_url)
         if not args.saves_only:
             benches = make_benches(url, case.name, capture_id, w, h, args.without, args.variant, not args.no_all)
-            for b in benches:
-                b.open(browser)
             for b in benches[:2]:
+                b.open(browser)
                 b.alloc = allocations_per_frame(b, args.frames)
+                b.page.close()
                 print_allocations(b)
-            measure_frame_rates(benches, args.rounds, args.frames)
+            measure_frame_rates(browser, benches, args.rounds, args.frames)
         browser.close()
         if args.saves:
             # Saves in a browser as a surgeon's runs it (frames paced by the display): with the frame-rate
