@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import vertex_normals
+from ..geometry import o3d_tensor, raycasting_scene, vertex_normals
 from ..io.calibration import CameraIntrinsics, StereoCalibration
 from ..transforms import apply_transform, invert_transform
 from .camera import pixel_ray_grid
@@ -85,22 +85,15 @@ class RayCaster:
     """open3d ray casting against a :class:`SceneMesh`."""
 
     def __init__(self, scene: SceneMesh):
-        import open3d as o3d
-
         self.mesh = scene
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor(scene.vertices.astype(np.float32)),
-            o3d.core.Tensor(scene.faces.astype(np.uint32)),
-        )
+        self._scene = raycasting_scene(scene.vertices.astype(np.float32), scene.faces.astype(np.uint32))
 
     def cast(self, origin: np.ndarray, directions: np.ndarray) -> dict:
         """Cast rays ``origin + t d``; returns ``t`` (inf on a miss), ``face`` (-1), ``uv`` barycentrics."""
-        import open3d as o3d
 
         d = np.asarray(directions, np.float32).reshape(-1, 3)
         rays = np.concatenate([np.broadcast_to(np.asarray(origin, np.float32), d.shape), d], axis=1)
-        ans = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
+        ans = self._scene.cast_rays(o3d_tensor(np.ascontiguousarray(rays)))
         t = ans["t_hit"].numpy().astype(np.float64)
         face = ans["primitive_ids"].numpy().astype(np.int64)
         face[~np.isfinite(t)] = -1
@@ -218,7 +211,7 @@ def finish_image(
     import cv2
 
     w, h = image_size
-    img = radiance.reshape(h, w, 3) * exposure
+    img: np.ndarray = radiance.reshape(h, w, 3) * exposure
     u = ((np.arange(w, dtype=np.float32) - cam.K[0, 2]) / (0.5 * np.hypot(w, h))) ** 2
     v = ((np.arange(h, dtype=np.float32) - cam.K[1, 2]) / (0.5 * np.hypot(w, h))) ** 2
     img *= (1.0 - 0.35 * (u[None, :] + v[:, None]))[..., None]
@@ -259,7 +252,7 @@ def render_stereo(
     right_origin = -calib.R.T @ calib.T
     light = 0.5 * right_origin + np.array([0.0, 1.5, 0.0])  # light guide just below the lenses
     out: dict = {"names": scene.names}
-    ref = None
+    ref: float | None = None
     for which in ("left", "right"):
         origin, dirs = camera_rays(calib, which, (ray_grids or {}).get(which))
         hit = caster.cast(origin, dirs)
@@ -272,6 +265,7 @@ def render_stereo(
             ref = float(np.nanmedian(t)) if np.isfinite(t).any() else 80.0
         else:
             t = hit["t"]
+        assert ref is not None  # the left view, rendered first, sets it
         rad = shade(scene, hit, origin, dirs, t, light, T_cam_to_mri, texture, ref)
         out[which] = finish_image(
             rad, calib.image_size, rng, calib.left if which == "left" else calib.right, haze=haze, haze_rgb=haze_rgb
