@@ -19,7 +19,9 @@ def _board(text: str) -> tuple[int, int]:
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
-        "calibrate", parents=[parent], help=HELP,
+        "calibrate",
+        parents=[parent],
+        help=HELP,
         description=(
             "Calibrate both endoscope cameras and the pair from checkerboard views. IMAGES holds "
             "left*/right* images (left-01.png, right-01.png, ...) or two sub-folders left/ and right/ "
@@ -31,12 +33,28 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         ),
         epilog="example: ralpmr calibrate calib/ --board 14x10 --square-mm 3 -o case/calibration.json",
     )
-    p.add_argument("images", metavar="IMAGES", help="folder of left*/right* checkerboard images (or left/ + right/ sub-folders)")
-    p.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 14x10")
+    p.add_argument(
+        "images", metavar="IMAGES", help="folder of left*/right* checkerboard images (or left/ + right/ sub-folders)"
+    )
+    p.add_argument(
+        "--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 14x10"
+    )
     p.add_argument("--square-mm", type=float, required=True, metavar="S", help="checkerboard square size in mm")
-    p.add_argument("-o", "--output", metavar="calibration.json", default="calibration.json", help="output calibration (default: %(default)s); ROS YAMLs go next to it")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="calibration.json",
+        default="calibration.json",
+        help="output calibration (default: %(default)s); ROS YAMLs go next to it",
+    )
     p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
-    p.add_argument("--outlier-sigma", type=float, default=4.0, metavar="K", help="reject views with error > median + K·MAD (default: %(default)s)")
+    p.add_argument(
+        "--outlier-sigma",
+        type=float,
+        default=4.0,
+        metavar="K",
+        help="reject views with error > median + K·MAD (default: %(default)s)",
+    )
     p.set_defaults(func=run)
     return p
 
@@ -47,16 +65,20 @@ def run(args) -> int:
     from ..io.atomic import atomic_write_json
     from ..stereo.calibrate import calibrate_and_save
 
-    calib, report = calibrate_and_save(args.images, args.board, args.square_mm, args.output,
-                                       outlier_sigma=args.outlier_sigma)
+    calib, report = calibrate_and_save(
+        args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma
+    )
     out = Path(args.output)
     if args.report:
         atomic_write_json(args.report, report)
     used, rejected = report["views_used"], report["views_rejected"]
-    print(f"stereo RMS {report['rms_px']:.3f} px (left {report['left_rms_px']:.3f} px, right {report['right_rms_px']:.3f} px), "
-          f"baseline {report['baseline_mm']:.2f} mm")
-    print(f"left  fx {calib.left.K[0, 0]:.1f} fy {calib.left.K[1, 1]:.1f} cx {calib.left.K[0, 2]:.1f} cy {calib.left.K[1, 2]:.1f}")
-    print(f"right fx {calib.right.K[0, 0]:.1f} fy {calib.right.K[1, 1]:.1f} cx {calib.right.K[0, 2]:.1f} cy {calib.right.K[1, 2]:.1f}")
+    print(
+        f"stereo RMS {report['rms_px']:.3f} px (left {report['left_rms_px']:.3f} px, "
+        f"right {report['right_rms_px']:.3f} px), "
+        f"baseline {report['baseline_mm']:.2f} mm"
+    )
+    for side, cam in (("left ", calib.left), ("right", calib.right)):
+        print(f"{side} fx {cam.K[0, 0]:.1f} fy {cam.K[1, 1]:.1f} cx {cam.K[0, 2]:.1f} cy {cam.K[1, 2]:.1f}")
     print(f"views used ({len(used)}): {', '.join(used)}")
     print(f"views rejected ({len(rejected)})" + (":" if rejected else ""))
     for r in rejected:

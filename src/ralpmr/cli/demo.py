@@ -7,7 +7,9 @@ HELP = "generate the demo phantom case (first use), run pre-op and one intra-op 
 
 def add_parser(sub, parent):
     p = sub.add_parser(
-        "demo", parents=[parent], help=HELP,
+        "demo",
+        parents=[parent],
+        help=HELP,
         description=(
             "The whole pipeline on a digital phantom with exact ground truth: generates CASE "
             "(default cases/demo) with `ralpmr phantom` if it has no MRI yet, fits the pre-op models "
@@ -15,7 +17,9 @@ def add_parser(sub, parent):
             "Prints where the outputs are and the registration error against the phantom's truth."
         ),
     )
-    p.add_argument("case", nargs="?", default="cases/demo", metavar="CASE", help="demo case folder (default: %(default)s)")
+    p.add_argument(
+        "case", nargs="?", default="cases/demo", metavar="CASE", help="demo case folder (default: %(default)s)"
+    )
     p.add_argument("--seed", type=int, default=3, help="phantom seed when generating the case (default: %(default)s)")
     p.set_defaults(func=run)
     return p
@@ -35,7 +39,10 @@ def ensure_demo_case(case_dir, seed: int = 3):
     if case_dir.exists() and any(case_dir.iterdir()):
         from ..errors import CaseError
 
-        raise CaseError("exists but is not a complete demo case (no mri/ or calibration.json); remove it or pick another folder", path=case_dir)
+        raise CaseError(
+            "exists but is not a complete demo case (no mri/ or calibration.json); remove it or pick another folder",
+            path=case_dir,
+        )
     case_dir.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=case_dir.parent, prefix=f".{case_dir.name}.partial-") as tmp:
         make_phantom(tmp, seed=seed)
@@ -47,7 +54,6 @@ def ensure_demo_case(case_dir, seed: int = 3):
 
 
 def run(args) -> int:
-    import sys
     import time
 
     from ..pipeline.capture import run_capture
@@ -63,8 +69,10 @@ def run(args) -> int:
     reg = res.registration
     print(f"demo: capture {res.capture_id}: registration {reg.status}" + (f" ({reg.reason})" if reg.reason else ""))
     if reg.mean_residual_mm is not None:
-        print(f"demo:   mean residual {reg.mean_residual_mm:.2f} mm, coverage {reg.get('coverage', float('nan')):.2f}, "
-              f"capture {reg.timings_s['total']:.2f} s")
+        print(
+            f"demo:   mean residual {reg.mean_residual_mm:.2f} mm, coverage {reg.get('coverage', float('nan')):.2f}, "
+            f"capture {reg.timings_s['total']:.2f} s"
+        )
     te = reg.truth_errors
     if te:
         print("demo:   vs truth: " + ", ".join(f"{k} {v:.2f}" for k, v in te.items()))

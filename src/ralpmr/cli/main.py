@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ralpmr {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="<command>")
     parent = common_parent()
-    for name, module in COMMANDS:
+    for _name, module in COMMANDS:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
@@ -73,8 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..errors import RalpmrError
     from .. import log, progress
+    from ..errors import RalpmrError
 
     parser = build_parser()
     args = parser.parse_args(argv)

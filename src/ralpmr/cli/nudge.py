@@ -7,7 +7,9 @@ HELP = "manually correct a capture's registration (rotate/translate), keeping th
 
 def add_parser(sub, parent):
     p = sub.add_parser(
-        "nudge", parents=[parent], help=HELP,
+        "nudge",
+        parents=[parent],
+        help=HELP,
         description=(
             "Rotate (degrees, about the camera x, y, z axes through the registered prostate centre) and "
             "translate (mm, camera axes: x right, y down, z away) the registered pre-op models, then rewrite "
@@ -20,10 +22,17 @@ def add_parser(sub, parent):
     p.add_argument("capture", metavar="CAPTURE", help="capture id (folder name under CASE/captures/)")
     p.add_argument("--rotate-deg", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("RX", "RY", "RZ"))
     p.add_argument("--translate-mm", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("TX", "TY", "TZ"))
-    p.add_argument("--use-registration", metavar="registration.json",
-                   help="start from this transform (e.g. from `ralpmr register --landmarks`)")
-    p.add_argument("--revert", type=int, metavar="ENTRY",
-                   help="undo: restore the transform of history entry ENTRY (0 = automatic) as a new entry")
+    p.add_argument(
+        "--use-registration",
+        metavar="registration.json",
+        help="start from this transform (e.g. from `ralpmr register --landmarks`)",
+    )
+    p.add_argument(
+        "--revert",
+        type=int,
+        metavar="ENTRY",
+        help="undo: restore the transform of history entry ENTRY (0 = automatic) as a new entry",
+    )
     p.add_argument("--user", help="who made the correction (default: the login name)")
     p.set_defaults(func=run)
     return p
@@ -35,8 +44,15 @@ def run(args) -> int:
     if args.revert is not None:
         reg = revert_capture(args.case, args.capture, args.revert, user=args.user, source="cli")
     else:
-        reg = nudge_capture(args.case, args.capture, args.rotate_deg, args.translate_mm,
-                            registration_path=args.use_registration, user=args.user, source="cli")
+        reg = nudge_capture(
+            args.case,
+            args.capture,
+            args.rotate_deg,
+            args.translate_mm,
+            registration_path=args.use_registration,
+            user=args.user,
+            source="cli",
+        )
     if args.verbose:
         print(f"corrected; mean residual {reg.mean_residual_mm} mm; {len(reg.history)} history entries")
     return 0

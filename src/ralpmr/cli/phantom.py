@@ -9,7 +9,9 @@ HELP = "generate a digital phantom case (MRI DICOM + RTSTRUCT, stereo views, cal
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
-        "phantom", parents=[parent], help=HELP,
+        "phantom",
+        parents=[parent],
+        help=HELP,
         description=(
             "Write OUT_DIR/case/ — a complete case: mri/ (axial T2-like MR DICOM series, 0.5 mm pixels, "
             "3 mm slices, plus rtstruct.dcm with Prostate, Bladder, Rectum, SeminalVesicles, Urethra, NVB_L, "
@@ -25,15 +27,32 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         epilog="example: ralpmr phantom /tmp/p --seed 3 && ralpmr preop /tmp/p/case",
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="output folder (created; its parent must exist)")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed: anatomy, camera, pose, textures, noise (default: %(default)s)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="random seed: anatomy, camera, pose, textures, noise (default: %(default)s)",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing non-empty OUT_DIR/case and OUT_DIR/truth")
-    p.add_argument("--scene", choices=("clean", "surgical"), default="clean",
-                   help="clean: the gland in its tissue bed (default); surgical: plus two instruments, a fat pad over "
-                        "the apex side, a compressed gland with a retraction bump and haze, with truth/labels_left.png "
-                        "(0 other, 1 organ, 2 instrument, 3 fat) and the displaced tumour in truth.json")
-    p.add_argument("--image-scale", type=float, default=1.0, metavar="F",
-                   help="endoscope image resolution relative to 1280x1024, 0.2-1 (default: %(default)s; 0.5 for fast tests)")
-    p.add_argument("--pairs", type=int, default=12, metavar="K", help="number of checkerboard stereo pairs (default: %(default)s)")
+    p.add_argument(
+        "--scene",
+        choices=("clean", "surgical"),
+        default="clean",
+        help="clean: the gland in its tissue bed (default); surgical: plus two instruments, a fat pad over "
+        "the apex side, a compressed gland with a retraction bump and haze, with truth/labels_left.png "
+        "(0 other, 1 organ, 2 instrument, 3 fat) and the displaced tumour in truth.json",
+    )
+    p.add_argument(
+        "--image-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="endoscope image resolution relative to 1280x1024, 0.2-1 (default: %(default)s; 0.5 for fast tests)",
+    )
+    p.add_argument(
+        "--pairs", type=int, default=12, metavar="K", help="number of checkerboard stereo pairs (default: %(default)s)"
+    )
     p.set_defaults(func=run)
     return p
 
@@ -44,8 +63,14 @@ def run(args) -> int:
 
     if args.pairs < 0 or args.pairs > 99:
         raise RalpmrError(f"--pairs must be between 0 and 99, got {args.pairs}")
-    doc = make_phantom(args.out_dir, seed=args.seed, force=args.force, calibration_pairs=args.pairs,
-                       scene=args.scene, image_scale=args.image_scale)
+    doc = make_phantom(
+        args.out_dir,
+        seed=args.seed,
+        force=args.force,
+        calibration_pairs=args.pairs,
+        scene=args.scene,
+        image_scale=args.image_scale,
+    )
     if args.verbose:
         print(f"phantom (seed {args.seed}): case in {doc['case_dir']}, truth in {doc['truth_dir']}")
     return 0

@@ -9,14 +9,16 @@ HELP = "fit 3D models (hybrid ESQ+RBF, or Poisson for tubular structures) to the
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
-        "preop", parents=[parent], help=HELP,
+        "preop",
+        parents=[parent],
+        help=HELP,
         description=(
             "Read the case's MRI contours — a DICOM MR series with an RTSTRUCT, or a NIfTI label map "
             "(mri/labels.nii[.gz]) — and model each structure: glands, organs and tumours with the hybrid "
             "extended-superquadric + RBF shape model, neurovascular bundles and the urethra (and any organ the "
             "hybrid model can't fit to 0.3 mm) by Poisson reconstruction from the contours. ROI names are "
             "matched to organs case-insensitively (Prostate, Bladder, Rectum, SeminalVesicles, Urethra, "
-            "NVB_L/NVB_R, Lesion1 ... and common synonyms); case.json {\"roi_map\": {\"ROI name\": \"organ\"}} "
+            'NVB_L/NVB_R, Lesion1 ... and common synonyms); case.json {"roi_map": {"ROI name": "organ"}} '
             "overrides. Writes OUT (default CASE/preop), replaced atomically: models/<organ>.ply (closed "
             "mesh, patient LPS mm), points/<organ>.ply (registration points with outward normals), "
             "preop.json (per organ: method, parameters, fit error to the contour points, seconds; errors of "
@@ -26,11 +28,22 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument("case", metavar="CASE", help="case folder with mri/ (DICOM series + RTSTRUCT, or labels.nii[.gz])")
     p.add_argument("-o", "--output", metavar="OUT", help="output folder (default: CASE/preop); replaced as a whole")
-    p.add_argument("--organs", metavar="LIST", help="comma-separated organ keys to model (the prostate is always modelled; default: all mapped ROIs)")
-    p.add_argument("--max-params", type=int, metavar="N",
-                   help="parameter budget per hybrid model (pose + ESQ + RBF); default 258 (RBF levels of 12, 42, 162 centres)")
-    p.add_argument("--reuse", action="store_true",
-                   help="keep the existing outputs when they were made by this version from identical inputs")
+    p.add_argument(
+        "--organs",
+        metavar="LIST",
+        help="comma-separated organ keys to model (the prostate is always modelled; default: all mapped ROIs)",
+    )
+    p.add_argument(
+        "--max-params",
+        type=int,
+        metavar="N",
+        help="parameter budget per hybrid model (pose + ESQ + RBF); default 258 (RBF levels of 12, 42, 162 centres)",
+    )
+    p.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep the existing outputs when they were made by this version from identical inputs",
+    )
     p.add_argument("--no-scene", action="store_true", help="don't write scene.glb")
     p.set_defaults(func=run)
     return p
@@ -38,9 +51,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from ..errors import RalpmrError
-    from ..shape.hybrid import POSE_PARAMS
-    from ..shape.esq import ESQLayout
     from ..pipeline.preop import run_preop
+    from ..shape.esq import ESQLayout
+    from ..shape.hybrid import POSE_PARAMS
     from ..shape.preop import DEFAULT_HYBRID
 
     options = None
@@ -50,14 +63,17 @@ def run(args) -> int:
             raise RalpmrError(f"--max-params must be at least {floor} (pose + ESQ splines), got {args.max_params}")
         options = {"max_params": args.max_params}
     organs = [o.strip() for o in args.organs.split(",") if o.strip()] if args.organs else None
-    summary = run_preop(args.case, args.output, reuse=args.reuse, organs=organs, hybrid_options=options,
-                        write_scene=not args.no_scene)
+    summary = run_preop(
+        args.case, args.output, reuse=args.reuse, organs=organs, hybrid_options=options, write_scene=not args.no_scene
+    )
     if args.verbose:
         for organ, info in summary["organs"].items():
             e = info["fit_error_mm"]
             n = info["n_params"] if info["n_params"] is not None else "-"
-            print(f"{organ:18s} {info['method']:8s} params {n!s:>4}  fit error mean {e['mean']:.3f} "
-                  f"p95 {e['p95']:.3f} max {e['max']:.3f} mm  {info['seconds']:.2f} s")
+            print(
+                f"{organ:18s} {info['method']:8s} params {n!s:>4}  fit error mean {e['mean']:.3f} "
+                f"p95 {e['p95']:.3f} max {e['max']:.3f} mm  {info['seconds']:.2f} s"
+            )
         if summary.get("cached"):
             print("(unchanged inputs: existing outputs kept)")
     return 0

@@ -9,7 +9,9 @@ HELP = "reconstruct the surface seen by a stereo pair (points.ply, surface.glb, 
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
-        "reconstruct", parents=[parent], help=HELP,
+        "reconstruct",
+        parents=[parent],
+        help=HELP,
         description=(
             "Stereo reconstruction as in the RALP paper: rectify, semi-global block matching "
             "(disparity range [-160, 160] px by default), every Nth pixel (default 5) reprojected "
@@ -19,25 +21,74 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "OUT/reconstruction.json (counts, seconds per step, valid fraction, warnings). Blank, "
             "saturated or smeared images still give a result, with a warning in the JSON."
         ),
-        epilog="example: ralpmr reconstruct --left intraop/left.png --right intraop/right.png --calibration calibration.json -o recon/",
+        epilog=(
+            "example: ralpmr reconstruct --left intraop/left.png --right intraop/right.png "
+            "--calibration calibration.json -o recon/"
+        ),
     )
     p.add_argument("--left", required=True, metavar="L", help="left image (PNG/JPEG/BMP)")
     p.add_argument("--right", required=True, metavar="R", help="right image")
-    p.add_argument("--calibration", required=True, metavar="C", help="calibration.json, or a folder / left.yaml of ROS camera_info files")
+    p.add_argument(
+        "--calibration",
+        required=True,
+        metavar="C",
+        help="calibration.json, or a folder / left.yaml of ROS camera_info files",
+    )
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder (created)")
     p.add_argument("--mask", metavar="MASK", help="optional left-image mask; only non-zero pixels are reconstructed")
     g = p.add_argument_group("reconstruction")
-    g.add_argument("--step", type=int, default=5, metavar="N", help="reconstruct every Nth pixel (default: %(default)s)")
-    g.add_argument("--max-points", type=int, default=40_000, metavar="N", help="coarsen the grid if it would give more points (default: %(default)s; 0 = no limit)")
-    g.add_argument("--min-disparity", type=int, default=-160, metavar="D", help="smallest disparity searched, full-resolution px (default: %(default)s)")
-    g.add_argument("--max-disparity", type=int, default=160, metavar="D", help="largest disparity searched (default: %(default)s)")
-    g.add_argument("--scale", type=float, default=0.5, metavar="S", help="resolution SGBM runs at, 1 = full (default: %(default)s)")
+    g.add_argument(
+        "--step", type=int, default=5, metavar="N", help="reconstruct every Nth pixel (default: %(default)s)"
+    )
+    g.add_argument(
+        "--max-points",
+        type=int,
+        default=40_000,
+        metavar="N",
+        help="coarsen the grid if it would give more points (default: %(default)s; 0 = no limit)",
+    )
+    g.add_argument(
+        "--min-disparity",
+        type=int,
+        default=-160,
+        metavar="D",
+        help="smallest disparity searched, full-resolution px (default: %(default)s)",
+    )
+    g.add_argument(
+        "--max-disparity", type=int, default=160, metavar="D", help="largest disparity searched (default: %(default)s)"
+    )
+    g.add_argument(
+        "--scale", type=float, default=0.5, metavar="S", help="resolution SGBM runs at, 1 = full (default: %(default)s)"
+    )
     g.add_argument("--block-size", type=int, default=5, metavar="B", help="SGBM block size, odd (default: %(default)s)")
-    g.add_argument("--sgbm-mode", choices=("sgbm", "sgbm_3way", "hh", "hh4"), default="sgbm_3way", help="SGBM variant (default: %(default)s)")
-    g.add_argument("--uniqueness", type=int, default=10, metavar="U", help="SGBM uniqueness ratio, %% (default: %(default)s)")
-    g.add_argument("--full-range", action="store_true", help="search the whole disparity range instead of the span a coarse pass finds")
-    g.add_argument("--max-depth-mm", type=float, default=250.0, metavar="Z", help="drop points farther than this (default: %(default)s)")
-    g.add_argument("--max-edge-mm", type=float, default=None, metavar="E", help="drop mesh triangles with a longer edge (default: 4x the median edge)")
+    g.add_argument(
+        "--sgbm-mode",
+        choices=("sgbm", "sgbm_3way", "hh", "hh4"),
+        default="sgbm_3way",
+        help="SGBM variant (default: %(default)s)",
+    )
+    g.add_argument(
+        "--uniqueness", type=int, default=10, metavar="U", help="SGBM uniqueness ratio, %% (default: %(default)s)"
+    )
+    g.add_argument(
+        "--full-range",
+        action="store_true",
+        help="search the whole disparity range instead of the span a coarse pass finds",
+    )
+    g.add_argument(
+        "--max-depth-mm",
+        type=float,
+        default=250.0,
+        metavar="Z",
+        help="drop points farther than this (default: %(default)s)",
+    )
+    g.add_argument(
+        "--max-edge-mm",
+        type=float,
+        default=None,
+        metavar="E",
+        help="drop mesh triangles with a longer edge (default: 4x the median edge)",
+    )
     p.set_defaults(func=run)
     return p
 
@@ -51,26 +102,42 @@ def run(args) -> int:
     from ..stereo.reconstruct import ReconstructionParams, load_stereo_pair, read_image_rgb, reconstruct_stereo
 
     if args.max_disparity <= args.min_disparity:
-        raise RalpmrError(f"--max-disparity ({args.max_disparity}) must be above --min-disparity ({args.min_disparity})")
+        raise RalpmrError(
+            f"--max-disparity ({args.max_disparity}) must be above --min-disparity ({args.min_disparity})"
+        )
     calib = load_calibration(args.calibration)
     left, right = load_stereo_pair(args.left, args.right, calib)
     mask = read_image_rgb(args.mask)[..., 0] if args.mask else None
     try:
-        params = ReconstructionParams(step=args.step, max_points=args.max_points or None, adaptive_range=not args.full_range)
+        params = ReconstructionParams(
+            step=args.step, max_points=args.max_points or None, adaptive_range=not args.full_range
+        )
         sg = params.sgbm
         sg.min_disparity = args.min_disparity
         sg.num_disparities = args.max_disparity - args.min_disparity
-        sg.scale, sg.block_size, sg.mode, sg.uniqueness_ratio = args.scale, args.block_size, args.sgbm_mode, args.uniqueness
+        sg.scale, sg.block_size, sg.mode, sg.uniqueness_ratio = (
+            args.scale,
+            args.block_size,
+            args.sgbm_mode,
+            args.uniqueness,
+        )
         sg.__post_init__()
         params.cleanup.max_depth_mm = args.max_depth_mm
         params.mesh.max_edge_mm = args.max_edge_mm
     except ValueError as exc:
         raise RalpmrError(str(exc)) from None
     rec = reconstruct_stereo(left, right, calib, params, mask=mask)
-    write_reconstruction(args.output, rec, left, extra={"inputs": {"left": str(args.left), "right": str(args.right), "calibration": str(args.calibration)}})
+    write_reconstruction(
+        args.output,
+        rec,
+        left,
+        extra={"inputs": {"left": str(args.left), "right": str(args.right), "calibration": str(args.calibration)}},
+    )
     if not args.quiet:
-        print(f"{len(rec.points)} points, {len(rec.faces)} triangles, valid fraction {rec.valid_fraction:.2f}, "
-              f"{rec.timings_s['total']:.2f} s -> {args.output}")
+        print(
+            f"{len(rec.points)} points, {len(rec.faces)} triangles, valid fraction {rec.valid_fraction:.2f}, "
+            f"{rec.timings_s['total']:.2f} s -> {args.output}"
+        )
     if rec.warnings:
         print(f"ralpmr reconstruct: warning: {', '.join(rec.warnings)}", file=sys.stderr)
     return 0

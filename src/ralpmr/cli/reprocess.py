@@ -7,7 +7,9 @@ HELP = "re-run registration + scenes for every capture of the given cases (paral
 
 def add_parser(sub, parent):
     p = sub.add_parser(
-        "reprocess", parents=[parent], help=HELP,
+        "reprocess",
+        parents=[parent],
+        help=HELP,
         description=(
             "Re-run every complete capture of CASES from its stored stereo pair into a new capture folder "
             "<id>.re-<timestamp> (nothing is overwritten), spread over --workers Dask processes, as the "
@@ -39,6 +41,8 @@ def run(args) -> int:
         return 0
     rows = reprocess_with_dask(args.cases, workers=args.workers, address=args.dask_address)
     for r in rows:
-        print(f"{r['case']}/{r['source']} -> {r['capture_id']}: {r['status']} "
-              f"(mean residual {r['mean_residual_mm']}, {r['seconds']:.2f} s)")
+        print(
+            f"{r['case']}/{r['source']} -> {r['capture_id']}: {r['status']} "
+            f"(mean residual {r['mean_residual_mm']}, {r['seconds']:.2f} s)"
+        )
     return 0 if all(r["status"] == "ok" for r in rows) else 3

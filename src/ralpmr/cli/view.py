@@ -9,7 +9,9 @@ def add_parser(sub, parent):
     from ..viewer import DEFAULT_PORT
 
     p = sub.add_parser(
-        "view", parents=[parent], help=HELP,
+        "view",
+        parents=[parent],
+        help=HELP,
         description=(
             "Serve the viewer on http://HOST:PORT: every case and capture of CASES as a page with its glTF "
             "scene, the endoscope view, MR planes, nerve-sparing distances and manual alignment (saved like "
@@ -21,11 +23,13 @@ def add_parser(sub, parent):
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
     p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="P",
-                   help="port (default: %(default)s; 0 = any free)")
+    p.add_argument(
+        "--port", type=int, default=DEFAULT_PORT, metavar="P", help="port (default: %(default)s; 0 = any free)"
+    )
     p.add_argument("--tls", action="store_true", help="HTTPS with a self-signed certificate (required off loopback)")
-    p.add_argument("--cert-dir", metavar="DIR",
-                   help="where the certificate is kept (default: $XDG_CONFIG_HOME/ralpmr/viewer-tls)")
+    p.add_argument(
+        "--cert-dir", metavar="DIR", help="where the certificate is kept (default: $XDG_CONFIG_HOME/ralpmr/viewer-tls)"
+    )
     p.set_defaults(func=run)
     return p
 
@@ -54,15 +58,19 @@ def run(args) -> int:
         raise CaseError("no such cases folder", path=cases)
     loopback = is_loopback(args.host)
     if not loopback and not args.tls:
-        print(f"ralpmr view: error: --host {args.host} is reachable from the network: add --tls "
-              "(WebXR needs a secure context, and the access token must not travel in clear)", file=sys.stderr)
+        print(
+            f"ralpmr view: error: --host {args.host} is reachable from the network: add --tls "
+            "(WebXR needs a secure context, and the access token must not travel in clear)",
+            file=sys.stderr,
+        )
         return 2
     token = None if loopback else new_token()
     app = create_app(cases, token=token, secure_cookie=args.tls)
-    ssl = {}
+    ssl_certfile: str | None = None
+    ssl_keyfile: str | None = None
     if args.tls:
         cert, key = ensure_self_signed_certificate(_cert_dir(args), args.host)
-        ssl = {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
+        ssl_certfile, ssl_keyfile = str(cert), str(key)
     import uvicorn
 
     sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
@@ -79,8 +87,14 @@ def run(args) -> int:
     url = f"{scheme}://{shown}:{port}/" + (f"?token={token}" if token else "")
     # One line, always: the address is the command's output (and the token is shown only here).
     print(f"ralpmr view: {url}", flush=True)
-    config = uvicorn.Config(app, log_level="info" if args.verbose else "warning", access_log=args.verbose >= 2,
-                            timeout_graceful_shutdown=3, **ssl)
+    config = uvicorn.Config(
+        app,
+        log_level="info" if args.verbose else "warning",
+        access_log=args.verbose >= 2,
+        timeout_graceful_shutdown=3,
+        ssl_certfile=ssl_certfile,
+        ssl_keyfile=ssl_keyfile,
+    )
     server = uvicorn.Server(config)
     import threading
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
@@ -24,8 +25,17 @@ from .hybrid import polygon_area_centroid
 
 log = get_logger("preop")
 
+
+class HybridDefaults(TypedDict):
+    """The hybrid fit's default knot counts and RBF levels (keywords of :func:`~ralpmr.shape.hybrid.fit_hybrid`)."""
+
+    lat_knots: int
+    lon_knots: int
+    rbf_frequencies: tuple[int, ...]
+
+
 #: Defaults: 6 pose + 36 ESQ + 216 RBF (dome frequencies 1, 2, 4) = 258 parameters.
-DEFAULT_HYBRID = {"lat_knots": 5, "lon_knots": 6, "rbf_frequencies": (1, 2, 4)}
+DEFAULT_HYBRID: HybridDefaults = {"lat_knots": 5, "lon_knots": 6, "rbf_frequencies": (1, 2, 4)}
 MESH_FREQUENCY = 32  # 10 242 vertices, 20 480 triangles per hybrid organ
 POINTS_FREQUENCY = 16  # 2 562 registration points
 HYBRID_FALLBACK_MM = 0.3  # a hybrid fit worse than this (not star-shaped: curved, two-lobed) is retried with Poisson
