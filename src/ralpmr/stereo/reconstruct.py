@@ -125,7 +125,9 @@ class Reconstruction:
             "counts": self.counts,
             "timings_s": self.timings_s,
             "quality": self.quality,
-            "disparity_range_px": None if self.disparity_range_px is None else [float(v) for v in self.disparity_range_px],
+            "disparity_range_px": None
+            if self.disparity_range_px is None
+            else [float(v) for v in self.disparity_range_px],
         }
 
 
@@ -166,7 +168,9 @@ def check_image_size(img: np.ndarray, calib: StereoCalibration, what) -> None:
         raise InputDataError(f"image is {w}x{h} but the calibration is for {cw}x{ch} images", path=what)
 
 
-def load_stereo_pair(left_path: str | os.PathLike, right_path: str | os.PathLike, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
+def load_stereo_pair(
+    left_path: str | os.PathLike, right_path: str | os.PathLike, calib: StereoCalibration
+) -> tuple[np.ndarray, np.ndarray]:
     """Read a stereo capture as two RGB uint8 images and check their size against *calib*.
 
     Raises :class:`~ralpmr.errors.InputDataError` naming the file when an image is
@@ -187,7 +191,9 @@ def _adaptive_range(left_r, right_r, params: ReconstructionParams, scale: float)
 
     f = params.coarse_factor
     small = [cv2.resize(im, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) for im in (left_r, right_r)]
-    coarse_params = SGBMParams(**{**params.sgbm.to_dict(), "scale": max(0.05, scale * f), "mode": "sgbm_3way", "block_size": 3})
+    coarse_params = SGBMParams(
+        **{**params.sgbm.to_dict(), "scale": max(0.05, scale * f), "mode": "sgbm_3way", "block_size": 3}
+    )
     d = compute_disparity(small[0], small[1], coarse_params)
     valid = d[np.isfinite(d) & (d > 0)]
     if valid.size < 0.05 * d.size:
@@ -223,6 +229,134 @@ def _drop_smeared(disp: np.ndarray, smear: dict, rect) -> np.ndarray:
     return disp
 
 
+@dataclass
+class _GridSample:
+    """Every ``step``-th left-image pixel with its rectified position and interpolated disparity."""
+
+    step: int
+    pixels: np.ndarray  # (N, 2) left unrectified image positions
+    rectified: np.ndarray  # (N, 2) the same pixels in the rectified image
+    inside: np.ndarray  # (N,) bool, inside the caller's mask
+    cols: int  # grid columns (rows of ``pixels`` reshape to (-1, cols))
+    disparity: np.ndarray  # (N,) working-px disparity, NaN where none
+    good: np.ndarray  # (N,) bool, inside and matched
+
+
+def _check_mask(mask: np.ndarray | None, left_rgb: np.ndarray) -> np.ndarray | None:
+    """The caller's mask as a 2-D array at the image size (InputDataError naming both sizes if not)."""
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape[:2] != left_rgb.shape[:2]:
+        raise InputDataError(
+            f"mask is {m.shape[1]}x{m.shape[0]} but the images are {left_rgb.shape[1]}x{left_rgb.shape[0]}",
+            path="mask",
+        )
+    return m if m.ndim == 2 else m[..., 0]
+
+
+def _rectify_stage(left_rgb, right_rgb, calib: StereoCalibration, params: ReconstructionParams):
+    """Working-scale SGBM settings, the rectification and the rectified pair."""
+    sg = params.sgbm
+    width = calib.image_size[0]
+    if params.min_working_width and width * sg.scale < params.min_working_width:
+        sg = SGBMParams(**{**sg.to_dict(), "scale": min(1.0, params.min_working_width / width)})
+    rect = compute_rectification(calib, sg.scale)
+    left_r, right_r = rectify_pair(left_rgb, right_rgb, rect)
+    return sg, rect, left_r, right_r
+
+
+def _disparity_stage(left_r, right_r, sg: SGBMParams, rect, params: ReconstructionParams, smear: dict):
+    """SGBM over the (adaptive) range, smeared matches dropped: (disparity, range min, range size) in working px."""
+    rng = _adaptive_range(left_r, right_r, params, rect.scale) if params.adaptive_range else None
+    lo, num = rng if rng is not None else sg.working_range(rect.scale)
+    disp = compute_disparity(left_r, right_r, sg, lo, num)
+    if smear["left"] is not None or smear["right"] is not None:
+        disp = _drop_smeared(disp, smear, rect)
+    return disp, lo, num
+
+
+def _sample_disparity(disp: np.ndarray, calib: StereoCalibration, rect, step: int, mask) -> _GridSample:
+    """The disparity at every ``step``-th left-image pixel, looked up in the rectified image."""
+    import cv2
+
+    pixels, rectified = sample_grid(calib, rect, step)
+    if mask is None:
+        inside = np.ones(len(pixels), bool)
+    else:
+        inside = mask[pixels[:, 1].astype(int), pixels[:, 0].astype(int)] > 0
+    cols = len(np.arange(step // 2, calib.image_size[0], step))
+    d = cv2.remap(
+        disp,
+        rectified[:, 0].reshape(-1, cols),
+        rectified[:, 1].reshape(-1, cols),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=float("nan"),
+    ).ravel()
+    good = inside & np.isfinite(d) & (d > 0)
+    return _GridSample(step, pixels, rectified, inside, cols, d, good)
+
+
+def _choose_grid(disp, calib: StereoCalibration, rect, params: ReconstructionParams, mask) -> _GridSample:
+    """The grid at ``params.step``, coarsened just enough to match at most ``params.max_points``."""
+    grid = _sample_disparity(disp, calib, rect, params.step, mask)
+    if params.max_points and grid.good.sum() > params.max_points:
+        # Matched points bound the kept ones: coarsen the grid just enough.
+        step = int(np.ceil(params.step * np.sqrt(grid.good.sum() / params.max_points)))
+        while True:
+            grid = _sample_disparity(disp, calib, rect, step, mask)
+            if grid.good.sum() <= params.max_points:
+                break
+            step += 1
+    return grid
+
+
+def _reproject_stage(grid: _GridSample, rect) -> np.ndarray:
+    """(N, 3) points in the left unrectified camera frame (mm), NaN where the grid has no match."""
+    hom = np.column_stack([grid.rectified.astype(float), grid.disparity, np.ones(len(grid.disparity))]) @ rect.Q.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts_rect = hom[:, :3] / hom[:, 3:4]
+        points_all = pts_rect @ rect.R1  # rows: R1ᵀ · x, rectified → unrectified left frame
+    points_all[~grid.good] = np.nan
+    return points_all
+
+
+def _cleanup_stage(points_all: np.ndarray, grid: _GridSample, rect, cp: CleanupParams, counts: dict) -> np.ndarray:
+    """Indices of the grid points kept by the depth threshold, grid support and DBSCAN; *counts* gets each."""
+    keep = grid.good & depth_mask(points_all, cp.min_depth_mm, cp.max_depth_mm)
+    counts["depth_threshold"] = int(keep.sum())
+    zgrid = np.where(keep, points_all[:, 2], np.nan).reshape(-1, grid.cols)
+    if cp.support_mm is not None:
+        keep &= grid_support_mask(zgrid, cp.support_mm, cp.support_rel, cp.min_support).ravel()
+    counts["support_filter"] = int(keep.sum())
+    idx = np.flatnonzero(keep)
+    eps = cp.dbscan_eps_mm
+    if eps is None:
+        full_f = rect.focal_px / rect.scale
+        eps = cp.dbscan_eps_factor * median_spacing_mm(zgrid, grid.step, full_f)
+    clusters = {"clusters": 0, "kept_clusters": 0, "noise": 0}
+    if len(idx):
+        m_db, clusters = dbscan_mask(
+            points_all[idx], eps, cp.dbscan_min_samples, cp.min_cluster_fraction, cp.dbscan_backend
+        )
+        idx = idx[m_db]
+    counts["dbscan"] = int(len(idx))
+    counts.update({f"dbscan_{k}": v for k, v in clusters.items()})
+    return idx
+
+
+def _mesh_stage(
+    points: np.ndarray, px: np.ndarray, calib: StereoCalibration, params: ReconstructionParams, step, counts
+):
+    """Faces and UVs of the kept points; *counts* gets the triangle counts."""
+    faces, mesh_info = triangulate_image_points(px, points, params.mesh, grid_step=step)
+    uv = image_uv(px, calib.image_size)
+    counts["faces"] = int(len(faces))
+    counts.update({f"mesh_{k}": v for k, v in mesh_info.items() if k != "max_edge_mm"})
+    return faces, uv
+
+
 def reconstruct_stereo(
     left_rgb: np.ndarray,
     right_rgb: np.ndarray,
@@ -247,8 +381,6 @@ def reconstruct_stereo(
     per-step timings.  Bad images (blank, saturated, smeared) do not raise: the
     result carries the warning and a low valid fraction.
     """
-    import cv2
-
     params = params or ReconstructionParams()
     check_image_size(left_rgb, calib, "left image")
     check_image_size(right_rgb, calib, "right image")
@@ -263,85 +395,21 @@ def reconstruct_stereo(
     t = time.perf_counter()
     warnings, quality, smear = assess_pair(left_rgb, right_rgb, params.quality, return_masks=True)
     t = tick("quality", t)
-
-    sg = params.sgbm
-    width = calib.image_size[0]
-    if params.min_working_width and width * sg.scale < params.min_working_width:
-        sg = SGBMParams(**{**sg.to_dict(), "scale": min(1.0, params.min_working_width / width)})
-    rect = compute_rectification(calib, sg.scale)
-    left_r, right_r = rectify_pair(left_rgb, right_rgb, rect)
+    sg, rect, left_r, right_r = _rectify_stage(left_rgb, right_rgb, calib, params)
     t = tick("rectify", t)
-
-    rng = _adaptive_range(left_r, right_r, params, rect.scale) if params.adaptive_range else None
-    lo, num = rng if rng is not None else sg.working_range(rect.scale)
-    disp = compute_disparity(left_r, right_r, sg, lo, num)
-    if smear["left"] is not None or smear["right"] is not None:
-        disp = _drop_smeared(disp, smear, rect)
+    disp, lo, num = _disparity_stage(left_r, right_r, sg, rect, params, smear)
     t = tick("disparity", t)
-
-    m = None
-    if mask is not None:
-        m = np.asarray(mask)
-        if m.shape[:2] != left_rgb.shape[:2]:
-            raise InputDataError(f"mask is {m.shape[1]}x{m.shape[0]} but the images are {left_rgb.shape[1]}x{left_rgb.shape[0]}", path="mask")
-        m = m if m.ndim == 2 else m[..., 0]
-
-    def sample(step):
-        pixels, rectified = sample_grid(calib, rect, step)
-        inside = np.ones(len(pixels), bool) if m is None else m[pixels[:, 1].astype(int), pixels[:, 0].astype(int)] > 0
-        cols = len(np.arange(step // 2, calib.image_size[0], step))
-        d = cv2.remap(disp, rectified[:, 0].reshape(-1, cols), rectified[:, 1].reshape(-1, cols), cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).ravel()
-        good = inside & np.isfinite(d) & (d > 0)
-        return pixels, rectified, inside, cols, d, good
-
-    step = params.step
-    pixels, rectified, inside, cols, d, good = sample(step)
-    if params.max_points and good.sum() > params.max_points:
-        # Matched points bound the kept ones: coarsen the grid just enough.
-        step = int(np.ceil(step * np.sqrt(good.sum() / params.max_points)))
-        while True:
-            pixels, rectified, inside, cols, d, good = sample(step)
-            if good.sum() <= params.max_points:
-                break
-            step += 1
-    counts["step_px"] = int(step)
-    counts["working_width_px"] = int(round(width * sg.scale))
-    counts["grid"] = int(inside.sum())
-    counts["matched"] = int(good.sum())
-    hom = np.column_stack([rectified.astype(float), d, np.ones(len(d))]) @ rect.Q.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pts_rect = hom[:, :3] / hom[:, 3:4]
-        points_all = pts_rect @ rect.R1  # rows: R1ᵀ · x, rectified → unrectified left frame
-    points_all[~good] = np.nan
+    grid = _choose_grid(disp, calib, rect, params, _check_mask(mask, left_rgb))
+    counts["step_px"] = int(grid.step)
+    counts["working_width_px"] = int(round(calib.image_size[0] * sg.scale))
+    counts["grid"] = int(grid.inside.sum())
+    counts["matched"] = int(grid.good.sum())
+    points_all = _reproject_stage(grid, rect)
     t = tick("reproject", t)
-
-    cp = params.cleanup
-    keep = good & depth_mask(points_all, cp.min_depth_mm, cp.max_depth_mm)
-    counts["depth_threshold"] = int(keep.sum())
-    zgrid = np.where(keep, points_all[:, 2], np.nan).reshape(-1, cols)
-    if cp.support_mm is not None:
-        keep &= grid_support_mask(zgrid, cp.support_mm, cp.support_rel, cp.min_support).ravel()
-    counts["support_filter"] = int(keep.sum())
-    idx = np.flatnonzero(keep)
-    eps = cp.dbscan_eps_mm
-    if eps is None:
-        full_f = rect.focal_px / rect.scale
-        eps = cp.dbscan_eps_factor * median_spacing_mm(zgrid, step, full_f)
-    clusters = {"clusters": 0, "kept_clusters": 0, "noise": 0}
-    if len(idx):
-        m_db, clusters = dbscan_mask(points_all[idx], eps, cp.dbscan_min_samples, cp.min_cluster_fraction, cp.dbscan_backend)
-        idx = idx[m_db]
-    counts["dbscan"] = int(len(idx))
-    counts.update({f"dbscan_{k}": v for k, v in clusters.items()})
+    idx = _cleanup_stage(points_all, grid, rect, params.cleanup, counts)
     t = tick("cleanup", t)
-
-    points = points_all[idx]
-    px = pixels[idx]
-    faces, mesh_info = triangulate_image_points(px, points, params.mesh, grid_step=step)
-    uv = image_uv(px, calib.image_size)
-    counts["faces"] = int(len(faces))
-    counts.update({f"mesh_{k}": v for k, v in mesh_info.items() if k != "max_edge_mm"})
+    points, px = points_all[idx], grid.pixels[idx]
+    faces, uv = _mesh_stage(points, px, calib, params, grid.step, counts)
     t = tick("mesh", t)
 
     colors = left_rgb[px[:, 1].astype(int), px[:, 0].astype(int)].astype(np.uint8)
@@ -353,7 +421,16 @@ def reconstruct_stereo(
     timings["total"] = round(time.perf_counter() - t_all, 4)
     f = 1.0 / rect.scale
     return Reconstruction(
-        points=points, colors=colors, pixels=px, faces=faces, uv=uv, valid_fraction=float(valid_fraction),
-        warnings=warnings, counts=counts, timings_s=timings, quality=quality,
-        disparity_range_px=(lo * f, (lo + num - 1) * f), image_size=(int(calib.image_size[0]), int(calib.image_size[1])),
+        points=points,
+        colors=colors,
+        pixels=px,
+        faces=faces,
+        uv=uv,
+        valid_fraction=float(valid_fraction),
+        warnings=warnings,
+        counts=counts,
+        timings_s=timings,
+        quality=quality,
+        disparity_range_px=(lo * f, (lo + num - 1) * f),
+        image_size=(int(calib.image_size[0]), int(calib.image_size[1])),
     )
