@@ -36,7 +36,13 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder (created)")
     p.add_argument("--mask", metavar="MASK", help="optional left-image mask; only non-zero pixels are reconstructed")
-    g = p.add_argument_group("reconstruction")
+    _add_reconstruction_options(p.add_argument_group("reconstruction"))
+    p.set_defaults(func=run)
+    return p
+
+
+def _add_reconstruction_options(g) -> None:
+    """The ``reconstruction`` option group: grid, SGBM and clean-up settings."""
     g.add_argument(
         "--step", type=int, default=5, metavar="N", help="reconstruct every Nth pixel (default: %(default)s)"
     )
@@ -89,8 +95,6 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         metavar="E",
         help="drop mesh triangles with a longer edge (default: 4x the median edge)",
     )
-    p.set_defaults(func=run)
-    return p
 
 
 def run(args) -> int:
