@@ -188,7 +188,7 @@ def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
     before = {c: set(p.name for p in (c / "captures").iterdir()) for c in set(cases)}
     clients = [subprocess.Popen(
         [sys.executable, "-m", "ralpmr", "capture", c, "--left", c / "intraop" / "left.png",
-         "--right", c / "intraop" / "right.png", "--via-server", "--api-url", served.api_url, "--timeout", "300"],
+         "--right", c / "intraop" / "right.png", "--via-server", "--api-url", served.api_url, "--timeout", "300", "-v"],
         env=served.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
         start_new_session=True) for c in cases]
     t0 = time.monotonic()
@@ -203,7 +203,7 @@ def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
         finished = list(pool.map(finish, clients))
     results = [(out, rc) for out, rc, _ in finished]
     assert all(rc == 0 for _, rc in results), ([err for (_, err), rc in results if rc], served.log.read_text()[-3000:])
-    folders = [Path(out.strip()) for (out, _), _ in results]
+    folders = [Path(out.splitlines()[0]) for (out, _), _ in results]
     assert len(set(folders)) == 5 and all((f / "scene.glb").is_file() and (f / "overlay.png").is_file()
                                           for f in folders)
     for c in set(cases):
@@ -221,6 +221,8 @@ def test_five_captures_at_once_on_two_cases_complete_in_order_per_case(served):
             assert later["end_time"] >= earlier["end_time"]  # and a case's runs end (artifacts) in order
     round_trips = sorted(json.loads((f / "registration.json").read_text())["served"]["round_trip_s"] for f in folders)
     walls = sorted(round(w, 2) for _, _, w in finished)
+    for (out, _), _, wall in finished:  # where each client's time went (-v: the round trip's parts)
+        print(f"  client {wall:.2f} s: {out.splitlines()[-1].split('served parts (s): ')[-1]}")
     print(f"5 captures at once on 2 cases: served round trips {round_trips} s; client wall times {walls} s")
 
 
