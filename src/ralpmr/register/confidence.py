@@ -87,6 +87,13 @@ class ConfidenceParams:
         The bump an instrument may make (amplitude toward the camera, Gaussian width) and how
         far from a contact (the tissue under the jaws) it may be centred (the surgical phantom:
         up to 3 mm, 6–9 mm, under the first instrument's jaws).
+    estimate_deformation
+        Estimate the retraction under the instruments instead of bounding it
+        (:mod:`ralpmr.register.nuisance`): a Gaussian displacement field of
+        ``nuisance_width_mm`` per contact group, solved with the pose; where every field is
+        well determined (SD ≤ ``nuisance_max_sd_mm``, displacement ≤ ``nuisance_max_amplitude_mm``)
+        the covariance with the fields marginalised plus the pose's change replaces the
+        worst-case term.  Off by default (``docs/registration.md``: measured, not better).
     """
 
     kernel_mm: float = 2.0
@@ -104,6 +111,10 @@ class ConfidenceParams:
     retraction_mm: float = 3.0
     retraction_width_mm: float = 7.5
     retraction_radius_mm: float = 4.0
+    estimate_deformation: bool = False
+    nuisance_width_mm: float = 7.0
+    nuisance_max_sd_mm: float = 1.5
+    nuisance_max_amplitude_mm: float = 6.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -280,6 +291,41 @@ def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: Confidence
     return cov_tre, cov_rot, s, n_eff
 
 
+def _estimated_deformation(T, tree, m, nrm, d, contacts, target_mri, target_cam, spacing, p: ConfidenceParams):
+    """The deformation estimated with the pose (:mod:`.nuisance`): Schur-complement error ⊕ the pose's bias."""
+    from .nuisance import fit_pose_with_retractions, marginal_rigid_information
+
+    fit = fit_pose_with_retractions(
+        T, lambda T_: _pairs(T_, tree, m, nrm, d, p.kernel_mm), contacts,
+        kernel_mm=p.kernel_mm, width_mm=p.nuisance_width_mm, prior_mm=p.retraction_mm,
+    )  # fmt: skip
+    if fit is None:
+        return None
+    r_fit, c_fit = fit["residuals"], fit["centre"]
+    s = 1.4826 * float(np.median(np.abs(r_fit)))
+    n_eff = max(6.0, len(r_fit) * spacing**2 / p.correlation_mm**2)
+    variance = s**2 + p.model_error_mm**2 * (len(r_fit) / n_eff)
+    H = fit["H"].copy()
+    H[6:, 6:] += (variance / p.retraction_mm**2) * np.eye(len(H) - 6)  # the prior, in the data's units
+    tre, rot, _, _ = _covariance_error(marginal_rigid_information(H), r_fit, c_fit, target_cam, spacing, p)
+    # a tangential displacement of a smooth surface is barely seen (its prior stays) and barely
+    # moves the fit; the field must be determined along the line of sight
+    cov_n = (variance * np.linalg.pinv(H))[6:, 6:]
+    view = fit["centres"] / np.linalg.norm(fit["centres"], axis=1, keepdims=True)
+    sd = np.array(
+        [np.sqrt(max(float(v @ cov_n[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] @ v), 0.0)) for k, v in enumerate(view)]
+    )
+    amp = np.linalg.norm(fit["amplitudes_mm"], axis=1)
+    bias_rot = rotation_angle_deg(fit["T"][:3, :3], T[:3, :3])
+    bias_tre = float(np.linalg.norm(apply_transform(fit["T"], np.asarray(target_mri, float)) - target_cam))
+    ok = bool(sd.max() <= p.nuisance_max_sd_mm and amp.max() <= p.nuisance_max_amplitude_mm)
+    return {
+        "well_determined": ok, "schur_rotation_deg": rot, "schur_tre_mm": tre,
+        "bias_rotation_deg": bias_rot, "bias_tre_mm": bias_tre,
+        "amplitudes_mm": amp.round(3).tolist(), "amplitude_sd_mm": sd.round(3).tolist(),
+    }  # fmt: skip
+
+
 def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams):
     """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one."""
     from scipy.spatial.transform import Rotation
@@ -387,6 +433,15 @@ def predict_registration_error(
     # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
+    if contact_points is not None and len(contact_points) and p.estimate_deformation:
+        est = _estimated_deformation(T, tree, m, nrm, d, contact_points, target_mri, target_cam, data_spacing_mm, p)
+        out["estimated_deformation"] = est
+        if est is not None and est["well_determined"]:
+            # the rigid pose is off by the estimated bias, and uncertain by the marginal covariance
+            predicted_tre = float(
+                np.sqrt(max(est["schur_tre_mm"], amb_tre) ** 2 + est["bias_tre_mm"] ** 2 + p.floor_mm**2)
+            )
+            predicted_rot = float(np.hypot(max(est["schur_rotation_deg"], amb_rot), est["bias_rotation_deg"]))
     confidence = chi2_3_cdf((p.tolerance_mm * K90_3D / max(predicted_tre, 1e-12)) ** 2)
     out.update(
         predicted_tre_mm=predicted_tre,

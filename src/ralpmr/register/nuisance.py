@@ -1,0 +1,140 @@
+"""The deformation under the instruments estimated with the pose: nuisance parameters of the final fit.
+
+A retraction or a press under an instrument's jaws moves the tissue by a few mm, which a rigid
+fit absorbs by turning.  :func:`fit_pose_with_retractions` adds, per cluster of contacts (the
+tissue under the jaws, :func:`ralpmr.register.visible.tissue_under_tips`), a Gaussian
+displacement field — 3 parameters, the displacement at its centre, a physical retraction model
+of fixed width — to the 6 rigid parameters and solves them jointly by damped Gauss–Newton on
+the Tukey point-to-plane residuals the confidence uses.  The rigid block of the information
+matrix with the nuisance marginalised (its Schur complement) is the pose information with the
+deformation estimated rather than bounded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._step import apply_step
+
+
+def contact_centres(contacts: np.ndarray, merge_mm: float) -> np.ndarray:
+    """One centre per group of contacts closer than *merge_mm* (greedy, in order): the group means.
+
+    Contacts come every 2 mm along a jaw; fields of ~7 mm width on each would be the same field.
+    """
+    c = np.asarray(contacts, float).reshape(-1, 3)
+    groups: list[list[int]] = []
+    for i, p in enumerate(c):
+        for g in groups:
+            if np.linalg.norm(c[g].mean(axis=0) - p) < merge_mm:
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return np.array([c[g].mean(axis=0) for g in groups]).reshape(-1, 3)
+
+
+def _system(y, n, r, w, c, centres, amp, width_mm):
+    """Joint Jacobian (rigid 6 + 3 per centre), the residuals with the fields applied, the information."""
+    g = np.exp(-np.sum((y[:, None, :] - centres[None, :, :]) ** 2, axis=2) / (2.0 * width_mm**2))  # (N, K)
+    r_c = r - np.einsum("ik,ij,kj->i", g, n, amp)
+    J = np.hstack([np.cross(y - c, n), n, (g[:, :, None] * n[:, None, :]).reshape(len(y), -1)])
+    return J, r_c, g
+
+
+def fit_pose_with_retractions(
+    T,
+    pairs,
+    contacts,
+    *,
+    kernel_mm: float = 2.0,
+    width_mm: float = 7.0,
+    prior_mm: float = 3.0,
+    iterations: int = 15,
+    max_step_deg: float = 2.0,
+) -> dict | None:
+    """Rigid pose and a Gaussian displacement field per contact group, solved jointly.
+
+    Parameters
+    ----------
+    T
+        Start ``T_mri_to_camera`` (the rigid fit's).
+    pairs
+        ``pairs(T) -> (y, n, r)``: camera-frame model points, normals and signed point-to-plane
+        residuals of the data at pose *T* (:func:`ralpmr.register.confidence._pairs`).
+    contacts
+        ``(K, 3)`` camera mm, the tissue under the jaws.
+    kernel_mm
+        Tukey width.
+    width_mm, prior_mm
+        Gaussian width of a field, and the prior SD of its displacement (the damping that keeps
+        a field the data do not see at zero).
+
+    Returns
+    -------
+    dict or None
+        ``T`` (the joint pose), ``amplitudes_mm`` (``(G, 3)``), ``centres``, ``H`` (joint
+        information of the data, rigid first, without the prior), ``residuals`` (weighted-in, fields applied),
+        ``centre`` (rotation centre), ``converged``; None with too few pairs or no contacts.
+    """
+    centres = contact_centres(contacts, merge_mm=width_mm)
+    if not len(centres):
+        return None
+    T = np.asarray(T, float).copy()
+    amp = np.zeros((len(centres), 3))
+    converged = False
+    for _ in range(iterations):
+        y, n, r = pairs(T)
+        # the Tukey weights of the residuals with the current fields applied
+        _, r_c, _ = _system(y, n, r, np.ones(len(y)), np.zeros(3), centres, amp, width_mm)
+        u = np.abs(r_c) / kernel_mm
+        w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) < 20:
+            return None
+        c = (w @ y) / w.sum()
+        J, r_c, _ = _system(y, n, r, w, c, centres, amp, width_mm)
+        JW = J * w[:, None]
+        H = JW.T @ J
+        s2 = max(float(np.median(np.abs(r_c[w > 0])) * 1.4826) ** 2, 1e-4)
+        prior = np.zeros(len(H))
+        prior[6:] = s2 / prior_mm**2
+        # the prior pulls the displacement (not the step) to zero
+        rhs = JW.T @ r_c - prior * np.concatenate([np.zeros(6), amp.ravel()])
+        x = np.linalg.solve(H + np.diag(prior) + 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(len(H)), rhs)
+        ang = float(np.linalg.norm(x[:3]))
+        if ang > np.radians(max_step_deg):
+            x[:3] *= np.radians(max_step_deg) / ang
+        T = apply_step(T, c, x[:6])
+        amp += x[6:].reshape(-1, 3)
+        if ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02:
+            converged = True
+            break
+    y, n, r = pairs(T)
+    _, r_c, _ = _system(y, n, r, np.ones(len(y)), np.zeros(3), centres, amp, width_mm)
+    u = np.abs(r_c) / kernel_mm
+    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    if np.count_nonzero(w) < 20:
+        return None
+    c = (w @ y) / w.sum()
+    J, r_c, _ = _system(y, n, r, w, c, centres, amp, width_mm)
+    H = (J * w[:, None]).T @ J
+    return {
+        "T": T,
+        "amplitudes_mm": amp,
+        "centres": centres,
+        "H": H,
+        "residuals": r_c[w > 0],
+        "centre": c,
+        "converged": converged,
+    }
+
+
+def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
+    """Schur complement of the nuisance block: the 6×6 rigid information with the nuisance estimated."""
+    Hrr, Hrn, Hnn = H[:6, :6], H[:6, 6:], H[6:, 6:]
+    if not Hnn.size:
+        return Hrr
+    return Hrr - Hrn @ np.linalg.solve(Hnn, Hrn.T)
+
+
+__all__ = ["contact_centres", "fit_pose_with_retractions", "marginal_rigid_information"]
