@@ -62,13 +62,13 @@ def test_the_joint_fit_finds_the_retraction_and_undoes_the_turn_it_caused(bumped
     assert np.linalg.eigvalsh(0.5 * (lost + lost.T)).min() > -1e-6 * np.trace(H)
 
 
-def test_the_prediction_reports_the_estimate_only_when_asked(bumped):
+def test_the_prediction_uses_the_estimate_by_default_and_not_when_switched_off(bumped):
     P, d, contact, T_blind = bumped
     args = (T_blind, P["model_points"], P["model_normals"], d, P["tumour_mri"])
-    off = predict_registration_error(*args, probe=False, contact_points=contact)
-    on = predict_registration_error(
-        *args, probe=False, contact_points=contact, params=ConfidenceParams(estimate_deformation=True)
+    off = predict_registration_error(
+        *args, probe=False, contact_points=contact, params=ConfidenceParams(estimate_deformation=False)
     )
+    on = predict_registration_error(*args, probe=False, contact_points=contact)
     assert "estimated_deformation" not in off
     est = on["estimated_deformation"]
     assert est["schur_rotation_deg"] >= on["covariance_rotation_deg"] * 0.999

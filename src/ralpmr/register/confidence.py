@@ -93,7 +93,8 @@ class ConfidenceParams:
         ``nuisance_width_mm`` per contact group, solved with the pose; where every field is
         well determined (SD ≤ ``nuisance_max_sd_mm``, displacement ≤ ``nuisance_max_amplitude_mm``)
         the covariance with the fields marginalised plus the pose's change replaces the
-        worst-case term.  Off by default (``docs/registration.md``: measured, not better).
+        worst-case term (``docs/registration.md``: on 30 surgical views 1 right and ok, 0 wrong
+        but ok, where the worst-case term left 0 right and ok).
     """
 
     kernel_mm: float = 2.0
@@ -111,7 +112,7 @@ class ConfidenceParams:
     retraction_mm: float = 3.0
     retraction_width_mm: float = 7.5
     retraction_radius_mm: float = 4.0
-    estimate_deformation: bool = False
+    estimate_deformation: bool = True
     nuisance_width_mm: float = 7.0
     nuisance_max_sd_mm: float = 1.5
     nuisance_max_amplitude_mm: float = 6.0
