@@ -292,7 +292,9 @@ def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: Confidence
     return cov_tre, cov_rot, s, n_eff
 
 
-def _estimated_deformation(T, tree, m, nrm, d, contacts, target_mri, target_cam, spacing, p: ConfidenceParams):
+def _estimated_deformation(
+    T, tree, m, nrm, d, contacts, target_mri, target_cam, spacing, ambiguity, p: ConfidenceParams
+):
     """The deformation estimated with the pose (:mod:`.nuisance`): Schur-complement error ⊕ the pose's bias."""
     from .nuisance import fit_pose_with_retractions, marginal_rigid_information
 
@@ -320,10 +322,15 @@ def _estimated_deformation(T, tree, m, nrm, d, contacts, target_mri, target_cam,
     bias_rot = rotation_angle_deg(fit["T"][:3, :3], T[:3, :3])
     bias_tre = float(np.linalg.norm(apply_transform(fit["T"], np.asarray(target_mri, float)) - target_cam))
     ok = bool(sd.max() <= p.nuisance_max_sd_mm and amp.max() <= p.nuisance_max_amplitude_mm)
+    # the rigid pose is off by the estimated bias, and uncertain by the marginal covariance
+    amb_tre, amb_rot = ambiguity
+    pred_tre = float(np.sqrt(max(tre, amb_tre) ** 2 + bias_tre**2 + p.floor_mm**2))
+    pred_rot = float(np.hypot(max(rot, amb_rot), bias_rot))
     return {
         "well_determined": ok, "schur_rotation_deg": rot, "schur_tre_mm": tre,
         "bias_rotation_deg": bias_rot, "bias_tre_mm": bias_tre,
         "amplitudes_mm": amp.round(3).tolist(), "amplitude_sd_mm": sd.round(3).tolist(),
+        "predicted_tre_mm": pred_tre, "predicted_rotation_deg": pred_rot,
     }  # fmt: skip
 
 
@@ -435,29 +442,19 @@ def predict_registration_error(
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
     if contact_points is not None and len(contact_points) and p.estimate_deformation:
-        est = _estimated_deformation(T, tree, m, nrm, d, contact_points, target_mri, target_cam, data_spacing_mm, p)
+        est = _estimated_deformation(
+            T, tree, m, nrm, d, contact_points, target_mri, target_cam, data_spacing_mm, (amb_tre, amb_rot), p
+        )
         out["estimated_deformation"] = est
         if est is not None and est["well_determined"]:
-            # the rigid pose is off by the estimated bias, and uncertain by the marginal covariance
-            predicted_tre = float(
-                np.sqrt(max(est["schur_tre_mm"], amb_tre) ** 2 + est["bias_tre_mm"] ** 2 + p.floor_mm**2)
-            )
-            predicted_rot = float(np.hypot(max(est["schur_rotation_deg"], amb_rot), est["bias_rotation_deg"]))
+            predicted_tre, predicted_rot = est["predicted_tre_mm"], est["predicted_rotation_deg"]
     confidence = chi2_3_cdf((p.tolerance_mm * K90_3D / max(predicted_tre, 1e-12)) ** 2)
     out.update(
-        predicted_tre_mm=predicted_tre,
-        predicted_rotation_deg=predicted_rot,
-        confidence=confidence,
-        covariance_tre_mm=cov_tre,
-        covariance_rotation_deg=cov_rot,
-        ambiguity_tre_mm=amb_tre,
-        ambiguity_rotation_deg=amb_rot,
-        deformation_rotation_deg=deform["rotation_deg"],
-        deformation_tre_mm=deform["target_mm"],
-        n_effective=float(n_eff),
-        residual_scale_mm=s,
-        probes=probes,
-    )
+        predicted_tre_mm=predicted_tre, predicted_rotation_deg=predicted_rot, confidence=confidence,
+        covariance_tre_mm=cov_tre, covariance_rotation_deg=cov_rot, ambiguity_tre_mm=amb_tre,
+        ambiguity_rotation_deg=amb_rot, deformation_rotation_deg=deform["rotation_deg"],
+        deformation_tre_mm=deform["target_mm"], n_effective=float(n_eff), residual_scale_mm=s, probes=probes,
+    )  # fmt: skip
     return out
 
 

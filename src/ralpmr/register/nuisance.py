@@ -42,6 +42,19 @@ def _system(y, n, r, w, c, centres, amp, width_mm):
     return J, r_c, g
 
 
+def _weighted_system(yn_r, centres, amp, width_mm, kernel_mm):
+    """Jacobian, residuals with the fields applied, their Tukey weights and the rotation centre; None: too few."""
+    y, n, r = yn_r
+    _, r_c, _ = _system(y, n, r, np.ones(len(y)), np.zeros(3), centres, amp, width_mm)
+    u = np.abs(r_c) / kernel_mm
+    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    if np.count_nonzero(w) < 20:
+        return None
+    c = (w @ y) / w.sum()
+    J, r_c, _ = _system(y, n, r, w, c, centres, amp, width_mm)
+    return J, r_c, w, c
+
+
 def fit_pose_with_retractions(
     T,
     pairs,
@@ -84,15 +97,10 @@ def fit_pose_with_retractions(
     amp = np.zeros((len(centres), 3))
     converged = False
     for _ in range(iterations):
-        y, n, r = pairs(T)
-        # the Tukey weights of the residuals with the current fields applied
-        _, r_c, _ = _system(y, n, r, np.ones(len(y)), np.zeros(3), centres, amp, width_mm)
-        u = np.abs(r_c) / kernel_mm
-        w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-        if np.count_nonzero(w) < 20:
+        system = _weighted_system(pairs(T), centres, amp, width_mm, kernel_mm)
+        if system is None:
             return None
-        c = (w @ y) / w.sum()
-        J, r_c, _ = _system(y, n, r, w, c, centres, amp, width_mm)
+        J, r_c, w, c = system
         JW = J * w[:, None]
         H = JW.T @ J
         s2 = max(float(np.median(np.abs(r_c[w > 0])) * 1.4826) ** 2, 1e-4)
@@ -109,14 +117,10 @@ def fit_pose_with_retractions(
         if ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02:
             converged = True
             break
-    y, n, r = pairs(T)
-    _, r_c, _ = _system(y, n, r, np.ones(len(y)), np.zeros(3), centres, amp, width_mm)
-    u = np.abs(r_c) / kernel_mm
-    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-    if np.count_nonzero(w) < 20:
+    system = _weighted_system(pairs(T), centres, amp, width_mm, kernel_mm)
+    if system is None:
         return None
-    c = (w @ y) / w.sum()
-    J, r_c, _ = _system(y, n, r, w, c, centres, amp, width_mm)
+    J, r_c, w, c = system
     H = (J * w[:, None]).T @ J
     return {
         "T": T,
