@@ -123,6 +123,33 @@ def _pair(T, model, normals, data, bound, facing_min_cos):
     return ok, j, r
 
 
+def _mean_inlier(r: np.ndarray, w: np.ndarray, threshold_mm: float) -> float:
+    inl = np.abs(r) < threshold_mm
+    return float(np.average(np.abs(r[inl]), weights=w[inl])) if inl.any() else float("nan")
+
+
+def _fit_normal_field(
+    T, m, n, d, w_data, phi_model, bound, facing_min_cos, kernel_mm, regularisation, max_displacement_mm, iterations
+) -> tuple[np.ndarray, np.ndarray]:
+    """Iteratively re-paired, Tukey-weighted ridge fit of the basis weights; returns (weights, displacement)."""
+    a = np.zeros(phi_model.shape[1])
+    u = np.zeros(len(m))
+    for _ in range(iterations):
+        deformed = m + u[:, None] * n
+        ok, j, r = _pair(T, deformed, n, d, bound, facing_min_cos)
+        if len(ok) < 20:
+            break
+        x = np.abs(r) / kernel_mm
+        w = np.where(x < 1.0, (1.0 - x * x) ** 2, 0.0) * w_data[ok]
+        target = u[j] + r  # the displacement that would put each paired model point on its data point
+        P = phi_model[j]
+        A = (P * w[:, None]).T @ P
+        lam = regularisation * max(float(np.trace(A)) / phi_model.shape[1], 1e-9)
+        a = np.linalg.solve(A + lam * np.eye(phi_model.shape[1]), (P * w[:, None]).T @ target)
+        u = np.clip(phi_model @ a, -max_displacement_mm, max_displacement_mm)
+    return a, u
+
+
 def refine_nonrigid(
     T: np.ndarray,
     model_points: np.ndarray,
@@ -181,28 +208,18 @@ def refine_nonrigid(
     phi_model = _basis(m, centres, width_mm)
     bound = 1.5 * max(kernel_mm, inlier_threshold_mm)
 
-    def mean_inlier(r, w):
-        inl = np.abs(r) < inlier_threshold_mm
-        return float(np.average(np.abs(r[inl]), weights=w[inl])) if inl.any() else float("nan")
-
     ok, j, r = _pair(T, m, n, d, bound, facing_min_cos)
-    before = mean_inlier(r, w_data[ok])
-    a = np.zeros(len(centres))
-    u = np.zeros(len(m))
-    for _ in range(iterations):
-        deformed = m + u[:, None] * n
-        ok, j, r = _pair(T, deformed, n, d, bound, facing_min_cos)
-        if len(ok) < 20:
-            break
-        x = np.abs(r) / kernel_mm
-        w = np.where(x < 1.0, (1.0 - x * x) ** 2, 0.0) * w_data[ok]
-        target = u[j] + r  # the displacement that would put each paired model point on its data point
-        P = phi_model[j]
-        A = (P * w[:, None]).T @ P
-        lam = regularisation * max(float(np.trace(A)) / len(centres), 1e-9)
-        a = np.linalg.solve(A + lam * np.eye(len(centres)), (P * w[:, None]).T @ target)
-        u = np.clip(phi_model @ a, -max_displacement_mm, max_displacement_mm)
+    before = _mean_inlier(r, w_data[ok], inlier_threshold_mm)
+    a, u = _fit_normal_field(
+        T, m, n, d, w_data, phi_model, bound, facing_min_cos, kernel_mm, regularisation, max_displacement_mm, iterations
+    )
     ok, j, r = _pair(T, m + u[:, None] * n, n, d, bound, facing_min_cos)
     return NonRigidResult(
-        centres, a, float(width_mm), float(max_displacement_mm), before, mean_inlier(r, w_data[ok]), int(len(ok))
+        centres,
+        a,
+        float(width_mm),
+        float(max_displacement_mm),
+        before,
+        _mean_inlier(r, w_data[ok], inlier_threshold_mm),
+        int(len(ok)),
     )
