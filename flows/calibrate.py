@@ -26,15 +26,37 @@ def calibrate_flow(images: str, board: str, square_mm: float, output: str | None
     output = output or str(Path(images).resolve().parent / "calibration.json")
     report = calibrate_task(images, board, square_mm, output)
     errors = report.get("per_view_error_px", {})
-    views = [{"view": v, "used": True, **errors.get(v, {})} for v in report.get("views_used", [])] + \
-        [{"view": r.get("view"), "used": False, "reason": r.get("reason"), **errors.get(r.get("view"), {})}
-         for r in report.get("views_rejected", [])]
-    create_table_artifact(table=views, key=artifact_key("calibration-views", Path(images).resolve().parent.name),
-                          description="per-view reprojection error and whether it was used")
-    summary = [{"rms_px": report.get("rms_px"), "left_rms_px": report.get("left_rms_px"),
-                "right_rms_px": report.get("right_rms_px"), "views_used": len(report.get("views_used", [])),
-                "views_rejected": len(report.get("views_rejected", [])), "baseline_mm": report.get("baseline_mm")}]
-    md = [f"# Stereo calibration ({Path(images).name})", "", markdown_table(summary), "",
-          f"Written: `{output}`", "", "## Views", "", markdown_table(views) if views else "_no per-view report_"]
-    create_markdown_artifact(markdown="\n".join(md), key=artifact_key("calibration", Path(images).resolve().parent.name))
+    views = [{"view": v, "used": True, **errors.get(v, {})} for v in report.get("views_used", [])] + [
+        {"view": r.get("view"), "used": False, "reason": r.get("reason"), **errors.get(r.get("view"), {})}
+        for r in report.get("views_rejected", [])
+    ]
+    create_table_artifact(
+        table=views,
+        key=artifact_key("calibration-views", Path(images).resolve().parent.name),
+        description="per-view reprojection error and whether it was used",
+    )
+    summary = [
+        {
+            "rms_px": report.get("rms_px"),
+            "left_rms_px": report.get("left_rms_px"),
+            "right_rms_px": report.get("right_rms_px"),
+            "views_used": len(report.get("views_used", [])),
+            "views_rejected": len(report.get("views_rejected", [])),
+            "baseline_mm": report.get("baseline_mm"),
+        }
+    ]
+    md = [
+        f"# Stereo calibration ({Path(images).name})",
+        "",
+        markdown_table(summary),
+        "",
+        f"Written: `{output}`",
+        "",
+        "## Views",
+        "",
+        markdown_table(views) if views else "_no per-view report_",
+    ]
+    create_markdown_artifact(
+        markdown="\n".join(md), key=artifact_key("calibration", Path(images).resolve().parent.name)
+    )
     return report

@@ -46,8 +46,9 @@ class _ProgressArtifact:
         from contextvars import copy_context
 
         self._queue: queue.Queue = queue.Queue()
-        self._thread = threading.Thread(target=copy_context().run, args=(self._send, key), daemon=True,
-                                        name="capture-progress")
+        self._thread = threading.Thread(
+            target=copy_context().run, args=(self._send, key), daemon=True, name="capture-progress"
+        )
         self._thread.start()
 
     def _send(self, key: str) -> None:
@@ -74,8 +75,9 @@ class _ProgressArtifact:
 
 
 @task
-def run_capture_task(case: str, left: str, right: str, calibration: str | None, capture_id: str | None,
-                     served: dict | None = None) -> dict:
+def run_capture_task(
+    case: str, left: str, right: str, calibration: str | None, capture_id: str | None, served: dict | None = None
+) -> dict:
     import time
 
     from ralpmr.pipeline.capture import run_capture
@@ -89,13 +91,26 @@ def run_capture_task(case: str, left: str, right: str, calibration: str | None, 
     if served:
         served = {**served, "pipeline_start_s": time.time() - served["requested_at"]}
     # in `ralpmr serve` the cache is warm: the case's pre-op models are read once per change of preop/
-    res = run_capture(case, left, right, calibration, capture_id, progress_callback=on_stage, source="flow",
-                      preop_loader=PREOP_CACHE.get, served=served)
+    res = run_capture(
+        case,
+        left,
+        right,
+        calibration,
+        capture_id,
+        progress_callback=on_stage,
+        source="flow",
+        preop_loader=PREOP_CACHE.get,
+        served=served,
+    )
     if served:  # the surgeon's answer first; the progress artifact, the task's end and the artifacts after
         announce_ready(res.capture_id, res.folder, res.registration.status, served, written=time.time())
     progress.finish()
-    return {"capture_id": res.capture_id, "folder": str(res.folder), "registration": res.registration.to_json(),
-            "reconstruction": res.reconstruction.summary()}
+    return {
+        "capture_id": res.capture_id,
+        "folder": str(res.folder),
+        "registration": res.registration.to_json(),
+        "reconstruction": res.reconstruction.summary(),
+    }
 
 
 def _inline_image(folder: Path):
@@ -126,8 +141,11 @@ def announce_ready(capture_id: str, folder: Path, status: str | None, served: di
         if served.get(key) is not None:
             marks[mark] = requested + served[key]
     try:
-        emit_event(event=READY_EVENT, resource={"prefect.resource.id": f"prefect.flow-run.{served['flow_run_id']}"},
-                   payload={"capture_id": capture_id, "folder": str(folder), "status": status, "marks": marks})
+        emit_event(
+            event=READY_EVENT,
+            resource={"prefect.resource.id": f"prefect.flow-run.{served['flow_run_id']}"},
+            payload={"capture_id": capture_id, "folder": str(folder), "status": status, "marks": marks},
+        )
     except Exception as exc:  # never fail a written capture over its notification
         get_run_logger().warning("could not announce capture %s as ready: %s", capture_id, exc)
     from .capture_service import SERVED_RUN
@@ -147,22 +165,33 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
     reg = Registration.from_json(result["registration"])
     name = Path(case).name
     timing_rows = [{"stage": k, "seconds": float(v)} for k, v in reg.timings_s.items()]
-    timing_rows += [{"stage": f"served {k}", "seconds": float(v)} for k, v in (reg.get("served") or {}).items()
-                    if k.endswith("_s")]
+    timing_rows += [
+        {"stage": f"served {k}", "seconds": float(v)} for k, v in (reg.get("served") or {}).items() if k.endswith("_s")
+    ]
     present = {p.name for p in folder.iterdir()}
     # the one report renderer (report.md's), with the images inline and the viewer's link
-    md = report_markdown(open_case(case).display_name, reg, result["reconstruction"],
-                         files=present - {"scene.glb"}, image=_inline_image(folder))
+    md = report_markdown(
+        open_case(case).display_name,
+        reg,
+        result["reconstruction"],
+        files=present - {"scene.glb"},
+        image=_inline_image(folder),
+    )
     page = viewer_url(case, result["capture_id"])
-    md += (f"\n**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
-           f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`\n")
-    create_markdown_artifact(markdown=md, key=artifact_key("capture", name),
-                             description=f"Capture {result['capture_id']}")
+    md += (
+        f"\n**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
+        f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`\n"
+    )
+    create_markdown_artifact(
+        markdown=md, key=artifact_key("capture", name), description=f"Capture {result['capture_id']}"
+    )
     create_table_artifact(table=timing_rows, key=artifact_key("capture-timings", name), description="seconds per stage")
-    create_link_artifact(link=(folder / "scene.glb").resolve().as_uri(), link_text="scene.glb",
-                         key=artifact_key("capture-scene", name))
-    create_link_artifact(link=page, link_text=f"capture {result['capture_id']} in the viewer",
-                         key=artifact_key("capture-viewer", name))
+    create_link_artifact(
+        link=(folder / "scene.glb").resolve().as_uri(), link_text="scene.glb", key=artifact_key("capture-scene", name)
+    )
+    create_link_artifact(
+        link=page, link_text=f"capture {result['capture_id']} in the viewer", key=artifact_key("capture-viewer", name)
+    )
 
 
 def _served_info() -> dict | None:
@@ -219,8 +248,10 @@ def capture_flow(case: str, left: str, right: str, calibration: str | None = Non
         publish_capture_artifacts(case, result)
     except Exception as exc:  # the capture is complete (a client may have returned on it): say both
         logger.error("capture %s is complete but its artifacts failed: %s", result["capture_id"], exc)
-        return Failed(message=f"capture {result['capture_id']} is complete in {result['folder']} (registration "
-                              f"{status}); publishing its artifacts failed: {type(exc).__name__}: {exc}")
+        return Failed(
+            message=f"capture {result['capture_id']} is complete in {result['folder']} (registration "
+            f"{status}); publishing its artifacts failed: {type(exc).__name__}: {exc}"
+        )
     logger.info("capture %s: registration %s", result["capture_id"], status)
     summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}
     return Completed(message=CAPTURE_MESSAGE.format(capture_id=result["capture_id"], status=status), data=summary)

@@ -42,7 +42,6 @@ CRASH_MESSAGE = (
 )
 
 
-
 @dataclass
 class ServedRun:
     """What the service tells the capture flow run it executes (through :data:`SERVED_RUN`).
@@ -251,8 +250,9 @@ class WarmCaptureService:
                 run = ServedRun(claimed_at, previous_done=self._last_done.get(key))
                 done = self._last_done[key] = threading.Event()
             with self._slots:
-                threading.Thread(target=self._execute, args=(fr, run, done), name=f"ralpmr-run-{fr.name}",
-                                 daemon=True).start()
+                threading.Thread(
+                    target=self._execute, args=(fr, run, done), name=f"ralpmr-run-{fr.name}", daemon=True
+                ).start()
                 run.released.wait()
 
     def _execute(self, fr, run: ServedRun | None = None, done: threading.Event | None = None) -> None:

@@ -35,8 +35,14 @@ def reprocess_capture(case: str, capture: str) -> dict:
     right = next(cap.glob("right.*"))
     res = run_capture(case, left, right, capture_id=f"{cap.name}.re-{new_capture_id()}")
     reg = res.registration
-    return {"case": Path(case).name, "source": cap.name, "capture_id": res.capture_id, "status": reg.status,
-            "mean_residual_mm": reg.mean_residual_mm, "seconds": reg.timings_s.get("total")}
+    return {
+        "case": Path(case).name,
+        "source": cap.name,
+        "capture_id": res.capture_id,
+        "status": reg.status,
+        "mean_residual_mm": reg.mean_residual_mm,
+        "seconds": reg.timings_s.get("total"),
+    }
 
 
 @flow(name="reprocess", log_prints=True)
@@ -53,6 +59,11 @@ def reprocess_with_dask(cases: list[str], workers: int = 2, address: str | None 
     """Run :func:`reprocess_flow` on a local Dask cluster of *workers* processes (or at *address*)."""
     from prefect_dask import DaskTaskRunner
 
-    runner = DaskTaskRunner(address=address) if address else DaskTaskRunner(
-        cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None})
+    runner = (
+        DaskTaskRunner(address=address)
+        if address
+        else DaskTaskRunner(
+            cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None}
+        )
+    )
     return reprocess_flow.with_options(task_runner=runner)(cases)

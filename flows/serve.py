@@ -27,8 +27,9 @@ def trigger_preop(case_dir: Path) -> None:
     """Start the ``preop`` deployment for *case_dir* without waiting for it."""
     from prefect.deployments import run_deployment
 
-    fr = run_deployment(f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0,
-                        as_subflow=False)
+    fr = run_deployment(
+        f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0, as_subflow=False
+    )
     log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, getattr(fr, "name", fr))
 
 
@@ -135,8 +136,9 @@ def warm_events() -> None:
     emit_event(event="ralpmr.serve.started", resource={"prefect.resource.id": "ralpmr.serve"})
 
 
-def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0,
-              sidecars: list | None = None) -> None:
+def serve_all(
+    cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0, sidecars: list | None = None
+) -> None:
     """Start (or connect to) the local server, watch *cases_dir*, serve all deployments (blocks)."""
     import signal
     import threading
@@ -165,17 +167,24 @@ def serve_all(cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settl
     try:
         ui_api = ui_settings(server.api_url).get("api_url")
         if ui_api and ui_api.rstrip("/") != server.api_url.rstrip("/"):
-            log.warning("the server on port %s tells its UI the API is at %s (it was started elsewhere "
-                        "without PREFECT_UI_API_URL); the UI may show nothing", port, ui_api)
-        for start in (SIDECARS if sidecars is None else sidecars):
+            log.warning(
+                "the server on port %s tells its UI the API is at %s (it was started elsewhere "
+                "without PREFECT_UI_API_URL); the UI may show nothing",
+                port,
+                ui_api,
+            )
+        for start in SIDECARS if sidecars is None else sidecars:
             stops.append(start(server.api_url, cases_dir))
         warm_up(cases_dir)
         warm_events()
         service = start_capture_service(server.api_url)
         watcher.prime()
         threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
-        print(f"ralpmr serve: Prefect UI at {ui_url_for(server.api_url)} (API {server.api_url}), "
-              f"watching {cases_dir.resolve()}/*/mri/", flush=True)
+        print(
+            f"ralpmr serve: Prefect UI at {ui_url_for(server.api_url)} (API {server.api_url}), "
+            f"watching {cases_dir.resolve()}/*/mri/",
+            flush=True,
+        )
         serve(*deployments(), print_starting_message=False)
     finally:
         watcher.stop()

@@ -6,6 +6,7 @@ plumbing ``ralpmr serve``, ``ralpmr capture --via-server`` and the integration t
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import signal
@@ -16,9 +17,9 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from .errors import RalpmrError
 from .log import get_logger
@@ -83,10 +84,8 @@ class ServerProcess:
             p.wait(timeout=grace_s)
         except (ProcessLookupError, subprocess.TimeoutExpired):
             # uvicorn workers can ignore SIGTERM for ~25 s: don't wait for them
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
             p.wait(timeout=10)
 
 
@@ -100,8 +99,9 @@ def _die_with_parent() -> None:
         pass
 
 
-def start_server(port: int | None = None, *, home: str | os.PathLike | None = None, host: str = "127.0.0.1",
-                 timeout_s: float = 240.0) -> ServerProcess:
+def start_server(
+    port: int | None = None, *, home: str | os.PathLike | None = None, host: str = "127.0.0.1", timeout_s: float = 240.0
+) -> ServerProcess:
     """Connect to the Prefect server on *host:port*, or start one there and wait until it answers.
 
     The server uses SQLite in ``PREFECT_HOME`` unless ``PREFECT_API_DATABASE_CONNECTION_URL`` is
@@ -126,10 +126,17 @@ def start_server(port: int | None = None, *, home: str | os.PathLike | None = No
     log_dir = Path(env.get("PREFECT_HOME", Path.home() / ".prefect"))
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"server-{port}.log"
-    fh = open(log_path, "ab")
     cmd = [sys.executable, "-m", "prefect", "server", "start", "--host", host, "--port", str(port)]
-    proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True, preexec_fn=_die_with_parent)
+    with open(log_path, "ab") as fh:  # the child has its own copy of the descriptor
+        proc = subprocess.Popen(
+            cmd,
+            env=env,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
     server = ServerProcess(url, proc, log_path)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -151,8 +158,9 @@ class FlowRunFailed(RalpmrError):
 RETRY_STATUS = (429, 502, 503, 504)
 
 
-def api_request(api_url: str, method: str, path: str, body: dict | None = None, *, timeout_s: float = 10.0,
-                retry_s: float = 20.0):
+def api_request(
+    api_url: str, method: str, path: str, body: dict | None = None, *, timeout_s: float = 10.0, retry_s: float = 20.0
+):
     """One JSON request to the Prefect REST API (stdlib only, so a client needs no Prefect import).
 
     A busy server's 429/502/503/504 is retried with back-off for up to *retry_s* seconds (a
@@ -195,21 +203,27 @@ def trigger_deployment(api_url: str, flow_name: str, parameters: dict) -> dict:
     except RalpmrError as exc:
         if isinstance(exc, ServerUnreachable):
             raise
-        raise RalpmrError(f"no deployment {flow_name}/{DEPLOYMENT} at {api_url}: is `ralpmr serve` running? "
-                          f"({exc})") from None
+        raise RalpmrError(
+            f"no deployment {flow_name}/{DEPLOYMENT} at {api_url}: is `ralpmr serve` running? ({exc})"
+        ) from None
     import uuid
 
     params = {k: v for k, v in parameters.items() if v is not None}
     # the key makes a retried POST (a busy server's 503) return the same run instead of a second one
-    return api_request(api_url, "POST", f"deployments/{dep['id']}/create_flow_run",
-                       {"parameters": params, "idempotency_key": uuid.uuid4().hex})
+    return api_request(
+        api_url,
+        "POST",
+        f"deployments/{dep['id']}/create_flow_run",
+        {"parameters": params, "idempotency_key": uuid.uuid4().hex},
+    )
 
 
 FINAL_STATES = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
 
 
-def wait_for_flow_run(api_url: str, flow_run_id: str, *, timeout_s: float = 300.0, poll_s: float = 0.05,
-                      max_poll_s: float = 0.25) -> dict:
+def wait_for_flow_run(
+    api_url: str, flow_run_id: str, *, timeout_s: float = 300.0, poll_s: float = 0.05, max_poll_s: float = 0.25
+) -> dict:
     """Poll the flow run's state until it is final; returns the flow run.
 
     The poll starts at *poll_s* and backs off to *max_poll_s*: a capture done in 1 s is seen
@@ -271,8 +285,9 @@ def ui_url_for(api_url: str) -> str:
     return root + ("" if base == "/" else "/" + base.strip("/"))
 
 
-def run_deployment_and_wait(flow_name: str, parameters: dict, *, api_url: str | None = None,
-                            timeout_s: float = 300.0) -> dict:
+def run_deployment_and_wait(
+    flow_name: str, parameters: dict, *, api_url: str | None = None, timeout_s: float = 300.0
+) -> dict:
     """Trigger ``<flow_name>/ralpmr`` on a running server and wait for a final state.
 
     Returns
@@ -292,9 +307,15 @@ def run_deployment_and_wait(flow_name: str, parameters: dict, *, api_url: str | 
     fr = trigger_deployment(api_url, flow_name, parameters)
     final = wait_for_flow_run(api_url, fr["id"], timeout_s=timeout_s)
     st = final.get("state") or {}
-    return {"flow_run_id": str(final["id"]), "state": st.get("type", "UNKNOWN"), "name": final.get("name"),
-            "message": flow_run_message(final), "created": final.get("created"),
-            "start_time": final.get("start_time"), "end_time": final.get("end_time")}
+    return {
+        "flow_run_id": str(final["id"]),
+        "state": st.get("type", "UNKNOWN"),
+        "name": final.get("name"),
+        "message": flow_run_message(final),
+        "created": final.get("created"),
+        "start_time": final.get("start_time"),
+        "end_time": final.get("end_time"),
+    }
 
 
 #: how the capture flow's final message names its capture (written by the flow, read by the client)
@@ -347,8 +368,11 @@ class MriWatcher:
     def _case_dirs(self):
         if not self.cases_dir.is_dir():
             return []
-        return [c for c in sorted(self.cases_dir.iterdir()) if c.is_dir() and (c / "mri").is_dir()
-                and not c.name.startswith(".")]
+        return [
+            c
+            for c in sorted(self.cases_dir.iterdir())
+            if c.is_dir() and (c / "mri").is_dir() and not c.name.startswith(".")
+        ]
 
     def poll_once(self, now: float | None = None) -> list[Path]:
         """One polling step; returns the cases triggered."""

@@ -101,8 +101,14 @@ def read_bundle(path: str | os.PathLike, signature: str) -> Preop | None:
         return None
     from .pipeline.preop import read_display
 
-    return Preop(meta=header["meta"], meshes=meshes, points=points, normals=normals, preop_dir=p.parent,
-                 display=read_display(p.parent))
+    return Preop(
+        meta=header["meta"],
+        meshes=meshes,
+        points=points,
+        normals=normals,
+        preop_dir=p.parent,
+        display=read_display(p.parent),
+    )
 
 
 def load_preop_fast(preop_dir: str | os.PathLike, *, write_bundle: bool = True) -> Preop:

@@ -7,7 +7,9 @@ HELP = "reconstruct a stereo pair, register the pre-op models to it and write sc
 
 def add_parser(sub, parent):
     p = sub.add_parser(
-        "capture", parents=[parent], help=HELP,
+        "capture",
+        parents=[parent],
+        help=HELP,
         description=(
             "Reconstruct the stereo pair, register the case's pre-op prostate to it, and write "
             "CASE/captures/<id>/ (left.png, right.png, points.ply, registration.json, scene.glb, "
@@ -20,15 +22,34 @@ def add_parser(sub, parent):
     p.add_argument("--right", required=True, metavar="R", help="right endoscope image")
     p.add_argument("--calibration", metavar="C", help="stereo calibration (default: CASE/calibration.json)")
     p.add_argument("--id", dest="capture_id", metavar="ID", help="capture id (default: a UTC timestamp)")
-    p.add_argument("--use-registration", metavar="registration.json",
-                   help="use this transform (e.g. from `ralpmr register --landmarks`) instead of the automatic registration")
-    p.add_argument("--via-server", action="store_true",
-                   help="run through the `capture` deployment of a running `ralpmr serve` and wait for it")
-    p.add_argument("--api-url", metavar="URL", help="Prefect API URL for --via-server (default: PREFECT_API_URL or http://127.0.0.1:4200/api)")
-    p.add_argument("--timeout", type=float, default=300.0, metavar="S", help="seconds to wait with --via-server (default: %(default)s)")
-    p.add_argument("--wait-completed", action="store_true",
-                   help="with --via-server: return when the flow run is COMPLETED (artifacts published), "
-                        "not as soon as scene + overlay are on disk")
+    p.add_argument(
+        "--use-registration",
+        metavar="registration.json",
+        help="use this transform (e.g. from `ralpmr register --landmarks`) instead of the automatic registration",
+    )
+    p.add_argument(
+        "--via-server",
+        action="store_true",
+        help="run through the `capture` deployment of a running `ralpmr serve` and wait for it",
+    )
+    p.add_argument(
+        "--api-url",
+        metavar="URL",
+        help="Prefect API URL for --via-server (default: PREFECT_API_URL or http://127.0.0.1:4200/api)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="seconds to wait with --via-server (default: %(default)s)",
+    )
+    p.add_argument(
+        "--wait-completed",
+        action="store_true",
+        help="with --via-server: return when the flow run is COMPLETED (artifacts published), "
+        "not as soon as scene + overlay are on disk",
+    )
     p.set_defaults(func=run)
     return p
 
@@ -41,13 +62,16 @@ def run(args) -> int:
 
     from ..pipeline.capture import run_capture
 
-    res = run_capture(args.case, args.left, args.right, args.calibration, args.capture_id,
-                      registration_path=args.use_registration)
+    res = run_capture(
+        args.case, args.left, args.right, args.calibration, args.capture_id, registration_path=args.use_registration
+    )
     reg = res.registration
     print(f"{res.folder}")
     if args.verbose:
-        print(f"  registration {reg.status}: mean residual {reg.mean_residual_mm} mm, "
-              f"coverage {reg.get('coverage')}, total {reg.timings_s.get('total', float('nan')):.2f} s")
+        print(
+            f"  registration {reg.status}: mean residual {reg.mean_residual_mm} mm, "
+            f"coverage {reg.get('coverage')}, total {reg.timings_s.get('total', float('nan')):.2f} s"
+        )
     if not reg.ok:
         print(f"ralpmr capture: registration failed: {reg.reason} (overlay carries a banner)", file=sys.stderr)
         return 3
@@ -69,8 +93,13 @@ def _run_via_server(args) -> int:
     if args.use_registration:
         raise RalpmrError("--use-registration is not available with --via-server; run the capture in-process")
     absolute = lambda p: None if p is None else str(Path(p).resolve())  # noqa: E731  (the server's cwd differs)
-    params = {"case": absolute(args.case), "left": absolute(args.left), "right": absolute(args.right),
-              "calibration": absolute(args.calibration), "capture_id": args.capture_id}
+    params = {
+        "case": absolute(args.case),
+        "left": absolute(args.left),
+        "right": absolute(args.right),
+        "calibration": absolute(args.calibration),
+        "capture_id": args.capture_id,
+    }
     api_url = args.api_url or os.environ.get("PREFECT_API_URL") or api_url_for(DEFAULT_PORT)
     res = request_capture(api_url, params, timeout_s=args.timeout, wait_completed=args.wait_completed)
     if res.state not in ("READY", "COMPLETED"):
@@ -83,11 +112,15 @@ def _run_via_server(args) -> int:
     print(folder)
     if args.verbose:
         parts = served_parts({**res.marks, "exit": time.time()})
-        print(f"  flow run {res.name} ({res.flow_run_id}) {res.state}: registration {status}; "
-              f"served parts (s): {json.dumps(parts)}")
+        print(
+            f"  flow run {res.name} ({res.flow_run_id}) {res.state}: registration {status}; "
+            f"served parts (s): {json.dumps(parts)}"
+        )
     if status != "ok":
-        print("ralpmr capture: registration failed (overlay carries a banner); see the capture's report.md",
-              file=sys.stderr)
+        print(
+            "ralpmr capture: registration failed (overlay carries a banner); see the capture's report.md",
+            file=sys.stderr,
+        )
         return 3
     return 0
 
@@ -101,7 +134,9 @@ def _completed_capture(case, run_name: str, message: str):
 
     parsed = parse_capture_message(message)
     if parsed is None:
-        raise RalpmrError(f"capture flow run {run_name} completed without naming its capture "
-                          f"({message!r}); is the server running this version of ralpmr?")
+        raise RalpmrError(
+            f"capture flow run {run_name} completed without naming its capture "
+            f"({message!r}); is the server running this version of ralpmr?"
+        )
     capture_id, status = parsed
     return Path(case).resolve() / "captures" / capture_id, status

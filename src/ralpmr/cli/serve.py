@@ -7,7 +7,9 @@ HELP = "serve all flows on a local Prefect server and run pre-op when MRI arrive
 
 def add_parser(sub, parent):
     p = sub.add_parser(
-        "serve", parents=[parent], help=HELP,
+        "serve",
+        parents=[parent],
+        help=HELP,
         description=(
             "Start (or connect to) a Prefect server on 127.0.0.1:PORT (SQLite in PREFECT_HOME by default; set "
             "PREFECT_API_DATABASE_CONNECTION_URL for PostgreSQL), serve the deployments preop/ralpmr, "
@@ -19,9 +21,16 @@ def add_parser(sub, parent):
         ),
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases to watch (default: %(default)s)")
-    p.add_argument("--port", type=int, default=4200, metavar="P", help="server port on 127.0.0.1 (default: %(default)s)")
-    p.add_argument("--settle-s", type=float, default=3.0, metavar="S",
-                   help="seconds an MRI folder must stay unchanged before pre-op starts (default: %(default)s)")
+    p.add_argument(
+        "--port", type=int, default=4200, metavar="P", help="server port on 127.0.0.1 (default: %(default)s)"
+    )
+    p.add_argument(
+        "--settle-s",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="seconds an MRI folder must stay unchanged before pre-op starts (default: %(default)s)",
+    )
     p.set_defaults(func=run)
     return p
 
