@@ -13,8 +13,8 @@ demo: install
 	.venv/bin/ralpmr demo cases/demo
 
 # LINT_STRICT=1 makes lint findings (scripts/lint.sh: ruff + mypy) fail `make test`; at 0 they are reported only.
-# The integrator sets it to 1 once the parallel branches are merged and lint-clean.
-LINT_STRICT ?= 0
+# src/ and flows/ are lint-clean: a new finding fails the build (LINT_STRICT=0 make test to only report).
+LINT_STRICT ?= 1
 
 lint: install-test
 	@bash scripts/lint.sh
