@@ -34,7 +34,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from ralpmr.io.calibration import load_calibration  # noqa: E402
+from ralpmr.io.calibration import load_calibration, stereo_rectify  # noqa: E402
 from ralpmr.stereo.reconstruct import ReconstructionParams, load_stereo_pair, reconstruct_stereo  # noqa: E402
 from ralpmr.stereo.rectify import compute_rectification, sample_grid  # noqa: E402
 
@@ -44,17 +44,7 @@ PAPER_SECONDS_PER_FRAME = 10.6
 def opencv_baseline(left_rgb, right_rgb, calib):
     """Full-resolution rectify + SGBM (MODE_SGBM, −160..160) + reproject. Returns (seconds, disparity, rect)."""
     t0 = time.perf_counter()
-    R1, R2, P1, P2, Q, *_ = cv2.stereoRectify(
-        calib.left.K,
-        calib.left.dist,
-        calib.right.K,
-        calib.right.dist,
-        calib.image_size,
-        calib.R,
-        calib.T.reshape(3, 1),
-        flags=cv2.CALIB_ZERO_DISPARITY,
-        alpha=0,
-    )
+    R1, R2, P1, P2, Q, *_ = stereo_rectify(calib)
     m1 = cv2.initUndistortRectifyMap(calib.left.K, calib.left.dist, R1, P1, calib.image_size, cv2.CV_16SC2)
     m2 = cv2.initUndistortRectifyMap(calib.right.K, calib.right.dist, R2, P2, calib.image_size, cv2.CV_16SC2)
     gl = cv2.remap(cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY), m1[0], m1[1], cv2.INTER_LINEAR)
