@@ -362,7 +362,6 @@ def _load_opencas():
     right = cv2.cvtColor(cv2.imread(str(root / "Stereo_SD_d_complete_22_IMG_right.bmp")), cv2.COLOR_BGR2RGB)
     h, w = left.shape[:2]
     calib = StereoCalibration((w, h), CameraIntrinsics(Kl, dl), CameraIntrinsics(Kr, dr), l2r[:3, :3], l2r[:3, 3])
-    mask = cv2.imread(str(root / "Stereo_SD_d_complete_22_MASK_eval_inverted.png"), cv2.IMREAD_GRAYSCALE)
     import trimesh
 
     mesh = trimesh.load(root / "Stereo_SD_d_complete_22_CT_cut.stl", process=True)
@@ -371,7 +370,7 @@ def _load_opencas():
     # An open surface cut to the visible region: its outward side is the one facing the camera.
     if np.mean(np.einsum("ij,ij->i", N, V)) > 0:
         N = -N
-    return left, right, calib, mask, V, N
+    return left, right, calib, V, N
 
 
 def run_liver(n: int) -> None:
@@ -379,7 +378,7 @@ def run_liver(n: int) -> None:
     if loaded is None:
         print("\nopen-CAS liver: shared data not available, skipped")
         return
-    left, right, calib, _eval_mask, V, N = loaded  # the evaluation mask scores; a user has none to reconstruct with
+    left, right, calib, V, N = loaded  # no evaluation mask: the registration gets what a user has
     from ralpmr.stereo.reconstruct import ReconstructionParams, reconstruct_stereo
 
     rec = reconstruct_stereo(left, right, calib, ReconstructionParams(step=2))
