@@ -56,8 +56,14 @@ def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, lab
         h, w = out.shape[:2]
         scale = max(0.4, w / 1800.0)
         text = "masked (not fitted): " + ", ".join(shown)
-        cv2.putText(out, text, (10, h - 12), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, text, (10, h - 12), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        font, thick = cv2.FONT_HERSHEY_SIMPLEX, max(1, int(round(scale * 2)))
+        # A darkened box behind one white text, as the structure legend does: OpenCV 5 fonts widen with
+        # the stroke thickness, so a thick dark outline under thin text no longer lines up with it.
+        (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+        x0, y1 = 4, h - 4
+        box = out[max(0, y1 - th - base - 12) : y1, x0 : min(w, x0 + tw + 12)]
+        box[:] = (box.astype(np.float32) * 0.45).astype(np.uint8)
+        cv2.putText(out, text, (x0 + 6, y1 - base - 6), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
     return out
 
 
