@@ -50,15 +50,7 @@ sys.path.insert(0, str(REPO))
 #: three.js's plain glTF viewer: GLTFLoader, two lights, the scene's camera; nothing else.
 PLAIN_PAGE = (Path(__file__).with_name("viewer_plain.html")).read_text()
 
-MEASURE_JS = """async (n) => {
-  const t = [];
-  await new Promise((done) => {
-    const step = (ts) => { t.push(ts); if (t.length <= n) requestAnimationFrame(step); else done(); };
-    requestAnimationFrame(step);
-  });
-  const dt = []; for (let i = 1; i < t.length; i++) dt.push(t[i] - t[i - 1]);
-  return dt;
-}"""
+from viewer_frames import Bench, allocations_per_frame, measure_frame_rates, print_allocations, report  # noqa: E402
 
 
 def ensure_capture(case: Path) -> tuple[Path, str]:
@@ -139,123 +131,6 @@ def serve(cases_dir: Path, bench_dir: Path):
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
     threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True).start()
     return f"http://127.0.0.1:{sock.getsockname()[1]}", server
-
-
-class Bench:
-    """One benchmarked page: how to open it, start/stop its loop and count its frames."""
-
-    def __init__(self, name: str, url: str, ready: str, obj: str):
-        self.name, self.url, self.ready, self.obj = name, url, ready, obj
-        self.page = None
-        self.first_frames_ms: list[float] = []
-        self.rounds: list[dict] = []
-        self.alloc: dict[str, float] = {}
-
-    def open(self, browser):
-        self.page = browser.new_page(viewport={"width": 1400, "height": 860})
-        self.page.set_default_timeout(300_000)
-        self.page.goto(self.url, wait_until="commit")  # ready is the page's own flag, after its first frame
-        self.page.wait_for_function(self.ready, polling=200)
-        self.first_frames_ms.append(self.page.evaluate(f"{self.obj}.firstFrameMs"))
-        self.loop(False)
-
-    def loop(self, on: bool):
-        if on:  # only the front tab is visible, and a hidden tab gets (almost) no animation frames
-            self.page.bring_to_front()
-        self.page.evaluate(f"{self.obj}.setLoop({'true' if on else 'false'})")
-
-    def frames(self) -> int:
-        return self.page.evaluate(f"{self.obj}.frames")
-
-
-def browser_cpu_seconds() -> float:
-    """CPU time used so far by this process's children (the browser: its GPU process runs SwiftShader)."""
-    import psutil
-
-    total = 0.0
-    for child in psutil.Process().children(recursive=True):
-        try:
-            t = child.cpu_times()
-        except psutil.Error:  # a process that just ended
-            continue
-        total += t.user + t.system
-    return total
-
-
-def stats(dt: list[float], cpu_s: float) -> dict:
-    a = np.asarray(dt[5:])  # the first frames after the loop restarts
-    return {
-        "fps": 1000.0 / float(a.mean()),
-        "p50_ms": float(np.percentile(a, 50)),
-        "p95_ms": float(np.percentile(a, 95)),
-        # CPU per frame counts the work, not the waiting: it hardly moves with other load on the machine.
-        "cpu_ms": 1000.0 * cpu_s / len(dt),
-    }
-
-
-def script_of(url: str) -> str:
-    """A short name for the script a call frame belongs to."""
-    if not url:
-        return "(no script)"
-    path = urlparse(url).path
-    if path.startswith("/vendor/three/examples/jsm/"):
-        return "three addon " + path.rsplit("/", 1)[-1]
-    if path.startswith("/vendor/three/build/"):
-        return "three " + path.rsplit("/", 1)[-1]
-    return path.rsplit("/", 1)[-1] or path
-
-
-def allocations_per_frame(bench: Bench, frames: int) -> dict[str, float]:
-    """Bytes allocated per frame by each script (V8 sampling heap profiler, collected objects included)."""
-    cdp = bench.page.context.new_cdp_session(bench.page)
-    cdp.send("HeapProfiler.enable")
-    bench.loop(True)
-    bench.page.wait_for_timeout(300)
-    f0 = bench.frames()
-    cdp.send(
-        "HeapProfiler.startSampling",
-        {"samplingInterval": 64, "includeObjectsCollectedByMinorGC": True, "includeObjectsCollectedByMajorGC": True},
-    )
-    bench.page.wait_for_function(f"{bench.obj}.frames >= {f0 + frames}", polling=250)
-    profile = cdp.send("HeapProfiler.stopSampling")["profile"]
-    n = bench.frames() - f0
-    bench.loop(False)
-    cdp.detach()
-    out: dict[str, float] = {}
-
-    def walk(node, owner):
-        url = node["callFrame"].get("url", "")
-        owner = script_of(url) if url else owner
-        if node["selfSize"]:
-            out[owner] = out.get(owner, 0.0) + node["selfSize"]
-        for child in node.get("children", []):
-            walk(child, owner)
-
-    walk(profile["head"], "(no script)")
-    return {k: v / n for k, v in sorted(out.items(), key=lambda kv: -kv[1])}
-
-
-def measure_frame_rates(browser, benches: list[Bench], rounds: int, frames: int) -> None:
-    """Cycles of one warm-up and one measured burst per page (opened for it: with all pages kept open
-    in tabs, the second cycle stalled twice), order rotated per cycle."""
-    for c in range(rounds):
-        order = benches[c % len(benches) :] + benches[: c % len(benches)]
-        for b in order:
-            b.open(browser)
-            b.loop(True)
-            b.page.evaluate(MEASURE_JS, 10)  # warm-up burst
-            c0 = browser_cpu_seconds()
-            dt = b.page.evaluate(MEASURE_JS, frames)
-            r = stats(dt, browser_cpu_seconds() - c0)
-            b.page.close()
-            b.rounds.append(r)
-        plain = next(b for b in benches if b.name == "plain").rounds[-1]["fps"]
-        line = ", ".join(f"{b.name} {b.rounds[-1]['fps']:.0f} ({b.rounds[-1]['cpu_ms']:.1f} ms CPU)" for b in benches)
-        print(
-            f"  cycle {c + 1} (load {os.getloadavg()[0]:.1f}): fps {line}; viewer/plain "
-            f"{benches[1].rounds[-1]['fps'] / plain:.3f}",
-            flush=True,
-        )
 
 
 #: What the page loaded (Resource Timing): the document and every file, with bytes unpacked and as sent.
@@ -339,49 +214,6 @@ def make_benches(
     return benches
 
 
-def _ratio(b: Bench, plain: Bench, key: str) -> tuple[float, float, float]:
-    """Median and quartiles over cycles of b's frame rate over plain's in the same cycle."""
-    if key == "fps":
-        r = [x["fps"] / p["fps"] for x, p in zip(b.rounds, plain.rounds)]
-    else:  # frame rate from CPU time: plain's CPU per frame over b's
-        r = [p["cpu_ms"] / x["cpu_ms"] for x, p in zip(b.rounds, plain.rounds)]
-    q1, q3 = np.percentile(r, [25, 75])
-    return statistics.median(r), float(q1), float(q3)
-
-
-def report(benches: list[Bench], triangles: int, w: int, h: int, args) -> None:
-    plain, med = benches[0], statistics.median
-    print(
-        f"viewer benchmark: capture scene of {triangles} triangles, canvas {w}x{h}, "
-        f"{'GPU' if args.gpu else 'SwiftShader (software GL)'}, {args.frames} frames x {args.rounds} cycles, "
-        f"{os.cpu_count()} CPUs, load now {os.getloadavg()[0]:.1f}"
-    )
-    print(
-        f"{'page':16s} {'fps':>6s} {'p50 ms':>6s} {'p95 ms':>6s} {'fps ratio (IQR)':>22s} "
-        f"{'CPU ms/frame':>12s} {'CPU ratio (IQR)':>22s} {'first frame ms':>14s}"
-    )
-    for b in benches:
-        f, f1, f3 = _ratio(b, plain, "fps")
-        c, c1, c3 = _ratio(b, plain, "cpu")
-        print(
-            f"{b.name:16s} {med(r['fps'] for r in b.rounds):6.1f} {med(r['p50_ms'] for r in b.rounds):6.1f} "
-            f"{med(r['p95_ms'] for r in b.rounds):6.1f} {f:8.3f} {f'({f1:.3f}-{f3:.3f})':>13s} "
-            f"{med(r['cpu_ms'] for r in b.rounds):12.2f} {c:8.3f} {f'({c1:.3f}-{c3:.3f})':>13s} "
-            f"{med(b.first_frames_ms):14.0f}"
-        )
-    f, _, _ = _ratio(benches[1], plain, "fps")
-    c, _, _ = _ratio(benches[1], plain, "cpu")
-    print(
-        f"frame-rate ratio viewer / plain (median of per-cycle ratios): {f:.3f} by frame times, {c:.3f} by "
-        f"CPU time per frame; target >= 0.9: {'met' if min(f, c) >= 0.9 else 'NOT met'}"
-    )
-
-
-def print_allocations(b: Bench) -> None:
-    parts = ", ".join(f"{k} {v:.0f}" for k, v in b.alloc.items() if v >= 1) or "none"
-    print(f"allocated per frame, {b.name}: {sum(b.alloc.values()):.0f} B ({parts})", flush=True)
-
-
 def probe_page(browser, url: str):
     """Open the capture page once: the canvas size the endoscope view takes, and what the page loads."""
     page = browser.new_page(viewport={"width": 1400, "height": 860})
@@ -412,7 +244,7 @@ def run_browser(args, url, case, capture_id):
                 b.alloc = allocations_per_frame(b, args.frames)
                 b.page.close()
                 print_allocations(b)
-            measure_frame_rates(browser, benches, args.rounds, args.frames)
+            measure_frame_rates(browser, benches, args.rounds, args.frames, args.warmup)
         browser.close()
         if args.saves:
             # Saves in a browser as a surgeon's runs it (frames paced by the display): with the frame-rate
@@ -431,7 +263,8 @@ def run_browser(args, url, case, capture_id):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--frames", type=int, default=100, help="measured frames per burst")
+    ap.add_argument("--warmup", type=int, default=30, help="frames run unmeasured before each burst")
     ap.add_argument("--rounds", type=int, default=7, help="measurement cycles (the median of their ratios is reported)")
     ap.add_argument("--case", default=None, help="demo case folder (default: a fresh one in a temporary folder)")
     ap.add_argument(

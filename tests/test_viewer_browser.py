@@ -238,6 +238,11 @@ def test_gizmo_drag_and_save_writes_the_expected_history_entry(capture_page, cas
     p = capture_page
     n0 = len(_registration(cases)["history"])
     T0 = np.array(_registration(cases)["T_mri_to_camera"])
+    # view only by default: no gizmo in the scene until Move (or Rotate) is chosen
+    in_scene = "(() => { const V = window.ralpmrViewer; return V.gizmo.getHelper().parent === V.scene; })()"
+    assert p.js("window.ralpmrViewer.tool") is None and not p.js(in_scene)
+    p.page.locator("#btn-move").click()
+    assert p.js("window.ralpmrViewer.tool") == "translate" and p.js(in_scene)
     x, y = _find_gizmo_handle(p, "X")
     p.page.mouse.down()
     for k in range(1, 9):
@@ -256,6 +261,14 @@ def test_gizmo_drag_and_save_writes_the_expected_history_entry(capture_page, cas
     assert entry["source"] == "viewer" and entry["action"] == "nudge"
     np.testing.assert_allclose(entry["T_mri_to_camera"], T_page, atol=1e-3)
     np.testing.assert_allclose(np.array(entry["T_correction"]) @ T0, T_page, atol=1e-3)
+    # Move again (or Esc) switches the tool off: the gizmo is detached and leaves the scene
+    p.page.locator("#btn-move").click()
+    assert p.js("window.ralpmrViewer.tool") is None and not p.js(in_scene)
+    assert p.js("window.ralpmrViewer.gizmo.object === undefined")
+    p.page.keyboard.press("e")
+    assert p.js("window.ralpmrViewer.tool") == "rotate" and p.js(in_scene)
+    p.page.keyboard.press("Escape")
+    assert p.js("window.ralpmrViewer.tool") is None and not p.js(in_scene)
     print(f"save round trip (gizmo -> history -> re-rendered capture): {p.js('window.ralpmrViewer.lastSaveMs'):.0f} ms")
     # undo from the page: a new entry restoring the one before
     p.page.locator("#history li").nth(n0 - 1).locator("button").click()

@@ -9,6 +9,7 @@ import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { TransformControls } from 'three/addons/controls/TransformControls.js';
+import { ScreenLabels } from './labels.js';
 
 const BASE = document.body.dataset.base || '';
 const $ = (id) => document.getElementById(id);
@@ -74,7 +75,7 @@ async function showIndex() {
 
 const V = {
   route, ready: false, errors: [], frames: 0,
-  renderer: null, scene: null, world: null, camera: null, endoCam: null, orbit: null, gizmo: null,
+  renderer: null, scene: null, world: null, camera: null, endoCam: null, orbit: null, gizmo: null, tool: null,
   gltf: null, preop: null, pivot: null, pivotStart: new THREE.Matrix4(), structures: [],
   endoscope: null, endoscopeMode: false, endoViewport: null,
   mri: null, measurements: [], lastSaveMs: null, registration: null, dirty: false, locked: false,
@@ -104,6 +105,7 @@ function initRenderer() {
   renderer.setClearColor(0x05080b);
   renderer.xr.enabled = true;
   V.renderer = renderer;
+  V.labels = new ScreenLabels($('labels'));
   V.scene = new THREE.Scene();
   V.world = new THREE.Group();
   V.world.name = 'world';
@@ -131,6 +133,7 @@ function attachHeadLight(camera) {
 }
 
 function resize() {
+  if (V.labels) V.labels.markStale();
   const stage = $('stage');
   const w = stage.clientWidth, h = stage.clientHeight;
   if (!w || !h) return;
@@ -300,6 +303,7 @@ function updateEndoscopeViewport() {
   canvas.style.marginLeft = `${Math.round((W - w) / 2)}px`; canvas.style.marginTop = `${Math.round((H - h) / 2)}px`;
   V.renderer.setSize(w, h, false);
   V.endoViewport = { w, h };
+  V.labels.markStale();
 }
 
 function leaveEndoscopeView() {
@@ -440,7 +444,7 @@ function localLabelScale(obj, sprite, screenFraction = 0.035) {
   sprite.scale.set(screenFraction * sprite.userData.aspect / k, screenFraction / k, 1);
 }
 
-function drawMeasurement(a, b, text, color) {
+function drawMeasurement(a, b, text, color, stack = 0) {
   const group = new THREE.Group();
   if (!WITHOUT.has('lines')) {
     const g = new THREE.BufferGeometry().setFromPoints([a, b]);
@@ -450,11 +454,16 @@ function drawMeasurement(a, b, text, color) {
   }
   V.preop.add(group);
   if (!WITHOUT.has('labels')) {
-    const label = textSprite(text, '#' + new THREE.Color(color).getHexString());
+    // On the screen a DOM label (no draw call); in a headset, where the DOM is not seen, a sprite.
+    const css = '#' + new THREE.Color(color).getHexString();
+    const label = textSprite(text, css);
     label.position.copy(a).add(b).multiplyScalar(0.5);
+    label.center.set(0.5, 0.5 - 1.15 * stack);
+    label.visible = V.xr.session !== null;
     group.add(label);
     localLabelScale(V.preop, label);
     group.userData.label = label;
+    V.labels.add(group, label.position, text, css, stack);
   }
   return group;
 }
@@ -469,10 +478,9 @@ function showMeasurements(list) {
   for (const m of list) {
     const a = new THREE.Vector3(...m.from_point_mri), b = new THREE.Vector3(...m.to_point_mri);
     const color = m.kind === 'capsule' ? 0xffd54a : 0x7fd4ff;
-    const group = drawMeasurement(a, b, `${m.distance_mm.toFixed(1)} mm`, color);
-    group.name = `measure:${m.name}`;
     // Stack the labels on screen: the distances of one tumour start close together.
-    if (group.userData.label) group.userData.label.center.set(0.5, 0.5 - 1.15 * V.measurements.length);
+    const group = drawMeasurement(a, b, `${m.distance_mm.toFixed(1)} mm`, color, V.measurements.length);
+    group.name = `measure:${m.name}`;
     const tr = document.createElement('tr');
     tr.dataset.measure = m.name;
     tr.innerHTML = `<td><input type="checkbox" checked aria-label="show ${esc(m.name)}"></td><td>${esc(m.name)}</td>` +
@@ -502,7 +510,7 @@ function rulerAdd(pointWorld) {
   }
 }
 function rulerClear() {
-  if (ruler.group) ruler.group.removeFromParent();
+  if (ruler.group) { ruler.group.removeFromParent(); V.labels.remove(ruler.group); }
   ruler.group = null; ruler.points = []; ruler.distance = null;
 }
 V.ruler = ruler;
@@ -533,24 +541,53 @@ function markDirty() {
 }
 
 function initGizmo() {
+  // The gizmo exists from the start but is attached (and its helper in the scene) only while Move or
+  // Rotate is chosen: an unused gizmo's ~20 visible handles are transparent draw calls every frame.
   const gizmo = new TransformControls(V.camera, V.renderer.domElement);
-  gizmo.attach(V.pivot);
   gizmo.setSize(0.6);
   gizmo.addEventListener('dragging-changed', (e) => { V.orbit.enabled = !e.value && !V.endoscopeMode; });
   gizmo.addEventListener('objectChange', markDirty);
-  V.scene.add(gizmo.getHelper());
   V.gizmo = gizmo;
   updateGizmoOnChange(gizmo);
-  const mode = (m) => {
-    gizmo.setMode(m);
-    $('btn-move').classList.toggle('on', m === 'translate');
-    $('btn-rotate').classList.toggle('on', m === 'rotate');
-  };
-  $('btn-move').onclick = () => mode('translate');
-  $('btn-rotate').onclick = () => mode('rotate');
+  $('btn-move').onclick = () => setTool(V.tool === 'translate' ? null : 'translate');
+  $('btn-rotate').onclick = () => setTool(V.tool === 'rotate' ? null : 'rotate');
   $('lock').addEventListener('change', (e) => setLocked(e.target.checked));
   $('btn-save').onclick = () => saveAlignment();
   $('btn-discard').onclick = () => { setPivotMatrix(V.pivotStart.clone()); V.dirty = false; $('btn-save').disabled = true; $('btn-discard').disabled = true; };
+  window.addEventListener('keydown', onToolKey);
+  showGizmo();
+}
+
+/** The alignment tool: 'translate' (Move), 'rotate' (Rotate) or null (view only: orbit, no gizmo). */
+function setTool(tool) {
+  V.tool = tool;
+  if (tool && V.gizmo) V.gizmo.setMode(tool);
+  $('btn-move').classList.toggle('on', tool === 'translate');
+  $('btn-rotate').classList.toggle('on', tool === 'rotate');
+  showGizmo();
+}
+
+/** Keyboard: W move, E rotate, Esc view only (three.js's editor keys); not while typing in a field. */
+function onToolKey(ev) {
+  const tag = ev.target && ev.target.tagName;
+  if (tag === 'INPUT' || tag === 'SELECT' || tag === 'TEXTAREA' || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  const tool = { w: 'translate', e: 'rotate', Escape: null }[ev.key];
+  if (tool !== undefined) setTool(tool);
+}
+
+/** Attach the gizmo and put its helper in the scene only while a tool is chosen, unlocked, outside VR. */
+function showGizmo() {
+  const gizmo = V.gizmo;
+  if (!gizmo) return;
+  const helper = gizmo.getHelper();
+  if (V.tool && !V.locked && !V.xr.session) {
+    if (gizmo.object !== V.pivot) gizmo.attach(V.pivot);
+    if (helper.parent !== V.scene) V.scene.add(helper);
+  } else {
+    if (gizmo.dragging) gizmo.pointerUp({ button: 0 });
+    if (gizmo.object) gizmo.detach();
+    helper.removeFromParent();
+  }
 }
 
 /**
@@ -580,7 +617,7 @@ function setLocked(on) {
   V.locked = on;
   $('lock').checked = on;
   if (V.gizmo) V.gizmo.enabled = !on;
-  if (V.gizmo) V.gizmo.getHelper().visible = !on && !V.xr.session;
+  showGizmo();
   hud(on ? 'models locked' : 'models unlocked');
 }
 
@@ -825,17 +862,30 @@ function onSessionStart() {
   V.world.scale.setScalar(k);
   V.world.position.set(0, 1.3, -0.45).sub(c.multiplyScalar(k));
   V.world.updateMatrixWorld(true);
-  for (const m of V.measurements) if (m.group.userData.label) localLabelScale(V.preop, m.group.userData.label);
-  if (V.gizmo) V.gizmo.getHelper().visible = false;
+  showXrLabels(true);
+  showGizmo();
   setStatus('in VR');
+}
+
+/** In a headset the labels are sprites (sized for the scene's scale); on the screen, DOM labels. */
+function showXrLabels(inXr) {
+  const groups = V.measurements.map((m) => m.group);
+  if (ruler.group) groups.push(ruler.group);
+  for (const g of groups) {
+    const sprite = g.userData.label;
+    if (!sprite) continue;
+    sprite.visible = inXr;
+    localLabelScale(V.preop, sprite);
+  }
+  V.labels.setHidden(inXr);
 }
 
 function onSessionEnd() {
   V.xr.session = null;
   V.world.matrix.copy(xrState.worldBefore);
   V.world.matrix.decompose(V.world.position, V.world.quaternion, V.world.scale);
-  for (const m of V.measurements) if (m.group.userData.label) localLabelScale(V.preop, m.group.userData.label);
-  if (V.gizmo) V.gizmo.getHelper().visible = !V.locked;
+  showXrLabels(false);
+  showGizmo();
   $('btn-vr').textContent = 'Enter VR';
   setStatus('left VR');
 }
@@ -877,7 +927,9 @@ function render() {
     V.renderer.render(V.scene, V.camera);
     return;
   }
-  V.renderer.render(V.scene, V.endoscopeMode ? V.endoCam : V.camera);
+  const camera = V.endoscopeMode ? V.endoCam : V.camera;
+  V.renderer.render(V.scene, camera);
+  V.labels.update(camera, V.renderer.domElement);
 }
 
 // ------------------------------------------------------------------------------------------ pages
