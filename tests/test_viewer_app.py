@@ -19,13 +19,15 @@ import pytest
 
 from ralpmr.scene.gltf import read_glb
 from ralpmr.transforms import make_transform, rotation_from_euler_deg
-from ralpmr.viewer.app import create_app, vendor_dir
+from ralpmr.viewer.app import create_app, static_dir, vendor_dir
 from ralpmr.viewer.security import ensure_self_signed_certificate, is_loopback
 
 pytestmark = pytest.mark.skipif(not (vendor_dir() / "three" / "build" / "three.module.js").is_file(),
                                 reason="viewer web libraries not installed (scripts/install.sh)")
 
-PAGE_ASSETS = ["/", "/static/viewer.js", "/static/viewer.css", "/vendor/three/build/three.module.js",
+#: the page's own ES modules (viewer.js and the pieces it imports, served as they are, no bundler)
+PAGE_MODULES = [f"/static/{p.name}" for p in sorted(static_dir().glob("*.js"))]
+PAGE_ASSETS = ["/", *PAGE_MODULES, "/static/viewer.css", "/vendor/three/build/three.module.js",
                "/vendor/three/build/three.core.js", "/vendor/three/examples/jsm/loaders/GLTFLoader.js",
                "/vendor/three/examples/jsm/utils/BufferGeometryUtils.js",
                "/vendor/three/examples/jsm/utils/SkeletonUtils.js",
@@ -92,6 +94,14 @@ def test_page_and_its_assets_fit_in_3_mb_and_come_from_this_server(local):
     assert sum(sizes.values()) <= 3_000_000, sizes
     html = local.get("/").text
     assert "http://" not in html and "https://" not in html  # nothing from the internet
+
+
+def test_the_page_preloads_every_module_of_its_own_and_each_stays_under_500_lines(local):
+    html = local.get("/").text
+    assert len(PAGE_MODULES) >= 8
+    for path in PAGE_MODULES:
+        assert f'<link rel="modulepreload" href="{path}">' in html, path  # fetched at once, not one import at a time
+        assert len((static_dir() / path.rsplit("/", 1)[-1]).read_text().splitlines()) <= 500, path
 
 
 def test_libraries_are_gzipped_but_overlays_and_scenes_go_as_they_are(local):

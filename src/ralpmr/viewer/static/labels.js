@@ -1,7 +1,7 @@
 // Measurement labels (mm) as DOM elements over the canvas, placed again only when the camera, a
 // label's model or its visibility changed: a label on the screen costs no draw call, and a frame in
 // which nothing moved costs a few matrix comparisons (benchmarks/viewer.py, `?without=labels`).
-// In a headset the DOM is not seen: there the measurement groups show their sprites (viewer.js).
+// In a headset the DOM is not seen: there the measurement groups show their sprites (measure.js, xr.js).
 import * as THREE from 'three';
 
 const _p = new THREE.Vector3();

@@ -1,0 +1,110 @@
+// The scene: the capture's or case's scene.glb, the alignment pivot between `preop` and its parent,
+// the transforms read from it, and the structure list (visibility, opacity).
+//
+// Frames: the capture scene's `camera` node maps the OpenCV left camera (mm) to glTF metres; its
+// child `preop` carries T_mri_to_camera and holds the structures in patient LPS mm.
+import * as THREE from 'three';
+import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { $, V, esc, rowsOf } from './core.js';
+
+// Scratch objects (never allocate per frame).
+const _m1 = new THREE.Matrix4();
+const _box = new THREE.Box3();
+
+// ------------------------------------------------------------------------------------------ scene
+
+async function loadScene(url) {
+  const loader = new GLTFLoader();
+  const gltf = await loader.loadAsync(url);
+  V.gltf = gltf;
+  V.world.add(gltf.scene);
+  V.preop = gltf.scene.getObjectByName('preop');
+  V.endoscope = gltf.scene.getObjectByName('endoscope') || null;
+  if (V.endoscope && !V.endoscope.isCamera) V.endoscope = V.endoscope.children.find((c) => c.isCamera) || V.endoscope;
+  gltf.scene.updateMatrixWorld(true);
+  insertPivot();
+  buildStructureList(gltf.scene);
+}
+
+function prostateCentreLocal(target) {
+  const prostate = V.preop.getObjectByName('prostate') || V.preop;
+  _box.setFromObject(prostate, true);
+  // Box in world; take its centre into preop-local (LPS mm).
+  _box.getCenter(target);
+  return V.preop.worldToLocal(target);
+}
+
+function insertPivot() {
+  // The gizmo and the controllers turn the models about the prostate centre (as `ralpmr nudge` does),
+  // so a pivot at that centre sits between `preop` and its parent.
+  const preop = V.preop, parent = preop.parent;
+  const cLocal = prostateCentreLocal(new THREE.Vector3());
+  const c = cLocal.clone().applyMatrix4(preop.matrix); // in the parent's frame (camera mm for captures)
+  const pivot = new THREE.Group();
+  pivot.name = 'alignment_pivot';
+  pivot.position.copy(c);
+  parent.add(pivot);
+  pivot.updateMatrix();
+  preop.matrix.premultiply(_m1.makeTranslation(-c.x, -c.y, -c.z));
+  preop.matrix.decompose(preop.position, preop.quaternion, preop.scale);
+  pivot.add(preop);
+  V.pivot = pivot;
+  V.pivotStart.copy(pivot.matrix);
+  V.prostateCentreLps = cLocal;
+}
+
+/** The pre-op transform now (preop frame → its parent, i.e. T_mri_to_camera for captures), row-major. */
+function currentTransform() {
+  V.pivot.updateMatrix();
+  V.preop.updateMatrix();
+  return rowsOf(_m1.multiplyMatrices(V.pivot.matrix, V.preop.matrix));
+}
+/** The correction since the last save: T_correction = P · P0⁻¹ in the parent (camera mm) frame. */
+function correction() {
+  V.pivot.updateMatrix();
+  return rowsOf(new THREE.Matrix4().copy(V.pivotStart).invert().premultiply(V.pivot.matrix));
+}
+function setPivotMatrix(m) {
+  m.decompose(V.pivot.position, V.pivot.quaternion, V.pivot.scale);
+  V.pivot.updateMatrix();
+}
+
+function organColor(obj) {
+  const m = obj.material;
+  return m && m.color ? '#' + m.color.getHexString() : '#888';
+}
+
+function buildStructureList(root) {
+  const tbody = $('structures').querySelector('tbody');
+  tbody.innerHTML = '';
+  const items = [];
+  const preopNodes = V.preop ? V.preop.children.filter((o) => o.name && (o.isMesh || o.isLine || o.isLineSegments)) : [];
+  for (const o of preopNodes) items.push(o);
+  const surface = root.getObjectByName('stereo_surface');
+  if (surface) items.push(surface);
+  V.structures = items;
+  for (const o of items) {
+    const label = (o.userData && o.userData.display_name) || (o.name === 'stereo_surface' ? 'Stereo surface' : o.name);
+    const tr = document.createElement('tr');
+    tr.dataset.node = o.name;
+    const opacity = o.material ? o.material.opacity : 1;
+    tr.innerHTML = `<td><input type="checkbox" checked aria-label="show ${esc(label)}"></td>` +
+      `<td class="name"><span class="swatch" style="background:${organColor(o)}"></span>${esc(label)}</td>` +
+      `<td><input type="range" min="0" max="1" step="0.05" value="${opacity}" aria-label="opacity of ${esc(label)}"></td>`;
+    const [vis, op] = tr.querySelectorAll('input');
+    vis.addEventListener('change', () => { o.visible = vis.checked; });
+    op.addEventListener('input', () => setOpacity(o, parseFloat(op.value)));
+    tbody.appendChild(tr);
+  }
+}
+
+function setOpacity(o, a) {
+  const m = o.material;
+  if (!m) return;
+  m.opacity = a;
+  const t = a < 0.999;
+  if (m.transparent !== t) { m.transparent = t; m.needsUpdate = true; }
+  m.depthWrite = !t;
+}
+
+export { correction, currentTransform, loadScene, setOpacity, setPivotMatrix };
