@@ -18,8 +18,8 @@ export class ScreenLabels {
   }
 
   /**
-   * A label at *anchor* (in *group*'s frame) with *text*, in CSS colour *color*; *stack* shifts it up
-   * by that many label heights (the distances of one tumour start close together).
+   * A label at *anchor* (in *group*'s frame) with *text*, in CSS colour *color*. On the screen a
+   * label that would cover another is moved up above it; *stack* is kept for the headset's sprites.
    */
   add(group, anchor, text, color, stack = 0) {
     const el = document.createElement('div');
@@ -68,7 +68,8 @@ export class ScreenLabels {
     this.cameraWorld.copy(camera.matrixWorld);
     this.projection.copy(camera.projectionMatrix);
     const w = canvas.clientWidth, h = canvas.clientHeight, left = canvas.offsetLeft, top = canvas.offsetTop;
-    for (let i = 0; i < entries.length; i++) place(entries[i], camera, w, h, left, top);
+    const placed = []; // screen boxes so far: a label that would cover another moves up above it
+    for (let i = 0; i < entries.length; i++) place(entries[i], camera, w, h, left, top, placed);
   }
 }
 
@@ -76,13 +77,22 @@ function isShown(group) {
   return group.visible && group.parent !== null;
 }
 
-function place(e, camera, w, h, left, top) {
+function place(e, camera, w, h, left, top, placed) {
   e.shown = isShown(e.group);
   e.world.copy(e.group.matrixWorld);
   _p.copy(e.anchor).applyMatrix4(e.group.matrixWorld).project(camera);
   const onScreen = e.shown && Math.abs(_p.z) < 1 && Math.abs(_p.x) <= 1 && Math.abs(_p.y) <= 1;
   e.el.hidden = !onScreen;
   if (!onScreen) return;
-  const x = left + (_p.x + 1) / 2 * w, y = top + (1 - _p.y) / 2 * h;
-  e.el.style.transform = `translate(${x.toFixed(1)}px, ${y.toFixed(1)}px) translate(-50%, ${-50 - 115 * e.stack}%)`;
+  const x = left + (_p.x + 1) / 2 * w;
+  const bw = e.el.offsetWidth, bh = e.el.offsetHeight;
+  let y = top + (1 - _p.y) / 2 * h - bh / 2;
+  for (let moved = true; moved;) {
+    moved = false;
+    for (const b of placed) {
+      if (Math.abs(x - b.x) < (bw + b.w) / 2 && y < b.y + b.h && y + bh > b.y) { y = b.y - bh - 2; moved = true; }
+    }
+  }
+  placed.push({ x, y, w: bw, h: bh });
+  e.el.style.transform = `translate(${(x - bw / 2).toFixed(1)}px, ${y.toFixed(1)}px)`;
 }
