@@ -50,6 +50,7 @@ sys.path.insert(0, str(REPO))
 #: three.js's plain glTF viewer: GLTFLoader, two lights, the scene's camera; nothing else.
 PLAIN_PAGE = (Path(__file__).with_name("viewer_plain.html")).read_text()
 
+import viewer_frames  # noqa: E402
 from viewer_frames import Bench, allocations_per_frame, measure_frame_rates, print_allocations, report  # noqa: E402
 
 
@@ -284,7 +285,9 @@ def main() -> int:
     ap.add_argument("--no-all", action="store_true", help="no viewer-all page (everything of --without left out)")
     ap.add_argument("--saves-only", action="store_true", help="time the save round trip only")
     ap.add_argument("--gpu", action="store_true", help="use the machine's GPU instead of SwiftShader")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print every burst as it ends")
     args = ap.parse_args()
+    viewer_frames.VERBOSE = args.verbose
 
     with tempfile.TemporaryDirectory(prefix="ralpmr-viewer-bench-") as tmp_name:
         tmp = Path(tmp_name)

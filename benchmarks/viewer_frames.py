@@ -15,6 +15,9 @@ from urllib.parse import urlparse
 
 import numpy as np
 
+#: print every burst as it ends (benchmarks/viewer.py -v)
+VERBOSE = False
+
 MEASURE_JS = """async (n) => {
   const t = [];
   await new Promise((done) => {
@@ -91,6 +94,8 @@ def burst(browser, b: Bench, frames: int, warmup: int) -> dict:
     r["load"] = os.getloadavg()[0]
     b.page.close()
     b.rounds.append(r)
+    if VERBOSE:
+        print(f"    {b.name}: {r['fps']:.1f} fps, {r['cpu_ms']:.1f} ms CPU per frame, load {r['load']:.1f}", flush=True)
     return r
 
 
