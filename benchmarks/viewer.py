@@ -285,9 +285,13 @@ def main() -> int:
     ap.add_argument("--no-all", action="store_true", help="no viewer-all page (everything of --without left out)")
     ap.add_argument("--saves-only", action="store_true", help="time the save round trip only")
     ap.add_argument("--gpu", action="store_true", help="use the machine's GPU instead of SwiftShader")
+    ap.add_argument(
+        "--sync", action="store_true", help="wait for each frame to be drawn (one pixel read back; use few --frames)"
+    )
     ap.add_argument("-v", "--verbose", action="store_true", help="print every burst as it ends")
     args = ap.parse_args()
     viewer_frames.VERBOSE = args.verbose
+    viewer_frames.SYNC = args.sync
 
     with tempfile.TemporaryDirectory(prefix="ralpmr-viewer-bench-") as tmp_name:
         tmp = Path(tmp_name)

@@ -83,9 +83,25 @@ def stats(dt: list[float], cpu_s: float) -> dict:
     }
 
 
+#: Make every frame wait until it is drawn: read one pixel back after each render (both pages expose
+#: their renderer). Without it a frame's time is the time to submit it: the GPU process may still be
+#: drawing earlier frames (one try at load 8-10: plain 1.11 s, viewer 1.18 s per frame synced).
+SYNC_JS = """(obj) => { const r = window[obj].renderer, gl = r.getContext(), px = new Uint8Array(4);
+  const render = r.render.bind(r);
+  r.render = (scene, camera) => {
+    render(scene, camera);
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+  }; }"""
+
+#: --sync (set by benchmarks/viewer.py)
+SYNC = False
+
+
 def burst(browser, b: Bench, frames: int, warmup: int) -> dict:
     """Open *b*, run its loop for *warmup* frames unmeasured, then *frames* measured ones; close it."""
     b.open(browser)
+    if SYNC:
+        b.page.evaluate(SYNC_JS, b.obj.removeprefix("window."))
     b.loop(True)
     b.page.evaluate(MEASURE_JS, warmup)
     c0 = browser_cpu_seconds()
