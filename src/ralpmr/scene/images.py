@@ -22,7 +22,6 @@ __all__ = [
     "encode_texture",
     "image_mime",
     "image_size_of",
-    "png_params",
     "write_png",
 ]
 
@@ -46,28 +45,6 @@ def as_rgb_image(img) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def png_params(compression: int = 1) -> list[int]:
-    """cv2.imencode flags for fast PNGs of camera frames.
-
-    zlib level 1, Huffman-only coding and the single "Up" row filter: ~2x
-    faster than OpenCV's default for a 1280x1024 endoscope frame (~35 vs
-    ~70 ms on one core) at a similar size -- the row filter already removes
-    most of the redundancy LZ77 would find, and trying all five filters per
-    row is what costs.
-    """
-    import cv2
-
-    params = [
-        cv2.IMWRITE_PNG_COMPRESSION,
-        int(compression),
-        cv2.IMWRITE_PNG_STRATEGY,
-        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
-    ]
-    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
-        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
-    return params
-
-
 def _imencode(ext: str, rgb: np.ndarray, params: list[int]) -> bytes:
     import cv2
 
@@ -77,9 +54,33 @@ def _imencode(ext: str, rgb: np.ndarray, params: list[int]) -> bytes:
     return buf.tobytes()
 
 
+def _png_chunk(kind: bytes, data) -> bytes:
+    import zlib
+
+    return struct.pack(">I", len(data)) + kind + bytes(data) + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
+
+
 def encode_png(rgb, compression: int = 1) -> bytes:
-    """PNG bytes of an RGB image, encoded for speed (see :func:`png_params`)."""
-    return _imencode(".png", rgb, png_params(compression))
+    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed.
+
+    Every row uses PNG's "Up" filter (its difference to the row above: one numpy
+    subtraction) and the rows are deflated by ISA-L (:mod:`isal.isal_zlib`) at level
+    *compression* (0-3); it releases the GIL.  On the 1280x1024 demo overlay: 16 ms and
+    2.30 MB, against 56 ms and 2.23 MB for OpenCV's fastest flags (zlib level 1,
+    Huffman only, Up filter), whose Huffman coding alone is ~45 ms.
+    """
+    from isal import isal_zlib
+
+    a = as_rgb_image(rgb)
+    h, w, _ = a.shape
+    flat = a.reshape(h, w * 3)
+    rows = np.empty((h, w * 3 + 1), np.uint8)
+    rows[:, 0] = 2  # the "Up" filter; the row above the first is zeros
+    rows[0, 1:] = flat[0]
+    np.subtract(flat[1:], flat[:-1], out=rows[1:, 1:])  # uint8 arithmetic wraps mod 256, as PNG's does
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit RGB, deflate, adaptive filters, no interlace
+    idat = isal_zlib.compress(rows, int(compression))
+    return _PNG_MAGIC + _png_chunk(b"IHDR", header) + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b"")
 
 
 def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:

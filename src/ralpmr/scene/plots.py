@@ -158,14 +158,9 @@ class _Canvas:
         cv2.putText(self.img, t, (int(x), int(y)), self.font, scale, color or self.black, 1, cv2.LINE_AA)
 
     def png(self) -> bytes:
-        import cv2
+        from .images import encode_png
 
-        from .images import png_params
-
-        ok, buf = cv2.imencode(".png", self.img, png_params())
-        if not ok:  # pragma: no cover
-            raise RuntimeError("PNG encoding failed")
-        return buf.tobytes()
+        return encode_png(self.img[:, :, ::-1])  # drawn in OpenCV's BGR
 
 
 def _dashed(img, p0, p1, color, style: str) -> None:
