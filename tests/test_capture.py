@@ -108,7 +108,7 @@ def test_a_capture_killed_half_way_leaves_no_complete_looking_folder(case, monke
     write = record._write_file
 
     def killed(folder, name, data):
-        if name == "points.ply":  # after scene.glb and overlay.png were written
+        if name == "points.ply":  # in the background, while the registration runs
             raise KeyboardInterrupt
         return write(folder, name, data)
 

@@ -10,7 +10,7 @@ calls (``stereo``, ``register``, ``scene``) neither open cases nor write files.
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -25,9 +25,11 @@ from ..log import get_logger
 from ..progress import Steps
 from ..scene.images import encode_png
 from ..transforms import transform_from_list
+from .record import SURFACE, surface_npz
 from .records import Preop, Reconstruction, Registration, history_entry
+from .report import truth_errors_for
 from .score import score_registration
-from .write import input_files, start_encoding, write_stage
+from .write import NewCapture, capture_files, finishing_files, write_under_next_id
 
 log = get_logger("capture")
 
@@ -70,21 +72,15 @@ class CaptureInputs:
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def load_stage(case: Case, left_path, right_path, calib: StereoCalibration, preop_loader=None) -> CaptureInputs:
-    """Decode the pair (both images at once: OpenCV releases the GIL) while the pre-op loads.
-
-    The images' sizes are checked against the calibration before any other work.
-    """
-    from ..preop_cache import load_preop_fast
+def load_stage(left_path, right_path, calib: StereoCalibration, pool: Executor) -> tuple[np.ndarray, np.ndarray]:
+    """Decode the pair, both images at once (OpenCV releases the GIL); sizes checked against the calibration."""
     from ..stereo.reconstruct import check_image_size, read_image_rgb
 
-    with ThreadPoolExecutor(2, thread_name_prefix="capture-load") as pool:
-        left_f, right_f = pool.submit(read_image_rgb, left_path), pool.submit(read_image_rgb, right_path)
-        left_rgb, right_rgb = left_f.result(), right_f.result()
-        check_image_size(left_rgb, calib, left_path)
-        check_image_size(right_rgb, calib, right_path)
-        preop = (preop_loader or load_preop_fast)(case.preop_dir)
-    return CaptureInputs(case, calib, preop, Path(left_path), Path(right_path), left_rgb, right_rgb)
+    left_f, right_f = pool.submit(read_image_rgb, left_path), pool.submit(read_image_rgb, right_path)
+    left_rgb, right_rgb = left_f.result(), right_f.result()
+    check_image_size(left_rgb, calib, left_path)
+    check_image_size(right_rgb, calib, right_path)
+    return left_rgb, right_rgb
 
 
 def understand_scene_stage(left_rgb: np.ndarray):
@@ -236,33 +232,44 @@ def _new_id(case: Case, capture_id: str | None) -> str:
     return capture_id
 
 
-def _reconstruct_and_segment(inputs: CaptureInputs, params, segment: bool):  # -> (rec, masks, seconds)
-    """Reconstruct the pair; segment the left image beside it (OpenCV releases the GIL)."""
-    from ..stereo.reconstruct import reconstruct_stereo
-
-    with ThreadPoolExecutor(1, thread_name_prefix="capture-segment") as pool:
-        seg: Future | None = None
-        if segment:
-            seg = pool.submit(
-                lambda: (time.perf_counter(), understand_scene_stage(inputs.left_rgb), time.perf_counter())
-            )
-        rec = reconstruct_stereo(inputs.left_rgb, inputs.right_rgb, inputs.calib, params)
-        masks, seg_s = None, None
-        if seg is not None:
-            t0, masks, t1 = seg.result()
-            seg_s = t1 - t0
-    return rec, masks, seg_s
+def _timed(fn, *args):
+    """``(fn(*args), seconds)``: a stage's own time when it runs beside others."""
+    t = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t
 
 
-def _draw(encoder, inputs, rec, reg, residuals, masks, masked_points, capture_id, timings, clock):
-    """Overlay, then scene: ``(glb, pending encodes)``; the encoders start before the scene is built."""
-    pending = start_encoding(encoder, capture_id, rec, residuals, masked_points)
-    overlay = overlay_stage(inputs, reg, masks)
-    pending["overlay.png"] = encoder.submit(encode_png, overlay)
-    timings["overlay"] = clock.lap()
-    glb = scene_stage(inputs, rec, reg, capture_id, masked_points)
-    timings["scene"] = clock.lap()
-    return glb, pending
+def _overlay_png(inputs: CaptureInputs, reg: Registration, masks) -> bytes:
+    return encode_png(overlay_stage(inputs, reg, masks))
+
+
+def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstruction, capture_id: str):
+    from .render import histogram_png
+
+    reg, residuals = score_stage(reg, inputs.preop, rec)
+    if reg.T_mri_to_camera is not None:
+        truth = truth_errors_for(inputs.case.root, reg.T_mri_to_camera)
+        reg = reg.updated(truth_errors=truth) if truth else reg
+    return reg, residuals, histogram_png(capture_id, residuals)
+
+
+def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_points, timings):
+    """Overlay ∥ score + histogram ∥ scene after the registration: ``(registration, residuals, revision files)``.
+
+    The overlay and the scoring run in *pool* while this thread builds the scene; ``surface.npz``
+    (it holds the masked points) is written in the background meanwhile.
+    """
+    overlay_f = pool.submit(_timed, _overlay_png, inputs, reg, masks)
+    score_f = pool.submit(_score_and_histogram, reg, inputs, rec, new.capture_id)
+    if len(rec.faces):
+        new.write_soon({SURFACE: surface_npz(rec.points, rec.faces, rec.uv, masked_points)})
+    glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points)
+    overlay, timings["overlay"] = overlay_f.result()
+    reg, residuals, histogram = score_f.result()
+    revision = {"scene.glb": glb, "overlay.png": overlay}
+    if histogram is not None:
+        revision["error_histogram.png"] = histogram
+    return reg, residuals, revision
 
 
 def run_capture(
@@ -314,34 +321,54 @@ def run_capture(
     explicit_id = capture_id is not None
     capture_id = _new_id(case, capture_id)
     clock = _Clock(t_start)
-    # the encoders run beside the stages that follow them (OpenCV and zlib release the GIL)
+    segment = registration_path is None
+    from ..stereo.reconstruct import reconstruct_stereo
+
+    # independent work overlaps: the pre-op load and the scene understanding run beside the
+    # reconstruction, the capture's own files are written while the registration runs
     with (
         Steps(list(STAGES), desc="capture", callback=progress_callback) as steps,
-        ThreadPoolExecutor(3, thread_name_prefix="capture-encode") as encoder,
+        ThreadPoolExecutor(3, thread_name_prefix="capture") as pool,
     ):
-        inputs = load_stage(case, left_path, right_path, calib, preop_loader)
+        preop_f = pool.submit(_timed, preop_loader or _default_preop_loader(), case.preop_dir)
+        left_rgb, right_rgb = load_stage(left_path, right_path, calib, pool)
         timings["load"] = clock.lap()
         steps.next("load")
-        rec, masks, seg_s = _reconstruct_and_segment(inputs, reconstruction_params, registration_path is None)
+        seg_f = pool.submit(_timed, understand_scene_stage, left_rgb) if segment else None
+        rec = reconstruct_stereo(left_rgb, right_rgb, calib, reconstruction_params)
         timings["reconstruct"] = clock.lap()
         steps.next("reconstruct")
-        reg, masks, masked_points, seg_s_reg = register_stage(
-            inputs, rec, registration_path, registration_options, masks
-        )
-        reg, residuals = score_stage(_with_history(reg, source), inputs.preop, rec)
-        timings["register"] = clock.lap()
-        if registration_path is None:
-            timings["segment"] = seg_s if seg_s is not None else float(seg_s_reg or 0.0)
-        steps.next("register")
-        glb, pending = _draw(encoder, inputs, rec, reg, residuals, masks, masked_points, capture_id, timings, clock)
-        steps.next("scene")
-        steps.next("overlay")
-        files = input_files(inputs.left_path, inputs.right_path, calib)
-        capture_id, folder, reg = write_stage(
-            case, files, rec, reg, glb, pending, timings, t_start, capture_id, explicit_id=explicit_id, served=served
-        )
+        (preop, timings["preop"]), (masks, seg_s) = preop_f.result(), seg_f.result() if seg_f else (None, None)
+        inputs = CaptureInputs(case, calib, preop, Path(left_path), Path(right_path), left_rgb, right_rgb)
+        try:
+            with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
+                new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
+                reg, masks, masked_points, seg_s_reg = register_stage(
+                    inputs, rec, registration_path, registration_options, masks
+                )
+                timings["register"] = clock.lap()
+                if segment:
+                    timings["segment"] = seg_s if seg_s is not None else float(seg_s_reg or 0.0)
+                steps.next("register")
+                reg, residuals, revision = _draw(
+                    pool, new, inputs, rec, _with_history(reg, source), masks, masked_points, timings
+                )
+                steps.next("scene")
+                steps.next("overlay")
+                then, written = finishing_files(case, rec, reg, revision, timings, t_start, served)
+                new.finish(revision, then)
+            folder = new.final
+        except FileExistsError:  # a capture of the same timestamp id landed first
+            capture_id, folder = write_under_next_id(case, new, revision, then)
         steps.next("write")
-    return CaptureResult(capture_id, folder, reg, rec, reg.timings_s, residuals)
+    reg = written[-1]
+    return CaptureResult(reg.capture_id or capture_id, folder, reg, rec, reg.timings_s, residuals)
+
+
+def _default_preop_loader():
+    from ..preop_cache import load_preop_fast
+
+    return load_preop_fast
 
 
 class _Clock:

@@ -144,6 +144,11 @@ def _write_files(folder: Path, files: dict) -> None:
     _fsync_dir(folder)
 
 
+def write_capture_files(folder: Path, files: dict) -> None:
+    """Write *files* (``name -> bytes | Path``) into a hidden capture *folder* and make them durable."""
+    _write_files(folder, files)
+
+
 def _relink(folder: Path, name: str, target: str) -> None:
     """Point ``folder/name`` at *target* with one rename (a reader sees the old or the new link)."""
     tmp = folder / f".{name}.link-{uuid.uuid4().hex[:8]}"
@@ -188,21 +193,21 @@ def write_new_capture(
     tmp
         The folder :func:`ralpmr.io.atomic.atomic_directory` is building.
     capture_files
-        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration).
+        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
+        first; ``{}`` when the caller wrote them already (:func:`write_capture_files`).
     revision_files
-        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …),
-        written first, in their order.
+        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …).
     then
         Called when every file above is durable; returns the revision's last files
         (``registration.json`` and ``report.md``, which record how long the writing took).
     """
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
+    if capture_files:
+        _write_files(tmp, capture_files)
     rev = tmp / REVISIONS / revision_name(0)
     rev.mkdir(parents=True)
-    # the surgeon's files first: scene and overlay are on disk before the rest
     _write_files(rev, revision_files)
     _fsync_dir(rev.parent)
-    _write_files(tmp, capture_files)
     last = then() if then is not None else {}
     _write_files(rev, last)
     names = set(revision_files) | set(last)

@@ -8,18 +8,18 @@ leaves either no capture or a complete one.
 
 from __future__ import annotations
 
+import contextlib
 import time
-from concurrent.futures import Executor, Future
+from collections.abc import Callable
+from concurrent.futures import Executor, Future, wait
 from pathlib import Path
-
-import numpy as np
 
 from ..case import Case
 from ..errors import CaseError
 from ..io.atomic import atomic_directory, to_json
-from .record import surface_npz, write_new_capture, writing
+from .record import write_capture_files, write_new_capture, writing
 from .records import Reconstruction, Registration
-from .report import report_markdown, served_timings, truth_errors_for
+from .report import report_markdown, served_timings
 
 #: tries for a free timestamp id when two captures start in the same millisecond
 ID_TRIES = 100
@@ -100,57 +100,106 @@ def revision_files(
     return {**files, **report_files(display_name, reg, reconstruction, set(files))}
 
 
-def start_encoding(
-    pool: Executor, capture_id: str, rec: Reconstruction, residuals: np.ndarray, masked_points=None
-) -> dict[str, Future]:
-    """Encode the files that don't wait for the scene in *pool*: histogram, ``points.ply``, ``surface.npz``."""
-    from .render import histogram_png
+class NewCapture:
+    """A new ``captures/<id>/`` folder, built under a hidden name while the capture runs.
 
-    pending: dict[str, Future] = {
-        "error_histogram.png": pool.submit(histogram_png, capture_id, residuals),
-        "points.ply": pool.submit(points_ply, rec),
+    Use as a ``with`` block around the stages.  :meth:`write_soon` writes (and syncs) files
+    in the background (in *pool*), e.g. the pair and ``points.ply`` while the registration
+    runs; :meth:`finish` waits for them, writes the automatic revision
+    (:func:`write_new_capture`) and the block's end renames the folder into view.  Any other
+    way out of the block removes the hidden folder (after its background writes stopped), so
+    a kill at any moment leaves no capture or a complete one.
+
+    An existing capture of the id is never overwritten: with *explicit_id* that is a
+    CaseError; a timestamp id taken before the block starts moves on to ``<id>-2``, … and one
+    taken at the final rename raises FileExistsError (:func:`write_under_next_id` retries).
+    """
+
+    def __init__(self, case: Case, capture_id: str, pool: Executor | None = None, *, explicit_id: bool = True) -> None:
+        self.case, self.capture_id, self._pool, self._explicit = case, capture_id, pool, explicit_id
+        self._stack = contextlib.ExitStack()
+        self._pending: list[Future] = []
+        self.files: dict = {}  # everything written at the top of the folder (a retry writes them again)
+
+    @property
+    def final(self) -> Path:
+        return self.case.capture_dir(self.capture_id)
+
+    def _taken(self) -> CaseError:
+        return CaseError(f"capture {self.capture_id} already exists (captures are never overwritten)", path=self.final)
+
+    def __enter__(self) -> NewCapture:
+        self._stack.enter_context(writing(self.final))
+        base = self.capture_id.split("-")[0]
+        for attempt in range(2, ID_TRIES + 2):
+            try:
+                self.tmp = self._stack.enter_context(atomic_directory(self.final))
+                return self
+            except FileExistsError:
+                if self._explicit:
+                    raise self._taken() from None
+                self.capture_id = f"{base}-{attempt}"
+        raise CaseError(f"no free capture id after {ID_TRIES} tries", path=self.final)
+
+    def __exit__(self, *exc) -> bool:
+        if exc[0] is not None:
+            wait(self._pending)  # never remove the folder under its own writers
+        try:
+            return bool(self._stack.__exit__(*exc))
+        except FileExistsError:
+            if self._explicit:
+                raise self._taken() from None
+            raise
+
+    def write_soon(self, files: dict) -> None:
+        """Write *files* (``name -> bytes | Path``) in the background.
+
+        Without a pool (a retry, which has nothing left to overlap) they are written at once.
+        """
+        if self._pool is None:
+            self._write(files)
+        else:
+            self._pending.append(self._pool.submit(self._write, files))
+
+    def _write(self, files: dict) -> None:
+        self.files.update(files)
+        write_capture_files(self.tmp, files)
+
+    def finish(self, revision: dict[str, bytes], then: Callable[[str], dict[str, bytes]]) -> None:
+        """The background writes done, the revision: *revision* first, then ``then(capture_id)``."""
+        for fut in self._pending:
+            fut.result()
+        write_new_capture(self.tmp, {}, revision, then=lambda: then(self.capture_id))
+
+
+def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
+    """What a capture writes once, before its registration: the inputs, ``points.ply``, ``reconstruction.json``."""
+    return {
+        **input_files(left_path, right_path, calib),
+        "points.ply": points_ply(rec),
+        "reconstruction.json": reconstruction_json(rec),
     }
-    if len(rec.faces):
-        pending["surface.npz"] = pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points)
-    return pending
 
 
-def write_stage(
-    case: Case,
-    inputs: dict,
-    rec: Reconstruction,
-    reg: Registration,
-    glb: bytes,
-    pending: dict[str, Future],
-    timings: dict,
-    t_start: float,
-    capture_id: str,
-    *,
-    explicit_id: bool,
-    served: dict | None = None,
-) -> tuple[str, Path, Registration]:
-    """Write the new capture: ``(capture_id, folder, registration as written)``.
+def write_under_next_id(case: Case, taken: NewCapture, revision: dict, then) -> tuple[str, Path]:
+    """Another capture took *taken*'s timestamp id at the rename: the same files under ``<id>-2``, …"""
+    with NewCapture(case, taken.capture_id, explicit_id=False) as new:
+        new.write_soon(taken.files)
+        new.finish(revision, then)
+    return new.capture_id, new.final
 
-    *pending* are the encoders :func:`start_encoding` started, plus ``overlay.png``.  The
-    scene and the overlay are written first; ``timings["write"]`` and ``timings["total"]``
-    are taken when every file but ``registration.json`` and ``report.md`` (which hold them)
-    is durable.  The capture becomes visible, complete, with the folder's one rename.
+
+def finishing_files(
+    case: Case, rec: Reconstruction, reg: Registration, revision: dict, timings: dict, t_start: float, served=None
+):
+    """``then`` for :meth:`NewCapture.finish`: takes ``write``/``total`` when all else is durable.
+
+    Returns ``(then, written)``: ``written[-1]`` is the registration as written.
     """
     t_write = time.perf_counter()
-    encoded = {name: fut.result() for name, fut in pending.items()}
-    revision = {"scene.glb": glb, "overlay.png": encoded["overlay.png"]}
-    if encoded["error_histogram.png"] is not None:
-        revision["error_histogram.png"] = encoded["error_histogram.png"]
-    if reg.T_mri_to_camera is not None:
-        truth = truth_errors_for(case.root, reg.T_mri_to_camera)
-        if truth:
-            reg = reg.updated(truth_errors=truth)
-    capture = {**inputs, "points.ply": encoded["points.ply"]}
-    if "surface.npz" in encoded:
-        capture["surface.npz"] = encoded["surface.npz"]
     written: list[Registration] = []
 
-    def last_files() -> dict[str, bytes]:
+    def then(capture_id: str) -> dict[str, bytes]:
         timings["write"] = time.perf_counter() - t_write
         timings["total"] = time.perf_counter() - t_start
         done = reg.updated(timings_s={k: round(float(v), 4) for k, v in timings.items()}, capture_id=capture_id)
@@ -159,17 +208,4 @@ def write_stage(
         written.append(done)
         return report_files(case.display_name, done, rec.summary(), set(revision))
 
-    for attempt in range(ID_TRIES):
-        final = case.capture_dir(capture_id)
-        try:
-            with writing(final), atomic_directory(final) as tmp:
-                files = {**capture, "reconstruction.json": reconstruction_json(rec)}
-                write_new_capture(tmp, files, revision, then=last_files)
-            return capture_id, final, written[-1]
-        except FileExistsError:
-            if explicit_id:
-                raise CaseError(
-                    f"capture {capture_id} already exists (captures are never overwritten)", path=final
-                ) from None
-            capture_id = f"{capture_id.split('-')[0]}-{attempt + 2}"
-    raise CaseError(f"no free capture id after {ID_TRIES} tries", path=case.capture_dir(capture_id))
+    return then, written
