@@ -32,10 +32,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from ralpmr.pipeline.capture import run_capture  # noqa: E402
 from ralpmr.cli.demo import ensure_demo_case  # noqa: E402
 from ralpmr.io.calibration import load_calibration, stereo_rectify  # noqa: E402
+from ralpmr.pipeline.capture import run_capture  # noqa: E402
 from ralpmr.pipeline.preop import run_preop  # noqa: E402
+from ralpmr.preop_cache import PreopCache  # noqa: E402
 
 
 def opencv_baseline(left_path: Path, right_path: Path, calib) -> float:
@@ -73,29 +74,46 @@ def main() -> int:
         calib = load_calibration(case / "calibration.json")
         left, right = case / "intraop" / "left.png", case / "intraop" / "right.png"
         opencv_baseline(left, right, calib)  # warm-up (OpenCV's thread pool, page cache)
-        stages, totals, base = [], [], []
-        status = None
+        cache = PreopCache()  # what `ralpmr serve` passes: the pre-op in memory
+        cache.get(case / "preop")
+        loaders = {"cold": None, "warm": cache.get}  # cold: the compact bundle read per capture (the CLI)
+        stages: dict[str, list] = {k: [] for k in loaders}
+        base, status, res = [], None, None
         for i in range(args.repeat):
             base.append(opencv_baseline(left, right, calib))
-            t0 = time.perf_counter()
-            res = run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}")
-            totals.append(time.perf_counter() - t0)
-            stages.append(res.timings_s)
-            status = res.registration.status
-            if i < args.repeat - 1:
-                shutil.rmtree(res.folder)  # keep the last run's outputs only
-        print(f"end-to-end capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), {args.repeat} runs, "
-              f"registration {status}")
-        print(f"{'stage':<14}{'median s':>10}")
-        for k in stages[0]:
-            print(f"{k:<14}{statistics.median(s[k] for s in stages):>10.3f}")
-        t, b = statistics.median(totals), statistics.median(base)
-        print(f"{'capture total':<14}{t:>10.3f}   (scene.glb + overlay.png on disk; target ≤ 1.5 s, paper: < 60 s)")
-        print(f"{'opencv SGBM':<14}{b:>10.3f}   (rectify + full-res SGBM over 320 disparities + reproject, same run)")
-        print(f"ratio capture / bare OpenCV SGBM: {t / b:.2f}")
-        if args.case:
+            for name, loader in loaders.items():
+                res = run_capture(case, left, right, capture_id=f"bench-{time.time_ns()}", preop_loader=loader)
+                stages[name].append(res.timings_s)
+                status = res.registration.status
+                if i < args.repeat - 1 or name != "warm":
+                    shutil.rmtree(res.folder)  # keep the last run's outputs only
+        _print_stages(stages, statistics.median(base), case, calib, args.repeat, status)
+        if args.case and res is not None:
             print(f"last run's outputs: {res.folder}")
     return 0
+
+
+def _print_stages(stages: dict, sgbm: float, case: Path, calib, repeat: int, status) -> None:
+    """Median seconds per stage, pre-op cold (bundle read) and warm (in memory), beside the bare SGBM.
+
+    Stages overlap (pre-op and segment run beside reconstruct; overlay, scene and the scoring
+    beside each other), so they do not add up: ``after register`` is the wall time from the
+    registration's end to the capture folder's rename (scene + overlay + write).
+    """
+    print(f"end-to-end capture on {case.name} ({calib.image_size[0]}x{calib.image_size[1]}), {repeat} runs, "
+          f"registration {status}")
+    print(f"{'stage':<16}" + "".join(f"{k + ' s':>10}" for k in stages))
+    for s in stages.values():
+        for t in s:
+            t["after register"] = t["total"] - t["load"] - t["reconstruct"] - t["register"]
+            t["without register"] = t["total"] - t["register"]
+    keys = [k for k in stages["cold"][0] if k != "total"] + ["total"]
+    for k in keys:
+        print(f"{k:<16}" + "".join(f"{statistics.median(t[k] for t in s):>10.3f}" for s in stages.values()))
+    for name, s in stages.items():
+        t = statistics.median(x["total"] for x in s)
+        print(f"{name}: total {t:.3f} s = {t / sgbm:.2f} x the bare SGBM")
+    print(f"{'opencv SGBM':<16}{sgbm:>10.3f}   (rectify + full-res SGBM over 320 disparities + reproject, same run)")
 
 
 def _p95(values) -> float:
