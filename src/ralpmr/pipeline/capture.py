@@ -257,14 +257,17 @@ def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_point
     """Overlay ∥ score + histogram ∥ scene after the registration: ``(registration, residuals, revision files)``.
 
     The overlay and the scoring run in *pool* while this thread builds the scene; ``surface.npz``
-    (it holds the masked points) is written in the background meanwhile.
+    (it holds the masked points), the scene and the overlay are written in the background as
+    each is ready.
     """
     overlay_f = pool.submit(_timed, _overlay_png, inputs, reg, masks)
     score_f = pool.submit(_score_and_histogram, reg, inputs, rec, new.capture_id)
     if len(rec.faces):
         new.write_soon({SURFACE: surface_npz(rec.points, rec.faces, rec.uv, masked_points)})
     glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points)
+    new.write_soon({"scene.glb": glb}, revision=True)  # on disk while the overlay is drawn
     overlay, timings["overlay"] = overlay_f.result()
+    new.write_soon({"overlay.png": overlay}, revision=True)
     reg, residuals, histogram = score_f.result()
     revision = {"scene.glb": glb, "overlay.png": overlay}
     if histogram is not None:
@@ -322,39 +325,28 @@ def run_capture(
     capture_id = _new_id(case, capture_id)
     clock = _Clock(t_start)
     segment = registration_path is None
-    from ..stereo.reconstruct import reconstruct_stereo
-
-    # independent work overlaps: the pre-op load and the scene understanding run beside the
-    # reconstruction, the capture's own files are written while the registration runs
     with (
         Steps(list(STAGES), desc="capture", callback=progress_callback) as steps,
-        ThreadPoolExecutor(3, thread_name_prefix="capture") as pool,
+        ThreadPoolExecutor(4, thread_name_prefix="capture") as pool,
     ):
-        preop_f = pool.submit(_timed, preop_loader or _default_preop_loader(), case.preop_dir)
-        left_rgb, right_rgb = load_stage(left_path, right_path, calib, pool)
-        timings["load"] = clock.lap()
-        steps.next("load")
-        seg_f = pool.submit(_timed, understand_scene_stage, left_rgb) if segment else None
-        rec = reconstruct_stereo(left_rgb, right_rgb, calib, reconstruction_params)
-        timings["reconstruct"] = clock.lap()
-        steps.next("reconstruct")
-        (preop, timings["preop"]), (masks, seg_s) = preop_f.result(), seg_f.result() if seg_f else (None, None)
-        inputs = CaptureInputs(case, calib, preop, Path(left_path), Path(right_path), left_rgb, right_rgb)
+
+        def lap(stage: str) -> None:
+            timings[stage] = clock.lap()
+            steps.next(stage)
+
+        inputs, rec, masks = _load_and_reconstruct(
+            pool, case, calib, (left_path, right_path), preop_loader, reconstruction_params, segment, lap, timings
+        )
         try:
             with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
                 new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
-                reg, masks, masked_points, seg_s_reg = register_stage(
-                    inputs, rec, registration_path, registration_options, masks
-                )
-                timings["register"] = clock.lap()
-                if segment:
-                    timings["segment"] = seg_s if seg_s is not None else float(seg_s_reg or 0.0)
-                steps.next("register")
+                reg, masks, masked, _ = register_stage(inputs, rec, registration_path, registration_options, masks)
+                lap("register")
                 reg, residuals, revision = _draw(
-                    pool, new, inputs, rec, _with_history(reg, source), masks, masked_points, timings
+                    pool, new, inputs, rec, _with_history(reg, source), masks, masked, timings
                 )
-                steps.next("scene")
-                steps.next("overlay")
+                for stage in ("scene", "overlay"):  # they ran side by side
+                    steps.next(stage)
                 then, written = finishing_files(case, rec, reg, revision, timings, t_start, served)
                 new.finish(revision, then)
             folder = new.final
@@ -365,10 +357,27 @@ def run_capture(
     return CaptureResult(reg.capture_id or capture_id, folder, reg, rec, reg.timings_s, residuals)
 
 
-def _default_preop_loader():
-    from ..preop_cache import load_preop_fast
+def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
+    """Load, then reconstruct: ``(inputs, reconstruction, scene masks or None)``.
 
-    return load_preop_fast
+    Independent work overlaps: the pre-op loads beside the pair's decoding and the
+    reconstruction, and the scene understanding runs beside the reconstruction (OpenCV and
+    numpy release the GIL); their own seconds are ``timings["preop"]`` and ``["segment"]``.
+    """
+    from ..preop_cache import load_preop_fast
+    from ..stereo.reconstruct import reconstruct_stereo
+
+    preop_f = pool.submit(_timed, preop_loader or load_preop_fast, case.preop_dir)
+    left_rgb, right_rgb = load_stage(pair[0], pair[1], calib, pool)
+    lap("load")
+    seg_f = pool.submit(_timed, understand_scene_stage, left_rgb) if segment else None
+    rec = reconstruct_stereo(left_rgb, right_rgb, calib, params)
+    lap("reconstruct")
+    preop, timings["preop"] = preop_f.result()
+    masks = None
+    if seg_f is not None:
+        masks, timings["segment"] = seg_f.result()
+    return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb, right_rgb), rec, masks
 
 
 class _Clock:

@@ -144,6 +144,11 @@ def _write_files(folder: Path, files: dict) -> None:
     _fsync_dir(folder)
 
 
+def first_revision(folder: Path) -> Path:
+    """``revisions/0000`` of a (new) capture folder: the automatic result."""
+    return folder / REVISIONS / revision_name(0)
+
+
 def write_capture_files(folder: Path, files: dict) -> None:
     """Write *files* (``name -> bytes | Path``) into a hidden capture *folder* and make them durable."""
     _write_files(folder, files)
@@ -182,7 +187,7 @@ def surface_npz(points, faces, uv, masked_points=None) -> bytes:
 def write_new_capture(
     tmp: Path,
     capture_files: dict,
-    revision_files: dict[str, bytes],
+    revision_files: dict[str, bytes | None],
     *,
     then: Callable[[], dict[str, bytes]] | None = None,
 ) -> None:
@@ -196,7 +201,8 @@ def write_new_capture(
         ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
         first; ``{}`` when the caller wrote them already (:func:`write_capture_files`).
     revision_files
-        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …).
+        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …); None
+        for a file the caller wrote there already (:func:`first_revision`).
     then
         Called when every file above is durable; returns the revision's last files
         (``registration.json`` and ``report.md``, which record how long the writing took).
@@ -204,9 +210,9 @@ def write_new_capture(
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
     if capture_files:
         _write_files(tmp, capture_files)
-    rev = tmp / REVISIONS / revision_name(0)
-    rev.mkdir(parents=True)
-    _write_files(rev, revision_files)
+    rev = first_revision(tmp)
+    rev.mkdir(parents=True, exist_ok=True)
+    _write_files(rev, {name: data for name, data in revision_files.items() if data is not None})
     _fsync_dir(rev.parent)
     last = then() if then is not None else {}
     _write_files(rev, last)

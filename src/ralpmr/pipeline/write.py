@@ -17,7 +17,7 @@ from pathlib import Path
 from ..case import Case
 from ..errors import CaseError
 from ..io.atomic import atomic_directory, to_json
-from .record import write_capture_files, write_new_capture, writing
+from .record import first_revision, write_capture_files, write_new_capture, writing
 from .records import Reconstruction, Registration
 from .report import report_markdown, served_timings
 
@@ -120,6 +120,7 @@ class NewCapture:
         self._stack = contextlib.ExitStack()
         self._pending: list[Future] = []
         self.files: dict = {}  # everything written at the top of the folder (a retry writes them again)
+        self.revision_written: set[str] = set()  # the revision's files written so far
 
     @property
     def final(self) -> Path:
@@ -151,25 +152,31 @@ class NewCapture:
                 raise self._taken() from None
             raise
 
-    def write_soon(self, files: dict) -> None:
-        """Write *files* (``name -> bytes | Path``) in the background.
+    def write_soon(self, files: dict, *, revision: bool = False) -> None:
+        """Write *files* (``name -> bytes | Path``) in the background: the capture's, or the revision's.
 
         Without a pool (a retry, which has nothing left to overlap) they are written at once.
         """
         if self._pool is None:
-            self._write(files)
+            self._write(files, revision)
         else:
-            self._pending.append(self._pool.submit(self._write, files))
+            self._pending.append(self._pool.submit(self._write, files, revision))
 
-    def _write(self, files: dict) -> None:
-        self.files.update(files)
-        write_capture_files(self.tmp, files)
+    def _write(self, files: dict, revision: bool) -> None:
+        if revision:
+            self.revision_written.update(files)
+            first_revision(self.tmp).mkdir(parents=True, exist_ok=True)
+            write_capture_files(first_revision(self.tmp), files)
+        else:
+            self.files.update(files)
+            write_capture_files(self.tmp, files)
 
     def finish(self, revision: dict[str, bytes], then: Callable[[str], dict[str, bytes]]) -> None:
         """The background writes done, the revision: *revision* first, then ``then(capture_id)``."""
         for fut in self._pending:
             fut.result()
-        write_new_capture(self.tmp, {}, revision, then=lambda: then(self.capture_id))
+        rest = {name: None if name in self.revision_written else data for name, data in revision.items()}
+        write_new_capture(self.tmp, {}, rest, then=lambda: then(self.capture_id))
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
