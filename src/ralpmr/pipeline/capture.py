@@ -5,6 +5,14 @@ capture service call.  It writes ``CASE/captures/<id>/`` atomically (built under
 ``.partial`` name, renamed when complete; see :mod:`ralpmr.pipeline.record`) and never
 overwrites an existing capture.  Each stage is a function of its own; the library stages it
 calls (``stereo``, ``register``, ``scene``) neither open cases nor write files.
+
+Independent work overlaps (threads: OpenCV, numpy, ISA-L and file I/O release the GIL): the
+pre-op load and the scene understanding run beside the reconstruction, the capture's own
+files are written during the registration, and after it the overlay, the scoring and the
+scene run side by side.  ``timings_s["total"]`` is the wall time from the call to the moment
+every file but ``registration.json`` and ``report.md`` (which hold it) is durable in the hidden
+folder; those two, the links and the one rename follow (milliseconds).  The stages' own
+seconds therefore do not add up to it.
 """
 
 from __future__ import annotations
@@ -164,17 +172,17 @@ def registration_from_file(path: Path) -> Registration:
 
 def register_stage(
     inputs: CaptureInputs, rec: Reconstruction, registration_path=None, options=None, masks=None
-) -> tuple[Registration, object, np.ndarray | None, float | None]:
-    """The automatic registration (or the given one): ``(registration, masks, masked points, segment s)``."""
+) -> tuple[Registration, object, np.ndarray | None]:
+    """The automatic registration (or the given one): ``(registration, masks, masked points)``."""
     if registration_path is not None:
-        return registration_from_file(Path(registration_path)), None, None, None
-    result, masks, masked_points, seg_s = register_capture(
+        return registration_from_file(Path(registration_path)), None, None
+    result, masks, masked_points, _ = register_capture(
         inputs.preop, rec, inputs.left_rgb, inputs.calib, options, masks=masks
     )
     reg = Registration.from_json({"method": "fuzzy", **result.to_dict()})
     if masks is not None:
         reg = reg.updated(scene_understanding={"masked_fraction": masks.fractions(), **result.extras.get("view", {})})
-    return reg, masks, masked_points, seg_s
+    return reg, masks, masked_points
 
 
 def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[Registration, np.ndarray]:
@@ -340,7 +348,7 @@ def run_capture(
         try:
             with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
                 new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
-                reg, masks, masked, _ = register_stage(inputs, rec, registration_path, registration_options, masks)
+                reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
                 lap("register")
                 reg, residuals, revision = _draw(
                     pool, new, inputs, rec, _with_history(reg, source), masks, masked, timings

@@ -125,7 +125,7 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
-def _write_files(folder: Path, files: dict) -> None:
+def write_files(folder: Path, files: dict) -> None:
     """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then make them durable.
 
     The fsyncs run side by side (they wait on the disk, not the CPU), all before the caller
@@ -147,11 +147,6 @@ def _write_files(folder: Path, files: dict) -> None:
 def first_revision(folder: Path) -> Path:
     """``revisions/0000`` of a (new) capture folder: the automatic result."""
     return folder / REVISIONS / revision_name(0)
-
-
-def write_capture_files(folder: Path, files: dict) -> None:
-    """Write *files* (``name -> bytes | Path``) into a hidden capture *folder* and make them durable."""
-    _write_files(folder, files)
 
 
 def _relink(folder: Path, name: str, target: str) -> None:
@@ -199,7 +194,7 @@ def write_new_capture(
         The folder :func:`ralpmr.io.atomic.atomic_directory` is building.
     capture_files
         ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
-        first; ``{}`` when the caller wrote them already (:func:`write_capture_files`).
+        first; ``{}`` when the caller wrote them already (:func:`write_files`).
     revision_files
         ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …); None
         for a file the caller wrote there already (:func:`first_revision`).
@@ -209,13 +204,13 @@ def write_new_capture(
     """
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
     if capture_files:
-        _write_files(tmp, capture_files)
+        write_files(tmp, capture_files)
     rev = first_revision(tmp)
     rev.mkdir(parents=True, exist_ok=True)
-    _write_files(rev, {name: data for name, data in revision_files.items() if data is not None})
+    write_files(rev, {name: data for name, data in revision_files.items() if data is not None})
     _fsync_dir(rev.parent)
     last = then() if then is not None else {}
-    _write_files(rev, last)
+    write_files(rev, last)
     names = set(revision_files) | set(last)
     os.symlink(f"{REVISIONS}/{revision_name(0)}", tmp / CURRENT)
     for name in REVISION_FILES:
@@ -403,7 +398,7 @@ class CaptureRecord:
         final = self.folder / REVISIONS / revision_name(number)
         with writing(self.folder, unchanged="the capture is unchanged"):
             with atomic_directory(final) as tmp:
-                _write_files(tmp, files)
+                write_files(tmp, files)
             # the one step that changes what readers see
             _relink(self.folder, CURRENT, f"{REVISIONS}/{revision_name(number)}")
             _fsync_dir(self.folder)

@@ -1,9 +1,10 @@
 """The capture's write stage: every file of a new capture, laid out by :mod:`ralpmr.pipeline.record`.
 
-The encoders (PNG of the overlay, the histogram, the PLY of the points) run side by side in
-threads: OpenCV and numpy release the GIL.  The capture becomes visible in one rename when
-everything is written (:func:`ralpmr.io.atomic.atomic_directory`), so a kill at any moment
-leaves either no capture or a complete one.
+:class:`NewCapture` builds the folder under a hidden name while the capture runs: its files are
+written and synced in the background as soon as each exists (the pair and ``points.ply``
+while the registration runs, the scene while the overlay is drawn).  The capture becomes
+visible in one rename when everything is written (:func:`ralpmr.io.atomic.atomic_directory`),
+so a kill at any moment leaves either no capture or a complete one.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 from ..case import Case
 from ..errors import CaseError
 from ..io.atomic import atomic_directory, to_json
-from .record import first_revision, write_capture_files, write_new_capture, writing
+from .record import first_revision, write_files, write_new_capture, writing
 from .records import Reconstruction, Registration
 from .report import report_markdown, served_timings
 
@@ -166,10 +167,10 @@ class NewCapture:
         if revision:
             self.revision_written.update(files)
             first_revision(self.tmp).mkdir(parents=True, exist_ok=True)
-            write_capture_files(first_revision(self.tmp), files)
+            write_files(first_revision(self.tmp), files)
         else:
             self.files.update(files)
-            write_capture_files(self.tmp, files)
+            write_files(self.tmp, files)
 
     def finish(self, revision: dict[str, bytes], then: Callable[[str], dict[str, bytes]]) -> None:
         """The background writes done, the revision: *revision* first, then ``then(capture_id)``."""
