@@ -6,12 +6,15 @@ import numpy as np
 import pytest
 
 from ralpmr.register import register_surface, transform_errors
+from ralpmr.register._cloud import ModelIndex
 from ralpmr.register.confidence import (
     ConfidenceParams,
     chi2_3_cdf,
+    point_losses,
     predict_registration_error,
-    robust_cost,
+    refit_point_to_plane,
 )
+from ralpmr.register.prior import perturb_transform
 from ralpmr.register.synthetic import make_problem
 from ralpmr.transforms import apply_transform
 
@@ -23,9 +26,16 @@ def problem():
 
 def _register(P, keep=None, **kw):
     keep = np.ones(len(P["data_points"]), bool) if keep is None else keep
-    return register_surface(P["model_points"], P["model_normals"], P["data_points"][keep],
-                            data_pixels=P["data_pixels"][keep], image_size=P["image_size"], K=P["K"],
-                            target_mri=P["tumour_mri"], **kw)
+    return register_surface(
+        P["model_points"],
+        P["model_normals"],
+        P["data_points"][keep],
+        data_pixels=P["data_pixels"][keep],
+        image_size=P["image_size"],
+        K=P["K"],
+        target_mri=P["tumour_mri"],
+        **kw,
+    )
 
 
 def test_a_well_seen_gland_is_ok_and_its_predicted_error_bounds_the_true_one(problem):
@@ -64,8 +74,9 @@ def test_prediction_grows_with_noise_and_shrinks_with_data():
     target = np.array([0.0, 0.0, 10.0])
     quiet = predict_registration_error(T, model, normals, front + rng.normal(0, 0.2, front.shape), target, probe=False)
     noisy = predict_registration_error(T, model, normals, front + rng.normal(0, 1.5, front.shape), target, probe=False)
-    few = predict_registration_error(T, model, normals, front[::20] + rng.normal(0, 0.2, front[::20].shape), target,
-                                     probe=False)
+    few = predict_registration_error(
+        T, model, normals, front[::20] + rng.normal(0, 0.2, front[::20].shape), target, probe=False
+    )
     assert quiet["covariance_tre_mm"] < noisy["covariance_tre_mm"]
     assert quiet["covariance_tre_mm"] < few["covariance_tre_mm"]
     # a sphere turns freely about its centre: the rotation is unconstrained
@@ -80,28 +91,51 @@ def test_probes_find_distinct_minima_on_a_sphere():
     T = np.eye(4)
     T[:3, 3] = [0, 0, 80]
     front = u[u[:, 2] < -0.3] * 20.0 + [0, 0, 80]
-    out = predict_registration_error(T, 20.0 * u, u, front, np.array([0.0, 15.0, 0.0]),
-                                     params=ConfidenceParams(probe_deg=8.0))
+    out = predict_registration_error(
+        T, 20.0 * u, u, front, np.array([0.0, 15.0, 0.0]), params=ConfidenceParams(probe_deg=8.0)
+    )
     assert len(out["probes"]) == 4
     assert out["ambiguity_rotation_deg"] > 4.0 and out["ambiguity_tre_mm"] > 1.0
 
 
-def test_robust_cost_is_lowest_at_the_true_pose():
+def _ellipsoid_front():
     rng = np.random.default_rng(3)
     u = rng.normal(size=(4000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     m = u * [20.0, 14.0, 17.0]
     n = u / [20.0, 14.0, 17.0]
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    from scipy.spatial import cKDTree
-
     T = np.eye(4)
     T[:3, 3] = [0, 0, 80]
-    data = m[m[:, 2] < 0] + T[:3, 3]
+    return m, n, T, m[m[:, 2] < 0] + T[:3, 3]
+
+
+def test_point_losses_are_lowest_at_the_true_pose():
+    m, n, T, data = _ellipsoid_front()
     T_off = T.copy()
     T_off[:3, 3] += [1.5, 0, 0]
-    tree = cKDTree(m)
-    assert robust_cost(T, tree, m, n, data, 2.0) < robust_cost(T_off, tree, m, n, data, 2.0)
+    losses = point_losses(np.stack([T, T_off]), ModelIndex(m, reach=3.0), m, n, data, 2.0)
+    assert losses.shape == (2, len(data)) and np.all((losses >= 0) & (losses <= 1))
+    assert losses[0].sum() < losses[1].sum()
+
+
+def test_batched_restarts_each_return_to_the_minimum_as_one_restart_alone_does():
+    m, n, T, data = _ellipsoid_front()
+    tree = ModelIndex(m, reach=3.0)
+    starts = []
+    for k, shift in enumerate(([1.0, 0, 0], [0, -1.0, 0.5], [0, 0, 1.0], [100.0, 0, 0])):
+        S = perturb_transform(T, T[:3, 3], 3.0 * (k % 3), 0.0, np.random.default_rng(k)) if k < 3 else T.copy()
+        S[:3, 3] += shift
+        starts.append(S)
+    ends, settled = refit_point_to_plane(np.stack(starts), tree, m, n, data, 2.0, iterations=30)
+    for k in range(3):
+        alone, alone_settled = refit_point_to_plane(starts[k][None], tree, m, n, data, 2.0, iterations=30)
+        assert settled[k] and alone_settled[0]
+        assert np.allclose(ends[k], alone[0], atol=1e-9)
+        rot, shift = transform_errors(ends[k], T, np.zeros(3))
+        assert rot < 0.5 and shift < 0.5  # from 0–6° and ~1 mm off
+    # 100 mm off, nothing pairs: the start does not move and has not settled
+    assert not settled[3] and np.array_equal(ends[3], starts[3])
 
 
 def test_chi2_3_cdf():
@@ -150,10 +184,12 @@ def test_deformation_bias_is_zero_without_contacts_and_linear_in_the_bump(proble
     tree = cKDTree(m)
     none = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], np.zeros((0, 3)))
     assert none["rotation_deg"] == 0.0 and none["n_centres"] == 0
-    small = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact,
-                             ConfidenceParams(retraction_mm=1.0))
-    large = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact,
-                             ConfidenceParams(retraction_mm=3.0))
+    small = deformation_bias(
+        P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact, ConfidenceParams(retraction_mm=1.0)
+    )
+    large = deformation_bias(
+        P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact, ConfidenceParams(retraction_mm=3.0)
+    )
     assert small["n_centres"] > 0 and small["rotation_deg"] > 0.5
     assert large["rotation_deg"] == pytest.approx(3.0 * small["rotation_deg"], rel=1e-6)
     assert large["target_mm"] == pytest.approx(3.0 * small["target_mm"], rel=1e-6)

@@ -42,8 +42,9 @@ import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
 from ._cloud import ModelIndex
-from ._step import apply_step, point_to_plane_step
+from ._step import apply_step, rotvec_matrix
 
+WORKERS = 1
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
 
@@ -134,20 +135,35 @@ def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
     return y, n, r
 
 
-def point_losses(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
-    """Tukey loss (0–1) of every data point at pose *T*; 1 for data paired with no (facing) model point."""
-    R, t = T[:3, :3], T[:3, 3]
-    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
-    loss = np.ones(len(data_points))
-    ok = np.flatnonzero(np.isfinite(dist))
-    y = model_points[j[ok]] @ R.T + t
-    n = model_normals[j[ok]] @ R.T
-    facing = np.einsum("ij,ij->i", n, -y) > 0.0
-    ok, y, n = ok[facing], y[facing], n[facing]
-    r = np.einsum("ij,ij->i", data_points[ok] - y, n)
+def _batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
+    """Each data point paired at each of *K* poses in one tree query (both cores).
+
+    Returns ``y, n`` (K, N, 3) camera-frame model points and normals, ``r`` (K, N) signed
+    residuals and ``paired`` (K, N): a facing model point within ``1.5 · kernel_mm``.
+    """
+    K, N = len(Ts), len(data_points)
+    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
+    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm, workers=WORKERS)
+    ok = np.isfinite(dist).reshape(K, N)
+    j = np.where(ok.reshape(-1), j, 0).reshape(K, N)
+    Rt, t = Ts[:, :3, :3].transpose(0, 2, 1), Ts[:, :3, 3]
+    y = model_points[j] @ Rt + t[:, None, :]
+    n = model_normals[j] @ Rt
+    paired = ok & (np.einsum("kni,kni->kn", n, y) < 0.0)
+    r = np.einsum("kni,kni->kn", data_points[None] - y, n)
+    return y, n, r, paired
+
+
+def _tukey_weights(r: np.ndarray, paired: np.ndarray, kernel_mm: float) -> np.ndarray:
+    u = np.abs(r) / kernel_mm
+    return np.where(paired & (u < 1.0), (1.0 - u * u) ** 2, 0.0)
+
+
+def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
+    """Tukey loss (0–1) of every data point at each pose of *Ts* (K, 4, 4) → (K, N); 1 where unpaired."""
+    _, _, r, paired = _batch_pairs(np.asarray(Ts, float), tree, model_points, model_normals, data_points, kernel_mm)
     u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    loss[ok] = 1.0 - (1.0 - u2) ** 3
-    return loss
+    return np.where(paired, 1.0 - (1.0 - u2) ** 3, 1.0)
 
 
 def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
@@ -159,19 +175,6 @@ def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
     if not used.any():
         return 1.0
     return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
-
-
-def robust_cost(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> float:
-    """Mean Tukey loss per data point near the surface, with unpaired data at the full loss.
-
-    Lower is better; comparable between poses on the same data (a pose that explains fewer
-    points pays for the others).
-    """
-    _, _, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
-    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    loss = 1.0 - (1.0 - u2) ** 3
-    unpaired = max(0, len(data_points) - len(r))
-    return float((loss.sum() + unpaired) / max(len(data_points), 1))
 
 
 def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
@@ -188,35 +191,51 @@ def pose_information(T, tree, model_points, model_normals, data_points, kernel_m
 
 
 def refit_point_to_plane(
-    T,
-    tree,
-    model_points,
-    model_normals,
-    data_points,
-    kernel_mm: float,
-    iterations: int = 8,
-    max_step_deg: float = 4.0,
-    return_converged: bool = False,
+    Ts, tree, model_points, model_normals, data_points, kernel_mm: float, iterations: int = 8, max_step_deg: float = 4.0
 ):
-    """A few Tukey point-to-plane Gauss–Newton steps from *T* on a prebuilt model-frame tree.
+    """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4), all at once.
 
     The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
-    probes use: the same residuals as the information matrix, no kernel schedule.
+    probes use: the same residuals as the information matrix, no kernel schedule.  The
+    restarts are independent: each step pairs every still-moving start's data in one tree
+    query and solves the *K* normal equations together (the step of
+    :func:`ralpmr.register._step.point_to_plane_step`, per start).  A start stops once its
+    step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry weight.
+
+    Returns
+    -------
+    (T, settled)
+        ``(K, 4, 4)`` end poses and ``(K,)`` booleans.
     """
-    T = np.asarray(T, float).copy()
-    converged = False
+    T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
+    settled = np.zeros(len(T), dtype=bool)
+    moving = np.arange(len(T))
+    eye = np.eye(6)
     for _ in range(iterations):
-        y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
-        u = np.abs(r) / kernel_mm
-        w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-        if np.count_nonzero(w) < 20:
+        if not len(moving):
             break
-        c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
-        T = apply_step(T, c, x)
-        if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
-            converged = True
+        y, n, r, paired = _batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
+        w = _tukey_weights(r, paired, kernel_mm)
+        alive = np.count_nonzero(w, axis=1) >= 20
+        moving, y, n, r, w = moving[alive], y[alive], n[alive], r[alive], w[alive]
+        if not len(moving):
             break
-    return (T, converged) if return_converged else T
+        c = np.einsum("kn,kni->ki", w, y) / w.sum(axis=1)[:, None]
+        J = np.concatenate([np.cross(y - c[:, None, :], n), n], axis=2)
+        JW = J * w[:, :, None]
+        H = JW.transpose(0, 2, 1) @ J
+        # Levenberg damping, as point_to_plane_step: loose directions take no large steps on noise
+        diag = np.diagonal(H, axis1=1, axis2=2)
+        H = H + 1e-2 * diag[:, :, None] * eye + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * eye
+        x = np.linalg.solve(H, JW.transpose(0, 2, 1) @ r[:, :, None])[:, :, 0]
+        angle = np.linalg.norm(x[:, :3], axis=1)
+        x[:, :3] *= np.minimum(1.0, np.radians(max_step_deg) / np.maximum(angle, 1e-300))[:, None]
+        for i, k in enumerate(moving):
+            T[k] = apply_step(T[k], c[i], x[i])
+        done = (angle < np.radians(0.05)) & (np.linalg.norm(x[:, 3:], axis=1) < 0.05)
+        settled[moving[done]] = True
+        moving = moving[~done]
+    return T, settled
 
 
 def deformation_bias(
@@ -336,41 +355,35 @@ def _estimated_deformation(
 
 def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams):
     """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one."""
-    from scipy.spatial.transform import Rotation
-
-    amb_tre, amb_rot, probes = 0.0, 0.0, []
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]
-    loss0 = point_losses(T, tree, m, nrm, dp, p.kernel_mm)
     # The loosest rotations with the translation that best goes with them (the Schur
     # complement of the translation block): a roll of a smooth gland couples with a slide.
     Htt_inv = np.linalg.pinv(H[3:, 3:])
     coupling = -Htt_inv @ H[3:, :3]
     S = H[:3, :3] + H[:3, 3:] @ coupling
     evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
-    best_ratio, best_T = np.inf, None
     angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
     # the two loosest rotation axes, both ways, at each probe angle
+    starts = []
     for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
         omega = sign * np.radians(angle) * axis
-        Rp = Rotation.from_rotvec(omega).as_matrix()
-        T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
-        T_end, settled = refit_point_to_plane(
-            T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations, return_converged=True
-        )
-        ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, dp, p.kernel_mm))
-        tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
+        Rp = rotvec_matrix(omega)
+        starts.append(make_transform(Rp, c - Rp @ c + coupling @ omega) @ T)
+    ends, settled = refit_point_to_plane(np.array(starts), tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
+    losses = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+    amb_tre, amb_rot, probes = 0.0, 0.0, []
+    best_ratio, best_T = np.inf, None
+    target = np.asarray(target_mri, float)
+    for T_end, ok, loss in zip(ends, settled, losses[1:]):
+        ratio = cost_ratio(losses[0], loss)
+        tre = float(np.linalg.norm(apply_transform(T_end, target) - target_cam))
         rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
         probes.append(
-            {
-                "cost_ratio": round(ratio, 4),
-                "tre_mm": round(tre, 3),
-                "rotation_deg": round(rot, 3),
-                "settled": bool(settled),
-            }
+            {"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3), "settled": bool(ok)}
         )
         # only a restart that settled is another minimum (one still sliding is on a slope)
-        if settled and ratio <= p.ambiguity_cost_ratio:
+        if ok and ratio <= p.ambiguity_cost_ratio:
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
         if ratio < best_ratio:
             best_ratio, best_T = ratio, T_end
@@ -481,7 +494,6 @@ __all__ = [
     "point_losses",
     "cost_ratio",
     "pose_information",
-    "robust_cost",
     "chi2_3_cdf",
     "K90_3D",
 ]
