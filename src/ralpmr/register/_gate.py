@@ -46,6 +46,7 @@ def confidence_stage(
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
     hops: list[dict] = []
     prediction: dict = {}
+    previous = None
     for _ in range(1 + max(0, co.basin_hops)):
         rigid_b = T_best @ np.linalg.inv(S_b)
         prediction = predict_registration_error(
@@ -58,6 +59,7 @@ def confidence_stage(
             probe=opts.polish.enabled,
             contact_points=contact_points,
             params=co.params,
+            previous_probes=previous,
         )
         best = prediction.pop("best_probe", None)
         if (
@@ -69,7 +71,10 @@ def confidence_stage(
             break
         # A restart settled on a clearly lower cost: the final pose was a local minimum.
         T_new = best["T"] @ S_b
-        hops.append({"cost_ratio": best["cost_ratio"], "change_deg": rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])})
+        change = rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])
+        hops.append({"cost_ratio": best["cost_ratio"], "change_deg": change})
+        # a small hop stays in the basin the restarts began about: their ends are re-scored, not rerun
+        previous = (best["ends"], best["settled"]) if change <= co.params.hop_reuse_deg else None
         T_best = T_new
     prediction["basin_hops"] = hops
     return T_best, prediction

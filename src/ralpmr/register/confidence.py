@@ -71,6 +71,14 @@ class ConfidenceParams:
         The restarts use an even subsample of about this many data points (by default, all of
         a capture's: a 2500-point subsample made the costs noisy enough to flag a right pose on
         the clean phantom with a "settled" 9.6° restart).
+    probe_coarse_step, probe_refine_ratio
+        The restarts run first on every ``probe_coarse_step``-th point (which basin they reach);
+        those whose cost on all the points is then within ``probe_refine_ratio`` of the final
+        one's (the only ones that can count as another minimum, or a lower one) go on on every
+        point until they settle.  1: every restart on every point.
+    hop_reuse_deg
+        After a basin hop smaller than this, the prediction at the new pose re-scores the
+        previous restarts' ends instead of restarting (they began about nearly the same axes).
     ambiguity_cost_ratio
         A settled restart whose cost (on the data either pose explains) is within this ratio of
         the final cost is an alternative minimum.
@@ -105,6 +113,9 @@ class ConfidenceParams:
     probe_deg: tuple[float, ...] = (8.0, 20.0)
     probe_iterations: int = 12
     probe_max_points: int = 20000
+    probe_coarse_step: int = 4
+    probe_refine_ratio: float = 1.25
+    hop_reuse_deg: float = 1.0
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
@@ -353,30 +364,67 @@ def _estimated_deformation(
     }  # fmt: skip
 
 
-def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams):
-    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one."""
-    # an even subsample bounds the restarts' cost on very dense data
-    dp = d[:: max(1, len(d) // p.probe_max_points)]
-    # The loosest rotations with the translation that best goes with them (the Schur
-    # complement of the translation block): a roll of a smooth gland couples with a slide.
-    Htt_inv = np.linalg.pinv(H[3:, 3:])
-    coupling = -Htt_inv @ H[3:, :3]
+def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
+    """The final pose turned by ±``probe_deg`` about the two loosest rotation axes of *H* → (K, 4, 4).
+
+    Each turn comes with the translation that best goes with it (the Schur complement of the
+    translation block): a roll of a smooth gland couples with a slide.
+    """
+    coupling = -np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
     S = H[:3, :3] + H[:3, 3:] @ coupling
-    evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
+    _, evecs = np.linalg.eigh(0.5 * (S + S.T))
     angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
-    # the two loosest rotation axes, both ways, at each probe angle
     starts = []
     for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
         omega = sign * np.radians(angle) * axis
         Rp = rotvec_matrix(omega)
         starts.append(make_transform(Rp, c - Rp @ c + coupling @ omega) @ T)
-    ends, settled = refit_point_to_plane(np.array(starts), tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
-    losses = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+    return np.array(starts)
+
+
+def _restart(T, starts, tree, m, nrm, dp, p: ConfidenceParams):
+    """The restarts, coarse to fine: every one on a subsample, then on all *dp* the ones that may matter.
+
+    Which basins the restarts reach the subsample tells (``probe_coarse_step``); only a restart
+    whose cost, on all the data, is within ``probe_refine_ratio`` of the final one's can be an
+    alternative minimum or a lower one, and only those go on, on every point, until they settle.
+    Returns the losses on *dp* at the final pose *T*, and the end poses, whether each settled
+    and their losses.
+    """
+    ends, settled = refit_point_to_plane(
+        starts, tree, m, nrm, dp[:: max(1, p.probe_coarse_step)], p.kernel_mm, iterations=p.probe_iterations
+    )
+    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+    loss0, losses = both[0], both[1:]
+    go_on = np.array([cost_ratio(loss0, loss) <= p.probe_refine_ratio for loss in losses])
+    if p.probe_coarse_step > 1 and go_on.any():
+        ends[go_on], settled[go_on] = refit_point_to_plane(
+            ends[go_on], tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations
+        )
+        losses[go_on] = point_losses(ends[go_on], tree, m, nrm, dp, p.kernel_mm)
+    return loss0, ends, settled, losses
+
+
+def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
+    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
+
+    *previous* (``(ends, settled)`` of the restarts about a pose less than ``hop_reuse_deg``
+    from *T*, after a small basin hop) re-scores those ends against *T* instead of restarting:
+    restarts turned ±8° and ±20° about nearly the same axes reach the same minima.
+    """
+    # an even subsample bounds the restarts' cost on very dense data
+    dp = d[:: max(1, len(d) // p.probe_max_points)]
+    if previous is None:
+        loss0, ends, settled, losses = _restart(T, _probe_starts(T, H, c, p), tree, m, nrm, dp, p)
+    else:
+        ends, settled = previous
+        both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+        loss0, losses = both[0], both[1:]
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
     target = np.asarray(target_mri, float)
-    for T_end, ok, loss in zip(ends, settled, losses[1:]):
-        ratio = cost_ratio(losses[0], loss)
+    for T_end, ok, loss in zip(ends, settled, losses):
+        ratio = cost_ratio(loss0, loss)
         tre = float(np.linalg.norm(apply_transform(T_end, target) - target_cam))
         rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
         probes.append(
@@ -387,7 +435,8 @@ def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidenc
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
         if ratio < best_ratio:
             best_ratio, best_T = ratio, T_end
-    return amb_tre, amb_rot, probes, {"cost_ratio": float(best_ratio), "T": best_T}
+    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled}
+    return amb_tre, amb_rot, probes, best
 
 
 def predict_registration_error(
@@ -401,6 +450,7 @@ def predict_registration_error(
     probe: bool = True,
     contact_points: np.ndarray | None = None,
     params: ConfidenceParams | None = None,
+    previous_probes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
 
@@ -420,6 +470,9 @@ def predict_registration_error(
         deform it), or None (no instruments: no deformation term).
     params
         :class:`ConfidenceParams`.
+    previous_probes
+        ``(ends, settled)`` of the restarts of a prediction at a pose within ``hop_reuse_deg``
+        of *T* (``best_probe`` of that prediction): re-scored against *T* instead of restarting.
 
     Returns
     -------
@@ -429,7 +482,8 @@ def predict_registration_error(
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
         ``deformation_rotation_deg``, ``deformation_tre_mm`` (:func:`deformation_bias`), ``probes``
         (each restart's change and cost ratio), ``best_probe`` (the lowest-cost restart's ``T``
-        and cost ratio: below 1, the final pose was not the best minimum).
+        and cost ratio: below 1, the final pose was not the best minimum; and every restart's
+        ``ends`` and ``settled``).
     """
     p = params or ConfidenceParams()
     T = np.asarray(T, float)
@@ -447,7 +501,9 @@ def predict_registration_error(
     cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        amb_tre, amb_rot, probes, out["best_probe"] = _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p)
+        amb_tre, amb_rot, probes, out["best_probe"] = _probe_minima(
+            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes
+        )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
         deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p)
