@@ -71,11 +71,6 @@ class ConfidenceParams:
         The restarts use an even subsample of about this many data points (by default, all of
         a capture's: a 2500-point subsample made the costs noisy enough to flag a right pose on
         the clean phantom with a "settled" 9.6° restart).
-    probe_coarse_step, probe_refine_ratio
-        The restarts run first on every ``probe_coarse_step``-th point (which basin they reach);
-        those whose cost on all the points is then within ``probe_refine_ratio`` of the final
-        one's (the only ones that can count as another minimum, or a lower one) go on on every
-        point until they settle.  1: every restart on every point.
     hop_reuse_deg
         After a basin hop smaller than this, the prediction at the new pose re-scores the
         previous restarts' ends instead of restarting (they began about nearly the same axes).
@@ -113,8 +108,6 @@ class ConfidenceParams:
     probe_deg: tuple[float, ...] = (8.0, 20.0)
     probe_iterations: int = 12
     probe_max_points: int = 20000
-    probe_coarse_step: int = 4
-    probe_refine_ratio: float = 1.25
     hop_reuse_deg: float = 1.0
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
@@ -382,29 +375,6 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     return np.array(starts)
 
 
-def _restart(T, starts, tree, m, nrm, dp, p: ConfidenceParams):
-    """The restarts, coarse to fine: every one on a subsample, then on all *dp* the ones that may matter.
-
-    Which basins the restarts reach the subsample tells (``probe_coarse_step``); only a restart
-    whose cost, on all the data, is within ``probe_refine_ratio`` of the final one's can be an
-    alternative minimum or a lower one, and only those go on, on every point, until they settle.
-    Returns the losses on *dp* at the final pose *T*, and the end poses, whether each settled
-    and their losses.
-    """
-    ends, settled = refit_point_to_plane(
-        starts, tree, m, nrm, dp[:: max(1, p.probe_coarse_step)], p.kernel_mm, iterations=p.probe_iterations
-    )
-    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
-    loss0, losses = both[0], both[1:]
-    go_on = np.array([cost_ratio(loss0, loss) <= p.probe_refine_ratio for loss in losses])
-    if p.probe_coarse_step > 1 and go_on.any():
-        ends[go_on], settled[go_on] = refit_point_to_plane(
-            ends[go_on], tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations
-        )
-        losses[go_on] = point_losses(ends[go_on], tree, m, nrm, dp, p.kernel_mm)
-    return loss0, ends, settled, losses
-
-
 def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
     """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
 
@@ -415,11 +385,12 @@ def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidenc
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]
     if previous is None:
-        loss0, ends, settled, losses = _restart(T, _probe_starts(T, H, c, p), tree, m, nrm, dp, p)
+        starts = _probe_starts(T, H, c, p)
+        ends, settled = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
     else:
         ends, settled = previous
-        both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
-        loss0, losses = both[0], both[1:]
+    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+    loss0, losses = both[0], both[1:]
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
     target = np.asarray(target_mri, float)

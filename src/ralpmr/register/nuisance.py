@@ -34,24 +34,18 @@ def contact_centres(contacts: np.ndarray, merge_mm: float) -> np.ndarray:
     return np.array([c[g].mean(axis=0) for g in groups]).reshape(-1, 3)
 
 
-def _system(y, n, r, w, c, centres, amp, width_mm):
-    """Joint Jacobian (rigid 6 + 3 per centre), the residuals with the fields applied, the information."""
+def _weighted_system(yn_r, centres, amp, width_mm, kernel_mm):
+    """Joint Jacobian (rigid 6 + 3 per centre), residuals with the fields applied, their Tukey weights
+    and the rotation centre; None: too few pairs."""
+    y, n, r = yn_r
     g = np.exp(-np.sum((y[:, None, :] - centres[None, :, :]) ** 2, axis=2) / (2.0 * width_mm**2))  # (N, K)
     r_c = r - np.einsum("ik,ij,kj->i", g, n, amp)
-    J = np.hstack([np.cross(y - c, n), n, (g[:, :, None] * n[:, None, :]).reshape(len(y), -1)])
-    return J, r_c, g
-
-
-def _weighted_system(yn_r, centres, amp, width_mm, kernel_mm):
-    """Jacobian, residuals with the fields applied, their Tukey weights and the rotation centre; None: too few."""
-    y, n, r = yn_r
-    _, r_c, _ = _system(y, n, r, np.ones(len(y)), np.zeros(3), centres, amp, width_mm)
     u = np.abs(r_c) / kernel_mm
     w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
     if np.count_nonzero(w) < 20:
         return None
     c = (w @ y) / w.sum()
-    J, r_c, _ = _system(y, n, r, w, c, centres, amp, width_mm)
+    J = np.hstack([np.cross(y - c, n), n, (g[:, :, None] * n[:, None, :]).reshape(len(y), -1)])
     return J, r_c, w, c
 
 

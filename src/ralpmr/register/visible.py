@@ -249,7 +249,9 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
         return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
-    first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=contacts)
+    # Only the first fit's pose is used (it starts the local one), and the deformation terms
+    # under the instruments change a prediction, never a pose: they are left to the reported fit.
+    first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=None)
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
     # local: the finest level only, and no basin hops (a hop would be a global search again)
