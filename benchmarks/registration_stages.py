@@ -5,8 +5,11 @@
 Reconstructs the case's intra-op pair once, then runs the capture's registration
 (:func:`ralpmr.pipeline.capture.register_capture`: scene understanding + ``register_view``)
 ``--repeat`` times on it and prints, per stage of ``registration.json``'s ``timings_s``
-(prepare, prior, fuzzy_levels, polish, confidence, report), the minimum and the median, and the
-pose's errors against ``truth/truth.json``.  To compare two checkouts, run it from each in turn
+(prepare, prior, fuzzy_levels, polish, confidence, report), the minimum and the median of the
+wall seconds and the median of the process's CPU seconds (``diagnostics.cpu_s``: on a loaded
+machine the wall seconds drift with the other jobs, the CPU seconds much less), the whole
+``register_capture`` call (with the scene understanding and the prostate's image share), and
+the pose's errors against ``truth/truth.json``.  To compare two checkouts, run it from each in turn
 (alternating, on the same machine minutes): this machine's absolute times drift with its load.
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,17 +42,25 @@ def main() -> int:
     left, right = load_stereo_pair(case.root / "intraop" / "left.png", case.root / "intraop" / "right.png", calib)
     preop = load_preop_fast(case.preop_dir, write_bundle=False)
     rec = reconstruct_stereo(left, right, calib, None)
-    rows, result = [], None
+    rows, cpu_rows, calls, result = [], [], [], None
     for _ in range(max(1, args.repeat)):
+        t0, c0 = time.perf_counter(), time.process_time()
         result, *_ = register_capture(preop, rec, left, calib)
+        calls.append((time.perf_counter() - t0, time.process_time() - c0))
         rows.append(result.extras["timings_s"])
+        cpu_rows.append(result.extras["cpu_s"])
     assert result is not None
-    print(f"{'stage':14s} {'min s':>8s} {'median s':>9s}")
+    print(f"{'stage':14s} {'min s':>8s} {'median s':>9s} {'median cpu s':>13s}")
     for stage in rows[0]:
         values = [r[stage] for r in rows]
-        print(f"{stage:14s} {min(values):8.3f} {statistics.median(values):9.3f}")
+        cpu = statistics.median(r[stage] for r in cpu_rows)
+        print(f"{stage:14s} {min(values):8.3f} {statistics.median(values):9.3f} {cpu:13.3f}")
     totals = [sum(r.values()) for r in rows]
-    print(f"{'total':14s} {min(totals):8.3f} {statistics.median(totals):9.3f}")
+    cpu_total = statistics.median(sum(r.values()) for r in cpu_rows)
+    print(f"{'total':14s} {min(totals):8.3f} {statistics.median(totals):9.3f} {cpu_total:13.3f}")
+    wall = [w for w, _ in calls]
+    cpu_call = statistics.median(c for _, c in calls)
+    print(f"{'register_capture':14s} {min(wall):8.3f} {statistics.median(wall):9.3f} {cpu_call:13.3f}")
     truth = truth_errors_for(case.root, result.T_mri_to_camera) or {}
     print(f"status {result.status} {result.reason}".rstrip())
     print(

@@ -207,3 +207,27 @@ class ModelIndex:
                 q[ask], k=1, distance_upper_bound=distance_upper_bound, workers=workers
             )
         return dist, idx
+
+
+class ScaledIndex:
+    """A model's points at the scale last asked for, with their :class:`ModelIndex`.
+
+    The stages after the fuzzy levels (polish, context stage, confidence restarts) look the same
+    model up again and again; they share one index, built again only when the pose's scale
+    changes, so each sees exactly the points ``points * scale`` it would have built.
+    """
+
+    def __init__(self, points: np.ndarray, reach: float):
+        self.points = np.asarray(points, dtype=float)
+        self.reach = float(reach)
+        self._scale: float | None = None
+        self._scaled = self.points
+        self._index: ModelIndex | None = None
+
+    def at(self, scale: float) -> tuple[np.ndarray, ModelIndex]:
+        """The points times *scale* and their index."""
+        if self._index is None or scale != self._scale:
+            self._scaled = self.points * scale
+            self._index = ModelIndex(self._scaled, reach=self.reach)
+            self._scale = scale
+        return self._scaled, self._index

@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_angle_deg
-from ._cloud import scale_of, surface_residuals, voxel_downsample
+from ._cloud import scale_of, surface_residuals
 from .confidence import predict_registration_error
 from .options import RegistrationOptions
 from .prior import camera_facing
@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 
 def confidence_stage(
-    T_best, prob: Problem, wide, m_fit, n_fit, target_mri, contact_points, opts: RegistrationOptions
+    T_best, prob: Problem, wide, structures, target_mri, contact_points, opts: RegistrationOptions
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
@@ -28,7 +28,8 @@ def confidence_stage(
     constrain the roll that the gland alone leaves loose.  When one of the prediction's
     restarts settles on a pose whose cost is under ``basin_hop_min_gain`` × the final cost,
     the final fit had stopped in a local minimum: the pose moves there and the prediction is
-    redone (at most ``basin_hops`` times).
+    redone (at most ``basin_hops`` times).  *structures*: ``(normals, ScaledIndex)`` of the
+    prostate and context surfaces at the polish's resolution (:func:`ralpmr.register.fuzzy.fit_structures`).
 
     Returns
     -------
@@ -37,11 +38,9 @@ def confidence_stage(
         figures, with ``basin_hops`` (the moves made).
     """
     co = opts.confidence
-    conf_m, conf_n = m_fit, n_fit
-    if prob.cp is not None:
-        c_fit, cn_fit = voxel_downsample(prob.cp, opts.polish.model_voxel_mm, prob.cn)
-        conf_m, conf_n = np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit])
+    conf_n, shared = structures
     scale_b = scale_of(T_best)
+    conf_m, index = shared.at(scale_b)
     S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
     hops: list[dict] = []
@@ -51,7 +50,7 @@ def confidence_stage(
         rigid_b = T_best @ np.linalg.inv(S_b)
         prediction = predict_registration_error(
             rigid_b,
-            conf_m * scale_b,
+            conf_m,
             conf_n,
             wide,
             target * scale_b,
@@ -60,6 +59,7 @@ def confidence_stage(
             contact_points=contact_points,
             params=co.params,
             previous_probes=previous,
+            index=index,
         )
         best = prediction.pop("best_probe", None)
         if (

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._cloud import ModelIndex, scale_of
+from ._cloud import ModelIndex, ScaledIndex, scale_of
 from ._step import apply_step, point_to_plane_step
 
 
@@ -57,6 +57,7 @@ def refine_point_to_plane(
     max_step_deg: float = 2.0,
     adaptive_min_mm: float | None = None,
     info: dict | None = None,
+    index: ModelIndex | None = None,
 ) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
@@ -75,6 +76,7 @@ def refine_point_to_plane(
     last threshold: low-noise stereo is then fitted with a kernel to match, while
     noisy data keep the wider one (a kernel near the noise level throws information away).
     *info*, when given, receives the thresholds used and the iterations per threshold.
+    *index*: a prebuilt :class:`ModelIndex` of *model_points* (else one is built).
 
     Returns
     -------
@@ -86,7 +88,8 @@ def refine_point_to_plane(
     nrm = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
     dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
-    tree = ModelIndex(m, reach=1.5 * max(thresholds_mm))  # cKDTree answers, far data skipped
+    # cKDTree answers, far data skipped
+    tree = ModelIndex(m, reach=1.5 * max(thresholds_mm)) if index is None else index
     # Data that no kernel width can reach are dropped once, not looked up every iteration.
     reach = 1.5 * max(thresholds_mm)
     dist, _ = tree.query((d - T[:3, 3]) @ T[:3, :3], k=1, distance_upper_bound=reach + 2.0 * max(thresholds_mm))
@@ -130,6 +133,7 @@ def gated_polish(
     fuzzy_cost,
     reference_cost: float,
     centre_mri: np.ndarray,
+    index: ScaledIndex | None = None,
 ) -> tuple[np.ndarray, dict]:
     """:func:`refine_point_to_plane` from *T_from*, kept only when the fuzzy objective allows it.
 
@@ -138,7 +142,8 @@ def gated_polish(
     move along it freely; a move that costs proximity or coverage (``fuzzy_cost(T)`` more
     than *max_cost_increase* above *reference_cost*) means the data hold other surfaces (or
     a partial model's rim) that the point-to-plane kernel can't tell apart, and is rejected,
-    as is a change beyond *max_change_deg* / *max_change_mm* (at *centre_mri*).
+    as is a change beyond *max_change_deg* / *max_change_mm* (at *centre_mri*).  *index*: the
+    shared index of *points* (:class:`ralpmr.register._cloud.ScaledIndex`), else one is built.
 
     Returns
     -------
@@ -149,9 +154,10 @@ def gated_polish(
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
     info: dict = {}
+    scaled, tree = (points * scale, None) if index is None else index.at(scale)
     rigid_ref = refine_point_to_plane(
         rigid_from,
-        points * scale,
+        scaled,
         normals,
         data,
         thresholds_mm,
@@ -159,6 +165,7 @@ def gated_polish(
         data_weights=data_weights,
         adaptive_min_mm=adaptive_min_mm,
         info=info,
+        index=tree,
     )
     T_ref = rigid_ref @ S
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])

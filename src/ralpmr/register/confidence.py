@@ -422,6 +422,7 @@ def predict_registration_error(
     contact_points: np.ndarray | None = None,
     params: ConfidenceParams | None = None,
     previous_probes: tuple[np.ndarray, np.ndarray] | None = None,
+    index: ModelIndex | None = None,
 ) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
 
@@ -444,6 +445,8 @@ def predict_registration_error(
     previous_probes
         ``(ends, settled)`` of the restarts of a prediction at a pose within ``hop_reuse_deg``
         of *T* (``best_probe`` of that prediction): re-scored against *T* instead of restarting.
+    index
+        A prebuilt :class:`ralpmr.register._cloud.ModelIndex` of *model_points* (else one is built).
 
     Returns
     -------
@@ -461,7 +464,7 @@ def predict_registration_error(
     m = np.asarray(model_points, float)
     nrm = np.asarray(model_normals, float)
     d = np.asarray(data_points, float)
-    tree = ModelIndex(m, reach=1.5 * p.kernel_mm)  # cKDTree answers, far data skipped
+    tree = ModelIndex(m, reach=1.5 * p.kernel_mm) if index is None else index  # far data skipped
     target_cam = apply_transform(T, np.asarray(target_mri, float))
     H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
     out: dict = {"n_pairs": int(len(r))}

@@ -29,7 +29,7 @@ from functools import partial
 
 import numpy as np
 
-from ._cloud import scale_of, surface_residuals, voxel_downsample
+from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish, refine_point_to_plane
@@ -191,8 +191,24 @@ def coarse_to_fine(
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def polish_stage(fit: FuzzyFit, prob: Problem, wide, wide_w, m_fit, n_fit, opts: RegistrationOptions) -> np.ndarray:
-    """The point-to-plane polish of the fuzzy result on all the front data, then the context stage."""
+def fit_structures(prob: Problem, m_fit, n_fit, opts: RegistrationOptions):
+    """The surfaces the context stage and the confidence fit: prostate plus context at the polish's
+    resolution, as ``(normals, ScaledIndex)`` (one index for both), or None without context."""
+    if prob.cp is None:
+        return None
+    c_fit, cn_fit = voxel_downsample(prob.cp, opts.polish.model_voxel_mm, prob.cn)
+    reach = 1.5 * max(opts.polish.thresholds_mm[-1], opts.confidence.params.kernel_mm)
+    return np.concatenate([n_fit, cn_fit]), ScaledIndex(np.concatenate([m_fit, c_fit]), reach)
+
+
+def polish_stage(
+    fit: FuzzyFit, prob: Problem, wide, wide_w, prostate, structures, opts: RegistrationOptions
+) -> np.ndarray:
+    """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
+
+    *prostate* and *structures*: ``(normals, ScaledIndex)`` of the prostate alone and with the
+    context (None without), at the polish's resolution.
+    """
     po, co = opts.polish, opts.context
 
     def fuzzy_cost(T: np.ndarray) -> float:
@@ -208,29 +224,30 @@ def polish_stage(fit: FuzzyFit, prob: Problem, wide, wide_w, m_fit, n_fit, opts:
     )
     T_best, fit.diagnostics["refined_wide"] = gated_polish(
         fit.T,
-        m_fit,
-        n_fit,
+        prostate[1].points,
+        prostate[0],
         wide,
         wide_w,
         po.thresholds_mm,
         max_change_deg=po.max_change_deg,
         max_change_mm=po.max_change_mm,
+        index=prostate[1],
         **common,
     )
-    if prob.cp is not None:
+    if structures is not None:
         # The context structures (bladder neck, urethra, bundles) explain the data around
         # the gland and pin its roll, but pull a pose that is still far off into wrong
         # minima: they refine the prostate's result, locally.
-        c_fit, cn_fit = voxel_downsample(prob.cp, po.model_voxel_mm, prob.cn)
         T_best, fit.diagnostics["refined_context"] = gated_polish(
             T_best,
-            np.concatenate([m_fit, c_fit]),
-            np.concatenate([n_fit, cn_fit]),
+            structures[1].points,
+            structures[0],
             wide,
             wide_w,
             po.thresholds_mm[-1:],
             max_change_deg=co.max_change_deg,
             max_change_mm=co.max_change_mm,
+            index=structures[1],
             **common,
         )
     return T_best
@@ -300,11 +317,16 @@ def register_surface(
     # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     m_fit, n_fit = voxel_downsample(prob.m, opts.polish.model_voxel_mm, prob.n)
-    T_best = polish_stage(fit, prob, wide[0], wide[1], m_fit, n_fit, opts) if opts.polish.enabled else fit.T
+    # one model index per surface set, shared by the polish, the context stage and the confidence
+    prostate = (n_fit, ScaledIndex(m_fit, 1.5 * max(max(opts.polish.thresholds_mm), opts.confidence.params.kernel_mm)))
+    structures = fit_structures(prob, m_fit, n_fit, opts) or prostate
+    T_best = fit.T
+    if opts.polish.enabled:
+        T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, None if prob.cp is None else structures, opts)
     lap("polish")
     prediction = None
     if opts.confidence.enabled:
-        T_best, prediction = confidence_stage(T_best, prob, wide[0], m_fit, n_fit, target_mri, contact_points, opts)
+        T_best, prediction = confidence_stage(T_best, prob, wide[0], structures, target_mri, contact_points, opts)
         lap("confidence")
     nonrigid = _nonrigid_stage(T_best, prob, wide[0], wide[1], m_fit, n_fit, opts, similarity)
     if nonrigid is not None:
@@ -314,19 +336,26 @@ def register_surface(
     gate(result, prediction, reconstruction_flags, opts, similarity)
     lap("report")
     result.extras["timings_s"] = {k: round(v, 4) for k, v in lap.seconds.items()}
+    result.extras["cpu_s"] = {k: round(v, 4) for k, v in lap.cpu.items()}
     result.seconds = time.perf_counter() - lap.t0
     return result
 
 
 @dataclass
 class _Laps:
-    """Seconds per stage: calling it with a name closes that stage."""
+    """Seconds per stage, wall and this process's CPU: calling it with a name closes that stage.
+
+    On a loaded machine the wall seconds drift with the other jobs; the CPU seconds do not.
+    """
 
     t0: float = field(default_factory=time.perf_counter)
+    c0: float = field(default_factory=time.process_time)
     seconds: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
 
     def __call__(self, name: str) -> None:
         self.seconds[name] = time.perf_counter() - self.t0 - sum(self.seconds.values())
+        self.cpu[name] = time.process_time() - self.c0 - sum(self.cpu.values())
 
 
 def _nonrigid_stage(T_best, prob: Problem, wide, wide_w, m_fit, n_fit, opts: RegistrationOptions, similarity: bool):
