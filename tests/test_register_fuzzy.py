@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from ralpmr.register import RegistrationOptions, register_surface, transform_errors
 from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
@@ -165,6 +166,23 @@ def test_surface_residuals_are_point_to_plane():
     normals = np.tile([0.0, 0.0, 1.0], (len(g), 1))
     data = np.array([[0.1, 0.2, 0.7], [3.3, -2.1, -1.5]])
     np.testing.assert_allclose(surface_residuals(np.eye(4), model, normals, data), [0.7, 1.5], atol=1e-9)
+
+
+def test_bounded_surface_residuals_are_exact_below_the_bound_and_inf_above():
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=(3000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    model, normals = 15.0 * u, u
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    T[:3, 3] = [5.0, -3.0, 90.0]
+    data = apply_transform(T, 15.0 * u[:400] * rng.uniform(0.6, 1.5, (400, 1)) + rng.normal(0, 2.0, (400, 3)))
+    exact = surface_residuals(T, model, normals, data)
+    bounded = surface_residuals(T, model, normals, data, below_mm=3.0)
+    below = exact < 3.0
+    assert 50 < below.sum() < 350  # both kinds of point are tested
+    np.testing.assert_array_equal(bounded[below], exact[below])
+    assert np.all(bounded[~below] >= 3.0) and np.isinf(bounded[~below]).any()
 
 
 def test_voxel_downsample_averages_per_voxel():

@@ -139,22 +139,37 @@ def surface_residuals(
     model_normals: np.ndarray,
     data_points: np.ndarray,
     model_tree: cKDTree | None = None,
+    below_mm: float | None = None,
 ) -> np.ndarray:
     """Distance (mm) of each data point to the registered model surface.
 
     Point-to-plane distance to the nearest model point's tangent plane, or the plain
     distance where the data point is off the model's edge (more than 3 mm sideways).
+
+    With *below_mm*, only the residuals under it are computed and the others are ``inf``:
+    a point whose nearest model point is farther than ``hypot(below_mm, 3)`` mm has a residual
+    of at least *below_mm* either way (its plain distance, or a normal part of at least that
+    with at most 3 mm sideways), so a tree search bounded by that distance decides every
+    point.  Much faster when most of the data lies far from the model.
     """
     s = scale_of(T)
     R = T[:3, :3] / s
     q = ((np.asarray(data_points, dtype=float) - T[:3, 3]) @ R) / s
     tree = model_tree if model_tree is not None else cKDTree(model_points)
-    _, j = tree.query(q, k=1)
+    if below_mm is None:
+        _, j = tree.query(q, k=1)
+        far = np.zeros(len(q), dtype=bool)
+    else:
+        dist, j = tree.query(q, k=1, distance_upper_bound=float(np.hypot(below_mm, 3.0)) / s)
+        far = ~np.isfinite(dist)
+        j = np.where(far, 0, j)
     delta = (q - model_points[j]) * s
     en = np.abs(np.einsum("ni,ni->n", delta, model_normals[j]))
     full = np.linalg.norm(delta, axis=1)
     side = np.sqrt(np.maximum(full**2 - en**2, 0.0))
-    return np.where(side > 3.0, full, en)
+    res = np.where(side > 3.0, full, en)
+    res[far] = np.inf
+    return res
 
 
 class ModelIndex:

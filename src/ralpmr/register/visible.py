@@ -208,7 +208,11 @@ def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, 
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
         return 0.0
     res = surface_residuals(
-        result.T_mri_to_camera, np.asarray(model_points, float), np.asarray(model_normals, float), tissue
+        result.T_mri_to_camera,
+        np.asarray(model_points, float),
+        np.asarray(model_normals, float),
+        tissue,
+        below_mm=INLIER_THRESHOLD_MM,
     )
     return float(np.sum(res < INLIER_THRESHOLD_MM) * area / (w * h))
 
