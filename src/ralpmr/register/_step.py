@@ -10,6 +10,21 @@ import numpy as np
 from ..transforms import make_transform
 
 
+def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian in (rotation about *c*, translation).
+
+    The same products and differences as ``np.cross`` (so the same bits), without its
+    per-call axis handling, which costs more than the arithmetic on a few thousand rows.
+    """
+    v = y - c
+    J = np.empty(v.shape[:-1] + (6,))
+    J[..., 0] = v[..., 1] * n[..., 2] - v[..., 2] * n[..., 1]
+    J[..., 1] = v[..., 2] * n[..., 0] - v[..., 0] * n[..., 2]
+    J[..., 2] = v[..., 0] * n[..., 1] - v[..., 1] * n[..., 0]
+    J[..., 3:] = n
+    return J
+
+
 def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Solve one weighted point-to-plane step about the weighted centroid of the model points.
 
@@ -34,7 +49,7 @@ def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np
         The rotation's size before clamping (rad).
     """
     c = (w @ y) / w.sum()  # np.average's argument checks cost more than the sum, per step
-    J = np.hstack([np.cross(y - c, n), n])
+    J = plane_jacobian(y, c, n)
     JW = J * w[:, None]
     H = JW.T @ J
     # Levenberg damping: directions the surface leaves loose (a slide along a flat

@@ -42,7 +42,7 @@ import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
 from ._cloud import ModelIndex
-from ._step import apply_step, rotvec_matrix
+from ._step import apply_step, plane_jacobian, rotvec_matrix
 
 WORKERS = 1
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
@@ -189,7 +189,7 @@ def pose_information(T, tree, model_points, model_normals, data_points, kernel_m
     if np.count_nonzero(w) < 20:
         return None, r, None
     c = np.average(y, axis=0, weights=w)
-    J = np.hstack([np.cross(y - c, n), n])
+    J = plane_jacobian(y, c, n)
     H = (J * w[:, None]).T @ J
     return H, r[w > 0], c
 
@@ -225,7 +225,7 @@ def refit_point_to_plane(
         if not len(moving):
             break
         c = np.einsum("kn,kni->ki", w, y) / w.sum(axis=1)[:, None]
-        J = np.concatenate([np.cross(y - c[:, None, :], n), n], axis=2)
+        J = plane_jacobian(y, c[:, None, :], n)
         JW = J * w[:, :, None]
         H = JW.transpose(0, 2, 1) @ J
         # Levenberg damping, as point_to_plane_step: loose directions take no large steps on noise
@@ -279,7 +279,7 @@ def deformation_bias(
     if np.count_nonzero(w) < 20:
         return out
     c = np.average(y, axis=0, weights=w)
-    J = np.hstack([np.cross(y - c, n), n])
+    J = plane_jacobian(y, c, n)
     JW = J * w[:, None]
     H = JW.T @ J
     H += 1e-9 * np.trace(H) * np.eye(6)

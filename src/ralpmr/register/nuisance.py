@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._step import apply_step
+from ._step import apply_step, plane_jacobian
 
 
 def contact_centres(contacts: np.ndarray, merge_mm: float) -> np.ndarray:
@@ -45,7 +45,7 @@ def _weighted_system(yn_r, centres, amp, width_mm, kernel_mm):
     if np.count_nonzero(w) < 20:
         return None
     c = (w @ y) / w.sum()
-    J = np.hstack([np.cross(y - c, n), n, (g[:, :, None] * n[:, None, :]).reshape(len(y), -1)])
+    J = np.hstack([plane_jacobian(y, c, n), (g[:, :, None] * n[:, None, :]).reshape(len(y), -1)])
     return J, r_c, w, c
 
 
