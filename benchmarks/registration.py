@@ -215,9 +215,9 @@ def surgical_case(phantom_dir: Path) -> dict:
     t0 = time.perf_counter()
     rec = reconstruct_stereo(left, right, calib)
     t_rec = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result, masks, masked_points, seg_s = register_capture(preop, rec, left, calib)
-    t_reg = time.perf_counter() - t0
+    t_reg, cpu_reg = time.perf_counter() - t0, time.process_time() - c0
     T_true = np.asarray(truth["T_mri_to_camera"], float)
     tumour_mri = np.asarray(truth["tumor_centroid_mri"], float)
     tumour_cam = np.asarray(truth.get("tumor_centroid_camera", apply_transform(T_true, tumour_mri)), float)
@@ -241,7 +241,7 @@ def surgical_case(phantom_dir: Path) -> dict:
             "predicted_rotation_deg": result.predicted_rotation_deg,
             "confidence_parts": {k: v for k, v in result.extras.get("confidence", {}).items() if k != "probes"},
             "instrument_iou": mask_iou(masks.instrument, labels == 2), "fat_iou": mask_iou(masks.fat, labels == 3),
-            "reconstruct_s": t_rec, "register_s": t_reg, "segment_s": seg_s,
+            "reconstruct_s": t_rec, "register_s": t_reg, "register_cpu_s": cpu_reg, "segment_s": seg_s,
             "icp_rotation_deg": rot_icp, "icp_tre_mm": tre_icp, "icp_s": t_icp}
 
 
@@ -249,7 +249,7 @@ def run_surgical(dirs, verbose: bool = False) -> list[dict]:
     print(f"\nsurgical views — {len(dirs)} phantoms (capture pipeline: reconstruct → scene understanding → "
           "registration); right = rot ≤ 3° and TRE ≤ 2 mm at the displaced tumour; wrong = rot > 5° or TRE > 3 mm")
     print(f"{'case':>10} {'status':>7} {'rot°':>6} {'TRE':>6} {'pred':>6} {'conf':>5} {'inst IoU':>8} "
-          f"{'reg s':>6} {'ICP rot°':>8} {'ICP TRE':>8}  reason")
+          f"{'reg s':>6} {'cpu s':>6} {'ICP rot°':>8} {'ICP TRE':>8}  reason")
     rows = []
     for d in dirs:
         r = surgical_case(Path(d))
@@ -257,7 +257,8 @@ def run_surgical(dirs, verbose: bool = False) -> list[dict]:
         pred = r["predicted_tre_mm"] if r["predicted_tre_mm"] is not None else float("nan")
         conf = r["confidence"] if r["confidence"] is not None else float("nan")
         print(f"{r['case']:>10} {r['status']:>7} {r['rotation_deg']:>6.2f} {r['tre_mm']:>6.2f} {pred:>6.2f} "
-              f"{conf:>5.2f} {r['instrument_iou']:>8.3f} {r['register_s']:>6.2f} {r['icp_rotation_deg']:>8.2f} "
+              f"{conf:>5.2f} {r['instrument_iou']:>8.3f} {r['register_s']:>6.2f} {r['register_cpu_s']:>6.2f} "
+              f"{r['icp_rotation_deg']:>8.2f} "
               f"{r['icp_tre_mm']:>8.2f}  {r['reason'][:90]}", flush=True)
         if verbose:
             cp = r["confidence_parts"]
@@ -282,6 +283,7 @@ def run_surgical(dirs, verbose: bool = False) -> list[dict]:
     print(f"instrument-mask IoU median {np.median([r['instrument_iou'] for r in a]):.3f} "
           f"(min {min(r['instrument_iou'] for r in a):.3f}); fat IoU median {np.median([r['fat_iou'] for r in a]):.3f}; "
           f"registration median {np.median([r['register_s'] for r in a]):.2f} s "
+          f"({np.median([r['register_cpu_s'] for r in a]):.2f} s of CPU) "
           f"(segmentation {np.median([r['segment_s'] for r in a]):.2f} s), "
           f"reconstruct {np.median([r['reconstruct_s'] for r in a]):.2f} s")
     return rows
