@@ -139,22 +139,37 @@ def surface_residuals(
     model_normals: np.ndarray,
     data_points: np.ndarray,
     model_tree: cKDTree | None = None,
+    below_mm: float | None = None,
 ) -> np.ndarray:
     """Distance (mm) of each data point to the registered model surface.
 
     Point-to-plane distance to the nearest model point's tangent plane, or the plain
     distance where the data point is off the model's edge (more than 3 mm sideways).
+
+    With *below_mm*, only the residuals under it are computed and the others are ``inf``:
+    a point whose nearest model point is farther than ``hypot(below_mm, 3)`` mm has a residual
+    of at least *below_mm* either way (its plain distance, or a normal part of at least that
+    with at most 3 mm sideways), so a tree search bounded by that distance decides every
+    point.  Much faster when most of the data lies far from the model.
     """
     s = scale_of(T)
     R = T[:3, :3] / s
     q = ((np.asarray(data_points, dtype=float) - T[:3, 3]) @ R) / s
     tree = model_tree if model_tree is not None else cKDTree(model_points)
-    _, j = tree.query(q, k=1)
+    if below_mm is None:
+        _, j = tree.query(q, k=1)
+        far = np.zeros(len(q), dtype=bool)
+    else:
+        dist, j = tree.query(q, k=1, distance_upper_bound=float(np.hypot(below_mm, 3.0)) / s)
+        far = ~np.isfinite(dist)
+        j = np.where(far, 0, j)
     delta = (q - model_points[j]) * s
     en = np.abs(np.einsum("ni,ni->n", delta, model_normals[j]))
     full = np.linalg.norm(delta, axis=1)
     side = np.sqrt(np.maximum(full**2 - en**2, 0.0))
-    return np.where(side > 3.0, full, en)
+    res = np.where(side > 3.0, full, en)
+    res[far] = np.inf
+    return res
 
 
 class ModelIndex:
@@ -191,10 +206,10 @@ class ModelIndex:
         r = int(np.floor(self.reach / self.cell)) + 1
         self.near = ndimage.maximum_filter(occupied, size=2 * r + 1, mode="constant")
 
-    def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf):
-        """As ``cKDTree.query(q, k=1, distance_upper_bound=b)`` for ``b ≤ reach``: distances, indices."""
+    def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf, workers: int = 1):
+        """As ``cKDTree.query(q, k=1, distance_upper_bound=b, workers=w)`` for ``b ≤ reach``: distances, indices."""
         if k != 1 or not distance_upper_bound <= self.reach:
-            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound)
+            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound, workers=workers)
         q = np.asarray(q, dtype=float)
         ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < self.dims), axis=1)
@@ -203,5 +218,31 @@ class ModelIndex:
         dist = np.full(len(q), np.inf)
         idx = np.full(len(q), len(self.points), dtype=np.intp)
         if len(ask):
-            dist[ask], idx[ask] = self.tree.query(q[ask], k=1, distance_upper_bound=distance_upper_bound)
+            dist[ask], idx[ask] = self.tree.query(
+                q[ask], k=1, distance_upper_bound=distance_upper_bound, workers=workers
+            )
         return dist, idx
+
+
+class ScaledIndex:
+    """A model's points at the scale last asked for, with their :class:`ModelIndex`.
+
+    The stages after the fuzzy levels (polish, context stage, confidence restarts) look the same
+    model up again and again; they share one index, built again only when the pose's scale
+    changes, so each sees exactly the points ``points * scale`` it would have built.
+    """
+
+    def __init__(self, points: np.ndarray, reach: float):
+        self.points = np.asarray(points, dtype=float)
+        self.reach = float(reach)
+        self._scale: float | None = None
+        self._scaled = self.points
+        self._index: ModelIndex | None = None
+
+    def at(self, scale: float) -> tuple[np.ndarray, ModelIndex]:
+        """The points times *scale* and their index."""
+        if self._index is None or scale != self._scale:
+            self._scaled = self.points * scale
+            self._index = ModelIndex(self._scaled, reach=self.reach)
+            self._scale = scale
+        return self._scaled, self._index
