@@ -79,7 +79,7 @@ def _fit(method, rec, train, test, split, fitted, small, mlp_options, curve_ever
     if not method.startswith("mlp"):
         model = make_model(method, small=small).fit(rec, train)
         return model, time.perf_counter() - t0, time.process_time() - c0, None
-    opts = {"validation": "random" if split == "random" else "blocked", **mlp_options}  # validate like tested
+    opts = {"validation": "none" if split == "random" else "blocked", **mlp_options}  # as fit_model does
     if method == "mlp-sync":
         opts["latency_frames"] = fitted["pinhole-sync"].latency_frames if "pinhole-sync" in fitted else \
             make_model("pinhole-sync", small=small).fit(rec, train).latency_frames
@@ -128,8 +128,8 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--splits", nargs="+", default=list(SPLITS), choices=SPLITS)
     ap.add_argument("--quick", action="store_true", help="small networks / few iterations")
-    ap.add_argument("--mlp-cpu-limit", type=float, default=None,
-                    help="CPU seconds per tool network (default: the model's, 140 s)")
+    ap.add_argument("--mlp-cpu-budget", type=float, default=None,
+                    help="CPU seconds for both tool networks together (default: the model's, 290 s)")
     ap.add_argument("--mlp-epochs", type=int, default=None, help="epochs per tool network (default: the model's)")
     ap.add_argument("--knn", type=int, default=0, metavar="K", help="add a K-nearest-neighbour row per split")
     ap.add_argument("--curve-every", type=int, default=0, metavar="N",
@@ -142,8 +142,8 @@ def main(argv=None):
           f"calibration + kinematics {PAPER_MEDIAN_PX['calibration+kinematics']:.0f} px median\n"
           "split    method        left median / mean / p95 px   right median / mean / p95 px   latency   training")
     mlp_options = {}
-    if a.mlp_cpu_limit is not None:
-        mlp_options["cpu_limit_s"] = a.mlp_cpu_limit
+    if a.mlp_cpu_budget is not None:
+        mlp_options["cpu_budget_s"] = a.mlp_cpu_budget
     if a.mlp_epochs is not None:
         mlp_options["epochs"] = a.mlp_epochs
     results = run(a.methods, a.splits, a.quick, mlp_options, knn=a.knn, curve_every=a.curve_every)

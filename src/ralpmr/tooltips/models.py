@@ -77,9 +77,7 @@ def make_model(method: str, *, small: bool = False, **options) -> ProjectionMode
                 "hidden": (64, 64),
                 "epochs": 40,
                 "batch_size": 64,
-                "final_batch_size": 64,
                 "lr": 3e-3,
-                "patience": 10,
                 **options,
             }
         return MLPModel(**options)
@@ -103,11 +101,11 @@ def fit_model(
 
     ``mlp-sync`` first fits ``pinhole-sync`` to find the video latency and then
     trains the network on the kinematics aligned to it.  With ``split="random"``
-    the networks validate on random frames (the paper's protocol), otherwise on
-    2 s runs.
+    the networks train on every training frame (the paper's protocol),
+    otherwise they keep the best epoch on 2 s runs of validation frames.
     """
     if method in ("mlp", "mlp-sync") and split is not None:
-        options.setdefault("validation", "random" if split == "random" else "blocked")
+        options.setdefault("validation", "none" if split == "random" else "blocked")
     if method == "mlp-sync" and "latency_frames" not in options:
         lat = make_model("pinhole-sync", small=small).fit(rec, frames).latency_frames
         options["latency_frames"] = lat

@@ -39,37 +39,22 @@ def mlp_forward(coefs, intercepts, X) -> np.ndarray:
     return h
 
 
-def batch_size_schedule(progress: float, batch_size: int, final_batch_size: int) -> int:
-    """Mini-batch size at *progress* (0 → 1) of training: doubles in equal stages up to *final_batch_size*.
+def learning_rate_at(progress: float, lr: float) -> float:
+    """Adam step size at *progress* (0 → 1) of training: a cosine decay from *lr* to 0.
 
-    Growing the batch anneals Adam's gradient noise the way a decaying learning
-    rate would (Smith et al. 2018, "Don't decay the learning rate, increase the
-    batch size"); scikit-learn's Adam has no learning-rate schedule, but its
-    ``batch_size`` may change between ``partial_fit`` epochs.
+    Annealing the step size to zero lets the last epochs settle into the minimum
+    that a constant step only circles (Loshchilov & Hutter 2017, without restarts).
     """
-    stages = max(int(round(np.log2(max(final_batch_size, batch_size) / batch_size))), 0) + 1
-    stage = min(int(max(progress, 0.0) * stages), stages - 1)
-    return int(batch_size * 2**stage)
+    return 0.5 * lr * (1.0 + float(np.cos(np.pi * min(max(progress, 0.0), 1.0))))
 
 
-def _fit_network(
-    X,
-    Y,
-    Xval,
-    Yval,
-    *,
-    hidden,
-    epochs,
-    batch_size,
-    final_batch_size,
-    lr,
-    alpha,
-    patience,
-    seed,
-    cpu_limit_s,
-    on_epoch=None,
-):
-    """Adam on MSE with scikit-learn's ``MLPRegressor``, one ``partial_fit`` per epoch; best-validation weights.
+def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, lr, seed, cpu_budget_s, on_epoch=None):
+    """Adam on MSE with scikit-learn's ``MLPRegressor``, one ``partial_fit`` per epoch, step size on a cosine.
+
+    Training progress is the larger of the epochs done and the CPU time used of
+    *cpu_budget_s* (the step size reaches 0 at whichever runs out first, so the
+    schedule completes on any machine).  With validation samples the weights of
+    the best validation epoch are kept, otherwise the last ones.
 
     Returns ``(coefs, intercepts, history)``.
     """
@@ -77,40 +62,33 @@ def _fit_network(
         hidden_layer_sizes=hidden,
         activation="relu",
         solver="adam",
-        alpha=alpha,
+        alpha=0.0,
         batch_size=batch_size,
         learning_rate_init=lr,
         shuffle=True,
         random_state=seed,
     )
-    X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)
+    X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)  # scikit-learn keeps float32: ×0.6 the CPU of float64
     Xval, Yval = np.asarray(Xval, np.float32), np.asarray(Yval, np.float32)
     best_loss, best_epoch, best = np.inf, 0, None
     hist: dict = {"val_loss": [], "cpu_s": []}
     t0 = time.process_time()
     epoch = 0
     for epoch in range(1, epochs + 1):
-        # progress by epochs or by CPU time, whichever binds: a loaded machine still reaches the large batches
-        used = (time.process_time() - t0) / cpu_limit_s if cpu_limit_s else 0.0
-        progress = max((epoch - 1) / max(epochs, 1), used)
-        net.set_params(batch_size=batch_size_schedule(progress, batch_size, final_batch_size))
+        used = (time.process_time() - t0) / cpu_budget_s if cpu_budget_s else 0.0
+        step = learning_rate_at(max((epoch - 1) / epochs, used), lr)
+        if hasattr(net, "_optimizer"):  # scikit-learn's Adam reads its step size here at every update
+            net._optimizer.learning_rate_init = step
         net.partial_fit(X, Y)
-        val = (
-            float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean())
-            if len(Xval)
-            else float(net.loss_)
-        )
+        val = float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean()) if len(Xval) else 0.0
         hist["val_loss"].append(val)
         hist["cpu_s"].append(time.process_time() - t0)
-        if val < best_loss:
+        if not len(Xval) or val < best_loss:
             best_loss, best_epoch = val, epoch
             best = ([c.copy() for c in net.coefs_], [b.copy() for b in net.intercepts_])
         if on_epoch is not None:
             on_epoch(epoch, net.coefs_, net.intercepts_)
-        if epoch - best_epoch >= patience:
-            break
-        if cpu_limit_s is not None and hist["cpu_s"][-1] > cpu_limit_s:
-            log.warning("network training stopped at the %.0f s CPU limit (epoch %d of %d)", cpu_limit_s, epoch, epochs)
+        if cpu_budget_s is not None and hist["cpu_s"][-1] >= cpu_budget_s:
             break
     hist.update(epochs_run=epoch, best_epoch=best_epoch, best_val_loss=best_loss, cpu_s=hist["cpu_s"][-1])
     return best[0], best[1], hist
@@ -135,23 +113,23 @@ class MLPModel(ProjectionModel):
     hidden : tuple of int
         Hidden layer widths (paper: four of 1024).
     epochs : int
-        Adam epochs per tool network (the paper: 500 at batch 256 on a GPU; here 150 epochs with
-        batches of 64, 128 then 256 -- 1750 Adam steps -- fit the 5 min CPU budget).
-    batch_size, final_batch_size : int
-        The mini-batch starts at ``batch_size`` and doubles in equal stages of
-        the epochs (or of the CPU limit, whichever runs out first) up to
-        ``final_batch_size`` (see :func:`batch_size_schedule`).
-    lr, alpha : float
-        Adam step size and L2 penalty (the paper: plain MSE, ``alpha = 0``).
-    patience : int
-        Stop this many epochs after the best validation loss.
-    cpu_limit_s : float or None
-        Stop a tool's network after this much CPU time of the training process.
-        The weights of the best validation epoch are kept either way.
-    validation : {"blocked", "random"}
-        How the 10 % validation frames are drawn from the training frames:
-        2 s runs (``blocked``) or at random (``random``, the paper's protocol;
-        use it with the ``random`` split).
+        At most this many Adam epochs per tool network (the paper: 500 at batch
+        256 on a GPU); the CPU budget usually ends training first.
+    batch_size : int
+        Mini-batch size.
+    lr : float
+        Initial Adam step size; it decays to 0 on a cosine over the training
+        (see :func:`learning_rate_at`).
+    cpu_budget_s : float or None
+        CPU seconds of the training process for all tool networks together;
+        each network gets the unspent budget divided by the networks left, and
+        its step-size schedule runs over that time.
+    validation : {"none", "random", "blocked"}
+        ``none``: train on every training frame and keep the last weights (the
+        ``random`` split's default: a held-out tenth of the frames costs more
+        than best-epoch selection gains).  Otherwise 10 % of the training frames
+        validate and the best validation epoch is kept: drawn at random or as
+        every tenth 2 s run (then they are not copies of their training neighbours).
     latency_frames : float
         Feed the kinematics this many frames before each image (``mlp-sync``).
     """
@@ -161,24 +139,20 @@ class MLPModel(ProjectionModel):
     def __init__(
         self,
         hidden=(1024, 1024, 1024, 1024),
-        epochs=150,
-        batch_size=64,
-        final_batch_size=256,
+        epochs=500,
+        batch_size=128,
         lr=1e-3,
-        alpha=0.0,
-        patience=150,
         seed=0,
         latency_frames: float | None = 0.0,
-        cpu_limit_s: float | None = 140.0,
+        cpu_budget_s: float | None = 290.0,
         validation: str = "blocked",
     ):
         super().__init__()
         self.hidden = tuple(int(h) for h in hidden)
-        self.epochs, self.batch_size, self.final_batch_size = int(epochs), int(batch_size), int(final_batch_size)
-        self.lr, self.alpha, self.patience, self.seed = float(lr), float(alpha), int(patience), int(seed)
-        self.cpu_limit_s = cpu_limit_s
-        if validation not in ("random", "blocked"):
-            raise RalpmrError(f"validation must be 'random' or 'blocked', not {validation!r}")
+        self.epochs, self.batch_size, self.lr, self.seed = int(epochs), int(batch_size), float(lr), int(seed)
+        self.cpu_budget_s = cpu_budget_s
+        if validation not in ("none", "random", "blocked"):
+            raise RalpmrError(f"validation must be 'none', 'random' or 'blocked', not {validation!r}")
         self.validation = validation
         self.latency_frames = 0.0 if latency_frames is None else float(latency_frames)
         self.weights: list[tuple[list[np.ndarray], list[np.ndarray]]] = []
@@ -187,11 +161,17 @@ class MLPModel(ProjectionModel):
             self.method = "mlp-sync"
 
     def _validation_frames(self, frames: np.ndarray) -> np.ndarray:
-        # drawn like the test frames: a random 10 % (the paper's protocol) or every tenth 2 s run
-        # (then they are not copies of their training neighbours)
+        if self.validation == "none":
+            return frames[:0]
         if self.validation == "random":
             return np.random.default_rng(self.seed).permutation(frames)[: len(frames) // 10]
         return frames[(frames // 20) % 10 == 3]
+
+    def _tool_budget_s(self, c0: float, tool: int) -> float | None:
+        """The unspent CPU budget divided by the tool networks still to train."""
+        if self.cpu_budget_s is None:
+            return None
+        return (self.cpu_budget_s - (time.process_time() - c0)) / (len(TOOLS) - tool)
 
     def fit(self, rec, frames, on_epoch=None):
         """Fit one network per tool; ``on_epoch(tool, epoch, predict)`` is called after every epoch.
@@ -205,7 +185,7 @@ class MLPModel(ProjectionModel):
         is_val = np.isin(s.frame, self._validation_frames(frames))
         self.weights, hists = [], []
         scalers: dict = {"x_mean": [], "x_scale": [], "y_mean": [], "y_scale": []}
-        with threadpool_limits(1):  # small dense problems run fastest on one BLAS thread on a shared machine
+        with threadpool_limits(1):  # one BLAS thread: two cost ×2–4 the CPU per epoch on a shared machine
             for k in range(len(TOOLS)):
                 mk = s.tool == k
                 X, Y = np.c_[s.tool_xyz[mk], s.camera_xyz[mk]], s.pixels[mk].reshape(-1, 4)
@@ -222,16 +202,14 @@ class MLPModel(ProjectionModel):
                     hidden=self.hidden,
                     epochs=self.epochs,
                     batch_size=self.batch_size,
-                    final_batch_size=self.final_batch_size,
                     lr=self.lr,
-                    alpha=self.alpha,
-                    patience=self.patience,
                     seed=self.seed + k,
-                    cpu_limit_s=self.cpu_limit_s,
+                    cpu_budget_s=self._tool_budget_s(c0, k),
                     on_epoch=callback,
                 )
                 self.weights.append((coefs, intercepts))
                 hists.append(hist)
+                log.info("%s network: %d epochs in %.0f s CPU", TOOLS[k], hist["epochs_run"], hist["cpu_s"])
         self.scalers = {key: np.array(vals) for key, vals in scalers.items()}
         self.info.update(
             epochs_run=[h["epochs_run"] for h in hists],
