@@ -121,9 +121,10 @@ class MLPModel(ProjectionModel):
         Initial Adam step size; it decays to 0 on a cosine over the training
         (see :func:`learning_rate_at`).
     cpu_budget_s : float or None
-        CPU seconds of the training process for all tool networks together;
-        each network gets the unspent budget divided by the networks left, and
-        its step-size schedule runs over that time.
+        CPU seconds of the training process for all tool networks together
+        (290 s: the command stays within 5 minutes of CPU).  Each network gets
+        the unspent budget in proportion to its share of the samples still to
+        train, and its step-size schedule runs over that time.
     validation : {"none", "random", "blocked"}
         ``none``: train on every training frame and keep the last weights (the
         ``random`` split's default: a held-out tenth of the frames costs more
@@ -167,11 +168,15 @@ class MLPModel(ProjectionModel):
             return np.random.default_rng(self.seed).permutation(frames)[: len(frames) // 10]
         return frames[(frames // 20) % 10 == 3]
 
-    def _tool_budget_s(self, c0: float, tool: int) -> float | None:
-        """The unspent CPU budget divided by the tool networks still to train."""
+    def _tool_budget_s(self, c0: float, n_samples: list[int]) -> float | None:
+        """The unspent CPU budget shared by the networks still to train in proportion to their samples.
+
+        *n_samples* counts the training samples of this network and of those after it;
+        each network then gets about the same number of epochs.
+        """
         if self.cpu_budget_s is None:
             return None
-        return (self.cpu_budget_s - (time.process_time() - c0)) / (len(TOOLS) - tool)
+        return (self.cpu_budget_s - (time.process_time() - c0)) * n_samples[0] / sum(n_samples)
 
     def fit(self, rec, frames, on_epoch=None):
         """Fit one network per tool; ``on_epoch(tool, epoch, predict)`` is called after every epoch.
@@ -183,6 +188,7 @@ class MLPModel(ProjectionModel):
         frames = np.sort(np.asarray(frames, dtype=int))
         s = aligned_samples(rec, frames, self.latency_frames)
         is_val = np.isin(s.frame, self._validation_frames(frames))
+        n_train = [int(np.sum((s.tool == k) & ~is_val)) for k in range(len(TOOLS))]
         self.weights, hists = [], []
         scalers: dict = {"x_mean": [], "x_scale": [], "y_mean": [], "y_scale": []}
         with threadpool_limits(1):  # one BLAS thread: two cost ×2–4 the CPU per epoch on a shared machine
@@ -204,7 +210,7 @@ class MLPModel(ProjectionModel):
                     batch_size=self.batch_size,
                     lr=self.lr,
                     seed=self.seed + k,
-                    cpu_budget_s=self._tool_budget_s(c0, k),
+                    cpu_budget_s=self._tool_budget_s(c0, n_train[k:]),
                     on_epoch=callback,
                 )
                 self.weights.append((coefs, intercepts))
@@ -219,7 +225,7 @@ class MLPModel(ProjectionModel):
             fit_cpu_s=time.process_time() - c0,
             val_loss=[h["val_loss"] for h in hists],
             hidden=list(self.hidden),
-            n_train=int((~is_val).sum()),
+            n_train=int(sum(n_train)),
             n_val=int(is_val.sum()),
         )
         return self
