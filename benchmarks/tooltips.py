@@ -131,6 +131,9 @@ def main(argv=None):
     ap.add_argument("--mlp-cpu-budget", type=float, default=None,
                     help="CPU seconds for both tool networks together (default: the model's, 290 s)")
     ap.add_argument("--mlp-epochs", type=int, default=None, help="epochs per tool network (default: the model's)")
+    ap.add_argument("--mlp-batch-size", type=int, default=None, help="network mini-batch (default: the model's, 128)")
+    ap.add_argument("--mlp-validation", choices=("none", "random", "blocked"), default=None,
+                    help="network validation frames (default: none on the random split, else blocked)")
     ap.add_argument("--knn", type=int, default=0, metavar="K", help="add a K-nearest-neighbour row per split")
     ap.add_argument("--curve-every", type=int, default=0, metavar="N",
                     help="record the networks' test error every N epochs (learning curve)")
@@ -146,6 +149,10 @@ def main(argv=None):
         mlp_options["cpu_budget_s"] = a.mlp_cpu_budget
     if a.mlp_epochs is not None:
         mlp_options["epochs"] = a.mlp_epochs
+    if a.mlp_batch_size is not None:
+        mlp_options["batch_size"] = a.mlp_batch_size
+    if a.mlp_validation is not None:
+        mlp_options["validation"] = a.mlp_validation
     results = run(a.methods, a.splits, a.quick, mlp_options, knn=a.knn, curve_every=a.curve_every)
     print("\nsummary (median px, mean of left and right; ratio to this run's mlp, and to the paper's 7 px / 50 px):")
     for split in a.splits:
