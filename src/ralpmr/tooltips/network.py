@@ -83,13 +83,15 @@ def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, lr, seed, cpu_
         val = float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean()) if len(Xval) else 0.0
         hist["val_loss"].append(val)
         hist["cpu_s"].append(time.process_time() - t0)
-        if not len(Xval) or val < best_loss:
+        if len(Xval) and val < best_loss:
             best_loss, best_epoch = val, epoch
             best = ([c.copy() for c in net.coefs_], [b.copy() for b in net.intercepts_])
         if on_epoch is not None:
             on_epoch(epoch, net.coefs_, net.intercepts_)
         if cpu_budget_s is not None and hist["cpu_s"][-1] >= cpu_budget_s:
             break
+    if not len(Xval):  # no validation: the last, annealed weights
+        best_loss, best_epoch, best = 0.0, epoch, (net.coefs_, net.intercepts_)
     hist.update(epochs_run=epoch, best_epoch=best_epoch, best_val_loss=best_loss, cpu_s=hist["cpu_s"][-1])
     return best[0], best[1], hist
 
