@@ -206,10 +206,10 @@ class ModelIndex:
         r = int(np.floor(self.reach / self.cell)) + 1
         self.near = ndimage.maximum_filter(occupied, size=2 * r + 1, mode="constant")
 
-    def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf, workers: int = 1):
-        """As ``cKDTree.query(q, k=1, distance_upper_bound=b, workers=w)`` for ``b ≤ reach``: distances, indices."""
+    def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf):
+        """As ``cKDTree.query(q, k=1, distance_upper_bound=b)`` for ``b ≤ reach``: distances, indices."""
         if k != 1 or not distance_upper_bound <= self.reach:
-            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound, workers=workers)
+            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound)
         q = np.asarray(q, dtype=float)
         ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < self.dims), axis=1)
@@ -218,9 +218,7 @@ class ModelIndex:
         dist = np.full(len(q), np.inf)
         idx = np.full(len(q), len(self.points), dtype=np.intp)
         if len(ask):
-            dist[ask], idx[ask] = self.tree.query(
-                q[ask], k=1, distance_upper_bound=distance_upper_bound, workers=workers
-            )
+            dist[ask], idx[ask] = self.tree.query(q[ask], k=1, distance_upper_bound=distance_upper_bound)
         return dist, idx
 
 

@@ -40,11 +40,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..transforms import apply_transform, make_transform, rotation_angle_deg
+from ..transforms import apply_transform, rotation_angle_deg
 from ._cloud import ModelIndex
-from ._step import apply_step, plane_jacobian, rotvec_matrix
+from ._probes import batch_pairs, cost_ratio, point_losses, probe_minima, refit_point_to_plane
+from ._step import plane_jacobian
 
-WORKERS = 1
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
 
@@ -128,118 +128,29 @@ class ConfidenceParams:
 
 def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
     """Data near the registered surface: camera-frame model points, normals, signed residuals."""
-    R, t = T[:3, :3], T[:3, 3]
-    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
-    ok = np.isfinite(dist)
-    y = model_points[j[ok]] @ R.T + t
-    n = model_normals[j[ok]] @ R.T
-    facing = np.einsum("ij,ij->i", n, -y) > 0.0
-    y, n, d = y[facing], n[facing], data_points[ok][facing]
-    r = np.einsum("ij,ij->i", d - y, n)
+    _, y, n, r = next(
+        batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
+    )
     return y, n, r
 
 
-def _batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
-    """Each data point paired at each of *K* poses in one tree query (both cores).
-
-    Returns ``y, n`` (K, N, 3) camera-frame model points and normals, ``r`` (K, N) signed
-    residuals and ``paired`` (K, N): a facing model point within ``1.5 · kernel_mm``.
-    """
-    K, N = len(Ts), len(data_points)
-    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
-    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm, workers=WORKERS)
-    ok = np.isfinite(dist).reshape(K, N)
-    j = np.where(ok.reshape(-1), j, 0).reshape(K, N)
-    Rt, t = Ts[:, :3, :3].transpose(0, 2, 1), Ts[:, :3, 3]
-    y = model_points[j] @ Rt + t[:, None, :]
-    n = model_normals[j] @ Rt
-    paired = ok & (np.einsum("kni,kni->kn", n, y) < 0.0)
-    r = np.einsum("kni,kni->kn", data_points[None] - y, n)
-    return y, n, r, paired
-
-
-def _tukey_weights(r: np.ndarray, paired: np.ndarray, kernel_mm: float) -> np.ndarray:
-    u = np.abs(r) / kernel_mm
-    return np.where(paired & (u < 1.0), (1.0 - u * u) ** 2, 0.0)
-
-
-def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
-    """Tukey loss (0–1) of every data point at each pose of *Ts* (K, 4, 4) → (K, N); 1 where unpaired."""
-    _, _, r, paired = _batch_pairs(np.asarray(Ts, float), tree, model_points, model_normals, data_points, kernel_mm)
-    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    return np.where(paired, 1.0 - (1.0 - u2) ** 3, 1.0)
-
-
-def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
-    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b).
-
-    The data neither pose explains (other tissue) would only dilute the comparison.
-    """
-    used = (loss_a < 1.0) | (loss_b < 1.0)
-    if not used.any():
-        return 1.0
-    return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
-
-
-def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """Information matrix (6×6, rotation about the pairs' centre then translation), residuals, centre."""
+def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """Pairs at *T* (y, n, r), their Tukey weights, centre and Jacobian (None, None under 20 weighted pairs)."""
     y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
     u = np.abs(r) / kernel_mm
     w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
     if np.count_nonzero(w) < 20:
-        return None, r, None
+        return y, n, r, w, None, None
     c = np.average(y, axis=0, weights=w)
-    J = plane_jacobian(y, c, n)
-    H = (J * w[:, None]).T @ J
-    return H, r[w > 0], c
+    return y, n, r, w, c, plane_jacobian(y, c, n)
 
 
-def refit_point_to_plane(
-    Ts, tree, model_points, model_normals, data_points, kernel_mm: float, iterations: int = 8, max_step_deg: float = 4.0
-):
-    """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4), all at once.
-
-    The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
-    probes use: the same residuals as the information matrix, no kernel schedule.  The
-    restarts are independent: each step pairs every still-moving start's data in one tree
-    query and solves the *K* normal equations together (the step of
-    :func:`ralpmr.register._step.point_to_plane_step`, per start).  A start stops once its
-    step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry weight.
-
-    Returns
-    -------
-    (T, settled)
-        ``(K, 4, 4)`` end poses and ``(K,)`` booleans.
-    """
-    T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
-    settled = np.zeros(len(T), dtype=bool)
-    moving = np.arange(len(T))
-    eye = np.eye(6)
-    for _ in range(iterations):
-        if not len(moving):
-            break
-        y, n, r, paired = _batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
-        w = _tukey_weights(r, paired, kernel_mm)
-        alive = np.count_nonzero(w, axis=1) >= 20
-        moving, y, n, r, w = moving[alive], y[alive], n[alive], r[alive], w[alive]
-        if not len(moving):
-            break
-        c = np.einsum("kn,kni->ki", w, y) / w.sum(axis=1)[:, None]
-        J = plane_jacobian(y, c[:, None, :], n)
-        JW = J * w[:, :, None]
-        H = JW.transpose(0, 2, 1) @ J
-        # Levenberg damping, as point_to_plane_step: loose directions take no large steps on noise
-        diag = np.diagonal(H, axis1=1, axis2=2)
-        H = H + 1e-2 * diag[:, :, None] * eye + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * eye
-        x = np.linalg.solve(H, JW.transpose(0, 2, 1) @ r[:, :, None])[:, :, 0]
-        angle = np.linalg.norm(x[:, :3], axis=1)
-        x[:, :3] *= np.minimum(1.0, np.radians(max_step_deg) / np.maximum(angle, 1e-300))[:, None]
-        for i, k in enumerate(moving):
-            T[k] = apply_step(T[k], c[i], x[i])
-        done = (angle < np.radians(0.05)) & (np.linalg.norm(x[:, 3:], axis=1) < 0.05)
-        settled[moving[done]] = True
-        moving = moving[~done]
-    return T, settled
+def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """Information matrix (6×6, rotation about the pairs' centre then translation), residuals, centre."""
+    _, _, r, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm)
+    if J is None:
+        return None, r, None
+    return (J * w[:, None]).T @ J, r[w > 0], c
 
 
 def deformation_bias(
@@ -273,13 +184,9 @@ def deformation_bias(
     contacts = np.asarray(contact_points, float).reshape(-1, 3)
     if not len(contacts):
         return out
-    y, n, r = _pairs(T, tree, model_points, model_normals, data_points, p.kernel_mm)
-    u = np.abs(r) / p.kernel_mm
-    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-    if np.count_nonzero(w) < 20:
+    y, n, _, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, p.kernel_mm)
+    if J is None:
         return out
-    c = np.average(y, axis=0, weights=w)
-    J = plane_jacobian(y, c, n)
     JW = J * w[:, None]
     H = JW.T @ J
     H += 1e-9 * np.trace(H) * np.eye(6)
@@ -357,59 +264,6 @@ def _estimated_deformation(
     }  # fmt: skip
 
 
-def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
-    """The final pose turned by ±``probe_deg`` about the two loosest rotation axes of *H* → (K, 4, 4).
-
-    Each turn comes with the translation that best goes with it (the Schur complement of the
-    translation block): a roll of a smooth gland couples with a slide.
-    """
-    coupling = -np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
-    S = H[:3, :3] + H[:3, 3:] @ coupling
-    _, evecs = np.linalg.eigh(0.5 * (S + S.T))
-    angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
-    starts = []
-    for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
-        omega = sign * np.radians(angle) * axis
-        Rp = rotvec_matrix(omega)
-        starts.append(make_transform(Rp, c - Rp @ c + coupling @ omega) @ T)
-    return np.array(starts)
-
-
-def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
-    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
-
-    *previous* (``(ends, settled)`` of the restarts about a pose less than ``hop_reuse_deg``
-    from *T*, after a small basin hop) re-scores those ends against *T* instead of restarting:
-    restarts turned ±8° and ±20° about nearly the same axes reach the same minima.
-    """
-    # an even subsample bounds the restarts' cost on very dense data
-    dp = d[:: max(1, len(d) // p.probe_max_points)]
-    if previous is None:
-        starts = _probe_starts(T, H, c, p)
-        ends, settled = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
-    else:
-        ends, settled = previous
-    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
-    loss0, losses = both[0], both[1:]
-    amb_tre, amb_rot, probes = 0.0, 0.0, []
-    best_ratio, best_T = np.inf, None
-    target = np.asarray(target_mri, float)
-    for T_end, ok, loss in zip(ends, settled, losses):
-        ratio = cost_ratio(loss0, loss)
-        tre = float(np.linalg.norm(apply_transform(T_end, target) - target_cam))
-        rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-        probes.append(
-            {"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3), "settled": bool(ok)}
-        )
-        # only a restart that settled is another minimum (one still sliding is on a slope)
-        if ok and ratio <= p.ambiguity_cost_ratio:
-            amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
-        if ratio < best_ratio:
-            best_ratio, best_T = ratio, T_end
-    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled}
-    return amb_tre, amb_rot, probes, best
-
-
 def predict_registration_error(
     T: np.ndarray,
     model_points: np.ndarray,
@@ -438,15 +292,11 @@ def predict_registration_error(
     probe
         Restart the fit from the pose turned about its loosest axes (the ambiguity probes).
     contact_points
-        ``(K, 3)`` camera mm: the tissue under the instruments' jaws (where a retraction may
-        deform it), or None (no instruments: no deformation term).
-    params
-        :class:`ConfidenceParams`.
+        ``(K, 3)`` camera mm, the tissue under the jaws (a retraction's place), or None: no instruments.
+    params, index
+        :class:`ConfidenceParams`; a prebuilt :class:`~ralpmr.register._cloud.ModelIndex` of the model.
     previous_probes
-        ``(ends, settled)`` of the restarts of a prediction at a pose within ``hop_reuse_deg``
-        of *T* (``best_probe`` of that prediction): re-scored against *T* instead of restarting.
-    index
-        A prebuilt :class:`ralpmr.register._cloud.ModelIndex` of *model_points* (else one is built).
+        ``best_probe["ends"], ["settled"]`` of a prediction within ``hop_reuse_deg`` of *T*: re-scored, not rerun.
 
     Returns
     -------
@@ -456,26 +306,21 @@ def predict_registration_error(
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
         ``deformation_rotation_deg``, ``deformation_tre_mm`` (:func:`deformation_bias`), ``probes``
         (each restart's change and cost ratio), ``best_probe`` (the lowest-cost restart's ``T``
-        and cost ratio: below 1, the final pose was not the best minimum; and every restart's
-        ``ends`` and ``settled``).
+        and cost ratio — below 1, the final pose was not the best minimum — and every ``ends``/``settled``).
     """
     p = params or ConfidenceParams()
-    T = np.asarray(T, float)
-    m = np.asarray(model_points, float)
-    nrm = np.asarray(model_normals, float)
-    d = np.asarray(data_points, float)
+    T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
     tree = ModelIndex(m, reach=1.5 * p.kernel_mm) if index is None else index  # far data skipped
     target_cam = apply_transform(T, np.asarray(target_mri, float))
     H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
     out: dict = {"n_pairs": int(len(r))}
     if H is None:
-        inf = float("inf")
-        reason = "too few data points near the registered surface"
-        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": reason}
+        why, inf = "too few data points near the registered surface", float("inf")
+        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
     cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        amb_tre, amb_rot, probes, out["best_probe"] = _probe_minima(
+        amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
             T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes
         )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}

@@ -191,14 +191,21 @@ def coarse_to_fine(
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(prob: Problem, m_fit, n_fit, opts: RegistrationOptions):
-    """The surfaces the context stage and the confidence fit: prostate plus context at the polish's
-    resolution, as ``(normals, ScaledIndex)`` (one index for both), or None without context."""
+def fit_structures(prob: Problem, opts: RegistrationOptions):
+    """The surfaces of the polish and the confidence, at the polish's resolution, as ``(normals, ScaledIndex)``.
+
+    Returns the prostate's and the prostate-plus-context's (the prostate's without context): one
+    model index for each, shared by the polish, the context stage and every prediction.
+    """
+    po = opts.polish
+    m_fit, n_fit = voxel_downsample(prob.m, po.model_voxel_mm, prob.n)
+    kernel = opts.confidence.params.kernel_mm
+    prostate = (n_fit, ScaledIndex(m_fit, 1.5 * max(max(po.thresholds_mm), kernel)))
     if prob.cp is None:
-        return None
-    c_fit, cn_fit = voxel_downsample(prob.cp, opts.polish.model_voxel_mm, prob.cn)
-    reach = 1.5 * max(opts.polish.thresholds_mm[-1], opts.confidence.params.kernel_mm)
-    return np.concatenate([n_fit, cn_fit]), ScaledIndex(np.concatenate([m_fit, c_fit]), reach)
+        return prostate, prostate
+    c_fit, cn_fit = voxel_downsample(prob.cp, po.model_voxel_mm, prob.cn)
+    reach = 1.5 * max(po.thresholds_mm[-1], kernel)
+    return prostate, (np.concatenate([n_fit, cn_fit]), ScaledIndex(np.concatenate([m_fit, c_fit]), reach))
 
 
 def polish_stage(
@@ -207,7 +214,7 @@ def polish_stage(
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
 
     *prostate* and *structures*: ``(normals, ScaledIndex)`` of the prostate alone and with the
-    context (None without), at the polish's resolution.
+    context, at the polish's resolution (:func:`fit_structures`).
     """
     po, co = opts.polish, opts.context
 
@@ -234,7 +241,7 @@ def polish_stage(
         index=prostate[1],
         **common,
     )
-    if structures is not None:
+    if prob.cp is not None:
         # The context structures (bladder neck, urethra, bundles) explain the data around
         # the gland and pin its roll, but pull a pose that is still far off into wrong
         # minima: they refine the prostate's result, locally.
@@ -316,29 +323,27 @@ def register_surface(
     # Voxel means weighted by their counts carry the information of every stereo
     # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
-    m_fit, n_fit = voxel_downsample(prob.m, opts.polish.model_voxel_mm, prob.n)
-    # one model index per surface set, shared by the polish, the context stage and the confidence
-    prostate = (n_fit, ScaledIndex(m_fit, 1.5 * max(max(opts.polish.thresholds_mm), opts.confidence.params.kernel_mm)))
-    structures = fit_structures(prob, m_fit, n_fit, opts) or prostate
-    T_best = fit.T
-    if opts.polish.enabled:
-        T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, None if prob.cp is None else structures, opts)
+    prostate, structures = fit_structures(prob, opts)
+    T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
     lap("polish")
     prediction = None
     if opts.confidence.enabled:
         T_best, prediction = confidence_stage(T_best, prob, wide[0], structures, target_mri, contact_points, opts)
         lap("confidence")
-    nonrigid = _nonrigid_stage(T_best, prob, wide[0], wide[1], m_fit, n_fit, opts, similarity)
+    nonrigid = _nonrigid_stage(T_best, prob, wide[0], wide[1], prostate[1].points, prostate[0], opts, similarity)
     if nonrigid is not None:
         fit.diagnostics["nonrigid"] = nonrigid.summary(prob.m)
         lap("nonrigid")
     result = report(T_best, prob, fit, nonrigid, opts)
     gate(result, prediction, reconstruction_flags, opts, similarity)
     lap("report")
-    result.extras["timings_s"] = {k: round(v, 4) for k, v in lap.seconds.items()}
-    result.extras["cpu_s"] = {k: round(v, 4) for k, v in lap.cpu.items()}
+    result.extras.update(timings_s=_rounded(lap.seconds), cpu_s=_rounded(lap.cpu))
     result.seconds = time.perf_counter() - lap.t0
     return result
+
+
+def _rounded(seconds: dict[str, float]) -> dict[str, float]:
+    return {k: round(v, 4) for k, v in seconds.items()}
 
 
 @dataclass

@@ -1,0 +1,153 @@
+"""The ambiguity restarts of :func:`ralpmr.register.confidence.predict_registration_error`.
+
+The final pose is turned about its loosest axes and refitted (Tukey point-to-plane
+Gauss–Newton, all restarts batched); a restart that settles at a similar cost far away is a
+minimum the data cannot rule out, one at a clearly lower cost a basin to hop to.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..transforms import apply_transform, make_transform, rotation_angle_deg
+from ._step import apply_step, point_to_plane_step, rotvec_matrix
+
+if TYPE_CHECKING:
+    from .confidence import ConfidenceParams
+
+
+def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
+    """The data paired at each pose of *Ts* (K, 4, 4), from one tree query for all of them.
+
+    Yields, per pose, ``(rows, y, n, r)``: the paired data rows (a facing model point within
+    ``1.5 · kernel_mm``), their camera-frame model points and normals, and signed residuals —
+    per pose the same arithmetic as one pose alone, on its paired rows only.
+    """
+    N = len(data_points)
+    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
+    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm)
+    for i, T in enumerate(Ts):
+        R, t = T[:3, :3], T[:3, 3]
+        rows = np.flatnonzero(np.isfinite(dist[i * N : (i + 1) * N]))
+        ji = j[i * N + rows]
+        y = model_points[ji] @ R.T + t
+        n = model_normals[ji] @ R.T
+        facing = np.einsum("ij,ij->i", n, -y) > 0.0
+        rows, y, n = rows[facing], y[facing], n[facing]
+        yield rows, y, n, np.einsum("ij,ij->i", data_points[rows] - y, n)
+
+
+def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
+    """Tukey loss (0–1) of every data point at each pose of *Ts* (K, 4, 4) → (K, N); 1 where unpaired."""
+    loss = np.ones((len(Ts), len(data_points)))
+    for k, (rows, _, _, r) in enumerate(batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm)):
+        u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
+        loss[k, rows] = 1.0 - (1.0 - u2) ** 3
+    return loss
+
+
+def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
+    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b).
+
+    The data neither pose explains (other tissue) would only dilute the comparison.
+    """
+    used = (loss_a < 1.0) | (loss_b < 1.0)
+    if not used.any():
+        return 1.0
+    return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
+
+
+def refit_point_to_plane(
+    Ts, tree, model_points, model_normals, data_points, kernel_mm: float, iterations: int = 8, max_step_deg: float = 4.0
+):
+    """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
+
+    The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
+    probes use: the same residuals as the information matrix, no kernel schedule.  The restarts
+    are independent; each step pairs the data of every start still moving in one tree query
+    (:func:`batch_pairs`) and takes :func:`~ralpmr.register._step.point_to_plane_step` per start.
+    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs
+    carry weight.
+
+    Returns
+    -------
+    (T, settled)
+        ``(K, 4, 4)`` end poses and ``(K,)`` booleans.
+    """
+    T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
+    settled = np.zeros(len(T), dtype=bool)
+    moving = list(range(len(T)))
+    for _ in range(iterations):
+        if not moving:
+            break
+        still = []
+        for k, (_, y, n, r) in zip(
+            moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
+        ):
+            u = np.abs(r) / kernel_mm
+            w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+            if np.count_nonzero(w) < 20:
+                continue
+            c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
+            T[k] = apply_step(T[k], c, x)
+            if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
+                settled[k] = True
+            else:
+                still.append(k)
+        moving = still
+    return T, settled
+
+
+def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
+    """The final pose turned by ±``probe_deg`` about the two loosest rotation axes of *H* → (K, 4, 4).
+
+    Each turn comes with the translation that best goes with it (the Schur complement of the
+    translation block): a roll of a smooth gland couples with a slide.
+    """
+    coupling = -np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
+    S = H[:3, :3] + H[:3, 3:] @ coupling
+    _, evecs = np.linalg.eigh(0.5 * (S + S.T))
+    angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
+    starts = []
+    for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
+        omega = sign * np.radians(angle) * axis
+        Rp = rotvec_matrix(omega)
+        starts.append(make_transform(Rp, c - Rp @ c + coupling @ omega) @ T)
+    return np.array(starts)
+
+
+def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
+    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
+
+    *previous* (``(ends, settled)`` of the restarts about a pose less than ``hop_reuse_deg``
+    from *T*, after a small basin hop) re-scores those ends against *T* instead of restarting:
+    restarts turned ±8° and ±20° about nearly the same axes reach the same minima.
+    """
+    # an even subsample bounds the restarts' cost on very dense data
+    dp = d[:: max(1, len(d) // p.probe_max_points)]
+    if previous is None:
+        starts = _probe_starts(T, H, c, p)
+        ends, settled = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
+    else:
+        ends, settled = previous
+    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+    loss0, losses = both[0], both[1:]
+    amb_tre, amb_rot, probes = 0.0, 0.0, []
+    best_ratio, best_T = np.inf, None
+    target = np.asarray(target_mri, float)
+    for T_end, ok, loss in zip(ends, settled, losses):
+        ratio = cost_ratio(loss0, loss)
+        tre = float(np.linalg.norm(apply_transform(T_end, target) - target_cam))
+        rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
+        probes.append(
+            {"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3), "settled": bool(ok)}
+        )
+        # only a restart that settled is another minimum (one still sliding is on a slope)
+        if ok and ratio <= p.ambiguity_cost_ratio:
+            amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+        if ratio < best_ratio:
+            best_ratio, best_T = ratio, T_end
+    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled}
+    return amb_tre, amb_rot, probes, best
