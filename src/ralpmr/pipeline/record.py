@@ -144,6 +144,16 @@ def _write_files(folder: Path, files: dict) -> None:
     _fsync_dir(folder)
 
 
+def first_revision(folder: Path) -> Path:
+    """``revisions/0000`` of a (new) capture folder: the automatic result."""
+    return folder / REVISIONS / revision_name(0)
+
+
+def write_capture_files(folder: Path, files: dict) -> None:
+    """Write *files* (``name -> bytes | Path``) into a hidden capture *folder* and make them durable."""
+    _write_files(folder, files)
+
+
 def _relink(folder: Path, name: str, target: str) -> None:
     """Point ``folder/name`` at *target* with one rename (a reader sees the old or the new link)."""
     tmp = folder / f".{name}.link-{uuid.uuid4().hex[:8]}"
@@ -177,7 +187,7 @@ def surface_npz(points, faces, uv, masked_points=None) -> bytes:
 def write_new_capture(
     tmp: Path,
     capture_files: dict,
-    revision_files: dict[str, bytes],
+    revision_files: dict[str, bytes | None],
     *,
     then: Callable[[], dict[str, bytes]] | None = None,
 ) -> None:
@@ -188,21 +198,22 @@ def write_new_capture(
     tmp
         The folder :func:`ralpmr.io.atomic.atomic_directory` is building.
     capture_files
-        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration).
+        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
+        first; ``{}`` when the caller wrote them already (:func:`write_capture_files`).
     revision_files
-        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …),
-        written first, in their order.
+        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …); None
+        for a file the caller wrote there already (:func:`first_revision`).
     then
         Called when every file above is durable; returns the revision's last files
         (``registration.json`` and ``report.md``, which record how long the writing took).
     """
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
-    rev = tmp / REVISIONS / revision_name(0)
-    rev.mkdir(parents=True)
-    # the surgeon's files first: scene and overlay are on disk before the rest
-    _write_files(rev, revision_files)
+    if capture_files:
+        _write_files(tmp, capture_files)
+    rev = first_revision(tmp)
+    rev.mkdir(parents=True, exist_ok=True)
+    _write_files(rev, {name: data for name, data in revision_files.items() if data is not None})
     _fsync_dir(rev.parent)
-    _write_files(tmp, capture_files)
     last = then() if then is not None else {}
     _write_files(rev, last)
     names = set(revision_files) | set(last)
