@@ -79,7 +79,7 @@ def _fit(method, rec, train, test, split, fitted, small, mlp_options, curve_ever
     if not method.startswith("mlp"):
         model = make_model(method, small=small).fit(rec, train)
         return model, time.perf_counter() - t0, time.process_time() - c0, None
-    opts = {"validation": "random" if split == "random" else "blocked", **mlp_options}  # validate like tested
+    opts = {"validation": "none" if split == "random" else "blocked", **mlp_options}  # as fit_model does
     if method == "mlp-sync":
         opts["latency_frames"] = fitted["pinhole-sync"].latency_frames if "pinhole-sync" in fitted else \
             make_model("pinhole-sync", small=small).fit(rec, train).latency_frames
@@ -128,9 +128,12 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--splits", nargs="+", default=list(SPLITS), choices=SPLITS)
     ap.add_argument("--quick", action="store_true", help="small networks / few iterations")
-    ap.add_argument("--mlp-cpu-limit", type=float, default=None,
-                    help="CPU seconds per tool network (default: the model's, 140 s)")
+    ap.add_argument("--mlp-cpu-budget", type=float, default=None,
+                    help="CPU seconds for both tool networks together (default: the model's, 290 s)")
     ap.add_argument("--mlp-epochs", type=int, default=None, help="epochs per tool network (default: the model's)")
+    ap.add_argument("--mlp-batch-size", type=int, default=None, help="network mini-batch (default: the model's, 128)")
+    ap.add_argument("--mlp-validation", choices=("none", "random", "blocked"), default=None,
+                    help="network validation frames (default: none on the random split, else blocked)")
     ap.add_argument("--knn", type=int, default=0, metavar="K", help="add a K-nearest-neighbour row per split")
     ap.add_argument("--curve-every", type=int, default=0, metavar="N",
                     help="record the networks' test error every N epochs (learning curve)")
@@ -142,10 +145,14 @@ def main(argv=None):
           f"calibration + kinematics {PAPER_MEDIAN_PX['calibration+kinematics']:.0f} px median\n"
           "split    method        left median / mean / p95 px   right median / mean / p95 px   latency   training")
     mlp_options = {}
-    if a.mlp_cpu_limit is not None:
-        mlp_options["cpu_limit_s"] = a.mlp_cpu_limit
+    if a.mlp_cpu_budget is not None:
+        mlp_options["cpu_budget_s"] = a.mlp_cpu_budget
     if a.mlp_epochs is not None:
         mlp_options["epochs"] = a.mlp_epochs
+    if a.mlp_batch_size is not None:
+        mlp_options["batch_size"] = a.mlp_batch_size
+    if a.mlp_validation is not None:
+        mlp_options["validation"] = a.mlp_validation
     results = run(a.methods, a.splits, a.quick, mlp_options, knn=a.knn, curve_every=a.curve_every)
     print("\nsummary (median px, mean of left and right; ratio to this run's mlp, and to the paper's 7 px / 50 px):")
     for split in a.splits:
