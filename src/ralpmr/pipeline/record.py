@@ -125,7 +125,7 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
-def _write_files(folder: Path, files: dict) -> None:
+def write_files(folder: Path, files: dict) -> None:
     """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then make them durable.
 
     The fsyncs run side by side (they wait on the disk, not the CPU), all before the caller
@@ -142,6 +142,11 @@ def _write_files(folder: Path, files: dict) -> None:
             except OSError as exc:
                 raise OSError(exc.errno, exc.strerror, str(path)) from None
     _fsync_dir(folder)
+
+
+def first_revision(folder: Path) -> Path:
+    """``revisions/0000`` of a (new) capture folder: the automatic result."""
+    return folder / REVISIONS / revision_name(0)
 
 
 def _relink(folder: Path, name: str, target: str) -> None:
@@ -177,7 +182,7 @@ def surface_npz(points, faces, uv, masked_points=None) -> bytes:
 def write_new_capture(
     tmp: Path,
     capture_files: dict,
-    revision_files: dict[str, bytes],
+    revision_files: dict[str, bytes | None],
     *,
     then: Callable[[], dict[str, bytes]] | None = None,
 ) -> None:
@@ -188,23 +193,24 @@ def write_new_capture(
     tmp
         The folder :func:`ralpmr.io.atomic.atomic_directory` is building.
     capture_files
-        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration).
+        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
+        first; ``{}`` when the caller wrote them already (:func:`write_files`).
     revision_files
-        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …),
-        written first, in their order.
+        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …); None
+        for a file the caller wrote there already (:func:`first_revision`).
     then
         Called when every file above is durable; returns the revision's last files
         (``registration.json`` and ``report.md``, which record how long the writing took).
     """
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
-    rev = tmp / REVISIONS / revision_name(0)
-    rev.mkdir(parents=True)
-    # the surgeon's files first: scene and overlay are on disk before the rest
-    _write_files(rev, revision_files)
+    if capture_files:
+        write_files(tmp, capture_files)
+    rev = first_revision(tmp)
+    rev.mkdir(parents=True, exist_ok=True)
+    write_files(rev, {name: data for name, data in revision_files.items() if data is not None})
     _fsync_dir(rev.parent)
-    _write_files(tmp, capture_files)
     last = then() if then is not None else {}
-    _write_files(rev, last)
+    write_files(rev, last)
     names = set(revision_files) | set(last)
     os.symlink(f"{REVISIONS}/{revision_name(0)}", tmp / CURRENT)
     for name in REVISION_FILES:
@@ -392,7 +398,7 @@ class CaptureRecord:
         final = self.folder / REVISIONS / revision_name(number)
         with writing(self.folder, unchanged="the capture is unchanged"):
             with atomic_directory(final) as tmp:
-                _write_files(tmp, files)
+                write_files(tmp, files)
             # the one step that changes what readers see
             _relink(self.folder, CURRENT, f"{REVISIONS}/{revision_name(number)}")
             _fsync_dir(self.folder)

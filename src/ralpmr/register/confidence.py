@@ -40,9 +40,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..transforms import apply_transform, make_transform, rotation_angle_deg
+from ..transforms import apply_transform, rotation_angle_deg
 from ._cloud import ModelIndex
-from ._step import apply_step, point_to_plane_step
+from ._probes import batch_pairs, cost_ratio, point_losses, probe_minima, refit_point_to_plane
+from ._step import plane_jacobian
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
@@ -70,6 +71,9 @@ class ConfidenceParams:
         The restarts use an even subsample of about this many data points (by default, all of
         a capture's: a 2500-point subsample made the costs noisy enough to flag a right pose on
         the clean phantom with a "settled" 9.6° restart).
+    hop_reuse_deg
+        After a basin hop smaller than this, the prediction at the new pose re-scores the
+        previous restarts' ends instead of restarting (they began about nearly the same axes).
     ambiguity_cost_ratio
         A settled restart whose cost (on the data either pose explains) is within this ratio of
         the final cost is an alternative minimum.
@@ -104,6 +108,7 @@ class ConfidenceParams:
     probe_deg: tuple[float, ...] = (8.0, 20.0)
     probe_iterations: int = 12
     probe_max_points: int = 20000
+    hop_reuse_deg: float = 1.0
     ambiguity_cost_ratio: float = 1.10
     tolerance_mm: float = 2.0
     max_predicted_tre_mm: float = 3.0
@@ -123,100 +128,29 @@ class ConfidenceParams:
 
 def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
     """Data near the registered surface: camera-frame model points, normals, signed residuals."""
-    R, t = T[:3, :3], T[:3, 3]
-    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
-    ok = np.isfinite(dist)
-    y = model_points[j[ok]] @ R.T + t
-    n = model_normals[j[ok]] @ R.T
-    facing = np.einsum("ij,ij->i", n, -y) > 0.0
-    y, n, d = y[facing], n[facing], data_points[ok][facing]
-    r = np.einsum("ij,ij->i", d - y, n)
+    _, y, n, r = next(
+        batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
+    )
     return y, n, r
 
 
-def point_losses(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
-    """Tukey loss (0–1) of every data point at pose *T*; 1 for data paired with no (facing) model point."""
-    R, t = T[:3, :3], T[:3, 3]
-    dist, j = tree.query((data_points - t) @ R, k=1, distance_upper_bound=1.5 * kernel_mm)
-    loss = np.ones(len(data_points))
-    ok = np.flatnonzero(np.isfinite(dist))
-    y = model_points[j[ok]] @ R.T + t
-    n = model_normals[j[ok]] @ R.T
-    facing = np.einsum("ij,ij->i", n, -y) > 0.0
-    ok, y, n = ok[facing], y[facing], n[facing]
-    r = np.einsum("ij,ij->i", data_points[ok] - y, n)
-    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    loss[ok] = 1.0 - (1.0 - u2) ** 3
-    return loss
-
-
-def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
-    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b).
-
-    The data neither pose explains (other tissue) would only dilute the comparison.
-    """
-    used = (loss_a < 1.0) | (loss_b < 1.0)
-    if not used.any():
-        return 1.0
-    return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
-
-
-def robust_cost(T, tree, model_points, model_normals, data_points, kernel_mm: float) -> float:
-    """Mean Tukey loss per data point near the surface, with unpaired data at the full loss.
-
-    Lower is better; comparable between poses on the same data (a pose that explains fewer
-    points pays for the others).
-    """
-    _, _, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
-    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    loss = 1.0 - (1.0 - u2) ** 3
-    unpaired = max(0, len(data_points) - len(r))
-    return float((loss.sum() + unpaired) / max(len(data_points), 1))
-
-
-def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """Information matrix (6×6, rotation about the pairs' centre then translation), residuals, centre."""
+def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """Pairs at *T* (y, n, r), their Tukey weights, centre and Jacobian (None, None under 20 weighted pairs)."""
     y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
     u = np.abs(r) / kernel_mm
     w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
     if np.count_nonzero(w) < 20:
-        return None, r, None
+        return y, n, r, w, None, None
     c = np.average(y, axis=0, weights=w)
-    J = np.hstack([np.cross(y - c, n), n])
-    H = (J * w[:, None]).T @ J
-    return H, r[w > 0], c
+    return y, n, r, w, c, plane_jacobian(y, c, n)
 
 
-def refit_point_to_plane(
-    T,
-    tree,
-    model_points,
-    model_normals,
-    data_points,
-    kernel_mm: float,
-    iterations: int = 8,
-    max_step_deg: float = 4.0,
-    return_converged: bool = False,
-):
-    """A few Tukey point-to-plane Gauss–Newton steps from *T* on a prebuilt model-frame tree.
-
-    The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
-    probes use: the same residuals as the information matrix, no kernel schedule.
-    """
-    T = np.asarray(T, float).copy()
-    converged = False
-    for _ in range(iterations):
-        y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
-        u = np.abs(r) / kernel_mm
-        w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-        if np.count_nonzero(w) < 20:
-            break
-        c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
-        T = apply_step(T, c, x)
-        if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
-            converged = True
-            break
-    return (T, converged) if return_converged else T
+def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """Information matrix (6×6, rotation about the pairs' centre then translation), residuals, centre."""
+    _, _, r, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm)
+    if J is None:
+        return None, r, None
+    return (J * w[:, None]).T @ J, r[w > 0], c
 
 
 def deformation_bias(
@@ -250,13 +184,9 @@ def deformation_bias(
     contacts = np.asarray(contact_points, float).reshape(-1, 3)
     if not len(contacts):
         return out
-    y, n, r = _pairs(T, tree, model_points, model_normals, data_points, p.kernel_mm)
-    u = np.abs(r) / p.kernel_mm
-    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-    if np.count_nonzero(w) < 20:
+    y, n, _, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, p.kernel_mm)
+    if J is None:
         return out
-    c = np.average(y, axis=0, weights=w)
-    J = np.hstack([np.cross(y - c, n), n])
     JW = J * w[:, None]
     H = JW.T @ J
     H += 1e-9 * np.trace(H) * np.eye(6)
@@ -334,49 +264,6 @@ def _estimated_deformation(
     }  # fmt: skip
 
 
-def _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams):
-    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one."""
-    from scipy.spatial.transform import Rotation
-
-    amb_tre, amb_rot, probes = 0.0, 0.0, []
-    # an even subsample bounds the restarts' cost on very dense data
-    dp = d[:: max(1, len(d) // p.probe_max_points)]
-    loss0 = point_losses(T, tree, m, nrm, dp, p.kernel_mm)
-    # The loosest rotations with the translation that best goes with them (the Schur
-    # complement of the translation block): a roll of a smooth gland couples with a slide.
-    Htt_inv = np.linalg.pinv(H[3:, 3:])
-    coupling = -Htt_inv @ H[3:, :3]
-    S = H[:3, :3] + H[:3, 3:] @ coupling
-    evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
-    best_ratio, best_T = np.inf, None
-    angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
-    # the two loosest rotation axes, both ways, at each probe angle
-    for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
-        omega = sign * np.radians(angle) * axis
-        Rp = Rotation.from_rotvec(omega).as_matrix()
-        T_start = make_transform(Rp, c - Rp @ c + coupling @ omega) @ T
-        T_end, settled = refit_point_to_plane(
-            T_start, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations, return_converged=True
-        )
-        ratio = cost_ratio(loss0, point_losses(T_end, tree, m, nrm, dp, p.kernel_mm))
-        tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
-        rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-        probes.append(
-            {
-                "cost_ratio": round(ratio, 4),
-                "tre_mm": round(tre, 3),
-                "rotation_deg": round(rot, 3),
-                "settled": bool(settled),
-            }
-        )
-        # only a restart that settled is another minimum (one still sliding is on a slope)
-        if settled and ratio <= p.ambiguity_cost_ratio:
-            amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
-        if ratio < best_ratio:
-            best_ratio, best_T = ratio, T_end
-    return amb_tre, amb_rot, probes, {"cost_ratio": float(best_ratio), "T": best_T}
-
-
 def predict_registration_error(
     T: np.ndarray,
     model_points: np.ndarray,
@@ -388,6 +275,8 @@ def predict_registration_error(
     probe: bool = True,
     contact_points: np.ndarray | None = None,
     params: ConfidenceParams | None = None,
+    previous_probes: tuple[np.ndarray, np.ndarray] | None = None,
+    index: ModelIndex | None = None,
 ) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
 
@@ -403,10 +292,11 @@ def predict_registration_error(
     probe
         Restart the fit from the pose turned about its loosest axes (the ambiguity probes).
     contact_points
-        ``(K, 3)`` camera mm: the tissue under the instruments' jaws (where a retraction may
-        deform it), or None (no instruments: no deformation term).
-    params
-        :class:`ConfidenceParams`.
+        ``(K, 3)`` camera mm, the tissue under the jaws (a retraction's place), or None: no instruments.
+    params, index
+        :class:`ConfidenceParams`; a prebuilt :class:`~ralpmr.register._cloud.ModelIndex` of the model.
+    previous_probes
+        ``best_probe["ends"], ["settled"]`` of a prediction within ``hop_reuse_deg`` of *T*: re-scored, not rerun.
 
     Returns
     -------
@@ -416,25 +306,23 @@ def predict_registration_error(
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
         ``deformation_rotation_deg``, ``deformation_tre_mm`` (:func:`deformation_bias`), ``probes``
         (each restart's change and cost ratio), ``best_probe`` (the lowest-cost restart's ``T``
-        and cost ratio: below 1, the final pose was not the best minimum).
+        and cost ratio — below 1, the final pose was not the best minimum — and every ``ends``/``settled``).
     """
     p = params or ConfidenceParams()
-    T = np.asarray(T, float)
-    m = np.asarray(model_points, float)
-    nrm = np.asarray(model_normals, float)
-    d = np.asarray(data_points, float)
-    tree = ModelIndex(m, reach=1.5 * p.kernel_mm)  # cKDTree answers, far data skipped
+    T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
+    tree = ModelIndex(m, reach=1.5 * p.kernel_mm) if index is None else index  # far data skipped
     target_cam = apply_transform(T, np.asarray(target_mri, float))
     H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
     out: dict = {"n_pairs": int(len(r))}
     if H is None:
-        inf = float("inf")
-        reason = "too few data points near the registered surface"
-        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": reason}
+        why, inf = "too few data points near the registered surface", float("inf")
+        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
     cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        amb_tre, amb_rot, probes, out["best_probe"] = _probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p)
+        amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
+            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes
+        )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
         deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p)
@@ -481,7 +369,6 @@ __all__ = [
     "point_losses",
     "cost_ratio",
     "pose_information",
-    "robust_cost",
     "chi2_3_cdf",
     "K90_3D",
 ]

@@ -208,7 +208,11 @@ def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, 
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
         return 0.0
     res = surface_residuals(
-        result.T_mri_to_camera, np.asarray(model_points, float), np.asarray(model_normals, float), tissue
+        result.T_mri_to_camera,
+        np.asarray(model_points, float),
+        np.asarray(model_normals, float),
+        tissue,
+        below_mm=INLIER_THRESHOLD_MM,
     )
     return float(np.sum(res < INLIER_THRESHOLD_MM) * area / (w * h))
 
@@ -249,7 +253,9 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
         return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
-    first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=contacts)
+    # Only the first fit's pose is used (it starts the local one), and the deformation terms
+    # under the instruments change a prediction, never a pose: they are left to the reported fit.
+    first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=None)
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
     # local: the finest level only, and no basin hops (a hop would be a global search again)
