@@ -52,6 +52,12 @@ class _ProgressArtifact:
         self._thread.start()
 
     def _send(self, key: str) -> None:
+        try:
+            self._publish(key)
+        except Exception as exc:  # progress is for the eye: an artifact store that fails must not fail the capture
+            get_run_logger().warning("capture progress is not shown: %s: %s", type(exc).__name__, exc)
+
+    def _publish(self, key: str) -> None:
         # called from sync code: Prefect's dispatch returns the id, not a coroutine
         artifact_id: Any = create_progress_artifact(progress=0.0, key=key, description="capture stages done (%)")
         while True:
@@ -224,7 +230,7 @@ def capture_flow(case: str, left: str, right: str, calibration: str | None = Non
     from prefect.states import Completed, Failed
 
     from ralpmr.errors import RalpmrError
-    from ralpmr.orchestration import CAPTURE_MESSAGE
+    from ralpmr.orchestration import CAPTURE_COMPLETE_FAILED_MESSAGE, CAPTURE_MESSAGE
 
     from .capture_service import SERVED_RUN
 
@@ -249,8 +255,12 @@ def capture_flow(case: str, left: str, right: str, calibration: str | None = Non
     except Exception as exc:  # the capture is complete (a client may have returned on it): say both
         logger.error("capture %s is complete but its artifacts failed: %s", result["capture_id"], exc)
         return Failed(
-            message=f"capture {result['capture_id']} is complete in {result['folder']} (registration "
-            f"{status}); publishing its artifacts failed: {type(exc).__name__}: {exc}"
+            message=CAPTURE_COMPLETE_FAILED_MESSAGE.format(
+                capture_id=result["capture_id"],
+                folder=result["folder"],
+                status=status,
+                error=f"{type(exc).__name__}: {exc}",
+            )
         )
     logger.info("capture %s: registration %s", result["capture_id"], status)
     summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}

@@ -57,8 +57,9 @@ import threading  # noqa: E402
 import pytest  # noqa: E402
 
 from ralpmr.errors import RalpmrError  # noqa: E402
-from ralpmr.orchestration import (CAPTURE_MESSAGE, ServerUnreachable, api_request, parse_capture_message,  # noqa: E402
-                                  ui_url_for, wait_for_flow_run)
+from ralpmr.orchestration import (CAPTURE_COMPLETE_FAILED_MESSAGE, CAPTURE_MESSAGE, ServerUnreachable,  # noqa: E402
+                                  api_request, parse_capture_complete_failed, parse_capture_message, ui_url_for,
+                                  wait_for_flow_run)
 
 
 class _Api:
@@ -137,6 +138,14 @@ def test_capture_message_round_trip():
     msg = CAPTURE_MESSAGE.format(capture_id="20261217T120136.307Z", status="ok")
     assert parse_capture_message(msg) == ("20261217T120136.307Z", "ok")
     assert parse_capture_message("Flow run completed") is None
+
+
+def test_a_failed_run_names_its_complete_capture():
+    msg = CAPTURE_COMPLETE_FAILED_MESSAGE.format(
+        capture_id="c-1", folder="/data/my case/captures/c-1", status="failed", error="RuntimeError: store down")
+    assert parse_capture_complete_failed(msg) == ("c-1", "/data/my case/captures/c-1", "failed")
+    assert parse_capture_complete_failed(CAPTURE_MESSAGE.format(capture_id="c-1", status="ok")) is None
+    assert parse_capture_complete_failed("left.png: not a PNG") is None
 
 
 def test_ui_url_is_the_default_ui_the_server_announces():

@@ -8,7 +8,9 @@ import time
 import pytest
 
 from ralpmr.errors import RalpmrError
-from ralpmr.served_capture import PARTS, ServedResult, _check_folder, process_start_time, served_parts
+from ralpmr.orchestration import CAPTURE_COMPLETE_FAILED_MESSAGE
+from ralpmr.served_capture import (PARTS, ServedResult, _answer_from_failed_run, _check_folder, process_start_time,
+                                    served_parts)
 
 
 def test_process_start_is_before_now_and_after_boot():
@@ -50,6 +52,17 @@ def test_a_ready_capture_that_is_not_on_this_filesystem_is_one_clear_error(tmp_p
     res = ServedResult("id", "brave-run", "READY", folder=tmp_path / "elsewhere")
     with pytest.raises(RalpmrError, match="brave-run said its capture is ready.*registration.json"):
         _check_folder(res)
+
+
+def test_a_run_that_failed_after_its_capture_was_complete_still_answers(tmp_path):
+    """Its FAILED state can reach the client before its ready event: the message names the capture."""
+    msg = CAPTURE_COMPLETE_FAILED_MESSAGE.format(capture_id="c-2", folder=tmp_path, status="ok", error="OSError: x")
+    res = ServedResult("id", "run", "FAILED", msg)
+    _answer_from_failed_run(res)
+    assert (res.state, res.capture_id, res.folder, res.status) == ("READY", "c-2", tmp_path, "ok")
+    failed = ServedResult("id", "run", "FAILED", "left.png: not a PNG file")
+    _answer_from_failed_run(failed)
+    assert failed.state == "FAILED" and failed.folder is None
 
 
 def test_the_console_command_imports_no_numpy_opencv_open3d_or_prefect(tmp_path):

@@ -322,6 +322,22 @@ def run_deployment_and_wait(
 CAPTURE_MESSAGE = "capture {capture_id} registration {status}"
 
 
+#: a run whose capture is on disk but whose artifacts failed ends FAILED with this message
+CAPTURE_COMPLETE_FAILED_MESSAGE = (
+    "capture {capture_id} is complete in {folder} (registration {status}); publishing its artifacts failed: {error}"
+)
+
+
+def parse_capture_complete_failed(message: str) -> tuple[str, str, str] | None:
+    """``(capture_id, folder, status)`` from a run that failed only after its capture was complete, or None."""
+    import re
+
+    m = re.match(
+        r"^capture (\S+) is complete in (.+) \(registration (\S+)\); publishing its artifacts failed", message or ""
+    )
+    return (m.group(1), m.group(2), m.group(3)) if m else None
+
+
 def parse_capture_message(message: str) -> tuple[str, str] | None:
     """``(capture_id, status)`` from a completed capture flow run's message, or None."""
     import re

@@ -175,9 +175,27 @@ def request_capture(
             marks={"seen": time.time()},
         )
     result.marks = {**marks, **result.marks}
+    if result.state == "FAILED" and not wait_completed:
+        _answer_from_failed_run(result)
     if result.state == "READY":
         _check_folder(result)
     return result
+
+
+def _answer_from_failed_run(result: ServedResult) -> None:
+    """A run that failed only after its capture was complete still answers (its ready event may come late).
+
+    The flow emits its ready event through Prefect's background events client, while its final
+    state goes to the API directly, so the FAILED state can reach the client first.  The message
+    names the complete capture, which is the answer the ready event would have given.
+    """
+    from .orchestration import parse_capture_complete_failed
+
+    parsed = parse_capture_complete_failed(result.message)
+    if parsed is not None:
+        result.capture_id, folder, result.status = parsed
+        result.folder = Path(folder)
+        result.state = "READY"
 
 
 def _check_folder(result: ServedResult) -> None:
