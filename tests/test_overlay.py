@@ -8,7 +8,7 @@ import pytest
 
 from ralpmr.organs import organ_color
 from ralpmr.projection import project_points
-from ralpmr.scene.overlay import render_overlay, silhouette_contours, silhouette_mask, write_png
+from ralpmr.scene.overlay import edge_topology, render_overlay, silhouette_contours, silhouette_mask, write_png
 
 W, H = 1280, 1024
 K = np.array([[1100.0, 0.0, 640.0], [0.0, 1100.0, 512.0], [0.0, 0.0, 1.0]])
@@ -78,6 +78,8 @@ def test_sphere_outline_lands_on_the_true_silhouette():
     cv2.drawContours(drawn, [contours[0].reshape(-1, 1, 2).astype(np.int32)], -1, 255, 1)
     ys, xs = np.nonzero(drawn)
     assert nearest(rim, np.column_stack([xs, ys]).astype(float)).max() < 1.5
+    # The faces' topology, made once per pre-op, gives the same outline.
+    assert all(np.array_equal(a, b) for a, b in zip(contours, silhouette_contours(V, F, K, DIST, (W, H), edge_topology(F))))
     # Drawn in the prostate's colour, on the rim.
     img = np.full((H, W, 3), 60, np.uint8)
     out = render_overlay(img, {"prostate": (V, F)}, K, DIST, legend=False)
@@ -109,6 +111,9 @@ def test_partly_behind_and_covering_meshes():
     V, F = icosphere(30.0, (0.0, 0.0, 10.0), subdivisions=3)  # camera inside/behind: z in -20..40
     contours = silhouette_contours(V, F, K, DIST, (W, H))  # no crash, only front triangles used
     assert all(np.isfinite(c).all() for c in contours)
+    # A topology of all the faces is not used for the front ones alone.
+    with_topology = silhouette_contours(V, F, K, DIST, (W, H), edge_topology(F))
+    assert len(with_topology) == len(contours) and all(np.array_equal(a, b) for a, b in zip(contours, with_topology))
     V2, F2 = icosphere(50.0, (0.0, 0.0, 0.0), subdivisions=3)
     V2 = V2 * [1, 1, 0.2] + [0, 0, 60]  # a wall filling the whole view
     mask = silhouette_mask(V2, F2, K, DIST, (W, H))

@@ -527,6 +527,30 @@ def test_display_meshes_made_once_give_the_same_scene(tmp_path):
         DisplayMeshes.from_npz(_npz_without_format())
 
 
+def test_a_scene_encoded_before_its_pose_gives_the_same_bytes():
+    """prepare() while the pose is unknown, then the pose and a point cloud: the bytes of one go."""
+    from ralpmr.scene.masked import add_masked_points
+    from ralpmr.scene.rules import set_capture_pose
+
+    organs, surface = organ_set(n_lat=30, n_lon=60), grid_surface(nx=120, ny=100)
+    extras = {"case_id": "d", "created_utc": "2026-12-17T00:00:00Z"}
+    points = np.array([[0.0, 0.0, 50.0], [3.0, 1.0, 60.0]])
+    at_once = build_capture_scene(organs, T_prior(), surface, extras, camera_matrix=K_TEST)
+    add_masked_points(at_once, points)
+    early = build_capture_scene(organs, np.eye(4), surface, extras, camera_matrix=K_TEST)
+    early.prepare()
+    set_capture_pose(early, T_prior())
+    add_masked_points(early, points)
+    assert early.to_glb() == at_once.to_glb() and early.to_glb() == at_once.to_glb()  # twice: prepared work kept
+    gltf, _ = read_glb(early.to_glb())
+    preop = gltf["nodes"][by_name(gltf)["preop"]]
+    assert np.allclose(np.asarray(preop["matrix"]).reshape(4, 4).T, T_prior())
+    assert np.allclose(preop["extras"]["T_mri_to_camera"], T_prior())
+    early.add_mesh("late", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], (1, 0, 0, 1))  # the budget changes
+    late = read_glb(early.to_glb())[0]
+    assert "late" in by_name(late) and len(late["meshes"]) == len(gltf["meshes"]) + 1
+
+
 def _npz_without_format() -> bytes:
     import io
 

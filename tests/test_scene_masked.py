@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from ralpmr.scene.gltf import SceneBuilder, read_glb
-from ralpmr.scene.masked import MASK_COLOURS, add_masked_points, draw_masked_regions
+from ralpmr.scene.masked import (
+    MASK_COLOURS,
+    add_masked_points,
+    draw_masked_regions,
+    label_masked_regions,
+    tint_masked_regions,
+)
 
 
 class _Masks:
@@ -26,6 +32,19 @@ def test_overlay_tints_each_masked_class_and_leaves_the_rest():
     assert out[60, 60, 0] > out[60, 60, 2]  # fat: yellow
     assert np.array_equal(out[90:, :], img[90:, :])  # outside the masks: untouched
     assert np.array_equal(img, np.full_like(img, 100))  # input not modified
+
+
+def test_tinting_in_two_steps_draws_the_same_image():
+    """A capture tints the scene masks before its pose, ``deformed`` after it: the same overlay."""
+    img = np.random.default_rng(3).integers(0, 255, (100, 120, 3), dtype=np.uint8)
+    m = _Masks(100, 120)
+    m.deformed = np.zeros((100, 120), bool)
+    m.deformed[20:60, 30:50] = True  # overlaps both
+    first, shown = tint_masked_regions(img, m, ("instrument", "fat"))
+    second, more = tint_masked_regions(first, m, ("deformed",))
+    label_masked_regions(second, shown + more)
+    assert shown + more == ["instrument", "fat", "deformed"]
+    assert np.array_equal(second, draw_masked_regions(img, m))
 
 
 def test_masked_points_go_into_the_scene_as_a_point_cloud():

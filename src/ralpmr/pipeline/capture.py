@@ -197,30 +197,54 @@ def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[R
     return reg.updated(fit=fit, **summary), residuals
 
 
-def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None) -> np.ndarray:
-    """The overlay of the registration on the left image (no structures when it failed)."""
+def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None, base=None) -> np.ndarray:
+    """The overlay of the registration on the left image (no structures when it failed).
+
+    *base* is :func:`ralpmr.pipeline.render.overlay_base`, when made while the registration ran.
+    """
     from .render import overlay_image
 
     preop = inputs.preop if reg.ok else None
-    return overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks)
+    return overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks, base)
+
+
+def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | None, capture_id: str):
+    from .render import texture_of, unposed_scene
+
+    extras = {"case_id": inputs.case.case_id, "capture_id": capture_id, "software": f"ralpmr {__version__}"}
+    surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
+    return unposed_scene(inputs.left_rgb.shape[1::-1], preop, inputs.calib, surface, extras)
 
 
 def scene_stage(
-    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points=None
+    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points=None, unposed=None
 ) -> bytes:
-    """The capture scene (GLB bytes): display meshes where registered, the textured stereo surface."""
-    from .render import scene_glb, texture_of
+    """The capture scene (GLB bytes): display meshes where registered, the textured stereo surface.
 
-    extras = {
-        "case_id": inputs.case.case_id,
-        "capture_id": capture_id,
-        "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "software": f"ralpmr {__version__}",
-        "registration_status": reg.status,
-    }
-    surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
-    preop = inputs.preop if reg.ok else None
-    return scene_glb(inputs.left_rgb.shape[1::-1], preop, reg.T, inputs.calib, surface, extras, masked_points)
+    *unposed* is the scene with the pre-op structures built while the registration ran
+    (:func:`before_pose`); a failed registration's scene is built here, without them.
+    """
+    from .render import posed_glb
+
+    if unposed is None or not reg.ok:
+        unposed = _unposed_scene(inputs, rec, inputs.preop if reg.ok else None, capture_id)
+    extras = {"registration_status": reg.status, "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    return posed_glb(unposed, reg.T, masked_points, extras)
+
+
+def before_pose(inputs: CaptureInputs, rec: Reconstruction, masks, capture_id: str):
+    """What scene and overlay need that the pose doesn't change, made while the registration runs.
+
+    Returns ``(unposed scene, overlay base)``: the scene with the pre-op structures and the
+    stereo surface encoded (:func:`ralpmr.pipeline.render.unposed_scene`) and the left image
+    with the scene masks tinted (:func:`ralpmr.pipeline.render.overlay_base`); the pre-op's
+    :attr:`~ralpmr.pipeline.records.Preop.outline_topology` is computed on the way.
+    """
+    from .render import overlay_base
+
+    base = overlay_base(inputs.left_rgb, masks)
+    _ = inputs.preop.outline_topology
+    return _unposed_scene(inputs, rec, inputs.preop, capture_id), base
 
 
 def _with_history(reg: Registration, source: str) -> Registration:
@@ -247,8 +271,8 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t
 
 
-def _overlay_png(inputs: CaptureInputs, reg: Registration, masks) -> bytes:
-    return encode_png(overlay_stage(inputs, reg, masks))
+def _overlay_png(inputs: CaptureInputs, reg: Registration, masks, base) -> bytes:
+    return encode_png(overlay_stage(inputs, reg, masks, base))
 
 
 def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstruction, capture_id: str):
@@ -261,18 +285,19 @@ def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstr
     return reg, residuals, histogram_png(capture_id, residuals)
 
 
-def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_points, timings):
+def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_points, timings, before):
     """Overlay ∥ score + histogram ∥ scene after the registration: ``(registration, residuals, revision files)``.
 
-    The overlay and the scoring run in *pool* while this thread builds the scene; ``surface.npz``
-    (it holds the masked points), the scene and the overlay are written in the background as
-    each is ready.
+    The overlay and the scoring run in *pool* while this thread poses the scene (*before* is
+    :func:`before_pose`); ``surface.npz`` (it holds the masked points), the scene and the
+    overlay are written in the background as each is ready.
     """
-    overlay_f = pool.submit(_timed, _overlay_png, inputs, reg, masks)
+    unposed, base = before
+    overlay_f = pool.submit(_timed, _overlay_png, inputs, reg, masks, base)
     score_f = pool.submit(_score_and_histogram, reg, inputs, rec, new.capture_id)
     if len(rec.faces):
         new.write_soon({SURFACE: surface_npz(rec.points, rec.faces, rec.uv, masked_points)})
-    glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points)
+    glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points, unposed)
     new.write_soon({"scene.glb": glb}, revision=True)  # on disk while the overlay is drawn
     overlay, timings["overlay"] = overlay_f.result()
     new.write_soon({"overlay.png": overlay}, revision=True)
@@ -348,10 +373,12 @@ def run_capture(
         try:
             with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
                 new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
+                before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id)
                 reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
                 lap("register")
+                before, timings["before_pose"] = before_f.result()
                 reg, residuals, revision = _draw(
-                    pool, new, inputs, rec, _with_history(reg, source), masks, masked, timings
+                    pool, new, inputs, rec, _with_history(reg, source), masks, masked, timings, before
                 )
                 for stage in ("scene", "overlay"):  # they ran side by side
                     steps.next(stage)

@@ -17,6 +17,7 @@ as read-only.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -66,6 +67,17 @@ class Preop:
     def scene_meshes(self) -> DisplayMeshes | dict[str, Mesh]:
         """What a capture scene draws: :attr:`display`, else the full models (decimated per scene)."""
         return self.display if self.display is not None else self.meshes
+
+    @cached_property
+    def outline_topology(self) -> dict[str, tuple[np.ndarray, ...]]:
+        """:func:`ralpmr.scene.overlay.edge_topology` of each mesh the overlay outlines.
+
+        It depends on the faces only: computed once per pre-op (``ralpmr serve`` keeps the
+        record in memory), while the capture's registration runs.
+        """
+        from ..scene.overlay import OUTLINED_STRUCTURES, edge_topology
+
+        return {k: edge_topology(F) for k, (_, F) in self.meshes.items() if k in OUTLINED_STRUCTURES or k in self.tumours}
 
     @property
     def prostate_points(self) -> np.ndarray:

@@ -16,10 +16,10 @@ from ..register.result import INLIER_THRESHOLD_MM
 from ..transforms import apply_transform
 from .records import Preop
 
-#: structures drawn on the overlay (others are in the scene only)
-OVERLAY_ORGANS = ("prostate", "urethra", "nvb_left", "nvb_right")
 #: image files whose own bytes the scene embeds as its texture (no re-encoding of 1.3 MP)
 EMBEDDABLE = (".png", ".jpg", ".jpeg")
+#: the scene understanding's masks, tinted before the pose is known (``deformed`` is the registration's)
+SCENE_MASKS = ("instrument", "fat", "blood", "smoke", "specular")
 
 
 def texture_of(left_path: Path, left_rgb):
@@ -36,23 +36,86 @@ def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
     return {k: (apply_transform(T_mri_to_camera, v), f) for k, (v, f) in meshes.items()}
 
 
+def overlay_base(left_rgb, masks=None) -> tuple[np.ndarray, list[str]]:
+    """What the overlay draws before the pose is known: the left image with the scene masks tinted.
+
+    Returns ``(image, the masks tinted)``: *left_rgb* itself without *masks*, else a new image.
+    """
+    from ..scene.masked import tint_masked_regions
+
+    if masks is None:
+        return np.asarray(left_rgb), []
+    return tint_masked_regions(left_rgb, masks, SCENE_MASKS)
+
+
 def overlay_image(
-    left_rgb, preop: Preop | None, T_mri_to_camera, calib: StereoCalibration, status: str, reason: str, masks=None
+    left_rgb,
+    preop: Preop | None,
+    T_mri_to_camera,
+    calib: StereoCalibration,
+    status: str,
+    reason: str,
+    masks=None,
+    base: tuple[np.ndarray, list[str]] | None = None,
 ) -> np.ndarray:
     """The overlay: the pre-op structures the surgeon needs, drawn on the left image (RGB).
 
     *preop* None draws no structures (a failed registration: the banner says why); *masks*
     (:class:`ralpmr.stereo.segment.SceneMasks`) tint what scene understanding kept out.
+    *base* is :func:`overlay_base` of *left_rgb* and *masks* when already made.
     """
-    from ..scene.masked import draw_masked_regions
-    from ..scene.overlay import render_overlay
+    from ..scene.masked import label_masked_regions, tint_masked_regions
+    from ..scene.overlay import OUTLINED_STRUCTURES, render_overlay
 
+    image, shown = overlay_base(left_rgb, masks) if base is None else base
+    if masks is not None:
+        image, deformed = tint_masked_regions(image, masks, ("deformed",))
+        label_masked_regions(image, shown + deformed)
     meshes = {} if preop is None else preop.meshes
-    drawn = {k: v for k, v in meshes.items() if k in OVERLAY_ORGANS or k.startswith("tumor_")}
-    base = left_rgb if masks is None else draw_masked_regions(left_rgb, masks)
+    drawn = {k: v for k, v in meshes.items() if k in OUTLINED_STRUCTURES or k.startswith("tumor_")}
     return render_overlay(
-        base, _camera_meshes(drawn, T_mri_to_camera), calib.left.K, calib.left.dist, status=status, reason=reason
+        image,
+        _camera_meshes(drawn, T_mri_to_camera),
+        calib.left.K,
+        calib.left.dist,
+        status=status,
+        reason=reason,
+        topology=None if preop is None else preop.outline_topology,
     )
+
+
+def unposed_scene(image_size, preop: Preop | None, calib: StereoCalibration, surface=None, extras=None):
+    """The capture scene before its pose (:class:`~ralpmr.scene.builder.SceneBuilder`), its meshes encoded.
+
+    Pre-op display meshes, stereo surface and endoscope camera: what a capture builds while
+    its registration runs.  *surface* is ``(points, faces, uv, texture)`` of the stereo
+    surface (camera mm) or None.  :func:`posed_glb` finishes it.
+    """
+    from ..scene.rules import build_capture_scene
+
+    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
+    scene = build_capture_scene(
+        {} if preop is None else preop.scene_meshes,
+        np.eye(4),
+        surface,
+        extras or {},
+        camera_matrix=calib.left.K,
+        image_size=image_size,
+    )
+    scene.prepare()
+    return scene
+
+
+def posed_glb(scene, T_mri_to_camera, masked_points=None, extras: dict | None = None) -> bytes:
+    """GLB bytes of an :func:`unposed_scene` at *T_mri_to_camera*, with the *masked_points* (camera mm)."""
+    from ..scene.masked import add_masked_points
+    from ..scene.rules import set_capture_pose
+
+    set_capture_pose(scene, T_mri_to_camera)
+    scene.update_extras(extras or {})
+    if masked_points is not None and len(masked_points):
+        add_masked_points(scene, masked_points)
+    return scene.to_glb()
 
 
 def scene_glb(
@@ -66,24 +129,10 @@ def scene_glb(
 ) -> bytes:
     """The capture scene (GLB bytes): pre-op display meshes, stereo surface, endoscope camera.
 
-    *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None;
-    *masked_points* (camera mm) are what scene understanding kept out, as a point cloud.
+    :func:`unposed_scene` and :func:`posed_glb` in one call; *masked_points* (camera mm) are
+    what scene understanding kept out, as a point cloud.
     """
-    from ..scene.masked import add_masked_points
-    from ..scene.rules import build_capture_scene
-
-    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
-    scene = build_capture_scene(
-        {} if preop is None else preop.scene_meshes,
-        T_mri_to_camera,
-        surface,
-        extras or {},
-        camera_matrix=calib.left.K,
-        image_size=image_size,
-    )
-    if masked_points is not None and len(masked_points):
-        add_masked_points(scene, masked_points)
-    return scene.to_glb()
+    return posed_glb(unposed_scene(image_size, preop, calib, surface, extras), T_mri_to_camera, masked_points)
 
 
 def render_outputs(

@@ -90,6 +90,11 @@ class Document:
     samplers: list[dict] = field(default_factory=list)
     used_unlit: bool = False
 
+    def copy(self) -> Document:
+        """A copy to append to (the arrays' items, never changed once appended, are shared)."""
+        lists = {k: list(getattr(self, k)) for k in ("materials", "meshes", "textures", "images", "samplers")}
+        return Document(buf=self.buf.copy(), used_unlit=self.used_unlit, **lists)
+
 
 def _unit(n: np.ndarray) -> np.ndarray:
     n = np.asarray(n, dtype=float)

@@ -62,6 +62,7 @@ class SceneBuilder:
         self._meshes: dict[int, MeshRecord] = {}
         self._cameras: list[dict] = []
         self._texture_bytes: dict[tuple[int, str], tuple[bytes, str]] = {}
+        self._prepared: tuple[tuple, Document, GlbSummary, dict[int, int | None]] | None = None
         self.last_summary: GlbSummary | None = None
 
     # ---- nodes
@@ -92,6 +93,19 @@ class SceneBuilder:
         """Merge *extras* (sanitised) into node *node_id*'s ``extras``."""
         node = self._nodes[node_id]
         node["extras"] = {**node.get("extras", {}), **sanitize_extras(dict(extras))}
+
+    def set_node_matrix(self, node_id: int, matrix) -> None:
+        """Set (or, with the identity, remove) node *node_id*'s matrix; encoded meshes stay valid."""
+        node = self._nodes[node_id]
+        m = glb.matrix_list(matrix)
+        if m is None:
+            node.pop("matrix", None)
+        else:
+            node["matrix"] = m
+
+    def update_extras(self, extras: dict) -> None:
+        """Merge *extras* (sanitised) into the scene's ``extras``."""
+        self.extras.update(sanitize_extras(dict(extras)))
 
     def node_id(self, name: str) -> int:
         """Id of the first node called *name* (KeyError if none)."""
@@ -300,6 +314,39 @@ class SceneBuilder:
 
     # ---- encoding
 
+    def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> None:
+        """Encode the meshes added so far, so that :meth:`to_glb` only encodes what comes after.
+
+        What a capture can build before its pose is known (the structures under a node whose
+        matrix is set later, the textured surface) is encoded while the registration runs.
+        Node matrices and extras may change afterwards; meshes added later (point clouds,
+        wireframes) are encoded by :meth:`to_glb`.  Adding a triangle mesh changes the budget's
+        shares, so :meth:`to_glb` then encodes everything again.  The bytes are the same as
+        without :meth:`prepare`.
+        """
+        records, decimated = self._decimated_records(max_triangles, decimation)
+        doc = Document()
+        summary = GlbSummary(decimated=decimated, max_triangles=max_triangles)
+        meshes = {nid: self._encode_record(rec, doc, summary) for nid, rec in sorted(records.items())}
+        self._prepared = (self._budget_key(max_triangles, decimation), doc, summary, meshes)
+
+    def _budget_key(self, max_triangles: int | None, decimation: str) -> tuple:
+        return (max_triangles, decimation, tuple(self.triangle_counts().items()))
+
+    def _encoded_meshes(self, max_triangles: int | None, decimation: str) -> tuple[Document, GlbSummary, dict]:
+        """Every mesh encoded (what :meth:`prepare` encoded reused): ``(document, summary, node -> mesh)``."""
+        prepared = self._prepared
+        if prepared is not None and prepared[0] == self._budget_key(max_triangles, decimation):
+            _, done, done_summary, done_meshes = prepared
+            doc, summary, meshes = done.copy(), replace(done_summary, decimated=dict(done_summary.decimated)), dict(done_meshes)
+            records = {nid: r for nid, r in self._meshes.items() if nid not in meshes}
+        else:
+            records, decimated = self._decimated_records(max_triangles, decimation)
+            doc, summary, meshes = Document(), GlbSummary(decimated=decimated, max_triangles=max_triangles), {}
+        for nid, rec in sorted(records.items()):  # node order: the same buffer layout either way
+            meshes[nid] = self._encode_record(rec, doc, summary)
+        return doc, summary, meshes
+
     def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> bytes:
         """Encode the scene as GLB bytes.
 
@@ -314,10 +361,8 @@ class SceneBuilder:
             or ``"quadric"`` (Open3D, nicer but slower; textured meshes always use clustering).
         """
         t0 = time.perf_counter()
-        records, decimated = self._decimated_records(max_triangles, decimation)
-        doc = Document()
-        summary = GlbSummary(decimated=decimated, max_triangles=max_triangles)
-        nodes_json = [self._node_json(nid, records.get(nid), doc, summary) for nid in range(len(self._nodes))]
+        doc, summary, meshes = self._encoded_meshes(max_triangles, decimation)
+        nodes_json = [self._node_json(nid, meshes.get(nid)) for nid in range(len(self._nodes))]
         gltf = self._gltf_json(nodes_json, doc, summary)
         if doc.buf.length:
             gltf["buffers"] = [{"byteLength": doc.buf.length}]
@@ -325,7 +370,7 @@ class SceneBuilder:
         summary.n_bytes = len(data)
         summary.seconds = time.perf_counter() - t0
         self.last_summary = summary
-        (log.info if decimated else log.debug)("scene: %s", summary.describe())
+        (log.info if summary.decimated else log.debug)("scene: %s", summary.describe())
         return data
 
     def write_glb(
@@ -338,24 +383,27 @@ class SceneBuilder:
         self.last_summary.path = Path(path)
         return self.last_summary
 
-    def _node_json(self, nid: int, rec: MeshRecord | None, doc: Document, summary: GlbSummary) -> dict:
+    def _node_json(self, nid: int, mesh: int | None) -> dict:
         node = self._nodes[nid]
         nj = {k: v for k, v in node.items() if not k.startswith("_") and k != "children"}
         if node["children"]:
             nj["children"] = list(node["children"])
-        if rec is None:
-            return nj
+        if mesh is not None:
+            nj["mesh"] = mesh
+        return nj
+
+    def _encode_record(self, rec: MeshRecord, doc: Document, summary: GlbSummary) -> int | None:
+        """Encode one mesh record into *doc*; its index in ``doc.meshes`` (None when no geometry is left)."""
         encoded = encode_primitive(rec, doc, summary, self._texture_bytes)
         if encoded is None:
             log.warning("scene: %s has no geometry left; written as an empty node", rec.name)
-            return nj
+            return None
         prim, mat = encoded
         doc.used_unlit |= UNLIT in mat.get("extensions", {})
         doc.materials.append(mat)
         prim["material"] = len(doc.materials) - 1
         doc.meshes.append({"name": rec.name, "primitives": [prim]})
-        nj["mesh"] = len(doc.meshes) - 1
-        return nj
+        return len(doc.meshes) - 1
 
     def _gltf_json(self, nodes_json: list[dict], doc: Document, summary: GlbSummary) -> dict[str, Any]:
         scene_extras = dict(self.extras)

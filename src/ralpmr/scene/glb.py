@@ -53,6 +53,12 @@ class GlbBuffer:
         self.views: list[dict] = []
         self.accessors: list[dict] = []
 
+    def copy(self) -> GlbBuffer:
+        """A copy to append to (the parts and records already in it are shared)."""
+        out = GlbBuffer()
+        out.parts, out.length, out.views, out.accessors = list(self.parts), self.length, list(self.views), list(self.accessors)
+        return out
+
     def view(self, data: bytes, target: int | None = None) -> int:
         """Append *data* as a new bufferView; returns its index."""
         pad = (-self.length) % 4

@@ -34,11 +34,26 @@ def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, lab
     label
         Write "masked: instrument, fat, …" in the bottom-left corner.
     """
+    out, shown = tint_masked_regions(overlay_rgb, masks, alpha=alpha)
+    if label:
+        label_masked_regions(out, shown)
+    return out
+
+
+def tint_masked_regions(
+    overlay_rgb: np.ndarray, masks, names=tuple(MASK_COLOURS), alpha: float = 0.35
+) -> tuple[np.ndarray, list[str]]:
+    """:func:`draw_masked_regions` without the label, for the masks *names* only: ``(new image, names shown)``.
+
+    A capture tints the scene understanding's masks while its registration runs and the
+    ``deformed`` one (the registration's own) afterwards; in :data:`MASK_COLOURS` order
+    either way, so the image is the same.
+    """
     import cv2
 
     out = np.array(overlay_rgb, dtype=np.uint8, copy=True)
     shown = []
-    for name, colour in MASK_COLOURS.items():
+    for name in (n for n in MASK_COLOURS if n in names):
         m = getattr(masks, name, None)
         if m is None or not np.any(m):
             continue
@@ -46,25 +61,33 @@ def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, lab
         if m.shape != out.shape[:2]:
             continue
         shown.append(name)
+        colour = MASK_COLOURS[name]
         region = out[m].astype(np.float32)
         out[m] = np.round(region * (1 - alpha) + np.asarray(colour, np.float32) * alpha).astype(np.uint8)
         contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(
             out, contours, -1, tuple(int(c) for c in colour), max(1, out.shape[1] // 640), lineType=cv2.LINE_AA
         )
-    if label and shown:
-        h, w = out.shape[:2]
-        scale = max(0.4, w / 1800.0)
-        text = "masked (not fitted): " + ", ".join(shown)
-        font, thick = cv2.FONT_HERSHEY_SIMPLEX, max(1, int(round(scale * 2)))
-        # A darkened box behind one white text, as the structure legend does: OpenCV 5 fonts widen with
-        # the stroke thickness, so a thick dark outline under thin text no longer lines up with it.
-        (tw, th), base = cv2.getTextSize(text, font, scale, thick)
-        x0, y1 = 4, h - 4
-        box = out[max(0, y1 - th - base - 12) : y1, x0 : min(w, x0 + tw + 12)]
-        box[:] = (box.astype(np.float32) * 0.45).astype(np.uint8)
-        cv2.putText(out, text, (x0 + 6, y1 - base - 6), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
-    return out
+    return out, shown
+
+
+def label_masked_regions(out: np.ndarray, shown: list[str]) -> None:
+    """Write "masked (not fitted): …" with the masks *shown* in the bottom-left corner of *out* (in place)."""
+    import cv2
+
+    if not shown:
+        return
+    h, w = out.shape[:2]
+    scale = max(0.4, w / 1800.0)
+    text = "masked (not fitted): " + ", ".join(shown)
+    font, thick = cv2.FONT_HERSHEY_SIMPLEX, max(1, int(round(scale * 2)))
+    # A darkened box behind one white text, as the structure legend does: OpenCV 5 fonts widen with
+    # the stroke thickness, so a thick dark outline under thin text no longer lines up with it.
+    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+    x0, y1 = 4, h - 4
+    box = out[max(0, y1 - th - base - 12) : y1, x0 : min(w, x0 + tw + 12)]
+    box[:] = (box.astype(np.float32) * 0.45).astype(np.uint8)
+    cv2.putText(out, text, (x0 + 6, y1 - base - 6), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
 
 
 def add_masked_points(
@@ -91,4 +114,4 @@ def add_masked_points(
     return nid
 
 
-__all__ = ["MASK_COLOURS", "draw_masked_regions", "add_masked_points"]
+__all__ = ["MASK_COLOURS", "draw_masked_regions", "tint_masked_regions", "label_masked_regions", "add_masked_points"]

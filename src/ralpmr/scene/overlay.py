@@ -29,6 +29,7 @@ from .images import as_rgb_image, encode_png, write_png
 
 __all__ = [
     "OUTLINED_STRUCTURES",
+    "edge_topology",
     "project_points",
     "silhouette_mask",
     "silhouette_contours",
@@ -64,7 +65,7 @@ def _projected_mesh(vertices_cam, faces, K, dist) -> tuple[np.ndarray, np.ndarra
     return np.clip(np.nan_to_num(P), -1e5, 1e5), F
 
 
-def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
+def edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
     """Edges of a face array, split into manifold pairs and the rest.
 
     Returns ``(a, b, o1, o2, other)``: for each edge shared by exactly two faces
@@ -72,7 +73,8 @@ def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
     ``other`` ``(K, 2)``, the boundary and non-manifold edges.  Each edge key
     carries its position in its low digits, so one plain sort (no argsort, no
     stable sort) groups equal edges in input order: ~2.3x faster than a stable
-    argsort, which lets every render compute it afresh instead of caching it.
+    argsort.  It depends on the faces only: a capture takes it from its pre-op
+    (:attr:`ralpmr.pipeline.records.Preop.outline_topology`, once per case).
     """
     F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
     f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
@@ -97,7 +99,7 @@ def _edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
     return (lo[e1], hi[e1], o[e1], o[e2], np.stack([lo[single], hi[single]], axis=1))
 
 
-def _outline_edges(P: np.ndarray, F: np.ndarray) -> np.ndarray:
+def _outline_edges(P: np.ndarray, F: np.ndarray, topology=None) -> np.ndarray:
     """Edges ``(E, 2)`` that can lie on the projected silhouette.
 
     An interior edge is on the silhouette only where the surface folds over in
@@ -106,7 +108,7 @@ def _outline_edges(P: np.ndarray, F: np.ndarray) -> np.ndarray:
     depend on the faces' winding, and keeping extra edges is harmless (they
     lie inside the silhouette), so it errs on the side of keeping.
     """
-    a, b, o1, o2, other = _edge_topology(F)
+    a, b, o1, o2, other = edge_topology(F) if topology is None else topology
     pa = P[a]
     d = P[b] - pa
     q1, q2 = P[o1] - pa, P[o2] - pa
@@ -116,7 +118,9 @@ def _outline_edges(P: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.concatenate([np.stack([a[fold], b[fold]], axis=1), other])
 
 
-def _union_mask(P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
+def _union_mask(
+    P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int], topology=None
+) -> tuple[np.ndarray, tuple[int, int]]:
     """Mask of the union of the projected faces within their bounding box on the canvas.
 
     Returns ``(mask, (x0, y0))``: a uint8 mask (255 inside) covering the faces'
@@ -143,7 +147,7 @@ def _union_mask(P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int]) -> tup
     canvas = np.zeros((rh, rw), np.uint8)
     scale = 1 << _SHIFT
     offset = np.array([x0, y0], float)
-    E = _outline_edges(P, F)
+    E = _outline_edges(P, F, topology)
     segs = np.round((P[E] - offset) * scale).astype(np.int32)  # (E, 2, 2)
     cv2.polylines(canvas, list(segs), False, 255, 1, cv2.LINE_8, _SHIFT)
     if (x0, y0, x1, y1) != (bx0, by0, bx1, by1):
@@ -191,18 +195,21 @@ def silhouette_mask(vertices_cam, faces, K, dist, image_size) -> np.ndarray:
     return full[_MARGIN : _MARGIN + h, _MARGIN : _MARGIN + w]
 
 
-def silhouette_contours(vertices_cam, faces, K, dist, image_size) -> list[np.ndarray]:
+def silhouette_contours(vertices_cam, faces, K, dist, image_size, topology=None) -> list[np.ndarray]:
     """Outer contours of the projected mesh as ``(P, 2)`` int pixel arrays.
 
     Contours may run slightly outside the image (by up to a few pixels) where
     the structure leaves the field of view, so they are never drawn along the
-    image edge.
+    image edge.  *topology* is :func:`edge_topology` of *faces*, when known (used while
+    every face projects).
     """
     import cv2
 
     w, h = int(image_size[0]), int(image_size[1])
     P, F = _projected_mesh(vertices_cam, faces, K, dist)
-    roi, (x0, y0) = _union_mask(P, F, (h + 2 * _MARGIN, w + 2 * _MARGIN))
+    if topology is not None and len(F) != len(np.asarray(faces).reshape(-1, 3)):
+        topology = None  # faces behind the camera were dropped
+    roi, (x0, y0) = _union_mask(P, F, (h + 2 * _MARGIN, w + 2 * _MARGIN), topology)
     if roi.size == 0 or not roi.any():
         return []
     contours, _ = cv2.findContours(roi, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -315,6 +322,7 @@ def render_overlay(
     structures=None,
     thickness: int | None = None,
     legend: bool = True,
+    topology: dict | None = None,
 ) -> np.ndarray:
     """The left image with the registered structures' outlines, or a failure banner.
 
@@ -341,6 +349,9 @@ def render_overlay(
         Outline width in pixels (default scales with the image, 2 px at 1024 rows).
     legend : bool
         Draw a legend of the outlined structures in the top-left corner.
+    topology : dict, optional
+        ``organ -> edge_topology(faces)`` of the meshes, when known (it depends on the
+        faces only).
 
     Returns
     -------
@@ -364,7 +375,7 @@ def render_overlay(
     entries = []
     for name in names:
         V, F = meshes[name]
-        contours = silhouette_contours(V, F, K, dist, (w, h))
+        contours = silhouette_contours(V, F, K, dist, (w, h), (topology or {}).get(name))
         color = _rgb255(organ_color(name))
         if contours:
             cv2.drawContours(

@@ -46,6 +46,7 @@ __all__ = [
     "T_LPS_TO_GLTF",
     "build_capture_scene",
     "build_planning_scene",
+    "set_capture_pose",
     "structure_style",
 ]
 
@@ -194,9 +195,7 @@ def build_capture_scene(
         └── stereo_surface  (textured, KHR_materials_unlit)
         endoscope  (glTF camera at the left camera centre)
     """
-    T = np.asarray(T_mri_to_camera, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"T_mri_to_camera must be a finite 4x4 matrix, got shape {T.shape}")
+    T = _checked_pose(T_mri_to_camera)
     display = _as_display(organ_meshes)
     sb = SceneBuilder(_base_extras(extras, "capture"))
     root_extras = {
@@ -204,14 +203,33 @@ def build_capture_scene(
         "to_gltf": "diag(0.001, -0.001, -0.001): metres, y up, -z forward",
     }
     root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF, extras=root_extras)
-    preop_extras = {"frame": "MRI (DICOM LPS), mm", "T_mri_to_camera": T.tolist()}
-    preop = sb.add_node("preop", matrix=T, parent=root, extras=preop_extras)
+    preop = sb.add_node("preop", parent=root, extras={"frame": "MRI (DICOM LPS), mm"})
+    set_capture_pose(sb, T)
     _add_structures(sb, display, preop)
     image_hw = _add_surface(sb, root, surface, texture_format) if surface is not None else None
     if image_size is not None:
         image_hw = (int(image_size[1]), int(image_size[0]))
     _add_endoscope(sb, camera_matrix, image_hw)
     return sb
+
+
+def _checked_pose(T_mri_to_camera) -> np.ndarray:
+    T = np.asarray(T_mri_to_camera, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_mri_to_camera must be a finite 4x4 matrix, got shape {T.shape}")
+    return T
+
+
+def set_capture_pose(sb: SceneBuilder, T_mri_to_camera) -> None:
+    """Put the pre-op structures of a capture scene at *T_mri_to_camera* (the ``preop`` node's matrix).
+
+    The pose is only the node's matrix and extras, so a scene built and encoded
+    (:meth:`SceneBuilder.prepare`) before the registration ends gets its pose afterwards.
+    """
+    T = _checked_pose(T_mri_to_camera)
+    preop = sb.node_id("preop")
+    sb.set_node_matrix(preop, T)
+    sb.set_node_extras(preop, {"T_mri_to_camera": T.tolist()})
 
 
 def build_planning_scene(organ_meshes: dict | DisplayMeshes, extras: dict | None = None) -> SceneBuilder:
