@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..register.result import residual_summary
+from ..register.result import INLIER_THRESHOLD_MM, residual_summary
 
 if TYPE_CHECKING:
     from .records import Preop
@@ -19,7 +19,10 @@ def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.
     so the same transform always gets the same numbers (a zero nudge changes none).  The
     distance is the registration's own (:func:`ralpmr.register.fuzzy.surface_residuals`:
     point-to-plane to the nearest pre-op surface point, plain distance off the model's
-    edge), on every point: one k-d tree query, milliseconds.
+    edge), on every point: one k-d tree query bounded by the inlier threshold, milliseconds.
+    What is farther than the threshold is not on the gland: those residuals are the
+    threshold itself (the summary and the histogram use only the points under it, and a
+    bounded search is ~2.5x faster on a capture, where most points lie on other tissue).
 
     Parameters
     ----------
@@ -38,7 +41,8 @@ def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.
         :func:`ralpmr.register.result.residual_summary` (inlier mean/median/p95, inlier
         fraction); NaN values become None so the dict is JSON-ready.
     residuals : (N,) array
-        Distance of every point to the registered prostate surface, mm.
+        Distance of every point to the registered prostate surface, mm, at most
+        :data:`~ralpmr.register.result.INLIER_THRESHOLD_MM`.
     """
     from ..register.fuzzy import surface_residuals
 
@@ -51,6 +55,8 @@ def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.
             np.asarray(preop.prostate_points, float),
             np.asarray(preop.prostate_normals, float),
             pts,
+            below_mm=INLIER_THRESHOLD_MM,
         )
+        residuals = np.minimum(residuals, INLIER_THRESHOLD_MM)
     summary = {k: (float(v) if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()}
     return summary, residuals
