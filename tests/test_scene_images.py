@@ -36,3 +36,23 @@ def test_png_of_a_smooth_image_is_compressed_and_every_level_decodes():
         assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1], rgb)
         sizes.append(len(data))
     assert sizes[1] < rgb.nbytes / 10  # the Up filter makes these rows nearly constant
+
+
+@pytest.mark.parametrize("level", [0, 1, 3])
+def test_png_deflated_in_two_halves_decodes_to_the_same_pixels(level):
+    """The top half deflated in a pool, the bottom here: one valid zlib stream (decoders check the Adler-32)."""
+    import zlib
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(level)
+    rgb = np.repeat(rng.integers(0, 256, (97, 1, 3), dtype=np.uint8), 130, axis=1)
+    rgb[40:60, 10:90] = rng.integers(0, 256, (20, 80, 3), dtype=np.uint8)
+    with ThreadPoolExecutor(1) as pool:
+        data = encode_png(rgb, level, pool=pool)
+    assert data != encode_png(rgb, level)  # really the two-stream encoding
+    assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1], rgb)
+    with Image.open(io.BytesIO(data)) as im:
+        im.load()
+        assert np.array_equal(np.asarray(im), rgb)
+    idat = data[33 + 8 : -12 - 4]  # after the signature + IHDR and the IDAT header; before its CRC and IEND
+    assert len(zlib.decompress(idat)) == 97 * (130 * 3 + 1)

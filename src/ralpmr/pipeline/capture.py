@@ -197,15 +197,16 @@ def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[R
     return reg.updated(fit=fit, **summary), residuals
 
 
-def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None, base=None) -> np.ndarray:
+def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None, base=None, pool=None) -> np.ndarray:
     """The overlay of the registration on the left image (no structures when it failed).
 
-    *base* is :func:`ralpmr.pipeline.render.overlay_base`, when made while the registration ran.
+    *base* is :func:`ralpmr.pipeline.render.overlay_base`, when made while the registration
+    ran; half the outlines are found in *pool*, when given.
     """
     from .render import overlay_image
 
     preop = inputs.preop if reg.ok else None
-    return overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks, base)
+    return overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks, base, pool)
 
 
 def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | None, capture_id: str):
@@ -271,8 +272,8 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t
 
 
-def _overlay_png(inputs: CaptureInputs, reg: Registration, masks, base) -> bytes:
-    return encode_png(overlay_stage(inputs, reg, masks, base))
+def _overlay_png(inputs: CaptureInputs, reg: Registration, masks, base, pool: Executor) -> bytes:
+    return encode_png(overlay_stage(inputs, reg, masks, base, pool), pool=pool)
 
 
 def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstruction, capture_id: str):
@@ -288,19 +289,20 @@ def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstr
 def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_points, timings, before):
     """Overlay ∥ score + histogram ∥ scene after the registration: ``(registration, residuals, revision files)``.
 
-    The overlay and the scoring run in *pool* while this thread poses the scene (*before* is
-    :func:`before_pose`); ``surface.npz`` (it holds the masked points), the scene and the
-    overlay are written in the background as each is ready.
+    The scoring runs in *pool* while this thread poses the scene (*before* is
+    :func:`before_pose`) and draws the overlay, half of its outlines and PNG in *pool* too;
+    the scene, ``surface.npz`` (it holds the masked points) and the overlay are written in
+    the background as each is ready.
     """
     unposed, base = before
-    overlay_f = pool.submit(_timed, _overlay_png, inputs, reg, masks, base)
     score_f = pool.submit(_score_and_histogram, reg, inputs, rec, new.capture_id)
-    if len(rec.faces):
-        new.write_soon({SURFACE: surface_npz(rec.points, rec.faces, rec.uv, masked_points)})
+    npz_f = pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points) if len(rec.faces) else None
     glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points, unposed)
     new.write_soon({"scene.glb": glb}, revision=True)  # on disk while the overlay is drawn
-    overlay, timings["overlay"] = overlay_f.result()
+    overlay, timings["overlay"] = _timed(_overlay_png, inputs, reg, masks, base, pool)
     new.write_soon({"overlay.png": overlay}, revision=True)
+    if npz_f is not None:
+        new.write_soon({SURFACE: npz_f.result()})
     reg, residuals, histogram = score_f.result()
     revision = {"scene.glb": glb, "overlay.png": overlay}
     if histogram is not None:

@@ -57,12 +57,14 @@ def overlay_image(
     reason: str,
     masks=None,
     base: tuple[np.ndarray, list[str]] | None = None,
+    pool=None,
 ) -> np.ndarray:
     """The overlay: the pre-op structures the surgeon needs, drawn on the left image (RGB).
 
     *preop* None draws no structures (a failed registration: the banner says why); *masks*
     (:class:`ralpmr.stereo.segment.SceneMasks`) tint what scene understanding kept out.
-    *base* is :func:`overlay_base` of *left_rgb* and *masks* when already made.
+    *base* is :func:`overlay_base` of *left_rgb* and *masks* when already made; half the
+    outlines are found in *pool*, when given (:func:`ralpmr.scene.overlay.render_overlay`).
     """
     from ..scene.masked import label_masked_regions, tint_masked_regions
     from ..scene.overlay import OUTLINED_STRUCTURES, render_overlay
@@ -81,6 +83,7 @@ def overlay_image(
         status=status,
         reason=reason,
         topology=None if preop is None else preop.outline_topology,
+        pool=pool,
     )
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import struct
+from concurrent.futures import Executor
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def _png_chunk(kind: bytes, data) -> bytes:
     return struct.pack(">I", len(data)) + kind + bytes(data) + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
 
 
-def encode_png(rgb, compression: int = 1) -> bytes:
+def encode_png(rgb, compression: int = 1, pool: Executor | None = None) -> bytes:
     """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed.
 
     Every row uses PNG's "Up" filter (its difference to the row above: one numpy
@@ -68,6 +69,11 @@ def encode_png(rgb, compression: int = 1) -> bytes:
     *compression* (0-3); it releases the GIL.  On the 1280x1024 demo overlay: 16 ms and
     2.30 MB, against 56 ms and 2.23 MB for OpenCV's fastest flags (zlib level 1,
     Huffman only, Up filter), whose Huffman coding alone is ~45 ms.
+
+    With a *pool*, the top half of the rows is deflated there while this thread deflates
+    the bottom half: two raw deflate streams, the first ending in a sync flush (byte-aligned,
+    not final), joined under one zlib header and the Adler-32 of all rows; the second half
+    starts without the first's dictionary (+0.01 % bytes).
     """
     from isal import isal_zlib
 
@@ -79,8 +85,21 @@ def encode_png(rgb, compression: int = 1) -> bytes:
     rows[0, 1:] = flat[0]
     np.subtract(flat[1:], flat[:-1], out=rows[1:, 1:])  # uint8 arithmetic wraps mod 256, as PNG's does
     header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit RGB, deflate, adaptive filters, no interlace
-    idat = isal_zlib.compress(rows, int(compression))
+    if pool is None or h < 64:
+        idat = isal_zlib.compress(rows, int(compression))
+    else:
+        top = pool.submit(_raw_deflate, rows[: h // 2], int(compression), False)
+        bottom = _raw_deflate(rows[h // 2 :], int(compression), True)
+        adler = struct.pack(">I", isal_zlib.adler32(rows))
+        idat = b"\x78\x01" + top.result() + bottom + adler  # zlib header: deflate, 32 kB window, fastest
     return _PNG_MAGIC + _png_chunk(b"IHDR", header) + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b"")
+
+
+def _raw_deflate(data: np.ndarray, level: int, last: bool) -> bytes:
+    from isal import isal_zlib
+
+    c = isal_zlib.compressobj(level, isal_zlib.DEFLATED, -15)
+    return c.compress(data) + c.flush(isal_zlib.Z_FINISH if last else isal_zlib.Z_SYNC_FLUSH)
 
 
 def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:

@@ -21,6 +21,8 @@ RGB ``uint8``.
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
+
 import numpy as np
 
 from ..organs import is_tumor, organ_color, organ_display_name
@@ -60,9 +62,11 @@ def _projected_mesh(vertices_cam, faces, K, dist) -> tuple[np.ndarray, np.ndarra
         return np.zeros((0, 2)), np.zeros((0, 3), np.int64)
     P = project_points(V, K, dist) + _MARGIN
     good = np.isfinite(P[:, 0])
-    F = F[good[F[:, 0]] & good[F[:, 1]] & good[F[:, 2]]]
+    if not good.all():
+        F = F[good[F[:, 0]] & good[F[:, 1]] & good[F[:, 2]]]
+        P = np.nan_to_num(P)
     # Keep coordinates well inside int32 after the sub-pixel shift.
-    return np.clip(np.nan_to_num(P), -1e5, 1e5), F
+    return np.clip(P, -1e5, 1e5), F
 
 
 def edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -109,11 +113,11 @@ def _outline_edges(P: np.ndarray, F: np.ndarray, topology=None) -> np.ndarray:
     lie inside the silhouette), so it errs on the side of keeping.
     """
     a, b, o1, o2, other = edge_topology(F) if topology is None else topology
-    pa = P[a]
-    d = P[b] - pa
-    q1, q2 = P[o1] - pa, P[o2] - pa
-    side1 = d[:, 0] * q1[:, 1] - d[:, 1] * q1[:, 0]
-    side2 = d[:, 0] * q2[:, 1] - d[:, 1] * q2[:, 0]
+    x, y = np.ascontiguousarray(P[:, 0]), np.ascontiguousarray(P[:, 1])  # 1-D gathers: ~3x faster than rows
+    ax, ay = x.take(a), y.take(a)
+    dx, dy = x.take(b) - ax, y.take(b) - ay
+    side1 = dx * (y.take(o1) - ay) - dy * (x.take(o1) - ax)
+    side2 = dx * (y.take(o2) - ay) - dy * (x.take(o2) - ax)
     fold = np.flatnonzero(side1 * side2 >= 0)
     return np.concatenate([np.stack([a[fold], b[fold]], axis=1), other])
 
@@ -136,10 +140,9 @@ def _union_mask(
         return nothing
     used = np.zeros(len(P), dtype=bool)
     used[F.reshape(-1)] = True
-    Pu = P[used]
-    blo, bhi = Pu.min(axis=0), Pu.max(axis=0)
-    bx0, by0 = int(np.floor(blo[0])) - 2, int(np.floor(blo[1])) - 2
-    bx1, by1 = int(np.ceil(bhi[0])) + 3, int(np.ceil(bhi[1])) + 3
+    xs, ys = P[used, 0], P[used, 1]  # per column: reductions along axis 0 of (N, 2) are slow
+    bx0, by0 = int(np.floor(xs.min())) - 2, int(np.floor(ys.min())) - 2
+    bx1, by1 = int(np.ceil(xs.max())) + 3, int(np.ceil(ys.max())) + 3
     x0, y0, x1, y1 = max(0, bx0), max(0, by0), min(cw, bx1), min(ch, by1)
     if x1 - x0 < 3 or y1 - y0 < 3:
         return nothing
@@ -214,6 +217,23 @@ def silhouette_contours(vertices_cam, faces, K, dist, image_size, topology=None)
         return []
     contours, _ = cv2.findContours(roi, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     return [c.reshape(-1, 2) + (x0 - _MARGIN, y0 - _MARGIN) for c in contours]
+
+
+def _silhouettes(meshes: dict, K, dist, image_size, topology: dict, pool: Executor | None) -> dict:
+    """``name -> silhouette_contours(...)``; with a *pool*, about half the faces' worth is done there."""
+
+    def contours(name: str) -> list[np.ndarray]:
+        V, F = meshes[name]
+        return silhouette_contours(V, F, K, dist, image_size, topology.get(name))
+
+    here, there, load = [], [], [0, 0]
+    for name in sorted(meshes, key=lambda k: -len(meshes[k][1])):
+        side = 0 if pool is None or load[0] <= load[1] else 1
+        (here, there)[side].append(name)
+        load[side] += len(meshes[name][1])
+    futures = {name: pool.submit(contours, name) for name in there} if pool is not None else {}
+    out = {name: contours(name) for name in here}
+    return {**out, **{name: f.result() for name, f in futures.items()}}
 
 
 def _rgb255(color) -> tuple[int, int, int]:
@@ -323,6 +343,7 @@ def render_overlay(
     thickness: int | None = None,
     legend: bool = True,
     topology: dict | None = None,
+    pool: Executor | None = None,
 ) -> np.ndarray:
     """The left image with the registered structures' outlines, or a failure banner.
 
@@ -352,6 +373,9 @@ def render_overlay(
     topology : dict, optional
         ``organ -> edge_topology(faces)`` of the meshes, when known (it depends on the
         faces only).
+    pool : Executor, optional
+        Half the structures' silhouettes (by faces) are found there while this thread finds
+        the others (numpy and OpenCV release the GIL); they are drawn in order either way.
 
     Returns
     -------
@@ -373,9 +397,9 @@ def render_overlay(
         names = [k for k in structures if k in meshes]
     lw = thickness or max(2, int(round(h / 512)))
     entries = []
+    outlines = _silhouettes({k: meshes[k] for k in names}, K, dist, (w, h), topology or {}, pool)
     for name in names:
-        V, F = meshes[name]
-        contours = silhouette_contours(V, F, K, dist, (w, h), (topology or {}).get(name))
+        contours = outlines[name]
         color = _rgb255(organ_color(name))
         if contours:
             cv2.drawContours(
