@@ -46,17 +46,32 @@ def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.
     """
     from ..register.fuzzy import surface_residuals
 
+    T = np.asarray(T_mri_to_camera, float)
+    model, normals = np.asarray(preop.prostate_points, float), np.asarray(preop.prostate_normals, float)
     pts = np.asarray(points, dtype=np.float32).astype(float).reshape(-1, 3)
-    if not len(pts):
-        residuals = np.empty(0)
-    else:
-        residuals = surface_residuals(
-            np.asarray(T_mri_to_camera, float),
-            np.asarray(preop.prostate_points, float),
-            np.asarray(preop.prostate_normals, float),
-            pts,
-            below_mm=INLIER_THRESHOLD_MM,
-        )
-        residuals = np.minimum(residuals, INLIER_THRESHOLD_MM)
+    residuals = np.full(len(pts), INLIER_THRESHOLD_MM)
+    near = _near_box(pts, model @ T[:3, :3].T + T[:3, 3])
+    if near.any():
+        found = surface_residuals(T, model, normals, pts[near], below_mm=INLIER_THRESHOLD_MM)
+        residuals[near] = np.minimum(found, INLIER_THRESHOLD_MM)
     summary = {k: (float(v) if np.isfinite(v) else None) for k, v in residual_summary(residuals).items()}
     return summary, residuals
+
+
+def _near_box(points: np.ndarray, model_cam: np.ndarray) -> np.ndarray:
+    """Points inside the registered model's bounding box grown by the bounded search's reach.
+
+    :func:`~ralpmr.register.fuzzy.surface_residuals` with ``below_mm`` searches
+    ``hypot(below_mm, 3)`` mm around each point: one outside the grown box has no model
+    point that close, and its residual is at least the threshold either way.  The box is
+    grown by 1 % more so that rounding can't leave out a point the search would reach.
+    """
+    if not len(points) or not len(model_cam):
+        return np.zeros(len(points), bool)
+    reach = 1.01 * float(np.hypot(INLIER_THRESHOLD_MM, 3.0))
+    near = np.ones(len(points), bool)
+    for axis in range(3):  # per column: a reduction along axis 0 of (N, 3) is slow
+        c = model_cam[:, axis]
+        p = points[:, axis]
+        near &= (p >= c.min() - reach) & (p <= c.max() + reach)
+    return near
