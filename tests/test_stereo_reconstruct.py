@@ -98,6 +98,21 @@ def test_result_fields_and_timings(phantom_rec):
     assert -160 <= lo < hi <= 160
 
 
+def test_the_mesh_made_afterwards_is_the_same(phantom_pair, phantom_rec):
+    """What the capture does (points first, mesh beside the registration) gives the same record."""
+    from ralpmr.stereo.reconstruct import mesh_surface
+
+    calib, left, right, _ = phantom_pair
+    points_only = reconstruct_stereo(left, right, calib, mesh=False)
+    assert len(points_only.faces) == 0 and "faces" not in points_only.counts and "mesh" not in points_only.timings_s
+    np.testing.assert_array_equal(points_only.points, phantom_rec.points)
+    meshed = mesh_surface(points_only)
+    np.testing.assert_array_equal(meshed.faces, phantom_rec.faces)
+    np.testing.assert_array_equal(meshed.uv, phantom_rec.uv)
+    assert meshed.counts == phantom_rec.counts and list(meshed.timings_s) == list(phantom_rec.timings_s)
+    assert len(points_only.faces) == 0  # not changed
+
+
 def test_full_range_search_agrees_with_adaptive_range(phantom_pair, phantom_rec):
     calib, left, right, depth = phantom_pair
     rec = reconstruct_stereo(left, right, calib, ReconstructionParams(adaptive_range=False))

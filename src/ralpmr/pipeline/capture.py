@@ -37,7 +37,7 @@ from .record import SURFACE, surface_npz
 from .records import Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
-from .write import NewCapture, capture_files, finishing_files, write_under_next_id
+from .write import NewCapture, capture_files, finishing_files, reconstruction_json, write_under_next_id
 
 log = get_logger("capture")
 
@@ -233,19 +233,23 @@ def scene_stage(
     return posed_glb(unposed, reg.T, masked_points, extras)
 
 
-def before_pose(inputs: CaptureInputs, rec: Reconstruction, masks, capture_id: str):
+def before_pose(inputs: CaptureInputs, rec: Reconstruction, masks, capture_id: str, params=None):
     """What scene and overlay need that the pose doesn't change, made while the registration runs.
 
-    Returns ``(unposed scene, overlay base)``: the scene with the pre-op structures and the
-    stereo surface encoded (:func:`ralpmr.pipeline.render.unposed_scene`) and the left image
-    with the scene masks tinted (:func:`ralpmr.pipeline.render.overlay_base`); the pre-op's
+    Returns ``(reconstruction, unposed scene, overlay base)``: the reconstruction with its
+    mesh (:func:`ralpmr.stereo.reconstruct.mesh_surface`; the registration needs only its
+    points), the scene with the pre-op structures and the meshed stereo surface encoded
+    (:func:`ralpmr.pipeline.render.unposed_scene`) and the left image with the scene masks
+    tinted (:func:`ralpmr.pipeline.render.overlay_base`); the pre-op's
     :attr:`~ralpmr.pipeline.records.Preop.outline_topology` is computed on the way.
     """
+    from ..stereo.reconstruct import mesh_surface
     from .render import overlay_base
 
+    rec = mesh_surface(rec, params)
     base = overlay_base(inputs.left_rgb, masks)
     _ = inputs.preop.outline_topology
-    return _unposed_scene(inputs, rec, inputs.preop, capture_id), base
+    return rec, _unposed_scene(inputs, rec, inputs.preop, capture_id), base
 
 
 def _with_history(reg: Registration, source: str) -> Registration:
@@ -375,10 +379,11 @@ def run_capture(
         try:
             with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
                 new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
-                before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id)
+                before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
                 reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
                 lap("register")
-                before, timings["before_pose"] = before_f.result()
+                (rec, *before), timings["before_pose"] = before_f.result()
+                new.write_soon({"reconstruction.json": reconstruction_json(rec)})
                 reg, residuals, revision = _draw(
                     pool, new, inputs, rec, _with_history(reg, source), masks, masked, timings, before
                 )
@@ -408,7 +413,7 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     left_rgb, right_rgb = load_stage(pair[0], pair[1], calib, pool)
     lap("load")
     seg_f = pool.submit(_timed, understand_scene_stage, left_rgb) if segment else None
-    rec = reconstruct_stereo(left_rgb, right_rgb, calib, params)
+    rec = reconstruct_stereo(left_rgb, right_rgb, calib, params, mesh=False)  # meshed beside the registration
     lap("reconstruct")
     preop, timings["preop"] = preop_f.result()
     masks = None

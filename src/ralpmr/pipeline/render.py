@@ -70,9 +70,13 @@ def overlay_image(
     from ..scene.overlay import OUTLINED_STRUCTURES, render_overlay
 
     image, shown = overlay_base(left_rgb, masks) if base is None else base
-    if masks is not None:
-        image, deformed = tint_masked_regions(image, masks, ("deformed",))
-        label_masked_regions(image, shown + deformed)
+    deformed_mask = None if masks is None else getattr(masks, "deformed", None)
+    if deformed_mask is not None and np.any(deformed_mask):
+        image, deformed = tint_masked_regions(image, masks, ("deformed",))  # a new image
+        shown = shown + deformed
+    elif shown:
+        image = image.copy()  # *base* stays as it was
+    label_masked_regions(image, shown)
     meshes = {} if preop is None else preop.meshes
     drawn = {k: v for k, v in meshes.items() if k in OUTLINED_STRUCTURES or k.startswith("tumor_")}
     return render_overlay(

@@ -181,12 +181,11 @@ class NewCapture:
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
-    """What a capture writes once, before its registration: the inputs, ``points.ply``, ``reconstruction.json``."""
-    return {
-        **input_files(left_path, right_path, calib),
-        "points.ply": points_ply(rec),
-        "reconstruction.json": reconstruction_json(rec),
-    }
+    """What a capture writes once, before its registration: the inputs and ``points.ply``.
+
+    ``reconstruction.json`` follows when the mesh is made (beside the registration).
+    """
+    return {**input_files(left_path, right_path, calib), "points.ply": points_ply(rec)}
 
 
 def write_under_next_id(case: Case, taken: NewCapture, revision: dict, then) -> tuple[str, Path]:

@@ -222,18 +222,19 @@ def silhouette_contours(vertices_cam, faces, K, dist, image_size, topology=None)
 def _silhouettes(meshes: dict, K, dist, image_size, topology: dict, pool: Executor | None) -> dict:
     """``name -> silhouette_contours(...)``; with a *pool*, about half the faces' worth is done there."""
 
-    def contours(name: str) -> list[np.ndarray]:
-        V, F = meshes[name]
-        return silhouette_contours(V, F, K, dist, image_size, topology.get(name))
+    def contours(names: list[str]) -> dict[str, list[np.ndarray]]:
+        return {k: silhouette_contours(*meshes[k], K, dist, image_size, topology.get(k)) for k in names}
 
-    here, there, load = [], [], [0, 0]
+    here: list[str] = []
+    there: list[str] = []
+    load = [0, 0]
     for name in sorted(meshes, key=lambda k: -len(meshes[k][1])):
         side = 0 if pool is None or load[0] <= load[1] else 1
         (here, there)[side].append(name)
         load[side] += len(meshes[name][1])
-    futures = {name: pool.submit(contours, name) for name in there} if pool is not None else {}
-    out = {name: contours(name) for name in here}
-    return {**out, **{name: f.result() for name, f in futures.items()}}
+    future = pool.submit(contours, there) if pool is not None and there else None  # one task: one more thread
+    out = contours(here)
+    return {**out, **(future.result() if future is not None else {})}
 
 
 def _rgb255(color) -> tuple[int, int, int]:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -346,15 +346,22 @@ def _cleanup_stage(points_all: np.ndarray, grid: _GridSample, rect, cp: CleanupP
     return idx
 
 
-def _mesh_stage(
-    points: np.ndarray, px: np.ndarray, calib: StereoCalibration, params: ReconstructionParams, step, counts
-):
-    """Faces and UVs of the kept points; *counts* gets the triangle counts."""
-    faces, mesh_info = triangulate_image_points(px, points, params.mesh, grid_step=step)
-    uv = image_uv(px, calib.image_size)
-    counts["faces"] = int(len(faces))
+def mesh_surface(rec: Reconstruction, params: ReconstructionParams | None = None) -> Reconstruction:
+    """The reconstruction with its mesh (step 6): a new record; *rec* is not changed.
+
+    ``reconstruct_stereo(..., mesh=False)`` then this gives the record that
+    ``reconstruct_stereo(...)`` gives: the capture registers the points while the mesh is
+    made (only the scene needs it).
+    """
+    params = params or ReconstructionParams()
+    t = time.perf_counter()
+    faces, mesh_info = triangulate_image_points(rec.pixels, rec.points, params.mesh, grid_step=rec.counts["step_px"])
+    counts = {**rec.counts, "faces": int(len(faces))}
     counts.update({f"mesh_{k}": v for k, v in mesh_info.items() if k != "max_edge_mm"})
-    return faces, uv
+    seconds = time.perf_counter() - t
+    timings = {k: v for k, v in rec.timings_s.items() if k != "total"}
+    timings.update(mesh=round(seconds, 4), total=round(rec.timings_s.get("total", 0.0) + seconds, 4))
+    return replace(rec, faces=faces, counts=counts, timings_s=timings)
 
 
 def reconstruct_stereo(
@@ -364,6 +371,7 @@ def reconstruct_stereo(
     params: ReconstructionParams | None = None,
     *,
     mask: np.ndarray | None = None,
+    mesh: bool = True,
 ) -> Reconstruction:
     """Reconstruct the surface seen by a calibrated stereo pair.
 
@@ -373,6 +381,7 @@ def reconstruct_stereo(
     calib : the stereo calibration (mm)
     params : settings (defaults: the paper's range [-160, 160], every 5th pixel)
     mask : optional (H, W) left-image mask; only pixels where it is non-zero are reconstructed
+    mesh : False leaves the faces empty (and their counts out): :func:`mesh_surface` adds them
 
     Returns
     -------
@@ -409,8 +418,6 @@ def reconstruct_stereo(
     idx = _cleanup_stage(points_all, grid, rect, params.cleanup, counts)
     t = tick("cleanup", t)
     points, px = points_all[idx], grid.pixels[idx]
-    faces, uv = _mesh_stage(points, px, calib, params, grid.step, counts)
-    t = tick("mesh", t)
 
     colors = left_rgb[px[:, 1].astype(int), px[:, 0].astype(int)].astype(np.uint8)
     valid_fraction = len(idx) / max(1, counts["grid"])
@@ -420,12 +427,12 @@ def reconstruct_stereo(
         warnings.append("no_points")
     timings["total"] = round(time.perf_counter() - t_all, 4)
     f = 1.0 / rect.scale
-    return Reconstruction(
+    rec = Reconstruction(
         points=points,
         colors=colors,
         pixels=px,
-        faces=faces,
-        uv=uv,
+        faces=np.zeros((0, 3), np.int32),
+        uv=image_uv(px, calib.image_size),
         valid_fraction=float(valid_fraction),
         warnings=warnings,
         counts=counts,
@@ -434,3 +441,4 @@ def reconstruct_stereo(
         disparity_range_px=(lo * f, (lo + num - 1) * f),
         image_size=(int(calib.image_size[0]), int(calib.image_size[1])),
     )
+    return mesh_surface(rec, params) if mesh else rec
