@@ -77,7 +77,9 @@ class Preop:
         """
         from ..scene.overlay import OUTLINED_STRUCTURES, edge_topology
 
-        return {k: edge_topology(F) for k, (_, F) in self.meshes.items() if k in OUTLINED_STRUCTURES or k in self.tumours}
+        return {
+            k: edge_topology(F) for k, (_, F) in self.meshes.items() if k in OUTLINED_STRUCTURES or k in self.tumours
+        }
 
     @property
     def prostate_points(self) -> np.ndarray:

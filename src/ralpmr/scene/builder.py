@@ -338,7 +338,8 @@ class SceneBuilder:
         prepared = self._prepared
         if prepared is not None and prepared[0] == self._budget_key(max_triangles, decimation):
             _, done, done_summary, done_meshes = prepared
-            doc, summary, meshes = done.copy(), replace(done_summary, decimated=dict(done_summary.decimated)), dict(done_meshes)
+            doc, meshes = done.copy(), dict(done_meshes)
+            summary = replace(done_summary, decimated=dict(done_summary.decimated))
             records = {nid: r for nid, r in self._meshes.items() if nid not in meshes}
         else:
             records, decimated = self._decimated_records(max_triangles, decimation)

@@ -56,7 +56,8 @@ class GlbBuffer:
     def copy(self) -> GlbBuffer:
         """A copy to append to (the parts and records already in it are shared)."""
         out = GlbBuffer()
-        out.parts, out.length, out.views, out.accessors = list(self.parts), self.length, list(self.views), list(self.accessors)
+        out.parts, out.views, out.accessors = list(self.parts), list(self.views), list(self.accessors)
+        out.length = self.length
         return out
 
     def view(self, data: bytes, target: int | None = None) -> int:

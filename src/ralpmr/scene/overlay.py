@@ -223,7 +223,11 @@ def _silhouettes(meshes: dict, K, dist, image_size, topology: dict, pool: Execut
     """``name -> silhouette_contours(...)``; with a *pool*, about half the faces' worth is done there."""
 
     def contours(names: list[str]) -> dict[str, list[np.ndarray]]:
-        return {k: silhouette_contours(*meshes[k], K, dist, image_size, topology.get(k)) for k in names}
+        out = {}
+        for k in names:
+            V, F = meshes[k]
+            out[k] = silhouette_contours(V, F, K, dist, image_size, topology.get(k))
+        return out
 
     here: list[str] = []
     there: list[str] = []
