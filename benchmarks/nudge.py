@@ -39,7 +39,7 @@ def main() -> int:
     from ralpmr.pipeline.capture import run_capture
     from ralpmr.pipeline.nudge import nudge_capture
     from ralpmr.pipeline.preop import load_preop
-    from ralpmr.pipeline.render import render_outputs
+    from ralpmr.pipeline.render import overlay_image, scene_glb
     from ralpmr.case import open_case
     from ralpmr.io.calibration import load_calibration
     from ralpmr.phantom import make_phantom
@@ -67,7 +67,8 @@ def main() -> int:
         size0 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
         for k in range(args.repeat):
             t = time.perf_counter()
-            render_outputs(left, preop, T, calib, "ok", "", None, {})
+            scene_glb(left.shape[1::-1], preop, T, calib, None, {})
+            overlay_image(left, preop, T, calib, "ok", "")
             render_s.append(time.perf_counter() - t)
             t = time.perf_counter()
             nudge_capture(case, "b", translate_mm=(0.5, 0, 0))

@@ -256,15 +256,15 @@ def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path)
 
 
 def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
-    """Capture and nudge both render through render_outputs: check the written scene and a re-render."""
+    """Capture and nudge both render through scene_glb: check the written scene and a re-render."""
     from ralpmr.io.calibration import load_calibration
     from ralpmr.pipeline.preop import load_preop
-    from ralpmr.pipeline.render import render_outputs
+    from ralpmr.pipeline.render import scene_glb
 
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
-    rerendered, _, _ = render_outputs(left, preop, np.eye(4), calib, "ok", "")
+    rerendered = scene_glb(left.shape[1::-1], preop, np.eye(4), calib)
     for gltf, _ in (read_glb(first_capture.folder / "scene.glb"), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]

@@ -8,7 +8,6 @@ from ralpmr.scene.gltf import SceneBuilder, read_glb
 from ralpmr.scene.masked import (
     MASK_COLOURS,
     add_masked_points,
-    draw_masked_regions,
     label_masked_regions,
     tint_masked_regions,
 )
@@ -25,7 +24,8 @@ class _Masks:
 def test_overlay_tints_each_masked_class_and_leaves_the_rest():
     img = np.full((100, 120, 3), 100, np.uint8)
     m = _Masks(100, 120)
-    out = draw_masked_regions(img, m, label=False)
+    out, shown = tint_masked_regions(img, m)
+    assert shown == ["instrument", "fat"]
     inner = out[15:25, 15:55].reshape(-1, 3).astype(int)
     expect = np.round(100 * 0.65 + np.asarray(MASK_COLOURS["instrument"]) * 0.35)
     assert np.allclose(np.median(inner, axis=0), expect, atol=1)
@@ -44,7 +44,9 @@ def test_tinting_in_two_steps_draws_the_same_image():
     second, more = tint_masked_regions(first, m, ("deformed",))
     label_masked_regions(second, shown + more)
     assert shown + more == ["instrument", "fat", "deformed"]
-    assert np.array_equal(second, draw_masked_regions(img, m))
+    at_once, all_shown = tint_masked_regions(img, m)
+    label_masked_regions(at_once, all_shown)
+    assert np.array_equal(second, at_once) and not np.array_equal(at_once, first)
 
 
 def test_masked_points_go_into_the_scene_as_a_point_cloud():

@@ -6,7 +6,6 @@ automatic one (same nodes, same camera, same surface).
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -140,35 +139,6 @@ def scene_glb(
     what scene understanding kept out, as a point cloud.
     """
     return posed_glb(unposed_scene(image_size, preop, calib, surface, extras), T_mri_to_camera, masked_points)
-
-
-def render_outputs(
-    left_rgb,
-    preop: Preop | None,
-    T_mri_to_camera,
-    calib: StereoCalibration,
-    status: str,
-    reason: str,
-    surface=None,
-    extras: dict | None = None,
-    masks=None,
-    masked_points=None,
-):
-    """Scene (GLB bytes) and overlay image (RGB) for one transform, and the seconds of each.
-
-    :func:`scene_glb` and :func:`overlay_image` in one call (what a nudge draws).
-
-    Returns
-    -------
-    glb : bytes
-    overlay : (H, W, 3) uint8
-    seconds : {"scene": s, "overlay": s}
-    """
-    t0 = time.perf_counter()
-    glb = scene_glb(left_rgb.shape[1::-1], preop, T_mri_to_camera, calib, surface, extras, masked_points)
-    t1 = time.perf_counter()
-    overlay = overlay_image(left_rgb, preop, T_mri_to_camera, calib, status, reason, masks)
-    return glb, overlay, {"scene": t1 - t0, "overlay": time.perf_counter() - t1}
 
 
 def histogram_png(capture_id: str, residuals) -> bytes | None:

@@ -315,19 +315,15 @@ class SceneBuilder:
     # ---- encoding
 
     def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> None:
-        """Encode the meshes added so far, so that :meth:`to_glb` only encodes what comes after.
+        """Encode the meshes added so far: :meth:`to_glb` then encodes only those added later.
 
-        What a capture can build before its pose is known (the structures under a node whose
-        matrix is set later, the textured surface) is encoded while the registration runs.
-        Node matrices and extras may change afterwards; meshes added later (point clouds,
-        wireframes) are encoded by :meth:`to_glb`.  Adding a triangle mesh changes the budget's
-        shares, so :meth:`to_glb` then encodes everything again.  The bytes are the same as
-        without :meth:`prepare`.
+        A capture encodes its scene while the registration runs and sets the pose (a node
+        matrix) afterwards.  Matrices and extras may change; a triangle mesh added later
+        changes the budget's shares, and :meth:`to_glb` then encodes everything again.  The
+        bytes are the same as without :meth:`prepare`.
         """
-        records, decimated = self._decimated_records(max_triangles, decimation)
-        doc = Document()
-        summary = GlbSummary(decimated=decimated, max_triangles=max_triangles)
-        meshes = {nid: self._encode_record(rec, doc, summary) for nid, rec in sorted(records.items())}
+        self._prepared = None
+        doc, summary, meshes = self._encoded_meshes(max_triangles, decimation)
         self._prepared = (self._budget_key(max_triangles, decimation), doc, summary, meshes)
 
     def _budget_key(self, max_triangles: int | None, decimation: str) -> tuple:

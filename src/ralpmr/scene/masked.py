@@ -19,8 +19,10 @@ MASK_COLOURS = {
 }
 
 
-def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, label: bool = True) -> np.ndarray:
-    """Tint and outline the masked regions of an overlay image (returns a new image).
+def tint_masked_regions(
+    overlay_rgb: np.ndarray, masks, names=tuple(MASK_COLOURS), alpha: float = 0.35
+) -> tuple[np.ndarray, list[str]]:
+    """Tint and outline the masked regions of an overlay image: ``(new image, the masks shown)``.
 
     Parameters
     ----------
@@ -29,25 +31,14 @@ def draw_masked_regions(overlay_rgb: np.ndarray, masks, alpha: float = 0.35, lab
     masks
         :class:`ralpmr.stereo.segment.SceneMasks` (or any object with boolean (H, W)
         attributes named as :data:`MASK_COLOURS`).
+    names
+        The masks to tint, always in :data:`MASK_COLOURS` order: a capture tints the scene
+        understanding's while its registration runs and ``deformed`` (the registration's)
+        afterwards, which draws the same image as all at once.
     alpha
         Tint opacity.
-    label
-        Write "masked: instrument, fat, …" in the bottom-left corner.
-    """
-    out, shown = tint_masked_regions(overlay_rgb, masks, alpha=alpha)
-    if label:
-        label_masked_regions(out, shown)
-    return out
 
-
-def tint_masked_regions(
-    overlay_rgb: np.ndarray, masks, names=tuple(MASK_COLOURS), alpha: float = 0.35
-) -> tuple[np.ndarray, list[str]]:
-    """:func:`draw_masked_regions` without the label, for the masks *names* only: ``(new image, names shown)``.
-
-    A capture tints the scene understanding's masks while its registration runs and the
-    ``deformed`` one (the registration's own) afterwards; in :data:`MASK_COLOURS` order
-    either way, so the image is the same.
+    :func:`label_masked_regions` then names the masks shown.
     """
     import cv2
 
@@ -114,4 +105,4 @@ def add_masked_points(
     return nid
 
 
-__all__ = ["MASK_COLOURS", "draw_masked_regions", "tint_masked_regions", "label_masked_regions", "add_masked_points"]
+__all__ = ["MASK_COLOURS", "tint_masked_regions", "label_masked_regions", "add_masked_points"]
