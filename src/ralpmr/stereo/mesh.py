@@ -105,11 +105,11 @@ def lattice_delaunay(pixels: np.ndarray, step: float) -> np.ndarray:
     P = np.asarray(pixels, dtype=float)
     if len(P) < 3:
         return np.zeros((0, 3), np.int32)
-    origin = P.min(axis=0)
+    origin = np.array([P[:, 0].min(), P[:, 1].min()])  # per column: reductions along axis 0 are slow
     ij = np.rint((P - origin) / step).astype(np.int64)
     if not np.allclose(ij * step + origin, P, atol=1e-6 * step):
         raise ValueError("pixels are not on a lattice with this step")
-    cols, rows = ij.max(axis=0) + 2
+    cols, rows = int(ij[:, 0].max()) + 2, int(ij[:, 1].max()) + 2
     ids = np.full((rows, cols), -1, dtype=np.int64)
     ids[ij[:, 1], ij[:, 0]] = np.arange(len(P))
     a, b = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()  # top-left, top-right
@@ -124,10 +124,25 @@ def lattice_delaunay(pixels: np.ndarray, step: float) -> np.ndarray:
     return np.concatenate(tris).astype(np.int32)
 
 
+def _sq_norm(d: np.ndarray) -> np.ndarray:
+    """``(d**2).sum(1)`` of an (M, 3) array, the same sums, column by column (an axis-1 reduction is ~10x slower)."""
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    return x * x + y * y + z * z
+
+
 def _face_the_camera(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Order each triangle so its normal points toward the camera at the origin."""
     a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
-    away = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) > 0
+    u, v = b - a, c - a
+    n = np.stack(
+        [
+            u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+            u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+            u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
+        ],
+        1,
+    )
+    away = np.einsum("ij,ij->i", n, a) > 0  # n: np.cross's own products, without its generic set-up
     faces = faces.copy()
     faces[away, 1], faces[away, 2] = faces[away, 2], faces[away, 1].copy()
     return faces
@@ -151,7 +166,7 @@ def triangulate_image_points(
         return faces, {"delaunay": 0, "dropped_long": 0, "dropped_thin": 0, "max_edge_mm": None}
     P = np.asarray(points, float)
     a, b, c = P[faces[:, 0]], P[faces[:, 1]], P[faces[:, 2]]
-    e2 = np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)], axis=1)
+    e2 = np.stack([_sq_norm(b - a), _sq_norm(c - b), _sq_norm(a - c)], axis=1)
     e2.sort(axis=1)
     limit = (
         params.max_edge_mm if params.max_edge_mm is not None else params.max_edge_factor * float(np.sqrt(np.median(e2)))
