@@ -292,15 +292,16 @@ def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstr
     return reg, residuals, histogram_png(capture_id, residuals)
 
 
-def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_points, timings, before):
-    """Overlay ∥ score + histogram ∥ scene after the registration: ``(registration, residuals, revision files)``.
+def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, timings, before_f):
+    """Overlay ∥ score + histogram ∥ scene after the registration: ``(rec, registration, residuals, revision)``.
 
-    The scoring runs in *pool* while this thread poses the scene (*before* is
-    :func:`before_pose`) and draws the overlay, half of its outlines and PNG in *pool* too;
-    the scene, ``surface.npz`` (it holds the masked points) and the overlay are written in
-    the background as each is ready.
+    *before_f* is the Future of :func:`before_pose` (timed).  The scoring runs in *pool* while
+    this thread poses the scene and draws the overlay, half of its outlines and PNG in *pool*
+    too; ``reconstruction.json``, the scene, ``surface.npz`` (it holds the masked points) and
+    the overlay are written in the background as each is ready.
     """
-    unposed, base = before
+    (rec, unposed, base), timings["before_pose"] = before_f.result()
+    new.write_soon({"reconstruction.json": reconstruction_json(rec)})
     score_f = pool.submit(_score_and_histogram, reg, inputs, rec, new.capture_id)
     npz_f = pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points) if len(rec.faces) else None
     glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points, unposed)
@@ -313,7 +314,7 @@ def _draw(pool: Executor, new: NewCapture, inputs, rec, reg, masks, masked_point
     revision = {"scene.glb": glb, "overlay.png": overlay}
     if histogram is not None:
         revision["error_histogram.png"] = histogram
-    return reg, residuals, revision
+    return rec, reg, residuals, revision
 
 
 def run_capture(
@@ -354,9 +355,8 @@ def run_capture(
         ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
         compact bundle); ``ralpmr serve`` passes its in-memory cache.
     served
-        For a capture run by the server: ``flow_run_id``, ``queue_s`` and ``requested_at``
-        (epoch seconds); ``registration.json`` and the report then carry them and
-        ``round_trip_s`` (request → capture folder complete).
+        For a capture run by the server: ``flow_run_id``, ``queue_s``, ``requested_at`` (epoch s);
+        ``registration.json`` and the report carry them and ``round_trip_s`` (request → folder complete).
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -384,10 +384,8 @@ def run_capture(
                 before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
                 reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
                 lap("register")
-                (rec, *before), timings["before_pose"] = before_f.result()
-                new.write_soon({"reconstruction.json": reconstruction_json(rec)})
-                reg, residuals, revision = _draw(
-                    pool, new, inputs, rec, _with_history(reg, source), masks, masked, timings, before
+                rec, reg, residuals, revision = _draw(
+                    pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f
                 )
                 for stage in ("scene", "overlay"):  # they ran side by side
                     steps.next(stage)

@@ -375,12 +375,9 @@ def render_overlay(
         Outline width in pixels (default scales with the image, 2 px at 1024 rows).
     legend : bool
         Draw a legend of the outlined structures in the top-left corner.
-    topology : dict, optional
-        ``organ -> edge_topology(faces)`` of the meshes, when known (it depends on the
-        faces only).
-    pool : Executor, optional
-        Half the structures' silhouettes (by faces) are found there while this thread finds
-        the others (numpy and OpenCV release the GIL); they are drawn in order either way.
+    topology, pool : optional
+        ``organ -> edge_topology(faces)``, when known; an Executor that finds half the
+        silhouettes (by faces) while this thread finds the rest (they are drawn in order).
 
     Returns
     -------
@@ -407,14 +404,8 @@ def render_overlay(
         contours = outlines[name]
         color = _rgb255(organ_color(name))
         if contours:
-            cv2.drawContours(
-                img,
-                [c.reshape(-1, 1, 2).astype(np.int32) for c in contours],
-                -1,
-                color,
-                lw + (1 if is_tumor(name) else 0),
-                cv2.LINE_AA,
-            )
+            polygons = [c.reshape(-1, 1, 2).astype(np.int32) for c in contours]
+            cv2.drawContours(img, polygons, -1, color, lw + (1 if is_tumor(name) else 0), cv2.LINE_AA)
             entries.append((organ_display_name(name), color))
     if legend:
         _draw_legend(img, entries)
