@@ -55,7 +55,7 @@ def clean_mesh(
     n = len(V)
     if F.size:
         ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
-        F = F[ok]
+        F = F if ok.all() else F[ok]
     if dedupe and len(F):
         # Duplicates regardless of winding (a cluster collapse can produce both windings).
         a, b, c = F[:, 0], F[:, 1], F[:, 2]
@@ -71,6 +71,8 @@ def clean_mesh(
             F = F[np.sort(first)]
     used = np.zeros(n, dtype=bool)
     used[F.ravel()] = True
+    if used.all():  # every vertex used (a closed mesh): the same result without the gathers
+        return V.copy(), F.copy(), np.arange(n, dtype=np.int64)
     kept = np.flatnonzero(used)
     remap = np.full(n, -1, dtype=np.int64)
     remap[kept] = np.arange(len(kept))

@@ -87,9 +87,10 @@ class GlbBuffer:
         }
         if normalized:
             acc["normalized"] = True
-        if minmax:
-            acc["min"] = [float(v) for v in a.min(axis=0)]
-            acc["max"] = [float(v) for v in a.max(axis=0)]
+        if minmax:  # column by column: a reduction along axis 0 of (N, 3) is several times slower
+            cols = a.reshape(len(a), -1)
+            acc["min"] = [float(cols[:, i].min()) for i in range(cols.shape[1])]
+            acc["max"] = [float(cols[:, i].max()) for i in range(cols.shape[1])]
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
