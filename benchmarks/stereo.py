@@ -111,9 +111,9 @@ def _clustered_points(left, right, calib) -> tuple[np.ndarray, float, int, float
     seen = {}
     real = rec_module.dbscan_mask
 
-    def spy(points, eps, min_samples, fraction, backend="scipy"):
+    def spy(points, eps, min_samples, fraction, backend="scipy", grid=None):
         seen.update(points=points.copy(), eps=eps, min_samples=min_samples, fraction=fraction)
-        return real(points, eps, min_samples, fraction, backend)
+        return real(points, eps, min_samples, fraction, backend, grid)
 
     rec_module.dbscan_mask = spy
     try:

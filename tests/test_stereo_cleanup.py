@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ralpmr.stereo.cleanup import dbscan_labels, dbscan_mask, depth_mask, grid_support_mask, median_spacing_mm
+from ralpmr.stereo.cleanup import (
+    dbscan_labels,
+    dbscan_mask,
+    depth_mask,
+    grid_support_mask,
+    lattice_dbscan_labels,
+    lattice_radius,
+    median_spacing_mm,
+)
 
 
 def _same_partition(a, b) -> bool:
@@ -45,6 +53,44 @@ def test_dbscan_mask_drops_noise_and_small_clusters():
         assert info["kept_clusters"] == 1 and info["clusters"] >= 2
     with pytest.raises(ValueError):
         dbscan_mask(pts, 1.0, 6, 0.02, backend="open3d")
+
+
+def _grid_scene(seed):
+    """A pinhole grid (step 5 px, f 1000 px) seeing a tilted plane, a near patch, a step and spikes, with holes."""
+    rng = np.random.default_rng(seed)
+    step, f = 5, 1000.0
+    v, u = np.mgrid[0:80, 0:100] * step - [[[200]], [[250]]]
+    z = 80.0 + 0.05 * u + rng.normal(0, 0.05, u.shape)
+    z[10:30, 60:90] = 60.0  # a near patch (an instrument)
+    z[50:, :30] += 6.0  # a depth step
+    spikes = rng.random(u.shape) < 0.01
+    z[spikes] += rng.uniform(5, 20, spikes.sum())
+    z[rng.random(u.shape) < 0.05] = np.nan  # unmatched pixels
+    grid = np.stack([u * z / f, v * z / f, z], axis=-1)
+    return grid, step, f
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lattice_dbscan_equals_the_kd_tree_dbscan(seed):
+    grid, step, f = _grid_scene(seed)
+    flat = grid.reshape(-1, 3)
+    idx = np.flatnonzero(np.isfinite(flat[:, 2]))
+    eps = 2.5 * median_spacing_mm(grid[..., 2], step, f)
+    radius = lattice_radius(eps, step, f, float(flat[idx, 2].min()))
+    assert radius == 4  # the near patch at 60 mm needs a wider window than the plane's 3
+    ours = lattice_dbscan_labels(grid, eps, 6, radius)
+    ref = dbscan_labels(flat[idx], eps, 6)
+    assert np.all(ours[np.setdiff1d(np.arange(len(flat)), idx)] == -1)
+    assert np.array_equal(ours[idx] < 0, ref < 0)
+    assert _same_partition(ours[idx], ref)
+    # Neighbours beyond the window are not seen: 3 x 3 cells cannot hold 12 samples.
+    assert (dbscan_labels(flat[idx], eps, 12) >= 0).any() and (lattice_dbscan_labels(grid, eps, 12, 1) < 0).all()
+    # dbscan_mask on the grid keeps what the k-d tree keeps, and falls back to it without a grid.
+    keep_ref, info_ref = dbscan_mask(flat[idx], eps, 6, 0.02, "scipy")
+    assert np.array_equal(
+        dbscan_mask(flat[idx], eps, 6, 0.02, "lattice", grid=(idx, grid.shape[:2], radius))[0], keep_ref
+    )
+    assert np.array_equal(dbscan_mask(flat[idx], eps, 6, 0.02, "lattice")[0], keep_ref)
 
 
 def test_depth_mask():

@@ -30,7 +30,8 @@ class CleanupParams:
     dbscan_eps_factor, dbscan_min_samples : DBSCAN settings
     min_cluster_fraction : clusters smaller than this fraction of all remaining
         points are dropped as strays
-    dbscan_backend : ``"scipy"`` (:func:`dbscan_labels`) or ``"sklearn"``
+    dbscan_backend : ``"lattice"`` (:func:`lattice_dbscan_labels`, neighbours sought on the
+        image grid), ``"scipy"`` (:func:`dbscan_labels`, a k-d tree) or ``"sklearn"``
     """
 
     min_depth_mm: float = 1.0
@@ -42,7 +43,7 @@ class CleanupParams:
     dbscan_eps_factor: float = 2.5
     dbscan_min_samples: int = 6
     min_cluster_fraction: float = 0.02
-    dbscan_backend: str = "scipy"
+    dbscan_backend: str = "lattice"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,6 +90,33 @@ def median_spacing_mm(depth_grid: np.ndarray, step_px: float, focal_px: float) -
     return float(step_px * np.median(z) / focal_px)
 
 
+MAX_LATTICE_RADIUS = 4
+"""Widest neighbour window (grid cells) :func:`dbscan_mask` searches on the grid; beyond it the k-d tree is used."""
+
+
+def _labels_from_pairs(n: int, i: np.ndarray, j: np.ndarray, min_samples: int) -> np.ndarray:
+    """DBSCAN labels (−1 = noise) of *n* points from their unordered pairs ``(i, j)`` within eps."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    labels = np.full(n, -1, dtype=np.int64)
+    core = np.bincount(i, minlength=n) + np.bincount(j, minlength=n) + 1 >= min_samples  # + itself
+    cc = core[i] & core[j]
+    graph = coo_matrix((np.ones(int(cc.sum()), np.int8), (i[cc], j[cc])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    core_ids = np.unique(comp[core])
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[core_ids] = np.arange(len(core_ids))
+    labels[core] = remap[comp[core]]
+    # Border points: attach to a core neighbour (pairs are unordered, look both ways).
+    for a, b in ((i, j), (j, i)):
+        sel = core[a] & ~core[b]
+        bb, aa = b[sel], a[sel]
+        unset = labels[bb] < 0
+        labels[bb[unset]] = labels[aa[unset]]
+    return labels
+
+
 def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
     """DBSCAN cluster labels (−1 = noise): scikit-learn's and Open3D's clustering, up to border tie-breaks.
 
@@ -109,41 +137,80 @@ def dbscan_labels(points: np.ndarray, eps: float, min_samples: int) -> np.ndarra
     would pay 2.6 s for Open3D or 4.2 s more for scikit-learn (measured at load 13).
     Built on a ``scipy.spatial.cKDTree`` pair query and sparse connected components.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    n = len(points)
-    labels = np.full(n, -1, dtype=np.int64)
-    if n == 0:
-        return labels
+    if len(points) == 0:
+        return np.full(0, -1, dtype=np.int64)
     pairs = cKDTree(points).query_pairs(float(eps), output_type="ndarray")
-    deg = np.bincount(pairs.ravel(), minlength=n) + 1  # + itself
-    core = deg >= min_samples
-    i, j = pairs[:, 0], pairs[:, 1]
-    cc = core[i] & core[j]
-    graph = coo_matrix((np.ones(int(cc.sum()), np.int8), (i[cc], j[cc])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    core_ids = np.unique(comp[core])
-    remap = np.full(n, -1, dtype=np.int64)
-    remap[core_ids] = np.arange(len(core_ids))
-    labels[core] = remap[comp[core]]
-    # Border points: attach to a core neighbour (pairs are unordered, look both ways).
-    for a, b in ((i, j), (j, i)):
-        sel = core[a] & ~core[b]
-        bb, aa = b[sel], a[sel]
-        unset = labels[bb] < 0
-        labels[bb[unset]] = labels[aa[unset]]
+    return _labels_from_pairs(len(points), pairs[:, 0], pairs[:, 1], min_samples)
+
+
+def lattice_radius(eps_mm: float, step_px: float, focal_px: float, z_min_mm: float) -> int:
+    """Grid cells a DBSCAN neighbour can be away: ``eps / (step · z_min / f)``, the spacing at the nearest point.
+
+    Two points ``k`` grid cells apart are at least ``k · step · z / f`` apart at the
+    nearer one's depth *z* (pinhole model; lens distortion and oblique rays at the
+    image edges shrink this a little, so pairs just beyond the window are missed).
+    """
+    return max(1, int(np.ceil(eps_mm * focal_px / (step_px * max(z_min_mm, 1e-6)))))
+
+
+def lattice_dbscan_labels(grid_points: np.ndarray, eps: float, min_samples: int, radius: int) -> np.ndarray:
+    """DBSCAN labels (−1 = noise or no point) of points on an image grid, neighbours sought within *radius* cells.
+
+    As :func:`dbscan_labels`, but the pairs within *eps* are found by comparing each
+    grid point with the ``(2·radius + 1)² − 1`` grid points around it instead of a
+    k-d tree: pairs farther apart on the grid are not seen (none are when *radius* is
+    :func:`lattice_radius`, up to lens distortion).  On the demo pair (32k points,
+    radius 4) it keeps the same points as :func:`dbscan_labels` but one.
+
+    Parameters
+    ----------
+    grid_points : (rows, cols, 3) points in grid order, NaN where the grid has none
+    eps, min_samples : DBSCAN settings
+    radius : neighbour window half-width in grid cells
+
+    Returns
+    -------
+    (rows · cols,) int64 labels in ``grid_points.reshape(-1, 3)`` order
+    """
+    rows, cols, _ = grid_points.shape
+    xyz = [np.ascontiguousarray(grid_points[..., k]) for k in range(3)]
+    order = np.arange(rows * cols).reshape(rows, cols)
+    eps2, pairs_a, pairs_b = float(eps) ** 2, [], []
+    for dy in range(radius + 1):
+        for dx in range(-radius, radius + 1):
+            if dy == 0 and dx <= 0:
+                continue  # each unordered offset once
+            a = (slice(0, rows - dy), slice(max(0, -dx), cols - max(0, dx)))
+            b = (slice(dy, rows), slice(max(0, dx), cols - max(0, -dx)))
+            d2 = (xyz[0][a] - xyz[0][b]) ** 2
+            d2 += (xyz[1][a] - xyz[1][b]) ** 2
+            d2 += (xyz[2][a] - xyz[2][b]) ** 2
+            near = d2 <= eps2  # False where either point is NaN
+            pairs_a.append(order[a][near])
+            pairs_b.append(order[b][near])
+    i = np.concatenate(pairs_a) if pairs_a else np.zeros(0, np.int64)
+    j = np.concatenate(pairs_b) if pairs_b else np.zeros(0, np.int64)
+    labels = _labels_from_pairs(rows * cols, i, j, min_samples)
+    labels[~np.isfinite(xyz[2]).ravel()] = -1
     return labels
 
 
 def dbscan_mask(
-    points: np.ndarray, eps_mm: float, min_samples: int, min_cluster_fraction: float, backend: str = "scipy"
+    points: np.ndarray,
+    eps_mm: float,
+    min_samples: int,
+    min_cluster_fraction: float,
+    backend: str = "scipy",
+    grid: tuple[np.ndarray, tuple[int, int], int] | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Keep points in DBSCAN clusters holding at least *min_cluster_fraction* of the points.
 
-    *backend* ``"scipy"`` uses :func:`dbscan_labels`, ``"sklearn"`` scikit-learn's DBSCAN.
-    Returns the mask and ``{"clusters", "kept_clusters", "noise"}``.
+    *backend* ``"scipy"`` uses :func:`dbscan_labels`, ``"sklearn"`` scikit-learn's DBSCAN,
+    ``"lattice"`` :func:`lattice_dbscan_labels` on *grid* = (each point's flat grid index,
+    grid (rows, cols), window radius), or :func:`dbscan_labels` without a grid or when the
+    radius exceeds ``MAX_LATTICE_RADIUS``.  Returns the mask and ``{"clusters", "kept_clusters", "noise"}``.
     """
     n = len(points)
     if n == 0:
@@ -154,10 +221,15 @@ def dbscan_mask(
         labels = DBSCAN(eps=float(eps_mm), min_samples=int(min_samples), algorithm="kd_tree", n_jobs=1).fit_predict(
             points
         )
-    elif backend == "scipy":
+    elif backend == "lattice" and grid is not None and grid[2] <= MAX_LATTICE_RADIUS:
+        flat, (rows, cols), radius = grid
+        grid_points = np.full((rows * cols, 3), np.nan)
+        grid_points[flat] = points
+        labels = lattice_dbscan_labels(grid_points.reshape(rows, cols, 3), eps_mm, min_samples, radius)[flat]
+    elif backend in ("scipy", "lattice"):
         labels = dbscan_labels(points, eps_mm, min_samples)
     else:
-        raise ValueError(f"backend must be 'scipy' or 'sklearn', got {backend!r}")
+        raise ValueError(f"backend must be 'scipy', 'lattice' or 'sklearn', got {backend!r}")
     good = labels >= 0
     ids, counts = np.unique(labels[good], return_counts=True)
     keep_ids = ids[counts >= max(min_samples, min_cluster_fraction * n)]

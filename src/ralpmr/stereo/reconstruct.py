@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import InputDataError
 from ..io.calibration import StereoCalibration
 from ..log import get_logger
-from .cleanup import CleanupParams, dbscan_mask, depth_mask, grid_support_mask, median_spacing_mm
+from .cleanup import CleanupParams, dbscan_mask, depth_mask, grid_support_mask, lattice_radius, median_spacing_mm
 from .disparity import SGBMParams, compute_disparity
 from .mesh import MeshParams, image_uv, triangulate_image_points
 from .quality import QualityParams, assess_pair
@@ -331,14 +331,20 @@ def _cleanup_stage(points_all: np.ndarray, grid: _GridSample, rect, cp: CleanupP
         keep &= grid_support_mask(zgrid, cp.support_mm, cp.support_rel, cp.min_support).ravel()
     counts["support_filter"] = int(keep.sum())
     idx = np.flatnonzero(keep)
+    full_f = rect.focal_px / rect.scale
     eps = cp.dbscan_eps_mm
     if eps is None:
-        full_f = rect.focal_px / rect.scale
         eps = cp.dbscan_eps_factor * median_spacing_mm(zgrid, grid.step, full_f)
     clusters = {"clusters": 0, "kept_clusters": 0, "noise": 0}
     if len(idx):
+        radius = lattice_radius(eps, grid.step, full_f, float(points_all[idx, 2].min()))
         m_db, clusters = dbscan_mask(
-            points_all[idx], eps, cp.dbscan_min_samples, cp.min_cluster_fraction, cp.dbscan_backend
+            points_all[idx],
+            eps,
+            cp.dbscan_min_samples,
+            cp.min_cluster_fraction,
+            cp.dbscan_backend,
+            grid=(idx, zgrid.shape, radius),
         )
         idx = idx[m_db]
     counts["dbscan"] = int(len(idx))
