@@ -155,14 +155,60 @@ def lattice_radius(eps_mm: float, step_px: float, focal_px: float, z_min_mm: flo
     return max(1, int(np.ceil(eps_mm * focal_px / (step_px * max(z_min_mm, 1e-6)))))
 
 
+def _components(n: int, i: np.ndarray, j: np.ndarray) -> tuple[int, np.ndarray]:
+    """(count, component of each node) of *n* nodes linked by the edges ``(i, j)``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
+def _window(rows: int, cols: int, radius: int):
+    """``(a, b, reach)`` for each unordered offset ``(dy, dx)`` within *radius*: slices of the grid points that far
+    apart, and ``reach = max(|dy|, |dx|)``."""
+    for dy in range(radius + 1):
+        for dx in range(-radius, radius + 1):
+            if dy or dx > 0:
+                a = (slice(0, rows - dy), slice(max(0, -dx), cols - max(0, dx)))
+                b = (slice(dy, rows), slice(max(0, dx), cols - max(0, -dx)))
+                yield a, b, max(dy, abs(dx))
+
+
+def _join_core(core: np.ndarray, links: list) -> np.ndarray:
+    """(rows, cols) cluster of each core point (−1 elsewhere) from the *links* of :func:`lattice_dbscan_labels`.
+
+    The 8-neighbour links are joined first; a longer link only where it joins two of those components.
+    """
+    order = np.arange(core.size).reshape(core.shape)
+    short = [(a, b, near & core[a] & core[b]) for a, b, reach, near in links if reach == 1]
+    ends = [
+        np.concatenate([order[s][m] for s, m in side])
+        for side in ([(a, m) for a, _, m in short], [(b, m) for _, b, m in short])
+    ]
+    n_comp, comp = _components(core.size, *ends)
+    comp = comp.reshape(core.shape)
+    bridges = [
+        (comp[a][m], comp[b][m])
+        for a, b, reach, near in links
+        if reach > 1
+        for m in [near & core[a] & core[b] & (comp[a] != comp[b])]
+    ]
+    if bridges:
+        comp = _components(n_comp, *(np.concatenate(side) for side in zip(*bridges)))[1][comp]
+    return np.where(core, comp, -1)
+
+
 def lattice_dbscan_labels(grid_points: np.ndarray, eps: float, min_samples: int, radius: int) -> np.ndarray:
     """DBSCAN labels (−1 = noise or no point) of points on an image grid, neighbours sought within *radius* cells.
 
     As :func:`dbscan_labels`, but the pairs within *eps* are found by comparing each
     grid point with the ``(2·radius + 1)² − 1`` grid points around it instead of a
     k-d tree: pairs farther apart on the grid are not seen (none are when *radius* is
-    :func:`lattice_radius`, up to lens distortion).  On the demo pair (32k points,
-    radius 4) it keeps the same points as :func:`dbscan_labels` but one.
+    :func:`lattice_radius`, up to lens distortion).  Core points are joined along their
+    links to the 8 grid neighbours first; a longer link is only used where it joins two
+    of those components.  On the demo pair (32k points, radius 4) it keeps the same
+    points as :func:`dbscan_labels` but one.
 
     Parameters
     ----------
@@ -176,25 +222,37 @@ def lattice_dbscan_labels(grid_points: np.ndarray, eps: float, min_samples: int,
     """
     rows, cols, _ = grid_points.shape
     xyz = [np.ascontiguousarray(grid_points[..., k]) for k in range(3)]
-    order = np.arange(rows * cols).reshape(rows, cols)
-    eps2, pairs_a, pairs_b = float(eps) ** 2, [], []
-    for dy in range(radius + 1):
-        for dx in range(-radius, radius + 1):
-            if dy == 0 and dx <= 0:
-                continue  # each unordered offset once
-            a = (slice(0, rows - dy), slice(max(0, -dx), cols - max(0, dx)))
-            b = (slice(dy, rows), slice(max(0, dx), cols - max(0, -dx)))
-            d2 = (xyz[0][a] - xyz[0][b]) ** 2
-            d2 += (xyz[1][a] - xyz[1][b]) ** 2
-            d2 += (xyz[2][a] - xyz[2][b]) ** 2
-            near = d2 <= eps2  # False where either point is NaN
-            pairs_a.append(order[a][near])
-            pairs_b.append(order[b][near])
-    i = np.concatenate(pairs_a) if pairs_a else np.zeros(0, np.int64)
-    j = np.concatenate(pairs_b) if pairs_b else np.zeros(0, np.int64)
-    labels = _labels_from_pairs(rows * cols, i, j, min_samples)
-    labels[~np.isfinite(xyz[2]).ravel()] = -1
-    return labels
+    eps2, valid = float(eps) ** 2, np.isfinite(xyz[2])
+
+    def near(a, b):
+        d2 = (xyz[0][a] - xyz[0][b]) ** 2
+        d2 += (xyz[1][a] - xyz[1][b]) ** 2
+        d2 += (xyz[2][a] - xyz[2][b]) ** 2
+        return d2 <= eps2  # False where either point is NaN
+
+    links, count = [], valid.astype(np.int64)  # each point counts itself
+    for a, b, reach in _window(rows, cols, radius):
+        m = near(a, b)
+        count[a] += m
+        count[b] += m
+        links.append((a, b, reach, m))
+    core = valid & (count >= min_samples)
+    labels = _join_core(core, links) if core.any() else np.full((rows, cols), -1, np.int64)
+    # A border point joins the cluster of a core point within eps (the first found).
+    by, bx = np.nonzero(valid & ~core & (count > 1))
+    found = np.full(len(by), -1, np.int64)
+    window = sorted(
+        ((dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)),
+        key=lambda o: o[0] ** 2 + o[1] ** 2,
+    )
+    for dy, dx in window[1:]:  # the nearest first; (0, 0) is the point itself
+        ny, nx = by + dy, bx + dx
+        ok = (found < 0) & (ny >= 0) & (ny < rows) & (nx >= 0) & (nx < cols)
+        ok[ok] = core[ny[ok], nx[ok]]
+        ok[ok] = near((by[ok], bx[ok]), (ny[ok], nx[ok]))
+        found[ok] = labels[ny[ok], nx[ok]]
+    labels[by, bx] = found
+    return labels.ravel()
 
 
 def dbscan_mask(
