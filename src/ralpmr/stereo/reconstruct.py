@@ -314,10 +314,15 @@ def _choose_grid(disp, calib: StereoCalibration, rect, params: ReconstructionPar
 
 def _reproject_stage(grid: _GridSample, rect) -> np.ndarray:
     """(N, 3) points in the left unrectified camera frame (mm), NaN where the grid has no match."""
-    hom = np.column_stack([grid.rectified.astype(float), grid.disparity, np.ones(len(grid.disparity))]) @ rect.Q.T
+    # Column by column: (N, 4) @ (4, 4) products take 1.5-16 ms here (BLAS threads on a loaded machine), this ~1 ms.
+    x, y, d = grid.rectified[:, 0].astype(float), grid.rectified[:, 1].astype(float), grid.disparity
+    Q, R1 = rect.Q, rect.R1
+    hom = [Q[k, 0] * x + Q[k, 1] * y + Q[k, 2] * d + Q[k, 3] for k in range(4)]
     with np.errstate(divide="ignore", invalid="ignore"):
-        pts_rect = hom[:, :3] / hom[:, 3:4]
-        points_all = pts_rect @ rect.R1  # rows: R1ᵀ · x, rectified → unrectified left frame
+        rectified = [hom[k] / hom[3] for k in range(3)]
+    points_all = np.empty((len(d), 3))
+    for k in range(3):  # R1ᵀ · x: rectified → unrectified left frame
+        points_all[:, k] = rectified[0] * R1[0, k] + rectified[1] * R1[1, k] + rectified[2] * R1[2, k]
     points_all[~grid.good] = np.nan
     return points_all
 
