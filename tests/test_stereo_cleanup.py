@@ -112,3 +112,13 @@ def test_grid_support_removes_spikes_keeps_edges():
 def test_median_spacing():
     z = np.full((4, 4), 100.0)
     assert median_spacing_mm(z, 5, 1000.0) == pytest.approx(0.5)
+
+
+def test_lattice_dbscan_on_a_grid_narrower_than_its_window():
+    grid, step, f = _grid_scene(0)
+    strip = grid[:3, :4]  # 3 x 4 grid points, radius 4
+    flat = strip.reshape(-1, 3)
+    idx = np.flatnonzero(np.isfinite(flat[:, 2]))
+    eps = 2.5 * median_spacing_mm(strip[..., 2], step, f)
+    ours = lattice_dbscan_labels(strip, eps, 3, 4)
+    assert _same_partition(ours[idx], dbscan_labels(flat[idx], eps, 3))

@@ -169,7 +169,7 @@ def _window(rows: int, cols: int, radius: int):
     apart, and ``reach = max(|dy|, |dx|)``."""
     for dy in range(radius + 1):
         for dx in range(-radius, radius + 1):
-            if dy or dx > 0:
+            if (dy or dx > 0) and dy < rows and abs(dx) < cols:
                 a = (slice(0, rows - dy), slice(max(0, -dx), cols - max(0, dx)))
                 b = (slice(dy, rows), slice(max(0, dx), cols - max(0, -dx)))
                 yield a, b, max(dy, abs(dx))
