@@ -127,7 +127,9 @@ def register_capture(
         masks = understand_scene_stage(left_rgb)
     seg_s = time.perf_counter() - t
     ctx = [o for o in VISIBLE_STRUCTURES if o in preop.points and preop.normals.get(o) is not None]
-    target = mesh_centroid(*preop.meshes[preop.tumours[0]]) if preop.tumours else None
+    memo = preop.registration_memo
+    tumour = preop.meshes[preop.tumours[0]] if preop.tumours else None
+    target = None if tumour is None else memo.get(("target",), tumour, lambda: mesh_centroid(*tumour))
     result, info = register_view(
         preop.prostate_points,
         preop.prostate_normals,
@@ -143,6 +145,7 @@ def register_capture(
         step_px=rec.counts.get("step_px"),
         reconstruction_flags=list(rec.warnings),
         options=options,
+        memo=memo,
     )
     result.extras.setdefault("view", {})["context_structures"] = ctx
     if masks is not None and info.get("deformed") is not None and info["deformed"].any():

@@ -26,9 +26,17 @@ from ..stereo.reconstruct import Reconstruction as Reconstruction
 from ..transforms import transform_from_list, transform_to_list
 
 if TYPE_CHECKING:
+    from ..register import ModelMemo
     from ..scene.display import DisplayMeshes
 
 Mesh = tuple[np.ndarray, np.ndarray]
+
+
+def _new_memo() -> ModelMemo:
+    from ..register import ModelMemo
+
+    return ModelMemo()
+
 
 __all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry"]
 
@@ -53,6 +61,9 @@ class Preop:
     display : DisplayMeshes or None
         The structures at scene resolution, made once at pre-op time
         (``preop/display_meshes.npz``); None for a pre-op made before they were stored.
+    registration_memo : ModelMemo
+        What the registration computes from these models alone, built at the first capture
+        and kept while this record lives (``ralpmr serve``'s pre-op cache); not an argument.
     """
 
     meta: dict
@@ -61,6 +72,7 @@ class Preop:
     normals: dict[str, np.ndarray]
     preop_dir: Path | None = None
     display: DisplayMeshes | None = None
+    registration_memo: ModelMemo = field(default_factory=_new_memo, init=False, repr=False, compare=False)
 
     @property
     def scene_meshes(self) -> DisplayMeshes | dict[str, Mesh]:

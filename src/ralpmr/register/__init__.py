@@ -10,6 +10,7 @@ object per stage.  (Registering a case folder to a points PLY is
 """
 
 from ._cloud import surface_residuals, voxel_downsample
+from ._prepare import ModelMemo
 from .fuzzy import register_surface
 from .nonrigid import NonRigidResult, refine_nonrigid
 from .options import (
@@ -36,6 +37,7 @@ __all__ = [
     "AcceptanceOptions",
     "ConfidenceOptions",
     "ContextOptions",
+    "ModelMemo",
     "NonRigidOptions",
     "NonRigidResult",
     "ObjectiveOptions",

@@ -237,6 +237,12 @@ class ScaledIndex:
         self._scaled = self.points
         self._index: ModelIndex | None = None
 
+    def copy(self) -> ScaledIndex:
+        """A new index of the same points holding this one's current scale and index (read-only, shared)."""
+        other = ScaledIndex(self.points, self.reach)
+        other._scale, other._scaled, other._index = self._scale, self._scaled, self._index
+        return other
+
     def at(self, scale: float) -> tuple[np.ndarray, ModelIndex]:
         """The points times *scale* and their index."""
         if self._index is None or scale != self._scale:

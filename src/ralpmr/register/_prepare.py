@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
@@ -48,6 +49,48 @@ class Problem:
     n_nan: int
     n_used: int
     rng: np.random.Generator
+
+
+class ModelMemo:
+    """The pre-op-only work of the registrations of one pre-op, done once and kept with it.
+
+    The cleaned, capped context structures and the polish's model index depend on the pre-op
+    models and the options only; a case's captures register against the same models, so
+    ``ralpmr serve`` and the pipeline keep one memo per loaded pre-op (``Preop.registration_memo``)
+    and pass it to :func:`ralpmr.register.visible.register_view`.  An entry is used only when
+    its inputs equal the arrays it was built from (otherwise it is rebuilt), so a memo given
+    the wrong pre-op costs time, never correctness.  Thread-safe; the values are read-only.
+    """
+
+    def __init__(self) -> None:
+        self._entries: dict = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple, inputs: tuple, build):
+        """``build()`` for *key*, computed once while *inputs* (arrays or None) stay the same."""
+        with self._lock:
+            hit = self._entries.get(key)
+        if hit is not None and len(hit[0]) == len(inputs) and all(map(_same_array, hit[0], inputs)):
+            return hit[1]
+        value = build()
+        kept = tuple(None if a is None else np.array(a) for a in inputs)
+        with self._lock:
+            self._entries[key] = (kept, value)
+        return value
+
+
+def _same_array(kept, given) -> bool:
+    if kept is None or given is None:
+        return kept is None and given is None
+    return kept.shape == np.shape(given) and bool(np.array_equal(kept, given))
+
+
+def read_only(*arrays):
+    """The arrays, flagged read-only (a memo's values are shared by every registration)."""
+    for a in arrays:
+        if a is not None:
+            a.flags.writeable = False
+    return arrays
 
 
 def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
@@ -122,8 +165,34 @@ def _clean_context(context_points, context_normals, cap: int, rng):
     return cp, cn
 
 
+def _memo_context(context_points, context_normals, opts: RegistrationOptions, memo: ModelMemo | None):
+    """:func:`_clean_context` and the generator after its draws (from *memo* when it holds them)."""
+
+    def build():
+        rng = np.random.default_rng(opts.seed)
+        cp, cn = _clean_context(context_points, context_normals, opts.schedule.max_model_points * 8, rng)
+        return read_only(cp, cn), rng.bit_generator.state
+
+    if memo is None:
+        (cp, cn), state = build()
+    else:
+        key = ("context", opts.seed, opts.schedule.max_model_points)
+        (cp, cn), state = memo.get(key, (context_points, context_normals), build)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state
+    return cp, cn, rng
+
+
 def prepare(
-    model_points, model_normals, data_points, T_init, view, context, opts: RegistrationOptions, t0: float
+    model_points,
+    model_normals,
+    data_points,
+    T_init,
+    view,
+    context,
+    opts: RegistrationOptions,
+    t0: float,
+    memo: ModelMemo | None = None,
 ) -> Problem | RegistrationResult:
     """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
 
@@ -139,6 +208,8 @@ def prepare(
         The options.
     t0
         ``time.perf_counter()`` at the start (for a failed result's ``seconds``).
+    memo
+        The pre-op's :class:`ModelMemo`, or None.
     """
     data_pixels, image_size, K = view
     context_points, context_normals = context
@@ -164,10 +235,9 @@ def prepare(
             t0,
             **common,
         )
-    rng = np.random.default_rng(opts.seed)
     if len(m) > opts.schedule.max_model_points * 4:
         # Dense pre-op samples carry no more information than a 1 mm grid.
         m, n = voxel_downsample(m, 1.0, n)
     footprint = Footprint(d, opts.objective.footprint_cell_mm)
-    cp, cn = _clean_context(context_points, context_normals, opts.schedule.max_model_points * 8, rng)
+    cp, cn, rng = _memo_context(context_points, context_normals, opts, memo)
     return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, len(d), rng)

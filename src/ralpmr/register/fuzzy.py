@@ -33,7 +33,7 @@ from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish, refine_point_to_plane
-from ._prepare import Problem, prepare
+from ._prepare import ModelMemo, Problem, prepare, read_only
 from ._solver import levenberg_marquardt
 from .options import RegistrationOptions
 from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
@@ -191,21 +191,42 @@ def coarse_to_fine(
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(prob: Problem, opts: RegistrationOptions):
+def fit_structures(prob: Problem, opts: RegistrationOptions, memo: ModelMemo | None = None):
     """The surfaces of the polish and the confidence, at the polish's resolution, as ``(normals, ScaledIndex)``.
 
     Returns the prostate's and the prostate-plus-context's (the prostate's without context): one
-    model index for each, shared by the polish, the context stage and every prediction.
+    model index for each, shared by the polish, the context stage and every prediction.  They
+    depend on the pre-op only: with the pre-op's *memo* they (and their index at scale 1) are
+    built once per pre-op.
     """
     po = opts.polish
-    m_fit, n_fit = voxel_downsample(prob.m, po.model_voxel_mm, prob.n)
     kernel = opts.confidence.params.kernel_mm
-    prostate = (n_fit, ScaledIndex(m_fit, 1.5 * max(max(po.thresholds_mm), kernel)))
-    if prob.cp is None:
-        return prostate, prostate
-    c_fit, cn_fit = voxel_downsample(prob.cp, po.model_voxel_mm, prob.cn)
-    reach = 1.5 * max(po.thresholds_mm[-1], kernel)
-    return prostate, (np.concatenate([n_fit, cn_fit]), ScaledIndex(np.concatenate([m_fit, c_fit]), reach))
+    reaches = (1.5 * max(max(po.thresholds_mm), kernel), 1.5 * max(po.thresholds_mm[-1], kernel))
+
+    def build():
+        m_fit, n_fit = read_only(*voxel_downsample(prob.m, po.model_voxel_mm, prob.n))
+        surfaces = [(n_fit, ScaledIndex(m_fit, reaches[0]))]
+        if prob.cp is not None:
+            c_fit, cn_fit = voxel_downsample(prob.cp, po.model_voxel_mm, prob.cn)
+            both = read_only(np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]))
+            surfaces.append((both[1], ScaledIndex(both[0], reaches[1])))
+        return surfaces
+
+    if memo is None:
+        surfaces = build()
+    else:
+
+        def build_at_one():
+            built = build()
+            for _, index in built:
+                index.at(1.0)  # the scale of every rigid fit
+            return built
+
+        key = ("structures", po.model_voxel_mm, reaches)
+        built = memo.get(key, (prob.m, prob.n, prob.cp, prob.cn), build_at_one)
+        # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
+        surfaces = [(n, index.copy()) for n, index in built]
+    return surfaces[0], surfaces[-1]
 
 
 def polish_stage(
@@ -276,6 +297,7 @@ def register_surface(
     context_normals: np.ndarray | None = None,
     target_mri: np.ndarray | None = None,
     contact_points: np.ndarray | None = None,
+    memo: ModelMemo | None = None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -302,6 +324,9 @@ def register_surface(
         The point (LPS mm) whose error ``predicted_tre_mm`` predicts (default: the model centroid).
     contact_points
         ``(K, 3)`` camera mm: tissue under the instrument tips in view; None: no instruments.
+    memo
+        The pre-op's :class:`~ralpmr.register._prepare.ModelMemo` (what depends on the models
+        only is then built once per pre-op), or None.
 
     Returns
     -------
@@ -311,7 +336,9 @@ def register_surface(
     lap = _Laps()
     opts = options or RegistrationOptions()
     ctx = (context_points, context_normals)
-    prob = prepare(model_points, model_normals, data_points, T_init, (data_pixels, image_size, K), ctx, opts, lap.t0)
+    prob = prepare(
+        model_points, model_normals, data_points, T_init, (data_pixels, image_size, K), ctx, opts, lap.t0, memo
+    )
     if isinstance(prob, RegistrationResult):
         return prob
     lap("prepare")
@@ -323,7 +350,7 @@ def register_surface(
     # Voxel means weighted by their counts carry the information of every stereo
     # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
-    prostate, structures = fit_structures(prob, opts)
+    prostate, structures = fit_structures(prob, opts, memo)
     T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
     lap("polish")
     prediction = None

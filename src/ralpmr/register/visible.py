@@ -27,6 +27,7 @@ from functools import partial
 import numpy as np
 
 from ..transforms import rotation_angle_deg
+from ._prepare import ModelMemo
 from .fuzzy import RegistrationOptions, register_surface, surface_residuals
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
 
@@ -293,6 +294,7 @@ def register_view(
     reconstruction_flags=None,
     options: RegistrationOptions | None = None,
     view_options: ViewOptions | None = None,
+    memo: ModelMemo | None = None,
 ) -> tuple[RegistrationResult, dict]:
     """Register the pre-op prostate to the tissue a surgical view shows.
 
@@ -315,6 +317,8 @@ def register_view(
         The reconstruction grid's spacing (px): each point stands for ``step_px²`` pixels.
     reconstruction_flags, options, view_options
         As for :func:`ralpmr.register.fuzzy.register_surface`; :class:`ViewOptions`.
+    memo
+        The pre-op's :class:`~ralpmr.register._prepare.ModelMemo` (``Preop.registration_memo``), or None.
 
     Returns
     -------
@@ -347,7 +351,9 @@ def register_view(
         info["prostate_fraction"] = 0.0
         return _not_visible(tissue_fraction), info
     ctx = (context_points, context_normals) if vo.context else (None, None)
-    fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
+    fixed = dict(
+        image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri, memo=memo
+    )
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
     result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
