@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ralpmr.register import RegistrationOptions, register_surface, transform_errors
+from ralpmr.register import ModelMemo, RegistrationOptions, register_surface, transform_errors
 from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
 from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.register.prior import perturb_transform
@@ -157,6 +157,38 @@ def test_to_dict_is_json_with_the_contract_keys(problem):
     assert "residuals_mm" not in d
     json.dumps(d)
     assert len(res.to_dict(include_residuals=True)["residuals_mm"]) == res.n_data_used
+
+
+def test_model_memo_builds_once_per_inputs():
+    memo, calls = ModelMemo(), []
+    a = np.arange(12.0).reshape(4, 3)
+
+    def build():
+        calls.append(1)
+        return len(calls)
+
+    assert memo.get(("k",), (a, None), build) == 1
+    assert memo.get(("k",), (a.copy(), None), build) == 1  # equal arrays: kept
+    assert memo.get(("k",), (a + 1.0, None), build) == 2  # other models: built again
+    assert memo.get(("k",), (a + 1.0, a), build) == 3
+    assert memo.get(("other",), (a + 1.0, a), build) == 4
+
+
+def test_model_memo_gives_the_registration_without_it(problem):
+    """The pre-op-only work kept across calls changes no bit of the result, and follows other models."""
+    P = problem
+    m, n = P["model_points"], P["model_normals"]
+    # context above the cap on context points, so its random subsample is drawn and replayed
+    ctx = np.concatenate([m + off for off in ([40.0, 0, 0], [0, 40.0, 0], [0, 0, 40.0])])
+    ctx_n = np.tile(n, (3, 1))
+    memo = ModelMemo()
+    for c, cn, runs in ((ctx, ctx_n, 2), (ctx[::2] + 1.0, ctx_n[::2], 1)):
+        plain = _register(P, P["T_true"], context_points=c, context_normals=cn)
+        for _ in range(runs):
+            res = _register(P, P["T_true"], context_points=c, context_normals=cn, memo=memo)
+            assert np.array_equal(res.T_mri_to_camera, plain.T_mri_to_camera)
+            assert (res.status, res.predicted_tre_mm, res.confidence) == (
+                plain.status, plain.predicted_tre_mm, plain.confidence)
 
 
 def test_surface_residuals_are_point_to_plane():
