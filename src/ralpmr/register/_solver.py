@@ -60,6 +60,12 @@ def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, st
             except np.linalg.LinAlgError:
                 mu *= 10
                 continue
+            if max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6])) < step_tolerance / 8.0:
+                # The damping has shrunk the step below what could matter: even accepted and
+                # extrapolated ×8 it would end the fit as converged, moving the pose by less
+                # than the tolerance.  (Trying the ever smaller steps down to mu = 1e8 was
+                # ~10 of the demo's 58 objective evaluations, all rejected.)
+                break
             T_new = increment(step, pivot) @ T
             trial = terms(T_new)
             c_new = trial.cost
