@@ -119,17 +119,13 @@ def register_capture(
     -------
     (RegistrationResult, SceneMasks or None, masked points (K, 3), segmentation seconds)
     """
-    from ..geometry import mesh_centroid
-    from ..register.visible import VISIBLE_STRUCTURES, register_view
+    from ..register.visible import register_view
 
     t = time.perf_counter()
     if masks is None and scene_understanding:
         masks = understand_scene_stage(left_rgb)
     seg_s = time.perf_counter() - t
-    ctx = [o for o in VISIBLE_STRUCTURES if o in preop.points and preop.normals.get(o) is not None]
-    memo = preop.registration_memo
-    tumour = preop.meshes[preop.tumours[0]] if preop.tumours else None
-    target = None if tumour is None else memo.get(("target",), tumour, lambda: mesh_centroid(*tumour))
+    ctx, context_points, context_normals, target = _registration_models(preop)
     result, info = register_view(
         preop.prostate_points,
         preop.prostate_normals,
@@ -139,13 +135,13 @@ def register_capture(
         calib.left.K,
         excluded=None if masks is None else masks.excluded,
         instrument=None if masks is None else masks.instrument,
-        context_points=np.concatenate([preop.points[o] for o in ctx]) if ctx else None,
-        context_normals=np.concatenate([preop.normals[o] for o in ctx]) if ctx else None,
+        context_points=context_points,
+        context_normals=context_normals,
         target_mri=target,
         step_px=rec.counts.get("step_px"),
         reconstruction_flags=list(rec.warnings),
         options=options,
-        memo=memo,
+        memo=preop.registration_memo,
     )
     result.extras.setdefault("view", {})["context_structures"] = ctx
     if masks is not None and info.get("deformed") is not None and info["deformed"].any():
@@ -153,6 +149,32 @@ def register_capture(
 
         masks.deformed = pixels_mask(rec.pixels[info["deformed"]], masks.excluded.shape, rec.counts.get("step_px") or 2)
     return result, masks, rec.points[~info["keep"]], seg_s
+
+
+def _registration_models(preop: Preop):
+    """What the capture registers besides the prostate: ``(context organs, their points, normals, tumour centroid)``."""
+    from ..geometry import mesh_centroid
+    from ..register.visible import VISIBLE_STRUCTURES
+
+    ctx = [o for o in VISIBLE_STRUCTURES if o in preop.points and preop.normals.get(o) is not None]
+    tumour = preop.meshes[preop.tumours[0]] if preop.tumours else None
+    target = None
+    if tumour is not None:
+        target = preop.registration_memo.get(("target",), tumour, lambda: mesh_centroid(*tumour))
+    if not ctx:
+        return ctx, None, None, target
+    return ctx, np.concatenate([preop.points[o] for o in ctx]), np.concatenate([preop.normals[o] for o in ctx]), target
+
+
+def warm_registration(preop: Preop, options=None) -> Preop:
+    """*preop*, with what its registrations derive from the models alone built (beside the reconstruction)."""
+    from ..register.fuzzy import warm_memo
+
+    _, context_points, context_normals, _ = _registration_models(preop)
+    warm_memo(
+        preop.registration_memo, preop.prostate_points, preop.prostate_normals, context_points, context_normals, options
+    )
+    return preop
 
 
 def registration_from_file(path: Path) -> Registration:
@@ -374,11 +396,14 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     Independent work overlaps: the pre-op loads beside the pair's decoding and the
     reconstruction, and the scene understanding runs beside the reconstruction (OpenCV and
     numpy release the GIL); their own seconds are ``timings["preop"]`` and ``["segment"]``.
+    Before an automatic registration the pre-op thread also builds what the registration
+    derives from the models alone (:func:`warm_registration`; kept on a cached pre-op).
     """
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
 
-    preop_f = pool.submit(_timed, preop_loader or load_preop_fast, case.preop_dir)
+    loader = preop_loader or load_preop_fast
+    preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
     left_rgb, right_rgb = load_stage(pair[0], pair[1], calib, pool)
     lap("load")
     seg_f = pool.submit(_timed, understand_scene_stage, left_rgb) if segment else None

@@ -165,7 +165,24 @@ def _clean_context(context_points, context_normals, cap: int, rng):
     return cp, cn
 
 
-def _memo_context(context_points, context_normals, opts: RegistrationOptions, memo: ModelMemo | None):
+def _capped_model(m: np.ndarray, n: np.ndarray, opts: RegistrationOptions):
+    if len(m) > opts.schedule.max_model_points * 4:
+        # Dense pre-op samples carry no more information than a 1 mm grid.
+        m, n = voxel_downsample(m, 1.0, n)
+    return m, n
+
+
+def closed_model(model_points, model_normals, opts: RegistrationOptions):
+    """The model as :func:`prepare` cleans it, without the data: exact for a closed surface.
+
+    (An open patch is oriented towards the camera by the data; for one this may differ from
+    what :func:`prepare` makes, and a memo built from it is then simply not used.)
+    """
+    m, n = _clean_model(model_points, model_normals, np.zeros((1, 3)), None)
+    return _capped_model(m, n, opts)
+
+
+def memo_context(context_points, context_normals, opts: RegistrationOptions, memo: ModelMemo | None):
     """:func:`_clean_context` and the generator after its draws (from *memo* when it holds them)."""
 
     def build():
@@ -235,9 +252,7 @@ def prepare(
             t0,
             **common,
         )
-    if len(m) > opts.schedule.max_model_points * 4:
-        # Dense pre-op samples carry no more information than a 1 mm grid.
-        m, n = voxel_downsample(m, 1.0, n)
+    m, n = _capped_model(m, n, opts)
     footprint = Footprint(d, opts.objective.footprint_cell_mm)
-    cp, cn, rng = _memo_context(context_points, context_normals, opts, memo)
+    cp, cn, rng = memo_context(context_points, context_normals, opts, memo)
     return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, len(d), rng)

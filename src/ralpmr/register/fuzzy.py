@@ -33,7 +33,7 @@ from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish, refine_point_to_plane
-from ._prepare import ModelMemo, Problem, prepare, read_only
+from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, read_only
 from ._solver import levenberg_marquardt
 from .options import RegistrationOptions
 from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
@@ -191,7 +191,7 @@ def coarse_to_fine(
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(prob: Problem, opts: RegistrationOptions, memo: ModelMemo | None = None):
+def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | None = None):
     """The surfaces of the polish and the confidence, at the polish's resolution, as ``(normals, ScaledIndex)``.
 
     Returns the prostate's and the prostate-plus-context's (the prostate's without context): one
@@ -204,10 +204,10 @@ def fit_structures(prob: Problem, opts: RegistrationOptions, memo: ModelMemo | N
     reaches = (1.5 * max(max(po.thresholds_mm), kernel), 1.5 * max(po.thresholds_mm[-1], kernel))
 
     def build():
-        m_fit, n_fit = read_only(*voxel_downsample(prob.m, po.model_voxel_mm, prob.n))
+        m_fit, n_fit = read_only(*voxel_downsample(m, po.model_voxel_mm, n))
         surfaces = [(n_fit, ScaledIndex(m_fit, reaches[0]))]
-        if prob.cp is not None:
-            c_fit, cn_fit = voxel_downsample(prob.cp, po.model_voxel_mm, prob.cn)
+        if cp is not None:
+            c_fit, cn_fit = voxel_downsample(cp, po.model_voxel_mm, cn)
             both = read_only(np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]))
             surfaces.append((both[1], ScaledIndex(both[0], reaches[1])))
         return surfaces
@@ -223,7 +223,7 @@ def fit_structures(prob: Problem, opts: RegistrationOptions, memo: ModelMemo | N
             return built
 
         key = ("structures", po.model_voxel_mm, reaches)
-        built = memo.get(key, (prob.m, prob.n, prob.cp, prob.cn), build_at_one)
+        built = memo.get(key, (m, n, cp, cn), build_at_one)
         # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
         surfaces = [(n, index.copy()) for n, index in built]
     return surfaces[0], surfaces[-1]
@@ -350,7 +350,7 @@ def register_surface(
     # Voxel means weighted by their counts carry the information of every stereo
     # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
-    prostate, structures = fit_structures(prob, opts, memo)
+    prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
     T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
     lap("polish")
     prediction = None
@@ -367,6 +367,25 @@ def register_surface(
     result.extras.update(timings_s=_rounded(lap.seconds), cpu_s=_rounded(lap.cpu))
     result.seconds = time.perf_counter() - lap.t0
     return result
+
+
+def warm_memo(
+    memo: ModelMemo,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    context_points: np.ndarray | None = None,
+    context_normals: np.ndarray | None = None,
+    options: RegistrationOptions | None = None,
+) -> None:
+    """Fill *memo* with what :func:`register_surface` derives from these models alone.
+
+    The capture does it beside the reconstruction, so that even the first registration of a
+    pre-op finds it done.  The memo checks its inputs, so warming it can only save time.
+    """
+    opts = options or RegistrationOptions()
+    cp, cn, _ = memo_context(context_points, context_normals, opts, memo)
+    m, n = closed_model(model_points, model_normals, opts)
+    fit_structures(m, n, cp, cn, opts, memo)
 
 
 def _rounded(seconds: dict[str, float]) -> dict[str, float]:
@@ -422,4 +441,5 @@ __all__ = [
     "register_surface",
     "surface_residuals",
     "voxel_downsample",
+    "warm_memo",
 ]
