@@ -3,19 +3,24 @@
     python benchmarks/registration_stages.py [--case cases/demo] [--repeat 3]
 
 Reconstructs the case's intra-op pair once, then runs the capture's registration
-(:func:`ralpmr.pipeline.capture.register_capture`: scene understanding + ``register_view``)
+(:func:`ralpmr.pipeline.capture.register_capture` on the scene masks, segmented once before, as the
+capture does beside the reconstruction: what its ``register`` stage times)
 ``--repeat`` times on it and prints, per stage of ``registration.json``'s ``timings_s``
 (prepare, prior, fuzzy_levels, polish, confidence, report), the minimum and the median of the
 wall seconds and the median of the process's CPU seconds (``diagnostics.cpu_s``: on a loaded
 machine the wall seconds drift with the other jobs, the CPU seconds much less), the whole
-``register_capture`` call (with the scene understanding and the prostate's image share), and
-the pose's errors against ``truth/truth.json``.  To compare two checkouts, run it from each in turn
+``register_capture`` call (with the visible-tissue selection and the prostate's image share), and
+the pose's errors against ``truth/truth.json``.  The pre-op's registration memo is warmed
+first, as the capture does beside the reconstruction (``warm_registration``, timed on its own
+line), and one more call on a copy of the pre-op with an empty memo shows what the warm-up
+saves.  To compare two checkouts, run it from each in turn
 (alternating, on the same machine minutes): this machine's absolute times drift with its load.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -26,7 +31,7 @@ sys.path.insert(0, str(REPO / "src"))
 
 from ralpmr.case import open_case  # noqa: E402
 from ralpmr.io.calibration import load_calibration  # noqa: E402
-from ralpmr.pipeline.capture import register_capture  # noqa: E402
+from ralpmr.pipeline.capture import register_capture, understand_scene_stage, warm_registration  # noqa: E402
 from ralpmr.pipeline.report import truth_errors_for  # noqa: E402
 from ralpmr.preop_cache import load_preop_fast  # noqa: E402
 from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo  # noqa: E402
@@ -42,10 +47,17 @@ def main() -> int:
     left, right = load_stereo_pair(case.root / "intraop" / "left.png", case.root / "intraop" / "right.png", calib)
     preop = load_preop_fast(case.preop_dir, write_bundle=False)
     rec = reconstruct_stereo(left, right, calib, None)
+    masks = understand_scene_stage(left)
+    t0, c0 = time.perf_counter(), time.process_time()
+    register_capture(dataclasses.replace(preop), rec, left, calib, masks=masks)  # a fresh pre-op: its memo is empty
+    cold = (time.perf_counter() - t0, time.process_time() - c0)
+    t0, c0 = time.perf_counter(), time.process_time()
+    warm_registration(preop)
+    warm = (time.perf_counter() - t0, time.process_time() - c0)
     rows, cpu_rows, calls, result = [], [], [], None
     for _ in range(max(1, args.repeat)):
         t0, c0 = time.perf_counter(), time.process_time()
-        result, *_ = register_capture(preop, rec, left, calib)
+        result, *_ = register_capture(preop, rec, left, calib, masks=masks)
         calls.append((time.perf_counter() - t0, time.process_time() - c0))
         rows.append(result.extras["timings_s"])
         cpu_rows.append(result.extras["cpu_s"])
@@ -61,6 +73,8 @@ def main() -> int:
     wall = [w for w, _ in calls]
     cpu_call = statistics.median(c for _, c in calls)
     print(f"{'register_capture':14s} {min(wall):8.3f} {statistics.median(wall):9.3f} {cpu_call:13.3f}")
+    print(f"{'  memo cold':14s} {cold[0]:8.3f} {'':9s} {cold[1]:13.3f}   (one call, the memo empty)")
+    print(f"{'warm-up':14s} {warm[0]:8.3f} {'':9s} {warm[1]:13.3f}   (warm_registration, beside the reconstruction)")
     truth = truth_errors_for(case.root, result.T_mri_to_camera) or {}
     print(f"status {result.status} {result.reason}".rstrip())
     print(
