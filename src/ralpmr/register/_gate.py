@@ -74,7 +74,7 @@ def confidence_stage(
         change = rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])
         hops.append({"cost_ratio": best["cost_ratio"], "change_deg": change})
         # a small hop stays in the basin the restarts began about: their ends are re-scored, not rerun
-        previous = (best["ends"], best["settled"]) if change <= co.params.hop_reuse_deg else None
+        previous = (best["ends"], best["settled"], best["losses"]) if change <= co.params.hop_reuse_deg else None
         T_best = T_new
     prediction["basin_hops"] = hops
     return T_best, prediction

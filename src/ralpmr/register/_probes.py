@@ -121,19 +121,21 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
 def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
     """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
 
-    *previous* (``(ends, settled)`` of the restarts about a pose less than ``hop_reuse_deg``
-    from *T*, after a small basin hop) re-scores those ends against *T* instead of restarting:
-    restarts turned ±8° and ±20° about nearly the same axes reach the same minima.
+    *previous* (``(ends, settled, losses)`` of the restarts about a pose less than
+    ``hop_reuse_deg`` from *T*, after a small basin hop) re-scores those ends against *T* instead
+    of restarting: restarts turned ±8° and ±20° about nearly the same axes reach the same minima
+    (their point losses, on the same data and model, are the ones already computed).
     """
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]
     if previous is None:
         starts = _probe_starts(T, H, c, p)
         ends, settled = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
+        both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
+        loss0, losses = both[0], both[1:]
     else:
-        ends, settled = previous
-    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
-    loss0, losses = both[0], both[1:]
+        ends, settled, losses = previous
+        loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm)[0]
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
     target = np.asarray(target_mri, float)
@@ -149,5 +151,5 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
         if ratio < best_ratio:
             best_ratio, best_T = ratio, T_end
-    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled}
+    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled, "losses": losses}
     return amb_tre, amb_rot, probes, best

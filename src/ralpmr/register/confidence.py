@@ -275,7 +275,7 @@ def predict_registration_error(
     probe: bool = True,
     contact_points: np.ndarray | None = None,
     params: ConfidenceParams | None = None,
-    previous_probes: tuple[np.ndarray, np.ndarray] | None = None,
+    previous_probes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     index: ModelIndex | None = None,
 ) -> dict:
     """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
@@ -296,7 +296,8 @@ def predict_registration_error(
     params, index
         :class:`ConfidenceParams`; a prebuilt :class:`~ralpmr.register._cloud.ModelIndex` of the model.
     previous_probes
-        ``best_probe["ends"], ["settled"]`` of a prediction within ``hop_reuse_deg`` of *T*: re-scored, not rerun.
+        ``best_probe["ends"], ["settled"], ["losses"]`` of a prediction within ``hop_reuse_deg`` of *T*
+        (same data and model): re-scored, not rerun.
 
     Returns
     -------
@@ -306,7 +307,7 @@ def predict_registration_error(
         ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
         ``deformation_rotation_deg``, ``deformation_tre_mm`` (:func:`deformation_bias`), ``probes``
         (each restart's change and cost ratio), ``best_probe`` (the lowest-cost restart's ``T``
-        and cost ratio — below 1, the final pose was not the best minimum — and every ``ends``/``settled``).
+        and cost ratio — below 1, the final pose was not the best minimum — and every ``ends``/``settled``/``losses``).
     """
     p = params or ConfidenceParams()
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
