@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from ralpmr.register import ModelMemo, RegistrationOptions, register_surface, transform_errors
 from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
+from ralpmr.register.fuzzy import warm_memo
 from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.register.prior import perturb_transform
 from ralpmr.register.synthetic import make_problem
@@ -174,6 +175,15 @@ def test_model_memo_builds_once_per_inputs():
     assert memo.get(("other",), (a + 1.0, a), build) == 4
 
 
+class _CountingMemo(ModelMemo):
+    def __init__(self):
+        super().__init__()
+        self.builds = []
+
+    def get(self, key, inputs, build):
+        return super().get(key, inputs, lambda: (self.builds.append(key[0]), build())[1])
+
+
 def test_model_memo_gives_the_registration_without_it(problem):
     """The pre-op-only work kept across calls changes no bit of the result, and follows other models."""
     P = problem
@@ -181,7 +191,9 @@ def test_model_memo_gives_the_registration_without_it(problem):
     # context above the cap on context points, so its random subsample is drawn and replayed
     ctx = np.concatenate([m + off for off in ([40.0, 0, 0], [0, 40.0, 0], [0, 0, 40.0])])
     ctx_n = np.tile(n, (3, 1))
-    memo = ModelMemo()
+    memo = _CountingMemo()
+    warm_memo(memo, m, n, ctx, ctx_n, FAST)  # what the capture does beside the reconstruction
+    assert memo.builds == ["context", "structures"]
     for c, cn, runs in ((ctx, ctx_n, 2), (ctx[::2] + 1.0, ctx_n[::2], 1)):
         plain = _register(P, P["T_true"], context_points=c, context_normals=cn)
         for _ in range(runs):
@@ -189,6 +201,9 @@ def test_model_memo_gives_the_registration_without_it(problem):
             assert np.array_equal(res.T_mri_to_camera, plain.T_mri_to_camera)
             assert (res.status, res.predicted_tre_mm, res.confidence) == (
                 plain.status, plain.predicted_tre_mm, plain.confidence)
+        if runs == 2:
+            assert memo.builds == ["context", "structures"]  # the warmed entries served both
+    assert memo.builds == ["context", "structures"] * 2  # other context: built again
 
 
 def test_surface_residuals_are_point_to_plane():
