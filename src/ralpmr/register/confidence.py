@@ -296,8 +296,7 @@ def predict_registration_error(
     params, index
         :class:`ConfidenceParams`; a prebuilt :class:`~ralpmr.register._cloud.ModelIndex` of the model.
     previous_probes
-        ``best_probe["ends"], ["settled"], ["losses"]`` of a prediction within ``hop_reuse_deg`` of *T*
-        (same data and model): re-scored, not rerun.
+        ``best_probe`` ``ends, settled, losses`` of a prediction within ``hop_reuse_deg`` of *T*: re-scored.
 
     Returns
     -------

@@ -320,13 +320,10 @@ def register_surface(
     context_points, context_normals
         Other pre-op structures (bladder, urethra, bundles, …; LPS mm), moved rigidly with the
         prostate in a last local refinement and in the confidence prediction.
-    target_mri
-        The point (LPS mm) whose error ``predicted_tre_mm`` predicts (default: the model centroid).
-    contact_points
-        ``(K, 3)`` camera mm: tissue under the instrument tips in view; None: no instruments.
-    memo
-        The pre-op's :class:`~ralpmr.register._prepare.ModelMemo` (what depends on the models
-        only is then built once per pre-op), or None.
+    target_mri, contact_points, memo
+        The point (LPS mm) whose error ``predicted_tre_mm`` predicts (default: the model centroid);
+        ``(K, 3)`` camera mm, the tissue under the instrument tips in view (None: no instruments);
+        the pre-op's :class:`~ralpmr.register.ModelMemo` (model-only work done once), or None.
 
     Returns
     -------
@@ -335,10 +332,8 @@ def register_surface(
     """
     lap = _Laps()
     opts = options or RegistrationOptions()
-    ctx = (context_points, context_normals)
-    prob = prepare(
-        model_points, model_normals, data_points, T_init, (data_pixels, image_size, K), ctx, opts, lap.t0, memo
-    )
+    view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
+    prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, lap.t0, memo)
     if isinstance(prob, RegistrationResult):
         return prob
     lap("prepare")

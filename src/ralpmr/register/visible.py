@@ -309,16 +309,12 @@ def register_view(
     excluded, instrument
         (H, W) boolean masks of the left image: pixels kept out of the fit, and the instrument
         pixels (geometric instrument test, tips).  None: no masking.
-    context_points, context_normals
-        The other visible structures' points and normals (LPS mm), or None.
-    target_mri
-        Tumour centroid (LPS mm) for ``predicted_tre_mm``.
+    context_points, context_normals, target_mri
+        The other visible structures' points and normals (LPS mm), or None; the tumour centroid.
     step_px
         The reconstruction grid's spacing (px): each point stands for ``step_px²`` pixels.
-    reconstruction_flags, options, view_options
+    reconstruction_flags, options, view_options, memo
         As for :func:`ralpmr.register.fuzzy.register_surface`; :class:`ViewOptions`.
-    memo
-        The pre-op's :class:`~ralpmr.register._prepare.ModelMemo` (``Preop.registration_memo``), or None.
 
     Returns
     -------
@@ -351,9 +347,8 @@ def register_view(
         info["prostate_fraction"] = 0.0
         return _not_visible(tissue_fraction), info
     ctx = (context_points, context_normals) if vo.context else (None, None)
-    fixed = dict(
-        image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri, memo=memo
-    )
+    fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
+    fixed["memo"] = memo
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
     result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
