@@ -307,7 +307,7 @@ def register_surface(
         ``(N, 3)`` pre-op prostate surface and outward unit normals, patient LPS mm
         (normals estimated when None; inward ones flipped).
     data_points
-        ``(M, 3)`` stereo points, left camera mm; non-finite rows are dropped and counted.
+        ``(M, 3)`` stereo points, left camera mm (non-finite rows dropped and counted).
     T_init, similarity
         Start pose (4x4, LPS → camera; default the RALP view prior with the data's
         translation), and whether to estimate an isotropic scale too.
@@ -315,8 +315,8 @@ def register_surface(
         Left-image pixels of the data, ``(w, h)`` and the left intrinsics: with pixels or K
         the fuzzy levels use the central region (``options.central_fraction``) only.
     options, reconstruction_flags
-        :class:`ralpmr.register.options.RegistrationOptions`; the reconstruction's quality
-        flags (any makes the result failed; the pose is still computed).
+        :class:`~ralpmr.register.options.RegistrationOptions`; the reconstruction's quality flags
+        (any makes the result failed; the pose is still computed).
     context_points, context_normals
         Other pre-op structures (bladder, urethra, bundles, …; LPS mm), moved rigidly with the
         prostate in a last local refinement and in the confidence prediction.
@@ -330,8 +330,7 @@ def register_surface(
     RegistrationResult
         ``"failed"`` — never an exception — when implausible (``docs/registration.md``).
     """
-    lap = _Laps()
-    opts = options or RegistrationOptions()
+    lap, opts = _Laps(), options or RegistrationOptions()
     view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
     prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, lap.t0, memo)
     if isinstance(prob, RegistrationResult):
