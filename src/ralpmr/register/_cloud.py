@@ -6,16 +6,6 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-#: Nearest-point searches of at least this many queries are split over two threads (the
-#: capture machine's two cores; the tree's answers do not depend on the split).  Below it the
-#: threads' start-up costs more than they save.
-PARALLEL_QUERIES = 4096
-
-
-def nearest(tree: cKDTree, q: np.ndarray, **kw):
-    """``tree.query(q, **kw)``, on two threads when *q* is large (:data:`PARALLEL_QUERIES`)."""
-    return tree.query(q, workers=2 if len(q) >= PARALLEL_QUERIES else 1, **kw)
-
 
 def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None, return_counts: bool = False):
     """Average the points (and normals) falling in each cubic voxel of side *voxel* mm.
@@ -177,10 +167,10 @@ def surface_residuals(
     q = ((np.asarray(data_points, dtype=float) - T[:3, 3]) @ R) / s
     tree = model_tree if model_tree is not None else cKDTree(model_points)
     if below_mm is None:
-        _, j = nearest(tree, q, k=1)
+        _, j = tree.query(q, k=1)
         far = np.zeros(len(q), dtype=bool)
     else:
-        dist, j = nearest(tree, q, k=1, distance_upper_bound=float(np.hypot(below_mm, 3.0)) / s)
+        dist, j = tree.query(q, k=1, distance_upper_bound=float(np.hypot(below_mm, 3.0)) / s)
         far = ~np.isfinite(dist)
         j = np.where(far, 0, j)
     delta = (q - model_points[j]) * s
@@ -229,7 +219,7 @@ class ModelIndex:
     def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf):
         """As ``cKDTree.query(q, k=1, distance_upper_bound=b)`` for ``b ≤ reach``: distances, indices."""
         if k != 1 or not distance_upper_bound <= self.reach:
-            return nearest(self.tree, q, k=k, distance_upper_bound=distance_upper_bound)
+            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound)
         q = np.asarray(q, dtype=float)
         ijk = np.floor((q - self.lo) / self.cell).astype(np.int64)
         inside = _in_grid(ijk, self.dims)
@@ -238,7 +228,7 @@ class ModelIndex:
         dist = np.full(len(q), np.inf)
         idx = np.full(len(q), len(self.points), dtype=np.intp)
         if len(ask):
-            dist[ask], idx[ask] = nearest(self.tree, q[ask], k=1, distance_upper_bound=distance_upper_bound)
+            dist[ask], idx[ask] = self.tree.query(q[ask], k=1, distance_upper_bound=distance_upper_bound)
         return dist, idx
 
 
