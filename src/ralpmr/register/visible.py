@@ -27,6 +27,7 @@ from functools import partial
 import numpy as np
 
 from ..transforms import rotation_angle_deg
+from ._cloud import ModelIndex
 from ._prepare import ModelMemo
 from .fuzzy import RegistrationOptions, register_surface, surface_residuals
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
@@ -203,19 +204,30 @@ def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -
     return replace(opts, context=context)
 
 
-def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_size) -> float:
-    """Share of the image where the registered prostate meets the (unmasked) tissue."""
-    w, h = image_size
+def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_px, memo) -> float:
+    """Share of the image (*image_px* pixels) where the registered prostate meets the (unmasked) tissue.
+
+    Most of the view's tissue is far from the gland: the model's :class:`ModelIndex` (kept in
+    the pre-op's *memo*) skips it before the tree search, with the tree's answers.
+    """
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
         return 0.0
+    m = np.asarray(model_points, float)
+    bound = float(np.hypot(INLIER_THRESHOLD_MM, 3.0))  # surface_residuals' search bound at scale 1
+
+    def build():
+        return ModelIndex(m, reach=bound)
+
+    index = build() if memo is None else memo.get(("image_share", bound), (m,), build)
     res = surface_residuals(
         result.T_mri_to_camera,
-        np.asarray(model_points, float),
+        m,
         np.asarray(model_normals, float),
         tissue,
+        model_tree=index,
         below_mm=INLIER_THRESHOLD_MM,
     )
-    return float(np.sum(res < INLIER_THRESHOLD_MM) * area / (w * h))
+    return float(np.sum(res < INLIER_THRESHOLD_MM) * area / image_px)
 
 
 def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo: ViewOptions) -> None:
@@ -352,9 +364,10 @@ def register_view(
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
     result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
-    info["prostate_fraction"] = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, image_size)
+    share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
+    info["prostate_fraction"] = share
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
-    _visibility_verdict(result, info["prostate_fraction"], vo)
+    _visibility_verdict(result, share, vo)
     return result, info
 
 
