@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -173,6 +174,8 @@ def test_model_memo_builds_once_per_inputs():
     assert memo.get(("k",), (a + 1.0, None), build) == 2  # other models: built again
     assert memo.get(("k",), (a + 1.0, a), build) == 3
     assert memo.get(("other",), (a + 1.0, a), build) == 4
+    copied = pickle.loads(pickle.dumps(memo))  # a pre-op record copied or sent elsewhere starts empty
+    assert copied.get(("k",), (a + 1.0, a), build) == 5
 
 
 class _CountingMemo(ModelMemo):
