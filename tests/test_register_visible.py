@@ -30,6 +30,31 @@ def test_a_view_of_the_gland_registers(problem):
     assert result.extras["view"]["prostate_fraction"] == info["prostate_fraction"]
 
 
+def test_a_warmed_memo_gives_the_same_view_registration_and_is_only_read(problem):
+    from ralpmr.pipeline.capture import warm_registration
+    from ralpmr.pipeline.records import Preop
+    from ralpmr.register import ModelMemo
+    from ralpmr.register.visible import warm_view
+
+    class Counting(ModelMemo):
+        builds: list = []
+
+        def get(self, key, inputs, build):
+            return super().get(key, inputs, lambda: (self.builds.append(key[0]), build())[1])
+
+    memo = Counting()
+    warm_view(memo, problem["model_points"], problem["model_normals"])
+    assert sorted(memo.builds) == ["context", "image_share", "structures"]
+    plain, _ = _run(problem)
+    warmed, info = _run(problem, memo=memo)
+    assert len(memo.builds) == 3  # every model-only part came from the memo
+    assert np.array_equal(warmed.T_mri_to_camera, plain.T_mri_to_camera)
+    assert warmed.extras["view"]["prostate_fraction"] == plain.extras["view"]["prostate_fraction"]
+    # a pre-op the memo cannot be built for is left to the registration (which reports it)
+    bad = Preop(meta={}, meshes={}, points={"prostate": np.zeros((60, 3))}, normals={"prostate": np.zeros((5, 3))})
+    assert warm_registration(bad) is bad
+
+
 def test_everything_masked_is_prostate_not_visible(problem):
     w, h = problem["image_size"]
     excluded = np.ones((h, w), bool)

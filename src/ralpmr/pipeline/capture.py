@@ -167,13 +167,19 @@ def _registration_models(preop: Preop):
 
 
 def warm_registration(preop: Preop, options=None) -> Preop:
-    """*preop*, with what its registrations derive from the models alone built (beside the reconstruction)."""
-    from ..register.fuzzy import warm_memo
+    """*preop*, with what its registrations derive from the models alone built (beside the reconstruction).
 
-    _, context_points, context_normals, _ = _registration_models(preop)
-    warm_memo(
-        preop.registration_memo, preop.prostate_points, preop.prostate_normals, context_points, context_normals, options
-    )
+    Only a head start: models it cannot prepare are left to the registration, which meets (and
+    reports) the same problem in its own stage.
+    """
+    from ..register.visible import warm_view
+
+    try:
+        _, context_points, context_normals, _ = _registration_models(preop)
+        model = (preop.prostate_points, preop.prostate_normals)
+        warm_view(preop.registration_memo, *model, context_points, context_normals, options)
+    except (KeyError, ValueError, IndexError) as exc:
+        log.debug("registration memo not warmed (%s); the registration builds it", exc)
     return preop
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex
 from ._prepare import ModelMemo
-from .fuzzy import RegistrationOptions, register_surface, surface_residuals
+from .fuzzy import RegistrationOptions, register_surface, surface_residuals, warm_memo
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
 
 #: Pre-op structures used as context when their points exist (visible at the prostate in RALP).
@@ -213,21 +213,30 @@ def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, 
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
         return 0.0
     m = np.asarray(model_points, float)
-    bound = float(np.hypot(INLIER_THRESHOLD_MM, 3.0))  # surface_residuals' search bound at scale 1
-
-    def build():
-        return ModelIndex(m, reach=bound)
-
-    index = build() if memo is None else memo.get(("image_share", bound), (m,), build)
     res = surface_residuals(
         result.T_mri_to_camera,
         m,
         np.asarray(model_normals, float),
         tissue,
-        model_tree=index,
+        model_tree=_image_share_index(m, memo),
         below_mm=INLIER_THRESHOLD_MM,
     )
     return float(np.sum(res < INLIER_THRESHOLD_MM) * area / image_px)
+
+
+def _image_share_index(model_points: np.ndarray, memo: ModelMemo | None) -> ModelIndex:
+    bound = float(np.hypot(INLIER_THRESHOLD_MM, 3.0))  # surface_residuals' search bound at scale 1
+
+    def build():
+        return ModelIndex(model_points, reach=bound)
+
+    return build() if memo is None else memo.get(("image_share", bound), (model_points,), build)
+
+
+def warm_view(memo: ModelMemo, model_points, model_normals, context_points=None, context_normals=None, options=None):
+    """Fill *memo* with what :func:`register_view` derives from these models alone (:func:`~.fuzzy.warm_memo`)."""
+    warm_memo(memo, model_points, model_normals, context_points, context_normals, options)
+    _image_share_index(np.asarray(model_points, float), memo)
 
 
 def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo: ViewOptions) -> None:
@@ -371,4 +380,4 @@ def register_view(
     return result, info
 
 
-__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "deformed_region", "register_view", "tissue_under_tips"]
+__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "deformed_region", "register_view", "tissue_under_tips", "warm_view"]
