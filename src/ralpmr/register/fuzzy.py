@@ -163,10 +163,11 @@ def coarse_to_fine(
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         n_vis0 = level.visible_weight(candidates[0])
         terms = partial(level.terms, n_vis0=n_vis0)
+        tolerance = sch.step_tolerance if li == len(sch.levels) - 1 else sch.coarse_step_tolerance
         runs = []
         for T0 in candidates:
             T1, cost, conv, iters, last = levenberg_marquardt(
-                terms, level.linearise, T0, sch.max_iterations, sch.step_tolerance
+                terms, level.linearise, T0, sch.max_iterations, tolerance
             )
             runs.append((cost, T1, conv, iters, last))
         runs.sort(key=lambda r: r[0])

@@ -32,8 +32,9 @@ class ScheduleOptions:
         Smallest cell of the neighbour lookup grids (the level's voxel otherwise).
     max_iterations
         LM iterations per level and start.
-    step_tolerance
-        A level has converged when its last accepted step is below this (degrees and mm).
+    step_tolerance, coarse_step_tolerance
+        A level has converged when its last accepted step is below this (degrees and mm); the
+        levels before the last, which only need the basin, stop at the looser ``coarse_step_tolerance``.
     start_angle_deg
         Angle of the extra starts about the camera axes (0: a single start).
     single_base_start
@@ -51,6 +52,7 @@ class ScheduleOptions:
     grid_cell_mm: float = 1.5
     max_iterations: int = 20
     step_tolerance: float = 0.02
+    coarse_step_tolerance: float = 0.3
     start_angle_deg: float = 0.0
     single_base_start: bool = True
     n_refine: int = 2
