@@ -35,6 +35,8 @@ class ScheduleOptions:
     step_tolerance, coarse_step_tolerance
         A level has converged when its last accepted step is below this (degrees and mm); the
         levels before the last, which only need the basin, stop at the looser ``coarse_step_tolerance``.
+        The finest level's is loose too: the polish pins the last fraction of a degree (with the
+        polish disabled, pass a tighter one, e.g. 0.02).
     start_angle_deg
         Angle of the extra starts about the camera axes (0: a single start).
     single_base_start
@@ -51,7 +53,7 @@ class ScheduleOptions:
     n_neighbours: int = 6
     grid_cell_mm: float = 1.5
     max_iterations: int = 20
-    step_tolerance: float = 0.02
+    step_tolerance: float = 0.2
     coarse_step_tolerance: float = 0.3
     start_angle_deg: float = 0.0
     single_base_start: bool = True
