@@ -412,3 +412,17 @@ def test_phantom_truth_depth_registration(phantom_dir):
     assert ctx.ok and "refined_context" in ctx.extras
     rot_c, t_c = transform_errors(ctx.T_mri_to_camera, P["T_true"], P["center_mri"])
     assert rot_c < 2.0 and t_c < 2.0, (rot_c, t_c, ctx.extras["refined_context"])
+
+
+def test_loose_level_tolerances_take_fewer_evaluations_and_keep_the_polished_pose(problem):
+    """The fuzzy levels stop early (coarse 0.3, finest 0.2 deg/mm): the polish, not the levels, pins the pose."""
+    P = problem
+    centre = apply_transform(P["T_true"], P["center_mri"])
+    T0 = perturb_transform(P["T_true"], centre, 10.0, 5.0, np.random.default_rng(3))
+    tight = ScheduleOptions(start_angle_deg=0.0, step_tolerance=0.02, coarse_step_tolerance=0.02)
+    runs = [_register(P, T0, RegistrationOptions(schedule=s)) for s in (tight, ScheduleOptions(start_angle_deg=0.0))]
+    iterations = [sum(sum(level["iterations"]) for level in r.extras["levels"]) for r in runs]
+    assert iterations[1] < iterations[0], iterations
+    rot, t = transform_errors(runs[1].T_mri_to_camera, runs[0].T_mri_to_camera, P["center_mri"])
+    assert rot < 0.1 and t < 0.1, (rot, t)
+    assert runs[1].status == runs[0].status == "ok"
