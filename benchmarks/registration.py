@@ -71,6 +71,7 @@ from ralpmr.register import (  # noqa: E402
     NonRigidOptions,
     PolishOptions,
     RegistrationOptions,
+    ScheduleOptions,
     register_surface,
     surface_residuals,
     transform_errors,
@@ -79,6 +80,11 @@ from ralpmr.register.prior import perturb_transform  # noqa: E402
 from ralpmr.geometry import vertex_normals  # noqa: E402
 from ralpmr.register.synthetic import add_front_bump, make_problem, phantom_problem  # noqa: E402
 from ralpmr.transforms import apply_transform, make_transform  # noqa: E402
+
+#: The fuzzy levels alone: without the polish they must converge tightly themselves (the defaults
+#: stop them at 0.2-0.3 deg/mm and leave the last fraction of a degree to the polish).
+NO_POLISH = dict(polish=PolishOptions(enabled=False),
+                 schedule=ScheduleOptions(step_tolerance=0.02, coarse_step_tolerance=0.02))
 
 CONTEXT = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
 
@@ -302,7 +308,7 @@ def run_deformation(n_seeds: int, height_mm: float = 1.5) -> None:
         data, bump, front = add_front_bump(P, height_mm)
         kw = dict(T_init=P["T_true"], data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"])
         for name, opts in (("rigid (default)", RegistrationOptions(nonrigid=NonRigidOptions(enabled=True))),
-                           ("rigid, no polish", RegistrationOptions(polish=PolishOptions(enabled=False),
+                           ("rigid, no polish", RegistrationOptions(**NO_POLISH,
                                                                     nonrigid=NonRigidOptions(enabled=True)))):
             r = register_surface(P["model_points"], P["model_normals"], data, options=opts, **kw)
             rot, _ = transform_errors(r.T_mri_to_camera, P["T_true"], P["center_mri"])
@@ -333,7 +339,7 @@ def run_similarity(phantom_dir: Path, n: int, scale: float = 1.06, outlier_fract
     print(f"\nsimilarity mode on {phantom_dir}: model scaled by 1/{scale}, {outlier_fraction:.0%} outliers, "
           f"{n} starts up to 25° / 15 mm off")
     for name, opts in (("default", RegistrationOptions()),
-                       ("fuzzy levels only", RegistrationOptions(polish=PolishOptions(enabled=False)))):
+                       ("fuzzy levels only", RegistrationOptions(**NO_POLISH))):
         a = []
         for T0 in starts:
             r = register_surface(model, P["model_normals"], P["data_points"], T_init=T0, similarity=True,
