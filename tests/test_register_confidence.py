@@ -127,15 +127,32 @@ def test_batched_restarts_each_return_to_the_minimum_as_one_restart_alone_does()
         S = perturb_transform(T, T[:3, 3], 3.0 * (k % 3), 0.0, np.random.default_rng(k)) if k < 3 else T.copy()
         S[:3, 3] += shift
         starts.append(S)
-    ends, settled = refit_point_to_plane(np.stack(starts), tree, m, n, data, 2.0, iterations=30)
+    ends, settled, _ = refit_point_to_plane(np.stack(starts), tree, m, n, data, 2.0, iterations=30)
     for k in range(3):
-        alone, alone_settled = refit_point_to_plane(starts[k][None], tree, m, n, data, 2.0, iterations=30)
+        alone, alone_settled, _ = refit_point_to_plane(starts[k][None], tree, m, n, data, 2.0, iterations=30)
         assert settled[k] and alone_settled[0]
         assert np.allclose(ends[k], alone[0], atol=1e-9)
         rot, shift = transform_errors(ends[k], T, np.zeros(3))
         assert rot < 0.5 and shift < 0.5  # from 0–6° and ~1 mm off
     # 100 mm off, nothing pairs: the start does not move and has not settled
     assert not settled[3] and np.array_equal(ends[3], starts[3])
+
+
+def test_restarts_are_scored_where_their_last_pairs_were_found():
+    """Each end is the last pose paired, and its losses are point_losses' there (no query spent on them)."""
+    m, n, T, data = _ellipsoid_front()
+    tree = ModelIndex(m, reach=3.0)
+    starts = [perturb_transform(T, T[:3, 3], 4.0, 1.0, np.random.default_rng(k)) for k in range(3)]
+    starts.append(T.copy())
+    starts[3][:3, 3] += [100.0, 0, 0]  # nothing pairs
+    # after 3 iterations the restarts are still moving when they are scored; after 30 they have settled
+    for iterations, moved in ((3, False), (30, True)):
+        ends, settled, losses = refit_point_to_plane(np.stack(starts), tree, m, n, data, 2.0, iterations)
+        assert np.allclose(losses, point_losses(ends, tree, m, n, data, 2.0), atol=1e-12)
+        assert np.array_equal(ends[3], starts[3]) and np.all(losses[3] == 1.0)
+        assert settled[:3].all() == moved and not settled[3]
+    rot, shift = transform_errors(ends[0], T, np.zeros(3))
+    assert rot < 0.5 and shift < 0.5
 
 
 def test_chi2_3_cdf():

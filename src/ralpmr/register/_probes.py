@@ -69,25 +69,29 @@ def refit_point_to_plane(
     are independent; each step pairs the data of every start still moving in one tree query
     (:func:`batch_pairs`) and takes :func:`~ralpmr.register._step.point_to_plane_step` per start.
     A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs
-    carry weight.
+    carry weight.  It ends at the last pose it was paired at (its last step unchecked), whose
+    :func:`point_losses` those pairs give: no tree query is spent on scoring the ends.
 
     Returns
     -------
-    (T, settled)
-        ``(K, 4, 4)`` end poses and ``(K,)`` booleans.
+    (T, settled, losses)
+        ``(K, 4, 4)`` end poses, ``(K,)`` booleans and ``(K, N)`` point losses at those poses.
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
     settled = np.zeros(len(T), dtype=bool)
     moving = list(range(len(T)))
+    T_scored, losses = T.copy(), np.ones((len(T), len(data_points)))
     for _ in range(iterations):
         if not moving:
             break
         still = []
-        for k, (_, y, n, r) in zip(
+        for k, (rows, y, n, r) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
         ):
             u = np.abs(r) / kernel_mm
             w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+            T_scored[k], losses[k] = T[k], 1.0
+            losses[k, rows] = 1.0 - w**1.5  # Tukey loss 1 - (1 - u²)³, as point_losses
             if np.count_nonzero(w) < 20:
                 continue
             c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
@@ -97,7 +101,7 @@ def refit_point_to_plane(
             else:
                 still.append(k)
         moving = still
-    return T, settled
+    return T_scored, settled, losses
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
@@ -130,12 +134,10 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
     dp = d[:: max(1, len(d) // p.probe_max_points)]
     if previous is None:
         starts = _probe_starts(T, H, c, p)
-        ends, settled = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
-        both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
-        loss0, losses = both[0], both[1:]
+        ends, settled, losses = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, p.probe_iterations)
     else:
         ends, settled, losses = previous
-        loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm)[0]
+    loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm)[0]
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
     target = np.asarray(target_mri, float)

@@ -166,9 +166,7 @@ def coarse_to_fine(
         tolerance = sch.step_tolerance if li == len(sch.levels) - 1 else sch.coarse_step_tolerance
         runs = []
         for T0 in candidates:
-            T1, cost, conv, iters, last = levenberg_marquardt(
-                terms, level.linearise, T0, sch.max_iterations, tolerance
-            )
+            T1, cost, conv, iters, last = levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance)
             runs.append((cost, T1, conv, iters, last))
         runs.sort(key=lambda r: r[0])
         diagnostics["levels"].append(
