@@ -64,23 +64,20 @@ def refit_point_to_plane(
 ):
     """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
 
-    The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
-    probes use: the same residuals as the information matrix, no kernel schedule.  The restarts
-    are independent; each step pairs the data of every start still moving in one tree query
-    (:func:`batch_pairs`) and takes :func:`~ralpmr.register._step.point_to_plane_step` per start.
-    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs
-    carry weight.  It ends at the last pose it was paired at (its last step unchecked), whose
-    :func:`point_losses` those pairs give: no tree query is spent on scoring the ends.
+    The light :func:`ralpmr.register.fuzzy.refine_point_to_plane` of the ambiguity probes (the
+    information matrix's residuals, no kernel schedule); each step pairs every start still moving
+    in one tree query (:func:`batch_pairs`).  A start stops once its step is under 0.05° / 0.05 mm
+    (*settled*) or fewer than 20 pairs carry weight.  It ends at the last pose it was paired at
+    (its last step unchecked): those pairs give its :func:`point_losses`, no query is spent on them.
 
     Returns
     -------
     (T, settled, losses)
-        ``(K, 4, 4)`` end poses, ``(K,)`` booleans and ``(K, N)`` point losses at those poses.
+        ``(K, 4, 4)`` end poses, ``(K,)`` booleans, ``(K, N)`` point losses at those poses.
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
-    settled = np.zeros(len(T), dtype=bool)
+    settled, T_scored, losses = np.zeros(len(T), dtype=bool), T.copy(), np.ones((len(T), len(data_points)))
     moving = list(range(len(T)))
-    T_scored, losses = T.copy(), np.ones((len(T), len(data_points)))
     for _ in range(iterations):
         if not moving:
             break

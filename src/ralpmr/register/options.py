@@ -33,10 +33,8 @@ class ScheduleOptions:
     max_iterations
         LM iterations per level and start.
     step_tolerance, coarse_step_tolerance
-        A level has converged when its last accepted step is below this (degrees and mm); the
-        levels before the last, which only need the basin, stop at the looser ``coarse_step_tolerance``.
-        The finest level's is loose too: the polish pins the last fraction of a degree (with the
-        polish disabled, pass a tighter one, e.g. 0.02).
+        The finest level / the others have converged when their last step is under this (° and mm):
+        loose, as the polish pins the pose (without it, pass 0.02); the others need only the basin.
     start_angle_deg
         Angle of the extra starts about the camera axes (0: a single start).
     single_base_start
