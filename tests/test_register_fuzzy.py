@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import pickle
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ralpmr.register import RegistrationOptions, register_surface, transform_errors
+from ralpmr.register import ModelMemo, RegistrationOptions, register_surface, transform_errors
 from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
+from ralpmr.register.fuzzy import warm_memo
 from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.register.prior import perturb_transform
 from ralpmr.register.synthetic import make_problem
@@ -157,6 +159,54 @@ def test_to_dict_is_json_with_the_contract_keys(problem):
     assert "residuals_mm" not in d
     json.dumps(d)
     assert len(res.to_dict(include_residuals=True)["residuals_mm"]) == res.n_data_used
+
+
+def test_model_memo_builds_once_per_inputs():
+    memo, calls = ModelMemo(), []
+    a = np.arange(12.0).reshape(4, 3)
+
+    def build():
+        calls.append(1)
+        return len(calls)
+
+    assert memo.get(("k",), (a, None), build) == 1
+    assert memo.get(("k",), (a.copy(), None), build) == 1  # equal arrays: kept
+    assert memo.get(("k",), (a + 1.0, None), build) == 2  # other models: built again
+    assert memo.get(("k",), (a + 1.0, a), build) == 3
+    assert memo.get(("other",), (a + 1.0, a), build) == 4
+    copied = pickle.loads(pickle.dumps(memo))  # a pre-op record copied or sent elsewhere starts empty
+    assert copied.get(("k",), (a + 1.0, a), build) == 5
+
+
+class _CountingMemo(ModelMemo):
+    def __init__(self):
+        super().__init__()
+        self.builds = []
+
+    def get(self, key, inputs, build):
+        return super().get(key, inputs, lambda: (self.builds.append(key[0]), build())[1])
+
+
+def test_model_memo_gives_the_registration_without_it(problem):
+    """The pre-op-only work kept across calls changes no bit of the result, and follows other models."""
+    P = problem
+    m, n = P["model_points"], P["model_normals"]
+    # context above the cap on context points, so its random subsample is drawn and replayed
+    ctx = np.concatenate([m + off for off in ([40.0, 0, 0], [0, 40.0, 0], [0, 0, 40.0])])
+    ctx_n = np.tile(n, (3, 1))
+    memo = _CountingMemo()
+    warm_memo(memo, m, n, ctx, ctx_n, FAST)  # what the capture does beside the reconstruction
+    assert memo.builds == ["context", "structures"]
+    for c, cn, runs in ((ctx, ctx_n, 2), (ctx[::2] + 1.0, ctx_n[::2], 1)):
+        plain = _register(P, P["T_true"], context_points=c, context_normals=cn)
+        for _ in range(runs):
+            res = _register(P, P["T_true"], context_points=c, context_normals=cn, memo=memo)
+            assert np.array_equal(res.T_mri_to_camera, plain.T_mri_to_camera)
+            assert (res.status, res.predicted_tre_mm, res.confidence) == (
+                plain.status, plain.predicted_tre_mm, plain.confidence)
+        if runs == 2:
+            assert memo.builds == ["context", "structures"]  # the warmed entries served both
+    assert memo.builds == ["context", "structures"] * 2  # other context: built again
 
 
 def test_surface_residuals_are_point_to_plane():
@@ -362,3 +412,17 @@ def test_phantom_truth_depth_registration(phantom_dir):
     assert ctx.ok and "refined_context" in ctx.extras
     rot_c, t_c = transform_errors(ctx.T_mri_to_camera, P["T_true"], P["center_mri"])
     assert rot_c < 2.0 and t_c < 2.0, (rot_c, t_c, ctx.extras["refined_context"])
+
+
+def test_loose_level_tolerances_take_fewer_evaluations_and_keep_the_polished_pose(problem):
+    """The fuzzy levels stop early (coarse 0.3, finest 0.2 deg/mm): the polish, not the levels, pins the pose."""
+    P = problem
+    centre = apply_transform(P["T_true"], P["center_mri"])
+    T0 = perturb_transform(P["T_true"], centre, 10.0, 5.0, np.random.default_rng(3))
+    tight = ScheduleOptions(start_angle_deg=0.0, step_tolerance=0.02, coarse_step_tolerance=0.02)
+    runs = [_register(P, T0, RegistrationOptions(schedule=s)) for s in (tight, ScheduleOptions(start_angle_deg=0.0))]
+    iterations = [sum(sum(level["iterations"]) for level in r.extras["levels"]) for r in runs]
+    assert iterations[1] < iterations[0], iterations
+    rot, t = transform_errors(runs[1].T_mri_to_camera, runs[0].T_mri_to_camera, P["center_mri"])
+    assert rot < 0.1 and t < 0.1, (rot, t)
+    assert runs[1].status == runs[0].status == "ok"

@@ -64,30 +64,31 @@ def refit_point_to_plane(
 ):
     """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
 
-    The light version of :func:`ralpmr.register.fuzzy.refine_point_to_plane` the ambiguity
-    probes use: the same residuals as the information matrix, no kernel schedule.  The restarts
-    are independent; each step pairs the data of every start still moving in one tree query
-    (:func:`batch_pairs`) and takes :func:`~ralpmr.register._step.point_to_plane_step` per start.
-    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs
-    carry weight.
+    The light :func:`ralpmr.register.fuzzy.refine_point_to_plane` of the ambiguity probes (the
+    information matrix's residuals, no kernel schedule); each step pairs every start still moving
+    in one tree query (:func:`batch_pairs`).  A start stops once its step is under 0.05° / 0.05 mm
+    (*settled*) or fewer than 20 pairs carry weight.  It ends at the last pose it was paired at
+    (its last step unchecked): those pairs give its :func:`point_losses`, no query is spent on them.
 
     Returns
     -------
-    (T, settled)
-        ``(K, 4, 4)`` end poses and ``(K,)`` booleans.
+    (T, settled, losses)
+        ``(K, 4, 4)`` end poses, ``(K,)`` booleans, ``(K, N)`` point losses at those poses.
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
-    settled = np.zeros(len(T), dtype=bool)
+    settled, T_scored, losses = np.zeros(len(T), dtype=bool), T.copy(), np.ones((len(T), len(data_points)))
     moving = list(range(len(T)))
     for _ in range(iterations):
         if not moving:
             break
         still = []
-        for k, (_, y, n, r) in zip(
+        for k, (rows, y, n, r) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
         ):
             u = np.abs(r) / kernel_mm
             w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+            T_scored[k], losses[k] = T[k], 1.0
+            losses[k, rows] = 1.0 - w**1.5  # Tukey loss 1 - (1 - u²)³, as point_losses
             if np.count_nonzero(w) < 20:
                 continue
             c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
@@ -97,7 +98,7 @@ def refit_point_to_plane(
             else:
                 still.append(k)
         moving = still
-    return T, settled
+    return T_scored, settled, losses
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
@@ -121,19 +122,19 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
 def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
     """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
 
-    *previous* (``(ends, settled)`` of the restarts about a pose less than ``hop_reuse_deg``
-    from *T*, after a small basin hop) re-scores those ends against *T* instead of restarting:
-    restarts turned ±8° and ±20° about nearly the same axes reach the same minima.
+    *previous* (``(ends, settled, losses)`` of the restarts about a pose less than
+    ``hop_reuse_deg`` from *T*, after a small basin hop) re-scores those ends against *T* instead
+    of restarting: restarts turned ±8° and ±20° about nearly the same axes reach the same minima
+    (their point losses, on the same data and model, are the ones already computed).
     """
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]
     if previous is None:
         starts = _probe_starts(T, H, c, p)
-        ends, settled = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, iterations=p.probe_iterations)
+        ends, settled, losses = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, p.probe_iterations)
     else:
-        ends, settled = previous
-    both = point_losses(np.concatenate([T[None], ends]), tree, m, nrm, dp, p.kernel_mm)
-    loss0, losses = both[0], both[1:]
+        ends, settled, losses = previous
+    loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm)[0]
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
     target = np.asarray(target_mri, float)
@@ -149,5 +150,5 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
         if ratio < best_ratio:
             best_ratio, best_T = ratio, T_end
-    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled}
+    best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled, "losses": losses}
     return amb_tre, amb_rot, probes, best

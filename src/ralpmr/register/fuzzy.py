@@ -33,7 +33,7 @@ from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish, refine_point_to_plane
-from ._prepare import Problem, prepare
+from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, read_only
 from ._solver import levenberg_marquardt
 from .options import RegistrationOptions
 from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
@@ -163,11 +163,10 @@ def coarse_to_fine(
         # One visible-point normaliser per level, from the first start, so costs compare across starts.
         n_vis0 = level.visible_weight(candidates[0])
         terms = partial(level.terms, n_vis0=n_vis0)
+        tolerance = sch.step_tolerance if li == len(sch.levels) - 1 else sch.coarse_step_tolerance
         runs = []
         for T0 in candidates:
-            T1, cost, conv, iters, last = levenberg_marquardt(
-                terms, level.linearise, T0, sch.max_iterations, sch.step_tolerance
-            )
+            T1, cost, conv, iters, last = levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance)
             runs.append((cost, T1, conv, iters, last))
         runs.sort(key=lambda r: r[0])
         diagnostics["levels"].append(
@@ -191,21 +190,42 @@ def coarse_to_fine(
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(prob: Problem, opts: RegistrationOptions):
+def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | None = None):
     """The surfaces of the polish and the confidence, at the polish's resolution, as ``(normals, ScaledIndex)``.
 
     Returns the prostate's and the prostate-plus-context's (the prostate's without context): one
-    model index for each, shared by the polish, the context stage and every prediction.
+    model index for each, shared by the polish, the context stage and every prediction.  They
+    depend on the pre-op only: with the pre-op's *memo* they (and their index at scale 1) are
+    built once per pre-op.
     """
     po = opts.polish
-    m_fit, n_fit = voxel_downsample(prob.m, po.model_voxel_mm, prob.n)
     kernel = opts.confidence.params.kernel_mm
-    prostate = (n_fit, ScaledIndex(m_fit, 1.5 * max(max(po.thresholds_mm), kernel)))
-    if prob.cp is None:
-        return prostate, prostate
-    c_fit, cn_fit = voxel_downsample(prob.cp, po.model_voxel_mm, prob.cn)
-    reach = 1.5 * max(po.thresholds_mm[-1], kernel)
-    return prostate, (np.concatenate([n_fit, cn_fit]), ScaledIndex(np.concatenate([m_fit, c_fit]), reach))
+    reaches = (1.5 * max(max(po.thresholds_mm), kernel), 1.5 * max(po.thresholds_mm[-1], kernel))
+
+    def build():
+        m_fit, n_fit = read_only(*voxel_downsample(m, po.model_voxel_mm, n))
+        surfaces = [(n_fit, ScaledIndex(m_fit, reaches[0]))]
+        if cp is not None:
+            c_fit, cn_fit = voxel_downsample(cp, po.model_voxel_mm, cn)
+            both = read_only(np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]))
+            surfaces.append((both[1], ScaledIndex(both[0], reaches[1])))
+        return surfaces
+
+    if memo is None:
+        surfaces = build()
+    else:
+
+        def build_at_one():
+            built = build()
+            for _, index in built:
+                index.at(1.0)  # the scale of every rigid fit
+            return built
+
+        key = ("structures", po.model_voxel_mm, reaches)
+        built = memo.get(key, (m, n, cp, cn), build_at_one)
+        # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
+        surfaces = [(n, index.copy()) for n, index in built]
+    return surfaces[0], surfaces[-1]
 
 
 def polish_stage(
@@ -276,6 +296,7 @@ def register_surface(
     context_normals: np.ndarray | None = None,
     target_mri: np.ndarray | None = None,
     contact_points: np.ndarray | None = None,
+    memo: ModelMemo | None = None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -285,7 +306,7 @@ def register_surface(
         ``(N, 3)`` pre-op prostate surface and outward unit normals, patient LPS mm
         (normals estimated when None; inward ones flipped).
     data_points
-        ``(M, 3)`` stereo points, left camera mm; non-finite rows are dropped and counted.
+        ``(M, 3)`` stereo points, left camera mm (non-finite rows dropped and counted).
     T_init, similarity
         Start pose (4x4, LPS → camera; default the RALP view prior with the data's
         translation), and whether to estimate an isotropic scale too.
@@ -293,25 +314,24 @@ def register_surface(
         Left-image pixels of the data, ``(w, h)`` and the left intrinsics: with pixels or K
         the fuzzy levels use the central region (``options.central_fraction``) only.
     options, reconstruction_flags
-        :class:`ralpmr.register.options.RegistrationOptions`; the reconstruction's quality
-        flags (any makes the result failed; the pose is still computed).
+        :class:`~ralpmr.register.options.RegistrationOptions`; the reconstruction's quality flags
+        (any makes the result failed; the pose is still computed).
     context_points, context_normals
         Other pre-op structures (bladder, urethra, bundles, …; LPS mm), moved rigidly with the
         prostate in a last local refinement and in the confidence prediction.
-    target_mri
-        The point (LPS mm) whose error ``predicted_tre_mm`` predicts (default: the model centroid).
-    contact_points
-        ``(K, 3)`` camera mm: tissue under the instrument tips in view; None: no instruments.
+    target_mri, contact_points, memo
+        The point (LPS mm) whose error ``predicted_tre_mm`` predicts (default: the model centroid);
+        ``(K, 3)`` camera mm, the tissue under the instrument tips in view (None: no instruments);
+        the pre-op's :class:`~ralpmr.register.ModelMemo` (model-only work done once), or None.
 
     Returns
     -------
     RegistrationResult
         ``"failed"`` — never an exception — when implausible (``docs/registration.md``).
     """
-    lap = _Laps()
-    opts = options or RegistrationOptions()
-    ctx = (context_points, context_normals)
-    prob = prepare(model_points, model_normals, data_points, T_init, (data_pixels, image_size, K), ctx, opts, lap.t0)
+    lap, opts = _Laps(), options or RegistrationOptions()
+    view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
+    prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, lap.t0, memo)
     if isinstance(prob, RegistrationResult):
         return prob
     lap("prepare")
@@ -323,7 +343,7 @@ def register_surface(
     # Voxel means weighted by their counts carry the information of every stereo
     # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
-    prostate, structures = fit_structures(prob, opts)
+    prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
     T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
     lap("polish")
     prediction = None
@@ -340,6 +360,25 @@ def register_surface(
     result.extras.update(timings_s=_rounded(lap.seconds), cpu_s=_rounded(lap.cpu))
     result.seconds = time.perf_counter() - lap.t0
     return result
+
+
+def warm_memo(
+    memo: ModelMemo,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    context_points: np.ndarray | None = None,
+    context_normals: np.ndarray | None = None,
+    options: RegistrationOptions | None = None,
+) -> None:
+    """Fill *memo* with what :func:`register_surface` derives from these models alone.
+
+    The capture does it beside the reconstruction, so that even the first registration of a
+    pre-op finds it done.  The memo checks its inputs, so warming it can only save time.
+    """
+    opts = options or RegistrationOptions()
+    cp, cn, _ = memo_context(context_points, context_normals, opts, memo)
+    m, n = closed_model(model_points, model_normals, opts)
+    fit_structures(m, n, cp, cn, opts, memo)
 
 
 def _rounded(seconds: dict[str, float]) -> dict[str, float]:
@@ -395,4 +434,5 @@ __all__ = [
     "register_surface",
     "surface_residuals",
     "voxel_downsample",
+    "warm_memo",
 ]

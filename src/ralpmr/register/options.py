@@ -32,8 +32,9 @@ class ScheduleOptions:
         Smallest cell of the neighbour lookup grids (the level's voxel otherwise).
     max_iterations
         LM iterations per level and start.
-    step_tolerance
-        A level has converged when its last accepted step is below this (degrees and mm).
+    step_tolerance, coarse_step_tolerance
+        The finest level / the others have converged when their last step is under this (° and mm):
+        loose, as the polish pins the pose (without it, pass 0.02); the others need only the basin.
     start_angle_deg
         Angle of the extra starts about the camera axes (0: a single start).
     single_base_start
@@ -50,7 +51,8 @@ class ScheduleOptions:
     n_neighbours: int = 6
     grid_cell_mm: float = 1.5
     max_iterations: int = 20
-    step_tolerance: float = 0.02
+    step_tolerance: float = 0.2
+    coarse_step_tolerance: float = 0.3
     start_angle_deg: float = 0.0
     single_base_start: bool = True
     n_refine: int = 2

@@ -27,7 +27,9 @@ from functools import partial
 import numpy as np
 
 from ..transforms import rotation_angle_deg
-from .fuzzy import RegistrationOptions, register_surface, surface_residuals
+from ._cloud import ModelIndex
+from ._prepare import ModelMemo
+from .fuzzy import RegistrationOptions, register_surface, surface_residuals, warm_memo
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
 
 #: Pre-op structures used as context when their points exist (visible at the prostate in RALP).
@@ -202,19 +204,39 @@ def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -
     return replace(opts, context=context)
 
 
-def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_size) -> float:
-    """Share of the image where the registered prostate meets the (unmasked) tissue."""
-    w, h = image_size
+def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_px, memo) -> float:
+    """Share of the image (*image_px* pixels) where the registered prostate meets the (unmasked) tissue.
+
+    Most of the view's tissue is far from the gland: the model's :class:`ModelIndex` (kept in
+    the pre-op's *memo*) skips it before the tree search, with the tree's answers.
+    """
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
         return 0.0
+    m = np.asarray(model_points, float)
     res = surface_residuals(
         result.T_mri_to_camera,
-        np.asarray(model_points, float),
+        m,
         np.asarray(model_normals, float),
         tissue,
+        model_tree=_image_share_index(m, memo),
         below_mm=INLIER_THRESHOLD_MM,
     )
-    return float(np.sum(res < INLIER_THRESHOLD_MM) * area / (w * h))
+    return float(np.sum(res < INLIER_THRESHOLD_MM) * area / image_px)
+
+
+def _image_share_index(model_points: np.ndarray, memo: ModelMemo | None) -> ModelIndex:
+    bound = float(np.hypot(INLIER_THRESHOLD_MM, 3.0))  # surface_residuals' search bound at scale 1
+
+    def build():
+        return ModelIndex(model_points, reach=bound)
+
+    return build() if memo is None else memo.get(("image_share", bound), (model_points,), build)
+
+
+def warm_view(memo: ModelMemo, model_points, model_normals, context_points=None, context_normals=None, options=None):
+    """Fill *memo* with what :func:`register_view` derives from these models alone (:func:`~.fuzzy.warm_memo`)."""
+    warm_memo(memo, model_points, model_normals, context_points, context_normals, options)
+    _image_share_index(np.asarray(model_points, float), memo)
 
 
 def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo: ViewOptions) -> None:
@@ -293,6 +315,7 @@ def register_view(
     reconstruction_flags=None,
     options: RegistrationOptions | None = None,
     view_options: ViewOptions | None = None,
+    memo: ModelMemo | None = None,
 ) -> tuple[RegistrationResult, dict]:
     """Register the pre-op prostate to the tissue a surgical view shows.
 
@@ -307,13 +330,11 @@ def register_view(
     excluded, instrument
         (H, W) boolean masks of the left image: pixels kept out of the fit, and the instrument
         pixels (geometric instrument test, tips).  None: no masking.
-    context_points, context_normals
-        The other visible structures' points and normals (LPS mm), or None.
-    target_mri
-        Tumour centroid (LPS mm) for ``predicted_tre_mm``.
+    context_points, context_normals, target_mri
+        The other visible structures' points and normals (LPS mm), or None; the tumour centroid.
     step_px
         The reconstruction grid's spacing (px): each point stands for ``step_px²`` pixels.
-    reconstruction_flags, options, view_options
+    reconstruction_flags, options, view_options, memo
         As for :func:`ralpmr.register.fuzzy.register_surface`; :class:`ViewOptions`.
 
     Returns
@@ -348,13 +369,15 @@ def register_view(
         return _not_visible(tissue_fraction), info
     ctx = (context_points, context_normals) if vo.context else (None, None)
     fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
+    fixed["memo"] = memo
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
     result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
-    info["prostate_fraction"] = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, image_size)
+    share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
+    info["prostate_fraction"] = share
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
-    _visibility_verdict(result, info["prostate_fraction"], vo)
+    _visibility_verdict(result, share, vo)
     return result, info
 
 
-__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "deformed_region", "register_view", "tissue_under_tips"]
+__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "deformed_region", "register_view", "tissue_under_tips", "warm_view"]
