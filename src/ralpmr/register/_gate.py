@@ -90,7 +90,10 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
     vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
     if vis.any():
-        dist_cov, _ = cKDTree(d_eval).query(y[vis], k=1)
+        # only "a data point nearer than the threshold" counts: a bounded search on a tree built
+        # for one query (no balancing, no node compaction) answers it exactly, 3-5x cheaper
+        data_tree = cKDTree(d_eval, balanced_tree=False, compact_nodes=False)
+        dist_cov, _ = data_tree.query(y[vis], k=1, distance_upper_bound=opts.inlier_threshold_mm)
         coverage = float(np.mean(dist_cov < opts.inlier_threshold_mm))
     else:
         coverage = 0.0
