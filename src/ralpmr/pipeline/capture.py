@@ -411,10 +411,11 @@ def run_capture(
         )
         try:
             with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
-                new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
                 before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
                 reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
                 lap("register")
+                # written after the registration: beside it, the writes' kernel and cache time slowed it
+                new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
                 rec, reg, residuals, revision = _draw(
                     pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f
                 )
