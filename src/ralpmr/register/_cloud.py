@@ -166,19 +166,19 @@ def surface_residuals(
     R = T[:3, :3] / s
     q = ((np.asarray(data_points, dtype=float) - T[:3, 3]) @ R) / s
     tree = model_tree if model_tree is not None else cKDTree(model_points)
+    res = np.full(len(q), np.inf)
     if below_mm is None:
         _, j = tree.query(q, k=1)
-        far = np.zeros(len(q), dtype=bool)
+        near: slice | np.ndarray = slice(None)
     else:
         dist, j = tree.query(q, k=1, distance_upper_bound=float(np.hypot(below_mm, 3.0)) / s)
-        far = ~np.isfinite(dist)
-        j = np.where(far, 0, j)
+        near = np.flatnonzero(np.isfinite(dist))  # no arithmetic on the far ones (inf): most of a view
+        q, j = q[near], j[near]
     delta = (q - model_points[j]) * s
     en = np.abs(np.einsum("ni,ni->n", delta, model_normals[j]))
     full = np.linalg.norm(delta, axis=1)
     side = np.sqrt(np.maximum(full**2 - en**2, 0.0))
-    res = np.where(side > 3.0, full, en)
-    res[far] = np.inf
+    res[near] = np.where(side > 3.0, full, en)
     return res
 
 
