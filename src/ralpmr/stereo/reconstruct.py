@@ -318,11 +318,11 @@ def _reproject_stage(grid: _GridSample, rect) -> np.ndarray:
     x, y, d = grid.rectified[:, 0].astype(float), grid.rectified[:, 1].astype(float), grid.disparity
     Q, R1 = rect.Q, rect.R1
     hom = [Q[k, 0] * x + Q[k, 1] * y + Q[k, 2] * d + Q[k, 3] for k in range(4)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rectified = [hom[k] / hom[3] for k in range(3)]
     points_all = np.empty((len(d), 3))
-    for k in range(3):  # R1ᵀ · x: rectified → unrectified left frame
-        points_all[:, k] = rectified[0] * R1[0, k] + rectified[1] * R1[1, k] + rectified[2] * R1[2, k]
+    with np.errstate(divide="ignore", invalid="ignore"):  # unmatched grid points (d ≤ 0) are NaN'd below
+        rectified = [hom[k] / hom[3] for k in range(3)]
+        for k in range(3):  # R1ᵀ · x: rectified → unrectified left frame
+            points_all[:, k] = rectified[0] * R1[0, k] + rectified[1] * R1[1, k] + rectified[2] * R1[2, k]
     points_all[~grid.good] = np.nan
     return points_all
 
