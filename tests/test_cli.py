@@ -57,3 +57,11 @@ def test_subprocess_exit_code_and_no_traceback(tmp_path):
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "<command>" in capsys.readouterr().out
+
+
+def test_console_figures_are_rounded_and_say_when_there_is_none():
+    from ralpmr.cli import console_number
+
+    assert console_number(0.5540443810297092) == "0.55"  # `capture -v` printed all 16 digits
+    assert console_number(None) == "n/a"  # a failed registration without a pose has no residual
+    assert console_number(1, digits=3) == "1.000"

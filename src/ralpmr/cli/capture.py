@@ -61,6 +61,7 @@ def run(args) -> int:
         return _run_via_server(args)
 
     from ..pipeline.capture import run_capture
+    from . import console_number
 
     res = run_capture(
         args.case, args.left, args.right, args.calibration, args.capture_id, registration_path=args.use_registration
@@ -69,8 +70,8 @@ def run(args) -> int:
     print(f"{res.folder}")
     if args.verbose:
         print(
-            f"  registration {reg.status}: mean residual {reg.mean_residual_mm} mm, "
-            f"coverage {reg.get('coverage')}, total {reg.timings_s.get('total', float('nan')):.2f} s"
+            f"  registration {reg.status}: mean residual {console_number(reg.mean_residual_mm)} mm, "
+            f"coverage {console_number(reg.get('coverage'))}, total {reg.timings_s.get('total', float('nan')):.2f} s"
         )
     if not reg.ok:
         print(f"ralpmr capture: registration failed: {reg.reason} (overlay carries a banner)", file=sys.stderr)

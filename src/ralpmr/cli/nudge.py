@@ -40,6 +40,7 @@ def add_parser(sub, parent):
 
 def run(args) -> int:
     from ..pipeline.nudge import nudge_capture, revert_capture
+    from . import console_number
 
     if args.revert is not None:
         reg = revert_capture(args.case, args.capture, args.revert, user=args.user, source="cli")
@@ -54,5 +55,5 @@ def run(args) -> int:
             source="cli",
         )
     if args.verbose:
-        print(f"corrected; mean residual {reg.mean_residual_mm} mm; {len(reg.history)} history entries")
+        print(f"corrected; mean residual {console_number(reg.mean_residual_mm)} mm; {len(reg.history)} history entries")
     return 0

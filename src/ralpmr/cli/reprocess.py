@@ -36,6 +36,8 @@ def run(args) -> int:
         open_case(c, need=("preop",))
     from ralpmr_flows.reprocess import list_captures, reprocess_with_dask
 
+    from . import console_number
+
     if not list_captures(args.cases):
         print("reprocess: no captures found")
         return 0
@@ -43,6 +45,6 @@ def run(args) -> int:
     for r in rows:
         print(
             f"{r['case']}/{r['source']} -> {r['capture_id']}: {r['status']} "
-            f"(mean residual {r['mean_residual_mm']}, {r['seconds']:.2f} s)"
+            f"(mean residual {console_number(r['mean_residual_mm'])} mm, {r['seconds']:.2f} s)"
         )
     return 0 if all(r["status"] == "ok" for r in rows) else 3
