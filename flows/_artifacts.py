@@ -67,10 +67,6 @@ def markdown_table(rows: list[dict], columns: list[str] | None = None, fmt: str 
     return "\n".join(out)
 
 
-def file_link(path: Path) -> str:
-    return Path(path).resolve().as_uri()
-
-
 def viewer_url(case: str | Path, capture_id: str | None = None) -> str:
     """The viewer page of a case (its planning scene) or of one capture.
 

@@ -150,10 +150,6 @@ def start_server(
     raise RalpmrError(f"Prefect server did not answer at {url} within {timeout_s:.0f} s (log: {log_path})")
 
 
-class FlowRunFailed(RalpmrError):
-    """A flow run ended in a state other than COMPLETED; the message is the flow's own."""
-
-
 #: HTTP answers of a busy server (SQLite locked, still starting): the request is retried
 RETRY_STATUS = (429, 502, 503, 504)
 

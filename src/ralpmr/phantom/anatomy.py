@@ -48,11 +48,6 @@ class Anatomy:
                 out[name] = solid.mesh()
         return out
 
-    @property
-    def tumor_centroid(self) -> np.ndarray:
-        """Volume centroid of the tumour's mesh (exact for the meshed solid)."""
-        return mesh_centroid(self.organs["tumor_1"].mesh(5))
-
 
 def mesh_centroid(mesh: TriMesh) -> np.ndarray:
     """Centroid of the solid enclosed by a closed :class:`TriMesh` (see :func:`ralpmr.geometry.mesh_centroid`)."""

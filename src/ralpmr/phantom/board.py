@@ -32,11 +32,6 @@ class Board:
     square_mm: float = 5.0
     rim_squares: float = 1.0
 
-    def object_points(self) -> np.ndarray:
-        """Inner corners (cols*rows, 3) in OpenCV's order (x fastest)."""
-        j, i = np.mgrid[0 : self.rows, 0 : self.cols]
-        return np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], 1).astype(float)
-
     def outline(self) -> np.ndarray:
         """The four corners of the white card (board frame, mm)."""
         s, m = self.square_mm, (1.0 + self.rim_squares) * self.square_mm

@@ -83,16 +83,6 @@ class SeriesGeometry:
     def slice_z(self, k) -> np.ndarray:
         return self.origin[2] + np.asarray(k, float) * self.slice_spacing
 
-    def voxel_to_lps(self, k, i, j) -> np.ndarray:
-        """LPS position of voxel (slice k, row i, column j)."""
-        k, i, j = (np.asarray(a, float) for a in (k, i, j))
-        return np.stack(
-            np.broadcast_arrays(
-                self.origin[0] + j * self.pixel_spacing, self.origin[1] + i * self.pixel_spacing, self.slice_z(k)
-            ),
-            axis=-1,
-        )
-
     def to_dict(self) -> dict:
         return {
             "origin_lps": self.origin.tolist(),

@@ -114,10 +114,6 @@ class SceneBuilder:
                 return i
         raise KeyError(name)
 
-    @property
-    def node_names(self) -> list[str]:
-        return [n["name"] for n in self._nodes]
-
     def add_camera(
         self,
         name: str,

@@ -129,13 +129,6 @@ class HybridModel:
         s = d * self.radius(d)[:, None]
         return self.to_world(s), faces
 
-    def surface_points(self, n_points: int) -> np.ndarray:
-        """About *n_points* points on the surface, one per dome vertex (world mm)."""
-        from .icosphere import frequency_for_points
-
-        v, _ = self.reconstruct(frequency_for_points(n_points))
-        return v
-
     def to_dict(self) -> dict:
         return {
             "centre": self.centre.tolist(),

@@ -48,14 +48,6 @@ class Rectification:
     def baseline_mm(self) -> float:
         return float(abs(self.P2[0, 3] / self.P2[0, 0]))
 
-    @property
-    def doffs_px(self) -> float:
-        """Principal-point difference ``cx_left − cx_right`` of the rectified pair.
-
-        0 with zero-disparity rectification.
-        """
-        return float(self.P1[0, 2] - self.P2[0, 2])
-
 
 def scale_intrinsics(cam: CameraIntrinsics, scale: float) -> CameraIntrinsics:
     """Intrinsics for an image resized by *scale* (pixel-centre convention)."""

@@ -10,7 +10,6 @@ files are served only from fixed lists, so nothing else under a case
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 __all__ = [
@@ -173,9 +172,3 @@ def capture_file(cases_dir: Path, case_id: str, capture_id: str, name: str) -> t
     if not p.is_file():
         raise NotFound(name)
     return p, CAPTURE_FILES[name]
-
-
-def file_version(path: Path) -> str:
-    """A short validator that changes when the file is replaced (mtime + size): cache busting for scenes."""
-    st = os.stat(path)
-    return f"{st.st_mtime_ns:x}-{st.st_size:x}"
