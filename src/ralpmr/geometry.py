@@ -5,6 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 
+def finite_rows(points: np.ndarray) -> np.ndarray:
+    """``(N,)`` True where every coordinate of an ``(N, 3)`` array is finite.
+
+    Column by column: ``np.isfinite(points).all(axis=1)`` gives the same booleans ~10x slower
+    (an axis-1 reduction over 3 columns), and the capture calls this on every stereo point.
+    """
+    return np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals; outward for a consistently wound closed mesh.
 

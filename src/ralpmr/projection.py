@@ -11,6 +11,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .geometry import finite_rows
+
 __all__ = ["NEAR_MM", "project_points", "project_stereo"]
 
 #: Closest depth (mm) a point may have to be projected; nearer ones get NaN pixels.
@@ -76,7 +78,7 @@ def project_points(points_cam, K, dist=None) -> np.ndarray:
     K = np.asarray(K, dtype=float)
     d = _dist_tuple(dist)
     z = P[:, 2]
-    ok = np.isfinite(P[:, 0]) & np.isfinite(P[:, 1]) & np.isfinite(z) & (z > NEAR_MM)  # not .all(axis=1): 10x slower
+    ok = finite_rows(P) & (z > NEAR_MM)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.hypot(P[:, 0], P[:, 1]) / z
     ok &= r <= _max_valid_radius(d)

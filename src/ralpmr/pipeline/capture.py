@@ -8,10 +8,10 @@ calls (``stereo``, ``register``, ``scene``) neither open cases nor write files.
 
 Independent work overlaps (threads: OpenCV, numpy, ISA-L and file I/O release the GIL): the
 pre-op load and the scene understanding run beside the reconstruction; beside the
-registration, the capture's own files are written and everything the pose does not change
-is made (:func:`before_pose`: the surface mesh, the encoded scene, the overlay's tinted
-image); after it the overlay (half its outlines and PNG in the pool), the scoring and the
-scene's pose run side by side.  ``timings_s["total"]`` is the wall time from the call to the moment
+registration everything the pose does not change is made (:func:`before_pose`: the surface
+mesh, the encoded scene, the overlay's tinted image); after it the capture's own files are
+written in the background while the overlay (half its outlines and PNG in the pool), the
+scoring and the scene's pose run side by side.  ``timings_s["total"]`` is the wall time from the call to the moment
 every file but ``registration.json`` and ``report.md`` (which hold it) is durable in the hidden
 folder; those two, the links and the one rename follow (milliseconds).  The stages' own
 seconds therefore do not add up to it.

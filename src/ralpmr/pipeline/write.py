@@ -181,7 +181,7 @@ class NewCapture:
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
-    """What a capture writes once, before its registration: the inputs and ``points.ply``.
+    """What a capture writes once: the inputs and ``points.ply`` (after its registration, in the background).
 
     ``reconstruction.json`` follows when the mesh is made (beside the registration).
     """

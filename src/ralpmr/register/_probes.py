@@ -39,12 +39,17 @@ def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
         yield rows, y, n, np.einsum("ij,ij->i", data_points[rows] - y, n)
 
 
+def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:
+    """Tukey's loss ``1 − (1 − u²)³`` (0–1, 1 beyond the kernel) of residuals *r*, ``u = r / kernel``."""
+    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
+    return 1.0 - (1.0 - u2) ** 3
+
+
 def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
     """Tukey loss (0–1) of every data point at each pose of *Ts* (K, 4, 4) → (K, N); 1 where unpaired."""
     loss = np.ones((len(Ts), len(data_points)))
     for k, (rows, _, _, r) in enumerate(batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm)):
-        u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-        loss[k, rows] = 1.0 - (1.0 - u2) ** 3
+        loss[k, rows] = tukey_loss(r, kernel_mm)
     return loss
 
 
@@ -88,7 +93,7 @@ def refit_point_to_plane(
             u = np.abs(r) / kernel_mm
             w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
             T_scored[k], losses[k] = T[k], 1.0
-            losses[k, rows] = 1.0 - w**1.5  # Tukey loss 1 - (1 - u²)³, as point_losses
+            losses[k, rows] = tukey_loss(r, kernel_mm)
             if np.count_nonzero(w) < 20:
                 continue
             c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)

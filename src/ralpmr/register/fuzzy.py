@@ -224,7 +224,7 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | No
         key = ("structures", po.model_voxel_mm, reaches)
         built = memo.get(key, (m, n, cp, cn), build_at_one)
         # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
-        surfaces = [(n, index.copy()) for n, index in built]
+        surfaces = [(normals, index.copy()) for normals, index in built]
     return surfaces[0], surfaces[-1]
 
 

@@ -12,6 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..geometry import finite_rows
+
 
 @dataclass
 class CleanupParams:
@@ -52,8 +54,7 @@ class CleanupParams:
 def depth_mask(points: np.ndarray, min_depth_mm: float, max_depth_mm: float) -> np.ndarray:
     """Points with finite coordinates and ``min_depth_mm < z < max_depth_mm``."""
     z = points[:, 2]
-    finite = np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(z)  # not .all(axis=1): ~10x slower
-    return finite & (z > min_depth_mm) & (z < max_depth_mm)
+    return finite_rows(points) & (z > min_depth_mm) & (z < max_depth_mm)
 
 
 def grid_support_mask(depth_grid: np.ndarray, tol_mm: float, rel: float, min_support: int) -> np.ndarray:
@@ -96,14 +97,10 @@ MAX_LATTICE_RADIUS = 4
 
 def _labels_from_pairs(n: int, i: np.ndarray, j: np.ndarray, min_samples: int) -> np.ndarray:
     """DBSCAN labels (−1 = noise) of *n* points from their unordered pairs ``(i, j)`` within eps."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     labels = np.full(n, -1, dtype=np.int64)
     core = np.bincount(i, minlength=n) + np.bincount(j, minlength=n) + 1 >= min_samples  # + itself
     cc = core[i] & core[j]
-    graph = coo_matrix((np.ones(int(cc.sum()), np.int8), (i[cc], j[cc])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
+    _, comp = _components(n, i[cc], j[cc])
     core_ids = np.unique(comp[core])
     remap = np.full(n, -1, dtype=np.int64)
     remap[core_ids] = np.arange(len(core_ids))
