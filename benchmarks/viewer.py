@@ -81,7 +81,7 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     from ralpmr.io.calibration import load_calibration
     from ralpmr.pipeline.preop import load_preop
     from ralpmr.pipeline.record import CaptureRecord
-    from ralpmr.scene.gltf import DEFAULT_MAX_TRIANGLES, build_capture_scene
+    from ralpmr.scene import DEFAULT_MAX_TRIANGLES, build_capture_scene
 
     folder = case / "captures" / capture_id
     rec = CaptureRecord(folder)

@@ -15,7 +15,7 @@ from ralpmr.errors import CaseError, InputDataError
 from ralpmr.pipeline.capture import run_capture
 from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
 from ralpmr.pipeline.preop import run_preop
-from ralpmr.scene.gltf import read_glb
+from ralpmr.scene.glb import read_glb
 from ralpmr.transforms import apply_transform, rotation_angle_deg
 
 ORGANS = ["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"]

@@ -11,7 +11,7 @@ import pytest
 
 from ralpmr.pipeline.capture import run_capture
 from ralpmr.phantom.surgical import LABEL_VALUES
-from ralpmr.scene.gltf import read_glb
+from ralpmr.scene.glb import read_glb
 from ralpmr.pipeline.preop import run_preop
 from ralpmr.transforms import apply_transform, rotation_angle_deg
 

@@ -8,7 +8,8 @@ import pytest
 
 from ralpmr.organs import organ_color
 from ralpmr.projection import project_points
-from ralpmr.scene.overlay import edge_topology, render_overlay, silhouette_contours, silhouette_mask, write_png
+from ralpmr.scene.images import write_png
+from ralpmr.scene.overlay import edge_topology, render_overlay, silhouette_contours, silhouette_mask
 
 W, H = 1280, 1024
 K = np.array([[1100.0, 0.0, 640.0], [0.0, 1100.0, 512.0], [0.0, 0.0, 1.0]])

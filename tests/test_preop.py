@@ -91,7 +91,7 @@ def test_outputs_carry_no_patient_identity(full_run, phantom_dir):
             data = f.read_bytes()
             assert name not in data and pid not in data, f
     assert summary["inputs_sha256"] == preop_inputs_sha256(phantom_dir / "case")
-    from ralpmr.scene.gltf import read_glb
+    from ralpmr.scene.glb import read_glb
 
     gltf, _ = read_glb(out / "scene.glb")
     names = {n.get("name") for n in gltf["nodes"]}

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ralpmr.scene.gltf import SceneBuilder, read_glb
+from ralpmr.scene.builder import SceneBuilder
+from ralpmr.scene.glb import read_glb
 from ralpmr.scene.masked import (
     MASK_COLOURS,
     add_masked_points,

@@ -122,7 +122,7 @@ def test_full_range_search_agrees_with_adaptive_range(phantom_pair, phantom_rec)
 
 def test_write_reconstruction_outputs(tmp_path, phantom_pair, phantom_rec):
     from ralpmr.io.ply import read_ply
-    from ralpmr.scene.gltf import read_glb
+    from ralpmr.scene.glb import read_glb
 
     calib, left, *_ = phantom_pair
     rec = phantom_rec

@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import pytest
 
-from ralpmr.scene.gltf import read_glb
+from ralpmr.scene.glb import read_glb
 from ralpmr.transforms import make_transform, rotation_from_euler_deg
 from ralpmr.viewer.app import create_app, static_dir, vendor_dir
 from ralpmr.viewer.security import ensure_self_signed_certificate, is_loopback

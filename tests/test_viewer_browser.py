@@ -115,7 +115,7 @@ def test_index_lists_every_case_and_capture_as_links(browser, server):
 
 
 def test_demo_capture_loads_with_no_console_errors_and_lists_the_scene_nodes(capture_page, cases):
-    from ralpmr.scene.gltf import read_glb
+    from ralpmr.scene.glb import read_glb
 
     p = capture_page
     p.frames(5)

@@ -1,20 +1,6 @@
-"""glTF 2.0 scenes, 2-D overlays and report figures.
+"""glTF 2.0 scenes, 2-D overlays and report figures; one module per concept (see ``docs/scene.md``).
 
-- :mod:`ralpmr.scene.glb` -- the GLB container: buffers, accessors, the two chunks, :func:`read_glb`.
-- :mod:`ralpmr.scene.builder` -- :class:`SceneBuilder` (nodes, meshes, textures, cameras, a triangle budget).
-- :mod:`ralpmr.scene.display` -- the pre-op structures at display resolution, made once per case.
-- :mod:`ralpmr.scene.rules` -- ralpmr's scenes: :func:`build_capture_scene` (left camera frame) and
-  :func:`build_planning_scene` (patient LPS); colours from :mod:`ralpmr.organs`.
-- :mod:`ralpmr.scene.images` -- PNG/JPEG encoding of textures, overlays and figures.
-- :mod:`ralpmr.scene.overlay` -- projected organ outlines on the left image,
-  or a "registration failed" banner.
-- :mod:`ralpmr.scene.plots` -- registration-error histogram and timing bars
-  as PNG bytes, and data URIs for markdown.
-- :mod:`ralpmr.scene.decimate` -- decimation to a triangle budget.
-- :mod:`ralpmr.scene.gltf` -- the scene names in one place, for callers.
-
-Heavy libraries (OpenCV, matplotlib, Open3D) are imported only when a
-function needs them.
+Heavy libraries (OpenCV, Open3D) are imported only when a function needs them.
 """
 
 from .builder import DEFAULT_MAX_TRIANGLES, GlbSummary, SceneBuilder
@@ -22,8 +8,8 @@ from .checks import sanitize_extras
 from .display import DisplayMeshes, prepare_display_meshes
 from .glb import read_glb
 from .images import encode_png, write_png
-from .overlay import project_points, render_overlay, silhouette_mask
-from .plots import error_histogram_png, png_data_uri, timings_bar_png
+from .overlay import render_overlay, silhouette_mask
+from .plots import error_histogram_png, png_data_uri
 from .rules import build_capture_scene, build_planning_scene
 
 __all__ = [
@@ -37,11 +23,9 @@ __all__ = [
     "read_glb",
     "sanitize_extras",
     "encode_png",
-    "project_points",
     "silhouette_mask",
     "render_overlay",
     "write_png",
     "error_histogram_png",
     "png_data_uri",
-    "timings_bar_png",
 ]

@@ -1,8 +1,4 @@
-"""Show what scene understanding kept out of the registration: masked regions in overlay and scene.
-
-Separate from :mod:`ralpmr.scene.overlay` and :mod:`ralpmr.scene.gltf` on purpose: these two
-functions only add to what those build.
-"""
+"""Show what scene understanding kept out of the registration: masked regions in overlay and scene."""
 
 from __future__ import annotations
 
@@ -87,7 +83,7 @@ def add_masked_points(
     """Add the stereo points kept out of the fit as a flat-coloured point cloud under *parent*.
 
     *parent* is the capture scene's ``camera`` node (the first node
-    :func:`ralpmr.scene.gltf.build_capture_scene` adds), so the points are in left camera mm.
+    :func:`ralpmr.scene.rules.build_capture_scene` adds), so the points are in left camera mm.
     """
     pts = np.asarray(points_cam, dtype=float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]

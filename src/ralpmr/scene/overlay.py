@@ -27,17 +27,14 @@ import numpy as np
 
 from ..organs import is_tumor, organ_color, organ_display_name
 from ..projection import project_points
-from .images import as_rgb_image, encode_png, write_png
+from .images import as_rgb_image
 
 __all__ = [
     "OUTLINED_STRUCTURES",
     "edge_topology",
-    "project_points",
     "silhouette_mask",
     "silhouette_contours",
     "render_overlay",
-    "encode_png",
-    "write_png",
 ]
 
 #: Structures outlined on the overlay (plus every ``tumor_*``), in drawing order.
