@@ -40,9 +40,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
+from ralpmr.projection import project_points  # noqa: E402
 from ralpmr.scene.display import prepare_display_meshes  # noqa: E402
 from ralpmr.scene.images import encode_jpeg, encode_png  # noqa: E402
-from ralpmr.projection import project_points  # noqa: E402
 from ralpmr.scene.overlay import render_overlay  # noqa: E402
 from ralpmr.scene.plots import error_histogram_png  # noqa: E402
 from ralpmr.scene.rules import build_capture_scene  # noqa: E402

@@ -10,14 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ralpmr.scene.decimate import allocate_triangle_budget, clean_mesh, cluster_decimate, quadric_decimate
-from ralpmr.scene import SceneBuilder, build_capture_scene, build_planning_scene, read_glb, sanitize_extras
-from ralpmr.scene.decimate import unique_edges
-from ralpmr.scene.glb import accessor_array
-from ralpmr.scene.rules import T_CAMERA_TO_GLTF, T_LPS_TO_GLTF
 from ralpmr.organs import TUMOR_COLOR, TUMOR_EMISSIVE, organ_color
+from ralpmr.scene import SceneBuilder, build_capture_scene, build_planning_scene, read_glb, sanitize_extras
+from ralpmr.scene.decimate import allocate_triangle_budget, clean_mesh, cluster_decimate, quadric_decimate, unique_edges
 from ralpmr.scene.display import PREOP_DISPLAY_TRIANGLES, DisplayMeshes, prepare_display_meshes
-from ralpmr.scene.glb import pack_glb
+from ralpmr.scene.glb import accessor_array, pack_glb
+from ralpmr.scene.rules import T_CAMERA_TO_GLTF, T_LPS_TO_GLTF
 from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
 
 K_TEST = np.array([[300.0, 0, 160], [0, 300.0, 128], [0, 0, 1]])
