@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.scene.plots import distance_summary, error_histogram_png, markdown_image, png_data_uri, timings_bar_png
+from ralpmr.scene.plots import distance_summary, error_histogram_png, markdown_image, png_data_uri
 
 
 def decode(png: bytes) -> np.ndarray:
@@ -18,12 +18,11 @@ def decode(png: bytes) -> np.ndarray:
     return img
 
 
-@pytest.mark.parametrize("renderer", ["opencv"])
-def test_error_histogram_png(renderer):
+def test_error_histogram_png():
     rng = np.random.default_rng(0)
     d = np.abs(rng.normal(0.0, 1.5, 5000))
     d[:5] = [np.nan, np.inf, 40.0, 45.0, 50.0]
-    png = error_histogram_png(d, title="prostate", width_px=640, height_px=360, renderer=renderer)
+    png = error_histogram_png(d, title="prostate", width_px=640, height_px=360)
     img = decode(png)
     assert img.shape == (360, 640, 3)
     # Blue histogram bars and the three coloured marker lines are drawn.
@@ -36,8 +35,6 @@ def test_error_histogram_png(renderer):
     heights = np.all(np.abs(img.astype(int) - (176, 114, 76)) < 8, axis=2).sum(axis=0)
     third = (cols.max() - cols.min()) // 3
     assert heights[cols.min() : cols.min() + third].sum() > 3 * heights[cols.max() - third : cols.max()].sum()
-    with pytest.raises(ValueError, match="renderer"):
-        error_histogram_png(d, renderer="svg")
 
 
 def test_distance_summary_numbers():
@@ -56,31 +53,16 @@ def _bar_pixels(img: np.ndarray) -> int:
 
 
 def test_empty_inputs_give_a_full_size_figure_without_bars():
-    for png in (error_histogram_png([]), error_histogram_png([np.nan]), error_histogram_png([], renderer="opencv")):
+    for png in (error_histogram_png([]), error_histogram_png([np.nan])):
         img = decode(png)
         assert img.shape == (400, 720, 3)
         assert _bar_pixels(img) == 0  # nothing to plot: no bars, only the frame and a message
         assert (img.min(axis=2) < 100).sum() > 200  # the title/message text is drawn
     assert _bar_pixels(decode(error_histogram_png([1.0, 2.0, 2.5]))) > 100  # same call with data does draw bars
-    empty = decode(timings_bar_png({}))
-    assert empty.shape == (110 + 32, 720, 3) and _bar_pixels(empty) == 0
-
-
-def test_timings_bar_png():
-    t = {"reconstruct": 0.42, "register": 0.51, "scene": 0.09, "overlay": 0.04, "total": 1.1, "note": "x"}
-    img = decode(timings_bar_png(t))
-    assert img.shape[1] == 720 and img.shape[0] == 110 + 32 * 4
-    bars = np.all(np.abs(img.astype(int) - (176, 114, 76)) < 8, axis=2)
-    rows = np.flatnonzero(bars.any(axis=1))
-    # four separate bars (total is in the title, not a bar)
-    assert 1 + np.count_nonzero(np.diff(rows) > 1) == 4
-    # the longest bar is "register"
-    widths = [bars[r].sum() for r in rows]
-    assert max(widths) > 3 * min(widths)
 
 
 def test_png_data_uri_roundtrip():
-    png = timings_bar_png({"a": 1.0})
+    png = error_histogram_png([1.0])
     uri = png_data_uri(png)
     assert uri.startswith("data:image/png;base64,")
     assert base64.b64decode(uri.split(",", 1)[1]) == png

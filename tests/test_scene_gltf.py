@@ -12,7 +12,7 @@ import pytest
 
 from ralpmr.organs import TUMOR_COLOR, TUMOR_EMISSIVE, organ_color
 from ralpmr.scene import SceneBuilder, build_capture_scene, build_planning_scene, read_glb, sanitize_extras
-from ralpmr.scene.decimate import allocate_triangle_budget, clean_mesh, cluster_decimate, quadric_decimate, unique_edges
+from ralpmr.scene.decimate import allocate_triangle_budget, clean_mesh, cluster_decimate, unique_edges
 from ralpmr.scene.display import PREOP_DISPLAY_TRIANGLES, DisplayMeshes, prepare_display_meshes
 from ralpmr.scene.glb import accessor_array, pack_glb
 from ralpmr.scene.rules import T_CAMERA_TO_GLTF, T_LPS_TO_GLTF
@@ -304,11 +304,7 @@ def test_cluster_decimate_keeps_shape():
     assert len(F3) == len(F)
 
 
-def test_quadric_decimate_and_budget_allocation():
-    V, F = uv_sphere(20.0, n_lat=40, n_lon=80)
-    V2, F2 = quadric_decimate(V, F, 1000)
-    assert 0 < len(F2) <= 1000
-    assert np.abs(np.linalg.norm(V2, axis=1) - 20).max() < 1.5
+def test_budget_allocation():
     t = allocate_triangle_budget({"a": 100_000, "b": 50_000, "c": 10}, 120_000)
     assert 119_990 <= sum(t.values()) <= 120_000
     assert t["a"] == pytest.approx(2 * t["b"], abs=2) and t["c"] < 10  # proportional
@@ -391,7 +387,7 @@ def test_texture_bytes_pass_through():
 def test_planning_scene(tmp_path):
     organs = organ_set(n_lat=16, n_lon=32)
     sb = build_planning_scene(organs, {"case_id": "demo-001", "patient_name": "X"})
-    sb.write_glb(tmp_path / "planning.glb", decimation="quadric")
+    sb.write_glb(tmp_path / "planning.glb")
     gltf, _ = read_glb(tmp_path / "planning.glb")
     names = by_name(gltf)
     M = node_matrix(gltf["nodes"][names["mri"]])

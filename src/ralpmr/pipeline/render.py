@@ -156,5 +156,4 @@ def histogram_png(capture_id: str, residuals) -> bytes | None:
         f"Capture {capture_id}: points within {INLIER_THRESHOLD_MM:g} mm of the prostate "
         f"({len(near)} of {len(residuals)})"
     )
-    # OpenCV: matplotlib's first figure costs ~1 s
-    return error_histogram_png(near, title=title, max_mm=INLIER_THRESHOLD_MM, renderer="opencv")
+    return error_histogram_png(near, title=title, max_mm=INLIER_THRESHOLD_MM)

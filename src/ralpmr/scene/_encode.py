@@ -26,7 +26,6 @@ class MeshRecord:
     normals: np.ndarray | None = None
     uv: np.ndarray | None = None
     image: np.ndarray | bytes | None = None
-    texture_format: str = "png"
     colors: np.ndarray | None = None
     metallic: float = 0.0
     roughness: float = 0.6
@@ -164,9 +163,9 @@ def _pbr_material(rec: MeshRecord) -> dict[str, Any]:
 
 
 def _texture_material(rec: MeshRecord, doc: Document, texture_bytes: dict) -> dict[str, Any]:
-    key = (id(rec.image), rec.texture_format)  # decimated copies share the image object
+    key = id(rec.image)  # decimated copies share the image object
     if key not in texture_bytes:
-        texture_bytes[key] = encode_texture(rec.image, rec.texture_format)
+        texture_bytes[key] = encode_texture(rec.image)
     data, mime = texture_bytes[key]
     doc.images.append({"name": rec.name, "bufferView": doc.buf.view(data), "mimeType": mime})
     if not doc.samplers:

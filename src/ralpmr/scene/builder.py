@@ -1,13 +1,8 @@
 """:class:`SceneBuilder`: nodes, meshes, wireframes, textured meshes, point clouds and cameras -> one GLB.
 
-Meshes are kept as arrays until :meth:`SceneBuilder.to_glb`, so a triangle
-budget can be enforced at write time by decimating meshes in proportion to
-their size (:mod:`ralpmr.scene.decimate`).  A mesh added with
-``fixed_resolution=True`` (the pre-op display meshes, decimated once at pre-op
-time) is written as it is; the others share what is left of the budget.
-
-The container (buffers, accessors, the two chunks) is :mod:`ralpmr.scene.glb`;
-texture encoding is :mod:`ralpmr.scene.images`.
+Meshes stay arrays until :meth:`SceneBuilder.to_glb`, so that the triangle budget can be met at
+write time by decimating them in proportion to their size; a ``fixed_resolution`` mesh (the
+pre-op display meshes) is written as it is and the others share what is left.
 """
 
 from __future__ import annotations
@@ -26,7 +21,7 @@ from ..log import get_logger
 from . import glb
 from ._encode import UNLIT, Document, GlbSummary, MeshRecord, encode_primitive
 from .checks import as_faces, as_vertices, rgba, sanitize_extras
-from .decimate import allocate_triangle_budget, decimate_mesh
+from .decimate import allocate_triangle_budget, cluster_decimate
 from .images import image_mime
 
 log = get_logger(__name__)
@@ -61,7 +56,7 @@ class SceneBuilder:
         self._nodes: list[dict] = []
         self._meshes: dict[int, MeshRecord] = {}
         self._cameras: list[dict] = []
-        self._texture_bytes: dict[tuple[int, str], tuple[bytes, str]] = {}
+        self._texture_bytes: dict[int, tuple[bytes, str]] = {}
         self._prepared: tuple[tuple, Document, GlbSummary, dict[int, int | None]] | None = None
         self.last_summary: GlbSummary | None = None
 
@@ -207,9 +202,7 @@ class SceneBuilder:
         )
         return self._attach(name, rec, parent)
 
-    def add_textured_mesh(
-        self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None, texture_format: str = "png"
-    ) -> int:
+    def add_textured_mesh(self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None) -> int:
         """Add a mesh textured with an image (embedded in the GLB), unlit (``KHR_materials_unlit``).
 
         Parameters
@@ -222,13 +215,9 @@ class SceneBuilder:
             top-left corner of the image, ``(1, 1)`` the bottom-right (pixel
             column ``x`` has ``u = (x + 0.5) / width``).
         image_rgb : (H, W, 3) uint8 array, or PNG/JPEG bytes
-            The texture.  Encoded bytes (e.g. the capture's ``left.png`` read
-            from disk) are embedded as they are, which saves the encoding
-            (~30-100 ms for a 1280x1024 PNG on 2 cores).
+            The texture, an array encoded as PNG; encoded bytes (the capture's ``left.png``
+            read from disk) are embedded as they are, which saves the encoding.
         parent : int, optional
-        texture_format : {"png", "jpeg"}
-            How an array is encoded (lossless PNG by default; JPEG is ~10x
-            faster to encode and ~20x smaller).
         """
         V = as_vertices(vertices, name)
         F = as_faces(faces, len(V), name)
@@ -243,11 +232,7 @@ class SceneBuilder:
             img = np.asarray(image_rgb)
             if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
                 raise ValueError(f"{name}: texture image must be (H, W, 3), got shape {img.shape}")
-            if texture_format not in ("png", "jpeg"):
-                raise ValueError(f"{name}: texture_format must be 'png' or 'jpeg', got {texture_format!r}")
-        rec = MeshRecord(
-            kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img, texture_format=texture_format
-        )
+        rec = MeshRecord(kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img)
         return self._attach(name, rec, parent)
 
     def add_points(self, name: str, vertices, colors=None, parent: int | None = None) -> int:
@@ -285,7 +270,7 @@ class SceneBuilder:
         free = {str(nid): n for nid, n in counts.items() if nid not in fixed}
         return {int(k): v for k, v in allocate_triangle_budget(free, left).items()}
 
-    def _decimated_records(self, max_triangles: int | None, method: str) -> tuple[dict[int, MeshRecord], dict]:
+    def _decimated_records(self, max_triangles: int | None) -> tuple[dict[int, MeshRecord], dict]:
         counts = self.triangle_counts()
         if max_triangles is None or sum(counts.values()) <= max_triangles:
             return dict(self._meshes), {}
@@ -295,22 +280,20 @@ class SceneBuilder:
             r = self._meshes[nid]
             if target >= r.n_triangles:
                 continue
-            # Textured meshes keep original vertices so their uv stays valid.
             assert r.faces is not None
-            m = "cluster" if r.kind == "textured" else method
-            V, F, kept = decimate_mesh(r.vertices, r.faces, target, method=m)
+            V, F, kept = cluster_decimate(r.vertices, r.faces, target)  # original vertices: uv and normals carry over
             new = replace(r, vertices=V, faces=F)
             if r.uv is not None:
                 new.uv = r.uv[kept]
             if r.normals is not None:
-                new.normals = r.normals[kept] if kept is not None else None
+                new.normals = r.normals[kept]
             out[nid] = new
             report[r.name] = (r.n_triangles, len(F))
         return out, report
 
     # ---- encoding
 
-    def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> None:
+    def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> None:
         """Encode the meshes added so far: :meth:`to_glb` then encodes only those added later.
 
         A capture encodes its scene while the registration runs and sets the pose (a node
@@ -319,28 +302,28 @@ class SceneBuilder:
         bytes are the same as without :meth:`prepare`.
         """
         self._prepared = None
-        doc, summary, meshes = self._encoded_meshes(max_triangles, decimation)
-        self._prepared = (self._budget_key(max_triangles, decimation), doc, summary, meshes)
+        doc, summary, meshes = self._encoded_meshes(max_triangles)
+        self._prepared = (self._budget_key(max_triangles), doc, summary, meshes)
 
-    def _budget_key(self, max_triangles: int | None, decimation: str) -> tuple:
-        return (max_triangles, decimation, tuple(self.triangle_counts().items()))
+    def _budget_key(self, max_triangles: int | None) -> tuple:
+        return (max_triangles, tuple(self.triangle_counts().items()))
 
-    def _encoded_meshes(self, max_triangles: int | None, decimation: str) -> tuple[Document, GlbSummary, dict]:
+    def _encoded_meshes(self, max_triangles: int | None) -> tuple[Document, GlbSummary, dict]:
         """Every mesh encoded (what :meth:`prepare` encoded reused): ``(document, summary, node -> mesh)``."""
         prepared = self._prepared
-        if prepared is not None and prepared[0] == self._budget_key(max_triangles, decimation):
+        if prepared is not None and prepared[0] == self._budget_key(max_triangles):
             _, done, done_summary, done_meshes = prepared
             doc, meshes = done.copy(), dict(done_meshes)
             summary = replace(done_summary, decimated=dict(done_summary.decimated))
             records = {nid: r for nid, r in self._meshes.items() if nid not in meshes}
         else:
-            records, decimated = self._decimated_records(max_triangles, decimation)
+            records, decimated = self._decimated_records(max_triangles)
             doc, summary, meshes = Document(), GlbSummary(decimated=decimated, max_triangles=max_triangles), {}
         for nid, rec in sorted(records.items()):  # node order: the same buffer layout either way
             meshes[nid] = self._encode_record(rec, doc, summary)
         return doc, summary, meshes
 
-    def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> bytes:
+    def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> bytes:
         """Encode the scene as GLB bytes.
 
         Parameters
@@ -349,12 +332,9 @@ class SceneBuilder:
             Triangle budget; meshes are decimated in proportion to their size
             to fit (``None``: no limit).  What was done is in
             :attr:`last_summary` (a :class:`GlbSummary`) and logged.
-        decimation : {"cluster", "quadric"}
-            ``"cluster"`` (fast, see :func:`~ralpmr.scene.decimate.cluster_decimate`)
-            or ``"quadric"`` (Open3D, nicer but slower; textured meshes always use clustering).
         """
         t0 = time.perf_counter()
-        doc, summary, meshes = self._encoded_meshes(max_triangles, decimation)
+        doc, summary, meshes = self._encoded_meshes(max_triangles)
         nodes_json = [self._node_json(nid, meshes.get(nid)) for nid in range(len(self._nodes))]
         gltf = self._gltf_json(nodes_json, doc, summary)
         if doc.buf.length:
@@ -366,11 +346,9 @@ class SceneBuilder:
         (log.info if summary.decimated else log.debug)("scene: %s", summary.describe())
         return data
 
-    def write_glb(
-        self, path: str | os.PathLike, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster"
-    ) -> GlbSummary:
+    def write_glb(self, path: str | os.PathLike, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> GlbSummary:
         """Encode (see :meth:`to_glb`) and write *path* atomically; returns the :class:`GlbSummary`."""
-        data = self.to_glb(max_triangles, decimation=decimation)
+        data = self.to_glb(max_triangles)
         atomic_write_bytes(path, data)
         assert self.last_summary is not None
         self.last_summary.path = Path(path)

@@ -1,34 +1,15 @@
-"""Mesh decimation to a triangle budget.
+"""Mesh decimation to a triangle budget by vertex clustering, and the budget's shares.
 
-Two methods:
-
-- :func:`cluster_decimate` (default): vertex clustering on a uniform grid where
-  each occupied cell is represented by one of its *original* vertices (the one
-  nearest the cell mean).  Because the kept vertices are original ones, any
-  per-vertex attribute (texture coordinates, normals, colours) carries over by
-  indexing with the returned ``kept`` array.  It is pure numpy and fast
-  (~5 ms per 20k triangles on one core), which the 1.5 s capture budget needs.
-- :func:`quadric_decimate`: Open3D's quadric error decimation; better shapes at
-  strong reductions but ~20x slower (plus ~1 s to import Open3D) and it moves
-  vertices (so attributes are dropped).  Meant for the pre-op planning scene,
-  where time doesn't matter.
-
-:func:`allocate_triangle_budget` shares a budget between meshes in proportion
-to their size, like the paper's fixed 125k-polygon scene budget.
+:func:`cluster_decimate` keeps one *original* vertex per occupied grid cell, so per-vertex
+attributes (uv, normals) carry over by indexing with the returned ``kept`` array; it is pure
+numpy and fast enough for the capture path (``docs/scene.md``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = [
-    "allocate_triangle_budget",
-    "clean_mesh",
-    "cluster_decimate",
-    "quadric_decimate",
-    "decimate_mesh",
-    "unique_edges",
-]
+__all__ = ["allocate_triangle_budget", "clean_mesh", "cluster_decimate", "unique_edges"]
 
 
 def clean_mesh(
@@ -58,17 +39,9 @@ def clean_mesh(
         F = F if ok.all() else F[ok]
     if dedupe and len(F):
         # Duplicates regardless of winding (a cluster collapse can produce both windings).
-        a, b, c = F[:, 0], F[:, 1], F[:, 2]
-        # Column-wise ops: numpy reductions over a length-3 axis are slow.
-        lo = np.minimum(np.minimum(a, b), c)
-        hi = np.maximum(np.maximum(a, b), c)
-        mid = a + b + c - lo - hi
-        if n < (1 << 21):
-            first = _first_of_each((lo * n + mid) * n + hi)
-        else:
-            _, first = np.unique(np.stack([lo, mid, hi], axis=1), axis=0, return_index=True)
+        first = _first_of_each_triple(F[:, 0], F[:, 1], F[:, 2], n)
         if len(first) != len(F):
-            F = F[np.sort(first)]
+            F = F[first]
     used = np.zeros(n, dtype=bool)
     used[F.ravel()] = True
     if used.all():  # every vertex used (a closed mesh): the same result without the gathers
@@ -77,6 +50,18 @@ def clean_mesh(
     remap = np.full(n, -1, dtype=np.int64)
     remap[kept] = np.arange(len(kept))
     return V[kept], remap[F], kept
+
+
+def _first_of_each_triple(a: np.ndarray, b: np.ndarray, c: np.ndarray, n: int) -> np.ndarray:
+    """Sorted indices of the first of each distinct vertex triple (any order) with indices below *n*."""
+    # Column-wise ops: numpy reductions over a length-3 axis are slow.
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    mid = a + b + c - lo - hi
+    if n < (1 << 21):
+        return np.sort(_first_of_each((lo * n + mid) * n + hi))
+    _, first = np.unique(np.stack([lo, mid, hi], axis=1), axis=0, return_index=True)  # pragma: no cover
+    return np.sort(first)  # pragma: no cover
 
 
 def _first_of_each(key: np.ndarray) -> np.ndarray:
@@ -150,15 +135,7 @@ def _collapsed_faces(labels: np.ndarray, F: np.ndarray, n_cells: int) -> np.ndar
     L = labels[F]
     a, b, c = L[:, 0], L[:, 1], L[:, 2]
     ok = np.flatnonzero((a != b) & (b != c) & (a != c))
-    a, b, c = a[ok], b[ok], c[ok]
-    lo = np.minimum(np.minimum(a, b), c)
-    hi = np.maximum(np.maximum(a, b), c)
-    mid = a + b + c - lo - hi
-    if n_cells < (1 << 21):
-        first = _first_of_each((lo * n_cells + mid) * n_cells + hi)
-    else:  # pragma: no cover - > 2M cells
-        _, first = np.unique(np.stack([lo, mid, hi], axis=1), axis=0, return_index=True)
-    return L[ok[np.sort(first)]]
+    return L[ok[_first_of_each_triple(a[ok], b[ok], c[ok], n_cells)]]
 
 
 def _representatives(V: np.ndarray, labels: np.ndarray, n_cells: int) -> np.ndarray:
@@ -185,11 +162,9 @@ def cluster_decimate(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decimate a triangle mesh to at most *target_triangles* by vertex clustering.
 
-    The grid cell size *h* is searched so the result lands just under the
-    target (between 90% and 100% of it in a few steps): secant steps on the
-    power law ``faces ~ h^-alpha`` fitted to the last two tries (alpha ~ 2 for
-    surfaces), safeguarded by bisection.  Each occupied cell is represented by
-    its input vertex nearest the cell mean; face winding is preserved.
+    The grid cell size is searched so that the result lands between 90 % and 100 % of the
+    target; each occupied cell is represented by its input vertex nearest the cell mean, and
+    face winding is preserved.
 
     Parameters
     ----------
@@ -230,14 +205,7 @@ def cluster_decimate(
             best = (labels, n_cells, _collapsed_faces(labels, F, n_cells))
             h *= 2.0
     labels, n_cells, C = best
-    rep = _representatives(V, labels, n_cells)
-    F_new = rep[C]
-    used = np.zeros(len(V), dtype=bool)
-    used[F_new.ravel()] = True
-    kept = np.flatnonzero(used)
-    remap = np.full(len(V), -1, dtype=np.int64)
-    remap[kept] = np.arange(len(kept))
-    return V[kept], remap[F_new], kept
+    return clean_mesh(V, _representatives(V, labels, n_cells)[C], dedupe=False)
 
 
 def _search_cell_size(V: np.ndarray, F: np.ndarray, target: int, origin: np.ndarray, extent: float, max_iter: int):
@@ -282,51 +250,3 @@ def _search_cell_size(V: np.ndarray, F: np.ndarray, target: int, origin: np.ndar
             break
         h = step
     return best
-
-
-def quadric_decimate(vertices: np.ndarray, faces: np.ndarray, target_triangles: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric error decimation (Open3D) to at most *target_triangles*.
-
-    Falls back to :func:`cluster_decimate` when Open3D is unavailable or
-    overshoots the target.
-
-    Returns
-    -------
-    vertices : (N', 3) float64 array
-    faces : (M', 3) int64 array
-    """
-    V = np.asarray(vertices, dtype=float).reshape(-1, 3)
-    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    target = max(int(target_triangles), 0)
-    if len(F) <= target:
-        V2, F2, _ = clean_mesh(V, F)
-        return V2, F2
-    try:
-        import open3d as o3d
-    except ImportError:  # pragma: no cover - open3d is a dependency
-        V2, F2, _ = cluster_decimate(V, F, target)
-        return V2, F2
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F.astype(np.int32)))
-    out = mesh.simplify_quadric_decimation(target_number_of_triangles=target)
-    V2 = np.asarray(out.vertices, dtype=float)
-    F2 = np.asarray(out.triangles, dtype=np.int64)
-    V2, F2, _ = clean_mesh(V2, F2)
-    if len(F2) > target or len(F2) == 0:
-        V2, F2, _ = cluster_decimate(V, F, target)
-    return V2, F2
-
-
-def decimate_mesh(
-    vertices: np.ndarray, faces: np.ndarray, target_triangles: int, *, method: str = "cluster"
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Decimate with *method* ``"cluster"`` or ``"quadric"``.
-
-    Returns ``(vertices, faces, kept)`` where *kept* maps output vertices to
-    input ones for ``"cluster"`` and is ``None`` for ``"quadric"`` (vertices move).
-    """
-    if method == "cluster":
-        return cluster_decimate(vertices, faces, target_triangles)
-    if method == "quadric":
-        V, F = quadric_decimate(vertices, faces, target_triangles)
-        return V, F, None
-    raise ValueError(f"unknown decimation method {method!r} (use 'cluster' or 'quadric')")

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..geometry import vertex_normals
 from .checks import as_faces, as_vertices
-from .decimate import allocate_triangle_budget, decimate_mesh
+from .decimate import allocate_triangle_budget, cluster_decimate
 
 __all__ = [
     "DISPLAY_MESHES_NAME",
@@ -122,7 +122,6 @@ def prepare_display_meshes(
     *,
     max_triangles: int = PREOP_DISPLAY_TRIANGLES,
     wireframe_triangles: int = WIREFRAME_TRIANGLES,
-    method: str = "cluster",
 ) -> DisplayMeshes:
     """The structures decimated to *max_triangles* in all, the prostate thinned for its wireframe.
 
@@ -134,8 +133,6 @@ def prepare_display_meshes(
         Triangles shared, in proportion to their size, by the structures drawn as triangles.
     wireframe_triangles : int
         Triangles the prostate is thinned to before being drawn as lines.
-    method : {"cluster", "quadric"}
-        Decimation (:func:`~ralpmr.scene.decimate.decimate_mesh`).
 
     Returns
     -------
@@ -149,7 +146,7 @@ def prepare_display_meshes(
     normals: dict[str, np.ndarray] = {}
     for name, (V, F) in meshes.items():
         if len(F) > targets[name]:
-            V, F, _ = decimate_mesh(V, F, targets[name], method=method)
+            V, F, _ = cluster_decimate(V, F, targets[name])
         out[name] = (np.ascontiguousarray(V, dtype=float), np.ascontiguousarray(F, dtype=np.int64))
         if name not in _WIREFRAME:
             normals[name] = _unit_normals(*out[name])

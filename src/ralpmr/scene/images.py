@@ -29,7 +29,7 @@ __all__ = [
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8\xff"
 
-#: JPEG quality of array textures encoded as JPEG (visually lossless on endoscope frames).
+#: JPEG quality (visually lossless on endoscope frames).
 JPEG_QUALITY = 92
 
 
@@ -154,16 +154,9 @@ def image_size_of(image) -> tuple[int, int] | None:
     return int(shape[0]), int(shape[1])
 
 
-def encode_texture(image, fmt: str) -> tuple[bytes, str]:
-    """Image bytes and MIME type for a texture; encoded bytes pass through untouched.
-
-    *fmt* (``"png"`` or ``"jpeg"``) says how an array is encoded.
-    """
+def encode_texture(image) -> tuple[bytes, str]:
+    """Image bytes and MIME type for a texture: encoded bytes pass through untouched, an array becomes PNG."""
     if isinstance(image, (bytes, bytearray, memoryview)):
         data = bytes(image)
         return data, image_mime(data)
-    if fmt == "jpeg":
-        return encode_jpeg(image), "image/jpeg"
-    if fmt == "png":
-        return encode_png(image), "image/png"
-    raise ValueError(f"texture format must be 'png' or 'jpeg', got {fmt!r}")
+    return encode_png(image), "image/png"

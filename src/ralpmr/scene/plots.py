@@ -1,44 +1,16 @@
-"""Report figures as PNG bytes (matplotlib, Agg backend, no display needed).
+"""Report figures as PNG bytes, drawn with OpenCV: the registration-error histogram, and data URIs.
 
-- :func:`error_histogram_png`: distribution of the distances of the stereo
-  points to the registered pre-op surface, with mean / median / 95th
-  percentile marked, like Fig. 1 (right) of the RALP mixed-reality paper.
-  Drawn with OpenCV: it is on the capture's path, where matplotlib took
-  206-250 ms per figure warm against 15-18 ms (11-17x,
-  ``benchmarks/scene_overlay.py``), plus ~1 s for a process's first figure.
-- :func:`timings_bar_png`: per-stage seconds of a run.
-- :func:`png_data_uri`: embed a PNG in markdown (``![alt](data:image/png;base64,...)``)
-  so Prefect artifacts render offline.
-
-Figures are built on :class:`matplotlib.figure.Figure` directly (no pyplot
-state), so these functions are safe to call from worker threads.
+The histogram (like Fig. 1, right, of the RALP mixed-reality paper) is on the capture's path,
+where matplotlib cost 11-17x as much per figure (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
 
 import base64
-import io
 
 import numpy as np
 
-__all__ = ["error_histogram_png", "timings_bar_png", "png_data_uri", "markdown_image", "distance_summary"]
-
-_DPI = 100
-
-
-def _figure(width_in: float, height_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), dpi=_DPI)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI)
-    return buf.getvalue()
+__all__ = ["error_histogram_png", "png_data_uri", "markdown_image", "distance_summary"]
 
 
 def distance_summary(distances_mm) -> dict[str, float | int]:
@@ -85,7 +57,6 @@ def error_histogram_png(
     max_mm: float | None = None,
     width_px: int = 720,
     height_px: int = 400,
-    renderer: str = "opencv",
 ) -> bytes:
     """Histogram of point-to-surface distances as PNG bytes.
 
@@ -103,17 +74,12 @@ def error_histogram_png(
         outliers don't squash the histogram (they're counted in the legend).
     width_px, height_px : int
         Figure size.
-    renderer : {"opencv"}
-        The one renderer (the matplotlib one went: 11-17x slower for the same
-        figure); the keyword stays for callers that name it.
 
     Returns
     -------
     bytes
         PNG image.
     """
-    if renderer != "opencv":
-        raise ValueError(f"renderer must be 'opencv', got {renderer!r}")
     return _histogram_opencv(_histogram_data(distances_mm, bins, max_mm), title, width_px, height_px)
 
 
@@ -258,58 +224,6 @@ def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
         entries.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", _bgr(color), style))
     _draw_legend(cv, entries)
     return cv.png()
-
-
-def timings_bar_png(timings: dict, title: str = "Time per stage", *, width_px: int = 720) -> bytes:
-    """Horizontal bar chart of per-stage seconds as PNG bytes.
-
-    Parameters
-    ----------
-    timings : dict
-        ``stage -> seconds``.  A ``"total"`` entry is shown in the title rather
-        than as a bar (it would dwarf the stages).  Non-numeric values are skipped.
-    title : str
-        Figure title.
-    width_px : int
-        Figure width; the height grows with the number of stages.
-    """
-    items = []
-    total = None
-    for k, v in (timings or {}).items():
-        try:
-            val = float(v)
-        except (TypeError, ValueError):
-            continue
-        if not np.isfinite(val):
-            continue
-        if str(k).lower() == "total":
-            total = val
-        else:
-            items.append((str(k), val))
-    height_px = 110 + 32 * max(len(items), 1)
-    fig = _figure(width_px / _DPI, height_px / _DPI)
-    ax = fig.add_subplot(1, 1, 1)
-    if total is None and items:
-        total = sum(v for _, v in items)
-    ax.set_title(f"{title} (total {total:.2f} s)" if total is not None else title, fontsize=11)
-    if not items:
-        ax.text(0.5, 0.5, "no timings", ha="center", va="center", transform=ax.transAxes)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    else:
-        names = [k for k, _ in items][::-1]
-        vals = [v for _, v in items][::-1]
-        bars = ax.barh(names, vals, color="#4c72b0")
-        vmax = max(vals) if max(vals) > 0 else 1.0
-        for bar, v in zip(bars, vals):
-            ax.text(
-                bar.get_width() + 0.01 * vmax, bar.get_y() + bar.get_height() / 2, f"{v:.3f} s", va="center", fontsize=9
-            )
-        ax.set_xlim(0, vmax * 1.18)
-        ax.set_xlabel("seconds")
-        ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
-    return _png(fig)
 
 
 def png_data_uri(png_bytes: bytes) -> str:

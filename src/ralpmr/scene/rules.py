@@ -114,14 +114,14 @@ def _as_display(organ_meshes: dict | DisplayMeshes, max_triangles: int = PREOP_D
     return prepare_display_meshes(organ_meshes, max_triangles=max_triangles)
 
 
-def _add_surface(sb: SceneBuilder, root: int, surface, texture_format: str) -> tuple[int, int] | None:
+def _add_surface(sb: SceneBuilder, root: int, surface) -> tuple[int, int] | None:
     """The textured stereo surface under *root*; returns the texture's ``(height, width)`` when known."""
     try:
         V, F, uv, image = surface
     except (TypeError, ValueError):
         raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
     if len(np.asarray(F)):
-        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root, texture_format=texture_format)
+        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
         sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
     return image_size_of(image)
 
@@ -148,7 +148,6 @@ def build_capture_scene(
     *,
     camera_matrix,
     image_size=None,
-    texture_format: str = "png",
 ) -> SceneBuilder:
     """The intra-operative scene in the left camera frame.
 
@@ -175,8 +174,6 @@ def build_capture_scene(
     image_size : (width, height), optional
         The left image size in pixels, for the camera (default: the surface
         image's size, else twice the principal point).
-    texture_format : {"png", "jpeg"}
-        Encoding of an array *image*.
 
     Returns
     -------
@@ -206,7 +203,7 @@ def build_capture_scene(
     preop = sb.add_node("preop", parent=root, extras={"frame": "MRI (DICOM LPS), mm"})
     set_capture_pose(sb, T)
     _add_structures(sb, display, preop)
-    image_hw = _add_surface(sb, root, surface, texture_format) if surface is not None else None
+    image_hw = _add_surface(sb, root, surface) if surface is not None else None
     if image_size is not None:
         image_hw = (int(image_size[1]), int(image_size[0]))
     _add_endoscope(sb, camera_matrix, image_hw)
