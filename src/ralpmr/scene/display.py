@@ -1,17 +1,7 @@
 """The pre-op structures at display resolution, made once at pre-op time and read by every capture.
 
-A capture scene has a 125k-triangle budget (the paper's VR frame rate).  The
-pre-op structures take a fixed share of it, :data:`PREOP_DISPLAY_TRIANGLES`,
-shared in proportion to their size; the prostate, drawn as a wireframe, is
-thinned to :data:`WIREFRAME_TRIANGLES` (a dense mesh drawn as lines looks solid
-and would hide the structures inside it).  The stereo surface gets what is left
-(:meth:`~ralpmr.scene.builder.SceneBuilder.to_glb`).
-
-Doing this once per case instead of once per capture saves the decimation and
-the normals (~40-60 ms of CPU on the demo) from every capture, nudge and
-re-render, without a cache: pre-op stores the result as
-``preop/display_meshes.npz`` (:meth:`DisplayMeshes.to_npz_bytes`) and captures
-read it (:meth:`DisplayMeshes.from_npz`).
+Pre-op stores them as ``preop/display_meshes.npz``, so that no capture, nudge or re-render
+decimates the models or computes their normals again (the budget's shares: ``docs/scene.md``).
 """
 
 from __future__ import annotations
@@ -39,9 +29,8 @@ __all__ = [
 #: File name of the stored display meshes in a case's ``preop/`` folder.
 DISPLAY_MESHES_NAME = "display_meshes.npz"
 
-#: Triangles the pre-op structures get of a capture scene's budget.  The stereo surface gets
-#: the rest, 65k: a 1280x1024 capture's surface (61k on the demo) then needs no decimation
-#: per capture, which was most of the scene's time.
+#: Triangles the pre-op structures get of a capture scene's budget; the stereo surface gets the
+#: rest, so that a 1280x1024 capture's surface needs no decimation.
 PREOP_DISPLAY_TRIANGLES = 60_000
 
 #: Triangles kept for the prostate wireframe.
@@ -60,8 +49,7 @@ class DisplayMeshes:
     meshes : dict
         ``organ -> (vertices (N, 3) float, faces (M, 3) int64)`` at display resolution.
     normals : dict
-        ``organ -> (N, 3)`` unit vertex normals of each triangle-drawn structure
-        (not the wireframe ones).
+        ``organ -> (N, 3)`` unit vertex normals of each structure drawn as triangles.
     """
 
     meshes: dict[str, tuple[np.ndarray, np.ndarray]]
@@ -108,15 +96,6 @@ def check_mesh_dict(organ_meshes: dict) -> dict[str, tuple[np.ndarray, np.ndarra
     return out
 
 
-def _unit_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    N = vertex_normals(V, F)
-    length = np.linalg.norm(N, axis=1)
-    bad = ~(length > 1e-12)
-    N = N / np.where(bad, 1.0, length)[:, None]
-    N[bad] = (0.0, 0.0, 1.0)
-    return N
-
-
 def prepare_display_meshes(
     organ_meshes: dict,
     *,
@@ -149,5 +128,5 @@ def prepare_display_meshes(
             V, F, _ = cluster_decimate(V, F, targets[name])
         out[name] = (np.ascontiguousarray(V, dtype=float), np.ascontiguousarray(F, dtype=np.int64))
         if name not in _WIREFRAME:
-            normals[name] = _unit_normals(*out[name])
+            normals[name] = vertex_normals(*out[name])
     return DisplayMeshes(out, normals)

@@ -1,11 +1,7 @@
 """The MR image for display: resampled onto a patient-LPS-aligned grid around the models.
 
-The viewer draws axial, sagittal and coronal MR planes aligned with the models.
-Resampling the acquired series (any orientation, oblique included) once, at
-pre-op time, onto a grid whose axes are the patient L, P and S axes makes all
-three planes plain index slices of one array, so the page reslices with no
-interpolation of its own.  Only pixel values and geometry are written: no
-DICOM header, so no patient identifiers.
+The viewer's three MR planes are then plain index slices of one array (why: ``docs/viewer.md``).
+Only pixel values and geometry are written: no DICOM header, so no patient identifiers.
 
 File layout (``preop/mri/volume.u8``): unsigned bytes, C order ``[z, y, x]``
 (x fastest), x along patient L, y along P, z along S; voxel ``(x, y, z)`` has its

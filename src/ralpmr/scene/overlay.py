@@ -1,22 +1,8 @@
 """2-D augmented-reality overlay: projected organ outlines on the left endoscope image.
 
-The outline of a structure is the silhouette of its mesh as the (distorted)
-left camera sees it: the union of its projected triangles, rasterised to a
-mask whose outer contour (:func:`cv2.findContours`) is drawn in the
-structure's colour.  Outlines rather than filled shapes keep the tissue under
-them visible.
-
-The union is rasterised without a per-triangle loop.  Its boundary can only
-run along mesh edges where the projected surface folds over (the two faces of
-the edge lie on the same side of it in the image) or along boundary edges, so
-only those are drawn (8-connected lines); a 4-connected flood fill from the
-border of the mesh's bounding box then marks everything outside, and what
-the flood cannot reach is inside.  Faces cut by the image border are filled
-explicitly so the flood can't leak into them.  Vertices behind the camera (or
-so far off-axis that the distortion model folds back) drop their faces.
-
-Camera frame: OpenCV left camera (x right, y down, z forward, mm); images are
-RGB ``uint8``.
+An outline is the outer contour of the union of the mesh's projected triangles, rasterised
+without a per-triangle loop (the method: ``docs/scene.md``).  Camera frame: OpenCV left camera
+(x right, y down, z forward, mm); images are RGB ``uint8``.
 """
 
 from __future__ import annotations
@@ -71,11 +57,7 @@ def edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
 
     Returns ``(a, b, o1, o2, other)``: for each edge shared by exactly two faces
     its endpoints *a*, *b* and the two opposite vertices *o1*, *o2*; and
-    ``other`` ``(K, 2)``, the boundary and non-manifold edges.  Each edge key
-    carries its position in its low digits, so one plain sort (no argsort, no
-    stable sort) groups equal edges in input order: ~2.3x faster than a stable
-    argsort.  It depends on the faces only: a capture takes it from its pre-op
-    (:attr:`ralpmr.pipeline.records.Preop.outline_topology`, once per case).
+    ``other`` ``(K, 2)``, the boundary and non-manifold edges.
     """
     F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
     f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
@@ -101,13 +83,9 @@ def edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 def _outline_edges(P: np.ndarray, F: np.ndarray, topology=None) -> np.ndarray:
-    """Edges ``(E, 2)`` that can lie on the projected silhouette.
+    """Edges ``(E, 2)`` that can lie on the projected silhouette: folds, boundary and non-manifold edges.
 
-    An interior edge is on the silhouette only where the surface folds over in
-    the image: the opposite vertices of its two faces project to the same side
-    of it.  Boundary and non-manifold edges are always kept.  The test doesn't
-    depend on the faces' winding, and keeping extra edges is harmless (they
-    lie inside the silhouette), so it errs on the side of keeping.
+    The fold test does not depend on the winding; an extra edge is harmless (it lies inside).
     """
     a, b, o1, o2, other = edge_topology(F) if topology is None else topology
     x, y = np.ascontiguousarray(P[:, 0]), np.ascontiguousarray(P[:, 1])  # 1-D gathers: ~3x faster than rows
@@ -122,12 +100,9 @@ def _outline_edges(P: np.ndarray, F: np.ndarray, topology=None) -> np.ndarray:
 def _union_mask(
     P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int], topology=None
 ) -> tuple[np.ndarray, tuple[int, int]]:
-    """Mask of the union of the projected faces within their bounding box on the canvas.
+    """``(mask, (x0, y0))``: the union of the projected faces (uint8, 255 inside) in their bounding box on the canvas.
 
-    Returns ``(mask, (x0, y0))``: a uint8 mask (255 inside) covering the faces'
-    bounding box clipped to the canvas, and its top-left corner on the canvas.
-    Working on the box only keeps small structures cheap, and only the
-    outline edges (:func:`_outline_edges`) are drawn before the flood fill.
+    Working on the box only keeps small structures cheap.
     """
     import cv2
 

@@ -1,32 +1,8 @@
 """ralpmr's scenes: which structure is drawn how, in which frame, at which resolution.
 
-Colours come only from :mod:`ralpmr.organs`.  Node names (``camera``, ``preop``,
-one per structure, ``stereo_surface``, ``masked_points``, ``endoscope``, ``mri``)
-are the product's interface: the viewer and the tests read them.
-
-Frames and units
-----------------
-All geometry is stored in millimetres in its own frame; the conversion to
-what glTF viewers expect (metres, +Y up, looking down -Z) lives on one
-top-level node so the data itself stays in the pipeline's frames:
-
-- :func:`build_capture_scene`: the top-level node ``camera`` carries
-  ``diag(0.001, -0.001, -0.001)``: the OpenCV left camera frame (x right,
-  y down, z forward, mm) flipped to glTF's y-up / -z-forward convention and
-  scaled to metres.  Everything below it is in left-camera mm; the ``preop``
-  node carries ``T_mri_to_camera`` (patient LPS mm -> camera mm) and has one
-  child per structure in patient LPS mm.  A glTF camera ``endoscope`` at the
-  origin looks where the endoscope looked.
-- :func:`build_planning_scene`: the top-level node ``mri`` maps patient
-  LPS mm to a viewer facing the patient's front (glTF +X = patient left,
-  +Y = superior, +Z = anterior, toward the viewer), scaled to metres.
-
-Resolution
-----------
-The pre-op structures are brought to display resolution once, at pre-op time
-(:func:`prepare_display_meshes`, stored as ``preop/display_meshes.npz``); every
-capture scene of the case uses them as they are, and only the stereo surface
-is decimated per capture, to what is left of the 125k-triangle budget.
+Colours come only from :mod:`ralpmr.organs`.  Geometry stays in millimetres in its own frame;
+one top-level node converts it to glTF metres.  The node names are the product's interface
+(frames and the node tree: ``docs/scene.md``).
 """
 
 from __future__ import annotations
@@ -132,10 +108,9 @@ def _add_endoscope(sb: SceneBuilder, camera_matrix, image_hw: tuple[int, int] | 
     if K.shape != (3, 3) or not (h > 0 and w > 0 and K[1, 1] > 0):
         raise ValueError("camera_matrix must be a 3x3 camera matrix (and the image size known)")
     yfov = 2.0 * np.arctan2(h / 2.0, K[1, 1])
-    # Top level, unscaled: glTF cameras look down -Z with +Y up, which is where the
-    # `camera` root sends OpenCV +z (forward) and -y (image up).
+    # Top level, unscaled: the `camera` root sends OpenCV +z and -y where glTF cameras look (-Z, +Y up).
     cam = sb.add_camera("endoscope", yfov, w / h, znear=0.001, zfar=2.0)
-    # glTF cameras are centred; the intrinsics let a viewer match the overlay exactly (off-centre principal point).
+    # glTF cameras are centred: K lets a viewer match the overlay exactly (off-centre principal point).
     frame = "left camera centre, looking along OpenCV +z"
     sb.set_node_extras(cam, {"K": K.tolist(), "image_size": [int(w), int(h)], "frame": frame})
 
@@ -178,19 +153,8 @@ def build_capture_scene(
     Returns
     -------
     SceneBuilder
-        Call ``.write_glb(path)`` (125k-triangle budget by default).
-
-    Notes
-    -----
-    Node tree::
-
-        camera  (matrix diag(0.001, -0.001, -0.001): OpenCV mm -> glTF metres, y-up)
-        ├── preop  (matrix T_mri_to_camera)
-        │   ├── prostate  (LINES)
-        │   ├── tumor_1, urethra, nvb_left, nvb_right, ... (PBR triangles)
-        │   └── bladder, rectum, seminal_vesicles  (semi-transparent)
-        └── stereo_surface  (textured, KHR_materials_unlit)
-        endoscope  (glTF camera at the left camera centre)
+        Call ``.write_glb(path)`` (125k-triangle budget by default).  The node tree is in
+        ``docs/scene.md``.
     """
     T = _checked_pose(T_mri_to_camera)
     display = _as_display(organ_meshes)
@@ -218,10 +182,9 @@ def _checked_pose(T_mri_to_camera) -> np.ndarray:
 
 
 def set_capture_pose(sb: SceneBuilder, T_mri_to_camera) -> None:
-    """Put the pre-op structures of a capture scene at *T_mri_to_camera* (the ``preop`` node's matrix).
+    """Put the pre-op structures of a capture scene at *T_mri_to_camera* (the ``preop`` node's matrix and extras).
 
-    The pose is only the node's matrix and extras, so a scene built and encoded
-    (:meth:`SceneBuilder.prepare`) before the registration ends gets its pose afterwards.
+    A scene encoded (:meth:`SceneBuilder.prepare`) before the registration ends gets its pose so.
     """
     T = _checked_pose(T_mri_to_camera)
     preop = sb.node_id("preop")
@@ -232,10 +195,8 @@ def set_capture_pose(sb: SceneBuilder, T_mri_to_camera) -> None:
 def build_planning_scene(organ_meshes: dict | DisplayMeshes, extras: dict | None = None) -> SceneBuilder:
     """The pre-operative scene: the structures in patient LPS mm, same look as the capture scene.
 
-    The top-level node ``mri`` carries :data:`T_LPS_TO_GLTF` (viewer faces
-    the patient's front, +Y superior, metres); its child ``preop`` holds one
-    node per structure, at display resolution (:func:`prepare_display_meshes`
-    with the whole 125k budget when given the models).
+    The top-level node ``mri`` carries :data:`T_LPS_TO_GLTF`; its child ``preop`` holds one node
+    per structure, at display resolution (the whole 125k budget when given the models).
     """
     display = _as_display(organ_meshes, DEFAULT_MAX_TRIANGLES)  # no stereo surface: the whole budget
     sb = SceneBuilder(_base_extras(extras, "planning"))
