@@ -39,34 +39,16 @@ class MeshRecord:
 
 @dataclass
 class GlbSummary:
-    """What :meth:`SceneBuilder.to_glb` wrote.
-
-    Attributes
-    ----------
-    n_bytes : int
-        GLB size.
-    triangles : int
-        Triangles in TRIANGLES primitives.
-    lines, points : int
-        Line segments and points written.
-    decimated : dict
-        ``name -> (faces before, faces after)`` for every mesh the budget reduced.
-    max_triangles : int or None
-        The budget applied.
-    seconds : float
-        Encoding time.
-    path : Path or None
-        Set by :meth:`SceneBuilder.write_glb`.
-    """
+    """What :meth:`SceneBuilder.to_glb` wrote: sizes, counts, and the budget's decimations."""
 
     n_bytes: int = 0
-    triangles: int = 0
+    triangles: int = 0  # in TRIANGLES primitives
     lines: int = 0
     points: int = 0
-    decimated: dict[str, tuple[int, int]] = field(default_factory=dict)
-    max_triangles: int | None = None
-    seconds: float = 0.0
-    path: Path | None = None
+    decimated: dict[str, tuple[int, int]] = field(default_factory=dict)  # name -> (faces before, after)
+    max_triangles: int | None = None  # the budget applied
+    seconds: float = 0.0  # encoding time
+    path: Path | None = None  # set by SceneBuilder.write_glb
 
     def describe(self) -> str:
         """One line for logs and reports."""

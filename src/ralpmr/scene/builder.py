@@ -63,11 +63,7 @@ class SceneBuilder:
     # ---- nodes
 
     def add_node(self, name: str, matrix=None, parent: int | None = None, *, extras: dict | None = None) -> int:
-        """Add an empty node; returns its id (to use as *parent* of later nodes).
-
-        *matrix* is a row-major 4x4 affine transform (child frame -> parent frame);
-        *extras* (sanitised like the scene's) is stored on the node.
-        """
+        """Add an empty node (*matrix*: row-major 4x4, child frame -> parent frame); returns its id."""
         if parent is not None and not (0 <= parent < len(self._nodes)):
             raise ValueError(f"node {name!r}: unknown parent id {parent}")
         node: dict[str, Any] = {"name": str(name), "children": []}
@@ -151,35 +147,25 @@ class SceneBuilder:
         emissive=None,
         fixed_resolution: bool = False,
     ) -> int:
-        """Add a triangle mesh with a PBR material (or its edges as LINES).
+        """Add a triangle mesh with a PBR material (or its edges as LINES); returns the node id.
 
         Parameters
         ----------
         name : str
             Node and mesh name.
-        vertices : (N, 3) array
-        faces : (M, 3) integer array
+        vertices, faces : (N, 3) array, (M, 3) integer array
         color_rgba : RGB or RGBA in 0..1
             Alpha < 1 gives ``alphaMode: BLEND`` and a double-sided material.
         wireframe : bool
-            Write the mesh's unique edges as a LINES primitive (unlit) instead
-            of triangles.
+            Write the mesh's unique edges as an unlit LINES primitive instead of triangles.
         parent : int, optional
-            Parent node id.
         normals : (N, 3) array, optional
             Vertex normals; computed (area-weighted) when omitted.
         metallic, roughness : float
-            PBR factors.
         emissive : RGB in 0..1, optional
-            Emissive factor (makes a structure glow regardless of lighting).
+            Makes a structure glow regardless of lighting.
         fixed_resolution : bool
-            Already at display resolution: counted against the budget but never
-            decimated (the others share what is left).
-
-        Returns
-        -------
-        int
-            The node id.
+            Already at display resolution: counted against the budget but never decimated.
         """
         V = as_vertices(vertices, name)
         F = as_faces(faces, len(V), name)
@@ -208,8 +194,7 @@ class SceneBuilder:
         Parameters
         ----------
         name : str
-        vertices : (N, 3) array
-        faces : (M, 3) integer array
+        vertices, faces : (N, 3) array, (M, 3) integer array
         uv : (N, 2) array
             Texture coordinates in glTF's convention: ``(0, 0)`` is the
             top-left corner of the image, ``(1, 1)`` the bottom-right (pixel
@@ -253,11 +238,7 @@ class SceneBuilder:
     # ---- budget
 
     def triangle_counts(self) -> dict[int, int]:
-        """Triangles per mesh node, as counted against the budget.
-
-        Wireframes (LINES) and points don't count: the budget bounds the
-        triangles a viewer rasterises (the paper's 125k polygons).
-        """
+        """Triangles per mesh node counted against the budget (the triangles a viewer rasterises: no lines, points)."""
         return {nid: r.n_triangles for nid, r in self._meshes.items() if r.kind in ("triangles", "textured")}
 
     def _budget_targets(self, max_triangles: int) -> dict[int, int]:
@@ -296,10 +277,9 @@ class SceneBuilder:
     def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> None:
         """Encode the meshes added so far: :meth:`to_glb` then encodes only those added later.
 
-        A capture encodes its scene while the registration runs and sets the pose (a node
-        matrix) afterwards.  Matrices and extras may change; a triangle mesh added later
-        changes the budget's shares, and :meth:`to_glb` then encodes everything again.  The
-        bytes are the same as without :meth:`prepare`.
+        Matrices and extras may change afterwards (a capture sets its pose so); a triangle mesh
+        added later changes the budget's shares, and :meth:`to_glb` encodes everything again.
+        The bytes are the same as without :meth:`prepare`.
         """
         self._prepared = None
         doc, summary, meshes = self._encoded_meshes(max_triangles)

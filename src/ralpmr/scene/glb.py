@@ -1,13 +1,7 @@
 """The glTF 2.0 binary container (``.glb``): buffer packing, the two-chunk file, and reading it back.
 
-Our own ~150 lines rather than pygltflib: the packing of numpy arrays into
-aligned bufferViews and accessors is needed either way (pygltflib stores what it
-is given), and pygltflib's dataclass round trip costs what the capture budget
-cannot pay (on the 4.3 MB demo capture scene: 85 ms to save and 271 ms to load,
-against 12 ms for :func:`read_glb`).
-
-Matrices are row-major 4x4 numpy arrays in the rest of the package; glTF stores
-them column-major (:func:`matrix_list`).
+Our own rather than pygltflib, which is slower on the capture path (``docs/scene.md``).  Matrices
+are row-major 4x4 numpy arrays in the rest of the package; glTF stores them column-major.
 """
 
 from __future__ import annotations

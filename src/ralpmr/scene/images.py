@@ -1,8 +1,6 @@
 """Image encoding for scenes and figures: PNG/JPEG bytes, their sizes, and atomic PNG files.
 
-OpenCV does the encoding (it releases the GIL, so an encode can overlap other
-work).  Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order
-OpenCV wants stays inside this module.
+Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order OpenCV wants stays in here.
 """
 
 from __future__ import annotations
@@ -62,18 +60,12 @@ def _png_chunk(kind: bytes, data) -> bytes:
 
 
 def encode_png(rgb, compression: int = 1, pool: Executor | None = None) -> bytes:
-    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed.
+    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed (``docs/scene.md``).
 
-    Every row uses PNG's "Up" filter (its difference to the row above: one numpy
-    subtraction) and the rows are deflated by ISA-L (:mod:`isal.isal_zlib`) at level
-    *compression* (0-3); it releases the GIL.  On the 1280x1024 demo overlay: 16 ms and
-    2.30 MB, against 56 ms and 2.23 MB for OpenCV's fastest flags (zlib level 1,
-    Huffman only, Up filter), whose Huffman coding alone is ~45 ms.
-
-    With a *pool*, the top half of the rows is deflated there while this thread deflates
-    the bottom half: two raw deflate streams, the first ending in a sync flush (byte-aligned,
-    not final), joined under one zlib header and the Adler-32 of all rows; the second half
-    starts without the first's dictionary (+0.01 % bytes).
+    Every row uses PNG's "Up" filter and the rows are deflated by ISA-L at level *compression*
+    (0-3), which releases the GIL.  With a *pool*, the top half of the rows is deflated there
+    while this thread deflates the bottom half: two raw deflate streams, the first ending in a
+    sync flush, joined under one zlib header and the Adler-32 of all rows.
     """
     from isal import isal_zlib
 

@@ -316,8 +316,6 @@ def render_overlay(
     status: str = "ok",
     reason: str = "",
     *,
-    structures=None,
-    thickness: int | None = None,
     legend: bool = True,
     topology: dict | None = None,
     pool: Executor | None = None,
@@ -340,11 +338,6 @@ def render_overlay(
         (a wrong overlay is worse than none).
     reason : str
         Why the registration failed.
-    structures : iterable of str, optional
-        Which organs to outline; default :data:`OUTLINED_STRUCTURES` and all
-        tumours present in *organ_meshes_cam*.
-    thickness : int, optional
-        Outline width in pixels (default scales with the image, 2 px at 1024 rows).
     legend : bool
         Draw a legend of the outlined structures in the top-left corner.
     topology, pool : optional
@@ -364,12 +357,8 @@ def render_overlay(
         _draw_failure(img, reason)
         return img
     meshes = organ_meshes_cam or {}
-    if structures is None:
-        names = [k for k in OUTLINED_STRUCTURES if k in meshes]
-        names += sorted(k for k in meshes if is_tumor(k))
-    else:
-        names = [k for k in structures if k in meshes]
-    lw = thickness or max(2, int(round(h / 512)))
+    names = [k for k in OUTLINED_STRUCTURES if k in meshes] + sorted(k for k in meshes if is_tumor(k))
+    lw = max(2, int(round(h / 512)))  # 2 px at 1024 rows
     entries = []
     outlines = _silhouettes({k: meshes[k] for k in names}, K, dist, (w, h), topology or {}, pool)
     for name in names:

@@ -28,8 +28,8 @@ def distance_summary(distances_mm) -> dict[str, float | int]:
     }
 
 
-_BAR = "#4c72b0"
-_MARKERS = (("mean", "#c44e52", "-"), ("median", "#dd8452", "--"), ("p95", "#55a868", ":"))
+_BAR = (76, 114, 176)  # RGB
+_MARKERS = (("mean", (196, 78, 82), "-"), ("median", (221, 132, 82), "--"), ("p95", (85, 168, 104), ":"))
 _MARKER_LABEL = {"mean": "mean", "median": "median", "p95": "95th percentile"}
 
 
@@ -93,18 +93,12 @@ def _nice_ticks(vmax: float, n: int = 6) -> np.ndarray:
     return np.arange(0.0, vmax + 1e-9 * vmax, step)
 
 
-def _bgr(hex_color: str) -> tuple[int, int, int]:
-    h = hex_color.lstrip("#")
-    r, g, b = (int(h[k : k + 2], 16) for k in (0, 2, 4))
-    return (b, g, r)
-
-
 def _tick_label(v: float) -> str:
     return f"{v:.0f}" if abs(v - round(v)) < 1e-9 else f"{v:g}"
 
 
 class _Canvas:
-    """A white BGR image with the histogram's text helper and plot box."""
+    """A white RGB image with the histogram's text helper and plot box."""
 
     font = 0  # cv2.FONT_HERSHEY_SIMPLEX
     black, grey = (30, 30, 30), (200, 200, 200)
@@ -124,11 +118,9 @@ class _Canvas:
         cv2.putText(self.img, t, (int(x), int(y)), self.font, scale, color or self.black, 1, cv2.LINE_AA)
 
     def png(self) -> bytes:
-        import cv2
-
         from .images import encode_png
 
-        return encode_png(cv2.cvtColor(self.img, cv2.COLOR_BGR2RGB))  # drawn in OpenCV's BGR; cv2 flips 10x faster
+        return encode_png(self.img)
 
 
 def _dashed(img, p0, p1, color, style: str) -> None:
@@ -169,11 +161,10 @@ def _draw_bars(cv: _Canvas, edges, counts, top: float) -> tuple:
         y = int(round(Y(t)))
         cv2.line(cv.img, (x0, y), (x1, y), (235, 235, 235), 1)
         cv.text(_tick_label(t), (x0 - 6, y + 4), anchor="right")
-    bar = _bgr(_BAR)
     for c, a, b in zip(counts, edges[:-1], edges[1:]):
         if c > 0:
             xa, xb = int(round(X(a))), int(round(X(b)))
-            cv2.rectangle(cv.img, (xa, int(round(Y(c)))), (max(xb - 1, xa), y1), bar, -1)
+            cv2.rectangle(cv.img, (xa, int(round(Y(c)))), (max(xb - 1, xa), y1), _BAR, -1)
     for t in _nice_ticks(top):
         x = int(round(X(t)))
         cv2.line(cv.img, (x, y1), (x, y1 + 4), cv.black, 1)
@@ -220,8 +211,8 @@ def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
     ]
     for key, color, style in _MARKERS:
         x = int(round(X(s[key])))
-        _dashed(cv.img, (x, y0), (x, y1), _bgr(color), style)
-        entries.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", _bgr(color), style))
+        _dashed(cv.img, (x, y0), (x, y1), color, style)
+        entries.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", color, style))
     _draw_legend(cv, entries)
     return cv.png()
 
