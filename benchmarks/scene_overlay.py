@@ -42,7 +42,7 @@ sys.path.insert(0, str(REPO / "src"))
 
 from ralpmr.projection import project_points  # noqa: E402
 from ralpmr.scene.display import prepare_display_meshes  # noqa: E402
-from ralpmr.scene.images import encode_jpeg, encode_png  # noqa: E402
+from ralpmr.scene.images import encode_png  # noqa: E402
 from ralpmr.scene.overlay import render_overlay  # noqa: E402
 from ralpmr.scene.plots import error_histogram_png  # noqa: E402
 from ralpmr.scene.rules import build_capture_scene  # noqa: E402
@@ -143,6 +143,11 @@ def opencv_default_png(rgb) -> bytes:
     return cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
 
 
+def opencv_jpeg(rgb, quality: int = 90) -> bytes:
+    """The texture as JPEG: the smaller, lossy alternative to embedding the PNG."""
+    return cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes()
+
+
 def matplotlib_histogram(dists) -> bytes:
     """Baseline: the histogram the way the report drew it before, with matplotlib (Agg)."""
     import io
@@ -213,13 +218,13 @@ def main() -> None:
         "hist_opencv": median_time(lambda: error_histogram_png(dists), r),
         "hist_mpl": median_time(lambda: matplotlib_histogram(dists), r),
         "tex_png": median_time(lambda: encode_png(image), r),
-        "tex_jpeg": median_time(lambda: encode_jpeg(image, 90), r),
+        "tex_jpeg": median_time(lambda: opencv_jpeg(image), r),
     }
     sizes = {
         "png_default": len(opencv_default_png(overlay)),
         "png_ours": len(encode_png(overlay)),
         "tex_png": len(png_bytes),
-        "tex_jpeg": len(encode_jpeg(image, 90)),
+        "tex_jpeg": len(opencv_jpeg(image)),
     }
     scene(display)
     summary = scenes["summary"]

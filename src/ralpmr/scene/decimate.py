@@ -120,14 +120,7 @@ def _cluster_labels(V: np.ndarray, h: float, origin: np.ndarray) -> np.ndarray:
         occupied[key] = True
         rank = np.cumsum(occupied) - 1
         return rank[key]
-    order = np.argsort(key)
-    sk = key[order]
-    new = np.ones(len(sk), dtype=np.int64)
-    new[0] = 0
-    new[1:] = sk[1:] != sk[:-1]
-    labels = np.empty(len(key), dtype=np.int64)
-    labels[order] = np.cumsum(new)
-    return labels
+    return np.unique(key, return_inverse=True)[1].reshape(-1)
 
 
 def _collapsed_faces(labels: np.ndarray, F: np.ndarray, n_cells: int) -> np.ndarray:

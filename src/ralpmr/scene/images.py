@@ -17,7 +17,6 @@ from ..io.atomic import atomic_write_bytes
 __all__ = [
     "as_rgb_image",
     "encode_png",
-    "encode_jpeg",
     "encode_texture",
     "image_mime",
     "image_size_of",
@@ -26,9 +25,6 @@ __all__ = [
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8\xff"
-
-#: JPEG quality (visually lossless on endoscope frames).
-JPEG_QUALITY = 92
 
 
 def as_rgb_image(img) -> np.ndarray:
@@ -42,15 +38,6 @@ def as_rgb_image(img) -> np.ndarray:
     if a.dtype != np.uint8:
         a = np.clip(a, 0, 255).astype(np.uint8)
     return np.ascontiguousarray(a)
-
-
-def _imencode(ext: str, rgb: np.ndarray, params: list[int]) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(ext, cv2.cvtColor(as_rgb_image(rgb), cv2.COLOR_RGB2BGR), params)
-    if not ok:  # pragma: no cover - cv2 failure
-        raise RuntimeError(f"{ext[1:].upper()} encoding failed")
-    return buf.tobytes()
 
 
 def _png_chunk(kind: bytes, data) -> bytes:
@@ -92,13 +79,6 @@ def _raw_deflate(data: np.ndarray, level: int, last: bool) -> bytes:
 
     c = isal_zlib.compressobj(level, isal_zlib.DEFLATED, -15)
     return c.compress(data) + c.flush(isal_zlib.Z_FINISH if last else isal_zlib.Z_SYNC_FLUSH)
-
-
-def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:
-    """JPEG bytes of an RGB image."""
-    import cv2
-
-    return _imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
 
 
 def write_png(path: str | os.PathLike, rgb, compression: int = 1) -> Path:
