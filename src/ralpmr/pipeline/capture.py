@@ -1,20 +1,10 @@
 """The intra-operative capture job: load → reconstruct → understand scene → register → render → write.
 
-:func:`run_capture` is what ``ralpmr capture``, the ``capture`` Prefect flow and the warm
-capture service call.  It writes ``CASE/captures/<id>/`` atomically (built under a hidden
-``.partial`` name, renamed when complete; see :mod:`ralpmr.pipeline.record`) and never
-overwrites an existing capture.  Each stage is a function of its own; the library stages it
-calls (``stereo``, ``register``, ``scene``) neither open cases nor write files.
-
-Independent work overlaps (threads: OpenCV, numpy, ISA-L and file I/O release the GIL): the
-pre-op load and the scene understanding run beside the reconstruction; beside the
-registration everything the pose does not change is made (:func:`before_pose`: the surface
-mesh, the encoded scene, the overlay's tinted image); after it the capture's own files are
-written in the background while the overlay (half its outlines and PNG in the pool), the
-scoring and the scene's pose run side by side.  ``timings_s["total"]`` is the wall time from the call to the moment
-every file but ``registration.json`` and ``report.md`` (which hold it) is durable in the hidden
-folder; those two, the links and the one rename follow (milliseconds).  The stages' own
-seconds therefore do not add up to it.
+:func:`run_capture` is what ``ralpmr capture``, the ``capture`` flow and the warm capture service
+call.  It builds ``CASE/captures/<id>/`` under a hidden name and renames it when complete, never
+over an existing capture.  Independent stages run side by side in threads (OpenCV, numpy, ISA-L
+and file I/O release the GIL), so the stages' own seconds do not add up to
+``timings_s["total"]``; what overlaps what, and what "total" measures: ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations
@@ -36,7 +26,7 @@ from ..progress import Steps
 from ..scene.images import encode_png
 from ..transforms import transform_from_list
 from .record import SURFACE, surface_npz
-from .records import Preop, Reconstruction, Registration, history_entry
+from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry, read_json_object
 from .report import truth_errors_for
 from .score import score_registration
 from .write import NewCapture, capture_files, finishing_files, reconstruction_json, write_under_next_id
@@ -61,7 +51,6 @@ class CaptureResult:
     registration: Registration
     reconstruction: Reconstruction
     timings_s: dict
-    residuals_mm: np.ndarray = field(repr=False, default_factory=lambda: np.empty(0))
 
     @property
     def status(self) -> str:
@@ -107,15 +96,12 @@ def register_capture(
     calib: StereoCalibration,
     options=None,
     *,
-    scene_understanding: bool = True,
     masks=None,
 ):
     """Scene understanding + registration of one capture (:func:`ralpmr.register.visible.register_view`).
 
-    The left image is segmented (unless *masks* are given: the capture segments it beside the
-    reconstruction); instrument, fat, specular, blood and smoke points stay out of the fit;
-    the bladder, seminal vesicles, urethra and bundles of the pre-op models are context; the
-    tumour is the target of the predicted error.
+    The left image is segmented unless *masks* are given; masked points stay out of the fit, the
+    other pre-op structures are context, and the tumour is the target of the predicted error.
 
     Returns
     -------
@@ -124,7 +110,7 @@ def register_capture(
     from ..register.visible import register_view
 
     t = time.perf_counter()
-    if masks is None and scene_understanding:
+    if masks is None:
         masks = understand_scene_stage(left_rgb)
     seg_s = time.perf_counter() - t
     ctx, context_points, context_normals, target = _registration_models(preop)
@@ -171,8 +157,7 @@ def _registration_models(preop: Preop):
 def warm_registration(preop: Preop, options=None) -> Preop:
     """*preop*, with what its registrations derive from the models alone built (beside the reconstruction).
 
-    Only a head start: models it cannot prepare are left to the registration, which meets (and
-    reports) the same problem in its own stage.
+    Only a head start: a model it cannot prepare is left to the registration, which reports it.
     """
     from ..register.visible import warm_view
 
@@ -187,14 +172,7 @@ def warm_registration(preop: Preop, options=None) -> Preop:
 
 def registration_from_file(path: Path) -> Registration:
     """A given registration (landmarks or a colleague's), to be scored on this capture's points."""
-    import json
-
-    try:
-        doc = json.loads(Path(path).read_text()) if Path(path).is_file() else None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
-    if not isinstance(doc, dict):
-        raise InputDataError("registration file not found" if doc is None else "not a JSON object", path=path)
+    doc = read_json_object(path, missing="registration file not found")
     try:
         transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
     except (KeyError, TypeError, ValueError) as exc:
@@ -219,13 +197,10 @@ def register_stage(
 
 
 def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[Registration, np.ndarray]:
-    """Every path reports the one scorer's numbers (a zero nudge changes none).
-
-    The fit's own figures (its objective's residuals) stay under ``fit``.
-    """
+    """Every path reports the one scorer's numbers (a zero nudge changes none); the fit's own go under ``fit``."""
     if reg.T_mri_to_camera is None:
         return reg, np.empty(0)
-    fit = {k: reg.get(k) for k in ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")}
+    fit = {k: reg.get(k) for k in RESIDUAL_KEYS}
     summary, residuals = score_registration(preop, reg.T_mri_to_camera, rec.points)
     return reg.updated(fit=fit, **summary), residuals
 
@@ -233,8 +208,7 @@ def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[R
 def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None, base=None, pool=None) -> np.ndarray:
     """The overlay of the registration on the left image (no structures when it failed).
 
-    *base* is :func:`ralpmr.pipeline.render.overlay_base`, when made while the registration
-    ran; half the outlines are found in *pool*, when given.
+    *base* is :func:`ralpmr.pipeline.render.overlay_base`, when made while the registration ran.
     """
     from .render import overlay_image
 
@@ -255,8 +229,8 @@ def scene_stage(
 ) -> bytes:
     """The capture scene (GLB bytes): display meshes where registered, the textured stereo surface.
 
-    *unposed* is the scene with the pre-op structures built while the registration ran
-    (:func:`before_pose`); a failed registration's scene is built here, without them.
+    *unposed* is the scene built while the registration ran (:func:`before_pose`); a failed
+    registration's scene is built here, without the pre-op structures.
     """
     from .render import posed_glb
 
@@ -269,11 +243,7 @@ def scene_stage(
 def before_pose(inputs: CaptureInputs, rec: Reconstruction, masks, capture_id: str, params=None):
     """What scene and overlay need that the pose doesn't change, made while the registration runs.
 
-    Returns ``(reconstruction, unposed scene, overlay base)``: the reconstruction with its
-    mesh (:func:`ralpmr.stereo.reconstruct.mesh_surface`; the registration needs only its
-    points), the scene with the pre-op structures and the meshed stereo surface encoded
-    (:func:`ralpmr.pipeline.render.unposed_scene`) and the left image with the scene masks
-    tinted (:func:`ralpmr.pipeline.render.overlay_base`); the pre-op's
+    Returns ``(meshed reconstruction, encoded unposed scene, overlay base)``; the pre-op's
     :attr:`~ralpmr.pipeline.records.Preop.outline_topology` is computed on the way.
     """
     from ..stereo.reconstruct import mesh_surface
@@ -320,16 +290,14 @@ def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstr
     if reg.T_mri_to_camera is not None:
         truth = truth_errors_for(inputs.case.root, reg.T_mri_to_camera)
         reg = reg.updated(truth_errors=truth) if truth else reg
-    return reg, residuals, histogram_png(capture_id, residuals)
+    return reg, histogram_png(capture_id, residuals)
 
 
 def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, timings, before_f):
-    """Overlay ∥ score + histogram ∥ scene after the registration: ``(rec, registration, residuals, revision)``.
+    """Overlay ∥ score + histogram ∥ scene after the registration: ``(rec, registration, revision)``.
 
-    *before_f* is the Future of :func:`before_pose` (timed).  The scoring runs in *pool* while
-    this thread poses the scene and draws the overlay, half of its outlines and PNG in *pool*
-    too; ``reconstruction.json``, the scene, ``surface.npz`` (it holds the masked points) and
-    the overlay are written in the background as each is ready.
+    *before_f* is the Future of :func:`before_pose` (timed); each file is written in the
+    background as soon as it is ready.
     """
     (rec, unposed, base), timings["before_pose"] = before_f.result()
     new.write_soon({"reconstruction.json": reconstruction_json(rec)})
@@ -341,11 +309,11 @@ def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, ti
     new.write_soon({"overlay.png": overlay}, revision=True)
     if npz_f is not None:
         new.write_soon({SURFACE: npz_f.result()})
-    reg, residuals, histogram = score_f.result()
+    reg, histogram = score_f.result()
     revision = {"scene.glb": glb, "overlay.png": overlay}
     if histogram is not None:
         revision["error_histogram.png"] = histogram
-    return rec, reg, residuals, revision
+    return rec, reg, revision
 
 
 def run_capture(
@@ -395,7 +363,7 @@ def run_capture(
     calib = load_calibration(Path(calibration_path) if calibration_path else case.require_calibration())
     explicit_id = capture_id is not None
     capture_id = _new_id(case, capture_id)
-    clock = _Clock(t_start)
+    last_lap = [t_start]
     segment = registration_path is None
     with (
         Steps(list(STAGES), desc="capture", callback=progress_callback) as steps,
@@ -403,7 +371,8 @@ def run_capture(
     ):
 
         def lap(stage: str) -> None:
-            timings[stage] = clock.lap()
+            now = time.perf_counter()
+            timings[stage], last_lap[0] = now - last_lap[0], now
             steps.next(stage)
 
         inputs, rec, masks = _load_and_reconstruct(
@@ -416,7 +385,7 @@ def run_capture(
                 lap("register")
                 # written after the registration: beside it, the writes' kernel and cache time slowed it
                 new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
-                rec, reg, residuals, revision = _draw(
+                rec, reg, revision = _draw(
                     pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f
                 )
                 for stage in ("scene", "overlay"):  # they ran side by side
@@ -428,17 +397,15 @@ def run_capture(
             capture_id, folder = write_under_next_id(case, new, revision, then)
         steps.next("write")
     reg = written[-1]
-    return CaptureResult(reg.capture_id or capture_id, folder, reg, rec, reg.timings_s, residuals)
+    return CaptureResult(reg.capture_id or capture_id, folder, reg, rec, reg.timings_s)
 
 
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
     """Load, then reconstruct: ``(inputs, reconstruction, scene masks or None)``.
 
-    Independent work overlaps: the pre-op loads beside the pair's decoding and the
-    reconstruction, and the scene understanding runs beside the reconstruction (OpenCV and
-    numpy release the GIL); their own seconds are ``timings["preop"]`` and ``["segment"]``.
-    Before an automatic registration the pre-op thread also builds what the registration
-    derives from the models alone (:func:`warm_registration`; kept on a cached pre-op).
+    The pre-op loads (and, before an automatic registration, :func:`warm_registration` runs)
+    beside the decoding and the reconstruction, and so does the scene understanding; their own
+    seconds are ``timings["preop"]`` and ``["segment"]``.
     """
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
@@ -455,15 +422,3 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     if seg_f is not None:
         masks, timings["segment"] = seg_f.result()
     return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb, right_rgb), rec, masks
-
-
-class _Clock:
-    """Seconds since the last lap (the stages' timings)."""
-
-    def __init__(self, start: float) -> None:
-        self._t = start
-
-    def lap(self) -> float:
-        now = time.perf_counter()
-        dt, self._t = now - self._t, now
-        return dt

@@ -8,7 +8,6 @@ reconstructed.
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from ..transforms import (
     transform_from_list,
     transform_to_list,
 )
+from .capture import registration_from_file
 from .records import Preop, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
@@ -56,20 +56,6 @@ def _rigid(T, what: str) -> np.ndarray:
     ):
         raise InputDataError(f"{what} is not a rigid transform (rotation not orthonormal, or last row not 0 0 0 1)")
     return T
-
-
-def _given_transform(path) -> np.ndarray:
-    rp = Path(path)
-    try:
-        given = json.loads(rp.read_text()) if rp.is_file() else None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=rp) from None
-    if given is None:
-        raise InputDataError("registration file not found", path=rp)
-    try:
-        return transform_from_list(given["T_mri_to_camera"], "T_mri_to_camera")
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=rp) from None
 
 
 def _load_preop(case: Case, preop_loader=None) -> Preop:
@@ -188,7 +174,7 @@ def nudge_capture(
     translate_mm = _vector3(translate_mm, "translate_mm")
     if T_correction is not None:
         T_correction = _rigid(T_correction, "T_correction")
-    given_T = None if registration_path is None else _given_transform(registration_path)
+    given_T = None if registration_path is None else registration_from_file(Path(registration_path)).T_mri_to_camera
     preop = _load_preop(case, preop_loader)
     with record.lock():
         reg = record.registration()

@@ -31,7 +31,6 @@ import contextlib
 import errno
 import fcntl
 import io
-import json
 import os
 import re
 import shutil
@@ -43,7 +42,7 @@ import numpy as np
 
 from ..errors import CaseError, InputDataError, OutputError
 from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory
-from .records import Registration
+from .records import Registration, read_json_object
 
 #: files every revision holds (error_histogram.png only when the capture has points)
 REVISION_FILES = ("registration.json", "scene.glb", "overlay.png", "report.md", "error_histogram.png")
@@ -249,12 +248,7 @@ class CaptureRecord:
             raise CaseError(
                 f"capture {self.capture_id!r} has no registration.json (incomplete capture)", path=self.folder
             )
-        try:
-            doc = json.loads(p.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputDataError(f"not readable JSON ({exc})", path=p) from None
-        if not isinstance(doc, dict):
-            raise InputDataError("registration.json must be a JSON object", path=p)
+        doc = read_json_object(p)
         try:
             return Registration.from_json(doc)
         except ValueError as exc:
@@ -319,10 +313,7 @@ class CaptureRecord:
 
     def reconstruction_summary(self) -> dict:
         p = self.folder / "reconstruction.json"
-        try:
-            return json.loads(p.read_text()) if p.is_file() else {}
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputDataError(f"not readable JSON ({exc})", path=p) from None
+        return read_json_object(p) if p.is_file() else {}
 
     # ---- changing ------------------------------------------------------------------------
     @contextlib.contextmanager

@@ -1,21 +1,14 @@
-"""Typed records the pipeline passes between its stages (issue #15).
+"""Typed records the pipeline passes between its stages: :class:`Preop`, :class:`Reconstruction`, :class:`Registration`.
 
-* :class:`Preop` — a case's pre-op models in memory (patient LPS mm), what
-  :func:`ralpmr.pipeline.preop.load_preop` and the pre-op caches return.
-* :class:`Reconstruction` — the stereo surface patch in the left camera frame (mm), what
-  :func:`ralpmr.stereo.reconstruct.reconstruct_stereo` returns (defined there: the library
-  stage builds it; re-exported here so the pipeline's records are in one place).
-* :class:`Registration` — the content of a capture's ``registration.json``: status, reason,
-  ``T_mri_to_camera`` as a 4x4 array, and every other key of the file, unchanged.
-* :class:`ralpmr.pipeline.record.CaptureRecord` — the capture folder on disk.
-
-The records are frozen: a stage that changes one returns a new one
-(:meth:`Registration.updated`).  Their dict and array fields are not copied, so treat them
-as read-only.
+:class:`Reconstruction` is defined by the library stage that builds it
+(:mod:`ralpmr.stereo.reconstruct`); the capture folder is :class:`ralpmr.pipeline.record.CaptureRecord`.
+The records are frozen: a stage that changes one returns a new one (:meth:`Registration.updated`).
+Their dict and array fields are not copied, so treat them as read-only.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -23,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..errors import InputDataError
 from ..stereo.reconstruct import Reconstruction as Reconstruction
 from ..transforms import transform_from_list, transform_to_list
 
@@ -39,7 +33,7 @@ def _new_memo() -> ModelMemo:
     return ModelMemo()
 
 
-__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry"]
+__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry", "read_json_object"]
 
 #: the scorer's numbers (:func:`ralpmr.pipeline.score.score_registration`)
 RESIDUAL_KEYS = ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")
@@ -180,11 +174,6 @@ class Registration:
         return np.eye(4) if self.T_mri_to_camera is None else self.T_mri_to_camera
 
     @property
-    def residuals(self) -> dict:
-        """The scorer's numbers (:data:`RESIDUAL_KEYS`), None where absent."""
-        return {k: self.details.get(k) for k in RESIDUAL_KEYS}
-
-    @property
     def history(self) -> list[dict]:
         return list(self.details.get("history") or [])
 
@@ -203,6 +192,19 @@ class Registration:
     @property
     def mean_residual_mm(self) -> float | None:
         return self.details.get("mean_residual_mm")
+
+
+def read_json_object(path: Path, missing: str = "file not found") -> dict:
+    """The JSON object in *path*, or InputDataError naming the file (*missing*, unreadable, not an object)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputDataError(missing, path=path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
+    if not isinstance(doc, dict):
+        raise InputDataError("not a JSON object", path=path)
+    return doc
 
 
 def _user() -> str:
