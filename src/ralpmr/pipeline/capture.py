@@ -67,7 +67,6 @@ class CaptureInputs:
     left_path: Path
     right_path: Path
     left_rgb: np.ndarray = field(repr=False)
-    right_rgb: np.ndarray = field(repr=False)
 
 
 # ---- stages ---------------------------------------------------------------------------------
@@ -421,4 +420,4 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     masks = None
     if seg_f is not None:
         masks, timings["segment"] = seg_f.result()
-    return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb, right_rgb), rec, masks
+    return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb), rec, masks

@@ -86,12 +86,7 @@ def _nudged(reg: Registration, T_new: np.ndarray, entry: dict, reason: str, summ
 def _new_revision(
     case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
 ) -> Registration:
-    """Build and swap in the capture's next revision for *T_new* (call under the record's lock).
-
-    Only what depends on the transform is recomputed, from what the capture folder holds: the
-    residuals of its stored points, the scene (stored surface, the left file's own bytes as
-    texture), the overlay (the left image decoded once, beside the scoring), the histogram.
-    """
+    """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
     from ..stereo.reconstruct import read_image_rgb
     from .render import histogram_png, scene_glb, texture_of
 
@@ -155,12 +150,9 @@ def nudge_capture(
     frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
     file's transform (e.g. from landmarks) replaces the current one first.
 
-    The result is a new revision of the capture (see :mod:`ralpmr.pipeline.record`):
-    ``scene.glb`` (with the saved stereo surface), ``overlay.png``, ``error_histogram.png``,
-    ``report.md`` and ``registration.json`` for the corrected transform, swapped in with one
-    rename.  The automatic result stays as ``scene_auto.glb`` / ``overlay_auto.png`` and
-    ``T_mri_to_camera_auto``; ``history`` gains one entry (who, when, what, from where).
-    Concurrent nudges of one capture run one after the other and both land in the history.
+    The result is a new revision of the capture, swapped in with one rename; the automatic
+    result stays (``scene_auto.glb``, ``overlay_auto.png``, ``T_mri_to_camera_auto``) and
+    ``history`` gains one entry.  Concurrent nudges of one capture run one after the other.
     *preop_loader* (``loader(preop_dir) -> Preop``) lets a server pass its in-memory cache.
 
     Returns

@@ -1,17 +1,9 @@
 """The pre-op job: a case's MRI contours → one model per organ in ``preop/``; and reading it back.
 
-::
-
-    preop/
-        models/<organ>.ply    closed triangle mesh, patient LPS mm
-        points/<organ>.ply    registration points with outward normals, LPS mm
-        preop.json            per-organ method, parameters, fit error, timing; errors; centroids
-        scene.glb             planning scene (prostate as wireframe)
-
 :func:`run_preop` reads the contours (:mod:`ralpmr.pipeline.structures`), models the organs
-(:func:`ralpmr.shape.preop.model_organs`, no files) and replaces the whole ``preop/``
-atomically.  Its one cache is ``preop.json`` itself: an unchanged input hash, software
-version and options with every file present is reused, not refitted.
+(:func:`ralpmr.shape.preop.model_organs`) and replaces the whole ``preop/`` atomically (its
+layout: ``docs/case-layout.md``).  Its one cache is ``preop.json`` itself: an unchanged input
+hash, software version and options with every file present is reused, not refitted.
 :func:`load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
 """
 
@@ -38,7 +30,7 @@ from ..shape.preop import (
     model_organs,
     preop_summary,
 )
-from .records import Preop
+from .records import Preop, read_json_object
 from .structures import preop_inputs_sha256, read_structures
 
 log = get_logger("preop")
@@ -81,7 +73,7 @@ def display_meshes_npz(meshes: dict) -> bytes:
     return prepare_display_meshes(meshes).to_npz_bytes()
 
 
-def _ensure_display(out: Path, summary: dict) -> None:
+def _ensure_display(out: Path) -> None:
     """Give a pre-op made before display meshes were stored its ``display_meshes.npz`` (one atomic file)."""
     from ..io.atomic import atomic_write_bytes
     from ..scene.display import DISPLAY_MESHES_NAME
@@ -110,7 +102,7 @@ def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     for o in summary.get("organs", {}):
         if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():
             return None
-    _ensure_display(out, summary)
+    _ensure_display(out)
     return summary
 
 
@@ -136,9 +128,7 @@ def run_preop(
     out_dir
         Output folder (default ``<case>/preop``); replaced as a whole.
     reuse
-        Return the existing ``preop.json`` (with ``"cached": True``) when it was
-        made by this software version from identical inputs with the same
-        options, and all its files exist.
+        Return the existing ``preop.json`` (with ``"cached": True``) when it is still valid.
     organs
         Only these organ keys (default: every mapped ROI); the prostate is always modelled.
     hybrid_options
@@ -151,8 +141,8 @@ def run_preop(
     progress_callback
         Called as ``callback(organ, fraction_done)`` after each organ (e.g. by a flow).
     inputs_sha256
-        :func:`~ralpmr.pipeline.structures.preop_inputs_sha256` of the case when the caller
-        has it already (the flow hashes first, retrying while files arrive): not hashed twice.
+        :func:`~ralpmr.pipeline.structures.preop_inputs_sha256` of the case, when the caller has
+        it already (the flow hashes first): not hashed twice.
 
     Returns
     -------
@@ -162,8 +152,8 @@ def run_preop(
     Raises
     ------
     RalpmrError
-        Unusable input (no contours, no prostate, frame mismatch, the prostate
-        cannot be modelled).  Other organs that fail are listed under ``errors``.
+        Unusable input (no contours, no prostate, frame mismatch, the prostate cannot be
+        modelled); other organs that fail are listed under ``errors``.
     """
     t_start = time.perf_counter()
     if not isinstance(case, Case):
@@ -197,7 +187,9 @@ def write_preop(
     """Replace *out* with the models, points, display meshes, viewer exports, ``scene.glb``, ``preop.json``."""
     from ..io.atomic import atomic_write_bytes
     from ..scene.display import DISPLAY_MESHES_NAME
+    from ..scene.rules import build_planning_scene
 
+    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
     with atomic_directory(out, replace=True) as tmp:
         for o, m in models.items():
             write_ply(
@@ -214,12 +206,12 @@ def write_preop(
             )
             if "model" in m.extra:
                 atomic_write_json(tmp / "params" / f"{o}.json", m.extra["model"])
-        meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
         atomic_write_bytes(tmp / DISPLAY_MESHES_NAME, display_meshes_npz(meshes))
         summary["seconds"] = round(time.perf_counter() - t_start, 3)
         if write_scene:
-            _write_scene(tmp / "scene.glb", models, summary)
-        _viewer_exports(tmp, case, models, summary)
+            extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
+            build_planning_scene(meshes, extras).write_glb(tmp / "scene.glb")
+        _viewer_exports(tmp, case, meshes, summary)
         atomic_write_json(tmp / "preop.json", summary)
 
 
@@ -234,12 +226,11 @@ def _warm_up() -> None:
     point_to_mesh_distance(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 2]]))
 
 
-def _viewer_exports(out: Path, case: Case, models: dict[str, OrganModel], summary: dict) -> None:
+def _viewer_exports(out: Path, case: Case, meshes: dict, summary: dict) -> None:
     """What the viewer shows beside the models: nerve-sparing distances and the MR volume (no identifiers)."""
     from ..scene.mri_volume import export_mri_volume
     from ..shape.measure import nerve_sparing_measurements
 
-    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
     summary["measurements"] = nerve_sparing_measurements(meshes)
     try:
         summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
@@ -247,35 +238,16 @@ def _viewer_exports(out: Path, case: Case, models: dict[str, OrganModel], summar
         log.warning("no MR planes for the viewer: %s", exc)
 
 
-def _write_scene(path: Path, models: dict[str, OrganModel], summary: dict) -> None:
-    from ..scene.rules import build_planning_scene
-
-    meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
-    extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
-    build_planning_scene(meshes, extras).write_glb(path)
-
-
 def load_preop(preop_dir: str | os.PathLike) -> Preop:
     """Read a ``preop/`` folder from its PLY files (see :mod:`ralpmr.preop_cache` for the fast ways).
 
-    Returns
-    -------
-    Preop
-        ``meta`` (the ``preop.json`` content), ``meshes``, ``points`` and ``normals`` in LPS mm.
-
-    Raises
-    ------
-    InputDataError
-        Missing or unreadable ``preop.json`` or PLY files.
+    InputDataError for a missing or unreadable ``preop.json`` or PLY file.
     """
     d = Path(preop_dir)
     pj = d / "preop.json"
     if not pj.is_file():
         raise InputDataError("no preop.json: run `ralpmr preop CASE` first", path=d)
-    try:
-        meta = json.loads(pj.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=pj) from None
+    meta = read_json_object(pj)
     meshes, points, normals = {}, {}, {}
     for organ in meta.get("organs", {}):
         m = read_ply(d / "models" / f"{organ}.ply")

@@ -1,28 +1,12 @@
-"""The capture record: the one owner of the ``captures/<id>/`` folder layout.
+"""The capture record: the one owner of the ``captures/<id>/`` folder layout (``docs/case-layout.md``).
 
-A capture folder holds what was captured and computed once (the stereo pair, the
-reconstruction, the surface mesh, a copy of the calibration) and one *revision* per
-registration state: the automatic one, then one per nudge or undo.  Readers use the
-stable names at the top of the folder; they are links into the current revision::
-
-    captures/<id>/
-        left.png, right.png        the stereo pair as given
-        points.ply                 reconstructed points (left camera mm)
-        reconstruction.json        reconstruction summary
-        surface.npz                stereo surface mesh: vertices (camera mm), faces, uv (texture: left.*)
-        calibration.json           copy of the calibration the capture used
-        revisions/0000/            automatic: registration.json, scene.glb, overlay.png, report.md,
-                                   error_histogram.png
-        revisions/0001/ ...        one per nudge / undo (a complete set of the same files)
-        current -> revisions/NNNN  the current revision (swapped with one rename)
-        registration.json, scene.glb, overlay.png, report.md, error_histogram.png -> current/<name>
-        scene_auto.glb, overlay_auto.png -> revisions/0000/<name> (the automatic result, kept)
-
-Why: a nudge must be one atomic change.  A new revision is built completely under a
-hidden name, renamed into ``revisions/``, and only then does the ``current`` link move,
-by one ``rename``.  A kill or a full disk at any point leaves the old state or the new
-one, never a mix; a revision that was built but never became current is removed by the
-next change.  Changes of one capture are serialised by a lock file (``.lock``).
+A capture folder holds what was captured and computed once (the pair, ``points.ply``,
+``reconstruction.json``, ``surface.npz``, a calibration copy) and one complete revision per
+registration state under ``revisions/NNNN`` (the automatic one, then one per nudge or undo);
+the stable names at the top are links into ``current``.  A nudge is one atomic change: the
+revision is built under a hidden name, renamed into ``revisions/``, and only then does the
+``current`` link move, by one rename; a revision that never became current is removed by the
+next change, and the changes of one capture are serialised by ``.lock``.
 """
 
 from __future__ import annotations
@@ -79,11 +63,9 @@ def user_path(path: str | os.PathLike) -> Path:
 
 @contextlib.contextmanager
 def writing(default_path: Path, *, unchanged: str = "nothing was saved") -> Iterator[None]:
-    """Turn an OSError while writing into one line naming the file that could not be written.
+    """Turn an OSError while writing into one line naming the file (as the user knows it, :func:`user_path`).
 
-    Files are written under temporary names; the message names the path the user knows
-    (see :func:`user_path`), or *default_path* when the error names none, and says that
-    nothing changed.
+    *default_path* is named when the error names none; the message says that nothing changed.
     """
     try:
         yield
@@ -98,9 +80,7 @@ def writing(default_path: Path, *, unchanged: str = "nothing was saved") -> Iter
 def _write_file(folder: Path, name: str, data) -> Path:
     """*data* (bytes, or a Path to copy) into ``folder/name``, a new file, not yet synced.
 
-    Only for folders that are not visible yet (being built under a temporary name): the
-    folder's rename makes them visible at once, so no file needs its own temporary name.
-    An OSError names that file.
+    Only for hidden folders (their rename makes the files visible); an OSError names the file.
     """
     dst = folder / name
     try:
@@ -125,11 +105,9 @@ def _fsync_file(path: Path) -> None:
 
 
 def write_files(folder: Path, files: dict) -> None:
-    """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then make them durable.
+    """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then fsync them side by side.
 
-    The fsyncs run side by side (they wait on the disk, not the CPU), all before the caller
-    renames the folder into view: after a crash or power loss the folder is either absent
-    or holds every byte.
+    All before the caller renames the folder into view: after a crash it is absent or complete.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -161,10 +139,9 @@ def _relink(folder: Path, name: str, target: str) -> None:
 
 
 def surface_npz(points, faces, uv, masked_points=None) -> bytes:
-    """``surface.npz`` bytes: the stereo surface mesh exactly as the scene used it.
+    """``surface.npz`` bytes: the stereo surface mesh as the scene used it, and the *masked_points* (camera mm).
 
-    *masked_points* (camera mm): the points scene understanding kept out of the registration,
-    which every scene of the capture shows (a nudged scene keeps that node too).
+    Every scene of the capture shows the masked points (a nudged scene keeps that node too).
     """
     buf = io.BytesIO()
     masked = np.empty((0, 3)) if masked_points is None else np.asarray(masked_points, np.float64).reshape(-1, 3)
@@ -185,18 +162,15 @@ def write_new_capture(
     *,
     then: Callable[[], dict[str, bytes]] | None = None,
 ) -> None:
-    """Lay out a new capture in the (temporary, not yet renamed) folder *tmp*.
+    """Lay out a new capture in the folder *tmp* that :func:`ralpmr.io.atomic.atomic_directory` is building.
 
     Parameters
     ----------
-    tmp
-        The folder :func:`ralpmr.io.atomic.atomic_directory` is building.
     capture_files
         ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
-        first; ``{}`` when the caller wrote them already (:func:`write_files`).
+        first; ``{}`` when the caller wrote them already.
     revision_files
-        ``name -> bytes`` of the automatic revision (``scene.glb``, ``overlay.png``, …); None
-        for a file the caller wrote there already (:func:`first_revision`).
+        ``name -> bytes`` of the automatic revision; None for a file the caller wrote there already.
     then
         Called when every file above is durable; returns the revision's last files
         (``registration.json`` and ``report.md``, which record how long the writing took).
@@ -339,8 +313,7 @@ class CaptureRecord:
     def upgrade_layout(self) -> None:
         """Give a capture made before revisions existed a revision 0 and links (call under the lock).
 
-        Each step leaves the folder consistent (a file replaced by a link to the same bytes),
-        so a kill part-way is finished by the next call.
+        Each step leaves the folder consistent, so a kill part-way is finished by the next call.
         """
         if (self.folder / CURRENT).is_symlink():
             return
@@ -362,23 +335,10 @@ class CaptureRecord:
             _fsync_dir(self.folder)
 
     def add_revision(self, files: dict[str, bytes]) -> int:
-        """Make *files* the capture's new current revision in one atomic step (call under the lock).
+        """Make *files* (names of :data:`REVISION_FILES`) the new current revision in one atomic step.
 
-        Parameters
-        ----------
-        files
-            ``name -> bytes`` for the names of :data:`REVISION_FILES` (``registration.json``,
-            ``scene.glb`` and ``overlay.png`` at least).
-
-        Returns
-        -------
-        int
-            The new revision's number.
-
-        Raises
-        ------
-        OutputError
-            The revision could not be written (e.g. the disk is full); the capture is unchanged.
+        Call under the lock; returns the revision's number.  OutputError when it could not be
+        written (a full disk): the capture is unchanged.
         """
         missing = {"registration.json", "scene.glb", "overlay.png"} - set(files)
         if missing:

@@ -46,19 +46,17 @@ class Preop:
     Attributes
     ----------
     meta : dict
-        The ``preop.json`` content (organs, methods, fit errors, centroids).
+        The ``preop.json`` content.
     meshes : {organ: (vertices (N, 3), faces (M, 3))}
         Closed triangle meshes.
     points, normals : {organ: (K, 3)}
         Registration points and their outward unit normals.
     preop_dir : Path or None
-        The ``preop/`` folder they were read from.
     display : DisplayMeshes or None
-        The structures at scene resolution, made once at pre-op time
-        (``preop/display_meshes.npz``); None for a pre-op made before they were stored.
+        The structures at scene resolution (``preop/display_meshes.npz``); None for a pre-op
+        made before they were stored.
     registration_memo : ModelMemo
-        What the registration computes from these models alone, built at the first capture
-        and kept while this record lives (``ralpmr serve``'s pre-op cache); not an argument.
+        What the registration computes from these models alone, kept while this record lives.
     """
 
     meta: dict
@@ -76,11 +74,7 @@ class Preop:
 
     @cached_property
     def outline_topology(self) -> dict[str, tuple[np.ndarray, ...]]:
-        """:func:`ralpmr.scene.overlay.edge_topology` of each mesh the overlay outlines.
-
-        It depends on the faces only: computed once per pre-op (``ralpmr serve`` keeps the
-        record in memory), while the capture's registration runs.
-        """
+        """:func:`ralpmr.scene.overlay.edge_topology` of each mesh the overlay outlines, once per pre-op."""
         from ..scene.overlay import OUTLINED_STRUCTURES, edge_topology
 
         return {
@@ -120,11 +114,9 @@ class Registration:
     T_mri_to_camera : (4, 4) array or None
         Patient LPS mm -> left camera mm.
     details : dict
-        Every other key of ``registration.json`` in file order (residuals, ``fit``,
-        ``history``, ``timings_s``, ``capture_id``, ``truth_errors``, ``served``, …).
+        Every other key of ``registration.json``, in file order.
 
-    ``Registration.from_json(doc).to_json() == doc`` for any ``registration.json``, and a
-    file written from :meth:`to_json` reads back to the same bytes.
+    ``Registration.from_json(doc).to_json() == doc`` for any ``registration.json``.
     """
 
     status: str = "failed"
@@ -149,10 +141,7 @@ class Registration:
         return {"status": self.status, "reason": self.reason, "T_mri_to_camera": T, **self.details}
 
     def updated(self, **changes: Any) -> Registration:
-        """A copy with *changes*: ``status``, ``reason``, ``T_mri_to_camera`` or any detail key.
-
-        A detail key keeps its place in the file; a new one is appended.
-        """
+        """A copy with *changes* (core or detail keys); a detail keeps its place in the file, a new one goes last."""
         core = {k: changes.pop(k) for k in ("status", "reason", "T_mri_to_camera") if k in changes}
         if "T_mri_to_camera" in core and core["T_mri_to_camera"] is not None:
             core["T_mri_to_camera"] = np.asarray(core["T_mri_to_camera"], dtype=float).reshape(4, 4)

@@ -22,10 +22,7 @@ SCENE_MASKS = ("instrument", "fat", "blood", "smoke", "specular")
 
 
 def texture_of(left_path: Path, left_rgb):
-    """The left image as the scene's texture: the file's own PNG/JPEG bytes when it is one.
-
-    *left_rgb* (the decoded image, or a Future of it) is used only for other formats.
-    """
+    """The left image as the scene's texture: the file's own PNG/JPEG bytes, else *left_rgb* (or its Future's)."""
     if Path(left_path).suffix.lower() in EMBEDDABLE:
         return Path(left_path).read_bytes()
     return left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
@@ -36,10 +33,7 @@ def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
 
 
 def overlay_base(left_rgb, masks=None) -> tuple[np.ndarray, list[str]]:
-    """What the overlay draws before the pose is known: the left image with the scene masks tinted.
-
-    Returns ``(image, the masks tinted)``: *left_rgb* itself without *masks*, else a new image.
-    """
+    """``(image, the masks tinted)``: the left image with the scene masks tinted (*left_rgb* itself without masks)."""
     from ..scene.masked import tint_masked_regions
 
     if masks is None:
@@ -61,9 +55,7 @@ def overlay_image(
     """The overlay: the pre-op structures the surgeon needs, drawn on the left image (RGB).
 
     *preop* None draws no structures (a failed registration: the banner says why); *masks*
-    (:class:`ralpmr.stereo.segment.SceneMasks`) tint what scene understanding kept out.
-    *base* is :func:`overlay_base` of *left_rgb* and *masks* when already made; half the
-    outlines are found in *pool*, when given (:func:`ralpmr.scene.overlay.render_overlay`).
+    tint what scene understanding kept out; *base* is :func:`overlay_base`, when already made.
     """
     from ..scene.masked import label_masked_regions, tint_masked_regions
     from ..scene.overlay import OUTLINED_STRUCTURES, render_overlay
@@ -91,15 +83,12 @@ def overlay_image(
 
 
 def unposed_scene(image_size, preop: Preop | None, calib: StereoCalibration, surface=None, extras=None):
-    """The capture scene before its pose (:class:`~ralpmr.scene.builder.SceneBuilder`), its meshes encoded.
+    """The capture scene before its pose, its meshes encoded; :func:`posed_glb` finishes it.
 
-    Pre-op display meshes, stereo surface and endoscope camera: what a capture builds while
-    its registration runs.  *surface* is ``(points, faces, uv, texture)`` of the stereo
-    surface (camera mm) or None.  :func:`posed_glb` finishes it.
+    *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None.
     """
     from ..scene.rules import build_capture_scene
 
-    # The `endoscope` camera lets a viewer show the scene exactly as overlay.png does.
     scene = build_capture_scene(
         {} if preop is None else preop.scene_meshes,
         np.eye(4),
@@ -133,11 +122,7 @@ def scene_glb(
     extras: dict | None = None,
     masked_points=None,
 ) -> bytes:
-    """The capture scene (GLB bytes): pre-op display meshes, stereo surface, endoscope camera.
-
-    :func:`unposed_scene` and :func:`posed_glb` in one call; *masked_points* (camera mm) are
-    what scene understanding kept out, as a point cloud.
-    """
+    """The capture scene (GLB bytes): :func:`unposed_scene` and :func:`posed_glb` in one call."""
     return posed_glb(unposed_scene(image_size, preop, calib, surface, extras), T_mri_to_camera, masked_points)
 
 
@@ -148,8 +133,7 @@ def histogram_png(capture_id: str, residuals) -> bytes | None:
     residuals = np.asarray(residuals, dtype=float)
     if not len(residuals):
         return None
-    # The points on the gland (as the table's residuals): the tissue around it would
-    # otherwise fill the histogram with a long tail that says nothing about the fit.
+    # The points on the gland (as the table's residuals): the tissue around it says nothing about the fit.
     near = np.abs(residuals[np.isfinite(residuals)])
     near = near[near < INLIER_THRESHOLD_MM]
     title = (

@@ -15,34 +15,26 @@ if TYPE_CHECKING:
 def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.ndarray]:
     """Residuals of the stereo points against the registered pre-op prostate.
 
-    Every capture path (automatic, ``--use-registration``, nudge, undo) scores with this,
-    so the same transform always gets the same numbers (a zero nudge changes none).  The
-    distance is the registration's own (:func:`ralpmr.register.fuzzy.surface_residuals`:
-    point-to-plane to the nearest pre-op surface point, plain distance off the model's
-    edge), on every point: one k-d tree query bounded by the inlier threshold, milliseconds.
-    What is farther than the threshold is not on the gland: those residuals are the
-    threshold itself (the summary and the histogram use only the points under it, and a
-    bounded search is ~2.5x faster on a capture, where most points lie on other tissue).
+    Every capture path (automatic, ``--use-registration``, nudge, undo) scores with this, so the
+    same transform always gets the same numbers.  The distance is the registration's own
+    (:func:`ralpmr.register.fuzzy.surface_residuals`), on every point, bounded by the inlier
+    threshold: a farther point is not on the gland, and its residual is the threshold itself.
 
     Parameters
     ----------
     preop : Preop
-        The case's pre-op (its prostate points and normals).
     T_mri_to_camera : (4, 4) array
         Patient LPS mm -> left camera mm.
     points : (N, 3) array
-        Stereo points, left camera frame, mm (all of them: no subsampling).  They are
-        rounded to float32 first, as ``points.ply`` stores them, so scoring a capture's
-        points in memory and from its folder gives the same numbers.
+        Stereo points, left camera mm; rounded to float32 first, as ``points.ply`` stores them,
+        so that scoring in memory and from the capture folder agree.
 
     Returns
     -------
     summary : dict
-        :func:`ralpmr.register.result.residual_summary` (inlier mean/median/p95, inlier
-        fraction); NaN values become None so the dict is JSON-ready.
+        :func:`ralpmr.register.result.residual_summary`, NaN as None (JSON-ready).
     residuals : (N,) array
-        Distance of every point to the registered prostate surface, mm, at most
-        :data:`~ralpmr.register.result.INLIER_THRESHOLD_MM`.
+        Distance of every point to the registered prostate surface, mm, at most the threshold.
     """
     from ..register.fuzzy import surface_residuals
 
@@ -61,10 +53,8 @@ def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.
 def _near_box(points: np.ndarray, model_cam: np.ndarray) -> np.ndarray:
     """Points inside the registered model's bounding box grown by the bounded search's reach.
 
-    :func:`~ralpmr.register.fuzzy.surface_residuals` with ``below_mm`` searches
-    ``hypot(below_mm, 3)`` mm around each point: one outside the grown box has no model
-    point that close, and its residual is at least the threshold either way.  The box is
-    grown by 1 % more so that rounding can't leave out a point the search would reach.
+    The search reaches ``hypot(below_mm, 3)`` mm (1 % more here against rounding): a point
+    outside the grown box has no model point that close, so its residual is the threshold.
     """
     if not len(points) or not len(model_cam):
         return np.zeros(len(points), bool)

@@ -1,10 +1,8 @@
 """The capture's write stage: every file of a new capture, laid out by :mod:`ralpmr.pipeline.record`.
 
-:class:`NewCapture` builds the folder under a hidden name while the capture runs: its files are
-written and synced in the background as soon as each exists (the pair and ``points.ply``
-while the registration runs, the scene while the overlay is drawn).  The capture becomes
-visible in one rename when everything is written (:func:`ralpmr.io.atomic.atomic_directory`),
-so a kill at any moment leaves either no capture or a complete one.
+:class:`NewCapture` builds the folder under a hidden name while the capture runs, each file
+written and synced in the background as soon as it exists; the folder appears in one rename
+when complete, so a kill at any moment leaves no capture or a complete one.
 """
 
 from __future__ import annotations
@@ -45,25 +43,14 @@ def reconstruction_json(
     return to_json(summary).encode()
 
 
-def input_files(left_path: Path, right_path: Path, calib) -> dict:
-    """The capture's inputs as it keeps them: the pair as given and a copy of the calibration."""
-    return {
-        "left" + (left_path.suffix.lower() or ".png"): left_path,
-        "right" + (right_path.suffix.lower() or ".png"): right_path,
-        "calibration.json": to_json(calib.to_dict()).encode(),
-    }
-
-
 def write_reconstruction(
     out_dir, rec: Reconstruction, left_rgb, extra: dict | None = None, *, write_surface: bool = True
 ) -> dict[str, Path]:
-    """``ralpmr reconstruct``'s outputs: ``points.ply``, ``surface.glb`` (textured, unlit), ``reconstruction.json``.
+    """``ralpmr reconstruct``'s outputs, written atomically: ``points.ply``, ``surface.glb``, ``reconstruction.json``.
 
-    Each file is written atomically.  ``surface.glb`` holds one top-level node ``camera``
-    converting the OpenCV left camera frame (mm) to glTF metres (+Y up) with the textured
-    mesh ``stereo_surface`` below it in camera mm.  *extra* is merged into the JSON (e.g.
-    the input file names).  *left_rgb* may also be the left image's PNG/JPEG bytes (embedded
-    without re-encoding).  ``write_surface=False`` skips ``surface.glb``.
+    ``surface.glb`` has the capture scene's ``camera`` root (OpenCV left camera mm -> glTF metres)
+    and the textured ``stereo_surface`` below it; *left_rgb* may be the left image's PNG/JPEG
+    bytes.  *extra* is merged into the JSON; ``write_surface=False`` skips ``surface.glb``.
     """
     from ..io.atomic import atomic_write_bytes
     from ..scene.builder import SceneBuilder
@@ -102,18 +89,14 @@ def revision_files(
 
 
 class NewCapture:
-    """A new ``captures/<id>/`` folder, built under a hidden name while the capture runs.
+    """A new ``captures/<id>/`` folder, built under a hidden name while the capture runs (a ``with`` block).
 
-    Use as a ``with`` block around the stages.  :meth:`write_soon` writes (and syncs) files
-    in the background (in *pool*), e.g. the pair and ``points.ply`` while the registration
-    runs; :meth:`finish` waits for them, writes the automatic revision
-    (:func:`write_new_capture`) and the block's end renames the folder into view.  Any other
-    way out of the block removes the hidden folder (after its background writes stopped), so
-    a kill at any moment leaves no capture or a complete one.
-
-    An existing capture of the id is never overwritten: with *explicit_id* that is a
-    CaseError; a timestamp id taken before the block starts moves on to ``<id>-2``, … and one
-    taken at the final rename raises FileExistsError (:func:`write_under_next_id` retries).
+    :meth:`write_soon` writes and syncs files in the background (in *pool*); :meth:`finish`
+    waits for them and writes the automatic revision, and the block's end renames the folder
+    into view.  Any other way out removes the hidden folder once its writers stopped.  An
+    existing capture is never overwritten: with *explicit_id* that is a CaseError; a timestamp id
+    taken before the block moves on to ``<id>-2``, …, and one taken at the final rename raises
+    FileExistsError (:func:`write_under_next_id` retries).
     """
 
     def __init__(self, case: Case, capture_id: str, pool: Executor | None = None, *, explicit_id: bool = True) -> None:
@@ -154,10 +137,7 @@ class NewCapture:
             raise
 
     def write_soon(self, files: dict, *, revision: bool = False) -> None:
-        """Write *files* (``name -> bytes | Path``) in the background: the capture's, or the revision's.
-
-        Without a pool (a retry, which has nothing left to overlap) they are written at once.
-        """
+        """Write *files* (``name -> bytes | Path``) of the capture or its revision in the background (or now)."""
         if self._pool is None:
             self._write(files, revision)
         else:
@@ -181,11 +161,16 @@ class NewCapture:
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
-    """What a capture writes once: the inputs and ``points.ply`` (after its registration, in the background).
+    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``.
 
     ``reconstruction.json`` follows when the mesh is made (beside the registration).
     """
-    return {**input_files(left_path, right_path, calib), "points.ply": points_ply(rec)}
+    return {
+        "left" + (left_path.suffix.lower() or ".png"): left_path,
+        "right" + (right_path.suffix.lower() or ".png"): right_path,
+        "calibration.json": to_json(calib.to_dict()).encode(),
+        "points.ply": points_ply(rec),
+    }
 
 
 def write_under_next_id(case: Case, taken: NewCapture, revision: dict, then) -> tuple[str, Path]:
