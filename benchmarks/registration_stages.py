@@ -31,10 +31,11 @@ sys.path.insert(0, str(REPO / "src"))
 
 from ralpmr.case import open_case  # noqa: E402
 from ralpmr.io.calibration import load_calibration  # noqa: E402
-from ralpmr.pipeline.capture import register_capture, understand_scene_stage, warm_registration  # noqa: E402
+from ralpmr.pipeline.capture import register_capture, warm_registration  # noqa: E402
 from ralpmr.pipeline.report import truth_errors_for  # noqa: E402
 from ralpmr.preop_cache import load_preop_fast  # noqa: E402
 from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo  # noqa: E402
+from ralpmr.stereo.segment import segment_scene  # noqa: E402
 
 
 def main() -> int:
@@ -47,7 +48,7 @@ def main() -> int:
     left, right = load_stereo_pair(case.root / "intraop" / "left.png", case.root / "intraop" / "right.png", calib)
     preop = load_preop_fast(case.preop_dir, write_bundle=False)
     rec = reconstruct_stereo(left, right, calib, None)
-    masks = understand_scene_stage(left)
+    masks = segment_scene(left)
     t0, c0 = time.perf_counter(), time.process_time()
     register_capture(dataclasses.replace(preop), rec, left, calib, masks=masks)  # a fresh pre-op: its memo is empty
     cold = (time.perf_counter() - t0, time.process_time() - c0)

@@ -81,13 +81,6 @@ def load_stage(left_path, right_path, calib: StereoCalibration, pool: Executor) 
     return left_rgb, right_rgb
 
 
-def understand_scene_stage(left_rgb: np.ndarray):
-    """Instrument, fat, specular, blood and smoke masks of the left image (:func:`segment_scene`)."""
-    from ..stereo.segment import segment_scene
-
-    return segment_scene(left_rgb)
-
-
 def register_capture(
     preop: Preop,
     rec: Reconstruction,
@@ -107,10 +100,11 @@ def register_capture(
     (RegistrationResult, SceneMasks or None, masked points (K, 3), segmentation seconds)
     """
     from ..register.visible import register_view
+    from ..stereo.segment import segment_scene
 
     t = time.perf_counter()
     if masks is None:
-        masks = understand_scene_stage(left_rgb)
+        masks = segment_scene(left_rgb)
     seg_s = time.perf_counter() - t
     ctx, context_points, context_normals, target = _registration_models(preop)
     result, info = register_view(
@@ -195,24 +189,32 @@ def register_stage(
     return reg, masks, masked_points
 
 
-def score_stage(reg: Registration, preop: Preop, rec: Reconstruction) -> tuple[Registration, np.ndarray]:
-    """Every path reports the one scorer's numbers (a zero nudge changes none); the fit's own go under ``fit``."""
+def score_stage(reg: Registration, inputs: CaptureInputs, rec: Reconstruction, capture_id: str):
+    """``(registration, histogram PNG or None)``: the one scorer's numbers, the fit's own under ``fit``.
+
+    Every path scores so (a zero nudge changes no number); a phantom's errors are added.
+    """
+    from .render import histogram_png
+
     if reg.T_mri_to_camera is None:
-        return reg, np.empty(0)
+        return reg, None
     fit = {k: reg.get(k) for k in RESIDUAL_KEYS}
-    summary, residuals = score_registration(preop, reg.T_mri_to_camera, rec.points)
-    return reg.updated(fit=fit, **summary), residuals
+    summary, residuals = score_registration(inputs.preop, reg.T_mri_to_camera, rec.points)
+    reg = reg.updated(fit=fit, **summary)
+    truth = truth_errors_for(inputs.case.root, reg.T_mri_to_camera)
+    return (reg.updated(truth_errors=truth) if truth else reg), histogram_png(capture_id, residuals)
 
 
-def overlay_stage(inputs: CaptureInputs, reg: Registration, masks=None, base=None, pool=None) -> np.ndarray:
-    """The overlay of the registration on the left image (no structures when it failed).
+def overlay_stage(inputs: CaptureInputs, reg: Registration, masks, base, pool: Executor) -> bytes:
+    """``overlay.png``: the registration on the left image (no structures when it failed).
 
-    *base* is :func:`ralpmr.pipeline.render.overlay_base`, when made while the registration ran.
+    *base* is :func:`ralpmr.pipeline.render.overlay_base`, made while the registration ran.
     """
     from .render import overlay_image
 
     preop = inputs.preop if reg.ok else None
-    return overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks, base, pool)
+    image = overlay_image(inputs.left_rgb, preop, reg.T, inputs.calib, reg.status, reg.reason, masks, base, pool)
+    return encode_png(image, pool=pool)
 
 
 def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | None, capture_id: str):
@@ -278,20 +280,6 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t
 
 
-def _overlay_png(inputs: CaptureInputs, reg: Registration, masks, base, pool: Executor) -> bytes:
-    return encode_png(overlay_stage(inputs, reg, masks, base, pool), pool=pool)
-
-
-def _score_and_histogram(reg: Registration, inputs: CaptureInputs, rec: Reconstruction, capture_id: str):
-    from .render import histogram_png
-
-    reg, residuals = score_stage(reg, inputs.preop, rec)
-    if reg.T_mri_to_camera is not None:
-        truth = truth_errors_for(inputs.case.root, reg.T_mri_to_camera)
-        reg = reg.updated(truth_errors=truth) if truth else reg
-    return reg, histogram_png(capture_id, residuals)
-
-
 def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, timings, before_f):
     """Overlay ∥ score + histogram ∥ scene after the registration: ``(rec, registration, revision)``.
 
@@ -300,11 +288,11 @@ def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, ti
     """
     (rec, unposed, base), timings["before_pose"] = before_f.result()
     new.write_soon({"reconstruction.json": reconstruction_json(rec)})
-    score_f = pool.submit(_score_and_histogram, reg, inputs, rec, new.capture_id)
+    score_f = pool.submit(score_stage, reg, inputs, rec, new.capture_id)
     npz_f = pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points) if len(rec.faces) else None
     glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points, unposed)
     new.write_soon({"scene.glb": glb}, revision=True)  # on disk while the overlay is drawn
-    overlay, timings["overlay"] = _timed(_overlay_png, inputs, reg, masks, base, pool)
+    overlay, timings["overlay"] = _timed(overlay_stage, inputs, reg, masks, base, pool)
     new.write_soon({"overlay.png": overlay}, revision=True)
     if npz_f is not None:
         new.write_soon({SURFACE: npz_f.result()})
@@ -408,12 +396,13 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     """
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
+    from ..stereo.segment import segment_scene
 
     loader = preop_loader or load_preop_fast
     preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
     left_rgb, right_rgb = load_stage(pair[0], pair[1], calib, pool)
     lap("load")
-    seg_f = pool.submit(_timed, understand_scene_stage, left_rgb) if segment else None
+    seg_f = pool.submit(_timed, segment_scene, left_rgb) if segment else None
     rec = reconstruct_stereo(left_rgb, right_rgb, calib, params, mesh=False)  # meshed beside the registration
     lap("reconstruct")
     preop, timings["preop"] = preop_f.result()
