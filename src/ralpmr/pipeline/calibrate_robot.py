@@ -14,7 +14,6 @@ input validation, the image loop and the triangulation of picked pixels.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import numpy as np
 from ..errors import InputDataError
 from ..io.atomic import atomic_write_json
 from ..log import get_logger
+from .records import read_json_object
 
 log = get_logger("calibrate-robot")
 
@@ -60,13 +60,8 @@ def _rigid_pose(rows, key, path) -> np.ndarray:
 
 def read_board_pose(path) -> dict[int, np.ndarray]:
     """``{view: T_board_to_camera}`` from ``{"T_board_to_camera": 4x4}`` or ``{... : {"0": 4x4, ...}}``."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputDataError("board pose file not found", path=path) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
-    if not isinstance(d, dict) or "T_board_to_camera" not in d:
+    d = read_json_object(Path(path), missing="board pose file not found")
+    if "T_board_to_camera" not in d:
         raise InputDataError('expected a JSON object with "T_board_to_camera"', path=path)
     val = d["T_board_to_camera"]
     items = val.items() if isinstance(val, dict) else [("0", val)]
