@@ -1,8 +1,7 @@
 """Register a case's pre-op prostate to a reconstruction's points file (``ralpmr register --points``).
 
-The case and file side of the registration: reads ``preop/points/*.ply``, the points PLY,
-the calibration and the reconstruction's quality flags, calls
-:func:`ralpmr.register.fuzzy.register_surface` and returns its JSON.
+The case and file side of :func:`ralpmr.register.fuzzy.register_surface`: reads the pre-op points,
+the points PLY, the calibration and the reconstruction's quality flags, and returns its JSON.
 """
 
 from __future__ import annotations
@@ -40,21 +39,15 @@ def register_case_to_points(
         As for :func:`ralpmr.register.fuzzy.register_surface`; without *reconstruction_flags*
         the ``warnings`` of a ``reconstruction.json`` beside the points file are used.
     use_context
-        Also fit the other pre-op structures' points (bladder, urethra, bundles, …) in a last
-        local refinement (off by default: it halves the rotation error but not the tumour TRE).
+        Also fit the other pre-op structures' points in a last local refinement.
     nonrigid_ply
-        Where to write the non-rigidly refined prostate (left camera frame) when
-        ``options.nonrigid.enabled`` produced one.
+        Where to write the non-rigidly refined prostate (left camera frame), when there is one.
 
     Returns
     -------
     dict
-        :meth:`RegistrationResult.to_dict`, plus the inputs used.
-
-    Raises
-    ------
-    RalpmrError
-        When a file is missing or unreadable (one line naming it).
+        :meth:`RegistrationResult.to_dict`, plus the inputs used; a missing or unreadable file
+        is a RalpmrError naming it.
     """
     from ..io.calibration import load_calibration
 

@@ -1,10 +1,8 @@
 """A case's pre-op inputs: the ROI contours under ``mri/`` (RTSTRUCT or NIfTI labels) and their hash.
 
-Contours come from ``mri/``: a DICOM series + RTSTRUCT (ROI names mapped to organs by
-:mod:`ralpmr.io.rois`, ``case.json`` ``roi_map`` overriding), or a NIfTI label map
-(``labels.nii[.gz]``; ``case.json`` ``label_map`` maps label values such as ``"1"`` or
-``"1+2"`` to organs; without one, all non-zero labels together are the prostate, as in the
-MSD zonal labels).
+An RTSTRUCT's ROI names are mapped to organs by :mod:`ralpmr.io.rois` (``case.json``
+``roi_map`` overriding); a NIfTI label map's values by ``case.json`` ``label_map`` (``"1"``,
+``"1+2"``), without which all non-zero labels together are the prostate (the MSD zonal labels).
 """
 
 from __future__ import annotations
