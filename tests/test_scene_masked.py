@@ -53,8 +53,8 @@ def test_tinting_in_two_steps_draws_the_same_image():
 def test_masked_points_go_into_the_scene_as_a_point_cloud():
     sb = SceneBuilder({})
     root = sb.add_node("camera")
-    assert add_masked_points(sb, np.empty((0, 3)), parent=root) is None
-    add_masked_points(sb, np.array([[0.0, 0.0, 50.0], [1.0, 2.0, np.nan], [3.0, 1.0, 60.0]]), parent=root)
+    assert root == 0 and add_masked_points(sb, np.empty((0, 3))) is None
+    add_masked_points(sb, np.array([[0.0, 0.0, 50.0], [1.0, 2.0, np.nan], [3.0, 1.0, 60.0]]))
     gltf, _ = read_glb(sb.to_glb())
     node = next(n for n in gltf["nodes"] if n.get("name") == "masked_points")
     mesh = gltf["meshes"][node["mesh"]]

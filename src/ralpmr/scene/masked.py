@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import finite_rows
+
 #: Display colour (RGB 0–255) per mask name of :class:`ralpmr.stereo.segment.SceneMasks`.
 MASK_COLOURS = {
     "instrument": (80, 200, 255),
@@ -25,16 +27,12 @@ def tint_masked_regions(
     overlay_rgb
         (H, W, 3) uint8 overlay (or the left image).
     masks
-        :class:`ralpmr.stereo.segment.SceneMasks` (or any object with boolean (H, W)
-        attributes named as :data:`MASK_COLOURS`).
+        :class:`ralpmr.stereo.segment.SceneMasks` (boolean (H, W) attributes named as :data:`MASK_COLOURS`).
     names
-        The masks to tint, always in :data:`MASK_COLOURS` order: a capture tints the scene
-        understanding's while its registration runs and ``deformed`` (the registration's)
-        afterwards, which draws the same image as all at once.
+        The masks to tint, always in :data:`MASK_COLOURS` order, so that tinting some now and the
+        rest later (``deformed``, after the registration) draws the same image as all at once.
     alpha
         Tint opacity.
-
-    :func:`label_masked_regions` then names the masks shown.
     """
     import cv2
 
@@ -68,8 +66,7 @@ def label_masked_regions(out: np.ndarray, shown: list[str]) -> None:
     scale = max(0.4, w / 1800.0)
     text = "masked (not fitted): " + ", ".join(shown)
     font, thick = cv2.FONT_HERSHEY_SIMPLEX, max(1, int(round(scale * 2)))
-    # A darkened box behind one white text, as the structure legend does: OpenCV 5 fonts widen with
-    # the stroke thickness, so a thick dark outline under thin text no longer lines up with it.
+    # A darkened box behind white text, as the legend: OpenCV 5 fonts widen with the stroke, so an outline misaligns.
     (tw, th), base = cv2.getTextSize(text, font, scale, thick)
     x0, y1 = 4, h - 4
     box = out[max(0, y1 - th - base - 12) : y1, x0 : min(w, x0 + tw + 12)]
@@ -77,20 +74,14 @@ def label_masked_regions(out: np.ndarray, shown: list[str]) -> None:
     cv2.putText(out, text, (x0 + 6, y1 - base - 6), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
 
 
-def add_masked_points(
-    scene_builder, points_cam: np.ndarray, parent: int = 0, name: str = "masked_points"
-) -> int | None:
-    """Add the stereo points kept out of the fit as a flat-coloured point cloud under *parent*.
-
-    *parent* is the capture scene's ``camera`` node (the first node
-    :func:`ralpmr.scene.rules.build_capture_scene` adds), so the points are in left camera mm.
-    """
+def add_masked_points(scene_builder, points_cam: np.ndarray) -> int | None:
+    """Add the stereo points kept out of the fit (left camera mm) as a point cloud under the ``camera`` node (0)."""
     pts = np.asarray(points_cam, dtype=float).reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    pts = pts[finite_rows(pts)]
     if not len(pts):
         return None
     colours = np.tile(np.asarray(MASK_COLOURS["instrument"], np.uint8), (len(pts), 1))
-    nid = scene_builder.add_points(name, pts, colours, parent=parent)
+    nid = scene_builder.add_points("masked_points", pts, colours, parent=0)
     scene_builder.set_node_extras(
         nid,
         {

@@ -327,22 +327,17 @@ def render_overlay(
     left_rgb : (H, W, 3) uint8 array
         The left endoscope image (RGB; grayscale is accepted).
     organ_meshes_cam : dict
-        ``organ -> (vertices (N, 3), faces (M, 3))`` in the *left camera*
-        frame (mm), i.e. the pre-op models moved by ``T_mri_to_camera``.
+        ``organ -> (vertices (N, 3), faces (M, 3))`` in the left camera frame (mm).
     K, dist
-        Left camera matrix and distortion coefficients (the image is the raw,
-        distorted one).
-    status : str
-        ``"ok"`` draws the outlines; anything else draws a red banner
-        ``"registration failed: <reason>"`` and a red frame, and no outlines
-        (a wrong overlay is worse than none).
-    reason : str
-        Why the registration failed.
+        Left camera matrix and distortion coefficients (the image is the raw, distorted one).
+    status, reason : str
+        ``"ok"`` draws the outlines; anything else a red banner ``"registration failed:
+        <reason>"`` and no outlines (a wrong overlay is worse than none).
     legend : bool
         Draw a legend of the outlined structures in the top-left corner.
     topology, pool : optional
-        ``organ -> edge_topology(faces)``, when known; an Executor that finds half the
-        silhouettes (by faces) while this thread finds the rest (they are drawn in order).
+        ``organ -> edge_topology(faces)``, when known; an Executor that finds about half the
+        silhouettes while this thread finds the rest.
 
     Returns
     -------

@@ -54,9 +54,8 @@ def _structure_order(names) -> list[str]:
 def structure_style(name: str) -> dict:
     """Keyword arguments of :meth:`SceneBuilder.add_mesh` for structure *name* (colour from :mod:`ralpmr.organs`).
 
-    The prostate is a wireframe (what is inside and behind it shows); tumours are
-    opaque, saturated and glowing; urethra and NVBs are opaque; the rest keep
-    their table transparency.
+    The prostate is a wireframe (what is inside and behind it shows), tumours glow, urethra and
+    NVBs are opaque, and the rest keep their table transparency.
     """
     rgba = organ_color(name)
     if name == "prostate":
@@ -129,26 +128,19 @@ def build_capture_scene(
     Parameters
     ----------
     organ_meshes : DisplayMeshes or dict
-        The pre-op structures in patient LPS mm: their display meshes, made once
-        at pre-op time by :func:`prepare_display_meshes`, or the models as
-        ``organ -> (vertices (N, 3), faces (M, 3))`` (keyed as in
-        :mod:`ralpmr.organs`), which are then brought to display resolution here.
+        The pre-op structures in patient LPS mm: their display meshes (:func:`prepare_display_meshes`),
+        or the models as ``organ -> (vertices (N, 3), faces (M, 3))``, brought to display resolution here.
     T_mri_to_camera : (4, 4) array
-        Registration result, patient LPS mm -> left camera mm; carried by the
-        ``preop`` node so the models stay in MRI coordinates in the file.
+        Patient LPS mm -> left camera mm, carried by the ``preop`` node (the models stay in MRI mm).
     surface : tuple, optional
-        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image)``, the
-        stereo surface textured with the left image (unlit).  *image* is an
-        RGB array or the PNG/JPEG file bytes (embedded as they are: fastest),
-        *uv* as in :meth:`SceneBuilder.add_textured_mesh`.
+        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image)``: the stereo surface,
+        textured with the left image (an RGB array or its PNG/JPEG file bytes).
     extras : dict, optional
         Case id, capture id, time, ...; patient-identifying keys are dropped.
     camera_matrix : (3, 3) array
-        Left camera intrinsics, for the ``endoscope`` glTF camera at the camera
-        origin (every capture scene has it: the viewer's endoscope view).
+        Left camera intrinsics, for the ``endoscope`` glTF camera (every capture scene has it).
     image_size : (width, height), optional
-        The left image size in pixels, for the camera (default: the surface
-        image's size, else twice the principal point).
+        The left image size in pixels (default: the surface image's, else twice the principal point).
 
     Returns
     -------
