@@ -66,16 +66,12 @@ class SceneBuilder:
         """Add an empty node (*matrix*: row-major 4x4, child frame -> parent frame); returns its id."""
         if parent is not None and not (0 <= parent < len(self._nodes)):
             raise ValueError(f"node {name!r}: unknown parent id {parent}")
-        node: dict[str, Any] = {"name": str(name), "children": []}
-        if matrix is not None:
-            m = glb.matrix_list(matrix)
-            if m is not None:
-                node["matrix"] = m
-        if extras:
-            node["extras"] = sanitize_extras(dict(extras))
-        node["_parent"] = parent
-        self._nodes.append(node)
+        self._nodes.append({"name": str(name), "children": [], "_parent": parent})
         nid = len(self._nodes) - 1
+        if matrix is not None:
+            self.set_node_matrix(nid, matrix)
+        if extras:
+            self.set_node_extras(nid, extras)
         if parent is not None:
             self._nodes[parent]["children"].append(nid)
         return nid
@@ -105,23 +101,11 @@ class SceneBuilder:
                 return i
         raise KeyError(name)
 
-    def add_camera(
-        self,
-        name: str,
-        yfov_rad: float,
-        aspect_ratio: float,
-        *,
-        znear: float = 0.001,
-        zfar: float | None = 10.0,
-        parent: int | None = None,
-        matrix=None,
-    ) -> int:
-        """Add a perspective glTF camera node (looks down its local -Z, +Y up; units of its frame)."""
-        cam: dict[str, Any] = {"yfov": float(yfov_rad), "znear": float(znear), "aspectRatio": float(aspect_ratio)}
-        if zfar is not None:
-            cam["zfar"] = float(zfar)
+    def add_camera(self, name: str, yfov_rad: float, aspect_ratio: float, *, znear: float, zfar: float) -> int:
+        """Add a top-level perspective glTF camera node (looks down its local -Z, +Y up; units of its frame)."""
+        cam = {"yfov": float(yfov_rad), "znear": float(znear), "aspectRatio": float(aspect_ratio), "zfar": float(zfar)}
         self._cameras.append({"type": "perspective", "name": str(name), "perspective": cam})
-        nid = self.add_node(name, matrix=matrix, parent=parent)
+        nid = self.add_node(name)
         self._nodes[nid]["camera"] = len(self._cameras) - 1
         return nid
 

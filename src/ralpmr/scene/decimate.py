@@ -15,21 +15,10 @@ __all__ = ["allocate_triangle_budget", "clean_mesh", "cluster_decimate", "unique
 def clean_mesh(
     vertices: np.ndarray, faces: np.ndarray, *, dedupe: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Drop index-degenerate and duplicate faces and unreferenced vertices.
+    """Drop index-degenerate faces, unreferenced vertices and (with *dedupe*, a sort) repeated faces.
 
-    Parameters
-    ----------
-    vertices : (N, 3) array
-    faces : (M, 3) integer array
-    dedupe : bool
-        Also drop repeated faces (same three vertices in any order); costs a sort.
-
-    Returns
-    -------
-    vertices : (N', 3) array
-    faces : (M', 3) int64 array, re-indexed into the returned vertices
-    kept : (N',) int64 array
-        Index of each returned vertex in the input, for carrying attributes over.
+    Returns ``(vertices (N', 3), faces (M', 3) int64 re-indexed, kept)``: ``kept`` is each
+    returned vertex's input index, for carrying attributes over.
     """
     V = np.asarray(vertices)
     F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -86,20 +75,9 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
 
 
 def allocate_triangle_budget(counts: dict[str, int], budget: int) -> dict[str, int]:
-    """Share *budget* triangles between meshes in proportion to their sizes.
+    """Target triangles per mesh (*counts*: name -> triangles), in proportion to their sizes, summing to <= *budget*.
 
-    Parameters
-    ----------
-    counts
-        Triangle count per mesh name.
-    budget
-        Total number of triangles allowed.
-
-    Returns
-    -------
-    dict
-        Target triangle count per mesh; equal to the input count for every mesh
-        when the total already fits.  The targets sum to at most *budget*.
+    When the total already fits, every mesh keeps its count.
     """
     total = int(sum(counts.values()))
     if total <= budget:
@@ -159,22 +137,8 @@ def cluster_decimate(
     target; each occupied cell is represented by its input vertex nearest the cell mean, and
     face winding is preserved.
 
-    Parameters
-    ----------
-    vertices : (N, 3) array
-    faces : (M, 3) integer array
-    target_triangles : int
-        Upper bound on the number of faces returned (>= 0).
-    max_iter : int
-        Cell-size search steps.
-
-    Returns
-    -------
-    vertices : (N', 3) array
-        A subset of the input vertices.
-    faces : (M', 3) int64 array with ``M' <= target_triangles``
-    kept : (N',) int64 array
-        Input index of each returned vertex (``vertices_out == vertices[kept]``).
+    Returns ``(vertices (N', 3), faces (M', 3) int64 with M' <= target, kept)``: the vertices are
+    input ones, ``vertices_out == vertices[kept]``.  *max_iter* bounds the cell-size search.
     """
     V = np.asarray(vertices, dtype=float).reshape(-1, 3)
     F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)

@@ -102,20 +102,10 @@ def prepare_display_meshes(
     max_triangles: int = PREOP_DISPLAY_TRIANGLES,
     wireframe_triangles: int = WIREFRAME_TRIANGLES,
 ) -> DisplayMeshes:
-    """The structures decimated to *max_triangles* in all, the prostate thinned for its wireframe.
+    """The pre-op models (``organ -> (vertices, faces)``, LPS mm) at display resolution.
 
-    Parameters
-    ----------
-    organ_meshes : dict
-        ``organ -> (vertices (N, 3), faces (M, 3))`` in patient LPS mm (the pre-op models).
-    max_triangles : int
-        Triangles shared, in proportion to their size, by the structures drawn as triangles.
-    wireframe_triangles : int
-        Triangles the prostate is thinned to before being drawn as lines.
-
-    Returns
-    -------
-    DisplayMeshes
+    The structures drawn as triangles share *max_triangles* in proportion to their size; the
+    prostate is thinned to *wireframe_triangles* before being drawn as lines.
     """
     meshes = check_mesh_dict(organ_meshes)
     solid = {k: len(F) for k, (_, F) in meshes.items() if k not in _WIREFRAME}

@@ -129,13 +129,7 @@ def pack_glb(gltf: dict, bin_data: bytes | list[bytes]) -> bytes:
 
 
 def read_glb(data: bytes | str | os.PathLike) -> tuple[dict, bytes]:
-    """Split a GLB into its JSON document and binary chunk (for tests and inspection).
-
-    Raises
-    ------
-    ValueError
-        If the bytes are not a valid GLB 2.0 container.
-    """
+    """Split a GLB into its JSON document and binary chunk (ValueError if it is not a GLB 2.0 container)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         data = Path(data).read_bytes()
     data = bytes(data)

@@ -33,15 +33,10 @@ _IMAGE_NAMES = ("image.nii.gz", "image.nii")
 
 
 def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """The case's MR image as ``(values [i, j, k], T_voxel_to_lps)``.
+    """The case's MR image as ``(values [i, j, k], T_voxel_to_lps)``; InputDataError when there is none.
 
-    A DICOM MR series under *mri_dir* (voxel ``(column, row, slice)``), else
-    ``image.nii[.gz]`` (voxel ``(i, j, k)`` as stored, RAS affine turned to LPS).
-
-    Raises
-    ------
-    InputDataError
-        When *mri_dir* holds neither.
+    A DICOM MR series under *mri_dir* (voxel ``(column, row, slice)``), else ``image.nii[.gz]``
+    (voxel ``(i, j, k)`` as stored, RAS affine turned to LPS).
     """
     from ..io.dicom import scan_dicom_folder
 
@@ -72,25 +67,10 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 
 
 def resample_to_lps_grid(values, T_voxel_to_lps, lo_lps, hi_lps, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Trilinear resampling of a volume onto an LPS-aligned grid covering ``[lo, hi]``.
+    """Trilinear resampling of *values* ``[i, j, k]`` onto an isotropic LPS-aligned grid covering ``[lo, hi]``.
 
-    Parameters
-    ----------
-    values : (I, J, K) array
-        Image values indexed by voxel ``(i, j, k)``.
-    T_voxel_to_lps : (4, 4) array
-        Voxel index → patient LPS mm.
-    lo_lps, hi_lps : (3,) array
-        Box corners in LPS mm.
-    spacing_mm : float
-        Isotropic grid spacing.
-
-    Returns
-    -------
-    grid : (nz, ny, nx) float32 array
-        Values at ``origin + spacing * (x, y, z)``; 0 outside the image.
-    origin : (3,) array
-        LPS mm of grid voxel ``(0, 0, 0)`` (= *lo_lps*).
+    Returns ``(grid (nz, ny, nx) float32, origin)``: the values at ``origin + spacing * (x, y, z)``
+    (0 outside the image), and the LPS mm of grid voxel ``(0, 0, 0)`` (= *lo_lps*).
     """
     from scipy.ndimage import map_coordinates
 
@@ -134,22 +114,10 @@ def volume_geometry(shape_zyx, origin_lps, spacing_mm: float, window, file: str 
 def export_mri_volume(
     mri_dir, meshes: dict, out_dir: str | os.PathLike, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
 ) -> dict:
-    """Resample the case's MR image around *meshes* and write ``out_dir/mri/volume.u8``.
+    """Resample the case's MR image around *meshes* (LPS mm, plus *margin_mm*) into ``out_dir/mri/volume.u8``.
 
-    Parameters
-    ----------
-    mri_dir
-        The case's ``mri/`` folder.
-    meshes : dict
-        ``organ -> (vertices, faces)`` in LPS mm; their bounding box plus
-        *margin_mm* is the exported region.
-    out_dir
-        The (temporary) ``preop/`` folder being written.
-
-    Returns
-    -------
-    dict
-        The geometry (:func:`volume_geometry`) for ``preop.json``.
+    *out_dir* is the ``preop/`` folder being written; returns the geometry (:func:`volume_geometry`)
+    for ``preop.json``.
     """
     values, T = read_mr_image(mri_dir)
     allv = np.vstack([np.asarray(v, float) for v, _ in meshes.values()])

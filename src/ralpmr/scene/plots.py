@@ -58,27 +58,11 @@ def error_histogram_png(
     width_px: int = 720,
     height_px: int = 400,
 ) -> bytes:
-    """Histogram of point-to-surface distances as PNG bytes.
+    """Histogram of point-to-surface distances (mm, the absolute value; non-finite ignored) as PNG bytes.
 
-    Parameters
-    ----------
-    distances_mm : array
-        Distances (mm; unsigned or signed -- the absolute value is plotted).
-        Non-finite values are ignored.
-    title : str
-        Figure title.
-    bins : int or str
-        Passed to :func:`numpy.histogram_bin_edges` (capped at 80 bins).
-    max_mm : float, optional
-        Upper end of the axis; default the 99.5th percentile, so a few far
-        outliers don't squash the histogram (they're counted in the legend).
-    width_px, height_px : int
-        Figure size.
-
-    Returns
-    -------
-    bytes
-        PNG image.
+    *bins* goes to :func:`numpy.histogram_bin_edges` (at most 80 bins); *max_mm*, the axis' end, is
+    by default the 99.5th percentile, so that a few far outliers (counted in the legend) don't
+    squash the histogram.
     """
     return _histogram_opencv(_histogram_data(distances_mm, bins, max_mm), title, width_px, height_px)
 
