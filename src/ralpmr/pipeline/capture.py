@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
 from ..case import Case, open_case
 from ..errors import CaseError, InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
@@ -220,7 +219,7 @@ def overlay_stage(inputs: CaptureInputs, reg: Registration, masks, base, pool: E
 def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | None, capture_id: str):
     from .render import texture_of, unposed_scene
 
-    extras = {"case_id": inputs.case.case_id, "capture_id": capture_id, "software": f"ralpmr {__version__}"}
+    extras = {"case_id": inputs.case.case_id, "capture_id": capture_id}
     surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
     return unposed_scene(inputs.left_rgb.shape[1::-1], preop, inputs.calib, surface, extras)
 

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
 from ..case import Case, open_case
 from ..errors import CaseError, InputDataError
 from ..io.calibration import load_calibration
@@ -104,7 +103,6 @@ def _new_revision(
             "case_id": case.case_id,
             "capture_id": record.capture_id,
             "time_utc": entry["time_utc"],
-            "software": f"ralpmr {__version__}",
             "registration_status": f"ok ({reason})",
         }
         glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, record.masked_points())
