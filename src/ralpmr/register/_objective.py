@@ -9,23 +9,15 @@ from scipy import ndimage
 
 from ..transforms import apply_transform
 from ._cloud import NeighbourGrid, scale_of
+from ._step import skew
 from .options import ObjectiveOptions
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Batched cross-product matrices [v]_x of (N, 3) vectors → (N, 3, 3)."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
 
 
 def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.ndarray:
     """d x' / d params of x' = exp(s) R(ω)(x − c) + c + t at 0, for (N, 3) camera points → (N, 3, 6|7)."""
     v = x - pivot
     J = np.zeros((len(x), 3, 7 if similarity else 6))
-    J[:, :, :3] = -_skew(v)
+    J[:, :, :3] = -skew(v)
     J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = 1.0
     if similarity:
         J[:, :, 6] = v

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
 from ._cloud import ModelIndex, ScaledIndex, scale_of
-from ._step import apply_step, point_to_plane_step
+from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
 
 
 def _fit_kernel(
@@ -31,8 +31,7 @@ def _fit_kernel(
             break
         ok, yj, nj = ok[facing], yj[facing], nj[facing]
         r = np.einsum("ij,ij->i", d[ok] - yj, nj)
-        u = np.abs(r) / k
-        w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0) * dw[ok]
+        w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break
         c, x, _ = point_to_plane_step(yj, nj, r, w, max_step_deg)
@@ -108,7 +107,7 @@ def refine_point_to_plane(
         used.append(n_iter)
         r = r if r_k is None else r_k
         if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
-            sd = 1.4826 * float(np.median(np.abs(r[np.abs(r) < k])))
+            sd = robust_sd(r[np.abs(r) < k])
             k_fit = max(float(adaptive_min_mm), 3.0 * sd)
             if k_fit < 0.9 * k:
                 schedule.append(k_fit)

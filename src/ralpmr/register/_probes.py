@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._step import apply_step, point_to_plane_step, rotvec_matrix
+from ._step import apply_step, point_to_plane_step, rotvec_matrix, tukey_weights
 
 if TYPE_CHECKING:
     from .confidence import ConfidenceParams
@@ -90,8 +90,7 @@ def refit_point_to_plane(
         for k, (rows, y, n, r) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
         ):
-            u = np.abs(r) / kernel_mm
-            w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+            w = tukey_weights(r, kernel_mm)
             T_scored[k], losses[k] = T[k], 1.0
             losses[k, rows] = tukey_loss(r, kernel_mm)
             if np.count_nonzero(w) < 20:

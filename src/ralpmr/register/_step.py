@@ -10,6 +10,26 @@ import numpy as np
 from ..transforms import make_transform
 
 
+def tukey_weights(r: np.ndarray, kernel_mm: float) -> np.ndarray:
+    """Tukey's biweight ``(1 − u²)²`` of residuals *r*, ``u = |r| / kernel_mm``; 0 beyond the kernel."""
+    u = np.abs(r) / kernel_mm
+    return np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+
+
+def robust_sd(r: np.ndarray) -> float:
+    """Standard deviation of Gaussian residuals from their median absolute value (1.4826 · MAD about 0)."""
+    return 1.4826 * float(np.median(np.abs(r)))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[v]×`` of (…, 3) vectors → (…, 3, 3)."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
 def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
     """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian in (rotation about *c*, translation).
 

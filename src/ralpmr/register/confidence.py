@@ -43,7 +43,7 @@ import numpy as np
 from ..transforms import apply_transform, rotation_angle_deg
 from ._cloud import ModelIndex
 from ._probes import batch_pairs, cost_ratio, point_losses, probe_minima, refit_point_to_plane
-from ._step import plane_jacobian
+from ._step import plane_jacobian, robust_sd, skew, tukey_weights
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
@@ -137,8 +137,7 @@ def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
 def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
     """Pairs at *T* (y, n, r), their Tukey weights, centre and Jacobian (None, None under 20 weighted pairs)."""
     y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
-    u = np.abs(r) / kernel_mm
-    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    w = tukey_weights(r, kernel_mm)
     if np.count_nonzero(w) < 20:
         return y, n, r, w, None, None
     c = np.average(y, axis=0, weights=w)
@@ -206,16 +205,21 @@ def deformation_bias(
     return out
 
 
-def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
-    """90 % error at the target and in rotation from the pose covariance; the residual scale; N_eff."""
-    s = 1.4826 * float(np.median(np.abs(r)))
+def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
+    """Residual scale, N_eff and the variance per residual of the pose covariance."""
+    s = robust_sd(r)
     n_eff = max(6.0, len(r) * data_spacing_mm**2 / p.correlation_mm**2)
     # Independent measurement noise averages over every pair; the model's own error (and the
     # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
-    variance = s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+    return s, n_eff, s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+
+
+def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
+    """90 % error at the target and in rotation from the pose covariance; the residual scale; N_eff."""
+    s, n_eff, variance = _residual_variance(r, data_spacing_mm, p)
     cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
     lever = target_cam - c
-    Jt = np.hstack([-_skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
+    Jt = np.hstack([-skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
     cov_t = Jt @ cov @ Jt.T
     cov_tre = K90_3D * float(np.sqrt(max(np.trace(cov_t), 0.0)))
     cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
@@ -235,9 +239,7 @@ def _estimated_deformation(
     if fit is None:
         return None
     r_fit, c_fit = fit["residuals"], fit["centre"]
-    s = 1.4826 * float(np.median(np.abs(r_fit)))
-    n_eff = max(6.0, len(r_fit) * spacing**2 / p.correlation_mm**2)
-    variance = s**2 + p.model_error_mm**2 * (len(r_fit) / n_eff)
+    _, _, variance = _residual_variance(r_fit, spacing, p)
     H = fit["H"].copy()
     H[6:, 6:] += (variance / p.retraction_mm**2) * np.eye(len(H) - 6)  # the prior, in the data's units
     tre, rot, _, _ = _covariance_error(marginal_rigid_information(H), r_fit, c_fit, target_cam, spacing, p)
@@ -355,10 +357,6 @@ def chi2_3_cdf(x: float) -> float:
     if not np.isfinite(x):
         return 1.0
     return float(math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0))
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 __all__ = [

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._step import tukey_weights
+
 __all__ = ["NonRigidResult", "farthest_point_sample", "refine_nonrigid"]
 
 
@@ -139,8 +141,7 @@ def _fit_normal_field(
         ok, j, r = _pair(T, deformed, n, d, bound, facing_min_cos)
         if len(ok) < 20:
             break
-        x = np.abs(r) / kernel_mm
-        w = np.where(x < 1.0, (1.0 - x * x) ** 2, 0.0) * w_data[ok]
+        w = tukey_weights(r, kernel_mm) * w_data[ok]
         target = u[j] + r  # the displacement that would put each paired model point on its data point
         P = phi_model[j]
         A = (P * w[:, None]).T @ P

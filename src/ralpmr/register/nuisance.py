@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._step import apply_step, plane_jacobian
+from ._step import apply_step, plane_jacobian, robust_sd, tukey_weights
 
 
 def contact_centres(contacts: np.ndarray, merge_mm: float) -> np.ndarray:
@@ -40,8 +40,7 @@ def _weighted_system(yn_r, centres, amp, width_mm, kernel_mm):
     y, n, r = yn_r
     g = np.exp(-np.sum((y[:, None, :] - centres[None, :, :]) ** 2, axis=2) / (2.0 * width_mm**2))  # (N, K)
     r_c = r - np.einsum("ik,ij,kj->i", g, n, amp)
-    u = np.abs(r_c) / kernel_mm
-    w = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    w = tukey_weights(r_c, kernel_mm)
     if np.count_nonzero(w) < 20:
         return None
     c = (w @ y) / w.sum()
@@ -97,7 +96,7 @@ def fit_pose_with_retractions(
         J, r_c, w, c = system
         JW = J * w[:, None]
         H = JW.T @ J
-        s2 = max(float(np.median(np.abs(r_c[w > 0])) * 1.4826) ** 2, 1e-4)
+        s2 = max(robust_sd(r_c[w > 0]) ** 2, 1e-4)
         prior = np.zeros(len(H))
         prior[6:] = s2 / prior_mm**2
         # the prior pulls the displacement (not the step) to zero
