@@ -99,7 +99,7 @@ def phantom(folder: Path, rng) -> None:
         ru[3] += [60, 0]
         X, rp = triangulate_pixels(cal, lu, ru)
         table = PointTable(Path("bench.csv"), np.arange(2, 10), [""] * 8)
-        pairs = LandmarkPairs(table, mri + rng.normal(scale=0.4, size=mri.shape), X, rp, np.ones(8, bool))
+        pairs = LandmarkPairs(table, mri + rng.normal(scale=0.4, size=mri.shape), X, rp)
         res = register_landmarks(pairs, tumor_centroid_mri=tumor)
         T = np.asarray(res["T_mri_to_camera"])
         errs.append(np.linalg.norm(apply_transform(T, tumor) - apply_transform(T_true, tumor)))

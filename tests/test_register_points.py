@@ -9,7 +9,6 @@ from ralpmr.errors import InputDataError
 from ralpmr.register.points import (
     check_configuration,
     check_units,
-    expected_fre,
     expected_tre,
     fit_transform,
     fle_from_fre,
@@ -73,9 +72,8 @@ def test_noisy_recovery_and_fre_statistics():
         fre2.append(reg.fre_rms_mm**2)
         assert rotation_angle_deg(reg.T, T_TRUE) < 3.0
     fle = np.sqrt(3.0) * sigma
-    # <FRE²> = (1 − 2/N) FLE² (Fitzpatrick 1998), and the FLE estimate inverts it.
-    assert np.sqrt(np.mean(fre2)) == pytest.approx(expected_fre(fle, len(src)), rel=0.05)
-    assert fle_from_fre(expected_fre(fle, len(src)), len(src)) == pytest.approx(fle, rel=1e-12)
+    # <FRE²> = (1 − 2/N) FLE² (Fitzpatrick 1998): the FLE estimate inverts it.
+    assert fle_from_fre(np.sqrt(np.mean(fre2)), len(src)) == pytest.approx(fle, rel=0.05)
 
 
 @pytest.mark.parametrize("n, extent, target", [

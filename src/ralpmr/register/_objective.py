@@ -96,7 +96,7 @@ class Level:
 
     The visible model weight that normalises coverage (``n_vis0``, taken at a reference pose
     so that costs compare across starts, see :meth:`visible_weight`) is an explicit argument
-    of :meth:`evaluate`; the level itself holds no state that an evaluation changes.
+    of :meth:`terms`; the level itself holds no state that an evaluation changes.
     """
 
     def __init__(
@@ -112,11 +112,9 @@ class Level:
         cell_mm: float,
         n_neighbours: int,
         occlusion_mm: float,
-        weights: np.ndarray | None = None,
     ):
         self.m, self.n, self.d = model, normals, data
         self.mn = np.hstack([np.asarray(model, dtype=float), np.asarray(normals, dtype=float)])
-        self.mw = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=float)
         self.mgrid = NeighbourGrid(model, cell_mm, n_neighbours, 3.0 * sigma)
         self.dgrid = NeighbourGrid(data, cell_mm, max(3, n_neighbours // 2), 3.0 * sigma)
         self.footprint = footprint
@@ -147,7 +145,7 @@ class Level:
         R = T[:3, :3] / s
         y = self.m @ (s * R).T + T[:3, 3]
         ny = self.n @ R.T
-        return y, ny, self.visibility(y, ny) * self.mw
+        return y, ny, self.visibility(y, ny)
 
     def visible_weight(self, T: np.ndarray) -> float:
         """The visible model weight at *T* (at least 1): the coverage normaliser ``n_vis0``."""
@@ -244,21 +242,6 @@ class Level:
             r = np.concatenate([r, [k * np.log(terms.scale)]])
             J = np.concatenate([J, rs])
         return r, J
-
-    def evaluate(self, T: np.ndarray, n_vis0: float, need_jacobian: bool = True):
-        """Robust cost, weighted residuals and their Jacobian at pose *T* (:meth:`terms` + :meth:`linearise`).
-
-        Returns
-        -------
-        (cost, residuals, Jacobian, pivot)
-            Residuals and Jacobian are None when not *need_jacobian*.  The pivot is the model
-            centre in the camera frame, about which the parameters turn.
-        """
-        t = self.terms(T, n_vis0)
-        if not need_jacobian:
-            return t.cost, None, None, t.pivot
-        r, J = self.linearise(t)
-        return t.cost, r, J, t.pivot
 
     def _weighted_residuals(self, prox, cov, pivot):
         """IRLS residuals (with the Welsch weights) and their Jacobians, proximity then coverage."""

@@ -36,7 +36,7 @@ probability, under that Gaussian, that the target error is below ``tolerance_mm`
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -121,9 +121,6 @@ class ConfidenceParams:
     nuisance_width_mm: float = 7.0
     nuisance_max_sd_mm: float = 1.5
     nuisance_max_amplitude_mm: float = 6.0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):

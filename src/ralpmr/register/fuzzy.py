@@ -32,7 +32,7 @@ import numpy as np
 from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
-from ._polish import gated_polish, refine_point_to_plane
+from ._polish import gated_polish
 from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, read_only
 from ._solver import levenberg_marquardt
 from .options import RegistrationOptions
@@ -44,29 +44,14 @@ from .result import RegistrationResult
 CONTEXT_ORGANS = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
 
 
-def _level_model(prob: Problem, voxel: float, opts: RegistrationOptions):
-    """The model (and, with ``context.in_fuzzy``, the context) at one level's resolution, with weights."""
-    cap = opts.schedule.max_model_points
-    mv, nv = voxel_downsample(prob.m, voxel, prob.n)
-    if len(mv) > cap:
-        k = prob.rng.choice(len(mv), cap, replace=False)
-        mv, nv = mv[k], nv[k]
-    w = np.ones(len(mv))
-    if prob.cp is not None and opts.context.in_fuzzy:
-        cv, cnv = voxel_downsample(prob.cp, voxel, prob.cn)
-        if len(cv) > cap:
-            k = prob.rng.choice(len(cv), cap, replace=False)
-            cv, cnv = cv[k], cnv[k]
-        mv, nv = np.concatenate([mv, cv]), np.concatenate([nv, cnv])
-        w = np.concatenate([w, np.full(len(cv), opts.context.weight)])
-    return mv, nv, w
-
-
 def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: bool) -> Level:
     """Level *li* of the schedule: subsampled model and central data, neighbour grids."""
     sch = opts.schedule
     voxel, sigma = sch.levels[li]
-    mv, nv, wv = _level_model(prob, voxel, opts)
+    mv, nv = voxel_downsample(prob.m, voxel, prob.n)
+    if len(mv) > sch.max_model_points:
+        k = prob.rng.choice(len(mv), sch.max_model_points, replace=False)
+        mv, nv = mv[k], nv[k]
     dv = voxel_downsample(prob.d, voxel)
     last = li == len(sch.levels) - 1
     cap = sch.max_data_points if last else sch.coarse_max_data_points
@@ -85,7 +70,6 @@ def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: b
         cell_mm=max(sch.grid_cell_mm, voxel),
         n_neighbours=sch.n_neighbours,
         occlusion_mm=max(float(sigma), opts.inlier_threshold_mm),
-        weights=wv,
     )
 
 
@@ -97,21 +81,18 @@ def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
     T_prior = initial_transform(
         m[::sm], n[::sm], d[::sd], None if T_init is None else np.asarray(T_init)[:3, :3] / scale_of(np.asarray(T_init))
     )
-    base = [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
-    return base
+    return [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
 
 
 def choose_starts(base: list[np.ndarray], first_level: Level, prob: Problem, opts: RegistrationOptions):
-    """Of the base starts, the better by the coarse level's cost (``single_base_start``), plus rotated starts."""
+    """Of the base starts, the better by the coarse level's cost, plus rotated starts about it."""
     sch = opts.schedule
-    starts: list[np.ndarray] = list(base)
     best = base[0]
-    if len(base) > 1 and (sch.start_angle_deg > 0 or sch.single_base_start):
-        # Judged at the coarse level, with one normaliser: the rotated starts go around the better base only.
+    if len(base) > 1:
+        # judged with one normaliser, so that the costs compare
         n_vis0 = first_level.visible_weight(base[0])
-        costs = [first_level.evaluate(T, n_vis0, need_jacobian=False)[0] for T in base]
-        best = base[int(np.argmin(costs))]
-        starts = [best] if sch.single_base_start else list(base)
+        best = base[int(np.argmin([first_level.terms(T, n_vis0).cost for T in base]))]
+    starts = [best]
     if sch.start_angle_deg > 0:
         starts += perturbed_starts(best, robust_center(prob.d), sch.start_angle_deg)[1:]
     return starts
@@ -239,7 +220,7 @@ def polish_stage(
     po, co = opts.polish, opts.context
 
     def fuzzy_cost(T: np.ndarray) -> float:
-        return fit.level.evaluate(T, fit.n_vis0, need_jacobian=False)[0]
+        return fit.level.terms(T, fit.n_vis0).cost
 
     common = dict(
         iterations=po.iterations,
@@ -427,12 +408,4 @@ def _nonrigid_stage(T_best, prob: Problem, wide, wide_w, m_fit, n_fit, opts: Reg
     return nonrigid
 
 
-__all__ = [
-    "CONTEXT_ORGANS",
-    "RegistrationOptions",
-    "refine_point_to_plane",
-    "register_surface",
-    "surface_residuals",
-    "voxel_downsample",
-    "warm_memo",
-]
+__all__ = ["CONTEXT_ORGANS", "register_surface", "surface_residuals", "warm_memo"]

@@ -288,7 +288,6 @@ class LandmarkPairs:
     mri: np.ndarray
     camera: np.ndarray
     reprojection_px: np.ndarray
-    from_pixels: np.ndarray
 
 
 def read_landmarks(
@@ -345,7 +344,7 @@ def read_landmarks(
     check_configuration(mri, "MRI landmarks", path=table.path)
     check_configuration(camera, "camera landmarks", path=table.path)
     check_units(mri, camera, "MRI", "camera", path=table.path)
-    return LandmarkPairs(table, mri, camera, reproj, pix_rows)
+    return LandmarkPairs(table, mri, camera, reproj)
 
 
 def _none_if_nan(x):

@@ -37,9 +37,6 @@ class ScheduleOptions:
         loose, as the polish pins the pose (without it, pass 0.02); the others need only the basin.
     start_angle_deg
         Angle of the extra starts about the camera axes (0: a single start).
-    single_base_start
-        Of the given pose and the prior/data-derived one, start only from the one with
-        the lower coarse-level cost.
     n_refine
         Best coarse-level starts carried on to the finer levels.
     max_model_points, max_data_points, coarse_max_data_points
@@ -54,7 +51,6 @@ class ScheduleOptions:
     step_tolerance: float = 0.2
     coarse_step_tolerance: float = 0.3
     start_angle_deg: float = 0.0
-    single_base_start: bool = True
     n_refine: int = 2
     max_model_points: int = 1000
     max_data_points: int = 1000
@@ -131,19 +127,10 @@ class PolishOptions:
 class ContextOptions:
     """The context structures (bladder, seminal vesicles, urethra, bundles) around the prostate.
 
-    Attributes
-    ----------
-    in_fuzzy
-        Also fit them in the fuzzy levels (by default they only refine the prostate's
-        result: from a pose still far off they pull into wrong minima).
-    weight
-        Weight of their points in the coverage term (prostate: 1), when *in_fuzzy*.
-    max_change_deg, max_change_mm
-        The context refinement is kept only within these changes of the prostate's result.
+    They only refine the prostate's result (from a pose still far off they pull into wrong
+    minima); that refinement is kept within *max_change_deg* / *max_change_mm* of it.
     """
 
-    in_fuzzy: bool = False
-    weight: float = 0.5
     max_change_deg: float = 3.0
     max_change_mm: float = 2.0
 

@@ -160,11 +160,6 @@ def fle_from_fre(fre_rms: float, n: int) -> float:
     return float(fre_rms) * float(np.sqrt(n / (n - 2.0)))
 
 
-def expected_fre(fle_rms: float, n: int) -> float:
-    """Expected RMS FRE of a rigid fit of *n* fiducials with RMS localisation error *fle_rms*."""
-    return float(fle_rms) * float(np.sqrt(max(1.0 - 2.0 / n, 0.0)))
-
-
 def expected_tre(fiducials, target, fle_rms: float) -> np.ndarray | float:
     """Expected RMS target registration error at *target* (Fitzpatrick et al. 1998).
 

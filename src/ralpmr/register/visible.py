@@ -29,11 +29,11 @@ import numpy as np
 from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex
 from ._prepare import ModelMemo
-from .fuzzy import RegistrationOptions, register_surface, surface_residuals, warm_memo
+from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, surface_residuals, warm_memo
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
 
 #: Pre-op structures used as context when their points exist (visible at the prostate in RALP).
-VISIBLE_STRUCTURES = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
+VISIBLE_STRUCTURES = CONTEXT_ORGANS
 
 
 @dataclass
