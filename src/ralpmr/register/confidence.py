@@ -1,37 +1,18 @@
-"""How wrong can a surface registration be?  Predicted target error and confidence.
+"""How wrong can a surface registration be?  The predicted error at the target and the confidence.
 
-A registration to a partial, deformed view can settle on a pose that fits the visible
-surface well and is still wrong: a smooth gland seen from the front pins its roll and
-slide only weakly, and what pins them (the outline, other structures) may be hidden by fat
-and instruments.  :func:`predict_registration_error` estimates, for the final pose, the
-error at a target point (the tumour) from two things:
+:func:`predict_registration_error` combines, at the final pose (``docs/registration.md``,
+"Knowing when it is wrong"):
 
-1. **The pose covariance of the final fit.**  The information matrix ``H = Σ Jᵢᵀ Jᵢ`` of the
-   robust point-to-plane residuals on the data near the registered surface (the polish's
-   residuals: ``Jᵢ = [(yᵢ − c) × nᵢ, nᵢ]``) gives ``Σ = (s² + e² · N / N_eff) H⁻¹``, with ``s``
-   the robust residual scale (independent noise), ``e = model_error_mm`` the model's own error
-   and the deformation, correlated over ``L = correlation_mm`` and so averaging over
-   ``N_eff = N · spacing² / L²`` patches only.  Directions the surface leaves loose (near-zero eigenvalues) get a large
-   variance, which is what a roll about the long axis of a gland seen through a window is.
-2. **Distinct minima of similar cost.**  The fit is restarted from the final pose turned
-   by ±``probe_deg`` about the two loosest rotation axes of ``H``; a restart that settles
-   on a pose with a cost within ``ambiguity_cost_ratio`` of the final one and far from it
-   is an alternative the data cannot rule out: its distance at the target counts in full.
+1. the pose covariance of the final fit, ``Σ = (s² + e² · N / N_eff) H⁻¹`` from the information
+   matrix of its Tukey point-to-plane residuals;
+2. distinct minima of similar cost: restarts from the pose turned about the loosest axes of ``H``
+   (:mod:`ralpmr.register._probes`);
+3. the deformation under the instruments: the linearised pose bias of a bump at the contacts
+   (:func:`deformation_bias`), or the deformation estimated with the pose (:mod:`.nuisance`).
 
-3. **Deformation under the instruments.**  An instrument pressing on or pulling the tissue
-   makes a local bump of a few mm that the rigid fit absorbs by turning the whole model; every
-   restart returns to that biased pose and the residuals stay small, so neither 1. nor 2. sees
-   it.  Where the view shows instruments (*contact_points*: the tissue under their tips), the
-   linearised bias of the final fit is computed for a Gaussian bump of ``retraction_mm``
-   (width ``retraction_width_mm``, toward the camera) centred on the tissue within
-   ``retraction_radius_mm`` of each contact: ``δx = H⁻¹ Jᵀ W δr``.  Its worst case, at the
-   rotation and at the target, is added in quadrature.
-
-``predicted_tre_mm = max(k · sqrt(trace Σ_target), spread_at_target) ⊕ deformation ⊕ floor`` (``k`` = 2.5,
-the 90 % radius of a 3D Gaussian; ``⊕`` adds in quadrature a floor for the deformation no
-rigid pose can follow), likewise ``predicted_rotation_deg``.  ``confidence`` is the
-probability, under that Gaussian, that the target error is below ``tolerance_mm`` (2 mm):
-``P(χ²₃ < (2.5 · tolerance / predicted)²)``.
+``predicted_tre_mm = max(covariance, ambiguity) ⊕ deformation ⊕ floor`` (in quadrature, at the
+90 % radius of a 3D Gaussian), likewise the rotation; ``confidence = P(χ²₃ < (K90 · tolerance /
+predicted)²)``.
 """
 
 from __future__ import annotations
@@ -55,50 +36,24 @@ class ConfidenceParams:
 
     Attributes
     ----------
-    kernel_mm
-        Tukey width of the residuals the information matrix is built from.
-    model_error_mm
-        Smallest residual scale: the pre-op model's own error and the intra-op deformation.
-    correlation_mm
-        Length over which stereo and deformation errors are correlated.
-    floor_mm
-        Error at the target that no rigid pose removes (deformation), added in quadrature.
-    probe_deg
-        Rotations of the ambiguity restarts about the loosest axes.
-    probe_iterations
-        Gauss–Newton steps of each restart; one that has not settled by then is not a minimum.
-    probe_max_points
-        The restarts use an even subsample of about this many data points (by default, all of
-        a capture's: a 2500-point subsample made the costs noisy enough to flag a right pose on
-        the clean phantom with a "settled" 9.6° restart).
-    hop_reuse_deg
-        After a basin hop smaller than this, the prediction at the new pose re-scores the
-        previous restarts' ends instead of restarting (they began about nearly the same axes).
-    ambiguity_cost_ratio
-        A settled restart whose cost (on the data either pose explains) is within this ratio of
-        the final cost is an alternative minimum.
+    kernel_mm, model_error_mm, correlation_mm, floor_mm
+        Tukey width of the residuals; the model's own error (smallest residual scale); the length
+        over which errors are correlated; the error no rigid pose removes (added in quadrature).
+    probe_deg, probe_iterations, probe_max_points, hop_reuse_deg, ambiguity_cost_ratio
+        The restarts' turns, Gauss–Newton steps and data subsample; a basin hop under
+        *hop_reuse_deg* re-scores the previous restarts' ends; a settled restart within
+        *ambiguity_cost_ratio* of the final cost is an alternative minimum.
     tolerance_mm
-        The target error the confidence is the probability of staying under.
+        The target error whose probability of not being exceeded is the confidence.
     max_predicted_tre_mm, max_predicted_rotation_deg, max_covariance_rotation_deg
-        Above these the registration is reported failed: the predicted tumour error; the
-        rotation to another minimum of similar cost (the fit is ambiguous); the rotation
-        covariance alone (looser: with independent noise it is pessimistic, 12° predicted for
-        a 1° error on the synthetic gland with 1 mm noise).  ``max_predicted_rotation_deg`` is the
-        benchmark's "wrong" limit (5°, as ``max_predicted_tre_mm`` is its 3 mm): a 6° gate let a
-        5.03° pose predicted at 5.6° through as ok.  It also bounds the rotation predicted with
-        the deformation under the instruments.
+        Above these the result fails: the predicted target error; the rotation to a minimum of
+        similar cost (also with the deformation under the instruments); the covariance rotation.
     retraction_mm, retraction_width_mm, retraction_radius_mm
-        The bump an instrument may make (amplitude toward the camera, Gaussian width) and how
-        far from a contact (the tissue under the jaws) it may be centred (the surgical phantom:
-        up to 3 mm, 6–9 mm, under the first instrument's jaws).
-    estimate_deformation
-        Estimate the retraction under the instruments instead of bounding it
-        (:mod:`ralpmr.register.nuisance`): a Gaussian displacement field of
-        ``nuisance_width_mm`` per contact group, solved with the pose; where every field is
-        well determined (SD ≤ ``nuisance_max_sd_mm``, displacement ≤ ``nuisance_max_amplitude_mm``)
-        the covariance with the fields marginalised plus the pose's change replaces the
-        worst-case term (``docs/registration.md``: on 30 surgical views 1 right and ok, 0 wrong
-        but ok, where the worst-case term left 0 right and ok).
+        The bump an instrument may make (toward the camera), its width, and how far from a contact
+        it may be centred.
+    estimate_deformation, nuisance_width_mm, nuisance_max_sd_mm, nuisance_max_amplitude_mm
+        Estimate the retraction with the pose (:mod:`.nuisance`) instead of bounding it; used where
+        every field is well determined (SD and amplitude under the limits).
     """
 
     kernel_mm: float = 2.0
@@ -124,7 +79,7 @@ class ConfidenceParams:
 
 
 def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
-    """Data near the registered surface: camera-frame model points, normals, signed residuals."""
+    """Data near the registered surface at *T*: camera-frame model points, normals, signed residuals."""
     _, y, n, r = next(
         batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
     )
@@ -132,7 +87,7 @@ def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
 
 
 def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """Pairs at *T* (y, n, r), their Tukey weights, centre and Jacobian (None, None under 20 weighted pairs)."""
+    """The pairs at *T*, their Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
     y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
     w = tukey_weights(r, kernel_mm)
     if np.count_nonzero(w) < 20:
@@ -142,7 +97,7 @@ def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: 
 
 
 def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """Information matrix (6×6, rotation about the pairs' centre then translation), residuals, centre."""
+    """Information matrix (6×6: rotation about the pairs' centre, translation), weighted-in residuals, centre."""
     _, _, r, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm)
     if J is None:
         return None, r, None
@@ -161,19 +116,14 @@ def deformation_bias(
 ) -> dict:
     """Worst-case pose bias of the final fit from a retraction bump near *contact_points*.
 
-    The fit's normal equations at *T* say how a small change ``δr`` of the residuals moves the
-    pose: ``δx = H⁻¹ Jᵀ W δr`` (``W`` the Tukey weights).  A bump of ``params.retraction_mm``
-    toward the camera, Gaussian of ``params.retraction_width_mm``, centred on each contact and on
-    six points ``params.retraction_radius_mm`` from it, gives ``δr``; the largest rotation and
-    target displacement over those centres are returned.  When the tissue near the contacts was
-    kept out of the fit (:func:`ralpmr.register.visible.deformed_region`), *data_points* no
-    longer hold it and only the bump's tails bias the pose.
+    The normal equations at *T* give ``δx = H⁻¹ Jᵀ W δr`` for the residual change ``δr`` of a
+    bump centred on each contact and on six points ``retraction_radius_mm`` from it.
 
     Returns
     -------
     dict
-        ``rotation_deg``, ``target_mm`` (0 when no contact has data near it) and
-        ``n_centres`` (bump centres tried).
+        The largest ``rotation_deg`` and ``target_mm`` over the centres (0 without contacts or
+        data near them), and ``n_centres``.
     """
     p = params or ConfidenceParams()
     out = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
@@ -186,9 +136,8 @@ def deformation_bias(
     JW = J * w[:, None]
     H = JW.T @ J
     H += 1e-9 * np.trace(H) * np.eye(6)
-    # The bump may be centred anywhere within the radius of a contact: the contact itself and
-    # six points on the radius about it.  The fitted data need not reach them: a bump whose
-    # centre was kept out of the fit biases it only through its tails.
+    # centres on the contacts and on six points of the radius about each (a centre kept out of
+    # the fit biases it through the bump's tails only)
     offsets = p.retraction_radius_mm * np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
     centres = (contacts[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
     toward_camera = -(n @ (y.mean(axis=0) / np.linalg.norm(y.mean(axis=0))))
@@ -277,35 +226,31 @@ def predict_registration_error(
     previous_probes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     index: ModelIndex | None = None,
 ) -> dict:
-    """Predicted error at *target_mri* of the rigid pose *T* (see the module docstring).
+    """Predicted error at *target_mri* of the pose *T* (see the module docstring).
 
     Parameters
     ----------
     T
         The final ``T_mri_to_camera`` (rigid, or similarity at its scale).
     model_points, model_normals, data_points
-        The model (LPS mm, at the scale of *T*) with outward unit normals; the data the final
-        fit used (camera mm; voxel means of *data_spacing_mm*).
+        The model (LPS mm, at the scale of *T*) with outward unit normals; the data the final fit
+        used (camera mm, voxel means of *data_spacing_mm*).
     target_mri
-        The point whose error is predicted (the tumour centroid, LPS mm).
+        The point whose error is predicted (LPS mm).
     probe
-        Restart the fit from the pose turned about its loosest axes (the ambiguity probes).
+        Run the ambiguity restarts.
     contact_points
-        ``(K, 3)`` camera mm, the tissue under the jaws (a retraction's place), or None: no instruments.
-    params, index
-        :class:`ConfidenceParams`; a prebuilt :class:`~ralpmr.register._cloud.ModelIndex` of the model.
-    previous_probes
-        ``best_probe`` ``ends, settled, losses`` of a prediction within ``hop_reuse_deg`` of *T*: re-scored.
+        ``(K, 3)`` camera mm, the tissue under the jaws, or None (no instruments).
+    params, previous_probes, index
+        :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction
+        within ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`.
 
     Returns
     -------
     dict
-        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and the parts:
-        ``covariance_tre_mm``, ``covariance_rotation_deg``, ``ambiguity_tre_mm``,
-        ``ambiguity_rotation_deg``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``,
-        ``deformation_rotation_deg``, ``deformation_tre_mm`` (:func:`deformation_bias`), ``probes``
-        (each restart's change and cost ratio), ``best_probe`` (the lowest-cost restart's ``T``
-        and cost ratio — below 1, the final pose was not the best minimum — and every ``ends``/``settled``/``losses``).
+        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts
+        (``covariance_*``, ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``,
+        ``residual_scale_mm``, ``probes``, ``best_probe``: the lowest-cost restart).
     """
     p = params or ConfidenceParams()
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
@@ -346,7 +291,7 @@ def predict_registration_error(
 
 
 def chi2_3_cdf(x: float) -> float:
-    """CDF of χ² with 3 degrees of freedom (closed form; scipy.stats costs ~1 s to import)."""
+    """CDF of χ² with 3 degrees of freedom, in closed form (importing scipy.stats costs ~1 s)."""
     import math
 
     if not x > 0:

@@ -1,13 +1,9 @@
 """Landmark registration: MRI points paired with points picked on the stereo endoscope.
 
-A user picks the same anatomical landmark on the MRI (patient LPS mm) and on the
-endoscope, either as a point already in the left camera frame or as a pixel in
-the left and in the right image; the pixel pair is triangulated with the stereo
-calibration.  The pairs then go through :func:`ralpmr.register.points.register_points`.
-The CSV format is documented in ``docs/landmarks.md``.
-
-Row numbers in messages and in ``registration.json`` are line numbers of the CSV
-file (the header is row 1), the numbers a spreadsheet shows.
+Each landmark is picked on the MRI (LPS mm) and on the endoscope, as a left-camera point or as a
+left and a right pixel (triangulated with the stereo calibration); the pairs go through
+:func:`ralpmr.register.points.register_points`.  The CSV format is in ``docs/landmarks.md``; row
+numbers are the CSV's line numbers (header = 1), as a spreadsheet shows them.
 """
 
 from __future__ import annotations
@@ -33,31 +29,16 @@ log = get_logger("register.landmarks")
 MRI_COLUMNS = ("mri_x", "mri_y", "mri_z")
 CAMERA_COLUMNS = ("cam_x", "cam_y", "cam_z")
 PIXEL_COLUMNS = ("left_u", "left_v", "right_u", "right_v")
-#: A picked left/right pair whose triangulated point reprojects farther than this
-#: from either pick (px) does not show the same point in both images.
+#: A left/right pick reprojecting farther than this (px) from either pick is not one point.
 MAX_REPROJECTION_PX = 4.0
-#: Nearer than this to the lens (mm) a camera-frame point is not physical for an
-#: endoscope; such depths are what metres look like when mm are expected.
+#: A camera point nearer than this (mm) is not physical: it is what metres look like as mm.
 MIN_DEPTH_MM = 1.0
-
-
-# ----------------------------------------------------------------------------- CSV
 
 
 @dataclass
 class PointTable:
-    """Numeric columns of a point CSV, one entry per data row.
-
-    Attributes
-    ----------
-    path
-        The CSV file.
-    rows
-        ``(N,)`` line number of each data row (header = 1).
-    labels
-        The ``label`` column ('' when absent).
-    columns
-        Lower-case column name → ``(N,)`` float array, NaN where the cell is blank.
+    """Numeric columns of a point CSV: per data row its line number (``rows``), ``label`` ('' when
+    absent) and, by lower-case column name, a float (NaN where blank).
     """
 
     path: Path
@@ -72,7 +53,7 @@ class PointTable:
         return all(n in self.columns for n in names)
 
     def filled(self, names) -> np.ndarray:
-        """``(N,)`` mask of rows where every column in *names* has a value."""
+        """``(N,)`` True where every column in *names* has a value."""
         if not self.has(names):
             return np.zeros(len(self), bool)
         return np.all(np.isfinite(self.stack(names)), axis=1)
@@ -87,25 +68,12 @@ class PointTable:
 
 
 def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> PointTable:
-    """Read a CSV of numeric point columns (header row, ``#`` comments).
+    """Read a CSV of numeric point columns (header row, ``#`` comments; ``;``-separated when the
+    header has semicolons and no commas).
 
-    Cells are comma-separated, or semicolon-separated when the header has
-    semicolons and no commas; numbers use a decimal point.
-
-    Parameters
-    ----------
-    path
-        The CSV file.
-    required
-        Column names that must be in the header.
-    optional
-        Further numeric column names to read when present; other columns,
-        apart from ``label``, are ignored.
-
-    Raises
-    ------
-    InputDataError
-        Unreadable file, missing columns, or a cell that is not a number, naming the row.
+    *required* columns must be in the header; *optional* ones are read when present; others, but
+    ``label``, are ignored.  Raises :class:`InputDataError` naming the row: unreadable file, missing
+    columns, or a cell that is not a number.
     """
     path = Path(path)
     try:
@@ -174,17 +142,9 @@ def require_complete(table: PointTable, names, what: str) -> np.ndarray:
 
 
 def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
-    """Which rows give a camera-frame point and which a left/right pixel pair.
+    """Boolean ``(N,)`` masks of the rows giving a camera point and of those giving a pixel pair.
 
-    Returns
-    -------
-    (cam_rows, pixel_rows)
-        Boolean ``(N,)`` masks, disjoint and together covering every row.
-
-    Raises
-    ------
-    InputDataError
-        A row with neither, both, or only part of one, naming the row.
+    Raises :class:`InputDataError` for a row with neither, both, or only part of one.
     """
     cam_any = np.zeros(len(table), bool)
     pix_any = np.zeros(len(table), bool)
@@ -211,9 +171,6 @@ def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
     return cam_full, pix_full
 
 
-# ------------------------------------------------------------------- stereo geometry
-
-
 def pixel_pairs_to_camera(
     calib: StereoCalibration,
     pixels: np.ndarray,
@@ -222,29 +179,11 @@ def pixel_pairs_to_camera(
     *,
     max_reprojection_px: float = MAX_REPROJECTION_PX,
 ):
-    """Triangulate the pixel pairs of *table* rows *index*, refusing inconsistent picks.
+    """Triangulate the pixel pairs ``(M, 4)`` of *table* rows *index*, refusing inconsistent picks.
 
-    Parameters
-    ----------
-    calib
-        The stereo calibration.
-    pixels
-        ``(M, 4)`` ``left_u, left_v, right_u, right_v`` of those rows.
-    table, index
-        The CSV table and the row indices the pixels come from (for messages).
-    max_reprojection_px
-        Largest accepted reprojection error in either image.
-
-    Returns
-    -------
-    points, reprojection_px
-        As :func:`triangulate_pixels`.
-
-    Raises
-    ------
-    InputDataError
-        A pixel outside the image, a pair that triangulates behind the camera,
-        or a pair far from its epipolar line; the message names the row.
+    Returns :func:`triangulate_pixels`'s points and reprojection errors.  Raises
+    :class:`InputDataError`, naming the row, for a pixel outside the image, a pair reprojecting
+    farther than *max_reprojection_px* (far from its epipolar line) or triangulating behind the camera.
     """
     w, h = calib.image_size
     for j, i in enumerate(index):
@@ -274,15 +213,9 @@ def pixel_pairs_to_camera(
     return pts, reproj
 
 
-# -------------------------------------------------------------------- registration
-
-
 @dataclass
 class LandmarkPairs:
-    """MRI landmarks paired with left-camera points, from a CSV.
-
-    ``reprojection_px`` is ``(N, 2)``, NaN for rows that gave a camera point.
-    """
+    """MRI landmarks paired with left-camera points from a CSV (``reprojection_px`` NaN for camera rows)."""
 
     table: PointTable
     mri: np.ndarray
@@ -298,21 +231,10 @@ def read_landmarks(
 ) -> LandmarkPairs:
     """Read landmark pairs and bring every endoscope point into the left camera frame.
 
-    Parameters
-    ----------
-    csv_path
-        CSV with ``mri_x, mri_y, mri_z`` and, per row, either ``cam_x, cam_y, cam_z``
-        or ``left_u, left_v, right_u, right_v`` (optional ``label``).
-    calib
-        Stereo calibration (object or file); needed only when a row gives pixels.
-    max_reprojection_px
-        See :func:`pixel_pairs_to_camera`.
-
-    Raises
-    ------
-    InputDataError
-        Bad CSV content, a missing calibration for pixel rows, inconsistent
-        picks, camera depths in metres, or metres against mm between the two sides.
+    *csv_path* gives ``mri_x, mri_y, mri_z`` and per row ``cam_x, cam_y, cam_z`` or ``left_u, left_v,
+    right_u, right_v``; *calib* (object or file) is needed only for pixel rows.  Raises
+    :class:`InputDataError` for bad CSV content, a missing calibration, inconsistent picks, camera
+    depths in metres, or metres against mm between the two sides.
     """
     table = read_point_table(csv_path, required=MRI_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
     if len(table) == 0:
@@ -356,9 +278,8 @@ def register_landmarks(
 ) -> dict:
     """Fit ``T_mri_to_camera`` to landmark pairs; the ``registration.json`` content.
 
-    The status is ``"failed"`` when fewer than half of the pairs (or fewer than 3)
-    agree with each other.  The expected TRE at the tumour uses the fiducial
-    localisation error estimated from the inlier FRE (:func:`~ralpmr.register.points.fle_from_fre`).
+    ``"failed"`` when fewer than half of the pairs (or fewer than 3) agree.  The expected TRE at the
+    tumour uses the FLE estimated from the inlier FRE.
     """
     t0 = time.perf_counter()
     reg = register_points(pairs.mri, pairs.camera, similarity=similarity, outliers=outliers)
@@ -436,21 +357,10 @@ def register_case_from_landmarks(
     outliers: str = "ransac",
     max_reprojection_px: float = MAX_REPROJECTION_PX,
 ) -> dict:
-    """Landmark registration of a case; returns the ``registration.json`` content.
+    """Landmark registration of a *case* (or its folder): the ``registration.json`` content.
 
-    Parameters
-    ----------
-    case
-        A :class:`ralpmr.case.Case` (or its folder); its ``preop/preop.json``
-        supplies ``tumor_centroid_mri`` for the expected TRE when present.
-    csv_path
-        The landmark CSV (``docs/landmarks.md``).
-    calib_path
-        Stereo calibration file, used for rows that give pixels.
-    similarity
-        Also fit an isotropic scale.
-    outliers, max_reprojection_px
-        See :func:`ralpmr.register.points.register_points` and :func:`pixel_pairs_to_camera`.
+    Its ``preop/preop.json`` gives the tumour for the expected TRE; *calib_path* serves pixel rows;
+    *outliers* and *max_reprojection_px* as for :func:`register_points` and :func:`pixel_pairs_to_camera`.
     """
     t0 = time.perf_counter()
     if not hasattr(case, "preop_dir"):

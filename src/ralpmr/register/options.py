@@ -1,11 +1,8 @@
-"""Settings of :func:`ralpmr.register.fuzzy.register_surface`, one object per stage.
+"""Settings of :func:`ralpmr.register.fuzzy.register_surface`: one frozen object per stage.
 
-Open3D-style nested options: ``RegistrationOptions`` holds the few settings that concern the
-whole registration and one object per stage — the fuzzy coarse-to-fine ``schedule``, its
-``objective``, the point-to-plane ``polish``, the ``context`` structures, the optional
-``nonrigid`` refinement, the ``confidence`` prediction and the ``acceptance`` limits.  The
-defaults are the measured ones (``docs/registration.md``).  Change one field with
-:func:`dataclasses.replace`, e.g. ``RegistrationOptions(polish=PolishOptions(enabled=False))``.
+Change a field with :func:`dataclasses.replace`, e.g.
+``RegistrationOptions(polish=PolishOptions(enabled=False))``.  The defaults are the measured ones
+(``docs/registration.md``).
 """
 
 from __future__ import annotations
@@ -19,29 +16,21 @@ from .result import INLIER_THRESHOLD_MM
 
 @dataclass(frozen=True)
 class ScheduleOptions:
-    """The fuzzy levels: resolutions, kernels, starts and iterations.
+    """The fuzzy levels.
 
     Attributes
     ----------
     levels
-        Coarse-to-fine schedule: ``(voxel_mm, sigma_mm)`` per level — the point
-        resolution (voxel-grid subsampling of both clouds) and the Gaussian kernel width.
-    n_neighbours
-        Neighbours in each fuzzy correspondence.
-    grid_cell_mm
-        Smallest cell of the neighbour lookup grids (the level's voxel otherwise).
-    max_iterations
-        LM iterations per level and start.
-    step_tolerance, coarse_step_tolerance
-        The finest level / the others have converged when their last step is under this (° and mm):
-        loose, as the polish pins the pose (without it, pass 0.02); the others need only the basin.
-    start_angle_deg
-        Angle of the extra starts about the camera axes (0: a single start).
-    n_refine
-        Best coarse-level starts carried on to the finer levels.
+        ``(voxel_mm, sigma_mm)`` per level, coarse to fine: point resolution and kernel width.
+    n_neighbours, grid_cell_mm
+        Neighbours per fuzzy correspondence; smallest cell of the neighbour grids.
+    max_iterations, step_tolerance, coarse_step_tolerance
+        LM iterations per level and start; convergence step (° and mm) of the finest level and of
+        the others (loose: the polish pins the pose).
+    start_angle_deg, n_refine
+        Angle of six extra starts about the camera axes (0: none); starts carried to finer levels.
     max_model_points, max_data_points, coarse_max_data_points
-        Caps per level (random subsample after the voxel grid) that bound the time;
-        the data cap of the levels before the last is the smaller ``coarse_max_data_points``.
+        Random caps per level after the voxel grid (data: finest level, then the others).
     """
 
     levels: tuple[tuple[float, float], ...] = ((3.0, 4.0), (1.5, 2.0))
@@ -64,22 +53,18 @@ class ObjectiveOptions:
     Attributes
     ----------
     coverage_weight
-        Weight of the coverage term relative to proximity.
-    tangential_weight
-        Weight of the tangential part of the data → model offset (0 = pure point-to-plane).
-    coverage_tangential_weight
-        The same for the model → data offset of the coverage term.  Larger than for
-        proximity: it is what makes a model point beyond the data's edge count as uncovered.
+        Weight of coverage relative to proximity.
+    tangential_weight, coverage_tangential_weight
+        Weight of the tangential part of the data → model and of the model → data offsets (the
+        larger one makes a model point beyond the data's edge count as uncovered).
     occluder_kernel_ratio
-        Kernel width, relative to σ, for data points in front of the model surface
-        (possible occluders such as the tissue around the gland).
+        Kernel width, relative to σ, of data in front of the model (possible occluders).
     facing_min_cos
-        Minimum cosine between a model normal and the direction to the camera for the
-        point to count as visible.
+        Cosine between a model normal and the line of sight above which a point is visible.
     footprint_cell_mm
-        Cell size (at the data's depth) of the data's image footprint.
+        Cell of the data's image footprint, at the data's depth.
     scale_prior_sd
-        Standard deviation of the log-scale prior centred on 1 (similarity mode).
+        SD of the log-scale prior about 1 (similarity mode).
     """
 
     coverage_weight: float = 1.0
@@ -93,23 +78,17 @@ class ObjectiveOptions:
 
 @dataclass(frozen=True)
 class PolishOptions:
-    """The robust point-to-plane polish on all the front data (level 3).
+    """The robust point-to-plane polish on all the front data: it pins the roll a central patch leaves loose.
 
     Attributes
     ----------
-    enabled
-        Run it.  Tukey kernel annealed through *thresholds_mm*, then, with
-        *adaptive_min_mm*, one stage at three robust standard deviations of the residuals,
-        on *all* the data in front of the camera: the gland's flanks and outline, outside
-        the central region, pin the roll/slide that a central patch leaves loose.
-    thresholds_mm, iterations, adaptive_min_mm
-        The kernel schedule and the iterations per kernel.
+    enabled, thresholds_mm, iterations, adaptive_min_mm
+        Run it; the annealed Tukey kernels and the iterations per kernel; with *adaptive_min_mm*,
+        one more kernel at three robust SDs of the residuals (not below it).
     voxel_mm, model_voxel_mm
-        Voxel sizes of the data (means weighted by their counts, which keeps the
-        information of every point) and of the model.
+        Voxel of the data (count-weighted means) and of the model.
     max_change_deg, max_change_mm, max_cost_increase
-        The polish is kept only within these changes of the fuzzy result, and when it
-        raises the finest level's fuzzy cost by at most this fraction.
+        The polish is kept within these changes of the fuzzy pose and this rise of its cost.
     """
 
     enabled: bool = True
@@ -137,11 +116,9 @@ class ContextOptions:
 
 @dataclass(frozen=True)
 class NonRigidOptions:
-    """Optional smooth displacement of the prostate along its normals after the rigid fit.
+    """The optional normal displacement field after the rigid fit (:func:`ralpmr.register.nonrigid.refine_nonrigid`).
 
-    :func:`ralpmr.register.nonrigid.refine_nonrigid`: *controls* Gaussian basis functions of
-    width *width_mm*, bounded by *max_displacement_mm*; the rigid ``T_mri_to_camera`` is kept
-    as it is.  Rigid mode only.
+    Rigid mode only; ``T_mri_to_camera`` stays the rigid pose.
     """
 
     enabled: bool = False
@@ -152,20 +129,16 @@ class NonRigidOptions:
 
 @dataclass(frozen=True)
 class ConfidenceOptions:
-    """Prediction of the final pose's error at the target (:mod:`ralpmr.register.confidence`).
+    """The predicted error of the final pose (:mod:`ralpmr.register.confidence`).
 
     Attributes
     ----------
-    enabled
-        Predict it (pose covariance of the final fit and restarts along its loosest axes)
-        and fail the result when it exceeds ``params.max_predicted_tre_mm`` (or the
-        rotation limits).
-    params
-        :class:`ralpmr.register.confidence.ConfidenceParams`.
+    enabled, params
+        Predict it, and fail the result beyond the limits of *params*
+        (:class:`~ralpmr.register.confidence.ConfidenceParams`).
     basin_hops, basin_hop_min_gain
-        When a restart settles on a pose whose cost is below ``basin_hop_min_gain`` × the
-        final cost, the pose moves there and the prediction is redone (at most
-        ``basin_hops`` times): the final fit had stopped in a local minimum.
+        A restart settling below ``basin_hop_min_gain`` × the final cost moves the pose there and
+        the prediction is redone, at most ``basin_hops`` times.
     """
 
     enabled: bool = True
@@ -181,16 +154,15 @@ class AcceptanceOptions:
     Attributes
     ----------
     min_data_points
-        Fewer data points than this in the region → failed.
+        Data points the region needs.
     max_mean_residual_mm, min_inlier_fraction, min_coverage
         Limits on the reported residuals and coverage.
     scale_limits
-        Plausible range of the similarity scale.
+        Plausible similarity scales.
     max_prior_deviation_deg
-        A rotation farther than this from the RALP view prior is implausible for the
-        standard port placement.
+        Largest rotation from the RALP view prior (the standard port placement).
     max_extent_ratio
-        Model/data extent ratio beyond which the two are taken to be in different units.
+        Model/data extent ratio beyond which they are taken to be in different units.
     """
 
     min_data_points: int = 300
@@ -204,22 +176,18 @@ class AcceptanceOptions:
 
 @dataclass(frozen=True)
 class RegistrationOptions:
-    """Settings of :func:`ralpmr.register.fuzzy.register_surface` (the defaults are the measured ones).
+    """Settings of :func:`ralpmr.register.fuzzy.register_surface`.
 
     Attributes
     ----------
     central_fraction
-        Share of the image area, centred, whose points the fuzzy levels use (when pixels
-        or K are given).
+        Share of the image area, centred, whose points the fuzzy levels use (with pixels or K).
     inlier_threshold_mm
-        Residual under which a data point is an inlier, and distance under which a
-        visible model point is covered.
+        Residual under which a data point is an inlier and a visible model point covered.
     seed
         Seed of the random subsampling.
     schedule, objective, polish, context, nonrigid, confidence, acceptance
-        The stages' settings (:class:`ScheduleOptions`, :class:`ObjectiveOptions`,
-        :class:`PolishOptions`, :class:`ContextOptions`, :class:`NonRigidOptions`,
-        :class:`ConfidenceOptions`, :class:`AcceptanceOptions`).
+        The stages' settings.
     """
 
     central_fraction: float = DEFAULT_CENTRAL_FRACTION
@@ -232,15 +200,3 @@ class RegistrationOptions:
     nonrigid: NonRigidOptions = field(default_factory=NonRigidOptions)
     confidence: ConfidenceOptions = field(default_factory=ConfidenceOptions)
     acceptance: AcceptanceOptions = field(default_factory=AcceptanceOptions)
-
-
-__all__ = [
-    "AcceptanceOptions",
-    "ConfidenceOptions",
-    "ContextOptions",
-    "NonRigidOptions",
-    "ObjectiveOptions",
-    "PolishOptions",
-    "RegistrationOptions",
-    "ScheduleOptions",
-]

@@ -1,19 +1,9 @@
 """Point-based registration of paired 3D points (fiducials, landmarks, probed corners).
 
-The least-squares rigid (or similarity) transform between two paired point sets
-comes in closed form from the SVD of their cross-covariance (Arun, Huang &
-Blostein 1987), with Umeyama's (1991) sign fix so that a noisy or planar
-configuration never yields a reflection.  Around it:
-
-- fiducial registration error (FRE) per pair and overall,
-- Fitzpatrick, West & Maurer's (1998) expected target registration error (TRE)
-  at any target from the fiducial configuration,
-- outlier detection for the usual case of one bad pick among the pairs, by
-  least-median-of-squares over minimal triples ("ransac") or by iterated
-  leave-one-out prediction ("loo"), reporting which pairs are the outliers.
-
-All points are ``(N, 3)`` arrays in mm; transforms are 4x4 ``T_source_to_target``
-(``target ≈ T @ source``).
+The closed-form least-squares rigid or similarity transform (Arun et al. 1987, with Umeyama's
+1991 fix against reflections), the fiducial and target registration errors (Fitzpatrick, West &
+Maurer 1998), and the detection of bad picks among the pairs (``docs/landmarks.md``).  Points are
+``(N, 3)`` mm; transforms 4x4 ``T_source_to_target``.
 """
 
 from __future__ import annotations
@@ -26,19 +16,15 @@ import numpy as np
 from ..errors import InputDataError
 from ..transforms import apply_transform, make_transform
 
-#: A pair is never called an outlier for missing by less than this (mm): below it
-#: the miss is within what picks on a 3 mm-slice MRI and a stereo endoscope with a
-#: few mm of baseline (depth error ~1 mm at 80 mm) achieve.
+#: A pair is never an outlier for missing by less than this (mm): what picks on a 3 mm-slice MRI
+#: and a stereo endoscope (depth error ~1 mm at 80 mm) achieve.
 MIN_OUTLIER_MM = 3.0
-#: A pair is an outlier when it misses by more than this many times the
-#: fiducial localisation error estimated from the other pairs.
+#: A pair is an outlier when it misses by more than this many times its expected miss.
 OUTLIER_FACTOR = 3.0
-#: Outlier detection needs this many pairs: with fewer, any three pairs fit and
-#: the remaining one cannot be told from a bad one.
+#: Outlier detection needs this many pairs (with fewer a bad one cannot be told apart).
 MIN_PAIRS_FOR_OUTLIERS = 5
-#: Pairs are "(nearly) collinear" when the configuration's second principal extent
-#: is below this fraction of its first: the rotation about their line is then
-#: set by little more than the localisation noise.
+#: Pairs are "(nearly) collinear" when their second principal extent is under this fraction of
+#: the first: the rotation about their line is then set by the localisation noise.
 COLLINEAR_RATIO = 0.05
 #: Minimal triples flatter than this are skipped by the outlier search.
 _DEGENERATE_TRIPLE_RATIO = 1e-3
@@ -54,6 +40,13 @@ def _as_points(points, name: str) -> np.ndarray:
     return pts
 
 
+def _paired(source, target) -> tuple[np.ndarray, np.ndarray]:
+    src, dst = _as_points(source, "source points"), _as_points(target, "target points")
+    if src.shape != dst.shape:
+        raise InputDataError(f"source has {len(src)} points but target has {len(dst)}")
+    return src, dst
+
+
 def _is_degenerate(points: np.ndarray, ratio: float = COLLINEAR_RATIO) -> bool:
     if len(points) < 3:
         return True
@@ -64,19 +57,10 @@ def _is_degenerate(points: np.ndarray, ratio: float = COLLINEAR_RATIO) -> bool:
 def check_configuration(points: np.ndarray, name: str = "points", *, path=None) -> None:
     """Refuse point sets that cannot determine a rigid transform.
 
-    Parameters
-    ----------
-    points
-        ``(N, 3)`` fiducial positions.
-    name
-        What the points are, for the message.
-    path
-        File the points came from, named in the message.
-
     Raises
     ------
     InputDataError
-        Fewer than 3 points, or the points (nearly) on one line.
+        Fewer than 3 points, or the points (nearly) on one line; the message names *name* and *path*.
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(pts) < 3:
@@ -91,31 +75,12 @@ def check_configuration(points: np.ndarray, name: str = "points", *, path=None) 
 
 
 def fit_transform(source, target, *, similarity: bool = False, weights=None) -> np.ndarray:
-    """Least-squares rigid or similarity transform taking *source* onto *target*.
+    """Least-squares rigid (or, with *similarity*, similarity) transform taking *source* onto *target*.
 
-    Minimises ``Σ w_i ||s R source_i + t − target_i||²`` in closed form
-    (Arun et al. 1987; Umeyama 1991).  The rotation is always proper
-    (determinant +1): when the cross-covariance's SVD would give a reflection
-    the singular vector of the smallest singular value is flipped.
-
-    Parameters
-    ----------
-    source, target
-        ``(N, 3)`` paired points, N ≥ 3, not collinear.
-    similarity
-        Also estimate an isotropic scale ``s`` (Umeyama); otherwise ``s = 1``.
-    weights
-        Optional ``(N,)`` non-negative weights.
-
-    Returns
-    -------
-    numpy.ndarray
-        4x4 ``T_source_to_target``.
+    Minimises ``Σ w_i ||s R source_i + t − target_i||²`` in closed form; the rotation is always
+    proper.  Returns the 4x4 ``T_source_to_target``.
     """
-    src = _as_points(source, "source points")
-    dst = _as_points(target, "target points")
-    if src.shape != dst.shape:
-        raise InputDataError(f"source has {len(src)} points but target has {len(dst)}")
+    src, dst = _paired(source, target)
     if len(src) < 3:
         raise InputDataError(f"need at least 3 point pairs for a registration, got {len(src)}")
     w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float).ravel()
@@ -149,11 +114,9 @@ def transform_scale(T: np.ndarray) -> float:
 
 
 def fle_from_fre(fre_rms: float, n: int) -> float:
-    """Estimate the RMS fiducial localisation error from the observed RMS FRE.
+    """The RMS (3D) fiducial localisation error from the RMS FRE of a rigid fit of *n* fiducials.
 
-    Fitzpatrick et al. (1998): ``<FRE²> ≈ (1 − 2/N) <FLE²>`` for a rigid fit of N
-    fiducials, so ``FLE ≈ FRE · sqrt(N / (N − 2))``.  FLE here is the total
-    (3D) RMS localisation error of a pair, both sides' errors together.
+    ``<FRE²> ≈ (1 − 2/N) <FLE²>`` (Fitzpatrick et al. 1998); NaN for ``n ≤ 2``.
     """
     if n <= 2:
         return float("nan")
@@ -163,24 +126,20 @@ def fle_from_fre(fre_rms: float, n: int) -> float:
 def expected_tre(fiducials, target, fle_rms: float) -> np.ndarray | float:
     """Expected RMS target registration error at *target* (Fitzpatrick et al. 1998).
 
-    ``TRE²(r) ≈ FLE²/N · (1 + 1/3 Σ_k d_k² / f_k²)``, where ``d_k`` is the distance of
-    the target from the k-th principal axis of the fiducial configuration and
-    ``f_k`` the RMS distance of the fiducials from that axis.  Valid for a rigid
-    fit with independent, identically distributed isotropic localisation errors.
+    ``TRE²(r) ≈ FLE²/N · (1 + 1/3 Σ_k d_k² / f_k²)``: ``d_k`` the target's distance from the k-th
+    principal axis of the fiducials, ``f_k`` the fiducials' RMS distance from it.
 
     Parameters
     ----------
-    fiducials
-        ``(N, 3)`` fiducial positions (either space; the formula is rigid-invariant).
-    target
-        A ``(3,)`` target or ``(M, 3)`` targets in the same frame as *fiducials*.
+    fiducials, target
+        ``(N, 3)`` fiducials and a ``(3,)`` target or ``(M, 3)`` targets, in one frame.
     fle_rms
         RMS (3D) fiducial localisation error, mm.
 
     Returns
     -------
     float or numpy.ndarray
-        Expected RMS TRE in mm (a float for one target, ``(M,)`` for several).
+        The expected RMS TRE (mm) per target.
     """
     fid = np.asarray(fiducials, dtype=float).reshape(-1, 3)
     n = len(fid)
@@ -209,17 +168,11 @@ class PointRegistration:
     Attributes
     ----------
     T
-        4x4 ``T_source_to_target`` fitted to the inliers.
-    residuals_mm
-        ``(N,)`` distance of every pair (outliers included) under ``T``.
-    inliers
-        ``(N,)`` boolean mask of the pairs used for ``T``.
-    fre_rms_mm
-        RMS residual over the inliers.
-    fle_mm
-        RMS fiducial localisation error estimated from the inlier FRE.
-    scale
-        Isotropic scale (1 for a rigid fit).
+        ``T_source_to_target`` fitted to the inliers.
+    residuals_mm, inliers
+        ``(N,)`` distance of every pair under ``T``, and the pairs used.
+    fre_rms_mm, fle_mm, scale
+        RMS inlier residual, the FLE it implies, the isotropic scale (1 when rigid).
     """
 
     T: np.ndarray
@@ -279,12 +232,10 @@ def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
 
 
 def _prediction_errors(src, dst, inliers, similarity):
-    """Each pair's miss when predicted by a fit of the other inliers, and the RMS miss to expect.
+    """Each pair's miss when predicted by a fit of the other inliers, and the miss to expect.
 
-    The expected miss of pair i is ``sqrt(FLE² + TRE²(x_i))``: its own localisation
-    error plus the target registration error at x_i of a fit without it, with FLE
-    estimated from that fit's FRE.  Predicting rather than fitting a pair keeps a
-    high-leverage good pair from looking bad and a bad pair from hiding in the fit.
+    The expected miss is ``sqrt(FLE² + TRE²)`` of the fit without the pair: predicting a pair
+    rather than fitting it keeps a high-leverage good pair from looking bad and a bad one from hiding.
     """
     n = len(src)
     miss = np.empty(n)
@@ -304,11 +255,7 @@ def _prediction_errors(src, dst, inliers, similarity):
 
 
 def _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm):
-    """Re-decide the pairs by their prediction errors until the inlier set is stable.
-
-    Excluded pairs that the others predict well come back all at once; included
-    pairs that miss leave one at a time, worst first, as in leave-one-out.
-    """
+    """Re-decide the pairs by their prediction errors: excluded ones that fit return, misses leave worst first."""
     inliers = inliers.copy()
     for _ in range(2 * len(src)):
         if inliers.sum() < 4 or _is_degenerate(src[inliers]):
@@ -357,10 +304,8 @@ def _select_inliers(src, dst, similarity, outliers: str, min_outlier_mm, max_tri
         return inliers
     if outliers == "ransac":
         lmeds = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
-        # With few pairs the LMedS start can settle on a consistent subset of a larger
-        # consistent set, which leave-one-out (starting from all pairs) keeps whole.
-        # Several bad pairs, though, mask each other in leave-one-out and inflate its
-        # FLE: take its larger set only when its FLE is within 3x that of the LMedS set.
+        # LMedS may settle on part of a consistent set that leave-one-out keeps whole, but bad
+        # pairs mask each other in leave-one-out: its larger set only when its FLE is within 3x
         loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
         inliers = lmeds
         if loo.sum() > lmeds.sum():
@@ -386,7 +331,7 @@ def register_points(
     max_trials: int = 2000,
     seed: int = 0,
 ) -> PointRegistration:
-    """Register paired points, finding and excluding pairs with a bad pick.
+    """Register paired points, finding and leaving out pairs with a bad pick.
 
     Parameters
     ----------
@@ -395,37 +340,21 @@ def register_points(
     similarity
         Also fit an isotropic scale.
     outliers
-        A pair is judged by its prediction error: how far a fit of the other
-        inliers misses it, against ``max(min_outlier_mm, 3 × sqrt(FLE² + TRE²))``
-        with FLE estimated from the others' FRE and TRE from Fitzpatrick's formula
-        at that pair.  ``"loo"`` — iterated leave-one-out: starting from all pairs,
-        the worst-predicted pair is dropped while it misses; ``"ransac"`` — least
-        median of squares over minimal triples (all triples when there are at
-        most *max_trials*) gives a start that the same test grows and prunes; the
-        larger of that set and the ``"loo"`` set is kept, so up to half the pairs
-        can be bad; ``"none"`` — use every pair.
-        Detection needs at least 5 pairs (with fewer, every pair is used and a
-        note says so).
+        A pair is judged by how far a fit of the other inliers misses it, against
+        ``max(min_outlier_mm, 3 · sqrt(FLE² + TRE²))``.  ``"loo"``: from all pairs, drop the worst
+        predicted while it misses; ``"ransac"``: least median of squares over minimal triples (at
+        most *max_trials*, drawn with *seed*), grown and pruned by the same test, or the ``"loo"``
+        set when larger and consistent; ``"none"``: every pair.  Needs 5 pairs (else all are used
+        and a note says so).
     min_outlier_mm
         A pair is never an outlier for missing by less than this.
-    max_trials
-        Random triples tried by ``"ransac"`` when there are more than this many.
-    seed
-        Seed of those random triples.
-
-    Returns
-    -------
-    PointRegistration
 
     Raises
     ------
     InputDataError
         Fewer than 3 pairs, mismatched lengths, non-finite values or collinear points.
     """
-    src = _as_points(source, "source points")
-    dst = _as_points(target, "target points")
-    if src.shape != dst.shape:
-        raise InputDataError(f"source has {len(src)} points but target has {len(dst)}")
+    src, dst = _paired(source, target)
     check_configuration(src, "source points")
     check_configuration(dst, "target points")
     if outliers not in {"ransac", "loo", "none"}:
@@ -456,20 +385,11 @@ def spread_mm(points) -> float:
 def check_units(
     source, target, source_name: str = "source", target_name: str = "target", *, path=None, max_ratio: float = 5.0
 ) -> float:
-    """Detect paired point sets given in different units (e.g. metres against mm).
+    """Refuse paired point sets given in different units (e.g. metres against mm).
 
-    Two views of the same anatomy or board have the same spread; a ratio of
-    spreads near 1000 means one side is in metres, near 10 centimetres.
-
-    Returns
-    -------
-    float
-        ``spread(target) / spread(source)``.
-
-    Raises
-    ------
-    InputDataError
-        When the ratio is beyond ``max_ratio`` either way.
+    The same anatomy or board has the same spread on both sides: returns ``spread(target) /
+    spread(source)``, and raises :class:`InputDataError` (with the likely units) beyond *max_ratio*
+    either way.
     """
     s_src, s_dst = spread_mm(source), spread_mm(target)
     if s_src <= 0 or s_dst <= 0:

@@ -1,22 +1,11 @@
 """Registration of a surgical view: only the tissue that is seen, every structure that is seen.
 
-:func:`register_view` is what the capture calls between the reconstruction and the scene:
-
-1. the stereo points whose left-image pixels are instruments, fat, speculars, blood or smoke
-   (:func:`ralpmr.stereo.segment.segment_scene`), and the points that stand well in front of
-   the tissue next to an instrument (:func:`ralpmr.stereo.segment.instrument_points`), are
-   kept out of the fit;
-2. a view with (almost) no tissue left is ``failed`` — "prostate not visible" — before any fit;
-3. the prostate is registered (:func:`ralpmr.register.fuzzy.register_surface`) with the other
-   pre-op structures an endoscope sees at the prostate (bladder neck, seminal vesicles,
-   urethra, neurovascular bundles) as context, and with the tumour centroid as the target
-   of the predicted error;
-4. the share of the image where the registered prostate meets the stereo surface is measured:
-   under ``min_prostate_fraction`` (10 %) the result is ``failed`` — "prostate covers only …"
-   when the fit is otherwise plausible, "prostate not visible" when it is not (then nothing
-   says the gland is in the view at all).
-
-The rigid pose stays the reported one.  Pure function on arrays.
+:func:`register_view`, called by the capture between the reconstruction and the scene, keeps the
+masked pixels (instruments, fat, speculars, blood, smoke) and the points in front of the tissue
+next to an instrument out of the fit, fails a view with (almost) no tissue before any fit,
+registers the prostate with the other visible pre-op structures as context and the tumour as the
+target, and fails a pose whose prostate meets the stereo surface over less than
+``min_prostate_fraction`` of the image (``docs/registration.md``, "Surgical views").
 """
 
 from __future__ import annotations
@@ -42,32 +31,21 @@ class ViewOptions:
 
     Attributes
     ----------
-    min_prostate_fraction
-        The registered prostate must meet the stereo surface over this share of the image.
-    not_visible_fraction
-        Below this share of tissue (or of prostate), the prostate is "not visible".
-    context
-        Use the other visible pre-op structures (:data:`VISIBLE_STRUCTURES`).
-    context_max_change_deg, context_max_change_mm
-        How far the context stage may move the prostate's pose: in a partial view the gland
-        alone leaves its roll loose by tens of degrees, which the bladder neck and the
-        bundles pin.
+    min_prostate_fraction, not_visible_fraction
+        Share of the image the registered prostate must meet; below *not_visible_fraction* of
+        tissue (or of prostate) the prostate is "not visible".
+    context, context_max_change_deg, context_max_change_mm
+        Use the visible pre-op structures (:data:`VISIBLE_STRUCTURES`), and how far their stage may
+        move the prostate's pose (they pin the roll a partial view leaves loose).
     deformed_radius_mm
-        The tissue within this distance of the tissue under an instrument tip
-        (:func:`tissue_under_tips`) is kept out of the rigid fit: a retraction or a press
-        deforms it by a few mm, which the rigid fit would absorb by turning the whole model.
-        It stays in the first, global fit and is left out of the reported local one
-        (``docs/registration.md``: 10 mm measured best; 15–20 mm leave so little of the view
-        that the model slides over the hole).  0: fit it.
-    contact_ring_px
-        Radius (px at 1280 px width) of the tissue around a tip whose depth gives the tissue
-        under it.
-    jaw_mm
-        The last this many mm of an instrument (jaws and wrist) may hold tissue.
+        Tissue within this distance of the tissue under an instrument tip is left out of the
+        reported (local) fit: an instrument deforms it (0: keep it).
+    contact_ring_px, jaw_mm
+        Radius (px at 1280 px width) of the tissue whose depth gives the tissue under a tip; the
+        distal length of an instrument that may hold tissue.
     max_refit_change_deg
-        With tissue left out as deformed, the rotation between the fit to all the tissue and
-        the reported fit without it above which the pose is failed (it depends on the tissue
-        the instruments may have deformed).
+        With deformed tissue left out, the largest rotation between the fit to all the tissue and
+        the reported one.
     """
 
     min_prostate_fraction: float = 0.10
@@ -82,11 +60,11 @@ class ViewOptions:
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
+    """Image pixels per point: *step_px*², else the pixels' own grid spacing squared."""
     if step_px:
         return float(step_px) ** 2
     if len(pixels) < 4:
         return 1.0
-    # the reconstruction's grid spacing, from the pixels themselves
     xs = np.unique(np.round(pixels[:, 0], 3))
     return float(np.median(np.diff(xs))) ** 2 if len(xs) > 1 else 1.0
 
@@ -103,10 +81,8 @@ def tissue_under_tips(
 ) -> np.ndarray:
     """The tissue the instruments' jaws may hold: points on the tissue surface behind their distal parts.
 
-    The jaws hide the tissue they hold, so it is the jaws' lines of sight at the depth of the
-    tissue around the tip (the median depth of the tissue points whose pixels lie within
-    *ring_px* of it; the nearest 20 when fewer do), over the last *jaw_mm* of each instrument
-    (measured along the region at that depth), every *spacing_mm*.
+    The jaws' lines of sight at the median depth of the tissue within *ring_px* of the tip (the
+    nearest 20 points when fewer), over the last *jaw_mm* of each instrument, every *spacing_mm*.
 
     Parameters
     ----------
@@ -115,17 +91,12 @@ def tissue_under_tips(
     ends
         :func:`ralpmr.stereo.segment.instrument_ends` of the instrument mask.
     K
-        Left camera matrix (3x3).
-    jaw_mm, spacing_mm
-        Length of the distal part that may hold tissue, and the spacing of the points along it.
-    ring_px
-        Radius (px) of the tissue around a tip whose depth it is held against.
+        Left camera matrix.
 
     Returns
     -------
     numpy.ndarray
-        ``(M, 3)`` camera mm, the tips first (one per instrument), then the distal samples;
-        ``(0, 3)`` without instruments or tissue.
+        ``(M, 3)`` camera mm, one tip per instrument first, then the distal samples.
     """
     pts = np.asarray(points, float).reshape(-1, 3)
     px = np.asarray(pixels, float).reshape(-1, 2)
@@ -156,22 +127,7 @@ def tissue_under_tips(
 
 
 def deformed_region(points: np.ndarray, contacts: np.ndarray, radius_mm: float) -> np.ndarray:
-    """The tissue an instrument may have deformed: points within *radius_mm* of a contact.
-
-    Parameters
-    ----------
-    points
-        ``(N, 3)`` camera mm.
-    contacts
-        ``(K, 3)`` camera mm (:func:`tissue_under_tips`).
-    radius_mm
-        Exclusion radius; 0 or no contacts: nothing.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(N,)`` boolean.
-    """
+    """``(N,)`` True for the *points* within *radius_mm* of a contact (none for radius 0 or no contacts)."""
     pts = np.asarray(points, float).reshape(-1, 3)
     c = np.asarray(contacts, float).reshape(-1, 3)
     if not len(pts) or not len(c) or radius_mm <= 0:
@@ -205,11 +161,7 @@ def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -
 
 
 def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_px, memo) -> float:
-    """Share of the image (*image_px* pixels) where the registered prostate meets the (unmasked) tissue.
-
-    Most of the view's tissue is far from the gland: the model's :class:`ModelIndex` (kept in
-    the pre-op's *memo*) skips it before the tree search, with the tree's answers.
-    """
+    """Share of the image where the registered prostate meets the (unmasked) tissue."""
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
         return 0.0
     m = np.asarray(model_points, float)
@@ -234,7 +186,7 @@ def _image_share_index(model_points: np.ndarray, memo: ModelMemo | None) -> Mode
 
 
 def warm_view(memo: ModelMemo, model_points, model_normals, context_points=None, context_normals=None, options=None):
-    """Fill *memo* with what :func:`register_view` derives from these models alone (:func:`~.fuzzy.warm_memo`)."""
+    """Fill *memo* with what :func:`register_view` derives from the models alone."""
     warm_memo(memo, model_points, model_normals, context_points, context_normals, options)
     _image_share_index(np.asarray(model_points, float), memo)
 
@@ -267,10 +219,8 @@ def _not_visible(tissue_fraction: float) -> RegistrationResult:
 def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
-    The global search needs all the tissue (without the middle of the view it finds wrong
-    minima); the local fit and the predicted error then use only what is not deformed.  A pose
-    that moves by more than ``vo.max_refit_change_deg`` between the two fits depends on the
-    tissue the instruments may have deformed: it is reported failed.
+    The global search needs all the tissue; the local fit and the prediction use only what is not
+    deformed.  A pose that turns by more than ``vo.max_refit_change_deg`` between them fails.
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
@@ -322,28 +272,24 @@ def register_view(
     Parameters
     ----------
     model_points, model_normals
-        Pre-op prostate surface points and outward normals (LPS mm).
-    points, pixels
-        Stereo points (left camera mm) and their left-image pixels.
-    image_size, K
-        ``(w, h)`` and the left camera matrix.
+        Pre-op prostate surface and outward normals (LPS mm).
+    points, pixels, image_size, K
+        Stereo points (left camera mm), their left-image pixels, ``(w, h)``, the left camera matrix.
     excluded, instrument
-        (H, W) boolean masks of the left image: pixels kept out of the fit, and the instrument
-        pixels (geometric instrument test, tips).  None: no masking.
+        ``(H, W)`` boolean masks: pixels kept out of the fit, and the instruments (None: no masking).
     context_points, context_normals, target_mri
-        The other visible structures' points and normals (LPS mm), or None; the tumour centroid.
+        The other visible structures (LPS mm) or None; the tumour centroid.
     step_px
-        The reconstruction grid's spacing (px): each point stands for ``step_px²`` pixels.
+        The reconstruction grid's spacing (px).
     reconstruction_flags, options, view_options, memo
-        As for :func:`ralpmr.register.fuzzy.register_surface`; :class:`ViewOptions`.
+        As for :func:`~.fuzzy.register_surface`; :class:`ViewOptions`.
 
     Returns
     -------
     (RegistrationResult, dict)
-        The result, and the view figures: ``n_points``, ``n_masked``, ``tissue_fraction``,
-        ``prostate_fraction`` (shares of the image), ``instrument_contacts`` (camera mm, the
-        tissue under each tip), ``n_deformed``; and, per input point, ``keep`` (fitted) and
-        ``deformed`` (tissue near a contact: seen, not fitted).
+        The result and the view's figures: ``n_points``, ``n_masked``, ``n_deformed``,
+        ``tissue_fraction``, ``prostate_fraction``, ``instrument_contacts``, and per point ``keep``
+        (fitted) and ``deformed`` (near a contact: seen, not fitted).
     """
     from ..stereo.segment import instrument_ends
 
@@ -368,8 +314,9 @@ def register_view(
         info["prostate_fraction"] = 0.0
         return _not_visible(tissue_fraction), info
     ctx = (context_points, context_normals) if vo.context else (None, None)
-    fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
-    fixed["memo"] = memo
+    fixed = dict(
+        image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri, memo=memo
+    )
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
     result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
