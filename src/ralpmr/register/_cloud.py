@@ -8,12 +8,11 @@ from scipy.spatial import cKDTree
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None, return_counts: bool = False):
-    """Average the points (and normals) falling in each cubic voxel of side *voxel* mm.
+    """Means of the points (and unit means of the normals) in each cubic voxel of side *voxel* mm.
 
-    Evens out the density (stereo is denser near the camera) as well as reducing it.
-    Returns ``points``, ``(points, normals)``, or either with the per-voxel point
-    counts appended when *return_counts* (weights that keep a least-squares fit to
-    the averages close to one on every point).
+    Evens out the density as well as reducing it.  Returns ``points`` or ``(points, normals)``, with
+    the per-voxel counts appended when *return_counts* (the weights that keep a least-squares fit to
+    the means close to one on every point).
     """
     p = np.asarray(points, dtype=float)
     counts: np.ndarray
@@ -41,11 +40,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
 
 
 def _voxel_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(key, return_inverse=True, return_counts=True)[1:]`` without the sort.
-
-    Voxel keys span a bounded range, so a count over it and a running rank give the same
-    (sorted) voxel order and counts in linear time; very sparse ranges fall back to the sort.
-    """
+    """``np.unique(key, return_inverse=True, return_counts=True)[1:]`` in linear time (keys span a bounded range)."""
     size = int(key.max()) + 1
     if size > max(4 * len(key), 1 << 22):
         _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
@@ -69,33 +64,29 @@ def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
 
 
 def _in_grid(ijk: np.ndarray, dims: np.ndarray) -> np.ndarray:
-    """``np.all((ijk >= 0) & (ijk < dims), axis=1)`` for int64 cell indices, 3–4 × faster.
-
-    A negative index read as unsigned is larger than any grid size; the axis-1 ``all`` of a
-    3-column array is slower than two elementwise ands.
-    """
+    """``np.all((ijk >= 0) & (ijk < dims), axis=1)`` for int64 indices, 3–4× faster (negatives as unsigned are huge)."""
     ok = ijk.view(np.uint64) < np.asarray(dims).astype(np.uint64)
     return ok[:, 0] & ok[:, 1] & ok[:, 2]
 
 
 def robust_extent(points: np.ndarray) -> float:
+    """Length of the diagonal of the 5–95 % box of *points*."""
     lo, hi = np.percentile(points, [5, 95], axis=0)
     return float(np.linalg.norm(hi - lo))
 
 
 def scale_of(T: np.ndarray) -> float:
+    """Isotropic scale of a similarity transform."""
     return float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
 
 
 class NeighbourGrid:
     """Approximate k-nearest neighbours by a lookup table on a regular grid.
 
-    Each cell stores the *k* points nearest its centre (found once with a KD-tree);
-    a query returns those candidates with their exact distances.  The neighbours are
-    within a cell's half-diagonal of the true ones, which soft correspondences over
-    several neighbours do not notice, and a query costs one table lookup instead of a
-    tree search — the registration evaluates its objective a few hundred times.
-    Queries farther than *margin* from every point (give or take a cell) get distance ``inf``.
+    Each cell holds the *k* points nearest its centre (from a KD-tree, filled when a query first
+    lands in it); a query returns them with their exact distances, ``inf`` farther than *margin* from
+    every point.  The neighbours are within a cell's half-diagonal of the true ones, which soft
+    correspondences do not notice, and the objective is evaluated hundreds of times.
     """
 
     def __init__(self, points: np.ndarray, cell: float, k: int, margin: float):
@@ -104,17 +95,14 @@ class NeighbourGrid:
         self.cell = float(cell)
         self.lo = self.p.min(axis=0) - margin
         self.dims = np.maximum(np.ceil((self.p.max(axis=0) + margin - self.lo) / self.cell).astype(int), 1)
-        # Only cells within the margin of a point need a table row: the points lie on a
-        # surface, so that is a thin shell of the bounding box.
+        # only cells within the margin of a point (a thin shell about the surface) get a table row
         occupied = np.zeros(self.dims, dtype=bool)
         ijk = np.clip(np.floor((self.p - self.lo) / self.cell).astype(np.int64), 0, self.dims - 1)
         occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
         reach = int(np.ceil(margin / self.cell))
         active = ndimage.maximum_filter(occupied, size=2 * reach + 1, mode="constant") if reach > 0 else occupied
         self.active = active.reshape(-1)
-        # Rows are filled when a query first lands in their cell: a registration visits a few
-        # per cent of the shell (measured on the demo capture: 2.3k of 68k cells), and a row
-        # is the same whenever it is computed.
+        # rows are filled on first use: a registration visits a few per cent of the shell
         self.tree = cKDTree(self.p)
         self.table = np.zeros((int(np.prod(self.dims)), self.k), dtype=np.int32)
         self.filled = np.zeros(len(self.table), dtype=bool)
@@ -153,14 +141,9 @@ def surface_residuals(
 ) -> np.ndarray:
     """Distance (mm) of each data point to the registered model surface.
 
-    Point-to-plane distance to the nearest model point's tangent plane, or the plain
-    distance where the data point is off the model's edge (more than 3 mm sideways).
-
-    With *below_mm*, only the residuals under it are computed and the others are ``inf``:
-    a point whose nearest model point is farther than ``hypot(below_mm, 3)`` mm has a residual
-    of at least *below_mm* either way (its plain distance, or a normal part of at least that
-    with at most 3 mm sideways), so a tree search bounded by that distance decides every
-    point.  Much faster when most of the data lies far from the model.
+    Point-to-plane to the nearest model point, or the plain distance more than 3 mm off the model's
+    edge.  With *below_mm* only residuals under it are computed (the others are ``inf``), by a tree
+    search bounded by ``hypot(below_mm, 3)``: much faster when most of the data is far from the model.
     """
     s = scale_of(T)
     R = T[:3, :3] / s
@@ -185,21 +168,9 @@ def surface_residuals(
 class ModelIndex:
     """A KD-tree of the model points behind an exact "near the model" gate.
 
-    The pose refinements ask, again and again, for the nearest model point closer than a
-    bound (``cKDTree.query(q, k=1, distance_upper_bound=b)``), and most of the stereo data
-    lies on other tissue, farther than that.  A coarse occupancy grid of the model, dilated by
-    the largest bound, says in one lookup which queries can have a model point that close:
-    only those go to the tree.  The answers are exactly the tree's (a query in a cell the grid
-    does not mark is farther than *reach* from every model point), at about half the cost.
-
-    Parameters
-    ----------
-    points
-        ``(N, 3)`` model points.
-    reach
-        The largest ``distance_upper_bound`` that will be asked (mm).
-    cell
-        Grid cell (mm).
+    A coarse occupancy grid of the model, dilated by *reach*, sends to the tree only the queries
+    that can have a model point within the bound; the answers are exactly
+    ``cKDTree.query(q, k=1, distance_upper_bound=b)``'s for ``b ≤ reach``, at about half the cost.
     """
 
     def __init__(self, points: np.ndarray, reach: float, cell: float = 2.0):
@@ -235,9 +206,7 @@ class ModelIndex:
 class ScaledIndex:
     """A model's points at the scale last asked for, with their :class:`ModelIndex`.
 
-    The stages after the fuzzy levels (polish, context stage, confidence restarts) look the same
-    model up again and again; they share one index, built again only when the pose's scale
-    changes, so each sees exactly the points ``points * scale`` it would have built.
+    Shared by the stages after the fuzzy levels; rebuilt only when the pose's scale changes.
     """
 
     def __init__(self, points: np.ndarray, reach: float):

@@ -24,18 +24,10 @@ def confidence_stage(
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
-    The error is predicted for every structure the view holds: the context structures
-    constrain the roll that the gland alone leaves loose.  When one of the prediction's
-    restarts settles on a pose whose cost is under ``basin_hop_min_gain`` × the final cost,
-    the final fit had stopped in a local minimum: the pose moves there and the prediction is
-    redone (at most ``basin_hops`` times).  *structures*: ``(normals, ScaledIndex)`` of the
-    prostate and context surfaces at the polish's resolution (:func:`ralpmr.register.fuzzy.fit_structures`).
-
-    Returns
-    -------
-    (T, prediction)
-        The final pose and :func:`ralpmr.register.confidence.predict_registration_error`'s
-        figures, with ``basin_hops`` (the moves made).
+    The prediction uses every structure the view holds (*structures*: the prostate's and context's
+    ``(normals, ScaledIndex)``).  A restart settling under ``basin_hop_min_gain`` × the final cost
+    moves the pose there and the prediction is redone, at most ``basin_hops`` times.  Returns the
+    pose and the prediction, with ``basin_hops`` (the moves made).
     """
     co = opts.confidence
     conf_n, shared = structures

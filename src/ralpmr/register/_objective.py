@@ -24,14 +24,20 @@ def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.nd
     return J
 
 
-class Footprint:
-    """Where the data is seen in the image: an occupancy grid over (x/z, y/z).
+def _soft_weights(dist: np.ndarray, sig2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian weights of each query's candidates (rows sum to 1), and the queries with none near."""
+    far = ~np.isfinite(dist[:, 0])
+    dist[far] = 0.0
+    w = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
+    w /= w.sum(axis=1, keepdims=True)
+    return w, far
 
-    Coverage only asks for data where data could have been seen; model points
-    that project outside it (cropped by the central region, or off the
-    reconstruction's valid area) are not counted as uncovered.  :meth:`weight`
-    fades from 0 at the edge to 1 two cells inside, so that the objective stays
-    continuous as model points cross the edge.
+
+class Footprint:
+    """Where the data is seen in the image: an occupancy grid over (x/z, y/z), and its depth.
+
+    Coverage asks for data only where data could have been seen; :meth:`weight` fades from 0 at
+    the edge to 1 two cells inside, so that the objective stays continuous.
     """
 
     def __init__(self, data_points: np.ndarray, cell_mm: float, min_count: int = 2, fade_cells: float = 2.0):
@@ -160,11 +166,7 @@ class Level:
         sig2 = self.sigma**2
         q = ((self.d - t) @ R) / s
         dist, idx = self.mgrid.query(q)
-        dist = dist * s
-        far_p = ~np.isfinite(dist[:, 0])
-        dist[far_p] = 0.0
-        a = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
-        a /= a.sum(axis=1, keepdims=True)
+        a, far_p = _soft_weights(dist * s, sig2)
         # one gather of points and normals together (the same sums as two)
         mean_mn = np.einsum("nk,nkj->nj", a, self.mn[idx])
         ybar = mean_mn[:, :3] @ (s * R).T + t
@@ -193,10 +195,7 @@ class Level:
         lam_c = self.objective.coverage_tangential_weight
         if len(yv):
             dc, jc = self.dgrid.query(yv)
-            far_c = ~np.isfinite(dc[:, 0])
-            dc[far_c] = 0.0
-            b = np.exp(-(dc**2 - dc.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
-            b /= b.sum(axis=1, keepdims=True)
+            b, far_c = _soft_weights(dc, sig2)
             dbar = np.einsum("nk,nki->ni", b, self.d[jc])
             deltac = yv - dbar
             nv = ny[vis]

@@ -12,9 +12,9 @@ from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
 def _fit_kernel(
     T, tree, m, nrm, d, dw, k: float, iterations: int, facing_min_cos: float, max_step_deg: float, tol: float
 ):
-    """Tukey-weighted point-to-plane steps at kernel *k* until the step is under *tol* (degrees and mm).
+    """Tukey point-to-plane steps at kernel *k* until the step is under *tol* (° and mm).
 
-    Returns the pose, the iterations used and the last residuals (None when too few pairs).
+    Returns the pose, the iterations and the last residuals (None with too few pairs).
     """
     r = None
     used = 0
@@ -60,37 +60,23 @@ def refine_point_to_plane(
 ) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
-    Each data point is paired with its nearest model point (looked up in the model
-    frame, so the tree is built once); pairs whose model point faces away from the
-    camera are dropped.  Residuals are signed distances along the model normal,
-    weighted by Tukey's biweight with width *k* annealed through *thresholds_mm* (points
-    farther than *k* get no weight, so other tissue in the view does not pull) and by
-    *data_weights* (the point counts of voxel-averaged data, which keeps the
-    information of every stereo point at a fraction of the cost).  Steps are damped
-    small rotations about the weighted centre plus a translation, capped at
-    *max_step_deg* and half the kernel per iteration.
-
-    With *adaptive_min_mm*, one more stage follows at three robust standard deviations
-    of the last residuals (not below *adaptive_min_mm*) when that is tighter than the
-    last threshold: low-noise stereo is then fitted with a kernel to match, while
-    noisy data keep the wider one (a kernel near the noise level throws information away).
-    *info*, when given, receives the thresholds used and the iterations per threshold.
-    *index*: a prebuilt :class:`ModelIndex` of *model_points* (else one is built).
-
-    Returns
-    -------
-    (4, 4) array
-        The refined transform (the input when too few points fall within the kernel).
+    Each data point is paired with its nearest camera-facing model point (looked up in the model
+    frame); the signed residuals along the model normal are weighted by *data_weights* and by
+    Tukey's biweight of width annealed through *thresholds_mm* (farther points get no weight).
+    Steps turn about the weighted centre, capped at *max_step_deg* and half the kernel.  With
+    *adaptive_min_mm*, a last kernel at three robust SDs of the residuals (not below it) when that
+    is tighter.  *info* receives the kernels and the iterations per kernel; *index* is a prebuilt
+    :class:`~._cloud.ModelIndex` of the model.  Returns the refined pose (the input when too few
+    points fall within the kernel).
     """
     T = np.asarray(T, dtype=float).copy()
     m = np.asarray(model_points, dtype=float)
     nrm = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
     dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
-    # cKDTree answers, far data skipped
-    tree = ModelIndex(m, reach=1.5 * max(thresholds_mm)) if index is None else index
-    # Data that no kernel width can reach are dropped once, not looked up every iteration.
     reach = 1.5 * max(thresholds_mm)
+    tree = ModelIndex(m, reach=reach) if index is None else index
+    # data no kernel can reach are dropped once, not looked up every iteration
     dist, _ = tree.query((d - T[:3, 3]) @ T[:3, :3], k=1, distance_upper_bound=reach + 2.0 * max(thresholds_mm))
     near = np.isfinite(dist)
     d, dw = d[near], dw[near]
@@ -136,18 +122,11 @@ def gated_polish(
 ) -> tuple[np.ndarray, dict]:
     """:func:`refine_point_to_plane` from *T_from*, kept only when the fuzzy objective allows it.
 
-    A similarity pose keeps its scale: the rigid part is refined on the scaled model.  The
-    fuzzy objective is flat along the roll/slide that the polish pins, so the polish may
-    move along it freely; a move that costs proximity or coverage (``fuzzy_cost(T)`` more
-    than *max_cost_increase* above *reference_cost*) means the data hold other surfaces (or
-    a partial model's rim) that the point-to-plane kernel can't tell apart, and is rejected,
-    as is a change beyond *max_change_deg* / *max_change_mm* (at *centre_mri*).  *index*: the
-    shared index of *points* (:class:`ralpmr.register._cloud.ScaledIndex`), else one is built.
-
-    Returns
-    -------
-    (T, diagnostics)
-        The polished pose when accepted (else *T_from*), and the polish's figures.
+    A similarity pose keeps its scale.  The polish may move freely along the roll/slide the fuzzy
+    objective leaves flat; a move raising ``fuzzy_cost`` more than *max_cost_increase* above
+    *reference_cost* (the data hold surfaces the kernel cannot tell apart), or beyond
+    *max_change_deg* / *max_change_mm* at *centre_mri*, is rejected.  Returns the pose and the
+    polish's figures.
     """
     scale = scale_of(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))

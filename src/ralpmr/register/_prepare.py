@@ -26,17 +26,14 @@ class Problem:
     Attributes
     ----------
     m, n
-        Model points and outward unit normals (LPS mm), finite, ≤ 1 mm dense.
+        Model points and outward unit normals (LPS mm), finite, at most 1 mm dense.
     d, d_wide
         Data points (camera mm) of the central region, and all the front data.
     cp, cn
         Context structures' points and normals, or None.
-    footprint
-        The data's image footprint.
-    n_nan, n_used
-        Data points dropped for being non-finite, and used in the region.
-    rng
-        The random generator of the subsampling (its draws are in a fixed order).
+    footprint, n_nan, n_used, rng
+        The data's image footprint; data rows dropped as non-finite and used in the region; the
+        generator of the subsampling (its draws are in a fixed order).
     """
 
     m: np.ndarray
@@ -54,12 +51,9 @@ class Problem:
 class ModelMemo:
     """The pre-op-only work of the registrations of one pre-op, done once and kept with it.
 
-    The cleaned, capped context structures and the polish's model index depend on the pre-op
-    models and the options only; a case's captures register against the same models, so
-    ``ralpmr serve`` and the pipeline keep one memo per loaded pre-op (``Preop.registration_memo``)
-    and pass it to :func:`ralpmr.register.visible.register_view`.  An entry is used only when
-    its inputs equal the arrays it was built from (otherwise it is rebuilt), so a memo given
-    the wrong pre-op costs time, never correctness.  Thread-safe; the values are read-only.
+    ``ralpmr serve`` and the pipeline keep one per loaded pre-op (``Preop.registration_memo``).  An
+    entry is used only while its inputs equal the arrays it was built from, so a wrong memo costs
+    time, never correctness.  Thread-safe; the values are read-only.
     """
 
     def __init__(self) -> None:
@@ -179,11 +173,7 @@ def _capped_model(m: np.ndarray, n: np.ndarray, opts: RegistrationOptions):
 
 
 def closed_model(model_points, model_normals, opts: RegistrationOptions):
-    """The model as :func:`prepare` cleans it, without the data: exact for a closed surface.
-
-    (An open patch is oriented towards the camera by the data; for one this may differ from
-    what :func:`prepare` makes, and a memo built from it is then simply not used.)
-    """
+    """The model as :func:`prepare` cleans it, without the data (exact for a closed surface)."""
     m, n = _clean_model(model_points, model_normals, np.zeros((1, 3)), None)
     return _capped_model(m, n, opts)
 
@@ -219,20 +209,8 @@ def prepare(
 ) -> Problem | RegistrationResult:
     """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
 
-    Parameters
-    ----------
-    model_points, model_normals, data_points, T_init
-        As for :func:`ralpmr.register.fuzzy.register_surface`.
-    view
-        ``(data_pixels, image_size, K)``, any of them None: what selects the central region.
-    context
-        ``(context_points, context_normals)``, either None.
-    opts
-        The options.
-    t0
-        ``time.perf_counter()`` at the start (for a failed result's ``seconds``).
-    memo
-        The pre-op's :class:`ModelMemo`, or None.
+    *view* is ``(data_pixels, image_size, K)`` and *context* ``(context_points, context_normals)``,
+    any of them None; the rest as for :func:`~.fuzzy.register_surface`; *t0* the start time.
     """
     data_pixels, image_size, K = view
     context_points, context_normals = context

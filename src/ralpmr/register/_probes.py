@@ -1,8 +1,5 @@
-"""The ambiguity restarts of :func:`ralpmr.register.confidence.predict_registration_error`.
-
-The final pose is turned about its loosest axes and refitted (Tukey point-to-plane
-Gauss–Newton, all restarts batched); a restart that settles at a similar cost far away is a
-minimum the data cannot rule out, one at a clearly lower cost a basin to hop to.
+"""The ambiguity restarts of :func:`ralpmr.register.confidence.predict_registration_error`: the final
+pose turned about its loosest axes and refitted, all restarts batched.
 """
 
 from __future__ import annotations
@@ -21,9 +18,8 @@ if TYPE_CHECKING:
 def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
     """The data paired at each pose of *Ts* (K, 4, 4), from one tree query for all of them.
 
-    Yields, per pose, ``(rows, y, n, r)``: the paired data rows (a facing model point within
-    ``1.5 · kernel_mm``), their camera-frame model points and normals, and signed residuals —
-    per pose the same arithmetic as one pose alone, on its paired rows only.
+    Yields per pose ``(rows, y, n, r)``: the data rows with a facing model point within
+    ``1.5 · kernel_mm``, the camera-frame model points and normals, the signed residuals.
     """
     N = len(data_points)
     q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
@@ -54,10 +50,7 @@ def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: 
 
 
 def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
-    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b).
-
-    The data neither pose explains (other tissue) would only dilute the comparison.
-    """
+    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b)."""
     used = (loss_a < 1.0) | (loss_b < 1.0)
     if not used.any():
         return 1.0
@@ -69,16 +62,9 @@ def refit_point_to_plane(
 ):
     """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
 
-    The light :func:`ralpmr.register.fuzzy.refine_point_to_plane` of the ambiguity probes (the
-    information matrix's residuals, no kernel schedule); each step pairs every start still moving
-    in one tree query (:func:`batch_pairs`).  A start stops once its step is under 0.05° / 0.05 mm
-    (*settled*) or fewer than 20 pairs carry weight.  It ends at the last pose it was paired at
-    (its last step unchecked): those pairs give its :func:`point_losses`, no query is spent on them.
-
-    Returns
-    -------
-    (T, settled, losses)
-        ``(K, 4, 4)`` end poses, ``(K,)`` booleans, ``(K, N)`` point losses at those poses.
+    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry
+    weight; it ends at the last pose it was paired at, whose pairs give its losses.  Returns
+    ``(K, 4, 4)`` end poses, ``(K,)`` settled and ``(K, N)`` point losses.
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
     settled, T_scored, losses = np.zeros(len(T), dtype=bool), T.copy(), np.ones((len(T), len(data_points)))
@@ -106,11 +92,7 @@ def refit_point_to_plane(
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
-    """The final pose turned by ±``probe_deg`` about the two loosest rotation axes of *H* → (K, 4, 4).
-
-    Each turn comes with the translation that best goes with it (the Schur complement of the
-    translation block): a roll of a smooth gland couples with a slide.
-    """
+    """The pose turned by ±``probe_deg`` about the two loosest rotation axes of *H*, with their translations."""
     coupling = -np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
     S = H[:3, :3] + H[:3, 3:] @ coupling
     _, evecs = np.linalg.eigh(0.5 * (S + S.T))
@@ -124,12 +106,10 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
 
 
 def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
-    """Restarts about the loosest axes: the ambiguity at the target and in rotation, each probe, the best one.
+    """The restarts about the loosest axes: ambiguity at the target and in rotation, each probe, the best.
 
-    *previous* (``(ends, settled, losses)`` of the restarts about a pose less than
-    ``hop_reuse_deg`` from *T*, after a small basin hop) re-scores those ends against *T* instead
-    of restarting: restarts turned ±8° and ±20° about nearly the same axes reach the same minima
-    (their point losses, on the same data and model, are the ones already computed).
+    *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``)
+    is re-scored against *T* instead of restarting.
     """
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]

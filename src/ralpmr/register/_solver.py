@@ -18,23 +18,17 @@ def increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
 def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
     """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops.
 
-    Fixed soft correspondences make the Gauss–Newton step short in the directions
-    where the cost only drops once the correspondences are recomputed (sliding on a
-    curved patch), so an accepted step is extrapolated (×2, ×4, …) while the true
-    cost keeps falling — a line search along the LM direction.
+    Fixed soft correspondences make the step short where the cost only drops once they are
+    recomputed (sliding on a curved patch), so an accepted step is extrapolated (×2, ×4, …) while
+    the cost keeps falling.
 
     Parameters
     ----------
     terms, linearise
         ``terms(T)`` → an evaluation with ``.cost`` and ``.pivot``; ``linearise(evaluation)`` →
-        ``(residuals, Jacobian)`` about that pivot (a level's
-        :meth:`ralpmr.register._objective.Level.terms` with its ``n_vis0`` bound, and its
-        :meth:`~ralpmr.register._objective.Level.linearise`).  The accepted trial's evaluation
-        is linearised as it is, not evaluated again.
-    T
-        Start pose (4x4).
-    max_iterations, step_tolerance
-        Iteration cap; convergence when the last accepted step is below this (degrees and mm).
+        ``(residuals, Jacobian)`` about that pivot (:class:`~._objective.Level`).
+    T, max_iterations, step_tolerance
+        Start pose; iteration cap; convergence when the last step is under this (° and mm).
 
     Returns
     -------
@@ -61,10 +55,7 @@ def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, st
                 mu *= 10
                 continue
             if max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6])) < step_tolerance / 8.0:
-                # The damping has shrunk the step below what could matter: even accepted and
-                # extrapolated ×8 it would end the fit as converged, moving the pose by less
-                # than the tolerance.  (Trying the ever smaller steps down to mu = 1e8 was
-                # ~10 of the demo's 58 objective evaluations, all rejected.)
+                # too small to matter: even extrapolated ×8 it would end the fit within the tolerance
                 break
             T_new = increment(step, pivot) @ T
             trial = terms(T_new)
@@ -87,7 +78,7 @@ def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, st
                 break
             mu *= 4.0
         if not accepted:
-            # No descent direction left: at a (local) optimum.
+            # no descent direction left: a (local) optimum
             converged = True
             last_step = 0.0
             break

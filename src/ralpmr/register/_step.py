@@ -1,5 +1,4 @@
-"""One damped, robustly weighted point-to-plane Gauss–Newton step, shared by the polish and the
-confidence probes so both move a pose the same way."""
+"""The damped, robustly weighted point-to-plane Gauss–Newton step of the polish, the probes and the nuisance fit."""
 
 from __future__ import annotations
 
@@ -31,10 +30,9 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian in (rotation about *c*, translation).
+    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian (rotation about *c*, translation).
 
-    The same products and differences as ``np.cross`` (so the same bits), without its
-    per-call axis handling, which costs more than the arithmetic on a few thousand rows.
+    ``np.cross``'s products and differences (the same bits) without its per-call overhead.
     """
     v = y - c
     J = np.empty(v.shape[:-1] + (6,))
@@ -46,34 +44,27 @@ def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Solve one weighted point-to-plane step about the weighted centroid of the model points.
+    """One weighted point-to-plane step about the weighted centroid of the model points.
 
     Parameters
     ----------
-    y, n : (N, 3) arrays
-        Paired model points and their unit normals, camera frame (mm).
-    r : (N,) array
-        Signed point-to-plane residuals (mm).
-    w : (N,) array
-        Weights (Tukey × any per-point weight).
-    max_step_deg : float
-        Rotations larger than this are scaled down to it.
+    y, n, r, w
+        ``(N, 3)`` paired model points and unit normals (camera mm), ``(N,)`` signed residuals and
+        weights.
+    max_step_deg
+        Larger rotations are scaled down to it.
 
     Returns
     -------
-    c : (3,) array
-        The centre the rotation turns about.
-    x : (6,) array
-        Rotation vector (rad) and translation (mm), the rotation clamped to *max_step_deg*.
-    angle : float
-        The rotation's size before clamping (rad).
+    c, x, angle
+        The rotation centre, the step (rotation vector in rad, translation in mm) and the
+        rotation's size before clamping (rad).
     """
     c = (w @ y) / w.sum()  # np.average's argument checks cost more than the sum, per step
     J = plane_jacobian(y, c, n)
     JW = J * w[:, None]
     H = JW.T @ J
-    # Levenberg damping: directions the surface leaves loose (a slide along a flat
-    # patch) must not take large steps on noise.
+    # Levenberg damping: directions the surface leaves loose must not take large steps on noise
     H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
     x = np.linalg.solve(H, JW.T @ r)
     angle = float(np.linalg.norm(x[:3]))
@@ -83,11 +74,7 @@ def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np
 
 
 def rotvec_matrix(v: np.ndarray) -> np.ndarray:
-    """Rotation matrix of rotation vector *v* (rad), by Rodrigues' formula.
-
-    The same matrix as ``scipy.spatial.transform.Rotation.from_rotvec(v).as_matrix()`` (to
-    ~1e-16) at a tenth of the cost: the solvers turn a pose a few hundred times per registration.
-    """
+    """Rotation matrix of rotation vector *v* (rad) by Rodrigues' formula: scipy's to ~1e-16, at a tenth of the cost."""
     x, y, z = (float(a) for a in v)
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:

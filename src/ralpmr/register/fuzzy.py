@@ -1,24 +1,11 @@
 """Landmark-free surface registration with fuzzy correspondences (proximity + coverage).
 
-After Kolagunda et al., "Robust Shape Registration using Fuzzy Correspondences"
-(arXiv 1702.05664), the method of the RALP mixed-reality paper: solve for the
-transformation only; every point is softly matched to its neighbours on the
-other shape with Gaussian weights of width σ, and the objective rewards
-
-* **proximity** — every data point lies near the model surface
-  (soft point-to-plane distance, with a small tangential term), and
-* **coverage** — every *camera-facing* model point inside the data's image
-  footprint has data near it (soft point-to-point distance),
-
-each through the bounded Welsch kernel ``σ²(1 − exp(−e²/2σ²))`` so that
-outliers cost a constant and pull nothing (:mod:`ralpmr.register._objective`).  The 6
-(rigid) or 7 (similarity) parameters are found by Levenberg–Marquardt on the iteratively
-re-weighted residuals (:mod:`ralpmr.register._solver`), coarse to fine over point
-resolution and kernel width, started from the scene prior.  The fuzzy levels find the
-basin; a robust point-to-plane polish on all the front data (:mod:`ralpmr.register._polish`)
-then pins the roll about the gland's long axis that a partial view leaves loose; the
-confidence stage predicts the error and the gate (:mod:`ralpmr.register._gate`) fails what
-is implausible.  See ``docs/registration.md``.
+After Kolagunda et al. (arXiv 1702.05664), the method of the RALP mixed-reality paper: every
+point is softly matched to its neighbours on the other shape, and the bounded Welsch objective
+(:mod:`._objective`) rewards data near the model (proximity) and camera-facing model points with
+data near them (coverage).  :func:`register_surface` runs prepare, start, the coarse-to-fine
+fuzzy levels (LM, :mod:`._solver`), the point-to-plane polish (:mod:`._polish`), the confidence
+and the gate (:mod:`._gate`).  See ``docs/registration.md``.
 """
 
 from __future__ import annotations
@@ -29,12 +16,14 @@ from functools import partial
 
 import numpy as np
 
+from ..transforms import apply_transform
 from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish
 from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, read_only
 from ._solver import levenberg_marquardt
+from .nonrigid import refine_nonrigid
 from .options import RegistrationOptions
 from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
 from .result import RegistrationResult
@@ -57,8 +46,7 @@ def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: b
     cap = sch.max_data_points if last else sch.coarse_max_data_points
     if len(dv) > cap:
         dv = dv[prob.rng.choice(len(dv), cap, replace=False)]
-    # The scale is freed only at the finest level: on coarse levels it would trade
-    # off against the pose before the pose is known.
+    # the scale is freed at the finest level only: before the pose is known it trades off against it
     return Level(
         mv,
         nv,
@@ -74,7 +62,7 @@ def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: b
 
 
 def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
-    """The starts: the given pose and/or the prior with the data-derived translation, and rotations of the better."""
+    """The base starts: the given pose (if any) and the prior rotation with the data-derived translation."""
     # A few thousand points of each place the prior as well as all of them.
     m, n, d = prob.m, prob.n, prob.d
     sm, sd = max(1, len(m) // 4000), max(1, len(d) // 4000)
@@ -100,7 +88,7 @@ def choose_starts(base: list[np.ndarray], first_level: Level, prob: Problem, opt
 
 @dataclass
 class FuzzyFit:
-    """Outcome of the fuzzy levels: the best pose, its cost on the finest level and that level."""
+    """Outcome of the fuzzy levels: the best pose, its cost on the finest level, that level and its normaliser."""
 
     T: np.ndarray
     cost: float
@@ -172,12 +160,10 @@ def coarse_to_fine(
 
 
 def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | None = None):
-    """The surfaces of the polish and the confidence, at the polish's resolution, as ``(normals, ScaledIndex)``.
+    """``(normals, ScaledIndex)`` of the prostate and of the prostate with the context, at the polish's resolution.
 
-    Returns the prostate's and the prostate-plus-context's (the prostate's without context): one
-    model index for each, shared by the polish, the context stage and every prediction.  They
-    depend on the pre-op only: with the pre-op's *memo* they (and their index at scale 1) are
-    built once per pre-op.
+    One index each, shared by the polish, the context stage and every prediction; pre-op only, so
+    built once per pre-op with its *memo*.
     """
     po = opts.polish
     kernel = opts.confidence.params.kernel_mm
@@ -214,8 +200,7 @@ def polish_stage(
 ) -> np.ndarray:
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
 
-    *prostate* and *structures*: ``(normals, ScaledIndex)`` of the prostate alone and with the
-    context, at the polish's resolution (:func:`fit_structures`).
+    *prostate*, *structures*: :func:`fit_structures`.
     """
     po, co = opts.polish, opts.context
 
@@ -230,34 +215,14 @@ def polish_stage(
         reference_cost=fit.cost,
         centre_mri=prob.m.mean(axis=0),
     )
-    T_best, fit.diagnostics["refined_wide"] = gated_polish(
-        fit.T,
-        prostate[1].points,
-        prostate[0],
-        wide,
-        wide_w,
-        po.thresholds_mm,
-        max_change_deg=po.max_change_deg,
-        max_change_mm=po.max_change_mm,
-        index=prostate[1],
-        **common,
-    )
+    stages = {"refined_wide": (prostate, po.thresholds_mm, po.max_change_deg, po.max_change_mm)}
     if prob.cp is not None:
-        # The context structures (bladder neck, urethra, bundles) explain the data around
-        # the gland and pin its roll, but pull a pose that is still far off into wrong
-        # minima: they refine the prostate's result, locally.
-        T_best, fit.diagnostics["refined_context"] = gated_polish(
-            T_best,
-            structures[1].points,
-            structures[0],
-            wide,
-            wide_w,
-            po.thresholds_mm[-1:],
-            max_change_deg=co.max_change_deg,
-            max_change_mm=co.max_change_mm,
-            index=structures[1],
-            **common,
-        )
+        # the context pins the gland's roll but pulls a pose still far off into wrong minima: locally only
+        stages["refined_context"] = (structures, po.thresholds_mm[-1:], co.max_change_deg, co.max_change_mm)
+    T_best = fit.T
+    for key, ((normals, index), thresholds, max_deg, max_mm) in stages.items():
+        limits: dict = dict(thresholds_mm=thresholds, max_change_deg=max_deg, max_change_mm=max_mm, index=index)
+        T_best, fit.diagnostics[key] = gated_polish(T_best, index.points, normals, wide, wide_w, **limits, **common)
     return T_best
 
 
@@ -284,31 +249,28 @@ def register_surface(
     Parameters
     ----------
     model_points, model_normals
-        ``(N, 3)`` pre-op prostate surface and outward unit normals, patient LPS mm
-        (normals estimated when None; inward ones flipped).
+        ``(N, 3)`` pre-op prostate surface and outward unit normals, patient LPS mm (normals
+        estimated when None, flipped when inward).
     data_points
         ``(M, 3)`` stereo points, left camera mm (non-finite rows dropped and counted).
     T_init, similarity
-        Start pose (4x4, LPS → camera; default the RALP view prior with the data's
-        translation), and whether to estimate an isotropic scale too.
+        Start pose (default: the RALP view prior with the data's translation); also fit a scale.
     data_pixels, image_size, K
-        Left-image pixels of the data, ``(w, h)`` and the left intrinsics: with pixels or K
-        the fuzzy levels use the central region (``options.central_fraction``) only.
+        Left-image pixels of the data, ``(w, h)``, left intrinsics: with pixels or K the fuzzy
+        levels use the central region only.
     options, reconstruction_flags
-        :class:`~ralpmr.register.options.RegistrationOptions`; the reconstruction's quality flags
-        (any makes the result failed; the pose is still computed).
+        :class:`~.options.RegistrationOptions`; the reconstruction's quality flags (any fails the result).
     context_points, context_normals
-        Other pre-op structures (bladder, urethra, bundles, …; LPS mm), moved rigidly with the
-        prostate in a last local refinement and in the confidence prediction.
+        Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement
+        and in the prediction.
     target_mri, contact_points, memo
-        The point (LPS mm) whose error ``predicted_tre_mm`` predicts (default: the model centroid);
-        ``(K, 3)`` camera mm, the tissue under the instrument tips in view (None: no instruments);
-        the pre-op's :class:`~ralpmr.register.ModelMemo` (model-only work done once), or None.
+        The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the
+        tissue under the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
 
     Returns
     -------
     RegistrationResult
-        ``"failed"`` — never an exception — when implausible (``docs/registration.md``).
+        ``"failed"`` — never an exception — when implausible.
     """
     lap, opts = _Laps(), options or RegistrationOptions()
     view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
@@ -321,8 +283,7 @@ def register_surface(
     first_level = build_level(prob, 0, opts, similarity)
     fit = coarse_to_fine(prob, first_level, choose_starts(base, first_level, prob, opts), opts, similarity)
     lap("fuzzy_levels")
-    # Voxel means weighted by their counts carry the information of every stereo
-    # point (with 1 mm noise a random subsample leaves the roll loose by several degrees).
+    # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
     T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
@@ -351,11 +312,7 @@ def warm_memo(
     context_normals: np.ndarray | None = None,
     options: RegistrationOptions | None = None,
 ) -> None:
-    """Fill *memo* with what :func:`register_surface` derives from these models alone.
-
-    The capture does it beside the reconstruction, so that even the first registration of a
-    pre-op finds it done.  The memo checks its inputs, so warming it can only save time.
-    """
+    """Fill *memo* with what :func:`register_surface` derives from these models alone."""
     opts = options or RegistrationOptions()
     cp, cn, _ = memo_context(context_points, context_normals, opts, memo)
     m, n = closed_model(model_points, model_normals, opts)
@@ -368,10 +325,7 @@ def _rounded(seconds: dict[str, float]) -> dict[str, float]:
 
 @dataclass
 class _Laps:
-    """Seconds per stage, wall and this process's CPU: calling it with a name closes that stage.
-
-    On a loaded machine the wall seconds drift with the other jobs; the CPU seconds do not.
-    """
+    """Seconds per stage, wall and CPU (the CPU seconds do not drift with a loaded machine's other jobs)."""
 
     t0: float = field(default_factory=time.perf_counter)
     c0: float = field(default_factory=time.process_time)
@@ -388,9 +342,6 @@ def _nonrigid_stage(T_best, prob: Problem, wide, wide_w, m_fit, n_fit, opts: Reg
     no = opts.nonrigid
     if not no.enabled or similarity:
         return None
-    from ..transforms import apply_transform
-    from .nonrigid import refine_nonrigid
-
     nonrigid = refine_nonrigid(
         T_best,
         m_fit,

@@ -1,18 +1,10 @@
 """Small non-rigid refinement after the rigid registration: a smooth normal displacement field.
 
-The gland seen at surgery is not quite the gland contoured on MRI (an endorectal coil,
-the bladder's filling, the surgeon's retraction).  After the rigid ``T_mri_to_camera``
-this stage lets the model's surface move along its own normals by a smooth field
-
-    m_i' = m_i + u(m_i) n_i,     u(x) = clip(Σ_c a_c exp(−|x − c|² / 2w²), ±u_max),
-
-with Gaussian radial basis functions of width *w* on control points spread over the
-model (farthest-point sampling, patient LPS mm).  The weights are a ridge-regularised,
-Tukey-weighted least-squares fit of the signed point-to-plane residuals of the stereo
-points, re-paired a few times.  Control points with no data near them keep (almost) no
-displacement, so the hidden back of the gland stays where the MRI put it.  The rigid
-transform is never changed: this only says how, and how much, the visible surface
-differs from the MRI shape, and gives a deformed surface to show.
+The model's surface moves along its normals by ``u(x) = clip(Σ_c a_c exp(−|x − c|² / 2w²),
+±u_max)``, Gaussian basis functions on farthest-point control points (LPS mm), fitted by
+Tukey-weighted ridge least squares to the stereo points' point-to-plane residuals, re-paired a
+few times.  Controls without data keep (almost) no displacement.  The rigid transform is never
+changed (``docs/registration.md``, "Non-rigid refinement").
 """
 
 from __future__ import annotations
@@ -29,26 +21,17 @@ __all__ = ["NonRigidResult", "farthest_point_sample", "refine_nonrigid"]
 
 @dataclass
 class NonRigidResult:
-    """A normal displacement field on the model (patient LPS mm) and what it bought.
+    """A normal displacement field on the model (LPS mm) and what it bought.
 
     Attributes
     ----------
-    control_points
-        ``(C, 3)`` centres of the radial basis functions (LPS mm).
-    weights
-        ``(C,)`` basis weights (mm).
-    width_mm
-        Width of the Gaussian basis functions.
-    max_displacement_mm
-        Bound of the displacement magnitude.
-    mean_residual_before_mm, mean_residual_after_mm
-        Mean point-to-plane distance of the paired data points within the inlier
-        threshold, at the rigid pose and after the deformation.
-    n_data
-        Data points paired with the model in the last iteration.
+    control_points, weights, width_mm, max_displacement_mm
+        The basis centres and weights (mm), their width and the displacement bound.
+    mean_residual_before_mm, mean_residual_after_mm, n_data
+        Mean inlier point-to-plane distance of the paired data at the rigid pose and deformed; the
+        pairs of the last iteration.
     surface_camera, normals_camera
-        The deformed model surface moved by ``T_mri_to_camera`` (left camera mm), when
-        the registration filled it in (what ``ralpmr register --nonrigid`` writes).
+        The deformed surface in the left camera (mm), when the registration filled it in.
     """
 
     control_points: np.ndarray
@@ -62,12 +45,12 @@ class NonRigidResult:
     normals_camera: np.ndarray | None = None
 
     def displacement_at(self, points_mri: np.ndarray) -> np.ndarray:
-        """Displacement (mm, along the outward normal) of model points given in LPS mm."""
+        """Displacement (mm, along the outward normal) at model points (LPS mm)."""
         phi = _basis(np.asarray(points_mri, dtype=float), self.control_points, self.width_mm)
         return np.clip(phi @ self.weights, -self.max_displacement_mm, self.max_displacement_mm)
 
     def deform(self, points_mri: np.ndarray, normals_mri: np.ndarray) -> np.ndarray:
-        """The deformed model points, still in LPS mm (apply ``T_mri_to_camera`` to show them)."""
+        """The deformed model points, in LPS mm."""
         p = np.asarray(points_mri, dtype=float)
         return p + self.displacement_at(p)[:, None] * np.asarray(normals_mri, dtype=float)
 
@@ -107,6 +90,7 @@ def farthest_point_sample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarr
 
 
 def _basis(points: np.ndarray, centres: np.ndarray, width: float) -> np.ndarray:
+    """Gaussian basis functions of *width* at *centres*, evaluated at *points* → (N, C)."""
     d2 = np.sum((points[:, None, :] - centres[None, :, :]) ** 2, axis=2)
     return np.exp(-d2 / (2.0 * width * width))
 
@@ -126,6 +110,7 @@ def _pair(T, model, normals, data, bound, facing_min_cos):
 
 
 def _mean_inlier(r: np.ndarray, w: np.ndarray, threshold_mm: float) -> float:
+    """Weighted mean absolute residual under *threshold_mm* (NaN when none is)."""
     inl = np.abs(r) < threshold_mm
     return float(np.average(np.abs(r[inl]), weights=w[inl])) if inl.any() else float("nan")
 
@@ -133,7 +118,7 @@ def _mean_inlier(r: np.ndarray, w: np.ndarray, threshold_mm: float) -> float:
 def _fit_normal_field(
     T, m, n, d, w_data, phi_model, bound, facing_min_cos, kernel_mm, regularisation, max_displacement_mm, iterations
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Iteratively re-paired, Tukey-weighted ridge fit of the basis weights; returns (weights, displacement)."""
+    """Iteratively re-paired, Tukey-weighted ridge fit of the basis weights: (weights, displacement)."""
     a = np.zeros(phi_model.shape[1])
     u = np.zeros(len(m))
     for _ in range(iterations):
@@ -168,35 +153,21 @@ def refine_nonrigid(
     facing_min_cos: float = 0.0,
     seed: int = 0,
 ) -> NonRigidResult:
-    """Fit a smooth normal displacement of the model to the data, the rigid pose held fixed.
+    """Fit a smooth normal displacement of the model to the data, the rigid pose *T* held fixed.
 
     Parameters
     ----------
     T
-        Rigid ``T_mri_to_camera`` (4x4) from the registration.
+        Rigid ``T_mri_to_camera``.
     model_points, model_normals
-        ``(N, 3)`` model surface samples and outward unit normals, LPS mm (a ~1 mm
-        sampling is plenty).
+        ``(N, 3)`` model surface and outward unit normals, LPS mm (~1 mm sampling).
     data_points, data_weights
-        ``(M, 3)`` stereo points in the left camera frame (mm) and optional per-point
-        weights (the counts of voxel-averaged points).
-    n_controls, width_mm
-        Number of basis functions and their width: the field is smooth on that scale.
-    regularisation
-        Ridge weight, relative to the mean diagonal of the normal equations: control
-        points with little data keep little displacement.
-    max_displacement_mm
-        Bound of the displacement ("small" deformation).
-    kernel_mm
-        Tukey width for the residuals (other tissue in view gets no weight).
-    iterations
-        Re-pairings of data and deformed model.
-    inlier_threshold_mm
-        Residuals under this count in the before/after figures.
-
-    Returns
-    -------
-    NonRigidResult
+        ``(M, 3)`` stereo points (left camera mm) and optional weights (voxel counts).
+    n_controls, width_mm, regularisation, max_displacement_mm
+        Basis functions and their width; ridge weight relative to the normal equations' mean
+        diagonal; the displacement bound.
+    kernel_mm, iterations, inlier_threshold_mm
+        Tukey width; re-pairings; the residual under which a point counts in the before/after figures.
     """
     T = np.asarray(T, dtype=float)
     if abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:

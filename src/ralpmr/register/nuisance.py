@@ -1,13 +1,9 @@
 """The deformation under the instruments estimated with the pose: nuisance parameters of the final fit.
 
-A retraction or a press under an instrument's jaws moves the tissue by a few mm, which a rigid
-fit absorbs by turning.  :func:`fit_pose_with_retractions` adds, per cluster of contacts (the
-tissue under the jaws, :func:`ralpmr.register.visible.tissue_under_tips`), a Gaussian
-displacement field — 3 parameters, the displacement at its centre, a physical retraction model
-of fixed width — to the 6 rigid parameters and solves them jointly by damped Gauss–Newton on
-the Tukey point-to-plane residuals the confidence uses.  The rigid block of the information
-matrix with the nuisance marginalised (its Schur complement) is the pose information with the
-deformation estimated rather than bounded.
+:func:`fit_pose_with_retractions` adds, per group of contacts, a Gaussian displacement field (its
+3D displacement at the centre, fixed width) to the 6 rigid parameters and solves them by damped
+Gauss–Newton on the confidence's Tukey point-to-plane residuals; :func:`marginal_rigid_information`
+is the rigid information with the fields marginalised.
 """
 
 from __future__ import annotations
@@ -18,10 +14,7 @@ from ._step import apply_step, plane_jacobian, robust_sd, tukey_weights
 
 
 def contact_centres(contacts: np.ndarray, merge_mm: float) -> np.ndarray:
-    """One centre per group of contacts closer than *merge_mm* (greedy, in order): the group means.
-
-    Contacts come every 2 mm along a jaw; fields of ~7 mm width on each would be the same field.
-    """
+    """One centre per group of contacts closer than *merge_mm* (greedy, in order): the group means."""
     c = np.asarray(contacts, float).reshape(-1, 3)
     groups: list[list[int]] = []
     for i, p in enumerate(c):
@@ -35,8 +28,7 @@ def contact_centres(contacts: np.ndarray, merge_mm: float) -> np.ndarray:
 
 
 def _weighted_system(yn_r, centres, amp, width_mm, kernel_mm):
-    """Joint Jacobian (rigid 6 + 3 per centre), residuals with the fields applied, their Tukey weights
-    and the rotation centre; None: too few pairs."""
+    """Joint Jacobian (rigid 6 + 3 per centre), residuals with the fields, Tukey weights, centre (None: few pairs)."""
     y, n, r = yn_r
     g = np.exp(-np.sum((y[:, None, :] - centres[None, :, :]) ** 2, axis=2) / (2.0 * width_mm**2))  # (N, K)
     r_c = r - np.einsum("ik,ij,kj->i", g, n, amp)
@@ -64,24 +56,20 @@ def fit_pose_with_retractions(
     Parameters
     ----------
     T
-        Start ``T_mri_to_camera`` (the rigid fit's).
+        Start ``T_mri_to_camera``.
     pairs
-        ``pairs(T) -> (y, n, r)``: camera-frame model points, normals and signed point-to-plane
-        residuals of the data at pose *T* (:func:`ralpmr.register.confidence._pairs`).
+        ``pairs(T) -> (y, n, r)``: camera-frame model points, normals and signed residuals at *T*.
     contacts
         ``(K, 3)`` camera mm, the tissue under the jaws.
-    kernel_mm
-        Tukey width.
-    width_mm, prior_mm
-        Gaussian width of a field, and the prior SD of its displacement (the damping that keeps
-        a field the data do not see at zero).
+    kernel_mm, width_mm, prior_mm
+        Tukey width; a field's width and the prior SD of its displacement.
 
     Returns
     -------
     dict or None
-        ``T`` (the joint pose), ``amplitudes_mm`` (``(G, 3)``), ``centres``, ``H`` (joint
-        information of the data, rigid first, without the prior), ``residuals`` (weighted-in, fields applied),
-        ``centre`` (rotation centre), ``converged``; None with too few pairs or no contacts.
+        ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid
+        first), ``residuals`` (weighted-in, fields applied), ``centre``, ``converged``; None with
+        too few pairs or no contacts.
     """
     centres = contact_centres(contacts, merge_mm=width_mm)
     if not len(centres):

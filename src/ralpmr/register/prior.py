@@ -1,14 +1,9 @@
-"""Scene-prior initialisation, multi-start poses and central-region selection.
+"""Scene-prior start poses and the central-region selection.
 
-The RALP view prior (see ``docs/coordinates.md``, section "RALP view prior"):
-with the standard laparoscope placement the camera looks posteriorly at the
-prostate, the apex (inferior) is at the top of the image, the bladder (superior)
-at the bottom and the rectum behind.  As a rotation patient LPS → left camera
-this is :data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`.  The translation comes
-from the data: the stereo points are only the *front* of the gland, so the
-centre of the model's camera-facing part — not the model centroid — is put on
-the data's centre, then the model is pushed along the line of sight until its
-front surface passes through the data.
+The RALP view prior (``docs/coordinates.md``): the camera looks posteriorly at the prostate, apex
+at the top of the image, :data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`.  The translation comes
+from the data: the centre of the model's camera-facing part goes on the data's centre, then the
+model moves along the line of sight until its front surface meets the data.
 """
 
 from __future__ import annotations
@@ -27,19 +22,9 @@ DEFAULT_CENTRAL_FRACTION = 0.4
 def central_region_mask(
     pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION
 ) -> np.ndarray:
-    """Pixels inside the centred window covering *fraction* of the image area.
+    """Pixels ``(N, 2)`` inside the centred window of the image's aspect covering *fraction* of its area.
 
-    The window has the image's aspect ratio, so each side is ``sqrt(fraction)`` of the
-    image's (0.4 → a window of 63 % of the width and of the height).
-
-    Parameters
-    ----------
-    pixels
-        ``(N, 2)`` pixel coordinates ``(u, v)``.
-    image_size
-        ``(width, height)`` in pixels.
-    fraction
-        Share of the image area kept, in (0, 1]; 1 keeps the whole image.
+    *image_size* is ``(width, height)``; each side of the window is ``sqrt(fraction)`` of the image's.
     """
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"central-region fraction must be in (0, 1], got {fraction}")
@@ -61,10 +46,8 @@ def select_central_region(
 ) -> np.ndarray:
     """Mask of the data points seen in the central part of the left image.
 
-    Uses *pixels* (the left-image pixel each point was reconstructed from) when
-    given, else projects *points_cam* with *K*.  Without either, or with
-    ``fraction >= 1``, every point is kept.  When *image_size* is missing it is
-    taken as twice the principal point.
+    From *pixels*, else from *points_cam* projected with *K*; every point without either or with
+    ``fraction >= 1``.  A missing *image_size* is twice the principal point.
     """
     n = len(points_cam)
     if fraction >= 1.0 or (pixels is None and K is None):
@@ -100,15 +83,10 @@ def initial_transform(
     data_points: np.ndarray,
     R: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Translation for rotation *R* (default: the RALP view prior) from the data.
+    """``T_mri_to_camera`` with rotation *R* (default: the RALP view prior) and the translation from the data.
 
-    The centre of the model's camera-facing part is placed on the data's robust
-    centre, then the model is shifted along the optical axis so that its front
-    surface meets the data (median depth difference over data points).
-
-    Returns
-    -------
-    T_mri_to_camera : (4, 4) ndarray
+    The centre of the model's camera-facing part goes on the data's robust centre, then the front
+    surface is shifted along the optical axis onto the data (median depth difference).
     """
     R = R_LPS_TO_CAMERA_PRIOR if R is None else np.asarray(R, dtype=float)[:3, :3]
     m = np.asarray(model_points, dtype=float)
@@ -136,11 +114,7 @@ def initial_transform(
 
 
 def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) -> list[np.ndarray]:
-    """*T0* and six rotations of it by ±*angle_deg* about the camera axes through *pivot_cam*.
-
-    The ±x and ±y rotations tilt the gland in and out of the view; ±z rolls the image.
-    These are the directions in which a partial front view is least constrained.
-    """
+    """*T0* and its six rotations by ±*angle_deg* about the camera axes through *pivot_cam*."""
     starts = [np.asarray(T0, dtype=float)]
     if angle_deg <= 0:
         return starts
@@ -158,10 +132,7 @@ def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) ->
 def perturb_transform(
     T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng
 ) -> np.ndarray:
-    """*T* rotated by a random rotation of *rotation_deg* about *pivot_cam* and shifted by *translation_mm*.
-
-    Random axis and direction; used by the tests and the benchmark to make starts off the truth.
-    """
+    """*T* turned by *rotation_deg* about a random axis through *pivot_cam*, shifted by *translation_mm*."""
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     direction = rng.normal(size=3)

@@ -19,8 +19,8 @@ INLIER_THRESHOLD_MM = 3.0
 def residual_summary(residuals_mm, inlier_threshold_mm: float = INLIER_THRESHOLD_MM) -> dict:
     """``mean/median/p95_residual_mm`` of the inliers and the ``inlier_fraction`` of all points.
 
-    The one definition that registration results, re-scored registrations and manual
-    corrections all report (NaN statistics when no point is an inlier).
+    The one definition every registration, re-scoring and manual correction reports (NaN
+    statistics without inliers).
     """
     r = np.abs(np.asarray(residuals_mm, dtype=float).reshape(-1))
     r = r[np.isfinite(r)]
@@ -40,43 +40,25 @@ class RegistrationResult:
 
     Attributes
     ----------
-    status
-        ``"ok"`` or ``"failed"``.  A failed result still carries the best
-        transform found (for diagnostics) but must not be overlaid.
-    reason
-        Empty when ok; otherwise one line saying why it failed.
+    status, reason
+        ``"ok"`` or ``"failed"`` (the best pose is kept for diagnostics, not to be overlaid), and
+        why in one line.
     T_mri_to_camera
         4x4, patient LPS mm → left camera mm (rigid, or similarity when asked).
-    mean_residual_mm, median_residual_mm, p95_residual_mm
-        Distances of the inlier data points to the registered model surface.
-    inlier_fraction
-        Share of the data points used whose residual is under the inlier threshold.
+    mean_residual_mm, median_residual_mm, p95_residual_mm, inlier_fraction
+        Inlier distances of the data to the registered surface, and the inliers' share.
     coverage
-        Share of the camera-facing model points inside the data's image footprint
-        that have a data point within the inlier threshold.
-    seconds
-        Wall time of the registration.
-    n_data_used
-        Data points used (after NaN removal and central-region selection).
-    n_dropped_nan
-        Data points dropped for being non-finite.
+        Share of the visible model points in the data's footprint with data within the threshold.
+    seconds, n_data_used, n_dropped_nan, n_starts, converged, scale
+        Wall time; data points used and dropped as non-finite; starts; convergence; the scale.
     residuals_mm
-        Per data point distance to the registered model surface (all points used,
-        for a histogram); not written to JSON by :meth:`to_dict` unless asked.
-    scale
-        Isotropic scale of ``T_mri_to_camera`` (1 for rigid).
-    n_starts, converged
-        Starts tried and whether the final level converged.
+        Per data point distance (for a histogram; in JSON only when asked).
     extras
-        Free-form diagnostics (per-level iterations, ambiguity of the optimum, …).
-    confidence
-        Probability (0–1) that the error at the target (tumour) is under 2 mm, from
-        :mod:`ralpmr.register.confidence`; None when not computed.
-    predicted_tre_mm, predicted_rotation_deg
-        Predicted (≈ 90 % bound) error at the target and of the rotation.
+        Diagnostics (per level, the prediction's parts, timings).
+    confidence, predicted_tre_mm, predicted_rotation_deg
+        Probability of a target error under 2 mm and the predicted (≈ 90 %) errors, or None.
     nonrigid
-        The optional non-rigid refinement (:class:`ralpmr.register.nonrigid.NonRigidResult`)
-        fitted after the rigid pose, or None; ``T_mri_to_camera`` stays the rigid one.
+        The optional :class:`~.nonrigid.NonRigidResult`; ``T_mri_to_camera`` stays rigid.
     """
 
     status: str
@@ -105,7 +87,7 @@ class RegistrationResult:
         return self.status == "ok"
 
     def to_dict(self, include_residuals: bool = False) -> dict:
-        """JSON-ready dictionary (``status, reason, T_mri_to_camera, mean_residual_mm, …``)."""
+        """JSON-ready dictionary (non-finite numbers as None)."""
 
         def num(v):
             v = float(v)

@@ -1,10 +1,8 @@
 """Synthetic registration problems with known answers (tests and benchmark).
 
-A prostate-like closed surface (a tapered superquadric with low-frequency
-bumps, patient LPS mm) is placed in front of a pinhole camera with a pose near
-the RALP view prior; the camera's depth map (z-buffer of dense surface samples,
-optionally with the tissue around the gland) gives the "stereo" points with
-their pixels, to which noise and outliers are added.
+A prostate-like closed surface (patient LPS mm) in front of a pinhole camera near the RALP view
+prior; the z-buffer of dense surface samples (optionally with the tissue around the gland) gives
+the "stereo" points and pixels, with noise and outliers added.
 """
 
 from __future__ import annotations
@@ -33,8 +31,8 @@ def prostate_like_mesh(
 ):
     """A chestnut-like closed surface centred at 0 in LPS: (vertices, faces, vertex normals).
 
-    Semi-axes are left-right, anterior-posterior and superior-inferior (mm); the gland is
-    narrower towards the apex (inferior, −S) by *taper* and flattened posteriorly.
+    Semi-axes left-right, anterior-posterior, superior-inferior (mm); narrower towards the apex by
+    *taper*, flattened posteriorly, with low-frequency *bumps*.
     """
     rng = np.random.default_rng(seed)
     u = _fibonacci_sphere(n_vertices)
@@ -103,14 +101,9 @@ def make_problem(
     focal_px: float = 1100.0,
     pixel_step: int = 4,
 ) -> dict:
-    """A registration problem with its truth.
-
-    Returns
-    -------
-    dict
-        ``model_points, model_normals`` (LPS, an independent sampling of the surface),
-        ``data_points, data_pixels`` (left camera mm / px, with noise and outliers),
-        ``image_size, K, T_true, tumour_mri, center_mri, is_outlier``.
+    """A registration problem with its truth: ``model_points, model_normals`` (LPS, an independent
+    sampling), ``data_points, data_pixels`` (camera mm / px, with noise and outliers), ``image_size, K,
+    T_true, tumour_mri, center_mri, is_outlier, on_gland``.
     """
     rng = np.random.default_rng(seed)
     v, f, vn = prostate_like_mesh(seed=seed)
@@ -181,10 +174,8 @@ def phantom_problem(
 ) -> dict:
     """A registration problem from a phantom's truth (``ralpmr.phantom.make_phantom`` output).
 
-    The data are the true left depth map back-projected on every *pixel_step*-th pixel (all
-    that the camera sees: prostate, bladder, tissue bed, …) with Gaussian noise and uniform
-    outliers; the model is the true prostate mesh (vertices + normals, LPS).  Same keys as
-    :func:`make_problem`.
+    The true left depth map back-projected every *pixel_step* pixels, with noise and outliers; the
+    model the true prostate mesh.  Keys as :func:`make_problem`'s.
     """
     import json
     from pathlib import Path
@@ -244,17 +235,8 @@ def phantom_problem(
 
 
 def add_front_bump(problem: dict, height_mm: float = 1.5, width_mm: float = 8.0):
-    """Deform a problem's gland data by a Gaussian bump on its camera-facing front.
-
-    The data points within 2 mm of the true model surface are pushed along its normal by
-    ``height · exp(−|m − m₀|² / 2w²)``, with ``m₀`` the model point nearest the camera: a
-    small non-rigid change of the shape that a rigid registration can only absorb.
-
-    Returns
-    -------
-    (data_points, bump, front_mri)
-        The deformed data (camera mm), the bump height as a function of model points
-        (LPS mm → mm), and ``m₀``.
+    """Push the problem's gland data (within 2 mm of the true surface) along the normal by a Gaussian
+    bump centred on the model point nearest the camera: ``(data_points, bump(points_mri), front_mri)``.
     """
     from scipy.spatial import cKDTree
 
