@@ -262,7 +262,7 @@ def test_real_laparoscope_corners_triangulate_onto_the_board(frame):
     """Real picks: the 140 detected corners of a 3 mm board, 8-13 cm from a 4.8 mm-baseline laparoscope."""
     from conftest import shared
     from ralpmr.register.points import register_points
-    from ralpmr.register.robot import board_corner_positions
+    from ralpmr.calibrate.robot import board_corner_positions
 
     folder = shared("laparoscope-stereo-chessboard-14x10")
     cal = laparoscope_calibration(folder)

@@ -12,7 +12,7 @@ from ralpmr.errors import InputDataError
 from ralpmr.io.atomic import to_json
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, save_calibration
 from ralpmr.projection import project_stereo
-from ralpmr.register.robot import (
+from ralpmr.calibrate.robot import (
     board_corner_positions,
     board_pose_from_image,
     calibrate_probing,

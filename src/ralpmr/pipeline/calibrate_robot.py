@@ -8,7 +8,7 @@ Two ways (see ``docs/landmarks.md`` for the CSV columns):
 * :func:`calibrate_robot_video` — a tool point picked in the left and right images in several
   poses is triangulated and paired with its robot-frame positions.
 
-The solving is :mod:`ralpmr.register.robot`'s (pure functions on arrays); this module does the
+The solving is :mod:`ralpmr.calibrate.robot`'s (pure functions on arrays); this module does the
 input validation, the image loop and the triangulation of picked pixels.
 """
 
@@ -74,8 +74,8 @@ def read_board_pose(path) -> dict[int, np.ndarray]:
 
 
 def _robot_points(table, robot_units: str) -> np.ndarray:
+    from ..calibrate.robot import robot_units_scale
     from ..register.landmarks import require_complete
-    from ..register.robot import robot_units_scale
 
     return require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
 
@@ -123,8 +123,8 @@ def board_poses_from_images(images, calibration, board: str | None, square_mm: f
     """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
     import cv2
 
+    from ..calibrate.robot import board_pose_from_image
     from ..io.calibration import load_calibration
-    from ..register.robot import board_pose_from_image
 
     if not calibration:
         raise InputDataError("--board-image needs --calibration C to find the board's pose")
@@ -163,8 +163,8 @@ def calibrate_robot_probe(
 
     Without a board pose (*board_images* or *board_pose*) only ``T_robot_to_board`` is found.
     """
+    from ..calibrate.robot import calibrate_probing
     from ..register.landmarks import read_point_table
-    from ..register.robot import calibrate_probing
 
     t0 = time.perf_counter()
     table = read_point_table(
@@ -227,8 +227,8 @@ def calibrate_robot_video(
     max_reprojection_px: float | None = None,
 ) -> dict:
     """Video-based calibration from ``TOOL.csv``; the ``robot_calibration.json`` content."""
+    from ..calibrate.robot import calibrate_video
     from ..register.landmarks import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
-    from ..register.robot import calibrate_video
 
     t0 = time.perf_counter()
     table = read_point_table(tool_csv, required=ROBOT_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)

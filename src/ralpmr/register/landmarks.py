@@ -22,7 +22,7 @@ from ..io.calibration import StereoCalibration, load_calibration
 from ..log import get_logger
 from ..transforms import apply_transform, transform_to_list
 from .points import check_configuration, check_units, expected_tre, register_points
-from .triangulation import epipolar_distance_px, triangulate_pixels
+from ..stereo.triangulation import epipolar_distance_px, triangulate_pixels
 
 log = get_logger("register.landmarks")
 

@@ -29,8 +29,8 @@ import numpy as np
 
 from ..errors import InputDataError
 from ..io.calibration import StereoCalibration
+from ..register.points import check_configuration, check_units, register_points
 from ..transforms import apply_transform, invert_transform, make_transform, transform_to_list
-from .points import check_configuration, check_units, register_points
 
 #: Robot position units understood by :func:`robot_units_scale`.
 ROBOT_UNITS = {"mm": 1.0, "m": 1000.0, "cm": 10.0}
