@@ -1,23 +1,11 @@
-"""Robot-to-camera ("slave") calibration of a surgical robot's instrument arm.
+"""Robot-to-camera ("slave") calibration of a surgical robot's instrument arm (``docs/landmarks.md``).
 
-Two routes, after the first da Vinci AR paper (``000_*``, section 3.2):
-
-probing
-    The closed instrument tip touches known inner corners of the calibration
-    board; each touch pairs the tip in the robot frame (from the kinematics)
-    with the corner in the board frame.  The pairs give ``T_robot_to_board``;
-    with the board's pose in the left camera (from an image of it and the
-    stereo calibration) they give ``T_robot_to_camera``.  The board may be
-    moved between groups of touches ("views"), each with its own pose.
-video
-    A point on the instrument is picked in the left and right images in
-    several poses and triangulated into the left camera frame; paired with the
-    same point's robot-frame positions it gives ``T_robot_to_camera`` directly.
-
-Both fit a rigid transform (:func:`ralpmr.register.points.register_points`,
-with outlier detection) and report the error of every pair and overall.
-The transform holds while the endoscope does not move relative to the robot
-base; recalibrate after moving it.
+Two routes, after the first da Vinci AR paper (``000_*``, section 3.2): *probing*, the closed
+tip touching known inner corners of the calibration board (robot frame ↔ board frame, then the
+board's pose in the left camera; the board may move between views), and *video*, a point on the
+instrument picked in both images in several poses (robot frame ↔ triangulated camera points).
+Both fit :func:`ralpmr.register.points.register_points` with outlier detection.  The transform
+holds while the endoscope does not move relative to the robot base.
 """
 
 from __future__ import annotations
@@ -47,8 +35,7 @@ def robot_units_scale(units: str) -> float:
 def board_corner_positions(inner_corners: tuple[int, int], square_mm: float) -> np.ndarray:
     """Inner-corner positions in the board frame (mm), in OpenCV's detection order.
 
-    Corner ``k`` is at ``((k % cols) · s, (k // cols) · s, 0)``: origin at the first
-    inner corner, x along the columns, y along the rows, z into the board
+    Corner ``k`` is at ``((k % cols) · s, (k // cols) · s, 0)``
     (:func:`ralpmr.stereo.calibrate.board_object_points` as float64).
     """
     from ..stereo.calibrate import board_object_points
@@ -64,18 +51,13 @@ class BoardPose:
 
     Attributes
     ----------
-    T_board_to_camera
-        4x4, board frame mm → left camera mm.
-    reprojection_rms_px
-        RMS distance of the detected corners from the corners reprojected with the pose.
+    T_board_to_camera, reprojection_rms_px
+        Board frame mm → left camera mm, and the RMS reprojection error of the corners.
     origin_px
-        Pixel of the board-frame origin: check it is the corner the probing
-        treated as (0, 0).
+        Pixel of the board-frame origin (check it is the corner probed as (0, 0)).
     origin_by_colour
-        True when the origin was fixed by the colour of the outer corner square
-        (the end where it is black); False for boards whose ends look alike
-        (cols + rows even), where the first row of corners runs left to right
-        in the image.
+        The origin is the end whose outer corner square is black; False for boards whose ends look
+        alike (cols + rows even): there the first row of corners runs left to right in the image.
     """
 
     T_board_to_camera: np.ndarray
@@ -85,13 +67,8 @@ class BoardPose:
 
 
 def _board_origin(img, corners, pose, pattern, square_mm: float, solve, intrinsics):
-    """Corner order (and pose) with the origin at the board's black-cornered end.
-
-    OpenCV may start the corner order at either end of the board.  Make the origin the
-    end whose outer corner square is black, so probing has a physical origin; boards
-    whose two ends look alike get the image rule of ralpmr.stereo.calibrate (the first
-    row of corners runs left to right in the image).  Returns the corners, the pose
-    ``(rvec, tvec, rms)`` and whether the board's ends look alike.
+    """The corners and pose ``(rvec, tvec, rms)`` with the origin at the board's black-cornered end,
+    and whether the ends look alike (then the image rule of :mod:`ralpmr.stereo.calibrate`).
     """
     import cv2
 
@@ -127,26 +104,18 @@ def board_pose_from_image(
     camera: str = "left",
     source: str | None = None,
 ) -> BoardPose:
-    """Detect the checkerboard in an image and estimate its pose in the left camera frame.
+    """Detect the checkerboard in an image of the *camera* and estimate its pose in the left camera frame.
 
-    The board frame is that of :func:`board_corner_positions`.  Its origin is the
-    inner corner at the end of the board whose outer corner square is black
-    (on boards with ``cols + rows`` odd the two ends differ in colour; on others,
-    whose ends look alike, it is the end from which the first row of corners runs
-    left to right in the image, see ``BoardPose.origin_by_colour``).
+    The board frame is :func:`board_corner_positions`'s, origin as :class:`BoardPose` says.
 
     Parameters
     ----------
     image
-        ``(H, W)`` or ``(H, W, 3)`` uint8 image from the *camera* of the stereo endoscope.
+        ``(H, W)`` or ``(H, W, 3)`` uint8 image.
     calib
-        The stereo calibration (its intrinsics, and ``R, T`` for a right image).
-    inner_corners
-        ``(cols, rows)`` inner corners of the board.
-    square_mm
-        Square side, mm.
-    camera
-        ``"left"`` or ``"right"``; a right-image pose is returned in the left frame.
+        The stereo calibration (a right image's pose is returned in the left frame).
+    inner_corners, square_mm
+        ``(cols, rows)`` inner corners and the square side (mm).
     source
         Name of the image file, for messages.
 
@@ -202,21 +171,11 @@ def board_pose_from_image(
 
 @dataclass
 class RobotCalibration:
-    """Result of a slave calibration.
+    """Result of a slave calibration (``method`` ``"probe"`` or ``"video"``).
 
-    Attributes
-    ----------
-    method
-        ``"probe"`` or ``"video"``.
-    T_robot_to_camera
-        4x4 robot frame mm → left camera mm (None when probing had no board pose).
-    T_robot_to_board
-        ``{view: 4x4}`` robot → board for each probed view (probing only).
-    errors_mm
-        ``(N,)`` distance of each pair under the fitted transform, in the camera
-        frame (or the board frame when there is no camera transform).
-    inliers
-        ``(N,)`` pairs used in the fit.
+    ``T_robot_to_camera`` is None when probing had no board pose; ``T_robot_to_board`` holds the
+    probed views' transforms; ``errors_mm`` each pair's distance under the fit, in ``errors_frame``;
+    ``inliers`` the pairs used.
     """
 
     method: str
@@ -261,6 +220,14 @@ class RobotCalibration:
         }
 
 
+def _calibration(method, reg, T_robot_to_camera, T_robot_to_board, errors_frame, notes, t0) -> RobotCalibration:
+    """The :class:`RobotCalibration` of the point registration *reg*."""
+    errors, inliers, seconds = reg.residuals_mm, reg.inliers, time.perf_counter() - t0
+    return RobotCalibration(
+        method, T_robot_to_camera, errors, inliers, T_robot_to_board, errors_frame, notes + reg.notes, seconds
+    )
+
+
 def _views_array(views, n: int) -> np.ndarray:
     if views is None:
         return np.zeros(n, dtype=int)
@@ -297,26 +264,20 @@ def calibrate_probing(
 
     Parameters
     ----------
-    tip_robot
-        ``(N, 3)`` tool-tip positions in the robot frame, mm.
-    corner_board
-        ``(N, 3)`` the touched corners in the board frame, mm.
+    tip_robot, corner_board
+        ``(N, 3)`` tool-tip positions in the robot frame and the touched corners in the board frame (mm).
     board_to_camera
-        The board pose in the left camera: a 4x4 ``T_board_to_camera`` for a
-        single view or ``{view: 4x4}``; None to fit only ``T_robot_to_board``.
+        ``T_board_to_camera`` (4x4) or ``{view: 4x4}``; None to fit only ``T_robot_to_board``.
     views
-        ``(N,)`` integer view of each touch (the board moved between views);
-        None for a single view.
-    outliers
-        Outlier detection (see :func:`ralpmr.register.points.register_points`).
-    path
-        Source file, for messages.
+        ``(N,)`` view of each touch (the board moved between views), or None for one view.
+    outliers, path
+        As for :func:`~ralpmr.register.points.register_points`; the source file, for messages.
 
     Returns
     -------
     RobotCalibration
-        ``T_robot_to_board`` per view with enough touches (≥ 3, not collinear),
-        and ``T_robot_to_camera`` fitted to all touches mapped into the camera.
+        ``T_robot_to_board`` per view with ≥ 3 non-collinear touches, and ``T_robot_to_camera``
+        fitted to all touches mapped into the camera.
     """
     t0 = time.perf_counter()
     robot = np.asarray(tip_robot, dtype=float).reshape(-1, 3)
@@ -346,46 +307,17 @@ def calibrate_probing(
         if not per_view:
             check_configuration(board, "probed corners", path=path)
         ((view, reg),) = per_view.items()
-        return RobotCalibration(
-            "probe",
-            None,
-            reg.residuals_mm,
-            reg.inliers,
-            {view: reg.T},
-            "board",
-            notes + reg.notes,
-            time.perf_counter() - t0,
-        )
+        return _calibration("probe", reg, None, {view: reg.T}, "board", notes, t0)
     cam = _board_to_camera_points(board, v, board_to_camera, path)
     check_configuration(cam, "probed corners", path=path)
     check_units(robot, cam, "robot", "board", path=path)
     reg = register_points(robot, cam, outliers=outliers)
-    return RobotCalibration(
-        "probe",
-        reg.T,
-        reg.residuals_mm,
-        reg.inliers,
-        {k: r.T for k, r in per_view.items()},
-        "camera",
-        notes + reg.notes,
-        time.perf_counter() - t0,
-    )
+    return _calibration("probe", reg, reg.T, {k: r.T for k, r in per_view.items()}, "camera", notes, t0)
 
 
 def calibrate_video(tip_robot, tip_camera, *, outliers: str = "ransac", path=None) -> RobotCalibration:
-    """Video-based slave calibration from a tool point seen in several poses.
-
-    Parameters
-    ----------
-    tip_robot
-        ``(N, 3)`` positions of the tool point in the robot frame, mm.
-    tip_camera
-        ``(N, 3)`` the same point triangulated into the left camera frame, mm
-        (:func:`ralpmr.register.landmarks.triangulate_pixels`).
-    outliers
-        Outlier detection (see :func:`ralpmr.register.points.register_points`).
-    path
-        Source file, for messages.
+    """Video-based slave calibration: ``(N, 3)`` tool-point positions in the robot frame and the same
+    point triangulated into the left camera (:func:`ralpmr.stereo.triangulation.triangulate_pixels`).
     """
     t0 = time.perf_counter()
     robot = np.asarray(tip_robot, dtype=float).reshape(-1, 3)
@@ -394,6 +326,4 @@ def calibrate_video(tip_robot, tip_camera, *, outliers: str = "ransac", path=Non
     check_configuration(cam, "camera points", path=path)
     check_units(robot, cam, "robot", "camera", path=path)
     reg = register_points(robot, cam, outliers=outliers)
-    return RobotCalibration(
-        "video", reg.T, reg.residuals_mm, reg.inliers, {}, "camera", list(reg.notes), time.perf_counter() - t0
-    )
+    return _calibration("video", reg, reg.T, {}, "camera", [], t0)

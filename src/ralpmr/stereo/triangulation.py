@@ -1,8 +1,5 @@
-"""Stereo triangulation of picked left/right pixel pairs (left camera frame, mm).
-
-Pure geometry on a :class:`ralpmr.io.calibration.StereoCalibration`: undistorted epipolar
-distances and a DLT triangulation refined by Gauss–Newton on the reprojection error; the
-landmark and robot-calibration readers build on it.
+"""Stereo triangulation of picked left/right pixel pairs (left camera frame, mm): undistorted
+epipolar distances, and a DLT triangulation refined by Gauss–Newton on the reprojection error.
 """
 
 from __future__ import annotations
@@ -34,26 +31,16 @@ def epipolar_distance_px(calib: StereoCalibration, left_uv, right_uv) -> np.ndar
 
 
 def triangulate_pixels(calib: StereoCalibration, left_uv, right_uv, *, iterations: int = 10):
-    """Triangulate left/right pixel pairs into the left camera frame.
+    """Triangulate left/right pixel pairs ``(N, 2)`` into the left camera frame.
 
-    A linear (DLT) triangulation on undistorted normalised coordinates, refined
-    by Gauss–Newton on the distorted pixel reprojection error in both images.
-
-    Parameters
-    ----------
-    calib
-        The stereo calibration (``x_right = R x_left + T``, mm).
-    left_uv, right_uv
-        ``(N, 2)`` picked pixels.
-    iterations
-        Gauss–Newton steps.
+    A DLT on undistorted normalised coordinates, refined by *iterations* Gauss–Newton steps on the
+    distorted pixel reprojection error in both images (``x_right = R x_left + T``, mm).
 
     Returns
     -------
-    points : numpy.ndarray
-        ``(N, 3)`` points in the left camera frame, mm.
-    reprojection_px : numpy.ndarray
-        ``(N, 2)`` distance of the reprojected point from the left and the right pick.
+    points, reprojection_px
+        ``(N, 3)`` left-camera mm, and ``(N, 2)`` distance of each reprojection from the left and
+        the right pick.
     """
     luv = np.asarray(left_uv, dtype=float).reshape(-1, 2)
     ruv = np.asarray(right_uv, dtype=float).reshape(-1, 2)
