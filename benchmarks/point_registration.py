@@ -77,7 +77,9 @@ def outliers(trials: int, rng) -> None:
 def phantom(folder: Path, rng) -> None:
     from ralpmr.io.calibration import load_calibration
     from ralpmr.projection import project_stereo
-    from ralpmr.register.landmarks import LandmarkPairs, PointTable, register_landmarks, triangulate_pixels
+    from ralpmr.io.point_table import PointTable
+    from ralpmr.register.landmarks import LandmarkPairs, register_landmarks
+    from ralpmr.stereo.triangulation import triangulate_pixels
 
     truth = json.loads((folder / "truth" / "truth.json").read_text())
     T_true = np.asarray(truth["T_mri_to_camera"], float)

@@ -12,13 +12,9 @@ from ralpmr.errors import InputDataError
 from ralpmr.io.atomic import to_json
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, save_calibration
 from ralpmr.projection import project_stereo
-from ralpmr.register.landmarks import (
-    epipolar_distance_px,
-    read_landmarks,
-    read_point_table,
-    register_case_from_landmarks,
-    triangulate_pixels,
-)
+from ralpmr.io.point_table import read_point_table
+from ralpmr.register.landmarks import read_landmarks, register_case_from_landmarks
+from ralpmr.stereo.triangulation import epipolar_distance_px, triangulate_pixels
 from ralpmr.transforms import (
     R_LPS_TO_CAMERA_PRIOR,
     apply_transform,

@@ -167,7 +167,7 @@ def tool_track(rng, n=15):
 
 
 def test_video_calibration_with_outlier():
-    from ralpmr.register.landmarks import triangulate_pixels
+    from ralpmr.stereo.triangulation import triangulate_pixels
 
     rng = np.random.default_rng(2)
     robot, cam = tool_track(rng)
@@ -262,7 +262,7 @@ def test_board_pose_on_a_real_laparoscope_image():
     from scipy.spatial import cKDTree
     from test_landmarks import laparoscope_calibration
 
-    from ralpmr.register.landmarks import triangulate_pixels
+    from ralpmr.stereo.triangulation import triangulate_pixels
 
     folder = shared("laparoscope-stereo-chessboard-14x10")
     cal = laparoscope_calibration(folder)

@@ -75,7 +75,7 @@ def read_board_pose(path) -> dict[int, np.ndarray]:
 
 def _robot_points(table, robot_units: str) -> np.ndarray:
     from ..calibrate.robot import robot_units_scale
-    from ..register.landmarks import require_complete
+    from ..io.point_table import require_complete
 
     return require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
 
@@ -90,7 +90,7 @@ def _units_hint(exc: InputDataError, units: str) -> InputDataError:
 
 def _board_points(table, square_mm: float | None) -> np.ndarray:
     """Board-frame corner positions (mm) of the probe rows."""
-    from ..register.landmarks import require_complete
+    from ..io.point_table import require_complete
 
     if table.has(("board_x", "board_y")):
         if "board_z" not in table.columns:
@@ -109,7 +109,7 @@ def _board_points(table, square_mm: float | None) -> np.ndarray:
 
 
 def _views(table) -> np.ndarray | None:
-    from ..register.landmarks import require_complete
+    from ..io.point_table import require_complete
 
     if "view" not in table.columns:
         return None
@@ -164,7 +164,7 @@ def calibrate_robot_probe(
     Without a board pose (*board_images* or *board_pose*) only ``T_robot_to_board`` is found.
     """
     from ..calibrate.robot import calibrate_probing
-    from ..register.landmarks import read_point_table
+    from ..io.point_table import read_point_table
 
     t0 = time.perf_counter()
     table = read_point_table(
@@ -193,13 +193,8 @@ def calibrate_robot_probe(
 def _camera_points(table, calibration, max_reprojection_px: float | None):
     """Left-camera points (mm) of the rows and the reprojection error of the picked pixel pairs."""
     from ..io.calibration import load_calibration
-    from ..register.landmarks import (
-        CAMERA_COLUMNS,
-        MAX_REPROJECTION_PX,
-        PIXEL_COLUMNS,
-        camera_or_pixel_rows,
-        pixel_pairs_to_camera,
-    )
+    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, camera_or_pixel_rows
+    from ..register.landmarks import MAX_REPROJECTION_PX, pixel_pairs_to_camera
 
     cam_rows, pix_rows = camera_or_pixel_rows(table)
     cam = np.full((len(table), 3), np.nan)
@@ -228,7 +223,7 @@ def calibrate_robot_video(
 ) -> dict:
     """Video-based calibration from ``TOOL.csv``; the ``robot_calibration.json`` content."""
     from ..calibrate.robot import calibrate_video
-    from ..register.landmarks import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
+    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
 
     t0 = time.perf_counter()
     table = read_point_table(tool_csv, required=ROBOT_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
