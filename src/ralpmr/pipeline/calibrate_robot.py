@@ -8,7 +8,7 @@ Two ways (see ``docs/landmarks.md`` for the CSV columns):
 * :func:`calibrate_robot_video` — a tool point picked in the left and right images in several
   poses is triangulated and paired with its robot-frame positions.
 
-The solving is :mod:`ralpmr.register.robot`'s (pure functions on arrays); this module does the
+The solving is :mod:`ralpmr.calibrate.robot`'s (pure functions on arrays); this module does the
 input validation, the image loop and the triangulation of picked pixels.
 """
 
@@ -74,8 +74,8 @@ def read_board_pose(path) -> dict[int, np.ndarray]:
 
 
 def _robot_points(table, robot_units: str) -> np.ndarray:
-    from ..register.landmarks import require_complete
-    from ..register.robot import robot_units_scale
+    from ..calibrate.robot import robot_units_scale
+    from ..io.point_table import require_complete
 
     return require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
 
@@ -90,7 +90,7 @@ def _units_hint(exc: InputDataError, units: str) -> InputDataError:
 
 def _board_points(table, square_mm: float | None) -> np.ndarray:
     """Board-frame corner positions (mm) of the probe rows."""
-    from ..register.landmarks import require_complete
+    from ..io.point_table import require_complete
 
     if table.has(("board_x", "board_y")):
         if "board_z" not in table.columns:
@@ -109,7 +109,7 @@ def _board_points(table, square_mm: float | None) -> np.ndarray:
 
 
 def _views(table) -> np.ndarray | None:
-    from ..register.landmarks import require_complete
+    from ..io.point_table import require_complete
 
     if "view" not in table.columns:
         return None
@@ -123,8 +123,8 @@ def board_poses_from_images(images, calibration, board: str | None, square_mm: f
     """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
     import cv2
 
+    from ..calibrate.robot import board_pose_from_image
     from ..io.calibration import load_calibration
-    from ..register.robot import board_pose_from_image
 
     if not calibration:
         raise InputDataError("--board-image needs --calibration C to find the board's pose")
@@ -163,8 +163,8 @@ def calibrate_robot_probe(
 
     Without a board pose (*board_images* or *board_pose*) only ``T_robot_to_board`` is found.
     """
-    from ..register.landmarks import read_point_table
-    from ..register.robot import calibrate_probing
+    from ..calibrate.robot import calibrate_probing
+    from ..io.point_table import read_point_table
 
     t0 = time.perf_counter()
     table = read_point_table(
@@ -193,13 +193,8 @@ def calibrate_robot_probe(
 def _camera_points(table, calibration, max_reprojection_px: float | None):
     """Left-camera points (mm) of the rows and the reprojection error of the picked pixel pairs."""
     from ..io.calibration import load_calibration
-    from ..register.landmarks import (
-        CAMERA_COLUMNS,
-        MAX_REPROJECTION_PX,
-        PIXEL_COLUMNS,
-        camera_or_pixel_rows,
-        pixel_pairs_to_camera,
-    )
+    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, camera_or_pixel_rows
+    from ..register.landmarks import MAX_REPROJECTION_PX, pixel_pairs_to_camera
 
     cam_rows, pix_rows = camera_or_pixel_rows(table)
     cam = np.full((len(table), 3), np.nan)
@@ -227,8 +222,8 @@ def calibrate_robot_video(
     max_reprojection_px: float | None = None,
 ) -> dict:
     """Video-based calibration from ``TOOL.csv``; the ``robot_calibration.json`` content."""
-    from ..register.landmarks import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
-    from ..register.robot import calibrate_video
+    from ..calibrate.robot import calibrate_video
+    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
 
     t0 = time.perf_counter()
     table = read_point_table(tool_csv, required=ROBOT_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)

@@ -9,37 +9,35 @@ from scipy import ndimage
 
 from ..transforms import apply_transform
 from ._cloud import NeighbourGrid, scale_of
+from ._step import skew
 from .options import ObjectiveOptions
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Batched cross-product matrices [v]_x of (N, 3) vectors → (N, 3, 3)."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
 
 
 def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.ndarray:
     """d x' / d params of x' = exp(s) R(ω)(x − c) + c + t at 0, for (N, 3) camera points → (N, 3, 6|7)."""
     v = x - pivot
     J = np.zeros((len(x), 3, 7 if similarity else 6))
-    J[:, :, :3] = -_skew(v)
+    J[:, :, :3] = -skew(v)
     J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = 1.0
     if similarity:
         J[:, :, 6] = v
     return J
 
 
-class Footprint:
-    """Where the data is seen in the image: an occupancy grid over (x/z, y/z).
+def _soft_weights(dist: np.ndarray, sig2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian weights of each query's candidates (rows sum to 1), and the queries with none near."""
+    far = ~np.isfinite(dist[:, 0])
+    dist[far] = 0.0
+    w = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
+    w /= w.sum(axis=1, keepdims=True)
+    return w, far
 
-    Coverage only asks for data where data could have been seen; model points
-    that project outside it (cropped by the central region, or off the
-    reconstruction's valid area) are not counted as uncovered.  :meth:`weight`
-    fades from 0 at the edge to 1 two cells inside, so that the objective stays
-    continuous as model points cross the edge.
+
+class Footprint:
+    """Where the data is seen in the image: an occupancy grid over (x/z, y/z), and its depth.
+
+    Coverage asks for data only where data could have been seen; :meth:`weight` fades from 0 at
+    the edge to 1 two cells inside, so that the objective stays continuous.
     """
 
     def __init__(self, data_points: np.ndarray, cell_mm: float, min_count: int = 2, fade_cells: float = 2.0):
@@ -104,7 +102,7 @@ class Level:
 
     The visible model weight that normalises coverage (``n_vis0``, taken at a reference pose
     so that costs compare across starts, see :meth:`visible_weight`) is an explicit argument
-    of :meth:`evaluate`; the level itself holds no state that an evaluation changes.
+    of :meth:`terms`; the level itself holds no state that an evaluation changes.
     """
 
     def __init__(
@@ -120,11 +118,9 @@ class Level:
         cell_mm: float,
         n_neighbours: int,
         occlusion_mm: float,
-        weights: np.ndarray | None = None,
     ):
         self.m, self.n, self.d = model, normals, data
         self.mn = np.hstack([np.asarray(model, dtype=float), np.asarray(normals, dtype=float)])
-        self.mw = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=float)
         self.mgrid = NeighbourGrid(model, cell_mm, n_neighbours, 3.0 * sigma)
         self.dgrid = NeighbourGrid(data, cell_mm, max(3, n_neighbours // 2), 3.0 * sigma)
         self.footprint = footprint
@@ -155,7 +151,7 @@ class Level:
         R = T[:3, :3] / s
         y = self.m @ (s * R).T + T[:3, 3]
         ny = self.n @ R.T
-        return y, ny, self.visibility(y, ny) * self.mw
+        return y, ny, self.visibility(y, ny)
 
     def visible_weight(self, T: np.ndarray) -> float:
         """The visible model weight at *T* (at least 1): the coverage normaliser ``n_vis0``."""
@@ -170,11 +166,7 @@ class Level:
         sig2 = self.sigma**2
         q = ((self.d - t) @ R) / s
         dist, idx = self.mgrid.query(q)
-        dist = dist * s
-        far_p = ~np.isfinite(dist[:, 0])
-        dist[far_p] = 0.0
-        a = np.exp(-(dist**2 - dist.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
-        a /= a.sum(axis=1, keepdims=True)
+        a, far_p = _soft_weights(dist * s, sig2)
         # one gather of points and normals together (the same sums as two)
         mean_mn = np.einsum("nk,nkj->nj", a, self.mn[idx])
         ybar = mean_mn[:, :3] @ (s * R).T + t
@@ -203,10 +195,7 @@ class Level:
         lam_c = self.objective.coverage_tangential_weight
         if len(yv):
             dc, jc = self.dgrid.query(yv)
-            far_c = ~np.isfinite(dc[:, 0])
-            dc[far_c] = 0.0
-            b = np.exp(-(dc**2 - dc.min(axis=1, keepdims=True) ** 2) / (2 * sig2))
-            b /= b.sum(axis=1, keepdims=True)
+            b, far_c = _soft_weights(dc, sig2)
             dbar = np.einsum("nk,nki->ni", b, self.d[jc])
             deltac = yv - dbar
             nv = ny[vis]
@@ -252,21 +241,6 @@ class Level:
             r = np.concatenate([r, [k * np.log(terms.scale)]])
             J = np.concatenate([J, rs])
         return r, J
-
-    def evaluate(self, T: np.ndarray, n_vis0: float, need_jacobian: bool = True):
-        """Robust cost, weighted residuals and their Jacobian at pose *T* (:meth:`terms` + :meth:`linearise`).
-
-        Returns
-        -------
-        (cost, residuals, Jacobian, pivot)
-            Residuals and Jacobian are None when not *need_jacobian*.  The pivot is the model
-            centre in the camera frame, about which the parameters turn.
-        """
-        t = self.terms(T, n_vis0)
-        if not need_jacobian:
-            return t.cost, None, None, t.pivot
-        r, J = self.linearise(t)
-        return t.cost, r, J, t.pivot
 
     def _weighted_residuals(self, prox, cov, pivot):
         """IRLS residuals (with the Welsch weights) and their Jacobians, proximity then coverage."""

@@ -1,217 +1,43 @@
 """Landmark registration: MRI points paired with points picked on the stereo endoscope.
 
-A user picks the same anatomical landmark on the MRI (patient LPS mm) and on the
-endoscope, either as a point already in the left camera frame or as a pixel in
-the left and in the right image; the pixel pair is triangulated with the stereo
-calibration.  The pairs then go through :func:`ralpmr.register.points.register_points`.
-The CSV format is documented in ``docs/landmarks.md``.
-
-Row numbers in messages and in ``registration.json`` are line numbers of the CSV
-file (the header is row 1), the numbers a spreadsheet shows.
+Each landmark is picked on the MRI (LPS mm) and on the endoscope, as a left-camera point or as a
+left and a right pixel (triangulated with the stereo calibration); the pairs go through
+:func:`ralpmr.register.points.register_points`.  The CSV format is in ``docs/landmarks.md``; row
+numbers are the CSV's line numbers (header = 1), as a spreadsheet shows them.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
+from ..io.point_table import (
+    CAMERA_COLUMNS,
+    PIXEL_COLUMNS,
+    PointTable,
+    camera_or_pixel_rows,
+    read_point_table,
+    require_complete,
+)
 from ..log import get_logger
+from ..stereo.triangulation import epipolar_distance_px, triangulate_pixels
 from ..transforms import apply_transform, transform_to_list
 from .points import check_configuration, check_units, expected_tre, register_points
-from .triangulation import epipolar_distance_px, triangulate_pixels
 
 log = get_logger("register.landmarks")
 
 MRI_COLUMNS = ("mri_x", "mri_y", "mri_z")
-CAMERA_COLUMNS = ("cam_x", "cam_y", "cam_z")
-PIXEL_COLUMNS = ("left_u", "left_v", "right_u", "right_v")
-#: A picked left/right pair whose triangulated point reprojects farther than this
-#: from either pick (px) does not show the same point in both images.
+#: A left/right pick reprojecting farther than this (px) from either pick is not one point.
 MAX_REPROJECTION_PX = 4.0
-#: Nearer than this to the lens (mm) a camera-frame point is not physical for an
-#: endoscope; such depths are what metres look like when mm are expected.
+#: A camera point nearer than this (mm) is not physical: it is what metres look like as mm.
 MIN_DEPTH_MM = 1.0
-
-
-# ----------------------------------------------------------------------------- CSV
-
-
-@dataclass
-class PointTable:
-    """Numeric columns of a point CSV, one entry per data row.
-
-    Attributes
-    ----------
-    path
-        The CSV file.
-    rows
-        ``(N,)`` line number of each data row (header = 1).
-    labels
-        The ``label`` column ('' when absent).
-    columns
-        Lower-case column name → ``(N,)`` float array, NaN where the cell is blank.
-    """
-
-    path: Path
-    rows: np.ndarray
-    labels: list[str]
-    columns: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def has(self, names) -> bool:
-        return all(n in self.columns for n in names)
-
-    def filled(self, names) -> np.ndarray:
-        """``(N,)`` mask of rows where every column in *names* has a value."""
-        if not self.has(names):
-            return np.zeros(len(self), bool)
-        return np.all(np.isfinite(self.stack(names)), axis=1)
-
-    def stack(self, names) -> np.ndarray:
-        """``(N, len(names))`` array of the named columns."""
-        return np.stack([self.columns[n] for n in names], axis=1)
-
-    def row_name(self, i: int) -> str:
-        lab = self.labels[i]
-        return f"row {int(self.rows[i])}" + (f" ({lab})" if lab else "")
-
-
-def read_point_table(path: str | os.PathLike, *, required=(), optional=()) -> PointTable:
-    """Read a CSV of numeric point columns (header row, ``#`` comments).
-
-    Cells are comma-separated, or semicolon-separated when the header has
-    semicolons and no commas; numbers use a decimal point.
-
-    Parameters
-    ----------
-    path
-        The CSV file.
-    required
-        Column names that must be in the header.
-    optional
-        Further numeric column names to read when present; other columns,
-        apart from ``label``, are ignored.
-
-    Raises
-    ------
-    InputDataError
-        Unreadable file, missing columns, or a cell that is not a number, naming the row.
-    """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputDataError("CSV file not found", path=path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputDataError(f"cannot read CSV ({exc})", path=path) from None
-    lines = [
-        (i + 1, line) for i, line in enumerate(text.splitlines()) if line.strip() and not line.lstrip().startswith("#")
-    ]
-    if not lines:
-        raise InputDataError("CSV is empty (expected a header row and one row per point)", path=path)
-    # Spreadsheets in comma-decimal locales save semicolon-separated "CSV".
-    delimiter = ";" if ";" in lines[0][1] and "," not in lines[0][1] else ","
-    try:
-        parsed = list(csv.reader([line for _, line in lines], delimiter=delimiter, skipinitialspace=True))
-    except csv.Error as exc:
-        raise InputDataError(f"not a valid CSV ({exc})", path=path) from None
-    header = [h.strip().lower() for h in parsed[0]]
-    missing = [c for c in required if c not in header]
-    if missing:
-        raise InputDataError(
-            f"CSV header (row {lines[0][0]}) lacks column(s) {', '.join(missing)}; "
-            f"it has {', '.join(header) or 'nothing'}",
-            path=path,
-        )
-    wanted = [c for c in dict.fromkeys([*required, *optional]) if c in header]
-    col_index = {c: header.index(c) for c in wanted}
-    label_index = header.index("label") if "label" in header else None
-    rows, labels = [], []
-    values: dict[str, list] = {c: [] for c in wanted}
-    for (line_no, _), cells in zip(lines[1:], parsed[1:]):
-        rows.append(line_no)
-        cells = [c.strip() for c in cells]
-        if len(cells) > len(header):
-            raise InputDataError(f"row {line_no} has {len(cells)} cells but the header has {len(header)}", path=path)
-        cells += [""] * (len(header) - len(cells))
-        labels.append(cells[label_index] if label_index is not None else "")
-        for c, j in col_index.items():
-            cell = cells[j]
-            if cell == "":
-                values[c].append(np.nan)
-                continue
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputDataError(f"row {line_no}: {c} = {cell!r} is not a number", path=path) from None
-            if not np.isfinite(v):
-                raise InputDataError(f"row {line_no}: {c} = {cell!r} is not a finite number", path=path)
-            values[c].append(v)
-    return PointTable(path, np.asarray(rows, dtype=int), labels, {c: np.asarray(v, float) for c, v in values.items()})
-
-
-def require_complete(table: PointTable, names, what: str) -> np.ndarray:
-    """The ``(N, k)`` columns *names*, refusing a row where any of them is blank."""
-    if not table.has(names):
-        raise InputDataError(f"CSV lacks the {what} columns {', '.join(names)}", path=table.path)
-    arr = table.stack(names)
-    bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
-    if len(bad):
-        i = int(bad[0])
-        blank = [n for n, v in zip(names, arr[i]) if not np.isfinite(v)]
-        raise InputDataError(f"{table.row_name(i)}: {what} column(s) {', '.join(blank)} are blank", path=table.path)
-    return arr
-
-
-def camera_or_pixel_rows(table: PointTable) -> tuple[np.ndarray, np.ndarray]:
-    """Which rows give a camera-frame point and which a left/right pixel pair.
-
-    Returns
-    -------
-    (cam_rows, pixel_rows)
-        Boolean ``(N,)`` masks, disjoint and together covering every row.
-
-    Raises
-    ------
-    InputDataError
-        A row with neither, both, or only part of one, naming the row.
-    """
-    cam_any = np.zeros(len(table), bool)
-    pix_any = np.zeros(len(table), bool)
-    for names, mask in ((CAMERA_COLUMNS, cam_any), (PIXEL_COLUMNS, pix_any)):
-        for n in names:
-            if n in table.columns:
-                mask |= np.isfinite(table.columns[n])
-    cam_full, pix_full = table.filled(CAMERA_COLUMNS), table.filled(PIXEL_COLUMNS)
-    for i in range(len(table)):
-        if cam_any[i] and pix_any[i]:
-            raise InputDataError(
-                f"{table.row_name(i)} gives both a camera point and pixels; give one of them", path=table.path
-            )
-        if cam_any[i] and not cam_full[i]:
-            raise InputDataError(f"{table.row_name(i)}: give all of {', '.join(CAMERA_COLUMNS)}", path=table.path)
-        if pix_any[i] and not pix_full[i]:
-            raise InputDataError(f"{table.row_name(i)}: give all of {', '.join(PIXEL_COLUMNS)}", path=table.path)
-        if not (cam_any[i] or pix_any[i]):
-            raise InputDataError(
-                f"{table.row_name(i)} has neither a camera point ({', '.join(CAMERA_COLUMNS)}) "
-                f"nor a pixel pair ({', '.join(PIXEL_COLUMNS)})",
-                path=table.path,
-            )
-    return cam_full, pix_full
-
-
-# ------------------------------------------------------------------- stereo geometry
 
 
 def pixel_pairs_to_camera(
@@ -222,29 +48,11 @@ def pixel_pairs_to_camera(
     *,
     max_reprojection_px: float = MAX_REPROJECTION_PX,
 ):
-    """Triangulate the pixel pairs of *table* rows *index*, refusing inconsistent picks.
+    """Triangulate the pixel pairs ``(M, 4)`` of *table* rows *index*, refusing inconsistent picks.
 
-    Parameters
-    ----------
-    calib
-        The stereo calibration.
-    pixels
-        ``(M, 4)`` ``left_u, left_v, right_u, right_v`` of those rows.
-    table, index
-        The CSV table and the row indices the pixels come from (for messages).
-    max_reprojection_px
-        Largest accepted reprojection error in either image.
-
-    Returns
-    -------
-    points, reprojection_px
-        As :func:`triangulate_pixels`.
-
-    Raises
-    ------
-    InputDataError
-        A pixel outside the image, a pair that triangulates behind the camera,
-        or a pair far from its epipolar line; the message names the row.
+    Returns :func:`triangulate_pixels`'s points and reprojection errors.  Raises
+    :class:`InputDataError`, naming the row, for a pixel outside the image, a pair reprojecting
+    farther than *max_reprojection_px* (far from its epipolar line) or triangulating behind the camera.
     """
     w, h = calib.image_size
     for j, i in enumerate(index):
@@ -274,21 +82,14 @@ def pixel_pairs_to_camera(
     return pts, reproj
 
 
-# -------------------------------------------------------------------- registration
-
-
 @dataclass
 class LandmarkPairs:
-    """MRI landmarks paired with left-camera points, from a CSV.
-
-    ``reprojection_px`` is ``(N, 2)``, NaN for rows that gave a camera point.
-    """
+    """MRI landmarks paired with left-camera points from a CSV (``reprojection_px`` NaN for camera rows)."""
 
     table: PointTable
     mri: np.ndarray
     camera: np.ndarray
     reprojection_px: np.ndarray
-    from_pixels: np.ndarray
 
 
 def read_landmarks(
@@ -299,21 +100,10 @@ def read_landmarks(
 ) -> LandmarkPairs:
     """Read landmark pairs and bring every endoscope point into the left camera frame.
 
-    Parameters
-    ----------
-    csv_path
-        CSV with ``mri_x, mri_y, mri_z`` and, per row, either ``cam_x, cam_y, cam_z``
-        or ``left_u, left_v, right_u, right_v`` (optional ``label``).
-    calib
-        Stereo calibration (object or file); needed only when a row gives pixels.
-    max_reprojection_px
-        See :func:`pixel_pairs_to_camera`.
-
-    Raises
-    ------
-    InputDataError
-        Bad CSV content, a missing calibration for pixel rows, inconsistent
-        picks, camera depths in metres, or metres against mm between the two sides.
+    *csv_path* gives ``mri_x, mri_y, mri_z`` and per row ``cam_x, cam_y, cam_z`` or ``left_u, left_v,
+    right_u, right_v``; *calib* (object or file) is needed only for pixel rows.  Raises
+    :class:`InputDataError` for bad CSV content, a missing calibration, inconsistent picks, camera
+    depths in metres, or metres against mm between the two sides.
     """
     table = read_point_table(csv_path, required=MRI_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
     if len(table) == 0:
@@ -345,7 +135,7 @@ def read_landmarks(
     check_configuration(mri, "MRI landmarks", path=table.path)
     check_configuration(camera, "camera landmarks", path=table.path)
     check_units(mri, camera, "MRI", "camera", path=table.path)
-    return LandmarkPairs(table, mri, camera, reproj, pix_rows)
+    return LandmarkPairs(table, mri, camera, reproj)
 
 
 def _none_if_nan(x):
@@ -357,9 +147,8 @@ def register_landmarks(
 ) -> dict:
     """Fit ``T_mri_to_camera`` to landmark pairs; the ``registration.json`` content.
 
-    The status is ``"failed"`` when fewer than half of the pairs (or fewer than 3)
-    agree with each other.  The expected TRE at the tumour uses the fiducial
-    localisation error estimated from the inlier FRE (:func:`~ralpmr.register.points.fle_from_fre`).
+    ``"failed"`` when fewer than half of the pairs (or fewer than 3) agree.  The expected TRE at the
+    tumour uses the FLE estimated from the inlier FRE.
     """
     t0 = time.perf_counter()
     reg = register_points(pairs.mri, pairs.camera, similarity=similarity, outliers=outliers)
@@ -437,21 +226,10 @@ def register_case_from_landmarks(
     outliers: str = "ransac",
     max_reprojection_px: float = MAX_REPROJECTION_PX,
 ) -> dict:
-    """Landmark registration of a case; returns the ``registration.json`` content.
+    """Landmark registration of a *case* (or its folder): the ``registration.json`` content.
 
-    Parameters
-    ----------
-    case
-        A :class:`ralpmr.case.Case` (or its folder); its ``preop/preop.json``
-        supplies ``tumor_centroid_mri`` for the expected TRE when present.
-    csv_path
-        The landmark CSV (``docs/landmarks.md``).
-    calib_path
-        Stereo calibration file, used for rows that give pixels.
-    similarity
-        Also fit an isotropic scale.
-    outliers, max_reprojection_px
-        See :func:`ralpmr.register.points.register_points` and :func:`pixel_pairs_to_camera`.
+    Its ``preop/preop.json`` gives the tumour for the expected TRE; *calib_path* serves pixel rows;
+    *outliers* and *max_reprojection_px* as for :func:`register_points` and :func:`pixel_pairs_to_camera`.
     """
     t0 = time.perf_counter()
     if not hasattr(case, "preop_dir"):
