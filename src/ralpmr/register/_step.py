@@ -1,5 +1,4 @@
-"""One damped, robustly weighted point-to-plane Gauss–Newton step, shared by the polish and the
-confidence probes so both move a pose the same way."""
+"""The damped, robustly weighted point-to-plane Gauss–Newton step of the polish, the probes and the nuisance fit."""
 
 from __future__ import annotations
 
@@ -10,11 +9,30 @@ import numpy as np
 from ..transforms import make_transform
 
 
-def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian in (rotation about *c*, translation).
+def tukey_weights(r: np.ndarray, kernel_mm: float) -> np.ndarray:
+    """Tukey's biweight ``(1 − u²)²`` of residuals *r*, ``u = |r| / kernel_mm``; 0 beyond the kernel."""
+    u = np.abs(r) / kernel_mm
+    return np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
 
-    The same products and differences as ``np.cross`` (so the same bits), without its
-    per-call axis handling, which costs more than the arithmetic on a few thousand rows.
+
+def robust_sd(r: np.ndarray) -> float:
+    """Standard deviation of Gaussian residuals from their median absolute value (1.4826 · MAD about 0)."""
+    return 1.4826 * float(np.median(np.abs(r)))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[v]×`` of (…, 3) vectors → (…, 3, 3)."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian (rotation about *c*, translation).
+
+    ``np.cross``'s products and differences (the same bits) without its per-call overhead.
     """
     v = y - c
     J = np.empty(v.shape[:-1] + (6,))
@@ -26,34 +44,27 @@ def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Solve one weighted point-to-plane step about the weighted centroid of the model points.
+    """One weighted point-to-plane step about the weighted centroid of the model points.
 
     Parameters
     ----------
-    y, n : (N, 3) arrays
-        Paired model points and their unit normals, camera frame (mm).
-    r : (N,) array
-        Signed point-to-plane residuals (mm).
-    w : (N,) array
-        Weights (Tukey × any per-point weight).
-    max_step_deg : float
-        Rotations larger than this are scaled down to it.
+    y, n, r, w
+        ``(N, 3)`` paired model points and unit normals (camera mm), ``(N,)`` signed residuals and
+        weights.
+    max_step_deg
+        Larger rotations are scaled down to it.
 
     Returns
     -------
-    c : (3,) array
-        The centre the rotation turns about.
-    x : (6,) array
-        Rotation vector (rad) and translation (mm), the rotation clamped to *max_step_deg*.
-    angle : float
-        The rotation's size before clamping (rad).
+    c, x, angle
+        The rotation centre, the step (rotation vector in rad, translation in mm) and the
+        rotation's size before clamping (rad).
     """
     c = (w @ y) / w.sum()  # np.average's argument checks cost more than the sum, per step
     J = plane_jacobian(y, c, n)
     JW = J * w[:, None]
     H = JW.T @ J
-    # Levenberg damping: directions the surface leaves loose (a slide along a flat
-    # patch) must not take large steps on noise.
+    # Levenberg damping: directions the surface leaves loose must not take large steps on noise
     H += 1e-2 * np.diag(np.diag(H)) + 1e-9 * np.trace(H) * np.eye(6)
     x = np.linalg.solve(H, JW.T @ r)
     angle = float(np.linalg.norm(x[:3]))
@@ -63,11 +74,7 @@ def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np
 
 
 def rotvec_matrix(v: np.ndarray) -> np.ndarray:
-    """Rotation matrix of rotation vector *v* (rad), by Rodrigues' formula.
-
-    The same matrix as ``scipy.spatial.transform.Rotation.from_rotvec(v).as_matrix()`` (to
-    ~1e-16) at a tenth of the cost: the solvers turn a pose a few hundred times per registration.
-    """
+    """Rotation matrix of rotation vector *v* (rad) by Rodrigues' formula: scipy's to ~1e-16, at a tenth of the cost."""
     x, y, z = (float(a) for a in v)
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:
