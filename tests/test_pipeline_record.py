@@ -16,6 +16,7 @@ from ralpmr.pipeline.record import (
     CaptureRecord,
     REVISION_FILES,
     user_path,
+    write_files,
     write_new_capture,
     writing,
 )
@@ -31,7 +32,8 @@ def _revision(tag: str) -> dict[str, bytes]:
 def record(tmp_path):
     folder = tmp_path / "captures" / "c1"
     folder.mkdir(parents=True)
-    write_new_capture(folder, {"points.ply": b"ply", "left.png": b"png"}, _revision("auto"))
+    write_files(folder, {"points.ply": b"ply", "left.png": b"png"})
+    write_new_capture(folder, _revision("auto"))
     return CaptureRecord(folder)
 
 

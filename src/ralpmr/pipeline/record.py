@@ -156,28 +156,16 @@ def surface_npz(points, faces, uv, masked_points=None) -> bytes:
 
 
 def write_new_capture(
-    tmp: Path,
-    capture_files: dict,
-    revision_files: dict[str, bytes | None],
-    *,
-    then: Callable[[], dict[str, bytes]] | None = None,
+    tmp: Path, revision_files: dict[str, bytes | None], *, then: Callable[[], dict[str, bytes]] | None = None
 ) -> None:
-    """Lay out a new capture in the folder *tmp* that :func:`ralpmr.io.atomic.atomic_directory` is building.
+    """Lay out the automatic revision and the links of a new capture in the hidden folder *tmp*.
 
-    Parameters
-    ----------
-    capture_files
-        ``name -> bytes | Path`` written once (inputs, reconstruction, surface, calibration),
-        first; ``{}`` when the caller wrote them already.
-    revision_files
-        ``name -> bytes`` of the automatic revision; None for a file the caller wrote there already.
-    then
-        Called when every file above is durable; returns the revision's last files
-        (``registration.json`` and ``report.md``, which record how long the writing took).
+    Its other files are written already (:func:`write_files`).  *revision_files* maps names to
+    bytes, None for a file written there already; *then*, called when every file is durable,
+    returns the revision's last files (``registration.json`` and ``report.md``, which record
+    how long the writing took).
     """
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
-    if capture_files:
-        write_files(tmp, capture_files)
     rev = first_revision(tmp)
     rev.mkdir(parents=True, exist_ok=True)
     write_files(rev, {name: data for name, data in revision_files.items() if data is not None})

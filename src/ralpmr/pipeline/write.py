@@ -157,7 +157,7 @@ class NewCapture:
         for fut in self._pending:
             fut.result()
         rest = {name: None if name in self.revision_written else data for name, data in revision.items()}
-        write_new_capture(self.tmp, {}, rest, then=lambda: then(self.capture_id))
+        write_new_capture(self.tmp, rest, then=lambda: then(self.capture_id))
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
