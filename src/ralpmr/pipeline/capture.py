@@ -96,7 +96,7 @@ def register_capture(
 
     Returns
     -------
-    (RegistrationResult, SceneMasks or None, masked points (K, 3), segmentation seconds)
+    (RegistrationResult, SceneMasks, masked points (K, 3), segmentation seconds)
     """
     from ..register.visible import register_view
     from ..stereo.segment import segment_scene
@@ -113,8 +113,8 @@ def register_capture(
         rec.pixels,
         calib.image_size,
         calib.left.K,
-        excluded=None if masks is None else masks.excluded,
-        instrument=None if masks is None else masks.instrument,
+        excluded=masks.excluded,
+        instrument=masks.instrument,
         context_points=context_points,
         context_normals=context_normals,
         target_mri=target,
@@ -124,7 +124,7 @@ def register_capture(
         memo=preop.registration_memo,
     )
     result.extras.setdefault("view", {})["context_structures"] = ctx
-    if masks is not None and info.get("deformed") is not None and info["deformed"].any():
+    if info.get("deformed") is not None and info["deformed"].any():
         from ..stereo.segment import pixels_mask
 
         masks.deformed = pixels_mask(rec.pixels[info["deformed"]], masks.excluded.shape, rec.counts.get("step_px") or 2)
@@ -183,8 +183,7 @@ def register_stage(
         inputs.preop, rec, inputs.left_rgb, inputs.calib, options, masks=masks
     )
     reg = Registration.from_json({"method": "fuzzy", **result.to_dict()})
-    if masks is not None:
-        reg = reg.updated(scene_understanding={"masked_fraction": masks.fractions(), **result.extras.get("view", {})})
+    reg = reg.updated(scene_understanding={"masked_fraction": masks.fractions(), **result.extras.get("view", {})})
     return reg, masks, masked_points
 
 

@@ -119,10 +119,7 @@ def _from_rtstruct(found, mri_dir: Path, wanted: str | None = None, case_json: P
 
 
 def _label_map(case: Case) -> dict:
-    """``case.json`` ``label_map`` (label value(s) → organ).
-
-    ``roi_map`` entries whose keys are label values count too.
-    """
+    """``case.json`` ``label_map`` (label value(s) → organ), and the ``roi_map`` entries keyed by label values."""
     from ..io.nifti import parse_label_key
 
     out = {}
@@ -166,7 +163,7 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
     contours = {}
     organ_rois = {}
     for organ, vals in groups.items():
-        roi = names[organ][0] if len(names[organ]) == 1 else "+".join(names[organ])
+        roi = "+".join(names[organ])
         contours[roi] = label_contours(vol, vals)
         organ_rois[organ] = [roi]
     if not contours:
