@@ -1,13 +1,8 @@
 """:class:`SceneBuilder`: nodes, meshes, wireframes, textured meshes, point clouds and cameras -> one GLB.
 
-Meshes are kept as arrays until :meth:`SceneBuilder.to_glb`, so a triangle
-budget can be enforced at write time by decimating meshes in proportion to
-their size (:mod:`ralpmr.scene.decimate`).  A mesh added with
-``fixed_resolution=True`` (the pre-op display meshes, decimated once at pre-op
-time) is written as it is; the others share what is left of the budget.
-
-The container (buffers, accessors, the two chunks) is :mod:`ralpmr.scene.glb`;
-texture encoding is :mod:`ralpmr.scene.images`.
+Meshes stay arrays until :meth:`SceneBuilder.to_glb`, so that the triangle budget can be met at
+write time by decimating them in proportion to their size; a ``fixed_resolution`` mesh (the
+pre-op display meshes) is written as it is and the others share what is left.
 """
 
 from __future__ import annotations
@@ -26,7 +21,7 @@ from ..log import get_logger
 from . import glb
 from ._encode import UNLIT, Document, GlbSummary, MeshRecord, encode_primitive
 from .checks import as_faces, as_vertices, rgba, sanitize_extras
-from .decimate import allocate_triangle_budget, decimate_mesh
+from .decimate import allocate_triangle_budget, cluster_decimate
 from .images import image_mime
 
 log = get_logger(__name__)
@@ -61,30 +56,22 @@ class SceneBuilder:
         self._nodes: list[dict] = []
         self._meshes: dict[int, MeshRecord] = {}
         self._cameras: list[dict] = []
-        self._texture_bytes: dict[tuple[int, str], tuple[bytes, str]] = {}
+        self._texture_bytes: dict[int, tuple[bytes, str]] = {}
         self._prepared: tuple[tuple, Document, GlbSummary, dict[int, int | None]] | None = None
         self.last_summary: GlbSummary | None = None
 
     # ---- nodes
 
     def add_node(self, name: str, matrix=None, parent: int | None = None, *, extras: dict | None = None) -> int:
-        """Add an empty node; returns its id (to use as *parent* of later nodes).
-
-        *matrix* is a row-major 4x4 affine transform (child frame -> parent frame);
-        *extras* (sanitised like the scene's) is stored on the node.
-        """
+        """Add an empty node (*matrix*: row-major 4x4, child frame -> parent frame); returns its id."""
         if parent is not None and not (0 <= parent < len(self._nodes)):
             raise ValueError(f"node {name!r}: unknown parent id {parent}")
-        node: dict[str, Any] = {"name": str(name), "children": []}
-        if matrix is not None:
-            m = glb.matrix_list(matrix)
-            if m is not None:
-                node["matrix"] = m
-        if extras:
-            node["extras"] = sanitize_extras(dict(extras))
-        node["_parent"] = parent
-        self._nodes.append(node)
+        self._nodes.append({"name": str(name), "children": [], "_parent": parent})
         nid = len(self._nodes) - 1
+        if matrix is not None:
+            self.set_node_matrix(nid, matrix)
+        if extras:
+            self.set_node_extras(nid, extras)
         if parent is not None:
             self._nodes[parent]["children"].append(nid)
         return nid
@@ -114,23 +101,11 @@ class SceneBuilder:
                 return i
         raise KeyError(name)
 
-    def add_camera(
-        self,
-        name: str,
-        yfov_rad: float,
-        aspect_ratio: float,
-        *,
-        znear: float = 0.001,
-        zfar: float | None = 10.0,
-        parent: int | None = None,
-        matrix=None,
-    ) -> int:
-        """Add a perspective glTF camera node (looks down its local -Z, +Y up; units of its frame)."""
-        cam: dict[str, Any] = {"yfov": float(yfov_rad), "znear": float(znear), "aspectRatio": float(aspect_ratio)}
-        if zfar is not None:
-            cam["zfar"] = float(zfar)
+    def add_camera(self, name: str, yfov_rad: float, aspect_ratio: float, *, znear: float, zfar: float) -> int:
+        """Add a top-level perspective glTF camera node (looks down its local -Z, +Y up; units of its frame)."""
+        cam = {"yfov": float(yfov_rad), "znear": float(znear), "aspectRatio": float(aspect_ratio), "zfar": float(zfar)}
         self._cameras.append({"type": "perspective", "name": str(name), "perspective": cam})
-        nid = self.add_node(name, matrix=matrix, parent=parent)
+        nid = self.add_node(name)
         self._nodes[nid]["camera"] = len(self._cameras) - 1
         return nid
 
@@ -156,35 +131,25 @@ class SceneBuilder:
         emissive=None,
         fixed_resolution: bool = False,
     ) -> int:
-        """Add a triangle mesh with a PBR material (or its edges as LINES).
+        """Add a triangle mesh with a PBR material (or its edges as LINES); returns the node id.
 
         Parameters
         ----------
         name : str
             Node and mesh name.
-        vertices : (N, 3) array
-        faces : (M, 3) integer array
+        vertices, faces : (N, 3) array, (M, 3) integer array
         color_rgba : RGB or RGBA in 0..1
             Alpha < 1 gives ``alphaMode: BLEND`` and a double-sided material.
         wireframe : bool
-            Write the mesh's unique edges as a LINES primitive (unlit) instead
-            of triangles.
+            Write the mesh's unique edges as an unlit LINES primitive instead of triangles.
         parent : int, optional
-            Parent node id.
         normals : (N, 3) array, optional
             Vertex normals; computed (area-weighted) when omitted.
         metallic, roughness : float
-            PBR factors.
         emissive : RGB in 0..1, optional
-            Emissive factor (makes a structure glow regardless of lighting).
+            Makes a structure glow regardless of lighting.
         fixed_resolution : bool
-            Already at display resolution: counted against the budget but never
-            decimated (the others share what is left).
-
-        Returns
-        -------
-        int
-            The node id.
+            Already at display resolution: counted against the budget but never decimated.
         """
         V = as_vertices(vertices, name)
         F = as_faces(faces, len(V), name)
@@ -207,28 +172,21 @@ class SceneBuilder:
         )
         return self._attach(name, rec, parent)
 
-    def add_textured_mesh(
-        self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None, texture_format: str = "png"
-    ) -> int:
+    def add_textured_mesh(self, name: str, vertices, faces, uv, image_rgb, *, parent: int | None = None) -> int:
         """Add a mesh textured with an image (embedded in the GLB), unlit (``KHR_materials_unlit``).
 
         Parameters
         ----------
         name : str
-        vertices : (N, 3) array
-        faces : (M, 3) integer array
+        vertices, faces : (N, 3) array, (M, 3) integer array
         uv : (N, 2) array
             Texture coordinates in glTF's convention: ``(0, 0)`` is the
             top-left corner of the image, ``(1, 1)`` the bottom-right (pixel
             column ``x`` has ``u = (x + 0.5) / width``).
         image_rgb : (H, W, 3) uint8 array, or PNG/JPEG bytes
-            The texture.  Encoded bytes (e.g. the capture's ``left.png`` read
-            from disk) are embedded as they are, which saves the encoding
-            (~30-100 ms for a 1280x1024 PNG on 2 cores).
+            The texture, an array encoded as PNG; encoded bytes (the capture's ``left.png``
+            read from disk) are embedded as they are, which saves the encoding.
         parent : int, optional
-        texture_format : {"png", "jpeg"}
-            How an array is encoded (lossless PNG by default; JPEG is ~10x
-            faster to encode and ~20x smaller).
         """
         V = as_vertices(vertices, name)
         F = as_faces(faces, len(V), name)
@@ -243,11 +201,7 @@ class SceneBuilder:
             img = np.asarray(image_rgb)
             if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
                 raise ValueError(f"{name}: texture image must be (H, W, 3), got shape {img.shape}")
-            if texture_format not in ("png", "jpeg"):
-                raise ValueError(f"{name}: texture_format must be 'png' or 'jpeg', got {texture_format!r}")
-        rec = MeshRecord(
-            kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img, texture_format=texture_format
-        )
+        rec = MeshRecord(kind="textured", name=str(name), vertices=V, faces=F, uv=UV, image=img)
         return self._attach(name, rec, parent)
 
     def add_points(self, name: str, vertices, colors=None, parent: int | None = None) -> int:
@@ -268,11 +222,7 @@ class SceneBuilder:
     # ---- budget
 
     def triangle_counts(self) -> dict[int, int]:
-        """Triangles per mesh node, as counted against the budget.
-
-        Wireframes (LINES) and points don't count: the budget bounds the
-        triangles a viewer rasterises (the paper's 125k polygons).
-        """
+        """Triangles per mesh node counted against the budget (the triangles a viewer rasterises: no lines, points)."""
         return {nid: r.n_triangles for nid, r in self._meshes.items() if r.kind in ("triangles", "textured")}
 
     def _budget_targets(self, max_triangles: int) -> dict[int, int]:
@@ -285,7 +235,7 @@ class SceneBuilder:
         free = {str(nid): n for nid, n in counts.items() if nid not in fixed}
         return {int(k): v for k, v in allocate_triangle_budget(free, left).items()}
 
-    def _decimated_records(self, max_triangles: int | None, method: str) -> tuple[dict[int, MeshRecord], dict]:
+    def _decimated_records(self, max_triangles: int | None) -> tuple[dict[int, MeshRecord], dict]:
         counts = self.triangle_counts()
         if max_triangles is None or sum(counts.values()) <= max_triangles:
             return dict(self._meshes), {}
@@ -295,52 +245,49 @@ class SceneBuilder:
             r = self._meshes[nid]
             if target >= r.n_triangles:
                 continue
-            # Textured meshes keep original vertices so their uv stays valid.
             assert r.faces is not None
-            m = "cluster" if r.kind == "textured" else method
-            V, F, kept = decimate_mesh(r.vertices, r.faces, target, method=m)
+            V, F, kept = cluster_decimate(r.vertices, r.faces, target)  # original vertices: uv and normals carry over
             new = replace(r, vertices=V, faces=F)
             if r.uv is not None:
                 new.uv = r.uv[kept]
             if r.normals is not None:
-                new.normals = r.normals[kept] if kept is not None else None
+                new.normals = r.normals[kept]
             out[nid] = new
             report[r.name] = (r.n_triangles, len(F))
         return out, report
 
     # ---- encoding
 
-    def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> None:
+    def prepare(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> None:
         """Encode the meshes added so far: :meth:`to_glb` then encodes only those added later.
 
-        A capture encodes its scene while the registration runs and sets the pose (a node
-        matrix) afterwards.  Matrices and extras may change; a triangle mesh added later
-        changes the budget's shares, and :meth:`to_glb` then encodes everything again.  The
-        bytes are the same as without :meth:`prepare`.
+        Matrices and extras may change afterwards (a capture sets its pose so); a triangle mesh
+        added later changes the budget's shares, and :meth:`to_glb` encodes everything again.
+        The bytes are the same as without :meth:`prepare`.
         """
         self._prepared = None
-        doc, summary, meshes = self._encoded_meshes(max_triangles, decimation)
-        self._prepared = (self._budget_key(max_triangles, decimation), doc, summary, meshes)
+        doc, summary, meshes = self._encoded_meshes(max_triangles)
+        self._prepared = (self._budget_key(max_triangles), doc, summary, meshes)
 
-    def _budget_key(self, max_triangles: int | None, decimation: str) -> tuple:
-        return (max_triangles, decimation, tuple(self.triangle_counts().items()))
+    def _budget_key(self, max_triangles: int | None) -> tuple:
+        return (max_triangles, tuple(self.triangle_counts().items()))
 
-    def _encoded_meshes(self, max_triangles: int | None, decimation: str) -> tuple[Document, GlbSummary, dict]:
+    def _encoded_meshes(self, max_triangles: int | None) -> tuple[Document, GlbSummary, dict]:
         """Every mesh encoded (what :meth:`prepare` encoded reused): ``(document, summary, node -> mesh)``."""
         prepared = self._prepared
-        if prepared is not None and prepared[0] == self._budget_key(max_triangles, decimation):
+        if prepared is not None and prepared[0] == self._budget_key(max_triangles):
             _, done, done_summary, done_meshes = prepared
             doc, meshes = done.copy(), dict(done_meshes)
             summary = replace(done_summary, decimated=dict(done_summary.decimated))
             records = {nid: r for nid, r in self._meshes.items() if nid not in meshes}
         else:
-            records, decimated = self._decimated_records(max_triangles, decimation)
+            records, decimated = self._decimated_records(max_triangles)
             doc, summary, meshes = Document(), GlbSummary(decimated=decimated, max_triangles=max_triangles), {}
         for nid, rec in sorted(records.items()):  # node order: the same buffer layout either way
             meshes[nid] = self._encode_record(rec, doc, summary)
         return doc, summary, meshes
 
-    def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster") -> bytes:
+    def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> bytes:
         """Encode the scene as GLB bytes.
 
         Parameters
@@ -349,12 +296,9 @@ class SceneBuilder:
             Triangle budget; meshes are decimated in proportion to their size
             to fit (``None``: no limit).  What was done is in
             :attr:`last_summary` (a :class:`GlbSummary`) and logged.
-        decimation : {"cluster", "quadric"}
-            ``"cluster"`` (fast, see :func:`~ralpmr.scene.decimate.cluster_decimate`)
-            or ``"quadric"`` (Open3D, nicer but slower; textured meshes always use clustering).
         """
         t0 = time.perf_counter()
-        doc, summary, meshes = self._encoded_meshes(max_triangles, decimation)
+        doc, summary, meshes = self._encoded_meshes(max_triangles)
         nodes_json = [self._node_json(nid, meshes.get(nid)) for nid in range(len(self._nodes))]
         gltf = self._gltf_json(nodes_json, doc, summary)
         if doc.buf.length:
@@ -366,11 +310,9 @@ class SceneBuilder:
         (log.info if summary.decimated else log.debug)("scene: %s", summary.describe())
         return data
 
-    def write_glb(
-        self, path: str | os.PathLike, max_triangles: int | None = DEFAULT_MAX_TRIANGLES, *, decimation: str = "cluster"
-    ) -> GlbSummary:
+    def write_glb(self, path: str | os.PathLike, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> GlbSummary:
         """Encode (see :meth:`to_glb`) and write *path* atomically; returns the :class:`GlbSummary`."""
-        data = self.to_glb(max_triangles, decimation=decimation)
+        data = self.to_glb(max_triangles)
         atomic_write_bytes(path, data)
         assert self.last_summary is not None
         self.last_summary.path = Path(path)
