@@ -12,13 +12,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import CaseError, InputDataError
+from .io.json import read_json_object
 
 CASE_JSON = "case.json"
 
@@ -185,12 +185,7 @@ def open_case(path: str | os.PathLike, *, need: tuple[str, ...] = ()) -> Case:
     meta: dict = {}
     cj = root / CASE_JSON
     if cj.is_file():
-        try:
-            meta = json.loads(cj.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CaseError(f"case.json is not valid JSON ({exc})", path=cj) from None
-        if not isinstance(meta, dict):
-            raise CaseError("case.json must be a JSON object", path=cj)
+        meta = read_json_object(cj, error=CaseError)
     if root.resolve().name.startswith("."):
         raise CaseError("a case folder may not be hidden (its name starts with '.')", path=root)
     case = Case(root.resolve(), meta)

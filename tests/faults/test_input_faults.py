@@ -67,7 +67,7 @@ def test_calibration_not_json(fault_case, tmp_path):
     cal = tmp_path / "cal.json"
     cal.write_text('{"image_size": [1280, 1024], "left": ')
     before = snapshot(fault_case)
-    assert_fault(_capture(fault_case, calibration=cal), names=cal, says="not a readable JSON", before=before,
+    assert_fault(_capture(fault_case, calibration=cal), names=cal, says="not readable JSON", before=before,
                  root=fault_case)
 
 

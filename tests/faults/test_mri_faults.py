@@ -123,7 +123,7 @@ def test_mri_nifti_labels_corrupt(tmp_path):
 def test_mri_case_json_not_json(mri_case):
     (mri_case / "case.json").write_text("{roi_map: prostate")
     before = snapshot(mri_case)
-    assert_fault(cli("preop", mri_case), names=mri_case / "case.json", says="not valid JSON", before=before, root=mri_case)
+    assert_fault(cli("preop", mri_case), names=mri_case / "case.json", says="not readable JSON", before=before, root=mri_case)
 
 
 def test_contours_roi_map_to_unknown_organ(mri_case):

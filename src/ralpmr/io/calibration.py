@@ -11,7 +11,6 @@ the right camera frame as ``x_right = R @ x_left + T``.  JSON schema::
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 from ..errors import InputDataError
 from ..log import get_logger
 from .atomic import atomic_write_json, atomic_write_text
+from .json import read_json_object
 
 log = get_logger("calibration")
 
@@ -207,13 +207,7 @@ def load_calibration(path: str | os.PathLike) -> StereoCalibration:
         if other is None or not other.is_file():
             raise InputDataError("a ROS camera_info YAML needs its right-camera partner (right*.yaml)", path=path)
         return read_ros_camera_info(path, other)
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not a readable JSON calibration ({exc})", path=path) from None
-    if not isinstance(d, dict):
-        raise InputDataError("calibration JSON must be an object", path=path)
-    return StereoCalibration.from_dict(d, source=str(path))
+    return StereoCalibration.from_dict(read_json_object(path), source=str(path))
 
 
 def stereo_rectify(calib: StereoCalibration, alpha: float = 0.0):

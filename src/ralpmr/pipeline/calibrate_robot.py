@@ -21,8 +21,8 @@ import numpy as np
 
 from ..errors import InputDataError
 from ..io.atomic import atomic_write_json
+from ..io.json import read_json_object
 from ..log import get_logger
-from .records import read_json_object
 
 log = get_logger("calibrate-robot")
 

@@ -20,12 +20,13 @@ import numpy as np
 from ..case import Case, open_case
 from ..errors import CaseError, InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
+from ..io.json import read_json_object
 from ..log import get_logger
 from ..progress import Steps
 from ..scene.images import encode_png
 from ..transforms import transform_from_list
 from .record import SURFACE, surface_npz
-from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry, read_json_object
+from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
 from .write import NewCapture, capture_files, finishing_files, reconstruction_json, write_under_next_id

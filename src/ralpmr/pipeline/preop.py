@@ -20,6 +20,7 @@ from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
 from ..io.atomic import atomic_directory, atomic_write_json
+from ..io.json import read_json_object
 from ..io.ply import read_ply, write_ply
 from ..log import get_logger
 from ..shape.preop import (
@@ -30,7 +31,7 @@ from ..shape.preop import (
     model_organs,
     preop_summary,
 )
-from .records import Preop, read_json_object
+from .records import Preop
 from .structures import preop_inputs_sha256, read_structures
 
 log = get_logger("preop")

@@ -26,7 +26,8 @@ import numpy as np
 
 from ..errors import CaseError, InputDataError, OutputError
 from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory
-from .records import Registration, read_json_object
+from ..io.json import read_json_object
+from .records import Registration
 
 #: files every revision holds (error_histogram.png only when the capture has points)
 REVISION_FILES = ("registration.json", "scene.glb", "overlay.png", "report.md", "error_histogram.png")

@@ -8,7 +8,6 @@ Their dict and array fields are not copied, so treat them as read-only.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -16,7 +15,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import InputDataError
 from ..stereo.reconstruct import Reconstruction as Reconstruction
 from ..transforms import transform_from_list, transform_to_list
 
@@ -33,7 +31,7 @@ def _new_memo() -> ModelMemo:
     return ModelMemo()
 
 
-__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry", "read_json_object"]
+__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry"]
 
 #: the scorer's numbers (:func:`ralpmr.pipeline.score.score_registration`)
 RESIDUAL_KEYS = ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")
@@ -181,19 +179,6 @@ class Registration:
     @property
     def mean_residual_mm(self) -> float | None:
         return self.details.get("mean_residual_mm")
-
-
-def read_json_object(path: Path, missing: str = "file not found") -> dict:
-    """The JSON object in *path*, or InputDataError naming the file (*missing*, unreadable, not an object)."""
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputDataError(missing, path=path) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
-    if not isinstance(doc, dict):
-        raise InputDataError("not a JSON object", path=path)
-    return doc
 
 
 def _user() -> str:
