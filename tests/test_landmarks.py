@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from ralpmr.io.atomic import to_json
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, save_calibration
 from ralpmr.projection import project_stereo
 from ralpmr.io.point_table import read_point_table
-from ralpmr.register.landmarks import read_landmarks, register_case_from_landmarks
+from ralpmr.pipeline.register_case import read_landmarks, register_case_from_landmarks
 from ralpmr.stereo.triangulation import epipolar_distance_px, triangulate_pixels
 from ralpmr.transforms import (
     R_LPS_TO_CAMERA_PRIOR,
@@ -315,3 +316,19 @@ def test_phantom_picked_pixels_recover_T_mri_to_camera(phantom_dir, tmp_path):
     tre = float(np.linalg.norm(apply_transform(T, tumor) - apply_transform(T_true, tumor)))
     assert tre < 2.0
     assert result["expected_tre_mm_at_tumor"] < 2.0
+
+
+def test_landmark_pairs_work_on_a_parsed_table_without_files():
+    from ralpmr.io.point_table import PointTable
+    from ralpmr.register.landmarks import landmark_pairs
+
+    rng = np.random.default_rng(11)
+    mri = mri_landmarks(rng, 5)
+    cam = camera_points(mri)
+    columns = {n: v for n, v in zip(["mri_x", "mri_y", "mri_z", "cam_x", "cam_y", "cam_z"], np.hstack([mri, cam]).T)}
+    table = PointTable(Path("in-memory.csv"), np.arange(2, 7), [""] * 5, columns)
+    pairs = landmark_pairs(table)
+    np.testing.assert_array_equal(pairs.camera, cam)
+    assert np.isnan(pairs.reprojection_px).all()
+    with pytest.raises(InputDataError, match="in-memory.csv: row 2: cam_z"):
+        landmark_pairs(PointTable(Path("in-memory.csv"), table.rows, table.labels, {**columns, "cam_z": -cam[:, 2]}))

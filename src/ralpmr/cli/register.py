@@ -88,7 +88,7 @@ def run(args) -> int:
             nonrigid_ply=out.with_name(out.stem + "_prostate_nonrigid.ply") if args.nonrigid else None,
         )
     else:
-        from ..register.landmarks import register_case_from_landmarks
+        from ..pipeline.register_case import register_case_from_landmarks
 
         result = register_case_from_landmarks(case, Path(args.landmarks), Path(calib), similarity=args.similarity)
     atomic_write_json(args.output, result)

@@ -1,18 +1,34 @@
-"""Register a case's pre-op prostate to a reconstruction's points file (``ralpmr register --points``).
+"""Register a case to a points file or to landmark pairs (``ralpmr register --points | --landmarks``).
 
-The case and file side of :func:`ralpmr.register.fuzzy.register_surface`: reads the pre-op points,
-the points PLY, the calibration and the reconstruction's quality flags, and returns its JSON.
+The case and file side of :func:`ralpmr.register.fuzzy.register_surface` (reads the pre-op points,
+the points PLY, the calibration and the reconstruction's quality flags) and of
+:func:`ralpmr.register.landmarks.register_landmarks` (the landmark CSV and the pre-op's tumour);
+both return the ``registration.json`` content.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import time
 from pathlib import Path
 
 import numpy as np
 
+from ..case import Case, open_case
+from ..errors import InputDataError
+from ..io.calibration import StereoCalibration, load_calibration
+from ..io.json import read_json_object
+from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
 from ..log import get_logger
 from ..register.fuzzy import CONTEXT_ORGANS, register_surface
+from ..register.landmarks import (
+    MAX_REPROJECTION_PX,
+    MRI_COLUMNS,
+    LandmarkPairs,
+    landmark_pairs,
+    register_landmarks,
+)
 from ..register.options import RegistrationOptions
 
 log = get_logger("register")
@@ -49,8 +65,6 @@ def register_case_to_points(
         :meth:`RegistrationResult.to_dict`, plus the inputs used; a missing or unreadable file
         is a RalpmrError naming it.
     """
-    from ..io.calibration import load_calibration
-
     case, model_path, model, data = _read_points(case, Path(points_path))
     points_path = Path(points_path)
     if reconstruction_flags is None:
@@ -111,8 +125,6 @@ def _write_nonrigid(path: Path, result, out: dict) -> None:
 
 def _read_points(case, points_path: Path):
     """The case, its prostate points' path and PLY, and the data PLY; one clear error when one is missing."""
-    from ..case import Case, open_case
-    from ..errors import InputDataError
     from ..io.ply import read_ply
 
     if not isinstance(case, Case):
@@ -161,4 +173,64 @@ def _sibling_reconstruction_warnings(points_path: Path) -> list[str]:
     return [str(w) for w in warnings]
 
 
-__all__ = ["register_case_to_points"]
+def read_landmarks(
+    csv_path: str | os.PathLike,
+    calib: StereoCalibration | str | os.PathLike | None = None,
+    *,
+    max_reprojection_px: float = MAX_REPROJECTION_PX,
+) -> LandmarkPairs:
+    """Read a landmark CSV (``docs/landmarks.md``) into :func:`~ralpmr.register.landmarks.landmark_pairs`.
+
+    *calib* (object or file) is read only when rows give pixels.  Raises :class:`InputDataError`
+    for an unreadable file or bad CSV content, as :func:`~ralpmr.register.landmarks.landmark_pairs`.
+    """
+    table = read_point_table(csv_path, required=MRI_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
+    if calib is None or isinstance(calib, StereoCalibration):
+        stereo = calib
+    else:
+        stereo = load_calibration(calib) if table.filled(PIXEL_COLUMNS).any() else None
+    return landmark_pairs(table, stereo, max_reprojection_px=max_reprojection_px)
+
+
+def read_tumor_centroid(preop_dir: Path) -> np.ndarray | None:
+    """``tumor_centroid_mri`` of ``preop/preop.json``: 3 finite numbers, None when the file or key is absent."""
+    pj = Path(preop_dir) / "preop.json"
+    if not pj.is_file():
+        return None
+    c = read_json_object(pj).get("tumor_centroid_mri")
+    if c is None:
+        return None
+    arr = np.asarray(c, dtype=float).ravel()
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise InputDataError(f"tumor_centroid_mri must be 3 finite numbers, got {c!r}", path=pj)
+    return arr
+
+
+def register_case_from_landmarks(
+    case,
+    csv_path,
+    calib_path,
+    similarity: bool = False,
+    *,
+    outliers: str = "ransac",
+    max_reprojection_px: float = MAX_REPROJECTION_PX,
+) -> dict:
+    """Landmark registration of a *case* (or its folder): the ``registration.json`` content.
+
+    Its ``preop/preop.json`` gives the tumour for the expected TRE; *calib_path* serves pixel rows;
+    *outliers* and *max_reprojection_px* as for :func:`ralpmr.register.points.register_points` and
+    :func:`ralpmr.register.landmarks.pixel_pairs_to_camera`.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(case, Case):
+        case = open_case(case)
+    pairs = read_landmarks(csv_path, calib_path, max_reprojection_px=max_reprojection_px)
+    result = register_landmarks(
+        pairs, similarity=similarity, tumor_centroid_mri=read_tumor_centroid(case.preop_dir), outliers=outliers
+    )
+    result["landmarks_csv"] = Path(csv_path).name
+    result["seconds"] = time.perf_counter() - t0
+    return result
+
+
+__all__ = ["read_landmarks", "read_tumor_centroid", "register_case_from_landmarks", "register_case_to_points"]

@@ -2,30 +2,21 @@
 
 Each landmark is picked on the MRI (LPS mm) and on the endoscope, as a left-camera point or as a
 left and a right pixel (triangulated with the stereo calibration); the pairs go through
-:func:`ralpmr.register.points.register_points`.  The CSV format is in ``docs/landmarks.md``; row
-numbers are the CSV's line numbers (header = 1), as a spreadsheet shows them.
+:func:`ralpmr.register.points.register_points`.  The CSV format is in ``docs/landmarks.md`` (read by
+:func:`ralpmr.pipeline.register_case.read_landmarks`); row numbers are the CSV's line numbers
+(header = 1), as a spreadsheet shows them.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputDataError
-from ..io.calibration import StereoCalibration, load_calibration
-from ..io.point_table import (
-    CAMERA_COLUMNS,
-    PIXEL_COLUMNS,
-    PointTable,
-    camera_or_pixel_rows,
-    read_point_table,
-    require_complete,
-)
+from ..io.calibration import StereoCalibration
+from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, PointTable, camera_or_pixel_rows, require_complete
 from ..log import get_logger
 from ..stereo.triangulation import epipolar_distance_px, triangulate_pixels
 from ..transforms import apply_transform, transform_to_list
@@ -92,20 +83,17 @@ class LandmarkPairs:
     reprojection_px: np.ndarray
 
 
-def read_landmarks(
-    csv_path: str | os.PathLike,
-    calib: StereoCalibration | str | os.PathLike | None = None,
-    *,
-    max_reprojection_px: float = MAX_REPROJECTION_PX,
+def landmark_pairs(
+    table: PointTable, calib: StereoCalibration | None = None, *, max_reprojection_px: float = MAX_REPROJECTION_PX
 ) -> LandmarkPairs:
-    """Read landmark pairs and bring every endoscope point into the left camera frame.
+    """Pair a landmark table's MRI points with left-camera points.
 
-    *csv_path* gives ``mri_x, mri_y, mri_z`` and per row ``cam_x, cam_y, cam_z`` or ``left_u, left_v,
-    right_u, right_v``; *calib* (object or file) is needed only for pixel rows.  Raises
-    :class:`InputDataError` for bad CSV content, a missing calibration, inconsistent picks, camera
-    depths in metres, or metres against mm between the two sides.
+    *table* (read with :data:`MRI_COLUMNS` required, camera and pixel columns optional) gives
+    ``mri_x, mri_y, mri_z`` and per row ``cam_x, cam_y, cam_z`` or ``left_u, left_v, right_u,
+    right_v``; *calib* is needed only for pixel rows.  Raises :class:`InputDataError` naming the
+    table's file for no rows, a missing calibration, inconsistent picks, camera depths in metres,
+    or metres against mm between the two sides.
     """
-    table = read_point_table(csv_path, required=MRI_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
     if len(table) == 0:
         raise InputDataError("CSV has a header but no landmark rows", path=table.path)
     mri = require_complete(table, MRI_COLUMNS, "MRI")
@@ -124,8 +112,6 @@ def read_landmarks(
     if pix_rows.any():
         if calib is None:
             raise InputDataError("rows give left/right pixels, so a stereo calibration is needed", path=table.path)
-        if not isinstance(calib, StereoCalibration):
-            calib = load_calibration(calib)
         index = np.flatnonzero(pix_rows)
         pts, rp = pixel_pairs_to_camera(
             calib, table.stack(PIXEL_COLUMNS)[pix_rows], table, index, max_reprojection_px=max_reprojection_px
@@ -196,50 +182,4 @@ def register_landmarks(
     }
     if reg.outliers.size:
         log.warning("landmark rows %s disagree with the others and were left out", result["outliers"])
-    return result
-
-
-def read_tumor_centroid(preop_dir: Path):
-    """``tumor_centroid_mri`` from ``preop/preop.json``, or None when absent."""
-    pj = Path(preop_dir) / "preop.json"
-    if not pj.is_file():
-        return None
-    try:
-        d = json.loads(pj.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=pj) from None
-    c = d.get("tumor_centroid_mri") if isinstance(d, dict) else None
-    if c is None:
-        return None
-    arr = np.asarray(c, dtype=float).ravel()
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise InputDataError(f"tumor_centroid_mri must be 3 finite numbers, got {c!r}", path=pj)
-    return arr
-
-
-def register_case_from_landmarks(
-    case,
-    csv_path,
-    calib_path,
-    similarity: bool = False,
-    *,
-    outliers: str = "ransac",
-    max_reprojection_px: float = MAX_REPROJECTION_PX,
-) -> dict:
-    """Landmark registration of a *case* (or its folder): the ``registration.json`` content.
-
-    Its ``preop/preop.json`` gives the tumour for the expected TRE; *calib_path* serves pixel rows;
-    *outliers* and *max_reprojection_px* as for :func:`register_points` and :func:`pixel_pairs_to_camera`.
-    """
-    t0 = time.perf_counter()
-    if not hasattr(case, "preop_dir"):
-        from ..case import open_case
-
-        case = open_case(case)
-    pairs = read_landmarks(csv_path, calib_path, max_reprojection_px=max_reprojection_px)
-    result = register_landmarks(
-        pairs, similarity=similarity, tumor_centroid_mri=read_tumor_centroid(case.preop_dir), outliers=outliers
-    )
-    result["landmarks_csv"] = Path(csv_path).name
-    result["seconds"] = time.perf_counter() - t0
     return result
