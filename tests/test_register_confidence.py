@@ -15,7 +15,7 @@ from ralpmr.register.confidence import (
     refit_point_to_plane,
 )
 from ralpmr.register.prior import perturb_transform
-from ralpmr.register.synthetic import make_problem
+from ralpmr.phantom.registration_problems import make_problem
 from ralpmr.transforms import apply_transform
 
 

@@ -14,7 +14,7 @@ from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downs
 from ralpmr.register.fuzzy import warm_memo
 from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.register.prior import perturb_transform
-from ralpmr.register.synthetic import make_problem
+from ralpmr.phantom.registration_problems import make_problem
 from ralpmr.transforms import apply_transform, make_transform
 
 FAST = RegistrationOptions(schedule=ScheduleOptions(start_angle_deg=0.0))
@@ -394,7 +394,7 @@ def test_register_case_without_preop_points_is_one_clear_error(tmp_path, problem
 @pytest.mark.slow
 def test_phantom_truth_depth_registration(phantom_dir):
     """The phantom's true depth map (1 mm noise, 20 % outliers) and true prostate surface."""
-    from ralpmr.register.synthetic import phantom_problem
+    from ralpmr.phantom.registration_problems import phantom_problem
 
     P = phantom_problem(phantom_dir, 0, outlier_fraction=0.2, pixel_step=8,
                         context_organs=("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right"))

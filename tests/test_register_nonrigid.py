@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from ralpmr.register import NonRigidOptions, RegistrationOptions, register_surface, voxel_downsample
 from ralpmr.register.nonrigid import farthest_point_sample, refine_nonrigid
-from ralpmr.register.synthetic import add_front_bump, make_problem
+from ralpmr.phantom.registration_problems import add_front_bump, make_problem
 from ralpmr.transforms import apply_transform, make_transform
 
 

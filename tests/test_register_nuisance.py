@@ -9,7 +9,7 @@ from ralpmr.register import register_surface, transform_errors
 from ralpmr.register._cloud import ModelIndex
 from ralpmr.register.confidence import ConfidenceParams, _pairs, predict_registration_error
 from ralpmr.register.nuisance import contact_centres, fit_pose_with_retractions, marginal_rigid_information
-from ralpmr.register.synthetic import make_problem
+from ralpmr.phantom.registration_problems import make_problem
 from ralpmr.transforms import apply_transform
 
 

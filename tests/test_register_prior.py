@@ -15,7 +15,7 @@ from ralpmr.register.prior import (
     select_central_region,
     transform_errors,
 )
-from ralpmr.register.synthetic import make_problem
+from ralpmr.phantom.registration_problems import make_problem
 from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ralpmr.register.prior import transform_errors
-from ralpmr.register.synthetic import make_problem
+from ralpmr.phantom.registration_problems import make_problem
 from ralpmr.register.visible import ViewOptions, deformed_region, register_view, tissue_under_tips
 from ralpmr.stereo.segment import instrument_ends
 from ralpmr.transforms import apply_transform

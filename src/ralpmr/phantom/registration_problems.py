@@ -1,8 +1,9 @@
-"""Synthetic registration problems with known answers (tests and benchmark).
+"""Registration problems with known answers, for the registration's tests and benchmark.
 
-A prostate-like closed surface (patient LPS mm) in front of a pinhole camera near the RALP view
-prior; the z-buffer of dense surface samples (optionally with the tissue around the gland) gives
-the "stereo" points and pixels, with noise and outliers added.
+:func:`make_problem`: a prostate-like closed surface (patient LPS mm) in front of a pinhole camera
+near the RALP view prior; the z-buffer of dense surface samples (optionally with the tissue around
+the gland) gives the "stereo" points and pixels, with noise and outliers added.
+:func:`phantom_problem`: the same from a phantom's ``truth/`` folder (:func:`ralpmr.phantom.make_phantom`).
 """
 
 from __future__ import annotations
