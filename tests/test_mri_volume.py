@@ -1,4 +1,4 @@
-"""The MR volume for the viewer: LPS-aligned resampling of any acquisition, windowing, export."""
+"""The MR volume for the viewer: LPS-aligned resampling of any acquisition, windowing, export (pre-op)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from ralpmr.errors import InputDataError
-from ralpmr.scene.mri_volume import export_mri_volume, read_mr_image, resample_to_lps_grid, window_to_uint8
+from ralpmr.pipeline.preop import export_mri_volume
+from ralpmr.pipeline.structures import read_mr_image
+from ralpmr.scene.mri_volume import display_volume, resample_to_lps_grid, window_to_uint8
 from ralpmr.transforms import make_transform, rotation_from_euler_deg
 
 
@@ -55,3 +57,14 @@ def test_no_image_is_one_clear_error(tmp_path):
     (tmp_path / "mri").mkdir()
     with pytest.raises(InputDataError, match="no MR image"):
         read_mr_image(tmp_path / "mri")
+
+
+def test_display_volume_coarsens_to_the_voxel_budget():
+    values = np.arange(40 * 40 * 40, dtype=np.float32).reshape(40, 40, 40)
+    T = np.diag([0.6, 0.6, 2.0, 1.0])  # finest acquired spacing 0.6 mm
+    box = (np.array([[4.0, 4, 10], [20, 20, 60]]), np.array([[0, 0, 1]]))
+    u8, geo = display_volume(values, T, {"prostate": box}, margin_mm=0.0, max_voxels=10_000)
+    assert u8.dtype == np.uint8 and u8.shape == tuple(geo["size_xyz"][::-1])
+    assert u8.size <= 10_000 and geo["spacing_mm"] > 0.6
+    np.testing.assert_allclose(geo["origin_lps_mm"], [4.0, 4.0, 10.0])
+    assert geo["file"] == "mri/volume.u8" and geo["frame"] == "DICOM patient LPS, mm"

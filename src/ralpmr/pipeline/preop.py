@@ -23,6 +23,7 @@ from ..io.atomic import atomic_directory, atomic_write_json
 from ..io.json import read_json_object
 from ..io.ply import read_ply, write_ply
 from ..log import get_logger
+from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS
 from ..shape.preop import (
     DEFAULT_HYBRID,
     MESH_FREQUENCY,
@@ -32,7 +33,7 @@ from ..shape.preop import (
     preop_summary,
 )
 from .records import Preop
-from .structures import preop_inputs_sha256, read_structures
+from .structures import preop_inputs_sha256, read_mr_image, read_structures
 
 log = get_logger("preop")
 
@@ -229,7 +230,6 @@ def _warm_up() -> None:
 
 def _viewer_exports(out: Path, case: Case, meshes: dict, summary: dict) -> None:
     """What the viewer shows beside the models: nerve-sparing distances and the MR volume (no identifiers)."""
-    from ..scene.mri_volume import export_mri_volume
     from ..shape.measure import nerve_sparing_measurements
 
     summary["measurements"] = nerve_sparing_measurements(meshes)
@@ -237,6 +237,23 @@ def _viewer_exports(out: Path, case: Case, meshes: dict, summary: dict) -> None:
         summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
     except RalpmrError as exc:  # a label map without its image: the viewer shows models only
         log.warning("no MR planes for the viewer: %s", exc)
+
+
+def export_mri_volume(
+    mri_dir, meshes: dict, out_dir: str | os.PathLike, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
+) -> dict:
+    """Write the case's MR image around *meshes* into ``out_dir/mri/volume.u8``; its geometry for ``preop.json``.
+
+    *out_dir* is the ``preop/`` folder being written; the grid is
+    :func:`~ralpmr.scene.mri_volume.display_volume`'s.
+    """
+    from ..io.atomic import atomic_write_bytes
+    from ..scene.mri_volume import display_volume
+
+    values, T = read_mr_image(mri_dir)
+    u8, geometry = display_volume(values, T, meshes, margin_mm=margin_mm, max_voxels=max_voxels)
+    atomic_write_bytes(Path(out_dir) / geometry["file"], u8.tobytes())
+    return geometry
 
 
 def load_preop(preop_dir: str | os.PathLike) -> Preop:

@@ -1,4 +1,4 @@
-"""A case's pre-op inputs: the ROI contours under ``mri/`` (RTSTRUCT or NIfTI labels) and their hash.
+"""A case's pre-op inputs: the ROI contours under ``mri/`` (RTSTRUCT or NIfTI labels), the MR image, their hash.
 
 An RTSTRUCT's ROI names are mapped to organs by :mod:`ralpmr.io.rois` (``case.json``
 ``roi_map`` overriding); a NIfTI label map's values by ``case.json`` ``label_map`` (``"1"``,
@@ -8,7 +8,9 @@ An RTSTRUCT's ROI names are mapped to organs by :mod:`ralpmr.io.rois` (``case.js
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -170,6 +172,40 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
         contours = {str(v): [] for v in present}
     normal = vol.affine[:3, vol.slice_axis] / np.linalg.norm(vol.affine[:3, vol.slice_axis])
     return Structures(contours=contours, source="nifti", slice_normal=normal, organ_rois=organ_rois)
+
+
+def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The case's MR image as ``(values [i, j, k], T_voxel_to_lps)``; InputDataError when there is none.
+
+    A DICOM MR series under *mri_dir* (voxel ``(column, row, slice)``), else ``image.nii[.gz]``
+    (voxel ``(i, j, k)`` as stored, RAS affine turned to LPS).
+    """
+    from ..io.dicom import scan_dicom_folder
+
+    mri_dir = Path(mri_dir)
+    found = scan_dicom_folder(mri_dir, read_pixels=True)
+    series = [s for s in found.series if s.modality == "MR" and s.pixels is not None]
+    if series:
+        s = series[0]
+        return np.asarray(s.pixels, np.float32).transpose(2, 1, 0), np.asarray(s.affine, float)
+    for name in ("image.nii.gz", "image.nii"):
+        path = mri_dir / name
+        if path.is_file():
+            import nibabel as nib
+
+            from ..io.nifti import RAS_TO_LPS
+
+            try:
+                img: Any = nib.load(str(path))  # a Nifti1Image; nibabel's stubs say FileBasedImage
+                data = np.asanyarray(img.dataobj).astype(np.float32)
+            except Exception as exc:
+                raise InputDataError(f"not a readable NIfTI image ({exc})", path=path) from None
+            if data.ndim == 4:
+                data = data[..., 0]
+            if data.ndim != 3:
+                raise InputDataError(f"MR image must be 3-D, got shape {data.shape}", path=path)
+            return data, RAS_TO_LPS @ np.asarray(img.affine, float)
+    raise InputDataError("no MR image (DICOM MR series or image.nii[.gz]) to show in the viewer", path=mri_dir)
 
 
 def preop_inputs_sha256(case) -> str:

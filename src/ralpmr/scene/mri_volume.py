@@ -1,7 +1,9 @@
 """The MR image for display: resampled onto a patient-LPS-aligned grid around the models.
 
 The viewer's three MR planes are then plain index slices of one array (why: ``docs/viewer.md``).
-Only pixel values and geometry are written: no DICOM header, so no patient identifiers.
+Only pixel values and geometry are kept: no DICOM header, so no patient identifiers.  The case's
+image is read by :func:`ralpmr.pipeline.structures.read_mr_image`, the file written by the pre-op
+(:func:`ralpmr.pipeline.preop.export_mri_volume`).
 
 File layout (``preop/mri/volume.u8``): unsigned bytes, C order ``[z, y, x]``
 (x fastest), x along patient L, y along P, z along S; voxel ``(x, y, z)`` has its
@@ -11,59 +13,18 @@ centre at ``origin_lps_mm + spacing_mm * (x, y, z)``.  The geometry goes into
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-from typing import Any
-
 import numpy as np
 
-from ..errors import InputDataError
-from ..io.atomic import atomic_write_bytes
 from ..log import get_logger
 
 log = get_logger(__name__)
 
-__all__ = ["read_mr_image", "resample_to_lps_grid", "window_to_uint8", "volume_geometry", "export_mri_volume"]
+__all__ = ["resample_to_lps_grid", "window_to_uint8", "volume_geometry", "display_volume"]
 
 #: Voxel budget of the exported volume (bytes on the wire before compression).
 MAX_VOXELS = 2_000_000
 #: Margin around the models' bounding box (mm): enough context to recognise the anatomy.
 MARGIN_MM = 20.0
-_IMAGE_NAMES = ("image.nii.gz", "image.nii")
-
-
-def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """The case's MR image as ``(values [i, j, k], T_voxel_to_lps)``; InputDataError when there is none.
-
-    A DICOM MR series under *mri_dir* (voxel ``(column, row, slice)``), else ``image.nii[.gz]``
-    (voxel ``(i, j, k)`` as stored, RAS affine turned to LPS).
-    """
-    from ..io.dicom import scan_dicom_folder
-
-    mri_dir = Path(mri_dir)
-    found = scan_dicom_folder(mri_dir, read_pixels=True)
-    series = [s for s in found.series if s.modality == "MR" and s.pixels is not None]
-    if series:
-        s = series[0]
-        return np.asarray(s.pixels, np.float32).transpose(2, 1, 0), np.asarray(s.affine, float)
-    for name in _IMAGE_NAMES:
-        path = mri_dir / name
-        if path.is_file():
-            import nibabel as nib
-
-            from ..io.nifti import RAS_TO_LPS
-
-            try:
-                img: Any = nib.load(str(path))  # a Nifti1Image; nibabel's stubs say FileBasedImage
-                data = np.asanyarray(img.dataobj).astype(np.float32)
-            except Exception as exc:
-                raise InputDataError(f"not a readable NIfTI image ({exc})", path=path) from None
-            if data.ndim == 4:
-                data = data[..., 0]
-            if data.ndim != 3:
-                raise InputDataError(f"MR image must be 3-D, got shape {data.shape}", path=path)
-            return data, RAS_TO_LPS @ np.asarray(img.affine, float)
-    raise InputDataError("no MR image (DICOM MR series or image.nii[.gz]) to show in the viewer", path=mri_dir)
 
 
 def resample_to_lps_grid(values, T_voxel_to_lps, lo_lps, hi_lps, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -111,15 +72,16 @@ def volume_geometry(shape_zyx, origin_lps, spacing_mm: float, window, file: str 
     }
 
 
-def export_mri_volume(
-    mri_dir, meshes: dict, out_dir: str | os.PathLike, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
-) -> dict:
-    """Resample the case's MR image around *meshes* (LPS mm, plus *margin_mm*) into ``out_dir/mri/volume.u8``.
+def display_volume(
+    values, T_voxel_to_lps, meshes: dict, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
+) -> tuple[np.ndarray, dict]:
+    """The MR image *values* ``[i, j, k]`` resampled and windowed around *meshes* (LPS mm, plus *margin_mm*).
 
-    *out_dir* is the ``preop/`` folder being written; returns the geometry (:func:`volume_geometry`)
-    for ``preop.json``.
+    Returns the bytes grid ``(nz, ny, nx)`` uint8 (``preop/mri/volume.u8``) and its geometry
+    (:func:`volume_geometry`, for ``preop.json``); the spacing is the finest acquired one (at
+    least 0.5 mm), coarsened until the grid has at most *max_voxels*.
     """
-    values, T = read_mr_image(mri_dir)
+    T = np.asarray(T_voxel_to_lps, float)
     allv = np.vstack([np.asarray(v, float) for v, _ in meshes.values()])
     lo, hi = allv.min(axis=0) - margin_mm, allv.max(axis=0) + margin_mm
     acquired = [float(np.linalg.norm(T[:3, k])) for k in range(3)]
@@ -128,6 +90,5 @@ def export_mri_volume(
         spacing *= 1.1
     grid, origin = resample_to_lps_grid(values, T, lo, hi, spacing)
     u8, window = window_to_uint8(grid)
-    atomic_write_bytes(Path(out_dir) / "mri" / "volume.u8", u8.tobytes())
     log.debug("MR volume for the viewer: %s voxels at %.2f mm", u8.shape[::-1], spacing)
-    return volume_geometry(u8.shape, origin, spacing, window)
+    return u8, volume_geometry(u8.shape, origin, spacing, window)
