@@ -106,8 +106,8 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
         camera_matrix=calib.left.K,
         image_size=left.shape[1::-1],
     )
-    summary = sb.write_glb(out)
-    return summary.triangles
+    out.write_bytes(sb.to_glb())
+    return sb.last_summary.triangles
 
 
 def serve(cases_dir: Path, bench_dir: Path):

@@ -8,7 +8,7 @@ import pytest
 
 from ralpmr.organs import organ_color
 from ralpmr.projection import project_points
-from ralpmr.scene.images import write_png
+from ralpmr.scene.images import encode_png
 from ralpmr.scene.overlay import edge_topology, render_overlay, silhouette_contours, silhouette_mask
 
 W, H = 1280, 1024
@@ -175,13 +175,12 @@ def test_failure_banner():
     assert out2.shape == img.shape
 
 
-def test_write_png_roundtrip(tmp_path):
+def test_encode_png_roundtrip():
     rng = np.random.default_rng(2)
     img = rng.integers(0, 255, (64, 80, 3), dtype=np.uint8)
-    path = write_png(tmp_path / "o.png", img)
-    back = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+    data = encode_png(img)
+    back = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(back, img)
-    assert [p.name for p in tmp_path.iterdir()] == ["o.png"]
     gray = render_overlay(img[:, :, 0], {}, K, None)
     assert gray.shape == (64, 80, 3)
     with pytest.raises(ValueError, match="RGB"):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ralpmr.io.atomic import atomic_write_bytes
 from ralpmr.organs import TUMOR_COLOR, TUMOR_EMISSIVE, organ_color
 from ralpmr.scene import SceneBuilder, build_capture_scene, build_planning_scene, read_glb, sanitize_extras
 from ralpmr.scene.decimate import allocate_triangle_budget, clean_mesh, cluster_decimate, unique_edges
@@ -22,6 +23,12 @@ K_TEST = np.array([[300.0, 0, 160], [0, 300.0, 128], [0, 0, 1]])
 VALIDATOR_DIR = Path(__file__).parent / "gltf_validator"
 
 _MODE_POINTS, _MODE_LINES, _MODE_TRIANGLES = 0, 1, 4
+
+
+def write_glb(sb, path, **kw):
+    """Encode *sb* and write *path* as the pipeline does (atomically); the encoding's GlbSummary."""
+    atomic_write_bytes(path, sb.to_glb(**kw))
+    return sb.last_summary
 
 
 def uv_sphere(radius=10.0, center=(0.0, 0.0, 0.0), n_lat=24, n_lon=48, scale=(1.0, 1.0, 1.0)):
@@ -130,7 +137,7 @@ def capture_glb(tmp_path_factory):
               "PatientName": "Doe^John", "details": {"patient_id": "PX-0042", "operator": "ok"}}
     sb = build_capture_scene(organs, T, surface, extras, camera_matrix=K)
     path = tmp_path_factory.mktemp("scene") / "scene.glb"
-    summary = sb.write_glb(path)
+    summary = write_glb(sb, path)
     return {"path": path, "organs": organs, "surface": surface, "T": T, "summary": summary, "builder": sb}
 
 
@@ -262,7 +269,7 @@ def test_triangle_budget_decimates_large_input(tmp_path):
     n_in = sum(len(F) for _, F in organs.values()) + len(surface[1])
     assert n_in > 300_000
     sb = build_capture_scene(organs, T_prior(), surface, {"case_id": "big"}, camera_matrix=K_TEST)
-    summary = sb.write_glb(tmp_path / "big.glb", max_triangles=125_000)
+    summary = write_glb(sb, tmp_path / "big.glb", max_triangles=125_000)
     gltf, bin_data = read_glb(tmp_path / "big.glb")
     n_out = count_triangles(gltf)
     assert n_out <= 125_000
@@ -326,7 +333,7 @@ def test_points_and_nodes(tmp_path):
     pts = np.random.default_rng(0).normal(size=(500, 3))
     sb.add_points("points", pts, colors=np.tile([0.2, 0.4, 0.6], (500, 1)), parent=root)
     sb.add_mesh("tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], (0, 1, 0), parent=root)
-    summary = sb.write_glb(tmp_path / "p.glb")
+    summary = write_glb(sb, tmp_path / "p.glb")
     assert [p.name for p in tmp_path.iterdir()] == ["p.glb"]  # atomic write leaves no temp file
     gltf, bin_data = read_glb(tmp_path / "p.glb")
     names = by_name(gltf)
@@ -387,7 +394,7 @@ def test_texture_bytes_pass_through():
 def test_planning_scene(tmp_path):
     organs = organ_set(n_lat=16, n_lon=32)
     sb = build_planning_scene(organs, {"case_id": "demo-001", "patient_name": "X"})
-    sb.write_glb(tmp_path / "planning.glb")
+    write_glb(sb, tmp_path / "planning.glb")
     gltf, _ = read_glb(tmp_path / "planning.glb")
     names = by_name(gltf)
     M = node_matrix(gltf["nodes"][names["mri"]])
@@ -425,12 +432,12 @@ def test_khronos_validator_capture_scene(capture_glb):
 def test_khronos_validator_decimated_and_planning_scenes(tmp_path):
     organs = organ_set(n_lat=60, n_lon=120)
     sb = build_capture_scene(organs, T_prior(), grid_surface(nx=200, ny=160), {"case_id": "v"}, camera_matrix=K_TEST)
-    sb.write_glb(tmp_path / "small_budget.glb", max_triangles=20_000)
+    write_glb(sb, tmp_path / "small_budget.glb", max_triangles=20_000)
     assert sb.last_summary.triangles <= 20_000
     planning = build_planning_scene(organs, {"case_id": "v"})
     planning.add_points("points", np.random.default_rng(1).normal(size=(100, 3)), np.ones((100, 3)))
-    planning.write_glb(tmp_path / "planning.glb")
-    SceneBuilder({"case_id": "v"}).write_glb(tmp_path / "empty.glb")
+    write_glb(planning, tmp_path / "planning.glb")
+    write_glb(SceneBuilder({"case_id": "v"}), tmp_path / "empty.glb")
     for name in ("small_budget.glb", "planning.glb", "empty.glb"):
         report = _validate(tmp_path / name)
         assert report["issues"]["numErrors"] == 0, _issues(report)
@@ -483,7 +490,7 @@ def test_phantom_capture_scene(phantom_dir, tmp_path):
     T = transform_from_list(truth["T_mri_to_camera"])
     sb = build_capture_scene(meshes, T, (V, F, uv, left_png), {"case_id": "phantom", "capture_id": "t"},
                              camera_matrix=calib.left.K)
-    summary = sb.write_glb(tmp_path / "scene.glb")
+    summary = write_glb(sb, tmp_path / "scene.glb")
     assert sum(len(f) for _, f in meshes.values()) > 125_000 and summary.triangles <= 125_000
     gltf, _ = read_glb(tmp_path / "scene.glb")
     assert gltf["images"][0]["mimeType"] == "image/png"

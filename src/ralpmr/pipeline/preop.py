@@ -212,7 +212,7 @@ def write_preop(
         summary["seconds"] = round(time.perf_counter() - t_start, 3)
         if write_scene:
             extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
-            build_planning_scene(meshes, extras).write_glb(tmp / "scene.glb")
+            atomic_write_bytes(tmp / "scene.glb", build_planning_scene(meshes, extras).to_glb())
         _viewer_exports(tmp, case, meshes, summary)
         atomic_write_json(tmp / "preop.json", summary)
 

@@ -65,8 +65,7 @@ def write_reconstruction(
         root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF)
         if len(rec.faces):
             sb.add_textured_mesh("stereo_surface", rec.points, rec.faces, rec.uv, left_rgb, parent=root)
-        sb.write_glb(out / "surface.glb", max_triangles=None)
-        paths["surface"] = out / "surface.glb"
+        paths["surface"] = atomic_write_bytes(out / "surface.glb", sb.to_glb(max_triangles=None))
     summary = reconstruction_json(rec, time.perf_counter() - t, extra, surface_glb=write_surface)
     paths["json"] = atomic_write_bytes(out / "reconstruction.json", summary)
     return paths

@@ -7,7 +7,7 @@ from .builder import DEFAULT_MAX_TRIANGLES, GlbSummary, SceneBuilder
 from .checks import sanitize_extras
 from .display import DisplayMeshes, prepare_display_meshes
 from .glb import read_glb
-from .images import encode_png, write_png
+from .images import encode_png
 from .overlay import render_overlay, silhouette_mask
 from .plots import error_histogram_png, png_data_uri
 from .rules import build_capture_scene, build_planning_scene
@@ -25,7 +25,6 @@ __all__ = [
     "encode_png",
     "silhouette_mask",
     "render_overlay",
-    "write_png",
     "error_histogram_png",
     "png_data_uri",
 ]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,7 +47,6 @@ class GlbSummary:
     decimated: dict[str, tuple[int, int]] = field(default_factory=dict)  # name -> (faces before, after)
     max_triangles: int | None = None  # the budget applied
     seconds: float = 0.0  # encoding time
-    path: Path | None = None  # set by SceneBuilder.write_glb
 
     def describe(self) -> str:
         """One line for logs and reports."""

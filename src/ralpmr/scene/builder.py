@@ -7,16 +7,13 @@ pre-op display meshes) is written as it is and the others share what is left.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .. import __version__
-from ..io.atomic import atomic_write_bytes
 from ..log import get_logger
 from . import glb
 from ._encode import UNLIT, Document, GlbSummary, MeshRecord, encode_primitive
@@ -309,14 +306,6 @@ class SceneBuilder:
         self.last_summary = summary
         (log.info if summary.decimated else log.debug)("scene: %s", summary.describe())
         return data
-
-    def write_glb(self, path: str | os.PathLike, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> GlbSummary:
-        """Encode (see :meth:`to_glb`) and write *path* atomically; returns the :class:`GlbSummary`."""
-        data = self.to_glb(max_triangles)
-        atomic_write_bytes(path, data)
-        assert self.last_summary is not None
-        self.last_summary.path = Path(path)
-        return self.last_summary
 
     def _node_json(self, nid: int, mesh: int | None) -> dict:
         node = self._nodes[nid]

@@ -5,14 +5,10 @@ Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order OpenCV wants
 
 from __future__ import annotations
 
-import os
 import struct
 from concurrent.futures import Executor
-from pathlib import Path
 
 import numpy as np
-
-from ..io.atomic import atomic_write_bytes
 
 __all__ = [
     "as_rgb_image",
@@ -20,7 +16,6 @@ __all__ = [
     "encode_texture",
     "image_mime",
     "image_size_of",
-    "write_png",
 ]
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -79,11 +74,6 @@ def _raw_deflate(data: np.ndarray, level: int, last: bool) -> bytes:
 
     c = isal_zlib.compressobj(level, isal_zlib.DEFLATED, -15)
     return c.compress(data) + c.flush(isal_zlib.Z_FINISH if last else isal_zlib.Z_SYNC_FLUSH)
-
-
-def write_png(path: str | os.PathLike, rgb, compression: int = 1) -> Path:
-    """Write an RGB image as PNG atomically; returns the path."""
-    return atomic_write_bytes(path, encode_png(rgb, compression))
 
 
 def image_mime(data: bytes) -> str:

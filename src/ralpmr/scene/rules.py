@@ -145,7 +145,7 @@ def build_capture_scene(
     Returns
     -------
     SceneBuilder
-        Call ``.write_glb(path)`` (125k-triangle budget by default).  The node tree is in
+        Call ``.to_glb()`` (125k-triangle budget by default).  The node tree is in
         ``docs/scene.md``.
     """
     T = _checked_pose(T_mri_to_camera)
