@@ -62,7 +62,7 @@ def read_display(preop_dir: Path):
     if not p.is_file():
         return None
     try:
-        return DisplayMeshes.from_npz(p)
+        return DisplayMeshes.from_npz(p.read_bytes())
     except (OSError, ValueError, KeyError) as exc:
         log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
         return None

@@ -7,9 +7,7 @@ decimates the models or computes their normals again (the budget's shares: ``doc
 from __future__ import annotations
 
 import io
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -72,10 +70,9 @@ class DisplayMeshes:
         return out.getvalue()
 
     @classmethod
-    def from_npz(cls, source: bytes | str | os.PathLike) -> DisplayMeshes:
+    def from_npz(cls, data: bytes) -> DisplayMeshes:
         """Read what :meth:`to_npz_bytes` wrote (ValueError for another format)."""
-        data = io.BytesIO(source) if isinstance(source, bytes) else Path(source)
-        with np.load(data) as z:
+        with np.load(io.BytesIO(data)) as z:
             if "format" not in z.files or int(z["format"]) != _FORMAT:
                 raise ValueError("not a ralpmr display-meshes file (or another format version)")
             names = [k[2:] for k in z.files if k.startswith("V/")]
