@@ -257,3 +257,12 @@ def test_series_without_contours_is_a_clear_error(tmp_path):
     (tmp_path / "case" / "mri").symlink_to(shared("prostatex-0000-t2w-dicom"))
     with pytest.raises(InputDataError, match="no contours: found 1 image series but no RTSTRUCT"):
         run_preop(tmp_path / "case")
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", "{not json", None])
+def test_a_preop_json_that_is_not_an_object_is_not_reused(tmp_path, text):
+    from ralpmr.pipeline.preop import cached_summary
+
+    if text is not None:
+        (tmp_path / "preop.json").write_text(text)
+    assert cached_summary(tmp_path, "digest", {"scene": False}) is None

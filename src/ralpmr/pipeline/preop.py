@@ -87,12 +87,9 @@ def _ensure_display(out: Path) -> None:
 
 def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     """The existing ``preop.json`` when it was made by this version from *digest* with *options*, files intact."""
-    pj = out / "preop.json"
-    if not pj.is_file():
-        return None
     try:
-        summary = json.loads(pj.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        summary = read_json_object(out / "preop.json")
+    except InputDataError:  # absent, unreadable or not an object: refit
         return None
     if summary.get("inputs_sha256") != digest or summary.get("software_version") != __version__:
         return None

@@ -8,7 +8,6 @@ both return the ``registration.json`` content.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -166,8 +165,8 @@ def _sibling_reconstruction_warnings(points_path: Path) -> list[str]:
     if not f.is_file():
         return []
     try:
-        warnings = json.loads(f.read_text()).get("warnings") or []
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        warnings = read_json_object(f).get("warnings") or []
+    except InputDataError:
         log.warning("%s: unreadable; ignoring its quality flags", f)
         return []
     return [str(w) for w in warnings]
