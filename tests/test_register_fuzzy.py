@@ -426,3 +426,30 @@ def test_loose_level_tolerances_take_fewer_evaluations_and_keep_the_polished_pos
     rot, t = transform_errors(runs[1].T_mri_to_camera, runs[0].T_mri_to_camera, P["center_mri"])
     assert rot < 0.1 and t < 0.1, (rot, t)
     assert runs[1].status == runs[0].status == "ok"
+
+
+def test_hops_only_confidence_keeps_the_pose_and_predicts_nothing(problem, monkeypatch):
+    """A first fit whose pose only starts another: its restarts may hop, but no prediction is reported or gates it."""
+    from dataclasses import replace
+
+    import ralpmr.register._gate as gate_module
+    from ralpmr.register.confidence import ConfidenceParams
+    from ralpmr.register.options import ConfidenceOptions
+
+    P = problem
+    centre = apply_transform(P["T_true"], P["center_mri"])
+    T0 = perturb_transform(P["T_true"], centre, 8.0, 4.0, np.random.default_rng(5))
+    strict = ConfidenceOptions(params=ConfidenceParams(max_predicted_tre_mm=1e-3))
+    full = _register(P, T0, replace(FAST, confidence=strict))
+    assert full.status == "failed" and "predicted tumour error" in full.reason
+    hops_only = _register(P, T0, replace(FAST, confidence=replace(strict, hops_only=True)))
+    np.testing.assert_array_equal(hops_only.T_mri_to_camera, full.T_mri_to_camera)
+    assert hops_only.ok, hops_only.reason
+    assert hops_only.predicted_tre_mm is None
+    assert hops_only.extras["confidence"] == {"basin_hops": full.extras["confidence"]["basin_hops"]}
+
+    calls = []
+    real = gate_module.predict_registration_error
+    monkeypatch.setattr(gate_module, "predict_registration_error", lambda *a, **k: calls.append(1) or real(*a, **k))
+    _register(P, T0, replace(FAST, confidence=replace(strict, hops_only=True, basin_hops=0)))
+    assert calls == []  # no hop allowed: nothing could move the pose

@@ -27,7 +27,8 @@ def confidence_stage(
     The prediction uses every structure the view holds (*structures*: the prostate's and context's
     ``(normals, ScaledIndex)``).  A restart settling under ``basin_hop_min_gain`` × the final cost
     moves the pose there and the prediction is redone, at most ``basin_hops`` times.  Returns the
-    pose and the prediction, with ``basin_hops`` (the moves made).
+    pose and the prediction, with ``basin_hops`` (the moves made); with ``hops_only``, nothing is
+    predicted after the last hop allowed and the prediction holds ``basin_hops`` alone.
     """
     co = opts.confidence
     conf_n, shared = structures
@@ -39,6 +40,8 @@ def confidence_stage(
     prediction: dict = {}
     previous = None
     for _ in range(1 + max(0, co.basin_hops)):
+        if co.hops_only and len(hops) >= co.basin_hops:
+            break  # this prediction could move the pose no further
         rigid_b = T_best @ np.linalg.inv(S_b)
         prediction = predict_registration_error(
             rigid_b,
@@ -68,6 +71,8 @@ def confidence_stage(
         # a small hop stays in the basin the restarts began about: their ends are re-scored, not rerun
         previous = (best["ends"], best["settled"], best["losses"]) if change <= co.params.hop_reuse_deg else None
         T_best = T_new
+    if co.hops_only:
+        return T_best, {"basin_hops": hops}
     prediction["basin_hops"] = hops
     return T_best, prediction
 
@@ -155,7 +160,11 @@ def gate(
 ) -> None:
     """Fail *result* (in place, with every reason in one line) when it is implausible."""
     acc = opts.acceptance
-    reasons = [] if prediction is None else _confidence_reasons(result, prediction, opts)
+    reasons = []
+    if prediction is not None and opts.confidence.hops_only:
+        result.extras["confidence"] = prediction
+    elif prediction is not None:
+        reasons = _confidence_reasons(result, prediction, opts)
     flags = [str(f) for f in (reconstruction_flags or [])]
     if flags:
         reasons.append("reconstruction flagged: " + ", ".join(flags))

@@ -139,12 +139,16 @@ class ConfidenceOptions:
     basin_hops, basin_hop_min_gain
         A restart settling below ``basin_hop_min_gain`` × the final cost moves the pose there and
         the prediction is redone, at most ``basin_hops`` times.
+    hops_only
+        The restarts only move the pose: none runs after the last hop allowed, and no prediction
+        is reported or gates the result (a fit whose pose only starts another).
     """
 
     enabled: bool = True
     params: ConfidenceParams = field(default_factory=ConfidenceParams)
     basin_hops: int = 3
     basin_hop_min_gain: float = 0.95
+    hops_only: bool = False
 
 
 @dataclass(frozen=True)

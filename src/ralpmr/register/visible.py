@@ -46,6 +46,9 @@ class ViewOptions:
     max_refit_change_deg
         With deformed tissue left out, the largest rotation between the fit to all the tissue and
         the reported one.
+    first_fit_hops
+        Basin hops of that first fit; its restarts only move its pose (``hops_only``): none
+        runs after its last hop, and it predicts nothing.
     """
 
     min_prostate_fraction: float = 0.10
@@ -57,6 +60,7 @@ class ViewOptions:
     contact_ring_px: float = 80.0
     jaw_mm: float = 12.0
     max_refit_change_deg: float = 5.0
+    first_fit_hops: int = 1
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -225,9 +229,15 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
         return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
-    # Only the first fit's pose is used (it starts the local one), and the deformation terms
-    # under the instruments change a prediction, never a pose: they are left to the reported fit.
-    first = fit(pts[tissue], data_pixels=px[tissue], options=opts, contact_points=None)
+    # Only the first fit's pose is used (it starts the local one): its restarts only hop, and
+    # the deformation terms under the instruments (a prediction's, never a pose's) are left out.
+    pose_only = replace(
+        opts,
+        confidence=replace(
+            opts.confidence, basin_hops=min(vo.first_fit_hops, opts.confidence.basin_hops), hops_only=True
+        ),
+    )
+    first = fit(pts[tissue], data_pixels=px[tissue], options=pose_only, contact_points=None)
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
     # local: the finest level only, and no basin hops (a hop would be a global search again)
