@@ -123,6 +123,49 @@ def test_instrument_ends_give_the_distal_part_measured_back_from_the_tip():
     assert distal[:, 2].min() == 0 and distal[:, 2].max() > 280
 
 
+def _bfs_from_border(region):
+    """Reference: 8-connected breadth-first steps from the border pixels of *region* (−1 elsewhere)."""
+    from collections import deque
+
+    h, w = region.shape
+    dist = np.full(region.shape, -1, int)
+    queue = deque()
+    for i, j in zip(*np.nonzero(region)):
+        if i in (0, h - 1) or j in (0, w - 1):
+            dist[i, j] = 0
+            queue.append((i, j))
+    while queue:
+        i, j = queue.popleft()
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if 0 <= a < h and 0 <= b < w and region[a, b] and dist[a, b] < 0:
+                    dist[a, b] = dist[i, j] + 1
+                    queue.append((a, b))
+    return dist
+
+
+def test_geodesic_steps_from_the_border_are_the_breadth_first_ones():
+    from ralpmr.stereo.segment import _geodesic_from_border
+
+    rng = np.random.default_rng(4)
+    yy, xx = np.mgrid[:60, :80]
+    for _ in range(6):
+        region = np.zeros((60, 80), bool)
+        for _ in range(3):  # overlapping discs, some at the border, one U-bend or more
+            cy, cx, r = rng.integers(0, 60), rng.integers(0, 80), rng.integers(4, 25)
+            region |= (yy - cy) ** 2 + (xx - cx) ** 2 < r * r
+        region[20:24, 10:70] &= False
+        expected = _bfs_from_border(region)
+        got = _geodesic_from_border(region)
+        if (expected == 0).any():
+            np.testing.assert_array_equal(got, expected)
+        else:
+            assert got is None
+    full = np.ones((30, 40), bool)
+    np.testing.assert_array_equal(_geodesic_from_border(full), _bfs_from_border(full))
+
+
 def test_instrument_tips_on_the_surgical_phantom_lie_on_the_instruments(surgical_dir):
     labels = cv2.imread(str(surgical_dir / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
     instrument = labels == LABEL_VALUES["instrument"]

@@ -328,17 +328,28 @@ def _geodesic_from_border(region: np.ndarray) -> np.ndarray | None:
         border[edge] = region[edge]
     if not border.any():
         return None
-    # breadth-first by repeated dilation inside the region
-    dist = np.full(region.shape, -1, int)
-    front = border.copy()
-    dist[front] = 0
+    # breadth-first by repeated dilation inside the region, on its bounding box (+1 px: the
+    # dilation's reach) as uint8 masks: the same steps, without sweeping the rest of the image
+    rows, cols = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    box = np.s_[max(rows[0] - 1, 0) : rows[-1] + 2, max(cols[0] - 1, 0) : cols[-1] + 2]
+    inside = region[box].view(np.uint8)
+    dist_box = np.full(inside.shape, -1, int)
+    front = border[box].view(np.uint8)
+    dist_box[front > 0] = 0
+    todo = inside.copy()
+    todo[front > 0] = 0
     k = np.ones((3, 3), np.uint8)
     d = 0
-    while front.any():
+    while True:
+        grown = cv2.dilate(front, k) & todo
+        if not grown.any():
+            break
         d += 1
-        grown = cv2.dilate(front.astype(np.uint8), k).astype(bool) & region & (dist < 0)
-        dist[grown] = d
+        dist_box[grown > 0] = d
+        todo ^= grown
         front = grown
+    dist = np.full(region.shape, -1, int)
+    dist[box] = dist_box
     return dist
 
 
