@@ -1,21 +1,14 @@
-"""Typed records the pipeline passes between its stages (issue #15).
+"""Typed records the pipeline passes between its stages: :class:`Preop`, :class:`Reconstruction`, :class:`Registration`.
 
-* :class:`Preop` — a case's pre-op models in memory (patient LPS mm), what
-  :func:`ralpmr.pipeline.preop.load_preop` and the pre-op caches return.
-* :class:`Reconstruction` — the stereo surface patch in the left camera frame (mm), what
-  :func:`ralpmr.stereo.reconstruct.reconstruct_stereo` returns (defined there: the library
-  stage builds it; re-exported here so the pipeline's records are in one place).
-* :class:`Registration` — the content of a capture's ``registration.json``: status, reason,
-  ``T_mri_to_camera`` as a 4x4 array, and every other key of the file, unchanged.
-* :class:`ralpmr.pipeline.record.CaptureRecord` — the capture folder on disk.
-
-The records are frozen: a stage that changes one returns a new one
-(:meth:`Registration.updated`).  Their dict and array fields are not copied, so treat them
-as read-only.
+:class:`Reconstruction` is defined by the library stage that builds it
+(:mod:`ralpmr.stereo.reconstruct`); the capture folder is :class:`ralpmr.pipeline.record.CaptureRecord`.
+The records are frozen: a stage that changes one returns a new one (:meth:`Registration.updated`).
+Their dict and array fields are not copied, so treat them as read-only.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -23,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..errors import InputDataError
 from ..stereo.reconstruct import Reconstruction as Reconstruction
 from ..transforms import transform_from_list, transform_to_list
 
@@ -39,7 +33,7 @@ def _new_memo() -> ModelMemo:
     return ModelMemo()
 
 
-__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry"]
+__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry", "read_json_object"]
 
 #: the scorer's numbers (:func:`ralpmr.pipeline.score.score_registration`)
 RESIDUAL_KEYS = ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")
@@ -52,19 +46,17 @@ class Preop:
     Attributes
     ----------
     meta : dict
-        The ``preop.json`` content (organs, methods, fit errors, centroids).
+        The ``preop.json`` content.
     meshes : {organ: (vertices (N, 3), faces (M, 3))}
         Closed triangle meshes.
     points, normals : {organ: (K, 3)}
         Registration points and their outward unit normals.
     preop_dir : Path or None
-        The ``preop/`` folder they were read from.
     display : DisplayMeshes or None
-        The structures at scene resolution, made once at pre-op time
-        (``preop/display_meshes.npz``); None for a pre-op made before they were stored.
+        The structures at scene resolution (``preop/display_meshes.npz``); None for a pre-op
+        made before they were stored.
     registration_memo : ModelMemo
-        What the registration computes from these models alone, built at the first capture
-        and kept while this record lives (``ralpmr serve``'s pre-op cache); not an argument.
+        What the registration computes from these models alone, kept while this record lives.
     """
 
     meta: dict
@@ -82,11 +74,7 @@ class Preop:
 
     @cached_property
     def outline_topology(self) -> dict[str, tuple[np.ndarray, ...]]:
-        """:func:`ralpmr.scene.overlay.edge_topology` of each mesh the overlay outlines.
-
-        It depends on the faces only: computed once per pre-op (``ralpmr serve`` keeps the
-        record in memory), while the capture's registration runs.
-        """
+        """:func:`ralpmr.scene.overlay.edge_topology` of each mesh the overlay outlines, once per pre-op."""
         from ..scene.overlay import OUTLINED_STRUCTURES, edge_topology
 
         return {
@@ -126,11 +114,9 @@ class Registration:
     T_mri_to_camera : (4, 4) array or None
         Patient LPS mm -> left camera mm.
     details : dict
-        Every other key of ``registration.json`` in file order (residuals, ``fit``,
-        ``history``, ``timings_s``, ``capture_id``, ``truth_errors``, ``served``, …).
+        Every other key of ``registration.json``, in file order.
 
-    ``Registration.from_json(doc).to_json() == doc`` for any ``registration.json``, and a
-    file written from :meth:`to_json` reads back to the same bytes.
+    ``Registration.from_json(doc).to_json() == doc`` for any ``registration.json``.
     """
 
     status: str = "failed"
@@ -155,10 +141,7 @@ class Registration:
         return {"status": self.status, "reason": self.reason, "T_mri_to_camera": T, **self.details}
 
     def updated(self, **changes: Any) -> Registration:
-        """A copy with *changes*: ``status``, ``reason``, ``T_mri_to_camera`` or any detail key.
-
-        A detail key keeps its place in the file; a new one is appended.
-        """
+        """A copy with *changes* (core or detail keys); a detail keeps its place in the file, a new one goes last."""
         core = {k: changes.pop(k) for k in ("status", "reason", "T_mri_to_camera") if k in changes}
         if "T_mri_to_camera" in core and core["T_mri_to_camera"] is not None:
             core["T_mri_to_camera"] = np.asarray(core["T_mri_to_camera"], dtype=float).reshape(4, 4)
@@ -180,11 +163,6 @@ class Registration:
         return np.eye(4) if self.T_mri_to_camera is None else self.T_mri_to_camera
 
     @property
-    def residuals(self) -> dict:
-        """The scorer's numbers (:data:`RESIDUAL_KEYS`), None where absent."""
-        return {k: self.details.get(k) for k in RESIDUAL_KEYS}
-
-    @property
     def history(self) -> list[dict]:
         return list(self.details.get("history") or [])
 
@@ -203,6 +181,19 @@ class Registration:
     @property
     def mean_residual_mm(self) -> float | None:
         return self.details.get("mean_residual_mm")
+
+
+def read_json_object(path: Path, missing: str = "file not found") -> dict:
+    """The JSON object in *path*, or InputDataError naming the file (*missing*, unreadable, not an object)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputDataError(missing, path=path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
+    if not isinstance(doc, dict):
+        raise InputDataError("not a JSON object", path=path)
+    return doc
 
 
 def _user() -> str:

@@ -1,8 +1,6 @@
 """Image encoding for scenes and figures: PNG/JPEG bytes, their sizes, and atomic PNG files.
 
-OpenCV does the encoding (it releases the GIL, so an encode can overlap other
-work).  Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order
-OpenCV wants stays inside this module.
+Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order OpenCV wants stays in here.
 """
 
 from __future__ import annotations
@@ -19,7 +17,6 @@ from ..io.atomic import atomic_write_bytes
 __all__ = [
     "as_rgb_image",
     "encode_png",
-    "encode_jpeg",
     "encode_texture",
     "image_mime",
     "image_size_of",
@@ -28,9 +25,6 @@ __all__ = [
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8\xff"
-
-#: JPEG quality of array textures encoded as JPEG (visually lossless on endoscope frames).
-JPEG_QUALITY = 92
 
 
 def as_rgb_image(img) -> np.ndarray:
@@ -46,15 +40,6 @@ def as_rgb_image(img) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def _imencode(ext: str, rgb: np.ndarray, params: list[int]) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(ext, cv2.cvtColor(as_rgb_image(rgb), cv2.COLOR_RGB2BGR), params)
-    if not ok:  # pragma: no cover - cv2 failure
-        raise RuntimeError(f"{ext[1:].upper()} encoding failed")
-    return buf.tobytes()
-
-
 def _png_chunk(kind: bytes, data) -> bytes:
     import zlib
 
@@ -62,18 +47,12 @@ def _png_chunk(kind: bytes, data) -> bytes:
 
 
 def encode_png(rgb, compression: int = 1, pool: Executor | None = None) -> bytes:
-    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed.
+    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed (``docs/scene.md``).
 
-    Every row uses PNG's "Up" filter (its difference to the row above: one numpy
-    subtraction) and the rows are deflated by ISA-L (:mod:`isal.isal_zlib`) at level
-    *compression* (0-3); it releases the GIL.  On the 1280x1024 demo overlay: 16 ms and
-    2.30 MB, against 56 ms and 2.23 MB for OpenCV's fastest flags (zlib level 1,
-    Huffman only, Up filter), whose Huffman coding alone is ~45 ms.
-
-    With a *pool*, the top half of the rows is deflated there while this thread deflates
-    the bottom half: two raw deflate streams, the first ending in a sync flush (byte-aligned,
-    not final), joined under one zlib header and the Adler-32 of all rows; the second half
-    starts without the first's dictionary (+0.01 % bytes).
+    Every row uses PNG's "Up" filter and the rows are deflated by ISA-L at level *compression*
+    (0-3), which releases the GIL.  With a *pool*, the top half of the rows is deflated there
+    while this thread deflates the bottom half: two raw deflate streams, the first ending in a
+    sync flush, joined under one zlib header and the Adler-32 of all rows.
     """
     from isal import isal_zlib
 
@@ -100,13 +79,6 @@ def _raw_deflate(data: np.ndarray, level: int, last: bool) -> bytes:
 
     c = isal_zlib.compressobj(level, isal_zlib.DEFLATED, -15)
     return c.compress(data) + c.flush(isal_zlib.Z_FINISH if last else isal_zlib.Z_SYNC_FLUSH)
-
-
-def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:
-    """JPEG bytes of an RGB image."""
-    import cv2
-
-    return _imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
 
 
 def write_png(path: str | os.PathLike, rgb, compression: int = 1) -> Path:
@@ -154,16 +126,9 @@ def image_size_of(image) -> tuple[int, int] | None:
     return int(shape[0]), int(shape[1])
 
 
-def encode_texture(image, fmt: str) -> tuple[bytes, str]:
-    """Image bytes and MIME type for a texture; encoded bytes pass through untouched.
-
-    *fmt* (``"png"`` or ``"jpeg"``) says how an array is encoded.
-    """
+def encode_texture(image) -> tuple[bytes, str]:
+    """Image bytes and MIME type for a texture: encoded bytes pass through untouched, an array becomes PNG."""
     if isinstance(image, (bytes, bytearray, memoryview)):
         data = bytes(image)
         return data, image_mime(data)
-    if fmt == "jpeg":
-        return encode_jpeg(image), "image/jpeg"
-    if fmt == "png":
-        return encode_png(image), "image/png"
-    raise ValueError(f"texture format must be 'png' or 'jpeg', got {fmt!r}")
+    return encode_png(image), "image/png"

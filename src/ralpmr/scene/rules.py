@@ -1,32 +1,8 @@
 """ralpmr's scenes: which structure is drawn how, in which frame, at which resolution.
 
-Colours come only from :mod:`ralpmr.organs`.  Node names (``camera``, ``preop``,
-one per structure, ``stereo_surface``, ``masked_points``, ``endoscope``, ``mri``)
-are the product's interface: the viewer and the tests read them.
-
-Frames and units
-----------------
-All geometry is stored in millimetres in its own frame; the conversion to
-what glTF viewers expect (metres, +Y up, looking down -Z) lives on one
-top-level node so the data itself stays in the pipeline's frames:
-
-- :func:`build_capture_scene`: the top-level node ``camera`` carries
-  ``diag(0.001, -0.001, -0.001)``: the OpenCV left camera frame (x right,
-  y down, z forward, mm) flipped to glTF's y-up / -z-forward convention and
-  scaled to metres.  Everything below it is in left-camera mm; the ``preop``
-  node carries ``T_mri_to_camera`` (patient LPS mm -> camera mm) and has one
-  child per structure in patient LPS mm.  A glTF camera ``endoscope`` at the
-  origin looks where the endoscope looked.
-- :func:`build_planning_scene`: the top-level node ``mri`` maps patient
-  LPS mm to a viewer facing the patient's front (glTF +X = patient left,
-  +Y = superior, +Z = anterior, toward the viewer), scaled to metres.
-
-Resolution
-----------
-The pre-op structures are brought to display resolution once, at pre-op time
-(:func:`prepare_display_meshes`, stored as ``preop/display_meshes.npz``); every
-capture scene of the case uses them as they are, and only the stereo surface
-is decimated per capture, to what is left of the 125k-triangle budget.
+Colours come only from :mod:`ralpmr.organs`.  Geometry stays in millimetres in its own frame;
+one top-level node converts it to glTF metres.  The node names are the product's interface
+(frames and the node tree: ``docs/scene.md``).
 """
 
 from __future__ import annotations
@@ -78,9 +54,8 @@ def _structure_order(names) -> list[str]:
 def structure_style(name: str) -> dict:
     """Keyword arguments of :meth:`SceneBuilder.add_mesh` for structure *name* (colour from :mod:`ralpmr.organs`).
 
-    The prostate is a wireframe (what is inside and behind it shows); tumours are
-    opaque, saturated and glowing; urethra and NVBs are opaque; the rest keep
-    their table transparency.
+    The prostate is a wireframe (what is inside and behind it shows), tumours glow, urethra and
+    NVBs are opaque, and the rest keep their table transparency.
     """
     rgba = organ_color(name)
     if name == "prostate":
@@ -114,14 +89,14 @@ def _as_display(organ_meshes: dict | DisplayMeshes, max_triangles: int = PREOP_D
     return prepare_display_meshes(organ_meshes, max_triangles=max_triangles)
 
 
-def _add_surface(sb: SceneBuilder, root: int, surface, texture_format: str) -> tuple[int, int] | None:
+def _add_surface(sb: SceneBuilder, root: int, surface) -> tuple[int, int] | None:
     """The textured stereo surface under *root*; returns the texture's ``(height, width)`` when known."""
     try:
         V, F, uv, image = surface
     except (TypeError, ValueError):
         raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
     if len(np.asarray(F)):
-        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root, texture_format=texture_format)
+        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
         sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
     return image_size_of(image)
 
@@ -132,10 +107,9 @@ def _add_endoscope(sb: SceneBuilder, camera_matrix, image_hw: tuple[int, int] | 
     if K.shape != (3, 3) or not (h > 0 and w > 0 and K[1, 1] > 0):
         raise ValueError("camera_matrix must be a 3x3 camera matrix (and the image size known)")
     yfov = 2.0 * np.arctan2(h / 2.0, K[1, 1])
-    # Top level, unscaled: glTF cameras look down -Z with +Y up, which is where the
-    # `camera` root sends OpenCV +z (forward) and -y (image up).
+    # Top level, unscaled: the `camera` root sends OpenCV +z and -y where glTF cameras look (-Z, +Y up).
     cam = sb.add_camera("endoscope", yfov, w / h, znear=0.001, zfar=2.0)
-    # glTF cameras are centred; the intrinsics let a viewer match the overlay exactly (off-centre principal point).
+    # glTF cameras are centred: K lets a viewer match the overlay exactly (off-centre principal point).
     frame = "left camera centre, looking along OpenCV +z"
     sb.set_node_extras(cam, {"K": K.tolist(), "image_size": [int(w), int(h)], "frame": frame})
 
@@ -148,52 +122,31 @@ def build_capture_scene(
     *,
     camera_matrix,
     image_size=None,
-    texture_format: str = "png",
 ) -> SceneBuilder:
     """The intra-operative scene in the left camera frame.
 
     Parameters
     ----------
     organ_meshes : DisplayMeshes or dict
-        The pre-op structures in patient LPS mm: their display meshes, made once
-        at pre-op time by :func:`prepare_display_meshes`, or the models as
-        ``organ -> (vertices (N, 3), faces (M, 3))`` (keyed as in
-        :mod:`ralpmr.organs`), which are then brought to display resolution here.
+        The pre-op structures in patient LPS mm: their display meshes (:func:`prepare_display_meshes`),
+        or the models as ``organ -> (vertices (N, 3), faces (M, 3))``, brought to display resolution here.
     T_mri_to_camera : (4, 4) array
-        Registration result, patient LPS mm -> left camera mm; carried by the
-        ``preop`` node so the models stay in MRI coordinates in the file.
+        Patient LPS mm -> left camera mm, carried by the ``preop`` node (the models stay in MRI mm).
     surface : tuple, optional
-        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image)``, the
-        stereo surface textured with the left image (unlit).  *image* is an
-        RGB array or the PNG/JPEG file bytes (embedded as they are: fastest),
-        *uv* as in :meth:`SceneBuilder.add_textured_mesh`.
+        ``(vertices (N, 3) camera mm, faces (M, 3), uv (N, 2), image)``: the stereo surface,
+        textured with the left image (an RGB array or its PNG/JPEG file bytes).
     extras : dict, optional
         Case id, capture id, time, ...; patient-identifying keys are dropped.
     camera_matrix : (3, 3) array
-        Left camera intrinsics, for the ``endoscope`` glTF camera at the camera
-        origin (every capture scene has it: the viewer's endoscope view).
+        Left camera intrinsics, for the ``endoscope`` glTF camera (every capture scene has it).
     image_size : (width, height), optional
-        The left image size in pixels, for the camera (default: the surface
-        image's size, else twice the principal point).
-    texture_format : {"png", "jpeg"}
-        Encoding of an array *image*.
+        The left image size in pixels (default: the surface image's, else twice the principal point).
 
     Returns
     -------
     SceneBuilder
-        Call ``.write_glb(path)`` (125k-triangle budget by default).
-
-    Notes
-    -----
-    Node tree::
-
-        camera  (matrix diag(0.001, -0.001, -0.001): OpenCV mm -> glTF metres, y-up)
-        ├── preop  (matrix T_mri_to_camera)
-        │   ├── prostate  (LINES)
-        │   ├── tumor_1, urethra, nvb_left, nvb_right, ... (PBR triangles)
-        │   └── bladder, rectum, seminal_vesicles  (semi-transparent)
-        └── stereo_surface  (textured, KHR_materials_unlit)
-        endoscope  (glTF camera at the left camera centre)
+        Call ``.write_glb(path)`` (125k-triangle budget by default).  The node tree is in
+        ``docs/scene.md``.
     """
     T = _checked_pose(T_mri_to_camera)
     display = _as_display(organ_meshes)
@@ -206,7 +159,7 @@ def build_capture_scene(
     preop = sb.add_node("preop", parent=root, extras={"frame": "MRI (DICOM LPS), mm"})
     set_capture_pose(sb, T)
     _add_structures(sb, display, preop)
-    image_hw = _add_surface(sb, root, surface, texture_format) if surface is not None else None
+    image_hw = _add_surface(sb, root, surface) if surface is not None else None
     if image_size is not None:
         image_hw = (int(image_size[1]), int(image_size[0]))
     _add_endoscope(sb, camera_matrix, image_hw)
@@ -221,10 +174,9 @@ def _checked_pose(T_mri_to_camera) -> np.ndarray:
 
 
 def set_capture_pose(sb: SceneBuilder, T_mri_to_camera) -> None:
-    """Put the pre-op structures of a capture scene at *T_mri_to_camera* (the ``preop`` node's matrix).
+    """Put the pre-op structures of a capture scene at *T_mri_to_camera* (the ``preop`` node's matrix and extras).
 
-    The pose is only the node's matrix and extras, so a scene built and encoded
-    (:meth:`SceneBuilder.prepare`) before the registration ends gets its pose afterwards.
+    A scene encoded (:meth:`SceneBuilder.prepare`) before the registration ends gets its pose so.
     """
     T = _checked_pose(T_mri_to_camera)
     preop = sb.node_id("preop")
@@ -235,10 +187,8 @@ def set_capture_pose(sb: SceneBuilder, T_mri_to_camera) -> None:
 def build_planning_scene(organ_meshes: dict | DisplayMeshes, extras: dict | None = None) -> SceneBuilder:
     """The pre-operative scene: the structures in patient LPS mm, same look as the capture scene.
 
-    The top-level node ``mri`` carries :data:`T_LPS_TO_GLTF` (viewer faces
-    the patient's front, +Y superior, metres); its child ``preop`` holds one
-    node per structure, at display resolution (:func:`prepare_display_meshes`
-    with the whole 125k budget when given the models).
+    The top-level node ``mri`` carries :data:`T_LPS_TO_GLTF`; its child ``preop`` holds one node
+    per structure, at display resolution (the whole 125k budget when given the models).
     """
     display = _as_display(organ_meshes, DEFAULT_MAX_TRIANGLES)  # no stereo surface: the whole budget
     sb = SceneBuilder(_base_extras(extras, "planning"))
