@@ -23,7 +23,7 @@ from ..io.atomic import atomic_directory, atomic_write_json
 from ..io.json import read_json_object
 from ..io.ply import read_ply, write_ply
 from ..log import get_logger
-from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS
+from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS, display_volume
 from ..shape.preop import (
     DEFAULT_HYBRID,
     MESH_FREQUENCY,
@@ -245,7 +245,6 @@ def export_mri_volume(
     :func:`~ralpmr.scene.mri_volume.display_volume`'s.
     """
     from ..io.atomic import atomic_write_bytes
-    from ..scene.mri_volume import display_volume
 
     values, T = read_mr_image(mri_dir)
     u8, geometry = display_volume(values, T, meshes, margin_mm=margin_mm, max_voxels=max_voxels)
