@@ -1,10 +1,11 @@
-"""The paper's network on scikit-learn: forward pass, step-size schedule, weights kept, CPU budget (synthetic data)."""
+"""The paper's network on scikit-learn: forward pass, step size, in-place Adam, reshuffling, kept weights, budget."""
 
 import numpy as np
 import pytest
 from sklearn.neural_network import MLPRegressor
+from sklearn.neural_network._stochastic_optimizers import AdamOptimizer
 
-from ralpmr.tooltips.network import _fit_network, learning_rate_at, mlp_forward
+from ralpmr.tooltips.network import InPlaceAdam, _fit_network, _network, _train_epoch, learning_rate_at, mlp_forward
 
 
 def _toy(n=300, seed=0):
@@ -60,3 +61,48 @@ def test_cpu_budget_ends_training():
     X, Y = _toy(100)
     _, _, hist = _fit(X, Y, X[:10], Y[:10], hidden=(8,), epochs=100000, batch_size=32, lr=1e-4, cpu_budget_s=0.5)
     assert hist["epochs_run"] < 100000 and hist["cpu_s"] >= 0.5
+
+
+def test_in_place_adam_takes_scikit_learns_steps():
+    rng = np.random.default_rng(3)
+    shapes = [(6, 16), (16, 4), (16,), (4,)]
+    ours = [rng.normal(size=sh).astype(np.float32) for sh in shapes]
+    theirs = [p.copy() for p in ours]
+    reference = AdamOptimizer(theirs, learning_rate_init=1e-2)
+    reference.update_params(
+        theirs, [rng.normal(size=sh).astype(np.float32) for sh in shapes]
+    )  # scikit-learn's first step
+    adam = InPlaceAdam.taking_over(reference, ours)
+    ours[:] = [p.copy() for p in theirs]
+    for step in range(6):
+        grads = [rng.normal(size=sh).astype(np.float32) for sh in shapes]
+        adam.learning_rate_init = reference.learning_rate_init = 1e-2 / (step + 1)  # the schedule is read at every step
+        reference.update_params(theirs, grads)
+        adam.update_params(ours, grads)
+    assert adam.t == reference.t == 7
+    for a, b in zip(ours + adam.ms + adam.vs, theirs + reference.ms + reference.vs):
+        assert a.dtype == np.float32
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    assert not np.allclose(ours[0], rng.normal(size=shapes[0]))
+
+
+def test_every_epoch_draws_new_mini_batches():
+    """Adam's first moment is a recency-weighted sum of the batches' gradients, so an epoch's moment shows its order.
+
+    At a step size of ~0 the weights, and so each sample's gradient, stay fixed, and the sum an epoch adds is
+    ``m_after - 0.9**8 * m_before`` (8 batches of one sample).  With scikit-learn's int seed the epochs after the
+    first (whose initialisation drew from the generator too) repeat one order.
+    """
+    X, Y = _toy(8)
+
+    def epoch_sums(net):
+        m = [np.zeros((6, 4), np.float32)]
+        for _ in range(3):
+            _train_epoch(net, X, Y, 1e-30)
+            m.append(net._optimizer.ms[0].copy())
+        return [after - 0.9**8 * before for before, after in zip(m, m[1:])]
+
+    sums = epoch_sums(MLPRegressor(hidden_layer_sizes=(4,), batch_size=1, random_state=0))
+    np.testing.assert_allclose(sums[2], sums[1], rtol=1e-4, atol=1e-9)  # the int seed repeats the order
+    sums = epoch_sums(_network((4,), batch_size=1, lr=1e-3, seed=0))
+    assert not np.allclose(sums[2], sums[1], rtol=1e-2, atol=1e-6)

@@ -7,11 +7,13 @@ each image.
 
 from __future__ import annotations
 
+import math
 import time
 from functools import partial
 
 import numpy as np
 from sklearn.neural_network import MLPRegressor
+from sklearn.neural_network._stochastic_optimizers import AdamOptimizer
 from threadpoolctl import threadpool_limits
 
 from ..errors import RalpmrError
@@ -48,6 +50,71 @@ def learning_rate_at(progress: float, lr: float) -> float:
     return 0.5 * lr * (1.0 + float(np.cos(np.pi * min(max(progress, 0.0), 1.0))))
 
 
+class InPlaceAdam(AdamOptimizer):
+    """scikit-learn's Adam with its moments and step computed in place.
+
+    scikit-learn's ``AdamOptimizer`` builds new moment, update and temporary
+    arrays (12 MB each for the paper's network) at every step; their page faults
+    and memory traffic made one epoch cost ×1.3–1.45 the CPU of this in-place
+    version, which does the same arithmetic in float32 in one scratch buffer per
+    parameter.  ``MLPRegressor`` calls ``update_params`` once per mini-batch
+    and reads ``learning_rate_init`` there, so the schedule still applies.
+    """
+
+    def __init__(self, params, learning_rate_init=0.001, beta_1=0.9, beta_2=0.999, epsilon=1e-8):
+        super().__init__(params, learning_rate_init, beta_1, beta_2, epsilon)
+        self._scratch = [np.empty_like(p) for p in params]
+
+    @classmethod
+    def taking_over(cls, adam: AdamOptimizer, params) -> InPlaceAdam:
+        """This optimiser continuing *adam*'s state (step count and moments) on *params*."""
+        new = cls(params, adam.learning_rate_init, adam.beta_1, adam.beta_2, adam.epsilon)
+        new.t, new.ms, new.vs = adam.t, [np.array(m) for m in adam.ms], [np.array(v) for v in adam.vs]
+        return new
+
+    def update_params(self, params, grads):
+        self.t += 1
+        b1, b2 = self.beta_1, self.beta_2
+        step = self.learning_rate_init * math.sqrt(1 - b2**self.t) / (1 - b1**self.t)
+        for p, g, m, v, buf in zip(params, grads, self.ms, self.vs, self._scratch):
+            m *= b1
+            m += np.multiply(g, 1 - b1, out=buf)
+            v *= b2
+            np.multiply(g, g, out=buf)
+            v += np.multiply(buf, 1 - b2, out=buf)
+            np.sqrt(v, out=buf)
+            buf += self.epsilon
+            np.divide(m, buf, out=buf)
+            p -= np.multiply(buf, step, out=buf)
+
+
+def _network(hidden, batch_size: int, lr: float, seed: int) -> MLPRegressor:
+    """An untrained ``MLPRegressor`` of the paper's kind: ReLU, Adam, MSE, no weight penalty, reshuffled batches."""
+    return MLPRegressor(
+        hidden_layer_sizes=hidden,
+        activation="relu",
+        solver="adam",
+        alpha=0.0,
+        batch_size=batch_size,
+        learning_rate_init=lr,
+        shuffle=True,
+        # a generator, not an int: partial_fit re-seeds from an int at every call,
+        # which gave every epoch the same mini-batches in the same order
+        random_state=np.random.RandomState(seed),
+    )
+
+
+def _train_epoch(net: MLPRegressor, X, Y, step: float) -> None:
+    """One ``partial_fit`` epoch at Adam step size *step*; from the second epoch on, Adam works in place."""
+    if hasattr(net, "_optimizer"):  # scikit-learn's Adam reads its step size here at every update
+        net._optimizer.learning_rate_init = step
+    else:  # the first epoch builds the optimiser from the estimator's step size
+        net.set_params(learning_rate_init=step)
+    net.partial_fit(X, Y)
+    if type(net._optimizer) is AdamOptimizer:  # its parameters exist now
+        net._optimizer = InPlaceAdam.taking_over(net._optimizer, net.coefs_ + net.intercepts_)
+
+
 def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, lr, seed, cpu_budget_s, on_epoch=None):
     """Adam on MSE with scikit-learn's ``MLPRegressor``, one ``partial_fit`` per epoch, step size on a cosine.
 
@@ -58,16 +125,7 @@ def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, lr, seed, cpu_
 
     Returns ``(coefs, intercepts, history)``.
     """
-    net = MLPRegressor(
-        hidden_layer_sizes=hidden,
-        activation="relu",
-        solver="adam",
-        alpha=0.0,
-        batch_size=batch_size,
-        learning_rate_init=lr,
-        shuffle=True,
-        random_state=seed,
-    )
+    net = _network(hidden, batch_size, lr, seed)
     X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)  # scikit-learn keeps float32: ×0.6 the CPU of float64
     Xval, Yval = np.asarray(Xval, np.float32), np.asarray(Yval, np.float32)
     best_loss, best_epoch, best = np.inf, 0, None
@@ -77,9 +135,7 @@ def _fit_network(X, Y, Xval, Yval, *, hidden, epochs, batch_size, lr, seed, cpu_
     for epoch in range(1, epochs + 1):
         used = (time.process_time() - t0) / cpu_budget_s if cpu_budget_s else 0.0
         step = learning_rate_at(max((epoch - 1) / epochs, used), lr)
-        if hasattr(net, "_optimizer"):  # scikit-learn's Adam reads its step size here at every update
-            net._optimizer.learning_rate_init = step
-        net.partial_fit(X, Y)
+        _train_epoch(net, X, Y, step)
         val = float(((mlp_forward(net.coefs_, net.intercepts_, Xval) - Yval) ** 2).mean()) if len(Xval) else 0.0
         hist["val_loss"].append(val)
         hist["cpu_s"].append(time.process_time() - t0)
