@@ -1,8 +1,8 @@
 """``mlp`` / ``mlp-sync``: the seed paper's dense network (6 → 4 × 1024 ReLU → 4), per tool.
 
 Trained with scikit-learn's ``MLPRegressor`` (Adam on MSE, standardised inputs
-and outputs); ``mlp-sync`` feeds it the kinematics ``latency_frames`` before
-each image.
+and outputs, mini-batches reshuffled every epoch, Adam's update done in place);
+``mlp-sync`` feeds it the kinematics ``latency_frames`` before each image.
 """
 
 from __future__ import annotations
