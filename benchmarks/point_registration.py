@@ -77,7 +77,9 @@ def outliers(trials: int, rng) -> None:
 def phantom(folder: Path, rng) -> None:
     from ralpmr.io.calibration import load_calibration
     from ralpmr.projection import project_stereo
-    from ralpmr.register.landmarks import LandmarkPairs, PointTable, register_landmarks, triangulate_pixels
+    from ralpmr.io.point_table import PointTable
+    from ralpmr.register.landmarks import LandmarkPairs, register_landmarks
+    from ralpmr.stereo.triangulation import triangulate_pixels
 
     truth = json.loads((folder / "truth" / "truth.json").read_text())
     T_true = np.asarray(truth["T_mri_to_camera"], float)
@@ -99,7 +101,7 @@ def phantom(folder: Path, rng) -> None:
         ru[3] += [60, 0]
         X, rp = triangulate_pixels(cal, lu, ru)
         table = PointTable(Path("bench.csv"), np.arange(2, 10), [""] * 8)
-        pairs = LandmarkPairs(table, mri + rng.normal(scale=0.4, size=mri.shape), X, rp, np.ones(8, bool))
+        pairs = LandmarkPairs(table, mri + rng.normal(scale=0.4, size=mri.shape), X, rp)
         res = register_landmarks(pairs, tumor_centroid_mri=tumor)
         T = np.asarray(res["T_mri_to_camera"])
         errs.append(np.linalg.norm(apply_transform(T, tumor) - apply_transform(T_true, tumor)))

@@ -12,13 +12,9 @@ from ralpmr.errors import InputDataError
 from ralpmr.io.atomic import to_json
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, save_calibration
 from ralpmr.projection import project_stereo
-from ralpmr.register.landmarks import (
-    epipolar_distance_px,
-    read_landmarks,
-    read_point_table,
-    register_case_from_landmarks,
-    triangulate_pixels,
-)
+from ralpmr.io.point_table import read_point_table
+from ralpmr.register.landmarks import read_landmarks, register_case_from_landmarks
+from ralpmr.stereo.triangulation import epipolar_distance_px, triangulate_pixels
 from ralpmr.transforms import (
     R_LPS_TO_CAMERA_PRIOR,
     apply_transform,
@@ -262,7 +258,7 @@ def test_real_laparoscope_corners_triangulate_onto_the_board(frame):
     """Real picks: the 140 detected corners of a 3 mm board, 8-13 cm from a 4.8 mm-baseline laparoscope."""
     from conftest import shared
     from ralpmr.register.points import register_points
-    from ralpmr.register.robot import board_corner_positions
+    from ralpmr.calibrate.robot import board_corner_positions
 
     folder = shared("laparoscope-stereo-chessboard-14x10")
     cal = laparoscope_calibration(folder)
