@@ -32,7 +32,8 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "Fit a projection model on the training frames of --split. Methods: mlp (the paper's "
             "6→4×1024→4 network), pinhole (calibration + kinematics with an RCM-pivoting endoscope), "
             "pinhole-sync (pinhole + fitted video latency), hybrid (pinhole-sync + kernel ridge on its "
-            "residual; the most accurate), mlp-sync (the network on latency-aligned kinematics)."
+            "residual; the most accurate on unseen poses), mlp-sync (the network on latency-aligned "
+            "kinematics; the most accurate on the random split)."
         ),
     )
     t.add_argument("--data", required=True, metavar="DIR", help="recording folder")
