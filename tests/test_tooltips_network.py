@@ -103,6 +103,8 @@ def test_every_epoch_draws_new_mini_batches():
         return [after - 0.9**8 * before for before, after in zip(m, m[1:])]
 
     sums = epoch_sums(MLPRegressor(hidden_layer_sizes=(4,), batch_size=1, random_state=0))
-    np.testing.assert_allclose(sums[2], sums[1], rtol=1e-4, atol=1e-9)  # the int seed repeats the order
+    np.testing.assert_allclose(
+        sums[2], sums[1], rtol=1e-4, atol=1e-9, err_msg="scikit-learn no longer re-seeds per partial_fit: see _network"
+    )  # the int seed repeats the order: why _network passes a generator
     sums = epoch_sums(_network((4,), batch_size=1, lr=1e-3, seed=0))
     assert not np.allclose(sums[2], sums[1], rtol=1e-2, atol=1e-6)
