@@ -8,13 +8,11 @@ reconstructed.
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
 from ..case import Case, open_case
 from ..errors import CaseError, InputDataError
 from ..io.calibration import load_calibration
@@ -25,6 +23,7 @@ from ..transforms import (
     transform_from_list,
     transform_to_list,
 )
+from .capture import registration_from_file
 from .records import Preop, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
@@ -58,20 +57,6 @@ def _rigid(T, what: str) -> np.ndarray:
     return T
 
 
-def _given_transform(path) -> np.ndarray:
-    rp = Path(path)
-    try:
-        given = json.loads(rp.read_text()) if rp.is_file() else None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=rp) from None
-    if given is None:
-        raise InputDataError("registration file not found", path=rp)
-    try:
-        return transform_from_list(given["T_mri_to_camera"], "T_mri_to_camera")
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=rp) from None
-
-
 def _load_preop(case: Case, preop_loader=None) -> Preop:
     """The case's pre-op: from the process's cache (a server's saves re-read nothing) unless given a loader."""
     from ..preop_cache import PREOP_CACHE
@@ -100,12 +85,7 @@ def _nudged(reg: Registration, T_new: np.ndarray, entry: dict, reason: str, summ
 def _new_revision(
     case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
 ) -> Registration:
-    """Build and swap in the capture's next revision for *T_new* (call under the record's lock).
-
-    Only what depends on the transform is recomputed, from what the capture folder holds: the
-    residuals of its stored points, the scene (stored surface, the left file's own bytes as
-    texture), the overlay (the left image decoded once, beside the scoring), the histogram.
-    """
+    """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
     from ..stereo.reconstruct import read_image_rgb
     from .render import histogram_png, scene_glb, texture_of
 
@@ -123,7 +103,6 @@ def _new_revision(
             "case_id": case.case_id,
             "capture_id": record.capture_id,
             "time_utc": entry["time_utc"],
-            "software": f"ralpmr {__version__}",
             "registration_status": f"ok ({reason})",
         }
         glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, record.masked_points())
@@ -169,12 +148,9 @@ def nudge_capture(
     frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
     file's transform (e.g. from landmarks) replaces the current one first.
 
-    The result is a new revision of the capture (see :mod:`ralpmr.pipeline.record`):
-    ``scene.glb`` (with the saved stereo surface), ``overlay.png``, ``error_histogram.png``,
-    ``report.md`` and ``registration.json`` for the corrected transform, swapped in with one
-    rename.  The automatic result stays as ``scene_auto.glb`` / ``overlay_auto.png`` and
-    ``T_mri_to_camera_auto``; ``history`` gains one entry (who, when, what, from where).
-    Concurrent nudges of one capture run one after the other and both land in the history.
+    The result is a new revision of the capture, swapped in with one rename; the automatic
+    result stays (``scene_auto.glb``, ``overlay_auto.png``, ``T_mri_to_camera_auto``) and
+    ``history`` gains one entry.  Concurrent nudges of one capture run one after the other.
     *preop_loader* (``loader(preop_dir) -> Preop``) lets a server pass its in-memory cache.
 
     Returns
@@ -188,7 +164,7 @@ def nudge_capture(
     translate_mm = _vector3(translate_mm, "translate_mm")
     if T_correction is not None:
         T_correction = _rigid(T_correction, "T_correction")
-    given_T = None if registration_path is None else _given_transform(registration_path)
+    given_T = None if registration_path is None else registration_from_file(Path(registration_path)).T_mri_to_camera
     preop = _load_preop(case, preop_loader)
     with record.lock():
         reg = record.registration()

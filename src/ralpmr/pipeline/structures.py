@@ -1,10 +1,8 @@
 """A case's pre-op inputs: the ROI contours under ``mri/`` (RTSTRUCT or NIfTI labels) and their hash.
 
-Contours come from ``mri/``: a DICOM series + RTSTRUCT (ROI names mapped to organs by
-:mod:`ralpmr.io.rois`, ``case.json`` ``roi_map`` overriding), or a NIfTI label map
-(``labels.nii[.gz]``; ``case.json`` ``label_map`` maps label values such as ``"1"`` or
-``"1+2"`` to organs; without one, all non-zero labels together are the prostate, as in the
-MSD zonal labels).
+An RTSTRUCT's ROI names are mapped to organs by :mod:`ralpmr.io.rois` (``case.json``
+``roi_map`` overriding); a NIfTI label map's values by ``case.json`` ``label_map`` (``"1"``,
+``"1+2"``), without which all non-zero labels together are the prostate (the MSD zonal labels).
 """
 
 from __future__ import annotations
@@ -121,10 +119,7 @@ def _from_rtstruct(found, mri_dir: Path, wanted: str | None = None, case_json: P
 
 
 def _label_map(case: Case) -> dict:
-    """``case.json`` ``label_map`` (label value(s) → organ).
-
-    ``roi_map`` entries whose keys are label values count too.
-    """
+    """``case.json`` ``label_map`` (label value(s) → organ), and the ``roi_map`` entries keyed by label values."""
     from ..io.nifti import parse_label_key
 
     out = {}
@@ -168,7 +163,7 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
     contours = {}
     organ_rois = {}
     for organ, vals in groups.items():
-        roi = names[organ][0] if len(names[organ]) == 1 else "+".join(names[organ])
+        roi = "+".join(names[organ])
         contours[roi] = label_contours(vol, vals)
         organ_rois[organ] = [roi]
     if not contours:

@@ -1,22 +1,8 @@
 """2-D augmented-reality overlay: projected organ outlines on the left endoscope image.
 
-The outline of a structure is the silhouette of its mesh as the (distorted)
-left camera sees it: the union of its projected triangles, rasterised to a
-mask whose outer contour (:func:`cv2.findContours`) is drawn in the
-structure's colour.  Outlines rather than filled shapes keep the tissue under
-them visible.
-
-The union is rasterised without a per-triangle loop.  Its boundary can only
-run along mesh edges where the projected surface folds over (the two faces of
-the edge lie on the same side of it in the image) or along boundary edges, so
-only those are drawn (8-connected lines); a 4-connected flood fill from the
-border of the mesh's bounding box then marks everything outside, and what
-the flood cannot reach is inside.  Faces cut by the image border are filled
-explicitly so the flood can't leak into them.  Vertices behind the camera (or
-so far off-axis that the distortion model folds back) drop their faces.
-
-Camera frame: OpenCV left camera (x right, y down, z forward, mm); images are
-RGB ``uint8``.
+An outline is the outer contour of the union of the mesh's projected triangles, rasterised
+without a per-triangle loop (the method: ``docs/scene.md``).  Camera frame: OpenCV left camera
+(x right, y down, z forward, mm); images are RGB ``uint8``.
 """
 
 from __future__ import annotations
@@ -27,17 +13,14 @@ import numpy as np
 
 from ..organs import is_tumor, organ_color, organ_display_name
 from ..projection import project_points
-from .images import as_rgb_image, encode_png, write_png
+from .images import as_rgb_image
 
 __all__ = [
     "OUTLINED_STRUCTURES",
     "edge_topology",
-    "project_points",
     "silhouette_mask",
     "silhouette_contours",
     "render_overlay",
-    "encode_png",
-    "write_png",
 ]
 
 #: Structures outlined on the overlay (plus every ``tumor_*``), in drawing order.
@@ -74,11 +57,7 @@ def edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
 
     Returns ``(a, b, o1, o2, other)``: for each edge shared by exactly two faces
     its endpoints *a*, *b* and the two opposite vertices *o1*, *o2*; and
-    ``other`` ``(K, 2)``, the boundary and non-manifold edges.  Each edge key
-    carries its position in its low digits, so one plain sort (no argsort, no
-    stable sort) groups equal edges in input order: ~2.3x faster than a stable
-    argsort.  It depends on the faces only: a capture takes it from its pre-op
-    (:attr:`ralpmr.pipeline.records.Preop.outline_topology`, once per case).
+    ``other`` ``(K, 2)``, the boundary and non-manifold edges.
     """
     F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
     f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
@@ -104,13 +83,9 @@ def edge_topology(F: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 def _outline_edges(P: np.ndarray, F: np.ndarray, topology=None) -> np.ndarray:
-    """Edges ``(E, 2)`` that can lie on the projected silhouette.
+    """Edges ``(E, 2)`` that can lie on the projected silhouette: folds, boundary and non-manifold edges.
 
-    An interior edge is on the silhouette only where the surface folds over in
-    the image: the opposite vertices of its two faces project to the same side
-    of it.  Boundary and non-manifold edges are always kept.  The test doesn't
-    depend on the faces' winding, and keeping extra edges is harmless (they
-    lie inside the silhouette), so it errs on the side of keeping.
+    The fold test does not depend on the winding; an extra edge is harmless (it lies inside).
     """
     a, b, o1, o2, other = edge_topology(F) if topology is None else topology
     x, y = np.ascontiguousarray(P[:, 0]), np.ascontiguousarray(P[:, 1])  # 1-D gathers: ~3x faster than rows
@@ -125,12 +100,9 @@ def _outline_edges(P: np.ndarray, F: np.ndarray, topology=None) -> np.ndarray:
 def _union_mask(
     P: np.ndarray, F: np.ndarray, canvas_hw: tuple[int, int], topology=None
 ) -> tuple[np.ndarray, tuple[int, int]]:
-    """Mask of the union of the projected faces within their bounding box on the canvas.
+    """``(mask, (x0, y0))``: the union of the projected faces (uint8, 255 inside) in their bounding box on the canvas.
 
-    Returns ``(mask, (x0, y0))``: a uint8 mask (255 inside) covering the faces'
-    bounding box clipped to the canvas, and its top-left corner on the canvas.
-    Working on the box only keeps small structures cheap, and only the
-    outline edges (:func:`_outline_edges`) are drawn before the flood fill.
+    Working on the box only keeps small structures cheap.
     """
     import cv2
 
@@ -344,8 +316,6 @@ def render_overlay(
     status: str = "ok",
     reason: str = "",
     *,
-    structures=None,
-    thickness: int | None = None,
     legend: bool = True,
     topology: dict | None = None,
     pool: Executor | None = None,
@@ -357,27 +327,17 @@ def render_overlay(
     left_rgb : (H, W, 3) uint8 array
         The left endoscope image (RGB; grayscale is accepted).
     organ_meshes_cam : dict
-        ``organ -> (vertices (N, 3), faces (M, 3))`` in the *left camera*
-        frame (mm), i.e. the pre-op models moved by ``T_mri_to_camera``.
+        ``organ -> (vertices (N, 3), faces (M, 3))`` in the left camera frame (mm).
     K, dist
-        Left camera matrix and distortion coefficients (the image is the raw,
-        distorted one).
-    status : str
-        ``"ok"`` draws the outlines; anything else draws a red banner
-        ``"registration failed: <reason>"`` and a red frame, and no outlines
-        (a wrong overlay is worse than none).
-    reason : str
-        Why the registration failed.
-    structures : iterable of str, optional
-        Which organs to outline; default :data:`OUTLINED_STRUCTURES` and all
-        tumours present in *organ_meshes_cam*.
-    thickness : int, optional
-        Outline width in pixels (default scales with the image, 2 px at 1024 rows).
+        Left camera matrix and distortion coefficients (the image is the raw, distorted one).
+    status, reason : str
+        ``"ok"`` draws the outlines; anything else a red banner ``"registration failed:
+        <reason>"`` and no outlines (a wrong overlay is worse than none).
     legend : bool
         Draw a legend of the outlined structures in the top-left corner.
     topology, pool : optional
-        ``organ -> edge_topology(faces)``, when known; an Executor that finds half the
-        silhouettes (by faces) while this thread finds the rest (they are drawn in order).
+        ``organ -> edge_topology(faces)``, when known; an Executor that finds about half the
+        silhouettes while this thread finds the rest.
 
     Returns
     -------
@@ -392,12 +352,8 @@ def render_overlay(
         _draw_failure(img, reason)
         return img
     meshes = organ_meshes_cam or {}
-    if structures is None:
-        names = [k for k in OUTLINED_STRUCTURES if k in meshes]
-        names += sorted(k for k in meshes if is_tumor(k))
-    else:
-        names = [k for k in structures if k in meshes]
-    lw = thickness or max(2, int(round(h / 512)))
+    names = [k for k in OUTLINED_STRUCTURES if k in meshes] + sorted(k for k in meshes if is_tumor(k))
+    lw = max(2, int(round(h / 512)))  # 2 px at 1024 rows
     entries = []
     outlines = _silhouettes({k: meshes[k] for k in names}, K, dist, (w, h), topology or {}, pool)
     for name in names:
