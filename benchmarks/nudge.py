@@ -44,7 +44,7 @@ def main() -> int:
     from ralpmr.io.calibration import load_calibration
     from ralpmr.phantom import make_phantom
     from ralpmr.pipeline.preop import run_preop
-    from ralpmr.stereo.reconstruct import read_image_rgb
+    from ralpmr.io.images import read_image_rgb
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -34,7 +34,8 @@ from ralpmr.io.calibration import load_calibration  # noqa: E402
 from ralpmr.pipeline.capture import register_capture, warm_registration  # noqa: E402
 from ralpmr.pipeline.report import truth_errors_for  # noqa: E402
 from ralpmr.preop_cache import load_preop_fast  # noqa: E402
-from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo  # noqa: E402
+from ralpmr.io.images import load_stereo_pair  # noqa: E402
+from ralpmr.stereo.reconstruct import reconstruct_stereo  # noqa: E402
 from ralpmr.stereo.segment import segment_scene  # noqa: E402
 
 

@@ -35,7 +35,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
 from ralpmr.io.calibration import load_calibration, stereo_rectify  # noqa: E402
-from ralpmr.stereo.reconstruct import ReconstructionParams, load_stereo_pair, reconstruct_stereo  # noqa: E402
+from ralpmr.io.images import load_stereo_pair  # noqa: E402
+from ralpmr.stereo.reconstruct import ReconstructionParams, reconstruct_stereo  # noqa: E402
 from ralpmr.stereo.rectify import compute_rectification, sample_grid  # noqa: E402
 
 PAPER_SECONDS_PER_FRAME = 10.6

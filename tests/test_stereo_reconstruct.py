@@ -12,10 +12,10 @@ from conftest import shared
 
 from ralpmr.errors import InputDataError
 from ralpmr.io.calibration import CameraIntrinsics, StereoCalibration, load_calibration, save_calibration
+from ralpmr.io.images import load_stereo_pair
 from ralpmr.pipeline.write import write_reconstruction
 from ralpmr.stereo.reconstruct import (
     ReconstructionParams,
-    load_stereo_pair,
     reconstruct_stereo,
 )
 

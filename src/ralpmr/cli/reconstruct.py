@@ -102,8 +102,9 @@ def run(args) -> int:
 
     from ..errors import RalpmrError
     from ..io.calibration import load_calibration
+    from ..io.images import load_stereo_pair, read_image_rgb
     from ..pipeline.write import write_reconstruction
-    from ..stereo.reconstruct import ReconstructionParams, load_stereo_pair, read_image_rgb, reconstruct_stereo
+    from ..stereo.reconstruct import ReconstructionParams, reconstruct_stereo
 
     if args.max_disparity <= args.min_disparity:
         raise RalpmrError(

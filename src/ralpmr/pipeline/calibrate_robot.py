@@ -116,10 +116,9 @@ def _views(table) -> np.ndarray | None:
 
 def board_poses_from_images(images, calibration, board: str | None, square_mm: float | None):
     """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
-    import cv2
-
     from ..calibrate.robot import board_pose_from_image
     from ..io.calibration import load_calibration
+    from ..io.images import read_image_gray
 
     if not calibration:
         raise InputDataError("--board-image needs --calibration C to find the board's pose")
@@ -129,9 +128,7 @@ def board_poses_from_images(images, calibration, board: str | None, square_mm: f
     calib = load_calibration(calibration)
     poses, info = {}, {}
     for view, img_path in enumerate(images):
-        img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise InputDataError("cannot read image", path=img_path)
+        img = read_image_gray(img_path)
         bp = board_pose_from_image(img, calib, cols_rows, square_mm, source=img_path)
         poses[view] = bp.T_board_to_camera
         info[str(view)] = {

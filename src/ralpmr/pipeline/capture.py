@@ -72,7 +72,7 @@ class CaptureInputs:
 # ---- stages ---------------------------------------------------------------------------------
 def load_stage(left_path, right_path, calib: StereoCalibration, pool: Executor) -> tuple[np.ndarray, np.ndarray]:
     """Decode the pair, both images at once (OpenCV releases the GIL); sizes checked against the calibration."""
-    from ..stereo.reconstruct import check_image_size, read_image_rgb
+    from ..io.images import check_image_size, read_image_rgb
 
     left_f, right_f = pool.submit(read_image_rgb, left_path), pool.submit(read_image_rgb, right_path)
     left_rgb, right_rgb = left_f.result(), right_f.result()

@@ -86,7 +86,7 @@ def _new_revision(
     case: Case, record, preop: Preop, reg: Registration, T_new: np.ndarray, entry: dict, reason: str
 ) -> Registration:
     """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
-    from ..stereo.reconstruct import read_image_rgb
+    from ..io.images import read_image_rgb
     from .render import histogram_png, scene_glb, texture_of
 
     left_path = record.left_image()

@@ -3,8 +3,8 @@
 Public entry points:
 
 - :func:`ralpmr.stereo.calibrate.calibrate_stereo_from_folder`
-- :func:`ralpmr.stereo.reconstruct.reconstruct_stereo`, :func:`~ralpmr.stereo.reconstruct.load_stereo_pair`
-  (writing a reconstruction is the pipeline's: :func:`ralpmr.pipeline.write.write_reconstruction`)
+- :func:`ralpmr.stereo.reconstruct.reconstruct_stereo` (reading the images is
+  :func:`ralpmr.io.images.load_stereo_pair`; writing a reconstruction is the pipeline's: :func:`ralpmr.pipeline.write.write_reconstruction`)
 
 Submodules are imported lazily so that ``import ralpmr.stereo`` stays cheap.
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 __all__ = [
     "calibrate_stereo_from_folder",
     "reconstruct_stereo",
-    "load_stereo_pair",
     "Reconstruction",
     "ReconstructionParams",
 ]
@@ -25,7 +24,7 @@ def __getattr__(name):
         from .calibrate import calibrate_stereo_from_folder
 
         return calibrate_stereo_from_folder
-    if name in {"reconstruct_stereo", "load_stereo_pair", "Reconstruction", "ReconstructionParams"}:
+    if name in {"reconstruct_stereo", "Reconstruction", "ReconstructionParams"}:
         from . import reconstruct
 
         return getattr(reconstruct, name)

@@ -19,15 +19,14 @@
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputDataError
 from ..io.calibration import StereoCalibration
+from ..io.images import check_image_size
 from ..log import get_logger
 from .cleanup import CleanupParams, dbscan_mask, depth_mask, grid_support_mask, lattice_radius, median_spacing_mm
 from .disparity import SGBMParams, compute_disparity
@@ -129,58 +128,6 @@ class Reconstruction:
             if self.disparity_range_px is None
             else [float(v) for v in self.disparity_range_px],
         }
-
-
-def _to_rgb(img: np.ndarray) -> np.ndarray:
-    import cv2
-
-    if img.ndim == 2:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    if img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
-    """An image file as RGB uint8 (H, W, 3); :class:`InputDataError` naming the file if unreadable."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputDataError("image file not found", path=path)
-    try:
-        data = np.fromfile(str(path), dtype=np.uint8)
-    except OSError as exc:
-        raise InputDataError(f"cannot read image ({exc.strerror})", path=path) from None
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if img is None:
-        raise InputDataError("unreadable image (not a PNG/JPEG/BMP/TIFF file, or corrupt)", path=path)
-    if img.dtype != np.uint8:
-        img = cv2.convertScaleAbs(img, alpha=255.0 / max(1.0, float(img.max())))
-    return _to_rgb(img)
-
-
-def check_image_size(img: np.ndarray, calib: StereoCalibration, what) -> None:
-    """InputDataError naming *what* (the file) when *img* is not the calibration's size."""
-    h, w = img.shape[:2]
-    cw, ch = calib.image_size
-    if (w, h) != (cw, ch):
-        raise InputDataError(f"image is {w}x{h} but the calibration is for {cw}x{ch} images", path=what)
-
-
-def load_stereo_pair(
-    left_path: str | os.PathLike, right_path: str | os.PathLike, calib: StereoCalibration
-) -> tuple[np.ndarray, np.ndarray]:
-    """Read a stereo capture as two RGB uint8 images and check their size against *calib*.
-
-    Raises :class:`~ralpmr.errors.InputDataError` naming the file when an image is
-    unreadable, and naming both sizes when it differs from the calibration.
-    """
-    left = read_image_rgb(left_path)
-    right = read_image_rgb(right_path)
-    check_image_size(left, calib, left_path)
-    check_image_size(right, calib, right_path)
-    return left, right
 
 
 def _adaptive_range(left_r, right_r, params: ReconstructionParams, scale: float) -> tuple[int, int] | None:

@@ -1,0 +1,79 @@
+"""Image files in: one reader for endoscope frames and calibration views (PNG/JPEG/BMP/TIFF).
+
+Errors name the file in one line (:class:`~ralpmr.errors.InputDataError`); the bytes are
+read with ``np.fromfile`` + ``cv2.imdecode`` so non-ASCII paths work on every platform.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..errors import InputDataError
+
+if TYPE_CHECKING:
+    from .calibration import StereoCalibration
+
+
+def _decode(path: str | os.PathLike, flags: int) -> np.ndarray:
+    """The decoded image at *path* (``cv2.imdecode`` *flags*); InputDataError naming the file if there is none."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputDataError("image file not found", path=path)
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise InputDataError(f"cannot read image ({exc.strerror})", path=path) from None
+    img = cv2.imdecode(data, flags) if data.size else None
+    if img is None:
+        raise InputDataError("unreadable image (not a PNG/JPEG/BMP/TIFF file, or corrupt)", path=path)
+    return img
+
+
+def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3); 16-bit images are scaled to their maximum."""
+    import cv2
+
+    img = _decode(path, cv2.IMREAD_UNCHANGED)
+    if img.dtype != np.uint8:
+        img = cv2.convertScaleAbs(img, alpha=255.0 / max(1.0, float(img.max())))
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_image_gray(path: str | os.PathLike) -> np.ndarray:
+    """An image file as grey uint8 (H, W), converted by the decoder (as ``cv2.IMREAD_GRAYSCALE``)."""
+    import cv2
+
+    return _decode(path, cv2.IMREAD_GRAYSCALE)
+
+
+def check_image_size(img: np.ndarray, calib: StereoCalibration, what) -> None:
+    """InputDataError naming *what* (the file) when *img* is not the calibration's size."""
+    h, w = img.shape[:2]
+    cw, ch = calib.image_size
+    if (w, h) != (cw, ch):
+        raise InputDataError(f"image is {w}x{h} but the calibration is for {cw}x{ch} images", path=what)
+
+
+def load_stereo_pair(
+    left_path: str | os.PathLike, right_path: str | os.PathLike, calib: StereoCalibration
+) -> tuple[np.ndarray, np.ndarray]:
+    """Read a stereo capture as two RGB uint8 images and check their size against *calib*.
+
+    Raises :class:`~ralpmr.errors.InputDataError` naming the file when an image is
+    unreadable, and naming both sizes when it differs from the calibration.
+    """
+    left = read_image_rgb(left_path)
+    right = read_image_rgb(right_path)
+    check_image_size(left, calib, left_path)
+    check_image_size(right, calib, right_path)
+    return left, right
