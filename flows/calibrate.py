@@ -12,7 +12,7 @@ from ._artifacts import artifact_key, markdown_table
 
 @task(retries=1, retry_delay_seconds=1)
 def calibrate_task(images: str, board: str, square_mm: float, output: str) -> dict:
-    from ralpmr.stereo.calibrate import calibrate_and_save
+    from ralpmr.pipeline.calibrate import calibrate_and_save
 
     return calibrate_and_save(images, board, square_mm, output)[1]
 

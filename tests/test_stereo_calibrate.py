@@ -10,14 +10,12 @@ import pytest
 
 from conftest import shared
 from ralpmr.errors import InputDataError, RalpmrError
+from ralpmr.pipeline.calibrate import calibrate_stereo_from_folder, detect_stereo_views, pair_stereo_images
 from ralpmr.stereo.calibrate import (
     StereoView,
     board_object_points,
-    calibrate_stereo_from_folder,
     calibrate_stereo_views,
-    detect_stereo_views,
     find_board_corners,
-    pair_stereo_images,
 )
 
 LAPAROSCOPE = "laparoscope-stereo-chessboard-14x10"

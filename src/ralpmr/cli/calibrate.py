@@ -63,7 +63,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..io.atomic import atomic_write_json
-    from ..stereo.calibrate import calibrate_and_save
+    from ..pipeline.calibrate import calibrate_and_save
 
     calib, report = calibrate_and_save(
         args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma

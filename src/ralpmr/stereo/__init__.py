@@ -2,9 +2,14 @@
 
 Public entry points:
 
-- :func:`ralpmr.stereo.calibrate.calibrate_stereo_from_folder`
-- :func:`ralpmr.stereo.reconstruct.reconstruct_stereo` (reading the images is
-  :func:`ralpmr.io.images.load_stereo_pair`; writing a reconstruction is the pipeline's: :func:`ralpmr.pipeline.write.write_reconstruction`)
+- :func:`ralpmr.stereo.calibrate.calibrate_stereo_views` (board views found by
+  :func:`~ralpmr.stereo.calibrate.detect_board_views`)
+- :func:`ralpmr.stereo.reconstruct.reconstruct_stereo`
+
+Both work on images in memory.  Reading the files is :mod:`ralpmr.io.images`
+(:func:`~ralpmr.io.images.load_stereo_pair`); the calibration job (a folder of views in,
+``calibration.json`` out) is :mod:`ralpmr.pipeline.calibrate`, and writing a reconstruction
+is :func:`ralpmr.pipeline.write.write_reconstruction`.
 
 Submodules are imported lazily so that ``import ralpmr.stereo`` stays cheap.
 """
@@ -12,7 +17,7 @@ Submodules are imported lazily so that ``import ralpmr.stereo`` stays cheap.
 from __future__ import annotations
 
 __all__ = [
-    "calibrate_stereo_from_folder",
+    "calibrate_stereo_views",
     "reconstruct_stereo",
     "Reconstruction",
     "ReconstructionParams",
@@ -20,10 +25,10 @@ __all__ = [
 
 
 def __getattr__(name):
-    if name == "calibrate_stereo_from_folder":
-        from .calibrate import calibrate_stereo_from_folder
+    if name == "calibrate_stereo_views":
+        from .calibrate import calibrate_stereo_views
 
-        return calibrate_stereo_from_folder
+        return calibrate_stereo_views
     if name in {"reconstruct_stereo", "Reconstruction", "ReconstructionParams"}:
         from . import reconstruct
 

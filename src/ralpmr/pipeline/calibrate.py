@@ -1,0 +1,165 @@
+"""The ``calibrate`` job: a folder of checkerboard views in, ``calibration.json`` + ROS YAMLs out.
+
+Steps (:func:`calibrate_stereo_from_folder`):
+
+1. :func:`pair_stereo_images` pairs left/right views by ``left*``/``right*`` names, either
+   side by side in one folder or in two sub-folders (``left/``, ``right/``).
+2. :func:`detect_stereo_views` reads each pair in grey and finds the board
+   (:func:`ralpmr.stereo.calibrate.detect_board_views`).
+3. :func:`ralpmr.stereo.calibrate.calibrate_stereo_views` fits both cameras and the stereo
+   extrinsics, rejecting outlier views.
+
+:func:`calibrate_and_save` writes the result (``ralpmr calibrate`` and the ``calibrate`` flow).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError, RalpmrError
+from ..io.calibration import StereoCalibration
+from ..stereo.calibrate import MIN_PAIRS, DetectionResult, calibrate_stereo_views, detect_board_views, parse_board
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+_SIDE = re.compile(r"(left|right)", re.IGNORECASE)
+
+
+def _pair_key(path: Path) -> str:
+    return _SIDE.sub("", path.stem, count=1).strip("-_. ").lower()
+
+
+def _images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def pair_stereo_images(folder: str | os.PathLike) -> tuple[list[tuple[str, Path, Path]], list[dict]]:
+    """Pair the left and right checkerboard views in *folder*.
+
+    Two layouts are accepted: ``left*`` and ``right*`` image files side by side, or
+    two sub-folders whose names start with ``left`` and ``right``.  Views pair up
+    when their names agree once the ``left``/``right`` word is removed
+    (``left-798.png`` ↔ ``right-798.png``, ``left/0001.png`` ↔ ``right/0001.png``).
+
+    Returns
+    -------
+    pairs : list of (name, left_path, right_path), sorted by name
+    unpaired : list of ``{"view", "reason"}`` for images without a partner
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputDataError("calibration image folder not found", path=folder)
+    subdirs = {d.name.lower(): d for d in folder.iterdir() if d.is_dir()}
+    left_dir = next((d for n, d in sorted(subdirs.items()) if n.startswith("left")), None)
+    right_dir = next((d for n, d in sorted(subdirs.items()) if n.startswith("right")), None)
+    if left_dir is not None and right_dir is not None:
+        lefts, rights = _images_in(left_dir), _images_in(right_dir)
+    else:
+        images = _images_in(folder)
+        lefts = [p for p in images if p.name.lower().startswith("left")]
+        rights = [p for p in images if p.name.lower().startswith("right")]
+    if not lefts and not rights:
+        raise InputDataError(
+            "no left*/right* images found (expected left*.png + right*.png, or left/ and right/ sub-folders)",
+            path=folder,
+        )
+    lmap = {_pair_key(p): p for p in lefts}
+    rmap = {_pair_key(p): p for p in rights}
+    pairs = [(k or lmap[k].stem, lmap[k], rmap[k]) for k in sorted(lmap.keys() & rmap.keys())]
+    unpaired = [
+        {"view": str(lmap[k].name), "reason": "no right image with the same name"}
+        for k in sorted(lmap.keys() - rmap.keys())
+    ]
+    unpaired += [
+        {"view": str(rmap[k].name), "reason": "no left image with the same name"}
+        for k in sorted(rmap.keys() - lmap.keys())
+    ]
+    return pairs, unpaired
+
+
+def _read_pairs(pairs: list[tuple[str, Path, Path]]) -> Iterator[tuple[str, Path, Path, np.ndarray, np.ndarray]]:
+    """Each pair with its two images in grey, read one pair at a time (InputDataError naming an unreadable file)."""
+    from ..io.images import read_image_gray
+    from ..progress import progress
+
+    for name, lp, rp in progress(pairs, desc="detecting board"):
+        yield name, lp, rp, read_image_gray(lp), read_image_gray(rp)
+
+
+def detect_stereo_views(
+    pairs: list[tuple[str, Path, Path]], board: tuple[int, int], max_side: int = 2048
+) -> DetectionResult:
+    """Find the board in every pair of image files; pairs where either image fails are rejected with the reason."""
+    return detect_board_views(_read_pairs(pairs), board, max_side)
+
+
+def calibrate_stereo_from_folder(
+    folder: str | os.PathLike,
+    board: tuple[int, int],
+    square_mm: float,
+    *,
+    max_side: int = 2048,
+    **options,
+) -> tuple[StereoCalibration, dict]:
+    """Calibrate a stereo endoscope from the checkerboard views in *folder*.
+
+    Parameters
+    ----------
+    folder : ``left*``/``right*`` images, or ``left/`` and ``right/`` sub-folders
+    board : (cols, rows) inner corners, e.g. ``(14, 10)``
+    square_mm : checkerboard square size in mm
+    max_side : detection image size limit (px); corners are refined at full size
+    **options : passed to :func:`~ralpmr.stereo.calibrate.calibrate_stereo_views`
+        (``outlier_sigma``, ``mono_flags``, ...)
+
+    Returns
+    -------
+    (StereoCalibration, report) — see :func:`~ralpmr.stereo.calibrate.calibrate_stereo_views`;
+    the report's ``views_rejected`` also lists unpaired images and views where the board was not found.
+
+    Raises
+    ------
+    InputDataError for a missing folder or unreadable image; RalpmrError when fewer
+    than 5 usable pairs remain.
+    """
+    if square_mm <= 0:
+        raise RalpmrError(f"square size must be positive, got {square_mm} mm")
+    if min(board) < 2:
+        raise RalpmrError(f"board must have at least 2x2 inner corners, got {board[0]}x{board[1]}")
+    pairs, unpaired = pair_stereo_images(folder)
+    det = detect_stereo_views(pairs, board, max_side)
+    pre_rejected = unpaired + det.rejected
+    if len(det.views) < options.get("min_pairs", MIN_PAIRS):
+        reasons = "; ".join(f"{r['view']}: {r['reason']}" for r in pre_rejected[:6])
+        raise RalpmrError(
+            f"{folder}: only {len(det.views)} stereo pairs with the {board[0]}x{board[1]} board found in both images, "
+            f"need at least {options.get('min_pairs', MIN_PAIRS)}" + (f" ({reasons})" if reasons else "")
+        )
+    if det.image_size is None:
+        raise RalpmrError(f"{folder}: no stereo pair with the {board[0]}x{board[1]} board found in both images")
+    calib, report = calibrate_stereo_views(det.views, det.image_size, board, square_mm, **options)
+    report["views_rejected"] = pre_rejected + report["views_rejected"]
+    report["folder"] = str(folder)
+    return calib, report
+
+
+def calibrate_and_save(
+    images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike, **options
+) -> tuple[StereoCalibration, dict]:
+    """Calibrate from *images* and write ``output`` (calibration.json) + ROS ``left.yaml``/``right.yaml`` beside it.
+
+    Returns the calibration and the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
+    """
+    from ..io.calibration import check_calibration_geometry, save_calibration, write_ros_camera_info
+
+    calib, report = calibrate_stereo_from_folder(images, parse_board(board), square_mm, **options)
+    out = Path(output)
+    report["warnings"] = check_calibration_geometry(calib, out)  # e.g. a baseline no endoscope has
+    save_calibration(out, calib)
+    write_ros_camera_info(out.parent, calib)
+    report["output"] = str(out)
+    return calib, report
