@@ -1,4 +1,4 @@
-"""Image encoding for scenes and figures: PNG/JPEG bytes, their sizes, and atomic PNG files.
+"""Image encoding for scenes and figures: PNG bytes, and the type and size of PNG/JPEG bytes (no files).
 
 Images are RGB ``uint8`` arrays everywhere in ralpmr; the BGR order OpenCV wants stays in here.
 """
