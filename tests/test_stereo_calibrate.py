@@ -200,3 +200,29 @@ def test_phantom_calibration_recovers_the_true_one(phantom_dir):
     assert calib.baseline_mm == pytest.approx(true.baseline_mm, abs=0.05)
     angle = np.degrees(np.arccos(np.clip((np.trace(calib.R @ true.R.T) - 1) / 2, -1, 1)))
     assert angle < 0.1
+
+
+def _board_image(shift_px: int = 0) -> np.ndarray:
+    """A clean 10×7-square board (9×6 inner corners, 20 px squares) on white, moved left by *shift_px*."""
+    img = np.full((240, 320), 255, np.uint8)
+    for r in range(7):
+        for c in range(10):
+            if (r + c) % 2 == 0:
+                y, x = 50 + 20 * r, 60 + 20 * c - shift_px
+                img[y : y + 20, x : x + 20] = 0
+    return img
+
+
+def test_board_views_from_images_in_memory():
+    """The detection works on arrays: the paths only name the views, the right corners follow the shift."""
+    from ralpmr.stereo.calibrate import detect_board_views
+
+    left, right, blank = _board_image(), _board_image(shift_px=12), np.full((240, 320), 255, np.uint8)
+    pairs = [("a", Path("left-a.png"), Path("right-a.png"), left, right), ("b", Path("l-b"), Path("r-b"), left, blank)]
+    det = detect_board_views(pairs, (9, 6))
+    assert [v.name for v in det.views] == ["a"] and det.image_size == (320, 240)
+    assert det.views[0].left_path == Path("left-a.png")
+    np.testing.assert_allclose(det.views[0].left_corners - det.views[0].right_corners, [[12, 0]] * 54, atol=0.3)
+    assert det.rejected == [{"view": "b", "reason": "board 9x6 not found in the right image"}]
+    with pytest.raises(InputDataError, match=r"right-a\.png: left image left-a\.png is 320x240 but right is 300x240"):
+        detect_board_views([("a", Path("left-a.png"), Path("right-a.png"), left, right[:, :300])], (9, 6))
