@@ -323,3 +323,13 @@ def test_phantom_probing_with_board_images(phantom_dir, tmp_path):
     robot_centre = apply_transform(invert_transform(T_ROBOT_TO_CAMERA), centre)
     assert np.linalg.norm(apply_transform(T, robot_centre) - centre) < 1.0
     assert d["rms_error_mm"] < 1.0
+
+
+def test_board_image_errors_name_the_file(tmp_path):
+    from ralpmr.pipeline.calibrate_robot import board_poses_from_images
+
+    save_calibration(tmp_path / "calibration.json", CAL)
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    for name, says in (("nope.png", "image file not found"), ("bad.png", "unreadable image")):
+        with pytest.raises(InputDataError, match=rf"{name}: {says}"):
+            board_poses_from_images([tmp_path / name], tmp_path / "calibration.json", "9x6", SQUARE)
