@@ -309,7 +309,7 @@ def calibrate_stereo_views(
 
     Parameters
     ----------
-    views : detected views (:func:`detect_stereo_views`)
+    views : detected views (:func:`detect_board_views`)
     image_size : (w, h) pixels
     board : (cols, rows) inner corners; square_mm : square size (mm)
     outlier_sigma : a view is an outlier when its RMS error exceeds
