@@ -1,8 +1,4 @@
-"""Report figures as PNG bytes, drawn with OpenCV: the registration-error histogram, and data URIs.
-
-The histogram (like Fig. 1, right, of the RALP mixed-reality paper) is on the capture's path,
-where matplotlib cost 11-17x as much per figure (``docs/benchmarks.md``).
-"""
+"""Report figures as PNG bytes, drawn with OpenCV (on the capture's path): the error histogram, and data URIs."""
 
 from __future__ import annotations
 
@@ -29,24 +25,11 @@ def distance_summary(distances_mm) -> dict[str, float | int]:
 
 
 _BAR = (76, 114, 176)  # RGB
-_MARKERS = (("mean", (196, 78, 82), "-"), ("median", (221, 132, 82), "--"), ("p95", (85, 168, 104), ":"))
-_MARKER_LABEL = {"mean": "mean", "median": "median", "p95": "95th percentile"}
-
-
-def _histogram_data(distances_mm, bins, max_mm):
-    d = np.abs(np.asarray(distances_mm, dtype=float).reshape(-1))
-    d = d[np.isfinite(d)]
-    if len(d) == 0:
-        return None
-    s = distance_summary(d)
-    top = float(max_mm) if max_mm is not None else float(np.percentile(d, 99.5))
-    top = max(top, s["p95"], 1e-3)
-    shown = d[d <= top]
-    edges = np.histogram_bin_edges(shown, bins=bins, range=(0.0, top))
-    if len(edges) > 81:
-        edges = np.linspace(0.0, top, 81)
-    counts, _ = np.histogram(shown, bins=edges)
-    return s, top, edges, counts, int(len(d) - len(shown))
+_MARKERS = (
+    ("mean", "mean", (196, 78, 82), "-"),
+    ("median", "median", (221, 132, 82), "--"),
+    ("p95", "95th percentile", (85, 168, 104), ":"),
+)
 
 
 def error_histogram_png(
@@ -64,7 +47,37 @@ def error_histogram_png(
     by default the 99.5th percentile, so that a few far outliers (counted in the legend) don't
     squash the histogram.
     """
-    return _histogram_opencv(_histogram_data(distances_mm, bins, max_mm), title, width_px, height_px)
+    cv = _Canvas(width_px, height_px)
+    x0, x1, y0, y1 = cv.box
+    cv.text(title, (width_px // 2, 20), 0.55, anchor="center")
+    cv.text("distance (mm)", ((x0 + x1) // 2, height_px - 10), anchor="center")
+    cv.text("points", (6, y0 - 8))
+    d = np.abs(np.asarray(distances_mm, dtype=float).reshape(-1))
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        import cv2
+
+        cv2.rectangle(cv.img, (x0, y0), (x1, y1), cv.black, 1)
+        cv.text("no distances", ((x0 + x1) // 2, (y0 + y1) // 2), 0.6, anchor="center")
+        return cv.png()
+    s = distance_summary(d)
+    top = max(float(max_mm) if max_mm is not None else float(np.percentile(d, 99.5)), s["p95"], 1e-3)
+    shown = d[d <= top]
+    edges = np.histogram_bin_edges(shown, bins=bins, range=(0.0, top))
+    if len(edges) > 81:
+        edges = np.linspace(0.0, top, 81)
+    counts, _ = np.histogram(shown, bins=edges)
+    n_out = int(len(d) - len(shown))
+    X, _ = _draw_bars(cv, edges, counts, top)
+    entries: list[tuple[str, tuple | None, str | None]] = [
+        (f"n = {s['n']}" + (f", {n_out} beyond {top:.1f} mm" if n_out else ""), None, None)
+    ]
+    for key, label, color, style in _MARKERS:
+        x = int(round(X(s[key])))
+        _dashed(cv.img, (x, y0), (x, y1), color, style)
+        entries.append((f"{label} {s[key]:.2f} mm", color, style))
+    _draw_legend(cv, entries)
+    return cv.png()
 
 
 def _nice_ticks(vmax: float, n: int = 6) -> np.ndarray:
@@ -174,31 +187,6 @@ def _draw_legend(cv: _Canvas, entries: list[tuple[str, tuple | None, str | None]
             continue
         _dashed(cv.img, (lx0 + 8, yy - 4), (lx0 + 32, yy - 4), c, style)
         cv.text(t, (lx0 + 38, yy))
-
-
-def _histogram_opencv(data, title: str, width: int, height: int) -> bytes:
-    cv = _Canvas(width, height)
-    x0, x1, y0, y1 = cv.box
-    cv.text(title, (width // 2, 20), 0.55, anchor="center")
-    cv.text("distance (mm)", ((x0 + x1) // 2, height - 10), anchor="center")
-    cv.text("points", (6, y0 - 8))
-    if data is None:
-        import cv2
-
-        cv2.rectangle(cv.img, (x0, y0), (x1, y1), cv.black, 1)
-        cv.text("no distances", ((x0 + x1) // 2, (y0 + y1) // 2), 0.6, anchor="center")
-        return cv.png()
-    s, top, edges, counts, n_out = data
-    X, _ = _draw_bars(cv, edges, counts, top)
-    entries: list[tuple[str, tuple | None, str | None]] = [
-        (f"n = {s['n']}" + (f", {n_out} beyond {top:.1f} mm" if n_out else ""), None, None)
-    ]
-    for key, color, style in _MARKERS:
-        x = int(round(X(s[key])))
-        _dashed(cv.img, (x, y0), (x, y1), color, style)
-        entries.append((f"{_MARKER_LABEL[key]} {s[key]:.2f} mm", color, style))
-    _draw_legend(cv, entries)
-    return cv.png()
 
 
 def png_data_uri(png_bytes: bytes) -> str:
