@@ -1,8 +1,6 @@
-"""2-D augmented-reality overlay: projected organ outlines on the left endoscope image.
+"""2-D overlay: the outer contours of the projected organ meshes on the left endoscope image (``docs/scene.md``).
 
-An outline is the outer contour of the union of the mesh's projected triangles, rasterised
-without a per-triangle loop (the method: ``docs/scene.md``).  Camera frame: OpenCV left camera
-(x right, y down, z forward, mm); images are RGB ``uint8``.
+Camera frame: OpenCV left camera (x right, y down, z forward, mm); images are RGB ``uint8``.
 """
 
 from __future__ import annotations
@@ -29,12 +27,6 @@ OUTLINED_STRUCTURES = ("prostate", "urethra", "nvb_left", "nvb_right")
 #: Canvas margin (px) around the image so outlines leaving the image don't run along its edge.
 _MARGIN = 4
 _SHIFT = 3  # sub-pixel bits for cv2 drawing
-
-
-def _tri_bounds(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    # Element-wise min/max of the three corners: much faster than a reduction over axis 1.
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
 
 
 def _projected_mesh(vertices_cam, faces, K, dist) -> tuple[np.ndarray, np.ndarray]:
@@ -128,7 +120,8 @@ def _union_mask(
     if (x0, y0, x1, y1) != (bx0, by0, bx1, by1):
         # The mesh leaves the canvas: faces cut by the box edge would let the flood in.
         tri = P[F]
-        lo, hi = _tri_bounds(tri)
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]  # element-wise: much faster than a reduction over axis 1
+        lo, hi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
         at_border = (
             (hi[:, 0] >= x0)
             & (lo[:, 0] <= x1 - 1)
@@ -213,20 +206,6 @@ def _silhouettes(meshes: dict, K, dist, image_size, topology: dict, pool: Execut
     return {**out, **(future.result() if future is not None else {})}
 
 
-def _rgb255(color) -> tuple[int, int, int]:
-    r, g, b = (int(round(255 * float(c))) for c in color[:3])
-    return (r, g, b)
-
-
-def _ascii(text: str) -> str:
-    # cv2's fonts have no glyphs outside ASCII (it would print '?'): transliterate.
-    import unicodedata
-
-    text = str(text).translate({0x2014: "-", 0x2013: "-", 0x2212: "-", 0xB1: "+/-", 0xB5: "u", 0xB0: " deg"})
-    text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii")
-    return " ".join(text.split())
-
-
 def _draw_legend(img: np.ndarray, entries: list[tuple[str, tuple[int, int, int]]]) -> None:
     import cv2
 
@@ -287,6 +266,8 @@ def _wrap(text: str, room: int, font, scale: float, thick: int, max_lines: int) 
 
 
 def _draw_failure(img: np.ndarray, reason: str) -> None:
+    import unicodedata
+
     import cv2
 
     h, w = img.shape[:2]
@@ -294,7 +275,10 @@ def _draw_failure(img: np.ndarray, reason: str) -> None:
     border = max(4, h // 150)
     cv2.rectangle(img, (0, 0), (w - 1, h - 1), red, border)
     font = cv2.FONT_HERSHEY_SIMPLEX
-    text = _ascii(f"registration failed: {reason}" if reason else "registration failed")
+    text = f"registration failed: {reason}" if reason else "registration failed"
+    # cv2's fonts have no glyphs outside ASCII (it would print '?'): transliterate.
+    text = text.translate({0x2014: "-", 0x2013: "-", 0x2212: "-", 0xB1: "+/-", 0xB5: "u", 0xB0: " deg"})
+    text = " ".join(unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii").split())
     line_h = max(24, h // 14)
     thick = max(1, line_h // 22)
     scale = line_h / 50.0
@@ -358,7 +342,8 @@ def render_overlay(
     outlines = _silhouettes({k: meshes[k] for k in names}, K, dist, (w, h), topology or {}, pool)
     for name in names:
         contours = outlines[name]
-        color = _rgb255(organ_color(name))
+        r, g, b = (int(round(255 * float(c))) for c in organ_color(name)[:3])
+        color = (r, g, b)
         if contours:
             polygons = [c.reshape(-1, 1, 2).astype(np.int32) for c in contours]
             cv2.drawContours(img, polygons, -1, color, lw + (1 if is_tumor(name) else 0), cv2.LINE_AA)
