@@ -1,8 +1,6 @@
 """:class:`SceneBuilder`: nodes, meshes, wireframes, textured meshes, point clouds and cameras -> one GLB.
 
-Meshes stay arrays until :meth:`SceneBuilder.to_glb`, so that the triangle budget can be met at
-write time by decimating them in proportion to their size; a ``fixed_resolution`` mesh (the
-pre-op display meshes) is written as it is and the others share what is left.
+Meshes stay arrays until :meth:`SceneBuilder.to_glb`, which decimates them to the triangle budget.
 """
 
 from __future__ import annotations
@@ -222,24 +220,20 @@ class SceneBuilder:
         """Triangles per mesh node counted against the budget (the triangles a viewer rasterises: no lines, points)."""
         return {nid: r.n_triangles for nid, r in self._meshes.items() if r.kind in ("triangles", "textured")}
 
-    def _budget_targets(self, max_triangles: int) -> dict[int, int]:
-        """Target faces per decimatable mesh: the fixed-resolution ones take their share first."""
+    def _decimated_records(self, max_triangles: int | None) -> tuple[dict[int, MeshRecord], dict]:
+        """The records decimated to the budget, which the fixed-resolution meshes take their share of first."""
         counts = self.triangle_counts()
+        out = dict(self._meshes)
+        if max_triangles is None or sum(counts.values()) <= max_triangles:
+            return out, {}
         fixed = {nid for nid in counts if self._meshes[nid].fixed_resolution}
         left = int(max_triangles) - sum(counts[nid] for nid in fixed)
         if left < 0:  # the fixed meshes alone are over budget: everything shares it
             fixed, left = set(), int(max_triangles)
         free = {str(nid): n for nid, n in counts.items() if nid not in fixed}
-        return {int(k): v for k, v in allocate_triangle_budget(free, left).items()}
-
-    def _decimated_records(self, max_triangles: int | None) -> tuple[dict[int, MeshRecord], dict]:
-        counts = self.triangle_counts()
-        if max_triangles is None or sum(counts.values()) <= max_triangles:
-            return dict(self._meshes), {}
-        out = dict(self._meshes)
         report = {}
-        for nid, target in self._budget_targets(max_triangles).items():
-            r = self._meshes[nid]
+        for key, target in allocate_triangle_budget(free, left).items():
+            r = self._meshes[int(key)]
             if target >= r.n_triangles:
                 continue
             assert r.faces is not None
@@ -249,7 +243,7 @@ class SceneBuilder:
                 new.uv = r.uv[kept]
             if r.normals is not None:
                 new.normals = r.normals[kept]
-            out[nid] = new
+            out[int(key)] = new
             report[r.name] = (r.n_triangles, len(F))
         return out, report
 
@@ -296,7 +290,14 @@ class SceneBuilder:
         """
         t0 = time.perf_counter()
         doc, summary, meshes = self._encoded_meshes(max_triangles)
-        nodes_json = [self._node_json(nid, meshes.get(nid)) for nid in range(len(self._nodes))]
+        nodes_json = []
+        for nid, node in enumerate(self._nodes):
+            nj = {k: v for k, v in node.items() if not k.startswith("_") and k != "children"}
+            if node["children"]:
+                nj["children"] = list(node["children"])
+            if meshes.get(nid) is not None:
+                nj["mesh"] = meshes[nid]
+            nodes_json.append(nj)
         gltf = self._gltf_json(nodes_json, doc, summary)
         if doc.buf.length:
             gltf["buffers"] = [{"byteLength": doc.buf.length}]
@@ -306,15 +307,6 @@ class SceneBuilder:
         self.last_summary = summary
         (log.info if summary.decimated else log.debug)("scene: %s", summary.describe())
         return data
-
-    def _node_json(self, nid: int, mesh: int | None) -> dict:
-        node = self._nodes[nid]
-        nj = {k: v for k, v in node.items() if not k.startswith("_") and k != "children"}
-        if node["children"]:
-            nj["children"] = list(node["children"])
-        if mesh is not None:
-            nj["mesh"] = mesh
-        return nj
 
     def _encode_record(self, rec: MeshRecord, doc: Document, summary: GlbSummary) -> int | None:
         """Encode one mesh record into *doc*; its index in ``doc.meshes`` (None when no geometry is left)."""
