@@ -58,7 +58,7 @@ def test_capture_writes_every_output_and_lands_on_the_truth(first_capture, case)
 
 
 def test_scene_is_in_the_camera_frame_without_patient_identifiers(first_capture):
-    gltf, _ = read_glb(first_capture.folder / "scene.glb")
+    gltf, _ = read_glb((first_capture.folder / "scene.glb").read_bytes())
     names = {n.get("name") for n in gltf["nodes"]}
     assert {"camera", "preop", "prostate", "tumor_1", "stereo_surface"} <= names
     text = json.dumps(gltf).lower()
@@ -192,8 +192,8 @@ def test_a_zero_nudge_changes_no_number_and_no_pixel(fresh_capture, case):
 
 def test_a_nudged_scene_keeps_every_node_of_the_automatic_one(fresh_capture, case):
     nudge_capture(case, fresh_capture.capture_id, rotate_deg=(0, 2, 0))
-    auto_gltf, _ = read_glb(fresh_capture.folder / "scene_auto.glb")
-    gltf, _ = read_glb(fresh_capture.folder / "scene.glb")
+    auto_gltf, _ = read_glb((fresh_capture.folder / "scene_auto.glb").read_bytes())
+    gltf, _ = read_glb((fresh_capture.folder / "scene.glb").read_bytes())
     auto_nodes = sorted(n.get("name") for n in auto_gltf["nodes"])
     assert "stereo_surface" in auto_nodes
     assert sorted(n.get("name") for n in gltf["nodes"]) == auto_nodes
@@ -265,7 +265,7 @@ def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
     rerendered = scene_glb(left.shape[1::-1], preop, np.eye(4), calib)
-    for gltf, _ in (read_glb(first_capture.folder / "scene.glb"), read_glb(rerendered)):
+    for gltf, _ in (read_glb((first_capture.folder / "scene.glb").read_bytes()), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]
         h, w = left.shape[:2]

@@ -93,7 +93,7 @@ def test_outputs_carry_no_patient_identity(full_run, phantom_dir):
     assert summary["inputs_sha256"] == preop_inputs_sha256(phantom_dir / "case")
     from ralpmr.scene.glb import read_glb
 
-    gltf, _ = read_glb(out / "scene.glb")
+    gltf, _ = read_glb((out / "scene.glb").read_bytes())
     names = {n.get("name") for n in gltf["nodes"]}
     assert {"prostate", "tumor_1", "nvb_left"} <= names
 

@@ -154,7 +154,7 @@ def test_glb_header_and_asset(capture_glb):
 
 
 def test_capture_scene_frames(capture_glb):
-    gltf, bin_data = read_glb(capture_glb["path"])
+    gltf, bin_data = read_glb(capture_glb["path"].read_bytes())
     names = by_name(gltf)
     roots = gltf["scenes"][0]["nodes"]
     assert gltf["nodes"][roots[0]]["name"] == "camera"
@@ -191,7 +191,7 @@ def test_capture_scene_frames(capture_glb):
 
 
 def test_prostate_is_lines_and_tumour_unmistakable(capture_glb):
-    gltf, bin_data = read_glb(capture_glb["path"])
+    gltf, bin_data = read_glb(capture_glb["path"].read_bytes())
     names = by_name(gltf)
     prim = primitive(gltf, names["prostate"])
     assert prim["mode"] == _MODE_LINES
@@ -223,7 +223,7 @@ def test_prostate_is_lines_and_tumour_unmistakable(capture_glb):
 def test_surface_textured_unlit(capture_glb):
     import cv2
 
-    gltf, bin_data = read_glb(capture_glb["path"])
+    gltf, bin_data = read_glb(capture_glb["path"].read_bytes())
     names = by_name(gltf)
     assert "KHR_materials_unlit" in gltf["extensionsUsed"]
     prim = primitive(gltf, names["stereo_surface"])
@@ -270,7 +270,7 @@ def test_triangle_budget_decimates_large_input(tmp_path):
     assert n_in > 300_000
     sb = build_capture_scene(organs, T_prior(), surface, {"case_id": "big"}, camera_matrix=K_TEST)
     summary = write_glb(sb, tmp_path / "big.glb", max_triangles=125_000)
-    gltf, bin_data = read_glb(tmp_path / "big.glb")
+    gltf, bin_data = read_glb((tmp_path / "big.glb").read_bytes())
     n_out = count_triangles(gltf)
     assert n_out <= 125_000
     assert n_out == summary.triangles
@@ -335,7 +335,7 @@ def test_points_and_nodes(tmp_path):
     sb.add_mesh("tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], (0, 1, 0), parent=root)
     summary = write_glb(sb, tmp_path / "p.glb")
     assert [p.name for p in tmp_path.iterdir()] == ["p.glb"]  # atomic write leaves no temp file
-    gltf, bin_data = read_glb(tmp_path / "p.glb")
+    gltf, bin_data = read_glb((tmp_path / "p.glb").read_bytes())
     names = by_name(gltf)
     prim = primitive(gltf, names["points"])
     assert prim["mode"] == _MODE_POINTS and summary.points == 500
@@ -395,7 +395,7 @@ def test_planning_scene(tmp_path):
     organs = organ_set(n_lat=16, n_lon=32)
     sb = build_planning_scene(organs, {"case_id": "demo-001", "patient_name": "X"})
     write_glb(sb, tmp_path / "planning.glb")
-    gltf, _ = read_glb(tmp_path / "planning.glb")
+    gltf, _ = read_glb((tmp_path / "planning.glb").read_bytes())
     names = by_name(gltf)
     M = node_matrix(gltf["nodes"][names["mri"]])
     np.testing.assert_allclose(M, T_LPS_TO_GLTF)
@@ -492,7 +492,7 @@ def test_phantom_capture_scene(phantom_dir, tmp_path):
                              camera_matrix=calib.left.K)
     summary = write_glb(sb, tmp_path / "scene.glb")
     assert sum(len(f) for _, f in meshes.values()) > 125_000 and summary.triangles <= 125_000
-    gltf, _ = read_glb(tmp_path / "scene.glb")
+    gltf, _ = read_glb((tmp_path / "scene.glb").read_bytes())
     assert gltf["images"][0]["mimeType"] == "image/png"
     report = _validate(tmp_path / "scene.glb")
     assert report["issues"]["numErrors"] == 0, _issues(report)

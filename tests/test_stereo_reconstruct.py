@@ -131,7 +131,7 @@ def test_write_reconstruction_outputs(tmp_path, phantom_pair, phantom_rec):
     assert len(ply["vertices"]) == len(rec.points)
     np.testing.assert_allclose(ply["vertices"], rec.points, atol=1e-3)
     np.testing.assert_array_equal(ply["colors"], rec.colors)
-    gltf, _ = read_glb(paths["surface"])
+    gltf, _ = read_glb(paths["surface"].read_bytes())
     assert "KHR_materials_unlit" in gltf.get("extensionsUsed", [])
     assert gltf["images"] and gltf["textures"]
     assert "TEXCOORD_0" in gltf["meshes"][0]["primitives"][0]["attributes"]

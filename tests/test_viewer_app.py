@@ -204,7 +204,7 @@ def test_save_records_a_history_entry_and_re_renders(local, cases):
     np.testing.assert_allclose(reg["T_mri_to_camera"], T_corr @ T0, atol=1e-6)
     np.testing.assert_allclose(reg["history"][-1]["T_mri_to_camera"], T_corr @ T0, atol=1e-6)
     assert reg["history"][-1]["user"] == "dr a"
-    gltf, _ = read_glb(cases / "demo" / "captures" / "first" / "scene.glb")
+    gltf, _ = read_glb((cases / "demo" / "captures" / "first" / "scene.glb").read_bytes())
     preop = next(n for n in gltf["nodes"] if n.get("name") == "preop")
     np.testing.assert_allclose(np.array(preop["matrix"]).reshape(4, 4).T, T_corr @ T0, atol=1e-5)
     assert any(n.get("name") == "endoscope" for n in gltf["nodes"])

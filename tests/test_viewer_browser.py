@@ -120,7 +120,7 @@ def test_demo_capture_loads_with_no_console_errors_and_lists_the_scene_nodes(cap
     p = capture_page
     p.frames(5)
     assert p.errors() == [], p.messages
-    gltf, _ = read_glb(cases / "demo" / "captures" / "first" / "scene.glb")
+    gltf, _ = read_glb((cases / "demo" / "captures" / "first" / "scene.glb").read_bytes())
     nodes = gltf["nodes"]
     preop = next(n for n in nodes if n.get("name") == "preop")
     expected = [nodes[i]["name"] for i in preop["children"]] + ["stereo_surface"]

@@ -7,9 +7,7 @@ are row-major 4x4 numpy arrays in the rest of the package; glTF stores them colu
 from __future__ import annotations
 
 import json
-import os
 import struct
-from pathlib import Path
 
 import numpy as np
 
@@ -128,10 +126,8 @@ def pack_glb(gltf: dict, bin_data: bytes | list[bytes]) -> bytes:
     return b"".join([struct.pack("<III", GLB_MAGIC, 2, length), *chunks])
 
 
-def read_glb(data: bytes | str | os.PathLike) -> tuple[dict, bytes]:
-    """Split a GLB into its JSON document and binary chunk (ValueError if it is not a GLB 2.0 container)."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        data = Path(data).read_bytes()
+def read_glb(data: bytes) -> tuple[dict, bytes]:
+    """Split GLB bytes into the JSON document and binary chunk (ValueError if not a GLB 2.0 container)."""
     data = bytes(data)
     if len(data) < 20:
         raise ValueError("not a GLB: too short")
