@@ -42,12 +42,9 @@ def _png_chunk(kind: bytes, data) -> bytes:
 
 
 def encode_png(rgb, compression: int = 1, pool: Executor | None = None) -> bytes:
-    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed (``docs/scene.md``).
+    """PNG bytes of an RGB image: "Up" filter, ISA-L deflate at level *compression* 0-3 (``docs/scene.md``).
 
-    Every row uses PNG's "Up" filter and the rows are deflated by ISA-L at level *compression*
-    (0-3), which releases the GIL.  With a *pool*, the top half of the rows is deflated there
-    while this thread deflates the bottom half: two raw deflate streams, the first ending in a
-    sync flush, joined under one zlib header and the Adler-32 of all rows.
+    With a *pool*, the top half of the rows is deflated there while this thread deflates the bottom half.
     """
     from isal import isal_zlib
 

@@ -82,13 +82,8 @@ def add_masked_points(scene_builder, points_cam: np.ndarray) -> int | None:
         return None
     colours = np.tile(np.asarray(MASK_COLOURS["instrument"], np.uint8), (len(pts), 1))
     nid = scene_builder.add_points("masked_points", pts, colours, parent=0)
-    scene_builder.set_node_extras(
-        nid,
-        {
-            "frame": "left camera mm",
-            "content": "stereo points masked out of the registration (instruments, fat, speculars, blood, smoke)",
-        },
-    )
+    content = "stereo points masked out of the registration (instruments, fat, speculars, blood, smoke)"
+    scene_builder.set_node_extras(nid, {"frame": "left camera mm", "content": content})
     return nid
 
 

@@ -1,9 +1,6 @@
-"""The MR image for display: resampled onto a patient-LPS-aligned grid around the models.
+"""The MR image for display, resampled onto a patient-LPS-aligned grid around the models (``docs/viewer.md``).
 
-The viewer's three MR planes are then plain index slices of one array (why: ``docs/viewer.md``).
-Only pixel values and geometry are kept: no DICOM header, so no patient identifiers.  The case's
-image is read by :func:`ralpmr.pipeline.structures.read_mr_image`, the file written by the pre-op
-(:func:`ralpmr.pipeline.preop.export_mri_volume`).
+Only pixel values and geometry are kept: no DICOM header, so no patient identifiers.
 
 File layout (``preop/mri/volume.u8``): unsigned bytes, C order ``[z, y, x]``
 (x fastest), x along patient L, y along P, z along S; voxel ``(x, y, z)`` has its
