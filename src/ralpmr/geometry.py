@@ -25,9 +25,15 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     idx = F.reshape(-1)
     # bincount is ~10x faster than np.add.at for the scatter-add
     summed = np.stack([np.bincount(idx, weights=np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
-    length = np.linalg.norm(summed, axis=1)
+    return unit_rows(summed)
+
+
+def unit_rows(vectors: np.ndarray) -> np.ndarray:
+    """Each row of *vectors* ``(N, 3)`` scaled to unit length; ``(0, 0, 1)`` where it has none."""
+    n = np.asarray(vectors, dtype=float)
+    length = np.linalg.norm(n, axis=1)
     bad = ~(length > 1e-12)
-    n = summed / np.where(bad, 1.0, length)[:, None]
+    n = n / np.where(bad, 1.0, length)[:, None]
     n[bad] = (0.0, 0.0, 1.0)
     return n
 

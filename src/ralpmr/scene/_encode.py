@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry import vertex_normals
+from ..geometry import unit_rows, vertex_normals
 from . import glb
 from .decimate import clean_mesh, unique_edges
 from .images import encode_texture
@@ -75,15 +75,6 @@ class Document:
         return Document(buf=self.buf.copy(), used_unlit=self.used_unlit, **lists)
 
 
-def _unit(n: np.ndarray) -> np.ndarray:
-    n = np.asarray(n, dtype=float)
-    length = np.linalg.norm(n, axis=1)
-    bad = ~(length > 1e-12)
-    n = n / np.where(bad, 1.0, length)[:, None]
-    n[bad] = (0.0, 0.0, 1.0)
-    return n
-
-
 def _unlit_material(name: str, extra_pbr: dict | None = None) -> dict:
     pbr = {"metallicFactor": 0.0, "roughnessFactor": 1.0, **(extra_pbr or {})}
     return {"name": name, "pbrMetallicRoughness": pbr, "extensions": {UNLIT: {}}}
@@ -94,7 +85,16 @@ def encode_primitive(
 ) -> tuple[dict, dict] | None:
     """The primitive and material of one mesh record, or None when it has no geometry."""
     if rec.kind == "points":
-        return _encode_points(rec, doc, summary)
+        if len(rec.vertices) == 0:
+            return None
+        P = rec.vertices.astype(np.float32)
+        attrs = {"POSITION": doc.buf.accessor(P, kind="VEC3", target=glb.ARRAY_BUFFER, minmax=True)}
+        if rec.colors is not None:
+            attrs["COLOR_0"] = doc.buf.accessor(rec.colors, kind="VEC4", target=glb.ARRAY_BUFFER, normalized=True)
+        summary.points += len(P)
+        return {"attributes": attrs, "mode": glb.MODE_POINTS}, _unlit_material(
+            rec.name, {"baseColorFactor": [1, 1, 1, 1]}
+        )
     assert rec.faces is not None
     V, F, kept = clean_mesh(rec.vertices, rec.faces, dedupe=False)
     if len(F) == 0:
@@ -114,20 +114,9 @@ def encode_primitive(
         prim = {"attributes": attrs, "indices": doc.buf.indices(F, len(P)), "mode": glb.MODE_TRIANGLES}
         return prim, _texture_material(rec, doc, texture_bytes)
     N = rec.normals[kept] if rec.normals is not None else vertex_normals(V, F)
-    attrs["NORMAL"] = doc.buf.accessor(_unit(N).astype(np.float32), kind="VEC3", target=glb.ARRAY_BUFFER)
+    attrs["NORMAL"] = doc.buf.accessor(unit_rows(N).astype(np.float32), kind="VEC3", target=glb.ARRAY_BUFFER)
     prim = {"attributes": attrs, "indices": doc.buf.indices(F, len(P)), "mode": glb.MODE_TRIANGLES}
     return prim, _pbr_material(rec)
-
-
-def _encode_points(rec: MeshRecord, doc: Document, summary: GlbSummary) -> tuple[dict, dict] | None:
-    if len(rec.vertices) == 0:
-        return None
-    P = rec.vertices.astype(np.float32)
-    attrs = {"POSITION": doc.buf.accessor(P, kind="VEC3", target=glb.ARRAY_BUFFER, minmax=True)}
-    if rec.colors is not None:
-        attrs["COLOR_0"] = doc.buf.accessor(rec.colors, kind="VEC4", target=glb.ARRAY_BUFFER, normalized=True)
-    summary.points += len(P)
-    return {"attributes": attrs, "mode": glb.MODE_POINTS}, _unlit_material(rec.name, {"baseColorFactor": [1, 1, 1, 1]})
 
 
 def _pbr_material(rec: MeshRecord) -> dict[str, Any]:
