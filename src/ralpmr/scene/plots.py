@@ -132,13 +132,8 @@ def _dashed(img, p0, p1, color, style: str) -> None:
     length = max(abs(xb - xa), abs(yb - ya))
     for t in range(0, length, dash + gap):
         e = min(t + dash, length)
-        cv2.line(
-            img,
-            (xa + (xb - xa) * t // length, ya + (yb - ya) * t // length),
-            (xa + (xb - xa) * e // length, ya + (yb - ya) * e // length),
-            color,
-            2,
-        )
+        start = (xa + (xb - xa) * t // length, ya + (yb - ya) * t // length)
+        cv2.line(img, start, (xa + (xb - xa) * e // length, ya + (yb - ya) * e // length), color, 2)
 
 
 def _draw_bars(cv: _Canvas, edges, counts, top: float) -> tuple:
