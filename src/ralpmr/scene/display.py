@@ -20,7 +20,6 @@ __all__ = [
     "PREOP_DISPLAY_TRIANGLES",
     "WIREFRAME_TRIANGLES",
     "DisplayMeshes",
-    "check_mesh_dict",
     "prepare_display_meshes",
 ]
 
@@ -81,33 +80,23 @@ class DisplayMeshes:
         return cls(meshes, normals)
 
 
-def check_mesh_dict(organ_meshes: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """``organ -> (vertices, faces)`` checked (ValueError naming the organ), as float / int64 arrays."""
-    out = {}
+def prepare_display_meshes(organ_meshes: dict, *, max_triangles: int = PREOP_DISPLAY_TRIANGLES) -> DisplayMeshes:
+    """The pre-op models (``organ -> (vertices, faces)``, LPS mm) at display resolution.
+
+    The structures drawn as triangles share *max_triangles* in proportion to their size; the
+    prostate is thinned to :data:`WIREFRAME_TRIANGLES` before being drawn as lines.  A model that
+    is not a valid ``(vertices, faces)`` pair is a ValueError naming the organ.
+    """
+    meshes = {}
     for name, mesh in (organ_meshes or {}).items():
         try:
             V, F = mesh
         except (TypeError, ValueError):
             raise ValueError(f"organ mesh {name!r} must be a (vertices, faces) pair") from None
-        out[str(name)] = (as_vertices(V, name), as_faces(F, len(np.asarray(V)), name))
-    return out
-
-
-def prepare_display_meshes(
-    organ_meshes: dict,
-    *,
-    max_triangles: int = PREOP_DISPLAY_TRIANGLES,
-    wireframe_triangles: int = WIREFRAME_TRIANGLES,
-) -> DisplayMeshes:
-    """The pre-op models (``organ -> (vertices, faces)``, LPS mm) at display resolution.
-
-    The structures drawn as triangles share *max_triangles* in proportion to their size; the
-    prostate is thinned to *wireframe_triangles* before being drawn as lines.
-    """
-    meshes = check_mesh_dict(organ_meshes)
+        meshes[str(name)] = (as_vertices(V, name), as_faces(F, len(np.asarray(V)), name))
     solid = {k: len(F) for k, (_, F) in meshes.items() if k not in _WIREFRAME}
     targets = allocate_triangle_budget(solid, int(max_triangles))
-    targets.update({k: int(wireframe_triangles) for k in meshes if k in _WIREFRAME})
+    targets.update({k: WIREFRAME_TRIANGLES for k in meshes if k in _WIREFRAME})
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     normals: dict[str, np.ndarray] = {}
     for name, (V, F) in meshes.items():
