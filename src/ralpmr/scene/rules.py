@@ -89,18 +89,6 @@ def _as_display(organ_meshes: dict | DisplayMeshes, max_triangles: int = PREOP_D
     return prepare_display_meshes(organ_meshes, max_triangles=max_triangles)
 
 
-def _add_surface(sb: SceneBuilder, root: int, surface) -> tuple[int, int] | None:
-    """The textured stereo surface under *root*; returns the texture's ``(height, width)`` when known."""
-    try:
-        V, F, uv, image = surface
-    except (TypeError, ValueError):
-        raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
-    if len(np.asarray(F)):
-        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
-        sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
-    return image_size_of(image)
-
-
 def _add_endoscope(sb: SceneBuilder, camera_matrix, image_hw: tuple[int, int] | None) -> None:
     K = np.asarray(camera_matrix, dtype=float)
     h, w = image_hw if image_hw is not None else (2 * K[1, 2], 2 * K[0, 2])
@@ -159,7 +147,16 @@ def build_capture_scene(
     preop = sb.add_node("preop", parent=root, extras={"frame": "MRI (DICOM LPS), mm"})
     set_capture_pose(sb, T)
     _add_structures(sb, display, preop)
-    image_hw = _add_surface(sb, root, surface) if surface is not None else None
+    image_hw = None
+    if surface is not None:
+        try:
+            V, F, uv, image = surface
+        except (TypeError, ValueError):
+            raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
+        if len(np.asarray(F)):
+            sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
+            sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
+        image_hw = image_size_of(image)
     if image_size is not None:
         image_hw = (int(image_size[1]), int(image_size[0]))
     _add_endoscope(sb, camera_matrix, image_hw)
