@@ -5,7 +5,7 @@ Only pixel values and geometry are kept: no DICOM header, so no patient identifi
 File layout (``preop/mri/volume.u8``): unsigned bytes, C order ``[z, y, x]``
 (x fastest), x along patient L, y along P, z along S; voxel ``(x, y, z)`` has its
 centre at ``origin_lps_mm + spacing_mm * (x, y, z)``.  The geometry goes into
-``preop.json`` under ``mri_volume`` (see :func:`volume_geometry`).
+``preop.json`` under ``mri_volume`` (:func:`display_volume`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from ..log import get_logger
 
 log = get_logger(__name__)
 
-__all__ = ["resample_to_lps_grid", "window_to_uint8", "volume_geometry", "display_volume"]
+__all__ = ["resample_to_lps_grid", "window_to_uint8", "display_volume"]
 
 #: Voxel budget of the exported volume (bytes on the wire before compression).
 MAX_VOXELS = 2_000_000
@@ -53,29 +53,13 @@ def window_to_uint8(grid: np.ndarray, percentiles=(0.5, 99.5)) -> tuple[np.ndarr
     return np.round(out).astype(np.uint8), (lo, hi)
 
 
-def volume_geometry(shape_zyx, origin_lps, spacing_mm: float, window, file: str = "mri/volume.u8") -> dict:
-    """The ``preop.json`` ``mri_volume`` entry describing an exported volume."""
-    nz, ny, nx = (int(v) for v in shape_zyx)
-    return {
-        "file": file,
-        "dtype": "uint8",
-        "order": "C [z, y, x], x fastest",
-        "axes": "x = patient left (L), y = posterior (P), z = superior (S)",
-        "size_xyz": [nx, ny, nz],
-        "origin_lps_mm": [round(float(v), 4) for v in origin_lps],
-        "spacing_mm": round(float(spacing_mm), 4),
-        "window": [round(float(v), 3) for v in window],
-        "frame": "DICOM patient LPS, mm",
-    }
-
-
 def display_volume(
     values, T_voxel_to_lps, meshes: dict, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
 ) -> tuple[np.ndarray, dict]:
     """The MR image *values* ``[i, j, k]`` resampled and windowed around *meshes* (LPS mm, plus *margin_mm*).
 
     Returns the bytes grid ``(nz, ny, nx)`` uint8 (``preop/mri/volume.u8``) and its geometry
-    (:func:`volume_geometry`, for ``preop.json``); the spacing is the finest acquired one (at
+    (``preop.json``'s ``mri_volume`` entry); the spacing is the finest acquired one (at
     least 0.5 mm), coarsened until the grid has at most *max_voxels*.
     """
     T = np.asarray(T_voxel_to_lps, float)
@@ -88,4 +72,16 @@ def display_volume(
     grid, origin = resample_to_lps_grid(values, T, lo, hi, spacing)
     u8, window = window_to_uint8(grid)
     log.debug("MR volume for the viewer: %s voxels at %.2f mm", u8.shape[::-1], spacing)
-    return u8, volume_geometry(u8.shape, origin, spacing, window)
+    nz, ny, nx = u8.shape
+    geometry = {
+        "file": "mri/volume.u8",
+        "dtype": "uint8",
+        "order": "C [z, y, x], x fastest",
+        "axes": "x = patient left (L), y = posterior (P), z = superior (S)",
+        "size_xyz": [int(nx), int(ny), int(nz)],
+        "origin_lps_mm": [round(float(v), 4) for v in origin],
+        "spacing_mm": round(float(spacing), 4),
+        "window": [round(float(v), 3) for v in window],
+        "frame": "DICOM patient LPS, mm",
+    }
+    return u8, geometry
