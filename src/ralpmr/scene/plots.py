@@ -6,6 +6,8 @@ import base64
 
 import numpy as np
 
+from .images import encode_png
+
 __all__ = ["error_histogram_png", "png_data_uri", "markdown_image", "distance_summary"]
 
 
@@ -59,7 +61,7 @@ def error_histogram_png(
 
         cv2.rectangle(cv.img, (x0, y0), (x1, y1), cv.black, 1)
         cv.text("no distances", ((x0 + x1) // 2, (y0 + y1) // 2), 0.6, anchor="center")
-        return cv.png()
+        return encode_png(cv.img)
     s = distance_summary(d)
     top = max(float(max_mm) if max_mm is not None else float(np.percentile(d, 99.5)), s["p95"], 1e-3)
     shown = d[d <= top]
@@ -77,7 +79,7 @@ def error_histogram_png(
         _dashed(cv.img, (x, y0), (x, y1), color, style)
         entries.append((f"{label} {s[key]:.2f} mm", color, style))
     _draw_legend(cv, entries)
-    return cv.png()
+    return encode_png(cv.img)
 
 
 def _nice_ticks(vmax: float, n: int = 6) -> np.ndarray:
@@ -113,11 +115,6 @@ class _Canvas:
         x, y = org
         x -= {"center": tw // 2, "right": tw}.get(anchor, 0)
         cv2.putText(self.img, t, (int(x), int(y)), self.font, scale, color or self.black, 1, cv2.LINE_AA)
-
-    def png(self) -> bytes:
-        from .images import encode_png
-
-        return encode_png(self.img)
 
 
 def _dashed(img, p0, p1, color, style: str) -> None:
