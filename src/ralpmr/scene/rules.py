@@ -38,19 +38,6 @@ T_LPS_TO_GLTF = np.array(
 _OPAQUE = ("urethra", "nvb_left", "nvb_right")
 
 
-def _structure_order(names) -> list[str]:
-    """Opaque structures first, transparent ones last, tumours after the prostate."""
-
-    def key(k):
-        if k == "prostate":
-            return (0, k)
-        if is_tumor(k):
-            return (1, k)
-        return (2 if organ_color(k)[3] >= 1.0 or k in _OPAQUE else 3, k)
-
-    return sorted(names, key=key)
-
-
 def structure_style(name: str) -> dict:
     """Keyword arguments of :meth:`SceneBuilder.add_mesh` for structure *name* (colour from :mod:`ralpmr.organs`).
 
@@ -67,8 +54,17 @@ def structure_style(name: str) -> dict:
     return {"color_rgba": rgba}
 
 
+def _drawing_order(k: str) -> tuple[int, str]:
+    """Sort key: the prostate, the tumours, opaque structures, then transparent ones."""
+    if k == "prostate":
+        return (0, k)
+    if is_tumor(k):
+        return (1, k)
+    return (2 if organ_color(k)[3] >= 1.0 or k in _OPAQUE else 3, k)
+
+
 def _add_structures(sb: SceneBuilder, display: DisplayMeshes, parent: int) -> None:
-    for name in _structure_order(display.meshes):
+    for name in sorted(display.meshes, key=_drawing_order):
         V, F = display.meshes[name]
         nid = sb.add_mesh(
             name, V, F, parent=parent, normals=display.normals.get(name), fixed_resolution=True, **structure_style(name)
