@@ -92,9 +92,6 @@ class GlbBuffer:
         dtype = np.uint16 if n_vertices <= 65535 else np.uint32
         return self.accessor(idx.reshape(-1).astype(dtype), kind="SCALAR", target=ELEMENT_ARRAY_BUFFER)
 
-    def data(self) -> bytes:
-        return b"".join(self.parts)
-
 
 def matrix_list(M) -> list[float] | None:
     """A node matrix as glTF's column-major list, or None for the identity (omitted from the file)."""
