@@ -502,7 +502,8 @@ def test_display_meshes_made_once_give_the_same_scene(tmp_path):
     """Pre-op's stored display meshes and the raw models give the same capture scene, within the budget."""
     organs = organ_set(n_lat=90, n_lon=180)  # 8 x ~32k triangles: decimated
     display = prepare_display_meshes(organs)
-    assert display.n_triangles <= PREOP_DISPLAY_TRIANGLES and len(display.meshes["prostate"][1]) <= 3_000
+    solid = sum(len(F) for name, (_, F) in display.meshes.items() if name != "prostate")  # not the wireframe
+    assert solid <= PREOP_DISPLAY_TRIANGLES and len(display.meshes["prostate"][1]) <= 3_000
     assert set(display.normals) == set(organs) - {"prostate"}
     stored = DisplayMeshes.from_npz(display.to_npz_bytes())
     for k, (V, F) in display.meshes.items():

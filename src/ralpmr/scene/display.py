@@ -52,11 +52,6 @@ class DisplayMeshes:
     meshes: dict[str, tuple[np.ndarray, np.ndarray]]
     normals: dict[str, np.ndarray] = field(default_factory=dict)
 
-    @property
-    def n_triangles(self) -> int:
-        """Triangles counted against a scene budget (wireframes don't count)."""
-        return sum(len(F) for k, (_, F) in self.meshes.items() if k not in _WIREFRAME)
-
     def to_npz_bytes(self) -> bytes:
         """An uncompressed ``.npz`` of every array (reads in ~1 ms)."""
         arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
