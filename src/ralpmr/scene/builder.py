@@ -275,7 +275,17 @@ class SceneBuilder:
             records, decimated = self._decimated_records(max_triangles)
             doc, summary, meshes = Document(), GlbSummary(decimated=decimated, max_triangles=max_triangles), {}
         for nid, rec in sorted(records.items()):  # node order: the same buffer layout either way
-            meshes[nid] = self._encode_record(rec, doc, summary)
+            encoded = encode_primitive(rec, doc, summary, self._texture_bytes)
+            if encoded is None:
+                log.warning("scene: %s has no geometry left; written as an empty node", rec.name)
+                meshes[nid] = None
+                continue
+            prim, mat = encoded
+            doc.used_unlit |= UNLIT in mat.get("extensions", {})
+            doc.materials.append(mat)
+            prim["material"] = len(doc.materials) - 1
+            doc.meshes.append({"name": rec.name, "primitives": [prim]})
+            meshes[nid] = len(doc.meshes) - 1
         return doc, summary, meshes
 
     def to_glb(self, max_triangles: int | None = DEFAULT_MAX_TRIANGLES) -> bytes:
@@ -307,19 +317,6 @@ class SceneBuilder:
         self.last_summary = summary
         (log.info if summary.decimated else log.debug)("scene: %s", summary.describe())
         return data
-
-    def _encode_record(self, rec: MeshRecord, doc: Document, summary: GlbSummary) -> int | None:
-        """Encode one mesh record into *doc*; its index in ``doc.meshes`` (None when no geometry is left)."""
-        encoded = encode_primitive(rec, doc, summary, self._texture_bytes)
-        if encoded is None:
-            log.warning("scene: %s has no geometry left; written as an empty node", rec.name)
-            return None
-        prim, mat = encoded
-        doc.used_unlit |= UNLIT in mat.get("extensions", {})
-        doc.materials.append(mat)
-        prim["material"] = len(doc.materials) - 1
-        doc.meshes.append({"name": rec.name, "primitives": [prim]})
-        return len(doc.meshes) - 1
 
     def _gltf_json(self, nodes_json: list[dict], doc: Document, summary: GlbSummary) -> dict[str, Any]:
         scene_extras = dict(self.extras)
