@@ -250,13 +250,12 @@ def _wrap(text: str, room: int, font, scale: float, thick: int, max_lines: int) 
     lines: list[str] = []
     rest = text
     while rest and len(lines) < max_lines:
+        n = _fit_prefix(rest, room, font, scale, thick)
         if len(lines) == max_lines - 1:
-            n = _fit_prefix(rest, room, font, scale, thick)
             if n < len(rest):
                 rest = rest[: _fit_prefix(rest, room, font, scale, thick, "...")].rstrip() + "..."
             lines.append(rest)
             break
-        n = _fit_prefix(rest, room, font, scale, thick)
         if n < len(rest):
             cut = rest.rfind(" ", 0, n + 1)
             n = cut if cut > 0 else max(n, 1)
