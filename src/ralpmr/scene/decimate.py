@@ -195,14 +195,12 @@ def _search_cell_size(V: np.ndarray, F: np.ndarray, target: int, origin: np.ndar
         if prev is not None and n > 0 and abs(np.log(h) - prev[0]) > 1e-9:
             alpha = float(np.clip(-(np.log(n) - prev[1]) / (np.log(h) - prev[0]), 0.5, 4.0))
         prev = (np.log(h), np.log(max(n, 1)))
-        goal = 0.95 * target
-        step = h * (max(n, 1) / goal) ** (1.0 / alpha)
-        if not (lo_h < step < hi_h):
-            step = (
-                np.sqrt(lo_h * hi_h)
-                if (np.isfinite(hi_h) and lo_h > 0)
-                else (2.0 * h if not np.isfinite(hi_h) else 0.5 * (lo_h + hi_h))
-            )
+        step = h * (max(n, 1) / (0.95 * target)) ** (1.0 / alpha)
+        if not (lo_h < step < hi_h):  # bisection, geometric once both ends are known
+            if not np.isfinite(hi_h):
+                step = 2.0 * h
+            else:
+                step = np.sqrt(lo_h * hi_h) if lo_h > 0 else 0.5 * (lo_h + hi_h)
         if np.isfinite(hi_h) and hi_h - lo_h < 1e-6 * hi_h:
             break
         h = step
