@@ -82,11 +82,19 @@ def image_mime(data: bytes) -> str:
     raise ValueError("texture bytes are neither PNG nor JPEG")
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
+def image_size_of(image) -> tuple[int, int] | None:
+    """``(height, width)`` of an image array or of PNG/JPEG bytes (None if unreadable)."""
+    if not isinstance(image, (bytes, bytearray, memoryview)):
+        shape = np.asarray(image).shape
+        return int(shape[0]), int(shape[1])
+    data = bytes(image)
+    if data[:8] == _PNG_MAGIC and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return int(h), int(w)
+    if data[:3] != _JPEG_MAGIC:
+        return None
+    i = 2  # walk the JPEG segments to the start of frame
+    while i + 9 < len(data) and data[i] == 0xFF:
         marker = data[i + 1]
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
             i += 2
@@ -97,20 +105,6 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
             return int(h), int(w)
         i += 2 + length
     return None
-
-
-def image_size_of(image) -> tuple[int, int] | None:
-    """``(height, width)`` of an image array or of PNG/JPEG bytes (None if unreadable)."""
-    if isinstance(image, (bytes, bytearray, memoryview)):
-        data = bytes(image)
-        if data[:8] == _PNG_MAGIC and len(data) >= 24:
-            w, h = struct.unpack(">II", data[16:24])
-            return int(h), int(w)
-        if data[:3] == _JPEG_MAGIC:
-            return _jpeg_size(data)
-        return None
-    shape = np.asarray(image).shape
-    return int(shape[0]), int(shape[1])
 
 
 def encode_texture(image) -> tuple[bytes, str]:
