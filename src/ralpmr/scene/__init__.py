@@ -1,6 +1,6 @@
 """glTF 2.0 scenes, 2-D overlays and report figures; one module per concept (see ``docs/scene.md``).
 
-Heavy libraries (OpenCV, Open3D) are imported only when a function needs them.
+Heavy libraries (OpenCV, SciPy, ISA-L) are imported only when a function needs them.
 """
 
 from .builder import DEFAULT_MAX_TRIANGLES, GlbSummary, SceneBuilder
