@@ -92,9 +92,8 @@ def encode_primitive(
         if rec.colors is not None:
             attrs["COLOR_0"] = doc.buf.accessor(rec.colors, kind="VEC4", target=glb.ARRAY_BUFFER, normalized=True)
         summary.points += len(P)
-        return {"attributes": attrs, "mode": glb.MODE_POINTS}, _unlit_material(
-            rec.name, {"baseColorFactor": [1, 1, 1, 1]}
-        )
+        mat = _unlit_material(rec.name, {"baseColorFactor": [1, 1, 1, 1]})
+        return {"attributes": attrs, "mode": glb.MODE_POINTS}, mat
     assert rec.faces is not None
     V, F, kept = clean_mesh(rec.vertices, rec.faces, dedupe=False)
     if len(F) == 0:
@@ -111,12 +110,12 @@ def encode_primitive(
         assert rec.uv is not None
         uv = rec.uv[kept].astype(np.float32)
         attrs["TEXCOORD_0"] = doc.buf.accessor(uv, kind="VEC2", target=glb.ARRAY_BUFFER)
-        prim = {"attributes": attrs, "indices": doc.buf.indices(F, len(P)), "mode": glb.MODE_TRIANGLES}
-        return prim, _texture_material(rec, doc, texture_bytes)
-    N = rec.normals[kept] if rec.normals is not None else vertex_normals(V, F)
-    attrs["NORMAL"] = doc.buf.accessor(unit_rows(N).astype(np.float32), kind="VEC3", target=glb.ARRAY_BUFFER)
+    else:
+        N = rec.normals[kept] if rec.normals is not None else vertex_normals(V, F)
+        attrs["NORMAL"] = doc.buf.accessor(unit_rows(N).astype(np.float32), kind="VEC3", target=glb.ARRAY_BUFFER)
     prim = {"attributes": attrs, "indices": doc.buf.indices(F, len(P)), "mode": glb.MODE_TRIANGLES}
-    return prim, _pbr_material(rec)
+    # The texture's image goes into the buffer after the indices.
+    return prim, _texture_material(rec, doc, texture_bytes) if rec.kind == "textured" else _pbr_material(rec)
 
 
 def _pbr_material(rec: MeshRecord) -> dict[str, Any]:
