@@ -202,15 +202,12 @@ def _silhouettes(meshes: dict, K, dist, image_size, topology: dict, pool: Execut
         (here, there)[side].append(name)
         load[side] += len(meshes[name][1])
     future = pool.submit(contours, there) if pool is not None and there else None  # one task: one more thread
-    out = contours(here)
-    return {**out, **(future.result() if future is not None else {})}
+    return {**contours(here), **(future.result() if future is not None else {})}
 
 
 def _draw_legend(img: np.ndarray, entries: list[tuple[str, tuple[int, int, int]]]) -> None:
     import cv2
 
-    if not entries:
-        return
     h, w = img.shape[:2]
     scale = max(0.4, min(1.0, h / 1500))
     thick = max(1, int(round(scale * 2)))
@@ -347,6 +344,6 @@ def render_overlay(
             polygons = [c.reshape(-1, 1, 2).astype(np.int32) for c in contours]
             cv2.drawContours(img, polygons, -1, color, lw + (1 if is_tumor(name) else 0), cv2.LINE_AA)
             entries.append((organ_display_name(name), color))
-    if legend:
+    if legend and entries:
         _draw_legend(img, entries)
     return img
