@@ -57,8 +57,7 @@ class DisplayMeshes:
         arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
         for k, (V, F) in self.meshes.items():
             arrays[f"V/{k}"], arrays[f"F/{k}"] = V, F
-        for k, N in self.normals.items():
-            arrays[f"N/{k}"] = N
+        arrays.update({f"N/{k}": N for k, N in self.normals.items()})
         out = io.BytesIO()
         np.savez(out, **arrays)  # type: ignore[arg-type]
         return out.getvalue()

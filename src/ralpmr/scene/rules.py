@@ -73,8 +73,7 @@ def _add_structures(sb: SceneBuilder, display: DisplayMeshes, parent: int) -> No
 
 
 def _base_extras(extras: dict | None, kind: str) -> dict:
-    out = {"software": f"ralpmr {__version__}", "scene": kind}
-    out.update(extras or {})
+    out = {"software": f"ralpmr {__version__}", "scene": kind, **(extras or {})}
     out.setdefault("created_utc", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     return out
 
