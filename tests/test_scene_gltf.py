@@ -450,7 +450,7 @@ def test_khronos_validator_catches_a_broken_file(tmp_path):
     sb.add_mesh("tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], (0, 1, 0))
     gltf, bin_data = read_glb(sb.to_glb())
     gltf["accessors"][0]["max"] = [5.0, 5.0, 5.0]
-    (tmp_path / "broken.glb").write_bytes(pack_glb(gltf, bin_data))
+    (tmp_path / "broken.glb").write_bytes(pack_glb(gltf, [bin_data]))
     report = _validate(tmp_path / "broken.glb")
     assert report["issues"]["numErrors"] >= 1
     assert any(m["code"] == "ACCESSOR_MAX_MISMATCH" for m in report["issues"]["messages"])

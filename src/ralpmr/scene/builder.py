@@ -319,8 +319,7 @@ class SceneBuilder:
         return data
 
     def _gltf_json(self, nodes_json: list[dict], doc: Document, summary: GlbSummary) -> dict[str, Any]:
-        scene_extras = dict(self.extras)
-        scene_extras["triangles"] = summary.triangles
+        scene_extras = {**self.extras, "triangles": summary.triangles}
         if summary.max_triangles is not None:
             scene_extras["triangle_budget"] = int(summary.max_triangles)
         if summary.decimated:

@@ -105,16 +105,12 @@ def matrix_list(M) -> list[float] | None:
     return [float(v) for v in M.T.reshape(-1)]
 
 
-def pack_glb(gltf: dict, bin_data: bytes | list[bytes]) -> bytes:
-    """The GLB file: 12-byte header, the JSON chunk (space-padded) and the BIN chunk (zero-padded).
-
-    *bin_data* may be the chunk's parts (:attr:`GlbBuffer.parts`): they are joined once, with the rest.
-    """
+def pack_glb(gltf: dict, parts: list[bytes]) -> bytes:
+    """The GLB file: 12-byte header, JSON chunk (space-padded), BIN chunk of *parts* (zero-padded)."""
     js = json.dumps(gltf, separators=(",", ":"), allow_nan=False).encode("utf-8")
     js += b" " * ((-len(js)) % 4)
     chunks = [struct.pack("<II", len(js), CHUNK_JSON), js]
     length = 12 + 8 + len(js)
-    parts = [bin_data] if isinstance(bin_data, bytes) else list(bin_data)
     n_bin = sum(len(p) for p in parts)
     if n_bin:
         pad = (-n_bin) % 4
