@@ -38,7 +38,7 @@ def main() -> int:
     import ralpmr.pipeline.nudge as nudge
     from ralpmr.pipeline.capture import run_capture
     from ralpmr.pipeline.nudge import nudge_capture
-    from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.records import load_preop
     from ralpmr.pipeline.render import overlay_image, scene_glb
     from ralpmr.case import open_case
     from ralpmr.io.calibration import load_calibration

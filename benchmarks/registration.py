@@ -208,7 +208,7 @@ def surgical_case(phantom_dir: Path) -> dict:
     from ralpmr.pipeline.capture import register_capture
     from ralpmr.io.calibration import load_calibration
     from ralpmr.register.prior import initial_transform
-    from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.records import load_preop
     from ralpmr.stereo.reconstruct import load_stereo_pair, reconstruct_stereo
     from ralpmr.stereo.segment import mask_iou
     from ralpmr.transforms import rotation_angle_deg

@@ -79,8 +79,8 @@ def budget_scene(case: Path, capture_id: str, out: Path) -> int:
     import trimesh.remesh
 
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.pipeline.preop import load_preop
     from ralpmr.pipeline.record import CaptureRecord
+    from ralpmr.pipeline.records import load_preop
     from ralpmr.scene import DEFAULT_MAX_TRIANGLES, build_capture_scene
 
     folder = case / "captures" / capture_id

@@ -10,6 +10,16 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("RALPMR_SHARED_DATA", REPO.parent / "shared" / "data"))
 
+#: the pre-op fitting code: 0.15-0.35 s of imports that loading a pre-op (and so a capture) must not pay
+FITTING_MODULES = (
+    "ralpmr.pipeline.preop",
+    "ralpmr.shape.preop",
+    "ralpmr.shape.hybrid",
+    "ralpmr.shape.esq",
+    "scipy.optimize",
+    "scipy.interpolate",
+)
+
 
 def shared(name: str) -> Path:
     """Path of a shared data folder; skips the test when the data isn't available."""

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 import threading
 
 import cv2
 import numpy as np
 import pytest
+from conftest import FITTING_MODULES
 
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
@@ -117,6 +120,28 @@ def test_a_capture_killed_half_way_leaves_no_complete_looking_folder(case, monke
         run_capture(case, *_pair(case), capture_id="killed")
     assert not (case / "captures" / "killed").exists()
     assert not [p for p in (case / "captures").iterdir() if p.name.startswith(".killed")]
+
+
+_CAPTURE_IN_A_FRESH_PROCESS = """
+import json, sys
+from ralpmr.cli.main import main
+rc = main(sys.argv[2:])
+print(json.dumps({"rc": rc, "loaded": [m for m in json.loads(sys.argv[1]) if m in sys.modules]}))
+"""
+
+
+def test_a_fresh_capture_imports_none_of_the_preop_fitting_code(first_capture, case):
+    left, right = _pair(case)
+    args = ["capture", str(case), "--left", str(left), "--right", str(right), "--id", "fresh-process"]
+    proc = subprocess.run(
+        [sys.executable, "-c", _CAPTURE_IN_A_FRESH_PROCESS, json.dumps(FITTING_MODULES), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"rc": 0, "loaded": []}
+    assert (case / "captures" / "fresh-process" / "registration.json").is_file()
 
 
 def test_calibration_that_does_not_match_is_an_error_before_any_work(case, tmp_path):
@@ -258,7 +283,7 @@ def test_nudge_refuses_an_id_that_leaves_the_case(fresh_capture, case, tmp_path)
 def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     """Capture and nudge both render through scene_glb: check the written scene and a re-render."""
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.records import load_preop
     from ralpmr.pipeline.render import scene_glb
 
     calib = load_calibration(case / "calibration.json")

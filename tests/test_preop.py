@@ -14,7 +14,8 @@ from conftest import shared
 
 from ralpmr.case import open_case
 from ralpmr.errors import InputDataError, RalpmrError
-from ralpmr.pipeline.preop import load_preop, run_preop
+from ralpmr.pipeline.preop import run_preop
+from ralpmr.pipeline.records import load_preop
 from ralpmr.pipeline.structures import preop_inputs_sha256
 from ralpmr.shape.metrics import symmetric_surface_distance
 

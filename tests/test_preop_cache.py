@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import subprocess
+import sys
 import threading
 
 import numpy as np
 import pytest
+from conftest import FITTING_MODULES
 
 from ralpmr.errors import InputDataError
+from ralpmr.pipeline.records import load_preop
 from ralpmr.preop_cache import BUNDLE_NAME, PreopCache, load_preop_fast, preop_signature, read_bundle
-from ralpmr.pipeline.preop import load_preop
 
 
 @pytest.fixture(scope="module")
@@ -109,3 +113,27 @@ def test_cache_of_a_removed_preop_is_an_error_naming_the_folder(preop_dir):
     with pytest.raises(InputDataError, match="run `ralpmr preop CASE` first") as e:
         cache.get(preop_dir)
     assert str(preop_dir.resolve()) in str(e.value)
+
+
+_LOAD_TWICE = """
+import json, sys
+from ralpmr.preop_cache import BUNDLE_NAME, load_preop_fast
+from pathlib import Path
+first = load_preop_fast(sys.argv[1])  # no bundle yet: read from the PLY files, then the bundle is written
+bundled = Path(sys.argv[1], BUNDLE_NAME).is_file()
+second = load_preop_fast(sys.argv[1])  # from the bundle
+print(json.dumps({"bundled": bundled, "display": second.display is not None,
+                  "loaded": [m for m in json.loads(sys.argv[2]) if m in sys.modules]}))
+"""
+
+
+def test_loading_a_preop_imports_none_of_the_fitting_code(preop_dir):
+    proc = subprocess.run(
+        [sys.executable, "-c", _LOAD_TWICE, str(preop_dir), json.dumps(FITTING_MODULES)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out == {"bundled": True, "display": True, "loaded": []}

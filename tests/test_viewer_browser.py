@@ -170,7 +170,7 @@ def test_endoscope_view_silhouette_matches_the_overlay(capture_page, cases):
     import cv2
 
     from ralpmr.io.calibration import load_calibration
-    from ralpmr.pipeline.preop import load_preop
+    from ralpmr.pipeline.records import load_preop
     from ralpmr.scene.overlay import silhouette_mask
     from ralpmr.transforms import apply_transform
 

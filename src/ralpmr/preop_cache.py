@@ -2,7 +2,7 @@
 
 A capture needs each organ's mesh and the prostate's sampled points and normals.  Parsing them
 from ``preop/models/*.ply`` and ``preop/points/*.ply`` every time costs a few hundred
-milliseconds; two faster sources stand in front of :func:`ralpmr.pipeline.preop.load_preop`:
+milliseconds; two faster sources stand in front of :func:`ralpmr.pipeline.records.load_preop`:
 
 * ``preop/preop_bundle.npz`` — every array of the pre-op in one uncompressed ``.npz``, written
   atomically the first time a capture loads the case and rewritten whenever ``preop/`` changes.
@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import InputDataError
 from .log import get_logger
-from .pipeline.records import Preop
+from .pipeline.records import Preop, load_preop, read_display
 
 log = get_logger("preop-cache")
 
@@ -99,8 +99,6 @@ def read_bundle(path: str | os.PathLike, signature: str) -> Preop | None:
         return None
     if "prostate" not in meshes:
         return None
-    from .pipeline.preop import read_display
-
     return Preop(
         meta=header["meta"],
         meshes=meshes,
@@ -112,13 +110,12 @@ def read_bundle(path: str | os.PathLike, signature: str) -> Preop | None:
 
 
 def load_preop_fast(preop_dir: str | os.PathLike, *, write_bundle: bool = True) -> Preop:
-    """:func:`ralpmr.pipeline.preop.load_preop`, from ``preop_bundle.npz`` when it is current.
+    """:func:`ralpmr.pipeline.records.load_preop`, from ``preop_bundle.npz`` when it is current.
 
     A missing or stale bundle is rebuilt from the PLY files (when *write_bundle*; a read-only
     case is simply read the slow way).  Same return value and errors as ``load_preop``.
     """
     from .io.atomic import atomic_write_bytes
-    from .pipeline.preop import load_preop
 
     d = Path(preop_dir)
     sig = preop_signature(d)

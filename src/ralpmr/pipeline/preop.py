@@ -20,7 +20,7 @@ from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
 from ..io.atomic import atomic_directory, atomic_write_json
-from ..io.ply import read_ply, write_ply
+from ..io.ply import write_ply
 from ..log import get_logger
 from ..shape.preop import (
     DEFAULT_HYBRID,
@@ -30,7 +30,7 @@ from ..shape.preop import (
     model_organs,
     preop_summary,
 )
-from .records import Preop, read_json_object
+from .records import load_preop
 from .structures import preop_inputs_sha256, read_structures
 
 log = get_logger("preop")
@@ -50,20 +50,6 @@ def preop_options(organs, hybrid_options, mesh_frequency: int, points_frequency:
             }
         )
     )
-
-
-def read_display(preop_dir: Path):
-    """The stored display meshes of ``preop/`` (:mod:`ralpmr.scene.display`), None when absent or unreadable."""
-    from ..scene.display import DISPLAY_MESHES_NAME, DisplayMeshes
-
-    p = Path(preop_dir) / DISPLAY_MESHES_NAME
-    if not p.is_file():
-        return None
-    try:
-        return DisplayMeshes.from_npz(p)
-    except (OSError, ValueError, KeyError) as exc:
-        log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
-        return None
 
 
 def display_meshes_npz(meshes: dict) -> bytes:
@@ -236,27 +222,3 @@ def _viewer_exports(out: Path, case: Case, meshes: dict, summary: dict) -> None:
         summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
     except RalpmrError as exc:  # a label map without its image: the viewer shows models only
         log.warning("no MR planes for the viewer: %s", exc)
-
-
-def load_preop(preop_dir: str | os.PathLike) -> Preop:
-    """Read a ``preop/`` folder from its PLY files (see :mod:`ralpmr.preop_cache` for the fast ways).
-
-    InputDataError for a missing or unreadable ``preop.json`` or PLY file.
-    """
-    d = Path(preop_dir)
-    pj = d / "preop.json"
-    if not pj.is_file():
-        raise InputDataError("no preop.json: run `ralpmr preop CASE` first", path=d)
-    meta = read_json_object(pj)
-    meshes, points, normals = {}, {}, {}
-    for organ in meta.get("organs", {}):
-        m = read_ply(d / "models" / f"{organ}.ply")
-        if m["faces"] is None:
-            raise InputDataError("model PLY has no faces", path=d / "models" / f"{organ}.ply")
-        meshes[organ] = (m["vertices"], m["faces"])
-        p = read_ply(d / "points" / f"{organ}.ply")
-        points[organ] = p["vertices"]
-        normals[organ] = p["normals"] if p["normals"] is not None else np.zeros_like(p["vertices"])
-    if "prostate" not in meshes:
-        raise InputDataError("preop.json lists no prostate model", path=pj)
-    return Preop(meta=meta, meshes=meshes, points=points, normals=normals, preop_dir=d, display=read_display(d))

@@ -1,5 +1,8 @@
 """Typed records the pipeline passes between its stages: :class:`Preop`, :class:`Reconstruction`, :class:`Registration`.
 
+:func:`load_preop` reads a ``preop/`` folder back as a :class:`Preop` (here, not beside the fit in
+:mod:`ralpmr.pipeline.preop`, so that a capture loading its models imports none of the fitting code).
+
 :class:`Reconstruction` is defined by the library stage that builds it
 (:mod:`ralpmr.stereo.reconstruct`); the capture folder is :class:`ralpmr.pipeline.record.CaptureRecord`.
 The records are frozen: a stage that changes one returns a new one (:meth:`Registration.updated`).
@@ -9,6 +12,7 @@ Their dict and array fields are not copied, so treat them as read-only.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -17,6 +21,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import InputDataError
+from ..io.ply import read_ply
+from ..log import get_logger
 from ..stereo.reconstruct import Reconstruction as Reconstruction
 from ..transforms import transform_from_list, transform_to_list
 
@@ -33,7 +39,18 @@ def _new_memo() -> ModelMemo:
     return ModelMemo()
 
 
-__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry", "read_json_object"]
+__all__ = [
+    "Preop",
+    "Reconstruction",
+    "Registration",
+    "RESIDUAL_KEYS",
+    "history_entry",
+    "load_preop",
+    "read_display",
+    "read_json_object",
+]
+
+log = get_logger("preop")  # the pre-op's logger: what read_display reports is about ``preop/``
 
 #: the scorer's numbers (:func:`ralpmr.pipeline.score.score_registration`)
 RESIDUAL_KEYS = ("mean_residual_mm", "median_residual_mm", "p95_residual_mm", "inlier_fraction")
@@ -95,6 +112,44 @@ class Preop:
     def tumours(self) -> list[str]:
         """Names of the tumour meshes (``tumor_1``, …), sorted."""
         return sorted(k for k in self.meshes if k.startswith("tumor_"))
+
+
+def read_display(preop_dir: Path):
+    """The stored display meshes of ``preop/`` (:mod:`ralpmr.scene.display`), None when absent or unreadable."""
+    from ..scene.display import DISPLAY_MESHES_NAME, DisplayMeshes
+
+    p = Path(preop_dir) / DISPLAY_MESHES_NAME
+    if not p.is_file():
+        return None
+    try:
+        return DisplayMeshes.from_npz(p)
+    except (OSError, ValueError, KeyError) as exc:
+        log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
+        return None
+
+
+def load_preop(preop_dir: str | os.PathLike) -> Preop:
+    """Read a ``preop/`` folder from its PLY files (see :mod:`ralpmr.preop_cache` for the fast ways).
+
+    InputDataError for a missing or unreadable ``preop.json`` or PLY file.
+    """
+    d = Path(preop_dir)
+    pj = d / "preop.json"
+    if not pj.is_file():
+        raise InputDataError("no preop.json: run `ralpmr preop CASE` first", path=d)
+    meta = read_json_object(pj)
+    meshes, points, normals = {}, {}, {}
+    for organ in meta.get("organs", {}):
+        m = read_ply(d / "models" / f"{organ}.ply")
+        if m["faces"] is None:
+            raise InputDataError("model PLY has no faces", path=d / "models" / f"{organ}.ply")
+        meshes[organ] = (m["vertices"], m["faces"])
+        p = read_ply(d / "points" / f"{organ}.ply")
+        points[organ] = p["vertices"]
+        normals[organ] = p["normals"] if p["normals"] is not None else np.zeros_like(p["vertices"])
+    if "prostate" not in meshes:
+        raise InputDataError("preop.json lists no prostate model", path=pj)
+    return Preop(meta=meta, meshes=meshes, points=points, normals=normals, preop_dir=d, display=read_display(d))
 
 
 def _details(doc: dict) -> dict:
@@ -198,7 +253,6 @@ def read_json_object(path: Path, missing: str = "file not found") -> dict:
 
 def _user() -> str:
     import getpass
-    import os
 
     try:
         return getpass.getuser()

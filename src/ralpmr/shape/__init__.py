@@ -7,5 +7,5 @@
 - :mod:`ralpmr.shape.poisson` – Poisson meshing of tubular / branching structures from contours
 - :mod:`ralpmr.shape.metrics` – point-to-mesh and surface-to-surface distances
 - :mod:`ralpmr.shape.preop` – the ``ralpmr preop`` pipeline (:func:`run_preop`;
-  :func:`ralpmr.pipeline.preop.load_preop` reads its output)
+  :func:`ralpmr.pipeline.records.load_preop` reads its output)
 """
