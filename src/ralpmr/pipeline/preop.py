@@ -20,8 +20,10 @@ from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
 from ..io.atomic import atomic_directory, atomic_write_json
+from ..io.json import read_json_object
 from ..io.ply import write_ply
 from ..log import get_logger
+from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS, display_volume
 from ..shape.preop import (
     DEFAULT_HYBRID,
     MESH_FREQUENCY,
@@ -31,7 +33,7 @@ from ..shape.preop import (
     preop_summary,
 )
 from .records import load_preop
-from .structures import preop_inputs_sha256, read_structures
+from .structures import preop_inputs_sha256, read_mr_image, read_structures
 
 log = get_logger("preop")
 
@@ -71,12 +73,9 @@ def _ensure_display(out: Path) -> None:
 
 def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     """The existing ``preop.json`` when it was made by this version from *digest* with *options*, files intact."""
-    pj = out / "preop.json"
-    if not pj.is_file():
-        return None
     try:
-        summary = json.loads(pj.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        summary = read_json_object(out / "preop.json")
+    except InputDataError:  # absent, unreadable or not an object: refit
         return None
     if summary.get("inputs_sha256") != digest or summary.get("software_version") != __version__:
         return None
@@ -196,7 +195,7 @@ def write_preop(
         summary["seconds"] = round(time.perf_counter() - t_start, 3)
         if write_scene:
             extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
-            build_planning_scene(meshes, extras).write_glb(tmp / "scene.glb")
+            atomic_write_bytes(tmp / "scene.glb", build_planning_scene(meshes, extras).to_glb())
         _viewer_exports(tmp, case, meshes, summary)
         atomic_write_json(tmp / "preop.json", summary)
 
@@ -214,7 +213,6 @@ def _warm_up() -> None:
 
 def _viewer_exports(out: Path, case: Case, meshes: dict, summary: dict) -> None:
     """What the viewer shows beside the models: nerve-sparing distances and the MR volume (no identifiers)."""
-    from ..scene.mri_volume import export_mri_volume
     from ..shape.measure import nerve_sparing_measurements
 
     summary["measurements"] = nerve_sparing_measurements(meshes)
@@ -222,3 +220,19 @@ def _viewer_exports(out: Path, case: Case, meshes: dict, summary: dict) -> None:
         summary["mri_volume"] = export_mri_volume(case.mri_dir, meshes, out)
     except RalpmrError as exc:  # a label map without its image: the viewer shows models only
         log.warning("no MR planes for the viewer: %s", exc)
+
+
+def export_mri_volume(
+    mri_dir, meshes: dict, out_dir: str | os.PathLike, *, margin_mm: float = MARGIN_MM, max_voxels: int = MAX_VOXELS
+) -> dict:
+    """Write the case's MR image around *meshes* into ``out_dir/mri/volume.u8``; its geometry for ``preop.json``.
+
+    *out_dir* is the ``preop/`` folder being written; the grid is
+    :func:`~ralpmr.scene.mri_volume.display_volume`'s.
+    """
+    from ..io.atomic import atomic_write_bytes
+
+    values, T = read_mr_image(mri_dir)
+    u8, geometry = display_volume(values, T, meshes, margin_mm=margin_mm, max_voxels=max_voxels)
+    atomic_write_bytes(Path(out_dir) / geometry["file"], u8.tobytes())
+    return geometry

@@ -11,7 +11,6 @@ Their dict and array fields are not copied, so treat them as read-only.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -21,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import InputDataError
+from ..io.json import read_json_object
 from ..io.ply import read_ply
 from ..log import get_logger
 from ..stereo.reconstruct import Reconstruction as Reconstruction
@@ -39,16 +39,7 @@ def _new_memo() -> ModelMemo:
     return ModelMemo()
 
 
-__all__ = [
-    "Preop",
-    "Reconstruction",
-    "Registration",
-    "RESIDUAL_KEYS",
-    "history_entry",
-    "load_preop",
-    "read_display",
-    "read_json_object",
-]
+__all__ = ["Preop", "Reconstruction", "Registration", "RESIDUAL_KEYS", "history_entry", "load_preop", "read_display"]
 
 log = get_logger("preop")  # the pre-op's logger: what read_display reports is about ``preop/``
 
@@ -122,7 +113,7 @@ def read_display(preop_dir: Path):
     if not p.is_file():
         return None
     try:
-        return DisplayMeshes.from_npz(p)
+        return DisplayMeshes.from_npz(p.read_bytes())
     except (OSError, ValueError, KeyError) as exc:
         log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
         return None
@@ -236,19 +227,6 @@ class Registration:
     @property
     def mean_residual_mm(self) -> float | None:
         return self.details.get("mean_residual_mm")
-
-
-def read_json_object(path: Path, missing: str = "file not found") -> dict:
-    """The JSON object in *path*, or InputDataError naming the file (*missing*, unreadable, not an object)."""
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputDataError(missing, path=path) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(f"not readable JSON ({exc})", path=path) from None
-    if not isinstance(doc, dict):
-        raise InputDataError("not a JSON object", path=path)
-    return doc
 
 
 def _user() -> str:
