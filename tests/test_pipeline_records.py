@@ -1,4 +1,4 @@
-"""The typed records: a registration.json round-trips unchanged; Preop carries the pre-op arrays."""
+"""The typed records: a registration.json round-trips unchanged; Preop carries the pre-op arrays and reads back."""
 
 from __future__ import annotations
 
@@ -7,8 +7,12 @@ import json
 import numpy as np
 import pytest
 
+from ralpmr.errors import InputDataError
 from ralpmr.io.atomic import to_json
-from ralpmr.pipeline.records import Preop, Registration, history_entry
+from ralpmr.io.ply import write_ply
+from ralpmr.phantom.shapes import icosphere
+from ralpmr.pipeline.records import Preop, Registration, history_entry, load_preop, read_display
+from ralpmr.scene.display import DISPLAY_MESHES_NAME, prepare_display_meshes
 
 
 def _doc() -> dict:
@@ -73,3 +77,52 @@ def test_preop_names_its_prostate_and_tumours():
     )
     assert preop.prostate_points is P and np.array_equal(preop.prostate_normals, -P)
     assert preop.tumours == ["tumor_1", "tumor_2"]
+
+
+def _preop_folder(d, organs=("prostate", "urethra")):
+    """A minimal ``preop/``: ``preop.json``, each organ's model and points, the display meshes."""
+    V, F = icosphere(2)
+    meshes = {o: (V * (20.0 + 5 * i), F) for i, o in enumerate(organs)}
+    for o, (v, f) in meshes.items():
+        write_ply(d / "models" / f"{o}.ply", v, f)
+        write_ply(d / "points" / f"{o}.ply", v[::3], normals=V[::3])
+    (d / "preop.json").write_text(json.dumps({"case_id": "t", "organs": {o: {} for o in organs}}))
+    (d / DISPLAY_MESHES_NAME).write_bytes(prepare_display_meshes(meshes).to_npz_bytes())
+    return meshes
+
+
+def test_load_preop_reads_models_points_and_display_meshes(tmp_path):
+    meshes = _preop_folder(tmp_path)
+    preop = load_preop(tmp_path)
+    assert preop.meta["case_id"] == "t" and preop.preop_dir == tmp_path
+    for o, (V, F) in meshes.items():
+        np.testing.assert_allclose(preop.meshes[o][0], V, atol=1e-5)  # PLY stores float32
+        np.testing.assert_array_equal(preop.meshes[o][1], F)
+        np.testing.assert_allclose(preop.points[o], V[::3], atol=1e-5)
+        np.testing.assert_allclose(preop.normals[o], icosphere(2)[0][::3], atol=1e-6)
+    assert preop.display is not None and set(preop.display.meshes) == set(meshes)
+    assert preop.scene_meshes is preop.display
+
+
+def test_display_meshes_absent_or_unreadable_fall_back_to_the_models(tmp_path):
+    _preop_folder(tmp_path)
+    (tmp_path / DISPLAY_MESHES_NAME).write_bytes(b"not an npz")
+    assert read_display(tmp_path) is None
+    (tmp_path / DISPLAY_MESHES_NAME).unlink()
+    preop = load_preop(tmp_path)
+    assert preop.display is None and preop.scene_meshes is preop.meshes
+
+
+def test_load_preop_names_the_file_and_the_problem(tmp_path):
+    with pytest.raises(InputDataError, match="no preop.json: run `ralpmr preop CASE` first"):
+        load_preop(tmp_path)
+    _preop_folder(tmp_path, organs=("urethra",))
+    with pytest.raises(InputDataError, match="lists no prostate model") as err:
+        load_preop(tmp_path)
+    assert "preop.json" in str(err.value)
+    _preop_folder(tmp_path)
+    V, _ = icosphere(1)
+    write_ply(tmp_path / "models" / "prostate.ply", V)  # a point cloud where a mesh belongs
+    with pytest.raises(InputDataError, match="model PLY has no faces") as err:
+        load_preop(tmp_path)
+    assert "prostate.ply" in str(err.value)
