@@ -65,3 +65,20 @@ def test_console_figures_are_rounded_and_say_when_there_is_none():
     assert console_number(0.5540443810297092) == "0.55"  # `capture -v` printed all 16 digits
     assert console_number(None) == "n/a"  # a failed registration without a pose has no residual
     assert console_number(1, digits=3) == "1.000"
+
+
+def _arguments_without_help(parser, path):
+    """``"command --option"`` for every argument of *parser* and its subcommands that `--help` leaves unexplained."""
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _arguments_without_help(sub, f"{path} {name}")
+        elif action.help is None:
+            yield f"{path} {'/'.join(action.option_strings) or action.metavar or action.dest}"
+
+
+def test_every_argument_of_every_command_has_a_help_line():
+    # `ralpmr nudge --help` listed CASE, --rotate-deg and --translate-mm without a word about them
+    assert list(_arguments_without_help(build_parser(), "ralpmr")) == []

@@ -18,10 +18,24 @@ def add_parser(sub, parent):
             "Each correction is one atomic change (a new revision under CAPTURE/revisions/); --revert ENTRY undoes."
         ),
     )
-    p.add_argument("case", metavar="CASE")
+    p.add_argument("case", metavar="CASE", help="case folder with captures/")
     p.add_argument("capture", metavar="CAPTURE", help="capture id (folder name under CASE/captures/)")
-    p.add_argument("--rotate-deg", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("RX", "RY", "RZ"))
-    p.add_argument("--translate-mm", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("TX", "TY", "TZ"))
+    p.add_argument(
+        "--rotate-deg",
+        nargs=3,
+        type=float,
+        default=[0.0, 0.0, 0.0],
+        metavar=("RX", "RY", "RZ"),
+        help="rotation in degrees about the camera x, y, z axes through the registered prostate centre",
+    )
+    p.add_argument(
+        "--translate-mm",
+        nargs=3,
+        type=float,
+        default=[0.0, 0.0, 0.0],
+        metavar=("TX", "TY", "TZ"),
+        help="translation in mm along the camera axes (x right, y down, z away from the camera)",
+    )
     p.add_argument(
         "--use-registration",
         metavar="registration.json",

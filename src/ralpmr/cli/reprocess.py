@@ -16,7 +16,7 @@ def add_parser(sub, parent):
             "Prefect flow `reprocess`. Prints one line per capture."
         ),
     )
-    p.add_argument("cases", nargs="+", metavar="CASE")
+    p.add_argument("cases", nargs="+", metavar="CASE", help="case folder(s) whose captures are re-run")
     p.add_argument("--workers", type=int, default=2, metavar="N", help="Dask worker processes (default: %(default)s)")
     p.add_argument("--dask-address", metavar="ADDR", help="an existing Dask scheduler instead of a local cluster")
     p.set_defaults(func=run)
