@@ -59,6 +59,15 @@ def test_bad_calibration_names_file(tmp_path, content, words):
     assert str(p) in str(e.value) and words in str(e.value)
 
 
+def test_broken_ros_yaml_is_one_line_naming_file_and_line(tmp_path):
+    (tmp_path / "left.yaml").write_text("image_width: 640\nimage_height: [\n")
+    (tmp_path / "right.yaml").write_text("image_width: 640\n")
+    with pytest.raises(InputDataError) as e:
+        load_calibration(tmp_path)
+    message = str(e.value)
+    assert message.startswith(str(tmp_path / "left.yaml")) and "line 3" in message and "\n" not in message
+
+
 def test_not_a_rotation(tmp_path):
     d = make_calib().to_dict()
     d["R"] = [[2, 0, 0], [0, 1, 0], [0, 0, 1]]

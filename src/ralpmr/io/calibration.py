@@ -271,6 +271,9 @@ def _read_ros_one(path: Path) -> dict:
         D = np.asarray(d["distortion_coefficients"]["data"], dtype=float).ravel()
         Rr = np.asarray(d.get("rectification_matrix", {"data": np.eye(3).ravel()})["data"], dtype=float).reshape(3, 3)
         P = np.asarray(d["projection_matrix"]["data"], dtype=float).reshape(3, 4)
+    except yaml.MarkedYAMLError as exc:  # its str() spans lines (the offending line and a caret under it)
+        where = f" at line {exc.problem_mark.line + 1}" if exc.problem_mark else ""
+        raise InputDataError(f"not a ROS camera_info YAML ({exc.problem}{where})", path=path) from None
     except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
         raise InputDataError(f"not a ROS camera_info YAML ({type(exc).__name__}: {exc})", path=path) from None
     return {"size": size, "K": K, "D": D, "R": Rr, "P": P}
