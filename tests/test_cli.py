@@ -82,3 +82,16 @@ def _arguments_without_help(parser, path):
 def test_every_argument_of_every_command_has_a_help_line():
     # `ralpmr nudge --help` listed CASE, --rotate-deg and --translate-mm without a word about them
     assert list(_arguments_without_help(build_parser(), "ralpmr")) == []
+
+
+def test_an_error_quoting_multi_line_text_is_still_one_line(tmp_path, monkeypatch, capsys):
+    import ralpmr.cli.preop as preop_cli
+    from ralpmr.errors import InputDataError
+
+    def fails(args):  # stands in for a library whose message spans lines, e.g. a YAML parser's
+        raise InputDataError("not readable (while parsing\n  in line 2\n    ^)", path=tmp_path / "x.yaml")
+
+    monkeypatch.setattr(preop_cli, "run", fails)
+    assert main(["preop", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err == f"ralpmr preop: error: {tmp_path / 'x.yaml'}: not readable (while parsing in line 2 ^)\n"

@@ -87,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = args.func(args)
     except RalpmrError as exc:
-        print(f"ralpmr {args.command}: error: {exc}", file=sys.stderr)
+        # One line even when the message quotes a library's multi-line text (YAML, pydicom, nibabel).
+        message = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+        print(f"ralpmr {args.command}: error: {message}", file=sys.stderr)
         if getattr(args, "verbose", 0) >= 2:
             raise
         return exc.exit_code
