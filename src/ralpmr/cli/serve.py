@@ -16,6 +16,8 @@ def add_parser(sub, parent):
             "capture/ralpmr, calibrate/ralpmr, reprocess/ralpmr and train-tooltips/ralpmr, and watch "
             "CASES/*/mri/ so that a new or changed MRI runs the pre-op flow once (after the files settle). "
             "Captures run in this process, warm (imports done, each case's pre-op models in memory). "
+            "The viewer (`ralpmr view`) starts beside it on http://127.0.0.1:4280 (a busy port costs only "
+            "the viewer, with one line saying so); the artifacts link to its pages. "
             "Open the UI URL it prints (http://127.0.0.1:PORT/v2 on Prefect 3.9) to inspect runs and artifacts. "
             "Stop with Ctrl-C."
         ),
