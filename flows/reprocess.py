@@ -15,13 +15,22 @@ from prefect.artifacts import create_table_artifact
 
 from ._artifacts import artifact_key
 
+#: the part of a capture id that marks a re-run of another capture (``<id>.re-<timestamp>``)
+RERUN_MARK = ".re-"
+
 
 def list_captures(cases: list[str]) -> list[tuple[str, str]]:
-    """(case, capture folder) for every complete capture of *cases* (partial folders skipped)."""
+    """(case, capture folder) for every complete capture of *cases* that is not itself a re-run.
+
+    Partial folders are skipped, and so are earlier re-runs: re-running those too made every
+    ``ralpmr reprocess`` double the captures (``a``, ``a.re-1``, then ``a.re-1.re-2`` ...).
+    """
     out = []
     for case in cases:
         for cap in sorted((Path(case) / "captures").glob("*")):
-            if cap.is_dir() and not cap.name.startswith(".") and (cap / "registration.json").is_file():
+            if cap.name.startswith(".") or RERUN_MARK in cap.name:
+                continue
+            if cap.is_dir() and (cap / "registration.json").is_file():
                 out.append((str(Path(case).resolve()), str(cap.resolve())))
     return out
 
@@ -33,7 +42,7 @@ def reprocess_capture(case: str, capture: str) -> dict:
     cap = Path(capture)
     left = next(cap.glob("left.*"))
     right = next(cap.glob("right.*"))
-    res = run_capture(case, left, right, capture_id=f"{cap.name}.re-{new_capture_id()}")
+    res = run_capture(case, left, right, capture_id=f"{cap.name}{RERUN_MARK}{new_capture_id()}")
     reg = res.registration
     return {
         "case": Path(case).name,

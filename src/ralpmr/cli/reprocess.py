@@ -12,7 +12,8 @@ def add_parser(sub, parent):
         help=HELP,
         description=(
             "Re-run every complete capture of CASES from its stored stereo pair into a new capture folder "
-            "<id>.re-<timestamp> (nothing is overwritten), spread over --workers Dask processes, as the "
+            "<id>.re-<timestamp> (nothing is overwritten; earlier re-runs are not re-run again), spread over "
+            "--workers Dask processes, as the "
             "Prefect flow `reprocess`. Prints one line per capture."
         ),
     )
