@@ -95,3 +95,10 @@ def test_an_error_quoting_multi_line_text_is_still_one_line(tmp_path, monkeypatc
     assert main(["preop", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert err == f"ralpmr preop: error: {tmp_path / 'x.yaml'}: not readable (while parsing in line 2 ^)\n"
+
+
+@pytest.mark.parametrize("name", ["serve", "view"])
+def test_a_missing_cases_folder_is_refused_before_any_server_starts(name, tmp_path, capsys):
+    missing = tmp_path / "cases-typo"
+    assert main([name, "--cases", str(missing), "--port", "0" if name == "view" else "1"]) == 1
+    assert capsys.readouterr().err == f"ralpmr {name}: error: {missing}: no such cases folder\n"

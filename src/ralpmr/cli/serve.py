@@ -39,7 +39,12 @@ def add_parser(sub, parent):
 
 def run(args) -> int:
     import os
+    from pathlib import Path
 
+    from ..errors import CaseError
+
+    if not Path(args.cases).is_dir():  # as `ralpmr view`: a mistyped --cases would watch nothing, silently
+        raise CaseError("no such cases folder", path=args.cases)
     os.environ.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")
     from ralpmr_flows.serve import serve_all
 
