@@ -61,6 +61,17 @@ def test_bad_files_name_the_file(tmp_path, read):
             read(tmp_path / name)
 
 
+@pytest.mark.parametrize("read", [read_image_rgb, read_image_gray])
+@pytest.mark.parametrize("keep", [0.1, 0.5, 0.999])
+def test_a_truncated_png_is_one_line_and_libpng_says_nothing(tmp_path, read, keep, capfd):
+    noisy = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)  # incompressible
+    _, png = cv2.imencode(".png", noisy)
+    (tmp_path / "cut.png").write_bytes(png.tobytes()[: int(png.size * keep)])
+    with pytest.raises(InputDataError, match=r"cut\.png: unreadable image \(truncated PNG"):
+        read(tmp_path / "cut.png")
+    assert capfd.readouterr().err == ""  # libpng printed "PNG input buffer is incomplete" on fd 2
+
+
 def test_size_check_names_the_file_and_both_sizes(tmp_path):
     cv2.imwrite(str(tmp_path / "left.png"), _bgr(6, 8))
     cv2.imwrite(str(tmp_path / "right.png"), _bgr(6, 7))

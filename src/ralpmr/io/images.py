@@ -18,6 +18,10 @@ if TYPE_CHECKING:
     from .calibration import StereoCalibration
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"  # the IEND chunk's type and CRC: the last 8 bytes of every complete PNG
+
+
 def _decode(path: str | os.PathLike, flags: int) -> np.ndarray:
     """The decoded image at *path* (``cv2.imdecode`` *flags*); InputDataError naming the file if there is none."""
     import cv2
@@ -29,6 +33,9 @@ def _decode(path: str | os.PathLike, flags: int) -> np.ndarray:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
         raise InputDataError(f"cannot read image ({exc.strerror})", path=path) from None
+    if data[:8].tobytes() == _PNG_SIGNATURE and _PNG_END not in data[-64:].tobytes():
+        # Checked here because libpng would print its own line on stderr before failing.
+        raise InputDataError("unreadable image (truncated PNG: the file ends before its IEND chunk)", path=path)
     img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise InputDataError("unreadable image (not a PNG/JPEG/BMP/TIFF file, or corrupt)", path=path)
