@@ -332,10 +332,9 @@ def run_capture(
     registration_path
         A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
         ``T_mri_to_camera`` is used instead of the automatic registration.
-    progress_callback
-        ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact).
-    source
-        Who asked (``"cli"``, ``"flow"``, ``"viewer"``): the history entry says.
+    progress_callback, source
+        ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact); who
+        asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
     preop_loader
         ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
         compact bundle); ``ralpmr serve`` passes its in-memory cache.
@@ -347,10 +346,8 @@ def run_capture(
     timings: dict[str, float] = {}
     case = open_case(case_path, need=("preop",))
     calib = load_calibration(Path(calibration_path) if calibration_path else case.require_calibration())
-    explicit_id = capture_id is not None
-    capture_id = _new_id(case, capture_id)
-    last_lap = [t_start]
-    segment = registration_path is None
+    explicit_id, capture_id = capture_id is not None, _new_id(case, capture_id)
+    last_lap, segment = [t_start], registration_path is None
     with (
         Steps(list(STAGES), desc="capture", callback=progress_callback) as steps,
         ThreadPoolExecutor(4, thread_name_prefix="capture") as pool,
