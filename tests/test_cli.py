@@ -65,3 +65,40 @@ def test_console_figures_are_rounded_and_say_when_there_is_none():
     assert console_number(0.5540443810297092) == "0.55"  # `capture -v` printed all 16 digits
     assert console_number(None) == "n/a"  # a failed registration without a pose has no residual
     assert console_number(1, digits=3) == "1.000"
+
+
+def _arguments_without_help(parser, path):
+    """``"command --option"`` for every argument of *parser* and its subcommands that `--help` leaves unexplained."""
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _arguments_without_help(sub, f"{path} {name}")
+        elif action.help is None:
+            yield f"{path} {'/'.join(action.option_strings) or action.metavar or action.dest}"
+
+
+def test_every_argument_of_every_command_has_a_help_line():
+    # `ralpmr nudge --help` listed CASE, --rotate-deg and --translate-mm without a word about them
+    assert list(_arguments_without_help(build_parser(), "ralpmr")) == []
+
+
+def test_an_error_quoting_multi_line_text_is_still_one_line(tmp_path, monkeypatch, capsys):
+    import ralpmr.cli.preop as preop_cli
+    from ralpmr.errors import InputDataError
+
+    def fails(args):  # stands in for a library whose message spans lines, e.g. a YAML parser's
+        raise InputDataError("not readable (while parsing\n  in line 2\n    ^)", path=tmp_path / "x.yaml")
+
+    monkeypatch.setattr(preop_cli, "run", fails)
+    assert main(["preop", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err == f"ralpmr preop: error: {tmp_path / 'x.yaml'}: not readable (while parsing in line 2 ^)\n"
+
+
+@pytest.mark.parametrize("name", ["serve", "view"])
+def test_a_missing_cases_folder_is_refused_before_any_server_starts(name, tmp_path, capsys):
+    missing = tmp_path / "cases-typo"
+    assert main([name, "--cases", str(missing), "--port", "0" if name == "view" else "1"]) == 1
+    assert capsys.readouterr().err == f"ralpmr {name}: error: {missing}: no such cases folder\n"
