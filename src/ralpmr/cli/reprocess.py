@@ -12,11 +12,12 @@ def add_parser(sub, parent):
         help=HELP,
         description=(
             "Re-run every complete capture of CASES from its stored stereo pair into a new capture folder "
-            "<id>.re-<timestamp> (nothing is overwritten), spread over --workers Dask processes, as the "
+            "<id>.re-<timestamp> (nothing is overwritten; earlier re-runs are not re-run again), spread over "
+            "--workers Dask processes, as the "
             "Prefect flow `reprocess`. Prints one line per capture."
         ),
     )
-    p.add_argument("cases", nargs="+", metavar="CASE")
+    p.add_argument("cases", nargs="+", metavar="CASE", help="case folder(s) whose captures are re-run")
     p.add_argument("--workers", type=int, default=2, metavar="N", help="Dask worker processes (default: %(default)s)")
     p.add_argument("--dask-address", metavar="ADDR", help="an existing Dask scheduler instead of a local cluster")
     p.set_defaults(func=run)
