@@ -1,10 +1,10 @@
-"""The pre-op job: a case's MRI contours → one model per organ in ``preop/``; and reading it back.
+"""The pre-op job: a case's MRI contours → one model per organ in ``preop/``.
 
 :func:`run_preop` reads the contours (:mod:`ralpmr.pipeline.structures`), models the organs
 (:func:`ralpmr.shape.preop.model_organs`) and replaces the whole ``preop/`` atomically (its
 layout: ``docs/case-layout.md``).  Its one cache is ``preop.json`` itself: an unchanged input
 hash, software version and options with every file present is reused, not refitted.
-:func:`load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
+:func:`ralpmr.pipeline.records.load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
 """
 
 from __future__ import annotations
