@@ -1,10 +1,10 @@
-"""The pre-op job: a case's MRI contours → one model per organ in ``preop/``; and reading it back.
+"""The pre-op job: a case's MRI contours → one model per organ in ``preop/``.
 
 :func:`run_preop` reads the contours (:mod:`ralpmr.pipeline.structures`), models the organs
 (:func:`ralpmr.shape.preop.model_organs`) and replaces the whole ``preop/`` atomically (its
 layout: ``docs/case-layout.md``).  Its one cache is ``preop.json`` itself: an unchanged input
 hash, software version and options with every file present is reused, not refitted.
-:func:`load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
+:func:`ralpmr.pipeline.records.load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
 from ..io.atomic import atomic_directory, atomic_write_json
 from ..io.json import read_json_object
-from ..io.ply import read_ply, write_ply
+from ..io.ply import write_ply
 from ..log import get_logger
 from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS, display_volume
 from ..shape.preop import (
@@ -32,7 +32,7 @@ from ..shape.preop import (
     model_organs,
     preop_summary,
 )
-from .records import Preop
+from .records import load_preop
 from .structures import preop_inputs_sha256, read_mr_image, read_structures
 
 log = get_logger("preop")
@@ -52,20 +52,6 @@ def preop_options(organs, hybrid_options, mesh_frequency: int, points_frequency:
             }
         )
     )
-
-
-def read_display(preop_dir: Path):
-    """The stored display meshes of ``preop/`` (:mod:`ralpmr.scene.display`), None when absent or unreadable."""
-    from ..scene.display import DISPLAY_MESHES_NAME, DisplayMeshes
-
-    p = Path(preop_dir) / DISPLAY_MESHES_NAME
-    if not p.is_file():
-        return None
-    try:
-        return DisplayMeshes.from_npz(p.read_bytes())
-    except (OSError, ValueError, KeyError) as exc:
-        log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
-        return None
 
 
 def display_meshes_npz(meshes: dict) -> bytes:
@@ -250,27 +236,3 @@ def export_mri_volume(
     u8, geometry = display_volume(values, T, meshes, margin_mm=margin_mm, max_voxels=max_voxels)
     atomic_write_bytes(Path(out_dir) / geometry["file"], u8.tobytes())
     return geometry
-
-
-def load_preop(preop_dir: str | os.PathLike) -> Preop:
-    """Read a ``preop/`` folder from its PLY files (see :mod:`ralpmr.preop_cache` for the fast ways).
-
-    InputDataError for a missing or unreadable ``preop.json`` or PLY file.
-    """
-    d = Path(preop_dir)
-    pj = d / "preop.json"
-    if not pj.is_file():
-        raise InputDataError("no preop.json: run `ralpmr preop CASE` first", path=d)
-    meta = read_json_object(pj)
-    meshes, points, normals = {}, {}, {}
-    for organ in meta.get("organs", {}):
-        m = read_ply(d / "models" / f"{organ}.ply")
-        if m["faces"] is None:
-            raise InputDataError("model PLY has no faces", path=d / "models" / f"{organ}.ply")
-        meshes[organ] = (m["vertices"], m["faces"])
-        p = read_ply(d / "points" / f"{organ}.ply")
-        points[organ] = p["vertices"]
-        normals[organ] = p["normals"] if p["normals"] is not None else np.zeros_like(p["vertices"])
-    if "prostate" not in meshes:
-        raise InputDataError("preop.json lists no prostate model", path=pj)
-    return Preop(meta=meta, meshes=meshes, points=points, normals=normals, preop_dir=d, display=read_display(d))
