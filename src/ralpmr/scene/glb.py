@@ -7,9 +7,7 @@ are row-major 4x4 numpy arrays in the rest of the package; glTF stores them colu
 from __future__ import annotations
 
 import json
-import os
 import struct
-from pathlib import Path
 
 import numpy as np
 
@@ -94,9 +92,6 @@ class GlbBuffer:
         dtype = np.uint16 if n_vertices <= 65535 else np.uint32
         return self.accessor(idx.reshape(-1).astype(dtype), kind="SCALAR", target=ELEMENT_ARRAY_BUFFER)
 
-    def data(self) -> bytes:
-        return b"".join(self.parts)
-
 
 def matrix_list(M) -> list[float] | None:
     """A node matrix as glTF's column-major list, or None for the identity (omitted from the file)."""
@@ -110,16 +105,12 @@ def matrix_list(M) -> list[float] | None:
     return [float(v) for v in M.T.reshape(-1)]
 
 
-def pack_glb(gltf: dict, bin_data: bytes | list[bytes]) -> bytes:
-    """The GLB file: 12-byte header, the JSON chunk (space-padded) and the BIN chunk (zero-padded).
-
-    *bin_data* may be the chunk's parts (:attr:`GlbBuffer.parts`): they are joined once, with the rest.
-    """
+def pack_glb(gltf: dict, parts: list[bytes]) -> bytes:
+    """The GLB file: 12-byte header, JSON chunk (space-padded), BIN chunk of *parts* (zero-padded)."""
     js = json.dumps(gltf, separators=(",", ":"), allow_nan=False).encode("utf-8")
     js += b" " * ((-len(js)) % 4)
     chunks = [struct.pack("<II", len(js), CHUNK_JSON), js]
     length = 12 + 8 + len(js)
-    parts = [bin_data] if isinstance(bin_data, bytes) else list(bin_data)
     n_bin = sum(len(p) for p in parts)
     if n_bin:
         pad = (-n_bin) % 4
@@ -128,10 +119,8 @@ def pack_glb(gltf: dict, bin_data: bytes | list[bytes]) -> bytes:
     return b"".join([struct.pack("<III", GLB_MAGIC, 2, length), *chunks])
 
 
-def read_glb(data: bytes | str | os.PathLike) -> tuple[dict, bytes]:
-    """Split a GLB into its JSON document and binary chunk (ValueError if it is not a GLB 2.0 container)."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        data = Path(data).read_bytes()
+def read_glb(data: bytes) -> tuple[dict, bytes]:
+    """Split GLB bytes into the JSON document and binary chunk (ValueError if not a GLB 2.0 container)."""
     data = bytes(data)
     if len(data) < 20:
         raise ValueError("not a GLB: too short")

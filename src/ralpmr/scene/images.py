@@ -42,12 +42,9 @@ def _png_chunk(kind: bytes, data) -> bytes:
 
 
 def encode_png(rgb, compression: int = 1, pool: Executor | None = None) -> bytes:
-    """PNG bytes of an RGB image (8-bit, not interlaced), encoded for speed (``docs/scene.md``).
+    """PNG bytes of an RGB image: "Up" filter, ISA-L deflate at level *compression* 0-3 (``docs/scene.md``).
 
-    Every row uses PNG's "Up" filter and the rows are deflated by ISA-L at level *compression*
-    (0-3), which releases the GIL.  With a *pool*, the top half of the rows is deflated there
-    while this thread deflates the bottom half: two raw deflate streams, the first ending in a
-    sync flush, joined under one zlib header and the Adler-32 of all rows.
+    With a *pool*, the top half of the rows is deflated there while this thread deflates the bottom half.
     """
     from isal import isal_zlib
 
@@ -85,11 +82,19 @@ def image_mime(data: bytes) -> str:
     raise ValueError("texture bytes are neither PNG nor JPEG")
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
+def image_size_of(image) -> tuple[int, int] | None:
+    """``(height, width)`` of an image array or of PNG/JPEG bytes (None if unreadable)."""
+    if not isinstance(image, (bytes, bytearray, memoryview)):
+        shape = np.asarray(image).shape
+        return int(shape[0]), int(shape[1])
+    data = bytes(image)
+    if data[:8] == _PNG_MAGIC and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return int(h), int(w)
+    if data[:3] != _JPEG_MAGIC:
+        return None
+    i = 2  # walk the JPEG segments to the start of frame
+    while i + 9 < len(data) and data[i] == 0xFF:
         marker = data[i + 1]
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
             i += 2
@@ -100,20 +105,6 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
             return int(h), int(w)
         i += 2 + length
     return None
-
-
-def image_size_of(image) -> tuple[int, int] | None:
-    """``(height, width)`` of an image array or of PNG/JPEG bytes (None if unreadable)."""
-    if isinstance(image, (bytes, bytearray, memoryview)):
-        data = bytes(image)
-        if data[:8] == _PNG_MAGIC and len(data) >= 24:
-            w, h = struct.unpack(">II", data[16:24])
-            return int(h), int(w)
-        if data[:3] == _JPEG_MAGIC:
-            return _jpeg_size(data)
-        return None
-    shape = np.asarray(image).shape
-    return int(shape[0]), int(shape[1])
 
 
 def encode_texture(image) -> tuple[bytes, str]:

@@ -38,19 +38,6 @@ T_LPS_TO_GLTF = np.array(
 _OPAQUE = ("urethra", "nvb_left", "nvb_right")
 
 
-def _structure_order(names) -> list[str]:
-    """Opaque structures first, transparent ones last, tumours after the prostate."""
-
-    def key(k):
-        if k == "prostate":
-            return (0, k)
-        if is_tumor(k):
-            return (1, k)
-        return (2 if organ_color(k)[3] >= 1.0 or k in _OPAQUE else 3, k)
-
-    return sorted(names, key=key)
-
-
 def structure_style(name: str) -> dict:
     """Keyword arguments of :meth:`SceneBuilder.add_mesh` for structure *name* (colour from :mod:`ralpmr.organs`).
 
@@ -67,8 +54,17 @@ def structure_style(name: str) -> dict:
     return {"color_rgba": rgba}
 
 
+def _drawing_order(k: str) -> tuple[int, str]:
+    """Sort key: the prostate, the tumours, opaque structures, then transparent ones."""
+    if k == "prostate":
+        return (0, k)
+    if is_tumor(k):
+        return (1, k)
+    return (2 if organ_color(k)[3] >= 1.0 or k in _OPAQUE else 3, k)
+
+
 def _add_structures(sb: SceneBuilder, display: DisplayMeshes, parent: int) -> None:
-    for name in _structure_order(display.meshes):
+    for name in sorted(display.meshes, key=_drawing_order):
         V, F = display.meshes[name]
         nid = sb.add_mesh(
             name, V, F, parent=parent, normals=display.normals.get(name), fixed_resolution=True, **structure_style(name)
@@ -77,8 +73,7 @@ def _add_structures(sb: SceneBuilder, display: DisplayMeshes, parent: int) -> No
 
 
 def _base_extras(extras: dict | None, kind: str) -> dict:
-    out = {"software": f"ralpmr {__version__}", "scene": kind}
-    out.update(extras or {})
+    out = {"software": f"ralpmr {__version__}", "scene": kind, **(extras or {})}
     out.setdefault("created_utc", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     return out
 
@@ -87,18 +82,6 @@ def _as_display(organ_meshes: dict | DisplayMeshes, max_triangles: int = PREOP_D
     if isinstance(organ_meshes, DisplayMeshes):
         return organ_meshes
     return prepare_display_meshes(organ_meshes, max_triangles=max_triangles)
-
-
-def _add_surface(sb: SceneBuilder, root: int, surface) -> tuple[int, int] | None:
-    """The textured stereo surface under *root*; returns the texture's ``(height, width)`` when known."""
-    try:
-        V, F, uv, image = surface
-    except (TypeError, ValueError):
-        raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
-    if len(np.asarray(F)):
-        sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
-        sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
-    return image_size_of(image)
 
 
 def _add_endoscope(sb: SceneBuilder, camera_matrix, image_hw: tuple[int, int] | None) -> None:
@@ -159,7 +142,16 @@ def build_capture_scene(
     preop = sb.add_node("preop", parent=root, extras={"frame": "MRI (DICOM LPS), mm"})
     set_capture_pose(sb, T)
     _add_structures(sb, display, preop)
-    image_hw = _add_surface(sb, root, surface) if surface is not None else None
+    image_hw = None
+    if surface is not None:
+        try:
+            V, F, uv, image = surface
+        except (TypeError, ValueError):
+            raise ValueError("surface must be (vertices, faces, uv, image_rgb)") from None
+        if len(np.asarray(F)):
+            sid = sb.add_textured_mesh("stereo_surface", V, F, uv, image, parent=root)
+            sb.set_node_extras(sid, {"frame": "left camera mm", "texture": "left image"})
+        image_hw = image_size_of(image)
     if image_size is not None:
         image_hw = (int(image_size[1]), int(image_size[0]))
     _add_endoscope(sb, camera_matrix, image_hw)
