@@ -7,6 +7,10 @@ from pathlib import Path
 
 import pytest
 
+# Tests that use Prefect start a real server on 127.0.0.1 and name it; one that forgot would otherwise get
+# Prefect's temporary in-process server silently (and ask an empty database).  Set before Prefect is imported.
+os.environ.setdefault("PREFECT_SERVER_ALLOW_EPHEMERAL_MODE", "false")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("RALPMR_SHARED_DATA", REPO.parent / "shared" / "data"))
 

@@ -8,11 +8,9 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from ralpmr.errors import RalpmrError
 from ralpmr.orchestration import ServerUnreachable, free_port, run_deployment_and_wait, start_server
 
 pytestmark = pytest.mark.integration
@@ -41,18 +39,23 @@ def prefect_server(tmp_path_factory):
             os.environ[k] = v
 
 
-def _flow_runs(flow_name: str):
-    from prefect.client.orchestration import get_client
+def _client(api_url: str):
+    """A client of the test's server by its URL: under xdist, Prefect may have read its settings before the
+    fixture set ``PREFECT_API_URL``, and ``get_client`` would then start and ask an empty temporary server."""
+    from prefect.client.orchestration import SyncPrefectClient
+
+    return SyncPrefectClient(api_url)
+
+
+def _flow_runs(api_url: str, flow_name: str):
     from prefect.client.schemas.filters import FlowFilter, FlowFilterName
 
-    with get_client(sync_client=True) as client:
+    with _client(api_url) as client:
         return client.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=[flow_name])))
 
 
-def _artifact_keys() -> set[str]:
-    from prefect.client.orchestration import get_client
-
-    with get_client(sync_client=True) as client:
+def _artifact_keys(api_url: str) -> set[str]:
+    with _client(api_url) as client:
         return {a.key for a in client.read_artifacts() if a.key}
 
 
@@ -74,7 +77,7 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
         state = None
         while time.monotonic() < deadline:
             assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
-            runs = _flow_runs("preop")
+            runs = _flow_runs(server.api_url, "preop")
             if runs and runs[0].state and runs[0].state.is_final():
                 state = runs[0].state
                 break
@@ -82,7 +85,7 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
         assert state is not None, "preop never finished: " + (tmp_path / "serve.log").read_text()[-3000:]
         assert state.is_completed(), state
         assert (demo / "preop" / "preop.json").is_file()
-        assert len(_flow_runs("preop")) == 1  # once per change
+        assert len(_flow_runs(server.api_url, "preop")) == 1  # once per change
 
         result = run_deployment_and_wait(
             "capture", {"case": str(demo), "left": str(demo / "intraop" / "left.png"),
@@ -90,7 +93,7 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
             api_url=server.api_url, timeout_s=240)
         assert result["state"] == "COMPLETED", (tmp_path / "serve.log").read_text()[-3000:]
         assert (demo / "captures" / "via-server" / "scene.glb").is_file()
-        keys = _artifact_keys()
+        keys = _artifact_keys(server.api_url)
         assert {"preop-demo", "capture-demo", "capture-timings-demo"} <= keys, keys
     finally:
         try:
