@@ -75,6 +75,26 @@ class ServerProcess:
     process: subprocess.Popen | None = None
     log_path: Path | None = None
 
+    def wait_healthy(self, timeout_s: float = 240.0) -> ServerProcess:
+        """Wait until the API answers (returns self); stops the server and raises when it exits or never answers."""
+        proc = self.process
+        if proc is None:  # one that already answered when launch_server looked
+            return self
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                tail = self.log_path.read_text(errors="replace")[-800:] if self.log_path else ""
+                raise RalpmrError(
+                    f"Prefect server exited with code {proc.returncode}; log {self.log_path}: {tail.strip()}"
+                )
+            if api_healthy(self.api_url, timeout_s=1.0):
+                return self
+            time.sleep(0.5)
+        self.stop()
+        raise RalpmrError(
+            f"Prefect server did not answer at {self.api_url} within {timeout_s:.0f} s (log: {self.log_path})"
+        )
+
     def stop(self, grace_s: float = 5.0) -> None:
         p = self.process
         if p is None or p.poll() is not None:
@@ -110,6 +130,17 @@ def start_server(
     when that one is SIGKILLed: a waiting ``capture --via-server`` then sees the server go away
     instead of a run that stays RUNNING forever.
     """
+    return launch_server(port, home=home, host=host).wait_healthy(timeout_s)
+
+
+def launch_server(
+    port: int | None = None, *, home: str | os.PathLike | None = None, host: str = "127.0.0.1"
+) -> ServerProcess:
+    """:func:`start_server` without the wait: the server starts while the caller goes on.
+
+    Call :meth:`ServerProcess.wait_healthy` before using it.  The server dies with the *thread*
+    that launched it (``PR_SET_PDEATHSIG``): launch it from one that lives as long as the server.
+    """
     port = port or DEFAULT_PORT
     url = api_url_for(port, host)
     if api_healthy(url):
@@ -137,17 +168,7 @@ def start_server(
             start_new_session=True,
             preexec_fn=_die_with_parent,
         )
-    server = ServerProcess(url, proc, log_path)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            tail = log_path.read_text(errors="replace")[-800:]
-            raise RalpmrError(f"Prefect server exited with code {proc.returncode}; log {log_path}: {tail.strip()}")
-        if api_healthy(url, timeout_s=1.0):
-            return server
-        time.sleep(0.5)
-    server.stop()
-    raise RalpmrError(f"Prefect server did not answer at {url} within {timeout_s:.0f} s (log: {log_path})")
+    return ServerProcess(url, proc, log_path)
 
 
 #: HTTP answers of a busy server (SQLite locked, still starting): the request is retried

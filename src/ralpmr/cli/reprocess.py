@@ -35,14 +35,24 @@ def run(args) -> int:
 
     for c in args.cases:
         open_case(c, need=("preop",))
-    from ralpmr_flows.reprocess import list_captures, reprocess_with_dask
+    from ..orchestration import free_port, launch_server
 
-    from . import console_number
+    # One server for the parent and every worker (Prefect would start one per process), launched before
+    # Prefect's imports so that it starts while they run; reprocess_with_dask uses PREFECT_API_URL instead
+    # when Prefect's settings name one, and stops the server.
+    server = None if os.environ.get("PREFECT_API_URL") else launch_server(free_port())
+    try:
+        from ralpmr_flows.reprocess import reprocess_with_dask
 
-    if not list_captures(args.cases):
+        rows = reprocess_with_dask(args.cases, workers=args.workers, address=args.dask_address, server=server)
+    finally:
+        if server is not None:
+            server.stop()  # stopped already, unless the import failed
+    if not rows:
         print("reprocess: no captures found")
         return 0
-    rows = reprocess_with_dask(args.cases, workers=args.workers, address=args.dask_address)
+    from . import console_number
+
     for r in rows:
         print(
             f"{r['case']}/{r['source']} -> {r['capture_id']}: {r['status']} "
