@@ -162,12 +162,14 @@ def _configured_api_url() -> str | None:
 
 def _api_for_run(server: ServerProcess | None) -> tuple[str, ServerProcess | None]:
     """The API URL of this run and the server to wait for and stop (None: a configured API)."""
-    from ralpmr.orchestration import free_port, launch_server
+    from ralpmr.orchestration import ServerUnreachable, api_healthy, free_port, launch_server
 
     configured = _configured_api_url()
     if configured:
         if server is not None:  # launched before Prefect's settings were read, which name an API after all
             server.stop()
+        if not api_healthy(configured, timeout_s=5.0):
+            raise ServerUnreachable(f"no Prefect server answers at {configured} (PREFECT_API_URL)")
         return configured, None
     server = server or launch_server(free_port())
     return server.api_url, server
@@ -193,6 +195,15 @@ def _run_on_dask(cases: list[str], client, api_url: str, server: ServerProcess |
     return rows
 
 
+def _stop_server(server: ServerProcess, *, keep_log: bool) -> None:
+    """Send what this process has queued for *server*, stop it, remove its log unless *keep_log*."""
+    drain_prefect()
+    server.stop()
+    log.info("Prefect server stopped")
+    if not keep_log and server.log_path is not None:  # a log per run and port would pile up in PREFECT_HOME
+        server.log_path.unlink(missing_ok=True)
+
+
 def reprocess_with_dask(
     cases: list[str], workers: int = 2, address: str | None = None, server: ServerProcess | None = None
 ) -> list[dict]:
@@ -205,22 +216,19 @@ def reprocess_with_dask(
     imports too).  Either is stopped before this returns, and so is the local cluster.  Every worker
     is checked to reach the API before the flow starts.  No captures: nothing is run, ``[]``.
     """
+    if not list_captures(cases):
+        if server is not None:
+            _stop_server(server, keep_log=False)
+        return []
     api_url, server = _api_for_run(server)
-    ok = False
+    log.info("Prefect API %s (%s)", api_url, "started for this run" if server else "PREFECT_API_URL")
+    failed = True
     try:
-        if not list_captures(cases):
-            ok = True
-            return []
-        log.info("Prefect API %s (%s)", api_url, "started for this run" if server else "PREFECT_API_URL")
         with dask_client(workers, address, {"PREFECT_API_URL": api_url}) as client:
             rows = _run_on_dask(cases, client, api_url, server)
         log.info("Dask cluster closed")
-        ok = True
+        failed = False
         return rows
     finally:
         if server is not None:
-            drain_prefect()
-            server.stop()
-            log.info("Prefect server stopped")
-            if ok and server.log_path is not None:  # a log per run and port would pile up in PREFECT_HOME
-                server.log_path.unlink(missing_ok=True)
+            _stop_server(server, keep_log=failed)

@@ -1,7 +1,18 @@
-"""flows/reprocess.py: which captures `ralpmr reprocess` re-runs."""
+"""flows/reprocess.py: which captures `ralpmr reprocess` re-runs, and what one run starts and leaves behind."""
 
 from __future__ import annotations
 
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ralpmr.orchestration import api_healthy
 from ralpmr_flows.reprocess import list_captures
 
 
@@ -21,3 +32,63 @@ def test_only_complete_captures_that_are_not_re_runs_are_listed(tmp_path):
     _capture(case, ".20261217T131313.000Z.partial")
     listed = [capture for _, capture in list_captures([str(case)])]
     assert listed == [str((case / "captures" / n).resolve()) for n in ("20261217T101010.000Z", "lm")]
+
+
+def _children(root: int, known: dict[int, str]) -> None:
+    """Add every live descendant of *root* (pid → command line) to *known*; those already there stay."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            parents[int(entry.name)] = (int(stat[1]), cmd)
+    grew = True
+    while grew:
+        grew = False
+        for pid, (ppid, cmd) in parents.items():
+            if pid not in known and (ppid == root or ppid in known):
+                known[pid] = cmd
+                grew = True
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes through /proc")
+def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind(viewer_cases, tmp_path):
+    """Prefect's temporary server is off (conftest): a worker that did not reach the parent's server fails."""
+    case = tmp_path / "demo"
+    shutil.copytree(viewer_cases / "demo", case, symlinks=True)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE="false")
+    cmd = [sys.executable, "-m", "ralpmr", "reprocess", str(case), "--workers", "2", "-v"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    started: dict[int, str] = {}
+    try:
+        while proc.poll() is None:
+            _children(proc.pid, started)
+            time.sleep(0.1)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+    out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
+    assert proc.returncode == 0, out[-3000:]
+    assert re.search(r"^demo/first -> first\.re-\S+: ok ", out, re.M), out[-3000:]
+    servers = [c for c in started.values() if "prefect server start" in c or "uvicorn" in c]
+    assert len(servers) == 1, servers
+    api_url = re.search(r"Prefect API (\S+) \(started for this run\)", out).group(1)
+    assert ":8787" not in out  # no dashboard on Dask's default port
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in started) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert [started[p] for p in started if _alive(p)] == []
+    assert not api_healthy(api_url, timeout_s=1.0)
+    assert not list((tmp_path / "prefect").glob("server-*.log"))  # a clean run leaves no server log behind
