@@ -180,18 +180,20 @@ def _run_on_dask(cases: list[str], client, api_url: str, server: ServerProcess |
     from prefect.settings import PREFECT_API_URL, temporary_settings
     from prefect_dask import DaskTaskRunner
 
+    # each worker imports the pipeline while the server starts and the flow run is made; its first capture
+    # task queues behind that (one thread per worker), so nothing waits for it here
     warming = [client.submit(warm_worker, workers=[w], pure=False) for w in client.scheduler_info()["workers"]]
     if server is not None:
         server.wait_healthy()
         log.info("Prefect server answers")
-    client.gather(warming)
     check_workers_reach(client, api_url)
-    log.info("%d Dask workers ready; they reach the API", len(warming))
+    log.info("%d Dask workers reach the API", len(warming))
     runner = DaskTaskRunner(address=client.scheduler.address)
     with temporary_settings(updates={PREFECT_API_URL: api_url}):
         rows = reprocess_flow.with_options(task_runner=runner)(cases)
     # a cluster's workers outlive this run: their task logs must not wait for a server about to stop
     client.gather([client.submit(drain_prefect, workers=[w], pure=False) for w in client.scheduler_info()["workers"]])
+    del warming  # done long ago: the capture tasks ran after them
     return rows
 
 
