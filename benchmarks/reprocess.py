@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                     for label, exe in pair if rnd % 2 == 0 else pair[::-1]:
                         r = run_once(label + suffix, exe, args.case, workers, mode_env)
                         load = os.getloadavg()[0]
-                        print(f"round {rnd + 1} {r.label:20s} workers {workers}: {r.wall_s:6.2f} s  load {load:.1f}")
+                        print(f"round {rnd + 1} {r.label:20s} workers {workers}: {r.wall_s:6.2f} s  load {load:.1f}", flush=True)
                         runs.append(r)
     finally:
         if server is not None:

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from ralpmr.orchestration import api_healthy
-from ralpmr_flows.reprocess import list_captures
+from ralpmr.errors import RalpmrError
+from ralpmr.orchestration import api_healthy, free_port
+from ralpmr_flows.reprocess import check_workers_reach, dask_client, list_captures, worker_api
 
 
 def _capture(case, name, complete=True):
@@ -32,6 +33,19 @@ def test_only_complete_captures_that_are_not_re_runs_are_listed(tmp_path):
     _capture(case, ".20261217T131313.000Z.partial")
     listed = [capture for _, capture in list_captures([str(case)])]
     assert listed == [str((case / "captures" / n).resolve()) for n in ("20261217T101010.000Z", "lm")]
+
+
+def test_local_workers_get_the_api_url_and_one_that_no_worker_reaches_is_one_clear_error():
+    dead = f"http://127.0.0.1:{free_port()}/api"
+    with dask_client(1, None, {"PREFECT_API_URL": dead}) as client:
+        assert client.scheduler_info()["services"]["dashboard"] != 8787  # not Dask's default dashboard port
+        with pytest.raises(
+            RalpmrError, match=f"cannot reach the Prefect API at {re.escape(dead)}; set PREFECT_API_URL"
+        ):
+            check_workers_reach(client, dead)
+        # the workers' own Prefect settings name it too (from their environment, before any task came)
+        [answer] = client.run(worker_api, dead).values()
+    assert answer == {"reaches": False, "settings_api_url": dead}
 
 
 def _children(root: int, known: dict[int, str]) -> None:

@@ -2,7 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
+
 HELP = "re-run registration + scenes for every capture of the given cases (parallel, Dask)"
+
+
+def _workers(text: str) -> int:
+    """A worker count: a local cluster of none would wait for a worker for ever."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return n
 
 
 def add_parser(sub, parent):
@@ -14,11 +27,15 @@ def add_parser(sub, parent):
             "Re-run every complete capture of CASES from its stored stereo pair into a new capture folder "
             "<id>.re-<timestamp> (nothing is overwritten; earlier re-runs are not re-run again), spread over "
             "--workers Dask processes, as the "
-            "Prefect flow `reprocess`. Prints one line per capture."
+            "Prefect flow `reprocess`. The flow and every worker use PREFECT_API_URL when it is set; "
+            "otherwise one Prefect server is started for the run (127.0.0.1, PREFECT_HOME) and stopped "
+            "at its end. Prints one line per capture."
         ),
     )
     p.add_argument("cases", nargs="+", metavar="CASE", help="case folder(s) whose captures are re-run")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="Dask worker processes (default: %(default)s)")
+    p.add_argument(
+        "--workers", type=_workers, default=2, metavar="N", help="Dask worker processes (default: %(default)s)"
+    )
     p.add_argument("--dask-address", metavar="ADDR", help="an existing Dask scheduler instead of a local cluster")
     p.set_defaults(func=run)
     return p
