@@ -128,9 +128,16 @@ def summarise(runs: list[Run]) -> None:
             f"{max(r.servers for r in rs):7d}  {'yes' if any(r.dashboard_8787 for r in rs) else 'no':4s}  {left}"
         )
     for (label, workers), med in medians.items():
-        base = medians.get((label.replace("ours", "baseline"), workers))
-        if label.startswith("ours") and base:
-            print(f"ratio {label} / baseline, {workers} worker(s): {med / base:.2f} (median {med:.1f} / {base:.1f} s)")
+        base_label = label.replace("ours", "baseline")
+        if not label.startswith("ours") or (base_label, workers) not in medians:
+            continue
+        ours = [r.wall_s for r in runs if (r.label, r.workers) == (label, workers)]
+        base = [r.wall_s for r in runs if (r.label, r.workers) == (base_label, workers)]
+        pairs = [o / b for o, b in zip(ours, base, strict=False)]  # run back to back in the same round
+        print(
+            f"{label} / {base_label}, {workers} worker(s): per round {' '.join(f'{p:.2f}' for p in pairs)}, "
+            f"median {statistics.median(pairs):.2f}; medians {med:.1f} / {medians[base_label, workers]:.1f} s"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,7 +168,10 @@ def main(argv: list[str] | None = None) -> int:
                     for label, exe in pair if rnd % 2 == 0 else pair[::-1]:
                         r = run_once(label + suffix, exe, args.case, workers, mode_env)
                         load = os.getloadavg()[0]
-                        print(f"round {rnd + 1} {r.label:20s} workers {workers}: {r.wall_s:6.2f} s  load {load:.1f}", flush=True)
+                        print(
+                            f"round {rnd + 1} {r.label:20s} workers {workers}: {r.wall_s:6.2f} s  load {load:.1f}",
+                            flush=True,
+                        )
                         runs.append(r)
     finally:
         if server is not None:

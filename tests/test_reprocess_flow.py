@@ -76,6 +76,7 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # a fresh PREFECT_HOME: the server migrates its database first (10-30 s)
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes through /proc")
 def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind(viewer_cases, tmp_path):
     """Prefect's temporary server is off (conftest): a worker that did not reach the parent's server fails."""
@@ -106,3 +107,13 @@ def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind
     assert [started[p] for p in started if _alive(p)] == []
     assert not api_healthy(api_url, timeout_s=1.0)
     assert not list((tmp_path / "prefect").glob("server-*.log"))  # a clean run leaves no server log behind
+
+
+@pytest.mark.parametrize("workers", ["0", "-1", "two"])
+def test_a_worker_count_below_one_is_a_usage_error(workers, tmp_path, capsys):
+    from ralpmr.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["reprocess", str(tmp_path), "--workers", workers])
+    assert exc.value.code == 2
+    assert "--workers: expected a whole number of at least 1" in capsys.readouterr().err
