@@ -186,4 +186,4 @@ def gate(
     if similarity and not (acc.scale_limits[0] <= s <= acc.scale_limits[1]):
         reasons.append(f"scale {s:.3f} outside {acc.scale_limits}")
     if reasons:
-        result.status, result.reason = "failed", "; ".join(reasons)
+        result.fail("; ".join(reasons))

@@ -30,10 +30,7 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian (rotation about *c*, translation).
-
-    ``np.cross``'s products and differences (the same bits) without its per-call overhead.
-    """
+    """``[(y − c) × n, n]``: point-to-plane Jacobian (rotation about *c*, translation), ``np.cross``'s bits faster."""
     v = y - c
     J = np.empty(v.shape[:-1] + (6,))
     J[..., 0] = v[..., 1] * n[..., 2] - v[..., 2] * n[..., 1]
@@ -44,21 +41,10 @@ def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """One weighted point-to-plane step about the weighted centroid of the model points.
+    """One weighted, damped step for paired model points *y*, normals *n* (camera mm), residuals *r*, weights *w*.
 
-    Parameters
-    ----------
-    y, n, r, w
-        ``(N, 3)`` paired model points and unit normals (camera mm), ``(N,)`` signed residuals and
-        weights.
-    max_step_deg
-        Larger rotations are scaled down to it.
-
-    Returns
-    -------
-    c, x, angle
-        The rotation centre, the step (rotation vector in rad, translation in mm) and the
-        rotation's size before clamping (rad).
+    Returns the rotation centre (the weighted centroid), the step (rotation vector in rad, translation in mm;
+    rotations clamped to *max_step_deg*) and the rotation's size before clamping (rad).
     """
     c = (w @ y) / w.sum()  # np.average's argument checks cost more than the sum, per step
     J = plane_jacobian(y, c, n)

@@ -1,18 +1,11 @@
 """How wrong can a surface registration be?  The predicted error at the target and the confidence.
 
-:func:`predict_registration_error` combines, at the final pose (``docs/registration.md``,
-"Knowing when it is wrong"):
-
-1. the pose covariance of the final fit, ``Σ = (s² + e² · N / N_eff) H⁻¹`` from the information
-   matrix of its Tukey point-to-plane residuals;
-2. distinct minima of similar cost: restarts from the pose turned about the loosest axes of ``H``
-   (:mod:`ralpmr.register._probes`);
-3. the deformation under the instruments: the linearised pose bias of a bump at the contacts
-   (:func:`deformation_bias`), or the deformation estimated with the pose (:mod:`.nuisance`).
-
-``predicted_tre_mm = max(covariance, ambiguity) ⊕ deformation ⊕ floor`` (in quadrature, at the
-90 % radius of a 3D Gaussian), likewise the rotation; ``confidence = P(χ²₃ < (K90 · tolerance /
-predicted)²)``.
+:func:`predict_registration_error` combines, at the final pose (``docs/registration.md``, "Knowing when it is
+wrong"), the pose covariance of its Tukey point-to-plane residuals, distinct minima of similar cost (restarts
+about the loosest axes, :mod:`._probes`) and the deformation under the instruments (the linearised bias of a bump
+at the contacts, :func:`deformation_bias`, or the deformation estimated with the pose, :mod:`.nuisance`):
+``predicted_tre_mm = max(covariance, ambiguity) ⊕ deformation ⊕ floor`` at the 90 % radius, likewise the rotation;
+``confidence = P(χ²₃ < (K90 · tolerance / predicted)²)``.
 """
 
 from __future__ import annotations
@@ -23,7 +16,7 @@ import numpy as np
 
 from ..transforms import apply_transform, rotation_angle_deg
 from ._cloud import ModelIndex
-from ._probes import batch_pairs, cost_ratio, point_losses, probe_minima, refit_point_to_plane
+from ._probes import batch_pairs, probe_minima
 from ._step import plane_jacobian, robust_sd, skew, tukey_weights
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
@@ -32,49 +25,27 @@ K90_3D = 2.5003
 
 @dataclass
 class ConfidenceParams:
-    """Settings of :func:`predict_registration_error` (the calibrated defaults).
+    """Settings of :func:`predict_registration_error` (the calibrated defaults)."""
 
-    Attributes
-    ----------
-    kernel_mm, model_error_mm, correlation_mm, floor_mm
-        Tukey width of the residuals; the model's own error (smallest residual scale); the length
-        over which errors are correlated; the error no rigid pose removes (added in quadrature).
-    probe_deg, probe_iterations, probe_max_points, hop_reuse_deg, ambiguity_cost_ratio
-        The restarts' turns, Gauss–Newton steps and data subsample; a basin hop under
-        *hop_reuse_deg* re-scores the previous restarts' ends; a settled restart within
-        *ambiguity_cost_ratio* of the final cost is an alternative minimum.
-    tolerance_mm
-        The target error whose probability of not being exceeded is the confidence.
-    max_predicted_tre_mm, max_predicted_rotation_deg, max_covariance_rotation_deg
-        Above these the result fails: the predicted target error; the rotation to a minimum of
-        similar cost (also with the deformation under the instruments); the covariance rotation.
-    retraction_mm, retraction_width_mm, retraction_radius_mm
-        The bump an instrument may make (toward the camera), its width, and how far from a contact
-        it may be centred.
-    estimate_deformation, nuisance_width_mm, nuisance_max_sd_mm, nuisance_max_amplitude_mm
-        Estimate the retraction with the pose (:mod:`.nuisance`) instead of bounding it; used where
-        every field is well determined (SD and amplitude under the limits).
-    """
-
-    kernel_mm: float = 2.0
-    model_error_mm: float = 0.5
-    correlation_mm: float = 4.0
-    floor_mm: float = 1.0
-    probe_deg: tuple[float, ...] = (8.0, 20.0)
-    probe_iterations: int = 12
-    probe_max_points: int = 20000
-    hop_reuse_deg: float = 1.0
-    ambiguity_cost_ratio: float = 1.10
-    tolerance_mm: float = 2.0
-    max_predicted_tre_mm: float = 3.0
-    max_predicted_rotation_deg: float = 5.0
+    kernel_mm: float = 2.0  # Tukey width of the residuals
+    model_error_mm: float = 0.5  # the model's own error (smallest residual scale)
+    correlation_mm: float = 4.0  # length over which errors are correlated
+    floor_mm: float = 1.0  # error no rigid pose removes (in quadrature)
+    probe_deg: tuple[float, ...] = (8.0, 20.0)  # the restarts' turns
+    probe_iterations: int = 12  # their Gauss–Newton steps
+    probe_max_points: int = 20000  # their data subsample
+    hop_reuse_deg: float = 1.0  # a basin hop under this re-scores the previous restarts' ends
+    ambiguity_cost_ratio: float = 1.10  # a settled restart within this of the final cost is another minimum
+    tolerance_mm: float = 2.0  # the target error whose probability of not being exceeded is the confidence
+    max_predicted_tre_mm: float = 3.0  # above these the result fails
+    max_predicted_rotation_deg: float = 5.0  # rotation to a minimum of similar cost, or with the deformation
     max_covariance_rotation_deg: float = 15.0
-    retraction_mm: float = 3.0
+    retraction_mm: float = 3.0  # the bump an instrument may make (toward the camera)
     retraction_width_mm: float = 7.5
-    retraction_radius_mm: float = 4.0
-    estimate_deformation: bool = True
+    retraction_radius_mm: float = 4.0  # how far from a contact it may be centred
+    estimate_deformation: bool = True  # estimate it with the pose (.nuisance) where every field is determined:
     nuisance_width_mm: float = 7.0
-    nuisance_max_sd_mm: float = 1.5
+    nuisance_max_sd_mm: float = 1.5  # SD and amplitude under these
     nuisance_max_amplitude_mm: float = 6.0
 
 
@@ -114,16 +85,10 @@ def deformation_bias(
     contact_points,
     params: ConfidenceParams | None = None,
 ) -> dict:
-    """Worst-case pose bias of the final fit from a retraction bump near *contact_points*.
+    """Worst-case pose bias from a retraction bump centred on each contact or ``retraction_radius_mm`` from it.
 
-    The normal equations at *T* give ``δx = H⁻¹ Jᵀ W δr`` for the residual change ``δr`` of a
-    bump centred on each contact and on six points ``retraction_radius_mm`` from it.
-
-    Returns
-    -------
-    dict
-        The largest ``rotation_deg`` and ``target_mm`` over the centres (0 without contacts or
-        data near them), and ``n_centres``.
+    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations at *T*; returns the largest ``rotation_deg`` and ``target_mm``
+    (0 without contacts or data near them) and ``n_centres``.
     """
     p = params or ConfidenceParams()
     out = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
@@ -226,31 +191,25 @@ def predict_registration_error(
     previous_probes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     index: ModelIndex | None = None,
 ) -> dict:
-    """Predicted error at *target_mri* of the pose *T* (see the module docstring).
+    """Predicted error at *target_mri* (LPS mm) of the final pose *T* (see the module docstring).
 
     Parameters
     ----------
-    T
-        The final ``T_mri_to_camera`` (rigid, or similarity at its scale).
-    model_points, model_normals, data_points
-        The model (LPS mm, at the scale of *T*) with outward unit normals; the data the final fit
-        used (camera mm, voxel means of *data_spacing_mm*).
-    target_mri
-        The point whose error is predicted (LPS mm).
-    probe
-        Run the ambiguity restarts.
-    contact_points
-        ``(K, 3)`` camera mm, the tissue under the jaws, or None (no instruments).
+    T, model_points, model_normals, data_points
+        ``T_mri_to_camera`` (rigid, or similarity at its scale); the model (LPS mm, at the scale of *T*) with
+        outward unit normals; the data the final fit used (camera mm, voxel means of *data_spacing_mm*).
+    probe, contact_points
+        Run the ambiguity restarts; ``(K, 3)`` camera mm, the tissue under the jaws, or None (no instruments).
     params, previous_probes, index
-        :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction
-        within ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`.
+        :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction within
+        ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`.
 
     Returns
     -------
     dict
-        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts
-        (``covariance_*``, ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``,
-        ``residual_scale_mm``, ``probes``, ``best_probe``: the lowest-cost restart).
+        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts (``covariance_*``,
+        ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``, ``probes``,
+        ``best_probe``: the lowest-cost restart).
     """
     p = params or ConfidenceParams()
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
@@ -299,16 +258,3 @@ def chi2_3_cdf(x: float) -> float:
     if not np.isfinite(x):
         return 1.0
     return float(math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0))
-
-
-__all__ = [
-    "ConfidenceParams",
-    "predict_registration_error",
-    "deformation_bias",
-    "refit_point_to_plane",
-    "point_losses",
-    "cost_ratio",
-    "pose_information",
-    "chi2_3_cdf",
-    "K90_3D",
-]

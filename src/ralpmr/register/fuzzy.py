@@ -1,11 +1,9 @@
-"""Landmark-free surface registration with fuzzy correspondences (proximity + coverage).
+"""Landmark-free surface registration with fuzzy correspondences (proximity + coverage; ``docs/registration.md``).
 
-After Kolagunda et al. (arXiv 1702.05664), the method of the RALP mixed-reality paper: every
-point is softly matched to its neighbours on the other shape, and the bounded Welsch objective
-(:mod:`._objective`) rewards data near the model (proximity) and camera-facing model points with
-data near them (coverage).  :func:`register_surface` runs prepare, start, the coarse-to-fine
-fuzzy levels (LM, :mod:`._solver`), the point-to-plane polish (:mod:`._polish`), the confidence
-and the gate (:mod:`._gate`).  See ``docs/registration.md``.
+After Kolagunda et al. (arXiv 1702.05664), the method of the RALP mixed-reality paper: every point is softly
+matched to its neighbours on the other shape, and the bounded Welsch objective (:mod:`._objective`) rewards data
+near the model and camera-facing model points with data near them.  :func:`register_surface` runs prepare, start,
+the coarse-to-fine fuzzy levels (LM), the point-to-plane polish, the confidence and the gate.
 """
 
 from __future__ import annotations
@@ -162,8 +160,7 @@ def coarse_to_fine(
 def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | None = None):
     """``(normals, ScaledIndex)`` of the prostate and of the prostate with the context, at the polish's resolution.
 
-    One index each, shared by the polish, the context stage and every prediction; pre-op only, so
-    built once per pre-op with its *memo*.
+    Shared by the polish, the context stage and every prediction; pre-op only, so built once per pre-op in *memo*.
     """
     po = opts.polish
     kernel = opts.confidence.params.kernel_mm
@@ -176,22 +173,13 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | No
             c_fit, cn_fit = voxel_downsample(cp, po.model_voxel_mm, cn)
             both = read_only(np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]))
             surfaces.append((both[1], ScaledIndex(both[0], reaches[1])))
+        for _, index in surfaces:
+            index.at(1.0)  # the scale of every rigid fit
         return surfaces
 
-    if memo is None:
-        surfaces = build()
-    else:
-
-        def build_at_one():
-            built = build()
-            for _, index in built:
-                index.at(1.0)  # the scale of every rigid fit
-            return built
-
-        key = ("structures", po.model_voxel_mm, reaches)
-        built = memo.get(key, (m, n, cp, cn), build_at_one)
-        # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
-        surfaces = [(normals, index.copy()) for normals, index in built]
+    built = build() if memo is None else memo.get(("structures", po.model_voxel_mm, reaches), (m, n, cp, cn), build)
+    # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
+    surfaces = [(normals, index.copy()) for normals, index in built]
     return surfaces[0], surfaces[-1]
 
 
@@ -249,23 +237,22 @@ def register_surface(
     Parameters
     ----------
     model_points, model_normals
-        ``(N, 3)`` pre-op prostate surface and outward unit normals, patient LPS mm (normals
-        estimated when None, flipped when inward).
+        ``(N, 3)`` pre-op prostate surface and outward unit normals, LPS mm (estimated when None, flipped when
+        inward).
     data_points
         ``(M, 3)`` stereo points, left camera mm (non-finite rows dropped and counted).
     T_init, similarity
         Start pose (default: the RALP view prior with the data's translation); also fit a scale.
     data_pixels, image_size, K
-        Left-image pixels of the data, ``(w, h)``, left intrinsics: with pixels or K the fuzzy
-        levels use the central region only.
+        Left-image pixels of the data, ``(w, h)``, left intrinsics: with pixels or K the fuzzy levels use the
+        central region only.
     options, reconstruction_flags
         :class:`~.options.RegistrationOptions`; the reconstruction's quality flags (any fails the result).
     context_points, context_normals
-        Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement
-        and in the prediction.
+        Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement and the prediction.
     target_mri, contact_points, memo
-        The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the
-        tissue under the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
+        The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the tissue under
+        the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
 
     Returns
     -------

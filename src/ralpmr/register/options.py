@@ -1,8 +1,7 @@
 """Settings of :func:`ralpmr.register.fuzzy.register_surface`: one frozen object per stage.
 
-Change a field with :func:`dataclasses.replace`, e.g.
-``RegistrationOptions(polish=PolishOptions(enabled=False))``.  The defaults are the measured ones
-(``docs/registration.md``).
+Change a field with :func:`dataclasses.replace`, e.g. ``RegistrationOptions(polish=PolishOptions(enabled=False))``.
+The defaults are the measured ones (``docs/registration.md``).
 """
 
 from __future__ import annotations
@@ -16,98 +15,56 @@ from .result import INLIER_THRESHOLD_MM
 
 @dataclass(frozen=True)
 class ScheduleOptions:
-    """The fuzzy levels.
+    """The fuzzy levels, coarse to fine."""
 
-    Attributes
-    ----------
-    levels
-        ``(voxel_mm, sigma_mm)`` per level, coarse to fine: point resolution and kernel width.
-    n_neighbours, grid_cell_mm
-        Neighbours per fuzzy correspondence; smallest cell of the neighbour grids.
-    max_iterations, step_tolerance, coarse_step_tolerance
-        LM iterations per level and start; convergence step (° and mm) of the finest level and of
-        the others (loose: the polish pins the pose).
-    start_angle_deg, n_refine
-        Angle of six extra starts about the camera axes (0: none); starts carried to finer levels.
-    max_model_points, max_data_points, coarse_max_data_points
-        Random caps per level after the voxel grid (data: finest level, then the others).
-    """
-
-    levels: tuple[tuple[float, float], ...] = ((3.0, 4.0), (1.5, 2.0))
-    n_neighbours: int = 6
-    grid_cell_mm: float = 1.5
-    max_iterations: int = 20
-    step_tolerance: float = 0.2
-    coarse_step_tolerance: float = 0.3
-    start_angle_deg: float = 0.0
-    n_refine: int = 2
-    max_model_points: int = 1000
-    max_data_points: int = 1000
-    coarse_max_data_points: int = 1000
+    levels: tuple[tuple[float, float], ...] = ((3.0, 4.0), (1.5, 2.0))  # (voxel_mm, sigma_mm) per level
+    n_neighbours: int = 6  # neighbours per fuzzy correspondence
+    grid_cell_mm: float = 1.5  # smallest cell of the neighbour grids
+    max_iterations: int = 20  # LM iterations per level and start
+    step_tolerance: float = 0.2  # convergence step (° and mm) of the finest level
+    coarse_step_tolerance: float = 0.3  # of the others (loose: the polish pins the pose)
+    start_angle_deg: float = 0.0  # six extra starts turned this much about the camera axes (0: none)
+    n_refine: int = 2  # starts carried to the next level
+    max_model_points: int = 1000  # random caps per level after the voxel grid
+    max_data_points: int = 1000  # (finest level)
+    coarse_max_data_points: int = 1000  # (the others)
 
 
 @dataclass(frozen=True)
 class ObjectiveOptions:
-    """Terms of the fuzzy (proximity + coverage) objective.
+    """Terms of the fuzzy (proximity + coverage) objective."""
 
-    Attributes
-    ----------
-    coverage_weight
-        Weight of coverage relative to proximity.
-    tangential_weight, coverage_tangential_weight
-        Weight of the tangential part of the data → model and of the model → data offsets (the
-        larger one makes a model point beyond the data's edge count as uncovered).
-    occluder_kernel_ratio
-        Kernel width, relative to σ, of data in front of the model (possible occluders).
-    facing_min_cos
-        Cosine between a model normal and the line of sight above which a point is visible.
-    footprint_cell_mm
-        Cell of the data's image footprint, at the data's depth.
-    scale_prior_sd
-        SD of the log-scale prior about 1 (similarity mode).
-    """
-
-    coverage_weight: float = 1.0
-    tangential_weight: float = 0.05
-    coverage_tangential_weight: float = 0.3
-    occluder_kernel_ratio: float = 0.75
-    facing_min_cos: float = 0.1
-    footprint_cell_mm: float = 3.0
-    scale_prior_sd: float = 0.1
+    coverage_weight: float = 1.0  # relative to proximity
+    tangential_weight: float = 0.05  # tangential part of the data → model offsets
+    coverage_tangential_weight: float = (
+        0.3  # of the model → data offsets: a model point past the data's edge is uncovered
+    )
+    occluder_kernel_ratio: float = 0.75  # kernel width, relative to σ, of data in front of the model (occluders)
+    facing_min_cos: float = 0.1  # cosine of a model normal to the line of sight above which a point is visible
+    footprint_cell_mm: float = 3.0  # cell of the data's image footprint, at the data's depth
+    scale_prior_sd: float = 0.1  # SD of the log-scale prior about 1 (similarity mode)
 
 
 @dataclass(frozen=True)
 class PolishOptions:
-    """The robust point-to-plane polish on all the front data: it pins the roll a central patch leaves loose.
-
-    Attributes
-    ----------
-    enabled, thresholds_mm, iterations, adaptive_min_mm
-        Run it; the annealed Tukey kernels and the iterations per kernel; with *adaptive_min_mm*,
-        one more kernel at three robust SDs of the residuals (not below it).
-    voxel_mm, model_voxel_mm
-        Voxel of the data (count-weighted means) and of the model.
-    max_change_deg, max_change_mm, max_cost_increase
-        The polish is kept within these changes of the fuzzy pose and this rise of its cost.
-    """
+    """The robust point-to-plane polish on all the front data: it pins the roll a central patch leaves loose."""
 
     enabled: bool = True
-    thresholds_mm: tuple[float, ...] = (4.0, 2.0)
-    iterations: int = 20
-    voxel_mm: float = 2.0
+    thresholds_mm: tuple[float, ...] = (4.0, 2.0)  # the annealed Tukey kernels
+    iterations: int = 20  # per kernel
+    voxel_mm: float = 2.0  # data voxel (count-weighted means)
     model_voxel_mm: float = 1.0
-    adaptive_min_mm: float | None = 1.0
-    max_change_deg: float = 25.0
+    adaptive_min_mm: float | None = 1.0  # one more kernel at three robust SDs of the residuals, not below this
+    max_change_deg: float = 25.0  # the polish is kept within these changes of the fuzzy pose
     max_change_mm: float = 10.0
-    max_cost_increase: float = 0.10
+    max_cost_increase: float = 0.10  # and this rise of its fuzzy cost
 
 
 @dataclass(frozen=True)
 class ContextOptions:
     """The context structures (bladder, seminal vesicles, urethra, bundles) around the prostate.
 
-    They only refine the prostate's result (from a pose still far off they pull into wrong
-    minima); that refinement is kept within *max_change_deg* / *max_change_mm* of it.
+    They only refine the prostate's result (from a pose far off they pull into wrong minima), within these changes.
     """
 
     max_change_deg: float = 3.0
@@ -116,10 +73,7 @@ class ContextOptions:
 
 @dataclass(frozen=True)
 class NonRigidOptions:
-    """The optional normal displacement field after the rigid fit (:func:`ralpmr.register.nonrigid.refine_nonrigid`).
-
-    Rigid mode only; ``T_mri_to_camera`` stays the rigid pose.
-    """
+    """The optional normal displacement field after a rigid fit (:func:`~.nonrigid.refine_nonrigid`)."""
 
     enabled: bool = False
     controls: int = 48
@@ -129,74 +83,35 @@ class NonRigidOptions:
 
 @dataclass(frozen=True)
 class ConfidenceOptions:
-    """The predicted error of the final pose (:mod:`ralpmr.register.confidence`).
-
-    Attributes
-    ----------
-    enabled, params
-        Predict it, and fail the result beyond the limits of *params*
-        (:class:`~ralpmr.register.confidence.ConfidenceParams`).
-    basin_hops, basin_hop_min_gain
-        A restart settling below ``basin_hop_min_gain`` × the final cost moves the pose there and
-        the prediction is redone, at most ``basin_hops`` times.
-    hops_only
-        The restarts only move the pose: none runs after the last hop allowed, and no prediction
-        is reported or gates the result (a fit whose pose only starts another).
-    """
+    """The predicted error of the final pose (:mod:`ralpmr.register.confidence`), which fails it beyond *params*."""
 
     enabled: bool = True
     params: ConfidenceParams = field(default_factory=ConfidenceParams)
-    basin_hops: int = 3
+    basin_hops: int = 3  # at most this many moves to a restart settling under basin_hop_min_gain × the final cost
     basin_hop_min_gain: float = 0.95
-    hops_only: bool = False
+    hops_only: bool = False  # the restarts only move the pose: no prediction is reported or gates the result
 
 
 @dataclass(frozen=True)
 class AcceptanceOptions:
-    """Plausibility limits: outside them the result is failed.
+    """Plausibility limits: outside them the result is failed."""
 
-    Attributes
-    ----------
-    min_data_points
-        Data points the region needs.
-    max_mean_residual_mm, min_inlier_fraction, min_coverage
-        Limits on the reported residuals and coverage.
-    scale_limits
-        Plausible similarity scales.
-    max_prior_deviation_deg
-        Largest rotation from the RALP view prior (the standard port placement).
-    max_extent_ratio
-        Model/data extent ratio beyond which they are taken to be in different units.
-    """
-
-    min_data_points: int = 300
+    min_data_points: int = 300  # in the central region
     max_mean_residual_mm: float = 2.0
     min_inlier_fraction: float = 0.3
     min_coverage: float = 0.5
-    scale_limits: tuple[float, float] = (0.8, 1.25)
-    max_prior_deviation_deg: float = 45.0
-    max_extent_ratio: float = 20.0
+    scale_limits: tuple[float, float] = (0.8, 1.25)  # plausible similarity scales
+    max_prior_deviation_deg: float = 45.0  # largest rotation from the RALP view prior (standard port placement)
+    max_extent_ratio: float = 20.0  # model/data extent ratio beyond which they are in different units
 
 
 @dataclass(frozen=True)
 class RegistrationOptions:
-    """Settings of :func:`ralpmr.register.fuzzy.register_surface`.
+    """Settings of :func:`ralpmr.register.fuzzy.register_surface`, one object per stage."""
 
-    Attributes
-    ----------
-    central_fraction
-        Share of the image area, centred, whose points the fuzzy levels use (with pixels or K).
-    inlier_threshold_mm
-        Residual under which a data point is an inlier and a visible model point covered.
-    seed
-        Seed of the random subsampling.
-    schedule, objective, polish, context, nonrigid, confidence, acceptance
-        The stages' settings.
-    """
-
-    central_fraction: float = DEFAULT_CENTRAL_FRACTION
-    inlier_threshold_mm: float = INLIER_THRESHOLD_MM
-    seed: int = 0
+    central_fraction: float = DEFAULT_CENTRAL_FRACTION  # share of the image area, centred, the fuzzy levels use
+    inlier_threshold_mm: float = INLIER_THRESHOLD_MM  # a data point nearer is an inlier, a visible model point covered
+    seed: int = 0  # of the random subsampling
     schedule: ScheduleOptions = field(default_factory=ScheduleOptions)
     objective: ObjectiveOptions = field(default_factory=ObjectiveOptions)
     polish: PolishOptions = field(default_factory=PolishOptions)

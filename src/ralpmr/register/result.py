@@ -17,10 +17,9 @@ INLIER_THRESHOLD_MM = 3.0
 
 
 def residual_summary(residuals_mm, inlier_threshold_mm: float = INLIER_THRESHOLD_MM) -> dict:
-    """``mean/median/p95_residual_mm`` of the inliers and the ``inlier_fraction`` of all points.
+    """``mean/median/p95_residual_mm`` of the inliers (NaN without) and the ``inlier_fraction`` of all points.
 
-    The one definition every registration, re-scoring and manual correction reports (NaN
-    statistics without inliers).
+    The one definition every registration, re-scoring and manual correction reports.
     """
     r = np.abs(np.asarray(residuals_mm, dtype=float).reshape(-1))
     r = r[np.isfinite(r)]
@@ -36,29 +35,13 @@ def residual_summary(residuals_mm, inlier_threshold_mm: float = INLIER_THRESHOLD
 
 @dataclass
 class RegistrationResult:
-    """Result of :func:`ralpmr.register.register_surface`.
+    """Result of :func:`ralpmr.register.register_surface` (``T_mri_to_camera``: LPS mm → left camera mm).
 
-    Attributes
-    ----------
-    status, reason
-        ``"ok"`` or ``"failed"`` (the best pose is kept for diagnostics, not to be overlaid), and
-        why in one line.
-    T_mri_to_camera
-        4x4, patient LPS mm → left camera mm (rigid, or similarity when asked).
-    mean_residual_mm, median_residual_mm, p95_residual_mm, inlier_fraction
-        Inlier distances of the data to the registered surface, and the inliers' share.
-    coverage
-        Share of the visible model points in the data's footprint with data within the threshold.
-    seconds, n_data_used, n_dropped_nan, n_starts, converged, scale
-        Wall time; data points used and dropped as non-finite; starts; convergence; the scale.
-    residuals_mm
-        Per data point distance (for a histogram; in JSON only when asked).
-    extras
-        Diagnostics (per level, the prediction's parts, timings).
-    confidence, predicted_tre_mm, predicted_rotation_deg
-        Probability of a target error under 2 mm and the predicted (≈ 90 %) errors, or None.
-    nonrigid
-        The optional :class:`~.nonrigid.NonRigidResult`; ``T_mri_to_camera`` stays rigid.
+    *status* is ``"ok"`` or ``"failed"`` (the best pose kept for diagnostics, not to be overlaid), *reason* why in
+    one line.  The residual figures are :func:`residual_summary`'s; *coverage* is the share of the visible model
+    points in the data's footprint with data within the threshold; *extras* the diagnostics; *confidence* the
+    probability of a target error under 2 mm beside the predicted (≈ 90 %) errors, or None; *nonrigid* the optional
+    :class:`~.nonrigid.NonRigidResult` (``T_mri_to_camera`` stays rigid).
     """
 
     status: str
@@ -86,12 +69,15 @@ class RegistrationResult:
     def ok(self) -> bool:
         return self.status == "ok"
 
+    def fail(self, why: str) -> None:
+        """Mark the result failed, *why* first among its reasons."""
+        self.status, self.reason = "failed", why + ("; " + self.reason if self.reason else "")
+
     def to_dict(self, include_residuals: bool = False) -> dict:
         """JSON-ready dictionary (non-finite numbers as None)."""
 
         def num(v):
-            v = float(v)
-            return v if np.isfinite(v) else None
+            return None if v is None or not np.isfinite(v) else float(v)
 
         out = {
             "status": self.status,
@@ -108,9 +94,9 @@ class RegistrationResult:
             "scale": num(self.scale),
             "n_starts": int(self.n_starts),
             "converged": bool(self.converged),
-            "confidence": None if self.confidence is None else num(self.confidence),
-            "predicted_tre_mm": None if self.predicted_tre_mm is None else num(self.predicted_tre_mm),
-            "predicted_rotation_deg": None if self.predicted_rotation_deg is None else num(self.predicted_rotation_deg),
+            "confidence": num(self.confidence),
+            "predicted_tre_mm": num(self.predicted_tre_mm),
+            "predicted_rotation_deg": num(self.predicted_rotation_deg),
             "method": "fuzzy-correspondence proximity + coverage, LM coarse-to-fine",
         }
         if self.extras:

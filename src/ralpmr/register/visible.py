@@ -1,11 +1,9 @@
 """Registration of a surgical view: only the tissue that is seen, every structure that is seen.
 
-:func:`register_view`, called by the capture between the reconstruction and the scene, keeps the
-masked pixels (instruments, fat, speculars, blood, smoke) and the points in front of the tissue
-next to an instrument out of the fit, fails a view with (almost) no tissue before any fit,
-registers the prostate with the other visible pre-op structures as context and the tumour as the
-target, and fails a pose whose prostate meets the stereo surface over less than
-``min_prostate_fraction`` of the image (``docs/registration.md``, "Surgical views").
+:func:`register_view` (the capture's, between the reconstruction and the scene) keeps masked pixels and the tissue
+next to an instrument out of the fit, fails a view with (almost) no tissue before any fit, registers the prostate
+with the other visible structures as context and the tumour as target, and fails a pose whose prostate meets the
+stereo surface over less than ``min_prostate_fraction`` of the image (``docs/registration.md``, "Surgical views").
 """
 
 from __future__ import annotations
@@ -16,9 +14,9 @@ from functools import partial
 import numpy as np
 
 from ..transforms import rotation_angle_deg
-from ._cloud import ModelIndex
+from ._cloud import ModelIndex, surface_residuals
 from ._prepare import ModelMemo
-from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, surface_residuals, warm_memo
+from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, warm_memo
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
 
 #: Pre-op structures used as context when their points exist (visible at the prostate in RALP).
@@ -27,40 +25,18 @@ VISIBLE_STRUCTURES = CONTEXT_ORGANS
 
 @dataclass
 class ViewOptions:
-    """Settings of :func:`register_view`.
+    """Settings of :func:`register_view`."""
 
-    Attributes
-    ----------
-    min_prostate_fraction, not_visible_fraction
-        Share of the image the registered prostate must meet; below *not_visible_fraction* of
-        tissue (or of prostate) the prostate is "not visible".
-    context, context_max_change_deg, context_max_change_mm
-        Use the visible pre-op structures (:data:`VISIBLE_STRUCTURES`), and how far their stage may
-        move the prostate's pose (they pin the roll a partial view leaves loose).
-    deformed_radius_mm
-        Tissue within this distance of the tissue under an instrument tip is left out of the
-        reported (local) fit: an instrument deforms it (0: keep it).
-    contact_ring_px, jaw_mm
-        Radius (px at 1280 px width) of the tissue whose depth gives the tissue under a tip; the
-        distal length of an instrument that may hold tissue.
-    max_refit_change_deg
-        With deformed tissue left out, the largest rotation between the fit to all the tissue and
-        the reported one.
-    first_fit_hops
-        Basin hops of that first fit; its restarts only move its pose (``hops_only``): none
-        runs after its last hop, and it predicts nothing.
-    """
-
-    min_prostate_fraction: float = 0.10
-    not_visible_fraction: float = 0.02
-    context: bool = True
-    context_max_change_deg: float = 25.0
+    min_prostate_fraction: float = 0.10  # share of the image the registered prostate must meet
+    not_visible_fraction: float = 0.02  # below this share of tissue (or prostate): "not visible"
+    context: bool = True  # use the visible pre-op structures (VISIBLE_STRUCTURES)
+    context_max_change_deg: float = 25.0  # how far their stage may move the pose (they pin a partial view's roll)
     context_max_change_mm: float = 10.0
-    deformed_radius_mm: float = 10.0
-    contact_ring_px: float = 80.0
-    jaw_mm: float = 12.0
-    max_refit_change_deg: float = 5.0
-    first_fit_hops: int = 1
+    deformed_radius_mm: float = 10.0  # tissue this near the tissue under a tip is left out of the local fit (0: kept)
+    contact_ring_px: float = 80.0  # radius (px at 1280 px width) of the tissue whose depth is a tip's
+    jaw_mm: float = 12.0  # distal length of an instrument that may hold tissue
+    max_refit_change_deg: float = 5.0  # largest turn between the fit to all the tissue and the local one
+    first_fit_hops: int = 1  # basin hops of that first fit (hops_only: its pose only starts the local fit)
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -83,24 +59,11 @@ def tissue_under_tips(
     spacing_mm: float = 2.0,
     ring_px: float = 80.0,
 ) -> np.ndarray:
-    """The tissue the instruments' jaws may hold: points on the tissue surface behind their distal parts.
+    """The tissue the jaws may hold: ``(M, 3)`` camera mm, one tip per instrument first, then distal samples.
 
-    The jaws' lines of sight at the median depth of the tissue within *ring_px* of the tip (the
-    nearest 20 points when fewer), over the last *jaw_mm* of each instrument, every *spacing_mm*.
-
-    Parameters
-    ----------
-    points, pixels
-        The tissue's stereo points (camera mm) and their left-image pixels.
-    ends
-        :func:`ralpmr.stereo.segment.instrument_ends` of the instrument mask.
-    K
-        Left camera matrix.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(M, 3)`` camera mm, one tip per instrument first, then the distal samples.
+    Along the jaws' lines of sight (the last *jaw_mm* of each instrument in
+    :func:`ralpmr.stereo.segment.instrument_ends`, every *spacing_mm*) at the median depth of the tissue *points*
+    (camera mm, left-image *pixels*) within *ring_px* of the tip (the nearest 20 when fewer).
     """
     pts = np.asarray(points, float).reshape(-1, 3)
     px = np.asarray(pixels, float).reshape(-1, 2)
@@ -206,8 +169,7 @@ def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo
             f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
             f"(< {100 * vo.min_prostate_fraction:g} %)"
         )
-    result.reason = why + ("; " + result.reason if result.reason else "")
-    result.status = "failed"
+    result.fail(why)
 
 
 def _not_visible(tissue_fraction: float) -> RegistrationResult:
@@ -223,8 +185,8 @@ def _not_visible(tissue_fraction: float) -> RegistrationResult:
 def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
-    The global search needs all the tissue; the local fit and the prediction use only what is not
-    deformed.  A pose that turns by more than ``vo.max_refit_change_deg`` between them fails.
+    The global search needs all the tissue, the local fit and the prediction only what is not deformed; a pose that
+    turns by more than ``vo.max_refit_change_deg`` between them fails.
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
@@ -254,7 +216,7 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
             f"pose turns {change:.1f}° when the tissue near the instruments is left out "
             f"(> {vo.max_refit_change_deg:g}°): it depends on tissue they may have deformed"
         )
-        result.status, result.reason = "failed", why + ("; " + result.reason if result.reason else "")
+        result.fail(why)
     return result
 
 
@@ -277,29 +239,25 @@ def register_view(
     view_options: ViewOptions | None = None,
     memo: ModelMemo | None = None,
 ) -> tuple[RegistrationResult, dict]:
-    """Register the pre-op prostate to the tissue a surgical view shows.
+    """Register the pre-op prostate (LPS mm, outward normals) to the tissue a surgical view shows.
 
     Parameters
     ----------
-    model_points, model_normals
-        Pre-op prostate surface and outward normals (LPS mm).
     points, pixels, image_size, K
         Stereo points (left camera mm), their left-image pixels, ``(w, h)``, the left camera matrix.
     excluded, instrument
         ``(H, W)`` boolean masks: pixels kept out of the fit, and the instruments (None: no masking).
-    context_points, context_normals, target_mri
-        The other visible structures (LPS mm) or None; the tumour centroid.
-    step_px
-        The reconstruction grid's spacing (px).
+    context_points, context_normals, target_mri, step_px
+        The other visible structures (LPS mm) or None; the tumour centroid; the reconstruction grid's spacing (px).
     reconstruction_flags, options, view_options, memo
         As for :func:`~.fuzzy.register_surface`; :class:`ViewOptions`.
 
     Returns
     -------
     (RegistrationResult, dict)
-        The result and the view's figures: ``n_points``, ``n_masked``, ``n_deformed``,
-        ``tissue_fraction``, ``prostate_fraction``, ``instrument_contacts``, and per point ``keep``
-        (fitted) and ``deformed`` (near a contact: seen, not fitted).
+        The result and the view's figures: ``n_points``, ``n_masked``, ``n_deformed``, ``tissue_fraction``,
+        ``prostate_fraction``, ``instrument_contacts``, and per point ``keep`` (fitted) and ``deformed`` (near a
+        contact: seen, not fitted).
     """
     from ..stereo.segment import instrument_ends
 
@@ -335,6 +293,3 @@ def register_view(
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
     _visibility_verdict(result, share, vo)
     return result, info
-
-
-__all__ = ["VISIBLE_STRUCTURES", "ViewOptions", "deformed_region", "register_view", "tissue_under_tips", "warm_view"]
