@@ -14,46 +14,32 @@ from ._cloud import estimate_normals, robust_extent, voxel_downsample
 from ._objective import Footprint
 from .options import RegistrationOptions
 from .prior import select_central_region
-from .result import RegistrationResult
+from .result import RegistrationResult, failed_result
 
 log = get_logger("register")
 
 
 @dataclass
 class Problem:
-    """The cleaned registration problem (see :func:`prepare`).
+    """The cleaned registration problem (see :func:`prepare`)."""
 
-    Attributes
-    ----------
-    m, n
-        Model points and outward unit normals (LPS mm), finite, at most 1 mm dense.
-    d, d_wide
-        Data points (camera mm) of the central region, and all the front data.
-    cp, cn
-        Context structures' points and normals, or None.
-    footprint, n_nan, n_used, rng
-        The data's image footprint; data rows dropped as non-finite and used in the region; the
-        generator of the subsampling (its draws are in a fixed order).
-    """
-
-    m: np.ndarray
+    m: np.ndarray  # model points and outward unit normals (LPS mm), finite, at most 1 mm dense
     n: np.ndarray
-    d: np.ndarray
-    d_wide: np.ndarray
-    cp: np.ndarray | None
+    d: np.ndarray  # data points (camera mm) of the central region
+    d_wide: np.ndarray  # all the front data
+    cp: np.ndarray | None  # context structures' points and normals, or None
     cn: np.ndarray | None
     footprint: Footprint
-    n_nan: int
-    n_used: int
-    rng: np.random.Generator
+    n_nan: int  # data rows dropped as non-finite
+    n_used: int  # data rows in the region
+    rng: np.random.Generator  # of the subsampling (its draws are in a fixed order)
 
 
 class ModelMemo:
-    """The pre-op-only work of the registrations of one pre-op, done once and kept with it.
+    """The pre-op-only work of the registrations of one pre-op, done once, kept with it (``Preop.registration_memo``).
 
-    ``ralpmr serve`` and the pipeline keep one per loaded pre-op (``Preop.registration_memo``).  An
-    entry is used only while its inputs equal the arrays it was built from, so a wrong memo costs
-    time, never correctness.  Thread-safe; the values are read-only.
+    An entry is used only while its inputs equal the arrays it was built from, so a wrong memo costs time, never
+    correctness.  Thread-safe; the values are read-only.
     """
 
     def __init__(self) -> None:
@@ -94,14 +80,7 @@ def read_only(*arrays):
 
 
 def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
-    return RegistrationResult(
-        status="failed",
-        reason=reason,
-        T_mri_to_camera=np.asarray(T, dtype=float),
-        seconds=time.perf_counter() - t0,
-        confidence=0.0,
-        **kw,
-    )
+    return failed_result(reason, T, seconds=time.perf_counter() - t0, **kw)
 
 
 def _clean_data(data_points, data_pixels):
@@ -209,8 +188,8 @@ def prepare(
 ) -> Problem | RegistrationResult:
     """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
 
-    *view* is ``(data_pixels, image_size, K)`` and *context* ``(context_points, context_normals)``,
-    any of them None; the rest as for :func:`~.fuzzy.register_surface`; *t0* the start time.
+    *view* is ``(data_pixels, image_size, K)``, *context* ``(context_points, context_normals)``, any of them None;
+    the rest as for :func:`~.fuzzy.register_surface`; *t0* the start time.
     """
     data_pixels, image_size, K = view
     context_points, context_normals = context

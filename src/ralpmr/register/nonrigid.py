@@ -1,10 +1,8 @@
 """Small non-rigid refinement after the rigid registration: a smooth normal displacement field.
 
-The model's surface moves along its normals by ``u(x) = clip(Σ_c a_c exp(−|x − c|² / 2w²),
-±u_max)``, Gaussian basis functions on farthest-point control points (LPS mm), fitted by
-Tukey-weighted ridge least squares to the stereo points' point-to-plane residuals, re-paired a
-few times.  Controls without data keep (almost) no displacement.  The rigid transform is never
-changed (``docs/registration.md``, "Non-rigid refinement").
+The surface moves along its normals by ``u(x) = clip(Σ_c a_c exp(−|x − c|² / 2w²), ±u_max)`` on farthest-point
+control points (LPS mm), fitted by Tukey-weighted ridge least squares to the point-to-plane residuals, re-paired a
+few times; the rigid transform is never changed (``docs/registration.md``, "Non-rigid refinement").
 """
 
 from __future__ import annotations
@@ -16,22 +14,12 @@ from scipy.spatial import cKDTree
 
 from ._step import tukey_weights
 
-__all__ = ["NonRigidResult", "farthest_point_sample", "refine_nonrigid"]
-
 
 @dataclass
 class NonRigidResult:
-    """A normal displacement field on the model (LPS mm) and what it bought.
+    """A normal displacement field on the model (LPS mm) and the paired data's mean inlier residual before and after.
 
-    Attributes
-    ----------
-    control_points, weights, width_mm, max_displacement_mm
-        The basis centres and weights (mm), their width and the displacement bound.
-    mean_residual_before_mm, mean_residual_after_mm, n_data
-        Mean inlier point-to-plane distance of the paired data at the rigid pose and deformed; the
-        pairs of the last iteration.
-    surface_camera, normals_camera
-        The deformed surface in the left camera (mm), when the registration filled it in.
+    *surface_camera*, *normals_camera*: the deformed surface in the left camera (mm), when the registration fills it.
     """
 
     control_points: np.ndarray
@@ -157,15 +145,12 @@ def refine_nonrigid(
 
     Parameters
     ----------
-    T
-        Rigid ``T_mri_to_camera``.
-    model_points, model_normals
-        ``(N, 3)`` model surface and outward unit normals, LPS mm (~1 mm sampling).
+    T, model_points, model_normals
+        Rigid ``T_mri_to_camera``; ``(N, 3)`` model surface and outward unit normals, LPS mm (~1 mm sampling).
     data_points, data_weights
         ``(M, 3)`` stereo points (left camera mm) and optional weights (voxel counts).
     n_controls, width_mm, regularisation, max_displacement_mm
-        Basis functions and their width; ridge weight relative to the normal equations' mean
-        diagonal; the displacement bound.
+        Basis functions and their width; ridge weight relative to the normal equations' mean diagonal; the bound.
     kernel_mm, iterations, inlier_threshold_mm
         Tukey width; re-pairings; the residual under which a point counts in the before/after figures.
     """

@@ -1,9 +1,7 @@
 """The deformation under the instruments estimated with the pose: nuisance parameters of the final fit.
 
-:func:`fit_pose_with_retractions` adds, per group of contacts, a Gaussian displacement field (its
-3D displacement at the centre, fixed width) to the 6 rigid parameters and solves them by damped
-Gauss–Newton on the confidence's Tukey point-to-plane residuals; :func:`marginal_rigid_information`
-is the rigid information with the fields marginalised.
+Per group of contacts, a Gaussian displacement field (its 3D displacement at the centre, fixed width) joins the 6
+rigid parameters, solved by damped Gauss–Newton on the confidence's Tukey point-to-plane residuals.
 """
 
 from __future__ import annotations
@@ -55,21 +53,17 @@ def fit_pose_with_retractions(
 
     Parameters
     ----------
-    T
-        Start ``T_mri_to_camera``.
-    pairs
-        ``pairs(T) -> (y, n, r)``: camera-frame model points, normals and signed residuals at *T*.
-    contacts
-        ``(K, 3)`` camera mm, the tissue under the jaws.
+    T, pairs, contacts
+        Start ``T_mri_to_camera``; ``pairs(T) -> (y, n, r)``, the camera-frame model points, normals and signed
+        residuals at *T*; ``(K, 3)`` camera mm, the tissue under the jaws.
     kernel_mm, width_mm, prior_mm
         Tukey width; a field's width and the prior SD of its displacement.
 
     Returns
     -------
     dict or None
-        ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid
-        first), ``residuals`` (weighted-in, fields applied), ``centre``, ``converged``; None with
-        too few pairs or no contacts.
+        ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid first),
+        ``residuals`` (weighted-in, fields applied), ``centre``, ``converged``; None with too few pairs or contacts.
     """
     centres = contact_centres(contacts, merge_mm=width_mm)
     if not len(centres):
@@ -103,15 +97,7 @@ def fit_pose_with_retractions(
         return None
     J, r_c, w, c = system
     H = (J * w[:, None]).T @ J
-    return {
-        "T": T,
-        "amplitudes_mm": amp,
-        "centres": centres,
-        "H": H,
-        "residuals": r_c[w > 0],
-        "centre": c,
-        "converged": converged,
-    }
+    return dict(T=T, amplitudes_mm=amp, centres=centres, H=H, residuals=r_c[w > 0], centre=c, converged=converged)
 
 
 def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
@@ -120,6 +106,3 @@ def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
     if not Hnn.size:
         return Hrr
     return Hrr - Hrn @ np.linalg.solve(Hnn, Hrn.T)
-
-
-__all__ = ["contact_centres", "fit_pose_with_retractions", "marginal_rigid_information"]

@@ -1,9 +1,8 @@
-"""Point-based registration of paired 3D points (fiducials, landmarks, probed corners).
+"""Point-based registration of paired 3D points (fiducials, landmarks, probed corners; ``docs/landmarks.md``).
 
-The closed-form least-squares rigid or similarity transform (Arun et al. 1987, with Umeyama's
-1991 fix against reflections), the fiducial and target registration errors (Fitzpatrick, West &
-Maurer 1998), and the detection of bad picks among the pairs (``docs/landmarks.md``).  Points are
-``(N, 3)`` mm; transforms 4x4 ``T_source_to_target``.
+The closed-form least-squares rigid or similarity fit (Arun et al. 1987, with Umeyama's 1991 fix against
+reflections), the fiducial and target registration errors (Fitzpatrick, West & Maurer 1998) and the detection of
+bad picks.  Points are ``(N, 3)`` mm; transforms 4x4 ``T_source_to_target``.
 """
 
 from __future__ import annotations
@@ -55,13 +54,7 @@ def _is_degenerate(points: np.ndarray, ratio: float = COLLINEAR_RATIO) -> bool:
 
 
 def check_configuration(points: np.ndarray, name: str = "points", *, path=None) -> None:
-    """Refuse point sets that cannot determine a rigid transform.
-
-    Raises
-    ------
-    InputDataError
-        Fewer than 3 points, or the points (nearly) on one line; the message names *name* and *path*.
-    """
+    """Raise :class:`InputDataError` naming *name* and *path* for fewer than 3 points or points (nearly) on a line."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(pts) < 3:
         raise InputDataError(f"{name}: need at least 3 point pairs for a registration, got {len(pts)}", path=path)
@@ -75,11 +68,7 @@ def check_configuration(points: np.ndarray, name: str = "points", *, path=None) 
 
 
 def fit_transform(source, target, *, similarity: bool = False, weights=None) -> np.ndarray:
-    """Least-squares rigid (or, with *similarity*, similarity) transform taking *source* onto *target*.
-
-    Minimises ``Σ w_i ||s R source_i + t − target_i||²`` in closed form; the rotation is always
-    proper.  Returns the 4x4 ``T_source_to_target``.
-    """
+    """``T_source_to_target`` minimising ``Σ w_i ||s R source_i + t − target_i||²`` (s = 1 unless *similarity*)."""
     src, dst = _paired(source, target)
     if len(src) < 3:
         raise InputDataError(f"need at least 3 point pairs for a registration, got {len(src)}")
@@ -114,32 +103,17 @@ def transform_scale(T: np.ndarray) -> float:
 
 
 def fle_from_fre(fre_rms: float, n: int) -> float:
-    """The RMS (3D) fiducial localisation error from the RMS FRE of a rigid fit of *n* fiducials.
-
-    ``<FRE²> ≈ (1 − 2/N) <FLE²>`` (Fitzpatrick et al. 1998); NaN for ``n ≤ 2``.
-    """
+    """RMS (3D) FLE from the RMS FRE of a rigid fit of *n* fiducials, ``<FRE²> ≈ (1 − 2/N) <FLE²>``; NaN for n ≤ 2."""
     if n <= 2:
         return float("nan")
     return float(fre_rms) * float(np.sqrt(n / (n - 2.0)))
 
 
 def expected_tre(fiducials, target, fle_rms: float) -> np.ndarray | float:
-    """Expected RMS target registration error at *target* (Fitzpatrick et al. 1998).
+    """Expected RMS TRE (mm) at a ``(3,)`` *target* or ``(M, 3)`` targets of ``(N, 3)`` fiducials with RMS FLE.
 
-    ``TRE²(r) ≈ FLE²/N · (1 + 1/3 Σ_k d_k² / f_k²)``: ``d_k`` the target's distance from the k-th
-    principal axis of the fiducials, ``f_k`` the fiducials' RMS distance from it.
-
-    Parameters
-    ----------
-    fiducials, target
-        ``(N, 3)`` fiducials and a ``(3,)`` target or ``(M, 3)`` targets, in one frame.
-    fle_rms
-        RMS (3D) fiducial localisation error, mm.
-
-    Returns
-    -------
-    float or numpy.ndarray
-        The expected RMS TRE (mm) per target.
+    ``TRE²(r) ≈ FLE²/N · (1 + 1/3 Σ_k d_k² / f_k²)`` (Fitzpatrick et al. 1998): ``d_k`` the target's distance from
+    the k-th principal axis of the fiducials, ``f_k`` the fiducials' RMS distance from it.
     """
     fid = np.asarray(fiducials, dtype=float).reshape(-1, 3)
     n = len(fid)
@@ -163,17 +137,7 @@ def expected_tre(fiducials, target, fle_rms: float) -> np.ndarray | float:
 
 @dataclass
 class PointRegistration:
-    """Result of :func:`register_points`.
-
-    Attributes
-    ----------
-    T
-        ``T_source_to_target`` fitted to the inliers.
-    residuals_mm, inliers
-        ``(N,)`` distance of every pair under ``T``, and the pairs used.
-    fre_rms_mm, fle_mm, scale
-        RMS inlier residual, the FLE it implies, the isotropic scale (1 when rigid).
-    """
+    """Result of :func:`register_points`: *T* fitted to the *inliers*, every pair's residual, FRE, FLE and scale."""
 
     T: np.ndarray
     residuals_mm: np.ndarray
@@ -232,10 +196,9 @@ def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
 
 
 def _prediction_errors(src, dst, inliers, similarity):
-    """Each pair's miss when predicted by a fit of the other inliers, and the miss to expect.
+    """Each pair's miss when predicted by a fit of the other inliers, and the miss to expect, ``sqrt(FLE² + TRE²)``.
 
-    The expected miss is ``sqrt(FLE² + TRE²)`` of the fit without the pair: predicting a pair
-    rather than fitting it keeps a high-leverage good pair from looking bad and a bad one from hiding.
+    Predicting a pair rather than fitting it keeps a high-leverage good pair from looking bad and a bad one from hiding.
     """
     n = len(src)
     miss = np.empty(n)
@@ -246,10 +209,8 @@ def _prediction_errors(src, dst, inliers, similarity):
         if others.sum() < 4 or _is_degenerate(src[others]):
             miss[i], expected[i] = 0.0, np.inf  # too few others to judge pair i by
             continue
-        T = fit_transform(src[others], dst[others], similarity=similarity)
+        T, fle = _fit_fle(src, dst, others, similarity)
         miss[i] = residuals(T, src[i : i + 1], dst[i : i + 1])[0]
-        r = residuals(T, src[others], dst[others])
-        fle = fle_from_fre(float(np.sqrt(np.mean(r**2))), int(others.sum()))
         expected[i] = np.hypot(fle, expected_tre(src[others], src[i], fle))
     return miss, expected
 
@@ -273,10 +234,11 @@ def _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm):
     return inliers
 
 
-def _fle_of(src, dst, inliers, similarity) -> float:
+def _fit_fle(src, dst, inliers, similarity) -> tuple[np.ndarray, float]:
+    """The fit to the *inliers* and the FLE its residuals imply."""
     T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
     r = residuals(T, src[inliers], dst[inliers])
-    return fle_from_fre(float(np.sqrt(np.mean(r**2))), int(inliers.sum()))
+    return T, fle_from_fre(float(np.sqrt(np.mean(r**2))), int(inliers.sum()))
 
 
 def _loo_inliers(src, dst, similarity, min_outlier_mm):
@@ -310,7 +272,7 @@ def _select_inliers(src, dst, similarity, outliers: str, min_outlier_mm, max_tri
         inliers = lmeds
         if loo.sum() > lmeds.sum():
             floor = min_outlier_mm / OUTLIER_FACTOR
-            fle = [max(floor, _fle_of(src, dst, m, similarity)) for m in (loo, lmeds)]
+            fle = [max(floor, _fit_fle(src, dst, m, similarity)[1]) for m in (loo, lmeds)]
             if fle[0] <= 3.0 * fle[1]:
                 inliers = loo
     else:
@@ -331,28 +293,14 @@ def register_points(
     max_trials: int = 2000,
     seed: int = 0,
 ) -> PointRegistration:
-    """Register paired points, finding and leaving out pairs with a bad pick.
+    """Register paired points ``(N, 3)`` (e.g. MRI LPS mm and left-camera mm), leaving out pairs with a bad pick.
 
-    Parameters
-    ----------
-    source, target
-        ``(N, 3)`` paired points (e.g. MRI LPS mm and left-camera mm).
-    similarity
-        Also fit an isotropic scale.
-    outliers
-        A pair is judged by how far a fit of the other inliers misses it, against
-        ``max(min_outlier_mm, 3 · sqrt(FLE² + TRE²))``.  ``"loo"``: from all pairs, drop the worst
-        predicted while it misses; ``"ransac"``: least median of squares over minimal triples (at
-        most *max_trials*, drawn with *seed*), grown and pruned by the same test, or the ``"loo"``
-        set when larger and consistent; ``"none"``: every pair.  Needs 5 pairs (else all are used
-        and a note says so).
-    min_outlier_mm
-        A pair is never an outlier for missing by less than this.
-
-    Raises
-    ------
-    InputDataError
-        Fewer than 3 pairs, mismatched lengths, non-finite values or collinear points.
+    A pair is judged by how far a fit of the other inliers misses it, against ``max(min_outlier_mm, 3 ·
+    sqrt(FLE² + TRE²))``.  *outliers* ``"loo"``: from all pairs, drop the worst predicted while it misses;
+    ``"ransac"``: least median of squares over minimal triples (at most *max_trials*, drawn with *seed*), grown and
+    pruned by the same test, or the ``"loo"`` set when larger and consistent; ``"none"``: every pair.  Needs 5 pairs
+    (else all are used and a note says so).  Raises :class:`InputDataError` for fewer than 3 pairs, mismatched
+    lengths, non-finite values or collinear points.
     """
     src, dst = _paired(source, target)
     check_configuration(src, "source points")
@@ -385,11 +333,9 @@ def spread_mm(points) -> float:
 def check_units(
     source, target, source_name: str = "source", target_name: str = "target", *, path=None, max_ratio: float = 5.0
 ) -> float:
-    """Refuse paired point sets given in different units (e.g. metres against mm).
+    """``spread(target) / spread(source)``, refused (the likely units named) beyond *max_ratio* either way.
 
-    The same anatomy or board has the same spread on both sides: returns ``spread(target) /
-    spread(source)``, and raises :class:`InputDataError` (with the likely units) beyond *max_ratio*
-    either way.
+    The same anatomy or board has the same spread in both frames.
     """
     s_src, s_dst = spread_mm(source), spread_mm(target)
     if s_src <= 0 or s_dst <= 0:

@@ -1,9 +1,7 @@
 """Scene-prior start poses and the central-region selection.
 
-The RALP view prior (``docs/coordinates.md``): the camera looks posteriorly at the prostate, apex
-at the top of the image, :data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`.  The translation comes
-from the data: the centre of the model's camera-facing part goes on the data's centre, then the
-model moves along the line of sight until its front surface meets the data.
+The RALP view prior (``docs/coordinates.md``): the camera looks posteriorly at the prostate, apex at the top of the
+image (:data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`); the translation comes from the data.
 """
 
 from __future__ import annotations
@@ -12,8 +10,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ..projection import project_points  # noqa: F401  (re-exported: ralpmr.register.project_points)
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
+from ..projection import project_points
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
 
 #: Default share of the image area kept around the centre (the RALP paper's "central 40 %").
 DEFAULT_CENTRAL_FRACTION = 0.4
@@ -22,10 +20,7 @@ DEFAULT_CENTRAL_FRACTION = 0.4
 def central_region_mask(
     pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION
 ) -> np.ndarray:
-    """Pixels ``(N, 2)`` inside the centred window of the image's aspect covering *fraction* of its area.
-
-    *image_size* is ``(width, height)``; each side of the window is ``sqrt(fraction)`` of the image's.
-    """
+    """Pixels ``(N, 2)`` inside the centred window of the image's aspect covering *fraction* of its ``(w, h)``."""
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"central-region fraction must be in (0, 1], got {fraction}")
     w, h = float(image_size[0]), float(image_size[1])
@@ -46,8 +41,8 @@ def select_central_region(
 ) -> np.ndarray:
     """Mask of the data points seen in the central part of the left image.
 
-    From *pixels*, else from *points_cam* projected with *K*; every point without either or with
-    ``fraction >= 1``.  A missing *image_size* is twice the principal point.
+    From *pixels*, else from *points_cam* projected with *K*; every point without either or with ``fraction >= 1``.
+    A missing *image_size* is twice the principal point.
     """
     n = len(points_cam)
     if fraction >= 1.0 or (pixels is None and K is None):
@@ -85,8 +80,8 @@ def initial_transform(
 ) -> np.ndarray:
     """``T_mri_to_camera`` with rotation *R* (default: the RALP view prior) and the translation from the data.
 
-    The centre of the model's camera-facing part goes on the data's robust centre, then the front
-    surface is shifted along the optical axis onto the data (median depth difference).
+    The centre of the model's camera-facing part goes on the data's robust centre, then the front surface is
+    shifted along the optical axis onto the data (median depth difference).
     """
     R = R_LPS_TO_CAMERA_PRIOR if R is None else np.asarray(R, dtype=float)[:3, :3]
     m = np.asarray(model_points, dtype=float)
@@ -147,7 +142,5 @@ def transform_errors(T_est: np.ndarray, T_true: np.ndarray, point_mri: np.ndarra
     """(rotation error in degrees, translation error in mm at *point_mri*) of *T_est* against *T_true*."""
     Ra = T_est[:3, :3] / np.cbrt(np.linalg.det(T_est[:3, :3]))
     Rb = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
-    c = np.clip((np.trace(Ra @ Rb.T) - 1.0) / 2.0, -1.0, 1.0)
     p = np.asarray(point_mri, dtype=float).reshape(1, 3)
-    dt = np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p))
-    return float(np.degrees(np.arccos(c))), float(dt)
+    return rotation_angle_deg(Ra, Rb), float(np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p)))

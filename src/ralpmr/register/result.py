@@ -33,6 +33,11 @@ def residual_summary(residuals_mm, inlier_threshold_mm: float = INLIER_THRESHOLD
     }
 
 
+def failed_result(reason: str, T, **fields) -> RegistrationResult:
+    """A failed result (confidence 0) that keeps the pose *T* for diagnostics."""
+    return RegistrationResult("failed", reason, np.asarray(T, dtype=float), confidence=0.0, **fields)
+
+
 @dataclass
 class RegistrationResult:
     """Result of :func:`ralpmr.register.register_surface` (``T_mri_to_camera``: LPS mm → left camera mm).

@@ -17,7 +17,7 @@ from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex, surface_residuals
 from ._prepare import ModelMemo
 from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, warm_memo
-from .result import INLIER_THRESHOLD_MM, RegistrationResult
+from .result import INLIER_THRESHOLD_MM, RegistrationResult, failed_result
 
 #: Pre-op structures used as context when their points exist (visible at the prostate in RALP).
 VISIBLE_STRUCTURES = CONTEXT_ORGANS
@@ -173,12 +173,10 @@ def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo
 
 
 def _not_visible(tissue_fraction: float) -> RegistrationResult:
-    return RegistrationResult(
-        status="failed",
-        T_mri_to_camera=np.eye(4),
-        confidence=0.0,
-        reason=f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image "
-        "shows tissue (the rest is instruments, fat or no stereo match)",
+    return failed_result(
+        f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image shows tissue "
+        "(the rest is instruments, fat or no stereo match)",
+        np.eye(4),
     )
 
 
