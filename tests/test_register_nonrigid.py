@@ -46,7 +46,9 @@ def test_undeformed_data_gives_almost_no_deformation(problem):
 def test_displacement_is_bounded(problem):
     P = problem
     d, _, _ = add_front_bump(P, height_mm=8.0)
-    nr = refine_nonrigid(P["T_true"], P["model_points"], P["model_normals"], d, max_displacement_mm=2.0)
+    nr = refine_nonrigid(
+        P["T_true"], P["model_points"], P["model_normals"], d, options=NonRigidOptions(max_displacement_mm=2.0)
+    )
     assert np.abs(nr.displacement_at(P["model_points"])).max() <= 2.0 + 1e-9
 
 
@@ -75,8 +77,13 @@ def test_register_surface_keeps_the_rigid_pose(problem):
     d, _, _ = add_front_bump(P)
     kw = dict(T_init=P["T_true"], data_pixels=P["data_pixels"], image_size=P["image_size"], K=P["K"])
     rigid = register_surface(P["model_points"], P["model_normals"], d, **kw)
-    both = register_surface(P["model_points"], P["model_normals"], d,
-                            options=RegistrationOptions(nonrigid=NonRigidOptions(enabled=True)), **kw)
+    both = register_surface(
+        P["model_points"],
+        P["model_normals"],
+        d,
+        options=RegistrationOptions(nonrigid=NonRigidOptions(enabled=True)),
+        **kw,
+    )
     assert rigid.ok and both.ok
     np.testing.assert_allclose(both.T_mri_to_camera, rigid.T_mri_to_camera)
     out = both.to_dict()

@@ -1,12 +1,8 @@
 """MRI → stereo-camera registration of the pre-op prostate (landmark-free; see ``docs/registration.md``).
 
-``register_surface`` registers pre-op surface points (patient LPS mm, with outward
-normals) to stereo points (left camera mm) with fuzzy correspondences, a proximity
-+ coverage objective and Levenberg–Marquardt coarse to fine, started from the RALP
-view prior.  Its settings are :class:`~ralpmr.register.options.RegistrationOptions`, one nested
-object per stage.  (Registering a case folder to a points PLY is
-:func:`ralpmr.pipeline.register_case.register_case_to_points`.)
-``refine_nonrigid`` optionally follows with a small smooth deformation of the surface.
+:func:`register_surface` registers pre-op surface points (LPS mm, outward normals) to stereo points (left camera mm)
+with fuzzy correspondences, coarse to fine from the RALP view prior; its settings are :class:`RegistrationOptions`,
+one nested object per stage.  :func:`refine_nonrigid` optionally follows with a small smooth deformation.
 """
 
 from ._cloud import surface_residuals, voxel_downsample

@@ -10,9 +10,8 @@ from scipy.spatial import cKDTree
 def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None, return_counts: bool = False):
     """Means of the points (and unit means of the normals) in each cubic voxel of side *voxel* mm.
 
-    Evens out the density as well as reducing it.  Returns ``points`` or ``(points, normals)``, with
-    the per-voxel counts appended when *return_counts* (the weights that keep a least-squares fit to
-    the means close to one on every point).
+    Returns ``points`` or ``(points, normals)``, with the per-voxel counts appended when *return_counts* (the
+    weights that keep a least-squares fit to the means close to one on every point).
     """
     p = np.asarray(points, dtype=float)
     counts: np.ndarray
@@ -81,12 +80,11 @@ def scale_of(T: np.ndarray) -> float:
 
 
 class NeighbourGrid:
-    """Approximate k-nearest neighbours by a lookup table on a regular grid.
+    """Approximate k-nearest neighbours from a lookup table on a regular grid (the objective asks hundreds of times).
 
-    Each cell holds the *k* points nearest its centre (from a KD-tree, filled when a query first
-    lands in it); a query returns them with their exact distances, ``inf`` farther than *margin* from
-    every point.  The neighbours are within a cell's half-diagonal of the true ones, which soft
-    correspondences do not notice, and the objective is evaluated hundreds of times.
+    Each cell holds the *k* points nearest its centre (from a KD-tree, when a query first lands in it); a query
+    returns them with exact distances, ``inf`` beyond *margin* of every point.  They are within a cell's
+    half-diagonal of the true ones, which soft correspondences do not notice.
     """
 
     def __init__(self, points: np.ndarray, cell: float, k: int, margin: float):
@@ -141,9 +139,9 @@ def surface_residuals(
 ) -> np.ndarray:
     """Distance (mm) of each data point to the registered model surface.
 
-    Point-to-plane to the nearest model point, or the plain distance more than 3 mm off the model's
-    edge.  With *below_mm* only residuals under it are computed (the others are ``inf``), by a tree
-    search bounded by ``hypot(below_mm, 3)``: much faster when most of the data is far from the model.
+    Point-to-plane to the nearest model point, or the plain distance more than 3 mm off the model's edge.  With
+    *below_mm* only residuals under it are computed (the others ``inf``), by a search bounded by
+    ``hypot(below_mm, 3)``: much faster when most of the data is far from the model.
     """
     s = scale_of(T)
     R = T[:3, :3] / s
@@ -166,11 +164,10 @@ def surface_residuals(
 
 
 class ModelIndex:
-    """A KD-tree of the model points behind an exact "near the model" gate.
+    """A KD-tree of the model points behind an exact "near the model" gate, about half the cost of the tree alone.
 
-    A coarse occupancy grid of the model, dilated by *reach*, sends to the tree only the queries
-    that can have a model point within the bound; the answers are exactly
-    ``cKDTree.query(q, k=1, distance_upper_bound=b)``'s for ``b ≤ reach``, at about half the cost.
+    A coarse occupancy grid of the model, dilated by *reach*, sends to the tree only the queries that can have a
+    model point within the bound: the answers are ``cKDTree.query(q, k=1, distance_upper_bound=b ≤ reach)``'s.
     """
 
     def __init__(self, points: np.ndarray, reach: float, cell: float = 2.0):
@@ -204,10 +201,7 @@ class ModelIndex:
 
 
 class ScaledIndex:
-    """A model's points at the scale last asked for, with their :class:`ModelIndex`.
-
-    Shared by the stages after the fuzzy levels; rebuilt only when the pose's scale changes.
-    """
+    """A model's points at the scale last asked for, with their :class:`ModelIndex` (rebuilt when the scale changes)."""
 
     def __init__(self, points: np.ndarray, reach: float):
         self.points = np.asarray(points, dtype=float)

@@ -24,11 +24,9 @@ def confidence_stage(
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
-    The prediction uses every structure the view holds (*structures*: the prostate's and context's
-    ``(normals, ScaledIndex)``).  A restart settling under ``basin_hop_min_gain`` × the final cost
-    moves the pose there and the prediction is redone, at most ``basin_hops`` times.  Returns the
-    pose and the prediction, with ``basin_hops`` (the moves made); with ``hops_only``, nothing is
-    predicted after the last hop allowed and the prediction holds ``basin_hops`` alone.
+    *structures* are the prostate's and context's ``(normals, ScaledIndex)``.  A restart settling under
+    ``basin_hop_min_gain`` × the final cost moves the pose there and the prediction is redone, at most
+    ``basin_hops`` times (listed in the prediction's ``basin_hops``; with ``hops_only`` they are all it holds).
     """
     co = opts.confidence
     conf_n, shared = structures

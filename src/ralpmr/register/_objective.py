@@ -10,7 +10,7 @@ from scipy import ndimage
 from ..transforms import apply_transform
 from ._cloud import NeighbourGrid, scale_of
 from ._step import skew
-from .options import ObjectiveOptions
+from .options import ObjectiveOptions, RegistrationOptions
 
 
 def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.ndarray:
@@ -98,11 +98,10 @@ class ObjectiveTerms:
 
 
 class Level:
-    """One resolution level of the fuzzy objective: subsampled clouds, their neighbour grids, kernel width.
+    """One resolution level (*voxel*, *sigma*) of the fuzzy objective: subsampled clouds, their neighbour grids.
 
-    The visible model weight that normalises coverage (``n_vis0``, taken at a reference pose
-    so that costs compare across starts, see :meth:`visible_weight`) is an explicit argument
-    of :meth:`terms`; the level itself holds no state that an evaluation changes.
+    The visible model weight that normalises coverage (``n_vis0``, :meth:`visible_weight` at a reference pose, so
+    that costs compare across starts) is an argument of :meth:`terms`: an evaluation changes no state.
     """
 
     def __init__(
@@ -111,23 +110,22 @@ class Level:
         normals,
         data,
         footprint: Footprint,
+        voxel: float,
         sigma: float,
-        objective: ObjectiveOptions,
-        *,
+        opts: RegistrationOptions,
         similarity: bool,
-        cell_mm: float,
-        n_neighbours: int,
-        occlusion_mm: float,
     ):
+        sch = opts.schedule
+        cell_mm = max(sch.grid_cell_mm, voxel)
         self.m, self.n, self.d = model, normals, data
         self.mn = np.hstack([np.asarray(model, dtype=float), np.asarray(normals, dtype=float)])
-        self.mgrid = NeighbourGrid(model, cell_mm, n_neighbours, 3.0 * sigma)
-        self.dgrid = NeighbourGrid(data, cell_mm, max(3, n_neighbours // 2), 3.0 * sigma)
+        self.mgrid = NeighbourGrid(model, cell_mm, sch.n_neighbours, 3.0 * sigma)
+        self.dgrid = NeighbourGrid(data, cell_mm, max(3, sch.n_neighbours // 2), 3.0 * sigma)
         self.footprint = footprint
         self.sigma = float(sigma)
-        self.objective = objective
+        self.objective: ObjectiveOptions = opts.objective
         self.similarity = similarity
-        self.occlusion_mm = float(occlusion_mm)
+        self.occlusion_mm = float(max(float(sigma), opts.inlier_threshold_mm))
 
     def visibility(self, y: np.ndarray, ny: np.ndarray) -> np.ndarray:
         """Soft visibility in [0, 1]: facing the camera (fading in over 0.25 in cosine) × in the footprint."""

@@ -8,14 +8,12 @@ from ..transforms import apply_transform, make_transform, rotation_angle_deg
 from ._cloud import ModelIndex, ScaledIndex, scale_of
 from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
 
+#: Largest rotation (°) of one polish step.
+MAX_STEP_DEG = 2.0
 
-def _fit_kernel(
-    T, tree, m, nrm, d, dw, k: float, iterations: int, facing_min_cos: float, max_step_deg: float, tol: float
-):
-    """Tukey point-to-plane steps at kernel *k* until the step is under *tol* (° and mm).
 
-    Returns the pose, the iterations and the last residuals (None with too few pairs).
-    """
+def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float):
+    """Tukey point-to-plane steps at kernel *k* until under *tol* (° and mm): pose, iterations, last residuals."""
     r = None
     used = 0
     for _ in range(iterations):
@@ -26,7 +24,7 @@ def _fit_kernel(
         ok = np.flatnonzero(np.isfinite(dist))
         yj = m[j[ok]] @ R.T + t
         nj = nrm[j[ok]] @ R.T
-        facing = np.einsum("ij,ij->i", nj, -yj) > facing_min_cos * np.linalg.norm(yj, axis=1)
+        facing = np.einsum("ij,ij->i", nj, -yj) > 0.0
         if facing.sum() < 50:
             break
         ok, yj, nj = ok[facing], yj[facing], nj[facing]
@@ -34,7 +32,7 @@ def _fit_kernel(
         w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break
-        c, x, _ = point_to_plane_step(yj, nj, r, w, max_step_deg)
+        c, x, _ = point_to_plane_step(yj, nj, r, w, MAX_STEP_DEG)
         shift = np.linalg.norm(x[3:])
         if shift > 0.5 * k:
             x[3:] *= 0.5 * k / shift
@@ -51,23 +49,18 @@ def refine_point_to_plane(
     data_points: np.ndarray,
     thresholds_mm=(4.0, 2.0),
     iterations: int = 15,
-    facing_min_cos: float = 0.0,
     data_weights: np.ndarray | None = None,
-    max_step_deg: float = 2.0,
     adaptive_min_mm: float | None = None,
     info: dict | None = None,
     index: ModelIndex | None = None,
 ) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
-    Each data point is paired with its nearest camera-facing model point (looked up in the model
-    frame); the signed residuals along the model normal are weighted by *data_weights* and by
-    Tukey's biweight of width annealed through *thresholds_mm* (farther points get no weight).
-    Steps turn about the weighted centre, capped at *max_step_deg* and half the kernel.  With
-    *adaptive_min_mm*, a last kernel at three robust SDs of the residuals (not below it) when that
-    is tighter.  *info* receives the kernels and the iterations per kernel; *index* is a prebuilt
-    :class:`~._cloud.ModelIndex` of the model.  Returns the refined pose (the input when too few
-    points fall within the kernel).
+    Each data point pairs with its nearest camera-facing model point; its signed residual along the model normal is
+    weighted by *data_weights* and Tukey's biweight, the kernel annealed through *thresholds_mm*.  Steps turn about
+    the weighted centre, capped at ``MAX_STEP_DEG`` and half the kernel.  With *adaptive_min_mm*, a last kernel at
+    three robust SDs of the residuals (not below it) when tighter.  *info* receives the kernels and iterations;
+    *index* is a prebuilt :class:`~._cloud.ModelIndex`.  The input pose comes back when too few points pair.
     """
     T = np.asarray(T, dtype=float).copy()
     m = np.asarray(model_points, dtype=float)
@@ -89,7 +82,7 @@ def refine_point_to_plane(
         stage += 1
         # the wider kernels only bring the pose into the last one's reach
         tol = 0.02 if stage >= len(schedule) else 0.1
-        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, facing_min_cos, max_step_deg, tol)
+        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, tol)
         used.append(n_iter)
         r = r if r_k is None else r_k
         if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
@@ -120,13 +113,11 @@ def gated_polish(
     centre_mri: np.ndarray,
     index: ScaledIndex | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """:func:`refine_point_to_plane` from *T_from*, kept only when the fuzzy objective allows it.
+    """:func:`refine_point_to_plane` from *T_from* (at its scale): the pose and the polish's figures.
 
-    A similarity pose keeps its scale.  The polish may move freely along the roll/slide the fuzzy
-    objective leaves flat; a move raising ``fuzzy_cost`` more than *max_cost_increase* above
-    *reference_cost* (the data hold surfaces the kernel cannot tell apart), or beyond
-    *max_change_deg* / *max_change_mm* at *centre_mri*, is rejected.  Returns the pose and the
-    polish's figures.
+    The polish may slide along the roll the fuzzy objective leaves flat, but a move raising ``fuzzy_cost`` more
+    than *max_cost_increase* above *reference_cost*, or beyond *max_change_deg* / *max_change_mm* at
+    *centre_mri*, is rejected.
     """
     scale = scale_of(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))

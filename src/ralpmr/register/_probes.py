@@ -1,6 +1,4 @@
-"""The ambiguity restarts of :func:`ralpmr.register.confidence.predict_registration_error`: the final
-pose turned about its loosest axes and refitted, all restarts batched.
-"""
+"""The ambiguity restarts of the confidence: the final pose turned about its loosest axes and refitted, batched."""
 
 from __future__ import annotations
 
@@ -16,11 +14,8 @@ if TYPE_CHECKING:
 
 
 def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
-    """The data paired at each pose of *Ts* (K, 4, 4), from one tree query for all of them.
-
-    Yields per pose ``(rows, y, n, r)``: the data rows with a facing model point within
-    ``1.5 · kernel_mm``, the camera-frame model points and normals, the signed residuals.
-    """
+    """Per pose of *Ts* (K, 4, 4), from one tree query: the data rows with a facing model point within
+    ``1.5 · kernel_mm``, the camera-frame model points and normals, and the signed residuals."""
     N = len(data_points)
     q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
     dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm)
@@ -62,9 +57,8 @@ def refit_point_to_plane(
 ):
     """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
 
-    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry
-    weight; it ends at the last pose it was paired at, whose pairs give its losses.  Returns
-    ``(K, 4, 4)`` end poses, ``(K,)`` settled and ``(K, N)`` point losses.
+    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry weight, at the
+    last pose it was paired at.  Returns ``(K, 4, 4)`` end poses, ``(K,)`` settled and ``(K, N)`` point losses.
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
     settled, T_scored, losses = np.zeros(len(T), dtype=bool), T.copy(), np.ones((len(T), len(data_points)))
@@ -106,10 +100,9 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
 
 
 def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
-    """The restarts about the loosest axes: ambiguity at the target and in rotation, each probe, the best.
+    """Ambiguity at the target and in rotation, each probe and the best, from restarts about the loosest axes.
 
-    *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``)
-    is re-scored against *T* instead of restarting.
+    *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``) is re-scored.
     """
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]

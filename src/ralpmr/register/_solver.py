@@ -18,21 +18,11 @@ def increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
 def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
     """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops.
 
-    Fixed soft correspondences make the step short where the cost only drops once they are
-    recomputed (sliding on a curved patch), so an accepted step is extrapolated (×2, ×4, …) while
-    the cost keeps falling.
-
-    Parameters
-    ----------
-    terms, linearise
-        ``terms(T)`` → an evaluation with ``.cost`` and ``.pivot``; ``linearise(evaluation)`` →
-        ``(residuals, Jacobian)`` about that pivot (:class:`~._objective.Level`).
-    T, max_iterations, step_tolerance
-        Start pose; iteration cap; convergence when the last step is under this (° and mm).
-
-    Returns
-    -------
-    (T, cost, converged, iterations, last_step)
+    Fixed soft correspondences make the step short where the cost only drops once they are recomputed (sliding on
+    a curved patch), so an accepted step is extrapolated (×2, ×4, …) while the cost keeps falling.  ``terms(T)``
+    gives an evaluation with ``.cost`` and ``.pivot``, ``linearise(evaluation)`` its ``(residuals, Jacobian)``
+    (:class:`~._objective.Level`).  Returns ``(T, cost, converged, iterations, last_step)``; converged when the
+    last step is under *step_tolerance* (° and mm).
     """
     current = terms(T)
     cost, pivot = current.cost, current.pivot

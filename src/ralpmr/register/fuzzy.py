@@ -45,18 +45,7 @@ def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: b
     if len(dv) > cap:
         dv = dv[prob.rng.choice(len(dv), cap, replace=False)]
     # the scale is freed at the finest level only: before the pose is known it trades off against it
-    return Level(
-        mv,
-        nv,
-        dv,
-        prob.footprint,
-        sigma,
-        opts.objective,
-        similarity=similarity and last,
-        cell_mm=max(sch.grid_cell_mm, voxel),
-        n_neighbours=sch.n_neighbours,
-        occlusion_mm=max(float(sigma), opts.inlier_threshold_mm),
-    )
+    return Level(mv, nv, dv, prob.footprint, voxel, sigma, opts, similarity=similarity and last)
 
 
 def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
@@ -330,16 +319,7 @@ def _nonrigid_stage(T_best, prob: Problem, wide, wide_w, m_fit, n_fit, opts: Reg
     if not no.enabled or similarity:
         return None
     nonrigid = refine_nonrigid(
-        T_best,
-        m_fit,
-        n_fit,
-        wide,
-        wide_w,
-        n_controls=no.controls,
-        width_mm=no.width_mm,
-        max_displacement_mm=no.max_displacement_mm,
-        inlier_threshold_mm=opts.inlier_threshold_mm,
-        seed=opts.seed,
+        T_best, m_fit, n_fit, wide, wide_w, options=no, inlier_threshold_mm=opts.inlier_threshold_mm, seed=opts.seed
     )
     nonrigid.surface_camera = apply_transform(T_best, nonrigid.deform(prob.m, prob.n))
     nonrigid.normals_camera = prob.n @ T_best[:3, :3].T

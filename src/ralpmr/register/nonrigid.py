@@ -13,6 +13,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._step import tukey_weights
+from .options import NonRigidOptions
+
+#: The field's ridge weight relative to the normal equations' mean diagonal, Tukey width (mm) and re-pairings.
+RIDGE = 0.05
+KERNEL_MM = 2.0
+PAIRINGS = 4
 
 
 @dataclass
@@ -83,7 +89,7 @@ def _basis(points: np.ndarray, centres: np.ndarray, width: float) -> np.ndarray:
     return np.exp(-d2 / (2.0 * width * width))
 
 
-def _pair(T, model, normals, data, bound, facing_min_cos):
+def _pair(T, model, normals, data, bound):
     """Signed point-to-plane residuals of the data paired with the nearest camera-facing model point."""
     R, t = T[:3, :3], T[:3, 3]
     q = (data - t) @ R
@@ -91,7 +97,7 @@ def _pair(T, model, normals, data, bound, facing_min_cos):
     ok = np.flatnonzero(np.isfinite(dist))
     j = j[ok]
     y = model[j] @ R.T + t
-    facing = np.einsum("ij,ij->i", normals[j] @ R.T, -y) > facing_min_cos * np.linalg.norm(y, axis=1)
+    facing = np.einsum("ij,ij->i", normals[j] @ R.T, -y) > 0.0
     ok, j = ok[facing], j[facing]
     r = np.einsum("ij,ij->i", q[ok] - model[j], normals[j])
     return ok, j, r
@@ -103,22 +109,20 @@ def _mean_inlier(r: np.ndarray, w: np.ndarray, threshold_mm: float) -> float:
     return float(np.average(np.abs(r[inl]), weights=w[inl])) if inl.any() else float("nan")
 
 
-def _fit_normal_field(
-    T, m, n, d, w_data, phi_model, bound, facing_min_cos, kernel_mm, regularisation, max_displacement_mm, iterations
-) -> tuple[np.ndarray, np.ndarray]:
+def _fit_normal_field(T, m, n, d, w_data, phi_model, bound, max_displacement_mm) -> tuple[np.ndarray, np.ndarray]:
     """Iteratively re-paired, Tukey-weighted ridge fit of the basis weights: (weights, displacement)."""
     a = np.zeros(phi_model.shape[1])
     u = np.zeros(len(m))
-    for _ in range(iterations):
+    for _ in range(PAIRINGS):
         deformed = m + u[:, None] * n
-        ok, j, r = _pair(T, deformed, n, d, bound, facing_min_cos)
+        ok, j, r = _pair(T, deformed, n, d, bound)
         if len(ok) < 20:
             break
-        w = tukey_weights(r, kernel_mm) * w_data[ok]
+        w = tukey_weights(r, KERNEL_MM) * w_data[ok]
         target = u[j] + r  # the displacement that would put each paired model point on its data point
         P = phi_model[j]
         A = (P * w[:, None]).T @ P
-        lam = regularisation * max(float(np.trace(A)) / phi_model.shape[1], 1e-9)
+        lam = RIDGE * max(float(np.trace(A)) / phi_model.shape[1], 1e-9)
         a = np.linalg.solve(A + lam * np.eye(phi_model.shape[1]), (P * w[:, None]).T @ target)
         u = np.clip(phi_model @ a, -max_displacement_mm, max_displacement_mm)
     return a, u
@@ -131,14 +135,8 @@ def refine_nonrigid(
     data_points: np.ndarray,
     data_weights: np.ndarray | None = None,
     *,
-    n_controls: int = 48,
-    width_mm: float = 12.0,
-    regularisation: float = 0.05,
-    max_displacement_mm: float = 3.0,
-    kernel_mm: float = 2.0,
-    iterations: int = 4,
+    options: NonRigidOptions | None = None,
     inlier_threshold_mm: float = 3.0,
-    facing_min_cos: float = 0.0,
     seed: int = 0,
 ) -> NonRigidResult:
     """Fit a smooth normal displacement of the model to the data, the rigid pose *T* held fixed.
@@ -149,11 +147,11 @@ def refine_nonrigid(
         Rigid ``T_mri_to_camera``; ``(N, 3)`` model surface and outward unit normals, LPS mm (~1 mm sampling).
     data_points, data_weights
         ``(M, 3)`` stereo points (left camera mm) and optional weights (voxel counts).
-    n_controls, width_mm, regularisation, max_displacement_mm
-        Basis functions and their width; ridge weight relative to the normal equations' mean diagonal; the bound.
-    kernel_mm, iterations, inlier_threshold_mm
-        Tukey width; re-pairings; the residual under which a point counts in the before/after figures.
+    options, inlier_threshold_mm, seed
+        The field's :class:`~.options.NonRigidOptions` (``enabled`` is the caller's); the residual under which a
+        point counts in the before/after figures; the seed of the first control point.
     """
+    no = options or NonRigidOptions()
     T = np.asarray(T, dtype=float)
     if abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
         raise ValueError("refine_nonrigid needs a rigid T_mri_to_camera (no scale)")
@@ -161,22 +159,12 @@ def refine_nonrigid(
     n = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
     w_data = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
-    centres = m[farthest_point_sample(m, n_controls, seed)]
-    phi_model = _basis(m, centres, width_mm)
-    bound = 1.5 * max(kernel_mm, inlier_threshold_mm)
-
-    ok, j, r = _pair(T, m, n, d, bound, facing_min_cos)
+    centres = m[farthest_point_sample(m, no.controls, seed)]
+    phi_model = _basis(m, centres, no.width_mm)
+    bound = 1.5 * max(KERNEL_MM, inlier_threshold_mm)
+    ok, j, r = _pair(T, m, n, d, bound)
     before = _mean_inlier(r, w_data[ok], inlier_threshold_mm)
-    a, u = _fit_normal_field(
-        T, m, n, d, w_data, phi_model, bound, facing_min_cos, kernel_mm, regularisation, max_displacement_mm, iterations
-    )
-    ok, j, r = _pair(T, m + u[:, None] * n, n, d, bound, facing_min_cos)
-    return NonRigidResult(
-        centres,
-        a,
-        float(width_mm),
-        float(max_displacement_mm),
-        before,
-        _mean_inlier(r, w_data[ok], inlier_threshold_mm),
-        int(len(ok)),
-    )
+    a, u = _fit_normal_field(T, m, n, d, w_data, phi_model, bound, no.max_displacement_mm)
+    ok, j, r = _pair(T, m + u[:, None] * n, n, d, bound)
+    after = _mean_inlier(r, w_data[ok], inlier_threshold_mm)
+    return NonRigidResult(centres, a, float(no.width_mm), float(no.max_displacement_mm), before, after, int(len(ok)))

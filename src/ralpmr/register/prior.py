@@ -73,10 +73,7 @@ def robust_center(points: np.ndarray) -> np.ndarray:
 
 
 def initial_transform(
-    model_points: np.ndarray,
-    model_normals: np.ndarray,
-    data_points: np.ndarray,
-    R: np.ndarray | None = None,
+    model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray, R: np.ndarray | None = None
 ) -> np.ndarray:
     """``T_mri_to_camera`` with rotation *R* (default: the RALP view prior) and the translation from the data.
 
