@@ -55,13 +55,8 @@ def confidence_stage(
             index=index,
         )
         best = prediction.pop("best_probe", None)
-        if (
-            best is None
-            or best["T"] is None
-            or best["cost_ratio"] > co.basin_hop_min_gain
-            or len(hops) >= co.basin_hops
-        ):
-            break
+        if best is None or best["cost_ratio"] > co.basin_hop_min_gain or len(hops) >= co.basin_hops:
+            break  # (a best probe without a pose has an infinite cost ratio)
         # A restart settled on a clearly lower cost: the final pose was a local minimum.
         T_new = best["T"] @ S_b
         change = rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])
@@ -119,14 +114,9 @@ def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: Regi
         k: v for k, v in prediction.items() if k not in ("confidence", "predicted_tre_mm", "predicted_rotation_deg")
     }
     if not result.predicted_tre_mm <= cp_.max_predicted_tre_mm:
-        return [
-            f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm"
-            + (
-                " (distinct minima of similar cost)"
-                if prediction.get("ambiguity_tre_mm", 0) >= prediction.get("covariance_tre_mm", 0)
-                else " (pose poorly constrained)"
-            )
-        ]
+        minima = prediction.get("ambiguity_tre_mm", 0) >= prediction.get("covariance_tre_mm", 0)
+        why = " (distinct minima of similar cost)" if minima else " (pose poorly constrained)"
+        return [f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm" + why]
     if (
         prediction.get("deformation_rotation_deg", 0.0) > 1.0
         and not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg
@@ -136,16 +126,12 @@ def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: Regi
             f"gland deformed under an instrument: rigid pose unreliable (predicted rotation "
             f"error {result.predicted_rotation_deg:.1f}° > {cp_.max_predicted_rotation_deg:g}°)"
         ]
-    if not (
-        prediction.get("ambiguity_rotation_deg", 0.0) <= cp_.max_predicted_rotation_deg
-        and prediction.get("covariance_rotation_deg", 0.0) <= cp_.max_covariance_rotation_deg
-    ):
-        ambiguous = prediction.get("ambiguity_rotation_deg", 0.0) > cp_.max_predicted_rotation_deg
+    amb_rot, cov_rot = prediction.get("ambiguity_rotation_deg", 0.0), prediction.get("covariance_rotation_deg", 0.0)
+    if not (amb_rot <= cp_.max_predicted_rotation_deg and cov_rot <= cp_.max_covariance_rotation_deg):
+        ambiguous = amb_rot > cp_.max_predicted_rotation_deg
         limit = cp_.max_predicted_rotation_deg if ambiguous else cp_.max_covariance_rotation_deg
-        return [
-            f"predicted rotation error {result.predicted_rotation_deg:.1f}° > {limit:g}°"
-            + (" (ambiguous fit: distinct minima of similar cost)" if ambiguous else " (pose poorly constrained)")
-        ]
+        why = " (ambiguous fit: distinct minima of similar cost)" if ambiguous else " (pose poorly constrained)"
+        return [f"predicted rotation error {result.predicted_rotation_deg:.1f}° > {limit:g}°" + why]
     return []
 
 

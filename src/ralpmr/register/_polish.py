@@ -7,6 +7,7 @@ import numpy as np
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
 from ._cloud import ModelIndex, ScaledIndex, scale_of
 from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
+from .options import PolishOptions
 
 #: Largest rotation (°) of one polish step.
 MAX_STEP_DEG = 2.0
@@ -97,42 +98,37 @@ def refine_point_to_plane(
 
 def gated_polish(
     T_from: np.ndarray,
-    points: np.ndarray,
-    normals: np.ndarray,
+    surface: tuple[np.ndarray, ScaledIndex],
     data: np.ndarray,
     data_weights: np.ndarray,
-    thresholds_mm,
-    *,
-    iterations: int,
-    adaptive_min_mm: float | None,
-    max_change_deg: float,
-    max_change_mm: float,
-    max_cost_increase: float,
+    limits: tuple[tuple[float, ...], float, float],
+    po: PolishOptions,
     fuzzy_cost,
     reference_cost: float,
     centre_mri: np.ndarray,
-    index: ScaledIndex | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """:func:`refine_point_to_plane` from *T_from* (at its scale): the pose and the polish's figures.
+    """:func:`refine_point_to_plane` from *T_from* (at its scale) to a ``(normals, ScaledIndex)`` *surface*.
 
-    The polish may slide along the roll the fuzzy objective leaves flat, but a move raising ``fuzzy_cost`` more
-    than *max_cost_increase* above *reference_cost*, or beyond *max_change_deg* / *max_change_mm* at
-    *centre_mri*, is rejected.
+    *limits* are the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along
+    the roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
+    ``po.max_cost_increase`` above *reference_cost*, is rejected.  Returns the pose and the polish's figures.
     """
+    thresholds_mm, max_change_deg, max_change_mm = limits
+    normals, index = surface
     scale = scale_of(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
     info: dict = {}
-    scaled, tree = (points * scale, None) if index is None else index.at(scale)
+    scaled, tree = index.at(scale)
     rigid_ref = refine_point_to_plane(
         rigid_from,
         scaled,
         normals,
         data,
         thresholds_mm,
-        iterations,
+        po.iterations,
         data_weights=data_weights,
-        adaptive_min_mm=adaptive_min_mm,
+        adaptive_min_mm=po.adaptive_min_mm,
         info=info,
         index=tree,
     )
@@ -140,7 +136,7 @@ def gated_polish(
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])
     change_mm = float(np.linalg.norm(apply_transform(T_ref, centre_mri) - apply_transform(T_from, centre_mri)))
     cost_ratio = float(fuzzy_cost(T_ref) / max(reference_cost, 1e-12))
-    accepted = change_deg <= max_change_deg and change_mm <= max_change_mm and cost_ratio <= 1.0 + max_cost_increase
+    accepted = change_deg <= max_change_deg and change_mm <= max_change_mm and cost_ratio <= 1.0 + po.max_cost_increase
     return (T_ref if accepted else T_from), {
         "n_data": int(len(data)),
         **info,

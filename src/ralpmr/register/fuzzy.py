@@ -184,22 +184,15 @@ def polish_stage(
     def fuzzy_cost(T: np.ndarray) -> float:
         return fit.level.terms(T, fit.n_vis0).cost
 
-    common = dict(
-        iterations=po.iterations,
-        adaptive_min_mm=po.adaptive_min_mm,
-        max_cost_increase=po.max_cost_increase,
-        fuzzy_cost=fuzzy_cost,
-        reference_cost=fit.cost,
-        centre_mri=prob.m.mean(axis=0),
-    )
-    stages = {"refined_wide": (prostate, po.thresholds_mm, po.max_change_deg, po.max_change_mm)}
+    stages = {"refined_wide": (prostate, (po.thresholds_mm, po.max_change_deg, po.max_change_mm))}
     if prob.cp is not None:
         # the context pins the gland's roll but pulls a pose still far off into wrong minima: locally only
-        stages["refined_context"] = (structures, po.thresholds_mm[-1:], co.max_change_deg, co.max_change_mm)
-    T_best = fit.T
-    for key, ((normals, index), thresholds, max_deg, max_mm) in stages.items():
-        limits: dict = dict(thresholds_mm=thresholds, max_change_deg=max_deg, max_change_mm=max_mm, index=index)
-        T_best, fit.diagnostics[key] = gated_polish(T_best, index.points, normals, wide, wide_w, **limits, **common)
+        stages["refined_context"] = (structures, (po.thresholds_mm[-1:], co.max_change_deg, co.max_change_mm))
+    T_best, centre = fit.T, prob.m.mean(axis=0)
+    for key, (surface, limits) in stages.items():
+        T_best, fit.diagnostics[key] = gated_polish(
+            T_best, surface, wide, wide_w, limits, po, fuzzy_cost, fit.cost, centre
+        )
     return T_best
 
 

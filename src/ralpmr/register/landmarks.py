@@ -1,10 +1,8 @@
-"""Landmark registration: MRI points paired with points picked on the stereo endoscope.
+"""Landmark registration: MRI points paired with points picked on the stereo endoscope (``docs/landmarks.md``).
 
-Each landmark is picked on the MRI (LPS mm) and on the endoscope, as a left-camera point or as a
-left and a right pixel (triangulated with the stereo calibration); the pairs go through
-:func:`ralpmr.register.points.register_points`.  The CSV format is in ``docs/landmarks.md`` (read by
-:func:`ralpmr.pipeline.register_case.read_landmarks`); row numbers are the CSV's line numbers
-(header = 1), as a spreadsheet shows them.
+Each landmark is an MRI point (LPS mm) and a left-camera point or a left and a right pixel (triangulated with the
+stereo calibration); the pairs go through :func:`~.points.register_points`.  Row numbers are the CSV's line
+numbers (header = 1), as a spreadsheet shows them.
 """
 
 from __future__ import annotations
@@ -39,11 +37,10 @@ def pixel_pairs_to_camera(
     *,
     max_reprojection_px: float = MAX_REPROJECTION_PX,
 ):
-    """Triangulate the pixel pairs ``(M, 4)`` of *table* rows *index*, refusing inconsistent picks.
+    """Triangulate the pixel pairs ``(M, 4)`` of *table* rows *index*: points and reprojection errors.
 
-    Returns :func:`triangulate_pixels`'s points and reprojection errors.  Raises
-    :class:`InputDataError`, naming the row, for a pixel outside the image, a pair reprojecting
-    farther than *max_reprojection_px* (far from its epipolar line) or triangulating behind the camera.
+    Raises :class:`InputDataError`, naming the row, for a pixel outside the image, a pair reprojecting farther than
+    *max_reprojection_px* (far from its epipolar line) or triangulating behind the camera.
     """
     w, h = calib.image_size
     for j, i in enumerate(index):
@@ -86,13 +83,10 @@ class LandmarkPairs:
 def landmark_pairs(
     table: PointTable, calib: StereoCalibration | None = None, *, max_reprojection_px: float = MAX_REPROJECTION_PX
 ) -> LandmarkPairs:
-    """Pair a landmark table's MRI points with left-camera points.
+    """Pair a landmark table's ``mri_*`` points with left-camera points (``cam_*``, or pixels and *calib*).
 
-    *table* (read with :data:`MRI_COLUMNS` required, camera and pixel columns optional) gives
-    ``mri_x, mri_y, mri_z`` and per row ``cam_x, cam_y, cam_z`` or ``left_u, left_v, right_u,
-    right_v``; *calib* is needed only for pixel rows.  Raises :class:`InputDataError` naming the
-    table's file for no rows, a missing calibration, inconsistent picks, camera depths in metres,
-    or metres against mm between the two sides.
+    Raises :class:`InputDataError` naming the table's file for no rows, a missing calibration, inconsistent picks,
+    camera depths in metres, or metres against mm between the two sides.
     """
     if len(table) == 0:
         raise InputDataError("CSV has a header but no landmark rows", path=table.path)
@@ -131,10 +125,10 @@ def _none_if_nan(x):
 def register_landmarks(
     pairs: LandmarkPairs, *, similarity: bool = False, tumor_centroid_mri=None, outliers: str = "ransac"
 ) -> dict:
-    """Fit ``T_mri_to_camera`` to landmark pairs; the ``registration.json`` content.
+    """Fit ``T_mri_to_camera`` to landmark pairs: the ``registration.json`` content.
 
-    ``"failed"`` when fewer than half of the pairs (or fewer than 3) agree.  The expected TRE at the
-    tumour uses the FLE estimated from the inlier FRE.
+    ``"failed"`` when fewer than half of the pairs (or fewer than 3) agree; the expected TRE at the tumour uses the
+    FLE estimated from the inlier FRE.
     """
     t0 = time.perf_counter()
     reg = register_points(pairs.mri, pairs.camera, similarity=similarity, outliers=outliers)
