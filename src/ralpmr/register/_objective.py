@@ -174,9 +174,8 @@ class Level:
         en = np.einsum("ni,ni->n", nbar, delta)
         et = delta - en[:, None] * nbar
         eps2 = en**2 + self.objective.tangential_weight * np.einsum("ni,ni->n", et, et)
-        # Asymmetric kernel: a data point in front of the model surface may be tissue
-        # occluding the gland, so it stops counting sooner (width κσ) than a point
-        # behind the surface, where the model itself would hide it (width σ).
+        # Asymmetric kernel: a data point in front of the model surface may be tissue occluding the gland, so it stops
+        # counting sooner (width κσ) than a point behind the surface, where the model itself would hide it (width σ).
         kappa2 = np.where(en > 0, self.objective.occluder_kernel_ratio**2, 1.0)
         wp = np.exp(-eps2 / (2 * sig2 * kappa2))
         wp[far_p] = 0.0
@@ -222,9 +221,8 @@ class Level:
         cost_c, cov = self._coverage(T, n_vis0)
         cost = cost_p + cost_c
         if self.similarity:
-            # Scale prior: MRI and stereo are both metric, so only a few per cent of scale
-            # (segmentation, calibration) are plausible; without it the scale drifts to
-            # swallow the tissue around the gland.
+            # Scale prior: MRI and stereo are both metric, so only a few per cent of scale (segmentation, calibration)
+            # are plausible; without it the scale drifts to swallow the tissue around the gland.
             ls = np.log(s) / self.objective.scale_prior_sd
             cost = cost + 0.05 * self.sigma**2 * ls**2
         return ObjectiveTerms(float(cost), pivot, s, prox, cov)

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
 from ._cloud import ModelIndex, ScaledIndex, scale_of
-from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
+from ._step import apply_step, batch_pairs, point_to_plane_step, robust_sd, tukey_weights
 from .options import PolishOptions
 
 #: Largest rotation (°) of one polish step.
@@ -19,17 +19,11 @@ def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float):
     used = 0
     for _ in range(iterations):
         used += 1
-        R, t = T[:3, :3], T[:3, 3]
-        # a tight bound on the full distance: pairs with the rim of a partial model pull sideways
-        dist, j = tree.query((d - t) @ R, k=1, distance_upper_bound=1.5 * k)
-        ok = np.flatnonzero(np.isfinite(dist))
-        yj = m[j[ok]] @ R.T + t
-        nj = nrm[j[ok]] @ R.T
-        facing = np.einsum("ij,ij->i", nj, -yj) > 0.0
-        if facing.sum() < 50:
+        # a tight bound on the full distance (1.5 k): pairs with the rim of a partial model pull sideways
+        ok, yj, nj, r_k = next(batch_pairs(T[None], tree, m, nrm, d, k))
+        if len(ok) < 50:
             break
-        ok, yj, nj = ok[facing], yj[facing], nj[facing]
-        r = np.einsum("ij,ij->i", d[ok] - yj, nj)
+        r = r_k
         w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break

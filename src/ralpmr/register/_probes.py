@@ -7,27 +7,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._step import apply_step, point_to_plane_step, rotvec_matrix, tukey_weights
+from ._step import apply_step, batch_pairs, point_to_plane_step, rotvec_matrix, tukey_weights
 
 if TYPE_CHECKING:
     from .confidence import ConfidenceParams
-
-
-def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
-    """Per pose of *Ts* (K, 4, 4), from one tree query: the data rows with a facing model point within
-    ``1.5 · kernel_mm``, the camera-frame model points and normals, and the signed residuals."""
-    N = len(data_points)
-    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
-    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm)
-    for i, T in enumerate(Ts):
-        R, t = T[:3, :3], T[:3, 3]
-        rows = np.flatnonzero(np.isfinite(dist[i * N : (i + 1) * N]))
-        ji = j[i * N + rows]
-        y = model_points[ji] @ R.T + t
-        n = model_normals[ji] @ R.T
-        facing = np.einsum("ij,ij->i", n, -y) > 0.0
-        rows, y, n = rows[facing], y[facing], n[facing]
-        yield rows, y, n, np.einsum("ij,ij->i", data_points[rows] - y, n)
 
 
 def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The damped, robustly weighted point-to-plane Gauss–Newton step of the polish, the probes and the nuisance fit."""
+"""Point-to-plane pairing and the damped, robustly weighted Gauss–Newton step (polish, probes, nuisance fit)."""
 
 from __future__ import annotations
 
@@ -38,6 +38,23 @@ def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
     J[..., 2] = v[..., 0] * n[..., 1] - v[..., 1] * n[..., 0]
     J[..., 3:] = n
     return J
+
+
+def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
+    """Per pose of *Ts* (K, 4, 4), from one tree query: the data rows with a facing model point within
+    ``1.5 · kernel_mm``, the camera-frame model points and normals, and the signed residuals."""
+    N = len(data_points)
+    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
+    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm)
+    for i, T in enumerate(Ts):
+        R, t = T[:3, :3], T[:3, 3]
+        rows = np.flatnonzero(np.isfinite(dist[i * N : (i + 1) * N]))
+        ji = j[i * N + rows]
+        y = model_points[ji] @ R.T + t
+        n = model_normals[ji] @ R.T
+        facing = np.einsum("ij,ij->i", n, -y) > 0.0
+        rows, y, n = rows[facing], y[facing], n[facing]
+        yield rows, y, n, np.einsum("ij,ij->i", data_points[rows] - y, n)
 
 
 def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np.ndarray, float]:

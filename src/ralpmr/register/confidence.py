@@ -16,8 +16,8 @@ import numpy as np
 
 from ..transforms import apply_transform, rotation_angle_deg
 from ._cloud import ModelIndex
-from ._probes import batch_pairs, probe_minima
-from ._step import plane_jacobian, robust_sd, skew, tukey_weights
+from ._probes import probe_minima
+from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003

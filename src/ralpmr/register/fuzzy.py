@@ -219,8 +219,7 @@ def register_surface(
     Parameters
     ----------
     model_points, model_normals
-        ``(N, 3)`` pre-op prostate surface and outward unit normals, LPS mm (estimated when None, flipped when
-        inward).
+        ``(N, 3)`` pre-op prostate surface and outward unit normals, LPS mm (estimated when None, flipped when inward).
     data_points
         ``(M, 3)`` stereo points, left camera mm (non-finite rows dropped and counted).
     T_init, similarity

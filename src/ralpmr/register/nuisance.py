@@ -71,13 +71,15 @@ def fit_pose_with_retractions(
     T = np.asarray(T, float).copy()
     amp = np.zeros((len(centres), 3))
     converged = False
-    for _ in range(iterations):
+    for it in range(iterations + 1):
         system = _weighted_system(pairs(T), centres, amp, width_mm, kernel_mm)
         if system is None:
             return None
         J, r_c, w, c = system
         JW = J * w[:, None]
         H = JW.T @ J
+        if converged or it == iterations:
+            break
         s2 = max(robust_sd(r_c[w > 0]) ** 2, 1e-4)
         prior = np.zeros(len(H))
         prior[6:] = s2 / prior_mm**2
@@ -89,15 +91,8 @@ def fit_pose_with_retractions(
             x[:3] *= np.radians(max_step_deg) / ang
         T = apply_step(T, c, x[:6])
         amp += x[6:].reshape(-1, 3)
-        if ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02:
-            converged = True
-            break
-    system = _weighted_system(pairs(T), centres, amp, width_mm, kernel_mm)
-    if system is None:
-        return None
-    J, r_c, w, c = system
-    H = (J * w[:, None]).T @ J
-    return dict(T=T, amplitudes_mm=amp, centres=centres, H=H, residuals=r_c[w > 0], centre=c, converged=converged)
+        converged = ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02
+    return dict(T=T, amplitudes_mm=amp, centres=centres, H=H, residuals=r_c[w > 0], centre=c, converged=bool(converged))
 
 
 def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
