@@ -89,7 +89,7 @@ def _distinct(runs, n_keep: int, center_mri) -> list:
     """The best *n_keep* runs whose poses differ (> 1° or > 1 mm), best first."""
     kept: list = []
     for r in runs:
-        if all(max(transform_errors(r[1], k[1], center_mri)) > 1.0 for k in kept):
+        if all(max(transform_errors(r[0], k[0], center_mri)) > 1.0 for k in kept):
             kept.append(r)
         if len(kept) >= n_keep:
             break
@@ -98,9 +98,9 @@ def _distinct(runs, n_keep: int, center_mri) -> list:
 
 def _spread(runs, center_mri) -> dict:
     best = runs[0]
-    rot = [transform_errors(r[1], best[1], center_mri) for r in runs[1:]]
+    rot = [transform_errors(r[0], best[0], center_mri) for r in runs[1:]]
     return {
-        "cost_ratio_second": float(runs[1][0] / max(best[0], 1e-12)),
+        "cost_ratio_second": float(runs[1][1] / max(best[1], 1e-12)),
         "max_rotation_deg": float(max(a for a, _ in rot)),
         "max_translation_mm": float(max(b for _, b in rot)),
     }
@@ -120,11 +120,9 @@ def coarse_to_fine(
         n_vis0 = level.visible_weight(candidates[0])
         terms = partial(level.terms, n_vis0=n_vis0)
         tolerance = sch.step_tolerance if li == len(sch.levels) - 1 else sch.coarse_step_tolerance
-        runs = []
-        for T0 in candidates:
-            T1, cost, conv, iters, last = levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance)
-            runs.append((cost, T1, conv, iters, last))
-        runs.sort(key=lambda r: r[0])
+        # (T, cost, converged, iterations, last step) per start, best first
+        runs = [levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance) for T0 in candidates]
+        runs.sort(key=lambda r: r[1])
         diagnostics["levels"].append(
             {
                 "voxel_mm": voxel,
@@ -132,17 +130,16 @@ def coarse_to_fine(
                 "n_model": len(level.m),
                 "n_data": len(level.d),
                 "starts": len(candidates),
-                "best_cost": float(runs[0][0]),
+                "best_cost": float(runs[0][1]),
                 "iterations": [int(r[3]) for r in runs],
             }
         )
         if li == 0 and len(runs) > 1:
             diagnostics["coarse_spread"] = _spread(runs, centre)
         keep = _distinct(runs, sch.n_refine, centre)
-        candidates = [r[1] for r in keep]
-        converged, final_cost, last_step = keep[0][2], keep[0][0], keep[0][4]
-    if not converged and last_step < 0.05:
-        converged = True  # the LM ran out of iterations while taking negligible steps
+        candidates = [r[0] for r in keep]
+        converged, final_cost, last_step = keep[0][2], keep[0][1], keep[0][4]
+    converged = converged or last_step < 0.05  # (out of iterations while taking negligible steps)
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
