@@ -49,21 +49,12 @@ def fit_pose_with_retractions(
     iterations: int = 15,
     max_step_deg: float = 2.0,
 ) -> dict | None:
-    """Rigid pose and a Gaussian displacement field per contact group, solved jointly.
+    """Rigid pose and a Gaussian displacement field per contact group, solved jointly from *T*.
 
-    Parameters
-    ----------
-    T, pairs, contacts
-        Start ``T_mri_to_camera``; ``pairs(T) -> (y, n, r)``, the camera-frame model points, normals and signed
-        residuals at *T*; ``(K, 3)`` camera mm, the tissue under the jaws.
-    kernel_mm, width_mm, prior_mm
-        Tukey width; a field's width and the prior SD of its displacement.
-
-    Returns
-    -------
-    dict or None
-        ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid first),
-        ``residuals`` (weighted-in, fields applied), ``centre``, ``converged``; None with too few pairs or contacts.
+    ``pairs(T)`` gives the camera-frame model points, normals and signed residuals at *T*; *contacts* ``(K, 3)``
+    camera mm are the tissue under the jaws; *width_mm* and *prior_mm* a field's width and the prior SD of its
+    displacement.  Returns ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid
+    first), ``residuals`` (weighted-in, fields applied), ``centre`` and ``converged``, or None with too few pairs.
     """
     centres = contact_centres(contacts, merge_mm=width_mm)
     if not len(centres):
