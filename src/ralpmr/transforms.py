@@ -46,6 +46,11 @@ def rotation_from_euler_deg(rx: float, ry: float, rz: float) -> np.ndarray:
     return Rotation.from_euler("xyz", [rx, ry, rz], degrees=True).as_matrix()
 
 
+def transform_scale(T: np.ndarray) -> float:
+    """Isotropic scale of a similarity transform (1 for a rigid one)."""
+    return float(np.cbrt(abs(np.linalg.det(np.asarray(T)[:3, :3]))))
+
+
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray | None = None) -> float:
     """Angle (degrees) of the rotation ``R_a`` or of ``R_a @ R_b.T``."""
     R = np.asarray(R_a, dtype=float)[:3, :3]

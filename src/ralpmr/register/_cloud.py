@@ -6,6 +6,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from ..transforms import transform_scale
+
 
 def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None, return_counts: bool = False):
     """Means of the points (and unit means of the normals) in each cubic voxel of side *voxel* mm.
@@ -74,11 +76,6 @@ def robust_extent(points: np.ndarray) -> float:
     return float(np.linalg.norm(hi - lo))
 
 
-def scale_of(T: np.ndarray) -> float:
-    """Isotropic scale of a similarity transform."""
-    return float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
-
-
 class NeighbourGrid:
     """Approximate k-nearest neighbours from a lookup table on a regular grid (the objective asks hundreds of times).
 
@@ -143,7 +140,7 @@ def surface_residuals(
     *below_mm* only residuals under it are computed (the others ``inf``), by a search bounded by
     ``hypot(below_mm, 3)``: much faster when most of the data is far from the model.
     """
-    s = scale_of(T)
+    s = transform_scale(T)
     R = T[:3, :3] / s
     q = ((np.asarray(data_points, dtype=float) - T[:3, 3]) @ R) / s
     tree = model_tree if model_tree is not None else cKDTree(model_points)

@@ -7,8 +7,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_angle_deg
-from ._cloud import scale_of, surface_residuals
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_angle_deg, transform_scale
+from ._cloud import surface_residuals
 from .confidence import predict_registration_error
 from .options import RegistrationOptions
 from .prior import camera_facing
@@ -30,7 +30,7 @@ def confidence_stage(
     """
     co = opts.confidence
     conf_n, shared = structures
-    scale_b = scale_of(T_best)
+    scale_b = transform_scale(T_best)
     conf_m, index = shared.at(scale_b)
     S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
@@ -76,7 +76,7 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
     mtree = cKDTree(m)
     d_eval = d if len(d) <= 20000 else d[prob.rng.choice(len(d), 20000, replace=False)]
     res = surface_residuals(T_best, m, n, d_eval, mtree)
-    s = scale_of(T_best)
+    s = transform_scale(T_best)
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
     vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
     if vis.any():

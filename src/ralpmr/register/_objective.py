@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..transforms import apply_transform
-from ._cloud import NeighbourGrid, scale_of
+from ..transforms import apply_transform, transform_scale
+from ._cloud import NeighbourGrid
 from ._step import skew
 from .options import ObjectiveOptions, RegistrationOptions
 
@@ -145,7 +145,7 @@ class Level:
 
     def _visible(self, T: np.ndarray):
         """Model points and normals in the camera frame at *T*, and their visibility weights."""
-        s = scale_of(T)
+        s = transform_scale(T)
         R = T[:3, :3] / s
         y = self.m @ (s * R).T + T[:3, 3]
         ny = self.n @ R.T
@@ -158,7 +158,7 @@ class Level:
 
     def _proximity(self, T: np.ndarray):
         """Data → model: soft point-to-plane, looked up in the model frame (fixed grid)."""
-        s = scale_of(T)
+        s = transform_scale(T)
         R = T[:3, :3] / s
         t = T[:3, 3]
         sig2 = self.sigma**2
@@ -215,7 +215,7 @@ class Level:
 
         *n_vis0* is the coverage normaliser (:meth:`visible_weight` at the level's reference pose).
         """
-        s = scale_of(T)
+        s = transform_scale(T)
         pivot = apply_transform(T, self.m.mean(axis=0))
         cost_p, prox = self._proximity(T)
         cost_c, cov = self._coverage(T, n_vis0)

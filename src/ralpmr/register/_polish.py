@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._cloud import ModelIndex, ScaledIndex, scale_of
+from ..transforms import apply_transform, make_transform, rotation_angle_deg, transform_scale
+from ._cloud import ModelIndex, ScaledIndex
 from ._step import apply_step, batch_pairs, point_to_plane_step, robust_sd, tukey_weights
 from .options import PolishOptions
 
@@ -109,7 +109,7 @@ def gated_polish(
     """
     thresholds_mm, max_change_deg, max_change_mm = limits
     normals, index = surface
-    scale = scale_of(T_from)
+    scale = transform_scale(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
     info: dict = {}

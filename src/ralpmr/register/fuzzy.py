@@ -14,8 +14,8 @@ from functools import partial
 
 import numpy as np
 
-from ..transforms import apply_transform
-from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
+from ..transforms import apply_transform, transform_scale
+from ._cloud import ScaledIndex, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish
@@ -23,7 +23,7 @@ from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, r
 from ._solver import levenberg_marquardt
 from .nonrigid import refine_nonrigid
 from .options import RegistrationOptions
-from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
+from .prior import initial_transform, perturbed_starts, transform_errors
 from .result import RegistrationResult
 
 #: Pre-op structures used as context around the prostate when their points exist
@@ -53,9 +53,8 @@ def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
     # A few thousand points of each place the prior as well as all of them.
     m, n, d = prob.m, prob.n, prob.d
     sm, sd = max(1, len(m) // 4000), max(1, len(d) // 4000)
-    T_prior = initial_transform(
-        m[::sm], n[::sm], d[::sd], None if T_init is None else np.asarray(T_init)[:3, :3] / scale_of(np.asarray(T_init))
-    )
+    R_init = None if T_init is None else np.asarray(T_init)[:3, :3] / transform_scale(T_init)
+    T_prior = initial_transform(m[::sm], n[::sm], d[::sd], R_init)
     return [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
 
 
@@ -69,7 +68,7 @@ def choose_starts(base: list[np.ndarray], first_level: Level, prob: Problem, opt
         best = base[int(np.argmin([first_level.terms(T, n_vis0).cost for T in base]))]
     starts = [best]
     if sch.start_angle_deg > 0:
-        starts += perturbed_starts(best, robust_center(prob.d), sch.start_angle_deg)[1:]
+        starts += perturbed_starts(best, np.median(prob.d, axis=0), sch.start_angle_deg)[1:]
     return starts
 
 

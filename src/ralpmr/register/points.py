@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputDataError
-from ..transforms import apply_transform, make_transform
+from ..transforms import apply_transform, make_transform, transform_scale
 
 #: A pair is never an outlier for missing by less than this (mm): what picks on a 3 mm-slice MRI
 #: and a stereo endoscope (depth error ~1 mm at 80 mm) achieve.
@@ -95,11 +95,6 @@ def fit_transform(source, target, *, similarity: bool = False, weights=None) -> 
 def residuals(T: np.ndarray, source, target) -> np.ndarray:
     """Per-pair distances ``||T @ source_i − target_i||`` (mm)."""
     return np.linalg.norm(apply_transform(T, np.asarray(source, float)) - np.asarray(target, float), axis=1)
-
-
-def transform_scale(T: np.ndarray) -> float:
-    """Isotropic scale of a similarity transform (1 for a rigid one)."""
-    return float(np.cbrt(np.linalg.det(np.asarray(T)[:3, :3])))
 
 
 def fle_from_fre(fre_rms: float, n: int) -> float:

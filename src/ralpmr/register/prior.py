@@ -67,11 +67,6 @@ def camera_facing(points_cam: np.ndarray, normals_cam: np.ndarray, min_cos: floa
     return cos > min_cos
 
 
-def robust_center(points: np.ndarray) -> np.ndarray:
-    """Per-axis median: a centre that a minority of outliers cannot drag."""
-    return np.median(np.asarray(points, dtype=float), axis=0)
-
-
 def initial_transform(
     model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray, R: np.ndarray | None = None
 ) -> np.ndarray:
@@ -84,7 +79,7 @@ def initial_transform(
     m = np.asarray(model_points, dtype=float)
     n = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
-    center_d = robust_center(d)
+    center_d = np.median(d, axis=0)  # a centre that a minority of outliers cannot drag
     y = m @ R.T
     ny = n @ R.T
     # Far camera first (view direction +z), then once more with the perspective view.
