@@ -157,7 +157,7 @@ def closed_model(model_points, model_normals, opts: RegistrationOptions):
     return _capped_model(m, n, opts)
 
 
-def memo_context(context_points, context_normals, opts: RegistrationOptions, memo: ModelMemo | None):
+def memo_context(context_points, context_normals, opts: RegistrationOptions, memo: ModelMemo):
     """:func:`_clean_context` and the generator after its draws (from *memo* when it holds them)."""
 
     def build():
@@ -165,11 +165,8 @@ def memo_context(context_points, context_normals, opts: RegistrationOptions, mem
         cp, cn = _clean_context(context_points, context_normals, opts.schedule.max_model_points * 8, rng)
         return read_only(cp, cn), rng.bit_generator.state
 
-    if memo is None:
-        (cp, cn), state = build()
-    else:
-        key = ("context", opts.seed, opts.schedule.max_model_points)
-        (cp, cn), state = memo.get(key, (context_points, context_normals), build)
+    key = ("context", opts.seed, opts.schedule.max_model_points)
+    (cp, cn), state = memo.get(key, (context_points, context_normals), build)
     rng = np.random.default_rng()
     rng.bit_generator.state = state
     return cp, cn, rng
@@ -184,7 +181,7 @@ def prepare(
     context,
     opts: RegistrationOptions,
     t0: float,
-    memo: ModelMemo | None = None,
+    memo: ModelMemo,
 ) -> Problem | RegistrationResult:
     """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
 

@@ -142,7 +142,7 @@ def coarse_to_fine(
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | None = None):
+def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo):
     """``(normals, ScaledIndex)`` of the prostate and of the prostate with the context, at the polish's resolution.
 
     Shared by the polish, the context stage and every prediction; pre-op only, so built once per pre-op in *memo*.
@@ -162,7 +162,7 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | No
             index.at(1.0)  # the scale of every rigid fit
         return surfaces
 
-    built = build() if memo is None else memo.get(("structures", po.model_voxel_mm, reaches), (m, n, cp, cn), build)
+    built = memo.get(("structures", po.model_voxel_mm, reaches), (m, n, cp, cn), build)
     # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
     surfaces = [(normals, index.copy()) for normals, index in built]
     return surfaces[0], surfaces[-1]
@@ -237,6 +237,7 @@ def register_surface(
         ``"failed"`` — never an exception — when implausible.
     """
     lap, opts = _Laps(), options or RegistrationOptions()
+    memo = ModelMemo() if memo is None else memo
     view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
     prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, lap.t0, memo)
     if isinstance(prob, RegistrationResult):

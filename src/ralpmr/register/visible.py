@@ -143,13 +143,9 @@ def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, 
     return float(np.sum(res < INLIER_THRESHOLD_MM) * area / image_px)
 
 
-def _image_share_index(model_points: np.ndarray, memo: ModelMemo | None) -> ModelIndex:
+def _image_share_index(model_points: np.ndarray, memo: ModelMemo) -> ModelIndex:
     bound = float(np.hypot(INLIER_THRESHOLD_MM, 3.0))  # surface_residuals' search bound at scale 1
-
-    def build():
-        return ModelIndex(model_points, reach=bound)
-
-    return build() if memo is None else memo.get(("image_share", bound), (model_points,), build)
+    return memo.get(("image_share", bound), (model_points,), lambda: ModelIndex(model_points, reach=bound))
 
 
 def warm_view(memo: ModelMemo, model_points, model_normals, context_points=None, context_normals=None, options=None):
@@ -260,6 +256,7 @@ def register_view(
     from ..stereo.segment import instrument_ends
 
     vo = view_options or ViewOptions()
+    memo = ModelMemo() if memo is None else memo  # shared by the view's fits
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     px = np.asarray(pixels, dtype=float).reshape(-1, 2)
     w, h = image_size
