@@ -6,8 +6,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._step import apply_step, batch_pairs, point_to_plane_step, rotvec_matrix, tukey_weights
+from ..transforms import apply_transform, rotation_angle_deg
+from ._step import apply_step, batch_pairs, point_to_plane_step, tukey_weights
 
 if TYPE_CHECKING:
     from .confidence import ConfidenceParams
@@ -77,8 +77,7 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     starts = []
     for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
         omega = sign * np.radians(angle) * axis
-        Rp = rotvec_matrix(omega)
-        starts.append(make_transform(Rp, c - Rp @ c + coupling @ omega) @ T)
+        starts.append(apply_step(T, c, np.concatenate([omega, coupling @ omega])))
     return np.array(starts)
 
 

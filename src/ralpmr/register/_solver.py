@@ -4,15 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..transforms import make_transform
-from ._step import rotvec_matrix
-
-
-def increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    """The pose increment of *params* (rotation vector, translation, [log-scale]) about *pivot*."""
-    Rd = rotvec_matrix(params[:3])
-    s = float(np.exp(params[6])) if len(params) > 6 else 1.0
-    return make_transform(s * Rd, pivot - s * Rd @ pivot + params[3:6])
+from ._step import apply_step
 
 
 def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
@@ -47,13 +39,13 @@ def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, st
             if max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6])) < step_tolerance / 8.0:
                 # too small to matter: even extrapolated ×8 it would end the fit within the tolerance
                 break
-            T_new = increment(step, pivot) @ T
+            T_new = apply_step(T, pivot, step)
             trial = terms(T_new)
             c_new = trial.cost
             if c_new <= cost:
                 alpha = 1.0
                 while alpha < 8:
-                    T_try = increment(2.0 * alpha * step, pivot) @ T
+                    T_try = apply_step(T, pivot, 2.0 * alpha * step)
                     further = terms(T_try)
                     if further.cost >= c_new:
                         break

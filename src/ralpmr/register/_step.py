@@ -95,6 +95,7 @@ def rotvec_matrix(v: np.ndarray) -> np.ndarray:
 
 
 def apply_step(T: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``T`` moved by step *x* (rotation about *c*, then translation), left-multiplied."""
+    """``T`` moved by step *x* (rotation vector about *c*, translation[, log-scale about *c*]), left-multiplied."""
     Rs = rotvec_matrix(x[:3])
-    return make_transform(Rs, c - Rs @ c + x[3:]) @ T
+    s = float(np.exp(x[6])) if len(x) > 6 else 1.0
+    return make_transform(s * Rs, c - s * Rs @ c + x[3:6]) @ T
