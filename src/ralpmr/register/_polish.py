@@ -58,9 +58,7 @@ def refine_point_to_plane(
     *index* is a prebuilt :class:`~._cloud.ModelIndex`.  The input pose comes back when too few points pair.
     """
     T = np.asarray(T, dtype=float).copy()
-    m = np.asarray(model_points, dtype=float)
-    nrm = np.asarray(model_normals, dtype=float)
-    d = np.asarray(data_points, dtype=float)
+    m, nrm, d = (np.asarray(a, dtype=float) for a in (model_points, model_normals, data_points))
     dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
     reach = 1.5 * max(thresholds_mm)
     tree = ModelIndex(m, reach=reach) if index is None else index

@@ -155,9 +155,7 @@ def refine_nonrigid(
     T = np.asarray(T, dtype=float)
     if abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
         raise ValueError("refine_nonrigid needs a rigid T_mri_to_camera (no scale)")
-    m = np.asarray(model_points, dtype=float)
-    n = np.asarray(model_normals, dtype=float)
-    d = np.asarray(data_points, dtype=float)
+    m, n, d = (np.asarray(a, dtype=float) for a in (model_points, model_normals, data_points))
     w_data = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
     centres = m[farthest_point_sample(m, no.controls, seed)]
     phi_model = _basis(m, centres, no.width_mm)
