@@ -76,9 +76,13 @@ from ralpmr.register import (  # noqa: E402
     surface_residuals,
     transform_errors,
 )
-from ralpmr.register.prior import perturb_transform  # noqa: E402
 from ralpmr.geometry import vertex_normals  # noqa: E402
-from ralpmr.phantom.registration_problems import add_front_bump, make_problem, phantom_problem  # noqa: E402
+from ralpmr.phantom.registration_problems import (  # noqa: E402
+    add_front_bump,
+    make_problem,
+    perturb_transform,
+    phantom_problem,
+)
 from ralpmr.transforms import apply_transform, make_transform  # noqa: E402
 
 #: The fuzzy levels alone: without the polish they must converge tightly themselves (the defaults

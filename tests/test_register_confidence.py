@@ -9,8 +9,7 @@ from ralpmr.register import register_surface, transform_errors
 from ralpmr.register._cloud import ModelIndex
 from ralpmr.register._probes import point_losses, refit_point_to_plane
 from ralpmr.register.confidence import ConfidenceParams, chi2_3_cdf, predict_registration_error
-from ralpmr.register.prior import perturb_transform
-from ralpmr.phantom.registration_problems import make_problem
+from ralpmr.phantom.registration_problems import make_problem, perturb_transform
 from ralpmr.transforms import apply_transform
 
 

@@ -13,8 +13,7 @@ from ralpmr.register import ModelMemo, RegistrationOptions, register_surface, tr
 from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
 from ralpmr.register.fuzzy import warm_memo
 from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
-from ralpmr.register.prior import perturb_transform
-from ralpmr.phantom.registration_problems import make_problem
+from ralpmr.phantom.registration_problems import make_problem, perturb_transform
 from ralpmr.transforms import apply_transform, make_transform
 
 FAST = RegistrationOptions(schedule=ScheduleOptions(start_angle_deg=0.0))

@@ -9,13 +9,12 @@ from ralpmr.register.prior import (
     camera_facing,
     central_region_mask,
     initial_transform,
-    perturb_transform,
     perturbed_starts,
     project_points,
     select_central_region,
     transform_errors,
 )
-from ralpmr.phantom.registration_problems import make_problem
+from ralpmr.phantom.registration_problems import make_problem, perturb_transform
 from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
 
 

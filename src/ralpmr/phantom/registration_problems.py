@@ -10,9 +10,24 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
 
 from ..geometry import vertex_normals
 from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_from_euler_deg
+
+
+def perturb_transform(
+    T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng
+) -> np.ndarray:
+    """*T* turned by *rotation_deg* about a random axis through *pivot_cam*, shifted by *translation_mm*."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    Rd = Rotation.from_rotvec(np.radians(rotation_deg) * axis).as_matrix()
+    c = np.asarray(pivot_cam, dtype=float)
+    D = make_transform(Rd, c - Rd @ c + translation_mm * direction)
+    return D @ np.asarray(T, dtype=float)
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:

@@ -116,20 +116,6 @@ def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) ->
     return starts
 
 
-def perturb_transform(
-    T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng
-) -> np.ndarray:
-    """*T* turned by *rotation_deg* about a random axis through *pivot_cam*, shifted by *translation_mm*."""
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    direction = rng.normal(size=3)
-    direction /= np.linalg.norm(direction)
-    Rd = Rotation.from_rotvec(np.radians(rotation_deg) * axis).as_matrix()
-    c = np.asarray(pivot_cam, dtype=float)
-    D = make_transform(Rd, c - Rd @ c + translation_mm * direction)
-    return D @ np.asarray(T, dtype=float)
-
-
 def transform_errors(T_est: np.ndarray, T_true: np.ndarray, point_mri: np.ndarray) -> tuple[float, float]:
     """(rotation error in degrees, translation error in mm at *point_mri*) of *T_est* against *T_true*."""
     Ra = T_est[:3, :3] / np.cbrt(np.linalg.det(T_est[:3, :3]))
