@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -34,6 +35,14 @@ def confidence_stage(
     conf_m, index = shared.at(scale_b)
     S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
+    predict = partial(
+        predict_registration_error,
+        data_spacing_mm=opts.polish.voxel_mm,
+        probe=opts.polish.enabled,
+        contact_points=contact_points,
+        params=co.params,
+        index=index,
+    )
     hops: list[dict] = []
     prediction: dict = {}
     previous = None
@@ -41,19 +50,7 @@ def confidence_stage(
         if co.hops_only and len(hops) >= co.basin_hops:
             break  # this prediction could move the pose no further
         rigid_b = T_best @ np.linalg.inv(S_b)
-        prediction = predict_registration_error(
-            rigid_b,
-            conf_m,
-            conf_n,
-            wide,
-            target * scale_b,
-            data_spacing_mm=opts.polish.voxel_mm,
-            probe=opts.polish.enabled,
-            contact_points=contact_points,
-            params=co.params,
-            previous_probes=previous,
-            index=index,
-        )
+        prediction = predict(rigid_b, conf_m, conf_n, wide, target * scale_b, previous_probes=previous)
         best = prediction.pop("best_probe", None)
         if best is None or best["cost_ratio"] > co.basin_hop_min_gain or len(hops) >= co.basin_hops:
             break  # (a best probe without a pose has an infinite cost ratio)
@@ -73,9 +70,8 @@ def confidence_stage(
 def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOptions) -> RegistrationResult:
     """The result at *T_best*: residuals of the data used (≤ 20 000) against the full model, and coverage."""
     m, n, d = prob.m, prob.n, prob.d
-    mtree = cKDTree(m)
     d_eval = d if len(d) <= 20000 else d[prob.rng.choice(len(d), 20000, replace=False)]
-    res = surface_residuals(T_best, m, n, d_eval, mtree)
+    res = surface_residuals(T_best, m, n, d_eval)
     s = transform_scale(T_best)
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
     vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
