@@ -16,58 +16,13 @@ from ..errors import InputDataError
 from ..io.calibration import StereoCalibration
 from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, PointTable, camera_or_pixel_rows, require_complete
 from ..log import get_logger
-from ..stereo.triangulation import epipolar_distance_px, triangulate_pixels
+from ..stereo.triangulation import MAX_REPROJECTION_PX, MIN_DEPTH_MM, pixel_pairs_to_camera
 from ..transforms import apply_transform, transform_to_list
 from .points import check_configuration, check_units, expected_tre, register_points
 
 log = get_logger("register.landmarks")
 
 MRI_COLUMNS = ("mri_x", "mri_y", "mri_z")
-#: A left/right pick reprojecting farther than this (px) from either pick is not one point.
-MAX_REPROJECTION_PX = 4.0
-#: A camera point nearer than this (mm) is not physical: it is what metres look like as mm.
-MIN_DEPTH_MM = 1.0
-
-
-def pixel_pairs_to_camera(
-    calib: StereoCalibration,
-    pixels: np.ndarray,
-    table: PointTable,
-    index: np.ndarray,
-    *,
-    max_reprojection_px: float = MAX_REPROJECTION_PX,
-):
-    """Triangulate the pixel pairs ``(M, 4)`` of *table* rows *index*: points and reprojection errors.
-
-    Raises :class:`InputDataError`, naming the row, for a pixel outside the image, a pair reprojecting farther than
-    *max_reprojection_px* (far from its epipolar line) or triangulating behind the camera.
-    """
-    w, h = calib.image_size
-    for j, i in enumerate(index):
-        for side, (u, v) in (("left", pixels[j, :2]), ("right", pixels[j, 2:])):
-            if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
-                raise InputDataError(
-                    f"{table.row_name(i)}: {side} pixel ({u:g}, {v:g}) is outside the {w}x{h} image "
-                    "(u is the column, v the row, from the top-left corner)",
-                    path=table.path,
-                )
-    pts, reproj = triangulate_pixels(calib, pixels[:, :2], pixels[:, 2:])
-    epi = epipolar_distance_px(calib, pixels[:, :2], pixels[:, 2:])
-    for j, i in enumerate(index):
-        if reproj[j].max() > max_reprojection_px:
-            raise InputDataError(
-                f"{table.row_name(i)}: the left and right pixels are not the same point for this calibration "
-                f"(the right pick is {epi[j]:.1f} px from the left pick's epipolar line; reprojection error "
-                f"{reproj[j].max():.1f} px > {max_reprojection_px:g} px)",
-                path=table.path,
-            )
-        if not pts[j, 2] > MIN_DEPTH_MM:
-            raise InputDataError(
-                f"{table.row_name(i)}: the left and right pixels triangulate behind the camera "
-                f"(z = {pts[j, 2]:.1f} mm); are the left and right columns swapped?",
-                path=table.path,
-            )
-    return pts, reproj
 
 
 @dataclass

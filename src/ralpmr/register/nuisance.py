@@ -82,8 +82,8 @@ def fit_pose_with_retractions(
             x[:3] *= np.radians(max_step_deg) / ang
         T = apply_step(T, c, x[:6])
         amp += x[6:].reshape(-1, 3)
-        converged = ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02
-    return dict(T=T, amplitudes_mm=amp, centres=centres, H=H, residuals=r_c[w > 0], centre=c, converged=bool(converged))
+        converged = bool(ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02)
+    return dict(T=T, amplitudes_mm=amp, centres=centres, H=H, residuals=r_c[w > 0], centre=c, converged=converged)
 
 
 def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
