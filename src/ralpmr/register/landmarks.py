@@ -96,8 +96,7 @@ def register_landmarks(
             f"only {int(reg.inliers.sum())} of {n} landmark pairs agree with each other; "
             "check the picks of the rows listed in outliers"
         )
-    tre = None
-    tumor_camera = None
+    tre = tumor_camera = None
     if tumor_centroid_mri is not None:
         tumor = np.asarray(tumor_centroid_mri, dtype=float).reshape(3)
         tre = _none_if_nan(expected_tre(pairs.mri[reg.inliers], tumor, reg.fle_mm))

@@ -159,13 +159,10 @@ def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo
         return
     if prostate_fraction < vo.not_visible_fraction or result.status == "failed":
         # No plausible fit explains more than a sliver of the image: nothing says the gland is there.
-        why = f"prostate not visible (the best fit meets only {100 * prostate_fraction:.1f} % of the image)"
+        result.fail(f"prostate not visible (the best fit meets only {100 * prostate_fraction:.1f} % of the image)")
     else:
-        why = (
-            f"prostate covers only {100 * prostate_fraction:.1f} % of the image "
-            f"(< {100 * vo.min_prostate_fraction:g} %)"
-        )
-    result.fail(why)
+        limit = 100 * vo.min_prostate_fraction
+        result.fail(f"prostate covers only {100 * prostate_fraction:.1f} % of the image (< {limit:g} %)")
 
 
 def _not_visible(tissue_fraction: float) -> RegistrationResult:
@@ -187,30 +184,22 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
         return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
     # Only the first fit's pose is used (it starts the local one): its restarts only hop, and
     # the deformation terms under the instruments (a prediction's, never a pose's) are left out.
-    pose_only = replace(
-        opts,
-        confidence=replace(
-            opts.confidence, basin_hops=min(vo.first_fit_hops, opts.confidence.basin_hops), hops_only=True
-        ),
-    )
+    hops = min(vo.first_fit_hops, opts.confidence.basin_hops)
+    pose_only = replace(opts, confidence=replace(opts.confidence, basin_hops=hops, hops_only=True))
     first = fit(pts[tissue], data_pixels=px[tissue], options=pose_only, contact_points=None)
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
     # local: the finest level only, and no basin hops (a hop would be a global search again)
-    local = replace(
-        opts,
-        schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])),
-        confidence=replace(opts.confidence, basin_hops=0),
-    )
+    finest = replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:]))
+    local = replace(opts, schedule=finest, confidence=replace(opts.confidence, basin_hops=0))
     result = fit(pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts)
     change = rotation_angle_deg(result.T_mri_to_camera[:3, :3], first.T_mri_to_camera[:3, :3])
     result.extras["deformed_refit"] = {"change_deg": change, "first_status": first.status, "first_reason": first.reason}
     if change > vo.max_refit_change_deg:
-        why = (
+        result.fail(
             f"pose turns {change:.1f}° when the tissue near the instruments is left out "
             f"(> {vo.max_refit_change_deg:g}°): it depends on tissue they may have deformed"
         )
-        result.fail(why)
     return result
 
 
