@@ -95,16 +95,6 @@ def _distinct(runs, n_keep: int, center_mri) -> list:
     return kept
 
 
-def _spread(runs, center_mri) -> dict:
-    best = runs[0]
-    rot = [transform_errors(r[0], best[0], center_mri) for r in runs[1:]]
-    return {
-        "cost_ratio_second": float(runs[1][1] / max(best[1], 1e-12)),
-        "max_rotation_deg": float(max(a for a, _ in rot)),
-        "max_translation_mm": float(max(b for _, b in rot)),
-    }
-
-
 def coarse_to_fine(
     prob: Problem, first_level: Level, starts: list[np.ndarray], opts: RegistrationOptions, similarity: bool
 ) -> FuzzyFit:
@@ -133,8 +123,6 @@ def coarse_to_fine(
                 "iterations": [int(r[3]) for r in runs],
             }
         )
-        if li == 0 and len(runs) > 1:
-            diagnostics["coarse_spread"] = _spread(runs, centre)
         keep = _distinct(runs, sch.n_refine, centre)
         candidates = [r[0] for r in keep]
         converged, final_cost, last_step = keep[0][2], keep[0][1], keep[0][4]
