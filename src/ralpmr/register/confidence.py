@@ -10,6 +10,7 @@ at the contacts, :func:`deformation_bias`, or the deformation estimated with the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from ..transforms import apply_transform, rotation_angle_deg
 from ._cloud import ModelIndex
 from ._probes import probe_minima
 from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
+from .nuisance import fit_pose_with_retractions, marginal_rigid_information
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
@@ -141,8 +143,6 @@ def _estimated_deformation(
     T, tree, m, nrm, d, contacts, target_mri, target_cam, spacing, ambiguity, p: ConfidenceParams
 ):
     """The deformation estimated with the pose (:mod:`.nuisance`): Schur-complement error ⊕ the pose's bias."""
-    from .nuisance import fit_pose_with_retractions, marginal_rigid_information
-
     fit = fit_pose_with_retractions(
         T, lambda T_: _pairs(T_, tree, m, nrm, d, p.kernel_mm), contacts,
         kernel_mm=p.kernel_mm, width_mm=p.nuisance_width_mm, prior_mm=p.retraction_mm,
@@ -251,8 +251,6 @@ def predict_registration_error(
 
 def chi2_3_cdf(x: float) -> float:
     """CDF of χ² with 3 degrees of freedom, in closed form (importing scipy.stats costs ~1 s)."""
-    import math
-
     if not x > 0:
         return 0.0
     if not np.isfinite(x):

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex, surface_residuals
@@ -99,8 +100,6 @@ def deformed_region(points: np.ndarray, contacts: np.ndarray, radius_mm: float) 
     c = np.asarray(contacts, float).reshape(-1, 3)
     if not len(pts) or not len(c) or radius_mm <= 0:
         return np.zeros(len(pts), bool)
-    from scipy.spatial import cKDTree
-
     d, _ = cKDTree(c).query(pts, k=1)
     return d < radius_mm
 
