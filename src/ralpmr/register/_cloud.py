@@ -16,8 +16,6 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
     weights that keep a least-squares fit to the means close to one on every point).
     """
     p = np.asarray(points, dtype=float)
-    counts: np.ndarray
-    nrm: np.ndarray | None
     if voxel <= 0 or len(p) == 0:
         out, nrm, counts = p, normals, np.ones(len(p))
     else:
