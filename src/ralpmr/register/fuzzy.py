@@ -1,11 +1,9 @@
-"""Landmark-free surface registration with fuzzy correspondences (proximity + coverage).
+"""Landmark-free surface registration with fuzzy correspondences (proximity + coverage; ``docs/registration.md``).
 
-After Kolagunda et al. (arXiv 1702.05664), the method of the RALP mixed-reality paper: every
-point is softly matched to its neighbours on the other shape, and the bounded Welsch objective
-(:mod:`._objective`) rewards data near the model (proximity) and camera-facing model points with
-data near them (coverage).  :func:`register_surface` runs prepare, start, the coarse-to-fine
-fuzzy levels (LM, :mod:`._solver`), the point-to-plane polish (:mod:`._polish`), the confidence
-and the gate (:mod:`._gate`).  See ``docs/registration.md``.
+After Kolagunda et al. (arXiv 1702.05664), the method of the RALP mixed-reality paper: every point is softly
+matched to its neighbours on the other shape, and the bounded Welsch objective (:mod:`._objective`) rewards data
+near the model and camera-facing model points with data near them.  :func:`register_surface` runs prepare, start,
+the coarse-to-fine fuzzy levels (LM), the point-to-plane polish, the confidence and the gate.
 """
 
 from __future__ import annotations
@@ -16,8 +14,8 @@ from functools import partial
 
 import numpy as np
 
-from ..transforms import apply_transform
-from ._cloud import ScaledIndex, scale_of, surface_residuals, voxel_downsample
+from ..transforms import apply_transform, transform_scale
+from ._cloud import ScaledIndex, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish
@@ -25,7 +23,7 @@ from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, r
 from ._solver import levenberg_marquardt
 from .nonrigid import refine_nonrigid
 from .options import RegistrationOptions
-from .prior import initial_transform, perturbed_starts, robust_center, transform_errors
+from .prior import initial_transform, perturbed_starts, transform_errors
 from .result import RegistrationResult
 
 #: Pre-op structures used as context around the prostate when their points exist
@@ -47,18 +45,7 @@ def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: b
     if len(dv) > cap:
         dv = dv[prob.rng.choice(len(dv), cap, replace=False)]
     # the scale is freed at the finest level only: before the pose is known it trades off against it
-    return Level(
-        mv,
-        nv,
-        dv,
-        prob.footprint,
-        sigma,
-        opts.objective,
-        similarity=similarity and last,
-        cell_mm=max(sch.grid_cell_mm, voxel),
-        n_neighbours=sch.n_neighbours,
-        occlusion_mm=max(float(sigma), opts.inlier_threshold_mm),
-    )
+    return Level(mv, nv, dv, prob.footprint, voxel, sigma, opts, similarity=similarity and last)
 
 
 def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
@@ -66,9 +53,8 @@ def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
     # A few thousand points of each place the prior as well as all of them.
     m, n, d = prob.m, prob.n, prob.d
     sm, sd = max(1, len(m) // 4000), max(1, len(d) // 4000)
-    T_prior = initial_transform(
-        m[::sm], n[::sm], d[::sd], None if T_init is None else np.asarray(T_init)[:3, :3] / scale_of(np.asarray(T_init))
-    )
+    R_init = None if T_init is None else np.asarray(T_init)[:3, :3] / transform_scale(T_init)
+    T_prior = initial_transform(m[::sm], n[::sm], d[::sd], R_init)
     return [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
 
 
@@ -82,7 +68,7 @@ def choose_starts(base: list[np.ndarray], first_level: Level, prob: Problem, opt
         best = base[int(np.argmin([first_level.terms(T, n_vis0).cost for T in base]))]
     starts = [best]
     if sch.start_angle_deg > 0:
-        starts += perturbed_starts(best, robust_center(prob.d), sch.start_angle_deg)[1:]
+        starts += perturbed_starts(best, np.median(prob.d, axis=0), sch.start_angle_deg)[1:]
     return starts
 
 
@@ -102,21 +88,11 @@ def _distinct(runs, n_keep: int, center_mri) -> list:
     """The best *n_keep* runs whose poses differ (> 1° or > 1 mm), best first."""
     kept: list = []
     for r in runs:
-        if all(max(transform_errors(r[1], k[1], center_mri)) > 1.0 for k in kept):
+        if all(max(transform_errors(r[0], k[0], center_mri)) > 1.0 for k in kept):
             kept.append(r)
         if len(kept) >= n_keep:
             break
     return kept
-
-
-def _spread(runs, center_mri) -> dict:
-    best = runs[0]
-    rot = [transform_errors(r[1], best[1], center_mri) for r in runs[1:]]
-    return {
-        "cost_ratio_second": float(runs[1][0] / max(best[0], 1e-12)),
-        "max_rotation_deg": float(max(a for a, _ in rot)),
-        "max_translation_mm": float(max(b for _, b in rot)),
-    }
 
 
 def coarse_to_fine(
@@ -133,11 +109,9 @@ def coarse_to_fine(
         n_vis0 = level.visible_weight(candidates[0])
         terms = partial(level.terms, n_vis0=n_vis0)
         tolerance = sch.step_tolerance if li == len(sch.levels) - 1 else sch.coarse_step_tolerance
-        runs = []
-        for T0 in candidates:
-            T1, cost, conv, iters, last = levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance)
-            runs.append((cost, T1, conv, iters, last))
-        runs.sort(key=lambda r: r[0])
+        # (T, cost, converged, iterations, last step) per start, best first
+        runs = [levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance) for T0 in candidates]
+        runs.sort(key=lambda r: r[1])
         diagnostics["levels"].append(
             {
                 "voxel_mm": voxel,
@@ -145,25 +119,21 @@ def coarse_to_fine(
                 "n_model": len(level.m),
                 "n_data": len(level.d),
                 "starts": len(candidates),
-                "best_cost": float(runs[0][0]),
+                "best_cost": float(runs[0][1]),
                 "iterations": [int(r[3]) for r in runs],
             }
         )
-        if li == 0 and len(runs) > 1:
-            diagnostics["coarse_spread"] = _spread(runs, centre)
         keep = _distinct(runs, sch.n_refine, centre)
-        candidates = [r[1] for r in keep]
-        converged, final_cost, last_step = keep[0][2], keep[0][0], keep[0][4]
-    if not converged and last_step < 0.05:
-        converged = True  # the LM ran out of iterations while taking negligible steps
+        candidates = [r[0] for r in keep]
+        converged, final_cost, last_step = keep[0][2], keep[0][1], keep[0][4]
+    converged = converged or last_step < 0.05  # (out of iterations while taking negligible steps)
     return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | None = None):
+def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo):
     """``(normals, ScaledIndex)`` of the prostate and of the prostate with the context, at the polish's resolution.
 
-    One index each, shared by the polish, the context stage and every prediction; pre-op only, so
-    built once per pre-op with its *memo*.
+    Shared by the polish, the context stage and every prediction; pre-op only, so built once per pre-op in *memo*.
     """
     po = opts.polish
     kernel = opts.confidence.params.kernel_mm
@@ -176,22 +146,13 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | No
             c_fit, cn_fit = voxel_downsample(cp, po.model_voxel_mm, cn)
             both = read_only(np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]))
             surfaces.append((both[1], ScaledIndex(both[0], reaches[1])))
+        for _, index in surfaces:
+            index.at(1.0)  # the scale of every rigid fit
         return surfaces
 
-    if memo is None:
-        surfaces = build()
-    else:
-
-        def build_at_one():
-            built = build()
-            for _, index in built:
-                index.at(1.0)  # the scale of every rigid fit
-            return built
-
-        key = ("structures", po.model_voxel_mm, reaches)
-        built = memo.get(key, (m, n, cp, cn), build_at_one)
-        # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
-        surfaces = [(normals, index.copy()) for normals, index in built]
+    built = memo.get(("structures", po.model_voxel_mm, reaches), (m, n, cp, cn), build)
+    # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
+    surfaces = [(normals, index.copy()) for normals, index in built]
     return surfaces[0], surfaces[-1]
 
 
@@ -207,22 +168,15 @@ def polish_stage(
     def fuzzy_cost(T: np.ndarray) -> float:
         return fit.level.terms(T, fit.n_vis0).cost
 
-    common = dict(
-        iterations=po.iterations,
-        adaptive_min_mm=po.adaptive_min_mm,
-        max_cost_increase=po.max_cost_increase,
-        fuzzy_cost=fuzzy_cost,
-        reference_cost=fit.cost,
-        centre_mri=prob.m.mean(axis=0),
-    )
-    stages = {"refined_wide": (prostate, po.thresholds_mm, po.max_change_deg, po.max_change_mm)}
+    stages = {"refined_wide": (prostate, (po.thresholds_mm, po.max_change_deg, po.max_change_mm))}
     if prob.cp is not None:
         # the context pins the gland's roll but pulls a pose still far off into wrong minima: locally only
-        stages["refined_context"] = (structures, po.thresholds_mm[-1:], co.max_change_deg, co.max_change_mm)
-    T_best = fit.T
-    for key, ((normals, index), thresholds, max_deg, max_mm) in stages.items():
-        limits: dict = dict(thresholds_mm=thresholds, max_change_deg=max_deg, max_change_mm=max_mm, index=index)
-        T_best, fit.diagnostics[key] = gated_polish(T_best, index.points, normals, wide, wide_w, **limits, **common)
+        stages["refined_context"] = (structures, (po.thresholds_mm[-1:], co.max_change_deg, co.max_change_mm))
+    T_best, centre = fit.T, prob.m.mean(axis=0)
+    for key, (surface, limits) in stages.items():
+        T_best, fit.diagnostics[key] = gated_polish(
+            T_best, surface, wide, wide_w, limits, po, fuzzy_cost, fit.cost, centre
+        )
     return T_best
 
 
@@ -249,23 +203,21 @@ def register_surface(
     Parameters
     ----------
     model_points, model_normals
-        ``(N, 3)`` pre-op prostate surface and outward unit normals, patient LPS mm (normals
-        estimated when None, flipped when inward).
+        ``(N, 3)`` pre-op prostate surface and outward unit normals, LPS mm (estimated when None, flipped when inward).
     data_points
         ``(M, 3)`` stereo points, left camera mm (non-finite rows dropped and counted).
     T_init, similarity
         Start pose (default: the RALP view prior with the data's translation); also fit a scale.
     data_pixels, image_size, K
-        Left-image pixels of the data, ``(w, h)``, left intrinsics: with pixels or K the fuzzy
-        levels use the central region only.
+        Left-image pixels of the data, ``(w, h)``, left intrinsics: with pixels or K the fuzzy levels use the
+        central region only.
     options, reconstruction_flags
         :class:`~.options.RegistrationOptions`; the reconstruction's quality flags (any fails the result).
     context_points, context_normals
-        Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement
-        and in the prediction.
+        Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement and the prediction.
     target_mri, contact_points, memo
-        The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the
-        tissue under the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
+        The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the tissue under
+        the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
 
     Returns
     -------
@@ -273,6 +225,7 @@ def register_surface(
         ``"failed"`` — never an exception — when implausible.
     """
     lap, opts = _Laps(), options or RegistrationOptions()
+    memo = ModelMemo() if memo is None else memo
     view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
     prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, lap.t0, memo)
     if isinstance(prob, RegistrationResult):
@@ -343,16 +296,7 @@ def _nonrigid_stage(T_best, prob: Problem, wide, wide_w, m_fit, n_fit, opts: Reg
     if not no.enabled or similarity:
         return None
     nonrigid = refine_nonrigid(
-        T_best,
-        m_fit,
-        n_fit,
-        wide,
-        wide_w,
-        n_controls=no.controls,
-        width_mm=no.width_mm,
-        max_displacement_mm=no.max_displacement_mm,
-        inlier_threshold_mm=opts.inlier_threshold_mm,
-        seed=opts.seed,
+        T_best, m_fit, n_fit, wide, wide_w, options=no, inlier_threshold_mm=opts.inlier_threshold_mm, seed=opts.seed
     )
     nonrigid.surface_camera = apply_transform(T_best, nonrigid.deform(prob.m, prob.n))
     nonrigid.normals_camera = prob.n @ T_best[:3, :3].T

@@ -1,10 +1,8 @@
-"""Landmark registration: MRI points paired with points picked on the stereo endoscope.
+"""Landmark registration: MRI points paired with points picked on the stereo endoscope (``docs/landmarks.md``).
 
-Each landmark is picked on the MRI (LPS mm) and on the endoscope, as a left-camera point or as a
-left and a right pixel (triangulated with the stereo calibration); the pairs go through
-:func:`ralpmr.register.points.register_points`.  The CSV format is in ``docs/landmarks.md`` (read by
-:func:`ralpmr.pipeline.register_case.read_landmarks`); row numbers are the CSV's line numbers
-(header = 1), as a spreadsheet shows them.
+Each landmark is an MRI point (LPS mm) and a left-camera point or a left and a right pixel (triangulated with the
+stereo calibration); the pairs go through :func:`~.points.register_points`.  Row numbers are the CSV's line
+numbers (header = 1), as a spreadsheet shows them.
 """
 
 from __future__ import annotations
@@ -18,59 +16,13 @@ from ..errors import InputDataError
 from ..io.calibration import StereoCalibration
 from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, PointTable, camera_or_pixel_rows, require_complete
 from ..log import get_logger
-from ..stereo.triangulation import epipolar_distance_px, triangulate_pixels
+from ..stereo.triangulation import MAX_REPROJECTION_PX, MIN_DEPTH_MM, pixel_pairs_to_camera
 from ..transforms import apply_transform, transform_to_list
 from .points import check_configuration, check_units, expected_tre, register_points
 
 log = get_logger("register.landmarks")
 
 MRI_COLUMNS = ("mri_x", "mri_y", "mri_z")
-#: A left/right pick reprojecting farther than this (px) from either pick is not one point.
-MAX_REPROJECTION_PX = 4.0
-#: A camera point nearer than this (mm) is not physical: it is what metres look like as mm.
-MIN_DEPTH_MM = 1.0
-
-
-def pixel_pairs_to_camera(
-    calib: StereoCalibration,
-    pixels: np.ndarray,
-    table: PointTable,
-    index: np.ndarray,
-    *,
-    max_reprojection_px: float = MAX_REPROJECTION_PX,
-):
-    """Triangulate the pixel pairs ``(M, 4)`` of *table* rows *index*, refusing inconsistent picks.
-
-    Returns :func:`triangulate_pixels`'s points and reprojection errors.  Raises
-    :class:`InputDataError`, naming the row, for a pixel outside the image, a pair reprojecting
-    farther than *max_reprojection_px* (far from its epipolar line) or triangulating behind the camera.
-    """
-    w, h = calib.image_size
-    for j, i in enumerate(index):
-        for side, (u, v) in (("left", pixels[j, :2]), ("right", pixels[j, 2:])):
-            if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
-                raise InputDataError(
-                    f"{table.row_name(i)}: {side} pixel ({u:g}, {v:g}) is outside the {w}x{h} image "
-                    "(u is the column, v the row, from the top-left corner)",
-                    path=table.path,
-                )
-    pts, reproj = triangulate_pixels(calib, pixels[:, :2], pixels[:, 2:])
-    epi = epipolar_distance_px(calib, pixels[:, :2], pixels[:, 2:])
-    for j, i in enumerate(index):
-        if reproj[j].max() > max_reprojection_px:
-            raise InputDataError(
-                f"{table.row_name(i)}: the left and right pixels are not the same point for this calibration "
-                f"(the right pick is {epi[j]:.1f} px from the left pick's epipolar line; reprojection error "
-                f"{reproj[j].max():.1f} px > {max_reprojection_px:g} px)",
-                path=table.path,
-            )
-        if not pts[j, 2] > MIN_DEPTH_MM:
-            raise InputDataError(
-                f"{table.row_name(i)}: the left and right pixels triangulate behind the camera "
-                f"(z = {pts[j, 2]:.1f} mm); are the left and right columns swapped?",
-                path=table.path,
-            )
-    return pts, reproj
 
 
 @dataclass
@@ -86,13 +38,10 @@ class LandmarkPairs:
 def landmark_pairs(
     table: PointTable, calib: StereoCalibration | None = None, *, max_reprojection_px: float = MAX_REPROJECTION_PX
 ) -> LandmarkPairs:
-    """Pair a landmark table's MRI points with left-camera points.
+    """Pair a landmark table's ``mri_*`` points with left-camera points (``cam_*``, or pixels and *calib*).
 
-    *table* (read with :data:`MRI_COLUMNS` required, camera and pixel columns optional) gives
-    ``mri_x, mri_y, mri_z`` and per row ``cam_x, cam_y, cam_z`` or ``left_u, left_v, right_u,
-    right_v``; *calib* is needed only for pixel rows.  Raises :class:`InputDataError` naming the
-    table's file for no rows, a missing calibration, inconsistent picks, camera depths in metres,
-    or metres against mm between the two sides.
+    Raises :class:`InputDataError` naming the table's file for no rows, a missing calibration, inconsistent picks,
+    camera depths in metres, or metres against mm between the two sides.
     """
     if len(table) == 0:
         raise InputDataError("CSV has a header but no landmark rows", path=table.path)
@@ -131,10 +80,10 @@ def _none_if_nan(x):
 def register_landmarks(
     pairs: LandmarkPairs, *, similarity: bool = False, tumor_centroid_mri=None, outliers: str = "ransac"
 ) -> dict:
-    """Fit ``T_mri_to_camera`` to landmark pairs; the ``registration.json`` content.
+    """Fit ``T_mri_to_camera`` to landmark pairs: the ``registration.json`` content.
 
-    ``"failed"`` when fewer than half of the pairs (or fewer than 3) agree.  The expected TRE at the
-    tumour uses the FLE estimated from the inlier FRE.
+    ``"failed"`` when fewer than half of the pairs (or fewer than 3) agree; the expected TRE at the tumour uses the
+    FLE estimated from the inlier FRE.
     """
     t0 = time.perf_counter()
     reg = register_points(pairs.mri, pairs.camera, similarity=similarity, outliers=outliers)
@@ -147,8 +96,7 @@ def register_landmarks(
             f"only {int(reg.inliers.sum())} of {n} landmark pairs agree with each other; "
             "check the picks of the rows listed in outliers"
         )
-    tre = None
-    tumor_camera = None
+    tre = tumor_camera = None
     if tumor_centroid_mri is not None:
         tumor = np.asarray(tumor_centroid_mri, dtype=float).reshape(3)
         tre = _none_if_nan(expected_tre(pairs.mri[reg.inliers], tumor, reg.fle_mm))
