@@ -8,6 +8,8 @@ import shutil
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -38,7 +40,11 @@ def test_only_complete_captures_that_are_not_re_runs_are_listed(tmp_path):
 def test_local_workers_get_the_api_url_and_one_that_no_worker_reaches_is_one_clear_error():
     dead = f"http://127.0.0.1:{free_port()}/api"
     with dask_client(1, None, {"PREFECT_API_URL": dead}) as client:
-        assert client.scheduler_info()["services"]["dashboard"] != 8787  # not Dask's default dashboard port
+        http_port = client.scheduler_info()["services"]["dashboard"]
+        assert http_port != 8787  # not Dask's default dashboard port
+        for route in ("status", "health", "metrics"):  # and it serves nothing: no dashboard, no metrics
+            with pytest.raises(urllib.error.HTTPError, match="404"):
+                urllib.request.urlopen(f"http://127.0.0.1:{http_port}/{route}", timeout=5)
         with pytest.raises(
             RalpmrError, match=f"cannot reach the Prefect API at {re.escape(dead)}; set PREFECT_API_URL"
         ):
