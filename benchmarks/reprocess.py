@@ -11,6 +11,9 @@ and which of its processes are still alive 2 s after it exits.  The capture fold
         --workers 1 2 --rounds 3 [--api-url]
 
 ``--api-url`` also times both with ``PREFECT_API_URL`` set to a server the benchmark starts (and stops).
+Without ``--case`` it makes one: ``cases/demo`` copied to a temporary folder and captured 3 times (needs
+``make demo``); without ``--baseline`` only this checkout runs, and the baseline is those 3 captures
+run one after another by ``ralpmr capture`` (what ``make bench`` prints).
 """
 
 from __future__ import annotations
@@ -140,31 +143,57 @@ def summarise(runs: list[Run]) -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> int:
+def make_case(exe: str, out: Path, captures: int = 3) -> float:
+    """``cases/demo`` copied under *out* without captures, then *captures* ``ralpmr capture`` runs: their seconds."""
+    demo = REPO / "cases" / "demo"
+    if not (demo / "preop" / "preop.json").is_file():
+        raise SystemExit(f"reprocess benchmark: {demo} has no pre-op; run `make demo` or pass --case")
+    case = out / "demo"
+    shutil.copytree(demo, case, ignore=lambda d, names: ["captures"] if Path(d) == demo else [])
+    total = 0.0
+    for _ in range(captures):
+        t0 = time.monotonic()
+        pair = ["--left", str(case / "intraop" / "left.png"), "--right", str(case / "intraop" / "right.png")]
+        subprocess.run([exe, "capture", str(case), *pair], check=True, stdout=subprocess.DEVNULL)
+        total += time.monotonic() - t0
+    return total
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--case", type=Path, required=True, help="a case folder with complete captures")
-    ap.add_argument("--baseline", required=True, help="the ralpmr executable to compare with")
+    ap.add_argument("--case", type=Path, help="a case folder with complete captures (default: 3 of cases/demo)")
+    ap.add_argument("--baseline", help="the ralpmr executable to compare with (default: none, only this checkout)")
     ap.add_argument("--ours", default=str(OURS), help="this checkout's ralpmr (default: %(default)s)")
     ap.add_argument("--workers", type=int, nargs="+", default=[2], help="worker counts (default: 2)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (default: 3)")
     ap.add_argument("--api-url", action="store_true", help="also time both with PREFECT_API_URL set")
     ap.add_argument("--prefect-home", type=Path, help="PREFECT_HOME for every run (default: a temporary one)")
-    args = ap.parse_args(argv)
-    home = args.prefect_home or Path(tempfile.mkdtemp(prefix="reprocess-bench-"))
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    scratch = Path(tempfile.mkdtemp(prefix="reprocess-bench-"))
+    home = args.prefect_home or scratch / "prefect"
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    capture_s = None
+    if args.case is None:
+        capture_s = make_case(args.ours, scratch)
+        args.case = scratch / "demo"
+        print(f"made {args.case}: 3 x `ralpmr capture` in {capture_s:.2f} s (the baseline without --baseline)")
     modes = [("", env)]
     server = None
     if args.api_url:
         server = start_own_server(home)
         modes.append((" +API_URL", dict(env, PREFECT_API_URL=server.api_url)))
+    pair = [("baseline", args.baseline), ("ours", args.ours)] if args.baseline else [("ours", args.ours)]
     runs: list[Run] = []
     try:
         run_once("warm-up (ours)", args.ours, args.case, 1, env)  # first use of PREFECT_HOME migrates its database
         for rnd in range(args.rounds):
             for workers in args.workers:
                 for suffix, mode_env in modes:
-                    pair = [("baseline", args.baseline), ("ours", args.ours)]
                     for label, exe in pair if rnd % 2 == 0 else pair[::-1]:
                         r = run_once(label + suffix, exe, args.case, workers, mode_env)
                         load = os.getloadavg()[0]
@@ -176,7 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if server is not None:
             server.stop()
+        if args.case == scratch / "demo":
+            shutil.rmtree(scratch, ignore_errors=True)
     summarise(runs)
+    if capture_s:
+        for r in runs:
+            if r.label == "ours":
+                print(f"ours, {r.workers} worker(s): {r.wall_s:.1f} s = {r.wall_s / capture_s:.2f} x the 3 captures")
     return 0
 
 
