@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 
 def confidence_stage(
-    T_best, prob: Problem, wide, structures, target_mri, contact_points, opts: RegistrationOptions
+    T_best, prob: Problem, wide, structures, target_mri, contact_points, opts: RegistrationOptions, contour=None
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
@@ -55,6 +55,7 @@ def confidence_stage(
             params=co.params,
             previous_probes=previous,
             index=index,
+            contour=contour,
         )
         best = prediction.pop("best_probe", None)
         if (

@@ -10,11 +10,13 @@ from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
 
 
 def _fit_kernel(
-    T, tree, m, nrm, d, dw, k: float, iterations: int, facing_min_cos: float, max_step_deg: float, tol: float
-):
+    T, tree, m, nrm, d, dw, k: float, iterations: int, facing_min_cos: float, max_step_deg: float, tol: float,
+    contour=None,
+):  # fmt: skip
     """Tukey point-to-plane steps at kernel *k* until the step is under *tol* (° and mm).
 
-    Returns the pose, the iterations and the last residuals (None with too few pairs).
+    With a :class:`~._contour.ContourTerm`, its rows join each step's.  Returns the pose, the
+    iterations and the last (surface) residuals (None with too few pairs).
     """
     r = None
     used = 0
@@ -34,7 +36,14 @@ def _fit_kernel(
         w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break
-        c, x, _ = point_to_plane_step(yj, nj, r, w, max_step_deg)
+        rows = None if contour is None else contour.rows(T, m, nrm)
+        if rows is None:
+            c, x, _ = point_to_plane_step(yj, nj, r, w, max_step_deg)
+        else:
+            y_c, g_c, r_c, w_c = rows
+            w_c = w_c * (contour.weight * float(np.mean(dw[ok])))
+            y2, n2, r2, w2 = (np.concatenate(a) for a in ((yj, y_c), (nj, g_c), (r, r_c), (w, w_c)))
+            c, x, _ = point_to_plane_step(y2, n2, r2, w2, max_step_deg)
         shift = np.linalg.norm(x[3:])
         if shift > 0.5 * k:
             x[3:] *= 0.5 * k / shift
@@ -57,6 +66,7 @@ def refine_point_to_plane(
     adaptive_min_mm: float | None = None,
     info: dict | None = None,
     index: ModelIndex | None = None,
+    contour=None,
 ) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
@@ -66,7 +76,8 @@ def refine_point_to_plane(
     Steps turn about the weighted centre, capped at *max_step_deg* and half the kernel.  With
     *adaptive_min_mm*, a last kernel at three robust SDs of the residuals (not below it) when that
     is tighter.  *info* receives the kernels and the iterations per kernel; *index* is a prebuilt
-    :class:`~._cloud.ModelIndex` of the model.  Returns the refined pose (the input when too few
+    :class:`~._cloud.ModelIndex` of the model; *contour* a :class:`~._contour.ContourTerm` whose rows
+    join the steps.  Returns the refined pose (the input when too few
     points fall within the kernel).
     """
     T = np.asarray(T, dtype=float).copy()
@@ -89,7 +100,7 @@ def refine_point_to_plane(
         stage += 1
         # the wider kernels only bring the pose into the last one's reach
         tol = 0.02 if stage >= len(schedule) else 0.1
-        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, facing_min_cos, max_step_deg, tol)
+        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, facing_min_cos, max_step_deg, tol, contour)
         used.append(n_iter)
         r = r if r_k is None else r_k
         if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
@@ -119,13 +130,15 @@ def gated_polish(
     reference_cost: float,
     centre_mri: np.ndarray,
     index: ScaledIndex | None = None,
+    contour=None,
 ) -> tuple[np.ndarray, dict]:
     """:func:`refine_point_to_plane` from *T_from*, kept only when the fuzzy objective allows it.
 
     A similarity pose keeps its scale.  The polish may move freely along the roll/slide the fuzzy
     objective leaves flat; a move raising ``fuzzy_cost`` more than *max_cost_increase* above
     *reference_cost* (the data hold surfaces the kernel cannot tell apart), or beyond
-    *max_change_deg* / *max_change_mm* at *centre_mri*, is rejected.  Returns the pose and the
+    *max_change_deg* / *max_change_mm* at *centre_mri*, is rejected.  *contour*: as for
+    :func:`refine_point_to_plane`.  Returns the pose and the
     polish's figures.
     """
     scale = scale_of(T_from)
@@ -144,6 +157,7 @@ def gated_polish(
         adaptive_min_mm=adaptive_min_mm,
         info=info,
         index=tree,
+        contour=contour,
     )
     T_ref = rigid_ref @ S
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])

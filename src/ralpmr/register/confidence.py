@@ -113,11 +113,14 @@ def deformation_bias(
     target_mri,
     contact_points,
     params: ConfidenceParams | None = None,
+    extra_information: np.ndarray | None = None,
 ) -> dict:
     """Worst-case pose bias of the final fit from a retraction bump near *contact_points*.
 
     The normal equations at *T* give ``δx = H⁻¹ Jᵀ W δr`` for the residual change ``δr`` of a
-    bump centred on each contact and on six points ``retraction_radius_mm`` from it.
+    bump centred on each contact and on six points ``retraction_radius_mm`` from it;
+    *extra_information* (6×6, about the same centre, in the surface's units: the occluding
+    contour's) joins ``H``.
 
     Returns
     -------
@@ -135,6 +138,8 @@ def deformation_bias(
         return out
     JW = J * w[:, None]
     H = JW.T @ J
+    if extra_information is not None:
+        H = H + extra_information
     H += 1e-9 * np.trace(H) * np.eye(6)
     # centres on the contacts and on six points of the radius about each (a centre kept out of
     # the fit biases it through the bump's tails only)
@@ -158,6 +163,18 @@ def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
     # Independent measurement noise averages over every pair; the model's own error (and the
     # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
     return s, n_eff, s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+
+
+def _contour_information(T, contour, m, nrm, c, surface_variance: float, p: ConfidenceParams):
+    """The occluding contour's information about the pose (6×6 about *c*, in the surface residuals' units)."""
+    rows = None if contour is None else contour.rows(T, m, nrm)
+    if rows is None:
+        return None, {"contour_pairs": 0}
+    y, g, r, w = rows
+    variance = contour.variance(r[w > 0], p.model_error_mm, p.correlation_mm)
+    J = plane_jacobian(y, c, g)
+    H = (J * w[:, None]).T @ J * (surface_variance / variance)
+    return H, {"contour_pairs": int(np.count_nonzero(w)), "contour_residual_scale_mm": robust_sd(r[w > 0])}
 
 
 def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
@@ -225,6 +242,7 @@ def predict_registration_error(
     params: ConfidenceParams | None = None,
     previous_probes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     index: ModelIndex | None = None,
+    contour=None,
 ) -> dict:
     """Predicted error at *target_mri* of the pose *T* (see the module docstring).
 
@@ -244,6 +262,9 @@ def predict_registration_error(
     params, previous_probes, index
         :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction
         within ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`.
+    contour
+        A :class:`~._contour.ContourTerm`: its information joins the covariance's and the
+        deformation bias's (None: the surface residuals only).
 
     Returns
     -------
@@ -261,6 +282,11 @@ def predict_registration_error(
     if H is None:
         why, inf = "too few data points near the registered surface", float("inf")
         return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
+    surface_variance = _residual_variance(r, data_spacing_mm, p)[2]
+    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, surface_variance, p)
+    if H_contour is not None:
+        H = H + H_contour
+        out.update(contour_info)
     cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
@@ -269,7 +295,7 @@ def predict_registration_error(
         )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
-        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p)
+        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p, H_contour)
     # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))

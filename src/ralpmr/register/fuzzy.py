@@ -196,11 +196,11 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo | No
 
 
 def polish_stage(
-    fit: FuzzyFit, prob: Problem, wide, wide_w, prostate, structures, opts: RegistrationOptions
+    fit: FuzzyFit, prob: Problem, wide, wide_w, prostate, structures, opts: RegistrationOptions, contour=None
 ) -> np.ndarray:
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
 
-    *prostate*, *structures*: :func:`fit_structures`.
+    *prostate*, *structures*: :func:`fit_structures`; *contour*: a :class:`~._contour.ContourTerm` or None.
     """
     po, co = opts.polish, opts.context
 
@@ -214,6 +214,7 @@ def polish_stage(
         fuzzy_cost=fuzzy_cost,
         reference_cost=fit.cost,
         centre_mri=prob.m.mean(axis=0),
+        contour=contour,
     )
     stages = {"refined_wide": (prostate, po.thresholds_mm, po.max_change_deg, po.max_change_mm)}
     if prob.cp is not None:
@@ -243,6 +244,7 @@ def register_surface(
     target_mri: np.ndarray | None = None,
     contact_points: np.ndarray | None = None,
     memo: ModelMemo | None = None,
+    contour=None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -266,6 +268,9 @@ def register_surface(
     target_mri, contact_points, memo
         The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the
         tissue under the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
+    contour
+        A :class:`~._contour.ContourTerm` of the view: the occluding contour joins the polish, the
+        context stage and the pose covariance (None: surface only).
 
     Returns
     -------
@@ -286,11 +291,15 @@ def register_surface(
     # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
     wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
-    T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
+    T_best = fit.T
+    if opts.polish.enabled:
+        T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts, contour)
     lap("polish")
     prediction = None
     if opts.confidence.enabled:
-        T_best, prediction = confidence_stage(T_best, prob, wide[0], structures, target_mri, contact_points, opts)
+        T_best, prediction = confidence_stage(
+            T_best, prob, wide[0], structures, target_mri, contact_points, opts, contour
+        )
         lap("confidence")
     nonrigid = _nonrigid_stage(T_best, prob, wide[0], wide[1], prostate[1].points, prostate[0], opts, similarity)
     if nonrigid is not None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex
+from ._contour import ContourTerm, depth_edges
 from ._prepare import ModelMemo
 from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, surface_residuals, warm_memo
 from .result import INLIER_THRESHOLD_MM, RegistrationResult
@@ -49,6 +50,10 @@ class ViewOptions:
     first_fit_hops
         Basin hops of that first fit; its restarts only move its pose (``hops_only``): none
         runs after its last hop, and it predicts nothing.
+    contour, contour_weight, contour_min_step_mm
+        Use the occluding contour (:mod:`._contour`: the registered structures' silhouette on the
+        depth steps of the fitted tissue) in the reported fit and its pose covariance; what one
+        edge sample weighs, in 2 mm data voxels; the smallest depth step.
     """
 
     min_prostate_fraction: float = 0.10
@@ -61,6 +66,9 @@ class ViewOptions:
     jaw_mm: float = 12.0
     max_refit_change_deg: float = 5.0
     first_fit_hops: int = 1
+    contour: bool = False
+    contour_weight: float = 0.3
+    contour_min_step_mm: float = 4.0
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -220,15 +228,24 @@ def _not_visible(tissue_fraction: float) -> RegistrationResult:
     )
 
 
-def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, **fixed):
+def _contour_term(pts, px, tissue, keep, step_px, K, vo: ViewOptions) -> ContourTerm | None:
+    """The occluding contour of the fitted tissue against any tissue behind it (``vo.contour``), or None."""
+    if not vo.contour:
+        return None
+    edges = depth_edges(pts, px, step_px, keep, tissue, K, min_step_mm=vo.contour_min_step_mm)
+    return ContourTerm(edges, weight=vo.contour_weight)
+
+
+def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contour=None, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
     The global search needs all the tissue; the local fit and the prediction use only what is not
     deformed.  A pose that turns by more than ``vo.max_refit_change_deg`` between them fails.
+    *contour* (:class:`~._contour.ContourTerm`) joins the reported fit only.
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
-        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
+        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts, contour=contour)
     # Only the first fit's pose is used (it starts the local one): its restarts only hop, and
     # the deformation terms under the instruments (a prediction's, never a pose's) are left out.
     pose_only = replace(
@@ -246,7 +263,10 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
         schedule=replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:])),
         confidence=replace(opts.confidence, basin_hops=0),
     )
-    result = fit(pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts)
+    result = fit(
+        pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts,
+        contour=contour,
+    )  # fmt: skip
     change = rotation_angle_deg(result.T_mri_to_camera[:3, :3], first.T_mri_to_camera[:3, :3])
     result.extras["deformed_refit"] = {"change_deg": change, "first_status": first.status, "first_reason": first.reason}
     if change > vo.max_refit_change_deg:
@@ -329,7 +349,8 @@ def register_view(
     )
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
-    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
+    contour = _contour_term(pts, px, tissue, keep, float(np.sqrt(area)), K, vo)
+    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, contour, **fixed)
     share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
     info["prostate_fraction"] = share
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}

@@ -1,0 +1,202 @@
+"""The occluding contour: the registered structures' silhouette must lie on the view's depth steps.
+
+Where a structure stands in front of the tissue behind it (the gland against the tissue bed, the
+bladder or a vesicle against the fat beneath), the stereo reconstruction jumps in depth.  The
+surface fit barely sees these steps — the points next to them are few and the cleanup drops the
+steep rim — but their image position pins the slide and roll a partial front view leaves loose
+(``docs/registration.md``, "Occluding contour").  :func:`depth_edges` finds the near side of every
+step on the reconstruction grid; :class:`ContourTerm` pairs each with the nearest rim point of the
+posed model (normal across the line of sight, facing the step, at the step's depth) and gives
+point-to-line residuals in mm at that depth, in the form the point-to-plane steps take
+(``plane_jacobian(y, c, g)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ._step import robust_sd, tukey_weights
+
+#: The eight grid directions searched for the far side of a step.
+_DIRECTIONS = ((0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
+
+
+@dataclass(frozen=True)
+class ContourEdges:
+    """The near side of the depth steps of a view.
+
+    Attributes
+    ----------
+    near_px
+        ``(E, 2)`` pinhole projections (K, no distortion) of the near-side points.
+    outward
+        ``(E, 2)`` unit image directions from the near side to the far side.
+    depth_mm
+        ``(E,)`` depth of the near side.
+    gap_px
+        ``(E,)`` distance to the far side's first point (the reconstruction leaves a band
+        unmatched at a step; the silhouette is taken at its middle).
+    spacing_mm
+        The samples' spacing along the outline (the grid step at the median depth).
+    K
+        The left camera matrix.
+    """
+
+    near_px: np.ndarray
+    outward: np.ndarray
+    depth_mm: np.ndarray
+    gap_px: np.ndarray
+    spacing_mm: float
+    K: np.ndarray
+
+
+def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return X[:, :2] / X[:, 2:3] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])
+
+
+def depth_edges(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    step_px: float,
+    near: np.ndarray,
+    far: np.ndarray,
+    K: np.ndarray,
+    *,
+    min_step_mm: float = 4.0,
+    reach_cells: int = 8,
+) -> ContourEdges:
+    """The grid points on the near side of a depth step of more than *min_step_mm*.
+
+    Parameters
+    ----------
+    points, pixels, step_px
+        The reconstruction (left camera mm), its left-image pixels and their grid spacing.
+    near, far
+        ``(N,)`` which points may be the near side (the fitted tissue) and the far side (any tissue).
+    K
+        Left camera matrix.
+    min_step_mm, reach_cells
+        The smallest depth step, and how many grid cells away (along 8 directions) the far side
+        may be found past the unmatched band.
+    """
+    pts = np.asarray(points, float).reshape(-1, 3)
+    Km = np.asarray(K, float)
+    empty = ContourEdges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), 1.0, Km)
+    if len(pts) < 4 or not step_px:
+        return empty
+    g = np.round(np.asarray(pixels, float).reshape(-1, 2) / step_px).astype(int)
+    g -= g.min(axis=0)
+    width, height = g.max(axis=0) + 1
+    cell = -np.ones((height, width), int)
+    cell[g[:, 1], g[:, 0]] = np.arange(len(pts))
+    uv = _project(pts, Km)
+    direction, gap, count = np.zeros((len(pts), 2)), np.zeros(len(pts)), np.zeros(len(pts))
+    near_rows = np.flatnonzero(np.asarray(near, bool))
+    far = np.asarray(far, bool)
+    for dx, dy in _DIRECTIONS:
+        found = -np.ones(len(near_rows), int)
+        for k in range(1, reach_cells + 1):  # the first point along the direction, past any gap
+            gx, gy = g[near_rows, 0] + k * dx, g[near_rows, 1] + k * dy
+            inside = (gx >= 0) & (gx < width) & (gy >= 0) & (gy < height)
+            j = np.full(len(near_rows), -1)
+            j[inside] = cell[gy[inside], gx[inside]]
+            fill = (found < 0) & (j >= 0)
+            found[fill] = j[fill]
+        i, j = near_rows[found >= 0], found[found >= 0]
+        step = far[j] & (pts[j, 2] - pts[i, 2] > min_step_mm)
+        i, j = i[step], j[step]
+        d = uv[j] - uv[i]
+        length = np.linalg.norm(d, axis=1)
+        direction[i] += d / length[:, None]
+        gap[i] += length
+        count[i] += 1
+    e = np.flatnonzero(count > 0)
+    summed = np.linalg.norm(direction[e], axis=1)
+    e, summed = e[summed > 0.3 * count[e]], summed[summed > 0.3 * count[e]]  # steps that agree on a side
+    if not len(e):
+        return empty
+    spacing = float(step_px * np.median(pts[e, 2]) / Km[0, 0])
+    return ContourEdges(uv[e], direction[e] / summed[:, None], pts[e, 2], gap[e] / count[e], spacing, Km)
+
+
+@dataclass(frozen=True)
+class ContourTerm:
+    """The occluding-contour residuals of a view (:func:`depth_edges`).
+
+    Attributes
+    ----------
+    edges
+        The view's depth steps.
+    weight
+        What one edge sample weighs in a fit, in 2 mm data voxels (the fits multiply it by their
+        mean data weight).
+    kernel_mm, radius_mm, max_depth_gap_mm, rim_cos
+        Tukey width of the residuals; how far (at the step's depth) a rim point may be from its
+        step; the largest depth difference between them; the rim: ``|cos(normal, line of sight)|``
+        under this.
+    """
+
+    edges: ContourEdges
+    weight: float = 0.3
+    kernel_mm: float = 2.0
+    radius_mm: float = 3.0
+    max_depth_gap_mm: float = 6.0
+    rim_cos: float = 0.2
+    min_pairs: int = 5
+
+    def _rim(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The posed model's rim: camera points, their outward image normals, their pixels."""
+        X = model_points @ T[:3, :3].T + T[:3, 3]
+        N = model_normals @ T[:3, :3].T
+        cos = np.einsum("ij,ij->i", N, X) / np.linalg.norm(X, axis=1)
+        rim = (np.abs(cos) < self.rim_cos) & (X[:, 2] > 0)
+        X, N = X[rim], N[rim]
+        x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+        image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
+        length = np.linalg.norm(image_n, axis=1)
+        ok = length > 1e-9
+        return X[ok], image_n[ok] / length[ok, None], _project(X[ok], self.edges.K)
+
+    def rows(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """Paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights.
+
+        ``r − plane_jacobian(y, c, g) @ x`` is the residual after the step *x* (rotation about
+        *c*, translation), as for the point-to-plane rows.  None with fewer than ``min_pairs``.
+        """
+        e = self.edges
+        if len(e.near_px) < self.min_pairs:
+            return None
+        X, nu, u = self._rim(np.asarray(T, float), model_points, model_normals)
+        if len(X) < self.min_pairs:
+            return None
+        f = float(e.K[0, 0])
+        target = e.near_px + e.outward * (0.5 * e.gap_px[:, None])
+        dist, j = cKDTree(u).query(target, k=8, distance_upper_bound=self.radius_mm * f / np.median(X[:, 2]))
+        pick = -np.ones(len(target), int)
+        for c in range(j.shape[1]):  # the nearest rim point facing the step at its depth
+            jc = np.where(np.isfinite(dist[:, c]), j[:, c], 0)
+            good = (pick < 0) & np.isfinite(dist[:, c])
+            good &= np.einsum("ij,ij->i", nu[jc], e.outward) > 0.5
+            good &= np.abs(X[jc, 2] - e.depth_mm) < self.max_depth_gap_mm
+            pick[good] = jc[good]
+        rows = np.flatnonzero(pick >= 0)
+        if len(rows) < self.min_pairs:
+            return None
+        i = pick[rows]
+        y, n2 = X[i], nu[i]
+        r = np.einsum("ij,ij->i", n2, target[rows] - u[i]) * y[:, 2] / f
+        # d(image offset · normal) in mm at the rim's depth, per camera-frame displacement of y
+        g = np.column_stack([n2[:, 0], n2[:, 1], -(y[:, 0] * n2[:, 0] + y[:, 1] * n2[:, 1]) / y[:, 2]])
+        return y, g, r, tukey_weights(r, self.kernel_mm)
+
+    def variance(self, r: np.ndarray, model_error_mm: float, correlation_mm: float) -> float:
+        """Variance per residual for the pose covariance: the residuals' robust scale, plus the
+        model's own error, correlated along the outline over *correlation_mm* (so it averages
+        over ``length / correlation_mm`` samples only)."""
+        return robust_sd(r) ** 2 + model_error_mm**2 * max(1.0, correlation_mm / self.edges.spacing_mm)
+
+
+__all__ = ["ContourEdges", "ContourTerm", "depth_edges"]
