@@ -30,25 +30,23 @@ class ContourEdges:
 
     Attributes
     ----------
-    near_px
-        ``(E, 2)`` pinhole projections (K, no distortion) of the near-side points.
+    silhouette_px
+        ``(E, 2)`` where the silhouette is taken (pinhole projection, K without distortion): the
+        middle between the near-side point and the far side's first point (the reconstruction
+        leaves a band unmatched at a step).
     outward
         ``(E, 2)`` unit image directions from the near side to the far side.
     depth_mm
         ``(E,)`` depth of the near side.
-    gap_px
-        ``(E,)`` distance to the far side's first point (the reconstruction leaves a band
-        unmatched at a step; the silhouette is taken at its middle).
     spacing_mm
         The samples' spacing along the outline (the grid step at the median depth).
     K
         The left camera matrix.
     """
 
-    near_px: np.ndarray
+    silhouette_px: np.ndarray
     outward: np.ndarray
     depth_mm: np.ndarray
-    gap_px: np.ndarray
     spacing_mm: float
     K: np.ndarray
 
@@ -84,7 +82,7 @@ def depth_edges(
     """
     pts = np.asarray(points, float).reshape(-1, 3)
     Km = np.asarray(K, float)
-    empty = ContourEdges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), 1.0, Km)
+    empty = ContourEdges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), 1.0, Km)
     if len(pts) < 4 or not step_px:
         return empty
     g = np.round(np.asarray(pixels, float).reshape(-1, 2) / step_px).astype(int)
@@ -119,7 +117,9 @@ def depth_edges(
     if not len(e):
         return empty
     spacing = float(step_px * np.median(pts[e, 2]) / Km[0, 0])
-    return ContourEdges(uv[e], direction[e] / summed[:, None], pts[e, 2], gap[e] / count[e], spacing, Km)
+    outward = direction[e] / summed[:, None]
+    silhouette = uv[e] + outward * (0.5 * gap[e] / count[e])[:, None]
+    return ContourEdges(silhouette, outward, pts[e, 2], spacing, Km)
 
 
 @dataclass(frozen=True)
@@ -146,11 +146,15 @@ class ContourTerm:
     max_depth_gap_mm: float = 6.0
     rim_cos: float = 0.2
     min_pairs: int = 5
+    model_stride: int = 1
 
     def _rim(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """The posed model's rim: camera points, their outward image normals, their pixels."""
-        X = model_points @ T[:3, :3].T + T[:3, 3]
-        N = model_normals @ T[:3, :3].T
+        """The posed model's rim: camera points, their outward image normals, their pixels.
+
+        Every ``model_stride``-th model point: the rim needs a sample along the outline only.
+        """
+        X = model_points[:: self.model_stride] @ T[:3, :3].T + T[:3, 3]
+        N = model_normals[:: self.model_stride] @ T[:3, :3].T
         cos = np.einsum("ij,ij->i", N, X) / np.linalg.norm(X, axis=1)
         rim = (np.abs(cos) < self.rim_cos) & (X[:, 2] > 0)
         X, N = X[rim], N[rim]
@@ -160,37 +164,53 @@ class ContourTerm:
         ok = length > 1e-9
         return X[ok], image_n[ok] / length[ok, None], _project(X[ok], self.edges.K)
 
-    def rows(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """Paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights.
-
-        ``r − plane_jacobian(y, c, g) @ x`` is the residual after the step *x* (rotation about
-        *c*, translation), as for the point-to-plane rows.  None with fewer than ``min_pairs``.
-        """
+    def _pairs(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """Each edge's nearest rim point facing its step at its depth: edge rows, rim points, normals, residuals."""
         e = self.edges
-        if len(e.near_px) < self.min_pairs:
+        if len(e.silhouette_px) < self.min_pairs:
             return None
         X, nu, u = self._rim(np.asarray(T, float), model_points, model_normals)
         if len(X) < self.min_pairs:
             return None
-        f = float(e.K[0, 0])
-        target = e.near_px + e.outward * (0.5 * e.gap_px[:, None])
-        dist, j = cKDTree(u).query(target, k=8, distance_upper_bound=self.radius_mm * f / np.median(X[:, 2]))
+        f, target = float(e.K[0, 0]), e.silhouette_px
+        bound = self.radius_mm * f / np.median(X[:, 2])
+        dist, j = cKDTree(u).query(target, k=4, distance_upper_bound=bound)
         pick = -np.ones(len(target), int)
-        for c in range(j.shape[1]):  # the nearest rim point facing the step at its depth
+        for c in range(j.shape[1]):
             jc = np.where(np.isfinite(dist[:, c]), j[:, c], 0)
             good = (pick < 0) & np.isfinite(dist[:, c])
             good &= np.einsum("ij,ij->i", nu[jc], e.outward) > 0.5
             good &= np.abs(X[jc, 2] - e.depth_mm) < self.max_depth_gap_mm
             pick[good] = jc[good]
         rows = np.flatnonzero(pick >= 0)
-        if len(rows) < self.min_pairs:
-            return None
         i = pick[rows]
-        y, n2 = X[i], nu[i]
-        r = np.einsum("ij,ij->i", n2, target[rows] - u[i]) * y[:, 2] / f
+        r = np.einsum("ij,ij->i", nu[i], target[rows] - u[i]) * X[i, 2] / f
+        return rows, X[i], nu[i], r
+
+    def evaluate(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The edges' Tukey losses ``(E,)`` (0–1, 1 where no rim point meets an edge) and :meth:`rows`' rows."""
+        loss = np.ones(len(self.edges.silhouette_px))
+        paired = self._pairs(T, model_points, model_normals)
+        if paired is None or len(paired[0]) < self.min_pairs:
+            return loss, None
+        rows, y, n2, r = paired
+        u2 = np.minimum((r / self.kernel_mm) ** 2, 1.0)
+        loss[rows] = 1.0 - (1.0 - u2) ** 3
         # d(image offset · normal) in mm at the rim's depth, per camera-frame displacement of y
         g = np.column_stack([n2[:, 0], n2[:, 1], -(y[:, 0] * n2[:, 0] + y[:, 1] * n2[:, 1]) / y[:, 2]])
-        return y, g, r, tukey_weights(r, self.kernel_mm)
+        return loss, (y, g, r, tukey_weights(r, self.kernel_mm))
+
+    def rows(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """Paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights.
+
+        ``r − plane_jacobian(y, c, g) @ x`` is the residual after the step *x* (rotation about
+        *c*, translation), as for the point-to-plane rows.  None with fewer than ``min_pairs``.
+        """
+        return self.evaluate(T, model_points, model_normals)[1]
+
+    def losses(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> np.ndarray:
+        """``(E,)`` Tukey loss (0–1) of every edge at *T*, 1 where no rim point meets it."""
+        return self.evaluate(T, model_points, model_normals)[0]
 
     def variance(self, r: np.ndarray, model_error_mm: float, correlation_mm: float) -> float:
         """Variance per residual for the pose covariance: the residuals' robust scale, plus the

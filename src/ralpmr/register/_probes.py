@@ -41,33 +41,51 @@ def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:
     return 1.0 - (1.0 - u2) ** 3
 
 
-def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float) -> np.ndarray:
-    """Tukey loss (0–1) of every data point at each pose of *Ts* (K, 4, 4) → (K, N); 1 where unpaired."""
+def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float, contour=None) -> np.ndarray:
+    """Tukey loss (0–1) of every data point at each pose of *Ts* (K, 4, 4) → (K, N); 1 where unpaired.
+
+    With a :class:`~._contour.ContourTerm`, its edges' losses follow: (K, N + E).
+    """
     loss = np.ones((len(Ts), len(data_points)))
     for k, (rows, _, _, r) in enumerate(batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm)):
         loss[k, rows] = tukey_loss(r, kernel_mm)
-    return loss
+    if contour is None:
+        return loss
+    return np.hstack([loss, np.array([contour.losses(T, model_points, model_normals) for T in Ts])])
 
 
-def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray) -> float:
-    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b)."""
+def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """Cost of pose b relative to pose a on the data either explains (loss < 1 at a or b), *weights* per datum."""
     used = (loss_a < 1.0) | (loss_b < 1.0)
     if not used.any():
         return 1.0
-    return float((loss_b[used].sum() + 1.0) / (loss_a[used].sum() + 1.0))
+    w = np.ones(len(loss_a)) if weights is None else np.asarray(weights, float)
+    return float((w[used] @ loss_b[used] + 1.0) / (w[used] @ loss_a[used] + 1.0))
 
 
 def refit_point_to_plane(
-    Ts, tree, model_points, model_normals, data_points, kernel_mm: float, iterations: int = 8, max_step_deg: float = 4.0
+    Ts,
+    tree,
+    model_points,
+    model_normals,
+    data_points,
+    kernel_mm: float,
+    iterations: int = 8,
+    max_step_deg: float = 4.0,
+    contour=None,
 ):
     """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
 
     A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry
-    weight; it ends at the last pose it was paired at, whose pairs give its losses.  Returns
-    ``(K, 4, 4)`` end poses, ``(K,)`` settled and ``(K, N)`` point losses.
+    weight; it ends at the last pose it was paired at, whose pairs give its losses.  With a
+    :class:`~._contour.ContourTerm` its rows join the steps (each edge weighing ``contour.weight``
+    data points) and its edges' losses follow the points'.  Returns ``(K, 4, 4)`` end poses,
+    ``(K,)`` settled and ``(K, N)`` point losses (``(K, N + E)`` with a contour).
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
-    settled, T_scored, losses = np.zeros(len(T), dtype=bool), T.copy(), np.ones((len(T), len(data_points)))
+    n_edges = 0 if contour is None else len(contour.edges.silhouette_px)
+    settled, T_scored = np.zeros(len(T), dtype=bool), T.copy()
+    losses = np.ones((len(T), len(data_points) + n_edges))
     moving = list(range(len(T)))
     for _ in range(iterations):
         if not moving:
@@ -79,8 +97,13 @@ def refit_point_to_plane(
             w = tukey_weights(r, kernel_mm)
             T_scored[k], losses[k] = T[k], 1.0
             losses[k, rows] = tukey_loss(r, kernel_mm)
+            extra = None
+            if contour is not None:
+                losses[k, len(data_points) :], extra = contour.evaluate(T[k], model_points, model_normals)
             if np.count_nonzero(w) < 20:
                 continue
+            if extra is not None:
+                y, n, r, w = (np.concatenate(a) for a in zip((y, n, r, w), extra[:3] + (extra[3] * contour.weight,)))
             c, x, ang = point_to_plane_step(y, n, r, w, max_step_deg)
             T[k] = apply_step(T[k], c, x)
             if ang < np.radians(0.05) and np.linalg.norm(x[3:]) < 0.05:
@@ -105,25 +128,31 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     return np.array(starts)
 
 
-def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None):
+def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None, contour=None):
     """The restarts about the loosest axes: ambiguity at the target and in rotation, each probe, the best.
 
     *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``)
-    is re-scored against *T* instead of restarting.
+    is re-scored against *T* instead of restarting.  *contour*: the restarts fit and are scored
+    with it (:func:`refit_point_to_plane`).
     """
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]
     if previous is None:
         starts = _probe_starts(T, H, c, p)
-        ends, settled, losses = refit_point_to_plane(starts, tree, m, nrm, dp, p.kernel_mm, p.probe_iterations)
+        ends, settled, losses = refit_point_to_plane(
+            starts, tree, m, nrm, dp, p.kernel_mm, p.probe_iterations, contour=contour
+        )
     else:
         ends, settled, losses = previous
-    loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm)[0]
+    loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm, contour)[0]
+    weights = None
+    if contour is not None:
+        weights = np.concatenate([np.ones(len(dp)), np.full(len(loss0) - len(dp), contour.weight)])
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
     target = np.asarray(target_mri, float)
     for T_end, ok, loss in zip(ends, settled, losses):
-        ratio = cost_ratio(loss0, loss)
+        ratio = cost_ratio(loss0, loss, weights)
         tre = float(np.linalg.norm(apply_transform(T_end, target) - target_cam))
         rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
         probes.append(

@@ -291,7 +291,7 @@ def predict_registration_error(
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
         amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
-            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes
+            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes, contour
         )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:

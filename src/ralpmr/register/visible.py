@@ -228,24 +228,29 @@ def _not_visible(tissue_fraction: float) -> RegistrationResult:
     )
 
 
-def _contour_term(pts, px, tissue, keep, step_px, K, vo: ViewOptions) -> ContourTerm | None:
-    """The occluding contour of the fitted tissue against any tissue behind it (``vo.contour``), or None."""
+def _contour_terms(pts, px, tissue, keep, step_px, K, vo: ViewOptions):
+    """The occluding contours (``vo.contour``) of all the tissue and of the fitted tissue, against
+    any tissue behind them (``(None, None)`` without)."""
     if not vo.contour:
-        return None
-    edges = depth_edges(pts, px, step_px, keep, tissue, K, min_step_mm=vo.contour_min_step_mm)
-    return ContourTerm(edges, weight=vo.contour_weight)
+        return None, None
+
+    def term(near):
+        edges = depth_edges(pts, px, step_px, near, tissue, K, min_step_mm=vo.contour_min_step_mm)
+        return ContourTerm(edges, weight=vo.contour_weight)
+
+    return term(tissue), term(keep)
 
 
-def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contour=None, **fixed):
+def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contours, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
     The global search needs all the tissue; the local fit and the prediction use only what is not
     deformed.  A pose that turns by more than ``vo.max_refit_change_deg`` between them fails.
-    *contour* (:class:`~._contour.ContourTerm`) joins the reported fit only.
+    *contours*: the :class:`~._contour.ContourTerm` of all the tissue and of the *keep* points (or None).
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
-        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts, contour=contour)
+        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts, contour=contours[1])
     # Only the first fit's pose is used (it starts the local one): its restarts only hop, and
     # the deformation terms under the instruments (a prediction's, never a pose's) are left out.
     pose_only = replace(
@@ -254,7 +259,7 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
             opts.confidence, basin_hops=min(vo.first_fit_hops, opts.confidence.basin_hops), hops_only=True
         ),
     )
-    first = fit(pts[tissue], data_pixels=px[tissue], options=pose_only, contact_points=None)
+    first = fit(pts[tissue], data_pixels=px[tissue], options=pose_only, contact_points=None, contour=contours[0])
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
     # local: the finest level only, and no basin hops (a hop would be a global search again)
@@ -265,7 +270,7 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     )
     result = fit(
         pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts,
-        contour=contour,
+        contour=contours[1],
     )  # fmt: skip
     change = rotation_angle_deg(result.T_mri_to_camera[:3, :3], first.T_mri_to_camera[:3, :3])
     result.extras["deformed_refit"] = {"change_deg": change, "first_status": first.status, "first_reason": first.reason}
@@ -349,8 +354,8 @@ def register_view(
     )
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
-    contour = _contour_term(pts, px, tissue, keep, float(np.sqrt(area)), K, vo)
-    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, contour, **fixed)
+    contours = _contour_terms(pts, px, tissue, keep, float(np.sqrt(area)), K, vo)
+    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, contours, **fixed)
     share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
     info["prostate_fraction"] = share
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
