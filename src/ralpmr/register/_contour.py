@@ -146,18 +146,21 @@ class ContourTerm:
     max_depth_gap_mm: float = 6.0
     rim_cos: float = 0.2
     min_pairs: int = 5
-    model_stride: int = 1
 
     def _rim(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
         """The posed model's rim: camera points, their outward image normals, their pixels.
 
-        Every ``model_stride``-th model point: the rim needs a sample along the outline only.
+        The rim is found in the model frame (the camera centre brought there), so only its
+        points are transformed.
         """
-        X = model_points[:: self.model_stride] @ T[:3, :3].T + T[:3, 3]
-        N = model_normals[:: self.model_stride] @ T[:3, :3].T
-        cos = np.einsum("ij,ij->i", N, X) / np.linalg.norm(X, axis=1)
-        rim = (np.abs(cos) < self.rim_cos) & (X[:, 2] > 0)
-        X, N = X[rim], N[rim]
+        R, t = T[:3, :3], T[:3, 3]
+        ray = model_points - (-(R.T @ t))  # from the camera centre, model frame
+        cos_len = np.einsum("ij,ij->i", model_normals, ray)
+        rim = np.flatnonzero(cos_len * cos_len < (self.rim_cos**2) * np.einsum("ij,ij->i", ray, ray))
+        X = model_points[rim] @ R.T + t
+        N = model_normals[rim] @ R.T
+        front = X[:, 2] > 0
+        X, N = X[front], N[front]
         x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
         image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
         length = np.linalg.norm(image_n, axis=1)
