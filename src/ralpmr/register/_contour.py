@@ -13,7 +13,7 @@ point-to-line residuals in mm at that depth, in the form the point-to-plane step
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -146,6 +146,19 @@ class ContourTerm:
     max_depth_gap_mm: float = 6.0
     rim_cos: float = 0.2
     min_pairs: int = 5
+    _models: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def _model_terms(self, model_points: np.ndarray, model_normals: np.ndarray):
+        """``n · m`` and ``|m|²`` of a model, once per model array (a fit passes the same arrays every step)."""
+        entry = self._models.get(id(model_points))
+        if entry is None or entry[0] is not model_points or entry[1] is not model_normals:
+            terms = (
+                np.einsum("ij,ij->i", model_normals, model_points),
+                np.einsum("ij,ij->i", model_points, model_points),
+            )
+            entry = (model_points, model_normals, terms)
+            self._models[id(model_points)] = entry
+        return entry[2]
 
     def _rim(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
         """The posed model's rim: camera points, their outward image normals, their pixels.
@@ -154,9 +167,11 @@ class ContourTerm:
         points are transformed.
         """
         R, t = T[:3, :3], T[:3, 3]
-        ray = model_points - (-(R.T @ t))  # from the camera centre, model frame
-        cos_len = np.einsum("ij,ij->i", model_normals, ray)
-        rim = np.flatnonzero(cos_len * cos_len < (self.rim_cos**2) * np.einsum("ij,ij->i", ray, ray))
+        centre = -(R.T @ t)  # the camera centre in the model frame
+        n_dot_m, m_sq = self._model_terms(model_points, model_normals)
+        cos_len = n_dot_m - model_normals @ centre  # n · (m − centre)
+        ray_sq = m_sq - 2.0 * (model_points @ centre) + centre @ centre
+        rim = np.flatnonzero(cos_len * cos_len < (self.rim_cos**2) * ray_sq)
         X = model_points[rim] @ R.T + t
         N = model_normals[rim] @ R.T
         front = X[:, 2] > 0
@@ -177,16 +192,14 @@ class ContourTerm:
             return None
         f, target = float(e.K[0, 0]), e.silhouette_px
         bound = self.radius_mm * f / np.median(X[:, 2])
-        dist, j = cKDTree(u).query(target, k=4, distance_upper_bound=bound)
-        pick = -np.ones(len(target), int)
-        for c in range(j.shape[1]):
-            jc = np.where(np.isfinite(dist[:, c]), j[:, c], 0)
-            good = (pick < 0) & np.isfinite(dist[:, c])
-            good &= np.einsum("ij,ij->i", nu[jc], e.outward) > 0.5
-            good &= np.abs(X[jc, 2] - e.depth_mm) < self.max_depth_gap_mm
-            pick[good] = jc[good]
-        rows = np.flatnonzero(pick >= 0)
-        i = pick[rows]
+        # a tree built for one query: no balancing or compaction (3-5x cheaper to build)
+        dist, j = cKDTree(u, balanced_tree=False, compact_nodes=False).query(target, k=4, distance_upper_bound=bound)
+        found = np.isfinite(dist)
+        j = np.where(found, j, 0)
+        good = found & (np.einsum("ekd,ed->ek", nu[j], e.outward) > 0.5)
+        good &= np.abs(X[j, 2] - e.depth_mm[:, None]) < self.max_depth_gap_mm
+        rows = np.flatnonzero(good.any(axis=1))
+        i = j[rows, good[rows].argmax(axis=1)]  # the nearest that faces the step at its depth
         r = np.einsum("ij,ij->i", nu[i], target[rows] - u[i]) * X[i, 2] / f
         return rows, X[i], nu[i], r
 
