@@ -149,3 +149,11 @@ def test_a_pose_that_turns_without_the_deformed_tissue_fails_and_says_why(proble
     result, _ = _run(problem, instrument=_bar_instrument(problem), view_options=strict)
     assert result.status == "failed"
     assert "when the tissue near the instruments is left out" in result.reason
+
+
+def test_the_occluding_contour_joins_the_fit_and_its_prediction(problem):
+    result, _ = _run(problem, view_options=ViewOptions(contour=True))
+    assert result.status == "ok", result.reason
+    rot, _ = transform_errors(result.T_mri_to_camera, problem["T_true"], problem["model_points"].mean(axis=0))
+    assert rot < 3.0
+    assert result.extras["confidence"]["contour_pairs"] > 20

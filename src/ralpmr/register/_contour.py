@@ -55,6 +55,23 @@ def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
     return X[:, :2] / X[:, 2:3] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])
 
 
+def _first_along(cell: np.ndarray, start: np.ndarray, dx: int, dy: int, k_from, reach: int):
+    """The first grid point from each *start* cell along ``(dx, dy)``, from *k_from* cells on, within
+    *reach* cells: its row (−1: none) and its distance in cells."""
+    height, width = cell.shape
+    k_from = np.broadcast_to(np.asarray(k_from), len(start))
+    found, at = -np.ones(len(start), int), np.zeros(len(start), int)
+    for step in range(reach):
+        k = k_from + step
+        gx, gy = start[:, 0] + k * dx, start[:, 1] + k * dy
+        inside = (gx >= 0) & (gx < width) & (gy >= 0) & (gy < height)
+        j = np.full(len(start), -1)
+        j[inside] = cell[gy[inside], gx[inside]]
+        fill = (found < 0) & (j >= 0)
+        found[fill], at[fill] = j[fill], k[fill]
+    return found, at
+
+
 def depth_edges(
     points: np.ndarray,
     pixels: np.ndarray,
@@ -88,28 +105,28 @@ def depth_edges(
     g = np.round(np.asarray(pixels, float).reshape(-1, 2) / step_px).astype(int)
     g -= g.min(axis=0)
     width, height = g.max(axis=0) + 1
-    cell = -np.ones((height, width), int)
+    cell = -np.ones((height, width), int)  # the row of the point in each grid cell
     cell[g[:, 1], g[:, 0]] = np.arange(len(pts))
     uv = _project(pts, Km)
-    direction, gap, count = np.zeros((len(pts), 2)), np.zeros(len(pts)), np.zeros(len(pts))
+    direction, offset, count = np.zeros((len(pts), 2)), np.zeros((len(pts), 2)), np.zeros(len(pts))
     near_rows = np.flatnonzero(np.asarray(near, bool))
     far = np.asarray(far, bool)
+    z = pts[:, 2]
     for dx, dy in _DIRECTIONS:
-        found = -np.ones(len(near_rows), int)
-        for k in range(1, reach_cells + 1):  # the first point along the direction, past any gap
-            gx, gy = g[near_rows, 0] + k * dx, g[near_rows, 1] + k * dy
-            inside = (gx >= 0) & (gx < width) & (gy >= 0) & (gy < height)
-            j = np.full(len(near_rows), -1)
-            j[inside] = cell[gy[inside], gx[inside]]
-            fill = (found < 0) & (j >= 0)
-            found[fill] = j[fill]
-        i, j = near_rows[found >= 0], found[found >= 0]
-        step = far[j] & (pts[j, 2] - pts[i, 2] > min_step_mm)
+        j, k = _first_along(cell, g[near_rows], dx, dy, 1, reach_cells)
+        # a step, confirmed on both sides: the point past the far one is as deep, the one behind the
+        # near one as near (an isolated outlier makes neither side)
+        j2, _ = _first_along(cell, g[near_rows], dx, dy, k + 1, reach_cells)
+        back, _ = _first_along(cell, g[near_rows], -dx, -dy, 1, reach_cells)
+        ok = (j >= 0) & (j2 >= 0) & (back >= 0)
+        i, j, j2, back = near_rows[ok], j[ok], j2[ok], back[ok]
+        step = far[j] & (z[j] - z[i] > min_step_mm) & (z[j2] - z[i] > min_step_mm)
+        step &= np.abs(z[back] - z[i]) < min_step_mm
         i, j = i[step], j[step]
         d = uv[j] - uv[i]
         length = np.linalg.norm(d, axis=1)
         direction[i] += d / length[:, None]
-        gap[i] += length
+        offset[i] += d
         count[i] += 1
     e = np.flatnonzero(count > 0)
     summed = np.linalg.norm(direction[e], axis=1)
@@ -118,7 +135,9 @@ def depth_edges(
         return empty
     spacing = float(step_px * np.median(pts[e, 2]) / Km[0, 0])
     outward = direction[e] / summed[:, None]
-    silhouette = uv[e] + outward * (0.5 * gap[e] / count[e])[:, None]
+    # the band's width across the outline: the mean offset to the far side, along the outward normal
+    across = np.einsum("ij,ij->i", offset[e], outward) / count[e]
+    silhouette = uv[e] + outward * (0.5 * across)[:, None]
     return ContourEdges(silhouette, outward, pts[e, 2], spacing, Km)
 
 
