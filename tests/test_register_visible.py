@@ -151,9 +151,16 @@ def test_a_pose_that_turns_without_the_deformed_tissue_fails_and_says_why(proble
     assert "when the tissue near the instruments is left out" in result.reason
 
 
-def test_the_occluding_contour_joins_the_fit_and_its_prediction(problem):
-    result, _ = _run(problem, view_options=ViewOptions(contour=True))
-    assert result.status == "ok", result.reason
-    rot, _ = transform_errors(result.T_mri_to_camera, problem["T_true"], problem["model_points"].mean(axis=0))
-    assert rot < 3.0
+def test_the_occluding_contour_joins_the_fits_of_a_view_with_instruments(problem):
+    result, info = _run(problem, instrument=_bar_instrument(problem))
+    assert info["n_deformed"] > 0
+    rot, _ = transform_errors(result.T_mri_to_camera, problem["T_true"], problem["center_mri"])
+    assert rot < 3.0, result.reason
     assert result.extras["confidence"]["contour_pairs"] > 20
+    off, _ = _run(problem, instrument=_bar_instrument(problem), view_options=ViewOptions(contour=False))
+    assert "contour_pairs" not in off.extras["confidence"]
+
+
+def test_a_view_without_instruments_fits_the_surface_alone(problem):
+    result, _ = _run(problem)
+    assert "contour_pairs" not in result.extras["confidence"]

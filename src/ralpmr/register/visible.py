@@ -52,8 +52,9 @@ class ViewOptions:
         runs after its last hop, and it predicts nothing.
     contour, contour_weight, contour_min_step_mm
         Use the occluding contour (:mod:`._contour`: the registered structures' silhouette on the
-        depth steps of the fitted tissue) in the reported fit and its pose covariance; what one
-        edge sample weighs, in 2 mm data voxels; the smallest depth step.
+        depth steps of the tissue) in both fits of a view whose instruments touch the tissue, their
+        restarts and the reported pose covariance (a view without fits once, to the surface
+        alone); what one edge sample weighs, in 2 mm data voxels; the smallest depth step.
     """
 
     min_prostate_fraction: float = 0.10
@@ -66,7 +67,7 @@ class ViewOptions:
     jaw_mm: float = 12.0
     max_refit_change_deg: float = 5.0
     first_fit_hops: int = 1
-    contour: bool = False
+    contour: bool = True
     contour_weight: float = 0.3
     contour_min_step_mm: float = 4.0
 
@@ -246,11 +247,14 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
 
     The global search needs all the tissue; the local fit and the prediction use only what is not
     deformed.  A pose that turns by more than ``vo.max_refit_change_deg`` between them fails.
-    *contours*: the :class:`~._contour.ContourTerm` of all the tissue and of the *keep* points (or None).
+    *contours*: the :class:`~._contour.ContourTerm` of all the tissue and of the *keep* points (or
+    None), used in the two fits only: where the surface alone pins the pose (the clean views: the
+    demo 0.68° / 0.14 mm without, 0.55° / 0.17 mm with it) it buys no accuracy at the tumour and
+    would cost #13's time.
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
-        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts, contour=contours[1])
+        return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
     # Only the first fit's pose is used (it starts the local one): its restarts only hop, and
     # the deformation terms under the instruments (a prediction's, never a pose's) are left out.
     pose_only = replace(
@@ -354,7 +358,7 @@ def register_view(
     )
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
-    contours = _contour_terms(pts, px, tissue, keep, float(np.sqrt(area)), K, vo)
+    contours = _contour_terms(pts, px, tissue, keep, float(np.sqrt(area)), K, vo) if deformed.any() else (None, None)
     result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, contours, **fixed)
     share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
     info["prostate_fraction"] = share
