@@ -136,3 +136,14 @@ def test_restarts_scored_with_the_contour_carry_its_losses(scene):
     assert losses.shape == (2, len(data) + len(edges.silhouette_px))
     assert np.allclose(losses, point_losses(ends, tree, m, n, data, 2.0, term), atol=1e-12)
     assert np.linalg.norm(apply_transform(ends[1], CENTRE) - CENTRE) < 0.2  # back to the truth
+
+
+def test_edges_of_a_subset_of_near_points_are_those_found_with_it(scene):
+    pts, px, on_sphere, c_px, *_ = scene
+    everything = np.ones(len(pts), bool)
+    left = px[:, 0] < c_px[0]
+    found = depth_edges(pts, px, STEP, left, everything, K)
+    kept = depth_edges(pts, px, STEP, everything, everything, K).near(left)
+    assert len(found.silhouette_px) > 50
+    assert np.array_equal(found.rows, kept.rows)
+    assert np.allclose(found.silhouette_px, kept.silhouette_px) and np.allclose(found.outward, kept.outward)

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ._step import robust_sd, tukey_weights
@@ -42,6 +43,8 @@ class ContourEdges:
         The samples' spacing along the outline (the grid step at the median depth).
     K
         The left camera matrix.
+    rows
+        ``(E,)`` the near-side points' rows in the reconstruction.
     """
 
     silhouette_px: np.ndarray
@@ -49,6 +52,14 @@ class ContourEdges:
     depth_mm: np.ndarray
     spacing_mm: float
     K: np.ndarray
+    rows: np.ndarray
+
+    def near(self, mask: np.ndarray) -> ContourEdges:
+        """The edges whose near-side point is in *mask* ``(N,)`` (the same as finding them with ``near=mask``)."""
+        k = np.asarray(mask, bool)[self.rows]
+        return ContourEdges(
+            self.silhouette_px[k], self.outward[k], self.depth_mm[k], self.spacing_mm, self.K, self.rows[k]
+        )
 
 
 def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -99,7 +110,7 @@ def depth_edges(
     """
     pts = np.asarray(points, float).reshape(-1, 3)
     Km = np.asarray(K, float)
-    empty = ContourEdges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), 1.0, Km)
+    empty = ContourEdges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), 1.0, Km, np.zeros(0, int))
     if len(pts) < 4 or not step_px:
         return empty
     g = np.round(np.asarray(pixels, float).reshape(-1, 2) / step_px).astype(int)
@@ -109,9 +120,13 @@ def depth_edges(
     cell[g[:, 1], g[:, 0]] = np.arange(len(pts))
     uv = _project(pts, Km)
     direction, offset, count = np.zeros((len(pts), 2)), np.zeros((len(pts), 2)), np.zeros(len(pts))
-    near_rows = np.flatnonzero(np.asarray(near, bool))
-    far = np.asarray(far, bool)
     z = pts[:, 2]
+    # only points with something deeper by the step within reach can be a near side
+    depth = np.full((height, width), -np.inf)
+    depth[g[:, 1], g[:, 0]] = z
+    deepest = ndimage.maximum_filter(depth, size=2 * reach_cells + 1, mode="constant", cval=-np.inf)
+    near_rows = np.flatnonzero(np.asarray(near, bool) & (deepest[g[:, 1], g[:, 0]] - z > min_step_mm))
+    far = np.asarray(far, bool)
     for dx, dy in _DIRECTIONS:
         j, k = _first_along(cell, g[near_rows], dx, dy, 1, reach_cells)
         # a step, confirmed on both sides: the point past the far one is as deep, the one behind the
@@ -138,7 +153,7 @@ def depth_edges(
     # the band's width across the outline: the mean offset to the far side, along the outward normal
     across = np.einsum("ij,ij->i", offset[e], outward) / count[e]
     silhouette = uv[e] + outward * (0.5 * across)[:, None]
-    return ContourEdges(silhouette, outward, pts[e, 2], spacing, Km)
+    return ContourEdges(silhouette, outward, pts[e, 2], spacing, Km, e)
 
 
 @dataclass(frozen=True)

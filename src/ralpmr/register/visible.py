@@ -235,11 +235,8 @@ def _contour_terms(pts, px, tissue, keep, step_px, K, vo: ViewOptions):
     if not vo.contour:
         return None, None
 
-    def term(near):
-        edges = depth_edges(pts, px, step_px, near, tissue, K, min_step_mm=vo.contour_min_step_mm)
-        return ContourTerm(edges, weight=vo.contour_weight)
-
-    return term(tissue), term(keep)
+    edges = depth_edges(pts, px, step_px, tissue, tissue, K, min_step_mm=vo.contour_min_step_mm)
+    return ContourTerm(edges, weight=vo.contour_weight), ContourTerm(edges.near(keep), weight=vo.contour_weight)
 
 
 def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contours, **fixed):
