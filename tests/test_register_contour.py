@@ -80,9 +80,10 @@ def test_contour_residuals_vanish_at_the_truth_and_follow_their_jacobian(scene):
     assert len(r) > 0.8 * len(edges.silhouette_px)
     assert np.median(np.abs(r)) < 0.1 and w.min() > 0.9
     step = np.array([0.0, 0.0, 0.01, 0.4, -0.3, 0.0])  # a small turn about the view axis and a slide
-    rows0, y0, n0, r0 = term._pairs(np.eye(4), m, n)
-    rows1, _, _, r1 = term._pairs(apply_step(np.eye(4), CENTRE, step), m, n)
-    g0 = np.column_stack([n0, -(y0[:, :2] * n0).sum(axis=1) / y0[:, 2]])
+    loss0, (y0, g0, r0, _) = term.evaluate(np.eye(4), m, n)
+    loss1, (_, _, r1, _) = term.evaluate(apply_step(np.eye(4), CENTRE, step), m, n)
+    rows0, rows1 = np.flatnonzero(loss0 < 1.0), np.flatnonzero(loss1 < 1.0)  # the edges paired (all within the kernel)
+    assert len(rows0) == len(r0) and len(rows1) == len(r1)
     predicted = dict(zip(rows0, r0 - plane_jacobian(y0, CENTRE, g0) @ step))
     both = [k for k in rows1 if k in predicted]
     assert len(both) > 0.8 * len(rows0)
@@ -90,6 +91,24 @@ def test_contour_residuals_vanish_at_the_truth_and_follow_their_jacobian(scene):
     error = np.array([moved[k] - predicted[k] for k in both])
     assert np.median(np.abs(error)) < 0.1  # the rim is sampled at 1 mm: each edge's nearest point may change
     assert np.median(np.abs([moved[k] for k in both])) > 0.2  # and the slide is seen
+
+
+def test_many_poses_evaluate_as_each_alone(scene):
+    *_, edges = scene
+    m, n = _sphere_model()
+    term = ContourTerm(edges)
+    poses = np.stack(
+        [
+            np.eye(4),
+            make_transform(np.eye(3), np.array([0.7, 0.2, 0.0])),
+            apply_step(np.eye(4), CENTRE, np.array([0.05, 0, 0, 0, 0, 0])),
+        ]
+    )
+    for T, (loss, rows) in zip(poses, term.evaluate_many(poses, m, n)):
+        alone_loss, alone_rows = term.evaluate(T, m, n)
+        assert np.array_equal(loss, alone_loss)
+        for a, b in zip(rows, alone_rows):
+            assert np.allclose(a, b)
 
 
 def test_the_contour_pins_a_slide_the_surface_patch_leaves_loose(scene):

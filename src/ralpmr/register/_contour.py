@@ -183,72 +183,83 @@ class ContourTerm:
     _models: dict = field(default_factory=dict, compare=False, repr=False)
 
     def _model_terms(self, model_points: np.ndarray, model_normals: np.ndarray):
-        """``n · m`` and ``|m|²`` of a model, once per model array (a fit passes the same arrays every step)."""
+        """The model with ``n · m`` and ``|m|²``, once per model array (a fit passes the same arrays every step)."""
         entry = self._models.get(id(model_points))
         if entry is None or entry[0] is not model_points or entry[1] is not model_normals:
-            terms = (
-                np.einsum("ij,ij->i", model_normals, model_points),
-                np.einsum("ij,ij->i", model_points, model_points),
-            )
-            entry = (model_points, model_normals, terms)
+            m, n = model_points, model_normals
+            entry = (m, n, np.einsum("ij,ij->i", n, m), np.einsum("ij,ij->i", m, m))
             self._models[id(model_points)] = entry
-        return entry[2]
+        return entry
 
-    def _rim(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """The posed model's rim: camera points, their outward image normals, their pixels.
+    def _rims(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The rims of the model at each pose of *Ts* (K, 4, 4): pose index, camera points, outward
+        image normals, pixels.
 
         The rim is found in the model frame (the camera centre brought there), so only its
         points are transformed.
         """
-        R, t = T[:3, :3], T[:3, 3]
-        centre = -(R.T @ t)  # the camera centre in the model frame
-        n_dot_m, m_sq = self._model_terms(model_points, model_normals)
-        cos_len = n_dot_m - model_normals @ centre  # n · (m − centre)
-        ray_sq = m_sq - 2.0 * (model_points @ centre) + centre @ centre
-        rim = np.flatnonzero(cos_len * cos_len < (self.rim_cos**2) * ray_sq)
-        X = model_points[rim] @ R.T + t
-        N = model_normals[rim] @ R.T
-        front = X[:, 2] > 0
-        X, N = X[front], N[front]
+        R, t = Ts[:, :3, :3], Ts[:, :3, 3]
+        centres = -np.einsum("kji,kj->ki", R, t)  # the camera centres in the model frame
+        m, nrm, n_dot_m, m_sq = self._model_terms(model_points, model_normals)
+        cos_len = n_dot_m[:, None] - nrm @ centres.T  # n · (m − centre), (N, K)
+        ray_sq = m_sq[:, None] - 2.0 * (m @ centres.T) + np.einsum("ki,ki->k", centres, centres)
+        point, pose = np.nonzero(cos_len * cos_len < (self.rim_cos**2) * ray_sq)
+        X = np.einsum("nij,nj->ni", R[pose], m[point]) + t[pose]
+        N = np.einsum("nij,nj->ni", R[pose], nrm[point])
         x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
         image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
         length = np.linalg.norm(image_n, axis=1)
-        ok = length > 1e-9
-        return X[ok], image_n[ok] / length[ok, None], _project(X[ok], self.edges.K)
+        ok = (length > 1e-9) & (X[:, 2] > 0)
+        return pose[ok], X[ok], image_n[ok] / length[ok, None], _project(X[ok], self.edges.K)
 
-    def _pairs(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """Each edge's nearest rim point facing its step at its depth: edge rows, rim points, normals, residuals."""
+    def evaluate_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
+        """:meth:`evaluate` at each pose of *Ts* (K, 4, 4), from one tree and one query for all of them."""
+        Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
         e = self.edges
-        if len(e.silhouette_px) < self.min_pairs:
-            return None
-        X, nu, u = self._rim(np.asarray(T, float), model_points, model_normals)
+        n_edges = len(e.silhouette_px)
+        out: list = [(np.ones(n_edges), None) for _ in Ts]
+        if n_edges < self.min_pairs:
+            return out
+        pose, X, nu, u = self._rims(Ts, model_points, model_normals)
         if len(X) < self.min_pairs:
-            return None
-        f, target = float(e.K[0, 0]), e.silhouette_px
-        bound = self.radius_mm * f / np.median(X[:, 2])
-        # a tree built for one query: no balancing or compaction (3-5x cheaper to build)
-        dist, j = cKDTree(u, balanced_tree=False, compact_nodes=False).query(target, k=4, distance_upper_bound=bound)
-        found = np.isfinite(dist)
+            return out
+        f = float(e.K[0, 0])
+        # each pose's rim in its own plane of one tree: the poses' planes lie far beyond any bound
+        apart = 1e3 * (1.0 + float(np.abs(u).max()) + float(np.abs(e.silhouette_px).max()))
+        tree = cKDTree(np.column_stack([u, apart * pose]), balanced_tree=False, compact_nodes=False)
+        bounds = np.array(
+            [self.radius_mm * f / np.median(X[pose == k, 2]) if (pose == k).any() else 0.0 for k in range(len(Ts))]
+        )
+        targets = np.column_stack(
+            [np.tile(e.silhouette_px, (len(Ts), 1)), apart * np.repeat(np.arange(len(Ts)), n_edges)]
+        )
+        dist, j = tree.query(targets, k=4, distance_upper_bound=float(bounds.max()))
+        found = dist < np.repeat(bounds, n_edges)[:, None]
         j = np.where(found, j, 0)
-        good = found & (np.einsum("ekd,ed->ek", nu[j], e.outward) > 0.5)
-        good &= np.abs(X[j, 2] - e.depth_mm[:, None]) < self.max_depth_gap_mm
-        rows = np.flatnonzero(good.any(axis=1))
-        i = j[rows, good[rows].argmax(axis=1)]  # the nearest that faces the step at its depth
-        r = np.einsum("ij,ij->i", nu[i], target[rows] - u[i]) * X[i, 2] / f
-        return rows, X[i], nu[i], r
-
-    def evaluate(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """The edges' Tukey losses ``(E,)`` (0–1, 1 where no rim point meets an edge) and :meth:`rows`' rows."""
-        loss = np.ones(len(self.edges.silhouette_px))
-        paired = self._pairs(T, model_points, model_normals)
-        if paired is None or len(paired[0]) < self.min_pairs:
-            return loss, None
-        rows, y, n2, r = paired
-        u2 = np.minimum((r / self.kernel_mm) ** 2, 1.0)
-        loss[rows] = 1.0 - (1.0 - u2) ** 3
+        outward, depth = np.tile(e.outward, (len(Ts), 1)), np.tile(e.depth_mm, len(Ts))
+        good = found & (np.einsum("ekd,ed->ek", nu[j], outward) > 0.5)
+        good &= np.abs(X[j, 2] - depth[:, None]) < self.max_depth_gap_mm
+        hit = np.flatnonzero(good.any(axis=1))
+        i = j[hit, good[hit].argmax(axis=1)]  # the nearest that faces the step at its depth
+        r = np.einsum("ij,ij->i", nu[i], targets[hit, :2] - u[i]) * X[i, 2] / f
+        y, n2 = X[i], nu[i]
         # d(image offset · normal) in mm at the rim's depth, per camera-frame displacement of y
         g = np.column_stack([n2[:, 0], n2[:, 1], -(y[:, 0] * n2[:, 0] + y[:, 1] * n2[:, 1]) / y[:, 2]])
-        return loss, (y, g, r, tukey_weights(r, self.kernel_mm))
+        w = tukey_weights(r, self.kernel_mm)
+        loss = 1.0 - (1.0 - np.minimum((r / self.kernel_mm) ** 2, 1.0)) ** 3
+        k_of, edge_of = np.divmod(hit, n_edges)
+        for k in np.unique(k_of):
+            sel = k_of == k
+            out[k][0][edge_of[sel]] = loss[sel]
+            if sel.sum() >= self.min_pairs:
+                out[k] = (out[k][0], (y[sel], g[sel], r[sel], w[sel]))
+        return out
+
+    def evaluate(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The edges' Tukey losses ``(E,)`` (0–1, 1 where no rim point meets an edge) and :meth:`rows`' rows
+        (None with fewer than ``min_pairs`` pairs): each edge paired with the nearest rim point of
+        the posed model within ``radius_mm`` that faces its step at its depth."""
+        return self.evaluate_many(np.asarray(T, float)[None], model_points, model_normals)[0]
 
     def rows(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
         """Paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights.

@@ -51,7 +51,7 @@ def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: 
         loss[k, rows] = tukey_loss(r, kernel_mm)
     if contour is None:
         return loss
-    return np.hstack([loss, np.array([contour.losses(T, model_points, model_normals) for T in Ts])])
+    return np.hstack([loss, np.array([ev[0] for ev in contour.evaluate_many(Ts, model_points, model_normals)])])
 
 
 def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray, weights: np.ndarray | None = None) -> float:
@@ -91,15 +91,19 @@ def refit_point_to_plane(
         if not moving:
             break
         still = []
-        for k, (rows, y, n, r) in zip(
-            moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm)
+        outlines = (
+            [(None, None)] * len(moving)
+            if contour is None
+            else contour.evaluate_many(T[moving], model_points, model_normals)
+        )
+        for k, (rows, y, n, r), (outline_loss, extra) in zip(
+            moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm), outlines
         ):
             w = tukey_weights(r, kernel_mm)
             T_scored[k], losses[k] = T[k], 1.0
             losses[k, rows] = tukey_loss(r, kernel_mm)
-            extra = None
             if contour is not None:
-                losses[k, len(data_points) :], extra = contour.evaluate(T[k], model_points, model_normals)
+                losses[k, len(data_points) :] = outline_loss
             if np.count_nonzero(w) < 20:
                 continue
             if extra is not None:
