@@ -165,11 +165,13 @@ def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
     return s, n_eff, s**2 + p.model_error_mm**2 * (len(r) / n_eff)
 
 
-def _contour_information(T, contour, m, nrm, c, surface_variance: float, p: ConfidenceParams):
-    """The occluding contour's information about the pose (6×6 about *c*, in the surface residuals' units)."""
+def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: float, p: ConfidenceParams):
+    """The occluding contour's information about the pose (6×6 about *c*, in the units of the surface
+    residuals *r_surface*) and its figures; None and {} without a contour."""
     rows = None if contour is None else contour.rows(T, m, nrm)
     if rows is None:
-        return None, {"contour_pairs": 0}
+        return None, ({} if contour is None else {"contour_pairs": 0})
+    surface_variance = _residual_variance(r_surface, data_spacing_mm, p)[2]
     y, g, r, w = rows
     variance = contour.variance(r[w > 0], p.model_error_mm, p.correlation_mm)
     J = plane_jacobian(y, c, g)
@@ -259,19 +261,17 @@ def predict_registration_error(
         Run the ambiguity restarts.
     contact_points
         ``(K, 3)`` camera mm, the tissue under the jaws, or None (no instruments).
-    params, previous_probes, index
+    params, previous_probes, index, contour
         :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction
-        within ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`.
-    contour
-        A :class:`~._contour.ContourTerm`: its information joins the covariance's and the
-        deformation bias's (None: the surface residuals only).
+        within ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`; a
+        :class:`~._contour.ContourTerm` whose information joins ``H`` (None: the surface alone).
 
     Returns
     -------
     dict
-        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts
-        (``covariance_*``, ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``,
-        ``residual_scale_mm``, ``probes``, ``best_probe``: the lowest-cost restart).
+        ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts (``covariance_*``,
+        ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``, ``probes``,
+        ``best_probe``: the lowest-cost restart; ``contour_*`` with a contour).
     """
     p = params or ConfidenceParams()
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
@@ -282,11 +282,9 @@ def predict_registration_error(
     if H is None:
         why, inf = "too few data points near the registered surface", float("inf")
         return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
-    surface_variance = _residual_variance(r, data_spacing_mm, p)[2]
-    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, surface_variance, p)
-    if H_contour is not None:
-        H = H + H_contour
-        out.update(contour_info)
+    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, r, data_spacing_mm, p)
+    H = H if H_contour is None else H + H_contour
+    out.update(contour_info)
     cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
@@ -300,10 +298,9 @@ def predict_registration_error(
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
     if contact_points is not None and len(contact_points) and p.estimate_deformation:
-        est = _estimated_deformation(
+        out["estimated_deformation"] = est = _estimated_deformation(
             T, tree, m, nrm, d, contact_points, target_mri, target_cam, data_spacing_mm, (amb_tre, amb_rot), p
         )
-        out["estimated_deformation"] = est
         if est is not None and est["well_determined"]:
             predicted_tre, predicted_rot = est["predicted_tre_mm"], est["predicted_rotation_deg"]
     confidence = chi2_3_cdf((p.tolerance_mm * K90_3D / max(predicted_tre, 1e-12)) ** 2)

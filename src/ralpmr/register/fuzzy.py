@@ -265,12 +265,10 @@ def register_surface(
     context_points, context_normals
         Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement
         and in the prediction.
-    target_mri, contact_points, memo
+    target_mri, contact_points, memo, contour
         The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the
-        tissue under the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
-    contour
-        A :class:`~._contour.ContourTerm` of the view: the occluding contour joins the polish, the
-        context stage and the pose covariance (None: surface only).
+        tissue under the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`;
+        a :class:`~._contour.ContourTerm` joining the polish, the restarts and the covariance (or None).
 
     Returns
     -------
@@ -289,19 +287,17 @@ def register_surface(
     fit = coarse_to_fine(prob, first_level, choose_starts(base, first_level, prob, opts), opts, similarity)
     lap("fuzzy_levels")
     # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
-    wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
+    wide, wide_w = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
-    T_best = fit.T
-    if opts.polish.enabled:
-        T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts, contour)
+    T_best = (
+        polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour) if opts.polish.enabled else fit.T
+    )
     lap("polish")
     prediction = None
     if opts.confidence.enabled:
-        T_best, prediction = confidence_stage(
-            T_best, prob, wide[0], structures, target_mri, contact_points, opts, contour
-        )
+        T_best, prediction = confidence_stage(T_best, prob, wide, structures, target_mri, contact_points, opts, contour)
         lap("confidence")
-    nonrigid = _nonrigid_stage(T_best, prob, wide[0], wide[1], prostate[1].points, prostate[0], opts, similarity)
+    nonrigid = _nonrigid_stage(T_best, prob, wide, wide_w, prostate[1].points, prostate[0], opts, similarity)
     if nonrigid is not None:
         fit.diagnostics["nonrigid"] = nonrigid.summary(prob.m)
         lap("nonrigid")
