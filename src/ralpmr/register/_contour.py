@@ -4,7 +4,7 @@ Where a structure stands in front of the tissue behind it (the gland against the
 bladder or a vesicle against the fat beneath), the stereo reconstruction jumps in depth.  The
 surface fit barely sees these steps — the points next to them are few and the cleanup drops the
 steep rim — but their image position pins the slide and roll a partial front view leaves loose
-(``docs/registration.md``, "Occluding contour").  :func:`depth_edges` finds the near side of every
+(``docs/registration.md``, "The occluding contour").  :func:`depth_edges` finds the near side of every
 step on the reconstruction grid; :class:`ContourTerm` pairs each with the nearest rim point of the
 posed model (normal across the line of sight, facing the step, at the step's depth) and gives
 point-to-line residuals in mm at that depth, in the form the point-to-plane steps take
@@ -268,10 +268,6 @@ class ContourTerm:
         *c*, translation), as for the point-to-plane rows.  None with fewer than ``min_pairs``.
         """
         return self.evaluate(T, model_points, model_normals)[1]
-
-    def losses(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> np.ndarray:
-        """``(E,)`` Tukey loss (0–1) of every edge at *T*, 1 where no rim point meets it."""
-        return self.evaluate(T, model_points, model_normals)[0]
 
     def variance(self, r: np.ndarray, model_error_mm: float, correlation_mm: float) -> float:
         """Variance per residual for the pose covariance: the residuals' robust scale, plus the
