@@ -142,8 +142,8 @@ def test_the_contour_tightens_the_predicted_error(scene):
 
 
 def test_restarts_scored_with_the_contour_carry_its_losses(scene):
-    from ralpmr.register._probes import point_losses, refit_point_to_plane
     from ralpmr.register._cloud import ModelIndex
+    from ralpmr.register._probes import point_losses, refit_point_to_plane
 
     pts, px, on_sphere, c_px, sil_r, edges = scene
     m, n = _sphere_model()

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..transforms import apply_transform
-from ._cloud import NeighbourGrid, scale_of
+from ..transforms import apply_transform, transform_scale
+from ._cloud import NeighbourGrid
 from ._step import skew
-from .options import ObjectiveOptions
+from .options import ObjectiveOptions, RegistrationOptions
 
 
 def _point_jacobian(x: np.ndarray, pivot: np.ndarray, similarity: bool) -> np.ndarray:
@@ -98,11 +98,10 @@ class ObjectiveTerms:
 
 
 class Level:
-    """One resolution level of the fuzzy objective: subsampled clouds, their neighbour grids, kernel width.
+    """One resolution level (*voxel*, *sigma*) of the fuzzy objective: subsampled clouds, their neighbour grids.
 
-    The visible model weight that normalises coverage (``n_vis0``, taken at a reference pose
-    so that costs compare across starts, see :meth:`visible_weight`) is an explicit argument
-    of :meth:`terms`; the level itself holds no state that an evaluation changes.
+    The visible model weight that normalises coverage (``n_vis0``, :meth:`visible_weight` at a reference pose, so
+    that costs compare across starts) is an argument of :meth:`terms`: an evaluation changes no state.
     """
 
     def __init__(
@@ -111,23 +110,22 @@ class Level:
         normals,
         data,
         footprint: Footprint,
+        voxel: float,
         sigma: float,
-        objective: ObjectiveOptions,
-        *,
+        opts: RegistrationOptions,
         similarity: bool,
-        cell_mm: float,
-        n_neighbours: int,
-        occlusion_mm: float,
     ):
+        sch = opts.schedule
+        cell_mm = max(sch.grid_cell_mm, voxel)
         self.m, self.n, self.d = model, normals, data
         self.mn = np.hstack([np.asarray(model, dtype=float), np.asarray(normals, dtype=float)])
-        self.mgrid = NeighbourGrid(model, cell_mm, n_neighbours, 3.0 * sigma)
-        self.dgrid = NeighbourGrid(data, cell_mm, max(3, n_neighbours // 2), 3.0 * sigma)
+        self.mgrid = NeighbourGrid(model, cell_mm, sch.n_neighbours, 3.0 * sigma)
+        self.dgrid = NeighbourGrid(data, cell_mm, max(3, sch.n_neighbours // 2), 3.0 * sigma)
         self.footprint = footprint
         self.sigma = float(sigma)
-        self.objective = objective
+        self.objective: ObjectiveOptions = opts.objective
         self.similarity = similarity
-        self.occlusion_mm = float(occlusion_mm)
+        self.occlusion_mm = float(max(float(sigma), opts.inlier_threshold_mm))
 
     def visibility(self, y: np.ndarray, ny: np.ndarray) -> np.ndarray:
         """Soft visibility in [0, 1]: facing the camera (fading in over 0.25 in cosine) × in the footprint."""
@@ -147,7 +145,7 @@ class Level:
 
     def _visible(self, T: np.ndarray):
         """Model points and normals in the camera frame at *T*, and their visibility weights."""
-        s = scale_of(T)
+        s = transform_scale(T)
         R = T[:3, :3] / s
         y = self.m @ (s * R).T + T[:3, 3]
         ny = self.n @ R.T
@@ -160,7 +158,7 @@ class Level:
 
     def _proximity(self, T: np.ndarray):
         """Data → model: soft point-to-plane, looked up in the model frame (fixed grid)."""
-        s = scale_of(T)
+        s = transform_scale(T)
         R = T[:3, :3] / s
         t = T[:3, 3]
         sig2 = self.sigma**2
@@ -176,9 +174,8 @@ class Level:
         en = np.einsum("ni,ni->n", nbar, delta)
         et = delta - en[:, None] * nbar
         eps2 = en**2 + self.objective.tangential_weight * np.einsum("ni,ni->n", et, et)
-        # Asymmetric kernel: a data point in front of the model surface may be tissue
-        # occluding the gland, so it stops counting sooner (width κσ) than a point
-        # behind the surface, where the model itself would hide it (width σ).
+        # Asymmetric kernel: a data point in front of the model surface may be tissue occluding the gland, so it stops
+        # counting sooner (width κσ) than a point behind the surface, where the model itself would hide it (width σ).
         kappa2 = np.where(en > 0, self.objective.occluder_kernel_ratio**2, 1.0)
         wp = np.exp(-eps2 / (2 * sig2 * kappa2))
         wp[far_p] = 0.0
@@ -218,15 +215,14 @@ class Level:
 
         *n_vis0* is the coverage normaliser (:meth:`visible_weight` at the level's reference pose).
         """
-        s = scale_of(T)
+        s = transform_scale(T)
         pivot = apply_transform(T, self.m.mean(axis=0))
         cost_p, prox = self._proximity(T)
         cost_c, cov = self._coverage(T, n_vis0)
         cost = cost_p + cost_c
         if self.similarity:
-            # Scale prior: MRI and stereo are both metric, so only a few per cent of scale
-            # (segmentation, calibration) are plausible; without it the scale drifts to
-            # swallow the tissue around the gland.
+            # Scale prior: MRI and stereo are both metric, so only a few per cent of scale (segmentation, calibration)
+            # are plausible; without it the scale drifts to swallow the tissue around the gland.
             ls = np.log(s) / self.objective.scale_prior_sd
             cost = cost + 0.05 * self.sigma**2 * ls**2
         return ObjectiveTerms(float(cost), pivot, s, prox, cov)

@@ -1,6 +1,4 @@
-"""The ambiguity restarts of :func:`ralpmr.register.confidence.predict_registration_error`: the final
-pose turned about its loosest axes and refitted, all restarts batched.
-"""
+"""The ambiguity restarts of the confidence: the final pose turned about its loosest axes and refitted, batched."""
 
 from __future__ import annotations
 
@@ -8,31 +6,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._step import apply_step, point_to_plane_step, rotvec_matrix, tukey_weights
+from ..transforms import apply_transform, rotation_angle_deg
+from ._step import apply_step, batch_pairs, point_to_plane_step, tukey_weights
 
 if TYPE_CHECKING:
     from .confidence import ConfidenceParams
-
-
-def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
-    """The data paired at each pose of *Ts* (K, 4, 4), from one tree query for all of them.
-
-    Yields per pose ``(rows, y, n, r)``: the data rows with a facing model point within
-    ``1.5 · kernel_mm``, the camera-frame model points and normals, the signed residuals.
-    """
-    N = len(data_points)
-    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
-    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm)
-    for i, T in enumerate(Ts):
-        R, t = T[:3, :3], T[:3, 3]
-        rows = np.flatnonzero(np.isfinite(dist[i * N : (i + 1) * N]))
-        ji = j[i * N + rows]
-        y = model_points[ji] @ R.T + t
-        n = model_normals[ji] @ R.T
-        facing = np.einsum("ij,ij->i", n, -y) > 0.0
-        rows, y, n = rows[facing], y[facing], n[facing]
-        yield rows, y, n, np.einsum("ij,ij->i", data_points[rows] - y, n)
 
 
 def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:
@@ -76,10 +54,9 @@ def refit_point_to_plane(
 ):
     """A few Tukey point-to-plane Gauss–Newton steps from each pose of *Ts* (K, 4, 4).
 
-    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry
-    weight; it ends at the last pose it was paired at, whose pairs give its losses.  With a
-    :class:`~._contour.ContourTerm` its rows join the steps (each edge weighing ``contour.weight``
-    data points) and its edges' losses follow the points'.  Returns ``(K, 4, 4)`` end poses,
+    A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry weight, at the
+    last pose it was paired at.  With a :class:`~._contour.ContourTerm` its rows join the steps (an edge weighing
+    ``contour.weight`` data points) and its edges' losses follow the points'.  Returns ``(K, 4, 4)`` end poses,
     ``(K,)`` settled and ``(K, N)`` point losses (``(K, N + E)`` with a contour).
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
@@ -127,17 +104,15 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     starts = []
     for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
         omega = sign * np.radians(angle) * axis
-        Rp = rotvec_matrix(omega)
-        starts.append(make_transform(Rp, c - Rp @ c + coupling @ omega) @ T)
+        starts.append(apply_step(T, c, np.concatenate([omega, coupling @ omega])))
     return np.array(starts)
 
 
 def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None, contour=None):
-    """The restarts about the loosest axes: ambiguity at the target and in rotation, each probe, the best.
+    """Ambiguity at the target and in rotation, each probe and the best, from restarts about the loosest axes.
 
-    *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``)
-    is re-scored against *T* instead of restarting.  *contour*: the restarts fit and are scored
-    with it (:func:`refit_point_to_plane`).
+    *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``) is re-scored.
+    *contour*: the restarts fit and are scored with it (:func:`refit_point_to_plane`).
     """
     # an even subsample bounds the restarts' cost on very dense data
     dp = d[:: max(1, len(d) // p.probe_max_points)]

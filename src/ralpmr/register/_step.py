@@ -1,4 +1,4 @@
-"""The damped, robustly weighted point-to-plane Gauss–Newton step of the polish, the probes and the nuisance fit."""
+"""Point-to-plane pairing and the damped, robustly weighted Gauss–Newton step (polish, probes, nuisance fit)."""
 
 from __future__ import annotations
 
@@ -30,10 +30,7 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """``[(y − c) × n, n]`` (…, 6): the point-to-plane residuals' Jacobian (rotation about *c*, translation).
-
-    ``np.cross``'s products and differences (the same bits) without its per-call overhead.
-    """
+    """``[(y − c) × n, n]``: point-to-plane Jacobian (rotation about *c*, translation), ``np.cross``'s bits faster."""
     v = y - c
     J = np.empty(v.shape[:-1] + (6,))
     J[..., 0] = v[..., 1] * n[..., 2] - v[..., 2] * n[..., 1]
@@ -43,22 +40,28 @@ def plane_jacobian(y: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
     return J
 
 
+def batch_pairs(Ts, tree, model_points, model_normals, data_points, kernel_mm):
+    """Per pose of *Ts* (K, 4, 4), from one tree query: the data rows with a facing model point within
+    ``1.5 · kernel_mm``, the camera-frame model points and normals, and the signed residuals."""
+    N = len(data_points)
+    q = np.concatenate([(data_points - T[:3, 3]) @ T[:3, :3] for T in Ts])
+    dist, j = tree.query(q, k=1, distance_upper_bound=1.5 * kernel_mm)
+    for i, T in enumerate(Ts):
+        R, t = T[:3, :3], T[:3, 3]
+        rows = np.flatnonzero(np.isfinite(dist[i * N : (i + 1) * N]))
+        ji = j[i * N + rows]
+        y = model_points[ji] @ R.T + t
+        n = model_normals[ji] @ R.T
+        facing = np.einsum("ij,ij->i", n, -y) > 0.0
+        rows, y, n = rows[facing], y[facing], n[facing]
+        yield rows, y, n, np.einsum("ij,ij->i", data_points[rows] - y, n)
+
+
 def point_to_plane_step(y, n, r, w, max_step_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """One weighted point-to-plane step about the weighted centroid of the model points.
+    """One weighted, damped step for paired model points *y*, normals *n* (camera mm), residuals *r*, weights *w*.
 
-    Parameters
-    ----------
-    y, n, r, w
-        ``(N, 3)`` paired model points and unit normals (camera mm), ``(N,)`` signed residuals and
-        weights.
-    max_step_deg
-        Larger rotations are scaled down to it.
-
-    Returns
-    -------
-    c, x, angle
-        The rotation centre, the step (rotation vector in rad, translation in mm) and the
-        rotation's size before clamping (rad).
+    Returns the rotation centre (the weighted centroid), the step (rotation vector in rad, translation in mm;
+    rotations clamped to *max_step_deg*) and the rotation's size before clamping (rad).
     """
     c = (w @ y) / w.sum()  # np.average's argument checks cost more than the sum, per step
     J = plane_jacobian(y, c, n)
@@ -92,6 +95,7 @@ def rotvec_matrix(v: np.ndarray) -> np.ndarray:
 
 
 def apply_step(T: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``T`` moved by step *x* (rotation about *c*, then translation), left-multiplied."""
+    """``T`` moved by step *x* (rotation vector about *c*, translation[, log-scale about *c*]), left-multiplied."""
     Rs = rotvec_matrix(x[:3])
-    return make_transform(Rs, c - Rs @ c + x[3:]) @ T
+    s = float(np.exp(x[6])) if len(x) > 6 else 1.0
+    return make_transform(s * Rs, c - s * Rs @ c + x[3:6]) @ T

@@ -1,9 +1,7 @@
 """The deformation under the instruments estimated with the pose: nuisance parameters of the final fit.
 
-:func:`fit_pose_with_retractions` adds, per group of contacts, a Gaussian displacement field (its
-3D displacement at the centre, fixed width) to the 6 rigid parameters and solves them by damped
-Gauss–Newton on the confidence's Tukey point-to-plane residuals; :func:`marginal_rigid_information`
-is the rigid information with the fields marginalised.
+Per group of contacts, a Gaussian displacement field (its 3D displacement at the centre, fixed width) joins the 6
+rigid parameters, solved by damped Gauss–Newton on the confidence's Tukey point-to-plane residuals.
 """
 
 from __future__ import annotations
@@ -51,25 +49,12 @@ def fit_pose_with_retractions(
     iterations: int = 15,
     max_step_deg: float = 2.0,
 ) -> dict | None:
-    """Rigid pose and a Gaussian displacement field per contact group, solved jointly.
+    """Rigid pose and a Gaussian displacement field per contact group, solved jointly from *T*.
 
-    Parameters
-    ----------
-    T
-        Start ``T_mri_to_camera``.
-    pairs
-        ``pairs(T) -> (y, n, r)``: camera-frame model points, normals and signed residuals at *T*.
-    contacts
-        ``(K, 3)`` camera mm, the tissue under the jaws.
-    kernel_mm, width_mm, prior_mm
-        Tukey width; a field's width and the prior SD of its displacement.
-
-    Returns
-    -------
-    dict or None
-        ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid
-        first), ``residuals`` (weighted-in, fields applied), ``centre``, ``converged``; None with
-        too few pairs or no contacts.
+    ``pairs(T)`` gives the camera-frame model points, normals and signed residuals at *T*; *contacts* ``(K, 3)``
+    camera mm are the tissue under the jaws; *width_mm* and *prior_mm* a field's width and the prior SD of its
+    displacement.  Returns ``T``, ``amplitudes_mm`` (G, 3), ``centres``, ``H`` (the data's joint information, rigid
+    first), ``residuals`` (weighted-in, fields applied), ``centre`` and ``converged``, or None with too few pairs.
     """
     centres = contact_centres(contacts, merge_mm=width_mm)
     if not len(centres):
@@ -77,13 +62,15 @@ def fit_pose_with_retractions(
     T = np.asarray(T, float).copy()
     amp = np.zeros((len(centres), 3))
     converged = False
-    for _ in range(iterations):
+    for it in range(iterations + 1):
         system = _weighted_system(pairs(T), centres, amp, width_mm, kernel_mm)
         if system is None:
             return None
         J, r_c, w, c = system
         JW = J * w[:, None]
         H = JW.T @ J
+        if converged or it == iterations:
+            break
         s2 = max(robust_sd(r_c[w > 0]) ** 2, 1e-4)
         prior = np.zeros(len(H))
         prior[6:] = s2 / prior_mm**2
@@ -95,23 +82,8 @@ def fit_pose_with_retractions(
             x[:3] *= np.radians(max_step_deg) / ang
         T = apply_step(T, c, x[:6])
         amp += x[6:].reshape(-1, 3)
-        if ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02:
-            converged = True
-            break
-    system = _weighted_system(pairs(T), centres, amp, width_mm, kernel_mm)
-    if system is None:
-        return None
-    J, r_c, w, c = system
-    H = (J * w[:, None]).T @ J
-    return {
-        "T": T,
-        "amplitudes_mm": amp,
-        "centres": centres,
-        "H": H,
-        "residuals": r_c[w > 0],
-        "centre": c,
-        "converged": converged,
-    }
+        converged = bool(ang < np.radians(0.02) and np.linalg.norm(x[3:6]) < 0.02 and np.abs(x[6:]).max() < 0.02)
+    return dict(T=T, amplitudes_mm=amp, centres=centres, H=H, residuals=r_c[w > 0], centre=c, converged=converged)
 
 
 def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
@@ -120,6 +92,3 @@ def marginal_rigid_information(H: np.ndarray) -> np.ndarray:
     if not Hnn.size:
         return Hrr
     return Hrr - Hrn @ np.linalg.solve(Hnn, Hrn.T)
-
-
-__all__ = ["contact_centres", "fit_pose_with_retractions", "marginal_rigid_information"]

@@ -1,9 +1,7 @@
 """Scene-prior start poses and the central-region selection.
 
-The RALP view prior (``docs/coordinates.md``): the camera looks posteriorly at the prostate, apex
-at the top of the image, :data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`.  The translation comes
-from the data: the centre of the model's camera-facing part goes on the data's centre, then the
-model moves along the line of sight until its front surface meets the data.
+The RALP view prior (``docs/coordinates.md``): the camera looks posteriorly at the prostate, apex at the top of the
+image (:data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`); the translation comes from the data.
 """
 
 from __future__ import annotations
@@ -12,8 +10,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ..projection import project_points  # noqa: F401  (re-exported: ralpmr.register.project_points)
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
+from ..projection import project_points
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
 
 #: Default share of the image area kept around the centre (the RALP paper's "central 40 %").
 DEFAULT_CENTRAL_FRACTION = 0.4
@@ -22,10 +20,7 @@ DEFAULT_CENTRAL_FRACTION = 0.4
 def central_region_mask(
     pixels: np.ndarray, image_size: tuple[int, int], fraction: float = DEFAULT_CENTRAL_FRACTION
 ) -> np.ndarray:
-    """Pixels ``(N, 2)`` inside the centred window of the image's aspect covering *fraction* of its area.
-
-    *image_size* is ``(width, height)``; each side of the window is ``sqrt(fraction)`` of the image's.
-    """
+    """Pixels ``(N, 2)`` inside the centred window of the image's aspect covering *fraction* of its ``(w, h)``."""
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"central-region fraction must be in (0, 1], got {fraction}")
     w, h = float(image_size[0]), float(image_size[1])
@@ -46,8 +41,8 @@ def select_central_region(
 ) -> np.ndarray:
     """Mask of the data points seen in the central part of the left image.
 
-    From *pixels*, else from *points_cam* projected with *K*; every point without either or with
-    ``fraction >= 1``.  A missing *image_size* is twice the principal point.
+    From *pixels*, else from *points_cam* projected with *K*; every point without either or with ``fraction >= 1``.
+    A missing *image_size* is twice the principal point.
     """
     n = len(points_cam)
     if fraction >= 1.0 or (pixels is None and K is None):
@@ -72,27 +67,19 @@ def camera_facing(points_cam: np.ndarray, normals_cam: np.ndarray, min_cos: floa
     return cos > min_cos
 
 
-def robust_center(points: np.ndarray) -> np.ndarray:
-    """Per-axis median: a centre that a minority of outliers cannot drag."""
-    return np.median(np.asarray(points, dtype=float), axis=0)
-
-
 def initial_transform(
-    model_points: np.ndarray,
-    model_normals: np.ndarray,
-    data_points: np.ndarray,
-    R: np.ndarray | None = None,
+    model_points: np.ndarray, model_normals: np.ndarray, data_points: np.ndarray, R: np.ndarray | None = None
 ) -> np.ndarray:
     """``T_mri_to_camera`` with rotation *R* (default: the RALP view prior) and the translation from the data.
 
-    The centre of the model's camera-facing part goes on the data's robust centre, then the front
-    surface is shifted along the optical axis onto the data (median depth difference).
+    The centre of the model's camera-facing part goes on the data's robust centre, then the front surface is
+    shifted along the optical axis onto the data (median depth difference).
     """
     R = R_LPS_TO_CAMERA_PRIOR if R is None else np.asarray(R, dtype=float)[:3, :3]
     m = np.asarray(model_points, dtype=float)
     n = np.asarray(model_normals, dtype=float)
     d = np.asarray(data_points, dtype=float)
-    center_d = robust_center(d)
+    center_d = np.median(d, axis=0)  # a centre that a minority of outliers cannot drag
     y = m @ R.T
     ny = n @ R.T
     # Far camera first (view direction +z), then once more with the perspective view.
@@ -129,25 +116,9 @@ def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) ->
     return starts
 
 
-def perturb_transform(
-    T: np.ndarray, pivot_cam: np.ndarray, rotation_deg: float, translation_mm: float, rng
-) -> np.ndarray:
-    """*T* turned by *rotation_deg* about a random axis through *pivot_cam*, shifted by *translation_mm*."""
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    direction = rng.normal(size=3)
-    direction /= np.linalg.norm(direction)
-    Rd = Rotation.from_rotvec(np.radians(rotation_deg) * axis).as_matrix()
-    c = np.asarray(pivot_cam, dtype=float)
-    D = make_transform(Rd, c - Rd @ c + translation_mm * direction)
-    return D @ np.asarray(T, dtype=float)
-
-
 def transform_errors(T_est: np.ndarray, T_true: np.ndarray, point_mri: np.ndarray) -> tuple[float, float]:
     """(rotation error in degrees, translation error in mm at *point_mri*) of *T_est* against *T_true*."""
     Ra = T_est[:3, :3] / np.cbrt(np.linalg.det(T_est[:3, :3]))
     Rb = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
-    c = np.clip((np.trace(Ra @ Rb.T) - 1.0) / 2.0, -1.0, 1.0)
     p = np.asarray(point_mri, dtype=float).reshape(1, 3)
-    dt = np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p))
-    return float(np.degrees(np.arccos(c))), float(dt)
+    return rotation_angle_deg(Ra, Rb), float(np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p)))
