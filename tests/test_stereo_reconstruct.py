@@ -155,6 +155,53 @@ def test_cli_reconstruct(tmp_path, phantom_dir):
     assert summary["inputs"]["left"].endswith("left.png") and summary["n_points"] > 10_000
 
 
+def _reconstruct_cli(case, out, *extra):
+    from ralpmr.cli.main import main
+
+    return main(["reconstruct", "--left", str(case / "intraop" / "left.png"), "--right", str(case / "intraop" / "right.png"),
+                 "--calibration", str(case / "calibration.json"), "-o", str(out), "-q", *extra])
+
+
+def test_cli_reconstruct_refuses_an_existing_folder_unless_forced(tmp_path, phantom_dir, capsys):
+    case, out = phantom_dir / "case", tmp_path / "rec"
+    out.mkdir()  # an empty folder is simply filled
+    assert _reconstruct_cli(case, out) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert _reconstruct_cli(case, out) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{out}: already exists and is not empty (use --force" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _reconstruct_cli(case, out, "--force") == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec"]  # nothing hidden left beside it
+    (out / "notes.txt").write_text("mine")
+    assert _reconstruct_cli(case, out, "--force") == 1
+    assert "notes.txt" in capsys.readouterr().err and (out / "notes.txt").exists()
+
+
+def test_write_reconstruction_failing_halfway_leaves_nothing(tmp_path, phantom_pair, phantom_rec, monkeypatch):
+    import errno
+
+    import ralpmr.pipeline.write as write
+    from ralpmr.errors import OutputError
+
+    _, left, *_ = phantom_pair
+    with pytest.raises(ValueError):  # an undecodable texture: refused before anything is written
+        write_reconstruction(tmp_path / "bad", phantom_rec, b"not an image")
+    old = write_reconstruction(tmp_path / "old", phantom_rec, left)
+    before = {k: p.read_bytes() for k, p in old.items()}
+
+    def disk_full(*args, **kwargs):  # points.ply and surface.glb are written by then
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(write, "reconstruction_json", disk_full)
+    for out, replace in ((tmp_path / "new", False), (tmp_path / "old", True)):
+        with pytest.raises(OutputError, match="no space left"):
+            write_reconstruction(out, phantom_rec, left, replace=replace)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]
+    assert {k: p.read_bytes() for k, p in old.items()} == before
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

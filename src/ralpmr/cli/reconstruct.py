@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 HELP = "reconstruct the surface seen by a stereo pair (points.ply, surface.glb, reconstruction.json)"
 
@@ -18,7 +19,8 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "into the left, unrectified camera frame (mm), depth threshold, DBSCAN noise removal, "
             "image-space Delaunay mesh without too long or too thin triangles, textured with the "
             "left image. Writes OUT/points.ply, OUT/surface.glb (unlit textured mesh) and "
-            "OUT/reconstruction.json (counts, seconds per step, valid fraction, warnings). Blank, "
+            "OUT/reconstruction.json (counts, seconds per step, valid fraction, warnings), all at once: "
+            "a failure leaves no OUT, and an existing OUT is replaced only with --force. Blank, "
             "saturated or smeared images still give a result, with a warning in the JSON."
         ),
         epilog=(
@@ -34,7 +36,10 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         metavar="C",
         help="calibration.json, or a folder / left.yaml of ROS camera_info files",
     )
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder (created)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder, created complete or not at all")
+    p.add_argument(
+        "--force", action="store_true", help="replace an existing OUT that holds only an earlier reconstruction"
+    )
     p.add_argument("--mask", metavar="MASK", help="optional left-image mask; only non-zero pixels are reconstructed")
     _add_reconstruction_options(p.add_argument_group("reconstruction"))
     p.set_defaults(func=run)
@@ -97,6 +102,24 @@ def _add_reconstruction_options(g) -> None:
     )
 
 
+def _replaces_output(out: Path, force: bool) -> bool:
+    """Whether OUT is to be replaced; refuses (one line) before any work where it must not be."""
+    from ..errors import RalpmrError
+    from ..pipeline.write import RECONSTRUCTION_FILES
+
+    if not out.exists():
+        return False
+    if not out.is_dir():
+        raise RalpmrError("exists and is not a folder", path=out)
+    names = {p.name for p in out.iterdir()}
+    if names and not force:
+        raise RalpmrError("already exists and is not empty (use --force to replace it)", path=out)
+    others = sorted(names - set(RECONSTRUCTION_FILES))
+    if others:
+        raise RalpmrError(f"holds files reconstruct did not write ({', '.join(others[:3])}); not replaced", path=out)
+    return True
+
+
 def run(args) -> int:
     import sys
 
@@ -110,6 +133,7 @@ def run(args) -> int:
         raise RalpmrError(
             f"--max-disparity ({args.max_disparity}) must be above --min-disparity ({args.min_disparity})"
         )
+    replace = _replaces_output(Path(args.output), args.force)
     calib = load_calibration(args.calibration)
     left, right = load_stereo_pair(args.left, args.right, calib)
     mask = read_image_rgb(args.mask)[..., 0] if args.mask else None
@@ -137,6 +161,7 @@ def run(args) -> int:
         rec,
         left,
         extra={"inputs": {"left": str(args.left), "right": str(args.right), "calibration": str(args.calibration)}},
+        replace=replace,
     )
     if not args.quiet:
         print(

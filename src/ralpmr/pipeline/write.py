@@ -43,32 +43,45 @@ def reconstruction_json(
     return to_json(summary).encode()
 
 
-def write_reconstruction(
-    out_dir, rec: Reconstruction, left_rgb, extra: dict | None = None, *, write_surface: bool = True
-) -> dict[str, Path]:
-    """``ralpmr reconstruct``'s outputs, written atomically: ``points.ply``, ``surface.glb``, ``reconstruction.json``.
+#: what ``ralpmr reconstruct`` writes into its folder
+RECONSTRUCTION_FILES = ("points.ply", "surface.glb", "reconstruction.json")
 
-    ``surface.glb`` has the capture scene's ``camera`` root (OpenCV left camera mm -> glTF metres)
-    and the textured ``stereo_surface`` below it; *left_rgb* may be the left image's PNG/JPEG
-    bytes.  *extra* is merged into the JSON; ``write_surface=False`` skips ``surface.glb``.
+
+def write_reconstruction(
+    out_dir,
+    rec: Reconstruction,
+    left_rgb,
+    extra: dict | None = None,
+    *,
+    write_surface: bool = True,
+    replace: bool = False,
+) -> dict[str, Path]:
+    """``ralpmr reconstruct``'s folder: ``points.ply``, ``surface.glb``, ``reconstruction.json``.
+
+    The folder is built under a hidden sibling name and renamed into place when complete, so a
+    failure leaves *out_dir* as it was.  An existing *out_dir* raises FileExistsError unless it
+    is empty or *replace* is True.  ``surface.glb`` has the capture scene's ``camera`` root
+    (OpenCV left camera mm -> glTF metres) and the textured ``stereo_surface`` below it;
+    *left_rgb* may be the left image's PNG/JPEG bytes.  *extra* is merged into the JSON.
     """
-    from ..io.atomic import atomic_write_bytes
     from ..scene.builder import SceneBuilder
     from ..scene.rules import T_CAMERA_TO_GLTF
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    paths = {"points": atomic_write_bytes(out / "points.ply", points_ply(rec))}
+    files = {"points.ply": points_ply(rec)}
     if write_surface:
         sb = SceneBuilder({"content": "stereo reconstruction", "frame": "left camera mm under node 'camera'"})
         root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF)
         if len(rec.faces):
             sb.add_textured_mesh("stereo_surface", rec.points, rec.faces, rec.uv, left_rgb, parent=root)
-        paths["surface"] = atomic_write_bytes(out / "surface.glb", sb.to_glb(max_triangles=None))
-    summary = reconstruction_json(rec, time.perf_counter() - t, extra, surface_glb=write_surface)
-    paths["json"] = atomic_write_bytes(out / "reconstruction.json", summary)
-    return paths
+        files["surface.glb"] = sb.to_glb(max_triangles=None)
+    replace = replace or (out.is_dir() and not any(out.iterdir()))
+    with writing(out), atomic_directory(out, replace=replace) as tmp:
+        write_files(tmp, files)
+        files["reconstruction.json"] = reconstruction_json(rec, time.perf_counter() - t, extra, write_surface)
+        write_files(tmp, {"reconstruction.json": files["reconstruction.json"]})
+    return {key: out / name for key, name in zip(("points", "surface", "json"), RECONSTRUCTION_FILES) if name in files}
 
 
 def report_files(display_name: str, reg: Registration, reconstruction: dict, names: set[str]) -> dict[str, bytes]:
