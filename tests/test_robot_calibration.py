@@ -214,7 +214,7 @@ def test_cli_probe_with_board_image(tmp_path, board_image):
     csv_path.write_text("\n".join(lines) + "\n")
     out = tmp_path / "robot.json"
     base = ["calibrate-robot", "probe", str(csv_path), "--board-image", str(tmp_path / "left_00.png"),
-            "--calibration", str(tmp_path / "calibration.json"), "--board", "9x6", "--square", str(SQUARE), "-o", str(out)]
+            "--calibration", str(tmp_path / "calibration.json"), "--board", "9x6", "--square-mm", str(SQUARE), "-o", str(out)]
     with pytest.raises(InputDataError, match="try --robot-units m"):
         _run(base)
     assert _run(base + ["--robot-units", "m"]) == 0
@@ -222,13 +222,23 @@ def test_cli_probe_with_board_image(tmp_path, board_image):
     assert d["method"] == "probe" and d["n_pairs"] == 8 and d["rows"][0] == 3 and d["outliers"] == []
     assert rotation_angle_deg(np.asarray(d["T_robot_to_camera"]), T_ROBOT_TO_CAMERA) < 1.5
     assert d["rms_error_mm"] < 1.0 and d["board_poses"]["0"]["reprojection_rms_px"] < 0.3
-    # The same with the pose given as a file.
+    # The same with the pose given as a file, and the square by its old name (--square).
     (tmp_path / "pose.json").write_text(json.dumps({"T_board_to_camera": T_b2c.tolist()}))
     assert _run(["calibrate-robot", "probe", str(csv_path), "--board-pose", str(tmp_path / "pose.json"),
                  "--square", str(SQUARE), "--robot-units", "m", "-o", str(out)]) == 0
     assert rotation_angle_deg(np.asarray(json.loads(out.read_text())["T_robot_to_camera"]), T_ROBOT_TO_CAMERA) < 1.0
-    with pytest.raises(InputDataError, match="need --square"):
+    with pytest.raises(InputDataError, match="need --square-mm"):
         _run(["calibrate-robot", "probe", str(csv_path), "-o", str(out)])
+
+
+@pytest.mark.parametrize("command", [["calibrate", "IMAGES", "--square-mm", "5"], ["calibrate-robot", "probe", "P.csv"]])
+def test_a_bad_board_is_the_same_usage_error_in_both_commands(command, capsys):
+    from ralpmr.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--board", "9y6"])
+    assert exc.value.code == 2
+    assert "--board: board must be COLSxROWS inner corners, e.g. 14x10 (got '9y6')" in capsys.readouterr().err
 
 
 def test_cli_video_from_pixels(tmp_path):
@@ -308,7 +318,7 @@ def test_phantom_probing_with_board_images(phantom_dir, tmp_path):
     out = tmp_path / "robot.json"
     images = [str(phantom_dir / "case" / pose["image"]) for pose in views]
     argv = ["calibrate-robot", "probe", str(csv_path), "--calibration", str(phantom_dir / "case" / "calibration.json"),
-            "--board", f"{cols}x{rows}", "--square", str(square), "--robot-units", "m", "-o", str(out)]
+            "--board", f"{cols}x{rows}", "--square-mm", str(square), "--robot-units", "m", "-o", str(out)]
     for img in images:
         argv += ["--board-image", img]
     assert _run(argv) == 0

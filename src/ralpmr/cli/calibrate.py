@@ -7,7 +7,8 @@ import argparse
 HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
 
 
-def _board(text: str) -> tuple[int, int]:
+def board_type(text: str) -> tuple[int, int]:
+    """argparse type of ``--board`` (here and in ``calibrate-robot``): a bad value is a usage error."""
     from ..errors import InputDataError
     from ..stereo.calibrate import parse_board
 
@@ -37,7 +38,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         "images", metavar="IMAGES", help="folder of left*/right* checkerboard images (or left/ + right/ sub-folders)"
     )
     p.add_argument(
-        "--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 14x10"
+        "--board", type=board_type, required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 14x10"
     )
     p.add_argument("--square-mm", type=float, required=True, metavar="S", help="checkerboard square size in mm")
     p.add_argument(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .calibrate import board_type
+
 HELP = "robot-to-camera calibration from probed board corners or a tool point seen in stereo"
 
 DESCRIPTION = (
@@ -51,7 +53,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         description=(
             "Probing calibration. PROBES.csv has robot_x, robot_y, robot_z (tip in the robot frame) and either "
             "board_x, board_y, board_z (mm, board frame: origin at the first inner corner, x along the columns, "
-            "y along the rows) or board_col, board_row (corner indices, with --square); optional view (the board "
+            "y along the rows) or board_col, board_row (corner indices, with --square-mm); optional view (the board "
             "placement, 0, 1, ...) and label. Without a board pose only T_robot_to_board is written."
         ),
     )
@@ -62,15 +64,16 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         metavar="IMG",
         action="append",
         help="left-camera image of the board in view 0 (repeat for views 1, 2, ...); "
-        "needs --calibration, --board, --square",
+        "needs --calibration, --board, --square-mm",
     )
     pose.add_argument(
         "--board-pose",
         metavar="POSE.json",
         help='JSON {"T_board_to_camera": 4x4} or {"T_board_to_camera": {"0": 4x4, "1": ...}} per view',
     )
-    probe.add_argument("--board", metavar="COLSxROWS", help="inner corners of the board, e.g. 9x6")
-    probe.add_argument("--square", metavar="MM", type=float, help="square side in mm")
+    probe.add_argument("--board", type=board_type, metavar="COLSxROWS", help="inner corners of the board, e.g. 9x6")
+    probe.add_argument("--square-mm", metavar="S", type=float, help="checkerboard square size in mm")
+    probe.add_argument("--square", dest="square_mm", type=float, help=argparse.SUPPRESS)  # the old name: scripts keep working
     _common(probe)
     probe.set_defaults(func=run)
 
@@ -110,7 +113,7 @@ def run(args) -> int:
             board_images=args.board_image,
             board_pose=args.board_pose,
             board=args.board,
-            square_mm=args.square,
+            square_mm=args.square_mm,
             **common,
         )
     else:

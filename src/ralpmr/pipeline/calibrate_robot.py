@@ -29,19 +29,6 @@ log = get_logger("calibrate-robot")
 ROBOT_COLUMNS = ("robot_x", "robot_y", "robot_z")
 
 
-def parse_board(text: str | None) -> tuple[int, int]:
-    """``"9x6"`` -> ``(9, 6)`` inner corners; InputDataError for anything else."""
-    if text is None:
-        raise InputDataError("--board COLSxROWS is needed (the board's inner corners, e.g. 9x6)")
-    try:
-        cols, rows = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputDataError(f"--board must look like 9x6 (inner corners), not {text!r}") from None
-    if cols < 2 or rows < 2:
-        raise InputDataError(f"--board {text}: a board needs at least 2x2 inner corners")
-    return cols, rows
-
-
 def _rigid_pose(rows, key, path) -> np.ndarray:
     try:
         T = np.asarray(rows, dtype=float)
@@ -94,7 +81,7 @@ def _board_points(table, square_mm: float | None) -> np.ndarray:
     if not table.has(("board_col", "board_row")):
         raise InputDataError("CSV needs board_x, board_y[, board_z] (mm) or board_col, board_row", path=table.path)
     if square_mm is None:
-        raise InputDataError("board_col/board_row need --square (the square side in mm)", path=table.path)
+        raise InputDataError("board_col/board_row need --square-mm (the square side in mm)", path=table.path)
     idx = require_complete(table, ("board_col", "board_row"), "board corner")
     bad = np.any((idx != np.round(idx)) | (idx < 0), axis=1)
     if bad.any():
@@ -114,17 +101,20 @@ def _views(table) -> np.ndarray | None:
     return views.astype(int)
 
 
-def board_poses_from_images(images, calibration, board: str | None, square_mm: float | None):
+def board_poses_from_images(images, calibration, board: str | tuple[int, int] | None, square_mm: float | None):
     """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
     from ..calibrate.robot import board_pose_from_image
     from ..io.calibration import load_calibration
     from ..io.images import read_image_gray
+    from ..stereo.calibrate import parse_board
 
     if not calibration:
         raise InputDataError("--board-image needs --calibration C to find the board's pose")
+    if board is None:
+        raise InputDataError("--board-image needs --board COLSxROWS (the board's inner corners, e.g. 9x6)")
     cols_rows = parse_board(board)
     if square_mm is None:
-        raise InputDataError("--board-image needs --square (the square side in mm)")
+        raise InputDataError("--board-image needs --square-mm (the square side in mm)")
     calib = load_calibration(calibration)
     poses, info = {}, {}
     for view, img_path in enumerate(images):
@@ -145,7 +135,7 @@ def calibrate_robot_probe(
     *,
     board_images=None,
     board_pose=None,
-    board: str | None = None,
+    board: str | tuple[int, int] | None = None,
     square_mm: float | None = None,
     calibration=None,
     robot_units: str = "mm",
