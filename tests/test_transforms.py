@@ -30,3 +30,32 @@ def test_angles_and_lists():
     np.testing.assert_allclose(transform_from_list(transform_to_list(T)), T)
     with pytest.raises(ValueError):
         transform_from_list([[1, 0, 0], [0, 1, 0]])
+
+
+def test_one_rigidity_check_for_nudges_and_board_poses():
+    from ralpmr.transforms import RIGID_ATOL, rigid_transform_from_list
+
+    T = make_transform(rotation_from_euler_deg(10, -20, 30), [1, 2, 3])
+    rounded = np.round(T, 6)  # a pose file written with 6 digits is still rigid
+    np.testing.assert_array_equal(rigid_transform_from_list(rounded.tolist()), rounded)
+    for bad, says in ((np.diag([1.0 + 3 * RIGID_ATOL, 1, 1, 1]), "not a rigid"), (np.diag([-1.0, 1, 1, 1]), "mirrored"),
+                      ([[1, 0, 0, 0], [0, 1, 0]], "4x4 matrix of numbers")):
+        with pytest.raises(ValueError, match=says):
+            rigid_transform_from_list(bad, "T_correction")
+
+
+def test_a_board_pose_file_is_checked_by_the_one_rigidity_check(tmp_path):
+    # (a nudge checks T_correction with the same function: tests/test_capture.py)
+    import json
+
+    from ralpmr.errors import InputDataError
+    from ralpmr.pipeline.calibrate_robot import read_board_pose
+    from ralpmr.transforms import RIGID_ATOL
+
+    scaled = np.diag([1.0 + 3 * RIGID_ATOL, 1, 1, 1])
+    (tmp_path / "pose.json").write_text(json.dumps({"T_board_to_camera": {"0": scaled.tolist()}}))
+    with pytest.raises(InputDataError, match=r"pose\.json: T_board_to_camera for view 0 is not a rigid transform"):
+        read_board_pose(tmp_path / "pose.json")
+    nearly = np.diag([1.0 + RIGID_ATOL / 5, 1, 1, 1])
+    (tmp_path / "pose.json").write_text(json.dumps({"T_board_to_camera": nearly.tolist()}))
+    assert np.array_equal(read_board_pose(tmp_path / "pose.json")[0], nearly)

@@ -62,9 +62,28 @@ def transform_to_list(T: np.ndarray) -> list[list[float]]:
 
 def transform_from_list(rows, name: str = "transform") -> np.ndarray:
     """Parse a 4x4 transform from nested lists, checking shape and last row."""
-    T = np.asarray(rows, dtype=float)
+    try:
+        T = np.asarray(rows, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite 4x4 matrix of numbers") from None
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
+    return T
+
+
+#: how far a rigid transform's rotation may be from orthonormal (largest entry of |RᵀR − I|):
+#: what a matrix sent as float32 or written with 6 digits keeps
+RIGID_ATOL = 1e-4
+
+
+def rigid_transform_from_list(rows, name: str = "transform") -> np.ndarray:
+    """:func:`transform_from_list` that also checks the rotation is orthonormal (no scale, no mirror)."""
+    T = transform_from_list(rows, name)
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > RIGID_ATOL or np.linalg.det(R) < 0:
+        raise ValueError(
+            f"{name} is not a rigid transform (rotation not orthonormal within {RIGID_ATOL:g}, or mirrored)"
+        )
     return T

@@ -30,19 +30,14 @@ ROBOT_COLUMNS = ("robot_x", "robot_y", "robot_z")
 
 
 def _rigid_pose(rows, key, path) -> np.ndarray:
+    from ..transforms import rigid_transform_from_list
+
+    if not str(key).isdigit():
+        raise InputDataError(f"T_board_to_camera[{key!r}]: views are keyed by number (0, 1, ...)", path=path)
     try:
-        T = np.asarray(rows, dtype=float)
-        int(key)
-    except (TypeError, ValueError):
-        raise InputDataError(
-            f"T_board_to_camera[{key!r}] is not a 4x4 matrix keyed by view number", path=path
-        ) from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputDataError(f"T_board_to_camera for view {key} must be a finite 4x4 with last row 0 0 0 1", path=path)
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise InputDataError(f"T_board_to_camera for view {key} is not rigid", path=path)
-    return T
+        return rigid_transform_from_list(rows, f"T_board_to_camera for view {key}")
+    except ValueError as exc:
+        raise InputDataError(str(exc), path=path) from None
 
 
 def read_board_pose(path) -> dict[int, np.ndarray]:

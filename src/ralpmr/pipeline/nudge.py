@@ -19,6 +19,7 @@ from ..io.calibration import load_calibration
 from ..transforms import (
     apply_transform,
     make_transform,
+    rigid_transform_from_list,
     rotation_from_euler_deg,
     transform_from_list,
     transform_to_list,
@@ -38,23 +39,6 @@ def _vector3(values, what: str) -> np.ndarray:
     if not np.all(np.isfinite(v)):
         raise InputDataError(f"{what} must be finite numbers, got {list(v)}")
     return v
-
-
-def _rigid(T, what: str) -> np.ndarray:
-    """A 4x4 rigid transform (orthonormal rotation within 1e-6), or InputDataError."""
-    try:
-        T = np.asarray(T, dtype=float).reshape(4, 4)
-    except (TypeError, ValueError):
-        raise InputDataError(f"{what} must be a 4x4 matrix") from None
-    R = T[:3, :3]
-    if (
-        not np.all(np.isfinite(T))
-        or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9
-        or np.abs(R.T @ R - np.eye(3)).max() > 1e-6
-        or np.linalg.det(R) < 0
-    ):
-        raise InputDataError(f"{what} is not a rigid transform (rotation not orthonormal, or last row not 0 0 0 1)")
-    return T
 
 
 def _load_preop(case: Case, preop_loader=None) -> Preop:
@@ -163,7 +147,10 @@ def nudge_capture(
     rotate_deg = _vector3(rotate_deg, "rotate_deg")
     translate_mm = _vector3(translate_mm, "translate_mm")
     if T_correction is not None:
-        T_correction = _rigid(T_correction, "T_correction")
+        try:
+            T_correction = rigid_transform_from_list(T_correction, "T_correction")
+        except ValueError as exc:
+            raise InputDataError(str(exc)) from None
     given_T = None if registration_path is None else registration_from_file(Path(registration_path)).T_mri_to_camera
     preop = _load_preop(case, preop_loader)
     with record.lock():
