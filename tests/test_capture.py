@@ -16,7 +16,7 @@ from conftest import FITTING_MODULES
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
 from ralpmr.pipeline.capture import run_capture
-from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
+from ralpmr.pipeline.nudge import nudge_capture, revert_capture
 from ralpmr.pipeline.preop import run_preop
 from ralpmr.scene.glb import read_glb
 from ralpmr.transforms import apply_transform, rotation_angle_deg
@@ -229,7 +229,7 @@ def test_revert_is_a_new_entry_restoring_the_automatic_transform(fresh_capture, 
     nudge_capture(case, fresh_capture.capture_id, translate_mm=(2, 0, 0), user="a")
     reg = revert_capture(case, fresh_capture.capture_id, 0, user="b", source="viewer").to_json()
     assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"] and _numbers(reg) == _numbers(auto)
-    hist = capture_history(case, fresh_capture.capture_id)
+    hist = case.open_capture(fresh_capture.capture_id).history()
     assert [h["action"] for h in hist] == ["automatic", "nudge", "revert"]
     assert hist[-1]["source"] == "viewer" and hist[-1]["user"] == "b" and hist[-1]["reverted_to_entry"] == 0
     assert {"time_utc", "user", "action", "source", "T_mri_to_camera"} <= set(hist[1])
@@ -262,7 +262,7 @@ def test_concurrent_nudges_are_serialised_and_both_land_in_order(fresh_capture, 
     for t in threads:
         t.join()
     assert not errors
-    hist = capture_history(case, fresh_capture.capture_id)
+    hist = case.open_capture(fresh_capture.capture_id).history()
     assert [h["action"] for h in hist] == ["automatic", "nudge", "nudge"]
     assert sorted(h["translate_mm"][0] for h in hist[1:]) == [1.0, 2.0]
     # the second nudge started from the first one's result: the total shift is 3 mm

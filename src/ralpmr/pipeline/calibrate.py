@@ -1,25 +1,15 @@
 """The ``calibrate`` job: a folder of checkerboard views in, ``calibration.json`` + ROS YAMLs out.
 
-Steps (:func:`calibrate_stereo_from_folder`):
-
-1. :func:`pair_stereo_images` pairs left/right views by ``left*``/``right*`` names, either
-   side by side in one folder or in two sub-folders (``left/``, ``right/``).
-2. :func:`detect_stereo_views` reads each pair in grey and finds the board
-   (:func:`ralpmr.stereo.calibrate.detect_board_views`).
-3. :func:`ralpmr.stereo.calibrate.calibrate_stereo_views` fits both cameras and the stereo
-   extrinsics, rejecting outlier views.
-
-:func:`calibrate_and_save` writes the result (``ralpmr calibrate`` and the ``calibrate`` flow).
+:func:`calibrate_stereo_from_folder` pairs the views (:func:`pair_stereo_images`), finds the
+board in each (:func:`detect_stereo_views`) and fits the pair
+(:func:`ralpmr.stereo.calibrate.calibrate_stereo_views`); :func:`calibrate_and_save` writes it.
 """
 
 from __future__ import annotations
 
 import os
 import re
-from collections.abc import Iterator
 from pathlib import Path
-
-import numpy as np
 
 from ..errors import InputDataError, RalpmrError
 from ..io.calibration import StereoCalibration
@@ -81,55 +71,48 @@ def pair_stereo_images(folder: str | os.PathLike) -> tuple[list[tuple[str, Path,
     return pairs, unpaired
 
 
-def _read_pairs(pairs: list[tuple[str, Path, Path]]) -> Iterator[tuple[str, Path, Path, np.ndarray, np.ndarray]]:
-    """Each pair with its two images in grey, read one pair at a time (InputDataError naming an unreadable file)."""
-    from ..io.images import read_image_gray
-    from ..progress import progress
-
-    for name, lp, rp in progress(pairs, desc="detecting board"):
-        yield name, lp, rp, read_image_gray(lp), read_image_gray(rp)
-
-
 def detect_stereo_views(
     pairs: list[tuple[str, Path, Path]], board: tuple[int, int], max_side: int = 2048
 ) -> DetectionResult:
-    """Find the board in every pair of image files; pairs where either image fails are rejected with the reason."""
-    return detect_board_views(_read_pairs(pairs), board, max_side)
+    """Find the board in every pair of image files, read in grey one pair at a time.
+
+    A pair where either image shows no board is rejected with the reason; an unreadable file is
+    an InputDataError naming it.
+    """
+    from ..io.images import read_image_gray
+    from ..progress import progress
+
+    views = (
+        (n, lp, rp, read_image_gray(lp), read_image_gray(rp)) for n, lp, rp in progress(pairs, desc="detecting board")
+    )
+    return detect_board_views(views, board, max_side)
 
 
 def calibrate_stereo_from_folder(
     folder: str | os.PathLike,
-    board: tuple[int, int],
+    board: tuple[int, int] | str,
     square_mm: float,
     *,
     max_side: int = 2048,
     **options,
 ) -> tuple[StereoCalibration, dict]:
-    """Calibrate a stereo endoscope from the checkerboard views in *folder*.
+    """Calibrate a stereo endoscope from the checkerboard views in *folder* (:func:`pair_stereo_images`).
 
     Parameters
     ----------
-    folder : ``left*``/``right*`` images, or ``left/`` and ``right/`` sub-folders
-    board : (cols, rows) inner corners, e.g. ``(14, 10)``
-    square_mm : checkerboard square size in mm
+    board : (cols, rows) inner corners, e.g. ``(14, 10)``, or ``"14x10"``
     max_side : detection image size limit (px); corners are refined at full size
     **options : passed to :func:`~ralpmr.stereo.calibrate.calibrate_stereo_views`
-        (``outlier_sigma``, ``mono_flags``, ...)
 
     Returns
     -------
     (StereoCalibration, report) — see :func:`~ralpmr.stereo.calibrate.calibrate_stereo_views`;
     the report's ``views_rejected`` also lists unpaired images and views where the board was not found.
-
-    Raises
-    ------
-    InputDataError for a missing folder or unreadable image; RalpmrError when fewer
-    than 5 usable pairs remain.
+    RalpmrError when fewer than 5 usable pairs remain.
     """
     if square_mm <= 0:
         raise RalpmrError(f"square size must be positive, got {square_mm} mm")
-    if min(board) < 2:
-        raise RalpmrError(f"board must have at least 2x2 inner corners, got {board[0]}x{board[1]}")
+    board = parse_board(board)
     pairs, unpaired = pair_stereo_images(folder)
     det = detect_stereo_views(pairs, board, max_side)
     pre_rejected = unpaired + det.rejected
@@ -150,13 +133,10 @@ def calibrate_stereo_from_folder(
 def calibrate_and_save(
     images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike, **options
 ) -> tuple[StereoCalibration, dict]:
-    """Calibrate from *images* and write ``output`` (calibration.json) + ROS ``left.yaml``/``right.yaml`` beside it.
-
-    Returns the calibration and the report of :func:`calibrate_stereo_from_folder` with ``output`` added.
-    """
+    """:func:`calibrate_stereo_from_folder`, written to *output* (``calibration.json``) and ROS YAMLs beside it."""
     from ..io.calibration import check_calibration_geometry, save_calibration, write_ros_camera_info
 
-    calib, report = calibrate_stereo_from_folder(images, parse_board(board), square_mm, **options)
+    calib, report = calibrate_stereo_from_folder(images, board, square_mm, **options)
     out = Path(output)
     report["warnings"] = check_calibration_geometry(calib, out)  # e.g. a baseline no endoscope has
     save_calibration(out, calib)

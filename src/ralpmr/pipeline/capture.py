@@ -70,17 +70,6 @@ class CaptureInputs:
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def load_stage(left_path, right_path, calib: StereoCalibration, pool: Executor) -> tuple[np.ndarray, np.ndarray]:
-    """Decode the pair, both images at once (OpenCV releases the GIL); sizes checked against the calibration."""
-    from ..io.images import check_image_size, read_image_rgb
-
-    left_f, right_f = pool.submit(read_image_rgb, left_path), pool.submit(read_image_rgb, right_path)
-    left_rgb, right_rgb = left_f.result(), right_f.result()
-    check_image_size(left_rgb, calib, left_path)
-    check_image_size(right_rgb, calib, right_path)
-    return left_rgb, right_rgb
-
-
 def register_capture(
     preop: Preop,
     rec: Reconstruction,
@@ -94,10 +83,7 @@ def register_capture(
 
     The left image is segmented unless *masks* are given; masked points stay out of the fit, the
     other pre-op structures are context, and the tumour is the target of the predicted error.
-
-    Returns
-    -------
-    (RegistrationResult, SceneMasks, masked points (K, 3), segmentation seconds)
+    Returns ``(RegistrationResult, SceneMasks, masked points (K, 3), segmentation seconds)``.
     """
     from ..register.visible import register_view
     from ..stereo.segment import segment_scene
@@ -317,30 +303,24 @@ def run_capture(
     preop_loader=None,
     served: dict | None = None,
 ) -> CaptureResult:
-    """Reconstruct, register and build the scene for one stereo pair.
+    """Reconstruct, register and build the scene for one stereo pair of the case at *case_path*.
 
     Parameters
     ----------
-    case_path
-        Case folder with ``preop/`` (run ``ralpmr preop`` first).
-    left_path, right_path
-        The stereo pair (any format OpenCV reads).
     calibration_path
-        Stereo calibration; default the case's ``calibration.json``.
+        Default: the case's ``calibration.json``.
     capture_id
         Folder name under ``captures/``; default a UTC timestamp.  An existing id is an error.
     registration_path
-        A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
-        ``T_mri_to_camera`` is used instead of the automatic registration.
+        A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) used instead of
+        the automatic registration.
     progress_callback, source
-        ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact); who
-        asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
+        ``callback(stage, fraction_done)`` after each stage; who asked (``"cli"``, ``"flow"``,
+        ``"viewer"``), for the history entry.
     preop_loader
-        ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
-        compact bundle); ``ralpmr serve`` passes its in-memory cache.
+        ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`).
     served
-        For a capture run by the server: ``flow_run_id``, ``queue_s``, ``requested_at`` (epoch s);
-        ``registration.json`` and the report carry them and ``round_trip_s`` (request → folder complete).
+        A served capture's ``flow_run_id``, marks and ``requested_at`` (epoch s), for the report.
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -386,17 +366,21 @@ def run_capture(
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
     """Load, then reconstruct: ``(inputs, reconstruction, scene masks or None)``.
 
-    The pre-op loads (and, before an automatic registration, :func:`warm_registration` runs)
-    beside the decoding and the reconstruction, and so does the scene understanding; their own
-    seconds are ``timings["preop"]`` and ``["segment"]``.
+    The pair is decoded both images at once (OpenCV releases the GIL) and checked against the
+    calibration.  The pre-op loads (and, before an automatic registration,
+    :func:`warm_registration` runs) beside the decoding and the reconstruction, and so does the
+    scene understanding; their own seconds are ``timings["preop"]`` and ``["segment"]``.
     """
+    from ..io.images import check_image_size, read_image_rgb
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
     from ..stereo.segment import segment_scene
 
     loader = preop_loader or load_preop_fast
     preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
-    left_rgb, right_rgb = load_stage(pair[0], pair[1], calib, pool)
+    left_rgb, right_rgb = (f.result() for f in [pool.submit(read_image_rgb, path) for path in pair])
+    for image, path in zip((left_rgb, right_rgb), pair):
+        check_image_size(image, calib, path)
     lap("load")
     seg_f = pool.submit(_timed, segment_scene, left_rgb) if segment else None
     rec = reconstruct_stereo(left_rgb, right_rgb, calib, params, mesh=False)  # meshed beside the registration

@@ -81,7 +81,7 @@ def _new_revision(
         summary, residuals = score_registration(preop, T_new, record.points())
         hist_f = pool.submit(histogram_png, record.capture_id, residuals)
         reg = _nudged(reg, T_new, entry, reason, summary, case)
-        saved = record.surface()
+        saved, masked_points = record.saved_surface()
         surface = None if saved is None else (*saved, texture_of(left_path, left_f))
         extras = {
             "case_id": case.case_id,
@@ -89,7 +89,7 @@ def _new_revision(
             "time_utc": entry["time_utc"],
             "registration_status": f"ok ({reason})",
         }
-        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, record.masked_points())
+        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, masked_points)
         files = revision_files(
             case.display_name, reg, record.reconstruction_summary(), glb, overlay_f.result(), hist_f.result()
         )
@@ -132,15 +132,10 @@ def nudge_capture(
     frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
     file's transform (e.g. from landmarks) replaces the current one first.
 
-    The result is a new revision of the capture, swapped in with one rename; the automatic
-    result stays (``scene_auto.glb``, ``overlay_auto.png``, ``T_mri_to_camera_auto``) and
-    ``history`` gains one entry.  Concurrent nudges of one capture run one after the other.
+    The result is a new revision of the capture (the automatic result stays), one more
+    ``history`` entry; concurrent nudges of one capture run one after the other.
     *preop_loader* (``loader(preop_dir) -> Preop``) lets a server pass its in-memory cache.
-
-    Returns
-    -------
-    Registration
-        The new ``registration.json`` content.
+    Returns the new ``registration.json`` content.
     """
     case = open_case(case_path, need=("preop",))
     record = case.open_capture(capture_id)
@@ -184,17 +179,8 @@ def revert_capture(
 ) -> Registration:
     """Undo: a *new* history entry (and revision) restoring the transform of history entry *to_entry*.
 
-    Nothing is deleted: the history keeps every entry, and the revert is one more.
-
-    Parameters
-    ----------
-    to_entry
-        Index into :func:`capture_history` (0 is the automatic result).
-
-    Returns
-    -------
-    Registration
-        The new ``registration.json`` content.
+    *to_entry* indexes the registration's ``history`` (0 is the automatic result); nothing is
+    deleted.  Returns the new ``registration.json`` content.
     """
     case = open_case(case_path, need=("preop",))
     record = case.open_capture(capture_id)
@@ -214,13 +200,3 @@ def revert_capture(
         T_new = transform_from_list(T_old, "T_mri_to_camera")
         entry = history_entry("revert", T_new, user=user, source=source, reverted_to_entry=int(to_entry))
         return _new_revision(case, record, preop, reg, T_new, entry, f"reverted to history entry {int(to_entry)}")
-
-
-def capture_history(case_path, capture_id: str) -> list[dict]:
-    """The capture's history entries, oldest first.
-
-    Each has ``time_utc``, ``user``, ``action`` (``automatic``, ``landmarks``, ``nudge`` or
-    ``revert``), ``source`` and ``T_mri_to_camera``.
-    """
-    case = open_case(case_path)
-    return [{"source": "cli", **e} for e in case.open_capture(capture_id).history()]

@@ -1,10 +1,7 @@
-"""The pre-op job: a case's MRI contours → one model per organ in ``preop/``.
+"""The pre-op job: a case's MRI contours → one model per organ in ``preop/`` (``docs/case-layout.md``).
 
-:func:`run_preop` reads the contours (:mod:`ralpmr.pipeline.structures`), models the organs
-(:func:`ralpmr.shape.preop.model_organs`) and replaces the whole ``preop/`` atomically (its
-layout: ``docs/case-layout.md``).  Its one cache is ``preop.json`` itself: an unchanged input
-hash, software version and options with every file present is reused, not refitted.
-:func:`ralpmr.pipeline.records.load_preop` reads ``preop/`` back as a :class:`~ralpmr.pipeline.records.Preop`.
+Its one cache is ``preop.json`` itself: the same input hash, software version and options with
+every file present is reused, not refitted.  :func:`ralpmr.pipeline.records.load_preop` reads it back.
 """
 
 from __future__ import annotations
@@ -19,7 +16,7 @@ import numpy as np
 from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
-from ..io.atomic import atomic_directory, atomic_write_json
+from ..io.atomic import atomic_directory, atomic_write_bytes, atomic_write_json
 from ..io.json import read_json_object
 from ..io.ply import write_ply
 from ..log import get_logger
@@ -63,7 +60,6 @@ def display_meshes_npz(meshes: dict) -> bytes:
 
 def _ensure_display(out: Path) -> None:
     """Give a pre-op made before display meshes were stored its ``display_meshes.npz`` (one atomic file)."""
-    from ..io.atomic import atomic_write_bytes
     from ..scene.display import DISPLAY_MESHES_NAME
 
     if not (out / DISPLAY_MESHES_NAME).is_file():
@@ -104,41 +100,30 @@ def run_preop(
     progress_callback=None,
     inputs_sha256: str | None = None,
 ) -> dict:
-    """Model every contoured organ of *case* and write ``preop/`` atomically.
+    """Model every contoured organ of *case* (a Case or its folder), replace ``preop/`` atomically.
 
     Parameters
     ----------
-    case
-        A :class:`~ralpmr.case.Case` or its folder.
     out_dir
-        Output folder (default ``<case>/preop``); replaced as a whole.
+        Default ``<case>/preop``.
     reuse
         Return the existing ``preop.json`` (with ``"cached": True``) when it is still valid.
     organs
         Only these organ keys (default: every mapped ROI); the prostate is always modelled.
     hybrid_options
-        Overrides of :data:`~ralpmr.shape.preop.DEFAULT_HYBRID` (``lat_knots``, ``lon_knots``,
-        ``rbf_frequencies``, ``max_params`` …).
+        Overrides of :data:`~ralpmr.shape.preop.DEFAULT_HYBRID`.
     mesh_frequency, points_frequency
         Geodesic dome frequencies of hybrid meshes and registration points.
-    write_scene
-        Also write ``scene.glb``.
     progress_callback
-        Called as ``callback(organ, fraction_done)`` after each organ (e.g. by a flow).
+        ``callback(organ, fraction_done)`` after each organ.
     inputs_sha256
-        :func:`~ralpmr.pipeline.structures.preop_inputs_sha256` of the case, when the caller has
-        it already (the flow hashes first): not hashed twice.
+        :func:`~ralpmr.pipeline.structures.preop_inputs_sha256` of the case when the caller has it.
 
     Returns
     -------
     dict
-        The ``preop.json`` content.
-
-    Raises
-    ------
-    RalpmrError
-        Unusable input (no contours, no prostate, frame mismatch, the prostate cannot be
-        modelled); other organs that fail are listed under ``errors``.
+        The ``preop.json`` content.  Unusable input (no contours, no prostate, frame mismatch)
+        is a RalpmrError; other organs that fail are listed under ``errors``.
     """
     t_start = time.perf_counter()
     if not isinstance(case, Case):
@@ -170,7 +155,6 @@ def write_preop(
     out: Path, case: Case, models: dict[str, OrganModel], summary: dict, *, write_scene: bool, t_start: float
 ) -> None:
     """Replace *out* with the models, points, display meshes, viewer exports, ``scene.glb``, ``preop.json``."""
-    from ..io.atomic import atomic_write_bytes
     from ..scene.display import DISPLAY_MESHES_NAME
     from ..scene.rules import build_planning_scene
 
@@ -230,7 +214,6 @@ def export_mri_volume(
     *out_dir* is the ``preop/`` folder being written; the grid is
     :func:`~ralpmr.scene.mri_volume.display_volume`'s.
     """
-    from ..io.atomic import atomic_write_bytes
 
     values, T = read_mr_image(mri_dir)
     u8, geometry = display_volume(values, T, meshes, margin_mm=margin_mm, max_voxels=max_voxels)

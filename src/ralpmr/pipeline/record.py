@@ -1,12 +1,8 @@
 """The capture record: the one owner of the ``captures/<id>/`` folder layout (``docs/case-layout.md``).
 
-A capture folder holds what was captured and computed once (the pair, ``points.ply``,
-``reconstruction.json``, ``surface.npz``, a calibration copy) and one complete revision per
-registration state under ``revisions/NNNN`` (the automatic one, then one per nudge or undo);
-the stable names at the top are links into ``current``.  A nudge is one atomic change: the
-revision is built under a hidden name, renamed into ``revisions/``, and only then does the
-``current`` link move, by one rename; a revision that never became current is removed by the
-next change, and the changes of one capture are serialised by ``.lock``.
+What was captured once sits at the top; each registration state is a complete revision under
+``revisions/NNNN``, and the stable names are links into ``current``.  A change builds its
+revision under a hidden name and then moves ``current`` with one rename, under ``.lock``.
 """
 
 from __future__ import annotations
@@ -64,10 +60,7 @@ def user_path(path: str | os.PathLike) -> Path:
 
 @contextlib.contextmanager
 def writing(default_path: Path, *, unchanged: str = "nothing was saved") -> Iterator[None]:
-    """Turn an OSError while writing into one line naming the file (as the user knows it, :func:`user_path`).
-
-    *default_path* is named when the error names none; the message says that nothing changed.
-    """
+    """Turn an OSError while writing into an OutputError naming the file as the user knows it (or *default_path*)."""
     try:
         yield
     except FileExistsError:
@@ -79,10 +72,7 @@ def writing(default_path: Path, *, unchanged: str = "nothing was saved") -> Iter
 
 
 def _write_file(folder: Path, name: str, data) -> Path:
-    """*data* (bytes, or a Path to copy) into ``folder/name``, a new file, not yet synced.
-
-    Only for hidden folders (their rename makes the files visible); an OSError names the file.
-    """
+    """*data* (bytes, or a Path to copy) into ``folder/name`` of a hidden folder, a new file, not yet synced."""
     dst = folder / name
     try:
         if isinstance(data, (bytes, bytearray, memoryview)):
@@ -106,10 +96,7 @@ def _fsync_file(path: Path) -> None:
 
 
 def write_files(folder: Path, files: dict) -> None:
-    """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then fsync them side by side.
-
-    All before the caller renames the folder into view: after a crash it is absent or complete.
-    """
+    """Write *files* (``name -> bytes | Path``) into the hidden *folder*, then fsync them side by side."""
     from concurrent.futures import ThreadPoolExecutor
 
     paths = [_write_file(folder, name, data) for name, data in files.items()]
@@ -140,10 +127,7 @@ def _relink(folder: Path, name: str, target: str) -> None:
 
 
 def surface_npz(points, faces, uv, masked_points=None) -> bytes:
-    """``surface.npz`` bytes: the stereo surface mesh as the scene used it, and the *masked_points* (camera mm).
-
-    Every scene of the capture shows the masked points (a nudged scene keeps that node too).
-    """
+    """``surface.npz`` bytes: the stereo surface mesh as the scene used it and the *masked_points* (camera mm)."""
     buf = io.BytesIO()
     masked = np.empty((0, 3)) if masked_points is None else np.asarray(masked_points, np.float64).reshape(-1, 3)
     np.savez(
@@ -161,10 +145,8 @@ def write_new_capture(
 ) -> None:
     """Lay out the automatic revision and the links of a new capture in the hidden folder *tmp*.
 
-    Its other files are written already (:func:`write_files`).  *revision_files* maps names to
-    bytes, None for a file written there already; *then*, called when every file is durable,
-    returns the revision's last files (``registration.json`` and ``report.md``, which record
-    how long the writing took).
+    *revision_files* maps names to bytes, None for a file written already; *then*, called when
+    every file is durable, returns the last ones (``registration.json``, ``report.md``).
     """
     (tmp / LOCK).touch()  # there from the start: taking the lock later changes no file
     rev = first_revision(tmp)
@@ -191,9 +173,6 @@ class CaptureRecord:
 
     def __init__(self, folder: str | os.PathLike):
         self.folder = Path(folder)
-
-    def __repr__(self) -> str:
-        return f"CaptureRecord({str(self.folder)!r})"
 
     @property
     def capture_id(self) -> str:
@@ -246,28 +225,18 @@ class CaptureRecord:
 
         return np.asarray(read_ply(self.folder / "points.ply")["vertices"], dtype=float)
 
-    def surface(self):
-        """``(vertices, faces, uv)`` of the saved stereo surface, or None (none saved / empty)."""
+    def saved_surface(self) -> tuple[tuple | None, np.ndarray | None]:
+        """``((vertices, faces, uv) or None, masked points or None)`` of ``surface.npz`` (camera mm)."""
         p = self.folder / SURFACE
         if not p.is_file():
-            return None
+            return None, None
         try:
             with np.load(p) as z:
-                V, F, uv = z["vertices"], z["faces"], z["uv"]
+                surface = (z["vertices"], z["faces"], z["uv"])
+                masked = z["masked_points"] if "masked_points" in z.files else None
         except (OSError, ValueError, KeyError) as exc:
             raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
-        return (V, F, uv) if len(F) else None
-
-    def masked_points(self) -> np.ndarray | None:
-        """The points scene understanding kept out (camera mm), None when none were saved."""
-        p = self.folder / SURFACE
-        if not p.is_file():
-            return None
-        try:
-            with np.load(p) as z:
-                return z["masked_points"] if "masked_points" in z.files else None
-        except (OSError, ValueError) as exc:
-            raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
+        return (surface if len(surface[1]) else None), masked
 
     def calibration_path(self) -> Path | None:
         """The calibration copy the capture used (None for captures made before copies were kept)."""
@@ -300,10 +269,7 @@ class CaptureRecord:
                 p.unlink()
 
     def upgrade_layout(self) -> None:
-        """Give a capture made before revisions existed a revision 0 and links (call under the lock).
-
-        Each step leaves the folder consistent, so a kill part-way is finished by the next call.
-        """
+        """Give a capture made before revisions existed a revision 0 and links (under the lock; resumable)."""
         if (self.folder / CURRENT).is_symlink():
             return
         rev0 = self.folder / REVISIONS / revision_name(0)
@@ -324,10 +290,9 @@ class CaptureRecord:
             _fsync_dir(self.folder)
 
     def add_revision(self, files: dict[str, bytes]) -> int:
-        """Make *files* (names of :data:`REVISION_FILES`) the new current revision in one atomic step.
+        """Make *files* (names of :data:`REVISION_FILES`) the new current revision in one step; its number.
 
-        Call under the lock; returns the revision's number.  OutputError when it could not be
-        written (a full disk): the capture is unchanged.
+        Call under the lock.  OutputError when it could not be written: the capture is unchanged.
         """
         missing = {"registration.json", "scene.glb", "overlay.png"} - set(files)
         if missing:

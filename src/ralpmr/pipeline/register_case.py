@@ -1,9 +1,7 @@
 """Register a case to a points file or to landmark pairs (``ralpmr register --points | --landmarks``).
 
-The case and file side of :func:`ralpmr.register.fuzzy.register_surface` (reads the pre-op points,
-the points PLY, the calibration and the reconstruction's quality flags) and of
-:func:`ralpmr.register.landmarks.register_landmarks` (the landmark CSV and the pre-op's tumour);
-both return the ``registration.json`` content.
+The file side of :func:`ralpmr.register.fuzzy.register_surface` and
+:func:`ralpmr.register.landmarks.register_landmarks`; both return the ``registration.json`` content.
 """
 
 from __future__ import annotations
@@ -43,13 +41,10 @@ def register_case_to_points(
     use_context: bool = False,
     nonrigid_ply: str | Path | None = None,
 ) -> dict:
-    """Register the case's pre-op prostate (``preop/points/prostate.ply``) to a points PLY.
+    """Register the case's pre-op prostate (``preop/points/prostate.ply``) to a points PLY (camera mm).
 
     Parameters
     ----------
-    case, points_path, calib_path
-        A :class:`ralpmr.case.Case` (or its path); stereo points in the left camera frame (mm),
-        as ``ralpmr reconstruct`` writes them; the calibration (its left K selects the central region).
     similarity, reconstruction_flags, options
         As for :func:`ralpmr.register.fuzzy.register_surface`; without *reconstruction_flags*
         the ``warnings`` of a ``reconstruction.json`` beside the points file are used.
@@ -61,11 +56,10 @@ def register_case_to_points(
     Returns
     -------
     dict
-        :meth:`RegistrationResult.to_dict`, plus the inputs used; a missing or unreadable file
-        is a RalpmrError naming it.
+        :meth:`RegistrationResult.to_dict` and the inputs used.
     """
-    case, model_path, model, data = _read_points(case, Path(points_path))
     points_path = Path(points_path)
+    case, model_path, model, data = _read_points(case, points_path)
     if reconstruction_flags is None:
         reconstruction_flags = _sibling_reconstruction_warnings(points_path)
     calib = load_calibration(calib_path)
@@ -82,7 +76,11 @@ def register_case_to_points(
         context_points=ctx_p,
         context_normals=ctx_n,
     )
-    _log_result(result)
+    if result.ok:
+        what = (result.seconds, result.mean_residual_mm, result.coverage)
+        log.info("registered in %.2f s: mean residual %.2f mm, coverage %.2f", *what)
+    else:
+        log.warning("registration failed: %s", result.reason)
     out = result.to_dict()
     out["inputs"] = {
         "model": str(model_path),
@@ -93,18 +91,6 @@ def register_case_to_points(
     if nonrigid_ply is not None:
         _write_nonrigid(Path(nonrigid_ply), result, out)
     return out
-
-
-def _log_result(result) -> None:
-    if result.ok:
-        log.info(
-            "registered in %.2f s: mean residual %.2f mm, coverage %.2f",
-            result.seconds,
-            result.mean_residual_mm,
-            result.coverage,
-        )
-    else:
-        log.warning("registration failed: %s", result.reason)
 
 
 def _write_nonrigid(path: Path, result, out: dict) -> None:
@@ -230,6 +216,3 @@ def register_case_from_landmarks(
     result["landmarks_csv"] = Path(csv_path).name
     result["seconds"] = time.perf_counter() - t0
     return result
-
-
-__all__ = ["read_landmarks", "read_tumor_centroid", "register_case_from_landmarks", "register_case_to_points"]
