@@ -67,7 +67,7 @@ def main() -> int:
         size0 = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink())
         for k in range(args.repeat):
             t = time.perf_counter()
-            scene_glb(left.shape[1::-1], preop, T, calib, None, {})
+            scene_glb(preop, T, calib, None, {})
             overlay_image(left, preop, T, calib, "ok", "")
             render_s.append(time.perf_counter() - t)
             t = time.perf_counter()

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from conftest import FITTING_MODULES
 
+from ralpmr.case import open_case
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
 from ralpmr.pipeline.capture import run_capture
@@ -229,7 +230,7 @@ def test_revert_is_a_new_entry_restoring_the_automatic_transform(fresh_capture, 
     nudge_capture(case, fresh_capture.capture_id, translate_mm=(2, 0, 0), user="a")
     reg = revert_capture(case, fresh_capture.capture_id, 0, user="b", source="viewer").to_json()
     assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"] and _numbers(reg) == _numbers(auto)
-    hist = case.open_capture(fresh_capture.capture_id).history()
+    hist = open_case(case).open_capture(fresh_capture.capture_id).history()
     assert [h["action"] for h in hist] == ["automatic", "nudge", "revert"]
     assert hist[-1]["source"] == "viewer" and hist[-1]["user"] == "b" and hist[-1]["reverted_to_entry"] == 0
     assert {"time_utc", "user", "action", "source", "T_mri_to_camera"} <= set(hist[1])
@@ -262,7 +263,7 @@ def test_concurrent_nudges_are_serialised_and_both_land_in_order(fresh_capture, 
     for t in threads:
         t.join()
     assert not errors
-    hist = case.open_capture(fresh_capture.capture_id).history()
+    hist = open_case(case).open_capture(fresh_capture.capture_id).history()
     assert [h["action"] for h in hist] == ["automatic", "nudge", "nudge"]
     assert sorted(h["translate_mm"][0] for h in hist[1:]) == [1.0, 2.0]
     # the second nudge started from the first one's result: the total shift is 3 mm
@@ -289,7 +290,7 @@ def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
-    rerendered = scene_glb(left.shape[1::-1], preop, np.eye(4), calib)
+    rerendered = scene_glb(preop, np.eye(4), calib)
     for gltf, _ in (read_glb((first_capture.folder / "scene.glb").read_bytes()), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]

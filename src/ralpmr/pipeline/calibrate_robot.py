@@ -1,15 +1,8 @@
 """The robot-to-camera ("slave") calibration job: read the CSVs and images, solve, write the JSON.
 
-Two ways (see ``docs/landmarks.md`` for the CSV columns):
-
-* :func:`calibrate_robot_probe` — the closed tool tip touches known board corners;
-  robot-frame tip positions paired with board-frame corners give ``T_robot_to_board``, and
-  with the board's pose in the camera (board images or a pose file) ``T_robot_to_camera``.
-* :func:`calibrate_robot_video` — a tool point picked in the left and right images in several
-  poses is triangulated and paired with its robot-frame positions.
-
-The solving is :mod:`ralpmr.calibrate.robot`'s (pure functions on arrays); this module does the
-input validation, the image loop and the triangulation of picked pixels.
+:func:`calibrate_robot_probe` (the tool tip touches board corners) and :func:`calibrate_robot_video`
+(a tool point picked in both images); the CSV columns are in ``docs/landmarks.md``, the solving
+is :mod:`ralpmr.calibrate.robot`'s.
 """
 
 from __future__ import annotations
@@ -77,23 +70,21 @@ def _board_points(table, square_mm: float | None) -> np.ndarray:
         raise InputDataError("CSV needs board_x, board_y[, board_z] (mm) or board_col, board_row", path=table.path)
     if square_mm is None:
         raise InputDataError("board_col/board_row need --square-mm (the square side in mm)", path=table.path)
-    idx = require_complete(table, ("board_col", "board_row"), "board corner")
-    bad = np.any((idx != np.round(idx)) | (idx < 0), axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputDataError(f"{table.row_name(i)}: board_col/board_row must be whole numbers ≥ 0", path=table.path)
+    idx = _whole_numbers(table, ("board_col", "board_row"), "board corner")
     return np.c_[idx * square_mm, np.zeros(len(idx))]
 
 
-def _views(table) -> np.ndarray | None:
+def _whole_numbers(table, names: tuple[str, ...], what: str) -> np.ndarray:
+    """The *names* columns of every row as whole numbers ≥ 0; InputDataError naming the first row that is not."""
     from ..io.point_table import require_complete
 
-    if "view" not in table.columns:
-        return None
-    views = require_complete(table, ("view",), "view")[:, 0]
-    if not np.all(views == np.round(views)) or np.any(views < 0):
-        raise InputDataError("view must be a whole number ≥ 0 in every row", path=table.path)
-    return views.astype(int)
+    values = require_complete(table, names, what)
+    bad = np.flatnonzero(np.any((values != np.round(values)) | (values < 0), axis=1))
+    if len(bad):
+        raise InputDataError(
+            f"{table.row_name(int(bad[0]))}: {'/'.join(names)} must be whole numbers ≥ 0", path=table.path
+        )
+    return values.astype(int)
 
 
 def board_poses_from_images(images, calibration, board: str | tuple[int, int] | None, square_mm: float | None):
@@ -151,7 +142,7 @@ def calibrate_robot_probe(
         raise InputDataError("CSV has a header but no probe rows", path=table.path)
     robot = _robot_points(table, robot_units)
     board_mm = _board_points(table, square_mm)
-    views = _views(table)
+    views = _whole_numbers(table, ("view",), "view")[:, 0] if "view" in table.columns else None
     poses, pose_info = None, {}
     if board_pose:
         poses = read_board_pose(board_pose)
@@ -219,21 +210,12 @@ def calibrate_robot_video(
 
 
 def _finish(result: dict, robot_units: str, t0: float) -> dict:
-    result["robot_units_in"] = robot_units
-    result["seconds"] = time.perf_counter() - t0
-    return result
+    return {**result, "robot_units_in": robot_units, "seconds": time.perf_counter() - t0}
 
 
 def write_robot_calibration(result: dict, output) -> Path:
     """Write the calibration JSON atomically and log its summary line."""
     path = atomic_write_json(output, result)
-    log.info(
-        "%s calibration: %d pairs, rms error %.2f mm (%s frame), outliers %s -> %s",
-        result["method"],
-        result["n_pairs"],
-        result["rms_error_mm"],
-        result["errors_frame"],
-        result["outliers"] or "none",
-        output,
-    )
+    what = [result[k] for k in ("method", "n_pairs", "rms_error_mm", "errors_frame")] + [result["outliers"] or "none"]
+    log.info("%s calibration: %d pairs, rms error %.2f mm (%s frame), outliers %s -> %s", *what, output)
     return path

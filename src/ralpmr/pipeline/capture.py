@@ -207,7 +207,7 @@ def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | No
 
     extras = {"case_id": inputs.case.case_id, "capture_id": capture_id}
     surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
-    return unposed_scene(inputs.left_rgb.shape[1::-1], preop, inputs.calib, surface, extras)
+    return unposed_scene(preop, inputs.calib, surface, extras)
 
 
 def scene_stage(

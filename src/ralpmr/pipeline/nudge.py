@@ -89,7 +89,7 @@ def _new_revision(
             "time_utc": entry["time_utc"],
             "registration_status": f"ok ({reason})",
         }
-        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, masked_points)
+        glb = scene_glb(preop, T_new, calib, surface, extras, masked_points)
         files = revision_files(
             case.display_name, reg, record.reconstruction_summary(), glb, overlay_f.result(), hist_f.result()
         )

@@ -1,12 +1,8 @@
 """Typed records the pipeline passes between its stages: :class:`Preop`, :class:`Reconstruction`, :class:`Registration`.
 
-:func:`load_preop` reads a ``preop/`` folder back as a :class:`Preop` (here, not beside the fit in
-:mod:`ralpmr.pipeline.preop`, so that a capture loading its models imports none of the fitting code).
-
-:class:`Reconstruction` is defined by the library stage that builds it
-(:mod:`ralpmr.stereo.reconstruct`); the capture folder is :class:`ralpmr.pipeline.record.CaptureRecord`.
-The records are frozen: a stage that changes one returns a new one (:meth:`Registration.updated`).
-Their dict and array fields are not copied, so treat them as read-only.
+The records are frozen (a change is a new record, :meth:`Registration.updated`); their dict and
+array fields are not copied, so treat them as read-only.  :func:`load_preop` lives here, not in
+:mod:`ralpmr.pipeline.preop`, so that loading a pre-op imports none of the fitting code.
 """
 
 from __future__ import annotations
@@ -143,8 +139,7 @@ def load_preop(preop_dir: str | os.PathLike) -> Preop:
     return Preop(meta=meta, meshes=meshes, points=points, normals=normals, preop_dir=d, display=read_display(d))
 
 
-def _details(doc: dict) -> dict:
-    return {k: v for k, v in doc.items() if k not in ("status", "reason", "T_mri_to_camera")}
+_CORE = ("status", "reason", "T_mri_to_camera")
 
 
 @dataclass(frozen=True)
@@ -178,7 +173,7 @@ class Registration:
             status=str(doc.get("status", "failed")),
             reason=str(doc.get("reason") or ""),
             T_mri_to_camera=None if T is None else transform_from_list(T, "T_mri_to_camera"),
-            details=_details(doc),
+            details={k: v for k, v in doc.items() if k not in _CORE},
         )
 
     def to_json(self) -> dict:
@@ -188,14 +183,14 @@ class Registration:
 
     def updated(self, **changes: Any) -> Registration:
         """A copy with *changes* (core or detail keys); a detail keeps its place in the file, a new one goes last."""
-        core = {k: changes.pop(k) for k in ("status", "reason", "T_mri_to_camera") if k in changes}
+        core = {k: changes.pop(k) for k in _CORE if k in changes}
         if "T_mri_to_camera" in core and core["T_mri_to_camera"] is not None:
             core["T_mri_to_camera"] = np.asarray(core["T_mri_to_camera"], dtype=float).reshape(4, 4)
         return replace(self, details={**self.details, **changes}, **core)
 
     def get(self, key: str, default: Any = None) -> Any:
         """One key of the document (core or detail), *default* when absent."""
-        if key in ("status", "reason", "T_mri_to_camera"):
+        if key in _CORE:
             return self.to_json()[key]
         return self.details.get(key, default)
 

@@ -28,10 +28,6 @@ def texture_of(left_path: Path, left_rgb):
     return left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
 
 
-def _camera_meshes(meshes: dict, T_mri_to_camera: np.ndarray) -> dict:
-    return {k: (apply_transform(T_mri_to_camera, v), f) for k, (v, f) in meshes.items()}
-
-
 def overlay_base(left_rgb, masks=None) -> tuple[np.ndarray, list[str]]:
     """``(image, the masks tinted)``: the left image with the scene masks tinted (*left_rgb* itself without masks)."""
     from ..scene.masked import tint_masked_regions
@@ -69,10 +65,14 @@ def overlay_image(
         image = image.copy()  # *base* stays as it was
     label_masked_regions(image, shown)
     meshes = {} if preop is None else preop.meshes
-    drawn = {k: v for k, v in meshes.items() if k in OUTLINED_STRUCTURES or k.startswith("tumor_")}
+    drawn = {
+        k: (apply_transform(T_mri_to_camera, V), F)
+        for k, (V, F) in meshes.items()
+        if k in OUTLINED_STRUCTURES or k.startswith("tumor_")
+    }
     return render_overlay(
         image,
-        _camera_meshes(drawn, T_mri_to_camera),
+        drawn,
         calib.left.K,
         calib.left.dist,
         status=status,
@@ -82,7 +82,7 @@ def overlay_image(
     )
 
 
-def unposed_scene(image_size, preop: Preop | None, calib: StereoCalibration, surface=None, extras=None):
+def unposed_scene(preop: Preop | None, calib: StereoCalibration, surface=None, extras=None):
     """The capture scene before its pose, its meshes encoded; :func:`posed_glb` finishes it.
 
     *surface* is ``(points, faces, uv, texture)`` of the stereo surface (camera mm) or None.
@@ -95,7 +95,7 @@ def unposed_scene(image_size, preop: Preop | None, calib: StereoCalibration, sur
         surface,
         extras or {},
         camera_matrix=calib.left.K,
-        image_size=image_size,
+        image_size=calib.image_size,
     )
     scene.prepare()
     return scene
@@ -113,17 +113,9 @@ def posed_glb(scene, T_mri_to_camera, masked_points=None, extras: dict | None = 
     return scene.to_glb()
 
 
-def scene_glb(
-    image_size,
-    preop: Preop | None,
-    T_mri_to_camera,
-    calib: StereoCalibration,
-    surface=None,
-    extras: dict | None = None,
-    masked_points=None,
-) -> bytes:
+def scene_glb(preop: Preop | None, T_mri_to_camera, calib: StereoCalibration, surface=None, extras=None, masked=None):
     """The capture scene (GLB bytes): :func:`unposed_scene` and :func:`posed_glb` in one call."""
-    return posed_glb(unposed_scene(image_size, preop, calib, surface, extras), T_mri_to_camera, masked_points)
+    return posed_glb(unposed_scene(preop, calib, surface, extras), T_mri_to_camera, masked)
 
 
 def histogram_png(capture_id: str, residuals) -> bytes | None:

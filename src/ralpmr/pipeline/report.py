@@ -28,10 +28,6 @@ REPORT_QUANTITIES = (
 REPORT_IMAGES = (("overlay.png", "overlay"), ("error_histogram.png", "registration error"))
 
 
-def _link_image(name: str, alt: str) -> str:
-    return f"![{alt}]({name})"
-
-
 def _registration_lines(reg: Registration) -> list[str]:
     lines = [f"**Registration: {reg.status}**" + (f" — {reg.reason}" if reg.reason else ""), ""]
     lines += ["| quantity | value |", "|---|---|"]
@@ -73,25 +69,13 @@ def report_markdown(
     reconstruction: dict,
     *,
     files: Collection[str] = (),
-    image: Callable[[str, str], str] = _link_image,
+    image: Callable[[str, str], str] = lambda name, alt: f"![{alt}]({name})",
 ) -> str:
     """The capture report: status, residuals, ground-truth errors, per-stage timings, images.
 
-    No patient identifiers: *display_name* is the case's display name.
-
-    Parameters
-    ----------
-    registration
-        The capture's registration (its ``capture_id``, numbers, timings, ``served``).
-    reconstruction
-        The reconstruction summary (:meth:`ralpmr.stereo.reconstruct.Reconstruction.summary`
-        or ``reconstruction.json``).
-    files
-        The names the capture has; the report shows only those (a histogram that was never
-        written is not linked).
-    image
-        ``image(name, alt) -> markdown``: a relative link for ``report.md`` (the default), an
-        inline data URI for the flow's artifact.
+    No patient identifiers: *display_name* is the case's display name; *reconstruction* is
+    ``reconstruction.json``'s content.  Only the images among *files* are shown, each as
+    ``image(name, alt)``: a relative link for ``report.md``, a data URI for the flow's artifact.
     """
     lines = [f"# Capture {registration.capture_id}", "", f"Case: {display_name} · ralpmr {__version__}", ""]
     lines += _registration_lines(registration)
@@ -129,11 +113,7 @@ def truth_errors_for(case_root: Path, T_mri_to_camera) -> dict | None:
 
 
 def served_timings(served: dict) -> dict:
-    """``flow_run_id``, the flow's marks and ``round_trip_s`` (request → now) of a served capture.
-
-    The marks are seconds from the request: ``claimed_s`` (the warm service claimed the run),
-    ``queue_s`` (the flow started), ``pipeline_start_s`` (this capture started).
-    """
+    """A served capture's ``flow_run_id``, its marks (seconds from the request), ``round_trip_s`` (request → now)."""
     out = {"flow_run_id": served.get("flow_run_id")}
     for key in ("claimed_s", "queue_s", "pipeline_start_s"):
         if served.get(key) is not None:

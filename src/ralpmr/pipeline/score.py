@@ -13,21 +13,13 @@ if TYPE_CHECKING:
 
 
 def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.ndarray]:
-    """Residuals of the stereo points against the registered pre-op prostate.
+    """Residuals of the stereo *points* (camera mm) against the prostate registered by *T_mri_to_camera*.
 
     Every capture path (automatic, ``--use-registration``, nudge, undo) scores with this, so the
     same transform always gets the same numbers.  The distance is the registration's own
-    (:func:`ralpmr.register.fuzzy.surface_residuals`), on every point, bounded by the inlier
-    threshold: a farther point is not on the gland, and its residual is the threshold itself.
-
-    Parameters
-    ----------
-    preop : Preop
-    T_mri_to_camera : (4, 4) array
-        Patient LPS mm -> left camera mm.
-    points : (N, 3) array
-        Stereo points, left camera mm; rounded to float32 first, as ``points.ply`` stores them,
-        so that scoring in memory and from the capture folder agree.
+    (:func:`ralpmr.register.fuzzy.surface_residuals`) on every point, bounded by the inlier
+    threshold (a farther point is not on the gland).  The points are rounded to float32 first,
+    as ``points.ply`` stores them, so that scoring in memory and from the capture folder agree.
 
     Returns
     -------
@@ -53,8 +45,8 @@ def score_registration(preop: Preop, T_mri_to_camera, points) -> tuple[dict, np.
 def _near_box(points: np.ndarray, model_cam: np.ndarray) -> np.ndarray:
     """Points inside the registered model's bounding box grown by the bounded search's reach.
 
-    The search reaches ``hypot(below_mm, 3)`` mm (1 % more here against rounding): a point
-    outside the grown box has no model point that close, so its residual is the threshold.
+    The search reaches ``hypot(below_mm, 3)`` mm (1 % more against rounding): a point outside
+    has no model point that close.
     """
     if not len(points) or not len(model_cam):
         return np.zeros(len(points), bool)

@@ -1,9 +1,4 @@
-"""The capture's write stage: every file of a new capture, laid out by :mod:`ralpmr.pipeline.record`.
-
-:class:`NewCapture` builds the folder under a hidden name while the capture runs, each file
-written and synced in the background as soon as it exists; the folder appears in one rename
-when complete, so a kill at any moment leaves no capture or a complete one.
-"""
+"""The write stage: every file of a new capture (laid out by :mod:`ralpmr.pipeline.record`) and of ``reconstruct``."""
 
 from __future__ import annotations
 
@@ -103,11 +98,10 @@ def revision_files(
 class NewCapture:
     """A new ``captures/<id>/`` folder, built under a hidden name while the capture runs (a ``with`` block).
 
-    :meth:`write_soon` writes and syncs files in the background (in *pool*); :meth:`finish`
-    waits for them and writes the automatic revision, and the block's end renames the folder
-    into view.  Any other way out removes the hidden folder once its writers stopped.  An
-    existing capture is never overwritten: with *explicit_id* that is a CaseError; a timestamp id
-    taken before the block moves on to ``<id>-2``, …, and one taken at the final rename raises
+    :meth:`write_soon` writes and syncs files in the background (in *pool*), :meth:`finish`
+    writes the automatic revision, and the block's end renames the folder into view (any other
+    way out removes it).  An existing capture is never overwritten: with *explicit_id* that is a
+    CaseError; a timestamp id moves on to ``<id>-2``, …, or at the final rename raises
     FileExistsError (:func:`write_under_next_id` retries).
     """
 
@@ -173,10 +167,7 @@ class NewCapture:
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
-    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``.
-
-    ``reconstruction.json`` follows when the mesh is made (beside the registration).
-    """
+    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``."""
     return {
         "left" + (left_path.suffix.lower() or ".png"): left_path,
         "right" + (right_path.suffix.lower() or ".png"): right_path,
@@ -196,10 +187,7 @@ def write_under_next_id(case: Case, taken: NewCapture, revision: dict, then) -> 
 def finishing_files(
     case: Case, rec: Reconstruction, reg: Registration, revision: dict, timings: dict, t_start: float, served=None
 ):
-    """``then`` for :meth:`NewCapture.finish`: takes ``write``/``total`` when all else is durable.
-
-    Returns ``(then, written)``: ``written[-1]`` is the registration as written.
-    """
+    """``(then, written)``: *then* for :meth:`NewCapture.finish` times ``write``/``total`` and appends to *written*."""
     t_write = time.perf_counter()
     written: list[Registration] = []
 
