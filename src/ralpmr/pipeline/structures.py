@@ -146,31 +146,22 @@ def _from_labels(path: Path, roi_map: dict) -> Structures:
     present = vol.values()
     if not present:
         raise InputDataError("label map is empty (no non-zero voxels)", path=path)
-    groups: dict[str, list[int]] = {}
-    names: dict[str, list[str]] = {}
-    if roi_map:
-        for key, organ in roi_map.items():
-            organ = str(organ).strip().lower()
-            if organ in ("ignore", "", "none"):
-                continue
-            validate_organ_key(organ, path)
-            vals = parse_label_key(key)
-            groups.setdefault(organ, []).extend(v for v in vals if v in present)
-            names.setdefault(organ, []).append(str(key))
-        groups = {k: v for k, v in groups.items() if v}
-    else:
-        # MSD-style zonal labels (1 = PZ, 2 = TZ): the gland is their union.
-        groups = {"prostate": present}
-        names = {"prostate": ["+".join(str(v) for v in present)]}
-    contours = {}
-    organ_rois = {}
-    for organ, vals in groups.items():
-        roi = "+".join(names[organ])
-        contours[roi] = label_contours(vol, vals)
-        organ_rois[organ] = [roi]
-    if not contours:
-        contours = {str(v): [] for v in present}
+    # organ -> (the roi_map keys, their label values); without a map, MSD-style zonal labels
+    # (1 = PZ, 2 = TZ): the gland is their union
+    groups: dict[str, tuple[list[str], list[int]]] = {}
+    if not roi_map:
+        groups["prostate"] = (["+".join(str(v) for v in present)], present)
+    for key, organ in roi_map.items():
+        organ = str(organ).strip().lower()
+        if organ not in ("ignore", "", "none"):
+            keys, values = groups.setdefault(validate_organ_key(organ, path), ([], []))
+            keys.append(str(key))
+            values.extend(v for v in parse_label_key(key) if v in present)
+    rois = {organ: "+".join(keys) for organ, (keys, values) in groups.items() if values}
+    contours = {roi: label_contours(vol, groups[organ][1]) for organ, roi in rois.items()}
+    contours = contours or {str(v): [] for v in present}
     normal = vol.affine[:3, vol.slice_axis] / np.linalg.norm(vol.affine[:3, vol.slice_axis])
+    organ_rois = {organ: [roi] for organ, roi in rois.items()}
     return Structures(contours=contours, source="nifti", slice_normal=normal, organ_rois=organ_rois)
 
 
