@@ -1,10 +1,7 @@
 """The intra-operative capture job: load → reconstruct → understand scene → register → render → write.
 
-:func:`run_capture` is what ``ralpmr capture``, the ``capture`` flow and the warm capture service
-call.  It builds ``CASE/captures/<id>/`` under a hidden name and renames it when complete, never
-over an existing capture.  Independent stages run side by side in threads (OpenCV, numpy, ISA-L
-and file I/O release the GIL), so the stages' own seconds do not add up to
-``timings_s["total"]``; what overlaps what, and what "total" measures: ``docs/benchmarks.md``.
+Independent stages run side by side in threads (OpenCV, numpy and file I/O release the GIL), so
+their own seconds do not add up to ``timings_s["total"]`` (what overlaps what: ``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -307,20 +304,13 @@ def run_capture(
 
     Parameters
     ----------
-    calibration_path
-        Default: the case's ``calibration.json``.
-    capture_id
-        Folder name under ``captures/``; default a UTC timestamp.  An existing id is an error.
-    registration_path
-        A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) used instead of
-        the automatic registration.
-    progress_callback, source
-        ``callback(stage, fraction_done)`` after each stage; who asked (``"cli"``, ``"flow"``,
-        ``"viewer"``), for the history entry.
-    preop_loader
-        ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`).
-    served
-        A served capture's ``flow_run_id``, marks and ``requested_at`` (epoch s), for the report.
+    calibration_path : default the case's ``calibration.json``
+    capture_id : folder name under ``captures/``, default a UTC timestamp (an existing one is an error)
+    registration_path : a ``registration.json`` (e.g. from landmarks) used instead of the automatic one
+    progress_callback : ``callback(stage, fraction_done)`` after each stage
+    source : who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry
+    preop_loader : ``loader(preop_dir) -> Preop``, default :func:`ralpmr.preop_cache.load_preop_fast`
+    served : a served capture's ``flow_run_id``, marks and ``requested_at`` (epoch s), for the report
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}

@@ -1,9 +1,7 @@
-"""The surgeon's correction of a capture: nudge, undo, history — each one new revision.
+"""The surgeon's correction of a capture: nudge and undo, each one new revision.
 
-A nudge recomputes only what depends on the transform: the residuals (the one scorer, on
-the capture's stored points), the scene, the overlay, the histogram and the report.  The
-images, the stereo surface and the points are read from the capture folder, never
-reconstructed.
+Only what depends on the transform is recomputed (residuals, scene, overlay, histogram,
+report); the images, the stereo surface and the points are read from the capture folder.
 """
 
 from __future__ import annotations

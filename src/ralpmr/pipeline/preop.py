@@ -100,24 +100,17 @@ def run_preop(
     progress_callback=None,
     inputs_sha256: str | None = None,
 ) -> dict:
-    """Model every contoured organ of *case* (a Case or its folder), replace ``preop/`` atomically.
+    """Model every contoured organ of *case* (a Case or its folder) into ``preop/``, replaced atomically.
 
     Parameters
     ----------
-    out_dir
-        Default ``<case>/preop``.
-    reuse
-        Return the existing ``preop.json`` (with ``"cached": True``) when it is still valid.
-    organs
-        Only these organ keys (default: every mapped ROI); the prostate is always modelled.
-    hybrid_options
-        Overrides of :data:`~ralpmr.shape.preop.DEFAULT_HYBRID`.
-    mesh_frequency, points_frequency
-        Geodesic dome frequencies of hybrid meshes and registration points.
-    progress_callback
-        ``callback(organ, fraction_done)`` after each organ.
-    inputs_sha256
-        :func:`~ralpmr.pipeline.structures.preop_inputs_sha256` of the case when the caller has it.
+    out_dir : default ``<case>/preop``
+    reuse : return the existing ``preop.json`` (with ``"cached": True``) while it is still valid
+    organs : only these organ keys (the prostate is always modelled)
+    hybrid_options : overrides of :data:`~ralpmr.shape.preop.DEFAULT_HYBRID`
+    mesh_frequency, points_frequency : geodesic dome frequencies of meshes and registration points
+    progress_callback : ``callback(organ, fraction_done)`` after each organ
+    inputs_sha256 : :func:`~ralpmr.pipeline.structures.preop_inputs_sha256`, when the caller has it
 
     Returns
     -------

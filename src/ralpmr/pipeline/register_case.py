@@ -45,13 +45,10 @@ def register_case_to_points(
 
     Parameters
     ----------
-    similarity, reconstruction_flags, options
-        As for :func:`ralpmr.register.fuzzy.register_surface`; without *reconstruction_flags*
-        the ``warnings`` of a ``reconstruction.json`` beside the points file are used.
-    use_context
-        Also fit the other pre-op structures' points in a last local refinement.
-    nonrigid_ply
-        Where to write the non-rigidly refined prostate (left camera frame), when there is one.
+    similarity, options : as for :func:`ralpmr.register.fuzzy.register_surface`
+    reconstruction_flags : default the ``warnings`` of a ``reconstruction.json`` beside the points
+    use_context : also fit the other pre-op structures' points in a last local refinement
+    nonrigid_ply : where to write the non-rigidly refined prostate (camera mm), when there is one
 
     Returns
     -------

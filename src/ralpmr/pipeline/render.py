@@ -1,7 +1,6 @@
 """What the surgeon sees for one transform: the capture scene, the overlay and the error histogram.
 
-Shared by the capture and the nudge jobs, so a nudged scene is built exactly as the
-automatic one (same nodes, same camera, same surface).
+Shared by the capture and the nudge jobs, so a nudged scene is built exactly as the automatic one.
 """
 
 from __future__ import annotations
