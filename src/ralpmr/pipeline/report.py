@@ -28,18 +28,12 @@ REPORT_QUANTITIES = (
 REPORT_IMAGES = (("overlay.png", "overlay"), ("error_histogram.png", "registration error"))
 
 
-def _registration_lines(reg: Registration) -> list[str]:
+def _table_lines(reg: Registration, reconstruction: dict) -> list[str]:
     lines = [f"**Registration: {reg.status}**" + (f" — {reg.reason}" if reg.reason else ""), ""]
     lines += ["| quantity | value |", "|---|---|"]
-    for key, unit in REPORT_QUANTITIES:
-        if reg.get(key) is not None:
-            lines.append(f"| {key} | {reg.get(key):.3f} {unit} |")
-    return lines
-
-
-def _reconstruction_lines(reconstruction: dict) -> list[str]:
+    lines += [f"| {key} | {reg.get(key):.3f} {unit} |" for key, unit in REPORT_QUANTITIES if reg.get(key) is not None]
     n_points = reconstruction.get("n_points", reconstruction.get("counts", {}).get("points", "?"))
-    lines = [
+    lines += [
         f"| stereo points | {n_points} |",
         f"| valid fraction | {reconstruction.get('valid_fraction', float('nan')):.3f} |",
     ]
@@ -78,8 +72,7 @@ def report_markdown(
     ``image(name, alt)``: a relative link for ``report.md``, a data URI for the flow's artifact.
     """
     lines = [f"# Capture {registration.capture_id}", "", f"Case: {display_name} · ralpmr {__version__}", ""]
-    lines += _registration_lines(registration)
-    lines += _reconstruction_lines(reconstruction)
+    lines += _table_lines(registration, reconstruction)
     lines += _timing_lines(registration)
     lines += [""]
     for name, alt in REPORT_IMAGES:
