@@ -73,7 +73,8 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     probe.add_argument("--board", type=board_type, metavar="COLSxROWS", help="inner corners of the board, e.g. 9x6")
     probe.add_argument("--square-mm", metavar="S", type=float, help="checkerboard square size in mm")
-    probe.add_argument("--square", dest="square_mm", type=float, help=argparse.SUPPRESS)  # the old name: scripts keep working
+    # --square-mm's old name, hidden: existing scripts keep working
+    probe.add_argument("--square", dest="square_mm", type=float, help=argparse.SUPPRESS)
     _common(probe)
     probe.set_defaults(func=run)
 
