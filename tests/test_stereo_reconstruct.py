@@ -179,6 +179,14 @@ def test_cli_reconstruct_refuses_an_existing_folder_unless_forced(tmp_path, phan
     assert "notes.txt" in capsys.readouterr().err and (out / "notes.txt").exists()
 
 
+def test_cli_a_mask_of_another_size_names_its_file(tmp_path, phantom_dir, capsys):
+    cv2.imwrite(str(tmp_path / "small_mask.png"), np.full((100, 120), 255, np.uint8))
+    assert _reconstruct_cli(phantom_dir / "case", tmp_path / "rec", "--mask", str(tmp_path / "small_mask.png")) == 1
+    err = capsys.readouterr().err.strip()
+    assert "small_mask.png: image is 120x100 but the calibration is for 1280x1024" in err and "\n" not in err
+    assert not (tmp_path / "rec").exists()
+
+
 def test_write_reconstruction_failing_halfway_leaves_nothing(tmp_path, phantom_pair, phantom_rec, monkeypatch):
     import errno
 

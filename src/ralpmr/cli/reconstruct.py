@@ -125,7 +125,7 @@ def run(args) -> int:
 
     from ..errors import RalpmrError
     from ..io.calibration import load_calibration
-    from ..io.images import load_stereo_pair, read_image_rgb
+    from ..io.images import check_image_size, load_stereo_pair, read_image_rgb
     from ..pipeline.write import write_reconstruction
     from ..stereo.reconstruct import ReconstructionParams, reconstruct_stereo
 
@@ -137,6 +137,8 @@ def run(args) -> int:
     calib = load_calibration(args.calibration)
     left, right = load_stereo_pair(args.left, args.right, calib)
     mask = read_image_rgb(args.mask)[..., 0] if args.mask else None
+    if mask is not None:
+        check_image_size(mask, calib, args.mask)  # here, where the file's name is known
     try:
         params = ReconstructionParams(
             step=args.step, max_points=args.max_points or None, adaptive_range=not args.full_range
