@@ -207,9 +207,7 @@ def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | No
     return unposed_scene(preop, inputs.calib, surface, extras)
 
 
-def scene_stage(
-    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points=None, unposed=None
-) -> bytes:
+def scene_stage(inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points, unposed):
     """The capture scene (GLB bytes): display meshes where registered, the textured stereo surface.
 
     *unposed* is the scene built while the registration ran (:func:`before_pose`); a failed
@@ -217,8 +215,8 @@ def scene_stage(
     """
     from .render import posed_glb
 
-    if unposed is None or not reg.ok:
-        unposed = _unposed_scene(inputs, rec, inputs.preop if reg.ok else None, capture_id)
+    if not reg.ok:
+        unposed = _unposed_scene(inputs, rec, None, capture_id)
     extras = {"registration_status": reg.status, "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}
     return posed_glb(unposed, reg.T, masked_points, extras)
 

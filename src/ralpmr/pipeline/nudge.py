@@ -6,7 +6,7 @@ report); the images, the stereo surface and the points are read from the capture
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -46,13 +46,6 @@ def _load_preop(case: Case, preop_loader=None) -> Preop:
     return (preop_loader or PREOP_CACHE.get)(case.preop_dir)
 
 
-def _overlay_png(left_future: Future, preop: Preop, T_new: np.ndarray, calib) -> bytes:
-    from ..scene.images import encode_png
-    from .render import overlay_image
-
-    return encode_png(overlay_image(left_future.result(), preop, T_new, calib, "ok", ""))
-
-
 def _nudged(reg: Registration, T_new: np.ndarray, entry: dict, reason: str, summary: dict, case: Case) -> Registration:
     """The registration after the change: the automatic result kept, one more history entry, new numbers."""
     reg = reg.updated(
@@ -69,13 +62,14 @@ def _new_revision(
 ) -> Registration:
     """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
     from ..io.images import read_image_rgb
-    from .render import histogram_png, scene_glb, texture_of
+    from ..scene.images import encode_png
+    from .render import histogram_png, overlay_image, scene_glb, texture_of
 
     left_path = record.left_image()
     calib = load_calibration(record.calibration_path() or case.require_calibration())
     with ThreadPoolExecutor(3, thread_name_prefix="nudge") as pool:
         left_f = pool.submit(read_image_rgb, left_path)
-        overlay_f = pool.submit(_overlay_png, left_f, preop, T_new, calib)
+        overlay_f = pool.submit(lambda: encode_png(overlay_image(left_f.result(), preop, T_new, calib, "ok", "")))
         summary, residuals = score_registration(preop, T_new, record.points())
         hist_f = pool.submit(histogram_png, record.capture_id, residuals)
         reg = _nudged(reg, T_new, entry, reason, summary, case)
