@@ -89,12 +89,7 @@ def detect_stereo_views(
 
 
 def calibrate_stereo_from_folder(
-    folder: str | os.PathLike,
-    board: tuple[int, int] | str,
-    square_mm: float,
-    *,
-    max_side: int = 2048,
-    **options,
+    folder: str | os.PathLike, board: tuple[int, int] | str, square_mm: float, *, max_side: int = 2048, **options
 ) -> tuple[StereoCalibration, dict]:
     """Calibrate a stereo endoscope from the checkerboard views in *folder* (:func:`pair_stereo_images`).
 

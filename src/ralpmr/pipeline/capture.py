@@ -68,13 +68,7 @@ class CaptureInputs:
 
 # ---- stages ---------------------------------------------------------------------------------
 def register_capture(
-    preop: Preop,
-    rec: Reconstruction,
-    left_rgb,
-    calib: StereoCalibration,
-    options=None,
-    *,
-    masks=None,
+    preop: Preop, rec: Reconstruction, left_rgb, calib: StereoCalibration, options=None, *, masks=None
 ):
     """Scene understanding + registration of one capture (:func:`ralpmr.register.visible.register_view`).
 

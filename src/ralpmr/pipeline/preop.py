@@ -21,14 +21,7 @@ from ..io.json import read_json_object
 from ..io.ply import write_ply
 from ..log import get_logger
 from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS, display_volume
-from ..shape.preop import (
-    DEFAULT_HYBRID,
-    MESH_FREQUENCY,
-    POINTS_FREQUENCY,
-    OrganModel,
-    model_organs,
-    preop_summary,
-)
+from ..shape.preop import DEFAULT_HYBRID, MESH_FREQUENCY, POINTS_FREQUENCY, OrganModel, model_organs, preop_summary
 from .records import load_preop
 from .structures import preop_inputs_sha256, read_mr_image, read_structures
 
@@ -207,7 +200,6 @@ def export_mri_volume(
     *out_dir* is the ``preop/`` folder being written; the grid is
     :func:`~ralpmr.scene.mri_volume.display_volume`'s.
     """
-
     values, T = read_mr_image(mri_dir)
     u8, geometry = display_volume(values, T, meshes, margin_mm=margin_mm, max_voxels=max_voxels)
     atomic_write_bytes(Path(out_dir) / geometry["file"], u8.tobytes())

@@ -19,13 +19,7 @@ from ..io.json import read_json_object
 from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
 from ..log import get_logger
 from ..register.fuzzy import CONTEXT_ORGANS, register_surface
-from ..register.landmarks import (
-    MAX_REPROJECTION_PX,
-    MRI_COLUMNS,
-    LandmarkPairs,
-    landmark_pairs,
-    register_landmarks,
-)
+from ..register.landmarks import MAX_REPROJECTION_PX, MRI_COLUMNS, LandmarkPairs, landmark_pairs, register_landmarks
 from ..register.options import RegistrationOptions
 
 log = get_logger("register")
