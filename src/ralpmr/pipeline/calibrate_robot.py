@@ -8,6 +8,7 @@ is :mod:`ralpmr.calibrate.robot`'s.
 from __future__ import annotations
 
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -43,19 +44,28 @@ def read_board_pose(path) -> dict[int, np.ndarray]:
     return {int(k): _rigid_pose(rows, k, path) for k, rows in items}
 
 
-def _robot_points(table, robot_units: str) -> np.ndarray:
+def _read_rows(csv_path, optional: tuple[str, ...], robot_units: str):
+    """``(table, robot points in mm)`` of a calibration CSV; InputDataError for one without rows."""
     from ..calibrate.robot import robot_units_scale
-    from ..io.point_table import require_complete
+    from ..io.point_table import read_point_table, require_complete
 
-    return require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
+    table = read_point_table(csv_path, required=ROBOT_COLUMNS, optional=optional)
+    if len(table) == 0:
+        raise InputDataError("CSV has a header but no rows", path=table.path)
+    return table, require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
 
 
-def _units_hint(exc: InputDataError, units: str) -> InputDataError:
-    msg = str(exc)
-    if "mixed units" in msg and "robot" in msg:
-        alt = "m" if units == "mm" else "mm"
-        return InputDataError(f"{msg} (robot positions read as {units}; try --robot-units {alt})")
-    return exc
+def _solved(solve, table, robot_units: str, t0: float, **more) -> dict:
+    """``solve(path=CSV)``'s calibration as ``robot_calibration.json``; a units mix-up gets a ``--robot-units`` hint."""
+    try:
+        cal = solve(path=table.path)
+    except InputDataError as exc:
+        if "mixed units" not in str(exc) or "robot" not in str(exc):
+            raise
+        alt = "m" if robot_units == "mm" else "mm"
+        raise InputDataError(f"{exc} (robot positions read as {robot_units}; try --robot-units {alt})") from None
+    result = cal.to_dict(table.rows, table.labels)
+    return {**result, **more, "robot_units_in": robot_units, "seconds": time.perf_counter() - t0}
 
 
 def _board_points(table, square_mm: float | None) -> np.ndarray:
@@ -132,15 +142,10 @@ def calibrate_robot_probe(
     Without a board pose (*board_images* or *board_pose*) only ``T_robot_to_board`` is found.
     """
     from ..calibrate.robot import calibrate_probing
-    from ..io.point_table import read_point_table
 
     t0 = time.perf_counter()
-    table = read_point_table(
-        probes_csv, required=ROBOT_COLUMNS, optional=("board_x", "board_y", "board_z", "board_col", "board_row", "view")
-    )
-    if len(table) == 0:
-        raise InputDataError("CSV has a header but no probe rows", path=table.path)
-    robot = _robot_points(table, robot_units)
+    optional = ("board_x", "board_y", "board_z", "board_col", "board_row", "view")
+    table, robot = _read_rows(probes_csv, optional, robot_units)
     board_mm = _board_points(table, square_mm)
     views = _whole_numbers(table, ("view",), "view")[:, 0] if "view" in table.columns else None
     poses, pose_info = None, {}
@@ -149,13 +154,8 @@ def calibrate_robot_probe(
         pose_info = {str(k): {"T_board_to_camera": T.tolist(), "source": "board pose file"} for k, T in poses.items()}
     elif board_images:
         poses, pose_info = board_poses_from_images(board_images, calibration, board, square_mm)
-    try:
-        cal = calibrate_probing(robot, board_mm, board_to_camera=poses, views=views, outliers=outliers, path=table.path)
-    except InputDataError as exc:
-        raise _units_hint(exc, robot_units) from None
-    result = cal.to_dict(table.rows, table.labels)
-    result["board_poses"] = pose_info
-    return _finish(result, robot_units, t0)
+    solve = partial(calibrate_probing, robot, board_mm, board_to_camera=poses, views=views, outliers=outliers)
+    return _solved(solve, table, robot_units, t0, board_poses=pose_info)
 
 
 def _camera_points(table, calibration, max_reprojection_px: float | None):
@@ -191,26 +191,14 @@ def calibrate_robot_video(
 ) -> dict:
     """Video-based calibration from ``TOOL.csv``; the ``robot_calibration.json`` content."""
     from ..calibrate.robot import calibrate_video
-    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
+    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS
 
     t0 = time.perf_counter()
-    table = read_point_table(tool_csv, required=ROBOT_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
-    if len(table) == 0:
-        raise InputDataError("CSV has a header but no rows", path=table.path)
-    robot = _robot_points(table, robot_units)
+    table, robot = _read_rows(tool_csv, CAMERA_COLUMNS + PIXEL_COLUMNS, robot_units)
     cam, reproj = _camera_points(table, calibration, max_reprojection_px)
-    try:
-        cal = calibrate_video(robot, cam, outliers=outliers, path=table.path)
-    except InputDataError as exc:
-        raise _units_hint(exc, robot_units) from None
-    result = cal.to_dict(table.rows, table.labels)
-    result["reprojection_px"] = [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in reproj]
-    result["camera_points_mm"] = cam.tolist()
-    return _finish(result, robot_units, t0)
-
-
-def _finish(result: dict, robot_units: str, t0: float) -> dict:
-    return {**result, "robot_units_in": robot_units, "seconds": time.perf_counter() - t0}
+    reprojection = [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in reproj]
+    solve = partial(calibrate_video, robot, cam, outliers=outliers)
+    return _solved(solve, table, robot_units, t0, reprojection_px=reprojection, camera_points_mm=cam.tolist())
 
 
 def write_robot_calibration(result: dict, output) -> Path:
