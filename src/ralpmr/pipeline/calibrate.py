@@ -61,12 +61,9 @@ def pair_stereo_images(folder: str | os.PathLike) -> tuple[list[tuple[str, Path,
     rmap = {_pair_key(p): p for p in rights}
     pairs = [(k or lmap[k].stem, lmap[k], rmap[k]) for k in sorted(lmap.keys() & rmap.keys())]
     unpaired = [
-        {"view": str(lmap[k].name), "reason": "no right image with the same name"}
-        for k in sorted(lmap.keys() - rmap.keys())
-    ]
-    unpaired += [
-        {"view": str(rmap[k].name), "reason": "no left image with the same name"}
-        for k in sorted(rmap.keys() - lmap.keys())
+        {"view": str(one[k].name), "reason": f"no {side} image with the same name"}
+        for one, other, side in ((lmap, rmap, "right"), (rmap, lmap, "left"))
+        for k in sorted(one.keys() - other.keys())
     ]
     return pairs, unpaired
 

@@ -25,11 +25,9 @@ _LABEL_NAMES = ("labels.nii.gz", "labels.nii", "label.nii.gz", "label.nii", "mas
 
 
 def _label_file(mri_dir: Path) -> Path | None:
-    for name in _LABEL_NAMES:
-        p = mri_dir / name
-        if p.is_file():
-            return p
-    found = sorted(p for p in mri_dir.rglob("*.nii*") if any(k in p.name.lower() for k in ("label", "mask", "seg")))
+    found = [mri_dir / name for name in _LABEL_NAMES if (mri_dir / name).is_file()] or sorted(
+        p for p in mri_dir.rglob("*.nii*") if any(k in p.name.lower() for k in ("label", "mask", "seg"))
+    )
     return found[0] if found else None
 
 
@@ -42,11 +40,10 @@ def read_structures(case: Case) -> Structures:
         No contours, a frame-of-reference mismatch, or no prostate ROI (the
         message names the ROIs that are there).
     """
+    from ..io.dicom import scan_dicom_folder
     from ..io.rois import map_rois
 
     mri_dir = case.require_mri()
-    from ..io.dicom import scan_dicom_folder
-
     found = scan_dicom_folder(mri_dir, read_pixels=False)
     if found.rtstructs:
         structures = _from_rtstruct(found, mri_dir, case.meta.get("rtstruct"), case.root / "case.json")
