@@ -85,6 +85,31 @@ def test_an_existing_capture_is_never_overwritten(first_capture, case):
     assert (first_capture.folder / "registration.json").read_bytes() == before
 
 
+def test_a_timestamp_id_taken_at_the_rename_moves_to_the_next_id(case, monkeypatch):
+    # another capture of the same millisecond lands while this one writes its last files
+    import ralpmr.pipeline.capture as capture
+    import ralpmr.pipeline.write as write
+
+    monkeypatch.setattr(capture, "new_capture_id", lambda: "20261213T071502.123Z")
+    landed = case / "captures" / "20261213T071502.123Z"
+    real = write.write_new_capture
+
+    def and_another_lands(tmp, files, *, then=None):
+        real(tmp, files, then=then)
+        if not landed.exists():
+            landed.mkdir()
+            (landed / "registration.json").write_text("{}")
+
+    monkeypatch.setattr(write, "write_new_capture", and_another_lands)
+    res = run_capture(case, *_pair(case))
+    assert res.capture_id == "20261213T071502.123Z-2" and res.folder.name == res.capture_id
+    reg = json.loads((res.folder / "registration.json").read_text())
+    assert reg["capture_id"] == res.capture_id and reg["status"] == "ok"
+    assert {"left.png", "points.ply", "scene.glb", "overlay.png", "report.md"} <= {p.name for p in res.folder.iterdir()}
+    assert (landed / "registration.json").read_text() == "{}"  # the other capture is untouched
+    assert not [p for p in (case / "captures").iterdir() if p.name.startswith(".")]
+
+
 def test_two_captures_at_once_get_two_complete_folders(case):
     results, errors = [], []
 
