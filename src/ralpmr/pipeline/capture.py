@@ -26,7 +26,7 @@ from .record import SURFACE, surface_npz
 from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
-from .write import NewCapture, capture_files, finishing_files, reconstruction_json, write_under_next_id
+from .write import NewCapture, capture_files, finishing_files, reconstruction_json
 
 log = get_logger("capture")
 
@@ -323,26 +323,20 @@ def run_capture(
         inputs, rec, masks = _load_and_reconstruct(
             pool, case, calib, (left_path, right_path), preop_loader, reconstruction_params, segment, lap, timings
         )
-        try:
-            with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
-                before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
-                reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
-                lap("register")
-                # written after the registration: beside it, the writes' kernel and cache time slowed it
-                new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
-                rec, reg, revision = _draw(
-                    pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f
-                )
-                for stage in ("scene", "overlay"):  # they ran side by side
-                    steps.next(stage)
-                then, written = finishing_files(case, rec, reg, revision, timings, t_start, served)
-                new.finish(revision, then)
-            folder = new.final
-        except FileExistsError:  # a capture of the same timestamp id landed first
-            capture_id, folder = write_under_next_id(case, new, revision, then)
+        with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
+            before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
+            reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
+            lap("register")
+            # written after the registration: beside it, the writes' kernel and cache time slowed it
+            new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
+            rec, reg, revision = _draw(pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f)
+            for stage in ("scene", "overlay"):  # they ran side by side
+                steps.next(stage)
+            then, written = finishing_files(case, rec, reg, revision, timings, t_start, served)
+            new.finish(revision, then)
         steps.next("write")
     reg = written[-1]
-    return CaptureResult(reg.capture_id or capture_id, folder, reg, rec, reg.timings_s)
+    return CaptureResult(new.capture_id, new.final, reg, rec, reg.timings_s)
 
 
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):

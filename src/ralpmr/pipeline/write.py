@@ -101,8 +101,8 @@ class NewCapture:
     :meth:`write_soon` writes and syncs files in the background (in *pool*), :meth:`finish`
     writes the automatic revision, and the block's end renames the folder into view (any other
     way out removes it).  An existing capture is never overwritten: with *explicit_id* that is a
-    CaseError; a timestamp id moves on to ``<id>-2``, …, or at the final rename raises
-    FileExistsError (:func:`write_under_next_id` retries).
+    CaseError; a timestamp id moves on to ``<id>-2``, …, also when it is taken at the final rename
+    (the same files are then written again under the next free id).
     """
 
     def __init__(self, case: Case, capture_id: str, pool: Executor | None = None, *, explicit_id: bool = True) -> None:
@@ -111,6 +111,7 @@ class NewCapture:
         self._pending: list[Future] = []
         self.files: dict = {}  # everything written at the top of the folder (a retry writes them again)
         self.revision_written: set[str] = set()  # the revision's files written so far
+        self._finish_args: tuple = ()
 
     @property
     def final(self) -> Path:
@@ -140,7 +141,13 @@ class NewCapture:
         except FileExistsError:
             if self._explicit:
                 raise self._taken() from None
-            raise
+            if exc[0] is not None:
+                raise
+        with NewCapture(self.case, self.capture_id, explicit_id=False) as retry:  # another capture took the id
+            retry.write_soon(self.files)
+            retry.finish(*self._finish_args)
+        self.capture_id = retry.capture_id
+        return False
 
     def write_soon(self, files: dict, *, revision: bool = False) -> None:
         """Write *files* (``name -> bytes | Path``) of the capture or its revision in the background (or now)."""
@@ -160,6 +167,7 @@ class NewCapture:
 
     def finish(self, revision: dict[str, bytes], then: Callable[[str], dict[str, bytes]]) -> None:
         """The background writes done, the revision: *revision* first, then ``then(capture_id)``."""
+        self._finish_args = (revision, then)
         for fut in self._pending:
             fut.result()
         rest = {name: None if name in self.revision_written else data for name, data in revision.items()}
@@ -174,14 +182,6 @@ def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib)
         "calibration.json": to_json(calib.to_dict()).encode(),
         "points.ply": points_ply(rec),
     }
-
-
-def write_under_next_id(case: Case, taken: NewCapture, revision: dict, then) -> tuple[str, Path]:
-    """Another capture took *taken*'s timestamp id at the rename: the same files under ``<id>-2``, …"""
-    with NewCapture(case, taken.capture_id, explicit_id=False) as new:
-        new.write_soon(taken.files)
-        new.finish(revision, then)
-    return new.capture_id, new.final
 
 
 def finishing_files(
