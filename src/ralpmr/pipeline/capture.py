@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..case import Case, open_case
-from ..errors import CaseError, InputDataError
+from ..errors import InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
 from ..io.json import read_json_object
 from ..log import get_logger
@@ -241,9 +241,7 @@ def _with_history(reg: Registration, source: str) -> Registration:
 def _new_id(case: Case, capture_id: str | None) -> str:
     capture_id = new_capture_id() if capture_id is None else capture_id  # "" is a bad id, not "none given"
     if case.capture_dir(capture_id).exists():  # capture_dir checks the id (one check for every command)
-        raise CaseError(
-            f"capture {capture_id} already exists (captures are never overwritten)", path=case.capture_dir(capture_id)
-        )
+        raise NewCapture(case, capture_id).taken()
     return capture_id
 
 

@@ -117,7 +117,7 @@ class NewCapture:
     def final(self) -> Path:
         return self.case.capture_dir(self.capture_id)
 
-    def _taken(self) -> CaseError:
+    def taken(self) -> CaseError:
         return CaseError(f"capture {self.capture_id} already exists (captures are never overwritten)", path=self.final)
 
     def __enter__(self) -> NewCapture:
@@ -129,7 +129,7 @@ class NewCapture:
                 return self
             except FileExistsError:
                 if self._explicit:
-                    raise self._taken() from None
+                    raise self.taken() from None
                 self.capture_id = f"{base}-{attempt}"
         raise CaseError(f"no free capture id after {ID_TRIES} tries", path=self.final)
 
@@ -140,7 +140,7 @@ class NewCapture:
             return bool(self._stack.__exit__(*exc))
         except FileExistsError:
             if self._explicit:
-                raise self._taken() from None
+                raise self.taken() from None
             if exc[0] is not None:
                 raise
         with NewCapture(self.case, self.capture_id, explicit_id=False) as retry:  # another capture took the id
