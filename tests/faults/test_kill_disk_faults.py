@@ -175,6 +175,16 @@ def test_disk_full_during_preop(small_disk, fault_base):
                  before=before, root=case)
 
 
+def test_disk_full_during_reconstruct_leaves_no_partial_folder(small_disk, fault_case):
+    # before, OUT kept points.ply without reconstruction.json (surface.glb, 3.3 MB, did not fit)
+    out = small_disk / "rec"
+    fill_disk(small_disk, leave_bytes=2 << 20)
+    before = snapshot(small_disk)
+    pair = ("--left", fault_case / "intraop" / "left.png", "--right", fault_case / "intraop" / "right.png")
+    assert_fault(cli("reconstruct", *pair, "--calibration", fault_case / "calibration.json", "-o", out),
+                 names=out, says="no space left.*nothing was saved", before=before, root=small_disk)
+
+
 # -------------------------------------------------------------------------------------- concurrency
 def test_concurrent_nudges_from_two_processes_both_land(fault_case):
     cmd = [sys.executable, "-m", "ralpmr", "nudge", str(fault_case), "auto"]
