@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_angle_deg
-from ._cloud import scale_of, surface_residuals
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, make_transform, rotation_angle_deg, transform_scale
+from ._cloud import surface_residuals
 from .confidence import predict_registration_error
 from .options import RegistrationOptions
 from .prior import camera_facing
@@ -24,18 +25,24 @@ def confidence_stage(
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
-    The prediction uses every structure the view holds (*structures*: the prostate's and context's
-    ``(normals, ScaledIndex)``).  A restart settling under ``basin_hop_min_gain`` × the final cost
-    moves the pose there and the prediction is redone, at most ``basin_hops`` times.  Returns the
-    pose and the prediction, with ``basin_hops`` (the moves made); with ``hops_only``, nothing is
-    predicted after the last hop allowed and the prediction holds ``basin_hops`` alone.
+    *structures* are the prostate's and context's ``(normals, ScaledIndex)``.  A restart settling under
+    ``basin_hop_min_gain`` × the final cost moves the pose there and the prediction is redone, at most
+    ``basin_hops`` times (listed in the prediction's ``basin_hops``; with ``hops_only`` they are all it holds).
     """
     co = opts.confidence
     conf_n, shared = structures
-    scale_b = scale_of(T_best)
+    scale_b = transform_scale(T_best)
     conf_m, index = shared.at(scale_b)
     S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
+    predict = partial(
+        predict_registration_error,
+        data_spacing_mm=opts.polish.voxel_mm,
+        probe=opts.polish.enabled,
+        contact_points=contact_points,
+        params=co.params,
+        index=index,
+    )
     hops: list[dict] = []
     prediction: dict = {}
     previous = None
@@ -43,27 +50,10 @@ def confidence_stage(
         if co.hops_only and len(hops) >= co.basin_hops:
             break  # this prediction could move the pose no further
         rigid_b = T_best @ np.linalg.inv(S_b)
-        prediction = predict_registration_error(
-            rigid_b,
-            conf_m,
-            conf_n,
-            wide,
-            target * scale_b,
-            data_spacing_mm=opts.polish.voxel_mm,
-            probe=opts.polish.enabled,
-            contact_points=contact_points,
-            params=co.params,
-            previous_probes=previous,
-            index=index,
-        )
+        prediction = predict(rigid_b, conf_m, conf_n, wide, target * scale_b, previous_probes=previous)
         best = prediction.pop("best_probe", None)
-        if (
-            best is None
-            or best["T"] is None
-            or best["cost_ratio"] > co.basin_hop_min_gain
-            or len(hops) >= co.basin_hops
-        ):
-            break
+        if best is None or best["cost_ratio"] > co.basin_hop_min_gain or len(hops) >= co.basin_hops:
+            break  # (a best probe without a pose has an infinite cost ratio)
         # A restart settled on a clearly lower cost: the final pose was a local minimum.
         T_new = best["T"] @ S_b
         change = rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])
@@ -80,10 +70,9 @@ def confidence_stage(
 def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOptions) -> RegistrationResult:
     """The result at *T_best*: residuals of the data used (≤ 20 000) against the full model, and coverage."""
     m, n, d = prob.m, prob.n, prob.d
-    mtree = cKDTree(m)
     d_eval = d if len(d) <= 20000 else d[prob.rng.choice(len(d), 20000, replace=False)]
-    res = surface_residuals(T_best, m, n, d_eval, mtree)
-    s = scale_of(T_best)
+    res = surface_residuals(T_best, m, n, d_eval)
+    s = transform_scale(T_best)
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
     vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
     if vis.any():
@@ -121,14 +110,9 @@ def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: Regi
         k: v for k, v in prediction.items() if k not in ("confidence", "predicted_tre_mm", "predicted_rotation_deg")
     }
     if not result.predicted_tre_mm <= cp_.max_predicted_tre_mm:
-        return [
-            f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm"
-            + (
-                " (distinct minima of similar cost)"
-                if prediction.get("ambiguity_tre_mm", 0) >= prediction.get("covariance_tre_mm", 0)
-                else " (pose poorly constrained)"
-            )
-        ]
+        minima = prediction.get("ambiguity_tre_mm", 0) >= prediction.get("covariance_tre_mm", 0)
+        why = " (distinct minima of similar cost)" if minima else " (pose poorly constrained)"
+        return [f"predicted tumour error {result.predicted_tre_mm:.1f} mm > {cp_.max_predicted_tre_mm:g} mm" + why]
     if (
         prediction.get("deformation_rotation_deg", 0.0) > 1.0
         and not result.predicted_rotation_deg <= cp_.max_predicted_rotation_deg
@@ -138,16 +122,12 @@ def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: Regi
             f"gland deformed under an instrument: rigid pose unreliable (predicted rotation "
             f"error {result.predicted_rotation_deg:.1f}° > {cp_.max_predicted_rotation_deg:g}°)"
         ]
-    if not (
-        prediction.get("ambiguity_rotation_deg", 0.0) <= cp_.max_predicted_rotation_deg
-        and prediction.get("covariance_rotation_deg", 0.0) <= cp_.max_covariance_rotation_deg
-    ):
-        ambiguous = prediction.get("ambiguity_rotation_deg", 0.0) > cp_.max_predicted_rotation_deg
+    amb_rot, cov_rot = prediction.get("ambiguity_rotation_deg", 0.0), prediction.get("covariance_rotation_deg", 0.0)
+    if not (amb_rot <= cp_.max_predicted_rotation_deg and cov_rot <= cp_.max_covariance_rotation_deg):
+        ambiguous = amb_rot > cp_.max_predicted_rotation_deg
         limit = cp_.max_predicted_rotation_deg if ambiguous else cp_.max_covariance_rotation_deg
-        return [
-            f"predicted rotation error {result.predicted_rotation_deg:.1f}° > {limit:g}°"
-            + (" (ambiguous fit: distinct minima of similar cost)" if ambiguous else " (pose poorly constrained)")
-        ]
+        why = " (ambiguous fit: distinct minima of similar cost)" if ambiguous else " (pose poorly constrained)"
+        return [f"predicted rotation error {result.predicted_rotation_deg:.1f}° > {limit:g}°" + why]
     return []
 
 
@@ -186,4 +166,4 @@ def gate(
     if similarity and not (acc.scale_limits[0] <= s <= acc.scale_limits[1]):
         reasons.append(f"scale {s:.3f} outside {acc.scale_limits}")
     if reasons:
-        result.status, result.reason = "failed", "; ".join(reasons)
+        result.fail("; ".join(reasons))

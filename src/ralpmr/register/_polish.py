@@ -4,37 +4,30 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..transforms import apply_transform, make_transform, rotation_angle_deg
-from ._cloud import ModelIndex, ScaledIndex, scale_of
-from ._step import apply_step, point_to_plane_step, robust_sd, tukey_weights
+from ..transforms import apply_transform, make_transform, rotation_angle_deg, transform_scale
+from ._cloud import ModelIndex, ScaledIndex
+from ._step import apply_step, batch_pairs, point_to_plane_step, robust_sd, tukey_weights
+from .options import PolishOptions
+
+#: Largest rotation (°) of one polish step.
+MAX_STEP_DEG = 2.0
 
 
-def _fit_kernel(
-    T, tree, m, nrm, d, dw, k: float, iterations: int, facing_min_cos: float, max_step_deg: float, tol: float
-):
-    """Tukey point-to-plane steps at kernel *k* until the step is under *tol* (° and mm).
-
-    Returns the pose, the iterations and the last residuals (None with too few pairs).
-    """
+def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float):
+    """Tukey point-to-plane steps at kernel *k* until under *tol* (° and mm): pose, iterations, last residuals."""
     r = None
     used = 0
     for _ in range(iterations):
         used += 1
-        R, t = T[:3, :3], T[:3, 3]
-        # a tight bound on the full distance: pairs with the rim of a partial model pull sideways
-        dist, j = tree.query((d - t) @ R, k=1, distance_upper_bound=1.5 * k)
-        ok = np.flatnonzero(np.isfinite(dist))
-        yj = m[j[ok]] @ R.T + t
-        nj = nrm[j[ok]] @ R.T
-        facing = np.einsum("ij,ij->i", nj, -yj) > facing_min_cos * np.linalg.norm(yj, axis=1)
-        if facing.sum() < 50:
+        # a tight bound on the full distance (1.5 k): pairs with the rim of a partial model pull sideways
+        ok, yj, nj, r_k = next(batch_pairs(T[None], tree, m, nrm, d, k))
+        if len(ok) < 50:
             break
-        ok, yj, nj = ok[facing], yj[facing], nj[facing]
-        r = np.einsum("ij,ij->i", d[ok] - yj, nj)
+        r = r_k
         w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break
-        c, x, _ = point_to_plane_step(yj, nj, r, w, max_step_deg)
+        c, x, _ = point_to_plane_step(yj, nj, r, w, MAX_STEP_DEG)
         shift = np.linalg.norm(x[3:])
         if shift > 0.5 * k:
             x[3:] *= 0.5 * k / shift
@@ -51,28 +44,21 @@ def refine_point_to_plane(
     data_points: np.ndarray,
     thresholds_mm=(4.0, 2.0),
     iterations: int = 15,
-    facing_min_cos: float = 0.0,
     data_weights: np.ndarray | None = None,
-    max_step_deg: float = 2.0,
     adaptive_min_mm: float | None = None,
     info: dict | None = None,
     index: ModelIndex | None = None,
 ) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
-    Each data point is paired with its nearest camera-facing model point (looked up in the model
-    frame); the signed residuals along the model normal are weighted by *data_weights* and by
-    Tukey's biweight of width annealed through *thresholds_mm* (farther points get no weight).
-    Steps turn about the weighted centre, capped at *max_step_deg* and half the kernel.  With
-    *adaptive_min_mm*, a last kernel at three robust SDs of the residuals (not below it) when that
-    is tighter.  *info* receives the kernels and the iterations per kernel; *index* is a prebuilt
-    :class:`~._cloud.ModelIndex` of the model.  Returns the refined pose (the input when too few
-    points fall within the kernel).
+    Each data point pairs with its nearest camera-facing model point; its signed residual along the model normal is
+    weighted by *data_weights* and Tukey's biweight, the kernel annealed through *thresholds_mm*.  Steps turn about
+    the weighted centre, capped at ``MAX_STEP_DEG`` and half the kernel.  With *adaptive_min_mm*, a last kernel at
+    three robust SDs of the residuals (not below it) when tighter.  *info* receives the kernels and iterations;
+    *index* is a prebuilt :class:`~._cloud.ModelIndex`.  The input pose comes back when too few points pair.
     """
     T = np.asarray(T, dtype=float).copy()
-    m = np.asarray(model_points, dtype=float)
-    nrm = np.asarray(model_normals, dtype=float)
-    d = np.asarray(data_points, dtype=float)
+    m, nrm, d = (np.asarray(a, dtype=float) for a in (model_points, model_normals, data_points))
     dw = np.ones(len(d)) if data_weights is None else np.asarray(data_weights, dtype=float)
     reach = 1.5 * max(thresholds_mm)
     tree = ModelIndex(m, reach=reach) if index is None else index
@@ -89,7 +75,7 @@ def refine_point_to_plane(
         stage += 1
         # the wider kernels only bring the pose into the last one's reach
         tol = 0.02 if stage >= len(schedule) else 0.1
-        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, facing_min_cos, max_step_deg, tol)
+        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, tol)
         used.append(n_iter)
         r = r if r_k is None else r_k
         if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
@@ -104,44 +90,37 @@ def refine_point_to_plane(
 
 def gated_polish(
     T_from: np.ndarray,
-    points: np.ndarray,
-    normals: np.ndarray,
+    surface: tuple[np.ndarray, ScaledIndex],
     data: np.ndarray,
     data_weights: np.ndarray,
-    thresholds_mm,
-    *,
-    iterations: int,
-    adaptive_min_mm: float | None,
-    max_change_deg: float,
-    max_change_mm: float,
-    max_cost_increase: float,
+    limits: tuple[tuple[float, ...], float, float],
+    po: PolishOptions,
     fuzzy_cost,
     reference_cost: float,
     centre_mri: np.ndarray,
-    index: ScaledIndex | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """:func:`refine_point_to_plane` from *T_from*, kept only when the fuzzy objective allows it.
+    """:func:`refine_point_to_plane` from *T_from* (at its scale) to a ``(normals, ScaledIndex)`` *surface*.
 
-    A similarity pose keeps its scale.  The polish may move freely along the roll/slide the fuzzy
-    objective leaves flat; a move raising ``fuzzy_cost`` more than *max_cost_increase* above
-    *reference_cost* (the data hold surfaces the kernel cannot tell apart), or beyond
-    *max_change_deg* / *max_change_mm* at *centre_mri*, is rejected.  Returns the pose and the
-    polish's figures.
+    *limits* are the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along
+    the roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
+    ``po.max_cost_increase`` above *reference_cost*, is rejected.  Returns the pose and the polish's figures.
     """
-    scale = scale_of(T_from)
+    thresholds_mm, max_change_deg, max_change_mm = limits
+    normals, index = surface
+    scale = transform_scale(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
     info: dict = {}
-    scaled, tree = (points * scale, None) if index is None else index.at(scale)
+    scaled, tree = index.at(scale)
     rigid_ref = refine_point_to_plane(
         rigid_from,
         scaled,
         normals,
         data,
         thresholds_mm,
-        iterations,
+        po.iterations,
         data_weights=data_weights,
-        adaptive_min_mm=adaptive_min_mm,
+        adaptive_min_mm=po.adaptive_min_mm,
         info=info,
         index=tree,
     )
@@ -149,7 +128,7 @@ def gated_polish(
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])
     change_mm = float(np.linalg.norm(apply_transform(T_ref, centre_mri) - apply_transform(T_from, centre_mri)))
     cost_ratio = float(fuzzy_cost(T_ref) / max(reference_cost, 1e-12))
-    accepted = change_deg <= max_change_deg and change_mm <= max_change_mm and cost_ratio <= 1.0 + max_cost_increase
+    accepted = change_deg <= max_change_deg and change_mm <= max_change_mm and cost_ratio <= 1.0 + po.max_cost_increase
     return (T_ref if accepted else T_from), {
         "n_data": int(len(data)),
         **info,

@@ -4,35 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..transforms import make_transform
-from ._step import rotvec_matrix
-
-
-def increment(params: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    """The pose increment of *params* (rotation vector, translation, [log-scale]) about *pivot*."""
-    Rd = rotvec_matrix(params[:3])
-    s = float(np.exp(params[6])) if len(params) > 6 else 1.0
-    return make_transform(s * Rd, pivot - s * Rd @ pivot + params[3:6])
+from ._step import apply_step
 
 
 def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, step_tolerance: float = 1e-3):
     """LM on the IRLS-weighted residuals; a step is kept only if the robust cost drops.
 
-    Fixed soft correspondences make the step short where the cost only drops once they are
-    recomputed (sliding on a curved patch), so an accepted step is extrapolated (×2, ×4, …) while
-    the cost keeps falling.
-
-    Parameters
-    ----------
-    terms, linearise
-        ``terms(T)`` → an evaluation with ``.cost`` and ``.pivot``; ``linearise(evaluation)`` →
-        ``(residuals, Jacobian)`` about that pivot (:class:`~._objective.Level`).
-    T, max_iterations, step_tolerance
-        Start pose; iteration cap; convergence when the last step is under this (° and mm).
-
-    Returns
-    -------
-    (T, cost, converged, iterations, last_step)
+    Fixed soft correspondences make the step short where the cost only drops once they are recomputed (sliding on
+    a curved patch), so an accepted step is extrapolated (×2, ×4, …) while the cost keeps falling.  ``terms(T)``
+    gives an evaluation with ``.cost`` and ``.pivot``, ``linearise(evaluation)`` its ``(residuals, Jacobian)``
+    (:class:`~._objective.Level`).  Returns ``(T, cost, converged, iterations, last_step)``; converged when the
+    last step is under *step_tolerance* (° and mm).
     """
     current = terms(T)
     cost, pivot = current.cost, current.pivot
@@ -57,13 +39,13 @@ def levenberg_marquardt(terms, linearise, T: np.ndarray, max_iterations: int, st
             if max(np.degrees(np.linalg.norm(step[:3])), np.linalg.norm(step[3:6])) < step_tolerance / 8.0:
                 # too small to matter: even extrapolated ×8 it would end the fit within the tolerance
                 break
-            T_new = increment(step, pivot) @ T
+            T_new = apply_step(T, pivot, step)
             trial = terms(T_new)
             c_new = trial.cost
             if c_new <= cost:
                 alpha = 1.0
                 while alpha < 8:
-                    T_try = increment(2.0 * alpha * step, pivot) @ T
+                    T_try = apply_step(T, pivot, 2.0 * alpha * step)
                     further = terms(T_try)
                     if further.cost >= c_new:
                         break
