@@ -162,7 +162,7 @@ def _camera_points(table, calibration, max_reprojection_px: float | None):
     """Left-camera points (mm) of the rows and the reprojection error of the picked pixel pairs."""
     from ..io.calibration import load_calibration
     from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, camera_or_pixel_rows
-    from ..register.landmarks import MAX_REPROJECTION_PX, pixel_pairs_to_camera
+    from ..stereo.triangulation import MAX_REPROJECTION_PX, pixel_pairs_to_camera
 
     cam_rows, pix_rows = camera_or_pixel_rows(table)
     cam = np.full((len(table), 3), np.nan)
