@@ -1,20 +1,14 @@
 """The robot-to-camera ("slave") calibration job: read the CSVs and images, solve, write the JSON.
 
-Two ways (see ``docs/landmarks.md`` for the CSV columns):
-
-* :func:`calibrate_robot_probe` — the closed tool tip touches known board corners;
-  robot-frame tip positions paired with board-frame corners give ``T_robot_to_board``, and
-  with the board's pose in the camera (board images or a pose file) ``T_robot_to_camera``.
-* :func:`calibrate_robot_video` — a tool point picked in the left and right images in several
-  poses is triangulated and paired with its robot-frame positions.
-
-The solving is :mod:`ralpmr.calibrate.robot`'s (pure functions on arrays); this module does the
-input validation, the image loop and the triangulation of picked pixels.
+:func:`calibrate_robot_probe` (the tool tip touches board corners) and :func:`calibrate_robot_video`
+(a tool point picked in both images); the CSV columns are in ``docs/landmarks.md``, the solving
+is :mod:`ralpmr.calibrate.robot`'s.
 """
 
 from __future__ import annotations
 
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -29,33 +23,15 @@ log = get_logger("calibrate-robot")
 ROBOT_COLUMNS = ("robot_x", "robot_y", "robot_z")
 
 
-def parse_board(text: str | None) -> tuple[int, int]:
-    """``"9x6"`` -> ``(9, 6)`` inner corners; InputDataError for anything else."""
-    if text is None:
-        raise InputDataError("--board COLSxROWS is needed (the board's inner corners, e.g. 9x6)")
-    try:
-        cols, rows = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputDataError(f"--board must look like 9x6 (inner corners), not {text!r}") from None
-    if cols < 2 or rows < 2:
-        raise InputDataError(f"--board {text}: a board needs at least 2x2 inner corners")
-    return cols, rows
-
-
 def _rigid_pose(rows, key, path) -> np.ndarray:
+    from ..transforms import rigid_transform_from_list
+
+    if not str(key).isdigit():
+        raise InputDataError(f"T_board_to_camera[{key!r}]: views are keyed by number (0, 1, ...)", path=path)
     try:
-        T = np.asarray(rows, dtype=float)
-        int(key)
-    except (TypeError, ValueError):
-        raise InputDataError(
-            f"T_board_to_camera[{key!r}] is not a 4x4 matrix keyed by view number", path=path
-        ) from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputDataError(f"T_board_to_camera for view {key} must be a finite 4x4 with last row 0 0 0 1", path=path)
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise InputDataError(f"T_board_to_camera for view {key} is not rigid", path=path)
-    return T
+        return rigid_transform_from_list(rows, f"T_board_to_camera for view {key}")
+    except ValueError as exc:
+        raise InputDataError(str(exc), path=path) from None
 
 
 def read_board_pose(path) -> dict[int, np.ndarray]:
@@ -68,19 +44,28 @@ def read_board_pose(path) -> dict[int, np.ndarray]:
     return {int(k): _rigid_pose(rows, k, path) for k, rows in items}
 
 
-def _robot_points(table, robot_units: str) -> np.ndarray:
+def _read_rows(csv_path, optional: tuple[str, ...], robot_units: str):
+    """``(table, robot points in mm)`` of a calibration CSV; InputDataError for one without rows."""
     from ..calibrate.robot import robot_units_scale
-    from ..io.point_table import require_complete
+    from ..io.point_table import read_point_table, require_complete
 
-    return require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
+    table = read_point_table(csv_path, required=ROBOT_COLUMNS, optional=optional)
+    if len(table) == 0:
+        raise InputDataError("CSV has a header but no rows", path=table.path)
+    return table, require_complete(table, ROBOT_COLUMNS, "robot") * robot_units_scale(robot_units)
 
 
-def _units_hint(exc: InputDataError, units: str) -> InputDataError:
-    msg = str(exc)
-    if "mixed units" in msg and "robot" in msg:
-        alt = "m" if units == "mm" else "mm"
-        return InputDataError(f"{msg} (robot positions read as {units}; try --robot-units {alt})")
-    return exc
+def _solved(solve, table, robot_units: str, t0: float, **more) -> dict:
+    """``solve(path=CSV)``'s calibration as ``robot_calibration.json``; a units mix-up gets a ``--robot-units`` hint."""
+    try:
+        cal = solve(path=table.path)
+    except InputDataError as exc:
+        if "mixed units" not in str(exc) or "robot" not in str(exc):
+            raise
+        alt = "m" if robot_units == "mm" else "mm"
+        raise InputDataError(f"{exc} (robot positions read as {robot_units}; try --robot-units {alt})") from None
+    result = cal.to_dict(table.rows, table.labels)
+    return {**result, **more, "robot_units_in": robot_units, "seconds": time.perf_counter() - t0}
 
 
 def _board_points(table, square_mm: float | None) -> np.ndarray:
@@ -94,37 +79,38 @@ def _board_points(table, square_mm: float | None) -> np.ndarray:
     if not table.has(("board_col", "board_row")):
         raise InputDataError("CSV needs board_x, board_y[, board_z] (mm) or board_col, board_row", path=table.path)
     if square_mm is None:
-        raise InputDataError("board_col/board_row need --square (the square side in mm)", path=table.path)
-    idx = require_complete(table, ("board_col", "board_row"), "board corner")
-    bad = np.any((idx != np.round(idx)) | (idx < 0), axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputDataError(f"{table.row_name(i)}: board_col/board_row must be whole numbers ≥ 0", path=table.path)
+        raise InputDataError("board_col/board_row need --square-mm (the square side in mm)", path=table.path)
+    idx = _whole_numbers(table, ("board_col", "board_row"), "board corner")
     return np.c_[idx * square_mm, np.zeros(len(idx))]
 
 
-def _views(table) -> np.ndarray | None:
+def _whole_numbers(table, names: tuple[str, ...], what: str) -> np.ndarray:
+    """The *names* columns of every row as whole numbers ≥ 0; InputDataError naming the first row that is not."""
     from ..io.point_table import require_complete
 
-    if "view" not in table.columns:
-        return None
-    views = require_complete(table, ("view",), "view")[:, 0]
-    if not np.all(views == np.round(views)) or np.any(views < 0):
-        raise InputDataError("view must be a whole number ≥ 0 in every row", path=table.path)
-    return views.astype(int)
+    values = require_complete(table, names, what)
+    bad = np.flatnonzero(np.any((values != np.round(values)) | (values < 0), axis=1))
+    if len(bad):
+        raise InputDataError(
+            f"{table.row_name(int(bad[0]))}: {'/'.join(names)} must be whole numbers ≥ 0", path=table.path
+        )
+    return values.astype(int)
 
 
-def board_poses_from_images(images, calibration, board: str | None, square_mm: float | None):
+def board_poses_from_images(images, calibration, board: str | tuple[int, int] | None, square_mm: float | None):
     """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
     from ..calibrate.robot import board_pose_from_image
     from ..io.calibration import load_calibration
     from ..io.images import read_image_gray
+    from ..stereo.calibrate import parse_board
 
     if not calibration:
         raise InputDataError("--board-image needs --calibration C to find the board's pose")
+    if board is None:
+        raise InputDataError("--board-image needs --board COLSxROWS (the board's inner corners, e.g. 9x6)")
     cols_rows = parse_board(board)
     if square_mm is None:
-        raise InputDataError("--board-image needs --square (the square side in mm)")
+        raise InputDataError("--board-image needs --square-mm (the square side in mm)")
     calib = load_calibration(calibration)
     poses, info = {}, {}
     for view, img_path in enumerate(images):
@@ -145,7 +131,7 @@ def calibrate_robot_probe(
     *,
     board_images=None,
     board_pose=None,
-    board: str | None = None,
+    board: str | tuple[int, int] | None = None,
     square_mm: float | None = None,
     calibration=None,
     robot_units: str = "mm",
@@ -156,37 +142,27 @@ def calibrate_robot_probe(
     Without a board pose (*board_images* or *board_pose*) only ``T_robot_to_board`` is found.
     """
     from ..calibrate.robot import calibrate_probing
-    from ..io.point_table import read_point_table
 
     t0 = time.perf_counter()
-    table = read_point_table(
-        probes_csv, required=ROBOT_COLUMNS, optional=("board_x", "board_y", "board_z", "board_col", "board_row", "view")
-    )
-    if len(table) == 0:
-        raise InputDataError("CSV has a header but no probe rows", path=table.path)
-    robot = _robot_points(table, robot_units)
+    optional = ("board_x", "board_y", "board_z", "board_col", "board_row", "view")
+    table, robot = _read_rows(probes_csv, optional, robot_units)
     board_mm = _board_points(table, square_mm)
-    views = _views(table)
+    views = _whole_numbers(table, ("view",), "view")[:, 0] if "view" in table.columns else None
     poses, pose_info = None, {}
     if board_pose:
         poses = read_board_pose(board_pose)
         pose_info = {str(k): {"T_board_to_camera": T.tolist(), "source": "board pose file"} for k, T in poses.items()}
     elif board_images:
         poses, pose_info = board_poses_from_images(board_images, calibration, board, square_mm)
-    try:
-        cal = calibrate_probing(robot, board_mm, board_to_camera=poses, views=views, outliers=outliers, path=table.path)
-    except InputDataError as exc:
-        raise _units_hint(exc, robot_units) from None
-    result = cal.to_dict(table.rows, table.labels)
-    result["board_poses"] = pose_info
-    return _finish(result, robot_units, t0)
+    solve = partial(calibrate_probing, robot, board_mm, board_to_camera=poses, views=views, outliers=outliers)
+    return _solved(solve, table, robot_units, t0, board_poses=pose_info)
 
 
 def _camera_points(table, calibration, max_reprojection_px: float | None):
     """Left-camera points (mm) of the rows and the reprojection error of the picked pixel pairs."""
     from ..io.calibration import load_calibration
     from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, camera_or_pixel_rows
-    from ..register.landmarks import MAX_REPROJECTION_PX, pixel_pairs_to_camera
+    from ..stereo.triangulation import MAX_REPROJECTION_PX, pixel_pairs_to_camera
 
     cam_rows, pix_rows = camera_or_pixel_rows(table)
     cam = np.full((len(table), 3), np.nan)
@@ -215,40 +191,19 @@ def calibrate_robot_video(
 ) -> dict:
     """Video-based calibration from ``TOOL.csv``; the ``robot_calibration.json`` content."""
     from ..calibrate.robot import calibrate_video
-    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS, read_point_table
+    from ..io.point_table import CAMERA_COLUMNS, PIXEL_COLUMNS
 
     t0 = time.perf_counter()
-    table = read_point_table(tool_csv, required=ROBOT_COLUMNS, optional=CAMERA_COLUMNS + PIXEL_COLUMNS)
-    if len(table) == 0:
-        raise InputDataError("CSV has a header but no rows", path=table.path)
-    robot = _robot_points(table, robot_units)
+    table, robot = _read_rows(tool_csv, CAMERA_COLUMNS + PIXEL_COLUMNS, robot_units)
     cam, reproj = _camera_points(table, calibration, max_reprojection_px)
-    try:
-        cal = calibrate_video(robot, cam, outliers=outliers, path=table.path)
-    except InputDataError as exc:
-        raise _units_hint(exc, robot_units) from None
-    result = cal.to_dict(table.rows, table.labels)
-    result["reprojection_px"] = [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in reproj]
-    result["camera_points_mm"] = cam.tolist()
-    return _finish(result, robot_units, t0)
-
-
-def _finish(result: dict, robot_units: str, t0: float) -> dict:
-    result["robot_units_in"] = robot_units
-    result["seconds"] = time.perf_counter() - t0
-    return result
+    reprojection = [None if not np.isfinite(r[0]) else [float(r[0]), float(r[1])] for r in reproj]
+    solve = partial(calibrate_video, robot, cam, outliers=outliers)
+    return _solved(solve, table, robot_units, t0, reprojection_px=reprojection, camera_points_mm=cam.tolist())
 
 
 def write_robot_calibration(result: dict, output) -> Path:
     """Write the calibration JSON atomically and log its summary line."""
     path = atomic_write_json(output, result)
-    log.info(
-        "%s calibration: %d pairs, rms error %.2f mm (%s frame), outliers %s -> %s",
-        result["method"],
-        result["n_pairs"],
-        result["rms_error_mm"],
-        result["errors_frame"],
-        result["outliers"] or "none",
-        output,
-    )
+    what = [result[k] for k in ("method", "n_pairs", "rms_error_mm", "errors_frame")] + [result["outliers"] or "none"]
+    log.info("%s calibration: %d pairs, rms error %.2f mm (%s frame), outliers %s -> %s", *what, output)
     return path

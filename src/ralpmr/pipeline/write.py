@@ -1,9 +1,4 @@
-"""The capture's write stage: every file of a new capture, laid out by :mod:`ralpmr.pipeline.record`.
-
-:class:`NewCapture` builds the folder under a hidden name while the capture runs, each file
-written and synced in the background as soon as it exists; the folder appears in one rename
-when complete, so a kill at any moment leaves no capture or a complete one.
-"""
+"""The write stage: every file of a new capture (laid out by :mod:`ralpmr.pipeline.record`) and of ``reconstruct``."""
 
 from __future__ import annotations
 
@@ -43,32 +38,45 @@ def reconstruction_json(
     return to_json(summary).encode()
 
 
-def write_reconstruction(
-    out_dir, rec: Reconstruction, left_rgb, extra: dict | None = None, *, write_surface: bool = True
-) -> dict[str, Path]:
-    """``ralpmr reconstruct``'s outputs, written atomically: ``points.ply``, ``surface.glb``, ``reconstruction.json``.
+#: what ``ralpmr reconstruct`` writes into its folder
+RECONSTRUCTION_FILES = ("points.ply", "surface.glb", "reconstruction.json")
 
-    ``surface.glb`` has the capture scene's ``camera`` root (OpenCV left camera mm -> glTF metres)
-    and the textured ``stereo_surface`` below it; *left_rgb* may be the left image's PNG/JPEG
-    bytes.  *extra* is merged into the JSON; ``write_surface=False`` skips ``surface.glb``.
+
+def write_reconstruction(
+    out_dir,
+    rec: Reconstruction,
+    left_rgb,
+    extra: dict | None = None,
+    *,
+    write_surface: bool = True,
+    replace: bool = False,
+) -> dict[str, Path]:
+    """``ralpmr reconstruct``'s folder: ``points.ply``, ``surface.glb``, ``reconstruction.json``.
+
+    The folder is built under a hidden sibling name and renamed into place when complete, so a
+    failure leaves *out_dir* as it was.  An existing *out_dir* raises FileExistsError unless it
+    is empty or *replace* is True.  ``surface.glb`` has the capture scene's ``camera`` root
+    (OpenCV left camera mm -> glTF metres) and the textured ``stereo_surface`` below it;
+    *left_rgb* may be the left image's PNG/JPEG bytes.  *extra* is merged into the JSON.
     """
-    from ..io.atomic import atomic_write_bytes
     from ..scene.builder import SceneBuilder
     from ..scene.rules import T_CAMERA_TO_GLTF
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    paths = {"points": atomic_write_bytes(out / "points.ply", points_ply(rec))}
+    files = {"points.ply": points_ply(rec)}
     if write_surface:
         sb = SceneBuilder({"content": "stereo reconstruction", "frame": "left camera mm under node 'camera'"})
         root = sb.add_node("camera", matrix=T_CAMERA_TO_GLTF)
         if len(rec.faces):
             sb.add_textured_mesh("stereo_surface", rec.points, rec.faces, rec.uv, left_rgb, parent=root)
-        paths["surface"] = atomic_write_bytes(out / "surface.glb", sb.to_glb(max_triangles=None))
-    summary = reconstruction_json(rec, time.perf_counter() - t, extra, surface_glb=write_surface)
-    paths["json"] = atomic_write_bytes(out / "reconstruction.json", summary)
-    return paths
+        files["surface.glb"] = sb.to_glb(max_triangles=None)
+    replace = replace or (out.is_dir() and not any(out.iterdir()))
+    with writing(out), atomic_directory(out, replace=replace) as tmp:
+        write_files(tmp, files)
+        files["reconstruction.json"] = reconstruction_json(rec, time.perf_counter() - t, extra, write_surface)
+        write_files(tmp, {"reconstruction.json": files["reconstruction.json"]})
+    return {key: out / name for key, name in zip(("points", "surface", "json"), RECONSTRUCTION_FILES) if name in files}
 
 
 def report_files(display_name: str, reg: Registration, reconstruction: dict, names: set[str]) -> dict[str, bytes]:
@@ -90,12 +98,11 @@ def revision_files(
 class NewCapture:
     """A new ``captures/<id>/`` folder, built under a hidden name while the capture runs (a ``with`` block).
 
-    :meth:`write_soon` writes and syncs files in the background (in *pool*); :meth:`finish`
-    waits for them and writes the automatic revision, and the block's end renames the folder
-    into view.  Any other way out removes the hidden folder once its writers stopped.  An
-    existing capture is never overwritten: with *explicit_id* that is a CaseError; a timestamp id
-    taken before the block moves on to ``<id>-2``, …, and one taken at the final rename raises
-    FileExistsError (:func:`write_under_next_id` retries).
+    :meth:`write_soon` writes and syncs files in the background (in *pool*), :meth:`finish`
+    writes the automatic revision, and the block's end renames the folder into view (any other
+    way out removes it).  An existing capture is never overwritten: with *explicit_id* that is a
+    CaseError; a timestamp id moves on to ``<id>-2``, …, also when it is taken at the final rename
+    (the same files are then written again under the next free id).
     """
 
     def __init__(self, case: Case, capture_id: str, pool: Executor | None = None, *, explicit_id: bool = True) -> None:
@@ -104,12 +111,13 @@ class NewCapture:
         self._pending: list[Future] = []
         self.files: dict = {}  # everything written at the top of the folder (a retry writes them again)
         self.revision_written: set[str] = set()  # the revision's files written so far
+        self._finish_args: tuple = ()
 
     @property
     def final(self) -> Path:
         return self.case.capture_dir(self.capture_id)
 
-    def _taken(self) -> CaseError:
+    def taken(self) -> CaseError:
         return CaseError(f"capture {self.capture_id} already exists (captures are never overwritten)", path=self.final)
 
     def __enter__(self) -> NewCapture:
@@ -121,7 +129,7 @@ class NewCapture:
                 return self
             except FileExistsError:
                 if self._explicit:
-                    raise self._taken() from None
+                    raise self.taken() from None
                 self.capture_id = f"{base}-{attempt}"
         raise CaseError(f"no free capture id after {ID_TRIES} tries", path=self.final)
 
@@ -132,8 +140,14 @@ class NewCapture:
             return bool(self._stack.__exit__(*exc))
         except FileExistsError:
             if self._explicit:
-                raise self._taken() from None
-            raise
+                raise self.taken() from None
+            if exc[0] is not None:
+                raise
+        with NewCapture(self.case, self.capture_id, explicit_id=False) as retry:  # another capture took the id
+            retry.write_soon(self.files)
+            retry.finish(*self._finish_args)
+        self.capture_id = retry.capture_id
+        return False
 
     def write_soon(self, files: dict, *, revision: bool = False) -> None:
         """Write *files* (``name -> bytes | Path``) of the capture or its revision in the background (or now)."""
@@ -153,6 +167,7 @@ class NewCapture:
 
     def finish(self, revision: dict[str, bytes], then: Callable[[str], dict[str, bytes]]) -> None:
         """The background writes done, the revision: *revision* first, then ``then(capture_id)``."""
+        self._finish_args = (revision, then)
         for fut in self._pending:
             fut.result()
         rest = {name: None if name in self.revision_written else data for name, data in revision.items()}
@@ -160,10 +175,7 @@ class NewCapture:
 
 
 def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
-    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``.
-
-    ``reconstruction.json`` follows when the mesh is made (beside the registration).
-    """
+    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``."""
     return {
         "left" + (left_path.suffix.lower() or ".png"): left_path,
         "right" + (right_path.suffix.lower() or ".png"): right_path,
@@ -172,21 +184,10 @@ def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib)
     }
 
 
-def write_under_next_id(case: Case, taken: NewCapture, revision: dict, then) -> tuple[str, Path]:
-    """Another capture took *taken*'s timestamp id at the rename: the same files under ``<id>-2``, …"""
-    with NewCapture(case, taken.capture_id, explicit_id=False) as new:
-        new.write_soon(taken.files)
-        new.finish(revision, then)
-    return new.capture_id, new.final
-
-
 def finishing_files(
     case: Case, rec: Reconstruction, reg: Registration, revision: dict, timings: dict, t_start: float, served=None
 ):
-    """``then`` for :meth:`NewCapture.finish`: takes ``write``/``total`` when all else is durable.
-
-    Returns ``(then, written)``: ``written[-1]`` is the registration as written.
-    """
+    """``(then, written)``: *then* for :meth:`NewCapture.finish` times ``write``/``total`` and appends to *written*."""
     t_write = time.perf_counter()
     written: list[Registration] = []
 
