@@ -1,10 +1,7 @@
 """The intra-operative capture job: load → reconstruct → understand scene → register → render → write.
 
-:func:`run_capture` is what ``ralpmr capture``, the ``capture`` flow and the warm capture service
-call.  It builds ``CASE/captures/<id>/`` under a hidden name and renames it when complete, never
-over an existing capture.  Independent stages run side by side in threads (OpenCV, numpy, ISA-L
-and file I/O release the GIL), so the stages' own seconds do not add up to
-``timings_s["total"]``; what overlaps what, and what "total" measures: ``docs/benchmarks.md``.
+Independent stages run side by side in threads (OpenCV, numpy and file I/O release the GIL), so
+their own seconds do not add up to ``timings_s["total"]`` (what overlaps what: ``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -18,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..case import Case, open_case
-from ..errors import CaseError, InputDataError
+from ..errors import InputDataError
 from ..io.calibration import StereoCalibration, load_calibration
 from ..io.json import read_json_object
 from ..log import get_logger
@@ -29,7 +26,7 @@ from .record import SURFACE, surface_npz
 from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
-from .write import NewCapture, capture_files, finishing_files, reconstruction_json, write_under_next_id
+from .write import NewCapture, capture_files, finishing_files, reconstruction_json
 
 log = get_logger("capture")
 
@@ -70,34 +67,14 @@ class CaptureInputs:
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def load_stage(left_path, right_path, calib: StereoCalibration, pool: Executor) -> tuple[np.ndarray, np.ndarray]:
-    """Decode the pair, both images at once (OpenCV releases the GIL); sizes checked against the calibration."""
-    from ..io.images import check_image_size, read_image_rgb
-
-    left_f, right_f = pool.submit(read_image_rgb, left_path), pool.submit(read_image_rgb, right_path)
-    left_rgb, right_rgb = left_f.result(), right_f.result()
-    check_image_size(left_rgb, calib, left_path)
-    check_image_size(right_rgb, calib, right_path)
-    return left_rgb, right_rgb
-
-
 def register_capture(
-    preop: Preop,
-    rec: Reconstruction,
-    left_rgb,
-    calib: StereoCalibration,
-    options=None,
-    *,
-    masks=None,
+    preop: Preop, rec: Reconstruction, left_rgb, calib: StereoCalibration, options=None, *, masks=None
 ):
     """Scene understanding + registration of one capture (:func:`ralpmr.register.visible.register_view`).
 
     The left image is segmented unless *masks* are given; masked points stay out of the fit, the
     other pre-op structures are context, and the tumour is the target of the predicted error.
-
-    Returns
-    -------
-    (RegistrationResult, SceneMasks, masked points (K, 3), segmentation seconds)
+    Returns ``(RegistrationResult, SceneMasks, masked points (K, 3), segmentation seconds)``.
     """
     from ..register.visible import register_view
     from ..stereo.segment import segment_scene
@@ -221,12 +198,10 @@ def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | No
 
     extras = {"case_id": inputs.case.case_id, "capture_id": capture_id}
     surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
-    return unposed_scene(inputs.left_rgb.shape[1::-1], preop, inputs.calib, surface, extras)
+    return unposed_scene(preop, inputs.calib, surface, extras)
 
 
-def scene_stage(
-    inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points=None, unposed=None
-) -> bytes:
+def scene_stage(inputs: CaptureInputs, rec: Reconstruction, reg: Registration, capture_id: str, masked_points, unposed):
     """The capture scene (GLB bytes): display meshes where registered, the textured stereo surface.
 
     *unposed* is the scene built while the registration ran (:func:`before_pose`); a failed
@@ -234,8 +209,8 @@ def scene_stage(
     """
     from .render import posed_glb
 
-    if unposed is None or not reg.ok:
-        unposed = _unposed_scene(inputs, rec, inputs.preop if reg.ok else None, capture_id)
+    if not reg.ok:
+        unposed = _unposed_scene(inputs, rec, None, capture_id)
     extras = {"registration_status": reg.status, "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}
     return posed_glb(unposed, reg.T, masked_points, extras)
 
@@ -266,9 +241,7 @@ def _with_history(reg: Registration, source: str) -> Registration:
 def _new_id(case: Case, capture_id: str | None) -> str:
     capture_id = new_capture_id() if capture_id is None else capture_id  # "" is a bad id, not "none given"
     if case.capture_dir(capture_id).exists():  # capture_dir checks the id (one check for every command)
-        raise CaseError(
-            f"capture {capture_id} already exists (captures are never overwritten)", path=case.capture_dir(capture_id)
-        )
+        raise NewCapture(case, capture_id).taken()
     return capture_id
 
 
@@ -317,30 +290,17 @@ def run_capture(
     preop_loader=None,
     served: dict | None = None,
 ) -> CaptureResult:
-    """Reconstruct, register and build the scene for one stereo pair.
+    """Reconstruct, register and build the scene for one stereo pair of the case at *case_path*.
 
     Parameters
     ----------
-    case_path
-        Case folder with ``preop/`` (run ``ralpmr preop`` first).
-    left_path, right_path
-        The stereo pair (any format OpenCV reads).
-    calibration_path
-        Stereo calibration; default the case's ``calibration.json``.
-    capture_id
-        Folder name under ``captures/``; default a UTC timestamp.  An existing id is an error.
-    registration_path
-        A ``registration.json`` (e.g. from ``ralpmr register --landmarks``) whose
-        ``T_mri_to_camera`` is used instead of the automatic registration.
-    progress_callback, source
-        ``callback(stage, fraction_done)`` after each stage (the flow's progress artifact); who
-        asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry.
-    preop_loader
-        ``loader(preop_dir) -> Preop`` (default :func:`ralpmr.preop_cache.load_preop_fast`, the
-        compact bundle); ``ralpmr serve`` passes its in-memory cache.
-    served
-        For a capture run by the server: ``flow_run_id``, ``queue_s``, ``requested_at`` (epoch s);
-        ``registration.json`` and the report carry them and ``round_trip_s`` (request → folder complete).
+    calibration_path : default the case's ``calibration.json``
+    capture_id : folder name under ``captures/``, default a UTC timestamp (an existing one is an error)
+    registration_path : a ``registration.json`` (e.g. from landmarks) used instead of the automatic one
+    progress_callback : ``callback(stage, fraction_done)`` after each stage
+    source : who asked (``"cli"``, ``"flow"``, ``"viewer"``), for the history entry
+    preop_loader : ``loader(preop_dir) -> Preop``, default :func:`ralpmr.preop_cache.load_preop_fast`
+    served : a served capture's ``flow_run_id``, marks and ``requested_at`` (epoch s), for the report
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -361,42 +321,40 @@ def run_capture(
         inputs, rec, masks = _load_and_reconstruct(
             pool, case, calib, (left_path, right_path), preop_loader, reconstruction_params, segment, lap, timings
         )
-        try:
-            with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
-                before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
-                reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
-                lap("register")
-                # written after the registration: beside it, the writes' kernel and cache time slowed it
-                new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
-                rec, reg, revision = _draw(
-                    pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f
-                )
-                for stage in ("scene", "overlay"):  # they ran side by side
-                    steps.next(stage)
-                then, written = finishing_files(case, rec, reg, revision, timings, t_start, served)
-                new.finish(revision, then)
-            folder = new.final
-        except FileExistsError:  # a capture of the same timestamp id landed first
-            capture_id, folder = write_under_next_id(case, new, revision, then)
+        with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
+            before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
+            reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
+            lap("register")
+            # written after the registration: beside it, the writes' kernel and cache time slowed it
+            new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
+            rec, reg, revision = _draw(pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f)
+            for stage in ("scene", "overlay"):  # they ran side by side
+                steps.next(stage)
+            then, written = finishing_files(case, rec, reg, revision, timings, t_start, served)
+            new.finish(revision, then)
         steps.next("write")
     reg = written[-1]
-    return CaptureResult(reg.capture_id or capture_id, folder, reg, rec, reg.timings_s)
+    return CaptureResult(new.capture_id, new.final, reg, rec, reg.timings_s)
 
 
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
     """Load, then reconstruct: ``(inputs, reconstruction, scene masks or None)``.
 
-    The pre-op loads (and, before an automatic registration, :func:`warm_registration` runs)
-    beside the decoding and the reconstruction, and so does the scene understanding; their own
-    seconds are ``timings["preop"]`` and ``["segment"]``.
+    The pair is decoded both images at once (OpenCV releases the GIL) and checked against the
+    calibration.  The pre-op loads (and, before an automatic registration,
+    :func:`warm_registration` runs) beside the decoding and the reconstruction, and so does the
+    scene understanding; their own seconds are ``timings["preop"]`` and ``["segment"]``.
     """
+    from ..io.images import check_image_size, read_image_rgb
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
     from ..stereo.segment import segment_scene
 
     loader = preop_loader or load_preop_fast
     preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
-    left_rgb, right_rgb = load_stage(pair[0], pair[1], calib, pool)
+    left_rgb, right_rgb = (f.result() for f in [pool.submit(read_image_rgb, path) for path in pair])
+    for image, path in zip((left_rgb, right_rgb), pair):
+        check_image_size(image, calib, path)
     lap("load")
     seg_f = pool.submit(_timed, segment_scene, left_rgb) if segment else None
     rec = reconstruct_stereo(left_rgb, right_rgb, calib, params, mesh=False)  # meshed beside the registration

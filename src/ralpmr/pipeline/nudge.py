@@ -1,14 +1,12 @@
-"""The surgeon's correction of a capture: nudge, undo, history — each one new revision.
+"""The surgeon's correction of a capture: nudge and undo, each one new revision.
 
-A nudge recomputes only what depends on the transform: the residuals (the one scorer, on
-the capture's stored points), the scene, the overlay, the histogram and the report.  The
-images, the stereo surface and the points are read from the capture folder, never
-reconstructed.
+Only what depends on the transform is recomputed (residuals, scene, overlay, histogram,
+report); the images, the stereo surface and the points are read from the capture folder.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from ..io.calibration import load_calibration
 from ..transforms import (
     apply_transform,
     make_transform,
+    rigid_transform_from_list,
     rotation_from_euler_deg,
     transform_from_list,
     transform_to_list,
@@ -40,35 +39,11 @@ def _vector3(values, what: str) -> np.ndarray:
     return v
 
 
-def _rigid(T, what: str) -> np.ndarray:
-    """A 4x4 rigid transform (orthonormal rotation within 1e-6), or InputDataError."""
-    try:
-        T = np.asarray(T, dtype=float).reshape(4, 4)
-    except (TypeError, ValueError):
-        raise InputDataError(f"{what} must be a 4x4 matrix") from None
-    R = T[:3, :3]
-    if (
-        not np.all(np.isfinite(T))
-        or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9
-        or np.abs(R.T @ R - np.eye(3)).max() > 1e-6
-        or np.linalg.det(R) < 0
-    ):
-        raise InputDataError(f"{what} is not a rigid transform (rotation not orthonormal, or last row not 0 0 0 1)")
-    return T
-
-
 def _load_preop(case: Case, preop_loader=None) -> Preop:
     """The case's pre-op: from the process's cache (a server's saves re-read nothing) unless given a loader."""
     from ..preop_cache import PREOP_CACHE
 
     return (preop_loader or PREOP_CACHE.get)(case.preop_dir)
-
-
-def _overlay_png(left_future: Future, preop: Preop, T_new: np.ndarray, calib) -> bytes:
-    from ..scene.images import encode_png
-    from .render import overlay_image
-
-    return encode_png(overlay_image(left_future.result(), preop, T_new, calib, "ok", ""))
 
 
 def _nudged(reg: Registration, T_new: np.ndarray, entry: dict, reason: str, summary: dict, case: Case) -> Registration:
@@ -87,17 +62,18 @@ def _new_revision(
 ) -> Registration:
     """Build and swap in the capture's next revision for *T_new* (call under the record's lock)."""
     from ..io.images import read_image_rgb
-    from .render import histogram_png, scene_glb, texture_of
+    from ..scene.images import encode_png
+    from .render import histogram_png, overlay_image, scene_glb, texture_of
 
     left_path = record.left_image()
     calib = load_calibration(record.calibration_path() or case.require_calibration())
     with ThreadPoolExecutor(3, thread_name_prefix="nudge") as pool:
         left_f = pool.submit(read_image_rgb, left_path)
-        overlay_f = pool.submit(_overlay_png, left_f, preop, T_new, calib)
+        overlay_f = pool.submit(lambda: encode_png(overlay_image(left_f.result(), preop, T_new, calib, "ok", "")))
         summary, residuals = score_registration(preop, T_new, record.points())
         hist_f = pool.submit(histogram_png, record.capture_id, residuals)
         reg = _nudged(reg, T_new, entry, reason, summary, case)
-        saved = record.surface()
+        saved, masked_points = record.saved_surface()
         surface = None if saved is None else (*saved, texture_of(left_path, left_f))
         extras = {
             "case_id": case.case_id,
@@ -105,7 +81,7 @@ def _new_revision(
             "time_utc": entry["time_utc"],
             "registration_status": f"ok ({reason})",
         }
-        glb = scene_glb(calib.image_size, preop, T_new, calib, surface, extras, record.masked_points())
+        glb = scene_glb(preop, T_new, calib, surface, extras, masked_points)
         files = revision_files(
             case.display_name, reg, record.reconstruction_summary(), glb, overlay_f.result(), hist_f.result()
         )
@@ -148,22 +124,20 @@ def nudge_capture(
     frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
     file's transform (e.g. from landmarks) replaces the current one first.
 
-    The result is a new revision of the capture, swapped in with one rename; the automatic
-    result stays (``scene_auto.glb``, ``overlay_auto.png``, ``T_mri_to_camera_auto``) and
-    ``history`` gains one entry.  Concurrent nudges of one capture run one after the other.
+    The result is a new revision of the capture (the automatic result stays), one more
+    ``history`` entry; concurrent nudges of one capture run one after the other.
     *preop_loader* (``loader(preop_dir) -> Preop``) lets a server pass its in-memory cache.
-
-    Returns
-    -------
-    Registration
-        The new ``registration.json`` content.
+    Returns the new ``registration.json`` content.
     """
     case = open_case(case_path, need=("preop",))
     record = case.open_capture(capture_id)
     rotate_deg = _vector3(rotate_deg, "rotate_deg")
     translate_mm = _vector3(translate_mm, "translate_mm")
     if T_correction is not None:
-        T_correction = _rigid(T_correction, "T_correction")
+        try:
+            T_correction = rigid_transform_from_list(T_correction, "T_correction")
+        except ValueError as exc:
+            raise InputDataError(str(exc)) from None
     given_T = None if registration_path is None else registration_from_file(Path(registration_path)).T_mri_to_camera
     preop = _load_preop(case, preop_loader)
     with record.lock():
@@ -197,17 +171,8 @@ def revert_capture(
 ) -> Registration:
     """Undo: a *new* history entry (and revision) restoring the transform of history entry *to_entry*.
 
-    Nothing is deleted: the history keeps every entry, and the revert is one more.
-
-    Parameters
-    ----------
-    to_entry
-        Index into :func:`capture_history` (0 is the automatic result).
-
-    Returns
-    -------
-    Registration
-        The new ``registration.json`` content.
+    *to_entry* indexes the registration's ``history`` (0 is the automatic result); nothing is
+    deleted.  Returns the new ``registration.json`` content.
     """
     case = open_case(case_path, need=("preop",))
     record = case.open_capture(capture_id)
@@ -227,13 +192,3 @@ def revert_capture(
         T_new = transform_from_list(T_old, "T_mri_to_camera")
         entry = history_entry("revert", T_new, user=user, source=source, reverted_to_entry=int(to_entry))
         return _new_revision(case, record, preop, reg, T_new, entry, f"reverted to history entry {int(to_entry)}")
-
-
-def capture_history(case_path, capture_id: str) -> list[dict]:
-    """The capture's history entries, oldest first.
-
-    Each has ``time_utc``, ``user``, ``action`` (``automatic``, ``landmarks``, ``nudge`` or
-    ``revert``), ``source`` and ``T_mri_to_camera``.
-    """
-    case = open_case(case_path)
-    return [{"source": "cli", **e} for e in case.open_capture(capture_id).history()]

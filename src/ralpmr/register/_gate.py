@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 
 def confidence_stage(
-    T_best, prob: Problem, wide, structures, target_mri, contact_points, opts: RegistrationOptions
+    T_best, prob: Problem, wide, structures, target_mri, contact_points, opts: RegistrationOptions, contour=None
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
@@ -42,6 +42,7 @@ def confidence_stage(
         contact_points=contact_points,
         params=co.params,
         index=index,
+        contour=contour,
     )
     hops: list[dict] = []
     prediction: dict = {}

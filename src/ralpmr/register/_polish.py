@@ -13,8 +13,12 @@ from .options import PolishOptions
 MAX_STEP_DEG = 2.0
 
 
-def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float):
-    """Tukey point-to-plane steps at kernel *k* until under *tol* (° and mm): pose, iterations, last residuals."""
+def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float, contour=None):
+    """Tukey point-to-plane steps at kernel *k* until under *tol* (° and mm): pose, iterations, last residuals.
+
+    With a :class:`~._contour.ContourTerm`, its rows join each step's (an edge weighing ``contour.weight``
+    mean data weights); the residuals returned are the surface's.
+    """
     r = None
     used = 0
     for _ in range(iterations):
@@ -27,6 +31,11 @@ def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float):
         w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break
+        rows = None if contour is None else contour.rows(T, m, nrm)
+        if rows is not None:
+            y_c, g_c, r_c, w_c = rows
+            w_c = w_c * (contour.weight * float(np.mean(dw[ok])))
+            yj, nj, r, w = (np.concatenate(a) for a in ((yj, y_c), (nj, g_c), (r, r_c), (w, w_c)))
         c, x, _ = point_to_plane_step(yj, nj, r, w, MAX_STEP_DEG)
         shift = np.linalg.norm(x[3:])
         if shift > 0.5 * k:
@@ -48,6 +57,7 @@ def refine_point_to_plane(
     adaptive_min_mm: float | None = None,
     info: dict | None = None,
     index: ModelIndex | None = None,
+    contour=None,
 ) -> np.ndarray:
     """Robust point-to-plane Gauss–Newton refinement of a rigid ``T_mri_to_camera``.
 
@@ -55,7 +65,8 @@ def refine_point_to_plane(
     weighted by *data_weights* and Tukey's biweight, the kernel annealed through *thresholds_mm*.  Steps turn about
     the weighted centre, capped at ``MAX_STEP_DEG`` and half the kernel.  With *adaptive_min_mm*, a last kernel at
     three robust SDs of the residuals (not below it) when tighter.  *info* receives the kernels and iterations;
-    *index* is a prebuilt :class:`~._cloud.ModelIndex`.  The input pose comes back when too few points pair.
+    *index* is a prebuilt :class:`~._cloud.ModelIndex`; *contour* a :class:`~._contour.ContourTerm` whose rows join
+    the steps.  The input pose comes back when too few points pair.
     """
     T = np.asarray(T, dtype=float).copy()
     m, nrm, d = (np.asarray(a, dtype=float) for a in (model_points, model_normals, data_points))
@@ -75,7 +86,7 @@ def refine_point_to_plane(
         stage += 1
         # the wider kernels only bring the pose into the last one's reach
         tol = 0.02 if stage >= len(schedule) else 0.1
-        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, tol)
+        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, tol, contour)
         used.append(n_iter)
         r = r if r_k is None else r_k
         if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
@@ -98,12 +109,14 @@ def gated_polish(
     fuzzy_cost,
     reference_cost: float,
     centre_mri: np.ndarray,
+    contour=None,
 ) -> tuple[np.ndarray, dict]:
     """:func:`refine_point_to_plane` from *T_from* (at its scale) to a ``(normals, ScaledIndex)`` *surface*.
 
     *limits* are the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along
     the roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
-    ``po.max_cost_increase`` above *reference_cost*, is rejected.  Returns the pose and the polish's figures.
+    ``po.max_cost_increase`` above *reference_cost*, is rejected.  *contour*: as for :func:`refine_point_to_plane`.
+    Returns the pose and the polish's figures.
     """
     thresholds_mm, max_change_deg, max_change_mm = limits
     normals, index = surface
@@ -123,6 +136,7 @@ def gated_polish(
         adaptive_min_mm=po.adaptive_min_mm,
         info=info,
         index=tree,
+        contour=contour,
     )
     T_ref = rigid_ref @ S
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])

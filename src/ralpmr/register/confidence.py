@@ -86,10 +86,12 @@ def deformation_bias(
     target_mri,
     contact_points,
     params: ConfidenceParams | None = None,
+    extra_information: np.ndarray | None = None,
 ) -> dict:
     """Worst-case pose bias from a retraction bump centred on each contact or ``retraction_radius_mm`` from it.
 
-    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations at *T*; returns the largest ``rotation_deg`` and ``target_mm``
+    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations at *T*, *extra_information* (6×6 about the same centre, in the
+    surface's units: the occluding contour's) joining ``H``; returns the largest ``rotation_deg`` and ``target_mm``
     (0 without contacts or data near them) and ``n_centres``.
     """
     p = params or ConfidenceParams()
@@ -102,6 +104,8 @@ def deformation_bias(
         return out
     JW = J * w[:, None]
     H = JW.T @ J
+    if extra_information is not None:
+        H = H + extra_information
     H += 1e-9 * np.trace(H) * np.eye(6)
     # centres on the contacts and on six points of the radius about each (a centre kept out of
     # the fit biases it through the bump's tails only)
@@ -125,6 +129,20 @@ def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
     # Independent measurement noise averages over every pair; the model's own error (and the
     # deformation) is correlated over correlation_mm, so it averages over N_eff patches only.
     return s, n_eff, s**2 + p.model_error_mm**2 * (len(r) / n_eff)
+
+
+def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: float, p: ConfidenceParams):
+    """The occluding contour's information about the pose (6×6 about *c*, in the units of the surface
+    residuals *r_surface*) and its figures; None and {} without a contour."""
+    rows = None if contour is None else contour.rows(T, m, nrm)
+    if rows is None:
+        return None, ({} if contour is None else {"contour_pairs": 0})
+    surface_variance = _residual_variance(r_surface, data_spacing_mm, p)[2]
+    y, g, r, w = rows
+    variance = contour.variance(r[w > 0], p.model_error_mm, p.correlation_mm)
+    J = plane_jacobian(y, c, g)
+    H = (J * w[:, None]).T @ J * (surface_variance / variance)
+    return H, {"contour_pairs": int(np.count_nonzero(w)), "contour_residual_scale_mm": robust_sd(r[w > 0])}
 
 
 def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
@@ -190,6 +208,7 @@ def predict_registration_error(
     params: ConfidenceParams | None = None,
     previous_probes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     index: ModelIndex | None = None,
+    contour=None,
 ) -> dict:
     """Predicted error at *target_mri* (LPS mm) of the final pose *T* (see the module docstring).
 
@@ -200,16 +219,17 @@ def predict_registration_error(
         outward unit normals; the data the final fit used (camera mm, voxel means of *data_spacing_mm*).
     probe, contact_points
         Run the ambiguity restarts; ``(K, 3)`` camera mm, the tissue under the jaws, or None (no instruments).
-    params, previous_probes, index
+    params, previous_probes, index, contour
         :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction within
-        ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`.
+        ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`; a
+        :class:`~._contour.ContourTerm` whose information joins ``H`` (None: the surface alone).
 
     Returns
     -------
     dict
         ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts (``covariance_*``,
         ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``, ``probes``,
-        ``best_probe``: the lowest-cost restart).
+        ``best_probe``: the lowest-cost restart; ``contour_*`` with a contour).
     """
     p = params or ConfidenceParams()
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
@@ -220,15 +240,18 @@ def predict_registration_error(
     if H is None:
         why, inf = "too few data points near the registered surface", float("inf")
         return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
+    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, r, data_spacing_mm, p)
+    H = H if H_contour is None else H + H_contour
+    out.update(contour_info)
     cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
         amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
-            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes
+            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes, contour
         )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
-        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p)
+        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p, H_contour)
     # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))

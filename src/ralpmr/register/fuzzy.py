@@ -157,11 +157,11 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo):
 
 
 def polish_stage(
-    fit: FuzzyFit, prob: Problem, wide, wide_w, prostate, structures, opts: RegistrationOptions
+    fit: FuzzyFit, prob: Problem, wide, wide_w, prostate, structures, opts: RegistrationOptions, contour=None
 ) -> np.ndarray:
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
 
-    *prostate*, *structures*: :func:`fit_structures`.
+    *prostate*, *structures*: :func:`fit_structures`; *contour*: a :class:`~._contour.ContourTerm` or None.
     """
     po, co = opts.polish, opts.context
 
@@ -175,7 +175,7 @@ def polish_stage(
     T_best, centre = fit.T, prob.m.mean(axis=0)
     for key, (surface, limits) in stages.items():
         T_best, fit.diagnostics[key] = gated_polish(
-            T_best, surface, wide, wide_w, limits, po, fuzzy_cost, fit.cost, centre
+            T_best, surface, wide, wide_w, limits, po, fuzzy_cost, fit.cost, centre, contour
         )
     return T_best
 
@@ -197,6 +197,7 @@ def register_surface(
     target_mri: np.ndarray | None = None,
     contact_points: np.ndarray | None = None,
     memo: ModelMemo | None = None,
+    contour=None,
 ) -> RegistrationResult:
     """Register a pre-op surface (model) to stereo points (data) without landmarks.
 
@@ -215,9 +216,10 @@ def register_surface(
         :class:`~.options.RegistrationOptions`; the reconstruction's quality flags (any fails the result).
     context_points, context_normals
         Other pre-op structures (LPS mm), moved rigidly with the prostate in the last refinement and the prediction.
-    target_mri, contact_points, memo
+    target_mri, contact_points, memo, contour
         The point whose error is predicted (default: the model centroid); ``(K, 3)`` camera mm, the tissue under
-        the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`.
+        the instrument tips (None: no instruments); the pre-op's :class:`~._prepare.ModelMemo`; a
+        :class:`~._contour.ContourTerm` joining the polish, the restarts and the covariance (or None).
 
     Returns
     -------
@@ -237,15 +239,17 @@ def register_surface(
     fit = coarse_to_fine(prob, first_level, choose_starts(base, first_level, prob, opts), opts, similarity)
     lap("fuzzy_levels")
     # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
-    wide = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
+    wide, wide_w = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
-    T_best = polish_stage(fit, prob, wide[0], wide[1], prostate, structures, opts) if opts.polish.enabled else fit.T
+    T_best = (
+        polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour) if opts.polish.enabled else fit.T
+    )
     lap("polish")
     prediction = None
     if opts.confidence.enabled:
-        T_best, prediction = confidence_stage(T_best, prob, wide[0], structures, target_mri, contact_points, opts)
+        T_best, prediction = confidence_stage(T_best, prob, wide, structures, target_mri, contact_points, opts, contour)
         lap("confidence")
-    nonrigid = _nonrigid_stage(T_best, prob, wide[0], wide[1], prostate[1].points, prostate[0], opts, similarity)
+    nonrigid = _nonrigid_stage(T_best, prob, wide, wide_w, prostate[1].points, prostate[0], opts, similarity)
     if nonrigid is not None:
         fit.diagnostics["nonrigid"] = nonrigid.summary(prob.m)
         lap("nonrigid")

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex, surface_residuals
+from ._contour import ContourTerm, depth_edges
 from ._prepare import ModelMemo
 from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, warm_memo
 from .result import INLIER_THRESHOLD_MM, RegistrationResult, failed_result
@@ -38,6 +39,11 @@ class ViewOptions:
     jaw_mm: float = 12.0  # distal length of an instrument that may hold tissue
     max_refit_change_deg: float = 5.0  # largest turn between the fit to all the tissue and the local one
     first_fit_hops: int = 1  # basin hops of that first fit (hops_only: its pose only starts the local fit)
+    # the occluding contour (._contour) in both fits of a view whose instruments touch the tissue, their restarts
+    # and the reported covariance; what an edge weighs (2 mm data voxels); the smallest depth step (mm)
+    contour: bool = True
+    contour_weight: float = 0.3
+    contour_min_step_mm: float = 4.0
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -172,11 +178,23 @@ def _not_visible(tissue_fraction: float) -> RegistrationResult:
     )
 
 
-def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, **fixed):
+def _contour_terms(pts, px, tissue, keep, step_px, K, vo: ViewOptions):
+    """The occluding contours (``vo.contour``) of all the tissue and of the fitted tissue, against any tissue behind
+    them (``(None, None)`` without)."""
+    if not vo.contour:
+        return None, None
+    edges = depth_edges(pts, px, step_px, tissue, tissue, K, min_step_mm=vo.contour_min_step_mm)
+    return ContourTerm(edges, weight=vo.contour_weight), ContourTerm(edges.near(keep), weight=vo.contour_weight)
+
+
+def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contours, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
     The global search needs all the tissue, the local fit and the prediction only what is not deformed; a pose that
-    turns by more than ``vo.max_refit_change_deg`` between them fails.
+    turns by more than ``vo.max_refit_change_deg`` between them fails.  *contours*: the
+    :class:`~._contour.ContourTerm` of all the tissue and of the *keep* points (or None), used in the two fits
+    only: where the surface alone pins the pose (the clean views: the demo 0.68° / 0.14 mm without, 0.55° /
+    0.17 mm with it) it buys no accuracy at the tumour and would cost #13's time.
     """
     fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
     if not (tissue & ~keep).any():
@@ -185,13 +203,16 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     # the deformation terms under the instruments (a prediction's, never a pose's) are left out.
     hops = min(vo.first_fit_hops, opts.confidence.basin_hops)
     pose_only = replace(opts, confidence=replace(opts.confidence, basin_hops=hops, hops_only=True))
-    first = fit(pts[tissue], data_pixels=px[tissue], options=pose_only, contact_points=None)
+    first = fit(pts[tissue], data_pixels=px[tissue], options=pose_only, contact_points=None, contour=contours[0])
     if not np.isfinite(first.T_mri_to_camera).all():
         return first
     # local: the finest level only, and no basin hops (a hop would be a global search again)
     finest = replace(opts.schedule, levels=tuple(opts.schedule.levels[-1:]))
     local = replace(opts, schedule=finest, confidence=replace(opts.confidence, basin_hops=0))
-    result = fit(pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts)
+    result = fit(
+        pts[keep], data_pixels=px[keep], T_init=first.T_mri_to_camera, options=local, contact_points=contacts,
+        contour=contours[1],
+    )  # fmt: skip
     change = rotation_angle_deg(result.T_mri_to_camera[:3, :3], first.T_mri_to_camera[:3, :3])
     result.extras["deformed_refit"] = {"change_deg": change, "first_status": first.status, "first_reason": first.reason}
     if change > vo.max_refit_change_deg:
@@ -270,7 +291,8 @@ def register_view(
     )
     opts = _with_context_limits(options, vo)
     found = contacts if instrument is not None else None
-    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, **fixed)
+    contours = _contour_terms(pts, px, tissue, keep, float(np.sqrt(area)), K, vo) if deformed.any() else (None, None)
+    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, contours, **fixed)
     share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
     info["prostate_fraction"] = share
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}

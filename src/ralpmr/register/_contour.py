@@ -1,0 +1,279 @@
+"""The occluding contour: the registered structures' silhouette must lie on the view's depth steps.
+
+Where a structure stands in front of the tissue behind it (the gland against the tissue bed, the
+bladder or a vesicle against the fat beneath), the stereo reconstruction jumps in depth.  The
+surface fit barely sees these steps — the points next to them are few and the cleanup drops the
+steep rim — but their image position pins the slide and roll a partial front view leaves loose
+(``docs/registration.md``, "The occluding contour").  :func:`depth_edges` finds the near side of every
+step on the reconstruction grid; :class:`ContourTerm` pairs each with the nearest rim point of the
+posed model (normal across the line of sight, facing the step, at the step's depth) and gives
+point-to-line residuals in mm at that depth, in the form the point-to-plane steps take
+(``plane_jacobian(y, c, g)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ._step import robust_sd, tukey_weights
+
+#: The eight grid directions searched for the far side of a step.
+_DIRECTIONS = ((0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
+
+
+@dataclass(frozen=True)
+class ContourEdges:
+    """The near side of the depth steps of a view.
+
+    Attributes
+    ----------
+    silhouette_px
+        ``(E, 2)`` where the silhouette is taken (pinhole projection, K without distortion): the
+        middle between the near-side point and the far side's first point (the reconstruction
+        leaves a band unmatched at a step).
+    outward
+        ``(E, 2)`` unit image directions from the near side to the far side.
+    depth_mm
+        ``(E,)`` depth of the near side.
+    spacing_mm
+        The samples' spacing along the outline (the grid step at the median depth).
+    K
+        The left camera matrix.
+    rows
+        ``(E,)`` the near-side points' rows in the reconstruction.
+    """
+
+    silhouette_px: np.ndarray
+    outward: np.ndarray
+    depth_mm: np.ndarray
+    spacing_mm: float
+    K: np.ndarray
+    rows: np.ndarray
+
+    def near(self, mask: np.ndarray) -> ContourEdges:
+        """The edges whose near-side point is in *mask* ``(N,)`` (the same as finding them with ``near=mask``)."""
+        k = np.asarray(mask, bool)[self.rows]
+        return ContourEdges(
+            self.silhouette_px[k], self.outward[k], self.depth_mm[k], self.spacing_mm, self.K, self.rows[k]
+        )
+
+
+def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return X[:, :2] / X[:, 2:3] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])
+
+
+def _first_along(cell: np.ndarray, start: np.ndarray, dx: int, dy: int, k_from, reach: int):
+    """The first grid point from each *start* cell along ``(dx, dy)``, from *k_from* cells on, within
+    *reach* cells: its row (−1: none) and its distance in cells."""
+    height, width = cell.shape
+    k_from = np.broadcast_to(np.asarray(k_from), len(start))
+    found, at = -np.ones(len(start), int), np.zeros(len(start), int)
+    for step in range(reach):
+        k = k_from + step
+        gx, gy = start[:, 0] + k * dx, start[:, 1] + k * dy
+        inside = (gx >= 0) & (gx < width) & (gy >= 0) & (gy < height)
+        j = np.full(len(start), -1)
+        j[inside] = cell[gy[inside], gx[inside]]
+        fill = (found < 0) & (j >= 0)
+        found[fill], at[fill] = j[fill], k[fill]
+    return found, at
+
+
+def depth_edges(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    step_px: float,
+    near: np.ndarray,
+    far: np.ndarray,
+    K: np.ndarray,
+    *,
+    min_step_mm: float = 4.0,
+    reach_cells: int = 8,
+) -> ContourEdges:
+    """The grid points on the near side of a depth step of more than *min_step_mm*.
+
+    Parameters
+    ----------
+    points, pixels, step_px
+        The reconstruction (left camera mm), its left-image pixels and their grid spacing.
+    near, far
+        ``(N,)`` which points may be the near side (the fitted tissue) and the far side (any tissue).
+    K
+        Left camera matrix.
+    min_step_mm, reach_cells
+        The smallest depth step, and how many grid cells away (along 8 directions) the far side
+        may be found past the unmatched band.
+    """
+    pts = np.asarray(points, float).reshape(-1, 3)
+    Km = np.asarray(K, float)
+    empty = ContourEdges(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), 1.0, Km, np.zeros(0, int))
+    if len(pts) < 4 or not step_px:
+        return empty
+    g = np.round(np.asarray(pixels, float).reshape(-1, 2) / step_px).astype(int)
+    g -= g.min(axis=0)
+    width, height = g.max(axis=0) + 1
+    cell = -np.ones((height, width), int)  # the row of the point in each grid cell
+    cell[g[:, 1], g[:, 0]] = np.arange(len(pts))
+    uv = _project(pts, Km)
+    direction, offset, count = np.zeros((len(pts), 2)), np.zeros((len(pts), 2)), np.zeros(len(pts))
+    z = pts[:, 2]
+    # only points with something deeper by the step within reach can be a near side
+    depth = np.full((height, width), -np.inf)
+    depth[g[:, 1], g[:, 0]] = z
+    deepest = ndimage.maximum_filter(depth, size=2 * reach_cells + 1, mode="constant", cval=-np.inf)
+    near_rows = np.flatnonzero(np.asarray(near, bool) & (deepest[g[:, 1], g[:, 0]] - z > min_step_mm))
+    far = np.asarray(far, bool)
+    for dx, dy in _DIRECTIONS:
+        j, k = _first_along(cell, g[near_rows], dx, dy, 1, reach_cells)
+        # a step, confirmed on both sides: the point past the far one is as deep, the one behind the
+        # near one as near (an isolated outlier makes neither side)
+        j2, _ = _first_along(cell, g[near_rows], dx, dy, k + 1, reach_cells)
+        back, _ = _first_along(cell, g[near_rows], -dx, -dy, 1, reach_cells)
+        ok = (j >= 0) & (j2 >= 0) & (back >= 0)
+        i, j, j2, back = near_rows[ok], j[ok], j2[ok], back[ok]
+        step = far[j] & (z[j] - z[i] > min_step_mm) & (z[j2] - z[i] > min_step_mm)
+        step &= np.abs(z[back] - z[i]) < min_step_mm
+        i, j = i[step], j[step]
+        d = uv[j] - uv[i]
+        length = np.linalg.norm(d, axis=1)
+        direction[i] += d / length[:, None]
+        offset[i] += d
+        count[i] += 1
+    e = np.flatnonzero(count > 0)
+    summed = np.linalg.norm(direction[e], axis=1)
+    e, summed = e[summed > 0.3 * count[e]], summed[summed > 0.3 * count[e]]  # steps that agree on a side
+    if not len(e):
+        return empty
+    spacing = float(step_px * np.median(pts[e, 2]) / Km[0, 0])
+    outward = direction[e] / summed[:, None]
+    # the band's width across the outline: the mean offset to the far side, along the outward normal
+    across = np.einsum("ij,ij->i", offset[e], outward) / count[e]
+    silhouette = uv[e] + outward * (0.5 * across)[:, None]
+    return ContourEdges(silhouette, outward, pts[e, 2], spacing, Km, e)
+
+
+@dataclass(frozen=True)
+class ContourTerm:
+    """The occluding-contour residuals of a view (:func:`depth_edges`).
+
+    Attributes
+    ----------
+    edges
+        The view's depth steps.
+    weight
+        What one edge sample weighs in a fit, in 2 mm data voxels (the fits multiply it by their
+        mean data weight).
+    kernel_mm, radius_mm, max_depth_gap_mm, rim_cos
+        Tukey width of the residuals; how far (at the step's depth) a rim point may be from its
+        step; the largest depth difference between them; the rim: ``|cos(normal, line of sight)|``
+        under this.
+    """
+
+    edges: ContourEdges
+    weight: float = 0.3
+    kernel_mm: float = 2.0
+    radius_mm: float = 3.0
+    max_depth_gap_mm: float = 6.0
+    rim_cos: float = 0.2
+    min_pairs: int = 5
+    _models: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def _model_terms(self, model_points: np.ndarray, model_normals: np.ndarray):
+        """The model with ``n · m`` and ``|m|²``, once per model array (a fit passes the same arrays every step)."""
+        entry = self._models.get(id(model_points))
+        if entry is None or entry[0] is not model_points or entry[1] is not model_normals:
+            m, n = model_points, model_normals
+            entry = (m, n, np.einsum("ij,ij->i", n, m), np.einsum("ij,ij->i", m, m))
+            self._models[id(model_points)] = entry
+        return entry
+
+    def _rims(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The rims of the model at each pose of *Ts* (K, 4, 4): pose index, camera points, outward
+        image normals, pixels.
+
+        The rim is found in the model frame (the camera centre brought there), so only its
+        points are transformed.
+        """
+        R, t = Ts[:, :3, :3], Ts[:, :3, 3]
+        centres = -np.einsum("kji,kj->ki", R, t)  # the camera centres in the model frame
+        m, nrm, n_dot_m, m_sq = self._model_terms(model_points, model_normals)
+        cos_len = n_dot_m[:, None] - nrm @ centres.T  # n · (m − centre), (N, K)
+        ray_sq = m_sq[:, None] - 2.0 * (m @ centres.T) + np.einsum("ki,ki->k", centres, centres)
+        point, pose = np.nonzero(cos_len * cos_len < (self.rim_cos**2) * ray_sq)
+        X = np.einsum("nij,nj->ni", R[pose], m[point]) + t[pose]
+        N = np.einsum("nij,nj->ni", R[pose], nrm[point])
+        x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+        image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
+        length = np.linalg.norm(image_n, axis=1)
+        ok = (length > 1e-9) & (X[:, 2] > 0)
+        return pose[ok], X[ok], image_n[ok] / length[ok, None], _project(X[ok], self.edges.K)
+
+    def evaluate_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
+        """:meth:`evaluate` at each pose of *Ts* (K, 4, 4), from one tree and one query for all of them."""
+        Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
+        e = self.edges
+        n_edges = len(e.silhouette_px)
+        out: list = [(np.ones(n_edges), None) for _ in Ts]
+        if n_edges < self.min_pairs:
+            return out
+        pose, X, nu, u = self._rims(Ts, model_points, model_normals)
+        if len(X) < self.min_pairs:
+            return out
+        f = float(e.K[0, 0])
+        # each pose's rim in its own plane of one tree: the poses' planes lie far beyond any bound
+        apart = 1e3 * (1.0 + float(np.abs(u).max()) + float(np.abs(e.silhouette_px).max()))
+        tree = cKDTree(np.column_stack([u, apart * pose]), balanced_tree=False, compact_nodes=False)
+        bounds = np.array(
+            [self.radius_mm * f / np.median(X[pose == k, 2]) if (pose == k).any() else 0.0 for k in range(len(Ts))]
+        )
+        targets = np.column_stack(
+            [np.tile(e.silhouette_px, (len(Ts), 1)), apart * np.repeat(np.arange(len(Ts)), n_edges)]
+        )
+        dist, j = tree.query(targets, k=4, distance_upper_bound=float(bounds.max()))
+        found = dist < np.repeat(bounds, n_edges)[:, None]
+        j = np.where(found, j, 0)
+        outward, depth = np.tile(e.outward, (len(Ts), 1)), np.tile(e.depth_mm, len(Ts))
+        good = found & (np.einsum("ekd,ed->ek", nu[j], outward) > 0.5)
+        good &= np.abs(X[j, 2] - depth[:, None]) < self.max_depth_gap_mm
+        hit = np.flatnonzero(good.any(axis=1))
+        i = j[hit, good[hit].argmax(axis=1)]  # the nearest that faces the step at its depth
+        r = np.einsum("ij,ij->i", nu[i], targets[hit, :2] - u[i]) * X[i, 2] / f
+        y, n2 = X[i], nu[i]
+        # d(image offset · normal) in mm at the rim's depth, per camera-frame displacement of y
+        g = np.column_stack([n2[:, 0], n2[:, 1], -(y[:, 0] * n2[:, 0] + y[:, 1] * n2[:, 1]) / y[:, 2]])
+        w = tukey_weights(r, self.kernel_mm)
+        loss = 1.0 - (1.0 - np.minimum((r / self.kernel_mm) ** 2, 1.0)) ** 3
+        k_of, edge_of = np.divmod(hit, n_edges)
+        for k in np.unique(k_of):
+            sel = k_of == k
+            out[k][0][edge_of[sel]] = loss[sel]
+            if sel.sum() >= self.min_pairs:
+                out[k] = (out[k][0], (y[sel], g[sel], r[sel], w[sel]))
+        return out
+
+    def evaluate(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The edges' Tukey losses ``(E,)`` (0–1, 1 where no rim point meets an edge) and :meth:`rows`' rows
+        (None with fewer than ``min_pairs`` pairs): each edge paired with the nearest rim point of
+        the posed model within ``radius_mm`` that faces its step at its depth."""
+        return self.evaluate_many(np.asarray(T, float)[None], model_points, model_normals)[0]
+
+    def rows(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """Paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights.
+
+        ``r − plane_jacobian(y, c, g) @ x`` is the residual after the step *x* (rotation about
+        *c*, translation), as for the point-to-plane rows.  None with fewer than ``min_pairs``.
+        """
+        return self.evaluate(T, model_points, model_normals)[1]
+
+    def variance(self, r: np.ndarray, model_error_mm: float, correlation_mm: float) -> float:
+        """Variance per residual for the pose covariance: the residuals' robust scale, plus the
+        model's own error, correlated along the outline over *correlation_mm* (so it averages
+        over ``length / correlation_mm`` samples only)."""
+        return robust_sd(r) ** 2 + model_error_mm**2 * max(1.0, correlation_mm / self.edges.spacing_mm)
+
+
+__all__ = ["ContourEdges", "ContourTerm", "depth_edges"]
