@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -91,7 +93,9 @@ def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE="false")
     cmd = [sys.executable, "-m", "ralpmr", "reprocess", str(case), "--workers", "2", "-v"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    log = tmp_path / "reprocess.log"
+    with open(log, "wb") as fh:  # a file, not a pipe: -v output must never block the command
+        proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
     started: dict[int, str] = {}
     try:
         while proc.poll() is None:
@@ -99,8 +103,8 @@ def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind
             time.sleep(0.1)
     finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, 9)
-    out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
+            os.killpg(proc.pid, signal.SIGKILL)
+    out = log.read_text(errors="replace")
     assert proc.returncode == 0, out[-3000:]
     assert re.search(r"^demo/first -> first\.re-\S+: ok ", out, re.M), out[-3000:]
     servers = [c for c in started.values() if "prefect server start" in c or "uvicorn" in c]
@@ -123,3 +127,40 @@ def test_a_worker_count_below_one_is_a_usage_error(workers, tmp_path, capsys):
         main(["reprocess", str(tmp_path), "--workers", workers])
     assert exc.value.code == 2
     assert "--workers: expected a whole number of at least 1" in capsys.readouterr().err
+
+
+def _is_server(cmd: str) -> bool:
+    return "prefect server start" in cmd or "uvicorn" in cmd
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes through /proc")
+def test_a_killed_reprocess_leaves_no_server_or_worker_behind(viewer_cases, tmp_path):
+    """SIGKILL once its server and workers run: nothing may be left (Prefect's own temporary server was)."""
+    case = tmp_path / "demo"
+    shutil.copytree(viewer_cases / "demo", case, symlinks=True)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    # Prefect's temporary server allowed here: whichever server a reprocess runs must die with it
+    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE="true")
+    cmd = [sys.executable, "-m", "ralpmr", "reprocess", str(case), "--workers", "2"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    started: dict[int, str] = {}
+    deadline = time.monotonic() + 120
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            _children(proc.pid, started)
+            if any(map(_is_server, started.values())) and any("spawn_main" in c for c in started.values()):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "reprocess ended before its server and workers were seen"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while any(_alive(p) for p in started) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert [started[p] for p in started if _alive(p)] == []
+    finally:
+        for pid in started:  # whatever a failed run left: its own process groups (the server's is its own)
+            if _alive(pid):
+                with contextlib.suppress(OSError):
+                    os.killpg(os.getpgid(pid), signal.SIGKILL)
