@@ -452,3 +452,23 @@ def test_hops_only_confidence_keeps_the_pose_and_predicts_nothing(problem, monke
     monkeypatch.setattr(gate_module, "predict_registration_error", lambda *a, **k: calls.append(1) or real(*a, **k))
     _register(P, T0, replace(FAST, confidence=replace(strict, hops_only=True, basin_hops=0)))
     assert calls == []  # no hop allowed: nothing could move the pose
+
+
+def test_inlier_gate_counts_the_tissue_the_fitted_context_explains():
+    """Most of the data is tissue bed: against the prostate alone few points are inliers; given the bed as a context
+    structure, the gate counts the tissue it explains, and only the gate's figure changes."""
+    P = _problem(2, outlier_fraction=0.0)
+    bed = ~P["on_gland"] & ~P["is_outlier"]
+    assert bed.mean() > 0.3
+    bed_mri = apply_transform(np.linalg.inv(P["T_true"]), P["data_points"][bed])
+    alone = _register(P, P["T_true"])
+    assert "inlier_fraction_with_context" not in alone.extras
+    with_bed = _register(P, P["T_true"], context_points=bed_mri)
+    counted = with_bed.extras["inlier_fraction_with_context"]
+    assert counted > with_bed.inlier_fraction + 0.2, (counted, with_bed.inlier_fraction)
+    assert abs(with_bed.inlier_fraction - alone.inlier_fraction) < 0.05  # the reported figure: the prostate's
+    # a limit between the two figures fails the prostate alone and passes the prostate + the fitted bed
+    limit = 0.5 * (counted + with_bed.inlier_fraction)
+    strict = RegistrationOptions(schedule=FAST.schedule, acceptance=AcceptanceOptions(min_inlier_fraction=limit))
+    assert "inlier fraction" in _register(P, P["T_true"], strict).reason
+    assert "inlier fraction" not in _register(P, P["T_true"], strict, context_points=bed_mri).reason

@@ -84,6 +84,9 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
         coverage = float(np.mean(dist_cov < opts.inlier_threshold_mm))
     else:
         coverage = 0.0
+    extras = {**fit.diagnostics, "final_cost": float(fit.cost), "n_visible_model": int(vis.sum())}
+    if prob.cp is not None:
+        extras["inlier_fraction_with_context"] = _inlier_fraction_with_context(T_best, prob, d_eval, opts)
     return RegistrationResult(
         status="ok",
         reason="",
@@ -96,9 +99,22 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
         converged=fit.converged,
         n_data_used=prob.n_used,
         n_dropped_nan=prob.n_nan,
-        extras={**fit.diagnostics, "final_cost": float(fit.cost), "n_visible_model": int(vis.sum())},
+        extras=extras,
         nonrigid=nonrigid,
     )
+
+
+def _inlier_fraction_with_context(T_best, prob: Problem, d_eval: np.ndarray, opts: RegistrationOptions) -> float:
+    """Share of *d_eval* within the inlier threshold of the prostate or of a context structure at *T_best*.
+
+    The structures were fitted with the gland (the context stage): the tissue they explain is explained by the
+    model, not an outlier of it.  ``inlier_fraction`` (the prostate alone) stays the figure every registration
+    reports (:func:`~.result.residual_summary`).
+    """
+    m = np.concatenate([prob.m, prob.cp])
+    n = np.concatenate([prob.n, prob.cn])
+    r = surface_residuals(T_best, m, n, d_eval, below_mm=opts.inlier_threshold_mm)
+    return float(np.mean(r < opts.inlier_threshold_mm)) if len(r) else 0.0
 
 
 def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: RegistrationOptions) -> list[str]:
@@ -153,8 +169,12 @@ def gate(
         reasons.append("optimisation did not converge")
     if not np.isfinite(result.mean_residual_mm) or result.mean_residual_mm > acc.max_mean_residual_mm:
         reasons.append(f"mean residual {result.mean_residual_mm:.2f} mm > {acc.max_mean_residual_mm} mm")
-    if result.inlier_fraction < acc.min_inlier_fraction:
-        reasons.append(f"inlier fraction {result.inlier_fraction:.2f} < {acc.min_inlier_fraction}")
+    # with context structures, the tissue they explain counts (most of a surgical view is not gland)
+    with_context = "inlier_fraction_with_context" in result.extras
+    inliers = result.extras["inlier_fraction_with_context"] if with_context else result.inlier_fraction
+    if inliers < acc.min_inlier_fraction:
+        what = "inlier fraction (with context)" if with_context else "inlier fraction"
+        reasons.append(f"{what} {inliers:.2f} < {acc.min_inlier_fraction}")
     if result.coverage < acc.min_coverage:
         reasons.append(f"coverage {result.coverage:.2f} < {acc.min_coverage}")
     s = result.scale
