@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 from conftest import FITTING_MODULES
 
+from ralpmr.case import open_case
 from ralpmr.cli.main import main
 from ralpmr.errors import CaseError, InputDataError
 from ralpmr.pipeline.capture import run_capture
-from ralpmr.pipeline.nudge import capture_history, nudge_capture, revert_capture
+from ralpmr.pipeline.nudge import nudge_capture, revert_capture
 from ralpmr.pipeline.preop import run_preop
 from ralpmr.scene.glb import read_glb
 from ralpmr.transforms import apply_transform, rotation_angle_deg
@@ -82,6 +83,31 @@ def test_an_existing_capture_is_never_overwritten(first_capture, case):
     with pytest.raises(CaseError, match="never overwritten"):
         run_capture(case, *_pair(case), capture_id="first")
     assert (first_capture.folder / "registration.json").read_bytes() == before
+
+
+def test_a_timestamp_id_taken_at_the_rename_moves_to_the_next_id(case, monkeypatch):
+    # another capture of the same millisecond lands while this one writes its last files
+    import ralpmr.pipeline.capture as capture
+    import ralpmr.pipeline.write as write
+
+    monkeypatch.setattr(capture, "new_capture_id", lambda: "20261213T071502.123Z")
+    landed = case / "captures" / "20261213T071502.123Z"
+    real = write.write_new_capture
+
+    def and_another_lands(tmp, files, *, then=None):
+        real(tmp, files, then=then)
+        if not landed.exists():
+            landed.mkdir()
+            (landed / "registration.json").write_text("{}")
+
+    monkeypatch.setattr(write, "write_new_capture", and_another_lands)
+    res = run_capture(case, *_pair(case))
+    assert res.capture_id == "20261213T071502.123Z-2" and res.folder.name == res.capture_id
+    reg = json.loads((res.folder / "registration.json").read_text())
+    assert reg["capture_id"] == res.capture_id and reg["status"] == "ok"
+    assert {"left.png", "points.ply", "scene.glb", "overlay.png", "report.md"} <= {p.name for p in res.folder.iterdir()}
+    assert (landed / "registration.json").read_text() == "{}"  # the other capture is untouched
+    assert not [p for p in (case / "captures").iterdir() if p.name.startswith(".")]
 
 
 def test_two_captures_at_once_get_two_complete_folders(case):
@@ -229,7 +255,7 @@ def test_revert_is_a_new_entry_restoring_the_automatic_transform(fresh_capture, 
     nudge_capture(case, fresh_capture.capture_id, translate_mm=(2, 0, 0), user="a")
     reg = revert_capture(case, fresh_capture.capture_id, 0, user="b", source="viewer").to_json()
     assert reg["T_mri_to_camera"] == auto["T_mri_to_camera"] and _numbers(reg) == _numbers(auto)
-    hist = capture_history(case, fresh_capture.capture_id)
+    hist = open_case(case).open_capture(fresh_capture.capture_id).history()
     assert [h["action"] for h in hist] == ["automatic", "nudge", "revert"]
     assert hist[-1]["source"] == "viewer" and hist[-1]["user"] == "b" and hist[-1]["reverted_to_entry"] == 0
     assert {"time_utc", "user", "action", "source", "T_mri_to_camera"} <= set(hist[1])
@@ -262,7 +288,7 @@ def test_concurrent_nudges_are_serialised_and_both_land_in_order(fresh_capture, 
     for t in threads:
         t.join()
     assert not errors
-    hist = capture_history(case, fresh_capture.capture_id)
+    hist = open_case(case).open_capture(fresh_capture.capture_id).history()
     assert [h["action"] for h in hist] == ["automatic", "nudge", "nudge"]
     assert sorted(h["translate_mm"][0] for h in hist[1:]) == [1.0, 2.0]
     # the second nudge started from the first one's result: the total shift is 3 mm
@@ -289,7 +315,7 @@ def test_every_capture_scene_carries_the_endoscope_camera(first_capture, case):
     calib = load_calibration(case / "calibration.json")
     preop = load_preop(case / "preop")
     left = cv2.cvtColor(cv2.imread(str(first_capture.folder / "left.png")), cv2.COLOR_BGR2RGB)
-    rerendered = scene_glb(left.shape[1::-1], preop, np.eye(4), calib)
+    rerendered = scene_glb(preop, np.eye(4), calib)
     for gltf, _ in (read_glb((first_capture.folder / "scene.glb").read_bytes()), read_glb(rerendered)):
         node = next(n for n in gltf["nodes"] if n.get("name") == "endoscope")
         cam = gltf["cameras"][node["camera"]]["perspective"]
