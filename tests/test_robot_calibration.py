@@ -241,6 +241,22 @@ def test_a_bad_board_is_the_same_usage_error_in_both_commands(command, capsys):
     assert "--board: board must be COLSxROWS inner corners, e.g. 14x10 (got '9y6')" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("square", ["-5", "0", "nan", "five"])
+@pytest.mark.parametrize(
+    "command",
+    [["calibrate", "IMAGES", "--board", "9x6", "--square-mm"], ["calibrate-robot", "probe", "P.csv", "--square-mm"],
+     ["calibrate-robot", "probe", "P.csv", "--square"]],
+)
+def test_a_square_that_is_not_a_positive_size_is_a_usage_error(command, square, capsys):
+    """A negative square turned the probe board frame by 180° and still reported status ok."""
+    from ralpmr.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([*command, square])
+    assert exc.value.code == 2
+    assert "square size must be a" in capsys.readouterr().err
+
+
 def test_cli_video_from_pixels(tmp_path):
     rng = np.random.default_rng(4)
     robot, cam = tool_track(rng, 10)

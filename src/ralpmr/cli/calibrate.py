@@ -18,6 +18,23 @@ def board_type(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def square_mm_type(text: str) -> float:
+    """argparse type of ``--square-mm`` (here and in ``calibrate-robot``): a finite size > 0 mm.
+
+    A negative square would silently turn the board frame by 180° (and a zero one collapse it),
+    so it is a usage error rather than a wrong calibration.
+    """
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"square size must be a number of mm (got {text!r})") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"square size must be a positive number of mm (got {text!r})")
+    return value
+
+
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "calibrate",
@@ -40,7 +57,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument(
         "--board", type=board_type, required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 14x10"
     )
-    p.add_argument("--square-mm", type=float, required=True, metavar="S", help="checkerboard square size in mm")
+    p.add_argument(
+        "--square-mm", type=square_mm_type, required=True, metavar="S", help="checkerboard square size in mm"
+    )
     p.add_argument(
         "-o",
         "--output",

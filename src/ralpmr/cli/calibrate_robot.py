@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .calibrate import board_type
+from .calibrate import board_type, square_mm_type
 
 HELP = "robot-to-camera calibration from probed board corners or a tool point seen in stereo"
 
@@ -72,9 +72,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         help='JSON {"T_board_to_camera": 4x4} or {"T_board_to_camera": {"0": 4x4, "1": ...}} per view',
     )
     probe.add_argument("--board", type=board_type, metavar="COLSxROWS", help="inner corners of the board, e.g. 9x6")
-    probe.add_argument("--square-mm", metavar="S", type=float, help="checkerboard square size in mm")
+    probe.add_argument("--square-mm", metavar="S", type=square_mm_type, help="checkerboard square size in mm")
     # --square-mm's old name, hidden: existing scripts keep working
-    probe.add_argument("--square", dest="square_mm", type=float, help=argparse.SUPPRESS)
+    probe.add_argument("--square", dest="square_mm", type=square_mm_type, help=argparse.SUPPRESS)
     _common(probe)
     probe.set_defaults(func=run)
 
