@@ -342,6 +342,19 @@ def test_report_links_only_files_that_exist(first_capture, case):
     assert "error_histogram.png" not in md and "overlay.png" in md
 
 
+def test_report_shows_the_inlier_fraction_the_gate_counts_with_context():
+    """A surgical capture's prostate-only inlier fraction is under the 0.3 gate while it is ok:
+    the report must also show the count the gate used (``diagnostics.inlier_fraction_with_context``)."""
+    from ralpmr.pipeline.records import Registration
+    from ralpmr.pipeline.report import report_markdown
+
+    doc = {"status": "ok", "inlier_fraction": 0.225, "diagnostics": {"inlier_fraction_with_context": 0.757}}
+    md = report_markdown("x", Registration.from_json(doc), {})
+    assert "| inlier_fraction | 0.225  |" in md and "| inlier_fraction_with_context | 0.757  |" in md
+    without = report_markdown("x", Registration.from_json({"status": "ok", "inlier_fraction": 0.9}), {})
+    assert "with_context" not in without
+
+
 def test_a_capture_keeps_what_rebuilds_its_scene(first_capture, case):
     folder = first_capture.folder
     with np.load(folder / "surface.npz") as z:

@@ -19,19 +19,30 @@ REPORT_QUANTITIES = (
     ("median_residual_mm", "mm"),
     ("p95_residual_mm", "mm"),
     ("inlier_fraction", ""),
+    ("inlier_fraction_with_context", ""),
     ("coverage", ""),
     ("confidence", ""),
     ("predicted_tre_mm", "mm"),
     ("predicted_rotation_deg", "°"),
 )
+#: quantities kept under ``diagnostics`` in ``registration.json``
+_DIAGNOSTIC_QUANTITIES = frozenset({"inlier_fraction_with_context"})
 #: the images a report shows, with their alt text
 REPORT_IMAGES = (("overlay.png", "overlay"), ("error_histogram.png", "registration error"))
+
+
+def _quantity(reg: Registration, key: str):
+    """A reported number: top level, or (the gate's context count) under ``diagnostics``."""
+    if key in _DIAGNOSTIC_QUANTITIES:
+        return (reg.get("diagnostics") or {}).get(key)
+    return reg.get(key)
 
 
 def _table_lines(reg: Registration, reconstruction: dict) -> list[str]:
     lines = [f"**Registration: {reg.status}**" + (f" — {reg.reason}" if reg.reason else ""), ""]
     lines += ["| quantity | value |", "|---|---|"]
-    lines += [f"| {key} | {reg.get(key):.3f} {unit} |" for key, unit in REPORT_QUANTITIES if reg.get(key) is not None]
+    values = [(key, unit, _quantity(reg, key)) for key, unit in REPORT_QUANTITIES]
+    lines += [f"| {key} | {value:.3f} {unit} |" for key, unit, value in values if value is not None]
     n_points = reconstruction.get("n_points", reconstruction.get("counts", {}).get("points", "?"))
     lines += [
         f"| stereo points | {n_points} |",
