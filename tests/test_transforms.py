@@ -59,3 +59,22 @@ def test_a_board_pose_file_is_checked_by_the_one_rigidity_check(tmp_path):
     nearly = np.diag([1.0 + RIGID_ATOL / 5, 1, 1, 1])
     (tmp_path / "pose.json").write_text(json.dumps({"T_board_to_camera": nearly.tolist()}))
     assert np.array_equal(read_board_pose(tmp_path / "pose.json")[0], nearly)
+
+
+def test_a_given_registration_may_scale_but_not_shear_or_mirror(tmp_path):
+    """`nudge --use-registration` / `capture --use-registration` took a sheared T_mri_to_camera (rc 0)."""
+    import json
+
+    from ralpmr.errors import InputDataError
+    from ralpmr.pipeline.capture import registration_from_file
+    from ralpmr.transforms import similarity_transform_from_list
+
+    similar = make_transform(rotation_from_euler_deg(10, -20, 30), [1, 2, 3], scale=1.1)
+    np.testing.assert_array_equal(similarity_transform_from_list(similar.tolist()), similar)
+    for bad in (np.diag([1.5, 1, 1, 1]), np.diag([-1.0, 1, 1, 1]), np.diag([0.0, 1, 1, 1])):
+        with pytest.raises(ValueError, match="not a rigid or similarity transform"):
+            similarity_transform_from_list(bad, "T_mri_to_camera")
+    path = tmp_path / "registration.json"
+    path.write_text(json.dumps({"status": "ok", "T_mri_to_camera": np.diag([1.5, 1, 1, 1]).tolist()}))
+    with pytest.raises(InputDataError, match=r"registration\.json: registration has no valid T_mri_to_camera"):
+        registration_from_file(path)

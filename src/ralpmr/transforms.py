@@ -92,3 +92,20 @@ def rigid_transform_from_list(rows, name: str = "transform") -> np.ndarray:
             f"{name} is not a rigid transform (rotation not orthonormal within {RIGID_ATOL:g}, or mirrored)"
         )
     return T
+
+
+def similarity_transform_from_list(rows, name: str = "transform") -> np.ndarray:
+    """:func:`rigid_transform_from_list` that also allows one isotropic scale > 0 (a similarity registration)."""
+    T = transform_from_list(rows, name)
+    det = np.linalg.det(T[:3, :3])
+    if det <= 0:
+        raise ValueError(f"{name} is not a rigid or similarity transform (mirrored or degenerate)")
+    unit = T.copy()
+    unit[:3, :3] /= np.cbrt(det)
+    try:
+        rigid_transform_from_list(unit, name)
+    except ValueError:
+        raise ValueError(
+            f"{name} is not a rigid or similarity transform (rotation times one scale, within {RIGID_ATOL:g})"
+        ) from None
+    return T

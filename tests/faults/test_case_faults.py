@@ -83,6 +83,15 @@ def test_case_use_registration_without_transform(fault_case, tmp_path):
                  says="no valid T_mri_to_camera", before=before, root=fault_case)
 
 
+def test_case_use_registration_with_a_sheared_transform(fault_case, tmp_path):
+    # before: accepted (exit 0), the sheared pose written into the capture and its overlay
+    (tmp_path / "r.json").write_text(json.dumps({"T_mri_to_camera": [[1.5, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                                                     [0, 0, 0, 1]]}))
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", "--use-registration", tmp_path / "r.json"), names=tmp_path / "r.json",
+                 says="not a rigid or similarity transform", before=before, root=fault_case)
+
+
 # ------------------------------------------------------------------------------------------ bad ids
 @pytest.fixture
 def two_cases(fault_case, tmp_path):

@@ -21,7 +21,7 @@ from ..io.json import read_json_object
 from ..log import get_logger
 from ..progress import Steps
 from ..scene.images import encode_png
-from ..transforms import transform_from_list
+from ..transforms import similarity_transform_from_list
 from .record import SURFACE, surface_npz
 from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
@@ -144,7 +144,7 @@ def registration_from_file(path: Path) -> Registration:
     """A given registration (landmarks or a colleague's), to be scored on this capture's points."""
     doc = read_json_object(path, missing="registration file not found")
     try:
-        transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
+        similarity_transform_from_list(doc["T_mri_to_camera"], "T_mri_to_camera")
     except (KeyError, TypeError, ValueError) as exc:
         raise InputDataError(f"registration has no valid T_mri_to_camera ({exc})", path=path) from None
     doc = {"status": "ok", "reason": "", **doc, "source": str(path)}
