@@ -191,69 +191,106 @@ class ContourTerm:
             self._models[id(model_points)] = entry
         return entry
 
-    def _rims(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """The rims of the model at each pose of *Ts* (K, 4, 4): pose index, camera points, outward
-        image normals, pixels.
+    def _edge_distance(self):
+        """A lower bound of the image distance to the nearest edge: ``(map in px over 4 px cells, cell, origin)``.
 
-        The rim is found in the model frame (the camera centre brought there), so only its
-        points are transformed.
+        Built once per term; :meth:`_rims` drops the rim points it puts beyond any pairing (an exact cull).
+        """
+        entry = self._models.get("edge_distance")
+        if entry is None:
+            cell, u = 4.0, self.edges.silhouette_px
+            origin = u.min(axis=0) - 64.0
+            ij = ((u - origin) // cell).astype(int)
+            occupied = np.ones(tuple(ij.max(axis=0)[::-1] + 33), bool)
+            occupied[ij[:, 1], ij[:, 0]] = False
+            # two points in cells D apart are at least (D − √2) cells apart
+            lower = (ndimage.distance_transform_edt(occupied) - np.sqrt(2.0)) * cell
+            entry = self._models["edge_distance"] = (lower, cell, origin)
+        return entry
+
+    def _near_edges(self, u: np.ndarray, bound: float) -> np.ndarray:
+        """Which image points *u* may lie within *bound* px of an edge."""
+        lower, cell, origin = self._edge_distance()
+        ij = ((u - origin) // cell).astype(int)
+        inside = (ij >= 0).all(axis=1) & (ij[:, 0] < lower.shape[1]) & (ij[:, 1] < lower.shape[0])
+        near = inside.copy()
+        near[inside] = lower[ij[inside, 1], ij[inside, 0]] < bound
+        return near
+
+    def _rims(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
+        """The rims of the model at each pose of *Ts* (K, 4, 4) that may pair with an edge: pose index, camera
+        points, outward image normals, pixels, and each pose's pairing bound (px).
+
+        The rim is found in the model frame (the camera centre brought there), so only its points are
+        transformed; the bound is ``radius_mm`` at the median depth of the pose's whole rim.
         """
         R, t = Ts[:, :3, :3], Ts[:, :3, 3]
         centres = -np.einsum("kji,kj->ki", R, t)  # the camera centres in the model frame
         m, nrm, n_dot_m, m_sq = self._model_terms(model_points, model_normals)
         cos_len = n_dot_m[:, None] - nrm @ centres.T  # n · (m − centre), (N, K)
         ray_sq = m_sq[:, None] - 2.0 * (m @ centres.T) + np.einsum("ki,ki->k", centres, centres)
-        point, pose = np.nonzero(cos_len * cos_len < (self.rim_cos**2) * ray_sq)
-        X = np.einsum("nij,nj->ni", R[pose], m[point]) + t[pose]
-        N = np.einsum("nij,nj->ni", R[pose], nrm[point])
-        x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
-        image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
-        length = np.linalg.norm(image_n, axis=1)
-        ok = (length > 1e-9) & (X[:, 2] > 0)
-        return pose[ok], X[ok], image_n[ok] / length[ok, None], _project(X[ok], self.edges.K)
+        rim = cos_len * cos_len < (self.rim_cos**2) * ray_sq
+        K, f = self.edges.K, float(self.edges.K[0, 0])
+        parts, bounds = [], np.zeros(len(Ts))
+        for k in range(len(Ts)):  # one pose at a time: plain matrix products, no per-point rotations
+            point = np.flatnonzero(rim[:, k])
+            X = m[point] @ R[k].T + t[k]
+            front = X[:, 2] > 0
+            X, point = X[front], point[front]
+            if not len(X):
+                continue
+            bounds[k] = self.radius_mm * f / np.median(X[:, 2])
+            # the rim with its normals, where it could meet an edge
+            x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+            u = np.column_stack([x_z * K[0, 0] + K[0, 2], y_z * K[1, 1] + K[1, 2]])
+            near = self._near_edges(u, bounds[k])
+            X, u, x_z, y_z, point = X[near], u[near], x_z[near], y_z[near], point[near]
+            N = nrm[point] @ R[k].T
+            image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
+            length = np.linalg.norm(image_n, axis=1)
+            ok = length > 1e-9
+            parts.append((np.full(int(ok.sum()), k), X[ok], image_n[ok] / length[ok, None], u[ok]))
+        if not parts:
+            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), bounds
+        pose, X, nu, u = (np.concatenate(a) for a in zip(*parts))
+        return pose, X, nu, u, bounds
 
     def evaluate_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
-        """:meth:`evaluate` at each pose of *Ts* (K, 4, 4), from one tree and one query for all of them."""
+        """:meth:`evaluate` at each pose of *Ts* (K, 4, 4), the model's rim found for all of them at once."""
         Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
         e = self.edges
         n_edges = len(e.silhouette_px)
         out: list = [(np.ones(n_edges), None) for _ in Ts]
         if n_edges < self.min_pairs:
             return out
-        pose, X, nu, u = self._rims(Ts, model_points, model_normals)
-        if len(X) < self.min_pairs:
-            return out
+        pose, X, nu, u, bounds = self._rims(Ts, model_points, model_normals)
         f = float(e.K[0, 0])
-        # each pose's rim in its own plane of one tree: the poses' planes lie far beyond any bound
-        apart = 1e3 * (1.0 + float(np.abs(u).max()) + float(np.abs(e.silhouette_px).max()))
-        tree = cKDTree(np.column_stack([u, apart * pose]), balanced_tree=False, compact_nodes=False)
-        bounds = np.array(
-            [self.radius_mm * f / np.median(X[pose == k, 2]) if (pose == k).any() else 0.0 for k in range(len(Ts))]
-        )
-        targets = np.column_stack(
-            [np.tile(e.silhouette_px, (len(Ts), 1)), apart * np.repeat(np.arange(len(Ts)), n_edges)]
-        )
-        dist, j = tree.query(targets, k=4, distance_upper_bound=float(bounds.max()))
-        found = dist < np.repeat(bounds, n_edges)[:, None]
+        for k in np.unique(pose):
+            sel = pose == k
+            out[k] = self._pairs(X[sel], nu[sel], u[sel], float(bounds[k]), f)
+        return out
+
+    def _pairs(self, X: np.ndarray, nu: np.ndarray, u: np.ndarray, bound: float, f: float):
+        """One pose's :meth:`evaluate` from its rim near the edges: camera points, image normals, pixels."""
+        e = self.edges
+        loss_all = np.ones(len(e.silhouette_px))
+        if len(X) < self.min_pairs:
+            return loss_all, None
+        dist, j = cKDTree(u).query(e.silhouette_px, k=4, distance_upper_bound=bound)
+        found = dist < bound
         j = np.where(found, j, 0)
-        outward, depth = np.tile(e.outward, (len(Ts), 1)), np.tile(e.depth_mm, len(Ts))
-        good = found & (np.einsum("ekd,ed->ek", nu[j], outward) > 0.5)
-        good &= np.abs(X[j, 2] - depth[:, None]) < self.max_depth_gap_mm
+        good = found & (np.einsum("ekd,ed->ek", nu[j], e.outward) > 0.5)
+        good &= np.abs(X[j, 2] - e.depth_mm[:, None]) < self.max_depth_gap_mm
         hit = np.flatnonzero(good.any(axis=1))
         i = j[hit, good[hit].argmax(axis=1)]  # the nearest that faces the step at its depth
-        r = np.einsum("ij,ij->i", nu[i], targets[hit, :2] - u[i]) * X[i, 2] / f
         y, n2 = X[i], nu[i]
+        r = np.einsum("ij,ij->i", n2, e.silhouette_px[hit] - u[i]) * y[:, 2] / f
+        loss_all[hit] = 1.0 - (1.0 - np.minimum((r / self.kernel_mm) ** 2, 1.0)) ** 3
+        if len(hit) < self.min_pairs:
+            return loss_all, None
         # d(image offset · normal) in mm at the rim's depth, per camera-frame displacement of y
         g = np.column_stack([n2[:, 0], n2[:, 1], -(y[:, 0] * n2[:, 0] + y[:, 1] * n2[:, 1]) / y[:, 2]])
-        w = tukey_weights(r, self.kernel_mm)
-        loss = 1.0 - (1.0 - np.minimum((r / self.kernel_mm) ** 2, 1.0)) ** 3
-        k_of, edge_of = np.divmod(hit, n_edges)
-        for k in np.unique(k_of):
-            sel = k_of == k
-            out[k][0][edge_of[sel]] = loss[sel]
-            if sel.sum() >= self.min_pairs:
-                out[k] = (out[k][0], (y[sel], g[sel], r[sel], w[sel]))
-        return out
+        return loss_all, (y, g, r, tukey_weights(r, self.kernel_mm))
 
     def evaluate(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
         """The edges' Tukey losses ``(E,)`` (0–1, 1 where no rim point meets an edge) and :meth:`rows`' rows
