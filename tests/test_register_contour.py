@@ -166,3 +166,44 @@ def test_edges_of_a_subset_of_near_points_are_those_found_with_it(scene):
     assert len(found.silhouette_px) > 50
     assert np.array_equal(found.rows, kept.rows)
     assert np.allclose(found.silhouette_px, kept.silhouette_px) and np.allclose(found.outward, kept.outward)
+
+
+def test_the_rim_culled_against_the_edges_pairs_as_the_whole_rim(scene, monkeypatch):
+    *_, edges = scene
+    m, n = _sphere_model()
+    poses = np.stack([np.eye(4), make_transform(np.eye(3), np.array([1.2, -0.8, 0.5]))])
+    culled = ContourTerm(edges).evaluate_many(poses, m, n)
+    monkeypatch.setattr(ContourTerm, "_near_edges", lambda self, u, bound: np.ones(len(u), bool))
+    whole = ContourTerm(edges).evaluate_many(poses, m, n)
+    for (loss_c, rows_c), (loss_w, rows_w) in zip(culled, whole):
+        assert np.array_equal(loss_c, loss_w)
+        for a, b in zip(rows_c, rows_w):
+            assert np.array_equal(a, b)
+
+
+def test_pairs_moved_to_another_pose_are_those_found_there_before_the_rim_changes(scene):
+    *_, edges = scene
+    m, n = _sphere_model()
+    term = ContourTerm(edges)
+    loss, rows, pairs = term.paired_many(np.eye(4)[None], m, n)[0]
+    again_loss, again_rows = term.rows_at(np.eye(4), m, n, pairs)
+    assert np.allclose(loss, again_loss, atol=1e-12)
+    for a, b in zip(rows, again_rows):
+        assert np.allclose(a, b, atol=1e-9)
+    step = np.array([0.0, 0.0, 0.01, 0.4, -0.3, 0.0])
+    y0, g0, r0, _ = rows
+    _, (_, _, r1, _) = term.rows_at(apply_step(np.eye(4), CENTRE, step), m, n, pairs)
+    assert len(r1) == len(r0)
+    # the same model points, moved: their residuals change as the Jacobian says
+    assert np.median(np.abs(r1 - (r0 - plane_jacobian(y0, CENTRE, g0) @ step))) < 0.05
+    assert np.median(np.abs(r1)) > 0.2
+
+
+def test_a_fit_refreshing_its_pairs_every_other_step_still_pins_the_slide(scene):
+    pts, px, on_sphere, c_px, sil_r, edges = scene
+    m, n = _sphere_model()
+    patch = on_sphere & (np.linalg.norm(px - c_px, axis=1) < 0.2 * sil_r)
+    data = pts[patch] + np.random.default_rng(0).normal(0.0, 0.5, (int(patch.sum()), 3))
+    T_slid = make_transform(np.eye(3), np.array([1.5, -1.0, 0.0]))
+    T = refine_point_to_plane(T_slid, m, n, data, (4.0, 2.0), 20, contour=ContourTerm(edges, refresh=2))
+    assert np.linalg.norm(apply_transform(T, CENTRE) - CENTRE) < 0.4

@@ -180,6 +180,7 @@ class ContourTerm:
     max_depth_gap_mm: float = 6.0
     rim_cos: float = 0.2
     min_pairs: int = 5
+    refresh: int = 1
     _models: dict = field(default_factory=dict, compare=False, repr=False)
 
     def _model_terms(self, model_points: np.ndarray, model_normals: np.ndarray):
@@ -249,11 +250,11 @@ class ContourTerm:
             image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
             length = np.linalg.norm(image_n, axis=1)
             ok = length > 1e-9
-            parts.append((np.full(int(ok.sum()), k), X[ok], image_n[ok] / length[ok, None], u[ok]))
+            parts.append((np.full(int(ok.sum()), k), X[ok], image_n[ok] / length[ok, None], u[ok], point[ok]))
         if not parts:
-            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), bounds
-        pose, X, nu, u = (np.concatenate(a) for a in zip(*parts))
-        return pose, X, nu, u, bounds
+            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), bounds
+        pose, X, nu, u, point = (np.concatenate(a) for a in zip(*parts))
+        return pose, X, nu, u, point, bounds
 
     def evaluate_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
         """:meth:`evaluate` at each pose of *Ts* (K, 4, 4), the model's rim found for all of them at once."""
@@ -263,19 +264,44 @@ class ContourTerm:
         out: list = [(np.ones(n_edges), None) for _ in Ts]
         if n_edges < self.min_pairs:
             return out
-        pose, X, nu, u, bounds = self._rims(Ts, model_points, model_normals)
-        f = float(e.K[0, 0])
+        return [ev[:2] for ev in self.paired_many(Ts, model_points, model_normals)]
+
+    def paired_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
+        """:meth:`evaluate_many` with each pose's pairs: ``(losses, rows, (edges, model points) or None)``."""
+        Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
+        n_edges = len(self.edges.silhouette_px)
+        out: list = [(np.ones(n_edges), None, None) for _ in Ts]
+        if n_edges < self.min_pairs:
+            return out
+        pose, X, nu, u, point, bounds = self._rims(Ts, model_points, model_normals)
         for k in np.unique(pose):
             sel = pose == k
-            out[k] = self._pairs(X[sel], nu[sel], u[sel], float(bounds[k]), f)
+            out[k] = self._pairs(X[sel], nu[sel], u[sel], point[sel], float(bounds[k]))
         return out
 
-    def _pairs(self, X: np.ndarray, nu: np.ndarray, u: np.ndarray, bound: float, f: float):
-        """One pose's :meth:`evaluate` from its rim near the edges: camera points, image normals, pixels."""
+    def rows_at(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, pairs) -> tuple:
+        """``(losses, rows)`` as :meth:`evaluate`'s, at *T* for the *pairs* another pose made (the model points
+        kept, not searched again): what a fit between two pairing refreshes uses."""
+        loss_all = np.ones(len(self.edges.silhouette_px))
+        if pairs is None:
+            return loss_all, None
+        edge, point = pairs
+        R, t = T[:3, :3], T[:3, 3]
+        X, N = model_points[point] @ R.T + t, model_normals[point] @ R.T
+        x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+        K = self.edges.K
+        u = np.column_stack([x_z * K[0, 0] + K[0, 2], y_z * K[1, 1] + K[1, 2]])
+        image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
+        nu = image_n / np.maximum(np.linalg.norm(image_n, axis=1), 1e-9)[:, None]
+        return self._rows(edge, X, nu, u, loss_all)
+
+    def _pairs(self, X: np.ndarray, nu: np.ndarray, u: np.ndarray, point: np.ndarray, bound: float):
+        """One pose's :meth:`paired_many` from its rim near the edges: camera points, image normals, pixels,
+        model point indices."""
         e = self.edges
         loss_all = np.ones(len(e.silhouette_px))
         if len(X) < self.min_pairs:
-            return loss_all, None
+            return loss_all, None, None
         dist, j = cKDTree(u).query(e.silhouette_px, k=4, distance_upper_bound=bound)
         found = dist < bound
         j = np.where(found, j, 0)
@@ -283,8 +309,14 @@ class ContourTerm:
         good &= np.abs(X[j, 2] - e.depth_mm[:, None]) < self.max_depth_gap_mm
         hit = np.flatnonzero(good.any(axis=1))
         i = j[hit, good[hit].argmax(axis=1)]  # the nearest that faces the step at its depth
-        y, n2 = X[i], nu[i]
-        r = np.einsum("ij,ij->i", n2, e.silhouette_px[hit] - u[i]) * y[:, 2] / f
+        losses, rows = self._rows(hit, X[i], nu[i], u[i], loss_all)
+        return losses, rows, ((hit, point[i]) if rows is not None else None)
+
+    def _rows(self, hit: np.ndarray, y: np.ndarray, n2: np.ndarray, u: np.ndarray, loss_all: np.ndarray):
+        """Losses of all edges and the rows of the *hit* edges, paired with camera points *y* (image normals
+        *n2*, pixels *u*)."""
+        f = float(self.edges.K[0, 0])
+        r = np.einsum("ij,ij->i", n2, self.edges.silhouette_px[hit] - u) * y[:, 2] / f
         loss_all[hit] = 1.0 - (1.0 - np.minimum((r / self.kernel_mm) ** 2, 1.0)) ** 3
         if len(hit) < self.min_pairs:
             return loss_all, None

@@ -19,7 +19,7 @@ def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float, c
     With a :class:`~._contour.ContourTerm`, its rows join each step's (an edge weighing ``contour.weight``
     mean data weights); the residuals returned are the surface's.
     """
-    r = None
+    r, pairs = None, None
     used = 0
     for _ in range(iterations):
         used += 1
@@ -31,7 +31,11 @@ def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float, c
         w = tukey_weights(r, k) * dw[ok]
         if np.count_nonzero(w) < 20:
             break
-        rows = None if contour is None else contour.rows(T, m, nrm)
+        rows = None
+        if contour is not None and (used - 1) % contour.refresh == 0:
+            _, rows, pairs = contour.paired_many(T[None], m, nrm)[0]
+        elif contour is not None:  # between refreshes: the last pairs' model points, moved
+            rows = contour.rows_at(T, m, nrm, pairs)[1]
         if rows is not None:
             y_c, g_c, r_c, w_c = rows
             w_c = w_c * (contour.weight * float(np.mean(dw[ok])))

@@ -64,15 +64,12 @@ def refit_point_to_plane(
     settled, T_scored = np.zeros(len(T), dtype=bool), T.copy()
     losses = np.ones((len(T), len(data_points) + n_edges))
     moving = list(range(len(T)))
-    for _ in range(iterations):
+    pairs: list = [None] * len(T)
+    for step in range(iterations):
         if not moving:
             break
         still = []
-        outlines = (
-            [(None, None)] * len(moving)
-            if contour is None
-            else contour.evaluate_many(T[moving], model_points, model_normals)
-        )
+        outlines = _outlines(contour, T, moving, model_points, model_normals, pairs, step)
         for k, (rows, y, n, r), (outline_loss, extra) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm), outlines
         ):
@@ -93,6 +90,19 @@ def refit_point_to_plane(
                 still.append(k)
         moving = still
     return T_scored, settled, losses
+
+
+def _outlines(contour, T, moving, model_points, model_normals, pairs, step: int) -> list:
+    """The contour's ``(losses, rows)`` of the *moving* restarts at their poses *T*: pairs searched every
+    ``contour.refresh`` steps (kept in *pairs*), the last ones moved in between."""
+    if contour is None:
+        return [(None, None)] * len(moving)
+    if step % contour.refresh:
+        return [contour.rows_at(T[k], model_points, model_normals, pairs[k]) for k in moving]
+    found = contour.paired_many(T[moving], model_points, model_normals)
+    for k, (_, _, p) in zip(moving, found):
+        pairs[k] = p
+    return [f[:2] for f in found]
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
