@@ -207,3 +207,19 @@ def test_a_fit_refreshing_its_pairs_every_other_step_still_pins_the_slide(scene)
     T_slid = make_transform(np.eye(3), np.array([1.5, -1.0, 0.0]))
     T = refine_point_to_plane(T_slid, m, n, data, (4.0, 2.0), 20, contour=ContourTerm(edges, refresh=2))
     assert np.linalg.norm(apply_transform(T, CENTRE) - CENTRE) < 0.4
+
+
+def test_restarts_refreshing_their_pairs_are_scored_with_pairs_searched_at_their_end(scene):
+    from ralpmr.register._cloud import ModelIndex
+    from ralpmr.register._probes import point_losses, refit_point_to_plane
+
+    pts, px, on_sphere, c_px, sil_r, edges = scene
+    m, n = _sphere_model()
+    data = pts[on_sphere]
+    term = ContourTerm(edges, refresh=3)
+    tree = ModelIndex(m, reach=3.0)
+    starts = np.stack([make_transform(np.eye(3), np.array([dx, 0.0, 0.0])) for dx in (0.8, -0.6)])
+    for iterations in (2, 4, 12):  # ending on a step that searched its pairs, and on ones that did not
+        ends, _, losses = refit_point_to_plane(starts, tree, m, n, data, 2.0, iterations, contour=term)
+        assert np.allclose(losses, point_losses(ends, tree, m, n, data, 2.0, term), atol=1e-12)
+    assert np.linalg.norm(apply_transform(ends[0], CENTRE) - CENTRE) < 0.2

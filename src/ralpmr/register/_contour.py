@@ -171,6 +171,13 @@ class ContourTerm:
         Tukey width of the residuals; how far (at the step's depth) a rim point may be from its
         step; the largest depth difference between them; the rim: ``|cos(normal, line of sight)|``
         under this.
+    min_pairs
+        Fewer pairs make no rows.
+    refresh
+        A fit searches its pairs every *refresh* steps and moves the last ones' model points in
+        between (:meth:`rows_at`); 1: every step.  The views use every 3rd
+        (``ViewOptions.contour_refresh``): it kept the surgical views' counts, every 5th lost one
+        (``docs/registration.md``, "The occluding contour").
     """
 
     edges: ContourEdges

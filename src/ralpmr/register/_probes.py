@@ -56,7 +56,8 @@ def refit_point_to_plane(
 
     A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry weight, at the
     last pose it was paired at.  With a :class:`~._contour.ContourTerm` its rows join the steps (an edge weighing
-    ``contour.weight`` data points) and its edges' losses follow the points'.  Returns ``(K, 4, 4)`` end poses,
+    ``contour.weight`` data points, its pairs searched every ``contour.refresh`` steps) and its edges' losses
+    follow the points', their pairs searched at the end pose.  Returns ``(K, 4, 4)`` end poses,
     ``(K,)`` settled and ``(K, N)`` point losses (``(K, N + E)`` with a contour).
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
@@ -65,6 +66,7 @@ def refit_point_to_plane(
     losses = np.ones((len(T), len(data_points) + n_edges))
     moving = list(range(len(T)))
     pairs: list = [None] * len(T)
+    stale = np.zeros(len(T), dtype=bool)  # scored with pairs searched at an earlier pose
     for step in range(iterations):
         if not moving:
             break
@@ -78,6 +80,7 @@ def refit_point_to_plane(
             losses[k, rows] = tukey_loss(r, kernel_mm)
             if contour is not None:
                 losses[k, len(data_points) :] = outline_loss
+                stale[k] = step % contour.refresh != 0
             if np.count_nonzero(w) < 20:
                 continue
             if extra is not None:
@@ -89,6 +92,11 @@ def refit_point_to_plane(
             else:
                 still.append(k)
         moving = still
+    if stale.any():  # scored as :func:`point_losses` scores: pairs searched at the end pose
+        for j, (outline_loss, _) in zip(
+            np.flatnonzero(stale), contour.evaluate_many(T_scored[stale], model_points, model_normals)
+        ):
+            losses[j, len(data_points) :] = outline_loss
     return T_scored, settled, losses
 
 

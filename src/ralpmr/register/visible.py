@@ -40,10 +40,12 @@ class ViewOptions:
     max_refit_change_deg: float = 5.0  # largest turn between the fit to all the tissue and the local one
     first_fit_hops: int = 1  # basin hops of that first fit (hops_only: its pose only starts the local fit)
     # the occluding contour (._contour) in both fits of a view whose instruments touch the tissue, their restarts
-    # and the reported covariance; what an edge weighs (2 mm data voxels); the smallest depth step (mm)
+    # and the reported covariance; what an edge weighs (2 mm data voxels); the smallest depth step (mm); a fit's
+    # steps per search of its pairs (ContourTerm.refresh: 1/3 of the searches, the 36 views' counts kept)
     contour: bool = True
     contour_weight: float = 0.3
     contour_min_step_mm: float = 4.0
+    contour_refresh: int = 3
 
 
 def _pixel_area(pixels: np.ndarray, step_px: float | None) -> float:
@@ -184,7 +186,8 @@ def _contour_terms(pts, px, tissue, keep, step_px, K, vo: ViewOptions):
     if not vo.contour:
         return None, None
     edges = depth_edges(pts, px, step_px, tissue, tissue, K, min_step_mm=vo.contour_min_step_mm)
-    return ContourTerm(edges, weight=vo.contour_weight), ContourTerm(edges.near(keep), weight=vo.contour_weight)
+    term = partial(ContourTerm, weight=vo.contour_weight, refresh=vo.contour_refresh)
+    return term(edges), term(edges.near(keep))
 
 
 def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contours, **fixed):
