@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -211,8 +212,10 @@ class ContourTerm:
             ij = ((u - origin) // cell).astype(int)
             occupied = np.ones(tuple(ij.max(axis=0)[::-1] + 33), bool)
             occupied[ij[:, 1], ij[:, 0]] = False
-            # two points in cells D apart are at least (D − √2) cells apart
-            lower = (ndimage.distance_transform_edt(occupied) - np.sqrt(2.0)) * cell
+            # two points in cells D apart are at least (D − √2) cells apart (OpenCV's exact EDT, in float32:
+            # 1e-3 cells more margin than its rounding needs)
+            cells = cv2.distanceTransform(occupied.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            lower = (cells.astype(float) - np.sqrt(2.0) - 1e-3) * cell
             entry = self._models["edge_distance"] = (lower, cell, origin)
         return entry
 
