@@ -192,11 +192,13 @@ class ContourTerm:
     _models: dict = field(default_factory=dict, compare=False, repr=False)
 
     def _model_terms(self, model_points: np.ndarray, model_normals: np.ndarray):
-        """The model with ``n · m`` and ``|m|²``, once per model array (a fit passes the same arrays every step)."""
+        """The model with ``n · m``, ``|m|²`` and both transposed, once per model array (a fit passes the same
+        arrays every step)."""
         entry = self._models.get(id(model_points))
         if entry is None or entry[0] is not model_points or entry[1] is not model_normals:
             m, n = model_points, model_normals
             entry = (m, n, np.einsum("ij,ij->i", n, m), np.einsum("ij,ij->i", m, m))
+            entry += (np.ascontiguousarray(m.T), np.ascontiguousarray(n.T))
             self._models[id(model_points)] = entry
         return entry
 
@@ -222,11 +224,9 @@ class ContourTerm:
     def _near_edges(self, u: np.ndarray, bound: float) -> np.ndarray:
         """Which image points *u* may lie within *bound* px of an edge."""
         lower, cell, origin = self._edge_distance()
-        ij = ((u - origin) // cell).astype(int)
-        inside = (ij >= 0).all(axis=1) & (ij[:, 0] < lower.shape[1]) & (ij[:, 1] < lower.shape[0])
-        near = inside.copy()
-        near[inside] = lower[ij[inside, 1], ij[inside, 0]] < bound
-        return near
+        # a point off the map is at least as far from every edge as its clamp onto it (the map's box holds them)
+        ij = np.clip(((u - origin) // cell).astype(int), 0, (lower.shape[1] - 1, lower.shape[0] - 1))
+        return lower[ij[:, 1], ij[:, 0]] < bound
 
     def _rims(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
         """The rims of the model at each pose of *Ts* (K, 4, 4) that may pair with an edge: pose index, camera
@@ -237,14 +237,14 @@ class ContourTerm:
         """
         R, t = Ts[:, :3, :3], Ts[:, :3, 3]
         centres = -np.einsum("kji,kj->ki", R, t)  # the camera centres in the model frame
-        m, nrm, n_dot_m, m_sq = self._model_terms(model_points, model_normals)
-        cos_len = n_dot_m[:, None] - nrm @ centres.T  # n · (m − centre), (N, K)
-        ray_sq = m_sq[:, None] - 2.0 * (m @ centres.T) + np.einsum("ki,ki->k", centres, centres)
+        m, nrm, n_dot_m, m_sq, m_t, nrm_t = self._model_terms(model_points, model_normals)
+        cos_len = n_dot_m - centres @ nrm_t  # n · (m − centre), (K, N)
+        ray_sq = m_sq - 2.0 * (centres @ m_t) + np.einsum("ki,ki->k", centres, centres)[:, None]
         rim = cos_len * cos_len < (self.rim_cos**2) * ray_sq
         K, f = self.edges.K, float(self.edges.K[0, 0])
         parts, bounds = [], np.zeros(len(Ts))
         for k in range(len(Ts)):  # one pose at a time: plain matrix products, no per-point rotations
-            point = np.flatnonzero(rim[:, k])
+            point = np.flatnonzero(rim[k])
             X = m[point] @ R[k].T + t[k]
             front = X[:, 2] > 0
             X, point = X[front], point[front]
