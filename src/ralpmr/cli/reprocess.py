@@ -2,7 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
+
 HELP = "re-run registration + scenes for every capture of the given cases (parallel, Dask)"
+
+
+def _workers(text: str) -> int:
+    """A worker count: a local cluster of none would wait for a worker for ever."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return n
 
 
 def add_parser(sub, parent):
@@ -14,11 +27,15 @@ def add_parser(sub, parent):
             "Re-run every complete capture of CASES from its stored stereo pair into a new capture folder "
             "<id>.re-<timestamp> (nothing is overwritten; earlier re-runs are not re-run again), spread over "
             "--workers Dask processes, as the "
-            "Prefect flow `reprocess`. Prints one line per capture."
+            "Prefect flow `reprocess`. The flow and every worker use PREFECT_API_URL when it is set; "
+            "otherwise one Prefect server is started for the run (127.0.0.1, PREFECT_HOME) and stopped "
+            "at its end. Prints one line per capture."
         ),
     )
     p.add_argument("cases", nargs="+", metavar="CASE", help="case folder(s) whose captures are re-run")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="Dask worker processes (default: %(default)s)")
+    p.add_argument(
+        "--workers", type=_workers, default=2, metavar="N", help="Dask worker processes (default: %(default)s)"
+    )
     p.add_argument("--dask-address", metavar="ADDR", help="an existing Dask scheduler instead of a local cluster")
     p.set_defaults(func=run)
     return p
@@ -35,14 +52,24 @@ def run(args) -> int:
 
     for c in args.cases:
         open_case(c, need=("preop",))
-    from ralpmr_flows.reprocess import list_captures, reprocess_with_dask
+    from ..orchestration import free_port, launch_server
 
-    from . import console_number
+    # One server for the parent and every worker (Prefect would start one per process), launched before
+    # Prefect's imports so that it starts while they run; reprocess_with_dask uses PREFECT_API_URL instead
+    # when Prefect's settings name one, and stops the server.
+    server = None if os.environ.get("PREFECT_API_URL") else launch_server(free_port())
+    try:
+        from ralpmr_flows.reprocess import reprocess_with_dask
 
-    if not list_captures(args.cases):
+        rows = reprocess_with_dask(args.cases, workers=args.workers, address=args.dask_address, server=server)
+    finally:
+        if server is not None:
+            server.stop()  # stopped already, unless the import failed
+    if not rows:
         print("reprocess: no captures found")
         return 0
-    rows = reprocess_with_dask(args.cases, workers=args.workers, address=args.dask_address)
+    from . import console_number
+
     for r in rows:
         print(
             f"{r['case']}/{r['source']} -> {r['capture_id']}: {r['status']} "
