@@ -56,7 +56,8 @@ def refit_point_to_plane(
 
     A start stops once its step is under 0.05° / 0.05 mm (*settled*) or fewer than 20 pairs carry weight, at the
     last pose it was paired at.  With a :class:`~._contour.ContourTerm` its rows join the steps (an edge weighing
-    ``contour.weight`` data points) and its edges' losses follow the points'.  Returns ``(K, 4, 4)`` end poses,
+    ``contour.weight`` data points, its pairs searched every ``contour.refresh`` steps) and its edges' losses
+    follow the points', their pairs searched at the end pose.  Returns ``(K, 4, 4)`` end poses,
     ``(K,)`` settled and ``(K, N)`` point losses (``(K, N + E)`` with a contour).
     """
     T = np.array(Ts, dtype=float).reshape(-1, 4, 4)
@@ -64,15 +65,13 @@ def refit_point_to_plane(
     settled, T_scored = np.zeros(len(T), dtype=bool), T.copy()
     losses = np.ones((len(T), len(data_points) + n_edges))
     moving = list(range(len(T)))
-    for _ in range(iterations):
+    pairs: list = [None] * len(T)
+    stale = np.zeros(len(T), dtype=bool)  # scored with pairs searched at an earlier pose
+    for step in range(iterations):
         if not moving:
             break
         still = []
-        outlines = (
-            [(None, None)] * len(moving)
-            if contour is None
-            else contour.evaluate_many(T[moving], model_points, model_normals)
-        )
+        outlines = _outlines(contour, T, moving, model_points, model_normals, pairs, step)
         for k, (rows, y, n, r), (outline_loss, extra) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm), outlines
         ):
@@ -81,6 +80,7 @@ def refit_point_to_plane(
             losses[k, rows] = tukey_loss(r, kernel_mm)
             if contour is not None:
                 losses[k, len(data_points) :] = outline_loss
+                stale[k] = step % contour.refresh != 0
             if np.count_nonzero(w) < 20:
                 continue
             if extra is not None:
@@ -92,7 +92,25 @@ def refit_point_to_plane(
             else:
                 still.append(k)
         moving = still
+    if stale.any():  # scored as :func:`point_losses` scores: pairs searched at the end pose
+        for j, (outline_loss, _) in zip(
+            np.flatnonzero(stale), contour.evaluate_many(T_scored[stale], model_points, model_normals)
+        ):
+            losses[j, len(data_points) :] = outline_loss
     return T_scored, settled, losses
+
+
+def _outlines(contour, T, moving, model_points, model_normals, pairs, step: int) -> list:
+    """The contour's ``(losses, rows)`` of the *moving* restarts at their poses *T*: pairs searched every
+    ``contour.refresh`` steps (kept in *pairs*), the last ones moved in between."""
+    if contour is None:
+        return [(None, None)] * len(moving)
+    if step % contour.refresh:
+        return [contour.rows_at(T[k], model_points, model_normals, pairs[k]) for k in moving]
+    found = contour.paired_many(T[moving], model_points, model_normals)
+    for k, (_, _, p) in zip(moving, found):
+        pairs[k] = p
+    return [f[:2] for f in found]
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
