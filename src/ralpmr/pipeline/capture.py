@@ -6,7 +6,6 @@ their own seconds do not add up to ``timings_s["total"]`` (what overlaps what: `
 
 from __future__ import annotations
 
-import importlib
 import time
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -366,18 +365,13 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     :func:`warm_registration` runs) beside the decoding and the reconstruction, and so does the
     scene understanding (with the overlay base); their own seconds are ``timings["preop"]`` and ``["segment"]``.
     """
-    import cv2  # noqa: F401  (the decoding waits on it: imported before the pre-op thread takes turns at the GIL)
-
     from ..io.images import check_image_size, read_image_rgb
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
 
     loader = preop_loader or load_preop_fast
     preop_f = pool.submit(_timed, _prepared_preop, loader, case.preop_dir, segment)
-    decoded = [pool.submit(read_image_rgb, path) for path in pair]
-    # the reconstruction's cleanup imports it: here, while the pair decodes (which releases the GIL)
-    pool.submit(importlib.import_module, "scipy.sparse.csgraph")
-    left_rgb, right_rgb = (f.result() for f in decoded)
+    left_rgb, right_rgb = (f.result() for f in [pool.submit(read_image_rgb, path) for path in pair])
     for image, path in zip((left_rgb, right_rgb), pair):
         check_image_size(image, calib, path)
     lap("load")
