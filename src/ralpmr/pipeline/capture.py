@@ -215,18 +215,17 @@ def scene_stage(inputs: CaptureInputs, rec: Reconstruction, reg: Registration, c
     return posed_glb(unposed, reg.T, masked_points, extras)
 
 
-def before_pose(inputs: CaptureInputs, rec: Reconstruction, masks, capture_id: str, params=None, base=None):
+def before_pose(inputs: CaptureInputs, rec: Reconstruction, masks, capture_id: str, params=None):
     """What scene and overlay need that the pose doesn't change, made while the registration runs.
 
-    Returns ``(meshed reconstruction, encoded unposed scene, overlay base)``; *base* is the overlay
-    base when already made (:func:`_segment_and_tint`), and the pre-op's
-    :attr:`~ralpmr.pipeline.records.Preop.outline_topology` is computed on the way (if not yet).
+    Returns ``(meshed reconstruction, encoded unposed scene, overlay base)``; the pre-op's
+    :attr:`~ralpmr.pipeline.records.Preop.outline_topology` is computed on the way.
     """
     from ..stereo.reconstruct import mesh_surface
     from .render import overlay_base
 
     rec = mesh_surface(rec, params)
-    base = overlay_base(inputs.left_rgb, masks) if base is None else base
+    base = overlay_base(inputs.left_rgb, masks)
     _ = inputs.preop.outline_topology
     return rec, _unposed_scene(inputs, rec, inputs.preop, capture_id), base
 
@@ -319,11 +318,11 @@ def run_capture(
             timings[stage], last_lap[0] = now - last_lap[0], now
             steps.next(stage)
 
-        inputs, rec, masks, base = _load_and_reconstruct(
+        inputs, rec, masks = _load_and_reconstruct(
             pool, case, calib, (left_path, right_path), preop_loader, reconstruction_params, segment, lap, timings
         )
         with NewCapture(case, capture_id, pool, explicit_id=explicit_id) as new:
-            before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params, base)
+            before_f = pool.submit(_timed, before_pose, inputs, rec, masks, new.capture_id, reconstruction_params)
             reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
             lap("register")
             # written after the registration: beside it, the writes' kernel and cache time slowed it
@@ -338,48 +337,30 @@ def run_capture(
     return CaptureResult(new.capture_id, new.final, reg, rec, reg.timings_s)
 
 
-def _segment_and_tint(left_rgb):
-    """``((scene masks, their seconds), overlay base)``: the base needs the masks only, so it is drawn beside the
-    reconstruction rather than beside the registration (both compete for the GIL)."""
-    from ..stereo.segment import segment_scene
-    from .render import overlay_base
-
-    masks, seg_s = _timed(segment_scene, left_rgb)
-    return (masks, seg_s), overlay_base(left_rgb, masks)
-
-
-def _prepared_preop(loader, preop_dir, warm: bool) -> Preop:
-    """The loaded pre-op, its registration memo warmed (*warm*) and its outline topology made."""
-    preop = loader(preop_dir)
-    if warm:
-        warm_registration(preop)
-    _ = preop.outline_topology
-    return preop
-
-
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
-    """Load, then reconstruct: ``(inputs, reconstruction, scene masks or None, overlay base or None)``.
+    """Load, then reconstruct: ``(inputs, reconstruction, scene masks or None)``.
 
     The pair is decoded both images at once (OpenCV releases the GIL) and checked against the
     calibration.  The pre-op loads (and, before an automatic registration,
     :func:`warm_registration` runs) beside the decoding and the reconstruction, and so does the
-    scene understanding (with the overlay base); their own seconds are ``timings["preop"]`` and ``["segment"]``.
+    scene understanding; their own seconds are ``timings["preop"]`` and ``["segment"]``.
     """
     from ..io.images import check_image_size, read_image_rgb
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
+    from ..stereo.segment import segment_scene
 
     loader = preop_loader or load_preop_fast
-    preop_f = pool.submit(_timed, _prepared_preop, loader, case.preop_dir, segment)
+    preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
     left_rgb, right_rgb = (f.result() for f in [pool.submit(read_image_rgb, path) for path in pair])
     for image, path in zip((left_rgb, right_rgb), pair):
         check_image_size(image, calib, path)
     lap("load")
-    seg_f = pool.submit(_segment_and_tint, left_rgb) if segment else None
+    seg_f = pool.submit(_timed, segment_scene, left_rgb) if segment else None
     rec = reconstruct_stereo(left_rgb, right_rgb, calib, params, mesh=False)  # meshed beside the registration
     lap("reconstruct")
     preop, timings["preop"] = preop_f.result()
-    masks = base = None
+    masks = None
     if seg_f is not None:
-        (masks, timings["segment"]), base = seg_f.result()
-    return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb), rec, masks, base
+        masks, timings["segment"] = seg_f.result()
+    return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb), rec, masks
