@@ -6,6 +6,7 @@ their own seconds do not add up to ``timings_s["total"]`` (what overlaps what: `
 
 from __future__ import annotations
 
+import importlib
 import time
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -352,7 +353,11 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
 
     loader = preop_loader or load_preop_fast
     preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
-    left_rgb, right_rgb = (f.result() for f in [pool.submit(read_image_rgb, path) for path in pair])
+    decoded = [pool.submit(read_image_rgb, path) for path in pair]
+    # the reconstruction's cleanup (connected components) needs it: imported while the pair decodes, which
+    # releases the GIL, rather than on the critical path: 15-20 ms off the reconstruction's "cleanup" step
+    pool.submit(importlib.import_module, "scipy.sparse.csgraph")
+    left_rgb, right_rgb = (f.result() for f in decoded)
     for image, path in zip((left_rgb, right_rgb), pair):
         check_image_size(image, calib, path)
     lap("load")
