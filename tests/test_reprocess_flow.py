@@ -57,7 +57,11 @@ def test_local_workers_get_the_api_url_and_one_that_no_worker_reaches_is_one_cle
 
 
 def _children(root: int, known: dict[int, str]) -> None:
-    """Add every live descendant of *root* (pid → command line) to *known*; those already there stay."""
+    """Add every live descendant of *root* (pid → command line) to *known*; those already there stay.
+
+    A live one's command line is read again on every call: a child seen between its fork and its
+    exec still shows its parent's command line, and the server would then never be recognised.
+    """
     parents = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -67,12 +71,15 @@ def _children(root: int, known: dict[int, str]) -> None:
             except OSError:
                 continue
             parents[int(entry.name)] = (int(stat[1]), cmd)
+    tree: set[int] = set()
     grew = True
     while grew:
         grew = False
         for pid, (ppid, cmd) in parents.items():
-            if pid not in known and (ppid == root or ppid in known):
-                known[pid] = cmd
+            if pid not in tree and (ppid == root or ppid in tree or ppid in known):
+                tree.add(pid)
+                if cmd or pid not in known:  # a zombie's command line is empty: keep what it ran
+                    known[pid] = cmd
                 grew = True
 
 
