@@ -7,7 +7,7 @@ start`` or Prefect's temporary ``uvicorn``), whether anything listened on Dask's
 and which of its processes are still alive 2 s after it exits.  The capture folders a run writes
 (``<id>.re-<timestamp>``) are removed after it, so every run re-runs the same captures.
 
-    .venv/bin/python benchmarks/reprocess.py --case /tmp/c/case --baseline /work/main/.venv/bin/ralpmr \\
+    .venv/bin/python benchmarks/reprocess.py --case /tmp/c/case --baseline ../ralpmr-main/.venv/bin/ralpmr \\
         --workers 1 2 --rounds 3 [--api-url]
 
 ``--api-url`` also times both with ``PREFECT_API_URL`` set to a server the benchmark starts (and stops).

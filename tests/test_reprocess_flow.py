@@ -83,6 +83,10 @@ def _children(root: int, known: dict[int, str]) -> None:
                 grew = True
 
 
+def _is_server(cmd: str) -> bool:
+    return "prefect server start" in cmd or "uvicorn" in cmd
+
+
 def _alive(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
@@ -114,7 +118,7 @@ def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind
     out = log.read_text(errors="replace")
     assert proc.returncode == 0, out[-3000:]
     assert re.search(r"^demo/first -> first\.re-\S+: ok ", out, re.M), out[-3000:]
-    servers = [c for c in started.values() if "prefect server start" in c or "uvicorn" in c]
+    servers = [c for c in started.values() if _is_server(c)]
     assert len(servers) == 1, servers
     api_url = re.search(r"Prefect API (\S+) \(started for this run\)", out).group(1)
     assert ":8787" not in out  # no dashboard on Dask's default port
@@ -134,10 +138,6 @@ def test_a_worker_count_below_one_is_a_usage_error(workers, tmp_path, capsys):
         main(["reprocess", str(tmp_path), "--workers", workers])
     assert exc.value.code == 2
     assert "--workers: expected a whole number of at least 1" in capsys.readouterr().err
-
-
-def _is_server(cmd: str) -> bool:
-    return "prefect server start" in cmd or "uvicorn" in cmd
 
 
 @pytest.mark.integration
