@@ -76,7 +76,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     # --square-mm's old name, hidden: existing scripts keep working
     probe.add_argument("--square", dest="square_mm", type=square_mm_type, help=argparse.SUPPRESS)
     _common(probe)
-    probe.set_defaults(func=run)
+    probe.set_defaults(func=run, prog=probe.prog)  # errors name the mode, as argparse's do
 
     video = modes.add_parser(
         "video",
@@ -97,7 +97,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         help="largest accepted reprojection error of a picked pair (default: 4 px)",
     )
     _common(video)
-    video.set_defaults(func=run)
+    video.set_defaults(func=run, prog=video.prog)
     p.set_defaults(func=run)
     return p
 
@@ -122,7 +122,7 @@ def run(args) -> int:
     write_robot_calibration(result, args.output)
     if result["status"] != "ok":
         print(
-            f"ralpmr calibrate-robot: calibration failed: {result['reason']} (written to {args.output})",
+            f"{args.prog}: calibration failed: {result['reason']} (written to {args.output})",
             file=sys.stderr,
         )
         return 3

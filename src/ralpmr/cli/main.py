@@ -84,23 +84,24 @@ def main(argv: list[str] | None = None) -> int:
     log.configure(getattr(args, "verbose", 0))
     if getattr(args, "quiet", False):
         progress.set_enabled(False)
+    prog = getattr(args, "prog", None) or f"ralpmr {args.command}"  # a mode's own parser sets its full name
     try:
         rc = args.func(args)
     except RalpmrError as exc:
         # One line even when the message quotes a library's multi-line text (YAML, pydicom, nibabel).
         message = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-        print(f"ralpmr {args.command}: error: {message}", file=sys.stderr)
+        print(f"{prog}: error: {message}", file=sys.stderr)
         if getattr(args, "verbose", 0) >= 2:
             raise
         return exc.exit_code
     except OSError as exc:  # disk full, permission denied, ...: still one line naming the file
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        print(f"ralpmr {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        print(f"{prog}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         if getattr(args, "verbose", 0) >= 2:
             raise
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print(f"ralpmr {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_OK if rc is None else int(rc)
 

@@ -44,7 +44,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     t.add_argument("--all-frames", action="store_true", help="train on every frame (for deployment; no test set)")
     t.add_argument("--small", action="store_true", help="a quick, small configuration (tests and demos)")
     t.add_argument("-o", "--output", required=True, metavar="MODEL.npz", help="model file to write")
-    t.set_defaults(func=run_train)
+    t.set_defaults(func=run_train, prog=t.prog)  # errors name the action, as argparse's do
 
     e = tsub.add_parser(
         "evaluate",
@@ -61,7 +61,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         help="test frames (default: the split the model was trained on, else blocked)",
     )
     e.add_argument("--json", metavar="OUT.json", help="also write the result as JSON")
-    e.set_defaults(func=run_evaluate)
+    e.set_defaults(func=run_evaluate, prog=e.prog)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     return p
 

@@ -3,7 +3,7 @@
 :func:`predict_registration_error` combines, at the final pose (``docs/registration.md``, "Knowing when it is
 wrong"), the pose covariance of its Tukey point-to-plane residuals, distinct minima of similar cost (restarts
 about the loosest axes, :mod:`._probes`) and the deformation under the instruments (the linearised bias of a bump
-at the contacts, :func:`deformation_bias`, or the deformation estimated with the pose, :mod:`.nuisance`):
+at the contacts, :func:`deformation_bias`):
 ``predicted_tre_mm = max(covariance, ambiguity) ⊕ deformation ⊕ floor`` at the 90 % radius, likewise the rotation;
 ``confidence = P(χ²₃ < (K90 · tolerance / predicted)²)``.
 """
@@ -15,11 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..transforms import apply_transform, rotation_angle_deg
+from ..transforms import apply_transform
 from ._cloud import ModelIndex
 from ._probes import probe_minima
 from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
-from .nuisance import fit_pose_with_retractions, marginal_rigid_information
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
 K90_3D = 2.5003
@@ -45,23 +44,14 @@ class ConfidenceParams:
     retraction_mm: float = 3.0  # the bump an instrument may make (toward the camera)
     retraction_width_mm: float = 7.5
     retraction_radius_mm: float = 4.0  # how far from a contact it may be centred
-    estimate_deformation: bool = True  # estimate it with the pose (.nuisance) where every field is determined:
-    nuisance_width_mm: float = 7.0
-    nuisance_max_sd_mm: float = 1.5  # SD and amplitude under these
-    nuisance_max_amplitude_mm: float = 6.0
-
-
-def _pairs(T, tree, model_points, model_normals, data_points, kernel_mm):
-    """Data near the registered surface at *T*: camera-frame model points, normals, signed residuals."""
-    _, y, n, r = next(
-        batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
-    )
-    return y, n, r
 
 
 def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """The pairs at *T*, their Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
-    y, n, r = _pairs(T, tree, model_points, model_normals, data_points, kernel_mm)
+    """The data near the registered surface at *T* (camera-frame model points, normals, signed residuals), their
+    Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
+    _, y, n, r = next(
+        batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
+    )
     w = tukey_weights(r, kernel_mm)
     if np.count_nonzero(w) < 20:
         return y, n, r, w, None, None
@@ -157,44 +147,6 @@ def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: Confidence
     return cov_tre, cov_rot, s, n_eff
 
 
-def _estimated_deformation(
-    T, tree, m, nrm, d, contacts, target_mri, target_cam, spacing, ambiguity, p: ConfidenceParams
-):
-    """The deformation estimated with the pose (:mod:`.nuisance`): Schur-complement error ⊕ the pose's bias."""
-    fit = fit_pose_with_retractions(
-        T, lambda T_: _pairs(T_, tree, m, nrm, d, p.kernel_mm), contacts,
-        kernel_mm=p.kernel_mm, width_mm=p.nuisance_width_mm, prior_mm=p.retraction_mm,
-    )  # fmt: skip
-    if fit is None:
-        return None
-    r_fit, c_fit = fit["residuals"], fit["centre"]
-    _, _, variance = _residual_variance(r_fit, spacing, p)
-    H = fit["H"].copy()
-    H[6:, 6:] += (variance / p.retraction_mm**2) * np.eye(len(H) - 6)  # the prior, in the data's units
-    tre, rot, _, _ = _covariance_error(marginal_rigid_information(H), r_fit, c_fit, target_cam, spacing, p)
-    # a tangential displacement of a smooth surface is barely seen (its prior stays) and barely
-    # moves the fit; the field must be determined along the line of sight
-    cov_n = (variance * np.linalg.pinv(H))[6:, 6:]
-    view = fit["centres"] / np.linalg.norm(fit["centres"], axis=1, keepdims=True)
-    sd = np.array(
-        [np.sqrt(max(float(v @ cov_n[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] @ v), 0.0)) for k, v in enumerate(view)]
-    )
-    amp = np.linalg.norm(fit["amplitudes_mm"], axis=1)
-    bias_rot = rotation_angle_deg(fit["T"][:3, :3], T[:3, :3])
-    bias_tre = float(np.linalg.norm(apply_transform(fit["T"], np.asarray(target_mri, float)) - target_cam))
-    ok = bool(sd.max() <= p.nuisance_max_sd_mm and amp.max() <= p.nuisance_max_amplitude_mm)
-    # the rigid pose is off by the estimated bias, and uncertain by the marginal covariance
-    amb_tre, amb_rot = ambiguity
-    pred_tre = float(np.sqrt(max(tre, amb_tre) ** 2 + bias_tre**2 + p.floor_mm**2))
-    pred_rot = float(np.hypot(max(rot, amb_rot), bias_rot))
-    return {
-        "well_determined": ok, "schur_rotation_deg": rot, "schur_tre_mm": tre,
-        "bias_rotation_deg": bias_rot, "bias_tre_mm": bias_tre,
-        "amplitudes_mm": amp.round(3).tolist(), "amplitude_sd_mm": sd.round(3).tolist(),
-        "predicted_tre_mm": pred_tre, "predicted_rotation_deg": pred_rot,
-    }  # fmt: skip
-
-
 def predict_registration_error(
     T: np.ndarray,
     model_points: np.ndarray,
@@ -255,13 +207,6 @@ def predict_registration_error(
     # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
-    if contact_points is not None and len(contact_points) and p.estimate_deformation:
-        est = _estimated_deformation(
-            T, tree, m, nrm, d, contact_points, target_mri, target_cam, data_spacing_mm, (amb_tre, amb_rot), p
-        )
-        out["estimated_deformation"] = est
-        if est is not None and est["well_determined"]:
-            predicted_tre, predicted_rot = est["predicted_tre_mm"], est["predicted_rotation_deg"]
     confidence = chi2_3_cdf((p.tolerance_mm * K90_3D / max(predicted_tre, 1e-12)) ** 2)
     out.update(
         predicted_tre_mm=predicted_tre, predicted_rotation_deg=predicted_rot, confidence=confidence,

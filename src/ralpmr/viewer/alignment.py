@@ -15,6 +15,8 @@ import re
 
 import numpy as np
 
+from ..transforms import rigid_transform_from_list
+
 __all__ = ["BadRequest", "parse_alignment", "parse_revert", "save_alignment", "revert_alignment"]
 
 #: A correction larger than this is not a hand correction of a registration (mm).
@@ -67,12 +69,11 @@ def parse_alignment(body) -> dict:
         and all(_finite_number(v) for r in rows for v in r)
     ):
         raise BadRequest("T_correction must be a 4x4 array of finite numbers")
-    T = np.array(rows, dtype=float)
+    try:
+        T = rigid_transform_from_list(rows, "T_correction")  # the check nudge and calibrate-robot use
+    except ValueError as exc:
+        raise BadRequest(str(exc)) from None
     R = T[:3, :3]
-    if not np.allclose(T[3], (0, 0, 0, 1), atol=1e-9):
-        raise BadRequest("T_correction's last row must be [0, 0, 0, 1]")
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) <= 0:
-        raise BadRequest("T_correction must be rigid (an orthonormal rotation, no scale or mirror)")
     if np.linalg.norm(T[:3, 3]) > MAX_TRANSLATION_MM:
         raise BadRequest(f"T_correction moves more than {MAX_TRANSLATION_MM:.0f} mm: not a hand correction")
     # Re-orthonormalise: the page works in float32.
