@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from ralpmr.pipeline.capture import run_capture
 from ralpmr.phantom.surgical import LABEL_VALUES
-from ralpmr.scene.glb import read_glb
+from ralpmr.pipeline.capture import run_capture
 from ralpmr.pipeline.preop import run_preop
+from ralpmr.scene.glb import read_glb
 from ralpmr.transforms import apply_transform, rotation_angle_deg
 
 ORGANS = ["prostate", "tumor_1", "bladder", "urethra"]
@@ -49,8 +49,9 @@ def test_an_ok_status_is_right_at_the_displaced_tumour(capture):
     T = np.asarray(reg["T_mri_to_camera"])
     T_true = np.asarray(truth["T_mri_to_camera"])
     rot = rotation_angle_deg(T[:3, :3], T_true[:3, :3])
-    tre = np.linalg.norm(apply_transform(T, np.asarray(truth["tumor_centroid_mri"]))
-                         - np.asarray(truth["tumor_centroid_camera"]))
+    tre = np.linalg.norm(
+        apply_transform(T, np.asarray(truth["tumor_centroid_mri"])) - np.asarray(truth["tumor_centroid_camera"])
+    )
     if reg["status"] == "ok":
         assert rot <= 5.0 and tre <= 3.0
         assert reg["predicted_tre_mm"] <= 3.0
@@ -71,6 +72,24 @@ def test_masked_regions_are_shown_in_overlay_and_scene(capture):
     assert np.median(shift[inst]) > 20
     gltf, _ = read_glb((res.folder / "scene.glb").read_bytes())
     assert "masked_points" in {n.get("name") for n in gltf["nodes"]}
+
+
+def test_a_zero_nudge_of_a_surgical_capture_redraws_its_masks(capture):
+    """The instruments, fat and deformed tissue stay tinted after a correction (they used to vanish)."""
+    from ralpmr.pipeline.nudge import nudge_capture
+
+    root, res = capture
+    status = json.loads((res.folder / "registration.json").read_text())["status"]
+    nudge_capture(root, "s1")
+    assert (res.folder / "revisions" / "0001").is_dir()
+    nudged = cv2.cvtColor(cv2.imread(str(res.folder / "overlay.png")), cv2.COLOR_BGR2RGB).astype(int)
+    left = cv2.cvtColor(cv2.imread(str(root / "intraop" / "left.png")), cv2.COLOR_BGR2RGB).astype(int)
+    inst = cv2.imread(str(root / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE) == LABEL_VALUES["instrument"]
+    shift = (nudged[..., 2] - nudged[..., 0]) - (left[..., 2] - left[..., 0])
+    assert np.median(shift[inst]) > 20
+    if status == "ok":  # a failed one gets its outlines and loses its banner: then only the masks are the same
+        auto = cv2.cvtColor(cv2.imread(str(res.folder / "overlay_auto.png")), cv2.COLOR_BGR2RGB).astype(int)
+        np.testing.assert_array_equal(nudged, auto)
 
 
 def test_a_nudged_surgical_scene_keeps_the_masked_points(capture):

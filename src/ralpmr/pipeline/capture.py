@@ -259,10 +259,16 @@ def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, ti
     *before_f* is the Future of :func:`before_pose` (timed); each file is written in the
     background as soon as it is ready.
     """
+    from .render import overlay_masks
+
     (rec, unposed, base), timings["before_pose"] = before_f.result()
     new.write_soon({"reconstruction.json": reconstruction_json(rec)})
     score_f = pool.submit(score_stage, reg, inputs, rec, new.capture_id)
-    npz_f = pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points) if len(rec.faces) else None
+    npz_f = (
+        pool.submit(surface_npz, rec.points, rec.faces, rec.uv, masked_points, overlay_masks(masks))
+        if len(rec.faces)
+        else None
+    )
     glb, timings["scene"] = _timed(scene_stage, inputs, rec, reg, new.capture_id, masked_points, unposed)
     new.write_soon({"scene.glb": glb}, revision=True)  # on disk while the overlay is drawn
     overlay, timings["overlay"] = _timed(overlay_stage, inputs, reg, masks, base, pool)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -69,7 +70,12 @@ def _new_revision(
     calib = load_calibration(record.calibration_path() or case.require_calibration())
     with ThreadPoolExecutor(3, thread_name_prefix="nudge") as pool:
         left_f = pool.submit(read_image_rgb, left_path)
-        overlay_f = pool.submit(lambda: encode_png(overlay_image(left_f.result(), preop, T_new, calib, "ok", "")))
+        # the automatic overlay's masks (instruments, fat, deformed tissue): a zero nudge redraws it pixel for pixel
+        masks = record.saved_overlay_masks()
+        tinted = SimpleNamespace(**masks) if masks else None
+        overlay_f = pool.submit(
+            lambda: encode_png(overlay_image(left_f.result(), preop, T_new, calib, "ok", "", tinted))
+        )
         summary, residuals = score_registration(preop, T_new, record.points())
         hist_f = pool.submit(histogram_png, record.capture_id, residuals)
         reg = _nudged(reg, T_new, entry, reason, summary, case)

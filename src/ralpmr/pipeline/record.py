@@ -17,6 +17,7 @@ import shutil
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,6 +35,8 @@ CURRENT = "current"
 SURFACE = "surface.npz"
 CALIBRATION = "calibration.json"
 LOCK = ".lock"
+_OVERLAY_MASK = "overlay_mask_"  # surface.npz keys of the overlay's masks (and their widths)
+_WIDTH = "__width"
 _REVISION_NAME = re.compile(r"\d{4,}")
 
 
@@ -126,16 +129,26 @@ def _relink(folder: Path, name: str, target: str) -> None:
         raise
 
 
-def surface_npz(points, faces, uv, masked_points=None) -> bytes:
-    """``surface.npz`` bytes: the stereo surface mesh as the scene used it and the *masked_points* (camera mm)."""
+def surface_npz(points, faces, uv, masked_points=None, overlay_masks: dict | None = None) -> bytes:
+    """``surface.npz`` bytes: the stereo surface mesh as the scene used it and the *masked_points* (camera mm).
+
+    *overlay_masks* (name → boolean (H, W) left-image mask, those the overlay tinted) are kept
+    bit-packed as ``overlay_mask_<name>``, so a nudge redraws the overlay with them.
+    """
     buf = io.BytesIO()
     masked = np.empty((0, 3)) if masked_points is None else np.asarray(masked_points, np.float64).reshape(-1, 3)
+    packed: dict[str, Any] = {}
+    for name, mask in (overlay_masks or {}).items():
+        mask = np.asarray(mask, bool)
+        packed[f"{_OVERLAY_MASK}{name}"] = np.packbits(mask, axis=-1)
+        packed[f"{_OVERLAY_MASK}{name}{_WIDTH}"] = np.int64(mask.shape[-1])
     np.savez(
         buf,
         vertices=np.asarray(points, np.float64),
         faces=np.asarray(faces, np.int32),
         uv=np.asarray(uv, np.float64),
         masked_points=masked,
+        **packed,
     )
     return buf.getvalue()
 
@@ -237,6 +250,21 @@ class CaptureRecord:
         except (OSError, ValueError, KeyError) as exc:
             raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
         return (surface if len(surface[1]) else None), masked
+
+    def saved_overlay_masks(self) -> dict[str, np.ndarray]:
+        """The masks the automatic overlay tinted (name → boolean (H, W)), from ``surface.npz``; {} if none."""
+        p = self.folder / SURFACE
+        if not p.is_file():
+            return {}
+        try:
+            with np.load(p) as z:
+                keys = [k for k in z.files if k.startswith(_OVERLAY_MASK) and not k.endswith(_WIDTH)]
+                return {
+                    k[len(_OVERLAY_MASK) :]: np.unpackbits(z[k], axis=-1, count=int(z[k + _WIDTH])).astype(bool)
+                    for k in keys
+                }
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
 
     def calibration_path(self) -> Path | None:
         """The calibration copy the capture used (None for captures made before copies were kept)."""

@@ -27,6 +27,14 @@ def texture_of(left_path: Path, left_rgb):
     return left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
 
 
+def overlay_masks(masks) -> dict[str, np.ndarray]:
+    """The masks an overlay tints (name → boolean (H, W)), the non-empty ones: what a nudge needs to redraw it."""
+    if masks is None:
+        return {}
+    found = ((name, getattr(masks, name, None)) for name in (*SCENE_MASKS, "deformed"))
+    return {name: np.asarray(m, bool) for name, m in found if m is not None and np.any(m)}
+
+
 def overlay_base(left_rgb, masks=None) -> tuple[np.ndarray, list[str]]:
     """``(image, the masks tinted)``: the left image with the scene masks tinted (*left_rgb* itself without masks)."""
     from ..scene.masked import tint_masked_regions
