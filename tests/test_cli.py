@@ -49,7 +49,9 @@ def test_bad_case_folder_is_one_line(name, kind, tmp_path, capsys):
 
 
 def test_subprocess_exit_code_and_no_traceback(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "ralpmr", "preop", str(tmp_path / "nope")], capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, "-m", "ralpmr", "preop", str(tmp_path / "nope")], capture_output=True, text=True
+    )
     assert p.returncode == 1
     assert p.stderr.strip().startswith("ralpmr preop: error:") and "Traceback" not in p.stderr
 
@@ -102,3 +104,12 @@ def test_a_missing_cases_folder_is_refused_before_any_server_starts(name, tmp_pa
     missing = tmp_path / "cases-typo"
     assert main([name, "--cases", str(missing), "--port", "0" if name == "view" else "1"]) == 1
     assert capsys.readouterr().err == f"ralpmr {name}: error: {missing}: no such cases folder\n"
+
+
+@pytest.mark.parametrize("flag", ["--rotate-deg", "--translate-mm"])
+def test_a_nudge_by_nan_or_inf_is_a_usage_error_naming_the_flag(flag, tmp_path, capsys):
+    # it was exit 1, "translate_mm must be finite numbers, got [np.float64(0.0), …]"
+    with pytest.raises(SystemExit) as e:
+        main(["nudge", str(tmp_path), "someid", flag, "0", "0", "nan"])
+    assert e.value.code == 2
+    assert f"argument {flag}: expected a finite number, got 'nan'" in capsys.readouterr().err

@@ -2,7 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
+import math
+
 HELP = "manually correct a capture's registration (rotate/translate), keeping the history"
+
+
+def finite_float(text: str) -> float:
+    """argparse type of ``--rotate-deg`` / ``--translate-mm``: a finite number (nan or inf is a usage error)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def add_parser(sub, parent):
@@ -23,7 +37,7 @@ def add_parser(sub, parent):
     p.add_argument(
         "--rotate-deg",
         nargs=3,
-        type=float,
+        type=finite_float,
         default=[0.0, 0.0, 0.0],
         metavar=("RX", "RY", "RZ"),
         help="rotation in degrees about the camera x, y, z axes through the registered prostate centre",
@@ -31,7 +45,7 @@ def add_parser(sub, parent):
     p.add_argument(
         "--translate-mm",
         nargs=3,
-        type=float,
+        type=finite_float,
         default=[0.0, 0.0, 0.0],
         metavar=("TX", "TY", "TZ"),
         help="translation in mm along the camera axes (x right, y down, z away from the camera)",

@@ -36,7 +36,7 @@ def _vector3(values, what: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise InputDataError(f"{what} must be three numbers, got {values!r}") from None
     if not np.all(np.isfinite(v)):
-        raise InputDataError(f"{what} must be finite numbers, got {list(v)}")
+        raise InputDataError(f"{what} must be finite numbers, got {v.tolist()}")
     return v
 
 
