@@ -1,4 +1,4 @@
-"""Point-to-plane pairing and the damped, robustly weighted Gauss–Newton step (polish, probes, nuisance fit)."""
+"""Point-to-plane pairing and the damped, robustly weighted Gauss–Newton step (polish, probes, confidence)."""
 
 from __future__ import annotations
 
