@@ -271,7 +271,7 @@ def via_server(case_arg: Path | None, repeat: int) -> int:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         cases = tmp / "cases"
-        case = cases / "demo"
+        case = cases / (case_arg.name if case_arg else "demo")  # named as given: the header says which case
         if case_arg:
             shutil.copytree(case_arg, case, ignore=shutil.ignore_patterns("captures"))
         else:
