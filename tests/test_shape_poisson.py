@@ -35,6 +35,16 @@ def test_curved_thin_tube_like_a_neurovascular_bundle():
     assert V[:, 2].min() > -15 - 3.0 and V[:, 2].max() < 15 + 3.0
 
 
+def test_the_same_contours_give_the_same_mesh_every_time():
+    # the threaded Poisson solve gave other vertices on most runs (pre-op not reproducible)
+    contours = tube(np.arange(-15, 16, 3.0))
+    first = poisson_mesh(contours, normal=[0, 0, 1])
+    for _ in range(4):
+        again = poisson_mesh(contours, normal=[0, 0, 1])
+        np.testing.assert_array_equal(again[0], first[0])
+        np.testing.assert_array_equal(again[1], first[1])
+
+
 def test_distance_volume_is_zero_inside_and_grows_outside():
     contours = tube([0.0, 3.0], radius=2.0)
     frame = SliceFrame.from_normal([0, 0, 1])

@@ -199,8 +199,10 @@ def _poisson_trimmed(
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_w))
     pcd.normals = o3d.utility.Vector3dVector(nrm_w)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        # one thread: the threaded solve sums in a varying order, so the same contours gave other meshes on
+        # every run (pre-op not reproducible); single-threaded cost nothing measurable (6.0-6.8 s per pre-op both)
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=depth, scale=1.2, linear_fit=True
+            pcd, depth=depth, scale=1.2, linear_fit=True, n_threads=1
         )
     v = np.asarray(mesh.vertices)
     density = np.asarray(dens)
