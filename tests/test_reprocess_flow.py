@@ -140,6 +140,28 @@ def test_a_worker_count_below_one_is_a_usage_error(workers, tmp_path, capsys):
     assert "--workers: expected a whole number of at least 1" in capsys.readouterr().err
 
 
+def test_a_scheduler_address_is_checked_before_anything_starts(viewer_cases, tmp_path, monkeypatch, capsys):
+    """A dead --dask-address: one line at once (Dask waits 30 s to say it), and no Prefect server was launched."""
+    import socket
+
+    from ralpmr import orchestration
+    from ralpmr.cli.main import main
+
+    launched = []
+    monkeypatch.setattr(orchestration, "launch_server", lambda *a, **k: launched.append(a))
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    dead = f"tcp://127.0.0.1:{free_port()}"  # nothing listens there
+    assert main(["reprocess", str(viewer_cases / "demo"), "--dask-address", dead]) == 1
+    assert capsys.readouterr().err.strip() == f"ralpmr reprocess: error: no Dask scheduler answers at {dead} (Connection refused)"
+    assert launched == []
+    assert main(["reprocess", str(viewer_cases / "demo"), "--dask-address", "tcp://127.0.0.1:port"]) == 1
+    assert "is not a Dask scheduler address (tcp://HOST:PORT)" in capsys.readouterr().err
+    with socket.socket() as listening:  # an address that accepts passes the check
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        orchestration.check_scheduler_reachable(f"127.0.0.1:{listening.getsockname()[1]}")
+
+
 @pytest.mark.integration
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes through /proc")
 def test_a_killed_reprocess_leaves_no_server_or_worker_behind(viewer_cases, tmp_path):

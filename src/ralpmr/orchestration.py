@@ -54,6 +54,28 @@ def api_healthy(api_url: str, timeout_s: float = 2.0) -> bool:
         return False
 
 
+def check_scheduler_reachable(address: str, timeout_s: float = 3.0) -> None:
+    """Raise :class:`ServerUnreachable` unless a TCP connection to the Dask scheduler at *address* opens.
+
+    *address* is ``[tcp://]host:port``, as ``distributed.Client`` takes it.  Dask itself would wait 30 s
+    (its connect timeout) before saying the same.
+    """
+    from urllib.parse import urlsplit
+
+    split = urlsplit(address if "://" in address else f"tcp://{address}")
+    try:
+        host, port = split.hostname, split.port
+    except ValueError:  # a port that is not a number
+        host, port = None, None
+    if not host or port is None:
+        raise ServerUnreachable(f"{address!r} is not a Dask scheduler address (tcp://HOST:PORT)")
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__.replace("Error", " error").lower()
+        raise ServerUnreachable(f"no Dask scheduler answers at {address} ({reason})") from None
+
+
 def server_env(api_url: str | None = None, home: str | os.PathLike | None = None) -> dict:
     """Environment for a Prefect client/server (UI pop-ups off, telemetry off)."""
     env = dict(os.environ)

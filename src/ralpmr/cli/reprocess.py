@@ -52,7 +52,10 @@ def run(args) -> int:
 
     for c in args.cases:
         open_case(c, need=("preop",))
-    from ..orchestration import free_port, launch_server
+    from ..orchestration import check_scheduler_reachable, free_port, launch_server
+
+    if args.dask_address:  # before anything is started: Dask would wait 30 s to say the same
+        check_scheduler_reachable(args.dask_address)
 
     # One server for the parent and every worker (Prefect would start one per process), launched before
     # Prefect's imports so that it starts while they run; reprocess_with_dask uses PREFECT_API_URL instead
