@@ -351,6 +351,8 @@ def test_report_shows_the_inlier_fraction_the_gate_counts_with_context():
     doc = {"status": "ok", "inlier_fraction": 0.225, "diagnostics": {"inlier_fraction_with_context": 0.757}}
     md = report_markdown("x", Registration.from_json(doc), {})
     assert "| inlier_fraction | 0.225  |" in md and "| inlier_fraction_with_context | 0.757  |" in md
+    # and which points each counts: 0.225 next to 0.757 read as "the context adds 0.53" (QA)
+    assert "inlier_fraction: every stereo point" in md and "the count the failure gate" in md
     without = report_markdown("x", Registration.from_json({"status": "ok", "inlier_fraction": 0.9}), {})
     assert "with_context" not in without
 

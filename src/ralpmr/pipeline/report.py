@@ -27,6 +27,12 @@ REPORT_QUANTITIES = (
 )
 #: quantities kept under ``diagnostics`` in ``registration.json``
 _DIAGNOSTIC_QUANTITIES = frozenset({"inlier_fraction_with_context"})
+#: the two inlier figures count different points (docs/reliability.md): said under the table that shows both
+INLIER_NOTE = (
+    "inlier_fraction: every stereo point within 3 mm of the registered prostate; "
+    "inlier_fraction_with_context: the points the fit used within 3 mm of the prostate or a fitted "
+    "context structure, the count the failure gate (≥ 0.3) read."
+)
 #: the images a report shows, with their alt text
 REPORT_IMAGES = (("overlay.png", "overlay"), ("error_histogram.png", "registration error"))
 
@@ -50,6 +56,8 @@ def _table_lines(reg: Registration, reconstruction: dict) -> list[str]:
     ]
     if reconstruction.get("warnings"):
         lines.append(f"| reconstruction warnings | {', '.join(reconstruction['warnings'])} |")
+    if _quantity(reg, "inlier_fraction_with_context") is not None:
+        lines += ["", INLIER_NOTE]
     return lines
 
 
