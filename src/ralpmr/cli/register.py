@@ -16,7 +16,10 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "Find T_mri_to_camera (DICOM patient LPS mm → left camera mm). Automatic mode "
             "(--points) registers the pre-op prostate surface to a reconstruction's points with "
             "fuzzy correspondences, started from the RALP view prior. Landmark mode (--landmarks) "
-            "fits paired points (see docs/landmarks.md for the CSV columns). Writes registration.json."
+            "fits paired points (see docs/landmarks.md for the CSV columns). Writes registration.json. "
+            "The automatic mode fits every point it is given: it has no images, so it cannot mask "
+            "instruments or fat, and its status does not cover a view with them; for such a view "
+            "use `ralpmr capture`, which finds and masks them first."
         ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
