@@ -40,7 +40,10 @@ def add_parser(sub, parent):
         type=finite_float,
         default=[0.0, 0.0, 0.0],
         metavar=("RX", "RY", "RZ"),
-        help="rotation in degrees about the camera x, y, z axes through the registered prostate centre",
+        help=(
+            "rotation in degrees about the camera's x, then y, then z axis (fixed axes) through the "
+            "registered prostate centre (default: none)"
+        ),
     )
     p.add_argument(
         "--translate-mm",
@@ -48,7 +51,7 @@ def add_parser(sub, parent):
         type=finite_float,
         default=[0.0, 0.0, 0.0],
         metavar=("TX", "TY", "TZ"),
-        help="translation in mm along the camera axes (x right, y down, z away from the camera)",
+        help="translation in mm along the camera axes (x right, y down, z away from the camera; default: none)",
     )
     p.add_argument(
         "--use-registration",
