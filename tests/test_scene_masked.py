@@ -60,3 +60,13 @@ def test_masked_points_go_into_the_scene_as_a_point_cloud():
     mesh = gltf["meshes"][node["mesh"]]
     assert mesh["primitives"][0].get("mode") == 0  # POINTS
     assert gltf["accessors"][mesh["primitives"][0]["attributes"]["POSITION"]]["count"] == 2
+
+
+def test_the_masked_label_writes_each_name_in_its_tint():
+    # the label listed "instrument, fat, …" in white: nothing said which tint was which
+    img = np.full((200, 900, 3), 100, np.uint8)
+    label_masked_regions(img, ["instrument", "fat"])
+    label = img[150:, :]
+    for name in ("instrument", "fat"):
+        near = np.abs(label.astype(int) - np.asarray(MASK_COLOURS[name])).max(axis=2) < 30
+        assert near.sum() > 20, name

@@ -57,21 +57,31 @@ def tint_masked_regions(
 
 
 def label_masked_regions(out: np.ndarray, shown: list[str]) -> None:
-    """Write "masked (not fitted): …" with the masks *shown* in the bottom-left corner of *out* (in place)."""
+    """Write "masked (not fitted): …" with the masks *shown* in the bottom-left corner of *out* (in place).
+
+    Each mask's name is written in its tint's colour: the key to the tints.
+    """
     import cv2
 
     if not shown:
         return
     h, w = out.shape[:2]
     scale = max(0.4, w / 1800.0)
-    text = "masked (not fitted): " + ", ".join(shown)
+    white = (255, 255, 255)
+    pieces = [("masked (not fitted): ", white)]
+    for i, name in enumerate(shown):
+        pieces += [(", ", white)] if i else []
+        pieces.append((name, MASK_COLOURS.get(name, white)))
     font, thick = cv2.FONT_HERSHEY_SIMPLEX, max(1, int(round(scale * 2)))
-    # A darkened box behind white text, as the legend: OpenCV 5 fonts widen with the stroke, so an outline misaligns.
-    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+    # A darkened box behind the text, as the legend: OpenCV 5 fonts widen with the stroke, so an outline misaligns.
+    (tw, th), base = cv2.getTextSize("".join(t for t, _ in pieces), font, scale, thick)
     x0, y1 = 4, h - 4
     box = out[max(0, y1 - th - base - 12) : y1, x0 : min(w, x0 + tw + 12)]
     box[:] = (box.astype(np.float32) * 0.45).astype(np.uint8)
-    cv2.putText(out, text, (x0 + 6, y1 - base - 6), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
+    x = x0 + 6
+    for text, colour in pieces:
+        cv2.putText(out, text, (x, y1 - base - 6), font, scale, tuple(int(c) for c in colour), thick, cv2.LINE_AA)
+        x += cv2.getTextSize(text, font, scale, thick)[0][0]
 
 
 def add_masked_points(scene_builder, points_cam: np.ndarray) -> int | None:
