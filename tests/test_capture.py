@@ -365,3 +365,19 @@ def test_a_capture_keeps_what_rebuilds_its_scene(first_capture, case):
     assert cal["T"] == json.loads((case / "calibration.json").read_text())["T"]
     assert (folder / "current").is_symlink() and (folder / "scene.glb").resolve().parent.parent.name == "revisions"
     assert (folder / "scene_auto.glb").resolve().parent.name == "0000"
+
+
+def test_a_capture_whose_registration_found_no_pose_is_not_nudged_from_the_identity(case):
+    """'prostate not visible' keeps the identity; a nudge from it was saved as 'ok' with the MRI at its LPS
+    coordinates as camera mm.  It needs a starting transform (``--use-registration``), which still works."""
+    left, right = _pair(case)
+    res = run_capture(case, right, left, capture_id="swapped")  # the pair swapped: no stereo match, no pose
+    reg = json.loads((res.folder / "registration.json").read_text())
+    assert reg["status"] == "failed" and np.array_equal(reg["T_mri_to_camera"], np.eye(4))
+    with pytest.raises(CaseError, match="found no pose"):
+        nudge_capture(case, "swapped", rotate_deg=(0, 0, 1))
+    assert not (res.folder / "revisions" / "0001").exists()
+    given = res.folder.parent / "given_for_swapped.json"
+    given.write_text(json.dumps({"T_mri_to_camera": json.loads((case / "truth" / "truth.json").read_text())["T_mri_to_camera"]}))
+    assert nudge_capture(case, "swapped", registration_path=given).to_json()["status"] == "ok"
+    assert nudge_capture(case, "swapped", rotate_deg=(0, 0, 1)).to_json()["status"] == "ok"  # now it has one

@@ -40,6 +40,13 @@ def _vector3(values, what: str) -> np.ndarray:
     return v
 
 
+def _found_no_pose(reg: Registration) -> bool:
+    """Whether *reg* still holds the identity a failed registration writes when it fitted nothing
+    ("prostate not visible"): a nudge from it would place the MRI at its LPS coordinates as camera mm."""
+    failed = (reg.get("status_auto") or reg.status) == "failed"
+    return failed and bool(np.array_equal(np.asarray(reg.T_mri_to_camera, dtype=float), np.eye(4)))
+
+
 def _load_preop(case: Case, preop_loader=None) -> Preop:
     """The case's pre-op: from the process's cache (a server's saves re-read nothing) unless given a loader."""
     from ..preop_cache import PREOP_CACHE
@@ -149,9 +156,10 @@ def nudge_capture(
     with record.lock():
         reg = record.registration()
         T_current = given_T if given_T is not None else reg.T_mri_to_camera
-        if T_current is None:
+        if T_current is None or (given_T is None and _found_no_pose(reg)):
             raise CaseError(
-                "capture has no transform to correct; give --use-registration", path=record.registration_path
+                "capture has no transform to correct (its registration found no pose); give --use-registration",
+                path=record.registration_path,
             )
         T_corr, centre = _correction(T_current, preop, rotate_deg, translate_mm, T_correction)
         T_new = T_corr @ T_current
