@@ -64,7 +64,7 @@ def _table_lines(reg: Registration, reconstruction: dict) -> list[str]:
 def _timing_lines(reg: Registration) -> list[str]:
     lines = []
     if reg.truth_errors:
-        lines += ["", "Against the phantom's ground truth (demo cases only):", "", "| error | value |", "|---|---|"]
+        lines += ["", "Against the phantom's ground truth (CASE/truth/truth.json):", "", "| error | value |", "|---|---|"]
         lines += [f"| {k} | {v:.3f} |" for k, v in reg.truth_errors.items()]
     lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in reg.timings_s.items()]
@@ -103,7 +103,7 @@ def report_markdown(
 
 
 def truth_errors_for(case_root: Path, T_mri_to_camera) -> dict | None:
-    """Errors against ``truth/truth.json`` when the case is a phantom (demo), else None."""
+    """Errors against ``CASE/truth/truth.json`` when the case holds a phantom's truth (the demo does), else None."""
     tj = Path(case_root) / "truth" / "truth.json"
     if not tj.is_file():
         return None
