@@ -64,7 +64,7 @@ def _table_lines(reg: Registration, reconstruction: dict) -> list[str]:
 def _timing_lines(reg: Registration) -> list[str]:
     lines = []
     if reg.truth_errors:
-        lines += ["", "Against the phantom's ground truth (CASE/truth/truth.json):", "", "| error | value |", "|---|---|"]
+        lines += ["", "Against the phantom's ground truth (truth/truth.json):", "", "| error | value |", "|---|---|"]
         lines += [f"| {k} | {v:.3f} |" for k, v in reg.truth_errors.items()]
     lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in reg.timings_s.items()]
