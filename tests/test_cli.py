@@ -113,3 +113,11 @@ def test_a_nudge_by_nan_or_inf_is_a_usage_error_naming_the_flag(flag, tmp_path, 
         main(["nudge", str(tmp_path), "someid", flag, "0", "0", "nan"])
     assert e.value.code == 2
     assert f"argument {flag}: expected a finite number, got 'nan'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["serve", "view"])
+def test_a_cases_path_that_is_a_file_says_so(name, tmp_path, capsys):
+    a_file = tmp_path / "left.png"
+    a_file.write_bytes(b"x")
+    assert main([name, "--cases", str(a_file), "--port", "0" if name == "view" else "1"]) == 1
+    assert capsys.readouterr().err == f"ralpmr {name}: error: {a_file}: not a folder (--cases is the folder of case folders)\n"

@@ -43,8 +43,10 @@ def run(args) -> int:
 
     from ..errors import CaseError
 
-    if not Path(args.cases).is_dir():  # as `ralpmr view`: a mistyped --cases would watch nothing, silently
-        raise CaseError("no such cases folder", path=args.cases)
+    cases = Path(args.cases)
+    if not cases.is_dir():  # as `ralpmr view`: a mistyped --cases would watch nothing, silently
+        why = "not a folder (--cases is the folder of case folders)" if cases.exists() else "no such cases folder"
+        raise CaseError(why, path=cases)
     os.environ.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")
     from ralpmr_flows.serve import serve_all
 

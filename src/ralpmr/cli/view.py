@@ -55,7 +55,10 @@ def run(args) -> int:
 
     cases = Path(args.cases)
     if not cases.is_dir():
-        raise CaseError("no such cases folder", path=cases)
+        raise CaseError(
+            "not a folder (--cases is the folder of case folders)" if cases.exists() else "no such cases folder",
+            path=cases,
+        )
     loopback = is_loopback(args.host)
     if not loopback and not args.tls:
         print(
