@@ -267,3 +267,23 @@ def test_a_preop_json_that_is_not_an_object_is_not_reused(tmp_path, text):
     if text is not None:
         (tmp_path / "preop.json").write_text(text)
     assert cached_summary(tmp_path, "digest", {"scene": False}) is None
+
+
+def test_an_output_folder_of_other_files_is_refused_and_kept(mri_copy, tmp_path, capsys):
+    # `ralpmr preop CASE -o DIR` replaced DIR as a whole: the user's own files in it were deleted
+    from ralpmr.cli.main import main
+    from ralpmr.pipeline.preop import refuse_foreign_output
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    assert main(["preop", str(mri_copy), "-o", str(mine), "--organs", "prostate"]) == 1
+    assert capsys.readouterr().err == f"ralpmr preop: error: {mine}: holds files pre-op did not write (notes.txt); not replaced\n"
+    assert (mine / "notes.txt").read_text() == "precious" and len(list(mine.iterdir())) == 1
+    # a pre-op folder, with what a killed atomic write of one of its files leaves, may be replaced
+    earlier = tmp_path / "earlier"
+    (earlier / "models").mkdir(parents=True)
+    for name in ("preop.json", "scene.glb", ".preop_bundle.npz.k2j3h_x.tmp"):
+        (earlier / name).write_bytes(b"")
+    refuse_foreign_output(earlier)
+    refuse_foreign_output(tmp_path / "absent")

@@ -27,7 +27,15 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         epilog="example: ralpmr phantom /tmp/p --seed 3 && ralpmr preop /tmp/p/case -v",
     )
     p.add_argument("case", metavar="CASE", help="case folder with mri/ (DICOM series + RTSTRUCT, or labels.nii[.gz])")
-    p.add_argument("-o", "--output", metavar="OUT", help="output folder (default: CASE/preop); replaced as a whole")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="OUT",
+        help=(
+            "output folder (default: CASE/preop); replaced as a whole, so a folder holding anything "
+            "pre-op did not write is refused"
+        ),
+    )
     p.add_argument(
         "--organs",
         metavar="LIST",

@@ -16,7 +16,7 @@ import numpy as np
 from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
-from ..io.atomic import atomic_directory, atomic_write_bytes, atomic_write_json
+from ..io.atomic import PARTIAL_MARK, atomic_directory, atomic_write_bytes, atomic_write_json
 from ..io.json import read_json_object
 from ..io.ply import write_ply
 from ..log import get_logger
@@ -115,6 +115,7 @@ def run_preop(
     if not isinstance(case, Case):
         case = open_case(case, need=("mri",))
     out = Path(out_dir) if out_dir is not None else case.preop_dir
+    refuse_foreign_output(out)
     digest = inputs_sha256 or preop_inputs_sha256(case)
     options = preop_options(organs, hybrid_options, mesh_frequency, points_frequency, write_scene)
     cached = cached_summary(out, digest, options) if reuse else None
@@ -135,6 +136,34 @@ def run_preop(
     summary = preop_summary(case.case_id, structures, models, errors, selected, inputs_sha256=digest, options=options)
     write_preop(out, case, models, summary, write_scene=write_scene, t_start=t_start)
     return summary
+
+
+#: what a pre-op folder holds (``docs/case-layout.md``): replacing a folder holds only these loses nothing
+PREOP_NAMES = frozenset(
+    {"preop.json", "models", "points", "params", "mri", "scene.glb", "display_meshes.npz", "preop_bundle.npz"}
+)
+
+
+def _written_by_preop(name: str) -> bool:
+    """A pre-op file, or what a killed atomic write of one left (``.preop_bundle.npz.abc123.tmp``)."""
+    if name in PREOP_NAMES or PARTIAL_MARK in name:
+        return True
+    return name.startswith(".") and name.endswith(".tmp") and name[1 : -len(".tmp")].rsplit(".", 1)[0] in PREOP_NAMES
+
+
+def refuse_foreign_output(out: Path) -> None:
+    """Refuse (one line, before any work) an output folder that holds anything pre-op did not write.
+
+    The output is replaced as a whole, so ``-o`` at a folder of the user's own files would delete them.
+    """
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise RalpmrError("exists and is not a folder; not replaced", path=out)
+    others = sorted(p.name for p in out.iterdir() if not _written_by_preop(p.name))
+    if others:
+        shown = ", ".join(others[:3]) + (", …" if len(others) > 3 else "")
+        raise RalpmrError(f"holds files pre-op did not write ({shown}); not replaced", path=out)
 
 
 def write_preop(
