@@ -336,3 +336,16 @@ def test_viewer_runs_beside_another_server(cases, monkeypatch):
             assert json.loads(r.read())[0]["id"] == "demo"
     finally:
         stop()
+
+
+def test_a_save_that_fails_says_why_without_the_servers_paths(local, cases):
+    # a 409 quoted the server's absolute path of the capture (e.g. /srv/or/cases/demo/captures/…)
+    captures = cases / "demo" / "captures"
+    shutil.copytree(captures / "first", captures / "broken", symlinks=True)
+    (captures / "broken" / "registration.json").resolve().write_text("{")
+    r = local.post("/api/cases/demo/captures/broken/alignment", json={"T_correction": np.eye(4).tolist()})
+    assert r.status_code == 409
+    error = r.json()["error"]
+    assert error.startswith("demo/captures/broken/") and "not readable JSON" in error
+    assert str(cases) not in error and str(cases.resolve()) not in error
+    shutil.rmtree(captures / "broken")

@@ -158,7 +158,8 @@ def nudge_capture(
         T_current = given_T if given_T is not None else reg.T_mri_to_camera
         if T_current is None or (given_T is None and _found_no_pose(reg)):
             raise CaseError(
-                "capture has no transform to correct (its registration found no pose); give --use-registration",
+                "capture has no transform to correct (its registration found no pose); give it one with "
+                "`ralpmr nudge --use-registration`",
                 path=record.registration_path,
             )
         T_corr, centre = _correction(T_current, preop, rotate_deg, translate_mm, T_correction)

@@ -158,6 +158,12 @@ class _Handlers:
     async def revert(self, request: Request) -> Response:
         return await self._change(request, parse_revert, _apply_revert)
 
+    def _without_server_paths(self, message: str) -> str:
+        """*message* with the cases folder's own path left out: a client learns ``demo/captures/…``, not the disk."""
+        for root in {str(Path(self.cases_dir)), str(Path(self.cases_dir).resolve())}:
+            message = message.replace(root + os.sep, "")
+        return message
+
     async def _change(self, request: Request, parse: Callable, apply: Callable) -> Response:
         """Parse the body, then run *apply* under the capture's lock in a worker thread."""
         p = request.path_params
@@ -181,7 +187,7 @@ class _Handlers:
             return self._json({"error": str(exc)}, 400)
         except RalpmrError as exc:
             log.warning("viewer save on %s/%s failed: %s", p["case"], p["capture"], exc)
-            return self._json({"error": str(exc)}, 409)
+            return self._json({"error": self._without_server_paths(str(exc))}, 409)
         # The page reports the time the capture API took beside the whole round trip.
         return self._json({"registration": reg}, headers={"Server-Timing": f"capture;dur={1000 * seconds:.1f}"})
 
