@@ -67,7 +67,7 @@ def test_masked_regions_are_shown_in_overlay_and_scene(capture):
     left = cv2.cvtColor(cv2.imread(str(root / "intraop" / "left.png")), cv2.COLOR_BGR2RGB).astype(int)
     labels = cv2.imread(str(root / "truth" / "labels_left.png"), cv2.IMREAD_GRAYSCALE)
     inst = labels == LABEL_VALUES["instrument"]
-    # tinted towards the instrument colour (blue-cyan): blue rises over red inside the mask
+    # tinted towards the instrument colour (mint green): blue rises over red inside the mask
     shift = (overlay[..., 2] - overlay[..., 0]) - (left[..., 2] - left[..., 0])
     assert np.median(shift[inst]) > 20
     gltf, _ = read_glb((res.folder / "scene.glb").read_bytes())

@@ -30,7 +30,8 @@ def test_overlay_tints_each_masked_class_and_leaves_the_rest():
     inner = out[15:25, 15:55].reshape(-1, 3).astype(int)
     expect = np.round(100 * 0.65 + np.asarray(MASK_COLOURS["instrument"]) * 0.35)
     assert np.allclose(np.median(inner, axis=0), expect, atol=1)
-    assert out[60, 60, 0] > out[60, 60, 2]  # fat: yellow
+    expect_fat = np.round(100 * 0.65 + np.asarray(MASK_COLOURS["fat"]) * 0.35)
+    assert np.allclose(out[60, 60], expect_fat, atol=1)
     assert np.array_equal(out[90:, :], img[90:, :])  # outside the masks: untouched
     assert np.array_equal(img, np.full_like(img, 100))  # input not modified
 
@@ -70,3 +71,14 @@ def test_the_masked_label_writes_each_name_in_its_tint():
     for name in ("instrument", "fat"):
         near = np.abs(label.astype(int) - np.asarray(MASK_COLOURS[name])).max(axis=2) < 30
         assert near.sum() > 20, name
+
+
+def test_the_tints_keep_clear_of_the_outlined_structures_colours():
+    # the instrument tint was the right bundle's light blue, the fat's the prostate's yellow
+    from ralpmr.organs import ORGANS, TUMOR_COLOR
+    from ralpmr.scene.overlay import OUTLINED_STRUCTURES
+
+    outlined = [np.asarray(ORGANS[k][0][:3]) * 255 for k in OUTLINED_STRUCTURES] + [np.asarray(TUMOR_COLOR[:3]) * 255]
+    for name in ("instrument", "fat", "deformed"):
+        nearest = min(np.abs(np.asarray(MASK_COLOURS[name]) - c).max() for c in outlined)
+        assert nearest > 60, name

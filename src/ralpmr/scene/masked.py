@@ -6,10 +6,12 @@ import numpy as np
 
 from ..geometry import finite_rows
 
-#: Display colour (RGB 0–255) per mask name of :class:`ralpmr.stereo.segment.SceneMasks`.
+#: Display colour (RGB 0–255) per mask name of :class:`ralpmr.stereo.segment.SceneMasks`.  Instrument and fat
+#: keep clear of the outlined structures' colours (``ralpmr.organs``): the instrument's light blue was the right
+#: bundle's, and the fat's yellow the prostate's.
 MASK_COLOURS = {
-    "instrument": (80, 200, 255),
-    "fat": (255, 220, 40),
+    "instrument": (40, 220, 150),
+    "fat": (190, 100, 255),
     "blood": (200, 0, 60),
     "smoke": (200, 200, 200),
     "specular": (255, 255, 255),
