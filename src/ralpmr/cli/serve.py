@@ -39,14 +39,10 @@ def add_parser(sub, parent):
 
 def run(args) -> int:
     import os
-    from pathlib import Path
 
-    from ..errors import CaseError
+    from . import cases_folder
 
-    cases = Path(args.cases)
-    if not cases.is_dir():  # as `ralpmr view`: a mistyped --cases would watch nothing, silently
-        why = "not a folder (--cases is the folder of case folders)" if cases.exists() else "no such cases folder"
-        raise CaseError(why, path=cases)
+    cases_folder(args.cases)
     os.environ.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")
     from ralpmr_flows.serve import serve_all
 

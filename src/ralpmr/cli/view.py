@@ -47,18 +47,12 @@ def _cert_dir(args):
 def run(args) -> int:
     import socket
     import sys
-    from pathlib import Path
 
-    from ..errors import CaseError
     from ..viewer.app import create_app
     from ..viewer.security import ensure_self_signed_certificate, is_loopback, new_token
+    from . import cases_folder
 
-    cases = Path(args.cases)
-    if not cases.is_dir():
-        raise CaseError(
-            "not a folder (--cases is the folder of case folders)" if cases.exists() else "no such cases folder",
-            path=cases,
-        )
+    cases = cases_folder(args.cases)
     loopback = is_loopback(args.host)
     if not loopback and not args.tls:
         print(
