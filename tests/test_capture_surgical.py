@@ -61,6 +61,32 @@ def test_an_ok_status_is_right_at_the_displaced_tumour(capture):
     assert tre <= reg["predicted_tre_mm"]
 
 
+def test_reconstruct_then_register_masks_as_capture_does(capture, tmp_path):
+    """The documented path reconstruct → register: the left image reconstruct recorded is segmented, so the
+    status covers the view as capture's does (unmasked, 6 of 7 surgical views were ok at 9–21° off)."""
+    from ralpmr.cli.main import main
+
+    root, res = capture
+    left, right = root / "intraop" / "left.png", root / "intraop" / "right.png"
+    rec = tmp_path / "rec"
+    assert main(["reconstruct", "--left", str(left), "--right", str(right), "--calibration",
+                 str(root / "calibration.json"), "-o", str(rec), "-q"]) == 0
+    out = tmp_path / "registration.json"
+    rc = main(["register", str(root), "--points", str(rec / "points.ply"), "-o", str(out), "-q"])
+    reg = json.loads(out.read_text())
+    assert rc == (0 if reg["status"] == "ok" else 3)
+    assert reg["inputs"]["left"] == str(left)
+    su = reg["scene_understanding"]
+    assert su["masked_fraction"]["instrument"] > 0.05 and su["n_deformed"] > 0
+    captured = json.loads((res.folder / "registration.json").read_text())
+    assert reg["status"] == captured["status"]
+    T, T_capture = np.asarray(reg["T_mri_to_camera"]), np.asarray(captured["T_mri_to_camera"])
+    assert rotation_angle_deg(T[:3, :3], T_capture[:3, :3]) < 2.0  # the points went through a float32 PLY
+    # --unmasked: every point fitted, as before (no scene understanding)
+    main(["register", str(root), "--points", str(rec / "points.ply"), "--unmasked", "-o", str(out), "-q"])
+    assert "scene_understanding" not in json.loads(out.read_text())
+
+
 def test_masked_regions_are_shown_in_overlay_and_scene(capture):
     root, res = capture
     overlay = cv2.cvtColor(cv2.imread(str(res.folder / "overlay.png")), cv2.COLOR_BGR2RGB).astype(int)

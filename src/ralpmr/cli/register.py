@@ -17,9 +17,11 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "(--points) registers the pre-op prostate surface to a reconstruction's points with "
             "fuzzy correspondences, started from the RALP view prior. Landmark mode (--landmarks) "
             "fits paired points (see docs/landmarks.md for the CSV columns). Writes registration.json. "
-            "The automatic mode fits every point it is given: it has no images, so it cannot mask "
-            "instruments or fat, and its status does not cover a view with them; for such a view "
-            "use `ralpmr capture`, which finds and masks them first."
+            "The automatic mode segments the left image the points were reconstructed from (--left, "
+            "or the one `ralpmr reconstruct` recorded beside them) and masks instruments, fat and the "
+            "tissue they deform as `ralpmr capture` does, so its status covers a surgical view. With "
+            "no such image (or --unmasked, --similarity) it fits every point, and its status does not "
+            "cover a view with instruments."
         ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
@@ -30,6 +32,22 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         help="stereo points in the left camera frame (mm), as `ralpmr reconstruct` writes them",
     )
     mode.add_argument("--landmarks", metavar="PAIRS.csv", help="paired MRI / camera-frame (or left/right pixel) points")
+    seen = p.add_mutually_exclusive_group()
+    seen.add_argument(
+        "--left",
+        metavar="LEFT.png",
+        help="automatic mode: the left image the points were reconstructed from (default: the one "
+        "`ralpmr reconstruct` recorded in reconstruction.json beside the points, if it still exists). Segmented as "
+        "`ralpmr capture` does it: instruments, fat, specular highlights and the tissue an instrument may deform "
+        "are kept out of the fit, the other pre-op structures are context (--context is implied), and the status "
+        "covers a surgical view. Each point is placed in the image by the calibration",
+    )
+    seen.add_argument(
+        "--unmasked",
+        action="store_true",
+        help="automatic mode: fit every point, even when the points' left image is known (no scene "
+        "understanding: the status does not cover a view with instruments)",
+    )
     p.add_argument("--calibration", metavar="C", help="stereo calibration (default: the case's calibration.json)")
     p.add_argument(
         "-o",
@@ -79,20 +97,34 @@ def run(args) -> int:
         if not 0.0 < args.central_fraction <= 1.0:
             raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
         out = Path(args.output)
-        result = register_case_to_points(
-            case,
-            Path(args.points),
-            Path(calib),
-            similarity=args.similarity,
-            options=RegistrationOptions(
-                central_fraction=args.central_fraction, nonrigid=NonRigidOptions(enabled=args.nonrigid)
-            ),
-            use_context=args.context,
-            nonrigid_ply=out.with_name(out.stem + "_prostate_nonrigid.ply") if args.nonrigid else None,
+        options = RegistrationOptions(
+            central_fraction=args.central_fraction, nonrigid=NonRigidOptions(enabled=args.nonrigid)
         )
+        nonrigid_ply = out.with_name(out.stem + "_prostate_nonrigid.ply") if args.nonrigid else None
+        left = _left_image(args)
+        if left is not None:
+            from ..pipeline.register_case import register_case_to_points_in_view
+
+            if args.similarity:
+                return _usage_error("--similarity does not go with --left (a surgical view is registered rigidly)")
+            result = register_case_to_points_in_view(
+                case, Path(args.points), Path(calib), left, options, nonrigid_ply=nonrigid_ply
+            )
+        else:
+            result = register_case_to_points(
+                case,
+                Path(args.points),
+                Path(calib),
+                similarity=args.similarity,
+                options=options,
+                use_context=args.context,
+                nonrigid_ply=nonrigid_ply,
+            )
     else:
         from ..pipeline.register_case import register_case_from_landmarks
 
+        if args.left or args.unmasked:
+            return _usage_error("--left and --unmasked are for the automatic mode (--points)")
         result = register_case_from_landmarks(case, Path(args.landmarks), Path(calib), similarity=args.similarity)
     atomic_write_json(args.output, result)
     status = result.get("status", "ok")
@@ -105,3 +137,28 @@ def run(args) -> int:
         )
         return 3
     return 0
+
+
+def _usage_error(message: str) -> int:
+    """An argparse-style usage error found after parsing (exit 2)."""
+    import sys
+
+    print(f"ralpmr register: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _left_image(args):
+    """The image the automatic mode segments: ``--left``, else the one ``reconstruct`` recorded (None: unmasked)."""
+    from pathlib import Path
+
+    from ..log import get_logger
+    from ..pipeline.register_case import recorded_left_image
+
+    if args.left:
+        return Path(args.left)
+    if args.unmasked or args.similarity:  # a similarity fit is the unmasked one (register_view is rigid)
+        return None
+    left = recorded_left_image(Path(args.points))
+    if left is not None:
+        get_logger("register").info("scene understanding on %s (recorded by reconstruct beside the points)", left)
+    return left

@@ -71,7 +71,19 @@ class CaptureInputs:
 def register_capture(
     preop: Preop, rec: Reconstruction, left_rgb, calib: StereoCalibration, options=None, *, masks=None
 ):
-    """Scene understanding + registration of one capture (:func:`ralpmr.register.visible.register_view`).
+    """Scene understanding + registration of one capture (:func:`register_in_view` on its reconstruction)."""
+    return register_in_view(
+        preop, rec.points, rec.pixels, left_rgb, calib, options, masks=masks,
+        step_px=rec.counts.get("step_px"), reconstruction_flags=list(rec.warnings),
+    )  # fmt: skip
+
+
+def register_in_view(
+    preop: Preop, points, pixels, left_rgb, calib: StereoCalibration, options=None, *, masks=None, step_px=None,
+    reconstruction_flags=(),
+):  # fmt: skip
+    """Scene understanding + registration of stereo *points* (left camera mm) seen at left-image *pixels*
+    (:func:`ralpmr.register.visible.register_view`).
 
     The left image is segmented unless *masks* are given; masked points stay out of the fit, the
     other pre-op structures are context, and the tumour is the target of the predicted error.
@@ -85,11 +97,12 @@ def register_capture(
         masks = segment_scene(left_rgb)
     seg_s = time.perf_counter() - t
     ctx, context_points, context_normals, target = _registration_models(preop)
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
     result, info = register_view(
         preop.prostate_points,
         preop.prostate_normals,
-        rec.points,
-        rec.pixels,
+        points,
+        pixels,
         calib.image_size,
         calib.left.K,
         excluded=masks.excluded,
@@ -97,8 +110,8 @@ def register_capture(
         context_points=context_points,
         context_normals=context_normals,
         target_mri=target,
-        step_px=rec.counts.get("step_px"),
-        reconstruction_flags=list(rec.warnings),
+        step_px=step_px,
+        reconstruction_flags=list(reconstruction_flags),
         options=options,
         memo=preop.registration_memo,
     )
@@ -106,8 +119,9 @@ def register_capture(
     if info.get("deformed") is not None and info["deformed"].any():
         from ..stereo.segment import pixels_mask
 
-        masks.deformed = pixels_mask(rec.pixels[info["deformed"]], masks.excluded.shape, rec.counts.get("step_px") or 2)
-    return result, masks, rec.points[~info["keep"]], seg_s
+        deformed_px = np.asarray(pixels)[info["deformed"]]
+        masks.deformed = pixels_mask(deformed_px, masks.excluded.shape, step_px or 2)
+    return result, masks, points[~info["keep"]], seg_s
 
 
 def _registration_models(preop: Preop):

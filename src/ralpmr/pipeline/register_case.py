@@ -52,7 +52,7 @@ def register_case_to_points(
     points_path = Path(points_path)
     case, model_path, model, data = _read_points(case, points_path)
     if reconstruction_flags is None:
-        reconstruction_flags = _sibling_reconstruction_warnings(points_path)
+        reconstruction_flags = _warnings_of(_sibling_reconstruction(points_path))
     calib = load_calibration(calib_path)
     ctx_p, ctx_n, ctx_used = _context_points(Path(case.preop_dir), use_context)
     result = register_surface(
@@ -71,13 +71,63 @@ def register_case_to_points(
         what = (result.seconds, result.mean_residual_mm, result.coverage)
         log.info("registered in %.2f s: mean residual %.2f mm, coverage %.2f", *what)
     else:
-        log.warning("registration failed: %s", result.reason)
+        log.info("registration failed: %s", result.reason)  # the caller says it (the CLI: one line, exit 3)
     out = result.to_dict()
     out["inputs"] = {
         "model": str(model_path),
         "points": str(points_path),
         "calibration": str(calib_path),
         "context_organs": ctx_used,
+    }
+    if nonrigid_ply is not None:
+        _write_nonrigid(Path(nonrigid_ply), result, out)
+    return out
+
+
+def register_case_to_points_in_view(
+    case,
+    points_path,
+    calib_path,
+    left_path,
+    options: RegistrationOptions | None = None,
+    nonrigid_ply: str | Path | None = None,
+) -> dict:
+    """:func:`register_case_to_points` with the capture's scene understanding (``ralpmr register --left``).
+
+    The points' left image *left_path* is segmented and each point is placed in it by the calibration, so that
+    instruments, fat, specular highlights and the tissue an instrument may deform stay out of the fit, the other
+    pre-op structures are context and the tumour is the predicted error's target: what ``ralpmr capture`` does
+    (:func:`ralpmr.pipeline.capture.register_in_view`), so the status covers a surgical view as it does there.
+    """
+    from ..io.images import check_image_size, read_image_rgb
+    from ..preop_cache import load_preop_fast
+    from ..projection import project_points
+    from .capture import register_in_view
+
+    points_path, left_path = Path(points_path), Path(left_path)
+    case, model_path, _, data = _read_points(case, points_path)
+    calib = load_calibration(calib_path)
+    if not left_path.is_file():
+        raise InputDataError("no such image", path=left_path)
+    left = read_image_rgb(left_path)
+    check_image_size(left, calib, left_path)
+    points = np.asarray(data["vertices"], dtype=float).reshape(-1, 3)
+    sibling = _sibling_reconstruction(points_path)
+    result, masks, _, _ = register_in_view(
+        load_preop_fast(case.preop_dir, write_bundle=False), points,
+        project_points(points, calib.left.K, calib.left.dist), left, calib, options,
+        step_px=(sibling.get("counts") or {}).get("step_px"), reconstruction_flags=_warnings_of(sibling),
+    )  # fmt: skip
+    if not result.ok:
+        log.info("registration failed: %s", result.reason)  # the caller says it (the CLI: one line, exit 3)
+    out = result.to_dict()
+    out["scene_understanding"] = {"masked_fraction": masks.fractions(), **result.extras.get("view", {})}
+    out["inputs"] = {
+        "model": str(model_path),
+        "points": str(points_path),
+        "calibration": str(calib_path),
+        "left": str(left_path),
+        "context_organs": out["scene_understanding"].get("context_structures"),
     }
     if nonrigid_ply is not None:
         _write_nonrigid(Path(nonrigid_ply), result, out)
@@ -136,17 +186,28 @@ def _context_points(preop_dir: Path, use_context: bool):
     return np.concatenate(ctx_p), np.concatenate(ctx_n), ctx_used
 
 
-def _sibling_reconstruction_warnings(points_path: Path) -> list[str]:
-    """``warnings`` of the ``reconstruction.json`` that ``ralpmr reconstruct`` writes beside ``points.ply``."""
+def _sibling_reconstruction(points_path: Path) -> dict:
+    """The ``reconstruction.json`` that ``ralpmr reconstruct`` writes beside ``points.ply`` ({} when absent)."""
     f = Path(points_path).with_name("reconstruction.json")
     if not f.is_file():
-        return []
+        return {}
     try:
-        warnings = read_json_object(f).get("warnings") or []
+        return read_json_object(f)
     except InputDataError:
         log.warning("%s: unreadable; ignoring its quality flags", f)
-        return []
-    return [str(w) for w in warnings]
+        return {}
+
+
+def recorded_left_image(points_path) -> Path | None:
+    """The left image ``ralpmr reconstruct`` recorded beside *points_path* (its ``reconstruction.json`` ``inputs``),
+    when that file still exists; None otherwise."""
+    left = (_sibling_reconstruction(Path(points_path)).get("inputs") or {}).get("left")
+    return Path(left) if isinstance(left, str) and Path(left).is_file() else None
+
+
+def _warnings_of(reconstruction: dict) -> list[str]:
+    """A ``reconstruction.json``'s quality flags."""
+    return [str(w) for w in (reconstruction.get("warnings") or [])]
 
 
 def read_landmarks(
