@@ -158,11 +158,13 @@ def run(args) -> int:
     except ValueError as exc:
         raise RalpmrError(str(exc)) from None
     rec = reconstruct_stereo(left, right, calib, params, mask=mask)
+    inputs = {"left": args.left, "right": args.right, "calibration": args.calibration}
     write_reconstruction(
         args.output,
         rec,
         left,
-        extra={"inputs": {"left": str(args.left), "right": str(args.right), "calibration": str(args.calibration)}},
+        # absolute: `ralpmr register --points` segments this left image, run from wherever
+        extra={"inputs": {k: str(Path(v).resolve()) for k, v in inputs.items()}},
         replace=replace,
     )
     if not args.quiet:
