@@ -94,15 +94,21 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _reprocess_run(viewer_cases, tmp_path, *, ephemeral_server: bool):
+    """A copy of the demo case and the environment of a reprocess with no PREFECT_API_URL and its own PREFECT_HOME."""
+    case = tmp_path / "demo"
+    shutil.copytree(viewer_cases / "demo", case, symlinks=True)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE=str(ephemeral_server).lower())
+    return case, env
+
+
 @pytest.mark.integration
 @pytest.mark.slow  # a fresh PREFECT_HOME: the server migrates its database first (10-30 s)
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes through /proc")
 def test_reprocess_starts_one_server_its_workers_reach_and_leaves_nothing_behind(viewer_cases, tmp_path):
     """Prefect's temporary server is off (conftest): a worker that did not reach the parent's server fails."""
-    case = tmp_path / "demo"
-    shutil.copytree(viewer_cases / "demo", case, symlinks=True)
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE="false")
+    case, env = _reprocess_run(viewer_cases, tmp_path, ephemeral_server=False)
     cmd = [sys.executable, "-m", "ralpmr", "reprocess", str(case), "--workers", "2", "-v"]
     log = tmp_path / "reprocess.log"
     with open(log, "wb") as fh:  # a file, not a pipe: -v output must never block the command
@@ -166,11 +172,8 @@ def test_a_scheduler_address_is_checked_before_anything_starts(viewer_cases, tmp
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes through /proc")
 def test_a_killed_reprocess_leaves_no_server_or_worker_behind(viewer_cases, tmp_path):
     """SIGKILL once its server and workers run: nothing may be left (Prefect's own temporary server was)."""
-    case = tmp_path / "demo"
-    shutil.copytree(viewer_cases / "demo", case, symlinks=True)
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     # Prefect's temporary server allowed here: whichever server a reprocess runs must die with it
-    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE="true")
+    case, env = _reprocess_run(viewer_cases, tmp_path, ephemeral_server=True)
     cmd = [sys.executable, "-m", "ralpmr", "reprocess", str(case), "--workers", "2"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     started: dict[int, str] = {}
