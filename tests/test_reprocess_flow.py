@@ -99,7 +99,8 @@ def _reprocess_run(viewer_cases, tmp_path, *, ephemeral_server: bool):
     case = tmp_path / "demo"
     shutil.copytree(viewer_cases / "demo", case, symlinks=True)
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE=str(ephemeral_server).lower())
+    allow = "true" if ephemeral_server else "false"
+    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE=allow)
     return case, env
 
 
