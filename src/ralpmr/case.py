@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import CaseError, InputDataError
+from .io.folder import files_under
 from .io.json import read_json_object
 
 CASE_JSON = "case.json"
@@ -108,7 +109,7 @@ class Case:
         return p
 
     def require_mri(self) -> Path:
-        if not self.mri_dir.is_dir() or not any(p.is_file() for p in self.mri_dir.rglob("*")):
+        if not self.mri_dir.is_dir() or not files_under(self.mri_dir):
             raise CaseError(
                 "case has no MRI: expected DICOM files or image.nii[.gz] + labels.nii[.gz] under mri/", path=self.root
             )

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import RalpmrError
+from .io.folder import files_under
 from .log import get_logger
 
 log = get_logger("orchestration")
@@ -390,10 +391,9 @@ def mri_signature(mri_dir: Path) -> str:
     h = hashlib.sha1()
     if not mri_dir.is_dir():
         return ""
-    for p in sorted(mri_dir.rglob("*")):
-        if p.is_file() and not p.name.startswith("."):
-            st = p.stat()
-            h.update(f"{p.relative_to(mri_dir)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    for p in files_under(mri_dir):
+        st = p.stat()
+        h.update(f"{p.relative_to(mri_dir)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return h.hexdigest()
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import InputDataError
 from ..log import get_logger
+from .folder import files_under
 
 log = get_logger("io.dicom")
 
@@ -209,12 +210,7 @@ def scan_dicom_folder(folder: str | os.PathLike, *, read_pixels: bool = True) ->
         raise InputDataError("no such DICOM folder", path=folder)
     out = DicomFolder()
     by_series: dict[str, list[tuple[Path, object]]] = {}
-    files = sorted(
-        p
-        for p in folder.rglob("*")
-        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(folder).parts)
-    )
-    for path in files:
+    for path in files_under(folder):
         if path.suffix.lower() in {".nii", ".gz", ".json", ".md", ".txt", ".yaml", ".yml", ".csv"}:
             continue
         ds, reason = _read_header(path)

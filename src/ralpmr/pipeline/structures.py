@@ -16,6 +16,7 @@ import numpy as np
 
 from ..case import Case, open_case
 from ..errors import InputDataError
+from ..io.folder import files_under
 from ..log import get_logger
 from ..shape.preop import Structures
 
@@ -26,7 +27,9 @@ _LABEL_NAMES = ("labels.nii.gz", "labels.nii", "label.nii.gz", "label.nii", "mas
 
 def _label_file(mri_dir: Path) -> Path | None:
     found = [mri_dir / name for name in _LABEL_NAMES if (mri_dir / name).is_file()] or sorted(
-        p for p in mri_dir.rglob("*.nii*") if any(k in p.name.lower() for k in ("label", "mask", "seg"))
+        p
+        for p in files_under(mri_dir)
+        if ".nii" in p.name.lower() and any(k in p.name.lower() for k in ("label", "mask", "seg"))
     )
     return found[0] if found else None
 
@@ -201,7 +204,7 @@ def preop_inputs_sha256(case) -> str:
     if not isinstance(case, Case):
         case = open_case(case)
     h = hashlib.sha256()
-    files = sorted(p for p in case.mri_dir.rglob("*") if p.is_file()) if case.mri_dir.is_dir() else []
+    files = files_under(case.mri_dir, hidden=True)
     cj = case.root / "case.json"
     if cj.is_file():
         files.append(cj)
