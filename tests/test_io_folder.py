@@ -42,5 +42,6 @@ def test_a_real_series_linked_into_mri_is_found(tmp_path):
     found = scan_dicom_folder(tmp_path / "case" / "mri", read_pixels=False)
     assert len(found.series) == 1 and found.series[0].shape[0] == 19
     # the series has no contours: the error says so and what to supply
-    with pytest.raises(InputDataError, match="found 1 image series but no RTSTRUCT .* labels.nii"):
+    with pytest.raises(InputDataError, match="found 1 image series but no RTSTRUCT .* labels.nii") as err:
         read_structures(open_case(tmp_path / "case"))
+    assert "add the expert contours (at least the prostate) as an RTSTRUCT" in str(err.value)

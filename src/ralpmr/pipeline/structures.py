@@ -55,7 +55,11 @@ def read_structures(case: Case) -> Structures:
         label = _label_file(mri_dir)
         if label is None:
             what = f"{len(found.series)} image series" if found.series else "no DICOM images"
-            raise InputDataError(f"no contours: found {what} but no RTSTRUCT file and no labels.nii[.gz]", path=mri_dir)
+            raise InputDataError(
+                f"no contours: found {what} but no RTSTRUCT file and no labels.nii[.gz]; add the expert contours "
+                "(at least the prostate) as an RTSTRUCT of this series, or a label map mri/labels.nii[.gz]",
+                path=mri_dir,
+            )
         structures = _from_labels(label, _label_map(case))
     if "prostate" not in structures.organ_rois:
         names = ", ".join(f"'{n}'" for n in structures.roi_names) or "none"
