@@ -138,8 +138,20 @@ def test_folder_with_few_boards_found(tmp_path):
     for i in ("01", "02", "03"):
         for side in ("left", "right"):
             (tmp_path / f"{side}{i}.jpg").symlink_to(src / f"{side}{i}.jpg")
-    with pytest.raises(RalpmrError, match="only 3 stereo pairs"):
+    with pytest.raises(RalpmrError, match="only 3 stereo pairs") as err:
         calibrate_stereo_from_folder(tmp_path, (9, 6), 24.0)
+    assert "inner corners" not in str(err.value)  # the board was found: no hint on its size
+
+
+def test_a_wrong_board_size_says_what_the_size_counts(tmp_path):
+    """The XIMEA 9x6 board calibrated as 8x6 (squares miscounted): no pair has it; the line says how to count."""
+    src = shared(XIMEA) / "images"
+    for i in ("01", "02", "03", "04", "05", "06"):
+        for side in ("left", "right"):
+            (tmp_path / f"{side}{i}.jpg").symlink_to(src / f"{side}{i}.jpg")
+    with pytest.raises(RalpmrError, match="board 8x6 not found") as err:
+        calibrate_stereo_from_folder(tmp_path, (8, 6), 1.0)
+    assert "counts inner corners" in str(err.value) and "9x7 squares is 8x6" in str(err.value)
 
 
 def test_unreadable_image_names_the_file(tmp_path):

@@ -112,7 +112,9 @@ def calibrate_stereo_from_folder(
         reasons = "; ".join(f"{r['view']}: {r['reason']}" for r in pre_rejected[:6])
         raise RalpmrError(
             f"{folder}: only {len(det.views)} stereo pairs with the {board[0]}x{board[1]} board found in both images, "
-            f"need at least {options.get('min_pairs', MIN_PAIRS)}" + (f" ({reasons})" if reasons else "")
+            f"need at least {options.get('min_pairs', MIN_PAIRS)}"
+            + (f" ({reasons})" if reasons else "")
+            + _board_size_hint(board, len(pairs), det.rejected)
         )
     if det.image_size is None:
         raise RalpmrError(f"{folder}: no stereo pair with the {board[0]}x{board[1]} board found in both images")
@@ -120,6 +122,17 @@ def calibrate_stereo_from_folder(
     report["views_rejected"] = pre_rejected + report["views_rejected"]
     report["folder"] = str(folder)
     return calib, report
+
+
+def _board_size_hint(board: tuple[int, int], n_pairs: int, rejected: list[dict]) -> str:
+    """A hint on the board size when most pairs show no board of that size (a wrong size finds none or few)."""
+    not_found = sum("not found" in r["reason"] for r in rejected)
+    if n_pairs == 0 or not_found <= n_pairs / 2:
+        return ""
+    return (
+        f"; is the board {board[0]}x{board[1]}? The size counts inner corners (where four squares meet), "
+        f"one less than the squares each way: a board of {board[0] + 1}x{board[1] + 1} squares is {board[0]}x{board[1]}"
+    )
 
 
 def calibrate_and_save(
