@@ -377,3 +377,20 @@ def test_hamlyn_heart_phantom_runs(tmp_path):
 
     z = read_ply(tmp_path / "out" / "points.ply")["vertices"][:, 2]
     assert 20 < np.median(z) < 200
+
+
+def test_hamlyn_unmasked_step_1_says_when_the_grid_is_coarsened(tmp_path, capsys):
+    """Every pixel of the unmasked Hamlyn pair would match > 40,000 points: the grid is coarsened, and the user told."""
+    d = shared(HAMLYN)
+    calib = _txt_calibration(d, (360, 288), "calib.left.intrinsic.txt", "calib.right.intrinsic.txt",
+                             "calib.left.distortion.txt", "calib.right.distortion.txt", "calib.l2r.4x4")
+    save_calibration(tmp_path / "calibration.json", calib)
+    from ralpmr.cli.main import main
+
+    rc = main(["reconstruct", "--left", str(d / "f7_dynamic_deint_L_0100.png"), "--right", str(d / "f7_dynamic_deint_R_0100.png"),
+               "--calibration", str(tmp_path / "calibration.json"), "-o", str(tmp_path / "out"), "--step", "1"])
+    assert rc == 0
+    summary = json.loads((tmp_path / "out" / "reconstruction.json").read_text())
+    step = summary["counts"]["step_px"]
+    assert step > 1  # measured: step 2, 11,455 points (--max-points 0: 41,334)
+    assert f"grid step {step} px instead of --step 1: more than --max-points 40000" in capsys.readouterr().out

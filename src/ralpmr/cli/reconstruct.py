@@ -172,6 +172,12 @@ def run(args) -> int:
             f"{len(rec.points)} points, {len(rec.faces)} triangles, valid fraction {rec.valid_fraction:.2f}, "
             f"{rec.timings_s['total']:.2f} s -> {args.output}"
         )
+        step_used = rec.counts.get("step_px", args.step)
+        if step_used > args.step:  # the user asked for a denser grid than they got: say so
+            print(
+                f"grid step {step_used} px instead of --step {args.step}: more than --max-points {args.max_points} "
+                "points would have matched (--max-points 0: no limit)"
+            )
     if rec.warnings:
         print(f"ralpmr reconstruct: warning: {', '.join(rec.warnings)}", file=sys.stderr)
     return 0
