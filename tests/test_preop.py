@@ -260,6 +260,30 @@ def test_series_without_contours_is_a_clear_error(tmp_path):
         run_preop(tmp_path / "case")
 
 
+def test_an_organ_asked_for_without_contours_is_refused_before_any_fit(tmp_path):
+    """The real dicompyler RTSTRUCT (breast: no seminal vesicles) with --organs prostate,seminal_vesicles.
+
+    Before: exit 0 and only the prostate modelled, the organ asked for dropped in silence.
+    """
+    rtss = shared("dicom-rtstruct-samples") / "dicompyler-core-breast" / "rtss.dcm"
+    (tmp_path / "case" / "mri").mkdir(parents=True)
+    (tmp_path / "case" / "mri" / "rtss.dcm").symlink_to(rtss)
+    (tmp_path / "case" / "case.json").write_text(json.dumps({"roi_map": {"Tumor Bed": "prostate"}}))
+    with pytest.raises(InputDataError, match="seminal_vesicles asked for, but no contours map to it") as err:
+        run_preop(tmp_path / "case", organs=["prostate", "seminal_vesicles"], write_scene=False)
+    assert "'Tumor Bed'" in str(err.value) and '"roi_map"' in str(err.value)
+    assert not (tmp_path / "case" / "preop").exists()
+
+
+def test_cli_an_unknown_organ_key_is_a_usage_error(tmp_path, capsys):
+    from ralpmr.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["preop", str(tmp_path), "--organs", "prostate,seminal_vesicle"])
+    assert exc.value.code == 2
+    assert "argument --organs: unknown organ 'seminal_vesicle' (known: prostate" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("text", ["[1, 2]", "{not json", None])
 def test_a_preop_json_that_is_not_an_object_is_not_reused(tmp_path, text):
     from ralpmr.pipeline.preop import cached_summary

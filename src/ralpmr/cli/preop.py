@@ -7,6 +7,22 @@ import argparse
 HELP = "fit 3D models (hybrid ESQ+RBF, or Poisson for tubular structures) to the case's MRI contours"
 
 
+def organ_list(text: str) -> list[str]:
+    """``--organs``: comma-separated organ keys, each known (a typo would otherwise be ignored in silence)."""
+    import re
+
+    from ..organs import ORGANS, TUMOR_PREFIX
+
+    keys = [o.strip() for o in text.split(",") if o.strip()]
+    unknown = [o for o in keys if o not in ORGANS and not re.fullmatch(rf"{TUMOR_PREFIX}\d+", o)]
+    if unknown or not keys:
+        raise argparse.ArgumentTypeError(
+            f"unknown organ {', '.join(repr(o) for o in unknown) or repr(text)} "
+            f"(known: {', '.join(ORGANS)}, tumor_1, tumor_2, …)"
+        )
+    return keys
+
+
 def add_parser(sub, parent) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "preop",
@@ -38,6 +54,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--organs",
+        type=organ_list,
         metavar="LIST",
         help="comma-separated organ keys to model (the prostate is always modelled; default: all mapped ROIs)",
     )
@@ -70,9 +87,13 @@ def run(args) -> int:
         if args.max_params < floor:
             raise RalpmrError(f"--max-params must be at least {floor} (pose + ESQ splines), got {args.max_params}")
         options = {"max_params": args.max_params}
-    organs = [o.strip() for o in args.organs.split(",") if o.strip()] if args.organs else None
     summary = run_preop(
-        args.case, args.output, reuse=args.reuse, organs=organs, hybrid_options=options, write_scene=not args.no_scene
+        args.case,
+        args.output,
+        reuse=args.reuse,
+        organs=args.organs,
+        hybrid_options=options,
+        write_scene=not args.no_scene,
     )
     if args.verbose:
         for organ, info in summary["organs"].items():

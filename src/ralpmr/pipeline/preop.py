@@ -122,6 +122,7 @@ def run_preop(
     if cached is not None:
         return {**cached, "cached": True}
     structures = read_structures(case)
+    _refuse_organs_without_contours(organs, structures, case)
     _warm_up()
     models, errors, selected = model_organs(
         structures,
@@ -136,6 +137,22 @@ def run_preop(
     summary = preop_summary(case.case_id, structures, models, errors, selected, inputs_sha256=digest, options=options)
     write_preop(out, case, models, summary, write_scene=write_scene, t_start=t_start)
     return summary
+
+
+def _refuse_organs_without_contours(organs: list[str] | None, structures, case: Case) -> None:
+    """Refuse (one line, before any fitting) organs asked for that no ROI of the case maps to."""
+    missing = [o for o in organs or [] if o != "prostate" and o not in structures.organ_rois]
+    if missing:
+        present = ", ".join(repr(r) for r in structures.roi_names[:12]) or "none"
+        if structures.source == "nifti":
+            where, example = "the label map's labels", f'{{"label_map": {{"<label>": "{missing[0]}"}}}}'
+        else:
+            where, example = "the RTSTRUCT's ROIs", f'{{"roi_map": {{"<ROI name>": "{missing[0]}"}}}}'
+        raise InputDataError(
+            f"{', '.join(missing)} asked for, but no contours map to it ({where}: {present}); "
+            f"map one in case.json, e.g. {example}, or leave it out of the organs",
+            path=case.mri_dir,
+        )
 
 
 #: what a pre-op folder holds (``docs/case-layout.md``): replacing a folder holds only these loses nothing
