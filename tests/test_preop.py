@@ -275,6 +275,20 @@ def test_an_organ_asked_for_without_contours_is_refused_before_any_fit(tmp_path)
     assert not (tmp_path / "case" / "preop").exists()
 
 
+def test_a_roi_map_naming_a_roi_that_is_not_there_says_so(tmp_path):
+    """case.json maps 'CTV_Prostate', which the real breast RTSTRUCT lacks.
+
+    Before: "no prostate ROI among the ROIs present …; name one in case.json" — though the user had.
+    """
+    rtss = shared("dicom-rtstruct-samples") / "dicompyler-core-breast" / "rtss.dcm"
+    (tmp_path / "case" / "mri").mkdir(parents=True)
+    (tmp_path / "case" / "mri" / "rtss.dcm").symlink_to(rtss)
+    (tmp_path / "case" / "case.json").write_text(json.dumps({"roi_map": {"CTV_Prostate": "prostate"}}))
+    with pytest.raises(InputDataError, match="maps 'CTV_Prostate' to the prostate, but there is no ROI") as err:
+        run_preop(tmp_path / "case", write_scene=False)
+    assert "case.json" in str(err.value) and "'Tumor Bed'" in str(err.value)
+
+
 def test_cli_an_unknown_organ_key_is_a_usage_error(tmp_path, capsys):
     from ralpmr.cli.main import main
 

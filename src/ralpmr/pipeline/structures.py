@@ -63,12 +63,27 @@ def read_structures(case: Case) -> Structures:
         structures = _from_labels(label, _label_map(case))
     if "prostate" not in structures.organ_rois:
         names = ", ".join(f"'{n}'" for n in structures.roi_names) or "none"
+        absent = _mapped_rois_absent(case.roi_map, "prostate", structures.roi_names)
+        if absent:  # the user did name one: say that name is not there, not to name one
+            raise InputDataError(
+                f"case.json's roi_map maps {', '.join(repr(n) for n in absent)} to the prostate, but there is no "
+                f"ROI of that name (the ROIs present: {names})",
+                path=case.root / "case.json",
+            )
         raise InputDataError(
             f"no prostate ROI among the ROIs present ({names}); name one in case.json, e.g. "
             '{"roi_map": {"<ROI name>": "prostate"}}',
             path=mri_dir,
         )
     return structures
+
+
+def _mapped_rois_absent(roi_map: dict[str, str], organ: str, roi_names: list[str]) -> list[str]:
+    """The ROI names *roi_map* maps to *organ* that none of *roi_names* matches (case-insensitively)."""
+    from ..io.rois import normalise_roi_name
+
+    present = {normalise_roi_name(n) for n in roi_names}
+    return [k for k, v in roi_map.items() if str(v).strip().lower() == organ and normalise_roi_name(k) not in present]
 
 
 def _choose_rtstruct(sets: list, series_frames: dict, mri_dir: Path, wanted: str | None, case_json: Path):
