@@ -68,3 +68,31 @@ def test_display_volume_coarsens_to_the_voxel_budget():
     assert u8.size <= 10_000 and geo["spacing_mm"] > 0.6
     np.testing.assert_allclose(geo["origin_lps_mm"], [4.0, 4.0, 10.0])
     assert geo["file"] == "mri/volume.u8" and geo["frame"] == "DICOM patient LPS, mm"
+
+
+def test_a_folder_mixing_two_series_says_which_one_the_viewer_shows(tmp_path, caplog):
+    """The real PROSTATEx T2 series beside a 12-slice second series of it (an 'ADC' export) and a CT slice."""
+    import logging
+
+    import pydicom
+    from conftest import shared
+    from pydicom.uid import generate_uid
+
+    src = shared("prostatex-0000-t2w-dicom") / "t2_tse_tra"
+    mri = tmp_path / "mri"
+    (mri / "t2").mkdir(parents=True)
+    files = sorted(src.glob("*.dcm"))
+    for f in files:
+        (mri / "t2" / f.name).symlink_to(f)
+    uid = generate_uid()
+    for i, f in enumerate(files[:12]):
+        ds = pydicom.dcmread(f)
+        ds.SeriesInstanceUID, ds.SOPInstanceUID, ds.SeriesDescription = uid, generate_uid(), "ADC"
+        ds.save_as(mri / f"adc_{i:02d}.dcm")
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        values, _ = read_mr_image(mri)
+    assert values.shape[2] == 19  # the T2 series, which has the most slices
+    (line,) = [r.getMessage() for r in caplog.records if "image series" in r.getMessage()]
+    assert "2 image series; the viewer shows the MR series with the most slices" in line
+    assert "'t2_tse_tra' (MR, 19 slices, t2/" in line
+    assert "not shown: 'ADC' (MR, 12 slices, adc_" in line

@@ -197,6 +197,14 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     series = [s for s in found.series if s.modality == "MR" and s.pixels is not None]
     if series:
         s = series[0]
+        if len(found.series) > 1:  # a folder mixing series: say which one the viewer shows
+            log.warning(
+                "%s: %d image series; the viewer shows the MR series with the most slices, %s; not shown: %s",
+                mri_dir,
+                len(found.series),
+                _series_label(s, mri_dir),
+                ", ".join(_series_label(o, mri_dir) for o in found.series if o is not s),
+            )
         return np.asarray(s.pixels, np.float32).transpose(2, 1, 0), np.asarray(s.affine, float)
     for name in ("image.nii.gz", "image.nii"):
         path = mri_dir / name
@@ -216,6 +224,15 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                 raise InputDataError(f"MR image must be 3-D, got shape {data.shape}", path=path)
             return data, RAS_TO_LPS @ np.asarray(img.affine, float)
     raise InputDataError("no MR image (DICOM MR series or image.nii[.gz]) to show in the viewer", path=mri_dir)
+
+
+def _series_label(series, mri_dir: Path) -> str:
+    """``'T2 TSE' (MR, 19 slices, t2/1-01.dcm …)``: a series as a user finds it in the folder (no identifiers)."""
+    first = series.files[0]
+    where = first.relative_to(mri_dir) if first.is_relative_to(mri_dir) else first
+    n = series.shape[0]
+    slices = f"{n} slice{'s' if n != 1 else ''}"
+    return f"{series.description or 'no description'!r} ({series.modality}, {slices}, {where} …)"
 
 
 def preop_inputs_sha256(case) -> str:
