@@ -394,3 +394,23 @@ def test_hamlyn_unmasked_step_1_says_when_the_grid_is_coarsened(tmp_path, capsys
     step = summary["counts"]["step_px"]
     assert step > 1  # measured: step 2, 11,455 points (--max-points 0: 41,334)
     assert f"grid step {step} px instead of --step 1: more than --max-points 40000" in capsys.readouterr().out
+
+
+def test_a_dark_red_left_image_is_named_with_what_is_wrong(tmp_path, capsys):
+    """Blood on the left lens: the real Hamlyn right image beside an all dark-red left one."""
+    d = shared(HAMLYN)
+    calib = _txt_calibration(d, (360, 288), "calib.left.intrinsic.txt", "calib.right.intrinsic.txt",
+                             "calib.left.distortion.txt", "calib.right.distortion.txt", "calib.l2r.4x4")
+    save_calibration(tmp_path / "calibration.json", calib)
+    red = np.zeros((288, 360, 3), np.uint8)
+    red[..., 2] = 70  # BGR: dark red
+    cv2.imwrite(str(tmp_path / "blood.png"), red)
+    from ralpmr.cli.main import main
+
+    rc = main(["reconstruct", "--left", str(tmp_path / "blood.png"), "--right", str(d / "f7_dynamic_deint_R_0100.png"),
+               "--calibration", str(tmp_path / "calibration.json"), "-o", str(tmp_path / "out")])
+    assert rc == 0  # documented: a bad image still gives a result, with its warning
+    err = capsys.readouterr().err
+    assert f"warning: {tmp_path / 'blood.png'} (left image) is blank (grey std 0.0)" in err
+    assert "(right image)" not in err
+    assert "image_blank" in json.loads((tmp_path / "out" / "reconstruction.json").read_text())["warnings"]

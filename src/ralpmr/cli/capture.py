@@ -61,7 +61,7 @@ def run(args) -> int:
         return _run_via_server(args)
 
     from ..pipeline.capture import run_capture
-    from . import console_number
+    from . import console_number, image_quality_lines
 
     res = run_capture(
         args.case, args.left, args.right, args.calibration, args.capture_id, registration_path=args.use_registration
@@ -73,6 +73,8 @@ def run(args) -> int:
             f"  registration {reg.status}: mean residual {console_number(reg.mean_residual_mm)} mm, "
             f"coverage {console_number(reg.get('coverage'))}, total {reg.timings_s.get('total', float('nan')):.2f} s"
         )
+    for line in image_quality_lines(res.reconstruction.quality, {"left": args.left, "right": args.right}):
+        print(f"ralpmr capture: warning: {line}", file=sys.stderr)
     if not reg.ok:
         print(f"ralpmr capture: registration failed: {reg.reason} (overlay carries a banner)", file=sys.stderr)
         return 3

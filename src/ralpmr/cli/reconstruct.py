@@ -128,6 +128,7 @@ def run(args) -> int:
     from ..io.images import check_image_size, load_stereo_pair, read_image_rgb
     from ..pipeline.write import write_reconstruction
     from ..stereo.reconstruct import ReconstructionParams, reconstruct_stereo
+    from . import image_quality_lines
 
     if args.max_disparity <= args.min_disparity:
         raise RalpmrError(
@@ -179,5 +180,7 @@ def run(args) -> int:
                 "points would have matched (--max-points 0: no limit)"
             )
     if rec.warnings:
+        for line in image_quality_lines(rec.quality, {"left": args.left, "right": args.right}):
+            print(f"ralpmr reconstruct: warning: {line}", file=sys.stderr)
         print(f"ralpmr reconstruct: warning: {', '.join(rec.warnings)}", file=sys.stderr)
     return 0
