@@ -96,3 +96,40 @@ def test_a_folder_mixing_two_series_says_which_one_the_viewer_shows(tmp_path, ca
     assert "2 image series; the viewer shows the MR series with the most slices" in line
     assert "'t2_tse_tra' (MR, 19 slices, t2/" in line
     assert "not shown: 'ADC' (MR, 12 slices, adc_" in line
+
+
+def test_a_label_map_off_the_series_grid_is_warned_about(tmp_path, caplog):
+    """The real PROSTATEx series with the real MSD label (another patient's): the viewer would show the wrong image.
+
+    A label map drawn on the series itself (stored in NIfTI's RAS, axes reversed) gives no warning.
+    """
+    import logging
+
+    import nibabel as nib
+    from conftest import shared
+
+    from ralpmr.io.dicom import read_series
+    from ralpmr.io.nifti import RAS_TO_LPS
+
+    src = shared("prostatex-0000-t2w-dicom") / "t2_tse_tra"
+    msd = shared("msd-prostate-00-zonal-label") / "mask_00.nii"
+    mri = tmp_path / "mri"
+    (mri / "t2").mkdir(parents=True)
+    for f in src.glob("*.dcm"):
+        (mri / "t2" / f.name).symlink_to(f)
+    series = read_series(mri / "t2", read_pixels=False)
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # voxel axes i and k reversed, as a conversion may store them
+    n_cols, n_rows, n_slices = series.shape[::-1]
+    flip[:3, 3] = [n_cols - 1, 0, n_slices - 1]
+    on_grid = np.zeros((n_cols, n_rows, n_slices), np.uint8)
+    on_grid[150:200, 150:200, 5:12] = 1
+    nib.save(nib.Nifti1Image(on_grid, np.linalg.inv(RAS_TO_LPS) @ series.affine @ flip), mri / "labels.nii")
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        read_mr_image(mri)
+    assert not [r for r in caplog.records if "label map" in r.getMessage()]
+    (mri / "labels.nii").unlink()
+    (mri / "labels.nii").symlink_to(msd)
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        read_mr_image(mri)
+    (line,) = [r.getMessage() for r in caplog.records if "label map" in r.getMessage()]
+    assert "labels.nii: the label map is not on the grid of the MR series the viewer shows, 't2_tse_tra'" in line

@@ -205,6 +205,9 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                 _series_label(s, mri_dir),
                 ", ".join(_series_label(o, mri_dir) for o in found.series if o is not s),
             )
+        label = None if found.rtstructs else _label_file(mri_dir)
+        if label is not None:
+            _warn_unless_labels_on_series_grid(label, s, mri_dir)
         return np.asarray(s.pixels, np.float32).transpose(2, 1, 0), np.asarray(s.affine, float)
     for name in ("image.nii.gz", "image.nii"):
         path = mri_dir / name
@@ -224,6 +227,38 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                 raise InputDataError(f"MR image must be 3-D, got shape {data.shape}", path=path)
             return data, RAS_TO_LPS @ np.asarray(img.affine, float)
     raise InputDataError("no MR image (DICOM MR series or image.nii[.gz]) to show in the viewer", path=mri_dir)
+
+
+def _grid_corners(affine: np.ndarray, shape_ijk) -> np.ndarray:
+    """The 8 corner voxel centres (LPS mm) of a grid of *shape_ijk* voxels under the voxel → LPS *affine*."""
+    corners = np.array(
+        [[i, j, k] for i in (0, shape_ijk[0] - 1) for j in (0, shape_ijk[1] - 1) for k in (0, shape_ijk[2] - 1)]
+    )
+    return corners @ np.asarray(affine, float)[:3, :3].T + np.asarray(affine, float)[:3, 3]
+
+
+def _warn_unless_labels_on_series_grid(label: Path, series, mri_dir: Path, tol_mm: float = 1.0) -> None:
+    """Warn when a label map is not on the MR series' grid: the viewer would show another image under its models.
+
+    The grids are compared by their corner voxel centres in LPS, so a label map stored with other axis
+    order or direction (a NIfTI conversion) still matches the series it was drawn on.
+    """
+    from scipy.spatial.distance import cdist
+
+    from ..io.nifti import read_label_volume
+
+    labels = read_label_volume(label)
+    ours = _grid_corners(labels.affine, labels.labels.shape[:3])
+    theirs = _grid_corners(series.affine, series.shape[::-1])  # (slices, rows, columns) → (column, row, slice)
+    off = float(cdist(ours, theirs).min(axis=1).max())
+    if off > tol_mm:
+        log.warning(
+            "%s: the label map is not on the grid of the MR series the viewer shows, %s (corners up to %.0f mm apart): "
+            "the MR planes are not the image the labels were drawn on",
+            label,
+            _series_label(series, mri_dir),
+            off,
+        )
 
 
 def _series_label(series, mri_dir: Path) -> str:
