@@ -89,17 +89,30 @@ def run_train(args) -> int:
 
 
 def run_evaluate(args) -> int:
+    import sys
+
     from ..io.atomic import atomic_write_json
     from ..tooltips.data import load_recording
     from ..tooltips.evaluate import evaluate, format_table
     from ..tooltips.projector import load_model
+    from ..tooltips.splits import frames_seen_in_training
 
     model, header = load_model(args.model)
     split = str(args.split or (header.get("split") if header.get("split") in SPLIT_CHOICES else "blocked"))
     rec = load_recording(args.data)
     result = evaluate(model, rec, split)
-    if header.get("split") not in (None, split):
-        result["trained_on_split"] = header.get("split")
+    trained_on = header.get("split")
+    if trained_on not in (None, split):
+        result["trained_on_split"] = trained_on
+        seen, n_test = frames_seen_in_training(rec.n_frames, str(trained_on), split)
+        result["test_frames_seen_in_training"] = seen
+        if seen:
+            print(
+                f"ralpmr tooltips evaluate: warning: {args.model}: trained on the {trained_on} split, so {seen} of the "
+                f"{n_test} {split} test frames were among its training frames and these errors flatter it; "
+                f"evaluate it on --split {trained_on}, or train it on --split {split}",
+                file=sys.stderr,
+            )
     print(format_table([result]))
     if args.json:
         atomic_write_json(args.json, result)

@@ -56,3 +56,17 @@ def split_frames(n_frames: int, split: str = DEFAULT_SPLIT, frame_rate_hz: float
     """``(train_frames, test_frames)`` index arrays, each in time order."""
     test = held_out_mask(n_frames, split, frame_rate_hz)
     return np.flatnonzero(~test), np.flatnonzero(test)
+
+
+def frames_seen_in_training(n_frames: int, trained_on: str, test_split: str) -> tuple[int, int]:
+    """``(seen, n_test)``: how many of *test_split*'s test frames a model trained on *trained_on* was fitted to.
+
+    *trained_on* is a split name, or ``"all"`` for a model trained on every frame.  Scoring a model on
+    frames it was trained on flatters it (a ``random``-split model on the ``blocked`` test frames: 2.9
+    against 5.1 px), so ``ralpmr tooltips evaluate`` warns when this is not zero.
+    """
+    _, test = split_frames(n_frames, test_split)
+    if trained_on == "all":
+        return len(test), len(test)
+    train, _ = split_frames(n_frames, trained_on)
+    return int(np.isin(test, train).sum()), len(test)
