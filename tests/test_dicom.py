@@ -130,3 +130,26 @@ def test_real_prostatex_oblique_series():
     assert np.all(np.diff(positions) > 2.9)
     # stored 0..1118, 12 bits
     assert s.pixels.min() >= 0 and s.pixels.max() == pytest.approx(1118)
+
+
+def test_a_real_slice_cut_before_its_header_is_named_not_skipped(tmp_path, caplog):
+    """A copy of PROSTATEx whose 1-07.dcm kept only its first 100 bytes (inside the preamble: no DICOM to read).
+
+    Before: the file was skipped as "not a DICOM file" and the series built across the gap, with the
+    warning "using the median 3.000 mm" while the slices were placed 3.176 mm apart.
+    """
+    src = shared("prostatex-0000-t2w-dicom") / "t2_tse_tra"
+    mri = tmp_path / "mri"
+    mri.mkdir()
+    for f in src.glob("*.dcm"):
+        (mri / f.name).symlink_to(f)
+    (mri / "1-07.dcm").unlink()
+    (mri / "1-07.dcm").write_bytes((src / "1-07.dcm").read_bytes()[:100])
+    with pytest.raises(InputDataError, match="1-07.dcm: a slice is missing between 1-08.dcm and 1-06.dcm"):
+        scan_dicom_folder(mri, read_pixels=False)
+    (mri / "1-07.dcm").unlink()  # the slice simply absent: built, with a warning that says how far off it is
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        (series,) = scan_dicom_folder(mri, read_pixels=False).series
+    assert series.shape[0] == 18
+    assert any("slices placed 3.176 mm apart, up to 1.9 mm from where they were taken" in r.getMessage()
+               for r in caplog.records)

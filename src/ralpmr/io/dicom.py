@@ -227,7 +227,7 @@ def scan_dicom_folder(folder: str | os.PathLike, *, read_pixels: bool = True) ->
     for path, reason in out.skipped:
         log.warning("skipping %s: %s", path, reason)
     for uid, members in by_series.items():
-        out.series.append(_assemble_series(uid, members, read_pixels=read_pixels))
+        out.series.append(_assemble_series(uid, members, read_pixels=read_pixels, skipped=out.skipped))
     out.series.sort(key=lambda s: -s.shape[0])
     return out
 
@@ -238,8 +238,50 @@ def _orientation(ds) -> tuple[np.ndarray, np.ndarray]:
     return row_dir / np.linalg.norm(row_dir), col_dir / np.linalg.norm(col_dir)
 
 
-def _assemble_series(uid: str, members: list, *, read_pixels: bool) -> ImageSeries:
+def _slice_vector(entries: list, first_path: Path, skipped: list[tuple[Path, str]]) -> np.ndarray:
+    """The step from slice to slice (LPS mm) of slices sorted along their normal, checking their spacing.
+
+    A gap of about two steps where a file of the folder was skipped is that slice cut short (a copy
+    truncated before its DICOM header): an error naming it, since every slice after the gap would be
+    misplaced.  Other uneven spacing is a warning saying how far off the regular grid puts slices.
+    """
+    dist = np.array([e[0] for e in entries])
+    gaps = np.diff(dist)
+    if np.any(gaps < _POSITION_TOLERANCE_MM):
+        dup = entries[int(np.argmin(gaps)) + 1][2]
+        raise InputDataError("two slices of the series share one position (duplicate slice?)", path=dup)
+    step = float(np.median(gaps))
+    folders = {e[2].parent for e in entries}
+    beside = [(p, why) for p, why in skipped if p.parent in folders]
+    wide = int(np.argmax(gaps))
+    if beside and gaps[wide] > 1.5 * step:
+        (path, why), a, b = beside[0], entries[wide][2], entries[wide + 1][2]
+        raise InputDataError(
+            f"a slice is missing between {a.name} and {b.name} ({gaps[wide]:.1f} mm apart, the others "
+            f"{step:.1f} mm) and this file of the series' folder was skipped ({why}): a cut-short copy of it?",
+            path=path,
+        )
+    slice_vec = (entries[-1][1] - entries[0][1]) / (len(entries) - 1)
+    if np.max(np.abs(gaps - step)) > max(0.01 * step, 0.01):
+        spacing = float(np.linalg.norm(slice_vec))
+        off = float(np.max(np.abs(dist - dist[0] - spacing * np.arange(len(dist)))))
+        log.warning(
+            "series %s: uneven slice spacing (%.3f–%.3f mm); slices placed %.3f mm apart, up to %.1f mm from "
+            "where they were taken",
+            first_path.parent,
+            gaps.min(),
+            gaps.max(),
+            spacing,
+            off,
+        )
+    return slice_vec
+
+
+def _assemble_series(
+    uid: str, members: list, *, read_pixels: bool, skipped: list[tuple[Path, str]] | None = None
+) -> ImageSeries:
     first_path, first = members[0]
+    skipped = skipped or []
     row_dir, col_dir = _orientation(first)
     normal = np.cross(row_dir, col_dir)
     rows, cols = int(first.Rows), int(first.Columns)
@@ -255,22 +297,8 @@ def _assemble_series(uid: str, members: list, *, read_pixels: bool) -> ImageSeri
         pos = np.asarray([float(v) for v in ds.ImagePositionPatient], dtype=float)
         entries.append((float(pos @ normal), pos, path))
     entries.sort(key=lambda e: e[0])
-    dist = np.array([e[0] for e in entries])
     if len(entries) > 1:
-        gaps = np.diff(dist)
-        if np.any(gaps < _POSITION_TOLERANCE_MM):
-            dup = entries[int(np.argmin(gaps)) + 1][2]
-            raise InputDataError("two slices of the series share one position (duplicate slice?)", path=dup)
-        step = float(np.median(gaps))
-        if np.max(np.abs(gaps - step)) > max(0.01 * step, 0.01):
-            log.warning(
-                "series %s: uneven slice spacing (%.3f–%.3f mm); using the median %.3f mm",
-                first_path.parent,
-                gaps.min(),
-                gaps.max(),
-                step,
-            )
-        slice_vec = (entries[-1][1] - entries[0][1]) / (len(entries) - 1)
+        slice_vec = _slice_vector(entries, first_path, skipped)
     else:
         step = float(first.get("SpacingBetweenSlices", first.get("SliceThickness", 1.0)) or 1.0)
         slice_vec = normal * step
