@@ -174,7 +174,8 @@ def run(args) -> int:
             f"{rec.timings_s['total']:.2f} s -> {args.output}"
         )
         step_used = rec.counts.get("step_px", args.step)
-        if step_used > args.step:  # the user asked for a denser grid than they got: say so
+        # a --step asked for and not given is said; the default's coarsening (documented) only with -v
+        if step_used > args.step and (args.step != ReconstructionParams().step or args.verbose):
             print(
                 f"grid step {step_used} px instead of --step {args.step}: more than --max-points {args.max_points} "
                 "points would have matched (--max-points 0: no limit)"
