@@ -154,6 +154,25 @@ def test_a_wrong_board_size_says_what_the_size_counts(tmp_path):
     assert "counts inner corners" in str(err.value) and "9x7 squares is 8x6" in str(err.value)
 
 
+def test_a_calibration_that_fits_no_one_board_is_refused_and_not_written(tmp_path):
+    """The XIMEA 9x6 board given as 7x4: five pairs show a 7x4 sub-board, each a different one in each image.
+
+    Before: written with stereo RMS 33.8 px, fx 4945 (true 519) and exit 0, only a baseline warning.
+    """
+    from ralpmr.cli.main import main
+
+    src = shared(XIMEA) / "images"
+    for i in ("02", "06", "10", "12", "17"):  # the pairs where a 7x4 sub-board is found in both images
+        for side in ("left", "right"):
+            (tmp_path / f"{side}{i}.jpg").symlink_to(src / f"{side}{i}.jpg")
+    with pytest.raises(RalpmrError, match=r"stereo RMS reprojection error [\d.]+ px is above 3 px") as err:
+        calibrate_stereo_from_folder(tmp_path, (7, 4), 1.0)
+    assert "fit no one board (5 of 5 pairs showed a 7x4 board); nothing written; is the board size right?" in str(err.value)
+    out = tmp_path / "out" / "calibration.json"
+    assert main(["calibrate", str(tmp_path), "--board", "7x4", "--square-mm", "1", "-o", str(out)]) == 1
+    assert not out.parent.exists()
+
+
 def test_unreadable_image_names_the_file(tmp_path):
     (tmp_path / "left01.png").write_bytes(b"not an image")
     (tmp_path / "right01.png").write_bytes(b"not an image")

@@ -85,8 +85,18 @@ def detect_stereo_views(
     return detect_board_views(views, board, max_side)
 
 
+#: a stereo RMS above this is no calibration: the corners fit no one board geometry (real ones: 0.17-0.74 px)
+MAX_STEREO_RMS_PX = 3.0
+
+
 def calibrate_stereo_from_folder(
-    folder: str | os.PathLike, board: tuple[int, int] | str, square_mm: float, *, max_side: int = 2048, **options
+    folder: str | os.PathLike,
+    board: tuple[int, int] | str,
+    square_mm: float,
+    *,
+    max_side: int = 2048,
+    max_rms_px: float = MAX_STEREO_RMS_PX,
+    **options,
 ) -> tuple[StereoCalibration, dict]:
     """Calibrate a stereo endoscope from the checkerboard views in *folder* (:func:`pair_stereo_images`).
 
@@ -94,13 +104,14 @@ def calibrate_stereo_from_folder(
     ----------
     board : (cols, rows) inner corners, e.g. ``(14, 10)``, or ``"14x10"``
     max_side : detection image size limit (px); corners are refined at full size
+    max_rms_px : a stereo RMS reprojection error above this is refused (nothing is returned to write)
     **options : passed to :func:`~ralpmr.stereo.calibrate.calibrate_stereo_views`
 
     Returns
     -------
     (StereoCalibration, report) — see :func:`~ralpmr.stereo.calibrate.calibrate_stereo_views`;
     the report's ``views_rejected`` also lists unpaired images and views where the board was not found.
-    RalpmrError when fewer than 5 usable pairs remain.
+    RalpmrError when fewer than 5 usable pairs remain, or the stereo RMS is above *max_rms_px*.
     """
     if square_mm <= 0:
         raise RalpmrError(f"square size must be positive, got {square_mm} mm")
@@ -119,6 +130,13 @@ def calibrate_stereo_from_folder(
     if det.image_size is None:
         raise RalpmrError(f"{folder}: no stereo pair with the {board[0]}x{board[1]} board found in both images")
     calib, report = calibrate_stereo_views(det.views, det.image_size, board, square_mm, **options)
+    if not calib.rms_px <= max_rms_px:  # a wrong board size finds sub-boards that fit no one geometry
+        raise RalpmrError(
+            f"{folder}: stereo RMS reprojection error {calib.rms_px:.1f} px is above {max_rms_px:g} px: the corners "
+            f"found fit no one board ({len(report['views_used'])} of {len(pairs)} pairs showed a "
+            f"{board[0]}x{board[1]} board); nothing written"
+            + (_board_size_hint(board, len(pairs), det.rejected) or "; is the board size right?")
+        )
     report["views_rejected"] = pre_rejected + report["views_rejected"]
     report["folder"] = str(folder)
     return calib, report
