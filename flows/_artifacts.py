@@ -67,17 +67,32 @@ def markdown_table(rows: list[dict], columns: list[str] | None = None, fmt: str 
     return "\n".join(out)
 
 
-def viewer_url(case: str | Path, capture_id: str | None = None) -> str:
-    """The viewer page of a case (its planning scene) or of one capture.
-
-    The base is ``RALPMR_VIEWER_URL`` (``ralpmr serve`` sets it to where it mounts the viewer;
-    default ``http://127.0.0.1:<ralpmr view's port>``).
-    """
+def _viewer_base() -> str:
+    """``RALPMR_VIEWER_URL`` (``ralpmr serve`` sets it to where it mounts the viewer), else ``ralpmr view``'s port."""
     import os
-    from urllib.parse import quote
 
     from ralpmr.viewer import DEFAULT_PORT
 
-    base = os.environ.get("RALPMR_VIEWER_URL", f"http://127.0.0.1:{DEFAULT_PORT}").rstrip("/")
-    url = f"{base}/cases/{quote(Path(case).name, safe='')}"
-    return url + (f"/captures/{quote(capture_id, safe='')}" if capture_id else "")
+    return os.environ.get("RALPMR_VIEWER_URL", f"http://127.0.0.1:{DEFAULT_PORT}").rstrip("/")
+
+
+def _case_path(case: str | Path, capture_id: str | None) -> str:
+    from urllib.parse import quote
+
+    path = f"cases/{quote(Path(case).name, safe='')}"
+    return path + (f"/captures/{quote(capture_id, safe='')}" if capture_id else "")
+
+
+def viewer_url(case: str | Path, capture_id: str | None = None) -> str:
+    """The viewer page of a case (its planning scene) or of one capture."""
+    return f"{_viewer_base()}/{_case_path(case, capture_id)}"
+
+
+def scene_url(case: str | Path, capture_id: str | None = None) -> str:
+    """Where the viewer serves a case's planning ``scene.glb`` (or one capture's), for a download link.
+
+    A ``file://`` link is no link in the UI: the Prefect UI drops it (an empty ``href``) and a browser
+    refuses ``file:`` from an ``http:`` page anyway.
+    """
+    where = _case_path(case, capture_id) + ("" if capture_id else "/preop")
+    return f"{_viewer_base()}/api/{where}/scene.glb"

@@ -14,7 +14,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from ._artifacts import artifact_key, image_markdown, photo_markdown, viewer_url
+from ._artifacts import artifact_key, image_markdown, photo_markdown, scene_url, viewer_url
 
 
 @task(retries=1, retry_delay_seconds=1)
@@ -186,14 +186,16 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
     page = viewer_url(case, result["capture_id"])
     md += (
         f"\n**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
-        f"Scene: [scene.glb]({(folder / 'scene.glb').resolve().as_uri()}) · folder `{folder}`\n"
+        f"Scene: [scene.glb]({scene_url(case, result['capture_id'])}) · folder `{folder}`\n"
     )
     create_markdown_artifact(
         markdown=md, key=artifact_key("capture", name), description=f"Capture {result['capture_id']}"
     )
     create_table_artifact(table=timing_rows, key=artifact_key("capture-timings", name), description="seconds per stage")
     create_link_artifact(
-        link=(folder / "scene.glb").resolve().as_uri(), link_text="scene.glb", key=artifact_key("capture-scene", name)
+        link=scene_url(case, result["capture_id"]),
+        link_text="scene.glb",
+        key=artifact_key("capture-scene", name),
     )
     create_link_artifact(
         link=page, link_text=f"capture {result['capture_id']} in the viewer", key=artifact_key("capture-viewer", name)

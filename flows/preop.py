@@ -10,7 +10,7 @@ from prefect.artifacts import create_link_artifact, create_markdown_artifact, cr
 
 from ralpmr import __version__
 
-from ._artifacts import artifact_key, markdown_table, viewer_url
+from ._artifacts import artifact_key, markdown_table, scene_url, viewer_url
 
 
 @task(retries=2, retry_delay_seconds=2)
@@ -77,7 +77,7 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
     md += [
         "",
         f"**[Open in the viewer]({viewer_url(case_path)})** (3D, MR planes, nerve-sparing distances, VR) · "
-        f"Planning scene: [{scene.name}]({scene.resolve().as_uri()})",
+        f"Planning scene: [{scene.name}]({scene_url(case_path)}) · file `{scene.resolve()}`",
     ]
     key = artifact_key("preop", case_path.name)
     create_markdown_artifact(markdown="\n".join(md), key=key, description=f"Pre-op summary of {case_path.name}")
@@ -85,7 +85,7 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
         table=rows, key=artifact_key("preop-fit", case_path.name), description="fit error per organ (mm)"
     )
     create_link_artifact(
-        link=scene.resolve().as_uri(), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name)
+        link=scene_url(case_path), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name)
     )
     create_link_artifact(
         link=viewer_url(case_path),

@@ -325,6 +325,22 @@ def test_artifact_links_open_the_case_and_capture_pages(local, cases, monkeypatc
         assert local.get(urlparse(url).path).status_code == 200
 
 
+def test_artifact_scene_links_download_the_scenes_over_http(local, cases, monkeypatch):
+    # the artifacts linked scene.glb as file:///…: the Prefect UI renders that as an empty href
+    from urllib.parse import urlparse
+
+    from ralpmr_flows._artifacts import scene_url
+
+    monkeypatch.setenv("RALPMR_VIEWER_URL", "http://127.0.0.1:4280/")
+    assert scene_url(cases / "demo") == "http://127.0.0.1:4280/api/cases/demo/preop/scene.glb"
+    capture = scene_url(str(cases / "demo"), "first")
+    assert capture == "http://127.0.0.1:4280/api/cases/demo/captures/first/scene.glb"
+    for url, on_disk in ((scene_url(cases / "demo"), cases / "demo" / "preop" / "scene.glb"),
+                         (capture, cases / "demo" / "captures" / "first" / "scene.glb")):
+        r = local.get(urlparse(url).path)
+        assert r.status_code == 200 and r.content == on_disk.read_bytes()
+
+
 def test_viewer_runs_beside_another_server(cases, monkeypatch):
     from ralpmr.viewer.app import start_viewer_thread
 
