@@ -222,17 +222,43 @@ def _served_info() -> dict | None:
     return info
 
 
+def _reason(result: dict) -> str:
+    return result["registration"].get("reason") or "no reason recorded"
+
+
+def capture_completed_state(result: dict):
+    """The final state of a capture run whose capture is written: COMPLETED, named for its registration.
+
+    A failed registration still completes the run (the capture, its banner overlay and report are
+    written), but a green "Completed" beside the successes in the UI's runs list hid it: the state
+    is then named ``Registration failed`` and its message ends with the reason. The message starts
+    with ``capture <id> registration <status>`` either way (what ``capture --via-server`` reads).
+    """
+    from prefect.states import Completed
+
+    from ralpmr.orchestration import CAPTURE_MESSAGE
+
+    status = result["registration"].get("status")
+    summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}
+    message = CAPTURE_MESSAGE.format(capture_id=result["capture_id"], status=status)
+    if status == "ok":
+        return Completed(message=message, data=summary)
+    return Completed(message=f"{message} — {_reason(result)}", data=summary, name=f"Registration {status}")
+
+
 @flow(name="capture", log_prints=True)
 def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None):
     """One intra-operative capture of *case* from the stereo pair *left*/*right*.
 
     Completes with the message ``capture <id> registration <status>`` (what ``capture --via-server``
-    reads); bad input fails the run with the one-line error the CLI would print as its message.
+    reads; a failed registration names the state and gives the reason, see
+    `capture_completed_state`); bad input fails the run with the one-line error the CLI would print
+    as its message.
     """
-    from prefect.states import Completed, Failed
+    from prefect.states import Failed
 
     from ralpmr.errors import RalpmrError
-    from ralpmr.orchestration import CAPTURE_COMPLETE_FAILED_MESSAGE, CAPTURE_MESSAGE
+    from ralpmr.orchestration import CAPTURE_COMPLETE_FAILED_MESSAGE
 
     from .capture_service import SERVED_RUN
 
@@ -264,6 +290,9 @@ def capture_flow(case: str, left: str, right: str, calibration: str | None = Non
                 error=f"{type(exc).__name__}: {exc}",
             )
         )
-    logger.info("capture %s: registration %s", result["capture_id"], status)
-    summary = {"capture_id": result["capture_id"], "folder": result["folder"], "status": status}
-    return Completed(message=CAPTURE_MESSAGE.format(capture_id=result["capture_id"], status=status), data=summary)
+    state = capture_completed_state(result)
+    if status == "ok":
+        logger.info("capture %s: registration %s", result["capture_id"], status)
+    else:
+        logger.warning("capture %s: registration %s: %s", result["capture_id"], status, _reason(result))
+    return state

@@ -1,0 +1,35 @@
+"""The capture flow's final state: what the UI's runs list and ``capture --via-server`` read."""
+
+from __future__ import annotations
+
+from ralpmr.orchestration import parse_capture_message
+from ralpmr_flows.capture import capture_completed_state
+
+
+def _result(status: str, reason: str = "") -> dict:
+    return {
+        "capture_id": "20261218T063758.969Z",
+        "folder": "/cases/s91/captures/20261218T063758.969Z",
+        "registration": {"status": status, "reason": reason},
+    }
+
+
+def test_an_ok_registration_completes_plainly():
+    state = capture_completed_state(_result("ok"))
+    assert state.type.value == "COMPLETED" and state.name == "Completed"
+    assert state.message == "capture 20261218T063758.969Z registration ok"
+    assert parse_capture_message(state.message) == ("20261218T063758.969Z", "ok")
+
+
+def test_a_failed_registration_is_named_in_the_state_and_says_why():
+    # it was a green "Completed" in the runs list beside the successes, its reason only in the artifact
+    reason = "gland deformed under an instrument: rigid pose unreliable (predicted rotation error 5.2° > 5°)"
+    state = capture_completed_state(_result("failed", reason))
+    assert state.type.value == "COMPLETED"  # the capture is written: the run did its job
+    assert state.name == "Registration failed"
+    assert state.message.endswith(reason)
+    assert parse_capture_message(state.message) == ("20261218T063758.969Z", "failed")  # the client's reading
+
+
+def test_a_failed_registration_without_a_reason_says_so():
+    assert capture_completed_state(_result("failed")).message.endswith("no reason recorded")
