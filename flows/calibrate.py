@@ -8,6 +8,7 @@ from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from ._artifacts import artifact_key, markdown_table
+from ._input_errors import fail_on_bad_input
 
 
 @task(retries=1, retry_delay_seconds=1)
@@ -18,6 +19,7 @@ def calibrate_task(images: str, board: str, square_mm: float, output: str) -> di
 
 
 @flow(name="calibrate", log_prints=True)
+@fail_on_bad_input
 def calibrate_flow(images: str, board: str, square_mm: float, output: str | None = None) -> dict:
     """Calibrate from the stereo views in *images*; write calibration.json (+ ROS YAMLs) to *output*.
 

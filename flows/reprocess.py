@@ -24,6 +24,7 @@ from prefect.artifacts import create_table_artifact
 from ralpmr.log import get_logger
 
 from ._artifacts import artifact_key
+from ._input_errors import fail_on_bad_input
 
 if TYPE_CHECKING:
     from ralpmr.orchestration import ServerProcess
@@ -74,8 +75,14 @@ def reprocess_capture(case: str, capture: str) -> dict:
 
 
 @flow(name="reprocess", log_prints=True)
+@fail_on_bad_input
 def reprocess_flow(cases: list[str]) -> list[dict]:
-    """Re-run every capture of *cases*; returns one row per capture."""
+    """Re-run every capture of *cases*; returns one row per capture (a folder that is no case with
+    pre-op models fails the run, naming it, as ``ralpmr reprocess`` does)."""
+    from ralpmr.case import open_case
+
+    for case in cases:
+        open_case(case, need=("preop",))
     pairs = list_captures(cases)
     futures = [reprocess_capture.submit(case, cap) for case, cap in pairs]
     rows = [f.result() for f in futures]

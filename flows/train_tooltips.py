@@ -24,6 +24,7 @@ from ralpmr.tooltips.projector import save_model
 from ralpmr.tooltips.splits import split_frames
 
 from ._artifacts import artifact_key, image_markdown
+from ._input_errors import fail_on_bad_input
 
 
 @task(name="fit-and-score-tooltip-model")
@@ -41,6 +42,7 @@ def fit_and_score(data: str, method: str, split: str, small: bool = False, model
 
 
 @flow(name="train-tooltips")
+@fail_on_bad_input
 def train_tooltips(
     data: str,
     splits: list[str] | None = None,

@@ -95,6 +95,17 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
         assert (demo / "captures" / "via-server" / "scene.glb").is_file()
         keys = _artifact_keys(server.api_url)
         assert {"preop-demo", "capture-demo", "capture-timings-demo"} <= keys, keys
+
+        # the UI's other deployments: a missing folder fails the run with the error's own line
+        missing = str(tmp_path / "no-such-folder")
+        for name, parameters, says in (
+            ("calibrate", {"images": missing, "board": "9x6", "square_mm": 5}, "calibration image folder not found"),
+            ("reprocess", {"cases": [missing]}, "no such case folder"),  # it completed, with an empty table
+            ("train-tooltips", {"data": missing, "small": True}, "not a folder"),
+        ):
+            result = run_deployment_and_wait(name, parameters, api_url=server.api_url, timeout_s=240)
+            assert result["state"] == "FAILED", (name, result)
+            assert result["message"].startswith(missing) and says in result["message"], (name, result)
     finally:
         try:
             os.killpg(proc.pid, signal.SIGTERM)

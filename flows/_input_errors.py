@@ -1,0 +1,35 @@
+"""Bad input fails a flow run with the one line the CLI would print, not with a traceback."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import ParamSpec, TypeVar, cast
+
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def fail_on_bad_input(fn: Callable[P, R]) -> Callable[P, R]:
+    """Wrap a flow function so that a `RalpmrError` (a missing folder, a bad board size) ends its
+    run FAILED with the error's own line as the state message, logged once as an error.
+
+    Prefect would otherwise fail the run with ``Flow run encountered an exception: InputDataError:
+    …`` and log the traceback three times in the run's logs, where the UI shows them. The capture
+    flow does the same in its own body (it also names files of an ``OSError``).
+    """
+
+    @functools.wraps(fn)  # keeps the signature and docstring: the deployment's parameter form
+    def run(*args: P.args, **kwargs: P.kwargs) -> R:
+        from prefect import get_run_logger
+        from prefect.states import Failed
+
+        from ralpmr.errors import RalpmrError
+
+        try:
+            return fn(*args, **kwargs)
+        except RalpmrError as exc:
+            get_run_logger().error("%s", exc)
+            return cast(R, Failed(message=str(exc)))  # Prefect makes a returned state the run's
+
+    return run
