@@ -41,6 +41,13 @@ CRASH_MESSAGE = (
     "(captures are written complete or not at all): request it again"
 )
 
+#: a serve that died after the run's capture was on disk (while it published its artifacts): said
+#: so, since "no capture folder was written" was then untrue and a retry made a second capture
+CRASH_AFTER_WRITE_MESSAGE = (
+    "ralpmr serve stopped after this capture was written: it is complete in {folder}, "
+    "but some of its artifacts may be missing (its report.md has them all)"
+)
+
 
 @dataclass
 class ServedRun:
@@ -152,7 +159,10 @@ class WarmCaptureService:
         )
         crashed = []
         for fr in stale:
-            client.set_flow_run_state(fr.id, Crashed(message=CRASH_MESSAGE), force=True)
+            captures = Path((fr.parameters or {}).get("case", "")) / "captures"
+            written = served_capture(captures, str(fr.id))
+            message = CRASH_MESSAGE if written is None else CRASH_AFTER_WRITE_MESSAGE.format(folder=written)
+            client.set_flow_run_state(fr.id, Crashed(message=message), force=True)
             crashed.append(str(fr.id))
             log.warning(
                 "flow run %s (%s) was left %s by a previous serve: marked CRASHED",
@@ -160,7 +170,7 @@ class WarmCaptureService:
                 fr.id,
                 fr.state.type.value if fr.state else "?",
             )
-            remove_partials(Path((fr.parameters or {}).get("case", "")) / "captures")
+            remove_partials(captures)
         return crashed
 
     # -- events, polling and dispatch ---------------------------------------------------------
@@ -291,3 +301,23 @@ def remove_partials(captures_dir: Path) -> list[Path]:
                 shutil.rmtree(p, ignore_errors=True)
                 removed.append(p)
     return removed
+
+
+def served_capture(captures_dir: Path, flow_run_id: str) -> Path | None:
+    """The complete capture in *captures_dir* that flow run *flow_run_id* wrote, or None.
+
+    Served captures record their run in ``registration.json`` (``served.flow_run_id``); the
+    hidden partial folders are never complete captures and are not looked at.
+    """
+    import json
+
+    if not captures_dir.is_dir():
+        return None
+    for reg in sorted(captures_dir.glob("[!.]*/registration.json")):
+        try:
+            served = json.loads(reg.read_text()).get("served") or {}
+        except (OSError, ValueError, AttributeError):
+            continue
+        if served.get("flow_run_id") == flow_run_id:
+            return reg.parent
+    return None
