@@ -148,7 +148,6 @@ class WarmCaptureService:
             FlowRunFilterStateType,
         )
         from prefect.client.schemas.objects import StateType
-        from prefect.states import Crashed
 
         client = self._sync_client()
         stale = client.read_flow_runs(
@@ -162,7 +161,7 @@ class WarmCaptureService:
             captures = Path((fr.parameters or {}).get("case", "")) / "captures"
             written = served_capture(captures, str(fr.id))
             message = CRASH_MESSAGE if written is None else CRASH_AFTER_WRITE_MESSAGE.format(folder=written)
-            client.set_flow_run_state(fr.id, Crashed(message=message), force=True)
+            mark_crashed(client, fr.id, message)
             crashed.append(str(fr.id))
             log.warning(
                 "flow run %s (%s) was left %s by a previous serve: marked CRASHED",
@@ -321,3 +320,26 @@ def served_capture(captures_dir: Path, flow_run_id: str) -> Path | None:
         if served.get("flow_run_id") == flow_run_id:
             return reg.parent
     return None
+
+
+def mark_crashed(client, flow_run_id, message: str) -> None:
+    """Mark a dead serve's run CRASHED with *message*, and its unfinished task runs with it.
+
+    The message also goes to the run's log: the UI opens a run on its Logs tab, which was empty
+    (the dead process never sent its queued logs), and the task that was running stayed RUNNING
+    in the run's timeline for ever.
+    """
+    from datetime import datetime, timezone
+
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+    from prefect.states import Crashed
+
+    client.set_flow_run_state(flow_run_id, Crashed(message=message), force=True)
+    tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
+    for tr in tasks:
+        if tr.state is None or not tr.state.is_final():
+            client.set_task_run_state(tr.id, Crashed(message=message), force=True)
+    when = datetime.now(timezone.utc).isoformat()
+    client.create_logs(
+        [{"name": "ralpmr.serve", "level": 40, "message": message, "timestamp": when, "flow_run_id": str(flow_run_id)}]
+    )

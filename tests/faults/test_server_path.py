@@ -372,6 +372,16 @@ def test_served_capture_then_server_killed_mid_capture_then_retry_after_restart(
             client.wait()
     assert_fault(_h.CliResult(client.returncode, out, err), rc=1, names="CRASHED",
                  says="no capture folder was written.*request it again", before=before, root=case)
+    # in the UI: the run's Logs tab (where it opens) says why, and no task of it is left RUNNING
+    runs = api_request(served.api_url, "POST", "flow_runs/filter",
+                       {"flow_runs": {"state": {"type": {"any_": ["CRASHED"]}}}})
+    dead = [r for r in runs if (r.get("parameters") or {}).get("capture_id") == "killed"]
+    assert len(dead) == 1, runs
+    only_this = {"flow_runs": {"id": {"any_": [dead[0]["id"]]}}}
+    tasks = api_request(served.api_url, "POST", "task_runs/filter", only_this)
+    assert tasks and all(t["state_type"] in ("COMPLETED", "FAILED", "CRASHED", "CANCELLED") for t in tasks), tasks
+    logs = api_request(served.api_url, "POST", "logs/filter", {"logs": {"flow_run_id": {"any_": [dead[0]["id"]]}}})
+    assert any("no capture folder was written" in line["message"] for line in logs), logs
 
     # and the retry runs, with the same id, into a complete capture
     retry = _capture(served, "--id", "killed")
