@@ -25,6 +25,16 @@ def test_error_distribution_png_draws_one_box_per_method_on_a_log_axis():
     assert row_b - row_a > 20
 
 
+def test_a_long_title_stays_inside_a_one_method_figure():
+    # the flow's "blocked split: Euclidean error, left and right images" ran off both sides
+    title = "blocked split: Euclidean error, left and right images"
+    png = error_distribution_png({"pinhole": [1.0, 5.0, 40.0]}, title=title)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    title_band = img[: img.shape[0] // 12]  # above the axes
+    dark = np.nonzero(title_band.min(axis=0) < 128)[0]
+    assert dark.size and dark.min() > 2 and dark.max() < img.shape[1] - 3  # text, and a margin both sides
+
+
 @pytest.mark.slow
 def test_flow_task_fits_and_scores(tmp_path):
     flows = pytest.importorskip("ralpmr_flows.train_tooltips")

@@ -112,6 +112,7 @@ def error_distribution_png(errors_by_label: dict, title: str = "tool-tip project
         ``{label: 1-D array of Euclidean pixel errors}`` (left and right pooled, say).
     """
     import io
+    import textwrap
 
     import matplotlib
 
@@ -119,13 +120,15 @@ def error_distribution_png(errors_by_label: dict, title: str = "tool-tip project
     from matplotlib.figure import Figure
 
     labels = list(errors_by_label)
-    fig = Figure(figsize=(1.2 + 1.1 * len(labels), 3.6), dpi=100)
+    width_in = 1.2 + 1.1 * len(labels)
+    fig = Figure(figsize=(width_in, 3.6), dpi=100)
     ax = fig.add_subplot(1, 1, 1)
     ax.boxplot([np.asarray(errors_by_label[k], float) for k in labels], sym="+", whis=1.5)
     ax.set_xticks(range(1, len(labels) + 1), labels, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("error (px)")
     ax.set_yscale("log")
-    ax.set_title(title, fontsize=9)
+    # wrapped to the figure: one method's 2.3-inch figure cut "blocked split: Euclidean error, …" at both sides
+    ax.set_title(textwrap.fill(title, width=max(16, int(11 * width_in))), fontsize=9)
     ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
     buf = io.BytesIO()
