@@ -153,13 +153,16 @@ def serve_all(
     server = start_server(port)
     # before the first Prefect import: Prefect reads its settings once, at import
     os.environ["PREFECT_API_URL"] = server.api_url
+    # the runs' "View at …" log lines: the UI the server opens (/v2 on 3.9), not the old one at /
+    os.environ.setdefault("PREFECT_UI_URL", ui_url_for(server.api_url))
     os.environ.setdefault("PREFECT_RUNNER_POLL_FREQUENCY", "2")  # pre-op/calibrate runs start within 2 s
     # a busy SQLite server answers 503 now and then: retry longer than Prefect's default 5 times
     os.environ.setdefault("PREFECT_CLIENT_MAX_RETRIES", "12")
     from prefect import serve
-    from prefect.settings import PREFECT_API_URL, temporary_settings
+    from prefect.settings import PREFECT_API_URL, PREFECT_UI_URL, temporary_settings
 
-    settings = temporary_settings(updates={PREFECT_API_URL: server.api_url})  # when Prefect was imported before
+    urls = {PREFECT_API_URL: server.api_url, PREFECT_UI_URL: os.environ["PREFECT_UI_URL"]}
+    settings = temporary_settings(updates=urls)  # when Prefect was imported before
     settings.__enter__()
     stops = []
     service = None

@@ -86,6 +86,11 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
         assert state.is_completed(), state
         assert (demo / "preop" / "preop.json").is_file()
         assert len(_flow_runs(server.api_url, "preop")) == 1  # once per change
+        # the run's "View at" log line opens the UI the server serves (it named the old one at / on 3.9)
+        from ralpmr.orchestration import ui_url_for
+
+        view_at = f"View at {ui_url_for(server.api_url)}/runs/flow-run/{runs[0].id}"
+        assert view_at in (tmp_path / "serve.log").read_text(), (tmp_path / "serve.log").read_text()[-3000:]
 
         result = run_deployment_and_wait(
             "capture", {"case": str(demo), "left": str(demo / "intraop" / "left.png"),
