@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
@@ -13,6 +13,7 @@ from prefect.artifacts import (
     create_table_artifact,
     update_progress_artifact,
 )
+from pydantic import Field
 
 from ._artifacts import artifact_key, image_markdown, photo_markdown, scene_url, viewer_url
 
@@ -247,7 +248,17 @@ def capture_completed_state(result: dict):
 
 
 @flow(name="capture", log_prints=True)
-def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None):
+def capture_flow(
+    case: Annotated[str, Field(description="the case folder, e.g. /data/cases/demo (with preop/ already fitted)")],
+    left: Annotated[str, Field(description="left endoscope image (PNG/JPEG), e.g. /data/cases/demo/intraop/left.png")],
+    right: Annotated[str, Field(description="right endoscope image of the same instant")],
+    calibration: Annotated[
+        str | None, Field(description="stereo calibration JSON; None: the case's calibration.json")
+    ] = None,
+    capture_id: Annotated[
+        str | None, Field(description="name of the capture folder; None: the UTC time, e.g. 20261218T063738.555Z")
+    ] = None,
+):
     """One intra-operative capture of *case* from the stereo pair *left*/*right*.
 
     Completes with the message ``capture <id> registration <status>`` (what ``capture --via-server``

@@ -33,3 +33,12 @@ def test_a_failed_registration_is_named_in_the_state_and_says_why():
 
 def test_a_failed_registration_without_a_reason_says_so():
     assert capture_completed_state(_result("failed")).message.endswith("no reason recorded")
+
+
+def test_every_parameter_of_the_run_form_says_what_it_wants():
+    # the UI's Run form showed five bare names (case, left, right, calibration, capture_id)
+    from ralpmr_flows.capture import capture_flow
+
+    properties = capture_flow.parameters.model_dump()["properties"]
+    assert set(properties) == {"case", "left", "right", "calibration", "capture_id"}
+    assert all(p.get("description") for p in properties.values()), properties
