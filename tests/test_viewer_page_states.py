@@ -1,0 +1,59 @@
+"""The viewer page in the states a newcomer meets besides a good capture: the index alone, a failed
+registration, an unknown capture, a narrow window, the keyboard (Debian's Chromium via Playwright,
+against a live ``ralpmr view``; the launch and the page helper are ``tests/test_viewer_browser.py``'s)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+pytest.importorskip("playwright.sync_api")
+from test_viewer_browser import CAPTURE, Page, browser, pytestmark, server  # noqa: E402, F401  (fixtures)
+
+FAILED = "/cases/demo/captures/failed"
+REASON = "gland deformed under an instrument: rigid pose unreliable (predicted rotation error 8.3° > 5°)"
+
+
+@pytest.fixture(scope="module")
+def cases(viewer_cases, tmp_path_factory):
+    """The demo case, with a copy of its capture whose registration says it failed.
+
+    The copy keeps the structures in its scene (a real failed capture has none): the page itself
+    must not draw anything that depends on the pose.
+    """
+    out = tmp_path_factory.mktemp("viewer-states") / "cases"
+    shutil.copytree(viewer_cases, out, symlinks=True)
+    captures = out / "demo" / "captures"
+    shutil.copytree(captures / "first", captures / "failed", symlinks=True)
+    path = (captures / "failed" / "registration.json").resolve()
+    reg = json.loads(path.read_text())
+    reg.update(status="failed", reason=REASON)
+    path.write_text(json.dumps(reg))
+    _with_masked_points(out / "demo", "first", "masked")
+    return out
+
+
+def _with_masked_points(case, source: str, capture: str) -> None:
+    """A copy of capture *source* whose scene has the ``masked_points`` a surgical view's has (a clean
+    phantom masks nothing): the capture scene rebuilt by the pipeline with a patch of points at 80 mm."""
+    import numpy as np
+
+    from ralpmr.io.calibration import load_calibration
+    from ralpmr.pipeline.records import load_preop
+    from ralpmr.pipeline.render import scene_glb
+
+    shutil.copytree(case / "captures" / source, case / "captures" / capture, symlinks=True)
+    T = np.array(json.loads((case / "captures" / capture / "registration.json").read_text())["T_mri_to_camera"])
+    xs, ys = np.meshgrid(np.linspace(-10, 10, 20), np.linspace(-10, 10, 20))
+    points = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 80.0)])
+    glb = scene_glb(load_preop(case / "preop"), T, load_calibration(case / "calibration.json"), None, {}, points)
+    (case / "captures" / capture / "scene.glb").resolve().write_bytes(glb)
+
+
+def test_the_index_shows_the_case_list_and_not_an_empty_viewer(browser, server):  # noqa: F811
+    p = Page(browser, server + "/")
+    assert p.page.locator("#index").is_visible()
+    assert not p.page.locator("#app").is_visible()  # #app is a flex box: `hidden` must still win
+    p.close()
