@@ -57,3 +57,27 @@ def test_the_index_shows_the_case_list_and_not_an_empty_viewer(browser, server):
     assert p.page.locator("#index").is_visible()
     assert not p.page.locator("#app").is_visible()  # #app is a flex box: `hidden` must still win
     p.close()
+
+
+def test_a_failed_registration_draws_nothing_that_depends_on_its_pose(browser, server, cases):  # noqa: F811
+    p = Page(browser, server + FAILED)
+    p.frames(3)
+    banner = p.page.locator("#banner")
+    assert banner.is_visible() and "Registration failed" in banner.inner_text() and REASON in banner.inner_text()
+    assert p.js("window.ralpmrViewer.aligned") is False
+    assert p.js("window.ralpmrViewer.preop.visible") is False
+    assert p.js("window.ralpmrViewer.measurements.length") > 0
+    assert p.js("window.ralpmrViewer.measurements.every((m) => !m.group.visible)")
+    assert p.page.locator("#labels .mlabel:not([hidden])").count() == 0  # no distance on the endoscope image
+    assert p.page.locator("#mri-show").is_disabled()
+    for button in ("#btn-move", "#btn-rotate", "#btn-save", "#lock"):
+        assert p.page.locator(button).is_disabled(), button
+    assert p.page.locator("#align-note").is_visible()
+    # neither a key nor a save (the headset's A button calls it) can move or "correct" it
+    p.page.keyboard.press("w")
+    assert p.js("window.ralpmrViewer.tool") is None
+    before = (cases / "demo" / "captures" / "failed" / "registration.json").read_text()
+    assert p.js("window.ralpmrViewer.saveAlignment()") is None
+    assert (cases / "demo" / "captures" / "failed" / "registration.json").read_text() == before
+    assert p.errors() == [], p.messages
+    p.close()

@@ -98,7 +98,8 @@ function setLocked(on) {
 }
 
 async function saveAlignment() {
-  if (!V.registration) return null;
+  if (!V.registration || !V.aligned) return null;
+  if (!V.dirty) { setStatus('no change to save'); hooks.hud('no change to save'); return null; }
   const t0 = performance.now();
   const body = { T_correction: correction() };
   setStatus('saving…');
@@ -184,4 +185,26 @@ function showInfo(reg) {
   dl.innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join('');
 }
 
-export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo };
+/**
+ * A capture whose registration is not `ok`: its pose is not to be trusted, so nothing that depends on
+ * it is drawn (the pipeline already leaves the structures out of such a scene; the distances, the MR
+ * plane and any structure are hidden here too), nothing can be moved or saved, and a banner says why.
+ */
+function showNotAligned(reg) {
+  V.aligned = false;
+  if (V.preop) V.preop.visible = false;
+  for (const m of V.measurements) m.group.visible = false;
+  for (const cb of document.querySelectorAll('#measurements input, #mri-show')) { cb.checked = false; cb.disabled = true; }
+  setLocked(true);
+  for (const id of ['lock', 'btn-move', 'btn-rotate', 'btn-save', 'btn-discard']) $(id).disabled = true;
+  const banner = $('banner');
+  banner.innerHTML = `Registration ${esc(reg.status || 'unknown')}: the MRI models are not shown` +
+    `${reg.reason ? ` <span class="why">— ${esc(reg.reason)}</span>` : ''}`;
+  banner.hidden = false;
+  const note = $('align-note');
+  note.innerHTML = 'Nothing to align here: without a registered pose the models, distances and MR plane are ' +
+    'not drawn. Give the capture a pose with <code>ralpmr nudge CASE CAPTURE --use-registration REG.json</code>.';
+  note.hidden = false;
+}
+
+export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo, showNotAligned };

@@ -49,7 +49,7 @@ const V = {
   renderer: null, scene: null, world: null, camera: null, endoCam: null, orbit: null, gizmo: null, tool: null,
   gltf: null, preop: null, pivot: null, pivotStart: new THREE.Matrix4(), structures: [],
   endoscope: null, endoscopeMode: false, endoViewport: null,
-  mri: null, measurements: [], lastSaveMs: null, registration: null, dirty: false, locked: false,
+  mri: null, measurements: [], lastSaveMs: null, registration: null, aligned: true, dirty: false, locked: false,
   xr: { session: null, device: null },
 };
 window.ralpmrViewer = V;

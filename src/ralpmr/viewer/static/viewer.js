@@ -3,7 +3,7 @@
 // This module opens the page for the route and runs the render loop; the pieces are ES modules
 // beside it (core, view, scene, mri, measure, alignment, xr, labels), served as they are.
 // The render loop allocates nothing: every vector and matrix it uses is made once, at load.
-import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo } from './alignment.js';
+import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo, showNotAligned } from './alignment.js';
 import { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, params, route, setStatus } from './core.js';
 import { onCanvasClick, ruler, rulerAdd, rulerClear, showMeasurements } from './measure.js';
 import { activatePlane, loadMri, setSlice } from './mri.js';
@@ -89,7 +89,10 @@ async function showCase(caseId, captureId) {
   }
   if (captureId) {
     $('sec-align').hidden = false;
-    if (!WITHOUT.has('gizmo')) initGizmo();
+    // Only an `ok` registration places the models (a failed one's pose is unreliable or absent).
+    V.aligned = V.registration.status === 'ok';
+    if (!V.aligned) showNotAligned(V.registration);
+    else if (!WITHOUT.has('gizmo')) initGizmo();
     showHistory(V.registration);
   }
   initXR();
