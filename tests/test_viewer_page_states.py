@@ -81,3 +81,14 @@ def test_a_failed_registration_draws_nothing_that_depends_on_its_pose(browser, s
     assert (cases / "demo" / "captures" / "failed" / "registration.json").read_text() == before
     assert p.errors() == [], p.messages
     p.close()
+
+
+def test_a_good_capture_shows_its_predicted_error_and_confidence(browser, server, cases):  # noqa: F811
+    reg = json.loads((cases / "demo" / "captures" / "first" / "registration.json").read_text())
+    p = Page(browser, server + CAPTURE)
+    info = p.page.locator("#info").inner_text()
+    assert f"tumour {reg['predicted_tre_mm']:.1f} mm" in info
+    assert f"rotation {reg['predicted_rotation_deg']:.1f}°" in info
+    assert f"{100 * reg['confidence']:.0f} %" in info
+    assert not p.page.locator("#banner").is_visible()
+    p.close()

@@ -176,8 +176,14 @@ function showHistory(reg) {
 function showInfo(reg) {
   const dl = $('info');
   const st = reg.status || 'unknown';
+  // The registration's own error model (docs/registration.md); a correction keeps the automatic fit's figures.
+  const auto = (reg.history || []).length > 1 ? ' <span class="hint">(automatic fit)</span>' : '';
+  const num = (v, d) => (v != null && Number.isFinite(Number(v)) ? Number(v).toFixed(d) : null);
+  const tre = num(reg.predicted_tre_mm, 1), rot = num(reg.predicted_rotation_deg, 1), conf = num(100 * reg.confidence, 0);
   const rows = [
     ['status', `<span class="status-${esc(st)}">${esc(st)}</span>${reg.reason ? ' · ' + esc(reg.reason) : ''}`],
+    ['predicted error', tre !== null ? `tumour ${tre} mm · rotation ${rot ?? '–'}°${auto}` : '–'],
+    ['confidence', reg.confidence != null ? `${conf} % <span class="hint">(tumour error &lt; 2 mm)</span>` : '–'],
     ['residual', reg.mean_residual_mm != null ? `${Number(reg.mean_residual_mm).toFixed(2)} mm mean` : '–'],
     ['inliers', reg.inlier_fraction != null ? `${(100 * reg.inlier_fraction).toFixed(0)} %` : '–'],
     ['corrections', String((reg.history || []).length)],
