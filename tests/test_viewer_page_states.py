@@ -92,3 +92,13 @@ def test_a_good_capture_shows_its_predicted_error_and_confidence(browser, server
     assert f"{100 * reg['confidence']:.0f} %" in info
     assert not p.page.locator("#banner").is_visible()
     p.close()
+
+
+def test_the_points_kept_out_of_the_fit_are_a_structure_row_of_their_own(browser, server):  # noqa: F811
+    p = Page(browser, server + "/cases/demo/captures/masked")
+    rows = p.js("[...document.querySelectorAll('#structures tr')].map(tr => [tr.dataset.node, tr.innerText.trim()])")
+    assert rows[-1] == ["masked_points", "Masked points (not fitted)"]  # after the pre-op structures
+    p.page.locator("#structures tr[data-node='masked_points'] input[type=checkbox]").uncheck()
+    assert p.js("window.ralpmrViewer.structures.find((o) => o.name === 'masked_points').visible") is False
+    assert p.errors() == [], p.messages
+    p.close()

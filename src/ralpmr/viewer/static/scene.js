@@ -69,6 +69,9 @@ function setPivotMatrix(m) {
   V.pivot.updateMatrix();
 }
 
+/** Capture nodes that are not pre-op structures, listed after them, with their labels. */
+const OWN_LABELS = { stereo_surface: 'Stereo surface', masked_points: 'Masked points (not fitted)' };
+
 function organColor(obj) {
   const m = obj.material;
   return m && m.color ? '#' + m.color.getHexString() : '#888';
@@ -80,11 +83,14 @@ function buildStructureList(root) {
   const items = [];
   const preopNodes = V.preop ? V.preop.children.filter((o) => o.name && (o.isMesh || o.isLine || o.isLineSegments)) : [];
   for (const o of preopNodes) items.push(o);
-  const surface = root.getObjectByName('stereo_surface');
-  if (surface) items.push(surface);
+  // The stereo surface, then the points scene understanding kept out of the fit (instruments, fat, ...).
+  for (const name of Object.keys(OWN_LABELS)) {
+    const o = root.getObjectByName(name);
+    if (o) items.push(o);
+  }
   V.structures = items;
   for (const o of items) {
-    const label = (o.userData && o.userData.display_name) || (o.name === 'stereo_surface' ? 'Stereo surface' : o.name);
+    const label = (o.userData && o.userData.display_name) || OWN_LABELS[o.name] || o.name;
     const tr = document.createElement('tr');
     tr.dataset.node = o.name;
     const opacity = o.material ? o.material.opacity : 1;
