@@ -94,6 +94,19 @@ def test_a_good_capture_shows_its_predicted_error_and_confidence(browser, server
     p.close()
 
 
+def test_an_unknown_capture_says_so_in_place_of_the_page(browser, server):  # noqa: F811
+    p = Page.__new__(Page)
+    p.page = browser.new_page()
+    p.page.goto(server + "/cases/demo/captures/nope", wait_until="domcontentloaded")
+    p.page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.error", timeout=60_000)
+    box = p.page.locator("#page-error")
+    assert box.is_visible() and "capture nope of case demo" in box.inner_text()
+    assert "unknown capture" in box.inner_text()
+    assert p.page.locator("#page-error-back").get_attribute("href") == "/cases/demo"
+    assert not p.page.locator("#app").is_visible()
+    p.page.close()
+
+
 def test_the_points_kept_out_of_the_fit_are_a_structure_row_of_their_own(browser, server):  # noqa: F811
     p = Page(browser, server + "/cases/demo/captures/masked")
     rows = p.js("[...document.querySelectorAll('#structures tr')].map(tr => [tr.dataset.node, tr.innerText.trim()])")

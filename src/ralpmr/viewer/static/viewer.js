@@ -117,6 +117,22 @@ async function showCase(caseId, captureId) {
   V.ready = true;
 }
 
+/** The page could not open (an unknown case or capture, a scene that does not load): say so in its place. */
+function showPageError(message) {
+  $('app').hidden = true;
+  $('index').hidden = true;
+  const box = $('page-error');
+  const what = route.captureId ? `capture ${route.captureId} of case ${route.caseId}` : route.caseId ? `case ${route.caseId}` : 'the case list';
+  box.querySelector('h1').textContent = `Cannot open ${what}`;
+  box.querySelector('.why').textContent = message;
+  if (route.captureId) {
+    const back = $('page-error-back');
+    back.href = caseUrl(route.caseId);
+    back.textContent = `case ${route.caseId}`;
+  }
+  box.hidden = false;
+}
+
 /** Start or stop the render loop (the benchmark measures one page at a time). */
 function setLoop(on) { V.renderer.setAnimationLoop(on ? render : null); }
 
@@ -130,6 +146,7 @@ Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, f
   } catch (e) {
     V.error = String(e && e.message || e);
     setStatus(V.error, 'bad');
+    showPageError(V.error);
     console.error(e);
   }
 })();
