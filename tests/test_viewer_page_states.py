@@ -107,6 +107,23 @@ def test_an_unknown_capture_says_so_in_place_of_the_page(browser, server):  # no
     p.page.close()
 
 
+def test_f_frames_everything_again_after_orbiting(browser, server):  # noqa: F811
+    p = Page(browser, server + CAPTURE + "?view=overview")
+    pose = "window.ralpmrViewer.camera.position.toArray()"
+    start = p.js(pose)
+    box = p.page.locator("#view").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    p.page.mouse.move(cx, cy)
+    p.page.mouse.down()
+    p.page.mouse.move(cx + 120, cy + 40, steps=6)
+    p.page.mouse.up()
+    orbited = p.js(pose)
+    assert max(abs(a - b) for a, b in zip(orbited, start)) > 0.01
+    p.page.keyboard.press("f")
+    assert p.js(pose) == pytest.approx(start, abs=1e-6)
+    p.close()
+
+
 def test_the_points_kept_out_of_the_fit_are_a_structure_row_of_their_own(browser, server):  # noqa: F811
     p = Page(browser, server + "/cases/demo/captures/masked")
     rows = p.js("[...document.querySelectorAll('#structures tr')].map(tr => [tr.dataset.node, tr.innerText.trim()])")

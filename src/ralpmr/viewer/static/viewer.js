@@ -45,6 +45,14 @@ function render() {
 
 // ------------------------------------------------------------------------------------------ pages
 
+/** F or Home frames every structure again (Overview), as in most 3D viewers; not while typing in a field. */
+function onViewKey(ev) {
+  const tag = ev.target && ev.target.tagName;
+  if (tag === 'INPUT' || tag === 'SELECT' || tag === 'TEXTAREA' || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  if (ev.key === 'f' || ev.key === 'F' || ev.key === 'Home') frameAll();
+}
+
+
 function crumbs(parts) {
   $('crumbs').innerHTML = parts.map(([t, href]) => (href ? `<a href="${href}">${esc(t)}</a>` : esc(t))).join(' / ');
 }
@@ -106,6 +114,10 @@ async function showCase(caseId, captureId) {
     if (!ruler.active) rulerClear();
   };
   V.renderer.domElement.addEventListener('click', onCanvasClick);
+  // Arrow keys pan (three.js's examples) while the view has the focus (a click on it), not while a slider has it.
+  V.renderer.domElement.tabIndex = 0;
+  V.orbit.listenToKeyEvents(V.renderer.domElement);
+  window.addEventListener('keydown', onViewKey);
   frameAll();
   if (captureId && V.endoscope && params.get('view') !== 'overview') enterEndoscopeView();
   if (WITHOUT.has('panel')) for (const id of ['topbar', 'panel', 'overlay-img']) $(id).style.visibility = 'hidden';
