@@ -124,6 +124,17 @@ def test_f_frames_everything_again_after_orbiting(browser, server):  # noqa: F81
     p.close()
 
 
+def test_a_narrow_window_keeps_the_view_usable(browser, server):  # noqa: F811
+    p = Page.__new__(Page)
+    p.page = browser.new_page(viewport={"width": 420, "height": 800})
+    p.page.goto(server + CAPTURE, wait_until="domcontentloaded")
+    p.page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.ready", timeout=90_000)
+    w, h, scroll = p.page.evaluate("""[document.getElementById('stage').clientWidth,
+        document.getElementById('stage').clientHeight, document.documentElement.scrollWidth]""")
+    assert w >= 400 and h >= 240 and scroll <= 420
+    p.page.close()
+
+
 def test_the_points_kept_out_of_the_fit_are_a_structure_row_of_their_own(browser, server):  # noqa: F811
     p = Page(browser, server + "/cases/demo/captures/masked")
     rows = p.js("[...document.querySelectorAll('#structures tr')].map(tr => [tr.dataset.node, tr.innerText.trim()])")
