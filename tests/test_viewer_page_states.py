@@ -143,3 +143,17 @@ def test_the_points_kept_out_of_the_fit_are_a_structure_row_of_their_own(browser
     assert p.js("window.ralpmrViewer.structures.find((o) => o.name === 'masked_points').visible") is False
     assert p.errors() == [], p.messages
     p.close()
+
+
+
+def test_a_save_to_a_capture_deleted_under_the_page_says_so(browser, server, cases):  # noqa: F811
+    captures = cases / "demo" / "captures"
+    shutil.copytree(captures / "first", captures / "doomed", symlinks=True)
+    p = Page(browser, server + "/cases/demo/captures/doomed")
+    shutil.rmtree(captures / "doomed")
+    p.js("(() => { const V = window.ralpmrViewer; V.pivot.position.x += 1; V.markDirty(); })()")
+    p.page.locator("#btn-save").click()
+    p.page.wait_for_function("document.getElementById('status').textContent.startsWith('save failed')", timeout=60_000)
+    assert p.js("document.getElementById('status').textContent") == "save failed: unknown capture"
+    assert [m for m in p.messages if m[0] == "pageerror"] == []  # the click's promise is handled, not left to fail
+    p.close()

@@ -28,7 +28,7 @@ function initGizmo() {
   $('btn-move').onclick = () => setTool(V.tool === 'translate' ? null : 'translate');
   $('btn-rotate').onclick = () => setTool(V.tool === 'rotate' ? null : 'rotate');
   $('lock').addEventListener('change', (e) => setLocked(e.target.checked));
-  $('btn-save').onclick = () => saveAlignment();
+  $('btn-save').onclick = () => saveAlignment().catch(() => {}); // the status line says why
   $('btn-discard').onclick = () => { setPivotMatrix(V.pivotStart.clone()); V.dirty = false; $('btn-save').disabled = true; $('btn-discard').disabled = true; };
   window.addEventListener('keydown', onToolKey);
   showGizmo();
