@@ -184,6 +184,9 @@ def _reg(cases):
     b'{"T_correction": [[true, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}',
     json.dumps({"T_correction": np.eye(4).tolist(), "extra": 1}).encode(),
     json.dumps({"T_correction": np.eye(4).tolist(), "user": "../../etc"}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": -1}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": "0"}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": True}).encode(),
 ])
 def test_malformed_alignment_is_400_and_writes_nothing(local, cases, body):
     folder = cases / "demo" / "captures" / "first"
@@ -349,3 +352,22 @@ def test_a_save_that_fails_says_why_without_the_servers_paths(local, cases):
     assert error.startswith("demo/captures/broken/") and "not readable JSON" in error
     assert str(cases) not in error and str(cases.resolve()) not in error
     shutil.rmtree(captures / "broken")
+
+
+def test_a_change_from_a_stale_page_is_409_and_writes_nothing(local, cases):
+    # Two pages open on one capture: the second one's correction was made from the entry before the
+    # first one's save and used to be applied on top of it, the two silently added up.
+    url = "/api/cases/demo/captures/first"
+    n = len(_reg(cases)["history"])
+    T_corr = make_transform(np.eye(3), np.array([1.0, 0, 0])).tolist()
+    assert local.post(url + "/alignment", json={"T_correction": T_corr, "base_entry": n - 1}).status_code == 200
+    before = _reg(cases)
+    for path, body in (("/alignment", {"T_correction": T_corr}), ("/revert", {"to_entry": 0})):
+        r = local.post(url + path, json={**body, "base_entry": n - 1, "user": "dr b"})
+        assert r.status_code == 409, r.text
+        error = r.json()["error"]
+        assert error.startswith("demo/captures/first/") and "changed since" in error
+        assert f"entry {n} (nudge" in error and f"made from entry {n - 1}" in error and "reload" in error
+        assert _reg(cases) == before
+    assert local.post(url + "/revert", json={"to_entry": 0, "base_entry": n}).status_code == 200
+

@@ -157,3 +157,20 @@ def test_a_save_to_a_capture_deleted_under_the_page_says_so(browser, server, cas
     assert p.js("document.getElementById('status').textContent") == "save failed: unknown capture"
     assert [m for m in p.messages if m[0] == "pageerror"] == []  # the click's promise is handled, not left to fail
     p.close()
+
+
+def test_a_save_from_a_page_someone_else_saved_under_is_refused(browser, server, cases):  # noqa: F811
+    from ralpmr.pipeline.nudge import nudge_capture
+
+    captures = cases / "demo" / "captures"
+    shutil.copytree(captures / "first", captures / "shared", symlinks=True)
+    p = Page(browser, server + "/cases/demo/captures/shared")
+    nudge_capture(cases / "demo", "shared", translate_mm=(1.0, 0, 0), user="dr a")  # another client, meanwhile
+    before = (captures / "shared" / "registration.json").read_text()
+    p.js("(() => { const V = window.ralpmrViewer; V.pivot.position.x += 1; V.markDirty(); })()")
+    p.page.locator("#btn-save").click()
+    p.page.wait_for_function("document.getElementById('status').textContent.startsWith('save failed')", timeout=60_000)
+    status = p.js("document.getElementById('status').textContent")
+    assert "changed since" in status and "dr a" in status and "reload" in status
+    assert (captures / "shared" / "registration.json").read_text() == before  # not added to dr a's correction
+    p.close()

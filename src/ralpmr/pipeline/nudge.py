@@ -47,6 +47,25 @@ def _found_no_pose(reg: Registration) -> bool:
     return failed and bool(np.array_equal(np.asarray(reg.T_mri_to_camera, dtype=float), np.eye(4)))
 
 
+def _check_base_entry(reg: Registration, base_entry: int | None, path: Path) -> None:
+    """Refuse a change made from an older state of the capture than its current one.
+
+    *base_entry* is the history entry the caller corrected from (None: no check, as the CLI); a
+    correction is applied to the *current* transform, so one made while another client saved
+    would silently add to that client's."""
+    current = len(reg.history) - 1
+    if base_entry is None or base_entry == current:
+        return
+    last = reg.history[-1] if reg.history else {}
+    by = " ".join(str(v) for v in (last.get("action"), last.get("user"), last.get("source")) if v)
+    raise CaseError(
+        f"the capture changed since this correction was started: entry {current} ({by}, "
+        f"{last.get('time_utc', 'time unknown')}) is current, the correction was made from entry {base_entry}; "
+        "reload it and correct again",
+        path=path,
+    )
+
+
 def _load_preop(case: Case, preop_loader=None) -> Preop:
     """The case's pre-op: from the process's cache (a server's saves re-read nothing) unless given a loader."""
     from ..preop_cache import PREOP_CACHE
@@ -127,6 +146,7 @@ def nudge_capture(
     user: str | None = None,
     source: str = "cli",
     preop_loader=None,
+    base_entry: int | None = None,
 ) -> Registration:
     """Apply the surgeon's manual correction to a capture's registration, as one atomic change.
 
@@ -140,6 +160,8 @@ def nudge_capture(
     The result is a new revision of the capture (the automatic result stays), one more
     ``history`` entry; concurrent nudges of one capture run one after the other.
     *preop_loader* (``loader(preop_dir) -> Preop``) lets a server pass its in-memory cache.
+    *base_entry*, if given, is the history entry the correction was made from: CaseError when
+    another entry has become current since (the viewer's stale page).
     Returns the new ``registration.json`` content.
     """
     case = open_case(case_path, need=("preop",))
@@ -155,6 +177,7 @@ def nudge_capture(
     preop = _load_preop(case, preop_loader)
     with record.lock():
         reg = record.registration()
+        _check_base_entry(reg, base_entry, record.registration_path)
         T_current = given_T if given_T is not None else reg.T_mri_to_camera
         if T_current is None or (given_T is None and _found_no_pose(reg)):
             raise CaseError(
@@ -182,18 +205,26 @@ def nudge_capture(
 
 
 def revert_capture(
-    case_path, capture_id: str, to_entry: int, *, user: str | None = None, source: str = "cli", preop_loader=None
+    case_path,
+    capture_id: str,
+    to_entry: int,
+    *,
+    user: str | None = None,
+    source: str = "cli",
+    preop_loader=None,
+    base_entry: int | None = None,
 ) -> Registration:
     """Undo: a *new* history entry (and revision) restoring the transform of history entry *to_entry*.
 
     *to_entry* indexes the registration's ``history`` (0 is the automatic result); nothing is
-    deleted.  Returns the new ``registration.json`` content.
+    deleted.  *base_entry* as for :func:`nudge_capture`.  Returns the new ``registration.json`` content.
     """
     case = open_case(case_path, need=("preop",))
     record = case.open_capture(capture_id)
     preop = _load_preop(case, preop_loader)
     with record.lock():
         reg = record.registration()
+        _check_base_entry(reg, base_entry, record.registration_path)
         history = reg.history
         is_index = isinstance(to_entry, (int, np.integer)) and not isinstance(to_entry, bool)
         if not is_index or not 0 <= to_entry < len(history):

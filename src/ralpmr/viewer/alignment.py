@@ -37,17 +37,26 @@ def _user(body: dict) -> str | None:
     return user
 
 
+def _base_entry(body: dict) -> int | None:
+    """The history entry the page corrected from (optional: without it no staleness check)."""
+    entry = body.get("base_entry")
+    if entry is not None and (not isinstance(entry, int) or isinstance(entry, bool) or entry < 0):
+        raise BadRequest("base_entry must be a history index (integer >= 0)")
+    return entry
+
+
 def _finite_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def parse_alignment(body) -> dict:
-    """Check a save request: ``{"T_correction": 4x4 rigid (camera mm), "user": optional}``.
+    """Check a save request: ``{"T_correction": 4x4 rigid (camera mm), "user": optional, "base_entry": optional}``.
 
     Returns
     -------
     dict
-        ``T_correction`` (4x4 float array) and ``user`` (str or None).
+        ``T_correction`` (4x4 float array), ``user`` (str or None) and ``base_entry`` (the
+        history entry the page corrected from, or None).
 
     Raises
     ------
@@ -58,7 +67,7 @@ def parse_alignment(body) -> dict:
     """
     if not isinstance(body, dict):
         raise BadRequest("body must be a JSON object")
-    unknown = set(body) - {"T_correction", "user"}
+    unknown = set(body) - {"T_correction", "user", "base_entry"}
     if unknown:
         raise BadRequest(f"unknown keys: {', '.join(sorted(unknown))}")
     rows = body.get("T_correction")
@@ -79,28 +88,39 @@ def parse_alignment(body) -> dict:
     # Re-orthonormalise: the page works in float32.
     u, _, vt = np.linalg.svd(R)
     T[:3, :3] = u @ vt
-    return {"T_correction": T, "user": _user(body)}
+    return {"T_correction": T, "user": _user(body), "base_entry": _base_entry(body)}
 
 
 def parse_revert(body) -> dict:
-    """Check an undo request: ``{"to_entry": int >= 0, "user": optional}``."""
-    if not isinstance(body, dict) or set(body) - {"to_entry", "user"}:
-        raise BadRequest('body must be {"to_entry": <history index>, "user": <optional>}')
+    """Check an undo request: ``{"to_entry": int >= 0, "user": optional, "base_entry": optional}``."""
+    if not isinstance(body, dict) or set(body) - {"to_entry", "user", "base_entry"}:
+        raise BadRequest('body must be {"to_entry": <history index>, "user": <optional>, "base_entry": <optional>}')
     to = body.get("to_entry")
     if not isinstance(to, int) or isinstance(to, bool) or to < 0:
         raise BadRequest("to_entry must be a history index (integer >= 0)")
-    return {"to_entry": to, "user": _user(body)}
+    return {"to_entry": to, "user": _user(body), "base_entry": _base_entry(body)}
 
 
-def save_alignment(case_path, capture_id: str, T_correction: np.ndarray, user: str | None = None) -> dict:
-    """Record the viewer's correction through the capture API; returns the new ``registration.json``."""
+def save_alignment(
+    case_path, capture_id: str, T_correction: np.ndarray, user: str | None = None, base_entry: int | None = None
+) -> dict:
+    """Record the viewer's correction through the capture API; returns the new ``registration.json``.
+
+    *base_entry*: the history entry the page corrected from; a capture changed since (another page
+    saved) is refused (CaseError, the API's 409) rather than the two corrections added up.
+    """
     from ..pipeline.nudge import nudge_capture
 
-    return nudge_capture(case_path, capture_id, T_correction=T_correction, user=user, source="viewer").to_json()
+    reg = nudge_capture(
+        case_path, capture_id, T_correction=T_correction, user=user, source="viewer", base_entry=base_entry
+    )
+    return reg.to_json()
 
 
-def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None = None) -> dict:
-    """Undo to history entry *to_entry* (a new entry restoring its transform).
+def revert_alignment(
+    case_path, capture_id: str, to_entry: int, user: str | None = None, base_entry: int | None = None
+) -> dict:
+    """Undo to history entry *to_entry* (a new entry restoring its transform); *base_entry* as for a save.
 
     Raises
     ------
@@ -111,6 +131,8 @@ def revert_alignment(case_path, capture_id: str, to_entry: int, user: str | None
     from ..pipeline.nudge import revert_capture
 
     try:
-        return revert_capture(case_path, capture_id, to_entry, user=user, source="viewer").to_json()
+        return revert_capture(
+            case_path, capture_id, to_entry, user=user, source="viewer", base_entry=base_entry
+        ).to_json()
     except InputDataError as exc:
         raise BadRequest(str(exc).split(": ", 1)[-1]) from None

@@ -13,12 +13,13 @@ API::
     GET  /api/cases/<case>/preop/<file>                scene.glb, mri/volume.u8
     GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}
     GET  /api/cases/<case>/captures/<capture>/<file>   scene.glb, overlay.png, scene_auto.glb, overlay_auto.png
-    POST /api/cases/<case>/captures/<capture>/alignment  {"T_correction": 4x4, "user"?} → registration.json
-    POST /api/cases/<case>/captures/<capture>/revert     {"to_entry": i, "user"?}     → registration.json
+    POST /api/cases/<case>/captures/<capture>/alignment  {"T_correction": 4x4, "user"?, "base_entry"?} → registration
+    POST /api/cases/<case>/captures/<capture>/revert     {"to_entry": i, "user"?, "base_entry"?} → registration
 
 Unknown or malformed names answer 404, malformed bodies 400 (nothing
 written); saves to one capture are serialised, so two at once both land in
-the history, in the order they arrived.
+the history, in the order they arrived; a body with ``base_entry`` (the history
+entry the page corrected from) that is no longer the current one answers 409.
 """
 
 from __future__ import annotations
@@ -193,11 +194,11 @@ class _Handlers:
 
 
 def _apply_alignment(case_path: Path, capture_id: str, args: dict) -> dict:
-    return save_alignment(case_path, capture_id, args["T_correction"], args["user"])
+    return save_alignment(case_path, capture_id, args["T_correction"], args["user"], args["base_entry"])
 
 
 def _apply_revert(case_path: Path, capture_id: str, args: dict) -> dict:
-    return revert_alignment(case_path, capture_id, args["to_entry"], args["user"])
+    return revert_alignment(case_path, capture_id, args["to_entry"], args["user"], args["base_entry"])
 
 
 async def _json_body(request: Request):

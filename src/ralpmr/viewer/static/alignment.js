@@ -97,11 +97,17 @@ function setLocked(on) {
   hooks.hud(on ? 'models locked' : 'models unlocked');
 }
 
+/** The history entry this page shows as current: the server refuses a change if another page has saved since. */
+function baseEntry() {
+  const n = (V.registration.history || []).length;
+  return n ? { base_entry: n - 1 } : {};
+}
+
 async function saveAlignment() {
   if (!V.registration || !V.aligned) return null;
   if (!V.dirty) { setStatus('no change to save'); hooks.hud('no change to save'); return null; }
   const t0 = performance.now();
-  const body = { T_correction: correction() };
+  const body = { T_correction: correction(), ...baseEntry() };
   setStatus('saving…');
   $('btn-save').disabled = true;
   // Where a save's time goes: the capture API (server), the round trip, the re-rendered overlay on screen.
@@ -127,7 +133,7 @@ async function saveAlignment() {
 async function revertTo(entry) {
   const { registration } = await api.json(
     `/api/cases/${encodeURIComponent(route.caseId)}/captures/${encodeURIComponent(route.captureId)}/revert`,
-    { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ to_entry: entry }) });
+    { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ to_entry: entry, ...baseEntry() }) });
   afterChange(registration);
   setStatus(`restored entry ${entry} (new entry ${registration.history.length - 1})`, 'ok');
   return registration;
