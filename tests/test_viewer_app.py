@@ -371,3 +371,17 @@ def test_a_change_from_a_stale_page_is_409_and_writes_nothing(local, cases):
         assert _reg(cases) == before
     assert local.post(url + "/revert", json={"to_entry": 0, "base_entry": n}).status_code == 200
 
+
+
+def test_view_help_names_the_pages_the_url_switches_and_the_keys(capsys):
+    from ralpmr.cli.main import main
+
+    with pytest.raises(SystemExit):
+        main(["view", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "/cases/CASE/captures/CAPTURE" in out and "?xr=emulate" in out and "?view=overview" in out
+    assert "F or Home" in out and "W move" in out
+    # ... and the page reads those switches
+    page = {p.name: p.read_text() for p in static_dir().glob("*.js")}
+    assert "params.get('xr') === 'emulate'" in page["xr.js"]
+    assert "params.get('view') !== 'overview'" in page["viewer.js"]

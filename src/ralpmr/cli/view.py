@@ -20,6 +20,13 @@ def add_parser(sub, parent):
             "is created once and reused) and prints an access token once: open the printed link on the "
             "headset. Stop with Ctrl-C."
         ),
+        epilog=(
+            "pages: / (every case and capture), /cases/CASE (planning scene, MR planes, distances), "
+            "/cases/CASE/captures/CAPTURE (endoscope view, alignment; add ?view=overview to open orbiting); "
+            "?xr=emulate on a page emulates a headset (iwer) to try the VR controls without one. "
+            "Keys: W move, E rotate, Esc view only, F or Home frame all. See docs/viewer.md. "
+            "example: ralpmr demo && ralpmr view --cases cases"
+        ),
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
     p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
