@@ -381,3 +381,8 @@ def test_a_capture_whose_registration_found_no_pose_is_not_nudged_from_the_ident
     given.write_text(json.dumps({"T_mri_to_camera": json.loads((case / "truth" / "truth.json").read_text())["T_mri_to_camera"]}))
     assert nudge_capture(case, "swapped", registration_path=given).to_json()["status"] == "ok"
     assert nudge_capture(case, "swapped", rotate_deg=(0, 0, 1)).to_json()["status"] == "ok"  # now it has one
+    # undo back to the failed automatic entry restored the identity and called it ok, drawn as aligned
+    with pytest.raises(CaseError, match="automatic registration, which failed"):
+        revert_capture(case, "swapped", 0)
+    assert not (res.folder / "revisions" / "0003").exists()
+    assert revert_capture(case, "swapped", 1).to_json()["status"] == "ok"  # to a correction: as before

@@ -232,6 +232,13 @@ def revert_capture(
                 f"history entry {to_entry!r} does not exist (the capture has entries 0 to {len(history) - 1})",
                 path=record.registration_path,
             )
+        if history[int(to_entry)].get("action") == "automatic" and (reg.get("status_auto") or reg.status) == "failed":
+            # its pose was rejected (or is the identity of "no pose"): a revert is recorded as ok and drawn as aligned
+            raise CaseError(
+                f"history entry {to_entry} is the automatic registration, which failed: restoring its pose would "
+                "show the models as if aligned; undo to one of the corrections instead",
+                path=record.registration_path,
+            )
         T_old = history[int(to_entry)].get("T_mri_to_camera")
         if T_old is None:
             raise InputDataError(f"history entry {to_entry} has no transform to restore", path=record.registration_path)
