@@ -59,6 +59,7 @@ def local(cases):
 def test_lists_cases_captures_and_their_json(local, cases):
     listed = local.get("/api/cases").json()
     assert [c["id"] for c in listed] == ["demo"] and listed[0]["captures"] == ["first"] and listed[0]["has_preop"]
+    assert listed[0]["capture_status"] == {"first": "ok"}
     case = local.get("/api/cases/demo").json()
     assert case["preop"] == json.loads((cases / "demo" / "preop" / "preop.json").read_text())
     assert {m["name"] for m in case["preop"]["measurements"]} == {

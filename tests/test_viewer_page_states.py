@@ -56,6 +56,9 @@ def test_the_index_shows_the_case_list_and_not_an_empty_viewer(browser, server):
     p = Page(browser, server + "/")
     assert p.page.locator("#index").is_visible()
     assert not p.page.locator("#app").is_visible()  # #app is a flex box: `hidden` must still win
+    # each capture with its registration status: a failed one is seen before it is opened
+    items = p.js("[...document.querySelectorAll('#case-list ul li')].map((li) => li.innerText.trim())")
+    assert "failed failed" in items and "first ok" in items
     p.close()
 
 

@@ -8,7 +8,7 @@ Pages (all the same single page, which reads its address)::
 
 API::
 
-    GET  /api/cases                                    [{id, display_name, has_preop, captures}]
+    GET  /api/cases                                    [{id, display_name, has_preop, captures, capture_status}]
     GET  /api/cases/<case>                             {id, display_name, preop (preop.json), captures}
     GET  /api/cases/<case>/preop/<file>                scene.glb, mri/volume.u8
     GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}

@@ -100,18 +100,25 @@ def _capture_ids(d: Path) -> list[str]:
     )
 
 
+def _status(d: Path, capture_id: str) -> str | None:
+    return (_read_json(d / "captures" / capture_id / "registration.json") or {}).get("status")
+
+
 def list_cases(cases_dir: Path) -> list[dict]:
-    """Every case under *cases_dir*: id, display name, whether pre-op ran, its captures (newest first)."""
+    """Every case under *cases_dir*: id, display name, whether pre-op ran, its captures (newest first)
+    and each capture's registration status (``capture_status``: id → ``ok``/``failed``)."""
     root = Path(cases_dir)
     out = []
     for d in sorted(root.iterdir()) if root.is_dir() else []:
         if d.is_dir() and valid_id(d.name) and _looks_like_case(d):
+            captures = _capture_ids(d)
             out.append(
                 {
                     "id": d.name,
                     "display_name": _display_name(d),
                     "has_preop": (d / "preop" / "preop.json").is_file(),
-                    "captures": _capture_ids(d),
+                    "captures": captures,
+                    "capture_status": {c: _status(d, c) for c in captures},
                 }
             )
     return out

@@ -18,7 +18,9 @@ async function showIndex() {
   if (!cases.length) ul.innerHTML = '<li>No cases yet: run <code>ralpmr demo</code> or <code>ralpmr preop CASE</code>.</li>';
   for (const c of cases) {
     const li = document.createElement('li');
-    const caps = c.captures.map((k) => `<li><a class="capture-link" href="${captureUrl(c.id, k)}">${esc(k)}</a></li>`).join('');
+    const status = c.capture_status || {};
+    const caps = c.captures.map((k) => `<li><a class="capture-link" href="${captureUrl(c.id, k)}">${esc(k)}</a>` +
+      (status[k] ? ` <span class="status-${esc(status[k])}">${esc(status[k])}</span>` : '') + '</li>').join('');
     li.innerHTML = `<a class="case-link" href="${caseUrl(c.id)}"><b>${esc(c.display_name)}</b></a>` +
       ` <span class="hint">${esc(c.id)} · ${c.has_preop ? 'pre-op models' : 'no pre-op yet'} · ${c.captures.length} capture(s)</span>` +
       (caps ? `<ul>${caps}</ul>` : '');
