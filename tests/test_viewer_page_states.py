@@ -177,3 +177,15 @@ def test_a_save_from_a_page_someone_else_saved_under_is_refused(browser, server,
     assert "changed since" in status and "dr a" in status and "reload" in status
     assert (captures / "shared" / "registration.json").read_text() == before  # not added to dr a's correction
     p.close()
+
+
+def test_each_distance_label_on_the_view_says_what_it_measures(browser, server, cases):  # noqa: F811
+    # both bundles' labels are blue: "3.0 mm" and "14.5 mm" did not say which side was which
+    measurements = json.loads((cases / "demo" / "preop" / "preop.json").read_text())["measurements"]
+    side = {"nvb_left": "NVB L", "nvb_right": "NVB R"}
+    expected = sorted(f"{'capsule' if m['kind'] == 'capsule' else side[m['to']]} {m['distance_mm']:.1f} mm"
+                      for m in measurements)
+    p = Page(browser, server + CAPTURE)
+    p.frames(3)
+    assert sorted(p.js("[...document.querySelectorAll('#labels .mlabel')].map((e) => e.textContent)")) == expected
+    p.close()

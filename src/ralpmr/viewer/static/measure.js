@@ -60,6 +60,13 @@ function drawMeasurement(a, b, text, color, stack = 0) {
   return group;
 }
 
+/** What a distance label says on the view: to what (capsule, left or right bundle), and from which tumour if several. */
+function labelText(m, several) {
+  const to = m.kind === 'capsule' ? 'capsule' : ({ nvb_left: 'NVB L', nvb_right: 'NVB R' }[m.to] || m.to || m.name);
+  const from = several ? `${String(m.from).replace(/^tumor_/, 'T')} → ` : '';
+  return `${from}${to} ${m.distance_mm.toFixed(1)} mm`;
+}
+
 function showMeasurements(list) {
   const tbody = $('measurements').querySelector('tbody');
   tbody.innerHTML = '';
@@ -71,7 +78,8 @@ function showMeasurements(list) {
     const a = new THREE.Vector3(...m.from_point_mri), b = new THREE.Vector3(...m.to_point_mri);
     const color = m.kind === 'capsule' ? 0xffd54a : 0x7fd4ff;
     // Stack the labels on screen: the distances of one tumour start close together.
-    const group = drawMeasurement(a, b, `${m.distance_mm.toFixed(1)} mm`, color, V.measurements.length);
+    const several = new Set(list.map((x) => x.from)).size > 1;
+    const group = drawMeasurement(a, b, labelText(m, several), color, V.measurements.length);
     group.name = `measure:${m.name}`;
     const tr = document.createElement('tr');
     tr.dataset.measure = m.name;
