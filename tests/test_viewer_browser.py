@@ -208,9 +208,12 @@ def test_mr_plane_renders_at_the_tumour_and_moves_with_the_slider(browser, serve
     geo = preop["mri_volume"]
     expected = round((preop["tumor_centroid_mri"][2] - geo["origin_lps_mm"][2]) / geo["spacing_mm"])
     assert p.js("window.ralpmrViewer.mri.planes.axial.index") == expected
+    # the distance labels are page elements over the canvas (in its screenshot too), not the plane's pixels
+    p.js("document.getElementById('labels').hidden = true")
     with_plane = p.canvas()
     p.page.locator("#mri-show").uncheck()
     without = p.canvas()
+    p.js("document.getElementById('labels').hidden = false")
     assert (np.abs(with_plane.astype(int) - without.astype(int)).sum(axis=2) > 30).sum() > 5000
     p.page.locator("#mri-show").check()
     p.page.select_option("#mri-orientation", "sagittal")
