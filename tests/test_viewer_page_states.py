@@ -189,3 +189,15 @@ def test_each_distance_label_on_the_view_says_what_it_measures(browser, server, 
     p.frames(3)
     assert sorted(p.js("[...document.querySelectorAll('#labels .mlabel')].map((e) => e.textContent)")) == expected
     p.close()
+
+
+def test_a_wheel_in_the_endoscope_view_says_where_to_zoom(browser, server):  # noqa: F811
+    p = Page(browser, server + CAPTURE)  # opens through the endoscope, which does not orbit or zoom
+    camera = "window.ralpmrViewer.endoCam.matrixWorld.toArray()"
+    before = p.js(camera)
+    box = p.page.locator("#view").bounding_box()
+    p.page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    p.page.mouse.wheel(0, -300)
+    p.page.wait_for_function("document.getElementById('status').textContent.includes('Overview')", timeout=10_000)
+    assert p.js(camera) == before
+    p.close()

@@ -120,6 +120,8 @@ async function showCase(caseId, captureId) {
   V.renderer.domElement.tabIndex = 0;
   V.orbit.listenToKeyEvents(V.renderer.domElement);
   window.addEventListener('keydown', onViewKey);
+  V.renderer.domElement.addEventListener('wheel', onEndoscopeGesture, { passive: true });
+  V.renderer.domElement.addEventListener('pointermove', onEndoscopeGesture);
   frameAll();
   if (captureId && V.endoscope && params.get('view') !== 'overview') enterEndoscopeView();
   if (WITHOUT.has('panel')) for (const id of ['topbar', 'panel', 'overlay-img']) $(id).style.visibility = 'hidden';
@@ -129,6 +131,12 @@ async function showCase(caseId, captureId) {
   V.firstFrameMs = performance.now();
   setStatus(captureId ? 'capture loaded' : 'case loaded');
   V.ready = true;
+}
+
+/** A wheel or a drag in the endoscope view does nothing (the endoscope does not orbit): say where orbiting is. */
+function onEndoscopeGesture(ev) {
+  if (!V.endoscopeMode || V.tool || ruler.active || (ev.type === 'pointermove' && !ev.buttons)) return;
+  setStatus('the endoscope view is the camera\'s own: Overview (or F) to orbit and zoom');
 }
 
 /** The page could not open (an unknown case or capture, a scene that does not load): say so in its place. */
