@@ -220,7 +220,9 @@ def _served_info() -> dict | None:
     return info
 
 
-@flow(name="capture", log_prints=True)
+# persist_result=False: nothing reads a capture run's result (clients read its message), and the
+# default would cost an API read of the server's result storage per run
+@flow(name="capture", log_prints=True, persist_result=False)
 def capture_flow(case: str, left: str, right: str, calibration: str | None = None, capture_id: str | None = None):
     """One intra-operative capture of *case* from the stereo pair *left*/*right*.
 

@@ -17,6 +17,12 @@ are exactly those of any other Prefect run.
 Ordering: runs of the same case execute one at a time in the order they were requested;
 different cases run side by side, at most ``max_parallel`` at once (the machine's cores).
 
+What Prefect's engine costs each run before the capture starts is kept small: the runs execute
+on a few long-lived threads, each holding one API client for all its runs (a new client costs
+a TLS context and a version check, ~40-60 ms, although the API is plain HTTP), and the run's
+suspension observer is started beside the engine's own start-up, as Prefect's entrypoint does
+(:func:`observer_started`), instead of after it.
+
 A ``ralpmr serve`` killed mid-capture leaves its claimed runs PENDING or RUNNING; at the next
 start :meth:`WarmCaptureService.recover` marks them CRASHED with a message saying no capture
 was written (captures are written complete or not at all), so a waiting client and the UI
@@ -26,8 +32,10 @@ tell the truth, and a retry runs normally.
 from __future__ import annotations
 
 import collections
+import queue
 import threading
 import time
+from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,6 +114,8 @@ class WarmCaptureService:
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
         self._client = None
+        # a run publishing its artifacts holds a thread but no slot: room for one such run per slot
+        self._runners = RunnerThreads(2 * max_parallel)
 
     # -- start/stop ---------------------------------------------------------------------------
     def start(self) -> threading.Thread:
@@ -250,9 +260,7 @@ class WarmCaptureService:
                 run = ServedRun(claimed_at, previous_done=self._last_done.get(key))
                 done = self._last_done[key] = threading.Event()
             with self._slots:
-                threading.Thread(
-                    target=self._execute, args=(fr, run, done), name=f"ralpmr-run-{fr.name}", daemon=True
-                ).start()
+                self._runners.submit(self._execute, fr, run, done)
                 run.released.wait()
 
     def _execute(self, fr, run: ServedRun | None = None, done: threading.Event | None = None) -> None:
@@ -262,7 +270,8 @@ class WarmCaptureService:
         SERVED_RUN.set(run)  # this thread's context: the flow reads it
         t0 = time.perf_counter()
         try:
-            state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")
+            with observer_started(fr.id):
+                state = run_flow(self.flow, flow_run=fr, parameters=dict(fr.parameters or {}), return_type="state")
             kind = getattr(getattr(state, "type", None), "value", "?")
             log.info("flow run %s: %s in %.2f s", fr.name, kind, time.perf_counter() - t0)
         except BaseException as exc:  # the engine records the failure; never let a thread die silently
@@ -271,6 +280,73 @@ class WarmCaptureService:
             run.release()  # a run that ended without a capture releases its case here
             if done is not None:
                 done.set()
+
+
+class RunnerThreads:
+    """Up to *size* daemon threads that run the submitted calls; each first runs *initializer* once.
+
+    Like a ``ThreadPoolExecutor`` (an idle thread takes the next call; a new one starts while
+    none is idle), but daemon threads: a ``ralpmr serve`` that stops does not wait for a run
+    still talking to the server it has just stopped.  The calls and *initializer* must not
+    raise.  The default *initializer* gives each thread one API client for its life.
+    """
+
+    def __init__(self, size: int, initializer=None):
+        self._initializer = initializer or enter_api_client_context
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._idle = threading.Semaphore(0)
+        self._size = size
+        self._started = 0
+        self._lock = threading.Lock()
+
+    def submit(self, fn, *args) -> None:
+        self._calls.put((fn, args))
+        if self._idle.acquire(blocking=False):
+            return  # an idle thread takes it
+        with self._lock:
+            if self._started < self._size:
+                self._started += 1
+                threading.Thread(target=self._work, name=f"ralpmr-run-{self._started}", daemon=True).start()
+
+    def _work(self) -> None:
+        self._initializer()
+        while True:
+            fn, args = self._calls.get()
+            fn(*args)
+            self._idle.release()
+
+
+def enter_api_client_context() -> None:
+    """Enter a Prefect API client for this thread's life: every flow run on the thread reuses it.
+
+    The engine takes the client of the thread's ``SyncClientContext`` when there is one.  Never
+    raises (a runner thread whose start failed would break its pool): without the context the
+    engine makes its own client per run, as it does outside this service.
+    """
+    from prefect.context import SyncClientContext
+
+    try:
+        SyncClientContext().__enter__()
+    except Exception as exc:  # the API not answering yet: each run then opens its own client
+        log.info("capture runner thread without a shared API client (%s: %s)", type(exc).__name__, exc)
+
+
+@contextmanager
+def observer_started(flow_run_id):
+    """Start Prefect's suspension observer for *flow_run_id* now, for the engine to adopt.
+
+    The engine waits for that observer's first look at the run (its own thread, API client and
+    event subscription) before the flow starts; started here, it connects while the engine
+    sets the run up.  Prefect's own entrypoint does the same.  With a Prefect that lacks the
+    hook, the engine starts its observer itself, as before.
+    """
+    try:
+        from prefect._flow_run_suspension import prestart_flow_run_suspension_observer
+    except ImportError:
+        yield
+        return
+    with prestart_flow_run_suspension_observer(flow_run_id):
+        yield
 
 
 def remove_partials(captures_dir: Path) -> list[Path]:
