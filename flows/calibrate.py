@@ -7,6 +7,8 @@ from pathlib import Path
 from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
+from ralpmr.orchestration import yield_cpu_to_captures
+
 from ._artifacts import artifact_key, markdown_table
 
 
@@ -23,6 +25,7 @@ def calibrate_flow(images: str, board: str, square_mm: float, output: str | None
 
     *board* is ``"COLSxROWS"`` inner corners; *output* defaults to ``<images>/../calibration.json``.
     """
+    yield_cpu_to_captures()  # served: the surgeon's captures come first
     output = output or str(Path(images).resolve().parent / "calibration.json")
     report = calibrate_task(images, board, square_mm, output)
     errors = report.get("per_view_error_px", {})

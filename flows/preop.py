@@ -9,6 +9,7 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 
 from ralpmr import __version__
+from ralpmr.orchestration import yield_cpu_to_captures
 
 from ._artifacts import artifact_key, markdown_table, viewer_url
 
@@ -97,6 +98,7 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
 @flow(name="preop", log_prints=True)
 def preop_flow(case: str) -> dict:
     """Fit the pre-op models of *case*; reruns only when the MRI/contours (or case.json) changed."""
+    yield_cpu_to_captures()  # served: the surgeon's captures come first
     from ralpmr.case import open_case
 
     logger = get_run_logger()

@@ -22,6 +22,7 @@ from prefect import flow, task
 from prefect.artifacts import create_table_artifact
 
 from ralpmr.log import get_logger
+from ralpmr.orchestration import yield_cpu_to_captures
 
 from ._artifacts import artifact_key
 
@@ -76,6 +77,7 @@ def reprocess_capture(case: str, capture: str) -> dict:
 @flow(name="reprocess", log_prints=True)
 def reprocess_flow(cases: list[str]) -> list[dict]:
     """Re-run every capture of *cases*; returns one row per capture."""
+    yield_cpu_to_captures()  # served: the surgeon's captures come first
     pairs = list_captures(cases)
     futures = [reprocess_capture.submit(case, cap) for case, cap in pairs]
     rows = [f.result() for f in futures]

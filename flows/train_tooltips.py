@@ -17,6 +17,7 @@ from pathlib import Path
 from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
+from ralpmr.orchestration import yield_cpu_to_captures
 from ralpmr.tooltips.data import load_recording
 from ralpmr.tooltips.evaluate import PAPER_MEDIAN_PX, error_distribution_png, evaluate, projection_errors
 from ralpmr.tooltips.models import METHODS, fit_model
@@ -49,6 +50,7 @@ def train_tooltips(
     model_dir: str | None = None,
 ) -> list[dict]:
     """Train and evaluate *methods* (default: all) on *splits* (default: blocked) of a recording."""
+    yield_cpu_to_captures()  # served: the surgeon's captures come first
     splits = list(splits or ["blocked"])
     methods = list(methods or METHODS)
     results = [fit_and_score(data, m, s, small, model_dir) for s in splits for m in methods]

@@ -154,3 +154,29 @@ def test_ui_url_is_the_default_ui_the_server_announces():
         assert ui_url_for(api.url) == api.url[:-4] + "/v2"
     with _Api([(200, dict(settings, default_ui="v1"))]) as api:
         assert ui_url_for(api.url) == api.url[:-4]
+
+
+def _niceness_after_yield(env_extra: dict) -> tuple[bool, int]:
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import os; from ralpmr.orchestration import yield_cpu_to_captures as y; "
+        "a = y(); b = y(); print(a and b if a else a, os.getpriority(os.PRIO_PROCESS, 0))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT__FLOW_RUN_ID"}
+    out = subprocess.run([sys.executable, "-c", code], env={**env, **env_extra}, capture_output=True, text=True,
+                         check=True).stdout.split()
+    return out[0] == "True", int(out[1])
+
+
+def test_a_served_batch_flow_run_process_yields_the_cpu_to_captures_once():
+    import os
+
+    from ralpmr.orchestration import BATCH_NICENESS
+
+    start = os.getpriority(os.PRIO_PROCESS, 0)
+    lowered, niceness = _niceness_after_yield({"PREFECT__FLOW_RUN_ID": "2d7c6a8e-0000-4000-8000-000000000000"})
+    assert lowered and niceness == max(start, BATCH_NICENESS)  # called twice: not 2 x BATCH_NICENESS
+    assert _niceness_after_yield({}) == (False, start)  # a CLI command or the serve process: unchanged

@@ -141,6 +141,29 @@ def _die_with_parent() -> None:
         pass
 
 
+#: CPU niceness of the flow runs ``ralpmr serve``'s runner starts in processes of their own
+BATCH_NICENESS = 10
+
+
+def yield_cpu_to_captures() -> bool:
+    """In a flow run process of the served runner, lower its CPU priority to :data:`BATCH_NICENESS`.
+
+    The runner starts each pre-op, calibration, re-processing or training run in a process of
+    its own (Prefect sets ``PREFECT__FLOW_RUN_ID`` there), while the surgeon's captures run in
+    the ``ralpmr serve`` process at normal priority: on 2 cores a served re-processing run took
+    a surgical capture from 2.3 to 5.8 s (``docs/ui.md``).  Anywhere else (a CLI command, the
+    serve process) it does nothing.  Returns whether this process now runs at that niceness.
+    """
+    if not os.environ.get("PREFECT__FLOW_RUN_ID") or not hasattr(os, "setpriority"):
+        return False
+    try:
+        if os.getpriority(os.PRIO_PROCESS, 0) < BATCH_NICENESS:
+            os.setpriority(os.PRIO_PROCESS, 0, BATCH_NICENESS)
+        return True
+    except OSError:  # not allowed here: the run goes on at the priority it has
+        return False
+
+
 def start_server(
     port: int | None = None, *, home: str | os.PathLike | None = None, host: str = "127.0.0.1", timeout_s: float = 240.0
 ) -> ServerProcess:
