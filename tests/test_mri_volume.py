@@ -68,3 +68,68 @@ def test_display_volume_coarsens_to_the_voxel_budget():
     assert u8.size <= 10_000 and geo["spacing_mm"] > 0.6
     np.testing.assert_allclose(geo["origin_lps_mm"], [4.0, 4.0, 10.0])
     assert geo["file"] == "mri/volume.u8" and geo["frame"] == "DICOM patient LPS, mm"
+
+
+def test_a_folder_mixing_two_series_says_which_one_the_viewer_shows(tmp_path, caplog):
+    """The real PROSTATEx T2 series beside a 12-slice second series of it (an 'ADC' export) and a CT slice."""
+    import logging
+
+    import pydicom
+    from conftest import shared
+    from pydicom.uid import generate_uid
+
+    src = shared("prostatex-0000-t2w-dicom") / "t2_tse_tra"
+    mri = tmp_path / "mri"
+    (mri / "t2").mkdir(parents=True)
+    files = sorted(src.glob("*.dcm"))
+    for f in files:
+        (mri / "t2" / f.name).symlink_to(f)
+    uid = generate_uid()
+    for i, f in enumerate(files[:12]):
+        ds = pydicom.dcmread(f)
+        ds.SeriesInstanceUID, ds.SOPInstanceUID, ds.SeriesDescription = uid, generate_uid(), "ADC"
+        ds.save_as(mri / f"adc_{i:02d}.dcm")
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        values, _ = read_mr_image(mri)
+    assert values.shape[2] == 19  # the T2 series, which has the most slices
+    (line,) = [r.getMessage() for r in caplog.records if "image series" in r.getMessage()]
+    assert "2 image series; the viewer shows the MR series with the most slices" in line
+    assert "'t2_tse_tra' (MR, 19 slices, t2/" in line
+    assert "not shown: 'ADC' (MR, 12 slices, adc_" in line
+
+
+def test_a_label_map_off_the_series_grid_is_warned_about(tmp_path, caplog):
+    """The real PROSTATEx series with the real MSD label (another patient's): the viewer would show the wrong image.
+
+    A label map drawn on the series itself (stored in NIfTI's RAS, axes reversed) gives no warning.
+    """
+    import logging
+
+    import nibabel as nib
+    from conftest import shared
+
+    from ralpmr.io.dicom import read_series
+    from ralpmr.io.nifti import RAS_TO_LPS
+
+    src = shared("prostatex-0000-t2w-dicom") / "t2_tse_tra"
+    msd = shared("msd-prostate-00-zonal-label") / "mask_00.nii"
+    mri = tmp_path / "mri"
+    (mri / "t2").mkdir(parents=True)
+    for f in src.glob("*.dcm"):
+        (mri / "t2" / f.name).symlink_to(f)
+    series = read_series(mri / "t2", read_pixels=False)
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # voxel axes i and k reversed, as a conversion may store them
+    n_cols, n_rows, n_slices = series.shape[::-1]
+    flip[:3, 3] = [n_cols - 1, 0, n_slices - 1]
+    on_grid = np.zeros((n_cols, n_rows, n_slices), np.uint8)
+    on_grid[150:200, 150:200, 5:12] = 1
+    nib.save(nib.Nifti1Image(on_grid, np.linalg.inv(RAS_TO_LPS) @ series.affine @ flip), mri / "labels.nii")
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        read_mr_image(mri)
+    assert not [r for r in caplog.records if "label map" in r.getMessage()]
+    (mri / "labels.nii").unlink()
+    (mri / "labels.nii").symlink_to(msd)
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        read_mr_image(mri)
+    (line,) = [r.getMessage() for r in caplog.records if "label map" in r.getMessage()]
+    assert "labels.nii: the label map is not on the grid of the MR series the viewer shows, 't2_tse_tra'" in line

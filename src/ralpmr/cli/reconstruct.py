@@ -128,6 +128,7 @@ def run(args) -> int:
     from ..io.images import check_image_size, load_stereo_pair, read_image_rgb
     from ..pipeline.write import write_reconstruction
     from ..stereo.reconstruct import ReconstructionParams, reconstruct_stereo
+    from . import image_quality_lines
 
     if args.max_disparity <= args.min_disparity:
         raise RalpmrError(
@@ -172,6 +173,15 @@ def run(args) -> int:
             f"{len(rec.points)} points, {len(rec.faces)} triangles, valid fraction {rec.valid_fraction:.2f}, "
             f"{rec.timings_s['total']:.2f} s -> {args.output}"
         )
+        step_used = rec.counts.get("step_px", args.step)
+        # a --step asked for and not given is said; the default's coarsening (documented) only with -v
+        if step_used > args.step and (args.step != ReconstructionParams().step or args.verbose):
+            print(
+                f"grid step {step_used} px instead of --step {args.step}: more than --max-points {args.max_points} "
+                "points would have matched (--max-points 0: no limit)"
+            )
     if rec.warnings:
+        for line in image_quality_lines(rec.quality, {"left": args.left, "right": args.right}):
+            print(f"ralpmr reconstruct: warning: {line}", file=sys.stderr)
         print(f"ralpmr reconstruct: warning: {', '.join(rec.warnings)}", file=sys.stderr)
     return 0

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..case import Case, open_case
 from ..errors import InputDataError
+from ..io.folder import files_under
 from ..log import get_logger
 from ..shape.preop import Structures
 
@@ -26,7 +27,9 @@ _LABEL_NAMES = ("labels.nii.gz", "labels.nii", "label.nii.gz", "label.nii", "mas
 
 def _label_file(mri_dir: Path) -> Path | None:
     found = [mri_dir / name for name in _LABEL_NAMES if (mri_dir / name).is_file()] or sorted(
-        p for p in mri_dir.rglob("*.nii*") if any(k in p.name.lower() for k in ("label", "mask", "seg"))
+        p
+        for p in files_under(mri_dir)
+        if ".nii" in p.name.lower() and any(k in p.name.lower() for k in ("label", "mask", "seg"))
     )
     return found[0] if found else None
 
@@ -52,16 +55,35 @@ def read_structures(case: Case) -> Structures:
         label = _label_file(mri_dir)
         if label is None:
             what = f"{len(found.series)} image series" if found.series else "no DICOM images"
-            raise InputDataError(f"no contours: found {what} but no RTSTRUCT file and no labels.nii[.gz]", path=mri_dir)
+            raise InputDataError(
+                f"no contours: found {what} but no RTSTRUCT file and no labels.nii[.gz]; add the expert contours "
+                "(at least the prostate) as an RTSTRUCT of this series, or a label map mri/labels.nii[.gz]",
+                path=mri_dir,
+            )
         structures = _from_labels(label, _label_map(case))
     if "prostate" not in structures.organ_rois:
         names = ", ".join(f"'{n}'" for n in structures.roi_names) or "none"
+        absent = _mapped_rois_absent(case.roi_map, "prostate", structures.roi_names)
+        if absent:  # the user did name one: say that name is not there, not to name one
+            raise InputDataError(
+                f"case.json's roi_map maps {', '.join(repr(n) for n in absent)} to the prostate, but there is no "
+                f"ROI of that name (the ROIs present: {names})",
+                path=case.root / "case.json",
+            )
         raise InputDataError(
             f"no prostate ROI among the ROIs present ({names}); name one in case.json, e.g. "
             '{"roi_map": {"<ROI name>": "prostate"}}',
             path=mri_dir,
         )
     return structures
+
+
+def _mapped_rois_absent(roi_map: dict[str, str], organ: str, roi_names: list[str]) -> list[str]:
+    """The ROI names *roi_map* maps to *organ* that none of *roi_names* matches (case-insensitively)."""
+    from ..io.rois import normalise_roi_name
+
+    present = {normalise_roi_name(n) for n in roi_names}
+    return [k for k, v in roi_map.items() if str(v).strip().lower() == organ and normalise_roi_name(k) not in present]
 
 
 def _choose_rtstruct(sets: list, series_frames: dict, mri_dir: Path, wanted: str | None, case_json: Path):
@@ -175,6 +197,17 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     series = [s for s in found.series if s.modality == "MR" and s.pixels is not None]
     if series:
         s = series[0]
+        if len(found.series) > 1:  # a folder mixing series: say which one the viewer shows
+            log.warning(
+                "%s: %d image series; the viewer shows the MR series with the most slices, %s; not shown: %s",
+                mri_dir,
+                len(found.series),
+                _series_label(s, mri_dir),
+                ", ".join(_series_label(o, mri_dir) for o in found.series if o is not s),
+            )
+        label = None if found.rtstructs else _label_file(mri_dir)
+        if label is not None:
+            _warn_unless_labels_on_series_grid(label, s, mri_dir)
         return np.asarray(s.pixels, np.float32).transpose(2, 1, 0), np.asarray(s.affine, float)
     for name in ("image.nii.gz", "image.nii"):
         path = mri_dir / name
@@ -196,12 +229,53 @@ def read_mr_image(mri_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     raise InputDataError("no MR image (DICOM MR series or image.nii[.gz]) to show in the viewer", path=mri_dir)
 
 
+def _grid_corners(affine: np.ndarray, shape_ijk) -> np.ndarray:
+    """The 8 corner voxel centres (LPS mm) of a grid of *shape_ijk* voxels under the voxel → LPS *affine*."""
+    corners = np.array(
+        [[i, j, k] for i in (0, shape_ijk[0] - 1) for j in (0, shape_ijk[1] - 1) for k in (0, shape_ijk[2] - 1)]
+    )
+    return corners @ np.asarray(affine, float)[:3, :3].T + np.asarray(affine, float)[:3, 3]
+
+
+def _warn_unless_labels_on_series_grid(label: Path, series, mri_dir: Path, tol_mm: float = 1.0) -> None:
+    """Warn when a label map is not on the MR series' grid: the viewer would show another image under its models.
+
+    The grids are compared by their corner voxel centres in LPS, so a label map stored with other axis
+    order or direction (a NIfTI conversion) still matches the series it was drawn on.
+    """
+    from scipy.spatial.distance import cdist
+
+    from ..io.nifti import read_label_volume
+
+    labels = read_label_volume(label)
+    ours = _grid_corners(labels.affine, labels.labels.shape[:3])
+    theirs = _grid_corners(series.affine, series.shape[::-1])  # (slices, rows, columns) → (column, row, slice)
+    off = float(cdist(ours, theirs).min(axis=1).max())
+    if off > tol_mm:
+        log.warning(
+            "%s: the label map is not on the grid of the MR series the viewer shows, %s (corners up to %.0f mm apart): "
+            "the MR planes are not the image the labels were drawn on",
+            label,
+            _series_label(series, mri_dir),
+            off,
+        )
+
+
+def _series_label(series, mri_dir: Path) -> str:
+    """``'T2 TSE' (MR, 19 slices, t2/1-01.dcm …)``: a series as a user finds it in the folder (no identifiers)."""
+    first = series.files[0]
+    where = first.relative_to(mri_dir) if first.is_relative_to(mri_dir) else first
+    n = series.shape[0]
+    slices = f"{n} slice{'s' if n != 1 else ''}"
+    return f"{series.description or 'no description'!r} ({series.modality}, {slices}, {where} …)"
+
+
 def preop_inputs_sha256(case) -> str:
     """SHA-256 over the files under ``mri/`` (relative path + content) and ``case.json``."""
     if not isinstance(case, Case):
         case = open_case(case)
     h = hashlib.sha256()
-    files = sorted(p for p in case.mri_dir.rglob("*") if p.is_file()) if case.mri_dir.is_dir() else []
+    files = files_under(case.mri_dir, hidden=True)
     cj = case.root / "case.json"
     if cj.is_file():
         files.append(cj)
