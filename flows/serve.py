@@ -140,6 +140,7 @@ def serve_all(
     cases_dir: str | os.PathLike = "cases", port: int = 4200, *, settle_s: float = 3.0, sidecars: list | None = None
 ) -> None:
     """Start (or connect to) the local server, watch *cases_dir*, serve all deployments (blocks)."""
+    import gc
     import signal
     import threading
 
@@ -179,6 +180,10 @@ def serve_all(
         warm_events()
         service = start_capture_service(server.api_url)
         watcher.prime()
+        # everything is imported and loaded: the start-up's ~200 000 objects leave the collector, so a
+        # full collection that falls in a capture scans only what came since (120 ms of it -> 50 ms)
+        gc.collect()
+        gc.freeze()
         threading.Thread(target=_watch_when_served, args=(watcher,), name="ralpmr-mri-watcher", daemon=True).start()
         print(
             f"ralpmr serve: Prefect UI at {ui_url_for(server.api_url)} (API {server.api_url}), "
