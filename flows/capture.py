@@ -247,7 +247,9 @@ def capture_completed_state(result: dict):
     return Completed(message=f"{message} — {_reason(result)}", data=summary, name=f"Registration {status}")
 
 
-@flow(name="capture", log_prints=True)
+# persist_result=False: nothing reads a capture run's result (clients read its message), and the
+# default would cost an API read of the server's result storage per run
+@flow(name="capture", log_prints=True, persist_result=False)
 def capture_flow(
     case: Annotated[str, Field(description="the case folder, e.g. /data/cases/demo (with preop/ already fitted)")],
     left: Annotated[str, Field(description="left endoscope image (PNG/JPEG), e.g. /data/cases/demo/intraop/left.png")],

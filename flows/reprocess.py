@@ -22,6 +22,7 @@ from prefect import flow, task
 from prefect.artifacts import create_table_artifact
 
 from ralpmr.log import get_logger
+from ralpmr.orchestration import yield_cpu_to_captures
 
 from ._artifacts import artifact_key
 from ._input_errors import fail_on_bad_input
@@ -83,6 +84,7 @@ def reprocess_flow(cases: list[str]) -> list[dict]:
 
     for case in cases:
         open_case(case, need=("preop",))
+    yield_cpu_to_captures()  # served: the surgeon's captures come first
     pairs = list_captures(cases)
     futures = [reprocess_capture.submit(case, cap) for case, cap in pairs]
     rows = [f.result() for f in futures]

@@ -59,6 +59,7 @@ def local(cases):
 def test_lists_cases_captures_and_their_json(local, cases):
     listed = local.get("/api/cases").json()
     assert [c["id"] for c in listed] == ["demo"] and listed[0]["captures"] == ["first"] and listed[0]["has_preop"]
+    assert listed[0]["capture_status"] == {"first": "ok"}
     case = local.get("/api/cases/demo").json()
     assert case["preop"] == json.loads((cases / "demo" / "preop" / "preop.json").read_text())
     assert {m["name"] for m in case["preop"]["measurements"]} == {
@@ -184,6 +185,9 @@ def _reg(cases):
     b'{"T_correction": [[true, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}',
     json.dumps({"T_correction": np.eye(4).tolist(), "extra": 1}).encode(),
     json.dumps({"T_correction": np.eye(4).tolist(), "user": "../../etc"}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": -1}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": "0"}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": True}).encode(),
 ])
 def test_malformed_alignment_is_400_and_writes_nothing(local, cases, body):
     folder = cases / "demo" / "captures" / "first"
@@ -365,3 +369,36 @@ def test_a_save_that_fails_says_why_without_the_servers_paths(local, cases):
     assert error.startswith("demo/captures/broken/") and "not readable JSON" in error
     assert str(cases) not in error and str(cases.resolve()) not in error
     shutil.rmtree(captures / "broken")
+
+
+def test_a_change_from_a_stale_page_is_409_and_writes_nothing(local, cases):
+    # Two pages open on one capture: the second one's correction was made from the entry before the
+    # first one's save and used to be applied on top of it, the two silently added up.
+    url = "/api/cases/demo/captures/first"
+    n = len(_reg(cases)["history"])
+    T_corr = make_transform(np.eye(3), np.array([1.0, 0, 0])).tolist()
+    assert local.post(url + "/alignment", json={"T_correction": T_corr, "base_entry": n - 1}).status_code == 200
+    before = _reg(cases)
+    for path, body in (("/alignment", {"T_correction": T_corr}), ("/revert", {"to_entry": 0})):
+        r = local.post(url + path, json={**body, "base_entry": n - 1, "user": "dr b"})
+        assert r.status_code == 409, r.text
+        error = r.json()["error"]
+        assert error.startswith("demo/captures/first/") and "changed since" in error
+        assert f"entry {n} (nudge" in error and f"made from entry {n - 1}" in error and "reload" in error
+        assert _reg(cases) == before
+    assert local.post(url + "/revert", json={"to_entry": 0, "base_entry": n}).status_code == 200
+
+
+
+def test_view_help_names_the_pages_the_url_switches_and_the_keys(capsys):
+    from ralpmr.cli.main import main
+
+    with pytest.raises(SystemExit):
+        main(["view", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "/cases/CASE/captures/CAPTURE" in out and "?xr=emulate" in out and "?view=overview" in out
+    assert "F or Home" in out and "W move" in out
+    # ... and the page reads those switches
+    page = {p.name: p.read_text() for p in static_dir().glob("*.js")}
+    assert "params.get('xr') === 'emulate'" in page["xr.js"]
+    assert "params.get('view') !== 'overview'" in page["viewer.js"]

@@ -28,7 +28,7 @@ function initGizmo() {
   $('btn-move').onclick = () => setTool(V.tool === 'translate' ? null : 'translate');
   $('btn-rotate').onclick = () => setTool(V.tool === 'rotate' ? null : 'rotate');
   $('lock').addEventListener('change', (e) => setLocked(e.target.checked));
-  $('btn-save').onclick = () => saveAlignment();
+  $('btn-save').onclick = () => saveAlignment().catch(() => {}); // the status line says why
   $('btn-discard').onclick = () => { setPivotMatrix(V.pivotStart.clone()); V.dirty = false; $('btn-save').disabled = true; $('btn-discard').disabled = true; };
   window.addEventListener('keydown', onToolKey);
   showGizmo();
@@ -97,10 +97,17 @@ function setLocked(on) {
   hooks.hud(on ? 'models locked' : 'models unlocked');
 }
 
+/** The history entry this page shows as current: the server refuses a change if another page has saved since. */
+function baseEntry() {
+  const n = (V.registration.history || []).length;
+  return n ? { base_entry: n - 1 } : {};
+}
+
 async function saveAlignment() {
-  if (!V.registration) return null;
+  if (!V.registration || !V.aligned) return null;
+  if (!V.dirty) { setStatus('no change to save'); hooks.hud('no change to save'); return null; }
   const t0 = performance.now();
-  const body = { T_correction: correction() };
+  const body = { T_correction: correction(), ...baseEntry() };
   setStatus('saving…');
   $('btn-save').disabled = true;
   // Where a save's time goes: the capture API (server), the round trip, the re-rendered overlay on screen.
@@ -126,7 +133,7 @@ async function saveAlignment() {
 async function revertTo(entry) {
   const { registration } = await api.json(
     `/api/cases/${encodeURIComponent(route.caseId)}/captures/${encodeURIComponent(route.captureId)}/revert`,
-    { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ to_entry: entry }) });
+    { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ to_entry: entry, ...baseEntry() }) });
   afterChange(registration);
   setStatus(`restored entry ${entry} (new entry ${registration.history.length - 1})`, 'ok');
   return registration;
@@ -175,8 +182,14 @@ function showHistory(reg) {
 function showInfo(reg) {
   const dl = $('info');
   const st = reg.status || 'unknown';
+  // The registration's own error model (docs/registration.md); a correction keeps the automatic fit's figures.
+  const auto = (reg.history || []).length > 1 ? ' <span class="hint">(automatic fit)</span>' : '';
+  const num = (v, d) => (v != null && Number.isFinite(Number(v)) ? Number(v).toFixed(d) : null);
+  const tre = num(reg.predicted_tre_mm, 1), rot = num(reg.predicted_rotation_deg, 1), conf = num(100 * reg.confidence, 0);
   const rows = [
     ['status', `<span class="status-${esc(st)}">${esc(st)}</span>${reg.reason ? ' · ' + esc(reg.reason) : ''}`],
+    ['predicted error', tre !== null ? `tumour ${tre} mm · rotation ${rot ?? '–'}°${auto}` : '–'],
+    ['confidence', reg.confidence != null ? `${conf} % <span class="hint">(tumour error &lt; 2 mm)</span>` : '–'],
     ['residual', reg.mean_residual_mm != null ? `${Number(reg.mean_residual_mm).toFixed(2)} mm mean` : '–'],
     ['inliers', reg.inlier_fraction != null ? `${(100 * reg.inlier_fraction).toFixed(0)} %` : '–'],
     ['corrections', String((reg.history || []).length)],
@@ -184,4 +197,26 @@ function showInfo(reg) {
   dl.innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join('');
 }
 
-export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo };
+/**
+ * A capture whose registration is not `ok`: its pose is not to be trusted, so nothing that depends on
+ * it is drawn (the pipeline already leaves the structures out of such a scene; the distances, the MR
+ * plane and any structure are hidden here too), nothing can be moved or saved, and a banner says why.
+ */
+function showNotAligned(reg) {
+  V.aligned = false;
+  if (V.preop) V.preop.visible = false;
+  for (const m of V.measurements) m.group.visible = false;
+  for (const cb of document.querySelectorAll('#measurements input, #mri-show')) { cb.checked = false; cb.disabled = true; }
+  setLocked(true);
+  for (const id of ['lock', 'btn-move', 'btn-rotate', 'btn-save', 'btn-discard']) $(id).disabled = true;
+  const banner = $('banner');
+  banner.innerHTML = `Registration ${esc(reg.status || 'unknown')}: the MRI models are not shown` +
+    `${reg.reason ? ` <span class="why">— ${esc(reg.reason)}</span>` : ''}`;
+  banner.hidden = false;
+  const note = $('align-note');
+  note.innerHTML = 'Nothing to align here: without a registered pose the models, distances and MR plane are ' +
+    'not drawn. Give the capture a pose with <code>ralpmr nudge CASE CAPTURE --use-registration REG.json</code>.';
+  note.hidden = false;
+}
+
+export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo, showNotAligned };

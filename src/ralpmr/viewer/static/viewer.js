@@ -3,7 +3,7 @@
 // This module opens the page for the route and runs the render loop; the pieces are ES modules
 // beside it (core, view, scene, mri, measure, alignment, xr, labels), served as they are.
 // The render loop allocates nothing: every vector and matrix it uses is made once, at load.
-import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo } from './alignment.js';
+import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo, showNotAligned } from './alignment.js';
 import { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, params, route, setStatus } from './core.js';
 import { onCanvasClick, ruler, rulerAdd, rulerClear, showMeasurements } from './measure.js';
 import { activatePlane, loadMri, setSlice } from './mri.js';
@@ -18,7 +18,9 @@ async function showIndex() {
   if (!cases.length) ul.innerHTML = '<li>No cases yet: run <code>ralpmr demo</code> or <code>ralpmr preop CASE</code>.</li>';
   for (const c of cases) {
     const li = document.createElement('li');
-    const caps = c.captures.map((k) => `<li><a class="capture-link" href="${captureUrl(c.id, k)}">${esc(k)}</a></li>`).join('');
+    const status = c.capture_status || {};
+    const caps = c.captures.map((k) => `<li><a class="capture-link" href="${captureUrl(c.id, k)}">${esc(k)}</a>` +
+      (status[k] ? ` <span class="status-${esc(status[k])}">${esc(status[k])}</span>` : '') + '</li>').join('');
     li.innerHTML = `<a class="case-link" href="${caseUrl(c.id)}"><b>${esc(c.display_name)}</b></a>` +
       ` <span class="hint">${esc(c.id)} · ${c.has_preop ? 'pre-op models' : 'no pre-op yet'} · ${c.captures.length} capture(s)</span>` +
       (caps ? `<ul>${caps}</ul>` : '');
@@ -44,6 +46,14 @@ function render() {
 }
 
 // ------------------------------------------------------------------------------------------ pages
+
+/** F or Home frames every structure again (Overview), as in most 3D viewers; not while typing in a field. */
+function onViewKey(ev) {
+  const tag = ev.target && ev.target.tagName;
+  if (tag === 'INPUT' || tag === 'SELECT' || tag === 'TEXTAREA' || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  if (ev.key === 'f' || ev.key === 'F' || ev.key === 'Home') frameAll();
+}
+
 
 function crumbs(parts) {
   $('crumbs').innerHTML = parts.map(([t, href]) => (href ? `<a href="${href}">${esc(t)}</a>` : esc(t))).join(' / ');
@@ -89,7 +99,10 @@ async function showCase(caseId, captureId) {
   }
   if (captureId) {
     $('sec-align').hidden = false;
-    if (!WITHOUT.has('gizmo')) initGizmo();
+    // Only an `ok` registration places the models (a failed one's pose is unreliable or absent).
+    V.aligned = V.registration.status === 'ok';
+    if (!V.aligned) showNotAligned(V.registration);
+    else if (!WITHOUT.has('gizmo')) initGizmo();
     showHistory(V.registration);
   }
   initXR();
@@ -103,6 +116,12 @@ async function showCase(caseId, captureId) {
     if (!ruler.active) rulerClear();
   };
   V.renderer.domElement.addEventListener('click', onCanvasClick);
+  // Arrow keys pan (three.js's examples) while the view has the focus (a click on it), not while a slider has it.
+  V.renderer.domElement.tabIndex = 0;
+  V.orbit.listenToKeyEvents(V.renderer.domElement);
+  window.addEventListener('keydown', onViewKey);
+  V.renderer.domElement.addEventListener('wheel', onEndoscopeGesture, { passive: true });
+  V.renderer.domElement.addEventListener('pointermove', onEndoscopeGesture);
   frameAll();
   if (captureId && V.endoscope && params.get('view') !== 'overview') enterEndoscopeView();
   if (WITHOUT.has('panel')) for (const id of ['topbar', 'panel', 'overlay-img']) $(id).style.visibility = 'hidden';
@@ -112,6 +131,28 @@ async function showCase(caseId, captureId) {
   V.firstFrameMs = performance.now();
   setStatus(captureId ? 'capture loaded' : 'case loaded');
   V.ready = true;
+}
+
+/** A wheel or a drag in the endoscope view does nothing (the endoscope does not orbit): say where orbiting is. */
+function onEndoscopeGesture(ev) {
+  if (!V.endoscopeMode || V.tool || ruler.active || (ev.type === 'pointermove' && !ev.buttons)) return;
+  setStatus('the endoscope view is the camera\'s own: Overview (or F) to orbit and zoom');
+}
+
+/** The page could not open (an unknown case or capture, a scene that does not load): say so in its place. */
+function showPageError(message) {
+  $('app').hidden = true;
+  $('index').hidden = true;
+  const box = $('page-error');
+  const what = route.captureId ? `capture ${route.captureId} of case ${route.caseId}` : route.caseId ? `case ${route.caseId}` : 'the case list';
+  box.querySelector('h1').textContent = `Cannot open ${what}`;
+  box.querySelector('.why').textContent = message;
+  if (route.captureId) {
+    const back = $('page-error-back');
+    back.href = caseUrl(route.caseId);
+    back.textContent = `case ${route.caseId}`;
+  }
+  box.hidden = false;
 }
 
 /** Start or stop the render loop (the benchmark measures one page at a time). */
@@ -127,6 +168,7 @@ Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, f
   } catch (e) {
     V.error = String(e && e.message || e);
     setStatus(V.error, 'bad');
+    showPageError(V.error);
     console.error(e);
   }
 })();
