@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import inspect
+import typing
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar, cast
 
@@ -32,4 +34,9 @@ def fail_on_bad_input(fn: Callable[P, R]) -> Callable[P, R]:
             get_run_logger().error("%s", exc)
             return cast(R, Failed(message=str(exc)))  # Prefect makes a returned state the run's
 
+    # the annotations as objects: Prefect validates a run's parameters against them, and a flow
+    # module's string annotations (``from __future__ import annotations``) would be looked up in
+    # this module's namespace, where ``Annotated`` and ``Field`` are not
+    run.__annotations__ = typing.get_type_hints(fn, include_extras=True)
+    run.__signature__ = inspect.signature(fn, eval_str=True)  # type: ignore[attr-defined]
     return run

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from pydantic import Field
 
 from ralpmr.orchestration import yield_cpu_to_captures
 
@@ -22,7 +24,14 @@ def calibrate_task(images: str, board: str, square_mm: float, output: str) -> di
 
 @flow(name="calibrate", log_prints=True)
 @fail_on_bad_input
-def calibrate_flow(images: str, board: str, square_mm: float, output: str | None = None) -> dict:
+def calibrate_flow(
+    images: Annotated[str, Field(description="folder of checkerboard stereo pairs (left_NN.png, right_NN.png)")],
+    board: Annotated[str, Field(description="inner corners COLSxROWS, e.g. 9x6")],
+    square_mm: Annotated[float, Field(description="side of one checkerboard square, mm")],
+    output: Annotated[
+        str | None, Field(description="calibration.json to write; None: calibration.json beside the images folder")
+    ] = None,
+) -> dict:
     """Calibrate from the stereo views in *images*; write calibration.json (+ ROS YAMLs) to *output*.
 
     *board* is ``"COLSxROWS"`` inner corners; *output* defaults to ``<images>/../calibration.json``.

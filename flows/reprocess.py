@@ -16,10 +16,11 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 from prefect import flow, task
 from prefect.artifacts import create_table_artifact
+from pydantic import Field
 
 from ralpmr.log import get_logger
 from ralpmr.orchestration import yield_cpu_to_captures
@@ -77,7 +78,9 @@ def reprocess_capture(case: str, capture: str) -> dict:
 
 @flow(name="reprocess", log_prints=True)
 @fail_on_bad_input
-def reprocess_flow(cases: list[str]) -> list[dict]:
+def reprocess_flow(
+    cases: Annotated[list[str], Field(description='case folders whose captures to re-run, e.g. ["/data/cases/demo"]')],
+) -> list[dict]:
     """Re-run every capture of *cases*; returns one row per capture (a folder that is no case with
     pre-op models fails the run, naming it, as ``ralpmr reprocess`` does)."""
     from ralpmr.case import open_case

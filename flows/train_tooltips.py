@@ -13,9 +13,11 @@ markdown artifact with the error distribution per method as an embedded PNG
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from pydantic import Field
 
 from ralpmr.orchestration import yield_cpu_to_captures
 from ralpmr.tooltips.data import load_recording
@@ -45,11 +47,15 @@ def fit_and_score(data: str, method: str, split: str, small: bool = False, model
 @flow(name="train-tooltips")
 @fail_on_bad_input
 def train_tooltips(
-    data: str,
-    splits: list[str] | None = None,
-    methods: list[str] | None = None,
-    small: bool = False,
-    model_dir: str | None = None,
+    data: Annotated[str, Field(description="a tool-tip recording folder, e.g. ../shared/data/davinci-ar-ds28")],
+    splits: Annotated[
+        list[str] | None, Field(description="train/test splits, of random, blocked, tail; None: blocked")
+    ] = None,
+    methods: Annotated[
+        list[str] | None, Field(description="of mlp, pinhole, pinhole-sync, hybrid, mlp-sync; None: all of them")
+    ] = None,
+    small: Annotated[bool, Field(description="quick, small models for a try-out, not the full training")] = False,
+    model_dir: Annotated[str | None, Field(description="folder to save each fitted model in; None: not saved")] = None,
 ) -> list[dict]:
     """Train and evaluate *methods* (default: all) on *splits* (default: blocked) of a recording."""
     yield_cpu_to_captures()  # served: the surgeon's captures come first

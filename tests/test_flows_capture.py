@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from ralpmr.orchestration import parse_capture_message
 from ralpmr_flows.capture import capture_completed_state
 
@@ -35,10 +37,19 @@ def test_a_failed_registration_without_a_reason_says_so():
     assert capture_completed_state(_result("failed")).message.endswith("no reason recorded")
 
 
-def test_every_parameter_of_the_run_form_says_what_it_wants():
-    # the UI's Run form showed five bare names (case, left, right, calibration, capture_id)
-    from ralpmr_flows.capture import capture_flow
+@pytest.mark.parametrize(
+    "module, name",
+    [
+        ("capture", "capture_flow"),
+        ("calibrate", "calibrate_flow"),
+        ("reprocess", "reprocess_flow"),
+        ("train_tooltips", "train_tooltips"),
+    ],
+)
+def test_every_parameter_of_the_run_form_says_what_it_wants(module, name):
+    # the UI's Run forms showed bare names (case, left, right, calibration, capture_id, images, board, ...)
+    import importlib
 
-    properties = capture_flow.parameters.model_dump()["properties"]
-    assert set(properties) == {"case", "left", "right", "calibration", "capture_id"}
-    assert all(p.get("description") for p in properties.values()), properties
+    served_flow = getattr(importlib.import_module(f"ralpmr_flows.{module}"), name)
+    properties = served_flow.parameters.model_dump()["properties"]
+    assert properties and all(p.get("description") for p in properties.values()), properties
