@@ -152,8 +152,9 @@ def yield_cpu_to_captures() -> bool:
     The runner starts each pre-op, calibration, re-processing or training run in a process of
     its own (Prefect sets ``PREFECT__FLOW_RUN_ID`` there), while the surgeon's captures run in
     the ``ralpmr serve`` process at normal priority: on 2 cores a served re-processing run made
-    the surgeon's button 39-47 % slower at equal priority, 18-22 % at this one (``docs/ui.md``).  Anywhere else (a CLI command, the
-    serve process) it does nothing.  Returns whether this process now runs at that niceness.
+    the surgeon's button 39-47 % slower at equal priority, 18-22 % at this one (``docs/ui.md``).
+    Anywhere else (a CLI command, the serve process) it does nothing.  Returns whether this
+    process now runs at that niceness.
     """
     if not os.environ.get("PREFECT__FLOW_RUN_ID") or not hasattr(os, "setpriority"):
         return False
