@@ -40,3 +40,16 @@ def fail_on_bad_input(fn: Callable[P, R]) -> Callable[P, R]:
     run.__annotations__ = typing.get_type_hints(fn, include_extras=True)
     run.__signature__ = inspect.signature(fn, eval_str=True)  # type: ignore[attr-defined]
     return run
+
+
+def retry_unless_bad_input(task, task_run, state) -> bool:
+    """A task's ``retry_condition_fn``: retry what may pass the next time, never bad input.
+
+    A :class:`~ralpmr.errors.RalpmrError` (a missing image, a folder with no board) fails the
+    same way again: retrying it only delayed the one line by the retry delays (a capture's
+    missing image by 1 s) and logged its traceback once more.  (Pre-op's input hash keeps its
+    retries whatever failed: its files may still be arriving.)
+    """
+    from ralpmr.errors import RalpmrError
+
+    return not isinstance(getattr(state, "data", None), RalpmrError)

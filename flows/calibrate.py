@@ -12,10 +12,10 @@ from pydantic import Field
 from ralpmr.orchestration import yield_cpu_to_captures
 
 from ._artifacts import artifact_key, markdown_table
-from ._input_errors import fail_on_bad_input
+from ._input_errors import fail_on_bad_input, retry_unless_bad_input
 
 
-@task(retries=1, retry_delay_seconds=1)
+@task(retries=1, retry_delay_seconds=1, retry_condition_fn=retry_unless_bad_input)
 def calibrate_task(images: str, board: str, square_mm: float, output: str) -> dict:
     from ralpmr.pipeline.calibrate import calibrate_and_save
 

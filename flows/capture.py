@@ -16,9 +16,10 @@ from prefect.artifacts import (
 from pydantic import Field
 
 from ._artifacts import artifact_key, image_markdown, photo_markdown, scene_url, viewer_url
+from ._input_errors import retry_unless_bad_input
 
 
-@task(retries=1, retry_delay_seconds=1)
+@task(retries=1, retry_delay_seconds=1, retry_condition_fn=retry_unless_bad_input)
 def check_inputs(case: str, left: str, right: str, calibration: str | None) -> None:
     """Fail fast (before any work) on a missing pre-op, missing images or an invalid calibration.
 

@@ -26,7 +26,7 @@ from ralpmr.log import get_logger
 from ralpmr.orchestration import yield_cpu_to_captures
 
 from ._artifacts import artifact_key
-from ._input_errors import fail_on_bad_input
+from ._input_errors import fail_on_bad_input, retry_unless_bad_input
 
 if TYPE_CHECKING:
     from ralpmr.orchestration import ServerProcess
@@ -57,7 +57,7 @@ def list_captures(cases: list[str]) -> list[tuple[str, str]]:
     return out
 
 
-@task(retries=1, retry_delay_seconds=2)
+@task(retries=1, retry_delay_seconds=2, retry_condition_fn=retry_unless_bad_input)
 def reprocess_capture(case: str, capture: str) -> dict:
     from ralpmr.pipeline.capture import new_capture_id, run_capture
 

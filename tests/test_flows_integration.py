@@ -118,3 +118,27 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
         except (ProcessLookupError, subprocess.TimeoutExpired):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=10)
+
+
+def test_bad_input_fails_the_capture_flows_check_at_once_without_a_retry(prefect_server, viewer_cases, tmp_path):
+    # the check's retry (for a file system that hiccups) re-ran bad input too: the line came 1 s late, logged twice
+    from prefect.client.schemas.filters import TaskRunFilter, TaskRunFilterFlowRunId
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from ralpmr_flows.capture import capture_flow
+
+    server, _ = prefect_server
+    case = viewer_cases / "demo"  # only read: the check fails before any capture starts
+    missing = str(tmp_path / "no_such_left.png")
+    with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+        state = capture_flow(str(case), missing, str(case / "intraop" / "right.png"), return_state=True)
+    assert state.is_failed() and state.message == f"{missing}: image not found"
+    deadline = time.monotonic() + 30  # task runs reach the server as events
+    runs = []
+    while time.monotonic() < deadline and not (runs and runs[0].state and runs[0].state.is_final()):
+        with _client(server.api_url) as client:
+            flt = TaskRunFilter(flow_run_id=TaskRunFilterFlowRunId(any_=[state.state_details.flow_run_id]))
+            runs = [r for r in client.read_task_runs(task_run_filter=flt) if r.name.startswith("check_inputs")]
+        time.sleep(0.2)
+    assert len(runs) == 1 and runs[0].state.is_failed(), runs
+    assert runs[0].run_count == 1  # not retried
