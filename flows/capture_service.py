@@ -384,16 +384,17 @@ def served_capture(captures_dir: Path, flow_run_id: str) -> Path | None:
     Served captures record their run in ``registration.json`` (``served.flow_run_id``); the
     hidden partial folders are never complete captures and are not looked at.
     """
-    import json
+    from ralpmr.errors import RalpmrError
+    from ralpmr.io.json import read_json_object
 
     if not captures_dir.is_dir():
         return None
     for reg in sorted(captures_dir.glob("[!.]*/registration.json")):
         try:
-            served = json.loads(reg.read_text()).get("served") or {}
-        except (OSError, ValueError, AttributeError):
+            served = read_json_object(reg).get("served")
+        except RalpmrError:
             continue
-        if served.get("flow_run_id") == flow_run_id:
+        if isinstance(served, dict) and served.get("flow_run_id") == flow_run_id:
             return reg.parent
     return None
 
