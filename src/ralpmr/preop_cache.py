@@ -20,12 +20,12 @@ import io
 import json
 import os
 import threading
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputDataError
+from .io.npz import NPZ_READ_ERRORS
 from .log import get_logger
 from .pipeline.records import Preop, load_preop, read_display
 
@@ -95,7 +95,7 @@ def read_bundle(path: str | os.PathLike, signature: str) -> Preop | None:
                 elif kind == "points":
                     points[rest] = z[key]
                     normals[rest] = z[f"normals/{rest}"]
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError):
+    except NPZ_READ_ERRORS:  # damaged (a bad header is a ValueError too): rebuilt from the PLY files
         return None
     if "prostate" not in meshes:
         return None

@@ -24,6 +24,7 @@ import numpy as np
 from ..errors import CaseError, InputDataError, OutputError
 from ..io.atomic import PARTIAL_MARK, _fsync_dir, atomic_directory
 from ..io.json import read_json_object
+from ..io.npz import read_npz
 from .records import Registration
 
 #: files every revision holds (error_histogram.png only when the capture has points)
@@ -243,27 +244,26 @@ class CaptureRecord:
         p = self.folder / SURFACE
         if not p.is_file():
             return None, None
+        z = read_npz(p)  # a cut-short or garbled file is one line naming it
         try:
-            with np.load(p) as z:
-                surface = (z["vertices"], z["faces"], z["uv"])
-                masked = z["masked_points"] if "masked_points" in z.files else None
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
-        return (surface if len(surface[1]) else None), masked
+            surface = (z["vertices"], z["faces"], z["uv"])
+        except KeyError as exc:
+            raise InputDataError(f"unreadable surface mesh (no {exc} array)", path=p) from None
+        return (surface if len(surface[1]) else None), z.get("masked_points")
 
     def saved_overlay_masks(self) -> dict[str, np.ndarray]:
         """The masks the automatic overlay tinted (name → boolean (H, W)), from ``surface.npz``; {} if none."""
         p = self.folder / SURFACE
         if not p.is_file():
             return {}
+        z = read_npz(p)
+        keys = [k for k in z if k.startswith(_OVERLAY_MASK) and not k.endswith(_WIDTH)]
         try:
-            with np.load(p) as z:
-                keys = [k for k in z.files if k.startswith(_OVERLAY_MASK) and not k.endswith(_WIDTH)]
-                return {
-                    k[len(_OVERLAY_MASK) :]: np.unpackbits(z[k], axis=-1, count=int(z[k + _WIDTH])).astype(bool)
-                    for k in keys
-                }
-        except (OSError, ValueError, KeyError) as exc:
+            return {
+                k[len(_OVERLAY_MASK) :]: np.unpackbits(z[k], axis=-1, count=int(z[k + _WIDTH])).astype(bool)
+                for k in keys
+            }
+        except (ValueError, KeyError) as exc:
             raise InputDataError(f"unreadable surface mesh ({exc})", path=p) from None
 
     def calibration_path(self) -> Path | None:

@@ -103,6 +103,7 @@ class Preop:
 
 def read_display(preop_dir: Path):
     """The stored display meshes of ``preop/`` (:mod:`ralpmr.scene.display`), None when absent or unreadable."""
+    from ..io.npz import NPZ_READ_ERRORS
     from ..scene.display import DISPLAY_MESHES_NAME, DisplayMeshes
 
     p = Path(preop_dir) / DISPLAY_MESHES_NAME
@@ -110,7 +111,7 @@ def read_display(preop_dir: Path):
         return None
     try:
         return DisplayMeshes.from_npz(p.read_bytes())
-    except (OSError, ValueError, KeyError) as exc:
+    except NPZ_READ_ERRORS as exc:  # cut short or garbled: rebuilt by the next `ralpmr preop`
         log.info("ignoring %s (%s); scenes decimate the models instead", p, exc)
         return None
 

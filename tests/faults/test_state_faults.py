@@ -1,0 +1,57 @@
+"""Fault catalogue — state a later step reads, cut short, emptied or garbled on disk.
+
+Each file a later command reads back (a capture's ``surface.npz`` and ``left.png``, pre-op's
+``display_meshes.npz``, ``preop_bundle.npz`` and models) is damaged the three ways a crash, a
+bad copy or a failing disk damages a file; the command that reads it then gives one line
+naming the file (exit 1) and changes nothing, or — for a cache it can rebuild — ignores the
+damaged copy and works.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from .conftest import assert_fault, cli, snapshot
+
+NUDGE = ("--translate-mm", "1", "0", "0")
+DAMAGE = ("cut", "empty", "garbled")
+
+
+def damage(path, how: str) -> None:
+    """Damage the file behind *path* (through links): cut to half, emptied, or 64 bytes flipped a third in."""
+    target = path.resolve()
+    data = bytearray(target.read_bytes())
+    if how == "cut":
+        data = data[: len(data) // 2]
+    elif how == "empty":
+        data = bytearray()
+    else:
+        start = len(data) // 3
+        data[start : start + 64] = bytes(b ^ 0x5A for b in data[start : start + 64])
+    target.write_bytes(bytes(data))
+
+
+def _capture(case, capture_id="new"):
+    return cli("capture", case, "--left", case / "intraop" / "left.png", "--right", case / "intraop" / "right.png",
+               "--id", capture_id)
+
+
+@pytest.mark.parametrize("how", DAMAGE)
+def test_nudge_of_a_capture_with_a_damaged_surface(how, fault_case):
+    # before: a traceback (zipfile.BadZipFile, EOFError)
+    surface = fault_case / "captures" / "auto" / "surface.npz"
+    damage(surface, how)
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", *NUDGE), names=surface, says="not a readable .npz", before=before,
+                 root=fault_case)
+
+
+@pytest.mark.parametrize("how", DAMAGE)
+@pytest.mark.parametrize("name", ["display_meshes.npz", "preop_bundle.npz"])
+def test_capture_ignores_a_damaged_preop_cache(name, how, fault_case):
+    # both are caches of the PLY models: a damaged one is read around, never trusted (before: a
+    # traceback for an emptied bundle and for a cut-short display_meshes.npz)
+    damage(fault_case / "preop" / name, how)
+    r = _capture(fault_case)
+    assert r.rc == 0 and "Traceback" not in r.err, r.err
+    assert (fault_case / "captures" / "new" / "registration.json").is_file()
