@@ -46,6 +46,15 @@ def test_nudge_of_a_capture_with_a_damaged_surface(how, fault_case):
                  root=fault_case)
 
 
+def test_nudge_of_a_capture_with_an_emptied_left_image(fault_case):
+    # before: a traceback from the scene builder ("texture bytes are neither PNG nor JPEG")
+    left = fault_case / "captures" / "auto" / "left.png"
+    damage(left, "empty")
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", *NUDGE), names=left, says="unreadable image", before=before,
+                 root=fault_case)
+
+
 @pytest.mark.parametrize("how", DAMAGE)
 @pytest.mark.parametrize("name", ["display_meshes.npz", "preop_bundle.npz"])
 def test_capture_ignores_a_damaged_preop_cache(name, how, fault_case):

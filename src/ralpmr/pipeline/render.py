@@ -21,10 +21,15 @@ SCENE_MASKS = ("instrument", "fat", "blood", "smoke", "specular")
 
 
 def texture_of(left_path: Path, left_rgb):
-    """The left image as the scene's texture: the file's own PNG/JPEG bytes, else *left_rgb* (or its Future's)."""
+    """The left image as the scene's texture: the file's own PNG/JPEG bytes, else *left_rgb* (or its Future's).
+
+    The decoded image is waited for first, so a damaged file is its reader's one line naming
+    it, not a texture error from the scene.
+    """
+    rgb = left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
     if Path(left_path).suffix.lower() in EMBEDDABLE:
         return Path(left_path).read_bytes()
-    return left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
+    return rgb
 
 
 def overlay_masks(masks) -> dict[str, np.ndarray]:
