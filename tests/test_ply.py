@@ -54,3 +54,25 @@ def test_ascii_ply_goes_through_trimesh(tmp_path):
                                     "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     d = read_ply(tmp_path / "a.ply")
     assert d["vertices"].shape == (3, 3) and d["faces"].tolist() == [[0, 1, 2]]
+
+
+def test_garbled_faces_and_coordinates_are_named(tmp_path):
+    # a garbled binary PLY still parses: before, its faces indexed vertices it does not have
+    # (an IndexError far away) and NaN coordinates went on into the registration
+    V = np.random.default_rng(0).normal(size=(10, 3))
+    F = np.array([[0, 1, 2], [2, 3, 4]])
+    bad_faces = tmp_path / "faces.ply"
+    write_ply(bad_faces, V, F + np.array([[0, 0, 0], [0, 0, 90]]))
+    with pytest.raises(InputDataError, match=r"faces\.ply: 1 faces index vertices the file does not have"):
+        read_ply(bad_faces)
+    V[3] = np.nan
+    nan = tmp_path / "nan.ply"
+    write_ply(nan, V)
+    with pytest.raises(InputDataError, match=r"nan\.ply: 1 vertices are not finite"):
+        read_ply(nan)
+    ascii_path = tmp_path / "ascii.ply"
+    ascii_path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                          "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                          "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    with pytest.raises(InputDataError, match="ascii.ply: 1 faces index"):
+        read_ply(ascii_path)

@@ -64,3 +64,12 @@ def test_capture_ignores_a_damaged_preop_cache(name, how, fault_case):
     r = _capture(fault_case)
     assert r.rc == 0 and "Traceback" not in r.err, r.err
     assert (fault_case / "captures" / "new" / "registration.json").is_file()
+
+
+def test_capture_names_a_garbled_preop_model(fault_case):
+    # before: an IndexError traceback from the scene (the garbled faces index vertices that do not exist)
+    model = fault_case / "preop" / "models" / "prostate.ply"
+    damage(model, "garbled")
+    before = snapshot(fault_case)
+    assert_fault(_capture(fault_case), names=model, says="faces index vertices the file does not have",
+                 before=before, root=fault_case)

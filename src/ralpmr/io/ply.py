@@ -147,7 +147,7 @@ def read_ply(path: str | os.PathLike) -> dict:
     except (ValueError, KeyError):
         fast = None
     if fast is not None:
-        return fast
+        return _checked(fast, path)
     import trimesh
 
     try:
@@ -171,4 +171,21 @@ def read_ply(path: str | os.PathLike) -> dict:
     names = raw.dtype.names if isinstance(raw, np.ndarray) else (tuple(raw) if isinstance(raw, dict) else None)
     if names and {"nx", "ny", "nz"} <= set(names):
         normals = np.column_stack([np.asarray(raw[k], dtype=float).ravel() for k in ("nx", "ny", "nz")])
-    return {"vertices": vertices, "faces": faces, "colors": colors, "normals": normals}
+    return _checked({"vertices": vertices, "faces": faces, "colors": colors, "normals": normals}, path)
+
+
+def _checked(ply: dict, path: Path) -> dict:
+    """*ply* when its geometry is usable; InputDataError naming *path* for what a garbled file holds.
+
+    A garbled binary PLY still parses: its faces then index vertices that do not exist (a traceback
+    far away, in whatever draws them) and its coordinates may be NaN or infinite.
+    """
+    vertices, faces = ply["vertices"], ply["faces"]
+    if not np.all(np.isfinite(vertices)):
+        raise InputDataError(
+            f"{int(np.sum(~np.isfinite(vertices).all(axis=1)))} vertices are not finite (corrupt?)", path=path
+        )
+    if faces is not None and faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        bad = int(np.sum((faces < 0).any(axis=1) | (faces >= len(vertices)).any(axis=1)))
+        raise InputDataError(f"{bad} faces index vertices the file does not have (corrupt?)", path=path)
+    return ply
