@@ -9,9 +9,12 @@ damaged copy and works.
 
 from __future__ import annotations
 
+import logging
+import shutil
+
 import pytest
 
-from .conftest import assert_fault, cli, snapshot
+from .conftest import FAULT_ORGANS, assert_fault, cli, snapshot
 
 NUDGE = ("--translate-mm", "1", "0", "0")
 DAMAGE = ("cut", "empty", "garbled")
@@ -73,3 +76,32 @@ def test_capture_names_a_garbled_preop_model(fault_case):
     before = snapshot(fault_case)
     assert_fault(_capture(fault_case), names=model, says="faces index vertices the file does not have",
                  before=before, root=fault_case)
+
+
+def test_capture_refuses_a_garbled_preop_points_file(fault_case):
+    # a garbled points file parses as the wrong shape: before, the capture registered to it (exit 0,
+    # a wrong overlay); preop.json's files_sha256 now tells it from the file pre-op wrote
+    points = fault_case / "preop" / "points" / "prostate.ply"
+    damage(points, "garbled")
+    before = snapshot(fault_case)
+    assert_fault(_capture(fault_case), names=points, says="not the file pre-op wrote.*ralpmr preop", before=before,
+                 root=fault_case)
+
+
+@pytest.mark.parametrize("name", ["points/prostate.ply", "models/urethra.ply", "display_meshes.npz",
+                                  "mri/volume.u8"])
+def test_preop_reuse_refits_a_damaged_output(name, fault_base, tmp_path, caplog):
+    # before: `preop --reuse` (and the served pre-op) trusted any file that was there
+    case = tmp_path / "case"
+    shutil.copytree(fault_base, case, ignore=shutil.ignore_patterns("captures"))
+    reuse = ("preop", case, "--organs", ",".join(FAULT_ORGANS), "--no-scene", "--reuse")
+    good = snapshot(case / "preop")
+    assert cli(*reuse).rc == 0 and snapshot(case / "preop") == good  # intact: reused as it is
+    damage(case / "preop" / name, "garbled")
+    with caplog.at_level(logging.WARNING, logger="ralpmr"):
+        r = cli(*reuse)
+    assert r.rc == 0 and "Traceback" not in r.err, r.err
+    warnings = [rec.getMessage() for rec in caplog.records if rec.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and str(case / "preop" / name) in warnings[0], warnings
+    assert "not the file pre-op wrote" in warnings[0] and "fitting the models again" in warnings[0]
+    assert snapshot(case / "preop")[name] == good[name]  # refitted: the file is pre-op's again

@@ -17,6 +17,7 @@ from .. import __version__
 from ..case import Case, open_case
 from ..errors import InputDataError, RalpmrError
 from ..io.atomic import PARTIAL_MARK, atomic_directory, atomic_write_bytes, atomic_write_json
+from ..io.digest import damaged_files, folder_digests
 from ..io.json import read_json_object
 from ..io.ply import write_ply
 from ..log import get_logger
@@ -76,6 +77,13 @@ def cached_summary(out: Path, digest: str, options: dict) -> dict | None:
     for o in summary.get("organs", {}):
         if not (out / "models" / f"{o}.ply").is_file() or not (out / "points" / f"{o}.ply").is_file():
             return None
+    digests = summary.get("files_sha256")
+    damaged = damaged_files(out, digests) if isinstance(digests, dict) else []
+    if damaged:  # a cache is repaired, never trusted
+        log.warning(
+            "%s: not the file pre-op wrote (damaged or changed since); fitting the models again", out / damaged[0]
+        )
+        return None
     _ensure_display(out)
     return summary
 
@@ -213,6 +221,7 @@ def write_preop(
             extras = {"case_id": summary["case_id"], "software_version": summary["software_version"]}
             atomic_write_bytes(tmp / "scene.glb", build_planning_scene(meshes, extras).to_glb())
         _viewer_exports(tmp, case, meshes, summary)
+        summary["files_sha256"] = folder_digests(tmp)  # what a later reader checks its files against
         atomic_write_json(tmp / "preop.json", summary)
 
 

@@ -116,6 +116,27 @@ def read_display(preop_dir: Path):
         return None
 
 
+def _refuse_damaged(d: Path, meta: dict) -> None:
+    """InputDataError naming the first model or points file that is not the one pre-op wrote (``files_sha256``).
+
+    A garbled PLY often still parses, as the wrong shape: registering to it gives a wrong
+    overlay with no error.  Pre-ops written before the checksums were kept are not checked.
+    """
+    from ..io.digest import damaged_files
+
+    digests = meta.get("files_sha256")
+    if not isinstance(digests, dict):
+        return
+    names = [f"{sub}/{organ}.ply" for organ in meta.get("organs", {}) for sub in ("models", "points")]
+    bad = [name for name in damaged_files(d, digests, names) if (d / name).is_file()]
+    if bad:
+        raise InputDataError(
+            "not the file pre-op wrote (its SHA-256 differs from the one in preop.json): damaged or changed "
+            "since; run `ralpmr preop CASE` again to refit it",
+            path=d / bad[0],
+        )
+
+
 def load_preop(preop_dir: str | os.PathLike) -> Preop:
     """Read a ``preop/`` folder from its PLY files (see :mod:`ralpmr.preop_cache` for the fast ways).
 
@@ -126,6 +147,7 @@ def load_preop(preop_dir: str | os.PathLike) -> Preop:
     if not pj.is_file():
         raise InputDataError("no preop.json: run `ralpmr preop CASE` first", path=d)
     meta = read_json_object(pj)
+    _refuse_damaged(d, meta)
     meshes, points, normals = {}, {}, {}
     for organ in meta.get("organs", {}):
         m = read_ply(d / "models" / f"{organ}.ply")
