@@ -14,6 +14,8 @@ import pytest
 from conftest import FITTING_MODULES
 
 from ralpmr.errors import InputDataError
+from ralpmr.io.atomic import to_json
+from ralpmr.io.digest import file_sha256
 from ralpmr.pipeline.records import load_preop
 from ralpmr.preop_cache import BUNDLE_NAME, PreopCache, load_preop_fast, preop_signature, read_bundle
 
@@ -63,6 +65,12 @@ def test_a_refitted_model_is_never_shadowed_by_a_stale_bundle(preop_dir):
     ply = preop_dir / "models" / "prostate.ply"
     shutil.copyfile(preop_dir / "models" / "urethra.ply", ply)  # a "refit" with other geometry
     os.utime(ply, ns=(ply.stat().st_atime_ns, ply.stat().st_mtime_ns + 10_000_000))
+    meta_path = preop_dir / "preop.json"  # a refit records its files' checksums, as pre-op does
+    meta = json.loads(meta_path.read_text())
+    meta["files_sha256"]["models/prostate.ply"] = file_sha256(ply)
+    stat = meta_path.stat()
+    meta_path.write_text(to_json(meta))  # the same size: only the model's size and mtime changed
+    os.utime(meta_path, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # the model's change alone must invalidate
     assert read_bundle(preop_dir / BUNDLE_NAME, preop_signature(preop_dir)) is None
     got = load_preop_fast(preop_dir)
     np.testing.assert_array_equal(got.meshes["prostate"][0], got.meshes["urethra"][0])  # the new geometry
