@@ -20,7 +20,7 @@ import pytest
 from ralpmr.pipeline.capture import run_capture
 from ralpmr.errors import CaseError
 
-from .conftest import _child_env, assert_fault, assert_unchanged, cli, cli_killed_at, fill_disk, snapshot
+from .conftest import CliResult, _child_env, assert_fault, assert_unchanged, cli, cli_killed_at, fill_disk, snapshot
 
 NUDGE = ("--translate-mm", "1", "0", "0")
 
@@ -217,3 +217,26 @@ def test_concurrent_captures_with_one_id(fault_case):
     folder = fault_case / "captures" / "same"
     assert json.loads((folder / "registration.json").read_text())["capture_id"] == "same"
     assert not [p for p in (fault_case / "captures").iterdir() if ".partial-" in p.name]
+
+
+# ------------------------------------------------------------------ a file size limit (ulimit -f)
+def _cli_with_file_size_limit(limit_bytes: int, *args) -> CliResult:
+    """``python -m ralpmr ARGS`` under RLIMIT_FSIZE: a write past it fails with EFBIG (Python ignores SIGXFSZ)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    p = subprocess.run([sys.executable, "-m", "ralpmr", *map(str, args)], capture_output=True, text=True,
+                       env=_child_env(), timeout=300, stdin=subprocess.DEVNULL, preexec_fn=limit)
+    return CliResult(p.returncode, p.stdout, p.stderr)
+
+
+def test_file_size_limit_during_preop_names_the_file_as_the_user_finds_it(fault_base, tmp_path):
+    # before: `…/.preop.partial-fwx8_plp/display_meshes.npz: File too large` (the hidden folder's name)
+    case = _preop_case(fault_base, tmp_path)
+    before = snapshot(case)
+    p = _cli_with_file_size_limit(1 << 20, "preop", case, "--organs", "prostate")
+    line = assert_fault(p, names=case / "preop", says=r"cannot write \(File too large\); the earlier pre-op is unchanged",
+                        before=before, root=case)
+    assert ".partial-" not in line

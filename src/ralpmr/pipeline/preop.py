@@ -23,6 +23,7 @@ from ..io.ply import write_ply
 from ..log import get_logger
 from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS, display_volume
 from ..shape.preop import DEFAULT_HYBRID, MESH_FREQUENCY, POINTS_FREQUENCY, OrganModel, model_organs, preop_summary
+from .record import writing
 from .records import load_preop
 from .structures import preop_inputs_sha256, read_mr_image, read_structures
 
@@ -199,7 +200,9 @@ def write_preop(
     from ..scene.rules import build_planning_scene
 
     meshes = {o: (m.vertices, m.faces) for o, m in models.items()}
-    with atomic_directory(out, replace=True) as tmp:
+    # a failed write (disk full, EFBIG) names the file as the user will find it, not the hidden folder's
+    unchanged = "the earlier pre-op is unchanged" if out.is_dir() else "nothing was saved"
+    with writing(out, unchanged=unchanged), atomic_directory(out, replace=True) as tmp:
         for o, m in models.items():
             write_ply(
                 tmp / "models" / f"{o}.ply",
