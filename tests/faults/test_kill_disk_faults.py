@@ -240,3 +240,37 @@ def test_file_size_limit_during_preop_names_the_file_as_the_user_finds_it(fault_
     line = assert_fault(p, names=case / "preop", says=r"cannot write \(File too large\); the earlier pre-op is unchanged",
                         before=before, root=case)
     assert ".partial-" not in line
+
+
+# ------------------------------------------------------------------ a read-only case (as root too)
+@pytest.fixture
+def read_only_case(small_disk, fault_case):
+    """The fault case on a tmpfs remounted read-only: permissions would not stop root, this does."""
+    dst = small_disk / "case"
+    shutil.copytree(fault_case, dst, symlinks=True)
+    p = subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot remount read-only ({p.stderr.strip()})")
+    yield dst
+    subprocess.run(["mount", "-o", "remount,rw", str(small_disk)], capture_output=True)
+
+
+def test_read_only_case_capture_names_the_capture_not_its_hidden_folder(read_only_case, fault_case):
+    # before: `captures/.ro.partial-uxct3zsx: Read-only file system` (a name the user never sees)
+    case = read_only_case
+    before = snapshot(case)
+    line = assert_fault(cli("capture", case, "--left", fault_case / "intraop" / "left.png", "--right",
+                            fault_case / "intraop" / "right.png", "--id", "ro"),
+                        names=case / "captures" / "ro", says=r"cannot write \(Read-only file system\); nothing was saved",
+                        before=before, root=case)
+    assert ".partial-" not in line
+
+
+def test_read_only_output_of_register_names_the_file(read_only_case):
+    # before: `.r.json.dh3nlj2y.tmp: Read-only file system` (the temporary that was never made)
+    case = read_only_case
+    before = snapshot(case)
+    line = assert_fault(cli("register", case, "--points", case / "captures" / "auto" / "points.ply", "-o",
+                            case / "r.json"), names=case / "r.json", says="Read-only file system", before=before,
+                        root=case)
+    assert ".tmp" not in line

@@ -64,7 +64,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write *data* to *path* atomically (temporary sibling + rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:  # a read-only or full folder: name the file, not the temporary that was never made
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; colleagues must be able to read outputs
         with os.fdopen(fd, "wb") as fh:
@@ -138,7 +141,10 @@ def atomic_directory(final: str | os.PathLike, *, replace: bool = False) -> Iter
     final.parent.mkdir(parents=True, exist_ok=True)
     if final.exists() and not replace:
         raise FileExistsError(f"{final} already exists")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{PARTIAL_MARK}", dir=final.parent))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}{PARTIAL_MARK}", dir=final.parent))
+    except OSError as exc:  # name the folder, not the temporary that was never made
+        raise OSError(exc.errno, exc.strerror or str(exc), str(final)) from None
     os.chmod(tmp, 0o777 & ~_umask())
     try:
         yield tmp

@@ -122,6 +122,15 @@ class NewCapture:
 
     def __enter__(self) -> NewCapture:
         self._stack.enter_context(writing(self.final))
+        try:
+            return self._make_folder()
+        except BaseException as exc:
+            # a `with` whose __enter__ fails never exits: pass the error through writing() (a
+            # read-only or full captures/ is one line naming captures/<id>, not the hidden folder)
+            self._stack.__exit__(type(exc), exc, exc.__traceback__)
+            raise
+
+    def _make_folder(self) -> NewCapture:
         base = self.capture_id.split("-")[0]
         for attempt in range(2, ID_TRIES + 2):
             try:
