@@ -72,3 +72,15 @@ def test_outputs_follow_the_umask(tmp_path):
         os.umask(old)
     assert p.stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+
+
+def test_a_file_in_the_way_of_the_folder_is_named(tmp_path):
+    from ralpmr.io.atomic import atomic_write_bytes
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(NotADirectoryError) as info:
+        atomic_write_bytes(tmp_path / "f" / "sub" / "a.bin", b"1")
+    assert info.value.filename == str(tmp_path / "f")
+    # not FileExistsError, which a new capture reads as its id being taken
+    with pytest.raises(NotADirectoryError, match="is a file, not a folder"), atomic_directory(tmp_path / "f" / "out"):
+        pass

@@ -152,3 +152,16 @@ def test_id_case_names_are_checked_by_the_same_validator(bad, tmp_path):
     with pytest.raises(InputDataError, match="capture id"):
         check_name(bad)
     assert check_name("20261213T071502.123Z-2") == "20261213T071502.123Z-2"
+
+
+@pytest.mark.parametrize("capture_id", [["--id", "new"], []])
+def test_case_captures_is_a_file(capture_id, fault_case):
+    # before: `captures/new: capture new already exists (captures are never overwritten)`: mkdir's
+    # FileExistsError for the file in the way was read as the id being taken
+    shutil.rmtree(fault_case / "captures")
+    (fault_case / "captures").write_text("not a folder")
+    before = snapshot(fault_case)
+    assert_fault(cli("capture", fault_case, "--left", fault_case / "intraop" / "left.png", "--right",
+                     fault_case / "intraop" / "right.png", *capture_id),
+                 names=fault_case / "captures", says=r"is a file, not a folder\); nothing was saved", before=before,
+                 root=fault_case)

@@ -9,6 +9,7 @@ temporary name and renamed when complete; a killed process leaves only a
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -60,10 +61,26 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), str(b))
 
 
+def make_folder(folder: str | os.PathLike) -> Path:
+    """``mkdir -p`` *folder*; a file in the way is a NotADirectoryError naming that file.
+
+    ``Path.mkdir`` reports a file in the way as ``FileExistsError``, which a caller that treats
+    "exists" as "another writer got there first" (a capture id already taken) would misread, or
+    as a ``NotADirectoryError`` naming the folder it could not make rather than the file.
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), folder)
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a folder", str(blocker)) from None
+    return folder
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write *data* to *path* atomically (temporary sibling + rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:  # a read-only or full folder: name the file, not the temporary that was never made
@@ -138,7 +155,7 @@ def atomic_directory(final: str | os.PathLike, *, replace: bool = False) -> Iter
         *final* is untouched.
     """
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(final.parent)
     if final.exists() and not replace:
         raise FileExistsError(f"{final} already exists")
     try:
