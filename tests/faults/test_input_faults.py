@@ -147,3 +147,31 @@ def test_image_left_is_a_folder(fault_case, tmp_path):
     before = snapshot(fault_case)
     assert_fault(_capture(fault_case, left=tmp_path / "left.png"), names=tmp_path / "left.png", says="not found",
                  before=before, root=fault_case)
+
+
+def test_images_replaced_while_the_capture_runs_are_stored_as_decoded(fault_case, tmp_path, monkeypatch):
+    # a frame grabber writes the next frame over intraop/left.png while the capture reconstructs:
+    # before, the capture stored (and embedded as the scene's texture) the new frame beside the
+    # reconstruction, overlay and registration of the old one, and every nudge redrew on it
+    import ralpmr.stereo.reconstruct as reconstruct
+
+    left, right = tmp_path / "left.png", tmp_path / "right.png"
+    left.write_bytes((fault_case / "intraop" / "left.png").read_bytes())
+    right.write_bytes((fault_case / "intraop" / "right.png").read_bytes())
+    as_requested = left.read_bytes(), right.read_bytes()
+    original = reconstruct.reconstruct_stereo
+
+    def next_frame_arrives(*args, **kwargs):
+        next_frame = cv2.flip(cv2.imread(str(left)), 1)
+        cv2.imwrite(str(left), next_frame)
+        cv2.imwrite(str(right), next_frame)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(reconstruct, "reconstruct_stereo", next_frame_arrives)
+    r = _capture(fault_case, left=left, right=right, capture_id="grabbed")
+    assert r.rc in (0, 3), r.err
+    folder = fault_case / "captures" / "grabbed"
+    assert left.read_bytes() != as_requested[0]  # the files did change under the capture
+    assert ((folder / "left.png").read_bytes(), (folder / "right.png").read_bytes()) == as_requested
+    glb = (folder / "scene.glb").read_bytes()
+    assert as_requested[0] in glb  # the scene's texture is the frame that was reconstructed

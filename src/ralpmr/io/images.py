@@ -22,17 +22,24 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"  # the IEND chunk's type and CRC: the last 8 bytes of every complete PNG
 
 
-def _decode(path: str | os.PathLike, flags: int) -> np.ndarray:
-    """The decoded image at *path* (``cv2.imdecode`` *flags*); InputDataError naming the file if there is none."""
-    import cv2
-
+def _read(path: str | os.PathLike) -> np.ndarray:
+    """The bytes of the image file *path* (uint8); InputDataError naming it when there is none."""
     path = Path(path)
     if not path.is_file():
         raise InputDataError("image file not found", path=path)
     try:
-        data = np.fromfile(str(path), dtype=np.uint8)
+        return np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
         raise InputDataError(f"cannot read image ({exc.strerror})", path=path) from None
+
+
+def _decode(path: str | os.PathLike, flags: int, data: np.ndarray | None = None) -> np.ndarray:
+    """The decoded image at *path* (or its bytes *data*; ``cv2.imdecode`` *flags*); InputDataError naming the file."""
+    import cv2
+
+    path = Path(path)
+    if data is None:
+        data = _read(path)
     if data[:8].tobytes() == _PNG_SIGNATURE and _PNG_END not in data[-64:].tobytes():
         # Checked here because libpng would print its own line on stderr before failing.
         raise InputDataError("unreadable image (truncated PNG: the file ends before its IEND chunk)", path=path)
@@ -42,11 +49,21 @@ def _decode(path: str | os.PathLike, flags: int) -> np.ndarray:
     return img
 
 
-def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
-    """An image file as RGB uint8 (H, W, 3); 16-bit images are scaled to their maximum."""
+def read_image_rgb_and_bytes(path: str | os.PathLike) -> tuple[np.ndarray, bytes]:
+    """:func:`read_image_rgb` and the file's bytes, read once: the very frame that was decoded.
+
+    A capture stores and embeds these bytes rather than reading the file again, so a frame
+    grabber that replaces the file meanwhile cannot put another frame beside the reconstruction.
+    """
+    data = _read(path)
+    return read_image_rgb(path, data=data), data.tobytes()
+
+
+def read_image_rgb(path: str | os.PathLike, *, data: np.ndarray | None = None) -> np.ndarray:
+    """An image file (or its bytes *data*, read from *path*) as RGB uint8 (H, W, 3); 16-bit images are scaled."""
     import cv2
 
-    img = _decode(path, cv2.IMREAD_UNCHANGED)
+    img = _decode(path, cv2.IMREAD_UNCHANGED, data)
     if img.dtype != np.uint8:
         img = cv2.convertScaleAbs(img, alpha=255.0 / max(1.0, float(img.max())))
     if img.ndim == 2:

@@ -65,6 +65,8 @@ class CaptureInputs:
     left_path: Path
     right_path: Path
     left_rgb: np.ndarray = field(repr=False)
+    #: the pair's file bytes as decoded (stored and embedded as they were: the files may be replaced meanwhile)
+    pair_bytes: tuple[bytes, bytes] | None = field(default=None, repr=False)
 
 
 # ---- stages ---------------------------------------------------------------------------------
@@ -212,7 +214,9 @@ def _unposed_scene(inputs: CaptureInputs, rec: Reconstruction, preop: Preop | No
     from .render import texture_of, unposed_scene
 
     extras = {"case_id": inputs.case.case_id, "capture_id": capture_id}
-    surface = (rec.points, rec.faces, rec.uv, texture_of(inputs.left_path, inputs.left_rgb)) if len(rec.faces) else None
+    left_bytes = inputs.pair_bytes[0] if inputs.pair_bytes else None
+    texture = texture_of(inputs.left_path, inputs.left_rgb, left_bytes)
+    surface = (rec.points, rec.faces, rec.uv, texture) if len(rec.faces) else None
     return unposed_scene(preop, inputs.calib, surface, extras)
 
 
@@ -347,7 +351,7 @@ def run_capture(
             reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
             lap("register")
             # written after the registration: beside it, the writes' kernel and cache time slowed it
-            new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib))
+            new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib, inputs.pair_bytes))
             rec, reg, revision = _draw(pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f)
             for stage in ("scene", "overlay"):  # they ran side by side
                 steps.next(stage)
@@ -366,18 +370,18 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     :func:`warm_registration` runs) beside the decoding and the reconstruction, and so does the
     scene understanding; their own seconds are ``timings["preop"]`` and ``["segment"]``.
     """
-    from ..io.images import check_image_size, read_image_rgb
+    from ..io.images import check_image_size, read_image_rgb_and_bytes
     from ..preop_cache import load_preop_fast
     from ..stereo.reconstruct import reconstruct_stereo
     from ..stereo.segment import segment_scene
 
     loader = preop_loader or load_preop_fast
     preop_f = pool.submit(_timed, (lambda d: warm_registration(loader(d))) if segment else loader, case.preop_dir)
-    decoded = [pool.submit(read_image_rgb, path) for path in pair]
+    decoded = [pool.submit(read_image_rgb_and_bytes, path) for path in pair]
     # the reconstruction's cleanup (connected components) needs it: imported while the pair decodes, which
     # releases the GIL, rather than on the critical path: 15-20 ms off the reconstruction's "cleanup" step
     pool.submit(importlib.import_module, "scipy.sparse.csgraph")
-    left_rgb, right_rgb = (f.result() for f in decoded)
+    (left_rgb, left_bytes), (right_rgb, right_bytes) = (f.result() for f in decoded)
     for image, path in zip((left_rgb, right_rgb), pair):
         check_image_size(image, calib, path)
     lap("load")
@@ -388,4 +392,5 @@ def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment
     masks = None
     if seg_f is not None:
         masks, timings["segment"] = seg_f.result()
-    return CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb), rec, masks
+    inputs = CaptureInputs(case, calib, preop, Path(pair[0]), Path(pair[1]), left_rgb, (left_bytes, right_bytes))
+    return inputs, rec, masks

@@ -20,15 +20,16 @@ EMBEDDABLE = (".png", ".jpg", ".jpeg")
 SCENE_MASKS = ("instrument", "fat", "blood", "smoke", "specular")
 
 
-def texture_of(left_path: Path, left_rgb):
+def texture_of(left_path: Path, left_rgb, data: bytes | None = None):
     """The left image as the scene's texture: the file's own PNG/JPEG bytes, else *left_rgb* (or its Future's).
 
+    *data* are the file's bytes as decoded, when the caller has them (else the file is read).
     The decoded image is waited for first, so a damaged file is its reader's one line naming
     it, not a texture error from the scene.
     """
     rgb = left_rgb.result() if hasattr(left_rgb, "result") else left_rgb
     if Path(left_path).suffix.lower() in EMBEDDABLE:
-        return Path(left_path).read_bytes()
+        return data if data is not None else Path(left_path).read_bytes()
     return rgb
 
 

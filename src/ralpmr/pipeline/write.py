@@ -183,11 +183,17 @@ class NewCapture:
         write_new_capture(self.tmp, rest, then=lambda: then(self.capture_id))
 
 
-def capture_files(rec: Reconstruction, left_path: Path, right_path: Path, calib) -> dict:
-    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``."""
+def capture_files(
+    rec: Reconstruction, left_path: Path, right_path: Path, calib, pair_bytes: tuple[bytes, bytes] | None = None
+) -> dict:
+    """What a capture writes once: the pair as given, a copy of the calibration and ``points.ply``.
+
+    *pair_bytes* are the files' bytes as they were decoded (else the files are copied now).
+    """
+    left, right = pair_bytes if pair_bytes is not None else (left_path, right_path)
     return {
-        "left" + (left_path.suffix.lower() or ".png"): left_path,
-        "right" + (right_path.suffix.lower() or ".png"): right_path,
+        "left" + (left_path.suffix.lower() or ".png"): left,
+        "right" + (right_path.suffix.lower() or ".png"): right,
         "calibration.json": to_json(calib.to_dict()).encode(),
         "points.ply": points_ply(rec),
     }
