@@ -202,3 +202,24 @@ def test_contours_rtstruct_only_no_images_no_labels(tmp_path, fault_base):
     (case / "mri" / "notes.txt").write_text("contours to follow")
     before = snapshot(case)
     assert_fault(cli("preop", case), names=case / "mri", says="no contours", before=before, root=case)
+
+
+def test_mri_replaced_while_preop_runs(mri_case, monkeypatch):
+    # a series copied in while pre-op reads it: before, the models of the mix were saved under the
+    # digest of the first read (exit 0), and reused by the next `--reuse` as the new series' own
+    import ralpmr.pipeline.preop as preop
+
+    original = preop.model_organs
+
+    def a_slice_is_replaced(*args, **kwargs):
+        models = original(*args, **kwargs)
+        with open(_slice(mri_case), "ab") as fh:  # the copy of a slice lands late
+            fh.write(b"\0" * 16)
+        return models
+
+    monkeypatch.setattr(preop, "model_organs", a_slice_is_replaced)
+    before = snapshot(mri_case)
+    r = cli("preop", mri_case, *PREOP_ORGANS)
+    before["mri/MR0013.dcm"] = snapshot(mri_case)["mri/MR0013.dcm"]  # the change the test made
+    assert_fault(r, names=mri_case / "mri", says="changed while pre-op read it.*nothing was saved", before=before,
+                 root=mri_case)

@@ -143,9 +143,24 @@ def run_preop(
     )
     if "prostate" not in models:
         raise InputDataError("the prostate was not modelled", path=case.mri_dir)
+    _refuse_changed_inputs(case, digest)
     summary = preop_summary(case.case_id, structures, models, errors, selected, inputs_sha256=digest, options=options)
     write_preop(out, case, models, summary, write_scene=write_scene, t_start=t_start)
     return summary
+
+
+def _refuse_changed_inputs(case: Case, digest: str) -> None:
+    """Refuse to save models of inputs that changed while they were read (a copy still arriving, a replaced series).
+
+    ``preop.json`` records *digest* as what the models were made from; models of a mix of old and
+    new slices saved under it would be reused as if they were the new series' own.
+    """
+    if preop_inputs_sha256(case) != digest:
+        raise InputDataError(
+            "the MRI (or case.json) changed while pre-op read it (files replaced or still arriving); "
+            "nothing was saved: run it again once mri/ is complete",
+            path=case.mri_dir,
+        )
 
 
 def _refuse_organs_without_contours(organs: list[str] | None, structures, case: Case) -> None:
