@@ -105,3 +105,14 @@ def test_preop_reuse_refits_a_damaged_output(name, fault_base, tmp_path, caplog)
     assert len(warnings) == 1 and str(case / "preop" / name) in warnings[0], warnings
     assert "not the file pre-op wrote" in warnings[0] and "fitting the models again" in warnings[0]
     assert snapshot(case / "preop")[name] == good[name]  # refitted: the file is pre-op's again
+
+
+def test_nudge_of_a_capture_whose_current_revision_is_gone(fault_case):
+    # before: "capture 'auto' has no registration.json (incomplete capture)": true, but not why
+    folder = fault_case / "captures" / "auto"
+    (folder / "current").unlink()
+    (folder / "current").symlink_to("revisions/0007")
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", *NUDGE), names=folder,
+                 says=r"current revision revisions/0007 is missing \(revisions on disk: 0000\)", before=before,
+                 root=fault_case)

@@ -200,6 +200,15 @@ class CaptureRecord:
     def registration(self) -> Registration:
         """The current ``registration.json``."""
         p = self.registration_path
+        current = self.folder / CURRENT
+        if not p.is_file() and current.is_symlink() and not current.exists():
+            # a link to a revision that is gone (a hand-moved or restored folder): say which
+            on_disk = ", ".join(revision_name(n) for n in self.revision_numbers()) or "none"
+            raise CaseError(
+                f"capture {self.capture_id!r}: its current revision {os.readlink(current)} is missing "
+                f"(revisions on disk: {on_disk}); the capture folder was changed by hand or damaged",
+                path=self.folder,
+            )
         if not p.is_file():
             raise CaseError(
                 f"capture {self.capture_id!r} has no registration.json (incomplete capture)", path=self.folder
