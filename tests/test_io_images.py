@@ -80,3 +80,15 @@ def test_size_check_names_the_file_and_both_sizes(tmp_path):
         load_stereo_pair(tmp_path / "left.png", tmp_path / "right.png", _calib(8, 6))
     with pytest.raises(InputDataError, match=r"left\.png: image is 8x6 but the calibration is for 9x6"):
         load_stereo_pair(tmp_path / "left.png", tmp_path / "right.png", _calib(9, 6))
+
+
+@pytest.mark.parametrize("read", [read_image_rgb, read_image_gray])
+def test_a_garbled_png_is_one_line_and_libpng_says_nothing(tmp_path, read, capfd):
+    # before: libpng printed "libpng error: IDAT: CRC error" on fd 2 above ralpmr's own line
+    noisy = np.random.default_rng(1).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    data = bytearray(cv2.imencode(".png", noisy)[1].tobytes())
+    data[len(data) // 3 : len(data) // 3 + 64] = bytes(b ^ 0x5A for b in data[len(data) // 3 : len(data) // 3 + 64])
+    (tmp_path / "garbled.png").write_bytes(bytes(data))
+    with pytest.raises(InputDataError, match=r"garbled\.png: unreadable image \(corrupt PNG: its IDAT chunk fails"):
+        read(tmp_path / "garbled.png")
+    assert capfd.readouterr().err == ""

@@ -7,6 +7,7 @@ read with ``np.fromfile`` + ``cv2.imdecode`` so non-ASCII paths work on every pl
 from __future__ import annotations
 
 import os
+import zlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -33,6 +34,24 @@ def _read(path: str | os.PathLike) -> np.ndarray:
         raise InputDataError(f"cannot read image ({exc.strerror})", path=path) from None
 
 
+def _png_chunk_failing_crc(data: memoryview) -> str | None:
+    """The type of the first chunk of the PNG *data* whose CRC does not match (garbled bytes), else None.
+
+    About 1 ms for an endoscope frame (``zlib.crc32`` releases the GIL on large chunks).
+    """
+    offset = len(_PNG_SIGNATURE)
+    while offset + 12 <= len(data):
+        length = int.from_bytes(data[offset : offset + 4], "big")
+        end = offset + 8 + length
+        if end + 4 > len(data):
+            return bytes(data[offset + 4 : offset + 8]).decode("latin-1")  # a length that runs past the file
+        crc = int.from_bytes(data[end : end + 4], "big")
+        if zlib.crc32(data[offset + 4 : end]) != crc:
+            return bytes(data[offset + 4 : offset + 8]).decode("latin-1")
+        offset = end + 4
+    return None
+
+
 def _decode(path: str | os.PathLike, flags: int, data: np.ndarray | None = None) -> np.ndarray:
     """The decoded image at *path* (or its bytes *data*; ``cv2.imdecode`` *flags*); InputDataError naming the file."""
     import cv2
@@ -40,9 +59,13 @@ def _decode(path: str | os.PathLike, flags: int, data: np.ndarray | None = None)
     path = Path(path)
     if data is None:
         data = _read(path)
-    if data[:8].tobytes() == _PNG_SIGNATURE and _PNG_END not in data[-64:].tobytes():
+    if data[:8].tobytes() == _PNG_SIGNATURE:
         # Checked here because libpng would print its own line on stderr before failing.
-        raise InputDataError("unreadable image (truncated PNG: the file ends before its IEND chunk)", path=path)
+        if _PNG_END not in data[-64:].tobytes():
+            raise InputDataError("unreadable image (truncated PNG: the file ends before its IEND chunk)", path=path)
+        damaged = _png_chunk_failing_crc(memoryview(data.data))  # no copy
+        if damaged:
+            raise InputDataError(f"unreadable image (corrupt PNG: its {damaged} chunk fails its CRC check)", path=path)
     img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise InputDataError("unreadable image (not a PNG/JPEG/BMP/TIFF file, or corrupt)", path=path)
