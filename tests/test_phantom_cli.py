@@ -58,3 +58,26 @@ def test_out_dir_that_is_a_file(tmp_path, capsys):
 def test_bad_pairs_value(tmp_path, capsys):
     rc = main(["phantom", str(tmp_path / "p"), "--pairs", "-1"])
     assert rc == 1 and "--pairs" in capsys.readouterr().err
+
+
+def test_a_failed_write_is_one_line_without_pydicom_traceback_and_leaves_nothing(tmp_path):
+    # before (ulimit -f): "cannot write the phantom (With tag (3006,0039) got exception: [Errno 27]
+    # File too large Traceback (most recent call last): File …)", and an empty OUT folder was left
+    import resource
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo / "src"), os.environ.get("PYTHONPATH", "")])}
+    out = tmp_path / "p"
+    p = subprocess.run([sys.executable, "-m", "ralpmr", "phantom", str(out), "--seed", "2"], capture_output=True,
+                       text=True, env=env, timeout=300, preexec_fn=limit)
+    assert p.returncode == 1
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert f"{out}: cannot write the phantom (File too large); nothing was saved" in lines[0]
+    assert not out.exists()

@@ -24,6 +24,7 @@ instruments, a fat pad, the deformed gland and haze, and the truth adds::
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -316,6 +317,16 @@ def _nonempty(p: Path) -> bool:
     return p.exists() and (not p.is_dir() or any(p.iterdir()))
 
 
+def _os_reason(exc: BaseException) -> str:
+    """The operating system's reason for a failed write (pydicom re-raises it with its own traceback as text)."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.strerror:
+            return seen.strerror
+        seen = seen.__cause__ or seen.__context__
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
 def make_phantom(
     out_dir: str | os.PathLike,
     seed: int = 0,
@@ -364,6 +375,7 @@ def make_phantom(
     for part in ("case", "truth"):
         if _nonempty(out / part) and not force:
             raise RalpmrError(f"{part}/ already exists and is not empty (use --force to replace it)", path=out)
+    made_out = not out.exists()
     try:
         out.mkdir(exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=".phantom.partial-", dir=out))
@@ -373,7 +385,11 @@ def make_phantom(
         try:
             doc = _build(stage, int(seed), calibration_pairs, scene, float(image_scale))
         except OSError as exc:  # disk full, permissions changed under us, ...
-            raise RalpmrError(f"cannot write the phantom ({exc.strerror or exc})", path=out) from None
+            shutil.rmtree(stage, ignore_errors=True)
+            if made_out:
+                with contextlib.suppress(OSError):
+                    out.rmdir()  # nothing is left that looks like a phantom
+            raise RalpmrError(f"cannot write the phantom ({_os_reason(exc)}); nothing was saved", path=out) from None
         for part in ("case", "truth"):
             final = out / part
             if final.exists():
