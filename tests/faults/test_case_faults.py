@@ -165,3 +165,16 @@ def test_case_captures_is_a_file(capture_id, fault_case):
                      fault_case / "intraop" / "right.png", *capture_id),
                  names=fault_case / "captures", says=r"is a file, not a folder\); nothing was saved", before=before,
                  root=fault_case)
+
+
+@pytest.mark.parametrize("action", [["--translate-mm", "1", "0", "0"], ["--revert", "0"]])
+def test_case_capture_registration_with_a_history_that_is_not_a_list(action, fault_case):
+    # valid JSON, wrong shape: before, a nudge wrote on (exit 0) and an undo was an AttributeError traceback
+    reg = fault_case / "captures" / "auto" / "registration.json"
+    target = reg.resolve()
+    doc = json.loads(target.read_text())
+    target.unlink()
+    target.write_text(json.dumps({**doc, "history": "x"}))
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", *action), names=reg, says="history must be a list of entries",
+                 before=before, root=fault_case)

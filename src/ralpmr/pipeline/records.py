@@ -190,8 +190,12 @@ class Registration:
 
     @classmethod
     def from_json(cls, doc: dict) -> Registration:
-        """From a ``registration.json`` document (ValueError for a malformed transform)."""
+        """From a ``registration.json`` document (ValueError for a malformed transform or history)."""
         T = doc.get("T_mri_to_camera")
+        history = doc.get("history")
+        if history is not None and not (isinstance(history, list) and all(isinstance(h, dict) for h in history)):
+            # a nudge would append to it and an undo index it: a traceback, or a history that lies
+            raise ValueError(f"history must be a list of entries (JSON objects), got {type(history).__name__}")
         return cls(
             status=str(doc.get("status", "failed")),
             reason=str(doc.get("reason") or ""),
