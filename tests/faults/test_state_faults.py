@@ -9,6 +9,7 @@ damaged copy and works.
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 
@@ -70,7 +71,12 @@ def test_capture_ignores_a_damaged_preop_cache(name, how, fault_case):
 
 
 def test_capture_names_a_garbled_preop_model(fault_case):
-    # before: an IndexError traceback from the scene (the garbled faces index vertices that do not exist)
+    # before: an IndexError traceback from the scene (the garbled faces index vertices that do not exist);
+    # a pre-op of an earlier version (no files_sha256 to check against) relies on the PLY reader's check
+    meta_path = fault_case / "preop" / "preop.json"
+    meta = json.loads(meta_path.read_text())
+    meta.pop("files_sha256", None)
+    meta_path.write_text(json.dumps(meta))
     model = fault_case / "preop" / "models" / "prostate.ply"
     damage(model, "garbled")
     before = snapshot(fault_case)
