@@ -122,3 +122,13 @@ def test_nudge_of_a_capture_whose_current_revision_is_gone(fault_case):
     assert_fault(cli("nudge", fault_case, "auto", *NUDGE), names=folder,
                  says=r"current revision revisions/0007 is missing \(revisions on disk: 0000\)", before=before,
                  root=fault_case)
+
+
+def test_nudge_refuses_a_garbled_points_file(fault_case):
+    # a garbled points.ply still parses, as other points: before, the nudge re-scored on them (exit 0)
+    # and wrote their residuals and inlier fraction into the new revision
+    points = fault_case / "captures" / "auto" / "points.ply"
+    damage(points, "garbled")
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", *NUDGE), names=points, says="not the points the capture reconstructed",
+                 before=before, root=fault_case)

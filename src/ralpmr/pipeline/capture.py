@@ -6,6 +6,7 @@ their own seconds do not add up to ``timings_s["total"]`` (what overlaps what: `
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import time
 from concurrent.futures import Executor, ThreadPoolExecutor
@@ -351,7 +352,10 @@ def run_capture(
             reg, masks, masked = register_stage(inputs, rec, registration_path, registration_options, masks)
             lap("register")
             # written after the registration: beside it, the writes' kernel and cache time slowed it
-            new.write_soon(capture_files(rec, inputs.left_path, inputs.right_path, calib, inputs.pair_bytes))
+            files = capture_files(rec, inputs.left_path, inputs.right_path, calib, inputs.pair_bytes)
+            new.write_soon(files)
+            # what a nudge re-scores on: a garbled points.ply still parses, as other points
+            reg = reg.updated(points_sha256=hashlib.sha256(files["points.ply"]).hexdigest())
             rec, reg, revision = _draw(pool, new, inputs, _with_history(reg, source), masks, masked, timings, before_f)
             for stage in ("scene", "overlay"):  # they ran side by side
                 steps.next(stage)

@@ -102,7 +102,7 @@ def _new_revision(
         overlay_f = pool.submit(
             lambda: encode_png(overlay_image(left_f.result(), preop, T_new, calib, "ok", "", tinted))
         )
-        summary, residuals = score_registration(preop, T_new, record.points())
+        summary, residuals = score_registration(preop, T_new, record.points(reg.get("points_sha256")))
         hist_f = pool.submit(histogram_png, record.capture_id, residuals)
         reg = _nudged(reg, T_new, entry, reason, summary, case)
         saved, masked_points = record.saved_surface()

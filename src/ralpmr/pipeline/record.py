@@ -243,10 +243,22 @@ class CaptureRecord:
             raise CaseError("capture folder has no left image", path=self.folder)
         return left
 
-    def points(self) -> np.ndarray:
+    def points(self, sha256: str | None = None) -> np.ndarray:
+        """The capture's stereo points (camera mm), checked first against *sha256* (``points_sha256``) when given.
+
+        InputDataError naming ``points.ply`` when it differs: a garbled PLY still parses, as other points.
+        """
+        from ..io.digest import file_sha256
         from ..io.ply import read_ply
 
-        return np.asarray(read_ply(self.folder / "points.ply")["vertices"], dtype=float)
+        p = self.folder / "points.ply"
+        if sha256 and p.is_file() and file_sha256(p) != sha256:
+            raise InputDataError(
+                "not the points the capture reconstructed (its SHA-256 differs from registration.json's "
+                "points_sha256): damaged or changed since; nothing was changed",
+                path=p,
+            )
+        return np.asarray(read_ply(p)["vertices"], dtype=float)
 
     def saved_surface(self) -> tuple[tuple | None, np.ndarray | None]:
         """``((vertices, faces, uv) or None, masked points or None)`` of ``surface.npz`` (camera mm)."""
