@@ -361,21 +361,13 @@ def observer_started(flow_run_id):
 def remove_partials(captures_dir: Path) -> list[Path]:
     """Remove the hidden ``.<id>.partial-*`` folders a killed capture left in *captures_dir*.
 
-    Called for the cases of crashed runs before this service runs anything, so no capture of
-    this server is writing there; the folders are never complete captures (see
-    :func:`ralpmr.io.atomic.atomic_directory`), only the dead run's leftovers.
+    Called for the cases of crashed runs before this service runs anything.  The folders are
+    never complete captures (see :func:`ralpmr.io.atomic.atomic_directory`); one whose writer
+    is still alive (a ``ralpmr capture`` from the console, running now) is kept.
     """
-    import shutil
+    from ralpmr.io.atomic import remove_abandoned_partials
 
-    from ralpmr.io.atomic import is_partial
-
-    removed = []
-    if captures_dir.is_dir():
-        for p in captures_dir.iterdir():
-            if p.is_dir() and p.name.startswith(".") and is_partial(p):
-                shutil.rmtree(p, ignore_errors=True)
-                removed.append(p)
-    return removed
+    return remove_abandoned_partials(captures_dir)
 
 
 def served_capture(captures_dir: Path, flow_run_id: str) -> Path | None:

@@ -1,5 +1,6 @@
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,3 +85,30 @@ def test_a_file_in_the_way_of_the_folder_is_named(tmp_path):
     # not FileExistsError, which a new capture reads as its id being taken
     with pytest.raises(NotADirectoryError, match="is a file, not a folder"), atomic_directory(tmp_path / "f" / "out"):
         pass
+
+
+def test_remove_abandoned_partials_keeps_a_live_writers_folder(tmp_path):
+    # a killed writer's hidden folder is removed; one being written now (its writer holds a flock
+    # on it) is kept: before, `ralpmr serve` removed every partial at its start, a running
+    # `ralpmr capture`'s too
+    import subprocess
+    import sys
+
+    from ralpmr.io.atomic import remove_abandoned_partials
+
+    dead = tmp_path / ".dead.partial-abc"
+    dead.mkdir()
+    (dead / "scene.glb").write_bytes(b"x")
+    script = (
+        "import sys, time\nfrom ralpmr.io.atomic import atomic_directory\n"
+        "with atomic_directory(sys.argv[1]) as tmp:\n    print(tmp, flush=True)\n    time.sleep(30)\n"
+    )
+    live = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "live")], stdout=subprocess.PIPE, text=True)
+    try:
+        live_tmp = live.stdout.readline().strip()
+        assert remove_abandoned_partials(tmp_path) == [dead]
+        assert not dead.exists() and os.path.isdir(live_tmp)
+    finally:
+        live.kill()
+        live.wait()
+    assert remove_abandoned_partials(tmp_path) == [Path(live_tmp)]  # its writer died: now it goes

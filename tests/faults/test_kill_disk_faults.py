@@ -274,3 +274,14 @@ def test_read_only_output_of_register_names_the_file(read_only_case):
                             case / "r.json"), names=case / "r.json", says="Read-only file system", before=before,
                         root=case)
     assert ".tmp" not in line
+
+
+def test_the_next_capture_removes_what_a_killed_capture_left(fault_case):
+    # before: the killed capture's hidden captures/.killed.partial-* (MBs) stayed until `ralpmr serve` started
+    pair = ("--left", fault_case / "intraop" / "left.png", "--right", fault_case / "intraop" / "right.png")
+    r = cli_killed_at("os.rename", 1, "capture", fault_case, *pair, "--id", "killed")
+    assert r.rc == -9
+    assert [p.name for p in (fault_case / "captures").iterdir() if ".partial-" in p.name]
+    again = cli("capture", fault_case, *pair, "--id", "next")
+    assert again.rc == 0, again.err
+    assert sorted(p.name for p in (fault_case / "captures").iterdir()) == ["auto", "next"]

@@ -163,6 +163,7 @@ def atomic_directory(final: str | os.PathLike, *, replace: bool = False) -> Iter
     except OSError as exc:  # name the folder, not the temporary that was never made
         raise OSError(exc.errno, exc.strerror or str(exc), str(final)) from None
     os.chmod(tmp, 0o777 & ~_umask())
+    held = _hold(tmp)  # while this process lives, remove_abandoned_partials leaves the folder alone
     try:
         yield tmp
         _fsync_dir(tmp)
@@ -186,6 +187,51 @@ def atomic_directory(final: str | os.PathLike, *, replace: bool = False) -> Iter
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if held is not None:
+            os.close(held)
+
+
+def _hold(folder: Path) -> int | None:
+    """An open descriptor of *folder* holding an exclusive ``flock`` (released when the process dies); None if not."""
+    import fcntl
+
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def remove_abandoned_partials(folder: str | os.PathLike) -> list[Path]:
+    """Remove the hidden ``.<name>.partial-*`` folders in *folder* whose writer is dead; the removed ones.
+
+    A live :func:`atomic_directory` holds a ``flock`` on its folder, so a folder that can be locked
+    was left by a killed process (it is never a complete output) and one that cannot is being
+    written now and is kept.
+    """
+    removed: list[Path] = []
+    try:
+        entries = [p for p in Path(folder).iterdir() if p.name.startswith(".") and is_partial(p)]
+    except OSError:
+        return removed
+    for p in entries:
+        if p.is_symlink() or not p.is_dir():
+            continue
+        fd = _hold(p)
+        if fd is None:  # its writer is alive (or it is not ours to open)
+            continue
+        try:
+            shutil.rmtree(p, ignore_errors=True)
+        finally:
+            os.close(fd)
+        removed.append(p)
+    return removed
 
 
 def is_partial(path: str | os.PathLike) -> bool:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..case import Case
 from ..errors import CaseError
-from ..io.atomic import atomic_directory, to_json
+from ..io.atomic import atomic_directory, remove_abandoned_partials, to_json
 from .record import first_revision, write_files, write_new_capture, writing
 from .records import Reconstruction, Registration
 from .report import report_markdown, served_timings
@@ -121,6 +121,7 @@ class NewCapture:
         return CaseError(f"capture {self.capture_id} already exists (captures are never overwritten)", path=self.final)
 
     def __enter__(self) -> NewCapture:
+        remove_abandoned_partials(self.final.parent)  # what a killed capture left (never one running now)
         self._stack.enter_context(writing(self.final))
         try:
             return self._make_folder()
