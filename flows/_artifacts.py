@@ -88,6 +88,11 @@ def viewer_url(case: str | Path, capture_id: str | None = None) -> str:
     return f"{_viewer_base()}/{_case_path(case, capture_id)}"
 
 
+def live_url(case: str | Path) -> str:
+    """The viewer page that shows a case's newest capture and opens each new one as it is written."""
+    return f"{_viewer_base()}/{_case_path(case, None)}/live"
+
+
 def scene_url(case: str | Path, capture_id: str | None = None) -> str:
     """Where the viewer serves a case's planning ``scene.glb`` (or one capture's), for a download link.
 

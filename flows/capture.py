@@ -15,7 +15,7 @@ from prefect.artifacts import (
 )
 from pydantic import Field
 
-from ._artifacts import artifact_key, image_markdown, photo_markdown, scene_url, viewer_url
+from ._artifacts import artifact_key, image_markdown, live_url, photo_markdown, scene_url, viewer_url
 from ._input_errors import retry_unless_bad_input
 
 
@@ -188,6 +188,7 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
     page = viewer_url(case, result["capture_id"])
     md += (
         f"\n**[Open in the viewer]({page})** (3D, endoscope view, MR planes, alignment, VR) · "
+        f"[live]({live_url(case)}) (each new capture as it is written) · "
         f"Scene: [scene.glb]({scene_url(case, result['capture_id'])}) · folder `{folder}`\n"
     )
     create_markdown_artifact(

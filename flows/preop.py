@@ -11,7 +11,7 @@ from prefect.artifacts import create_link_artifact, create_markdown_artifact, cr
 from ralpmr import __version__
 from ralpmr.orchestration import yield_cpu_to_captures
 
-from ._artifacts import artifact_key, markdown_table, scene_url, viewer_url
+from ._artifacts import artifact_key, live_url, markdown_table, scene_url, viewer_url
 
 
 @task(retries=2, retry_delay_seconds=2)
@@ -78,6 +78,7 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
     md += [
         "",
         f"**[Open in the viewer]({viewer_url(case_path)})** (3D, MR planes, nerve-sparing distances, VR) · "
+        f"**[Live]({live_url(case_path)})** (the newest capture, each new one as it is written) · "
         f"Planning scene: [{scene.name}]({scene_url(case_path)}) · file `{scene.resolve()}`",
     ]
     key = artifact_key("preop", case_path.name)

@@ -79,7 +79,7 @@ def viewer_sidecar(api_url: str, cases_dir: Path):
     except (RalpmrError, OSError) as exc:
         print(f"ralpmr serve: viewer not started: {exc}", flush=True)
         return lambda: None
-    print(f"ralpmr serve: viewer at {url}/", flush=True)
+    print(f"ralpmr serve: viewer at {url}/ (each case's captures live: {url}/cases/CASE/live)", flush=True)
     return stop
 
 

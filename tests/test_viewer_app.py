@@ -320,13 +320,14 @@ def test_view_on_the_network_needs_tls_and_the_printed_token(cases, tmp_path):
 def test_artifact_links_open_the_case_and_capture_pages(local, cases, monkeypatch):
     from urllib.parse import urlparse
 
-    from ralpmr_flows._artifacts import viewer_url
+    from ralpmr_flows._artifacts import live_url, viewer_url
 
     monkeypatch.setenv("RALPMR_VIEWER_URL", "http://127.0.0.1:4280/")
     assert viewer_url(cases / "demo") == "http://127.0.0.1:4280/cases/demo"
     assert viewer_url(str(cases / "demo"), "first") == "http://127.0.0.1:4280/cases/demo/captures/first"
-    for url in (viewer_url(cases / "demo"), viewer_url(cases / "demo", "first")):
-        assert local.get(urlparse(url).path).status_code == 200
+    assert live_url(cases / "demo") == "http://127.0.0.1:4280/cases/demo/live"
+    for url in (viewer_url(cases / "demo"), viewer_url(cases / "demo", "first"), live_url(cases / "demo")):
+        assert local.get(urlparse(url).path).status_code == 200  # the live page: after its redirect
 
 
 def test_artifact_scene_links_download_the_scenes_over_http(local, cases, monkeypatch):

@@ -109,7 +109,7 @@ def _registration(cases):
 def test_index_lists_every_case_and_capture_as_links(browser, server):
     p = Page(browser, server + "/")
     hrefs = p.js("[...document.querySelectorAll('#case-list a')].map(a => a.getAttribute('href'))")
-    assert hrefs == ["/cases/demo", CAPTURE]
+    assert hrefs == ["/cases/demo", "/cases/demo/live", CAPTURE]  # the case, its live page, its capture
     assert p.errors() == []
     p.close()
 

@@ -22,7 +22,8 @@ def add_parser(sub, parent):
         ),
         epilog=(
             "pages: / (every case and capture), /cases/CASE (planning scene, MR planes, distances), "
-            "/cases/CASE/captures/CAPTURE (endoscope view, alignment; add ?view=overview to open orbiting); "
+            "/cases/CASE/captures/CAPTURE (endoscope view, alignment; add ?view=overview to open orbiting), "
+            "/cases/CASE/live (the newest capture, and each new one as it is written: the console's page); "
             "?xr=emulate on a page emulates a headset (iwer) to try the VR controls without one. "
             "Keys: W move, E rotate, Esc view only, F or Home frame all. See docs/viewer.md. "
             "example: ralpmr demo && ralpmr view --cases cases"
@@ -102,7 +103,9 @@ def run(args) -> int:
     server = uvicorn.Server(config)
     import threading
 
-    from ..viewer.app import warm_up
+    from ..viewer.app import end_waits_on_shutdown, warm_up
+
+    end_waits_on_shutdown(server, app)
 
     # The first save would otherwise pay for importing the capture pipeline (seconds).
     threading.Thread(target=warm_up, name="viewer-warm-up", daemon=True).start()

@@ -5,11 +5,15 @@ Pages (all the same single page, which reads its address)::
     /                                  index: every case and capture as links
     /cases/<case>                      the case's planning scene, MR planes, measurements
     /cases/<case>/captures/<capture>   the capture's scene, endoscope view, alignment
+    /cases/<case>/live                 redirects to the newest capture, following new ones (``?follow=1``)
 
 API::
 
     GET  /api/cases                                    [{id, display_name, has_preop, captures, capture_status}]
     GET  /api/cases/<case>                             {id, display_name, preop (preop.json), captures}
+    GET  /api/cases/<case>/latest?after=<capture>&wait=<s>  {id, status, time_utc} of the newest capture
+                                                       (null id: none yet); with *after* its id, waits up
+                                                       to *wait* s (≤ 20) for a new one
     GET  /api/cases/<case>/preop/<file>                scene.glb, mri/volume.u8
     GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}
     GET  /api/cases/<case>/captures/<capture>/<file>   scene.glb, overlay.png, scene_auto.glb, overlay_auto.png
@@ -24,6 +28,7 @@ entry the page corrected from) that is no longer the current one answers 409.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import threading
@@ -36,7 +41,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.middleware.gzip import DEFAULT_EXCLUDED_CONTENT_TYPES, GZipMiddleware
 from starlette.requests import Request
-from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
@@ -50,6 +55,7 @@ log = get_logger(__name__)
 
 __all__ = [
     "create_app",
+    "end_waits_on_shutdown",
     "mount_viewer",
     "start_viewer_thread",
     "warm_up",
@@ -62,6 +68,11 @@ _HERE = Path(__file__).resolve().parent
 #: Largest request body accepted (an alignment is a few hundred bytes).
 MAX_BODY_BYTES = 16_384
 _NO_STORE = {"Cache-Control": "no-store"}
+#: Longest a ``latest`` request waits for a new capture (under the server's 3 s graceful shutdown
+#: it would hold a stopping server: a stop cuts it and the page asks again).
+MAX_LATEST_WAIT_S = 20.0
+#: How often a waiting ``latest`` request looks at the case's ``captures/`` (one stat).
+LATEST_POLL_S = 0.1
 #: Sent as they are: a PNG does not shrink (2.2 MB overlay: 0.1 % for 0.2 s of the server's loop) and a
 #: scene little (4.3 MB: 14 % for 0.47 s), so gzip would only delay the overlay after every save.
 _NOT_GZIPPED = (*DEFAULT_EXCLUDED_CONTENT_TYPES, "image/png", "model/gltf-binary")
@@ -97,6 +108,7 @@ class _Handlers:
     """The page and the API over one cases folder (one instance per app)."""
 
     def __init__(self, cases_dir: Path):
+        self.stopping = threading.Event()  # set as the server stops: waiting requests answer at once
         self.cases_dir = cases_dir
         self.index_html = (static_dir() / "index.html").read_text()
         self._locks: dict[tuple[str, str], threading.Lock] = {}
@@ -133,6 +145,50 @@ class _Handlers:
             return self._json(case_index.capture_summary(self.cases_dir, p["case"], p["capture"]))
         except case_index.NotFound:
             return self._not_found("unknown capture")
+
+    async def latest(self, request: Request) -> Response:
+        """The newest capture; with ``after`` naming it, wait (up to ``wait`` s) for a newer one.
+
+        A capture appears whole (its folder is renamed into ``captures/``), which changes that
+        folder's mtime: the wait stats it every 0.1 s and lists it only when it changed.
+        """
+        try:
+            case = case_index.case_dir(self.cases_dir, request.path_params["case"])
+        except case_index.NotFound:
+            return self._not_found("unknown case")
+        try:
+            wait = min(max(float(request.query_params.get("wait", 0)), 0.0), MAX_LATEST_WAIT_S)
+        except ValueError:
+            return self._json({"error": "wait must be a number of seconds"}, 400)
+        after = request.query_params.get("after") or None
+        known = case_index.capture_ids(case)
+        newest = case_index.newest_capture(case, known)
+        if not wait or (newest is not None and newest["id"] != after):
+            return self._json(newest or {"id": None})
+        stamp, deadline = _mtime_ns(case / "captures"), time.monotonic() + wait
+        while time.monotonic() < deadline and not self.stopping.is_set():
+            await asyncio.sleep(LATEST_POLL_S)
+            now = _mtime_ns(case / "captures")
+            if now == stamp:
+                continue
+            stamp = now
+            new = case_index.capture_ids(case) - known
+            if new and (found := case_index.newest_capture(case, new)) is not None:
+                return self._json(found)
+        return self._json(newest or {"id": None})
+
+    def live(self, request: Request) -> Response:
+        """``/cases/<case>/live``: the newest capture's page, or the case's while it has none, following."""
+        base = request.scope.get("root_path", "").rstrip("/")
+        case_id = request.path_params["case"]
+        if not case_index.valid_id(case_id):
+            return self.page(request)  # the page says the case is unknown
+        try:
+            newest = case_index.newest_capture(case_index.case_dir(self.cases_dir, case_id))
+        except case_index.NotFound:
+            newest = None
+        target = f"{base}/cases/{case_id}" + (f"/captures/{newest['id']}" if newest else "")
+        return RedirectResponse(f"{target}?follow=1", status_code=307, headers=_NO_STORE)
 
     def preop_file(self, request: Request) -> Response:
         p = request.path_params
@@ -193,6 +249,13 @@ class _Handlers:
         return self._json({"registration": reg}, headers={"Server-Timing": f"capture;dur={1000 * seconds:.1f}"})
 
 
+def _mtime_ns(folder: Path) -> int | None:
+    try:
+        return folder.stat().st_mtime_ns
+    except OSError:
+        return None
+
+
 def _apply_alignment(case_path: Path, capture_id: str, args: dict) -> dict:
     return save_alignment(case_path, capture_id, args["T_correction"], args["user"], args["base_entry"])
 
@@ -216,9 +279,11 @@ def _routes(h: _Handlers, vendor: Path) -> list:
     return [
         Route("/", h.page),
         Route("/cases/{case}", h.page),
+        Route("/cases/{case}/live", h.live),
         Route("/cases/{case}/captures/{capture}", h.page),
         Route("/api/cases", h.cases),
         Route("/api/cases/{case}", h.case),
+        Route("/api/cases/{case}/latest", h.latest),
         Route("/api/cases/{case}/preop/{name:path}", h.preop_file),
         Route("/api/cases/{case}/captures/{capture}", h.capture),
         Route("/api/cases/{case}/captures/{capture}/alignment", h.alignment, methods=["POST"]),
@@ -256,9 +321,26 @@ def create_app(cases_dir, *, token: str | None = None, secure_cookie: bool = Tru
     middleware = [Middleware(TokenGate, token=token, secure_cookie=secure_cookie)]
     if gzip:
         middleware.append(Middleware(GZipMiddleware, minimum_size=1024, exclude_content_types=_NOT_GZIPPED))
-    app = Starlette(routes=_routes(_Handlers(cases_dir), vendor), middleware=middleware)
+    handlers = _Handlers(cases_dir)
+    app = Starlette(routes=_routes(handlers, vendor), middleware=middleware)
     app.state.cases_dir = cases_dir
+    app.state.stopping = handlers.stopping
     return app
+
+
+def end_waits_on_shutdown(server, app: Starlette) -> None:
+    """Make the uvicorn *server* of *app* answer the requests waiting for a capture as it stops.
+
+    Otherwise a page's ``latest`` request (up to 20 s) holds the stop for uvicorn's graceful
+    timeout and is then cancelled with a traceback in the log.
+    """
+    shutdown = server.shutdown
+
+    async def shutdown_after_waits(*args, **kwargs):
+        app.state.stopping.set()
+        await shutdown(*args, **kwargs)
+
+    server.shutdown = shutdown_after_waits
 
 
 def warm_up() -> None:
@@ -303,6 +385,7 @@ def start_viewer_thread(cases_dir, *, host: str = "127.0.0.1", port: int | None 
     sock.listen(128)
     url = f"http://{host}:{sock.getsockname()[1]}"
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", timeout_graceful_shutdown=3))
+    end_waits_on_shutdown(server, app)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="ralpmr-viewer", daemon=True)
     thread.start()
     threading.Thread(target=warm_up, name="viewer-warm-up", daemon=True).start()

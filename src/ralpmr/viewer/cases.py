@@ -20,6 +20,8 @@ __all__ = [
     "list_cases",
     "case_summary",
     "capture_summary",
+    "capture_ids",
+    "newest_capture",
     "preop_file",
     "capture_file",
     "CAPTURE_FILES",
@@ -98,6 +100,34 @@ def _capture_ids(d: Path) -> list[str]:
     return sorted(
         (c.name for c in caps.iterdir() if valid_id(c.name) and (c / "registration.json").is_file()), reverse=True
     )
+
+
+def capture_ids(case: Path) -> set[str]:
+    """The complete captures of the case folder *case* (an unreadable ``captures/``: none)."""
+    try:
+        return set(_capture_ids(case))
+    except OSError:
+        return set()
+
+
+def newest_capture(case: Path, among: set[str] | None = None) -> dict | None:
+    """The newest complete capture of the case folder *case*, or of those in *among*: ``{id, status,
+    time_utc}``, or None if there is none.
+
+    Newest is the latest automatic registration (history entry 0's ``time_utc``, whole seconds), then
+    the largest id: captures named by the pipeline are timestamps, so ties fall the right way.
+    """
+    best, best_key = None, None
+    for cid in _capture_ids(case) if among is None else among:
+        reg = _read_json(case / "captures" / cid / "registration.json")
+        if reg is None:
+            continue
+        history = reg.get("history") or [{}]
+        when = str(history[0].get("time_utc") or "")
+        if best_key is None or (when, cid) > best_key:
+            best_key = (when, cid)
+            best = {"id": cid, "status": reg.get("status"), "time_utc": when or None}
+    return best
 
 
 def _status(d: Path, capture_id: str) -> str | None:

@@ -219,4 +219,15 @@ function showNotAligned(reg) {
   note.hidden = false;
 }
 
-export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo, showNotAligned };
+/** Undo :func:`showNotAligned`: a live page that showed a failed capture opens an ok one in place. */
+function showAligned() {
+  V.aligned = true;
+  $('banner').hidden = true;
+  $('align-note').hidden = true;
+  for (const id of ['lock', 'btn-move', 'btn-rotate', 'mri-show']) $(id).disabled = false;
+  for (const cb of document.querySelectorAll('#measurements input')) { cb.disabled = false; cb.checked = true; }
+  for (const m of V.measurements) m.group.visible = true;
+  setLocked(false);
+}
+
+export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showAligned, showGizmo, showHistory, showInfo, showNotAligned };

@@ -63,7 +63,11 @@ function matrixFromRows(r) {
 }
 
 
-/** Late-bound calls into later modules (no import cycle): xr.js sets `hud`, the headset message. */
-const hooks = { hud: (_text) => {} };
+/**
+ * Late-bound calls into later modules (no import cycle): xr.js sets `hud`, the headset message;
+ * viewer.js sets `openCapture(id)`, which opens a capture of this case in place (a promise, or null
+ * where the page cannot: the case page, a page still loading).
+ */
+const hooks = { hud: (_text) => {}, openCapture: (_id) => null };
 
 export { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, hooks, matrixFromRows, params, route, rowsOf, setStatus };

@@ -14,8 +14,16 @@ const _box = new THREE.Box3();
 // ------------------------------------------------------------------------------------------ scene
 
 async function loadScene(url) {
-  const loader = new GLTFLoader();
-  const gltf = await loader.loadAsync(url);
+  installScene(await fetchScene(url));
+}
+
+/** Fetch and parse a scene.glb (nothing on screen changes yet). */
+function fetchScene(url) {
+  return new GLTFLoader().loadAsync(url);
+}
+
+/** Put a parsed scene on screen as the page's scene: its `preop` under a new alignment pivot, its structure list. */
+function installScene(gltf) {
   V.gltf = gltf;
   V.world.add(gltf.scene);
   V.preop = gltf.scene.getObjectByName('preop');
@@ -104,6 +112,26 @@ function buildStructureList(root) {
   }
 }
 
+/**
+ * Replace the scene on screen by *gltf* (a live page's new capture of the same case): what belongs to
+ * the case, not the capture — the distances and the MR planes, in patient LPS under `preop` — moves to
+ * the new `preop` as it is; the old scene's GPU buffers and textures are freed.
+ */
+function replaceScene(gltf) {
+  const old = V.gltf.scene;
+  const caseOwned = [...V.measurements.map((m) => m.group), ...(V.mri ? Object.values(V.mri.planes).map((p) => p.mesh) : [])];
+  old.removeFromParent();
+  installScene(gltf);
+  for (const o of caseOwned) V.preop.add(o);
+  old.traverse((o) => {
+    if (o.geometry) o.geometry.dispose();
+    for (const m of o.material ? [].concat(o.material) : []) {
+      for (const t of Object.values(m)) if (t && t.isTexture) t.dispose();
+      m.dispose();
+    }
+  });
+}
+
 function setOpacity(o, a) {
   const m = o.material;
   if (!m) return;
@@ -113,4 +141,4 @@ function setOpacity(o, a) {
   m.depthWrite = !t;
 }
 
-export { correction, currentTransform, loadScene, setOpacity, setPivotMatrix };
+export { correction, currentTransform, fetchScene, loadScene, replaceScene, setOpacity, setPivotMatrix };

@@ -3,11 +3,14 @@
 // This module opens the page for the route and runs the render loop; the pieces are ES modules
 // beside it (core, view, scene, mri, measure, alignment, xr, labels), served as they are.
 // The render loop allocates nothing: every vector and matrix it uses is made once, at load.
-import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo, showNotAligned } from './alignment.js';
-import { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, params, route, setStatus } from './core.js';
+import {
+  initGizmo, markDirty, revertTo, saveAlignment, setLocked, showAligned, showGizmo, showHistory, showInfo, showNotAligned,
+} from './alignment.js';
+import { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, hooks, params, route, setStatus } from './core.js';
 import { onCanvasClick, ruler, rulerAdd, rulerClear, showMeasurements } from './measure.js';
 import { activatePlane, loadMri, setSlice } from './mri.js';
-import { correction, currentTransform, loadScene, setOpacity } from './scene.js';
+import { startFollowing } from './follow.js';
+import { correction, currentTransform, fetchScene, loadScene, replaceScene, setOpacity } from './scene.js';
 import { enterEndoscopeView, frameAll, initRenderer, leaveEndoscopeView } from './view.js';
 import { initVRButton, initXR, xrFrame, xrState } from './xr.js';
 
@@ -23,6 +26,7 @@ async function showIndex() {
       (status[k] ? ` <span class="status-${esc(status[k])}">${esc(status[k])}</span>` : '') + '</li>').join('');
     li.innerHTML = `<a class="case-link" href="${caseUrl(c.id)}"><b>${esc(c.display_name)}</b></a>` +
       ` <span class="hint">${esc(c.id)} · ${c.has_preop ? 'pre-op models' : 'no pre-op yet'} · ${c.captures.length} capture(s)</span>` +
+      ` · <a class="live-link" href="${caseUrl(c.id)}/live" title="The newest capture, and each new one as it is written">live</a>` +
       (caps ? `<ul>${caps}</ul>` : '');
     ul.appendChild(li);
   }
@@ -59,24 +63,47 @@ function crumbs(parts) {
   $('crumbs').innerHTML = parts.map(([t, href]) => (href ? `<a href="${href}">${esc(t)}</a>` : esc(t))).join(' / ');
 }
 
+function captureApi(caseId, captureId) {
+  return `${BASE}/api/cases/${encodeURIComponent(caseId)}/captures/${encodeURIComponent(captureId)}`;
+}
+
+/** A capture's title, panel and overlay (at open, and for each capture a live page opens in place). */
+function showCaptureInfo(c, captureId, cap) {
+  crumbs([[c.display_name, caseUrl(route.caseId)], [captureId, null]]);
+  document.title = `${captureId} · ${c.display_name} · ralpmr`;
+  V.registration = cap.registration;
+  showInfo(cap.registration);
+  const img = $('overlay-img');
+  img.dataset.src = `${captureApi(route.caseId, captureId)}/overlay.png`;
+  img.src = img.dataset.src;
+  img.hidden = false;
+  img.alt = 'overlay.png of this capture';
+}
+
+/** The alignment section for the capture's registration: only an `ok` one places the models (a failed one's pose is unreliable or absent). */
+function showAlignmentState() {
+  $('sec-align').hidden = false;
+  if (V.registration.status !== 'ok') showNotAligned(V.registration);
+  else {
+    if (!V.aligned) showAligned();
+    V.aligned = true;
+    if (V.gizmo) showGizmo();
+    else if (!WITHOUT.has('gizmo')) initGizmo();
+  }
+  showHistory(V.registration);
+}
+
 async function showCase(caseId, captureId) {
   $('app').hidden = false;
   initRenderer();
   const c = await api.json(`/api/cases/${encodeURIComponent(caseId)}`);
+  V.caseSummary = c;
   const preop = c.preop;
   let sceneUrl;
   if (captureId) {
-    crumbs([[c.display_name, caseUrl(caseId)], [captureId, null]]);
-    document.title = `${captureId} · ${c.display_name} · ralpmr`;
     const cap = await api.json(`/api/cases/${encodeURIComponent(caseId)}/captures/${encodeURIComponent(captureId)}`);
-    V.registration = cap.registration;
-    sceneUrl = `${BASE}/api/cases/${encodeURIComponent(caseId)}/captures/${encodeURIComponent(captureId)}/scene.glb`;
-    showInfo(cap.registration);
-    const img = $('overlay-img');
-    img.dataset.src = `${BASE}/api/cases/${encodeURIComponent(caseId)}/captures/${encodeURIComponent(captureId)}/overlay.png`;
-    img.src = img.dataset.src;
-    img.hidden = false;
-    img.alt = 'overlay.png of this capture';
+    showCaptureInfo(c, captureId, cap);
+    sceneUrl = `${captureApi(caseId, captureId)}/scene.glb`;
   } else {
     crumbs([[c.display_name, null]]);
     document.title = `${c.display_name} · ralpmr`;
@@ -97,14 +124,7 @@ async function showCase(caseId, captureId) {
       if (captureId) { $('mri-show').checked = false; activatePlane('axial'); }
     }
   }
-  if (captureId) {
-    $('sec-align').hidden = false;
-    // Only an `ok` registration places the models (a failed one's pose is unreliable or absent).
-    V.aligned = V.registration.status === 'ok';
-    if (!V.aligned) showNotAligned(V.registration);
-    else if (!WITHOUT.has('gizmo')) initGizmo();
-    showHistory(V.registration);
-  }
+  if (captureId) showAlignmentState();
   initXR();
   await initVRButton();
   $('btn-endoscope').onclick = () => enterEndoscopeView();
@@ -132,6 +152,38 @@ async function showCase(caseId, captureId) {
   setStatus(captureId ? 'capture loaded' : 'case loaded');
   V.ready = true;
 }
+
+/**
+ * Open capture *captureId* of this case in place of the one shown (a live page: no reload, so a VR
+ * session, the view and the MR planes stay). The new scene is fetched and parsed before anything on
+ * screen changes; resolves once it is drawn.
+ */
+async function swapCapture(captureId) {
+  const caseId = route.caseId;
+  const t = [performance.now()];
+  const cap = await api.json(`/api/cases/${encodeURIComponent(caseId)}/captures/${encodeURIComponent(captureId)}`);
+  t.push(performance.now());
+  const gltf = await fetchScene(`${captureApi(caseId, captureId)}/scene.glb`);
+  t.push(performance.now());
+  if (V.ruler) rulerClear();
+  replaceScene(gltf);
+  V.preopParent = V.pivot.parent;
+  route.captureId = captureId;
+  history.replaceState(null, '', captureUrl(caseId, captureId) + location.search);
+  showCaptureInfo(V.caseSummary, captureId, cap);
+  V.dirty = false;
+  $('btn-save').disabled = true;
+  $('btn-discard').disabled = true;
+  showAlignmentState();
+  if (V.endoscopeMode) enterEndoscopeView();
+  V.labels.markStale();
+  t.push(performance.now());
+  await new Promise((res) => requestAnimationFrame(() => requestAnimationFrame(res)));
+  t.push(performance.now());
+  // Where an open in place goes (ms; benchmarks/live_view.py prints it).
+  V.swapMs = { registration: t[1] - t[0], scene: t[2] - t[1], install: t[3] - t[2], drawn: t[4] - t[3] };
+}
+hooks.openCapture = (id) => (route.kind === 'capture' && V.ready ? swapCapture(id) : null);
 
 /** A wheel or a drag in the endoscope view does nothing (the endoscope does not orbit): say where orbiting is. */
 function onEndoscopeGesture(ev) {
@@ -163,6 +215,7 @@ Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, f
 
 (async () => {
   try {
+    if (route.kind !== 'index' && params.get('follow')) startFollowing();
     if (route.kind === 'index') await showIndex();
     else await showCase(route.caseId, route.captureId);
   } catch (e) {
