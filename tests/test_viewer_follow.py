@@ -76,6 +76,8 @@ def test_live_opens_the_newest_capture_following_or_the_case_while_it_has_none(c
     http = client(create_app(cases), follow_redirects=False)
     r = http.get("/cases/demo/live")
     assert r.status_code == 307 and r.headers["location"] == "/cases/demo/captures/first?follow=1"
+    r = http.get("/cases/demo/live?xr=emulate&view=overview")  # the page's other settings go with it
+    assert r.headers["location"] == "/cases/demo/captures/first?xr=emulate&view=overview&follow=1"
     shutil.rmtree(cases / "demo" / "captures")
     assert http.get("/cases/demo/live").headers["location"] == "/cases/demo?follow=1"
 
@@ -138,5 +140,31 @@ def test_the_live_page_opens_each_new_capture_in_place_but_not_over_an_unsaved_a
     p.page.locator("#btn-discard").click()  # done with it: the new capture opens
     p.page.wait_for_function("(window.ralpmrViewer.followed || {}).id === 'third'", timeout=90_000)
     assert p.js("window.sameDocument") is True and p.page.url.endswith("/captures/third?follow=1")
+    assert p.errors() == [], p.messages
+    p.close()
+
+
+def test_a_vr_session_goes_on_as_the_live_page_opens_a_new_capture_but_waits_while_the_models_are_held(
+    browser, server, cases  # noqa: F811
+):
+    p = Page(browser, server + "/cases/demo/live?xr=emulate&view=overview")
+    p.page.wait_for_function("!document.getElementById('btn-vr').disabled", timeout=30_000)
+    p.page.locator("#btn-vr").click()
+    p.page.wait_for_function("window.ralpmrViewer.xr.session !== null", timeout=30_000)
+    squeeze = "(v) => window.ralpmrViewer.xr.device.controllers.right.updateButtonValue('squeeze', v)"
+    p.js("window.ralpmrViewer.xr.device.controllers.right.position.set(0.1, 1.2, -0.3)")
+    p.frames(4)
+    p.js(squeeze, 1.0)
+    p.frames(4)
+    assert p.js("window.ralpmrViewer.xrState.grabbedBy") >= 0
+    _add_capture(cases / "demo", "first", "second", 1)
+    p.page.wait_for_function("document.querySelector('#follow').innerText.includes('second')", timeout=90_000)
+    assert "let go" in p.page.locator("#follow").inner_text() and p.js("window.ralpmrViewer.followed") is None
+    p.js(squeeze, 0.0)  # let go: the squeeze left an unsaved move, so it waits for a save or discard
+    p.frames(4)
+    p.js("window.ralpmrViewer.xr.device.controllers.right.updateButtonValue('a-button', 1.0)")  # A: save
+    p.page.wait_for_function("(window.ralpmrViewer.followed || {}).id === 'second'", timeout=90_000)
+    assert p.js("window.ralpmrViewer.xr.session !== null")  # still in VR, the new capture's scene
+    assert p.js("window.ralpmrViewer.pivot.parent === window.ralpmrViewer.preopParent")
     assert p.errors() == [], p.messages
     p.close()

@@ -35,6 +35,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlencode
 
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
@@ -188,7 +189,8 @@ class _Handlers:
         except case_index.NotFound:
             newest = None
         target = f"{base}/cases/{case_id}" + (f"/captures/{newest['id']}" if newest else "")
-        return RedirectResponse(f"{target}?follow=1", status_code=307, headers=_NO_STORE)
+        query = [(k, v) for k, v in request.query_params.multi_items() if k != "follow"] + [("follow", "1")]
+        return RedirectResponse(f"{target}?{urlencode(query)}", status_code=307, headers=_NO_STORE)
 
     def preop_file(self, request: Request) -> Response:
         p = request.path_params
