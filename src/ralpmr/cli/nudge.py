@@ -53,12 +53,22 @@ def add_parser(sub, parent):
         metavar=("TX", "TY", "TZ"),
         help="translation in mm along the camera axes (x right, y down, z away from the camera; default: none)",
     )
-    p.add_argument(
+    start = p.add_mutually_exclusive_group()
+    start.add_argument(
         "--use-registration",
         metavar="registration.json",
         help="start from this transform (e.g. from `ralpmr register --landmarks`)",
     )
-    p.add_argument(
+    start.add_argument(
+        "--from-prior",
+        action="store_true",
+        help=(
+            "start from the scene prior's pose (the RALP view prior's rotation placed on the capture's tissue "
+            "points: where the automatic registration started) instead of the current transform; for a failed "
+            "capture, whose rejected pose is no start (--rotate-deg/--translate-mm then move it from there)"
+        ),
+    )
+    start.add_argument(
         "--revert",
         type=int,
         metavar="ENTRY",
@@ -84,6 +94,7 @@ def run(args) -> int:
             registration_path=args.use_registration,
             user=args.user,
             source="cli",
+            from_prior=args.from_prior,
         )
     if args.verbose:
         print(f"corrected; mean residual {console_number(reg.mean_residual_mm)} mm; {len(reg.history)} history entries")

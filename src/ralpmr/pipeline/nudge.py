@@ -2,6 +2,9 @@
 
 Only what depends on the transform is recomputed (residuals, scene, overlay, histogram,
 report); the images, the stereo surface and the points are read from the capture folder.
+A correction starts from the capture's current transform, from a given registration, or
+(a failed capture's manual alignment) from the scene prior's pose, where the automatic
+registration started: never from a pose the registration rejected unless asked to.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from ..transforms import (
     transform_to_list,
 )
 from .capture import registration_from_file
+from .record import CaptureRecord
 from .records import Preop, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
@@ -64,6 +68,59 @@ def _check_base_entry(reg: Registration, base_entry: int | None, path: Path) -> 
         "reload it and correct again",
         path=path,
     )
+
+
+#: Fewest stereo points the scene prior is placed on (below them the pose would be a guess).
+MIN_PRIOR_POINTS = 10
+#: What a correction started from the scene prior records as its start (history ``started_from``).
+SCENE_PRIOR = "scene prior"
+
+
+def _tissue_points(record: CaptureRecord) -> np.ndarray:
+    """The capture's stereo points (camera mm) the registration could fit: ``points.ply`` without the masked
+    ones (instruments, fat, speculars: ``surface.npz``), finite and in front of the camera."""
+    from scipy.spatial import cKDTree
+
+    points = record.points()
+    points = points[np.all(np.isfinite(points), axis=1) & (points[:, 2] > 0)]
+    _, masked = record.saved_surface()
+    if masked is not None and len(masked) and len(points):
+        # points.ply holds float32 copies of the masked points: matched to 1 µm
+        far, _ = cKDTree(masked).query(points, distance_upper_bound=1e-3)
+        points = points[~np.isfinite(far)]
+    return points
+
+
+def _scene_prior_pose(record: CaptureRecord, preop: Preop, calib) -> np.ndarray:
+    """The registration's start: the RALP view prior's rotation, the translation from the capture's tissue points in
+    the central region of the left image, as :func:`ralpmr.register.fuzzy.start_poses` places it."""
+    from ..register.prior import initial_transform, select_central_region
+
+    d = _tissue_points(record)
+    central = d[select_central_region(d, K=calib.left.K, image_size=calib.image_size)]
+    d = central if len(central) >= MIN_PRIOR_POINTS else d
+    if len(d) < MIN_PRIOR_POINTS:
+        raise CaseError(
+            f"the capture has only {len(d)} stereo points of tissue: there is nothing to place the scene prior on; "
+            "give it a pose with `ralpmr nudge --use-registration`",
+            path=record.folder / "points.ply",
+        )
+    m, n = np.asarray(preop.prostate_points, dtype=float), np.asarray(preop.prostate_normals, dtype=float)
+    sm, sd = max(1, len(m) // 4000), max(1, len(d) // 4000)
+    return initial_transform(m[::sm], n[::sm], d[::sd])
+
+
+def scene_prior_pose(case_path, capture_id: str, *, preop_loader=None) -> np.ndarray:
+    """``T_mri_to_camera`` of the scene prior for a capture: where a manual alignment with ``from_prior`` starts.
+
+    The RALP view prior's rotation (``docs/coordinates.md``) with the translation the registration derives
+    from the capture's tissue points (:func:`ralpmr.register.prior.initial_transform`): the pose the automatic
+    registration started from, not one it found.  CaseError when the capture has too few tissue points.
+    """
+    case = open_case(case_path, need=("preop",))
+    record = case.open_capture(capture_id)
+    calib = load_calibration(record.calibration_path() or case.require_calibration())
+    return _scene_prior_pose(record, _load_preop(case, preop_loader), calib)
 
 
 def _load_preop(case: Case, preop_loader=None) -> Preop:
@@ -121,6 +178,21 @@ def _new_revision(
     return reg
 
 
+def _start_pose(case: Case, record: CaptureRecord, reg: Registration, preop: Preop, given_T, from_prior: bool):
+    """The transform a correction is applied to: the scene prior's, the given one or the current one."""
+    if from_prior:
+        calib = load_calibration(record.calibration_path() or case.require_calibration())
+        return _scene_prior_pose(record, preop, calib)
+    T_current = given_T if given_T is not None else reg.T_mri_to_camera
+    if T_current is None or (given_T is None and _found_no_pose(reg)):
+        raise CaseError(
+            "capture has no transform to correct (its registration found no pose); start it from the scene "
+            "prior with `ralpmr nudge --from-prior` or give it one with `ralpmr nudge --use-registration`",
+            path=record.registration_path,
+        )
+    return T_current
+
+
 def _correction(T_current: np.ndarray, preop: Preop, rotate_deg, translate_mm, T_correction):
     """``(T_correction applied on the left, rotation centre in camera mm)``."""
     centre = apply_transform(T_current, np.asarray(preop.prostate_points).mean(axis=0))
@@ -147,6 +219,7 @@ def nudge_capture(
     source: str = "cli",
     preop_loader=None,
     base_entry: int | None = None,
+    from_prior: bool = False,
 ) -> Registration:
     """Apply the surgeon's manual correction to a capture's registration, as one atomic change.
 
@@ -155,7 +228,10 @@ def nudge_capture(
     camera mm, so a rotation turns the model in place and a translation slides it in camera
     axes (x right, y down, z away from the camera).  With *T_correction* (4x4, left camera
     frame, mm) ``T_new = T_correction · T_current`` instead.  With *registration_path*, that
-    file's transform (e.g. from landmarks) replaces the current one first.
+    file's transform (e.g. from landmarks) replaces the current one first; with *from_prior*, the
+    scene prior's pose (:func:`scene_prior_pose`, where the automatic registration started) does:
+    the manual alignment of a failed capture, whose rejected pose is no start.  The entry then
+    records ``started_from: "scene prior"`` and that pose (``T_start_mri_to_camera``).
 
     The result is a new revision of the capture (the automatic result stays), one more
     ``history`` entry; concurrent nudges of one capture run one after the other.
@@ -173,25 +249,23 @@ def nudge_capture(
             T_correction = rigid_transform_from_list(T_correction, "T_correction")
         except ValueError as exc:
             raise InputDataError(str(exc)) from None
+    if from_prior and registration_path is not None:
+        raise InputDataError("a correction starts from the scene prior or from a given registration, not both")
     given_T = None if registration_path is None else registration_from_file(Path(registration_path)).T_mri_to_camera
     preop = _load_preop(case, preop_loader)
     with record.lock():
         reg = record.registration()
         _check_base_entry(reg, base_entry, record.registration_path)
-        T_current = given_T if given_T is not None else reg.T_mri_to_camera
-        if T_current is None or (given_T is None and _found_no_pose(reg)):
-            raise CaseError(
-                "capture has no transform to correct (its registration found no pose); give it one with "
-                "`ralpmr nudge --use-registration`",
-                path=record.registration_path,
-            )
+        T_current = _start_pose(case, record, reg, preop, given_T, from_prior)
         T_corr, centre = _correction(T_current, preop, rotate_deg, translate_mm, T_correction)
         T_new = T_corr @ T_current
-        more = (
+        more: dict[str, object] = (
             {"rotate_deg": rotate_deg.tolist(), "translate_mm": translate_mm.tolist()}
             if T_correction is None
             else {"T_correction": transform_to_list(T_correction)}
         )
+        if from_prior:
+            more.update(started_from=SCENE_PRIOR, T_start_mri_to_camera=transform_to_list(T_current))
         entry = history_entry(
             "nudge",
             T_new,

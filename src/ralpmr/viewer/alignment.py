@@ -5,7 +5,9 @@ The viewer never edits a capture itself: a save is a
 left camera frame, mm, applied as ``T_new = T_correction @ T_current``) and
 ``source="viewer"``, so it is recorded exactly as ``ralpmr nudge`` records a
 correction: history kept, capture re-rendered, nothing overwritten.  Undo is a
-:func:`ralpmr.pipeline.nudge.revert_capture` to an earlier history entry.
+:func:`ralpmr.pipeline.nudge.revert_capture` to an earlier history entry.  A failed capture's
+manual alignment starts from :func:`ralpmr.pipeline.nudge.scene_prior_pose` (:func:`prior_pose`)
+and its first save carries ``from_prior`` (the correction is then applied to that pose).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from ..transforms import rigid_transform_from_list
 
-__all__ = ["BadRequest", "parse_alignment", "parse_revert", "save_alignment", "revert_alignment"]
+__all__ = ["BadRequest", "parse_alignment", "parse_revert", "prior_pose", "save_alignment", "revert_alignment"]
 
 #: A correction larger than this is not a hand correction of a registration (mm).
 MAX_TRANSLATION_MM = 200.0
@@ -49,14 +51,23 @@ def _finite_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _from_prior(body: dict) -> bool:
+    """Whether the correction is applied to the scene prior's pose (a failed capture's manual alignment)."""
+    value = body.get("from_prior", False)
+    if not isinstance(value, bool):
+        raise BadRequest("from_prior must be true or false")
+    return value
+
+
 def parse_alignment(body) -> dict:
-    """Check a save request: ``{"T_correction": 4x4 rigid (camera mm), "user": optional, "base_entry": optional}``.
+    """Check a save request: ``{"T_correction": 4x4 rigid (camera mm), "user", "base_entry", "from_prior": optional}``.
 
     Returns
     -------
     dict
-        ``T_correction`` (4x4 float array), ``user`` (str or None) and ``base_entry`` (the
-        history entry the page corrected from, or None).
+        ``T_correction`` (4x4 float array), ``user`` (str or None), ``base_entry`` (the
+        history entry the page corrected from, or None) and ``from_prior`` (bool: applied to
+        the scene prior's pose instead of the current one).
 
     Raises
     ------
@@ -67,7 +78,7 @@ def parse_alignment(body) -> dict:
     """
     if not isinstance(body, dict):
         raise BadRequest("body must be a JSON object")
-    unknown = set(body) - {"T_correction", "user", "base_entry"}
+    unknown = set(body) - {"T_correction", "user", "base_entry", "from_prior"}
     if unknown:
         raise BadRequest(f"unknown keys: {', '.join(sorted(unknown))}")
     rows = body.get("T_correction")
@@ -88,7 +99,7 @@ def parse_alignment(body) -> dict:
     # Re-orthonormalise: the page works in float32.
     u, _, vt = np.linalg.svd(R)
     T[:3, :3] = u @ vt
-    return {"T_correction": T, "user": _user(body), "base_entry": _base_entry(body)}
+    return {"T_correction": T, "user": _user(body), "base_entry": _base_entry(body), "from_prior": _from_prior(body)}
 
 
 def parse_revert(body) -> dict:
@@ -102,19 +113,38 @@ def parse_revert(body) -> dict:
 
 
 def save_alignment(
-    case_path, capture_id: str, T_correction: np.ndarray, user: str | None = None, base_entry: int | None = None
+    case_path,
+    capture_id: str,
+    T_correction: np.ndarray,
+    user: str | None = None,
+    base_entry: int | None = None,
+    from_prior: bool = False,
 ) -> dict:
     """Record the viewer's correction through the capture API; returns the new ``registration.json``.
 
     *base_entry*: the history entry the page corrected from; a capture changed since (another page
     saved) is refused (CaseError, the API's 409) rather than the two corrections added up.
+    *from_prior*: *T_correction* is applied to the scene prior's pose (:func:`prior_pose`).
     """
     from ..pipeline.nudge import nudge_capture
 
     reg = nudge_capture(
-        case_path, capture_id, T_correction=T_correction, user=user, source="viewer", base_entry=base_entry
+        case_path,
+        capture_id,
+        T_correction=T_correction,
+        user=user,
+        source="viewer",
+        base_entry=base_entry,
+        from_prior=from_prior,
     )
     return reg.to_json()
+
+
+def prior_pose(case_path, capture_id: str) -> dict:
+    """``{"T_mri_to_camera": 4x4 rows, "started_from": "scene prior"}``: where a manual alignment starts."""
+    from ..pipeline.nudge import SCENE_PRIOR, scene_prior_pose
+
+    return {"T_mri_to_camera": scene_prior_pose(case_path, capture_id).tolist(), "started_from": SCENE_PRIOR}
 
 
 def revert_alignment(

@@ -12,8 +12,10 @@ API::
     GET  /api/cases/<case>                             {id, display_name, preop (preop.json), captures}
     GET  /api/cases/<case>/preop/<file>                scene.glb, mri/volume.u8
     GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}
+    GET  /api/cases/<case>/captures/<capture>/prior    {T_mri_to_camera, started_from}: a manual alignment's start
     GET  /api/cases/<case>/captures/<capture>/<file>   scene.glb, overlay.png, scene_auto.glb, overlay_auto.png
-    POST /api/cases/<case>/captures/<capture>/alignment  {"T_correction": 4x4, "user"?, "base_entry"?} → registration
+    POST /api/cases/<case>/captures/<capture>/alignment  {"T_correction": 4x4, "user"?, "base_entry"?, "from_prior"?}
+                                                         → registration
     POST /api/cases/<case>/captures/<capture>/revert     {"to_entry": i, "user"?, "base_entry"?} → registration
 
 Unknown or malformed names answer 404, malformed bodies 400 (nothing
@@ -43,7 +45,7 @@ from starlette.staticfiles import StaticFiles
 from ..errors import RalpmrError
 from ..log import get_logger
 from . import cases as case_index
-from .alignment import BadRequest, parse_alignment, parse_revert, revert_alignment, save_alignment
+from .alignment import BadRequest, parse_alignment, parse_revert, prior_pose, revert_alignment, save_alignment
 from .security import TokenGate
 
 log = get_logger(__name__)
@@ -150,6 +152,18 @@ class _Handlers:
             return self._not_found()
         return FileResponse(path, media_type=media, headers={"Cache-Control": "no-cache"})
 
+    async def prior(self, request: Request) -> Response:
+        """The scene prior's pose of a capture (where the page's manual alignment starts); 409 when it has none."""
+        p = request.path_params
+        try:
+            folder = case_index.capture_dir(self.cases_dir, p["case"], p["capture"])
+        except case_index.NotFound:
+            return self._not_found("unknown capture")
+        try:
+            return self._json(await run_in_threadpool(prior_pose, folder.parent.parent, p["capture"]))
+        except RalpmrError as exc:
+            return self._json({"error": self._without_server_paths(str(exc))}, 409)
+
     async def api_not_found(self, request: Request) -> Response:
         return self._not_found()
 
@@ -194,7 +208,9 @@ class _Handlers:
 
 
 def _apply_alignment(case_path: Path, capture_id: str, args: dict) -> dict:
-    return save_alignment(case_path, capture_id, args["T_correction"], args["user"], args["base_entry"])
+    return save_alignment(
+        case_path, capture_id, args["T_correction"], args["user"], args["base_entry"], args["from_prior"]
+    )
 
 
 def _apply_revert(case_path: Path, capture_id: str, args: dict) -> dict:
@@ -221,6 +237,7 @@ def _routes(h: _Handlers, vendor: Path) -> list:
         Route("/api/cases/{case}", h.case),
         Route("/api/cases/{case}/preop/{name:path}", h.preop_file),
         Route("/api/cases/{case}/captures/{capture}", h.capture),
+        Route("/api/cases/{case}/captures/{capture}/prior", h.prior),
         Route("/api/cases/{case}/captures/{capture}/alignment", h.alignment, methods=["POST"]),
         Route("/api/cases/{case}/captures/{capture}/revert", h.revert, methods=["POST"]),
         Route("/api/cases/{case}/captures/{capture}/{name}", h.capture_file),
