@@ -104,3 +104,16 @@ def viewer_cases(phantom_dir, tmp_path_factory) -> Path:
             run_preop(case, organs=["prostate", "tumor_1", "urethra", "nvb_left", "nvb_right"])
             run_capture(case, case / "intraop" / "left.png", case / "intraop" / "right.png", capture_id="first")
     return out
+
+
+def make_failed_capture(case: Path, capture_id: str):
+    """A capture of *case*'s intra-op pair that the pipeline itself fails (acceptance limits no fit meets: a mean
+    residual under 0.01 mm): a failed capture as any other, its scene without structures, its rejected pose kept."""
+    from ralpmr.pipeline.capture import run_capture
+    from ralpmr.register.options import AcceptanceOptions, RegistrationOptions
+
+    strict = RegistrationOptions(acceptance=AcceptanceOptions(max_mean_residual_mm=0.01))
+    left, right = case / "intraop" / "left.png", case / "intraop" / "right.png"
+    result = run_capture(case, left, right, capture_id=capture_id, registration_options=strict)
+    assert result.status == "failed", result.registration.reason
+    return result

@@ -135,6 +135,7 @@ def _nudged(reg: Registration, T_new: np.ndarray, entry: dict, reason: str, summ
     reg = reg.updated(
         T_mri_to_camera_auto=reg.get("T_mri_to_camera_auto", reg.get("T_mri_to_camera")),
         status_auto=reg.get("status_auto", reg.status),
+        reason_auto=reg.get("reason_auto", reg.reason),  # why a failed one failed: the page and the report say it
     )
     reg = reg.updated(history=reg.history + [entry], T_mri_to_camera=T_new, status="ok", reason=reason, **summary)
     truth = truth_errors_for(case.root, T_new)

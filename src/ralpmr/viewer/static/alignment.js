@@ -2,7 +2,7 @@
 // (T_correction to the API, recorded as `ralpmr nudge` does), undo to an earlier entry, the history.
 import * as THREE from 'three';
 import { TransformControls } from 'three/addons/controls/TransformControls.js';
-import { $, V, api, esc, hooks, matrixFromRows, route, setStatus } from './core.js';
+import { $, V, WITHOUT, api, esc, hooks, matrixFromRows, route, setStatus } from './core.js';
 import { correction, setPivotMatrix } from './scene.js';
 
 // Scratch objects (never allocate per frame).
@@ -29,7 +29,8 @@ function initGizmo() {
   $('btn-rotate').onclick = () => setTool(V.tool === 'rotate' ? null : 'rotate');
   $('lock').addEventListener('change', (e) => setLocked(e.target.checked));
   $('btn-save').onclick = () => saveAlignment().catch(() => {}); // the status line says why
-  $('btn-discard').onclick = () => { setPivotMatrix(V.pivotStart.clone()); V.dirty = false; $('btn-save').disabled = true; $('btn-discard').disabled = true; };
+  // A manual alignment's start (the scene prior) is itself unsaved: Save stays on after Discard.
+  $('btn-discard').onclick = () => { setPivotMatrix(V.pivotStart.clone()); V.dirty = false; $('btn-save').disabled = !V.manual; $('btn-discard').disabled = true; };
   window.addEventListener('keydown', onToolKey);
   showGizmo();
 }
@@ -105,9 +106,10 @@ function baseEntry() {
 
 async function saveAlignment() {
   if (!V.registration || !V.aligned) return null;
-  if (!V.dirty) { setStatus('no change to save'); hooks.hud('no change to save'); return null; }
+  if (!V.dirty && !V.manual) { setStatus('no change to save'); hooks.hud('no change to save'); return null; }
   const t0 = performance.now();
-  const body = { T_correction: correction(), ...baseEntry() };
+  // A manual alignment's first save: the correction is from the scene prior's pose, where the pipeline applies it.
+  const body = { T_correction: correction(), ...baseEntry(), ...(V.manual ? { from_prior: true } : {}) };
   setStatus('saving…');
   $('btn-save').disabled = true;
   // Where a save's time goes: the capture API (server), the round trip, the re-rendered overlay on screen.
@@ -141,6 +143,8 @@ async function revertTo(entry) {
 
 function afterChange(reg, t0 = null) {
   V.registration = reg;
+  V.manual = null; // saved: the pose is now the capture's own (a correction of a failed registration says so)
+  if (reg.status === 'ok' && reg.status_auto === 'failed') showManuallyAligned(reg);
   // Place the models where the server now says they are, and make that the new start.
   V.preop.updateMatrix();
   const T = matrixFromRows(reg.T_mri_to_camera);
@@ -169,7 +173,10 @@ function showHistory(reg) {
     const who = [e.user, e.source].filter(Boolean).join(' · ');
     li.innerHTML = `${esc(e.action || 'change')} ${esc((e.time_utc || '').replace('T', ' ').replace('+00:00', 'Z'))}` +
       (who ? ` <span class="hint">${esc(who)}</span>` : '');
-    if (i < h.length - 1) {
+    if (i === 0 && e.action === 'automatic' && (reg.status_auto || reg.status) === 'failed') {
+      // its pose was rejected: the capture API refuses to restore it (409), so the page does not offer it
+      li.insertAdjacentHTML('beforeend', ' <span class="hint">(failed: not restorable)</span>');
+    } else if (i < h.length - 1) {
       const b = document.createElement('button');
       b.textContent = 'undo to here';
       b.onclick = () => revertTo(i).catch((err) => setStatus(`undo failed: ${err.message}`, 'bad'));
@@ -183,11 +190,15 @@ function showInfo(reg) {
   const dl = $('info');
   const st = reg.status || 'unknown';
   // The registration's own error model (docs/registration.md); a correction keeps the automatic fit's figures.
-  const auto = (reg.history || []).length > 1 ? ' <span class="hint">(automatic fit)</span>' : '';
+  const failedAuto = reg.status_auto === 'failed' || (V.manual && st === 'failed');
+  const fit = failedAuto ? 'the rejected automatic fit' : 'automatic fit';
+  const auto = (reg.history || []).length > 1 || V.manual ? ` <span class="hint">(${fit})</span>` : '';
   const num = (v, d) => (v != null && Number.isFinite(Number(v)) ? Number(v).toFixed(d) : null);
   const tre = num(reg.predicted_tre_mm, 1), rot = num(reg.predicted_rotation_deg, 1), conf = num(100 * reg.confidence, 0);
   const rows = [
-    ['status', `<span class="status-${esc(st)}">${esc(st)}</span>${reg.reason ? ' · ' + esc(reg.reason) : ''}`],
+    ['status', `<span class="status-${esc(st)}">${esc(st)}</span>${reg.reason ? ' · ' + esc(reg.reason) : ''}` +
+      (reg.status_auto === 'failed' && st === 'ok' ? ' <span class="hint">(automatic: failed)</span>' : '')],
+    ...(V.manual ? [['pose', '<span class="status-warning">manual, not verified</span> · from the scene prior, unsaved']] : []),
     ['predicted error', tre !== null ? `tumour ${tre} mm · rotation ${rot ?? '–'}°${auto}` : '–'],
     ['confidence', reg.confidence != null ? `${conf} % <span class="hint">(tumour error &lt; 2 mm)</span>` : '–'],
     ['residual', reg.mean_residual_mm != null ? `${Number(reg.mean_residual_mm).toFixed(2)} mm mean` : '–'],
@@ -214,9 +225,37 @@ function showNotAligned(reg) {
     `${reg.reason ? ` <span class="why">— ${esc(reg.reason)}</span>` : ''}`;
   banner.hidden = false;
   const note = $('align-note');
-  note.innerHTML = 'Nothing to align here: without a registered pose the models, distances and MR plane are ' +
-    'not drawn. Give the capture a pose with <code>ralpmr nudge CASE CAPTURE --use-registration REG.json</code>.';
+  note.innerHTML = 'Nothing aligned to correct: the automatic pose was rejected, so the models, distances and MR ' +
+    'plane are not drawn. <b>Align manually</b> brings the pre-op models in at the scene prior\'s pose (where the ' +
+    'registration started) to be moved onto the view and saved; from the command line, ' +
+    '<code>ralpmr nudge CASE CAPTURE --from-prior</code> or <code>--use-registration REG.json</code>.';
   note.hidden = false;
 }
 
-export { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo, showNotAligned };
+/** Alignment on a capture that had none (manual alignment of a failed one): unlock, the gizmo, Save on. */
+function enableAlignment() {
+  V.aligned = true;
+  for (const id of ['lock', 'btn-move', 'btn-rotate']) $(id).disabled = false;
+  for (const cb of document.querySelectorAll('#measurements input, #mri-show')) cb.disabled = false;
+  if (!V.gizmo && !WITHOUT.has('gizmo')) initGizmo();
+  setLocked(false);
+  $('btn-save').disabled = false; // the start itself is unsaved
+}
+
+/** The banner of a capture whose pose is a manual alignment of a failed registration (after a save, or on load). */
+function showManuallyAligned(reg) {
+  const h = reg.history || [];
+  const last = [...h].reverse().find((e) => e.action !== 'automatic') || {};
+  const who = [last.user, last.source].filter(Boolean).join(' · ');
+  const when = (last.time_utc || '').replace('T', ' ').replace('+00:00', 'Z');
+  const banner = $('banner');
+  banner.className = 'manual';
+  banner.innerHTML = `Manually aligned${who ? ` by ${esc(who)}` : ''}${when ? `, ${esc(when)}` : ''}; ` +
+    'the automatic registration failed' +
+    `${reg.reason_auto ? ` <span class="why">(${esc(reg.reason_auto)})</span>` : ''}` +
+    '<span class="why">: the pose is the surgeon\'s, not a verified registration.</span>';
+  banner.hidden = false;
+}
+
+export { enableAlignment, initGizmo, markDirty, revertTo, saveAlignment, setLocked, showGizmo, showHistory, showInfo,
+  showManuallyAligned, showNotAligned };

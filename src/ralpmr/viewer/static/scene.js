@@ -5,7 +5,7 @@
 // child `preop` carries T_mri_to_camera and holds the structures in patient LPS mm.
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
-import { $, V, esc, rowsOf } from './core.js';
+import { $, V, esc, matrixFromRows, rowsOf } from './core.js';
 
 // Scratch objects (never allocate per frame).
 const _m1 = new THREE.Matrix4();
@@ -77,11 +77,29 @@ function organColor(obj) {
   return m && m.color ? '#' + m.color.getHexString() : '#888';
 }
 
-function buildStructureList(root) {
+/**
+ * Bring pre-op structures (*nodes*, patient LPS mm: the planning scene's) into this capture scene's `preop`
+ * node at the pose *T* (rows, T_mri_to_camera), the pivot again about their prostate: a failed capture's scene
+ * has none, and its manual alignment starts them at the scene prior's pose.
+ */
+function adoptStructures(nodes, T) {
+  const preop = V.preop;
+  V.preopParent.add(preop); // out of the old pivot, which was centred on nothing
+  V.pivot.removeFromParent();
+  for (const o of nodes) preop.add(o);
+  matrixFromRows(T).decompose(preop.position, preop.quaternion, preop.scale);
+  preop.updateMatrix();
+  preop.visible = true;
+  V.world.updateMatrixWorld(true);
+  insertPivot();
+  buildStructureList(V.gltf.scene, nodes);
+}
+
+function buildStructureList(root, preopNodes = null) {
   const tbody = $('structures').querySelector('tbody');
   tbody.innerHTML = '';
   const items = [];
-  const preopNodes = V.preop ? V.preop.children.filter((o) => o.name && (o.isMesh || o.isLine || o.isLineSegments)) : [];
+  if (!preopNodes) preopNodes = V.preop ? V.preop.children.filter((o) => o.name && (o.isMesh || o.isLine || o.isLineSegments)) : [];
   for (const o of preopNodes) items.push(o);
   // The stereo surface, then the points scene understanding kept out of the fit (instruments, fat, ...).
   for (const name of Object.keys(OWN_LABELS)) {
@@ -113,4 +131,4 @@ function setOpacity(o, a) {
   m.depthWrite = !t;
 }
 
-export { correction, currentTransform, loadScene, setOpacity, setPivotMatrix };
+export { adoptStructures, correction, currentTransform, loadScene, setOpacity, setPivotMatrix };

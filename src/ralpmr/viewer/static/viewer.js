@@ -3,8 +3,9 @@
 // This module opens the page for the route and runs the render loop; the pieces are ES modules
 // beside it (core, view, scene, mri, measure, alignment, xr, labels), served as they are.
 // The render loop allocates nothing: every vector and matrix it uses is made once, at load.
-import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo, showNotAligned } from './alignment.js';
+import { initGizmo, markDirty, revertTo, saveAlignment, setLocked, showHistory, showInfo, showManuallyAligned, showNotAligned } from './alignment.js';
 import { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, params, route, setStatus } from './core.js';
+import { offerManualAlignment, startManualAlignment } from './manual.js';
 import { onCanvasClick, ruler, rulerAdd, rulerClear, showMeasurements } from './measure.js';
 import { activatePlane, loadMri, setSlice } from './mri.js';
 import { correction, currentTransform, loadScene, setOpacity } from './scene.js';
@@ -101,8 +102,13 @@ async function showCase(caseId, captureId) {
     $('sec-align').hidden = false;
     // Only an `ok` registration places the models (a failed one's pose is unreliable or absent).
     V.aligned = V.registration.status === 'ok';
-    if (!V.aligned) showNotAligned(V.registration);
-    else if (!WITHOUT.has('gizmo')) initGizmo();
+    if (!V.aligned) {
+      showNotAligned(V.registration);
+      offerManualAlignment(c.has_planning_scene && !WITHOUT.has('gizmo')); // the surgeon aligns it by eye
+    } else {
+      if (!WITHOUT.has('gizmo')) initGizmo();
+      if (V.registration.status_auto === 'failed') showManuallyAligned(V.registration);
+    }
     showHistory(V.registration);
   }
   initXR();
@@ -158,7 +164,7 @@ function showPageError(message) {
 /** Start or stop the render loop (the benchmark measures one page at a time). */
 function setLoop(on) { V.renderer.setAnimationLoop(on ? render : null); }
 
-Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, frameAll, setSlice, activatePlane, saveAlignment, revertTo,
+Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, frameAll, setSlice, activatePlane, saveAlignment, revertTo, startManualAlignment,
   currentTransform, correction, setLocked, setOpacity, rulerAdd, rulerClear, xrState });
 
 (async () => {
