@@ -19,7 +19,8 @@ function markDirty() {
 function initGizmo() {
   // The gizmo exists from the start but is attached (and its helper in the scene) only while Move or
   // Rotate is chosen: an unused gizmo's ~20 visible handles are transparent draw calls every frame.
-  const gizmo = new TransformControls(V.camera, V.renderer.domElement);
+  // made after the page entered the endoscope view (a manual alignment's), it works with that view's camera
+  const gizmo = new TransformControls(V.endoscopeMode ? V.endoCam : V.camera, V.renderer.domElement);
   gizmo.setSize(0.6);
   gizmo.addEventListener('dragging-changed', (e) => { V.orbit.enabled = !e.value && !V.endoscopeMode; });
   gizmo.addEventListener('objectChange', markDirty);
