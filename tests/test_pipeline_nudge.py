@@ -87,6 +87,9 @@ def test_a_failed_capture_aligned_from_the_prior_is_a_correction_in_a_new_revisi
     assert "prostate" in _structures(folder / "scene.glb")
     assert (folder / "scene_auto.glb").read_bytes() == auto_scene
     assert json.loads((folder / "revisions" / "0000" / "registration.json").read_text()) == before
+    report = (folder / "report.md").read_text()
+    assert "**Registration: ok** — manually corrected" in report
+    assert f"The automatic registration **failed** ({before['reason']})" in report
     # undo to the rejected automatic entry stays refused; a page still showing entry 0 cannot save over entry 1
     with pytest.raises(CaseError, match="automatic registration, which failed"):
         revert_capture(case, capture, 0, source="viewer")

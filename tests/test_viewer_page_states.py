@@ -94,6 +94,8 @@ def test_a_good_capture_shows_its_predicted_error_and_confidence(browser, server
     assert f"rotation {reg['predicted_rotation_deg']:.1f}°" in info
     assert f"{100 * reg['confidence']:.0f} %" in info
     assert not p.page.locator("#banner").is_visible()
+    # the automatic entry is not a correction: a capture never corrected has none
+    assert f"corrections{len(reg['history']) - 1}" in info.replace("\n", "").replace("\t", "").replace(" ", "")
     p.close()
 
 

@@ -46,6 +46,14 @@ def _quantity(reg: Registration, key: str):
 
 def _table_lines(reg: Registration, reconstruction: dict) -> list[str]:
     lines = [f"**Registration: {reg.status}**" + (f" — {reg.reason}" if reg.reason else ""), ""]
+    if reg.status == "ok" and reg.get("status_auto") == "failed":
+        # a manual alignment of a failed capture: the report must not read as a verified registration
+        why = reg.get("reason_auto")
+        lines += [
+            "The automatic registration **failed**" + (f" ({why})" if why else "") + ": this pose is a manual "
+            "correction, not a verified registration (history in `registration.json`).",
+            "",
+        ]
     lines += ["| quantity | value |", "|---|---|"]
     values = [(key, unit, _quantity(reg, key)) for key, unit in REPORT_QUANTITIES]
     lines += [f"| {key} | {value:.3f} {unit} |" for key, unit, value in values if value is not None]

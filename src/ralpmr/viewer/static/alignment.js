@@ -204,7 +204,8 @@ function showInfo(reg) {
     ['confidence', reg.confidence != null ? `${conf} % <span class="hint">(tumour error &lt; 2 mm)</span>` : '–'],
     ['residual', reg.mean_residual_mm != null ? `${Number(reg.mean_residual_mm).toFixed(2)} mm mean` : '–'],
     ['inliers', reg.inlier_fraction != null ? `${(100 * reg.inlier_fraction).toFixed(0)} %` : '–'],
-    ['corrections', String((reg.history || []).length)],
+    // the entries after the automatic one (a capture never corrected has 0, not its one automatic entry)
+    ['corrections', String(Math.max(0, (reg.history || []).length - 1))],
   ];
   dl.innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join('');
 }

@@ -53,7 +53,11 @@ async function startManualAlignment() {
 
 /** Offer manual alignment on a failed capture's page (only where the case has pre-op models to bring in). */
 function offerManualAlignment(hasPlanningScene) {
-  if (!hasPlanningScene) return;
+  if (!hasPlanningScene) {
+    $('align-note').insertAdjacentHTML('beforeend', ' This case has no planning scene to bring the models from: ' +
+      'run <code>ralpmr preop CASE</code> first.');
+    return;
+  }
   $('manual-row').hidden = false;
   $('btn-align-manual').onclick = () => startManualAlignment().catch(() => {}); // the status line says why
 }
