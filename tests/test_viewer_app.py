@@ -188,6 +188,8 @@ def _reg(cases):
     json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": -1}).encode(),
     json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": "0"}).encode(),
     json.dumps({"T_correction": np.eye(4).tolist(), "base_entry": True}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "from_prior": "yes"}).encode(),
+    json.dumps({"T_correction": np.eye(4).tolist(), "from_prior": 1}).encode(),
 ])
 def test_malformed_alignment_is_400_and_writes_nothing(local, cases, body):
     folder = cases / "demo" / "captures" / "first"
@@ -195,6 +197,27 @@ def test_malformed_alignment_is_400_and_writes_nothing(local, cases, body):
     r = local.post("/api/cases/demo/captures/first/alignment", content=body)
     assert r.status_code == 400 and r.json()["error"]
     assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
+
+
+def test_prior_is_the_scene_prior_pose_of_the_pipeline_and_409_without_tissue(local, cases):
+    from ralpmr.io.ply import write_ply
+    from ralpmr.pipeline.nudge import scene_prior_pose
+    from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR
+
+    r = local.get("/api/cases/demo/captures/first/prior")
+    assert r.status_code == 200, r.text
+    assert r.json()["started_from"] == "scene prior"
+    np.testing.assert_allclose(r.json()["T_mri_to_camera"], scene_prior_pose(cases / "demo", "first"))
+    np.testing.assert_allclose(np.array(r.json()["T_mri_to_camera"])[:3, :3], R_LPS_TO_CAMERA_PRIOR)
+    assert local.get("/api/cases/demo/captures/nothing/prior").status_code == 404
+    shutil.copytree(cases / "demo" / "captures" / "first", cases / "demo" / "captures" / "bare", symlinks=True)
+    points = cases / "demo" / "captures" / "bare" / "points.ply"
+    points.unlink()
+    write_ply(points, np.array([[0.0, 0.0, 50.0]]))
+    r = local.get("/api/cases/demo/captures/bare/prior")
+    assert r.status_code == 409 and "nothing to place the scene prior on" in r.json()["error"]
+    assert str(cases) not in r.json()["error"] and r.json()["error"].startswith("demo/captures/bare/")
+    shutil.rmtree(cases / "demo" / "captures" / "bare")  # the module's other tests list the captures
 
 
 def test_save_records_a_history_entry_and_re_renders(local, cases):
