@@ -101,7 +101,8 @@ def _scene_prior_pose(record: CaptureRecord, preop: Preop, calib) -> np.ndarray:
     d = central if len(central) >= MIN_PRIOR_POINTS else d
     if len(d) < MIN_PRIOR_POINTS:
         raise CaseError(
-            f"the capture has only {len(d)} stereo points of tissue: there is nothing to place the scene prior on; "
+            f"the capture has only {len(d)} stereo point{'' if len(d) == 1 else 's'} of tissue: there is nothing to "
+            "place the scene prior on; "
             "give it a pose with `ralpmr nudge --use-registration`",
             path=record.folder / "points.ply",
         )
