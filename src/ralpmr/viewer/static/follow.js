@@ -19,8 +19,9 @@ function setNote(html, kind = '') {
   el.hidden = false;
 }
 
+/** The surgeon is at work on this capture: an unsaved alignment (a manual one of a failed capture included), or the models held. */
 function busy() {
-  return V.dirty || (V.xrState && V.xrState.grabbedBy >= 0);
+  return V.dirty || (V.manual && V.registration.status !== 'ok') || (V.xrState && V.xrState.grabbedBy >= 0);
 }
 
 /** Open the pending capture, in place where the page can (else by loading its page), unless busy. */
@@ -58,9 +59,10 @@ function arrived(capture) {
   follow.pending = capture.id;
   follow.noticedEpochMs = Date.now();
   if (busy()) {
-    const why = V.dirty ? 'opens once your alignment is saved or discarded' : 'opens when you let go of the models';
+    const held = !V.dirty && !V.manual;
+    const why = held ? 'opens when you let go of the models' : 'opens once your alignment is saved or discarded';
     setNote(`new capture <a href="${captureLink(capture.id)}">${esc(capture.id)}</a> (${esc(capture.status || '?')}) — ${why}`, 'new');
-    hooks.hud(`new capture ${capture.id}: ${V.dirty ? 'save (A) or discard first' : 'let go to open it'}`);
+    hooks.hud(`new capture ${capture.id}: ${held ? 'let go to open it' : 'save (A) or discard first'}`);
     if (!follow.checking) follow.checking = setInterval(openWhenFree, 300);
     return Promise.resolve();
   }

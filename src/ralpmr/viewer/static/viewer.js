@@ -4,9 +4,11 @@
 // beside it (core, view, scene, mri, measure, alignment, xr, labels), served as they are.
 // The render loop allocates nothing: every vector and matrix it uses is made once, at load.
 import {
-  initGizmo, markDirty, revertTo, saveAlignment, setLocked, showAligned, showGizmo, showHistory, showInfo, showNotAligned,
+  initGizmo, markDirty, revertTo, saveAlignment, setLocked, showAligned, showGizmo, showHistory, showInfo, showManuallyAligned,
+  showNotAligned,
 } from './alignment.js';
 import { $, BASE, V, WITHOUT, api, captureUrl, caseUrl, esc, hooks, params, route, setStatus } from './core.js';
+import { offerManualAlignment, startManualAlignment } from './manual.js';
 import { onCanvasClick, ruler, rulerAdd, rulerClear, showMeasurements } from './measure.js';
 import { activatePlane, loadMri, setSlice } from './mri.js';
 import { startFollowing } from './follow.js';
@@ -83,12 +85,16 @@ function showCaptureInfo(c, captureId, cap) {
 /** The alignment section for the capture's registration: only an `ok` one places the models (a failed one's pose is unreliable or absent). */
 function showAlignmentState() {
   $('sec-align').hidden = false;
-  if (V.registration.status !== 'ok') showNotAligned(V.registration);
-  else {
+  V.manual = null;
+  if (V.registration.status !== 'ok') {
+    showNotAligned(V.registration);
+    offerManualAlignment(V.caseSummary.has_planning_scene && !WITHOUT.has('gizmo')); // the surgeon aligns it by eye
+  } else {
     if (!V.aligned) showAligned();
     V.aligned = true;
     if (V.gizmo) showGizmo();
     else if (!WITHOUT.has('gizmo')) initGizmo();
+    if (V.registration.status_auto === 'failed') showManuallyAligned(V.registration);
   }
   showHistory(V.registration);
 }
@@ -210,7 +216,7 @@ function showPageError(message) {
 /** Start or stop the render loop (the benchmark measures one page at a time). */
 function setLoop(on) { V.renderer.setAnimationLoop(on ? render : null); }
 
-Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, frameAll, setSlice, activatePlane, saveAlignment, revertTo,
+Object.assign(V, { setLoop, markDirty, enterEndoscopeView, leaveEndoscopeView, frameAll, setSlice, activatePlane, saveAlignment, revertTo, startManualAlignment,
   currentTransform, correction, setLocked, setOpacity, rulerAdd, rulerClear, xrState });
 
 (async () => {
