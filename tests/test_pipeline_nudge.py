@@ -98,6 +98,22 @@ def test_a_failed_capture_aligned_from_the_prior_is_a_correction_in_a_new_revisi
     assert not (folder / "revisions" / "0002").exists()
 
 
+def test_a_plain_nudge_of_a_failed_capture_is_refused_not_saved_as_ok(case, capsys):
+    """Its pose is the one the registration rejected and nothing drew: a 1° turn of it was saved as 'ok'."""
+    capture = _copy(case, "plain")
+    folder = case / "captures" / capture
+    before = (folder / "registration.json").read_text()
+    assert not np.array_equal(json.loads(before)["T_mri_to_camera"], np.eye(4))  # a pose, not "no pose"
+    with pytest.raises(CaseError, match="its pose was rejected.*--from-prior"):
+        nudge_capture(case, capture, rotate_deg=(0, 0, 1))
+    assert main(["nudge", str(case), capture, "--rotate-deg", "0", "0", "1"]) == 1
+    assert "registration failed" in capsys.readouterr().err
+    assert (folder / "registration.json").read_text() == before and not (folder / "revisions" / "0001").exists()
+    # once aligned from the prior it is the surgeon's pose: a plain nudge corrects that one
+    nudge_capture(case, capture, from_prior=True)
+    assert nudge_capture(case, capture, rotate_deg=(0, 0, 1)).to_json()["status"] == "ok"
+
+
 def test_a_prior_start_and_a_given_registration_are_not_both_a_start(case, tmp_path):
     given = tmp_path / "given.json"
     given.write_text(json.dumps({"T_mri_to_camera": np.eye(4).tolist()}))

@@ -126,9 +126,11 @@ def test_the_live_page_opens_each_new_capture_in_place_but_not_over_an_unsaved_a
     p.page.wait_for_function("(window.ralpmrViewer.followed || {}).id === 'failed'", timeout=90_000)
     assert p.page.locator("#banner").is_visible() and "prostate not visible" in p.page.locator("#banner").inner_text()
     assert p.js("window.ralpmrViewer.preop.visible") is False and p.page.locator("#btn-move").is_disabled()
+    assert p.page.locator("#btn-align-manual").is_visible()  # as on its own page: the surgeon may align it by eye
     _add_capture(cases / "demo", "first", "good", 3)
     p.page.wait_for_function("(window.ralpmrViewer.followed || {}).id === 'good'", timeout=90_000)
     assert not p.page.locator("#banner").is_visible() and p.page.locator("#btn-move").is_enabled()
+    assert not p.page.locator("#btn-align-manual").is_visible()
     assert p.js("window.ralpmrViewer.preop.visible && window.ralpmrViewer.measurements.every((m) => m.group.visible)")
     # an alignment in progress is not dropped for a new capture: the page says one is there
     p.js("window.ralpmrViewer.markDirty()")

@@ -192,6 +192,14 @@ def _start_pose(case: Case, record: CaptureRecord, reg: Registration, preop: Pre
             "prior with `ralpmr nudge --from-prior` or give it one with `ralpmr nudge --use-registration`",
             path=record.registration_path,
         )
+    if given_T is None and reg.status == "failed":
+        # Its pose is the one the registration rejected (nothing drew it): a small turn of it was saved as "ok".
+        raise CaseError(
+            f"capture's registration failed ({reg.reason or 'no reason given'}): its pose was rejected, so there is "
+            "nothing aligned to correct; start from the scene prior with `ralpmr nudge --from-prior` or give it a "
+            "pose with `ralpmr nudge --use-registration`",
+            path=record.registration_path,
+        )
     return T_current
 
 
