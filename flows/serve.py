@@ -30,7 +30,8 @@ def trigger_preop(case_dir: Path) -> None:
     fr = run_deployment(
         f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0, as_subflow=False
     )
-    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, getattr(fr, "name", fr))
+    # news, not a warning: said on the console as serve's other lines are
+    print(f"ralpmr serve: MRI in {case_dir} changed: started pre-op flow run {getattr(fr, 'name', fr)}", flush=True)
 
 
 def wait_for_deployment(name: str, timeout_s: float = 120.0) -> bool:
