@@ -8,8 +8,10 @@ viewer's live page ``/cases/<case>/live`` open in Debian's Chromium (headless; S
 new capture (its ``latest`` request, waiting on the server) and opens it in place.
 
 Printed, median and p95 over the rounds: the button (client wall time: press → capture on disk);
-on disk → the page noticed it; noticed → the new capture's first frame; press → first frame, what
-the surgeon waits for; and the ratio of that to the button alone, in the same run.  The page's
+on disk → the page noticed it; noticed → the new capture's first frame (and its parts); press →
+first frame, what the surgeon waits for, and its ratio to the button alone.  The baseline, each
+round in the same browser: the new capture's page loaded (what opening it by hand, or a reload,
+costs) → its first frame, and the ratio of the open in place to it.  The page's
 open is software GL here: a console's GPU browser opens it faster, the ratio is the point.
 """
 
@@ -51,6 +53,11 @@ def _rounds(page, case: Path, api: str, env: dict, repeat: int) -> list[dict]:
         )
         followed, swap = page.evaluate("[window.ralpmrViewer.followed, window.ralpmrViewer.swapMs]")
         noticed, drawn = followed["noticedEpochMs"] / 1000, followed["drawnEpochMs"] / 1000
+        # the baseline: the same capture's page loaded (what opening it by hand, or a reload, costs)
+        t_load = time.perf_counter()
+        page.goto(page.url)
+        page.wait_for_function(READY, timeout=120_000)
+        loaded = time.perf_counter() - t_load
         if i:
             parts = {f"  {k}": v / 1000 for k, v in swap.items()}
             out.append(
@@ -60,6 +67,7 @@ def _rounds(page, case: Path, api: str, env: dict, repeat: int) -> list[dict]:
                     "opened": drawn - noticed,
                     **parts,
                     "total": drawn - t_press,
+                    "page": loaded,
                 }
             )
         time.sleep(0.5)
@@ -118,11 +126,14 @@ def main() -> int:
         ("opened", "noticed → new capture's first frame"),
         *((k, f"{k} (opened in place)") for k in rounds[0] if k.startswith("  ")),
         ("total", "press → first frame (the wait)"),
+        ("page", "baseline: its page loaded → first frame"),
     ):
         v = [r[key] for r in rounds]
         print(f"{name:<44}{statistics.median(v):>10.3f}{_p95(v):>8.3f}")
     ratio = statistics.median(r["total"] / r["button"] for r in rounds)
     print(f"press → drawn / button alone: {ratio:.2f}x (median of the rounds' ratios)")
+    ratio = statistics.median(r["opened"] / r["page"] for r in rounds)
+    print(f"opened in place / its page loaded: {ratio:.2f}x (median of the rounds' ratios)")
     return 0
 
 
