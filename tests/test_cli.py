@@ -81,6 +81,27 @@ def _arguments_without_help(parser, path):
             yield f"{path} {'/'.join(action.option_strings) or action.metavar or action.dest}"
 
 
+def _parsers(parser, path):
+    """``(path, parser)`` for *parser* and every command and mode under it."""
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, f"{path} {name}")
+
+
+def test_every_command_and_mode_help_ends_with_an_example():
+    # `register`, `capture`, `nudge`, `serve`, `reprocess`, `demo`, `calibrate-robot` and `tooltips` had none
+    lacking = [
+        path
+        for path, p in _parsers(build_parser(), "ralpmr")
+        if path != "ralpmr" and "example: ralpmr" not in p.format_help()
+    ]
+    assert lacking == []
+
+
 def test_every_argument_of_every_command_has_a_help_line():
     # `ralpmr nudge --help` listed CASE, --rotate-deg and --translate-mm without a word about them
     assert list(_arguments_without_help(build_parser(), "ralpmr")) == []

@@ -42,8 +42,20 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", metavar="C", help="stereo calibration (calibration.json or ROS YAML pair)")
 
 
+VIDEO_EXAMPLE = (
+    "example: ralpmr calibrate-robot video TOOL.csv --calibration calibration.json --robot-units m "
+    "-o robot_calibration.json"
+)
+
+
 def add_parser(sub, parent) -> argparse.ArgumentParser:
-    p = sub.add_parser("calibrate-robot", parents=[parent], help=HELP, description=DESCRIPTION)
+    p = sub.add_parser(
+        "calibrate-robot",
+        parents=[parent],
+        help=HELP,
+        description=DESCRIPTION,
+        epilog=VIDEO_EXAMPLE,
+    )
     modes = p.add_subparsers(dest="robot_mode", metavar="<mode>", required=True)
 
     probe = modes.add_parser(
@@ -55,6 +67,10 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "board_x, board_y, board_z (mm, board frame: origin at the first inner corner, x along the columns, "
             "y along the rows) or board_col, board_row (corner indices, with --square-mm); optional view (the board "
             "placement, 0, 1, ...) and label. Without a board pose only T_robot_to_board is written."
+        ),
+        epilog=(
+            "example: ralpmr calibrate-robot probe PROBES.csv --board-image left_00.png --calibration "
+            "calibration.json --board 9x6 --square-mm 5 --robot-units m -o robot_calibration.json"
         ),
     )
     probe.add_argument("probes", metavar="PROBES.csv", help="one row per touched corner")
@@ -87,6 +103,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "either left_u, left_v, right_u, right_v (the point picked in both images; needs --calibration) or "
             "cam_x, cam_y, cam_z (already in the left camera frame, mm); optional label."
         ),
+        epilog=VIDEO_EXAMPLE,
     )
     video.add_argument("tool", metavar="TOOL.csv", help="one row per pose of the instrument")
     video.add_argument(

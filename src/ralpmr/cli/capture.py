@@ -16,6 +16,7 @@ def add_parser(sub, parent):
             "overlay.png, error_histogram.png, report.md). An existing capture is never overwritten. "
             "Exit code 3 when the registration reports failed (the overlay then carries a banner)."
         ),
+        epilog="example: ralpmr capture case --left case/intraop/left.png --right case/intraop/right.png -v",
     )
     p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
     p.add_argument("--left", required=True, metavar="L", help="left endoscope image")

@@ -16,6 +16,7 @@ def add_parser(sub, parent):
             "(skipped when its inputs are unchanged), then captures CASE/intraop/left.png + right.png. "
             "Prints where the outputs are and the registration error against the phantom's truth."
         ),
+        epilog="example: ralpmr demo /tmp/cases/demo && ralpmr view --cases /tmp/cases",
     )
     p.add_argument(
         "case", nargs="?", default="cases/demo", metavar="CASE", help="demo case folder (default: %(default)s)"

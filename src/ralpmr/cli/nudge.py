@@ -31,6 +31,10 @@ def add_parser(sub, parent):
             "overlay_auto.png, T_mri_to_camera_auto) and every correction is appended to registration.json's history. "
             "Each correction is one atomic change (a new revision under CAPTURE/revisions/); --revert ENTRY undoes."
         ),
+        epilog=(
+            "example: ralpmr nudge case 20261218T081838.694Z --rotate-deg 0 0 3 --translate-mm 1 0 0, "
+            "then ralpmr nudge case 20261218T081838.694Z --revert 0 to go back to the automatic result"
+        ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with captures/")
     p.add_argument("capture", metavar="CAPTURE", help="capture id (folder name under CASE/captures/)")

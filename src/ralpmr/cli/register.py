@@ -23,6 +23,11 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "no such image (or --unmasked, --similarity) it fits every point, and its status does not "
             "cover a view with instruments."
         ),
+        epilog=(
+            "example: ralpmr reconstruct --left case/intraop/left.png --right case/intraop/right.png "
+            "--calibration case/calibration.json -o recon && ralpmr register case --points recon/points.ply "
+            "-o registration.json"
+        ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
     mode = p.add_mutually_exclusive_group(required=True)

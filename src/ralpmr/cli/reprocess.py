@@ -31,6 +31,7 @@ def add_parser(sub, parent):
             "otherwise one Prefect server is started for the run (127.0.0.1, PREFECT_HOME) and stopped "
             "at its end. Prints one line per capture."
         ),
+        epilog="example: ralpmr reprocess cases/demo --workers 2",
     )
     p.add_argument("cases", nargs="+", metavar="CASE", help="case folder(s) whose captures are re-run")
     p.add_argument(

@@ -21,6 +21,10 @@ def add_parser(sub, parent):
             "Open the UI URL it prints (http://127.0.0.1:PORT/v2 on Prefect 3.9) to inspect runs and artifacts. "
             "Stop with Ctrl-C."
         ),
+        epilog=(
+            "example: ralpmr serve --cases cases, then open http://127.0.0.1:4200/v2 and, from another shell, "
+            "ralpmr capture cases/demo --left L.png --right R.png --via-server"
+        ),
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases to watch (default: %(default)s)")
     p.add_argument(

@@ -8,6 +8,10 @@ HELP = "train / evaluate tool-tip projection (robot kinematics → tip pixels in
 
 METHOD_CHOICES = ("mlp", "pinhole", "pinhole-sync", "hybrid", "mlp-sync")
 SPLIT_CHOICES = ("random", "blocked", "tail")
+TRAIN_EXAMPLE = (
+    "example: ralpmr tooltips train --data ../shared/data/davinci-ar-ds28 --method hybrid -o tips.npz "
+    "&& ralpmr tooltips evaluate --model tips.npz --data ../shared/data/davinci-ar-ds28"
+)
 
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
@@ -22,6 +26,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "model on the split's test frames. Splits are deterministic, so every method is scored on "
             "the same frames."
         ),
+        epilog=TRAIN_EXAMPLE,
     )
     tsub = p.add_subparsers(dest="tooltips_command", metavar="<action>")
     t = tsub.add_parser(
@@ -35,6 +40,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "residual; the most accurate on unseen poses), mlp-sync (the network on latency-aligned "
             "kinematics; the most accurate on the random split)."
         ),
+        epilog=TRAIN_EXAMPLE,
     )
     t.add_argument("--data", required=True, metavar="DIR", help="recording folder")
     t.add_argument("--method", choices=METHOD_CHOICES, default="hybrid", help="model (default: %(default)s)")
@@ -51,6 +57,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         parents=[parent],
         help="score a model on a split's test frames",
         description="Print median/mean/95th-percentile pixel errors per camera and the single-sample latency.",
+        epilog=(
+            "example: ralpmr tooltips evaluate --model tips.npz --data ../shared/data/davinci-ar-ds28 --json eval.json"
+        ),
     )
     e.add_argument("--model", required=True, metavar="MODEL.npz", help="model file from `ralpmr tooltips train`")
     e.add_argument("--data", required=True, metavar="DIR", help="recording folder")
