@@ -142,3 +142,52 @@ def test_a_cases_path_that_is_a_file_says_so(name, tmp_path, capsys):
     a_file.write_bytes(b"x")
     assert main([name, "--cases", str(a_file), "--port", "0" if name == "view" else "1"]) == 1
     assert capsys.readouterr().err == f"ralpmr {name}: error: {a_file}: not a folder (--cases is the folder of case folders)\n"
+
+
+RECONSTRUCT = ["reconstruct", "--left", "l.png", "--right", "r.png", "--calibration", "c.json", "-o", "o"]
+OUT_OF_RANGE = [
+    (RECONSTRUCT, "--max-points", "-1"),
+    (RECONSTRUCT, "--step", "0"),
+    (RECONSTRUCT, "--scale", "3"),
+    (RECONSTRUCT, "--block-size", "4"),
+    (RECONSTRUCT, "--max-depth-mm", "-5"),
+    (["phantom", "out"], "--image-scale", "5"),
+    (["phantom", "out"], "--pairs", "-3"),
+    (["preop", "case"], "--max-params", "0"),
+    (["calibrate", "imgs", "--board", "9x6", "--square-mm", "5"], "--outlier-sigma", "-1"),
+    (["register", "case", "--points", "p.ply"], "--central-fraction", "2"),
+    (["capture", "case", "--left", "l.png", "--right", "r.png", "--via-server"], "--timeout", "-1"),
+    (["nudge", "case", "id"], "--revert", "-1"),
+    (["calibrate-robot", "video", "t.csv"], "--max-reprojection", "-1"),
+    (["view"], "--port", "99999"),
+    (["serve"], "--port", "0"),
+    (["serve"], "--settle-s", "nan"),
+]
+
+
+@pytest.mark.parametrize(("argv", "flag", "value"), OUT_OF_RANGE, ids=[f"{a[0]}{f}={v}" for a, f, v in OUT_OF_RANGE])
+def test_an_option_out_of_its_range_is_a_usage_error_naming_it(argv, flag, value, capsys):
+    # these were exit 1 after loading the inputs (or exit 0: --outlier-sigma -1, --max-depth-mm -5; or a traceback:
+    # --max-points -1); a value the option cannot take is a usage error, refused before any work
+    with pytest.raises(SystemExit) as e:
+        main([*argv, flag, value])
+    assert e.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"argument {flag}" in last and repr(value) in last and "expected" in last
+
+
+def test_number_type_says_what_it_expects():
+    import argparse
+
+    from ralpmr.cli import number_type
+
+    fraction = number_type(float, above=0, at_most=1)
+    assert fraction("0.4") == 0.4 and fraction("1") == 1.0
+    with pytest.raises(argparse.ArgumentTypeError, match=r"expected a number above 0 and at most 1, got '0'"):
+        fraction("0")
+    block = number_type(int, at_least=1, odd=True)
+    assert block("5") == 5
+    with pytest.raises(argparse.ArgumentTypeError, match="an odd whole number"):
+        block("4")
+    with pytest.raises(argparse.ArgumentTypeError, match="a whole number"):
+        number_type(int)("2.5")

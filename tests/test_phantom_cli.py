@@ -56,5 +56,6 @@ def test_out_dir_that_is_a_file(tmp_path, capsys):
 
 
 def test_bad_pairs_value(tmp_path, capsys):
-    rc = main(["phantom", str(tmp_path / "p"), "--pairs", "-1"])
-    assert rc == 1 and "--pairs" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # a usage error since the option's type checks its range
+        main(["phantom", str(tmp_path / "p"), "--pairs", "-1"])
+    assert exc.value.code == 2 and "argument --pairs" in capsys.readouterr().err

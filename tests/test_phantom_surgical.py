@@ -129,6 +129,8 @@ def test_cli_rejects_bad_scene_and_scale(tmp_path, capsys):
         main(["phantom", str(tmp_path / "p"), "--scene", "messy"])
     assert exc.value.code == 2
     capsys.readouterr()
-    rc = main(["phantom", str(tmp_path / "p"), "--image-scale", "3"])
+    with pytest.raises(SystemExit) as exc:  # a usage error (2), like --scene's, no longer exit 1 after parsing
+        main(["phantom", str(tmp_path / "p"), "--image-scale", "3"])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert rc == 1 and len(err.splitlines()) == 1 and "image scale" in err
+    assert "argument --image-scale: expected a number at least 0.2 and at most 1, got '3'" in err

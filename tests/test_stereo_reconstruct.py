@@ -414,3 +414,11 @@ def test_a_dark_red_left_image_is_named_with_what_is_wrong(tmp_path, capsys):
     assert f"warning: {tmp_path / 'blood.png'} (left image) is blank (grey std 0.0)" in err
     assert "(right image)" not in err
     assert "image_blank" in json.loads((tmp_path / "out" / "reconstruction.json").read_text())["warnings"]
+
+
+@pytest.mark.parametrize("max_points", [0, -1])
+def test_a_max_points_below_one_is_refused_not_a_nan_grid_step(max_points):
+    # `ralpmr reconstruct --max-points -1` ended in "ValueError: cannot convert float NaN to integer" and a traceback
+    with pytest.raises(ValueError, match="max_points must be >= 1 or None"):
+        ReconstructionParams(max_points=max_points)
+    assert ReconstructionParams(max_points=None).max_points is None

@@ -1,5 +1,52 @@
 """Command-line interface: ``ralpmr <command> ...`` (see ``ralpmr --help``)."""
 
+from __future__ import annotations
+
+from collections.abc import Callable
+
+
+def number_type(
+    kind: type = float,
+    *,
+    at_least: float | None = None,
+    above: float | None = None,
+    at_most: float | None = None,
+    odd: bool = False,
+) -> Callable[[str], float]:
+    """An argparse ``type`` for a number in a range, so an out-of-range option is a usage error (exit 2).
+
+    *kind* is ``int`` or ``float``; nan and inf are refused. The message says what is expected, e.g.
+    ``expected a number above 0 and at most 1, got '2'``.
+    """
+    import argparse
+    import math
+
+    bounds = [
+        f"at least {at_least:g}" if at_least is not None else "",
+        f"above {above:g}" if above is not None else "",
+        f"at most {at_most:g}" if at_most is not None else "",
+    ]
+    expected = ("an odd whole number" if odd else "a whole number" if kind is int else "a number") + (
+        " " + " and ".join(b for b in bounds if b) if any(bounds) else ""
+    )
+
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if (
+            not math.isfinite(value)
+            or (at_least is not None and value < at_least)
+            or (above is not None and value <= above)
+            or (at_most is not None and value > at_most)
+            or (odd and value % 2 != 1)
+        ):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
+
 
 def console_number(value, digits: int = 2) -> str:
     """A figure for the console: rounded, or ``n/a`` where there is none (a registration without a pose)."""

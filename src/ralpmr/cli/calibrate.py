@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
+
 HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
 
 
@@ -70,7 +72,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
     p.add_argument(
         "--outlier-sigma",
-        type=float,
+        type=number_type(float, above=0),
         default=4.0,
         metavar="K",
         help="reject views with error > median + K·MAD (default: %(default)s)",

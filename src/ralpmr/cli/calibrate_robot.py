@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
 from .calibrate import board_type, square_mm_type
 
 HELP = "robot-to-camera calibration from probed board corners or a tool point seen in stereo"
@@ -109,7 +110,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     video.add_argument(
         "--max-reprojection",
         metavar="PX",
-        type=float,
+        type=number_type(float, above=0),
         default=None,
         help="largest accepted reprojection error of a picked pair (default: 4 px)",
     )

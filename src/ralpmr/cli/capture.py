@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import number_type
+
 HELP = "reconstruct a stereo pair, register the pre-op models to it and write scene + overlay"
 
 
@@ -40,7 +42,7 @@ def add_parser(sub, parent):
     )
     p.add_argument(
         "--timeout",
-        type=float,
+        type=number_type(float, above=0),
         default=300.0,
         metavar="S",
         help="seconds to wait with --via-server (default: %(default)s)",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from . import number_type
+
 HELP = "manually correct a capture's registration (rotate/translate), keeping the history"
 
 
@@ -64,7 +66,7 @@ def add_parser(sub, parent):
     )
     p.add_argument(
         "--revert",
-        type=int,
+        type=number_type(int, at_least=0),
         metavar="ENTRY",
         help="undo: restore the transform of history entry ENTRY (0 = automatic) as a new entry",
     )

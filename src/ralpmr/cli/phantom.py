@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
+
 HELP = "generate a digital phantom case (MRI DICOM + RTSTRUCT, stereo views, calibration) with exact ground truth"
 
 
@@ -45,13 +47,17 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--image-scale",
-        type=float,
+        type=number_type(float, at_least=0.2, at_most=1),
         default=1.0,
         metavar="F",
         help="endoscope image resolution relative to 1280x1024, 0.2-1 (default: %(default)s; 0.5 for fast tests)",
     )
     p.add_argument(
-        "--pairs", type=int, default=12, metavar="K", help="number of checkerboard stereo pairs (default: %(default)s)"
+        "--pairs",
+        type=number_type(int, at_least=0, at_most=99),
+        default=12,
+        metavar="K",
+        help="number of checkerboard stereo pairs (default: %(default)s)",
     )
     p.set_defaults(func=run)
     return p

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
+
 HELP = "fit 3D models (hybrid ESQ+RBF, or Poisson for tubular structures) to the case's MRI contours"
 
 
@@ -60,7 +62,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-params",
-        type=int,
+        type=number_type(int, at_least=42),
         metavar="N",
         help="parameter budget per hybrid model (pose + ESQ + RBF); default 258 (RBF levels of 12, 42, 162 centres)",
     )

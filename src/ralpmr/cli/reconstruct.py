@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import number_type
+
 HELP = "reconstruct the surface seen by a stereo pair (points.ply, surface.glb, reconstruction.json)"
 
 
@@ -49,11 +51,15 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 def _add_reconstruction_options(g) -> None:
     """The ``reconstruction`` option group: grid, SGBM and clean-up settings."""
     g.add_argument(
-        "--step", type=int, default=5, metavar="N", help="reconstruct every Nth pixel (default: %(default)s)"
+        "--step",
+        type=number_type(int, at_least=1),
+        default=5,
+        metavar="N",
+        help="reconstruct every Nth pixel (default: %(default)s)",
     )
     g.add_argument(
         "--max-points",
-        type=int,
+        type=number_type(int, at_least=0),
         default=40_000,
         metavar="N",
         help="coarsen the grid if it would give more points (default: %(default)s; 0 = no limit)",
@@ -69,9 +75,19 @@ def _add_reconstruction_options(g) -> None:
         "--max-disparity", type=int, default=160, metavar="D", help="largest disparity searched (default: %(default)s)"
     )
     g.add_argument(
-        "--scale", type=float, default=0.5, metavar="S", help="resolution SGBM runs at, 1 = full (default: %(default)s)"
+        "--scale",
+        type=number_type(float, at_least=0.05, at_most=1),
+        default=0.5,
+        metavar="S",
+        help="resolution SGBM runs at, 1 = full (default: %(default)s)",
     )
-    g.add_argument("--block-size", type=int, default=5, metavar="B", help="SGBM block size, odd (default: %(default)s)")
+    g.add_argument(
+        "--block-size",
+        type=number_type(int, at_least=1, odd=True),
+        default=5,
+        metavar="B",
+        help="SGBM block size, odd (default: %(default)s)",
+    )
     g.add_argument(
         "--sgbm-mode",
         choices=("sgbm", "sgbm_3way", "hh", "hh4"),
@@ -79,7 +95,11 @@ def _add_reconstruction_options(g) -> None:
         help="SGBM variant (default: %(default)s)",
     )
     g.add_argument(
-        "--uniqueness", type=int, default=10, metavar="U", help="SGBM uniqueness ratio, %% (default: %(default)s)"
+        "--uniqueness",
+        type=number_type(int, at_least=0, at_most=100),
+        default=10,
+        metavar="U",
+        help="SGBM uniqueness ratio, %% (default: %(default)s)",
     )
     g.add_argument(
         "--full-range",
@@ -88,14 +108,14 @@ def _add_reconstruction_options(g) -> None:
     )
     g.add_argument(
         "--max-depth-mm",
-        type=float,
+        type=number_type(float, above=0),
         default=250.0,
         metavar="Z",
         help="drop points farther than this (default: %(default)s)",
     )
     g.add_argument(
         "--max-edge-mm",
-        type=float,
+        type=number_type(float, above=0),
         default=None,
         metavar="E",
         help="drop mesh triangles with a longer edge (default: 4x the median edge)",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
+
 HELP = "register the case's pre-op prostate to stereo points (automatic) or to picked landmarks"
 
 
@@ -77,7 +79,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--central-fraction",
-        type=float,
+        type=number_type(float, above=0, at_most=1),
         default=0.4,
         metavar="F",
         help="automatic mode: use the points seen in the central F of the image area (default: %(default)s)",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import number_type
+
 HELP = "serve all flows on a local Prefect server and run pre-op when MRI arrives"
 
 
@@ -28,11 +30,15 @@ def add_parser(sub, parent):
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases to watch (default: %(default)s)")
     p.add_argument(
-        "--port", type=int, default=4200, metavar="P", help="server port on 127.0.0.1 (default: %(default)s)"
+        "--port",
+        type=number_type(int, at_least=1, at_most=65535),
+        default=4200,
+        metavar="P",
+        help="server port on 127.0.0.1 (default: %(default)s)",
     )
     p.add_argument(
         "--settle-s",
-        type=float,
+        type=number_type(float, at_least=0),
         default=3.0,
         metavar="S",
         help="seconds an MRI folder must stay unchanged before pre-op starts (default: %(default)s)",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import number_type
+
 HELP = "open every case's scenes in a browser or a WebXR headset, with hands-on alignment"
 
 
@@ -31,7 +33,11 @@ def add_parser(sub, parent):
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
     p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
     p.add_argument(
-        "--port", type=int, default=DEFAULT_PORT, metavar="P", help="port (default: %(default)s; 0 = any free)"
+        "--port",
+        type=number_type(int, at_least=0, at_most=65535),
+        default=DEFAULT_PORT,
+        metavar="P",
+        help="port (default: %(default)s; 0 = any free)",
     )
     p.add_argument("--tls", action="store_true", help="HTTPS with a self-signed certificate (required off loopback)")
     p.add_argument(

@@ -74,6 +74,8 @@ class ReconstructionParams:
     def __post_init__(self):
         if self.step < 1:
             raise ValueError(f"step must be >= 1, got {self.step}")
+        if self.max_points is not None and self.max_points < 1:  # a negative one made the grid step NaN
+            raise ValueError(f"max_points must be >= 1 or None (no limit), got {self.max_points}")
 
     def to_dict(self) -> dict:
         return asdict(self)
