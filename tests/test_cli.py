@@ -191,3 +191,26 @@ def test_number_type_says_what_it_expects():
         block("4")
     with pytest.raises(argparse.ArgumentTypeError, match="a whole number"):
         number_type(int)("2.5")
+
+
+@pytest.mark.parametrize(
+    "argv", [["demo"], ["view"], ["serve"], ["tooltips", "evaluate", "--model", "m", "--data", "d"]]
+)
+def test_an_unknown_option_is_refused_with_the_commands_own_usage(argv, capsys):
+    # `ralpmr demo --no-such-flag` printed `ralpmr`'s usage and "ralpmr: error:", as if no command had been typed
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--no-such-flag"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"usage: ralpmr {' '.join(argv[:2] if argv[0] == 'tooltips' else argv[:1])} ")
+    assert err.strip().splitlines()[-1].endswith("error: unrecognized arguments: --no-such-flag")
+
+
+def test_a_command_without_its_mode_is_a_usage_error_on_stderr(capsys):
+    # `ralpmr tooltips` printed its help on stdout (exit 2), where `ralpmr calibrate-robot` says what is missing
+    for command in ("tooltips", "calibrate-robot"):
+        with pytest.raises(SystemExit) as e:
+            main([command])
+        assert e.value.code == 2
+        out, err = capsys.readouterr()
+        assert out == "" and err.strip().splitlines()[-1].startswith(f"ralpmr {command}: error: the following")

@@ -28,7 +28,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         ),
         epilog=TRAIN_EXAMPLE,
     )
-    tsub = p.add_subparsers(dest="tooltips_command", metavar="<action>")
+    tsub = p.add_subparsers(dest="tooltips_command", metavar="<action>", required=True)
     t = tsub.add_parser(
         "train",
         parents=[parent],
@@ -71,7 +71,6 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     e.add_argument("--json", metavar="OUT.json", help="also write the result as JSON")
     e.set_defaults(func=run_evaluate, prog=e.prog)
-    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     return p
 
 
