@@ -212,7 +212,7 @@ def test_register_case_from_landmarks_with_outlier(tmp_path):
     assert result["mean_residual_mm"] <= result["fre_rms_mm"]
 
 
-def test_register_cli_landmarks_writes_registration_json(tmp_path):
+def test_register_cli_landmarks_writes_registration_json(tmp_path, capsys):
     from ralpmr.cli import main as cli_main
     from ralpmr.cli import register as register_cli
 
@@ -228,6 +228,13 @@ def test_register_cli_landmarks_writes_registration_json(tmp_path):
     result = json.loads(out.read_text())
     assert result["status"] == "ok" and result["expected_tre_mm_at_tumor"] is None
     assert rotation_angle_deg(np.asarray(result["T_mri_to_camera"]), T_MRI_TO_CAMERA) < 3.0
+    assert capsys.readouterr().out == ""  # quiet by default
+    args = parser.parse_args(["register", str(case), "--landmarks", str(path), "-o", str(out), "-v"])
+    assert args.func(args) == 0
+    # -v said nothing about the result before; now one line, as `capture -v` and `nudge -v` give
+    said = capsys.readouterr().out.strip()
+    assert said.startswith("registration ok: mean residual ") and said.endswith(f"-> {out}")
+    assert f"{json.loads(out.read_text())['mean_residual_mm']:.2f} mm" in said
 
 
 def test_similarity_option_estimates_scale(tmp_path):

@@ -135,6 +135,14 @@ def run(args) -> int:
         result = register_case_from_landmarks(case, Path(args.landmarks), Path(calib), similarity=args.similarity)
     atomic_write_json(args.output, result)
     status = result.get("status", "ok")
+    if args.verbose:  # as `capture -v` and `nudge -v`: what came out, not only that it was written
+        from . import console_number
+
+        print(
+            f"registration {status}: mean residual {console_number(result.get('mean_residual_mm'))} mm, "
+            f"coverage {console_number(result.get('coverage'))}, predicted tumour error "
+            f"{console_number(result.get('predicted_tre_mm'))} mm -> {args.output}"
+        )
     if status != "ok":
         import sys
 
