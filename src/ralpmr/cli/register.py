@@ -136,13 +136,7 @@ def run(args) -> int:
     atomic_write_json(args.output, result)
     status = result.get("status", "ok")
     if args.verbose:  # as `capture -v` and `nudge -v`: what came out, not only that it was written
-        from . import console_number
-
-        print(
-            f"registration {status}: mean residual {console_number(result.get('mean_residual_mm'))} mm, "
-            f"coverage {console_number(result.get('coverage'))}, predicted tumour error "
-            f"{console_number(result.get('predicted_tre_mm'))} mm -> {args.output}"
-        )
+        print(_summary_line(result, args.output))
     if status != "ok":
         import sys
 
@@ -152,6 +146,19 @@ def run(args) -> int:
         )
         return 3
     return 0
+
+
+def _summary_line(result: dict, output) -> str:
+    """``registration ok: mean residual 0.21 mm, ...`` with the figures this mode reports (landmarks: no coverage)."""
+    from . import console_number
+
+    tumour = result.get("predicted_tre_mm", result.get("expected_tre_mm_at_tumor"))
+    parts = [f"mean residual {console_number(result.get('mean_residual_mm'))} mm"]
+    if result.get("coverage") is not None:
+        parts.append(f"coverage {console_number(result['coverage'])}")
+    if tumour is not None:
+        parts.append(f"predicted tumour error {console_number(tumour)} mm")
+    return f"registration {result.get('status', 'ok')}: {', '.join(parts)} -> {output}"
 
 
 def _usage_error(message: str) -> int:
