@@ -370,3 +370,11 @@ def test_board_corners_are_rendered_where_the_truth_projects_them(phantom_dir, t
     off = np.concatenate(offsets)
     assert np.abs(off.mean(0)).max() < 0.02  # px: no bias
     assert np.sqrt((off**2).sum(1).mean()) < 0.15
+
+
+def test_the_timings_line_is_for_a_person():
+    # `ralpmr phantom -v` logged the raw dict: ({'anatomy': [1.13, 0.569], 'mri': [4.402, 2.217], ...})
+    from ralpmr.phantom.make import timings_line
+
+    line = timings_line({"anatomy": [1.13, 0.569], "mri": [4.402, 2.217], "truth": [0.057, 0.032]})
+    assert line == "2.8 s CPU, 5.6 s wall: anatomy 0.6, mri 2.2, truth 0.0 s CPU"

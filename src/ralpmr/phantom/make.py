@@ -227,6 +227,14 @@ def _truth_doc(
     return doc
 
 
+def timings_line(timings: dict[str, list[float]]) -> str:
+    """``_Laps.timings`` for a person: ``13.9 s CPU, 26.8 s wall: mri 2.2, rays 2.1, ... s CPU``."""
+    wall = sum(w for w, _ in timings.values())
+    cpu = sum(c for _, c in timings.values())
+    steps = ", ".join(f"{name} {c:.1f}" for name, (_, c) in timings.items())
+    return f"{cpu:.1f} s CPU, {wall:.1f} s wall: {steps} s CPU"
+
+
 class _Laps:
     """Wall and CPU seconds per build step."""
 
@@ -385,7 +393,7 @@ def make_phantom(
                 os.replace(stage / part, final)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
-    log.info("phantom seed %d written to %s (%s)", seed, out, doc["timings_s"])
+    log.info("phantom seed %d written to %s (%s)", seed, out, timings_line(doc["timings_s"]))
     doc["case_dir"] = str(out / "case")
     doc["truth_dir"] = str(out / "truth")
     return doc
