@@ -205,6 +205,10 @@ def test_cli_calibrate_writes_json_and_ros_yaml(tmp_path, capsys):
     assert yaml_cal.baseline_mm == pytest.approx(calib.baseline_mm, rel=1e-3)
     assert ros.image_size == (640, 512)
     assert json.loads((tmp_path / "rep.json").read_text())["views_used"] == ["01", "02", "03", "05", "08", "09"]
+    # -q: errors only (it printed the whole summary anyway); the file is the result
+    quiet = tmp_path / "quiet" / "calibration.json"
+    assert main(["calibrate", str(imgs), "--board", "9x6", "--square-mm", "24", "-o", str(quiet), "-q"]) == 0
+    assert capsys.readouterr().out == "" and load_calibration(quiet).image_size == (640, 512)
 
 
 def test_cli_bad_board_is_usage_error(tmp_path):

@@ -93,6 +93,17 @@ def run(args) -> int:
     out = Path(args.output)
     if args.report:
         atomic_write_json(args.report, report)
+    if not args.quiet:  # -q: errors (and the warnings below) only, as reconstruct -q
+        _print_summary(calib, report, out)
+    import sys
+
+    for warning in report.get("warnings", []):
+        print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)
+    return 0
+
+
+def _print_summary(calib, report: dict, out) -> None:
+    """The RMS errors, intrinsics, the views used and rejected, and the files written."""
     used, rejected = report["views_used"], report["views_rejected"]
     print(
         f"stereo RMS {report['rms_px']:.3f} px (left {report['left_rms_px']:.3f} px, "
@@ -106,8 +117,3 @@ def run(args) -> int:
     for r in rejected:
         print(f"  {r['view']}: {r['reason']}")
     print(f"wrote {out} and {out.parent / 'left.yaml'}, {out.parent / 'right.yaml'}")
-    import sys
-
-    for warning in report.get("warnings", []):
-        print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)
-    return 0

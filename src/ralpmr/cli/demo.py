@@ -60,23 +60,27 @@ def run(args) -> int:
     from ..pipeline.capture import run_capture
     from ..pipeline.preop import run_preop
 
+    # -q: only the capture folder (what a script reads, as `ralpmr capture` prints it) and errors
+    say = (lambda _line: None) if args.quiet else print
     t0 = time.perf_counter()
     case_dir, made = ensure_demo_case(args.case, args.seed)
     if made:
-        print(f"demo: generated phantom case (seed {args.seed}) in {case_dir}")
+        say(f"demo: generated phantom case (seed {args.seed}) in {case_dir}")
     summary = run_preop(case_dir)
-    print(f"demo: pre-op models in {case_dir / 'preop'}" + (" (unchanged, reused)" if summary.get("cached") else ""))
+    say(f"demo: pre-op models in {case_dir / 'preop'}" + (" (unchanged, reused)" if summary.get("cached") else ""))
     res = run_capture(case_dir, case_dir / "intraop" / "left.png", case_dir / "intraop" / "right.png")
     reg = res.registration
-    print(f"demo: capture {res.capture_id}: registration {reg.status}" + (f" ({reg.reason})" if reg.reason else ""))
+    say(f"demo: capture {res.capture_id}: registration {reg.status}" + (f" ({reg.reason})" if reg.reason else ""))
     if reg.mean_residual_mm is not None:
-        print(
+        say(
             f"demo:   mean residual {reg.mean_residual_mm:.2f} mm, coverage {reg.get('coverage', float('nan')):.2f}, "
             f"capture {reg.timings_s['total']:.2f} s"
         )
     te = reg.truth_errors
     if te:
-        print("demo:   vs truth: " + ", ".join(f"{k} {v:.2f}" for k, v in te.items()))
-    print(f"demo: outputs in {res.folder}: overlay.png, scene.glb, report.md, registration.json")
-    print(f"demo: done in {time.perf_counter() - t0:.1f} s")
+        say("demo:   vs truth: " + ", ".join(f"{k} {v:.2f}" for k, v in te.items()))
+    if args.quiet:
+        print(res.folder)
+    say(f"demo: outputs in {res.folder}: overlay.png, scene.glb, report.md, registration.json")
+    say(f"demo: done in {time.perf_counter() - t0:.1f} s")
     return 0 if res.status == "ok" else 3
