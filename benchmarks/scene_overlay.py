@@ -29,6 +29,7 @@ Target (issue 13): scene + overlay + write <= 0.1 s on 2 cores.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -72,7 +73,9 @@ def organ_meshes(frequency: int) -> dict:
 
 def endoscope_image() -> np.ndarray:
     """A smooth, tissue-like 1280x1024 RGB image (compresses like a real frame, unlike noise)."""
-    real = REPO.parent / "shared" / "data" / "hamlyn-stereo-heart-phantom" / "f7_dynamic_deint_L_0100.png"
+    shared = Path(os.environ.get("RALPMR_SHARED_DATA", REPO.parent / "shared" / "data"))
+    real = shared / "hamlyn-stereo-heart-phantom" / "f7_dynamic_deint_L_0100.png"
+    print(f"texture: {real if real.exists() else 'synthetic (no ' + str(real) + ')'}")  # the PNG sizes depend on it
     if real.exists():
         return cv2.cvtColor(cv2.resize(cv2.imread(str(real)), (W, H), interpolation=cv2.INTER_CUBIC), cv2.COLOR_BGR2RGB)
     rng = np.random.default_rng(0)

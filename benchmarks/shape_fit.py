@@ -11,6 +11,7 @@ The RALP mixed-reality paper's figures (294 parameters, 0.36 mm, 7.5 s) are prin
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -19,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "data"
+# as the tests and the other benchmarks: a worktree's ../shared/data is not the data's folder
+SHARED = Path(os.environ.get("RALPMR_SHARED_DATA", REPO.parent / "shared" / "data"))
 PAPER = {"n_params": 294, "mean_mm": 0.36, "seconds": 7.5}
 
 
@@ -114,6 +116,8 @@ def main(argv=None) -> int:
           "surface (mm); s = seconds (fit + meshing + error)")
     all_rows = []
     real = real_rows()
+    if not real:  # the section printed empty, as if there were no real data to fit
+        print(f"\n## real labels: none found under {SHARED} (set RALPMR_SHARED_DATA)")
     print_rows("real labels", real)
     all_rows += real
     if not args.no_phantom:
