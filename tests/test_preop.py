@@ -193,7 +193,9 @@ def test_cli(phantom_dir, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "prostate" in out and "tumor_1" in out and "bladder" not in out
     assert not (tmp_path / "out" / "scene.glb").exists()
-    assert main(["preop", str(case.root), "-o", str(tmp_path / "o2"), "--max-params", "10"]) == 1
+    with pytest.raises(SystemExit) as exc:  # below the pose + ESQ's 42: a usage error, refused before any fit
+        main(["preop", str(case.root), "-o", str(tmp_path / "o2"), "--max-params", "10"])
+    assert exc.value.code == 2 and "argument --max-params: expected a whole number at least 42" in capsys.readouterr().err
 
 
 def _plane_contours(series, k, implicit, half_extent=40.0, px=0.25):
