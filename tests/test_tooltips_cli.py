@@ -18,6 +18,12 @@ def test_train_then_evaluate_json(tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["method"] == "mlp" and r["split"] == "tail" and r["n_test"] > 600
     assert set(r["left"]) == {"median_px", "mean_px", "p95_px"} and set(r["right"]) == set(r["left"])
+    # -o writes the same JSON, as every command's output option (evaluate had only --json)
+    out_o = tmp_path / "eval_o.json"
+    assert main(["tooltips", "evaluate", "--model", str(model), "--data", str(data), "-o", str(out_o)]) == 0
+    timed = {"latency_ms", "batch_latency_ms"}  # measured afresh each run
+    again = json.loads(out_o.read_text())
+    assert {k: v for k, v in again.items() if k not in timed} == {k: v for k, v in r.items() if k not in timed}
     assert r["latency_ms"] > 0
 
 

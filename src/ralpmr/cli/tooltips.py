@@ -69,7 +69,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         default=None,
         help="test frames (default: the split the model was trained on, else blocked)",
     )
-    e.add_argument("--json", metavar="OUT.json", help="also write the result as JSON")
+    e.add_argument(
+        "-o", "--json", metavar="OUT.json", help="also write the result as JSON (-o as every command's output)"
+    )
     e.set_defaults(func=run_evaluate, prog=e.prog)
     return p
 
