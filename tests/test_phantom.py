@@ -378,3 +378,27 @@ def test_the_timings_line_is_for_a_person():
 
     line = timings_line({"anatomy": [1.13, 0.569], "mri": [4.402, 2.217], "truth": [0.057, 0.032]})
     assert line == "2.8 s CPU, 5.6 s wall: anatomy 0.6, mri 2.2, truth 0.0 s CPU"
+
+
+def test_the_build_steps_drive_a_progress_bar_in_a_terminal(capsys):
+    # `ralpmr phantom` ran 15-30 s with nothing on the terminal; its build steps now move a bar (only on a tty)
+    import inspect
+    import re
+
+    from ralpmr import progress
+    from ralpmr.phantom import make
+    from ralpmr.phantom.make import BUILD_STEPS, _Laps
+
+    # the bar's steps are the ones the build laps, in order
+    assert re.findall(r'lap\("([^"]+)"\)', inspect.getsource(make._build)) == BUILD_STEPS
+    progress.set_enabled(True)  # as when stderr is a terminal
+    try:
+        with progress.Steps(BUILD_STEPS, desc="phantom") as steps:
+            lap = _Laps(steps)
+            for name in BUILD_STEPS:
+                lap(name)
+    finally:
+        progress.set_enabled(None)
+    err = capsys.readouterr().err
+    assert "phantom:" in err and f"/{len(BUILD_STEPS)} [" in err and "truth" in err
+    assert list(lap.timings) == BUILD_STEPS

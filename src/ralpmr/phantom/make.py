@@ -37,6 +37,7 @@ from ..io.atomic import atomic_write_json
 from ..io.calibration import save_calibration
 from ..io.ply import write_ply
 from ..log import get_logger
+from ..progress import Steps
 from ..transforms import (
     R_LPS_TO_CAMERA_PRIOR,
     apply_transform,
@@ -235,21 +236,30 @@ def timings_line(timings: dict[str, list[float]]) -> str:
     return f"{cpu:.1f} s CPU, {wall:.1f} s wall: {steps} s CPU"
 
 
-class _Laps:
-    """Wall and CPU seconds per build step."""
+#: The build steps in order, as ``_Laps`` names them (the progress bar's steps).
+BUILD_STEPS = ["anatomy", "mri", "rays", "intraop", "calibration views", "surfaces", "truth"]
 
-    def __init__(self) -> None:
+
+class _Laps:
+    """Wall and CPU seconds per build step, and the step on a progress bar (a terminal only: ``ralpmr.progress``)."""
+
+    def __init__(self, steps=None) -> None:
         self.timings: dict[str, list[float]] = {}
+        self.steps = steps
         self.t0, self.c0 = time.perf_counter(), time.process_time()
 
     def __call__(self, name: str) -> None:
         t, c = time.perf_counter(), time.process_time()
         self.timings[name] = [round(t - self.t0, 3), round(c - self.c0, 3)]
         self.t0, self.c0 = t, c
+        if self.steps is not None:
+            self.steps.next(name)
 
 
-def _build(stage: Path, seed: int, calibration_pairs: int, scene: str = "clean", image_scale: float = 1.0) -> dict:
-    lap = _Laps()
+def _build(
+    stage: Path, seed: int, calibration_pairs: int, scene: str = "clean", image_scale: float = 1.0, steps=None
+) -> dict:
+    lap = _Laps(steps)
     case, truth = stage / "case", stage / "truth"
     (truth / "surfaces").mkdir(parents=True)
     (truth / "meshes").mkdir(parents=True)
@@ -379,7 +389,8 @@ def make_phantom(
         raise RalpmrError(f"cannot write here ({exc.strerror or exc})", path=out) from None
     try:
         try:
-            doc = _build(stage, int(seed), calibration_pairs, scene, float(image_scale))
+            with Steps(BUILD_STEPS, desc="phantom") as steps:  # 15-30 s: a bar in a terminal
+                doc = _build(stage, int(seed), calibration_pairs, scene, float(image_scale), steps)
         except OSError as exc:  # disk full, permissions changed under us, ...
             raise RalpmrError(f"cannot write the phantom ({exc.strerror or exc})", path=out) from None
         for part in ("case", "truth"):
