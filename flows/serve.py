@@ -30,7 +30,10 @@ def trigger_preop(case_dir: Path) -> None:
     fr = run_deployment(
         f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0, as_subflow=False
     )
-    log.warning("MRI in %s changed: started pre-op flow run %s", case_dir, getattr(fr, "name", fr))
+    # a status line like serve's others (it said "ralpmr: WARNING: MRI ... changed" for a new case, which is no fault)
+    print(
+        f"ralpmr serve: new or changed MRI in {case_dir}: started pre-op flow run {getattr(fr, 'name', fr)}", flush=True
+    )
 
 
 def wait_for_deployment(name: str, timeout_s: float = 120.0) -> bool:
