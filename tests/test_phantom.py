@@ -380,7 +380,7 @@ def test_the_timings_line_is_for_a_person():
     assert line == "2.8 s CPU, 5.6 s wall: anatomy 0.6, mri 2.2, truth 0.0 s CPU"
 
 
-def test_the_build_steps_drive_a_progress_bar_in_a_terminal(capsys):
+def test_the_build_steps_drive_a_progress_bar_in_a_terminal(capsys, monkeypatch):
     # `ralpmr phantom` ran 15-30 s with nothing on the terminal; its build steps now move a bar (only on a tty)
     import inspect
     import re
@@ -392,6 +392,7 @@ def test_the_build_steps_drive_a_progress_bar_in_a_terminal(capsys):
     # the bar's steps are the ones the build laps, in order
     assert re.findall(r'lap\("([^"]+)"\)', inspect.getsource(make._build)) == BUILD_STEPS
     progress.set_enabled(True)  # as when stderr is a terminal
+    monkeypatch.setattr(progress, "SHOW_AFTER_S", 0.0)  # these laps take no time: show the bar at once
     try:
         with progress.Steps(BUILD_STEPS, desc="phantom") as steps:
             lap = _Laps(steps)
@@ -400,5 +401,5 @@ def test_the_build_steps_drive_a_progress_bar_in_a_terminal(capsys):
     finally:
         progress.set_enabled(None)
     err = capsys.readouterr().err
-    assert "phantom:" in err and f"/{len(BUILD_STEPS)} [" in err and "truth" in err
+    assert "phantom:" in err and f"/{len(BUILD_STEPS)} [" in err  # (laps this quick are not redrawn each)
     assert list(lap.timings) == BUILD_STEPS

@@ -10,6 +10,9 @@ T = TypeVar("T")
 
 _enabled: bool | None = None
 
+#: Seconds of work before a bar appears: a one-second capture flashed a bar that said nothing.
+SHOW_AFTER_S = 1.0
+
 
 def set_enabled(enabled: bool | None) -> None:
     """Force progress bars on/off (``None`` → only when stderr is a terminal)."""
@@ -28,7 +31,9 @@ def progress(iterable: Iterable[T], desc: str = "", total: int | None = None) ->
         return
     from tqdm import tqdm
 
-    yield from tqdm(iterable, desc=desc, total=total, leave=False, file=sys.stderr, dynamic_ncols=True)
+    yield from tqdm(
+        iterable, desc=desc, total=total, leave=False, file=sys.stderr, dynamic_ncols=True, delay=SHOW_AFTER_S
+    )
 
 
 class Steps:
@@ -45,7 +50,7 @@ class Steps:
         if is_enabled():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=len(self.names), desc=self.desc, leave=False, file=sys.stderr)
+            self._bar = tqdm(total=len(self.names), desc=self.desc, leave=False, file=sys.stderr, delay=SHOW_AFTER_S)
         return self
 
     def next(self, name: str) -> None:
@@ -53,7 +58,7 @@ class Steps:
         if self.callback is not None:
             self.callback(name, self._done / max(len(self.names), 1))
         if self._bar is not None:
-            self._bar.set_postfix_str(name)
+            self._bar.set_postfix_str(name, refresh=False)  # update() draws it, once SHOW_AFTER_S has passed
             self._bar.update(1)
 
     def __exit__(self, *exc) -> None:
