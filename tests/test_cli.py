@@ -214,3 +214,12 @@ def test_a_command_without_its_mode_is_a_usage_error_on_stderr(capsys):
         assert e.value.code == 2
         out, err = capsys.readouterr()
         assert out == "" and err.strip().splitlines()[-1].startswith(f"ralpmr {command}: error: the following")
+
+
+def test_a_disparity_range_the_wrong_way_round_is_a_usage_error(capsys):
+    # it was exit 1 (bad input); no file was wrong, the two options disagree
+    rc = main([*RECONSTRUCT, "--min-disparity", "10", "--max-disparity", "5"])
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        "ralpmr reconstruct: error: --max-disparity (5) must be above --min-disparity (10)\n"
+    )

@@ -150,10 +150,13 @@ def run(args) -> int:
     from ..stereo.reconstruct import ReconstructionParams, reconstruct_stereo
     from . import image_quality_lines
 
-    if args.max_disparity <= args.min_disparity:
-        raise RalpmrError(
-            f"--max-disparity ({args.max_disparity}) must be above --min-disparity ({args.min_disparity})"
+    if args.max_disparity <= args.min_disparity:  # two options that disagree: a usage error, as argparse's are
+        print(
+            f"ralpmr reconstruct: error: --max-disparity ({args.max_disparity}) must be above --min-disparity "
+            f"({args.min_disparity})",
+            file=sys.stderr,
         )
+        return 2
     replace = _replaces_output(Path(args.output), args.force)
     calib = load_calibration(args.calibration)
     left, right = load_stereo_pair(args.left, args.right, calib)
