@@ -223,3 +223,14 @@ def test_a_disparity_range_the_wrong_way_round_is_a_usage_error(capsys):
     assert capsys.readouterr().err == (
         "ralpmr reconstruct: error: --max-disparity (5) must be above --min-disparity (10)\n"
     )
+
+
+def test_a_board_image_without_what_it_needs_is_a_usage_error_naming_all_of_it(tmp_path, capsys):
+    # it was exit 1, one missing option at a time, after reading the CSV
+    probes = tmp_path / "PROBES.csv"
+    probes.write_text("robot_x,robot_y,robot_z,board_col,board_row\n0,0,0,0,0\n")
+    rc = main(["calibrate-robot", "probe", str(probes), "--square-mm", "5", "--board-image", "left_00.png"])
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        "ralpmr calibrate-robot probe: error: --board-image needs --calibration C, --board COLSxROWS\n"
+    )

@@ -126,6 +126,10 @@ def run(args) -> int:
     from ..pipeline.calibrate_robot import calibrate_robot_probe, calibrate_robot_video, write_robot_calibration
 
     common = {"calibration": args.calibration, "robot_units": args.robot_units, "outliers": args.outliers}
+    missing = _board_image_needs(args) if args.robot_mode == "probe" else []
+    if missing:  # options that go together: a usage error (2), as argparse's are, not bad input (1)
+        print(f"{args.prog}: error: --board-image needs {', '.join(missing)}", file=sys.stderr)
+        return 2
     if args.robot_mode == "probe":
         result = calibrate_robot_probe(
             args.probes,
@@ -145,3 +149,15 @@ def run(args) -> int:
         )
         return 3
     return 0
+
+
+def _board_image_needs(args) -> list[str]:
+    """The options ``--board-image`` needs to find the board's pose that were not given."""
+    if not args.board_image:
+        return []
+    wanted = {
+        "--calibration C": args.calibration,
+        "--board COLSxROWS": args.board,
+        "--square-mm S": args.square_mm,
+    }
+    return [flag for flag, value in wanted.items() if value is None]
