@@ -234,3 +234,22 @@ def test_a_board_image_without_what_it_needs_is_a_usage_error_naming_all_of_it(t
     assert capsys.readouterr().err == (
         "ralpmr calibrate-robot probe: error: --board-image needs --calibration C, --board COLSxROWS\n"
     )
+
+
+OUTPUT_FILE_COMMANDS = [
+    ["register", "case", "--points", "p.ply"],
+    ["calibrate", "imgs", "--board", "9x6", "--square-mm", "5"],
+    ["calibrate-robot", "video", "t.csv"],
+    ["tooltips", "train", "--data", "d"],
+    ["tooltips", "evaluate", "--model", "m.npz", "--data", "d"],
+]
+
+
+@pytest.mark.parametrize("argv", OUTPUT_FILE_COMMANDS, ids=lambda a: " ".join(a[:2]))
+def test_an_output_file_that_is_a_folder_is_refused_before_any_work(argv, tmp_path, capsys):
+    # `-o FOLDER` was found only when the result was written ("Is a directory", after the registration,
+    # the calibration or minutes of training); now it is the first check, before any input is read
+    rc = main([*argv, "-o", str(tmp_path)])
+    assert rc == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(f"error: {tmp_path}: is a folder; -o names the file to write") and len(err.splitlines()) == 1

@@ -48,6 +48,19 @@ def number_type(
     return parse
 
 
+def check_output_file(path, flag: str = "-o") -> None:
+    """Refuse an output file that is a folder before any work (it was found only when writing the result).
+
+    Raises :class:`~ralpmr.errors.OutputError` naming *path*.
+    """
+    from pathlib import Path
+
+    from ..errors import OutputError
+
+    if path is not None and Path(path).is_dir():
+        raise OutputError(f"is a folder; {flag} names the file to write", path=path)
+
+
 def console_number(value, digits: int = 2) -> str:
     """A figure for the console: rounded, or ``n/a`` where there is none (a registration without a pose)."""
     return "n/a" if value is None else f"{float(value):.{digits}f}"

@@ -86,7 +86,10 @@ def run(args) -> int:
 
     from ..io.atomic import atomic_write_json
     from ..pipeline.calibrate import calibrate_and_save
+    from . import check_output_file
 
+    check_output_file(args.output)
+    check_output_file(args.report, "--report")
     calib, report = calibrate_and_save(
         args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma
     )

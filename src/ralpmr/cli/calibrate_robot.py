@@ -124,7 +124,9 @@ def run(args) -> int:
     import sys
 
     from ..pipeline.calibrate_robot import calibrate_robot_probe, calibrate_robot_video, write_robot_calibration
+    from . import check_output_file
 
+    check_output_file(args.output)
     common = {"calibration": args.calibration, "robot_units": args.robot_units, "outliers": args.outliers}
     missing = _board_image_needs(args) if args.robot_mode == "probe" else []
     if missing:  # options that go together: a usage error (2), as argparse's are, not bad input (1)

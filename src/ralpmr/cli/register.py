@@ -93,7 +93,9 @@ def run(args) -> int:
 
     from ..case import open_case
     from ..io.atomic import atomic_write_json
+    from . import check_output_file
 
+    check_output_file(args.output)
     case = open_case(args.case, need=("preop",))
     calib = args.calibration or case.require_calibration()
     if args.points:

@@ -82,7 +82,9 @@ def run_train(args) -> int:
     from ..tooltips.models import fit_model
     from ..tooltips.projector import save_model
     from ..tooltips.splits import split_frames
+    from . import check_output_file
 
+    check_output_file(args.output)  # before minutes of training
     log = get_logger("tooltips")
     rec = load_recording(args.data)
     if args.all_frames:
@@ -106,7 +108,9 @@ def run_evaluate(args) -> int:
     from ..tooltips.evaluate import evaluate, format_table
     from ..tooltips.projector import load_model
     from ..tooltips.splits import frames_seen_in_training
+    from . import check_output_file
 
+    check_output_file(args.json)
     model, header = load_model(args.model)
     split = str(args.split or (header.get("split") if header.get("split") in SPLIT_CHOICES else "blocked"))
     rec = load_recording(args.data)
