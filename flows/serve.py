@@ -30,8 +30,10 @@ def trigger_preop(case_dir: Path) -> None:
     fr = run_deployment(
         f"preop/{DEPLOYMENT}", parameters={"case": str(Path(case_dir).resolve())}, timeout=0, as_subflow=False
     )
-    # news, not a warning: said on the console as serve's other lines are
-    print(f"ralpmr serve: MRI in {case_dir} changed: started pre-op flow run {getattr(fr, 'name', fr)}", flush=True)
+    # a status line like serve's others (it said "ralpmr: WARNING: MRI ... changed" for a new case, which is no fault)
+    print(
+        f"ralpmr serve: new or changed MRI in {case_dir}: started pre-op flow run {getattr(fr, 'name', fr)}", flush=True
+    )
 
 
 def wait_for_deployment(name: str, timeout_s: float = 120.0) -> bool:
@@ -80,7 +82,7 @@ def viewer_sidecar(api_url: str, cases_dir: Path):
     except (RalpmrError, OSError) as exc:
         print(f"ralpmr serve: viewer not started: {exc}", flush=True)
         return lambda: None
-    print(f"ralpmr serve: viewer at {url}/ (each case's captures live: {url}/cases/CASE/live)", flush=True)
+    print(f"ralpmr serve: viewer at {url}/", flush=True)
     return stop
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import number_type
+
 HELP = "reconstruct a stereo pair, register the pre-op models to it and write scene + overlay"
 
 
@@ -16,6 +18,7 @@ def add_parser(sub, parent):
             "overlay.png, error_histogram.png, report.md). An existing capture is never overwritten. "
             "Exit code 3 when the registration reports failed (the overlay then carries a banner)."
         ),
+        epilog="example: ralpmr capture case --left case/intraop/left.png --right case/intraop/right.png -v",
     )
     p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
     p.add_argument("--left", required=True, metavar="L", help="left endoscope image")
@@ -39,7 +42,7 @@ def add_parser(sub, parent):
     )
     p.add_argument(
         "--timeout",
-        type=float,
+        type=number_type(float, above=0),
         default=300.0,
         metavar="S",
         help="seconds to wait with --via-server (default: %(default)s)",

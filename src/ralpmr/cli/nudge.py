@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from . import number_type
+
 HELP = "manually correct a capture's registration (rotate/translate), keeping the history"
 
 
@@ -30,6 +32,10 @@ def add_parser(sub, parent):
             "the capture's scene.glb and overlay.png. The automatic result is kept (scene_auto.glb, "
             "overlay_auto.png, T_mri_to_camera_auto) and every correction is appended to registration.json's history. "
             "Each correction is one atomic change (a new revision under CAPTURE/revisions/); --revert ENTRY undoes."
+        ),
+        epilog=(
+            "example: ralpmr nudge case 20261218T081838.694Z --rotate-deg 0 0 3 --translate-mm 1 0 0, "
+            "then ralpmr nudge case 20261218T081838.694Z --revert 0 to go back to the automatic result"
         ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with captures/")
@@ -70,7 +76,7 @@ def add_parser(sub, parent):
     )
     start.add_argument(
         "--revert",
-        type=int,
+        type=number_type(int, at_least=0),
         metavar="ENTRY",
         help="undo: restore the transform of history entry ENTRY (0 = automatic) as a new entry",
     )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
+
 HELP = "register the case's pre-op prostate to stereo points (automatic) or to picked landmarks"
 
 
@@ -22,6 +24,11 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "tissue they deform as `ralpmr capture` does, so its status covers a surgical view. With "
             "no such image (or --unmasked, --similarity) it fits every point, and its status does not "
             "cover a view with instruments."
+        ),
+        epilog=(
+            "example: ralpmr reconstruct --left case/intraop/left.png --right case/intraop/right.png "
+            "--calibration case/calibration.json -o recon && ralpmr register case --points recon/points.ply "
+            "-o registration.json"
         ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with preop/ (run `ralpmr preop CASE` first)")
@@ -72,7 +79,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--central-fraction",
-        type=float,
+        type=number_type(float, above=0, at_most=1),
         default=0.4,
         metavar="F",
         help="automatic mode: use the points seen in the central F of the image area (default: %(default)s)",
@@ -86,7 +93,9 @@ def run(args) -> int:
 
     from ..case import open_case
     from ..io.atomic import atomic_write_json
+    from . import check_output_file
 
+    check_output_file(args.output)
     case = open_case(args.case, need=("preop",))
     calib = args.calibration or case.require_calibration()
     if args.points:
@@ -128,6 +137,8 @@ def run(args) -> int:
         result = register_case_from_landmarks(case, Path(args.landmarks), Path(calib), similarity=args.similarity)
     atomic_write_json(args.output, result)
     status = result.get("status", "ok")
+    if args.verbose:  # as `capture -v` and `nudge -v`: what came out, not only that it was written
+        print(_summary_line(result, args.output))
     if status != "ok":
         import sys
 
@@ -137,6 +148,19 @@ def run(args) -> int:
         )
         return 3
     return 0
+
+
+def _summary_line(result: dict, output) -> str:
+    """``registration ok: mean residual 0.21 mm, ...`` with the figures this mode reports (landmarks: no coverage)."""
+    from . import console_number
+
+    tumour = result.get("predicted_tre_mm", result.get("expected_tre_mm_at_tumor"))
+    parts = [f"mean residual {console_number(result.get('mean_residual_mm'))} mm"]
+    if result.get("coverage") is not None:
+        parts.append(f"coverage {console_number(result['coverage'])}")
+    if tumour is not None:
+        parts.append(f"predicted tumour error {console_number(tumour)} mm")
+    return f"registration {result.get('status', 'ok')}: {', '.join(parts)} -> {output}"
 
 
 def _usage_error(message: str) -> int:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import number_type
+
 HELP = "serve all flows on a local Prefect server and run pre-op when MRI arrives"
 
 
@@ -21,14 +23,22 @@ def add_parser(sub, parent):
             "Open the UI URL it prints (http://127.0.0.1:PORT/v2 on Prefect 3.9) to inspect runs and artifacts. "
             "Stop with Ctrl-C."
         ),
+        epilog=(
+            "example: ralpmr serve --cases cases, then open http://127.0.0.1:4200/v2 and, from another shell, "
+            "ralpmr capture cases/demo --left L.png --right R.png --via-server"
+        ),
     )
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases to watch (default: %(default)s)")
     p.add_argument(
-        "--port", type=int, default=4200, metavar="P", help="server port on 127.0.0.1 (default: %(default)s)"
+        "--port",
+        type=number_type(int, at_least=1, at_most=65535),
+        default=4200,
+        metavar="P",
+        help="server port on 127.0.0.1 (default: %(default)s)",
     )
     p.add_argument(
         "--settle-s",
-        type=float,
+        type=number_type(float, at_least=0),
         default=3.0,
         metavar="S",
         help="seconds an MRI folder must stay unchanged before pre-op starts (default: %(default)s)",

@@ -8,6 +8,10 @@ HELP = "train / evaluate tool-tip projection (robot kinematics → tip pixels in
 
 METHOD_CHOICES = ("mlp", "pinhole", "pinhole-sync", "hybrid", "mlp-sync")
 SPLIT_CHOICES = ("random", "blocked", "tail")
+TRAIN_EXAMPLE = (
+    "example: ralpmr tooltips train --data ../shared/data/davinci-ar-ds28 --method hybrid -o tips.npz "
+    "&& ralpmr tooltips evaluate --model tips.npz --data ../shared/data/davinci-ar-ds28"
+)
 
 
 def add_parser(sub, parent) -> argparse.ArgumentParser:
@@ -22,8 +26,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "model on the split's test frames. Splits are deterministic, so every method is scored on "
             "the same frames."
         ),
+        epilog=TRAIN_EXAMPLE,
     )
-    tsub = p.add_subparsers(dest="tooltips_command", metavar="<action>")
+    tsub = p.add_subparsers(dest="tooltips_command", metavar="<action>", required=True)
     t = tsub.add_parser(
         "train",
         parents=[parent],
@@ -35,6 +40,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "residual; the most accurate on unseen poses), mlp-sync (the network on latency-aligned "
             "kinematics; the most accurate on the random split)."
         ),
+        epilog=TRAIN_EXAMPLE,
     )
     t.add_argument("--data", required=True, metavar="DIR", help="recording folder")
     t.add_argument("--method", choices=METHOD_CHOICES, default="hybrid", help="model (default: %(default)s)")
@@ -51,6 +57,9 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         parents=[parent],
         help="score a model on a split's test frames",
         description="Print median/mean/95th-percentile pixel errors per camera and the single-sample latency.",
+        epilog=(
+            "example: ralpmr tooltips evaluate --model tips.npz --data ../shared/data/davinci-ar-ds28 --json eval.json"
+        ),
     )
     e.add_argument("--model", required=True, metavar="MODEL.npz", help="model file from `ralpmr tooltips train`")
     e.add_argument("--data", required=True, metavar="DIR", help="recording folder")
@@ -60,9 +69,10 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         default=None,
         help="test frames (default: the split the model was trained on, else blocked)",
     )
-    e.add_argument("--json", metavar="OUT.json", help="also write the result as JSON")
+    e.add_argument(
+        "-o", "--json", metavar="OUT.json", help="also write the result as JSON (-o as every command's output)"
+    )
     e.set_defaults(func=run_evaluate, prog=e.prog)
-    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     return p
 
 
@@ -72,7 +82,9 @@ def run_train(args) -> int:
     from ..tooltips.models import fit_model
     from ..tooltips.projector import save_model
     from ..tooltips.splits import split_frames
+    from . import check_output_file
 
+    check_output_file(args.output)  # before minutes of training
     log = get_logger("tooltips")
     rec = load_recording(args.data)
     if args.all_frames:
@@ -96,7 +108,9 @@ def run_evaluate(args) -> int:
     from ..tooltips.evaluate import evaluate, format_table
     from ..tooltips.projector import load_model
     from ..tooltips.splits import frames_seen_in_training
+    from . import check_output_file
 
+    check_output_file(args.json)
     model, header = load_model(args.model)
     split = str(args.split or (header.get("split") if header.get("split") in SPLIT_CHOICES else "blocked"))
     rec = load_recording(args.data)
