@@ -16,3 +16,7 @@ import os as _os
 _os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 _os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 _os.environ.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")
+
+from ._input_errors import quiet_bad_input_tracebacks as _quiet_bad_input_tracebacks  # noqa: E402
+
+_quiet_bad_input_tracebacks()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import logging
 import typing
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar, cast
@@ -53,3 +54,28 @@ def retry_unless_bad_input(task, task_run, state) -> bool:
     from ralpmr.errors import RalpmrError
 
     return not isinstance(getattr(state, "data", None), RalpmrError)
+
+
+class _BadInputWithoutTraceback(logging.Filter):
+    """Keep the line, drop the traceback Prefect's engines attach to a run that failed on bad input."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from ralpmr.errors import RalpmrError
+
+        if record.exc_info and isinstance(record.exc_info[1], RalpmrError):
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
+def quiet_bad_input_tracebacks() -> None:
+    """Log a task or flow run that failed on bad input as one line, not with its traceback.
+
+    Prefect's task engine logs ``Task run failed with exception: InputDataError(...)`` with the
+    traceback, to the ``serve`` terminal and to the run's logs in the UI, although the error is
+    the input's (a missing image), not the code's.  Other exceptions keep their tracebacks.
+    Idempotent: the filter goes on Prefect's run loggers once.
+    """
+    for name in ("prefect.task_runs", "prefect.flow_runs"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _BadInputWithoutTraceback) for f in logger.filters):
+            logger.addFilter(_BadInputWithoutTraceback())

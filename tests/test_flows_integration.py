@@ -142,3 +142,30 @@ def test_bad_input_fails_the_capture_flows_check_at_once_without_a_retry(prefect
         time.sleep(0.2)
     assert len(runs) == 1 and runs[0].state.is_failed(), runs
     assert runs[0].run_count == 1  # not retried
+
+
+def test_an_unreadable_image_fails_the_capture_run_with_one_line_in_its_logs_not_a_traceback(
+    prefect_server, viewer_cases, tmp_path
+):
+    # the capture task's failure was logged with its traceback (the serve terminal, the run's logs in the UI)
+    from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from ralpmr_flows.capture import capture_flow
+
+    server, _ = prefect_server
+    case = viewer_cases / "demo"  # only read: the images are refused before any capture is written
+    garbage = tmp_path / "left.png"
+    garbage.write_bytes(os.urandom(1000))
+    with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+        state = capture_flow(str(case), str(garbage), str(case / "intraop" / "right.png"), return_state=True)
+    assert state.is_failed() and state.message.startswith(f"{garbage}: unreadable image")
+    logs, deadline = [], time.monotonic() + 30  # logs reach the server in batches
+    while time.monotonic() < deadline and not any("Task run failed" in log.message for log in logs):
+        with _client(server.api_url) as client:
+            flt = LogFilter(flow_run_id=LogFilterFlowRunId(any_=[state.state_details.flow_run_id]))
+            logs = client.read_logs(log_filter=flt)
+        time.sleep(0.3)
+    failed = [log.message for log in logs if "Task run failed" in log.message]
+    assert failed and "unreadable image" in failed[0], [log.message for log in logs]
+    assert not [log.message for log in logs if "Traceback" in log.message]
