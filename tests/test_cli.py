@@ -97,7 +97,7 @@ def test_every_command_and_mode_help_ends_with_an_example():
     lacking = [
         path
         for path, p in _parsers(build_parser(), "ralpmr")
-        if path != "ralpmr" and "example: ralpmr" not in p.format_help()
+        if path != "ralpmr" and "example: ralpmr" not in " ".join(p.format_help().split())  # wrapped anywhere
     ]
     assert lacking == []
 
