@@ -81,6 +81,27 @@ def _arguments_without_help(parser, path):
             yield f"{path} {'/'.join(action.option_strings) or action.metavar or action.dest}"
 
 
+def _parsers(parser, path):
+    """``(path, parser)`` for *parser* and every command and mode under it."""
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, f"{path} {name}")
+
+
+def test_every_command_and_mode_help_ends_with_an_example():
+    # `register`, `capture`, `nudge`, `serve`, `reprocess`, `demo`, `calibrate-robot` and `tooltips` had none
+    lacking = [
+        path
+        for path, p in _parsers(build_parser(), "ralpmr")
+        if path != "ralpmr" and "example: ralpmr" not in " ".join(p.format_help().split())  # wrapped anywhere
+    ]
+    assert lacking == []
+
+
 def test_every_argument_of_every_command_has_a_help_line():
     # `ralpmr nudge --help` listed CASE, --rotate-deg and --translate-mm without a word about them
     assert list(_arguments_without_help(build_parser(), "ralpmr")) == []
@@ -121,3 +142,114 @@ def test_a_cases_path_that_is_a_file_says_so(name, tmp_path, capsys):
     a_file.write_bytes(b"x")
     assert main([name, "--cases", str(a_file), "--port", "0" if name == "view" else "1"]) == 1
     assert capsys.readouterr().err == f"ralpmr {name}: error: {a_file}: not a folder (--cases is the folder of case folders)\n"
+
+
+RECONSTRUCT = ["reconstruct", "--left", "l.png", "--right", "r.png", "--calibration", "c.json", "-o", "o"]
+OUT_OF_RANGE = [
+    (RECONSTRUCT, "--max-points", "-1"),
+    (RECONSTRUCT, "--step", "0"),
+    (RECONSTRUCT, "--scale", "3"),
+    (RECONSTRUCT, "--block-size", "4"),
+    (RECONSTRUCT, "--max-depth-mm", "-5"),
+    (["phantom", "out"], "--image-scale", "5"),
+    (["phantom", "out"], "--pairs", "-3"),
+    (["preop", "case"], "--max-params", "0"),
+    (["calibrate", "imgs", "--board", "9x6", "--square-mm", "5"], "--outlier-sigma", "-1"),
+    (["register", "case", "--points", "p.ply"], "--central-fraction", "2"),
+    (["capture", "case", "--left", "l.png", "--right", "r.png", "--via-server"], "--timeout", "-1"),
+    (["nudge", "case", "id"], "--revert", "-1"),
+    (["calibrate-robot", "video", "t.csv"], "--max-reprojection", "-1"),
+    (["view"], "--port", "99999"),
+    (["serve"], "--port", "0"),
+    (["serve"], "--settle-s", "nan"),
+]
+
+
+@pytest.mark.parametrize(("argv", "flag", "value"), OUT_OF_RANGE, ids=[f"{a[0]}{f}={v}" for a, f, v in OUT_OF_RANGE])
+def test_an_option_out_of_its_range_is_a_usage_error_naming_it(argv, flag, value, capsys):
+    # these were exit 1 after loading the inputs (or exit 0: --outlier-sigma -1, --max-depth-mm -5; or a traceback:
+    # --max-points -1); a value the option cannot take is a usage error, refused before any work
+    with pytest.raises(SystemExit) as e:
+        main([*argv, flag, value])
+    assert e.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"argument {flag}" in last and repr(value) in last and "expected" in last
+
+
+def test_number_type_says_what_it_expects():
+    import argparse
+
+    from ralpmr.cli import number_type
+
+    fraction = number_type(float, above=0, at_most=1)
+    assert fraction("0.4") == 0.4 and fraction("1") == 1.0
+    with pytest.raises(argparse.ArgumentTypeError, match=r"expected a number above 0 and at most 1, got '0'"):
+        fraction("0")
+    block = number_type(int, at_least=1, odd=True)
+    assert block("5") == 5
+    with pytest.raises(argparse.ArgumentTypeError, match="an odd whole number"):
+        block("4")
+    with pytest.raises(argparse.ArgumentTypeError, match="a whole number"):
+        number_type(int)("2.5")
+
+
+@pytest.mark.parametrize(
+    "argv", [["demo"], ["view"], ["serve"], ["tooltips", "evaluate", "--model", "m", "--data", "d"]]
+)
+def test_an_unknown_option_is_refused_with_the_commands_own_usage(argv, capsys):
+    # `ralpmr demo --no-such-flag` printed `ralpmr`'s usage and "ralpmr: error:", as if no command had been typed
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--no-such-flag"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"usage: ralpmr {' '.join(argv[:2] if argv[0] == 'tooltips' else argv[:1])} ")
+    assert err.strip().splitlines()[-1].endswith("error: unrecognized arguments: --no-such-flag")
+
+
+def test_a_command_without_its_mode_is_a_usage_error_on_stderr(capsys):
+    # `ralpmr tooltips` printed its help on stdout (exit 2), where `ralpmr calibrate-robot` says what is missing
+    for command in ("tooltips", "calibrate-robot"):
+        with pytest.raises(SystemExit) as e:
+            main([command])
+        assert e.value.code == 2
+        out, err = capsys.readouterr()
+        assert out == "" and err.strip().splitlines()[-1].startswith(f"ralpmr {command}: error: the following")
+
+
+def test_a_disparity_range_the_wrong_way_round_is_a_usage_error(capsys):
+    # it was exit 1 (bad input); no file was wrong, the two options disagree
+    rc = main([*RECONSTRUCT, "--min-disparity", "10", "--max-disparity", "5"])
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        "ralpmr reconstruct: error: --max-disparity (5) must be above --min-disparity (10)\n"
+    )
+
+
+def test_a_board_image_without_what_it_needs_is_a_usage_error_naming_all_of_it(tmp_path, capsys):
+    # it was exit 1, one missing option at a time, after reading the CSV
+    probes = tmp_path / "PROBES.csv"
+    probes.write_text("robot_x,robot_y,robot_z,board_col,board_row\n0,0,0,0,0\n")
+    rc = main(["calibrate-robot", "probe", str(probes), "--square-mm", "5", "--board-image", "left_00.png"])
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        "ralpmr calibrate-robot probe: error: --board-image needs --calibration C, --board COLSxROWS\n"
+    )
+
+
+OUTPUT_FILE_COMMANDS = [
+    ["register", "case", "--points", "p.ply"],
+    ["calibrate", "imgs", "--board", "9x6", "--square-mm", "5"],
+    ["calibrate-robot", "video", "t.csv"],
+    ["tooltips", "train", "--data", "d"],
+    ["tooltips", "evaluate", "--model", "m.npz", "--data", "d"],
+]
+
+
+@pytest.mark.parametrize("argv", OUTPUT_FILE_COMMANDS, ids=lambda a: " ".join(a[:2]))
+def test_an_output_file_that_is_a_folder_is_refused_before_any_work(argv, tmp_path, capsys):
+    # `-o FOLDER` was found only when the result was written ("Is a directory", after the registration,
+    # the calibration or minutes of training); now it is the first check, before any input is read
+    rc = main([*argv, "-o", str(tmp_path)])
+    assert rc == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(f"error: {tmp_path}: is a folder; -o names the file to write") and len(err.splitlines()) == 1

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
+
 HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
 
 
@@ -70,7 +72,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
     p.add_argument(
         "--outlier-sigma",
-        type=float,
+        type=number_type(float, above=0),
         default=4.0,
         metavar="K",
         help="reject views with error > median + K·MAD (default: %(default)s)",
@@ -84,13 +86,27 @@ def run(args) -> int:
 
     from ..io.atomic import atomic_write_json
     from ..pipeline.calibrate import calibrate_and_save
+    from . import check_output_file
 
+    check_output_file(args.output)
+    check_output_file(args.report, "--report")
     calib, report = calibrate_and_save(
         args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma
     )
     out = Path(args.output)
     if args.report:
         atomic_write_json(args.report, report)
+    if not args.quiet:  # -q: errors (and the warnings below) only, as reconstruct -q
+        _print_summary(calib, report, out)
+    import sys
+
+    for warning in report.get("warnings", []):
+        print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)
+    return 0
+
+
+def _print_summary(calib, report: dict, out) -> None:
+    """The RMS errors, intrinsics, the views used and rejected, and the files written."""
     used, rejected = report["views_used"], report["views_rejected"]
     print(
         f"stereo RMS {report['rms_px']:.3f} px (left {report['left_rms_px']:.3f} px, "
@@ -104,8 +120,3 @@ def run(args) -> int:
     for r in rejected:
         print(f"  {r['view']}: {r['reason']}")
     print(f"wrote {out} and {out.parent / 'left.yaml'}, {out.parent / 'right.yaml'}")
-    import sys
-
-    for warning in report.get("warnings", []):
-        print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)
-    return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from . import number_type
 from .calibrate import board_type, square_mm_type
 
 HELP = "robot-to-camera calibration from probed board corners or a tool point seen in stereo"
@@ -42,8 +43,20 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", metavar="C", help="stereo calibration (calibration.json or ROS YAML pair)")
 
 
+VIDEO_EXAMPLE = (
+    "example: ralpmr calibrate-robot video TOOL.csv --calibration calibration.json --robot-units m "
+    "-o robot_calibration.json"
+)
+
+
 def add_parser(sub, parent) -> argparse.ArgumentParser:
-    p = sub.add_parser("calibrate-robot", parents=[parent], help=HELP, description=DESCRIPTION)
+    p = sub.add_parser(
+        "calibrate-robot",
+        parents=[parent],
+        help=HELP,
+        description=DESCRIPTION,
+        epilog=VIDEO_EXAMPLE,
+    )
     modes = p.add_subparsers(dest="robot_mode", metavar="<mode>", required=True)
 
     probe = modes.add_parser(
@@ -55,6 +68,10 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "board_x, board_y, board_z (mm, board frame: origin at the first inner corner, x along the columns, "
             "y along the rows) or board_col, board_row (corner indices, with --square-mm); optional view (the board "
             "placement, 0, 1, ...) and label. Without a board pose only T_robot_to_board is written."
+        ),
+        epilog=(
+            "example: ralpmr calibrate-robot probe PROBES.csv --board-image left_00.png --calibration "
+            "calibration.json --board 9x6 --square-mm 5 --robot-units m -o robot_calibration.json"
         ),
     )
     probe.add_argument("probes", metavar="PROBES.csv", help="one row per touched corner")
@@ -87,12 +104,13 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "either left_u, left_v, right_u, right_v (the point picked in both images; needs --calibration) or "
             "cam_x, cam_y, cam_z (already in the left camera frame, mm); optional label."
         ),
+        epilog=VIDEO_EXAMPLE,
     )
     video.add_argument("tool", metavar="TOOL.csv", help="one row per pose of the instrument")
     video.add_argument(
         "--max-reprojection",
         metavar="PX",
-        type=float,
+        type=number_type(float, above=0),
         default=None,
         help="largest accepted reprojection error of a picked pair (default: 4 px)",
     )
@@ -106,8 +124,14 @@ def run(args) -> int:
     import sys
 
     from ..pipeline.calibrate_robot import calibrate_robot_probe, calibrate_robot_video, write_robot_calibration
+    from . import check_output_file
 
+    check_output_file(args.output)
     common = {"calibration": args.calibration, "robot_units": args.robot_units, "outliers": args.outliers}
+    missing = _board_image_needs(args) if args.robot_mode == "probe" else []
+    if missing:  # options that go together: a usage error (2), as argparse's are, not bad input (1)
+        print(f"{args.prog}: error: --board-image needs {', '.join(missing)}", file=sys.stderr)
+        return 2
     if args.robot_mode == "probe":
         result = calibrate_robot_probe(
             args.probes,
@@ -127,3 +151,15 @@ def run(args) -> int:
         )
         return 3
     return 0
+
+
+def _board_image_needs(args) -> list[str]:
+    """The options ``--board-image`` needs to find the board's pose that were not given."""
+    if not args.board_image:
+        return []
+    wanted = {
+        "--calibration C": args.calibration,
+        "--board COLSxROWS": args.board,
+        "--square-mm S": args.square_mm,
+    }
+    return [flag for flag, value in wanted.items() if value is None]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from . import number_type
+
 HELP = "manually correct a capture's registration (rotate/translate), keeping the history"
 
 
@@ -31,6 +33,10 @@ def add_parser(sub, parent):
             "overlay_auto.png, T_mri_to_camera_auto) and every correction is appended to registration.json's history. "
             "Each correction is one atomic change (a new revision under CAPTURE/revisions/); --revert ENTRY undoes."
         ),
+        epilog=(
+            "example: ralpmr nudge case 20261218T081838.694Z --rotate-deg 0 0 3 --translate-mm 1 0 0, "
+            "then ralpmr nudge case 20261218T081838.694Z --revert 0 to go back to the automatic result"
+        ),
     )
     p.add_argument("case", metavar="CASE", help="case folder with captures/")
     p.add_argument("capture", metavar="CAPTURE", help="capture id (folder name under CASE/captures/)")
@@ -53,14 +59,24 @@ def add_parser(sub, parent):
         metavar=("TX", "TY", "TZ"),
         help="translation in mm along the camera axes (x right, y down, z away from the camera; default: none)",
     )
-    p.add_argument(
+    start = p.add_mutually_exclusive_group()
+    start.add_argument(
         "--use-registration",
         metavar="registration.json",
         help="start from this transform (e.g. from `ralpmr register --landmarks`)",
     )
-    p.add_argument(
+    start.add_argument(
+        "--from-prior",
+        action="store_true",
+        help=(
+            "start from the scene prior's pose (the RALP view prior's rotation placed on the capture's tissue "
+            "points: where the automatic registration started) instead of the current transform; for a failed "
+            "capture, whose rejected pose is no start (--rotate-deg/--translate-mm then move it from there)"
+        ),
+    )
+    start.add_argument(
         "--revert",
-        type=int,
+        type=number_type(int, at_least=0),
         metavar="ENTRY",
         help="undo: restore the transform of history entry ENTRY (0 = automatic) as a new entry",
     )
@@ -84,6 +100,7 @@ def run(args) -> int:
             registration_path=args.use_registration,
             user=args.user,
             source="cli",
+            from_prior=args.from_prior,
         )
     if args.verbose:
         print(f"corrected; mean residual {console_number(reg.mean_residual_mm)} mm; {len(reg.history)} history entries")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import number_type
+
 HELP = "open every case's scenes in a browser or a WebXR headset, with hands-on alignment"
 
 
@@ -22,7 +24,8 @@ def add_parser(sub, parent):
         ),
         epilog=(
             "pages: / (every case and capture), /cases/CASE (planning scene, MR planes, distances), "
-            "/cases/CASE/captures/CAPTURE (endoscope view, alignment; add ?view=overview to open orbiting); "
+            "/cases/CASE/captures/CAPTURE (endoscope view, alignment; add ?view=overview to open orbiting), "
+            "/cases/CASE/live (the newest capture, and each new one as it is written: the console's page); "
             "?xr=emulate on a page emulates a headset (iwer) to try the VR controls without one. "
             "Keys: W move, E rotate, Esc view only, F or Home frame all. See docs/viewer.md. "
             "example: ralpmr demo && ralpmr view --cases cases"
@@ -31,7 +34,11 @@ def add_parser(sub, parent):
     p.add_argument("--cases", default="cases", metavar="DIR", help="folder of cases (default: %(default)s)")
     p.add_argument("--host", default="127.0.0.1", metavar="H", help="address to listen on (default: %(default)s)")
     p.add_argument(
-        "--port", type=int, default=DEFAULT_PORT, metavar="P", help="port (default: %(default)s; 0 = any free)"
+        "--port",
+        type=number_type(int, at_least=0, at_most=65535),
+        default=DEFAULT_PORT,
+        metavar="P",
+        help="port (default: %(default)s; 0 = any free)",
     )
     p.add_argument("--tls", action="store_true", help="HTTPS with a self-signed certificate (required off loopback)")
     p.add_argument(
@@ -102,7 +109,9 @@ def run(args) -> int:
     server = uvicorn.Server(config)
     import threading
 
-    from ..viewer.app import warm_up
+    from ..viewer.app import end_waits_on_shutdown, warm_up
+
+    end_waits_on_shutdown(server, app)
 
     # The first save would otherwise pay for importing the capture pipeline (seconds).
     threading.Thread(target=warm_up, name="viewer-warm-up", daemon=True).start()

@@ -5,7 +5,7 @@
 // child `preop` carries T_mri_to_camera and holds the structures in patient LPS mm.
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
-import { $, V, esc, rowsOf } from './core.js';
+import { $, V, esc, matrixFromRows, rowsOf } from './core.js';
 
 // Scratch objects (never allocate per frame).
 const _m1 = new THREE.Matrix4();
@@ -14,8 +14,16 @@ const _box = new THREE.Box3();
 // ------------------------------------------------------------------------------------------ scene
 
 async function loadScene(url) {
-  const loader = new GLTFLoader();
-  const gltf = await loader.loadAsync(url);
+  installScene(await fetchScene(url));
+}
+
+/** Fetch and parse a scene.glb (nothing on screen changes yet). */
+function fetchScene(url) {
+  return new GLTFLoader().loadAsync(url);
+}
+
+/** Put a parsed scene on screen as the page's scene: its `preop` under a new alignment pivot, its structure list. */
+function installScene(gltf) {
   V.gltf = gltf;
   V.world.add(gltf.scene);
   V.preop = gltf.scene.getObjectByName('preop');
@@ -77,11 +85,29 @@ function organColor(obj) {
   return m && m.color ? '#' + m.color.getHexString() : '#888';
 }
 
-function buildStructureList(root) {
+/**
+ * Bring pre-op structures (*nodes*, patient LPS mm: the planning scene's) into this capture scene's `preop`
+ * node at the pose *T* (rows, T_mri_to_camera), the pivot again about their prostate: a failed capture's scene
+ * has none, and its manual alignment starts them at the scene prior's pose.
+ */
+function adoptStructures(nodes, T) {
+  const preop = V.preop;
+  V.preopParent.add(preop); // out of the old pivot, which was centred on nothing
+  V.pivot.removeFromParent();
+  for (const o of nodes) preop.add(o);
+  matrixFromRows(T).decompose(preop.position, preop.quaternion, preop.scale);
+  preop.updateMatrix();
+  preop.visible = true;
+  V.world.updateMatrixWorld(true);
+  insertPivot();
+  buildStructureList(V.gltf.scene, nodes);
+}
+
+function buildStructureList(root, preopNodes = null) {
   const tbody = $('structures').querySelector('tbody');
   tbody.innerHTML = '';
   const items = [];
-  const preopNodes = V.preop ? V.preop.children.filter((o) => o.name && (o.isMesh || o.isLine || o.isLineSegments)) : [];
+  if (!preopNodes) preopNodes = V.preop ? V.preop.children.filter((o) => o.name && (o.isMesh || o.isLine || o.isLineSegments)) : [];
   for (const o of preopNodes) items.push(o);
   // The stereo surface, then the points scene understanding kept out of the fit (instruments, fat, ...).
   for (const name of Object.keys(OWN_LABELS)) {
@@ -104,6 +130,26 @@ function buildStructureList(root) {
   }
 }
 
+/**
+ * Replace the scene on screen by *gltf* (a live page's new capture of the same case): what belongs to
+ * the case, not the capture — the distances and the MR planes, in patient LPS under `preop` — moves to
+ * the new `preop` as it is; the old scene's GPU buffers and textures are freed.
+ */
+function replaceScene(gltf) {
+  const old = V.gltf.scene;
+  const caseOwned = [...V.measurements.map((m) => m.group), ...(V.mri ? Object.values(V.mri.planes).map((p) => p.mesh) : [])];
+  old.removeFromParent();
+  installScene(gltf);
+  for (const o of caseOwned) V.preop.add(o);
+  old.traverse((o) => {
+    if (o.geometry) o.geometry.dispose();
+    for (const m of o.material ? [].concat(o.material) : []) {
+      for (const t of Object.values(m)) if (t && t.isTexture) t.dispose();
+      m.dispose();
+    }
+  });
+}
+
 function setOpacity(o, a) {
   const m = o.material;
   if (!m) return;
@@ -113,4 +159,4 @@ function setOpacity(o, a) {
   m.depthWrite = !t;
 }
 
-export { correction, currentTransform, loadScene, setOpacity, setPivotMatrix };
+export { adoptStructures, correction, currentTransform, fetchScene, loadScene, replaceScene, setOpacity, setPivotMatrix };
