@@ -123,12 +123,15 @@ def test_a_prior_start_and_a_given_registration_are_not_both_a_start(case, tmp_p
 
 
 def test_a_capture_without_tissue_points_has_no_prior_to_start_from(case):
+    from ralpmr.io.digest import file_sha256
     from ralpmr.io.ply import write_ply
 
     capture = _copy(case, "no-points")
     points = case / "captures" / capture / "points.ply"
     points.unlink()  # a link into the capture's first revision's files: replace, never write through it
     write_ply(points, np.array([[0.0, 0.0, 50.0]]))
+    reg = (case / "captures" / capture / "registration.json").resolve()  # as the capture would have recorded it
+    reg.write_text(json.dumps({**json.loads(reg.read_text()), "points_sha256": file_sha256(points)}))
     with pytest.raises(CaseError, match="nothing to place the scene prior on"):
         nudge_capture(case, capture, from_prior=True)
     assert _reg(case, capture)["status"] == "failed"

@@ -15,7 +15,7 @@ import shutil
 
 import pytest
 
-from .conftest import FAULT_ORGANS, assert_fault, cli, snapshot
+from .conftest import FAULT_ORGANS, assert_fault, assert_one_line, cli, snapshot
 
 NUDGE = ("--translate-mm", "1", "0", "0")
 DAMAGE = ("cut", "empty", "garbled")
@@ -96,7 +96,7 @@ def test_capture_refuses_a_garbled_preop_points_file(fault_case):
 
 @pytest.mark.parametrize("name", ["points/prostate.ply", "models/urethra.ply", "display_meshes.npz",
                                   "mri/volume.u8"])
-def test_preop_reuse_refits_a_damaged_output(name, fault_base, tmp_path, caplog):
+def test_preop_reuse_refits_a_damaged_output(name, fault_base, tmp_path):
     # before: `preop --reuse` (and the served pre-op) trusted any file that was there
     case = tmp_path / "case"
     shutil.copytree(fault_base, case, ignore=shutil.ignore_patterns("captures"))
@@ -104,12 +104,14 @@ def test_preop_reuse_refits_a_damaged_output(name, fault_base, tmp_path, caplog)
     good = snapshot(case / "preop")
     assert cli(*reuse).rc == 0 and snapshot(case / "preop") == good  # intact: reused as it is
     damage(case / "preop" / name, "garbled")
-    with caplog.at_level(logging.WARNING, logger="ralpmr"):
-        r = cli(*reuse)
-    assert r.rc == 0 and "Traceback" not in r.err, r.err
-    warnings = [rec.getMessage() for rec in caplog.records if rec.levelno >= logging.WARNING]
-    assert len(warnings) == 1 and str(case / "preop" / name) in warnings[0], warnings
-    assert "not the file pre-op wrote" in warnings[0] and "fitting the models again" in warnings[0]
+    # the CLI's log handler writes to the stderr of the process's first `ralpmr` call (in a test
+    # session, some earlier test's captured stream): let this call make its own, on this stderr
+    logger = logging.getLogger("ralpmr")
+    for stale in [h for h in logger.handlers if getattr(h, "_ralpmr", False)]:
+        logger.removeHandler(stale)
+    r = cli(*reuse)
+    assert r.rc == 0, r.err
+    assert_one_line(r.err, names=case / "preop" / name, says="WARNING: .*not the file pre-op wrote.*fitting the models again")
     assert snapshot(case / "preop")[name] == good[name]  # refitted: the file is pre-op's again
 
 

@@ -81,7 +81,7 @@ def _tissue_points(record: CaptureRecord) -> np.ndarray:
     ones (instruments, fat, speculars: ``surface.npz``), finite and in front of the camera."""
     from scipy.spatial import cKDTree
 
-    points = record.points()
+    points = record.points(record.registration().get("points_sha256"))  # a garbled points.ply is named, not used
     points = points[np.all(np.isfinite(points), axis=1) & (points[:, 2] > 0)]
     _, masked = record.saved_surface()
     if masked is not None and len(masked) and len(points):
