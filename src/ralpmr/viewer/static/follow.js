@@ -80,6 +80,7 @@ async function waitForCaptures() {
       if (capture.id && capture.id !== after) await arrived(capture);
       else if (!follow.pending) setNote('live: new captures open here');
     } catch (e) {
+      if (e.message === 'unknown case') { setNote('live: no such case', 'bad'); return; } // the page says so too
       retry = Math.min(5, retry + 1);
       setNote(`live: the viewer does not answer (${esc(e.message)}); trying again`, 'bad');
       await new Promise((resolve) => setTimeout(resolve, 1000 * retry));
