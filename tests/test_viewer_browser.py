@@ -3,6 +3,7 @@ against a live ``ralpmr view`` on a free loopback port over the demo case."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -37,8 +38,9 @@ def cases(viewer_cases, tmp_path_factory):
     return out
 
 
-@pytest.fixture(scope="module")
-def server(cases):
+@contextlib.contextmanager
+def running_view(cases):
+    """``ralpmr view`` on *cases* (a free port, its own process group): its base URL."""
     proc = subprocess.Popen([sys.executable, "-m", "ralpmr", "view", "--cases", str(cases), "--port", "0"],
                             stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -48,6 +50,12 @@ def server(cases):
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def server(cases):
+    with running_view(cases) as url:
+        yield url
 
 
 @pytest.fixture(scope="module")

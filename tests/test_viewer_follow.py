@@ -83,24 +83,13 @@ def test_live_opens_the_newest_capture_following_or_the_case_while_it_has_none(c
 
 
 playwright = pytest.importorskip("playwright.sync_api")
-from test_viewer_browser import Page, browser  # noqa: E402, F401  (fixtures)
+from test_viewer_browser import Page, browser, running_view  # noqa: E402, F401  (fixtures)
 
 
 @pytest.fixture
 def server(cases):
-    import signal
-    import subprocess
-    import sys
-
-    proc = subprocess.Popen([sys.executable, "-m", "ralpmr", "view", "--cases", str(cases), "--port", "0"],
-                            stdout=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        line = proc.stdout.readline().strip()
-        assert line.startswith("ralpmr view: http://127.0.0.1:"), line
-        yield line.split(" ", 2)[-1].rstrip("/")
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=30)
+    with running_view(cases) as url:
+        yield url
 
 
 def test_the_live_page_opens_each_new_capture_in_place_but_not_over_an_unsaved_alignment(browser, server, cases):  # noqa: F811
