@@ -106,7 +106,7 @@ def test_a_zero_nudge_of_a_surgical_capture_redraws_its_masks(capture):
 
     root, res = capture
     status = json.loads((res.folder / "registration.json").read_text())["status"]
-    nudge_capture(root, "s1")
+    nudge_capture(root, "s1", from_prior=status == "failed")  # a failed pose is not corrected, only replaced
     assert (res.folder / "revisions" / "0001").is_dir()
     nudged = cv2.cvtColor(cv2.imread(str(res.folder / "overlay.png")), cv2.COLOR_BGR2RGB).astype(int)
     left = cv2.cvtColor(cv2.imread(str(root / "intraop" / "left.png")), cv2.COLOR_BGR2RGB).astype(int)
@@ -123,7 +123,8 @@ def test_a_nudged_surgical_scene_keeps_the_masked_points(capture):
     from ralpmr.pipeline.nudge import nudge_capture
 
     root, res = capture
-    nudge_capture(root, "s1", translate_mm=(0.5, 0, 0))
+    status = json.loads((res.folder / "registration.json").read_text())["status"]
+    nudge_capture(root, "s1", translate_mm=(0.5, 0, 0), from_prior=status == "failed")
     auto, _ = read_glb((res.folder / "scene_auto.glb").read_bytes())
     nudged, _ = read_glb((res.folder / "scene.glb").read_bytes())
     names = {n.get("name") for n in auto["nodes"]}
