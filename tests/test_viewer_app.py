@@ -200,6 +200,7 @@ def test_malformed_alignment_is_400_and_writes_nothing(local, cases, body):
 
 
 def test_prior_is_the_scene_prior_pose_of_the_pipeline_and_409_without_tissue(local, cases):
+    from ralpmr.io.digest import file_sha256
     from ralpmr.io.ply import write_ply
     from ralpmr.pipeline.nudge import scene_prior_pose
     from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR
@@ -214,6 +215,8 @@ def test_prior_is_the_scene_prior_pose_of_the_pipeline_and_409_without_tissue(lo
     points = cases / "demo" / "captures" / "bare" / "points.ply"
     points.unlink()
     write_ply(points, np.array([[0.0, 0.0, 50.0]]))
+    reg = (cases / "demo" / "captures" / "bare" / "registration.json").resolve()  # as a capture records its points
+    reg.write_text(json.dumps({**json.loads(reg.read_text()), "points_sha256": file_sha256(points)}))
     r = local.get("/api/cases/demo/captures/bare/prior")
     assert r.status_code == 409 and "nothing to place the scene prior on" in r.json()["error"]
     assert str(cases) not in r.json()["error"] and r.json()["error"].startswith("demo/captures/bare/")
