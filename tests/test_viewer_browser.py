@@ -245,6 +245,15 @@ def _find_gizmo_handle(p, axis="X"):
     raise AssertionError("gizmo handle not found")
 
 
+def drag_gizmo_x(p, steps=8, step_px=8):
+    """Drag the gizmo's x handle to the right by *steps* × *step_px* screen pixels."""
+    x, y = _find_gizmo_handle(p, "X")
+    p.page.mouse.down()
+    for k in range(1, steps + 1):
+        p.page.mouse.move(x + step_px * k, y)
+    p.page.mouse.up()
+
+
 def test_gizmo_drag_and_save_writes_the_expected_history_entry(capture_page, cases):
     p = capture_page
     n0 = len(_registration(cases)["history"])
@@ -254,11 +263,7 @@ def test_gizmo_drag_and_save_writes_the_expected_history_entry(capture_page, cas
     assert p.js("window.ralpmrViewer.tool") is None and not p.js(in_scene)
     p.page.locator("#btn-move").click()
     assert p.js("window.ralpmrViewer.tool") == "translate" and p.js(in_scene)
-    x, y = _find_gizmo_handle(p, "X")
-    p.page.mouse.down()
-    for k in range(1, 9):
-        p.page.mouse.move(x + 8 * k, y)
-    p.page.mouse.up()
+    drag_gizmo_x(p)
     T_page = np.array(p.js("window.ralpmrViewer.currentTransform()"))
     dt = T_page[:3, 3] - T0[:3, 3]
     assert abs(dt[0]) > 1.0 and abs(dt[1]) < 0.05 and abs(dt[2]) < 0.05  # along the camera's x axis only

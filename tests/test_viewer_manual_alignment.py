@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("playwright.sync_api")
-from test_viewer_browser import Page, _find_gizmo_handle, browser, pytestmark, server  # noqa: E402, F401  (fixtures)
+from test_viewer_browser import Page, browser, drag_gizmo_x, pytestmark, server  # noqa: E402, F401  (fixtures)
 
 from ralpmr.pipeline.nudge import SCENE_PRIOR, scene_prior_pose  # noqa: E402
 from ralpmr.scene.glb import read_glb  # noqa: E402
@@ -70,11 +70,7 @@ def test_a_failed_capture_is_aligned_by_hand_from_the_scene_prior_and_saved_as_a
     np.testing.assert_allclose(p.js("window.ralpmrViewer.currentTransform()"), T_prior, atol=1e-4)
     # Move works as on an ok capture: drag the gizmo's x handle
     p.page.locator("#btn-move").click()
-    x, y = _find_gizmo_handle(p, "X")
-    p.page.mouse.down()
-    for k in range(1, 9):
-        p.page.mouse.move(x + 8 * k, y)
-    p.page.mouse.up()
+    drag_gizmo_x(p)
     T_page = np.array(p.js("window.ralpmrViewer.currentTransform()"))
     assert abs(T_page[0, 3] - T_prior[0, 3]) > 1.0
     assert "not verified" in banner.inner_text()  # moved is not saved

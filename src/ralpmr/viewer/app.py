@@ -164,11 +164,13 @@ class _Handlers:
         except ValueError:
             return self._json({"error": "wait must be a number of seconds"}, 400)
         after = request.query_params.get("after") or None
+        # stamped before the listing: a capture that lands between the two changes the stamp
+        stamp, deadline = _mtime_ns(case / "captures"), time.monotonic() + wait
         known = case_index.capture_ids(case)
-        newest = case_index.newest_capture(case, known)
+        # each registration.json is read: off the event loop, which serves the page's other requests
+        newest = await run_in_threadpool(case_index.newest_capture, case, known)
         if not wait or (newest is not None and newest["id"] != after):
             return self._json(newest or {"id": None})
-        stamp, deadline = _mtime_ns(case / "captures"), time.monotonic() + wait
         while time.monotonic() < deadline and not self.stopping.is_set():
             await asyncio.sleep(LATEST_POLL_S)
             now = _mtime_ns(case / "captures")
@@ -176,7 +178,7 @@ class _Handlers:
                 continue
             stamp = now
             new = case_index.capture_ids(case) - known
-            if new and (found := case_index.newest_capture(case, new)) is not None:
+            if new and (found := await run_in_threadpool(case_index.newest_capture, case, new)) is not None:
                 return self._json(found)
         return self._json(newest or {"id": None})
 
