@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
-from ralpmr.shape.esq import ESQBasis, ESQLayout, inside_outside, latitude_basis, longitude_basis
+from ralpmr.shape.esq import (
+    EPS_MAX,
+    EPS_MIN,
+    ESQBasis,
+    ESQLayout,
+    inside_outside,
+    latitude_basis,
+    longitude_basis,
+    raw_to_eps,
+    raw_to_eps_derivative,
+)
 
 
 def unit(n, seed=0):
@@ -55,3 +67,16 @@ def test_parameter_count():
     assert ESQLayout(3, 4).n_params == 2 * (3 + 3) + 3 + 3 + 4
     with pytest.raises(Exception):
         ESQLayout(5, 6).split(np.zeros(3))["eps2_lon"][5]
+
+
+def test_the_exponent_map_saturates_without_a_warning():
+    # a fit's line search can try a strongly negative raw value: exp(-raw) overflows, and the
+    # limits are still right; the user's pre-op printed numpy's overflow warning for it
+    raw = np.array([-1000.0, 0.0, 1000.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        eps = raw_to_eps(raw)
+        slope = raw_to_eps_derivative(raw)
+    assert eps[0] == EPS_MIN and eps[2] == EPS_MAX
+    assert eps[1] == pytest.approx((EPS_MIN + EPS_MAX) / 2)
+    assert slope[0] == 0.0 and slope[2] == 0.0 and slope[1] > 0

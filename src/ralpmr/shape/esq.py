@@ -37,12 +37,19 @@ EPS_MIN, EPS_MAX = 0.1, 1.95
 
 def raw_to_eps(raw):
     """Logistic map of an unbounded spline value onto the exponent range ``(EPS_MIN, EPS_MAX)``."""
-    return EPS_MIN + (EPS_MAX - EPS_MIN) / (1.0 + np.exp(-np.asarray(raw, float)))
+    return EPS_MIN + (EPS_MAX - EPS_MIN) / (1.0 + _exp_minus(raw))
 
 
 def raw_to_eps_derivative(raw):
-    s = 1.0 / (1.0 + np.exp(-np.asarray(raw, float)))
+    s = 1.0 / (1.0 + _exp_minus(raw))
     return (EPS_MAX - EPS_MIN) * s * (1.0 - s)
+
+
+def _exp_minus(raw):
+    # exp(-raw) overflows to inf for a strongly negative value, and the logistic's 1 / inf is the right
+    # limit (0): without the errstate, a fit trying such a value printed numpy's overflow warning.
+    with np.errstate(over="ignore"):
+        return np.exp(-np.asarray(raw, float))
 
 
 def eps_to_raw(eps):
