@@ -22,6 +22,7 @@ from prefect import flow, task
 from prefect.artifacts import create_table_artifact
 from pydantic import Field
 
+from ralpmr.case import RERUN_MARK
 from ralpmr.log import get_logger
 from ralpmr.orchestration import yield_cpu_to_captures
 
@@ -32,9 +33,6 @@ if TYPE_CHECKING:
     from ralpmr.orchestration import ServerProcess
 
 log = get_logger("reprocess")
-
-#: the part of a capture id that marks a re-run of another capture (``<id>.re-<timestamp>``)
-RERUN_MARK = ".re-"
 
 #: no HTTP routes (dashboard, metrics, proxy) on the local cluster's scheduler and workers; distributed
 #: still binds an HTTP service per node, so it goes to an ephemeral port on 127.0.0.1, not to 8787

@@ -56,6 +56,25 @@ def test_latest_names_the_newest_capture_and_waits_for_the_next(cases):
     assert http.get("/api/cases/demo/latest?after=third&wait=0.3").json()["id"] == "third"
 
 
+def test_a_rerun_of_an_older_capture_is_not_a_newer_view_but_a_rerun_of_the_newest_is(cases):
+    # `ralpmr reprocess` writes <id>.re-<timestamp> for every capture, each registered now: ranked by
+    # its own time, the live page jumped to each old view in turn and stayed on the last one re-run
+    case = cases / "demo"
+    http = client(create_app(cases))
+    _add_capture(case, "first", "second", 1)
+    _add_capture(case, "first", "first.re-20991231T000005.000Z", 5)
+    assert http.get("/api/cases/demo/latest").json()["id"] == "second"
+    threading.Timer(0.3, _add_capture, (case, "first", "first.re-20991231T000006.000Z", 6)).start()
+    t = time.monotonic()
+    assert http.get("/api/cases/demo/latest?after=second&wait=1.5").json()["id"] == "second"
+    assert time.monotonic() - t > 1.2  # the old view's re-run did not end the wait
+    threading.Timer(0.3, _add_capture, (case, "first", "second.re-20991231T000007.000Z", 7)).start()
+    assert http.get("/api/cases/demo/latest?after=second&wait=10").json()["id"] == "second.re-20991231T000007.000Z"
+    # a re-run whose source capture is gone: when its pair was taken is unknown, so not above a known one
+    shutil.rmtree(case / "captures" / "first")
+    assert http.get("/api/cases/demo/latest").json()["id"] == "second.re-20991231T000007.000Z"
+
+
 def test_latest_refuses_an_unknown_case_and_a_bad_wait(cases):
     http = client(create_app(cases))
     assert http.get("/api/cases/nope/latest").status_code == 404

@@ -23,6 +23,9 @@ from .io.json import read_json_object
 
 CASE_JSON = "case.json"
 
+#: the part of a capture id that marks a re-run of another capture's stored pair (``<id>.re-<timestamp>``)
+RERUN_MARK = ".re-"
+
 #: a case name or capture id: a plain folder name (it becomes one path component under cases/ or captures/)
 _PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
@@ -144,6 +147,12 @@ class Case:
         if folder.resolve().parent != self.captures_dir.resolve():
             raise CaseError(f"capture {capture_id!r} is a link out of the case's captures/ folder", path=folder)
         return CaptureRecord(folder)
+
+
+def rerun_source(capture_id: str) -> str | None:
+    """The id of the capture whose stored pair *capture_id* re-ran (``a`` for ``a.re-1``), or None."""
+    source, mark, _ = capture_id.partition(RERUN_MARK)
+    return source if mark else None
 
 
 def resolve_case(cases_root: str | os.PathLike, case_name: str, *, need: tuple[str, ...] = ()) -> Case:

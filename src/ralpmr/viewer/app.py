@@ -171,6 +171,7 @@ class _Handlers:
         newest = await run_in_threadpool(case_index.newest_capture, case, known)
         if not wait or (newest is not None and newest["id"] != after):
             return self._json(newest or {"id": None})
+        shown = None if newest is None else await run_in_threadpool(case_index.capture_rank, case, newest["id"])
         while time.monotonic() < deadline and not self.stopping.is_set():
             await asyncio.sleep(LATEST_POLL_S)
             now = _mtime_ns(case / "captures")
@@ -178,8 +179,12 @@ class _Handlers:
                 continue
             stamp = now
             new = case_index.capture_ids(case) - known
+            known |= new
             if new and (found := await run_in_threadpool(case_index.newest_capture, case, new)) is not None:
-                return self._json(found)
+                # a re-run of an older capture lands as a new folder, but is not a newer view
+                rank = await run_in_threadpool(case_index.capture_rank, case, found["id"])
+                if shown is None or (rank is not None and rank > shown):
+                    return self._json(found)
         return self._json(newest or {"id": None})
 
     def live(self, request: Request) -> Response:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..case import rerun_source
+
 __all__ = [
     "NotFound",
     "valid_id",
@@ -22,6 +24,7 @@ __all__ = [
     "capture_summary",
     "capture_ids",
     "newest_capture",
+    "capture_rank",
     "preop_file",
     "capture_file",
     "CAPTURE_FILES",
@@ -114,20 +117,41 @@ def newest_capture(case: Path, among: set[str] | None = None) -> dict | None:
     """The newest complete capture of the case folder *case*, or of those in *among*: ``{id, status,
     time_utc}``, or None if there is none.
 
-    Newest is the latest automatic registration (history entry 0's ``time_utc``, whole seconds), then
-    the largest id: captures named by the pipeline are timestamps, so ties fall the right way.
+    Newest is the latest view of the patient, in its latest processing: ranked first by when the pair
+    was taken (a re-run ``<id>.re-<ts>`` by its source capture's time, so reprocessing old captures
+    never puts an old view on the live page; one whose source is gone ranks below every other), then
+    by the automatic registration's time (history entry 0's ``time_utc``), then by id: captures named
+    by the pipeline are timestamps.
     """
-    best, best_key = None, None
-    for cid in _capture_ids(case) if among is None else among:
-        reg = _read_json(case / "captures" / cid / "registration.json")
-        if reg is None:
-            continue
-        history = reg.get("history") or [{}]
-        when = str(history[0].get("time_utc") or "")
-        if best_key is None or (when, cid) > best_key:
-            best_key = (when, cid)
-            best = {"id": cid, "status": reg.get("status"), "time_utc": when or None}
-    return best
+    ranked = [found for cid in (_capture_ids(case) if among is None else among) if (found := _ranked(case, cid))]
+    return max(ranked, key=lambda r: r[0])[1] if ranked else None
+
+
+def capture_rank(case: Path, capture_id: str) -> tuple[str, str, str] | None:
+    """The key :func:`newest_capture` ranks *capture_id* by (None: not a complete capture)."""
+    found = _ranked(case, capture_id)
+    return None if found is None else found[0]
+
+
+def _ranked(case: Path, capture_id: str) -> tuple[tuple[str, str, str], dict] | None:
+    reg = _read_json(case / "captures" / capture_id / "registration.json")
+    if not isinstance(reg, dict):
+        return None
+    when = _first_time(reg)
+    source = rerun_source(capture_id)
+    if source is None:
+        taken = when
+    else:  # a re-run whose source is gone: its pair's time is unknown, so it ranks below every original
+        source_reg = _read_json(case / "captures" / source / "registration.json")
+        taken = _first_time(source_reg) if isinstance(source_reg, dict) else ""
+    return (taken, when, capture_id), {"id": capture_id, "status": reg.get("status"), "time_utc": when or None}
+
+
+def _first_time(reg: dict) -> str:
+    """History entry 0's ``time_utc`` ("" when there is none): when the automatic registration ran."""
+    history = reg.get("history")
+    first = history[0] if isinstance(history, list) and history and isinstance(history[0], dict) else {}
+    return str(first.get("time_utc") or "")
 
 
 def _status(d: Path, capture_id: str) -> str | None:
