@@ -198,6 +198,16 @@ def test_cli(phantom_dir, tmp_path, capsys):
     assert exc.value.code == 2 and "argument --max-params: expected a whole number at least 42" in capsys.readouterr().err
 
 
+def test_the_max_params_floor_is_the_default_models_pose_and_esq_count():
+    # the CLI's one check of --max-params (its run checked it a second time, against this count)
+    from ralpmr.cli.preop import MIN_PARAMS
+    from ralpmr.shape.esq import ESQLayout
+    from ralpmr.shape.hybrid import POSE_PARAMS
+    from ralpmr.shape.preop import DEFAULT_HYBRID
+
+    assert MIN_PARAMS == POSE_PARAMS + ESQLayout(DEFAULT_HYBRID["lat_knots"], DEFAULT_HYBRID["lon_knots"]).n_params
+
+
 def _plane_contours(series, k, implicit, half_extent=40.0, px=0.25):
     """Contours of {implicit < 1} on slice k of an (oblique) series, in LPS mm."""
     from skimage.measure import find_contours

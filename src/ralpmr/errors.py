@@ -27,3 +27,9 @@ class InputDataError(RalpmrError):
 
 class OutputError(RalpmrError):
     """An output could not be written (disk full, permission denied); nothing half-written is kept."""
+
+
+def os_error_line(exc: OSError) -> str:
+    """An OSError (disk full, permission denied) as the one line a user reads: the file, then what happened."""
+    where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+    return f"{where}{exc.strerror or exc}"

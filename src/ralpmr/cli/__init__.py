@@ -48,6 +48,24 @@ def number_type(
     return parse
 
 
+def output_option(p, name: str, what: str = "output JSON", then: str = "") -> None:
+    """``-o/--output NAME``: the file a command writes, *name* in the working folder by default."""
+    p.add_argument("-o", "--output", metavar=name, default=name, help=f"{what} (default: %(default)s){then}")
+
+
+def command_name(args) -> str:
+    """``ralpmr <command>``, or a mode's full name (its parser sets ``prog``): what an error line starts with."""
+    return getattr(args, "prog", None) or f"ralpmr {args.command}"
+
+
+def usage_error(args, message: str) -> int:
+    """A usage error found after parsing (options that do not go together): one line, as argparse's, exit 2."""
+    import sys
+
+    print(f"{command_name(args)}: error: {message}", file=sys.stderr)
+    return 2
+
+
 def check_output_file(path, flag: str = "-o") -> None:
     """Refuse an output file that is a folder before any work (it was found only when writing the result).
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import number_type
+from . import number_type, output_option
 
 HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
 
@@ -62,13 +62,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument(
         "--square-mm", type=square_mm_type, required=True, metavar="S", help="checkerboard square size in mm"
     )
-    p.add_argument(
-        "-o",
-        "--output",
-        metavar="calibration.json",
-        default="calibration.json",
-        help="output calibration (default: %(default)s); ROS YAMLs go next to it",
-    )
+    output_option(p, "calibration.json", "output calibration", "; ROS YAMLs go next to it")
     p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
     p.add_argument(
         "--outlier-sigma",

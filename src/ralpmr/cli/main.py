@@ -62,13 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="<command>")
     parent = common_parent()
     for _name, module in COMMANDS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name == module:
-                continue  # command not built yet
-            raise
-        mod.add_parser(sub, parent)
+        importlib.import_module(module).add_parser(sub, parent)
     return parser
 
 
@@ -84,7 +78,8 @@ def command_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
 
 def main(argv: list[str] | None = None) -> int:
     from .. import log, progress
-    from ..errors import RalpmrError
+    from ..errors import RalpmrError, os_error_line
+    from . import command_name
 
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
@@ -96,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     log.configure(getattr(args, "verbose", 0))
     if getattr(args, "quiet", False):
         progress.set_enabled(False)
-    prog = getattr(args, "prog", None) or f"ralpmr {args.command}"  # a mode's own parser sets its full name
+    prog = command_name(args)
     try:
         rc = args.func(args)
     except RalpmrError as exc:
@@ -107,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         return exc.exit_code
     except OSError as exc:  # disk full, permission denied, ...: still one line naming the file
-        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        print(f"{prog}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        print(f"{prog}: error: {os_error_line(exc)}", file=sys.stderr)
         if getattr(args, "verbose", 0) >= 2:
             raise
         return EXIT_ERROR

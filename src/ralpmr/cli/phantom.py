@@ -64,11 +64,8 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from ..errors import RalpmrError
     from ..phantom import make_phantom
 
-    if args.pairs < 0 or args.pairs > 99:
-        raise RalpmrError(f"--pairs must be between 0 and 99, got {args.pairs}")
     doc = make_phantom(
         args.out_dir,
         seed=args.seed,

@@ -6,6 +6,9 @@ import argparse
 
 from . import number_type
 
+#: the pose and ESQ spline parameters of the default hybrid model: the smallest budget (tests/test_preop.py checks it)
+MIN_PARAMS = 42
+
 HELP = "fit 3D models (hybrid ESQ+RBF, or Poisson for tubular structures) to the case's MRI contours"
 
 
@@ -62,7 +65,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-params",
-        type=number_type(int, at_least=42),
+        type=number_type(int, at_least=MIN_PARAMS),
         metavar="N",
         help="parameter budget per hybrid model (pose + ESQ + RBF); default 258 (RBF levels of 12, 42, 162 centres)",
     )
@@ -77,24 +80,14 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from ..errors import RalpmrError
     from ..pipeline.preop import run_preop
-    from ..shape.esq import ESQLayout
-    from ..shape.hybrid import POSE_PARAMS
-    from ..shape.preop import DEFAULT_HYBRID
 
-    options = None
-    if args.max_params is not None:
-        floor = POSE_PARAMS + ESQLayout(DEFAULT_HYBRID["lat_knots"], DEFAULT_HYBRID["lon_knots"]).n_params
-        if args.max_params < floor:
-            raise RalpmrError(f"--max-params must be at least {floor} (pose + ESQ splines), got {args.max_params}")
-        options = {"max_params": args.max_params}
     summary = run_preop(
         args.case,
         args.output,
         reuse=args.reuse,
         organs=args.organs,
-        hybrid_options=options,
+        hybrid_options=None if args.max_params is None else {"max_params": args.max_params},
         write_scene=not args.no_scene,
     )
     if args.verbose:

@@ -148,15 +148,11 @@ def run(args) -> int:
     from ..io.images import check_image_size, load_stereo_pair, read_image_rgb
     from ..pipeline.write import write_reconstruction
     from ..stereo.reconstruct import ReconstructionParams, reconstruct_stereo
-    from . import image_quality_lines
+    from . import image_quality_lines, usage_error
 
     if args.max_disparity <= args.min_disparity:  # two options that disagree: a usage error, as argparse's are
-        print(
-            f"ralpmr reconstruct: error: --max-disparity ({args.max_disparity}) must be above --min-disparity "
-            f"({args.min_disparity})",
-            file=sys.stderr,
-        )
-        return 2
+        why = f"--max-disparity ({args.max_disparity}) must be above --min-disparity ({args.min_disparity})"
+        return usage_error(args, why)
     replace = _replaces_output(Path(args.output), args.force)
     calib = load_calibration(args.calibration)
     left, right = load_stereo_pair(args.left, args.right, calib)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import number_type
+from . import number_type, output_option
 
 HELP = "register the case's pre-op prostate to stereo points (automatic) or to picked landmarks"
 
@@ -56,13 +56,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         "understanding: the status does not cover a view with instruments)",
     )
     p.add_argument("--calibration", metavar="C", help="stereo calibration (default: the case's calibration.json)")
-    p.add_argument(
-        "-o",
-        "--output",
-        metavar="registration.json",
-        default="registration.json",
-        help="output JSON (default: %(default)s)",
-    )
+    output_option(p, "registration.json")
     p.add_argument("--similarity", action="store_true", help="also estimate an isotropic scale")
     p.add_argument(
         "--context",
@@ -93,18 +87,15 @@ def run(args) -> int:
 
     from ..case import open_case
     from ..io.atomic import atomic_write_json
-    from . import check_output_file
+    from . import check_output_file, usage_error
 
     check_output_file(args.output)
     case = open_case(args.case, need=("preop",))
     calib = args.calibration or case.require_calibration()
     if args.points:
-        from ..errors import RalpmrError
         from ..pipeline.register_case import register_case_to_points
         from ..register.options import NonRigidOptions, RegistrationOptions
 
-        if not 0.0 < args.central_fraction <= 1.0:
-            raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
         out = Path(args.output)
         options = RegistrationOptions(
             central_fraction=args.central_fraction, nonrigid=NonRigidOptions(enabled=args.nonrigid)
@@ -115,7 +106,7 @@ def run(args) -> int:
             from ..pipeline.register_case import register_case_to_points_in_view
 
             if args.similarity:
-                return _usage_error("--similarity does not go with --left (a surgical view is registered rigidly)")
+                return usage_error(args, "--similarity does not go with --left (a surgical view is registered rigidly)")
             result = register_case_to_points_in_view(
                 case, Path(args.points), Path(calib), left, options, nonrigid_ply=nonrigid_ply
             )
@@ -133,7 +124,7 @@ def run(args) -> int:
         from ..pipeline.register_case import register_case_from_landmarks
 
         if args.left or args.unmasked:
-            return _usage_error("--left and --unmasked are for the automatic mode (--points)")
+            return usage_error(args, "--left and --unmasked are for the automatic mode (--points)")
         result = register_case_from_landmarks(case, Path(args.landmarks), Path(calib), similarity=args.similarity)
     atomic_write_json(args.output, result)
     status = result.get("status", "ok")
@@ -161,14 +152,6 @@ def _summary_line(result: dict, output) -> str:
     if tumour is not None:
         parts.append(f"predicted tumour error {console_number(tumour)} mm")
     return f"registration {result.get('status', 'ok')}: {', '.join(parts)} -> {output}"
-
-
-def _usage_error(message: str) -> int:
-    """An argparse-style usage error found after parsing (exit 2)."""
-    import sys
-
-    print(f"ralpmr register: error: {message}", file=sys.stderr)
-    return 2
 
 
 def _left_image(args):

@@ -64,24 +64,19 @@ def run(args) -> int:
 
     from ..viewer.app import create_app
     from ..viewer.security import ensure_self_signed_certificate, is_loopback, new_token
-    from . import cases_folder
+    from . import cases_folder, usage_error
 
     cases = cases_folder(args.cases)
     loopback = is_loopback(args.host)
     if not loopback and not args.tls:
-        print(
-            f"ralpmr view: error: --host {args.host} is reachable from the network: add --tls "
+        return usage_error(
+            args,
+            f"--host {args.host} is reachable from the network: add --tls "
             "(WebXR needs a secure context, and the access token must not travel in clear)",
-            file=sys.stderr,
         )
-        return 2
     token = None if loopback else new_token()
     app = create_app(cases, token=token, secure_cookie=args.tls)
-    ssl_certfile: str | None = None
-    ssl_keyfile: str | None = None
-    if args.tls:
-        cert, key = ensure_self_signed_certificate(_cert_dir(args), args.host)
-        ssl_certfile, ssl_keyfile = str(cert), str(key)
+    cert, key = ensure_self_signed_certificate(_cert_dir(args), args.host) if args.tls else (None, None)
     import uvicorn
 
     sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
@@ -94,8 +89,7 @@ def run(args) -> int:
         return 1
     port = sock.getsockname()[1]
     scheme = "https" if args.tls else "http"
-    shown = args.host
-    url = f"{scheme}://{shown}:{port}/" + (f"?token={token}" if token else "")
+    url = f"{scheme}://{args.host}:{port}/" + (f"?token={token}" if token else "")
     # One line, always: the address is the command's output (and the token is shown only here).
     print(f"ralpmr view: {url}", flush=True)
     config = uvicorn.Config(
@@ -103,8 +97,8 @@ def run(args) -> int:
         log_level="info" if args.verbose else "warning",
         access_log=args.verbose >= 2,
         timeout_graceful_shutdown=3,
-        ssl_certfile=ssl_certfile,
-        ssl_keyfile=ssl_keyfile,
+        ssl_certfile=None if cert is None else str(cert),
+        ssl_keyfile=None if key is None else str(key),
     )
     server = uvicorn.Server(config)
     import threading
