@@ -359,3 +359,11 @@ def test_board_image_errors_name_the_file(tmp_path):
     for name, says in (("nope.png", "image file not found"), ("bad.png", "unreadable image")):
         with pytest.raises(InputDataError, match=rf"{name}: {says}"):
             board_poses_from_images([tmp_path / name], tmp_path / "calibration.json", "9x6", SQUARE)
+
+
+def test_board_images_without_what_they_need_name_all_of_it_in_the_library_too(tmp_path):
+    # the CLI's usage error and the library's check are one list (the library named one missing option at a time)
+    from ralpmr.pipeline.calibrate_robot import board_poses_from_images
+
+    with pytest.raises(InputDataError, match="needs --calibration C, --board COLSxROWS, --square-mm S to find"):
+        board_poses_from_images([tmp_path / "left_00.png"], None, None, None)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import number_type
+from . import number_type, output_option
 from .calibrate import board_type, square_mm_type
 
 HELP = "robot-to-camera calibration from probed board corners or a tool point seen in stereo"
@@ -21,13 +21,7 @@ DESCRIPTION = (
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "-o",
-        "--output",
-        metavar="robot_calibration.json",
-        default="robot_calibration.json",
-        help="output JSON (default: %(default)s)",
-    )
+    output_option(p, "robot_calibration.json")
     p.add_argument(
         "--robot-units",
         choices=("mm", "m", "cm"),
@@ -123,15 +117,20 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 def run(args) -> int:
     import sys
 
-    from ..pipeline.calibrate_robot import calibrate_robot_probe, calibrate_robot_video, write_robot_calibration
-    from . import check_output_file
+    from ..pipeline.calibrate_robot import (
+        board_image_needs,
+        calibrate_robot_probe,
+        calibrate_robot_video,
+        write_robot_calibration,
+    )
+    from . import check_output_file, usage_error
 
     check_output_file(args.output)
     common = {"calibration": args.calibration, "robot_units": args.robot_units, "outliers": args.outliers}
-    missing = _board_image_needs(args) if args.robot_mode == "probe" else []
+    probe_images = args.robot_mode == "probe" and args.board_image
+    missing = board_image_needs(args.calibration, args.board, args.square_mm) if probe_images else []
     if missing:  # options that go together: a usage error (2), as argparse's are, not bad input (1)
-        print(f"{args.prog}: error: --board-image needs {', '.join(missing)}", file=sys.stderr)
-        return 2
+        return usage_error(args, f"--board-image needs {', '.join(missing)}")
     if args.robot_mode == "probe":
         result = calibrate_robot_probe(
             args.probes,
@@ -151,15 +150,3 @@ def run(args) -> int:
         )
         return 3
     return 0
-
-
-def _board_image_needs(args) -> list[str]:
-    """The options ``--board-image`` needs to find the board's pose that were not given."""
-    if not args.board_image:
-        return []
-    wanted = {
-        "--calibration C": args.calibration,
-        "--board COLSxROWS": args.board,
-        "--square-mm S": args.square_mm,
-    }
-    return [flag for flag, value in wanted.items() if value is None]

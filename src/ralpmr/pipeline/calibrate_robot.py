@@ -97,6 +97,12 @@ def _whole_numbers(table, names: tuple[str, ...], what: str) -> np.ndarray:
     return values.astype(int)
 
 
+def board_image_needs(calibration, board, square_mm) -> list[str]:
+    """The options that finding the board's pose in ``--board-image`` needs and were not given."""
+    wanted = {"--calibration C": calibration, "--board COLSxROWS": board, "--square-mm S": square_mm}
+    return [flag for flag, value in wanted.items() if value is None or value == ""]
+
+
 def board_poses_from_images(images, calibration, board: str | tuple[int, int] | None, square_mm: float | None):
     """``({view: T_board_to_camera}, {view: what was found})`` from left-camera board images, view 0, 1, …"""
     from ..calibrate.robot import board_pose_from_image
@@ -104,13 +110,11 @@ def board_poses_from_images(images, calibration, board: str | tuple[int, int] | 
     from ..io.images import read_image_gray
     from ..stereo.calibrate import parse_board
 
-    if not calibration:
-        raise InputDataError("--board-image needs --calibration C to find the board's pose")
-    if board is None:
-        raise InputDataError("--board-image needs --board COLSxROWS (the board's inner corners, e.g. 9x6)")
+    missing = board_image_needs(calibration, board, square_mm)
+    if missing:
+        raise InputDataError(f"--board-image needs {', '.join(missing)} to find the board's pose")
+    assert square_mm is not None  # (for the type checker: board_image_needs names it when it is None)
     cols_rows = parse_board(board)
-    if square_mm is None:
-        raise InputDataError("--board-image needs --square-mm (the square side in mm)")
     calib = load_calibration(calibration)
     poses, info = {}, {}
     for view, img_path in enumerate(images):
