@@ -70,18 +70,8 @@ def register_case_to_points(
     if result.ok:
         what = (result.seconds, result.mean_residual_mm, result.coverage)
         log.info("registered in %.2f s: mean residual %.2f mm, coverage %.2f", *what)
-    else:
-        log.info("registration failed: %s", result.reason)  # the caller says it (the CLI: one line, exit 3)
-    out = result.to_dict()
-    out["inputs"] = {
-        "model": str(model_path),
-        "points": str(points_path),
-        "calibration": str(calib_path),
-        "context_organs": ctx_used,
-    }
-    if nonrigid_ply is not None:
-        _write_nonrigid(Path(nonrigid_ply), result, out)
-    return out
+    inputs = {"model": str(model_path), "points": str(points_path), "calibration": str(calib_path)}
+    return _registration_json(result, {**inputs, "context_organs": ctx_used}, nonrigid_ply)
 
 
 def register_case_to_points_in_view(
@@ -118,35 +108,32 @@ def register_case_to_points_in_view(
         project_points(points, calib.left.K, calib.left.dist), left, calib, options,
         step_px=(sibling.get("counts") or {}).get("step_px"), reconstruction_flags=_warnings_of(sibling),
     )  # fmt: skip
-    if not result.ok:
-        log.info("registration failed: %s", result.reason)  # the caller says it (the CLI: one line, exit 3)
-    out = result.to_dict()
-    out["scene_understanding"] = {"masked_fraction": masks.fractions(), **result.extras.get("view", {})}
-    out["inputs"] = {
-        "model": str(model_path),
-        "points": str(points_path),
-        "calibration": str(calib_path),
-        "left": str(left_path),
-        "context_organs": out["scene_understanding"].get("context_structures"),
-    }
-    if nonrigid_ply is not None:
-        _write_nonrigid(Path(nonrigid_ply), result, out)
-    return out
+    view = {"masked_fraction": masks.fractions(), **result.extras.get("view", {})}
+    inputs: dict = {"model": str(model_path), "points": str(points_path), "calibration": str(calib_path)}
+    inputs.update(left=str(left_path), context_organs=view.get("context_structures"))
+    return _registration_json(result, inputs, nonrigid_ply, scene_understanding=view)
 
 
-def _write_nonrigid(path: Path, result, out: dict) -> None:
-    """Write the non-rigidly refined surface (when there is one) and name it in *out*."""
+def _registration_json(result, inputs: dict, nonrigid_ply, **more) -> dict:
+    """The ``registration.json`` content: *result*, *more* and the *inputs* used.
+
+    The non-rigidly refined surface, when there is one, is written to *nonrigid_ply* (if given) and named in it.
+    """
     from ..io.ply import write_ply
 
-    if result.nonrigid is None or result.nonrigid.surface_camera is None:
-        return
-    write_ply(
-        path,
-        result.nonrigid.surface_camera,
-        normals=result.nonrigid.normals_camera,
-        comments=["ralpmr non-rigidly refined prostate surface, left camera frame, mm"],
-    )
-    out["nonrigid"]["surface"] = str(path)
+    if not result.ok:
+        log.info("registration failed: %s", result.reason)  # the caller says it (the CLI: one line, exit 3)
+    out = {**result.to_dict(), **more, "inputs": inputs}
+    nonrigid = result.nonrigid
+    if nonrigid_ply is not None and nonrigid is not None and nonrigid.surface_camera is not None:
+        write_ply(
+            nonrigid_ply,
+            nonrigid.surface_camera,
+            normals=nonrigid.normals_camera,
+            comments=["ralpmr non-rigidly refined prostate surface, left camera frame, mm"],
+        )
+        out["nonrigid"]["surface"] = str(nonrigid_ply)
+    return out
 
 
 def _read_points(case, points_path: Path):
