@@ -28,7 +28,7 @@ from .record import SURFACE, surface_npz
 from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
-from .write import NewCapture, capture_files, finishing_files, reconstruction_json
+from .write import NewCapture, capture_files, finishing_files, reconstruction_json, revision_images
 
 log = get_logger("capture")
 
@@ -295,10 +295,7 @@ def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, ti
     if npz_f is not None:
         new.write_soon({SURFACE: npz_f.result()})
     reg, histogram = score_f.result()
-    revision = {"scene.glb": glb, "overlay.png": overlay}
-    if histogram is not None:
-        revision["error_histogram.png"] = histogram
-    return rec, reg, revision
+    return rec, reg, revision_images(glb, overlay, histogram)
 
 
 def run_capture(

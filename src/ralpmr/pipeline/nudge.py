@@ -51,22 +51,23 @@ def _found_no_pose(reg: Registration) -> bool:
     return failed and bool(np.array_equal(np.asarray(reg.T_mri_to_camera, dtype=float), np.eye(4)))
 
 
-def _check_base_entry(reg: Registration, base_entry: int | None, path: Path) -> None:
-    """Refuse a change made from an older state of the capture than its current one.
+def _current_registration(record: CaptureRecord, base_entry: int | None) -> Registration:
+    """The capture's registration (call under its lock); refused when the change was made from an older state.
 
     *base_entry* is the history entry the caller corrected from (None: no check, as the CLI); a
     correction is applied to the *current* transform, so one made while another client saved
     would silently add to that client's."""
+    reg = record.registration()
     current = len(reg.history) - 1
     if base_entry is None or base_entry == current:
-        return
+        return reg
     last = reg.history[-1] if reg.history else {}
     by = " ".join(str(v) for v in (last.get("action"), last.get("user"), last.get("source")) if v)
     raise CaseError(
         f"the capture changed since this correction was started: entry {current} ({by}, "
         f"{last.get('time_utc', 'time unknown')}) is current, the correction was made from entry {base_entry}; "
         "reload it and correct again",
-        path=path,
+        path=record.registration_path,
     )
 
 
@@ -91,11 +92,12 @@ def _tissue_points(record: CaptureRecord) -> np.ndarray:
     return points
 
 
-def _scene_prior_pose(record: CaptureRecord, preop: Preop, calib) -> np.ndarray:
+def _scene_prior_pose(case: Case, record: CaptureRecord, preop: Preop) -> np.ndarray:
     """The registration's start: the RALP view prior's rotation, the translation from the capture's tissue points in
     the central region of the left image, as :func:`ralpmr.register.fuzzy.start_poses` places it."""
     from ..register.prior import initial_transform, select_central_region
 
+    calib = _calibration(case, record)
     d = _tissue_points(record)
     central = d[select_central_region(d, K=calib.left.K, image_size=calib.image_size)]
     d = central if len(central) >= MIN_PRIOR_POINTS else d
@@ -120,8 +122,12 @@ def scene_prior_pose(case_path, capture_id: str, *, preop_loader=None) -> np.nda
     """
     case = open_case(case_path, need=("preop",))
     record = case.open_capture(capture_id)
-    calib = load_calibration(record.calibration_path() or case.require_calibration())
-    return _scene_prior_pose(record, _load_preop(case, preop_loader), calib)
+    return _scene_prior_pose(case, record, _load_preop(case, preop_loader))
+
+
+def _calibration(case: Case, record: CaptureRecord):
+    """The calibration the capture used: its copy, else (a capture made before copies were kept) the case's."""
+    return load_calibration(record.calibration_path() or case.require_calibration())
 
 
 def _load_preop(case: Case, preop_loader=None) -> Preop:
@@ -152,7 +158,7 @@ def _new_revision(
     from .render import histogram_png, overlay_image, scene_glb, texture_of
 
     left_path = record.left_image()
-    calib = load_calibration(record.calibration_path() or case.require_calibration())
+    calib = _calibration(case, record)
     with ThreadPoolExecutor(3, thread_name_prefix="nudge") as pool:
         left_f = pool.submit(read_image_rgb, left_path)
         # the automatic overlay's masks (instruments, fat, deformed tissue): a zero nudge redraws it pixel for pixel
@@ -183,8 +189,7 @@ def _new_revision(
 def _start_pose(case: Case, record: CaptureRecord, reg: Registration, preop: Preop, given_T, from_prior: bool):
     """The transform a correction is applied to: the scene prior's, the given one or the current one."""
     if from_prior:
-        calib = load_calibration(record.calibration_path() or case.require_calibration())
-        return _scene_prior_pose(record, preop, calib)
+        return _scene_prior_pose(case, record, preop)
     T_current = given_T if given_T is not None else reg.T_mri_to_camera
     if T_current is None or (given_T is None and _found_no_pose(reg)):
         raise CaseError(
@@ -264,8 +269,7 @@ def nudge_capture(
     given_T = None if registration_path is None else registration_from_file(Path(registration_path)).T_mri_to_camera
     preop = _load_preop(case, preop_loader)
     with record.lock():
-        reg = record.registration()
-        _check_base_entry(reg, base_entry, record.registration_path)
+        reg = _current_registration(record, base_entry)
         T_current = _start_pose(case, record, reg, preop, given_T, from_prior)
         T_corr, centre = _correction(T_current, preop, rotate_deg, translate_mm, T_correction)
         T_new = T_corr @ T_current
@@ -307,8 +311,7 @@ def revert_capture(
     record = case.open_capture(capture_id)
     preop = _load_preop(case, preop_loader)
     with record.lock():
-        reg = record.registration()
-        _check_base_entry(reg, base_entry, record.registration_path)
+        reg = _current_registration(record, base_entry)
         history = reg.history
         is_index = isinstance(to_entry, (int, np.integer)) and not isinstance(to_entry, bool)
         if not is_index or not 0 <= to_entry < len(history):

@@ -85,13 +85,17 @@ def report_files(display_name: str, reg: Registration, reconstruction: dict, nam
     return {"registration.json": to_json(reg.to_json()).encode(), "report.md": report.encode()}
 
 
+def revision_images(glb: bytes, overlay_png: bytes, histogram: bytes | None) -> dict[str, bytes]:
+    """A revision's ``scene.glb``, ``overlay.png`` and, when the capture has points, ``error_histogram.png``."""
+    files = {"scene.glb": glb, "overlay.png": overlay_png}
+    return files if histogram is None else {**files, "error_histogram.png": histogram}
+
+
 def revision_files(
     display_name: str, reg: Registration, reconstruction: dict, glb: bytes, overlay_png: bytes, histogram: bytes | None
 ) -> dict[str, bytes]:
-    """One revision's files: ``scene.glb``, ``overlay.png``, histogram, ``registration.json``, ``report.md``."""
-    files = {"scene.glb": glb, "overlay.png": overlay_png}
-    if histogram is not None:
-        files["error_histogram.png"] = histogram
+    """One revision's files: :func:`revision_images`, ``registration.json``, ``report.md``."""
+    files = revision_images(glb, overlay_png, histogram)
     return {**files, **report_files(display_name, reg, reconstruction, set(files))}
 
 
