@@ -14,6 +14,16 @@ def artifact_key(*parts: str) -> str:
     return key[:100] or "ralpmr"
 
 
+def _narrowed(img: np.ndarray, max_width: int) -> np.ndarray:
+    """*img* scaled down to *max_width* pixels wide (as it is when narrower)."""
+    import cv2
+
+    if img.shape[1] <= max_width:
+        return img
+    height = round(img.shape[0] * (max_width / img.shape[1]))
+    return cv2.resize(img, (max_width, height), interpolation=cv2.INTER_AREA)
+
+
 def image_markdown(png_bytes: bytes, alt: str, max_width: int | None = 640) -> str:
     """Inline image (data-URI PNG, optionally downscaled) for a markdown artifact; renders offline."""
     from ralpmr.scene.plots import markdown_image
@@ -23,9 +33,7 @@ def image_markdown(png_bytes: bytes, alt: str, max_width: int | None = 640) -> s
 
         img = cv2.imdecode(np.frombuffer(png_bytes, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is not None and img.shape[1] > max_width:
-            scale = max_width / img.shape[1]
-            img = cv2.resize(img, (max_width, round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA)
-            ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 6])
+            ok, buf = cv2.imencode(".png", _narrowed(img, max_width), [cv2.IMWRITE_PNG_COMPRESSION, 6])
             if ok:
                 png_bytes = buf.tobytes()
     return markdown_image(png_bytes, alt)
@@ -44,10 +52,7 @@ def photo_markdown(path: Path, alt: str, max_width: int = 640, quality: int = 85
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         return f"_{alt}: {Path(path).name} not readable_"
-    if img.shape[1] > max_width:
-        scale = max_width / img.shape[1]
-        img = cv2.resize(img, (max_width, round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, buf = cv2.imencode(".jpg", _narrowed(img, max_width), [cv2.IMWRITE_JPEG_QUALITY, quality])
     alt = str(alt).replace("[", "(").replace("]", ")")
     return f"![{alt}](data:image/jpeg;base64,{base64.b64encode(buf.tobytes()).decode()})"
 
@@ -101,3 +106,13 @@ def scene_url(case: str | Path, capture_id: str | None = None) -> str:
     """
     where = _case_path(case, capture_id) + ("" if capture_id else "/preop")
     return f"{_viewer_base()}/api/{where}/scene.glb"
+
+
+def publish_scene_links(kind: str, case: str | Path, capture_id: str | None, viewer_text: str) -> None:
+    """The ``<kind>-scene`` and ``<kind>-viewer`` link artifacts: the planning scene (or a capture's) and its page."""
+    from prefect.artifacts import create_link_artifact
+
+    name = Path(case).name
+    scene_key, viewer_key = artifact_key(f"{kind}-scene", name), artifact_key(f"{kind}-viewer", name)
+    create_link_artifact(link=scene_url(case, capture_id), link_text="scene.glb", key=scene_key)
+    create_link_artifact(link=viewer_url(case, capture_id), link_text=viewer_text, key=viewer_key)

@@ -7,7 +7,6 @@ from typing import Annotated, Any
 
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
-    create_link_artifact,
     create_markdown_artifact,
     create_progress_artifact,
     create_table_artifact,
@@ -15,7 +14,15 @@ from prefect.artifacts import (
 )
 from pydantic import Field
 
-from ._artifacts import artifact_key, image_markdown, live_url, photo_markdown, scene_url, viewer_url
+from ._artifacts import (
+    artifact_key,
+    image_markdown,
+    live_url,
+    photo_markdown,
+    publish_scene_links,
+    scene_url,
+    viewer_url,
+)
 from ._input_errors import retry_unless_bad_input
 
 
@@ -195,14 +202,7 @@ def publish_capture_artifacts(case: str, result: dict) -> None:
         markdown=md, key=artifact_key("capture", name), description=f"Capture {result['capture_id']}"
     )
     create_table_artifact(table=timing_rows, key=artifact_key("capture-timings", name), description="seconds per stage")
-    create_link_artifact(
-        link=scene_url(case, result["capture_id"]),
-        link_text="scene.glb",
-        key=artifact_key("capture-scene", name),
-    )
-    create_link_artifact(
-        link=page, link_text=f"capture {result['capture_id']} in the viewer", key=artifact_key("capture-viewer", name)
-    )
+    publish_scene_links("capture", case, result["capture_id"], f"capture {result['capture_id']} in the viewer")
 
 
 def _served_info() -> dict | None:
@@ -272,7 +272,7 @@ def capture_flow(
     """
     from prefect.states import Failed
 
-    from ralpmr.errors import RalpmrError
+    from ralpmr.errors import RalpmrError, os_error_line
     from ralpmr.orchestration import CAPTURE_COMPLETE_FAILED_MESSAGE
 
     from .capture_service import SERVED_RUN
@@ -286,9 +286,8 @@ def capture_flow(
         logger.error("capture of %s failed: %s", case, exc)
         return Failed(message=str(exc))
     except OSError as exc:  # disk full, permission denied: name the file, as the CLI does
-        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        logger.error("capture of %s failed: %s%s", case, where, exc.strerror or exc)
-        return Failed(message=f"{where}{exc.strerror or exc}")
+        logger.error("capture of %s failed: %s", case, os_error_line(exc))
+        return Failed(message=os_error_line(exc))
     status = result["registration"].get("status")
     run = SERVED_RUN.get()
     if run is not None:

@@ -159,6 +159,8 @@ class WarmCaptureService:
         )
         from prefect.client.schemas.objects import StateType
 
+        from ralpmr.io.atomic import remove_abandoned_partials
+
         client = self._sync_client()
         stale = client.read_flow_runs(
             deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[self.deployment_id])),
@@ -179,7 +181,8 @@ class WarmCaptureService:
                 fr.id,
                 fr.state.type.value if fr.state else "?",
             )
-            remove_partials(captures)
+            # what the killed capture left (never a complete capture; one whose writer still runs is kept)
+            remove_abandoned_partials(captures)
         return crashed
 
     # -- events, polling and dispatch ---------------------------------------------------------
@@ -356,18 +359,6 @@ def observer_started(flow_run_id):
         return
     with prestart_flow_run_suspension_observer(flow_run_id):
         yield
-
-
-def remove_partials(captures_dir: Path) -> list[Path]:
-    """Remove the hidden ``.<id>.partial-*`` folders a killed capture left in *captures_dir*.
-
-    Called for the cases of crashed runs before this service runs anything.  The folders are
-    never complete captures (see :func:`ralpmr.io.atomic.atomic_directory`); one whose writer
-    is still alive (a ``ralpmr capture`` from the console, running now) is kept.
-    """
-    from ralpmr.io.atomic import remove_abandoned_partials
-
-    return remove_abandoned_partials(captures_dir)
 
 
 def served_capture(captures_dir: Path, flow_run_id: str) -> Path | None:

@@ -6,12 +6,12 @@ import json
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from ralpmr import __version__
 from ralpmr.orchestration import yield_cpu_to_captures
 
-from ._artifacts import artifact_key, live_url, markdown_table, scene_url, viewer_url
+from ._artifacts import artifact_key, live_url, markdown_table, publish_scene_links, scene_url, viewer_url
 
 
 @task(retries=2, retry_delay_seconds=2)
@@ -86,14 +86,7 @@ def publish_preop_artifacts(case: str, summary: dict) -> None:
     create_table_artifact(
         table=rows, key=artifact_key("preop-fit", case_path.name), description="fit error per organ (mm)"
     )
-    create_link_artifact(
-        link=scene_url(case_path), link_text="scene.glb", key=artifact_key("preop-scene", case_path.name)
-    )
-    create_link_artifact(
-        link=viewer_url(case_path),
-        link_text=f"{case_path.name} in the viewer",
-        key=artifact_key("preop-viewer", case_path.name),
-    )
+    publish_scene_links("preop", case_path, None, f"{case_path.name} in the viewer")
 
 
 @flow(name="preop", log_prints=True)

@@ -165,18 +165,13 @@ def dask_client(workers: int, address: str | None, env: dict[str, str]) -> Itera
         yield client
 
 
-def _configured_api_url() -> str | None:
-    """``PREFECT_API_URL`` as Prefect sees it (environment or profile), or None."""
-    from prefect.settings import get_current_settings
-
-    return get_current_settings().api.url or None
-
-
 def _api_for_run(server: ServerProcess | None) -> tuple[str, ServerProcess | None]:
     """The API URL of this run and the server to wait for and stop (None: a configured API)."""
+    from prefect.settings import get_current_settings
+
     from ralpmr.orchestration import ServerUnreachable, api_healthy, free_port, launch_server
 
-    configured = _configured_api_url()
+    configured = get_current_settings().api.url  # PREFECT_API_URL as Prefect sees it (environment or profile)
     if configured:
         if server is not None:  # launched before Prefect's settings were read, which name an API after all
             server.stop()
