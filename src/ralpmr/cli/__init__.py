@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 
 def number_type(
@@ -60,8 +62,6 @@ def command_name(args) -> str:
 
 def usage_error(args, message: str) -> int:
     """A usage error found after parsing (options that do not go together): one line, as argparse's, exit 2."""
-    import sys
-
     print(f"{command_name(args)}: error: {message}", file=sys.stderr)
     return 2
 
@@ -71,8 +71,6 @@ def check_output_file(path, flag: str = "-o") -> None:
 
     Raises :class:`~ralpmr.errors.OutputError` naming *path*.
     """
-    from pathlib import Path
-
     from ..errors import OutputError
 
     if path is not None and Path(path).is_dir():
@@ -87,8 +85,6 @@ def console_number(value, digits: int = 2) -> str:
 def cases_folder(path):
     """``--cases`` of ``view`` and ``serve`` as a Path, or a :class:`~ralpmr.errors.CaseError` naming it: a mistyped
     one would serve or watch nothing, silently."""
-    from pathlib import Path
-
     from ..errors import CaseError
 
     cases = Path(path)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 from . import number_type, output_option
 
@@ -76,8 +78,6 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from ..io.atomic import atomic_write_json
     from ..pipeline.calibrate import calibrate_and_save
     from . import check_output_file
@@ -92,7 +92,6 @@ def run(args) -> int:
         atomic_write_json(args.report, report)
     if not args.quiet:  # -q: errors (and the warnings below) only, as reconstruct -q
         _print_summary(calib, report, out)
-    import sys
 
     for warning in report.get("warnings", []):
         print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)

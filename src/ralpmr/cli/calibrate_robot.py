@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from . import number_type, output_option
 from .calibrate import board_type, square_mm_type
@@ -115,8 +116,6 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    import sys
-
     from ..pipeline.calibrate_robot import (
         board_image_needs,
         calibrate_robot_probe,

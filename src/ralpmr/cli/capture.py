@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
 from . import number_type
 
 HELP = "reconstruct a stereo pair, register the pre-op models to it and write scene + overlay"
@@ -58,8 +64,6 @@ def add_parser(sub, parent):
 
 
 def run(args) -> int:
-    import sys
-
     if args.via_server:
         return _run_via_server(args)
 
@@ -86,12 +90,6 @@ def run(args) -> int:
 
 def _run_via_server(args) -> int:
     """Trigger the served ``capture`` deployment, wait until its capture is on disk, report like the CLI."""
-    import json
-    import os
-    import sys
-    import time
-    from pathlib import Path
-
     from ..errors import RalpmrError
     from ..orchestration import DEFAULT_PORT, api_url_for
     from ..served_capture import request_capture, served_parts
@@ -133,8 +131,6 @@ def _run_via_server(args) -> int:
 
 def _completed_capture(case, run_name: str, message: str):
     """``(folder, status)`` named by a COMPLETED capture run's message."""
-    from pathlib import Path
-
     from ..errors import RalpmrError
     from ..orchestration import parse_capture_message
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
+
 HELP = "generate the demo phantom case (first use), run pre-op and one intra-op capture on it"
 
 
@@ -30,7 +33,6 @@ def ensure_demo_case(case_dir, seed: int = 3):
     """Generate the phantom into *case_dir* (with its ``truth/`` inside) unless it is already there."""
     import shutil
     import tempfile
-    from pathlib import Path
 
     from ..phantom import make_phantom
 
@@ -55,8 +57,6 @@ def ensure_demo_case(case_dir, seed: int = 3):
 
 
 def run(args) -> int:
-    import time
-
     from ..pipeline.capture import run_capture
     from ..pipeline.preop import run_preop
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from . import number_type
@@ -141,8 +142,6 @@ def _replaces_output(out: Path, force: bool) -> bool:
 
 
 def run(args) -> int:
-    import sys
-
     from ..errors import RalpmrError
     from ..io.calibration import load_calibration
     from ..io.images import check_image_size, load_stereo_pair, read_image_rgb

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 from . import number_type, output_option
 
@@ -83,8 +85,6 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from ..case import open_case
     from ..io.atomic import atomic_write_json
     from . import check_output_file, usage_error
@@ -131,8 +131,6 @@ def run(args) -> int:
     if args.verbose:  # as `capture -v` and `nudge -v`: what came out, not only that it was written
         print(_summary_line(result, args.output))
     if status != "ok":
-        import sys
-
         print(
             f"ralpmr register: registration failed: {result.get('reason', '')} (written to {args.output})",
             file=sys.stderr,
@@ -156,8 +154,6 @@ def _summary_line(result: dict, output) -> str:
 
 def _left_image(args):
     """The image the automatic mode segments: ``--left``, else the one ``reconstruct`` recorded (None: unmasked)."""
-    from pathlib import Path
-
     from ..log import get_logger
     from ..pipeline.register_case import recorded_left_image
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 HELP = "re-run registration + scenes for every capture of the given cases (parallel, Dask)"
 
@@ -43,8 +44,6 @@ def add_parser(sub, parent):
 
 
 def run(args) -> int:
-    import os
-
     from ..case import open_case
 
     if not args.verbose:  # quiet by default: Prefect's and Dask's INFO lines only with -v

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from . import number_type
 
 HELP = "serve all flows on a local Prefect server and run pre-op when MRI arrives"
@@ -48,8 +50,6 @@ def add_parser(sub, parent):
 
 
 def run(args) -> int:
-    import os
-
     from . import cases_folder
 
     cases_folder(args.cases)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 HELP = "train / evaluate tool-tip projection (robot kinematics → tip pixels in both endoscope images)"
 
@@ -101,8 +102,6 @@ def run_train(args) -> int:
 
 
 def run_evaluate(args) -> int:
-    import sys
-
     from ..io.atomic import atomic_write_json
     from ..tooltips.data import load_recording
     from ..tooltips.evaluate import evaluate, format_table

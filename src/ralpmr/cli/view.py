@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import sys
+from pathlib import Path
+
 from . import number_type
 
 HELP = "open every case's scenes in a browser or a WebXR headset, with hands-on alignment"
@@ -49,9 +53,6 @@ def add_parser(sub, parent):
 
 
 def _cert_dir(args):
-    import os
-    from pathlib import Path
-
     if args.cert_dir:
         return Path(args.cert_dir)
     base = os.environ.get("XDG_CONFIG_HOME") or os.path.join(os.path.expanduser("~"), ".config")
@@ -60,7 +61,6 @@ def _cert_dir(args):
 
 def run(args) -> int:
     import socket
-    import sys
 
     from ..viewer.app import create_app
     from ..viewer.security import ensure_self_signed_certificate, is_loopback, new_token
