@@ -23,7 +23,7 @@ from ..io.ply import write_ply
 from ..log import get_logger
 from ..scene.mri_volume import MARGIN_MM, MAX_VOXELS, display_volume
 from ..shape.preop import DEFAULT_HYBRID, MESH_FREQUENCY, POINTS_FREQUENCY, OrganModel, model_organs, preop_summary
-from .record import writing
+from .record import user_path, writing
 from .records import load_preop
 from .structures import preop_inputs_sha256, read_mr_image, read_structures
 
@@ -186,10 +186,8 @@ PREOP_NAMES = frozenset(
 
 
 def _written_by_preop(name: str) -> bool:
-    """A pre-op file, or what a killed atomic write of one left (``.preop_bundle.npz.abc123.tmp``)."""
-    if name in PREOP_NAMES or PARTIAL_MARK in name:
-        return True
-    return name.startswith(".") and name.endswith(".tmp") and name[1 : -len(".tmp")].rsplit(".", 1)[0] in PREOP_NAMES
+    """A pre-op file, or what a killed atomic write of one left (``.preop_bundle.npz.abc123.tmp``, a partial folder)."""
+    return PARTIAL_MARK in name or user_path(name).name in PREOP_NAMES
 
 
 def refuse_foreign_output(out: Path) -> None:
