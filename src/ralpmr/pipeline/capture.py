@@ -49,11 +49,15 @@ class CaptureResult:
     folder: Path
     registration: Registration
     reconstruction: Reconstruction
-    timings_s: dict
 
     @property
     def status(self) -> str:
         return self.registration.status
+
+    @property
+    def timings_s(self) -> dict:
+        """Seconds per stage, as ``registration.json`` records them."""
+        return self.registration.timings_s
 
 
 @dataclass(frozen=True)
@@ -360,7 +364,7 @@ def run_capture(
             new.finish(revision, then)
         steps.next("write")
     reg = written[-1]
-    return CaptureResult(new.capture_id, new.final, reg, rec, reg.timings_s)
+    return CaptureResult(new.capture_id, new.final, reg, rec)
 
 
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
