@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 
 def number_type(
@@ -48,13 +50,27 @@ def number_type(
     return parse
 
 
+def output_option(p, name: str, what: str = "output JSON", then: str = "") -> None:
+    """``-o/--output NAME``: the file a command writes, *name* in the working folder by default."""
+    p.add_argument("-o", "--output", metavar=name, default=name, help=f"{what} (default: %(default)s){then}")
+
+
+def command_name(args) -> str:
+    """``ralpmr <command>``, or a mode's full name (its parser sets ``prog``): what an error line starts with."""
+    return getattr(args, "prog", None) or f"ralpmr {args.command}"
+
+
+def usage_error(args, message: str) -> int:
+    """A usage error found after parsing (options that do not go together): one line, as argparse's, exit 2."""
+    print(f"{command_name(args)}: error: {message}", file=sys.stderr)
+    return 2
+
+
 def check_output_file(path, flag: str = "-o") -> None:
     """Refuse an output file that is a folder before any work (it was found only when writing the result).
 
     Raises :class:`~ralpmr.errors.OutputError` naming *path*.
     """
-    from pathlib import Path
-
     from ..errors import OutputError
 
     if path is not None and Path(path).is_dir():
@@ -69,8 +85,6 @@ def console_number(value, digits: int = 2) -> str:
 def cases_folder(path):
     """``--cases`` of ``view`` and ``serve`` as a Path, or a :class:`~ralpmr.errors.CaseError` naming it: a mistyped
     one would serve or watch nothing, silently."""
-    from pathlib import Path
-
     from ..errors import CaseError
 
     cases = Path(path)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
-from . import number_type
+from . import number_type, output_option
 
 HELP = "calibrate the stereo endoscope from left/right checkerboard images (Zhang)"
 
@@ -62,13 +64,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     p.add_argument(
         "--square-mm", type=square_mm_type, required=True, metavar="S", help="checkerboard square size in mm"
     )
-    p.add_argument(
-        "-o",
-        "--output",
-        metavar="calibration.json",
-        default="calibration.json",
-        help="output calibration (default: %(default)s); ROS YAMLs go next to it",
-    )
+    output_option(p, "calibration.json", "output calibration", "; ROS YAMLs go next to it")
     p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
     p.add_argument(
         "--outlier-sigma",
@@ -82,8 +78,6 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from ..io.atomic import atomic_write_json
     from ..pipeline.calibrate import calibrate_and_save
     from . import check_output_file
@@ -98,7 +92,6 @@ def run(args) -> int:
         atomic_write_json(args.report, report)
     if not args.quiet:  # -q: errors (and the warnings below) only, as reconstruct -q
         _print_summary(calib, report, out)
-    import sys
 
     for warning in report.get("warnings", []):
         print(f"ralpmr calibrate: warning: {out}: {warning}", file=sys.stderr)

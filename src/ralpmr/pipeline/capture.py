@@ -28,7 +28,7 @@ from .record import SURFACE, surface_npz
 from .records import RESIDUAL_KEYS, Preop, Reconstruction, Registration, history_entry
 from .report import truth_errors_for
 from .score import score_registration
-from .write import NewCapture, capture_files, finishing_files, reconstruction_json
+from .write import NewCapture, capture_files, finishing_files, reconstruction_json, revision_images
 
 log = get_logger("capture")
 
@@ -49,11 +49,15 @@ class CaptureResult:
     folder: Path
     registration: Registration
     reconstruction: Reconstruction
-    timings_s: dict
 
     @property
     def status(self) -> str:
         return self.registration.status
+
+    @property
+    def timings_s(self) -> dict:
+        """Seconds per stage, as ``registration.json`` records them."""
+        return self.registration.timings_s
 
 
 @dataclass(frozen=True)
@@ -295,10 +299,7 @@ def _draw(pool: Executor, new: NewCapture, inputs, reg, masks, masked_points, ti
     if npz_f is not None:
         new.write_soon({SURFACE: npz_f.result()})
     reg, histogram = score_f.result()
-    revision = {"scene.glb": glb, "overlay.png": overlay}
-    if histogram is not None:
-        revision["error_histogram.png"] = histogram
-    return rec, reg, revision
+    return rec, reg, revision_images(glb, overlay, histogram)
 
 
 def run_capture(
@@ -363,7 +364,7 @@ def run_capture(
             new.finish(revision, then)
         steps.next("write")
     reg = written[-1]
-    return CaptureResult(new.capture_id, new.final, reg, rec, reg.timings_s)
+    return CaptureResult(new.capture_id, new.final, reg, rec)
 
 
 def _load_and_reconstruct(pool, case, calib, pair, preop_loader, params, segment: bool, lap, timings):
