@@ -178,3 +178,18 @@ def test_case_capture_registration_with_a_history_that_is_not_a_list(action, fau
     before = snapshot(fault_case)
     assert_fault(cli("nudge", fault_case, "auto", *action), names=reg, says="history must be a list of entries",
                  before=before, root=fault_case)
+
+
+@pytest.mark.parametrize("history", [[], None])
+@pytest.mark.parametrize("action", [["--translate-mm", "1", "0", "0"], ["--revert", "0"]])
+def test_case_capture_registration_with_an_empty_history(action, history, fault_case):
+    # before: a nudge wrote a revision whose entry 0 was the nudge, so "undo to the automatic result" restored it
+    reg = fault_case / "captures" / "auto" / "registration.json"
+    target = reg.resolve()
+    doc = json.loads(target.read_text())
+    doc = {k: v for k, v in doc.items() if k != "history"} if history is None else {**doc, "history": history}
+    target.unlink()
+    target.write_text(json.dumps(doc))
+    before = snapshot(fault_case)
+    assert_fault(cli("nudge", fault_case, "auto", *action), names=reg, says="history is empty or missing",
+                 before=before, root=fault_case)

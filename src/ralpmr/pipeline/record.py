@@ -215,9 +215,18 @@ class CaptureRecord:
             )
         doc = read_json_object(p)
         try:
-            return Registration.from_json(doc)
+            reg = Registration.from_json(doc)
         except ValueError as exc:
             raise InputDataError(str(exc), path=p) from None
+        if not reg.history:
+            # every capture writes entry 0 (its automatic or landmark registration): a change written on an
+            # empty history would become entry 0, and an undo "to the automatic result" would restore it
+            raise InputDataError(
+                "history is empty or missing: a capture's history starts with its automatic registration "
+                "(entry 0), so the file was edited or damaged; restore it or capture again",
+                path=p,
+            )
+        return reg
 
     def history(self) -> list[dict]:
         """The history entries of the current revision, oldest first."""
