@@ -70,6 +70,25 @@ def test_lists_cases_captures_and_their_json(local, cases):
     assert {"scene.glb", "overlay.png"} <= set(cap["files"])
 
 
+def test_a_capture_whose_current_link_is_broken_is_listed_as_damaged(local, cases):
+    # before: left out of /api/cases and the case's list, and its page said "unknown capture"
+    captures = cases / "demo" / "captures"
+    shutil.copytree(captures / "first", captures / "moved", symlinks=True)
+    os.rename(captures / "moved" / "revisions" / "0000", captures / "moved" / "revisions" / "0007")
+    try:
+        listed = local.get("/api/cases").json()[0]
+        assert listed["captures"] == ["moved", "first"] and listed["capture_status"]["moved"] == "damaged"
+        why = "capture 'moved': its current revision revisions/0000 is missing (revisions on disk: 0007)"
+        assert listed["damaged"]["moved"].startswith(why)
+        entry = local.get("/api/cases/demo").json()["captures"][0]
+        assert entry["id"] == "moved" and entry["status"] == "damaged" and entry["reason"].startswith(why)
+        r = local.get("/api/cases/demo/captures/moved")
+        assert r.status_code == 409 and r.json()["error"].startswith(why) and str(cases) not in r.json()["error"]
+        assert local.get("/api/cases/demo/latest").json()["id"] == "first"  # the live page never opens it
+    finally:
+        shutil.rmtree(captures / "moved")  # the module's other tests list the captures
+
+
 def test_serves_scenes_and_the_mr_volume_as_on_disk(local, cases):
     r = local.get("/api/cases/demo/captures/first/scene.glb")
     assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary"

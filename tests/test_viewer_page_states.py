@@ -32,6 +32,8 @@ def cases(viewer_cases, tmp_path_factory):
     reg.update(status="failed", reason=REASON)
     path.write_text(json.dumps(reg))
     _with_masked_points(out / "demo", "first", "masked")
+    shutil.copytree(captures / "first", captures / "moved", symlinks=True)
+    shutil.rmtree(captures / "moved" / "revisions")  # its `current` link now points at nothing
     return out
 
 
@@ -109,6 +111,23 @@ def test_an_unknown_capture_says_so_in_place_of_the_page(browser, server):  # no
     assert "unknown capture" in box.inner_text()
     assert p.page.locator("#page-error-back").get_attribute("href") == "/cases/demo"
     assert not p.page.locator("#app").is_visible()
+    p.page.close()
+
+
+def test_a_damaged_capture_is_listed_marked_and_its_page_says_what_is_wrong(browser, server):  # noqa: F811
+    # before: a capture whose `current` revision link was broken was left out of the index, silently
+    p = Page(browser, server + "/")
+    items = p.js("[...document.querySelectorAll('#case-list ul li')].map((li) => li.innerText.trim())")
+    assert "moved damaged" in items
+    assert "revisions/0000 is missing" in p.page.locator("#case-list .status-damaged").get_attribute("title")
+    p.close()
+    p = Page.__new__(Page)
+    p.page = browser.new_page()
+    p.page.goto(server + "/cases/demo/captures/moved", wait_until="domcontentloaded")
+    p.page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.error", timeout=60_000)
+    box = p.page.locator("#page-error")
+    assert box.is_visible() and "capture moved of case demo" in box.inner_text()
+    assert "its current revision revisions/0000 is missing (revisions on disk: none)" in box.inner_text()
     p.page.close()
 
 

@@ -197,22 +197,29 @@ class CaptureRecord:
     def registration_path(self) -> Path:
         return self.folder / "registration.json"
 
+    def damage(self) -> str | None:
+        """What keeps the capture from being read (None when its ``registration.json`` is a file).
+
+        The viewer lists such a capture marked damaged with this text; :meth:`registration` refuses it.
+        """
+        if self.registration_path.is_file():
+            return None
+        current = self.folder / CURRENT
+        if current.is_symlink() and not current.exists():
+            # a link to a revision that is gone (a hand-moved or restored folder): say which
+            on_disk = ", ".join(revision_name(n) for n in self.revision_numbers()) or "none"
+            return (
+                f"capture {self.capture_id!r}: its current revision {os.readlink(current)} is missing "
+                f"(revisions on disk: {on_disk}); the capture folder was changed by hand or damaged"
+            )
+        return f"capture {self.capture_id!r} has no registration.json (incomplete capture)"
+
     def registration(self) -> Registration:
         """The current ``registration.json``."""
         p = self.registration_path
-        current = self.folder / CURRENT
-        if not p.is_file() and current.is_symlink() and not current.exists():
-            # a link to a revision that is gone (a hand-moved or restored folder): say which
-            on_disk = ", ".join(revision_name(n) for n in self.revision_numbers()) or "none"
-            raise CaseError(
-                f"capture {self.capture_id!r}: its current revision {os.readlink(current)} is missing "
-                f"(revisions on disk: {on_disk}); the capture folder was changed by hand or damaged",
-                path=self.folder,
-            )
-        if not p.is_file():
-            raise CaseError(
-                f"capture {self.capture_id!r} has no registration.json (incomplete capture)", path=self.folder
-            )
+        problem = self.damage()
+        if problem is not None:
+            raise CaseError(problem, path=self.folder)
         doc = read_json_object(p)
         try:
             reg = Registration.from_json(doc)

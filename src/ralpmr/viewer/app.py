@@ -9,13 +9,15 @@ Pages (all the same single page, which reads its address)::
 
 API::
 
-    GET  /api/cases                                    [{id, display_name, has_preop, captures, capture_status}]
+    GET  /api/cases                                    [{id, display_name, has_preop, captures, capture_status,
+                                                       damaged}]
     GET  /api/cases/<case>                             {id, display_name, preop (preop.json), captures}
     GET  /api/cases/<case>/latest?after=<capture>&wait=<s>  {id, status, time_utc} of the newest capture
                                                        (null id: none yet); with *after* its id, waits up
                                                        to *wait* s (≤ 20) for a new one
     GET  /api/cases/<case>/preop/<file>                scene.glb, mri/volume.u8
-    GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}
+    GET  /api/cases/<case>/captures/<capture>          {registration (registration.json), files}; 409 with
+                                                       the problem for a damaged capture (a broken ``current``)
     GET  /api/cases/<case>/captures/<capture>/prior    {T_mri_to_camera, started_from}: a manual alignment's start
     GET  /api/cases/<case>/captures/<capture>/<file>   scene.glb, overlay.png, scene_auto.glb, overlay_auto.png
     POST /api/cases/<case>/captures/<capture>/alignment  {"T_correction": 4x4, "user"?, "base_entry"?, "from_prior"?}
@@ -148,6 +150,8 @@ class _Handlers:
             return self._json(case_index.capture_summary(self.cases_dir, p["case"], p["capture"]))
         except case_index.NotFound:
             return self._not_found("unknown capture")
+        except case_index.Damaged as exc:  # listed as damaged: its page says what is wrong
+            return self._json({"error": str(exc)}, 409)
 
     async def latest(self, request: Request) -> Response:
         """The newest capture; with ``after`` naming it, wait (up to ``wait`` s) for a newer one.

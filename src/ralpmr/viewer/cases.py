@@ -14,6 +14,7 @@ from pathlib import Path
 
 __all__ = [
     "NotFound",
+    "Damaged",
     "valid_id",
     "case_dir",
     "capture_dir",
@@ -42,6 +43,10 @@ PREOP_FILES = {"scene.glb": "model/gltf-binary", "mri/volume.u8": "application/o
 
 class NotFound(Exception):
     """An unknown or malformed case, capture or file name (the API answers 404)."""
+
+
+class Damaged(Exception):
+    """A capture folder that is there but cannot be read, e.g. its ``current`` link is broken (the API answers 409)."""
 
 
 def valid_id(name: str) -> bool:
@@ -102,6 +107,31 @@ def _capture_ids(d: Path) -> list[str]:
     )
 
 
+def _damaged_captures(d: Path) -> dict[str, str]:
+    """The capture folders of case folder *d* that were written (a ``current`` link, a ``registration.json``
+    or ``revisions/``) but cannot be read: id → what is wrong. Listed, marked, never hidden: a capture
+    whose revision link broke is still the surgeon's record."""
+    from ..pipeline.record import CaptureRecord
+
+    caps = d / "captures"
+    if not caps.is_dir():
+        return {}
+    out = {}
+    for c in caps.iterdir():
+        if not valid_id(c.name) or not c.is_dir() or (c / "registration.json").is_file():
+            continue
+        if any((c / n).is_symlink() or (c / n).exists() for n in ("current", "registration.json", "revisions")):
+            out[c.name] = CaptureRecord(c).damage() or "damaged"
+    return out
+
+
+def damaged_capture(cases_dir: Path, case_id: str, capture_id: str) -> str | None:
+    """What is wrong with capture *capture_id* if it is a damaged one (:func:`_damaged_captures`), else None."""
+    if not valid_id(capture_id):
+        return None
+    return _damaged_captures(case_dir(cases_dir, case_id)).get(capture_id)
+
+
 def capture_ids(case: Path) -> set[str]:
     """The complete captures of the case folder *case* (an unreadable ``captures/``: none)."""
     try:
@@ -136,19 +166,22 @@ def _status(d: Path, capture_id: str) -> str | None:
 
 def list_cases(cases_dir: Path) -> list[dict]:
     """Every case under *cases_dir*: id, display name, whether pre-op ran, its captures (newest first)
-    and each capture's registration status (``capture_status``: id → ``ok``/``failed``)."""
+    and each capture's registration status (``capture_status``: id → ``ok``/``failed``, or ``damaged``
+    for a capture that cannot be read, whose problem ``damaged`` maps its id to)."""
     root = Path(cases_dir)
     out = []
     for d in sorted(root.iterdir()) if root.is_dir() else []:
         if d.is_dir() and valid_id(d.name) and _looks_like_case(d):
-            captures = _capture_ids(d)
+            damaged = _damaged_captures(d)
+            captures = sorted([*_capture_ids(d), *damaged], reverse=True)
             out.append(
                 {
                     "id": d.name,
                     "display_name": _display_name(d),
                     "has_preop": (d / "preop" / "preop.json").is_file(),
                     "captures": captures,
-                    "capture_status": {c: _status(d, c) for c in captures},
+                    "capture_status": {c: "damaged" if c in damaged else _status(d, c) for c in captures},
+                    "damaged": damaged,
                 }
             )
     return out
@@ -157,7 +190,11 @@ def list_cases(cases_dir: Path) -> list[dict]:
 def case_summary(cases_dir: Path, case_id: str) -> dict:
     """One case: display name, its ``preop.json`` (or None) and its captures with their status."""
     d = case_dir(cases_dir, case_id)
-    captures = []
+    damaged = _damaged_captures(d)
+    captures = [
+        {"id": cid, "status": "damaged", "reason": why, "mean_residual_mm": None, "corrections": 0}
+        for cid, why in damaged.items()
+    ]
     for cid in _capture_ids(d):
         reg = _read_json(d / "captures" / cid / "registration.json") or {}
         captures.append(
@@ -169,6 +206,7 @@ def case_summary(cases_dir: Path, case_id: str) -> dict:
                 "corrections": len(reg.get("history") or []),
             }
         )
+    captures.sort(key=lambda c: str(c["id"]), reverse=True)  # newest first, the damaged among them
     preop = _read_json(d / "preop" / "preop.json")
     return {
         "id": case_id,
@@ -180,7 +218,10 @@ def case_summary(cases_dir: Path, case_id: str) -> dict:
 
 
 def capture_summary(cases_dir: Path, case_id: str, capture_id: str) -> dict:
-    """One capture: its ``registration.json`` and which display files exist."""
+    """One capture: its ``registration.json`` and which display files exist (:class:`Damaged`: it cannot be read)."""
+    problem = damaged_capture(cases_dir, case_id, capture_id)
+    if problem is not None:
+        raise Damaged(problem)
     c = capture_dir(cases_dir, case_id, capture_id)
     reg = _read_json(c / "registration.json")
     return {

@@ -24,8 +24,10 @@ async function showIndex() {
   for (const c of cases) {
     const li = document.createElement('li');
     const status = c.capture_status || {};
+    const damaged = c.damaged || {}; // listed, not hidden: the mark says what is wrong, the capture's page too
     const caps = c.captures.map((k) => `<li><a class="capture-link" href="${captureUrl(c.id, k)}">${esc(k)}</a>` +
-      (status[k] ? ` <span class="status-${esc(status[k])}">${esc(status[k])}</span>` : '') + '</li>').join('');
+      (status[k] ? ` <span class="status-${esc(status[k])}"${damaged[k] ? ` title="${esc(damaged[k])}"` : ''}>${esc(status[k])}</span>` : '') +
+      '</li>').join('');
     li.innerHTML = `<a class="case-link" href="${caseUrl(c.id)}"><b>${esc(c.display_name)}</b></a>` +
       ` <span class="hint">${esc(c.id)} · ${c.has_preop ? 'pre-op models' : 'no pre-op yet'} · ${c.captures.length} capture(s)</span>` +
       ` · <a class="live-link" href="${caseUrl(c.id)}/live" title="The newest capture, and each new one as it is written">live</a>` +
