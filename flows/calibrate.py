@@ -16,10 +16,10 @@ from ._input_errors import fail_on_bad_input, retry_unless_bad_input
 
 
 @task(retries=1, retry_delay_seconds=1, retry_condition_fn=retry_unless_bad_input)
-def calibrate_task(images: str, board: str, square_mm: float, output: str) -> dict:
+def calibrate_task(images: str, board: str, square_mm: float, output: str, replace: bool = False) -> dict:
     from ralpmr.pipeline.calibrate import calibrate_and_save
 
-    return calibrate_and_save(images, board, square_mm, output)[1]
+    return calibrate_and_save(images, board, square_mm, output, replace=replace, how="the flow's replace=true")[1]
 
 
 @flow(name="calibrate", log_prints=True)
@@ -31,6 +31,9 @@ def calibrate_flow(
     output: Annotated[
         str | None, Field(description="calibration.json to write; None: calibration.json beside the images folder")
     ] = None,
+    replace: Annotated[
+        bool, Field(description="replace an existing calibration.json (earlier captures keep their own copy)")
+    ] = False,
 ) -> dict:
     """Calibrate from the stereo views in *images*; write calibration.json (+ ROS YAMLs) to *output*.
 
@@ -38,7 +41,7 @@ def calibrate_flow(
     """
     yield_cpu_to_captures()  # served: the surgeon's captures come first
     output = output or str(Path(images).resolve().parent / "calibration.json")
-    report = calibrate_task(images, board, square_mm, output)
+    report = calibrate_task(images, board, square_mm, output, replace)
     errors = report.get("per_view_error_px", {})
     views = [{"view": v, "used": True, **errors.get(v, {})} for v in report.get("views_used", [])] + [
         {"view": r.get("view"), "used": False, "reason": r.get("reason"), **errors.get(r.get("view"), {})}

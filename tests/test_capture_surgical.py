@@ -83,7 +83,7 @@ def test_reconstruct_then_register_masks_as_capture_does(capture, tmp_path):
     T, T_capture = np.asarray(reg["T_mri_to_camera"]), np.asarray(captured["T_mri_to_camera"])
     assert rotation_angle_deg(T[:3, :3], T_capture[:3, :3]) < 2.0  # the points went through a float32 PLY
     # --unmasked: every point fitted, as before (no scene understanding)
-    main(["register", str(root), "--points", str(rec / "points.ply"), "--unmasked", "-o", str(out), "-q"])
+    main(["register", str(root), "--points", str(rec / "points.ply"), "--unmasked", "-o", str(out), "-q", "--force"])
     assert "scene_understanding" not in json.loads(out.read_text())
 
 

@@ -253,3 +253,33 @@ def test_an_output_file_that_is_a_folder_is_refused_before_any_work(argv, tmp_pa
     assert rc == 1
     err = capsys.readouterr().err.strip()
     assert err.endswith(f"error: {tmp_path}: is a folder; -o names the file to write") and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    "argv, out, existing, then",
+    [
+        (["register", "case", "--points", "p.ply"], "registration.json", "registration.json", "no such case folder"),
+        (["register", "case", "--points", "p.ply", "--nonrigid"], "registration.json",
+         "registration_prostate_nonrigid.ply", "no such case folder"),
+        (["calibrate", "imgs", "--board", "9x6", "--square-mm", "5"], "calibration.json", "calibration.json",
+         "calibration image folder not found"),
+        (["calibrate", "imgs", "--board", "9x6", "--square-mm", "5"], "calibration.json", "right.yaml",
+         "calibration image folder not found"),
+        (["calibrate", "imgs", "--board", "9x6", "--square-mm", "5", "--report", "REPORT"], "calibration.json",
+         "report.json", "calibration image folder not found"),
+    ],
+    ids=["register", "register-nonrigid", "calibrate", "calibrate-yaml", "calibrate-report"],
+)
+def test_an_existing_output_file_is_refused_before_any_work_unless_force(argv, out, existing, then, tmp_path, capsys,
+                                                                         monkeypatch):
+    # before: `register -o` and `calibrate -o` replaced an earlier result (a colleague's registration, the
+    # calibration earlier captures were made with) in silence, as `reconstruct -o` and `phantom` refuse to
+    monkeypatch.chdir(tmp_path)  # "case", "imgs" and "p.ply" are not there: past the check, the inputs fail
+    (tmp_path / existing).write_text("mine")
+    argv = [str(tmp_path / existing) if a == "REPORT" else a for a in argv]
+    assert main([*argv, "-o", str(tmp_path / out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(f"error: {tmp_path / existing}: already exists; nothing was written (--force replaces it)")
+    assert len(err.splitlines()) == 1 and (tmp_path / existing).read_text() == "mine"
+    assert main([*argv, "-o", str(tmp_path / out), "--force"]) == 1
+    assert then in capsys.readouterr().err and (tmp_path / existing).read_text() == "mine"

@@ -229,7 +229,7 @@ def test_register_cli_landmarks_writes_registration_json(tmp_path, capsys):
     assert result["status"] == "ok" and result["expected_tre_mm_at_tumor"] is None
     assert rotation_angle_deg(np.asarray(result["T_mri_to_camera"]), T_MRI_TO_CAMERA) < 3.0
     assert capsys.readouterr().out == ""  # quiet by default
-    args = parser.parse_args(["register", str(case), "--landmarks", str(path), "-o", str(out), "-v"])
+    args = parser.parse_args(["register", str(case), "--landmarks", str(path), "-o", str(out), "-v", "--force"])
     assert args.func(args) == 0
     # -v said nothing about the result before; now one line, as `capture -v` and `nudge -v` give
     said = capsys.readouterr().out.strip()

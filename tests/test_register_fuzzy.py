@@ -365,7 +365,7 @@ def test_register_case_to_points_and_cli(tmp_path, problem):
     assert {"status", "reason", "T_mri_to_camera", "mean_residual_mm", "inlier_fraction", "coverage", "seconds"} <= set(written)
 
     # --nonrigid: the rigid pose is kept; the deformed surface is written beside the JSON.
-    rc = main(["register", str(case), "--points", str(points), "--nonrigid", "-o", str(out_json)])
+    rc = main(["register", str(case), "--points", str(points), "--nonrigid", "-o", str(out_json), "--force"])
     written_nr = json.loads(out_json.read_text())
     assert written_nr["T_mri_to_camera"] == written["T_mri_to_camera"]
     surface = tmp_path / "registration_prostate_nonrigid.ply"
@@ -376,7 +376,7 @@ def test_register_case_to_points_and_cli(tmp_path, problem):
 
     # A reconstruction flagged as smeared (blood on the lens) → failed, exit code 3.
     (points.parent / "reconstruction.json").write_text(json.dumps({"warnings": ["image_smeared"]}))
-    rc = main(["register", str(case), "--points", str(points), "-o", str(out_json)])
+    rc = main(["register", str(case), "--points", str(points), "-o", str(out_json), "--force"])
     assert rc == 3 and "image_smeared" in json.loads(out_json.read_text())["reason"]
 
 

@@ -49,7 +49,8 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "reprojection error is an outlier are rejected (the reason is printed); each camera is "
             "calibrated with Zhang's method, then the pair. Writes calibration.json (mm, "
             "x_right = R x_left + T) plus ROS camera_info left.yaml / right.yaml beside it, and "
-            "prints the RMS errors and the views used and rejected. At least 5 usable pairs are needed."
+            "prints the RMS errors and the views used and rejected. At least 5 usable pairs are needed. "
+            "An existing output is replaced only with --force."
         ),
         epilog="example: ralpmr calibrate calib/ --board 14x10 --square-mm 3 -o case/calibration.json",
     )
@@ -71,6 +72,12 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
     )
     p.add_argument("--report", metavar="REPORT.json", help="also write the full report (per-view errors) as JSON")
     p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing output (calibration.json, the YAMLs beside it, --report); without it an "
+        "existing one is refused before any work",
+    )
+    p.add_argument(
         "--outlier-sigma",
         type=number_type(float, above=0),
         default=4.0,
@@ -84,14 +91,15 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..io.atomic import atomic_write_json
+    from ..io.atomic import atomic_write_json, refuse_existing
     from ..pipeline.calibrate import calibrate_and_save
     from . import check_output_file
 
     check_output_file(args.output)
     check_output_file(args.report, "--report")
+    refuse_existing(args.report, replace=args.force)
     calib, report = calibrate_and_save(
-        args.images, args.board, args.square_mm, args.output, outlier_sigma=args.outlier_sigma
+        args.images, args.board, args.square_mm, args.output, replace=args.force, outlier_sigma=args.outlier_sigma
     )
     out = Path(args.output)
     if args.report:

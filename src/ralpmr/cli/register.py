@@ -23,7 +23,7 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
             "or the one `ralpmr reconstruct` recorded beside them) and masks instruments, fat and the "
             "tissue they deform as `ralpmr capture` does, so its status covers a surgical view. With "
             "no such image (or --unmasked, --similarity) it fits every point, and its status does not "
-            "cover a view with instruments."
+            "cover a view with instruments. An existing output is replaced only with --force."
         ),
         epilog=(
             "example: ralpmr reconstruct --left case/intraop/left.png --right case/intraop/right.png "
@@ -63,7 +63,20 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         default="registration.json",
         help="output JSON (default: %(default)s)",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing output (and the --nonrigid surface beside it); without it an existing one "
+        "is refused before any work",
+    )
     p.add_argument("--similarity", action="store_true", help="also estimate an isotropic scale")
+    _add_automatic_options(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def _add_automatic_options(p: argparse.ArgumentParser) -> None:
+    """The options of the automatic mode (--points) alone."""
     p.add_argument(
         "--context",
         action="store_true",
@@ -84,18 +97,19 @@ def add_parser(sub, parent) -> argparse.ArgumentParser:
         metavar="F",
         help="automatic mode: use the points seen in the central F of the image area (default: %(default)s)",
     )
-    p.set_defaults(func=run)
-    return p
 
 
 def run(args) -> int:
     from pathlib import Path
 
     from ..case import open_case
-    from ..io.atomic import atomic_write_json
+    from ..io.atomic import atomic_write_json, refuse_existing
     from . import check_output_file
 
     check_output_file(args.output)
+    out = Path(args.output)
+    nonrigid_ply = out.with_name(out.stem + "_prostate_nonrigid.ply") if args.points and args.nonrigid else None
+    refuse_existing(out, nonrigid_ply, replace=args.force)
     case = open_case(args.case, need=("preop",))
     calib = args.calibration or case.require_calibration()
     if args.points:
@@ -105,11 +119,9 @@ def run(args) -> int:
 
         if not 0.0 < args.central_fraction <= 1.0:
             raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
-        out = Path(args.output)
         options = RegistrationOptions(
             central_fraction=args.central_fraction, nonrigid=NonRigidOptions(enabled=args.nonrigid)
         )
-        nonrigid_ply = out.with_name(out.stem + "_prostate_nonrigid.ply") if args.nonrigid else None
         left = _left_image(args)
         if left is not None:
             from ..pipeline.register_case import register_case_to_points_in_view

@@ -77,6 +77,24 @@ def make_folder(folder: str | os.PathLike) -> Path:
     return folder
 
 
+def refuse_existing(*paths: str | os.PathLike | None, replace: bool, how: str = "--force") -> None:
+    """Refuse, before any work, to write over an existing output file unless *replace*.
+
+    An atomic write replaces the old file whole, so without this a second run loses the first's
+    result (an earlier calibration, a colleague's registration) in silence. *how* is what the
+    user passes to replace it (the CLI's ``--force``); ``None`` paths are skipped.
+
+    Raises :class:`~ralpmr.errors.OutputError` naming the first path that exists.
+    """
+    from ..errors import OutputError
+
+    if replace:
+        return
+    for path in paths:
+        if path is not None and os.path.lexists(path):
+            raise OutputError(f"already exists; nothing was written ({how} replaces it)", path=path)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write *data* to *path* atomically (temporary sibling + rename)."""
     path = Path(path)

@@ -154,13 +154,27 @@ def _board_size_hint(board: tuple[int, int], n_pairs: int, rejected: list[dict])
 
 
 def calibrate_and_save(
-    images: str | os.PathLike, board, square_mm: float, output: str | os.PathLike, **options
+    images: str | os.PathLike,
+    board,
+    square_mm: float,
+    output: str | os.PathLike,
+    *,
+    replace: bool = False,
+    how: str = "--force",
+    **options,
 ) -> tuple[StereoCalibration, dict]:
-    """:func:`calibrate_stereo_from_folder`, written to *output* (``calibration.json``) and ROS YAMLs beside it."""
+    """:func:`calibrate_stereo_from_folder`, written to *output* (``calibration.json``) and ROS YAMLs beside it.
+
+    An existing *output* (or ``left.yaml`` / ``right.yaml`` beside it) is an OutputError before any
+    work unless *replace*: it is the calibration earlier captures were made with. *how* names the
+    way to replace it in the message (the CLI's ``--force``).
+    """
+    from ..io.atomic import refuse_existing
     from ..io.calibration import check_calibration_geometry, save_calibration, write_ros_camera_info
 
-    calib, report = calibrate_stereo_from_folder(images, board, square_mm, **options)
     out = Path(output)
+    refuse_existing(out, out.parent / "left.yaml", out.parent / "right.yaml", replace=replace, how=how)
+    calib, report = calibrate_stereo_from_folder(images, board, square_mm, **options)
     report["warnings"] = check_calibration_geometry(calib, out)  # e.g. a baseline no endoscope has
     save_calibration(out, calib)
     write_ros_camera_info(out.parent, calib)
