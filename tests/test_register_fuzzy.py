@@ -380,6 +380,19 @@ def test_register_case_to_points_and_cli(tmp_path, problem):
     assert rc == 3 and "image_smeared" in json.loads(out_json.read_text())["reason"]
 
 
+def test_the_central_fraction_option_chooses_the_points_fitted(tmp_path, problem):
+    # reported as dead code: it reaches the fit (register/_prepare.py) and sets how many points it uses
+    from ralpmr.cli.main import main
+
+    case, points = _write_case(tmp_path, problem)
+    used = {}
+    for fraction in ("0.2", "1"):
+        out = tmp_path / f"registration_{fraction}.json"
+        main(["register", str(case), "--points", str(points), "--central-fraction", fraction, "-o", str(out), "-q"])
+        used[fraction] = json.loads(out.read_text())["n_data_used"]
+    assert used["1"] == len(problem["data_points"]) > used["0.2"] > 0
+
+
 def test_register_case_without_preop_points_is_one_clear_error(tmp_path, problem):
     from ralpmr.errors import RalpmrError
     from ralpmr.pipeline.register_case import register_case_to_points

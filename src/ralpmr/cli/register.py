@@ -95,7 +95,8 @@ def _add_automatic_options(p: argparse.ArgumentParser) -> None:
         type=number_type(float, above=0, at_most=1),
         default=0.4,
         metavar="F",
-        help="automatic mode: use the points seen in the central F of the image area (default: %(default)s)",
+        help="automatic mode: fit only the points seen in the central F of the image area (1: every point; "
+        "default: %(default)s)",
     )
 
 
@@ -113,12 +114,10 @@ def run(args) -> int:
     case = open_case(args.case, need=("preop",))
     calib = args.calibration or case.require_calibration()
     if args.points:
-        from ..errors import RalpmrError
         from ..pipeline.register_case import register_case_to_points
         from ..register.options import NonRigidOptions, RegistrationOptions
 
-        if not 0.0 < args.central_fraction <= 1.0:
-            raise RalpmrError(f"--central-fraction must be in (0, 1], got {args.central_fraction}")
+        # --central-fraction's range is argparse's (a usage error, exit 2): here it is always in (0, 1]
         options = RegistrationOptions(
             central_fraction=args.central_fraction, nonrigid=NonRigidOptions(enabled=args.nonrigid)
         )
