@@ -134,3 +134,22 @@ def test_evaluate_report(hybrid, rec):
     assert r["latency_ms"] > 0  # the figure itself is a benchmark number (benchmarks/tooltips.py)
     assert "hybrid" in format_table([r])
     json.dumps(r)
+
+
+@pytest.mark.parametrize("method, units", [("pinhole-sync", 4 + 1 + 1), ("hybrid", 4 + 1 + 1 + 2), ("mlp", 2 * 40)])
+def test_training_shows_the_progress_bar_every_long_command_has(method, units, rec, frames, capsys, monkeypatch):
+    # before: `ralpmr tooltips train` said nothing for minutes (the paper's network: 500 epochs a tool)
+    from ralpmr import progress
+    from ralpmr.tooltips.models import fit_model
+
+    monkeypatch.setattr(progress, "SHOW_AFTER_S", 0.0)  # the bar waits 1 s; these small fits may not
+    progress.set_enabled(True)  # as when stderr is a terminal
+    try:
+        fit_model(method, rec, frames[0], small=True, split="blocked")
+    finally:
+        progress.set_enabled(None)
+    err = capsys.readouterr().err
+    assert f"training {method}:" in err and f"/{units} [" in err  # redrawn every 0.1 s: the last count may not be
+    progress.set_enabled(None)
+    fit_model("pinhole", rec, frames[0], small=True)  # outside a terminal (a pipe, a log): no bar
+    assert capsys.readouterr().err == ""

@@ -37,10 +37,14 @@ def progress(iterable: Iterable[T], desc: str = "", total: int | None = None) ->
 
 
 class Steps:
-    """A bar over named pipeline steps: ``with Steps(["a", "b"]) as s: s.next("a")``."""
+    """A bar over named pipeline steps: ``with Steps(["a", "b"]) as s: s.next("a")``.
 
-    def __init__(self, names: list[str], desc: str = "", callback=None):
-        self.names = list(names)
+    *names* may be a count where the steps are many and alike (a training's epochs); each
+    :meth:`next` still names the one done.
+    """
+
+    def __init__(self, names: list[str] | int, desc: str = "", callback=None):
+        self.names = [""] * names if isinstance(names, int) else list(names)
         self.desc = desc
         self.callback = callback  # called as callback(step_name, fraction_done), e.g. by a Prefect flow
         self._bar = None

@@ -10,6 +10,7 @@ pickle (see :mod:`ralpmr.tooltips.projector`).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 import numpy as np
 
@@ -57,6 +58,16 @@ class ProjectionModel(ABC):
     def __init__(self):
         self.latency_frames = 0.0
         self.info: dict = {}
+        #: called with a name after each unit of :meth:`fit` (an epoch, a solve): a progress bar's tick
+        self.on_step: Callable[[str], None] | None = None
+
+    def fit_units(self) -> int:
+        """How many times :meth:`fit` calls :attr:`on_step` (the length of its progress bar)."""
+        return 0
+
+    def _step(self, name: str) -> None:
+        if self.on_step is not None:
+            self.on_step(name)
 
     @abstractmethod
     def fit(self, rec: ToolTipRecording, frames) -> ProjectionModel:

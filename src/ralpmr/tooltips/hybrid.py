@@ -48,11 +48,20 @@ class HybridModel(ProjectionModel):
         self.max_nfev = max_nfev
         self.kr: dict = {}
 
-    def fit(self, rec, frames):
-        t0 = time.perf_counter()
+    def _base(self) -> PinholeModel:
         if self.base is None:
             self.base = PinholeModel(fit_latency=True, max_nfev=self.max_nfev)
+        return self.base
+
+    def fit_units(self) -> int:
+        base = self._base()
+        return (0 if "n_train" in base.info else base.fit_units()) + len(TOOLS)
+
+    def fit(self, rec, frames):
+        t0 = time.perf_counter()
+        self.base = self._base()
         if "n_train" not in self.base.info:  # not fitted yet (a fitted base may be shared)
+            self.base.on_step = self.on_step
             self.base.fit(rec, frames)
         self.latency_frames = self.base.latency_frames
         s, pred = self.base.predict_frames(rec, frames)
@@ -82,6 +91,7 @@ class HybridModel(ProjectionModel):
                     }
                 )
                 chosen.append({**search.best_params_, "cv_median_px": -float(search.best_score_)})
+                self._step(f"{TOOLS[k]} kernel ridge")
         self.kr = arrays
         self.info.update(base=self.base.info, kernel_ridge=chosen, fit_s=time.perf_counter() - t0)
         return self

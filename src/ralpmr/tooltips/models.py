@@ -107,9 +107,23 @@ def fit_model(
     if method in ("mlp", "mlp-sync") and split is not None:
         options.setdefault("validation", "none" if split == "random" else "blocked")
     if method == "mlp-sync" and "latency_frames" not in options:
-        lat = make_model("pinhole-sync", small=small).fit(rec, frames).latency_frames
-        options["latency_frames"] = lat
-        model = make_model("mlp-sync", small=small, **options).fit(rec, frames)
+        sync = make_model("pinhole-sync", small=small)
+        model = make_model("mlp-sync", small=small, **options)
+        with _training_bar(method, sync, model):  # the latency fit, then the network on it: one bar
+            model.latency_frames = sync.fit(rec, frames).latency_frames
+            model.fit(rec, frames)
         model.method = "mlp-sync"
         return model
-    return make_model(method, small=small, **options).fit(rec, frames)
+    model = make_model(method, small=small, **options)
+    with _training_bar(method, model):
+        return model.fit(rec, frames)
+
+
+def _training_bar(method: str, *models: ProjectionModel):
+    """A progress bar over the fitting units of *models* (epochs, solves), which tick it; see :mod:`ralpmr.progress`."""
+    from ..progress import Steps
+
+    steps = Steps(sum(m.fit_units() for m in models), desc=f"training {method}")
+    for m in models:
+        m.on_step = steps.next
+    return steps

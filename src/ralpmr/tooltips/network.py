@@ -236,6 +236,14 @@ class MLPModel(ProjectionModel):
             return None
         return (self.cpu_budget_s - (time.process_time() - c0)) * n_samples[0] / sum(n_samples)
 
+    def fit_units(self) -> int:
+        return self.epochs * len(TOOLS)
+
+    def _epoch_done(self, tool: int, report, epoch: int, coefs, intercepts) -> None:
+        self._step(f"{TOOLS[tool]} epoch {epoch}")
+        if report is not None:
+            report(epoch, coefs, intercepts)
+
     def fit(self, rec, frames, on_epoch=None):
         """Fit one network per tool; ``on_epoch(tool, epoch, predict)`` is called after every epoch.
 
@@ -256,7 +264,8 @@ class MLPModel(ProjectionModel):
                 mu, sd, my, sy = X.mean(0), X.std(0) + 1e-9, Y.mean(0), Y.std(0) + 1e-9
                 for key, val in zip(scalers, (mu, sd, my, sy)):
                     scalers[key].append(val)
-                callback = None if on_epoch is None else partial(_report_epoch, on_epoch, k, (mu, sd, my, sy))
+                report = None if on_epoch is None else partial(_report_epoch, on_epoch, k, (mu, sd, my, sy))
+                callback = partial(self._epoch_done, k, report)
                 v = is_val[mk]
                 coefs, intercepts, hist = _fit_network(
                     (X[~v] - mu) / sd,
@@ -273,6 +282,8 @@ class MLPModel(ProjectionModel):
                 )
                 self.weights.append((coefs, intercepts))
                 hists.append(hist)
+                for _ in range(hist["epochs_run"], self.epochs):  # the CPU budget ran out first: the bar goes on
+                    self._step(f"{TOOLS[k]} network done")
                 log.info("%s network: %d epochs in %.0f s CPU", TOOLS[k], hist["epochs_run"], hist["cpu_s"])
         self.scalers = {key: np.array(vals) for key, vals in scalers.items()}
         self.info.update(

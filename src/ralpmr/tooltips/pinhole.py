@@ -178,6 +178,12 @@ class PinholeModel(ProjectionModel):
         if fit_latency:
             self.method = "pinhole-sync"
 
+    def _latency_scan(self) -> np.ndarray:
+        return np.arange(0.0, self.max_latency_frames + 1e-9, self.latency_step) if self.fit_latency else np.zeros(0)
+
+    def fit_units(self) -> int:
+        return len(self._latency_scan()) + 1 + int(self.fit_latency)
+
     def fit(self, rec, frames):
         t0 = time.perf_counter()
         with threadpool_limits(1):
@@ -188,20 +194,23 @@ class PinholeModel(ProjectionModel):
             if self.fit_latency:
                 # coarse scan with the linear initialisation, then refine jointly
                 scores = {}
-                for lat in np.arange(0.0, self.max_latency_frames + 1e-9, self.latency_step):
+                for lat in self._latency_scan():
                     s = aligned_samples(rec, frames, lat)
                     th = _pinhole_initial(s)
                     th = self._solve(th, s, max_nfev=15)
                     r = _pinhole_predict(th, s.tool_xyz, s.camera_xyz, s.tool) - s.pixels
                     scores[f"{lat:g}"] = float(np.median(np.linalg.norm(r, axis=-1)))
+                    self._step(f"latency {lat:g} frames")
                 lat0 = float(min(scores, key=scores.get))
                 log.info("pinhole-sync latency scan (frames → median px): %s", scores)
                 self.info["latency_scan"] = scores
             s = aligned_samples(rec, frames, lat0)
             th = _pinhole_initial(s)
             th = self._solve(th, s, max_nfev=self.max_nfev)
+            self._step("pinhole fit")
             if self.fit_latency:
                 th, lat = self._solve_with_latency(th, lat0, rec, base)
+                self._step("pinhole + latency fit")
             else:
                 lat = 0.0
         self.params, self.latency_frames = th, float(lat)
