@@ -186,6 +186,26 @@ def test_capture_without_preop_says_run_preop_first(phantom_dir, tmp_path):
         run_capture(tmp_path / "c", *_pair(tmp_path / "c"))
 
 
+@pytest.mark.parametrize("level, noise", [(128, 2.0), (3, 1.5)], ids=["grey", "black"])
+def test_a_blank_pair_fails_naming_its_images_and_registers_nothing(level, noise, case, tmp_path, capsys):
+    # before: SGBM matched ~200 points of sensor noise, and the reason was "prostate not visible: only 0.0 % of
+    # the image shows tissue (the rest is instruments, fat or no stereo match)", naming no image
+    rng = np.random.default_rng(0)
+    shape = cv2.imread(str(case / "intraop" / "left.png")).shape
+    for name in ("cap_l.png", "cap_r.png"):
+        cv2.imwrite(str(tmp_path / name), np.clip(level + rng.normal(0, noise, shape), 0, 255).astype(np.uint8))
+    capture_id = f"blank-{level}"
+    rc = main(["capture", str(case), "--left", str(tmp_path / "cap_l.png"), "--right", str(tmp_path / "cap_r.png"),
+               "--id", capture_id, "-q"])
+    assert rc == 3
+    reg = json.loads((case / "captures" / capture_id / "registration.json").read_text())
+    assert reg["status"] == "failed" and reg["reason"].startswith(
+        "cap_l.png (left image) and cap_r.png (right image) are blank (grey std ")
+    assert "is the lens covered (blood, tissue) or the camera dark?" in reg["reason"] and str(tmp_path) not in reg["reason"]
+    assert np.array_equal(reg["T_mri_to_camera"], np.eye(4).tolist())  # no pose from the noise
+    assert f"registration failed: {reg['reason']}" in capsys.readouterr().err
+
+
 def test_blood_on_the_lens_gives_a_banner_not_outlines(case, tmp_path, capsys):
     left = cv2.imread(str(case / "intraop" / "left.png"))
     h, w = left.shape[:2]

@@ -175,12 +175,39 @@ def register_stage(
     """The automatic registration (or the given one): ``(registration, masks, masked points)``."""
     if registration_path is not None:
         return registration_from_file(Path(registration_path)), None, None
-    result, masks, masked_points, _ = register_capture(
-        inputs.preop, rec, inputs.left_rgb, inputs.calib, options, masks=masks
-    )
+    blank = blank_pair_reason(rec.quality, {"left": inputs.left_path.name, "right": inputs.right_path.name})
+    if blank is not None:
+        from ..register.result import failed_result
+        from ..stereo.segment import segment_scene
+
+        # SGBM still matches a few pixels of a blank image's sensor noise: a fit to them is a pose from nothing
+        result, masked_points = failed_result(blank, np.eye(4)), None
+        masks = segment_scene(inputs.left_rgb) if masks is None else masks
+    else:
+        result, masks, masked_points, _ = register_capture(
+            inputs.preop, rec, inputs.left_rgb, inputs.calib, options, masks=masks
+        )
     reg = Registration.from_json({"method": "fuzzy", **result.to_dict()})
     reg = reg.updated(scene_understanding={"masked_fraction": masks.fractions(), **result.extras.get("view", {})})
     return reg, masks, masked_points
+
+
+def blank_pair_reason(quality: dict, names: dict) -> str | None:
+    """Why a pair with a blank image is not registered, naming each blank image; None when neither is.
+
+    *quality* is :attr:`~ralpmr.stereo.reconstruct.Reconstruction.quality`, *names* each side's file
+    name (no folders: the reason is drawn on the overlay and shown by the viewer).
+    """
+    sides = [side for side in ("left", "right") if (quality.get(side) or {}).get("blank")]
+    if not sides:
+        return None
+    which = " and ".join(f"{names[side]} ({side} image)" for side in sides)
+    stds = ", ".join(f"{quality[side]['std']:.1f}" for side in sides)
+    # the question first: the overlay's banner has room for three lines of it
+    return (
+        f"{which} {'are' if len(sides) > 1 else 'is'} blank (grey std {stds}): is the lens covered (blood, "
+        "tissue) or the camera dark? No texture to match, so nothing was registered"
+    )
 
 
 def score_stage(reg: Registration, inputs: CaptureInputs, rec: Reconstruction, capture_id: str):
