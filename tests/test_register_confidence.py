@@ -86,7 +86,7 @@ def test_probes_find_distinct_minima_on_a_sphere():
     T[:3, 3] = [0, 0, 80]
     front = u[u[:, 2] < -0.3] * 20.0 + [0, 0, 80]
     out = predict_registration_error(
-        T, 20.0 * u, u, front, np.array([0.0, 15.0, 0.0]), params=ConfidenceParams(probe_deg=8.0)
+        T, 20.0 * u, u, front, np.array([0.0, 15.0, 0.0]), params=ConfidenceParams(probe_deg=(8.0,))
     )
     assert len(out["probes"]) == 4
     assert out["ambiguity_rotation_deg"] > 4.0 and out["ambiguity_tre_mm"] > 1.0
@@ -187,20 +187,16 @@ def test_a_deformed_gland_whose_rigid_fit_turns_is_not_ok_when_an_instrument_tou
 def test_deformation_bias_is_zero_without_contacts_and_linear_in_the_bump(problem):
     from scipy.spatial import cKDTree
 
-    from ralpmr.register.confidence import deformation_bias
+    from ralpmr.register.confidence import deformation_bias, tukey_system
 
     P = problem
     d, keep, contact = _bumped_window(P, 0.0)
     m, n = P["model_points"], P["model_normals"]
-    tree = cKDTree(m)
-    none = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], np.zeros((0, 3)))
+    system = tukey_system(P["T_true"], cKDTree(m), m, n, d[keep], 2.0)
+    none = deformation_bias(system, P["T_true"], P["tumour_mri"], np.zeros((0, 3)))
     assert none["rotation_deg"] == 0.0 and none["n_centres"] == 0
-    small = deformation_bias(
-        P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact, ConfidenceParams(retraction_mm=1.0)
-    )
-    large = deformation_bias(
-        P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact, ConfidenceParams(retraction_mm=3.0)
-    )
+    small = deformation_bias(system, P["T_true"], P["tumour_mri"], contact, ConfidenceParams(retraction_mm=1.0))
+    large = deformation_bias(system, P["T_true"], P["tumour_mri"], contact, ConfidenceParams(retraction_mm=3.0))
     assert small["n_centres"] > 0 and small["rotation_deg"] > 0.5
     assert large["rotation_deg"] == pytest.approx(3.0 * small["rotation_deg"], rel=1e-6)
     assert large["target_mm"] == pytest.approx(3.0 * small["target_mm"], rel=1e-6)
@@ -210,15 +206,19 @@ def test_a_bump_kept_out_of_the_data_biases_the_fit_only_through_its_tails(probl
     """With the tissue near the contact left out of the fit, the linearised bias of a bump there shrinks."""
     from scipy.spatial import cKDTree
 
-    from ralpmr.register.confidence import deformation_bias
+    from ralpmr.register.confidence import deformation_bias, tukey_system
 
     P = problem
     d, keep, contact = _bumped_window(P, 0.0, window_mm=25.0)
     m, n = P["model_points"], P["model_normals"]
     tree = cKDTree(m)
     far = np.linalg.norm(d - contact, axis=1) > 15.0
-    inside = deformation_bias(P["T_true"], tree, m, n, d[keep], P["tumour_mri"], contact)
-    outside = deformation_bias(P["T_true"], tree, m, n, d[keep & far], P["tumour_mri"], contact)
+    inside = deformation_bias(
+        tukey_system(P["T_true"], tree, m, n, d[keep], 2.0), P["T_true"], P["tumour_mri"], contact
+    )
+    outside = deformation_bias(
+        tukey_system(P["T_true"], tree, m, n, d[keep & far], 2.0), P["T_true"], P["tumour_mri"], contact
+    )
     assert inside["n_centres"] == outside["n_centres"] == 7  # the contact and six points on its radius
     assert inside["rotation_deg"] > 1.0
     assert outside["rotation_deg"] < 0.5 * inside["rotation_deg"]

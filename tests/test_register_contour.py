@@ -76,7 +76,7 @@ def test_contour_residuals_vanish_at_the_truth_and_follow_their_jacobian(scene):
     *_, edges = scene
     m, n = _sphere_model()
     term = ContourTerm(edges)
-    y, g, r, w = term.rows(np.eye(4), m, n)
+    y, g, r, w = term.evaluate(np.eye(4), m, n)[1]
     assert len(r) > 0.8 * len(edges.silhouette_px)
     assert np.median(np.abs(r)) < 0.1 and w.min() > 0.9
     step = np.array([0.0, 0.0, 0.01, 0.4, -0.3, 0.0])  # a small turn about the view axis and a slide
@@ -104,7 +104,7 @@ def test_many_poses_evaluate_as_each_alone(scene):
             apply_step(np.eye(4), CENTRE, np.array([0.05, 0, 0, 0, 0, 0])),
         ]
     )
-    for T, (loss, rows) in zip(poses, term.evaluate_many(poses, m, n)):
+    for T, (loss, rows, _) in zip(poses, term.paired_many(poses, m, n)):
         alone_loss, alone_rows = term.evaluate(T, m, n)
         assert np.array_equal(loss, alone_loss)
         for a, b in zip(rows, alone_rows):
@@ -172,10 +172,10 @@ def test_the_rim_culled_against_the_edges_pairs_as_the_whole_rim(scene, monkeypa
     *_, edges = scene
     m, n = _sphere_model()
     poses = np.stack([np.eye(4), make_transform(np.eye(3), np.array([1.2, -0.8, 0.5]))])
-    culled = ContourTerm(edges).evaluate_many(poses, m, n)
+    culled = ContourTerm(edges).paired_many(poses, m, n)
     monkeypatch.setattr(ContourTerm, "_near_edges", lambda self, u, bound: np.ones(len(u), bool))
-    whole = ContourTerm(edges).evaluate_many(poses, m, n)
-    for (loss_c, rows_c), (loss_w, rows_w) in zip(culled, whole):
+    whole = ContourTerm(edges).paired_many(poses, m, n)
+    for (loss_c, rows_c, _), (loss_w, rows_w, _) in zip(culled, whole):
         assert np.array_equal(loss_c, loss_w)
         for a, b in zip(rows_c, rows_w):
             assert np.array_equal(a, b)

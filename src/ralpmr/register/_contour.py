@@ -63,8 +63,14 @@ class ContourEdges:
         )
 
 
-def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return X[:, :2] / X[:, 2:3] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])
+def _pixels(xz: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels of the normalised image coordinates ``(x/z, y/z)`` (K without distortion)."""
+    return xz * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])
+
+
+def _image_normals(xz: np.ndarray, normals_cam: np.ndarray) -> np.ndarray:
+    """The image directions (not unit) of camera-frame normals at the normalised image coordinates *xz*."""
+    return normals_cam[:, :2] - xz * normals_cam[:, 2:3]
 
 
 def _first_along(cell: np.ndarray, start: np.ndarray, dx: int, dy: int, k_from, reach: int):
@@ -119,7 +125,7 @@ def depth_edges(
     width, height = g.max(axis=0) + 1
     cell = -np.ones((height, width), int)  # the row of the point in each grid cell
     cell[g[:, 1], g[:, 0]] = np.arange(len(pts))
-    uv = _project(pts, Km)
+    uv = _pixels(pts[:, :2] / pts[:, 2:3], Km)
     direction, offset, count = np.zeros((len(pts), 2)), np.zeros((len(pts), 2)), np.zeros(len(pts))
     z = pts[:, 2]
     # only points with something deeper by the step within reach can be a near side
@@ -252,12 +258,11 @@ class ContourTerm:
                 continue
             bounds[k] = self.radius_mm * f / np.median(X[:, 2])
             # the rim with its normals, where it could meet an edge
-            x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
-            u = np.column_stack([x_z * K[0, 0] + K[0, 2], y_z * K[1, 1] + K[1, 2]])
+            xz = X[:, :2] / X[:, 2:3]
+            u = _pixels(xz, K)
             near = self._near_edges(u, bounds[k])
-            X, u, x_z, y_z, point = X[near], u[near], x_z[near], y_z[near], point[near]
-            N = nrm[point] @ R[k].T
-            image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
+            X, u, xz, point = X[near], u[near], xz[near], point[near]
+            image_n = _image_normals(xz, nrm[point] @ R[k].T)
             length = np.linalg.norm(image_n, axis=1)
             ok = length > 1e-9
             parts.append((np.full(int(ok.sum()), k), X[ok], image_n[ok] / length[ok, None], u[ok], point[ok]))
@@ -266,18 +271,16 @@ class ContourTerm:
         pose, X, nu, u, point = (np.concatenate(a) for a in zip(*parts))
         return pose, X, nu, u, point, bounds
 
-    def evaluate_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
-        """:meth:`evaluate` at each pose of *Ts* (K, 4, 4), the model's rim found for all of them at once."""
-        Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
-        e = self.edges
-        n_edges = len(e.silhouette_px)
-        out: list = [(np.ones(n_edges), None) for _ in Ts]
-        if n_edges < self.min_pairs:
-            return out
-        return [ev[:2] for ev in self.paired_many(Ts, model_points, model_normals)]
-
     def paired_many(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray) -> list:
-        """:meth:`evaluate_many` with each pose's pairs: ``(losses, rows, (edges, model points) or None)``."""
+        """Per pose of *Ts* (K, 4, 4), the model's rim found for all of them at once: ``(losses, rows, pairs)``.
+
+        Each edge pairs with the nearest rim point of the posed model within ``radius_mm`` that faces its step at
+        its depth.  *losses* ``(E,)`` are the edges' Tukey losses (0–1, 1 where no rim point meets an edge); *rows*
+        the paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights, None
+        with fewer than ``min_pairs`` pairs (``r − plane_jacobian(y, c, g) @ x`` is the residual after the step
+        *x*, rotation about *c* and translation, as for the point-to-plane rows); *pairs* the ``(edges, model
+        points)`` that :meth:`rows_at` moves, or None.
+        """
         Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
         n_edges = len(self.edges.silhouette_px)
         out: list = [(np.ones(n_edges), None, None) for _ in Ts]
@@ -297,13 +300,11 @@ class ContourTerm:
             return loss_all, None
         edge, point = pairs
         R, t = T[:3, :3], T[:3, 3]
-        X, N = model_points[point] @ R.T + t, model_normals[point] @ R.T
-        x_z, y_z = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
-        K = self.edges.K
-        u = np.column_stack([x_z * K[0, 0] + K[0, 2], y_z * K[1, 1] + K[1, 2]])
-        image_n = np.column_stack([N[:, 0] - x_z * N[:, 2], N[:, 1] - y_z * N[:, 2]])
+        X = model_points[point] @ R.T + t
+        xz = X[:, :2] / X[:, 2:3]
+        image_n = _image_normals(xz, model_normals[point] @ R.T)
         nu = image_n / np.maximum(np.linalg.norm(image_n, axis=1), 1e-9)[:, None]
-        return self._rows(edge, X, nu, u, loss_all)
+        return self._rows(edge, X, nu, _pixels(xz, self.edges.K), loss_all)
 
     def _pairs(self, X: np.ndarray, nu: np.ndarray, u: np.ndarray, point: np.ndarray, bound: float):
         """One pose's :meth:`paired_many` from its rim near the edges: camera points, image normals, pixels,
@@ -335,18 +336,8 @@ class ContourTerm:
         return loss_all, (y, g, r, tukey_weights(r, self.kernel_mm))
 
     def evaluate(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """The edges' Tukey losses ``(E,)`` (0–1, 1 where no rim point meets an edge) and :meth:`rows`' rows
-        (None with fewer than ``min_pairs`` pairs): each edge paired with the nearest rim point of
-        the posed model within ``radius_mm`` that faces its step at its depth."""
-        return self.evaluate_many(np.asarray(T, float)[None], model_points, model_normals)[0]
-
-    def rows(self, T: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray):
-        """Paired rim points ``y`` (camera mm), gradients ``g``, residuals ``r`` (mm) and Tukey weights.
-
-        ``r − plane_jacobian(y, c, g) @ x`` is the residual after the step *x* (rotation about
-        *c*, translation), as for the point-to-plane rows.  None with fewer than ``min_pairs``.
-        """
-        return self.evaluate(T, model_points, model_normals)[1]
+        """:meth:`paired_many`'s ``(losses, rows)`` at one pose *T*."""
+        return self.paired_many(np.asarray(T, float)[None], model_points, model_normals)[0][:2]
 
     def variance(self, r: np.ndarray, model_error_mm: float, correlation_mm: float) -> float:
         """Variance per residual for the pose covariance: the residuals' robust scale, plus the

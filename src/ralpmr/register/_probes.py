@@ -29,7 +29,7 @@ def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: 
         loss[k, rows] = tukey_loss(r, kernel_mm)
     if contour is None:
         return loss
-    return np.hstack([loss, np.array([ev[0] for ev in contour.evaluate_many(Ts, model_points, model_normals)])])
+    return np.hstack([loss, np.array([ev[0] for ev in contour.paired_many(Ts, model_points, model_normals)])])
 
 
 def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray, weights: np.ndarray | None = None) -> float:
@@ -93,8 +93,8 @@ def refit_point_to_plane(
                 still.append(k)
         moving = still
     if stale.any():  # scored as :func:`point_losses` scores: pairs searched at the end pose
-        for j, (outline_loss, _) in zip(
-            np.flatnonzero(stale), contour.evaluate_many(T_scored[stale], model_points, model_normals)
+        for j, (outline_loss, *_) in zip(
+            np.flatnonzero(stale), contour.paired_many(T_scored[stale], model_points, model_normals)
         ):
             losses[j, len(data_points) :] = outline_loss
     return T_scored, settled, losses
@@ -118,9 +118,8 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     coupling = -np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
     S = H[:3, :3] + H[:3, 3:] @ coupling
     _, evecs = np.linalg.eigh(0.5 * (S + S.T))
-    angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
     starts = []
-    for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
+    for axis, sign, angle in ((a, sg, ang) for ang in p.probe_deg for a in evecs[:, :2].T for sg in (1.0, -1.0)):
         omega = sign * np.radians(angle) * axis
         starts.append(apply_step(T, c, np.concatenate([omega, coupling @ omega])))
     return np.array(starts)

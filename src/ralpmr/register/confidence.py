@@ -46,9 +46,9 @@ class ConfidenceParams:
     retraction_radius_mm: float = 4.0  # how far from a contact it may be centred
 
 
-def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """The data near the registered surface at *T* (camera-frame model points, normals, signed residuals), their
-    Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
+def tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """The data near the registered surface at *T*: ``(y, n, r, w, c, J)``, the camera-frame model points, normals,
+    signed residuals, their Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
     _, y, n, r = next(
         batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
     )
@@ -59,20 +59,9 @@ def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: 
     return y, n, r, w, c, plane_jacobian(y, c, n)
 
 
-def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """Information matrix (6×6: rotation about the pairs' centre, translation), weighted-in residuals, centre."""
-    _, _, r, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm)
-    if J is None:
-        return None, r, None
-    return (J * w[:, None]).T @ J, r[w > 0], c
-
-
 def deformation_bias(
+    system,
     T,
-    tree,
-    model_points,
-    model_normals,
-    data_points,
     target_mri,
     contact_points,
     params: ConfidenceParams | None = None,
@@ -80,17 +69,16 @@ def deformation_bias(
 ) -> dict:
     """Worst-case pose bias from a retraction bump centred on each contact or ``retraction_radius_mm`` from it.
 
-    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations at *T*, *extra_information* (6×6 about the same centre, in the
-    surface's units: the occluding contour's) joining ``H``; returns the largest ``rotation_deg`` and ``target_mm``
-    (0 without contacts or data near them) and ``n_centres``.
+    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations of the :func:`tukey_system` *system* at *T*,
+    *extra_information* (6×6 about the same centre, in the surface's units: the occluding contour's) joining
+    ``H``; returns the largest ``rotation_deg`` and ``target_mm`` (0 without contacts or data near them) and
+    ``n_centres``.
     """
     p = params or ConfidenceParams()
     out = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     contacts = np.asarray(contact_points, float).reshape(-1, 3)
-    if not len(contacts):
-        return out
-    y, n, _, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, p.kernel_mm)
-    if J is None:
+    y, n, _, w, c, J = system
+    if not len(contacts) or J is None:
         return out
     JW = J * w[:, None]
     H = JW.T @ J
@@ -124,7 +112,7 @@ def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
 def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: float, p: ConfidenceParams):
     """The occluding contour's information about the pose (6×6 about *c*, in the units of the surface
     residuals *r_surface*) and its figures; None and {} without a contour."""
-    rows = None if contour is None else contour.rows(T, m, nrm)
+    rows = None if contour is None else contour.evaluate(T, m, nrm)[1]
     if rows is None:
         return None, ({} if contour is None else {"contour_pairs": 0})
     surface_variance = _residual_variance(r_surface, data_spacing_mm, p)[2]
@@ -187,11 +175,19 @@ def predict_registration_error(
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
     tree = ModelIndex(m, reach=1.5 * p.kernel_mm) if index is None else index  # far data skipped
     target_cam = apply_transform(T, np.asarray(target_mri, float))
-    H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
-    out: dict = {"n_pairs": int(len(r))}
-    if H is None:
+    system = tukey_system(T, tree, m, nrm, d, p.kernel_mm)
+    _, _, r, w, c, J = system
+    if J is None:
         why, inf = "too few data points near the registered surface", float("inf")
-        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
+        return {
+            "n_pairs": len(r),
+            "predicted_tre_mm": inf,
+            "predicted_rotation_deg": inf,
+            "confidence": 0.0,
+            "reason": why,
+        }
+    H, r = (J * w[:, None]).T @ J, r[w > 0]
+    out: dict = {"n_pairs": int(len(r))}
     H_contour, contour_info = _contour_information(T, contour, m, nrm, c, r, data_spacing_mm, p)
     H = H if H_contour is None else H + H_contour
     out.update(contour_info)
@@ -203,7 +199,7 @@ def predict_registration_error(
         )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
-        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p, H_contour)
+        deform = deformation_bias(system, T, target_mri, contact_points, p, H_contour)
     # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
