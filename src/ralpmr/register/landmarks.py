@@ -19,6 +19,7 @@ from ..log import get_logger
 from ..stereo.triangulation import MAX_REPROJECTION_PX, MIN_DEPTH_MM, pixel_pairs_to_camera
 from ..transforms import apply_transform, transform_to_list
 from .points import check_configuration, check_units, expected_tre, register_points
+from .result import finite_or_none
 
 log = get_logger("register.landmarks")
 
@@ -73,10 +74,6 @@ def landmark_pairs(
     return LandmarkPairs(table, mri, camera, reproj)
 
 
-def _none_if_nan(x):
-    return None if x is None or not np.isfinite(x) else float(x)
-
-
 def register_landmarks(
     pairs: LandmarkPairs, *, similarity: bool = False, tumor_centroid_mri=None, outliers: str = "ransac"
 ) -> dict:
@@ -99,7 +96,7 @@ def register_landmarks(
     tre = tumor_camera = None
     if tumor_centroid_mri is not None:
         tumor = np.asarray(tumor_centroid_mri, dtype=float).reshape(3)
-        tre = _none_if_nan(expected_tre(pairs.mri[reg.inliers], tumor, reg.fle_mm))
+        tre = finite_or_none(expected_tre(pairs.mri[reg.inliers], tumor, reg.fle_mm))
         tumor_camera = apply_transform(reg.T, tumor).tolist()
     result = {
         "status": status,
@@ -115,7 +112,7 @@ def register_landmarks(
         "mean_residual_mm": reg.mean_residual_mm,
         "fre_mm": [float(v) for v in reg.residuals_mm],
         "fre_rms_mm": reg.fre_rms_mm,
-        "fle_estimate_mm": _none_if_nan(reg.fle_mm),
+        "fle_estimate_mm": finite_or_none(reg.fle_mm),
         "expected_tre_mm_at_tumor": tre,
         "tumor_centroid_camera": tumor_camera,
         "outliers": [rows[i] for i in reg.outliers],

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -79,31 +80,13 @@ class RegistrationResult:
         self.status, self.reason = "failed", why + ("; " + self.reason if self.reason else "")
 
     def to_dict(self, include_residuals: bool = False) -> dict:
-        """JSON-ready dictionary (non-finite numbers as None)."""
-
-        def num(v):
-            return None if v is None or not np.isfinite(v) else float(v)
-
-        out = {
-            "status": self.status,
-            "reason": self.reason,
-            "T_mri_to_camera": transform_to_list(self.T_mri_to_camera),
-            "mean_residual_mm": num(self.mean_residual_mm),
-            "median_residual_mm": num(self.median_residual_mm),
-            "p95_residual_mm": num(self.p95_residual_mm),
-            "inlier_fraction": num(self.inlier_fraction),
-            "coverage": num(self.coverage),
-            "seconds": num(self.seconds),
-            "n_data_used": int(self.n_data_used),
-            "n_dropped_nan": int(self.n_dropped_nan),
-            "scale": num(self.scale),
-            "n_starts": int(self.n_starts),
-            "converged": bool(self.converged),
-            "confidence": num(self.confidence),
-            "predicted_tre_mm": num(self.predicted_tre_mm),
-            "predicted_rotation_deg": num(self.predicted_rotation_deg),
-            "method": "fuzzy-correspondence proximity + coverage, LM coarse-to-fine",
-        }
+        """JSON-ready dictionary: the scalar fields in their order (non-finite numbers as None), the diagnostics."""
+        out: dict = {"status": self.status, "reason": self.reason}
+        out["T_mri_to_camera"] = transform_to_list(self.T_mri_to_camera)
+        for f in fields(self):
+            if f.name not in out and f.type in _JSON_TYPES:
+                out[f.name] = _JSON_TYPES[f.type](getattr(self, f.name))
+        out["method"] = "fuzzy-correspondence proximity + coverage, LM coarse-to-fine"
         if self.extras:
             out["diagnostics"] = self.extras
             if "nonrigid" in self.extras:
@@ -111,3 +94,12 @@ class RegistrationResult:
         if include_residuals:
             out["residuals_mm"] = [float(r) for r in self.residuals_mm]
         return out
+
+
+def finite_or_none(v) -> float | None:
+    """*v* as a float, or None when it is None or not finite (what JSON can hold)."""
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
+#: How :meth:`RegistrationResult.to_dict` writes a field of each (annotated) type.
+_JSON_TYPES: dict[str, Callable] = {"float": finite_or_none, "float | None": finite_or_none, "int": int, "bool": bool}
