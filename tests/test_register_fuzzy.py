@@ -16,7 +16,7 @@ from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.phantom.registration_problems import make_problem, perturb_transform
 from ralpmr.transforms import apply_transform, make_transform
 
-FAST = RegistrationOptions(schedule=ScheduleOptions(start_angle_deg=0.0))
+FAST = RegistrationOptions()
 
 
 def _problem(seed=0, **kw):
@@ -74,15 +74,14 @@ def test_truth_is_a_fixed_point_without_outliers():
     assert res.ok and rot < 2.0 and t < 0.6, (rot, t)
 
 
-def test_multi_start_from_the_view_prior_alone(problem):
-    """No T_init: the RALP prior + data centroid, then six starts rotated ±15° about the camera axes."""
+def test_from_the_view_prior_alone(problem):
+    """No T_init: one start, the RALP prior + data centroid."""
     P = problem
     res = register_surface(P["model_points"], P["model_normals"], P["data_points"], data_pixels=P["data_pixels"],
                            image_size=P["image_size"], K=P["K"],
-                           options=RegistrationOptions(
-                               schedule=ScheduleOptions(levels=((3.0, 4.0), (2.0, 2.5)), start_angle_deg=15.0)))
+                           options=RegistrationOptions(schedule=ScheduleOptions(levels=((3.0, 4.0), (2.0, 2.5)))))
     _, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
-    assert res.ok and res.n_starts == 7 and t < 2.5, (t, res.reason)
+    assert res.ok and res.n_starts == 1 and t < 2.5, (t, res.reason)
 
 
 def test_similarity_recovers_scale():
@@ -418,8 +417,8 @@ def test_loose_level_tolerances_take_fewer_evaluations_and_keep_the_polished_pos
     P = problem
     centre = apply_transform(P["T_true"], P["center_mri"])
     T0 = perturb_transform(P["T_true"], centre, 10.0, 5.0, np.random.default_rng(3))
-    tight = ScheduleOptions(start_angle_deg=0.0, step_tolerance=0.02, coarse_step_tolerance=0.02)
-    runs = [_register(P, T0, RegistrationOptions(schedule=s)) for s in (tight, ScheduleOptions(start_angle_deg=0.0))]
+    tight = ScheduleOptions(step_tolerance=0.02, coarse_step_tolerance=0.02)
+    runs = [_register(P, T0, RegistrationOptions(schedule=s)) for s in (tight, ScheduleOptions())]
     iterations = [sum(sum(level["iterations"]) for level in r.extras["levels"]) for r in runs]
     assert iterations[1] < iterations[0], iterations
     rot, t = transform_errors(runs[1].T_mri_to_camera, runs[0].T_mri_to_camera, P["center_mri"])

@@ -1,4 +1,4 @@
-"""Scene-prior initialisation, central-region selection and multi-start poses."""
+"""Scene-prior initialisation and central-region selection."""
 
 from __future__ import annotations
 
@@ -9,13 +9,12 @@ from ralpmr.register.prior import (
     camera_facing,
     central_region_mask,
     initial_transform,
-    perturbed_starts,
     project_points,
     select_central_region,
     transform_errors,
 )
 from ralpmr.phantom.registration_problems import make_problem, perturb_transform
-from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
+from ralpmr.transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform
 
 
 def test_view_prior_puts_apex_up_bladder_down_and_looks_posteriorly():
@@ -63,18 +62,6 @@ def test_initial_transform_places_the_front_on_the_data():
     assert transform_errors(T, P["T_true"], P["center_mri"])[1] < 6.0
     T_prior = initial_transform(P["model_points"], P["model_normals"], d)
     assert np.allclose(T_prior[:3, :3], R_LPS_TO_CAMERA_PRIOR)
-
-
-def test_perturbed_starts_rotate_about_the_pivot():
-    T0 = make_transform(R_LPS_TO_CAMERA_PRIOR, [1.0, 2.0, 70.0])
-    pivot = np.array([1.0, 2.0, 70.0])
-    starts = perturbed_starts(T0, pivot, 15.0)
-    assert len(starts) == 7 and starts[0] is not None
-    for T in starts[1:]:
-        assert abs(rotation_angle_deg(T[:3, :3], T0[:3, :3]) - 15.0) < 1e-6
-        # The model point at the pivot stays put.
-        np.testing.assert_allclose(apply_transform(T, np.zeros(3)), pivot, atol=1e-9)
-    assert len(perturbed_starts(T0, pivot, 0.0)) == 1
 
 
 def test_perturb_transform_and_errors():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -195,26 +197,17 @@ class ModelIndex:
         return dist, idx
 
 
-class ScaledIndex:
-    """A model's points at the scale last asked for, with their :class:`ModelIndex` (rebuilt when the scale changes)."""
+@dataclass(frozen=True)
+class FitSurface:
+    """A structure at the polish's resolution: points (LPS mm), outward normals, their :class:`ModelIndex`."""
 
-    def __init__(self, points: np.ndarray, reach: float):
-        self.points = np.asarray(points, dtype=float)
-        self.reach = float(reach)
-        self._scale: float | None = None
-        self._scaled = self.points
-        self._index: ModelIndex | None = None
-
-    def copy(self) -> ScaledIndex:
-        """A new index of the same points holding this one's current scale and index (read-only, shared)."""
-        other = ScaledIndex(self.points, self.reach)
-        other._scale, other._scaled, other._index = self._scale, self._scaled, self._index
-        return other
+    points: np.ndarray
+    normals: np.ndarray
+    index: ModelIndex
 
     def at(self, scale: float) -> tuple[np.ndarray, ModelIndex]:
-        """The points times *scale* and their index."""
-        if self._index is None or scale != self._scale:
-            self._scaled = self.points * scale
-            self._index = ModelIndex(self._scaled, reach=self.reach)
-            self._scale = scale
-        return self._scaled, self._index
+        """The points times *scale* and their index (built anew at a scale other than 1: similarity fits only)."""
+        if scale == 1.0:
+            return self.points, self.index
+        scaled = self.points * scale
+        return scaled, ModelIndex(scaled, reach=self.index.reach)

@@ -25,14 +25,13 @@ def confidence_stage(
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
-    *structures* are the prostate's and context's ``(normals, ScaledIndex)``.  A restart settling under
+    *structures*: the prostate with the context (:func:`~.fuzzy.fit_structures`).  A restart settling under
     ``basin_hop_min_gain`` × the final cost moves the pose there and the prediction is redone, at most
     ``basin_hops`` times (listed in the prediction's ``basin_hops``; with ``hops_only`` they are all it holds).
     """
     co = opts.confidence
-    conf_n, shared = structures
     scale_b = transform_scale(T_best)
-    conf_m, index = shared.at(scale_b)
+    conf_m, index = structures.at(scale_b)
     S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
     predict = partial(
@@ -51,7 +50,7 @@ def confidence_stage(
         if co.hops_only and len(hops) >= co.basin_hops:
             break  # this prediction could move the pose no further
         rigid_b = T_best @ np.linalg.inv(S_b)
-        prediction = predict(rigid_b, conf_m, conf_n, wide, target * scale_b, previous_probes=previous)
+        prediction = predict(rigid_b, conf_m, structures.normals, wide, target * scale_b, previous_probes=previous)
         best = prediction.pop("best_probe", None)
         if best is None or best["cost_ratio"] > co.basin_hop_min_gain or len(hops) >= co.basin_hops:
             break  # (a best probe without a pose has an infinite cost ratio)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg, transform_scale
-from ._cloud import ModelIndex, ScaledIndex
+from ._cloud import FitSurface, ModelIndex
 from ._step import apply_step, batch_pairs, point_to_plane_step, robust_sd, tukey_weights
 from .options import PolishOptions
 
@@ -105,7 +105,7 @@ def refine_point_to_plane(
 
 def gated_polish(
     T_from: np.ndarray,
-    surface: tuple[np.ndarray, ScaledIndex],
+    surface: FitSurface,
     data: np.ndarray,
     data_weights: np.ndarray,
     limits: tuple[tuple[float, ...], float, float],
@@ -115,7 +115,7 @@ def gated_polish(
     centre_mri: np.ndarray,
     contour=None,
 ) -> tuple[np.ndarray, dict]:
-    """:func:`refine_point_to_plane` from *T_from* (at its scale) to a ``(normals, ScaledIndex)`` *surface*.
+    """:func:`refine_point_to_plane` from *T_from* (at its scale) to a *surface*.
 
     *limits* are the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along
     the roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
@@ -123,16 +123,15 @@ def gated_polish(
     Returns the pose and the polish's figures.
     """
     thresholds_mm, max_change_deg, max_change_mm = limits
-    normals, index = surface
     scale = transform_scale(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
     info: dict = {}
-    scaled, tree = index.at(scale)
+    scaled, tree = surface.at(scale)
     rigid_ref = refine_point_to_plane(
         rigid_from,
         scaled,
-        normals,
+        surface.normals,
         data,
         thresholds_mm,
         po.iterations,

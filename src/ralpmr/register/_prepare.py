@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,10 +76,6 @@ def read_only(*arrays):
         if a is not None:
             a.flags.writeable = False
     return arrays
-
-
-def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
-    return failed_result(reason, T, seconds=time.perf_counter() - t0, **kw)
 
 
 def _clean_data(data_points, data_pixels):
@@ -180,13 +175,12 @@ def prepare(
     view,
     context,
     opts: RegistrationOptions,
-    t0: float,
     memo: ModelMemo,
 ) -> Problem | RegistrationResult:
     """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
 
     *view* is ``(data_pixels, image_size, K)``, *context* ``(context_points, context_normals)``, any of them None;
-    the rest as for :func:`~.fuzzy.register_surface`; *t0* the start time.
+    the rest as for :func:`~.fuzzy.register_surface`.
     """
     data_pixels, image_size, K = view
     context_points, context_normals = context
@@ -194,24 +188,20 @@ def prepare(
     d, pix, n_nan = _clean_data(data_points, data_pixels)
     m, n = _clean_model(model_points, model_normals, d, T_init)
     if len(m) < 50:
-        return _failed(f"model has only {len(m)} finite points", T_fallback, t0, n_dropped_nan=n_nan)
+        return failed_result(f"model has only {len(m)} finite points", T_fallback, n_dropped_nan=n_nan)
     region = select_central_region(d, pixels=pix, image_size=image_size, K=K, fraction=opts.central_fraction)
     d_wide, d = d, d[region]
     common = dict(n_data_used=len(d), n_dropped_nan=n_nan)
     acc = opts.acceptance
     if len(d) < acc.min_data_points:
-        return _failed(f"too few data points in the region: {len(d)} < {acc.min_data_points}", T_fallback, t0, **common)
+        why = f"too few data points in the region: {len(d)} < {acc.min_data_points}"
+        return failed_result(why, T_fallback, **common)
     ext_m, ext_d = robust_extent(m), robust_extent(d)
     ratio = ext_m / max(ext_d, 1e-12)
     if ratio > acc.max_extent_ratio or ratio < 1.0 / acc.max_extent_ratio:
         hint = " (data looks like metres, model like mm?)" if ratio > 1 else " (model looks like metres, data like mm?)"
-        return _failed(
-            f"model and data scales differ: model extent {ext_m:.3g}, data extent {ext_d:.3g} "
-            f"(ratio {ratio:.3g}){hint}",
-            T_fallback,
-            t0,
-            **common,
-        )
+        why = f"model and data scales differ: model extent {ext_m:.3g}, data extent {ext_d:.3g} (ratio {ratio:.3g})"
+        return failed_result(why + hint, T_fallback, **common)
     m, n = _capped_model(m, n, opts)
     footprint = Footprint(d, opts.objective.footprint_cell_mm)
     cp, cn, rng = memo_context(context_points, context_normals, opts, memo)

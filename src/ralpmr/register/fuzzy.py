@@ -15,7 +15,7 @@ from functools import partial
 import numpy as np
 
 from ..transforms import apply_transform, transform_scale
-from ._cloud import ScaledIndex, surface_residuals, voxel_downsample
+from ._cloud import FitSurface, ModelIndex, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish
@@ -23,7 +23,7 @@ from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, r
 from ._solver import levenberg_marquardt
 from .nonrigid import refine_nonrigid
 from .options import RegistrationOptions
-from .prior import initial_transform, perturbed_starts, transform_errors
+from .prior import initial_transform
 from .result import RegistrationResult
 
 #: Pre-op structures used as context around the prostate when their points exist
@@ -40,12 +40,10 @@ def build_level(prob: Problem, li: int, opts: RegistrationOptions, similarity: b
         k = prob.rng.choice(len(mv), sch.max_model_points, replace=False)
         mv, nv = mv[k], nv[k]
     dv = voxel_downsample(prob.d, voxel)
-    last = li == len(sch.levels) - 1
-    cap = sch.max_data_points if last else sch.coarse_max_data_points
-    if len(dv) > cap:
-        dv = dv[prob.rng.choice(len(dv), cap, replace=False)]
+    if len(dv) > sch.max_data_points:
+        dv = dv[prob.rng.choice(len(dv), sch.max_data_points, replace=False)]
     # the scale is freed at the finest level only: before the pose is known it trades off against it
-    return Level(mv, nv, dv, prob.footprint, voxel, sigma, opts, similarity=similarity and last)
+    return Level(mv, nv, dv, prob.footprint, voxel, sigma, opts, similarity=similarity and li == len(sch.levels) - 1)
 
 
 def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
@@ -56,20 +54,6 @@ def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
     R_init = None if T_init is None else np.asarray(T_init)[:3, :3] / transform_scale(T_init)
     T_prior = initial_transform(m[::sm], n[::sm], d[::sd], R_init)
     return [T_prior] if T_init is None else [np.asarray(T_init, dtype=float), T_prior]
-
-
-def choose_starts(base: list[np.ndarray], first_level: Level, prob: Problem, opts: RegistrationOptions):
-    """Of the base starts, the better by the coarse level's cost, plus rotated starts about it."""
-    sch = opts.schedule
-    best = base[0]
-    if len(base) > 1:
-        # judged with one normaliser, so that the costs compare
-        n_vis0 = first_level.visible_weight(base[0])
-        best = base[int(np.argmin([first_level.terms(T, n_vis0).cost for T in base]))]
-    starts = [best]
-    if sch.start_angle_deg > 0:
-        starts += perturbed_starts(best, np.median(prob.d, axis=0), sch.start_angle_deg)[1:]
-    return starts
 
 
 @dataclass
@@ -84,54 +68,42 @@ class FuzzyFit:
     diagnostics: dict
 
 
-def _distinct(runs, n_keep: int, center_mri) -> list:
-    """The best *n_keep* runs whose poses differ (> 1° or > 1 mm), best first."""
-    kept: list = []
-    for r in runs:
-        if all(max(transform_errors(r[0], k[0], center_mri)) > 1.0 for k in kept):
-            kept.append(r)
-        if len(kept) >= n_keep:
-            break
-    return kept
-
-
-def coarse_to_fine(
-    prob: Problem, first_level: Level, starts: list[np.ndarray], opts: RegistrationOptions, similarity: bool
-) -> FuzzyFit:
-    """LM from every start on each fuzzy level, the best distinct poses carried to the next."""
+def coarse_to_fine(prob: Problem, base: list[np.ndarray], opts: RegistrationOptions, similarity: bool) -> FuzzyFit:
+    """LM on each fuzzy level, from the base start of lowest cost on the coarse level, each level's pose the next's
+    start (one start: the rotated extra starts bought nothing, ``docs/registration.md``)."""
     sch = opts.schedule
     diagnostics: dict = {"levels": []}
-    candidates = starts
-    centre = prob.m.mean(axis=0)
+    T = base[0]
     for li, (voxel, sigma) in enumerate(sch.levels):
-        level = first_level if li == 0 else build_level(prob, li, opts, similarity)
-        # One visible-point normaliser per level, from the first start, so costs compare across starts.
-        n_vis0 = level.visible_weight(candidates[0])
+        level = build_level(prob, li, opts, similarity)
+        if li == 0 and len(base) > 1:
+            # judged with one normaliser, so that the costs compare
+            n_vis0 = level.visible_weight(base[0])
+            T = base[int(np.argmin([level.terms(T0, n_vis0).cost for T0 in base]))]
+        # one visible-point normaliser per level, from its start
+        n_vis0 = level.visible_weight(T)
         terms = partial(level.terms, n_vis0=n_vis0)
         tolerance = sch.step_tolerance if li == len(sch.levels) - 1 else sch.coarse_step_tolerance
-        # (T, cost, converged, iterations, last step) per start, best first
-        runs = [levenberg_marquardt(terms, level.linearise, T0, sch.max_iterations, tolerance) for T0 in candidates]
-        runs.sort(key=lambda r: r[1])
+        T, cost, converged, iterations, last_step = levenberg_marquardt(
+            terms, level.linearise, T, sch.max_iterations, tolerance
+        )
         diagnostics["levels"].append(
             {
                 "voxel_mm": voxel,
                 "sigma_mm": sigma,
                 "n_model": len(level.m),
                 "n_data": len(level.d),
-                "starts": len(candidates),
-                "best_cost": float(runs[0][1]),
-                "iterations": [int(r[3]) for r in runs],
+                "starts": 1,
+                "best_cost": float(cost),
+                "iterations": [int(iterations)],
             }
         )
-        keep = _distinct(runs, sch.n_refine, centre)
-        candidates = [r[0] for r in keep]
-        converged, final_cost, last_step = keep[0][2], keep[0][1], keep[0][4]
     converged = converged or last_step < 0.05  # (out of iterations while taking negligible steps)
-    return FuzzyFit(candidates[0], float(final_cost), bool(converged), level, n_vis0, diagnostics)
+    return FuzzyFit(T, float(cost), bool(converged), level, n_vis0, diagnostics)
 
 
-def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo):
-    """``(normals, ScaledIndex)`` of the prostate and of the prostate with the context, at the polish's resolution.
+def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo) -> tuple[FitSurface, FitSurface]:
+    """The prostate and the prostate with the context (the prostate alone without), at the polish's resolution.
 
     Shared by the polish, the context stage and every prediction; pre-op only, so built once per pre-op in *memo*.
     """
@@ -141,19 +113,15 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo):
 
     def build():
         m_fit, n_fit = read_only(*voxel_downsample(m, po.model_voxel_mm, n))
-        surfaces = [(n_fit, ScaledIndex(m_fit, reaches[0]))]
+        surfaces = [FitSurface(m_fit, n_fit, ModelIndex(m_fit, reaches[0]))]
         if cp is not None:
             c_fit, cn_fit = voxel_downsample(cp, po.model_voxel_mm, cn)
             both = read_only(np.concatenate([m_fit, c_fit]), np.concatenate([n_fit, cn_fit]))
-            surfaces.append((both[1], ScaledIndex(both[0], reaches[1])))
-        for _, index in surfaces:
-            index.at(1.0)  # the scale of every rigid fit
+            surfaces.append(FitSurface(*both, ModelIndex(both[0], reaches[1])))
         return surfaces
 
     built = memo.get(("structures", po.model_voxel_mm, reaches), (m, n, cp, cn), build)
-    # a fresh ScaledIndex per registration (it rebuilds at another scale), sharing the scale-1 index
-    surfaces = [(normals, index.copy()) for normals, index in built]
-    return surfaces[0], surfaces[-1]
+    return built[0], built[-1]
 
 
 def polish_stage(
@@ -161,7 +129,7 @@ def polish_stage(
 ) -> np.ndarray:
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
 
-    *prostate*, *structures*: :func:`fit_structures`; *contour*: a :class:`~._contour.ContourTerm` or None.
+    *prostate*, *structures*: :func:`fit_structures`'s; *contour*: a :class:`~._contour.ContourTerm` or None.
     """
     po, co = opts.polish, opts.context
 
@@ -229,14 +197,14 @@ def register_surface(
     lap, opts = _Laps(), options or RegistrationOptions()
     memo = ModelMemo() if memo is None else memo
     view, ctx = (data_pixels, image_size, K), (context_points, context_normals)
-    prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, lap.t0, memo)
+    prob = prepare(model_points, model_normals, data_points, T_init, view, ctx, opts, memo)
     if isinstance(prob, RegistrationResult):
+        prob.seconds = time.perf_counter() - lap.t0
         return prob
     lap("prepare")
     base = start_poses(prob, T_init)
     lap("prior")
-    first_level = build_level(prob, 0, opts, similarity)
-    fit = coarse_to_fine(prob, first_level, choose_starts(base, first_level, prob, opts), opts, similarity)
+    fit = coarse_to_fine(prob, base, opts, similarity)
     lap("fuzzy_levels")
     # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
     wide, wide_w = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
@@ -249,7 +217,7 @@ def register_surface(
     if opts.confidence.enabled:
         T_best, prediction = confidence_stage(T_best, prob, wide, structures, target_mri, contact_points, opts, contour)
         lap("confidence")
-    nonrigid = _nonrigid_stage(T_best, prob, wide, wide_w, prostate[1].points, prostate[0], opts, similarity)
+    nonrigid = _nonrigid_stage(T_best, prob, wide, wide_w, prostate.points, prostate.normals, opts, similarity)
     if nonrigid is not None:
         fit.diagnostics["nonrigid"] = nonrigid.summary(prob.m)
         lap("nonrigid")

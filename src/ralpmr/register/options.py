@@ -23,11 +23,8 @@ class ScheduleOptions:
     max_iterations: int = 20  # LM iterations per level and start
     step_tolerance: float = 0.2  # convergence step (° and mm) of the finest level
     coarse_step_tolerance: float = 0.3  # of the others (loose: the polish pins the pose)
-    start_angle_deg: float = 0.0  # six extra starts turned this much about the camera axes (0: none)
-    n_refine: int = 2  # starts carried to the next level
     max_model_points: int = 1000  # random caps per level after the voxel grid
-    max_data_points: int = 1000  # (finest level)
-    coarse_max_data_points: int = 1000  # (the others)
+    max_data_points: int = 1000
 
 
 @dataclass(frozen=True)

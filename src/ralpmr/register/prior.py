@@ -1,4 +1,4 @@
-"""Scene-prior start poses and the central-region selection.
+"""The scene-prior start pose and the central-region selection.
 
 The RALP view prior (``docs/coordinates.md``): the camera looks posteriorly at the prostate, apex at the top of the
 image (:data:`ralpmr.transforms.R_LPS_TO_CAMERA_PRIOR`); the translation comes from the data.
@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from ..projection import project_points
-from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg
+from ..transforms import R_LPS_TO_CAMERA_PRIOR, apply_transform, make_transform, rotation_angle_deg, transform_scale
 
 #: Default share of the image area kept around the centre (the RALP paper's "central 40 %").
 DEFAULT_CENTRAL_FRACTION = 0.4
@@ -100,25 +99,8 @@ def initial_transform(
     return make_transform(R, t)
 
 
-def perturbed_starts(T0: np.ndarray, pivot_cam: np.ndarray, angle_deg: float) -> list[np.ndarray]:
-    """*T0* and its six rotations by ±*angle_deg* about the camera axes through *pivot_cam*."""
-    starts = [np.asarray(T0, dtype=float)]
-    if angle_deg <= 0:
-        return starts
-    c = np.asarray(pivot_cam, dtype=float)
-    for axis in range(3):
-        for sign in (1.0, -1.0):
-            rv = np.zeros(3)
-            rv[axis] = sign * np.radians(angle_deg)
-            Rd = Rotation.from_rotvec(rv).as_matrix()
-            D = make_transform(Rd, c - Rd @ c)
-            starts.append(D @ starts[0])
-    return starts
-
-
 def transform_errors(T_est: np.ndarray, T_true: np.ndarray, point_mri: np.ndarray) -> tuple[float, float]:
     """(rotation error in degrees, translation error in mm at *point_mri*) of *T_est* against *T_true*."""
-    Ra = T_est[:3, :3] / np.cbrt(np.linalg.det(T_est[:3, :3]))
-    Rb = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
+    rotation = rotation_angle_deg(T_est[:3, :3] / transform_scale(T_est), T_true[:3, :3] / transform_scale(T_true))
     p = np.asarray(point_mri, dtype=float).reshape(1, 3)
-    return rotation_angle_deg(Ra, Rb), float(np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p)))
+    return rotation, float(np.linalg.norm(apply_transform(T_est, p) - apply_transform(T_true, p)))
