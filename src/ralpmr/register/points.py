@@ -20,6 +20,8 @@ from ..transforms import apply_transform, make_transform, transform_scale
 MIN_OUTLIER_MM = 3.0
 #: A pair is an outlier when it misses by more than this many times its expected miss.
 OUTLIER_FACTOR = 3.0
+#: Minimal triples the least-median-of-squares search tries at most (drawn with seed 0 when there are more).
+MAX_TRIALS = 2000
 #: Outlier detection needs this many pairs (with fewer a bad one cannot be told apart).
 MIN_PAIRS_FOR_OUTLIERS = 5
 #: Pairs are "(nearly) collinear" when their second principal extent is under this fraction of
@@ -67,13 +69,12 @@ def check_configuration(points: np.ndarray, name: str = "points", *, path=None) 
         )
 
 
-def fit_transform(source, target, *, similarity: bool = False, weights=None) -> np.ndarray:
-    """``T_source_to_target`` minimising ``Σ w_i ||s R source_i + t − target_i||²`` (s = 1 unless *similarity*)."""
+def fit_transform(source, target, *, similarity: bool = False) -> np.ndarray:
+    """``T_source_to_target`` minimising ``Σ ||s R source_i + t − target_i||²`` (s = 1 unless *similarity*)."""
     src, dst = _paired(source, target)
     if len(src) < 3:
         raise InputDataError(f"need at least 3 point pairs for a registration, got {len(src)}")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float).ravel()
-    w = w / w.sum()
+    w = np.full(len(src), 1.0 / len(src))  # the means below as weighted sums
     mu_s = w @ src
     mu_d = w @ dst
     a = src - mu_s
@@ -157,20 +158,21 @@ class PointRegistration:
         return float(np.mean(self.inliers))
 
 
-def _minimal_subsets(n: int, rng: np.random.Generator, max_trials: int):
+def _minimal_subsets(n: int):
     total = n * (n - 1) * (n - 2) // 6
-    if total <= max_trials:
+    if total <= MAX_TRIALS:
         yield from itertools.combinations(range(n), 3)
         return
-    for _ in range(max_trials):
+    rng = np.random.default_rng(0)
+    for _ in range(MAX_TRIALS):
         yield tuple(rng.choice(n, size=3, replace=False))
 
 
-def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
+def _lmeds_inliers(src, dst, similarity):
     """Least median of squares over minimal triples, then a threshold and refits."""
     n = len(src)
     best_med, best_T = np.inf, None
-    for idx in _minimal_subsets(n, rng, max_trials):
+    for idx in _minimal_subsets(n):
         sub = src[list(idx)]
         if _is_degenerate(sub, _DEGENERATE_TRIPLE_RATIO):
             continue
@@ -184,10 +186,10 @@ def _lmeds_inliers(src, dst, similarity, min_outlier_mm, rng, max_trials):
     # Robust FLE from the median residual: for isotropic Gaussian errors a 3D distance
     # has median 1.538 σ and RMS 1.732 σ.
     fle_robust = 1.126 * float(np.median(r))
-    inliers = r <= max(min_outlier_mm, OUTLIER_FACTOR * fle_robust)
+    inliers = r <= max(MIN_OUTLIER_MM, OUTLIER_FACTOR * fle_robust)
     if inliers.sum() < 3:
         inliers = r <= np.median(r)
-    return _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm)
+    return _confirm_inliers(src, dst, inliers, similarity)
 
 
 def _prediction_errors(src, dst, inliers, similarity):
@@ -210,14 +212,14 @@ def _prediction_errors(src, dst, inliers, similarity):
     return miss, expected
 
 
-def _confirm_inliers(src, dst, inliers, similarity, min_outlier_mm):
+def _confirm_inliers(src, dst, inliers, similarity):
     """Re-decide the pairs by their prediction errors: excluded ones that fit return, misses leave worst first."""
     inliers = inliers.copy()
     for _ in range(2 * len(src)):
         if inliers.sum() < 4 or _is_degenerate(src[inliers]):
             return inliers
         miss, expected = _prediction_errors(src, dst, inliers, similarity)
-        ratio = miss / np.maximum(min_outlier_mm, OUTLIER_FACTOR * expected)
+        ratio = miss / np.maximum(MIN_OUTLIER_MM, OUTLIER_FACTOR * expected)
         back = ~inliers & (ratio <= 1.0)
         if back.any():
             inliers |= back
@@ -236,13 +238,13 @@ def _fit_fle(src, dst, inliers, similarity) -> tuple[np.ndarray, float]:
     return T, fle_from_fre(float(np.sqrt(np.mean(r**2))), int(inliers.sum()))
 
 
-def _loo_inliers(src, dst, similarity, min_outlier_mm):
+def _loo_inliers(src, dst, similarity):
     """Drop, one at a time, the pair that a fit of the others predicts worst, while it misses."""
     inliers = np.ones(len(src), bool)
     while inliers.sum() >= MIN_PAIRS_FOR_OUTLIERS:
         idx = np.flatnonzero(inliers)
         miss, expected = _prediction_errors(src[idx], dst[idx], np.ones(len(idx), bool), similarity)
-        threshold = np.maximum(min_outlier_mm, OUTLIER_FACTOR * expected)
+        threshold = np.maximum(MIN_OUTLIER_MM, OUTLIER_FACTOR * expected)
         worst = int(np.argmax(miss / threshold))
         if miss[worst] <= threshold[worst]:
             break
@@ -250,7 +252,7 @@ def _loo_inliers(src, dst, similarity, min_outlier_mm):
     return inliers
 
 
-def _select_inliers(src, dst, similarity, outliers: str, min_outlier_mm, max_trials, seed, notes: list) -> np.ndarray:
+def _select_inliers(src, dst, similarity, outliers: str, notes: list) -> np.ndarray:
     """The pairs :func:`register_points` keeps (boolean mask); what it had to give up goes to *notes*."""
     n = len(src)
     inliers = np.ones(n, bool)
@@ -260,18 +262,18 @@ def _select_inliers(src, dst, similarity, outliers: str, min_outlier_mm, max_tri
         notes.append(f"outlier detection needs at least {MIN_PAIRS_FOR_OUTLIERS} pairs; all {n} used")
         return inliers
     if outliers == "ransac":
-        lmeds = _lmeds_inliers(src, dst, similarity, min_outlier_mm, np.random.default_rng(seed), max_trials)
+        lmeds = _lmeds_inliers(src, dst, similarity)
         # LMedS may settle on part of a consistent set that leave-one-out keeps whole, but bad
         # pairs mask each other in leave-one-out: its larger set only when its FLE is within 3x
-        loo = _loo_inliers(src, dst, similarity, min_outlier_mm)
+        loo = _loo_inliers(src, dst, similarity)
         inliers = lmeds
         if loo.sum() > lmeds.sum():
-            floor = min_outlier_mm / OUTLIER_FACTOR
+            floor = MIN_OUTLIER_MM / OUTLIER_FACTOR
             fle = [max(floor, _fit_fle(src, dst, m, similarity)[1]) for m in (loo, lmeds)]
             if fle[0] <= 3.0 * fle[1]:
                 inliers = loo
     else:
-        inliers = _loo_inliers(src, dst, similarity, min_outlier_mm)
+        inliers = _loo_inliers(src, dst, similarity)
     if inliers.sum() < 3 or _is_degenerate(src[inliers]):
         notes.append("outlier detection left too few non-collinear pairs; all pairs used")
         inliers = np.ones(n, bool)
@@ -284,15 +286,12 @@ def register_points(
     *,
     similarity: bool = False,
     outliers: str = "ransac",
-    min_outlier_mm: float = MIN_OUTLIER_MM,
-    max_trials: int = 2000,
-    seed: int = 0,
 ) -> PointRegistration:
     """Register paired points ``(N, 3)`` (e.g. MRI LPS mm and left-camera mm), leaving out pairs with a bad pick.
 
-    A pair is judged by how far a fit of the other inliers misses it, against ``max(min_outlier_mm, 3 ·
+    A pair is judged by how far a fit of the other inliers misses it, against ``max(MIN_OUTLIER_MM, 3 ·
     sqrt(FLE² + TRE²))``.  *outliers* ``"loo"``: from all pairs, drop the worst predicted while it misses;
-    ``"ransac"``: least median of squares over minimal triples (at most *max_trials*, drawn with *seed*), grown and
+    ``"ransac"``: least median of squares over minimal triples (at most ``MAX_TRIALS``, drawn with seed 0), grown and
     pruned by the same test, or the ``"loo"`` set when larger and consistent; ``"none"``: every pair.  Needs 5 pairs
     (else all are used and a note says so).  Raises :class:`InputDataError` for fewer than 3 pairs, mismatched
     lengths, non-finite values or collinear points.
@@ -303,7 +302,7 @@ def register_points(
     if outliers not in {"ransac", "loo", "none"}:
         raise ValueError(f"outliers must be 'ransac', 'loo' or 'none', not {outliers!r}")
     notes: list[str] = []
-    inliers = _select_inliers(src, dst, similarity, outliers, min_outlier_mm, max_trials, seed, notes)
+    inliers = _select_inliers(src, dst, similarity, outliers, notes)
     T = fit_transform(src[inliers], dst[inliers], similarity=similarity)
     r = residuals(T, src, dst)
     fre = float(np.sqrt(np.mean(r[inliers] ** 2)))
