@@ -23,7 +23,7 @@ def test_recovers_a_known_bump_and_leaves_the_back_alone(problem):
     m, n = voxel_downsample(P["model_points"], 1.0, P["model_normals"])
     dv, counts = voxel_downsample(d, 2.0, return_counts=True)
     nr = refine_nonrigid(P["T_true"], m, n, dv, counts)
-    assert nr.mean_residual_after_mm < 0.5 * nr.mean_residual_before_mm, nr.summary()
+    assert nr.mean_residual_after_mm < 0.5 * nr.mean_residual_before_mm, nr.summary(m)
     assert nr.displacement_at(front[None])[0] == pytest.approx(1.5, abs=0.4)
     on_bump = bump(m) > 0.3
     assert np.abs(nr.displacement_at(m[on_bump]) - bump(m[on_bump])).mean() < 0.2

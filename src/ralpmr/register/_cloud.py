@@ -70,6 +70,14 @@ def _in_grid(ijk: np.ndarray, dims: np.ndarray) -> np.ndarray:
     return ok[:, 0] & ok[:, 1] & ok[:, 2]
 
 
+def _dilated_cells(points: np.ndarray, lo: np.ndarray, dims: np.ndarray, cell: float, r: int) -> np.ndarray:
+    """The cells of a grid (corner *lo*, *dims* cells of side *cell*) within *r* cells of a point's, per axis."""
+    grid = np.zeros(dims, dtype=bool)
+    ijk = np.clip(np.floor((points - lo) / cell).astype(np.int64), 0, dims - 1)
+    grid[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    return ndimage.maximum_filter(grid, size=2 * r + 1, mode="constant") if r > 0 else grid
+
+
 def robust_extent(points: np.ndarray) -> float:
     """Length of the diagonal of the 5–95 % box of *points*."""
     lo, hi = np.percentile(points, [5, 95], axis=0)
@@ -91,12 +99,8 @@ class NeighbourGrid:
         self.lo = self.p.min(axis=0) - margin
         self.dims = np.maximum(np.ceil((self.p.max(axis=0) + margin - self.lo) / self.cell).astype(int), 1)
         # only cells within the margin of a point (a thin shell about the surface) get a table row
-        occupied = np.zeros(self.dims, dtype=bool)
-        ijk = np.clip(np.floor((self.p - self.lo) / self.cell).astype(np.int64), 0, self.dims - 1)
-        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
         reach = int(np.ceil(margin / self.cell))
-        active = ndimage.maximum_filter(occupied, size=2 * reach + 1, mode="constant") if reach > 0 else occupied
-        self.active = active.reshape(-1)
+        self.active = _dilated_cells(self.p, self.lo, self.dims, self.cell, reach).reshape(-1)
         # rows are filled on first use: a registration visits a few per cent of the shell
         self.tree = cKDTree(self.p)
         self.table = np.zeros((int(np.prod(self.dims)), self.k), dtype=np.int32)
@@ -174,12 +178,9 @@ class ModelIndex:
         self.cell = float(cell)
         self.lo = self.points.min(axis=0) - self.reach - self.cell
         self.dims = np.ceil((self.points.max(axis=0) + self.reach + self.cell - self.lo) / self.cell).astype(int) + 1
-        occupied = np.zeros(self.dims, dtype=bool)
-        ijk = np.floor((self.points - self.lo) / self.cell).astype(np.int64)
-        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
         # |q − p| < reach moves the cell index by at most floor(reach / cell) + 1 per axis
         r = int(np.floor(self.reach / self.cell)) + 1
-        self.near = ndimage.maximum_filter(occupied, size=2 * r + 1, mode="constant")
+        self.near = _dilated_cells(self.points, self.lo, self.dims, self.cell, r)
 
     def query(self, q: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf):
         """As ``cKDTree.query(q, k=1, distance_upper_bound=b)`` for ``b ≤ reach``: distances, indices."""

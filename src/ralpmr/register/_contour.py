@@ -20,7 +20,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ._step import robust_sd, tukey_weights
+from ._step import robust_sd, tukey_loss, tukey_weights
 
 #: The eight grid directions searched for the far side of a step.
 _DIRECTIONS = ((0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
@@ -328,7 +328,7 @@ class ContourTerm:
         *n2*, pixels *u*)."""
         f = float(self.edges.K[0, 0])
         r = np.einsum("ij,ij->i", n2, self.edges.silhouette_px[hit] - u) * y[:, 2] / f
-        loss_all[hit] = 1.0 - (1.0 - np.minimum((r / self.kernel_mm) ** 2, 1.0)) ** 3
+        loss_all[hit] = tukey_loss(r, self.kernel_mm)
         if len(hit) < self.min_pairs:
             return loss_all, None
         # d(image offset · normal) in mm at the rim's depth, per camera-frame displacement of y

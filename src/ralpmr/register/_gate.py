@@ -74,7 +74,7 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
     res = surface_residuals(T_best, m, n, d_eval)
     s = transform_scale(T_best)
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
-    vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
+    vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & (prob.footprint.weight(y) > 0.5)
     if vis.any():
         # only "a data point nearer than the threshold" counts: a bounded search on a tree built
         # for one query (no balancing, no node compaction) answers it exactly, 3-5x cheaper
@@ -96,7 +96,7 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
         scale=s,
         n_starts=int(fit.diagnostics["levels"][0]["starts"]),
         converged=fit.converged,
-        n_data_used=prob.n_used,
+        n_data_used=len(d),
         n_dropped_nan=prob.n_nan,
         extras=extras,
         nonrigid=nonrigid,
@@ -149,18 +149,16 @@ def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: Regi
 
 def gate(
     result: RegistrationResult,
-    prediction: dict | None,
+    prediction: dict,
     reconstruction_flags,
     opts: RegistrationOptions,
     similarity: bool,
 ) -> None:
     """Fail *result* (in place, with every reason in one line) when it is implausible."""
     acc = opts.acceptance
-    reasons = []
-    if prediction is not None and opts.confidence.hops_only:
+    if opts.confidence.hops_only:  # a pose-only fit: the prediction holds its basin hops alone
         result.extras["confidence"] = prediction
-    elif prediction is not None:
-        reasons = _confidence_reasons(result, prediction, opts)
+    reasons = [] if opts.confidence.hops_only else _confidence_reasons(result, prediction, opts)
     flags = [str(f) for f in (reconstruction_flags or [])]
     if flags:
         reasons.append("reconstruction flagged: " + ", ".join(flags))

@@ -77,9 +77,6 @@ class Footprint:
         c = self._cells(points_cam)
         return ndimage.map_coordinates(self.soft, c.T, order=1, mode="constant", cval=0.0)
 
-    def contains(self, points_cam: np.ndarray) -> np.ndarray:
-        return self.weight(points_cam) > 0.5
-
     def depth_at(self, points_cam: np.ndarray) -> np.ndarray:
         """Depth of the observed surface along each point's line of sight (bilinear)."""
         c = self._cells(points_cam)

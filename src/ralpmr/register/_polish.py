@@ -82,22 +82,18 @@ def refine_point_to_plane(
     near = np.isfinite(dist)
     d, dw = d[near], dw[near]
     schedule = [float(k) for k in thresholds_mm]
+    last = len(schedule) - 1
     used: list[int] = []
-    stage = 0
     r = np.zeros(0)
-    while stage < len(schedule):
-        k = schedule[stage]
-        stage += 1
+    for stage, k in enumerate(schedule):
         # the wider kernels only bring the pose into the last one's reach
-        tol = 0.02 if stage >= len(schedule) else 0.1
-        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, tol, contour)
+        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, 0.02 if stage >= last else 0.1, contour)
         used.append(n_iter)
         r = r if r_k is None else r_k
-        if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
-            sd = robust_sd(r[np.abs(r) < k])
-            k_fit = max(float(adaptive_min_mm), 3.0 * sd)
+        if adaptive_min_mm is not None and stage == last and len(r):
+            k_fit = max(float(adaptive_min_mm), 3.0 * robust_sd(r[np.abs(r) < k]))
             if k_fit < 0.9 * k:
-                schedule.append(k_fit)
+                schedule.append(k_fit)  # run next by this loop
     if info is not None:
         info.update(thresholds_mm=schedule, iterations=used)
     return T

@@ -30,7 +30,6 @@ class Problem:
     cn: np.ndarray | None
     footprint: Footprint
     n_nan: int  # data rows dropped as non-finite
-    n_used: int  # data rows in the region
     rng: np.random.Generator  # of the subsampling (its draws are in a fixed order)
 
 
@@ -205,4 +204,4 @@ def prepare(
     m, n = _capped_model(m, n, opts)
     footprint = Footprint(d, opts.objective.footprint_cell_mm)
     cp, cn, rng = memo_context(context_points, context_normals, opts, memo)
-    return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, len(d), rng)
+    return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, rng)

@@ -7,16 +7,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..transforms import apply_transform, rotation_angle_deg
-from ._step import apply_step, batch_pairs, point_to_plane_step, tukey_weights
+from ._step import apply_step, batch_pairs, point_to_plane_step, tukey_loss, tukey_weights
 
 if TYPE_CHECKING:
     from .confidence import ConfidenceParams
-
-
-def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:
-    """Tukey's loss ``1 − (1 − u²)³`` (0–1, 1 beyond the kernel) of residuals *r*, ``u = r / kernel``."""
-    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    return 1.0 - (1.0 - u2) ** 3
 
 
 def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float, contour=None) -> np.ndarray:

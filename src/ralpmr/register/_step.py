@@ -15,6 +15,12 @@ def tukey_weights(r: np.ndarray, kernel_mm: float) -> np.ndarray:
     return np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
 
 
+def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:
+    """Tukey's loss ``1 − (1 − u²)³`` (0–1, 1 beyond the kernel) of residuals *r*, ``u = r / kernel``."""
+    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
+    return 1.0 - (1.0 - u2) ** 3
+
+
 def robust_sd(r: np.ndarray) -> float:
     """Standard deviation of Gaussian residuals from their median absolute value (1.4826 · MAD about 0)."""
     return 1.4826 * float(np.median(np.abs(r)))

@@ -213,10 +213,8 @@ def register_surface(
         polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour) if opts.polish.enabled else fit.T
     )
     lap("polish")
-    prediction = None
-    if opts.confidence.enabled:
-        T_best, prediction = confidence_stage(T_best, prob, wide, structures, target_mri, contact_points, opts, contour)
-        lap("confidence")
+    T_best, prediction = confidence_stage(T_best, prob, wide, structures, target_mri, contact_points, opts, contour)
+    lap("confidence")
     nonrigid = _nonrigid_stage(T_best, prob, wide, wide_w, prostate.points, prostate.normals, opts, similarity)
     if nonrigid is not None:
         fit.diagnostics["nonrigid"] = nonrigid.summary(prob.m)

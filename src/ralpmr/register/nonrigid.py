@@ -48,24 +48,20 @@ class NonRigidResult:
         p = np.asarray(points_mri, dtype=float)
         return p + self.displacement_at(p)[:, None] * np.asarray(normals_mri, dtype=float)
 
-    def summary(self, points_mri: np.ndarray | None = None) -> dict:
-        """JSON-ready figures; displacement statistics over *points_mri* when given."""
-        out = {
+    def summary(self, points_mri: np.ndarray) -> dict:
+        """JSON-ready figures, with the displacement statistics over the model points *points_mri*."""
+        u = np.abs(self.displacement_at(points_mri))
+        return {
             "n_controls": int(len(self.control_points)),
             "width_mm": float(self.width_mm),
             "max_displacement_bound_mm": float(self.max_displacement_mm),
             "mean_residual_before_mm": float(self.mean_residual_before_mm),
             "mean_residual_after_mm": float(self.mean_residual_after_mm),
             "n_data": int(self.n_data),
+            "mean_displacement_mm": float(u.mean()),
+            "p95_displacement_mm": float(np.percentile(u, 95)),
+            "max_displacement_mm": float(u.max()),
         }
-        if points_mri is not None and len(points_mri):
-            u = np.abs(self.displacement_at(points_mri))
-            out.update(
-                mean_displacement_mm=float(u.mean()),
-                p95_displacement_mm=float(np.percentile(u, 95)),
-                max_displacement_mm=float(u.max()),
-            )
-        return out
 
 
 def farthest_point_sample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:

@@ -82,7 +82,6 @@ class NonRigidOptions:
 class ConfidenceOptions:
     """The predicted error of the final pose (:mod:`ralpmr.register.confidence`), which fails it beyond *params*."""
 
-    enabled: bool = True
     params: ConfidenceParams = field(default_factory=ConfidenceParams)
     basin_hops: int = 3  # at most this many moves to a restart settling under basin_hop_min_gain × the final cost
     basin_hop_min_gain: float = 0.95

@@ -31,8 +31,7 @@ class ViewOptions:
 
     min_prostate_fraction: float = 0.10  # share of the image the registered prostate must meet
     not_visible_fraction: float = 0.02  # below this share of tissue (or prostate): "not visible"
-    context: bool = True  # use the visible pre-op structures (VISIBLE_STRUCTURES)
-    context_max_change_deg: float = 25.0  # how far their stage may move the pose (they pin a partial view's roll)
+    context_max_change_deg: float = 25.0  # how far the context stage may move the pose (it pins a partial view's roll)
     context_max_change_mm: float = 10.0
     deformed_radius_mm: float = 10.0  # tissue this near the tissue under a tip is left out of the local fit (0: kept)
     contact_ring_px: float = 80.0  # radius (px at 1280 px width) of the tissue whose depth is a tip's
@@ -126,14 +125,6 @@ def _view_mask(pts, px, image_size, excluded, instrument) -> np.ndarray:
     return keep
 
 
-def _with_context_limits(options: RegistrationOptions | None, vo: ViewOptions) -> RegistrationOptions:
-    opts = options or RegistrationOptions()
-    if not vo.context:
-        return opts
-    context = replace(opts.context, max_change_deg=vo.context_max_change_deg, max_change_mm=vo.context_max_change_mm)
-    return replace(opts, context=context)
-
-
 def _prostate_fraction(result, model_points, model_normals, tissue: np.ndarray, area: float, image_px, memo) -> float:
     """Share of the image where the registered prostate meets the (unmasked) tissue."""
     if model_normals is None or not np.isfinite(result.T_mri_to_camera).all():
@@ -172,14 +163,6 @@ def _visibility_verdict(result: RegistrationResult, prostate_fraction: float, vo
         result.fail(f"prostate covers only {100 * prostate_fraction:.1f} % of the image (< {limit:g} %)")
 
 
-def _not_visible(tissue_fraction: float) -> RegistrationResult:
-    return failed_result(
-        f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image shows tissue "
-        "(the rest is instruments, fat or no stereo match)",
-        np.eye(4),
-    )
-
-
 def _contour_terms(pts, px, tissue, keep, step_px, K, vo: ViewOptions):
     """The occluding contours (``vo.contour``) of all the tissue and of the fitted tissue, against any tissue behind
     them (``(None, None)`` without)."""
@@ -190,7 +173,7 @@ def _contour_terms(pts, px, tissue, keep, step_px, K, vo: ViewOptions):
     return term(edges), term(edges.near(keep))
 
 
-def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, ctx, vo, contours, **fixed):
+def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts, vo, contours, **fixed):
     """Register to the *keep* points; with deformed tissue left out, from a first fit to all the *tissue*.
 
     The global search needs all the tissue, the local fit and the prediction only what is not deformed; a pose that
@@ -199,7 +182,7 @@ def _fit_view(model_points, model_normals, pts, px, tissue, keep, contacts, opts
     only: where the surface alone pins the pose (the clean views: the demo 0.68° / 0.14 mm without, 0.55° /
     0.17 mm with it) it buys no accuracy at the tumour and would cost #13's time.
     """
-    fit = partial(register_surface, model_points, model_normals, context_points=ctx[0], context_normals=ctx[1], **fixed)
+    fit = partial(register_surface, model_points, model_normals, **fixed)
     if not (tissue & ~keep).any():
         return fit(pts[keep], data_pixels=px[keep], options=opts, contact_points=contacts)
     # Only the first fit's pose is used (it starts the local one): its restarts only hop, and
@@ -287,15 +270,16 @@ def register_view(
     info["instrument_contacts"] = contacts.round(3).tolist()
     if tissue_fraction < vo.not_visible_fraction:
         info["prostate_fraction"] = 0.0
-        return _not_visible(tissue_fraction), info
-    ctx = (context_points, context_normals) if vo.context else (None, None)
-    fixed = dict(
-        image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri, memo=memo
-    )
-    opts = _with_context_limits(options, vo)
+        why = f"prostate not visible: only {100 * tissue_fraction:.1f} % of the image shows tissue"
+        return failed_result(why + " (the rest is instruments, fat or no stereo match)", np.eye(4)), info
+    fixed = dict(image_size=image_size, K=K, reconstruction_flags=reconstruction_flags, target_mri=target_mri)
+    fixed.update(memo=memo, context_points=context_points, context_normals=context_normals)
+    opts = options or RegistrationOptions()
+    limits = dict(max_change_deg=vo.context_max_change_deg, max_change_mm=vo.context_max_change_mm)
+    opts = replace(opts, context=replace(opts.context, **limits))
     found = contacts if instrument is not None else None
     contours = _contour_terms(pts, px, tissue, keep, float(np.sqrt(area)), K, vo) if deformed.any() else (None, None)
-    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, ctx, vo, contours, **fixed)
+    result = _fit_view(model_points, model_normals, pts, px, tissue, keep, found, opts, vo, contours, **fixed)
     share = _prostate_fraction(result, model_points, model_normals, pts[tissue], area, w * h, memo)
     info["prostate_fraction"] = share
     result.extras["view"] = {k: v for k, v in info.items() if k not in ("keep", "deformed")}
