@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from ralpmr.register import ModelMemo, RegistrationOptions, register_surface, transform_errors
 from ralpmr.register._cloud import NeighbourGrid, surface_residuals, voxel_downsample
-from ralpmr.register.fuzzy import warm_memo
+from ralpmr.register.visible import warm_view
 from ralpmr.register.options import AcceptanceOptions, ScheduleOptions
 from ralpmr.phantom.registration_problems import make_problem, perturb_transform
 from ralpmr.transforms import apply_transform, make_transform
@@ -193,8 +193,8 @@ def test_model_memo_gives_the_registration_without_it(problem):
     ctx = np.concatenate([m + off for off in ([40.0, 0, 0], [0, 40.0, 0], [0, 0, 40.0])])
     ctx_n = np.tile(n, (3, 1))
     memo = _CountingMemo()
-    warm_memo(memo, m, n, ctx, ctx_n, FAST)  # what the capture does beside the reconstruction
-    assert memo.builds == ["context", "structures"]
+    warm_view(memo, m, n, ctx, ctx_n, FAST)  # what the capture does beside the reconstruction
+    assert memo.builds == ["context", "structures", "image_share"]
     for c, cn, runs in ((ctx, ctx_n, 2), (ctx[::2] + 1.0, ctx_n[::2], 1)):
         plain = _register(P, P["T_true"], context_points=c, context_normals=cn)
         for _ in range(runs):
@@ -203,8 +203,8 @@ def test_model_memo_gives_the_registration_without_it(problem):
             assert (res.status, res.predicted_tre_mm, res.confidence) == (
                 plain.status, plain.predicted_tre_mm, plain.confidence)
         if runs == 2:
-            assert memo.builds == ["context", "structures"]  # the warmed entries served both
-    assert memo.builds == ["context", "structures"] * 2  # other context: built again
+            assert memo.builds == ["context", "structures", "image_share"]  # the warmed entries served both
+    assert memo.builds == ["context", "structures", "image_share", "context", "structures"]  # other context
 
 
 def test_surface_residuals_are_point_to_plane():
@@ -431,13 +431,12 @@ def test_hops_only_confidence_keeps_the_pose_and_predicts_nothing(problem, monke
     from dataclasses import replace
 
     import ralpmr.register._gate as gate_module
-    from ralpmr.register.confidence import ConfidenceParams
     from ralpmr.register.options import ConfidenceOptions
 
     P = problem
     centre = apply_transform(P["T_true"], P["center_mri"])
     T0 = perturb_transform(P["T_true"], centre, 8.0, 4.0, np.random.default_rng(5))
-    strict = ConfidenceOptions(params=ConfidenceParams(max_predicted_tre_mm=1e-3))
+    strict = ConfidenceOptions(max_predicted_tre_mm=1e-3)
     full = _register(P, T0, replace(FAST, confidence=strict))
     assert full.status == "failed" and "predicted tumour error" in full.reason
     hops_only = _register(P, T0, replace(FAST, confidence=replace(strict, hops_only=True)))

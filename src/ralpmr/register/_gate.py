@@ -39,7 +39,7 @@ def confidence_stage(
         data_spacing_mm=opts.polish.voxel_mm,
         probe=opts.polish.enabled,
         contact_points=contact_points,
-        params=co.params,
+        params=co,
         index=index,
         contour=contour,
     )
@@ -59,7 +59,7 @@ def confidence_stage(
         change = rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])
         hops.append({"cost_ratio": best["cost_ratio"], "change_deg": change})
         # a small hop stays in the basin the restarts began about: their ends are re-scored, not rerun
-        previous = (best["ends"], best["settled"], best["losses"]) if change <= co.params.hop_reuse_deg else None
+        previous = (best["ends"], best["settled"], best["losses"]) if change <= co.hop_reuse_deg else None
         T_best = T_new
     if co.hops_only:
         return T_best, {"basin_hops": hops}
@@ -118,7 +118,7 @@ def _inlier_fraction_with_context(T_best, prob: Problem, d_eval: np.ndarray, opt
 
 def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: RegistrationOptions) -> list[str]:
     """Copy the prediction onto *result*; the reasons it gives to fail it."""
-    cp_ = opts.confidence.params
+    cp_ = opts.confidence
     result.confidence = prediction["confidence"]
     result.predicted_tre_mm = prediction["predicted_tre_mm"]
     result.predicted_rotation_deg = prediction["predicted_rotation_deg"]

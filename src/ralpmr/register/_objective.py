@@ -128,8 +128,7 @@ class Level:
         """Soft visibility in [0, 1]: facing the camera (fading in over 0.25 in cosine) × in the footprint."""
         dist = np.linalg.norm(y, axis=1)
         cos = -np.einsum("ij,ij->i", ny, y) / np.maximum(dist, 1e-12)
-        facing = np.clip((cos - self.objective.facing_min_cos) / 0.25, 0.0, 1.0)
-        v = facing
+        v = np.clip((cos - self.objective.facing_min_cos) / 0.25, 0.0, 1.0)  # facing
         m = v > 0
         v[m] *= self.footprint.weight(y[m])
         # Occlusion: a model point behind the observed surface (other tissue in front of
@@ -239,21 +238,20 @@ class Level:
         """IRLS residuals (with the Welsch weights) and their Jacobians, proximity then coverage."""
         ybar, nbar, delta, wp, kappa2 = prox
         yv, nv, deltac, v, wc, norm_c = cov
-        lam = self.objective.tangential_weight
-        A = nbar[:, :, None] * nbar[:, None, :]
-        A = A + np.sqrt(lam) * (np.eye(3) - A)
-        rp = np.einsum("nij,nj->ni", A, delta)
-        Jp = -np.einsum("nij,njk->nik", A, _point_jacobian(ybar, pivot, self.similarity))
+        o = self.objective
         sp = np.sqrt(wp / kappa2 / len(self.d))[:, None]
-        rp = (rp * sp).reshape(-1)
-        Jp = (Jp * sp[:, :, None]).reshape(-1, Jp.shape[2])
+        rp, Jp = self._rows(nbar, o.tangential_weight, delta, ybar, pivot, sp)
+        Jp = -Jp  # the offsets are data − model
         if not len(yv):
             return rp, Jp
-        lam_c = self.objective.coverage_tangential_weight
-        Ac = nv[:, :, None] * nv[:, None, :]
-        Ac = Ac + np.sqrt(lam_c) * (np.eye(3) - Ac)
-        Jc = np.einsum("nij,njk->nik", Ac, _point_jacobian(yv, pivot, self.similarity))
-        sc = np.sqrt(self.objective.coverage_weight * v * wc / norm_c)[:, None]
-        rc = (np.einsum("nij,nj->ni", Ac, deltac) * sc).reshape(-1)
-        Jc = (Jc * sc[:, :, None]).reshape(-1, Jc.shape[2])
+        sc = np.sqrt(o.coverage_weight * v * wc / norm_c)[:, None]
+        rc, Jc = self._rows(nv, o.coverage_tangential_weight, deltac, yv, pivot, sc)
         return np.concatenate([rp, rc]), np.concatenate([Jp, Jc])
+
+    def _rows(self, n, lam: float, delta, y, pivot, s):
+        """Rows ``s · A δ`` of the offsets *delta* at points *y* (unit normals *n*), ``A = n nᵀ + √λ (I − n nᵀ)``,
+        and their Jacobian ``s · A ∂y``."""
+        A = n[:, :, None] * n[:, None, :]
+        A = A + np.sqrt(lam) * (np.eye(3) - A)
+        J = np.einsum("nij,njk->nik", A, _point_jacobian(y, pivot, self.similarity)) * s[:, :, None]
+        return (np.einsum("nij,nj->ni", A, delta) * s).reshape(-1), J.reshape(-1, J.shape[2])

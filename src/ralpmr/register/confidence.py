@@ -24,9 +24,10 @@ from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
 K90_3D = 2.5003
 
 
-@dataclass
+@dataclass(frozen=True)
 class ConfidenceParams:
-    """Settings of :func:`predict_registration_error` (the calibrated defaults)."""
+    """Settings of the confidence stage (``RegistrationOptions.confidence``) and of :func:`predict_registration_error`
+    (the calibrated defaults)."""
 
     kernel_mm: float = 2.0  # Tukey width of the residuals
     model_error_mm: float = 0.5  # the model's own error (smallest residual scale)
@@ -44,6 +45,9 @@ class ConfidenceParams:
     retraction_mm: float = 3.0  # the bump an instrument may make (toward the camera)
     retraction_width_mm: float = 7.5
     retraction_radius_mm: float = 4.0  # how far from a contact it may be centred
+    basin_hops: int = 3  # at most this many moves to a restart settling under basin_hop_min_gain × the final cost
+    basin_hop_min_gain: float = 0.95
+    hops_only: bool = False  # the restarts only move the pose: no prediction is reported or gates the result
 
 
 def tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):

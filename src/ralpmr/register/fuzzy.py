@@ -19,7 +19,7 @@ from ._cloud import FitSurface, ModelIndex, surface_residuals, voxel_downsample
 from ._gate import confidence_stage, gate, report
 from ._objective import Level
 from ._polish import gated_polish
-from ._prepare import ModelMemo, Problem, closed_model, memo_context, prepare, read_only
+from ._prepare import ModelMemo, Problem, prepare, read_only
 from ._solver import levenberg_marquardt
 from .nonrigid import refine_nonrigid
 from .options import RegistrationOptions
@@ -108,7 +108,7 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo) -> 
     Shared by the polish, the context stage and every prediction; pre-op only, so built once per pre-op in *memo*.
     """
     po = opts.polish
-    kernel = opts.confidence.params.kernel_mm
+    kernel = opts.confidence.kernel_mm
     reaches = (1.5 * max(max(po.thresholds_mm), kernel), 1.5 * max(po.thresholds_mm[-1], kernel))
 
     def build():
@@ -227,21 +227,6 @@ def register_surface(
     return result
 
 
-def warm_memo(
-    memo: ModelMemo,
-    model_points: np.ndarray,
-    model_normals: np.ndarray,
-    context_points: np.ndarray | None = None,
-    context_normals: np.ndarray | None = None,
-    options: RegistrationOptions | None = None,
-) -> None:
-    """Fill *memo* with what :func:`register_surface` derives from these models alone."""
-    opts = options or RegistrationOptions()
-    cp, cn, _ = memo_context(context_points, context_normals, opts, memo)
-    m, n = closed_model(model_points, model_normals, opts)
-    fit_structures(m, n, cp, cn, opts, memo)
-
-
 def _rounded(seconds: dict[str, float]) -> dict[str, float]:
     return {k: round(v, 4) for k, v in seconds.items()}
 
@@ -273,4 +258,4 @@ def _nonrigid_stage(T_best, prob: Problem, wide, wide_w, m_fit, n_fit, opts: Reg
     return nonrigid
 
 
-__all__ = ["CONTEXT_ORGANS", "register_surface", "surface_residuals", "warm_memo"]
+__all__ = ["CONTEXT_ORGANS", "fit_structures", "register_surface", "surface_residuals"]

@@ -78,14 +78,8 @@ class NonRigidOptions:
     max_displacement_mm: float = 3.0
 
 
-@dataclass(frozen=True)
-class ConfidenceOptions:
-    """The predicted error of the final pose (:mod:`ralpmr.register.confidence`), which fails it beyond *params*."""
-
-    params: ConfidenceParams = field(default_factory=ConfidenceParams)
-    basin_hops: int = 3  # at most this many moves to a restart settling under basin_hop_min_gain × the final cost
-    basin_hop_min_gain: float = 0.95
-    hops_only: bool = False  # the restarts only move the pose: no prediction is reported or gates the result
+#: The predicted error of the final pose and its basin hops (:mod:`ralpmr.register.confidence`).
+ConfidenceOptions = ConfidenceParams
 
 
 @dataclass(frozen=True)

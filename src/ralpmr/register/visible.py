@@ -17,8 +17,8 @@ from scipy.spatial import cKDTree
 from ..transforms import rotation_angle_deg
 from ._cloud import ModelIndex, surface_residuals
 from ._contour import ContourTerm, depth_edges
-from ._prepare import ModelMemo
-from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, register_surface, warm_memo
+from ._prepare import ModelMemo, closed_model, memo_context
+from .fuzzy import CONTEXT_ORGANS, RegistrationOptions, fit_structures, register_surface
 from .result import INLIER_THRESHOLD_MM, RegistrationResult, failed_result
 
 #: Pre-op structures used as context when their points exist (visible at the prostate in RALP).
@@ -147,8 +147,12 @@ def _image_share_index(model_points: np.ndarray, memo: ModelMemo) -> ModelIndex:
 
 
 def warm_view(memo: ModelMemo, model_points, model_normals, context_points=None, context_normals=None, options=None):
-    """Fill *memo* with what :func:`register_view` derives from the models alone."""
-    warm_memo(memo, model_points, model_normals, context_points, context_normals, options)
+    """Fill *memo* with what :func:`register_view` and its :func:`~.fuzzy.register_surface` calls derive from the
+    models alone."""
+    opts = options or RegistrationOptions()
+    cp, cn, _ = memo_context(context_points, context_normals, opts, memo)
+    m, n = closed_model(model_points, model_normals, opts)
+    fit_structures(m, n, cp, cn, opts, memo)
     _image_share_index(np.asarray(model_points, float), memo)
 
 
