@@ -19,14 +19,7 @@ from .options import (
     RegistrationOptions,
     ScheduleOptions,
 )
-from .prior import (
-    camera_facing,
-    central_region_mask,
-    initial_transform,
-    project_points,
-    select_central_region,
-    transform_errors,
-)
+from .prior import initial_transform, select_central_region, transform_errors
 from .result import RegistrationResult
 
 __all__ = [
@@ -40,10 +33,7 @@ __all__ = [
     "PolishOptions",
     "RegistrationOptions",
     "RegistrationResult",
-    "camera_facing",
-    "central_region_mask",
     "initial_transform",
-    "project_points",
     "refine_nonrigid",
     "register_surface",
     "ScheduleOptions",

@@ -306,6 +306,13 @@ class ContourTerm:
         nu = image_n / np.maximum(np.linalg.norm(image_n, axis=1), 1e-9)[:, None]
         return self._rows(edge, X, nu, _pixels(xz, self.edges.K), loss_all)
 
+    def step_rows(self, Ts: np.ndarray, model_points: np.ndarray, model_normals: np.ndarray, pairs, step: int) -> list:
+        """``(losses, rows, pairs)`` at each pose of *Ts* on step *step* of a fit: its pairs searched every
+        ``refresh`` steps (:meth:`paired_many`), the *pairs* of each pose's last search moved in between."""
+        if step % self.refresh == 0:
+            return self.paired_many(Ts, model_points, model_normals)
+        return [(*self.rows_at(T, model_points, model_normals, p), p) for T, p in zip(Ts, pairs)]
+
     def _pairs(self, X: np.ndarray, nu: np.ndarray, u: np.ndarray, point: np.ndarray, bound: float):
         """One pose's :meth:`paired_many` from its rim near the edges: camera points, image normals, pixels,
         model point indices."""

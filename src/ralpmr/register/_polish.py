@@ -32,10 +32,8 @@ def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float, c
         if np.count_nonzero(w) < 20:
             break
         rows = None
-        if contour is not None and (used - 1) % contour.refresh == 0:
-            _, rows, pairs = contour.paired_many(T[None], m, nrm)[0]
-        elif contour is not None:  # between refreshes: the last pairs' model points, moved
-            rows = contour.rows_at(T, m, nrm, pairs)[1]
+        if contour is not None:
+            _, rows, pairs = contour.step_rows(T[None], m, nrm, [pairs], used - 1)[0]
         if rows is not None:
             y_c, g_c, r_c, w_c = rows
             w_c = w_c * (contour.weight * float(np.mean(dw[ok])))

@@ -65,10 +65,13 @@ def refit_point_to_plane(
         if not moving:
             break
         still = []
-        outlines = _outlines(contour, T, moving, model_points, model_normals, pairs, step)
-        for k, (rows, y, n, r), (outline_loss, extra) in zip(
+        outlines = [(None,) * 3] * len(moving)
+        if contour is not None:
+            outlines = contour.step_rows(T[moving], model_points, model_normals, [pairs[k] for k in moving], step)
+        for k, (rows, y, n, r), (outline_loss, extra, found) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm), outlines
         ):
+            pairs[k] = found  # what the restart's next steps move
             w = tukey_weights(r, kernel_mm)
             T_scored[k], losses[k] = T[k], 1.0
             losses[k, rows] = tukey_loss(r, kernel_mm)
@@ -92,19 +95,6 @@ def refit_point_to_plane(
         ):
             losses[j, len(data_points) :] = outline_loss
     return T_scored, settled, losses
-
-
-def _outlines(contour, T, moving, model_points, model_normals, pairs, step: int) -> list:
-    """The contour's ``(losses, rows)`` of the *moving* restarts at their poses *T*: pairs searched every
-    ``contour.refresh`` steps (kept in *pairs*), the last ones moved in between."""
-    if contour is None:
-        return [(None, None)] * len(moving)
-    if step % contour.refresh:
-        return [contour.rows_at(T[k], model_points, model_normals, pairs[k]) for k in moving]
-    found = contour.paired_many(T[moving], model_points, model_normals)
-    for k, (_, _, p) in zip(moving, found):
-        pairs[k] = p
-    return [f[:2] for f in found]
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
