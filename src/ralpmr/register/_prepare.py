@@ -85,12 +85,10 @@ def _clean_data(data_points, data_pixels):
     pix = None if data_pixels is None else np.asarray(data_pixels, dtype=float).reshape(-1, 2)
     if pix is not None and len(pix) != len(d_all):
         raise ValueError(f"data_pixels has {len(pix)} rows for {len(d_all)} data points")
+    keep = finite & (d_all[:, 2] > 0)  # in front of the camera
     if pix is not None:
-        finite &= np.all(np.isfinite(pix), axis=1)
-    d = d_all[finite]
-    pix = None if pix is None else pix[finite]
-    d_front = d[:, 2] > 0
-    return d[d_front], (None if pix is None else pix[d_front]), n_nan
+        keep &= np.all(np.isfinite(pix), axis=1)
+    return d_all[keep], (None if pix is None else pix[keep]), n_nan
 
 
 def _clean_model(model_points, model_normals, d: np.ndarray, T_init):

@@ -9,6 +9,7 @@ the coarse-to-fine fuzzy levels (LM), the point-to-plane polish, the confidence 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -58,13 +59,12 @@ def start_poses(prob: Problem, T_init) -> list[np.ndarray]:
 
 @dataclass
 class FuzzyFit:
-    """Outcome of the fuzzy levels: the best pose, its cost on the finest level, that level and its normaliser."""
+    """Outcome of the fuzzy levels: the best pose, its cost on the finest level and that cost at any pose."""
 
     T: np.ndarray
     cost: float
     converged: bool
-    level: Level
-    n_vis0: float
+    fuzzy_cost: Callable[[np.ndarray], float]  # (with the level's normaliser)
     diagnostics: dict
 
 
@@ -99,7 +99,7 @@ def coarse_to_fine(prob: Problem, base: list[np.ndarray], opts: RegistrationOpti
             }
         )
     converged = converged or last_step < 0.05  # (out of iterations while taking negligible steps)
-    return FuzzyFit(T, float(cost), bool(converged), level, n_vis0, diagnostics)
+    return FuzzyFit(T, float(cost), bool(converged), lambda T_other: terms(T_other).cost, diagnostics)
 
 
 def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo) -> tuple[FitSurface, FitSurface]:
@@ -132,10 +132,6 @@ def polish_stage(
     *prostate*, *structures*: :func:`fit_structures`'s; *contour*: a :class:`~._contour.ContourTerm` or None.
     """
     po, co = opts.polish, opts.context
-
-    def fuzzy_cost(T: np.ndarray) -> float:
-        return fit.level.terms(T, fit.n_vis0).cost
-
     stages = {"refined_wide": (prostate, (po.thresholds_mm, po.max_change_deg, po.max_change_mm))}
     if prob.cp is not None:
         # the context pins the gland's roll but pulls a pose still far off into wrong minima: locally only
@@ -143,7 +139,7 @@ def polish_stage(
     T_best, centre = fit.T, prob.m.mean(axis=0)
     for key, (surface, limits) in stages.items():
         T_best, fit.diagnostics[key] = gated_polish(
-            T_best, surface, wide, wide_w, limits, po, fuzzy_cost, fit.cost, centre, contour
+            T_best, surface, wide, wide_w, limits, po, fit.fuzzy_cost, fit.cost, centre, contour
         )
     return T_best
 
