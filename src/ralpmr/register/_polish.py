@@ -102,7 +102,6 @@ def gated_polish(
     surface: FitSurface,
     data: np.ndarray,
     data_weights: np.ndarray,
-    limits: tuple[tuple[float, ...], float, float],
     po: PolishOptions,
     fuzzy_cost,
     reference_cost: float,
@@ -111,12 +110,11 @@ def gated_polish(
 ) -> tuple[np.ndarray, dict]:
     """:func:`refine_point_to_plane` from *T_from* (at its scale) to a *surface*.
 
-    *limits* are the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along
-    the roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
+    *po* gives the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along the
+    roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
     ``po.max_cost_increase`` above *reference_cost*, is rejected.  *contour*: as for :func:`refine_point_to_plane`.
     Returns the pose and the polish's figures.
     """
-    thresholds_mm, max_change_deg, max_change_mm = limits
     scale = transform_scale(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
@@ -127,7 +125,7 @@ def gated_polish(
         scaled,
         surface.normals,
         data,
-        thresholds_mm,
+        po.thresholds_mm,
         po.iterations,
         data_weights=data_weights,
         adaptive_min_mm=po.adaptive_min_mm,
@@ -139,7 +137,8 @@ def gated_polish(
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])
     change_mm = float(np.linalg.norm(apply_transform(T_ref, centre_mri) - apply_transform(T_from, centre_mri)))
     cost_ratio = float(fuzzy_cost(T_ref) / max(reference_cost, 1e-12))
-    accepted = change_deg <= max_change_deg and change_mm <= max_change_mm and cost_ratio <= 1.0 + po.max_cost_increase
+    within = change_deg <= po.max_change_deg and change_mm <= po.max_change_mm
+    accepted = within and cost_ratio <= 1.0 + po.max_cost_increase
     return (T_ref if accepted else T_from), {
         "n_data": int(len(data)),
         **info,

@@ -113,13 +113,12 @@ def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
     return s, n_eff, s**2 + p.model_error_mm**2 * (len(r) / n_eff)
 
 
-def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: float, p: ConfidenceParams):
-    """The occluding contour's information about the pose (6×6 about *c*, in the units of the surface
-    residuals *r_surface*) and its figures; None and {} without a contour."""
+def _contour_information(T, contour, m, nrm, c, surface_variance: float, p: ConfidenceParams):
+    """The occluding contour's information about the pose (6×6 about *c*, in the units of surface residuals of
+    *surface_variance*) and its figures; None and {} without a contour."""
     rows = None if contour is None else contour.evaluate(T, m, nrm)[1]
     if rows is None:
         return None, ({} if contour is None else {"contour_pairs": 0})
-    surface_variance = _residual_variance(r_surface, data_spacing_mm, p)[2]
     y, g, r, w = rows
     variance = contour.variance(r[w > 0], p.model_error_mm, p.correlation_mm)
     J = plane_jacobian(y, c, g)
@@ -127,16 +126,15 @@ def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: floa
     return H, {"contour_pairs": int(np.count_nonzero(w)), "contour_residual_scale_mm": robust_sd(r[w > 0])}
 
 
-def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
-    """90 % error at the target and in rotation from the pose covariance; the residual scale; N_eff."""
-    s, n_eff, variance = _residual_variance(r, data_spacing_mm, p)
+def _covariance_error(H, variance: float, c, target_cam) -> tuple[float, float]:
+    """90 % error at the target and in rotation from the pose covariance (*variance* per residual)."""
     cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
     lever = target_cam - c
     Jt = np.hstack([-skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
     cov_t = Jt @ cov @ Jt.T
     cov_tre = K90_3D * float(np.sqrt(max(np.trace(cov_t), 0.0)))
     cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
-    return cov_tre, cov_rot, s, n_eff
+    return cov_tre, cov_rot
 
 
 def predict_registration_error(
@@ -181,21 +179,17 @@ def predict_registration_error(
     target_cam = apply_transform(T, np.asarray(target_mri, float))
     system = tukey_system(T, tree, m, nrm, d, p.kernel_mm)
     _, _, r, w, c, J = system
+    if J is not None:
+        H, r = (J * w[:, None]).T @ J, r[w > 0]
+    out: dict = {"n_pairs": int(len(r))}
     if J is None:
         why, inf = "too few data points near the registered surface", float("inf")
-        return {
-            "n_pairs": len(r),
-            "predicted_tre_mm": inf,
-            "predicted_rotation_deg": inf,
-            "confidence": 0.0,
-            "reason": why,
-        }
-    H, r = (J * w[:, None]).T @ J, r[w > 0]
-    out: dict = {"n_pairs": int(len(r))}
-    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, r, data_spacing_mm, p)
+        return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
+    s, n_eff, variance = _residual_variance(r, data_spacing_mm, p)
+    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, variance, p)
     H = H if H_contour is None else H + H_contour
     out.update(contour_info)
-    cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
+    cov_tre, cov_rot = _covariance_error(H, variance, c, target_cam)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
         amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import numpy as np
@@ -132,14 +132,17 @@ def polish_stage(
     *prostate*, *structures*: :func:`fit_structures`'s; *contour*: a :class:`~._contour.ContourTerm` or None.
     """
     po, co = opts.polish, opts.context
-    stages = {"refined_wide": (prostate, (po.thresholds_mm, po.max_change_deg, po.max_change_mm))}
+    stages = {"refined_wide": (prostate, po)}
     if prob.cp is not None:
         # the context pins the gland's roll but pulls a pose still far off into wrong minima: locally only
-        stages["refined_context"] = (structures, (po.thresholds_mm[-1:], co.max_change_deg, co.max_change_mm))
+        local = replace(
+            po, thresholds_mm=po.thresholds_mm[-1:], max_change_deg=co.max_change_deg, max_change_mm=co.max_change_mm
+        )
+        stages["refined_context"] = (structures, local)
     T_best, centre = fit.T, prob.m.mean(axis=0)
-    for key, (surface, limits) in stages.items():
+    for key, (surface, stage) in stages.items():
         T_best, fit.diagnostics[key] = gated_polish(
-            T_best, surface, wide, wide_w, limits, po, fit.fuzzy_cost, fit.cost, centre, contour
+            T_best, surface, wide, wide_w, stage, fit.fuzzy_cost, fit.cost, centre, contour
         )
     return T_best
 
