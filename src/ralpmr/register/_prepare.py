@@ -44,11 +44,8 @@ class ModelMemo:
         self._entries: dict = {}
         self._lock = threading.Lock()
 
-    def __getstate__(self) -> dict:
-        return {}  # a pickled or copied pre-op starts with an empty memo (no lock to copy)
-
-    def __setstate__(self, state: dict) -> None:
-        self.__init__()  # type: ignore[misc]
+    def __reduce__(self):
+        return ModelMemo, ()  # a pickled or copied pre-op starts with an empty memo (no lock to copy)
 
     def get(self, key: tuple, inputs: tuple, build):
         """``build()`` for *key*, computed once while *inputs* (arrays or None) stay the same."""
