@@ -25,14 +25,13 @@ def confidence_stage(
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
-    *structures* are the prostate's and context's ``(normals, ScaledIndex)``.  A restart settling under
+    *structures*: the prostate with the context (:func:`~.fuzzy.fit_structures`).  A restart settling under
     ``basin_hop_min_gain`` × the final cost moves the pose there and the prediction is redone, at most
     ``basin_hops`` times (listed in the prediction's ``basin_hops``; with ``hops_only`` they are all it holds).
     """
     co = opts.confidence
-    conf_n, shared = structures
     scale_b = transform_scale(T_best)
-    conf_m, index = shared.at(scale_b)
+    conf_m, index = structures.at(scale_b)
     S_b = make_transform(np.eye(3) * scale_b, np.zeros(3))
     target = prob.m.mean(axis=0) if target_mri is None else np.asarray(target_mri, dtype=float).reshape(3)
     predict = partial(
@@ -40,7 +39,7 @@ def confidence_stage(
         data_spacing_mm=opts.polish.voxel_mm,
         probe=opts.polish.enabled,
         contact_points=contact_points,
-        params=co.params,
+        params=co,
         index=index,
         contour=contour,
     )
@@ -51,7 +50,7 @@ def confidence_stage(
         if co.hops_only and len(hops) >= co.basin_hops:
             break  # this prediction could move the pose no further
         rigid_b = T_best @ np.linalg.inv(S_b)
-        prediction = predict(rigid_b, conf_m, conf_n, wide, target * scale_b, previous_probes=previous)
+        prediction = predict(rigid_b, conf_m, structures.normals, wide, target * scale_b, previous_probes=previous)
         best = prediction.pop("best_probe", None)
         if best is None or best["cost_ratio"] > co.basin_hop_min_gain or len(hops) >= co.basin_hops:
             break  # (a best probe without a pose has an infinite cost ratio)
@@ -60,7 +59,7 @@ def confidence_stage(
         change = rotation_angle_deg(T_new[:3, :3], T_best[:3, :3])
         hops.append({"cost_ratio": best["cost_ratio"], "change_deg": change})
         # a small hop stays in the basin the restarts began about: their ends are re-scored, not rerun
-        previous = (best["ends"], best["settled"], best["losses"]) if change <= co.params.hop_reuse_deg else None
+        previous = (best["ends"], best["settled"], best["losses"]) if change <= co.hop_reuse_deg else None
         T_best = T_new
     if co.hops_only:
         return T_best, {"basin_hops": hops}
@@ -75,7 +74,7 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
     res = surface_residuals(T_best, m, n, d_eval)
     s = transform_scale(T_best)
     y = m @ T_best[:3, :3].T + T_best[:3, 3]
-    vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & prob.footprint.contains(y)
+    vis = camera_facing(y, n @ (T_best[:3, :3] / s).T, opts.objective.facing_min_cos) & (prob.footprint.weight(y) > 0.5)
     if vis.any():
         # only "a data point nearer than the threshold" counts: a bounded search on a tree built
         # for one query (no balancing, no node compaction) answers it exactly, 3-5x cheaper
@@ -97,7 +96,7 @@ def report(T_best, prob: Problem, fit: FuzzyFit, nonrigid, opts: RegistrationOpt
         scale=s,
         n_starts=int(fit.diagnostics["levels"][0]["starts"]),
         converged=fit.converged,
-        n_data_used=prob.n_used,
+        n_data_used=len(d),
         n_dropped_nan=prob.n_nan,
         extras=extras,
         nonrigid=nonrigid,
@@ -119,7 +118,7 @@ def _inlier_fraction_with_context(T_best, prob: Problem, d_eval: np.ndarray, opt
 
 def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: RegistrationOptions) -> list[str]:
     """Copy the prediction onto *result*; the reasons it gives to fail it."""
-    cp_ = opts.confidence.params
+    cp_ = opts.confidence
     result.confidence = prediction["confidence"]
     result.predicted_tre_mm = prediction["predicted_tre_mm"]
     result.predicted_rotation_deg = prediction["predicted_rotation_deg"]
@@ -150,18 +149,16 @@ def _confidence_reasons(result: RegistrationResult, prediction: dict, opts: Regi
 
 def gate(
     result: RegistrationResult,
-    prediction: dict | None,
+    prediction: dict,
     reconstruction_flags,
     opts: RegistrationOptions,
     similarity: bool,
 ) -> None:
     """Fail *result* (in place, with every reason in one line) when it is implausible."""
     acc = opts.acceptance
-    reasons = []
-    if prediction is not None and opts.confidence.hops_only:
+    if opts.confidence.hops_only:  # a pose-only fit: the prediction holds its basin hops alone
         result.extras["confidence"] = prediction
-    elif prediction is not None:
-        reasons = _confidence_reasons(result, prediction, opts)
+    reasons = [] if opts.confidence.hops_only else _confidence_reasons(result, prediction, opts)
     flags = [str(f) for f in (reconstruction_flags or [])]
     if flags:
         reasons.append("reconstruction flagged: " + ", ".join(flags))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..transforms import apply_transform, make_transform, rotation_angle_deg, transform_scale
-from ._cloud import ModelIndex, ScaledIndex
+from ._cloud import FitSurface, ModelIndex
 from ._step import apply_step, batch_pairs, point_to_plane_step, robust_sd, tukey_weights
 from .options import PolishOptions
 
@@ -32,10 +32,8 @@ def _fit_kernel(T, tree, m, nrm, d, dw, k: float, iterations: int, tol: float, c
         if np.count_nonzero(w) < 20:
             break
         rows = None
-        if contour is not None and (used - 1) % contour.refresh == 0:
-            _, rows, pairs = contour.paired_many(T[None], m, nrm)[0]
-        elif contour is not None:  # between refreshes: the last pairs' model points, moved
-            rows = contour.rows_at(T, m, nrm, pairs)[1]
+        if contour is not None:
+            _, rows, pairs = contour.step_rows(T[None], m, nrm, [pairs], used - 1)[0]
         if rows is not None:
             y_c, g_c, r_c, w_c = rows
             w_c = w_c * (contour.weight * float(np.mean(dw[ok])))
@@ -82,22 +80,18 @@ def refine_point_to_plane(
     near = np.isfinite(dist)
     d, dw = d[near], dw[near]
     schedule = [float(k) for k in thresholds_mm]
+    last = len(schedule) - 1
     used: list[int] = []
-    stage = 0
     r = np.zeros(0)
-    while stage < len(schedule):
-        k = schedule[stage]
-        stage += 1
+    for stage, k in enumerate(schedule):
         # the wider kernels only bring the pose into the last one's reach
-        tol = 0.02 if stage >= len(schedule) else 0.1
-        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, tol, contour)
+        T, n_iter, r_k = _fit_kernel(T, tree, m, nrm, d, dw, k, iterations, 0.02 if stage >= last else 0.1, contour)
         used.append(n_iter)
         r = r if r_k is None else r_k
-        if adaptive_min_mm is not None and stage == len(thresholds_mm) and len(r):
-            sd = robust_sd(r[np.abs(r) < k])
-            k_fit = max(float(adaptive_min_mm), 3.0 * sd)
+        if adaptive_min_mm is not None and stage == last and len(r):
+            k_fit = max(float(adaptive_min_mm), 3.0 * robust_sd(r[np.abs(r) < k]))
             if k_fit < 0.9 * k:
-                schedule.append(k_fit)
+                schedule.append(k_fit)  # run next by this loop
     if info is not None:
         info.update(thresholds_mm=schedule, iterations=used)
     return T
@@ -105,36 +99,33 @@ def refine_point_to_plane(
 
 def gated_polish(
     T_from: np.ndarray,
-    surface: tuple[np.ndarray, ScaledIndex],
+    surface: FitSurface,
     data: np.ndarray,
     data_weights: np.ndarray,
-    limits: tuple[tuple[float, ...], float, float],
     po: PolishOptions,
     fuzzy_cost,
     reference_cost: float,
     centre_mri: np.ndarray,
     contour=None,
 ) -> tuple[np.ndarray, dict]:
-    """:func:`refine_point_to_plane` from *T_from* (at its scale) to a ``(normals, ScaledIndex)`` *surface*.
+    """:func:`refine_point_to_plane` from *T_from* (at its scale) to a *surface*.
 
-    *limits* are the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along
-    the roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
+    *po* gives the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along the
+    roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
     ``po.max_cost_increase`` above *reference_cost*, is rejected.  *contour*: as for :func:`refine_point_to_plane`.
     Returns the pose and the polish's figures.
     """
-    thresholds_mm, max_change_deg, max_change_mm = limits
-    normals, index = surface
     scale = transform_scale(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
     rigid_from = T_from @ np.linalg.inv(S)
     info: dict = {}
-    scaled, tree = index.at(scale)
+    scaled, tree = surface.at(scale)
     rigid_ref = refine_point_to_plane(
         rigid_from,
         scaled,
-        normals,
+        surface.normals,
         data,
-        thresholds_mm,
+        po.thresholds_mm,
         po.iterations,
         data_weights=data_weights,
         adaptive_min_mm=po.adaptive_min_mm,
@@ -146,7 +137,8 @@ def gated_polish(
     change_deg = rotation_angle_deg(rigid_ref[:3, :3], rigid_from[:3, :3])
     change_mm = float(np.linalg.norm(apply_transform(T_ref, centre_mri) - apply_transform(T_from, centre_mri)))
     cost_ratio = float(fuzzy_cost(T_ref) / max(reference_cost, 1e-12))
-    accepted = change_deg <= max_change_deg and change_mm <= max_change_mm and cost_ratio <= 1.0 + po.max_cost_increase
+    within = change_deg <= po.max_change_deg and change_mm <= po.max_change_mm
+    accepted = within and cost_ratio <= 1.0 + po.max_cost_increase
     return (T_ref if accepted else T_from), {
         "n_data": int(len(data)),
         **info,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +30,6 @@ class Problem:
     cn: np.ndarray | None
     footprint: Footprint
     n_nan: int  # data rows dropped as non-finite
-    n_used: int  # data rows in the region
     rng: np.random.Generator  # of the subsampling (its draws are in a fixed order)
 
 
@@ -46,11 +44,8 @@ class ModelMemo:
         self._entries: dict = {}
         self._lock = threading.Lock()
 
-    def __getstate__(self) -> dict:
-        return {}  # a pickled or copied pre-op starts with an empty memo (no lock to copy)
-
-    def __setstate__(self, state: dict) -> None:
-        self.__init__()  # type: ignore[misc]
+    def __reduce__(self):
+        return ModelMemo, ()  # a pickled or copied pre-op starts with an empty memo (no lock to copy)
 
     def get(self, key: tuple, inputs: tuple, build):
         """``build()`` for *key*, computed once while *inputs* (arrays or None) stay the same."""
@@ -79,10 +74,6 @@ def read_only(*arrays):
     return arrays
 
 
-def _failed(reason: str, T, t0, **kw) -> RegistrationResult:
-    return failed_result(reason, T, seconds=time.perf_counter() - t0, **kw)
-
-
 def _clean_data(data_points, data_pixels):
     """Finite data points in front of the camera (and their pixels), and the count of non-finite rows."""
     d_all = np.asarray(data_points, dtype=float).reshape(-1, 3)
@@ -91,12 +82,10 @@ def _clean_data(data_points, data_pixels):
     pix = None if data_pixels is None else np.asarray(data_pixels, dtype=float).reshape(-1, 2)
     if pix is not None and len(pix) != len(d_all):
         raise ValueError(f"data_pixels has {len(pix)} rows for {len(d_all)} data points")
+    keep = finite & (d_all[:, 2] > 0)  # in front of the camera
     if pix is not None:
-        finite &= np.all(np.isfinite(pix), axis=1)
-    d = d_all[finite]
-    pix = None if pix is None else pix[finite]
-    d_front = d[:, 2] > 0
-    return d[d_front], (None if pix is None else pix[d_front]), n_nan
+        keep &= np.all(np.isfinite(pix), axis=1)
+    return d_all[keep], (None if pix is None else pix[keep]), n_nan
 
 
 def _clean_model(model_points, model_normals, d: np.ndarray, T_init):
@@ -180,13 +169,12 @@ def prepare(
     view,
     context,
     opts: RegistrationOptions,
-    t0: float,
     memo: ModelMemo,
 ) -> Problem | RegistrationResult:
     """Clean and check the inputs: a :class:`Problem`, or a failed result (too few points, units).
 
     *view* is ``(data_pixels, image_size, K)``, *context* ``(context_points, context_normals)``, any of them None;
-    the rest as for :func:`~.fuzzy.register_surface`; *t0* the start time.
+    the rest as for :func:`~.fuzzy.register_surface`.
     """
     data_pixels, image_size, K = view
     context_points, context_normals = context
@@ -194,25 +182,21 @@ def prepare(
     d, pix, n_nan = _clean_data(data_points, data_pixels)
     m, n = _clean_model(model_points, model_normals, d, T_init)
     if len(m) < 50:
-        return _failed(f"model has only {len(m)} finite points", T_fallback, t0, n_dropped_nan=n_nan)
+        return failed_result(f"model has only {len(m)} finite points", T_fallback, n_dropped_nan=n_nan)
     region = select_central_region(d, pixels=pix, image_size=image_size, K=K, fraction=opts.central_fraction)
     d_wide, d = d, d[region]
     common = dict(n_data_used=len(d), n_dropped_nan=n_nan)
     acc = opts.acceptance
     if len(d) < acc.min_data_points:
-        return _failed(f"too few data points in the region: {len(d)} < {acc.min_data_points}", T_fallback, t0, **common)
+        why = f"too few data points in the region: {len(d)} < {acc.min_data_points}"
+        return failed_result(why, T_fallback, **common)
     ext_m, ext_d = robust_extent(m), robust_extent(d)
     ratio = ext_m / max(ext_d, 1e-12)
     if ratio > acc.max_extent_ratio or ratio < 1.0 / acc.max_extent_ratio:
         hint = " (data looks like metres, model like mm?)" if ratio > 1 else " (model looks like metres, data like mm?)"
-        return _failed(
-            f"model and data scales differ: model extent {ext_m:.3g}, data extent {ext_d:.3g} "
-            f"(ratio {ratio:.3g}){hint}",
-            T_fallback,
-            t0,
-            **common,
-        )
+        why = f"model and data scales differ: model extent {ext_m:.3g}, data extent {ext_d:.3g} (ratio {ratio:.3g})"
+        return failed_result(why + hint, T_fallback, **common)
     m, n = _capped_model(m, n, opts)
     footprint = Footprint(d, opts.objective.footprint_cell_mm)
     cp, cn, rng = memo_context(context_points, context_normals, opts, memo)
-    return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, len(d), rng)
+    return Problem(m, n, d, d_wide, cp, cn, footprint, n_nan, rng)

@@ -7,16 +7,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..transforms import apply_transform, rotation_angle_deg
-from ._step import apply_step, batch_pairs, point_to_plane_step, tukey_weights
+from ._step import apply_step, batch_pairs, point_to_plane_step, tukey_loss, tukey_weights
 
 if TYPE_CHECKING:
     from .confidence import ConfidenceParams
-
-
-def tukey_loss(r: np.ndarray, kernel_mm: float) -> np.ndarray:
-    """Tukey's loss ``1 − (1 − u²)³`` (0–1, 1 beyond the kernel) of residuals *r*, ``u = r / kernel``."""
-    u2 = np.minimum((r / kernel_mm) ** 2, 1.0)
-    return 1.0 - (1.0 - u2) ** 3
 
 
 def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: float, contour=None) -> np.ndarray:
@@ -29,7 +23,7 @@ def point_losses(Ts, tree, model_points, model_normals, data_points, kernel_mm: 
         loss[k, rows] = tukey_loss(r, kernel_mm)
     if contour is None:
         return loss
-    return np.hstack([loss, np.array([ev[0] for ev in contour.evaluate_many(Ts, model_points, model_normals)])])
+    return np.hstack([loss, np.array([ev[0] for ev in contour.paired_many(Ts, model_points, model_normals)])])
 
 
 def cost_ratio(loss_a: np.ndarray, loss_b: np.ndarray, weights: np.ndarray | None = None) -> float:
@@ -71,10 +65,13 @@ def refit_point_to_plane(
         if not moving:
             break
         still = []
-        outlines = _outlines(contour, T, moving, model_points, model_normals, pairs, step)
-        for k, (rows, y, n, r), (outline_loss, extra) in zip(
+        outlines = [(None,) * 3] * len(moving)
+        if contour is not None:
+            outlines = contour.step_rows(T[moving], model_points, model_normals, [pairs[k] for k in moving], step)
+        for k, (rows, y, n, r), (outline_loss, extra, found) in zip(
             moving, batch_pairs(T[moving], tree, model_points, model_normals, data_points, kernel_mm), outlines
         ):
+            pairs[k] = found  # what the restart's next steps move
             w = tukey_weights(r, kernel_mm)
             T_scored[k], losses[k] = T[k], 1.0
             losses[k, rows] = tukey_loss(r, kernel_mm)
@@ -93,24 +90,11 @@ def refit_point_to_plane(
                 still.append(k)
         moving = still
     if stale.any():  # scored as :func:`point_losses` scores: pairs searched at the end pose
-        for j, (outline_loss, _) in zip(
-            np.flatnonzero(stale), contour.evaluate_many(T_scored[stale], model_points, model_normals)
+        for j, (outline_loss, *_) in zip(
+            np.flatnonzero(stale), contour.paired_many(T_scored[stale], model_points, model_normals)
         ):
             losses[j, len(data_points) :] = outline_loss
     return T_scored, settled, losses
-
-
-def _outlines(contour, T, moving, model_points, model_normals, pairs, step: int) -> list:
-    """The contour's ``(losses, rows)`` of the *moving* restarts at their poses *T*: pairs searched every
-    ``contour.refresh`` steps (kept in *pairs*), the last ones moved in between."""
-    if contour is None:
-        return [(None, None)] * len(moving)
-    if step % contour.refresh:
-        return [contour.rows_at(T[k], model_points, model_normals, pairs[k]) for k in moving]
-    found = contour.paired_many(T[moving], model_points, model_normals)
-    for k, (_, _, p) in zip(moving, found):
-        pairs[k] = p
-    return [f[:2] for f in found]
 
 
 def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
@@ -118,9 +102,8 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     coupling = -np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
     S = H[:3, :3] + H[:3, 3:] @ coupling
     _, evecs = np.linalg.eigh(0.5 * (S + S.T))
-    angles = (p.probe_deg,) if np.isscalar(p.probe_deg) else tuple(p.probe_deg)
     starts = []
-    for axis, sign, angle in ((a, sg, ang) for ang in angles for a in evecs[:, :2].T for sg in (1.0, -1.0)):
+    for axis, sign, angle in ((a, sg, ang) for ang in p.probe_deg for a in evecs[:, :2].T for sg in (1.0, -1.0)):
         omega = sign * np.radians(angle) * axis
         starts.append(apply_step(T, c, np.concatenate([omega, coupling @ omega])))
     return np.array(starts)

@@ -24,9 +24,10 @@ from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
 K90_3D = 2.5003
 
 
-@dataclass
+@dataclass(frozen=True)
 class ConfidenceParams:
-    """Settings of :func:`predict_registration_error` (the calibrated defaults)."""
+    """Settings of the confidence stage (``RegistrationOptions.confidence``) and of :func:`predict_registration_error`
+    (the calibrated defaults)."""
 
     kernel_mm: float = 2.0  # Tukey width of the residuals
     model_error_mm: float = 0.5  # the model's own error (smallest residual scale)
@@ -44,11 +45,14 @@ class ConfidenceParams:
     retraction_mm: float = 3.0  # the bump an instrument may make (toward the camera)
     retraction_width_mm: float = 7.5
     retraction_radius_mm: float = 4.0  # how far from a contact it may be centred
+    basin_hops: int = 3  # at most this many moves to a restart settling under basin_hop_min_gain × the final cost
+    basin_hop_min_gain: float = 0.95
+    hops_only: bool = False  # the restarts only move the pose: no prediction is reported or gates the result
 
 
-def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """The data near the registered surface at *T* (camera-frame model points, normals, signed residuals), their
-    Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
+def tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: float):
+    """The data near the registered surface at *T*: ``(y, n, r, w, c, J)``, the camera-frame model points, normals,
+    signed residuals, their Tukey weights, centre and Jacobian (centre and Jacobian None under 20 weighted pairs)."""
     _, y, n, r = next(
         batch_pairs(np.asarray(T, float)[None], tree, model_points, model_normals, data_points, kernel_mm)
     )
@@ -59,20 +63,9 @@ def _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm: 
     return y, n, r, w, c, plane_jacobian(y, c, n)
 
 
-def pose_information(T, tree, model_points, model_normals, data_points, kernel_mm: float):
-    """Information matrix (6×6: rotation about the pairs' centre, translation), weighted-in residuals, centre."""
-    _, _, r, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, kernel_mm)
-    if J is None:
-        return None, r, None
-    return (J * w[:, None]).T @ J, r[w > 0], c
-
-
 def deformation_bias(
+    system,
     T,
-    tree,
-    model_points,
-    model_normals,
-    data_points,
     target_mri,
     contact_points,
     params: ConfidenceParams | None = None,
@@ -80,17 +73,16 @@ def deformation_bias(
 ) -> dict:
     """Worst-case pose bias from a retraction bump centred on each contact or ``retraction_radius_mm`` from it.
 
-    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations at *T*, *extra_information* (6×6 about the same centre, in the
-    surface's units: the occluding contour's) joining ``H``; returns the largest ``rotation_deg`` and ``target_mm``
-    (0 without contacts or data near them) and ``n_centres``.
+    ``δx = H⁻¹ Jᵀ W δr`` from the normal equations of the :func:`tukey_system` *system* at *T*,
+    *extra_information* (6×6 about the same centre, in the surface's units: the occluding contour's) joining
+    ``H``; returns the largest ``rotation_deg`` and ``target_mm`` (0 without contacts or data near them) and
+    ``n_centres``.
     """
     p = params or ConfidenceParams()
     out = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     contacts = np.asarray(contact_points, float).reshape(-1, 3)
-    if not len(contacts):
-        return out
-    y, n, _, w, c, J = _tukey_system(T, tree, model_points, model_normals, data_points, p.kernel_mm)
-    if J is None:
+    y, n, _, w, c, J = system
+    if not len(contacts) or J is None:
         return out
     JW = J * w[:, None]
     H = JW.T @ J
@@ -121,13 +113,12 @@ def _residual_variance(r, data_spacing_mm: float, p: ConfidenceParams):
     return s, n_eff, s**2 + p.model_error_mm**2 * (len(r) / n_eff)
 
 
-def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: float, p: ConfidenceParams):
-    """The occluding contour's information about the pose (6×6 about *c*, in the units of the surface
-    residuals *r_surface*) and its figures; None and {} without a contour."""
-    rows = None if contour is None else contour.rows(T, m, nrm)
+def _contour_information(T, contour, m, nrm, c, surface_variance: float, p: ConfidenceParams):
+    """The occluding contour's information about the pose (6×6 about *c*, in the units of surface residuals of
+    *surface_variance*) and its figures; None and {} without a contour."""
+    rows = None if contour is None else contour.evaluate(T, m, nrm)[1]
     if rows is None:
         return None, ({} if contour is None else {"contour_pairs": 0})
-    surface_variance = _residual_variance(r_surface, data_spacing_mm, p)[2]
     y, g, r, w = rows
     variance = contour.variance(r[w > 0], p.model_error_mm, p.correlation_mm)
     J = plane_jacobian(y, c, g)
@@ -135,16 +126,15 @@ def _contour_information(T, contour, m, nrm, c, r_surface, data_spacing_mm: floa
     return H, {"contour_pairs": int(np.count_nonzero(w)), "contour_residual_scale_mm": robust_sd(r[w > 0])}
 
 
-def _covariance_error(H, r, c, target_cam, data_spacing_mm: float, p: ConfidenceParams):
-    """90 % error at the target and in rotation from the pose covariance; the residual scale; N_eff."""
-    s, n_eff, variance = _residual_variance(r, data_spacing_mm, p)
+def _covariance_error(H, variance: float, c, target_cam) -> tuple[float, float]:
+    """90 % error at the target and in rotation from the pose covariance (*variance* per residual)."""
     cov = variance * np.linalg.pinv(H + 1e-9 * np.trace(H) * np.eye(6))
     lever = target_cam - c
     Jt = np.hstack([-skew(lever), np.eye(3)])  # δtarget = ω × lever + δt
     cov_t = Jt @ cov @ Jt.T
     cov_tre = K90_3D * float(np.sqrt(max(np.trace(cov_t), 0.0)))
     cov_rot = K90_3D * float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
-    return cov_tre, cov_rot, s, n_eff
+    return cov_tre, cov_rot
 
 
 def predict_registration_error(
@@ -187,15 +177,19 @@ def predict_registration_error(
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
     tree = ModelIndex(m, reach=1.5 * p.kernel_mm) if index is None else index  # far data skipped
     target_cam = apply_transform(T, np.asarray(target_mri, float))
-    H, r, c = pose_information(T, tree, m, nrm, d, p.kernel_mm)
+    system = tukey_system(T, tree, m, nrm, d, p.kernel_mm)
+    _, _, r, w, c, J = system
+    if J is not None:
+        H, r = (J * w[:, None]).T @ J, r[w > 0]
     out: dict = {"n_pairs": int(len(r))}
-    if H is None:
+    if J is None:
         why, inf = "too few data points near the registered surface", float("inf")
         return {**out, "predicted_tre_mm": inf, "predicted_rotation_deg": inf, "confidence": 0.0, "reason": why}
-    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, r, data_spacing_mm, p)
+    s, n_eff, variance = _residual_variance(r, data_spacing_mm, p)
+    H_contour, contour_info = _contour_information(T, contour, m, nrm, c, variance, p)
     H = H if H_contour is None else H + H_contour
     out.update(contour_info)
-    cov_tre, cov_rot, s, n_eff = _covariance_error(H, r, c, target_cam, data_spacing_mm, p)
+    cov_tre, cov_rot = _covariance_error(H, variance, c, target_cam)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
         amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
@@ -203,7 +197,7 @@ def predict_registration_error(
         )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
-        deform = deformation_bias(T, tree, m, nrm, d, target_mri, contact_points, p, H_contour)
+        deform = deformation_bias(system, T, target_mri, contact_points, p, H_contour)
     # the deformation no rigid pose follows (floor) and the bias of an unseen retraction add in quadrature
     predicted_tre = float(np.sqrt(max(cov_tre, amb_tre) ** 2 + deform["target_mm"] ** 2 + p.floor_mm**2))
     predicted_rot = float(np.hypot(max(cov_rot, amb_rot), deform["rotation_deg"]))
