@@ -483,3 +483,20 @@ def test_inlier_gate_counts_the_tissue_the_fitted_context_explains():
     strict = RegistrationOptions(schedule=FAST.schedule, acceptance=AcceptanceOptions(min_inlier_fraction=limit))
     assert "inlier fraction" in _register(P, P["T_true"], strict).reason
     assert "inlier fraction" not in _register(P, P["T_true"], strict, context_points=bed_mri).reason
+
+
+@pytest.mark.slow
+def test_a_basin_hop_goes_only_to_a_restart_that_settled(phantom_dir):
+    """40 % uniform outliers: restarts 7-10° about the loosest axes end, still sliding, at a 5 % lower
+    cost.  Hopping to one took this problem from 1.2° to 8.4° off, reported ok (the benchmark's 40 %
+    row: 16/30 right, 12 wrong but ok); a restart still on a slope is not another minimum."""
+    from ralpmr.phantom.registration_problems import phantom_problem
+
+    P = phantom_problem(phantom_dir, 1, outlier_fraction=0.4)
+    rng = np.random.default_rng(1040)  # the benchmark's starts at 40 %: its second one
+    pivot = apply_transform(P["T_true"], P["center_mri"])
+    T0 = [perturb_transform(P["T_true"], pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(2)][1]
+    res = _register(P, T0, RegistrationOptions())
+    rot, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
+    assert res.ok and rot < 2.0 and t < 2.0, (res.status, rot, t, res.extras["confidence"]["basin_hops"])
+    assert all(q["cost_ratio"] > 0.95 or not q["settled"] for q in res.extras["confidence"]["probes"])

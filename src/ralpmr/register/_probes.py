@@ -141,7 +141,9 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
         # only a restart that settled is another minimum (one still sliding is on a slope)
         if ok and ratio <= p.ambiguity_cost_ratio:
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
-        if ratio < best_ratio:
+        # the pose moves only to another minimum: a hop to a restart still sliding took 40 % outlier
+        # problems from 1.2° to 8-10° off, reported ok (its cost was lower only on the way down a slope)
+        if ok and ratio < best_ratio:
             best_ratio, best_T = ratio, T_end
     best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled, "losses": losses}
     return amb_tre, amb_rot, probes, best

@@ -171,7 +171,7 @@ def predict_registration_error(
     dict
         ``predicted_tre_mm``, ``predicted_rotation_deg``, ``confidence`` and their parts (``covariance_*``,
         ``ambiguity_*``, ``deformation_*``, ``n_pairs``, ``n_effective``, ``residual_scale_mm``, ``probes``,
-        ``best_probe``: the lowest-cost restart; ``contour_*`` with a contour).
+        ``best_probe``: the lowest-cost restart that settled; ``contour_*`` with a contour).
     """
     p = params or ConfidenceParams()
     T, m, nrm, d = (np.asarray(a, float) for a in (T, model_points, model_normals, data_points))
