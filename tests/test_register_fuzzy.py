@@ -500,3 +500,26 @@ def test_a_basin_hop_goes_only_to_a_restart_that_settled(phantom_dir):
     rot, t = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
     assert res.ok and rot < 2.0 and t < 2.0, (res.status, rot, t, res.extras["confidence"]["basin_hops"])
     assert all(q["cost_ratio"] > 0.95 or not q["settled"] for q in res.extras["confidence"]["probes"])
+
+
+@pytest.mark.slow
+def test_a_polish_rejected_for_its_size_is_another_minimum_and_makes_the_fit_ambiguous(phantom_dir):
+    """40 % outliers with the context: the fuzzy levels end 27.6° off; the polish and the context stage
+    go most of the way back at a 1 % different fuzzy cost, and both are rejected for the size of the move.
+    The pose kept was reported ok (predicted 1.1 mm, tumour 4.2 mm off): two poses 21° apart fit about
+    equally well, which is an ambiguous fit."""
+    from ralpmr.phantom.registration_problems import phantom_problem
+
+    context = ("bladder", "seminal_vesicles", "urethra", "nvb_left", "nvb_right")
+    P = phantom_problem(phantom_dir, 0, outlier_fraction=0.4, context_organs=context)
+    rng = np.random.default_rng(1040)  # the benchmark's starts at 40 %: its ninth one
+    pivot = apply_transform(P["T_true"], P["center_mri"])
+    T0 = [perturb_transform(P["T_true"], pivot, rng.uniform(0, 25), rng.uniform(0, 15), rng) for _ in range(9)][8]
+    res = _register(P, T0, RegistrationOptions(), context_points=P["context_points"],
+                    context_normals=P["context_normals"])
+    rot, _ = transform_errors(res.T_mri_to_camera, P["T_true"], P["center_mri"])
+    assert not res.extras["refined_context"]["accepted"]
+    assert rot < 3.0 or not res.ok, (rot, res.status, res.predicted_tre_mm)
+    alternative = res.extras["confidence"]["alternatives"][0]
+    assert alternative["cost_ratio"] <= 1.1 and alternative["rotation_deg"] > 5.0
+    assert res.extras["confidence"]["ambiguity_rotation_deg"] >= alternative["rotation_deg"] - 1e-3

@@ -21,13 +21,24 @@ if TYPE_CHECKING:
 
 
 def confidence_stage(
-    T_best, prob: Problem, wide, structures, target_mri, contact_points, opts: RegistrationOptions, contour=None
+    T_best,
+    prob: Problem,
+    wide,
+    structures,
+    target_mri,
+    contact_points,
+    opts: RegistrationOptions,
+    contour=None,
+    rejected_polish=None,
 ) -> tuple[np.ndarray, dict]:
     """Predict the error of the final pose, moving it when a restart finds a clearly lower cost.
 
     *structures*: the prostate with the context (:func:`~.fuzzy.fit_structures`).  A restart settling under
     ``basin_hop_min_gain`` × the final cost moves the pose there and the prediction is redone, at most
     ``basin_hops`` times (listed in the prediction's ``basin_hops``; with ``hops_only`` they are all it holds).
+    *rejected_polish*: where the last polish stage went when it was rejected (:func:`~.fuzzy.polish_stage`);
+    it is another minimum, weighed by the prediction like a settled restart (never hopped to: the polish's
+    own limits rejected it).
     """
     co = opts.confidence
     scale_b = transform_scale(T_best)
@@ -50,7 +61,16 @@ def confidence_stage(
         if co.hops_only and len(hops) >= co.basin_hops:
             break  # this prediction could move the pose no further
         rigid_b = T_best @ np.linalg.inv(S_b)
-        prediction = predict(rigid_b, conf_m, structures.normals, wide, target * scale_b, previous_probes=previous)
+        alternatives = None if rejected_polish is None or hops else [rejected_polish @ np.linalg.inv(S_b)]
+        prediction = predict(
+            rigid_b,
+            conf_m,
+            structures.normals,
+            wide,
+            target * scale_b,
+            previous_probes=previous,
+            alternatives=alternatives,
+        )
         best = prediction.pop("best_probe", None)
         if best is None or best["cost_ratio"] > co.basin_hop_min_gain or len(hops) >= co.basin_hops:
             break  # (a best probe without a pose has an infinite cost ratio)

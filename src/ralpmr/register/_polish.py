@@ -107,13 +107,14 @@ def gated_polish(
     reference_cost: float,
     centre_mri: np.ndarray,
     contour=None,
-) -> tuple[np.ndarray, dict]:
+) -> tuple[np.ndarray, dict, np.ndarray | None]:
     """:func:`refine_point_to_plane` from *T_from* (at its scale) to a *surface*.
 
     *po* gives the kernels and the largest change kept (°, and mm at *centre_mri*): the polish may slide along the
     roll the fuzzy objective leaves flat, but a larger move, or one raising ``fuzzy_cost`` more than
     ``po.max_cost_increase`` above *reference_cost*, is rejected.  *contour*: as for :func:`refine_point_to_plane`.
-    Returns the pose and the polish's figures.
+    Returns the pose, the polish's figures, and the polish's end when it was rejected (else None): another
+    minimum, which the confidence weighs as one.
     """
     scale = transform_scale(T_from)
     S = make_transform(np.eye(3) * scale, np.zeros(3))
@@ -139,7 +140,7 @@ def gated_polish(
     cost_ratio = float(fuzzy_cost(T_ref) / max(reference_cost, 1e-12))
     within = change_deg <= po.max_change_deg and change_mm <= po.max_change_mm
     accepted = within and cost_ratio <= 1.0 + po.max_cost_increase
-    return (T_ref if accepted else T_from), {
+    figures = {
         "n_data": int(len(data)),
         **info,
         "change_deg": float(change_deg),
@@ -147,3 +148,4 @@ def gated_polish(
         "fuzzy_cost_ratio": cost_ratio,
         "accepted": bool(accepted),
     }
+    return (T_ref, figures, None) if accepted else (T_from, figures, T_ref)

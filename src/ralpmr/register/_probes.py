@@ -115,8 +115,7 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
     *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``) is re-scored.
     *contour*: the restarts fit and are scored with it (:func:`refit_point_to_plane`).
     """
-    # an even subsample bounds the restarts' cost on very dense data
-    dp = d[:: max(1, len(d) // p.probe_max_points)]
+    dp = _probe_data(d, p)
     if previous is None:
         starts = _probe_starts(T, H, c, p)
         ends, settled, losses = refit_point_to_plane(
@@ -124,20 +123,12 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
         )
     else:
         ends, settled, losses = previous
-    loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm, contour)[0]
-    weights = None
-    if contour is not None:
-        weights = np.concatenate([np.ones(len(dp)), np.full(len(loss0) - len(dp), contour.weight)])
+    loss0, weights = _reference_loss(T, tree, m, nrm, dp, p, contour)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     best_ratio, best_T = np.inf, None
-    target = np.asarray(target_mri, float)
     for T_end, ok, loss in zip(ends, settled, losses):
-        ratio = cost_ratio(loss0, loss, weights)
-        tre = float(np.linalg.norm(apply_transform(T_end, target) - target_cam))
-        rot = rotation_angle_deg(T_end[:3, :3], T[:3, :3])
-        probes.append(
-            {"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3), "settled": bool(ok)}
-        )
+        ratio, tre, rot = _scored(T, T_end, loss0, loss, weights, target_mri, target_cam)
+        probes.append(_figures(ratio, tre, rot, bool(ok)))
         # only a restart that settled is another minimum (one still sliding is on a slope)
         if ok and ratio <= p.ambiguity_cost_ratio:
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
@@ -147,3 +138,49 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
             best_ratio, best_T = ratio, T_end
     best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled, "losses": losses}
     return amb_tre, amb_rot, probes, best
+
+
+def weigh_alternatives(T, alternatives, tree, m, nrm, d, target_mri, target_cam, p: ConfidenceParams, contour, amb):
+    """*amb* ``(tre, rotation)`` raised by the *alternatives* (other known minima) of a cost within
+    ``ambiguity_cost_ratio`` of *T*'s, on the restarts' data and cost; with each one's figures.
+
+    A polish rejected for going too far has found one: at 40 % outliers with the context, the fuzzy pose
+    27.6° off was kept, and reported ok (predicted 1.1 mm), while its polish went to the truth at a 1 %
+    different fuzzy cost.
+    """
+    dp = _probe_data(d, p)
+    loss0, weights = _reference_loss(T, tree, m, nrm, dp, p, contour)
+    losses = point_losses(np.asarray(alternatives, float), tree, m, nrm, dp, p.kernel_mm, contour)
+    amb_tre, amb_rot = amb
+    scored = []
+    for T_alt, loss in zip(alternatives, losses):
+        ratio, tre, rot = _scored(T, T_alt, loss0, loss, weights, target_mri, target_cam)
+        scored.append(_figures(ratio, tre, rot, True))
+        if ratio <= p.ambiguity_cost_ratio:
+            amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
+    return amb_tre, amb_rot, scored
+
+
+def _probe_data(d, p: ConfidenceParams):
+    # an even subsample bounds the restarts' cost on very dense data
+    return d[:: max(1, len(d) // p.probe_max_points)]
+
+
+def _reference_loss(T, tree, m, nrm, dp, p: ConfidenceParams, contour):
+    """The per-point losses at *T* and the weights that make costs of them (the contour's rows weighed)."""
+    loss0 = point_losses(T[None], tree, m, nrm, dp, p.kernel_mm, contour)[0]
+    weights = None
+    if contour is not None:
+        weights = np.concatenate([np.ones(len(dp)), np.full(len(loss0) - len(dp), contour.weight)])
+    return loss0, weights
+
+
+def _scored(T, T_end, loss0, loss, weights, target_mri, target_cam) -> tuple[float, float, float]:
+    """``(cost ratio, distance at the target, rotation)`` of the pose *T_end* against *T*."""
+    ratio = cost_ratio(loss0, loss, weights)
+    tre = float(np.linalg.norm(apply_transform(T_end, np.asarray(target_mri, float)) - target_cam))
+    return ratio, tre, rotation_angle_deg(T_end[:3, :3], T[:3, :3])
+
+
+def _figures(ratio: float, tre: float, rot: float, settled: bool) -> dict:
+    return {"cost_ratio": round(ratio, 4), "tre_mm": round(tre, 3), "rotation_deg": round(rot, 3), "settled": settled}

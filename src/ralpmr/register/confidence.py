@@ -17,7 +17,7 @@ import numpy as np
 
 from ..transforms import apply_transform
 from ._cloud import ModelIndex
-from ._probes import probe_minima
+from ._probes import probe_minima, weigh_alternatives
 from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
@@ -151,6 +151,7 @@ def predict_registration_error(
     previous_probes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     index: ModelIndex | None = None,
     contour=None,
+    alternatives=None,
 ) -> dict:
     """Predicted error at *target_mri* (LPS mm) of the final pose *T* (see the module docstring).
 
@@ -165,6 +166,9 @@ def predict_registration_error(
         :class:`ConfidenceParams`; the ``best_probe`` ``ends, settled, losses`` of a prediction within
         ``hop_reuse_deg`` of *T* (re-scored); a prebuilt :class:`~._cloud.ModelIndex`; a
         :class:`~._contour.ContourTerm` whose information joins ``H`` (None: the surface alone).
+    alternatives
+        Poses known to be other minima (a rejected polish's end): scored like settled restarts for the
+        ambiguity, listed in ``alternatives``, never the ``best_probe``.
 
     Returns
     -------
@@ -195,6 +199,10 @@ def predict_registration_error(
         amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
             T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes, contour
         )
+        if alternatives is not None:
+            amb_tre, amb_rot, out["alternatives"] = weigh_alternatives(
+                T, alternatives, tree, m, nrm, d, target_mri, target_cam, p, contour, (amb_tre, amb_rot)
+            )
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
         deform = deformation_bias(system, T, target_mri, contact_points, p, H_contour)

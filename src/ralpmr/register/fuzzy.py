@@ -126,10 +126,11 @@ def fit_structures(m, n, cp, cn, opts: RegistrationOptions, memo: ModelMemo) -> 
 
 def polish_stage(
     fit: FuzzyFit, prob: Problem, wide, wide_w, prostate, structures, opts: RegistrationOptions, contour=None
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray | None]:
     """The point-to-plane polish of the fuzzy result on all the front data, then the context stage.
 
     *prostate*, *structures*: :func:`fit_structures`'s; *contour*: a :class:`~._contour.ContourTerm` or None.
+    Returns the pose and, when the last stage was rejected, where it went (an alternative minimum).
     """
     po, co = opts.polish, opts.context
     stages = {"refined_wide": (prostate, po)}
@@ -139,12 +140,12 @@ def polish_stage(
             po, thresholds_mm=po.thresholds_mm[-1:], max_change_deg=co.max_change_deg, max_change_mm=co.max_change_mm
         )
         stages["refined_context"] = (structures, local)
-    T_best, centre = fit.T, prob.m.mean(axis=0)
+    T_best, centre, rejected = fit.T, prob.m.mean(axis=0), None
     for key, (surface, stage) in stages.items():
-        T_best, fit.diagnostics[key] = gated_polish(
+        T_best, fit.diagnostics[key], rejected = gated_polish(
             T_best, surface, wide, wide_w, stage, fit.fuzzy_cost, fit.cost, centre, contour
         )
-    return T_best
+    return T_best, rejected
 
 
 def register_surface(
@@ -208,11 +209,15 @@ def register_surface(
     # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
     wide, wide_w = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
-    T_best = (
-        polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour) if opts.polish.enabled else fit.T
+    T_best, rejected = (
+        polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour)
+        if opts.polish.enabled
+        else (fit.T, None)
     )
     lap("polish")
-    T_best, prediction = confidence_stage(T_best, prob, wide, structures, target_mri, contact_points, opts, contour)
+    T_best, prediction = confidence_stage(
+        T_best, prob, wide, structures, target_mri, contact_points, opts, contour, rejected
+    )
     lap("confidence")
     nonrigid = _nonrigid_stage(T_best, prob, wide, wide_w, prostate.points, prostate.normals, opts, similarity)
     if nonrigid is not None:
