@@ -66,6 +66,7 @@ def test_serve_watch_preop_then_capture_through_deployments(prefect_server, phan
     shutil.copytree(phantom_dir / "case", demo)
     shutil.copytree(phantom_dir / "truth", demo / "truth")
     env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_API_URL=server.api_url)
+    env.pop("PREFECT_LOGGING_LEVEL", None)  # the run's INFO lines are checked below, whatever ran before
     port = int(server.api_url.rsplit(":", 1)[1].split("/")[0])
     serve_log = open(tmp_path / "serve.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "ralpmr", "serve", "--cases", str(cases), "--port", str(port),

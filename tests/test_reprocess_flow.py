@@ -21,6 +21,16 @@ from ralpmr.orchestration import api_healthy, free_port
 from ralpmr_flows.reprocess import check_workers_reach, dask_client, list_captures, worker_api
 
 
+@pytest.fixture(autouse=True)
+def _log_levels_stay_in_the_test(monkeypatch):
+    """``ralpmr reprocess`` quiets Prefect and Dask for its own process (``os.environ``): run in-process
+    here, that leaked into every later test of the worker, and a ``ralpmr serve`` started by one of them
+    logged no INFO line (test_flows_integration's "View at" check failed in the full suite)."""
+    for name in ("PREFECT_LOGGING_LEVEL", "DASK_DISTRIBUTED__LOGGING__DISTRIBUTED"):
+        monkeypatch.setenv(name, "")  # records the value before the test, restored after it
+        monkeypatch.delenv(name)
+
+
 def _capture(case, name, complete=True):
     folder = case / "captures" / name
     folder.mkdir(parents=True)

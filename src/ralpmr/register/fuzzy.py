@@ -133,6 +133,8 @@ def polish_stage(
     Returns the pose and, when the last stage was rejected, where it went (an alternative minimum).
     """
     po, co = opts.polish, opts.context
+    if not po.enabled:
+        return fit.T, None
     stages = {"refined_wide": (prostate, po)}
     if prob.cp is not None:
         # the context pins the gland's roll but pulls a pose still far off into wrong minima: locally only
@@ -209,11 +211,7 @@ def register_surface(
     # count-weighted voxel means keep every stereo point's information (a subsample leaves the roll loose)
     wide, wide_w = voxel_downsample(prob.d_wide, opts.polish.voxel_mm, return_counts=True)
     prostate, structures = fit_structures(prob.m, prob.n, prob.cp, prob.cn, opts, memo)
-    T_best, rejected = (
-        polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour)
-        if opts.polish.enabled
-        else (fit.T, None)
-    )
+    T_best, rejected = polish_stage(fit, prob, wide, wide_w, prostate, structures, opts, contour)
     lap("polish")
     T_best, prediction = confidence_stage(
         T_best, prob, wide, structures, target_mri, contact_points, opts, contour, rejected
