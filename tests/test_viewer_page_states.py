@@ -101,12 +101,17 @@ def test_a_good_capture_shows_its_predicted_error_and_confidence(browser, server
     p.close()
 
 
-def test_an_unknown_capture_says_so_in_place_of_the_page(browser, server):  # noqa: F811
+def _error_page(browser, url: str):
+    """A page expected to fail to open (no scene): returned once it shows its error box."""
     p = Page.__new__(Page)
     p.page = browser.new_page()
-    p.page.goto(server + "/cases/demo/captures/nope", wait_until="domcontentloaded")
+    p.page.goto(url, wait_until="domcontentloaded")
     p.page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.error", timeout=60_000)
-    box = p.page.locator("#page-error")
+    return p, p.page.locator("#page-error")
+
+
+def test_an_unknown_capture_says_so_in_place_of_the_page(browser, server):  # noqa: F811
+    p, box = _error_page(browser, server + "/cases/demo/captures/nope")
     assert box.is_visible() and "capture nope of case demo" in box.inner_text()
     assert "unknown capture" in box.inner_text()
     assert p.page.locator("#page-error-back").get_attribute("href") == "/cases/demo"
@@ -121,11 +126,7 @@ def test_a_damaged_capture_is_listed_marked_and_its_page_says_what_is_wrong(brow
     assert "moved damaged" in items
     assert "revisions/0000 is missing" in p.page.locator("#case-list .status-damaged").get_attribute("title")
     p.close()
-    p = Page.__new__(Page)
-    p.page = browser.new_page()
-    p.page.goto(server + "/cases/demo/captures/moved", wait_until="domcontentloaded")
-    p.page.wait_for_function("window.ralpmrViewer && window.ralpmrViewer.error", timeout=60_000)
-    box = p.page.locator("#page-error")
+    p, box = _error_page(browser, server + "/cases/demo/captures/moved")
     assert box.is_visible() and "capture moved of case demo" in box.inner_text()
     assert "its current revision revisions/0000 is missing (revisions on disk: none)" in box.inner_text()
     p.page.close()
