@@ -109,11 +109,16 @@ def _probe_starts(T, H, c, p: ConfidenceParams) -> np.ndarray:
     return np.array(starts)
 
 
-def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None, contour=None):
+def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: ConfidenceParams, previous=None, contour=None,
+                 alternatives=None):  # fmt: skip
     """Ambiguity at the target and in rotation, each probe and the best, from restarts about the loosest axes.
 
     *previous* (``ends, settled, losses`` of the restarts about a pose within ``hop_reuse_deg``) is re-scored.
-    *contour*: the restarts fit and are scored with it (:func:`refit_point_to_plane`).
+    *contour*: the restarts fit and are scored with it (:func:`refit_point_to_plane`).  *alternatives*: poses
+    known to be other minima, scored like settled restarts but never the best (a polish rejected for going
+    too far found one: at 40 % outliers with the context, the fuzzy pose 27.6° off was kept and reported ok,
+    predicted 1.1 mm, while its polish went to the truth at a 1 % different fuzzy cost).
+    Returns ``(ambiguity tre, ambiguity rotation, probes, best, the alternatives' figures or None)``.
     """
     dp = _probe_data(d, p)
     if previous is None:
@@ -124,41 +129,26 @@ def probe_minima(T, tree, m, nrm, d, H, c, target_mri, target_cam, p: Confidence
     else:
         ends, settled, losses = previous
     loss0, weights = _reference_loss(T, tree, m, nrm, dp, p, contour)
-    amb_tre, amb_rot, probes = 0.0, 0.0, []
+    candidates = [(T_end, bool(ok), loss, True) for T_end, ok, loss in zip(ends, settled, losses)]
+    if alternatives is not None:
+        alt_losses = point_losses(np.asarray(alternatives, float), tree, m, nrm, dp, p.kernel_mm, contour)
+        candidates += [(T_alt, True, loss, False) for T_alt, loss in zip(alternatives, alt_losses)]
+    amb_tre, amb_rot = 0.0, 0.0
+    probes: list[dict] = []
+    scored: list[dict] = []
     best_ratio, best_T = np.inf, None
-    for T_end, ok, loss in zip(ends, settled, losses):
+    for T_end, ok, loss, restart in candidates:
         ratio, tre, rot = _scored(T, T_end, loss0, loss, weights, target_mri, target_cam)
-        probes.append(_figures(ratio, tre, rot, bool(ok)))
+        (probes if restart else scored).append(_figures(ratio, tre, rot, ok))
         # only a restart that settled is another minimum (one still sliding is on a slope)
         if ok and ratio <= p.ambiguity_cost_ratio:
             amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
         # the pose moves only to another minimum: a hop to a restart still sliding took 40 % outlier
         # problems from 1.2° to 8-10° off, reported ok (its cost was lower only on the way down a slope)
-        if ok and ratio < best_ratio:
+        if restart and ok and ratio < best_ratio:
             best_ratio, best_T = ratio, T_end
     best = {"cost_ratio": float(best_ratio), "T": best_T, "ends": ends, "settled": settled, "losses": losses}
-    return amb_tre, amb_rot, probes, best
-
-
-def weigh_alternatives(T, alternatives, tree, m, nrm, d, target_mri, target_cam, p: ConfidenceParams, contour, amb):
-    """*amb* ``(tre, rotation)`` raised by the *alternatives* (other known minima) of a cost within
-    ``ambiguity_cost_ratio`` of *T*'s, on the restarts' data and cost; with each one's figures.
-
-    A polish rejected for going too far has found one: at 40 % outliers with the context, the fuzzy pose
-    27.6° off was kept, and reported ok (predicted 1.1 mm), while its polish went to the truth at a 1 %
-    different fuzzy cost.
-    """
-    dp = _probe_data(d, p)
-    loss0, weights = _reference_loss(T, tree, m, nrm, dp, p, contour)
-    losses = point_losses(np.asarray(alternatives, float), tree, m, nrm, dp, p.kernel_mm, contour)
-    amb_tre, amb_rot = amb
-    scored = []
-    for T_alt, loss in zip(alternatives, losses):
-        ratio, tre, rot = _scored(T, T_alt, loss0, loss, weights, target_mri, target_cam)
-        scored.append(_figures(ratio, tre, rot, True))
-        if ratio <= p.ambiguity_cost_ratio:
-            amb_tre, amb_rot = max(amb_tre, tre), max(amb_rot, rot)
-    return amb_tre, amb_rot, scored
+    return amb_tre, amb_rot, probes, best, (scored if alternatives is not None else None)
 
 
 def _probe_data(d, p: ConfidenceParams):

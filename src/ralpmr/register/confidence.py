@@ -17,7 +17,7 @@ import numpy as np
 
 from ..transforms import apply_transform
 from ._cloud import ModelIndex
-from ._probes import probe_minima, weigh_alternatives
+from ._probes import probe_minima
 from ._step import batch_pairs, plane_jacobian, robust_sd, skew, tukey_weights
 
 #: 90 % radius of a standard 3D Gaussian (sqrt of the χ²₃ 0.9 quantile).
@@ -196,13 +196,11 @@ def predict_registration_error(
     cov_tre, cov_rot = _covariance_error(H, variance, c, target_cam)
     amb_tre, amb_rot, probes = 0.0, 0.0, []
     if probe:
-        amb_tre, amb_rot, probes, out["best_probe"] = probe_minima(
-            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes, contour
+        amb_tre, amb_rot, probes, out["best_probe"], scored = probe_minima(
+            T, tree, m, nrm, d, H, c, target_mri, target_cam, p, previous_probes, contour, alternatives
         )
-        if alternatives is not None:
-            amb_tre, amb_rot, out["alternatives"] = weigh_alternatives(
-                T, alternatives, tree, m, nrm, d, target_mri, target_cam, p, contour, (amb_tre, amb_rot)
-            )
+        if scored is not None:
+            out["alternatives"] = scored
     deform = {"rotation_deg": 0.0, "target_mm": 0.0, "n_centres": 0}
     if contact_points is not None:
         deform = deformation_bias(system, T, target_mri, contact_points, p, H_contour)

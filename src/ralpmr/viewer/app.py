@@ -172,10 +172,10 @@ class _Handlers:
         stamp, deadline = _mtime_ns(case / "captures"), time.monotonic() + wait
         known = case_index.capture_ids(case)
         # each registration.json is read: off the event loop, which serves the page's other requests
-        newest = await run_in_threadpool(case_index.newest_capture, case, known)
+        ranked = await run_in_threadpool(case_index.newest_ranked, case, known)
+        shown, newest = ranked if ranked is not None else (None, None)
         if not wait or (newest is not None and newest["id"] != after):
             return self._json(newest or {"id": None})
-        shown = None if newest is None else await run_in_threadpool(case_index.capture_rank, case, newest["id"])
         while time.monotonic() < deadline and not self.stopping.is_set():
             await asyncio.sleep(LATEST_POLL_S)
             now = _mtime_ns(case / "captures")
@@ -184,11 +184,10 @@ class _Handlers:
             stamp = now
             new = case_index.capture_ids(case) - known
             known |= new
-            if new and (found := await run_in_threadpool(case_index.newest_capture, case, new)) is not None:
-                # a re-run of an older capture lands as a new folder, but is not a newer view
-                rank = await run_in_threadpool(case_index.capture_rank, case, found["id"])
-                if shown is None or (rank is not None and rank > shown):
-                    return self._json(found)
+            found = await run_in_threadpool(case_index.newest_ranked, case, new) if new else None
+            # a re-run of an older capture lands as a new folder, but is not a newer view
+            if found is not None and (shown is None or found[0] > shown):
+                return self._json(found[1])
         return self._json(newest or {"id": None})
 
     def live(self, request: Request) -> Response:

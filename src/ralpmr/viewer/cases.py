@@ -25,7 +25,7 @@ __all__ = [
     "capture_summary",
     "capture_ids",
     "newest_capture",
-    "capture_rank",
+    "newest_ranked",
     "preop_file",
     "capture_file",
     "CAPTURE_FILES",
@@ -153,14 +153,14 @@ def newest_capture(case: Path, among: set[str] | None = None) -> dict | None:
     by the automatic registration's time (history entry 0's ``time_utc``), then by id: captures named
     by the pipeline are timestamps.
     """
+    found = newest_ranked(case, among)
+    return None if found is None else found[1]
+
+
+def newest_ranked(case: Path, among: set[str] | None = None) -> tuple[tuple[str, str, str], dict] | None:
+    """:func:`newest_capture` with the key it was ranked by (to compare with a later one's)."""
     ranked = [found for cid in (_capture_ids(case) if among is None else among) if (found := _ranked(case, cid))]
-    return max(ranked, key=lambda r: r[0])[1] if ranked else None
-
-
-def capture_rank(case: Path, capture_id: str) -> tuple[str, str, str] | None:
-    """The key :func:`newest_capture` ranks *capture_id* by (None: not a complete capture)."""
-    found = _ranked(case, capture_id)
-    return None if found is None else found[0]
+    return max(ranked, key=lambda r: r[0]) if ranked else None
 
 
 def _ranked(case: Path, capture_id: str) -> tuple[tuple[str, str, str], dict] | None:
